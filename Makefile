@@ -1,0 +1,36 @@
+# The two commands a new user needs: `make demo` and `make test`. Both bootstrap first (idempotent:
+# Debian packages, the project venv with torch 2.11.0, .ogd/env), so a fresh machine needs nothing else.
+SHELL := /bin/bash
+.SHELLFLAGS := -eo pipefail -c
+ENV := source .ogd/env &&
+DEMO_DIR ?= runs/demo
+
+.PHONY: all bootstrap build release test demo gpu-binary clean
+
+all: build
+
+bootstrap:
+	@./scripts/bootstrap.sh
+
+build: bootstrap
+	@$(ENV) cargo build
+
+release: bootstrap
+	@$(ENV) cargo build --release
+
+# Every test in the workspace. The end-to-end tests run the `ogd` binary, so it is built first.
+test: bootstrap
+	@$(ENV) cargo build -p ogd && cargo test --workspace
+
+# The main job on the built-in synthetic default (grows with the pipeline; see README).
+demo: release
+	@$(ENV) ./scripts/demo.sh target/release/ogd $(DEMO_DIR)
+
+# The binary for the GPU machine: no MPI (that machine has no MPI runtime), copied into .carry/ for
+# the device tool's `carry` (docs/gpu.md).
+gpu-binary: bootstrap
+	@$(ENV) cargo build --release -p ogd --no-default-features --target-dir target/gpu
+	@mkdir -p .carry && cp target/gpu/release/ogd .carry/ogd && ls -l .carry/ogd
+
+clean:
+	cargo clean

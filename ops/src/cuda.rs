@@ -1,0 +1,240 @@
+//! CUDA through cudarc, side by side with libtorch.
+//!
+//! cudarc loads libcuda, libnvrtc and libnccl at run time, so one build runs on machines without CUDA;
+//! but its first call into a missing library panics, so every entry point here asks
+//! `is_culib_present` first and returns [`OpsError::CudaUnavailable`] instead.
+//!
+//! Kernels run on the context's default stream: the legacy NULL stream of the primary context, which is
+//! also libtorch's default stream, so a kernel launched here is ordered with the tch ops around it and
+//! needs no synchronisation. Kernel arguments are tch tensors borrowed through [`TensorSlice`].
+
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex, OnceLock};
+
+use cudarc::driver::{
+    CudaContext, CudaFunction, CudaModule, CudaStream, DevicePtr, DevicePtrMut, DeviceSlice, SyncOnDrop,
+};
+use tch::{Device, Tensor};
+
+use crate::{OpsError, Result};
+
+/// One `.cu` file of ours: its source and the `extern "C"` functions it defines.
+pub struct KernelSource {
+    pub name: &'static str,
+    pub source: &'static str,
+    pub functions: &'static [&'static str],
+}
+
+/// Every kernel ogd ships. Each has a CPU reference beside its caller, and its tests run this source.
+pub static KERNELS: &[KernelSource] = &[KernelSource {
+    name: "probe",
+    source: include_str!("kernels/probe.cu"),
+    functions: &["ogd_probe_fill"],
+}];
+
+/// Whether the CUDA driver library can be loaded (cudarc would panic on first use otherwise).
+pub fn driver_present() -> bool {
+    // SAFETY: only tries to dlopen the library.
+    unsafe { cudarc::driver::sys::is_culib_present() }
+}
+
+/// Whether NVRTC can be loaded.
+pub fn nvrtc_present() -> bool {
+    // SAFETY: only tries to dlopen the library.
+    unsafe { cudarc::nvrtc::sys::is_culib_present() }
+}
+
+/// Whether NCCL can be loaded (cudarc looks for `libnccl.so`, see docs/gpu.md).
+pub fn nccl_present() -> bool {
+    // SAFETY: only tries to dlopen the library.
+    unsafe { cudarc::nccl::sys::is_culib_present() }
+}
+
+/// The driver's CUDA version as (major, minor), e.g. (13, 0).
+pub fn driver_version() -> Result<(i32, i32)> {
+    if !driver_present() {
+        return Err(OpsError::CudaUnavailable("libcuda.so not found".into()));
+    }
+    cudarc::driver::result::init().map_err(OpsError::driver("initialising the driver"))?;
+    let mut v = 0;
+    // SAFETY: writes one int.
+    unsafe { cudarc::driver::sys::cuDriverGetVersion(&mut v) }
+        .result()
+        .map_err(OpsError::driver("reading the driver version"))?;
+    Ok((v / 1000, (v % 1000) / 10))
+}
+
+/// Number of CUDA devices the driver sees (0 when there is no driver).
+pub fn device_count() -> Result<usize> {
+    if !driver_present() {
+        return Ok(0);
+    }
+    cudarc::driver::result::init().map_err(OpsError::driver("initialising the driver"))?;
+    let n = CudaContext::device_count().map_err(OpsError::driver("counting devices"))?;
+    Ok(n.max(0) as usize)
+}
+
+/// A device's primary context with our kernels compiled on demand.
+pub struct Gpu {
+    ctx: Arc<CudaContext>,
+    stream: Arc<CudaStream>,
+    modules: Mutex<HashMap<&'static str, Arc<CudaModule>>>,
+}
+
+impl Gpu {
+    /// The process-wide handle for device `ordinal`, created on first use.
+    pub fn get(ordinal: usize) -> Result<Arc<Gpu>> {
+        static GPUS: OnceLock<Mutex<HashMap<usize, Arc<Gpu>>>> = OnceLock::new();
+        let mut gpus = GPUS.get_or_init(Default::default).lock().expect("gpu table poisoned");
+        if let Some(g) = gpus.get(&ordinal) {
+            return Ok(g.clone());
+        }
+        if !driver_present() {
+            return Err(OpsError::CudaUnavailable("libcuda.so not found".into()));
+        }
+        let ctx = CudaContext::new(ordinal).map_err(OpsError::driver("opening the device's primary context"))?;
+        let stream = ctx.default_stream();
+        let gpu = Arc::new(Gpu { ctx, stream, modules: Mutex::new(HashMap::new()) });
+        gpus.insert(ordinal, gpu.clone());
+        Ok(gpu)
+    }
+
+    pub fn context(&self) -> &Arc<CudaContext> {
+        &self.ctx
+    }
+
+    /// libtorch's default stream, seen from cudarc.
+    pub fn stream(&self) -> &Arc<CudaStream> {
+        &self.stream
+    }
+
+    pub fn ordinal(&self) -> usize {
+        self.ctx.ordinal()
+    }
+
+    /// `extern "C"` function `function` of kernel source `kernel`, compiling it for this device first.
+    pub fn function(&self, kernel: &'static str, function: &'static str) -> Result<CudaFunction> {
+        let module = {
+            let mut modules = self.modules.lock().expect("module table poisoned");
+            match modules.get(kernel) {
+                Some(m) => m.clone(),
+                None => {
+                    let src = KERNELS.iter().find(|k| k.name == kernel).ok_or(OpsError::UnknownKernel(kernel))?;
+                    let (major, minor) =
+                        self.ctx.compute_capability().map_err(OpsError::driver("reading the compute capability"))?;
+                    if !nvrtc_present() {
+                        return Err(OpsError::CudaUnavailable(
+                            "libnvrtc.so not found (put torch's nvidia/cu13/lib on LD_LIBRARY_PATH)".into(),
+                        ));
+                    }
+                    let opts = cudarc::nvrtc::CompileOptions {
+                        options: vec![format!("--gpu-architecture=compute_{major}{minor}"), "--std=c++17".into()],
+                        name: Some(format!("{}.cu", src.name)),
+                        ..Default::default()
+                    };
+                    let ptx = cudarc::nvrtc::compile_ptx_with_opts(src.source, opts)
+                        .map_err(|e| OpsError::Compile { kernel, message: e.to_string() })?;
+                    let m = self.ctx.load_module(ptx).map_err(OpsError::driver("loading a compiled module"))?;
+                    modules.insert(kernel, m.clone());
+                    m
+                }
+            }
+        };
+        module.load_function(function).map_err(OpsError::driver("finding a kernel function"))
+    }
+}
+
+/// A tch CUDA tensor borrowed as cudarc device memory, for kernel arguments and NCCL buffers.
+///
+/// Holds the tensor borrow for its lifetime, so torch cannot free the memory under a launch that is
+/// still being scheduled. Work is issued on `stream`, which must be torch's current stream (the default
+/// stream here) for the ordering to hold.
+pub struct TensorSlice<'a, T> {
+    tensor: &'a Tensor,
+    ptr: u64,
+    len: usize,
+    stream: Arc<CudaStream>,
+    _elem: std::marker::PhantomData<T>,
+}
+
+impl<'a, T: tch::kind::Element> TensorSlice<'a, T> {
+    /// Borrow `tensor` (named `name` in errors): it must be contiguous, of element type `T`, on `gpu`.
+    pub fn new(gpu: &Gpu, name: &'static str, tensor: &'a Tensor) -> Result<Self> {
+        let want = Device::Cuda(gpu.ordinal());
+        if tensor.device() != want {
+            return Err(OpsError::Tensor { name, expected: format!("{want:?}"), found: format!("{:?}", tensor.device()) });
+        }
+        if tensor.kind() != T::KIND {
+            return Err(OpsError::Tensor { name, expected: format!("{:?}", T::KIND), found: format!("{:?}", tensor.kind()) });
+        }
+        if !tensor.is_contiguous() {
+            return Err(OpsError::Tensor { name, expected: "a contiguous tensor".into(), found: "strided".into() });
+        }
+        Ok(TensorSlice {
+            tensor,
+            ptr: tensor.data_ptr() as u64,
+            len: tensor.numel(),
+            stream: gpu.stream.clone(),
+            _elem: std::marker::PhantomData,
+        })
+    }
+
+    /// The raw device address, for kernel arguments (`.arg(&slice.ptr())`).
+    pub fn ptr(&self) -> u64 {
+        self.ptr
+    }
+
+    pub fn tensor(&self) -> &Tensor {
+        self.tensor
+    }
+}
+
+impl<T> DeviceSlice<T> for TensorSlice<'_, T> {
+    fn len(&self) -> usize {
+        self.len
+    }
+    fn stream(&self) -> &Arc<CudaStream> {
+        &self.stream
+    }
+}
+
+impl<T> DevicePtr<T> for TensorSlice<'_, T> {
+    fn device_ptr<'b>(&'b self, _stream: &'b CudaStream) -> (cudarc::driver::sys::CUdeviceptr, SyncOnDrop<'b>) {
+        // Ordered by the shared stream: nothing to wait for or record.
+        (self.ptr, SyncOnDrop::Record(None))
+    }
+}
+
+impl<T> DevicePtrMut<T> for TensorSlice<'_, T> {
+    fn device_ptr_mut<'b>(&'b mut self, _stream: &'b CudaStream) -> (cudarc::driver::sys::CUdeviceptr, SyncOnDrop<'b>) {
+        (self.ptr, SyncOnDrop::Record(None))
+    }
+}
+
+/// CPU reference of `ogd_probe_fill`.
+pub fn probe_fill_cpu(n: usize, scale: f32, offset: f32) -> Vec<f32> {
+    (0..n).map(|i| scale * i as f32 + offset).collect()
+}
+
+/// Fill a contiguous f32 CUDA tensor with `scale * i + offset` by our NVRTC-compiled kernel.
+pub fn probe_fill(out: &mut Tensor, scale: f32, offset: f32) -> Result<()> {
+    use cudarc::driver::{LaunchConfig, PushKernelArg};
+    let Device::Cuda(ordinal) = out.device() else {
+        return Err(OpsError::Tensor { name: "out", expected: "a CUDA tensor".into(), found: format!("{:?}", out.device()) });
+    };
+    let gpu = Gpu::get(ordinal)?;
+    let f = gpu.function("probe", "ogd_probe_fill")?;
+    let slice = TensorSlice::<f32>::new(&gpu, "out", out)?;
+    let n = i32::try_from(slice.len).map_err(|_| OpsError::Tensor {
+        name: "out",
+        expected: "fewer than 2^31 elements".into(),
+        found: slice.len.to_string(),
+    })?;
+    let ptr = slice.ptr();
+    let mut launch = gpu.stream().launch_builder(&f);
+    launch.arg(&ptr).arg(&n).arg(&scale).arg(&offset);
+    // SAFETY: the argument list matches the kernel's signature; `ptr` addresses `n` f32 that stay
+    // alive (borrowed by `slice`) until the launch is queued on torch's stream.
+    unsafe { launch.launch(LaunchConfig::for_num_elems(n as u32)) }.map_err(OpsError::driver("launching ogd_probe_fill"))?;
+    Ok(())
+}

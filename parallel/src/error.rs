@@ -1,0 +1,19 @@
+use thiserror::Error;
+
+#[derive(Debug, Error)]
+pub enum ParallelError {
+    #[error("environment variable {var}={value:?}: expected {expected}")]
+    BadEnv { var: &'static str, value: String, expected: &'static str },
+    #[error("rank layout from {launcher}: rank {rank} is not below world size {world_size}")]
+    BadLayout { launcher: &'static str, rank: usize, world_size: usize },
+    #[error("MPI: {0}")]
+    Mpi(String),
+    #[error("NCCL {what}: {message}")]
+    Nccl { what: &'static str, message: String },
+    #[error(transparent)]
+    Ops(#[from] ogd_ops::OpsError),
+    #[error(transparent)]
+    Torch(#[from] tch::TchError),
+}
+
+pub type Result<T, E = ParallelError> = std::result::Result<T, E>;

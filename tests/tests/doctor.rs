@@ -1,0 +1,76 @@
+//! `ogd doctor` on this machine, alone and as two MPI ranks.
+
+use ogd_tests::ogd;
+use serde_json::Value;
+
+fn checks(report: &Value) -> impl Iterator<Item = &Value> {
+    report["checks"].as_array().expect("checks array").iter()
+}
+
+fn status<'a>(report: &'a Value, name: &str) -> &'a str {
+    checks(report).find(|c| c["name"] == name).unwrap_or_else(|| panic!("no check {name}"))["status"]
+        .as_str()
+        .unwrap()
+}
+
+#[test]
+fn cpu_checks_pass() {
+    let out = ogd(&["doctor", "--json"]).output().unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "doctor failed:\n{text}\n{}", String::from_utf8_lossy(&out.stderr));
+    let report: Value = serde_json::from_str(text.trim()).unwrap();
+    assert_eq!(status(&report, "libtorch"), "OK");
+    assert_eq!(status(&report, "cpu-matmul"), "OK");
+    assert!(checks(&report).all(|c| c["status"] != "FAILED"), "{report:#}");
+    let libtorch = checks(&report).find(|c| c["name"] == "libtorch").unwrap()["detail"].as_str().unwrap();
+    assert!(libtorch.starts_with("2.11.0"), "{libtorch}");
+}
+
+#[test]
+fn gpu_mode_fails_without_a_gpu() {
+    let out = ogd(&["doctor", "--json", "--gpu"]).output().unwrap();
+    let report: Value = serde_json::from_slice(&out.stdout).unwrap();
+    if status(&report, "cuda-driver") == "OK" {
+        return; // this machine has a GPU; the GPU script checks that path
+    }
+    assert!(!out.status.success(), "--gpu must fail when the driver is missing: {report:#}");
+    let kernel = checks(&report).find(|c| c["name"] == "nvrtc-kernel").unwrap();
+    assert_eq!(kernel["status"], "MISSING");
+    assert_eq!(kernel["required"], true);
+}
+
+#[test]
+fn table_names_every_check() {
+    let out = ogd(&["doctor"]).output().unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    for name in ["mpi", "libtorch", "cpu-matmul", "host", "cuda-driver", "libtorch-cuda", "nvrtc-kernel", "cublas-matmul", "nccl"] {
+        assert!(text.lines().any(|l| l.split_whitespace().nth(1) == Some(name)), "no line for {name}:\n{text}");
+    }
+}
+
+#[test]
+fn two_mpi_ranks_report_rank_and_size() {
+    let bin = ogd_tests::ogd_bin();
+    let out = std::process::Command::new("mpirun")
+        .args(["--oversubscribe", "-np", "2"])
+        .env("OMPI_ALLOW_RUN_AS_ROOT", "1")
+        .env("OMPI_ALLOW_RUN_AS_ROOT_CONFIRM", "1")
+        .arg(&bin)
+        .args(["doctor", "--json", "--mpi"])
+        .output()
+        .expect("mpirun (Open MPI) must be installed: scripts/bootstrap.sh installs it");
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "mpirun failed:\n{text}\n{}", String::from_utf8_lossy(&out.stderr));
+    let mut ranks: Vec<(u64, u64)> = text
+        .lines()
+        .map(|l| serde_json::from_str::<Value>(l).unwrap())
+        .map(|r| {
+            assert_eq!(status(&r, "mpi"), "OK", "{r:#}");
+            let detail = checks(&r).find(|c| c["name"] == "mpi").unwrap()["detail"].as_str().unwrap().to_string();
+            assert!(detail.contains("all-reduce of ranks = 1"), "{detail}");
+            (r["rank"].as_u64().unwrap(), r["world_size"].as_u64().unwrap())
+        })
+        .collect();
+    ranks.sort();
+    assert_eq!(ranks, vec![(0, 2), (1, 2)]);
+}

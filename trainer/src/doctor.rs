@@ -1,0 +1,362 @@
+//! `ogd doctor`: what a run depends on, each line OK / MISSING / FAILED with the reason.
+//!
+//! The GPU checks prove the stack works together, not just that libraries load: our NVRTC kernel writes
+//! into a tch CUDA tensor and a tch op reads the result without a sync (shared context and stream); a
+//! cuBLAS matmul is checked against the CPU; a one-rank NCCL communicator all-reduces a tch tensor.
+
+use std::fmt::Write as _;
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use ogd_ops::cuda;
+use ogd_parallel::World;
+use serde::Serialize;
+use tch::{Device, Kind, Tensor};
+
+#[derive(clap::Args, Debug)]
+pub struct DoctorArgs {
+    /// Require the GPU path (CUDA driver and device, libtorch CUDA, NVRTC, cuBLAS, NCCL).
+    #[arg(long)]
+    pub gpu: bool,
+    /// Require MPI (a multi-node or `mpirun` job).
+    #[arg(long)]
+    pub mpi: bool,
+    /// One JSON object per rank on stdout instead of the table.
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "UPPERCASE")]
+enum Status {
+    Ok,
+    Missing,
+    Failed,
+}
+
+#[derive(Debug, Serialize)]
+struct Check {
+    name: &'static str,
+    status: Status,
+    detail: String,
+    /// Whether the requested mode needs this check to be OK.
+    required: bool,
+}
+
+#[derive(Serialize)]
+struct Report {
+    rank: usize,
+    world_size: usize,
+    launcher: &'static str,
+    checks: Vec<Check>,
+}
+
+enum Need {
+    Always,
+    Gpu,
+    Mpi,
+}
+
+struct Checks {
+    gpu: bool,
+    mpi: bool,
+    list: Vec<Check>,
+}
+
+impl Checks {
+    fn push(&mut self, name: &'static str, need: Need, result: Result<String, (Status, String)>) {
+        let required = match need {
+            Need::Always => true,
+            Need::Gpu => self.gpu,
+            Need::Mpi => self.mpi,
+        };
+        let (status, detail) = match result {
+            Ok(d) => (Status::Ok, d),
+            Err((s, d)) => (s, d),
+        };
+        self.list.push(Check { name, status, detail, required });
+    }
+}
+
+fn missing(d: impl Into<String>) -> (Status, String) {
+    (Status::Missing, d.into())
+}
+
+fn failed(d: impl std::fmt::Display) -> (Status, String) {
+    (Status::Failed, d.to_string())
+}
+
+pub fn run(args: &DoctorArgs) -> anyhow::Result<ExitCode> {
+    let mut checks = Checks { gpu: args.gpu, mpi: args.mpi, list: Vec::new() };
+
+    // MPI first: it decides the rank this report speaks for.
+    // The MPI group lives until the report is printed; dropping it runs MPI_Finalize.
+    let (mpi_group, mpi_rank, mpi_result) = mpi_check();
+    let world = World::from_env();
+    let (rank, world_size, launcher) = match (&world, mpi_rank) {
+        (_, Some((r, n))) => (r, n, world.as_ref().map(|w| w.launcher.name()).unwrap_or("MPI")),
+        (Ok(w), None) => (w.rank, w.world_size, w.launcher.name()),
+        (Err(_), None) => (0, 1, "unknown"),
+    };
+    checks.push("mpi", Need::Mpi, mpi_result);
+    checks.push(
+        "launcher",
+        Need::Always,
+        world.map(|w| format!("{} (rank {} of {}, local rank {})", w.launcher.name(), w.rank, w.world_size, w.local_rank)).map_err(failed),
+    );
+
+    checks.push("libtorch", Need::Always, libtorch_check());
+    checks.push("cpu-matmul", Need::Always, cpu_matmul_check());
+    checks.push("host", Need::Always, Ok(host_summary()));
+
+    let driver = driver_check();
+    let have_device = driver.as_ref().is_ok_and(|(n, _)| *n > 0);
+    checks.push("cuda-driver", Need::Gpu, driver.map(|(_, d)| d));
+    let torch_cuda = torch_cuda_check();
+    let torch_cuda_ok = torch_cuda.is_ok();
+    checks.push("libtorch-cuda", Need::Gpu, torch_cuda);
+
+    let gpu_ready = have_device && torch_cuda_ok;
+    let skip = || missing("needs a CUDA device and CUDA-enabled libtorch (see above)");
+    checks.push("nvrtc-kernel", Need::Gpu, if gpu_ready { nvrtc_kernel_check() } else { Err(skip()) });
+    checks.push("cublas-matmul", Need::Gpu, if gpu_ready { cublas_check() } else { Err(skip()) });
+    checks.push("nccl", Need::Gpu, if gpu_ready { nccl_check() } else { Err(nccl_without_gpu()) });
+
+    let report = Report { rank, world_size, launcher, checks: checks.list };
+    let bad = report.checks.iter().any(|c| c.status == Status::Failed || (c.required && c.status != Status::Ok));
+    let out = if args.json { serde_json::to_string(&report)? + "\n" } else { render(&report, bad) };
+    // One write per rank keeps the reports of `mpirun -np N` from interleaving line by line.
+    print!("{out}");
+    drop(mpi_group);
+    Ok(if bad { ExitCode::FAILURE } else { ExitCode::SUCCESS })
+}
+
+fn render(r: &Report, bad: bool) -> String {
+    let mut s = String::new();
+    let _ = writeln!(s, "ogd doctor: rank {} of {} ({})", r.rank, r.world_size, r.launcher);
+    for c in &r.checks {
+        let status = match c.status {
+            Status::Ok => "OK",
+            Status::Missing => "MISSING",
+            Status::Failed => "FAILED",
+        };
+        let need = if c.required && c.status != Status::Ok { "  <- required" } else { "" };
+        let _ = writeln!(s, "  {status:<8} {:<14} {}{need}", c.name, c.detail);
+    }
+    let _ = writeln!(s, "  => {}", if bad { "NOT READY for the requested mode" } else { "ready" });
+    s
+}
+
+#[cfg(feature = "mpi")]
+type MpiGroup = ogd_parallel::mpi::MpiGroup;
+#[cfg(not(feature = "mpi"))]
+type MpiGroup = ();
+
+type MpiCheck = (Option<MpiGroup>, Option<(usize, usize)>, Result<String, (Status, String)>);
+
+#[cfg(feature = "mpi")]
+fn mpi_check() -> MpiCheck {
+    match ogd_parallel::mpi::MpiGroup::init() {
+        Ok(g) => {
+            let (lib, (major, minor)) = ogd_parallel::mpi::library_version();
+            let (r, n) = (g.rank(), g.size());
+            // Sum of ranks over the world: proves the ranks talk, not only that each one started.
+            let sum = g.all_reduce_sum(&[r as f64])[0];
+            let want = (n * (n - 1) / 2) as f64;
+            let detail = format!("{lib} (MPI {major}.{minor}), rank {r} of {n}, all-reduce of ranks = {sum}");
+            let result = if sum == want { Ok(detail) } else { Err(failed(format!("{detail}, expected {want}"))) };
+            (Some(g), Some((r, n)), result)
+        }
+        Err(e) => (None, None, Err(failed(e))),
+    }
+}
+
+#[cfg(not(feature = "mpi"))]
+fn mpi_check() -> MpiCheck {
+    (None, None, Err(missing("this build has no MPI (built without the `mpi` feature, for machines without an MPI runtime)")))
+}
+
+/// The libtorch this process loaded, found through /proc/self/maps, and its version file.
+fn loaded_libtorch() -> Option<PathBuf> {
+    let maps = std::fs::read_to_string("/proc/self/maps").ok()?;
+    maps.lines()
+        .filter_map(|l| l.split_whitespace().nth(5))
+        .find(|p| p.ends_with("/libtorch_cpu.so"))
+        .map(|p| PathBuf::from(p).parent().map(PathBuf::from).unwrap_or_default())
+}
+
+fn libtorch_cuda_loaded() -> bool {
+    std::fs::read_to_string("/proc/self/maps").map(|m| m.contains("/libtorch_cuda.so")).unwrap_or(false)
+}
+
+fn libtorch_version(lib_dir: &std::path::Path) -> Option<String> {
+    // pip wheel: torch/version.py next to torch/lib; libtorch zip: build-version at the root.
+    let root = lib_dir.parent()?;
+    if let Ok(text) = std::fs::read_to_string(root.join("version.py")) {
+        for line in text.lines() {
+            if let Some(v) = line.strip_prefix("__version__ = ") {
+                return Some(v.trim().trim_matches(|c| c == '\'' || c == '"').to_string());
+            }
+        }
+    }
+    std::fs::read_to_string(root.join("build-version")).ok().map(|s| s.trim().to_string())
+}
+
+fn libtorch_check() -> Result<String, (Status, String)> {
+    let Some(dir) = loaded_libtorch() else {
+        return Err(failed("libtorch_cpu.so is not mapped into this process"));
+    };
+    let version = libtorch_version(&dir).unwrap_or_else(|| "unknown version".into());
+    let cuda = if libtorch_cuda_loaded() {
+        "libtorch_cuda loaded"
+    } else if dir.join("libtorch_cuda.so").exists() {
+        "libtorch_cuda present but NOT loaded"
+    } else {
+        "CPU-only build"
+    };
+    let threads = tch::utils::get_num_threads();
+    let detail = format!("{version} at {} ({cuda}, {threads} threads)", dir.display());
+    if !version.starts_with("2.11.") {
+        return Err(failed(format!("{detail}; tch 0.24 needs libtorch 2.11")));
+    }
+    Ok(detail)
+}
+
+/// A small f32 matmul against an f64 triple loop: libtorch computes, not only loads.
+fn cpu_matmul_check() -> Result<String, (Status, String)> {
+    let run = || -> anyhow::Result<String> {
+        tch::manual_seed(0);
+        let (m, k, n) = (33i64, 47i64, 29i64);
+        let a = Tensor::f_randn([m, k], (Kind::Float, Device::Cpu))?;
+        let b = Tensor::f_randn([k, n], (Kind::Float, Device::Cpu))?;
+        let c = Vec::<f32>::try_from(a.f_matmul(&b)?.f_flatten(0, -1)?)?;
+        let av = Vec::<f32>::try_from(a.f_flatten(0, -1)?)?;
+        let bv = Vec::<f32>::try_from(b.f_flatten(0, -1)?)?;
+        let (m, k, n) = (m as usize, k as usize, n as usize);
+        let mut worst = 0f64;
+        for i in 0..m {
+            for j in 0..n {
+                let r: f64 = (0..k).map(|p| av[i * k + p] as f64 * bv[p * n + j] as f64).sum();
+                worst = worst.max((c[i * n + j] as f64 - r).abs() / (1.0 + r.abs()));
+            }
+        }
+        anyhow::ensure!(worst < 1e-5, "max error {worst:.2e} against the f64 reference");
+        Ok(format!("{m}x{k} @ {k}x{n} f32 matches the f64 reference (max err {worst:.1e})"))
+    };
+    run().map_err(failed)
+}
+
+fn host_summary() -> String {
+    let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(0);
+    let mem = |key: &str| -> Option<f64> {
+        let text = std::fs::read_to_string("/proc/meminfo").ok()?;
+        let line = text.lines().find(|l| l.starts_with(key))?;
+        let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+        Some(kb / (1024.0 * 1024.0))
+    };
+    match (mem("MemTotal:"), mem("MemAvailable:")) {
+        (Some(t), Some(a)) => format!("{cores} cores, {t:.1} GiB memory ({a:.1} GiB available)"),
+        _ => format!("{cores} cores"),
+    }
+}
+
+/// (number of devices, description).
+fn driver_check() -> Result<(usize, String), (Status, String)> {
+    if !cuda::driver_present() {
+        return Err(missing("libcuda.so not found: no NVIDIA driver on this machine"));
+    }
+    let (major, minor) = cuda::driver_version().map_err(failed)?;
+    let n = match cuda::device_count() {
+        Ok(n) => n,
+        Err(e) => return Err(missing(format!("driver for CUDA {major}.{minor}, but no device: {e}"))),
+    };
+    if n == 0 {
+        return Err(missing(format!("driver for CUDA {major}.{minor}, but no device")));
+    }
+    let mut devices = Vec::new();
+    for i in 0..n {
+        let gpu = cuda::Gpu::get(i).map_err(failed)?;
+        let ctx = gpu.context();
+        let name = ctx.name().unwrap_or_else(|_| "?".into());
+        let mem = ctx.total_mem().unwrap_or(0) as f64 / (1u64 << 30) as f64;
+        let (cc_major, cc_minor) = ctx.compute_capability().unwrap_or((0, 0));
+        devices.push(format!("[{i}] {name}, {mem:.1} GiB, sm_{cc_major}{cc_minor}"));
+    }
+    Ok((n, format!("CUDA {major}.{minor} driver, {n} device(s): {}", devices.join("; "))))
+}
+
+fn torch_cuda_check() -> Result<String, (Status, String)> {
+    if !libtorch_cuda_loaded() {
+        return Err(missing("libtorch_cuda.so is not loaded (CPU-only libtorch, or a binary linked without --no-as-needed)"));
+    }
+    if !tch::Cuda::is_available() {
+        return Err(missing("libtorch_cuda is loaded, but CUDA is not available to it (no driver or no device)"));
+    }
+    Ok(format!(
+        "{} device(s), cuDNN {}, CUDA runtime {}",
+        tch::Cuda::device_count(),
+        tch::utils::version_cudnn(),
+        tch::utils::version_cudart()
+    ))
+}
+
+/// Our kernel writes into a tch tensor; a tch op then reads it on the same stream with no sync.
+fn nvrtc_kernel_check() -> Result<String, (Status, String)> {
+    let run = || -> anyhow::Result<String> {
+        let n = (1usize << 20) + 3; // not a multiple of the block size: the tail must be written too
+        let dev = Device::Cuda(0);
+        let mut t = Tensor::f_full([n as i64], f64::NAN, (Kind::Float, dev))?;
+        cuda::probe_fill(&mut t, 0.25, 1.0)?;
+        let doubled = t.f_mul_scalar(2.0)?; // ordered after the kernel by the shared stream
+        let got = Vec::<f32>::try_from(doubled.f_to_device(Device::Cpu)?)?;
+        let want = cuda::probe_fill_cpu(n, 0.25, 1.0);
+        let wrong = got.iter().zip(&want).filter(|(g, w)| **g != 2.0 * **w).count();
+        anyhow::ensure!(wrong == 0, "{wrong} of {n} values differ from 2 x (0.25 i + 1)");
+        let arch = cuda::Gpu::get(0)?.context().compute_capability()?;
+        Ok(format!(
+            "ogd_probe_fill compiled for compute_{}{}, wrote {n} values into a tch tensor; tch read them on the same stream: all equal",
+            arch.0, arch.1
+        ))
+    };
+    run().map_err(failed)
+}
+
+fn cublas_check() -> Result<String, (Status, String)> {
+    let run = || -> anyhow::Result<String> {
+        tch::manual_seed(1);
+        let a = Tensor::f_randn([512, 384], (Kind::Float, Device::Cpu))?;
+        let b = Tensor::f_randn([384, 640], (Kind::Float, Device::Cpu))?;
+        let cpu = a.f_matmul(&b)?;
+        let gpu = a.f_to_device(Device::Cuda(0))?.f_matmul(&b.f_to_device(Device::Cuda(0))?)?.f_to_device(Device::Cpu)?;
+        let rel = f64::try_from((&gpu - &cpu).f_norm()?)? / f64::try_from(cpu.f_norm()?)?;
+        anyhow::ensure!(rel < 1e-4, "relative error {rel:.2e} between CUDA and CPU (TF32 on?)");
+        Ok(format!("512x384 @ 384x640 f32 on CUDA equals the CPU result (rel err {rel:.1e})"))
+    };
+    run().map_err(failed)
+}
+
+fn nccl_without_gpu() -> (Status, String) {
+    if cuda::nccl_present() {
+        match ogd_parallel::nccl::version() {
+            Ok(v) => missing(format!("NCCL {v} loads, but needs a CUDA device for a communicator")),
+            Err(e) => failed(e),
+        }
+    } else {
+        missing("libnccl.so not found, and no CUDA device")
+    }
+}
+
+fn nccl_check() -> Result<String, (Status, String)> {
+    let run = || -> anyhow::Result<String> {
+        let v = ogd_parallel::nccl::version()?;
+        let id = ogd_parallel::nccl::unique_id()?;
+        let group = ogd_parallel::nccl::NcclGroup::new(0, 0, 1, id)?;
+        let src = Tensor::f_arange(4099i64, (Kind::Float, Device::Cuda(0)))?.f_mul_scalar(0.5)?;
+        let mut dst = Tensor::f_full([4099], f64::NAN, (Kind::Float, Device::Cuda(0)))?;
+        group.all_reduce_sum_into(&src, &mut dst)?;
+        let diff = f64::try_from((&dst - &src).f_abs()?.f_max()?)?;
+        anyhow::ensure!(diff == 0.0, "all-reduce result differs from its input by up to {diff}");
+        Ok(format!("NCCL {v}: one-rank communicator all-reduced 4099 f32 of a tch tensor into another, exact"))
+    };
+    run().map_err(failed)
+}

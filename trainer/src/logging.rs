@@ -1,0 +1,74 @@
+//! Logs through `tracing`: readable lines on stderr, and JSON lines in the run folder once there is one.
+
+use std::fs::File;
+use std::path::Path;
+use std::sync::{Arc, Mutex};
+
+use tracing_subscriber::fmt::MakeWriter;
+use tracing_subscriber::layer::SubscriberExt;
+use tracing_subscriber::util::SubscriberInitExt;
+use tracing_subscriber::{EnvFilter, Layer};
+
+/// Where the JSON log goes: nowhere until a stage opens its run folder (`attach_run_dir`).
+#[derive(Clone, Default)]
+pub struct RunLog(Arc<Mutex<Option<File>>>);
+
+impl RunLog {
+    /// Append JSON log lines to `dir/log.jsonl` from now on.
+    #[allow(dead_code)] // the training stages call it when they open their run folder
+    pub fn attach_run_dir(&self, dir: &Path) -> std::io::Result<()> {
+        std::fs::create_dir_all(dir)?;
+        let f = std::fs::OpenOptions::new().create(true).append(true).open(dir.join("log.jsonl"))?;
+        *self.0.lock().expect("log poisoned") = Some(f);
+        Ok(())
+    }
+}
+
+pub struct RunLogWriter(Arc<Mutex<Option<File>>>);
+
+impl std::io::Write for RunLogWriter {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        match self.0.lock().expect("log poisoned").as_mut() {
+            Some(f) => f.write(buf),
+            None => Ok(buf.len()),
+        }
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        match self.0.lock().expect("log poisoned").as_mut() {
+            Some(f) => f.flush(),
+            None => Ok(()),
+        }
+    }
+}
+
+impl<'a> MakeWriter<'a> for RunLog {
+    type Writer = RunLogWriter;
+    fn make_writer(&'a self) -> Self::Writer {
+        RunLogWriter(self.0.clone())
+    }
+}
+
+/// Install the subscriber. `verbose` counts `-v`; `OGD_LOG` (an EnvFilter) overrides both.
+pub fn init(verbose: u8, quiet: bool) -> RunLog {
+    let level = match (quiet, verbose) {
+        (true, _) => "warn",
+        (false, 0) => "info",
+        (false, 1) => "debug",
+        _ => "trace",
+    };
+    let filter = || EnvFilter::try_from_env("OGD_LOG").unwrap_or_else(|_| EnvFilter::new(level));
+    let run_log = RunLog::default();
+    let stderr = tracing_subscriber::fmt::layer()
+        .with_writer(std::io::stderr)
+        .with_target(false)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+        .with_filter(filter());
+    let json = tracing_subscriber::fmt::layer()
+        .json()
+        .with_span_list(true)
+        .with_current_span(false)
+        .with_writer(run_log.clone())
+        .with_filter(filter());
+    tracing_subscriber::registry().with(stderr).with(json).init();
+    run_log
+}
