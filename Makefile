@@ -30,7 +30,7 @@ demo: release
 # the device tool's `carry` (docs/gpu.md).
 gpu-binary: bootstrap
 	@$(ENV) cargo build --release -p ogd --no-default-features --target-dir target/gpu
-	@mkdir -p .carry && cp target/gpu/release/ogd .carry/ogd && ls -l .carry/ogd
+	@mkdir -p .carry && strip -o .carry/ogd target/gpu/release/ogd && ls -l .carry/ogd
 
 clean:
 	cargo clean

@@ -35,5 +35,18 @@ step machine bash -c 'nvidia-smi --query-gpu=name,memory.total,driver_version --
 step binary-deps bash -c "ls -l '$OGD_BIN' && ldd '$OGD_BIN' | grep -E 'torch|mpi|not found'"
 step doctor "$OGD_BIN" doctor --gpu
 
+# --- ops (issue 3): the worst-axis loss and RFS kernels -----------------------------------------
+# RFS of the official-reference fixtures on the GPU, compared with the official outputs.
+step score-cuda bash -c "'$OGD_BIN' score --device cuda --cases tests/fixtures/rfs_cases.json > '$OUT/score-cuda.json' &&
+  python3 scripts/reference/compare_scores.py '$OUT/score-cuda.json' tests/fixtures/rfs_expected.json"
+# Kernel checks against the CPU reference, then timings beside the tch composite (docs/benchmarks.md).
+step bench-loss "$OGD_BIN" bench loss
+step bench-loss-ego "$OGD_BIN" bench loss --axes ego --sizes 1048576
+# Launches of one forward + backward at batch 32, counted by Nsight Compute inside a profiler range.
+for path in kernel tch; do
+  step launches-b32-$path bash -c "ncu --profile-from-start off --csv --metrics gpu__time_duration.sum '$OGD_BIN' bench loss --profile-once 32 --profile-path $path > '$OUT/ncu-b32-$path.csv' 2>&1;
+    python3 scripts/reference/count_launches.py '$OUT/ncu-b32-$path.csv'"
+done
+
 printf '\n== summary (card: %s)\n' "$(nvidia-smi --query-gpu=name --format=csv,noheader | head -1)"
 printf '%s\n' "${summary[@]}" | tee "$OUT/summary.txt"

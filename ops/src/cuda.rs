@@ -26,11 +26,15 @@ pub struct KernelSource {
 }
 
 /// Every kernel ogd ships. Each has a CPU reference beside its caller, and its tests run this source.
-pub static KERNELS: &[KernelSource] = &[KernelSource {
-    name: "probe",
-    source: include_str!("kernels/probe.cu"),
-    functions: &["ogd_probe_fill"],
-}];
+pub static KERNELS: &[KernelSource] = &[
+    KernelSource { name: "probe", source: include_str!("kernels/probe.cu"), functions: &["ogd_probe_fill"] },
+    KernelSource {
+        name: "worst_axis",
+        source: include_str!("kernels/worst_axis.cu"),
+        functions: &["worst_axis_f32", "worst_axis_f64"],
+    },
+    KernelSource { name: "rfs", source: include_str!("kernels/rfs.cu"), functions: &["rfs_f64"] },
+];
 
 /// Whether the CUDA driver library can be loaded (cudarc would panic on first use otherwise).
 pub fn driver_present() -> bool {

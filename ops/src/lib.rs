@@ -2,10 +2,17 @@
 //!
 //! Each operation comes as an f64 CPU reference, a tch composite that runs on any device with autograd,
 //! and, where it pays, a CUDA kernel (source in `kernels/*.cu`, compiled at run time by NVRTC and launched
-//! through cudarc on libtorch's stream, straight on tch tensors). [`cuda`] holds the only GPU plumbing:
-//! finding the driver without panicking, the kernel table, and borrowing tch tensors as device memory.
+//! through cudarc on libtorch's stream, straight on tch tensors). [`cuda`] holds the GPU plumbing:
+//! finding the driver without panicking, the kernel table, and borrowing tch tensors as device memory;
+//! [`kernels`] launches the kernels; `csrc/autograd.cpp` lets a kernel's gradient join tch autograd.
+//!
+//! - [`rfs`]: the Rater Feedback Score exactly as the official metric computes it, and ADE;
+//! - [`worst_axis`]: the paper's worst-axis waypoint loss.
 
 pub mod cuda;
 mod error;
+pub mod kernels;
+pub mod rfs;
+pub mod worst_axis;
 
 pub use error::{OpsError, Result};

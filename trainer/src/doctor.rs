@@ -149,8 +149,9 @@ fn render(r: &Report, bad: bool) -> String {
 
 #[cfg(feature = "mpi")]
 type MpiGroup = ogd_parallel::mpi::MpiGroup;
+/// Without the `mpi` feature there is no group to hold.
 #[cfg(not(feature = "mpi"))]
-type MpiGroup = ();
+struct MpiGroup;
 
 type MpiCheck = (Option<MpiGroup>, Option<(usize, usize)>, Result<String, (Status, String)>);
 

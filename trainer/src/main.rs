@@ -1,8 +1,10 @@
 //! `ogd`: outcome-guided distillation of driving VLMs. One binary, a subcommand per stage.
 
+mod bench;
 mod config;
 mod doctor;
 mod logging;
+mod score;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -27,6 +29,11 @@ struct Cli {
 enum Command {
     /// Check what a run depends on: libtorch, CUDA, NVRTC, cuBLAS, NCCL, MPI, cores and memory.
     Doctor(doctor::DoctorArgs),
+    /// RFS and ADE of trajectories given as JSON (the official rules, f64).
+    Score(score::ScoreArgs),
+    /// GPU benchmarks beside their PyTorch equivalents.
+    #[command(subcommand)]
+    Bench(bench::BenchCommand),
     /// Show a job file as ogd reads it: defaults filled in, overrides applied, checked.
     Config(ConfigArgs),
 }
@@ -64,6 +71,8 @@ fn main() -> ExitCode {
 fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
         Command::Doctor(args) => doctor::run(&args),
+        Command::Score(args) => score::run(&args).map(|()| ExitCode::SUCCESS),
+        Command::Bench(cmd) => bench::run(&cmd).map(|()| ExitCode::SUCCESS),
         Command::Config(args) => {
             let cfg: config::JobConfig =
                 config::load(args.job.config.as_deref(), &args.job.overrides).context("reading the job config")?;

@@ -1,0 +1,41 @@
+// The one piece of C++ in ogd: what tch cannot do from Rust, a custom autograd function.
+//
+// `ogd_attach_grad(input, value, grad)` returns a tensor equal to `value` (a loss already computed by our
+// kernel) whose backward gives `input` the gradient `grad * grad_output`, `grad` having been computed by
+// the same kernel. So a fused forward+backward kernel plugs into tch autograd without a surrogate op
+// that would read `input` again.
+#include <ATen/ATen.h>
+#include <torch/csrc/autograd/custom_function.h>
+
+#include <cstring>
+#include <exception>
+
+namespace {
+
+struct AttachGrad : public torch::autograd::Function<AttachGrad> {
+    static at::Tensor forward(torch::autograd::AutogradContext* ctx, const at::Tensor& input,
+                              const at::Tensor& value, const at::Tensor& grad) {
+        (void)input;
+        ctx->save_for_backward({grad});
+        // An input returned as is becomes a view (no copy kernel): forward stays one launch, ours.
+        return value;
+    }
+
+    static torch::autograd::variable_list backward(torch::autograd::AutogradContext* ctx,
+                                                   torch::autograd::variable_list grad_output) {
+        auto grad = ctx->get_saved_variables()[0];
+        return {grad.mul(grad_output[0]), at::Tensor(), at::Tensor()};
+    }
+};
+
+}  // namespace
+
+extern "C" at::Tensor* ogd_attach_grad(at::Tensor* input, at::Tensor* value, at::Tensor* grad, char** error) {
+    try {
+        *error = nullptr;
+        return new at::Tensor(AttachGrad::apply(*input, *value, *grad));
+    } catch (const std::exception& e) {
+        *error = strdup(e.what());
+        return nullptr;
+    }
+}

@@ -1,0 +1,105 @@
+// Worst-axis loss, forward and backward in one launch (reference: worst_axis::worst_axis_cpu).
+//
+// One thread per (sample b, waypoint t), grid-stride. Each thread reads its pred and target point
+// (8 or 16 bytes, coalesced), the sample's speed, and for `path` axes walks back over the target to
+// the latest non-zero displacement (the exact-zero carry); it writes the subgradient of its point and
+// adds its L0 to a per-thread sum. Blocks reduce in a fixed order into `partials`; the last block to
+// finish (an atomic ticket) sums the partials in a fixed order and writes the mean, then resets the
+// ticket, so the result is deterministic and the whole loss takes one launch.
+
+#define STEPS 20
+
+struct Tau {            // tolerances at the 20 steps, before speed scaling
+    double lat[STEPS];
+    double lng[STEPS];
+};
+
+template <typename T> __device__ __forceinline__ T sign0(T x) { return (x > T(0)) - (x < T(0)); }
+
+__device__ __forceinline__ double speed_scale(double v0) {
+    double s = 0.5 + 0.5 * (v0 - 1.4) / (11.0 - 1.4);
+    return fmin(fmax(s, 0.5), 1.0);
+}
+
+template <typename T>
+__device__ void heading(const T* tgt, int t, T& ux, T& uy) {
+    for (int k = t; k >= 0; --k) {
+        T px = k ? tgt[2 * (k - 1)] : T(0), py = k ? tgt[2 * (k - 1) + 1] : T(0);
+        T dx = tgt[2 * k] - px, dy = tgt[2 * k + 1] - py;
+        T n2 = dx * dx + dy * dy;
+        if (n2 != T(0)) { T n = sqrt(n2); ux = dx / n; uy = dy / n; return; }
+    }
+    ux = T(1); uy = T(0);
+}
+
+template <typename T>
+__device__ void worst_axis(const T* __restrict__ pred, const T* __restrict__ target, const T* __restrict__ v0,
+                           T* __restrict__ grad, double* __restrict__ partials, unsigned int* __restrict__ ticket,
+                           T* __restrict__ loss, long long batch, const Tau& tau, int path_axes, int speed_scaling) {
+    // The tolerance table, indexed by t, lives in shared memory (a by-value kernel parameter indexed at
+    // run time would be copied to local memory by every thread).
+    __shared__ double tau_lat[STEPS], tau_lng[STEPS];
+    if (threadIdx.x < STEPS) { tau_lat[threadIdx.x] = tau.lat[threadIdx.x]; tau_lng[threadIdx.x] = tau.lng[threadIdx.x]; }
+    __syncthreads();
+    const long long n = batch * STEPS;
+    const double inv_norm = 1.0 / (double)n;
+    double acc = 0.0;
+    for (long long i = blockIdx.x * (long long)blockDim.x + threadIdx.x; i < n; i += (long long)gridDim.x * blockDim.x) {
+        const long long b = i / STEPS;
+        const int t = (int)(i - b * STEPS);
+        const T ex = pred[2 * i] - target[2 * i], ey = pred[2 * i + 1] - target[2 * i + 1];
+        T ux = T(1), uy = T(0);
+        if (path_axes) heading<T>(target + 2 * b * STEPS, t, ux, uy);
+        const T e_lng = ex * ux + ey * uy;
+        const T e_lat = ey * ux - ex * uy;
+        const double s = speed_scaling ? speed_scale((double)v0[b]) : 1.0;
+        const T tl = (T)(tau_lat[t] * s), tg = (T)(tau_lng[t] * s);
+        const T r_lat = fabs(e_lat) / tl, r_lng = fabs(e_lng) / tg;
+        T gx, gy;
+        if (r_lat >= r_lng) {      // ties go to the lateral axis
+            acc += (double)r_lat;
+            const T g = sign0(e_lat) / (tl * (T)n);
+            gx = -g * uy; gy = g * ux;
+        } else {
+            acc += (double)r_lng;
+            const T g = sign0(e_lng) / (tg * (T)n);
+            gx = g * ux; gy = g * uy;
+        }
+        grad[2 * i] = gx;
+        grad[2 * i + 1] = gy;
+    }
+    // Block reduction in a fixed order: warps by shuffle, then warp sums in shared memory.
+    __shared__ double warp_sums[32];
+    for (int off = 16; off > 0; off >>= 1) acc += __shfl_down_sync(0xffffffffu, acc, off);
+    const int lane = threadIdx.x & 31, warp = threadIdx.x >> 5;
+    if (lane == 0) warp_sums[warp] = acc;
+    __syncthreads();
+    __shared__ bool last;
+    if (threadIdx.x == 0) {
+        double block = 0.0;
+        for (int w = 0; w < (blockDim.x + 31) / 32; ++w) block += warp_sums[w];
+        partials[blockIdx.x] = block;
+        __threadfence();
+        last = atomicAdd(ticket, 1u) == gridDim.x - 1;
+    }
+    __syncthreads();
+    if (last && threadIdx.x == 0) {
+        __threadfence();
+        double total = 0.0;
+        for (unsigned int k = 0; k < gridDim.x; ++k) total += ((volatile double*)partials)[k];
+        *loss = (T)(total * inv_norm);
+        *ticket = 0u;  // ready for the next launch
+    }
+}
+
+extern "C" __global__ void worst_axis_f32(const float* pred, const float* target, const float* v0, float* grad,
+                                          double* partials, unsigned int* ticket, float* loss, long long batch,
+                                          Tau tau, int path_axes, int speed_scaling) {
+    worst_axis<float>(pred, target, v0, grad, partials, ticket, loss, batch, tau, path_axes, speed_scaling);
+}
+
+extern "C" __global__ void worst_axis_f64(const double* pred, const double* target, const double* v0, double* grad,
+                                          double* partials, unsigned int* ticket, double* loss, long long batch,
+                                          Tau tau, int path_axes, int speed_scaling) {
+    worst_axis<double>(pred, target, v0, grad, partials, ticket, loss, batch, tau, path_axes, speed_scaling);
+}

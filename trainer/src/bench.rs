@@ -1,0 +1,237 @@
+//! `ogd bench ...`: GPU benchmarks, each beside its reference in the same process and on the same card.
+
+use std::time::Instant;
+
+use anyhow::{ensure, Context};
+use ogd_ops::cuda::Gpu;
+use ogd_ops::kernels;
+use ogd_ops::rfs::{self, RaterSet, RfsFrame, Trajectory, STEPS};
+use ogd_ops::worst_axis::{self, Axes, WorstAxisConfig};
+use tch::{Device, Kind, Tensor};
+
+#[derive(clap::Subcommand, Debug)]
+pub enum BenchCommand {
+    /// Worst-axis loss (forward + backward) and RFS: our CUDA kernels against the tch composite.
+    Loss(LossBenchArgs),
+}
+
+#[derive(clap::Args, Debug)]
+pub struct LossBenchArgs {
+    /// Batch sizes (frames).
+    #[arg(long, value_delimiter = ',', default_values_t = vec![32usize, 1024, 32768, 262144, 1048576])]
+    pub sizes: Vec<usize>,
+    /// Axes of the loss.
+    #[arg(long, value_enum, default_value = "path")]
+    pub axes: AxesArg,
+    /// Timed repetitions per size (the median is reported).
+    #[arg(long, default_value_t = 20)]
+    pub iters: usize,
+    /// Instead of timing: one forward + backward of each path at this batch inside a CUDA profiler
+    /// range, for counting launches with `ncu --profile-from-start off`.
+    #[arg(long, value_name = "BATCH")]
+    pub profile_once: Option<usize>,
+    /// The path that --profile-once profiles.
+    #[arg(long, value_enum, default_value = "kernel")]
+    pub profile_path: ProfilePath,
+}
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ProfilePath {
+    /// Our CUDA kernel through autograd.
+    Kernel,
+    /// The tch composite.
+    Tch,
+}
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug)]
+pub enum AxesArg {
+    Ego,
+    Path,
+}
+
+pub fn run(cmd: &BenchCommand) -> anyhow::Result<()> {
+    match cmd {
+        BenchCommand::Loss(a) => loss(a),
+    }
+}
+
+/// Median device time of `f` in milliseconds, timed with CUDA events on torch's stream.
+fn time_ms(gpu: &Gpu, iters: usize, mut f: impl FnMut() -> anyhow::Result<()>) -> anyhow::Result<f64> {
+    use cudarc::driver::sys::CUevent_flags::CU_EVENT_DEFAULT;
+    for _ in 0..3 {
+        f()?; // warm-up: compilation, allocator, handles
+    }
+    let ctx = gpu.context();
+    let mut times = Vec::with_capacity(iters);
+    for _ in 0..iters.max(1) {
+        let start = ctx.new_event(Some(CU_EVENT_DEFAULT))?;
+        let end = ctx.new_event(Some(CU_EVENT_DEFAULT))?;
+        start.record(gpu.stream())?;
+        f()?;
+        end.record(gpu.stream())?;
+        end.synchronize()?;
+        times.push(start.elapsed_ms(&end)? as f64);
+    }
+    times.sort_by(|a, b| a.total_cmp(b));
+    Ok(times[times.len() / 2])
+}
+
+/// Random but driving-like batch on `dev`: targets integrate a random speed and curvature.
+fn batch(b: usize, kind: Kind, dev: Device) -> anyhow::Result<(Tensor, Tensor, Tensor)> {
+    let b = b as i64;
+    let v0 = (Tensor::f_rand([b], (kind, dev))? * 14.0).f_add_scalar(0.5)?;
+    let heading = (Tensor::f_randn([b, 1], (kind, dev))? * 0.03 * Tensor::f_arange_start(1, STEPS as i64 + 1, (kind, dev))?.f_unsqueeze(0)?).f_cumsum(1, kind)?;
+    let step = v0.f_unsqueeze(1)? * 0.25;
+    let x = (&step * heading.f_cos()?).f_cumsum(1, kind)?;
+    let y = (&step * heading.f_sin()?).f_cumsum(1, kind)?;
+    let target = Tensor::f_stack(&[x, y], 2)?;
+    let pred = &target + Tensor::f_randn([b, STEPS as i64, 2], (kind, dev))? * 1.5;
+    Ok((pred.f_contiguous()?, target.f_contiguous()?, v0))
+}
+
+fn loss(a: &LossBenchArgs) -> anyhow::Result<()> {
+    ensure!(tch::Cuda::is_available(), "bench loss needs a CUDA device (ogd doctor --gpu says what is missing)");
+    let gpu = Gpu::get(0).context("opening GPU 0")?;
+    let dev = Device::Cuda(0);
+    let cfg = WorstAxisConfig { axes: match a.axes { AxesArg::Ego => Axes::Ego, AxesArg::Path => Axes::Path }, ..Default::default() };
+    tch::manual_seed(0);
+
+    if let Some(b) = a.profile_once {
+        let (pred, target, v0) = batch(b, Kind::Float, dev)?;
+        let pred = pred.set_requires_grad(true);
+        // Warm both paths outside the profiled range (compilation, allocator).
+        for _ in 0..2 {
+            let l = worst_axis::worst_axis(&cfg, &pred, &target, &v0)?;
+            let _ = Tensor::f_run_backward(&[&l], &[&pred], false, false)?;
+            let l = worst_axis::worst_axis_tch(&cfg, &pred, &target, &v0)?;
+            let _ = Tensor::f_run_backward(&[&l], &[&pred], false, false)?;
+        }
+        tch::Cuda::synchronize(0);
+        // SAFETY: profiler range markers; no memory is touched.
+        unsafe { cudarc::driver::sys::cuProfilerStart() }.result()?;
+        let l = match a.profile_path {
+            ProfilePath::Tch => worst_axis::worst_axis_tch(&cfg, &pred, &target, &v0)?,
+            ProfilePath::Kernel => worst_axis::worst_axis(&cfg, &pred, &target, &v0)?,
+        };
+        let _ = Tensor::f_run_backward(&[&l], &[&pred], false, false)?;
+        tch::Cuda::synchronize(0);
+        unsafe { cudarc::driver::sys::cuProfilerStop() }.result()?;
+        println!("profiled one forward + backward of the {:?} path at batch {b}", a.profile_path);
+        return Ok(());
+    }
+
+    // Correctness first: kernel against the f64 CPU reference on fresh random batches, both dtypes.
+    for (kind, tol) in [(Kind::Double, 1e-9), (Kind::Float, 1e-5)] {
+        for axes in [Axes::Ego, Axes::Path] {
+            let c = WorstAxisConfig { axes, ..cfg.clone() };
+            let (pred, target, v0) = batch(4099, kind, dev)?;
+            let (loss, grad) = kernels::worst_axis_cuda_raw(&c, &pred, &target, &v0)?;
+            let p = worst_axis::tensor_to_trajectories(&pred)?;
+            let t = worst_axis::tensor_to_trajectories(&target)?;
+            let v = Vec::<f64>::try_from(v0.f_to_device(Device::Cpu)?.f_to_kind(Kind::Double)?)?;
+            let (want, want_grad) = worst_axis::worst_axis_cpu(&c, &p, &t, &v);
+            let got = loss.f_double_value(&[])?;
+            let g = worst_axis::tensor_to_trajectories(&grad)?;
+            let gmax = want_grad.iter().flatten().flatten().fold(0f64, |m, x| m.max(x.abs()));
+            let gerr = g.iter().flatten().flatten().zip(want_grad.iter().flatten().flatten()).fold(0f64, |m, (x, y)| m.max((x - y).abs())) / gmax;
+            let lerr = (got - want).abs() / want.abs();
+            println!("check worst-axis {kind:?} {axes:?}: loss rel err {lerr:.2e}, grad max rel err {gerr:.2e} (tol {tol:e})");
+            ensure!(lerr <= tol && gerr <= tol, "kernel disagrees with the CPU reference");
+        }
+    }
+    let frames = random_frames(5000, 3);
+    let cpu: Vec<_> = frames.iter().map(rfs::rfs_frame).collect();
+    let gpu_scores = kernels::rfs_batch_cuda(&frames, 0)?;
+    let worst = cpu.iter().zip(&gpu_scores).fold(0f64, |m, (c, g)| m.max((c.rfs - g.rfs).abs()));
+    let inside_same = cpu.iter().zip(&gpu_scores).all(|(c, g)| c.inside == g.inside);
+    println!("check rfs: 5000 frames x 3 candidates, max |gpu - cpu| = {worst:.2e}, trust regions equal: {inside_same}");
+    ensure!(worst <= 1e-12 && inside_same, "RFS kernel disagrees with the CPU reference");
+
+    // The card's copy bandwidth (bytes read + written), the ceiling of a memory-bound kernel.
+    let src = Tensor::f_empty([1i64 << 28], (Kind::Float, dev))?.f_uniform_(0.0, 1.0)?;
+    let mut dst = src.f_empty_like()?;
+    let copy_ms = time_ms(&gpu, 20, || Ok(dst.f_copy_(&src)?))?;
+    let copy_gbs = 2.0 * (1u64 << 30) as f64 / (copy_ms * 1e-3) / 1e9;
+    println!("\ncopy bandwidth: {copy_gbs:.0} GB/s (1 GiB device-to-device, read + write)");
+
+    println!("\nworst-axis loss, forward + backward, f32, axes {:?} (bytes: pred + target + speed read, grad written)", cfg.axes);
+    println!("{:>9} | {:>10} {:>8} {:>6} | {:>12} {:>8} | {:>7}", "batch", "kernel ms", "GB/s", "%copy", "tch ms", "GB/s", "speedup");
+    for &b in &a.sizes {
+        let (pred, target, v0) = batch(b, Kind::Float, dev)?;
+        let pred = pred.set_requires_grad(true);
+        let bytes = (b * (3 * STEPS * 2 + 1) * 4) as f64;
+        let fused = time_ms(&gpu, a.iters, || {
+            let l = worst_axis::worst_axis(&cfg, &pred, &target, &v0)?;
+            let _ = Tensor::f_run_backward(&[&l], &[&pred], false, false)?;
+            Ok(())
+        })?;
+        let composite = time_ms(&gpu, a.iters, || {
+            let l = worst_axis::worst_axis_tch(&cfg, &pred, &target, &v0)?;
+            let _ = Tensor::f_run_backward(&[&l], &[&pred], false, false)?;
+            Ok(())
+        })?;
+        let gbs = |ms: f64| bytes / (ms * 1e-3) / 1e9;
+        println!(
+            "{b:>9} | {fused:>10.4} {:>8.0} {:>5.0}% | {composite:>12.4} {:>8.0} | {:>6.1}x",
+            gbs(fused),
+            100.0 * gbs(fused) / copy_gbs,
+            gbs(composite),
+            composite / fused
+        );
+    }
+
+    println!("\nRFS, 1 candidate, 3 raters: CUDA kernel (upload + kernel + download) against the f64 CPU reference");
+    println!("{:>9} | {:>10} | {:>10} | {:>7}", "frames", "gpu ms", "cpu ms", "speedup");
+    for &b in &a.sizes {
+        let frames = random_frames(b, 1);
+        let _ = kernels::rfs_batch_cuda(&frames[..frames.len().min(64)], 0)?;
+        let t0 = Instant::now();
+        let g = kernels::rfs_batch_cuda(&frames, 0)?;
+        let gpu_ms = t0.elapsed().as_secs_f64() * 1e3;
+        let t0 = Instant::now();
+        let c: Vec<_> = frames.iter().map(rfs::rfs_frame).collect();
+        let cpu_ms = t0.elapsed().as_secs_f64() * 1e3;
+        ensure!(c.iter().zip(&g).all(|(c, g)| (c.rfs - g.rfs).abs() <= 1e-12), "RFS kernel disagrees at {b} frames");
+        println!("{b:>9} | {gpu_ms:>10.3} | {cpu_ms:>10.3} | {:>6.1}x", cpu_ms / gpu_ms);
+    }
+    Ok(())
+}
+
+/// Deterministic random rated frames: raters near a curved path, candidates near the raters.
+pub fn random_frames(n: usize, candidates: usize) -> Vec<RfsFrame> {
+    let mut s = 0x243F6A8885A308D3u64;
+    let mut rnd = move || {
+        s ^= s << 13;
+        s ^= s >> 7;
+        s ^= s << 17;
+        (s >> 11) as f64 / (1u64 << 53) as f64
+    };
+    (0..n)
+        .map(|_| {
+            let v0 = 15.0 * rnd();
+            let curve = 0.1 * (rnd() - 0.5);
+            let path = |speed: f64, bend: f64| -> Vec<[f64; 2]> {
+                let (mut x, mut y, mut h) = (0.0, 0.0, 0.0f64);
+                (0..STEPS)
+                    .map(|_| {
+                        h += bend;
+                        x += speed * 0.25 * h.cos();
+                        y += speed * 0.25 * h.sin();
+                        [x, y]
+                    })
+                    .collect()
+            };
+            let raters: Vec<Vec<[f64; 2]>> = (0..3).map(|_| path(v0 * (0.7 + 0.6 * rnd()), curve * (0.5 + rnd()))).collect();
+            let labels = [10.0 * rnd(), 10.0 * rnd(), 10.0 * rnd()];
+            let set = RaterSet::new(&raters, &labels).expect("valid raters");
+            let cands: Vec<Trajectory> = (0..candidates)
+                .map(|_| {
+                    let (dx, dy) = (3.0 * (rnd() - 0.5), 2.0 * (rnd() - 0.5));
+                    std::array::from_fn(|k| [raters[0][k][0] + dx * k as f64 / 10.0, raters[0][k][1] + dy * k as f64 / 10.0])
+                })
+                .collect();
+            let probs = vec![1.0 / candidates as f64; candidates];
+            RfsFrame::new(cands, probs, set, v0).expect("valid frame")
+        })
+        .collect()
+}
