@@ -13,4 +13,8 @@ step "ogd doctor: what this machine can run"
 step "the default job config, as every stage reads it"
 "$ogd" config --set run.name=demo | tee "$dir/config.toml"
 
+step "RFS and ADE of 300 reference frames (the official metric's outputs are in tests/fixtures)"
+"$ogd" score --cases tests/fixtures/rfs_cases.json > "$dir/scores.json"
+python3 -c 'import json,sys; a=json.load(open(sys.argv[1]))["aggregate"]; print(json.dumps(a, indent=1))' "$dir/scores.json"
+
 printf '\ndemo done: outputs in %s\n' "$dir" >&2

@@ -135,8 +135,15 @@ fn loss(a: &LossBenchArgs) -> anyhow::Result<()> {
             let gmax = want_grad.iter().flatten().flatten().fold(0f64, |m, x| m.max(x.abs()));
             let gerr = g.iter().flatten().flatten().zip(want_grad.iter().flatten().flatten()).fold(0f64, |m, (x, y)| m.max((x - y).abs())) / gmax;
             let lerr = (got - want).abs() / want.abs();
-            println!("check worst-axis {kind:?} {axes:?}: loss rel err {lerr:.2e}, grad max rel err {gerr:.2e} (tol {tol:e})");
-            ensure!(lerr <= tol && gerr <= tol, "kernel disagrees with the CPU reference");
+            // The same through tch autograd: the kernel's gradient attached by csrc/autograd.cpp.
+            let leaf = pred.f_detach()?.set_requires_grad(true);
+            let l = worst_axis::worst_axis(&c, &leaf, &target, &v0)?;
+            let ag = worst_axis::tensor_to_trajectories(&Tensor::f_run_backward(&[&l], &[&leaf], false, false)?[0])?;
+            let aerr = ag.iter().flatten().flatten().zip(want_grad.iter().flatten().flatten()).fold(0f64, |m, (x, y)| m.max((x - y).abs())) / gmax;
+            println!(
+                "check worst-axis {kind:?} {axes:?}: loss rel err {lerr:.2e}, grad max rel err {gerr:.2e}, through autograd {aerr:.2e} (tol {tol:e})"
+            );
+            ensure!(lerr <= tol && gerr <= tol && aerr <= tol, "kernel disagrees with the CPU reference");
         }
     }
     let frames = random_frames(5000, 3);
