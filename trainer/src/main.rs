@@ -2,6 +2,7 @@
 
 mod bench;
 mod config;
+mod data_cmd;
 mod doctor;
 mod logging;
 mod score;
@@ -29,6 +30,9 @@ struct Cli {
 enum Command {
     /// Check what a run depends on: libtorch, CUDA, NVRTC, cuBLAS, NCCL, MPI, cores and memory.
     Doctor(doctor::DoctorArgs),
+    /// Waymo E2E data: synthetic shards, inspection.
+    #[command(subcommand)]
+    Data(data_cmd::DataCommand),
     /// RFS and ADE of trajectories given as JSON (the official rules, f64).
     Score(score::ScoreArgs),
     /// GPU benchmarks beside their PyTorch equivalents.
@@ -71,6 +75,7 @@ fn main() -> ExitCode {
 fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
         Command::Doctor(args) => doctor::run(&args),
+        Command::Data(cmd) => data_cmd::run(&cmd).map(|()| ExitCode::SUCCESS),
         Command::Score(args) => score::run(&args).map(|()| ExitCode::SUCCESS),
         Command::Bench(cmd) => bench::run(&cmd).map(|()| ExitCode::SUCCESS),
         Command::Config(args) => {
