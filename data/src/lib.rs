@@ -6,9 +6,11 @@
 
 pub mod frame;
 pub mod image;
+pub mod inputs;
 pub mod proto;
 pub mod synth;
 pub mod tfrecord;
+pub mod verbalize;
 
 use std::path::{Path, PathBuf};
 

@@ -13,6 +13,24 @@ use tch::{Device, Kind, Tensor};
 pub enum BenchCommand {
     /// Worst-axis loss (forward + backward) and RFS: our CUDA kernels against the tch composite.
     Loss(LossBenchArgs),
+    /// Decode + 5-camera preprocessing throughput on one CPU core (frames/s), by stage.
+    Data(DataBenchArgs),
+}
+
+#[derive(clap::Args, Debug)]
+pub struct DataBenchArgs {
+    /// TFRecord files or globs; without them, synthetic frames at the real cameras' size are made first.
+    pub files: Vec<String>,
+    /// Frames to synthesise when no files are given.
+    #[arg(long, default_value_t = 12)]
+    pub frames: u64,
+    #[arg(long, default_value_t = 972)]
+    pub width: u32,
+    #[arg(long, default_value_t = 1079)]
+    pub height: u32,
+    /// InternVL dynamic tiling instead of one tile per camera.
+    #[arg(long)]
+    pub dynamic: bool,
 }
 
 #[derive(clap::Args, Debug)]
@@ -52,6 +70,7 @@ pub enum AxesArg {
 pub fn run(cmd: &BenchCommand) -> anyhow::Result<()> {
     match cmd {
         BenchCommand::Loss(a) => loss(a),
+        BenchCommand::Data(a) => data(a),
     }
 }
 
@@ -241,4 +260,68 @@ pub fn random_frames(n: usize, candidates: usize) -> Vec<RfsFrame> {
             RfsFrame::new(cands, probs, set, v0).expect("valid frame")
         })
         .collect()
+}
+
+fn data(a: &DataBenchArgs) -> anyhow::Result<()> {
+    use ogd_data::frame::E2eFrame;
+    use ogd_data::inputs::InputOptions;
+    use ogd_data::synth::{synth_frame, SynthOptions};
+    // Records in memory first, so the timing is of decoding and preprocessing, not of the disk.
+    let records: Vec<Vec<u8>> = if a.files.is_empty() {
+        let opts = SynthOptions { seed: 1, width: a.width, height: a.height, jpeg_quality: 90, rated: false };
+        eprintln!("synthesising {} frames of 5 cameras at {}x{} ...", a.frames, a.width, a.height);
+        (0..a.frames).map(|i| synth_frame(&opts, i).0.encode()).collect()
+    } else {
+        let files = ogd_data::tfrecord::expand_globs(&a.files)?;
+        let mut v = Vec::new();
+        ogd_data::tfrecord::for_each_record(&files, false, |_, r| {
+            v.push(r.data);
+            Ok(())
+        })?;
+        v
+    };
+    ensure!(!records.is_empty(), "no records");
+    let mut tfrecord = ogd_data::tfrecord::TfRecordWriter::new(Vec::new());
+    for r in &records {
+        tfrecord.write(r)?;
+    }
+    let stream = tfrecord.finish()?;
+    let opts = InputOptions { dynamic: a.dynamic, ..Default::default() };
+    let (mut t_read, mut t_proto, mut t_jpeg, mut t_resize, mut t_norm) = (0f64, 0f64, 0f64, 0f64, 0f64);
+    let mut pixels_in = 0u64;
+    let mut tiles = 0usize;
+    let total = Instant::now();
+    let mut reader = ogd_data::tfrecord::TfRecordReader::new(&stream[..], std::path::Path::new("<memory>"));
+    loop {
+        let t = Instant::now();
+        let Some(rec) = reader.next_record()? else { break };
+        t_read += t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        let frame = E2eFrame::decode(&rec.data).map_err(|e| anyhow::anyhow!("{e}"))?;
+        t_proto += t.elapsed().as_secs_f64();
+        for &cam in &opts.cameras {
+            let (img, _) = frame.camera(cam).context("camera missing")?;
+            let t = Instant::now();
+            let rgb = ogd_data::image::decode_jpeg(&img.image, "bench")?;
+            t_jpeg += t.elapsed().as_secs_f64();
+            pixels_in += (rgb.width * rgb.height) as u64;
+            let (cols, rows) = if opts.dynamic { ogd_data::image::tile_grid(rgb.width, rgb.height, 1, opts.max_tiles) } else { (1, 1) };
+            let t = Instant::now();
+            let resized = ogd_data::image::resize_bicubic(&rgb, 448 * cols, 448 * rows);
+            t_resize += t.elapsed().as_secs_f64();
+            let t = Instant::now();
+            let (n, _) = ogd_data::image::tiles(&resized, opts.dynamic, opts.max_tiles);
+            t_norm += t.elapsed().as_secs_f64();
+            tiles += n;
+        }
+    }
+    let secs = total.elapsed().as_secs_f64();
+    let n = records.len() as f64;
+    println!("decode + 5-camera preprocessing, one thread, {} frames ({:.1} Mpixel per frame in, {:.1} tiles per frame out)", records.len(), pixels_in as f64 / n / 1e6, tiles as f64 / n);
+    println!("{:>22} {:>10} {:>8}", "stage", "ms/frame", "share");
+    for (name, t) in [("tfrecord read + crc", t_read), ("protobuf decode", t_proto), ("jpeg decode", t_jpeg), ("bicubic resize", t_resize), ("tiles + normalise", t_norm)] {
+        println!("{name:>22} {:>10.2} {:>7.1}%", 1e3 * t / n, 100.0 * t / secs);
+    }
+    println!("{:>22} {:>10.2}   => {:.2} frames/s per core", "total", 1e3 * secs / n, n / secs);
+    Ok(())
 }

@@ -1,0 +1,147 @@
+//! Waypoint verbalization: 20 waypoints in words, the guide the teacher's reflective reasoning gets
+//! ("go straight 12 m, speeding up, then curve gently left; stop within 30 m").
+//!
+//! The trajectory is cut in two phases (0-2.5 s and 2.5-5 s). Each phase is named by its heading
+//! change (straight, gently, plain or sharp turn), its length, and its speed trend; the second phase is
+//! said only where it differs from the first. A trajectory whose final speed is near zero ends with
+//! where it stops.
+
+const DT: f64 = 0.25;
+const STOP_SPEED: f64 = 0.3;
+
+fn heading(a: [f64; 2], b: [f64; 2]) -> Option<f64> {
+    let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
+    (dx.hypot(dy) > 0.05).then(|| dy.atan2(dx))
+}
+
+fn wrap(a: f64) -> f64 {
+    let t = std::f64::consts::TAU;
+    (a + std::f64::consts::PI).rem_euclid(t) - std::f64::consts::PI
+}
+
+/// Words for a heading change (radians, left positive) over a phase.
+fn turn_words(dpsi: f64) -> &'static str {
+    let deg = dpsi.to_degrees();
+    match deg.abs() {
+        d if d < 5.0 => "go straight",
+        d if d < 20.0 => {
+            if deg > 0.0 {
+                "curve gently left"
+            } else {
+                "curve gently right"
+            }
+        }
+        d if d < 55.0 => {
+            if deg > 0.0 {
+                "curve left"
+            } else {
+                "curve right"
+            }
+        }
+        _ => {
+            if deg > 0.0 {
+                "turn left"
+            } else {
+                "turn right"
+            }
+        }
+    }
+}
+
+fn trend_words(v_from: f64, v_to: f64) -> &'static str {
+    let dv = v_to - v_from;
+    if dv > 0.75 {
+        "speeding up"
+    } else if dv < -0.75 {
+        "slowing down"
+    } else {
+        "at steady speed"
+    }
+}
+
+/// Describe `waypoints` (t = 0.25 .. 5 s, ego frame) of a car moving at `init_speed` m/s at t = 0.
+pub fn verbalize(waypoints: &[[f64; 2]; 20], init_speed: f64) -> String {
+    let mut pts = vec![[0.0, 0.0]];
+    pts.extend_from_slice(waypoints);
+    let seg = |i: usize| (pts[i + 1][0] - pts[i][0]).hypot(pts[i + 1][1] - pts[i][1]);
+    let speed_at = |i: usize| seg(i) / DT; // mean speed over step i
+    let final_speed = speed_at(19);
+    // Heading at the start is the ego's (+x); later headings from the path, carried over stops.
+    let mut psi = vec![0.0f64; 21];
+    for i in 1..=20 {
+        psi[i] = heading(pts[i - 1], pts[i]).unwrap_or(psi[i - 1]);
+    }
+    let phase = |from: usize, to: usize, v_from: f64| -> (String, f64) {
+        let dist: f64 = (from..to).map(seg).sum();
+        let dpsi = wrap(psi[to] - psi[from]); // psi[0] = 0: the ego starts along +x
+        let v_to = speed_at(to - 1);
+        (format!("{} {:.0} m, {}", turn_words(dpsi), dist, trend_words(v_from, v_to)), dist)
+    };
+    let total: f64 = (0..20).map(seg).sum();
+    if total < 0.5 {
+        return if init_speed < STOP_SPEED { "stay stopped".into() } else { "stop now".into() };
+    }
+    let (first, _) = phase(0, 10, init_speed);
+    let (second, _) = phase(10, 20, speed_at(9));
+    let mut text = first.clone();
+    let first_turn = first.split(' ').take(2).collect::<Vec<_>>().join(" ");
+    let second_turn = second.split(' ').take(2).collect::<Vec<_>>().join(" ");
+    if second != first && !(final_speed < STOP_SPEED && second_turn == first_turn) {
+        text.push_str(", then ");
+        text.push_str(&second);
+    }
+    if final_speed < STOP_SPEED {
+        // Where the car comes to rest: the first step from which it no longer moves.
+        let rest = (0..20).rev().take_while(|&i| speed_at(i) < STOP_SPEED).last().unwrap_or(19);
+        let dist: f64 = (0..rest).map(seg).sum();
+        text.push_str(&format!("; stop within {:.0} m", dist.ceil()));
+    }
+    text
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn path(speeds: impl Fn(usize) -> f64, curvature: f64) -> [[f64; 2]; 20] {
+        let (mut s, mut out) = (0.0, [[0.0; 2]; 20]);
+        for (i, p) in out.iter_mut().enumerate() {
+            s += speeds(i) * DT;
+            let h = curvature * s;
+            *p = if curvature == 0.0 { [s, 0.0] } else { [h.sin() / curvature, (1.0 - h.cos()) / curvature] };
+        }
+        out
+    }
+
+    #[test]
+    fn straight_at_steady_speed() {
+        assert_eq!(verbalize(&path(|_| 10.0, 0.0), 10.0), "go straight 25 m, at steady speed");
+    }
+
+    #[test]
+    fn speeding_up_then_curving_left() {
+        // 2 m/s faster each phase, then a gentle left arc in the second half only.
+        let mut w = path(|i| 4.0 + 0.2 * i as f64, 0.0);
+        let base = w[9];
+        for i in 10..20 {
+            let s = w[i][0] - base[0];
+            let k = 0.02;
+            w[i] = [base[0] + (k * s).sin() / k, base[1] + (1.0 - (k * s).cos()) / k];
+        }
+        let t = verbalize(&w, 4.0);
+        assert_eq!(t, "go straight 12 m, speeding up, then curve gently left 17 m, speeding up", "{t}");
+    }
+
+    #[test]
+    fn slowing_to_a_stop() {
+        let t = verbalize(&path(|i| (8.0 - 0.6 * i as f64).max(0.0), 0.0), 8.0);
+        assert!(t.starts_with("go straight") && t.contains("slowing down") && t.ends_with("; stop within 15 m"), "{t}");
+    }
+
+    #[test]
+    fn right_turn_and_standing_still() {
+        let t = verbalize(&path(|_| 5.0, -0.08), 5.0);
+        assert!(t.starts_with("curve right") && t.contains("then turn right"), "{t}");
+        assert_eq!(verbalize(&[[0.0, 0.0]; 20], 0.0), "stay stopped");
+    }
+}
