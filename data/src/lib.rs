@@ -8,6 +8,7 @@ pub mod frame;
 pub mod image;
 pub mod inputs;
 pub mod proto;
+pub mod reasoning;
 pub mod synth;
 pub mod tfrecord;
 pub mod verbalize;

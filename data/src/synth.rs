@@ -429,6 +429,15 @@ fn ground_color(k: f64, x: f64, y: f64, stop: Option<f64>, dist: f64) -> [u8; 3]
     mix([70.0, 70.0, 75.0]) // asphalt
 }
 
+fn frame_rng(seed: u64, index: u64) -> Rng {
+    Rng::new(seed.wrapping_mul(0x1000_0000_01B3).wrapping_add(index))
+}
+
+/// The scene of frame `index` of world `seed` (what `synth_frame` renders), without rendering it.
+pub fn scene_of(seed: u64, index: u64) -> Scene {
+    Scene::random(&mut frame_rng(seed, index))
+}
+
 /// Options of `ogd data synth`.
 #[derive(Debug, Clone, Copy)]
 pub struct SynthOptions {
@@ -443,7 +452,7 @@ pub struct SynthOptions {
 /// Frame `index` of the world of `opts.seed`: the same for the same (seed, index), whatever else is
 /// generated.
 pub fn synth_frame(opts: &SynthOptions, index: u64) -> (E2eFrame, Scene) {
-    let mut rng = Rng::new(opts.seed.wrapping_mul(0x1000_0000_01B3).wrapping_add(index));
+    let mut rng = frame_rng(opts.seed, index);
     let scene = Scene::random(&mut rng);
     let rig = camera_rig(opts.width, opts.height);
     let mut images = Vec::with_capacity(rig.len());

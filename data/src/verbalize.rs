@@ -23,15 +23,15 @@ fn wrap(a: f64) -> f64 {
 fn turn_words(dpsi: f64) -> &'static str {
     let deg = dpsi.to_degrees();
     match deg.abs() {
-        d if d < 5.0 => "go straight",
-        d if d < 20.0 => {
+        d if d < 3.0 => "go straight",
+        d if d < 15.0 => {
             if deg > 0.0 {
                 "curve gently left"
             } else {
                 "curve gently right"
             }
         }
-        d if d < 55.0 => {
+        d if d < 45.0 => {
             if deg > 0.0 {
                 "curve left"
             } else {
@@ -71,25 +71,25 @@ pub fn verbalize(waypoints: &[[f64; 2]; 20], init_speed: f64) -> String {
     for i in 1..=20 {
         psi[i] = heading(pts[i - 1], pts[i]).unwrap_or(psi[i - 1]);
     }
-    let phase = |from: usize, to: usize, v_from: f64| -> (String, f64) {
+    // (turn words, length, speed trend) of steps from..to.
+    let phase = |from: usize, to: usize, v_from: f64| -> (&'static str, f64, &'static str) {
         let dist: f64 = (from..to).map(seg).sum();
         let dpsi = wrap(psi[to] - psi[from]); // psi[0] = 0: the ego starts along +x
-        let v_to = speed_at(to - 1);
-        (format!("{} {:.0} m, {}", turn_words(dpsi), dist, trend_words(v_from, v_to)), dist)
+        (turn_words(dpsi), dist, trend_words(v_from, speed_at(to - 1)))
     };
     let total: f64 = (0..20).map(seg).sum();
     if total < 0.5 {
         return if init_speed < STOP_SPEED { "stay stopped".into() } else { "stop now".into() };
     }
-    let (first, _) = phase(0, 10, init_speed);
-    let (second, _) = phase(10, 20, speed_at(9));
-    let mut text = first.clone();
-    let first_turn = first.split(' ').take(2).collect::<Vec<_>>().join(" ");
-    let second_turn = second.split(' ').take(2).collect::<Vec<_>>().join(" ");
-    if second != first && !(final_speed < STOP_SPEED && second_turn == first_turn) {
-        text.push_str(", then ");
-        text.push_str(&second);
-    }
+    let (turn1, d1, trend1) = phase(0, 10, init_speed);
+    let (turn2, d2, trend2) = phase(10, 20, speed_at(9));
+    let mut text = if (turn1, trend1) == (turn2, trend2) || (final_speed < STOP_SPEED && d2 < 1.0) {
+        // One phase: said once, over the whole length.
+        let (turn, _, trend) = phase(0, 20, init_speed);
+        format!("{turn} {total:.0} m, {trend}")
+    } else {
+        format!("{turn1} {d1:.0} m, {trend1}, then {turn2} {d2:.0} m, {trend2}")
+    };
     if final_speed < STOP_SPEED {
         // Where the car comes to rest: the first step from which it no longer moves.
         let rest = (0..20).rev().take_while(|&i| speed_at(i) < STOP_SPEED).last().unwrap_or(19);
@@ -115,7 +115,7 @@ mod tests {
 
     #[test]
     fn straight_at_steady_speed() {
-        assert_eq!(verbalize(&path(|_| 10.0, 0.0), 10.0), "go straight 25 m, at steady speed");
+        assert_eq!(verbalize(&path(|_| 10.0, 0.0), 10.0), "go straight 50 m, at steady speed");
     }
 
     #[test]
@@ -129,7 +129,7 @@ mod tests {
             w[i] = [base[0] + (k * s).sin() / k, base[1] + (1.0 - (k * s).cos()) / k];
         }
         let t = verbalize(&w, 4.0);
-        assert_eq!(t, "go straight 12 m, speeding up, then curve gently left 17 m, speeding up", "{t}");
+        assert_eq!(t, "go straight 12 m, speeding up, then curve left 17 m, speeding up", "{t}");
     }
 
     #[test]
@@ -141,7 +141,9 @@ mod tests {
     #[test]
     fn right_turn_and_standing_still() {
         let t = verbalize(&path(|_| 5.0, -0.08), 5.0);
-        assert!(t.starts_with("curve right") && t.contains("then turn right"), "{t}");
+        assert_eq!(t, "turn right 25 m, at steady speed");
+        let t = verbalize(&path(|_| 8.0, -0.005), 8.0);
+        assert_eq!(t, "curve gently right 40 m, at steady speed");
         assert_eq!(verbalize(&[[0.0, 0.0]; 20], 0.0), "stay stopped");
     }
 }

@@ -17,6 +17,30 @@ pub enum DataCommand {
     Synth(SynthArgs),
     /// Print the frames of TFRecord shards (files or globs), one line each.
     Inspect(InspectArgs),
+    /// Write the reasoning set: a teacher's reflective reasoning for each frame, appended to a JSONL
+    /// file; frames already there are skipped (resumable).
+    Reflect(ReflectArgs),
+}
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Teacher {
+    /// Reasoning from the synthetic world's scene facts and the verbalized expert trajectory.
+    Template,
+}
+
+#[derive(clap::Args, Debug)]
+pub struct ReflectArgs {
+    /// TFRecord files or globs.
+    #[arg(long = "input", required = true)]
+    pub inputs: Vec<String>,
+    /// The reasoning set (JSONL), created or extended.
+    #[arg(long)]
+    pub out: PathBuf,
+    #[arg(long, value_enum, default_value = "template")]
+    pub teacher: Teacher,
+    /// Skip and count corrupt records instead of stopping at the first.
+    #[arg(long)]
+    pub skip_corrupt: bool,
 }
 
 #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
@@ -67,6 +91,7 @@ pub fn run(cmd: &DataCommand) -> anyhow::Result<()> {
     match cmd {
         DataCommand::Synth(a) => synth(a),
         DataCommand::Inspect(a) => inspect(a),
+        DataCommand::Reflect(a) => reflect(a),
     }
 }
 
@@ -224,5 +249,40 @@ fn inspect(a: &InspectArgs) -> anyhow::Result<()> {
     if corrupt > 0 {
         eprintln!("{} records read, {corrupt} corrupt records skipped", stats.records);
     }
+    Ok(())
+}
+
+fn reflect(a: &ReflectArgs) -> anyhow::Result<()> {
+    let _span = tracing::info_span!("reflect", out = %a.out.display()).entered();
+    let files = expand_globs(&a.inputs)?;
+    if let Some(dir) = a.out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    let mut set = ogd_data::reasoning::SetWriter::open(&a.out)?;
+    let already = set.len();
+    let bar = ProgressBar::new_spinner();
+    bar.set_style(ProgressStyle::with_template("reflect {pos} frames {per_sec} {msg}").expect("template"));
+    let (mut written, mut skipped, mut no_future) = (0u64, 0u64, 0u64);
+    let stats = for_each_record(&files, a.skip_corrupt, |file, rec| {
+        let frame = E2eFrame::decode(&rec.data).map_err(|source| DataError::Decode { file: file.to_path_buf(), offset: rec.offset, source })?;
+        bar.inc(1);
+        if set.contains(&frame.name) {
+            skipped += 1;
+            return Ok(());
+        }
+        match a.teacher {
+            Teacher::Template => match ogd_data::reasoning::template_record(&frame, file, rec.offset)? {
+                Some(r) => {
+                    set.append(&r)?;
+                    written += 1;
+                }
+                None => no_future += 1,
+            },
+        }
+        Ok(())
+    })?;
+    set.sync()?;
+    bar.finish_and_clear();
+    tracing::info!(written, skipped_present = skipped, without_future = no_future, corrupt = stats.corrupt, "reasoning set {} now has {} frames (had {already})", a.out.display(), set.len());
     Ok(())
 }

@@ -1,0 +1,296 @@
+//! The reasoning set: one JSON line per frame, the teacher's reflective reasoning for it.
+//!
+//! `{"frame", "shard", "offset", "intent", "waypoints_text", "reasoning", "teacher", "prompt_version"}`.
+//! Lines are appended with one write each and synced in batches; a crash can leave at most a torn last
+//! line (no newline), which the reader ignores and the writer cuts off before appending, so the set is
+//! never unreadable and a resumed run skips the frames already present.
+
+use std::collections::HashSet;
+use std::fs::{File, OpenOptions};
+use std::io::{BufRead, BufReader, Seek, SeekFrom, Write};
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::frame::{E2eFrame, Intent};
+use crate::synth::{Hazard, ObjectKind, Scene};
+use crate::verbalize::verbalize;
+use crate::{DataError, Result};
+
+/// The prompt version of the template teacher (bump when its text changes).
+pub const TEMPLATE_PROMPT_VERSION: &str = "template-v1";
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ReasoningRecord {
+    /// The frame's context.name.
+    pub frame: String,
+    /// The shard file and record offset the frame came from.
+    pub shard: String,
+    pub offset: u64,
+    pub intent: String,
+    /// The verbalized expert trajectory that guided the teacher.
+    pub waypoints_text: String,
+    pub reasoning: String,
+    pub teacher: String,
+    pub prompt_version: String,
+}
+
+/// Read the complete lines of a reasoning set. A torn last line (no newline) is ignored; a complete
+/// line that does not parse is an error naming the file and line.
+pub fn read_set(path: &Path) -> Result<Vec<ReasoningRecord>> {
+    let f = match File::open(path) {
+        Ok(f) => f,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
+        Err(e) => return Err(DataError::io(path, e)),
+    };
+    let mut out = Vec::new();
+    let mut reader = BufReader::new(f);
+    let mut line = String::new();
+    let mut n = 0;
+    loop {
+        line.clear();
+        let k = reader.read_line(&mut line).map_err(|e| DataError::io(path, e))?;
+        if k == 0 || !line.ends_with('\n') {
+            break; // end, or a torn last line
+        }
+        n += 1;
+        let rec = serde_json::from_str(line.trim_end()).map_err(|e| DataError::BadInput {
+            what: format!("{}: line {n}", path.display()),
+            message: format!("not a reasoning record: {e}"),
+        })?;
+        out.push(rec);
+    }
+    Ok(out)
+}
+
+/// Appends records; knows which frames are present, so a resumed run skips them.
+pub struct SetWriter {
+    path: PathBuf,
+    file: File,
+    present: HashSet<String>,
+    unsynced: usize,
+}
+
+impl SetWriter {
+    /// Open (or create) `path`, cutting off a torn last line.
+    pub fn open(path: &Path) -> Result<SetWriter> {
+        let existing = read_set(path)?;
+        let present = existing.iter().map(|r| r.frame.clone()).collect();
+        let mut file = OpenOptions::new().create(true).read(true).write(true).open(path).map_err(|e| DataError::io(path, e))?;
+        // Length of the complete lines: everything up to and including the last newline.
+        let len = file.metadata().map_err(|e| DataError::io(path, e))?.len();
+        let mut keep = 0u64;
+        if len > 0 {
+            let mut buf = Vec::new();
+            std::io::Read::read_to_end(&mut file, &mut buf).map_err(|e| DataError::io(path, e))?;
+            keep = buf.iter().rposition(|&b| b == b'\n').map(|i| i as u64 + 1).unwrap_or(0);
+        }
+        if keep < len {
+            tracing::warn!("{}: cutting a torn last line of {} bytes", path.display(), len - keep);
+            file.set_len(keep).map_err(|e| DataError::io(path, e))?;
+        }
+        file.seek(SeekFrom::End(0)).map_err(|e| DataError::io(path, e))?;
+        Ok(SetWriter { path: path.to_path_buf(), file, present, unsynced: 0 })
+    }
+
+    pub fn contains(&self, frame: &str) -> bool {
+        self.present.contains(frame)
+    }
+
+    pub fn len(&self) -> usize {
+        self.present.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.present.is_empty()
+    }
+
+    /// Append one record as one write of one line.
+    pub fn append(&mut self, rec: &ReasoningRecord) -> Result<()> {
+        let mut line = serde_json::to_string(rec).expect("serializable");
+        line.push('\n');
+        self.file.write_all(line.as_bytes()).map_err(|e| DataError::io(&self.path, e))?;
+        self.present.insert(rec.frame.clone());
+        self.unsynced += 1;
+        if self.unsynced >= 64 {
+            self.sync()?;
+        }
+        Ok(())
+    }
+
+    pub fn sync(&mut self) -> Result<()> {
+        self.file.sync_data().map_err(|e| DataError::io(&self.path, e))?;
+        self.unsynced = 0;
+        Ok(())
+    }
+}
+
+impl Drop for SetWriter {
+    fn drop(&mut self) {
+        let _ = self.file.sync_data();
+    }
+}
+
+/// The expert's future as 20 waypoints, if the frame has it.
+pub fn expert_waypoints(frame: &E2eFrame) -> Option<[[f64; 2]; 20]> {
+    (frame.future.pos_x.len() == 20 && frame.future.pos_y.len() == 20)
+        .then(|| std::array::from_fn(|i| [frame.future.pos_x[i] as f64, frame.future.pos_y[i] as f64]))
+}
+
+fn speed_of(frame: &E2eFrame) -> f64 {
+    match (frame.past.vel_x.last(), frame.past.vel_y.last()) {
+        (Some(&x), Some(&y)) => (x as f64).hypot(y as f64),
+        _ => 0.0,
+    }
+}
+
+fn intent_words(i: Intent) -> &'static str {
+    match i {
+        Intent::GoStraight => "continue straight",
+        Intent::GoLeft => "follow the road to the left",
+        Intent::GoRight => "follow the road to the right",
+        Intent::Unknown => "follow the road",
+    }
+}
+
+/// The template teacher: reflective reasoning from the synthetic world's scene facts and the
+/// verbalized expert trajectory, in three rounds (observe, reflect on the expert's outcome, decide).
+pub fn template_reasoning(frame: &E2eFrame, scene: &Scene, waypoints_text: &str) -> String {
+    let v = speed_of(frame);
+    let road = match scene.curvature {
+        k if k > 0.006 => "a two-lane road curving left",
+        k if k < -0.006 => "a two-lane road curving right",
+        k if k.abs() > 0.002 => "a two-lane road with a gentle bend",
+        _ => "a straight two-lane road",
+    };
+    let oncoming = scene.objects.iter().filter(|o| o.kind == ObjectKind::Vehicle && o.e > 1.0).count();
+    let mut observe = format!("I am driving at {v:.1} m/s on {road}; the limit here is about {:.0} m/s.", scene.speed_limit);
+    let (ahead, reflect) = match scene.hazard {
+        Hazard::Free => (
+            "My lane ahead is clear.".to_string(),
+            "Nothing in my lane constrains me, so the expert keeps to the lane and settles at the speed limit.".to_string(),
+        ),
+        Hazard::StopLine { s } => (
+            format!("There is a stop sign and a stop line about {s:.0} m ahead in my lane."),
+            "The stop line requires a full stop before it, so the expert brakes smoothly and comes to rest short of the line.".to_string(),
+        ),
+        Hazard::Pedestrian { s } => (
+            format!("A pedestrian is crossing my lane about {s:.0} m ahead."),
+            "The pedestrian has the right of way and is in my path, so the expert slows down and stops before reaching them.".to_string(),
+        ),
+        Hazard::Lead { s, speed } => (
+            format!("A vehicle is ahead in my lane, about {s:.0} m away, moving at roughly {speed:.1} m/s."),
+            format!(
+                "The lead vehicle is slower than me ({speed:.1} vs {v:.1} m/s), so the expert eases off to keep a safe following gap instead of closing in."
+            ),
+        ),
+    };
+    observe.push(' ');
+    observe.push_str(&ahead);
+    if oncoming > 0 {
+        observe.push_str(&format!(" {oncoming} oncoming vehicle{} in the other lane do{} not affect my lane.", if oncoming > 1 { "s" } else { "" }, if oncoming > 1 { "" } else { "es" }));
+    }
+    format!(
+        "Observation: {observe} My route is to {}.\nReflection: {reflect}\nDecision: {waypoints_text}.",
+        intent_words(frame.intent())
+    )
+}
+
+/// The scene of a synthetic frame, regenerated from its name (`synth-<seed hex>-<index>`).
+pub fn synthetic_scene(frame_name: &str) -> Option<Scene> {
+    let rest = frame_name.strip_prefix("synth-")?;
+    let (seed, index) = rest.split_once('-')?;
+    let seed = u64::from_str_radix(seed, 16).ok()?;
+    let index: u64 = index.parse().ok()?;
+    Some(crate::synth::scene_of(seed, index))
+}
+
+/// A reasoning record for `frame` by the template teacher; None when the frame has no expert future.
+pub fn template_record(frame: &E2eFrame, shard: &Path, offset: u64) -> Result<Option<ReasoningRecord>> {
+    let Some(wp) = expert_waypoints(frame) else { return Ok(None) };
+    let scene = synthetic_scene(&frame.name).ok_or_else(|| DataError::BadInput {
+        what: format!("{}: frame {:?} at offset {offset}", shard.display(), frame.name),
+        message: "the template teacher knows only frames of the synthetic world (ogd data synth); real frames need a model teacher".into(),
+    })?;
+    let text = verbalize(&wp, speed_of(frame));
+    Ok(Some(ReasoningRecord {
+        frame: frame.name.clone(),
+        shard: shard.display().to_string(),
+        offset,
+        intent: frame.intent().name().to_string(),
+        reasoning: template_reasoning(frame, &scene, &text),
+        waypoints_text: text,
+        teacher: "template".into(),
+        prompt_version: TEMPLATE_PROMPT_VERSION.into(),
+    }))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::synth::{synth_frame, SynthOptions};
+
+    fn tmp(name: &str) -> PathBuf {
+        let p = std::env::temp_dir().join(format!("ogd-reasoning-{}-{name}", std::process::id()));
+        let _ = std::fs::remove_file(&p);
+        p
+    }
+
+    fn rec(i: u32) -> ReasoningRecord {
+        ReasoningRecord {
+            frame: format!("f{i}"),
+            shard: "s".into(),
+            offset: i as u64,
+            intent: "GO_STRAIGHT".into(),
+            waypoints_text: "go straight 10 m".into(),
+            reasoning: "r\n\"quoted\"".into(),
+            teacher: "template".into(),
+            prompt_version: TEMPLATE_PROMPT_VERSION.into(),
+        }
+    }
+
+    #[test]
+    fn torn_line_is_ignored_then_cut_and_frames_resume() {
+        let p = tmp("torn");
+        {
+            let mut w = SetWriter::open(&p).unwrap();
+            w.append(&rec(0)).unwrap();
+            w.append(&rec(1)).unwrap();
+        }
+        // A crash in the middle of the third write.
+        let mut f = OpenOptions::new().append(true).open(&p).unwrap();
+        f.write_all(br#"{"frame": "f2", "sha"#).unwrap();
+        drop(f);
+        assert_eq!(read_set(&p).unwrap(), vec![rec(0), rec(1)]);
+        let mut w = SetWriter::open(&p).unwrap();
+        assert!(w.contains("f1") && !w.contains("f2"));
+        w.append(&rec(2)).unwrap();
+        drop(w);
+        assert_eq!(read_set(&p).unwrap(), vec![rec(0), rec(1), rec(2)]);
+        std::fs::write(&p, "{\"frame\": 3}\n").unwrap();
+        let e = read_set(&p).unwrap_err().to_string();
+        assert!(e.contains("line 1"), "{e}");
+    }
+
+    #[test]
+    fn template_teacher_reflects_the_scene() {
+        let opts = SynthOptions { seed: 2, width: 32, height: 32, jpeg_quality: 80, rated: false };
+        let mut kinds = HashSet::new();
+        for i in 0..40 {
+            let (frame, scene) = synth_frame(&opts, i);
+            assert_eq!(synthetic_scene(&frame.name).as_ref(), Some(&scene));
+            let r = template_record(&frame, Path::new("shard"), 0).unwrap().unwrap();
+            let want = match scene.hazard {
+                Hazard::Free => "clear",
+                Hazard::StopLine { .. } => "stop line",
+                Hazard::Pedestrian { .. } => "pedestrian",
+                Hazard::Lead { .. } => "lead vehicle",
+            };
+            assert!(r.reasoning.contains(want), "{}", r.reasoning);
+            assert!(r.reasoning.ends_with(&format!("Decision: {}.", r.waypoints_text)));
+            kinds.insert(want);
+        }
+        assert_eq!(kinds.len(), 4);
+    }
+}
