@@ -13,6 +13,14 @@ step "ogd doctor: what this machine can run"
 step "the default job config, as every stage reads it"
 "$ogd" config --set run.name=demo | tee "$dir/config.toml"
 
+step "synthetic driving world: 16 validation frames (5 cameras, rated trajectories) as WOD-E2E TFRecords"
+"$ogd" data synth --out "$dir/frames" --frames 16 --seed 7 --split val --frames-per-shard 8
+"$ogd" data inspect "$dir/frames/val_*" | head -n 4
+
+step "reasoning set: the template teacher's reflective reasoning per frame (resumable JSONL)"
+"$ogd" data reflect --input "$dir/frames/val_*" --out "$dir/reasoning.jsonl"
+python3 -c 'import json,sys; r=json.loads(open(sys.argv[1]).readline()); print(r["frame"]); print(r["reasoning"])' "$dir/reasoning.jsonl"
+
 step "RFS and ADE of 300 reference frames (the official metric's outputs are in tests/fixtures)"
 "$ogd" score --cases tests/fixtures/rfs_cases.json > "$dir/scores.json"
 python3 -c 'import json,sys; a=json.load(open(sys.argv[1]))["aggregate"]; print(json.dumps(a, indent=1))' "$dir/scores.json"

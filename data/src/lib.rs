@@ -11,6 +11,7 @@ pub mod proto;
 pub mod reasoning;
 pub mod synth;
 pub mod tfrecord;
+pub mod tokenizer;
 pub mod verbalize;
 
 use std::path::{Path, PathBuf};
