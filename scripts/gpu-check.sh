@@ -41,7 +41,7 @@ step score-cuda bash -c "'$OGD_BIN' score --device cuda --cases tests/fixtures/r
   python3 scripts/reference/compare_scores.py '$OUT/score-cuda.json' tests/fixtures/rfs_expected.json"
 # Kernel checks against the CPU reference, then timings beside the tch composite (docs/benchmarks.md).
 step bench-loss "$OGD_BIN" bench loss
-step bench-loss-ego "$OGD_BIN" bench loss --axes ego --sizes 1048576
+step bench-loss-ego "$OGD_BIN" bench loss --axes ego --sizes 1048576 --iters 10
 # Launches of one forward + backward at batch 32, counted by Nsight Compute inside a profiler range.
 for path in kernel tch; do
   step launches-b32-$path bash -c "ncu --profile-from-start off --csv --metrics gpu__time_duration.sum '$OGD_BIN' bench loss --profile-once 32 --profile-path $path > '$OUT/ncu-b32-$path.csv' 2>&1;
