@@ -41,12 +41,15 @@ step score-cuda bash -c "'$OGD_BIN' score --device cuda --cases tests/fixtures/r
   python3 scripts/reference/compare_scores.py '$OUT/score-cuda.json' tests/fixtures/rfs_expected.json"
 # Kernel checks against the CPU reference, then timings beside the tch composite (docs/benchmarks.md).
 step bench-loss "$OGD_BIN" bench loss
-step bench-loss-ego "$OGD_BIN" bench loss --axes ego --sizes 1048576 --iters 10
 # Launches of one forward + backward at batch 32, counted by Nsight Compute inside a profiler range.
-for path in kernel tch; do
+for path in kernel; do
   step launches-b32-$path bash -c "ncu --profile-from-start off --csv --metrics gpu__time_duration.sum '$OGD_BIN' bench loss --profile-once 32 --profile-path $path > '$OUT/ncu-b32-$path.csv' 2>&1;
     python3 scripts/reference/count_launches.py '$OUT/ncu-b32-$path.csv'"
 done
+# Context, after the acceptance checks: ego axes at 1 M frames, and the composite's launch count.
+step bench-loss-ego "$OGD_BIN" bench loss --axes ego --sizes 1048576 --iters 10
+step launches-b32-tch bash -c "ncu --profile-from-start off --csv --metrics gpu__time_duration.sum '$OGD_BIN' bench loss --profile-once 32 --profile-path tch > '$OUT/ncu-b32-tch.csv' 2>&1;
+  python3 scripts/reference/count_launches.py '$OUT/ncu-b32-tch.csv'"
 
 printf '\n== summary (card: %s)\n' "$(nvidia-smi --query-gpu=name --format=csv,noheader | head -1)"
 printf '%s\n' "${summary[@]}" | tee "$OUT/summary.txt"

@@ -1,5 +1,24 @@
 //! ogd-models: the networks of the paper as plain tch module trees loaded by Hugging Face key names.
 //!
-//! InternViT, the MLP projector, the Qwen2 decoder and their InternVL composition; LoRA in PEFT's
-//! format; the RealNum-Decoder (state token, GRU waypoint head). Model files hold only the math:
-//! sharding, offload and checkpointing are applied from outside by `ogd-parallel` and the trainer.
+//! [`qwen2`]: the Qwen2 decoder (GQA, RoPE, RMSNorm, q/k/v bias) whose layers run one by one behind
+//! [`qwen2::Qwen2::layer`], so the parallel crate can drive them (fetch a layer's weights, run it,
+//! release them). InternViT, the projector, their InternVL composition, LoRA in PEFT's format and the
+//! RealNum decoder come next. Model files hold only the math: sharding, offload and checkpointing are
+//! applied from outside.
+
+pub mod nn;
+pub mod qwen2;
+
+#[derive(Debug, thiserror::Error)]
+pub enum ModelError {
+    #[error("{path}: {message}")]
+    Config { path: std::path::PathBuf, message: String },
+    #[error("{0}")]
+    Input(String),
+    #[error(transparent)]
+    Checkpoint(#[from] ogd_checkpoints::CheckpointError),
+    #[error(transparent)]
+    Torch(#[from] tch::TchError),
+}
+
+pub type Result<T, E = ModelError> = std::result::Result<T, E>;

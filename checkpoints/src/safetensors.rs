@@ -1,0 +1,165 @@
+//! Memory-mapped safetensors checkpoints.
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+
+use ::safetensors::tensor::{Dtype, SafeTensors, TensorInfo};
+use tch::{Device, Kind, Tensor};
+
+use crate::{CheckpointError, Result};
+
+struct Shard {
+    path: PathBuf,
+    map: memmap2::Mmap,
+    /// Where tensor data starts (8 + header length).
+    data_start: usize,
+}
+
+/// A checkpoint of one or more safetensors files; tensors are read from the memory maps on demand.
+pub struct Checkpoint {
+    shards: Vec<Shard>,
+    tensors: BTreeMap<String, (usize, TensorInfo)>,
+    used: Mutex<std::collections::HashSet<String>>,
+}
+
+fn kind_of(d: Dtype) -> Option<Kind> {
+    Some(match d {
+        Dtype::F32 => Kind::Float,
+        Dtype::F64 => Kind::Double,
+        Dtype::F16 => Kind::Half,
+        Dtype::BF16 => Kind::BFloat16,
+        Dtype::I64 => Kind::Int64,
+        Dtype::I32 => Kind::Int,
+        Dtype::I16 => Kind::Int16,
+        Dtype::I8 => Kind::Int8,
+        Dtype::U8 => Kind::Uint8,
+        Dtype::BOOL => Kind::Bool,
+        _ => return None,
+    })
+}
+
+impl Checkpoint {
+    /// Open a folder (with `model.safetensors.index.json`, or its `*.safetensors` files) or one file.
+    pub fn open(path: &Path) -> Result<Checkpoint> {
+        let io = |p: &Path| { let p = p.to_path_buf(); move |source| CheckpointError::Io { path: p, source } };
+        let files: Vec<PathBuf> = if path.is_dir() {
+            let index = path.join("model.safetensors.index.json");
+            if index.exists() {
+                let text = std::fs::read_to_string(&index).map_err(io(&index))?;
+                let v: serde_json::Value = serde_json::from_str(&text)
+                    .map_err(|e| CheckpointError::Format { path: index.clone(), message: format!("not JSON: {e}") })?;
+                let map = v["weight_map"].as_object().ok_or_else(|| CheckpointError::Format { path: index.clone(), message: "no `weight_map` object".into() })?;
+                let mut files: Vec<PathBuf> = map.values().filter_map(|f| f.as_str()).map(|f| path.join(f)).collect();
+                files.sort();
+                files.dedup();
+                files
+            } else {
+                let mut files: Vec<PathBuf> = std::fs::read_dir(path)
+                    .map_err(io(path))?
+                    .filter_map(|e| e.ok().map(|e| e.path()))
+                    .filter(|p| p.extension().is_some_and(|x| x == "safetensors"))
+                    .collect();
+                files.sort();
+                if files.is_empty() {
+                    return Err(CheckpointError::Format { path: path.into(), message: "no *.safetensors file and no model.safetensors.index.json".into() });
+                }
+                files
+            }
+        } else {
+            vec![path.to_path_buf()]
+        };
+        let mut shards = Vec::with_capacity(files.len());
+        let mut tensors = BTreeMap::new();
+        for (i, f) in files.iter().enumerate() {
+            let file = std::fs::File::open(f).map_err(io(f))?;
+            // SAFETY: the file is only read; a checkpoint changed under a running job is the user's error.
+            let map = unsafe { memmap2::Mmap::map(&file) }.map_err(io(f))?;
+            let (n, meta) = SafeTensors::read_metadata(&map).map_err(|e| CheckpointError::Format { path: f.clone(), message: e.to_string() })?;
+            for (name, info) in meta.tensors() {
+                if let Some((other, _)) = tensors.insert(name.clone(), (i, info.clone())) {
+                    return Err(CheckpointError::Format { path: f.clone(), message: format!("tensor `{name}` also in {}", files[other].display()) });
+                }
+            }
+            shards.push(Shard { path: f.clone(), map, data_start: 8 + n });
+        }
+        Ok(Checkpoint { shards, tensors, used: Mutex::new(Default::default()) })
+    }
+
+    pub fn contains(&self, name: &str) -> bool {
+        self.tensors.contains_key(name)
+    }
+
+    pub fn names(&self) -> impl Iterator<Item = &str> {
+        self.tensors.keys().map(|s| s.as_str())
+    }
+
+    pub fn shape(&self, name: &str) -> Option<Vec<i64>> {
+        self.tensors.get(name).map(|(_, i)| i.shape.iter().map(|&d| d as i64).collect())
+    }
+
+    /// Tensor `name` as `kind` on `device`: one copy out of the map, then the conversion.
+    pub fn load(&self, name: &str, kind: Kind, device: Device) -> Result<Tensor> {
+        let (shard, info) = self.tensors.get(name).ok_or_else(|| CheckpointError::Missing { name: name.into(), hint: self.hint(name) })?;
+        let s = &self.shards[*shard];
+        let src_kind = kind_of(info.dtype).ok_or_else(|| CheckpointError::Dtype { name: name.into(), dtype: format!("{:?}", info.dtype), path: s.path.clone() })?;
+        let bytes = &s.map[s.data_start + info.data_offsets.0..s.data_start + info.data_offsets.1];
+        let shape: Vec<i64> = info.shape.iter().map(|&d| d as i64).collect();
+        let t = Tensor::f_from_data_size(bytes, &shape, src_kind)?;
+        let t = if src_kind == kind { t } else { t.f_to_kind(kind)? };
+        let t = if device == Device::Cpu { t } else { t.f_to_device(device)? };
+        self.used.lock().expect("poisoned").insert(name.to_string());
+        Ok(t)
+    }
+
+    /// Where tensor `name` lives (for errors).
+    pub fn file_of(&self, name: &str) -> Option<&Path> {
+        self.tensors.get(name).map(|(i, _)| self.shards[*i].path.as_path())
+    }
+
+    /// Tensors never loaded, sorted.
+    pub fn unused(&self) -> Vec<String> {
+        let used = self.used.lock().expect("poisoned");
+        self.tensors.keys().filter(|k| !used.contains(*k)).cloned().collect()
+    }
+
+    /// A near miss to suggest when `name` is absent.
+    fn hint(&self, name: &str) -> String {
+        let leaf = name.rsplit('.').next().unwrap_or(name);
+        let near: Vec<&str> = self.names().filter(|n| n.ends_with(leaf)).take(3).collect();
+        if near.is_empty() { String::new() } else { format!(" (keys ending in `{leaf}`: {})", near.join(", ")) }
+    }
+}
+
+/// Write `tensors` to one safetensors file, each as stored (contiguous CPU copies).
+pub fn save(path: &Path, tensors: &[(&str, &Tensor)], metadata: Option<HashMap<String, String>>) -> Result<()> {
+    let mut views = Vec::with_capacity(tensors.len());
+    let mut buffers = Vec::with_capacity(tensors.len());
+    for (name, t) in tensors {
+        let t = t.f_to_device(Device::Cpu)?.f_contiguous()?;
+        let dtype = match t.kind() {
+            Kind::Float => Dtype::F32,
+            Kind::Double => Dtype::F64,
+            Kind::Half => Dtype::F16,
+            Kind::BFloat16 => Dtype::BF16,
+            Kind::Int64 => Dtype::I64,
+            Kind::Int => Dtype::I32,
+            Kind::Uint8 => Dtype::U8,
+            k => return Err(CheckpointError::Dtype { name: name.to_string(), dtype: format!("{k:?}"), path: path.into() }),
+        };
+        let n = t.numel() * t.kind().elt_size_in_bytes();
+        let mut buf = vec![0u8; n];
+        t.f_copy_data_u8(&mut buf, t.numel())?;
+        buffers.push((name.to_string(), dtype, t.size().iter().map(|&d| d as usize).collect::<Vec<_>>()));
+        views.push(buf);
+    }
+    let data: Vec<(String, ::safetensors::tensor::TensorView)> = buffers
+        .iter()
+        .zip(&views)
+        .map(|((name, dtype, shape), buf)| (name.clone(), ::safetensors::tensor::TensorView::new(*dtype, shape.clone(), buf).expect("consistent view")))
+        .collect();
+    let tmp = path.with_extension("safetensors.partial");
+    ::safetensors::tensor::serialize_to_file(data, metadata, &tmp).map_err(|e| CheckpointError::Format { path: tmp.clone(), message: e.to_string() })?;
+    std::fs::rename(&tmp, path).map_err(|source| CheckpointError::Io { path: path.into(), source })?;
+    Ok(())
+}

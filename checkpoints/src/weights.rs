@@ -1,0 +1,99 @@
+//! Loading by name: a path of prefixes that follows the module tree (`w.pp("model").pp(3)`), so every
+//! key is the Hugging Face name with no mapping table; `get` checks the shape and names the full key.
+
+use std::sync::Arc;
+
+use tch::{Device, Kind, Tensor};
+
+use crate::safetensors::Checkpoint;
+use crate::{CheckpointError, Result};
+
+/// Where weights come from.
+#[derive(Clone)]
+pub enum Source {
+    Checkpoint(Arc<Checkpoint>),
+    /// Random initialisation (benchmarks, tests): N(0, std) for matrices, ones for norm weights, zeros
+    /// for biases, seeded by the key so the same config gives the same model.
+    Random { seed: u64, std: f64 },
+}
+
+/// A position in the module tree, with the dtype and device weights are loaded to.
+#[derive(Clone)]
+pub struct Weights {
+    source: Source,
+    prefix: String,
+    pub kind: Kind,
+    pub device: Device,
+}
+
+/// How a randomly initialised weight is filled.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Init {
+    Normal,
+    Ones,
+    Zeros,
+}
+
+impl Weights {
+    pub fn new(source: Source, kind: Kind, device: Device) -> Weights {
+        Weights { source, prefix: String::new(), kind, device }
+    }
+
+    /// Descend into a sub-module: `pp("layers").pp(0)`.
+    pub fn pp(&self, name: impl std::fmt::Display) -> Weights {
+        let prefix = if self.prefix.is_empty() { name.to_string() } else { format!("{}.{name}", self.prefix) };
+        Weights { prefix, ..self.clone() }
+    }
+
+    pub fn key(&self, name: &str) -> String {
+        if self.prefix.is_empty() { name.to_string() } else { format!("{}.{name}", self.prefix) }
+    }
+
+    pub fn contains(&self, name: &str) -> bool {
+        match &self.source {
+            Source::Checkpoint(c) => c.contains(&self.key(name)),
+            Source::Random { .. } => true,
+        }
+    }
+
+    /// Weight `name` under this prefix, of exactly `shape`.
+    pub fn get(&self, name: &str, shape: &[i64], init: Init) -> Result<Tensor> {
+        let key = self.key(name);
+        match &self.source {
+            Source::Checkpoint(c) => {
+                let found = c.shape(&key).ok_or_else(|| CheckpointError::Missing { name: key.clone(), hint: String::new() })?;
+                if found != shape {
+                    return Err(CheckpointError::Shape { name: key.clone(), expected: shape.to_vec(), found, path: c.file_of(&key).unwrap_or(std::path::Path::new("?")).into() });
+                }
+                c.load(&key, self.kind, self.device)
+            }
+            Source::Random { seed, std } => {
+                let h = key.bytes().fold(*seed ^ 0xcbf2_9ce4_8422_2325, |h, b| (h ^ b as u64).wrapping_mul(0x100_0000_01b3));
+                let t = match init {
+                    Init::Ones => Tensor::f_ones(shape, (self.kind, self.device))?,
+                    Init::Zeros => Tensor::f_zeros(shape, (self.kind, self.device))?,
+                    Init::Normal => {
+                        // Seeded by the key, so the result does not depend on the loading order
+                        // (tch has no per-call generator: reseed the global one).
+                        tch::manual_seed((h >> 1) as i64);
+                        (Tensor::f_randn(shape, (Kind::Float, Device::Cpu))? * *std).f_to_kind(self.kind)?.f_to_device(self.device)?
+                    }
+                };
+                Ok(t)
+            }
+        }
+    }
+
+    /// Like `get` when the checkpoint has the key, else None (optional biases).
+    pub fn get_opt(&self, name: &str, shape: &[i64], init: Init) -> Result<Option<Tensor>> {
+        if self.contains(name) { self.get(name, shape, init).map(Some) } else { Ok(None) }
+    }
+
+    /// Keys of the checkpoint never loaded (empty for random weights).
+    pub fn unused(&self) -> Vec<String> {
+        match &self.source {
+            Source::Checkpoint(c) => c.unused(),
+            Source::Random { .. } => Vec::new(),
+        }
+    }
+}

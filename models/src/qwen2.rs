@@ -1,0 +1,309 @@
+//! The Qwen2 decoder (the LLM of InternVL3), keys as Hugging Face's `Qwen2ForCausalLM`:
+//! `model.embed_tokens`, `model.layers.{i}.{input_layernorm, self_attn.{q,k,v,o}_proj,
+//! post_attention_layernorm, mlp.{gate,up,down}_proj}`, `model.norm`, `lm_head` (absent when tied).
+//!
+//! The forward pass is split where the parallel layer loop needs it: [`Qwen2::embed`], one
+//! [`DecoderLayer::forward`] per layer with the shared [`Rope`] tables, then [`Qwen2::head`].
+
+use std::path::Path;
+
+use ogd_checkpoints::weights::{Init, Weights};
+use serde::Deserialize;
+use tch::{Device, Kind, Tensor};
+
+use crate::nn::{Linear, RmsNorm};
+use crate::{ModelError, Result};
+
+/// RoPE settings as transformers 4.5x (`rope_theta`, `rope_scaling`) or 5.x (`rope_parameters`) write them.
+#[derive(Debug, Clone, Default, Deserialize, PartialEq)]
+pub struct RopeParameters {
+    #[serde(default)]
+    pub rope_theta: Option<f64>,
+    #[serde(default, alias = "type")]
+    pub rope_type: Option<String>,
+    #[serde(default)]
+    pub factor: Option<f64>,
+}
+
+/// The LLM part of a config.json (`llm_config` / `text_config` in InternVL, the whole file for Qwen2).
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+pub struct Qwen2Config {
+    pub vocab_size: i64,
+    pub hidden_size: i64,
+    pub intermediate_size: i64,
+    pub num_hidden_layers: i64,
+    pub num_attention_heads: i64,
+    #[serde(default)]
+    pub num_key_value_heads: Option<i64>,
+    #[serde(default)]
+    pub head_dim: Option<i64>,
+    #[serde(default = "default_eps")]
+    pub rms_norm_eps: f64,
+    #[serde(default)]
+    pub rope_theta: Option<f64>,
+    #[serde(default)]
+    pub rope_scaling: Option<RopeParameters>,
+    #[serde(default)]
+    pub rope_parameters: Option<RopeParameters>,
+    #[serde(default = "default_max_pos")]
+    pub max_position_embeddings: i64,
+    #[serde(default)]
+    pub tie_word_embeddings: bool,
+}
+
+fn default_eps() -> f64 {
+    1e-6
+}
+
+fn default_max_pos() -> i64 {
+    32768
+}
+
+impl Qwen2Config {
+    pub fn from_file(path: &Path) -> Result<Qwen2Config> {
+        let text = std::fs::read_to_string(path).map_err(|e| ModelError::Config { path: path.into(), message: e.to_string() })?;
+        serde_json::from_str(&text).map_err(|e| ModelError::Config { path: path.into(), message: format!("not a Qwen2 config: {e}") })
+    }
+
+    pub fn kv_heads(&self) -> i64 {
+        self.num_key_value_heads.unwrap_or(self.num_attention_heads)
+    }
+
+    pub fn head_dim(&self) -> i64 {
+        self.head_dim.unwrap_or(self.hidden_size / self.num_attention_heads)
+    }
+
+    /// θ from either layout (10000 when neither gives it, transformers' default).
+    pub fn theta(&self) -> f64 {
+        self.rope_parameters.as_ref().and_then(|r| r.rope_theta).or(self.rope_theta).unwrap_or(10_000.0)
+    }
+
+    /// The dynamic-NTK factor, when RoPE scaling is `dynamic`.
+    pub fn dynamic_ntk(&self) -> Option<f64> {
+        [self.rope_parameters.as_ref(), self.rope_scaling.as_ref()]
+            .into_iter()
+            .flatten()
+            .find(|r| r.rope_type.as_deref() == Some("dynamic"))
+            .and_then(|r| r.factor)
+    }
+}
+
+/// cos and sin tables [S, d] for positions 0..S.
+pub struct Rope {
+    pub cos: Tensor,
+    pub sin: Tensor,
+}
+
+impl Rope {
+    /// As transformers computes them: inv_freq = 1 / θ^(2k/d) in f32, freqs = pos ⊗ inv_freq, emb =
+    /// cat(freqs, freqs), cast to `kind` last. Dynamic NTK raises θ only past max_position_embeddings.
+    pub fn new(cfg: &Qwen2Config, seq_len: i64, kind: Kind, device: Device) -> Result<Rope> {
+        let d = cfg.head_dim();
+        let mut theta = cfg.theta();
+        if let Some(f) = cfg.dynamic_ntk() {
+            let max = cfg.max_position_embeddings as f64;
+            if seq_len as f64 > max {
+                theta *= (f * seq_len as f64 / max - (f - 1.0)).powf(d as f64 / (d as f64 - 2.0));
+            }
+        }
+        let exponent = Tensor::f_arange_start_step(0, d, 2, (Kind::Int64, device))?.f_to_kind(Kind::Float)? / d as f64;
+        let inv_freq = Tensor::f_pow_scalar(theta, &exponent)?.f_reciprocal()?;
+        let pos = Tensor::f_arange(seq_len, (Kind::Float, device))?;
+        let freqs = pos.f_unsqueeze(1)?.f_matmul(&inv_freq.f_unsqueeze(0)?)?;
+        let emb = Tensor::f_cat(&[&freqs, &freqs], -1)?;
+        Ok(Rope { cos: emb.f_cos()?.f_to_kind(kind)?, sin: emb.f_sin()?.f_to_kind(kind)? })
+    }
+
+    /// x [B, heads, S, d] rotated: x cos + rotate_half(x) sin, rotate_half([a, b]) = [-b, a].
+    fn apply(&self, x: &Tensor) -> Result<Tensor> {
+        let d = x.size()[3];
+        let (a, b) = (x.f_narrow(-1, 0, d / 2)?, x.f_narrow(-1, d / 2, d / 2)?);
+        let rotated = Tensor::f_cat(&[&b.f_neg()?, &a], -1)?;
+        Ok(x * &self.cos + rotated * &self.sin)
+    }
+}
+
+pub struct Attention {
+    pub q_proj: Linear,
+    pub k_proj: Linear,
+    pub v_proj: Linear,
+    pub o_proj: Linear,
+    heads: i64,
+    kv_heads: i64,
+    head_dim: i64,
+}
+
+impl Attention {
+    fn new(w: &Weights, cfg: &Qwen2Config) -> Result<Attention> {
+        let (h, d, nh, nkv) = (cfg.hidden_size, cfg.head_dim(), cfg.num_attention_heads, cfg.kv_heads());
+        Ok(Attention {
+            q_proj: Linear::new(&w.pp("q_proj"), h, nh * d, true)?,
+            k_proj: Linear::new(&w.pp("k_proj"), h, nkv * d, true)?,
+            v_proj: Linear::new(&w.pp("v_proj"), h, nkv * d, true)?,
+            o_proj: Linear::new(&w.pp("o_proj"), nh * d, h, false)?,
+            heads: nh,
+            kv_heads: nkv,
+            head_dim: d,
+        })
+    }
+
+    /// Causal self-attention of x [B, S, H] through scaled_dot_product_attention (fused kernels on CUDA).
+    fn forward(&self, x: &Tensor, rope: &Rope) -> Result<Tensor> {
+        let (b, s) = (x.size()[0], x.size()[1]);
+        let split = |t: Tensor, n: i64| -> Result<Tensor> { Ok(t.f_view([b, s, n, self.head_dim])?.f_transpose(1, 2)?) };
+        let q = rope.apply(&split(self.q_proj.forward(x)?, self.heads)?)?;
+        let k = rope.apply(&split(self.k_proj.forward(x)?, self.kv_heads)?)?;
+        let v = split(self.v_proj.forward(x)?, self.kv_heads)?;
+        let a = Tensor::f_scaled_dot_product_attention(&q, &k, &v, None::<Tensor>, 0.0, true, None, self.kv_heads != self.heads)?;
+        let a = a.f_transpose(1, 2)?.f_reshape([b, s, self.heads * self.head_dim])?;
+        self.o_proj.forward(&a)
+    }
+}
+
+pub struct Mlp {
+    pub gate_proj: Linear,
+    pub up_proj: Linear,
+    pub down_proj: Linear,
+}
+
+impl Mlp {
+    fn new(w: &Weights, cfg: &Qwen2Config) -> Result<Mlp> {
+        let (h, i) = (cfg.hidden_size, cfg.intermediate_size);
+        Ok(Mlp { gate_proj: Linear::new(&w.pp("gate_proj"), h, i, false)?, up_proj: Linear::new(&w.pp("up_proj"), h, i, false)?, down_proj: Linear::new(&w.pp("down_proj"), i, h, false)? })
+    }
+
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.down_proj.forward(&(self.gate_proj.forward(x)?.f_silu()? * self.up_proj.forward(x)?))
+    }
+}
+
+pub struct DecoderLayer {
+    pub input_layernorm: RmsNorm,
+    pub self_attn: Attention,
+    pub post_attention_layernorm: RmsNorm,
+    pub mlp: Mlp,
+}
+
+impl DecoderLayer {
+    pub fn new(w: &Weights, cfg: &Qwen2Config) -> Result<DecoderLayer> {
+        Ok(DecoderLayer {
+            input_layernorm: RmsNorm::new(&w.pp("input_layernorm"), cfg.hidden_size, cfg.rms_norm_eps)?,
+            self_attn: Attention::new(&w.pp("self_attn"), cfg)?,
+            post_attention_layernorm: RmsNorm::new(&w.pp("post_attention_layernorm"), cfg.hidden_size, cfg.rms_norm_eps)?,
+            mlp: Mlp::new(&w.pp("mlp"), cfg)?,
+        })
+    }
+
+    /// x [B, S, H] -> [B, S, H].
+    pub fn forward(&self, x: &Tensor, rope: &Rope) -> Result<Tensor> {
+        let h = x + self.self_attn.forward(&self.input_layernorm.forward(x)?, rope)?;
+        Ok(&h + self.mlp.forward(&self.post_attention_layernorm.forward(&h)?)?)
+    }
+}
+
+pub struct Qwen2 {
+    pub cfg: Qwen2Config,
+    /// [V, H]
+    pub embed_tokens: Tensor,
+    pub layers: Vec<DecoderLayer>,
+    pub norm: RmsNorm,
+    /// [V, H]; None when tied to `embed_tokens`.
+    pub lm_head: Option<Tensor>,
+}
+
+impl Qwen2 {
+    /// `w` points at the `Qwen2ForCausalLM` root (keys `model.*` and `lm_head.weight`).
+    pub fn new(w: &Weights, cfg: &Qwen2Config) -> Result<Qwen2> {
+        let m = w.pp("model");
+        let (v, h) = (cfg.vocab_size, cfg.hidden_size);
+        let embed_tokens = m.pp("embed_tokens").get("weight", &[v, h], Init::Normal)?;
+        let layers = (0..cfg.num_hidden_layers).map(|i| DecoderLayer::new(&m.pp("layers").pp(i), cfg)).collect::<Result<Vec<_>>>()?;
+        let norm = RmsNorm::new(&m.pp("norm"), h, cfg.rms_norm_eps)?;
+        let lm_head = if cfg.tie_word_embeddings { None } else { Some(w.pp("lm_head").get("weight", &[v, h], Init::Normal)?) };
+        Ok(Qwen2 { cfg: cfg.clone(), embed_tokens, layers, norm, lm_head })
+    }
+
+    /// Token embeddings [B, S, H] of input_ids [B, S].
+    pub fn embed(&self, input_ids: &Tensor) -> Result<Tensor> {
+        Ok(Tensor::f_embedding(&self.embed_tokens, input_ids, -1, false, false)?)
+    }
+
+    /// Final norm and logits: (last_hidden_state, logits [B, S, V]).
+    pub fn head(&self, h: &Tensor) -> Result<(Tensor, Tensor)> {
+        let h = self.norm.forward(h)?;
+        let logits = h.f_linear::<Tensor>(self.lm_head.as_ref().unwrap_or(&self.embed_tokens), None)?;
+        Ok((h, logits))
+    }
+
+    /// The whole decoder over embeddings [B, S, H].
+    pub fn forward_embeds(&self, embeds: &Tensor) -> Result<(Tensor, Tensor)> {
+        let rope = Rope::new(&self.cfg, embeds.size()[1], embeds.kind(), embeds.device())?;
+        let mut x = embeds.shallow_clone();
+        for layer in &self.layers {
+            x = layer.forward(&x, &rope)?;
+        }
+        self.head(&x)
+    }
+
+    pub fn forward(&self, input_ids: &Tensor) -> Result<(Tensor, Tensor)> {
+        self.forward_embeds(&self.embed(input_ids)?)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ogd_checkpoints::safetensors::Checkpoint;
+    use ogd_checkpoints::weights::Source;
+    use std::sync::Arc;
+
+    fn fixture(name: &str) -> std::path::PathBuf {
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures/models").join(name)
+    }
+
+    fn rel_err(a: &Tensor, b: &Tensor) -> f64 {
+        f64::try_from((a - b).norm()).unwrap() / f64::try_from(b.norm()).unwrap()
+    }
+
+    /// Against transformers' Qwen2ForCausalLM (scripts/reference/tiny_models.py), f32.
+    #[test]
+    fn matches_transformers_untied_and_tied() {
+        for name in ["qwen2-tiny", "qwen2-tiny-tied"] {
+            let dir = fixture(name);
+            let cfg = Qwen2Config::from_file(&dir.join("config.json")).unwrap();
+            let ckpt = Arc::new(Checkpoint::open(&dir.join("model.safetensors")).unwrap());
+            let w = Weights::new(Source::Checkpoint(ckpt.clone()), Kind::Float, Device::Cpu);
+            let model = Qwen2::new(&w, &cfg).unwrap();
+            assert_eq!(ckpt.unused(), Vec::<String>::new(), "{name}: every key is used");
+            let reference = Checkpoint::open(&dir.join("reference.safetensors")).unwrap();
+            let ids = reference.load("input_ids", Kind::Int64, Device::Cpu).unwrap();
+            let (h, logits) = tch::no_grad(|| model.forward(&ids)).unwrap();
+            let eh = rel_err(&h, &reference.load("last_hidden_state", Kind::Float, Device::Cpu).unwrap());
+            let el = rel_err(&logits, &reference.load("logits", Kind::Float, Device::Cpu).unwrap());
+            assert!(eh < 1e-5 && el < 1e-5, "{name}: hidden {eh:.2e}, logits {el:.2e}");
+        }
+    }
+
+    #[test]
+    fn missing_and_misshaped_tensors_are_named() {
+        let dir = fixture("qwen2-tiny");
+        let mut cfg = Qwen2Config::from_file(&dir.join("config.json")).unwrap();
+        let ckpt = Arc::new(Checkpoint::open(&dir.join("model.safetensors")).unwrap());
+        cfg.intermediate_size = 100;
+        let e = Qwen2::new(&Weights::new(Source::Checkpoint(ckpt.clone()), Kind::Float, Device::Cpu), &cfg).err().unwrap().to_string();
+        assert!(e.contains("model.layers.0.mlp.gate_proj.weight") && e.contains("[100, 64]") && e.contains("[112, 64]"), "{e}");
+        cfg.intermediate_size = 112;
+        cfg.num_hidden_layers = 4;
+        let e = Qwen2::new(&Weights::new(Source::Checkpoint(ckpt), Kind::Float, Device::Cpu), &cfg).err().unwrap().to_string();
+        assert!(e.contains("model.layers.3.input_layernorm.weight"), "{e}");
+    }
+
+    #[test]
+    fn both_rope_layouts_parse() {
+        let v4: Qwen2Config = serde_json::from_str(r#"{"vocab_size":8,"hidden_size":8,"intermediate_size":8,"num_hidden_layers":1,"num_attention_heads":2,"rope_theta":1000000.0,"rope_scaling":{"type":"dynamic","factor":2.0}}"#).unwrap();
+        let v5: Qwen2Config = serde_json::from_str(r#"{"vocab_size":8,"hidden_size":8,"intermediate_size":8,"num_hidden_layers":1,"num_attention_heads":2,"rope_parameters":{"rope_theta":1000000.0,"rope_type":"dynamic","factor":2.0}}"#).unwrap();
+        for c in [&v4, &v5] {
+            assert_eq!((c.theta(), c.dynamic_ntk()), (1e6, Some(2.0)));
+        }
+    }
+}
