@@ -40,12 +40,16 @@ fn kind_of(d: Dtype) -> Option<Kind> {
 }
 
 impl Checkpoint {
-    /// Open a folder (with `model.safetensors.index.json`, or its `*.safetensors` files) or one file.
+    /// Open a folder (`model.safetensors`, or shards listed by `model.safetensors.index.json`, or else
+    /// all its `*.safetensors`) or one file.
     pub fn open(path: &Path) -> Result<Checkpoint> {
         let io = |p: &Path| { let p = p.to_path_buf(); move |source| CheckpointError::Io { path: p, source } };
         let files: Vec<PathBuf> = if path.is_dir() {
             let index = path.join("model.safetensors.index.json");
-            if index.exists() {
+            let single = path.join("model.safetensors");
+            if single.exists() && !index.exists() {
+                vec![single]
+            } else if index.exists() {
                 let text = std::fs::read_to_string(&index).map_err(io(&index))?;
                 let v: serde_json::Value = serde_json::from_str(&text)
                     .map_err(|e| CheckpointError::Format { path: index.clone(), message: format!("not JSON: {e}") })?;

@@ -4,6 +4,7 @@ mod bench;
 mod config;
 mod data_cmd;
 mod doctor;
+mod forward;
 mod logging;
 mod score;
 
@@ -33,6 +34,8 @@ enum Command {
     /// Waymo E2E data: synthetic shards, inspection.
     #[command(subcommand)]
     Data(data_cmd::DataCommand),
+    /// Run a model on saved input ids; save hidden states and logits (safetensors).
+    Forward(forward::ForwardArgs),
     /// RFS and ADE of trajectories given as JSON (the official rules, f64).
     Score(score::ScoreArgs),
     /// GPU benchmarks beside their PyTorch equivalents.
@@ -76,6 +79,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
         Command::Doctor(args) => doctor::run(&args),
         Command::Data(cmd) => data_cmd::run(&cmd).map(|()| ExitCode::SUCCESS),
+        Command::Forward(args) => forward::run(&args).map(|()| ExitCode::SUCCESS),
         Command::Score(args) => score::run(&args).map(|()| ExitCode::SUCCESS),
         Command::Bench(cmd) => bench::run(&cmd).map(|()| ExitCode::SUCCESS),
         Command::Config(args) => {

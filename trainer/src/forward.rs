@@ -1,0 +1,79 @@
+//! `ogd forward`: run a model on saved inputs and save its hidden states and logits.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use anyhow::{bail, Context};
+use ogd_checkpoints::safetensors::{save, Checkpoint};
+use ogd_checkpoints::weights::{Source, Weights};
+use ogd_models::qwen2::{Qwen2, Qwen2Config};
+use tch::{Device, Kind};
+
+#[derive(clap::Args, Debug)]
+pub struct ForwardArgs {
+    /// Model folder: config.json and safetensors (one file, or shards with the index).
+    #[arg(long)]
+    pub model: PathBuf,
+    /// safetensors with `input_ids` [B, S] int64.
+    #[arg(long)]
+    pub input: PathBuf,
+    /// safetensors to write: `last_hidden_state` [B, S, H] (after the final norm) and `logits` [B, S, V], f32.
+    #[arg(long)]
+    pub out: PathBuf,
+    #[arg(long, value_enum, default_value = "f32")]
+    pub dtype: Dtype,
+    #[arg(long, value_enum, default_value = "cpu")]
+    pub device: DeviceArg,
+}
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug)]
+pub enum Dtype {
+    F32,
+    Bf16,
+}
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug)]
+pub enum DeviceArg {
+    Cpu,
+    Cuda,
+}
+
+pub fn run(a: &ForwardArgs) -> anyhow::Result<()> {
+    let _span = tracing::info_span!("forward", model = %a.model.display()).entered();
+    let config_path = a.model.join("config.json");
+    let config: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&config_path).with_context(|| format!("reading {}", config_path.display()))?)
+        .with_context(|| format!("{}: not JSON", config_path.display()))?;
+    let arch = config["architectures"][0].as_str().unwrap_or("");
+    if arch != "Qwen2ForCausalLM" {
+        bail!("{}: architecture {arch:?}: this build runs Qwen2ForCausalLM (the InternVL composition is not implemented yet)", config_path.display());
+    }
+    let cfg = Qwen2Config::from_file(&config_path)?;
+    let kind = match a.dtype {
+        Dtype::F32 => Kind::Float,
+        Dtype::Bf16 => Kind::BFloat16,
+    };
+    let device = match a.device {
+        DeviceArg::Cpu => Device::Cpu,
+        DeviceArg::Cuda => {
+            anyhow::ensure!(tch::Cuda::is_available(), "--device cuda: no CUDA device (ogd doctor --gpu says why)");
+            Device::Cuda(0)
+        }
+    };
+    let ckpt = Arc::new(Checkpoint::open(&a.model)?);
+    let model = Qwen2::new(&Weights::new(Source::Checkpoint(ckpt.clone()), kind, device), &cfg)?;
+    let unused = ckpt.unused();
+    if !unused.is_empty() {
+        tracing::warn!("{} checkpoint tensors unused, e.g. {}", unused.len(), unused[0]);
+    }
+    let input = Checkpoint::open(&a.input)?;
+    let shape = input.shape("input_ids").with_context(|| format!("{}: no `input_ids` tensor", a.input.display()))?;
+    anyhow::ensure!(shape.len() == 2, "{}: `input_ids` has shape {shape:?}, expected [B, S]", a.input.display());
+    let ids = input.load("input_ids", Kind::Int64, device)?;
+    let max = i64::try_from(ids.max())?;
+    anyhow::ensure!(max < cfg.vocab_size && i64::try_from(ids.min())? >= 0, "{}: token ids must be in [0, {}), found up to {max}", a.input.display(), cfg.vocab_size);
+    let (h, logits) = tch::no_grad(|| model.forward(&ids))?;
+    let (h, logits) = (h.to_kind(Kind::Float), logits.to_kind(Kind::Float));
+    save(&a.out, &[("last_hidden_state", &h), ("logits", &logits)], None)?;
+    tracing::info!(batch = shape[0], seq = shape[1], "wrote {}", a.out.display());
+    Ok(())
+}
