@@ -47,9 +47,12 @@ for path in kernel; do
     python3 scripts/reference/count_launches.py '$OUT/ncu-b32-$path.csv'"
 done
 # Context, after the acceptance checks: ego axes at 1 M frames, and the composite's launch count.
+# OGD_GPU_QUICK=1 stops here (when the session's device time is short).
+if [ "${OGD_GPU_QUICK:-0}" != 1 ]; then
 step bench-loss-ego "$OGD_BIN" bench loss --axes ego --sizes 1048576 --iters 10
 step launches-b32-tch bash -c "ncu --profile-from-start off --csv --metrics gpu__time_duration.sum '$OGD_BIN' bench loss --profile-once 32 --profile-path tch > '$OUT/ncu-b32-tch.csv' 2>&1;
   python3 scripts/reference/count_launches.py '$OUT/ncu-b32-tch.csv'"
+fi
 
 printf '\n== summary (card: %s)\n' "$(nvidia-smi --query-gpu=name --format=csv,noheader | head -1)"
 printf '%s\n' "${summary[@]}" | tee "$OUT/summary.txt"
