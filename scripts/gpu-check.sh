@@ -39,6 +39,13 @@ step doctor "$OGD_BIN" doctor --gpu
 # RFS of the official-reference fixtures on the GPU, compared with the official outputs.
 step score-cuda bash -c "'$OGD_BIN' score --device cuda --cases tests/fixtures/rfs_cases.json > '$OUT/score-cuda.json' &&
   python3 scripts/reference/compare_scores.py '$OUT/score-cuda.json' tests/fixtures/rfs_expected.json"
+# --- models (issue 5): InternVL forward on CUDA (fused SDPA) against transformers' f32 outputs ----
+ref=tests/fixtures/models/internvl-300m-hub/reference.safetensors
+step forward-cuda-f32 bash -c "'$OGD_BIN' forward --model tests/fixtures/models/internvl-300m-original --input $ref --out '$OUT/fwd-f32.safetensors' --device cuda &&
+  python3 scripts/reference/compare_tensors.py '$OUT/fwd-f32.safetensors' $ref last_hidden_state logits --rtol 1e-4"
+step forward-cuda-bf16 bash -c "'$OGD_BIN' forward --model tests/fixtures/models/internvl-300m-original --input $ref --out '$OUT/fwd-bf16.safetensors' --device cuda --dtype bf16 &&
+  python3 scripts/reference/compare_tensors.py '$OUT/fwd-bf16.safetensors' $ref last_hidden_state logits --rtol 3e-2"
+
 # Kernel checks against the CPU reference, then timings beside the tch composite (docs/benchmarks.md).
 step bench-loss "$OGD_BIN" bench loss
 # Launches of one forward + backward at batch 32, counted by Nsight Compute inside a profiler range.

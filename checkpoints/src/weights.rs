@@ -17,11 +17,16 @@ pub enum Source {
     Random { seed: u64, std: f64 },
 }
 
+/// Maps a module-tree name to the name a checkpoint layout stores it under (one renamer per layout,
+/// instead of branches in the model code).
+pub type Renamer = Arc<dyn Fn(&str) -> String + Send + Sync>;
+
 /// A position in the module tree, with the dtype and device weights are loaded to.
 #[derive(Clone)]
 pub struct Weights {
     source: Source,
     prefix: String,
+    rename: Option<Renamer>,
     pub kind: Kind,
     pub device: Device,
 }
@@ -36,7 +41,12 @@ pub enum Init {
 
 impl Weights {
     pub fn new(source: Source, kind: Kind, device: Device) -> Weights {
-        Weights { source, prefix: String::new(), kind, device }
+        Weights { source, prefix: String::new(), rename: None, kind, device }
+    }
+
+    /// The same weights read through `rename` (module-tree name -> stored name).
+    pub fn with_renamer(self, rename: Renamer) -> Weights {
+        Weights { rename: Some(rename), ..self }
     }
 
     /// Descend into a sub-module: `pp("layers").pp(0)`.
@@ -45,8 +55,13 @@ impl Weights {
         Weights { prefix, ..self.clone() }
     }
 
+    /// The stored key of `name` under this prefix.
     pub fn key(&self, name: &str) -> String {
-        if self.prefix.is_empty() { name.to_string() } else { format!("{}.{name}", self.prefix) }
+        let k = if self.prefix.is_empty() { name.to_string() } else { format!("{}.{name}", self.prefix) };
+        match &self.rename {
+            Some(r) => r(&k),
+            None => k,
+        }
     }
 
     pub fn contains(&self, name: &str) -> bool {

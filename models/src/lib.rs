@@ -6,6 +6,8 @@
 //! RealNum decoder come next. Model files hold only the math: sharding, offload and checkpointing are
 //! applied from outside.
 
+pub mod intern_vit;
+pub mod internvl;
 pub mod nn;
 pub mod qwen2;
 

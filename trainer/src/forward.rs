@@ -6,7 +6,13 @@ use std::sync::Arc;
 use anyhow::{bail, Context};
 use ogd_checkpoints::safetensors::{save, Checkpoint};
 use ogd_checkpoints::weights::{Source, Weights};
+use ogd_models::internvl::InternVl;
 use ogd_models::qwen2::{Qwen2, Qwen2Config};
+
+enum Model {
+    Qwen2(Qwen2),
+    InternVl(InternVl),
+}
 use tch::{Device, Kind};
 
 #[derive(clap::Args, Debug)]
@@ -14,7 +20,7 @@ pub struct ForwardArgs {
     /// Model folder: config.json and safetensors (one file, or shards with the index).
     #[arg(long)]
     pub model: PathBuf,
-    /// safetensors with `input_ids` [B, S] int64.
+    /// safetensors with `input_ids` [B, S] int64, and for InternVL optionally `pixel_values` [N, 3, 448, 448].
     #[arg(long)]
     pub input: PathBuf,
     /// safetensors to write: `last_hidden_state` [B, S, H] (after the final norm) and `logits` [B, S, V], f32.
@@ -43,11 +49,7 @@ pub fn run(a: &ForwardArgs) -> anyhow::Result<()> {
     let config_path = a.model.join("config.json");
     let config: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&config_path).with_context(|| format!("reading {}", config_path.display()))?)
         .with_context(|| format!("{}: not JSON", config_path.display()))?;
-    let arch = config["architectures"][0].as_str().unwrap_or("");
-    if arch != "Qwen2ForCausalLM" {
-        bail!("{}: architecture {arch:?}: this build runs Qwen2ForCausalLM (the InternVL composition is not implemented yet)", config_path.display());
-    }
-    let cfg = Qwen2Config::from_file(&config_path)?;
+    let arch = config["architectures"][0].as_str().unwrap_or("").to_string();
     let kind = match a.dtype {
         Dtype::F32 => Kind::Float,
         Dtype::Bf16 => Kind::BFloat16,
@@ -59,8 +61,21 @@ pub fn run(a: &ForwardArgs) -> anyhow::Result<()> {
             Device::Cuda(0)
         }
     };
-    let ckpt = Arc::new(Checkpoint::open(&a.model)?);
-    let model = Qwen2::new(&Weights::new(Source::Checkpoint(ckpt.clone()), kind, device), &cfg)?;
+    let (model, ckpt, vocab) = match arch.as_str() {
+        "Qwen2ForCausalLM" => {
+            let cfg = Qwen2Config::from_file(&config_path)?;
+            let ckpt = Arc::new(Checkpoint::open(&a.model)?);
+            let m = Qwen2::new(&Weights::new(Source::Checkpoint(ckpt.clone()), kind, device), &cfg)?;
+            (Model::Qwen2(m), ckpt, cfg.vocab_size)
+        }
+        "InternVLChatModel" | "InternVLForConditionalGeneration" => {
+            let (m, ckpt) = InternVl::load(&a.model, kind, device)?;
+            tracing::info!(layout = ?m.layout, "InternVL checkpoint");
+            let v = m.cfg.llm.vocab_size;
+            (Model::InternVl(m), ckpt, v)
+        }
+        other => bail!("{}: architecture {other:?}: expected Qwen2ForCausalLM, InternVLChatModel or InternVLForConditionalGeneration", config_path.display()),
+    };
     let unused = ckpt.unused();
     if !unused.is_empty() {
         tracing::warn!("{} checkpoint tensors unused, e.g. {}", unused.len(), unused[0]);
@@ -70,8 +85,13 @@ pub fn run(a: &ForwardArgs) -> anyhow::Result<()> {
     anyhow::ensure!(shape.len() == 2, "{}: `input_ids` has shape {shape:?}, expected [B, S]", a.input.display());
     let ids = input.load("input_ids", Kind::Int64, device)?;
     let max = i64::try_from(ids.max())?;
-    anyhow::ensure!(max < cfg.vocab_size && i64::try_from(ids.min())? >= 0, "{}: token ids must be in [0, {}), found up to {max}", a.input.display(), cfg.vocab_size);
-    let (h, logits) = tch::no_grad(|| model.forward(&ids))?;
+    anyhow::ensure!(max < vocab && i64::try_from(ids.min())? >= 0, "{}: token ids must be in [0, {vocab}), found up to {max}", a.input.display());
+    let pixels = if input.contains("pixel_values") { Some(input.load("pixel_values", kind, device)?) } else { None };
+    let (h, logits) = tch::no_grad(|| match &model {
+        Model::Qwen2(m) => m.forward(&ids),
+        Model::InternVl(m) => m.forward(&ids, pixels.as_ref()),
+    })
+    .with_context(|| format!("running {}", a.model.display()))?;
     let (h, logits) = (h.to_kind(Kind::Float), logits.to_kind(Kind::Float));
     save(&a.out, &[("last_hidden_state", &h), ("logits", &logits)], None)?;
     tracing::info!(batch = shape[0], seq = shape[1], "wrote {}", a.out.display());

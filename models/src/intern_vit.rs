@@ -1,0 +1,277 @@
+//! InternViT, in both styles: 300M (LayerNorm, qkv bias) and 6B (RMSNorm, qk-norm over the full width),
+//! with layer-scale and no final norm. Names follow the original OpenGVLab module tree
+//! (`vision_model.embeddings.*`, `vision_model.encoder.layers.{i}.{norm1, attn.qkv, attn.proj, ls1, ...}`);
+//! the Hugging Face layout is read through the renamer of `internvl`. A fused `attn.qkv` is split into
+//! its [q; k; v] row blocks; separate `attn.{q,k,v}_proj` are read as they are.
+
+use ogd_checkpoints::weights::{Init, Weights};
+use serde::Deserialize;
+use tch::Tensor;
+
+use crate::nn::{Linear, RmsNorm};
+use crate::Result;
+
+/// The vision part of either flavour's config (`vision_config`), with both spellings of each field.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+pub struct VisionConfig {
+    pub hidden_size: i64,
+    pub num_hidden_layers: i64,
+    pub num_attention_heads: i64,
+    pub intermediate_size: i64,
+    #[serde(default = "layer_norm")]
+    pub norm_type: String,
+    #[serde(default = "eps")]
+    pub layer_norm_eps: f64,
+    #[serde(default, alias = "use_qk_norm")]
+    pub qk_normalization: bool,
+    #[serde(default, alias = "attention_bias")]
+    pub qkv_bias: bool,
+    #[serde(default = "patch")]
+    pub patch_size: PatchSize,
+    #[serde(default = "image")]
+    pub image_size: PatchSize,
+}
+
+/// 14 or [14, 14].
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(untagged)]
+pub enum PatchSize {
+    One(i64),
+    Two([i64; 2]),
+}
+
+impl PatchSize {
+    pub fn get(self) -> i64 {
+        match self {
+            PatchSize::One(v) => v,
+            PatchSize::Two([v, _]) => v,
+        }
+    }
+}
+
+fn layer_norm() -> String {
+    "layer_norm".into()
+}
+fn eps() -> f64 {
+    1e-6
+}
+fn patch() -> PatchSize {
+    PatchSize::One(14)
+}
+fn image() -> PatchSize {
+    PatchSize::One(448)
+}
+
+/// LayerNorm (with bias) or RMSNorm, as `norm_type` says.
+pub enum Norm {
+    Layer { weight: Tensor, bias: Tensor, eps: f64 },
+    Rms(RmsNorm),
+}
+
+impl Norm {
+    pub fn new(w: &Weights, dim: i64, cfg: &VisionConfig) -> Result<Norm> {
+        Ok(if cfg.norm_type == "rms_norm" {
+            Norm::Rms(RmsNorm::new(w, dim, cfg.layer_norm_eps)?)
+        } else {
+            Norm::Layer { weight: w.get("weight", &[dim], Init::Ones)?, bias: w.get("bias", &[dim], Init::Zeros)?, eps: cfg.layer_norm_eps }
+        })
+    }
+
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        match self {
+            Norm::Layer { weight, bias, eps } => Ok(x.f_layer_norm([*weight.size().last().unwrap()].as_slice(), Some(weight), Some(bias), *eps, false)?),
+            Norm::Rms(n) => n.forward(x),
+        }
+    }
+}
+
+pub struct VisionAttention {
+    pub q: Linear,
+    pub k: Linear,
+    pub v: Linear,
+    pub q_norm: Option<RmsNorm>,
+    pub k_norm: Option<RmsNorm>,
+    pub proj: Linear,
+    heads: i64,
+}
+
+impl VisionAttention {
+    fn new(w: &Weights, cfg: &VisionConfig) -> Result<VisionAttention> {
+        let c = cfg.hidden_size;
+        let (q, k, v) = if w.contains("qkv.weight") {
+            // Original layout: rows [q (all heads); k; v].
+            let qkv = w.get("qkv.weight", &[3 * c, c], Init::Normal)?;
+            let b = if cfg.qkv_bias || w.contains("qkv.bias") { Some(w.get("qkv.bias", &[3 * c], Init::Zeros)?) } else { None };
+            let part = |i: i64| -> Result<Linear> {
+                Ok(Linear { weight: qkv.f_narrow(0, i * c, c)?.f_contiguous()?, bias: b.as_ref().map(|b| b.narrow(0, i * c, c).contiguous()) })
+            };
+            (part(0)?, part(1)?, part(2)?)
+        } else {
+            let bias = cfg.qkv_bias || w.contains("q_proj.bias");
+            (Linear::new(&w.pp("q_proj"), c, c, bias)?, Linear::new(&w.pp("k_proj"), c, c, bias)?, Linear::new(&w.pp("v_proj"), c, c, bias)?)
+        };
+        let (q_norm, k_norm) = if cfg.qk_normalization {
+            (Some(RmsNorm::new(&w.pp("q_norm"), c, cfg.layer_norm_eps)?), Some(RmsNorm::new(&w.pp("k_norm"), c, cfg.layer_norm_eps)?))
+        } else {
+            (None, None)
+        };
+        Ok(VisionAttention { q, k, v, q_norm, k_norm, proj: Linear::new(&w.pp("proj"), c, c, true)?, heads: cfg.num_attention_heads })
+    }
+
+    /// Bidirectional attention of x [N, S, C].
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let (n, s, c) = (x.size()[0], x.size()[1], x.size()[2]);
+        let d = c / self.heads;
+        let mut q = self.q.forward(x)?;
+        let mut k = self.k.forward(x)?;
+        // qk-norm over the full width, before the head split.
+        if let (Some(qn), Some(kn)) = (&self.q_norm, &self.k_norm) {
+            q = qn.forward(&q)?;
+            k = kn.forward(&k)?;
+        }
+        let v = self.v.forward(x)?;
+        let split = |t: Tensor| -> Result<Tensor> { Ok(t.f_view([n, s, self.heads, d])?.f_transpose(1, 2)?) };
+        let a = Tensor::f_scaled_dot_product_attention(&split(q)?, &split(k)?, &split(v)?, None::<Tensor>, 0.0, false, None, false)?;
+        self.proj.forward(&a.f_transpose(1, 2)?.f_reshape([n, s, c])?)
+    }
+}
+
+pub struct VisionLayer {
+    pub norm1: Norm,
+    pub attn: VisionAttention,
+    pub ls1: Tensor,
+    pub norm2: Norm,
+    pub fc1: Linear,
+    pub fc2: Linear,
+    pub ls2: Tensor,
+}
+
+impl VisionLayer {
+    fn new(w: &Weights, cfg: &VisionConfig) -> Result<VisionLayer> {
+        let (c, i) = (cfg.hidden_size, cfg.intermediate_size);
+        Ok(VisionLayer {
+            norm1: Norm::new(&w.pp("norm1"), c, cfg)?,
+            attn: VisionAttention::new(&w.pp("attn"), cfg)?,
+            ls1: w.get("ls1", &[c], Init::Ones)?,
+            norm2: Norm::new(&w.pp("norm2"), c, cfg)?,
+            fc1: Linear::new(&w.pp("mlp").pp("fc1"), c, i, true)?,
+            fc2: Linear::new(&w.pp("mlp").pp("fc2"), i, c, true)?,
+            ls2: w.get("ls2", &[c], Init::Ones)?,
+        })
+    }
+
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let x = x + &self.ls1 * self.attn.forward(&self.norm1.forward(x)?)?;
+        let y = self.fc2.forward(&self.fc1.forward(&self.norm2.forward(&x)?)?.f_gelu("none")?)?;
+        Ok(&x + &self.ls2 * y)
+    }
+}
+
+pub struct InternVit {
+    pub cfg: VisionConfig,
+    /// [1, 1, C]
+    pub class_embedding: Tensor,
+    /// Conv weight [C, 3, p, p] and bias [C].
+    pub patch_embedding: Linear,
+    /// [1, 1 + (image/patch)^2, C]
+    pub position_embedding: Tensor,
+    pub layers: Vec<VisionLayer>,
+}
+
+impl InternVit {
+    /// `w` at `vision_model`.
+    pub fn new(w: &Weights, cfg: &VisionConfig) -> Result<InternVit> {
+        let (c, p) = (cfg.hidden_size, cfg.patch_size.get());
+        let grid = cfg.image_size.get() / p;
+        let e = w.pp("embeddings");
+        Ok(InternVit {
+            class_embedding: e.get("class_embedding", &[1, 1, c], Init::Normal)?,
+            patch_embedding: Linear {
+                weight: e.pp("patch_embedding").get("weight", &[c, 3, p, p], Init::Normal)?,
+                bias: Some(e.pp("patch_embedding").get("bias", &[c], Init::Zeros)?),
+            },
+            position_embedding: e.get("position_embedding", &[1, 1 + grid * grid, c], Init::Normal)?,
+            layers: (0..cfg.num_hidden_layers).map(|i| VisionLayer::new(&w.pp("encoder").pp("layers").pp(i), cfg)).collect::<Result<_>>()?,
+            cfg: cfg.clone(),
+        })
+    }
+
+    /// pixel tiles [N, 3, 448, 448] -> last layer's tokens [N, 1 + 1024, C] (CLS first).
+    pub fn forward(&self, pixels: &Tensor) -> Result<Tensor> {
+        let p = self.cfg.patch_size.get();
+        let x = pixels.f_conv2d(&self.patch_embedding.weight, self.patch_embedding.bias.as_ref(), [p, p].as_slice(), [0i64, 0].as_slice(), [1i64, 1].as_slice(), 1)?;
+        let x = x.f_flatten(2, 3)?.f_transpose(1, 2)?; // [N, 1024, C], index = row * 32 + col
+        let n = x.size()[0];
+        let cls = self.class_embedding.f_expand([n, 1, self.cfg.hidden_size], false)?;
+        let mut x = Tensor::f_cat(&[&cls, &x], 1)? + &self.position_embedding;
+        for layer in &self.layers {
+            x = layer.forward(&x)?;
+        }
+        Ok(x)
+    }
+}
+
+/// Pixel shuffle by 0.5 (ps_version v2): [N, h, w, C] -> [N, h/2, w/2, 4C], where output (i, j) holds
+/// inputs (2i, 2j), (2i, 2j+1), (2i+1, 2j), (2i+1, 2j+1) in that order.
+pub fn pixel_shuffle(x: &Tensor) -> Result<Tensor> {
+    let s = x.size();
+    let (n, h, w, c) = (s[0], s[1], s[2], s[3]);
+    let x = x.f_view([n, h, w / 2, 2 * c])?.f_permute([0, 2, 1, 3])?.f_contiguous()?;
+    let x = x.f_view([n, w / 2, h / 2, 4 * c])?.f_permute([0, 2, 1, 3])?.f_contiguous()?;
+    Ok(x)
+}
+
+/// `mlp1`: LayerNorm(4C, eps 1e-5) -> Linear(4C, H) -> GELU -> Linear(H, H).
+pub struct Projector {
+    pub norm_weight: Tensor,
+    pub norm_bias: Tensor,
+    pub linear_1: Linear,
+    pub linear_2: Linear,
+}
+
+impl Projector {
+    pub fn new(w: &Weights, in_dim: i64, hidden: i64) -> Result<Projector> {
+        Ok(Projector {
+            norm_weight: w.pp(0).get("weight", &[in_dim], Init::Ones)?,
+            norm_bias: w.pp(0).get("bias", &[in_dim], Init::Zeros)?,
+            linear_1: Linear::new(&w.pp(1), in_dim, hidden, true)?,
+            linear_2: Linear::new(&w.pp(3), hidden, hidden, true)?,
+        })
+    }
+
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let d = *x.size().last().unwrap();
+        let y = x.f_layer_norm([d].as_slice(), Some(&self.norm_weight), Some(&self.norm_bias), 1e-5, false)?;
+        self.linear_2.forward(&self.linear_1.forward(&y)?.f_gelu("none")?)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tch::Kind;
+
+    /// The closed form of the spec: out[n, i, j, (2s+t)C + c] = in[n, 2i+s, 2j+t, c].
+    #[test]
+    fn pixel_shuffle_closed_form() {
+        let (n, h, w, c) = (2, 4, 6, 3);
+        let x = Tensor::arange(n * h * w * c, (Kind::Float, tch::Device::Cpu)).view([n, h, w, c]);
+        let y = pixel_shuffle(&x).unwrap();
+        assert_eq!(y.size(), vec![n, h / 2, w / 2, 4 * c]);
+        for b in 0..n {
+            for i in 0..h / 2 {
+                for j in 0..w / 2 {
+                    for s in 0..2 {
+                        for t in 0..2 {
+                            for ch in 0..c {
+                                let got = y.double_value(&[b, i, j, (2 * s + t) * c + ch]);
+                                let want = x.double_value(&[b, 2 * i + s, 2 * j + t, ch]);
+                                assert_eq!(got, want);
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
