@@ -208,13 +208,7 @@ impl InternVl {
 mod tests {
     use super::*;
 
-    fn fixture(name: &str) -> std::path::PathBuf {
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures/models").join(name)
-    }
-
-    fn rel_err(a: &Tensor, b: &Tensor) -> f64 {
-        f64::try_from((a - b).norm()).unwrap() / f64::try_from(b.norm()).unwrap()
-    }
+    use crate::test_util::{fixture, rel_err};
 
     /// Every layout and both vision styles against transformers' InternVLForConditionalGeneration (f32).
     #[test]

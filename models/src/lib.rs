@@ -11,6 +11,19 @@ pub mod internvl;
 pub mod nn;
 pub mod qwen2;
 
+#[cfg(test)]
+pub(crate) mod test_util {
+    /// A model fixture of tests/fixtures/models (made by scripts/reference/tiny_models.py).
+    pub fn fixture(name: &str) -> std::path::PathBuf {
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures/models").join(name)
+    }
+
+    /// ||a - b|| / ||b||.
+    pub fn rel_err(a: &tch::Tensor, b: &tch::Tensor) -> f64 {
+        f64::try_from((a - b).norm()).unwrap() / f64::try_from(b.norm()).unwrap()
+    }
+}
+
 #[derive(Debug, thiserror::Error)]
 pub enum ModelError {
     #[error("{path}: {message}")]

@@ -257,13 +257,7 @@ mod tests {
     use ogd_checkpoints::weights::Source;
     use std::sync::Arc;
 
-    fn fixture(name: &str) -> std::path::PathBuf {
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures/models").join(name)
-    }
-
-    fn rel_err(a: &Tensor, b: &Tensor) -> f64 {
-        f64::try_from((a - b).norm()).unwrap() / f64::try_from(b.norm()).unwrap()
-    }
+    use crate::test_util::{fixture, rel_err};
 
     /// Against transformers' Qwen2ForCausalLM (scripts/reference/tiny_models.py), f32.
     #[test]

@@ -107,25 +107,21 @@ pub fn worst_axis_cuda_raw(cfg: &WorstAxisConfig, pred: &Tensor, target: &Tensor
     let (path, speed) = (i32::from(cfg.axes == Axes::Path), i32::from(cfg.speed_scaling));
     let batch = b;
     with_ticket(ordinal, |ticket| {
-        let ptrs: Vec<u64> = match kind {
-            Kind::Float => vec![
-                TensorSlice::<f32>::new(&gpu, "pred", &pred_c)?.ptr(),
-                TensorSlice::<f32>::new(&gpu, "target", &target_c)?.ptr(),
-                TensorSlice::<f32>::new(&gpu, "init_speed", &v0_c)?.ptr(),
-                TensorSlice::<f32>::new(&gpu, "grad", &grad)?.ptr(),
-                TensorSlice::<f64>::new(&gpu, "partials", &partials)?.ptr(),
-                TensorSlice::<i32>::new(&gpu, "ticket", ticket)?.ptr(),
-                TensorSlice::<f32>::new(&gpu, "loss", &loss)?.ptr(),
-            ],
-            _ => vec![
-                TensorSlice::<f64>::new(&gpu, "pred", &pred_c)?.ptr(),
-                TensorSlice::<f64>::new(&gpu, "target", &target_c)?.ptr(),
-                TensorSlice::<f64>::new(&gpu, "init_speed", &v0_c)?.ptr(),
-                TensorSlice::<f64>::new(&gpu, "grad", &grad)?.ptr(),
-                TensorSlice::<f64>::new(&gpu, "partials", &partials)?.ptr(),
-                TensorSlice::<i32>::new(&gpu, "ticket", ticket)?.ptr(),
-                TensorSlice::<f64>::new(&gpu, "loss", &loss)?.ptr(),
-            ],
+        // Data tensors in the loss's dtype (checked), then the f64 partials and the ticket.
+        fn ptrs<T: tch::kind::Element>(gpu: &Gpu, data: [(&'static str, &Tensor); 5], partials: &Tensor, ticket: &Tensor) -> Result<Vec<u64>> {
+            let mut v = Vec::with_capacity(7);
+            for (name, t) in &data[..4] {
+                v.push(TensorSlice::<T>::new(gpu, name, t)?.ptr());
+            }
+            v.push(TensorSlice::<f64>::new(gpu, "partials", partials)?.ptr());
+            v.push(TensorSlice::<i32>::new(gpu, "ticket", ticket)?.ptr());
+            v.push(TensorSlice::<T>::new(gpu, data[4].0, data[4].1)?.ptr());
+            Ok(v)
+        }
+        let data = [("pred", &pred_c), ("target", &target_c), ("init_speed", &v0_c), ("grad", &grad), ("loss", &loss)];
+        let ptrs = match kind {
+            Kind::Float => ptrs::<f32>(&gpu, data, &partials, ticket)?,
+            _ => ptrs::<f64>(&gpu, data, &partials, ticket)?,
         };
         let mut launch = gpu.stream().launch_builder(&f);
         for p in &ptrs {

@@ -2,6 +2,13 @@
 
 use ogd_tests::ogd;
 
+/// ||got - want|| / ||want|| of tensor `key` in two safetensors files, read as the binary reads them.
+fn rel_err(got: &std::path::Path, want: &std::path::Path, key: &str) -> f64 {
+    let load = |p: &std::path::Path| ogd_checkpoints::safetensors::Checkpoint::open(p).unwrap().load(key, tch::Kind::Float, tch::Device::Cpu).unwrap();
+    let (a, b) = (load(got), load(want));
+    f64::try_from((&a - &b).norm()).unwrap() / f64::try_from(b.norm()).unwrap()
+}
+
 #[test]
 fn forward_matches_transformers_and_names_bad_input() {
     let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/models/qwen2-tiny");
@@ -10,12 +17,8 @@ fn forward_matches_transformers_and_names_bad_input() {
     let o = ogd(&["forward", "--model", dir.to_str().unwrap(), "--input", reference.to_str().unwrap(), "--out", out.to_str().unwrap()]).output().unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert!(!String::from_utf8_lossy(&o.stderr).contains("unused"), "every checkpoint tensor is used");
-    // Compare with the reference through the same safetensors reader the binary uses.
-    let got = ogd_checkpoints::safetensors::Checkpoint::open(&out).unwrap();
-    let want = ogd_checkpoints::safetensors::Checkpoint::open(&reference).unwrap();
     for key in ["last_hidden_state", "logits"] {
-        let (a, b) = (got.load(key, tch::Kind::Float, tch::Device::Cpu).unwrap(), want.load(key, tch::Kind::Float, tch::Device::Cpu).unwrap());
-        let rel = f64::try_from((&a - &b).norm()).unwrap() / f64::try_from(b.norm()).unwrap();
+        let rel = rel_err(&out, &reference, key);
         assert!(rel < 1e-5, "{key}: {rel:.2e}");
     }
     // An input without input_ids is named.
@@ -32,11 +35,8 @@ fn forward_internvl_in_both_flavours() {
         let out = std::env::temp_dir().join(format!("ogd-forward-{}-{dir}.safetensors", std::process::id()));
         let o = ogd(&["forward", "--model", models.join(dir).to_str().unwrap(), "--input", reference.to_str().unwrap(), "--out", out.to_str().unwrap()]).output().unwrap();
         assert!(o.status.success(), "{dir}: {}", String::from_utf8_lossy(&o.stderr));
-        let got = ogd_checkpoints::safetensors::Checkpoint::open(&out).unwrap();
-        let want = ogd_checkpoints::safetensors::Checkpoint::open(&reference).unwrap();
         for key in ["last_hidden_state", "logits"] {
-            let (a, b) = (got.load(key, tch::Kind::Float, tch::Device::Cpu).unwrap(), want.load(key, tch::Kind::Float, tch::Device::Cpu).unwrap());
-            let rel = f64::try_from((&a - &b).norm()).unwrap() / f64::try_from(b.norm()).unwrap();
+            let rel = rel_err(&out, &reference, key);
             assert!(rel < 1e-5, "{dir} {key}: {rel:.2e}");
         }
     }
