@@ -47,7 +47,7 @@ step forward-cuda-bf16 bash -c "'$OGD_BIN' forward --model tests/fixtures/models
   python3 scripts/reference/compare_tensors.py '$OUT/fwd-bf16.safetensors' $ref last_hidden_state logits --rtol 3e-2"
 
 # Kernel checks against the CPU reference, then timings beside the tch composite (docs/benchmarks.md).
-step bench-loss "$OGD_BIN" bench loss
+step bench-loss "$OGD_BIN" bench loss ${OGD_BENCH_LOSS_ARGS:-}
 # Launches of one forward + backward at batch 32, counted by Nsight Compute inside a profiler range.
 for path in kernel; do
   step launches-b32-$path bash -c "ncu --profile-from-start off --csv --metrics gpu__time_duration.sum '$OGD_BIN' bench loss --profile-once 32 --profile-path $path > '$OUT/ncu-b32-$path.csv' 2>&1;
