@@ -88,16 +88,24 @@ impl Qwen2Config {
     }
 }
 
-/// cos and sin tables [S, d] for positions 0..S.
+/// cos and sin tables for the positions of a forward pass.
 pub struct Rope {
+    /// [S, d] for positions 0..S, or [B, 1, S, d] for per-sample positions (left-padded batches).
     pub cos: Tensor,
     pub sin: Tensor,
 }
 
 impl Rope {
-    /// As transformers computes them: inv_freq = 1 / θ^(2k/d) in f32, freqs = pos ⊗ inv_freq, emb =
-    /// cat(freqs, freqs), cast to `kind` last. Dynamic NTK raises θ only past max_position_embeddings.
+    /// Positions 0..seq_len.
     pub fn new(cfg: &Qwen2Config, seq_len: i64, kind: Kind, device: Device) -> Result<Rope> {
+        let pos = Tensor::f_arange(seq_len, (Kind::Float, device))?;
+        Self::at(cfg, &pos, seq_len, kind)
+    }
+
+    /// As transformers computes them: inv_freq = 1 / θ^(2k/d) in f32, freqs = pos ⊗ inv_freq, emb =
+    /// cat(freqs, freqs), cast to `kind` last. Dynamic NTK raises θ only when `seq_len` (the largest
+    /// position + 1) exceeds max_position_embeddings. `positions`: [S] or [B, S].
+    pub fn at(cfg: &Qwen2Config, positions: &Tensor, seq_len: i64, kind: Kind) -> Result<Rope> {
         let d = cfg.head_dim();
         let mut theta = cfg.theta();
         if let Some(f) = cfg.dynamic_ntk() {
@@ -106,12 +114,18 @@ impl Rope {
                 theta *= (f * seq_len as f64 / max - (f - 1.0)).powf(d as f64 / (d as f64 - 2.0));
             }
         }
+        let device = positions.device();
         let exponent = Tensor::f_arange_start_step(0, d, 2, (Kind::Int64, device))?.f_to_kind(Kind::Float)? / d as f64;
         let inv_freq = Tensor::f_pow_scalar(theta, &exponent)?.f_reciprocal()?;
-        let pos = Tensor::f_arange(seq_len, (Kind::Float, device))?;
-        let freqs = pos.f_unsqueeze(1)?.f_matmul(&inv_freq.f_unsqueeze(0)?)?;
+        // pos x inv_freq (one product per element, as transformers' k=1 matmul).
+        let freqs = positions.f_to_kind(Kind::Float)?.f_unsqueeze(-1)? * inv_freq;
         let emb = Tensor::f_cat(&[&freqs, &freqs], -1)?;
-        Ok(Rope { cos: emb.f_cos()?.f_to_kind(kind)?, sin: emb.f_sin()?.f_to_kind(kind)? })
+        let (mut cos, mut sin) = (emb.f_cos()?.f_to_kind(kind)?, emb.f_sin()?.f_to_kind(kind)?);
+        if positions.dim() == 2 {
+            cos = cos.f_unsqueeze(1)?;
+            sin = sin.f_unsqueeze(1)?;
+        }
+        Ok(Rope { cos, sin })
     }
 
     /// x [B, heads, S, d] rotated: x cos + rotate_half(x) sin, rotate_half([a, b]) = [-b, a].
@@ -121,6 +135,19 @@ impl Rope {
         let rotated = Tensor::f_cat(&[&b.f_neg()?, &a], -1)?;
         Ok(x * &self.cos + rotated * &self.sin)
     }
+}
+
+/// Keys and values of the positions seen so far, per layer ([B, kv heads, T, d] each). Kept outside
+/// the modules, so a forward needs no `&mut` model.
+#[derive(Default)]
+pub struct KvCache {
+    pub layers: Vec<Option<(Tensor, Tensor)>>,
+}
+
+/// What a cached forward attends to: the cache, and a mask [B, 1, S, T] (true = attend), or causal.
+pub struct Context<'a> {
+    pub rope: &'a Rope,
+    pub mask: Option<&'a Tensor>,
 }
 
 pub struct Attention {
@@ -147,14 +174,22 @@ impl Attention {
         })
     }
 
-    /// Causal self-attention of x [B, S, H] through scaled_dot_product_attention (fused kernels on CUDA).
-    fn forward(&self, x: &Tensor, rope: &Rope) -> Result<Tensor> {
+    /// Self-attention of x [B, S, H] through scaled_dot_product_attention (fused kernels on CUDA):
+    /// causal without a mask; with `cache`, the new keys and values are appended to it first.
+    fn forward(&self, x: &Tensor, ctx: &Context, cache: Option<&mut Option<(Tensor, Tensor)>>) -> Result<Tensor> {
         let (b, s) = (x.size()[0], x.size()[1]);
         let split = |t: Tensor, n: i64| -> Result<Tensor> { Ok(t.f_view([b, s, n, self.head_dim])?.f_transpose(1, 2)?) };
-        let q = rope.apply(&split(self.q_proj.forward(x)?, self.heads)?)?;
-        let k = rope.apply(&split(self.k_proj.forward(x)?, self.kv_heads)?)?;
-        let v = split(self.v_proj.forward(x)?, self.kv_heads)?;
-        let a = Tensor::f_scaled_dot_product_attention(&q, &k, &v, None::<Tensor>, 0.0, true, None, self.kv_heads != self.heads)?;
+        let q = ctx.rope.apply(&split(self.q_proj.forward(x)?, self.heads)?)?;
+        let mut k = ctx.rope.apply(&split(self.k_proj.forward(x)?, self.kv_heads)?)?;
+        let mut v = split(self.v_proj.forward(x)?, self.kv_heads)?;
+        if let Some(cache) = cache {
+            if let Some((pk, pv)) = cache.as_ref() {
+                k = Tensor::f_cat(&[pk, &k], 2)?;
+                v = Tensor::f_cat(&[pv, &v], 2)?;
+            }
+            *cache = Some((k.shallow_clone(), v.shallow_clone()));
+        }
+        let a = Tensor::f_scaled_dot_product_attention(&q, &k, &v, ctx.mask, 0.0, ctx.mask.is_none(), None, self.kv_heads != self.heads)?;
         let a = a.f_transpose(1, 2)?.f_reshape([b, s, self.heads * self.head_dim])?;
         self.o_proj.forward(&a)
     }
@@ -196,7 +231,12 @@ impl DecoderLayer {
 
     /// x [B, S, H] -> [B, S, H].
     pub fn forward(&self, x: &Tensor, rope: &Rope) -> Result<Tensor> {
-        let h = x + self.self_attn.forward(&self.input_layernorm.forward(x)?, rope)?;
+        self.forward_cached(x, &Context { rope, mask: None }, None)
+    }
+
+    /// The same, reading and extending this layer's `cache`.
+    pub fn forward_cached(&self, x: &Tensor, ctx: &Context, cache: Option<&mut Option<(Tensor, Tensor)>>) -> Result<Tensor> {
+        let h = x + self.self_attn.forward(&self.input_layernorm.forward(x)?, ctx, cache)?;
         Ok(&h + self.mlp.forward(&self.post_attention_layernorm.forward(&h)?)?)
     }
 }
@@ -248,6 +288,97 @@ impl Qwen2 {
     pub fn forward(&self, input_ids: &Tensor) -> Result<(Tensor, Tensor)> {
         self.forward_embeds(&self.embed(input_ids)?)
     }
+
+    /// Decode after each prompt until `stop` or `max_new` tokens, batched: prompts are left-padded,
+    /// each sample's positions count its own tokens, and a KV cache makes every step one token long.
+    /// Returns the new tokens of each prompt, the stop token included.
+    pub fn generate(&self, prompts: &[Vec<i64>], max_new: usize, stop: i64, sampling: Sampling) -> Result<Vec<Vec<i64>>> {
+        let b = prompts.len() as i64;
+        if b == 0 {
+            return Ok(Vec::new());
+        }
+        if let Some(i) = prompts.iter().position(|p| p.is_empty()) {
+            return Err(crate::ModelError::Input(format!("prompt {i} is empty")));
+        }
+        let device = self.embed_tokens.device();
+        let width = prompts.iter().map(|p| p.len()).max().unwrap_or(0) as i64;
+        let (mut ids, mut valid) = (Vec::new(), Vec::new());
+        for p in prompts {
+            let pad = width as usize - p.len();
+            ids.extend(std::iter::repeat_n(0i64, pad).chain(p.iter().copied()));
+            valid.extend(std::iter::repeat_n(false, pad).chain(std::iter::repeat_n(true, p.len())));
+        }
+        let mut input = Tensor::f_from_slice(&ids)?.f_view([b, width])?.f_to_device(device)?;
+        let mut key_valid = Tensor::f_from_slice(&valid)?.f_view([b, width])?.f_to_device(device)?;
+        // Position of each token among its sample's real tokens (pads: 0).
+        let mut positions = (key_valid.f_to_kind(Kind::Int64)?.f_cumsum(1, Kind::Int64)? - 1).f_clamp_min(0)?;
+        let mut cache = KvCache { layers: (0..self.layers.len()).map(|_| None).collect() };
+        let mut out: Vec<Vec<i64>> = vec![Vec::new(); b as usize];
+        let mut done = vec![false; b as usize];
+        let mut past = 0i64;
+        let mut rng_step = 0u64;
+        for _ in 0..max_new {
+            let s = input.size()[1];
+            let total = past + s;
+            // Attend to earlier real tokens; a pad query attends to itself (its output is unused).
+            let q_idx = Tensor::f_arange_start(past, total, (Kind::Int64, device))?.f_view([1, 1, s, 1])?;
+            let k_idx = Tensor::f_arange(total, (Kind::Int64, device))?.f_view([1, 1, 1, total])?;
+            let causal = k_idx.f_le_tensor(&q_idx)?;
+            let mask = causal.f_logical_and(&key_valid.f_view([b, 1, 1, total])?)?.f_logical_or(&k_idx.f_eq_tensor(&q_idx)?)?;
+            let max_pos = i64::try_from(positions.f_max()?)? + 1;
+            let rope = Rope::at(&self.cfg, &positions, max_pos, self.embed_tokens.kind())?;
+            let ctx = Context { rope: &rope, mask: Some(&mask) };
+            let mut x = self.embed(&input)?;
+            for (layer, c) in self.layers.iter().zip(cache.layers.iter_mut()) {
+                x = layer.forward_cached(&x, &ctx, Some(c))?;
+            }
+            let (_, logits) = self.head(&x.f_narrow(1, s - 1, 1)?)?;
+            let next = sampling.pick(&logits.f_squeeze_dim(1)?, rng_step)?;
+            rng_step += 1;
+            let next_v = Vec::<i64>::try_from(next.f_to_device(Device::Cpu)?)?;
+            for (i, &t) in next_v.iter().enumerate() {
+                if !done[i] {
+                    out[i].push(t);
+                    done[i] = t == stop;
+                }
+            }
+            if done.iter().all(|&d| d) {
+                break;
+            }
+            past = total;
+            input = next.f_view([b, 1])?;
+            positions = positions.f_narrow(1, positions.size()[1] - 1, 1)? + 1;
+            key_valid = Tensor::f_cat(&[&key_valid, &Tensor::f_ones([b, 1], (Kind::Bool, device))?], 1)?;
+        }
+        Ok(out)
+    }
+}
+
+/// How the next token is chosen.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Sampling {
+    Greedy,
+    /// Softmax(logits / temperature) over the `top_k` most likely tokens (all when None), seeded.
+    Sample { temperature: f64, top_k: Option<i64>, seed: u64 },
+}
+
+impl Sampling {
+    /// Next tokens [B] from logits [B, V].
+    fn pick(&self, logits: &Tensor, step: u64) -> Result<Tensor> {
+        match *self {
+            Sampling::Greedy => Ok(logits.f_argmax(-1, false)?),
+            Sampling::Sample { temperature, top_k, seed } => {
+                let mut l = logits.f_to_kind(Kind::Float)? / temperature.max(1e-6);
+                if let Some(k) = top_k {
+                    let (vals, _) = l.f_topk(k.min(l.size()[1]), -1, true, true)?;
+                    let kth = vals.f_narrow(-1, vals.size()[1] - 1, 1)?;
+                    l = l.f_masked_fill(&l.f_lt_tensor(&kth)?, f64::NEG_INFINITY)?;
+                }
+                tch::manual_seed((seed ^ step.wrapping_mul(0x9E37_79B9_7F4A_7C15)) as i64 & i64::MAX);
+                Ok(l.f_softmax(-1, Kind::Float)?.f_multinomial(1, false)?.f_squeeze_dim(-1)?)
+            }
+        }
+    }
 }
 
 #[cfg(test)]
@@ -290,6 +421,28 @@ mod tests {
         cfg.num_hidden_layers = 4;
         let e = Qwen2::new(&Weights::new(Source::Checkpoint(ckpt), Kind::Float, Device::Cpu), &cfg).err().unwrap().to_string();
         assert!(e.contains("model.layers.3.input_layernorm.weight"), "{e}");
+    }
+
+    /// Greedy decoding, batched with left padding, equals transformers' `generate`.
+    #[test]
+    fn greedy_generation_matches_transformers() {
+        for name in ["qwen2-tiny", "qwen2-tiny-tied"] {
+            let dir = fixture(name);
+            let cfg = Qwen2Config::from_file(&dir.join("config.json")).unwrap();
+            let ckpt = Arc::new(Checkpoint::open(&dir.join("model.safetensors")).unwrap());
+            let model = Qwen2::new(&Weights::new(Source::Checkpoint(ckpt), Kind::Float, Device::Cpu), &cfg).unwrap();
+            let g: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("generate.json")).unwrap()).unwrap();
+            let list = |v: &serde_json::Value| -> Vec<Vec<i64>> { v.as_array().unwrap().iter().map(|p| p.as_array().unwrap().iter().map(|t| t.as_i64().unwrap()).collect()).collect() };
+            let prompts = list(&g["prompts"]);
+            let got = tch::no_grad(|| model.generate(&prompts, g["max_new_tokens"].as_u64().unwrap() as usize, g["stop"].as_i64().unwrap(), Sampling::Greedy)).unwrap();
+            assert_eq!(got, list(&g["greedy"]), "{name}");
+            // One prompt alone decodes as it does in the batch (padding changes nothing).
+            let alone = tch::no_grad(|| model.generate(&prompts[1..2], 12, 11, Sampling::Greedy)).unwrap();
+            assert_eq!(alone[0], got[1]);
+            let sampled = tch::no_grad(|| model.generate(&prompts, 6, 11, Sampling::Sample { temperature: 0.8, top_k: Some(20), seed: 3 })).unwrap();
+            let again = tch::no_grad(|| model.generate(&prompts, 6, 11, Sampling::Sample { temperature: 0.8, top_k: Some(20), seed: 3 })).unwrap();
+            assert_eq!(sampled, again, "seeded sampling is repeatable");
+        }
     }
 
     #[test]

@@ -46,7 +46,27 @@ def qwen2(name, tied, seed):
         "last_hidden_state": r.hidden_states[-1].float().contiguous(),
         "logits": r.logits.float().contiguous(),
     }, str(out / "reference.safetensors"))
-    print(f"{name}: {sum(p.numel() for p in model.parameters())} parameters")
+    # Greedy generation, batched with left padding, as `generate` does it: the tokens after each prompt,
+    # up to and including the stop token.
+    prompts = [[5, 17, 42, 9], [100, 3], [250, 251, 252, 253, 254, 255, 7]]
+    stop, pad, max_new = 11, 0, 12
+    width = max(len(p) for p in prompts)
+    ids = torch.tensor([[pad] * (width - len(p)) + p for p in prompts])
+    mask = torch.tensor([[0] * (width - len(p)) + [1] * len(p) for p in prompts])
+    with torch.no_grad():
+        gen = model.generate(input_ids=ids, attention_mask=mask, max_new_tokens=max_new, do_sample=False,
+                             eos_token_id=stop, pad_token_id=pad)
+    outs = []
+    for row in gen[:, width:].tolist():
+        out = []
+        for t in row:
+            out.append(t)
+            if t == stop:
+                break
+        outs.append(out)
+    (out_dir := ROOT / name).joinpath("generate.json").write_text(json.dumps(
+        {"prompts": prompts, "stop": stop, "pad": pad, "max_new_tokens": max_new, "greedy": outs}))
+    print(f"{name}: {sum(p.numel() for p in model.parameters())} parameters, greedy {outs}")
 
 
 def perturb(model):
