@@ -425,6 +425,46 @@ mod tests {
     }
 
     #[test]
+    fn submission_encodes_the_schema_fields() {
+        let sub = Submission {
+            predictions: vec![FramePrediction { frame_name: "seg-1".into(), pos_x: [1.5; 20], pos_y: [-0.5; 20] }],
+            account_name: "a@b".into(),
+            unique_method_name: "ogd".into(),
+            authors: vec!["x".into(), "y".into()],
+            num_model_parameters: "9B".into(),
+            uses_public_model_pretraining: true,
+            ..Default::default()
+        };
+        let bytes = sub.encode();
+        let mut r = Reader::new(&bytes, "E2EDChallengeSubmission");
+        let (mut names, mut xs, mut authors, mut kind, mut params) = (Vec::new(), Vec::new(), 0, 0, String::new());
+        while let Some((n, w)) = r.tag().unwrap() {
+            match n {
+                1 => {
+                    let mut p = r.message("predictions").unwrap();
+                    while let Some((n, w)) = p.tag().unwrap() {
+                        match n {
+                            1 => names.push(p.string("frame_name").unwrap()),
+                            2 => {
+                                let mut t = p.message("trajectory").unwrap();
+                                while let Some((n, w)) = t.tag().unwrap() {
+                                    if n == 1 { t.floats(w, "pos_x", &mut xs).unwrap() } else { t.skip(n, w).unwrap() }
+                                }
+                            }
+                            _ => p.skip(n, w).unwrap(),
+                        }
+                    }
+                }
+                2 => kind = r.int(w, "submission_type").unwrap(),
+                5 => { r.string("authors").unwrap(); authors += 1 }
+                12 => params = r.string("num_model_parameters").unwrap(),
+                _ => r.skip(n, w).unwrap(),
+            }
+        }
+        assert_eq!((names, xs, authors, kind, params.as_str()), (vec!["seg-1".to_string()], vec![1.5f32; 20], 2, 1, "9B"));
+    }
+
+    #[test]
     fn truncated_message_names_the_field() {
         let mut top = Writer::default();
         let mut past = Writer::default();
