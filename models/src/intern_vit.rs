@@ -103,7 +103,7 @@ impl VisionAttention {
             let qkv = w.get("qkv.weight", &[3 * c, c], Init::Normal)?;
             let b = if cfg.qkv_bias || w.contains("qkv.bias") { Some(w.get("qkv.bias", &[3 * c], Init::Zeros)?) } else { None };
             let part = |i: i64| -> Result<Linear> {
-                Ok(Linear { weight: qkv.f_narrow(0, i * c, c)?.f_contiguous()?, bias: b.as_ref().map(|b| b.narrow(0, i * c, c).contiguous()) })
+                Ok(Linear { weight: qkv.f_narrow(0, i * c, c)?.f_contiguous()?, bias: b.as_ref().map(|b| b.narrow(0, i * c, c).contiguous()), lora: None })
             };
             (part(0)?, part(1)?, part(2)?)
         } else {
@@ -189,6 +189,7 @@ impl InternVit {
             patch_embedding: Linear {
                 weight: e.pp("patch_embedding").get("weight", &[c, 3, p, p], Init::Normal)?,
                 bias: Some(e.pp("patch_embedding").get("bias", &[c], Init::Zeros)?),
+                lora: None,
             },
             position_embedding: e.get("position_embedding", &[1, 1 + grid * grid, c], Init::Normal)?,
             layers: (0..cfg.num_hidden_layers).map(|i| VisionLayer::new(&w.pp("encoder").pp("layers").pp(i), cfg)).collect::<Result<_>>()?,

@@ -204,6 +204,18 @@ impl InternVl {
     }
 }
 
+impl crate::lora::LoraTargets for InternVl {
+    /// The LLM's linears, named as the PEFT wrapper of this flavour names them:
+    /// `language_model.model.layers.{i}...` (original) or `model.language_model.layers.{i}...` (HF).
+    fn linears_mut(&mut self) -> Vec<(String, &mut crate::nn::Linear)> {
+        let prefix = match self.layout {
+            Layout::Original => "language_model.model.",
+            Layout::HfHub | Layout::HfInMemory => "model.language_model.",
+        };
+        self.language_model.linears_under(prefix)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

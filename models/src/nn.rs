@@ -5,10 +5,12 @@ use tch::{Kind, Tensor};
 
 use crate::Result;
 
-/// y = x W^T + b. `weight`: [out, in]; `bias`: [out].
+/// y = x W^T + b (+ a LoRA delta). `weight`: [out, in]; `bias`: [out].
 pub struct Linear {
     pub weight: Tensor,
     pub bias: Option<Tensor>,
+    /// An adapter on this layer (`crate::lora`), unless merged into `weight`.
+    pub lora: Option<crate::lora::Lora>,
 }
 
 impl Linear {
@@ -16,11 +18,15 @@ impl Linear {
     pub fn new(w: &Weights, in_dim: i64, out_dim: i64, bias: bool) -> Result<Linear> {
         let weight = w.get("weight", &[out_dim, in_dim], Init::Normal)?;
         let bias = if bias { Some(w.get("bias", &[out_dim], Init::Normal)?) } else { None };
-        Ok(Linear { weight, bias })
+        Ok(Linear { weight, bias, lora: None })
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        Ok(x.f_linear(&self.weight, self.bias.as_ref())?)
+        let y = x.f_linear(&self.weight, self.bias.as_ref())?;
+        match &self.lora {
+            Some(l) if !l.merged => Ok(y + l.delta(x)?),
+            _ => Ok(y),
+        }
     }
 }
 

@@ -354,6 +354,33 @@ impl Qwen2 {
     }
 }
 
+impl Qwen2 {
+    /// The linear layers under `prefix` (the decoder body's module path, e.g. "model."), PEFT-named.
+    pub fn linears_under(&mut self, prefix: &str) -> Vec<(String, &mut Linear)> {
+        let mut v = Vec::with_capacity(self.layers.len() * 7);
+        for (i, l) in self.layers.iter_mut().enumerate() {
+            let p = format!("{prefix}layers.{i}.");
+            let a = &mut l.self_attn;
+            v.push((format!("{p}self_attn.q_proj"), &mut a.q_proj));
+            v.push((format!("{p}self_attn.k_proj"), &mut a.k_proj));
+            v.push((format!("{p}self_attn.v_proj"), &mut a.v_proj));
+            v.push((format!("{p}self_attn.o_proj"), &mut a.o_proj));
+            let m = &mut l.mlp;
+            v.push((format!("{p}mlp.gate_proj"), &mut m.gate_proj));
+            v.push((format!("{p}mlp.up_proj"), &mut m.up_proj));
+            v.push((format!("{p}mlp.down_proj"), &mut m.down_proj));
+        }
+        v
+    }
+}
+
+impl crate::lora::LoraTargets for Qwen2 {
+    /// As `Qwen2ForCausalLM`: `model.layers.{i}.self_attn.q_proj`, ...
+    fn linears_mut(&mut self) -> Vec<(String, &mut Linear)> {
+        self.linears_under("model.")
+    }
+}
+
 /// How the next token is chosen.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Sampling {

@@ -1,0 +1,283 @@
+//! LoRA on chosen linear layers, in PEFT's format.
+//!
+//! y = W x + b + scaling * B(A(dropout(x))), scaling = alpha / r (alpha / sqrt(r) with rslora);
+//! A [r, in], B [out, r]. Targets are matched by module path as PEFT does: a list entry matches a path
+//! equal to it or ending in "." + it; a single string is a full regex. An unmatched target is an error.
+//! Adapters are saved as `adapter_config.json` + `adapter_model.safetensors` with the keys
+//! `base_model.model.<module path>.lora_{A,B}.weight`, so `PeftModel.from_pretrained` loads them, and
+//! PEFT's own adapters load here.
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::Path;
+
+use ogd_checkpoints::safetensors::{save, Checkpoint};
+use serde::{Deserialize, Serialize};
+use tch::Tensor;
+
+use crate::nn::Linear;
+use crate::{ModelError, Result};
+
+/// One adapter on one linear layer.
+pub struct Lora {
+    /// [r, in]
+    pub a: Tensor,
+    /// [out, r]
+    pub b: Tensor,
+    pub scaling: f64,
+    pub dropout: f64,
+    /// Dropout is applied only while training.
+    pub training: bool,
+    /// Whether `scaling * B A` is currently added into the layer's weight.
+    pub merged: bool,
+}
+
+impl Lora {
+    /// scaling * B(A(dropout(x))).
+    pub fn delta(&self, x: &Tensor) -> Result<Tensor> {
+        let x = if self.training && self.dropout > 0.0 { x.f_dropout(self.dropout, true)? } else { x.shallow_clone() };
+        Ok(x.f_linear::<Tensor>(&self.a, None)?.f_linear::<Tensor>(&self.b, None)? * self.scaling)
+    }
+}
+
+/// Target modules: PEFT's `target_modules`, a list of names or one regex.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum Targets {
+    Names(Vec<String>),
+    Regex(String),
+}
+
+impl Targets {
+    pub fn matches(&self, path: &str) -> Result<bool> {
+        Ok(match self {
+            Targets::Names(names) => names.iter().any(|n| path == n || path.ends_with(&format!(".{n}"))),
+            Targets::Regex(re) => {
+                let re = regex::Regex::new(&format!("^(?:{re})$")).map_err(|e| ModelError::Input(format!("target_modules regex {re:?}: {e}")))?;
+                re.is_match(path)
+            }
+        })
+    }
+}
+
+/// The adapter's settings (PEFT's adapter_config.json fields that ogd uses).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LoraConfig {
+    pub r: i64,
+    pub lora_alpha: f64,
+    #[serde(default)]
+    pub lora_dropout: f64,
+    #[serde(default)]
+    pub use_rslora: bool,
+    pub target_modules: Targets,
+}
+
+impl LoraConfig {
+    pub fn scaling(&self) -> f64 {
+        if self.use_rslora { self.lora_alpha / (self.r as f64).sqrt() } else { self.lora_alpha / self.r as f64 }
+    }
+}
+
+/// Models whose linear layers can carry adapters, each named by its PEFT module path.
+pub trait LoraTargets {
+    fn linears_mut(&mut self) -> Vec<(String, &mut Linear)>;
+}
+
+/// Put fresh adapters (A Kaiming-uniform as nn.Linear initialises, B zero: a no-op until trained) on
+/// every matching linear. Returns the adapted paths; no match at all is an error.
+pub fn apply(model: &mut impl LoraTargets, cfg: &LoraConfig, seed: i64) -> Result<Vec<String>> {
+    tch::manual_seed(seed);
+    let mut adapted = Vec::new();
+    for (path, lin) in model.linears_mut() {
+        if !cfg.target_modules.matches(&path)? {
+            continue;
+        }
+        let (out, inp) = (lin.weight.size()[0], lin.weight.size()[1]);
+        let opts = (lin.weight.kind(), lin.weight.device());
+        let bound = 1.0 / (inp as f64).sqrt(); // kaiming_uniform(a = sqrt(5)) on [r, in]
+        let a = (Tensor::f_rand([cfg.r, inp], opts)? * (2.0 * bound) - bound).set_requires_grad(true);
+        let b = Tensor::f_zeros([out, cfg.r], opts)?.set_requires_grad(true);
+        lin.lora = Some(Lora { a, b, scaling: cfg.scaling(), dropout: cfg.lora_dropout, training: true, merged: false });
+        adapted.push(path);
+    }
+    if adapted.is_empty() {
+        return Err(ModelError::Input(format!("LoRA target_modules {:?} match no linear layer", cfg.target_modules)));
+    }
+    Ok(adapted)
+}
+
+/// Add (or subtract) scaling * B A into each adapted weight.
+pub fn merge(model: &mut impl LoraTargets, merge: bool) -> Result<()> {
+    tch::no_grad(|| -> Result<()> {
+        for (_, lin) in model.linears_mut() {
+            if let Some(l) = lin.lora.as_mut() {
+                if l.merged != merge {
+                    let delta = l.b.f_matmul(&l.a)? * l.scaling;
+                    let w = if merge { &lin.weight + delta } else { &lin.weight - delta };
+                    lin.weight = w;
+                    l.merged = merge;
+                }
+            }
+        }
+        Ok(())
+    })
+}
+
+const PREFIX: &str = "base_model.model.";
+
+/// Save the adapters as PEFT does (A and B as f32 unless they are already of another float type).
+pub fn save_peft(model: &mut impl LoraTargets, cfg: &LoraConfig, base_model: &str, dir: &Path) -> Result<()> {
+    std::fs::create_dir_all(dir).map_err(|e| ModelError::Config { path: dir.into(), message: e.to_string() })?;
+    let mut tensors: Vec<(String, Tensor)> = Vec::new();
+    for (path, lin) in model.linears_mut() {
+        if let Some(l) = &lin.lora {
+            tensors.push((format!("{PREFIX}{path}.lora_A.weight"), l.a.detach()));
+            tensors.push((format!("{PREFIX}{path}.lora_B.weight"), l.b.detach()));
+        }
+    }
+    let refs: Vec<(&str, &Tensor)> = tensors.iter().map(|(k, t)| (k.as_str(), t)).collect();
+    save(&dir.join("adapter_model.safetensors"), &refs, Some(HashMap::from([("format".to_string(), "pt".to_string())])))?;
+    let config = serde_json::json!({
+        "peft_type": "LORA",
+        "task_type": "CAUSAL_LM",
+        "base_model_name_or_path": base_model,
+        "r": cfg.r,
+        "lora_alpha": cfg.lora_alpha,
+        "lora_dropout": cfg.lora_dropout,
+        "use_rslora": cfg.use_rslora,
+        "target_modules": cfg.target_modules,
+        "bias": "none",
+        "fan_in_fan_out": false,
+        "use_dora": false,
+        "modules_to_save": null,
+        "init_lora_weights": true,
+        "inference_mode": true,
+        "rank_pattern": {},
+        "alpha_pattern": {},
+    });
+    let p = dir.join("adapter_config.json");
+    std::fs::write(&p, serde_json::to_string_pretty(&config).expect("json")).map_err(|e| ModelError::Config { path: p, message: e.to_string() })?;
+    Ok(())
+}
+
+/// Load a PEFT adapter folder onto `model`: every adapter tensor must find its module and shape.
+pub fn load_peft(model: &mut impl LoraTargets, dir: &Path) -> Result<LoraConfig> {
+    let p = dir.join("adapter_config.json");
+    let text = std::fs::read_to_string(&p).map_err(|e| ModelError::Config { path: p.clone(), message: e.to_string() })?;
+    let raw: serde_json::Value = serde_json::from_str(&text).map_err(|e| ModelError::Config { path: p.clone(), message: e.to_string() })?;
+    if raw["peft_type"] != "LORA" {
+        return Err(ModelError::Config { path: p, message: format!("peft_type {}: only LORA is supported", raw["peft_type"]) });
+    }
+    for (key, why) in [("use_dora", "DoRA"), ("fan_in_fan_out", "fan_in_fan_out")] {
+        if raw[key].as_bool() == Some(true) {
+            return Err(ModelError::Config { path: p.clone(), message: format!("{why} adapters are not supported") });
+        }
+    }
+    for key in ["rank_pattern", "alpha_pattern"] {
+        if raw[key].as_object().is_some_and(|o| !o.is_empty()) {
+            return Err(ModelError::Config { path: p.clone(), message: format!("`{key}` (per-module r/alpha) is not supported") });
+        }
+    }
+    let cfg: LoraConfig = serde_json::from_value(raw).map_err(|e| ModelError::Config { path: p.clone(), message: e.to_string() })?;
+    let ckpt = Checkpoint::open(&dir.join("adapter_model.safetensors"))?;
+    let mut by_path: BTreeMap<String, (Option<String>, Option<String>)> = BTreeMap::new();
+    for name in ckpt.names() {
+        let rest = name.strip_prefix(PREFIX).ok_or_else(|| ModelError::Input(format!("adapter tensor `{name}` does not start with {PREFIX}")))?;
+        let (path, which) = if let Some(p) = rest.strip_suffix(".lora_A.weight") {
+            (p, 0)
+        } else if let Some(p) = rest.strip_suffix(".lora_B.weight") {
+            (p, 1)
+        } else {
+            return Err(ModelError::Input(format!("adapter tensor `{name}`: only lora_A / lora_B weights are supported")));
+        };
+        let e = by_path.entry(path.to_string()).or_default();
+        if which == 0 { e.0 = Some(name.to_string()) } else { e.1 = Some(name.to_string()) }
+    }
+    let mut linears: HashMap<String, &mut Linear> = model.linears_mut().into_iter().collect();
+    for (path, (a, b)) in &by_path {
+        let (Some(a), Some(b)) = (a, b) else { return Err(ModelError::Input(format!("adapter for `{path}` lacks lora_A or lora_B"))) };
+        let lin = linears.get_mut(path.as_str()).ok_or_else(|| ModelError::Input(format!("adapter module `{path}` is not a linear layer of this model")))?;
+        let (kind, device) = (lin.weight.kind(), lin.weight.device());
+        let (out, inp) = (lin.weight.size()[0], lin.weight.size()[1]);
+        let a_t = ckpt.load(a, kind, device)?;
+        let b_t = ckpt.load(b, kind, device)?;
+        if a_t.size() != [cfg.r, inp] || b_t.size() != [out, cfg.r] {
+            return Err(ModelError::Input(format!("adapter `{path}`: A {:?} and B {:?}, expected [{}, {inp}] and [{out}, {}]", a_t.size(), b_t.size(), cfg.r, cfg.r)));
+        }
+        lin.lora = Some(Lora { a: a_t, b: b_t, scaling: cfg.scaling(), dropout: cfg.lora_dropout, training: false, merged: false });
+    }
+    Ok(cfg)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::qwen2::{Qwen2, Qwen2Config};
+    use crate::test_util::{fixture, rel_err};
+    use ogd_checkpoints::weights::{Source, Weights};
+    use std::sync::Arc;
+    use tch::{Device, Kind};
+
+    fn tiny() -> Qwen2 {
+        let dir = fixture("qwen2-tiny");
+        let cfg = Qwen2Config::from_file(&dir.join("config.json")).unwrap();
+        let ckpt = Arc::new(Checkpoint::open(&dir.join("model.safetensors")).unwrap());
+        Qwen2::new(&Weights::new(Source::Checkpoint(ckpt), Kind::Float, Device::Cpu), &cfg).unwrap()
+    }
+
+    fn reference(dir: &str, key: &str) -> Tensor {
+        Checkpoint::open(&fixture(dir).join("reference.safetensors")).unwrap().load(key, Kind::Float, Device::Cpu).unwrap()
+    }
+
+    fn logits(m: &Qwen2) -> Tensor {
+        tch::no_grad(|| m.forward(&reference("qwen2-tiny", "input_ids").to_kind(Kind::Int64))).unwrap().1
+    }
+
+    /// PEFT's adapter (r 4, rslora, on q/v/down) gives PEFT's logits; merged and unmerged too.
+    #[test]
+    fn peft_adapter_loads_merges_and_unmerges() {
+        let mut m = tiny();
+        let base_w = m.layers[0].self_attn.q_proj.weight.copy();
+        let cfg = load_peft(&mut m, &fixture("qwen2-tiny-lora")).unwrap();
+        assert!(cfg.use_rslora && cfg.r == 4);
+        let want = reference("qwen2-tiny-lora", "logits");
+        let e = rel_err(&logits(&m), &want);
+        assert!(e < 1e-5, "adapter: {e:.2e}");
+        merge(&mut m, true).unwrap();
+        let e = rel_err(&logits(&m), &want);
+        assert!(e < 1e-5, "merged: {e:.2e}");
+        merge(&mut m, false).unwrap();
+        assert!(rel_err(&m.layers[0].self_attn.q_proj.weight, &base_w) < 1e-6, "unmerge restores the weight");
+        assert!(rel_err(&logits(&m), &want) < 1e-5);
+    }
+
+    #[test]
+    fn fresh_adapters_are_a_no_op_and_targets_must_match() {
+        let mut m = tiny();
+        let cfg = LoraConfig { r: 8, lora_alpha: 16.0, lora_dropout: 0.0, use_rslora: false, target_modules: Targets::Regex(r"model\.layers\.\d+\.(self_attn\.(q|k|v|o)|mlp\.(gate|up|down))_proj".into()) };
+        let adapted = apply(&mut m, &cfg, 0).unwrap();
+        assert_eq!(adapted.len(), 3 * 7);
+        assert!(rel_err(&logits(&m), &reference("qwen2-tiny", "logits")) < 1e-6);
+        let none = LoraConfig { target_modules: Targets::Names(vec!["qkv".into()]), ..cfg };
+        let e = apply(&mut tiny(), &none, 0).unwrap_err().to_string();
+        assert!(e.contains("match no linear layer"), "{e}");
+    }
+
+    /// What ogd saves, ogd loads back identically; scripts/reference/peft_fixture.py checks PEFT loads it
+    /// (tests/tests/forward.rs runs that check).
+    #[test]
+    fn save_and_load_round_trip() {
+        let mut m = tiny();
+        let cfg = load_peft(&mut m, &fixture("qwen2-tiny-lora")).unwrap();
+        for (_, lin) in m.linears_mut() {
+            if let Some(l) = lin.lora.as_mut() {
+                l.b = &l.b * 1.5 + 0.01;
+            }
+        }
+        let dir = std::env::temp_dir().join(format!("ogd-lora-{}", std::process::id()));
+        save_peft(&mut m, &cfg, "qwen2-tiny", &dir).unwrap();
+        let mut m2 = tiny();
+        let cfg2 = load_peft(&mut m2, &dir).unwrap();
+        assert_eq!(cfg2, cfg);
+        assert!(rel_err(&logits(&m2), &logits(&m)) < 1e-7);
+    }
+}
