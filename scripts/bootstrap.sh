@@ -40,6 +40,13 @@ if [ "${have%%+*}" != "$TORCH_VERSION" ]; then
   say "installing torch==$TORCH_VERSION into $VENV (about 3 GB, a few minutes)"
   "$VENV/bin/pip" install -q --disable-pip-version-check "torch==$TORCH_VERSION"
 fi
+# The reference tools the tests call (PEFT loading what ogd saves); pinned to the versions the fixtures
+# were made with.
+REF_PKGS=(transformers==5.27.1 peft==0.22.0)
+if ! "$VENV/bin/python" -c 'import importlib.metadata as m; assert m.version("transformers") == "5.27.1" and m.version("peft") == "0.22.0"' 2>/dev/null; then
+  say "installing ${REF_PKGS[*]} into $VENV (reference checks)"
+  "$VENV/bin/pip" install -q --disable-pip-version-check "${REF_PKGS[@]}"
+fi
 site=$("$VENV/bin/python" -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')
 torch_dir="$site/torch"
 [ -f "$torch_dir/lib/libtorch.so" ] || { say "libtorch.so not found under $torch_dir/lib"; exit 1; }

@@ -41,3 +41,42 @@ fn forward_internvl_in_both_flavours() {
         }
     }
 }
+
+/// An adapter saved by ogd loads in PEFT (`PeftModel.from_pretrained`) and gives ogd's logits; a PEFT
+/// adapter gives PEFT's logits through `ogd forward --adapter`.
+#[test]
+fn peft_and_ogd_read_each_others_adapters() {
+    use ogd_models::lora::{load_peft, save_peft, LoraTargets};
+    let models = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/models");
+    let base = models.join("qwen2-tiny");
+    let reference = base.join("reference.safetensors");
+    let tmp = std::env::temp_dir().join(format!("ogd-peft-{}", std::process::id()));
+    // PEFT -> ogd, through the CLI.
+    let out = tmp.join("peft-logits.safetensors");
+    std::fs::create_dir_all(&tmp).unwrap();
+    let o = ogd(&["forward", "--model", base.to_str().unwrap(), "--adapter", models.join("qwen2-tiny-lora").to_str().unwrap(), "--input", reference.to_str().unwrap(), "--out", out.to_str().unwrap()]).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let rel = rel_err(&out, &models.join("qwen2-tiny-lora/reference.safetensors"), "logits");
+    assert!(rel < 1e-5, "PEFT adapter through ogd: {rel:.2e}");
+    // ogd -> PEFT: change the adapter, save it with ogd, and let PEFT compute the logits.
+    let cfg = ogd_models::qwen2::Qwen2Config::from_file(&base.join("config.json")).unwrap();
+    let ckpt = std::sync::Arc::new(ogd_checkpoints::safetensors::Checkpoint::open(&base.join("model.safetensors")).unwrap());
+    let w = ogd_checkpoints::weights::Weights::new(ogd_checkpoints::weights::Source::Checkpoint(ckpt), tch::Kind::Float, tch::Device::Cpu);
+    let mut m = ogd_models::qwen2::Qwen2::new(&w, &cfg).unwrap();
+    let lcfg = load_peft(&mut m, &models.join("qwen2-tiny-lora")).unwrap();
+    for (_, lin) in m.linears_mut() {
+        if let Some(l) = lin.lora.as_mut() {
+            l.a = &l.a * -0.7 + 0.02;
+            l.b = &l.b * 1.3;
+        }
+    }
+    let adapter = tmp.join("ogd-adapter");
+    save_peft(&mut m, &lcfg, base.to_str().unwrap(), &adapter).unwrap();
+    let o = ogd(&["forward", "--model", base.to_str().unwrap(), "--adapter", adapter.to_str().unwrap(), "--input", reference.to_str().unwrap(), "--out", out.to_str().unwrap()]).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let python = std::env::var("OGD_PYTHON").unwrap_or_else(|_| concat!(env!("CARGO_MANIFEST_DIR"), "/../.venv/bin/python").to_string());
+    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/../scripts/reference/peft_fixture.py");
+    let o = std::process::Command::new(&python).args([script, "check", adapter.to_str().unwrap(), out.to_str().unwrap()]).output()
+        .unwrap_or_else(|e| panic!("{python}: {e} (scripts/bootstrap.sh makes the venv with transformers and peft)"));
+    assert!(o.status.success(), "PEFT check failed:\n{}\n{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+}

@@ -20,6 +20,9 @@ pub struct ForwardArgs {
     /// Model folder: config.json and safetensors (one file, or shards with the index).
     #[arg(long)]
     pub model: PathBuf,
+    /// A PEFT LoRA adapter folder (adapter_config.json + adapter_model.safetensors) to apply.
+    #[arg(long)]
+    pub adapter: Option<PathBuf>,
     /// safetensors with `input_ids` [B, S] int64, and for InternVL optionally `pixel_values` [N, 3, 448, 448].
     #[arg(long)]
     pub input: PathBuf,
@@ -76,6 +79,15 @@ pub fn run(a: &ForwardArgs) -> anyhow::Result<()> {
         }
         other => bail!("{}: architecture {other:?}: expected Qwen2ForCausalLM, InternVLChatModel or InternVLForConditionalGeneration", config_path.display()),
     };
+    let mut model = model;
+    if let Some(dir) = &a.adapter {
+        let cfg = match &mut model {
+            Model::Qwen2(m) => ogd_models::lora::load_peft(m, dir),
+            Model::InternVl(m) => ogd_models::lora::load_peft(m, dir),
+        }
+        .with_context(|| format!("loading the adapter {}", dir.display()))?;
+        tracing::info!(r = cfg.r, alpha = cfg.lora_alpha, "LoRA adapter {}", dir.display());
+    }
     let unused = ckpt.unused();
     if !unused.is_empty() {
         tracing::warn!("{} checkpoint tensors unused, e.g. {}", unused.len(), unused[0]);
