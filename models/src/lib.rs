@@ -8,6 +8,7 @@
 
 pub mod intern_vit;
 pub mod internvl;
+pub mod layer_loop;
 pub mod lora;
 pub mod nn;
 pub mod qwen2;
