@@ -137,8 +137,8 @@ impl Checkpoint {
 
 /// Write `tensors` to one safetensors file, each as stored (contiguous CPU copies).
 pub fn save(path: &Path, tensors: &[(&str, &Tensor)], metadata: Option<HashMap<String, String>>) -> Result<()> {
-    let mut views = Vec::with_capacity(tensors.len());
-    let mut buffers = Vec::with_capacity(tensors.len());
+    // (name, dtype, shape, bytes) of contiguous CPU copies; the views below borrow the bytes.
+    let mut owned = Vec::with_capacity(tensors.len());
     for (name, t) in tensors {
         let t = t.f_to_device(Device::Cpu)?.f_contiguous()?;
         let dtype = match t.kind() {
@@ -151,16 +151,13 @@ pub fn save(path: &Path, tensors: &[(&str, &Tensor)], metadata: Option<HashMap<S
             Kind::Uint8 => Dtype::U8,
             k => return Err(CheckpointError::Dtype { name: name.to_string(), dtype: format!("{k:?}"), path: path.into() }),
         };
-        let n = t.numel() * t.kind().elt_size_in_bytes();
-        let mut buf = vec![0u8; n];
-        t.f_copy_data_u8(&mut buf, t.numel())?;
-        buffers.push((name.to_string(), dtype, t.size().iter().map(|&d| d as usize).collect::<Vec<_>>()));
-        views.push(buf);
+        let mut bytes = vec![0u8; t.numel() * t.kind().elt_size_in_bytes()];
+        t.f_copy_data_u8(&mut bytes, t.numel())?;
+        owned.push((name.to_string(), dtype, t.size().iter().map(|&d| d as usize).collect::<Vec<_>>(), bytes));
     }
-    let data: Vec<(String, ::safetensors::tensor::TensorView)> = buffers
+    let data: Vec<(String, ::safetensors::tensor::TensorView)> = owned
         .iter()
-        .zip(&views)
-        .map(|((name, dtype, shape), buf)| (name.clone(), ::safetensors::tensor::TensorView::new(*dtype, shape.clone(), buf).expect("consistent view")))
+        .map(|(name, dtype, shape, bytes)| (name.clone(), ::safetensors::tensor::TensorView::new(*dtype, shape.clone(), bytes).expect("consistent view")))
         .collect();
     let tmp = path.with_extension("safetensors.partial");
     ::safetensors::tensor::serialize_to_file(data, metadata, &tmp).map_err(|e| CheckpointError::Format { path: tmp.clone(), message: e.to_string() })?;

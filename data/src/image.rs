@@ -162,13 +162,29 @@ pub fn resize_bicubic(img: &Rgb, w: u32, h: u32) -> Rgb {
     cur
 }
 
-/// Tiles of one image, normalised, as [N, 3, 448, 448] f32 (flat). `dynamic`: InternVL's grid of up to
-/// `max_tiles` tiles plus a thumbnail; otherwise the whole image resized to one tile.
-pub fn tiles(img: &Rgb, dynamic: bool, max_tiles: u32) -> (usize, Vec<f32>) {
+/// An image resized for tiling: the grid (columns, rows), the image at 448 x grid, and the thumbnail
+/// (the whole image at 448 x 448) when the grid has more than one tile.
+pub struct Resized {
+    pub cols: u32,
+    pub rows: u32,
+    pub grid: Rgb,
+    pub thumbnail: Option<Rgb>,
+}
+
+/// The resize step of tiling. `dynamic`: InternVL's grid of up to `max_tiles` tiles plus a thumbnail;
+/// otherwise the whole image to one tile.
+pub fn resize_for_tiles(img: &Rgb, dynamic: bool, max_tiles: u32) -> Resized {
     let (cols, rows) = if dynamic { tile_grid(img.width, img.height, 1, max_tiles) } else { (1, 1) };
-    let resized = resize_bicubic(img, TILE * cols, TILE * rows);
+    let grid = resize_bicubic(img, TILE * cols, TILE * rows);
+    let thumbnail = (cols * rows > 1).then(|| resize_bicubic(img, TILE, TILE));
+    Resized { cols, rows, grid, thumbnail }
+}
+
+/// The normalise step: tiles in row-major order, the thumbnail last, as [N, 3, 448, 448] f32 (flat).
+pub fn normalise_tiles(r: &Resized) -> (usize, Vec<f32>) {
     let t = TILE as usize;
-    let mut out = Vec::with_capacity((cols * rows + 1) as usize * 3 * t * t);
+    let n = (r.cols * r.rows) as usize + usize::from(r.thumbnail.is_some());
+    let mut out = Vec::with_capacity(n * 3 * t * t);
     let mut push_tile = |src: &Rgb, col: usize, row: usize| {
         for c in 0..3 {
             for y in 0..t {
@@ -177,16 +193,18 @@ pub fn tiles(img: &Rgb, dynamic: bool, max_tiles: u32) -> (usize, Vec<f32>) {
             }
         }
     };
-    for k in 0..(cols * rows) as usize {
-        push_tile(&resized, k % cols as usize, k / cols as usize);
+    for k in 0..(r.cols * r.rows) as usize {
+        push_tile(&r.grid, k % r.cols as usize, k / r.cols as usize);
     }
-    let mut n = (cols * rows) as usize;
-    if n > 1 {
-        let thumb = resize_bicubic(img, TILE, TILE);
-        push_tile(&thumb, 0, 0);
-        n += 1;
+    if let Some(th) = &r.thumbnail {
+        push_tile(th, 0, 0);
     }
     (n, out)
+}
+
+/// Tiles of one image: `resize_for_tiles` then `normalise_tiles`.
+pub fn tiles(img: &Rgb, dynamic: bool, max_tiles: u32) -> (usize, Vec<f32>) {
+    normalise_tiles(&resize_for_tiles(img, dynamic, max_tiles))
 }
 
 #[cfg(test)]

@@ -7,7 +7,7 @@
 
 use std::collections::HashSet;
 use std::fs::{File, OpenOptions};
-use std::io::{BufRead, BufReader, Seek, SeekFrom, Write};
+use std::io::{Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
@@ -39,29 +39,25 @@ pub struct ReasoningRecord {
 /// Read the complete lines of a reasoning set. A torn last line (no newline) is ignored; a complete
 /// line that does not parse is an error naming the file and line.
 pub fn read_set(path: &Path) -> Result<Vec<ReasoningRecord>> {
-    let f = match File::open(path) {
-        Ok(f) => f,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
-        Err(e) => return Err(DataError::io(path, e)),
-    };
+    match std::fs::read(path) {
+        Ok(bytes) => Ok(parse_set(&bytes, path)?.0),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(Vec::new()),
+        Err(e) => Err(DataError::io(path, e)),
+    }
+}
+
+/// The records of the complete lines of `bytes`, and the length of those lines.
+fn parse_set(bytes: &[u8], path: &Path) -> Result<(Vec<ReasoningRecord>, u64)> {
+    let complete = bytes.iter().rposition(|&b| b == b'\n').map(|i| i + 1).unwrap_or(0);
     let mut out = Vec::new();
-    let mut reader = BufReader::new(f);
-    let mut line = String::new();
-    let mut n = 0;
-    loop {
-        line.clear();
-        let k = reader.read_line(&mut line).map_err(|e| DataError::io(path, e))?;
-        if k == 0 || !line.ends_with('\n') {
-            break; // end, or a torn last line
-        }
-        n += 1;
-        let rec = serde_json::from_str(line.trim_end()).map_err(|e| DataError::BadInput {
-            what: format!("{}: line {n}", path.display()),
+    for (n, line) in bytes[..complete].split(|&b| b == b'\n').filter(|l| !l.is_empty()).enumerate() {
+        let rec = serde_json::from_slice(line).map_err(|e| DataError::BadInput {
+            what: format!("{}: line {}", path.display(), n + 1),
             message: format!("not a reasoning record: {e}"),
         })?;
         out.push(rec);
     }
-    Ok(out)
+    Ok((out, complete as u64))
 }
 
 /// Appends records; knows which frames are present, so a resumed run skips them.
@@ -75,22 +71,16 @@ pub struct SetWriter {
 impl SetWriter {
     /// Open (or create) `path`, cutting off a torn last line.
     pub fn open(path: &Path) -> Result<SetWriter> {
-        let existing = read_set(path)?;
-        let present = existing.iter().map(|r| r.frame.clone()).collect();
         let mut file = OpenOptions::new().create(true).read(true).write(true).open(path).map_err(|e| DataError::io(path, e))?;
-        // Length of the complete lines: everything up to and including the last newline.
-        let len = file.metadata().map_err(|e| DataError::io(path, e))?.len();
-        let mut keep = 0u64;
-        if len > 0 {
-            let mut buf = Vec::new();
-            std::io::Read::read_to_end(&mut file, &mut buf).map_err(|e| DataError::io(path, e))?;
-            keep = buf.iter().rposition(|&b| b == b'\n').map(|i| i as u64 + 1).unwrap_or(0);
-        }
-        if keep < len {
-            tracing::warn!("{}: cutting a torn last line of {} bytes", path.display(), len - keep);
+        let mut bytes = Vec::new();
+        std::io::Read::read_to_end(&mut file, &mut bytes).map_err(|e| DataError::io(path, e))?;
+        let (existing, keep) = parse_set(&bytes, path)?;
+        if keep < bytes.len() as u64 {
+            tracing::warn!("{}: cutting a torn last line of {} bytes", path.display(), bytes.len() as u64 - keep);
             file.set_len(keep).map_err(|e| DataError::io(path, e))?;
         }
         file.seek(SeekFrom::End(0)).map_err(|e| DataError::io(path, e))?;
+        let present = existing.into_iter().map(|r| r.frame).collect();
         Ok(SetWriter { path: path.to_path_buf(), file, present, unsynced: 0 })
     }
 

@@ -263,11 +263,11 @@ impl Scene {
         let cautious = extend(self.plan_arc(self.hazard, 1.6));
         // Careless: drives on as if nothing were ahead, drifting in the lane.
         let careless = extend(self.plan_arc(Hazard::Free, 1.0));
-        let careless_label = if self.hazard == Hazard::Free { 6.0 } else { rng.uniform(1.0, 3.0) as f32 as f64 };
+        let careless_label = if self.hazard == Hazard::Free { 6.0 } else { rng.uniform(1.0, 3.0) as f32 };
         vec![
             to_states(&expert, 0.0, 10.0),
             to_states(&cautious, rng.uniform(-0.3, 0.3), rng.uniform(6.0, 8.0) as f32),
-            to_states(&careless, rng.uniform(-0.8, 0.8), careless_label as f32),
+            to_states(&careless, rng.uniform(-0.8, 0.8), careless_label),
         ]
     }
 }

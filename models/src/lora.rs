@@ -122,6 +122,15 @@ pub fn merge(model: &mut impl LoraTargets, merge: bool) -> Result<()> {
     })
 }
 
+/// Dropout on (training) or off (evaluation) in every adapter.
+pub fn set_training(model: &mut impl LoraTargets, training: bool) {
+    for (_, lin) in model.linears_mut() {
+        if let Some(l) = lin.lora.as_mut() {
+            l.training = training;
+        }
+    }
+}
+
 const PREFIX: &str = "base_model.model.";
 
 /// Save the adapters as PEFT does (A and B as f32 unless they are already of another float type).
@@ -171,6 +180,12 @@ pub fn load_peft(model: &mut impl LoraTargets, dir: &Path) -> Result<LoraConfig>
         if raw[key].as_bool() == Some(true) {
             return Err(ModelError::Config { path: p.clone(), message: format!("{why} adapters are not supported") });
         }
+    }
+    if raw["bias"].as_str().is_some_and(|b| b != "none") {
+        return Err(ModelError::Config { path: p.clone(), message: format!("bias {}: only \"none\" is supported", raw["bias"]) });
+    }
+    if raw["modules_to_save"].as_array().is_some_and(|m| !m.is_empty()) {
+        return Err(ModelError::Config { path: p.clone(), message: "`modules_to_save` (full copies of modules) is not supported".into() });
     }
     for key in ["rank_pattern", "alpha_pattern"] {
         if raw[key].as_object().is_some_and(|o| !o.is_empty()) {
@@ -260,6 +275,22 @@ mod tests {
         let none = LoraConfig { target_modules: Targets::Names(vec!["qkv".into()]), ..cfg };
         let e = apply(&mut tiny(), &none, 0).unwrap_err().to_string();
         assert!(e.contains("match no linear layer"), "{e}");
+    }
+
+    #[test]
+    fn unsupported_peft_options_are_rejected() {
+        let src = fixture("qwen2-tiny-lora");
+        let dir = std::env::temp_dir().join(format!("ogd-lora-opts-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::copy(src.join("adapter_model.safetensors"), dir.join("adapter_model.safetensors")).unwrap();
+        let cfg: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(src.join("adapter_config.json")).unwrap()).unwrap();
+        for (key, value, says) in [("modules_to_save", serde_json::json!(["lm_head"]), "modules_to_save"), ("bias", serde_json::json!("all"), "bias"), ("use_dora", serde_json::json!(true), "DoRA")] {
+            let mut c = cfg.clone();
+            c[key] = value;
+            std::fs::write(dir.join("adapter_config.json"), c.to_string()).unwrap();
+            let e = load_peft(&mut tiny(), &dir).err().unwrap().to_string();
+            assert!(e.contains("adapter_config.json") && e.contains(says), "{key}: {e}");
+        }
     }
 
     /// What ogd saves, ogd loads back identically; scripts/reference/peft_fixture.py checks PEFT loads it

@@ -105,7 +105,6 @@ pub fn worst_axis_cuda_raw(cfg: &WorstAxisConfig, pred: &Tensor, target: &Tensor
     let tau = cfg.tau_table();
     let tau = TauArg { lat: tau.lat, lng: tau.lng };
     let (path, speed) = (i32::from(cfg.axes == Axes::Path), i32::from(cfg.speed_scaling));
-    let batch = b;
     with_ticket(ordinal, |ticket| {
         // Data tensors in the loss's dtype (checked), then the f64 partials and the ticket.
         fn ptrs<T: tch::kind::Element>(gpu: &Gpu, data: [(&'static str, &Tensor); 5], partials: &Tensor, ticket: &Tensor) -> Result<Vec<u64>> {
@@ -127,7 +126,7 @@ pub fn worst_axis_cuda_raw(cfg: &WorstAxisConfig, pred: &Tensor, target: &Tensor
         for p in &ptrs {
             launch.arg(p);
         }
-        launch.arg(&batch).arg(&tau).arg(&path).arg(&speed);
+        launch.arg(&b).arg(&tau).arg(&path).arg(&speed);
         let cfg = LaunchConfig { grid_dim: (grid, 1, 1), block_dim: (THREADS, 1, 1), shared_mem_bytes: 0 };
         // SAFETY: arguments match the kernel's signature; every buffer is a live tensor of the
         // right size and kind on this device, ordered by torch's stream.

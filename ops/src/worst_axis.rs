@@ -121,7 +121,7 @@ pub fn worst_axis_cpu(cfg: &WorstAxisConfig, pred: &[Trajectory], target: &[Traj
             let e_lat = e[0] * u_lat[0] + e[1] * u_lat[1];
             let (tl, tg) = (tau.lat[t] * s, tau.lng[t] * s);
             let (r_lat, r_lng) = (e_lat.abs() / tl, e_lng.abs() / tg);
-            let (r, sign, tau_w, u) = if r_lat >= r_lng { (r_lat, e_lat.signum0(), tl, u_lat) } else { (r_lng, e_lng.signum0(), tg, u_lng) };
+            let (r, sign, tau_w, u) = if r_lat >= r_lng { (r_lat, sign0(e_lat), tl, u_lat) } else { (r_lng, sign0(e_lng), tg, u_lng) };
             loss += r;
             let g = sign / (tau_w * norm);
             grad[i][t] = [g * u[0], g * u[1]];
@@ -130,20 +130,14 @@ pub fn worst_axis_cpu(cfg: &WorstAxisConfig, pred: &[Trajectory], target: &[Traj
     (loss / norm, grad)
 }
 
-trait Signum0 {
-    fn signum0(self) -> Self;
-}
-
-impl Signum0 for f64 {
-    /// sign with sign(0) = 0, as the subgradient of |x| that torch uses.
-    fn signum0(self) -> f64 {
-        if self > 0.0 {
-            1.0
-        } else if self < 0.0 {
-            -1.0
-        } else {
-            0.0
-        }
+/// sign with sign(0) = 0: the subgradient of |x| that torch uses.
+fn sign0(x: f64) -> f64 {
+    if x > 0.0 {
+        1.0
+    } else if x < 0.0 {
+        -1.0
+    } else {
+        0.0
     }
 }
 

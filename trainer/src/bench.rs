@@ -305,12 +305,11 @@ fn data(a: &DataBenchArgs) -> anyhow::Result<()> {
             let rgb = ogd_data::image::decode_jpeg(&img.image, "bench")?;
             t_jpeg += t.elapsed().as_secs_f64();
             pixels_in += (rgb.width * rgb.height) as u64;
-            let (cols, rows) = if opts.dynamic { ogd_data::image::tile_grid(rgb.width, rgb.height, 1, opts.max_tiles) } else { (1, 1) };
             let t = Instant::now();
-            let resized = ogd_data::image::resize_bicubic(&rgb, 448 * cols, 448 * rows);
+            let resized = ogd_data::image::resize_for_tiles(&rgb, opts.dynamic, opts.max_tiles);
             t_resize += t.elapsed().as_secs_f64();
             let t = Instant::now();
-            let (n, _) = ogd_data::image::tiles(&resized, opts.dynamic, opts.max_tiles);
+            let (n, _) = ogd_data::image::normalise_tiles(&resized);
             t_norm += t.elapsed().as_secs_f64();
             tiles += n;
         }
