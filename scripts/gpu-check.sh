@@ -23,7 +23,8 @@ step() { # step NAME COMMAND...: run, log to $OUT/NAME.log, remember the outcome
   local name=$1; shift
   printf '\n== %s: %s\n' "$name" "$*"
   local t0=$(date +%s%N)
-  "$@" 2>&1 | tee "$OUT/$name.log"
+  # One stuck step must not eat the job's device time.
+  timeout "${OGD_STEP_TIMEOUT:-200}" "$@" 2>&1 | tee "$OUT/$name.log"
   local rc=${PIPESTATUS[0]}
   local ms=$(( ($(date +%s%N) - t0) / 1000000 ))
   summary+=("$(printf '%-24s %-6s %8d ms' "$name" "$([ "$rc" = 0 ] && echo ok || echo "rc=$rc")" "$ms")")
@@ -46,6 +47,33 @@ step forward-cuda-f32 bash -c "'$OGD_BIN' forward --model tests/fixtures/models/
 step forward-cuda-bf16 bash -c "'$OGD_BIN' forward --model tests/fixtures/models/internvl-300m-original --input $ref --out '$OUT/fwd-bf16.safetensors' --device cuda --dtype bf16 &&
   python3 scripts/reference/compare_tensors.py '$OUT/fwd-bf16.safetensors' $ref last_hidden_state logits --rtol 3e-2"
 
+# --- decoder: train-decoder on the tiny world on CUDA (f32; the worst-axis kernel in training, its
+# gradient through autograd.cpp) beside the same job on the CPU: losses within 1e-2 (cuDNN may use TF32
+# for convolutions), held-out RFS up after training.
+step decoder-cuda bash -c "d='$OUT/decoder'; rm -rf \$d; b='$OGD_BIN';
+  \$b -q data synth --out \$d/frames --frames 24 --seed 7 --split val --frames-per-shard 12 &&
+  \$b -q data reflect --input \"\$d/frames/val_*\" --out \$d/reasoning.jsonl &&
+  \$b -q model init --config jobs/tiny/student-config.json --out \$d/backbone --tokenizer tests/fixtures/tokenizer/tokenizer.json --seed 3 --std 0.15 &&
+  \$b -q model init-decoder --backbone \$d/backbone --head-config jobs/tiny/realnum-config.json --out \$d/init &&
+  for dev in cpu cuda; do \$b -q train-decoder --config jobs/decoder-tiny.toml --set run.out_dir=\$d/runs --set run.name=\$dev --set run.device=\$dev \
+    --set data.reasoning=\$d/reasoning.jsonl --set model.decoder=\$d/init --set parallel.bf16.enabled=false || exit 1; done &&
+  python3 scripts/reference/compare_runs.py \$d/runs/cpu \$d/runs/cuda --max-gap 1e-2"
+
+# --- distill: one step of the tiny distill job on CUDA in bf16 beside the same step on the CPU in f32
+# (the teacher sft'd for 2 steps and cached on the CPU first): every loss part and the LoRA gradient
+# norm within 2e-2 relative (scripts/reference/compare_step.py).
+step distill-cuda bash -c "d='$OUT/distill'; rm -rf \$d; b='$OGD_BIN'; tok=tests/fixtures/tokenizer/tokenizer.json;
+  P=\"--set run.out_dir=\$d/runs --set data.reasoning=\$d/reasoning.jsonl --set distill.cache=\$d/cache\";
+  \$b -q data synth --out \$d/frames --frames 10 --seed 7 --split val --frames-per-shard 10 &&
+  \$b -q data reflect --input \"\$d/frames/val_*\" --out \$d/reasoning.jsonl &&
+  \$b -q model init --config jobs/tiny/teacher-config.json --out \$d/teacher --tokenizer \$tok --seed 1 --std 0.15 &&
+  \$b -q model init --config jobs/tiny/student-config.json --out \$d/student --tokenizer \$tok --seed 2 --std 0.15 &&
+  \$b -q sft --config jobs/sft-tiny.toml \$P --set model.student=\$d/teacher --set schedule.max_steps=2 &&
+  \$b -q cache-teacher --config jobs/distill-tiny.toml \$P --set model.teacher=\$d/teacher --set model.teacher_adapter=\$d/runs/sft-teacher/final/adapter --set model.student=\$d/student &&
+  for dev in cpu cuda; do \$b -q distill --config jobs/distill-tiny.toml \$P --set model.student=\$d/student --set run.name=\$dev --set run.device=\$dev \
+    --set schedule.max_steps=1 --set distill.generate_eval=0 || exit 1; done &&
+  python3 scripts/reference/compare_step.py \$d/runs/cpu \$d/runs/cuda --rtol 2e-2"
+
 # Kernel checks against the CPU reference, then timings beside the tch composite (docs/benchmarks.md).
 step bench-loss "$OGD_BIN" bench loss ${OGD_BENCH_LOSS_ARGS:-}
 # Launches of one forward + backward at batch 32, counted by Nsight Compute inside a profiler range.
@@ -53,6 +81,28 @@ for path in kernel; do
   step launches-b32-$path bash -c "ncu --profile-from-start off --csv --metrics gpu__time_duration.sum '$OGD_BIN' bench loss --profile-once 32 --profile-path $path > '$OUT/ncu-b32-$path.csv' 2>&1;
     python3 scripts/reference/count_launches.py '$OUT/ncu-b32-$path.csv'"
 done
+# OGD_GPU_NO_MODEL_BENCH=1 skips the 7B/8B benchmarks (when little device time is left).
+if [ "${OGD_GPU_NO_MODEL_BENCH:-0}" != 1 ]; then
+# --- models (issue 5): Qwen2.5-7B-shaped decoder, LoRA r=16 on all linears, bf16, seq 2048, checkpointed:
+# ogd's layer loop, then transformers + peft, one after the other on the same card (docs/benchmarks.md).
+step bench-model "$OGD_BIN" bench model ${OGD_BENCH_MODEL_ARGS:-} --json "$OUT/bench-model-ogd.json"
+step bench-model-hf python3 scripts/reference/bench_model_hf.py ${OGD_BENCH_MODEL_ARGS:-} --json "$OUT/bench-model-hf.json"
+step bench-model-table python3 scripts/reference/bench_table.py "$OUT/bench-model-hf.json" "$OUT/bench-model-ogd.json"
+
+# --- distill (issue 6): the chunked loss against whole logits in bf16, then one distillation step of an
+# InternVL3-8B-shaped student (5 tiles + 400 text tokens, teacher hidden 8192, LoRA r=16) beside
+# transformers + peft doing the same step.
+step bench-distill "$OGD_BIN" bench distill ${OGD_BENCH_DISTILL_ARGS:-} --json "$OUT/bench-distill-ogd.json"
+step bench-distill-hf bash -c "cd scripts/reference && python3 bench_distill_hf.py ${OGD_BENCH_DISTILL_ARGS:-} --json '$OUT/bench-distill-hf.json'"
+step bench-distill-table python3 scripts/reference/bench_table.py "$OUT/bench-distill-hf.json" "$OUT/bench-distill-ogd.json"
+step bench-distill-norecompute "$OGD_BIN" bench distill ${OGD_BENCH_DISTILL_ARGS:-} --no-checkpointing --json "$OUT/bench-distill-ogd-norecompute.json"
+step bench-distill-table-all python3 scripts/reference/bench_table.py "$OUT/bench-distill-hf.json" "$OUT/bench-distill-ogd.json" "$OUT/bench-distill-ogd-norecompute.json"
+
+# CPU offload of the layer weights (the layer store), then the model table.
+step bench-model-offload "$OGD_BIN" bench model ${OGD_BENCH_MODEL_ARGS:-} --offload --json "$OUT/bench-model-offload.json"
+step bench-model-table-offload python3 scripts/reference/bench_table.py "$OUT/bench-model-hf.json" "$OUT/bench-model-ogd.json" "$OUT/bench-model-offload.json"
+fi
+
 # Context, after the acceptance checks: ego axes at 1 M frames, and the composite's launch count.
 # OGD_GPU_QUICK=1 stops here (when the session's device time is short).
 if [ "${OGD_GPU_QUICK:-0}" != 1 ]; then

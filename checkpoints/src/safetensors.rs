@@ -102,6 +102,11 @@ impl Checkpoint {
         self.tensors.get(name).map(|(_, i)| i.shape.iter().map(|&d| d as i64).collect())
     }
 
+    /// The stored dtype of `name` (None when absent or of a dtype tch lacks).
+    pub fn kind(&self, name: &str) -> Option<Kind> {
+        self.tensors.get(name).and_then(|(_, i)| kind_of(i.dtype))
+    }
+
     /// Tensor `name` as `kind` on `device`: one copy out of the map, then the conversion.
     pub fn load(&self, name: &str, kind: Kind, device: Device) -> Result<Tensor> {
         let (shard, info) = self.tensors.get(name).ok_or_else(|| CheckpointError::Missing { name: name.into(), hint: self.hint(name) })?;
@@ -114,6 +119,26 @@ impl Checkpoint {
         let t = if device == Device::Cpu { t } else { t.f_to_device(device)? };
         self.used.lock().expect("poisoned").insert(name.to_string());
         Ok(t)
+    }
+
+    /// Rows `start..start + len` of tensor `name` (along its first dimension): only those bytes are
+    /// read from the map, so a sample can be taken out of a large shard.
+    pub fn load_rows(&self, name: &str, start: i64, len: i64, kind: Kind, device: Device) -> Result<Tensor> {
+        let (shard, info) = self.tensors.get(name).ok_or_else(|| CheckpointError::Missing { name: name.into(), hint: self.hint(name) })?;
+        let s = &self.shards[*shard];
+        let src_kind = kind_of(info.dtype).ok_or_else(|| CheckpointError::Dtype { name: name.into(), dtype: format!("{:?}", info.dtype), path: s.path.clone() })?;
+        let mut shape: Vec<i64> = info.shape.iter().map(|&d| d as i64).collect();
+        let rows = *shape.first().ok_or_else(|| CheckpointError::Format { path: s.path.clone(), message: format!("tensor `{name}` is a scalar: it has no rows") })?;
+        if start < 0 || len < 0 || start + len > rows {
+            return Err(CheckpointError::Format { path: s.path.clone(), message: format!("tensor `{name}` has {rows} rows; rows {start}..{} asked for", start + len) });
+        }
+        let row_bytes = shape[1..].iter().product::<i64>() as usize * src_kind.elt_size_in_bytes();
+        let begin = s.data_start + info.data_offsets.0 + start as usize * row_bytes;
+        let bytes = &s.map[begin..begin + len as usize * row_bytes];
+        shape[0] = len;
+        let t = Tensor::f_from_data_size(bytes, &shape, src_kind)?;
+        let t = if src_kind == kind { t } else { t.f_to_kind(kind)? };
+        Ok(if device == Device::Cpu { t } else { t.f_to_device(device)? })
     }
 
     /// Where tensor `name` lives (for errors).
@@ -148,6 +173,7 @@ pub fn save(path: &Path, tensors: &[(&str, &Tensor)], metadata: Option<HashMap<S
             Kind::BFloat16 => Dtype::BF16,
             Kind::Int64 => Dtype::I64,
             Kind::Int => Dtype::I32,
+            Kind::Int8 => Dtype::I8,
             Kind::Uint8 => Dtype::U8,
             k => return Err(CheckpointError::Dtype { name: name.to_string(), dtype: format!("{k:?}"), path: path.into() }),
         };

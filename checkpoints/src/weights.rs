@@ -5,6 +5,8 @@ use std::sync::Arc;
 
 use tch::{Device, Kind, Tensor};
 
+use ogd_ops::rng::Key;
+
 use crate::safetensors::Checkpoint;
 use crate::{CheckpointError, Result};
 
@@ -27,9 +29,14 @@ pub struct Weights {
     source: Source,
     prefix: String,
     rename: Option<Renamer>,
+    record: Option<Recorder>,
     pub kind: Kind,
     pub device: Device,
 }
+
+/// Every (stored key, tensor) handed out by a recording [`Weights`], in order: how a randomly
+/// initialised model is saved as a checkpoint in its layout's key names (`ogd model init`).
+pub type Recorder = Arc<std::sync::Mutex<Vec<(String, Tensor)>>>;
 
 /// How a randomly initialised weight is filled.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -41,7 +48,13 @@ pub enum Init {
 
 impl Weights {
     pub fn new(source: Source, kind: Kind, device: Device) -> Weights {
-        Weights { source, prefix: String::new(), rename: None, kind, device }
+        Weights { source, prefix: String::new(), rename: None, record: None, kind, device }
+    }
+
+    /// The same weights, remembering each tensor they give out (shallow handles) in the recorder.
+    pub fn recording(self) -> (Weights, Recorder) {
+        let r: Recorder = Default::default();
+        (Weights { record: Some(r.clone()), ..self }, r)
     }
 
     /// The same weights read through `rename` (module-tree name -> stored name).
@@ -83,17 +96,16 @@ impl Weights {
                 c.load(&key, self.kind, self.device)
             }
             Source::Random { seed, std } => {
-                let h = key.bytes().fold(*seed ^ 0xcbf2_9ce4_8422_2325, |h, b| (h ^ b as u64).wrapping_mul(0x100_0000_01b3));
                 let t = match init {
                     Init::Ones => Tensor::f_ones(shape, (self.kind, self.device))?,
                     Init::Zeros => Tensor::f_zeros(shape, (self.kind, self.device))?,
-                    Init::Normal => {
-                        // Seeded by the key, so the result does not depend on the loading order
-                        // (tch has no per-call generator: reseed the global one).
-                        tch::manual_seed((h >> 1) as i64);
-                        (Tensor::f_randn(shape, (Kind::Float, Device::Cpu))? * *std).f_to_kind(self.kind)?.f_to_device(self.device)?
-                    }
+                    // Keyed by the seed and the tensor's name, so the values do not depend on the
+                    // loading order or the thread; drawn on the target device (a 7B model in seconds).
+                    Init::Normal => (ogd_ops::rng::normal(Key::new(*seed).fold_str(&key), shape, Kind::Float, self.device)? * *std).f_to_kind(self.kind)?,
                 };
+                if let Some(r) = &self.record {
+                    r.lock().expect("recorder poisoned").push((key, t.shallow_clone()));
+                }
                 Ok(t)
             }
         }

@@ -2,14 +2,18 @@
 //!
 //! Waymo E2E TFRecords ([`tfrecord`]) and their frames ([`frame`], decoded by hand from the protobuf
 //! wire format in [`proto`]); model inputs (images, tokens, past states), the synthetic driving world,
-//! waypoint verbalization, the reasoning set and the teacher cache come next.
+//! waypoint verbalization, the reasoning set ([`reasoning`]) and the teacher cache ([`teacher_cache`]:
+//! sharded, checksummed, resumable) with a prefetching [`loader`].
 
 pub mod frame;
 pub mod image;
 pub mod inputs;
+pub mod loader;
 pub mod proto;
 pub mod reasoning;
+pub mod sample;
 pub mod synth;
+pub mod teacher_cache;
 pub mod tfrecord;
 pub mod tokenizer;
 pub mod verbalize;

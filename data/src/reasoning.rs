@@ -71,7 +71,7 @@ pub struct SetWriter {
 impl SetWriter {
     /// Open (or create) `path`, cutting off a torn last line.
     pub fn open(path: &Path) -> Result<SetWriter> {
-        let mut file = OpenOptions::new().create(true).read(true).write(true).open(path).map_err(|e| DataError::io(path, e))?;
+        let mut file = OpenOptions::new().create(true).read(true).write(true).truncate(false).open(path).map_err(|e| DataError::io(path, e))?;
         let mut bytes = Vec::new();
         std::io::Read::read_to_end(&mut file, &mut bytes).map_err(|e| DataError::io(path, e))?;
         let (existing, keep) = parse_set(&bytes, path)?;

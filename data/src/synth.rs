@@ -392,7 +392,7 @@ pub fn render(scene: &Scene, cam: &Camera) -> Vec<u8> {
                 let (gx, gy) = (o[0] + t * d[0], o[1] + t * d[1]);
                 ground_color(k, gx, gy, stop, t)
             } else {
-                let sky = (ry * -1.0).clamp(0.0, 1.0);
+                let sky = (-ry).clamp(0.0, 1.0);
                 [(150.0 - 60.0 * sky) as u8, (185.0 - 50.0 * sky) as u8, (230.0 - 20.0 * sky) as u8]
             };
             img[(v * w + u) * 3..(v * w + u) * 3 + 3].copy_from_slice(&px);

@@ -31,7 +31,12 @@ static CRC32C: [u32; 256] = crc32c_table();
 
 /// CRC-32C of `bytes` (crc32c("123456789") = 0xE3069283).
 pub fn crc32c(bytes: &[u8]) -> u32 {
-    let mut c = !0u32;
+    crc32c_append(0, bytes)
+}
+
+/// The CRC-32C of what `crc` was computed over followed by `bytes`: a file's checksum in pieces.
+pub fn crc32c_append(crc: u32, bytes: &[u8]) -> u32 {
+    let mut c = !crc;
     for &b in bytes {
         c = CRC32C[((c ^ b as u32) & 0xFF) as usize] ^ (c >> 8);
     }
@@ -227,6 +232,7 @@ mod tests {
     fn crc32c_check_value() {
         assert_eq!(crc32c(b"123456789"), 0xE306_9283);
         assert_eq!(crc32c(b""), 0);
+        assert_eq!(crc32c_append(crc32c(b"12345"), b"6789"), 0xE306_9283);
     }
 
     fn stream(records: &[&[u8]]) -> Vec<u8> {

@@ -67,7 +67,7 @@ pub fn verbalize(waypoints: &[[f64; 2]; 20], init_speed: f64) -> String {
     let speed_at = |i: usize| seg(i) / DT; // mean speed over step i
     let final_speed = speed_at(19);
     // Heading at the start is the ego's (+x); later headings from the path, carried over stops.
-    let mut psi = vec![0.0f64; 21];
+    let mut psi = [0.0f64; 21];
     for i in 1..=20 {
         psi[i] = heading(pts[i - 1], pts[i]).unwrap_or(psi[i - 1]);
     }
@@ -123,10 +123,10 @@ mod tests {
         // 2 m/s faster each phase, then a gentle left arc in the second half only.
         let mut w = path(|i| 4.0 + 0.2 * i as f64, 0.0);
         let base = w[9];
-        for i in 10..20 {
-            let s = w[i][0] - base[0];
+        for p in &mut w[10..20] {
+            let s = p[0] - base[0];
             let k = 0.02;
-            w[i] = [base[0] + (k * s).sin() / k, base[1] + (1.0 - (k * s).cos()) / k];
+            *p = [base[0] + (k * s).sin() / k, base[1] + (1.0 - (k * s).cos()) / k];
         }
         let t = verbalize(&w, 4.0);
         assert_eq!(t, "go straight 12 m, speeding up, then curve left 17 m, speeding up", "{t}");

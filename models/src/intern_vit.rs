@@ -85,10 +85,16 @@ impl Norm {
     }
 }
 
+/// The query/key/value projections as the checkpoint stores them: one fused `qkv` (original layout,
+/// rows [q; k; v]) or three (Hugging Face layout). Kept as stored so that LoRA adapters map 1:1 onto
+/// PEFT's modules in either layout.
+pub enum Qkv {
+    Fused(Linear),
+    Split { q: Linear, k: Linear, v: Linear },
+}
+
 pub struct VisionAttention {
-    pub q: Linear,
-    pub k: Linear,
-    pub v: Linear,
+    pub qkv: Qkv,
     pub q_norm: Option<RmsNorm>,
     pub k_norm: Option<RmsNorm>,
     pub proj: Linear,
@@ -98,38 +104,37 @@ pub struct VisionAttention {
 impl VisionAttention {
     fn new(w: &Weights, cfg: &VisionConfig) -> Result<VisionAttention> {
         let c = cfg.hidden_size;
-        let (q, k, v) = if w.contains("qkv.weight") {
-            // Original layout: rows [q (all heads); k; v].
-            let qkv = w.get("qkv.weight", &[3 * c, c], Init::Normal)?;
-            let b = if cfg.qkv_bias || w.contains("qkv.bias") { Some(w.get("qkv.bias", &[3 * c], Init::Zeros)?) } else { None };
-            let part = |i: i64| -> Result<Linear> {
-                Ok(Linear { weight: qkv.f_narrow(0, i * c, c)?.f_contiguous()?, bias: b.as_ref().map(|b| b.narrow(0, i * c, c).contiguous()), lora: None })
-            };
-            (part(0)?, part(1)?, part(2)?)
+        let qkv = if w.contains("qkv.weight") {
+            let bias = cfg.qkv_bias || w.contains("qkv.bias");
+            Qkv::Fused(Linear::new(&w.pp("qkv"), c, 3 * c, bias)?)
         } else {
             let bias = cfg.qkv_bias || w.contains("q_proj.bias");
-            (Linear::new(&w.pp("q_proj"), c, c, bias)?, Linear::new(&w.pp("k_proj"), c, c, bias)?, Linear::new(&w.pp("v_proj"), c, c, bias)?)
+            Qkv::Split { q: Linear::new(&w.pp("q_proj"), c, c, bias)?, k: Linear::new(&w.pp("k_proj"), c, c, bias)?, v: Linear::new(&w.pp("v_proj"), c, c, bias)? }
         };
         let (q_norm, k_norm) = if cfg.qk_normalization {
             (Some(RmsNorm::new(&w.pp("q_norm"), c, cfg.layer_norm_eps)?), Some(RmsNorm::new(&w.pp("k_norm"), c, cfg.layer_norm_eps)?))
         } else {
             (None, None)
         };
-        Ok(VisionAttention { q, k, v, q_norm, k_norm, proj: Linear::new(&w.pp("proj"), c, c, true)?, heads: cfg.num_attention_heads })
+        Ok(VisionAttention { qkv, q_norm, k_norm, proj: Linear::new(&w.pp("proj"), c, c, true)?, heads: cfg.num_attention_heads })
     }
 
     /// Bidirectional attention of x [N, S, C].
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let (n, s, c) = (x.size()[0], x.size()[1], x.size()[2]);
         let d = c / self.heads;
-        let mut q = self.q.forward(x)?;
-        let mut k = self.k.forward(x)?;
+        let (mut q, mut k, v) = match &self.qkv {
+            Qkv::Fused(l) => {
+                let y = l.forward(x)?;
+                (y.f_narrow(2, 0, c)?, y.f_narrow(2, c, c)?, y.f_narrow(2, 2 * c, c)?)
+            }
+            Qkv::Split { q, k, v } => (q.forward(x)?, k.forward(x)?, v.forward(x)?),
+        };
         // qk-norm over the full width, before the head split.
         if let (Some(qn), Some(kn)) = (&self.q_norm, &self.k_norm) {
             q = qn.forward(&q)?;
             k = kn.forward(&k)?;
         }
-        let v = self.v.forward(x)?;
         let split = |t: Tensor| -> Result<Tensor> { Ok(t.f_view([n, s, self.heads, d])?.f_transpose(1, 2)?) };
         let a = Tensor::f_scaled_dot_product_attention(&split(q)?, &split(k)?, &split(v)?, None::<Tensor>, 0.0, false, None, false)?;
         self.proj.forward(&a.f_transpose(1, 2)?.f_reshape([n, s, c])?)

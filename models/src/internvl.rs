@@ -109,10 +109,22 @@ pub struct InternVlConfig {
 }
 
 impl InternVlConfig {
+    /// `<IMG_CONTEXT>` tokens per image tile: the patch grid after pixel shuffle (256 for 448 / 14).
+    pub fn image_tokens_per_tile(&self) -> i64 {
+        let grid = self.vision.image_size.get() / self.vision.patch_size.get();
+        ((grid * grid) as f64 * self.downsample_ratio * self.downsample_ratio) as i64
+    }
+
     pub fn from_file(path: &Path) -> Result<InternVlConfig> {
         let bad = |m: String| ModelError::Config { path: path.into(), message: m };
         let text = std::fs::read_to_string(path).map_err(|e| bad(e.to_string()))?;
         let v: serde_json::Value = serde_json::from_str(&text).map_err(|e| bad(format!("not JSON: {e}")))?;
+        Self::from_value(&v, path)
+    }
+
+    /// A config.json already parsed (`path` names it in errors).
+    pub fn from_value(v: &serde_json::Value, path: &Path) -> Result<InternVlConfig> {
+        let bad = |m: String| ModelError::Config { path: path.into(), message: m };
         let (vision_key, llm_key) = if v.get("llm_config").is_some() { ("vision_config", "llm_config") } else { ("vision_config", "text_config") };
         let vision: VisionConfig = serde_json::from_value(v[vision_key].clone()).map_err(|e| bad(format!("`{vision_key}`: {e}")))?;
         let mut llm: Qwen2Config = serde_json::from_value(v[llm_key].clone()).map_err(|e| bad(format!("`{llm_key}`: {e}")))?;
@@ -202,17 +214,45 @@ impl InternVl {
     pub fn forward(&self, input_ids: &Tensor, pixel_values: Option<&Tensor>) -> Result<(Tensor, Tensor)> {
         self.language_model.forward_embeds(&self.embed(input_ids, pixel_values)?)
     }
+
+    /// Batched decoding after prompts that contain images: `pixel_values` holds the tiles of every
+    /// prompt's `<IMG_CONTEXT>` runs, in prompt order; they are embedded into the prefill once, and
+    /// the KV cache carries them from there (as `Qwen2::generate`, stopping at `stop`).
+    pub fn generate(&self, prompts: &[Vec<i64>], pixel_values: Option<&Tensor>, max_new: usize, stop: i64, sampling: crate::qwen2::Sampling) -> Result<Vec<Vec<i64>>> {
+        self.language_model.generate_embedded(prompts, max_new, stop, sampling, &|ids| self.embed(ids, pixel_values))
+    }
 }
 
 impl crate::lora::LoraTargets for InternVl {
-    /// The LLM's linears, named as the PEFT wrapper of this flavour names them:
-    /// `language_model.model.layers.{i}...` (original) or `model.language_model.layers.{i}...` (HF).
+    /// Every linear, named as the PEFT wrapper of this flavour names it: the LLM's
+    /// (`language_model.model.layers.{i}...` original, `model.language_model.layers.{i}...` HF), then the
+    /// vision tower's and the projector's (`vision_model.encoder.layers.{i}.attn.proj`, `mlp.fc1`,
+    /// `attn.qkv` (fused), `mlp1.1`... original; `model.vision_tower.encoder.layer.{i}.attention.q_proj`,
+    /// `...projection_layer`, `model.multi_modal_projector.linear_1`... HF).
     fn linears_mut(&mut self) -> Vec<(String, &mut crate::nn::Linear)> {
-        let prefix = match self.layout {
-            Layout::Original => "language_model.model.",
-            Layout::HfHub | Layout::HfInMemory => "model.language_model.",
-        };
-        self.language_model.linears_under(prefix)
+        let hf = self.layout != Layout::Original;
+        let prefix = if hf { "model.language_model." } else { "language_model.model." };
+        let mut v = self.language_model.linears_under(prefix);
+        for (i, l) in self.vision_model.layers.iter_mut().enumerate() {
+            let a = &mut l.attn;
+            let p = if hf { format!("model.vision_tower.encoder.layer.{i}.attention") } else { format!("vision_model.encoder.layers.{i}.attn") };
+            match &mut a.qkv {
+                crate::intern_vit::Qkv::Fused(qkv) => v.push((format!("{p}.qkv"), qkv)),
+                crate::intern_vit::Qkv::Split { q, k, v: vp } => {
+                    v.push((format!("{p}.q_proj"), q));
+                    v.push((format!("{p}.k_proj"), k));
+                    v.push((format!("{p}.v_proj"), vp));
+                }
+            }
+            v.push((if hf { format!("{p}.projection_layer") } else { format!("{p}.proj") }, &mut a.proj));
+            let p = if hf { format!("model.vision_tower.encoder.layer.{i}.mlp") } else { format!("vision_model.encoder.layers.{i}.mlp") };
+            v.push((format!("{p}.fc1"), &mut l.fc1));
+            v.push((format!("{p}.fc2"), &mut l.fc2));
+        }
+        let (p1, p2) = if hf { ("model.multi_modal_projector.linear_1", "model.multi_modal_projector.linear_2") } else { ("mlp1.1", "mlp1.3") };
+        v.push((p1.into(), &mut self.mlp1.linear_1));
+        v.push((p2.into(), &mut self.mlp1.linear_2));
+        v
     }
 }
 
@@ -221,6 +261,63 @@ mod tests {
     use super::*;
 
     use crate::test_util::{fixture, rel_err};
+
+    /// Greedy decoding with images in the prefill (KV cache, batched with a shorter text-only prompt,
+    /// so left padding is exercised) equals re-running the whole forward (checked against
+    /// transformers above) and taking the argmax, token after token.
+    #[test]
+    fn greedy_generation_with_images_equals_full_forward() {
+        let (model, _) = InternVl::load(&fixture("internvl-300m-original"), Kind::Float, Device::Cpu).unwrap();
+        let r = Checkpoint::open(&fixture("internvl-300m-hub").join("reference.safetensors")).unwrap();
+        let ids: Vec<i64> = Vec::try_from(r.load("input_ids", Kind::Int64, Device::Cpu).unwrap().view([-1])).unwrap();
+        let px = r.load("pixel_values", Kind::Float, Device::Cpu).unwrap();
+        let text_only: Vec<i64> = vec![7, 8, 9, 10];
+        let got = tch::no_grad(|| model.generate(&[ids.clone(), text_only.clone()], Some(&px), 6, -1, crate::qwen2::Sampling::Greedy)).unwrap();
+        for (i, (prompt, pixels)) in [(ids, Some(&px)), (text_only, None)].into_iter().enumerate() {
+            let mut seq = prompt.clone();
+            for _ in 0..6 {
+                let t = Tensor::from_slice(&seq).view([1, -1]);
+                let (_, logits) = tch::no_grad(|| model.forward(&t, pixels)).unwrap();
+                seq.push(i64::try_from(logits.get(0).get(-1).argmax(0, false)).unwrap());
+            }
+            assert_eq!(got[i], seq[prompt.len()..], "prompt {i}");
+        }
+    }
+
+    /// In the original layout the vision tower's fused qkv, proj, fc1/fc2 and the projector take
+    /// adapters under the names of that module tree (the official InternVL fine-tuning targets
+    /// `attn.qkv`, `attn.proj`, `mlp.fc1`, `mlp.fc2`); an adapter on the fused qkv is one A and one B
+    /// over all three projections, and saved + loaded it gives the same output.
+    #[test]
+    fn original_layout_vision_lora() {
+        use crate::lora::{apply, load_peft, save_peft, LoraConfig, LoraTargets, Targets};
+        let dir = fixture("internvl-300m-original");
+        let (mut m, _) = InternVl::load(&dir, Kind::Float, Device::Cpu).unwrap();
+        let cfg = LoraConfig { r: 2, lora_alpha: 4.0, lora_dropout: 0.0, use_rslora: false, target_modules: Targets::Names(vec!["attn.qkv".into(), "attn.proj".into(), "fc1".into(), "mlp1.1".into()]) };
+        let got = apply(&mut m, &cfg, 0).unwrap();
+        assert_eq!(got, ["vision_model.encoder.layers.0.attn.qkv", "vision_model.encoder.layers.0.attn.proj", "vision_model.encoder.layers.0.mlp.fc1", "vision_model.encoder.layers.1.attn.qkv", "vision_model.encoder.layers.1.attn.proj", "vision_model.encoder.layers.1.mlp.fc1", "mlp1.1"]);
+        tch::manual_seed(9);
+        for (_, l) in m.linears_mut() {
+            if let Some(a) = l.lora.as_mut() {
+                assert_eq!(a.b.size()[0], l.weight.size()[0]);
+                a.b = Tensor::randn(a.b.size(), (Kind::Float, Device::Cpu)) * 0.2;
+            }
+        }
+        let px = Tensor::randn([1, 3, 448, 448], (Kind::Float, Device::Cpu));
+        let base = {
+            let (plain, _) = InternVl::load(&dir, Kind::Float, Device::Cpu).unwrap();
+            tch::no_grad(|| plain.image_embeddings(&px)).unwrap()
+        };
+        let adapted = tch::no_grad(|| m.image_embeddings(&px)).unwrap();
+        assert!(rel_err(&adapted, &base) > 1e-3, "the adapters change the image embeddings");
+        let out = std::env::temp_dir().join(format!("ogd-vision-lora-{}", std::process::id()));
+        save_peft(&mut m, &cfg, "tiny", &out).unwrap();
+        let (mut again, _) = InternVl::load(&dir, Kind::Float, Device::Cpu).unwrap();
+        load_peft(&mut again, &out).unwrap();
+        let reloaded = tch::no_grad(|| again.image_embeddings(&px)).unwrap();
+        assert!(rel_err(&reloaded, &adapted) < 1e-6);
+        let _ = std::fs::remove_dir_all(&out);
+    }
 
     /// Every layout and both vision styles against transformers' InternVLForConditionalGeneration (f32).
     #[test]

@@ -2,7 +2,12 @@
 //! backward recomputes one layer at a time with grad and pushes the incoming gradient through it with
 //! `(y * g).sum().backward()` (tch seeds backward with ones, so a non-scalar output is weighted by `g`).
 //! Parameter gradients (LoRA's) accumulate as in a plain backward; peak activation memory is one layer's.
-//! The parallel crate drives the same loop, fetching and releasing each layer's weights around it.
+//!
+//! Where the weights of a layer live between its uses is a [`LayerStore`]'s business: [`Resident`]
+//! (all on the device), or the parallel crate's stores (pinned host memory for CPU offload, ZeRO-3
+//! shards gathered on use). The loop calls `fetch(i)` before layer i runs, in forward and in the
+//! backward recompute, and `release(i)` after; stores swap the data of the layer's weight tensors in
+//! place, so the model code never knows. Checkpointing, offload and ZeRO-3 are one loop.
 
 use tch::Tensor;
 
@@ -15,6 +20,34 @@ pub trait LayerStack {
     fn context(&self, x: &Tensor) -> Result<Self::Ctx>;
     fn num_layers(&self) -> usize;
     fn layer(&self, i: usize, x: &Tensor, ctx: &Self::Ctx) -> Result<Tensor>;
+    /// The frozen weights of layer i, as handles sharing the model's tensors (shallow clones): what
+    /// a store moves. LoRA adapters are not among them (they stay resident and trainable).
+    fn layer_weights(&self, i: usize) -> Vec<(String, Tensor)>;
+}
+
+/// Where layer weights live between uses.
+pub trait LayerStore {
+    /// Make layer i's weights usable on the compute device. A store may start fetching i+1 here.
+    fn fetch(&mut self, i: usize) -> Result<()>;
+    /// Layer i is done for now; its weights may leave the device.
+    fn release(&mut self, i: usize) -> Result<()>;
+    /// Whether `fetch` is a collective over ranks (ZeRO-3's gather): then every rank must run the
+    /// same number of layer passes.
+    fn collective(&self) -> bool {
+        false
+    }
+}
+
+/// Every weight stays where it was loaded (a single GPU that holds the model, or CPU).
+pub struct Resident;
+
+impl LayerStore for Resident {
+    fn fetch(&mut self, _: usize) -> Result<()> {
+        Ok(())
+    }
+    fn release(&mut self, _: usize) -> Result<()> {
+        Ok(())
+    }
 }
 
 /// What forward kept for backward.
@@ -24,30 +57,61 @@ pub struct Saved<C> {
     pub ctx: C,
 }
 
+/// Bytes of the frozen layer weights of `stack`, as its layers hold them now.
+pub fn weight_bytes<S: LayerStack>(stack: &S) -> u64 {
+    (0..stack.num_layers()).flat_map(|i| stack.layer_weights(i)).map(|(_, t)| (t.numel() * t.kind().elt_size_in_bytes()) as u64).sum()
+}
+
+/// The one layer loop: layer i's weights fetched from `store`, `f(i, h)` run under layer i's dropout
+/// key, the weights released. Layer i runs under its own dropout key
+/// (the caller's scope folded with i), so the backward recompute replays the forward's LoRA dropout
+/// masks. Every pass over a decoder goes through here: the checkpointed
+/// [`forward`] and [`backward`], a plain pass with a graph ([`run`]), and cached generation.
+pub fn sweep(store: &mut (impl LayerStore + ?Sized), layers: std::ops::Range<usize>, reverse: bool, x: Tensor, mut f: impl FnMut(usize, &Tensor) -> Result<Tensor>) -> Result<Tensor> {
+    let order: Box<dyn Iterator<Item = usize>> = if reverse { Box::new(layers.rev()) } else { Box::new(layers) };
+    let key = crate::lora::current_dropout_key();
+    let mut h = x;
+    for i in order {
+        store.fetch(i)?;
+        h = match key {
+            Some(k) => crate::lora::dropout_scope(k.fold(i as u64), || f(i, &h))?,
+            None => f(i, &h)?,
+        };
+        store.release(i)?;
+    }
+    Ok(h)
+}
+
+/// All layers with one autograd graph (no checkpointing): inference, and the reference the
+/// checkpointed loop is tested against.
+pub fn run<S: LayerStack>(stack: &S, store: &mut (impl LayerStore + ?Sized), x: &Tensor) -> Result<Tensor> {
+    let ctx = stack.context(x)?;
+    sweep(store, 0..stack.num_layers(), false, x.shallow_clone(), |i, h| stack.layer(i, h, &ctx))
+}
+
 /// Run all layers without building a graph. Returns the output as a leaf that requires grad (attach
 /// the head and the loss to it) and what backward needs.
-pub fn forward<S: LayerStack>(stack: &S, x: &Tensor) -> Result<(Tensor, Saved<S::Ctx>)> {
+pub fn forward<S: LayerStack>(stack: &S, store: &mut (impl LayerStore + ?Sized), x: &Tensor) -> Result<(Tensor, Saved<S::Ctx>)> {
     let ctx = stack.context(x)?;
     let mut inputs = Vec::with_capacity(stack.num_layers());
-    let mut h = x.f_detach()?;
-    for i in 0..stack.num_layers() {
+    let h = sweep(store, 0..stack.num_layers(), false, x.f_detach()?, |i, h| {
         inputs.push(h.shallow_clone());
-        h = tch::no_grad(|| stack.layer(i, &h, &ctx))?;
-    }
+        tch::no_grad(|| stack.layer(i, h, &ctx))
+    })?;
     Ok((h.f_detach()?.set_requires_grad(true), Saved { inputs, ctx }))
 }
 
 /// Backward through all layers from `grad_out` (the gradient at the output), last layer first. Returns
 /// the gradient at the input of layer 0.
-pub fn backward<S: LayerStack>(stack: &S, saved: &Saved<S::Ctx>, grad_out: &Tensor) -> Result<Tensor> {
-    let mut g = grad_out.f_detach()?;
-    for i in (0..stack.num_layers()).rev() {
+pub fn backward<S: LayerStack>(stack: &S, store: &mut (impl LayerStore + ?Sized), saved: &Saved<S::Ctx>, grad_out: &Tensor) -> Result<Tensor> {
+    // Here the value carried from layer to layer is the gradient; the layer's graph is gone after its
+    // backward, so `sweep` releasing its weights right after is safe.
+    sweep(store, 0..stack.num_layers(), true, grad_out.f_detach()?, |i, g| {
         let x = saved.inputs[i].f_detach()?.set_requires_grad(true);
         let y = stack.layer(i, &x, &saved.ctx)?;
-        (y * &g).f_sum(g.kind())?.backward();
-        g = x.grad().f_detach()?;
-    }
-    Ok(g)
+        (y * g).f_sum(g.kind())?.backward();
+        Ok(x.grad().f_detach()?)
+    })
 }
 
 impl LayerStack for crate::qwen2::Qwen2 {
@@ -64,6 +128,10 @@ impl LayerStack for crate::qwen2::Qwen2 {
     fn layer(&self, i: usize, x: &Tensor, rope: &Self::Ctx) -> Result<Tensor> {
         self.layers[i].forward(x, rope)
     }
+
+    fn layer_weights(&self, i: usize) -> Vec<(String, Tensor)> {
+        self.layers[i].weights()
+    }
 }
 
 #[cfg(test)]
@@ -77,15 +145,22 @@ mod tests {
     use std::sync::Arc;
     use tch::{Device, Kind};
 
-    /// LoRA gradients through the checkpointed loop equal those of a plain backward.
+    /// LoRA gradients through the checkpointed loop equal those of a plain backward, with LoRA dropout
+    /// off and on (the recompute replays the forward's masks).
     #[test]
     fn checkpointed_gradients_equal_plain_backward() {
+        checkpointed_vs_plain(0.0);
+        checkpointed_vs_plain(0.3);
+    }
+
+    fn checkpointed_vs_plain(dropout: f64) {
         let dir = fixture("qwen2-tiny");
         let cfg = Qwen2Config::from_file(&dir.join("config.json")).unwrap();
         let ckpt = Arc::new(Checkpoint::open(&dir.join("model.safetensors")).unwrap());
         let mut m = Qwen2::new(&Weights::new(Source::Checkpoint(ckpt), Kind::Float, Device::Cpu), &cfg).unwrap();
-        let lcfg = LoraConfig { r: 4, lora_alpha: 8.0, lora_dropout: 0.0, use_rslora: false, target_modules: Targets::Names(vec!["q_proj".into(), "down_proj".into()]) };
+        let lcfg = LoraConfig { r: 4, lora_alpha: 8.0, lora_dropout: dropout, use_rslora: false, target_modules: Targets::Names(vec!["q_proj".into(), "down_proj".into()]) };
         apply(&mut m, &lcfg, 1).unwrap();
+        let key = ogd_ops::rng::Key::new(5);
         // Non-zero B so that A's gradient is non-zero too.
         for (_, l) in m.linears_mut() {
             if let Some(a) = l.lora.as_mut() {
@@ -106,24 +181,34 @@ mod tests {
             }
         };
         // Plain.
-        let (_, logits) = m.forward(&ids).unwrap();
+        let (_, logits) = crate::lora::dropout_scope(key, || m.forward(&ids)).unwrap();
         (logits * &weights).sum(Kind::Float).backward();
         let plain = grads(&mut m);
         zero(&mut m);
         // Checkpointed: layers without a graph, head with one, then layer by layer backward.
         let embeds = m.embed(&ids).unwrap();
-        let (out, saved) = forward(&m, &embeds).unwrap();
+        let (out, saved) = crate::lora::dropout_scope(key, || forward(&m, &mut Resident, &embeds)).unwrap();
         assert_eq!(saved.inputs.len(), 3);
         let (_, logits) = m.head(&out).unwrap();
         (logits * &weights).sum(Kind::Float).backward();
-        let g0 = backward(&m, &saved, &out.grad()).unwrap();
+        let g0 = crate::lora::dropout_scope(key, || backward(&m, &mut Resident, &saved, &out.grad())).unwrap();
         assert_eq!(g0.size(), embeds.size());
         let ckpt = grads(&mut m);
         assert_eq!(plain.len(), ckpt.len());
         for (p, c) in plain.iter().zip(&ckpt) {
             assert!(f64::try_from(p.abs().max()).unwrap() > 0.0);
             let e = rel_err(c, p);
-            assert!(e < 1e-5, "checkpointed gradient differs: {e:.2e}");
+            assert!(e < 1e-5, "dropout {dropout}: checkpointed gradient differs: {e:.2e}");
+        }
+        if dropout > 0.0 {
+            // The masks are really drawn: another key gives other gradients, and no key is an error.
+            zero(&mut m);
+            let (_, logits) = crate::lora::dropout_scope(key.fold(1), || m.forward(&ids)).unwrap();
+            (logits * &weights).sum(Kind::Float).backward();
+            let other = grads(&mut m);
+            assert!(rel_err(&other[0], &plain[0]) > 1e-3, "another dropout key changes the gradient");
+            let e = m.forward(&ids).err().expect("dropout without a scope is refused").to_string();
+            assert!(e.contains("dropout scope"), "{e}");
         }
     }
 }

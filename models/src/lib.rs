@@ -1,9 +1,10 @@
 //! ogd-models: the networks of the paper as plain tch module trees loaded by Hugging Face key names.
 //!
-//! [`qwen2`]: the Qwen2 decoder (GQA, RoPE, RMSNorm, q/k/v bias) whose layers run one by one behind
-//! [`qwen2::Qwen2::layer`], so the parallel crate can drive them (fetch a layer's weights, run it,
-//! release them). InternViT, the projector, their InternVL composition, LoRA in PEFT's format and the
-//! RealNum decoder come next. Model files hold only the math: sharding, offload and checkpointing are
+//! [`qwen2`]: the Qwen2 decoder (GQA, RoPE, RMSNorm, q/k/v bias) whose layers [`layer_loop`] runs one
+//! by one, so the parallel crate can drive them (fetch a layer's weights, run it, release them);
+//! [`intern_vit`] and [`internvl`]: the vision tower, the projector and their composition; [`lora`]:
+//! adapters in PEFT's format; [`realnum`]: the RealNum-Decoder (state CNN, action query, waypoint GRU)
+//! over an InternVL backbone. Model files hold only the math: sharding, offload and checkpointing are
 //! applied from outside.
 
 pub mod intern_vit;
@@ -12,6 +13,7 @@ pub mod layer_loop;
 pub mod lora;
 pub mod nn;
 pub mod qwen2;
+pub mod realnum;
 
 #[cfg(test)]
 pub(crate) mod test_util {
@@ -36,6 +38,9 @@ pub enum ModelError {
     Checkpoint(#[from] ogd_checkpoints::CheckpointError),
     #[error(transparent)]
     Torch(#[from] tch::TchError),
+    /// A layer store (offload, ZeRO-3) could not fetch or release a layer.
+    #[error("layer store, layer {layer}: {message}")]
+    Store { layer: usize, message: String },
 }
 
 pub type Result<T, E = ModelError> = std::result::Result<T, E>;

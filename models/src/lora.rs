@@ -11,6 +11,7 @@ use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 
 use ogd_checkpoints::safetensors::{save, Checkpoint};
+use ogd_ops::rng::Key;
 use serde::{Deserialize, Serialize};
 use tch::Tensor;
 
@@ -29,14 +30,51 @@ pub struct Lora {
     pub training: bool,
     /// Whether `scaling * B A` is currently added into the layer's weight.
     pub merged: bool,
+    /// This adapter's dropout stream under the current [`dropout_scope`]: its module path, hashed.
+    pub stream: Key,
 }
 
 impl Lora {
+    pub fn new(a: Tensor, b: Tensor, cfg: &LoraConfig, path: &str, training: bool) -> Lora {
+        Lora { a, b, scaling: cfg.scaling(), dropout: cfg.lora_dropout, training, merged: false, stream: Key(0).fold_str(path) }
+    }
+
     /// scaling * B(A(dropout(x))).
     pub fn delta(&self, x: &Tensor) -> Result<Tensor> {
-        let x = if self.training && self.dropout > 0.0 { x.f_dropout(self.dropout, true)? } else { x.shallow_clone() };
+        let x = if self.training && self.dropout > 0.0 {
+            // The mask is a function of (scope key, adapter): the layer loop's recompute in backward
+            // runs under the same key and so replays the forward's mask exactly.
+            let scope = DROPOUT_KEY.with(|k| k.get()).ok_or_else(|| ModelError::Input("LoRA dropout is on but no dropout scope is set: run training through lora::dropout_scope (the layer loop sets one per layer)".into()))?;
+            ogd_ops::rng::dropout(x, self.dropout, Key(scope.0 ^ self.stream.0))?
+        } else {
+            x.shallow_clone()
+        };
         Ok(x.f_linear::<Tensor>(&self.a, None)?.f_linear::<Tensor>(&self.b, None)? * self.scaling)
     }
+}
+
+thread_local! {
+    static DROPOUT_KEY: std::cell::Cell<Option<Key>> = const { std::cell::Cell::new(None) };
+}
+
+/// Run `f` with LoRA dropout masks drawn from `key` (combined with each adapter's stream). A trainer
+/// opens one scope per micro-batch (key = seed, step, micro-batch); the layer loop folds in the layer
+/// index for each layer pass, in forward and in the backward recompute alike.
+pub fn dropout_scope<R>(key: Key, f: impl FnOnce() -> R) -> R {
+    let prev = DROPOUT_KEY.with(|k| k.replace(Some(key)));
+    struct Restore(Option<Key>);
+    impl Drop for Restore {
+        fn drop(&mut self) {
+            DROPOUT_KEY.with(|k| k.set(self.0));
+        }
+    }
+    let _restore = Restore(prev);
+    f()
+}
+
+/// The scope key in force, if any (the layer loop derives per-layer keys from it).
+pub fn current_dropout_key() -> Option<Key> {
+    DROPOUT_KEY.with(|k| k.get())
 }
 
 /// Target modules: PEFT's `target_modules`, a list of names or one regex.
@@ -84,8 +122,8 @@ pub trait LoraTargets {
 
 /// Put fresh adapters (A Kaiming-uniform as nn.Linear initialises, B zero: a no-op until trained) on
 /// every matching linear. Returns the adapted paths; no match at all is an error.
+/// A is keyed by (seed, module path): the same seed gives the same adapters whatever the order.
 pub fn apply(model: &mut impl LoraTargets, cfg: &LoraConfig, seed: i64) -> Result<Vec<String>> {
-    tch::manual_seed(seed);
     let mut adapted = Vec::new();
     for (path, lin) in model.linears_mut() {
         if !cfg.target_modules.matches(&path)? {
@@ -94,9 +132,9 @@ pub fn apply(model: &mut impl LoraTargets, cfg: &LoraConfig, seed: i64) -> Resul
         let (out, inp) = (lin.weight.size()[0], lin.weight.size()[1]);
         let opts = (lin.weight.kind(), lin.weight.device());
         let bound = 1.0 / (inp as f64).sqrt(); // kaiming_uniform(a = sqrt(5)) on [r, in]
-        let a = (Tensor::f_rand([cfg.r, inp], opts)? * (2.0 * bound) - bound).set_requires_grad(true);
+        let a = ogd_ops::rng::uniform_range(Key::new(seed as u64).fold_str(&path), &[cfg.r, inp], -bound, bound, opts.0, opts.1)?.set_requires_grad(true);
         let b = Tensor::f_zeros([out, cfg.r], opts)?.set_requires_grad(true);
-        lin.lora = Some(Lora { a, b, scaling: cfg.scaling(), dropout: cfg.lora_dropout, training: true, merged: false });
+        lin.lora = Some(Lora::new(a, b, cfg, &path, true));
         adapted.push(path);
     }
     if adapted.is_empty() {
@@ -129,6 +167,19 @@ pub fn set_training(model: &mut impl LoraTargets, training: bool) {
             l.training = training;
         }
     }
+}
+
+/// The trainable tensors (A and B of every unmerged adapter), by PEFT-style path, as handles sharing
+/// the model's tensors: what the optimizer updates and what gradients are read from.
+pub fn parameters(model: &mut impl LoraTargets) -> Vec<(String, Tensor)> {
+    let mut out = Vec::new();
+    for (path, lin) in model.linears_mut() {
+        if let Some(l) = lin.lora.as_ref() {
+            out.push((format!("{path}.lora_A.weight"), l.a.shallow_clone()));
+            out.push((format!("{path}.lora_B.weight"), l.b.shallow_clone()));
+        }
+    }
+    out
 }
 
 const PREFIX: &str = "base_model.model.";
@@ -218,7 +269,7 @@ pub fn load_peft(model: &mut impl LoraTargets, dir: &Path) -> Result<LoraConfig>
         if a_t.size() != [cfg.r, inp] || b_t.size() != [out, cfg.r] {
             return Err(ModelError::Input(format!("adapter `{path}`: A {:?} and B {:?}, expected [{}, {inp}] and [{out}, {}]", a_t.size(), b_t.size(), cfg.r, cfg.r)));
         }
-        lin.lora = Some(Lora { a: a_t, b: b_t, scaling: cfg.scaling(), dropout: cfg.lora_dropout, training: false, merged: false });
+        lin.lora = Some(Lora::new(a_t, b_t, &cfg, path, false));
     }
     Ok(cfg)
 }

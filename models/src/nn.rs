@@ -46,6 +46,6 @@ impl RmsNorm {
         let xf = x.f_to_kind(Kind::Float)?;
         let var = xf.f_square()?.f_mean_dim([-1i64].as_slice(), true, Kind::Float)?;
         let normed = (xf * (var + self.eps).f_rsqrt()?).f_to_kind(kind)?;
-        Ok(&self.weight * normed)
+        Ok(self.weight.f_mul(&normed)?)
     }
 }

@@ -229,6 +229,25 @@ impl DecoderLayer {
         })
     }
 
+    /// The frozen weights (norms, linear weights and biases) by name under the layer, as handles
+    /// sharing this layer's tensors.
+    pub fn weights(&self) -> Vec<(String, Tensor)> {
+        let a = &self.self_attn;
+        let m = &self.mlp;
+        let mut out = vec![
+            ("input_layernorm.weight".to_string(), self.input_layernorm.weight.shallow_clone()),
+            ("post_attention_layernorm.weight".to_string(), self.post_attention_layernorm.weight.shallow_clone()),
+        ];
+        let linears = [("self_attn.q_proj", &a.q_proj), ("self_attn.k_proj", &a.k_proj), ("self_attn.v_proj", &a.v_proj), ("self_attn.o_proj", &a.o_proj), ("mlp.gate_proj", &m.gate_proj), ("mlp.up_proj", &m.up_proj), ("mlp.down_proj", &m.down_proj)];
+        for (name, l) in linears {
+            out.push((format!("{name}.weight"), l.weight.shallow_clone()));
+            if let Some(b) = &l.bias {
+                out.push((format!("{name}.bias"), b.shallow_clone()));
+            }
+        }
+        out
+    }
+
     /// x [B, S, H] -> [B, S, H].
     pub fn forward(&self, x: &Tensor, rope: &Rope) -> Result<Tensor> {
         self.forward_cached(x, &Context { rope, mask: None }, None)
@@ -275,14 +294,14 @@ impl Qwen2 {
         Ok((h, logits))
     }
 
+    /// All decoder layers over embeddings [B, S, H], as one graph (no final norm).
+    pub fn body(&self, embeds: &Tensor) -> Result<Tensor> {
+        crate::layer_loop::run(self, &mut crate::layer_loop::Resident, embeds)
+    }
+
     /// The whole decoder over embeddings [B, S, H].
     pub fn forward_embeds(&self, embeds: &Tensor) -> Result<(Tensor, Tensor)> {
-        let rope = Rope::new(&self.cfg, embeds.size()[1], embeds.kind(), embeds.device())?;
-        let mut x = embeds.shallow_clone();
-        for layer in &self.layers {
-            x = layer.forward(&x, &rope)?;
-        }
-        self.head(&x)
+        self.head(&self.body(embeds)?)
     }
 
     pub fn forward(&self, input_ids: &Tensor) -> Result<(Tensor, Tensor)> {
@@ -293,6 +312,17 @@ impl Qwen2 {
     /// each sample's positions count its own tokens, and a KV cache makes every step one token long.
     /// Returns the new tokens of each prompt, the stop token included.
     pub fn generate(&self, prompts: &[Vec<i64>], max_new: usize, stop: i64, sampling: Sampling) -> Result<Vec<Vec<i64>>> {
+        self.generate_embedded(prompts, max_new, stop, sampling, &|ids| self.embed(ids))
+    }
+
+    /// [`Self::generate`] with the prompt embedded by `embed_prompt` (the left-padded ids [B, W] ->
+    /// [B, W, H]): how InternVL writes image embeddings into the prefill. Later steps embed tokens.
+    pub fn generate_embedded(&self, prompts: &[Vec<i64>], max_new: usize, stop: i64, sampling: Sampling, embed_prompt: &dyn Fn(&Tensor) -> Result<Tensor>) -> Result<Vec<Vec<i64>>> {
+        self.generate_with(&mut crate::layer_loop::Resident, prompts, max_new, stop, sampling, embed_prompt)
+    }
+
+    /// [`Self::generate_embedded`] with the layer weights served by `store` (offloaded or sharded).
+    pub fn generate_with(&self, store: &mut dyn crate::layer_loop::LayerStore, prompts: &[Vec<i64>], max_new: usize, stop: i64, sampling: Sampling, embed_prompt: &dyn Fn(&Tensor) -> Result<Tensor>) -> Result<Vec<Vec<i64>>> {
         let b = prompts.len() as i64;
         if b == 0 {
             return Ok(Vec::new());
@@ -316,8 +346,7 @@ impl Qwen2 {
         let mut out: Vec<Vec<i64>> = vec![Vec::new(); b as usize];
         let mut done = vec![false; b as usize];
         let mut past = 0i64;
-        let mut rng_step = 0u64;
-        for _ in 0..max_new {
+        for rng_step in 0..max_new as u64 {
             let s = input.size()[1];
             let total = past + s;
             // Attend to earlier real tokens; a pad query attends to itself (its output is unused).
@@ -328,13 +357,10 @@ impl Qwen2 {
             let max_pos = i64::try_from(positions.f_max()?)? + 1;
             let rope = Rope::at(&self.cfg, &positions, max_pos, self.embed_tokens.kind())?;
             let ctx = Context { rope: &rope, mask: Some(&mask) };
-            let mut x = self.embed(&input)?;
-            for (layer, c) in self.layers.iter().zip(cache.layers.iter_mut()) {
-                x = layer.forward_cached(&x, &ctx, Some(c))?;
-            }
+            let x = if past == 0 { embed_prompt(&input)? } else { self.embed(&input)? };
+            let x = crate::layer_loop::sweep(store, 0..self.layers.len(), false, x, |i, h| self.layers[i].forward_cached(h, &ctx, Some(&mut cache.layers[i])))?;
             let (_, logits) = self.head(&x.f_narrow(1, s - 1, 1)?)?;
             let next = sampling.pick(&logits.f_squeeze_dim(1)?, rng_step)?;
-            rng_step += 1;
             let next_v = Vec::<i64>::try_from(next.f_to_device(Device::Cpu)?)?;
             for (i, &t) in next_v.iter().enumerate() {
                 if !done[i] {
@@ -385,7 +411,8 @@ impl crate::lora::LoraTargets for Qwen2 {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Sampling {
     Greedy,
-    /// Softmax(logits / temperature) over the `top_k` most likely tokens (all when None), seeded.
+    /// Softmax(logits / temperature) over the `top_k` most likely tokens (all when None), seeded: the
+    /// same seed gives the same tokens.
     Sample { temperature: f64, top_k: Option<i64>, seed: u64 },
 }
 
@@ -401,8 +428,10 @@ impl Sampling {
                     let kth = vals.f_narrow(-1, vals.size()[1] - 1, 1)?;
                     l = l.f_masked_fill(&l.f_lt_tensor(&kth)?, f64::NEG_INFINITY)?;
                 }
-                tch::manual_seed((seed ^ step.wrapping_mul(0x9E37_79B9_7F4A_7C15)) as i64 & i64::MAX);
-                Ok(l.f_softmax(-1, Kind::Float)?.f_multinomial(1, false)?.f_squeeze_dim(-1)?)
+                // Gumbel-max: argmax(l + g) is a draw from softmax(l); g is keyed by (seed, step), so a
+                // seeded run repeats on any thread and device with no global generator.
+                let g = ogd_ops::rng::gumbel(ogd_ops::rng::Key::new(seed).fold(step), &l.size(), l.device())?;
+                Ok((l + g).f_argmax(-1, false)?)
             }
         }
     }

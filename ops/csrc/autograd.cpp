@@ -1,10 +1,12 @@
-// The one piece of C++ in ogd: what tch cannot do from Rust, a custom autograd function.
+// The one piece of C++ in ogd: what tch cannot do from Rust (a custom autograd function; the CUDA
+// allocator's memory counters).
 //
 // `ogd_attach_grad(input, value, grad)` returns a tensor equal to `value` (a loss already computed by our
 // kernel) whose backward gives `input` the gradient `grad * grad_output`, `grad` having been computed by
 // the same kernel. So a fused forward+backward kernel plugs into tch autograd without a surrogate op
 // that would read `input` again.
 #include <ATen/ATen.h>
+#include <c10/core/CachingDeviceAllocator.h>
 #include <torch/csrc/autograd/custom_function.h>
 
 #include <cstring>
@@ -37,5 +39,30 @@ extern "C" at::Tensor* ogd_attach_grad(at::Tensor* input, at::Tensor* value, at:
     } catch (const std::exception& e) {
         *error = strdup(e.what());
         return nullptr;
+    }
+}
+
+// The CUDA caching allocator's byte counters (what torch.cuda.memory_allocated / max_memory_allocated /
+// memory_reserved / max_memory_reserved report), through the device-generic allocator interface, so no
+// CUDA header is needed. out: [allocated, peak allocated, reserved, peak reserved]. Returns 0, or -1
+// with a malloc'ed message when CUDA's allocator is not there.
+extern "C" int ogd_cuda_memory_stats(int device, int reset_peak, int64_t* out, char** error) {
+    try {
+        *error = nullptr;
+        auto* alloc = c10::getDeviceAllocator(c10::DeviceType::CUDA);
+        auto idx = static_cast<c10::DeviceIndex>(device);
+        if (reset_peak) {
+            alloc->resetPeakStats(idx);
+        }
+        auto stats = alloc->getDeviceStats(idx);
+        const auto agg = static_cast<size_t>(c10::CachingAllocator::StatType::AGGREGATE);
+        out[0] = stats.allocated_bytes[agg].current;
+        out[1] = stats.allocated_bytes[agg].peak;
+        out[2] = stats.reserved_bytes[agg].current;
+        out[3] = stats.reserved_bytes[agg].peak;
+        return 0;
+    } catch (const std::exception& e) {
+        *error = strdup(e.what());
+        return -1;
     }
 }

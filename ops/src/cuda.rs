@@ -36,6 +36,29 @@ pub static KERNELS: &[KernelSource] = &[
     KernelSource { name: "rfs", source: include_str!("kernels/rfs.cu"), functions: &["rfs_f64"] },
 ];
 
+/// `src` compiled by NVRTC to PTX for the virtual architecture `compute_{major}{minor}`. NVRTC needs
+/// no GPU, so the tests compile every kernel on machines without one.
+pub fn compile(src: &KernelSource, (major, minor): (i32, i32)) -> Result<cudarc::nvrtc::Ptx> {
+    if !nvrtc_present() {
+        return Err(OpsError::CudaUnavailable("libnvrtc.so not found (put torch's nvidia/cu13/lib on LD_LIBRARY_PATH)".into()));
+    }
+    let opts = cudarc::nvrtc::CompileOptions {
+        options: vec![format!("--gpu-architecture=compute_{major}{minor}"), "--std=c++17".into()],
+        name: Some(format!("{}.cu", src.name)),
+        ..Default::default()
+    };
+    cudarc::nvrtc::compile_ptx_with_opts(full_source(src), opts).map_err(|e| OpsError::Compile { kernel: src.name, message: e.to_string() })
+}
+
+/// The RFS rules every kernel is compiled with: device functions over the generated constants.
+const RFS_RULES: &str = include_str!("kernels/rfs_rules.cuh");
+
+/// What NVRTC compiles for `src`: the metric's constants (generated from `rfs.rs`), the device rules,
+/// then the kernel, its line numbers kept for NVRTC's messages.
+pub fn full_source(src: &KernelSource) -> String {
+    format!("{}#line 1 \"rfs_rules.cuh\"\n{RFS_RULES}\n#line 1 \"{}.cu\"\n{}", crate::rfs::cuda_header(), src.name, src.source)
+}
+
 /// Whether the CUDA driver library can be loaded (cudarc would panic on first use otherwise).
 pub fn driver_present() -> bool {
     // SAFETY: only tries to dlopen the library.
@@ -112,6 +135,11 @@ impl Gpu {
         &self.stream
     }
 
+    /// The card's name as the driver reports it ("NVIDIA H100 80GB HBM3").
+    pub fn name(&self) -> Result<String> {
+        self.ctx.name().map_err(OpsError::driver("reading the device name"))
+    }
+
     pub fn ordinal(&self) -> usize {
         self.ctx.ordinal()
     }
@@ -124,20 +152,9 @@ impl Gpu {
                 Some(m) => m.clone(),
                 None => {
                     let src = KERNELS.iter().find(|k| k.name == kernel).ok_or(OpsError::UnknownKernel(kernel))?;
-                    let (major, minor) =
+                    let arch =
                         self.ctx.compute_capability().map_err(OpsError::driver("reading the compute capability"))?;
-                    if !nvrtc_present() {
-                        return Err(OpsError::CudaUnavailable(
-                            "libnvrtc.so not found (put torch's nvidia/cu13/lib on LD_LIBRARY_PATH)".into(),
-                        ));
-                    }
-                    let opts = cudarc::nvrtc::CompileOptions {
-                        options: vec![format!("--gpu-architecture=compute_{major}{minor}"), "--std=c++17".into()],
-                        name: Some(format!("{}.cu", src.name)),
-                        ..Default::default()
-                    };
-                    let ptx = cudarc::nvrtc::compile_ptx_with_opts(src.source, opts)
-                        .map_err(|e| OpsError::Compile { kernel, message: e.to_string() })?;
+                    let ptx = compile(src, arch)?;
                     let m = self.ctx.load_module(ptx).map_err(OpsError::driver("loading a compiled module"))?;
                     modules.insert(kernel, m.clone());
                     m
@@ -241,4 +258,65 @@ pub fn probe_fill(out: &mut Tensor, scale: f32, offset: f32) -> Result<()> {
     // alive (borrowed by `slice`) until the launch is queued on torch's stream.
     unsafe { launch.launch(LaunchConfig::for_num_elems(n as u32)) }.map_err(OpsError::driver("launching ogd_probe_fill"))?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// One source for the metric: the kernels take every RFS constant from the generated header, which
+    /// parses back to rfs.rs's values, and hold no copy of their own (no literal of the rules, no macro
+    /// or helper of the same job).
+    #[test]
+    fn kernels_take_the_rfs_rules_from_rfs_rs() {
+        use crate::rfs::*;
+        let header = cuda_header();
+        let get = |name: &str| -> f64 {
+            let line = header.lines().find(|l| l.starts_with(&format!("#define {name} "))).unwrap_or_else(|| panic!("no {name} in\n{header}"));
+            line.rsplit(' ').next().unwrap().parse().unwrap()
+        };
+        assert_eq!(get("RFS_STEPS"), STEPS as f64);
+        assert_eq!(get("RFS_RATERS"), RATERS as f64);
+        assert_eq!([get("RFS_HORIZON_3S"), get("RFS_HORIZON_5S")], HORIZONS.map(|h| h as f64));
+        assert_eq!([get("RFS_TAU_LAT_3S"), get("RFS_TAU_LAT_5S")], TAU_LAT);
+        assert_eq!([get("RFS_TAU_LNG_3S"), get("RFS_TAU_LNG_5S")], TAU_LNG);
+        assert_eq!(get("RFS_FLOOR"), FLOOR);
+        assert_eq!(get("RFS_SCORE_BASE"), SCORE_BASE);
+        assert_eq!([get("RFS_SPEED_LO"), get("RFS_SPEED_HI"), get("RFS_SCALE_MIN"), get("RFS_SCALE_MAX")], [SPEED_LO, SPEED_HI, SCALE_MIN, SCALE_MAX]);
+        // (1.0 also bounds the normalised distance, and 0.5 halves the horizon sum: not checked.)
+        let rules = [TAU_LAT[1], TAU_LNG[0], TAU_LNG[1], FLOOR, SCORE_BASE, SPEED_LO, SPEED_HI];
+        for k in KERNELS.iter().map(|k| (k.name, k.source)).chain([("rfs_rules.cuh", RFS_RULES)]) {
+            let code: String = k.1.lines().map(|l| l.split("//").next().unwrap()).collect::<Vec<_>>().join("\n");
+            for v in rules {
+                let lit = format!("{v:?}");
+                let hit = code.match_indices(&lit).any(|(i, _)| {
+                    let before = code[..i].chars().last().unwrap_or(' ');
+                    let after = code[i + lit.len()..].chars().next().unwrap_or(' ');
+                    !before.is_ascii_alphanumeric() && before != '.' && !after.is_ascii_digit()
+                });
+                assert!(!hit, "{}: literal {lit} of the metric; use the RFS_* macro from rfs.rs", k.0);
+            }
+            for own in ["#define STEPS 20", " speed_scale(double", "void heading"] {
+                assert!(!code.contains(own), "{}: its own `{own}`; rfs_rules.cuh has the one copy", k.0);
+            }
+        }
+        // A changed constant reaches the kernels: their full source carries the header.
+        assert!(KERNELS.iter().all(|k| full_source(k).starts_with(&header)));
+    }
+
+    /// Every shipped kernel compiles for the cards ogd targets (A100, H100, B200) and defines the
+    /// functions its callers load, checked where there is no GPU: NVRTC comes with torch's CUDA wheels.
+    #[test]
+    fn every_kernel_compiles_for_the_target_cards() {
+        assert!(nvrtc_present(), "libnvrtc.so not found: scripts/bootstrap.sh puts torch's nvidia/cu13/lib on LD_LIBRARY_PATH (source .ogd/env)");
+        for k in KERNELS {
+            for arch in [(8, 0), (9, 0), (10, 0)] {
+                let ptx = compile(k, arch).unwrap_or_else(|e| panic!("{}.cu for compute_{}{}: {e}", k.name, arch.0, arch.1)).to_src();
+                assert!(ptx.contains(&format!(".target sm_{}{}", arch.0, arch.1)), "{}.cu: PTX for another target", k.name);
+                for f in k.functions {
+                    assert!(ptx.contains(&format!(".entry {f}(")), "{}.cu for compute_{}{}: no kernel `{f}` in the PTX", k.name, arch.0, arch.1);
+                }
+            }
+        }
+    }
 }

@@ -69,8 +69,8 @@ fn grid_for(gpu: &Gpu, n: usize) -> Result<u32> {
 fn with_ticket<R>(ordinal: usize, f: impl FnOnce(&Tensor) -> Result<R>) -> Result<R> {
     static TICKETS: OnceLock<Mutex<HashMap<usize, Tensor>>> = OnceLock::new();
     let mut map = TICKETS.get_or_init(Default::default).lock().expect("ticket table poisoned");
-    if !map.contains_key(&ordinal) {
-        map.insert(ordinal, Tensor::f_zeros([1], (Kind::Int, Device::Cuda(ordinal)))?);
+    if let std::collections::hash_map::Entry::Vacant(e) = map.entry(ordinal) {
+        e.insert(Tensor::f_zeros([1], (Kind::Int, Device::Cuda(ordinal)))?);
     }
     f(&map[&ordinal])
 }

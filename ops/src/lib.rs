@@ -7,12 +7,18 @@
 //! [`kernels`] launches the kernels; `csrc/autograd.cpp` lets a kernel's gradient join tch autograd.
 //!
 //! - [`rfs`]: the Rater Feedback Score exactly as the official metric computes it, and ADE;
-//! - [`worst_axis`]: the paper's worst-axis waypoint loss.
+//! - [`worst_axis`]: the paper's worst-axis waypoint loss;
+//! - [`distill`]: the student's distillation loss (CE + top-k KL + embedding L2) in token chunks;
+//! - [`rng`]: counter-based random numbers (a pure function of a key: no global generator, replayable);
+//! - [`memory`]: GPU memory as PyTorch's allocator counts it (benchmarks, metrics).
 
 pub mod cuda;
+pub mod distill;
 mod error;
 pub mod kernels;
+pub mod memory;
 pub mod rfs;
+pub mod rng;
 pub mod worst_axis;
 
 pub use error::{OpsError, Result};

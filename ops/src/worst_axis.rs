@@ -169,7 +169,8 @@ pub(crate) fn check_shapes(pred: &Tensor, target: &Tensor, init_speed: &Tensor) 
 
 /// Speed scale s(v0) of each sample as a tensor op ([B] -> [B]).
 fn speed_scale_tch(v0: &Tensor) -> Result<Tensor> {
-    Ok(((v0 - 1.4) * (0.5 / (11.0 - 1.4)) + 0.5).f_clamp(0.5, 1.0)?)
+    use crate::rfs::{SCALE_MAX, SCALE_MIN, SPEED_HI, SPEED_LO};
+    Ok(((v0 - SPEED_LO) * ((SCALE_MAX - SCALE_MIN) / (SPEED_HI - SPEED_LO)) + SCALE_MIN).f_clamp(SCALE_MIN, SCALE_MAX)?)
 }
 
 /// Unit longitudinal vectors [B, 20, 2] of `target`'s local heading, with the exact-zero carry.
@@ -265,6 +266,7 @@ mod tests {
             let curve = 0.05 * rng.next();
             let mut tgt = [[0.0; 2]; STEPS];
             let (mut x, mut y, mut h) = (0.0, 0.0, 0.0f64);
+            #[allow(clippy::needless_range_loop)] // t is also the time step
             for t in 0..STEPS {
                 // Every 5th sample stands still for its first steps: exercises the zero carry.
                 let v = if i % 5 == 0 && t < 4 { 0.0 } else { speed * 0.25 };

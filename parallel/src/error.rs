@@ -8,6 +8,8 @@ pub enum ParallelError {
     BadLayout { launcher: &'static str, rank: usize, world_size: usize },
     #[error("MPI: {0}")]
     Mpi(String),
+    #[error("ZeRO-3: {0}")]
+    Partition(String),
     #[error("NCCL {what}: {message}")]
     Nccl { what: &'static str, message: String },
     #[error(transparent)]

@@ -1,14 +1,19 @@
 //! ogd-parallel: how the ranks of a run find each other and exchange tensors.
 //!
 //! [`launch`] reads the rank layout from the launcher (mpirun, Slurm, torchrun, or none: one rank);
+//! [`data_parallel`] sums gradients over ranks (MPI for CPU tensors, NCCL for CUDA ones);
 //! [`mpi`] (cargo feature `mpi`) is the CPU transport for rank discovery, the NCCL id broadcast and CPU
-//! collectives; [`nccl`] all-reduces tch CUDA tensors through cudarc. ZeRO partitioning and CPU
-//! offload will drive the model's layer loop from here.
+//! collectives; [`nccl`] all-reduces tch CUDA tensors through cudarc. [`offload`] is a layer store for
+//! the model's layer loop (`ogd_models::layer_loop`) that keeps weights in host memory; [`zero3`] is
+//! the one that partitions them over the ranks and gathers each layer for its turn.
 
+pub mod data_parallel;
 pub mod launch;
 #[cfg(feature = "mpi")]
 pub mod mpi;
 pub mod nccl;
+pub mod offload;
+pub mod zero3;
 mod error;
 
 pub use error::{ParallelError, Result};

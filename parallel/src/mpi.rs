@@ -40,6 +40,19 @@ impl MpiGroup {
         self.world.process_at_rank(root as i32).broadcast_into(buf);
     }
 
+    /// In-place element-wise sum of `buf` over all ranks (gradient buffers on the CPU).
+    pub fn all_reduce_sum_f32(&self, buf: &mut [f32]) {
+        let send = buf.to_vec();
+        self.world.all_reduce_into(&send[..], buf, SystemOperation::sum());
+    }
+
+    /// Every rank's `send` (all of one length), concatenated in rank order, on every rank.
+    pub fn all_gather_bytes(&self, send: &[u8]) -> Vec<u8> {
+        let mut out = vec![0u8; send.len() * self.size()];
+        self.world.all_gather_into(send, &mut out[..]);
+        out
+    }
+
     /// Element-wise sum of `values` over all ranks, returned on every rank.
     pub fn all_reduce_sum(&self, values: &[f64]) -> Vec<f64> {
         let mut out = vec![0.0; values.len()];

@@ -79,6 +79,18 @@ impl NcclGroup {
         Ok(())
     }
 
+    /// Every rank's `src` (contiguous bytes on this group's GPU, one length everywhere) concatenated
+    /// in rank order into `dst`.
+    pub fn all_gather_bytes(&self, src: &Tensor, dst: &mut Tensor) -> Result<()> {
+        let send = TensorSlice::<u8>::new(&self.gpu, "all_gather input", src)?;
+        let mut recv = TensorSlice::<u8>::new(&self.gpu, "all_gather output", dst)?;
+        if send.len() * self.world_size() != recv.len() {
+            return Err(ParallelError::Nccl { what: "ncclAllGather", message: format!("input has {} bytes, output {} for {} ranks", send.len(), recv.len(), self.world_size()) });
+        }
+        self.comm.all_gather(&send, &mut recv).map_err(nccl_err("ncclAllGather"))?;
+        Ok(())
+    }
+
     /// Sum `t` over all ranks, in place. `t` must be a contiguous f32 tensor on this group's GPU.
     pub fn all_reduce_sum(&self, t: &mut Tensor) -> Result<()> {
         let mut buf = TensorSlice::<f32>::new(&self.gpu, "all_reduce buffer", t)?;

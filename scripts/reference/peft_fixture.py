@@ -1,9 +1,11 @@
 #!/usr/bin/env python3
-"""A PEFT LoRA adapter on the tiny Qwen2 (tests/fixtures/models/qwen2-tiny) and its logits, for ogd's
-LoRA tests; and `check DIR`: load an adapter that ogd saved into PEFT and print its logits' error.
+"""PEFT LoRA adapters and their logits, for ogd's LoRA tests: on the tiny Qwen2 (`make`), and on the
+tiny Hugging Face-layout InternVL with adapters in the vision tower and the projector too
+(`make-internvl`); and `check`: load an adapter that ogd saved into PEFT and compare logits.
 
     python3 scripts/reference/peft_fixture.py make
-    python3 scripts/reference/peft_fixture.py check ADAPTER_DIR OGD_LOGITS.safetensors
+    python3 scripts/reference/peft_fixture.py make-internvl
+    python3 scripts/reference/peft_fixture.py check ADAPTER_DIR OGD_LOGITS.safetensors [qwen2|internvl]
 """
 import pathlib
 import sys
@@ -38,10 +40,42 @@ def make():
     print(f"wrote {out}")
 
 
-def check(adapter, ogd_logits):
-    model = PeftModel.from_pretrained(base(), adapter).eval()
+INTERNVL = ROOT / "internvl-300m-hub"
+
+
+def internvl_base():
+    from transformers import InternVLForConditionalGeneration
+    return InternVLForConditionalGeneration.from_pretrained(INTERNVL, dtype=torch.float32, attn_implementation="eager").eval()
+
+
+def internvl_inputs():
+    r = load_file(str(INTERNVL / "reference.safetensors"))
+    return {"input_ids": r["input_ids"], "pixel_values": r["pixel_values"].float()}
+
+
+def make_internvl():
+    torch.manual_seed(6)
+    # "q_proj" matches the LLM's and the vision tower's q_proj, as PEFT resolves names.
+    cfg = LoraConfig(r=4, lora_alpha=8, lora_dropout=0.0, target_modules=["q_proj", "fc1", "projection_layer", "linear_1"],
+                     init_lora_weights=False)
+    model = get_peft_model(internvl_base(), cfg).eval()
+    out = ROOT / "internvl-300m-hub-lora"
+    model.save_pretrained(out)
     with torch.no_grad():
-        want = model(input_ids=inputs()).logits.float()
+        logits = model(**internvl_inputs()).logits.float().contiguous()
+    save_file({"logits": logits}, str(out / "reference.safetensors"))
+    print(f"wrote {out}")
+
+
+def check(adapter, ogd_logits, which="qwen2"):
+    if which == "internvl":
+        model = PeftModel.from_pretrained(internvl_base(), adapter).eval()
+        with torch.no_grad():
+            want = model(**internvl_inputs()).logits.float()
+    else:
+        model = PeftModel.from_pretrained(base(), adapter).eval()
+        with torch.no_grad():
+            want = model(input_ids=inputs()).logits.float()
     got = load_file(ogd_logits)["logits"]
     rel = ((got - want).norm() / want.norm()).item()
     print(f"PEFT loaded {adapter}; relative logits error against ogd: {rel:.3e}")
@@ -51,5 +85,7 @@ def check(adapter, ogd_logits):
 if __name__ == "__main__":
     if sys.argv[1] == "make":
         make()
+    elif sys.argv[1] == "make-internvl":
+        make_internvl()
     else:
-        check(sys.argv[2], sys.argv[3])
+        check(sys.argv[2], sys.argv[3], *sys.argv[4:5])

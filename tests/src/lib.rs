@@ -22,3 +22,9 @@ pub fn ogd(args: &[&str]) -> Command {
     c.args(args);
     c
 }
+
+/// The project's Python (the venv with torch, transformers and peft that scripts/bootstrap.sh makes),
+/// for the reference scripts.
+pub fn python() -> String {
+    std::env::var("OGD_PYTHON").unwrap_or_else(|_| concat!(env!("CARGO_MANIFEST_DIR"), "/../.venv/bin/python").to_string())
+}

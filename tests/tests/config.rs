@@ -38,3 +38,28 @@ fn bad_value_names_the_override() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("--set run.device=tpu") && err.contains("run.device") && err.contains("cuda"), "{err}");
 }
+
+#[test]
+fn zero_threads_is_refused_by_key() {
+    let out = ogd(&["config", "--set", "run.threads=0"]).output().unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("run.threads") && err.contains("at least 1"), "{err}");
+    let out = ogd(&["config", "--set", "run.threads=3"]).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let shown: toml::Table = String::from_utf8(out.stdout).unwrap().parse().unwrap();
+    assert_eq!(shown["run"]["threads"].as_integer(), Some(3));
+}
+
+#[test]
+fn the_decoder_job_reads_with_its_own_sections() {
+    let out = ogd(&["config", "--stage", "decoder", "--config", "jobs/decoder-tiny.toml", "--set", "loss.axes=\"path\""]).current_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/..")).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let cfg: toml::Table = String::from_utf8(out.stdout).unwrap().parse().unwrap();
+    assert_eq!(cfg["loss"]["axes"].as_str(), Some("path"));
+    assert_eq!(cfg["decoder"]["train_llm"].as_bool(), Some(true));
+    assert!(cfg.get("distill").is_none(), "the decoder job has no [distill]");
+    // A distillation key is not a decoder key.
+    let out = ogd(&["config", "--stage", "decoder", "--set", "distill.chunk_tokens=64"]).output().unwrap();
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("distill"), "{}", String::from_utf8_lossy(&out.stderr));
+}

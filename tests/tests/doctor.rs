@@ -27,11 +27,17 @@ fn cpu_checks_pass() {
 }
 
 #[test]
-fn gpu_mode_fails_without_a_gpu() {
+fn gpu_mode_passes_only_with_a_gpu() {
     let out = ogd(&["doctor", "--json", "--gpu"]).output().unwrap();
     let report: Value = serde_json::from_slice(&out.stdout).unwrap();
     if status(&report, "cuda-driver") == "OK" {
-        return; // this machine has a GPU; the GPU script checks that path
+        // A machine with a GPU checks the other side: every required GPU check passes.
+        eprintln!("doctor.rs: a CUDA driver is present, so --gpu must pass (not the no-GPU failure)");
+        assert!(out.status.success(), "--gpu failed on a machine with a driver: {report:#}");
+        for name in ["libtorch-cuda", "nvrtc-kernel", "cublas-matmul", "nccl", "zero3-nccl"] {
+            assert_eq!(status(&report, name), "OK", "{report:#}");
+        }
+        return;
     }
     assert!(!out.status.success(), "--gpu must fail when the driver is missing: {report:#}");
     let kernel = checks(&report).find(|c| c["name"] == "nvrtc-kernel").unwrap();
@@ -43,7 +49,7 @@ fn gpu_mode_fails_without_a_gpu() {
 fn table_names_every_check() {
     let out = ogd(&["doctor"]).output().unwrap();
     let text = String::from_utf8_lossy(&out.stdout);
-    for name in ["mpi", "libtorch", "cpu-matmul", "host", "cuda-driver", "libtorch-cuda", "nvrtc-kernel", "cublas-matmul", "nccl"] {
+    for name in ["mpi", "libtorch", "cpu-matmul", "host", "cuda-driver", "libtorch-cuda", "nvrtc-kernel", "cublas-matmul", "nccl", "zero3-nccl"] {
         assert!(text.lines().any(|l| l.split_whitespace().nth(1) == Some(name)), "no line for {name}:\n{text}");
     }
 }

@@ -74,9 +74,55 @@ fn peft_and_ogd_read_each_others_adapters() {
     save_peft(&mut m, &lcfg, base.to_str().unwrap(), &adapter).unwrap();
     let o = ogd(&["forward", "--model", base.to_str().unwrap(), "--adapter", adapter.to_str().unwrap(), "--input", reference.to_str().unwrap(), "--out", out.to_str().unwrap()]).output().unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let python = std::env::var("OGD_PYTHON").unwrap_or_else(|_| concat!(env!("CARGO_MANIFEST_DIR"), "/../.venv/bin/python").to_string());
+    let python = ogd_tests::python();
     let script = concat!(env!("CARGO_MANIFEST_DIR"), "/../scripts/reference/peft_fixture.py");
     let o = std::process::Command::new(&python).args([script, "check", adapter.to_str().unwrap(), out.to_str().unwrap()]).output()
         .unwrap_or_else(|e| panic!("{python}: {e} (scripts/bootstrap.sh makes the venv with transformers and peft)"));
     assert!(o.status.success(), "PEFT check failed:\n{}\n{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+}
+
+/// The same both ways on the Hugging Face-layout InternVL, with adapters in the vision tower (q_proj,
+/// projection_layer, fc1), the projector (linear_1) and the LLM (q_proj), as PEFT resolves the names.
+#[test]
+fn peft_and_ogd_read_each_others_internvl_adapters() {
+    use ogd_models::lora::{load_peft, save_peft, LoraTargets};
+    let models = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/models");
+    let base = models.join("internvl-300m-hub");
+    let lora = models.join("internvl-300m-hub-lora");
+    let reference = base.join("reference.safetensors");
+    let tmp = std::env::temp_dir().join(format!("ogd-peft-internvl-{}", std::process::id()));
+    std::fs::create_dir_all(&tmp).unwrap();
+    let out = tmp.join("logits.safetensors");
+    let forward = |adapter: &std::path::Path| {
+        let o = ogd(&["forward", "--model", base.to_str().unwrap(), "--adapter", adapter.to_str().unwrap(), "--input", reference.to_str().unwrap(), "--out", out.to_str().unwrap()]).output().unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    };
+    // PEFT -> ogd.
+    forward(&lora);
+    let rel = rel_err(&out, &lora.join("reference.safetensors"), "logits");
+    assert!(rel < 1e-5, "PEFT InternVL adapter through ogd: {rel:.2e}");
+    // The adapter changes the output (so the vision adapters are really applied).
+    assert!(rel_err(&out, &reference, "logits") > 1e-3);
+    // ogd -> PEFT.
+    let (mut m, _) = ogd_models::internvl::InternVl::load(&base, tch::Kind::Float, tch::Device::Cpu).unwrap();
+    let lcfg = load_peft(&mut m, &lora).unwrap();
+    let mut adapted = Vec::new();
+    for (path, lin) in m.linears_mut() {
+        if let Some(l) = lin.lora.as_mut() {
+            l.a = &l.a * -0.7 + 0.02;
+            l.b = &l.b * 1.3;
+            adapted.push(path);
+        }
+    }
+    assert_eq!(adapted.len(), 9, "{adapted:?}");
+    assert!(adapted.iter().any(|p| p.starts_with("model.vision_tower.")) && adapted.iter().any(|p| p.starts_with("model.multi_modal_projector.")));
+    let adapter = tmp.join("ogd-adapter");
+    save_peft(&mut m, &lcfg, base.to_str().unwrap(), &adapter).unwrap();
+    forward(&adapter);
+    let python = ogd_tests::python();
+    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/../scripts/reference/peft_fixture.py");
+    let o = std::process::Command::new(&python).args([script, "check", adapter.to_str().unwrap(), out.to_str().unwrap(), "internvl"]).output()
+        .unwrap_or_else(|e| panic!("{python}: {e} (scripts/bootstrap.sh makes the venv with transformers and peft)"));
+    assert!(o.status.success(), "PEFT check failed:\n{}\n{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+    let _ = std::fs::remove_dir_all(&tmp);
 }

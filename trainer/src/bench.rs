@@ -1,5 +1,8 @@
 //! `ogd bench ...`: GPU benchmarks, each beside its reference in the same process and on the same card.
 
+mod distill;
+mod model;
+
 use std::time::Instant;
 
 use anyhow::{ensure, Context};
@@ -13,6 +16,13 @@ use tch::{Device, Kind, Tensor};
 pub enum BenchCommand {
     /// Worst-axis loss (forward + backward) and RFS: our CUDA kernels against the tch composite.
     Loss(LossBenchArgs),
+    /// A Qwen2 decoder (default Qwen2.5-7B's) with LoRA: forward + backward through the checkpointed
+    /// layer loop, random bf16 weights; tokens/s, MFU and peak memory (compare: bench_model_hf.py).
+    Model(model::ModelBenchArgs),
+    /// One distillation step of an InternVL3-8B-shaped student (5 tiles + 400 text tokens, teacher
+    /// hidden 8192, LoRA r=16): checks the chunked loss in bf16, then tokens/s, MFU, peak memory
+    /// (compare: bench_distill_hf.py).
+    Distill(distill::DistillBenchArgs),
     /// Decode + 5-camera preprocessing throughput on one CPU core (frames/s), by stage.
     Data(DataBenchArgs),
 }
@@ -71,6 +81,8 @@ pub fn run(cmd: &BenchCommand) -> anyhow::Result<()> {
     match cmd {
         BenchCommand::Loss(a) => loss(a),
         BenchCommand::Data(a) => data(a),
+        BenchCommand::Model(a) => model::run(a),
+        BenchCommand::Distill(a) => distill::run(a),
     }
 }
 
@@ -93,6 +105,71 @@ fn time_ms(gpu: &Gpu, iters: usize, mut f: impl FnMut() -> anyhow::Result<()>) -
     }
     times.sort_by(|a, b| a.total_cmp(b));
     Ok(times[times.len() / 2])
+}
+
+/// What a training-step benchmark measured (`bench model`, `bench distill`), in the fields that
+/// scripts/reference/bench_table.py reads, the same as the PyTorch scripts write.
+struct StepReport<'a> {
+    name: &'a str,
+    layers: i64,
+    hidden: i64,
+    batch: i64,
+    seq: i64,
+    lora_r: i64,
+    trainable: i64,
+    /// Model FLOPs of one step (docs/benchmarks.md).
+    flops: f64,
+}
+
+/// Two warm-up steps, then `iters` synchronised ones under a fresh memory peak; prints the report
+/// (with `extra` fields) and writes it to `json`. On the CPU (`--device cpu`, a smoke test of the
+/// bench's code path and report) the card is "cpu" and the memory fields are null.
+fn time_steps(r: &StepReport, dev: Device, iters: usize, json: Option<&std::path::Path>, extra: serde_json::Value, mut step: impl FnMut() -> anyhow::Result<f64>) -> anyhow::Result<()> {
+    let sync = || {
+        if let Device::Cuda(d) = dev {
+            tch::Cuda::synchronize(d as i64);
+        }
+    };
+    let mut loss = 0.0;
+    for _ in 0..2 {
+        loss = step()?;
+    }
+    sync();
+    if let Device::Cuda(d) = dev {
+        ogd_ops::memory::reset_peak(d)?;
+    }
+    let mut times = Vec::new();
+    for _ in 0..iters.max(1) {
+        let t = Instant::now();
+        step()?;
+        sync();
+        times.push(t.elapsed().as_secs_f64());
+    }
+    let (mem, card) = match dev {
+        Device::Cuda(d) => (Some(ogd_ops::memory::cuda_memory(d)?), Gpu::get(d)?.name()?),
+        _ => (None, "cpu".to_string()),
+    };
+    times.sort_by(f64::total_cmp);
+    let median = times[times.len() / 2];
+    let tflops = r.flops / median / 1e12;
+    // Dense bf16 peak of H100/H200 SXM, for MFU.
+    let peak = (card.contains("H100") || card.contains("H200")).then_some(989.0);
+    let mut result = serde_json::json!({
+        "impl": r.name, "card": card, "layers": r.layers, "hidden": r.hidden, "batch": r.batch, "seq": r.seq,
+        "lora_r": r.lora_r, "trainable_params": r.trainable, "flops": r.flops,
+        "step_s": median, "tokens_per_s": (r.batch * r.seq) as f64 / median, "tflops": tflops,
+        "mfu": peak.map(|p| tflops / p),
+        "peak_allocated_gib": mem.map(|m| ogd_ops::memory::gib(m.peak_allocated)), "peak_reserved_gib": mem.map(|m| ogd_ops::memory::gib(m.peak_reserved)),
+        "loss": loss,
+    });
+    if let (Some(o), serde_json::Value::Object(e)) = (result.as_object_mut(), extra) {
+        o.extend(e);
+    }
+    println!("{result}");
+    if let Some(p) = json {
+        std::fs::write(p, result.to_string()).with_context(|| format!("writing {}", p.display()))?;
+    }
+    Ok(())
 }
 
 /// Random but driving-like batch on `dev`: targets integrate a random speed and curvature.
@@ -139,11 +216,12 @@ fn loss(a: &LossBenchArgs) -> anyhow::Result<()> {
         return Ok(());
     }
 
-    // Correctness first: kernel against the f64 CPU reference on fresh random batches, both dtypes.
+    // Correctness first: kernel against the f64 CPU reference on fresh random batches, both dtypes, from
+    // one frame (one block) to 1 M frames (many blocks, the last-block reduction).
     for (kind, tol) in [(Kind::Double, 1e-9), (Kind::Float, 1e-5)] {
-        for axes in [Axes::Ego, Axes::Path] {
+        for (axes, b) in [Axes::Ego, Axes::Path].into_iter().flat_map(|a| [1usize, 32, 4096, 1 << 20].map(|b| (a, b))) {
             let c = WorstAxisConfig { axes, ..cfg.clone() };
-            let (pred, target, v0) = batch(4099, kind, dev)?;
+            let (pred, target, v0) = batch(b, kind, dev)?;
             let (loss, grad) = kernels::worst_axis_cuda_raw(&c, &pred, &target, &v0)?;
             let p = worst_axis::tensor_to_trajectories(&pred)?;
             let t = worst_axis::tensor_to_trajectories(&target)?;
@@ -160,7 +238,7 @@ fn loss(a: &LossBenchArgs) -> anyhow::Result<()> {
             let ag = worst_axis::tensor_to_trajectories(&Tensor::f_run_backward(&[&l], &[&leaf], false, false)?[0])?;
             let aerr = ag.iter().flatten().flatten().zip(want_grad.iter().flatten().flatten()).fold(0f64, |m, (x, y)| m.max((x - y).abs())) / gmax;
             println!(
-                "check worst-axis {kind:?} {axes:?}: loss rel err {lerr:.2e}, grad max rel err {gerr:.2e}, through autograd {aerr:.2e} (tol {tol:e})"
+                "check worst-axis {kind:?} {axes:?} batch {b}: loss rel err {lerr:.2e}, grad max rel err {gerr:.2e}, through autograd {aerr:.2e} (tol {tol:e})"
             );
             ensure!(lerr <= tol && gerr <= tol && aerr <= tol, "kernel disagrees with the CPU reference");
         }

@@ -135,16 +135,19 @@ pub struct RunConfig {
     pub seed: u64,
     /// Where compute runs.
     pub device: DeviceChoice,
+    /// CPU threads for tensor math on each rank; none = this machine's cores shared among its ranks.
+    /// Always set explicitly (never left to MKL's dynamic choice): float sums depend on the thread
+    /// count, and a resume must compute in the order the run started with.
+    pub threads: Option<usize>,
 }
 
 impl Default for RunConfig {
     fn default() -> Self {
-        RunConfig { name: "run".into(), out_dir: "runs".into(), seed: 0, device: DeviceChoice::Auto }
+        RunConfig { name: "run".into(), out_dir: "runs".into(), seed: 0, device: DeviceChoice::Auto, threads: None }
     }
 }
 
 impl RunConfig {
-    #[allow(dead_code)] // the training stages open it
     pub fn dir(&self) -> PathBuf {
         self.out_dir.join(&self.name)
     }
@@ -232,7 +235,7 @@ impl ParallelConfig {
     /// Micro-batches per optimizer step on each rank, for `world_size` ranks.
     pub fn accumulation_steps(&self, world_size: u32) -> Result<u32, (String, String)> {
         let per_step = self.train_micro_batch_size_per_gpu * world_size;
-        if per_step == 0 || self.train_batch_size % per_step != 0 {
+        if per_step == 0 || !self.train_batch_size.is_multiple_of(per_step) {
             return Err((
                 "parallel.train_batch_size".into(),
                 format!(
@@ -337,6 +340,9 @@ impl Validate for JobConfig {
                 Err((key.to_string(), format!("{v}: expected a finite number > 0")))
             }
         };
+        if self.run.threads == Some(0) {
+            return Err(("run.threads".into(), "0: expected at least 1 (or leave it out for this machine's cores)".into()));
+        }
         positive("optimizer.lr", self.optimizer.lr)?;
         positive("optimizer.eps", self.optimizer.eps)?;
         for (i, b) in self.optimizer.betas.iter().enumerate() {
@@ -361,6 +367,306 @@ impl Validate for JobConfig {
         }
         // The world size is only known at launch; one rank must at least divide the batch.
         self.parallel.accumulation_steps(1).map(|_| ())
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// The distillation stage (sft, cache-teacher, distill share one job file).
+
+/// `[model]`: the student (or, in sft mode, the model being fine-tuned) and the teacher.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ModelConfig {
+    /// Student model folder (config.json + safetensors; tokenizer.json unless `tokenizer` is set).
+    pub student: PathBuf,
+    /// Teacher model folder, for cache-teacher.
+    pub teacher: Option<PathBuf>,
+    /// A PEFT adapter applied to the teacher (e.g. the one an sft run saved).
+    pub teacher_adapter: Option<PathBuf>,
+    /// tokenizer.json; default: the student folder's.
+    pub tokenizer: Option<PathBuf>,
+}
+
+impl Default for ModelConfig {
+    fn default() -> Self {
+        ModelConfig { student: "runs/tiny/student-init".into(), teacher: None, teacher_adapter: None, tokenizer: None }
+    }
+}
+
+/// The seven linears of every LLM layer and nothing in the vision tower, in both InternVL layouts
+/// (`language_model.model.layers...`, `model.language_model.layers...`): the paper's student. Plain
+/// names such as "q_proj" would also match the vision tower's q_proj in the Hugging Face layout, as
+/// in PEFT.
+pub const LLM_LINEARS: &str = r".*language_model.*\.(q_proj|k_proj|v_proj|o_proj|gate_proj|up_proj|down_proj)";
+
+/// `[lora]`: PEFT's LoraConfig fields.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LoraSection {
+    pub r: i64,
+    pub alpha: f64,
+    pub dropout: f64,
+    pub use_rslora: bool,
+    /// Names (`["q_proj", "v_proj"]`) or one regex string, as PEFT's target_modules.
+    pub target_modules: ogd_models::lora::Targets,
+}
+
+impl Default for LoraSection {
+    fn default() -> Self {
+        LoraSection { r: 16, alpha: 32.0, dropout: 0.05, use_rslora: false, target_modules: ogd_models::lora::Targets::Regex(LLM_LINEARS.into()) }
+    }
+}
+
+/// `[data]`: the reasoning set and how frames become inputs.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DataSection {
+    /// The reasoning set (JSON lines from `ogd data reflect`); frames are read from the shards it names.
+    pub reasoning: PathBuf,
+    /// Share of frames held out for evaluation, chosen by a hash of the frame name (stable).
+    pub eval_fraction: f64,
+    /// Cameras in prompt order.
+    pub cameras: Vec<String>,
+    /// InternVL dynamic tiling instead of one 448 tile per camera.
+    pub dynamic_tiles: bool,
+    pub max_tiles: u32,
+    /// Samples prepared ahead by the loader thread.
+    pub prefetch: usize,
+}
+
+impl Default for DataSection {
+    fn default() -> Self {
+        DataSection {
+            reasoning: "runs/tiny/reasoning.jsonl".into(),
+            eval_fraction: 0.1,
+            cameras: ["FRONT", "FRONT_LEFT", "FRONT_RIGHT", "SIDE_LEFT", "SIDE_RIGHT"].iter().map(|s| s.to_string()).collect(),
+            dynamic_tiles: false,
+            max_tiles: 12,
+            prefetch: 4,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum TrainMode {
+    /// Hard labels from the reasoning set, no teacher (to train a tiny teacher first).
+    Sft,
+    /// Against the teacher cache.
+    Distill,
+}
+
+/// `[distill]`: the loss and the loop's cadence.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DistillSection {
+    pub mode: TrainMode,
+    /// The teacher cache (written by cache-teacher, read by distill).
+    pub cache: PathBuf,
+    pub weights: ogd_ops::distill::DistillWeights,
+    /// Tokens per logits chunk.
+    pub chunk_tokens: i64,
+    /// Keep only layer inputs and recompute each layer in backward (false: keep every activation,
+    /// faster when they fit).
+    pub checkpoint_activations: bool,
+    /// Evaluate on the held-out frames every N optimizer steps (0: only at the end).
+    pub eval_every: u64,
+    /// Save a resumable checkpoint every N optimizer steps (0: only at the end).
+    pub save_every: u64,
+    /// Held-out frames whose greedy reasoning is compared with the reference at the end (0: none).
+    pub generate_eval: usize,
+    pub max_new_tokens: usize,
+}
+
+impl Default for DistillSection {
+    fn default() -> Self {
+        DistillSection {
+            mode: TrainMode::Distill,
+            cache: "runs/tiny/teacher-cache".into(),
+            weights: Default::default(),
+            chunk_tokens: 1024,
+            checkpoint_activations: true,
+            eval_every: 0,
+            save_every: 0,
+            generate_eval: 0,
+            max_new_tokens: 256,
+        }
+    }
+}
+
+/// `[cache]`: what cache-teacher stores.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CacheSection {
+    pub hidden_dtype: ogd_data::teacher_cache::HiddenDtype,
+    /// Top-k logits per token (0: none; the KL term needs them).
+    pub top_k: i64,
+    /// Tokens per shard (about 5 MB per 300 tokens at hidden 8192 in bf16).
+    pub shard_tokens: i64,
+}
+
+impl Default for CacheSection {
+    fn default() -> Self {
+        CacheSection { hidden_dtype: Default::default(), top_k: 0, shard_tokens: 65_536 }
+    }
+}
+
+/// A distillation job file: the shared sections and the stage's own.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DistillJob {
+    pub run: RunConfig,
+    pub optimizer: OptimizerConfig,
+    pub schedule: ScheduleConfig,
+    pub parallel: ParallelConfig,
+    pub model: ModelConfig,
+    pub lora: LoraSection,
+    pub data: DataSection,
+    pub distill: DistillSection,
+    pub cache: CacheSection,
+}
+
+impl DistillJob {
+    /// The shared sections, for their checks.
+    pub fn job(&self) -> JobConfig {
+        JobConfig { run: self.run.clone(), optimizer: self.optimizer.clone(), schedule: self.schedule.clone(), parallel: self.parallel.clone() }
+    }
+}
+
+impl Validate for DistillJob {
+    fn validate(&self) -> Result<(), (String, String)> {
+        self.job().validate()?;
+        if self.lora.r < 1 {
+            return Err(("lora.r".into(), format!("{}: expected at least 1", self.lora.r)));
+        }
+        if !(0.0..1.0).contains(&self.lora.dropout) {
+            return Err(("lora.dropout".into(), format!("{}: expected a number in [0, 1)", self.lora.dropout)));
+        }
+        if !(0.0..1.0).contains(&self.data.eval_fraction) {
+            return Err(("data.eval_fraction".into(), format!("{}: expected a number in [0, 1)", self.data.eval_fraction)));
+        }
+        for (i, c) in self.data.cameras.iter().enumerate() {
+            if ogd_data::frame::CameraName::parse(c).is_none() {
+                return Err((format!("data.cameras[{i}]"), format!("{c:?}: expected FRONT, FRONT_LEFT, FRONT_RIGHT, SIDE_LEFT, SIDE_RIGHT, REAR_LEFT, REAR or REAR_RIGHT")));
+            }
+        }
+        if self.distill.chunk_tokens < 1 {
+            return Err(("distill.chunk_tokens".into(), format!("{}: expected at least 1", self.distill.chunk_tokens)));
+        }
+        let w = &self.distill.weights;
+        for (k, v) in [("logit", w.logit), ("kl", w.kl), ("embed", w.embed)] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err((format!("distill.weights.{k}"), format!("{v}: expected a finite number >= 0")));
+            }
+        }
+        if !(w.temperature.is_finite() && w.temperature > 0.0) {
+            return Err(("distill.weights.temperature".into(), format!("{}: expected > 0", w.temperature)));
+        }
+        if w.kl > 0.0 && self.cache.top_k == 0 && self.distill.mode == TrainMode::Distill {
+            return Err(("distill.weights.kl".into(), "the KL term needs cached top-k logits: set cache.top_k > 0 (and cache the teacher with it)".into()));
+        }
+        if self.parallel.zero_optimization.offload_param.device == OffloadDevice::Cpu {
+            if !self.distill.checkpoint_activations {
+                return Err(("distill.checkpoint_activations".into(), "false does not go with parallel.zero_optimization.offload_param (offloaded layers run through the checkpointed layer loop)".into()));
+            }
+            if self.distill.generate_eval > 0 {
+                return Err(("distill.generate_eval".into(), "greedy evaluation needs the weights resident; set it to 0 with parallel.zero_optimization.offload_param".into()));
+            }
+        }
+        if self.parallel.zero_optimization.stage.0 == 3 {
+            if !self.distill.checkpoint_activations {
+                return Err(("distill.checkpoint_activations".into(), "false does not go with parallel.zero_optimization.stage = 3 (partitioned layers are gathered by the checkpointed layer loop)".into()));
+            }
+            if self.distill.generate_eval > 0 {
+                return Err(("distill.generate_eval".into(), "greedy evaluation needs the weights whole on one rank; set it to 0 with parallel.zero_optimization.stage = 3".into()));
+            }
+            if self.parallel.zero_optimization.offload_param.device == OffloadDevice::Cpu {
+                return Err(("parallel.zero_optimization.offload_param".into(), "offloading partitioned weights (stage 3 + offload_param) is not implemented: use one of the two".into()));
+            }
+        }
+        if self.cache.top_k < 0 || self.cache.shard_tokens < 1 {
+            return Err(("cache".into(), "top_k must be >= 0 and shard_tokens >= 1".into()));
+        }
+        Ok(())
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// The RealNum-Decoder stage (train-decoder).
+
+/// `[model]` of the decoder job.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DecoderModelSection {
+    /// Decoder folder: an InternVL backbone with `realnum/` beside it (`ogd model init-decoder`).
+    pub decoder: PathBuf,
+    /// tokenizer.json; default: the decoder folder's.
+    pub tokenizer: Option<PathBuf>,
+}
+
+impl Default for DecoderModelSection {
+    fn default() -> Self {
+        DecoderModelSection { decoder: "runs/tiny/decoder-init".into(), tokenizer: None }
+    }
+}
+
+/// `[decoder]`: what trains and the loop's cadence.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DecoderSection {
+    /// Train the backbone's LLM (decoder layers, final norm) and projector with the head, as the
+    /// paper does (no LoRA); false trains the head (state CNN, action query, GRU) alone. The vision
+    /// tower and the token embeddings stay frozen either way.
+    pub train_llm: bool,
+    /// Keep only layer inputs and recompute each layer in backward.
+    pub checkpoint_activations: bool,
+    /// Held-out loss every N optimizer steps (0: only at the end).
+    pub eval_every: u64,
+    /// Resumable checkpoint every N optimizer steps (0: only at the end).
+    pub save_every: u64,
+}
+
+impl Default for DecoderSection {
+    fn default() -> Self {
+        DecoderSection { train_llm: true, checkpoint_activations: true, eval_every: 0, save_every: 0 }
+    }
+}
+
+/// The RealNum-Decoder job (`ogd train-decoder`): the decoder regresses the 20 waypoints of each frame
+/// from its tiles, past states, intent and reasoning, under the worst-axis loss; held-out frames are
+/// scored with RFS and ADE before and after.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DecoderJob {
+    pub run: RunConfig,
+    pub optimizer: OptimizerConfig,
+    pub schedule: ScheduleConfig,
+    pub parallel: ParallelConfig,
+    pub model: DecoderModelSection,
+    pub data: DataSection,
+    pub decoder: DecoderSection,
+    /// The worst-axis loss: axes, tolerances, speed scaling (docs/losses.md).
+    pub loss: ogd_ops::worst_axis::WorstAxisConfig,
+}
+
+impl DecoderJob {
+    pub fn job(&self) -> JobConfig {
+        JobConfig { run: self.run.clone(), optimizer: self.optimizer.clone(), schedule: self.schedule.clone(), parallel: self.parallel.clone() }
+    }
+}
+
+impl Validate for DecoderJob {
+    fn validate(&self) -> Result<(), (String, String)> {
+        self.job().validate()?;
+        if !(0.0..1.0).contains(&self.data.eval_fraction) {
+            return Err(("data.eval_fraction".into(), format!("{}: expected a number in [0, 1)", self.data.eval_fraction)));
+        }
+        self.loss.validate("loss")?;
+        let z = &self.parallel.zero_optimization;
+        if z.stage.0 != 0 || z.offload_param.device == OffloadDevice::Cpu {
+            return Err(("parallel.zero_optimization".into(), "the decoder (1B) trains data-parallel with its weights resident: stage 0, no offload_param".into()));
+        }
+        Ok(())
     }
 }
 
@@ -441,6 +747,42 @@ mod tests {
         assert_eq!(p.accumulation_steps(2), Ok(16));
         let p = ParallelConfig { gradient_accumulation_steps: Some(8), ..p };
         assert!(p.accumulation_steps(2).unwrap_err().1.contains("disagrees"));
+    }
+
+    #[test]
+    fn distill_job_sections_are_checked() {
+        let job: DistillJob = load(None, &["lora.r=8".into(), "distill.weights.embed=0.5".into(), "cache.hidden_dtype=int8".into()]).unwrap();
+        assert_eq!(job.lora.r, 8);
+        assert_eq!(job.distill.weights.embed, 0.5);
+        assert_eq!(job.cache.hidden_dtype, ogd_data::teacher_cache::HiddenDtype::Int8);
+        let e = load::<DistillJob>(None, &["distill.weights.kl=0.5".into()]).unwrap_err().to_string();
+        assert!(e.contains("distill.weights.kl") && e.contains("cache.top_k"), "{e}");
+        let e = load::<DistillJob>(None, &["data.cameras=[\"FRONT\", \"ROOF\"]".into()]).unwrap_err().to_string();
+        assert!(e.contains("data.cameras[1]") && e.contains("ROOF"), "{e}");
+        let e = load::<DistillJob>(None, &["cache.hidden_dtype=fp8".into()]).unwrap_err().to_string();
+        assert!(e.contains("cache.hidden_dtype"), "{e}");
+        let e = load::<DistillJob>(None, &["distill.weigths.kl=1".into()]).unwrap_err().to_string();
+        assert!(e.contains("unknown field `weigths`"), "{e}");
+        // ZeRO-3 gathers layers in the checkpointed loop only, and not for greedy decoding.
+        assert!(load::<DistillJob>(None, &["parallel.zero_optimization.stage=3".into()]).is_ok());
+        let e = load::<DistillJob>(None, &["parallel.zero_optimization.stage=3".into(), "distill.generate_eval=2".into()]).unwrap_err().to_string();
+        assert!(e.contains("distill.generate_eval") && e.contains("stage = 3"), "{e}");
+        let e = load::<DistillJob>(None, &["parallel.zero_optimization.stage=3".into(), "distill.checkpoint_activations=false".into()]).unwrap_err().to_string();
+        assert!(e.contains("distill.checkpoint_activations"), "{e}");
+    }
+
+    #[test]
+    fn decoder_job_sections_are_checked() {
+        let job: DecoderJob = load(Some(Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../jobs/decoder-tiny.toml"))), &[]).unwrap();
+        assert!(job.decoder.train_llm && job.loss.speed_scaling && job.decoder.save_every == 10);
+        let e = load::<DecoderJob>(None, &["loss.floor=2".into()]).unwrap_err().to_string();
+        assert!(e.contains("loss.floor") && e.contains("--set loss.floor=2"), "{e}");
+        let e = load::<DecoderJob>(None, &["loss.axes=\"diagonal\"".into()]).unwrap_err().to_string();
+        assert!(e.contains("loss.axes"), "{e}");
+        let e = load::<DecoderJob>(None, &["parallel.zero_optimization.stage=3".into()]).unwrap_err().to_string();
+        assert!(e.contains("parallel.zero_optimization") && e.contains("stage 0"), "{e}");
+        let e = load::<DecoderJob>(None, &["decoder.lora=true".into()]).unwrap_err().to_string();
+        assert!(e.contains("decoder.lora"), "{e}");
     }
 
     #[test]

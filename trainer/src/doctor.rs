@@ -2,7 +2,8 @@
 //!
 //! The GPU checks prove the stack works together, not just that libraries load: our NVRTC kernel writes
 //! into a tch CUDA tensor and a tch op reads the result without a sync (shared context and stream); a
-//! cuBLAS matmul is checked against the CPU; a one-rank NCCL communicator all-reduces a tch tensor.
+//! cuBLAS matmul is checked against the CPU; a one-rank NCCL communicator all-reduces a tch tensor; the ZeRO-3 layer store, its layers
+//! gathered by that communicator, gives the resident layer loop's output exactly.
 
 use std::fmt::Write as _;
 use std::path::PathBuf;
@@ -121,6 +122,7 @@ pub fn run(args: &DoctorArgs) -> anyhow::Result<ExitCode> {
     checks.push("nvrtc-kernel", Need::Gpu, if gpu_ready { nvrtc_kernel_check() } else { Err(skip()) });
     checks.push("cublas-matmul", Need::Gpu, if gpu_ready { cublas_check() } else { Err(skip()) });
     checks.push("nccl", Need::Gpu, if gpu_ready { nccl_check() } else { Err(nccl_without_gpu()) });
+    checks.push("zero3-nccl", Need::Gpu, if gpu_ready { zero3_nccl_check() } else { Err(skip()) });
 
     let report = Report { rank, world_size, launcher, checks: checks.list };
     let bad = report.checks.iter().any(|c| c.status == Status::Failed || (c.required && c.status != Status::Ok));
@@ -345,6 +347,31 @@ fn nccl_without_gpu() -> (Status, String) {
     } else {
         missing("libnccl.so not found, and no CUDA device")
     }
+}
+
+/// A small random Qwen2 in bf16 on GPU 0 through the layer loop twice: weights resident, then
+/// partitioned by the ZeRO-3 store over a one-rank NCCL communicator (each layer all-gathered by NCCL
+/// on fetch, freed on release). The outputs must be bit-identical: the gather only moves bytes.
+fn zero3_nccl_check() -> Result<String, (Status, String)> {
+    let run = || -> anyhow::Result<String> {
+        use ogd_checkpoints::weights::{Source, Weights};
+        use ogd_models::layer_loop::{self, Resident};
+        let dev = Device::Cuda(0);
+        let cfg: ogd_models::qwen2::Qwen2Config = serde_json::from_value(serde_json::json!({
+            "vocab_size": 512, "hidden_size": 128, "intermediate_size": 344, "num_hidden_layers": 3,
+            "num_attention_heads": 4, "num_key_value_heads": 2}))?;
+        let model = ogd_models::qwen2::Qwen2::new(&Weights::new(Source::Random { seed: 1, std: 0.05 }, Kind::BFloat16, dev), &cfg)?;
+        let ids = Tensor::f_arange(64i64, (Kind::Int64, dev))?.f_view([2, 32])?;
+        let x = tch::no_grad(|| model.embed(&ids))?;
+        let (resident, _) = layer_loop::forward(&model, &mut Resident, &x)?;
+        let dp = std::rc::Rc::new(ogd_parallel::data_parallel::DataParallel::nccl_one_rank(0)?);
+        let mut store = ogd_parallel::zero3::ShardedLayers::new(&model, dp, dev)?;
+        let (sharded, _) = layer_loop::forward(&model, &mut store, &x)?;
+        let diff = f64::try_from((sharded.f_to_kind(Kind::Float)? - resident.f_to_kind(Kind::Float)?).f_abs()?.f_max()?)?;
+        anyhow::ensure!(diff == 0.0, "the sharded layer loop differs from the resident one by up to {diff}");
+        Ok(format!("ZeRO-3 store, {} layers all-gathered by one-rank NCCL: bf16 output equals the resident loop exactly", cfg.num_hidden_layers))
+    };
+    run().map_err(failed)
 }
 
 fn nccl_check() -> Result<String, (Status, String)> {

@@ -9,6 +9,7 @@ use ogd_checkpoints::weights::{Source, Weights};
 use ogd_models::internvl::InternVl;
 use ogd_models::qwen2::{Qwen2, Qwen2Config};
 
+#[allow(clippy::large_enum_variant)] // one per process
 enum Model {
     Qwen2(Qwen2),
     InternVl(InternVl),
@@ -47,6 +48,19 @@ pub enum DeviceArg {
     Cuda,
 }
 
+impl DeviceArg {
+    /// The tch device; `cuda` is an error naming the flag where no CUDA device is visible.
+    pub fn device(self) -> anyhow::Result<Device> {
+        match self {
+            DeviceArg::Cpu => Ok(Device::Cpu),
+            DeviceArg::Cuda => {
+                anyhow::ensure!(tch::Cuda::is_available(), "--device cuda: no CUDA device (ogd doctor --gpu says why; --device cpu runs on the CPU)");
+                Ok(Device::Cuda(0))
+            }
+        }
+    }
+}
+
 pub fn run(a: &ForwardArgs) -> anyhow::Result<()> {
     let _span = tracing::info_span!("forward", model = %a.model.display()).entered();
     let config_path = a.model.join("config.json");
@@ -57,13 +71,7 @@ pub fn run(a: &ForwardArgs) -> anyhow::Result<()> {
         Dtype::F32 => Kind::Float,
         Dtype::Bf16 => Kind::BFloat16,
     };
-    let device = match a.device {
-        DeviceArg::Cpu => Device::Cpu,
-        DeviceArg::Cuda => {
-            anyhow::ensure!(tch::Cuda::is_available(), "--device cuda: no CUDA device (ogd doctor --gpu says why)");
-            Device::Cuda(0)
-        }
-    };
+    let device = a.device.device()?;
     let (model, ckpt, vocab) = match arch.as_str() {
         "Qwen2ForCausalLM" => {
             let cfg = Qwen2Config::from_file(&config_path)?;

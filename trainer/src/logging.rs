@@ -15,7 +15,6 @@ pub struct RunLog(Arc<Mutex<Option<File>>>);
 
 impl RunLog {
     /// Append JSON log lines to `dir/log.jsonl` from now on.
-    #[allow(dead_code)] // the training stages call it when they open their run folder
     pub fn attach_run_dir(&self, dir: &Path) -> std::io::Result<()> {
         std::fs::create_dir_all(dir)?;
         let f = std::fs::OpenOptions::new().create(true).append(true).open(dir.join("log.jsonl"))?;

@@ -6,7 +6,9 @@ mod data_cmd;
 mod doctor;
 mod forward;
 mod logging;
+mod model_cmd;
 mod score;
+mod train;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -34,6 +36,9 @@ enum Command {
     /// Waymo E2E data: synthetic shards, inspection.
     #[command(subcommand)]
     Data(data_cmd::DataCommand),
+    /// Model folders: random initialisation from a config; a RealNum decoder from a backbone.
+    #[command(subcommand)]
+    Model(model_cmd::ModelCommand),
     /// Run a model on saved input ids; save hidden states and logits (safetensors).
     Forward(forward::ForwardArgs),
     /// RFS and ADE of trajectories given as JSON (the official rules, f64).
@@ -41,6 +46,21 @@ enum Command {
     /// GPU benchmarks beside their PyTorch equivalents.
     #[command(subcommand)]
     Bench(bench::BenchCommand),
+    /// Fine-tune with hard labels from the reasoning set (a tiny teacher for the offline pipeline).
+    Sft(TrainArgs),
+    /// Run the teacher over the reasoning set and store its tokens, hidden states and top-k logits.
+    CacheTeacher(TrainArgs),
+    /// Distill the student from the teacher cache (CE + top-k KL + embedding L2, LoRA).
+    Distill(TrainArgs),
+    /// The student's greedy reasoning for every frame of a reasoning set, as a new reasoning set (what
+    /// the decoder trains on); resumable.
+    Reason(ReasonCmd),
+    /// A trained decoder over every frame of a reasoning set: waypoints (JSON lines), the challenge
+    /// submission (binary protobuf), RFS and ADE where the frames allow; resumable.
+    Predict(PredictCmd),
+    /// Train the RealNum-Decoder: reasoning, tiles and past states -> 20 waypoints (worst-axis loss;
+    /// RFS and ADE on held-out frames).
+    TrainDecoder(TrainArgs),
     /// Show a job file as ogd reads it: defaults filled in, overrides applied, checked.
     Config(ConfigArgs),
 }
@@ -57,15 +77,49 @@ struct JobArgs {
 }
 
 #[derive(clap::Args, Debug)]
+struct TrainArgs {
+    #[command(flatten)]
+    job: JobArgs,
+    /// Start over instead of resuming from the run folder's checkpoint.
+    #[arg(long)]
+    restart: bool,
+}
+
+#[derive(clap::Args, Debug)]
+struct ReasonCmd {
+    #[command(flatten)]
+    job: JobArgs,
+    #[command(flatten)]
+    reason: train::reason::ReasonArgs,
+}
+
+#[derive(clap::Args, Debug)]
+struct PredictCmd {
+    #[command(flatten)]
+    job: JobArgs,
+    #[command(flatten)]
+    predict: train::predict::PredictArgs,
+}
+
+#[derive(clap::Args, Debug)]
 struct ConfigArgs {
     #[command(flatten)]
     job: JobArgs,
+    /// Whose job file: the distillation stages' (sft, cache-teacher, distill) or train-decoder's.
+    #[arg(long, value_enum, default_value = "distill")]
+    stage: ConfigStage,
+}
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug)]
+enum ConfigStage {
+    Distill,
+    Decoder,
 }
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    let _run_log = logging::init(cli.verbose, cli.quiet);
-    match run(cli) {
+    let run_log = logging::init(cli.verbose, cli.quiet);
+    match run(cli, &run_log) {
         Ok(code) => code,
         Err(e) => {
             tracing::error!("{e:#}");
@@ -75,17 +129,50 @@ fn main() -> ExitCode {
     }
 }
 
-fn run(cli: Cli) -> anyhow::Result<ExitCode> {
+fn distill_job(a: &TrainArgs, mode: Option<config::TrainMode>) -> anyhow::Result<config::DistillJob> {
+    let mut overrides = a.job.overrides.clone();
+    if let Some(m) = mode {
+        // The subcommand decides the mode; an explicit override of it must agree.
+        let name = format!("{m:?}").to_lowercase();
+        overrides.insert(0, format!("distill.mode={name}"));
+    }
+    let job: config::DistillJob = config::load(a.job.config.as_deref(), &overrides).context("reading the job config")?;
+    if let Some(m) = mode {
+        anyhow::ensure!(job.distill.mode == m, "distill.mode = {:?} in the job, but the command is `{}`", job.distill.mode, format!("{m:?}").to_lowercase());
+    }
+    Ok(job)
+}
+
+fn run(cli: Cli, run_log: &logging::RunLog) -> anyhow::Result<ExitCode> {
     match cli.command {
+        Command::Sft(a) => train::train(&distill_job(&a, Some(config::TrainMode::Sft))?, run_log, a.restart).map(|_| ExitCode::SUCCESS),
+        Command::Distill(a) => train::train(&distill_job(&a, Some(config::TrainMode::Distill))?, run_log, a.restart).map(|_| ExitCode::SUCCESS),
+        Command::Reason(a) => {
+            let job: config::DistillJob = config::load(a.job.config.as_deref(), &a.job.overrides).context("reading the job config")?;
+            train::reason::reason(&job, &a.reason).map(|()| ExitCode::SUCCESS)
+        }
+        Command::Predict(a) => {
+            let job: config::DecoderJob = config::load(a.job.config.as_deref(), &a.job.overrides).context("reading the job config")?;
+            train::predict::predict(&job, &a.predict).map(|()| ExitCode::SUCCESS)
+        }
+        Command::TrainDecoder(a) => {
+            let job: config::DecoderJob = config::load(a.job.config.as_deref(), &a.job.overrides).context("reading the job config")?;
+            train::decoder::train_decoder(&job, run_log, a.restart).map(|_| ExitCode::SUCCESS)
+        }
+        Command::CacheTeacher(a) => train::cache::cache_teacher(&distill_job(&a, None)?, run_log).map(|_| ExitCode::SUCCESS),
         Command::Doctor(args) => doctor::run(&args),
         Command::Data(cmd) => data_cmd::run(&cmd).map(|()| ExitCode::SUCCESS),
+        Command::Model(cmd) => model_cmd::run(&cmd).map(|()| ExitCode::SUCCESS),
         Command::Forward(args) => forward::run(&args).map(|()| ExitCode::SUCCESS),
         Command::Score(args) => score::run(&args).map(|()| ExitCode::SUCCESS),
         Command::Bench(cmd) => bench::run(&cmd).map(|()| ExitCode::SUCCESS),
         Command::Config(args) => {
-            let cfg: config::JobConfig =
-                config::load(args.job.config.as_deref(), &args.job.overrides).context("reading the job config")?;
-            print!("{}", toml::to_string_pretty(&cfg)?);
+            let (file, sets) = (args.job.config.as_deref(), &args.job.overrides);
+            let text = match args.stage {
+                ConfigStage::Distill => toml::to_string_pretty(&config::load::<config::DistillJob>(file, sets).context("reading the job config")?)?,
+                ConfigStage::Decoder => toml::to_string_pretty(&config::load::<config::DecoderJob>(file, sets).context("reading the job config")?)?,
+            };
+            print!("{text}");
             Ok(ExitCode::SUCCESS)
         }
     }

@@ -161,11 +161,6 @@ fn to_frame(case: &Case) -> Result<RfsFrame, String> {
     RfsFrame::new(candidates, probs, set, case.init_speed.0).map_err(|e| e.to_string())
 }
 
-fn mean(v: impl Iterator<Item = f64>) -> Option<f64> {
-    let (s, n) = v.fold((0.0, 0usize), |(s, n), x| (s + x, n + 1));
-    (n > 0).then(|| s / n as f64)
-}
-
 pub fn run(args: &ScoreArgs) -> anyhow::Result<()> {
     let _span = tracing::info_span!("score", cases = %args.cases.display()).entered();
     let text = std::fs::read_to_string(&args.cases).with_context(|| format!("reading {}", args.cases.display()))?;
@@ -196,13 +191,11 @@ pub fn run(args: &ScoreArgs) -> anyhow::Result<()> {
         ScoreDevice::Cuda => ogd_ops::kernels::rfs_batch_cuda(&frames, 0).context("scoring on the GPU")?,
     };
     let mut cases = Vec::with_capacity(kept.len());
-    let mut by_cluster: BTreeMap<String, Vec<f64>> = BTreeMap::new();
+    let mut tally = rfs::Tally::default();
     for ((case, frame), score) in kept.iter().zip(&frames).zip(&scores) {
         let top = (0..frame.candidates.len()).fold(0, |b, i| if frame.probs[i] > frame.probs[b] { i } else { b });
         let a = rfs::ade(&frame.candidates[top], rfs::best_rated(&frame.raters));
-        if let Some(c) = &case.cluster {
-            by_cluster.entry(c.clone()).or_default().push(score.rfs);
-        }
+        tally.add(Some(score.rfs), Some(a), case.cluster.as_deref());
         cases.push(CaseOut {
             id: case.id.clone(),
             rfs: score.rfs,
@@ -210,15 +203,14 @@ pub fn run(args: &ScoreArgs) -> anyhow::Result<()> {
             ade: AdeOut { ade_3s: a.ade_3s, ade_5s: a.ade_5s },
         });
     }
-    let per_cluster_mean: BTreeMap<String, f64> = by_cluster.into_iter().filter_map(|(k, v)| mean(v.into_iter()).map(|m| (k, m))).collect();
     let aggregate = Aggregate {
         num_frames: cases.len(),
         num_skipped: skipped,
-        frame_mean: mean(cases.iter().map(|c| c.rfs)),
-        mean_over_clusters: mean(per_cluster_mean.values().copied()),
-        per_cluster_mean,
-        ade_3s_mean: mean(cases.iter().map(|c| c.ade.ade_3s)),
-        ade_5s_mean: mean(cases.iter().map(|c| c.ade.ade_5s)),
+        frame_mean: tally.frame_mean(),
+        per_cluster_mean: tally.per_cluster_mean(),
+        mean_over_clusters: tally.mean_over_clusters(),
+        ade_3s_mean: tally.ade_mean().map(|a| a.ade_3s),
+        ade_5s_mean: tally.ade_mean().map(|a| a.ade_5s),
     };
     tracing::info!(frames = aggregate.num_frames, skipped, "scored");
     println!("{}", serde_json::to_string_pretty(&Output { cases, aggregate })?);

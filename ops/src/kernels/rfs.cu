@@ -4,18 +4,10 @@
 // (rfs::RaterSet), so a thread computes the raters' local headings at the two horizons (with the
 // exact-zero carry), the trust-region test and the score of each of its candidates.
 
-#define STEPS 20
-#define RATERS 3
-
-__device__ void heading_at(const double* q, int t, double& ux, double& uy) {
-    for (int k = t; k >= 0; --k) {
-        double px = k ? q[2 * (k - 1)] : 0.0, py = k ? q[2 * (k - 1) + 1] : 0.0;
-        double dx = q[2 * k] - px, dy = q[2 * k + 1] - py;
-        double n = sqrt(dx * dx + dy * dy);
-        if (n != 0.0) { ux = dx / n; uy = dy / n; return; }
-    }
-    ux = 1.0; uy = 0.0;
-}
+// Constants (RFS_*) and rfs_heading / rfs_speed_scale come from the generated header and
+// rfs_rules.cuh, compiled before this file.
+#define STEPS RFS_STEPS
+#define RATERS RFS_RATERS
 
 extern "C" __global__ void rfs_f64(const double* __restrict__ cand,    // [F, I, 20, 2]
                                    const double* __restrict__ prob,    // [F, I]
@@ -26,14 +18,13 @@ extern "C" __global__ void rfs_f64(const double* __restrict__ cand,    // [F, I,
                                    unsigned char* __restrict__ inside, // [F, I]
                                    double* __restrict__ rfs,           // [F]
                                    long long frames, int cands) {
-    const int horizon[2] = {11, 19};
+    const int horizon[2] = {RFS_HORIZON_3S, RFS_HORIZON_5S};
     for (long long f = blockIdx.x * (long long)blockDim.x + threadIdx.x; f < frames; f += (long long)gridDim.x * blockDim.x) {
-        double s = 0.5 + 0.5 * (v0[f] - 1.4) / (11.0 - 1.4);
-        s = fmin(fmax(s, 0.5), 1.0);
-        const double tau_lat[2] = {1.0 * s, 1.8 * s}, tau_lng[2] = {4.0 * s, 7.2 * s};
+        const double s = rfs_speed_scale(v0[f]);
+        const double tau_lat[2] = {RFS_TAU_LAT_3S * s, RFS_TAU_LAT_5S * s}, tau_lng[2] = {RFS_TAU_LNG_3S * s, RFS_TAU_LNG_5S * s};
         double ux[RATERS][2], uy[RATERS][2];
         for (int p = 0; p < RATERS; ++p)
-            for (int k = 0; k < 2; ++k) heading_at(raters + (f * RATERS + p) * STEPS * 2, horizon[k], ux[p][k], uy[p][k]);
+            for (int k = 0; k < 2; ++k) rfs_heading<double>(raters + (f * RATERS + p) * STEPS * 2, horizon[k], ux[p][k], uy[p][k]);
         double total = 0.0;
         for (int i = 0; i < cands; ++i) {
             const double* c = cand + (f * cands + i) * STEPS * 2;
@@ -50,11 +41,13 @@ extern "C" __global__ void rfs_f64(const double* __restrict__ cand,    // [F, I,
                 }
                 within = within || (d[p][0] <= 1.0 && d[p][1] <= 1.0);
             }
-            double best[2] = {-INFINITY, -INFINITY};
+            // NVRTC has no <math.h> and so no INFINITY: -inf from its bits.
+            const double neg_inf = __longlong_as_double(0xfff0000000000000LL);
+            double best[2] = {neg_inf, neg_inf};
             for (int k = 0; k < 2; ++k)
-                for (int p = 0; p < RATERS; ++p) best[k] = fmax(best[k], labels[f * RATERS + p] * pow(0.1, fmax(d[p][k] - 1.0, 0.0)));
+                for (int p = 0; p < RATERS; ++p) best[k] = fmax(best[k], labels[f * RATERS + p] * pow(RFS_SCORE_BASE, fmax(d[p][k] - 1.0, 0.0)));
             double sc = (best[0] + best[1]) / 2.0;  // summed then halved, as numpy's mean
-            if (!within) sc = fmax(sc, 4.0);
+            if (!within) sc = fmax(sc, RFS_FLOOR);
             score[f * cands + i] = sc;
             inside[f * cands + i] = within;
             total += prob[f * cands + i] * sc;

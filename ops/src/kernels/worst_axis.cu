@@ -7,7 +7,8 @@
 // finish (an atomic ticket) sums the partials in a fixed order and writes the mean, then resets the
 // ticket, so the result is deterministic and the whole loss takes one launch.
 
-#define STEPS 20
+// RFS_* constants, rfs_speed_scale and rfs_heading: the generated header and rfs_rules.cuh.
+#define STEPS RFS_STEPS
 
 struct Tau {            // tolerances at the 20 steps, before speed scaling
     double lat[STEPS];
@@ -15,22 +16,6 @@ struct Tau {            // tolerances at the 20 steps, before speed scaling
 };
 
 template <typename T> __device__ __forceinline__ T sign0(T x) { return (x > T(0)) - (x < T(0)); }
-
-__device__ __forceinline__ double speed_scale(double v0) {
-    double s = 0.5 + 0.5 * (v0 - 1.4) / (11.0 - 1.4);
-    return fmin(fmax(s, 0.5), 1.0);
-}
-
-template <typename T>
-__device__ void heading(const T* tgt, int t, T& ux, T& uy) {
-    for (int k = t; k >= 0; --k) {
-        T px = k ? tgt[2 * (k - 1)] : T(0), py = k ? tgt[2 * (k - 1) + 1] : T(0);
-        T dx = tgt[2 * k] - px, dy = tgt[2 * k + 1] - py;
-        T n2 = dx * dx + dy * dy;
-        if (n2 != T(0)) { T n = sqrt(n2); ux = dx / n; uy = dy / n; return; }
-    }
-    ux = T(1); uy = T(0);
-}
 
 template <typename T>
 __device__ void worst_axis(const T* __restrict__ pred, const T* __restrict__ target, const T* __restrict__ v0,
@@ -49,10 +34,10 @@ __device__ void worst_axis(const T* __restrict__ pred, const T* __restrict__ tar
         const int t = (int)(i - b * STEPS);
         const T ex = pred[2 * i] - target[2 * i], ey = pred[2 * i + 1] - target[2 * i + 1];
         T ux = T(1), uy = T(0);
-        if (path_axes) heading<T>(target + 2 * b * STEPS, t, ux, uy);
+        if (path_axes) rfs_heading<T>(target + 2 * b * STEPS, t, ux, uy);
         const T e_lng = ex * ux + ey * uy;
         const T e_lat = ey * ux - ex * uy;
-        const double s = speed_scaling ? speed_scale((double)v0[b]) : 1.0;
+        const double s = speed_scaling ? rfs_speed_scale((double)v0[b]) : 1.0;
         const T tl = (T)(tau_lat[t] * s), tg = (T)(tau_lng[t] * s);
         const T r_lat = fabs(e_lat) / tl, r_lng = fabs(e_lng) / tg;
         T gx, gy;

@@ -1,0 +1,168 @@
+//! Counter-based random numbers: every draw is a pure function of a [`Key`] and the element's index,
+//! computed with tensor ops on the device that receives it.
+//!
+//! Why not torch's generator: tch exposes only the process-wide one, so library code that seeds it
+//! races with every other user of it (two threads, two tests, a loader), and a replay (the layer loop's
+//! recompute in backward) cannot get the same numbers back without saving state. Here nothing is
+//! stateful: the same key gives the same tensor on any thread, in any order, after any resume. Keys are
+//! derived, never advanced: `Key::new(seed).fold(step).fold(layer)`.
+//!
+//! The bits come from two rounds of a 32-bit integer finaliser (Wellons' "lowbias32") over the index
+//! mixed with the key, done in int64 arithmetic that never overflows (the multiply is split in 16-bit
+//! halves), so CPU and CUDA give the same bits.
+
+use tch::{Device, Kind, Tensor};
+
+/// Only tch ops fail here; the plain tch error lets crates below ops' error type use this too.
+type Result<T> = std::result::Result<T, tch::TchError>;
+
+/// The name of one stream of random numbers.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct Key(pub u64);
+
+/// SplitMix64's finaliser: a bijection of u64 that mixes every bit into every other.
+fn mix64(mut z: u64) -> u64 {
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    z ^ (z >> 31)
+}
+
+impl Key {
+    pub fn new(seed: u64) -> Key {
+        Key(mix64(seed ^ 0x9e37_79b9_7f4a_7c15))
+    }
+
+    /// A child stream, e.g. per step, per layer, per module.
+    pub fn fold(self, tag: u64) -> Key {
+        Key(mix64(self.0 ^ mix64(tag.wrapping_add(0x632b_e59b_d9b4_e019))))
+    }
+
+    /// A child stream named by a string (a tensor's key, a module path): FNV-1a of its bytes.
+    pub fn fold_str(self, name: &str) -> Key {
+        self.fold(name.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x100_0000_01b3)))
+    }
+}
+
+const M32: i64 = 0xffff_ffff;
+
+/// (x * c) mod 2^32 for x in [0, 2^32), without int64 overflow.
+fn mul32(x: &Tensor, c: u32) -> Result<Tensor> {
+    let lo = x.f_mul_scalar((c & 0xffff) as i64)?;
+    let hi = x.f_mul_scalar((c >> 16) as i64)?.f_bitwise_and(0xffff)?.f_bitwise_left_shift_tensor_scalar(16)?;
+    Ok((lo + hi).f_bitwise_and(M32)?)
+}
+
+/// lowbias32: x in [0, 2^32) -> [0, 2^32).
+fn hash32(x: &Tensor) -> Result<Tensor> {
+    let x = x.f_bitwise_xor_tensor(&x.f_bitwise_right_shift_tensor_scalar(16)?)?;
+    let x = mul32(&x, 0x7feb_352d)?;
+    let x = x.f_bitwise_xor_tensor(&x.f_bitwise_right_shift_tensor_scalar(15)?)?;
+    let x = mul32(&x, 0x846c_a68b)?;
+    Ok(x.f_bitwise_xor_tensor(&x.f_bitwise_right_shift_tensor_scalar(16)?)?)
+}
+
+/// Elements drawn per pass, to bound the int64 temporaries (a 7B embedding is 5e8 elements).
+const CHUNK: i64 = 1 << 24;
+
+/// 32 random bits per element for indices [start, start + n), as int64 in [0, 2^32).
+fn bits(key: Key, start: i64, n: i64, device: Device) -> Result<Tensor> {
+    let (k0, k1) = ((key.0 & 0xffff_ffff) as i64, (key.0 >> 32) as i64);
+    let idx = Tensor::f_arange_start(start, start + n, (Kind::Int64, device))?;
+    let lo = idx.f_bitwise_and(M32)?.f_bitwise_xor(k0)?;
+    let hi = idx.f_bitwise_right_shift_tensor_scalar(32)?.f_bitwise_xor(k1)?;
+    hash32(&hash32(&lo)?.f_bitwise_xor_tensor(&hi)?)
+}
+
+/// Fill a tensor of `shape` chunk by chunk with `f(bits of the chunk's indices)`.
+fn draw(key: Key, shape: &[i64], kind: Kind, device: Device, f: impl Fn(Key, i64, i64) -> Result<Tensor>) -> Result<Tensor> {
+    let n: i64 = shape.iter().product();
+    let out = Tensor::f_empty([n], (kind, device))?;
+    let mut start = 0;
+    while start < n {
+        let len = CHUNK.min(n - start);
+        out.f_narrow(0, start, len)?.f_copy_(&f(key, start, len)?)?;
+        start += len;
+    }
+    Ok(out.f_view(shape)?)
+}
+
+/// Uniform in the open interval (0, 1), f32 bits then `kind`.
+pub fn uniform(key: Key, shape: &[i64], kind: Kind, device: Device) -> Result<Tensor> {
+    draw(key, shape, kind, device, |k, s, n| unit(&bits(k, s, n, device)?))
+}
+
+/// (bits + 0.5) / 2^32, in f32: never 0 or 1 after the clamp (f32 rounds values near 1 up).
+fn unit(b: &Tensor) -> Result<Tensor> {
+    Ok(((b.f_to_kind(Kind::Double)? + 0.5) * (1.0 / 4_294_967_296.0)).f_to_kind(Kind::Float)?.f_clamp(1e-10, 1.0 - 6e-8)?)
+}
+
+/// Standard normal (Box-Muller over two independent uniform streams of the key).
+pub fn normal(key: Key, shape: &[i64], kind: Kind, device: Device) -> Result<Tensor> {
+    draw(key, shape, kind, device, |k, s, n| {
+        let u1 = unit(&bits(k.fold(1), s, n, device)?)?;
+        let u2 = unit(&bits(k.fold(2), s, n, device)?)?;
+        Ok((u1.f_log()? * -2.0).f_sqrt()? * (u2 * (2.0 * std::f64::consts::PI)).f_cos()?)
+    })
+}
+
+/// Uniform in (lo, hi).
+pub fn uniform_range(key: Key, shape: &[i64], lo: f64, hi: f64, kind: Kind, device: Device) -> Result<Tensor> {
+    Ok((uniform(key, shape, Kind::Float, device)? * (hi - lo) + lo).f_to_kind(kind)?)
+}
+
+/// Inverted dropout: `x * keep / (1 - p)` with keep ~ Bernoulli(1 - p), the mask a function of `key`.
+pub fn dropout(x: &Tensor, p: f64, key: Key) -> Result<Tensor> {
+    if p <= 0.0 {
+        return Ok(x.shallow_clone());
+    }
+    let keep = uniform(key, &x.size(), Kind::Float, x.device())?.f_ge(p)?;
+    Ok(x.f_mul(&keep.f_to_kind(x.kind())?)? / (1.0 - p))
+}
+
+/// Gumbel(0, 1) noise: argmax(logits + g) samples softmax(logits) (the Gumbel-max trick).
+pub fn gumbel(key: Key, shape: &[i64], device: Device) -> Result<Tensor> {
+    Ok(uniform(key, shape, Kind::Float, device)?.f_log()?.f_neg()?.f_log()?.f_neg()?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn same_key_same_numbers_other_key_other_numbers() {
+        let a = normal(Key::new(3).fold(7), &[1000], Kind::Float, Device::Cpu).unwrap();
+        let b = normal(Key::new(3).fold(7), &[1000], Kind::Float, Device::Cpu).unwrap();
+        let c = normal(Key::new(3).fold(8), &[1000], Kind::Float, Device::Cpu).unwrap();
+        assert!(a.equal(&b));
+        assert!(f64::try_from((&a - &c).abs().mean(Kind::Float)).unwrap() > 0.5);
+    }
+
+    #[test]
+    fn moments_are_those_of_the_distributions() {
+        let n = 200_000;
+        let u = uniform(Key::new(1), &[n], Kind::Double, Device::Cpu).unwrap();
+        let (mean, var) = (f64::try_from(u.mean(Kind::Double)).unwrap(), f64::try_from(u.var(false)).unwrap());
+        assert!((mean - 0.5).abs() < 3e-3 && (var - 1.0 / 12.0).abs() < 2e-3, "uniform {mean} {var}");
+        assert!(f64::try_from(u.min()).unwrap() > 0.0 && f64::try_from(u.max()).unwrap() < 1.0);
+        let z = normal(Key::new(2), &[n], Kind::Double, Device::Cpu).unwrap();
+        let (mean, var) = (f64::try_from(z.mean(Kind::Double)).unwrap(), f64::try_from(z.var(false)).unwrap());
+        assert!(mean.abs() < 1e-2 && (var - 1.0).abs() < 2e-2, "normal {mean} {var}");
+        // Neighbouring elements are uncorrelated.
+        let c = f64::try_from((z.narrow(0, 0, n - 1) * z.narrow(0, 1, n - 1)).mean(Kind::Double)).unwrap();
+        assert!(c.abs() < 1e-2, "lag-1 correlation {c}");
+        // Dropout keeps 1 - p of the elements and preserves the mean.
+        let x = Tensor::ones([n], (Kind::Float, Device::Cpu));
+        let d = dropout(&x, 0.25, Key::new(4)).unwrap();
+        let kept = f64::try_from(d.gt(0.0).to_kind(Kind::Float).mean(Kind::Float)).unwrap();
+        assert!((kept - 0.75).abs() < 5e-3, "kept {kept}");
+    }
+
+    #[test]
+    fn chunks_are_seamless() {
+        // A draw longer than one chunk equals the same indices drawn in one piece.
+        let n = CHUNK + 5;
+        let u = uniform(Key::new(9), &[n], Kind::Float, Device::Cpu).unwrap();
+        let tail = unit(&bits(Key::new(9), CHUNK - 3, 8, Device::Cpu).unwrap()).unwrap();
+        assert!(u.narrow(0, CHUNK - 3, 8).equal(&tail));
+    }
+}

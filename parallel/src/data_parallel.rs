@@ -1,0 +1,172 @@
+//! Data parallelism over the ranks of a run (ZeRO stage 0): every rank holds the model, takes its
+//! share of each global batch, and the flat gradient buffer is summed over ranks before the
+//! (identical) optimizer step. The transport follows the device: MPI for CPU tensors (cargo feature
+//! `mpi`), NCCL for CUDA tensors (its id broadcast over MPI). One rank needs neither.
+
+use tch::{Device, Tensor};
+
+use crate::launch::World;
+use crate::{ParallelError, Result};
+
+pub enum Transport {
+    Single,
+    /// NCCL alone, with no MPI beside it: CUDA tensors only (CPU collectives of one rank are no-ops).
+    /// What a one-rank GPU check uses; later the built-in launcher's TCP rendezvous.
+    NcclOnly(crate::nccl::NcclGroup),
+    #[cfg(feature = "mpi")]
+    Mpi(crate::mpi::MpiGroup),
+    #[cfg(feature = "mpi")]
+    Nccl { mpi: crate::mpi::MpiGroup, nccl: crate::nccl::NcclGroup },
+}
+
+pub struct DataParallel {
+    pub rank: usize,
+    pub world_size: usize,
+    /// The device this rank computes on (CUDA: its local rank's GPU).
+    pub device: Device,
+    transport: Transport,
+}
+
+impl DataParallel {
+    /// The group for `world` computing on `device` (`Device::Cuda(_)` is replaced by the local
+    /// rank's GPU).
+    pub fn new(world: &World, device: Device) -> Result<DataParallel> {
+        let device = if device.is_cuda() { Device::Cuda(world.local_rank) } else { device };
+        if world.world_size == 1 {
+            return Ok(DataParallel { rank: 0, world_size: 1, device, transport: Transport::Single });
+        }
+        Self::connect(world, device)
+    }
+
+    /// One rank whose collectives on CUDA tensors really go through a one-rank NCCL communicator on
+    /// GPU `ordinal` (not the no-op of [`Transport::Single`]): proves the NCCL path on one GPU.
+    pub fn nccl_one_rank(ordinal: usize) -> Result<DataParallel> {
+        let nccl = crate::nccl::NcclGroup::new(ordinal, 0, 1, crate::nccl::unique_id()?)?;
+        Ok(DataParallel { rank: 0, world_size: 1, device: Device::Cuda(ordinal), transport: Transport::NcclOnly(nccl) })
+    }
+
+    fn nccl_only_cpu(&self, what: &str) -> Result<()> {
+        if self.world_size == 1 {
+            Ok(())
+        } else {
+            Err(ParallelError::Mpi(format!("{what} of a CPU tensor over {} ranks needs MPI (build with the `mpi` feature)", self.world_size)))
+        }
+    }
+
+    #[cfg(feature = "mpi")]
+    fn connect(world: &World, device: Device) -> Result<DataParallel> {
+        let mpi = crate::mpi::MpiGroup::init()?;
+        if mpi.size() != world.world_size || mpi.rank() != world.rank {
+            return Err(ParallelError::Mpi(format!("MPI sees rank {} of {}, the launcher said {} of {}: launch with mpirun", mpi.rank(), mpi.size(), world.rank, world.world_size)));
+        }
+        let transport = if device.is_cuda() {
+            let mut id = if mpi.rank() == 0 { crate::nccl::unique_id()? } else { [0u8; 128] };
+            mpi.broadcast_bytes(&mut id, 0);
+            let nccl = crate::nccl::NcclGroup::new(world.local_rank, world.rank, world.world_size, id)?;
+            Transport::Nccl { mpi, nccl }
+        } else {
+            Transport::Mpi(mpi)
+        };
+        Ok(DataParallel { rank: world.rank, world_size: world.world_size, device, transport })
+    }
+
+    #[cfg(not(feature = "mpi"))]
+    fn connect(world: &World, _device: Device) -> Result<DataParallel> {
+        Err(ParallelError::Mpi(format!("{} ranks launched, but this ogd was built without the `mpi` feature (the GPU-machine build): build with default features for multi-rank runs", world.world_size)))
+    }
+
+    /// Sum `t` (a contiguous f32 tensor on this rank's device) over all ranks, in place.
+    pub fn all_reduce_sum(&self, t: &mut Tensor) -> Result<()> {
+        match &self.transport {
+            // One rank: the sum is the tensor itself.
+            Transport::Single => {
+                let _ = t;
+                Ok(())
+            }
+            Transport::NcclOnly(_) if t.device() == Device::Cpu => self.nccl_only_cpu("all-reduce"),
+            Transport::NcclOnly(nccl) => nccl.all_reduce_sum(t),
+            #[cfg(feature = "mpi")]
+            Transport::Mpi(m) => Self::mpi_sum(m, t),
+            // Host buffers (optimizer offload) go over MPI even when the model is on GPUs.
+            #[cfg(feature = "mpi")]
+            Transport::Nccl { mpi, .. } if t.device() == Device::Cpu => Self::mpi_sum(mpi, t),
+            #[cfg(feature = "mpi")]
+            Transport::Nccl { nccl, .. } => nccl.all_reduce_sum(t),
+        }
+    }
+
+    #[cfg(feature = "mpi")]
+    fn mpi_sum(m: &crate::mpi::MpiGroup, t: &mut Tensor) -> Result<()> {
+        if t.device() != Device::Cpu || t.kind() != tch::Kind::Float || !t.is_contiguous() {
+            return Err(ParallelError::Mpi(format!("CPU all-reduce needs a contiguous f32 CPU tensor, got {:?} {:?}", t.kind(), t.device())));
+        }
+        let n = t.numel();
+        let mut buf = vec![0f32; n];
+        t.f_copy_data(&mut buf, n)?;
+        m.all_reduce_sum_f32(&mut buf);
+        let summed = Tensor::f_from_slice(&buf)?.f_view(t.size().as_slice())?;
+        t.f_copy_(&summed)?;
+        Ok(())
+    }
+
+    /// Every rank's `t` (one shape and kind everywhere, on this rank's device or the host), concatenated
+    /// along a new first axis in rank order: [world_size, ...t.size()]. Data movement only, so any dtype
+    /// travels (as bytes): ZeRO-3 gathers a layer's bf16 weights this way.
+    pub fn all_gather(&self, t: &Tensor) -> Result<Tensor> {
+        let mut shape = vec![self.world_size as i64];
+        shape.extend(t.size());
+        let t = t.f_contiguous()?;
+        match &self.transport {
+            Transport::Single => Ok(t.f_view(shape.as_slice())?),
+            #[cfg(feature = "mpi")]
+            Transport::Mpi(m) => Self::mpi_gather(m, &t, &shape),
+            #[cfg(feature = "mpi")]
+            Transport::Nccl { mpi, .. } if t.device() == Device::Cpu => Self::mpi_gather(mpi, &t, &shape),
+            #[cfg(feature = "mpi")]
+            Transport::Nccl { nccl, .. } => Self::nccl_gather(nccl, &t, &shape, self.world_size),
+            Transport::NcclOnly(_) if t.device() == Device::Cpu => {
+                self.nccl_only_cpu("all-gather")?;
+                Ok(t.f_view(shape.as_slice())?)
+            }
+            Transport::NcclOnly(nccl) => Self::nccl_gather(nccl, &t, &shape, self.world_size),
+        }
+    }
+
+    fn nccl_gather(nccl: &crate::nccl::NcclGroup, t: &Tensor, shape: &[i64], world_size: usize) -> Result<Tensor> {
+        let bytes = t.f_view_dtype(tch::Kind::Uint8)?.f_reshape([-1])?;
+        let mut out = Tensor::f_empty([bytes.numel() as i64 * world_size as i64], (tch::Kind::Uint8, t.device()))?;
+        nccl.all_gather_bytes(&bytes, &mut out)?;
+        Ok(out.f_view_dtype(t.kind())?.f_view(shape)?)
+    }
+
+    #[cfg(feature = "mpi")]
+    fn mpi_gather(m: &crate::mpi::MpiGroup, t: &Tensor, shape: &[i64]) -> Result<Tensor> {
+        let n = t.numel() * t.kind().elt_size_in_bytes();
+        let mut send = vec![0u8; n];
+        t.f_copy_data_u8(&mut send, t.numel())?;
+        let all = m.all_gather_bytes(&send);
+        Ok(Tensor::f_from_data_size(&all, shape, t.kind())?)
+    }
+
+    /// Sum a few numbers over all ranks (token counts, loss parts for the log).
+    pub fn all_reduce_f64(&self, v: &[f64]) -> Result<Vec<f64>> {
+        match &self.transport {
+            Transport::Single => Ok(v.to_vec()),
+            Transport::NcclOnly(_) => {
+                self.nccl_only_cpu("all-reduce")?;
+                Ok(v.to_vec())
+            }
+            #[cfg(feature = "mpi")]
+            Transport::Mpi(m) | Transport::Nccl { mpi: m, .. } => Ok(m.all_reduce_sum(v)),
+        }
+    }
+
+    /// This rank's positions among `n` items of a global batch: every world_size-th.
+    pub fn share(&self, n: usize) -> impl Iterator<Item = usize> + '_ {
+        (self.rank..n).step_by(self.world_size)
+    }
+
+    pub fn is_main(&self) -> bool {
+        self.rank == 0
+    }
+}

@@ -1,0 +1,75 @@
+//! The step benchmarks' whole chain on the CPU, on tiny shapes: `ogd bench model|distill --device cpu`
+//! and their PyTorch references (scripts/reference/bench_*_hf.py) build the same problem (the same
+//! trainable parameters, sequence and model FLOPs), write the same report fields, and bench_table.py tabulates them.
+//! The timings mean nothing here; the GPU run (scripts/gpu-check.sh) uses the same code.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use serde_json::Value;
+
+fn repo() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf()
+}
+
+fn ok(c: &mut Command, what: &str) -> String {
+    let o = c.current_dir(repo()).output().unwrap_or_else(|e| panic!("{what}: {e}"));
+    assert!(o.status.success(), "{what} failed:\n{}\n{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+fn report(p: &Path) -> Value {
+    // Python's json writes NaN for the memory it cannot measure on the CPU.
+    serde_json::from_str(&std::fs::read_to_string(p).unwrap().replace("NaN", "null")).unwrap()
+}
+
+fn same_problem(ours: &Value, theirs: &Value) {
+    for k in ["impl", "card", "step_s", "tokens_per_s", "tflops", "peak_allocated_gib", "peak_reserved_gib", "loss"] {
+        assert!(ours.get(k).is_some() && theirs.get(k).is_some(), "report field `{k}` missing: {ours} / {theirs}");
+    }
+    for k in ["layers", "hidden", "batch", "seq", "lora_r", "trainable_params"] {
+        assert_eq!(ours[k], theirs[k], "`{k}` differs between ogd and the PyTorch reference: {ours} / {theirs}");
+    }
+    // The same model FLOPs per step (the MFU of both is counted alike: docs/benchmarks.md).
+    let (a, b) = (ours["flops"].as_f64().unwrap(), theirs["flops"].as_f64().unwrap());
+    assert!(a > 0.0 && (a - b).abs() <= 1e-9 * b, "model FLOPs per step: ogd {a}, PyTorch {b}");
+    assert!(ours["loss"].as_f64().unwrap().is_finite() && ours["tokens_per_s"].as_f64().unwrap() > 0.0);
+}
+
+#[test]
+fn step_benchmarks_and_their_references_agree_on_the_problem() {
+    let dir = std::env::temp_dir().join(format!("ogd-bench-test-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let d = |p: &str| dir.join(p).display().to_string();
+    // A Qwen2 decoder of the tiny student's shape.
+    let student: Value = serde_json::from_str(&std::fs::read_to_string(repo().join("jobs/tiny/student-config.json")).unwrap()).unwrap();
+    std::fs::write(dir.join("qwen2.json"), student["llm_config"].to_string()).unwrap();
+
+    let py = ogd_tests::python();
+    ok(&mut ogd_tests::ogd(&["-q", "bench", "model", "--device", "cpu", "--config", &d("qwen2.json"), "--seq", "32", "--iters", "1", "--json", &d("model-ogd.json")]), "ogd bench model");
+    ok(Command::new(&py).args(["scripts/reference/bench_model_hf.py", "--config", &d("qwen2.json"), "--seq", "32", "--iters", "1", "--json", &d("model-hf.json")]), "bench_model_hf.py");
+    let (ours, theirs) = (report(&dir.join("model-ogd.json")), report(&dir.join("model-hf.json")));
+    same_problem(&ours, &theirs);
+    assert_eq!(ours["seq"], 32);
+
+    let shape = ["--teacher-hidden", "96", "--text", "60", "--reasoning", "40", "--tiles", "1", "--iters", "1"];
+    let mut args = vec!["-q", "bench", "distill", "--device", "cpu", "--config", "jobs/tiny/student-config.json", "--chunk", "16"];
+    args.extend(shape);
+    let out = d("distill-ogd.json");
+    args.extend(["--json", &out]);
+    let printed = ok(&mut ogd_tests::ogd(&args), "ogd bench distill");
+    assert!(printed.contains("chunk 16): dL/dh rel err"), "{printed}");
+    let cfg = repo().join("jobs/tiny/student-config.json").display().to_string();
+    let hf_json = d("distill-hf.json");
+    let mut hf = vec!["scripts/reference/bench_distill_hf.py", "--config", &cfg, "--json", &hf_json];
+    hf.extend(shape);
+    ok(Command::new(&py).args(&hf), "bench_distill_hf.py");
+    let (ours, theirs) = (report(&dir.join("distill-ogd.json")), report(&dir.join("distill-hf.json")));
+    same_problem(&ours, &theirs);
+    assert_eq!(ours["seq"], 60 - 40 + 258 + 40, "text + one tile (<img> 256 </img>) + reasoning");
+    assert!(ours["chunked_vs_naive_rel_err"].as_f64().unwrap() <= 1e-3);
+
+    let table = ok(Command::new(&py).args(["scripts/reference/bench_table.py", &d("distill-hf.json"), &d("distill-ogd.json")]), "bench_table.py");
+    assert!(table.contains("| transformers + peft") && table.contains("| ogd distill step (checkpointed)") && table.contains("1.00x"), "{table}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

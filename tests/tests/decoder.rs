@@ -1,0 +1,138 @@
+//! The RealNum-Decoder stage end to end on a tiny backbone, through the binary: synthetic rated
+//! frames -> reasoning set -> `model init-decoder` -> `train-decoder` (killed and resumed, 2 ranks,
+//! head only), scored with RFS and ADE on held-out frames before and after; and `ogd reason`, the
+//! student's reasoning set the decoder trains on; and `ogd predict`, the challenge submission.
+
+mod common;
+
+use common::{json, loss_gap, metrics, mpirun, ok, run, tensors_difference};
+
+#[test]
+fn tiny_decoder_learns_waypoints() {
+    let dir = std::env::temp_dir().join(format!("ogd-decoder-test-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let d = |p: &str| dir.join(p).display().to_string();
+    ok(&["-q", "data", "synth", "--out", &d("frames"), "--frames", "24", "--seed", "7", "--split", "val", "--frames-per-shard", "12"]);
+    ok(&["-q", "data", "reflect", "--input", &d("frames/val_*"), "--out", &d("reasoning.jsonl")]);
+    ok(&["-q", "model", "init", "--config", "jobs/tiny/student-config.json", "--out", &d("backbone"), "--tokenizer", "tests/fixtures/tokenizer/tokenizer.json", "--seed", "3", "--std", "0.15"]);
+    let init = ["-q", "model", "init-decoder", "--backbone", &d("backbone"), "--head-config", "jobs/tiny/realnum-config.json", "--out", &d("decoder-init")];
+    ok(&init);
+    // A second init over it is refused and leaves the head as it was.
+    let head = std::fs::read(dir.join("decoder-init/realnum/model.safetensors")).unwrap();
+    let o = run(&init, &[]);
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("realnum"), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(std::fs::read(dir.join("decoder-init/realnum/model.safetensors")).unwrap(), head);
+
+    // Each compared run computes on 1 thread (tests/tests/distill.rs says why).
+    let job = |name: &str, extra: &[&str]| -> Vec<String> {
+        let mut v: Vec<String> = ["-q", "train-decoder", "--config", "jobs/decoder-tiny.toml"].iter().map(|s| s.to_string()).collect();
+        let sets = [format!("run.out_dir={}", d("runs")), format!("data.reasoning={}", d("reasoning.jsonl")), format!("model.decoder={}", d("decoder-init")), format!("run.name={name}"), "run.threads=1".into()];
+        for s in sets.iter().map(String::as_str).chain(extra.iter().copied()) {
+            v.push("--set".into());
+            v.push(s.into());
+        }
+        v
+    };
+    let runs = dir.join("runs");
+
+    // Trained straight through, the decoder's held-out RFS rises and its ADE falls, and the
+    // training loss falls.
+    ok(&job("straight", &[]));
+    let s = json(&runs.join("straight/summary.json"));
+    let f = |k: &str| s[k].as_f64().unwrap_or_else(|| panic!("summary.json has no {k}: {s}"));
+    assert_eq!(s["rated_frames_after"], 5);
+    assert!(f("rfs_after") > f("rfs_before") + 1.0, "held-out RFS {} -> {}", f("rfs_before"), f("rfs_after"));
+    assert!(f("ade_after") < 0.5 * f("ade_before"), "held-out ADE {} -> {}", f("ade_before"), f("ade_after"));
+    let m = metrics(&runs.join("straight/metrics.jsonl"));
+    let losses: Vec<f64> = m.iter().filter_map(|l| l.get("loss").and_then(|v| v.as_f64())).collect();
+    assert_eq!(losses.len(), 40);
+    assert!(losses[35..].iter().sum::<f64>() < 0.5 * losses[..5].iter().sum::<f64>(), "worst-axis loss {losses:?}");
+    eprintln!("held-out RFS {:.2} -> {:.2}, ADE {:.2} -> {:.2} m", f("rfs_before"), f("rfs_after"), f("ade_before"), f("ade_after"));
+
+    // The final decoder folder loads as a decoder and scores what the run reported: a run from it
+    // that trains no step reports, before training, the first run's RFS and ADE after it.
+    ok(&job("reloaded", &[&format!("model.decoder={}", runs.join("straight/final/decoder").display()), "schedule.max_steps=0"]));
+    let r = json(&runs.join("reloaded/summary.json"));
+    assert_eq!((r["rfs_before"].as_f64(), r["ade_before"].as_f64()), (s["rfs_after"].as_f64(), s["ade_after"].as_f64()), "{r}");
+
+    // `ogd predict` with it over every frame: 20 waypoints per frame, the challenge submission naming
+    // every frame, RFS and ADE over all of them; a rerun predicts nothing again.
+    let predict = |extra: &[&str]| {
+        let mut v = job("unused", &[&format!("model.decoder={}", runs.join("straight/final/decoder").display())]);
+        v[1] = "predict".into();
+        v.extend(["--out".to_string(), d("predictions")]);
+        v.extend(extra.iter().map(|s| s.to_string()));
+        ok(&v)
+    };
+    predict(&["--method-name", "ogd-test"]);
+    let lines = std::fs::read_to_string(dir.join("predictions/predictions.jsonl")).unwrap();
+    let preds: Vec<serde_json::Value> = lines.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!(preds.len(), 24);
+    assert!(preds.iter().all(|p| p["waypoints"].as_array().unwrap().len() == 20));
+    let sub = std::fs::read(dir.join("predictions/submission.binproto")).unwrap();
+    let has = |needle: &[u8]| sub.windows(needle.len()).any(|w| w == needle);
+    assert!(has(b"ogd-test") && preds.iter().all(|p| has(p["frame"].as_str().unwrap().as_bytes())), "the submission misses a frame");
+    let scores = json(&dir.join("predictions/scores.json"));
+    assert_eq!((scores["frames"].as_u64(), scores["rated_frames"].as_u64()), (Some(24), Some(24)), "{scores}");
+    assert!(scores["rfs"].as_f64().unwrap() > 4.0 && scores["ade"].as_f64().unwrap() < f("ade_before"), "{scores}");
+    // A rerun predicts nothing again; with scenario clusters (here: half the frames by their own
+    // names, the rest by their sequence's, which puts them in a second cluster) it reports the
+    // challenge's headline, the mean over the clusters' means.
+    let names: Vec<&str> = preds.iter().map(|p| p["frame"].as_str().unwrap()).collect();
+    let mut clusters: serde_json::Map<String, serde_json::Value> = names[..12].iter().map(|n| (n.to_string(), "pedestrian".into())).collect();
+    let sequence = names[12].rsplit_once('-').unwrap().0;
+    assert!(names[12..].iter().all(|n| n.starts_with(sequence)), "{names:?}");
+    clusters.insert(sequence.into(), "construction".into());
+    std::fs::write(dir.join("clusters.json"), serde_json::Value::Object(clusters).to_string()).unwrap();
+    predict(&["--clusters", &d("clusters.json")]);
+    assert_eq!(std::fs::read_to_string(dir.join("predictions/predictions.jsonl")).unwrap(), lines, "a rerun predicted frames again");
+    let c = json(&dir.join("predictions/scores.json"));
+    let per = c["rfs_per_cluster"].as_object().unwrap();
+    assert_eq!(per.len(), 2, "{c}");
+    let mean = (per["pedestrian"].as_f64().unwrap() + per["construction"].as_f64().unwrap()) / 2.0;
+    assert!((c["rfs_over_clusters"].as_f64().unwrap() - mean).abs() < 1e-12 && (mean - c["rfs"].as_f64().unwrap()).abs() < 1e-9, "{c}");
+    assert_eq!(c["unclustered_frames"], 0);
+
+    // Killed at step 15 (after the checkpoint at step 10) and resumed: the same decoder, bit for bit.
+    let o = run(&job("resumed", &[]), &[("OGD_FAULT", "steps:15")]);
+    assert_eq!(o.status.code(), Some(86), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(json(&runs.join("resumed/checkpoint/state.json"))["step"], 10);
+    ok(&job("resumed", &[]));
+    for f in ["model.safetensors", "realnum/model.safetensors"] {
+        let diff = tensors_difference(&runs.join("resumed/final/decoder").join(f), &runs.join("straight/final/decoder").join(f));
+        assert!(diff == 0.0, "the resumed decoder's {f} differs from the uninterrupted run's by {diff:.2e}");
+    }
+    let steps: Vec<u64> = metrics(&runs.join("resumed/metrics.jsonl")).iter().filter_map(|l| l.get("loss").map(|_| l["step"].as_u64().unwrap())).collect();
+    assert_eq!(steps, (1..=40).collect::<Vec<_>>(), "each step logged once across the kill");
+
+    // Data-parallel over 2 ranks: the same training (per-step and held-out losses; distill.rs says
+    // why not the weights).
+    let o = mpirun(2, &job("two-ranks", &[]));
+    assert!(o.status.success(), "2-rank train-decoder failed ({:?}):\n{}", o.status.code(), String::from_utf8_lossy(&o.stderr));
+    assert_eq!(json(&runs.join("two-ranks/summary.json"))["ranks"], 2);
+    let g = loss_gap(&runs.join("two-ranks"), &runs.join("straight"));
+    assert!(g < 1e-3, "2 ranks vs 1: the per-step loss differs by up to {g:.2e}");
+    eprintln!("2 ranks vs 1: losses within {g:.1e}");
+
+    // decoder.train_llm = false trains the head alone: the backbone comes out as it went in.
+    ok(&job("head-only", &["decoder.train_llm=false"]));
+    let backbone = tensors_difference(&runs.join("head-only/final/decoder/model.safetensors"), &dir.join("decoder-init/model.safetensors"));
+    assert!(backbone == 0.0, "a head-only run changed the backbone by {backbone:.2e}");
+    let head = tensors_difference(&runs.join("head-only/final/decoder/realnum/model.safetensors"), &dir.join("decoder-init/realnum/model.safetensors"));
+    assert!(head > 0.0, "a head-only run left the head as it was");
+
+    // The decoder's data at inference is the student's reasoning: `ogd reason` writes it as a
+    // reasoning set (every frame, resumable), and the decoder trains on it.
+    ok(&["-q", "model", "init", "--config", "jobs/tiny/student-config.json", "--out", &d("student"), "--tokenizer", "tests/fixtures/tokenizer/tokenizer.json", "--seed", "2", "--std", "0.15"]);
+    let reason = ["-q", "reason", "--config", "jobs/distill-tiny.toml", "--set", &format!("model.student={}", d("student")), "--set", &format!("data.reasoning={}", d("reasoning.jsonl")), "--out", &d("student-reasoning.jsonl"), "--max-new-tokens", "12"];
+    ok(&reason);
+    let set = std::fs::read_to_string(dir.join("student-reasoning.jsonl")).unwrap();
+    let lines: Vec<serde_json::Value> = set.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!(lines.len(), 24);
+    assert!(lines.iter().all(|l| l["teacher"].as_str().unwrap().starts_with("student:") && l["prompt_version"] == "student-v1"), "{}", lines[0]);
+    ok(&reason);
+    assert_eq!(std::fs::read_to_string(dir.join("student-reasoning.jsonl")).unwrap(), set, "a rerun rewrote frames it had");
+    ok(&job("on-student-reasoning", &[&format!("data.reasoning={}", d("student-reasoning.jsonl")), "schedule.max_steps=3"]));
+    assert_eq!(json(&runs.join("on-student-reasoning/summary.json"))["steps"], 3);
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -1,0 +1,188 @@
+//! `ogd bench distill`: one distillation step of an InternVL3-8B-shaped student (random weights;
+//! 5 camera tiles + text, the loss over the reasoning tokens) against a teacher of hidden size 8192,
+//! LoRA r=16 on all LLM linears, bf16: the real `Student::loss` and `FlatAdamW` of `ogd distill`.
+//! First it checks the chunked loss against the whole-logits one in bf16 on the GPU. The PyTorch
+//! equivalent is scripts/reference/bench_distill_hf.py (same shapes, same card, same job).
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{ensure, Context};
+use ogd_checkpoints::weights::{Source, Weights};
+use ogd_data::inputs::ModelInputs;
+use ogd_data::sample::StudentSample;
+use ogd_data::teacher_cache::TeacherSample;
+use ogd_models::internvl::{InternVl, InternVlConfig, Layout};
+use ogd_ops::distill::{chunked_vs_naive, DistillWeights};
+use tch::{Device, Kind, Tensor};
+
+use crate::config::{DistillJob, TrainMode};
+use crate::train::optim::FlatAdamW;
+use crate::train::student::{Item, Student};
+
+/// InternVL3-8B in the original layout (spec internvl3.md 2.1-2.4), without the tokenizer's ids.
+pub const INTERNVL3_8B: &str = r#"{"architectures": ["InternVLChatModel"], "downsample_ratio": 0.5, "select_layer": -1,
+ "image_token_id": 151667,
+ "vision_config": {"hidden_size": 1024, "num_hidden_layers": 24, "num_attention_heads": 16, "intermediate_size": 4096,
+   "qkv_bias": true, "qk_normalization": false, "norm_type": "layer_norm", "layer_norm_eps": 1e-6,
+   "image_size": 448, "patch_size": 14, "hidden_act": "gelu"},
+ "llm_config": {"vocab_size": 151674, "hidden_size": 3584, "intermediate_size": 18944, "num_hidden_layers": 28,
+   "num_attention_heads": 28, "num_key_value_heads": 4, "rms_norm_eps": 1e-6, "rope_theta": 1000000.0,
+   "rope_scaling": {"type": "dynamic", "factor": 2.0}, "max_position_embeddings": 32768}}"#;
+
+#[derive(clap::Args, Debug)]
+pub struct DistillBenchArgs {
+    /// Override the number of LLM layers (quick runs).
+    #[arg(long)]
+    pub layers: Option<i64>,
+    #[arg(long, default_value_t = 5)]
+    pub tiles: i64,
+    /// Text tokens around the images; the last `reasoning` of them carry the loss.
+    #[arg(long, default_value_t = 400)]
+    pub text: i64,
+    #[arg(long, default_value_t = 300)]
+    pub reasoning: i64,
+    #[arg(long, default_value_t = 8192)]
+    pub teacher_hidden: i64,
+    /// Samples per optimizer step (one micro-batch each, accumulated).
+    #[arg(long, default_value_t = 1)]
+    pub batch: usize,
+    #[arg(long, default_value_t = 1024)]
+    pub chunk: i64,
+    #[arg(long, default_value_t = 5)]
+    pub iters: usize,
+    /// Keep all activations instead of recomputing each layer in backward.
+    #[arg(long)]
+    pub no_checkpointing: bool,
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+    /// An InternVL config.json instead of InternVL3-8B's (the original layout is built).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// cuda measures; cpu only smoke-tests the code path and the report (use a tiny --config).
+    #[arg(long, value_enum, default_value = "cuda")]
+    pub device: crate::forward::DeviceArg,
+}
+
+/// The chunked loss against whole logits in bf16 on `dev` with the real vocabulary (ops'
+/// `chunked_vs_naive`), at 64-token chunks and at `chunk`: the worst relative error.
+fn check_chunked(dev: Device, hs: i64, ht: i64, vocab: i64, n: i64, chunk: i64) -> anyhow::Result<f64> {
+    let mut worst: f64 = 0.0;
+    for c in [64, chunk] {
+        for (name, e) in chunked_vs_naive(dev, Kind::BFloat16, hs, ht, vocab, n, c)? {
+            println!("chunked vs whole logits (bf16, {n} tokens x {vocab}, chunk {c}): {name} rel err {e:.2e}");
+            worst = worst.max(e);
+        }
+    }
+    Ok(worst)
+}
+
+pub fn run(a: &DistillBenchArgs) -> anyhow::Result<()> {
+    let dev = a.device.device()?;
+    let kind = Kind::BFloat16;
+    let mut v: serde_json::Value = match &a.config {
+        Some(p) => serde_json::from_str(&std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?).with_context(|| format!("{}: not JSON", p.display()))?,
+        None => serde_json::from_str(INTERNVL3_8B)?,
+    };
+    if let Some(l) = a.layers {
+        v["llm_config"]["num_hidden_layers"] = l.into();
+    }
+    let source = a.config.clone().unwrap_or_else(|| "the built-in InternVL3-8B config".into());
+    let cfg = InternVlConfig::from_value(&v, &source)?;
+
+    let worst = check_chunked(dev, cfg.llm.hidden_size, a.teacher_hidden, cfg.llm.vocab_size, a.reasoning, a.chunk)?;
+    ensure!(worst <= 1e-3, "the chunked loss differs from the whole-logits loss by {worst:.2e} (> 1e-3) in bf16");
+
+    let t0 = Instant::now();
+    let w = Weights::new(Source::Random { seed: 0, std: 0.02 }, kind, dev).with_renamer(Layout::Original.renamer());
+    let model = InternVl::new(&w, cfg.clone(), Layout::Original).context("building the random InternVL3-8B")?;
+    let mut job = DistillJob::default();
+    job.distill.mode = TrainMode::Distill;
+    job.distill.chunk_tokens = a.chunk;
+    job.distill.checkpoint_activations = !a.no_checkpointing;
+    job.distill.weights = DistillWeights { logit: 1.0, kl: 0.0, embed: 1.0, temperature: 1.0 };
+    job.lora.dropout = 0.0;
+    job.optimizer.lr = 5e-5;
+    let mut student = Student::new(&job, model, Some(a.teacher_hidden), kind, dev, None)?;
+    let mut opt = FlatAdamW::new(student.parameters(), &job.optimizer, dev)?;
+    if dev.is_cuda() {
+        tch::Cuda::synchronize(0);
+    }
+    eprintln!("built the student ({} LLM layers), {:.1} M trainable, in {:.1} s", cfg.llm.num_hidden_layers, opt.numel() as f64 / 1e6, t0.elapsed().as_secs_f64());
+
+    // One synthetic sample: [text | 5 x (<img> 256 IMG_CONTEXT </img>) | text], the loss on the last
+    // `reasoning` tokens.
+    tch::manual_seed(3);
+    let img = cfg.image_token_id;
+    let vocab = cfg.llm.vocab_size;
+    // Text ids below 150,000 (InternVL3's special tokens lie above), never the image token.
+    let text = |n: i64| -> anyhow::Result<Vec<i64>> {
+        let ids: Vec<i64> = Vec::try_from(Tensor::f_randint(vocab.min(150_000), [n], (Kind::Int64, Device::Cpu))?)?;
+        Ok(ids.into_iter().map(|t| if t == img { (t + 1) % vocab.min(150_000) } else { t }).collect())
+    };
+    let (img_start, img_end) = (151_665 % vocab, 151_666 % vocab); // <img>, </img> in InternVL3's vocabulary
+    let per_tile = cfg.image_tokens_per_tile();
+    let side = cfg.vision.image_size.get();
+    let lead = (a.text - a.reasoning).max(1);
+    let mut ids = text(lead)?;
+    for _ in 0..a.tiles {
+        ids.push(img_start);
+        ids.extend(std::iter::repeat_n(img, per_tile as usize));
+        ids.push(img_end);
+    }
+    let answer = text(a.reasoning)?;
+    let pixels: Vec<f32> = Vec::try_from(Tensor::randn([a.tiles * 3 * side * side], (Kind::Float, Device::Cpu)))?;
+    let item = || Item {
+        sample: StudentSample {
+            id: "bench".into(),
+            inputs: ModelInputs { name: "bench".into(), pixel_values: pixels.clone(), tiles_per_camera: vec![1; a.tiles as usize], past: [[0.0; 6]; 16], intent: ogd_data::frame::Intent::GoStraight, future: None, raters: vec![] },
+            prompt_ids: ids.clone(),
+            answer_ids: answer.clone(),
+        },
+        teacher: Some(TeacherSample {
+            id: "bench".into(),
+            tokens: Tensor::from_slice(&answer),
+            hidden: Tensor::randn([a.reasoning, a.teacher_hidden], (kind, Device::Cpu)),
+            top_k: None,
+        }),
+    };
+    let items: Vec<Item> = (0..a.batch).map(|_| item()).collect();
+    let seq = (ids.len() + answer.len()) as i64;
+    let trainable = opt.numel();
+    let step = || -> anyhow::Result<f64> {
+        let n: usize = items.iter().map(|i| i.loss_tokens()).sum();
+        let mut loss = 0.0;
+        for it in &items {
+            loss += student.loss(it, n as f64, true)?.total;
+            opt.accumulate();
+        }
+        opt.clip();
+        opt.step(5e-5);
+        Ok(loss)
+    };
+    let report = super::StepReport {
+        name: if a.no_checkpointing { "ogd distill step (no recompute)" } else { "ogd distill step (checkpointed)" },
+        layers: cfg.llm.num_hidden_layers,
+        hidden: cfg.llm.hidden_size,
+        batch: a.batch as i64,
+        seq,
+        lora_r: job.lora.r,
+        trainable,
+        flops: super::model::step_flops(&cfg.llm, a.batch as i64, seq) + vision_flops(&cfg, a.tiles * a.batch as i64),
+    };
+    super::time_steps(&report, dev, a.iters, a.json.as_deref(), serde_json::json!({"chunked_vs_naive_rel_err": worst}), step)?;
+    Ok(())
+}
+
+/// Forward FLOPs of the frozen vision tower and projector for `tiles` tiles (no backward: frozen).
+pub fn vision_flops(cfg: &InternVlConfig, tiles: i64) -> f64 {
+    let v = &cfg.vision;
+    let (c, i, l) = (v.hidden_size as f64, v.intermediate_size as f64, v.num_hidden_layers as f64);
+    // Patches plus the class token per tile (1025 for 448 / 14), and the tile's tokens after pixel shuffle.
+    let grid = (v.image_size.get() / v.patch_size.get()) as f64;
+    let seq = grid * grid + 1.0;
+    let tokens = seq * tiles as f64;
+    let per_token = l * (2.0 * (4.0 * c * c + 2.0 * c * i)) + 2.0 * 2.0 * l * seq * c;
+    let projector = 2.0 * (4.0 * c * cfg.llm.hidden_size as f64 + (cfg.llm.hidden_size * cfg.llm.hidden_size) as f64) * cfg.image_tokens_per_tile() as f64 * tiles as f64;
+    tokens * per_token + projector
+}

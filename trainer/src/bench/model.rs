@@ -1,0 +1,120 @@
+//! `ogd bench model`: one training step's forward + backward of a Qwen2 decoder with LoRA through
+//! ogd's checkpointed layer loop (random weights), for comparison with transformers + peft
+//! (scripts/reference/bench_model_hf.py) on the same card in the same job.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{ensure, Context};
+use ogd_checkpoints::weights::{Source, Weights};
+use ogd_models::layer_loop::{self, LayerStore, Resident};
+use ogd_models::lora::{self, LoraConfig, Targets};
+use ogd_models::qwen2::{Qwen2, Qwen2Config};
+use ogd_parallel::offload::HostOffload;
+use tch::{Device, Kind, Tensor};
+
+/// The decoder of Qwen2.5-7B-Instruct (= the LLM of InternVL3-8B), from its config.json.
+pub const QWEN25_7B: &str = r#"{"vocab_size": 152064, "hidden_size": 3584, "intermediate_size": 18944,
+  "num_hidden_layers": 28, "num_attention_heads": 28, "num_key_value_heads": 4, "rms_norm_eps": 1e-6,
+  "rope_theta": 1000000.0, "max_position_embeddings": 32768, "tie_word_embeddings": false}"#;
+
+#[derive(clap::Args, Debug)]
+pub struct ModelBenchArgs {
+    /// A Qwen2 config.json; default: Qwen2.5-7B's decoder.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Override the number of layers (quick runs).
+    #[arg(long)]
+    pub layers: Option<i64>,
+    #[arg(long, default_value_t = 2048)]
+    pub seq: i64,
+    #[arg(long, default_value_t = 1)]
+    pub batch: i64,
+    /// LoRA rank on all seven linears of every layer (alpha = 2 r).
+    #[arg(long, default_value_t = 16)]
+    pub lora_r: i64,
+    /// Timed steps (after two warm-up steps); the median is reported.
+    #[arg(long, default_value_t = 5)]
+    pub iters: usize,
+    /// Keep layer weights in pinned host memory and fetch each layer for its turn (CPU offload).
+    #[arg(long)]
+    pub offload: bool,
+    /// Write the result as JSON here too.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+    /// cuda measures; cpu only smoke-tests the code path and the report (use a tiny --config).
+    #[arg(long, value_enum, default_value = "cuda")]
+    pub device: crate::forward::DeviceArg,
+}
+
+/// Model FLOPs of one step with a frozen base: forward 2N and input gradients 2N per token for the
+/// linears (LoRA's own are negligible), plus causal attention, 2·L·S·d forward and twice that
+/// backward. The recompute of checkpointing is not counted (MFU, not hardware FLOPs).
+pub fn step_flops(cfg: &Qwen2Config, batch: i64, seq: i64) -> f64 {
+    let (h, i, l) = (cfg.hidden_size as f64, cfg.intermediate_size as f64, cfg.num_hidden_layers as f64);
+    let (q, kv) = ((cfg.num_attention_heads * cfg.head_dim()) as f64, (cfg.kv_heads() * cfg.head_dim()) as f64);
+    let per_layer = h * q + 2.0 * h * kv + q * h + 3.0 * h * i;
+    let linear = l * per_layer + h * cfg.vocab_size as f64;
+    let tokens = (batch * seq) as f64;
+    tokens * 4.0 * linear + tokens * 6.0 * l * seq as f64 * q
+}
+
+pub fn run(a: &ModelBenchArgs) -> anyhow::Result<()> {
+    let dev = a.device.device()?;
+    ensure!(!(a.offload && dev == Device::Cpu), "--offload keeps the layers in pinned host memory for a GPU: it needs --device cuda");
+    let mut cfg: Qwen2Config = match &a.config {
+        Some(p) => Qwen2Config::from_file(p)?,
+        None => serde_json::from_str(QWEN25_7B)?,
+    };
+    if let Some(l) = a.layers {
+        cfg.num_hidden_layers = l;
+    }
+    let t0 = Instant::now();
+    let w = Weights::new(Source::Random { seed: 0, std: 0.02 }, Kind::BFloat16, dev);
+    let mut model = Qwen2::new(&w, &cfg).context("building the random decoder")?;
+    let targets = ["q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj"];
+    let lcfg = LoraConfig { r: a.lora_r, lora_alpha: 2.0 * a.lora_r as f64, lora_dropout: 0.0, use_rslora: false, target_modules: Targets::Names(targets.iter().map(|s| s.to_string()).collect()) };
+    lora::apply(&mut model, &lcfg, 0)?;
+    let trainable: i64 = lora::parameters(&mut model).iter().map(|(_, t)| t.numel() as i64).sum();
+    let mut offload = if a.offload { Some(HostOffload::new(&model, dev)?) } else { None };
+    if dev.is_cuda() {
+        tch::Cuda::synchronize(0);
+    }
+    eprintln!("built {} layers, LoRA r={} ({:.1} M trainable) in {:.1} s", cfg.num_hidden_layers, a.lora_r, trainable as f64 / 1e6, t0.elapsed().as_secs_f64());
+
+    tch::manual_seed(1);
+    let ids = Tensor::f_randint(cfg.vocab_size, [a.batch, a.seq], (Kind::Int64, dev))?;
+    let step = |model: &mut Qwen2, store: &mut dyn LayerStore| -> anyhow::Result<f64> {
+        let embeds = tch::no_grad(|| model.embed(&ids))?;
+        let (out, saved) = layer_loop::forward(&*model, store, &embeds)?;
+        let (_, logits) = model.head(&out)?;
+        // Next-token cross-entropy in f32, as transformers' causal LM loss.
+        let v = cfg.vocab_size;
+        let s = a.seq;
+        let pred = logits.f_narrow(1, 0, s - 1)?.f_to_kind(Kind::Float)?.f_reshape([-1, v])?;
+        let labels = ids.f_narrow(1, 1, s - 1)?.f_reshape([-1])?;
+        let loss = pred.f_cross_entropy_loss::<Tensor>(&labels, None, tch::Reduction::Mean, -100, 0.0)?;
+        loss.backward();
+        let _grad_at_embeddings = layer_loop::backward(&*model, store, &saved, &out.grad())?;
+        for (_, mut p) in lora::parameters(model) {
+            p.zero_grad();
+        }
+        Ok(f64::try_from(&loss)?)
+    };
+    let store: &mut dyn LayerStore = match offload.as_mut() {
+        Some(o) => o,
+        None => &mut Resident,
+    };
+    let report = super::StepReport {
+        name: if a.offload { "ogd (layer loop, CPU offload)" } else { "ogd (layer loop)" },
+        layers: cfg.num_hidden_layers,
+        hidden: cfg.hidden_size,
+        batch: a.batch,
+        seq: a.seq,
+        lora_r: a.lora_r,
+        trainable,
+        flops: step_flops(&cfg, a.batch, a.seq),
+    };
+    super::time_steps(&report, dev, a.iters, a.json.as_deref(), serde_json::json!({}), || step(&mut model, store))?;
+    Ok(())
+}

@@ -1,0 +1,251 @@
+//! `ogd train-decoder`: the RealNum-Decoder stage (paper section 3.4). The decoder reads each frame's
+//! tiles, intent, past states and reasoning and regresses its 20 expert waypoints under the
+//! worst-axis loss; the step loop is the students' ([`super::run_stage`]). Held-out frames are scored
+//! before and after training: RFS against their raters (rated frames) and ADE against the best rater
+//! (or the expert trajectory where there are no raters).
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use anyhow::{ensure, Context};
+use ogd_checkpoints::safetensors::Checkpoint;
+use ogd_data::reasoning::ReasoningRecord;
+use ogd_data::sample::{decoder_sample, DecoderSample};
+use ogd_models::layer_loop::{self, Resident};
+use ogd_models::realnum::RealNumDecoder;
+use ogd_ops::rfs::{ade, best_rated, rfs_frame, RaterSet, RfsFrame, Tally, Trajectory};
+use ogd_ops::worst_axis::{worst_axis, WorstAxisConfig};
+use ogd_parallel::data_parallel::DataParallel;
+use tch::{Device, Kind, Tensor};
+
+use super::optim::FlatAdamW;
+use super::{open_run_dir, pin_threads, run_stage, student, RunPlan, Stage, TrainSet};
+use crate::config::DecoderJob;
+use crate::logging::RunLog;
+
+/// The decoder being trained, and where it came from (its untrained tensors are copied from there).
+pub struct DecoderStage {
+    pub model: RealNumDecoder,
+    source_dir: PathBuf,
+    source: Arc<Checkpoint>,
+    loss: WorstAxisConfig,
+    train_llm: bool,
+    checkpoint_activations: bool,
+}
+
+/// [1, S] prompt ids, [N, 3, H, W] tiles, [1, 16, 6] past states of a sample on `device`.
+fn inputs(s: &DecoderSample, kind: Kind, device: Device) -> anyhow::Result<(Tensor, Tensor, Tensor)> {
+    let ids = Tensor::f_from_slice(&s.prompt_ids)?.f_view([1, -1])?.f_to_device(device)?;
+    let px = student::tiles(&s.inputs, kind, device)?;
+    let past: Vec<f32> = s.inputs.past.iter().flatten().copied().collect();
+    let past = Tensor::f_from_slice(&past)?.f_view([1, 16, 6])?.f_to_kind(kind)?.f_to_device(device)?;
+    Ok((ids, px, past))
+}
+
+/// The expert trajectory of a sample (f64).
+fn future(s: &DecoderSample) -> anyhow::Result<Trajectory> {
+    let f = s.expert()?;
+    Ok(std::array::from_fn(|k| [f[k][0] as f64, f[k][1] as f64]))
+}
+
+/// How a predicted trajectory scores on its frame: RFS against the raters (official rules, one
+/// candidate of weight 1) when the frame is rated, and ADE against the best rater there, against the
+/// expert trajectory elsewhere (None on a frame with neither).
+pub fn score(pred: &Trajectory, s: &DecoderSample) -> anyhow::Result<(Option<f64>, Option<ogd_ops::rfs::Ade>)> {
+    if s.inputs.raters.is_empty() {
+        return Ok((None, s.inputs.future.is_some().then(|| future(s)).transpose()?.map(|f| ade(pred, &f))));
+    }
+    let trajs: Vec<Vec<[f64; 2]>> = s.inputs.raters.iter().map(|r| r.points.iter().map(|p| [p[0] as f64, p[1] as f64]).collect()).collect();
+    let labels: Vec<f64> = s.inputs.raters.iter().map(|r| r.score as f64).collect();
+    let raters = RaterSet::new(&trajs, &labels).with_context(|| format!("frame {:?}: rater trajectories", s.id))?;
+    let frame = RfsFrame::new(vec![*pred], vec![1.0], raters.clone(), s.inputs.init_speed() as f64).with_context(|| format!("frame {:?}", s.id))?;
+    Ok((Some(rfs_frame(&frame).rfs), Some(ade(pred, best_rated(&raters)))))
+}
+
+/// A tally as the decoder's reports give it: `rfs` (frame mean over the rated frames), `ade`, `ade_3s`,
+/// `rated_frames`; with `clusters`, the challenge's headline too: `rfs_per_cluster`,
+/// `rfs_over_clusters`, `unclustered_frames`.
+pub fn scores_json(t: &Tally, clusters: bool) -> serde_json::Map<String, serde_json::Value> {
+    let mut m = serde_json::Map::new();
+    if let Some(r) = t.frame_mean() {
+        m.insert("rfs".into(), r.into());
+    }
+    if let Some(a) = t.ade_mean() {
+        m.insert("ade".into(), a.ade_5s.into());
+        m.insert("ade_3s".into(), a.ade_3s.into());
+    }
+    m.insert("rated_frames".into(), t.rated().into());
+    if clusters {
+        m.insert("rfs_per_cluster".into(), serde_json::to_value(t.per_cluster_mean()).expect("a map of numbers"));
+        m.insert("rfs_over_clusters".into(), t.mean_over_clusters().into());
+        m.insert("unclustered_frames".into(), t.unclustered.into());
+    }
+    m
+}
+
+impl DecoderStage {
+    pub fn new(job: &DecoderJob, model: RealNumDecoder, source: Arc<Checkpoint>) -> DecoderStage {
+        let stage = DecoderStage { model, source_dir: job.model.decoder.clone(), source, loss: job.loss.clone(), train_llm: job.decoder.train_llm, checkpoint_activations: job.decoder.checkpoint_activations };
+        for (_, t) in stage.parameters() {
+            let _ = t.set_requires_grad(true);
+        }
+        stage
+    }
+
+    /// The trainable tensors: the head, and with `train_llm` the LLM's layers and final norm.
+    /// Everything else is frozen.
+    pub fn parameters(&self) -> Vec<(String, Tensor)> {
+        let mut p = self.model.head_parameters();
+        if self.train_llm {
+            p.extend(self.model.llm_parameters());
+        }
+        p
+    }
+
+    /// Waypoints [1, 20, 2] of a sample, without a graph.
+    pub fn predict(&self, s: &DecoderSample) -> anyhow::Result<Tensor> {
+        let lm = &self.model.backbone.language_model;
+        let (ids, px, past) = inputs(s, lm.embed_tokens.kind(), lm.embed_tokens.device())?;
+        Ok(tch::no_grad(|| self.model.forward(&ids, Some(&px), &past))?)
+    }
+}
+
+impl Stage for DecoderStage {
+    type Item = DecoderSample;
+
+    fn name(&self) -> &'static str {
+        "decoder"
+    }
+
+    /// The worst-axis loss and ADE (5 s) against the expert trajectory, each a mean over frames.
+    fn parts(&self) -> &'static [&'static str] {
+        &["loss", "ade"]
+    }
+
+    fn unit(&self) -> &'static str {
+        "frames"
+    }
+
+    fn weight(&self, _: &DecoderSample) -> f64 {
+        1.0
+    }
+
+    fn loss(&self, item: &DecoderSample, normalizer: f64, train: bool) -> anyhow::Result<Vec<f64>> {
+        let lm = &self.model.backbone.language_model;
+        let (kind, device) = (lm.embed_tokens.kind(), lm.embed_tokens.device());
+        let (ids, px, past) = inputs(item, kind, device)?;
+        let target = ogd_ops::worst_axis::trajectories_to_tensor(&[future(item)?], Kind::Float)?.to_device(device);
+        let v0 = Tensor::from_slice(&[item.inputs.init_speed()]).to_device(device);
+        // The vision tower, projector and token embeddings are frozen: the prompt has no graph;
+        // [STATE] and [ACTION] do.
+        let prompt = tch::no_grad(|| self.model.backbone.embed(&ids, Some(&px)))?;
+        let run = || -> anyhow::Result<(Tensor, Tensor)> {
+            let h = prompt.size()[2];
+            let state = self.model.state_encoder.forward(&past)?.to_kind(kind).unsqueeze(1);
+            let action = self.model.action_query.view([1, 1, h]);
+            let seq = Tensor::cat(&[prompt.shallow_clone(), state, action], 1);
+            let loss_of = |wp: &Tensor| -> anyhow::Result<(Tensor, Tensor)> {
+                let l = worst_axis(&self.loss, wp, &target, &v0)? / normalizer;
+                let a = ((wp - &target).square().sum_dim_intlist([-1i64].as_slice(), false, Kind::Float).sqrt().mean(Kind::Float) / normalizer).detach();
+                Ok((l, a))
+            };
+            if train && self.checkpoint_activations {
+                // Layer inputs only; each layer recomputed in backward (module docs of layer_loop).
+                let (out, saved) = layer_loop::forward(lm, &mut Resident, &seq)?;
+                let (l, a) = loss_of(&self.model.waypoints(&out)?)?;
+                l.backward();
+                let g = layer_loop::backward(lm, &mut Resident, &saved, &out.grad())?;
+                (&seq * g).sum(Kind::Float).backward();
+                return Ok((l.detach(), a));
+            }
+            let (l, a) = loss_of(&self.model.waypoints(&lm.body(&seq)?)?)?;
+            if train {
+                l.backward();
+            }
+            Ok((l.detach(), a))
+        };
+        let (l, a) = if train { run()? } else { tch::no_grad(run)? };
+        let (l, a) = (f64::try_from(&l)?, f64::try_from(&a)?);
+        ensure!(l.is_finite(), "the loss is {l} for frame {:?}", item.id);
+        Ok(vec![l, a])
+    }
+
+    /// RFS over the rated held-out frames, ADE over them all ([`score`]).
+    fn report(&self, held_out: &[DecoderSample]) -> anyhow::Result<serde_json::Map<String, serde_json::Value>> {
+        if held_out.is_empty() {
+            return Ok(Default::default());
+        }
+        let mut tally = Tally::default();
+        for s in held_out {
+            let pred = ogd_ops::worst_axis::tensor_to_trajectories(&self.predict(s)?)?[0];
+            let (rfs, ade) = score(&pred, s)?;
+            tally.add(rfs, ade, None);
+        }
+        Ok(scores_json(&tally, false))
+    }
+
+    /// The head in a checkpoint (for people to look at: a resume reads the optimizer's master
+    /// weights); the whole decoder folder, loadable by `RealNumDecoder::load`, at the end.
+    fn save(&mut self, dir: &Path, complete: bool) -> anyhow::Result<()> {
+        if complete {
+            let trained = if self.train_llm { self.model.llm_parameters() } else { Vec::new() };
+            self.model.save(&dir.join("decoder"), &self.source_dir, &self.source, &trained)?;
+            let tok = self.source_dir.join("tokenizer.json");
+            if tok.exists() {
+                std::fs::copy(&tok, dir.join("decoder/tokenizer.json")).with_context(|| format!("copying {}", tok.display()))?;
+            }
+            return Ok(());
+        }
+        ogd_models::realnum::save_head(dir, &self.model.cfg, &self.model.head_parameters())?;
+        Ok(())
+    }
+
+    fn summary(&self) -> serde_json::Map<String, serde_json::Value> {
+        let mut m = serde_json::Map::new();
+        m.insert("train_llm".into(), self.train_llm.into());
+        m
+    }
+}
+
+/// A sample the decoder can train and be scored on: one with the expert trajectory.
+fn trainable(s: DecoderSample) -> ogd_data::Result<DecoderSample> {
+    s.expert()?;
+    Ok(s)
+}
+
+/// `ogd train-decoder`.
+pub fn train_decoder(job: &DecoderJob, log: &RunLog, restart: bool) -> anyhow::Result<PathBuf> {
+    let world = ogd_parallel::World::from_env()?;
+    let dp = std::rc::Rc::new(DataParallel::new(&world, student::device_of(job.run.device)?)?);
+    let device = dp.device;
+    let kind = if device.is_cuda() && job.parallel.bf16.enabled { Kind::BFloat16 } else { Kind::Float };
+    let threads = pin_threads(&job.run, world.local_world_size);
+    let run_dir = job.run.dir();
+    open_run_dir(&run_dir, job, log, dp.is_main(), restart)?;
+    let _span = tracing::info_span!("train_decoder", rank = dp.rank, run = %run_dir.display()).entered();
+
+    let dir = &job.model.decoder;
+    let tok = student::load_tokenizer(&job.model.tokenizer.clone().unwrap_or_else(|| dir.join("tokenizer.json")))?;
+    let opts = student::input_options(&job.data);
+    let (train_set, eval_set) = student::split_set(&job.data)?;
+    let (model, source) = RealNumDecoder::load(dir, kind, device).with_context(|| format!("loading the decoder {} (model.decoder; `ogd model init-decoder` makes one)", dir.display()))?;
+    ensure!(model.backbone.cfg.image_token_id == tok.img_context as i64, "{}: image_token_id {} differs from the tokenizer's <IMG_CONTEXT> id {}", dir.display(), model.backbone.cfg.image_token_id, tok.img_context);
+    let stage = DecoderStage::new(job, model, source);
+    let opt = FlatAdamW::new(stage.parameters(), &job.optimizer, device)?;
+    tracing::info!(trainable = opt.numel(), train_llm = job.decoder.train_llm, train = train_set.len(), held_out = eval_set.len(), ranks = dp.world_size, device = ?device, dtype = ?kind, "decoder ready");
+
+    let make = |records: &[ReasoningRecord], i: usize| trainable(decoder_sample(&records[i], &tok, &opts)?);
+    let held_out: Vec<DecoderSample> = {
+        let _s = tracing::info_span!("load_held_out").entered();
+        (0..eval_set.len()).map(|i| make(&eval_set, i)).collect::<Result<_, _>>()?
+    };
+    let records = Arc::new(train_set);
+    let (set, names, tk, op) = (records.clone(), records.clone(), tok.clone(), opts.clone());
+    let train = TrainSet {
+        len: records.len(),
+        make: Arc::new(move |i| trainable(decoder_sample(&set[i], &tk, &op)?)),
+        name: Arc::new(move |i| format!("frame {}", names[i].frame)),
+    };
+    let plan = RunPlan { job: &job.job(), eval_every: job.decoder.eval_every, save_every: job.decoder.save_every, prefetch: job.data.prefetch, threads, train, held_out, opt, dp };
+    run_stage(stage, plan, &run_dir, restart)
+}

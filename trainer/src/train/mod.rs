@@ -1,0 +1,544 @@
+//! The step loop shared by the training stages (sft, distill, train-decoder; each a [`Stage`]): a
+//! deterministic, resumable data order, gradient accumulation up to the global batch, clipping,
+//! AdamW over a flat f32 buffer, the learning-rate schedule, held-out evaluation, JSON-lines metrics,
+//! a progress bar, and atomic checkpoints that a restarted run picks up where it stopped.
+
+pub mod cache;
+pub mod decoder;
+pub mod optim;
+pub mod predict;
+pub mod reason;
+pub mod student;
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+use anyhow::{ensure, Context};
+use indicatif::{ProgressBar, ProgressStyle};
+use ogd_data::loader::Loader;
+use ogd_data::teacher_cache::TeacherCache;
+use ogd_parallel::data_parallel::DataParallel;
+use serde::{Deserialize, Serialize};
+
+use crate::config::{DistillJob, TrainMode};
+use crate::logging::RunLog;
+use optim::{lr_at, FlatAdamW};
+use student::{make_item, Item, Student};
+
+/// Where a run stands; saved with every checkpoint.
+#[derive(Debug, Clone, Serialize, Deserialize, Default)]
+pub struct TrainState {
+    /// Optimizer steps done.
+    pub step: u64,
+    pub epoch: u64,
+    /// Samples of this epoch's order already consumed.
+    pub cursor: usize,
+    /// The stage's held-out report before training (greedy agreement; RFS and ADE).
+    #[serde(default)]
+    pub before: serde_json::Map<String, serde_json::Value>,
+    /// CPU threads the run computed with (`run.threads`); a resume with another count is warned of.
+    #[serde(default)]
+    pub threads: Option<usize>,
+}
+
+/// Fix the CPU thread count for tensor math: `run.threads`, else torch's default shared among the
+/// ranks on this machine. Setting it also turns off MKL's dynamic thread choice, so the order of
+/// float sums, and with it every result, is the same in a run and in its resume.
+pub fn pin_threads(run: &crate::config::RunConfig, local_ranks: usize) -> usize {
+    let n = run.threads.unwrap_or_else(|| (tch::get_num_threads().max(1) as usize / local_ranks.max(1)).max(1));
+    tch::set_num_threads(n as i32);
+    n
+}
+
+/// A permutation of 0..n for `epoch`, from the run seed (SplitMix64 + Fisher-Yates): every run and
+/// every resume sees the same order.
+pub fn epoch_order(n: usize, seed: u64, epoch: u64) -> Vec<usize> {
+    let mut s = seed ^ epoch.wrapping_mul(0x9e37_79b9_7f4a_7c15);
+    let mut next = || {
+        s = s.wrapping_add(0x9e37_79b9_7f4a_7c15);
+        let mut z = s;
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        z ^ (z >> 31)
+    };
+    let mut v: Vec<usize> = (0..n).collect();
+    for i in (1..n).rev() {
+        v.swap(i, (next() % (i as u64 + 1)) as usize);
+    }
+    v
+}
+
+/// Test hook: `OGD_FAULT=<point>:<n>` ends the process abruptly (no destructors, like a kill) once
+/// `point` has been reached `n` times, so the tests can check what a killed run leaves and resumes.
+pub fn fault_point(point: &str, count: u64) {
+    // Read once: this is called every step.
+    static SPEC: std::sync::OnceLock<Option<String>> = std::sync::OnceLock::new();
+    if let Some(spec) = SPEC.get_or_init(|| std::env::var("OGD_FAULT").ok()) {
+        if spec.split_once(':').is_some_and(|(p, n)| p == point && n.parse() == Ok(count)) {
+            eprintln!("OGD_FAULT: stopping at {point} {count}");
+            std::process::exit(86);
+        }
+    }
+}
+
+fn write_json(path: &Path, v: &impl Serialize) -> anyhow::Result<()> {
+    std::fs::write(path, serde_json::to_string_pretty(v)?).with_context(|| format!("writing {}", path.display()))
+}
+
+/// Save the stage + optimizer + state as `run_dir/checkpoint`, atomically: written beside it, then
+/// swapped in, so a kill at any moment leaves the previous or the new checkpoint whole.
+fn save_checkpoint(run_dir: &Path, stage: &mut impl Stage, opt: &FlatAdamW, state: &TrainState) -> anyhow::Result<()> {
+    let tmp = run_dir.join("checkpoint.partial");
+    let _ = std::fs::remove_dir_all(&tmp);
+    std::fs::create_dir_all(&tmp)?;
+    stage.save(&tmp, false)?;
+    opt.save(&tmp.join("optimizer.safetensors"))?;
+    write_json(&tmp.join("state.json"), state)?;
+    let dst = run_dir.join("checkpoint");
+    let old = run_dir.join("checkpoint.old");
+    let _ = std::fs::remove_dir_all(&old);
+    if dst.exists() {
+        std::fs::rename(&dst, &old)?;
+    }
+    std::fs::rename(&tmp, &dst)?;
+    let _ = std::fs::remove_dir_all(&old);
+    Ok(())
+}
+
+/// Resume from `dir`: the optimizer's master weights are the source of truth (it writes them back into
+/// the student's parameters); the adapter files beside them are for PEFT.
+fn load_checkpoint(dir: &Path, opt: &mut FlatAdamW) -> anyhow::Result<TrainState> {
+    let state: TrainState = serde_json::from_str(&std::fs::read_to_string(dir.join("state.json"))?).with_context(|| format!("{}/state.json", dir.display()))?;
+    opt.load(&dir.join("optimizer.safetensors"))?;
+    Ok(state)
+}
+
+struct Metrics(std::fs::File);
+
+impl Metrics {
+    fn line(&mut self, v: serde_json::Value) -> anyhow::Result<()> {
+        writeln!(self.0, "{v}")?;
+        Ok(())
+    }
+}
+
+/// Keys a resumed run may change: how often it evaluates, saves and decodes, how long it trains, and
+/// where and with how many threads it computes. Anything else (model, data, LoRA, optimizer, batch,
+/// seed, losses) would silently make a different run out of the checkpoint.
+const RESUMABLE_CHANGES: &[&str] = &[
+    "distill.eval_every",
+    "distill.save_every",
+    "distill.generate_eval",
+    "distill.max_new_tokens",
+    "decoder.eval_every",
+    "decoder.save_every",
+    "schedule.epochs",
+    "schedule.max_steps",
+    "run.device",
+    "run.threads",
+];
+
+/// Dotted keys whose values differ between two JSON trees, as "key: old -> new".
+pub fn changed_keys(old: &serde_json::Value, new: &serde_json::Value) -> Vec<String> {
+    fn walk(prefix: &str, a: &serde_json::Value, b: &serde_json::Value, out: &mut Vec<String>) {
+        match (a, b) {
+            (serde_json::Value::Object(x), serde_json::Value::Object(y)) => {
+                let keys: std::collections::BTreeSet<&String> = x.keys().chain(y.keys()).collect();
+                for k in keys {
+                    let key = if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") };
+                    walk(&key, x.get(k).unwrap_or(&serde_json::Value::Null), y.get(k).unwrap_or(&serde_json::Value::Null), out);
+                }
+            }
+            _ if a != b => out.push(format!("{prefix}: {a} -> {b}")),
+            _ => {}
+        }
+    }
+    let mut out = Vec::new();
+    walk("", old, new, &mut out);
+    out
+}
+
+/// A run resumes only under the job it started with (job.json), up to [`RESUMABLE_CHANGES`].
+fn check_resumable(saved: &Path, job: &impl Serialize) -> anyhow::Result<()> {
+    let Ok(text) = std::fs::read_to_string(saved) else {
+        return Ok(()); // a run from before job.json was written: nothing to compare with
+    };
+    let old: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("{}: not JSON", saved.display()))?;
+    let changed: Vec<String> = changed_keys(&old, &serde_json::to_value(job)?)
+        .into_iter()
+        .filter(|c| !RESUMABLE_CHANGES.iter().any(|k| c.starts_with(&format!("{k}:"))))
+        .collect();
+    ensure!(
+        changed.is_empty(),
+        "{}: this run's checkpoint was made under other settings ({}); resume with the settings of {}, start over with --restart, or choose another run.name",
+        saved.parent().unwrap_or(saved).display(),
+        changed.join("; "),
+        saved.display()
+    );
+    Ok(())
+}
+
+/// ZeRO stages 1 and 2 are not in this loop: say so instead of silently ignoring them.
+fn check_zero(job: &DistillJob) -> anyhow::Result<()> {
+    let z = &job.parallel.zero_optimization;
+    ensure!(
+        z.stage.0 == 0 || z.stage.0 == 3,
+        "parallel.zero_optimization.stage = {}: stages 1 and 2 partition the optimizer state and gradients, which for LoRA are a few MB; use 0 (data parallel) or 3 (the frozen base weights partitioned over the ranks)",
+        z.stage.0
+    );
+    Ok(())
+}
+
+/// What the step loop trains: the student (sft, distill) or the RealNum decoder. The loop owns the
+/// data order, accumulation, the optimizer, evaluation, metrics and checkpoints; a stage owns its
+/// model, its loss and what it saves.
+pub trait Stage {
+    type Item: Send + 'static;
+    /// For the progress bar and the logs.
+    fn name(&self) -> &'static str;
+    /// The loss parts [`Stage::loss`] returns, the total first: the metrics keys (held-out ones
+    /// prefixed `eval_`).
+    fn parts(&self) -> &'static [&'static str];
+    /// What the batch mean counts (`tokens` for the student, `frames` for the decoder), and how
+    /// many of them an item holds.
+    fn unit(&self) -> &'static str;
+    fn weight(&self, item: &Self::Item) -> f64;
+    /// The loss parts of one item, summed over its units and divided by `normalizer`; with `train`,
+    /// its gradients are accumulated into the trainable parameters.
+    fn loss(&self, item: &Self::Item, normalizer: f64, train: bool) -> anyhow::Result<Vec<f64>>;
+    /// Weightless passes this rank owes after `done` of `n` items shared over `ranks`, when its layer
+    /// fetches are collectives (ZeRO-3).
+    fn padding_passes(&self, _done: usize, _n: usize, _ranks: usize) -> usize {
+        0
+    }
+    /// A pass that contributes nothing but joins the other ranks' collectives.
+    fn weightless_pass(&self, _item: &Self::Item, _train: bool) -> anyhow::Result<()> {
+        Ok(())
+    }
+    /// Rank 0's measures on the held-out items, before and after training (greedy agreement; RFS and
+    /// ADE). No collectives inside.
+    fn report(&self, _held_out: &[Self::Item]) -> anyhow::Result<serde_json::Map<String, serde_json::Value>> {
+        Ok(Default::default())
+    }
+    /// Write what was trained into `dir`: into a checkpoint, or (`complete`) as the run's result.
+    fn save(&mut self, dir: &Path, complete: bool) -> anyhow::Result<()>;
+    /// Extra keys of summary.json.
+    fn summary(&self) -> serde_json::Map<String, serde_json::Value> {
+        Default::default()
+    }
+}
+
+/// The items a stage trains on: how many, and how the loader makes item i (on its thread).
+pub struct TrainSet<T> {
+    pub len: usize,
+    pub make: Arc<dyn Fn(usize) -> ogd_data::Result<T> + Send + Sync>,
+    /// How item i is named in errors.
+    pub name: Arc<dyn Fn(usize) -> String + Send + Sync>,
+}
+
+/// Everything a stage's run needs besides the stage: the shared job sections, its cadence, the
+/// data and the optimizer over the stage's parameters.
+pub struct RunPlan<'a, S: Stage> {
+    pub job: &'a crate::config::JobConfig,
+    /// Evaluate (held-out loss) and save a checkpoint every N steps (0: at the end only).
+    pub eval_every: u64,
+    pub save_every: u64,
+    pub prefetch: usize,
+    pub threads: usize,
+    pub train: TrainSet<S::Item>,
+    pub held_out: Vec<S::Item>,
+    pub opt: FlatAdamW,
+    pub dp: std::rc::Rc<DataParallel>,
+}
+
+/// Set up the run folder for `job` (rank 0): refuse a resume under other settings, attach the log,
+/// write job.json.
+pub fn open_run_dir(run_dir: &Path, job: &impl Serialize, log: &RunLog, main: bool, restart: bool) -> anyhow::Result<()> {
+    if !main {
+        return Ok(());
+    }
+    std::fs::create_dir_all(run_dir).with_context(|| format!("creating the run folder {}", run_dir.display()))?;
+    if !restart && run_dir.join("checkpoint/state.json").exists() {
+        check_resumable(&run_dir.join("job.json"), job)?;
+    }
+    log.attach_run_dir(run_dir)?;
+    write_json(&run_dir.join("job.json"), job)
+}
+
+/// Held-out loss parts: each rank takes its share, the sums meet in an all-reduce.
+fn eval_all<S: Stage>(stage: &S, items: &[S::Item], dp: &DataParallel) -> anyhow::Result<Vec<f64>> {
+    let n: f64 = items.iter().map(|i| stage.weight(i)).sum();
+    let mine: Vec<&S::Item> = dp.share(items.len()).map(|i| &items[i]).collect();
+    let mut p = vec![0.0; stage.parts().len()];
+    for it in &mine {
+        add(&mut p, &stage.loss(it, n.max(1.0), false)?);
+    }
+    for _ in 0..stage.padding_passes(mine.len(), items.len(), dp.world_size) {
+        stage.weightless_pass(&items[0], false)?;
+    }
+    Ok(dp.all_reduce_f64(&p)?)
+}
+
+fn add(sum: &mut [f64], x: &[f64]) {
+    for (s, v) in sum.iter_mut().zip(x) {
+        *s += v;
+    }
+}
+
+/// `{prefix}{part}: value` for each loss part.
+fn parts_json(stage: &impl Stage, prefix: &str, values: &[f64], into: &mut serde_json::Map<String, serde_json::Value>) {
+    for (k, v) in stage.parts().iter().zip(values) {
+        into.insert(format!("{prefix}{k}"), (*v).into());
+    }
+}
+
+/// `ogd sft` / `ogd distill`: train the student per the job file, on one rank or data-parallel over
+/// the ranks of `mpirun`.
+pub fn train(job: &DistillJob, log: &RunLog, restart: bool) -> anyhow::Result<PathBuf> {
+    check_zero(job)?;
+    let world = ogd_parallel::World::from_env()?;
+    let dp = std::rc::Rc::new(DataParallel::new(&world, student::device_of(job.run.device)?)?);
+    let device = dp.device;
+    let kind = student::kind_of(job, device);
+    let threads = pin_threads(&job.run, world.local_world_size);
+    let run_dir = job.run.dir();
+    open_run_dir(&run_dir, job, log, dp.is_main(), restart)?;
+    let _span = tracing::info_span!("train", mode = ?job.distill.mode, rank = dp.rank, run = %run_dir.display()).entered();
+
+    let tok = student::load_tokenizer(&student::tokenizer_path(job, &job.model.student))?;
+    let opts = student::input_options(&job.data);
+    let (train_set, eval_set) = student::split_set(&job.data)?;
+    let cache = match job.distill.mode {
+        TrainMode::Distill => {
+            let c = TeacherCache::open(&job.distill.cache).with_context(|| "distill.cache".to_string())?;
+            ensure!(c.is_complete(), "distill.cache {}: incomplete (cache-teacher did not finish; run it again to complete it)", job.distill.cache.display());
+            Some(Arc::new(c))
+        }
+        TrainMode::Sft => None,
+    };
+    let teacher_hidden = cache.as_ref().map(|c| c.meta().hidden_size);
+    let model = student::load_model(&job.model.student, kind, device, &tok)?;
+    let mut student = Student::new(job, model, teacher_hidden, kind, device, Some(&dp))?;
+    student.greedy = (job.distill.generate_eval > 0).then(|| student::GreedyReport { tok: tok.clone(), frames: job.distill.generate_eval, max_new: job.distill.max_new_tokens });
+    // `offload_optimizer`: master weights, moments and the gradient accumulator in host memory.
+    let opt_device = if job.parallel.zero_optimization.offload_optimizer.device == crate::config::OffloadDevice::Cpu { tch::Device::Cpu } else { device };
+    let opt = FlatAdamW::new(student.parameters(), &job.optimizer, opt_device)?;
+    tracing::info!(trainable = opt.numel(), train = train_set.len(), held_out = eval_set.len(), ranks = dp.world_size, device = ?device, dtype = ?kind, "student ready");
+
+    let held_out: Vec<Item> = {
+        let _s = tracing::info_span!("load_held_out").entered();
+        eval_set.iter().enumerate().map(|(i, _)| make_item(&eval_set, i, &tok, &opts, cache.as_deref())).collect::<Result<_, _>>()?
+    };
+    let records = Arc::new(train_set);
+    let (set, names) = (records.clone(), records.clone());
+    let train = TrainSet {
+        len: records.len(),
+        make: Arc::new(move |i| make_item(&set, i, &tok, &opts, cache.as_deref())),
+        name: Arc::new(move |i| format!("frame {}", names[i].frame)),
+    };
+    let plan = RunPlan { job: &job.job(), eval_every: job.distill.eval_every, save_every: job.distill.save_every, prefetch: job.data.prefetch, threads, train, held_out, opt, dp };
+    run_stage(student, plan, &run_dir, restart)
+}
+
+/// The step loop (module docs) for any stage; rank 0 writes the run folder. Returns the run folder.
+pub fn run_stage<S: Stage>(mut stage: S, plan: RunPlan<S>, run_dir: &Path, restart: bool) -> anyhow::Result<PathBuf> {
+    let RunPlan { job, eval_every, save_every, prefetch, threads, train, held_out, mut opt, dp } = plan;
+    let (device, main) = (dp.device, dp.is_main());
+    let batch = job.parallel.train_batch_size as usize;
+    let steps_per_epoch = train.len.div_ceil(batch) as u64;
+    let total = job.schedule.max_steps.unwrap_or(steps_per_epoch * job.schedule.epochs as u64);
+
+    // Resume unless told otherwise (every rank reads the checkpoint rank 0 wrote).
+    let ckpt = run_dir.join("checkpoint");
+    let mut state = if ckpt.join("state.json").exists() && !restart {
+        let s = load_checkpoint(&ckpt, &mut opt)?;
+        tracing::info!(step = s.step, epoch = s.epoch, "resuming from {}", ckpt.display());
+        if device == tch::Device::Cpu && s.threads.is_some_and(|t| t != threads) {
+            tracing::warn!(then = s.threads, now = threads, "resuming with another CPU thread count (run.threads): its sums round differently, so the run will not end bit-identical to an uninterrupted one");
+        }
+        s
+    } else {
+        TrainState { threads: Some(threads), ..TrainState::default() }
+    };
+
+    // Reports (greedy decoding, RFS) are rank 0's: they have no collectives, the others wait in the next one.
+    if state.step == 0 && main {
+        state.before = stage.report(&held_out)?;
+        if !state.before.is_empty() {
+            tracing::info!(report = %serde_json::Value::Object(state.before.clone()), "held-out report before training");
+        }
+    }
+
+    // A fresh start (no checkpoint, or --restart) starts the metrics over too; a resume appends.
+    let mut metrics = if main {
+        let metrics_path = run_dir.join("metrics.jsonl");
+        if state.step == 0 {
+            std::fs::write(&metrics_path, b"").with_context(|| format!("writing {}", metrics_path.display()))?;
+        } else if let Ok(text) = std::fs::read_to_string(&metrics_path) {
+            // Steps after the checkpoint were logged by the run that died; they are redone now.
+            let kept: String = text
+                .lines()
+                .filter(|l| serde_json::from_str::<serde_json::Value>(l).ok().and_then(|v| v["step"].as_u64()).is_some_and(|s| s <= state.step))
+                .map(|l| format!("{l}\n"))
+                .collect();
+            std::fs::write(&metrics_path, kept).with_context(|| format!("writing {}", metrics_path.display()))?;
+        }
+        Some(Metrics(std::fs::OpenOptions::new().create(true).append(true).open(&metrics_path)?))
+    } else {
+        None
+    };
+    let mut log_line = |v: serde_json::Map<String, serde_json::Value>| -> anyhow::Result<()> { metrics.as_mut().map_or(Ok(()), |m| m.line(serde_json::Value::Object(v))) };
+    let eval_line = |stage: &S, step: u64, values: &[f64]| {
+        let mut l = serde_json::Map::new();
+        l.insert("step".into(), step.into());
+        parts_json(stage, "eval_", values, &mut l);
+        l
+    };
+    let bar = if main { ProgressBar::new(total) } else { ProgressBar::hidden() };
+    bar.set_style(ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} steps {per_sec} eta {eta} {msg}").expect("template").progress_chars("=> "));
+    bar.set_prefix(stage.name());
+    bar.set_position(state.step);
+    let unit = stage.unit();
+
+    'epochs: while state.step < total {
+        let order = epoch_order(train.len, job.run.seed, state.epoch);
+        // This rank's share of every remaining global batch of the epoch, in order.
+        let mut mine = Vec::new();
+        let mut c = state.cursor.min(order.len());
+        while c < order.len() {
+            let take = batch.min(order.len() - c);
+            mine.extend(dp.share(take).map(|p| order[c + p]));
+            c += take;
+        }
+        let make = train.make.clone();
+        let mut loader = Loader::new(mine, prefetch, move |i| make(i));
+        while state.cursor < order.len() {
+            let _step_span = tracing::info_span!("step", step = state.step).entered();
+            let t0 = Instant::now();
+            let take = batch.min(order.len() - state.cursor);
+            let (mut items, mut sample_ids) = (Vec::with_capacity(take), Vec::with_capacity(take));
+            for _ in dp.share(take) {
+                let (i, item) = loader.next().context("the loader stopped early")?;
+                items.push(item.with_context(|| format!("loading {}", (train.name)(i)))?);
+                sample_ids.push(i as u64);
+            }
+            let local: f64 = items.iter().map(|i| stage.weight(i)).sum();
+            let weight = dp.all_reduce_f64(&[local])?[0];
+            let mut parts = vec![0.0; stage.parts().len()];
+            for (it, &i) in items.iter().zip(&sample_ids) {
+                // Dropout masks keyed by (seed, step, sample): the same on any rank layout, and replayed
+                // by the layer loop's recompute and after a resume.
+                let key = ogd_ops::rng::Key::new(job.run.seed).fold(state.step).fold(i);
+                add(&mut parts, &ogd_models::lora::dropout_scope(key, || stage.loss(it, weight, true))?);
+                opt.accumulate();
+            }
+            // ZeRO-3: a rank with fewer samples in this batch (the last of an epoch) joins the others'
+            // layer gathers with weightless passes over the batch's first sample.
+            let pad = stage.padding_passes(items.len(), take, dp.world_size);
+            if pad > 0 {
+                let ghost = (train.make)(order[state.cursor])?;
+                for _ in 0..pad {
+                    ogd_models::lora::dropout_scope(ogd_ops::rng::Key::new(job.run.seed).fold(state.step).fold(u64::MAX), || stage.weightless_pass(&ghost, true))?;
+                }
+                opt.accumulate();
+            }
+            dp.all_reduce_sum(opt.grad_mut())?;
+            let parts = dp.all_reduce_f64(&parts)?;
+            let grad_norm = opt.clip();
+            let lr = lr_at(&job.optimizer, &job.schedule, state.step, total);
+            opt.step(lr);
+            state.step += 1;
+            state.cursor += take;
+            let dt = t0.elapsed().as_secs_f64();
+            let mem = if let tch::Device::Cuda(d) = device { ogd_ops::memory::cuda_memory(d).ok().map(|m| ogd_ops::memory::gib(m.peak_allocated)) } else { None };
+            let mut l = serde_json::Map::new();
+            l.insert("step".into(), state.step.into());
+            l.insert("epoch".into(), state.epoch.into());
+            l.insert("lr".into(), lr.into());
+            parts_json(&stage, "", &parts, &mut l);
+            l.insert("grad_norm".into(), grad_norm.into());
+            l.insert(unit.into(), weight.into());
+            l.insert(format!("{unit}_per_s"), (weight / dt).into());
+            l.insert("peak_gib".into(), mem.into());
+            log_line(l)?;
+            tracing::debug!(loss = parts[0], grad_norm, lr, "step");
+            bar.set_message(format!("loss {:.4}", parts[0]));
+            bar.inc(1);
+            let every = |n: u64| n > 0 && state.step % n == 0;
+            if every(eval_every) && !held_out.is_empty() {
+                let e = eval_all(&stage, &held_out, &dp)?;
+                log_line(eval_line(&stage, state.step, &e))?;
+                tracing::info!(step = state.step, eval_loss = e[0], "held-out loss");
+            }
+            if every(save_every) && main {
+                save_checkpoint(run_dir, &mut stage, &opt, &state)?;
+            }
+            fault_point("steps", state.step);
+            if state.step >= total {
+                break 'epochs;
+            }
+        }
+        state.epoch += 1;
+        state.cursor = 0;
+    }
+    bar.finish_and_clear();
+    let eval = if held_out.is_empty() { None } else { Some(eval_all(&stage, &held_out, &dp)?) };
+    if !main {
+        return Ok(run_dir.to_path_buf());
+    }
+    save_checkpoint(run_dir, &mut stage, &opt, &state)?;
+    let final_dir = run_dir.join("final");
+    let _ = std::fs::remove_dir_all(&final_dir);
+    std::fs::create_dir_all(&final_dir).with_context(|| format!("creating {}", final_dir.display()))?;
+    stage.save(&final_dir, true)?;
+    let mut summary = serde_json::Map::new();
+    summary.insert("steps".into(), state.step.into());
+    summary.insert("ranks".into(), dp.world_size.into());
+    summary.insert("final".into(), final_dir.display().to_string().into());
+    summary.extend(stage.summary());
+    if let Some(e) = eval {
+        // Logged already when the last step was an evaluation step.
+        if eval_every == 0 || state.step % eval_every != 0 {
+            log_line(eval_line(&stage, state.step, &e))?;
+        }
+        summary.insert("eval_loss".into(), e[0].into());
+    }
+    let after = stage.report(&held_out)?;
+    if !after.is_empty() {
+        tracing::info!(before = %serde_json::Value::Object(state.before.clone()), after = %serde_json::Value::Object(after.clone()), "held-out report");
+    }
+    for (k, v) in &state.before {
+        summary.insert(format!("{k}_before"), v.clone());
+    }
+    for (k, v) in after {
+        summary.insert(format!("{k}_after"), v);
+    }
+    write_json(&run_dir.join("summary.json"), &serde_json::Value::Object(summary))?;
+    tracing::info!(steps = state.step, "trained {}; saved in {}", stage.name(), final_dir.display());
+    Ok(run_dir.to_path_buf())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn changed_keys_are_dotted_with_both_values() {
+        let a = serde_json::json!({"lora": {"r": 16, "alpha": 32}, "run": {"seed": 0}, "gone": 1});
+        let b = serde_json::json!({"lora": {"r": 8, "alpha": 32}, "run": {"seed": 0, "threads": 2}});
+        assert_eq!(changed_keys(&a, &b), vec!["gone: 1 -> null", "lora.r: 16 -> 8", "run.threads: null -> 2"]);
+        assert!(changed_keys(&a, &a).is_empty());
+    }
+
+    #[test]
+    fn epoch_order_is_a_stable_permutation() {
+        let a = epoch_order(50, 7, 0);
+        let mut s = a.clone();
+        s.sort();
+        assert_eq!(s, (0..50).collect::<Vec<_>>());
+        assert_eq!(a, epoch_order(50, 7, 0));
+        assert_ne!(a, epoch_order(50, 7, 1));
+    }
+}

@@ -1,0 +1,478 @@
+//! The student as the distillation step sees it (DESIGN.md, "the step that matters most"): frozen
+//! vision tower and LLM base, LoRA on chosen LLM linears, a projection to the teacher's hidden size,
+//! the decoder run through the checkpointed layer loop, and the chunked loss over the reasoning
+//! tokens. The same pieces serve sft (hard labels) and cache-teacher (the teacher's forward).
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use anyhow::{ensure, Context};
+use ogd_data::inputs::InputOptions;
+use ogd_data::reasoning::ReasoningRecord;
+use ogd_data::sample::{student_sample, StudentSample};
+use ogd_data::teacher_cache::{TeacherCache, TeacherSample};
+use ogd_data::tokenizer::ChatTokenizer;
+use ogd_models::internvl::InternVl;
+use ogd_models::layer_loop::{self, LayerStore, Resident};
+use ogd_models::lora::{self, LoraConfig};
+use ogd_ops::distill::{distill_loss, DistillWeights, TeacherTargets};
+use tch::{Device, Kind, Tensor};
+
+use crate::config::{DataSection, DeviceChoice, DistillJob, LoraSection, OffloadDevice, TrainMode};
+
+pub fn device_of(c: DeviceChoice) -> anyhow::Result<Device> {
+    Ok(match c {
+        DeviceChoice::Cpu => Device::Cpu,
+        DeviceChoice::Cuda => {
+            ensure!(tch::Cuda::is_available(), "run.device = \"cuda\" but no CUDA device is usable (ogd doctor --gpu says why)");
+            Device::Cuda(0)
+        }
+        DeviceChoice::Auto => Device::cuda_if_available(),
+    })
+}
+
+/// bf16 on CUDA when `parallel.bf16.enabled`, else f32 (CPU runs are f32).
+pub fn kind_of(job: &DistillJob, device: Device) -> Kind {
+    if device.is_cuda() && job.parallel.bf16.enabled { Kind::BFloat16 } else { Kind::Float }
+}
+
+pub fn input_options(d: &DataSection) -> InputOptions {
+    InputOptions {
+        cameras: d.cameras.iter().filter_map(|c| ogd_data::frame::CameraName::parse(c)).collect(),
+        dynamic: d.dynamic_tiles,
+        max_tiles: d.max_tiles,
+    }
+}
+
+pub fn lora_config(l: &LoraSection) -> LoraConfig {
+    LoraConfig { r: l.r, lora_alpha: l.alpha, lora_dropout: l.dropout, use_rslora: l.use_rslora, target_modules: l.target_modules.clone() }
+}
+
+/// Whether frame `name` is held out (a stable hash, so every run and rank agrees).
+pub fn is_held_out(name: &str, fraction: f64) -> bool {
+    (fnv1a(name.bytes()) % 10_000) as f64 / 10_000.0 < fraction
+}
+
+/// FNV-1a, for stable choices and fingerprints (not for security).
+pub fn fnv1a(bytes: impl IntoIterator<Item = u8>) -> u64 {
+    bytes.into_iter().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x100_0000_01b3))
+}
+
+/// The reasoning set split into (train, held out).
+pub fn split_set(d: &DataSection) -> anyhow::Result<(Vec<ReasoningRecord>, Vec<ReasoningRecord>)> {
+    let all = ogd_data::reasoning::read_set(&d.reasoning).with_context(|| format!("reading the reasoning set {}", d.reasoning.display()))?;
+    ensure!(!all.is_empty(), "data.reasoning: {} has no records (make it with `ogd data reflect`)", d.reasoning.display());
+    let (eval, train): (Vec<_>, Vec<_>) = all.into_iter().partition(|r| is_held_out(&r.frame, d.eval_fraction));
+    ensure!(!train.is_empty(), "data.eval_fraction {} leaves no training frames", d.eval_fraction);
+    Ok((train, eval))
+}
+
+pub fn tokenizer_path(job: &DistillJob, model: &Path) -> PathBuf {
+    job.model.tokenizer.clone().unwrap_or_else(|| model.join("tokenizer.json"))
+}
+
+pub fn load_tokenizer(path: &Path) -> anyhow::Result<Arc<ChatTokenizer>> {
+    Ok(Arc::new(ChatTokenizer::from_file(path).with_context(|| format!("loading the tokenizer {} (model.tokenizer; by default tokenizer.json in the model's folder)", path.display()))?))
+}
+
+pub fn load_model(dir: &Path, kind: Kind, device: Device, tok: &ChatTokenizer) -> anyhow::Result<InternVl> {
+    let (m, _) = InternVl::load(dir, kind, device).with_context(|| format!("loading the model {}", dir.display()))?;
+    ensure!(
+        m.cfg.image_token_id == tok.img_context as i64,
+        "{}: image_token_id {} differs from the tokenizer's <IMG_CONTEXT> id {}",
+        dir.display(),
+        m.cfg.image_token_id,
+        tok.img_context
+    );
+    ensure!(tok.vocab_size() as i64 <= m.cfg.llm.vocab_size, "{}: the tokenizer has {} tokens, the model's vocabulary only {}", dir.display(), tok.vocab_size(), m.cfg.llm.vocab_size);
+    Ok(m)
+}
+
+/// What the loader gives the loop: a sample and, when distilling, its teacher targets.
+pub struct Item {
+    pub sample: StudentSample,
+    pub teacher: Option<TeacherSample>,
+}
+
+impl Item {
+    pub fn loss_tokens(&self) -> usize {
+        self.sample.answer_ids.len()
+    }
+}
+
+/// The loader's work for one index into `records`.
+pub fn make_item(records: &[ReasoningRecord], i: usize, tok: &ChatTokenizer, opts: &InputOptions, cache: Option<&TeacherCache>) -> ogd_data::Result<Item> {
+    let rec = &records[i];
+    let sample = student_sample(rec, tok, opts)?;
+    let teacher = match cache {
+        Some(c) => {
+            let pos = c.position(&rec.frame).ok_or_else(|| ogd_data::DataError::BadInput {
+                what: format!("frame {:?}", rec.frame),
+                message: "is not in the teacher cache: run cache-teacher over this reasoning set first".into(),
+            })?;
+            let t = c.get(pos)?;
+            let cached: Vec<i64> = Vec::<i64>::try_from(&t.tokens).map_err(|e: tch::TchError| ogd_data::DataError::BadInput { what: "teacher cache tokens".into(), message: e.to_string() })?;
+            if cached != sample.answer_ids {
+                return Err(ogd_data::DataError::BadInput {
+                    what: format!("frame {:?}", rec.frame),
+                    message: "the teacher cache holds other reasoning tokens than the reasoning set: the cache was made from another set or tokenizer".into(),
+                });
+            }
+            Some(t)
+        }
+        None => None,
+    };
+    Ok(Item { sample, teacher })
+}
+
+/// [1, S] ids and [N, 3, H, W] tiles of a sample on `device`.
+pub fn model_inputs(s: &StudentSample, kind: Kind, device: Device) -> anyhow::Result<(Tensor, Tensor)> {
+    let ids: Vec<i64> = s.prompt_ids.iter().chain(&s.answer_ids).copied().collect();
+    Ok((Tensor::f_from_slice(&ids)?.f_view([1, -1])?.f_to_device(device)?, tiles(&s.inputs, kind, device)?))
+}
+
+/// A frame's camera tiles [N, 3, H, W] as `kind` on `device`.
+pub fn tiles(inputs: &ogd_data::inputs::ModelInputs, kind: Kind, device: Device) -> anyhow::Result<Tensor> {
+    let n = inputs.num_tiles() as i64;
+    let side = ((inputs.pixel_values.len() as i64 / (3 * n.max(1))) as f64).sqrt() as i64;
+    Ok(Tensor::f_from_slice(&inputs.pixel_values)?.f_view([n, 3, side, side])?.f_to_kind(kind)?.f_to_device(device)?)
+}
+
+/// Rows of `h` [1, S, H] at the positions that predict the answer tokens: P-1 .. P-1+m.
+pub fn answer_rows(h: &Tensor, s: &StudentSample) -> Tensor {
+    h.get(0).narrow(0, s.prompt_ids.len() as i64 - 1, s.answer_ids.len() as i64)
+}
+
+/// The student being trained.
+pub struct Student {
+    pub model: InternVl,
+    /// [H_t, H_s] and [H_t]: the trainable map to the teacher's hidden size (distill mode, when the
+    /// cache carries hidden states).
+    pub projection: Option<(Tensor, Tensor)>,
+    pub lora: LoraConfig,
+    pub mode: TrainMode,
+    pub weights: DistillWeights,
+    pub chunk: i64,
+    pub checkpoint_activations: bool,
+    /// Where the LLM layers' frozen weights live (`parallel.zero_optimization.offload_param`): on the
+    /// device, or in host memory, fetched per layer by the layer loop.
+    pub store: std::cell::RefCell<Box<dyn LayerStore>>,
+    /// Bytes of LLM layer weights this rank keeps on its device between uses.
+    pub layer_bytes: u64,
+    /// The zero-redundancy stage, for the summary.
+    pub zero_stage: u8,
+    /// The base model's path, written into the adapter's PEFT config.
+    pub base: String,
+    /// Greedy decoding of held-out frames, compared with their reference reasoning (the report).
+    pub greedy: Option<GreedyReport>,
+}
+
+/// What the student's held-out report decodes: the first `frames` held-out frames, up to `max_new` tokens.
+pub struct GreedyReport {
+    pub tok: Arc<ChatTokenizer>,
+    pub frames: usize,
+    pub max_new: usize,
+}
+
+/// Loss parts of one sample, summed over its tokens and divided by the normalizer.
+#[derive(Default, Clone, Copy, Debug)]
+pub struct Parts {
+    pub total: f64,
+    pub logit: f64,
+    pub kl: f64,
+    pub embed: f64,
+}
+
+impl Student {
+    /// `dp`: the run's rank group, which ZeRO-3 (`parallel.zero_optimization.stage = 3`) partitions the
+    /// layer weights over.
+    pub fn new(job: &DistillJob, model: InternVl, teacher_hidden: Option<i64>, kind: Kind, device: Device, dp: Option<&std::rc::Rc<ogd_parallel::data_parallel::DataParallel>>) -> anyhow::Result<Student> {
+        let mut model = model;
+        let lcfg = lora_config(&job.lora);
+        let adapted = lora::apply(&mut model, &lcfg, job.run.seed as i64).context("lora.target_modules")?;
+        tracing::info!(linears = adapted.len(), r = lcfg.r, "LoRA on the student's LLM");
+        let projection = match (job.distill.mode, teacher_hidden) {
+            (TrainMode::Distill, Some(ht)) if job.distill.weights.embed > 0.0 => {
+                let hs = model.cfg.llm.hidden_size;
+                // Identity-like when the sizes agree, else a scaled normal (nn.Linear's scale), keyed by the seed.
+                let key = ogd_ops::rng::Key::new(job.run.seed).fold_str("distill.projection");
+                let w = if ht == hs { Tensor::eye(hs, (Kind::Float, device)) } else { ogd_ops::rng::normal(key, &[ht, hs], Kind::Float, device)? / (hs as f64).sqrt() };
+                Some((w.to_kind(kind).set_requires_grad(true), Tensor::zeros([ht], (kind, device)).set_requires_grad(true)))
+            }
+            _ => None,
+        };
+        let gib = ogd_ops::memory::gib;
+        let all_layers = layer_loop::weight_bytes(&model.language_model);
+        let (store, layer_bytes): (Box<dyn LayerStore>, u64) = if job.parallel.zero_optimization.offload_param.device == OffloadDevice::Cpu {
+            let o = ogd_parallel::offload::HostOffload::new(&model.language_model, device)?;
+            tracing::info!(gib = gib(o.host_bytes()), "LLM layer weights offloaded to host memory");
+            (Box::new(o), 0)
+        } else if job.parallel.zero_optimization.stage.0 == 3 {
+            let dp = dp.context("ZeRO-3 needs the run's rank group")?;
+            let s = ogd_parallel::zero3::ShardedLayers::new(&model.language_model, dp.clone(), device)?;
+            tracing::info!(gib = gib(s.shard_bytes()), of = gib(all_layers), ranks = dp.world_size, "LLM layer weights partitioned over the ranks (ZeRO-3)");
+            let b = s.shard_bytes();
+            (Box::new(s), b)
+        } else {
+            (Box::new(Resident), all_layers)
+        };
+        Ok(Student {
+            model,
+            projection,
+            lora: lcfg,
+            mode: job.distill.mode,
+            weights: job.distill.weights,
+            chunk: job.distill.chunk_tokens,
+            checkpoint_activations: job.distill.checkpoint_activations,
+            store: std::cell::RefCell::new(store),
+            layer_bytes,
+            zero_stage: job.parallel.zero_optimization.stage.0,
+            base: job.model.student.display().to_string(),
+            greedy: None,
+        })
+    }
+
+    /// The trainable tensors (LoRA A/B, projection), by name.
+    pub fn parameters(&mut self) -> Vec<(String, Tensor)> {
+        let mut p = lora::parameters(&mut self.model);
+        if let Some((w, b)) = &self.projection {
+            p.push(("projection.weight".into(), w.shallow_clone()));
+            p.push(("projection.bias".into(), b.shallow_clone()));
+        }
+        p
+    }
+
+    /// Loss of one item divided by `normalizer`; with `train`, its gradients are accumulated into
+    /// the parameters (the layer loop's checkpointed backward).
+    pub fn loss(&self, item: &Item, normalizer: f64, train: bool) -> anyhow::Result<Parts> {
+        let lm = &self.model.language_model;
+        let kind = lm.embed_tokens.kind();
+        let device = lm.embed_tokens.device();
+        let (ids, px) = model_inputs(&item.sample, kind, device)?;
+        // The vision tower and the embeddings are frozen: no graph.
+        let embeds = tch::no_grad(|| self.model.embed(&ids, Some(&px)))?;
+        // The four loss parts, and for the checkpointed backward the last layer output and its inputs.
+        type Pass = ([Tensor; 4], Option<(Tensor, layer_loop::Saved<ogd_models::qwen2::Rope>)>);
+        let run = || -> anyhow::Result<Pass> {
+            // Checkpointed: layer inputs only, recompute in backward; `distill.checkpoint_activations =
+            // false` (when memory allows; not with offload): one graph through all layers.
+            let mut store = self.store.borrow_mut();
+            let (out, saved) = if train && self.checkpoint_activations {
+                let (o, s) = layer_loop::forward(lm, &mut **store, &embeds)?;
+                (o, Some(s))
+            } else if !train {
+                // Evaluation goes through the store too (offloaded weights), without a graph.
+                (layer_loop::forward(lm, &mut **store, &embeds)?.0.detach(), None)
+            } else {
+                (lm.body(&embeds)?, None)
+            };
+            let h = lm.norm.forward(&out)?;
+            let h_r = answer_rows(&h, &item.sample);
+            let labels = Tensor::from_slice(&item.sample.answer_ids).to_device(device);
+            let head = lm.lm_head.as_ref().unwrap_or(&lm.embed_tokens);
+            let teacher_hidden = match (&item.teacher, self.mode) {
+                (Some(t), TrainMode::Distill) if self.projection.is_some() => Some(t.hidden.to_kind(kind).to_device(device)),
+                _ => None,
+            };
+            let top_k = match (&item.teacher, self.mode) {
+                (Some(t), TrainMode::Distill) if self.weights.kl > 0.0 => t.top_k.as_ref().map(|(i, l)| (i.to_device(device), l.to_device(device))),
+                _ => None,
+            };
+            let es = match (&self.projection, &teacher_hidden) {
+                (Some((w, b)), Some(_)) => Some(h_r.linear(w, Some(b))),
+                _ => None,
+            };
+            let weights = if self.mode == TrainMode::Sft { DistillWeights { kl: 0.0, embed: 0.0, ..self.weights } } else { self.weights };
+            let targets = TeacherTargets { tokens: &labels, hidden: teacher_hidden.as_ref(), top_k: top_k.as_ref().map(|(a, b)| (a, b)) };
+            let l = distill_loss(&h_r, head, es.as_ref(), &targets, &weights, self.chunk, normalizer)?;
+            let values = [l.total.detach(), l.logit, l.kl, l.embed];
+            if train {
+                l.total.backward();
+                return Ok((values, saved.map(|s| (out.grad(), s))));
+            }
+            Ok((values, None))
+        };
+        let (values, back) = if train { run()? } else { tch::no_grad(run)? };
+        if let Some((g, saved)) = back {
+            let _ = layer_loop::backward(lm, &mut **self.store.borrow_mut(), &saved, &g)?;
+        }
+        // Read last: a read waits for the device, so the whole backward is queued first.
+        let [total, logit, kl, embed] = values.each_ref().map(|t| f64::try_from(t).unwrap_or(f64::NAN));
+        ensure!(total.is_finite(), "the loss is {total} for frame {:?}", item.sample.id);
+        Ok(Parts { total, logit, kl, embed })
+    }
+
+    /// Save the adapter (PEFT format) and the projection into `dir`.
+    pub fn save(&mut self, dir: &Path) -> anyhow::Result<()> {
+        lora::save_peft(&mut self.model, &self.lora, &self.base, &dir.join("adapter"))?;
+        if let Some((w, b)) = &self.projection {
+            ogd_checkpoints::safetensors::save(&dir.join("projection.safetensors"), &[("weight", w), ("bias", b)], None)?;
+        }
+        Ok(())
+    }
+}
+
+impl super::Stage for Student {
+    type Item = Item;
+
+    fn name(&self) -> &'static str {
+        match self.mode {
+            TrainMode::Sft => "sft",
+            TrainMode::Distill => "distill",
+        }
+    }
+
+    fn parts(&self) -> &'static [&'static str] {
+        &["loss", "logit", "kl", "embed"]
+    }
+
+    fn unit(&self) -> &'static str {
+        "tokens"
+    }
+
+    fn weight(&self, item: &Item) -> f64 {
+        item.loss_tokens() as f64
+    }
+
+    fn loss(&self, item: &Item, normalizer: f64, train: bool) -> anyhow::Result<Vec<f64>> {
+        let p = Student::loss(self, item, normalizer, train)?;
+        Ok(vec![p.total, p.logit, p.kl, p.embed])
+    }
+
+    /// When the layer store's fetch is a collective (ZeRO-3), every rank runs as many passes as the
+    /// largest share.
+    fn padding_passes(&self, done: usize, n: usize, ranks: usize) -> usize {
+        if self.store.borrow().collective() {
+            n.div_ceil(ranks.max(1)).saturating_sub(done)
+        } else {
+            0
+        }
+    }
+
+    /// Normalizer = infinity: zero loss, zero gradient, but the layer gathers of the other ranks joined.
+    fn weightless_pass(&self, item: &Item, train: bool) -> anyhow::Result<()> {
+        Student::loss(self, item, f64::INFINITY, train).map(|_| ())
+    }
+
+    /// Greedy agreement with the reference reasoning on the first held-out frames.
+    fn report(&self, held_out: &[Item]) -> anyhow::Result<serde_json::Map<String, serde_json::Value>> {
+        let mut m = serde_json::Map::new();
+        let Some(g) = &self.greedy else { return Ok(m) };
+        let items = &held_out[..g.frames.min(held_out.len())];
+        if items.is_empty() {
+            return Ok(m);
+        }
+        let mut sum = 0.0;
+        for it in items {
+            let got = greedy(&self.model, &it.sample, &g.tok, g.max_new)?;
+            // The reference is the answer up to its stop token (generation stops there too).
+            let want = &it.sample.answer_ids;
+            let end = want.iter().position(|&t| t == g.tok.im_end as i64).unwrap_or(want.len());
+            sum += token_agreement(&got, &want[..end]);
+        }
+        m.insert("agreement".into(), (sum / items.len() as f64).into());
+        Ok(m)
+    }
+
+    fn save(&mut self, dir: &Path, _complete: bool) -> anyhow::Result<()> {
+        Student::save(self, dir)
+    }
+
+    fn summary(&self) -> serde_json::Map<String, serde_json::Value> {
+        let mut m = serde_json::Map::new();
+        m.insert("zero_stage".into(), self.zero_stage.into());
+        m.insert("layer_weight_bytes_per_rank".into(), self.layer_bytes.into());
+        m
+    }
+}
+
+/// Greedy decoding after a sample's prompt, up to `max_new` tokens; the answer without its stop token.
+pub fn greedy(model: &InternVl, s: &StudentSample, tok: &ChatTokenizer, max_new: usize) -> anyhow::Result<Vec<i64>> {
+    let lm = &model.language_model;
+    let (_, px) = model_inputs(s, lm.embed_tokens.kind(), lm.embed_tokens.device())?;
+    let out = tch::no_grad(|| model.generate(std::slice::from_ref(&s.prompt_ids), Some(&px), max_new, tok.im_end as i64, ogd_models::qwen2::Sampling::Greedy))?;
+    let mut v = out.into_iter().next().unwrap_or_default();
+    if v.last() == Some(&(tok.im_end as i64)) {
+        v.pop();
+    }
+    Ok(v)
+}
+
+/// Share of positions where `got` equals `want` (over the longer length): how closely greedy
+/// reasoning follows the reference tokens.
+pub fn token_agreement(got: &[i64], want: &[i64]) -> f64 {
+    let n = got.len().max(want.len());
+    if n == 0 {
+        return 1.0;
+    }
+    got.iter().zip(want).filter(|(a, b)| a == b).count() as f64 / n as f64
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ogd_data::inputs::ModelInputs;
+
+    fn fixture() -> PathBuf {
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures/models/internvl-300m-original")
+    }
+
+    /// The student's step gives the same loss and the same LoRA and projection gradients whether the
+    /// decoder is checkpointed (layer loop, recompute) or run as one graph.
+    #[test]
+    fn checkpointed_step_equals_plain_step() {
+        tch::manual_seed(0);
+        let mut job = DistillJob::default();
+        job.distill.mode = TrainMode::Distill;
+        job.distill.weights = DistillWeights { logit: 1.0, kl: 0.5, embed: 0.7, temperature: 2.0 };
+        job.distill.chunk_tokens = 3;
+        job.lora.dropout = 0.0;
+        job.lora.r = 4;
+        let (model, _) = InternVl::load(&fixture(), Kind::Float, Device::Cpu).unwrap();
+        let mut s = Student::new(&job, model, Some(48), Kind::Float, Device::Cpu, None).unwrap();
+        // Non-zero B, so every LoRA gradient is non-zero.
+        for (name, mut t) in s.parameters() {
+            if name.ends_with("lora_B.weight") {
+                tch::no_grad(|| t.copy_(&(Tensor::randn(t.size(), (Kind::Float, Device::Cpu)) * 0.1)));
+            }
+        }
+        let mut prompt: Vec<i64> = vec![3, 4, 5];
+        prompt.extend(std::iter::repeat_n(300i64, 256));
+        prompt.extend([6, 7]);
+        let answer: Vec<i64> = vec![10, 20, 30, 40, 50, 60, 70];
+        let n = answer.len() as i64;
+        let item = Item {
+            sample: StudentSample {
+                id: "t".into(),
+                inputs: ModelInputs { name: "t".into(), pixel_values: Vec::try_from(Tensor::randn([3 * 448 * 448], (Kind::Float, Device::Cpu))).unwrap(), tiles_per_camera: vec![1], past: [[0.0; 6]; 16], intent: ogd_data::frame::Intent::GoStraight, future: None, raters: vec![] },
+                prompt_ids: prompt,
+                answer_ids: answer.clone(),
+            },
+            teacher: Some(TeacherSample {
+                id: "t".into(),
+                tokens: Tensor::from_slice(&answer),
+                hidden: Tensor::randn([n, 48], (Kind::Float, Device::Cpu)),
+                top_k: Some((Tensor::randint(320, [n, 4], (Kind::Int64, Device::Cpu)), Tensor::randn([n, 4], (Kind::Float, Device::Cpu)))),
+            }),
+        };
+        let grads = |s: &mut Student, ckpt: bool| -> (Parts, Vec<Tensor>) {
+            s.checkpoint_activations = ckpt;
+            let p = s.loss(&item, n as f64, true).unwrap();
+            let g = s.parameters().into_iter().map(|(_, mut t)| {
+                let g = t.grad().copy();
+                t.zero_grad();
+                g
+            });
+            (p, g.collect())
+        };
+        let (pa, ga) = grads(&mut s, true);
+        let (pb, gb) = grads(&mut s, false);
+        assert!((pa.total - pb.total).abs() < 1e-6 * pb.total.abs() && pa.kl > 0.0 && pa.embed > 0.0);
+        assert_eq!(ga.len(), gb.len());
+        for (a, b) in ga.iter().zip(&gb) {
+            let scale = f64::try_from(b.abs().max()).unwrap();
+            assert!(scale > 0.0);
+            assert!(f64::try_from((a - b).abs().max()).unwrap() < 1e-5 * scale);
+        }
+    }
+}
