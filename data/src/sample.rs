@@ -78,9 +78,11 @@ pub fn student_sample(rec: &ReasoningRecord, tok: &ChatTokenizer, opts: &InputOp
 
 /// The RealNum-Decoder's question: the student's, followed by the reasoning it is to turn into
 /// waypoints (paper eq. 6: R_T with the images, the command and the state history).
-pub fn decoder_prompt(inputs: &ModelInputs, opts: &InputOptions, reasoning: &str) -> ChatPrompt {
+pub fn decoder_prompt(inputs: &ModelInputs, opts: &InputOptions, reasoning: Option<&str>) -> ChatPrompt {
     let mut p = student_prompt(inputs, opts);
-    p.question = format!("{}\nReasoning: {}", p.question, reasoning.trim());
+    if let Some(r) = reasoning {
+        p.question = format!("{}\nReasoning: {}", p.question, r.trim());
+    }
     p
 }
 
@@ -101,8 +103,9 @@ impl DecoderSample {
 
 /// Build the decoder sample of a reasoning record (test-split frames, without an expert trajectory,
 /// too: they can be predicted, not trained on; [`DecoderSample::expert`] says so).
-pub fn decoder_sample(rec: &ReasoningRecord, tok: &ChatTokenizer, opts: &InputOptions) -> Result<DecoderSample> {
+/// `with_reasoning = false` leaves the reasoning out of the prompt (the paper's Direct Prediction).
+pub fn decoder_sample(rec: &ReasoningRecord, tok: &ChatTokenizer, opts: &InputOptions, with_reasoning: bool) -> Result<DecoderSample> {
     let inputs = frame_inputs(&record_frame(rec)?, opts)?;
-    let prompt_ids = tok.encode_prompt(&decoder_prompt(&inputs, opts, &rec.reasoning))?.into_iter().map(i64::from).collect();
+    let prompt_ids = tok.encode_prompt(&decoder_prompt(&inputs, opts, with_reasoning.then_some(rec.reasoning.as_str())))?.into_iter().map(i64::from).collect();
     Ok(DecoderSample { id: rec.frame.clone(), inputs, prompt_ids })
 }

@@ -1,6 +1,7 @@
 //! The RealNum-Decoder stage end to end on a tiny backbone, through the binary: synthetic rated
 //! frames -> reasoning set -> `model init-decoder` -> `train-decoder` (killed and resumed, 2 ranks,
-//! head only), scored with RFS and ADE on held-out frames before and after; and `ogd reason`, the
+//! head only), scored with RFS and ADE on held-out frames before and after, against the
+//! constant-velocity baseline and the Direct Prediction ablation; and `ogd reason`, the
 //! student's reasoning set the decoder trains on; and `ogd predict`, the challenge submission.
 
 mod common;
@@ -48,6 +49,22 @@ fn tiny_decoder_learns_waypoints() {
     assert_eq!(losses.len(), 40);
     assert!(losses[35..].iter().sum::<f64>() < 0.5 * losses[..5].iter().sum::<f64>(), "worst-axis loss {losses:?}");
     eprintln!("held-out RFS {:.2} -> {:.2}, ADE {:.2} -> {:.2} m", f("rfs_before"), f("rfs_after"), f("ade_before"), f("ade_after"));
+
+    // The paper's claim, on the synthetic world: with the reasoning in its prompt the decoder beats the
+    // constant-velocity baseline and the Direct Prediction ablation (`decoder.reasoning = false`, the
+    // same run without the reasoning) on held-out ADE. 40 steps are too few for the tiny model to read
+    // the text (ADE 5.52 vs 5.60 m here); 120 steps give 5.41 vs 5.98 m.
+    let long = ["schedule.epochs=24", "decoder.eval_every=0", "decoder.save_every=0"];
+    ok(&job("with-reasoning", &long));
+    ok(&job("direct", &[&long[..], &["decoder.reasoning=false"]].concat()));
+    let (w, dp) = (json(&runs.join("with-reasoning/summary.json")), json(&runs.join("direct/summary.json")));
+    let num = |v: &serde_json::Value, k: &str| v[k].as_f64().unwrap_or_else(|| panic!("summary.json has no {k}: {v}"));
+    let (a_w, a_d, a_cv) = (num(&w, "ade_after"), num(&dp, "ade_after"), num(&w, "ade_constant_velocity"));
+    assert_eq!((w["reasoning"].as_bool(), dp["reasoning"].as_bool()), (Some(true), Some(false)));
+    assert_eq!(a_cv, num(&dp, "ade_constant_velocity"), "one baseline for both runs");
+    eprintln!("held-out ADE: with reasoning {a_w:.3} m, Direct Prediction {a_d:.3} m (margin {:.3}), constant velocity {a_cv:.3} m (margin {:.3})", a_d - a_w, a_cv - a_w);
+    assert!(a_w < 0.9 * a_cv, "with reasoning {a_w:.3} m does not beat constant velocity {a_cv:.3} m by 10%");
+    assert!(a_w < 0.97 * a_d, "with reasoning {a_w:.3} m does not beat Direct Prediction {a_d:.3} m by 3%");
 
     // The final decoder folder loads as a decoder and scores what the run reported: a run from it
     // that trains no step reports, before training, the first run's RFS and ADE after it.

@@ -624,11 +624,15 @@ pub struct DecoderSection {
     pub eval_every: u64,
     /// Resumable checkpoint every N optimizer steps (0: only at the end).
     pub save_every: u64,
+    /// Put each frame's reasoning in the decoder's prompt; false is the paper's Direct Prediction
+    /// ablation (tiles, intent and past states only). `ogd predict` must use the value the decoder
+    /// was trained with (the same job file).
+    pub reasoning: bool,
 }
 
 impl Default for DecoderSection {
     fn default() -> Self {
-        DecoderSection { train_llm: true, checkpoint_activations: true, eval_every: 0, save_every: 0 }
+        DecoderSection { train_llm: true, checkpoint_activations: true, eval_every: 0, save_every: 0, reasoning: true }
     }
 }
 

@@ -31,6 +31,30 @@ pub struct DecoderStage {
     loss: WorstAxisConfig,
     train_llm: bool,
     checkpoint_activations: bool,
+    reasoning: bool,
+    /// The constant-velocity baseline on the held-out frames (summary keys `*_constant_velocity`).
+    baseline: serde_json::Map<String, serde_json::Value>,
+}
+
+/// The constant-velocity extrapolation of a frame: the last past velocity held for 5 s (ego frame,
+/// origin at t = 0), the baseline any decoder must beat.
+pub fn constant_velocity(s: &DecoderSample) -> Trajectory {
+    let [_, _, vx, vy, _, _] = s.inputs.past[15];
+    std::array::from_fn(|k| {
+        let t = 0.25 * (k + 1) as f64;
+        [vx as f64 * t, vy as f64 * t]
+    })
+}
+
+/// RFS and ADE of the constant-velocity baseline over the held-out frames, keys suffixed
+/// `_constant_velocity`.
+fn constant_velocity_report(held_out: &[DecoderSample]) -> anyhow::Result<serde_json::Map<String, serde_json::Value>> {
+    let mut tally = Tally::default();
+    for s in held_out {
+        let (rfs, ade) = score(&constant_velocity(s), s)?;
+        tally.add(rfs, ade, None);
+    }
+    Ok(scores_json(&tally, false).into_iter().filter(|(k, _)| k != "rated_frames").map(|(k, v)| (format!("{k}_constant_velocity"), v)).collect())
 }
 
 /// [1, S] prompt ids, [N, 3, H, W] tiles, [1, 16, 6] past states of a sample on `device`.
@@ -85,7 +109,16 @@ pub fn scores_json(t: &Tally, clusters: bool) -> serde_json::Map<String, serde_j
 
 impl DecoderStage {
     pub fn new(job: &DecoderJob, model: RealNumDecoder, source: Arc<Checkpoint>) -> DecoderStage {
-        let stage = DecoderStage { model, source_dir: job.model.decoder.clone(), source, loss: job.loss.clone(), train_llm: job.decoder.train_llm, checkpoint_activations: job.decoder.checkpoint_activations };
+        let stage = DecoderStage {
+            model,
+            source_dir: job.model.decoder.clone(),
+            source,
+            loss: job.loss.clone(),
+            train_llm: job.decoder.train_llm,
+            checkpoint_activations: job.decoder.checkpoint_activations,
+            reasoning: job.decoder.reasoning,
+            baseline: Default::default(),
+        };
         for (_, t) in stage.parameters() {
             let _ = t.set_requires_grad(true);
         }
@@ -201,8 +234,9 @@ impl Stage for DecoderStage {
     }
 
     fn summary(&self) -> serde_json::Map<String, serde_json::Value> {
-        let mut m = serde_json::Map::new();
+        let mut m = self.baseline.clone();
         m.insert("train_llm".into(), self.train_llm.into());
+        m.insert("reasoning".into(), self.reasoning.into());
         m
     }
 }
@@ -230,20 +264,22 @@ pub fn train_decoder(job: &DecoderJob, log: &RunLog, restart: bool) -> anyhow::R
     let (train_set, eval_set) = student::split_set(&job.data)?;
     let (model, source) = RealNumDecoder::load(dir, kind, device).with_context(|| format!("loading the decoder {} (model.decoder; `ogd model init-decoder` makes one)", dir.display()))?;
     ensure!(model.backbone.cfg.image_token_id == tok.img_context as i64, "{}: image_token_id {} differs from the tokenizer's <IMG_CONTEXT> id {}", dir.display(), model.backbone.cfg.image_token_id, tok.img_context);
-    let stage = DecoderStage::new(job, model, source);
+    let mut stage = DecoderStage::new(job, model, source);
     let opt = FlatAdamW::new(stage.parameters(), &job.optimizer, device)?;
     tracing::info!(trainable = opt.numel(), train_llm = job.decoder.train_llm, train = train_set.len(), held_out = eval_set.len(), ranks = dp.world_size, device = ?device, dtype = ?kind, "decoder ready");
 
-    let make = |records: &[ReasoningRecord], i: usize| trainable(decoder_sample(&records[i], &tok, &opts)?);
+    let with_reasoning = job.decoder.reasoning;
+    let make = |records: &[ReasoningRecord], i: usize| trainable(decoder_sample(&records[i], &tok, &opts, with_reasoning)?);
     let held_out: Vec<DecoderSample> = {
         let _s = tracing::info_span!("load_held_out").entered();
         (0..eval_set.len()).map(|i| make(&eval_set, i)).collect::<Result<_, _>>()?
     };
+    stage.baseline = constant_velocity_report(&held_out)?;
     let records = Arc::new(train_set);
     let (set, names, tk, op) = (records.clone(), records.clone(), tok.clone(), opts.clone());
     let train = TrainSet {
         len: records.len(),
-        make: Arc::new(move |i| trainable(decoder_sample(&set[i], &tk, &op)?)),
+        make: Arc::new(move |i| trainable(decoder_sample(&set[i], &tk, &op, with_reasoning)?)),
         name: Arc::new(move |i| format!("frame {}", names[i].frame)),
     };
     let plan = RunPlan { job: &job.job(), eval_every: job.decoder.eval_every, save_every: job.decoder.save_every, prefetch: job.data.prefetch, threads, train, held_out, opt, dp };

@@ -113,7 +113,7 @@ pub fn predict(job: &DecoderJob, a: &PredictArgs) -> anyhow::Result<()> {
     let (mut tally, mut predicted) = (ogd_ops::rfs::Tally::default(), 0usize);
     for rec in &records {
         bar.inc(1);
-        let s = decoder_sample(rec, &tok, &opts).with_context(|| format!("frame {} of {}", rec.frame, job.data.reasoning.display()))?;
+        let s = decoder_sample(rec, &tok, &opts, job.decoder.reasoning).with_context(|| format!("frame {} of {}", rec.frame, job.data.reasoning.display()))?;
         let pred = match done.get(&rec.frame) {
             Some(t) => *t,
             None => {
