@@ -55,13 +55,32 @@ step "train the decoder on the student's reasoning + tiles + past states -> 20 w
 "$ogd" train-decoder --config jobs/decoder-tiny.toml --set "run.out_dir=$dir/runs" --set "data.reasoning=$dir/student-reasoning.jsonl" --set "model.decoder=$dir/decoder-init"
 cat "$dir/runs/decoder/summary.json"
 
+step "the Direct Prediction ablation: the same decoder trained without the reasoning in its prompt"
+"$ogd" train-decoder --config jobs/decoder-tiny.toml --set "run.out_dir=$dir/runs" --set "data.reasoning=$dir/student-reasoning.jsonl" --set "model.decoder=$dir/decoder-init" \
+  --set run.name=decoder-direct --set decoder.reasoning=false
+
 step "predict with the trained decoder: waypoints per frame, the challenge submission, RFS and ADE over all 24 frames"
 "$ogd" predict --config jobs/decoder-tiny.toml --set "data.reasoning=$dir/student-reasoning.jsonl" \
   --set "model.decoder=$dir/runs/decoder/final/decoder" --out "$dir/predictions" --method-name ogd-demo
 cat "$dir/predictions/scores.json"; echo
 
+step "evaluate the predictions: RFS, ADE@3s/5s, error by horizon, per intent, beside constant velocity (report.md with plots)"
+"$ogd" eval --config jobs/decoder-tiny.toml --set "data.reasoning=$dir/student-reasoning.jsonl" \
+  --predictions "$dir/predictions/predictions.jsonl" --out "$dir/eval"
+
 step "RFS and ADE of 300 reference frames (the official metric's outputs are in tests/fixtures)"
 "$ogd" score --cases tests/fixtures/rfs_cases.json > "$dir/scores.json"
 python3 -c 'import json,sys; a=json.load(open(sys.argv[1]))["aggregate"]; print(json.dumps(a, indent=1))' "$dir/scores.json"
 
+step "the variants on the held-out frames (as the paper's Table 2; tiny models, synthetic world)"
+python3 - "$dir/runs" <<'PY'
+import json, pathlib, sys
+runs = pathlib.Path(sys.argv[1])
+s = {n: json.loads((runs / n / "summary.json").read_text()) for n in ("decoder", "decoder-direct")}
+print(f"{'method':36} {'RFS':>6} {'ADE@3s':>7} {'ADE@5s':>7}")
+print(f"{'constant velocity':36} {s['decoder']['rfs_constant_velocity']:6.2f} {s['decoder']['ade_3s_constant_velocity']:7.2f} {s['decoder']['ade_constant_velocity']:7.2f}")
+for n, label in (("decoder-direct", "RealNum decoder, Direct Prediction"), ("decoder", "RealNum decoder + student reasoning")):
+    print(f"{label:36} {s[n]['rfs_after']:6.2f} {s[n]['ade_3s_after']:7.2f} {s[n]['ade_after']:7.2f}")
+PY
+printf '\nreport: %s\n' "$dir/eval/report.md" >&2
 printf '\ndemo done: outputs in %s\n' "$dir" >&2

@@ -83,12 +83,6 @@ for path in kernel; do
 done
 # OGD_GPU_NO_MODEL_BENCH=1 skips the 7B/8B benchmarks (when little device time is left).
 if [ "${OGD_GPU_NO_MODEL_BENCH:-0}" != 1 ]; then
-# --- models (issue 5): Qwen2.5-7B-shaped decoder, LoRA r=16 on all linears, bf16, seq 2048, checkpointed:
-# ogd's layer loop, then transformers + peft, one after the other on the same card (docs/benchmarks.md).
-step bench-model "$OGD_BIN" bench model ${OGD_BENCH_MODEL_ARGS:-} --json "$OUT/bench-model-ogd.json"
-step bench-model-hf python3 scripts/reference/bench_model_hf.py ${OGD_BENCH_MODEL_ARGS:-} --json "$OUT/bench-model-hf.json"
-step bench-model-table python3 scripts/reference/bench_table.py "$OUT/bench-model-hf.json" "$OUT/bench-model-ogd.json"
-
 # --- distill (issue 6): the chunked loss against whole logits in bf16, then one distillation step of an
 # InternVL3-8B-shaped student (5 tiles + 400 text tokens, teacher hidden 8192, LoRA r=16) beside
 # transformers + peft doing the same step.
@@ -97,6 +91,12 @@ step bench-distill-hf bash -c "cd scripts/reference && python3 bench_distill_hf.
 step bench-distill-table python3 scripts/reference/bench_table.py "$OUT/bench-distill-hf.json" "$OUT/bench-distill-ogd.json"
 step bench-distill-norecompute "$OGD_BIN" bench distill ${OGD_BENCH_DISTILL_ARGS:-} --no-checkpointing --json "$OUT/bench-distill-ogd-norecompute.json"
 step bench-distill-table-all python3 scripts/reference/bench_table.py "$OUT/bench-distill-hf.json" "$OUT/bench-distill-ogd.json" "$OUT/bench-distill-ogd-norecompute.json"
+
+# --- models (issue 5): Qwen2.5-7B-shaped decoder, LoRA r=16 on all linears, bf16, seq 2048, checkpointed:
+# ogd's layer loop, then transformers + peft, one after the other on the same card (docs/benchmarks.md).
+step bench-model "$OGD_BIN" bench model ${OGD_BENCH_MODEL_ARGS:-} --json "$OUT/bench-model-ogd.json"
+step bench-model-hf python3 scripts/reference/bench_model_hf.py ${OGD_BENCH_MODEL_ARGS:-} --json "$OUT/bench-model-hf.json"
+step bench-model-table python3 scripts/reference/bench_table.py "$OUT/bench-model-hf.json" "$OUT/bench-model-ogd.json"
 
 # CPU offload of the layer weights (the layer store), then the model table.
 step bench-model-offload "$OGD_BIN" bench model ${OGD_BENCH_MODEL_ARGS:-} --offload --json "$OUT/bench-model-offload.json"

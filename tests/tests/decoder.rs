@@ -92,6 +92,25 @@ fn tiny_decoder_learns_waypoints() {
     let scores = json(&dir.join("predictions/scores.json"));
     assert_eq!((scores["frames"].as_u64(), scores["rated_frames"].as_u64()), (Some(24), Some(24)), "{scores}");
     assert!(scores["rfs"].as_f64().unwrap() > 4.0 && scores["ade"].as_f64().unwrap() < f("ade_before"), "{scores}");
+    // The submission parses with Python's protobuf from the challenge schema, every waypoint equal to
+    // predictions.jsonl in float32.
+    let py = std::process::Command::new(ogd_tests::python()).args(["scripts/reference/check_submission.py", &d("predictions"), "--method-name", "ogd-test"]).current_dir(common::repo()).output().unwrap();
+    assert!(py.status.success(), "check_submission.py: {}{}", String::from_utf8_lossy(&py.stdout), String::from_utf8_lossy(&py.stderr));
+    // `ogd eval` of the same predictions: metrics.json, report.md and its plots; its RFS and ADE equal
+    // predict's, and `ogd score` of the cases it writes gives the same RFS.
+    ok(&["-q", "eval", "--config", "jobs/decoder-tiny.toml", "--set", &format!("data.reasoning={}", d("reasoning.jsonl")), "--predictions", &d("predictions/predictions.jsonl"), "--out", &d("eval")]);
+    let m = json(&dir.join("eval/metrics.json"));
+    assert_eq!((m["rfs"].as_f64(), m["ade"].as_f64(), m["frames"].as_u64()), (scores["rfs"].as_f64(), scores["ade"].as_f64(), Some(24)), "{m}");
+    assert_eq!(m["error_by_step"].as_array().map(|a| a.len()), Some(20));
+    let intents: u64 = m["per_intent"].as_object().unwrap().values().map(|t| t["rated_frames"].as_u64().unwrap()).sum();
+    assert_eq!(intents, 24, "per-intent rows cover every frame: {m}");
+    let report = std::fs::read_to_string(dir.join("eval/report.md")).unwrap();
+    for png in ["error_by_horizon.png", "rfs_histogram.png"] {
+        assert!(report.contains(png) && std::fs::read(dir.join("eval").join(png)).unwrap().starts_with(b"\x89PNG"), "{png}");
+    }
+    let sc = ok(&["score", "--cases", &d("eval/cases.json")]);
+    let sc: serde_json::Value = serde_json::from_slice(&sc.stdout).unwrap();
+    assert_eq!(sc["aggregate"]["frame_mean"].as_f64(), m["rfs"].as_f64(), "ogd score of eval's cases");
     // A rerun predicts nothing again; with scenario clusters (here: half the frames by their own
     // names, the rest by their sequence's, which puts them in a second cluster) it reports the
     // challenge's headline, the mean over the clusters' means.

@@ -7,6 +7,7 @@ mod doctor;
 mod forward;
 mod logging;
 mod model_cmd;
+mod plot;
 mod score;
 mod train;
 
@@ -58,6 +59,9 @@ enum Command {
     /// A trained decoder over every frame of a reasoning set: waypoints (JSON lines), the challenge
     /// submission (binary protobuf), RFS and ADE where the frames allow; resumable.
     Predict(PredictCmd),
+    /// Score predictions (`ogd predict`'s) against the frames: RFS, ADE@3s/5s, error by horizon,
+    /// per intent and cluster, beside constant velocity; metrics.json and report.md with plots.
+    Eval(EvalCmd),
     /// Train the RealNum-Decoder: reasoning, tiles and past states -> 20 waypoints (worst-axis loss;
     /// RFS and ADE on held-out frames).
     TrainDecoder(TrainArgs),
@@ -99,6 +103,14 @@ struct PredictCmd {
     job: JobArgs,
     #[command(flatten)]
     predict: train::predict::PredictArgs,
+}
+
+#[derive(clap::Args, Debug)]
+struct EvalCmd {
+    #[command(flatten)]
+    job: JobArgs,
+    #[command(flatten)]
+    eval: train::eval::EvalArgs,
 }
 
 #[derive(clap::Args, Debug)]
@@ -154,6 +166,10 @@ fn run(cli: Cli, run_log: &logging::RunLog) -> anyhow::Result<ExitCode> {
         Command::Predict(a) => {
             let job: config::DecoderJob = config::load(a.job.config.as_deref(), &a.job.overrides).context("reading the job config")?;
             train::predict::predict(&job, &a.predict).map(|()| ExitCode::SUCCESS)
+        }
+        Command::Eval(a) => {
+            let job: config::DecoderJob = config::load(a.job.config.as_deref(), &a.job.overrides).context("reading the job config")?;
+            train::eval::eval(&job, &a.eval).map(|()| ExitCode::SUCCESS)
         }
         Command::TrainDecoder(a) => {
             let job: config::DecoderJob = config::load(a.job.config.as_deref(), &a.job.overrides).context("reading the job config")?;

@@ -86,6 +86,18 @@ pub fn score(pred: &Trajectory, s: &DecoderSample) -> anyhow::Result<(Option<f64
     Ok((Some(rfs_frame(&frame).rfs), Some(ade(pred, best_rated(&raters)))))
 }
 
+/// What ADE measures a frame against: its best-rated rater trajectory (RFS's rater set: padded or cut
+/// to 20 points), else the expert trajectory; None with neither.
+pub fn reference(s: &DecoderSample) -> anyhow::Result<Option<Trajectory>> {
+    if s.inputs.raters.is_empty() {
+        return s.inputs.future.is_some().then(|| future(s)).transpose();
+    }
+    let trajs: Vec<Vec<[f64; 2]>> = s.inputs.raters.iter().map(|r| r.points.iter().map(|p| [p[0] as f64, p[1] as f64]).collect()).collect();
+    let labels: Vec<f64> = s.inputs.raters.iter().map(|r| r.score as f64).collect();
+    let raters = RaterSet::new(&trajs, &labels).with_context(|| format!("frame {:?}: rater trajectories", s.id))?;
+    Ok(Some(*best_rated(&raters)))
+}
+
 /// A tally as the decoder's reports give it: `rfs` (frame mean over the rated frames), `ade`, `ade_3s`,
 /// `rated_frames`; with `clusters`, the challenge's headline too: `rfs_per_cluster`,
 /// `rfs_over_clusters`, `unclustered_frames`.

@@ -5,6 +5,7 @@
 
 pub mod cache;
 pub mod decoder;
+pub mod eval;
 pub mod optim;
 pub mod predict;
 pub mod reason;

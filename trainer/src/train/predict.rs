@@ -48,13 +48,13 @@ pub struct PredictArgs {
 }
 
 /// The cluster map of `--clusters`.
-fn read_clusters(path: &Path) -> anyhow::Result<HashMap<String, String>> {
+pub(crate) fn read_clusters(path: &Path) -> anyhow::Result<HashMap<String, String>> {
     let text = std::fs::read_to_string(path).with_context(|| format!("reading --clusters {}", path.display()))?;
     serde_json::from_str(&text).with_context(|| format!("--clusters {}: expected a JSON object of name -> cluster name", path.display()))
 }
 
 /// A frame's cluster: by its own name, else by its sequence's.
-fn cluster_of<'a>(clusters: &'a HashMap<String, String>, frame: &str) -> Option<&'a str> {
+pub(crate) fn cluster_of<'a>(clusters: &'a HashMap<String, String>, frame: &str) -> Option<&'a str> {
     clusters.get(frame).or_else(|| frame.rsplit_once('-').and_then(|(seq, _)| clusters.get(seq))).map(String::as_str)
 }
 
@@ -70,10 +70,16 @@ fn line(frame: &str, t: &Trajectory) -> String {
     serde_json::to_string(&Predicted { frame: frame.into(), waypoints: t.to_vec() }).expect("serializable") + "\n"
 }
 
-/// The predictions a previous (killed) run wrote, by frame, with the file cut back to its last
-/// complete line (a kill mid-write leaves a torn one; its frame is predicted again).
-fn read_predictions(path: &Path) -> anyhow::Result<Vec<(String, Trajectory)>> {
-    let Ok(text) = std::fs::read_to_string(path) else { return Ok(Vec::new()) };
+/// The predictions a previous (killed) run wrote, by frame. With `repair`, the file is cut back to its
+/// last complete line (a kill mid-write leaves a torn one; its frame is predicted again); without
+/// (readers such as `ogd eval`), a torn line is skipped and the file left as it is, and a missing
+/// file is an error.
+pub(crate) fn read_predictions(path: &Path, repair: bool) -> anyhow::Result<Vec<(String, Trajectory)>> {
+    let text = match std::fs::read_to_string(path) {
+        Ok(t) => t,
+        Err(_) if repair => return Ok(Vec::new()),
+        Err(e) => return Err(anyhow::anyhow!("reading {}: {e}", path.display())),
+    };
     let complete = &text[..text.rfind('\n').map_or(0, |i| i + 1)];
     let mut out = Vec::new();
     for (i, l) in complete.lines().enumerate() {
@@ -81,7 +87,7 @@ fn read_predictions(path: &Path) -> anyhow::Result<Vec<(String, Trajectory)>> {
         let t: Trajectory = p.waypoints.try_into().map_err(|w: Vec<[f64; 2]>| anyhow::anyhow!("{} line {}: {} waypoints, expected 20", path.display(), i + 1, w.len()))?;
         out.push((p.frame, t));
     }
-    if complete.len() < text.len() {
+    if complete.len() < text.len() && repair {
         tracing::warn!("{}: cutting a torn last line of {} bytes", path.display(), text.len() - complete.len());
         std::fs::OpenOptions::new().write(true).open(path).and_then(|f| f.set_len(complete.len() as u64)).with_context(|| format!("truncating {}", path.display()))?;
     }
@@ -106,7 +112,7 @@ pub fn predict(job: &DecoderJob, a: &PredictArgs) -> anyhow::Result<()> {
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
 
     let path = a.out.join("predictions.jsonl");
-    let mut done: HashMap<String, Trajectory> = read_predictions(&path)?.into_iter().collect();
+    let mut done: HashMap<String, Trajectory> = read_predictions(&path, true)?.into_iter().collect();
     let mut file = std::fs::OpenOptions::new().create(true).append(true).open(&path).with_context(|| format!("opening {}", path.display()))?;
     let bar = ProgressBar::new(records.len() as u64);
     bar.set_style(ProgressStyle::with_template("predict [{bar:30}] {pos}/{len} frames {per_sec} eta {eta}").expect("template").progress_chars("=> "));

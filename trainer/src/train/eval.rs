@@ -1,0 +1,206 @@
+//! `ogd eval`: predictions (`ogd predict`'s predictions.jsonl) scored against the frames of the job's
+//! reasoning set: RFS by the official rules (frame mean, and per scenario cluster with `--clusters`),
+//! ADE@3s and ADE@5s, the error at each of the 20 horizons, a per-intent breakdown, beside the
+//! constant-velocity baseline. Writes `metrics.json`, `report.md` with PNG plots, and `cases.json` (the
+//! same frames in `ogd score`'s format, so the metric can be recomputed from it alone).
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::PathBuf;
+
+use anyhow::{ensure, Context};
+use ogd_data::reasoning::read_set;
+use ogd_data::sample::{record_frame, DecoderSample};
+use ogd_ops::rfs::{Tally, Trajectory, STEPS};
+
+use super::decoder::{constant_velocity, reference, score, scores_json};
+use super::predict::{cluster_of, read_clusters, read_predictions};
+use super::student;
+use crate::config::DecoderJob;
+use crate::plot::{Canvas, BLACK, BLUE, GREEN, GREY, ORANGE};
+
+#[derive(clap::Args, Debug)]
+pub struct EvalArgs {
+    /// `ogd predict`'s predictions.jsonl (one frame and its 20 waypoints per line).
+    #[arg(long)]
+    pub predictions: PathBuf,
+    /// Output folder: metrics.json, report.md, cases.json and the plots.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Scenario clusters (as `ogd predict --clusters`): adds the challenge's per-cluster headline.
+    #[arg(long)]
+    pub clusters: Option<PathBuf>,
+    /// Frames drawn in bird's-eye view in report.md.
+    #[arg(long, default_value_t = 4)]
+    pub plots: usize,
+}
+
+/// One scored frame.
+struct Scored {
+    sample: DecoderSample,
+    pred: Trajectory,
+    rfs: Option<f64>,
+    /// Displacement from the reference (best rater, else expert) at each step; None without one.
+    err: Option<[f64; STEPS]>,
+}
+
+fn errors(pred: &Trajectory, reference: &Option<Trajectory>) -> Option<[f64; STEPS]> {
+    reference.as_ref().map(|r| std::array::from_fn(|k| (pred[k][0] - r[k][0]).hypot(pred[k][1] - r[k][1])))
+}
+
+fn mean_by_step(rows: &[[f64; STEPS]]) -> Option<[f64; STEPS]> {
+    (!rows.is_empty()).then(|| std::array::from_fn(|k| rows.iter().map(|r| r[k]).sum::<f64>() / rows.len() as f64))
+}
+
+/// `ogd eval --config DECODER_JOB.toml --predictions FILE --out DIR`.
+pub fn eval(job: &DecoderJob, a: &EvalArgs) -> anyhow::Result<()> {
+    let _span = tracing::info_span!("eval", out = %a.out.display()).entered();
+    let opts = student::input_options(&job.data);
+    let clusters = a.clusters.as_deref().map(read_clusters).transpose()?;
+    let records = read_set(&job.data.reasoning).with_context(|| format!("reading the reasoning set {} (data.reasoning)", job.data.reasoning.display()))?;
+    let preds: HashMap<String, Trajectory> = read_predictions(&a.predictions, false)?.into_iter().collect();
+    ensure!(!preds.is_empty(), "{}: no predictions", a.predictions.display());
+    let by_frame: HashMap<&str, &ogd_data::reasoning::ReasoningRecord> = records.iter().map(|r| (r.frame.as_str(), r)).collect();
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+
+    // Frames in the reasoning set's order; a prediction for a frame the set lacks is an error.
+    if let Some(f) = preds.keys().find(|f| !by_frame.contains_key(f.as_str())) {
+        anyhow::bail!("{}: frame {f:?} is not in data.reasoning ({})", a.predictions.display(), job.data.reasoning.display());
+    }
+    let mut scored = Vec::new();
+    let (mut all, mut cv, mut by_intent) = (Tally::default(), Tally::default(), BTreeMap::<String, Tally>::new());
+    let mut cases = Vec::new();
+    for rec in records.iter().filter(|r| preds.contains_key(&r.frame)) {
+        let inputs = ogd_data::inputs::frame_inputs(&record_frame(rec)?, &opts).with_context(|| format!("frame {} of {}", rec.frame, job.data.reasoning.display()))?;
+        let sample = DecoderSample { id: rec.frame.clone(), inputs, prompt_ids: Vec::new() };
+        let pred = preds[&rec.frame];
+        let (rfs, ade) = score(&pred, &sample)?;
+        let cluster = clusters.as_ref().and_then(|c| cluster_of(c, &rec.frame));
+        all.add(rfs, ade, cluster);
+        by_intent.entry(format!("{:?}", sample.inputs.intent)).or_default().add(rfs, ade, None);
+        let (cv_rfs, cv_ade) = score(&constant_velocity(&sample), &sample)?;
+        cv.add(cv_rfs, cv_ade, cluster);
+        if !sample.inputs.raters.is_empty() {
+            let raters: Vec<Vec<[f32; 2]>> = sample.inputs.raters.iter().map(|r| r.points.clone()).collect();
+            let labels: Vec<f32> = sample.inputs.raters.iter().map(|r| r.score).collect();
+            let mut case = serde_json::json!({"id": rec.frame, "init_speed": sample.inputs.init_speed() as f64, "inference_trajectories": [pred.to_vec()], "inference_probs": [1.0], "rater_trajectories": raters, "rater_labels": labels});
+            if let Some(c) = cluster {
+                case["cluster"] = c.into();
+            }
+            cases.push(case);
+        }
+        let err = errors(&pred, &reference(&sample)?);
+        scored.push(Scored { sample, pred, rfs, err });
+    }
+    let missing = records.len() - scored.len();
+
+    let err_rows: Vec<[f64; STEPS]> = scored.iter().filter_map(|s| s.err).collect();
+    let cv_rows: Vec<[f64; STEPS]> = scored.iter().filter_map(|s| errors(&constant_velocity(&s.sample), &reference(&s.sample).ok().flatten())).collect();
+    let by_step = mean_by_step(&err_rows);
+    let cv_by_step = mean_by_step(&cv_rows);
+    let mut metrics = scores_json(&all, clusters.is_some());
+    metrics.insert("frames".into(), scored.len().into());
+    metrics.insert("frames_without_prediction".into(), missing.into());
+    metrics.insert("constant_velocity".into(), scores_json(&cv, clusters.is_some()).into());
+    metrics.insert("error_by_step".into(), serde_json::to_value(by_step.map(|a| a.to_vec()))?);
+    metrics.insert("per_intent".into(), by_intent.iter().map(|(k, t)| (k.clone(), serde_json::Value::Object(scores_json(t, false)))).collect::<serde_json::Map<_, _>>().into());
+    std::fs::write(a.out.join("metrics.json"), serde_json::to_string_pretty(&metrics)?)?;
+    std::fs::write(a.out.join("cases.json"), serde_json::to_string(&cases)?)?;
+
+    // Plots: error by horizon (decoder, constant velocity), the RFS histogram, frames in bird's-eye view.
+    let mut figures = Vec::new();
+    if let (Some(e), Some(c)) = (by_step, cv_by_step) {
+        let top = e.iter().chain(c.iter()).fold(0f64, |m, v| m.max(*v)) * 1.05;
+        let mut p = Canvas::new(480, 300, (0.0, 5.0), (0.0, top));
+        p.axes(1.0, if top > 10.0 { 5.0 } else { 1.0 });
+        let pts = |v: &[f64; STEPS]| -> Vec<[f64; 2]> { (0..STEPS).map(|k| [0.25 * (k + 1) as f64, v[k]]).collect() };
+        p.line(&pts(&c), 2, GREY);
+        p.line(&pts(&e), 2, BLUE);
+        p.save(&a.out.join("error_by_horizon.png"))?;
+        figures.push("![error by horizon](error_by_horizon.png)\n\nMean displacement error (m, vertical; ticks every 1 m, or 5 m above 10) against the horizon (s, 0.25 to 5, ticks every second): the decoder in blue, the constant-velocity baseline in grey.".to_string());
+    }
+    let rfs: Vec<f64> = scored.iter().filter_map(|s| s.rfs).collect();
+    if !rfs.is_empty() {
+        let mut bins = [0usize; 10];
+        for r in &rfs {
+            bins[((r.floor() as i64).clamp(0, 9)) as usize] += 1;
+        }
+        let top = *bins.iter().max().unwrap_or(&1) as f64;
+        let mut p = Canvas::new(480, 300, (0.0, 10.0), (0.0, top));
+        for (i, &n) in bins.iter().enumerate() {
+            if n > 0 {
+                p.bar(i as f64 + 0.1, i as f64 + 0.9, n as f64, BLUE);
+            }
+        }
+        p.axes(1.0, (top / 5.0).ceil().max(1.0));
+        p.save(&a.out.join("rfs_histogram.png"))?;
+        figures.push(format!("![RFS histogram](rfs_histogram.png)\n\nRFS of the {} rated frames, in bins of 1 from 0 to 10 (horizontal), frames per bin (vertical).", rfs.len()));
+    }
+    if a.plots > 0 {
+        std::fs::create_dir_all(a.out.join("frames"))?;
+    }
+    for s in scored.iter().take(a.plots) {
+        let mut lines: Vec<(Vec<[f64; 2]>, i64, crate::plot::Rgb)> = Vec::new();
+        // Bird's-eye view: forward (x) up, left (y) to the left; every path starts at the ego car.
+        let bev = |t: &[[f64; 2]]| -> Vec<[f64; 2]> { std::iter::once([0.0, 0.0]).chain(t.iter().map(|p| [-p[1], p[0]])).collect() };
+        for r in &s.sample.inputs.raters {
+            let t: Vec<[f64; 2]> = r.points.iter().map(|p| [p[0] as f64, p[1] as f64]).collect();
+            lines.push((bev(&t), 1, GREEN));
+        }
+        if let Some(f) = s.sample.inputs.future {
+            let t: Vec<[f64; 2]> = f.iter().map(|p| [p[0] as f64, p[1] as f64]).collect();
+            lines.push((bev(&t), 2, BLACK));
+        }
+        lines.push((bev(&constant_velocity(&s.sample)), 1, GREY));
+        lines.push((bev(&s.pred), 2, ORANGE));
+        let (mut lo, mut hi) = ([f64::MAX; 2], [f64::MIN; 2]);
+        for p in lines.iter().flat_map(|l| l.0.iter()) {
+            for d in 0..2 {
+                lo[d] = lo[d].min(p[d]);
+                hi[d] = hi[d].max(p[d]);
+            }
+        }
+        // Equal scale on both axes: widen the narrower range about its centre.
+        let half = ((hi[0] - lo[0]).max(hi[1] - lo[1]) / 2.0).max(1.0) * 1.1;
+        let c = [(lo[0] + hi[0]) / 2.0, (lo[1] + hi[1]) / 2.0];
+        let mut p = Canvas::new(320, 320, (c[0] - half, c[0] + half), (c[1] - half, c[1] + half));
+        p.axes(10.0, 10.0);
+        for (pts, w, col) in &lines {
+            p.line(pts, *w, *col);
+        }
+        let name = format!("frames/{}.png", s.sample.id.replace(['/', ' '], "_"));
+        p.save(&a.out.join(&name))?;
+        let score = s.rfs.map_or("unrated".to_string(), |r| format!("RFS {r:.2}"));
+        figures.push(format!("![{}]({name})\n\n`{}` ({score}, intent {:?}): predicted in orange, expert in black, raters in green, constant velocity in grey; bird's-eye view, forward up, ticks every 10 m.", s.sample.id, s.sample.id, s.sample.inputs.intent));
+    }
+
+    let mut md = String::from("# ogd eval\n\n");
+    md.push_str(&format!("Predictions `{}` against `{}`: {} frames ({} without a prediction).\n\n", a.predictions.display(), job.data.reasoning.display(), scored.len(), missing));
+    md.push_str("| | RFS | ADE@3s (m) | ADE@5s (m) | rated frames |\n|---|---|---|---|---|\n");
+    let row = |name: &str, t: &Tally| {
+        let a = t.ade_mean();
+        format!(
+            "| {name} | {} | {} | {} | {} |\n",
+            t.frame_mean().map_or("-".into(), |v| format!("{v:.3}")),
+            a.map_or("-".into(), |a| format!("{:.3}", a.ade_3s)),
+            a.map_or("-".into(), |a| format!("{:.3}", a.ade_5s)),
+            t.rated()
+        )
+    };
+    md.push_str(&row("decoder", &all));
+    md.push_str(&row("constant velocity", &cv));
+    for (k, t) in &by_intent {
+        md.push_str(&row(&format!("decoder, intent {k}"), t));
+    }
+    if clusters.is_some() {
+        md.push_str(&format!("\nMean RFS over scenario clusters (the challenge's headline): {:.3}\n", all.mean_over_clusters().unwrap_or(f64::NAN)));
+    }
+    md.push_str("\nRFS by the official rules (one candidate of weight 1); ADE against the best-rated rater trajectory, or the expert's where a frame has no raters. `cases.json` holds the rated frames in `ogd score --cases` format.\n\n");
+    for f in figures {
+        md.push_str(&f);
+        md.push_str("\n\n");
+    }
+    std::fs::write(a.out.join("report.md"), md)?;
+    tracing::info!(frames = scored.len(), metrics = %serde_json::Value::Object(metrics), "wrote {}", a.out.join("report.md").display());
+    println!("{}", a.out.join("report.md").display());
+    Ok(())
+}
