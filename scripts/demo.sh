@@ -55,9 +55,12 @@ step "train the decoder on the student's reasoning + tiles + past states -> 20 w
 "$ogd" train-decoder --config jobs/decoder-tiny.toml --set "run.out_dir=$dir/runs" --set "data.reasoning=$dir/student-reasoning.jsonl" --set "model.decoder=$dir/decoder-init"
 cat "$dir/runs/decoder/summary.json"
 
-step "the Direct Prediction ablation: the same decoder trained without the reasoning in its prompt"
-"$ogd" train-decoder --config jobs/decoder-tiny.toml --set "run.out_dir=$dir/runs" --set "data.reasoning=$dir/student-reasoning.jsonl" --set "model.decoder=$dir/decoder-init" \
-  --set run.name=decoder-direct --set decoder.reasoning=false
+step "ablations: the same decoder without reasoning (Direct Prediction), on single-round reasoning (no expert guidance), on the teacher's reflective reasoning"
+dec=(--config jobs/decoder-tiny.toml --set "run.out_dir=$dir/runs" --set "model.decoder=$dir/decoder-init")
+"$ogd" -q train-decoder "${dec[@]}" --set "data.reasoning=$dir/student-reasoning.jsonl" --set run.name=decoder-direct --set decoder.reasoning=false
+"$ogd" -q data reflect --input "$dir/frames/val_*" --out "$dir/reasoning-single.jsonl" --teacher template-single
+"$ogd" -q train-decoder "${dec[@]}" --set "data.reasoning=$dir/reasoning-single.jsonl" --set run.name=decoder-single-round
+"$ogd" -q train-decoder "${dec[@]}" --set "data.reasoning=$dir/reasoning.jsonl" --set run.name=decoder-reflective
 
 step "predict with the trained decoder: waypoints per frame, the challenge submission, RFS and ADE over all 24 frames"
 "$ogd" predict --config jobs/decoder-tiny.toml --set "data.reasoning=$dir/student-reasoning.jsonl" \
@@ -76,10 +79,13 @@ step "the variants on the held-out frames (as the paper's Table 2; tiny models, 
 python3 - "$dir/runs" <<'PY'
 import json, pathlib, sys
 runs = pathlib.Path(sys.argv[1])
-s = {n: json.loads((runs / n / "summary.json").read_text()) for n in ("decoder", "decoder-direct")}
-print(f"{'method':36} {'RFS':>6} {'ADE@3s':>7} {'ADE@5s':>7}")
-print(f"{'constant velocity':36} {s['decoder']['rfs_constant_velocity']:6.2f} {s['decoder']['ade_3s_constant_velocity']:7.2f} {s['decoder']['ade_constant_velocity']:7.2f}")
-for n, label in (("decoder-direct", "RealNum decoder, Direct Prediction"), ("decoder", "RealNum decoder + student reasoning")):
+rows = (("decoder-direct", "Direct Prediction (no reasoning)"), ("decoder-single-round", "single-round reasoning (teacher)"),
+        ("decoder-reflective", "reflective reasoning (teacher)"), ("decoder", "distilled student's reasoning"))
+s = {n: json.loads((runs / n / "summary.json").read_text()) for n, _ in rows}
+print(f"{'RealNum decoder on held-out frames':36} {'RFS':>6} {'ADE@3s':>7} {'ADE@5s':>7}")
+c = s["decoder"]
+print(f"{'constant velocity (baseline)':36} {c['rfs_constant_velocity']:6.2f} {c['ade_3s_constant_velocity']:7.2f} {c['ade_constant_velocity']:7.2f}")
+for n, label in rows:
     print(f"{label:36} {s[n]['rfs_after']:6.2f} {s[n]['ade_3s_after']:7.2f} {s[n]['ade_after']:7.2f}")
 PY
 printf '\nreport: %s\n' "$dir/eval/report.md" >&2

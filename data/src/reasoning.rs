@@ -144,9 +144,35 @@ fn intent_words(i: Intent) -> &'static str {
     }
 }
 
-/// The template teacher: reflective reasoning from the synthetic world's scene facts and the
-/// verbalized expert trajectory, in three rounds (observe, reflect on the expert's outcome, decide).
-pub fn template_reasoning(frame: &E2eFrame, scene: &Scene, waypoints_text: &str) -> String {
+/// Which template teacher writes the reasoning.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TemplateStyle {
+    /// Outcome-guided, three rounds: observe, reflect on the expert's outcome, decide (the verbalized
+    /// expert trajectory).
+    Reflective,
+    /// The paper's "standard reasoning" ablation: one round from the scene alone (observe, decide),
+    /// with no access to the expert's trajectory.
+    SingleRound,
+}
+
+impl TemplateStyle {
+    pub fn teacher(self) -> &'static str {
+        match self {
+            TemplateStyle::Reflective => "template",
+            TemplateStyle::SingleRound => "template-single",
+        }
+    }
+    pub fn prompt_version(self) -> &'static str {
+        match self {
+            TemplateStyle::Reflective => TEMPLATE_PROMPT_VERSION,
+            TemplateStyle::SingleRound => "template-single-v1",
+        }
+    }
+}
+
+/// The template teacher's reasoning from the synthetic world's scene facts: reflective, three rounds
+/// ending in the verbalized expert trajectory `waypoints_text`, or single-round from the scene alone.
+pub fn template_reasoning(frame: &E2eFrame, scene: &Scene, waypoints_text: &str, style: TemplateStyle) -> String {
     let v = speed_of(frame);
     let road = match scene.curvature {
         k if k > 0.006 => "a two-lane road curving left",
@@ -181,6 +207,16 @@ pub fn template_reasoning(frame: &E2eFrame, scene: &Scene, waypoints_text: &str)
     if oncoming > 0 {
         observe.push_str(&format!(" {oncoming} oncoming vehicle{} in the other lane do{} not affect my lane.", if oncoming > 1 { "s" } else { "" }, if oncoming > 1 { "" } else { "es" }));
     }
+    if style == TemplateStyle::SingleRound {
+        // What a driver would decide from the scene alone, without the expert's outcome.
+        let decision = match scene.hazard {
+            Hazard::Free => "keep my lane and hold my speed",
+            Hazard::StopLine { .. } => "slow down and stop at the line",
+            Hazard::Pedestrian { .. } => "slow down for the pedestrian",
+            Hazard::Lead { .. } => "follow the vehicle ahead",
+        };
+        return format!("Observation: {observe} My route is to {}.\nDecision: {decision}.", intent_words(frame.intent()));
+    }
     format!(
         "Observation: {observe} My route is to {}.\nReflection: {reflect}\nDecision: {waypoints_text}.",
         intent_words(frame.intent())
@@ -197,7 +233,7 @@ pub fn synthetic_scene(frame_name: &str) -> Option<Scene> {
 }
 
 /// A reasoning record for `frame` by the template teacher; None when the frame has no expert future.
-pub fn template_record(frame: &E2eFrame, shard: &Path, offset: u64) -> Result<Option<ReasoningRecord>> {
+pub fn template_record(frame: &E2eFrame, shard: &Path, offset: u64, style: TemplateStyle) -> Result<Option<ReasoningRecord>> {
     let Some(wp) = expert_waypoints(frame) else { return Ok(None) };
     let scene = synthetic_scene(&frame.name).ok_or_else(|| DataError::BadInput {
         what: format!("{}: frame {:?} at offset {offset}", shard.display(), frame.name),
@@ -209,10 +245,10 @@ pub fn template_record(frame: &E2eFrame, shard: &Path, offset: u64) -> Result<Op
         shard: shard.display().to_string(),
         offset,
         intent: frame.intent().name().to_string(),
-        reasoning: template_reasoning(frame, &scene, &text),
+        reasoning: template_reasoning(frame, &scene, &text, style),
         waypoints_text: text,
-        teacher: "template".into(),
-        prompt_version: TEMPLATE_PROMPT_VERSION.into(),
+        teacher: style.teacher().into(),
+        prompt_version: style.prompt_version().into(),
     }))
 }
 
@@ -270,7 +306,7 @@ mod tests {
         for i in 0..40 {
             let (frame, scene) = synth_frame(&opts, i);
             assert_eq!(synthetic_scene(&frame.name).as_ref(), Some(&scene));
-            let r = template_record(&frame, Path::new("shard"), 0).unwrap().unwrap();
+            let r = template_record(&frame, Path::new("shard"), 0, TemplateStyle::Reflective).unwrap().unwrap();
             let want = match scene.hazard {
                 Hazard::Free => "clear",
                 Hazard::StopLine { .. } => "stop line",
@@ -279,6 +315,12 @@ mod tests {
             };
             assert!(r.reasoning.contains(want), "{}", r.reasoning);
             assert!(r.reasoning.ends_with(&format!("Decision: {}.", r.waypoints_text)));
+            // The single-round teacher sees the same scene but not the expert: no reflection, and no
+            // word of the expert trajectory in its decision.
+            let single = template_record(&frame, Path::new("shard"), 0, TemplateStyle::SingleRound).unwrap().unwrap();
+            assert_eq!(single.reasoning.lines().next(), r.reasoning.lines().next(), "the same observation");
+            assert!(!single.reasoning.contains("Reflection:") && !single.reasoning.contains(&r.waypoints_text), "{}", single.reasoning);
+            assert_eq!((single.teacher.as_str(), single.prompt_version.as_str()), ("template-single", "template-single-v1"));
             kinds.insert(want);
         }
         assert_eq!(kinds.len(), 4);

@@ -24,8 +24,11 @@ pub enum DataCommand {
 
 #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Teacher {
-    /// Reasoning from the synthetic world's scene facts and the verbalized expert trajectory.
+    /// Reasoning from the synthetic world's scene facts and the verbalized expert trajectory, in three
+    /// rounds (observe, reflect on the expert's outcome, decide).
     Template,
+    /// The "standard reasoning" ablation: one round from the scene alone, no expert trajectory.
+    TemplateSingle,
 }
 
 #[derive(clap::Args, Debug)]
@@ -270,14 +273,16 @@ fn reflect(a: &ReflectArgs) -> anyhow::Result<()> {
             skipped += 1;
             return Ok(());
         }
-        match a.teacher {
-            Teacher::Template => match ogd_data::reasoning::template_record(&frame, file, rec.offset)? {
-                Some(r) => {
-                    set.append(&r)?;
-                    written += 1;
-                }
-                None => no_future += 1,
-            },
+        let style = match a.teacher {
+            Teacher::Template => ogd_data::reasoning::TemplateStyle::Reflective,
+            Teacher::TemplateSingle => ogd_data::reasoning::TemplateStyle::SingleRound,
+        };
+        match ogd_data::reasoning::template_record(&frame, file, rec.offset, style)? {
+            Some(r) => {
+                set.append(&r)?;
+                written += 1;
+            }
+            None => no_future += 1,
         }
         Ok(())
     })?;
