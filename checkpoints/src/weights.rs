@@ -34,8 +34,9 @@ pub struct Weights {
     pub device: Device,
 }
 
-/// Every (stored key, tensor) handed out by a recording [`Weights`], in order: how a randomly
-/// initialised model is saved as a checkpoint in its layout's key names (`ogd model init`).
+/// Every (module-tree name, tensor) handed out by a recording [`Weights`], in order, from either
+/// source: how a randomly initialised model is saved as a checkpoint (`ogd model init`), and how a
+/// loaded model names its tensors (the decoder's `train_vision`).
 pub type Recorder = Arc<std::sync::Mutex<Vec<(String, Tensor)>>>;
 
 /// How a randomly initialised weight is filled.
@@ -87,28 +88,27 @@ impl Weights {
     /// Weight `name` under this prefix, of exactly `shape`.
     pub fn get(&self, name: &str, shape: &[i64], init: Init) -> Result<Tensor> {
         let key = self.key(name);
-        match &self.source {
+        let t = match &self.source {
             Source::Checkpoint(c) => {
                 let found = c.shape(&key).ok_or_else(|| CheckpointError::Missing { name: key.clone(), hint: String::new() })?;
                 if found != shape {
                     return Err(CheckpointError::Shape { name: key.clone(), expected: shape.to_vec(), found, path: c.file_of(&key).unwrap_or(std::path::Path::new("?")).into() });
                 }
-                c.load(&key, self.kind, self.device)
+                c.load(&key, self.kind, self.device)?
             }
-            Source::Random { seed, std } => {
-                let t = match init {
-                    Init::Ones => Tensor::f_ones(shape, (self.kind, self.device))?,
-                    Init::Zeros => Tensor::f_zeros(shape, (self.kind, self.device))?,
-                    // Keyed by the seed and the tensor's name, so the values do not depend on the
-                    // loading order or the thread; drawn on the target device (a 7B model in seconds).
-                    Init::Normal => (ogd_ops::rng::normal(Key::new(*seed).fold_str(&key), shape, Kind::Float, self.device)? * *std).f_to_kind(self.kind)?,
-                };
-                if let Some(r) = &self.record {
-                    r.lock().expect("recorder poisoned").push((key, t.shallow_clone()));
-                }
-                Ok(t)
-            }
+            Source::Random { seed, std } => match init {
+                Init::Ones => Tensor::f_ones(shape, (self.kind, self.device))?,
+                Init::Zeros => Tensor::f_zeros(shape, (self.kind, self.device))?,
+                // Keyed by the seed and the tensor's name, so the values do not depend on the
+                // loading order or the thread; drawn on the target device (a 7B model in seconds).
+                Init::Normal => (ogd_ops::rng::normal(Key::new(*seed).fold_str(&key), shape, Kind::Float, self.device)? * *std).f_to_kind(self.kind)?,
+            },
+        };
+        if let Some(r) = &self.record {
+            let tree = if self.prefix.is_empty() { name.to_string() } else { format!("{}.{name}", self.prefix) };
+            r.lock().expect("recorder poisoned").push((tree, t.shallow_clone()));
         }
+        Ok(t)
     }
 
     /// Like `get` when the checkpoint has the key, else None (optional biases).

@@ -152,6 +152,8 @@ pub struct InternVl {
     pub vision_model: InternVit,
     pub mlp1: Projector,
     pub language_model: Qwen2,
+    /// Every tensor by module-tree name (handles), as [`InternVl::load`] read them; empty otherwise.
+    pub named: Vec<(String, Tensor)>,
 }
 
 impl InternVl {
@@ -163,8 +165,20 @@ impl InternVl {
             path: dir.into(),
             message: "no vision tower found: expected vision_model.embeddings.class_embedding, vision_tower.embeddings.cls_token or model.vision_tower.embeddings.cls_token".into(),
         })?;
-        let w = Weights::new(Source::Checkpoint(ckpt.clone()), kind, device).with_renamer(layout.renamer());
-        Ok((Self::new(&w, cfg, layout)?, ckpt))
+        let (w, rec) = Weights::new(Source::Checkpoint(ckpt.clone()), kind, device).with_renamer(layout.renamer()).recording();
+        let mut model = Self::new(&w, cfg, layout)?;
+        model.named = std::mem::take(&mut *rec.lock().expect("recorder poisoned"));
+        Ok((model, ckpt))
+    }
+
+    /// The vision tower's and the projector's tensors by module-tree name (`vision_model.*`, `mlp1.*`),
+    /// as handles sharing the model's: what `decoder.train_vision` trains. Known for a model from
+    /// [`InternVl::load`].
+    pub fn vision_parameters(&self) -> Result<Vec<(String, Tensor)>> {
+        if self.named.is_empty() {
+            return Err(ModelError::Input("the vision tower's tensor names are known only for a model loaded from a folder (InternVl::load)".into()));
+        }
+        Ok(self.named.iter().filter(|(n, _)| n.starts_with("vision_model.") || n.starts_with("mlp1.")).map(|(n, t)| (n.clone(), t.shallow_clone())).collect())
     }
 
     /// Build from `w` at the root of the original module tree.
@@ -172,7 +186,7 @@ impl InternVl {
         let vision_model = InternVit::new(&w.pp("vision_model"), &cfg.vision)?;
         let mlp1 = Projector::new(&w.pp("mlp1"), 4 * cfg.vision.hidden_size, cfg.llm.hidden_size)?;
         let language_model = Qwen2::new(&w.pp("language_model"), &cfg.llm)?;
-        Ok(InternVl { cfg, layout, vision_model, mlp1, language_model })
+        Ok(InternVl { cfg, layout, vision_model, mlp1, language_model, named: Vec::new() })
     }
 
     /// Image embeddings [N, 256, H] of tiles [N, 3, 448, 448].

@@ -157,6 +157,19 @@ fn tiny_decoder_learns_waypoints() {
     let head = tensors_difference(&runs.join("head-only/final/decoder/realnum/model.safetensors"), &dir.join("decoder-init/realnum/model.safetensors"));
     assert!(head > 0.0, "a head-only run left the head as it was");
 
+    // decoder.train_vision (the fine-tuned-ViT ablation) with the LLM frozen: the vision tower and
+    // projector change, the LLM does not.
+    ok(&job("vision", &["decoder.train_llm=false", "decoder.train_vision=true", "schedule.max_steps=3"]));
+    let (before, after) = (ogd_checkpoints::safetensors::Checkpoint::open(&dir.join("decoder-init/model.safetensors")).unwrap(), ogd_checkpoints::safetensors::Checkpoint::open(&runs.join("vision/final/decoder/model.safetensors")).unwrap());
+    let mut changed = std::collections::BTreeSet::new();
+    for n in before.names() {
+        let (p, q) = (before.load(n, tch::Kind::Float, tch::Device::Cpu).unwrap(), after.load(n, tch::Kind::Float, tch::Device::Cpu).unwrap());
+        if !p.equal(&q) {
+            changed.insert(n.split('.').next().unwrap().to_string());
+        }
+    }
+    assert_eq!(changed.into_iter().collect::<Vec<_>>(), ["mlp1", "vision_model"], "train_vision changed other parts");
+
     // The decoder's data at inference is the student's reasoning: `ogd reason` writes it as a
     // reasoning set (every frame, resumable), and the decoder trains on it.
     ok(&["-q", "model", "init", "--config", "jobs/tiny/student-config.json", "--out", &d("student"), "--tokenizer", "tests/fixtures/tokenizer/tokenizer.json", "--seed", "2", "--std", "0.15"]);

@@ -628,11 +628,14 @@ pub struct DecoderSection {
     /// ablation (tiles, intent and past states only). `ogd predict` must use the value the decoder
     /// was trained with (the same job file).
     pub reasoning: bool,
+    /// Fine-tune the vision tower and projector too (the paper's fine-tuned-ViT ablation); frozen by
+    /// default, as the paper's main setting.
+    pub train_vision: bool,
 }
 
 impl Default for DecoderSection {
     fn default() -> Self {
-        DecoderSection { train_llm: true, checkpoint_activations: true, eval_every: 0, save_every: 0, reasoning: true }
+        DecoderSection { train_llm: true, checkpoint_activations: true, eval_every: 0, save_every: 0, reasoning: true, train_vision: false }
     }
 }
 

@@ -32,6 +32,7 @@ pub struct DecoderStage {
     train_llm: bool,
     checkpoint_activations: bool,
     reasoning: bool,
+    train_vision: bool,
     /// The constant-velocity baseline on the held-out frames (summary keys `*_constant_velocity`).
     baseline: serde_json::Map<String, serde_json::Value>,
 }
@@ -120,7 +121,7 @@ pub fn scores_json(t: &Tally, clusters: bool) -> serde_json::Map<String, serde_j
 }
 
 impl DecoderStage {
-    pub fn new(job: &DecoderJob, model: RealNumDecoder, source: Arc<Checkpoint>) -> DecoderStage {
+    pub fn new(job: &DecoderJob, model: RealNumDecoder, source: Arc<Checkpoint>) -> anyhow::Result<DecoderStage> {
         let stage = DecoderStage {
             model,
             source_dir: job.model.decoder.clone(),
@@ -129,22 +130,35 @@ impl DecoderStage {
             train_llm: job.decoder.train_llm,
             checkpoint_activations: job.decoder.checkpoint_activations,
             reasoning: job.decoder.reasoning,
+            train_vision: job.decoder.train_vision,
             baseline: Default::default(),
         };
-        for (_, t) in stage.parameters() {
+        for (_, t) in stage.parameters()? {
             let _ = t.set_requires_grad(true);
         }
-        stage
+        Ok(stage)
     }
 
-    /// The trainable tensors: the head, and with `train_llm` the LLM's layers and final norm.
-    /// Everything else is frozen.
-    pub fn parameters(&self) -> Vec<(String, Tensor)> {
+    /// The trainable tensors: the head, with `train_llm` the LLM's layers and final norm, with
+    /// `train_vision` the vision tower and projector. The token embeddings stay frozen.
+    pub fn parameters(&self) -> anyhow::Result<Vec<(String, Tensor)>> {
         let mut p = self.model.head_parameters();
         if self.train_llm {
             p.extend(self.model.llm_parameters());
         }
-        p
+        if self.train_vision {
+            p.extend(self.model.backbone.vision_parameters()?);
+        }
+        Ok(p)
+    }
+
+    /// What a complete save writes over the source backbone's tensors (module-tree names).
+    fn trained_backbone(&self) -> anyhow::Result<Vec<(String, Tensor)>> {
+        let mut t = if self.train_llm { self.model.llm_parameters() } else { Vec::new() };
+        if self.train_vision {
+            t.extend(self.model.backbone.vision_parameters()?);
+        }
+        Ok(t)
     }
 
     /// Waypoints [1, 20, 2] of a sample, without a graph.
@@ -181,9 +195,9 @@ impl Stage for DecoderStage {
         let (ids, px, past) = inputs(item, kind, device)?;
         let target = ogd_ops::worst_axis::trajectories_to_tensor(&[future(item)?], Kind::Float)?.to_device(device);
         let v0 = Tensor::from_slice(&[item.inputs.init_speed()]).to_device(device);
-        // The vision tower, projector and token embeddings are frozen: the prompt has no graph;
-        // [STATE] and [ACTION] do.
-        let prompt = tch::no_grad(|| self.model.backbone.embed(&ids, Some(&px)))?;
+        // The token embeddings are frozen, and the vision tower and projector unless `train_vision`:
+        // then the prompt has no graph; [STATE] and [ACTION] do.
+        let prompt = if train && self.train_vision { self.model.backbone.embed(&ids, Some(&px))? } else { tch::no_grad(|| self.model.backbone.embed(&ids, Some(&px)))? };
         let run = || -> anyhow::Result<(Tensor, Tensor)> {
             let h = prompt.size()[2];
             let state = self.model.state_encoder.forward(&past)?.to_kind(kind).unsqueeze(1);
@@ -233,8 +247,7 @@ impl Stage for DecoderStage {
     /// weights); the whole decoder folder, loadable by `RealNumDecoder::load`, at the end.
     fn save(&mut self, dir: &Path, complete: bool) -> anyhow::Result<()> {
         if complete {
-            let trained = if self.train_llm { self.model.llm_parameters() } else { Vec::new() };
-            self.model.save(&dir.join("decoder"), &self.source_dir, &self.source, &trained)?;
+            self.model.save(&dir.join("decoder"), &self.source_dir, &self.source, &self.trained_backbone()?)?;
             let tok = self.source_dir.join("tokenizer.json");
             if tok.exists() {
                 std::fs::copy(&tok, dir.join("decoder/tokenizer.json")).with_context(|| format!("copying {}", tok.display()))?;
@@ -249,6 +262,7 @@ impl Stage for DecoderStage {
         let mut m = self.baseline.clone();
         m.insert("train_llm".into(), self.train_llm.into());
         m.insert("reasoning".into(), self.reasoning.into());
+        m.insert("train_vision".into(), self.train_vision.into());
         m
     }
 }
@@ -276,8 +290,8 @@ pub fn train_decoder(job: &DecoderJob, log: &RunLog, restart: bool) -> anyhow::R
     let (train_set, eval_set) = student::split_set(&job.data)?;
     let (model, source) = RealNumDecoder::load(dir, kind, device).with_context(|| format!("loading the decoder {} (model.decoder; `ogd model init-decoder` makes one)", dir.display()))?;
     ensure!(model.backbone.cfg.image_token_id == tok.img_context as i64, "{}: image_token_id {} differs from the tokenizer's <IMG_CONTEXT> id {}", dir.display(), model.backbone.cfg.image_token_id, tok.img_context);
-    let mut stage = DecoderStage::new(job, model, source);
-    let opt = FlatAdamW::new(stage.parameters(), &job.optimizer, device)?;
+    let mut stage = DecoderStage::new(job, model, source)?;
+    let opt = FlatAdamW::new(stage.parameters()?, &job.optimizer, device)?;
     tracing::info!(trainable = opt.numel(), train_llm = job.decoder.train_llm, train = train_set.len(), held_out = eval_set.len(), ranks = dp.world_size, device = ?device, dtype = ?kind, "decoder ready");
 
     let with_reasoning = job.decoder.reasoning;
