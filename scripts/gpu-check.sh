@@ -92,6 +92,12 @@ step bench-distill-table python3 scripts/reference/bench_table.py "$OUT/bench-di
 step bench-distill-norecompute "$OGD_BIN" bench distill ${OGD_BENCH_DISTILL_ARGS:-} --no-checkpointing --json "$OUT/bench-distill-ogd-norecompute.json"
 step bench-distill-table-all python3 scripts/reference/bench_table.py "$OUT/bench-distill-hf.json" "$OUT/bench-distill-ogd.json" "$OUT/bench-distill-ogd-norecompute.json"
 
+# --- decoder: the RealNum decoder at InternVL3-1B's shape: latency at batch 1 and the train-decoder
+# step, beside the same in transformers.
+step bench-decoder "$OGD_BIN" bench decoder ${OGD_BENCH_DECODER_ARGS:-} --json "$OUT/bench-decoder-ogd.json"
+step bench-decoder-hf bash -c "cd scripts/reference && python3 bench_decoder_hf.py ${OGD_BENCH_DECODER_ARGS:-} --json '$OUT/bench-decoder-hf.json'"
+step bench-decoder-table python3 scripts/reference/bench_table.py "$OUT/bench-decoder-hf.json" "$OUT/bench-decoder-ogd.json"
+
 # --- models (issue 5): Qwen2.5-7B-shaped decoder, LoRA r=16 on all linears, bf16, seq 2048, checkpointed:
 # ogd's layer loop, then transformers + peft, one after the other on the same card (docs/benchmarks.md).
 step bench-model "$OGD_BIN" bench model ${OGD_BENCH_MODEL_ARGS:-} --json "$OUT/bench-model-ogd.json"

@@ -1,4 +1,4 @@
-//! The step benchmarks' whole chain on the CPU, on tiny shapes: `ogd bench model|distill --device cpu`
+//! The step benchmarks' whole chain on the CPU, on tiny shapes: `ogd bench model|distill|decoder --device cpu`
 //! and their PyTorch references (scripts/reference/bench_*_hf.py) build the same problem (the same
 //! trainable parameters, sequence and model FLOPs), write the same report fields, and bench_table.py tabulates them.
 //! The timings mean nothing here; the GPU run (scripts/gpu-check.sh) uses the same code.
@@ -71,5 +71,23 @@ fn step_benchmarks_and_their_references_agree_on_the_problem() {
 
     let table = ok(Command::new(&py).args(["scripts/reference/bench_table.py", &d("distill-hf.json"), &d("distill-ogd.json")]), "bench_table.py");
     assert!(table.contains("| transformers + peft") && table.contains("| ogd distill step (checkpointed)") && table.contains("1.00x"), "{table}");
+
+    // The decoder: latency at batch 1 and the train-decoder step, at the tiny decoder's shape.
+    let head = repo().join("jobs/tiny/realnum-config.json").display().to_string();
+    let shape = ["--config", &cfg, "--head-config", &head, "--tiles", "1", "--text", "40", "--iters", "1"];
+    let mut args = vec!["-q", "bench", "decoder", "--device", "cpu", "--json"];
+    let out = d("decoder-ogd.json");
+    args.push(&out);
+    args.extend(shape);
+    let printed = ok(&mut ogd_tests::ogd(&args), "ogd bench decoder");
+    assert!(printed.contains("decoder inference at batch 1 (1 tiles, 300 tokens)"), "{printed}");
+    let hf_json = d("decoder-hf.json");
+    let mut hf = vec!["scripts/reference/bench_decoder_hf.py", "--json", &hf_json];
+    hf.extend(shape);
+    ok(Command::new(&py).args(&hf), "bench_decoder_hf.py");
+    let (ours, theirs) = (report(&dir.join("decoder-ogd.json")), report(&dir.join("decoder-hf.json")));
+    same_problem(&ours, &theirs);
+    assert_eq!(ours["seq"], 40 + 258 + 2, "text + one tile + [STATE] + [ACTION]");
+    assert!(ours["latency_ms"].as_f64().unwrap() > 0.0 && theirs["latency_ms"].as_f64().unwrap() > 0.0);
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -1,5 +1,6 @@
 //! `ogd bench ...`: GPU benchmarks, each beside its reference in the same process and on the same card.
 
+mod decoder;
 mod distill;
 mod model;
 
@@ -23,6 +24,9 @@ pub enum BenchCommand {
     /// hidden 8192, LoRA r=16): checks the chunked loss in bf16, then tokens/s, MFU, peak memory
     /// (compare: bench_distill_hf.py).
     Distill(distill::DistillBenchArgs),
+    /// The RealNum decoder at InternVL3-1B's shape: latency at batch 1, then the train-decoder step
+    /// (beside scripts/reference/bench_decoder_hf.py).
+    Decoder(decoder::DecoderBenchArgs),
     /// Decode + 5-camera preprocessing throughput on one CPU core (frames/s), by stage.
     Data(DataBenchArgs),
 }
@@ -83,6 +87,7 @@ pub fn run(cmd: &BenchCommand) -> anyhow::Result<()> {
         BenchCommand::Data(a) => data(a),
         BenchCommand::Model(a) => model::run(a),
         BenchCommand::Distill(a) => distill::run(a),
+        BenchCommand::Decoder(a) => decoder::run(a),
     }
 }
 

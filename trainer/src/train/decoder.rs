@@ -27,7 +27,9 @@ use crate::logging::RunLog;
 pub struct DecoderStage {
     pub model: RealNumDecoder,
     source_dir: PathBuf,
-    source: Arc<Checkpoint>,
+    /// The checkpoint the backbone came from (a complete save copies its untrained tensors); None for a
+    /// model built in memory (`ogd bench decoder`), which cannot be saved whole.
+    source: Option<Arc<Checkpoint>>,
     loss: WorstAxisConfig,
     train_llm: bool,
     checkpoint_activations: bool,
@@ -121,7 +123,7 @@ pub fn scores_json(t: &Tally, clusters: bool) -> serde_json::Map<String, serde_j
 }
 
 impl DecoderStage {
-    pub fn new(job: &DecoderJob, model: RealNumDecoder, source: Arc<Checkpoint>) -> anyhow::Result<DecoderStage> {
+    pub fn new(job: &DecoderJob, model: RealNumDecoder, source: Option<Arc<Checkpoint>>) -> anyhow::Result<DecoderStage> {
         let stage = DecoderStage {
             model,
             source_dir: job.model.decoder.clone(),
@@ -247,7 +249,8 @@ impl Stage for DecoderStage {
     /// weights); the whole decoder folder, loadable by `RealNumDecoder::load`, at the end.
     fn save(&mut self, dir: &Path, complete: bool) -> anyhow::Result<()> {
         if complete {
-            self.model.save(&dir.join("decoder"), &self.source_dir, &self.source, &self.trained_backbone()?)?;
+            let source = self.source.as_ref().context("a decoder built in memory has no source checkpoint to save beside")?;
+            self.model.save(&dir.join("decoder"), &self.source_dir, source, &self.trained_backbone()?)?;
             let tok = self.source_dir.join("tokenizer.json");
             if tok.exists() {
                 std::fs::copy(&tok, dir.join("decoder/tokenizer.json")).with_context(|| format!("copying {}", tok.display()))?;
@@ -290,7 +293,7 @@ pub fn train_decoder(job: &DecoderJob, log: &RunLog, restart: bool) -> anyhow::R
     let (train_set, eval_set) = student::split_set(&job.data)?;
     let (model, source) = RealNumDecoder::load(dir, kind, device).with_context(|| format!("loading the decoder {} (model.decoder; `ogd model init-decoder` makes one)", dir.display()))?;
     ensure!(model.backbone.cfg.image_token_id == tok.img_context as i64, "{}: image_token_id {} differs from the tokenizer's <IMG_CONTEXT> id {}", dir.display(), model.backbone.cfg.image_token_id, tok.img_context);
-    let mut stage = DecoderStage::new(job, model, source)?;
+    let mut stage = DecoderStage::new(job, model, Some(source))?;
     let opt = FlatAdamW::new(stage.parameters()?, &job.optimizer, device)?;
     tracing::info!(trainable = opt.numel(), train_llm = job.decoder.train_llm, train = train_set.len(), held_out = eval_set.len(), ranks = dp.world_size, device = ?device, dtype = ?kind, "decoder ready");
 

@@ -105,7 +105,7 @@ pub fn predict(job: &DecoderJob, a: &PredictArgs) -> anyhow::Result<()> {
     let tok = student::load_tokenizer(&job.model.tokenizer.clone().unwrap_or_else(|| dir.join("tokenizer.json")))?;
     let opts = student::input_options(&job.data);
     let (model, source) = RealNumDecoder::load(dir, kind, device).with_context(|| format!("loading the decoder {} (model.decoder)", dir.display()))?;
-    let stage = DecoderStage::new(job, model, source)?;
+    let stage = DecoderStage::new(job, model, Some(source))?;
     let clusters = a.clusters.as_deref().map(read_clusters).transpose()?;
     let records = read_set(&job.data.reasoning).with_context(|| format!("reading the reasoning set {} (data.reasoning)", job.data.reasoning.display()))?;
     ensure!(!records.is_empty(), "data.reasoning: {} has no records", job.data.reasoning.display());

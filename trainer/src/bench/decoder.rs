@@ -1,0 +1,174 @@
+//! `ogd bench decoder`: the RealNum-Decoder at InternVL3-1B's shape (random weights, bf16): the
+//! latency of one prediction at batch 1 (5 camera tiles + the prompt's text, then [STATE] and
+//! [ACTION], 20 waypoints; the paper reports 76.5 ms on A6000s), then the throughput of the real
+//! training step of `ogd train-decoder` (`DecoderStage::loss` under the worst-axis loss, the LLM and
+//! head trained, `FlatAdamW`). The PyTorch equivalent is scripts/reference/bench_decoder_hf.py.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::Context;
+use ogd_checkpoints::weights::{Source, Weights};
+use ogd_data::inputs::ModelInputs;
+use ogd_data::sample::DecoderSample;
+use ogd_models::internvl::{InternVl, InternVlConfig, Layout};
+use ogd_models::realnum::{RealNumConfig, RealNumDecoder};
+use tch::{Device, Kind};
+
+use crate::config::DecoderJob;
+use crate::train::decoder::DecoderStage;
+use crate::train::optim::FlatAdamW;
+use crate::train::Stage;
+
+/// InternVL3-1B in the original layout (spec internvl3.md 2.1-2.4): InternVL3-8B's vision tower
+/// (InternViT-300M) with Qwen2.5-0.5B as the LLM.
+fn internvl3_1b() -> anyhow::Result<serde_json::Value> {
+    let mut v: serde_json::Value = serde_json::from_str(super::distill::INTERNVL3_8B)?;
+    v["llm_config"] = serde_json::json!({"vocab_size": 151674, "hidden_size": 896, "intermediate_size": 4864, "num_hidden_layers": 24,
+        "num_attention_heads": 14, "num_key_value_heads": 2, "rms_norm_eps": 1e-6, "rope_theta": 1000000.0,
+        "rope_scaling": {"type": "dynamic", "factor": 2.0}, "max_position_embeddings": 32768, "tie_word_embeddings": false});
+    Ok(v)
+}
+
+#[derive(clap::Args, Debug)]
+pub struct DecoderBenchArgs {
+    /// An InternVL config.json instead of InternVL3-1B's (the original layout is built).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// realnum/config.json of the head; default: ogd's default head.
+    #[arg(long)]
+    pub head_config: Option<PathBuf>,
+    #[arg(long, default_value_t = 5)]
+    pub tiles: i64,
+    /// Text tokens of the prompt besides the image tokens (question + reasoning).
+    #[arg(long, default_value_t = 400)]
+    pub text: i64,
+    /// Timed predictions and training steps (after warm-up); medians are reported.
+    #[arg(long, default_value_t = 10)]
+    pub iters: usize,
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+    /// cuda measures; cpu only smoke-tests the code path and the report (use a tiny --config).
+    #[arg(long, value_enum, default_value = "cuda")]
+    pub device: crate::forward::DeviceArg,
+}
+
+/// Model FLOPs of one decoder training step on `seq` tokens, the LLM trained fully: 6 x its linear
+/// parameters per token (forward, input and weight gradients; no LM head: the GRU reads [ACTION]),
+/// plus causal attention, 2·L·S·d forward and twice that backward. The frozen vision tower's forward
+/// is added by the caller; the head's own FLOPs are negligible.
+pub fn step_flops(cfg: &ogd_models::qwen2::Qwen2Config, seq: i64) -> f64 {
+    let (h, i, l) = (cfg.hidden_size as f64, cfg.intermediate_size as f64, cfg.num_hidden_layers as f64);
+    let (q, kv) = ((cfg.num_attention_heads * cfg.head_dim()) as f64, (cfg.kv_heads() * cfg.head_dim()) as f64);
+    let linear = l * (h * q + 2.0 * h * kv + q * h + 3.0 * h * i);
+    let tokens = seq as f64;
+    tokens * 6.0 * linear + tokens * 6.0 * l * seq as f64 * q
+}
+
+pub fn run(a: &DecoderBenchArgs) -> anyhow::Result<()> {
+    let dev = a.device.device()?;
+    let kind = if dev.is_cuda() { Kind::BFloat16 } else { Kind::Float };
+    let v: serde_json::Value = match &a.config {
+        Some(p) => serde_json::from_str(&std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?).with_context(|| format!("{}: not JSON", p.display()))?,
+        None => internvl3_1b()?,
+    };
+    let source = a.config.clone().unwrap_or_else(|| "the built-in InternVL3-1B config".into());
+    let cfg = InternVlConfig::from_value(&v, &source)?;
+    let head_cfg = match &a.head_config {
+        Some(p) => RealNumConfig::from_file(p)?,
+        None => RealNumConfig::default(),
+    };
+
+    let t0 = Instant::now();
+    let w = Weights::new(Source::Random { seed: 0, std: 0.02 }, kind, dev).with_renamer(Layout::Original.renamer());
+    let backbone = InternVl::new(&w, cfg.clone(), Layout::Original).context("building the random InternVL backbone")?;
+    let head = Weights::new(Source::Random { seed: 1, std: 0.02 }, Kind::Float, dev);
+    let model = RealNumDecoder::new(backbone, head_cfg, &head)?;
+    let job = DecoderJob::default();
+    let stage = DecoderStage::new(&job, model, None)?;
+    let mut opt = FlatAdamW::new(stage.parameters()?, &job.optimizer, dev)?;
+    let sync = || {
+        if dev.is_cuda() {
+            tch::Cuda::synchronize(0);
+        }
+    };
+    sync();
+    eprintln!("built the decoder ({} LLM layers), {:.1} M trainable, in {:.1} s", cfg.llm.num_hidden_layers, opt.numel() as f64 / 1e6, t0.elapsed().as_secs_f64());
+
+    // One synthetic frame: [text | tiles x (<img> 256 IMG_CONTEXT </img>)], as the decoder's prompt.
+    let img = cfg.image_token_id;
+    let vocab = cfg.llm.vocab_size.min(150_000);
+    let text: Vec<i64> = (0..a.text).map(|i| (i * 7919 + 13) % vocab).map(|t| if t == img { t + 1 } else { t }).collect();
+    let mut ids = text;
+    for _ in 0..a.tiles {
+        ids.push(151_665 % cfg.llm.vocab_size);
+        ids.extend(std::iter::repeat_n(img, cfg.image_tokens_per_tile() as usize));
+        ids.push(151_666 % cfg.llm.vocab_size);
+    }
+    let side = cfg.vision.image_size.get();
+    let pixels: Vec<f32> = Vec::try_from(ogd_ops::rng::normal(ogd_ops::rng::Key::new(3), &[a.tiles * 3 * side * side], Kind::Float, Device::Cpu)?)?;
+    let past: [[f32; 6]; 16] = std::array::from_fn(|t| [(t as f32 - 15.0) * 1.25, 0.0, 5.0, 0.0, 0.0, 0.0]);
+    let future: [[f32; 2]; 20] = std::array::from_fn(|k| [1.25 * (k + 1) as f32, 0.0]);
+    let sample = DecoderSample {
+        id: "bench".into(),
+        inputs: ModelInputs { name: "bench".into(), pixel_values: pixels, tiles_per_camera: vec![1; a.tiles as usize], past, intent: ogd_data::frame::Intent::GoStraight, future: Some(future), raters: vec![] },
+        prompt_ids: ids.clone(),
+    };
+    let seq = ids.len() as i64 + 2;
+
+    // Latency: one prediction at batch 1, end to end from the host sample to the 20 waypoints on the host.
+    let predict = || -> anyhow::Result<()> {
+        let wp = stage.predict(&sample)?;
+        let _ = Vec::<f32>::try_from(wp.f_to_kind(Kind::Float)?.f_to_device(Device::Cpu)?.f_reshape([-1])?)?;
+        Ok(())
+    };
+    for _ in 0..2 {
+        predict()?;
+    }
+    let mut lat = Vec::with_capacity(a.iters);
+    for _ in 0..a.iters.max(1) {
+        let t = Instant::now();
+        predict()?;
+        lat.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    lat.sort_by(f64::total_cmp);
+    let latency_ms = lat[lat.len() / 2];
+    println!("decoder inference at batch 1 ({} tiles, {seq} tokens): median {latency_ms:.2} ms over {} runs", a.tiles, lat.len());
+
+    // Training: the step of `ogd train-decoder` on the same sample, reported like the other benches.
+    let trainable = opt.numel();
+    let step = || -> anyhow::Result<f64> {
+        let l = stage.loss(&sample, 1.0, true)?[0];
+        opt.accumulate();
+        opt.clip();
+        opt.step(1e-5);
+        Ok(l)
+    };
+    let report = super::StepReport {
+        name: "ogd train-decoder step",
+        layers: cfg.llm.num_hidden_layers,
+        hidden: cfg.llm.hidden_size,
+        batch: 1,
+        seq,
+        lora_r: 0,
+        trainable,
+        flops: step_flops(&cfg.llm, seq) + super::distill::vision_flops(&cfg, a.tiles),
+    };
+    super::time_steps(&report, dev, a.iters, a.json.as_deref(), serde_json::json!({"latency_ms": latency_ms, "tiles": a.tiles}), step)?;
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The built-in shape is InternVL3-1B's (spec internvl3.md 2.2-2.4), read as the loader reads it.
+    #[test]
+    fn the_default_shape_is_internvl3_1b() {
+        let cfg = InternVlConfig::from_value(&internvl3_1b().unwrap(), std::path::Path::new("built-in")).unwrap();
+        let l = &cfg.llm;
+        assert_eq!((l.hidden_size, l.intermediate_size, l.num_hidden_layers, l.num_attention_heads, l.kv_heads(), l.vocab_size), (896, 4864, 24, 14, 2, 151674));
+        assert_eq!((cfg.vision.hidden_size, cfg.vision.num_hidden_layers, cfg.image_tokens_per_tile()), (1024, 24, 256));
+        assert!(!l.tie_word_embeddings);
+    }
+}
