@@ -49,8 +49,90 @@ pub trait Validate {
     fn validate(&self) -> Result<(), (String, String)>;
 }
 
-/// Read `path` (or start from the defaults), apply `overrides`, deserialize and validate.
-pub fn load<T: DeserializeOwned + Validate>(path: Option<&Path>, overrides: &[String]) -> Result<T, ConfigError> {
+/// The settings of a DeepSpeed config JSON (`--deepspeed ds_config.json`) as ogd keys and TOML values:
+/// `train_batch_size`, `train_micro_batch_size_per_gpu`, `gradient_accumulation_steps` and
+/// `zero_optimization.{stage, offload_optimizer, offload_param}.{device, pin_memory}`, `bf16.enabled`
+/// into `parallel.*`; `gradient_clipping` into `optimizer.grad_clip`; `optimizer` (type Adam or AdamW)
+/// `params.{lr, betas, eps, weight_decay}` into `optimizer.*`. Any other field, and the Hugging Face
+/// Trainer's "auto", is an error that names it: a setting ogd would silently ignore is a different run.
+pub fn deepspeed_settings(path: &Path) -> Result<Vec<(String, String)>, ConfigError> {
+    let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read { path: path.into(), source })?;
+    let v: serde_json::Value = serde_json::from_str(&text).map_err(|e| ConfigError::Syntax { path: path.into(), message: format!("not valid JSON: {e}") })?;
+    let bad = |key: &str, message: String| ConfigError::Invalid { origin: Origin::File(path.into()), key: key.into(), message };
+    let literal = |key: &str, v: &serde_json::Value| -> Result<String, ConfigError> {
+        match v {
+            serde_json::Value::String(s) if s == "auto" => Err(bad(key, "\"auto\" is filled in by the Hugging Face Trainer; ogd needs the value".into())),
+            serde_json::Value::String(s) => Ok(format!("{s:?}")),
+            serde_json::Value::Number(_) | serde_json::Value::Bool(_) => Ok(v.to_string()),
+            serde_json::Value::Array(a) if a.iter().all(|x| x.is_number()) => Ok(v.to_string()),
+            other => Err(bad(key, format!("{other}: expected a number, boolean or string"))),
+        }
+    };
+    let obj = |key: &str, v: &'_ serde_json::Value| -> Result<serde_json::Map<String, serde_json::Value>, ConfigError> {
+        v.as_object().cloned().ok_or_else(|| bad(key, format!("{v}: expected an object")))
+    };
+    let mut out = Vec::new();
+    for (k, val) in obj("(top level)", &v)? {
+        match k.as_str() {
+            "train_batch_size" | "train_micro_batch_size_per_gpu" | "gradient_accumulation_steps" => out.push((format!("parallel.{k}"), literal(&k, &val)?)),
+            "gradient_clipping" => out.push(("optimizer.grad_clip".into(), literal(&k, &val)?)),
+            "bf16" => {
+                for (f, x) in obj(&k, &val)? {
+                    match f.as_str() {
+                        "enabled" => out.push(("parallel.bf16.enabled".into(), literal("bf16.enabled", &x)?)),
+                        _ => return Err(bad(&format!("bf16.{f}"), "not supported by ogd".into())),
+                    }
+                }
+            }
+            "zero_optimization" => {
+                for (f, x) in obj(&k, &val)? {
+                    let key = format!("zero_optimization.{f}");
+                    match f.as_str() {
+                        "stage" => out.push(("parallel.zero_optimization.stage".into(), literal(&key, &x)?)),
+                        "offload_optimizer" | "offload_param" => {
+                            for (g, y) in obj(&key, &x)? {
+                                let key = format!("{key}.{g}");
+                                match g.as_str() {
+                                    "device" | "pin_memory" => out.push((format!("parallel.{key}"), literal(&key, &y)?)),
+                                    _ => return Err(bad(&key, "not supported by ogd (it takes device and pin_memory)".into())),
+                                }
+                            }
+                        }
+                        _ => return Err(bad(&key, "not supported by ogd (zero_optimization takes stage, offload_optimizer, offload_param)".into())),
+                    }
+                }
+            }
+            "optimizer" => {
+                for (f, x) in obj(&k, &val)? {
+                    match f.as_str() {
+                        "type" => {
+                            let t = x.as_str().unwrap_or_default();
+                            if !matches!(t.to_ascii_lowercase().as_str(), "adam" | "adamw") {
+                                return Err(bad("optimizer.type", format!("{x}: ogd trains with AdamW")));
+                            }
+                        }
+                        "params" => {
+                            for (g, y) in obj("optimizer.params", &x)? {
+                                let key = format!("optimizer.params.{g}");
+                                match g.as_str() {
+                                    "lr" | "betas" | "eps" | "weight_decay" => out.push((format!("optimizer.{g}"), literal(&key, &y)?)),
+                                    _ => return Err(bad(&key, "not supported by ogd (AdamW takes lr, betas, eps, weight_decay)".into())),
+                                }
+                            }
+                        }
+                        _ => return Err(bad(&format!("optimizer.{f}"), "not supported by ogd".into())),
+                    }
+                }
+            }
+            _ => return Err(bad(&k, "not supported by ogd (see docs/config.md, \"DeepSpeed config files\")".into())),
+        }
+    }
+    Ok(out)
+}
+
+/// Read `path` (or start from the defaults), apply `deepspeed`'s settings (a DeepSpeed config JSON,
+/// [`deepspeed_settings`]) and then `overrides`, deserialize and validate.
+pub fn load<T: DeserializeOwned + Validate>(path: Option<&Path>, deepspeed: Option<&Path>, overrides: &[String]) -> Result<T, ConfigError> {
     let mut table = match path {
         Some(p) => {
             let text = std::fs::read_to_string(p).map_err(|source| ConfigError::Read { path: p.into(), source })?;
@@ -59,9 +141,15 @@ pub fn load<T: DeserializeOwned + Validate>(path: Option<&Path>, overrides: &[St
         None => toml::Table::new(),
     };
     let mut set_keys = Vec::new();
+    if let Some(ds) = deepspeed {
+        for (key, value) in deepspeed_settings(ds)? {
+            let key = apply_override(&mut table, &format!("{key}={value}"))?;
+            set_keys.push((key, Origin::File(ds.into())));
+        }
+    }
     for arg in overrides {
         let key = apply_override(&mut table, arg)?;
-        set_keys.push((key, arg.clone()));
+        set_keys.push((key, Origin::Override(arg.clone())));
     }
     let file_origin = path.map(|p| Origin::File(p.into())).unwrap_or(Origin::Defaults);
     // The override that set a key (or a table above it) is the origin of an error at that key.
@@ -70,7 +158,7 @@ pub fn load<T: DeserializeOwned + Validate>(path: Option<&Path>, overrides: &[St
             .iter()
             .rev()
             .find(|(k, _)| key == k || key.starts_with(&format!("{k}.")))
-            .map(|(_, a)| Origin::Override(a.clone()))
+            .map(|(_, o)| o.clone())
             .unwrap_or_else(|| file_origin.clone())
     };
     let value = toml::Value::Table(table);
@@ -714,7 +802,7 @@ mod tests {
     #[test]
     fn file_and_overrides() {
         let (_d, p) = write("[optimizer]\nlr = 1e-3\n[parallel.zero_optimization]\nstage = 2\n");
-        let cfg: JobConfig = load(Some(&p), &["optimizer.lr=2e-4".into(), "run.device=cpu".into()]).unwrap();
+        let cfg: JobConfig = load(Some(&p), None, &["optimizer.lr=2e-4".into(), "run.device=cpu".into()]).unwrap();
         assert_eq!(cfg.optimizer.lr, 2e-4);
         assert_eq!(cfg.run.device, DeviceChoice::Cpu);
         assert_eq!(cfg.parallel.zero_optimization.stage, ZeroStage(2));
@@ -724,28 +812,61 @@ mod tests {
     #[test]
     fn unknown_key_names_file_and_key() {
         let (_d, p) = write("[optimizer]\nlrr = 1e-3\n");
-        let e = load::<JobConfig>(Some(&p), &[]).unwrap_err().to_string();
+        let e = load::<JobConfig>(Some(&p), None, &[]).unwrap_err().to_string();
         assert!(e.contains("job.toml") && e.contains("optimizer") && e.contains("unknown field `lrr`"), "{e}");
     }
 
     #[test]
     fn bad_value_names_the_override() {
         let (_d, p) = write("");
-        let e = load::<JobConfig>(Some(&p), &["parallel.zero_optimization.stage=4".into()]).unwrap_err().to_string();
+        let e = load::<JobConfig>(Some(&p), None, &["parallel.zero_optimization.stage=4".into()]).unwrap_err().to_string();
         assert!(e.starts_with("--set parallel.zero_optimization.stage=4"), "{e}");
         assert!(e.contains("expected 0, 1, 2 or 3"), "{e}");
-        let e = load::<JobConfig>(None, &["optimizer.lr=fast".into()]).unwrap_err().to_string();
+        let e = load::<JobConfig>(None, None, &["optimizer.lr=fast".into()]).unwrap_err().to_string();
         assert!(e.contains("optimizer.lr") && e.contains("expected f64"), "{e}");
     }
 
     #[test]
     fn validation_errors_name_the_key() {
-        let e = load::<JobConfig>(None, &["optimizer.lr=-1".into()]).unwrap_err().to_string();
+        let e = load::<JobConfig>(None, None, &["optimizer.lr=-1".into()]).unwrap_err().to_string();
         assert!(e.contains("`optimizer.lr`") && e.contains("> 0"), "{e}");
-        let e = load::<JobConfig>(None, &["parallel.train_batch_size=7".into(), "parallel.train_micro_batch_size_per_gpu=2".into()])
+        let e = load::<JobConfig>(None, None, &["parallel.train_batch_size=7".into(), "parallel.train_micro_batch_size_per_gpu=2".into()])
             .unwrap_err()
             .to_string();
         assert!(e.contains("parallel.train_batch_size") && e.contains("not a multiple"), "{e}");
+    }
+
+    /// A DeepSpeed config JSON sets the parallel and optimizer keys (over the job file, under --set);
+    /// an unsupported field or "auto" is an error naming the field and the file.
+    #[test]
+    fn deepspeed_json_sets_parallel_and_optimizer() {
+        let dir = std::env::temp_dir().join(format!("ogd-ds-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let ds = dir.join("ds_config.json");
+        let write_ds = |text: &str| std::fs::write(&ds, text).unwrap();
+        write_ds(r#"{"train_batch_size": 16, "train_micro_batch_size_per_gpu": 2, "gradient_clipping": 0.5, "bf16": {"enabled": true},
+            "zero_optimization": {"stage": 3, "offload_optimizer": {"device": "cpu", "pin_memory": true}},
+            "optimizer": {"type": "AdamW", "params": {"lr": 2e-5, "betas": [0.9, 0.95], "eps": 1e-8, "weight_decay": 0.1}}}"#);
+        let (_d, p) = write("[parallel]\ntrain_batch_size = 4\n");
+        let job: JobConfig = load(Some(&p), Some(&ds), &["optimizer.lr=3e-5".into()]).unwrap();
+        assert_eq!((job.parallel.train_batch_size, job.parallel.train_micro_batch_size_per_gpu, job.parallel.zero_optimization.stage.0), (16, 2, 3));
+        assert_eq!(job.parallel.zero_optimization.offload_optimizer.device, OffloadDevice::Cpu);
+        assert_eq!((job.optimizer.lr, job.optimizer.betas, job.optimizer.weight_decay, job.optimizer.grad_clip), (3e-5, [0.9, 0.95], 0.1, Some(0.5)));
+        for (text, key) in [
+            (r#"{"zero_optimization": {"stage": 2, "overlap_comm": true}}"#, "zero_optimization.overlap_comm"),
+            (r#"{"fp16": {"enabled": true}}"#, "fp16"),
+            (r#"{"train_batch_size": "auto"}"#, "train_batch_size"),
+            (r#"{"optimizer": {"type": "Lamb"}}"#, "optimizer.type"),
+        ] {
+            write_ds(text);
+            let e = load::<JobConfig>(None, Some(&ds), &[]).unwrap_err().to_string();
+            assert!(e.contains(&format!("key `{key}`")) && e.contains("ds_config.json"), "{text}: {e}");
+        }
+        // A value DeepSpeed allows but ogd's checks refuse is reported against the DeepSpeed file.
+        write_ds(r#"{"zero_optimization": {"stage": 4}}"#);
+        let e = load::<JobConfig>(None, Some(&ds), &[]).unwrap_err().to_string();
+        assert!(e.starts_with(&format!("config file {}", ds.display())) && e.contains("parallel.zero_optimization.stage"), "{e}");
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]
@@ -758,48 +879,48 @@ mod tests {
 
     #[test]
     fn distill_job_sections_are_checked() {
-        let job: DistillJob = load(None, &["lora.r=8".into(), "distill.weights.embed=0.5".into(), "cache.hidden_dtype=int8".into()]).unwrap();
+        let job: DistillJob = load(None, None, &["lora.r=8".into(), "distill.weights.embed=0.5".into(), "cache.hidden_dtype=int8".into()]).unwrap();
         assert_eq!(job.lora.r, 8);
         assert_eq!(job.distill.weights.embed, 0.5);
         assert_eq!(job.cache.hidden_dtype, ogd_data::teacher_cache::HiddenDtype::Int8);
-        let e = load::<DistillJob>(None, &["distill.weights.kl=0.5".into()]).unwrap_err().to_string();
+        let e = load::<DistillJob>(None, None, &["distill.weights.kl=0.5".into()]).unwrap_err().to_string();
         assert!(e.contains("distill.weights.kl") && e.contains("cache.top_k"), "{e}");
-        let e = load::<DistillJob>(None, &["data.cameras=[\"FRONT\", \"ROOF\"]".into()]).unwrap_err().to_string();
+        let e = load::<DistillJob>(None, None, &["data.cameras=[\"FRONT\", \"ROOF\"]".into()]).unwrap_err().to_string();
         assert!(e.contains("data.cameras[1]") && e.contains("ROOF"), "{e}");
-        let e = load::<DistillJob>(None, &["cache.hidden_dtype=fp8".into()]).unwrap_err().to_string();
+        let e = load::<DistillJob>(None, None, &["cache.hidden_dtype=fp8".into()]).unwrap_err().to_string();
         assert!(e.contains("cache.hidden_dtype"), "{e}");
-        let e = load::<DistillJob>(None, &["distill.weigths.kl=1".into()]).unwrap_err().to_string();
+        let e = load::<DistillJob>(None, None, &["distill.weigths.kl=1".into()]).unwrap_err().to_string();
         assert!(e.contains("unknown field `weigths`"), "{e}");
         // ZeRO-3 gathers layers in the checkpointed loop only, and not for greedy decoding.
-        assert!(load::<DistillJob>(None, &["parallel.zero_optimization.stage=3".into()]).is_ok());
-        let e = load::<DistillJob>(None, &["parallel.zero_optimization.stage=3".into(), "distill.generate_eval=2".into()]).unwrap_err().to_string();
+        assert!(load::<DistillJob>(None, None, &["parallel.zero_optimization.stage=3".into()]).is_ok());
+        let e = load::<DistillJob>(None, None, &["parallel.zero_optimization.stage=3".into(), "distill.generate_eval=2".into()]).unwrap_err().to_string();
         assert!(e.contains("distill.generate_eval") && e.contains("stage = 3"), "{e}");
-        let e = load::<DistillJob>(None, &["parallel.zero_optimization.stage=3".into(), "distill.checkpoint_activations=false".into()]).unwrap_err().to_string();
+        let e = load::<DistillJob>(None, None, &["parallel.zero_optimization.stage=3".into(), "distill.checkpoint_activations=false".into()]).unwrap_err().to_string();
         assert!(e.contains("distill.checkpoint_activations"), "{e}");
     }
 
     #[test]
     fn decoder_job_sections_are_checked() {
-        let job: DecoderJob = load(Some(Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../jobs/decoder-tiny.toml"))), &[]).unwrap();
+        let job: DecoderJob = load(Some(Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../jobs/decoder-tiny.toml"))), None, &[]).unwrap();
         assert!(job.decoder.train_llm && job.loss.speed_scaling && job.decoder.save_every == 10);
-        let e = load::<DecoderJob>(None, &["loss.floor=2".into()]).unwrap_err().to_string();
+        let e = load::<DecoderJob>(None, None, &["loss.floor=2".into()]).unwrap_err().to_string();
         assert!(e.contains("loss.floor") && e.contains("--set loss.floor=2"), "{e}");
-        let e = load::<DecoderJob>(None, &["loss.axes=\"diagonal\"".into()]).unwrap_err().to_string();
+        let e = load::<DecoderJob>(None, None, &["loss.axes=\"diagonal\"".into()]).unwrap_err().to_string();
         assert!(e.contains("loss.axes"), "{e}");
-        let e = load::<DecoderJob>(None, &["parallel.zero_optimization.stage=3".into()]).unwrap_err().to_string();
+        let e = load::<DecoderJob>(None, None, &["parallel.zero_optimization.stage=3".into()]).unwrap_err().to_string();
         assert!(e.contains("parallel.zero_optimization") && e.contains("stage 0"), "{e}");
-        let e = load::<DecoderJob>(None, &["decoder.lora=true".into()]).unwrap_err().to_string();
+        let e = load::<DecoderJob>(None, None, &["decoder.lora=true".into()]).unwrap_err().to_string();
         assert!(e.contains("decoder.lora"), "{e}");
     }
 
     #[test]
     fn syntax_error_names_file() {
         let (_d, p) = write("[optimizer\n");
-        let e = load::<JobConfig>(Some(&p), &[]).unwrap_err().to_string();
+        let e = load::<JobConfig>(Some(&p), None, &[]).unwrap_err().to_string();
         assert!(e.contains("job.toml") && e.contains("not valid TOML"), "{e}");
-        assert!(matches!(load::<JobConfig>(None, &["novalue".into()]), Err(ConfigError::BadOverride { .. })));
+        assert!(matches!(load::<JobConfig>(None, None, &["novalue".into()]), Err(ConfigError::BadOverride { .. })));
         assert!(matches!(
-            load::<JobConfig>(None, &["run.name=x".into(), "run.name.sub=1".into()]),
+            load::<JobConfig>(None, None, &["run.name=x".into(), "run.name.sub=1".into()]),
             Err(ConfigError::OverrideThroughValue { .. })
         ));
     }

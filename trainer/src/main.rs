@@ -75,9 +75,20 @@ struct JobArgs {
     /// Job file (TOML). Without it the built-in defaults are used.
     #[arg(long, value_name = "FILE.toml")]
     config: Option<PathBuf>,
+    /// A DeepSpeed config JSON for the parallel and optimizer settings (train_batch_size,
+    /// zero_optimization, bf16, gradient_clipping, optimizer); applied over the job file, under --set.
+    #[arg(long, value_name = "ds_config.json")]
+    deepspeed: Option<PathBuf>,
     /// Override a config key, e.g. --set optimizer.lr=1e-4 (repeatable; the value is a TOML literal).
     #[arg(long = "set", value_name = "KEY=VALUE")]
     overrides: Vec<String>,
+}
+
+impl JobArgs {
+    /// The job as a stage reads it: file, then --deepspeed, then --set.
+    fn load<T: serde::de::DeserializeOwned + config::Validate>(&self, overrides: &[String]) -> anyhow::Result<T> {
+        config::load(self.config.as_deref(), self.deepspeed.as_deref(), overrides).context("reading the job config")
+    }
 }
 
 #[derive(clap::Args, Debug)]
@@ -148,7 +159,7 @@ fn distill_job(a: &TrainArgs, mode: Option<config::TrainMode>) -> anyhow::Result
         let name = format!("{m:?}").to_lowercase();
         overrides.insert(0, format!("distill.mode={name}"));
     }
-    let job: config::DistillJob = config::load(a.job.config.as_deref(), &overrides).context("reading the job config")?;
+    let job: config::DistillJob = a.job.load(&overrides)?;
     if let Some(m) = mode {
         anyhow::ensure!(job.distill.mode == m, "distill.mode = {:?} in the job, but the command is `{}`", job.distill.mode, format!("{m:?}").to_lowercase());
     }
@@ -160,19 +171,19 @@ fn run(cli: Cli, run_log: &logging::RunLog) -> anyhow::Result<ExitCode> {
         Command::Sft(a) => train::train(&distill_job(&a, Some(config::TrainMode::Sft))?, run_log, a.restart).map(|_| ExitCode::SUCCESS),
         Command::Distill(a) => train::train(&distill_job(&a, Some(config::TrainMode::Distill))?, run_log, a.restart).map(|_| ExitCode::SUCCESS),
         Command::Reason(a) => {
-            let job: config::DistillJob = config::load(a.job.config.as_deref(), &a.job.overrides).context("reading the job config")?;
+            let job: config::DistillJob = a.job.load(&a.job.overrides)?;
             train::reason::reason(&job, &a.reason).map(|()| ExitCode::SUCCESS)
         }
         Command::Predict(a) => {
-            let job: config::DecoderJob = config::load(a.job.config.as_deref(), &a.job.overrides).context("reading the job config")?;
+            let job: config::DecoderJob = a.job.load(&a.job.overrides)?;
             train::predict::predict(&job, &a.predict).map(|()| ExitCode::SUCCESS)
         }
         Command::Eval(a) => {
-            let job: config::DecoderJob = config::load(a.job.config.as_deref(), &a.job.overrides).context("reading the job config")?;
+            let job: config::DecoderJob = a.job.load(&a.job.overrides)?;
             train::eval::eval(&job, &a.eval).map(|()| ExitCode::SUCCESS)
         }
         Command::TrainDecoder(a) => {
-            let job: config::DecoderJob = config::load(a.job.config.as_deref(), &a.job.overrides).context("reading the job config")?;
+            let job: config::DecoderJob = a.job.load(&a.job.overrides)?;
             train::decoder::train_decoder(&job, run_log, a.restart).map(|_| ExitCode::SUCCESS)
         }
         Command::CacheTeacher(a) => train::cache::cache_teacher(&distill_job(&a, None)?, run_log).map(|_| ExitCode::SUCCESS),
@@ -183,10 +194,10 @@ fn run(cli: Cli, run_log: &logging::RunLog) -> anyhow::Result<ExitCode> {
         Command::Score(args) => score::run(&args).map(|()| ExitCode::SUCCESS),
         Command::Bench(cmd) => bench::run(&cmd).map(|()| ExitCode::SUCCESS),
         Command::Config(args) => {
-            let (file, sets) = (args.job.config.as_deref(), &args.job.overrides);
+            let sets = &args.job.overrides;
             let text = match args.stage {
-                ConfigStage::Distill => toml::to_string_pretty(&config::load::<config::DistillJob>(file, sets).context("reading the job config")?)?,
-                ConfigStage::Decoder => toml::to_string_pretty(&config::load::<config::DecoderJob>(file, sets).context("reading the job config")?)?,
+                ConfigStage::Distill => toml::to_string_pretty(&args.job.load::<config::DistillJob>(sets)?)?,
+                ConfigStage::Decoder => toml::to_string_pretty(&args.job.load::<config::DecoderJob>(sets)?)?,
             };
             print!("{text}");
             Ok(ExitCode::SUCCESS)
