@@ -41,6 +41,9 @@ struct Scored {
     rfs: Option<f64>,
     /// Displacement from the reference (best rater, else expert) at each step; None without one.
     err: Option<[f64; STEPS]>,
+    /// The constant-velocity baseline of the frame, and its displacement from the same reference.
+    cv: Trajectory,
+    cv_err: Option<[f64; STEPS]>,
 }
 
 fn errors(pred: &Trajectory, reference: &Option<Trajectory>) -> Option<[f64; STEPS]> {
@@ -77,7 +80,8 @@ pub fn eval(job: &DecoderJob, a: &EvalArgs) -> anyhow::Result<()> {
         let cluster = clusters.as_ref().and_then(|c| cluster_of(c, &rec.frame));
         all.add(rfs, ade, cluster);
         by_intent.entry(format!("{:?}", sample.inputs.intent)).or_default().add(rfs, ade, None);
-        let (cv_rfs, cv_ade) = score(&constant_velocity(&sample), &sample)?;
+        let cv_pred = constant_velocity(&sample);
+        let (cv_rfs, cv_ade) = score(&cv_pred, &sample)?;
         cv.add(cv_rfs, cv_ade, cluster);
         if !sample.inputs.raters.is_empty() {
             let raters: Vec<Vec<[f32; 2]>> = sample.inputs.raters.iter().map(|r| r.points.clone()).collect();
@@ -88,13 +92,14 @@ pub fn eval(job: &DecoderJob, a: &EvalArgs) -> anyhow::Result<()> {
             }
             cases.push(case);
         }
-        let err = errors(&pred, &reference(&sample)?);
-        scored.push(Scored { sample, pred, rfs, err });
+        let reference = reference(&sample)?;
+        let (err, cv_err) = (errors(&pred, &reference), errors(&cv_pred, &reference));
+        scored.push(Scored { sample, pred, rfs, err, cv: cv_pred, cv_err });
     }
     let missing = records.len() - scored.len();
 
     let err_rows: Vec<[f64; STEPS]> = scored.iter().filter_map(|s| s.err).collect();
-    let cv_rows: Vec<[f64; STEPS]> = scored.iter().filter_map(|s| errors(&constant_velocity(&s.sample), &reference(&s.sample).ok().flatten())).collect();
+    let cv_rows: Vec<[f64; STEPS]> = scored.iter().filter_map(|s| s.cv_err).collect();
     let by_step = mean_by_step(&err_rows);
     let cv_by_step = mean_by_step(&cv_rows);
     let mut metrics = scores_json(&all, clusters.is_some());
@@ -150,7 +155,7 @@ pub fn eval(job: &DecoderJob, a: &EvalArgs) -> anyhow::Result<()> {
             let t: Vec<[f64; 2]> = f.iter().map(|p| [p[0] as f64, p[1] as f64]).collect();
             lines.push((bev(&t), 2, BLACK));
         }
-        lines.push((bev(&constant_velocity(&s.sample)), 1, GREY));
+        lines.push((bev(&s.cv), 1, GREY));
         lines.push((bev(&s.pred), 2, ORANGE));
         let (mut lo, mut hi) = ([f64::MAX; 2], [f64::MIN; 2]);
         for p in lines.iter().flat_map(|l| l.0.iter()) {
