@@ -3,9 +3,12 @@
 //! [`safetensors`]: Hugging Face checkpoints (one file or shards with `model.safetensors.index.json`),
 //! memory-mapped, each tensor converted to the target dtype and device on its own (never two full
 //! copies of the model in memory); [`weights`]: loading by name through prefixes that follow the module
-//! tree, with the shape checked and missing or unused keys reported. The resumable training state of a
-//! run and PEFT adapters come next.
+//! tree, with the shape checked and missing or unused keys reported, or as a skeleton (shapes without
+//! memory); [`safetensors::save_sharded`]: a model written as `save_pretrained` lays it out. The
+//! resumable training state of a run comes next.
 
+pub mod crc;
+pub mod run;
 pub mod safetensors;
 pub mod weights;
 

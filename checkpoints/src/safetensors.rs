@@ -190,3 +190,59 @@ pub fn save(path: &Path, tensors: &[(&str, &Tensor)], metadata: Option<HashMap<S
     std::fs::rename(&tmp, path).map_err(|source| CheckpointError::Io { path: path.into(), source })?;
     Ok(())
 }
+
+/// Write a model as transformers' `save_pretrained` lays it out in `dir`: `model.safetensors`, or,
+/// past `max_shard_bytes`, shards `model-0000i-of-0000n.safetensors` with `model.safetensors.index.json`
+/// (`metadata.total_size`, `weight_map`). `tensors` gives each name with its size in bytes, in the
+/// order written; `load` is asked for one shard's tensors at a time (a model never whole in memory);
+/// `written` hears of each tensor written. Returns the files written.
+pub fn save_sharded(
+    dir: &Path,
+    tensors: &[(String, u64)],
+    max_shard_bytes: u64,
+    mut load: impl FnMut(&str) -> Result<Tensor>,
+    mut written: impl FnMut(&str),
+) -> Result<Vec<PathBuf>> {
+    let mut shards: Vec<Vec<&(String, u64)>> = vec![Vec::new()];
+    let mut size = 0u64;
+    for t in tensors {
+        // A tensor larger than the limit gets a shard of its own, as transformers does.
+        if size > 0 && size + t.1 > max_shard_bytes {
+            shards.push(Vec::new());
+            size = 0;
+        }
+        shards.last_mut().expect("one shard").push(t);
+        size += t.1;
+    }
+    let n = shards.len();
+    let name = |i: usize| if n == 1 { "model.safetensors".to_string() } else { format!("model-{:05}-of-{n:05}.safetensors", i + 1) };
+    let meta = HashMap::from([("format".to_string(), "pt".to_string())]);
+    let mut files = Vec::with_capacity(n + 1);
+    let mut weight_map = serde_json::Map::new();
+    for (i, shard) in shards.iter().enumerate() {
+        let loaded: Vec<(&str, Tensor)> = shard.iter().map(|(k, _)| load(k).map(|t| (k.as_str(), t))).collect::<Result<_>>()?;
+        let refs: Vec<(&str, &Tensor)> = loaded.iter().map(|(k, t)| (*k, t)).collect();
+        let path = dir.join(name(i));
+        save(&path, &refs, Some(meta.clone()))?;
+        for (k, _) in shard {
+            weight_map.insert(k.clone(), name(i).into());
+            written(k);
+        }
+        files.push(path);
+    }
+    if n > 1 {
+        let total: u64 = tensors.iter().map(|t| t.1).sum();
+        let index = serde_json::json!({ "metadata": { "total_size": total }, "weight_map": weight_map });
+        let path = dir.join("model.safetensors.index.json");
+        std::fs::write(&path, serde_json::to_string_pretty(&index).expect("json")).map_err(|source| CheckpointError::Io { path: path.clone(), source })?;
+        files.push(path);
+    }
+    Ok(files)
+}
+
+impl Checkpoint {
+    /// The size in bytes of tensor `name` as stored.
+    pub fn bytes(&self, name: &str) -> Option<u64> {
+        self.tensors.get(name).map(|(_, i)| (i.data_offsets.1 - i.data_offsets.0) as u64)
+    }
+}

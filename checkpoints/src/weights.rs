@@ -30,6 +30,7 @@ pub struct Weights {
     prefix: String,
     rename: Option<Renamer>,
     record: Option<Recorder>,
+    skeleton: bool,
     pub kind: Kind,
     pub device: Device,
 }
@@ -49,7 +50,7 @@ pub enum Init {
 
 impl Weights {
     pub fn new(source: Source, kind: Kind, device: Device) -> Weights {
-        Weights { source, prefix: String::new(), rename: None, record: None, kind, device }
+        Weights { source, prefix: String::new(), rename: None, record: None, skeleton: false, kind, device }
     }
 
     /// The same weights, remembering each tensor they give out (shallow handles) in the recorder.
@@ -61,6 +62,14 @@ impl Weights {
     /// The same weights read through `rename` (module-tree name -> stored name).
     pub fn with_renamer(self, rename: Renamer) -> Weights {
         Weights { rename: Some(rename), ..self }
+    }
+
+    /// The model's structure without its memory: names and shapes are checked against the checkpoint
+    /// as in a real load, but each tensor is one zero broadcast to its shape (stride 0, one element).
+    /// For work that needs the module tree and not the values: which stored tensor a module reads
+    /// (`ogd export` merging adapters into an 8B model while streaming the checkpoint).
+    pub fn skeleton(self) -> Weights {
+        Weights { skeleton: true, ..self }
     }
 
     /// Descend into a sub-module: `pp("layers").pp(0)`.
@@ -94,7 +103,11 @@ impl Weights {
                 if found != shape {
                     return Err(CheckpointError::Shape { name: key.clone(), expected: shape.to_vec(), found, path: c.file_of(&key).unwrap_or(std::path::Path::new("?")).into() });
                 }
-                c.load(&key, self.kind, self.device)?
+                if self.skeleton {
+                    Tensor::f_zeros([], (self.kind, self.device))?.f_expand(shape, false)?
+                } else {
+                    c.load(&key, self.kind, self.device)?
+                }
             }
             Source::Random { seed, std } => match init {
                 Init::Ones => Tensor::f_ones(shape, (self.kind, self.device))?,

@@ -18,7 +18,6 @@ use ogd_checkpoints::safetensors::{save, Checkpoint};
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};
 
-use crate::tfrecord::crc32c_append;
 use crate::{DataError, Result};
 
 const FORMAT: u32 = 1;
@@ -111,20 +110,9 @@ fn write_manifest(dir: &Path, m: &Manifest) -> Result<()> {
     std::fs::rename(&tmp, &path).map_err(|e| DataError::io(&path, e))
 }
 
-/// Size and CRC-32C of a shard, read in pieces (shards can be gigabytes).
+/// Size and CRC-32C of a shard.
 fn file_crc(path: &Path) -> Result<(u64, u32)> {
-    use std::io::Read;
-    let mut f = std::fs::File::open(path).map_err(|e| DataError::io(path, e))?;
-    let mut buf = vec![0u8; 8 << 20];
-    let (mut n, mut crc) = (0u64, 0u32);
-    loop {
-        let k = f.read(&mut buf).map_err(|e| DataError::io(path, e))?;
-        if k == 0 {
-            return Ok((n, crc));
-        }
-        crc = crc32c_append(crc, &buf[..k]);
-        n += k as u64;
-    }
+    ogd_checkpoints::crc::file_crc(path).map_err(|e| DataError::io(path, e))
 }
 
 /// Writes a cache, resuming one that a killed run left.

@@ -11,37 +11,7 @@ use crate::{DataError, Result};
 /// The largest record ogd accepts (a frame with 8 full-size JPEGs is a few MB).
 pub const MAX_RECORD_BYTES: u64 = 1 << 30;
 
-const fn crc32c_table() -> [u32; 256] {
-    let mut table = [0u32; 256];
-    let mut i = 0;
-    while i < 256 {
-        let mut c = i as u32;
-        let mut k = 0;
-        while k < 8 {
-            c = if c & 1 != 0 { 0x82F6_3B78 ^ (c >> 1) } else { c >> 1 };
-            k += 1;
-        }
-        table[i] = c;
-        i += 1;
-    }
-    table
-}
-
-static CRC32C: [u32; 256] = crc32c_table();
-
-/// CRC-32C of `bytes` (crc32c("123456789") = 0xE3069283).
-pub fn crc32c(bytes: &[u8]) -> u32 {
-    crc32c_append(0, bytes)
-}
-
-/// The CRC-32C of what `crc` was computed over followed by `bytes`: a file's checksum in pieces.
-pub fn crc32c_append(crc: u32, bytes: &[u8]) -> u32 {
-    let mut c = !crc;
-    for &b in bytes {
-        c = CRC32C[((c ^ b as u32) & 0xFF) as usize] ^ (c >> 8);
-    }
-    !c
-}
+pub use ogd_checkpoints::crc::{crc32c, crc32c_append};
 
 /// TFRecord's masked CRC: ((c >> 15) | (c << 17)) + 0xA282EAD8.
 pub fn masked_crc(bytes: &[u8]) -> u32 {

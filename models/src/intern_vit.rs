@@ -193,6 +193,7 @@ impl InternVit {
             class_embedding: e.get("class_embedding", &[1, 1, c], Init::Normal)?,
             patch_embedding: Linear {
                 weight: e.pp("patch_embedding").get("weight", &[c, 3, p, p], Init::Normal)?,
+                key: e.pp("patch_embedding").key("weight"),
                 bias: Some(e.pp("patch_embedding").get("bias", &[c], Init::Zeros)?),
                 lora: None,
             },

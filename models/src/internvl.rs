@@ -159,13 +159,24 @@ pub struct InternVl {
 impl InternVl {
     /// Load a model folder (config.json + safetensors) in any layout.
     pub fn load(dir: &Path, kind: Kind, device: Device) -> Result<(InternVl, Arc<Checkpoint>)> {
+        Self::load_with(dir, kind, device, false)
+    }
+
+    /// The module tree of a model folder without its memory ([`Weights::skeleton`]): every name and
+    /// shape checked, every tensor a broadcast zero of `kind`.
+    pub fn skeleton(dir: &Path, kind: Kind) -> Result<(InternVl, Arc<Checkpoint>)> {
+        Self::load_with(dir, kind, Device::Cpu, true)
+    }
+
+    fn load_with(dir: &Path, kind: Kind, device: Device, skeleton: bool) -> Result<(InternVl, Arc<Checkpoint>)> {
         let cfg = InternVlConfig::from_file(&dir.join("config.json"))?;
         let ckpt = Arc::new(Checkpoint::open(dir)?);
         let layout = Layout::detect(&ckpt).ok_or_else(|| ModelError::Config {
             path: dir.into(),
             message: "no vision tower found: expected vision_model.embeddings.class_embedding, vision_tower.embeddings.cls_token or model.vision_tower.embeddings.cls_token".into(),
         })?;
-        let (w, rec) = Weights::new(Source::Checkpoint(ckpt.clone()), kind, device).with_renamer(layout.renamer()).recording();
+        let w = Weights::new(Source::Checkpoint(ckpt.clone()), kind, device).with_renamer(layout.renamer());
+        let (w, rec) = if skeleton { w.skeleton() } else { w }.recording();
         let mut model = Self::new(&w, cfg, layout)?;
         model.named = std::mem::take(&mut *rec.lock().expect("recorder poisoned"));
         Ok((model, ckpt))

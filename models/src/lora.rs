@@ -13,7 +13,7 @@ use std::path::Path;
 use ogd_checkpoints::safetensors::{save, Checkpoint};
 use ogd_ops::rng::Key;
 use serde::{Deserialize, Serialize};
-use tch::Tensor;
+use tch::{Kind, Tensor};
 
 use crate::nn::Linear;
 use crate::{ModelError, Result};
@@ -158,6 +158,41 @@ pub fn merge(model: &mut impl LoraTargets, merge: bool) -> Result<()> {
         }
         Ok(())
     })
+}
+
+/// Every adapter by the stored name of the weight it adapts (`Linear::key`): what merging into a
+/// checkpoint on disk needs, tensor by tensor, without the base model in memory.
+pub fn by_weight_key(model: &mut impl LoraTargets) -> Result<BTreeMap<String, MergeDelta>> {
+    let mut out = BTreeMap::new();
+    for (path, lin) in model.linears_mut() {
+        if let Some(l) = &lin.lora {
+            if lin.key.is_empty() {
+                return Err(ModelError::Input(format!("adapter `{path}`: its layer was not read from a checkpoint, so there is no stored weight to merge into")));
+            }
+            out.insert(lin.key.clone(), MergeDelta { path, a: l.a.detach(), b: l.b.detach(), scaling: l.scaling });
+        }
+    }
+    Ok(out)
+}
+
+/// One adapter to merge into a stored weight.
+pub struct MergeDelta {
+    pub path: String,
+    pub a: Tensor,
+    pub b: Tensor,
+    pub scaling: f64,
+}
+
+impl MergeDelta {
+    /// `weight + scaling * B A`, summed in f32 and returned in the weight's dtype (as PEFT's merge adds
+    /// the delta into the weight).
+    pub fn merge(&self, weight: &Tensor) -> Result<Tensor> {
+        let delta = self.b.f_to_kind(Kind::Float)?.f_matmul(&self.a.f_to_kind(Kind::Float)?)? * self.scaling;
+        if delta.size() != weight.size() {
+            return Err(ModelError::Input(format!("adapter `{}`: B A is {:?}, its weight {:?}", self.path, delta.size(), weight.size())));
+        }
+        Ok((weight.f_to_kind(Kind::Float)? + delta).f_to_kind(weight.kind())?)
+    }
 }
 
 /// Dropout on (training) or off (evaluation) in every adapter.

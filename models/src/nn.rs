@@ -8,6 +8,9 @@ use crate::Result;
 /// y = x W^T + b (+ a LoRA delta). `weight`: [out, in]; `bias`: [out].
 pub struct Linear {
     pub weight: Tensor,
+    /// The stored name `weight` was read from (empty for layers made in code): where a merged
+    /// adapter is written back (`ogd export --merged`).
+    pub key: String,
     pub bias: Option<Tensor>,
     /// An adapter on this layer (`crate::lora`), unless merged into `weight`.
     pub lora: Option<crate::lora::Lora>,
@@ -18,7 +21,7 @@ impl Linear {
     pub fn new(w: &Weights, in_dim: i64, out_dim: i64, bias: bool) -> Result<Linear> {
         let weight = w.get("weight", &[out_dim, in_dim], Init::Normal)?;
         let bias = if bias { Some(w.get("bias", &[out_dim], Init::Normal)?) } else { None };
-        Ok(Linear { weight, bias, lora: None })
+        Ok(Linear { weight, key: w.key("weight"), bias, lora: None })
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {

@@ -1,11 +1,13 @@
 #!/usr/bin/env python3
 """PEFT LoRA adapters and their logits, for ogd's LoRA tests: on the tiny Qwen2 (`make`), and on the
 tiny Hugging Face-layout InternVL with adapters in the vision tower and the projector too
-(`make-internvl`); and `check`: load an adapter that ogd saved into PEFT and compare logits.
+(`make-internvl`); `check`: load an adapter that ogd saved into PEFT and compare logits; `check-merged`:
+load a model that `ogd export --merged` wrote into transformers alone and compare logits.
 
     python3 scripts/reference/peft_fixture.py make
     python3 scripts/reference/peft_fixture.py make-internvl
     python3 scripts/reference/peft_fixture.py check ADAPTER_DIR OGD_LOGITS.safetensors [qwen2|internvl]
+    python3 scripts/reference/peft_fixture.py check-merged MODEL_DIR OGD_LOGITS.safetensors [qwen2|internvl]
 """
 import pathlib
 import sys
@@ -82,10 +84,28 @@ def check(adapter, ogd_logits, which="qwen2"):
     sys.exit(0 if rel < 1e-5 else 1)
 
 
+def check_merged(model_dir, ogd_logits, which="qwen2"):
+    if which == "internvl":
+        from transformers import InternVLForConditionalGeneration
+        model = InternVLForConditionalGeneration.from_pretrained(model_dir, dtype=torch.float32, attn_implementation="eager").eval()
+        with torch.no_grad():
+            want = model(**internvl_inputs()).logits.float()
+    else:
+        model = AutoModelForCausalLM.from_pretrained(model_dir, dtype=torch.float32, attn_implementation="eager").eval()
+        with torch.no_grad():
+            want = model(input_ids=inputs()).logits.float()
+    got = load_file(ogd_logits)["logits"]
+    rel = ((got - want).norm() / want.norm()).item()
+    print(f"transformers loaded {model_dir}; relative logits error against ogd: {rel:.3e}")
+    sys.exit(0 if rel < 1e-5 else 1)
+
+
 if __name__ == "__main__":
     if sys.argv[1] == "make":
         make()
     elif sys.argv[1] == "make-internvl":
         make_internvl()
+    elif sys.argv[1] == "check-merged":
+        check_merged(sys.argv[2], sys.argv[3], *sys.argv[4:5])
     else:
         check(sys.argv[2], sys.argv[3], *sys.argv[4:5])

@@ -6,7 +6,7 @@
 
 mod common;
 
-use common::{json, loss_gap, metrics, mpirun, ok, run, tensors_difference};
+use common::{json, latest_checkpoint, loss_gap, metrics, mpirun, ok, run, tensors_difference};
 
 #[test]
 fn tiny_decoder_learns_waypoints() {
@@ -132,7 +132,7 @@ fn tiny_decoder_learns_waypoints() {
     // Killed at step 15 (after the checkpoint at step 10) and resumed: the same decoder, bit for bit.
     let o = run(&job("resumed", &[]), &[("OGD_FAULT", "steps:15")]);
     assert_eq!(o.status.code(), Some(86), "{}", String::from_utf8_lossy(&o.stderr));
-    assert_eq!(json(&runs.join("resumed/checkpoint/state.json"))["step"], 10);
+    assert_eq!(json(&latest_checkpoint(&runs.join("resumed")).join("state.json"))["step"], 10);
     ok(&job("resumed", &[]));
     for f in ["model.safetensors", "realnum/model.safetensors"] {
         let diff = tensors_difference(&runs.join("resumed/final/decoder").join(f), &runs.join("straight/final/decoder").join(f));

@@ -4,7 +4,7 @@
 
 mod common;
 
-use common::{json, loss_gap, metrics, mpirun, ok, run, tensors_difference};
+use common::{json, latest_checkpoint, loss_gap, metrics, mpirun, ok, run, tensors_difference};
 
 #[test]
 fn tiny_teacher_to_tiny_student() {
@@ -87,24 +87,39 @@ fn tiny_teacher_to_tiny_student() {
     let ra = with("distill", "jobs/distill-tiny.toml", &resumed);
     let o = run(&ra, &[("OGD_FAULT", "steps:15")]);
     assert_eq!(o.status.code(), Some(86), "{}", String::from_utf8_lossy(&o.stderr));
-    assert_eq!(json(&dir.join("runs/resumed/checkpoint/state.json"))["step"], 10);
+    assert_eq!(json(&latest_checkpoint(&dir.join("runs/resumed")).join("state.json"))["step"], 10);
     ok(&ra);
     // Resuming under other settings is refused, naming them, and the run is left as it was.
     let kept = |p: &str| std::fs::read(dir.join("runs/resumed").join(p)).unwrap();
-    let (state_before, job_before) = (kept("checkpoint/state.json"), kept("job.json"));
+    let latest = latest_checkpoint(&dir.join("runs/resumed"));
+    let state = latest.strip_prefix(dir.join("runs/resumed")).unwrap().join("state.json");
+    let state = state.to_str().unwrap();
+    let (state_before, job_before) = (kept(state), kept("job.json"));
     let mut changed = resumed.clone();
     changed.extend(["lora.r=8".to_string(), "optimizer.lr=0.5".into(), "distill.eval_every=5".into()]);
     let o = run(&with("distill", "jobs/distill-tiny.toml", &changed), &[]);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && err.contains("lora.r: 16 -> 8") && err.contains("optimizer.lr: 0.01 -> 0.5") && err.contains("--restart"), "{err}");
     assert!(!err.contains("eval_every"), "a cadence change is allowed on resume: {err}");
-    assert!(kept("checkpoint/state.json") == state_before && kept("job.json") == job_before, "a refused resume changed the run");
+    assert!(kept(state) == state_before && kept("job.json") == job_before, "a refused resume changed the run");
     let mut straight: Vec<String> = vec![student.clone(), "run.name=straight".into(), "distill.generate_eval=0".into()];
     straight.extend(short.iter().cloned());
     ok(&with("distill", "jobs/distill-tiny.toml", &straight));
     let adapter = |name: &str| dir.join(format!("runs/{name}/final/adapter/adapter_model.safetensors"));
-    let d = tensors_difference(&adapter("resumed"), &adapter("straight"));
-    assert!(d == 0.0, "the resumed run's adapter differs from the uninterrupted run's by {d:.2e} (same run, same thread count: it must be bit-identical)");
+    let gap = tensors_difference(&adapter("resumed"), &adapter("straight"));
+    assert!(gap == 0.0, "the resumed run's adapter differs from the uninterrupted run's by {gap:.2e} (same run, same thread count: it must be bit-identical)");
+
+    // What the run trained, in both of the Python side's forms: `ogd export` from the run folder (its
+    // final/, the base named by the adapter's config) writes the PEFT adapter and the merged model,
+    // whose logits equal the base's with the adapter applied.
+    ok(&["-q", "export", "--checkpoint", &d("runs/straight"), "--merged", &d("merged"), "--peft", &d("peft")]);
+    assert!(dir.join("peft/adapter_config.json").exists() && dir.join("merged/config.json").exists());
+    let ids = tch::Tensor::from_slice(&[50i64, 90, 170, 30, 40, 20, 110, 80]).view([2, 4]); // text only (5 is <IMG_CONTEXT>)
+    ogd_checkpoints::safetensors::save(&dir.join("ids.safetensors"), &[("input_ids", &ids)], None).unwrap();
+    ok(&["-q", "forward", "--model", &d("student"), "--adapter", &d("runs/straight/final/adapter"), "--input", &d("ids.safetensors"), "--out", &d("with-adapter.safetensors")]);
+    ok(&["-q", "forward", "--model", &d("merged"), "--input", &d("ids.safetensors"), "--out", &d("merged.safetensors")]);
+    let gap = tensors_difference(&dir.join("merged.safetensors"), &dir.join("with-adapter.safetensors"));
+    assert!(gap < 1e-5, "the merged export's logits differ from base + adapter by {gap:.2e}");
 
     // The same training arranged otherwise (layer weights and optimizer state offloaded, 2 ranks,
     // ZeRO-3) sums in another order, and Adam turns a rounding-size change in a near-zero gradient

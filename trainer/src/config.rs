@@ -227,11 +227,30 @@ pub struct RunConfig {
     /// Always set explicitly (never left to MKL's dynamic choice): float sums depend on the thread
     /// count, and a resume must compute in the order the run started with.
     pub threads: Option<usize>,
+    /// Where a run starts: "auto" (the newest checkpoint of the run folder whose files match their
+    /// checksums, else from scratch), "never" (from scratch, as --restart), or a checkpoint folder.
+    pub resume: String,
+    /// Checkpoints kept in `<run>/checkpoints/`: the newest N ...
+    pub keep_last_n: usize,
+    /// ... and every one whose step is a multiple of this (0: none).
+    pub keep_every_n_steps: u64,
+    /// Also save when this many minutes have passed since the last save (0: by steps only).
+    pub save_every_minutes: f64,
 }
 
 impl Default for RunConfig {
     fn default() -> Self {
-        RunConfig { name: "run".into(), out_dir: "runs".into(), seed: 0, device: DeviceChoice::Auto, threads: None }
+        RunConfig {
+            name: "run".into(),
+            out_dir: "runs".into(),
+            seed: 0,
+            device: DeviceChoice::Auto,
+            threads: None,
+            resume: "auto".into(),
+            keep_last_n: 2,
+            keep_every_n_steps: 0,
+            save_every_minutes: 0.0,
+        }
     }
 }
 
@@ -446,6 +465,15 @@ impl Validate for JobConfig {
         }
         if !(0.0..=1.0).contains(&self.schedule.min_lr_ratio) {
             return Err(("schedule.min_lr_ratio".into(), format!("{}: expected a number in [0, 1]", self.schedule.min_lr_ratio)));
+        }
+        if self.run.keep_last_n == 0 {
+            return Err(("run.keep_last_n".into(), "0: expected at least 1 (the checkpoint just saved)".into()));
+        }
+        if !(self.run.save_every_minutes.is_finite() && self.run.save_every_minutes >= 0.0) {
+            return Err(("run.save_every_minutes".into(), format!("{}: expected minutes >= 0 (0: by steps only)", self.run.save_every_minutes)));
+        }
+        if self.run.resume.is_empty() {
+            return Err(("run.resume".into(), "\"\": expected \"auto\", \"never\" or a checkpoint folder".into()));
         }
         if self.run.name.is_empty() || self.run.name.contains('/') {
             return Err(("run.name".into(), format!("{:?}: expected a non-empty name without '/'", self.run.name)));

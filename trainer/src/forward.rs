@@ -1,6 +1,6 @@
 //! `ogd forward`: run a model on saved inputs and save its hidden states and logits.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use anyhow::{bail, Context};
@@ -10,7 +10,7 @@ use ogd_models::internvl::InternVl;
 use ogd_models::qwen2::{Qwen2, Qwen2Config};
 
 #[allow(clippy::large_enum_variant)] // one per process
-enum Model {
+pub enum Model {
     Qwen2(Qwen2),
     InternVl(InternVl),
 }
@@ -61,39 +61,68 @@ impl DeviceArg {
     }
 }
 
+impl Model {
+    /// A model folder by its config's architecture: Qwen2ForCausalLM, or InternVL in either flavour
+    /// and any layout. `skeleton`: the module tree only, every tensor a broadcast zero (`ogd export`).
+    pub fn open(dir: &Path, kind: Kind, device: Device, skeleton: bool) -> anyhow::Result<(Model, Arc<Checkpoint>)> {
+        let config_path = dir.join("config.json");
+        let config: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&config_path).with_context(|| format!("reading {}", config_path.display()))?)
+            .with_context(|| format!("{}: not JSON", config_path.display()))?;
+        let arch = config["architectures"][0].as_str().unwrap_or("").to_string();
+        Ok(match arch.as_str() {
+            "Qwen2ForCausalLM" => {
+                let cfg = Qwen2Config::from_file(&config_path)?;
+                let ckpt = Arc::new(Checkpoint::open(dir)?);
+                let w = Weights::new(Source::Checkpoint(ckpt.clone()), kind, device);
+                let m = Qwen2::new(&if skeleton { w.skeleton() } else { w }, &cfg)?;
+                (Model::Qwen2(m), ckpt)
+            }
+            "InternVLChatModel" | "InternVLForConditionalGeneration" => {
+                let (m, ckpt) = if skeleton { InternVl::skeleton(dir, kind)? } else { InternVl::load(dir, kind, device)? };
+                tracing::info!(layout = ?m.layout, "InternVL checkpoint");
+                (Model::InternVl(m), ckpt)
+            }
+            other => bail!("{}: architecture {other:?}: expected Qwen2ForCausalLM, InternVLChatModel or InternVLForConditionalGeneration", config_path.display()),
+        })
+    }
+
+    pub fn vocab_size(&self) -> i64 {
+        match self {
+            Model::Qwen2(m) => m.cfg.vocab_size,
+            Model::InternVl(m) => m.cfg.llm.vocab_size,
+        }
+    }
+
+    /// Apply a PEFT adapter folder: every tensor must find its layer and shape.
+    pub fn load_adapter(&mut self, dir: &Path) -> anyhow::Result<ogd_models::lora::LoraConfig> {
+        match self {
+            Model::Qwen2(m) => ogd_models::lora::load_peft(m, dir),
+            Model::InternVl(m) => ogd_models::lora::load_peft(m, dir),
+        }
+        .with_context(|| format!("loading the adapter {}", dir.display()))
+    }
+
+    /// Each adapter by the stored name of the weight it adapts.
+    pub fn adapters_by_weight_key(&mut self) -> anyhow::Result<std::collections::BTreeMap<String, ogd_models::lora::MergeDelta>> {
+        Ok(match self {
+            Model::Qwen2(m) => ogd_models::lora::by_weight_key(m),
+            Model::InternVl(m) => ogd_models::lora::by_weight_key(m),
+        }?)
+    }
+}
+
 pub fn run(a: &ForwardArgs) -> anyhow::Result<()> {
     let _span = tracing::info_span!("forward", model = %a.model.display()).entered();
-    let config_path = a.model.join("config.json");
-    let config: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&config_path).with_context(|| format!("reading {}", config_path.display()))?)
-        .with_context(|| format!("{}: not JSON", config_path.display()))?;
-    let arch = config["architectures"][0].as_str().unwrap_or("").to_string();
     let kind = match a.dtype {
         Dtype::F32 => Kind::Float,
         Dtype::Bf16 => Kind::BFloat16,
     };
     let device = a.device.device()?;
-    let (model, ckpt, vocab) = match arch.as_str() {
-        "Qwen2ForCausalLM" => {
-            let cfg = Qwen2Config::from_file(&config_path)?;
-            let ckpt = Arc::new(Checkpoint::open(&a.model)?);
-            let m = Qwen2::new(&Weights::new(Source::Checkpoint(ckpt.clone()), kind, device), &cfg)?;
-            (Model::Qwen2(m), ckpt, cfg.vocab_size)
-        }
-        "InternVLChatModel" | "InternVLForConditionalGeneration" => {
-            let (m, ckpt) = InternVl::load(&a.model, kind, device)?;
-            tracing::info!(layout = ?m.layout, "InternVL checkpoint");
-            let v = m.cfg.llm.vocab_size;
-            (Model::InternVl(m), ckpt, v)
-        }
-        other => bail!("{}: architecture {other:?}: expected Qwen2ForCausalLM, InternVLChatModel or InternVLForConditionalGeneration", config_path.display()),
-    };
+    let (model, ckpt) = Model::open(&a.model, kind, device, false)?;
+    let vocab = model.vocab_size();
     let mut model = model;
     if let Some(dir) = &a.adapter {
-        let cfg = match &mut model {
-            Model::Qwen2(m) => ogd_models::lora::load_peft(m, dir),
-            Model::InternVl(m) => ogd_models::lora::load_peft(m, dir),
-        }
-        .with_context(|| format!("loading the adapter {}", dir.display()))?;
+        let cfg = model.load_adapter(dir)?;
         tracing::info!(r = cfg.r, alpha = cfg.lora_alpha, "LoRA adapter {}", dir.display());
     }
     let unused = ckpt.unused();

@@ -4,6 +4,7 @@ mod bench;
 mod config;
 mod data_cmd;
 mod doctor;
+mod export;
 mod forward;
 mod logging;
 mod model_cmd;
@@ -42,6 +43,8 @@ enum Command {
     Model(model_cmd::ModelCommand),
     /// Run a model on saved input ids; save hidden states and logits (safetensors).
     Forward(forward::ForwardArgs),
+    /// A run's adapter as a PEFT folder, or merged into the base as Hugging Face safetensors.
+    Export(export::ExportArgs),
     /// RFS and ADE of trajectories given as JSON (the official rules, f64).
     Score(score::ScoreArgs),
     /// GPU benchmarks beside their PyTorch equivalents.
@@ -144,6 +147,11 @@ fn main() -> ExitCode {
     let run_log = logging::init(cli.verbose, cli.quiet);
     match run(cli, &run_log) {
         Ok(code) => code,
+        Err(e) if e.downcast_ref::<train::Stopped>().is_some() => {
+            tracing::warn!("{e}");
+            eprintln!("{e}");
+            ExitCode::from(train::Stopped::EXIT_CODE)
+        }
         Err(e) => {
             tracing::error!("{e:#}");
             eprintln!("error: {e:#}");
@@ -191,6 +199,7 @@ fn run(cli: Cli, run_log: &logging::RunLog) -> anyhow::Result<ExitCode> {
         Command::Data(cmd) => data_cmd::run(&cmd).map(|()| ExitCode::SUCCESS),
         Command::Model(cmd) => model_cmd::run(&cmd).map(|()| ExitCode::SUCCESS),
         Command::Forward(args) => forward::run(&args).map(|()| ExitCode::SUCCESS),
+        Command::Export(args) => export::run(&args).map(|()| ExitCode::SUCCESS),
         Command::Score(args) => score::run(&args).map(|()| ExitCode::SUCCESS),
         Command::Bench(cmd) => bench::run(&cmd).map(|()| ExitCode::SUCCESS),
         Command::Config(args) => {

@@ -83,3 +83,9 @@ pub fn mpirun<S: AsRef<str>>(np: usize, args: &[S]) -> Output {
         .output()
         .expect("mpirun (Open MPI) must be installed: scripts/bootstrap.sh installs it")
 }
+
+/// The newest checkpoint folder of a run folder (`checkpoints/latest` names it).
+pub fn latest_checkpoint(run: &Path) -> std::path::PathBuf {
+    let name = std::fs::read_to_string(run.join("checkpoints/latest")).unwrap_or_else(|e| panic!("{}/checkpoints/latest: {e}", run.display()));
+    run.join("checkpoints").join(name.trim())
+}

@@ -18,6 +18,7 @@ use std::time::Instant;
 
 use anyhow::{ensure, Context};
 use indicatif::{ProgressBar, ProgressStyle};
+use ogd_checkpoints::run::{Retention, RunCheckpoints};
 use ogd_data::loader::Loader;
 use ogd_data::teacher_cache::TeacherCache;
 use ogd_parallel::data_parallel::DataParallel;
@@ -42,6 +43,11 @@ pub struct TrainState {
     /// CPU threads the run computed with (`run.threads`); a resume with another count is warned of.
     #[serde(default)]
     pub threads: Option<usize>,
+    /// Ranks the run had when saved. Nothing saved depends on it (the optimizer state is whole on
+    /// rank 0, the data order is of global batches, random draws are keyed by seed, step and sample),
+    /// so a run resumes on any number of ranks; it is recorded to say so when it changes.
+    #[serde(default)]
+    pub world_size: Option<usize>,
 }
 
 /// Fix the CPU thread count for tensor math: `run.threads`, else torch's default shared among the
@@ -88,24 +94,43 @@ fn write_json(path: &Path, v: &impl Serialize) -> anyhow::Result<()> {
     std::fs::write(path, serde_json::to_string_pretty(v)?).with_context(|| format!("writing {}", path.display()))
 }
 
-/// Save the stage + optimizer + state as `run_dir/checkpoint`, atomically: written beside it, then
-/// swapped in, so a kill at any moment leaves the previous or the new checkpoint whole.
-fn save_checkpoint(run_dir: &Path, stage: &mut impl Stage, opt: &FlatAdamW, state: &TrainState) -> anyhow::Result<()> {
-    let tmp = run_dir.join("checkpoint.partial");
-    let _ = std::fs::remove_dir_all(&tmp);
-    std::fs::create_dir_all(&tmp)?;
+/// Save the stage + optimizer + state + job as the checkpoint of this step in `run_dir/checkpoints/`
+/// (`ogd_checkpoints::run`: checksummed, fsynced, renamed into place, `latest` moved last, old ones
+/// pruned), so a kill at any moment leaves every earlier checkpoint whole.
+fn save_checkpoint(run_dir: &Path, run: &crate::config::RunConfig, stage: &mut impl Stage, opt: &FlatAdamW, state: &TrainState) -> anyhow::Result<PathBuf> {
+    let _span = tracing::info_span!("save_checkpoint", step = state.step).entered();
+    let ckpts = RunCheckpoints::new(run_dir);
+    let tmp = ckpts.begin(state.step)?;
     stage.save(&tmp, false)?;
+    fault_point("save", state.step);
     opt.save(&tmp.join("optimizer.safetensors"))?;
     write_json(&tmp.join("state.json"), state)?;
-    let dst = run_dir.join("checkpoint");
-    let old = run_dir.join("checkpoint.old");
-    let _ = std::fs::remove_dir_all(&old);
-    if dst.exists() {
-        std::fs::rename(&dst, &old)?;
+    std::fs::copy(run_dir.join("job.json"), tmp.join("job.json")).with_context(|| format!("copying {}/job.json", run_dir.display()))?;
+    let dir = ckpts.commit(&tmp, state.step, Retention { keep_last_n: run.keep_last_n, keep_every_n_steps: run.keep_every_n_steps })?;
+    tracing::debug!("saved {}", dir.display());
+    Ok(dir)
+}
+
+/// The checkpoint a run starts from, per `run.resume` (and --restart): None for a fresh start.
+/// "auto" takes the newest checkpoint whose files match their manifest, naming each newer one that
+/// did not; a folder given by path must verify.
+fn resume_point(run_dir: &Path, run: &crate::config::RunConfig, restart: bool) -> anyhow::Result<Option<PathBuf>> {
+    if restart || run.resume == "never" {
+        return Ok(None);
     }
-    std::fs::rename(&tmp, &dst)?;
-    let _ = std::fs::remove_dir_all(&old);
-    Ok(())
+    if run.resume != "auto" {
+        let dir = PathBuf::from(&run.resume);
+        RunCheckpoints::verify(&dir).map_err(|e| anyhow::anyhow!("run.resume = {:?}: {e}", run.resume))?;
+        return Ok(Some(dir));
+    }
+    let (best, damaged) = RunCheckpoints::new(run_dir).newest_valid()?;
+    for d in &damaged {
+        tracing::warn!("checkpoint {} is damaged and was skipped: {}", d.dir.display(), d.reason);
+    }
+    if best.is_none() && !damaged.is_empty() {
+        anyhow::bail!("{}: every checkpoint is damaged ({}); start over with --restart, or set run.resume to a checkpoint folder", run_dir.display(), damaged[0].reason);
+    }
+    Ok(best.map(|b| b.1))
 }
 
 /// Resume from `dir`: the optimizer's master weights are the source of truth (it writes them back into
@@ -115,6 +140,57 @@ fn load_checkpoint(dir: &Path, opt: &mut FlatAdamW) -> anyhow::Result<TrainState
     opt.load(&dir.join("optimizer.safetensors"))?;
     Ok(state)
 }
+
+/// SIGTERM or SIGUSR1 (a scheduler's preemption notice) received: the step loop saves at the end of
+/// the step, on every rank's agreement, and the process exits with [`Stopped`].
+static STOP_SIGNAL: std::sync::atomic::AtomicI32 = std::sync::atomic::AtomicI32::new(0);
+
+extern "C" fn on_stop_signal(sig: libc::c_int) {
+    STOP_SIGNAL.store(sig, std::sync::atomic::Ordering::SeqCst);
+}
+
+fn install_stop_handlers() {
+    // SAFETY: the handler only stores into an atomic (async-signal-safe).
+    unsafe {
+        libc::signal(libc::SIGTERM, on_stop_signal as *const () as libc::sighandler_t);
+        libc::signal(libc::SIGUSR1, on_stop_signal as *const () as libc::sighandler_t);
+    }
+}
+
+/// A run that stopped on a signal after saving: main exits with [`Stopped::EXIT_CODE`].
+#[derive(Debug)]
+pub struct Stopped {
+    pub signal: i32,
+    pub step: u64,
+    pub checkpoint: PathBuf,
+}
+
+impl Stopped {
+    /// EX_TEMPFAIL: try again (the same command resumes).
+    pub const EXIT_CODE: u8 = 75;
+
+    /// The signal this rank received, or SIGTERM where only another rank did (the all-reduce told).
+    fn now(step: u64, checkpoint: PathBuf) -> Stopped {
+        let signal = match STOP_SIGNAL.load(std::sync::atomic::Ordering::SeqCst) {
+            0 => libc::SIGTERM,
+            s => s,
+        };
+        Stopped { signal, step, checkpoint }
+    }
+}
+
+impl std::fmt::Display for Stopped {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let name = match self.signal {
+            libc::SIGTERM => "SIGTERM".to_string(),
+            libc::SIGUSR1 => "SIGUSR1".to_string(),
+            s => format!("signal {s}"),
+        };
+        write!(f, "stopped by {name} at step {} after saving {}; the same command resumes", self.step, self.checkpoint.display())
+    }
+}
+
+impl std::error::Error for Stopped {}
 
 struct Metrics(std::fs::File);
 
@@ -129,6 +205,10 @@ impl Metrics {
 /// where and with how many threads it computes. Anything else (model, data, LoRA, optimizer, batch,
 /// seed, losses) would silently make a different run out of the checkpoint.
 const RESUMABLE_CHANGES: &[&str] = &[
+    "run.resume",
+    "run.keep_last_n",
+    "run.keep_every_n_steps",
+    "run.save_every_minutes",
     "distill.eval_every",
     "distill.save_every",
     "distill.generate_eval",
@@ -261,7 +341,7 @@ pub fn open_run_dir(run_dir: &Path, job: &impl Serialize, log: &RunLog, main: bo
         return Ok(());
     }
     std::fs::create_dir_all(run_dir).with_context(|| format!("creating the run folder {}", run_dir.display()))?;
-    if !restart && run_dir.join("checkpoint/state.json").exists() {
+    if !restart && !RunCheckpoints::new(run_dir).list()?.is_empty() {
         check_resumable(&run_dir.join("job.json"), job)?;
     }
     log.attach_run_dir(run_dir)?;
@@ -352,17 +432,22 @@ pub fn run_stage<S: Stage>(mut stage: S, plan: RunPlan<S>, run_dir: &Path, resta
     let total = job.schedule.max_steps.unwrap_or(steps_per_epoch * job.schedule.epochs as u64);
 
     // Resume unless told otherwise (every rank reads the checkpoint rank 0 wrote).
-    let ckpt = run_dir.join("checkpoint");
-    let mut state = if ckpt.join("state.json").exists() && !restart {
-        let s = load_checkpoint(&ckpt, &mut opt)?;
+    let mut state = if let Some(ckpt) = resume_point(run_dir, &job.run, restart)? {
+        let mut s = load_checkpoint(&ckpt, &mut opt)?;
         tracing::info!(step = s.step, epoch = s.epoch, "resuming from {}", ckpt.display());
         if device == tch::Device::Cpu && s.threads.is_some_and(|t| t != threads) {
             tracing::warn!(then = s.threads, now = threads, "resuming with another CPU thread count (run.threads): its sums round differently, so the run will not end bit-identical to an uninterrupted one");
         }
+        if s.world_size.is_some_and(|w| w != dp.world_size) {
+            tracing::info!(then = s.world_size, now = dp.world_size, "resuming on another number of ranks: every global batch is split over the ranks there are now");
+        }
+        s.world_size = Some(dp.world_size);
         s
     } else {
-        TrainState { threads: Some(threads), ..TrainState::default() }
+        TrainState { threads: Some(threads), world_size: Some(dp.world_size), ..TrainState::default() }
     };
+    install_stop_handlers();
+    let mut last_save = Instant::now();
 
     // Reports (greedy decoding, RFS) are rank 0's: they have no collectives, the others wait in the next one.
     if state.step == 0 && main {
@@ -446,7 +531,15 @@ pub fn run_stage<S: Stage>(mut stage: S, plan: RunPlan<S>, run_dir: &Path, resta
                 opt.accumulate();
             }
             dp.all_reduce_sum(opt.grad_mut())?;
-            let parts = dp.all_reduce_f64(&parts)?;
+            // The loss parts, and two flags every rank must agree on: a stop signal on any rank, and
+            // rank 0's clock saying a save is due.
+            let stop = STOP_SIGNAL.load(std::sync::atomic::Ordering::SeqCst);
+            let clock = main && job.run.save_every_minutes > 0.0 && last_save.elapsed().as_secs_f64() >= 60.0 * job.run.save_every_minutes;
+            let n_parts = parts.len();
+            parts.extend([f64::from(stop.max(0)), f64::from(u8::from(clock))]);
+            let mut parts = dp.all_reduce_f64(&parts)?;
+            let (stop, clock) = (parts[n_parts] > 0.0, parts[n_parts + 1] > 0.0);
+            parts.truncate(n_parts);
             let grad_norm = opt.clip();
             let lr = lr_at(&job.optimizer, &job.schedule, state.step, total);
             opt.step(lr);
@@ -473,8 +566,16 @@ pub fn run_stage<S: Stage>(mut stage: S, plan: RunPlan<S>, run_dir: &Path, resta
                 log_line(eval_line(&stage, state.step, &e))?;
                 tracing::info!(step = state.step, eval_loss = e[0], "held-out loss");
             }
-            if every(save_every) && main {
-                save_checkpoint(run_dir, &mut stage, &opt, &state)?;
+            if (every(save_every) || clock || stop) && main {
+                let dir = save_checkpoint(run_dir, &job.run, &mut stage, &opt, &state)?;
+                last_save = Instant::now();
+                if stop {
+                    bar.finish_and_clear();
+                    return Err(Stopped::now(state.step, dir).into());
+                }
+            }
+            if stop && !main {
+                return Err(Stopped::now(state.step, RunCheckpoints::new(run_dir).root().to_path_buf()).into());
             }
             fault_point("steps", state.step);
             if state.step >= total {
@@ -489,11 +590,15 @@ pub fn run_stage<S: Stage>(mut stage: S, plan: RunPlan<S>, run_dir: &Path, resta
     if !main {
         return Ok(run_dir.to_path_buf());
     }
-    save_checkpoint(run_dir, &mut stage, &opt, &state)?;
+    save_checkpoint(run_dir, &job.run, &mut stage, &opt, &state)?;
+    // Written beside and renamed: a kill here leaves the previous final/ (of a rerun) or none.
     let final_dir = run_dir.join("final");
+    let tmp = run_dir.join("final.partial");
+    let _ = std::fs::remove_dir_all(&tmp);
+    std::fs::create_dir_all(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
+    stage.save(&tmp, true)?;
     let _ = std::fs::remove_dir_all(&final_dir);
-    std::fs::create_dir_all(&final_dir).with_context(|| format!("creating {}", final_dir.display()))?;
-    stage.save(&final_dir, true)?;
+    std::fs::rename(&tmp, &final_dir).with_context(|| format!("moving {} to {}", tmp.display(), final_dir.display()))?;
     let mut summary = serde_json::Map::new();
     summary.insert("steps".into(), state.step.into());
     summary.insert("ranks".into(), dp.world_size.into());

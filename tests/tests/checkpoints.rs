@@ -1,0 +1,196 @@
+//! Runs that cannot be lost (issue 13), on the tiny sft job (a checkpoint every step): killed with
+//! SIGKILL at 20 random moments it ends bit-identical to an uninterrupted run; a damaged checkpoint is
+//! named and the previous one used; SIGTERM saves and stops; a run saved on 2 ranks resumes on 1 and
+//! one saved on 1 resumes on 2 with the next step's loss of the uninterrupted run.
+
+mod common;
+
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+use common::{json, latest_checkpoint, metrics, mpirun, ok, repo, run, tensors_difference};
+
+/// SplitMix64: the kill moments, from a seed the test prints (OGD_KILL_SEED overrides it).
+struct Moments(u64);
+
+impl Moments {
+    fn next(&mut self) -> f64 {
+        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
+    }
+}
+
+fn losses(run: &Path) -> Vec<(u64, f64)> {
+    metrics(&run.join("metrics.jsonl")).iter().filter_map(|l| Some((l["step"].as_u64()?, l.get("loss")?.as_f64()?))).collect()
+}
+
+#[test]
+fn killed_damaged_stopped_and_resharded_runs_end_as_uninterrupted_ones() {
+    let dir = std::env::temp_dir().join(format!("ogd-checkpoints-test-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let d = |p: &str| dir.join(p).display().to_string();
+    ok(&["-q", "data", "synth", "--out", &d("frames"), "--frames", "24", "--seed", "7", "--split", "val", "--frames-per-shard", "12"]);
+    ok(&["-q", "data", "reflect", "--input", &d("frames/val_*"), "--out", &d("reasoning.jsonl")]);
+    ok(&["-q", "model", "init", "--config", "jobs/tiny/teacher-config.json", "--out", &d("model"), "--tokenizer", "tests/fixtures/tokenizer/tokenizer.json", "--seed", "1", "--std", "0.15"]);
+    let job = |name: &str| -> Vec<String> {
+        let mut v: Vec<String> = ["-q", "sft", "--config", "jobs/sft-tiny.toml"].iter().map(|s| s.to_string()).collect();
+        for s in [
+            format!("run.out_dir={}", d("runs")),
+            format!("run.name={name}"),
+            format!("data.reasoning={}", d("reasoning.jsonl")),
+            format!("model.student={}", d("model")),
+            "run.threads=1".into(),
+            "schedule.max_steps=12".into(),
+            "distill.save_every=1".into(),
+            "distill.eval_every=0".into(),
+            "distill.generate_eval=0".into(),
+        ] {
+            v.push("--set".into());
+            v.push(s);
+        }
+        v
+    };
+    let runs = dir.join("runs");
+    let adapter = |name: &str| runs.join(name).join("final/adapter/adapter_model.safetensors");
+
+    // The uninterrupted run, timed: its start-up (until the first checkpoint) and its time per step
+    // place the kill moments inside the training.
+    let spawn = |name: &str| {
+        let args = job(name);
+        ogd_tests::ogd(&args.iter().map(|s| s.as_str()).collect::<Vec<_>>()).current_dir(repo()).stderr(std::process::Stdio::piped()).spawn().unwrap()
+    };
+    let t0 = Instant::now();
+    let mut child = spawn("straight");
+    let mut startup = None;
+    let status = loop {
+        if let Some(status) = child.try_wait().unwrap() {
+            break status;
+        }
+        if startup.is_none() && runs.join("straight/checkpoints/latest").exists() {
+            startup = Some(t0.elapsed());
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    };
+    assert!(status.success(), "{:?}", child.wait_with_output().unwrap());
+    let (startup, length) = (startup.expect("a checkpoint every step"), t0.elapsed());
+    let per_step = (length - startup) / 11;
+    let reference = losses(&runs.join("straight"));
+    assert_eq!(reference.iter().map(|l| l.0).collect::<Vec<_>>(), (1..=12).collect::<Vec<_>>());
+
+    // 20 kills, each time resuming: SIGKILL at random moments within about a step of training after
+    // the start-up (mid-step, or mid-save: a save every step), and every fourth one exactly mid-save
+    // (OGD_FAULT stops the process between the adapter and the optimizer state, as a kill would).
+    let seed: u64 = std::env::var("OGD_KILL_SEED").ok().and_then(|s| s.parse().ok()).unwrap_or(13);
+    eprintln!("kill moments from seed {seed} (OGD_KILL_SEED): start-up {:.2} s, {:.3} s a step", startup.as_secs_f64(), per_step.as_secs_f64());
+    let mut moments = Moments(seed);
+    let (mut killed, mut mid_save, mut finished) = (0, 0, false);
+    let saved = || std::fs::read_to_string(runs.join("killed/checkpoints/latest")).ok().and_then(|n| n.trim().strip_prefix("step-")?.parse::<u64>().ok()).unwrap_or(0);
+    let partial = || std::fs::read_dir(runs.join("killed/checkpoints")).map(|r| r.filter_map(|e| e.ok()).any(|e| e.file_name().to_string_lossy().ends_with(".partial"))).unwrap_or(false);
+    while killed < 20 && !finished {
+        if killed % 4 == 3 && saved() < 11 {
+            let o = run(&job("killed"), &[("OGD_FAULT", &format!("save:{}", saved() + 1))]);
+            assert_eq!(o.status.code(), Some(86), "{}", String::from_utf8_lossy(&o.stderr));
+            assert!(partial(), "stopped mid-save, the save is left partial");
+            (killed, mid_save) = (killed + 1, mid_save + 1);
+            continue;
+        }
+        let wait = startup.mul_f64(0.8) + per_step.mul_f64(1.2 * moments.next());
+        let mut child = spawn("killed");
+        let started = Instant::now();
+        loop {
+            if let Some(status) = child.try_wait().unwrap() {
+                assert!(status.success(), "an unkilled run failed: {:?}", child.wait_with_output().unwrap());
+                finished = true;
+                break;
+            }
+            if started.elapsed() >= wait {
+                child.kill().unwrap(); // SIGKILL
+                child.wait().unwrap();
+                killed += 1;
+                mid_save += usize::from(partial());
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(2));
+        }
+    }
+    eprintln!("killed {killed} times ({mid_save} with a save under way), at step {} when the kills ended", saved());
+    assert!(killed == 20 || (finished && killed >= 12), "only {killed} kills landed before the run finished");
+    ok(&job("killed"));
+    let gap = tensors_difference(&adapter("killed"), &adapter("straight"));
+    assert!(gap == 0.0, "after {killed} kills the adapter differs from the uninterrupted run's by {gap:.2e}");
+    assert_eq!(losses(&runs.join("killed")), reference, "each step logged once, with the uninterrupted run's loss");
+
+    // A damaged checkpoint: one flipped bit in the newest is named, the previous one is used, and the
+    // run still ends as the uninterrupted one.
+    let latest = latest_checkpoint(&runs.join("killed"));
+    assert!(latest.ends_with("step-00000012"), "{}", latest.display());
+    let f = latest.join("optimizer.safetensors");
+    let mut bytes = std::fs::read(&f).unwrap();
+    let at = bytes.len() - 100;
+    bytes[at] ^= 0x04;
+    std::fs::write(&f, &bytes).unwrap();
+    let _ = std::fs::remove_dir_all(runs.join("killed/final"));
+    let o = ok(&job("killed").iter().map(|s| if s == "-q" { "-v".to_string() } else { s.clone() }).collect::<Vec<_>>());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("step-00000012/optimizer.safetensors") && err.contains("damaged"), "{err}");
+    assert!(err.contains("resuming from") && err.contains("step-00000011"), "{err}");
+    assert!(tensors_difference(&adapter("killed"), &adapter("straight")) == 0.0);
+    assert_eq!(losses(&runs.join("killed")), reference);
+    let kept: Vec<String> = std::fs::read_dir(runs.join("killed/checkpoints")).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+    assert!(kept.len() == 3 && kept.contains(&"latest".to_string()), "run.keep_last_n = 2 keeps two: {kept:?}");
+
+    // SIGTERM (preemption): saves at the end of the step, exits 75, and the same command resumes.
+    let args = job("term");
+    let mut child = ogd_tests::ogd(&args.iter().map(|s| s.as_str()).collect::<Vec<_>>()).current_dir(repo()).stderr(std::process::Stdio::piped()).spawn().unwrap();
+    let t = Instant::now();
+    while !runs.join("term/checkpoints/latest").exists() {
+        assert!(t.elapsed() < Duration::from_secs(120) && child.try_wait().unwrap().is_none(), "no checkpoint came");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+    let o = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(75), "{err}");
+    let stopped = json(&latest_checkpoint(&runs.join("term")).join("state.json"))["step"].as_u64().unwrap();
+    assert!(err.contains(&format!("stopped by SIGTERM at step {stopped}")) && stopped < 12, "{err}");
+    ok(&job("term"));
+    assert!(tensors_difference(&adapter("term"), &adapter("straight")) == 0.0);
+
+    // Elastic: killed after step 5 (saved) on 2 ranks, resumed on 1; and the other way round. The
+    // next step's loss is the uninterrupted run's (within 1e-5: 2 ranks sum gradients in another order).
+    let step6 = reference[5].1;
+    let fault = |np: usize, name: &str| {
+        if np == 1 {
+            let o = run(&job(name), &[("OGD_FAULT", "steps:5")]);
+            assert_eq!(o.status.code(), Some(86), "{}", String::from_utf8_lossy(&o.stderr));
+        } else {
+            let o = std::process::Command::new("timeout")
+                .args(["600", "mpirun", "--oversubscribe", "-np", "2", "-x", "OGD_FAULT=steps:5"])
+                .env("OMPI_ALLOW_RUN_AS_ROOT", "1")
+                .env("OMPI_ALLOW_RUN_AS_ROOT_CONFIRM", "1")
+                .arg(ogd_tests::ogd_bin())
+                .args(job(name))
+                .current_dir(repo())
+                .output()
+                .unwrap();
+            assert!(!o.status.success(), "the fault point stops the 2-rank run");
+        }
+        assert_eq!(json(&latest_checkpoint(&runs.join(name)).join("state.json"))["step"], 5);
+    };
+    fault(2, "two-to-one");
+    ok(&job("two-to-one"));
+    fault(1, "one-to-two");
+    let o = mpirun(2, &job("one-to-two"));
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    for name in ["two-to-one", "one-to-two"] {
+        let l = losses(&runs.join(name));
+        let next = l.iter().find(|s| s.0 == 6).unwrap().1;
+        let rel = (next - step6).abs() / step6.abs();
+        assert!(rel < 1e-5, "{name}: step 6 loss {next} vs {step6} uninterrupted ({rel:.2e})");
+        eprintln!("{name}: next-step loss within {rel:.1e} of the uninterrupted run's");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
