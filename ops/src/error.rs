@@ -18,6 +18,9 @@ pub enum OpsError {
     UnknownKernel(&'static str),
     #[error("tensor `{name}`: expected {expected}, found {found}")]
     Tensor { name: &'static str, expected: String, found: String },
+    /// Buffers that do not fit together (lengths, dtypes, devices).
+    #[error("{0}")]
+    Shape(String),
     #[error(transparent)]
     Torch(#[from] tch::TchError),
 }

@@ -9,9 +9,11 @@
 //! - [`rfs`]: the Rater Feedback Score exactly as the official metric computes it, and ADE;
 //! - [`worst_axis`]: the paper's worst-axis waypoint loss;
 //! - [`distill`]: the student's distillation loss (CE + top-k KL + embedding L2) in token chunks;
+//! - [`adamw`]: AdamW on flat f32 buffers, as tch ops (any device) and one threaded pass on the host;
 //! - [`rng`]: counter-based random numbers (a pure function of a key: no global generator, replayable);
 //! - [`memory`]: GPU memory as PyTorch's allocator counts it (benchmarks, metrics).
 
+pub mod adamw;
 pub mod cuda;
 pub mod distill;
 mod error;

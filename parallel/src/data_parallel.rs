@@ -1,7 +1,9 @@
 //! Data parallelism over the ranks of a run (ZeRO stage 0): every rank holds the model, takes its
 //! share of each global batch, and the flat gradient buffer is summed over ranks before the
-//! (identical) optimizer step. The transport follows the device: MPI for CPU tensors (cargo feature
-//! `mpi`), NCCL for CUDA tensors (its id broadcast over MPI). One rank needs neither.
+//! (identical) optimizer step. The transport follows the launcher and the device: host collectives go
+//! over MPI under mpirun (cargo feature `mpi`) or over the TCP group of `ogd launch` / torchrun-style
+//! variables (MASTER_ADDR, MASTER_PORT); CUDA tensors over NCCL, its id sent over the host transport.
+//! One rank needs none.
 
 use tch::{Device, Tensor};
 
@@ -13,6 +15,8 @@ pub enum Transport {
     /// NCCL alone, with no MPI beside it: CUDA tensors only (CPU collectives of one rank are no-ops).
     /// What a one-rank GPU check uses; later the built-in launcher's TCP rendezvous.
     NcclOnly(crate::nccl::NcclGroup),
+    /// `ogd launch` / torchrun-style ranks: TCP for host collectives, NCCL (when on GPUs) for CUDA ones.
+    Tcp { tcp: crate::tcp::TcpGroup, nccl: Option<crate::nccl::NcclGroup> },
     #[cfg(feature = "mpi")]
     Mpi(crate::mpi::MpiGroup),
     #[cfg(feature = "mpi")]
@@ -30,12 +34,36 @@ pub struct DataParallel {
 impl DataParallel {
     /// The group for `world` computing on `device` (`Device::Cuda(_)` is replaced by the local
     /// rank's GPU).
-    pub fn new(world: &World, device: Device) -> Result<DataParallel> {
+    /// A collective that waits longer than `timeout` for a rank fails naming it (TCP transport; under
+    /// mpirun, mpirun ends the job when a rank dies).
+    pub fn new(world: &World, device: Device, timeout: std::time::Duration) -> Result<DataParallel> {
         let device = if device.is_cuda() { Device::Cuda(world.local_rank) } else { device };
         if world.world_size == 1 {
             return Ok(DataParallel { rank: 0, world_size: 1, device, transport: Transport::Single });
         }
+        if world.launcher == crate::Launcher::Torchrun {
+            return Self::connect_tcp(world, device, timeout);
+        }
         Self::connect(world, device)
+    }
+
+    /// The TCP group at MASTER_ADDR:MASTER_PORT, and NCCL over it for CUDA.
+    fn connect_tcp(world: &World, device: Device, timeout: std::time::Duration) -> Result<DataParallel> {
+        let addr = std::env::var("MASTER_ADDR").map_err(|_| ParallelError::Peer(format!("{} ranks from RANK/WORLD_SIZE, but MASTER_ADDR is not set (`ogd launch` sets it)", world.world_size)))?;
+        let port = std::env::var("MASTER_PORT").ok().and_then(|p| p.parse::<u16>().ok()).ok_or_else(|| ParallelError::BadEnv {
+            var: "MASTER_PORT",
+            value: std::env::var("MASTER_PORT").unwrap_or_default(),
+            expected: "a TCP port number",
+        })?;
+        let tcp = crate::tcp::TcpGroup::connect(world.rank, world.world_size, &addr, port, timeout)?;
+        let nccl = if device.is_cuda() {
+            let mut id = if world.rank == 0 { crate::nccl::unique_id()? } else { [0u8; 128] };
+            tcp.broadcast_bytes(&mut id)?;
+            Some(crate::nccl::NcclGroup::new(world.local_rank, world.rank, world.world_size, id)?)
+        } else {
+            None
+        };
+        Ok(DataParallel { rank: world.rank, world_size: world.world_size, device, transport: Transport::Tcp { tcp, nccl } })
     }
 
     /// One rank whose collectives on CUDA tensors really go through a one-rank NCCL communicator on
@@ -85,6 +113,8 @@ impl DataParallel {
             }
             Transport::NcclOnly(_) if t.device() == Device::Cpu => self.nccl_only_cpu("all-reduce"),
             Transport::NcclOnly(nccl) => nccl.all_reduce_sum(t),
+            Transport::Tcp { nccl: Some(nccl), .. } if t.device() != Device::Cpu => nccl.all_reduce_sum(t),
+            Transport::Tcp { tcp, .. } => Self::host_sum(t, |buf| tcp.all_reduce_sum_f32(buf)),
             #[cfg(feature = "mpi")]
             Transport::Mpi(m) => Self::mpi_sum(m, t),
             // Host buffers (optimizer offload) go over MPI even when the model is on GPUs.
@@ -97,13 +127,21 @@ impl DataParallel {
 
     #[cfg(feature = "mpi")]
     fn mpi_sum(m: &crate::mpi::MpiGroup, t: &mut Tensor) -> Result<()> {
+        Self::host_sum(t, |buf| {
+            m.all_reduce_sum_f32(buf);
+            Ok(())
+        })
+    }
+
+    /// Sum a contiguous f32 CPU tensor through a host-buffer all-reduce.
+    fn host_sum(t: &mut Tensor, reduce: impl FnOnce(&mut [f32]) -> Result<()>) -> Result<()> {
         if t.device() != Device::Cpu || t.kind() != tch::Kind::Float || !t.is_contiguous() {
             return Err(ParallelError::Mpi(format!("CPU all-reduce needs a contiguous f32 CPU tensor, got {:?} {:?}", t.kind(), t.device())));
         }
         let n = t.numel();
         let mut buf = vec![0f32; n];
         t.f_copy_data(&mut buf, n)?;
-        m.all_reduce_sum_f32(&mut buf);
+        reduce(&mut buf)?;
         let summed = Tensor::f_from_slice(&buf)?.f_view(t.size().as_slice())?;
         t.f_copy_(&summed)?;
         Ok(())
@@ -118,6 +156,12 @@ impl DataParallel {
         let t = t.f_contiguous()?;
         match &self.transport {
             Transport::Single => Ok(t.f_view(shape.as_slice())?),
+            Transport::Tcp { nccl: Some(nccl), .. } if t.device() != Device::Cpu => Self::nccl_gather(nccl, &t, &shape, self.world_size),
+            Transport::Tcp { tcp, .. } => {
+                let mut send = vec![0u8; t.numel() * t.kind().elt_size_in_bytes()];
+                t.f_copy_data_u8(&mut send, t.numel())?;
+                Ok(Tensor::f_from_data_size(&tcp.all_gather_bytes(&send)?, &shape, t.kind())?)
+            }
             #[cfg(feature = "mpi")]
             Transport::Mpi(m) => Self::mpi_gather(m, &t, &shape),
             #[cfg(feature = "mpi")]
@@ -152,6 +196,7 @@ impl DataParallel {
     pub fn all_reduce_f64(&self, v: &[f64]) -> Result<Vec<f64>> {
         match &self.transport {
             Transport::Single => Ok(v.to_vec()),
+            Transport::Tcp { tcp, .. } => tcp.all_reduce_sum(v),
             Transport::NcclOnly(_) => {
                 self.nccl_only_cpu("all-reduce")?;
                 Ok(v.to_vec())

@@ -8,6 +8,9 @@ pub enum ParallelError {
     BadLayout { launcher: &'static str, rank: usize, world_size: usize },
     #[error("MPI: {0}")]
     Mpi(String),
+    /// The TCP group of `ogd launch` / torchrun-style ranks: who failed, and how.
+    #[error("ranks: {0}")]
+    Peer(String),
     #[error("ZeRO-3: {0}")]
     Partition(String),
     #[error("NCCL {what}: {message}")]

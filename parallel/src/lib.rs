@@ -3,7 +3,8 @@
 //! [`launch`] reads the rank layout from the launcher (mpirun, Slurm, torchrun, or none: one rank);
 //! [`data_parallel`] sums gradients over ranks (MPI for CPU tensors, NCCL for CUDA ones);
 //! [`mpi`] (cargo feature `mpi`) is the CPU transport for rank discovery, the NCCL id broadcast and CPU
-//! collectives; [`nccl`] all-reduces tch CUDA tensors through cudarc. [`offload`] is a layer store for
+//! collectives under mpirun; [`tcp`] is the same for `ogd launch` and torchrun-style variables, with
+//! no MPI runtime (the GPU machines); [`nccl`] all-reduces tch CUDA tensors through cudarc. [`offload`] is a layer store for
 //! the model's layer loop (`ogd_models::layer_loop`) that keeps weights in host memory; [`zero3`] is
 //! the one that partitions them over the ranks and gathers each layer for its turn.
 
@@ -13,6 +14,7 @@ pub mod launch;
 pub mod mpi;
 pub mod nccl;
 pub mod offload;
+pub mod tcp;
 pub mod zero3;
 mod error;
 

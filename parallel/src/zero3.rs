@@ -135,7 +135,7 @@ mod tests {
         let mut m = tiny();
         let (logits, grads) = step(&mut m, &mut Resident);
         let total = ogd_models::layer_loop::weight_bytes(&m);
-        let dp = Rc::new(DataParallel::new(&crate::World::single(), Device::Cpu).unwrap());
+        let dp = Rc::new(DataParallel::new(&crate::World::single(), Device::Cpu, std::time::Duration::from_secs(1)).unwrap());
         let mut store = ShardedLayers::new(&m, dp, Device::Cpu).unwrap();
         // The whole of every layer (one rank), plus at most the alignment padding of each weight.
         let weights = (0..m.num_layers()).map(|i| m.layer_weights(i).len()).sum::<usize>() as u64;

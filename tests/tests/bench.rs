@@ -91,3 +91,16 @@ fn step_benchmarks_and_their_references_agree_on_the_problem() {
     assert!(ours["latency_ms"].as_f64().unwrap() > 0.0 && theirs["latency_ms"].as_f64().unwrap() > 0.0);
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `ogd bench adamw` at a small size: its three implementations agree (the bench itself fails past
+/// 1e-6) and the report says how fast each was.
+#[test]
+fn adamw_bench_runs_and_agrees_with_torch() {
+    let out = std::env::temp_dir().join(format!("ogd-bench-adamw-{}.json", std::process::id()));
+    let text = ok(&mut ogd_tests::ogd(&["bench", "adamw", "--numel", "200003", "--steps", "3", "--json", out.to_str().unwrap()]), "ogd bench adamw");
+    assert!(text.contains("ogd host AdamW"), "{text}");
+    let r = report(&out);
+    assert_eq!(r["numel"], 200003);
+    assert!(r["max_rel_diff_vs_torch"].as_f64().unwrap() < 1e-6 && r["ogd_host_ms"].as_f64().unwrap() > 0.0, "{r}");
+    let _ = std::fs::remove_file(&out);
+}

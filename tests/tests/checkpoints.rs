@@ -8,7 +8,7 @@ mod common;
 use std::path::Path;
 use std::time::{Duration, Instant};
 
-use common::{json, latest_checkpoint, metrics, mpirun, ok, repo, run, tensors_difference};
+use common::{json, latest_checkpoint, loss_gap, metrics, mpirun, ok, repo, run, tensors_difference};
 
 /// SplitMix64: the kill moments, from a seed the test prints (OGD_KILL_SEED overrides it).
 struct Moments(u64);
@@ -192,5 +192,43 @@ fn killed_damaged_stopped_and_resharded_runs_end_as_uninterrupted_ones() {
         assert!(rel < 1e-5, "{name}: step 6 loss {next} vs {step6} uninterrupted ({rel:.2e})");
         eprintln!("{name}: next-step loss within {rel:.1e} of the uninterrupted run's");
     }
+
+    // `ogd launch` (no MPI: TCP rendezvous, as on the GPU machines): 2 ranks give the 1-rank run's
+    // loss at every step, also with ZeRO-3; SIGTERM to the launcher reaches both ranks, which save and
+    // stop; the same command resumes; a rank that dies takes the other down, named.
+    let launch = |name: &str, extra: &[&str]| -> Vec<String> {
+        let mut v: Vec<String> = vec!["-q".into(), "launch".into(), "--nproc".into(), "2".into(), "--".into()];
+        v.extend(job(name).into_iter().skip(1));
+        for e in extra {
+            v.push("--set".into());
+            v.push(e.to_string());
+        }
+        v
+    };
+    for (name, extra) in [("launched", vec![]), ("launched-zero3", vec!["parallel.zero_optimization.stage=3"])] {
+        ok(&launch(name, &extra));
+        let gap = loss_gap(&runs.join(name), &runs.join("straight"));
+        assert!(gap < 1e-5, "{name}: 2 ranks through ogd launch vs 1: losses {gap:.2e} apart");
+        assert_eq!(json(&runs.join(name).join("summary.json"))["ranks"], 2);
+        eprintln!("{name}: losses within {gap:.1e} of the 1-rank run's");
+    }
+    let args = launch("launch-term", &[]);
+    let mut child = ogd_tests::ogd(&args.iter().map(|s| s.as_str()).collect::<Vec<_>>()).current_dir(repo()).stderr(std::process::Stdio::piped()).spawn().unwrap();
+    let t = Instant::now();
+    while !runs.join("launch-term/checkpoints/latest").exists() {
+        assert!(t.elapsed() < Duration::from_secs(120) && child.try_wait().unwrap().is_none(), "no checkpoint came");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+    let o = child.wait_with_output().unwrap();
+    assert_eq!(o.status.code(), Some(75), "{}", String::from_utf8_lossy(&o.stderr));
+    ok(&launch("launch-term", &[]));
+    assert!(loss_gap(&runs.join("launch-term"), &runs.join("straight")) < 1e-5);
+    let t = Instant::now();
+    let o = run(&launch("launch-dead", &[]), &[("OGD_FAULT", "steps:3"), ("OGD_FAULT_RANK", "1")]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(86), "the failed rank's status: {err}");
+    assert!(err.contains("rank 1 exited with status 86") && err.contains("rank 1 closed its connection"), "{err}");
+    assert!(t.elapsed() < Duration::from_secs(60), "the surviving rank took {:?} to stop", t.elapsed());
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -1,5 +1,6 @@
 //! `ogd bench ...`: GPU benchmarks, each beside its reference in the same process and on the same card.
 
+mod adamw;
 mod decoder;
 mod distill;
 mod model;
@@ -27,6 +28,9 @@ pub enum BenchCommand {
     /// The RealNum decoder at InternVL3-1B's shape: latency at batch 1, then the train-decoder step
     /// (beside scripts/reference/bench_decoder_hf.py).
     Decoder(decoder::DecoderBenchArgs),
+    /// The optimizer-offload step on the host: ogd's one-pass threaded AdamW beside libtorch's AdamW
+    /// and the tch composite (CPU; elements/s and the distance from torch's parameters).
+    Adamw(adamw::AdamWBenchArgs),
     /// Decode + 5-camera preprocessing throughput on one CPU core (frames/s), by stage.
     Data(DataBenchArgs),
 }
@@ -88,6 +92,7 @@ pub fn run(cmd: &BenchCommand) -> anyhow::Result<()> {
         BenchCommand::Model(a) => model::run(a),
         BenchCommand::Distill(a) => distill::run(a),
         BenchCommand::Decoder(a) => decoder::run(a),
+        BenchCommand::Adamw(a) => adamw::run(a),
     }
 }
 

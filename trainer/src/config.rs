@@ -324,6 +324,9 @@ pub struct ParallelConfig {
     pub gradient_accumulation_steps: Option<u32>,
     pub zero_optimization: ZeroConfig,
     pub bf16: Bf16Config,
+    /// Seconds a rank waits for another in a collective (and for all to connect) before it fails,
+    /// naming that rank (`ogd launch` / torchrun-style ranks; under mpirun, mpirun ends the job).
+    pub timeout_s: u64,
 }
 
 impl Default for ParallelConfig {
@@ -334,7 +337,14 @@ impl Default for ParallelConfig {
             gradient_accumulation_steps: None,
             zero_optimization: ZeroConfig::default(),
             bf16: Bf16Config::default(),
+            timeout_s: 600,
         }
+    }
+}
+
+impl ParallelConfig {
+    pub fn timeout(&self) -> std::time::Duration {
+        std::time::Duration::from_secs(self.timeout_s.max(1))
     }
 }
 

@@ -6,6 +6,7 @@ mod data_cmd;
 mod doctor;
 mod export;
 mod forward;
+mod launch_cmd;
 mod logging;
 mod model_cmd;
 mod plot;
@@ -35,6 +36,9 @@ struct Cli {
 enum Command {
     /// Check what a run depends on: libtorch, CUDA, NVRTC, cuBLAS, NCCL, MPI, cores and memory.
     Doctor(doctor::DoctorArgs),
+    /// Start N local ranks of an ogd command without MPI (TCP rendezvous, as torchrun): `ogd launch
+    /// --nproc 2 -- distill --config JOB.toml`.
+    Launch(launch_cmd::LaunchArgs),
     /// Waymo E2E data: synthetic shards, inspection.
     #[command(subcommand)]
     Data(data_cmd::DataCommand),
@@ -200,6 +204,7 @@ fn run(cli: Cli, run_log: &logging::RunLog) -> anyhow::Result<ExitCode> {
         Command::Model(cmd) => model_cmd::run(&cmd).map(|()| ExitCode::SUCCESS),
         Command::Forward(args) => forward::run(&args).map(|()| ExitCode::SUCCESS),
         Command::Export(args) => export::run(&args).map(|()| ExitCode::SUCCESS),
+        Command::Launch(args) => launch_cmd::run(&args).map(ExitCode::from),
         Command::Score(args) => score::run(&args).map(|()| ExitCode::SUCCESS),
         Command::Bench(cmd) => bench::run(&cmd).map(|()| ExitCode::SUCCESS),
         Command::Config(args) => {

@@ -141,7 +141,7 @@ pub fn run(a: &DecoderBenchArgs) -> anyhow::Result<()> {
         let l = stage.loss(&sample, 1.0, true)?[0];
         opt.accumulate();
         opt.clip();
-        opt.step(1e-5);
+        opt.step(1e-5)?;
         Ok(l)
     };
     let report = super::StepReport {

@@ -157,7 +157,7 @@ pub fn run(a: &DistillBenchArgs) -> anyhow::Result<()> {
             opt.accumulate();
         }
         opt.clip();
-        opt.step(5e-5);
+        opt.step(5e-5)?;
         Ok(loss)
     };
     let report = super::StepReport {

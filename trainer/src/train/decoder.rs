@@ -279,7 +279,7 @@ fn trainable(s: DecoderSample) -> ogd_data::Result<DecoderSample> {
 /// `ogd train-decoder`.
 pub fn train_decoder(job: &DecoderJob, log: &RunLog, restart: bool) -> anyhow::Result<PathBuf> {
     let world = ogd_parallel::World::from_env()?;
-    let dp = std::rc::Rc::new(DataParallel::new(&world, student::device_of(job.run.device)?)?);
+    let dp = std::rc::Rc::new(DataParallel::new(&world, student::device_of(job.run.device)?, job.parallel.timeout())?);
     let device = dp.device;
     let kind = if device.is_cuda() && job.parallel.bf16.enabled { Kind::BFloat16 } else { Kind::Float };
     let threads = pin_threads(&job.run, world.local_world_size);

@@ -78,11 +78,20 @@ pub fn epoch_order(n: usize, seed: u64, epoch: u64) -> Vec<usize> {
 }
 
 /// Test hook: `OGD_FAULT=<point>:<n>` ends the process abruptly (no destructors, like a kill) once
-/// `point` has been reached `n` times, so the tests can check what a killed run leaves and resumes.
+/// `point` has been reached `n` times, so the tests can check what a killed run leaves and resumes;
+/// with `OGD_FAULT_RANK=r`, only on rank r (RANK, as `ogd launch` sets it).
 pub fn fault_point(point: &str, count: u64) {
     // Read once: this is called every step.
     static SPEC: std::sync::OnceLock<Option<String>> = std::sync::OnceLock::new();
-    if let Some(spec) = SPEC.get_or_init(|| std::env::var("OGD_FAULT").ok()) {
+    let spec = SPEC.get_or_init(|| {
+        let only = std::env::var("OGD_FAULT_RANK").ok();
+        let here = std::env::var("RANK").ok().or_else(|| std::env::var("OMPI_COMM_WORLD_RANK").ok());
+        if only.is_some() && only != here {
+            return None;
+        }
+        std::env::var("OGD_FAULT").ok()
+    });
+    if let Some(spec) = spec {
         if spec.split_once(':').is_some_and(|(p, n)| p == point && n.parse() == Ok(count)) {
             eprintln!("OGD_FAULT: stopping at {point} {count}");
             std::process::exit(86);
@@ -209,6 +218,7 @@ const RESUMABLE_CHANGES: &[&str] = &[
     "run.keep_last_n",
     "run.keep_every_n_steps",
     "run.save_every_minutes",
+    "parallel.timeout_s",
     "distill.eval_every",
     "distill.save_every",
     "distill.generate_eval",
@@ -380,7 +390,7 @@ fn parts_json(stage: &impl Stage, prefix: &str, values: &[f64], into: &mut serde
 pub fn train(job: &DistillJob, log: &RunLog, restart: bool) -> anyhow::Result<PathBuf> {
     check_zero(job)?;
     let world = ogd_parallel::World::from_env()?;
-    let dp = std::rc::Rc::new(DataParallel::new(&world, student::device_of(job.run.device)?)?);
+    let dp = std::rc::Rc::new(DataParallel::new(&world, student::device_of(job.run.device)?, job.parallel.timeout())?);
     let device = dp.device;
     let kind = student::kind_of(job, device);
     let threads = pin_threads(&job.run, world.local_world_size);
@@ -542,7 +552,7 @@ pub fn run_stage<S: Stage>(mut stage: S, plan: RunPlan<S>, run_dir: &Path, resta
             parts.truncate(n_parts);
             let grad_norm = opt.clip();
             let lr = lr_at(&job.optimizer, &job.schedule, state.step, total);
-            opt.step(lr);
+            opt.step(lr)?;
             state.step += 1;
             state.cursor += take;
             let dt = t0.elapsed().as_secs_f64();

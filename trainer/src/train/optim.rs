@@ -76,22 +76,18 @@ impl FlatAdamW {
     }
 
     /// One AdamW step at `lr` (decoupled weight decay), then write the model's parameters and zero
-    /// the accumulator.
-    pub fn step(&mut self, lr: f64) {
+    /// the accumulator. Buffers on the host (optimizer offload) take the one-pass threaded host
+    /// kernel; on the GPU, the tch composite (`ogd_ops::adamw`: the same formula).
+    pub fn step(&mut self, lr: f64) -> anyhow::Result<()> {
         self.steps += 1;
-        let [b1, b2] = self.cfg.betas;
-        let t = self.steps as i32;
-        let (bc1, bc2) = (1.0 - b1.powi(t), 1.0 - b2.powi(t));
+        let [beta1, beta2] = self.cfg.betas;
+        let h = ogd_ops::adamw::AdamW { lr, beta1, beta2, eps: self.cfg.eps, weight_decay: self.cfg.weight_decay, step: self.steps as i32 };
+        if self.master.device() == Device::Cpu {
+            ogd_ops::adamw::step_host_tensors(&mut self.master, &mut self.m, &mut self.v, &self.grad, &h, tch::get_num_threads().max(1) as usize)?;
+        } else {
+            ogd_ops::adamw::step_composite(&mut self.master, &mut self.m, &mut self.v, &self.grad, &h)?;
+        }
         tch::no_grad(|| {
-            let _ = self.m.lerp_(&self.grad, 1.0 - b1);
-            let _ = self.v.g_mul_scalar_(b2);
-            let _ = self.v.g_add_(&(self.grad.square() * (1.0 - b2)));
-            if self.cfg.weight_decay > 0.0 {
-                let _ = self.master.g_mul_scalar_(1.0 - lr * self.cfg.weight_decay);
-            }
-            let denom = (&self.v / bc2).sqrt() + self.cfg.eps;
-            let update = (&self.m / &denom) * (lr / bc1);
-            let _ = self.master.g_sub_(&update);
             let _ = self.grad.zero_();
             for (p, off) in &mut self.params {
                 let n = p.numel() as i64;
@@ -99,6 +95,7 @@ impl FlatAdamW {
                 p.copy_(&src);
             }
         });
+        Ok(())
     }
 
     /// Master weights and moments, for a resumable checkpoint.
@@ -158,7 +155,7 @@ mod tests {
             let loss = (&p * &p * Tensor::from_slice(&[1.0f32, 2.0, 3.0])).sum(Kind::Float);
             loss.backward();
             opt.accumulate();
-            opt.step(cfg.lr);
+            opt.step(cfg.lr).unwrap();
             for i in 0..3 {
                 let g = 2.0 * x[i] * (i + 1) as f64;
                 m[i] = 0.9 * m[i] + 0.1 * g;

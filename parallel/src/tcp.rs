@@ -1,0 +1,230 @@
+//! The ranks of `ogd launch` (or of any torchrun-style launcher: RANK, WORLD_SIZE, MASTER_ADDR,
+//! MASTER_PORT) where there is no MPI runtime, as on the GPU machines: a TCP star. Rank 0 listens on
+//! MASTER_ADDR:MASTER_PORT, every other rank connects and says who it is. Collectives go through rank
+//! 0 (gather, combine in rank order, send back): what travels on the host is small (a LoRA gradient of
+//! a few MB, a handful of loss numbers, the NCCL id), and the rank order makes every sum deterministic.
+//! A peer that dies closes its socket and one that hangs runs into the timeout; either way the error
+//! names the rank.
+
+use std::io::{Read, Write};
+use std::net::{TcpListener, TcpStream};
+use std::time::{Duration, Instant};
+
+use crate::{ParallelError, Result};
+
+const MAGIC: u32 = 0x6f67_6431; // "ogd1"
+
+pub struct TcpGroup {
+    rank: usize,
+    size: usize,
+    /// Rank 0: the stream of rank r at r - 1. Others: the one stream to rank 0.
+    streams: Vec<TcpStream>,
+    timeout: Duration,
+}
+
+fn peer_err(rank: usize, timeout: Duration) -> impl Fn(std::io::Error) -> ParallelError {
+    move |e| {
+        let what = match e.kind() {
+            std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut => {
+                format!("rank {rank} sent nothing for {} s: it hangs or is stuck before this collective (parallel.timeout_s)", timeout.as_secs())
+            }
+            std::io::ErrorKind::UnexpectedEof | std::io::ErrorKind::ConnectionReset | std::io::ErrorKind::BrokenPipe => {
+                format!("rank {rank} closed its connection: it exited or was killed (its own log says why)")
+            }
+            _ => format!("rank {rank}: {e}"),
+        };
+        ParallelError::Peer(what)
+    }
+}
+
+impl TcpGroup {
+    /// Join the group: rank 0 listens at `addr:port` and waits for the others; the others connect
+    /// (retrying while rank 0 starts up). Both give up after `timeout`, naming who is missing.
+    pub fn connect(rank: usize, size: usize, addr: &str, port: u16, timeout: Duration) -> Result<TcpGroup> {
+        let deadline = Instant::now() + timeout;
+        let mut streams = Vec::new();
+        if rank == 0 {
+            let listener = TcpListener::bind((addr, port)).map_err(|e| ParallelError::Peer(format!("rank 0 cannot listen on {addr}:{port} (MASTER_ADDR:MASTER_PORT): {e}")))?;
+            listener.set_nonblocking(true).map_err(|e| ParallelError::Peer(e.to_string()))?;
+            let mut by_rank: Vec<Option<TcpStream>> = (1..size).map(|_| None).collect();
+            while by_rank.iter().any(Option::is_none) {
+                match listener.accept() {
+                    Ok((s, _)) => {
+                        s.set_nonblocking(false).map_err(|e| ParallelError::Peer(e.to_string()))?;
+                        s.set_read_timeout(Some(timeout)).map_err(|e| ParallelError::Peer(e.to_string()))?;
+                        let mut hello = [0u8; 8];
+                        (&s).read_exact(&mut hello).map_err(|e| ParallelError::Peer(format!("a rank connecting to {addr}:{port}: {e}")))?;
+                        let (magic, r) = (u32::from_le_bytes(hello[..4].try_into().expect("4")), u32::from_le_bytes(hello[4..].try_into().expect("4")) as usize);
+                        if magic != MAGIC || r == 0 || r >= size || by_rank[r - 1].is_some() {
+                            return Err(ParallelError::Peer(format!("{addr}:{port}: a connection that is not a new ogd rank of {size} (rank {r}): is another run using MASTER_PORT?")));
+                        }
+                        let _ = s.set_nodelay(true);
+                        by_rank[r - 1] = Some(s);
+                    }
+                    Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
+                        if Instant::now() > deadline {
+                            let missing: Vec<String> = by_rank.iter().enumerate().filter(|(_, s)| s.is_none()).map(|(i, _)| (i + 1).to_string()).collect();
+                            return Err(ParallelError::Peer(format!("rank(s) {} did not connect to {addr}:{port} within {} s", missing.join(", "), timeout.as_secs())));
+                        }
+                        std::thread::sleep(Duration::from_millis(10));
+                    }
+                    Err(e) => return Err(ParallelError::Peer(format!("accepting ranks on {addr}:{port}: {e}"))),
+                }
+            }
+            streams = by_rank.into_iter().map(|s| s.expect("all connected")).collect();
+        } else {
+            let s = loop {
+                match TcpStream::connect((addr, port)) {
+                    Ok(s) => break s,
+                    Err(e) if Instant::now() > deadline => {
+                        return Err(ParallelError::Peer(format!("rank {rank} could not reach rank 0 at {addr}:{port} within {} s: {e}", timeout.as_secs())));
+                    }
+                    Err(_) => std::thread::sleep(Duration::from_millis(20)),
+                }
+            };
+            let _ = s.set_nodelay(true);
+            s.set_read_timeout(Some(timeout)).map_err(|e| ParallelError::Peer(e.to_string()))?;
+            let mut hello = MAGIC.to_le_bytes().to_vec();
+            hello.extend((rank as u32).to_le_bytes());
+            (&s).write_all(&hello).map_err(peer_err(0, timeout))?;
+            streams.push(s);
+        }
+        Ok(TcpGroup { rank, size, streams, timeout })
+    }
+
+    pub fn rank(&self) -> usize {
+        self.rank
+    }
+
+    pub fn size(&self) -> usize {
+        self.size
+    }
+
+    fn send(&self, i: usize, peer: usize, bytes: &[u8]) -> Result<()> {
+        let s = &self.streams[i];
+        let mut w = s;
+        w.write_all(&(bytes.len() as u64).to_le_bytes()).map_err(peer_err(peer, self.timeout))?;
+        w.write_all(bytes).map_err(peer_err(peer, self.timeout))?;
+        Ok(())
+    }
+
+    fn recv(&self, i: usize, peer: usize, len: usize) -> Result<Vec<u8>> {
+        let mut r = &self.streams[i];
+        let mut n = [0u8; 8];
+        r.read_exact(&mut n).map_err(peer_err(peer, self.timeout))?;
+        let n = u64::from_le_bytes(n) as usize;
+        if n != len {
+            return Err(ParallelError::Peer(format!("rank {peer} sent {n} bytes where {len} were expected: the ranks are in different collectives (they run different jobs?)")));
+        }
+        let mut buf = vec![0u8; n];
+        r.read_exact(&mut buf).map_err(peer_err(peer, self.timeout))?;
+        Ok(buf)
+    }
+
+    /// Every rank's `send` (one length everywhere), concatenated in rank order, on every rank.
+    pub fn all_gather_bytes(&self, send: &[u8]) -> Result<Vec<u8>> {
+        if self.rank == 0 {
+            let mut all = send.to_vec();
+            for r in 1..self.size {
+                all.extend(self.recv(r - 1, r, send.len())?);
+            }
+            for r in 1..self.size {
+                self.send(r - 1, r, &all)?;
+            }
+            Ok(all)
+        } else {
+            self.send(0, 0, send)?;
+            self.recv(0, 0, send.len() * self.size)
+        }
+    }
+
+    /// Rank 0's `buf` on every rank.
+    pub fn broadcast_bytes(&self, buf: &mut [u8]) -> Result<()> {
+        if self.rank == 0 {
+            for r in 1..self.size {
+                self.send(r - 1, r, buf)?;
+            }
+        } else {
+            buf.copy_from_slice(&self.recv(0, 0, buf.len())?);
+        }
+        Ok(())
+    }
+
+    /// In-place element-wise sum over the ranks, added in rank order (the same bits on every rank).
+    pub fn all_reduce_sum_f32(&self, buf: &mut [f32]) -> Result<()> {
+        let bytes: Vec<u8> = buf.iter().flat_map(|x| x.to_le_bytes()).collect();
+        let all = self.all_gather_bytes(&bytes)?;
+        let n = buf.len();
+        for (i, x) in buf.iter_mut().enumerate() {
+            let mut s = 0f32;
+            for r in 0..self.size {
+                let at = (r * n + i) * 4;
+                s += f32::from_le_bytes(all[at..at + 4].try_into().expect("4"));
+            }
+            *x = s;
+        }
+        Ok(())
+    }
+
+    /// Element-wise sum of `values` over the ranks, in rank order, on every rank.
+    pub fn all_reduce_sum(&self, values: &[f64]) -> Result<Vec<f64>> {
+        let bytes: Vec<u8> = values.iter().flat_map(|x| x.to_le_bytes()).collect();
+        let all = self.all_gather_bytes(&bytes)?;
+        let n = values.len();
+        Ok((0..n)
+            .map(|i| (0..self.size).map(|r| f64::from_le_bytes(all[(r * n + i) * 8..(r * n + i + 1) * 8].try_into().expect("8"))).sum())
+            .collect())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn free_port() -> u16 {
+        TcpListener::bind(("127.0.0.1", 0)).unwrap().local_addr().unwrap().port()
+    }
+
+    /// Three ranks in threads: sums, gathers and the broadcast agree on every rank; a rank that leaves
+    /// is named by the others.
+    #[test]
+    fn three_ranks_reduce_gather_broadcast_and_name_a_dead_one() {
+        let port = free_port();
+        let t = Duration::from_secs(20);
+        let handles: Vec<_> = (0..3)
+            .map(|rank| {
+                std::thread::spawn(move || {
+                    let g = TcpGroup::connect(rank, 3, "127.0.0.1", port, t).unwrap();
+                    let mut buf = vec![rank as f32 + 0.5, 1.0, -(rank as f32)];
+                    g.all_reduce_sum_f32(&mut buf).unwrap();
+                    let sums = g.all_reduce_sum(&[rank as f64, 2.0]).unwrap();
+                    let gathered = g.all_gather_bytes(&[rank as u8; 2]).unwrap();
+                    let mut id = if rank == 0 { [7u8; 16] } else { [0u8; 16] };
+                    g.broadcast_bytes(&mut id).unwrap();
+                    // Rank 2 leaves; rank 0 and 1 find out at the next collective.
+                    let next = if rank == 2 { None } else { Some(g.all_reduce_sum(&[1.0]).map_err(|e| e.to_string())) };
+                    (buf, sums, gathered, id, next)
+                })
+            })
+            .collect();
+        let results: Vec<_> = handles.into_iter().map(|h| h.join().unwrap()).collect();
+        for (rank, (buf, sums, gathered, id, next)) in results.into_iter().enumerate() {
+            assert_eq!(buf, vec![0.5 + 1.5 + 2.5, 3.0, -3.0]);
+            assert_eq!(sums, vec![3.0, 6.0]);
+            assert_eq!(gathered, vec![0, 0, 1, 1, 2, 2]);
+            assert_eq!(id, [7u8; 16]);
+            if let Some(next) = next {
+                let e = next.unwrap_err();
+                let named = if rank == 0 { "rank 2 closed its connection" } else { "rank 0 closed its connection" };
+                assert!(e.contains(named) || e.contains("rank 2"), "rank {rank}: {e}");
+            }
+        }
+    }
+
+    #[test]
+    fn a_missing_rank_is_named_after_the_timeout() {
+        let port = free_port();
+        let e = TcpGroup::connect(0, 2, "127.0.0.1", port, Duration::from_millis(300)).err().unwrap().to_string();
+        assert!(e.contains("rank(s) 1 did not connect"), "{e}");
+    }
+}

@@ -1,0 +1,121 @@
+//! `ogd launch --nproc N -- <ogd args>`: N local ranks with no MPI (the GPU machines have no MPI
+//! runtime), as torchrun starts them: RANK, WORLD_SIZE, LOCAL_RANK, LOCAL_WORLD_SIZE, MASTER_ADDR and
+//! MASTER_PORT in each rank's environment; the ranks meet over TCP there (`ogd_parallel::tcp`; NCCL's id
+//! goes the same way). SIGTERM, SIGINT and SIGUSR1 are passed on to every rank. A rank that fails
+//! takes the others down: they get SIGTERM (they save and stop at the end of their step; see the step
+//! loop), then SIGKILL after a grace period; launch exits with the failed rank's status.
+
+use std::process::{Child, Command};
+use std::sync::atomic::{AtomicI32, Ordering};
+use std::time::{Duration, Instant};
+
+use anyhow::{ensure, Context};
+
+#[derive(clap::Args, Debug)]
+pub struct LaunchArgs {
+    /// Ranks to start on this machine.
+    #[arg(long)]
+    pub nproc: usize,
+    /// Where rank 0 listens [default: a free port].
+    #[arg(long)]
+    pub master_port: Option<u16>,
+    /// Seconds the others get to stop after one rank failed, before SIGKILL.
+    #[arg(long, default_value_t = 30)]
+    pub grace_s: u64,
+    /// The ogd command every rank runs, after `--` (e.g. `-- distill --config JOB.toml`).
+    #[arg(last = true, required = true)]
+    pub command: Vec<String>,
+}
+
+static PENDING: AtomicI32 = AtomicI32::new(0);
+
+extern "C" fn on_signal(sig: libc::c_int) {
+    PENDING.store(sig, Ordering::SeqCst);
+}
+
+fn signal_all(children: &[(usize, Child)], sig: i32) {
+    for (_, c) in children {
+        // SAFETY: kill(2) on our own children's pids.
+        unsafe { libc::kill(c.id() as i32, sig) };
+    }
+}
+
+/// An exit status as the shell shows it: the code, or 128 + the signal.
+fn code_of(s: std::process::ExitStatus) -> i32 {
+    use std::os::unix::process::ExitStatusExt;
+    s.code().unwrap_or_else(|| 128 + s.signal().unwrap_or(0))
+}
+
+pub fn run(a: &LaunchArgs) -> anyhow::Result<u8> {
+    ensure!(a.nproc >= 1, "--nproc must be at least 1");
+    ensure!(a.command.first().is_some_and(|c| c != "launch"), "`ogd launch -- launch ...`: the command for the ranks cannot be launch itself");
+    let port = match a.master_port {
+        Some(p) => p,
+        None => std::net::TcpListener::bind(("127.0.0.1", 0)).and_then(|l| l.local_addr()).context("finding a free port for MASTER_PORT")?.port(),
+    };
+    let exe = std::env::current_exe().context("finding the ogd binary")?;
+    // SAFETY: the handler only stores into an atomic.
+    unsafe {
+        for sig in [libc::SIGTERM, libc::SIGINT, libc::SIGUSR1] {
+            libc::signal(sig, on_signal as *const () as libc::sighandler_t);
+        }
+    }
+    let mut children = Vec::with_capacity(a.nproc);
+    for rank in 0..a.nproc {
+        let child = Command::new(&exe)
+            .args(&a.command)
+            .env("RANK", rank.to_string())
+            .env("WORLD_SIZE", a.nproc.to_string())
+            .env("LOCAL_RANK", rank.to_string())
+            .env("LOCAL_WORLD_SIZE", a.nproc.to_string())
+            .env("MASTER_ADDR", "127.0.0.1")
+            .env("MASTER_PORT", port.to_string())
+            .spawn()
+            .with_context(|| format!("starting rank {rank}: {} {}", exe.display(), a.command.join(" ")))?;
+        children.push((rank, child));
+    }
+    tracing::info!(ranks = a.nproc, port, "launched: ogd {}", a.command.join(" "));
+
+    let mut failed: Option<(usize, i32)> = None;
+    let mut stopped_at: Option<Instant> = None;
+    let mut last_code = 0;
+    while !children.is_empty() {
+        let sig = PENDING.swap(0, Ordering::SeqCst);
+        if sig != 0 {
+            tracing::warn!(signal = sig, "passing the signal on to {} rank(s)", children.len());
+            signal_all(&children, sig);
+        }
+        let mut i = 0;
+        while i < children.len() {
+            if let Some(status) = children[i].1.try_wait()? {
+                let (rank, _) = children.remove(i);
+                let code = code_of(status);
+                last_code = last_code.max(code);
+                // 75: stopped on a signal after saving (the step loop's `Stopped`), not a failure.
+                if code != 0 && code != i32::from(crate::train::Stopped::EXIT_CODE) && failed.is_none() {
+                    failed = Some((rank, code));
+                    if !children.is_empty() {
+                        eprintln!("ogd launch: rank {rank} exited with status {code}; stopping the other {} rank(s)", children.len());
+                        signal_all(&children, libc::SIGTERM);
+                        stopped_at = Some(Instant::now());
+                    }
+                }
+            } else {
+                i += 1;
+            }
+        }
+        if stopped_at.is_some_and(|t| t.elapsed() > Duration::from_secs(a.grace_s)) {
+            eprintln!("ogd launch: {} rank(s) still running {} s after the failure; killing them", children.len(), a.grace_s);
+            signal_all(&children, libc::SIGKILL);
+            stopped_at = None;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    Ok(match failed {
+        Some((rank, code)) => {
+            eprintln!("ogd launch: failed (rank {rank}, status {code})");
+            code.clamp(1, 255) as u8
+        }
+        None => last_code.clamp(0, 255) as u8,
+    })
+}
