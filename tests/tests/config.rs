@@ -63,3 +63,32 @@ fn the_decoder_job_reads_with_its_own_sections() {
     let out = ogd(&["config", "--stage", "decoder", "--set", "distill.chunk_tokens=64"]).output().unwrap();
     assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("distill"), "{}", String::from_utf8_lossy(&out.stderr));
 }
+
+/// Every job file in jobs/ reads and validates as its stage reads it, and the launch scripts in
+/// jobs/launch/ are valid shell naming a job file that exists.
+#[test]
+fn every_shipped_job_and_launch_script_is_valid() {
+    let repo = std::path::Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/.."));
+    let mut jobs = 0;
+    for e in std::fs::read_dir(repo.join("jobs")).unwrap() {
+        let p = e.unwrap().path();
+        if p.extension().is_some_and(|x| x == "toml") {
+            let name = p.file_name().unwrap().to_string_lossy().into_owned();
+            let stage = if name.starts_with("decoder") { "decoder" } else { "distill" };
+            let out = ogd(&["config", "--stage", stage, "--config", p.to_str().unwrap()]).current_dir(repo).output().unwrap();
+            assert!(out.status.success(), "{name}: {}", String::from_utf8_lossy(&out.stderr));
+            jobs += 1;
+        }
+    }
+    assert!(jobs >= 6, "{jobs} job files");
+    let two: toml::Table = String::from_utf8(ogd(&["config", "--config", "jobs/distill-8b-2gpu.toml"]).current_dir(repo).output().unwrap().stdout).unwrap().parse().unwrap();
+    assert_eq!(two["parallel"]["zero_optimization"]["stage"].as_integer(), Some(3));
+    for e in std::fs::read_dir(repo.join("jobs/launch")).unwrap() {
+        let p = e.unwrap().path();
+        let o = std::process::Command::new("bash").arg("-n").arg(&p).output().unwrap();
+        assert!(o.status.success(), "{}: {}", p.display(), String::from_utf8_lossy(&o.stderr));
+        let text = std::fs::read_to_string(&p).unwrap();
+        let job = text.split_whitespace().find(|w| w.starts_with("jobs/") && w.ends_with(".toml")).unwrap_or_else(|| panic!("{} names no job file", p.display()));
+        assert!(repo.join(job).exists(), "{}: {job} does not exist", p.display());
+    }
+}

@@ -1,0 +1,15 @@
+#!/usr/bin/env bash
+# Slurm: one node, two GPUs; srun starts the ranks (ogd reads SLURM_PROCID / SLURM_NTASKS) and MPI
+# connects them. Preemption: Slurm sends SIGTERM (or the signal below) first; ogd saves at the end of
+# the step and exits 75, and --requeue starts the same job again, which resumes.
+#   sbatch jobs/launch/slurm-2gpu.sbatch
+#SBATCH --job-name=ogd-distill-8b
+#SBATCH --nodes=1
+#SBATCH --ntasks=2
+#SBATCH --gpus-per-node=2
+#SBATCH --cpus-per-task=8
+#SBATCH --time=48:00:00
+#SBATCH --signal=USR1@300
+#SBATCH --requeue
+set -euo pipefail
+srun --mpi=pmix "${OGD:-ogd}" distill --config jobs/distill-8b-2gpu.toml "$@"
