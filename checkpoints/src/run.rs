@@ -231,6 +231,70 @@ impl RunCheckpoints {
     }
 }
 
+/// What a run's frozen base is, without copying it: each safetensors file of the folder by name and
+/// size, with a CRC-32C over its header (every tensor's name, dtype, shape and offsets) and over 1 MiB
+/// at its start, middle and end. Saved with each checkpoint (`base.json`) and compared on resume, so a
+/// checkpoint is never continued over another model; cheap enough for a 16 GB base (a few MiB read),
+/// and unchanged by copying the folder elsewhere.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct BaseFingerprint {
+    pub path: PathBuf,
+    pub files: std::collections::BTreeMap<String, FileFingerprint>,
+}
+
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct FileFingerprint {
+    pub bytes: u64,
+    pub sampled_crc32c: u32,
+}
+
+impl BaseFingerprint {
+    pub fn of(dir: &Path) -> Result<BaseFingerprint> {
+        use std::io::{Read, Seek, SeekFrom};
+        let mut files = std::collections::BTreeMap::new();
+        let entries = std::fs::read_dir(dir).map_err(io(dir))?;
+        for e in entries {
+            let p = e.map_err(io(dir))?.path();
+            if p.extension().is_none_or(|x| x != "safetensors") || !p.is_file() {
+                continue;
+            }
+            let mut f = std::fs::File::open(&p).map_err(io(&p))?;
+            let bytes = f.metadata().map_err(io(&p))?.len();
+            let mut crc = 0u32;
+            let mut len = [0u8; 8];
+            f.read_exact(&mut len).map_err(io(&p))?;
+            let header = u64::from_le_bytes(len).min(bytes.saturating_sub(8));
+            let mut at = vec![0u64, 8, 8 + header, bytes / 2, bytes.saturating_sub(1 << 20)];
+            at.dedup();
+            for (i, &start) in at.iter().enumerate() {
+                let n = if i == 1 { header } else { (1u64 << 20).min(bytes.saturating_sub(start)) };
+                let mut buf = vec![0u8; n as usize];
+                f.seek(SeekFrom::Start(start)).map_err(io(&p))?;
+                f.read_exact(&mut buf).map_err(io(&p))?;
+                crc = crate::crc::crc32c_append(crc, &buf);
+            }
+            let name = p.file_name().expect("a file").to_string_lossy().into_owned();
+            files.insert(name, FileFingerprint { bytes, sampled_crc32c: crc });
+        }
+        if files.is_empty() {
+            return Err(CheckpointError::Format { path: dir.into(), message: "no *.safetensors file to fingerprint".into() });
+        }
+        Ok(BaseFingerprint { path: dir.to_path_buf(), files })
+    }
+
+    /// Why `now` is not the base this fingerprint was taken of (None: the same files).
+    pub fn differs(&self, now: &BaseFingerprint) -> Option<String> {
+        for (name, f) in &self.files {
+            match now.files.get(name) {
+                None => return Some(format!("{} has no {name} (the checkpoint's base had it)", now.path.display())),
+                Some(g) if g != f => return Some(format!("{}: {} bytes, sampled CRC-32C {:08x}; the checkpoint's base had {} bytes, {:08x}", now.path.join(name).display(), g.bytes, g.sampled_crc32c, f.bytes, f.sampled_crc32c)),
+                Some(_) => {}
+            }
+        }
+        now.files.keys().find(|n| !self.files.contains_key(*n)).map(|n| format!("{} is not in the checkpoint's base", now.path.join(n).display()))
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -247,6 +311,26 @@ mod tests {
         std::fs::write(p.join("adapter/weights.bin"), vec![step as u8; 1000]).unwrap();
         std::fs::write(p.join("state.json"), format!("{{\"step\": {step}}}")).unwrap();
         c.commit(&p, step, keep).unwrap()
+    }
+
+    #[test]
+    fn a_changed_base_is_told_apart_and_a_copied_one_is_not() {
+        let dir = tmp("base");
+        std::fs::create_dir_all(&dir).unwrap();
+        let t = tch::Tensor::arange(3_000_000i64, (tch::Kind::Float, tch::Device::Cpu));
+        crate::safetensors::save(&dir.join("model.safetensors"), &[("w", &t)], None).unwrap();
+        let a = BaseFingerprint::of(&dir).unwrap();
+        let copy = tmp("base-copy");
+        std::fs::create_dir_all(&copy).unwrap();
+        std::fs::copy(dir.join("model.safetensors"), copy.join("model.safetensors")).unwrap();
+        assert_eq!(a.differs(&BaseFingerprint::of(&copy).unwrap()), None);
+        // One value changed in the middle of the file.
+        let t2 = t.copy();
+        let _ = t2.narrow(0, 1_500_000, 1).fill_(-1.0);
+        crate::safetensors::save(&copy.join("model.safetensors"), &[("w", &t2)], None).unwrap();
+        let why = a.differs(&BaseFingerprint::of(&copy).unwrap()).unwrap();
+        assert!(why.contains("model.safetensors") && why.contains("sampled CRC-32C"), "{why}");
+        let _ = (std::fs::remove_dir_all(&dir), std::fs::remove_dir_all(&copy));
     }
 
     const KEEP3: Retention = Retention { keep_last_n: 3, keep_every_n_steps: 0 };

@@ -230,5 +230,15 @@ fn killed_damaged_stopped_and_resharded_runs_end_as_uninterrupted_ones() {
     assert_eq!(o.status.code(), Some(86), "the failed rank's status: {err}");
     assert!(err.contains("rank 1 exited with status 86") && err.contains("rank 1 closed its connection"), "{err}");
     assert!(t.elapsed() < Duration::from_secs(60), "the surviving rank took {:?} to stop", t.elapsed());
+
+    // The frozen base changed under a run (same path, other weights): its checkpoints are refused,
+    // naming the file, instead of continuing the adapter over another model.
+    ok(&["-q", "model", "init", "--config", "jobs/tiny/teacher-config.json", "--out", &d("other"), "--tokenizer", "tests/fixtures/tokenizer/tokenizer.json", "--seed", "2", "--std", "0.15"]);
+    std::fs::copy(dir.join("other/model.safetensors"), dir.join("model/model.safetensors")).unwrap();
+    let mut longer = job("killed");
+    longer.extend(["--set".into(), "schedule.max_steps=14".into()]);
+    let o = run(&longer, &[]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("trained on another base model") && err.contains("model.safetensors"), "{err}");
     let _ = std::fs::remove_dir_all(&dir);
 }

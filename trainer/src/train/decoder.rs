@@ -311,6 +311,6 @@ pub fn train_decoder(job: &DecoderJob, log: &RunLog, restart: bool) -> anyhow::R
         make: Arc::new(move |i| trainable(decoder_sample(&set[i], &tk, &op, with_reasoning)?)),
         name: Arc::new(move |i| format!("frame {}", names[i].frame)),
     };
-    let plan = RunPlan { job: &job.job(), eval_every: job.decoder.eval_every, save_every: job.decoder.save_every, prefetch: job.data.prefetch, threads, train, held_out, opt, dp };
+    let plan = RunPlan { job: &job.job(), eval_every: job.decoder.eval_every, save_every: job.decoder.save_every, prefetch: job.data.prefetch, threads, train, held_out, opt, dp, base: job.model.decoder.clone() };
     run_stage(stage, plan, &run_dir, restart)
 }

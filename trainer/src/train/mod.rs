@@ -18,7 +18,7 @@ use std::time::Instant;
 
 use anyhow::{ensure, Context};
 use indicatif::{ProgressBar, ProgressStyle};
-use ogd_checkpoints::run::{Retention, RunCheckpoints};
+use ogd_checkpoints::run::{BaseFingerprint, Retention, RunCheckpoints};
 use ogd_data::loader::Loader;
 use ogd_data::teacher_cache::TeacherCache;
 use ogd_parallel::data_parallel::DataParallel;
@@ -106,7 +106,7 @@ fn write_json(path: &Path, v: &impl Serialize) -> anyhow::Result<()> {
 /// Save the stage + optimizer + state + job as the checkpoint of this step in `run_dir/checkpoints/`
 /// (`ogd_checkpoints::run`: checksummed, fsynced, renamed into place, `latest` moved last, old ones
 /// pruned), so a kill at any moment leaves every earlier checkpoint whole.
-fn save_checkpoint(run_dir: &Path, run: &crate::config::RunConfig, stage: &mut impl Stage, opt: &FlatAdamW, state: &TrainState) -> anyhow::Result<PathBuf> {
+fn save_checkpoint(run_dir: &Path, run: &crate::config::RunConfig, base: &BaseFingerprint, stage: &mut impl Stage, opt: &FlatAdamW, state: &TrainState) -> anyhow::Result<PathBuf> {
     let _span = tracing::info_span!("save_checkpoint", step = state.step).entered();
     let ckpts = RunCheckpoints::new(run_dir);
     let tmp = ckpts.begin(state.step)?;
@@ -114,6 +114,7 @@ fn save_checkpoint(run_dir: &Path, run: &crate::config::RunConfig, stage: &mut i
     fault_point("save", state.step);
     opt.save(&tmp.join("optimizer.safetensors"))?;
     write_json(&tmp.join("state.json"), state)?;
+    write_json(&tmp.join("base.json"), base)?;
     std::fs::copy(run_dir.join("job.json"), tmp.join("job.json")).with_context(|| format!("copying {}/job.json", run_dir.display()))?;
     let dir = ckpts.commit(&tmp, state.step, Retention { keep_last_n: run.keep_last_n, keep_every_n_steps: run.keep_every_n_steps })?;
     tracing::debug!("saved {}", dir.display());
@@ -342,6 +343,8 @@ pub struct RunPlan<'a, S: Stage> {
     pub held_out: Vec<S::Item>,
     pub opt: FlatAdamW,
     pub dp: std::rc::Rc<DataParallel>,
+    /// The frozen base model folder: fingerprinted into every checkpoint and checked on resume.
+    pub base: PathBuf,
 }
 
 /// Set up the run folder for `job` (rank 0): refuse a resume under other settings, attach the log,
@@ -429,13 +432,14 @@ pub fn train(job: &DistillJob, log: &RunLog, restart: bool) -> anyhow::Result<Pa
         make: Arc::new(move |i| make_item(&set, i, &tok, &opts, cache.as_deref())),
         name: Arc::new(move |i| format!("frame {}", names[i].frame)),
     };
-    let plan = RunPlan { job: &job.job(), eval_every: job.distill.eval_every, save_every: job.distill.save_every, prefetch: job.data.prefetch, threads, train, held_out, opt, dp };
+    let plan = RunPlan { job: &job.job(), eval_every: job.distill.eval_every, save_every: job.distill.save_every, prefetch: job.data.prefetch, threads, train, held_out, opt, dp, base: job.model.student.clone() };
     run_stage(student, plan, &run_dir, restart)
 }
 
 /// The step loop (module docs) for any stage; rank 0 writes the run folder. Returns the run folder.
 pub fn run_stage<S: Stage>(mut stage: S, plan: RunPlan<S>, run_dir: &Path, restart: bool) -> anyhow::Result<PathBuf> {
-    let RunPlan { job, eval_every, save_every, prefetch, threads, train, held_out, mut opt, dp } = plan;
+    let RunPlan { job, eval_every, save_every, prefetch, threads, train, held_out, mut opt, dp, base } = plan;
+    let base = BaseFingerprint::of(&base).with_context(|| format!("fingerprinting the base model {}", base.display()))?;
     let (device, main) = (dp.device, dp.is_main());
     let batch = job.parallel.train_batch_size as usize;
     let steps_per_epoch = train.len.div_ceil(batch) as u64;
@@ -443,6 +447,12 @@ pub fn run_stage<S: Stage>(mut stage: S, plan: RunPlan<S>, run_dir: &Path, resta
 
     // Resume unless told otherwise (every rank reads the checkpoint rank 0 wrote).
     let mut state = if let Some(ckpt) = resume_point(run_dir, &job.run, restart)? {
+        if let Ok(text) = std::fs::read_to_string(ckpt.join("base.json")) {
+            let then: BaseFingerprint = serde_json::from_str(&text).with_context(|| format!("{}/base.json", ckpt.display()))?;
+            if let Some(why) = then.differs(&base) {
+                anyhow::bail!("{} was trained on another base model: {why}; resume with the base it was saved with, or start over with --restart", ckpt.display());
+            }
+        }
         let mut s = load_checkpoint(&ckpt, &mut opt)?;
         tracing::info!(step = s.step, epoch = s.epoch, "resuming from {}", ckpt.display());
         if device == tch::Device::Cpu && s.threads.is_some_and(|t| t != threads) {
@@ -577,7 +587,7 @@ pub fn run_stage<S: Stage>(mut stage: S, plan: RunPlan<S>, run_dir: &Path, resta
                 tracing::info!(step = state.step, eval_loss = e[0], "held-out loss");
             }
             if (every(save_every) || clock || stop) && main {
-                let dir = save_checkpoint(run_dir, &job.run, &mut stage, &opt, &state)?;
+                let dir = save_checkpoint(run_dir, &job.run, &base, &mut stage, &opt, &state)?;
                 last_save = Instant::now();
                 if stop {
                     bar.finish_and_clear();
@@ -600,7 +610,7 @@ pub fn run_stage<S: Stage>(mut stage: S, plan: RunPlan<S>, run_dir: &Path, resta
     if !main {
         return Ok(run_dir.to_path_buf());
     }
-    save_checkpoint(run_dir, &job.run, &mut stage, &opt, &state)?;
+    save_checkpoint(run_dir, &job.run, &base, &mut stage, &opt, &state)?;
     // Written beside and renamed: a kill here leaves the previous final/ (of a rerun) or none.
     let final_dir = run_dir.join("final");
     let tmp = run_dir.join("final.partial");
