@@ -230,6 +230,22 @@ fn killed_damaged_stopped_and_resharded_runs_end_as_uninterrupted_ones() {
     assert_eq!(o.status.code(), Some(86), "the failed rank's status: {err}");
     assert!(err.contains("rank 1 exited with status 86") && err.contains("rank 1 closed its connection"), "{err}");
     assert!(t.elapsed() < Duration::from_secs(60), "the surviving rank took {:?} to stop", t.elapsed());
+    // The same under mpirun: it ends the job, naming the rank.
+    let t = Instant::now();
+    let o = std::process::Command::new("timeout")
+        .args(["120", "mpirun", "--oversubscribe", "-np", "2", "-x", "OGD_FAULT=steps:3", "-x", "OGD_FAULT_RANK=1"])
+        .env("OMPI_ALLOW_RUN_AS_ROOT", "1")
+        .env("OMPI_ALLOW_RUN_AS_ROOT_CONFIRM", "1")
+        .arg(ogd_tests::ogd_bin())
+        .args(job("mpirun-dead"))
+        .current_dir(repo())
+        .output()
+        .unwrap();
+    let all = format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+    assert!(!o.status.success() && o.status.code() != Some(124), "mpirun: {:?}\n{all}", o.status);
+    // Open MPI names a process [[job,1],rank] with its exit code.
+    assert!(all.contains("],1]") && all.contains("86"), "mpirun names the dead rank:\n{all}");
+    assert!(t.elapsed() < Duration::from_secs(60), "mpirun took {:?} to end the job", t.elapsed());
 
     // The frozen base changed under a run (same path, other weights): its checkpoints are refused,
     // naming the file, instead of continuing the adapter over another model.
