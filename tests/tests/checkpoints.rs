@@ -35,7 +35,10 @@ fn killed_damaged_stopped_and_resharded_runs_end_as_uninterrupted_ones() {
     ok(&["-q", "data", "synth", "--out", &d("frames"), "--frames", "24", "--seed", "7", "--split", "val", "--frames-per-shard", "12"]);
     ok(&["-q", "data", "reflect", "--input", &d("frames/val_*"), "--out", &d("reasoning.jsonl")]);
     ok(&["-q", "model", "init", "--config", "jobs/tiny/teacher-config.json", "--out", &d("model"), "--tokenizer", "tests/fixtures/tokenizer/tokenizer.json", "--seed", "1", "--std", "0.15"]);
+    // The kill phase ("killed" and its reference) runs 24 steps, so its 20 kills land before it ends;
+    // the rest 12.
     let job = |name: &str| -> Vec<String> {
+        let steps = if name == "killed" || name == "straight-long" { 24 } else { 12 };
         let mut v: Vec<String> = ["-q", "sft", "--config", "jobs/sft-tiny.toml"].iter().map(|s| s.to_string()).collect();
         for s in [
             format!("run.out_dir={}", d("runs")),
@@ -43,7 +46,7 @@ fn killed_damaged_stopped_and_resharded_runs_end_as_uninterrupted_ones() {
             format!("data.reasoning={}", d("reasoning.jsonl")),
             format!("model.student={}", d("model")),
             "run.threads=1".into(),
-            "schedule.max_steps=12".into(),
+            format!("schedule.max_steps={steps}"),
             "distill.save_every=1".into(),
             "distill.eval_every=0".into(),
             "distill.generate_eval=0".into(),
@@ -63,20 +66,23 @@ fn killed_damaged_stopped_and_resharded_runs_end_as_uninterrupted_ones() {
         ogd_tests::ogd(&args.iter().map(|s| s.as_str()).collect::<Vec<_>>()).current_dir(repo()).stderr(std::process::Stdio::piped()).spawn().unwrap()
     };
     let t0 = Instant::now();
-    let mut child = spawn("straight");
+    let mut child = spawn("straight-long");
     let mut startup = None;
     let status = loop {
         if let Some(status) = child.try_wait().unwrap() {
             break status;
         }
-        if startup.is_none() && runs.join("straight/checkpoints/latest").exists() {
+        if startup.is_none() && runs.join("straight-long/checkpoints/latest").exists() {
             startup = Some(t0.elapsed());
         }
         std::thread::sleep(Duration::from_millis(2));
     };
     assert!(status.success(), "{:?}", child.wait_with_output().unwrap());
     let (startup, length) = (startup.expect("a checkpoint every step"), t0.elapsed());
-    let per_step = (length - startup) / 11;
+    let per_step = (length - startup) / 23;
+    let reference_long = losses(&runs.join("straight-long"));
+    assert_eq!(reference_long.iter().map(|l| l.0).collect::<Vec<_>>(), (1..=24).collect::<Vec<_>>());
+    ok(&job("straight"));
     let reference = losses(&runs.join("straight"));
     assert_eq!(reference.iter().map(|l| l.0).collect::<Vec<_>>(), (1..=12).collect::<Vec<_>>());
 
@@ -88,16 +94,23 @@ fn killed_damaged_stopped_and_resharded_runs_end_as_uninterrupted_ones() {
     let mut moments = Moments(seed);
     let (mut killed, mut mid_save, mut finished) = (0, 0, false);
     let saved = || std::fs::read_to_string(runs.join("killed/checkpoints/latest")).ok().and_then(|n| n.trim().strip_prefix("step-")?.parse::<u64>().ok()).unwrap_or(0);
-    let partial = || std::fs::read_dir(runs.join("killed/checkpoints")).map(|r| r.filter_map(|e| e.ok()).any(|e| e.file_name().to_string_lossy().ends_with(".partial"))).unwrap_or(false);
+    // A save under way: a `.partial` folder made since `since` (older ones are left by earlier kills).
+    let partial_since = |since: std::time::SystemTime| {
+        std::fs::read_dir(runs.join("killed/checkpoints"))
+            .map(|r| r.filter_map(|e| e.ok()).any(|e| e.file_name().to_string_lossy().ends_with(".partial") && e.metadata().and_then(|m| m.modified()).is_ok_and(|t| t >= since)))
+            .unwrap_or(false)
+    };
     while killed < 20 && !finished {
-        if killed % 4 == 3 && saved() < 11 {
+        if killed % 4 == 3 && saved() < 23 {
+            let since = std::time::SystemTime::now();
             let o = run(&job("killed"), &[("OGD_FAULT", &format!("save:{}", saved() + 1))]);
             assert_eq!(o.status.code(), Some(86), "{}", String::from_utf8_lossy(&o.stderr));
-            assert!(partial(), "stopped mid-save, the save is left partial");
+            assert!(partial_since(since), "stopped mid-save, the save is left partial");
             (killed, mid_save) = (killed + 1, mid_save + 1);
             continue;
         }
         let wait = startup.mul_f64(0.8) + per_step.mul_f64(1.2 * moments.next());
+        let since = std::time::SystemTime::now();
         let mut child = spawn("killed");
         let started = Instant::now();
         loop {
@@ -110,23 +123,25 @@ fn killed_damaged_stopped_and_resharded_runs_end_as_uninterrupted_ones() {
                 child.kill().unwrap(); // SIGKILL
                 child.wait().unwrap();
                 killed += 1;
-                mid_save += usize::from(partial());
+                mid_save += usize::from(partial_since(since));
                 break;
             }
             std::thread::sleep(Duration::from_millis(2));
         }
     }
     eprintln!("killed {killed} times ({mid_save} with a save under way), at step {} when the kills ended", saved());
+    // A kill lands at most about 1.7 steps into the training after a resume, so 24 steps take more than
+    // 12 of them even if the run finishes before the 20th.
     assert!(killed == 20 || (finished && killed >= 12), "only {killed} kills landed before the run finished");
     ok(&job("killed"));
-    let gap = tensors_difference(&adapter("killed"), &adapter("straight"));
+    let gap = tensors_difference(&adapter("killed"), &adapter("straight-long"));
     assert!(gap == 0.0, "after {killed} kills the adapter differs from the uninterrupted run's by {gap:.2e}");
-    assert_eq!(losses(&runs.join("killed")), reference, "each step logged once, with the uninterrupted run's loss");
+    assert_eq!(losses(&runs.join("killed")), reference_long, "each step logged once, with the uninterrupted run's loss");
 
     // A damaged checkpoint: one flipped bit in the newest is named, the previous one is used, and the
     // run still ends as the uninterrupted one.
     let latest = latest_checkpoint(&runs.join("killed"));
-    assert!(latest.ends_with("step-00000012"), "{}", latest.display());
+    assert!(latest.ends_with("step-00000024"), "{}", latest.display());
     let f = latest.join("optimizer.safetensors");
     let mut bytes = std::fs::read(&f).unwrap();
     let at = bytes.len() - 100;
@@ -135,10 +150,10 @@ fn killed_damaged_stopped_and_resharded_runs_end_as_uninterrupted_ones() {
     let _ = std::fs::remove_dir_all(runs.join("killed/final"));
     let o = ok(&job("killed").iter().map(|s| if s == "-q" { "-v".to_string() } else { s.clone() }).collect::<Vec<_>>());
     let err = String::from_utf8_lossy(&o.stderr);
-    assert!(err.contains("step-00000012/optimizer.safetensors") && err.contains("damaged"), "{err}");
-    assert!(err.contains("resuming from") && err.contains("step-00000011"), "{err}");
-    assert!(tensors_difference(&adapter("killed"), &adapter("straight")) == 0.0);
-    assert_eq!(losses(&runs.join("killed")), reference);
+    assert!(err.contains("step-00000024/optimizer.safetensors") && err.contains("damaged"), "{err}");
+    assert!(err.contains("resuming from") && err.contains("step-00000023"), "{err}");
+    assert!(tensors_difference(&adapter("killed"), &adapter("straight-long")) == 0.0);
+    assert_eq!(losses(&runs.join("killed")), reference_long);
     let kept: Vec<String> = std::fs::read_dir(runs.join("killed/checkpoints")).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
     assert!(kept.len() == 3 && kept.contains(&"latest".to_string()), "run.keep_last_n = 2 keeps two: {kept:?}");
 
@@ -159,10 +174,11 @@ fn killed_damaged_stopped_and_resharded_runs_end_as_uninterrupted_ones() {
     ok(&job("term"));
     assert!(tensors_difference(&adapter("term"), &adapter("straight")) == 0.0);
 
-    // Elastic: killed after step 5 (saved) on 2 ranks, resumed on 1; and the other way round. The
-    // next step's loss is the uninterrupted run's (within 1e-5: 2 ranks sum gradients in another order).
-    let step6 = reference[5].1;
-    let fault = |np: usize, name: &str| {
+    // Elastic: killed after step 5 on 2 ranks (the checkpoint of step 5 may still be on its way to
+    // disk, written in the background, so the newest whole one is of step 4 or 5), resumed on 1; and
+    // the other way round. The next step's loss is the uninterrupted run's (within 1e-5: 2 ranks sum
+    // gradients in another order).
+    let fault = |np: usize, name: &str| -> usize {
         if np == 1 {
             let o = run(&job(name), &[("OGD_FAULT", "steps:5")]);
             assert_eq!(o.status.code(), Some(86), "{}", String::from_utf8_lossy(&o.stderr));
@@ -178,19 +194,21 @@ fn killed_damaged_stopped_and_resharded_runs_end_as_uninterrupted_ones() {
                 .unwrap();
             assert!(!o.status.success(), "the fault point stops the 2-rank run");
         }
-        assert_eq!(json(&latest_checkpoint(&runs.join(name)).join("state.json"))["step"], 5);
+        let saved = json(&latest_checkpoint(&runs.join(name)).join("state.json"))["step"].as_u64().unwrap() as usize;
+        assert!(saved == 4 || saved == 5, "{name}: newest checkpoint of step {saved}");
+        saved
     };
-    fault(2, "two-to-one");
+    let two_to_one = fault(2, "two-to-one");
     ok(&job("two-to-one"));
-    fault(1, "one-to-two");
+    let one_to_two = fault(1, "one-to-two");
     let o = mpirun(2, &job("one-to-two"));
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    for name in ["two-to-one", "one-to-two"] {
+    for (name, saved) in [("two-to-one", two_to_one), ("one-to-two", one_to_two)] {
         let l = losses(&runs.join(name));
-        let next = l.iter().find(|s| s.0 == 6).unwrap().1;
-        let rel = (next - step6).abs() / step6.abs();
-        assert!(rel < 1e-5, "{name}: step 6 loss {next} vs {step6} uninterrupted ({rel:.2e})");
-        eprintln!("{name}: next-step loss within {rel:.1e} of the uninterrupted run's");
+        let (next, want) = (l.iter().find(|s| s.0 == saved as u64 + 1).unwrap().1, reference[saved].1);
+        let rel = (next - want).abs() / want.abs();
+        assert!(rel < 1e-5, "{name}: step {} loss {next} vs {want} uninterrupted ({rel:.2e})", saved + 1);
+        eprintln!("{name}: resumed from step {saved}, next-step loss within {rel:.1e} of the uninterrupted run's");
     }
 
     // `ogd launch` (no MPI: TCP rendezvous, as on the GPU machines): 2 ranks give the 1-rank run's
@@ -252,7 +270,7 @@ fn killed_damaged_stopped_and_resharded_runs_end_as_uninterrupted_ones() {
     ok(&["-q", "model", "init", "--config", "jobs/tiny/teacher-config.json", "--out", &d("other"), "--tokenizer", "tests/fixtures/tokenizer/tokenizer.json", "--seed", "2", "--std", "0.15"]);
     std::fs::copy(dir.join("other/model.safetensors"), dir.join("model/model.safetensors")).unwrap();
     let mut longer = job("killed");
-    longer.extend(["--set".into(), "schedule.max_steps=14".into()]);
+    longer.extend(["--set".into(), "schedule.max_steps=26".into()]);
     let o = run(&longer, &[]);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && err.contains("trained on another base model") && err.contains("model.safetensors"), "{err}");

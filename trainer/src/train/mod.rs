@@ -103,22 +103,45 @@ fn write_json(path: &Path, v: &impl Serialize) -> anyhow::Result<()> {
     std::fs::write(path, serde_json::to_string_pretty(v)?).with_context(|| format!("writing {}", path.display()))
 }
 
+/// At most one checkpoint being written in the background: a save holds the step loop only for the
+/// stage's small files and the copy of the optimizer state to host memory, not for the disk.
+#[derive(Default)]
+struct CheckpointWriter(Option<std::thread::JoinHandle<anyhow::Result<PathBuf>>>);
+
+impl CheckpointWriter {
+    /// Wait for the save in flight, if any: its folder, or its error.
+    fn wait(&mut self) -> anyhow::Result<Option<PathBuf>> {
+        match self.0.take() {
+            None => Ok(None),
+            Some(h) => h.join().map_err(|_| anyhow::anyhow!("the checkpoint writer thread panicked"))?.map(Some),
+        }
+    }
+}
+
 /// Save the stage + optimizer + state + job as the checkpoint of this step in `run_dir/checkpoints/`
 /// (`ogd_checkpoints::run`: checksummed, fsynced, renamed into place, `latest` moved last, old ones
-/// pruned), so a kill at any moment leaves every earlier checkpoint whole.
-fn save_checkpoint(run_dir: &Path, run: &crate::config::RunConfig, base: &BaseFingerprint, stage: &mut impl Stage, opt: &FlatAdamW, state: &TrainState) -> anyhow::Result<PathBuf> {
+/// pruned), so a kill at any moment leaves every earlier checkpoint whole. The optimizer state, the
+/// large part, is written by `writer`'s thread while training goes on.
+fn save_checkpoint(run_dir: &Path, run: &crate::config::RunConfig, base: &BaseFingerprint, stage: &mut impl Stage, opt: &FlatAdamW, state: &TrainState, writer: &mut CheckpointWriter) -> anyhow::Result<()> {
     let _span = tracing::info_span!("save_checkpoint", step = state.step).entered();
+    writer.wait()?;
     let ckpts = RunCheckpoints::new(run_dir);
     let tmp = ckpts.begin(state.step)?;
     stage.save(&tmp, false)?;
     fault_point("save", state.step);
-    opt.save(&tmp.join("optimizer.safetensors"))?;
-    write_json(&tmp.join("state.json"), state)?;
-    write_json(&tmp.join("base.json"), base)?;
-    std::fs::copy(run_dir.join("job.json"), tmp.join("job.json")).with_context(|| format!("copying {}/job.json", run_dir.display()))?;
-    let dir = ckpts.commit(&tmp, state.step, Retention { keep_last_n: run.keep_last_n, keep_every_n_steps: run.keep_every_n_steps })?;
-    tracing::debug!("saved {}", dir.display());
-    Ok(dir)
+    let snapshot = opt.snapshot()?;
+    let (run_dir, state, base) = (run_dir.to_path_buf(), state.clone(), base.clone());
+    let keep = Retention { keep_last_n: run.keep_last_n, keep_every_n_steps: run.keep_every_n_steps };
+    writer.0 = Some(std::thread::spawn(move || -> anyhow::Result<PathBuf> {
+        snapshot.save(&tmp.join("optimizer.safetensors"))?;
+        write_json(&tmp.join("state.json"), &state)?;
+        write_json(&tmp.join("base.json"), &base)?;
+        std::fs::copy(run_dir.join("job.json"), tmp.join("job.json")).with_context(|| format!("copying {}/job.json", run_dir.display()))?;
+        let dir = RunCheckpoints::new(&run_dir).commit(&tmp, state.step, keep)?;
+        tracing::debug!("saved {}", dir.display());
+        Ok(dir)
+    }));
+    Ok(())
 }
 
 /// The checkpoint a run starts from, per `run.resume` (and --restart): None for a fresh start.
@@ -468,6 +491,7 @@ pub fn run_stage<S: Stage>(mut stage: S, plan: RunPlan<S>, run_dir: &Path, resta
     };
     install_stop_handlers();
     let mut last_save = Instant::now();
+    let mut writer = CheckpointWriter::default();
 
     // Reports (greedy decoding, RFS) are rank 0's: they have no collectives, the others wait in the next one.
     if state.step == 0 && main {
@@ -587,10 +611,11 @@ pub fn run_stage<S: Stage>(mut stage: S, plan: RunPlan<S>, run_dir: &Path, resta
                 tracing::info!(step = state.step, eval_loss = e[0], "held-out loss");
             }
             if (every(save_every) || clock || stop) && main {
-                let dir = save_checkpoint(run_dir, &job.run, &base, &mut stage, &opt, &state)?;
+                save_checkpoint(run_dir, &job.run, &base, &mut stage, &opt, &state, &mut writer)?;
                 last_save = Instant::now();
                 if stop {
                     bar.finish_and_clear();
+                    let dir = writer.wait()?.expect("a save in flight");
                     return Err(Stopped::now(state.step, dir).into());
                 }
             }
@@ -610,7 +635,8 @@ pub fn run_stage<S: Stage>(mut stage: S, plan: RunPlan<S>, run_dir: &Path, resta
     if !main {
         return Ok(run_dir.to_path_buf());
     }
-    save_checkpoint(run_dir, &job.run, &base, &mut stage, &opt, &state)?;
+    save_checkpoint(run_dir, &job.run, &base, &mut stage, &opt, &state, &mut writer)?;
+    writer.wait()?;
     // Written beside and renamed: a kill here leaves the previous final/ (of a rerun) or none.
     let final_dir = run_dir.join("final");
     let tmp = run_dir.join("final.partial");

@@ -98,11 +98,10 @@ impl FlatAdamW {
         Ok(())
     }
 
-    /// Master weights and moments, for a resumable checkpoint.
-    pub fn save(&self, path: &Path) -> anyhow::Result<()> {
-        let steps = Tensor::from_slice(&[self.steps]);
-        save(path, &[("master", &self.master), ("exp_avg", &self.m), ("exp_avg_sq", &self.v), ("steps", &steps)], None)?;
-        Ok(())
+    /// Host copies of the master weights and moments, for a checkpoint written while training goes on.
+    pub fn snapshot(&self) -> anyhow::Result<OptimizerSnapshot> {
+        let host = |t: &Tensor| -> anyhow::Result<Tensor> { Ok(if t.device() == Device::Cpu { t.copy() } else { t.f_to_device(Device::Cpu)? }) };
+        Ok(OptimizerSnapshot { master: host(&self.master)?, m: host(&self.m)?, v: host(&self.v)?, steps: self.steps })
     }
 
     pub fn load(&mut self, path: &Path) -> anyhow::Result<()> {
@@ -120,6 +119,23 @@ impl FlatAdamW {
                 p.copy_(&self.master.narrow(0, *off, n).view(p.size().as_slice()).to_kind(p.kind()).to_device(p.device()));
             }
         });
+        Ok(())
+    }
+}
+
+/// What [`FlatAdamW::snapshot`] took: owned host tensors, safe to write from another thread.
+pub struct OptimizerSnapshot {
+    master: Tensor,
+    m: Tensor,
+    v: Tensor,
+    steps: i64,
+}
+
+impl OptimizerSnapshot {
+    /// The state as `FlatAdamW::load` reads it.
+    pub fn save(&self, path: &Path) -> anyhow::Result<()> {
+        let steps = Tensor::from_slice(&[self.steps]);
+        save(path, &[("master", &self.master), ("exp_avg", &self.m), ("exp_avg_sq", &self.v), ("steps", &steps)], None)?;
         Ok(())
     }
 }
