@@ -157,6 +157,16 @@ fn killed_damaged_stopped_and_resharded_runs_end_as_uninterrupted_ones() {
     let kept: Vec<String> = std::fs::read_dir(runs.join("killed/checkpoints")).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
     assert!(kept.len() == 3 && kept.contains(&"latest".to_string()), "run.keep_last_n = 2 keeps two: {kept:?}");
 
+    // Saves by the clock: with no step interval, run.save_every_minutes (here 6 ms) alone saves as the
+    // steps go, and run.keep_last_n keeps them all.
+    let mut clock = job("clock");
+    for set in ["distill.save_every=0", "run.save_every_minutes=0.0001", "run.keep_last_n=100"] {
+        clock.extend(["--set".to_string(), set.to_string()]);
+    }
+    ok(&clock);
+    let by_clock = std::fs::read_dir(runs.join("clock/checkpoints")).unwrap().filter(|e| e.as_ref().unwrap().file_name().to_string_lossy().starts_with("step-")).count();
+    assert!(by_clock >= 10, "{by_clock} checkpoints saved by the clock over 12 steps");
+
     // SIGTERM (preemption): saves at the end of the step, exits 75, and the same command resumes.
     let args = job("term");
     let mut child = ogd_tests::ogd(&args.iter().map(|s| s.as_str()).collect::<Vec<_>>()).current_dir(repo()).stderr(std::process::Stdio::piped()).spawn().unwrap();
