@@ -21,6 +21,8 @@ export NCCL_NVLS_ENABLE=0 # leave NVLink multicast off on shared machines
 declare -a summary
 step() { # step NAME COMMAND...: run, log to $OUT/NAME.log, remember the outcome
   local name=$1; shift
+  # OGD_GPU_STEPS="a b ...": only the steps named (when little device time is left).
+  if [ -n "${OGD_GPU_STEPS:-}" ] && [[ " $OGD_GPU_STEPS " != *" $name "* ]]; then return; fi
   printf '\n== %s: %s\n' "$name" "$*"
   local t0=$(date +%s%N)
   # One stuck step must not eat the job's device time.

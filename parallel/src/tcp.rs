@@ -215,8 +215,10 @@ mod tests {
             assert_eq!(id, [7u8; 16]);
             if let Some(next) = next {
                 let e = next.unwrap_err();
+                // Rank 0 (the hub) sees rank 2 go; rank 1, connected to the hub only, sees the hub
+                // close once rank 0 has failed.
                 let named = if rank == 0 { "rank 2 closed its connection" } else { "rank 0 closed its connection" };
-                assert!(e.contains(named) || e.contains("rank 2"), "rank {rank}: {e}");
+                assert!(e.contains(named), "rank {rank}: {e}");
             }
         }
     }

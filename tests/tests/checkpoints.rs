@@ -8,7 +8,7 @@ mod common;
 use std::path::Path;
 use std::time::{Duration, Instant};
 
-use common::{json, latest_checkpoint, loss_gap, metrics, mpirun, ok, repo, run, tensors_difference};
+use common::{json, latest_checkpoint, loss_gap, metrics, mpirun, mpirun_with, newest_checkpoint_step, ok, repo, run, tensors_difference};
 
 /// SplitMix64: the kill moments, from a seed the test prints (OGD_KILL_SEED overrides it).
 struct Moments(u64);
@@ -93,7 +93,7 @@ fn killed_damaged_stopped_and_resharded_runs_end_as_uninterrupted_ones() {
     eprintln!("kill moments from seed {seed} (OGD_KILL_SEED): start-up {:.2} s, {:.3} s a step", startup.as_secs_f64(), per_step.as_secs_f64());
     let mut moments = Moments(seed);
     let (mut killed, mut mid_save, mut finished) = (0, 0, false);
-    let saved = || std::fs::read_to_string(runs.join("killed/checkpoints/latest")).ok().and_then(|n| n.trim().strip_prefix("step-")?.parse::<u64>().ok()).unwrap_or(0);
+    let saved = || newest_checkpoint_step(&runs.join("killed"));
     // A save under way: a `.partial` folder made since `since` (older ones are left by earlier kills).
     let partial_since = |since: std::time::SystemTime| {
         std::fs::read_dir(runs.join("killed/checkpoints"))
@@ -181,6 +181,10 @@ fn killed_damaged_stopped_and_resharded_runs_end_as_uninterrupted_ones() {
     assert_eq!(o.status.code(), Some(75), "{err}");
     let stopped = json(&latest_checkpoint(&runs.join("term")).join("state.json"))["step"].as_u64().unwrap();
     assert!(err.contains(&format!("stopped by SIGTERM at step {stopped}")) && stopped < 12, "{err}");
+    // `ogd export` of the stopped run (no final/ yet) takes its newest checkpoint's adapter.
+    ok(&["-q", "export", "--checkpoint", &d("runs/term"), "--peft", &d("term-peft")]);
+    let newest = latest_checkpoint(&runs.join("term"));
+    assert!(tensors_difference(&dir.join("term-peft/adapter_model.safetensors"), &newest.join("adapter/adapter_model.safetensors")) == 0.0, "export of {}", newest.display());
     ok(&job("term"));
     assert!(tensors_difference(&adapter("term"), &adapter("straight")) == 0.0);
 
@@ -193,18 +197,10 @@ fn killed_damaged_stopped_and_resharded_runs_end_as_uninterrupted_ones() {
             let o = run(&job(name), &[("OGD_FAULT", "steps:5")]);
             assert_eq!(o.status.code(), Some(86), "{}", String::from_utf8_lossy(&o.stderr));
         } else {
-            let o = std::process::Command::new("timeout")
-                .args(["600", "mpirun", "--oversubscribe", "-np", "2", "-x", "OGD_FAULT=steps:5"])
-                .env("OMPI_ALLOW_RUN_AS_ROOT", "1")
-                .env("OMPI_ALLOW_RUN_AS_ROOT_CONFIRM", "1")
-                .arg(ogd_tests::ogd_bin())
-                .args(job(name))
-                .current_dir(repo())
-                .output()
-                .unwrap();
+            let o = mpirun_with(2, &job(name), &[("OGD_FAULT", "steps:5")], 600);
             assert!(!o.status.success(), "the fault point stops the 2-rank run");
         }
-        let saved = json(&latest_checkpoint(&runs.join(name)).join("state.json"))["step"].as_u64().unwrap() as usize;
+        let saved = newest_checkpoint_step(&runs.join(name)) as usize;
         assert!(saved == 4 || saved == 5, "{name}: newest checkpoint of step {saved}");
         saved
     };
@@ -260,15 +256,7 @@ fn killed_damaged_stopped_and_resharded_runs_end_as_uninterrupted_ones() {
     assert!(t.elapsed() < Duration::from_secs(60), "the surviving rank took {:?} to stop", t.elapsed());
     // The same under mpirun: it ends the job, naming the rank.
     let t = Instant::now();
-    let o = std::process::Command::new("timeout")
-        .args(["120", "mpirun", "--oversubscribe", "-np", "2", "-x", "OGD_FAULT=steps:3", "-x", "OGD_FAULT_RANK=1"])
-        .env("OMPI_ALLOW_RUN_AS_ROOT", "1")
-        .env("OMPI_ALLOW_RUN_AS_ROOT_CONFIRM", "1")
-        .arg(ogd_tests::ogd_bin())
-        .args(job("mpirun-dead"))
-        .current_dir(repo())
-        .output()
-        .unwrap();
+    let o = mpirun_with(2, &job("mpirun-dead"), &[("OGD_FAULT", "steps:3"), ("OGD_FAULT_RANK", "1")], 120);
     let all = format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
     assert!(!o.status.success() && o.status.code() != Some(124), "mpirun: {:?}\n{all}", o.status);
     // Open MPI names a process [[job,1],rank] with its exit code.

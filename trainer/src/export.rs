@@ -51,28 +51,34 @@ fn parse_size(s: &str) -> anyhow::Result<u64> {
 
 /// The adapter folder inside what --checkpoint names, and the step it was saved at when known.
 fn adapter_dir(p: &Path) -> anyhow::Result<(PathBuf, Option<u64>)> {
-    let step = |dir: &Path| -> Option<u64> {
-        let text = std::fs::read_to_string(dir.join("state.json")).ok()?;
-        serde_json::from_str::<serde_json::Value>(&text).ok()?["step"].as_u64()
+    // The adapter in `dir` itself, or in its adapter/ (a checkpoint, or final/), verified against its
+    // manifest where it has one unless `verified` already.
+    let found = |dir: &Path, verified: bool| -> anyhow::Result<Option<(PathBuf, Option<u64>)>> {
+        if dir.join("adapter_config.json").exists() {
+            return Ok(Some((dir.to_path_buf(), None)));
+        }
+        if !dir.join("adapter/adapter_config.json").exists() {
+            return Ok(None);
+        }
+        if !verified && dir.join("manifest.json").exists() {
+            ogd_checkpoints::run::RunCheckpoints::verify(dir).map_err(|e| anyhow::anyhow!("--checkpoint {}: {e}", p.display()))?;
+        }
+        let step = std::fs::read_to_string(dir.join("state.json")).ok().and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok()?["step"].as_u64());
+        Ok(Some((dir.join("adapter"), step)))
     };
-    let mut candidates = vec![p.to_path_buf(), p.join("final")];
-    // A run folder without final/: its newest checkpoint whose files match their checksums.
+    for dir in [p.to_path_buf(), p.join("final")] {
+        if let Some(hit) = found(&dir, false)? {
+            return Ok(hit);
+        }
+    }
+    // A run folder without final/: its newest checkpoint whose files match their checksums (only
+    // now read, as verifying every checkpoint reads all their bytes).
     let (newest, damaged) = ogd_checkpoints::run::RunCheckpoints::new(p).newest_valid()?;
     for d in &damaged {
         tracing::warn!("checkpoint {} is damaged and was skipped: {}", d.dir.display(), d.reason);
     }
-    candidates.extend(newest.map(|n| n.1));
-    for dir in candidates {
-        if dir.join("adapter_config.json").exists() {
-            return Ok((dir, None));
-        }
-        if dir.join("adapter/adapter_config.json").exists() {
-            if dir.join("manifest.json").exists() {
-                ogd_checkpoints::run::RunCheckpoints::verify(&dir).map_err(|e| anyhow::anyhow!("--checkpoint {}: {e}", p.display()))?;
-            }
-            let s = step(&dir);
-            return Ok((dir.join("adapter"), s));
-        }
+    if let Some(hit) = newest.map(|n| found(&n.1, true)).transpose()?.flatten() {
+        return Ok(hit);
     }
     bail!("--checkpoint {}: no adapter found (expected adapter_config.json in it, in adapter/, final/adapter/ or in a checkpoint of checkpoints/)", p.display())
 }

@@ -73,15 +73,33 @@ pub fn tensors_difference(a: &Path, b: &Path) -> f64 {
 /// `ogd ARGS` over `np` MPI ranks (Open MPI), bounded in time: a collective that one rank never joins
 /// would hang, so such a fault fails the test instead.
 pub fn mpirun<S: AsRef<str>>(np: usize, args: &[S]) -> Output {
-    std::process::Command::new("timeout")
-        .args(["600", "mpirun", "--oversubscribe", "-np", &np.to_string()])
-        .env("OMPI_ALLOW_RUN_AS_ROOT", "1")
+    mpirun_with(np, args, &[], 600)
+}
+
+/// `mpirun -np N ogd ARGS` with `env` exported to every rank (`-x`), stopped after `limit_s`
+/// seconds (status 124).
+pub fn mpirun_with<S: AsRef<str>>(np: usize, args: &[S], env: &[(&str, &str)], limit_s: u64) -> Output {
+    let mut c = std::process::Command::new("timeout");
+    c.args([limit_s.to_string().as_str(), "mpirun", "--oversubscribe", "-np", &np.to_string()]);
+    for (k, v) in env {
+        c.args(["-x", &format!("{k}={v}")]);
+    }
+    c.env("OMPI_ALLOW_RUN_AS_ROOT", "1")
         .env("OMPI_ALLOW_RUN_AS_ROOT_CONFIRM", "1")
         .arg(ogd_tests::ogd_bin())
         .args(args.iter().map(|s| s.as_ref()))
         .current_dir(repo())
         .output()
         .expect("mpirun (Open MPI) must be installed: scripts/bootstrap.sh installs it")
+}
+
+/// The step of the newest whole checkpoint of a run folder, the one a resume starts from: its
+/// newest `checkpoints/step-N` folder (`latest` may lag it by one when a kill came between the
+/// folder's rename and `latest`'s replacement); 0 when none.
+pub fn newest_checkpoint_step(run: &Path) -> u64 {
+    std::fs::read_dir(run.join("checkpoints"))
+        .map(|r| r.filter_map(|e| e.ok()?.file_name().to_str()?.strip_prefix("step-")?.parse::<u64>().ok()).max().unwrap_or(0))
+        .unwrap_or(0)
 }
 
 /// The newest checkpoint folder of a run folder (`checkpoints/latest` names it).
