@@ -55,7 +55,13 @@ impl DataParallel {
             value: std::env::var("MASTER_PORT").unwrap_or_default(),
             expected: "a TCP port number",
         })?;
-        let tcp = crate::tcp::TcpGroup::connect(world.rank, world.world_size, &addr, port, timeout)?;
+        Self::over_tcp(world, &addr, port, device, timeout)
+    }
+
+    /// Rank `world.rank` of a TCP group whose rank 0 listens at `addr:port` (and NCCL over it for
+    /// CUDA): what `ogd launch` ranks use, and tests run as threads.
+    pub fn over_tcp(world: &World, addr: &str, port: u16, device: Device, timeout: std::time::Duration) -> Result<DataParallel> {
+        let tcp = crate::tcp::TcpGroup::connect(world.rank, world.world_size, addr, port, timeout)?;
         let nccl = if device.is_cuda() {
             let mut id = if world.rank == 0 { crate::nccl::unique_id()? } else { [0u8; 128] };
             tcp.broadcast_bytes(&mut id)?;
@@ -145,6 +151,33 @@ impl DataParallel {
         let summed = Tensor::f_from_slice(&buf)?.f_view(t.size().as_slice())?;
         t.f_copy_(&summed)?;
         Ok(())
+    }
+
+    /// Sum the 1-D f32 tensor `t` (its length a multiple of the ranks) over all ranks and return this
+    /// rank's 1/N of the sum (ZeRO-2). NCCL reduce-scatters; the host transports all-reduce a copy
+    /// and keep the slice (the same sums, in the same order as [`Self::all_reduce_sum`]).
+    pub fn reduce_scatter_sum(&self, t: &Tensor) -> Result<Tensor> {
+        let n = t.numel() as i64;
+        let w = self.world_size as i64;
+        if t.dim() != 1 || n % w != 0 {
+            return Err(ParallelError::Partition(format!("reduce-scatter of {:?} values over {w} ranks: expected a 1-D tensor whose length is a multiple of the ranks", t.size())));
+        }
+        let per = n / w;
+        let nccl = match &self.transport {
+            Transport::NcclOnly(nccl) | Transport::Tcp { nccl: Some(nccl), .. } if t.device() != Device::Cpu => Some(nccl),
+            #[cfg(feature = "mpi")]
+            Transport::Nccl { nccl, .. } if t.device() != Device::Cpu => Some(nccl),
+            _ => None,
+        };
+        if let Some(nccl) = nccl {
+            let mut out = Tensor::f_empty([per], (t.kind(), t.device()))?;
+            nccl.reduce_scatter_sum(&t.f_contiguous()?, &mut out)?;
+            return Ok(out);
+        }
+        let mut sum = t.f_contiguous()?.f_detach_copy()?;
+        self.all_reduce_sum(&mut sum)?;
+        // Its own storage, so the whole sum is freed here.
+        Ok(sum.f_narrow(0, self.rank as i64 * per, per)?.f_detach_copy()?)
     }
 
     /// Every rank's `t` (one shape and kind everywhere, on this rank's device or the host), concatenated

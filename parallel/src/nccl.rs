@@ -79,6 +79,18 @@ impl NcclGroup {
         Ok(())
     }
 
+    /// Sum `src` over all ranks and keep this rank's 1/N of the sum in `dst` (ZeRO-2's gradient
+    /// reduce-scatter): contiguous f32 on this group's GPU, `src` N times as long as `dst`.
+    pub fn reduce_scatter_sum(&self, src: &Tensor, dst: &mut Tensor) -> Result<()> {
+        let send = TensorSlice::<f32>::new(&self.gpu, "reduce_scatter input", src)?;
+        let mut recv = TensorSlice::<f32>::new(&self.gpu, "reduce_scatter output", dst)?;
+        if send.len() != recv.len() * self.world_size() {
+            return Err(ParallelError::Nccl { what: "ncclReduceScatter", message: format!("input has {} elements, output {} for {} ranks", send.len(), recv.len(), self.world_size()) });
+        }
+        self.comm.reduce_scatter(&send, &mut recv, &ReduceOp::Sum).map_err(nccl_err("ncclReduceScatter"))?;
+        Ok(())
+    }
+
     /// Every rank's `src` (contiguous bytes on this group's GPU, one length everywhere) concatenated
     /// in rank order into `dst`.
     pub fn all_gather_bytes(&self, src: &Tensor, dst: &mut Tensor) -> Result<()> {

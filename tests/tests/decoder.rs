@@ -6,7 +6,7 @@
 
 mod common;
 
-use common::{json, latest_checkpoint, loss_gap, metrics, mpirun, ok, run, tensors_difference};
+use common::{json, latest_checkpoint, loss_gap, metrics, mpirun, mpirun_with, ok, run, tensors_difference};
 
 #[test]
 fn tiny_decoder_learns_waypoints() {
@@ -149,6 +149,20 @@ fn tiny_decoder_learns_waypoints() {
     let g = loss_gap(&runs.join("two-ranks"), &runs.join("straight"));
     assert!(g < 1e-3, "2 ranks vs 1: the per-step loss differs by up to {g:.2e}");
     eprintln!("2 ranks vs 1: losses within {g:.1e}");
+
+    // ZeRO-2 with the optimizer state in host memory over the same 2 ranks (each rank updates half of
+    // the flat buffer, gradients reduce-scattered), killed after step 15 and resumed on 1 rank at
+    // stage 0: checkpoints hold the whole state, so it trains on as the others do.
+    let zero2 = ["parallel.zero_optimization.stage=2", "parallel.zero_optimization.offload_optimizer.device=cpu"];
+    let loud: Vec<String> = job("zero2", &zero2).into_iter().filter(|a| a != "-q").collect();
+    let o = mpirun_with(2, &loud, &[("OGD_FAULT", "steps:15")], 600);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("OGD_FAULT: stopping at"), "the fault point stops the 2-rank ZeRO-2 run:\n{err}");
+    assert!(err.contains("optimizer state partitioned (ZeRO-2)"), "the optimizer state is partitioned:\n{err}");
+    ok(&job("zero2", &[]));
+    let g = loss_gap(&runs.join("zero2"), &runs.join("two-ranks"));
+    assert!(g < 1e-3, "ZeRO-2 on 2 ranks, resumed on 1 at stage 0, vs stage 0 on 2: losses up to {g:.2e} apart");
+    eprintln!("ZeRO-2 (2 ranks, optimizer offloaded) then stage 0 (1 rank): losses within {g:.1e} of the 2-rank stage-0 run");
 
     // decoder.train_llm = false trains the head alone: the backbone comes out as it went in.
     ok(&job("head-only", &["decoder.train_llm=false"]));

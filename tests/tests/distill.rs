@@ -161,6 +161,9 @@ fn tiny_teacher_to_tiny_student() {
     let (b0, b3) = (zero0["layer_weight_bytes_per_rank"].as_f64().unwrap(), zero3["layer_weight_bytes_per_rank"].as_f64().unwrap());
     assert!(b3 > 0.0 && b3 <= 0.51 * b0, "ZeRO-3 keeps {b3} bytes of layer weights per rank, stage 0 {b0}");
     same_training("ZeRO-3 vs stage 0 over 2 ranks", "zero3", "two-ranks");
+    // ZeRO-2: the LoRA optimizer state partitioned, its gradients reduce-scattered.
+    two_ranks("zero2", &["parallel.zero_optimization.stage=2"]);
+    same_training("ZeRO-2 vs stage 0 over 2 ranks", "zero2", "two-ranks");
 
     // Distillation worked: the loss fell, and greedy reasoning on held-out frames follows the
     // teacher's tokens more closely than before training.

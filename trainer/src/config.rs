@@ -379,7 +379,8 @@ impl ParallelConfig {
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ZeroConfig {
-    /// 0: replicate everything; 1: shard optimizer state; 2: and gradients; 3: and parameters.
+    /// 0: replicate everything; 1: partition the optimizer state; 2: and reduce-scatter the
+    /// gradients; 3: and partition the frozen layer weights (the student).
     pub stage: ZeroStage,
     pub offload_optimizer: Offload,
     pub offload_param: Offload,
@@ -796,8 +797,8 @@ impl Validate for DecoderJob {
         }
         self.loss.validate("loss")?;
         let z = &self.parallel.zero_optimization;
-        if z.stage.0 != 0 || z.offload_param.device == OffloadDevice::Cpu {
-            return Err(("parallel.zero_optimization".into(), "the decoder (1B) trains data-parallel with its weights resident: stage 0, no offload_param".into()));
+        if z.stage.0 == 3 || z.offload_param.device == OffloadDevice::Cpu {
+            return Err(("parallel.zero_optimization".into(), "the decoder (1B) trains with its weights resident on every rank: stage 0, 1 or 2 (the optimizer state, and from 2 the gradients, partitioned), no offload_param".into()));
         }
         Ok(())
     }
@@ -947,6 +948,7 @@ mod tests {
         assert!(e.contains("loss.axes"), "{e}");
         let e = load::<DecoderJob>(None, None, &["parallel.zero_optimization.stage=3".into()]).unwrap_err().to_string();
         assert!(e.contains("parallel.zero_optimization") && e.contains("stage 0"), "{e}");
+        assert!(load::<DecoderJob>(None, None, &["parallel.zero_optimization.stage=2".into(), "parallel.zero_optimization.offload_optimizer.device=\"cpu\"".into()]).is_ok());
         let e = load::<DecoderJob>(None, None, &["decoder.lora=true".into()]).unwrap_err().to_string();
         assert!(e.contains("decoder.lora"), "{e}");
     }

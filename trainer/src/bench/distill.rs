@@ -156,7 +156,7 @@ pub fn run(a: &DistillBenchArgs) -> anyhow::Result<()> {
             loss += student.loss(it, n as f64, true)?.total;
             opt.accumulate();
         }
-        opt.clip();
+        opt.clip()?;
         opt.step(5e-5)?;
         Ok(loss)
     };

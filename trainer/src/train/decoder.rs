@@ -294,7 +294,9 @@ pub fn train_decoder(job: &DecoderJob, log: &RunLog, restart: bool) -> anyhow::R
     let (model, source) = RealNumDecoder::load(dir, kind, device).with_context(|| format!("loading the decoder {} (model.decoder; `ogd model init-decoder` makes one)", dir.display()))?;
     ensure!(model.backbone.cfg.image_token_id == tok.img_context as i64, "{}: image_token_id {} differs from the tokenizer's <IMG_CONTEXT> id {}", dir.display(), model.backbone.cfg.image_token_id, tok.img_context);
     let mut stage = DecoderStage::new(job, model, Some(source))?;
-    let opt = FlatAdamW::new(stage.parameters()?, &job.optimizer, device)?;
+    // `offload_optimizer`: master weights, moments and the gradient accumulator in host memory.
+    let opt_device = if job.parallel.zero_optimization.offload_optimizer.device == crate::config::OffloadDevice::Cpu { tch::Device::Cpu } else { device };
+    let opt = FlatAdamW::new(stage.parameters()?, &job.optimizer, opt_device)?;
     tracing::info!(trainable = opt.numel(), train_llm = job.decoder.train_llm, train = train_set.len(), held_out = eval_set.len(), ranks = dp.world_size, device = ?device, dtype = ?kind, "decoder ready");
 
     let with_reasoning = job.decoder.reasoning;

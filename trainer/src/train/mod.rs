@@ -26,7 +26,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::config::{DistillJob, TrainMode};
 use crate::logging::RunLog;
-use optim::{lr_at, FlatAdamW};
+use optim::{lr_at, FlatAdamW, OptimizerSnapshot};
 use student::{make_item, Item, Student};
 
 /// Where a run stands; saved with every checkpoint.
@@ -122,14 +122,13 @@ impl CheckpointWriter {
 /// (`ogd_checkpoints::run`: checksummed, fsynced, renamed into place, `latest` moved last, old ones
 /// pruned), so a kill at any moment leaves every earlier checkpoint whole. The optimizer state, the
 /// large part, is written by `writer`'s thread while training goes on.
-fn save_checkpoint(run_dir: &Path, run: &crate::config::RunConfig, base: &BaseFingerprint, stage: &mut impl Stage, opt: &FlatAdamW, state: &TrainState, writer: &mut CheckpointWriter) -> anyhow::Result<()> {
+fn save_checkpoint(run_dir: &Path, run: &crate::config::RunConfig, base: &BaseFingerprint, stage: &mut impl Stage, snapshot: OptimizerSnapshot, state: &TrainState, writer: &mut CheckpointWriter) -> anyhow::Result<()> {
     let _span = tracing::info_span!("save_checkpoint", step = state.step).entered();
     writer.wait()?;
     let ckpts = RunCheckpoints::new(run_dir);
     let tmp = ckpts.begin(state.step)?;
     stage.save(&tmp, false)?;
     fault_point("save", state.step);
-    let snapshot = opt.snapshot()?;
     let (run_dir, state, base) = (run_dir.to_path_buf(), state.clone(), base.clone());
     let keep = Retention { keep_last_n: run.keep_last_n, keep_every_n_steps: run.keep_every_n_steps };
     writer.0 = Some(std::thread::spawn(move || -> anyhow::Result<PathBuf> {
@@ -253,6 +252,12 @@ const RESUMABLE_CHANGES: &[&str] = &[
     "schedule.max_steps",
     "run.device",
     "run.threads",
+    // Checkpoints hold the whole optimizer state, whatever the ZeRO stage and offload were.
+    "parallel.zero_optimization.stage",
+    "parallel.zero_optimization.offload_optimizer.device",
+    "parallel.zero_optimization.offload_optimizer.pin_memory",
+    "parallel.zero_optimization.offload_param.device",
+    "parallel.zero_optimization.offload_param.pin_memory",
 ];
 
 /// Dotted keys whose values differ between two JSON trees, as "key: old -> new".
@@ -291,17 +296,6 @@ fn check_resumable(saved: &Path, job: &impl Serialize) -> anyhow::Result<()> {
         saved.parent().unwrap_or(saved).display(),
         changed.join("; "),
         saved.display()
-    );
-    Ok(())
-}
-
-/// ZeRO stages 1 and 2 are not in this loop: say so instead of silently ignoring them.
-fn check_zero(job: &DistillJob) -> anyhow::Result<()> {
-    let z = &job.parallel.zero_optimization;
-    ensure!(
-        z.stage.0 == 0 || z.stage.0 == 3,
-        "parallel.zero_optimization.stage = {}: stages 1 and 2 partition the optimizer state and gradients, which for LoRA are a few MB; use 0 (data parallel) or 3 (the frozen base weights partitioned over the ranks)",
-        z.stage.0
     );
     Ok(())
 }
@@ -414,7 +408,6 @@ fn parts_json(stage: &impl Stage, prefix: &str, values: &[f64], into: &mut serde
 /// `ogd sft` / `ogd distill`: train the student per the job file, on one rank or data-parallel over
 /// the ranks of `mpirun`.
 pub fn train(job: &DistillJob, log: &RunLog, restart: bool) -> anyhow::Result<PathBuf> {
-    check_zero(job)?;
     let world = ogd_parallel::World::from_env()?;
     let dp = std::rc::Rc::new(DataParallel::new(&world, student::device_of(job.run.device)?, job.parallel.timeout())?);
     let device = dp.device;
@@ -464,6 +457,7 @@ pub fn run_stage<S: Stage>(mut stage: S, plan: RunPlan<S>, run_dir: &Path, resta
     let RunPlan { job, eval_every, save_every, prefetch, threads, train, held_out, mut opt, dp, base } = plan;
     let base = BaseFingerprint::of(&base).with_context(|| format!("fingerprinting the base model {}", base.display()))?;
     let (device, main) = (dp.device, dp.is_main());
+    opt.partition(&dp, job.parallel.zero_optimization.stage.0)?;
     let batch = job.parallel.train_batch_size as usize;
     let steps_per_epoch = train.len.div_ceil(batch) as u64;
     let total = job.schedule.max_steps.unwrap_or(steps_per_epoch * job.schedule.epochs as u64);
@@ -574,7 +568,7 @@ pub fn run_stage<S: Stage>(mut stage: S, plan: RunPlan<S>, run_dir: &Path, resta
                 }
                 opt.accumulate();
             }
-            dp.all_reduce_sum(opt.grad_mut())?;
+            opt.reduce_gradients(&dp)?;
             // The loss parts, and two flags every rank must agree on: a stop signal on any rank, and
             // rank 0's clock saying a save is due.
             let stop = STOP_SIGNAL.load(std::sync::atomic::Ordering::SeqCst);
@@ -584,7 +578,7 @@ pub fn run_stage<S: Stage>(mut stage: S, plan: RunPlan<S>, run_dir: &Path, resta
             let mut parts = dp.all_reduce_f64(&parts)?;
             let (stop, clock) = (parts[n_parts] > 0.0, parts[n_parts + 1] > 0.0);
             parts.truncate(n_parts);
-            let grad_norm = opt.clip();
+            let grad_norm = opt.clip()?;
             let lr = lr_at(&job.optimizer, &job.schedule, state.step, total);
             opt.step(lr)?;
             state.step += 1;
@@ -610,17 +604,17 @@ pub fn run_stage<S: Stage>(mut stage: S, plan: RunPlan<S>, run_dir: &Path, resta
                 log_line(eval_line(&stage, state.step, &e))?;
                 tracing::info!(step = state.step, eval_loss = e[0], "held-out loss");
             }
-            if (every(save_every) || clock || stop) && main {
-                save_checkpoint(run_dir, &job.run, &base, &mut stage, &opt, &state, &mut writer)?;
-                last_save = Instant::now();
+            if every(save_every) || clock || stop {
+                // Gathered on every rank when the optimizer state is partitioned; rank 0 writes it.
+                if let Some(snapshot) = opt.snapshot(main)? {
+                    save_checkpoint(run_dir, &job.run, &base, &mut stage, snapshot, &state, &mut writer)?;
+                    last_save = Instant::now();
+                }
                 if stop {
                     bar.finish_and_clear();
-                    let dir = writer.wait()?.expect("a save in flight");
+                    let dir = if main { writer.wait()?.expect("a save in flight") } else { RunCheckpoints::new(run_dir).root().to_path_buf() };
                     return Err(Stopped::now(state.step, dir).into());
                 }
-            }
-            if stop && !main {
-                return Err(Stopped::now(state.step, RunCheckpoints::new(run_dir).root().to_path_buf()).into());
             }
             fault_point("steps", state.step);
             if state.step >= total {
@@ -632,10 +626,10 @@ pub fn run_stage<S: Stage>(mut stage: S, plan: RunPlan<S>, run_dir: &Path, resta
     }
     bar.finish_and_clear();
     let eval = if held_out.is_empty() { None } else { Some(eval_all(&stage, &held_out, &dp)?) };
-    if !main {
+    let Some(snapshot) = opt.snapshot(main)? else {
         return Ok(run_dir.to_path_buf());
-    }
-    save_checkpoint(run_dir, &job.run, &base, &mut stage, &opt, &state, &mut writer)?;
+    };
+    save_checkpoint(run_dir, &job.run, &base, &mut stage, snapshot, &state, &mut writer)?;
     writer.wait()?;
     // Written beside and renamed: a kill here leaves the previous final/ (of a rerun) or none.
     let final_dir = run_dir.join("final");

@@ -1,24 +1,48 @@
 //! AdamW over one flat f32 buffer of all trainable parameters (DeepSpeed's flat partitions): the
 //! master weights, the moments and the accumulated gradients are each one tensor, so a step is a
-//! handful of kernels whatever the number of LoRA matrices, and ZeRO can later shard the buffers by
-//! slicing them. The model keeps its own (bf16 or f32) parameters; they are written back after
-//! each step.
+//! handful of kernels whatever the number of LoRA matrices, and ZeRO shards the buffers by slicing
+//! them. The model keeps its own (bf16 or f32) parameters; they are written back after each step.
+//!
+//! ZeRO stage 1 and up ([`FlatAdamW::partition`]): each rank keeps the master weights and moments of
+//! its 1/N of the flat buffer only and updates that slice; the updated slices are all-gathered into
+//! the model's parameters. Stage 2 and up reduce-scatter the gradients (each rank receives the sum of
+//! its slice) instead of all-reducing them. Checkpoints hold the whole state (gathered), so a run
+//! resumes on any number of ranks at any stage.
 
 use std::path::Path;
+use std::rc::Rc;
 
 use anyhow::{ensure, Context};
 use ogd_checkpoints::safetensors::{save, Checkpoint};
+use ogd_parallel::data_parallel::DataParallel;
 use tch::{Device, Kind, Tensor};
 
 use crate::config::{Decay, OptimizerConfig, ScheduleConfig};
 
+/// This rank's part of the flat buffers (ZeRO stage 1 and up): `[start, start + len)` of the buffer
+/// padded to `len` x ranks.
+struct Partition {
+    dp: Rc<DataParallel>,
+    start: i64,
+    len: i64,
+    /// Stage 2 and up: gradients reduce-scattered rather than all-reduced.
+    reduce_scatter: bool,
+}
+
 pub struct FlatAdamW {
     /// The model's trainable tensors (handles), with their offsets in the flat buffers.
     params: Vec<(Tensor, i64)>,
-    pub master: Tensor,
+    /// Trainable values in all.
+    numel: i64,
+    /// Master weights and moments: all `numel` of them, or this rank's slice when partitioned.
+    master: Tensor,
     m: Tensor,
     v: Tensor,
+    /// The gradient accumulator over the whole (padded) flat buffer.
     grad: Tensor,
+    /// The summed gradient of this rank's slice (partitioned), between `reduce_gradients` and `step`.
+    grad_part: Option<Tensor>,
+    partition: Option<Partition>,
     pub steps: i64,
     cfg: OptimizerConfig,
 }
@@ -37,11 +61,32 @@ impl FlatAdamW {
         }
         let master = Tensor::cat(&pieces, 0);
         let zeros = || Tensor::zeros([offset], (Kind::Float, device));
-        Ok(FlatAdamW { params: with_offsets, m: zeros(), v: zeros(), grad: zeros(), master, steps: 0, cfg: cfg.clone() })
+        Ok(FlatAdamW { params: with_offsets, numel: offset, m: zeros(), v: zeros(), grad: zeros(), grad_part: None, master, partition: None, steps: 0, cfg: cfg.clone() })
     }
 
     pub fn numel(&self) -> i64 {
-        self.master.size()[0]
+        self.numel
+    }
+
+    /// ZeRO `stage` over the ranks of `dp`: from stage 1 this rank keeps and updates only its 1/N
+    /// of the master weights and moments; from stage 2 the gradients are reduce-scattered. Nothing
+    /// changes on one rank or at stage 0. Call before loading a checkpoint.
+    pub fn partition(&mut self, dp: &Rc<DataParallel>, stage: u8) -> anyhow::Result<()> {
+        let ranks = dp.world_size as i64;
+        if stage == 0 || ranks == 1 {
+            return Ok(());
+        }
+        let len = (self.numel + ranks - 1) / ranks;
+        let start = dp.rank as i64 * len;
+        let device = self.master.device();
+        let slice = |t: &Tensor| -> anyhow::Result<Tensor> { Ok(pad(t, len * ranks)?.f_narrow(0, start, len)?.f_detach_copy()?) };
+        self.master = slice(&self.master)?;
+        self.m = slice(&self.m)?;
+        self.v = slice(&self.v)?;
+        self.grad = Tensor::f_zeros([len * ranks], (Kind::Float, device))?;
+        self.partition = Some(Partition { dp: dp.clone(), start, len, reduce_scatter: stage >= 2 });
+        tracing::info!(stage, ranks, values = len, of = self.numel, "optimizer state partitioned (ZeRO-{stage})");
+        Ok(())
     }
 
     /// Add the parameters' gradients (from one micro-batch) into the flat f32 accumulator and clear
@@ -59,68 +104,127 @@ impl FlatAdamW {
         }
     }
 
-    /// The flat f32 gradient accumulator (summed over ranks by data parallelism before `clip`).
-    pub fn grad_mut(&mut self) -> &mut Tensor {
-        &mut self.grad
-    }
-
-    /// Global gradient norm before clipping; clips the accumulator to `grad_clip` when set.
-    pub fn clip(&mut self) -> f64 {
-        let norm = f64::try_from(self.grad.norm()).unwrap_or(f64::NAN);
-        if let Some(c) = self.cfg.grad_clip {
-            if norm.is_finite() && norm > c {
-                let _ = self.grad.g_mul_scalar_(c / (norm + 1e-6));
+    /// Sum the accumulated gradients over the ranks of `dp`: all-reduced, or (ZeRO-2 and up)
+    /// reduce-scattered so each rank receives the sum of its slice.
+    pub fn reduce_gradients(&mut self, dp: &DataParallel) -> anyhow::Result<()> {
+        match &self.partition {
+            None => dp.all_reduce_sum(&mut self.grad)?,
+            Some(p) if p.reduce_scatter => self.grad_part = Some(p.dp.reduce_scatter_sum(&self.grad)?),
+            Some(p) => {
+                p.dp.all_reduce_sum(&mut self.grad)?;
+                self.grad_part = Some(self.grad.narrow(0, p.start, p.len));
             }
         }
-        norm
+        Ok(())
     }
 
-    /// One AdamW step at `lr` (decoupled weight decay), then write the model's parameters and zero
-    /// the accumulator. Buffers on the host (optimizer offload) take the one-pass threaded host
-    /// kernel; on the GPU, the tch composite (`ogd_ops::adamw`: the same formula).
+    /// Global gradient norm before clipping (over every rank's slice when partitioned); clips the
+    /// summed gradient to `grad_clip` when set.
+    pub fn clip(&mut self) -> anyhow::Result<f64> {
+        let norm = match (&self.partition, &self.grad_part) {
+            (Some(p), Some(g)) => {
+                // Each slice's norm (no temporary the size of the slice), squared and summed over ranks.
+                let part = f64::try_from(g.norm())?;
+                p.dp.all_reduce_f64(&[part * part])?[0].sqrt()
+            }
+            _ => f64::try_from(self.grad.norm()).unwrap_or(f64::NAN),
+        };
+        if let Some(c) = self.cfg.grad_clip {
+            if norm.is_finite() && norm > c {
+                let g = self.grad_part.as_mut().unwrap_or(&mut self.grad);
+                let _ = g.g_mul_scalar_(c / (norm + 1e-6));
+            }
+        }
+        Ok(norm)
+    }
+
+    /// One AdamW step at `lr` (decoupled weight decay) over this rank's master weights, then write
+    /// the model's parameters (all-gathered when partitioned) and zero the accumulator. Buffers on
+    /// the host (optimizer offload) take the one-pass threaded host kernel; on the GPU, the tch
+    /// composite (`ogd_ops::adamw`: the same formula).
     pub fn step(&mut self, lr: f64) -> anyhow::Result<()> {
         self.steps += 1;
         let [beta1, beta2] = self.cfg.betas;
         let h = ogd_ops::adamw::AdamW { lr, beta1, beta2, eps: self.cfg.eps, weight_decay: self.cfg.weight_decay, step: self.steps as i32 };
-        if self.master.device() == Device::Cpu {
-            ogd_ops::adamw::step_host_tensors(&mut self.master, &mut self.m, &mut self.v, &self.grad, &h, tch::get_num_threads().max(1) as usize)?;
-        } else {
-            ogd_ops::adamw::step_composite(&mut self.master, &mut self.m, &mut self.v, &self.grad, &h)?;
-        }
-        tch::no_grad(|| {
-            let _ = self.grad.zero_();
-            for (p, off) in &mut self.params {
-                let n = p.numel() as i64;
-                let src = self.master.narrow(0, *off, n).view(p.size().as_slice()).to_kind(p.kind()).to_device(p.device());
-                p.copy_(&src);
+        let grad = match self.grad_part.take() {
+            Some(g) => g,
+            None => {
+                ensure!(self.partition.is_none(), "a partitioned optimizer step needs reduce_gradients first");
+                self.grad.shallow_clone()
             }
-        });
+        };
+        if self.master.device() == Device::Cpu {
+            ogd_ops::adamw::step_host_tensors(&mut self.master, &mut self.m, &mut self.v, &grad, &h, tch::get_num_threads().max(1) as usize)?;
+        } else {
+            ogd_ops::adamw::step_composite(&mut self.master, &mut self.m, &mut self.v, &grad, &h)?;
+        }
+        drop(grad);
+        let _ = self.grad.zero_();
+        let full = self.whole(&self.master)?;
+        self.write_params(&full);
         Ok(())
     }
 
-    /// Host copies of the master weights and moments, for a checkpoint written while training goes on.
-    pub fn snapshot(&self) -> anyhow::Result<OptimizerSnapshot> {
-        let host = |t: &Tensor| -> anyhow::Result<Tensor> { Ok(if t.device() == Device::Cpu { t.copy() } else { t.f_to_device(Device::Cpu)? }) };
-        Ok(OptimizerSnapshot { master: host(&self.master)?, m: host(&self.m)?, v: host(&self.v)?, steps: self.steps })
+    /// All `numel` values of a partitioned buffer (an all-gather: every rank calls it), or the buffer.
+    fn whole(&self, t: &Tensor) -> anyhow::Result<Tensor> {
+        Ok(match &self.partition {
+            Some(p) => p.dp.all_gather(t)?.f_reshape([-1])?.f_narrow(0, 0, self.numel)?,
+            None => t.shallow_clone(),
+        })
     }
 
+    fn write_params(&mut self, full: &Tensor) {
+        tch::no_grad(|| {
+            for (p, off) in &mut self.params {
+                let n = p.numel() as i64;
+                p.copy_(&full.narrow(0, *off, n).view(p.size().as_slice()).to_kind(p.kind()).to_device(p.device()));
+            }
+        });
+    }
+
+    /// Host copies of the master weights and moments, for a checkpoint written while training goes
+    /// on. Partitioned, the slices are gathered: every rank must call it, and only `keep` ranks
+    /// (rank 0) get it; unpartitioned, only those ranks copy anything.
+    pub fn snapshot(&self, keep: bool) -> anyhow::Result<Option<OptimizerSnapshot>> {
+        if self.partition.is_none() && !keep {
+            return Ok(None);
+        }
+        let host = |t: &Tensor| -> anyhow::Result<Tensor> {
+            let t = self.whole(t)?;
+            Ok(if t.device() == Device::Cpu { t.copy() } else { t.f_to_device(Device::Cpu)? })
+        };
+        let (master, m, v) = (host(&self.master)?, host(&self.m)?, host(&self.v)?);
+        Ok(keep.then_some(OptimizerSnapshot { master, m, v, steps: self.steps }))
+    }
+
+    /// Load the whole state (of any rank count and stage) and keep this rank's slice of it.
     pub fn load(&mut self, path: &Path) -> anyhow::Result<()> {
         let c = Checkpoint::open(path).with_context(|| format!("opening the optimizer state {}", path.display()))?;
         let dev = self.master.device();
-        for (name, dst) in [("master", &mut self.master), ("exp_avg", &mut self.m), ("exp_avg_sq", &mut self.v)] {
+        let mut whole = Vec::with_capacity(3);
+        for name in ["master", "exp_avg", "exp_avg_sq"] {
             let t = c.load(name, Kind::Float, dev)?;
-            ensure!(t.size() == dst.size(), "{}: `{name}` has {:?} values, this run trains {:?}: the checkpoint is of another model or LoRA setup", path.display(), t.size(), dst.size());
-            *dst = t;
+            ensure!(t.size() == [self.numel], "{}: `{name}` has {:?} values, this run trains [{}]: the checkpoint is of another model or LoRA setup", path.display(), t.size(), self.numel);
+            whole.push(t);
         }
         self.steps = i64::try_from(c.load("steps", Kind::Int64, Device::Cpu)?.get(0))?;
-        tch::no_grad(|| {
-            for (p, off) in &mut self.params {
-                let n = p.numel() as i64;
-                p.copy_(&self.master.narrow(0, *off, n).view(p.size().as_slice()).to_kind(p.kind()).to_device(p.device()));
-            }
+        self.write_params(&whole[0]);
+        let part = self.partition.as_ref().map(|p| (p.start, p.len, p.dp.world_size as i64));
+        let mut it = whole.into_iter().map(|t| -> anyhow::Result<Tensor> {
+            Ok(match part {
+                Some((start, len, ranks)) => pad(&t, len * ranks)?.f_narrow(0, start, len)?.f_detach_copy()?,
+                None => t,
+            })
         });
+        (self.master, self.m, self.v) = (it.next().unwrap()?, it.next().unwrap()?, it.next().unwrap()?);
         Ok(())
     }
+}
+
+/// `t` (1-D) with zeros appended up to `len` values.
+fn pad(t: &Tensor, len: i64) -> anyhow::Result<Tensor> {
+    let n = t.size()[0];
+    Ok(if len > n { Tensor::f_cat(&[t.shallow_clone(), Tensor::f_zeros([len - n], (t.kind(), t.device()))?], 0)? } else { t.shallow_clone() })
 }
 
 /// What [`FlatAdamW::snapshot`] took: owned host tensors, safe to write from another thread.
@@ -184,6 +288,114 @@ mod tests {
         let got: Vec<f32> = Vec::try_from(&p).unwrap();
         for i in 0..3 {
             assert!((got[i] as f64 - x[i]).abs() < 1e-5, "{i}: {} vs {}", got[i], x[i]);
+        }
+    }
+
+    /// ZeRO-1 and ZeRO-2 over 2 ranks (threads joined by the TCP group) step as one whole
+    /// optimizer over the summed gradients, bit for bit; with clipping, the norm over the slices is
+    /// the whole norm; the gathered state, loaded on one rank, continues the same.
+    #[test]
+    fn partitioned_steps_equal_the_whole_optimizer() {
+        use ogd_parallel::{Launcher, World};
+        // 7 + 5 + 1 = 13 values: odd, so the last slice is padded. Gradients are multiples of 1/8
+        // (their sums exact in any order); rank r's at step t is c(r, t).
+        const SHAPES: [usize; 3] = [7, 5, 1];
+        let c = |r: usize, t: usize, k: usize| ((((k * 7 + r * 3 + t * 5) % 11) as f32) - 5.0) / 8.0;
+        let fresh = || -> Vec<(String, Tensor)> {
+            let mut k = 0;
+            SHAPES.iter().enumerate().map(|(i, &n)| {
+                let v: Vec<f32> = (k..k + n).map(|j| 0.1 * j as f32 - 0.4).collect();
+                k += n;
+                (format!("p{i}"), Tensor::from_slice(&v).set_requires_grad(true))
+            }).collect()
+        };
+        // Set the gradients to `g` (13 values over the three parameters) and accumulate them.
+        let feed = |opt: &mut FlatAdamW, params: &[(String, Tensor)], g: &dyn Fn(usize) -> f32| {
+            let mut k = 0;
+            for (_, p) in params {
+                let n = p.numel();
+                let w = Tensor::from_slice(&(k..k + n).map(g).collect::<Vec<_>>());
+                (p * w).sum(Kind::Float).backward();
+                k += n;
+            }
+            opt.accumulate();
+        };
+        let handles = |params: &[(String, Tensor)]| -> Vec<(String, Tensor)> { params.iter().map(|(n, t)| (n.clone(), t.shallow_clone())).collect() };
+        let values = |params: &[(String, Tensor)]| -> Vec<f32> { params.iter().flat_map(|(_, p)| Vec::<f32>::try_from(p).unwrap()).collect() };
+        for (stage, clip) in [(1u8, None), (2, None), (2, Some(0.5))] {
+            let cfg = OptimizerConfig { lr: 0.05, betas: [0.9, 0.99], eps: 1e-8, weight_decay: 0.01, grad_clip: clip };
+            // The whole optimizer, fed the sum of both ranks' gradients.
+            let whole = fresh();
+            let mut reference = FlatAdamW::new(handles(&whole), &cfg, Device::Cpu).unwrap();
+            let single = Rc::new(DataParallel::new(&World::single(), Device::Cpu, std::time::Duration::from_secs(5)).unwrap());
+            let mut norms = Vec::new();
+            for t in 0..3 {
+                feed(&mut reference, &whole, &|k| c(0, t, k) + c(1, t, k));
+                reference.reduce_gradients(&single).unwrap();
+                norms.push(reference.clip().unwrap());
+                reference.step(0.05).unwrap();
+            }
+            let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+            let ranks: Vec<_> = (0..2)
+                .map(|rank| {
+                    let cfg = cfg.clone();
+                    std::thread::spawn(move || {
+                        let world = World { rank, world_size: 2, local_rank: rank, local_world_size: 2, launcher: Launcher::Torchrun };
+                        let dp = Rc::new(DataParallel::over_tcp(&world, "127.0.0.1", port, Device::Cpu, std::time::Duration::from_secs(20)).unwrap());
+                        let params = fresh();
+                        let mut opt = FlatAdamW::new(handles(&params), &cfg, Device::Cpu).unwrap();
+                        opt.partition(&dp, stage).unwrap();
+                        assert_eq!(opt.master.numel(), 7, "half of 13, rounded up");
+                        let mut norms = Vec::new();
+                        for t in 0..3 {
+                            feed(&mut opt, &params, &|k| c(rank, t, k));
+                            opt.reduce_gradients(&dp).unwrap();
+                            norms.push(opt.clip().unwrap());
+                            opt.step(0.05).unwrap();
+                        }
+                        let snap = opt.snapshot(rank == 0).unwrap();
+                        (values(&params), norms, snap.map(|s| (s.master, s.m, s.v, s.steps)))
+                    })
+                })
+                .collect::<Vec<_>>()
+                .into_iter()
+                .map(|h| h.join().unwrap())
+                .collect();
+            let want = values(&whole);
+            for (rank, (got, n, _)) in ranks.iter().enumerate() {
+                if clip.is_none() {
+                    assert_eq!(got, &want, "ZeRO-{stage} rank {rank}");
+                } else {
+                    // The norm over slices rounds otherwise than the whole one, so the clip factor
+                    // may differ in its last bits.
+                    let gap = got.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+                    assert!(gap < 1e-6, "ZeRO-{stage} rank {rank}, clipped: {gap:.2e} from the whole optimizer");
+                }
+                for (a, b) in n.iter().zip(&norms) {
+                    assert!((a - b).abs() <= 1e-6 * b, "ZeRO-{stage} norm {a} vs {b}");
+                }
+            }
+            // The gathered state is the whole optimizer's; saved and loaded unpartitioned, it steps on.
+            let (master, m, v, steps) = ranks[0].2.as_ref().unwrap();
+            let close = |a: &Tensor, b: &Tensor| if clip.is_none() { a.equal(b) } else { a.allclose(b, 1e-5, 1e-7, false) };
+            assert!(close(master, &reference.master) && close(m, &reference.m) && close(v, &reference.v) && *steps == 3);
+            let dir = std::env::temp_dir().join(format!("ogd-zero-opt-{}-{stage}-{}", std::process::id(), clip.is_some()));
+            std::fs::create_dir_all(&dir).unwrap();
+            let path = dir.join("optimizer.safetensors");
+            OptimizerSnapshot { master: master.copy(), m: m.copy(), v: v.copy(), steps: *steps }.save(&path).unwrap();
+            let resumed = fresh();
+            let mut again = FlatAdamW::new(handles(&resumed), &cfg, Device::Cpu).unwrap();
+            again.load(&path).unwrap();
+            assert_eq!(values(&resumed), ranks[0].0, "loaded: the parameters the ranks ended with");
+            for (o, p) in [(&mut again, &resumed), (&mut reference, &whole)] {
+                feed(o, p, &|k| c(0, 3, k));
+                o.reduce_gradients(&single).unwrap();
+                o.clip().unwrap();
+                o.step(0.05).unwrap();
+            }
+            let gap = values(&resumed).iter().zip(values(&whole)).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+            assert!(if clip.is_none() { gap == 0.0 } else { gap < 1e-6 }, "ZeRO-{stage}: the resumed step is {gap:.2e} from the whole optimizer's");
+            let _ = std::fs::remove_dir_all(&dir);
         }
     }
 
