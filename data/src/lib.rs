@@ -1,10 +1,12 @@
 //! ogd-data: everything the stages read.
 //!
 //! Waymo E2E TFRecords ([`tfrecord`]) and their frames ([`frame`], decoded by hand from the protobuf
-//! wire format in [`proto`]); model inputs (images, tokens, past states), the synthetic driving world,
-//! waypoint verbalization, the reasoning set ([`reasoning`]) and the teacher cache ([`teacher_cache`]:
-//! sharded, checksummed, resumable) with a prefetching [`loader`].
+//! wire format in [`proto`]) and camera projection by their calibration ([`camera`]); model inputs
+//! (images, tokens, past states), the synthetic driving world, waypoint verbalization, the reasoning
+//! set ([`reasoning`]) and the teacher cache ([`teacher_cache`]: sharded, checksummed, resumable) with
+//! a prefetching [`loader`].
 
+pub mod camera;
 pub mod frame;
 pub mod image;
 pub mod inputs;

@@ -108,6 +108,21 @@ fn tiny_decoder_learns_waypoints() {
     for png in ["error_by_horizon.png", "rfs_histogram.png"] {
         assert!(report.contains(png) && std::fs::read(dir.join("eval").join(png)).unwrap().starts_with(b"\x89PNG"), "{png}");
     }
+    // The first 4 frames drawn over their front camera (enlarged to 480 wide): the predicted path
+    // (orange) lies on the road ahead, inside the picture.
+    let fronts: Vec<&str> = report.lines().filter_map(|l| l.split("](").nth(1)?.strip_suffix(')')).filter(|f| f.ends_with("-front.png")).collect();
+    assert_eq!(fronts.len(), 4, "{report}");
+    for f in fronts {
+        let dec = png::Decoder::new(std::io::BufReader::new(std::fs::File::open(dir.join("eval").join(f)).unwrap()));
+        let mut reader = dec.read_info().unwrap();
+        let mut px = vec![0u8; reader.output_buffer_size()];
+        let info = reader.next_frame(&mut px).unwrap();
+        let orange = px[..info.buffer_size()].chunks(3).filter(|p| p == &[255, 127, 14]).count();
+        assert!(info.width >= 480 && orange > 50, "{f}: {}x{}, {orange} orange pixels", info.width, info.height);
+        // Below the horizon (the lower half): the path is on the ground.
+        let lower = px[info.buffer_size() / 2..info.buffer_size()].chunks(3).filter(|p| p == &[255, 127, 14]).count();
+        assert!(lower * 10 >= orange * 9, "{f}: {lower} of {orange} orange pixels below the horizon");
+    }
     let sc = ok(&["score", "--cases", &d("eval/cases.json")]);
     let sc: serde_json::Value = serde_json::from_slice(&sc.stdout).unwrap();
     assert_eq!(sc["aggregate"]["frame_mean"].as_f64(), m["rfs"].as_f64(), "ogd score of eval's cases");

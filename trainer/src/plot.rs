@@ -28,6 +28,21 @@ impl Canvas {
         Canvas { w, h, px: vec![255; w * h * 3], x: pad(x), y: pad(y), margin: 30.0 }
     }
 
+    /// `img` (RGB8, row-major) enlarged `scale` times (nearest pixel) as the canvas, its data
+    /// coordinates the source image's continuous pixel coordinates (u right, v down): what a
+    /// camera projection gives, drawn over the camera's picture.
+    pub fn over_image(width: usize, height: usize, img: &[u8], scale: usize) -> Canvas {
+        let (w, h) = (width * scale, height * scale);
+        let mut px = vec![0u8; w * h * 3];
+        for v in 0..h {
+            for u in 0..w {
+                let s = ((v / scale) * width + u / scale) * 3;
+                px[(v * w + u) * 3..(v * w + u) * 3 + 3].copy_from_slice(&img[s..s + 3]);
+            }
+        }
+        Canvas { w, h, px, x: (0.0, width as f64), y: (height as f64, 0.0), margin: 0.0 }
+    }
+
     /// Pixel coordinates of a data point.
     fn to_px(&self, x: f64, y: f64) -> (f64, f64) {
         let m = self.margin;
@@ -133,5 +148,19 @@ mod tests {
         let reader = dec.read_info().unwrap();
         assert_eq!((reader.info().width, reader.info().height), (100, 80));
         std::fs::remove_file(path).unwrap();
+    }
+
+    #[test]
+    fn over_an_image_data_coordinates_are_its_pixels() {
+        let img: Vec<u8> = (0..4 * 2).flat_map(|i| [i as u8 * 10, 0, 0]).collect();
+        let mut c = Canvas::over_image(4, 2, &img, 3);
+        assert_eq!((c.w, c.h), (12, 6));
+        // Source pixel (3, 1) fills canvas pixels 9..12 x 3..6.
+        assert_eq!(&c.px[(4 * 12 + 10) * 3..(4 * 12 + 10) * 3 + 3], &[70, 0, 0]);
+        // The point (0.5, 0.5), the centre of source pixel (0, 0), is the canvas point (1.5, 1.5):
+        // its dot covers canvas pixel (2, 2) and leaves (5, 5) alone.
+        c.line(&[[0.5, 0.5]], 1, BLUE);
+        assert_eq!(&c.px[(2 * 12 + 2) * 3..(2 * 12 + 2) * 3 + 3], &BLUE);
+        assert_eq!(&c.px[(5 * 12 + 5) * 3..(5 * 12 + 5) * 3 + 3], &[50, 0, 0], "source pixel (1, 1)");
     }
 }

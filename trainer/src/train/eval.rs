@@ -8,6 +8,8 @@ use std::collections::{BTreeMap, HashMap};
 use std::path::PathBuf;
 
 use anyhow::{ensure, Context};
+use ogd_data::camera::project;
+use ogd_data::frame::{CameraCalibration, CameraName};
 use ogd_data::reasoning::read_set;
 use ogd_data::sample::{record_frame, DecoderSample};
 use ogd_ops::rfs::{Tally, Trajectory, STEPS};
@@ -29,7 +31,7 @@ pub struct EvalArgs {
     /// Scenario clusters (as `ogd predict --clusters`): adds the challenge's per-cluster headline.
     #[arg(long)]
     pub clusters: Option<PathBuf>,
-    /// Frames drawn in bird's-eye view in report.md.
+    /// Frames drawn in report.md: in bird's-eye view, and over their front camera.
     #[arg(long, default_value_t = 4)]
     pub plots: usize,
 }
@@ -44,6 +46,38 @@ struct Scored {
     /// The constant-velocity baseline of the frame, and its displacement from the same reference.
     cv: Trajectory,
     cv_err: Option<[f64; STEPS]>,
+    /// The front camera's JPEG and calibration (the frames that are drawn).
+    front: Option<(Vec<u8>, CameraCalibration)>,
+}
+
+/// The trajectories of `lines` (vehicle frame, on the ground) drawn over the front camera's picture,
+/// enlarged to at least 480 pixels wide; a line is cut where it passes behind the camera.
+fn front_camera_plot(jpeg: &[u8], cal: &CameraCalibration, lines: &[(Vec<[f64; 2]>, i64, crate::plot::Rgb)], what: &str) -> anyhow::Result<Canvas> {
+    let img = ogd_data::image::decode_jpeg(jpeg, what)?;
+    let scale = 480usize.div_ceil(img.width as usize).max(1);
+    let mut c = Canvas::over_image(img.width as usize, img.height as usize, &img.data, scale);
+    // The calibration is of the image as stored: scale its pixel units if the JPEG was resized.
+    let mut cal = cal.clone();
+    if cal.width > 0 && cal.width as u32 != img.width && cal.intrinsic.len() >= 4 {
+        let (sx, sy) = (img.width as f64 / cal.width as f64, img.height as f64 / cal.height.max(1) as f64);
+        for (i, s) in [sx, sy, sx, sy].into_iter().enumerate() {
+            cal.intrinsic[i] *= s;
+        }
+    }
+    for (pts, w, col) in lines {
+        let mut run: Vec<[f64; 2]> = Vec::new();
+        for p in pts {
+            match project(&cal, [p[0], p[1], 0.0]).with_context(|| what.to_string())? {
+                Some(uv) => run.push(uv),
+                None => {
+                    c.line(&run, *w, *col);
+                    run.clear();
+                }
+            }
+        }
+        c.line(&run, *w, *col);
+    }
+    Ok(c)
 }
 
 fn errors(pred: &Trajectory, reference: &Option<Trajectory>) -> Option<[f64; STEPS]> {
@@ -73,7 +107,9 @@ pub fn eval(job: &DecoderJob, a: &EvalArgs) -> anyhow::Result<()> {
     let (mut all, mut cv, mut by_intent) = (Tally::default(), Tally::default(), BTreeMap::<String, Tally>::new());
     let mut cases = Vec::new();
     for rec in records.iter().filter(|r| preds.contains_key(&r.frame)) {
-        let inputs = ogd_data::inputs::frame_inputs(&record_frame(rec)?, &opts).with_context(|| format!("frame {} of {}", rec.frame, job.data.reasoning.display()))?;
+        let frame = record_frame(rec)?;
+        let inputs = ogd_data::inputs::frame_inputs(&frame, &opts).with_context(|| format!("frame {} of {}", rec.frame, job.data.reasoning.display()))?;
+        let front = (scored.len() < a.plots).then(|| frame.camera(CameraName::FRONT).and_then(|(img, cal)| Some((img.image.clone(), cal?.clone())))).flatten();
         let sample = DecoderSample { id: rec.frame.clone(), inputs, prompt_ids: Vec::new() };
         let pred = preds[&rec.frame];
         let (rfs, ade) = score(&pred, &sample)?;
@@ -94,7 +130,7 @@ pub fn eval(job: &DecoderJob, a: &EvalArgs) -> anyhow::Result<()> {
         }
         let reference = reference(&sample)?;
         let (err, cv_err) = (errors(&pred, &reference), errors(&cv_pred, &reference));
-        scored.push(Scored { sample, pred, rfs, err, cv: cv_pred, cv_err });
+        scored.push(Scored { sample, pred, rfs, err, cv: cv_pred, cv_err, front });
     }
     let missing = records.len() - scored.len();
 
@@ -145,18 +181,29 @@ pub fn eval(job: &DecoderJob, a: &EvalArgs) -> anyhow::Result<()> {
     }
     for s in scored.iter().take(a.plots) {
         let mut lines: Vec<(Vec<[f64; 2]>, i64, crate::plot::Rgb)> = Vec::new();
-        // Bird's-eye view: forward (x) up, left (y) to the left; every path starts at the ego car.
-        let bev = |t: &[[f64; 2]]| -> Vec<[f64; 2]> { std::iter::once([0.0, 0.0]).chain(t.iter().map(|p| [-p[1], p[0]])).collect() };
+        // Every path starts at the ego car (the vehicle frame's origin).
+        let from_ego = |t: &[[f64; 2]]| -> Vec<[f64; 2]> { std::iter::once([0.0, 0.0]).chain(t.iter().copied()).collect() };
         for r in &s.sample.inputs.raters {
             let t: Vec<[f64; 2]> = r.points.iter().map(|p| [p[0] as f64, p[1] as f64]).collect();
-            lines.push((bev(&t), 1, GREEN));
+            lines.push((from_ego(&t), 1, GREEN));
         }
         if let Some(f) = s.sample.inputs.future {
             let t: Vec<[f64; 2]> = f.iter().map(|p| [p[0] as f64, p[1] as f64]).collect();
-            lines.push((bev(&t), 2, BLACK));
+            lines.push((from_ego(&t), 2, BLACK));
         }
-        lines.push((bev(&s.cv), 1, GREY));
-        lines.push((bev(&s.pred), 2, ORANGE));
+        lines.push((from_ego(&s.cv), 1, GREY));
+        lines.push((from_ego(&s.pred), 2, ORANGE));
+        let stem = s.sample.id.replace(['/', ' '], "_");
+        let score = s.rfs.map_or("unrated".to_string(), |r| format!("RFS {r:.2}"));
+        if let Some((jpeg, cal)) = &s.front {
+            let name = format!("frames/{stem}-front.png");
+            front_camera_plot(jpeg, cal, &lines, &format!("frame {} front camera", s.sample.id))?.save(&a.out.join(&name))?;
+            figures.push(format!("![{} front camera]({name})\n\n`{}` ({score}) over its front camera: predicted in orange, expert in black, raters in green, constant velocity in grey, drawn on the ground plane by the camera's calibration.", s.sample.id, s.sample.id));
+        }
+        // Bird's-eye view: forward (x) up, left (y) to the left.
+        for l in lines.iter_mut() {
+            l.0 = l.0.iter().map(|p| [-p[1], p[0]]).collect();
+        }
         let (mut lo, mut hi) = ([f64::MAX; 2], [f64::MIN; 2]);
         for p in lines.iter().flat_map(|l| l.0.iter()) {
             for d in 0..2 {
@@ -172,9 +219,8 @@ pub fn eval(job: &DecoderJob, a: &EvalArgs) -> anyhow::Result<()> {
         for (pts, w, col) in &lines {
             p.line(pts, *w, *col);
         }
-        let name = format!("frames/{}.png", s.sample.id.replace(['/', ' '], "_"));
+        let name = format!("frames/{stem}.png");
         p.save(&a.out.join(&name))?;
-        let score = s.rfs.map_or("unrated".to_string(), |r| format!("RFS {r:.2}"));
         figures.push(format!("![{}]({name})\n\n`{}` ({score}, intent {:?}): predicted in orange, expert in black, raters in green, constant velocity in grey; bird's-eye view, forward up, ticks every 10 m.", s.sample.id, s.sample.id, s.sample.inputs.intent));
     }
 
