@@ -55,12 +55,13 @@ step "train the decoder on the student's reasoning + tiles + past states -> 20 w
 "$ogd" train-decoder --config jobs/decoder-tiny.toml --set "run.out_dir=$dir/runs" --set "data.reasoning=$dir/student-reasoning.jsonl" --set "model.decoder=$dir/decoder-init"
 cat "$dir/runs/decoder/summary.json"
 
-step "ablations: the same decoder without reasoning (Direct Prediction), on single-round reasoning (no expert guidance), on the teacher's reflective reasoning"
+step "ablations: the same decoder without reasoning (Direct Prediction), on single-round reasoning (no expert guidance), on the teacher's reflective reasoning, and writing its waypoints as text"
 dec=(--config jobs/decoder-tiny.toml --set "run.out_dir=$dir/runs" --set "model.decoder=$dir/decoder-init")
 "$ogd" -q train-decoder "${dec[@]}" --set "data.reasoning=$dir/student-reasoning.jsonl" --set run.name=decoder-direct --set decoder.reasoning=false
 "$ogd" -q data reflect --input "$dir/frames/val_*" --out "$dir/reasoning-single.jsonl" --teacher template-single
 "$ogd" -q train-decoder "${dec[@]}" --set "data.reasoning=$dir/reasoning-single.jsonl" --set run.name=decoder-single-round
 "$ogd" -q train-decoder "${dec[@]}" --set "data.reasoning=$dir/reasoning.jsonl" --set run.name=decoder-reflective
+"$ogd" -q train-decoder "${dec[@]}" --set "data.reasoning=$dir/student-reasoning.jsonl" --set run.name=decoder-text-waypoints --set 'decoder.waypoints="text"'
 
 step "predict with the trained decoder: waypoints per frame, the challenge submission, RFS and ADE over all 24 frames"
 "$ogd" predict --config jobs/decoder-tiny.toml --set "data.reasoning=$dir/student-reasoning.jsonl" \
@@ -80,13 +81,16 @@ python3 - "$dir/runs" <<'PY'
 import json, pathlib, sys
 runs = pathlib.Path(sys.argv[1])
 rows = (("decoder-direct", "Direct Prediction (no reasoning)"), ("decoder-single-round", "single-round reasoning (teacher)"),
-        ("decoder-reflective", "reflective reasoning (teacher)"), ("decoder", "distilled student's reasoning"))
+        ("decoder-reflective", "reflective reasoning (teacher)"), ("decoder", "distilled student's reasoning"),
+        ("decoder-text-waypoints", "text-based waypoints (student's)"))
 s = {n: json.loads((runs / n / "summary.json").read_text()) for n, _ in rows}
 print(f"{'RealNum decoder on held-out frames':36} {'RFS':>6} {'ADE@3s':>7} {'ADE@5s':>7}")
 c = s["decoder"]
 print(f"{'constant velocity (baseline)':36} {c['rfs_constant_velocity']:6.2f} {c['ade_3s_constant_velocity']:7.2f} {c['ade_constant_velocity']:7.2f}")
 for n, label in rows:
-    print(f"{label:36} {s[n]['rfs_after']:6.2f} {s[n]['ade_3s_after']:7.2f} {s[n]['ade_after']:7.2f}")
+    # Text waypoints: frames whose text did not parse are scored as constant velocity.
+    parsed = f"  ({s[n]['parsed_fraction_after']:.0%} of frames parsed)" if "parsed_fraction_after" in s[n] else ""
+    print(f"{label:36} {s[n]['rfs_after']:6.2f} {s[n]['ade_3s_after']:7.2f} {s[n]['ade_after']:7.2f}{parsed}")
 PY
 printf '\nreport: %s\n' "$dir/eval/report.md" >&2
 printf '\ndemo done: outputs in %s\n' "$dir" >&2

@@ -99,9 +99,46 @@ pub fn verbalize(waypoints: &[[f64; 2]; 20], init_speed: f64) -> String {
     text
 }
 
+/// The 20 waypoints as text, for a model that writes its trajectory as tokens (the paper's
+/// text-based waypoints ablation): "x,y" in metres with one decimal, space-separated.
+pub fn waypoints_text(waypoints: &[[f64; 2]; 20]) -> String {
+    waypoints.iter().map(|p| format!("{:.1},{:.1}", p[0], p[1])).collect::<Vec<_>>().join(" ")
+}
+
+/// The waypoints [`waypoints_text`] wrote, read back from generated text (trimmed); None unless it
+/// holds exactly 20 finite "x,y" pairs.
+pub fn parse_waypoints_text(text: &str) -> Option<[[f64; 2]; 20]> {
+    let pairs: Vec<[f64; 2]> = text
+        .split_whitespace()
+        .map(|pair| {
+            let (x, y) = pair.split_once(',')?;
+            let (x, y) = (x.parse::<f64>().ok()?, y.parse::<f64>().ok()?);
+            (x.is_finite() && y.is_finite()).then_some([x, y])
+        })
+        .collect::<Option<_>>()?;
+    pairs.try_into().ok()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn waypoints_text_reads_back_to_a_decimal() {
+        let w: [[f64; 2]; 20] = std::array::from_fn(|k| [2.04 * (k + 1) as f64, -0.013 * (k * k) as f64]);
+        let text = waypoints_text(&w);
+        assert!(text.starts_with("2.0,-0.0 4.1,-0.0 6.1,-0.1"), "{text}");
+        let back = parse_waypoints_text(&format!(" {text}\n")).unwrap();
+        for k in 0..20 {
+            assert!((back[k][0] - w[k][0]).abs() <= 0.05 + 1e-9 && (back[k][1] - w[k][1]).abs() <= 0.05 + 1e-9, "{k}");
+        }
+        // 19 pairs, a word, a pair without its comma, a NaN: not a trajectory.
+        let short: Vec<&str> = text.split(' ').take(19).collect();
+        assert!(parse_waypoints_text(&short.join(" ")).is_none());
+        assert!(parse_waypoints_text(&format!("{text} stop")).is_none());
+        assert!(parse_waypoints_text(&text.replacen(',', ";", 1)).is_none());
+        assert!(parse_waypoints_text(&text.replacen("2.0", "NaN", 1)).is_none());
+    }
 
     fn path(speeds: impl Fn(usize) -> f64, curvature: f64) -> [[f64; 2]; 20] {
         let (mut s, mut out) = (0.0, [[0.0; 2]; 20]);

@@ -179,6 +179,32 @@ fn tiny_decoder_learns_waypoints() {
     assert!(g < 1e-3, "ZeRO-2 on 2 ranks, resumed on 1 at stage 0, vs stage 0 on 2: losses up to {g:.2e} apart");
     eprintln!("ZeRO-2 (2 ranks, optimizer offloaded) then stage 0 (1 rank): losses within {g:.1e} of the 2-rank stage-0 run");
 
+    // decoder.waypoints = "text" (the text-based waypoints ablation): the LLM learns to write the
+    // waypoints as tokens after [STATE] (cross-entropy falls, teacher-forced token accuracy rises);
+    // predict generates and parses them, and a frame whose text does not parse is predicted by
+    // constant velocity and counted, the same count in predict's scores and eval's metrics.
+    let text = ["decoder.waypoints=\"text\"", "decoder.max_new_tokens=200"];
+    ok(&job("text", &text));
+    let m = metrics(&runs.join("text/metrics.jsonl"));
+    let part = |k: &str, r: std::ops::Range<usize>| -> f64 { m.iter().filter(|l| l.get("loss").is_some()).skip(r.start).take(r.len()).map(|l| l[k].as_f64().unwrap()).sum::<f64>() / r.len() as f64 };
+    let (ce, acc) = ((part("loss", 0..5), part("loss", 35..40)), (part("token_accuracy", 0..5), part("token_accuracy", 35..40)));
+    assert!(ce.1 < 0.7 * ce.0 && acc.1 > acc.0 + 0.1, "text waypoints: cross-entropy {:.3} -> {:.3}, token accuracy {:.3} -> {:.3}", ce.0, ce.1, acc.0, acc.1);
+    let s = json(&runs.join("text/summary.json"));
+    assert_eq!(s["waypoints"], "text");
+    let parsed = s["parsed_fraction_after"].as_f64().unwrap();
+    let mut tp = vec!["-q".to_string(), "predict".into(), "--config".into(), "jobs/decoder-tiny.toml".into()];
+    for set in [format!("data.reasoning={}", d("reasoning.jsonl")), format!("model.decoder={}", runs.join("text/final/decoder").display()), text[0].into(), text[1].into()] {
+        tp.extend(["--set".to_string(), set]);
+    }
+    tp.extend(["--out".to_string(), d("text-predictions")]);
+    ok(&tp);
+    let (sc, lines) = (json(&dir.join("text-predictions/scores.json")), std::fs::read_to_string(dir.join("text-predictions/predictions.jsonl")).unwrap());
+    let unparsed = sc["unparsed_frames"].as_u64().unwrap();
+    assert_eq!((lines.lines().count() as u64, lines.matches("\"parsed\":false").count() as u64), (24, unparsed), "{sc}");
+    ok(&["-q", "eval", "--config", "jobs/decoder-tiny.toml", "--set", &format!("data.reasoning={}", d("reasoning.jsonl")), "--predictions", &d("text-predictions/predictions.jsonl"), "--out", &d("text-eval"), "--plots", "0"]);
+    assert_eq!(json(&dir.join("text-eval/metrics.json"))["unparsed_frames"].as_u64(), Some(unparsed));
+    eprintln!("text waypoints: cross-entropy {:.2} -> {:.2}, token accuracy {:.2} -> {:.2}; {:.0}% of held-out frames parsed, {unparsed} of 24 unparsed in predict", ce.0, ce.1, acc.0, acc.1, 100.0 * parsed);
+
     // decoder.train_llm = false trains the head alone: the backbone comes out as it went in.
     ok(&job("head-only", &["decoder.train_llm=false"]));
     let backbone = tensors_difference(&runs.join("head-only/final/decoder/model.safetensors"), &dir.join("decoder-init/model.safetensors"));

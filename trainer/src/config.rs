@@ -758,11 +758,25 @@ pub struct DecoderSection {
     /// Fine-tune the vision tower and projector too (the paper's fine-tuned-ViT ablation); frozen by
     /// default, as the paper's main setting.
     pub train_vision: bool,
+    /// How the waypoints come out: "gru" (the RealNum head: [ACTION] -> GRU, worst-axis loss) or
+    /// "text" (the paper's text-based waypoints ablation: the LLM writes them as tokens after
+    /// [STATE], trained by cross-entropy, parsed back). `ogd predict` reads it from the same job file.
+    pub waypoints: WaypointOutput,
+    /// Text waypoints: at most this many tokens generated per frame.
+    pub max_new_tokens: usize,
+}
+
+/// `decoder.waypoints`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum WaypointOutput {
+    Gru,
+    Text,
 }
 
 impl Default for DecoderSection {
     fn default() -> Self {
-        DecoderSection { train_llm: true, checkpoint_activations: true, eval_every: 0, save_every: 0, reasoning: true, train_vision: false }
+        DecoderSection { train_llm: true, checkpoint_activations: true, eval_every: 0, save_every: 0, reasoning: true, train_vision: false, waypoints: WaypointOutput::Gru, max_new_tokens: 400 }
     }
 }
 
@@ -797,6 +811,9 @@ impl Validate for DecoderJob {
         }
         self.loss.validate("loss")?;
         let z = &self.parallel.zero_optimization;
+        if self.decoder.waypoints == WaypointOutput::Text && !self.decoder.train_llm {
+            return Err(("decoder.waypoints".into(), "\"text\" trains the LLM to write the waypoints: it needs decoder.train_llm = true".into()));
+        }
         if z.stage.0 == 3 || z.offload_param.device == OffloadDevice::Cpu {
             return Err(("parallel.zero_optimization".into(), "the decoder (1B) trains with its weights resident on every rank: stage 0, 1 or 2 (the optimizer state, and from 2 the gradients, partitioned), no offload_param".into()));
         }
@@ -949,6 +966,10 @@ mod tests {
         let e = load::<DecoderJob>(None, None, &["parallel.zero_optimization.stage=3".into()]).unwrap_err().to_string();
         assert!(e.contains("parallel.zero_optimization") && e.contains("stage 0"), "{e}");
         assert!(load::<DecoderJob>(None, None, &["parallel.zero_optimization.stage=2".into(), "parallel.zero_optimization.offload_optimizer.device=\"cpu\"".into()]).is_ok());
+        let e = load::<DecoderJob>(None, None, &["decoder.waypoints=\"text\"".into(), "decoder.train_llm=false".into()]).unwrap_err().to_string();
+        assert!(e.contains("decoder.waypoints") && e.contains("train_llm"), "{e}");
+        let e = load::<DecoderJob>(None, None, &["decoder.waypoints=\"words\"".into()]).unwrap_err().to_string();
+        assert!(e.contains("decoder.waypoints") && e.contains("gru"), "{e}");
         let e = load::<DecoderJob>(None, None, &["decoder.lora=true".into()]).unwrap_err().to_string();
         assert!(e.contains("decoder.lora"), "{e}");
     }

@@ -3,6 +3,11 @@
 //! worst-axis loss; the step loop is the students' ([`super::run_stage`]). Held-out frames are scored
 //! before and after training: RFS against their raters (rated frames) and ADE against the best rater
 //! (or the expert trajectory where there are no raters).
+//!
+//! With `decoder.waypoints = "text"` (the paper's text-based waypoints ablation) the same backbone
+//! and [STATE] token are followed by the waypoints written as tokens ([`waypoints_text`]), trained
+//! by cross-entropy under teacher forcing, generated greedily and parsed back; a frame whose text
+//! does not parse as 20 waypoints is predicted by the constant-velocity baseline, and counted.
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -11,6 +16,8 @@ use anyhow::{ensure, Context};
 use ogd_checkpoints::safetensors::Checkpoint;
 use ogd_data::reasoning::ReasoningRecord;
 use ogd_data::sample::{decoder_sample, DecoderSample};
+use ogd_data::tokenizer::ChatTokenizer;
+use ogd_data::verbalize::{parse_waypoints_text, waypoints_text};
 use ogd_models::layer_loop::{self, Resident};
 use ogd_models::realnum::RealNumDecoder;
 use ogd_ops::rfs::{ade, best_rated, rfs_frame, RaterSet, RfsFrame, Tally, Trajectory};
@@ -20,7 +27,7 @@ use tch::{Device, Kind, Tensor};
 
 use super::optim::FlatAdamW;
 use super::{open_run_dir, pin_threads, run_stage, student, RunPlan, Stage, TrainSet};
-use crate::config::DecoderJob;
+use crate::config::{DecoderJob, WaypointOutput};
 use crate::logging::RunLog;
 
 /// The decoder being trained, and where it came from (its untrained tensors are copied from there).
@@ -37,6 +44,22 @@ pub struct DecoderStage {
     train_vision: bool,
     /// The constant-velocity baseline on the held-out frames (summary keys `*_constant_velocity`).
     baseline: serde_json::Map<String, serde_json::Value>,
+    /// `decoder.waypoints = "text"`: the waypoints written and read as tokens.
+    text: Option<TextWaypoints>,
+}
+
+/// The text-based waypoints ablation: the tokenizer that writes each frame's target and reads the
+/// generated text, and the most tokens generated per frame.
+pub struct TextWaypoints {
+    pub tok: Arc<ChatTokenizer>,
+    pub max_new: usize,
+}
+
+/// A frame's predicted waypoints, and whether they came from the decoder (text waypoints: false
+/// when the generated text did not parse and the constant-velocity baseline stands in).
+pub struct Prediction {
+    pub waypoints: Trajectory,
+    pub parsed: bool,
 }
 
 /// The constant-velocity extrapolation of a frame: the last past velocity held for 5 s (ego frame,
@@ -134,6 +157,7 @@ impl DecoderStage {
             reasoning: job.decoder.reasoning,
             train_vision: job.decoder.train_vision,
             baseline: Default::default(),
+            text: None,
         };
         for (_, t) in stage.parameters()? {
             let _ = t.set_requires_grad(true);
@@ -141,10 +165,22 @@ impl DecoderStage {
         Ok(stage)
     }
 
-    /// The trainable tensors: the head, with `train_llm` the LLM's layers and final norm, with
-    /// `train_vision` the vision tower and projector. The token embeddings stay frozen.
+    /// `decoder.waypoints = "text"`: write and read the waypoints as tokens of `tok`. Call before
+    /// [`Self::parameters`].
+    pub fn text_waypoints(&mut self, job: &DecoderJob, tok: Arc<ChatTokenizer>) {
+        if job.decoder.waypoints == WaypointOutput::Text {
+            self.text = Some(TextWaypoints { tok, max_new: job.decoder.max_new_tokens });
+        }
+    }
+
+    /// The trainable tensors: the head (text waypoints: its [STATE] encoder alone), with `train_llm`
+    /// the LLM's layers and final norm, with `train_vision` the vision tower and projector. The token
+    /// embeddings stay frozen.
     pub fn parameters(&self) -> anyhow::Result<Vec<(String, Tensor)>> {
         let mut p = self.model.head_parameters();
+        if self.text.is_some() {
+            p.retain(|(n, _)| n.starts_with("state_encoder."));
+        }
         if self.train_llm {
             p.extend(self.model.llm_parameters());
         }
@@ -163,11 +199,106 @@ impl DecoderStage {
         Ok(t)
     }
 
-    /// Waypoints [1, 20, 2] of a sample, without a graph.
+    /// Waypoints [1, 20, 2] of a sample from the GRU head, without a graph.
     pub fn predict(&self, s: &DecoderSample) -> anyhow::Result<Tensor> {
         let lm = &self.model.backbone.language_model;
         let (ids, px, past) = inputs(s, lm.embed_tokens.kind(), lm.embed_tokens.device())?;
         Ok(tch::no_grad(|| self.model.forward(&ids, Some(&px), &past))?)
+    }
+
+    /// A frame's waypoints: from the GRU head, or (text waypoints) generated and parsed.
+    pub fn predict_frame(&self, s: &DecoderSample) -> anyhow::Result<Prediction> {
+        let Some(text) = &self.text else {
+            return Ok(Prediction { waypoints: ogd_ops::worst_axis::tensor_to_trajectories(&self.predict(s)?)?[0], parsed: true });
+        };
+        let out = self.generate_text(s, text)?;
+        Ok(match parse_waypoints_text(&out) {
+            Some(w) => Prediction { waypoints: w, parsed: true },
+            None => {
+                tracing::debug!(frame = %s.id, text = %out, "generated waypoints do not parse");
+                Prediction { waypoints: constant_velocity(s), parsed: false }
+            }
+        })
+    }
+
+    /// Greedy text after the prompt and [STATE] (a placeholder id stands for [STATE] in the prompt
+    /// given to generation; its embedding is the state encoder's), up to `<|im_end|>`.
+    fn generate_text(&self, s: &DecoderSample, text: &TextWaypoints) -> anyhow::Result<String> {
+        let lm = &self.model.backbone.language_model;
+        let (ids, px, past) = inputs(s, lm.embed_tokens.kind(), lm.embed_tokens.device())?;
+        let mut prompt = s.prompt_ids.clone();
+        prompt.push(text.tok.im_end as i64);
+        let n = ids.size()[1];
+        let out = tch::no_grad(|| {
+            lm.generate_embedded(std::slice::from_ref(&prompt), text.max_new, text.tok.im_end as i64, ogd_models::qwen2::Sampling::Greedy, &|padded: &Tensor| -> ogd_models::Result<Tensor> {
+                let e = self.model.backbone.embed(&padded.f_narrow(1, 0, n)?, Some(&px))?;
+                let state = self.model.state_encoder.forward(&past)?.f_to_kind(e.kind())?.f_unsqueeze(1)?;
+                Ok(Tensor::f_cat(&[e, state], 1)?)
+            })
+        })?;
+        let ids: Vec<u32> = out[0].iter().map(|&t| t as u32).collect();
+        Ok(text.tok.decode(&ids, true)?.trim().to_string())
+    }
+
+    /// `seq()` through the backbone's layers, then `head` of the last layer's output: the loss and a
+    /// detached measure, each divided by the normalizer already. With `train`, backward too (through
+    /// the checkpointed layer loop under `checkpoint_activations`); without, no graph.
+    fn pass(&self, id: &str, train: bool, seq: impl Fn() -> anyhow::Result<Tensor>, head: impl Fn(&Tensor) -> anyhow::Result<(Tensor, Tensor)>) -> anyhow::Result<Vec<f64>> {
+        let lm = &self.model.backbone.language_model;
+        let run = || -> anyhow::Result<(Tensor, Tensor)> {
+            let seq = seq()?;
+            if train && self.checkpoint_activations {
+                // Layer inputs only; each layer recomputed in backward (module docs of layer_loop).
+                let (out, saved) = layer_loop::forward(lm, &mut Resident, &seq)?;
+                let (l, a) = head(&out)?;
+                l.backward();
+                let g = layer_loop::backward(lm, &mut Resident, &saved, &out.grad())?;
+                (&seq * g).sum(Kind::Float).backward();
+                return Ok((l.detach(), a));
+            }
+            let (l, a) = head(&lm.body(&seq)?)?;
+            if train {
+                l.backward();
+            }
+            Ok((l.detach(), a))
+        };
+        let (l, a) = if train { run()? } else { tch::no_grad(run)? };
+        let (l, a) = (f64::try_from(&l)?, f64::try_from(&a)?);
+        ensure!(l.is_finite(), "the loss is {l} for frame {id:?}");
+        Ok(vec![l, a])
+    }
+
+    /// Text waypoints under teacher forcing: the prompt, [STATE], then the target tokens but the last;
+    /// [STATE] predicts the first target token and each target token the next. Cross-entropy (mean
+    /// over the frame's target tokens) and the argmax accuracy, each divided by `normalizer`.
+    fn text_loss(&self, item: &DecoderSample, text: &TextWaypoints, normalizer: f64, train: bool) -> anyhow::Result<Vec<f64>> {
+        let lm = &self.model.backbone.language_model;
+        let (kind, device) = (lm.embed_tokens.kind(), lm.embed_tokens.device());
+        let (ids, px, past) = inputs(item, kind, device)?;
+        let target = self.text_target(item, text)?;
+        let t = target.len() as i64;
+        let target = Tensor::f_from_slice(&target)?.f_to_device(device)?;
+        let prompt = if train && self.train_vision { self.model.backbone.embed(&ids, Some(&px))? } else { tch::no_grad(|| self.model.backbone.embed(&ids, Some(&px)))? };
+        let forced = tch::no_grad(|| lm.embed(&target.narrow(0, 0, t - 1).view([1, t - 1])))?;
+        let s = prompt.size()[1];
+        let seq = || -> anyhow::Result<Tensor> {
+            let state = self.model.state_encoder.forward(&past)?.to_kind(kind).unsqueeze(1);
+            Ok(Tensor::cat(&[prompt.shallow_clone(), state, forced.shallow_clone()], 1))
+        };
+        self.pass(&item.id, train, seq, |out| {
+            let (_, logits) = lm.head(&out.narrow(1, s, t))?;
+            let logits = logits.view([t, -1]).to_kind(Kind::Float);
+            let l = logits.cross_entropy_for_logits(&target) / normalizer;
+            let acc = (logits.argmax(-1, false).eq_tensor(&target).to_kind(Kind::Float).mean(Kind::Float) / normalizer).detach();
+            Ok((l, acc))
+        })
+    }
+
+    /// Text waypoints: the frame's target tokens (its expert waypoints as text, then `<|im_end|>`).
+    fn text_target(&self, item: &DecoderSample, text: &TextWaypoints) -> anyhow::Result<Vec<i64>> {
+        let mut t: Vec<i64> = text.tok.encode(&waypoints_text(&future(item)?))?.into_iter().map(i64::from).collect();
+        t.push(text.tok.im_end as i64);
+        Ok(t)
     }
 }
 
@@ -178,9 +309,15 @@ impl Stage for DecoderStage {
         "decoder"
     }
 
-    /// The worst-axis loss and ADE (5 s) against the expert trajectory, each a mean over frames.
+    /// The worst-axis loss and ADE (5 s) against the expert trajectory, each a mean over frames;
+    /// text waypoints: the cross-entropy of the waypoint tokens and the share of them the model
+    /// predicts (teacher-forced argmax).
     fn parts(&self) -> &'static [&'static str] {
-        &["loss", "ade"]
+        if self.text.is_some() {
+            &["loss", "token_accuracy"]
+        } else {
+            &["loss", "ade"]
+        }
     }
 
     fn unit(&self) -> &'static str {
@@ -192,6 +329,9 @@ impl Stage for DecoderStage {
     }
 
     fn loss(&self, item: &DecoderSample, normalizer: f64, train: bool) -> anyhow::Result<Vec<f64>> {
+        if let Some(text) = &self.text {
+            return self.text_loss(item, text, normalizer, train);
+        }
         let lm = &self.model.backbone.language_model;
         let (kind, device) = (lm.embed_tokens.kind(), lm.embed_tokens.device());
         let (ids, px, past) = inputs(item, kind, device)?;
@@ -200,35 +340,18 @@ impl Stage for DecoderStage {
         // The token embeddings are frozen, and the vision tower and projector unless `train_vision`:
         // then the prompt has no graph; [STATE] and [ACTION] do.
         let prompt = if train && self.train_vision { self.model.backbone.embed(&ids, Some(&px))? } else { tch::no_grad(|| self.model.backbone.embed(&ids, Some(&px)))? };
-        let run = || -> anyhow::Result<(Tensor, Tensor)> {
+        let seq = || -> anyhow::Result<Tensor> {
             let h = prompt.size()[2];
             let state = self.model.state_encoder.forward(&past)?.to_kind(kind).unsqueeze(1);
             let action = self.model.action_query.view([1, 1, h]);
-            let seq = Tensor::cat(&[prompt.shallow_clone(), state, action], 1);
-            let loss_of = |wp: &Tensor| -> anyhow::Result<(Tensor, Tensor)> {
-                let l = worst_axis(&self.loss, wp, &target, &v0)? / normalizer;
-                let a = ((wp - &target).square().sum_dim_intlist([-1i64].as_slice(), false, Kind::Float).sqrt().mean(Kind::Float) / normalizer).detach();
-                Ok((l, a))
-            };
-            if train && self.checkpoint_activations {
-                // Layer inputs only; each layer recomputed in backward (module docs of layer_loop).
-                let (out, saved) = layer_loop::forward(lm, &mut Resident, &seq)?;
-                let (l, a) = loss_of(&self.model.waypoints(&out)?)?;
-                l.backward();
-                let g = layer_loop::backward(lm, &mut Resident, &saved, &out.grad())?;
-                (&seq * g).sum(Kind::Float).backward();
-                return Ok((l.detach(), a));
-            }
-            let (l, a) = loss_of(&self.model.waypoints(&lm.body(&seq)?)?)?;
-            if train {
-                l.backward();
-            }
-            Ok((l.detach(), a))
+            Ok(Tensor::cat(&[prompt.shallow_clone(), state, action], 1))
         };
-        let (l, a) = if train { run()? } else { tch::no_grad(run)? };
-        let (l, a) = (f64::try_from(&l)?, f64::try_from(&a)?);
-        ensure!(l.is_finite(), "the loss is {l} for frame {:?}", item.id);
-        Ok(vec![l, a])
+        self.pass(&item.id, train, seq, |out| {
+            let wp = self.model.waypoints(out)?;
+            let l = worst_axis(&self.loss, &wp, &target, &v0)? / normalizer;
+            let a = ((&wp - &target).square().sum_dim_intlist([-1i64].as_slice(), false, Kind::Float).sqrt().mean(Kind::Float) / normalizer).detach();
+            Ok((l, a))
+        })
     }
 
     /// RFS over the rated held-out frames, ADE over them all ([`score`]).
@@ -236,13 +359,19 @@ impl Stage for DecoderStage {
         if held_out.is_empty() {
             return Ok(Default::default());
         }
-        let mut tally = Tally::default();
+        let (mut tally, mut parsed) = (Tally::default(), 0usize);
         for s in held_out {
-            let pred = ogd_ops::worst_axis::tensor_to_trajectories(&self.predict(s)?)?[0];
-            let (rfs, ade) = score(&pred, s)?;
+            let pred = self.predict_frame(s)?;
+            parsed += usize::from(pred.parsed);
+            let (rfs, ade) = score(&pred.waypoints, s)?;
             tally.add(rfs, ade, None);
         }
-        Ok(scores_json(&tally, false))
+        let mut m = scores_json(&tally, false);
+        if self.text.is_some() {
+            // Frames whose generated text parsed as 20 waypoints (the others count as constant velocity).
+            m.insert("parsed_fraction".into(), (parsed as f64 / held_out.len() as f64).into());
+        }
+        Ok(m)
     }
 
     /// The head in a checkpoint (for people to look at: a resume reads the optimizer's master
@@ -266,6 +395,7 @@ impl Stage for DecoderStage {
         m.insert("train_llm".into(), self.train_llm.into());
         m.insert("reasoning".into(), self.reasoning.into());
         m.insert("train_vision".into(), self.train_vision.into());
+        m.insert("waypoints".into(), if self.text.is_some() { "text" } else { "gru" }.into());
         m
     }
 }
@@ -294,6 +424,7 @@ pub fn train_decoder(job: &DecoderJob, log: &RunLog, restart: bool) -> anyhow::R
     let (model, source) = RealNumDecoder::load(dir, kind, device).with_context(|| format!("loading the decoder {} (model.decoder; `ogd model init-decoder` makes one)", dir.display()))?;
     ensure!(model.backbone.cfg.image_token_id == tok.img_context as i64, "{}: image_token_id {} differs from the tokenizer's <IMG_CONTEXT> id {}", dir.display(), model.backbone.cfg.image_token_id, tok.img_context);
     let mut stage = DecoderStage::new(job, model, Some(source))?;
+    stage.text_waypoints(job, tok.clone());
     // `offload_optimizer`: master weights, moments and the gradient accumulator in host memory.
     let opt_device = if job.parallel.zero_optimization.offload_optimizer.device == crate::config::OffloadDevice::Cpu { tch::Device::Cpu } else { device };
     let opt = FlatAdamW::new(stage.parameters()?, &job.optimizer, opt_device)?;

@@ -94,7 +94,9 @@ pub fn eval(job: &DecoderJob, a: &EvalArgs) -> anyhow::Result<()> {
     let opts = student::input_options(&job.data);
     let clusters = a.clusters.as_deref().map(read_clusters).transpose()?;
     let records = read_set(&job.data.reasoning).with_context(|| format!("reading the reasoning set {} (data.reasoning)", job.data.reasoning.display()))?;
-    let preds: HashMap<String, Trajectory> = read_predictions(&a.predictions, false)?.into_iter().collect();
+    let read = read_predictions(&a.predictions, false)?;
+    let unparsed = read.iter().filter(|p| !p.1.parsed).count();
+    let preds: HashMap<String, Trajectory> = read.into_iter().map(|(f, p)| (f, p.waypoints)).collect();
     ensure!(!preds.is_empty(), "{}: no predictions", a.predictions.display());
     let by_frame: HashMap<&str, &ogd_data::reasoning::ReasoningRecord> = records.iter().map(|r| (r.frame.as_str(), r)).collect();
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
@@ -141,6 +143,8 @@ pub fn eval(job: &DecoderJob, a: &EvalArgs) -> anyhow::Result<()> {
     let mut metrics = scores_json(&all, clusters.is_some());
     metrics.insert("frames".into(), scored.len().into());
     metrics.insert("frames_without_prediction".into(), missing.into());
+    // Text waypoints: frames whose generated text did not parse (predicted by constant velocity).
+    metrics.insert("unparsed_frames".into(), unparsed.into());
     metrics.insert("constant_velocity".into(), scores_json(&cv, clusters.is_some()).into());
     metrics.insert("error_by_step".into(), serde_json::to_value(by_step.map(|a| a.to_vec()))?);
     metrics.insert("per_intent".into(), by_intent.iter().map(|(k, t)| (k.clone(), serde_json::Value::Object(scores_json(t, false)))).collect::<serde_json::Map<_, _>>().into());

@@ -248,6 +248,7 @@ const RESUMABLE_CHANGES: &[&str] = &[
     "distill.max_new_tokens",
     "decoder.eval_every",
     "decoder.save_every",
+    "decoder.max_new_tokens",
     "schedule.epochs",
     "schedule.max_steps",
     "run.device",

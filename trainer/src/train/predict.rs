@@ -18,7 +18,7 @@ use ogd_ops::rfs::Trajectory;
 use serde::{Deserialize, Serialize};
 use tch::Kind;
 
-use super::decoder::{score, scores_json, DecoderStage};
+use super::decoder::{score, scores_json, DecoderStage, Prediction};
 use super::student;
 use crate::config::DecoderJob;
 
@@ -64,17 +64,21 @@ struct Predicted {
     frame: String,
     /// (x, y) at t = 0.25 .. 5 s, metres, ego frame.
     waypoints: Vec<[f64; 2]>,
+    /// Text waypoints only: false where the generated text did not parse and the constant-velocity
+    /// baseline stands in (absent: the decoder's own waypoints).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    parsed: Option<bool>,
 }
 
-fn line(frame: &str, t: &Trajectory) -> String {
-    serde_json::to_string(&Predicted { frame: frame.into(), waypoints: t.to_vec() }).expect("serializable") + "\n"
+fn line(frame: &str, p: &Prediction) -> String {
+    serde_json::to_string(&Predicted { frame: frame.into(), waypoints: p.waypoints.to_vec(), parsed: (!p.parsed).then_some(false) }).expect("serializable") + "\n"
 }
 
 /// The predictions a previous (killed) run wrote, by frame. With `repair`, the file is cut back to its
 /// last complete line (a kill mid-write leaves a torn one; its frame is predicted again); without
 /// (readers such as `ogd eval`), a torn line is skipped and the file left as it is, and a missing
 /// file is an error.
-pub(crate) fn read_predictions(path: &Path, repair: bool) -> anyhow::Result<Vec<(String, Trajectory)>> {
+pub(crate) fn read_predictions(path: &Path, repair: bool) -> anyhow::Result<Vec<(String, Prediction)>> {
     let text = match std::fs::read_to_string(path) {
         Ok(t) => t,
         Err(_) if repair => return Ok(Vec::new()),
@@ -85,7 +89,7 @@ pub(crate) fn read_predictions(path: &Path, repair: bool) -> anyhow::Result<Vec<
     for (i, l) in complete.lines().enumerate() {
         let p: Predicted = serde_json::from_str(l).with_context(|| format!("{} line {}: not a prediction", path.display(), i + 1))?;
         let t: Trajectory = p.waypoints.try_into().map_err(|w: Vec<[f64; 2]>| anyhow::anyhow!("{} line {}: {} waypoints, expected 20", path.display(), i + 1, w.len()))?;
-        out.push((p.frame, t));
+        out.push((p.frame, Prediction { waypoints: t, parsed: p.parsed.unwrap_or(true) }));
     }
     if complete.len() < text.len() && repair {
         tracing::warn!("{}: cutting a torn last line of {} bytes", path.display(), text.len() - complete.len());
@@ -105,14 +109,15 @@ pub fn predict(job: &DecoderJob, a: &PredictArgs) -> anyhow::Result<()> {
     let tok = student::load_tokenizer(&job.model.tokenizer.clone().unwrap_or_else(|| dir.join("tokenizer.json")))?;
     let opts = student::input_options(&job.data);
     let (model, source) = RealNumDecoder::load(dir, kind, device).with_context(|| format!("loading the decoder {} (model.decoder)", dir.display()))?;
-    let stage = DecoderStage::new(job, model, Some(source))?;
+    let mut stage = DecoderStage::new(job, model, Some(source))?;
+    stage.text_waypoints(job, tok.clone());
     let clusters = a.clusters.as_deref().map(read_clusters).transpose()?;
     let records = read_set(&job.data.reasoning).with_context(|| format!("reading the reasoning set {} (data.reasoning)", job.data.reasoning.display()))?;
     ensure!(!records.is_empty(), "data.reasoning: {} has no records", job.data.reasoning.display());
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
 
     let path = a.out.join("predictions.jsonl");
-    let mut done: HashMap<String, Trajectory> = read_predictions(&path, true)?.into_iter().collect();
+    let mut done: HashMap<String, Prediction> = read_predictions(&path, true)?.into_iter().collect();
     let mut file = std::fs::OpenOptions::new().create(true).append(true).open(&path).with_context(|| format!("opening {}", path.display()))?;
     let bar = ProgressBar::new(records.len() as u64);
     bar.set_style(ProgressStyle::with_template("predict [{bar:30}] {pos}/{len} frames {per_sec} eta {eta}").expect("template").progress_chars("=> "));
@@ -120,16 +125,13 @@ pub fn predict(job: &DecoderJob, a: &PredictArgs) -> anyhow::Result<()> {
     for rec in &records {
         bar.inc(1);
         let s = decoder_sample(rec, &tok, &opts, job.decoder.reasoning).with_context(|| format!("frame {} of {}", rec.frame, job.data.reasoning.display()))?;
-        let pred = match done.get(&rec.frame) {
-            Some(t) => *t,
-            None => {
-                let t = ogd_ops::worst_axis::tensor_to_trajectories(&stage.predict(&s)?)?[0];
-                file.write_all(line(&rec.frame, &t).as_bytes()).with_context(|| format!("writing {}", path.display()))?;
-                done.insert(rec.frame.clone(), t);
-                predicted += 1;
-                t
-            }
-        };
+        if !done.contains_key(&rec.frame) {
+            let p = stage.predict_frame(&s)?;
+            file.write_all(line(&rec.frame, &p).as_bytes()).with_context(|| format!("writing {}", path.display()))?;
+            done.insert(rec.frame.clone(), p);
+            predicted += 1;
+        }
+        let pred = done[&rec.frame].waypoints;
         let (rfs, ade) = score(&pred, &s)?;
         tally.add(rfs, ade, clusters.as_ref().and_then(|c| cluster_of(c, &rec.frame)));
     }
@@ -139,7 +141,7 @@ pub fn predict(job: &DecoderJob, a: &PredictArgs) -> anyhow::Result<()> {
     let predictions = records
         .iter()
         .map(|r| {
-            let t = &done[&r.frame];
+            let t = &done[&r.frame].waypoints;
             FramePrediction { frame_name: r.frame.clone(), pos_x: std::array::from_fn(|k| t[k][0] as f32), pos_y: std::array::from_fn(|k| t[k][1] as f32) }
         })
         .collect();
@@ -161,6 +163,9 @@ pub fn predict(job: &DecoderJob, a: &PredictArgs) -> anyhow::Result<()> {
     std::fs::rename(sub.with_extension("partial"), &sub)?;
     let mut report = scores_json(&tally, clusters.is_some());
     report.insert("frames".into(), records.len().into());
+    if job.decoder.waypoints == crate::config::WaypointOutput::Text {
+        report.insert("unparsed_frames".into(), done.values().filter(|p| !p.parsed).count().into());
+    }
     std::fs::write(a.out.join("scores.json"), serde_json::to_string_pretty(&report)?)?;
     tracing::info!(frames = records.len(), predicted, scores = %serde_json::Value::Object(report), "wrote {} and {}", path.display(), sub.display());
     Ok(())
