@@ -124,20 +124,32 @@ impl Checkpoint {
     /// Rows `start..start + len` of tensor `name` (along its first dimension): only those bytes are
     /// read from the map, so a sample can be taken out of a large shard.
     pub fn load_rows(&self, name: &str, start: i64, len: i64, kind: Kind, device: Device) -> Result<Tensor> {
+        let mut shape = self.shape(name).ok_or_else(|| CheckpointError::Missing { name: name.into(), hint: self.hint(name) })?;
+        let path = self.file_of(name).unwrap_or(Path::new("?")).to_path_buf();
+        let rows = *shape.first().ok_or_else(|| CheckpointError::Format { path: path.clone(), message: format!("tensor `{name}` is a scalar: it has no rows") })?;
+        if start < 0 || len < 0 || start + len > rows {
+            return Err(CheckpointError::Format { path, message: format!("tensor `{name}` has {rows} rows; rows {start}..{} asked for", start + len) });
+        }
+        let row: i64 = shape[1..].iter().product();
+        shape[0] = len;
+        Ok(self.load_flat(name, start * row, len * row, kind, device)?.f_view(shape.as_slice())?)
+    }
+
+    /// Values `start..start + len` of tensor `name` flattened (row-major, as stored): only those
+    /// bytes are read from the map, so each ZeRO-3 rank reads its slice of a layer and no more.
+    pub fn load_flat(&self, name: &str, start: i64, len: i64, kind: Kind, device: Device) -> Result<Tensor> {
         let (shard, info) = self.tensors.get(name).ok_or_else(|| CheckpointError::Missing { name: name.into(), hint: self.hint(name) })?;
         let s = &self.shards[*shard];
         let src_kind = kind_of(info.dtype).ok_or_else(|| CheckpointError::Dtype { name: name.into(), dtype: format!("{:?}", info.dtype), path: s.path.clone() })?;
-        let mut shape: Vec<i64> = info.shape.iter().map(|&d| d as i64).collect();
-        let rows = *shape.first().ok_or_else(|| CheckpointError::Format { path: s.path.clone(), message: format!("tensor `{name}` is a scalar: it has no rows") })?;
-        if start < 0 || len < 0 || start + len > rows {
-            return Err(CheckpointError::Format { path: s.path.clone(), message: format!("tensor `{name}` has {rows} rows; rows {start}..{} asked for", start + len) });
+        let numel = info.shape.iter().product::<usize>() as i64;
+        if start < 0 || len < 0 || start + len > numel {
+            return Err(CheckpointError::Format { path: s.path.clone(), message: format!("tensor `{name}` has {numel} values; values {start}..{} asked for", start + len) });
         }
-        let row_bytes = shape[1..].iter().product::<i64>() as usize * src_kind.elt_size_in_bytes();
-        let begin = s.data_start + info.data_offsets.0 + start as usize * row_bytes;
-        let bytes = &s.map[begin..begin + len as usize * row_bytes];
-        shape[0] = len;
-        let t = Tensor::f_from_data_size(bytes, &shape, src_kind)?;
+        let elt = src_kind.elt_size_in_bytes();
+        let begin = s.data_start + info.data_offsets.0 + start as usize * elt;
+        let t = Tensor::f_from_data_size(&s.map[begin..begin + len as usize * elt], &[len], src_kind)?;
         let t = if src_kind == kind { t } else { t.f_to_kind(kind)? };
+        self.used.lock().expect("poisoned").insert(name.to_string());
         Ok(if device == Device::Cpu { t } else { t.f_to_device(device)? })
     }
 

@@ -31,6 +31,8 @@ pub struct Weights {
     rename: Option<Renamer>,
     record: Option<Recorder>,
     skeleton: bool,
+    /// Module-tree names under this prefix come as skeletons, the rest loaded ([`Weights::skeleton_under`]).
+    skeleton_under: Option<Arc<str>>,
     pub kind: Kind,
     pub device: Device,
 }
@@ -50,7 +52,7 @@ pub enum Init {
 
 impl Weights {
     pub fn new(source: Source, kind: Kind, device: Device) -> Weights {
-        Weights { source, prefix: String::new(), rename: None, record: None, skeleton: false, kind, device }
+        Weights { source, prefix: String::new(), rename: None, record: None, skeleton: false, skeleton_under: None, kind, device }
     }
 
     /// The same weights, remembering each tensor they give out (shallow handles) in the recorder.
@@ -70,6 +72,13 @@ impl Weights {
     /// (`ogd export` merging adapters into an 8B model while streaming the checkpoint).
     pub fn skeleton(self) -> Weights {
         Weights { skeleton: true, ..self }
+    }
+
+    /// Skeletons (as [`Weights::skeleton`]) for the module-tree names that start with `prefix`, real
+    /// tensors for the rest: a model whose LLM layers each ZeRO-3 rank then reads only its slice of
+    /// (`ogd_parallel::zero3::ShardedLayers::from_checkpoint`), never the whole layer.
+    pub fn skeleton_under(self, prefix: &str) -> Weights {
+        Weights { skeleton_under: Some(prefix.into()), ..self }
     }
 
     /// Descend into a sub-module: `pp("layers").pp(0)`.
@@ -103,7 +112,8 @@ impl Weights {
                 if found != shape {
                     return Err(CheckpointError::Shape { name: key.clone(), expected: shape.to_vec(), found, path: c.file_of(&key).unwrap_or(std::path::Path::new("?")).into() });
                 }
-                if self.skeleton {
+                let tree = if self.prefix.is_empty() { name.to_string() } else { format!("{}.{name}", self.prefix) };
+                if self.skeleton || self.skeleton_under.as_deref().is_some_and(|p| tree.starts_with(p)) {
                     Tensor::f_zeros([], (self.kind, self.device))?.f_expand(shape, false)?
                 } else {
                     c.load(&key, self.kind, self.device)?

@@ -159,16 +159,32 @@ pub struct InternVl {
 impl InternVl {
     /// Load a model folder (config.json + safetensors) in any layout.
     pub fn load(dir: &Path, kind: Kind, device: Device) -> Result<(InternVl, Arc<Checkpoint>)> {
-        Self::load_with(dir, kind, device, false)
+        Self::load_with(dir, kind, device, None)
+    }
+
+    /// [`InternVl::load`] with the LLM's decoder layers as skeletons (names and shapes checked,
+    /// no memory): for ZeRO-3, where each rank then reads only its slice of every layer from the
+    /// returned checkpoint ([`InternVl::layer_key`] names the stored tensors).
+    pub fn load_without_layers(dir: &Path, kind: Kind, device: Device) -> Result<(InternVl, Arc<Checkpoint>)> {
+        Self::load_with(dir, kind, device, Some(Self::LAYERS))
+    }
+
+    /// Where the LLM's decoder layers sit in the module tree.
+    const LAYERS: &'static str = "language_model.model.layers.";
+
+    /// The stored name of weight `name` of LLM layer `i` (a name of `DecoderLayer::weights`).
+    pub fn layer_key(&self, i: usize, name: &str) -> String {
+        self.layout.renamer()(&format!("{}{i}.{name}", Self::LAYERS))
     }
 
     /// The module tree of a model folder without its memory ([`Weights::skeleton`]): every name and
     /// shape checked, every tensor a broadcast zero of `kind`.
     pub fn skeleton(dir: &Path, kind: Kind) -> Result<(InternVl, Arc<Checkpoint>)> {
-        Self::load_with(dir, kind, Device::Cpu, true)
+        Self::load_with(dir, kind, Device::Cpu, Some(""))
     }
 
-    fn load_with(dir: &Path, kind: Kind, device: Device, skeleton: bool) -> Result<(InternVl, Arc<Checkpoint>)> {
+    /// `skeleton`: the module-tree prefix whose tensors come as skeletons ("" for all).
+    fn load_with(dir: &Path, kind: Kind, device: Device, skeleton: Option<&str>) -> Result<(InternVl, Arc<Checkpoint>)> {
         let cfg = InternVlConfig::from_file(&dir.join("config.json"))?;
         let ckpt = Arc::new(Checkpoint::open(dir)?);
         let layout = Layout::detect(&ckpt).ok_or_else(|| ModelError::Config {
@@ -176,7 +192,11 @@ impl InternVl {
             message: "no vision tower found: expected vision_model.embeddings.class_embedding, vision_tower.embeddings.cls_token or model.vision_tower.embeddings.cls_token".into(),
         })?;
         let w = Weights::new(Source::Checkpoint(ckpt.clone()), kind, device).with_renamer(layout.renamer());
-        let (w, rec) = if skeleton { w.skeleton() } else { w }.recording();
+        let (w, rec) = match skeleton {
+            Some(prefix) => w.skeleton_under(prefix),
+            None => w,
+        }
+        .recording();
         let mut model = Self::new(&w, cfg, layout)?;
         model.named = std::mem::take(&mut *rec.lock().expect("recorder poisoned"));
         Ok((model, ckpt))

@@ -99,19 +99,26 @@ pub(crate) mod tests {
     use tch::Kind;
 
     pub(crate) fn tiny() -> Qwen2 {
+        tiny_from(false).0
+    }
+
+    /// The tiny Qwen2 with LoRA (B nonzero, keyed by name: the same on any thread), and its
+    /// checkpoint; with `skeleton_layers` its decoder layers' weights are skeletons (shapes only).
+    pub(crate) fn tiny_from(skeleton_layers: bool) -> (Qwen2, Arc<Checkpoint>) {
         let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures/models/qwen2-tiny");
         let cfg = Qwen2Config::from_file(&dir.join("config.json")).unwrap();
         let ckpt = Arc::new(Checkpoint::open(&dir.join("model.safetensors")).unwrap());
-        let mut m = Qwen2::new(&Weights::new(Source::Checkpoint(ckpt), Kind::Float, Device::Cpu), &cfg).unwrap();
+        let w = Weights::new(Source::Checkpoint(ckpt.clone()), Kind::Float, Device::Cpu);
+        let mut m = Qwen2::new(&if skeleton_layers { w.skeleton_under("model.layers.") } else { w }, &cfg).unwrap();
         let lcfg = LoraConfig { r: 4, lora_alpha: 8.0, lora_dropout: 0.0, use_rslora: false, target_modules: Targets::Names(vec!["q_proj".into(), "up_proj".into()]) };
         apply(&mut m, &lcfg, 1).unwrap();
-        tch::manual_seed(5);
-        for (_, l) in m.linears_mut() {
+        for (name, l) in m.linears_mut() {
             if let Some(a) = l.lora.as_mut() {
-                a.b = (Tensor::randn(a.b.size(), (Kind::Float, Device::Cpu)) * 0.05).set_requires_grad(true);
+                let key = ogd_ops::rng::Key::new(5).fold_str(&name);
+                a.b = (ogd_ops::rng::normal(key, &a.b.size(), Kind::Float, Device::Cpu).unwrap() * 0.05).set_requires_grad(true);
             }
         }
-        m
+        (m, ckpt)
     }
 
     /// One checkpointed forward + backward: (logits, LoRA gradients).

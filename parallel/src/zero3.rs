@@ -13,6 +13,7 @@
 
 use std::rc::Rc;
 
+use ogd_checkpoints::safetensors::Checkpoint;
 use ogd_models::layer_loop::{LayerStack, LayerStore};
 use ogd_models::ModelError;
 use tch::{Device, Kind, Tensor};
@@ -45,39 +46,92 @@ fn store_err(layer: usize) -> impl Fn(crate::ParallelError) -> ModelError {
     move |e| ModelError::Store { layer, message: format!("ZeRO-3: {e}") }
 }
 
+/// A weight's place in its layer's flat buffer: name, handle, shape, offset.
+type Placed = (String, Tensor, Vec<i64>, i64);
+
+/// Where each weight of layer `i` of `stack` sits in the layer's flat buffer, and the length of each
+/// rank's slice of it (the buffer padded to a multiple of `ranks`).
+fn place<S: LayerStack>(stack: &S, i: usize, ranks: i64, kind: &mut Option<Kind>) -> Result<(Vec<Placed>, i64)> {
+    let mut placed = Vec::new();
+    let mut offset = 0;
+    for (name, handle) in stack.layer_weights(i) {
+        let k = *kind.get_or_insert(handle.kind());
+        if handle.kind() != k {
+            return Err(crate::ParallelError::Partition(format!("one dtype per model: layer {i} `{name}` is {:?}, the others {k:?}", handle.kind())));
+        }
+        let numel = handle.numel() as i64;
+        let size = handle.size();
+        placed.push((name, handle, size, offset));
+        offset = (offset + numel + ALIGN - 1) / ALIGN * ALIGN;
+    }
+    Ok((placed, (offset + ranks - 1) / ranks))
+}
+
 impl ShardedLayers {
     /// Keeps this rank's 1/N of each layer of `stack` on `device` and frees the rest (every rank
     /// loaded the same weights; each keeps its slice).
     pub fn new<S: LayerStack>(stack: &S, dp: Rc<DataParallel>, device: Device) -> Result<ShardedLayers> {
-        let n = dp.world_size as i64;
+        let (rank, ranks) = (dp.rank as i64, dp.world_size as i64);
+        Self::partition(stack, dp, device, |_, placed, per_rank, k| {
+            let mut pieces = Vec::new();
+            let mut at = 0;
+            for (_, handle, _, offset) in placed {
+                if *offset > at {
+                    pieces.push(Tensor::f_zeros([offset - at], (k, device))?);
+                }
+                pieces.push(handle.f_detach()?.f_reshape([-1])?.f_to_device(device)?);
+                at = offset + handle.numel() as i64;
+            }
+            if per_rank * ranks > at {
+                pieces.push(Tensor::f_zeros([per_rank * ranks - at], (k, device))?);
+            }
+            Ok(Tensor::f_cat(&pieces, 0)?.f_narrow(0, rank * per_rank, per_rank)?.f_contiguous()?.f_detach_copy()?)
+        })
+    }
+
+    /// The same partition read straight from the checkpoint: this rank's slice of each layer's flat
+    /// buffer comes from the stored bytes of the weights it overlaps (`Checkpoint::load_flat`), so
+    /// the whole layer is never in this rank's memory. `stack`'s layer weights need only their
+    /// shapes (skeletons: `InternVl::load_without_layers`); `key(i, name)` is the stored name of
+    /// layer i's weight `name`.
+    pub fn from_checkpoint<S: LayerStack>(stack: &S, ckpt: &Checkpoint, key: impl Fn(usize, &str) -> String, dp: Rc<DataParallel>, device: Device) -> Result<ShardedLayers> {
+        let rank = dp.rank as i64;
+        Self::partition(stack, dp, device, |i, placed, per_rank, k| {
+            let (lo, hi) = (rank * per_rank, (rank + 1) * per_rank);
+            let mut pieces = Vec::new();
+            let mut at = lo;
+            for (name, _, size, offset) in placed {
+                let (a, b) = (*offset.max(&lo), (offset + size.iter().product::<i64>()).min(hi));
+                if a < b {
+                    if a > at {
+                        pieces.push(Tensor::f_zeros([a - at], (k, device))?);
+                    }
+                    pieces.push(ckpt.load_flat(&key(i, name), a - offset, b - a, k, device).map_err(|e| crate::ParallelError::Partition(format!("layer {i} `{name}`: {e}")))?);
+                    at = b;
+                }
+            }
+            if hi > at {
+                pieces.push(Tensor::f_zeros([hi - at], (k, device))?);
+            }
+            Ok(Tensor::f_cat(&pieces, 0)?)
+        })
+    }
+
+    /// The one layer loop of both constructors: `shard(i, placed, per_rank, kind)` gives this rank's
+    /// slice of layer i; the model's weight tensors are then emptied, to be pointed into the gathered
+    /// buffer by `fetch`.
+    fn partition<S: LayerStack>(stack: &S, dp: Rc<DataParallel>, device: Device, mut shard: impl FnMut(usize, &[Placed], i64, Kind) -> Result<Tensor>) -> Result<ShardedLayers> {
         let mut kind = None;
         let mut layers = Vec::with_capacity(stack.num_layers());
         for i in 0..stack.num_layers() {
-            let mut weights = Vec::new();
-            let mut pieces = Vec::new();
-            let mut offset = 0;
-            for (name, mut handle) in stack.layer_weights(i) {
-                let k = *kind.get_or_insert(handle.kind());
-                if handle.kind() != k {
-                    return Err(crate::ParallelError::Partition(format!("one dtype per model: layer {i} `{name}` is {:?}, the others {k:?}", handle.kind())));
-                }
-                let numel = handle.numel() as i64;
-                pieces.push(handle.f_detach()?.f_reshape([-1])?.f_to_device(device)?);
-                weights.push((handle.shallow_clone(), handle.size(), offset));
-                let gap = (numel + ALIGN - 1) / ALIGN * ALIGN - numel;
-                if gap > 0 {
-                    pieces.push(Tensor::f_zeros([gap], (k, device))?);
-                }
-                offset += numel + gap;
+            let (placed, per_rank) = place(stack, i, dp.world_size as i64, &mut kind)?;
+            let k = kind.unwrap_or(Kind::Float);
+            let shard = shard(i, &placed, per_rank, k)?;
+            let mut weights = Vec::with_capacity(placed.len());
+            for (_, mut handle, size, offset) in placed {
+                weights.push((handle.shallow_clone(), size, offset));
                 handle.f_set_data(&Tensor::f_empty([0], (k, device))?)?;
             }
-            let per_rank = (offset + n - 1) / n;
-            let padded = per_rank * n;
-            if padded > offset {
-                pieces.push(Tensor::f_zeros([padded - offset], (kind.unwrap_or(Kind::Float), device))?);
-            }
-            let flat = Tensor::f_cat(&pieces, 0)?;
-            let shard = flat.f_narrow(0, dp.rank as i64 * per_rank, per_rank)?.f_contiguous()?.f_detach_copy()?;
             layers.push(Layer { weights, shard, gathered: false });
         }
         Ok(ShardedLayers { dp, device, kind: kind.unwrap_or(Kind::Float), layers })
@@ -147,6 +201,44 @@ mod tests {
         assert_eq!(grads.len(), grads2.len());
         for (a, b) in grads.iter().zip(&grads2) {
             assert!(a.equal(b));
+        }
+    }
+
+    /// Two ranks (threads over the TCP group): each reads only its slice of every layer from the
+    /// checkpoint, into a model whose layers were never loaded, and holds what slicing the loaded
+    /// model gives, bit for bit; the gathered loop then gives the resident model's logits and
+    /// LoRA gradients.
+    #[test]
+    fn each_rank_reads_its_slice_from_the_checkpoint() {
+        use crate::offload::tests::tiny_from;
+        use crate::{Launcher, World};
+        let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+        let ranks: Vec<_> = (0..2)
+            .map(|rank| {
+                std::thread::spawn(move || {
+                    let world = World { rank, world_size: 2, local_rank: rank, local_world_size: 2, launcher: Launcher::Torchrun };
+                    let dp = Rc::new(DataParallel::over_tcp(&world, "127.0.0.1", port, Device::Cpu, std::time::Duration::from_secs(30)).unwrap());
+                    let (mut full, _) = tiny_from(false);
+                    let total = ogd_models::layer_loop::weight_bytes(&full);
+                    let (logits, grads) = step(&mut full, &mut Resident);
+                    let by_slicing = ShardedLayers::new(&tiny_from(false).0, dp.clone(), Device::Cpu).unwrap();
+                    let (mut bare, ckpt) = tiny_from(true);
+                    // Skeletons: one stored zero broadcast to the weight's shape.
+                    let w = &bare.layers[1].mlp.down_proj.weight;
+                    assert!(w.stride().iter().all(|&s| s == 0) && w.numel() > 1, "{:?}", w.stride());
+                    let mut store = ShardedLayers::from_checkpoint(&bare, &ckpt, |i, n| format!("model.layers.{i}.{n}"), dp, Device::Cpu).unwrap();
+                    for (a, b) in store.layers.iter().zip(&by_slicing.layers) {
+                        assert!(a.shard.equal(&b.shard), "rank {rank}: the slice read differs from the slice cut");
+                    }
+                    assert!(store.shard_bytes() * 2 >= total && store.shard_bytes() < total * 11 / 20, "rank {rank}: {} of {total} bytes", store.shard_bytes());
+                    let (logits2, grads2) = step(&mut bare, &mut store);
+                    assert!(logits.equal(&logits2), "rank {rank}: logits");
+                    assert!(grads.len() == grads2.len() && grads.iter().zip(&grads2).all(|(a, b)| a.allclose(b, 1e-6, 1e-7, false)), "rank {rank}: LoRA gradients");
+                })
+            })
+            .collect();
+        for h in ranks {
+            h.join().unwrap();
         }
     }
 }

@@ -103,7 +103,7 @@ pub fn run(a: &DistillBenchArgs) -> anyhow::Result<()> {
     job.distill.weights = DistillWeights { logit: 1.0, kl: 0.0, embed: 1.0, temperature: 1.0 };
     job.lora.dropout = 0.0;
     job.optimizer.lr = 5e-5;
-    let mut student = Student::new(&job, model, Some(a.teacher_hidden), kind, dev, None)?;
+    let mut student = Student::new(&job, model, Some(a.teacher_hidden), kind, dev, None, None)?;
     let mut opt = FlatAdamW::new(student.parameters(), &job.optimizer, dev)?;
     if dev.is_cuda() {
         tch::Cuda::synchronize(0);

@@ -430,8 +430,12 @@ pub fn train(job: &DistillJob, log: &RunLog, restart: bool) -> anyhow::Result<Pa
         TrainMode::Sft => None,
     };
     let teacher_hidden = cache.as_ref().map(|c| c.meta().hidden_size);
-    let model = student::load_model(&job.model.student, kind, device, &tok)?;
-    let mut student = Student::new(job, model, teacher_hidden, kind, device, Some(&dp))?;
+    // ZeRO-3: the layers are left unread here and each rank reads only its slice of them.
+    let z = &job.parallel.zero_optimization;
+    let slices = z.stage.0 == 3 && z.offload_param.device != crate::config::OffloadDevice::Cpu;
+    let (model, ckpt) = student::load_model_with(&job.model.student, kind, device, &tok, slices)?;
+    let mut student = Student::new(job, model, teacher_hidden, kind, device, Some(&dp), slices.then_some(&*ckpt))?;
+    drop(ckpt); // the checkpoint's map is not needed past loading
     student.greedy = (job.distill.generate_eval > 0).then(|| student::GreedyReport { tok: tok.clone(), frames: job.distill.generate_eval, max_new: job.distill.max_new_tokens });
     // `offload_optimizer`: master weights, moments and the gradient accumulator in host memory.
     let opt_device = if job.parallel.zero_optimization.offload_optimizer.device == crate::config::OffloadDevice::Cpu { tch::Device::Cpu } else { device };

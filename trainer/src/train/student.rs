@@ -76,7 +76,14 @@ pub fn load_tokenizer(path: &Path) -> anyhow::Result<Arc<ChatTokenizer>> {
 }
 
 pub fn load_model(dir: &Path, kind: Kind, device: Device, tok: &ChatTokenizer) -> anyhow::Result<InternVl> {
-    let (m, _) = InternVl::load(dir, kind, device).with_context(|| format!("loading the model {}", dir.display()))?;
+    Ok(load_model_with(dir, kind, device, tok, false)?.0)
+}
+
+/// [`load_model`], and its checkpoint; `without_layers` leaves the LLM's decoder layers unread
+/// (skeletons) for ZeRO-3 to read each rank's slice of ([`Student::new`]).
+pub fn load_model_with(dir: &Path, kind: Kind, device: Device, tok: &ChatTokenizer, without_layers: bool) -> anyhow::Result<(InternVl, Arc<ogd_checkpoints::safetensors::Checkpoint>)> {
+    let load = if without_layers { InternVl::load_without_layers } else { InternVl::load };
+    let (m, ckpt) = load(dir, kind, device).with_context(|| format!("loading the model {}", dir.display()))?;
     ensure!(
         m.cfg.image_token_id == tok.img_context as i64,
         "{}: image_token_id {} differs from the tokenizer's <IMG_CONTEXT> id {}",
@@ -85,7 +92,7 @@ pub fn load_model(dir: &Path, kind: Kind, device: Device, tok: &ChatTokenizer) -
         tok.img_context
     );
     ensure!(tok.vocab_size() as i64 <= m.cfg.llm.vocab_size, "{}: the tokenizer has {} tokens, the model's vocabulary only {}", dir.display(), tok.vocab_size(), m.cfg.llm.vocab_size);
-    Ok(m)
+    Ok((m, ckpt))
 }
 
 /// What the loader gives the loop: a sample and, when distilling, its teacher targets.
@@ -185,8 +192,9 @@ pub struct Parts {
 
 impl Student {
     /// `dp`: the run's rank group, which ZeRO-3 (`parallel.zero_optimization.stage = 3`) partitions the
-    /// layer weights over.
-    pub fn new(job: &DistillJob, model: InternVl, teacher_hidden: Option<i64>, kind: Kind, device: Device, dp: Option<&std::rc::Rc<ogd_parallel::data_parallel::DataParallel>>) -> anyhow::Result<Student> {
+    /// layer weights over. `layers_from`: the checkpoint each ZeRO-3 rank reads its slice of the layers
+    /// from, when `model`'s layers were left unread ([`load_model_with`]).
+    pub fn new(job: &DistillJob, model: InternVl, teacher_hidden: Option<i64>, kind: Kind, device: Device, dp: Option<&std::rc::Rc<ogd_parallel::data_parallel::DataParallel>>, layers_from: Option<&ogd_checkpoints::safetensors::Checkpoint>) -> anyhow::Result<Student> {
         let mut model = model;
         let lcfg = lora_config(&job.lora);
         let adapted = lora::apply(&mut model, &lcfg, job.run.seed as i64).context("lora.target_modules")?;
@@ -209,8 +217,11 @@ impl Student {
             (Box::new(o), 0)
         } else if job.parallel.zero_optimization.stage.0 == 3 {
             let dp = dp.context("ZeRO-3 needs the run's rank group")?;
-            let s = ogd_parallel::zero3::ShardedLayers::new(&model.language_model, dp.clone(), device)?;
-            tracing::info!(gib = gib(s.shard_bytes()), of = gib(all_layers), ranks = dp.world_size, "LLM layer weights partitioned over the ranks (ZeRO-3)");
+            let s = match layers_from {
+                Some(ckpt) => ogd_parallel::zero3::ShardedLayers::from_checkpoint(&model.language_model, ckpt, |i, n| model.layer_key(i, n), dp.clone(), device)?,
+                None => ogd_parallel::zero3::ShardedLayers::new(&model.language_model, dp.clone(), device)?,
+            };
+            tracing::info!(gib = gib(s.shard_bytes()), of = gib(all_layers), ranks = dp.world_size, "LLM layer weights partitioned over the ranks (ZeRO-3){}", if layers_from.is_some() { ", each rank reading only its slice from the checkpoint" } else { "" });
             let b = s.shard_bytes();
             (Box::new(s), b)
         } else {
@@ -429,7 +440,7 @@ mod tests {
         job.lora.dropout = 0.0;
         job.lora.r = 4;
         let (model, _) = InternVl::load(&fixture(), Kind::Float, Device::Cpu).unwrap();
-        let mut s = Student::new(&job, model, Some(48), Kind::Float, Device::Cpu, None).unwrap();
+        let mut s = Student::new(&job, model, Some(48), Kind::Float, Device::Cpu, None, None).unwrap();
         // Non-zero B, so every LoRA gradient is non-zero.
         for (name, mut t) in s.parameters() {
             if name.ends_with("lora_B.weight") {
