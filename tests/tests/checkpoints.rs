@@ -1,7 +1,8 @@
-//! Runs that cannot be lost (issue 13), on the tiny sft job (a checkpoint every step): killed with
-//! SIGKILL at 20 random moments it ends bit-identical to an uninterrupted run; a damaged checkpoint is
-//! named and the previous one used; SIGTERM saves and stops; a run saved on 2 ranks resumes on 1 and
-//! one saved on 1 resumes on 2 with the next step's loss of the uninterrupted run.
+//! Runs that cannot be lost (issue 13), a checkpoint every step: the tiny distill job killed with
+//! SIGKILL at 20 random moments ends bit-identical to an uninterrupted run, and a damaged checkpoint of
+//! it is named and the previous one used; on the tiny sft job (the same step loop, no teacher cache),
+//! SIGTERM saves and stops, and a run saved on 2 ranks resumes on 1 and one saved on 1 resumes on 2
+//! with the next step's loss of the uninterrupted run.
 
 mod common;
 
@@ -9,6 +10,9 @@ use std::path::Path;
 use std::time::{Duration, Instant};
 
 use common::{json, latest_checkpoint, loss_gap, metrics, mpirun, mpirun_with, newest_checkpoint_step, ok, repo, run, tensors_difference};
+
+/// Steps of the kill phase's run.
+const KILL_STEPS: u64 = 50;
 
 /// SplitMix64: the kill moments, from a seed the test prints (OGD_KILL_SEED overrides it).
 struct Moments(u64);
@@ -34,17 +38,30 @@ fn killed_damaged_stopped_and_resharded_runs_end_as_uninterrupted_ones() {
     let d = |p: &str| dir.join(p).display().to_string();
     ok(&["-q", "data", "synth", "--out", &d("frames"), "--frames", "24", "--seed", "7", "--split", "val", "--frames-per-shard", "12"]);
     ok(&["-q", "data", "reflect", "--input", &d("frames/val_*"), "--out", &d("reasoning.jsonl")]);
-    ok(&["-q", "model", "init", "--config", "jobs/tiny/teacher-config.json", "--out", &d("model"), "--tokenizer", "tests/fixtures/tokenizer/tokenizer.json", "--seed", "1", "--std", "0.15"]);
-    // The kill phase ("killed" and its reference) runs 24 steps, so its 20 kills land before it ends;
-    // the rest 12.
+    let tok = "tests/fixtures/tokenizer/tokenizer.json";
+    ok(&["-q", "model", "init", "--config", "jobs/tiny/teacher-config.json", "--out", &d("model"), "--tokenizer", tok, "--seed", "1", "--std", "0.15"]);
+    // The distill job's teacher (the model above, sft'd for 2 steps) cached, and its student.
+    ok(&["-q", "model", "init", "--config", "jobs/tiny/student-config.json", "--out", &d("student"), "--tokenizer", tok, "--seed", "2", "--std", "0.15"]);
+    let common = [format!("run.out_dir={}", d("runs")), format!("data.reasoning={}", d("reasoning.jsonl")), format!("distill.cache={}", d("cache"))];
+    let sets = |v: &mut Vec<String>, s: &[String]| s.iter().for_each(|s| v.extend(["--set".to_string(), s.clone()]));
+    let mut teacher: Vec<String> = ["-q", "sft", "--config", "jobs/sft-tiny.toml"].iter().map(|s| s.to_string()).collect();
+    sets(&mut teacher, &common);
+    sets(&mut teacher, &[format!("model.student={}", d("model")), "run.name=teacher".into(), "schedule.max_steps=2".into(), "distill.generate_eval=0".into()]);
+    ok(&teacher);
+    let mut cache: Vec<String> = ["-q", "cache-teacher", "--config", "jobs/distill-tiny.toml"].iter().map(|s| s.to_string()).collect();
+    sets(&mut cache, &common);
+    sets(&mut cache, &[format!("model.teacher={}", d("model")), format!("model.teacher_adapter={}", d("runs/teacher/final/adapter")), format!("model.student={}", d("student"))]);
+    ok(&cache);
+    // The kill phase ("killed" and its reference: `ogd distill`) runs KILL_STEPS steps, so its 20 kills
+    // land before it ends; the rest (`ogd sft`) 12.
     let job = |name: &str| -> Vec<String> {
-        let steps = if name == "killed" || name == "straight-long" { 24 } else { 12 };
-        let mut v: Vec<String> = ["-q", "sft", "--config", "jobs/sft-tiny.toml"].iter().map(|s| s.to_string()).collect();
+        let kill_phase = name == "killed" || name == "straight-long";
+        let (cmd, config, base, steps) = if kill_phase { ("distill", "jobs/distill-tiny.toml", d("student"), KILL_STEPS) } else { ("sft", "jobs/sft-tiny.toml", d("model"), 12) };
+        let mut v: Vec<String> = vec!["-q".into(), cmd.into(), "--config".into(), config.into()];
+        sets(&mut v, &common);
         for s in [
-            format!("run.out_dir={}", d("runs")),
             format!("run.name={name}"),
-            format!("data.reasoning={}", d("reasoning.jsonl")),
-            format!("model.student={}", d("model")),
+            format!("model.student={base}"),
             "run.threads=1".into(),
             format!("schedule.max_steps={steps}"),
             "distill.save_every=1".into(),
@@ -79,16 +96,17 @@ fn killed_damaged_stopped_and_resharded_runs_end_as_uninterrupted_ones() {
     };
     assert!(status.success(), "{:?}", child.wait_with_output().unwrap());
     let (startup, length) = (startup.expect("a checkpoint every step"), t0.elapsed());
-    let per_step = (length - startup) / 23;
+    let per_step = (length - startup) / (KILL_STEPS as u32 - 1);
     let reference_long = losses(&runs.join("straight-long"));
-    assert_eq!(reference_long.iter().map(|l| l.0).collect::<Vec<_>>(), (1..=24).collect::<Vec<_>>());
+    assert_eq!(reference_long.iter().map(|l| l.0).collect::<Vec<_>>(), (1..=KILL_STEPS).collect::<Vec<_>>());
     ok(&job("straight"));
     let reference = losses(&runs.join("straight"));
     assert_eq!(reference.iter().map(|l| l.0).collect::<Vec<_>>(), (1..=12).collect::<Vec<_>>());
 
-    // 20 kills, each time resuming: SIGKILL at random moments within about a step of training after
-    // the start-up (mid-step, or mid-save: a save every step), and every fourth one exactly mid-save
-    // (OGD_FAULT stops the process between the adapter and the optimizer state, as a kill would).
+    // 20 kills, each time resuming: SIGKILL at a random moment within 1.2 steps after the resumed run's
+    // first new checkpoint (so it trains a step or more each time: mid-step, or mid-save, a save every
+    // step), and every fourth one exactly mid-save (OGD_FAULT stops the process between the adapter and
+    // the optimizer state, as a kill would).
     let seed: u64 = std::env::var("OGD_KILL_SEED").ok().and_then(|s| s.parse().ok()).unwrap_or(13);
     eprintln!("kill moments from seed {seed} (OGD_KILL_SEED): start-up {:.2} s, {:.3} s a step", startup.as_secs_f64(), per_step.as_secs_f64());
     let mut moments = Moments(seed);
@@ -101,7 +119,7 @@ fn killed_damaged_stopped_and_resharded_runs_end_as_uninterrupted_ones() {
             .unwrap_or(false)
     };
     while killed < 20 && !finished {
-        if killed % 4 == 3 && saved() < 23 {
+        if killed % 4 == 3 && saved() < KILL_STEPS - 1 {
             let since = std::time::SystemTime::now();
             let o = run(&job("killed"), &[("OGD_FAULT", &format!("save:{}", saved() + 1))]);
             assert_eq!(o.status.code(), Some(86), "{}", String::from_utf8_lossy(&o.stderr));
@@ -109,17 +127,20 @@ fn killed_damaged_stopped_and_resharded_runs_end_as_uninterrupted_ones() {
             (killed, mid_save) = (killed + 1, mid_save + 1);
             continue;
         }
-        let wait = startup.mul_f64(0.8) + per_step.mul_f64(1.2 * moments.next());
-        let since = std::time::SystemTime::now();
+        let wait = per_step.mul_f64(1.2 * moments.next());
+        let (since, from) = (std::time::SystemTime::now(), saved());
         let mut child = spawn("killed");
-        let started = Instant::now();
+        let mut trained: Option<Instant> = None;
         loop {
             if let Some(status) = child.try_wait().unwrap() {
                 assert!(status.success(), "an unkilled run failed: {:?}", child.wait_with_output().unwrap());
                 finished = true;
                 break;
             }
-            if started.elapsed() >= wait {
+            if trained.is_none() && saved() > from {
+                trained = Some(Instant::now());
+            }
+            if trained.is_some_and(|t| t.elapsed() >= wait) {
                 child.kill().unwrap(); // SIGKILL
                 child.wait().unwrap();
                 killed += 1;
@@ -130,9 +151,10 @@ fn killed_damaged_stopped_and_resharded_runs_end_as_uninterrupted_ones() {
         }
     }
     eprintln!("killed {killed} times ({mid_save} with a save under way), at step {} when the kills ended", saved());
-    // A kill lands at most about 1.7 steps into the training after a resume, so 24 steps take more than
-    // 12 of them even if the run finishes before the 20th.
-    assert!(killed == 20 || (finished && killed >= 12), "only {killed} kills landed before the run finished");
+    // Each of the 15 timed kills lands at most about 3.2 steps after the resumed run's previous
+    // checkpoint (a step of writer lag, 1.2 of waiting; the mid-save ones add none), so 50 steps
+    // leave room for all 20.
+    assert!(killed == 20, "only {killed} kills landed before the run finished");
     ok(&job("killed"));
     let gap = tensors_difference(&adapter("killed"), &adapter("straight-long"));
     assert!(gap == 0.0, "after {killed} kills the adapter differs from the uninterrupted run's by {gap:.2e}");
@@ -141,7 +163,7 @@ fn killed_damaged_stopped_and_resharded_runs_end_as_uninterrupted_ones() {
     // A damaged checkpoint: one flipped bit in the newest is named, the previous one is used, and the
     // run still ends as the uninterrupted one.
     let latest = latest_checkpoint(&runs.join("killed"));
-    assert!(latest.ends_with("step-00000024"), "{}", latest.display());
+    assert!(latest.ends_with(format!("step-{KILL_STEPS:08}")), "{}", latest.display());
     let f = latest.join("optimizer.safetensors");
     let mut bytes = std::fs::read(&f).unwrap();
     let at = bytes.len() - 100;
@@ -150,8 +172,8 @@ fn killed_damaged_stopped_and_resharded_runs_end_as_uninterrupted_ones() {
     let _ = std::fs::remove_dir_all(runs.join("killed/final"));
     let o = ok(&job("killed").iter().map(|s| if s == "-q" { "-v".to_string() } else { s.clone() }).collect::<Vec<_>>());
     let err = String::from_utf8_lossy(&o.stderr);
-    assert!(err.contains("step-00000024/optimizer.safetensors") && err.contains("damaged"), "{err}");
-    assert!(err.contains("resuming from") && err.contains("step-00000023"), "{err}");
+    assert!(err.contains(&format!("step-{KILL_STEPS:08}/optimizer.safetensors")) && err.contains("damaged"), "{err}");
+    assert!(err.contains("resuming from") && err.contains(&format!("step-{:08}", KILL_STEPS - 1)), "{err}");
     assert!(tensors_difference(&adapter("killed"), &adapter("straight-long")) == 0.0);
     assert_eq!(losses(&runs.join("killed")), reference_long);
     let kept: Vec<String> = std::fs::read_dir(runs.join("killed/checkpoints")).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
@@ -267,8 +289,8 @@ fn killed_damaged_stopped_and_resharded_runs_end_as_uninterrupted_ones() {
     // naming the file, instead of continuing the adapter over another model.
     ok(&["-q", "model", "init", "--config", "jobs/tiny/teacher-config.json", "--out", &d("other"), "--tokenizer", "tests/fixtures/tokenizer/tokenizer.json", "--seed", "2", "--std", "0.15"]);
     std::fs::copy(dir.join("other/model.safetensors"), dir.join("model/model.safetensors")).unwrap();
-    let mut longer = job("killed");
-    longer.extend(["--set".into(), "schedule.max_steps=26".into()]);
+    let mut longer = job("term");
+    longer.extend(["--set".into(), "schedule.max_steps=14".into()]);
     let o = run(&longer, &[]);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && err.contains("trained on another base model") && err.contains("model.safetensors"), "{err}");
