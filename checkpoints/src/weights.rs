@@ -30,8 +30,8 @@ pub struct Weights {
     prefix: String,
     rename: Option<Renamer>,
     record: Option<Recorder>,
-    skeleton: bool,
-    /// Module-tree names under this prefix come as skeletons, the rest loaded ([`Weights::skeleton_under`]).
+    /// Module-tree names under this prefix come as skeletons, the rest loaded ([`Weights::skeleton_under`];
+    /// "" for all: [`Weights::skeleton`]).
     skeleton_under: Option<Arc<str>>,
     pub kind: Kind,
     pub device: Device,
@@ -52,7 +52,7 @@ pub enum Init {
 
 impl Weights {
     pub fn new(source: Source, kind: Kind, device: Device) -> Weights {
-        Weights { source, prefix: String::new(), rename: None, record: None, skeleton: false, skeleton_under: None, kind, device }
+        Weights { source, prefix: String::new(), rename: None, record: None, skeleton_under: None, kind, device }
     }
 
     /// The same weights, remembering each tensor they give out (shallow handles) in the recorder.
@@ -71,7 +71,7 @@ impl Weights {
     /// For work that needs the module tree and not the values: which stored tensor a module reads
     /// (`ogd export` merging adapters into an 8B model while streaming the checkpoint).
     pub fn skeleton(self) -> Weights {
-        Weights { skeleton: true, ..self }
+        self.skeleton_under("")
     }
 
     /// Skeletons (as [`Weights::skeleton`]) for the module-tree names that start with `prefix`, real
@@ -113,7 +113,7 @@ impl Weights {
                     return Err(CheckpointError::Shape { name: key.clone(), expected: shape.to_vec(), found, path: c.file_of(&key).unwrap_or(std::path::Path::new("?")).into() });
                 }
                 let tree = if self.prefix.is_empty() { name.to_string() } else { format!("{}.{name}", self.prefix) };
-                if self.skeleton || self.skeleton_under.as_deref().is_some_and(|p| tree.starts_with(p)) {
+                if self.skeleton_under.as_deref().is_some_and(|p| tree.starts_with(p)) {
                     Tensor::f_zeros([], (self.kind, self.device))?.f_expand(shape, false)?
                 } else {
                     c.load(&key, self.kind, self.device)?

@@ -190,15 +190,18 @@ fn killed_damaged_stopped_and_resharded_runs_end_as_uninterrupted_ones() {
     assert!(by_clock >= 10, "{by_clock} checkpoints saved by the clock over 12 steps");
 
     // SIGTERM (preemption): saves at the end of the step, exits 75, and the same command resumes.
-    let args = job("term");
-    let mut child = ogd_tests::ogd(&args.iter().map(|s| s.as_str()).collect::<Vec<_>>()).current_dir(repo()).stderr(std::process::Stdio::piped()).spawn().unwrap();
-    let t = Instant::now();
-    while !runs.join("term/checkpoints/latest").exists() {
-        assert!(t.elapsed() < Duration::from_secs(120) && child.try_wait().unwrap().is_none(), "no checkpoint came");
-        std::thread::sleep(Duration::from_millis(5));
-    }
-    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
-    let o = child.wait_with_output().unwrap();
+    // `args` started, sent SIGTERM once run `name` has its first checkpoint; its output.
+    let terminated = |args: &[String], name: &str| -> std::process::Output {
+        let mut child = ogd_tests::ogd(&args.iter().map(|s| s.as_str()).collect::<Vec<_>>()).current_dir(repo()).stderr(std::process::Stdio::piped()).spawn().unwrap();
+        let t = Instant::now();
+        while !runs.join(name).join("checkpoints/latest").exists() {
+            assert!(t.elapsed() < Duration::from_secs(120) && child.try_wait().unwrap().is_none(), "{name}: no checkpoint came");
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+        child.wait_with_output().unwrap()
+    };
+    let o = terminated(&job("term"), "term");
     let err = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(75), "{err}");
     let stopped = json(&latest_checkpoint(&runs.join("term")).join("state.json"))["step"].as_u64().unwrap();
@@ -258,15 +261,7 @@ fn killed_damaged_stopped_and_resharded_runs_end_as_uninterrupted_ones() {
         assert_eq!(json(&runs.join(name).join("summary.json"))["ranks"], 2);
         eprintln!("{name}: losses within {gap:.1e} of the 1-rank run's");
     }
-    let args = launch("launch-term", &[]);
-    let mut child = ogd_tests::ogd(&args.iter().map(|s| s.as_str()).collect::<Vec<_>>()).current_dir(repo()).stderr(std::process::Stdio::piped()).spawn().unwrap();
-    let t = Instant::now();
-    while !runs.join("launch-term/checkpoints/latest").exists() {
-        assert!(t.elapsed() < Duration::from_secs(120) && child.try_wait().unwrap().is_none(), "no checkpoint came");
-        std::thread::sleep(Duration::from_millis(5));
-    }
-    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
-    let o = child.wait_with_output().unwrap();
+    let o = terminated(&launch("launch-term", &[]), "launch-term");
     assert_eq!(o.status.code(), Some(75), "{}", String::from_utf8_lossy(&o.stderr));
     ok(&launch("launch-term", &[]));
     assert!(loss_gap(&runs.join("launch-term"), &runs.join("straight")) < 1e-5);
