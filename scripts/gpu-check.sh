@@ -85,6 +85,10 @@ for path in kernel; do
 done
 # OGD_GPU_NO_MODEL_BENCH=1 skips the 7B/8B benchmarks (when little device time is left).
 if [ "${OGD_GPU_NO_MODEL_BENCH:-0}" != 1 ]; then
+# --- parallel (issue 12): the one-GPU debug mode, both CPU offloads, of the 8B-shaped student: peak GPU
+# memory (aim: under 24 GiB) and tokens/s beside the bound of the weight bytes streamed per step over
+# the measured pinned host-to-device bandwidth (aim: at least 60% of it).
+step bench-distill-debug "$OGD_BIN" bench distill --config jobs/distill-8b-debug.toml ${OGD_BENCH_DISTILL_ARGS:-} --json "$OUT/bench-distill-debug.json"
 # --- distill (issue 6): the chunked loss against whole logits in bf16, then one distillation step of an
 # InternVL3-8B-shaped student (5 tiles + 400 text tokens, teacher hidden 8192, LoRA r=16) beside
 # transformers + peft doing the same step.

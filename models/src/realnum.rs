@@ -234,7 +234,8 @@ impl RealNumDecoder {
             return Err(ModelError::Input(format!("past states of shape {:?}, expected [{b}, {PAST_STEPS}, {STATE_FEATURES}]", past.size())));
         }
         let state = self.state_encoder.forward(past)?.f_to_kind(prompt.kind())?.f_unsqueeze(1)?;
-        let action = self.action_query.f_view([1, 1, h])?.f_expand([b, 1, h], false)?;
+        // In the prompt's dtype: cat would otherwise promote the whole sequence to the query's.
+        let action = self.action_query.f_to_kind(prompt.kind())?.f_view([1, 1, h])?.f_expand([b, 1, h], false)?;
         Ok(Tensor::f_cat(&[prompt, state, action], 1)?)
     }
 

@@ -19,11 +19,19 @@ pub struct MemoryStats {
     pub peak_reserved: u64,
 }
 
-fn call(device: usize, reset_peak: bool) -> Result<MemoryStats> {
+/// What the shim does before reading the counters.
+#[derive(Clone, Copy)]
+enum Reset {
+    Nothing = 0,
+    /// Code 1 (a new peak alone) is the shim's too; nothing here needs it without emptying the cache.
+    CacheAndPeak = 2,
+}
+
+fn call(device: usize, reset: Reset) -> Result<MemoryStats> {
     let mut out = [0i64; 4];
     let mut error: *mut c_char = std::ptr::null_mut();
     // SAFETY: `out` has the four slots the shim writes; `error` is set only on failure.
-    let rc = unsafe { ogd_cuda_memory_stats(device as i32, reset_peak as i32, out.as_mut_ptr(), &mut error) };
+    let rc = unsafe { ogd_cuda_memory_stats(device as i32, reset as i32, out.as_mut_ptr(), &mut error) };
     if rc != 0 {
         // SAFETY: on failure `error` is a NUL-terminated string from strdup.
         let msg = unsafe {
@@ -39,12 +47,13 @@ fn call(device: usize, reset_peak: bool) -> Result<MemoryStats> {
 
 /// The counters of CUDA device `device` now.
 pub fn cuda_memory(device: usize) -> Result<MemoryStats> {
-    call(device, false)
+    call(device, Reset::Nothing)
 }
 
-/// Start a new peak: the peaks become the current values (`torch.cuda.reset_peak_memory_stats`).
-pub fn reset_peak(device: usize) -> Result<MemoryStats> {
-    call(device, true)
+/// Return the allocator's cached free blocks to the driver (`torch.cuda.empty_cache`), then start a
+/// new peak: what a benchmark does after building a model it has since moved off the device.
+pub fn empty_cache_and_reset_peak(device: usize) -> Result<MemoryStats> {
+    call(device, Reset::CacheAndPeak)
 }
 
 /// Bytes as GiB, for reports.

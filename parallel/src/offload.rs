@@ -1,92 +1,226 @@
 //! CPU offload of the frozen layer weights (DeepSpeed's `offload_param`): every layer's weights live in
 //! (pinned) host memory and visit the device only while the layer loop runs that layer, so the device
-//! holds about one layer of weights instead of the whole model.
+//! holds two layers of weights instead of the whole model.
 //!
-//! The store swaps the data of the model's own weight tensors (`set_data`, as DeepSpeed swaps
-//! `param.data`): the model code is unchanged. Copies are queued non-blocking on the compute stream
-//! from pinned memory; the allocator reuses a released layer's block in stream order, so no sync is
-//! needed.
+//! Each layer is one flat host buffer, laid out as ZeRO-3 lays out its gathered layers
+//! (`zero3::place`), and the store swaps the data of the model's own weight tensors for views into a
+//! device buffer (`set_data`, as DeepSpeed swaps `param.data`): the model code is unchanged.
+//!
+//! On a GPU the layers stream through two device buffers on a copy stream of their own: `fetch(i)`
+//! makes torch's stream wait for layer i's copy (an event, never a host sync) and queues the copy of
+//! the next layer of the sweep into the other buffer, which waits for the compute that last read that
+//! buffer; so the copy of layer i+1 runs while layer i computes. A layer's graph must be done with its
+//! weights by its `release` (true of the layer loop's checkpointed forward and backward; a plain pass
+//! with a graph over offloaded layers is refused by the job's validation). On the CPU (tests) `fetch`
+//! copies the layer out of its host buffer.
 
+use std::sync::Arc;
+
+use cudarc::driver::{CudaEvent, CudaStream, PinnedHostSlice};
 use ogd_models::layer_loop::{LayerStack, LayerStore};
 use ogd_models::ModelError;
-use tch::{Device, Tensor};
+use ogd_ops::cuda::Gpu;
+use tch::{Device, Kind, Tensor};
 
-use crate::Result;
+use crate::{ParallelError, Result};
 
-struct Slot {
-    /// Shares the model's tensor: setting its data is setting the model's.
-    handle: Tensor,
+struct Layer {
+    /// The model's weight tensors (handles share them), their shapes and offsets in the flat buffer.
+    weights: Vec<(Tensor, Vec<i64>, i64)>,
+    /// The layer's flat buffer in host memory: on a GPU a view of `pinned` (declared first, so it is
+    /// dropped before the memory it views).
     host: Tensor,
+    /// Page-locked memory from the driver, exactly the layer's size (torch's pinned allocator would
+    /// round each block up to a power of two: up to twice the model in host memory).
+    _pinned: Option<PinnedHostSlice<u8>>,
+}
+
+/// The two device buffers of a GPU and the copy stream that fills them.
+struct Stream {
+    gpu: Arc<Gpu>,
+    copy: Arc<CudaStream>,
+    buffers: [Tensor; 2],
+    /// The layer each buffer holds, or is being filled with.
+    holds: [Option<usize>; 2],
+    /// Recorded on the copy stream when a buffer's fill is queued.
+    filled: [Option<CudaEvent>; 2],
+    /// Recorded on torch's stream when the layer last in a buffer was released.
+    freed: [Option<CudaEvent>; 2],
+    /// The layer fetched last: which way the sweep runs, so which layer to copy next.
+    last: Option<usize>,
 }
 
 /// Layer weights in host memory, fetched to `device` per layer.
 pub struct HostOffload {
     device: Device,
-    layers: Vec<Vec<Slot>>,
+    kind: Kind,
+    layers: Vec<Layer>,
+    stream: Option<Stream>,
     on_device: Vec<bool>,
 }
 
+fn driver(what: &'static str) -> impl Fn(cudarc::driver::DriverError) -> ParallelError {
+    move |e| ParallelError::Ops(ogd_ops::OpsError::CudaUnavailable(format!("offload {what}: {e}")))
+}
+
 impl HostOffload {
-    /// Moves every layer's weights of `stack` to host memory (pinned when `device` is CUDA) and frees
-    /// them on the device.
+    /// Moves every layer's weights of `stack` into one flat host buffer per layer (pinned when
+    /// `device` is CUDA, with the two device buffers and the copy stream) and frees them on the device.
     pub fn new<S: LayerStack>(stack: &S, device: Device) -> Result<HostOffload> {
+        let mut kind = None;
         let mut layers = Vec::with_capacity(stack.num_layers());
         for i in 0..stack.num_layers() {
-            let mut slots = Vec::new();
-            for (_, mut handle) in stack.layer_weights(i) {
-                // A copy even when the model is on the CPU: the host tensor must not share storage.
-                let mut host = handle.f_to_device_(Device::Cpu, handle.kind(), false, true)?;
-                if device.is_cuda() {
-                    host = host.f_pin_memory(device)?;
+            let (placed, numel) = crate::zero3::place(stack, i, 1, &mut kind)?;
+            let k = kind.unwrap_or(Kind::Float);
+            let (host, pinned) = match device {
+                Device::Cuda(d) => {
+                    let bytes = numel as usize * k.elt_size_in_bytes();
+                    // SAFETY: every byte is written below before any read (the weights' copies; the
+                    // alignment gaps are never read as weights).
+                    let mut mem = unsafe { Gpu::get(d)?.context().alloc_pinned_with_flags::<u8>(bytes.max(1), 0) }.map_err(driver("pinned host memory"))?;
+                    let ptr = mem.as_mut_ptr().map_err(driver("pinned host memory"))?;
+                    // SAFETY: `mem` outlives the tensor (same Layer, dropped after it) and holds `numel` values of `k`.
+                    let t = unsafe { Tensor::from_blob(ptr as *const u8, &[numel], &[1], k, Device::Cpu) };
+                    (t, Some(mem))
                 }
-                handle.f_set_data(&Tensor::f_empty([0], (handle.kind(), device))?)?;
-                slots.push(Slot { handle, host });
+                _ => (Tensor::f_zeros([numel], (k, Device::Cpu))?, None),
+            };
+            let mut weights = Vec::with_capacity(placed.len());
+            for (_, mut handle, size, offset) in placed {
+                host.f_narrow(0, offset, handle.numel() as i64)?.f_copy_(&handle.f_reshape([-1])?)?;
+                weights.push((handle.shallow_clone(), size, offset));
+                handle.f_set_data(&Tensor::f_empty([0], (k, device))?)?;
             }
-            layers.push(slots);
+            layers.push(Layer { weights, host, _pinned: pinned });
         }
+        let kind = kind.unwrap_or(Kind::Float);
+        let stream = match device {
+            Device::Cuda(d) => {
+                let gpu = Gpu::get(d)?;
+                let copy = gpu.context().new_stream().map_err(driver("copy stream"))?;
+                let most = layers.iter().map(|l| l.host.numel() as i64).max().unwrap_or(0);
+                let buffers = [Tensor::f_empty([most], (kind, device))?, Tensor::f_empty([most], (kind, device))?];
+                Some(Stream { gpu, copy, buffers, holds: [None; 2], filled: [None, None], freed: [None, None], last: None })
+            }
+            _ => None,
+        };
         let n = layers.len();
-        Ok(HostOffload { device, layers, on_device: vec![false; n] })
+        Ok(HostOffload { device, kind, layers, stream, on_device: vec![false; n] })
     }
 
     /// Bytes of weights held in host memory.
     pub fn host_bytes(&self) -> u64 {
-        self.layers.iter().flatten().map(|s| (s.host.numel() * s.host.kind().elt_size_in_bytes()) as u64).sum()
+        self.layers.iter().map(|l| (l.host.numel() * l.host.kind().elt_size_in_bytes()) as u64).sum()
     }
 
     /// Layers whose weights are on the device now.
     pub fn resident_layers(&self) -> usize {
         self.on_device.iter().filter(|r| **r).count()
     }
+
+    /// Bytes of the device buffers the layers stream through (none on the CPU).
+    pub fn device_buffer_bytes(&self) -> u64 {
+        self.stream.as_ref().map_or(0, |s| s.buffers.iter().map(|b| (b.numel() * b.kind().elt_size_in_bytes()) as u64).sum())
+    }
 }
 
-fn store_err(layer: usize) -> impl Fn(tch::TchError) -> ModelError {
+impl Stream {
+    /// Queue the copy of layer `i` into its buffer on the copy stream, after the compute that last
+    /// read that buffer.
+    fn fill(&mut self, i: usize, layer: &Layer) -> Result<()> {
+        let b = i % 2;
+        if self.holds[b] == Some(i) {
+            return Ok(());
+        }
+        if let Some(e) = &self.freed[b] {
+            self.copy.wait(e).map_err(driver("waiting for compute"))?;
+        }
+        let bytes = layer.host.numel() * layer.host.kind().elt_size_in_bytes();
+        // SAFETY: the host buffer is pinned and owned by the store (alive past the copy); the device
+        // buffer holds at least `bytes` and nothing reads it until torch's stream waits on `filled`.
+        unsafe {
+            let src = std::slice::from_raw_parts(layer.host.data_ptr() as *const u8, bytes);
+            self.gpu.context().bind_to_thread().map_err(driver("binding the device"))?;
+            cudarc::driver::result::memcpy_htod_async(self.buffers[b].data_ptr() as u64, src, self.copy.cu_stream()).map_err(driver("copy"))?;
+        }
+        self.filled[b] = Some(self.copy.record_event(None).map_err(driver("event"))?);
+        self.holds[b] = Some(i);
+        Ok(())
+    }
+}
+
+/// The layer a sweep fetches after `i` of `n`, given the one fetched before: up after the layer
+/// below (or from the bottom), down after the layer above or when turning at the top (the
+/// checkpointed forward ends where the backward starts).
+fn next_layer(last: Option<usize>, i: usize, n: usize) -> Option<usize> {
+    let down = last != i.checked_sub(1) && (last == Some(i + 1) || i + 1 == n);
+    if down {
+        i.checked_sub(1)
+    } else {
+        Some(i + 1).filter(|&j| j < n)
+    }
+}
+
+impl Drop for Stream {
+    /// A prefetch may still be writing into a buffer that the allocator would hand out again.
+    fn drop(&mut self) {
+        let _ = self.copy.synchronize();
+    }
+}
+
+fn store_err(layer: usize) -> impl Fn(ParallelError) -> ModelError {
     move |e| ModelError::Store { layer, message: format!("offload: {e}") }
 }
 
 impl LayerStore for HostOffload {
     fn fetch(&mut self, i: usize) -> ogd_models::Result<()> {
-        let slots = self.layers.get_mut(i).ok_or(ModelError::Store { layer: i, message: "no such layer".into() })?;
-        if !self.on_device[i] {
-            for s in slots.iter_mut() {
-                let on = s.host.f_to_device_(self.device, s.host.kind(), true, false).map_err(store_err(i))?;
-                s.handle.f_set_data(&on).map_err(store_err(i))?;
-            }
-            self.on_device[i] = true;
+        let n = self.layers.len();
+        let layer = self.layers.get(i).ok_or(ModelError::Store { layer: i, message: "no such layer".into() })?;
+        if self.on_device[i] {
+            return Ok(());
         }
+        let err = store_err(i);
+        let terr = |e: tch::TchError| store_err(i)(e.into());
+        let flat = match self.stream.as_mut() {
+            Some(s) => {
+                s.fill(i, layer).map_err(&err)?;
+                if let Some(e) = &s.filled[i % 2] {
+                    s.gpu.stream().wait(e).map_err(|e| err(driver("waiting for the copy")(e)))?;
+                }
+                let next = next_layer(s.last, i, n);
+                s.last = Some(i);
+                let flat = s.buffers[i % 2].shallow_clone();
+                if let Some(j) = next {
+                    s.fill(j, &self.layers[j]).map_err(&err)?;
+                }
+                flat
+            }
+            None => layer.host.f_to_device(self.device).map_err(terr)?,
+        };
+        let layer = &mut self.layers[i];
+        for (w, size, off) in layer.weights.iter_mut() {
+            let numel: i64 = size.iter().product();
+            let view = flat.f_narrow(0, *off, numel).and_then(|v| v.f_view(size.as_slice())).map_err(terr)?;
+            w.f_set_data(&view).map_err(terr)?;
+        }
+        self.on_device[i] = true;
         Ok(())
     }
 
     fn release(&mut self, i: usize) -> ogd_models::Result<()> {
-        let slots = self.layers.get_mut(i).ok_or(ModelError::Store { layer: i, message: "no such layer".into() })?;
-        for s in slots.iter_mut() {
-            let empty = Tensor::f_empty([0], (s.host.kind(), self.device)).map_err(store_err(i))?;
-            s.handle.f_set_data(&empty).map_err(store_err(i))?;
+        let layer = self.layers.get_mut(i).ok_or(ModelError::Store { layer: i, message: "no such layer".into() })?;
+        let terr = |e: tch::TchError| store_err(i)(e.into());
+        for (w, _, _) in layer.weights.iter_mut() {
+            w.f_set_data(&Tensor::f_empty([0], (self.kind, self.device)).map_err(terr)?).map_err(terr)?;
+        }
+        if let Some(s) = self.stream.as_mut() {
+            // The buffer may be refilled once the compute queued so far (this layer's) is done.
+            s.freed[i % 2] = Some(s.gpu.stream().record_event(None).map_err(|e| store_err(i)(driver("event")(e)))?);
         }
         self.on_device[i] = false;
         Ok(())
     }
 }
-
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
@@ -136,6 +270,19 @@ pub(crate) mod tests {
             g
         });
         (logits.detach(), grads.collect())
+    }
+
+    /// The prefetch follows the layer loop: up through forward, down through the backward that
+    /// starts at the top, up again for the next step's forward.
+    #[test]
+    fn the_prefetch_follows_the_sweep() {
+        let (n, mut last, mut order) = (4, None, Vec::new());
+        for i in [0, 1, 2, 3, 3, 2, 1, 0, 0, 1] {
+            order.push(next_layer(last, i, n));
+            last = Some(i);
+        }
+        assert_eq!(order, [Some(1), Some(2), Some(3), None, Some(2), Some(1), Some(0), None, Some(1), Some(2)]);
+        assert_eq!(next_layer(None, 0, 1), None);
     }
 
     /// Offloaded weights leave the model's tensors empty between uses, yet the loop gives the same

@@ -47,11 +47,12 @@ fn store_err(layer: usize) -> impl Fn(crate::ParallelError) -> ModelError {
 }
 
 /// A weight's place in its layer's flat buffer: name, handle, shape, offset.
-type Placed = (String, Tensor, Vec<i64>, i64);
+pub(crate) type Placed = (String, Tensor, Vec<i64>, i64);
 
 /// Where each weight of layer `i` of `stack` sits in the layer's flat buffer, and the length of each
-/// rank's slice of it (the buffer padded to a multiple of `ranks`).
-fn place<S: LayerStack>(stack: &S, i: usize, ranks: i64, kind: &mut Option<Kind>) -> Result<(Vec<Placed>, i64)> {
+/// rank's slice of it (the buffer padded to a multiple of `ranks`). The offload store lays its host
+/// and device buffers out the same way (one rank).
+pub(crate) fn place<S: LayerStack>(stack: &S, i: usize, ranks: i64, kind: &mut Option<Kind>) -> Result<(Vec<Placed>, i64)> {
     let mut placed = Vec::new();
     let mut offset = 0;
     for (name, handle) in stack.layer_weights(i) {

@@ -49,6 +49,7 @@ def time_steps(step, iters, dev, fields, json_path):
         loss = step()
     sync()
     if dev == "cuda":
+        torch.cuda.empty_cache()  # the timed steps' own peak (ogd's bench does the same)
         torch.cuda.reset_peak_memory_stats()
     times = []
     for _ in range(max(1, iters)):

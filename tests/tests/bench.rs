@@ -53,7 +53,7 @@ fn step_benchmarks_and_their_references_agree_on_the_problem() {
     assert_eq!(ours["seq"], 32);
 
     let shape = ["--teacher-hidden", "96", "--text", "60", "--reasoning", "40", "--tiles", "1", "--iters", "1"];
-    let mut args = vec!["-q", "bench", "distill", "--device", "cpu", "--config", "jobs/tiny/student-config.json", "--chunk", "16"];
+    let mut args = vec!["-q", "bench", "distill", "--device", "cpu", "--model-config", "jobs/tiny/student-config.json", "--chunk", "16"];
     args.extend(shape);
     let out = d("distill-ogd.json");
     args.extend(["--json", &out]);

@@ -134,7 +134,22 @@ struct StepReport<'a> {
 /// Two warm-up steps, then `iters` synchronised ones under a fresh memory peak; prints the report
 /// (with `extra` fields) and writes it to `json`. On the CPU (`--device cpu`, a smoke test of the
 /// bench's code path and report) the card is "cpu" and the memory fields are null.
-fn time_steps(r: &StepReport, dev: Device, iters: usize, json: Option<&std::path::Path>, extra: serde_json::Value, mut step: impl FnMut() -> anyhow::Result<f64>) -> anyhow::Result<()> {
+fn time_steps(r: &StepReport, dev: Device, iters: usize, json: Option<&std::path::Path>, extra: serde_json::Value, step: impl FnMut() -> anyhow::Result<f64>) -> anyhow::Result<()> {
+    let result = measure_steps(r, dev, iters, extra, step)?;
+    emit(&result, json)
+}
+
+/// Prints a report and writes it to `json`.
+fn emit(result: &serde_json::Value, json: Option<&std::path::Path>) -> anyhow::Result<()> {
+    println!("{result}");
+    if let Some(p) = json {
+        std::fs::write(p, result.to_string()).with_context(|| format!("writing {}", p.display()))?;
+    }
+    Ok(())
+}
+
+/// What [`time_steps`] reports, returned instead of printed (for reports that add derived fields).
+fn measure_steps(r: &StepReport, dev: Device, iters: usize, extra: serde_json::Value, mut step: impl FnMut() -> anyhow::Result<f64>) -> anyhow::Result<serde_json::Value> {
     let sync = || {
         if let Device::Cuda(d) = dev {
             tch::Cuda::synchronize(d as i64);
@@ -145,8 +160,10 @@ fn time_steps(r: &StepReport, dev: Device, iters: usize, json: Option<&std::path
         loss = step()?;
     }
     sync();
+    // The peak of the timed steps alone: cached blocks from building (a model built on the card and
+    // then offloaded) go back to the driver first, as bench_model_hf.py does.
     if let Device::Cuda(d) = dev {
-        ogd_ops::memory::reset_peak(d)?;
+        ogd_ops::memory::empty_cache_and_reset_peak(d)?;
     }
     let mut times = Vec::new();
     for _ in 0..iters.max(1) {
@@ -175,11 +192,7 @@ fn time_steps(r: &StepReport, dev: Device, iters: usize, json: Option<&std::path
     if let (Some(o), serde_json::Value::Object(e)) = (result.as_object_mut(), extra) {
         o.extend(e);
     }
-    println!("{result}");
-    if let Some(p) = json {
-        std::fs::write(p, result.to_string()).with_context(|| format!("writing {}", p.display()))?;
-    }
-    Ok(())
+    Ok(result)
 }
 
 /// Random but driving-like batch on `dev`: targets integrate a random speed and curvature.

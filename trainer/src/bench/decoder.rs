@@ -82,7 +82,8 @@ pub fn run(a: &DecoderBenchArgs) -> anyhow::Result<()> {
     let t0 = Instant::now();
     let w = Weights::new(Source::Random { seed: 0, std: 0.02 }, kind, dev).with_renamer(Layout::Original.renamer());
     let backbone = InternVl::new(&w, cfg.clone(), Layout::Original).context("building the random InternVL backbone")?;
-    let head = Weights::new(Source::Random { seed: 1, std: 0.02 }, Kind::Float, dev);
+    // The head in the backbone's dtype, as `RealNumDecoder::load` reads it (the GRU runs in f32 anyway).
+    let head = Weights::new(Source::Random { seed: 1, std: 0.02 }, kind, dev);
     let model = RealNumDecoder::new(backbone, head_cfg, &head)?;
     let job = DecoderJob::default();
     let stage = DecoderStage::new(&job, model, None)?;

@@ -16,7 +16,7 @@ use ogd_models::internvl::{InternVl, InternVlConfig, Layout};
 use ogd_ops::distill::{chunked_vs_naive, DistillWeights};
 use tch::{Device, Kind, Tensor};
 
-use crate::config::{DistillJob, TrainMode};
+use crate::config::{DistillJob, OffloadDevice, TrainMode};
 use crate::train::optim::FlatAdamW;
 use crate::train::student::{Item, Student};
 
@@ -58,6 +58,13 @@ pub struct DistillBenchArgs {
     pub json: Option<PathBuf>,
     /// An InternVL config.json instead of InternVL3-8B's (the original layout is built).
     #[arg(long)]
+    pub model_config: Option<PathBuf>,
+    /// A distill job file (as `ogd distill --config`) whose `[parallel]`, `[lora]` and `[distill]`
+    /// settings the step runs with, e.g. jobs/distill-8b-debug.toml (the one-GPU debug mode, both CPU
+    /// offloads); `--chunk` and `--no-checkpointing` then come from it. With `offload_param` the report
+    /// adds the weight bytes streamed per step, the measured pinned host-to-device bandwidth and the
+    /// tokens/s bound they set. The model's shape stays the bench's.
+    #[arg(long)]
     pub config: Option<PathBuf>,
     /// cuda measures; cpu only smoke-tests the code path and the report (use a tiny --config).
     #[arg(long, value_enum, default_value = "cuda")]
@@ -65,50 +72,68 @@ pub struct DistillBenchArgs {
 }
 
 /// The chunked loss against whole logits in bf16 on `dev` with the real vocabulary (ops'
-/// `chunked_vs_naive`), at 64-token chunks and at `chunk`: the worst relative error.
-fn check_chunked(dev: Device, hs: i64, ht: i64, vocab: i64, n: i64, chunk: i64) -> anyhow::Result<f64> {
-    let mut worst: f64 = 0.0;
+/// `chunked_vs_naive`), at 64-token chunks and at `chunk`: the worst distance from whole bf16 logits,
+/// and the first quantity where chunking cost accuracy (`Agreement::ok`), if any.
+fn check_chunked(dev: Device, hs: i64, ht: i64, vocab: i64, n: i64, chunk: i64) -> anyhow::Result<(f64, Option<String>)> {
+    let (mut worst, mut failed): (f64, Option<String>) = (0.0, None);
     for c in [64, chunk] {
-        for (name, e) in chunked_vs_naive(dev, Kind::BFloat16, hs, ht, vocab, n, c)? {
-            println!("chunked vs whole logits (bf16, {n} tokens x {vocab}, chunk {c}): {name} rel err {e:.2e}");
-            worst = worst.max(e);
+        for a in chunked_vs_naive(dev, Kind::BFloat16, hs, ht, vocab, n, c)? {
+            println!(
+                "chunked vs whole logits (bf16, {n} tokens x {vocab}, chunk {c}): {} rel err {:.2e} (vs f32: chunked {:.2e}, whole {:.2e})",
+                a.name, a.vs_whole, a.chunked_vs_f32, a.whole_vs_f32
+            );
+            worst = worst.max(a.vs_whole);
+            if !a.ok() && failed.is_none() {
+                failed = Some(format!("{} at chunk {c}: {:.2e} from whole bf16 logits, {:.2e} from f32 where whole bf16 logits are {:.2e}", a.name, a.vs_whole, a.chunked_vs_f32, a.whole_vs_f32));
+            }
         }
     }
-    Ok(worst)
+    Ok((worst, failed))
 }
 
 pub fn run(a: &DistillBenchArgs) -> anyhow::Result<()> {
     let dev = a.device.device()?;
     let kind = Kind::BFloat16;
-    let mut v: serde_json::Value = match &a.config {
+    let mut v: serde_json::Value = match &a.model_config {
         Some(p) => serde_json::from_str(&std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?).with_context(|| format!("{}: not JSON", p.display()))?,
         None => serde_json::from_str(INTERNVL3_8B)?,
     };
     if let Some(l) = a.layers {
         v["llm_config"]["num_hidden_layers"] = l.into();
     }
-    let source = a.config.clone().unwrap_or_else(|| "the built-in InternVL3-8B config".into());
+    let source = a.model_config.clone().unwrap_or_else(|| "the built-in InternVL3-8B config".into());
     let cfg = InternVlConfig::from_value(&v, &source)?;
 
-    let worst = check_chunked(dev, cfg.llm.hidden_size, a.teacher_hidden, cfg.llm.vocab_size, a.reasoning, a.chunk)?;
-    ensure!(worst <= 1e-3, "the chunked loss differs from the whole-logits loss by {worst:.2e} (> 1e-3) in bf16");
+    let job = bench_job(a)?;
+    let (worst, failed) = check_chunked(dev, cfg.llm.hidden_size, a.teacher_hidden, cfg.llm.vocab_size, a.reasoning, job.distill.chunk_tokens)?;
+    if let Some(f) = failed {
+        anyhow::bail!("the chunked loss is less accurate than whole logits in bf16: {f}");
+    }
 
+    let offload_param = job.parallel.zero_optimization.offload_param.device == OffloadDevice::Cpu;
+    ensure!(job.parallel.zero_optimization.stage.0 < 3, "{}: bench distill runs one rank; parallel.zero_optimization.stage 3 needs ogd launch (ogd distill)", a.config.as_deref().unwrap_or(std::path::Path::new("--config")).display());
+    ensure!(!(offload_param && !dev.is_cuda()), "offload_param keeps the layers in pinned host memory for a GPU: it needs --device cuda");
     let t0 = Instant::now();
     let w = Weights::new(Source::Random { seed: 0, std: 0.02 }, kind, dev).with_renamer(Layout::Original.renamer());
     let model = InternVl::new(&w, cfg.clone(), Layout::Original).context("building the random InternVL3-8B")?;
-    let mut job = DistillJob::default();
-    job.distill.mode = TrainMode::Distill;
-    job.distill.chunk_tokens = a.chunk;
-    job.distill.checkpoint_activations = !a.no_checkpointing;
-    job.distill.weights = DistillWeights { logit: 1.0, kl: 0.0, embed: 1.0, temperature: 1.0 };
-    job.lora.dropout = 0.0;
-    job.optimizer.lr = 5e-5;
+    let all_layer_bytes = ogd_models::layer_loop::weight_bytes(&model.language_model);
     let mut student = Student::new(&job, model, Some(a.teacher_hidden), kind, dev, None, None)?;
-    let mut opt = FlatAdamW::new(student.parameters(), &job.optimizer, dev)?;
+    let offload_opt = job.parallel.zero_optimization.offload_optimizer.device == OffloadDevice::Cpu;
+    let mut opt = FlatAdamW::new(student.parameters(), &job.optimizer, if offload_opt { Device::Cpu } else { dev })?;
     if dev.is_cuda() {
         tch::Cuda::synchronize(0);
     }
-    eprintln!("built the student ({} LLM layers), {:.1} M trainable, in {:.1} s", cfg.llm.num_hidden_layers, opt.numel() as f64 / 1e6, t0.elapsed().as_secs_f64());
+    // Offloaded layers: their bytes cross to the card twice per micro-batch (forward, and the backward's
+    // recompute), which bounds the step at bytes / bandwidth.
+    let streamed = if offload_param { 2 * all_layer_bytes * a.batch as u64 } else { 0 };
+    eprintln!(
+        "built the student ({} LLM layers{}{}), {:.1} M trainable, in {:.1} s",
+        cfg.llm.num_hidden_layers,
+        if offload_param { ", layer weights in pinned host memory" } else { "" },
+        if offload_opt { ", AdamW on the host" } else { "" },
+        opt.numel() as f64 / 1e6,
+        t0.elapsed().as_secs_f64()
+    );
 
     // One synthetic sample: [text | 5 x (<img> 256 IMG_CONTEXT </img>) | text], the loss on the last
     // `reasoning` tokens.
@@ -161,7 +186,11 @@ pub fn run(a: &DistillBenchArgs) -> anyhow::Result<()> {
         Ok(loss)
     };
     let report = super::StepReport {
-        name: if a.no_checkpointing { "ogd distill step (no recompute)" } else { "ogd distill step (checkpointed)" },
+        name: match (offload_param, job.distill.checkpoint_activations) {
+            (true, _) => "ogd distill step (debug mode: CPU offload)",
+            (false, false) => "ogd distill step (no recompute)",
+            (false, true) => "ogd distill step (checkpointed)",
+        },
         layers: cfg.llm.num_hidden_layers,
         hidden: cfg.llm.hidden_size,
         batch: a.batch as i64,
@@ -170,8 +199,55 @@ pub fn run(a: &DistillBenchArgs) -> anyhow::Result<()> {
         trainable,
         flops: super::model::step_flops(&cfg.llm, a.batch as i64, seq) + vision_flops(&cfg, a.tiles * a.batch as i64),
     };
-    super::time_steps(&report, dev, a.iters, a.json.as_deref(), serde_json::json!({"chunked_vs_naive_rel_err": worst}), step)?;
-    Ok(())
+    let mut extra = serde_json::json!({"chunked_vs_naive_rel_err": worst, "offload_param": offload_param, "offload_optimizer": offload_opt});
+    let h2d = if offload_param { Some(pinned_h2d_gbps(dev)?) } else { None };
+    let mut result = super::measure_steps(&report, dev, a.iters, std::mem::take(&mut extra), step)?;
+    if let Some(gbps) = h2d {
+        // The bound: tokens per step over the time the streamed bytes take at the measured bandwidth.
+        let bound = (a.batch as i64 * seq) as f64 / (streamed as f64 / (gbps * 1e9));
+        let tps = result["tokens_per_s"].as_f64().unwrap_or(0.0);
+        let o = result.as_object_mut().context("the report is an object")?;
+        o.insert("streamed_gb_per_step".into(), (streamed as f64 / 1e9).into());
+        o.insert("pinned_h2d_gb_per_s".into(), gbps.into());
+        o.insert("h2d_bound_tokens_per_s".into(), bound.into());
+        o.insert("of_h2d_bound".into(), (tps / bound).into());
+    }
+    super::emit(&result, a.json.as_deref())
+}
+
+/// The job the step runs with: the bench's defaults, or `--config`'s parallel, LoRA and distill settings.
+fn bench_job(a: &DistillBenchArgs) -> anyhow::Result<DistillJob> {
+    let mut job = match &a.config {
+        Some(p) => crate::config::load::<DistillJob>(Some(p), None, &[]).with_context(|| format!("reading the job {}", p.display()))?,
+        None => {
+            let mut j = DistillJob::default();
+            j.distill.chunk_tokens = a.chunk;
+            j.distill.checkpoint_activations = !a.no_checkpointing;
+            j.distill.weights = DistillWeights { logit: 1.0, kl: 0.0, embed: 1.0, temperature: 1.0 };
+            j.lora.dropout = 0.0;
+            j
+        }
+    };
+    job.distill.mode = TrainMode::Distill;
+    job.optimizer.lr = 5e-5;
+    Ok(job)
+}
+
+/// Pinned host-to-device bandwidth in GB/s: the best of 5 copies of 1 GiB, timed across a sync.
+fn pinned_h2d_gbps(dev: Device) -> anyhow::Result<f64> {
+    let Device::Cuda(d) = dev else { anyhow::bail!("the host-to-device bandwidth needs a CUDA device") };
+    let n = 1i64 << 30;
+    let host = Tensor::f_empty([n], (Kind::Uint8, Device::Cpu))?.f_pin_memory(dev)?;
+    let mut best = f64::INFINITY;
+    for _ in 0..6 {
+        tch::Cuda::synchronize(d as i64);
+        let t = Instant::now();
+        let on = host.f_to_device_(dev, Kind::Uint8, true, false)?;
+        tch::Cuda::synchronize(d as i64);
+        best = best.min(t.elapsed().as_secs_f64());
+        drop(on);
+    }
+    Ok(n as f64 / best / 1e9)
 }
 
 /// Forward FLOPs of the frozen vision tower and projector for `tiles` tiles (no backward: frozen).
