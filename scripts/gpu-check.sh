@@ -76,6 +76,15 @@ step distill-cuda bash -c "d='$OUT/distill'; rm -rf \$d; b='$OGD_BIN'; tok=tests
     --set schedule.max_steps=1 --set distill.generate_eval=0 || exit 1; done &&
   python3 scripts/reference/compare_step.py \$d/runs/cpu \$d/runs/cuda --rtol 2e-2"
 
+# The same first step with the layers offloaded and a 1 GiB budget (parallel.gpu_memory_budget: after
+# the first step the layers that fit stay on the card): its loss parts as the resident CUDA run's, and
+# the budget applied. Needs distill-cuda's folder.
+step distill-cuda-offload bash -c "set -o pipefail; d='$OUT/distill'; b='$OGD_BIN';
+  P=\"--set run.out_dir=\$d/runs --set data.reasoning=\$d/reasoning.jsonl --set distill.cache=\$d/cache\";
+  \$b distill --config jobs/distill-tiny.toml \$P --set model.student=\$d/student --set run.name=offload --set run.device=cuda \
+    --set schedule.max_steps=2 --set distill.generate_eval=0 --set parallel.zero_optimization.offload_param.device=cpu --set parallel.gpu_memory_budget=1 2>&1 | tee \$d/offload.log &&
+  grep -q 'kept_layers' \$d/offload.log && python3 scripts/reference/compare_step.py \$d/runs/cuda \$d/runs/offload --rtol 1e-3"
+
 # Kernel checks against the CPU reference, then timings beside the tch composite (docs/benchmarks.md).
 step bench-loss "$OGD_BIN" bench loss ${OGD_BENCH_LOSS_ARGS:-}
 # Launches of one forward + backward at batch 32, counted by Nsight Compute inside a profiler range.
@@ -85,10 +94,13 @@ for path in kernel; do
 done
 # OGD_GPU_NO_MODEL_BENCH=1 skips the 7B/8B benchmarks (when little device time is left).
 if [ "${OGD_GPU_NO_MODEL_BENCH:-0}" != 1 ]; then
-# --- parallel (issue 12): the one-GPU debug mode, both CPU offloads, of the 8B-shaped student: peak GPU
-# memory (aim: under 24 GiB) and tokens/s beside the bound of the weight bytes streamed per step over
-# the measured pinned host-to-device bandwidth (aim: at least 60% of it).
+# --- parallel (issue 12): the one-GPU debug mode, both CPU offloads and its 24 GiB budget, of the
+# 8B-shaped student: peak GPU memory (aim: under 24 GiB) and tokens/s beside the bound of the weight
+# bytes streamed per step over the measured pinned host-to-device bandwidth (aim: at least 60% of it).
 step bench-distill-debug "$OGD_BIN" bench distill --config jobs/distill-8b-debug.toml ${OGD_BENCH_DISTILL_ARGS:-} --json "$OUT/bench-distill-debug.json"
+# The same with no budget: every layer streamed each pass, the step against the H2D bound alone.
+step bench-distill-stream bash -c "grep -v '^gpu_memory_budget' jobs/distill-8b-debug.toml > '$OUT/debug-stream.toml' &&
+  '$OGD_BIN' bench distill --config '$OUT/debug-stream.toml' ${OGD_BENCH_DISTILL_ARGS:-} --json '$OUT/bench-distill-stream.json'"
 # --- distill (issue 6): the chunked loss against whole logits in bf16, then one distillation step of an
 # InternVL3-8B-shaped student (5 tiles + 400 text tokens, teacher hidden 8192, LoRA r=16) beside
 # transformers + peft doing the same step.

@@ -36,6 +36,11 @@ pub trait LayerStore {
     fn collective(&self) -> bool {
         false
     }
+    /// Keep up to `bytes` of layer weights on the device for good (the room a memory budget leaves);
+    /// returns how many layers stay. Stores that move no weights keep none.
+    fn keep_resident(&mut self, _bytes: u64) -> Result<usize> {
+        Ok(0)
+    }
 }
 
 /// Every weight stays where it was loaded (a single GPU that holds the model, or CPU).

@@ -33,6 +33,11 @@ struct Layer {
     /// Page-locked memory from the driver, exactly the layer's size (torch's pinned allocator would
     /// round each block up to a power of two: up to twice the model in host memory).
     _pinned: Option<PinnedHostSlice<u8>>,
+    /// The layer's own copy on the device when a memory budget keeps it there ([`LayerStore::keep_resident`]).
+    kept: Option<Tensor>,
+    /// The device buffer it streams through: streamed layers alternate, so the next one's copy
+    /// never waits on the current one's compute.
+    slot: usize,
 }
 
 /// The two device buffers of a GPU and the copy stream that fills them.
@@ -91,7 +96,7 @@ impl HostOffload {
                 weights.push((handle.shallow_clone(), size, offset));
                 handle.f_set_data(&Tensor::f_empty([0], (k, device))?)?;
             }
-            layers.push(Layer { weights, host, _pinned: pinned });
+            layers.push(Layer { weights, host, _pinned: pinned, kept: None, slot: i % 2 });
         }
         let kind = kind.unwrap_or(Kind::Float);
         let stream = match device {
@@ -113,9 +118,20 @@ impl HostOffload {
         self.layers.iter().map(|l| (l.host.numel() * l.host.kind().elt_size_in_bytes()) as u64).sum()
     }
 
-    /// Layers whose weights are on the device now.
-    pub fn resident_layers(&self) -> usize {
+    /// Layers fetched and not yet released.
+    pub fn fetched_layers(&self) -> usize {
         self.on_device.iter().filter(|r| **r).count()
+    }
+
+    /// Layers kept on the device for good (a memory budget's room), and their bytes there.
+    pub fn kept(&self) -> (usize, u64) {
+        let kept = self.layers.iter().filter_map(|l| l.kept.as_ref());
+        kept.fold((0, 0), |(n, b), t| (n + 1, b + (t.numel() * t.kind().elt_size_in_bytes()) as u64))
+    }
+
+    /// Bytes of layer weights that cross to the device per pass over all layers.
+    pub fn streamed_bytes_per_pass(&self) -> u64 {
+        self.layers.iter().filter(|l| l.kept.is_none()).map(|l| (l.host.numel() * l.host.kind().elt_size_in_bytes()) as u64).sum()
     }
 
     /// Bytes of the device buffers the layers stream through (none on the CPU).
@@ -128,7 +144,7 @@ impl Stream {
     /// Queue the copy of layer `i` into its buffer on the copy stream, after the compute that last
     /// read that buffer.
     fn fill(&mut self, i: usize, layer: &Layer) -> Result<()> {
-        let b = i % 2;
+        let b = layer.slot;
         if self.holds[b] == Some(i) {
             return Ok(());
         }
@@ -147,6 +163,23 @@ impl Stream {
         self.holds[b] = Some(i);
         Ok(())
     }
+}
+
+/// The next layer after `i` of this sweep that streams (kept layers need no copy).
+fn next_streamed(layers: &[Layer], last: Option<usize>, i: usize) -> Option<usize> {
+    let mut j = next_layer(last, i, layers.len())?;
+    let up = j > i;
+    while layers[j].kept.is_some() {
+        j = if up { Some(j + 1).filter(|&k| k < layers.len())? } else { j.checked_sub(1)? };
+    }
+    Some(j)
+}
+
+/// Which `k` of `n` layers a budget keeps: spread evenly (every other one at half), so each
+/// streamed layer's copy overlaps as much compute as there is.
+fn spread(k: usize, n: usize) -> Vec<usize> {
+    let k = k.min(n);
+    (0..k).map(|j| (2 * j + 1) * n / (2 * k)).collect()
 }
 
 /// The layer a sweep fetches after `i` of `n`, given the one fetched before: up after the layer
@@ -174,28 +207,37 @@ fn store_err(layer: usize) -> impl Fn(ParallelError) -> ModelError {
 
 impl LayerStore for HostOffload {
     fn fetch(&mut self, i: usize) -> ogd_models::Result<()> {
-        let n = self.layers.len();
         let layer = self.layers.get(i).ok_or(ModelError::Store { layer: i, message: "no such layer".into() })?;
         if self.on_device[i] {
             return Ok(());
         }
         let err = store_err(i);
         let terr = |e: tch::TchError| store_err(i)(e.into());
-        let flat = match self.stream.as_mut() {
-            Some(s) => {
+        let flat = match (&layer.kept, self.stream.as_mut()) {
+            (Some(kept), s) => {
+                if let Some(s) = s {
+                    // Still start the next streamed layer's copy, for it to overlap this layer.
+                    if let Some(j) = next_streamed(&self.layers, s.last, i) {
+                        s.fill(j, &self.layers[j]).map_err(&err)?;
+                    }
+                    s.last = Some(i);
+                }
+                kept.shallow_clone()
+            }
+            (None, Some(s)) => {
                 s.fill(i, layer).map_err(&err)?;
-                if let Some(e) = &s.filled[i % 2] {
+                if let Some(e) = &s.filled[layer.slot] {
                     s.gpu.stream().wait(e).map_err(|e| err(driver("waiting for the copy")(e)))?;
                 }
-                let next = next_layer(s.last, i, n);
+                let next = next_streamed(&self.layers, s.last, i);
                 s.last = Some(i);
-                let flat = s.buffers[i % 2].shallow_clone();
+                let flat = s.buffers[layer.slot].shallow_clone();
                 if let Some(j) = next {
                     s.fill(j, &self.layers[j]).map_err(&err)?;
                 }
                 flat
             }
-            None => layer.host.f_to_device(self.device).map_err(terr)?,
+            (None, None) => layer.host.f_to_device(self.device).map_err(terr)?,
         };
         let layer = &mut self.layers[i];
         for (w, size, off) in layer.weights.iter_mut() {
@@ -213,12 +255,35 @@ impl LayerStore for HostOffload {
         for (w, _, _) in layer.weights.iter_mut() {
             w.f_set_data(&Tensor::f_empty([0], (self.kind, self.device)).map_err(terr)?).map_err(terr)?;
         }
-        if let Some(s) = self.stream.as_mut() {
+        if let (Some(s), None) = (self.stream.as_mut(), &layer.kept) {
             // The buffer may be refilled once the compute queued so far (this layer's) is done.
-            s.freed[i % 2] = Some(s.gpu.stream().record_event(None).map_err(|e| store_err(i)(driver("event")(e)))?);
+            s.freed[layer.slot] = Some(s.gpu.stream().record_event(None).map_err(|e| store_err(i)(driver("event")(e)))?);
         }
         self.on_device[i] = false;
         Ok(())
+    }
+
+    fn keep_resident(&mut self, bytes: u64) -> ogd_models::Result<usize> {
+        let err = |e: ParallelError| ModelError::Store { layer: 0, message: format!("offload: keeping layers resident: {e}") };
+        if let Some(s) = self.stream.as_mut() {
+            // No copy may be in flight into a buffer whose layers are about to change.
+            s.copy.synchronize().map_err(|e| err(driver("copy stream")(e)))?;
+            s.holds = [None; 2];
+        }
+        let most = self.layers.iter().map(|l| (l.host.numel() * l.host.kind().elt_size_in_bytes()) as u64).max().unwrap_or(0);
+        let k = if most == 0 { 0 } else { (bytes / most) as usize };
+        let keep = spread(k, self.layers.len());
+        let mut streamed = 0;
+        for (i, l) in self.layers.iter_mut().enumerate() {
+            l.kept = None;
+            if keep.contains(&i) {
+                l.kept = Some(l.host.f_to_device_(self.device, l.host.kind(), false, true).map_err(|e| err(e.into()))?);
+            } else {
+                l.slot = streamed % 2;
+                streamed += 1;
+            }
+        }
+        Ok(keep.len())
     }
 }
 #[cfg(test)]
@@ -285,6 +350,39 @@ pub(crate) mod tests {
         assert_eq!(next_layer(None, 0, 1), None);
     }
 
+    /// A budget keeps layers spread over the stack, and the next streamed layer skips the kept ones.
+    #[test]
+    fn a_budget_keeps_layers_spread_and_the_rest_stream() {
+        assert_eq!(spread(1, 28), [14]);
+        assert_eq!(spread(14, 28), (0..14).map(|j| 2 * j + 1).collect::<Vec<_>>());
+        assert_eq!(spread(40, 4), [0, 1, 2, 3]);
+        assert!(spread(0, 4).is_empty());
+        let mut m = tiny();
+        let (logits, grads) = step(&mut m, &mut Resident);
+        let mut store = HostOffload::new(&m, Device::Cpu).unwrap();
+        let per_layer = store.host_bytes() / m.num_layers() as u64;
+        assert_eq!(store.keep_resident(per_layer + per_layer / 2).unwrap(), 1, "room for one layer and a half keeps one");
+        let (k, b) = store.kept();
+        assert_eq!((k, b), (1, per_layer));
+        assert_eq!(store.streamed_bytes_per_pass(), store.host_bytes() - per_layer);
+        let kept = spread(1, m.num_layers())[0];
+        assert!(store.layers[kept].kept.is_some());
+        let streamed: Vec<usize> = (0..m.num_layers()).filter(|&i| i != kept).collect();
+        // Streamed layers alternate buffers; the prefetch after the layer below the kept one skips it.
+        for w in streamed.windows(2) {
+            assert_ne!(store.layers[w[0]].slot, store.layers[w[1]].slot);
+        }
+        if kept + 1 < m.num_layers() && kept > 0 {
+            assert_eq!(next_streamed(&store.layers, Some(kept - 1), kept), Some(kept + 1).filter(|&j| j < m.num_layers()));
+        }
+        let (logits2, grads2) = step(&mut m, &mut store);
+        assert!(logits.allclose(&logits2, 1e-6, 1e-6, false));
+        assert!(grads.iter().zip(&grads2).all(|(a, b)| a.allclose(b, 1e-6, 1e-7, false)));
+        assert_eq!(m.layers[kept].self_attn.q_proj.weight.numel(), 0, "kept layers too are released between uses");
+        assert_eq!(store.keep_resident(0).unwrap(), 0);
+        assert_eq!(store.kept().0, 0);
+    }
+
     /// Offloaded weights leave the model's tensors empty between uses, yet the loop gives the same
     /// logits and LoRA gradients as with everything resident.
     #[test]
@@ -297,7 +395,7 @@ pub(crate) mod tests {
         // Without the store the layers have no weights: the loop must fail, not run on garbage.
         assert!(layer_loop::forward(&m, &mut Resident, &m.embed(&Tensor::from_slice(&[1i64, 2]).view([1, 2])).unwrap()).is_err());
         let (logits2, grads2) = step(&mut m, &mut store);
-        assert_eq!(store.resident_layers(), 0);
+        assert_eq!(store.fetched_layers(), 0);
         assert_eq!(logits.size(), logits2.size());
         assert!(logits.allclose(&logits2, 1e-6, 1e-6, false));
         assert_eq!(grads.len(), grads2.len());

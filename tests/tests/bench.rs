@@ -104,3 +104,30 @@ fn adamw_bench_runs_and_agrees_with_torch() {
     assert!(r["max_rel_diff_vs_torch"].as_f64().unwrap() < 1e-6 && r["ogd_host_ms"].as_f64().unwrap() > 0.0, "{r}");
     let _ = std::fs::remove_file(&out);
 }
+
+/// `ogd bench distill --config JOB` runs with the job's parallel, LoRA and distill settings (here the
+/// optimizer on the host, LoRA r=4 with dropout, 16-token chunks); the layer offload of the debug job,
+/// which needs a GPU, is refused on the CPU naming what it needs.
+#[test]
+fn distill_bench_takes_a_job_file() {
+    let dir = std::env::temp_dir().join(format!("ogd-bench-job-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let job = dir.join("job.toml");
+    std::fs::write(&job, "[parallel]\nzero_optimization = { offload_optimizer = { device = \"cpu\" } }\n[lora]\nr = 4\ndropout = 0.1\n[distill]\nchunk_tokens = 16\n").unwrap();
+    let out = dir.join("r.json");
+    let shape = ["--model-config", "jobs/tiny/student-config.json", "--teacher-hidden", "96", "--text", "60", "--reasoning", "40", "--tiles", "1", "--iters", "1"];
+    let mut args = vec!["-q", "bench", "distill", "--device", "cpu", "--config", job.to_str().unwrap(), "--json", out.to_str().unwrap()];
+    args.extend(shape);
+    let printed = ok(&mut ogd_tests::ogd(&args), "ogd bench distill --config");
+    assert!(printed.contains("chunk 16): dL/dh rel err"), "{printed}");
+    let r = report(&out);
+    assert_eq!(r["offload_optimizer"], true, "{r}");
+    assert_eq!(r["lora_r"], 4, "{r}");
+    assert!(r["loss"].as_f64().unwrap().is_finite());
+    let mut args = vec!["-q", "bench", "distill", "--device", "cpu", "--config", "jobs/distill-8b-debug.toml"];
+    args.extend(shape);
+    let o = ogd_tests::ogd(&args).current_dir(repo()).output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("offload_param") && err.contains("--device cuda"), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -327,6 +327,51 @@ pub struct ParallelConfig {
     /// Seconds a rank waits for another in a collective (and for all to connect) before it fails,
     /// naming that rank (`ogd launch` / torchrun-style ranks; under mpirun, mpirun ends the job).
     pub timeout_s: u64,
+    /// GPU memory a rank may use, in GiB (a number, or a string such as "24GiB", "24 GB", "900MiB").
+    /// With `offload_param`: after the first step (all layers streamed) the layers that fit in what
+    /// the step's peak left of the budget stay on the card, spread evenly, the rest keep streaming.
+    pub gpu_memory_budget: Option<MemoryBudget>,
+}
+
+/// Bytes of memory, read from GiB (a number) or a string with a unit (B, KB/KiB, MB/MiB, GB/GiB;
+/// the decimal and binary units are the same here: 1 GB = 1 GiB, as GPU memory is counted).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+pub struct MemoryBudget(pub u64);
+
+impl MemoryBudget {
+    pub fn parse(text: &str) -> Result<MemoryBudget, String> {
+        let t = text.trim();
+        let split = t.find(|c: char| !(c.is_ascii_digit() || c == '.')).unwrap_or(t.len());
+        let (num, unit) = (t[..split].trim(), t[split..].trim().to_ascii_lowercase());
+        let value: f64 = num.parse().map_err(|_| format!("{text:?}: expected a size such as 24 (GiB), \"24GiB\" or \"900MiB\""))?;
+        let scale = match unit.as_str() {
+            "" | "g" | "gb" | "gib" => 1u64 << 30,
+            "m" | "mb" | "mib" => 1 << 20,
+            "k" | "kb" | "kib" => 1 << 10,
+            "b" => 1,
+            _ => return Err(format!("{text:?}: unknown unit {unit:?} (expected GiB, MiB, KiB or B)")),
+        };
+        if !(value.is_finite() && value > 0.0) {
+            return Err(format!("{text:?}: expected a size > 0"));
+        }
+        Ok(MemoryBudget((value * scale as f64) as u64))
+    }
+}
+
+impl<'de> Deserialize<'de> for MemoryBudget {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        #[derive(Deserialize)]
+        #[serde(untagged)]
+        enum Raw {
+            Number(f64),
+            Text(String),
+        }
+        match Raw::deserialize(d)? {
+            Raw::Number(g) => MemoryBudget::parse(&g.to_string()),
+            Raw::Text(t) => MemoryBudget::parse(&t),
+        }
+        .map_err(serde::de::Error::custom)
+    }
 }
 
 impl Default for ParallelConfig {
@@ -338,6 +383,7 @@ impl Default for ParallelConfig {
             zero_optimization: ZeroConfig::default(),
             bf16: Bf16Config::default(),
             timeout_s: 600,
+            gpu_memory_budget: None,
         }
     }
 }
@@ -692,6 +738,9 @@ impl Validate for DistillJob {
         if w.kl > 0.0 && self.cache.top_k == 0 && self.distill.mode == TrainMode::Distill {
             return Err(("distill.weights.kl".into(), "the KL term needs cached top-k logits: set cache.top_k > 0 (and cache the teacher with it)".into()));
         }
+        if self.parallel.gpu_memory_budget.is_some() && self.parallel.zero_optimization.offload_param.device != OffloadDevice::Cpu {
+            return Err(("parallel.gpu_memory_budget".into(), "chooses which offloaded layers stay on the card: it needs parallel.zero_optimization.offload_param.device = \"cpu\"".into()));
+        }
         if self.parallel.zero_optimization.offload_param.device == OffloadDevice::Cpu {
             if !self.distill.checkpoint_activations {
                 return Err(("distill.checkpoint_activations".into(), "false does not go with parallel.zero_optimization.offload_param (offloaded layers run through the checkpointed layer loop)".into()));
@@ -814,6 +863,9 @@ impl Validate for DecoderJob {
         if self.decoder.waypoints == WaypointOutput::Text && !self.decoder.train_llm {
             return Err(("decoder.waypoints".into(), "\"text\" trains the LLM to write the waypoints: it needs decoder.train_llm = true".into()));
         }
+        if self.parallel.gpu_memory_budget.is_some() {
+            return Err(("parallel.gpu_memory_budget".into(), "the decoder keeps its weights resident (no offload_param): leave it out".into()));
+        }
         if z.stage.0 == 3 || z.offload_param.device == OffloadDevice::Cpu {
             return Err(("parallel.zero_optimization".into(), "the decoder (1B) trains with its weights resident on every rank: stage 0, 1 or 2 (the optimizer state, and from 2 the gradients, partitioned), no offload_param".into()));
         }
@@ -863,6 +915,26 @@ mod tests {
         assert_eq!(cfg.run.device, DeviceChoice::Cpu);
         assert_eq!(cfg.parallel.zero_optimization.stage, ZeroStage(2));
         assert_eq!(cfg.optimizer.betas, [0.9, 0.999]);
+    }
+
+    /// `parallel.gpu_memory_budget`: GiB as a number or a size with a unit; bad sizes and a budget
+    /// without offload_param are errors naming the key.
+    #[test]
+    fn memory_budgets() {
+        let gib = 1u64 << 30;
+        let (_d, p) = write("[parallel]\ngpu_memory_budget = 24\n[parallel.zero_optimization]\noffload_param = { device = \"cpu\" }\n");
+        let job: DistillJob = load(Some(&p), None, &["distill.generate_eval=0".into()]).unwrap();
+        assert_eq!(job.parallel.gpu_memory_budget, Some(MemoryBudget(24 * gib)));
+        for (text, bytes) in [("24GiB", 24 * gib), ("1.5 GB", 3 * gib / 2), ("900MiB", 900 << 20), ("2048 b", 2048)] {
+            assert_eq!(MemoryBudget::parse(text), Ok(MemoryBudget(bytes)), "{text}");
+        }
+        for bad in ["", "lots", "24 TiB", "0", "-3GiB"] {
+            assert!(MemoryBudget::parse(bad).is_err(), "{bad}");
+        }
+        let e = load::<DistillJob>(None, None, &["parallel.gpu_memory_budget=\"24 parsecs\"".into()]).unwrap_err().to_string();
+        assert!(e.contains("parallel.gpu_memory_budget") && e.contains("unknown unit"), "{e}");
+        let e = load::<DistillJob>(None, None, &["parallel.gpu_memory_budget=24".into()]).unwrap_err().to_string();
+        assert!(e.contains("parallel.gpu_memory_budget") && e.contains("offload_param"), "{e}");
     }
 
     #[test]

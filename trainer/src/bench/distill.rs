@@ -174,11 +174,15 @@ pub fn run(a: &DistillBenchArgs) -> anyhow::Result<()> {
     let items: Vec<Item> = (0..a.batch).map(|_| item()).collect();
     let seq = (ids.len() + answer.len()) as i64;
     let trainable = opt.numel();
-    let step = || -> anyhow::Result<f64> {
+    let mut iteration = 0u64;
+    let mut step = || -> anyhow::Result<f64> {
         let n: usize = items.iter().map(|i| i.loss_tokens()).sum();
         let mut loss = 0.0;
-        for it in &items {
-            loss += student.loss(it, n as f64, true)?.total;
+        iteration += 1;
+        for (k, it) in items.iter().enumerate() {
+            // LoRA dropout (a job's lora.dropout) keyed by step and sample, as `ogd distill` keys it.
+            let key = ogd_ops::rng::Key::new(job.run.seed).fold(iteration).fold(k as u64);
+            loss += ogd_models::lora::dropout_scope(key, || student.loss(it, n as f64, true))?.total;
             opt.accumulate();
         }
         opt.clip()?;
@@ -199,10 +203,23 @@ pub fn run(a: &DistillBenchArgs) -> anyhow::Result<()> {
         trainable,
         flops: super::model::step_flops(&cfg.llm, a.batch as i64, seq) + vision_flops(&cfg, a.tiles * a.batch as i64),
     };
-    let mut extra = serde_json::json!({"chunked_vs_naive_rel_err": worst, "offload_param": offload_param, "offload_optimizer": offload_opt});
+    // `parallel.gpu_memory_budget`, as `ogd distill` applies it: one step with every layer streamed,
+    // then the layers that fit in what its peak left of the budget stay on the card.
+    let mut kept = 0;
+    if let (Some(b), Device::Cuda(d)) = (job.parallel.gpu_memory_budget, dev) {
+        ogd_ops::memory::empty_cache_and_reset_peak(d)?;
+        step()?;
+        tch::Cuda::synchronize(d as i64);
+        let peak = ogd_ops::memory::cuda_memory(d)?.peak_reserved;
+        kept = student.store.borrow_mut().keep_resident(b.0.saturating_sub(peak))?;
+        eprintln!("gpu_memory_budget {:.1} GiB: the first step's peak {:.2} GiB; {kept} of {} layers kept on the card", ogd_ops::memory::gib(b.0), ogd_ops::memory::gib(peak), cfg.llm.num_hidden_layers);
+    }
+    let per_layer = all_layer_bytes / cfg.llm.num_hidden_layers.max(1) as u64;
+    let streamed = streamed.saturating_sub(2 * a.batch as u64 * kept as u64 * per_layer);
+    let mut extra = serde_json::json!({"chunked_vs_naive_rel_err": worst, "offload_param": offload_param, "offload_optimizer": offload_opt, "kept_layers": kept});
     let h2d = if offload_param { Some(pinned_h2d_gbps(dev)?) } else { None };
     let mut result = super::measure_steps(&report, dev, a.iters, std::mem::take(&mut extra), step)?;
-    if let Some(gbps) = h2d {
+    if let (Some(gbps), true) = (h2d, streamed > 0) {
         // The bound: tokens per step over the time the streamed bytes take at the measured bandwidth.
         let bound = (a.batch as i64 * seq) as f64 / (streamed as f64 / (gbps * 1e9));
         let tps = result["tokens_per_s"].as_f64().unwrap_or(0.0);

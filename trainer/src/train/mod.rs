@@ -338,6 +338,11 @@ pub trait Stage {
     fn summary(&self) -> serde_json::Map<String, serde_json::Value> {
         Default::default()
     }
+    /// Use `spare` bytes of device memory to keep offloaded layers resident
+    /// (`parallel.gpu_memory_budget`); returns how many layers that keeps.
+    fn fit_memory(&self, _spare: u64) -> anyhow::Result<usize> {
+        Ok(0)
+    }
 }
 
 /// The items a stage trains on: how many, and how the loader makes item i (on its thread).
@@ -530,6 +535,15 @@ pub fn run_stage<S: Stage>(mut stage: S, plan: RunPlan<S>, run_dir: &Path, resta
     bar.set_prefix(stage.name());
     bar.set_position(state.step);
     let unit = stage.unit();
+    // `parallel.gpu_memory_budget`: the first step runs with every offloaded layer streamed, under a
+    // fresh peak; what it leaves of the budget then keeps layers on the card.
+    let mut budget = match (job.parallel.gpu_memory_budget, device) {
+        (Some(b), tch::Device::Cuda(d)) => {
+            ogd_ops::memory::empty_cache_and_reset_peak(d)?;
+            Some((b.0, d))
+        }
+        _ => None,
+    };
 
     'epochs: while state.step < total {
         let order = epoch_order(train.len, job.run.seed, state.epoch);
@@ -590,6 +604,12 @@ pub fn run_stage<S: Stage>(mut stage: S, plan: RunPlan<S>, run_dir: &Path, resta
             state.cursor += take;
             let dt = t0.elapsed().as_secs_f64();
             let mem = if let tch::Device::Cuda(d) = device { ogd_ops::memory::cuda_memory(d).ok().map(|m| ogd_ops::memory::gib(m.peak_allocated)) } else { None };
+            if let Some((bytes, d)) = budget.take() {
+                let peak = ogd_ops::memory::cuda_memory(d)?.peak_reserved;
+                let kept = stage.fit_memory(bytes.saturating_sub(peak))?;
+                let gib = ogd_ops::memory::gib;
+                tracing::info!(budget_gib = gib(bytes), first_step_peak_gib = gib(peak), kept_layers = kept, "parallel.gpu_memory_budget: layers kept on the card from now on (the others stream)");
+            }
             let mut l = serde_json::Map::new();
             l.insert("step".into(), state.step.into());
             l.insert("epoch".into(), state.epoch.into());

@@ -395,6 +395,10 @@ impl super::Stage for Student {
         m.insert("layer_weight_bytes_per_rank".into(), self.layer_bytes.into());
         m
     }
+
+    fn fit_memory(&self, spare: u64) -> anyhow::Result<usize> {
+        Ok(self.store.borrow_mut().keep_resident(spare)?)
+    }
 }
 
 /// Greedy decoding after a sample's prompt, up to `max_new` tokens; the answer without its stop token.
