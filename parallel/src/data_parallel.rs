@@ -29,6 +29,9 @@ pub struct DataParallel {
     /// The device this rank computes on (CUDA: its local rank's GPU).
     pub device: Device,
     transport: Transport,
+    /// On GPUs, a second communicator on a stream of its own for ZeRO-3's layer gathers, so the next
+    /// layer's gather runs while the current layer computes (`zero3`, `pipeline`).
+    gather: Option<crate::nccl::NcclGroup>,
 }
 
 impl DataParallel {
@@ -39,7 +42,7 @@ impl DataParallel {
     pub fn new(world: &World, device: Device, timeout: std::time::Duration) -> Result<DataParallel> {
         let device = if device.is_cuda() { Device::Cuda(world.local_rank) } else { device };
         if world.world_size == 1 {
-            return Ok(DataParallel { rank: 0, world_size: 1, device, transport: Transport::Single });
+            return Ok(DataParallel { rank: 0, world_size: 1, device, transport: Transport::Single, gather: None });
         }
         if world.launcher == crate::Launcher::Torchrun {
             return Self::connect_tcp(world, device, timeout);
@@ -62,21 +65,43 @@ impl DataParallel {
     /// CUDA): what `ogd launch` ranks use, and tests run as threads.
     pub fn over_tcp(world: &World, addr: &str, port: u16, device: Device, timeout: std::time::Duration) -> Result<DataParallel> {
         let tcp = crate::tcp::TcpGroup::connect(world.rank, world.world_size, addr, port, timeout)?;
-        let nccl = if device.is_cuda() {
-            let mut id = if world.rank == 0 { crate::nccl::unique_id()? } else { [0u8; 128] };
-            tcp.broadcast_bytes(&mut id)?;
-            Some(crate::nccl::NcclGroup::new(world.local_rank, world.rank, world.world_size, id)?)
+        let (nccl, gather) = if device.is_cuda() {
+            let mut ids = if world.rank == 0 { Self::two_ids()? } else { [0u8; 256] };
+            tcp.broadcast_bytes(&mut ids)?;
+            let (a, b) = Self::split_ids(&ids);
+            (Some(crate::nccl::NcclGroup::new(world.local_rank, world.rank, world.world_size, a)?), Some(crate::nccl::NcclGroup::on_own_stream(world.local_rank, world.rank, world.world_size, b)?))
         } else {
-            None
+            (None, None)
         };
-        Ok(DataParallel { rank: world.rank, world_size: world.world_size, device, transport: Transport::Tcp { tcp, nccl } })
+        Ok(DataParallel { rank: world.rank, world_size: world.world_size, device, transport: Transport::Tcp { tcp, nccl }, gather })
+    }
+
+    /// The ids of the two communicators (collectives on torch's stream; layer gathers on their own).
+    fn two_ids() -> Result<[u8; 256]> {
+        let mut ids = [0u8; 256];
+        ids[..128].copy_from_slice(&crate::nccl::unique_id()?);
+        ids[128..].copy_from_slice(&crate::nccl::unique_id()?);
+        Ok(ids)
+    }
+
+    fn split_ids(ids: &[u8; 256]) -> ([u8; 128], [u8; 128]) {
+        let (mut a, mut b) = ([0u8; 128], [0u8; 128]);
+        a.copy_from_slice(&ids[..128]);
+        b.copy_from_slice(&ids[128..]);
+        (a, b)
+    }
+
+    /// The communicator for ZeRO-3's prefetched layer gathers (CUDA ranks over NCCL), if any.
+    pub fn gather_group(&self) -> Option<&crate::nccl::NcclGroup> {
+        self.gather.as_ref()
     }
 
     /// One rank whose collectives on CUDA tensors really go through a one-rank NCCL communicator on
     /// GPU `ordinal` (not the no-op of [`Transport::Single`]): proves the NCCL path on one GPU.
     pub fn nccl_one_rank(ordinal: usize) -> Result<DataParallel> {
         let nccl = crate::nccl::NcclGroup::new(ordinal, 0, 1, crate::nccl::unique_id()?)?;
-        Ok(DataParallel { rank: 0, world_size: 1, device: Device::Cuda(ordinal), transport: Transport::NcclOnly(nccl) })
+        let gather = crate::nccl::NcclGroup::on_own_stream(ordinal, 0, 1, crate::nccl::unique_id()?)?;
+        Ok(DataParallel { rank: 0, world_size: 1, device: Device::Cuda(ordinal), transport: Transport::NcclOnly(nccl), gather: Some(gather) })
     }
 
     fn nccl_only_cpu(&self, what: &str) -> Result<()> {
@@ -93,15 +118,17 @@ impl DataParallel {
         if mpi.size() != world.world_size || mpi.rank() != world.rank {
             return Err(ParallelError::Mpi(format!("MPI sees rank {} of {}, the launcher said {} of {}: launch with mpirun", mpi.rank(), mpi.size(), world.rank, world.world_size)));
         }
-        let transport = if device.is_cuda() {
-            let mut id = if mpi.rank() == 0 { crate::nccl::unique_id()? } else { [0u8; 128] };
-            mpi.broadcast_bytes(&mut id, 0);
-            let nccl = crate::nccl::NcclGroup::new(world.local_rank, world.rank, world.world_size, id)?;
-            Transport::Nccl { mpi, nccl }
+        let (transport, gather) = if device.is_cuda() {
+            let mut ids = if mpi.rank() == 0 { Self::two_ids()? } else { [0u8; 256] };
+            mpi.broadcast_bytes(&mut ids, 0);
+            let (a, b) = Self::split_ids(&ids);
+            let nccl = crate::nccl::NcclGroup::new(world.local_rank, world.rank, world.world_size, a)?;
+            let gather = crate::nccl::NcclGroup::on_own_stream(world.local_rank, world.rank, world.world_size, b)?;
+            (Transport::Nccl { mpi, nccl }, Some(gather))
         } else {
-            Transport::Mpi(mpi)
+            (Transport::Mpi(mpi), None)
         };
-        Ok(DataParallel { rank: world.rank, world_size: world.world_size, device, transport })
+        Ok(DataParallel { rank: world.rank, world_size: world.world_size, device, transport, gather })
     }
 
     #[cfg(not(feature = "mpi"))]

@@ -14,6 +14,7 @@ pub mod launch;
 pub mod mpi;
 pub mod nccl;
 pub mod offload;
+mod pipeline;
 pub mod tcp;
 pub mod zero3;
 mod error;

@@ -1,7 +1,8 @@
 //! NCCL collectives on tch CUDA tensors, through cudarc.
 //!
-//! The communicator runs on torch's default stream (see `ogd_ops::cuda`), so a collective is ordered
-//! with the tch ops that produce and consume its buffers, with no host synchronisation.
+//! A communicator runs on torch's default stream (see `ogd_ops::cuda`), so a collective is ordered
+//! with the tch ops that produce and consume its buffers, with no host synchronisation; or, for ZeRO-3's
+//! prefetched layer gathers, on a stream of its own, ordered with torch's by events (`pipeline`).
 
 use std::sync::Arc;
 
@@ -47,17 +48,38 @@ pub fn unique_id() -> Result<[u8; 128]> {
 pub struct NcclGroup {
     gpu: Arc<Gpu>,
     comm: Comm,
+    stream: Arc<cudarc::driver::CudaStream>,
 }
 
 impl NcclGroup {
     /// Join the communicator `id` as `rank` of `world_size` on GPU `ordinal`.
     pub fn new(ordinal: usize, rank: usize, world_size: usize, id: [u8; 128]) -> Result<NcclGroup> {
+        Self::create(ordinal, rank, world_size, id, false)
+    }
+
+    /// The same on a stream of its own (non-blocking): its collectives run beside torch's work, and
+    /// whoever queues one orders it with events.
+    pub fn on_own_stream(ordinal: usize, rank: usize, world_size: usize, id: [u8; 128]) -> Result<NcclGroup> {
+        Self::create(ordinal, rank, world_size, id, true)
+    }
+
+    fn create(ordinal: usize, rank: usize, world_size: usize, id: [u8; 128], own_stream: bool) -> Result<NcclGroup> {
         require_nccl()?;
         let gpu = Gpu::get(ordinal)?;
         gpu.context().bind_to_thread().map_err(|e| ParallelError::Nccl { what: "binding the device", message: e.to_string() })?;
+        let stream = if own_stream { gpu.context().new_stream().map_err(|e| ParallelError::Nccl { what: "a stream", message: e.to_string() })? } else { gpu.stream().clone() };
         let id = Id::uninit(id.map(|b| b as std::ffi::c_char));
-        let comm = Comm::from_rank(gpu.stream().clone(), rank, world_size, id).map_err(nccl_err("ncclCommInitRank"))?;
-        Ok(NcclGroup { gpu, comm })
+        let comm = Comm::from_rank(stream.clone(), rank, world_size, id).map_err(nccl_err("ncclCommInitRank"))?;
+        Ok(NcclGroup { gpu, comm, stream })
+    }
+
+    /// The stream its collectives run on.
+    pub fn stream(&self) -> &Arc<cudarc::driver::CudaStream> {
+        &self.stream
+    }
+
+    pub fn gpu(&self) -> &Arc<Gpu> {
+        &self.gpu
     }
 
     pub fn rank(&self) -> usize {

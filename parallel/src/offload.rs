@@ -14,14 +14,13 @@
 //! with a graph over offloaded layers is refused by the job's validation). On the CPU (tests) `fetch`
 //! copies the layer out of its host buffer.
 
-use std::sync::Arc;
-
-use cudarc::driver::{CudaEvent, CudaStream, PinnedHostSlice};
+use cudarc::driver::PinnedHostSlice;
 use ogd_models::layer_loop::{LayerStack, LayerStore};
 use ogd_models::ModelError;
 use ogd_ops::cuda::Gpu;
 use tch::{Device, Kind, Tensor};
 
+use crate::pipeline::{driver, next_layer, Pipeline};
 use crate::{ParallelError, Result};
 
 struct Layer {
@@ -40,32 +39,14 @@ struct Layer {
     slot: usize,
 }
 
-/// The two device buffers of a GPU and the copy stream that fills them.
-struct Stream {
-    gpu: Arc<Gpu>,
-    copy: Arc<CudaStream>,
-    buffers: [Tensor; 2],
-    /// The layer each buffer holds, or is being filled with.
-    holds: [Option<usize>; 2],
-    /// Recorded on the copy stream when a buffer's fill is queued.
-    filled: [Option<CudaEvent>; 2],
-    /// Recorded on torch's stream when the layer last in a buffer was released.
-    freed: [Option<CudaEvent>; 2],
-    /// The layer fetched last: which way the sweep runs, so which layer to copy next.
-    last: Option<usize>,
-}
-
 /// Layer weights in host memory, fetched to `device` per layer.
 pub struct HostOffload {
     device: Device,
     kind: Kind,
     layers: Vec<Layer>,
-    stream: Option<Stream>,
+    /// On a GPU: the two device buffers and the copy stream the layers stream through.
+    stream: Option<Pipeline>,
     on_device: Vec<bool>,
-}
-
-fn driver(what: &'static str) -> impl Fn(cudarc::driver::DriverError) -> ParallelError {
-    move |e| ParallelError::Ops(ogd_ops::OpsError::CudaUnavailable(format!("offload {what}: {e}")))
 }
 
 impl HostOffload {
@@ -82,8 +63,8 @@ impl HostOffload {
                     let bytes = numel as usize * k.elt_size_in_bytes();
                     // SAFETY: every byte is written below before any read (the weights' copies; the
                     // alignment gaps are never read as weights).
-                    let mut mem = unsafe { Gpu::get(d)?.context().alloc_pinned_with_flags::<u8>(bytes.max(1), 0) }.map_err(driver("pinned host memory"))?;
-                    let ptr = mem.as_mut_ptr().map_err(driver("pinned host memory"))?;
+                    let mut mem = unsafe { Gpu::get(d)?.context().alloc_pinned_with_flags::<u8>(bytes.max(1), 0) }.map_err(driver("offload: pinned host memory"))?;
+                    let ptr = mem.as_mut_ptr().map_err(driver("offload: pinned host memory"))?;
                     // SAFETY: `mem` outlives the tensor (same Layer, dropped after it) and holds `numel` values of `k`.
                     let t = unsafe { Tensor::from_blob(ptr as *const u8, &[numel], &[1], k, Device::Cpu) };
                     (t, Some(mem))
@@ -101,11 +82,9 @@ impl HostOffload {
         let kind = kind.unwrap_or(Kind::Float);
         let stream = match device {
             Device::Cuda(d) => {
-                let gpu = Gpu::get(d)?;
-                let copy = gpu.context().new_stream().map_err(driver("copy stream"))?;
+                let copy = Gpu::get(d)?.context().new_stream().map_err(driver("offload: copy stream"))?;
                 let most = layers.iter().map(|l| l.host.numel() as i64).max().unwrap_or(0);
-                let buffers = [Tensor::f_empty([most], (kind, device))?, Tensor::f_empty([most], (kind, device))?];
-                Some(Stream { gpu, copy, buffers, holds: [None; 2], filled: [None, None], freed: [None, None], last: None })
+                Some(Pipeline::new(d, copy, most, kind)?)
             }
             _ => None,
         };
@@ -136,33 +115,20 @@ impl HostOffload {
 
     /// Bytes of the device buffers the layers stream through (none on the CPU).
     pub fn device_buffer_bytes(&self) -> u64 {
-        self.stream.as_ref().map_or(0, |s| s.buffers.iter().map(|b| (b.numel() * b.kind().elt_size_in_bytes()) as u64).sum())
+        self.stream.as_ref().map_or(0, Pipeline::buffer_bytes)
     }
 }
 
-impl Stream {
-    /// Queue the copy of layer `i` into its buffer on the copy stream, after the compute that last
-    /// read that buffer.
-    fn fill(&mut self, i: usize, layer: &Layer) -> Result<()> {
-        let b = layer.slot;
-        if self.holds[b] == Some(i) {
-            return Ok(());
-        }
-        if let Some(e) = &self.freed[b] {
-            self.copy.wait(e).map_err(driver("waiting for compute"))?;
-        }
-        let bytes = layer.host.numel() * layer.host.kind().elt_size_in_bytes();
-        // SAFETY: the host buffer is pinned and owned by the store (alive past the copy); the device
-        // buffer holds at least `bytes` and nothing reads it until torch's stream waits on `filled`.
-        unsafe {
-            let src = std::slice::from_raw_parts(layer.host.data_ptr() as *const u8, bytes);
-            self.gpu.context().bind_to_thread().map_err(driver("binding the device"))?;
-            cudarc::driver::result::memcpy_htod_async(self.buffers[b].data_ptr() as u64, src, self.copy.cu_stream()).map_err(driver("copy"))?;
-        }
-        self.filled[b] = Some(self.copy.record_event(None).map_err(driver("event"))?);
-        self.holds[b] = Some(i);
-        Ok(())
+/// Queue the copy of `layer`'s host buffer into `dst` on the copy stream.
+fn copy_in(layer: &Layer, dst: &Tensor, copy: &cudarc::driver::CudaStream) -> Result<()> {
+    let bytes = layer.host.numel() * layer.host.kind().elt_size_in_bytes();
+    // SAFETY: the host buffer is pinned and owned by the store (alive past the copy); the device
+    // buffer holds at least `bytes`, and nothing reads it until torch's stream waits on the fill.
+    unsafe {
+        let src = std::slice::from_raw_parts(layer.host.data_ptr() as *const u8, bytes);
+        cudarc::driver::result::memcpy_htod_async(dst.data_ptr() as u64, src, copy.cu_stream()).map_err(driver("offload: copy"))?;
     }
+    Ok(())
 }
 
 /// The next layer after `i` of this sweep that streams (kept layers need no copy).
@@ -182,25 +148,6 @@ fn spread(k: usize, n: usize) -> Vec<usize> {
     (0..k).map(|j| (2 * j + 1) * n / (2 * k)).collect()
 }
 
-/// The layer a sweep fetches after `i` of `n`, given the one fetched before: up after the layer
-/// below (or from the bottom), down after the layer above or when turning at the top (the
-/// checkpointed forward ends where the backward starts).
-fn next_layer(last: Option<usize>, i: usize, n: usize) -> Option<usize> {
-    let down = last != i.checked_sub(1) && (last == Some(i + 1) || i + 1 == n);
-    if down {
-        i.checked_sub(1)
-    } else {
-        Some(i + 1).filter(|&j| j < n)
-    }
-}
-
-impl Drop for Stream {
-    /// A prefetch may still be writing into a buffer that the allocator would hand out again.
-    fn drop(&mut self) {
-        let _ = self.copy.synchronize();
-    }
-}
-
 fn store_err(layer: usize) -> impl Fn(ParallelError) -> ModelError {
     move |e| ModelError::Store { layer, message: format!("offload: {e}") }
 }
@@ -218,22 +165,21 @@ impl LayerStore for HostOffload {
                 if let Some(s) = s {
                     // Still start the next streamed layer's copy, for it to overlap this layer.
                     if let Some(j) = next_streamed(&self.layers, s.last, i) {
-                        s.fill(j, &self.layers[j]).map_err(&err)?;
+                        let l = &self.layers[j];
+                        s.fill(j, l.slot, |dst, copy| copy_in(l, dst, copy)).map_err(&err)?;
                     }
                     s.last = Some(i);
                 }
                 kept.shallow_clone()
             }
             (None, Some(s)) => {
-                s.fill(i, layer).map_err(&err)?;
-                if let Some(e) = &s.filled[layer.slot] {
-                    s.gpu.stream().wait(e).map_err(|e| err(driver("waiting for the copy")(e)))?;
-                }
+                s.fill(i, layer.slot, |dst, copy| copy_in(layer, dst, copy)).map_err(&err)?;
+                let flat = s.take(layer.slot).map_err(&err)?;
                 let next = next_streamed(&self.layers, s.last, i);
                 s.last = Some(i);
-                let flat = s.buffers[layer.slot].shallow_clone();
                 if let Some(j) = next {
-                    s.fill(j, &self.layers[j]).map_err(&err)?;
+                    let l = &self.layers[j];
+                    s.fill(j, l.slot, |dst, copy| copy_in(l, dst, copy)).map_err(&err)?;
                 }
                 flat
             }
@@ -257,7 +203,7 @@ impl LayerStore for HostOffload {
         }
         if let (Some(s), None) = (self.stream.as_mut(), &layer.kept) {
             // The buffer may be refilled once the compute queued so far (this layer's) is done.
-            s.freed[layer.slot] = Some(s.gpu.stream().record_event(None).map_err(|e| store_err(i)(driver("event")(e)))?);
+            s.done(layer.slot).map_err(store_err(i))?;
         }
         self.on_device[i] = false;
         Ok(())
@@ -267,8 +213,7 @@ impl LayerStore for HostOffload {
         let err = |e: ParallelError| ModelError::Store { layer: 0, message: format!("offload: keeping layers resident: {e}") };
         if let Some(s) = self.stream.as_mut() {
             // No copy may be in flight into a buffer whose layers are about to change.
-            s.copy.synchronize().map_err(|e| err(driver("copy stream")(e)))?;
-            s.holds = [None; 2];
+            s.forget().map_err(err)?;
         }
         let most = self.layers.iter().map(|l| (l.host.numel() * l.host.kind().elt_size_in_bytes()) as u64).max().unwrap_or(0);
         let k = if most == 0 { 0 } else { (bytes / most) as usize };
@@ -335,19 +280,6 @@ pub(crate) mod tests {
             g
         });
         (logits.detach(), grads.collect())
-    }
-
-    /// The prefetch follows the layer loop: up through forward, down through the backward that
-    /// starts at the top, up again for the next step's forward.
-    #[test]
-    fn the_prefetch_follows_the_sweep() {
-        let (n, mut last, mut order) = (4, None, Vec::new());
-        for i in [0, 1, 2, 3, 3, 2, 1, 0, 0, 1] {
-            order.push(next_layer(last, i, n));
-            last = Some(i);
-        }
-        assert_eq!(order, [Some(1), Some(2), Some(3), None, Some(2), Some(1), Some(0), None, Some(1), Some(2)]);
-        assert_eq!(next_layer(None, 0, 1), None);
     }
 
     /// A budget keeps layers spread over the stack, and the next streamed layer skips the kept ones.

@@ -10,6 +10,11 @@
 //!
 //! Every rank must call `fetch` for the same layers in the same order (each is a collective): the
 //! training loop gives every rank the same number of passes per step (docs/architecture.md).
+//!
+//! On GPUs the gathers run on a communicator of their own stream (`DataParallel::gather_group`) into
+//! two device buffers (`pipeline`): `fetch(i)` waits (on the GPU) for layer i's gather and queues the
+//! next layer's, which then runs while layer i computes. Every rank queues the same gathers in the same
+//! order, since they all run the same sweep.
 
 use std::rc::Rc;
 
@@ -19,6 +24,7 @@ use ogd_models::ModelError;
 use tch::{Device, Kind, Tensor};
 
 use crate::data_parallel::DataParallel;
+use crate::pipeline::{next_layer, Pipeline};
 use crate::Result;
 
 /// Each weight starts at a multiple of this many elements of the flat buffer, so the views handed to
@@ -33,6 +39,14 @@ struct Layer {
     gathered: bool,
 }
 
+/// Queue the all-gather of `shard` (every rank's) into the front of `dst` on the gather communicator.
+fn gather_into(g: &crate::nccl::NcclGroup, shard: &Tensor, dst: &Tensor) -> Result<()> {
+    let send = shard.f_view_dtype(Kind::Uint8)?.f_reshape([-1])?;
+    let bytes = send.numel() as i64 * g.world_size() as i64;
+    let mut recv = dst.f_view_dtype(Kind::Uint8)?.f_narrow(0, 0, bytes)?;
+    g.all_gather_bytes(&send, &mut recv)
+}
+
 /// Layer weights partitioned over the ranks of `dp`, gathered per layer (one thread: the rank group
 /// is not `Send`).
 pub struct ShardedLayers {
@@ -40,6 +54,8 @@ pub struct ShardedLayers {
     device: Device,
     kind: Kind,
     layers: Vec<Layer>,
+    /// On GPUs with a gather communicator: the two buffers the gathered layers go to (layer i in i % 2).
+    pipe: Option<Pipeline>,
 }
 
 fn store_err(layer: usize) -> impl Fn(crate::ParallelError) -> ModelError {
@@ -135,7 +151,15 @@ impl ShardedLayers {
             }
             layers.push(Layer { weights, shard, gathered: false });
         }
-        Ok(ShardedLayers { dp, device, kind: kind.unwrap_or(Kind::Float), layers })
+        let kind = kind.unwrap_or(Kind::Float);
+        let pipe = match (device, dp.gather_group()) {
+            (Device::Cuda(d), Some(g)) => {
+                let most = layers.iter().map(|l| l.shard.numel() as i64).max().unwrap_or(0) * dp.world_size as i64;
+                Some(Pipeline::new(d, g.stream().clone(), most, kind)?)
+            }
+            _ => None,
+        };
+        Ok(ShardedLayers { dp, device, kind, layers, pipe })
     }
 
     /// Bytes of layer weights this rank holds between uses (its shards).
@@ -147,9 +171,25 @@ impl ShardedLayers {
 impl LayerStore for ShardedLayers {
     fn fetch(&mut self, i: usize) -> ogd_models::Result<()> {
         let dp = self.dp.clone();
-        let layer = self.layers.get_mut(i).ok_or(ModelError::Store { layer: i, message: "no such layer".into() })?;
-        if !layer.gathered {
-            let full = dp.all_gather(&layer.shard).map_err(store_err(i))?;
+        let n = self.layers.len();
+        if i >= n {
+            return Err(ModelError::Store { layer: i, message: "no such layer".into() });
+        }
+        if !self.layers[i].gathered {
+            let full = match (self.pipe.as_mut(), dp.gather_group()) {
+                (Some(p), Some(g)) => {
+                    let layers = &self.layers;
+                    p.fill(i, i % 2, |dst, _| gather_into(g, &layers[i].shard, dst)).map_err(store_err(i))?;
+                    let full = p.take(i % 2).map_err(store_err(i))?;
+                    if let Some(j) = next_layer(p.last, i, n) {
+                        p.fill(j, j % 2, |dst, _| gather_into(g, &layers[j].shard, dst)).map_err(store_err(i))?;
+                    }
+                    p.last = Some(i);
+                    full
+                }
+                _ => dp.all_gather(&self.layers[i].shard).map_err(store_err(i))?,
+            };
+            let layer = &mut self.layers[i];
             let full = full.f_reshape([-1]).map_err(|e| store_err(i)(e.into()))?;
             for (w, size, off) in layer.weights.iter_mut() {
                 let numel: i64 = size.iter().product();
@@ -168,6 +208,9 @@ impl LayerStore for ShardedLayers {
             w.f_set_data(&empty).map_err(|e| store_err(i)(e.into()))?;
         }
         layer.gathered = false;
+        if let Some(p) = self.pipe.as_mut() {
+            p.done(i % 2).map_err(store_err(i))?;
+        }
         Ok(())
     }
 

@@ -363,13 +363,23 @@ fn zero3_nccl_check() -> Result<String, (Status, String)> {
         let model = ogd_models::qwen2::Qwen2::new(&Weights::new(Source::Random { seed: 1, std: 0.05 }, Kind::BFloat16, dev), &cfg)?;
         let ids = Tensor::f_arange(64i64, (Kind::Int64, dev))?.f_view([2, 32])?;
         let x = tch::no_grad(|| model.embed(&ids))?;
-        let (resident, _) = layer_loop::forward(&model, &mut Resident, &x)?;
+        // Forward, the backward's recompute (down the stack) and forward again: the gathers of the next
+        // layer are queued on their own stream in both directions.
+        let pass = |store: &mut dyn layer_loop::LayerStore| -> anyhow::Result<(Tensor, Tensor, Tensor)> {
+            let (out, saved) = layer_loop::forward(&model, store, &x)?;
+            let g = layer_loop::backward(&model, store, &saved, &out.f_ones_like()?)?;
+            let (again, _) = layer_loop::forward(&model, store, &x)?;
+            Ok((out, g, again))
+        };
+        let resident = pass(&mut Resident)?;
         let dp = std::rc::Rc::new(ogd_parallel::data_parallel::DataParallel::nccl_one_rank(0)?);
         let mut store = ogd_parallel::zero3::ShardedLayers::new(&model, dp, dev)?;
-        let (sharded, _) = layer_loop::forward(&model, &mut store, &x)?;
-        let diff = f64::try_from((sharded.f_to_kind(Kind::Float)? - resident.f_to_kind(Kind::Float)?).f_abs()?.f_max()?)?;
-        anyhow::ensure!(diff == 0.0, "the sharded layer loop differs from the resident one by up to {diff}");
-        Ok(format!("ZeRO-3 store, {} layers all-gathered by one-rank NCCL: bf16 output equals the resident loop exactly", cfg.num_hidden_layers))
+        let sharded = pass(&mut store)?;
+        for (what, a, b) in [("forward", &sharded.0, &resident.0), ("backward", &sharded.1, &resident.1), ("second forward", &sharded.2, &resident.2)] {
+            let diff = f64::try_from((a.f_to_kind(Kind::Float)? - b.f_to_kind(Kind::Float)?).f_abs()?.f_max()?)?;
+            anyhow::ensure!(diff == 0.0, "the sharded layer loop's {what} differs from the resident one by up to {diff}");
+        }
+        Ok(format!("ZeRO-3 store, {} layers all-gathered by one-rank NCCL on the gather stream, prefetched: forward, backward and forward again equal the resident loop exactly (bf16)", cfg.num_hidden_layers))
     };
     run().map_err(failed)
 }
