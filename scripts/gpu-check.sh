@@ -8,15 +8,7 @@ OGD_BIN=${OGD_BIN:-.carry/ogd}
 OUT=${OUT:-/tmp/ogd-gpu-check}
 mkdir -p "$OUT"
 
-# libtorch, NVRTC and NCCL from that machine's torch (the same 2.11.0+cu130 as the build's).
-torch_dir=$(python3 -c 'import os, torch; print(os.path.dirname(torch.__file__))')
-site=$(dirname "$torch_dir")
-libdir=/tmp/ogd-lib
-mkdir -p "$libdir"
-# cudarc asks for libnccl.so; the wheel ships libnccl.so.2 (the copy libtorch loads: one NCCL).
-ln -sfn "$site/nvidia/nccl/lib/libnccl.so.2" "$libdir/libnccl.so"
-export LD_LIBRARY_PATH="$libdir:$site/nvidia/cu13/lib:$torch_dir/lib${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"
-export NCCL_NVLS_ENABLE=0 # leave NVLink multicast off on shared machines
+source "$(dirname "$0")/gpu-env.sh"
 
 declare -a summary
 step() { # step NAME COMMAND...: run, log to $OUT/NAME.log, remember the outcome
