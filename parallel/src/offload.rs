@@ -12,7 +12,7 @@
 //! buffer; so the copy of layer i+1 runs while layer i computes. A layer's graph must be done with its
 //! weights by its `release` (true of the layer loop's checkpointed forward and backward; a plain pass
 //! with a graph over offloaded layers is refused by the job's validation). On the CPU (tests) `fetch`
-//! copies the layer out of its host buffer.
+//! points the weights into the layer's host buffer itself.
 
 use cudarc::driver::PinnedHostSlice;
 use ogd_models::layer_loop::{LayerStack, LayerStore};
@@ -45,7 +45,7 @@ pub struct HostOffload {
     kind: Kind,
     layers: Vec<Layer>,
     /// On a GPU: the two device buffers and the copy stream the layers stream through.
-    stream: Option<Pipeline>,
+    pipe: Option<Pipeline>,
     on_device: Vec<bool>,
 }
 
@@ -61,8 +61,8 @@ impl HostOffload {
             let (host, pinned) = match device {
                 Device::Cuda(d) => {
                     let bytes = numel as usize * k.elt_size_in_bytes();
-                    // SAFETY: every byte is written below before any read (the weights' copies; the
-                    // alignment gaps are never read as weights).
+                    // SAFETY: every weight's bytes are written below before any read (the alignment
+                    // gaps are copied along to the device but never read as weights).
                     let mut mem = unsafe { Gpu::get(d)?.context().alloc_pinned_with_flags::<u8>(bytes.max(1), 0) }.map_err(driver("offload: pinned host memory"))?;
                     let ptr = mem.as_mut_ptr().map_err(driver("offload: pinned host memory"))?;
                     // SAFETY: `mem` outlives the tensor (same Layer, dropped after it) and holds `numel` values of `k`.
@@ -80,7 +80,7 @@ impl HostOffload {
             layers.push(Layer { weights, host, _pinned: pinned, kept: None, slot: i % 2 });
         }
         let kind = kind.unwrap_or(Kind::Float);
-        let stream = match device {
+        let pipe = match device {
             Device::Cuda(d) => {
                 let copy = Gpu::get(d)?.context().new_stream().map_err(driver("offload: copy stream"))?;
                 let most = layers.iter().map(|l| l.host.numel() as i64).max().unwrap_or(0);
@@ -89,7 +89,7 @@ impl HostOffload {
             _ => None,
         };
         let n = layers.len();
-        Ok(HostOffload { device, kind, layers, stream, on_device: vec![false; n] })
+        Ok(HostOffload { device, kind, layers, pipe, on_device: vec![false; n] })
     }
 
     /// Bytes of weights held in host memory.
@@ -115,7 +115,7 @@ impl HostOffload {
 
     /// Bytes of the device buffers the layers stream through (none on the CPU).
     pub fn device_buffer_bytes(&self) -> u64 {
-        self.stream.as_ref().map_or(0, Pipeline::buffer_bytes)
+        self.pipe.as_ref().map_or(0, Pipeline::buffer_bytes)
     }
 }
 
@@ -160,7 +160,7 @@ impl LayerStore for HostOffload {
         }
         let err = store_err(i);
         let terr = |e: tch::TchError| store_err(i)(e.into());
-        let flat = match (&layer.kept, self.stream.as_mut()) {
+        let flat = match (&layer.kept, self.pipe.as_mut()) {
             (Some(kept), s) => {
                 if let Some(s) = s {
                     // Still start the next streamed layer's copy, for it to overlap this layer.
@@ -201,7 +201,7 @@ impl LayerStore for HostOffload {
         for (w, _, _) in layer.weights.iter_mut() {
             w.f_set_data(&Tensor::f_empty([0], (self.kind, self.device)).map_err(terr)?).map_err(terr)?;
         }
-        if let (Some(s), None) = (self.stream.as_mut(), &layer.kept) {
+        if let (Some(s), None) = (self.pipe.as_mut(), &layer.kept) {
             // The buffer may be refilled once the compute queued so far (this layer's) is done.
             s.done(layer.slot).map_err(store_err(i))?;
         }
@@ -211,7 +211,7 @@ impl LayerStore for HostOffload {
 
     fn keep_resident(&mut self, bytes: u64) -> ogd_models::Result<usize> {
         let err = |e: ParallelError| ModelError::Store { layer: 0, message: format!("offload: keeping layers resident: {e}") };
-        if let Some(s) = self.stream.as_mut() {
+        if let Some(s) = self.pipe.as_mut() {
             // No copy may be in flight into a buffer whose layers are about to change.
             s.forget().map_err(err)?;
         }
