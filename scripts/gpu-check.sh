@@ -75,7 +75,7 @@ step distill-cuda-offload bash -c "set -o pipefail; d='$OUT/distill'; b='$OGD_BI
   P=\"--set run.out_dir=\$d/runs --set data.reasoning=\$d/reasoning.jsonl --set distill.cache=\$d/cache\";
   \$b distill --config jobs/distill-tiny.toml \$P --set model.student=\$d/student --set run.name=offload --set run.device=cuda \
     --set schedule.max_steps=2 --set distill.generate_eval=0 --set parallel.zero_optimization.offload_param.device=cpu --set parallel.gpu_memory_budget=1 2>&1 | tee \$d/offload.log &&
-  grep -q 'kept_layers' \$d/offload.log && python3 scripts/reference/compare_step.py \$d/runs/cuda \$d/runs/offload --rtol 1e-3"
+  grep -q 'kept_layers=2' \$d/offload.log && python3 scripts/reference/compare_step.py \$d/runs/cuda \$d/runs/offload --rtol 1e-3"
 
 # Kernel checks against the CPU reference, then timings beside the tch composite (docs/benchmarks.md).
 step bench-loss "$OGD_BIN" bench loss ${OGD_BENCH_LOSS_ARGS:-}

@@ -41,6 +41,11 @@ pub trait LayerStore {
     fn keep_resident(&mut self, _bytes: u64) -> Result<usize> {
         Ok(0)
     }
+    /// Bytes of layer weights that cross onto the device per pass over the layers (an offload's
+    /// copies); none for stores that keep them there.
+    fn streamed_bytes_per_pass(&self) -> u64 {
+        0
+    }
 }
 
 /// Every weight stays where it was loaded (a single GPU that holds the model, or CPU).

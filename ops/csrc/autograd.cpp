@@ -44,18 +44,16 @@ extern "C" at::Tensor* ogd_attach_grad(at::Tensor* input, at::Tensor* value, at:
 
 // The CUDA caching allocator's byte counters (what torch.cuda.memory_allocated / max_memory_allocated /
 // memory_reserved / max_memory_reserved report), through the device-generic allocator interface, so no
-// CUDA header is needed. out: [allocated, peak allocated, reserved, peak reserved]. reset_peak: 1 starts
-// a new peak, 2 first returns the cached free blocks to the driver (torch.cuda.empty_cache). Returns 0,
-// or -1 with a malloc'ed message when CUDA's allocator is not there.
-extern "C" int ogd_cuda_memory_stats(int device, int reset_peak, int64_t* out, char** error) {
+// CUDA header is needed. out: [allocated, peak allocated, reserved, peak reserved]. reset: first return
+// the cached free blocks to the driver (torch.cuda.empty_cache) and start a new peak. Returns 0, or -1
+// with a malloc'ed message when CUDA's allocator is not there.
+extern "C" int ogd_cuda_memory_stats(int device, int reset, int64_t* out, char** error) {
     try {
         *error = nullptr;
         auto* alloc = c10::getDeviceAllocator(c10::DeviceType::CUDA);
         auto idx = static_cast<c10::DeviceIndex>(device);
-        if (reset_peak == 2) {
+        if (reset) {
             alloc->emptyCache();
-        }
-        if (reset_peak) {
             alloc->resetPeakStats(idx);
         }
         auto stats = alloc->getDeviceStats(idx);

@@ -6,7 +6,7 @@ use std::ffi::c_char;
 use crate::{OpsError, Result};
 
 extern "C" {
-    fn ogd_cuda_memory_stats(device: i32, reset_peak: i32, out: *mut i64, error: *mut *mut c_char) -> i32;
+    fn ogd_cuda_memory_stats(device: i32, reset: i32, out: *mut i64, error: *mut *mut c_char) -> i32;
     fn free(ptr: *mut std::ffi::c_void);
 }
 
@@ -19,15 +19,8 @@ pub struct MemoryStats {
     pub peak_reserved: u64,
 }
 
-/// What the shim does before reading the counters.
-#[derive(Clone, Copy)]
-enum Reset {
-    Nothing = 0,
-    /// Code 1 (a new peak alone) is the shim's too; nothing here needs it without emptying the cache.
-    CacheAndPeak = 2,
-}
-
-fn call(device: usize, reset: Reset) -> Result<MemoryStats> {
+/// `reset`: first return the cached free blocks to the driver and start a new peak.
+fn call(device: usize, reset: bool) -> Result<MemoryStats> {
     let mut out = [0i64; 4];
     let mut error: *mut c_char = std::ptr::null_mut();
     // SAFETY: `out` has the four slots the shim writes; `error` is set only on failure.
@@ -47,13 +40,13 @@ fn call(device: usize, reset: Reset) -> Result<MemoryStats> {
 
 /// The counters of CUDA device `device` now.
 pub fn cuda_memory(device: usize) -> Result<MemoryStats> {
-    call(device, Reset::Nothing)
+    call(device, false)
 }
 
 /// Return the allocator's cached free blocks to the driver (`torch.cuda.empty_cache`), then start a
 /// new peak: what a benchmark does after building a model it has since moved off the device.
 pub fn empty_cache_and_reset_peak(device: usize) -> Result<MemoryStats> {
-    call(device, Reset::CacheAndPeak)
+    call(device, true)
 }
 
 /// Bytes as GiB, for reports.

@@ -9,6 +9,7 @@
 //! the one that partitions them over the ranks and gathers each layer for its turn.
 
 pub mod data_parallel;
+mod flat;
 pub mod launch;
 #[cfg(feature = "mpi")]
 pub mod mpi;

@@ -78,10 +78,6 @@ impl NcclGroup {
         &self.stream
     }
 
-    pub fn gpu(&self) -> &Arc<Gpu> {
-        &self.gpu
-    }
-
     pub fn rank(&self) -> usize {
         self.comm.rank()
     }

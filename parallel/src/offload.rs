@@ -3,7 +3,7 @@
 //! holds two layers of weights instead of the whole model.
 //!
 //! Each layer is one flat host buffer, laid out as ZeRO-3 lays out its gathered layers
-//! (`zero3::place`), and the store swaps the data of the model's own weight tensors for views into a
+//! (`flat::place`), and the store swaps the data of the model's own weight tensors for views into a
 //! device buffer (`set_data`, as DeepSpeed swaps `param.data`): the model code is unchanged.
 //!
 //! On a GPU the layers stream through two device buffers on a copy stream of their own: `fetch(i)`
@@ -20,12 +20,13 @@ use ogd_models::ModelError;
 use ogd_ops::cuda::Gpu;
 use tch::{Device, Kind, Tensor};
 
+use crate::flat::{empty, place, point_into, slots, Slot};
 use crate::pipeline::{driver, next_layer, Pipeline};
 use crate::{ParallelError, Result};
 
 struct Layer {
     /// The model's weight tensors (handles share them), their shapes and offsets in the flat buffer.
-    weights: Vec<(Tensor, Vec<i64>, i64)>,
+    weights: Vec<Slot>,
     /// The layer's flat buffer in host memory: on a GPU a view of `pinned` (declared first, so it is
     /// dropped before the memory it views).
     host: Tensor,
@@ -56,7 +57,7 @@ impl HostOffload {
         let mut kind = None;
         let mut layers = Vec::with_capacity(stack.num_layers());
         for i in 0..stack.num_layers() {
-            let (placed, numel) = crate::zero3::place(stack, i, 1, &mut kind)?;
+            let (placed, numel) = place(stack, i, 1, &mut kind)?;
             let k = kind.unwrap_or(Kind::Float);
             let (host, pinned) = match device {
                 Device::Cuda(d) => {
@@ -71,13 +72,10 @@ impl HostOffload {
                 }
                 _ => (Tensor::f_zeros([numel], (k, Device::Cpu))?, None),
             };
-            let mut weights = Vec::with_capacity(placed.len());
-            for (_, mut handle, size, offset) in placed {
-                host.f_narrow(0, offset, handle.numel() as i64)?.f_copy_(&handle.f_reshape([-1])?)?;
-                weights.push((handle.shallow_clone(), size, offset));
-                handle.f_set_data(&Tensor::f_empty([0], (k, device))?)?;
+            for (_, handle, _, offset) in &placed {
+                host.f_narrow(0, *offset, handle.numel() as i64)?.f_copy_(&handle.f_reshape([-1])?)?;
             }
-            layers.push(Layer { weights, host, _pinned: pinned, kept: None, slot: i % 2 });
+            layers.push(Layer { weights: slots(placed, k, device)?, host, _pinned: pinned, kept: None, slot: i % 2 });
         }
         let kind = kind.unwrap_or(Kind::Float);
         let pipe = match device {
@@ -94,7 +92,7 @@ impl HostOffload {
 
     /// Bytes of weights held in host memory.
     pub fn host_bytes(&self) -> u64 {
-        self.layers.iter().map(|l| (l.host.numel() * l.host.kind().elt_size_in_bytes()) as u64).sum()
+        self.layers.iter().map(Layer::bytes).sum()
     }
 
     /// Layers fetched and not yet released.
@@ -102,26 +100,21 @@ impl HostOffload {
         self.on_device.iter().filter(|r| **r).count()
     }
 
-    /// Layers kept on the device for good (a memory budget's room), and their bytes there.
-    pub fn kept(&self) -> (usize, u64) {
-        let kept = self.layers.iter().filter_map(|l| l.kept.as_ref());
-        kept.fold((0, 0), |(n, b), t| (n + 1, b + (t.numel() * t.kind().elt_size_in_bytes()) as u64))
+    /// Layers kept on the device for good (a memory budget's room).
+    pub fn kept_layers(&self) -> usize {
+        self.layers.iter().filter(|l| l.kept.is_some()).count()
     }
+}
 
-    /// Bytes of layer weights that cross to the device per pass over all layers.
-    pub fn streamed_bytes_per_pass(&self) -> u64 {
-        self.layers.iter().filter(|l| l.kept.is_none()).map(|l| (l.host.numel() * l.host.kind().elt_size_in_bytes()) as u64).sum()
-    }
-
-    /// Bytes of the device buffers the layers stream through (none on the CPU).
-    pub fn device_buffer_bytes(&self) -> u64 {
-        self.pipe.as_ref().map_or(0, Pipeline::buffer_bytes)
+impl Layer {
+    fn bytes(&self) -> u64 {
+        (self.host.numel() * self.host.kind().elt_size_in_bytes()) as u64
     }
 }
 
 /// Queue the copy of `layer`'s host buffer into `dst` on the copy stream.
 fn copy_in(layer: &Layer, dst: &Tensor, copy: &cudarc::driver::CudaStream) -> Result<()> {
-    let bytes = layer.host.numel() * layer.host.kind().elt_size_in_bytes();
+    let bytes = layer.bytes() as usize;
     // SAFETY: the host buffer is pinned and owned by the store (alive past the copy); the device
     // buffer holds at least `bytes`, and nothing reads it until torch's stream waits on the fill.
     unsafe {
@@ -131,12 +124,12 @@ fn copy_in(layer: &Layer, dst: &Tensor, copy: &cudarc::driver::CudaStream) -> Re
     Ok(())
 }
 
-/// The next layer after `i` of this sweep that streams (kept layers need no copy).
-fn next_streamed(layers: &[Layer], last: Option<usize>, i: usize) -> Option<usize> {
-    let mut j = next_layer(last, i, layers.len())?;
+/// The next layer after `i` of `n` in this sweep that streams (`kept(j)`: layer j needs no copy).
+fn next_streamed(kept: impl Fn(usize) -> bool, n: usize, last: Option<usize>, i: usize) -> Option<usize> {
+    let mut j = next_layer(last, i, n)?;
     let up = j > i;
-    while layers[j].kept.is_some() {
-        j = if up { Some(j + 1).filter(|&k| k < layers.len())? } else { j.checked_sub(1)? };
+    while kept(j) {
+        j = if up { Some(j + 1).filter(|&k| k < n)? } else { j.checked_sub(1)? };
     }
     Some(j)
 }
@@ -164,7 +157,7 @@ impl LayerStore for HostOffload {
             (Some(kept), s) => {
                 if let Some(s) = s {
                     // Still start the next streamed layer's copy, for it to overlap this layer.
-                    if let Some(j) = next_streamed(&self.layers, s.last, i) {
+                    if let Some(j) = next_streamed(|j| self.layers[j].kept.is_some(), self.layers.len(), s.last, i) {
                         let l = &self.layers[j];
                         s.fill(j, l.slot, |dst, copy| copy_in(l, dst, copy)).map_err(&err)?;
                     }
@@ -175,7 +168,7 @@ impl LayerStore for HostOffload {
             (None, Some(s)) => {
                 s.fill(i, layer.slot, |dst, copy| copy_in(layer, dst, copy)).map_err(&err)?;
                 let flat = s.take(layer.slot).map_err(&err)?;
-                let next = next_streamed(&self.layers, s.last, i);
+                let next = next_streamed(|j| self.layers[j].kept.is_some(), self.layers.len(), s.last, i);
                 s.last = Some(i);
                 if let Some(j) = next {
                     let l = &self.layers[j];
@@ -185,12 +178,7 @@ impl LayerStore for HostOffload {
             }
             (None, None) => layer.host.f_to_device(self.device).map_err(terr)?,
         };
-        let layer = &mut self.layers[i];
-        for (w, size, off) in layer.weights.iter_mut() {
-            let numel: i64 = size.iter().product();
-            let view = flat.f_narrow(0, *off, numel).and_then(|v| v.f_view(size.as_slice())).map_err(terr)?;
-            w.f_set_data(&view).map_err(terr)?;
-        }
+        point_into(&mut self.layers[i].weights, &flat).map_err(terr)?;
         self.on_device[i] = true;
         Ok(())
     }
@@ -198,9 +186,7 @@ impl LayerStore for HostOffload {
     fn release(&mut self, i: usize) -> ogd_models::Result<()> {
         let layer = self.layers.get_mut(i).ok_or(ModelError::Store { layer: i, message: "no such layer".into() })?;
         let terr = |e: tch::TchError| store_err(i)(e.into());
-        for (w, _, _) in layer.weights.iter_mut() {
-            w.f_set_data(&Tensor::f_empty([0], (self.kind, self.device)).map_err(terr)?).map_err(terr)?;
-        }
+        empty(&mut layer.weights, self.kind, self.device).map_err(terr)?;
         if let (Some(s), None) = (self.pipe.as_mut(), &layer.kept) {
             // The buffer may be refilled once the compute queued so far (this layer's) is done.
             s.done(layer.slot).map_err(store_err(i))?;
@@ -215,7 +201,7 @@ impl LayerStore for HostOffload {
             // No copy may be in flight into a buffer whose layers are about to change.
             s.forget().map_err(err)?;
         }
-        let most = self.layers.iter().map(|l| (l.host.numel() * l.host.kind().elt_size_in_bytes()) as u64).max().unwrap_or(0);
+        let most = self.layers.iter().map(Layer::bytes).max().unwrap_or(0);
         let k = if most == 0 { 0 } else { (bytes / most) as usize };
         let keep = spread(k, self.layers.len());
         let mut streamed = 0;
@@ -229,6 +215,10 @@ impl LayerStore for HostOffload {
             }
         }
         Ok(keep.len())
+    }
+
+    fn streamed_bytes_per_pass(&self) -> u64 {
+        self.layers.iter().filter(|l| l.kept.is_none()).map(Layer::bytes).sum()
     }
 }
 #[cfg(test)]
@@ -289,13 +279,20 @@ pub(crate) mod tests {
         assert_eq!(spread(14, 28), (0..14).map(|j| 2 * j + 1).collect::<Vec<_>>());
         assert_eq!(spread(40, 4), [0, 1, 2, 3]);
         assert!(spread(0, 4).is_empty());
+        // With layers 1 and 3 of 6 kept, the prefetch after each layer skips them both ways.
+        let kept = |j: usize| j == 1 || j == 3;
+        assert_eq!(next_streamed(kept, 6, None, 0), Some(2));
+        assert_eq!(next_streamed(kept, 6, Some(1), 2), Some(4));
+        assert_eq!(next_streamed(kept, 6, Some(5), 5), Some(4), "turning at the top");
+        assert_eq!(next_streamed(kept, 6, Some(5), 4), Some(2));
+        assert_eq!(next_streamed(kept, 6, Some(3), 2), Some(0));
+        assert_eq!(next_streamed(kept, 6, Some(1), 0), None);
         let mut m = tiny();
         let (logits, grads) = step(&mut m, &mut Resident);
         let mut store = HostOffload::new(&m, Device::Cpu).unwrap();
         let per_layer = store.host_bytes() / m.num_layers() as u64;
         assert_eq!(store.keep_resident(per_layer + per_layer / 2).unwrap(), 1, "room for one layer and a half keeps one");
-        let (k, b) = store.kept();
-        assert_eq!((k, b), (1, per_layer));
+        assert_eq!(store.kept_layers(), 1);
         assert_eq!(store.streamed_bytes_per_pass(), store.host_bytes() - per_layer);
         let kept = spread(1, m.num_layers())[0];
         assert!(store.layers[kept].kept.is_some());
@@ -304,15 +301,13 @@ pub(crate) mod tests {
         for w in streamed.windows(2) {
             assert_ne!(store.layers[w[0]].slot, store.layers[w[1]].slot);
         }
-        if kept + 1 < m.num_layers() && kept > 0 {
-            assert_eq!(next_streamed(&store.layers, Some(kept - 1), kept), Some(kept + 1).filter(|&j| j < m.num_layers()));
-        }
         let (logits2, grads2) = step(&mut m, &mut store);
         assert!(logits.allclose(&logits2, 1e-6, 1e-6, false));
         assert!(grads.iter().zip(&grads2).all(|(a, b)| a.allclose(b, 1e-6, 1e-7, false)));
         assert_eq!(m.layers[kept].self_attn.q_proj.weight.numel(), 0, "kept layers too are released between uses");
         assert_eq!(store.keep_resident(0).unwrap(), 0);
-        assert_eq!(store.kept().0, 0);
+        assert_eq!(store.kept_layers(), 0);
+        assert_eq!(store.streamed_bytes_per_pass(), store.host_bytes());
     }
 
     /// Offloaded weights leave the model's tensors empty between uses, yet the loop gives the same

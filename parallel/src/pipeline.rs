@@ -78,10 +78,6 @@ impl Pipeline {
         self.holds = [None; 2];
         Ok(())
     }
-
-    pub(crate) fn buffer_bytes(&self) -> u64 {
-        self.buffers.iter().map(|b| (b.numel() * b.kind().elt_size_in_bytes()) as u64).sum()
-    }
 }
 
 impl Drop for Pipeline {

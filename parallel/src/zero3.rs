@@ -24,16 +24,13 @@ use ogd_models::ModelError;
 use tch::{Device, Kind, Tensor};
 
 use crate::data_parallel::DataParallel;
+use crate::flat::{empty, place, point_into, slots, Placed, Slot};
 use crate::pipeline::{next_layer, Pipeline};
 use crate::Result;
 
-/// Each weight starts at a multiple of this many elements of the flat buffer, so the views handed to
-/// the model keep the alignment cuBLAS's fast kernels want (128 bytes in bf16).
-const ALIGN: i64 = 64;
-
 struct Layer {
     /// The model's weight tensors (handles share them), their shapes and offsets in the flat buffer.
-    weights: Vec<(Tensor, Vec<i64>, i64)>,
+    weights: Vec<Slot>,
     /// This rank's slice of the padded flat buffer.
     shard: Tensor,
     gathered: bool,
@@ -60,28 +57,6 @@ pub struct ShardedLayers {
 
 fn store_err(layer: usize) -> impl Fn(crate::ParallelError) -> ModelError {
     move |e| ModelError::Store { layer, message: format!("ZeRO-3: {e}") }
-}
-
-/// A weight's place in its layer's flat buffer: name, handle, shape, offset.
-pub(crate) type Placed = (String, Tensor, Vec<i64>, i64);
-
-/// Where each weight of layer `i` of `stack` sits in the layer's flat buffer, and the length of each
-/// rank's slice of it (the buffer padded to a multiple of `ranks`). The offload store lays its host
-/// and device buffers out the same way (one rank).
-pub(crate) fn place<S: LayerStack>(stack: &S, i: usize, ranks: i64, kind: &mut Option<Kind>) -> Result<(Vec<Placed>, i64)> {
-    let mut placed = Vec::new();
-    let mut offset = 0;
-    for (name, handle) in stack.layer_weights(i) {
-        let k = *kind.get_or_insert(handle.kind());
-        if handle.kind() != k {
-            return Err(crate::ParallelError::Partition(format!("one dtype per model: layer {i} `{name}` is {:?}, the others {k:?}", handle.kind())));
-        }
-        let numel = handle.numel() as i64;
-        let size = handle.size();
-        placed.push((name, handle, size, offset));
-        offset = (offset + numel + ALIGN - 1) / ALIGN * ALIGN;
-    }
-    Ok((placed, (offset + ranks - 1) / ranks))
 }
 
 impl ShardedLayers {
@@ -144,12 +119,7 @@ impl ShardedLayers {
             let (placed, per_rank) = place(stack, i, dp.world_size as i64, &mut kind)?;
             let k = kind.unwrap_or(Kind::Float);
             let shard = shard(i, &placed, per_rank, k)?;
-            let mut weights = Vec::with_capacity(placed.len());
-            for (_, mut handle, size, offset) in placed {
-                weights.push((handle.shallow_clone(), size, offset));
-                handle.f_set_data(&Tensor::f_empty([0], (k, device))?)?;
-            }
-            layers.push(Layer { weights, shard, gathered: false });
+            layers.push(Layer { weights: slots(placed, k, device)?, shard, gathered: false });
         }
         let kind = kind.unwrap_or(Kind::Float);
         let pipe = match (device, dp.gather_group()) {
@@ -191,11 +161,7 @@ impl LayerStore for ShardedLayers {
             };
             let layer = &mut self.layers[i];
             let full = full.f_reshape([-1]).map_err(|e| store_err(i)(e.into()))?;
-            for (w, size, off) in layer.weights.iter_mut() {
-                let numel: i64 = size.iter().product();
-                let view = full.f_narrow(0, *off, numel).and_then(|v| v.f_view(size.as_slice())).map_err(|e| store_err(i)(e.into()))?;
-                w.f_set_data(&view).map_err(|e| store_err(i)(e.into()))?;
-            }
+            point_into(&mut layer.weights, &full).map_err(|e| store_err(i)(e.into()))?;
             layer.gathered = true;
         }
         Ok(())
@@ -203,10 +169,7 @@ impl LayerStore for ShardedLayers {
 
     fn release(&mut self, i: usize) -> ogd_models::Result<()> {
         let layer = self.layers.get_mut(i).ok_or(ModelError::Store { layer: i, message: "no such layer".into() })?;
-        for (w, _, _) in layer.weights.iter_mut() {
-            let empty = Tensor::f_empty([0], (self.kind, self.device)).map_err(|e| store_err(i)(e.into()))?;
-            w.f_set_data(&empty).map_err(|e| store_err(i)(e.into()))?;
-        }
+        empty(&mut layer.weights, self.kind, self.device).map_err(|e| store_err(i)(e.into()))?;
         layer.gathered = false;
         if let Some(p) = self.pipe.as_mut() {
             p.done(i % 2).map_err(store_err(i))?;
@@ -237,7 +200,7 @@ mod tests {
         let mut store = ShardedLayers::new(&m, dp, Device::Cpu).unwrap();
         // The whole of every layer (one rank), plus at most the alignment padding of each weight.
         let weights = (0..m.num_layers()).map(|i| m.layer_weights(i).len()).sum::<usize>() as u64;
-        assert!(store.shard_bytes() >= total && store.shard_bytes() < total + weights * ALIGN as u64 * 4, "{} of {total}", store.shard_bytes());
+        assert!(store.shard_bytes() >= total && store.shard_bytes() < total + weights * crate::flat::ALIGN as u64 * 4, "{} of {total}", store.shard_bytes());
         assert_eq!(m.layers[1].mlp.down_proj.weight.numel(), 0, "weights are gathered only for their layer's turn");
         let (logits2, grads2) = step(&mut m, &mut store);
         assert_eq!(m.layers[0].self_attn.q_proj.weight.numel(), 0);

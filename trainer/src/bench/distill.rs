@@ -116,16 +116,12 @@ pub fn run(a: &DistillBenchArgs) -> anyhow::Result<()> {
     let t0 = Instant::now();
     let w = Weights::new(Source::Random { seed: 0, std: 0.02 }, kind, dev).with_renamer(Layout::Original.renamer());
     let model = InternVl::new(&w, cfg.clone(), Layout::Original).context("building the random InternVL3-8B")?;
-    let all_layer_bytes = ogd_models::layer_loop::weight_bytes(&model.language_model);
     let mut student = Student::new(&job, model, Some(a.teacher_hidden), kind, dev, None, None)?;
     let offload_opt = job.parallel.zero_optimization.offload_optimizer.device == OffloadDevice::Cpu;
     let mut opt = FlatAdamW::new(student.parameters(), &job.optimizer, if offload_opt { Device::Cpu } else { dev })?;
     if dev.is_cuda() {
         tch::Cuda::synchronize(0);
     }
-    // Offloaded layers: their bytes cross to the card twice per micro-batch (forward, and the backward's
-    // recompute), which bounds the step at bytes / bandwidth.
-    let streamed = if offload_param { 2 * all_layer_bytes * a.batch as u64 } else { 0 };
     eprintln!(
         "built the student ({} LLM layers{}{}), {:.1} M trainable, in {:.1} s",
         cfg.llm.num_hidden_layers,
@@ -209,16 +205,14 @@ pub fn run(a: &DistillBenchArgs) -> anyhow::Result<()> {
     if let (Some(b), Device::Cuda(d)) = (job.parallel.gpu_memory_budget, dev) {
         ogd_ops::memory::empty_cache_and_reset_peak(d)?;
         step()?;
-        tch::Cuda::synchronize(d as i64);
-        let peak = ogd_ops::memory::cuda_memory(d)?.peak_reserved;
-        kept = student.store.borrow_mut().keep_resident(b.0.saturating_sub(peak))?;
-        eprintln!("gpu_memory_budget {:.1} GiB: the first step's peak {:.2} GiB; {kept} of {} layers kept on the card", ogd_ops::memory::gib(b.0), ogd_ops::memory::gib(peak), cfg.llm.num_hidden_layers);
+        kept = crate::train::fit_budget(b.0, d, |spare| Ok(student.store.borrow_mut().keep_resident(spare)?))?;
     }
-    let per_layer = all_layer_bytes / cfg.llm.num_hidden_layers.max(1) as u64;
-    let streamed = streamed.saturating_sub(2 * a.batch as u64 * kept as u64 * per_layer);
-    let mut extra = serde_json::json!({"chunked_vs_naive_rel_err": worst, "offload_param": offload_param, "offload_optimizer": offload_opt, "kept_layers": kept});
+    // Streamed layers cross to the card twice per micro-batch (forward, and the backward's recompute),
+    // which bounds the step at bytes / bandwidth.
+    let streamed = 2 * a.batch as u64 * student.store.borrow().streamed_bytes_per_pass();
+    let extra = serde_json::json!({"chunked_vs_naive_rel_err": worst, "offload_param": offload_param, "offload_optimizer": offload_opt, "kept_layers": kept});
     let h2d = if offload_param { Some(pinned_h2d_gbps(dev)?) } else { None };
-    let mut result = super::measure_steps(&report, dev, a.iters, std::mem::take(&mut extra), step)?;
+    let mut result = super::measure_steps(&report, dev, a.iters, extra, step)?;
     if let (Some(gbps), true) = (h2d, streamed > 0) {
         // The bound: tokens per step over the time the streamed bytes take at the measured bandwidth.
         let bound = (a.batch as i64 * seq) as f64 / (streamed as f64 / (gbps * 1e9));
@@ -250,7 +244,7 @@ fn bench_job(a: &DistillBenchArgs) -> anyhow::Result<DistillJob> {
     Ok(job)
 }
 
-/// Pinned host-to-device bandwidth in GB/s: the best of 5 copies of 1 GiB, timed across a sync.
+/// Pinned host-to-device bandwidth in GB/s: the best of 6 copies of 1 GiB, each timed across a sync.
 fn pinned_h2d_gbps(dev: Device) -> anyhow::Result<f64> {
     let Device::Cuda(d) = dev else { anyhow::bail!("the host-to-device bandwidth needs a CUDA device") };
     let n = 1i64 << 30;

@@ -345,6 +345,18 @@ pub trait Stage {
     }
 }
 
+/// `parallel.gpu_memory_budget` after the first step (run under a fresh peak, every offloaded layer
+/// streamed): `keep(spare)` keeps layers in what the step's peak left of `budget` bytes on GPU `device`.
+/// Returns how many layers it kept. `ogd distill` and `ogd bench distill` both end their first step here.
+pub fn fit_budget(budget: u64, device: usize, keep: impl FnOnce(u64) -> anyhow::Result<usize>) -> anyhow::Result<usize> {
+    tch::Cuda::synchronize(device as i64);
+    let peak = ogd_ops::memory::cuda_memory(device)?.peak_reserved;
+    let kept = keep(budget.saturating_sub(peak))?;
+    let gib = ogd_ops::memory::gib;
+    tracing::info!(budget_gib = gib(budget), first_step_peak_gib = gib(peak), kept_layers = kept, "parallel.gpu_memory_budget: layers kept on the card from now on (the others stream)");
+    Ok(kept)
+}
+
 /// The items a stage trains on: how many, and how the loader makes item i (on its thread).
 pub struct TrainSet<T> {
     pub len: usize,
@@ -605,10 +617,7 @@ pub fn run_stage<S: Stage>(mut stage: S, plan: RunPlan<S>, run_dir: &Path, resta
             let dt = t0.elapsed().as_secs_f64();
             let mem = if let tch::Device::Cuda(d) = device { ogd_ops::memory::cuda_memory(d).ok().map(|m| ogd_ops::memory::gib(m.peak_allocated)) } else { None };
             if let Some((bytes, d)) = budget.take() {
-                let peak = ogd_ops::memory::cuda_memory(d)?.peak_reserved;
-                let kept = stage.fit_memory(bytes.saturating_sub(peak))?;
-                let gib = ogd_ops::memory::gib;
-                tracing::info!(budget_gib = gib(bytes), first_step_peak_gib = gib(peak), kept_layers = kept, "parallel.gpu_memory_budget: layers kept on the card from now on (the others stream)");
+                fit_budget(bytes, d, |spare| stage.fit_memory(spare))?;
             }
             let mut l = serde_json::Map::new();
             l.insert("step".into(), state.step.into());
