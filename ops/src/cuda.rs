@@ -34,6 +34,7 @@ pub static KERNELS: &[KernelSource] = &[
         functions: &["worst_axis_f32", "worst_axis_f64"],
     },
     KernelSource { name: "rfs", source: include_str!("kernels/rfs.cu"), functions: &["rfs_f64"] },
+    KernelSource { name: "keyed", source: include_str!("kernels/keyed.cu"), functions: &["keyed_keep_mask"] },
 ];
 
 /// `src` compiled by NVRTC to PTX for the virtual architecture `compute_{major}{minor}`. NVRTC needs

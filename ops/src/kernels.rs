@@ -208,3 +208,23 @@ pub fn rfs_batch_cuda(frames: &[RfsFrame], ordinal: usize) -> Result<Vec<RfsScor
         })
         .collect())
 }
+
+/// [`crate::rng::keep_mask`] on device `ordinal`: one launch of `keyed_keep_mask` into a Bool tensor.
+pub fn keep_mask_cuda(key: crate::rng::Key, start: i64, n: i64, p: f32, ordinal: usize) -> Result<Tensor> {
+    let gpu = Gpu::get(ordinal)?;
+    let f = gpu.function("keyed", "keyed_keep_mask")?;
+    let keep = Tensor::f_empty([n], (Kind::Bool, Device::Cuda(ordinal)))?;
+    if n == 0 {
+        return Ok(keep);
+    }
+    let ptr = TensorSlice::<bool>::new(&gpu, "keep", &keep)?.ptr();
+    let (k0, k1) = (key.0 as u32, (key.0 >> 32) as u32);
+    let (lo, hi) = (crate::rng::UNIT_LO as f32, crate::rng::UNIT_HI as f32);
+    let mut launch = gpu.stream().launch_builder(&f);
+    launch.arg(&ptr).arg(&start).arg(&n).arg(&k0).arg(&k1).arg(&p).arg(&lo).arg(&hi);
+    let cfg = LaunchConfig { grid_dim: (grid_for(&gpu, n as usize)?, 1, 1), block_dim: (THREADS, 1, 1), shared_mem_bytes: 0 };
+    // SAFETY: arguments match keyed_keep_mask; `keep` holds n bytes on this device, alive past the
+    // launch's queueing on torch's stream (the caller owns the returned tensor).
+    unsafe { launch.launch(cfg) }.map_err(OpsError::driver("launching keyed_keep_mask"))?;
+    Ok(keep)
+}

@@ -73,36 +73,99 @@ fn bits(key: Key, start: i64, n: i64, device: Device) -> Result<Tensor> {
     hash32(&hash32(&lo)?.f_bitwise_xor_tensor(&hi)?)
 }
 
-/// Fill a tensor of `shape` chunk by chunk with `f(bits of the chunk's indices)`.
-fn draw(key: Key, shape: &[i64], kind: Kind, device: Device, f: impl Fn(Key, i64, i64) -> Result<Tensor>) -> Result<Tensor> {
-    let n: i64 = shape.iter().product();
+/// Elements [start, start + n) as a 1-D tensor, chunk by chunk, each chunk `f(key, its start, its length)`.
+fn draw(key: Key, start: i64, n: i64, kind: Kind, device: Device, f: impl Fn(Key, i64, i64) -> Result<Tensor>) -> Result<Tensor> {
     let out = Tensor::f_empty([n], (kind, device))?;
-    let mut start = 0;
-    while start < n {
-        let len = CHUNK.min(n - start);
-        out.f_narrow(0, start, len)?.f_copy_(&f(key, start, len)?)?;
-        start += len;
+    let mut done = 0;
+    while done < n {
+        let len = CHUNK.min(n - done);
+        out.f_narrow(0, done, len)?.f_copy_(&f(key, start + done, len)?)?;
+        done += len;
     }
-    Ok(out.f_view(shape)?)
+    Ok(out)
 }
 
 /// Uniform in the open interval (0, 1), f32 bits then `kind`.
 pub fn uniform(key: Key, shape: &[i64], kind: Kind, device: Device) -> Result<Tensor> {
-    draw(key, shape, kind, device, |k, s, n| unit(&bits(k, s, n, device)?))
+    draw(key, 0, shape.iter().product(), kind, device, |k, s, n| unit(&bits(k, s, n, device)?))?.f_view(shape)
 }
 
 /// (bits + 0.5) / 2^32, in f32: never 0 or 1 after the clamp (f32 rounds values near 1 up).
 fn unit(b: &Tensor) -> Result<Tensor> {
-    Ok(((b.f_to_kind(Kind::Double)? + 0.5) * (1.0 / 4_294_967_296.0)).f_to_kind(Kind::Float)?.f_clamp(1e-10, 1.0 - 6e-8)?)
+    Ok(((b.f_to_kind(Kind::Double)? + 0.5) * (1.0 / 4_294_967_296.0)).f_to_kind(Kind::Float)?.f_clamp(UNIT_LO, UNIT_HI)?)
+}
+
+/// The clamp of [`unit`] (also the CUDA kernel's): log(u) and log(1 - u) stay finite.
+pub(crate) const UNIT_LO: f64 = 1e-10;
+pub(crate) const UNIT_HI: f64 = 1.0 - 6e-8;
+
+/// The 32 bits of element `idx` of stream `key`: [`bits`] in native u32 arithmetic, as the kernel does it.
+pub fn bits_at(key: Key, idx: u64) -> u32 {
+    fn lowbias32(mut x: u32) -> u32 {
+        x ^= x >> 16;
+        x = x.wrapping_mul(0x7feb_352d);
+        x ^= x >> 15;
+        x = x.wrapping_mul(0x846c_a68b);
+        x ^ (x >> 16)
+    }
+    lowbias32(lowbias32(idx as u32 ^ key.0 as u32) ^ ((idx >> 32) as u32 ^ (key.0 >> 32) as u32))
+}
+
+/// Whether element `idx` survives dropout with probability `p` (as f32, the dtype `unit` compares in).
+pub fn keep_at(key: Key, idx: u64, p: f32) -> bool {
+    let u = (((bits_at(key, idx) as f64) + 0.5) * (1.0 / 4_294_967_296.0)) as f32;
+    u.clamp(UNIT_LO as f32, UNIT_HI as f32) >= p
+}
+
+/// The keep mask of inverted dropout with probability `p` for elements [start, start + n) of `key`, as
+/// a 1-D Bool tensor on `device`: one pass of plain loops on the host (threads over chunks), one
+/// kernel launch on CUDA (kernels/keyed.cu). Both equal [`keep_mask_composite`] bit for bit; the tensor
+/// ops are ~40 int64 passes per element, which made LoRA dropout the largest cost of a training step.
+pub fn keep_mask(key: Key, start: i64, n: i64, p: f64, device: Device) -> Result<Tensor> {
+    match device {
+        Device::Cpu => keep_mask_host(key, start, n, p as f32),
+        Device::Cuda(ordinal) => match crate::kernels::keep_mask_cuda(key, start, n, p as f32, ordinal) {
+            Ok(t) => Ok(t),
+            // No NVRTC beside libtorch: the same mask from tensor ops (slower; `ogd doctor` says why).
+            Err(crate::OpsError::CudaUnavailable(_)) => keep_mask_composite(key, start, n, p, device),
+            Err(e) => Err(tch::TchError::Torch(e.to_string())),
+        },
+        _ => keep_mask_composite(key, start, n, p, device),
+    }
+}
+
+/// [`keep_mask`] by tensor ops on any device: the reference the host loop and the kernel are held to.
+pub fn keep_mask_composite(key: Key, start: i64, n: i64, p: f64, device: Device) -> Result<Tensor> {
+    draw(key, start, n, Kind::Bool, device, |k, s, len| unit(&bits(k, s, len, device)?)?.f_ge(p))
+}
+
+fn keep_mask_host(key: Key, start: i64, n: i64, p: f32) -> Result<Tensor> {
+    let out = Tensor::f_empty([n], (Kind::Bool, Device::Cpu))?;
+    if n == 0 {
+        return Ok(out);
+    }
+    // SAFETY: `out` is a fresh contiguous host tensor of n one-byte bools, written only here.
+    let buf = unsafe { std::slice::from_raw_parts_mut(out.data_ptr() as *mut bool, n as usize) };
+    // Below ~64K elements a thread costs more than it saves.
+    let threads = std::thread::available_parallelism().map_or(1, |t| t.get()).clamp(1, (n as usize).div_ceil(1 << 16));
+    let per = (n as usize).div_ceil(threads);
+    std::thread::scope(|scope| {
+        for (c, chunk) in buf.chunks_mut(per).enumerate() {
+            let first = start as u64 + (c * per) as u64;
+            scope.spawn(move || chunk.iter_mut().zip(first..).for_each(|(k, i)| *k = keep_at(key, i, p)));
+        }
+    });
+    Ok(out)
 }
 
 /// Standard normal (Box-Muller over two independent uniform streams of the key).
 pub fn normal(key: Key, shape: &[i64], kind: Kind, device: Device) -> Result<Tensor> {
-    draw(key, shape, kind, device, |k, s, n| {
+    draw(key, 0, shape.iter().product(), kind, device, |k, s, n| {
         let u1 = unit(&bits(k.fold(1), s, n, device)?)?;
         let u2 = unit(&bits(k.fold(2), s, n, device)?)?;
         Ok((u1.f_log()? * -2.0).f_sqrt()? * (u2 * (2.0 * std::f64::consts::PI)).f_cos()?)
-    })
+    })?
+    .f_view(shape)
 }
 
 /// Uniform in (lo, hi).
@@ -115,7 +178,7 @@ pub fn dropout(x: &Tensor, p: f64, key: Key) -> Result<Tensor> {
     if p <= 0.0 {
         return Ok(x.shallow_clone());
     }
-    let keep = uniform(key, &x.size(), Kind::Float, x.device())?.f_ge(p)?;
+    let keep = keep_mask(key, 0, x.numel() as i64, p, x.device())?.f_view(x.size().as_slice())?;
     Ok(x.f_mul(&keep.f_to_kind(x.kind())?)? / (1.0 - p))
 }
 
@@ -155,6 +218,24 @@ mod tests {
         let d = dropout(&x, 0.25, Key::new(4)).unwrap();
         let kept = f64::try_from(d.gt(0.0).to_kind(Kind::Float).mean(Kind::Float)).unwrap();
         assert!((kept - 0.75).abs() < 5e-3, "kept {kept}");
+    }
+
+    #[test]
+    fn the_host_mask_and_the_u32_twin_equal_the_composite() {
+        // Low indices, a span across a chunk boundary, and indices past 2^32 (the key's high word).
+        for (key, start, n, p) in [(Key::new(1), 0, 300_001, 0.05), (Key::new(2).fold(9), CHUNK - 7, 20, 0.5), (Key(u64::MAX), (1 << 32) - 5_000, 10_000, 0.3)] {
+            let want = keep_mask_composite(key, start, n, p, Device::Cpu).unwrap();
+            let got = keep_mask(key, start, n, p, Device::Cpu).unwrap();
+            assert!(got.equal(&want), "host mask differs from the composite at start {start}");
+            let twin: Vec<bool> = (0..n).map(|i| keep_at(key, (start + i) as u64, p as f32)).collect();
+            assert_eq!(Vec::<bool>::try_from(&want).unwrap(), twin, "u32 twin differs at start {start}");
+            let bits_twin: Vec<i64> = (0..n.min(64)).map(|i| bits_at(key, (start + i) as u64) as i64).collect();
+            assert_eq!(Vec::<i64>::try_from(bits(key, start, n.min(64), Device::Cpu).unwrap()).unwrap(), bits_twin);
+        }
+        // p on the clamp's edges: everything kept at p <= UNIT_LO, nothing at p above UNIT_HI.
+        assert!(bool::try_from(keep_mask(Key::new(3), 0, 1000, 1e-12, Device::Cpu).unwrap().all()).unwrap());
+        assert!(!bool::try_from(keep_mask(Key::new(3), 0, 1000, 1.0, Device::Cpu).unwrap().any()).unwrap());
+        assert_eq!(keep_mask(Key::new(3), 0, 0, 0.5, Device::Cpu).unwrap().numel(), 0);
     }
 
     #[test]

@@ -120,6 +120,7 @@ pub fn run(args: &DoctorArgs) -> anyhow::Result<ExitCode> {
     let gpu_ready = have_device && torch_cuda_ok;
     let skip = || missing("needs a CUDA device and CUDA-enabled libtorch (see above)");
     checks.push("nvrtc-kernel", Need::Gpu, if gpu_ready { nvrtc_kernel_check() } else { Err(skip()) });
+    checks.push("dropout-kernel", Need::Gpu, if gpu_ready { dropout_kernel_check() } else { Err(skip()) });
     checks.push("cublas-matmul", Need::Gpu, if gpu_ready { cublas_check() } else { Err(skip()) });
     checks.push("nccl", Need::Gpu, if gpu_ready { nccl_check() } else { Err(nccl_without_gpu()) });
     checks.push("zero3-nccl", Need::Gpu, if gpu_ready { zero3_nccl_check() } else { Err(skip()) });
@@ -319,6 +320,38 @@ fn nvrtc_kernel_check() -> Result<String, (Status, String)> {
         Ok(format!(
             "ogd_probe_fill compiled for compute_{}{}, wrote {n} values into a tch tensor; tch read them on the same stream: all equal",
             arch.0, arch.1
+        ))
+    };
+    run().map_err(failed)
+}
+
+/// The keyed dropout mask of kernels/keyed.cu equals the tensor-op composite it replaces, bit for bit,
+/// at low indices and past 2^32 (where the key's high word mixes in); and how much faster it is.
+fn dropout_kernel_check() -> Result<String, (Status, String)> {
+    use ogd_ops::rng::{keep_mask, keep_mask_composite, Key};
+    let run = || -> anyhow::Result<String> {
+        let dev = Device::Cuda(0);
+        let timed = |f: &dyn Fn() -> Result<Tensor, tch::TchError>| -> anyhow::Result<(Tensor, f64)> {
+            let _ = f()?; // compiles the kernel, warms the allocator
+            tch::Cuda::synchronize(0);
+            let t0 = std::time::Instant::now();
+            let t = f()?;
+            tch::Cuda::synchronize(0);
+            Ok((t, t0.elapsed().as_secs_f64()))
+        };
+        let (n, key) = ((1i64 << 26) + 3, Key::new(7).fold(3));
+        let (kernel, tk) = timed(&|| keep_mask(key, 0, n, 0.05, dev))?;
+        let (composite, tc) = timed(&|| keep_mask_composite(key, 0, n, 0.05, dev))?;
+        anyhow::ensure!(kernel.equal(&composite), "the kernel's mask differs from the composite's at indices [0, {n})");
+        let high = (1i64 << 32) - 4096;
+        let k = keep_mask(Key(u64::MAX), high, 8192, 0.5, dev)?;
+        anyhow::ensure!(k.equal(&keep_mask_composite(Key(u64::MAX), high, 8192, 0.5, dev)?), "the masks differ across index 2^32");
+        let kept = f64::try_from(kernel.f_to_kind(Kind::Float)?.f_mean(Kind::Float)?)?;
+        Ok(format!(
+            "keyed_keep_mask equals the tensor-op mask on {n} elements and across index 2^32 (kept {kept:.4} at p 0.05); {:.2} ms vs {:.2} ms ({:.0}x)",
+            tk * 1e3,
+            tc * 1e3,
+            tc / tk
         ))
     };
     run().map_err(failed)
