@@ -41,9 +41,9 @@ if [ "${have%%+*}" != "$TORCH_VERSION" ]; then
   "$VENV/bin/pip" install -q --disable-pip-version-check "torch==$TORCH_VERSION"
 fi
 # The reference tools the tests call (PEFT loading what ogd saves, protobuf parsing the challenge
-# submission); pinned to the versions the fixtures were made with.
-REF_PKGS=(transformers==5.27.1 peft==0.22.0 protobuf==6.33.2)
-if ! "$VENV/bin/python" -c 'import importlib.metadata as m; assert m.version("transformers") == "5.27.1" and m.version("peft") == "0.22.0" and m.version("protobuf") == "6.33.2"' 2>/dev/null; then
+# submission, the openai client talking to `ogd serve`); pinned to the versions the fixtures were made with.
+REF_PKGS=(transformers==5.27.1 peft==0.22.0 protobuf==6.33.2 openai==3.69.1)
+if ! "$VENV/bin/python" -c 'import importlib.metadata as m; assert m.version("transformers") == "5.27.1" and m.version("peft") == "0.22.0" and m.version("protobuf") == "6.33.2" and m.version("openai") == "3.69.1"' 2>/dev/null; then
   say "installing ${REF_PKGS[*]} into $VENV (reference checks)"
   "$VENV/bin/pip" install -q --disable-pip-version-check "${REF_PKGS[@]}"
 fi

@@ -128,7 +128,8 @@ pub fn expert_waypoints(frame: &E2eFrame) -> Option<[[f64; 2]; 20]> {
         .then(|| std::array::from_fn(|i| [frame.future.pos_x[i] as f64, frame.future.pos_y[i] as f64]))
 }
 
-fn speed_of(frame: &E2eFrame) -> f64 {
+/// The ego speed at t = 0 (the last past state), m/s.
+pub fn speed_of(frame: &E2eFrame) -> f64 {
     match (frame.past.vel_x.last(), frame.past.vel_y.last()) {
         (Some(&x), Some(&y)) => (x as f64).hypot(y as f64),
         _ => 0.0,

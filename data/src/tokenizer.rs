@@ -78,23 +78,56 @@ pub struct ChatPrompt {
 impl ChatPrompt {
     /// `<|im_start|>system\n{system}<|im_end|>\n<|im_start|>user\n{label}: <img>...</img>\n...{question}<|im_end|>\n<|im_start|>assistant\n`
     pub fn text(&self) -> String {
-        let mut s = String::new();
+        let mut turns = Vec::with_capacity(2);
         if let Some(sys) = &self.system {
-            s.push_str("<|im_start|>system\n");
-            s.push_str(sys);
-            s.push_str("<|im_end|>\n");
+            turns.push(ChatTurn { role: "system".into(), pieces: vec![Piece::Text(sys.clone())] });
         }
-        s.push_str("<|im_start|>user\n");
+        let mut user = Vec::with_capacity(3 * self.images.len() + 1);
         for img in &self.images {
-            s.push_str(&img.label);
-            s.push_str(": <img>");
-            s.push_str(&"<IMG_CONTEXT>".repeat(TOKENS_PER_TILE * img.tiles));
-            s.push_str("</img>\n");
+            user.extend([Piece::Text(format!("{}: ", img.label)), Piece::Image { tiles: img.tiles }, Piece::Text("\n".into())]);
         }
-        s.push_str(&self.question);
-        s.push_str("<|im_end|>\n<|im_start|>assistant\n");
-        s
+        user.push(Piece::Text(self.question.clone()));
+        turns.push(ChatTurn { role: "user".into(), pieces: user });
+        chat_text(&turns)
     }
+}
+
+/// One turn of a conversation: its role and its text and images in order.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ChatTurn {
+    pub role: String,
+    pub pieces: Vec<Piece>,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub enum Piece {
+    Text(String),
+    /// An image of `tiles` tiles: `<img>` + 256 x tiles `<IMG_CONTEXT>` + `</img>`.
+    Image { tiles: usize },
+}
+
+/// The internvl2_5 template of a conversation, ending where the assistant's answer starts:
+/// `<|im_start|>{role}\n{pieces}<|im_end|>\n` per turn, then `<|im_start|>assistant\n`.
+pub fn chat_text(turns: &[ChatTurn]) -> String {
+    let mut s = String::new();
+    for t in turns {
+        s.push_str("<|im_start|>");
+        s.push_str(&t.role);
+        s.push('\n');
+        for p in &t.pieces {
+            match p {
+                Piece::Text(text) => s.push_str(text),
+                Piece::Image { tiles } => {
+                    s.push_str("<img>");
+                    s.push_str(&"<IMG_CONTEXT>".repeat(TOKENS_PER_TILE * tiles));
+                    s.push_str("</img>");
+                }
+            }
+        }
+        s.push_str("<|im_end|>\n");
+    }
+    s.push_str("<|im_start|>assistant\n");
+    s
 }
 
 /// The assistant's answer as it follows the prompt in training: `{answer}<|im_end|>\n`.

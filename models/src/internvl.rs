@@ -266,6 +266,12 @@ impl InternVl {
     pub fn generate(&self, prompts: &[Vec<i64>], pixel_values: Option<&Tensor>, max_new: usize, stop: i64, sampling: crate::qwen2::Sampling) -> Result<Vec<Vec<i64>>> {
         self.language_model.generate_embedded(prompts, max_new, stop, sampling, &|ids| self.embed(ids, pixel_values))
     }
+
+    /// [`Self::generate`] handing each token to `on_token(sample, token)` as it comes (`false` ends
+    /// that sample): what `ogd serve` streams.
+    pub fn generate_streaming(&self, prompts: &[Vec<i64>], pixel_values: Option<&Tensor>, max_new: usize, stop: i64, sampling: crate::qwen2::Sampling, on_token: &mut dyn FnMut(usize, i64) -> bool) -> Result<Vec<Vec<i64>>> {
+        self.language_model.generate_streaming(&mut crate::layer_loop::Resident, prompts, max_new, stop, sampling, &|ids| self.embed(ids, pixel_values), on_token)
+    }
 }
 
 impl crate::lora::LoraTargets for InternVl {

@@ -323,6 +323,22 @@ impl Qwen2 {
 
     /// [`Self::generate_embedded`] with the layer weights served by `store` (offloaded or sharded).
     pub fn generate_with(&self, store: &mut dyn crate::layer_loop::LayerStore, prompts: &[Vec<i64>], max_new: usize, stop: i64, sampling: Sampling, embed_prompt: &dyn Fn(&Tensor) -> Result<Tensor>) -> Result<Vec<Vec<i64>>> {
+        self.generate_streaming(store, prompts, max_new, stop, sampling, embed_prompt, &mut |_, _| true)
+    }
+
+    /// [`Self::generate_with`] that hands each new token to `on_token(sample, token)` as it is chosen
+    /// (a server streams them); `false` ends that sample there (a stop string, a client gone).
+    #[allow(clippy::too_many_arguments)]
+    pub fn generate_streaming(
+        &self,
+        store: &mut dyn crate::layer_loop::LayerStore,
+        prompts: &[Vec<i64>],
+        max_new: usize,
+        stop: i64,
+        sampling: Sampling,
+        embed_prompt: &dyn Fn(&Tensor) -> Result<Tensor>,
+        on_token: &mut dyn FnMut(usize, i64) -> bool,
+    ) -> Result<Vec<Vec<i64>>> {
         let b = prompts.len() as i64;
         if b == 0 {
             return Ok(Vec::new());
@@ -365,7 +381,7 @@ impl Qwen2 {
             for (i, &t) in next_v.iter().enumerate() {
                 if !done[i] {
                     out[i].push(t);
-                    done[i] = t == stop;
+                    done[i] = t == stop || !on_token(i, t);
                 }
             }
             if done.iter().all(|&d| d) {
@@ -411,9 +427,10 @@ impl crate::lora::LoraTargets for Qwen2 {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Sampling {
     Greedy,
-    /// Softmax(logits / temperature) over the `top_k` most likely tokens (all when None), seeded: the
-    /// same seed gives the same tokens.
-    Sample { temperature: f64, top_k: Option<i64>, seed: u64 },
+    /// Softmax(logits / temperature) over the `top_k` most likely tokens (all when None) and, of those,
+    /// the smallest set whose probability reaches `top_p` (nucleus; all when None), seeded: the same
+    /// seed gives the same tokens.
+    Sample { temperature: f64, top_k: Option<i64>, top_p: Option<f64>, seed: u64 },
 }
 
 impl Sampling {
@@ -421,12 +438,22 @@ impl Sampling {
     fn pick(&self, logits: &Tensor, step: u64) -> Result<Tensor> {
         match *self {
             Sampling::Greedy => Ok(logits.f_argmax(-1, false)?),
-            Sampling::Sample { temperature, top_k, seed } => {
+            Sampling::Sample { temperature, top_k, top_p, seed } => {
                 let mut l = logits.f_to_kind(Kind::Float)? / temperature.max(1e-6);
                 if let Some(k) = top_k {
                     let (vals, _) = l.f_topk(k.min(l.size()[1]), -1, true, true)?;
                     let kth = vals.f_narrow(-1, vals.size()[1] - 1, 1)?;
                     l = l.f_masked_fill(&l.f_lt_tensor(&kth)?, f64::NEG_INFINITY)?;
+                }
+                if let Some(p) = top_p.filter(|&p| p < 1.0) {
+                    // Drop a token when the tokens more likely than it already reach p (the first
+                    // token always stays).
+                    let (sorted, order) = l.f_sort(-1, true)?;
+                    let probs = sorted.f_softmax(-1, Kind::Float)?;
+                    let before = probs.f_cumsum(-1, Kind::Float)? - &probs;
+                    let drop_sorted = before.f_gt(p)?;
+                    let drop = drop_sorted.f_scatter(-1, &order, &drop_sorted)?;
+                    l = l.f_masked_fill(&drop, f64::NEG_INFINITY)?;
                 }
                 // Gumbel-max: argmax(l + g) is a draw from softmax(l); g is keyed by (seed, step), so a
                 // seeded run repeats on any thread and device with no global generator.
@@ -495,9 +522,25 @@ mod tests {
             // One prompt alone decodes as it does in the batch (padding changes nothing).
             let alone = tch::no_grad(|| model.generate(&prompts[1..2], 12, 11, Sampling::Greedy)).unwrap();
             assert_eq!(alone[0], got[1]);
-            let sampled = tch::no_grad(|| model.generate(&prompts, 6, 11, Sampling::Sample { temperature: 0.8, top_k: Some(20), seed: 3 })).unwrap();
-            let again = tch::no_grad(|| model.generate(&prompts, 6, 11, Sampling::Sample { temperature: 0.8, top_k: Some(20), seed: 3 })).unwrap();
+            let sampled = tch::no_grad(|| model.generate(&prompts, 6, 11, Sampling::Sample { temperature: 0.8, top_k: Some(20), top_p: None, seed: 3 })).unwrap();
+            let again = tch::no_grad(|| model.generate(&prompts, 6, 11, Sampling::Sample { temperature: 0.8, top_k: Some(20), top_p: None, seed: 3 })).unwrap();
             assert_eq!(sampled, again, "seeded sampling is repeatable");
+            // A nucleus too small for a second token is greedy; streaming hands over every token and
+            // can end a sample early.
+            let nucleus = tch::no_grad(|| model.generate(&prompts, 6, 11, Sampling::Sample { temperature: 1.0, top_k: None, top_p: Some(1e-6), seed: 5 })).unwrap();
+            let greedy6 = tch::no_grad(|| model.generate(&prompts, 6, 11, Sampling::Greedy)).unwrap();
+            assert_eq!(nucleus, greedy6, "{name}: top_p 1e-6 is greedy");
+            let mut seen: Vec<Vec<i64>> = vec![Vec::new(); prompts.len()];
+            let streamed = tch::no_grad(|| {
+                model.generate_streaming(&mut crate::layer_loop::Resident, &prompts, 6, 11, Sampling::Greedy, &|ids| model.embed(ids), &mut |i, t| {
+                    seen[i].push(t);
+                    !(i == 0 && seen[0].len() == 2)
+                })
+            })
+            .unwrap();
+            assert_eq!(streamed, seen);
+            assert_eq!(streamed[0], greedy6[0][..2].to_vec(), "sample 0 ended after two tokens");
+            assert_eq!(streamed[1..], greedy6[1..]);
         }
     }
 

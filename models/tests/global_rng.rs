@@ -25,13 +25,13 @@ fn init_lora_and_sampling_leave_the_global_generator_alone() {
     let head_cfg: ogd_models::realnum::RealNumConfig = serde_json::from_str(&std::fs::read_to_string(std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../jobs/tiny/realnum-config.json")).unwrap()).unwrap();
     ogd_models::realnum::fresh_head(&head_cfg, 64, 5).unwrap();
     let model = Qwen2::new(&Weights::new(Source::Checkpoint(Arc::new(Checkpoint::open(&dir.join("model.safetensors")).unwrap())), Kind::Float, Device::Cpu), &cfg).unwrap();
-    let sampling = Sampling::Sample { temperature: 0.8, top_k: Some(20), seed: 3 };
+    let sampling = Sampling::Sample { temperature: 0.8, top_k: Some(20), top_p: None, seed: 3 };
     let a = tch::no_grad(|| model.generate(&[vec![1, 2, 3], vec![4, 5]], 6, 11, sampling)).unwrap();
     assert!(expected.equal(&draw()), "library code drew from or reseeded torch's global generator");
     // And seeded sampling does not depend on it.
     tch::manual_seed(7);
     let b = tch::no_grad(|| model.generate(&[vec![1, 2, 3], vec![4, 5]], 6, 11, sampling)).unwrap();
     assert_eq!(a, b);
-    let other = tch::no_grad(|| model.generate(&[vec![1, 2, 3], vec![4, 5]], 6, 11, Sampling::Sample { temperature: 0.8, top_k: Some(20), seed: 4 })).unwrap();
+    let other = tch::no_grad(|| model.generate(&[vec![1, 2, 3], vec![4, 5]], 6, 11, Sampling::Sample { temperature: 0.8, top_k: Some(20), top_p: None, seed: 4 })).unwrap();
     assert_ne!(a, other, "another seed samples other tokens");
 }

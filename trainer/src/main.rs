@@ -10,7 +10,9 @@ mod launch_cmd;
 mod logging;
 mod model_cmd;
 mod plot;
+mod reflect;
 mod score;
+mod serve_cmd;
 mod train;
 
 use std::path::PathBuf;
@@ -74,6 +76,14 @@ enum Command {
     TrainDecoder(TrainArgs),
     /// Show a job file as ogd reads it: defaults filled in, overrides applied, checked.
     Config(ConfigArgs),
+    /// The reasoning set from a served teacher (vLLM, SGLang, LMDeploy or `ogd serve`): per frame,
+    /// bottom-up, top-down and a reflective summary over the OpenAI chat API; resumable, retried.
+    Reflect(reflect::ReflectArgs),
+    /// Serve a model (e.g. the distilled student with its adapter) behind an OpenAI-compatible API:
+    /// POST /v1/chat/completions (streaming too), GET /v1/models, GET /health.
+    Serve(serve_cmd::ServeArgs),
+    /// Answer one prompt (text and JPEG images) with a model, greedily: what `ogd serve` answers.
+    Generate(serve_cmd::GenerateArgs),
 }
 
 /// How every stage takes its job file.
@@ -182,6 +192,9 @@ fn run(cli: Cli, run_log: &logging::RunLog) -> anyhow::Result<ExitCode> {
     match cli.command {
         Command::Sft(a) => train::train(&distill_job(&a, Some(config::TrainMode::Sft))?, run_log, a.restart).map(|_| ExitCode::SUCCESS),
         Command::Distill(a) => train::train(&distill_job(&a, Some(config::TrainMode::Distill))?, run_log, a.restart).map(|_| ExitCode::SUCCESS),
+        Command::Reflect(a) => reflect::run(&a).map(|()| ExitCode::SUCCESS),
+        Command::Serve(a) => serve_cmd::serve(&a).map(|()| ExitCode::SUCCESS),
+        Command::Generate(a) => serve_cmd::generate(&a).map(|()| ExitCode::SUCCESS),
         Command::Reason(a) => {
             let job: config::DistillJob = a.job.load(&a.job.overrides)?;
             train::reason::reason(&job, &a.reason).map(|()| ExitCode::SUCCESS)

@@ -1,0 +1,428 @@
+//! The HTTP side of `ogd serve`: axum routes in front of a queue, and one worker thread that takes the
+//! queued requests in batches to a [`Generator`] (a model lives on one thread: tch tensors are not
+//! shared). A full queue is a 503, an oversized body a 413, a bad request a 400, a wrong key a 401,
+//! each as OpenAI's `{"error": {...}}`; the server keeps serving after each.
+
+use std::collections::BTreeMap;
+use std::convert::Infallible;
+use std::io::Write as _;
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
+
+use axum::body::Body;
+use axum::extract::State;
+use axum::http::{header, HeaderMap, StatusCode};
+use axum::response::sse::{Event as SseEvent, Sse};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{get, post};
+use axum::{Json, Router};
+use tokio::sync::mpsc;
+
+use crate::faults::{Fault, Faults};
+use crate::wire::*;
+use crate::{Result, ServeError};
+
+/// How a request's next tokens are chosen: greedy at temperature 0.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SamplingParams {
+    pub temperature: f64,
+    pub top_p: f64,
+    pub seed: u64,
+}
+
+impl SamplingParams {
+    pub fn greedy(&self) -> bool {
+        self.temperature == 0.0
+    }
+}
+
+/// One admitted request, as the generator gets it.
+#[derive(Debug, Clone)]
+pub struct Job {
+    pub messages: Vec<Message>,
+    pub max_tokens: u32,
+    pub stop: Vec<String>,
+    pub sampling: SamplingParams,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Finish {
+    /// The model's end token or a stop string.
+    Stop,
+    /// `max_tokens` reached.
+    Length,
+}
+
+impl Finish {
+    fn as_str(self) -> &'static str {
+        match self {
+            Finish::Stop => "stop",
+            Finish::Length => "length",
+        }
+    }
+}
+
+/// Where a generator reports on each job of its batch (by index): accepted (its prompt's token count)
+/// or rejected (a 400, e.g. an image that does not decode), then text as it is generated, then done.
+pub trait Sink {
+    fn reject(&mut self, job: usize, message: String);
+    fn accept(&mut self, job: usize, prompt_tokens: u64);
+    /// False when nobody waits for this job's text any more (the client went away).
+    fn text(&mut self, job: usize, text: &str) -> bool;
+    fn done(&mut self, job: usize, finish: Finish, completion_tokens: u64);
+}
+
+/// A model behind the server. Jobs of one batch share their sampling parameters.
+pub trait Generator: Send + 'static {
+    fn model_id(&self) -> String;
+    /// Run `jobs` together; every job gets `reject`, or `accept` and later `done`. An `Err` fails every
+    /// job not yet done (a 500).
+    fn generate(&mut self, jobs: &[Job], sink: &mut dyn Sink) -> std::result::Result<(), String>;
+}
+
+/// The server's settings (`ogd serve`'s flags).
+#[derive(Debug, Clone)]
+pub struct Options {
+    /// host:port; port 0 picks a free one (the bound address goes to `on_ready`).
+    pub addr: String,
+    pub api_key: Option<String>,
+    pub max_body_bytes: usize,
+    /// Requests waiting beyond the running batch; one more is a 503.
+    pub max_queue: usize,
+    pub max_batch: usize,
+    /// The largest `max_tokens` a request may ask for, and what it gets when it asks for none.
+    pub max_tokens: u32,
+    pub default_max_tokens: u32,
+    pub faults: Option<Faults>,
+    /// Append each chat request (image data replaced by its size) as a JSON line here.
+    pub request_log: Option<PathBuf>,
+}
+
+impl Default for Options {
+    fn default() -> Options {
+        Options {
+            addr: "127.0.0.1:8000".into(),
+            api_key: None,
+            max_body_bytes: 32 << 20,
+            max_queue: 64,
+            max_batch: 8,
+            max_tokens: 4096,
+            default_max_tokens: 512,
+            faults: None,
+            request_log: None,
+        }
+    }
+}
+
+/// What the worker tells a waiting handler.
+enum Ev {
+    Rejected(String),
+    Accepted(u64),
+    Text(String),
+    Done(Finish, u64),
+    Failed(String),
+}
+
+struct Queued {
+    job: Job,
+    tx: mpsc::UnboundedSender<Ev>,
+}
+
+struct App {
+    model: String,
+    opts: Options,
+    queue: mpsc::Sender<Queued>,
+    arrivals: AtomicU64,
+    log: Option<Mutex<std::fs::File>>,
+}
+
+fn now() -> u64 {
+    SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_secs())
+}
+
+fn error(status: StatusCode, kind: &str, message: impl Into<String>, code: Option<&str>) -> Response {
+    let body = ErrorBody { error: ErrorDetail { message: message.into(), kind: kind.into(), param: None, code: code.map(Into::into) } };
+    (status, Json(body)).into_response()
+}
+
+fn bad_request(message: impl Into<String>) -> Response {
+    error(StatusCode::BAD_REQUEST, "invalid_request_error", message, None)
+}
+
+/// Serve until SIGINT or SIGTERM. Blocks; `on_ready` gets the bound address once it accepts.
+pub fn serve<G: Generator>(generator: G, opts: Options, on_ready: impl FnOnce(SocketAddr)) -> Result<()> {
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().map_err(ServeError::Server)?;
+    let (tx, rx) = mpsc::channel::<Queued>(opts.max_queue.max(1));
+    let log = match &opts.request_log {
+        Some(p) => Some(Mutex::new(
+            std::fs::OpenOptions::new().create(true).append(true).open(p).map_err(|e| ServeError::Config(format!("opening the request log {}: {e}", p.display())))?,
+        )),
+        None => None,
+    };
+    let app = Arc::new(App { model: generator.model_id(), opts: opts.clone(), queue: tx, arrivals: AtomicU64::new(0), log });
+    let max_batch = opts.max_batch.max(1);
+    let worker = std::thread::Builder::new().name("ogd-serve-worker".into()).spawn(move || work(generator, rx, max_batch)).map_err(ServeError::Server)?;
+    let router = Router::new()
+        .route("/health", get(|| async { Json(serde_json::json!({"status": "ok"})) }))
+        .route("/v1/models", get(models))
+        .route("/v1/chat/completions", post(chat))
+        .fallback(|| async { error(StatusCode::NOT_FOUND, "invalid_request_error", "no such route (POST /v1/chat/completions, GET /v1/models, GET /health)", Some("not_found")) })
+        .with_state(app);
+    rt.block_on(async move {
+        let listener = tokio::net::TcpListener::bind(&opts.addr).await.map_err(|source| ServeError::Bind { addr: opts.addr.clone(), source })?;
+        on_ready(listener.local_addr().map_err(ServeError::Server)?);
+        axum::serve(listener, router).with_graceful_shutdown(shutdown()).await.map_err(ServeError::Server)
+    })?;
+    // The router (and with it the queue's sender) is gone: the worker ends after its batch.
+    drop(rt);
+    let _ = worker.join();
+    Ok(())
+}
+
+async fn shutdown() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let term = async {
+        if let Ok(mut s) = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            s.recv().await;
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! { _ = ctrl_c => {}, _ = term => {} }
+    tracing::info!("ogd serve: shutting down");
+}
+
+/// The worker: wait for one request, take what else is queued (up to a batch), run each group of
+/// equal sampling parameters as one batch.
+fn work<G: Generator>(mut generator: G, mut rx: mpsc::Receiver<Queued>, max_batch: usize) {
+    while let Some(first) = rx.blocking_recv() {
+        let mut pending = vec![first];
+        while pending.len() < max_batch {
+            match rx.try_recv() {
+                Ok(q) => pending.push(q),
+                Err(_) => break,
+            }
+        }
+        let mut groups: BTreeMap<String, Vec<Queued>> = BTreeMap::new();
+        for q in pending {
+            let s = q.job.sampling;
+            let key = if s.greedy() { "greedy".into() } else { format!("{}/{}/{}", s.temperature, s.top_p, s.seed) };
+            groups.entry(key).or_default().push(q);
+        }
+        for (_, group) in groups {
+            let jobs: Vec<Job> = group.iter().map(|q| q.job.clone()).collect();
+            let mut sink = ChannelSink { txs: group.iter().map(|q| q.tx.clone()).collect(), open: vec![true; group.len()] };
+            let _span = tracing::info_span!("batch", size = jobs.len()).entered();
+            if let Err(e) = generator.generate(&jobs, &mut sink) {
+                tracing::error!("generation failed: {e}");
+                for (i, tx) in sink.txs.iter().enumerate() {
+                    if sink.open[i] {
+                        let _ = tx.send(Ev::Failed(e.clone()));
+                    }
+                }
+            }
+        }
+    }
+}
+
+struct ChannelSink {
+    txs: Vec<mpsc::UnboundedSender<Ev>>,
+    /// Not yet rejected or done.
+    open: Vec<bool>,
+}
+
+impl Sink for ChannelSink {
+    fn reject(&mut self, job: usize, message: String) {
+        self.open[job] = false;
+        let _ = self.txs[job].send(Ev::Rejected(message));
+    }
+    fn accept(&mut self, job: usize, prompt_tokens: u64) {
+        let _ = self.txs[job].send(Ev::Accepted(prompt_tokens));
+    }
+    fn text(&mut self, job: usize, text: &str) -> bool {
+        self.txs[job].send(Ev::Text(text.to_string())).is_ok()
+    }
+    fn done(&mut self, job: usize, finish: Finish, completion_tokens: u64) {
+        self.open[job] = false;
+        let _ = self.txs[job].send(Ev::Done(finish, completion_tokens));
+    }
+}
+
+async fn models(State(app): State<Arc<App>>, headers: HeaderMap) -> Response {
+    if let Some(r) = unauthorized(&app, &headers) {
+        return r;
+    }
+    Json(ModelList { object: "list".into(), data: vec![ModelCard { id: app.model.clone(), object: "model".into(), created: now(), owned_by: "ogd".into() }] }).into_response()
+}
+
+fn unauthorized(app: &App, headers: &HeaderMap) -> Option<Response> {
+    let want = app.opts.api_key.as_ref()?;
+    let got = headers.get(header::AUTHORIZATION).and_then(|v| v.to_str().ok()).and_then(|v| v.strip_prefix("Bearer "));
+    (got != Some(want.as_str())).then(|| error(StatusCode::UNAUTHORIZED, "invalid_request_error", "missing or wrong API key (Authorization: Bearer ...)", Some("invalid_api_key")))
+}
+
+/// Check a request and turn it into a job, or say (as a 400) what is wrong with it.
+fn admit(app: &App, req: &ChatRequest, arrival: u64) -> std::result::Result<Job, Response> {
+    if req.messages.is_empty() {
+        return Err(bad_request("messages is empty"));
+    }
+    if let Some(m) = req.messages.iter().find(|m| !matches!(m.role.as_str(), "system" | "developer" | "user" | "assistant")) {
+        return Err(bad_request(format!("message role {:?} is not one of system, developer, user, assistant", m.role)));
+    }
+    if req.n.unwrap_or(1) != 1 {
+        return Err(bad_request("n must be 1 (one choice per request)"));
+    }
+    if let Some(m) = &req.model {
+        if !m.is_empty() && *m != app.model {
+            return Err(error(StatusCode::NOT_FOUND, "invalid_request_error", format!("model {m:?} is not served here (GET /v1/models: {:?})", app.model), Some("model_not_found")));
+        }
+    }
+    let max_tokens = req.max_new_tokens().unwrap_or(app.opts.default_max_tokens.min(app.opts.max_tokens));
+    if max_tokens == 0 || max_tokens > app.opts.max_tokens {
+        return Err(bad_request(format!("max_tokens {max_tokens} is outside 1..={} (ogd serve --max-tokens)", app.opts.max_tokens)));
+    }
+    let temperature = req.temperature.unwrap_or(1.0);
+    if !(0.0..=2.0).contains(&temperature) {
+        return Err(bad_request(format!("temperature {temperature} is outside [0, 2]")));
+    }
+    let top_p = req.top_p.unwrap_or(1.0);
+    if !(top_p > 0.0 && top_p <= 1.0) {
+        return Err(bad_request(format!("top_p {top_p} is outside (0, 1]")));
+    }
+    let stop = req.stop_strings();
+    if stop.len() > 4 || stop.iter().any(|s| s.is_empty()) {
+        return Err(bad_request("stop takes at most 4 non-empty strings"));
+    }
+    Ok(Job { messages: req.messages.clone(), max_tokens, stop, sampling: SamplingParams { temperature, top_p, seed: req.seed.unwrap_or(arrival) } })
+}
+
+/// The request as logged: image data replaced by its length.
+fn loggable(req: &ChatRequest) -> ChatRequest {
+    let mut r = req.clone();
+    for m in &mut r.messages {
+        if let Content::Parts(parts) = &mut m.content {
+            for p in parts {
+                if let Part::ImageUrl { image_url } = p {
+                    image_url.url = format!("<{} bytes>", image_url.url.len());
+                }
+            }
+        }
+    }
+    r
+}
+
+async fn chat(State(app): State<Arc<App>>, headers: HeaderMap, body: Body) -> Response {
+    if let Some(r) = unauthorized(&app, &headers) {
+        return r;
+    }
+    let limit = app.opts.max_body_bytes;
+    let too_large = || error(StatusCode::PAYLOAD_TOO_LARGE, "invalid_request_error", format!("the request body exceeds {limit} bytes (ogd serve --max-body-bytes)"), Some("request_too_large"));
+    let declared = headers.get(header::CONTENT_LENGTH).and_then(|v| v.to_str().ok()).and_then(|v| v.parse::<usize>().ok());
+    if declared.is_some_and(|n| n > limit) {
+        return too_large();
+    }
+    let Ok(bytes) = axum::body::to_bytes(body, limit).await else { return too_large() };
+    let req: ChatRequest = match serde_json::from_slice(&bytes) {
+        Ok(r) => r,
+        Err(e) => return bad_request(format!("the body is not a chat completions request: {e}")),
+    };
+    let arrival = app.arrivals.fetch_add(1, Ordering::Relaxed);
+    if let Some(log) = &app.log {
+        let line = serde_json::to_string(&loggable(&req)).unwrap_or_default();
+        let mut f = log.lock().expect("request log poisoned");
+        let _ = writeln!(f, "{line}");
+    }
+    match app.opts.faults.as_ref().and_then(|f| f.pick(arrival)) {
+        Some(Fault::TooMany) => return error(StatusCode::TOO_MANY_REQUESTS, "rate_limit_error", "injected fault: rate limited", None),
+        Some(Fault::Internal) => return error(StatusCode::INTERNAL_SERVER_ERROR, "server_error", "injected fault: internal error", None),
+        Some(Fault::Malformed) => return (StatusCode::OK, [(header::CONTENT_TYPE, "application/json")], "{\"id\": \"malformed\", \"choices\": [").into_response(),
+        Some(Fault::Slow) => tokio::time::sleep(Duration::from_millis(app.opts.faults.as_ref().map_or(0, |f| f.slow_ms))).await,
+        None => {}
+    }
+    let job = match admit(&app, &req, arrival) {
+        Ok(j) => j,
+        Err(r) => return r,
+    };
+    let (tx, mut rx) = mpsc::unbounded_channel();
+    if let Err(e) = app.queue.try_send(Queued { job, tx }) {
+        return match e {
+            mpsc::error::TrySendError::Full(_) => {
+                error(StatusCode::SERVICE_UNAVAILABLE, "server_error", format!("the queue is full ({} waiting; ogd serve --max-queue)", app.opts.max_queue), Some("queue_full"))
+            }
+            mpsc::error::TrySendError::Closed(_) => error(StatusCode::SERVICE_UNAVAILABLE, "server_error", "the server is shutting down", None),
+        };
+    }
+    let prompt_tokens = match rx.recv().await {
+        Some(Ev::Accepted(n)) => n,
+        Some(Ev::Rejected(m)) => return bad_request(m),
+        Some(Ev::Failed(m)) => return error(StatusCode::INTERNAL_SERVER_ERROR, "server_error", m, None),
+        _ => return error(StatusCode::INTERNAL_SERVER_ERROR, "server_error", "the generator ended the request without an answer", None),
+    };
+    let id = format!("chatcmpl-{arrival}");
+    let created = now();
+    if req.stream.unwrap_or(false) {
+        return stream(app.model.clone(), id, created, prompt_tokens, rx).into_response();
+    }
+    let mut text = String::new();
+    loop {
+        match rx.recv().await {
+            Some(Ev::Text(t)) => text.push_str(&t),
+            Some(Ev::Done(finish, completion_tokens)) => {
+                let usage = Usage { prompt_tokens, completion_tokens, total_tokens: prompt_tokens + completion_tokens };
+                let choice = Choice { index: 0, message: AssistantMessage { role: "assistant".into(), content: Some(text) }, finish_reason: Some(finish.as_str().into()) };
+                return Json(ChatCompletion { id, object: "chat.completion".into(), created, model: app.model.clone(), choices: vec![choice], usage: Some(usage) }).into_response();
+            }
+            Some(Ev::Failed(m)) => return error(StatusCode::INTERNAL_SERVER_ERROR, "server_error", m, None),
+            _ => return error(StatusCode::INTERNAL_SERVER_ERROR, "server_error", "the generator ended the request without finishing it", None),
+        }
+    }
+}
+
+/// Server-sent events: a role chunk, a chunk per piece of text, a finish chunk (with usage), `[DONE]`.
+fn stream(model: String, id: String, created: u64, prompt_tokens: u64, mut rx: mpsc::UnboundedReceiver<Ev>) -> Sse<tokio_stream::wrappers::ReceiverStream<std::result::Result<SseEvent, Infallible>>> {
+    let (tx, out) = mpsc::channel(64);
+    tokio::spawn(async move {
+        let chunk = |delta: Delta, finish: Option<Finish>, usage: Option<Usage>| {
+            let c = ChatChunk {
+                id: id.clone(),
+                object: "chat.completion.chunk".into(),
+                created,
+                model: model.clone(),
+                choices: vec![ChunkChoice { index: 0, delta, finish_reason: finish.map(|f| f.as_str().into()) }],
+                usage,
+            };
+            Ok(SseEvent::default().data(serde_json::to_string(&c).unwrap_or_default()))
+        };
+        if tx.send(chunk(Delta { role: Some("assistant".into()), content: Some(String::new()) }, None, None)).await.is_err() {
+            return;
+        }
+        while let Some(ev) = rx.recv().await {
+            let item = match ev {
+                Ev::Text(t) => chunk(Delta { role: None, content: Some(t) }, None, None),
+                Ev::Done(finish, n) => {
+                    let usage = Usage { prompt_tokens, completion_tokens: n, total_tokens: prompt_tokens + n };
+                    let _ = tx.send(chunk(Delta::default(), Some(finish), Some(usage))).await;
+                    break;
+                }
+                Ev::Failed(m) => {
+                    let body = ErrorBody { error: ErrorDetail { message: m, kind: "server_error".into(), param: None, code: None } };
+                    let _ = tx.send(Ok(SseEvent::default().data(serde_json::to_string(&body).unwrap_or_default()))).await;
+                    break;
+                }
+                Ev::Accepted(_) | Ev::Rejected(_) => continue,
+            };
+            // The client went away: dropping `rx` tells the worker (its next text send fails).
+            if tx.send(item).await.is_err() {
+                return;
+            }
+        }
+        let _ = tx.send(Ok(SseEvent::default().data("[DONE]"))).await;
+    });
+    Sse::new(tokio_stream::wrappers::ReceiverStream::new(out))
+}

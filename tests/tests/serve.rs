@@ -1,0 +1,228 @@
+//! `ogd serve` and `ogd reflect` on loopback with a tiny student: the standard OpenAI client gets the
+//! tokens `ogd generate` gives (plain and streamed) and 4xx JSON errors for bad requests; `ogd reflect`
+//! sends three requests per frame with the expected messages, resumes after a kill without repeating a
+//! frame, and survives a server answering 429s, 500s, slow and malformed replies.
+
+mod common;
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use common::{ok, repo, run};
+use serde_json::Value;
+
+/// A running `ogd serve`, killed when dropped.
+struct Server {
+    child: Child,
+    base: String,
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn serve(model: &Path, extra: &[&str]) -> Server {
+    let mut c = Command::new(ogd_tests::ogd_bin());
+    c.current_dir(repo()).args(["-q", "serve", "--model", &model.display().to_string(), "--port", "0"]).args(extra).stdout(Stdio::piped()).stderr(Stdio::inherit());
+    let mut child = c.spawn().unwrap();
+    let mut line = String::new();
+    BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
+    let base = line.trim().rsplit(' ').next().unwrap_or_default().to_string();
+    assert!(base.starts_with("http://127.0.0.1:") && base.ends_with("/v1"), "no address in {line:?}");
+    Server { child, base }
+}
+
+fn lines(p: &Path) -> Vec<Value> {
+    std::fs::read_to_string(p).unwrap_or_default().lines().filter(|l| !l.is_empty()).map(|l| serde_json::from_str(l).unwrap()).collect()
+}
+
+fn setup(name: &str, frames: u32) -> (PathBuf, impl Fn(&str) -> String) {
+    let dir = std::env::temp_dir().join(format!("ogd-serve-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let d = {
+        let dir = dir.clone();
+        move |p: &str| dir.join(p).display().to_string()
+    };
+    ok(&["-q", "model", "init", "--config", "jobs/tiny/student-config.json", "--out", &d("student"), "--tokenizer", "tests/fixtures/tokenizer/tokenizer.json", "--seed", "2", "--std", "0.15"]);
+    ok(&["-q", "data", "synth", "--out", &d("frames"), "--frames", &frames.to_string(), "--seed", "5", "--width", "448", "--height", "448"]);
+    (dir, d)
+}
+
+#[test]
+fn the_openai_client_gets_what_generate_gives() {
+    let (dir, d) = setup("client", 1);
+    ok(&["-q", "data", "inspect", &d("frames/training_*"), "--images", &d("jpeg")]);
+    let image = std::fs::read_dir(dir.join("jpeg")).unwrap().map(|e| e.unwrap().path()).find(|p| p.to_string_lossy().ends_with("_FRONT.jpg")).unwrap();
+    let image = image.display().to_string();
+    let prompt = "Describe the road ahead.";
+    let want: Value = serde_json::from_slice(&ok(&["-q", "generate", "--model", &d("student"), "--prompt", prompt, "--image", &image, "--max-tokens", "12", "--json"]).stdout).unwrap();
+    let want_text = want["text"].as_str().unwrap();
+    assert_eq!(want["ids"].as_array().unwrap().len(), 12, "the random student runs to max_tokens: {want}");
+
+    let server = serve(&dir.join("student"), &["--api-key", "secret", "--max-body-bytes", "200000"]);
+    let out = Command::new(ogd_tests::python())
+        .args(["scripts/reference/openai_client_check.py", "--base-url", &server.base, "--image", &image, "--prompt", prompt, "--max-tokens", "12", "--api-key", "secret", "--max-body-bytes", "200000"])
+        .current_dir(repo())
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "openai_client_check.py failed:\n{}", String::from_utf8_lossy(&out.stderr));
+    let got: Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(got["models"], serde_json::json!(["student"]));
+    assert_eq!(got["text"], want_text, "plain answer: {got}");
+    assert_eq!(got["stream_text"], want_text, "streamed answer: {got}");
+    assert!(got["stream_pieces"].as_u64().unwrap() > 1, "streamed in pieces: {got}");
+    assert_eq!((got["finish"].as_str(), got["stream_finish"].as_str()), (Some("length"), Some("length")));
+    assert_eq!(got["usage"]["completion_tokens"], 12);
+    assert_eq!(got["usage"]["prompt_tokens"], want["prompt_tokens"]);
+    assert_eq!(got["stream_usage"], got["usage"]);
+    for (name, status, says) in [
+        ("empty_messages", 400, "messages"),
+        ("unknown_model", 404, "no-such-model"),
+        ("bad_temperature", 400, "temperature"),
+        ("bad_image", 400, "image_url"),
+        ("not_json", 400, "not a chat completions request"),
+        ("too_large", 413, "exceeds 200000 bytes"),
+        ("wrong_key", 401, "API key"),
+    ] {
+        let e = &got["errors"][name];
+        assert_eq!(e["status"], status, "{name}: {e}");
+        let message = e["body"]["error"]["message"].as_str().unwrap_or_default();
+        assert!(message.contains(says), "{name}: {message:?} should say {says:?}");
+    }
+    assert_eq!(got["after"], want_text, "the server answers after the bad requests");
+    // /health answers without the key.
+    let addr = server.base.trim_start_matches("http://").trim_end_matches("/v1").to_string();
+    let mut s = std::net::TcpStream::connect(&addr).unwrap();
+    std::io::Write::write_all(&mut s, b"GET /health HTTP/1.0\r\n\r\n").unwrap();
+    let mut reply = String::new();
+    std::io::Read::read_to_string(&mut s, &mut reply).unwrap();
+    assert!(reply.starts_with("HTTP/1.0 200") && reply.contains(r#"{"status":"ok"}"#), "{reply}");
+    drop(server);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+fn reflect_args<'a>(d: &'a dyn Fn(&str) -> String, base: &'a str, extra: &[&'a str]) -> Vec<String> {
+    let mut v: Vec<String> = ["-q", "reflect", "--input", &d("frames/training_*"), "--out", &d("set.jsonl"), "--endpoint", base, "--max-tokens", "6"].iter().map(|s| s.to_string()).collect();
+    v.extend(extra.iter().map(|s| s.to_string()));
+    v
+}
+
+#[test]
+fn reflect_asks_three_rounds_per_frame_and_resumes() {
+    let (dir, d) = setup("reflect", 6);
+    let log = d("requests.jsonl");
+    let server = serve(&dir.join("student"), &["--request-log", &log, "--max-batch", "4"]);
+    // Killed midway (the first frames done), then run again: every frame once.
+    let mut first = Command::new(ogd_tests::ogd_bin());
+    first.current_dir(repo()).args(reflect_args(&d, &server.base, &["--concurrency", "1"])).stdout(Stdio::null()).stderr(Stdio::null());
+    let mut child = first.spawn().unwrap();
+    let set = dir.join("set.jsonl");
+    let t0 = Instant::now();
+    while lines(&set).len() < 2 && t0.elapsed() < Duration::from_secs(300) {
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    // SIGKILL: no chance to tidy up.
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let before = std::fs::read_to_string(&set).unwrap();
+    let done_before = lines(&set).len();
+    assert!((2..6).contains(&done_before), "killed midway: {done_before} frames done");
+    let o = ok(&reflect_args(&d, &server.base, &["--concurrency", "3"]));
+    let summary = String::from_utf8_lossy(&o.stderr);
+    assert!(summary.contains(&format!("{} frames written, 0 failed", 6 - done_before)) && summary.contains(&format!("{done_before} already present")), "{summary}");
+    let after = std::fs::read_to_string(&set).unwrap();
+    assert!(after.starts_with(&before), "the first run's lines are kept as they were");
+    let recs = lines(&set);
+    let mut names: Vec<&str> = recs.iter().map(|r| r["frame"].as_str().unwrap()).collect();
+    names.sort();
+    names.dedup();
+    assert_eq!(names.len(), 6, "six frames, none twice");
+    for r in &recs {
+        assert_eq!(r["teacher"], "openai:student");
+        assert_eq!(r["prompt_version"], "reflect-v1/rounds-3");
+        assert!(!r["reasoning"].as_str().unwrap().is_empty());
+        assert!(!r["waypoints_text"].as_str().unwrap().is_empty());
+    }
+    // Three requests per frame (a frame cut by the kill may have sent some of its rounds twice).
+    let reqs = lines(Path::new(&log));
+    assert!(reqs.len() >= 18 && reqs.len() <= 18 + 3, "{} requests for 6 frames", reqs.len());
+    let text_of = |r: &Value| -> String {
+        let c = &r["messages"][1]["content"];
+        match c.as_array() {
+            Some(parts) => parts.iter().filter_map(|p| p["text"].as_str()).collect::<Vec<_>>().join(""),
+            None => c.as_str().unwrap_or_default().to_string(),
+        }
+    };
+    let images_of = |r: &Value| r["messages"][1]["content"].as_array().map_or(0, |p| p.iter().filter(|p| p["type"] == "image_url").count());
+    let bottom_up: Vec<&Value> = reqs.iter().filter(|r| text_of(r).contains("From the camera images, describe the scene")).collect();
+    let top_down: Vec<&Value> = reqs.iter().filter(|r| text_of(r).contains("An expert driver then did this")).collect();
+    let summary_reqs: Vec<&Value> = reqs.iter().filter(|r| text_of(r).contains("Scene-only analysis")).collect();
+    assert!(bottom_up.len() >= 6 && top_down.len() >= 6 && (6..=7).contains(&summary_reqs.len()), "rounds: {} {} {}", bottom_up.len(), top_down.len(), summary_reqs.len());
+    for r in bottom_up.iter().chain(&top_down) {
+        assert_eq!(r["messages"][0]["role"], "system");
+        assert_eq!(images_of(r), 5, "the five cameras as images");
+        assert!(text_of(r).contains("FRONT: ") && text_of(r).contains("route command is: GO_"), "{}", text_of(r));
+        assert_eq!(r["max_tokens"], 6);
+        assert_eq!(r["temperature"], 0.0);
+    }
+    for r in &top_down {
+        assert!(text_of(r).contains("m/s"), "the verbalized expert trajectory: {}", text_of(r));
+    }
+    for r in &summary_reqs {
+        assert_eq!(images_of(r), 0, "the summary is text only");
+    }
+    // --rounds 1: one request per frame, no expert in it.
+    let n = reqs.len();
+    ok(&["-q", "reflect", "--input", &d("frames/training_*"), "--out", &d("single.jsonl"), "--endpoint", &server.base, "--max-tokens", "4", "--rounds", "1", "--limit", "2"]);
+    let reqs = lines(Path::new(&log));
+    assert_eq!(reqs.len(), n + 2);
+    assert!(reqs[n..].iter().all(|r| !text_of(r).contains("expert") && text_of(r).contains("From the camera images")));
+    assert!(lines(&dir.join("single.jsonl")).iter().all(|r| r["prompt_version"] == "reflect-v1/rounds-1"));
+    drop(server);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn reflect_survives_a_faulty_server_and_retries_what_failed() {
+    let (dir, d) = setup("faults", 4);
+    {
+        // 429s, 500s, slow (past the client's timeout) and malformed replies: all retried.
+        let server = serve(&dir.join("student"), &["--faults", "429=0.2,500=0.15,slow=0.1,malformed=0.15,slow_ms=2500,seed=7"]);
+        let o = ok(&reflect_args(&d, &server.base, &["--timeout-s", "1.5", "--attempts", "12", "--backoff-ms", "20"]));
+        let summary = String::from_utf8_lossy(&o.stderr);
+        assert!(summary.contains("4 frames written, 0 failed"), "{summary}");
+        let retries: u64 = summary.split(" retries").next().and_then(|s| s.rsplit('(').next()).and_then(|s| s.trim().parse().ok()).unwrap_or(0);
+        assert!(retries > 0, "faults were met and retried: {summary}");
+    }
+    {
+        // One attempt each: frames fail, are counted and listed; --retry-failed finishes them alone.
+        let server = serve(&dir.join("student"), &["--faults", "429=0.3,500=0.3,seed=3"]);
+        let mut args = reflect_args(&d, &server.base, &["--attempts", "1"]);
+        args[5] = d("second.jsonl");
+        let o = run(&args, &[]);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success(), "frames failed, so the run fails: {err}");
+        let failed: usize = err.split(" failed,").next().and_then(|s| s.rsplit(", ").next()).and_then(|s| s.trim().parse().ok()).expect("a failed count");
+        assert!(failed > 0 && err.contains("--retry-failed"), "{err}");
+        let listed = lines(&dir.join("second.jsonl.failed.jsonl"));
+        assert_eq!(listed.len(), failed);
+        let written = lines(&dir.join("second.jsonl")).len();
+        assert_eq!(written + failed, 4);
+        drop(server);
+        let server = serve(&dir.join("student"), &[]);
+        let mut args = reflect_args(&d, &server.base, &["--retry-failed"]);
+        args[5] = d("second.jsonl");
+        let o = ok(&args);
+        let summary = String::from_utf8_lossy(&o.stderr);
+        assert!(summary.contains(&format!("{failed} frames written, 0 failed")), "{summary}");
+        assert_eq!(lines(&dir.join("second.jsonl")).len(), 4);
+        assert!(lines(&dir.join("second.jsonl.failed.jsonl")).is_empty(), "nothing left failed");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -1,0 +1,343 @@
+//! `ogd serve`: an InternVL model (a distilled student with its adapter, or any checkpoint ogd loads)
+//! behind the OpenAI chat-completions API (`ogd_serve::server`), and `ogd generate`, the same prompt
+//! and model answered once on the command line (what the server's answers are checked against).
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use ogd_data::image::{decode_jpeg, tiles};
+use ogd_data::tokenizer::{chat_text, ChatTokenizer, ChatTurn, Piece, INTERNVL_SYSTEM};
+use ogd_models::internvl::InternVl;
+use ogd_models::qwen2::Sampling;
+use ogd_serve::server::{Finish, Generator, Job, Options, Sink};
+use ogd_serve::wire::{data_url_bytes, Message, Part};
+use tch::{Device, Kind, Tensor};
+
+use crate::forward::{DeviceArg, Dtype};
+
+/// The model to load, shared by `serve` and `generate`.
+#[derive(clap::Args, Debug)]
+pub struct ModelArgs {
+    /// InternVL model folder: config.json, safetensors, tokenizer.json.
+    #[arg(long)]
+    pub model: PathBuf,
+    /// A PEFT LoRA adapter (e.g. a distill run's final/adapter) applied to the model.
+    #[arg(long)]
+    pub adapter: Option<PathBuf>,
+    /// tokenizer.json (default: the model folder's).
+    #[arg(long)]
+    pub tokenizer: Option<PathBuf>,
+    #[arg(long, value_enum, default_value = "cpu")]
+    pub device: DeviceArg,
+    /// Default: bf16 on CUDA, f32 on the CPU.
+    #[arg(long, value_enum)]
+    pub dtype: Option<Dtype>,
+    /// Tiles per image at most (InternVL's dynamic tiling, plus a thumbnail when more than one).
+    #[arg(long, default_value_t = 6)]
+    pub max_tiles: u32,
+}
+
+#[derive(clap::Args, Debug)]
+pub struct ServeArgs {
+    #[command(flatten)]
+    pub model: ModelArgs,
+    /// The address to bind: loopback unless told otherwise.
+    #[arg(long, default_value = "127.0.0.1")]
+    pub host: String,
+    /// 0 picks a free port (the address is printed).
+    #[arg(long, default_value_t = 8000)]
+    pub port: u16,
+    /// Require `Authorization: Bearer KEY` (or set OGD_API_KEY).
+    #[arg(long, env = "OGD_API_KEY", hide_env_values = true)]
+    pub api_key: Option<String>,
+    /// The model's id in /v1/models and answers (default: the model folder's name).
+    #[arg(long)]
+    pub served_name: Option<String>,
+    /// Requests run together in one generation.
+    #[arg(long, default_value_t = 8)]
+    pub max_batch: usize,
+    /// Requests waiting beyond the running batch; more are answered 503.
+    #[arg(long, default_value_t = 64)]
+    pub max_queue: usize,
+    /// The most tokens a request may ask for.
+    #[arg(long, default_value_t = 4096)]
+    pub max_tokens: u32,
+    /// What a request that names no max_tokens gets.
+    #[arg(long, default_value_t = 512)]
+    pub default_max_tokens: u32,
+    /// Larger request bodies are answered 413.
+    #[arg(long, default_value_t = 32 << 20)]
+    pub max_body_bytes: usize,
+    /// Testing clients only: answer a share of requests with faults, e.g. `429=0.2,500=0.1,slow=0.1,malformed=0.1,slow_ms=3000,seed=1`.
+    #[arg(long)]
+    pub faults: Option<String>,
+    /// Append each chat request (images as their size) to this JSONL file.
+    #[arg(long)]
+    pub request_log: Option<PathBuf>,
+}
+
+#[derive(clap::Args, Debug)]
+pub struct GenerateArgs {
+    #[command(flatten)]
+    pub model: ModelArgs,
+    /// The user's text.
+    #[arg(long)]
+    pub prompt: String,
+    /// The system message (default: InternVL's own, as the server uses when a request has none).
+    #[arg(long)]
+    pub system: Option<String>,
+    /// JPEG images, placed before the text in the user's turn.
+    #[arg(long = "image")]
+    pub images: Vec<PathBuf>,
+    #[arg(long, default_value_t = 64)]
+    pub max_tokens: usize,
+    /// Print `{"text", "ids"}` instead of the text.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// A loaded model, its tokenizer and how to tile images for it.
+pub struct Loaded {
+    pub model: InternVl,
+    pub tok: ChatTokenizer,
+    pub kind: Kind,
+    pub device: Device,
+    pub max_tiles: u32,
+    pub name: String,
+}
+
+pub fn load(a: &ModelArgs) -> anyhow::Result<Loaded> {
+    let device = a.device.device()?;
+    let kind = match a.dtype {
+        Some(Dtype::F32) => Kind::Float,
+        Some(Dtype::Bf16) => Kind::BFloat16,
+        None if device.is_cuda() => Kind::BFloat16,
+        None => Kind::Float,
+    };
+    let tok_path = a.tokenizer.clone().unwrap_or_else(|| a.model.join("tokenizer.json"));
+    let tok = ChatTokenizer::from_file(&tok_path).with_context(|| format!("loading the tokenizer {} (--tokenizer; by default tokenizer.json in the model folder)", tok_path.display()))?;
+    let mut model = crate::train::student::load_model(&a.model, kind, device, &tok)?;
+    if let Some(dir) = &a.adapter {
+        ogd_models::lora::load_peft(&mut model, dir).with_context(|| format!("loading the adapter {}", dir.display()))?;
+    }
+    let name = a.model.file_name().map_or_else(|| "ogd".into(), |n| n.to_string_lossy().into_owned());
+    Ok(Loaded { model, tok, kind, device, max_tiles: a.max_tiles.max(1), name })
+}
+
+/// A prompt ready for the model: token ids and the pixel tiles of its images (in order).
+pub struct Prompt {
+    pub ids: Vec<i64>,
+    pub tiles: Vec<f32>,
+    pub n_tiles: usize,
+}
+
+impl Loaded {
+    /// The internvl2_5 template of `messages` (InternVL's system message when they have none), each
+    /// image a data URL of a JPEG, tiled as in training.
+    pub fn prompt(&self, messages: &[Message]) -> Result<Prompt, String> {
+        let mut turns = Vec::with_capacity(messages.len() + 1);
+        if !messages.iter().any(|m| matches!(m.role.as_str(), "system" | "developer")) {
+            turns.push(ChatTurn { role: "system".into(), pieces: vec![Piece::Text(INTERNVL_SYSTEM.into())] });
+        }
+        let (mut pixels, mut n_tiles) = (Vec::new(), 0);
+        for (i, m) in messages.iter().enumerate() {
+            let role = if m.role == "developer" { "system" } else { m.role.as_str() };
+            let mut pieces = Vec::new();
+            for (j, part) in m.content.parts().into_iter().enumerate() {
+                match part {
+                    Part::Text { text } => pieces.push(Piece::Text(text)),
+                    Part::ImageUrl { image_url } => {
+                        let what = format!("messages[{i}].content[{j}].image_url");
+                        let jpeg = data_url_bytes(&image_url.url).map_err(|e| format!("{what}: {e}"))?;
+                        let img = decode_jpeg(&jpeg, &what).map_err(|e| e.to_string())?;
+                        let (n, t) = tiles(&img, true, self.max_tiles);
+                        pieces.extend([Piece::Image { tiles: n }, Piece::Text("\n".into())]);
+                        pixels.extend(t);
+                        n_tiles += n;
+                    }
+                }
+            }
+            turns.push(ChatTurn { role: role.into(), pieces });
+        }
+        let ids: Vec<i64> = self.tok.encode(&chat_text(&turns)).map_err(|e| e.to_string())?.into_iter().map(i64::from).collect();
+        Ok(Prompt { ids, tiles: pixels, n_tiles })
+    }
+
+    fn pixel_values(&self, prompts: &[&Prompt]) -> anyhow::Result<Option<Tensor>> {
+        let n: usize = prompts.iter().map(|p| p.n_tiles).sum();
+        if n == 0 {
+            return Ok(None);
+        }
+        let flat: Vec<f32> = prompts.iter().flat_map(|p| p.tiles.iter().copied()).collect();
+        Ok(Some(Tensor::f_from_slice(&flat)?.f_view([n as i64, 3, 448, 448])?.f_to_kind(self.kind)?.f_to_device(self.device)?))
+    }
+
+    fn context_limit(&self) -> usize {
+        self.model.cfg.llm.max_position_embeddings as usize
+    }
+}
+
+/// The text of a sample's tokens so far, and what of it has been handed out.
+struct Decoding {
+    ids: Vec<u32>,
+    sent: usize,
+    finish: Option<Finish>,
+    /// Ended by a stop string or a client gone: nothing more to hand out.
+    cut: bool,
+    max_tokens: u32,
+    generated: u64,
+}
+
+impl Generator for Loaded {
+    fn model_id(&self) -> String {
+        self.name.clone()
+    }
+
+    fn generate(&mut self, jobs: &[Job], sink: &mut dyn Sink) -> Result<(), String> {
+        let mut prompts = Vec::new();
+        let mut live = Vec::new(); // job index of each prompt
+        for (i, job) in jobs.iter().enumerate() {
+            match self.prompt(&job.messages) {
+                Ok(p) if p.ids.len() + job.max_tokens as usize > self.context_limit() => sink.reject(
+                    i,
+                    format!("the prompt's {} tokens and max_tokens {} exceed the model's context of {} tokens", p.ids.len(), job.max_tokens, self.context_limit()),
+                ),
+                Ok(p) => {
+                    sink.accept(i, p.ids.len() as u64);
+                    prompts.push(p);
+                    live.push(i);
+                }
+                Err(e) => sink.reject(i, e),
+            }
+        }
+        if live.is_empty() {
+            return Ok(());
+        }
+        let s = jobs[live[0]].sampling;
+        let sampling = if s.greedy() { Sampling::Greedy } else { Sampling::Sample { temperature: s.temperature, top_k: None, top_p: Some(s.top_p), seed: s.seed } };
+        let max_new = live.iter().map(|&i| jobs[i].max_tokens).max().unwrap_or(1) as usize;
+        let refs: Vec<&Prompt> = prompts.iter().collect();
+        let pixels = self.pixel_values(&refs).map_err(|e| e.to_string())?;
+        let ids: Vec<Vec<i64>> = prompts.iter().map(|p| p.ids.clone()).collect();
+        let mut dec: Vec<Decoding> = live.iter().map(|&i| Decoding { ids: Vec::new(), sent: 0, finish: None, cut: false, max_tokens: jobs[i].max_tokens, generated: 0 }).collect();
+        let im_end = self.tok.im_end as i64;
+        let tok = &self.tok;
+        let mut on_token = |k: usize, t: i64| -> bool {
+            let d = &mut dec[k];
+            d.generated += 1;
+            if t == im_end {
+                d.finish = Some(Finish::Stop);
+                return false;
+            }
+            d.ids.push(t as u32);
+            let Ok(text) = tok.decode(&d.ids, true) else { return true };
+            let job = &jobs[live[k]];
+            let mut from = d.sent.min(text.len());
+            while !text.is_char_boundary(from) {
+                from -= 1;
+            }
+            d.sent = from;
+            let stop_at = job.stop.iter().filter_map(|s| text[from..].find(s.as_str()).map(|p| p + from)).min();
+            if let Some(pos) = stop_at {
+                if pos > d.sent {
+                    sink.text(live[k], &text[d.sent..pos]);
+                }
+                d.sent = pos;
+                d.finish = Some(Finish::Stop);
+                d.cut = true;
+                return false;
+            }
+            // Hold back what may be the start of a stop string, and an unfinished UTF-8 sequence.
+            let hold = job.stop.iter().map(|s| s.len().saturating_sub(1)).max().unwrap_or(0);
+            let mut safe = text.len().saturating_sub(hold).max(d.sent);
+            while !text.is_char_boundary(safe) {
+                safe -= 1;
+            }
+            while safe > d.sent && text[..safe].ends_with('\u{FFFD}') {
+                safe -= '\u{FFFD}'.len_utf8();
+            }
+            if safe > d.sent {
+                if !sink.text(live[k], &text[d.sent..safe]) {
+                    d.finish = Some(Finish::Stop);
+                    d.cut = true;
+                    return false;
+                }
+                d.sent = safe;
+            }
+            if d.generated >= d.max_tokens as u64 {
+                d.finish = Some(Finish::Length);
+                return false;
+            }
+            true
+        };
+        tch::no_grad(|| self.model.generate_streaming(&ids, pixels.as_ref(), max_new, im_end, sampling, &mut on_token)).map_err(|e| e.to_string())?;
+        for (k, d) in dec.iter().enumerate() {
+            let text = self.tok.decode(&d.ids, true).map_err(|e| e.to_string())?;
+            let finish = d.finish.unwrap_or(Finish::Length);
+            if let Some(rest) = text.get(d.sent..).filter(|r| !d.cut && !r.is_empty()) {
+                sink.text(live[k], rest);
+            }
+            sink.done(live[k], finish, d.generated);
+        }
+        Ok(())
+    }
+}
+
+pub fn serve(a: &ServeArgs) -> anyhow::Result<()> {
+    let mut loaded = load(&a.model)?;
+    if let Some(n) = &a.served_name {
+        loaded.name = n.clone();
+    }
+    let faults = a.faults.as_deref().map(ogd_serve::faults::Faults::parse).transpose().context("--faults")?;
+    if faults.is_some() {
+        tracing::warn!("--faults: a share of requests will be answered with injected faults (for testing clients)");
+    }
+    anyhow::ensure!(a.default_max_tokens <= a.max_tokens, "--default-max-tokens {} exceeds --max-tokens {}", a.default_max_tokens, a.max_tokens);
+    let opts = Options {
+        addr: format!("{}:{}", a.host, a.port),
+        api_key: a.api_key.clone(),
+        max_body_bytes: a.max_body_bytes,
+        max_queue: a.max_queue,
+        max_batch: a.max_batch,
+        max_tokens: a.max_tokens,
+        default_max_tokens: a.default_max_tokens,
+        faults,
+        request_log: a.request_log.clone(),
+    };
+    let name = loaded.name.clone();
+    ogd_serve::server::serve(loaded, opts, |addr| {
+        // One line on stdout a script (or test) can wait for.
+        println!("ogd serve: {name} listening on http://{addr}/v1");
+        use std::io::Write as _;
+        let _ = std::io::stdout().flush();
+    })?;
+    Ok(())
+}
+
+pub fn generate(a: &GenerateArgs) -> anyhow::Result<()> {
+    let loaded = load(&a.model)?;
+    let mut messages = Vec::new();
+    if let Some(s) = &a.system {
+        messages.push(Message::text("system", s.clone()));
+    }
+    let mut parts = Vec::new();
+    for p in &a.images {
+        parts.push(Part::jpeg(&std::fs::read(p).with_context(|| format!("reading --image {}", p.display()))?));
+    }
+    parts.push(Part::Text { text: a.prompt.clone() });
+    messages.push(Message { role: "user".into(), content: ogd_serve::wire::Content::Parts(parts) });
+    let prompt = loaded.prompt(&messages).map_err(anyhow::Error::msg)?;
+    let pixels = loaded.pixel_values(&[&prompt])?;
+    let im_end = loaded.tok.im_end as i64;
+    let mut ids = tch::no_grad(|| loaded.model.generate(std::slice::from_ref(&prompt.ids), pixels.as_ref(), a.max_tokens, im_end, Sampling::Greedy))?.remove(0);
+    if ids.last() == Some(&im_end) {
+        ids.pop();
+    }
+    let text = loaded.tok.decode(&ids.iter().map(|&t| t as u32).collect::<Vec<_>>(), true)?;
+    if a.json {
+        println!("{}", serde_json::json!({ "text": text, "ids": ids, "prompt_tokens": prompt.ids.len() }));
+    } else {
+        println!("{text}");
+    }
+    Ok(())
+}
