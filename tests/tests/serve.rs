@@ -130,12 +130,16 @@ fn reflect_asks_three_rounds_per_frame_and_resumes() {
     // SIGKILL: no chance to tidy up.
     child.kill().unwrap();
     child.wait().unwrap();
+    std::thread::sleep(Duration::from_millis(300)); // requests already on the wire reach the log
     let before = std::fs::read_to_string(&set).unwrap();
     let done_before = lines(&set).len();
     assert!((2..6).contains(&done_before), "killed midway: {done_before} frames done");
+    let sent_before = lines(Path::new(&log)).len();
+    assert!(sent_before >= 3 * done_before, "{sent_before} requests for {done_before} frames");
     let o = ok(&reflect_args(&d, &server.base, &["--concurrency", "3"]));
     let summary = String::from_utf8_lossy(&o.stderr);
-    assert!(summary.contains(&format!("{} frames written, 0 failed", 6 - done_before)) && summary.contains(&format!("{done_before} already present")), "{summary}");
+    let left = 6 - done_before;
+    assert!(summary.contains(&format!("{left} frames written, 0 failed")) && summary.contains(&format!("{done_before} already present")), "{summary}");
     let after = std::fs::read_to_string(&set).unwrap();
     assert!(after.starts_with(&before), "the first run's lines are kept as they were");
     let recs = lines(&set);
@@ -149,9 +153,10 @@ fn reflect_asks_three_rounds_per_frame_and_resumes() {
         assert!(!r["reasoning"].as_str().unwrap().is_empty());
         assert!(!r["waypoints_text"].as_str().unwrap().is_empty());
     }
-    // Three requests per frame (a frame cut by the kill may have sent some of its rounds twice).
-    let reqs = lines(Path::new(&log));
-    assert!(reqs.len() >= 18 && reqs.len() <= 18 + 3, "{} requests for 6 frames", reqs.len());
+    // The resumed run: three requests for each frame it did, and only for those.
+    let all = lines(Path::new(&log));
+    let reqs = &all[sent_before..];
+    assert_eq!(reqs.len(), 3 * left, "{} requests for {left} frames", reqs.len());
     let text_of = |r: &Value| -> String {
         let c = &r["messages"][1]["content"];
         match c.as_array() {
@@ -163,7 +168,7 @@ fn reflect_asks_three_rounds_per_frame_and_resumes() {
     let bottom_up: Vec<&Value> = reqs.iter().filter(|r| text_of(r).contains("From the camera images, describe the scene")).collect();
     let top_down: Vec<&Value> = reqs.iter().filter(|r| text_of(r).contains("An expert driver then did this")).collect();
     let summary_reqs: Vec<&Value> = reqs.iter().filter(|r| text_of(r).contains("Scene-only analysis")).collect();
-    assert!(bottom_up.len() >= 6 && top_down.len() >= 6 && (6..=7).contains(&summary_reqs.len()), "rounds: {} {} {}", bottom_up.len(), top_down.len(), summary_reqs.len());
+    assert_eq!([bottom_up.len(), top_down.len(), summary_reqs.len()], [left; 3], "one request of each round per frame");
     for r in bottom_up.iter().chain(&top_down) {
         assert_eq!(r["messages"][0]["role"], "system");
         assert_eq!(images_of(r), 5, "the five cameras as images");
@@ -177,6 +182,7 @@ fn reflect_asks_three_rounds_per_frame_and_resumes() {
     for r in &summary_reqs {
         assert_eq!(images_of(r), 0, "the summary is text only");
     }
+    let reqs = all;
     // --rounds 1: one request per frame, no expert in it.
     let n = reqs.len();
     ok(&["-q", "reflect", "--input", &d("frames/training_*"), "--out", &d("single.jsonl"), "--endpoint", &server.base, "--max-tokens", "4", "--rounds", "1", "--limit", "2"]);
@@ -193,8 +199,9 @@ fn reflect_survives_a_faulty_server_and_retries_what_failed() {
     let (dir, d) = setup("faults", 4);
     {
         // 429s, 500s, slow (past the client's timeout) and malformed replies: all retried.
-        let server = serve(&dir.join("student"), &["--faults", "429=0.2,500=0.15,slow=0.1,malformed=0.15,slow_ms=2500,seed=7"]);
-        let o = ok(&reflect_args(&d, &server.base, &["--timeout-s", "1.5", "--attempts", "12", "--backoff-ms", "20"]));
+        let server = serve(&dir.join("student"), &["--faults", "429=0.15,500=0.1,slow=0.05,malformed=0.1,slow_ms=2500,seed=7"]);
+        // 40% of attempts fail: twenty attempts leave a request unanswered with odds of 1e-8.
+        let o = ok(&reflect_args(&d, &server.base, &["--timeout-s", "1.5", "--attempts", "20", "--backoff-ms", "5"]));
         let summary = String::from_utf8_lossy(&o.stderr);
         assert!(summary.contains("4 frames written, 0 failed"), "{summary}");
         let retries: u64 = summary.split(" retries").next().and_then(|s| s.rsplit('(').next()).and_then(|s| s.trim().parse().ok()).unwrap_or(0);

@@ -322,7 +322,6 @@ pub fn run(a: &ReflectArgs) -> anyhow::Result<()> {
     let mut tokens = Tokens::default();
     let mut failed_names = Vec::new();
     rt.block_on(async {
-        let sem = Arc::new(tokio::sync::Semaphore::new(a.concurrency));
         let mut tasks = tokio::task::JoinSet::new();
         let mut handle = |r: Result<(FrameRef, Tokens, anyhow::Result<Option<ReasoningRecord>>), tokio::task::JoinError>| -> anyhow::Result<()> {
             let (f, t, result) = r.context("a reflect task panicked")?;
@@ -346,14 +345,15 @@ pub fn run(a: &ReflectArgs) -> anyhow::Result<()> {
             bar.set_message(format!("{failed} failed, {} + {} tokens", tokens.prompt, tokens.completion));
             Ok(())
         };
+        // At most `concurrency` frames in flight; each result is written as soon as it is in.
         for f in todo {
-            let permit = sem.clone().acquire_owned().await.expect("semaphore open");
-            while let Some(r) = tasks.try_join_next() {
-                handle(r)?;
+            while tasks.len() >= a.concurrency {
+                if let Some(r) = tasks.join_next().await {
+                    handle(r)?;
+                }
             }
             let teacher = teacher.clone();
             tasks.spawn(async move {
-                let _permit = permit;
                 let mut t = Tokens::default();
                 let shard = PathBuf::from(&f.shard);
                 let offset = f.offset;
