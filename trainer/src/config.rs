@@ -88,7 +88,7 @@ pub fn deepspeed_settings(path: &Path) -> Result<Vec<(String, String)>, ConfigEr
                 for (f, x) in obj(&k, &val)? {
                     let key = format!("zero_optimization.{f}");
                     match f.as_str() {
-                        "stage" => out.push(("parallel.zero_optimization.stage".into(), literal(&key, &x)?)),
+                        "stage" | "reduce_bucket_size" => out.push((format!("parallel.{key}"), literal(&key, &x)?)),
                         "offload_optimizer" | "offload_param" => {
                             for (g, y) in obj(&key, &x)? {
                                 let key = format!("{key}.{g}");
@@ -98,7 +98,7 @@ pub fn deepspeed_settings(path: &Path) -> Result<Vec<(String, String)>, ConfigEr
                                 }
                             }
                         }
-                        _ => return Err(bad(&key, "not supported by ogd (zero_optimization takes stage, offload_optimizer, offload_param)".into())),
+                        _ => return Err(bad(&key, "not supported by ogd (zero_optimization takes stage, reduce_bucket_size, offload_optimizer, offload_param)".into())),
                     }
                 }
             }
@@ -430,11 +430,29 @@ pub struct ZeroConfig {
     pub stage: ZeroStage,
     pub offload_optimizer: Offload,
     pub offload_param: Offload,
+    /// Gradient values per reduction call (DeepSpeed's name and default, 5e8): the all-reduce or
+    /// reduce-scatter of the flat gradient goes in buckets of this many values, which bounds the
+    /// transports' staging copies (a fully trained 1B decoder has 4 GB of f32 gradients).
+    pub reduce_bucket_size: BucketSize,
 }
 
 impl Default for ZeroConfig {
     fn default() -> Self {
-        ZeroConfig { stage: ZeroStage(0), offload_optimizer: Offload::default(), offload_param: Offload::default() }
+        ZeroConfig { stage: ZeroStage(0), offload_optimizer: Offload::default(), offload_param: Offload::default(), reduce_bucket_size: BucketSize(500_000_000) }
+    }
+}
+
+/// A count of values, written as an integer or as DeepSpeed JSON writes it (`5e8`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+pub struct BucketSize(pub u64);
+
+impl<'de> Deserialize<'de> for BucketSize {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        let v = f64::deserialize(d)?;
+        if !(v.is_finite() && v >= 1.0 && v.fract() == 0.0 && v <= 1e15) {
+            return Err(serde::de::Error::custom(format!("{v}: expected a whole number of values, at least 1 (e.g. 5e8)")));
+        }
+        Ok(BucketSize(v as u64))
     }
 }
 
@@ -973,12 +991,13 @@ mod tests {
         let ds = dir.join("ds_config.json");
         let write_ds = |text: &str| std::fs::write(&ds, text).unwrap();
         write_ds(r#"{"train_batch_size": 16, "train_micro_batch_size_per_gpu": 2, "gradient_clipping": 0.5, "bf16": {"enabled": true},
-            "zero_optimization": {"stage": 3, "offload_optimizer": {"device": "cpu", "pin_memory": true}},
+            "zero_optimization": {"stage": 3, "reduce_bucket_size": 5e8, "offload_optimizer": {"device": "cpu", "pin_memory": true}},
             "optimizer": {"type": "AdamW", "params": {"lr": 2e-5, "betas": [0.9, 0.95], "eps": 1e-8, "weight_decay": 0.1}}}"#);
         let (_d, p) = write("[parallel]\ntrain_batch_size = 4\n");
         let job: JobConfig = load(Some(&p), Some(&ds), &["optimizer.lr=3e-5".into()]).unwrap();
         assert_eq!((job.parallel.train_batch_size, job.parallel.train_micro_batch_size_per_gpu, job.parallel.zero_optimization.stage.0), (16, 2, 3));
         assert_eq!(job.parallel.zero_optimization.offload_optimizer.device, OffloadDevice::Cpu);
+        assert_eq!(job.parallel.zero_optimization.reduce_bucket_size.0, 500_000_000);
         assert_eq!((job.optimizer.lr, job.optimizer.betas, job.optimizer.weight_decay, job.optimizer.grad_clip), (3e-5, [0.9, 0.95], 0.1, Some(0.5)));
         for (text, key) in [
             (r#"{"zero_optimization": {"stage": 2, "overlap_comm": true}}"#, "zero_optimization.overlap_comm"),
@@ -994,6 +1013,9 @@ mod tests {
         write_ds(r#"{"zero_optimization": {"stage": 4}}"#);
         let e = load::<JobConfig>(None, Some(&ds), &[]).unwrap_err().to_string();
         assert!(e.starts_with(&format!("config file {}", ds.display())) && e.contains("parallel.zero_optimization.stage"), "{e}");
+        write_ds(r#"{"zero_optimization": {"reduce_bucket_size": 2.5}}"#);
+        let e = load::<JobConfig>(None, Some(&ds), &[]).unwrap_err().to_string();
+        assert!(e.contains("parallel.zero_optimization.reduce_bucket_size") && e.contains("whole number"), "{e}");
         std::fs::remove_dir_all(&dir).unwrap();
     }
 

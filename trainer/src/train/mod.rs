@@ -479,6 +479,7 @@ pub fn run_stage<S: Stage>(mut stage: S, plan: RunPlan<S>, run_dir: &Path, resta
     let RunPlan { job, eval_every, save_every, prefetch, threads, train, held_out, mut opt, dp, base } = plan;
     let base = BaseFingerprint::of(&base).with_context(|| format!("fingerprinting the base model {}", base.display()))?;
     let (device, main) = (dp.device, dp.is_main());
+    opt.reduce_in_buckets(job.parallel.zero_optimization.reduce_bucket_size.0);
     opt.partition(&dp, job.parallel.zero_optimization.stage.0)?;
     let batch = job.parallel.train_batch_size as usize;
     let steps_per_epoch = train.len.div_ceil(batch) as u64;

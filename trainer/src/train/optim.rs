@@ -43,6 +43,8 @@ pub struct FlatAdamW {
     /// The summed gradient of this rank's slice (partitioned), between `reduce_gradients` and `step`.
     grad_part: Option<Tensor>,
     partition: Option<Partition>,
+    /// Values per reduction call ([`FlatAdamW::reduce_in_buckets`]).
+    bucket: i64,
     pub steps: i64,
     cfg: OptimizerConfig,
 }
@@ -61,11 +63,17 @@ impl FlatAdamW {
         }
         let master = Tensor::cat(&pieces, 0);
         let zeros = || Tensor::zeros([offset], (Kind::Float, device));
-        Ok(FlatAdamW { params: with_offsets, numel: offset, m: zeros(), v: zeros(), grad: zeros(), grad_part: None, master, partition: None, steps: 0, cfg: cfg.clone() })
+        Ok(FlatAdamW { params: with_offsets, numel: offset, m: zeros(), v: zeros(), grad: zeros(), grad_part: None, master, partition: None, bucket: i64::MAX, steps: 0, cfg: cfg.clone() })
     }
 
     pub fn numel(&self) -> i64 {
         self.numel
+    }
+
+    /// Reduce the gradients `values` at a time (`zero_optimization.reduce_bucket_size`); the sums are
+    /// the same as in one call.
+    pub fn reduce_in_buckets(&mut self, values: u64) {
+        self.bucket = i64::try_from(values).unwrap_or(i64::MAX).max(1);
     }
 
     /// ZeRO `stage` over the ranks of `dp`: from stage 1 this rank keeps and updates only its 1/N
@@ -107,11 +115,29 @@ impl FlatAdamW {
     /// Sum the accumulated gradients over the ranks of `dp`: all-reduced, or (ZeRO-2 and up)
     /// reduce-scattered so each rank receives the sum of its slice.
     pub fn reduce_gradients(&mut self, dp: &DataParallel) -> anyhow::Result<()> {
+        let all_reduce = |dp: &DataParallel, grad: &Tensor, bucket: i64| -> anyhow::Result<()> {
+            for (s, n) in spans(grad.numel() as i64, bucket) {
+                dp.all_reduce_sum(&mut grad.narrow(0, s, n))?;
+            }
+            Ok(())
+        };
         match &self.partition {
-            None => dp.all_reduce_sum(&mut self.grad)?,
-            Some(p) if p.reduce_scatter => self.grad_part = Some(p.dp.reduce_scatter_sum(&self.grad)?),
+            None => all_reduce(dp, &self.grad, self.bucket)?,
+            Some(p) if p.reduce_scatter => {
+                // Bucket k holds the k-th piece of every rank's slice, in rank order, so each
+                // reduce-scatter hands every rank the sum of its own piece.
+                let ranks = p.dp.world_size as i64;
+                let per = (self.bucket / ranks).max(1);
+                let mine = Tensor::f_empty([p.len], (Kind::Float, self.grad.device()))?;
+                for (s, n) in spans(p.len, per) {
+                    let pieces: Vec<Tensor> = (0..ranks).map(|r| self.grad.narrow(0, r * p.len + s, n)).collect();
+                    let staged = if n == p.len { self.grad.shallow_clone() } else { Tensor::f_cat(&pieces, 0)? };
+                    mine.narrow(0, s, n).f_copy_(&p.dp.reduce_scatter_sum(&staged)?)?;
+                }
+                self.grad_part = Some(mine);
+            }
             Some(p) => {
-                p.dp.all_reduce_sum(&mut self.grad)?;
+                all_reduce(&p.dp, &self.grad, self.bucket)?;
                 self.grad_part = Some(self.grad.narrow(0, p.start, p.len));
             }
         }
@@ -221,6 +247,11 @@ impl FlatAdamW {
     }
 }
 
+/// `[start, start + len)` pieces of `n` values, `bucket` at a time.
+fn spans(n: i64, bucket: i64) -> impl Iterator<Item = (i64, i64)> {
+    (0..n).step_by(bucket.max(1) as usize).map(move |s| (s, bucket.min(n - s)))
+}
+
 /// `t` (1-D) with zeros appended up to `len` values.
 fn pad(t: &Tensor, len: i64) -> anyhow::Result<Tensor> {
     let n = t.size()[0];
@@ -322,7 +353,8 @@ mod tests {
         };
         let handles = |params: &[(String, Tensor)]| -> Vec<(String, Tensor)> { params.iter().map(|(n, t)| (n.clone(), t.shallow_clone())).collect() };
         let values = |params: &[(String, Tensor)]| -> Vec<f32> { params.iter().flat_map(|(_, p)| Vec::<f32>::try_from(p).unwrap()).collect() };
-        for (stage, clip) in [(1u8, None), (2, None), (2, Some(0.5))] {
+        // Buckets (values per reduction call) smaller than the buffer give the same sums.
+        for (stage, clip, bucket) in [(1u8, None, None), (2, None, None), (2, Some(0.5), None), (0, None, Some(4)), (1, None, Some(3)), (2, None, Some(3)), (2, None, Some(1))] {
             let cfg = OptimizerConfig { lr: 0.05, betas: [0.9, 0.99], eps: 1e-8, weight_decay: 0.01, grad_clip: clip };
             // The whole optimizer, fed the sum of both ranks' gradients.
             let whole = fresh();
@@ -344,8 +376,11 @@ mod tests {
                         let dp = Rc::new(DataParallel::over_tcp(&world, "127.0.0.1", port, Device::Cpu, std::time::Duration::from_secs(20)).unwrap());
                         let params = fresh();
                         let mut opt = FlatAdamW::new(handles(&params), &cfg, Device::Cpu).unwrap();
+                        if let Some(b) = bucket {
+                            opt.reduce_in_buckets(b);
+                        }
                         opt.partition(&dp, stage).unwrap();
-                        assert_eq!(opt.master.numel(), 7, "half of 13, rounded up");
+                        assert_eq!(opt.master.numel(), if stage > 0 { 7 } else { 13 }, "half of 13, rounded up");
                         let mut norms = Vec::new();
                         for t in 0..3 {
                             feed(&mut opt, &params, &|k| c(rank, t, k));
@@ -364,7 +399,7 @@ mod tests {
             let want = values(&whole);
             for (rank, (got, n, _)) in ranks.iter().enumerate() {
                 if clip.is_none() {
-                    assert_eq!(got, &want, "ZeRO-{stage} rank {rank}");
+                    assert_eq!(got, &want, "ZeRO-{stage} rank {rank}, buckets of {bucket:?}");
                 } else {
                     // The norm over slices rounds otherwise than the whole one, so the clip factor
                     // may differ in its last bits.
