@@ -77,6 +77,16 @@ step distill-cuda-offload bash -c "set -o pipefail; d='$OUT/distill'; b='$OGD_BI
     --set schedule.max_steps=2 --set distill.generate_eval=0 --set parallel.zero_optimization.offload_param.device=cpu --set parallel.gpu_memory_budget=1 2>&1 | tee \$d/offload.log &&
   grep -q 'kept_layers=2' \$d/offload.log && python3 scripts/reference/compare_step.py \$d/runs/cuda \$d/runs/offload --rtol 1e-3"
 
+# ogd serve on CUDA: the greedy answer over HTTP (plain and streamed) equals `ogd generate --device
+# cuda` on the tiny student of distill-cuda (docs/serve.md). Needs distill-cuda's folder.
+step serve-cuda bash -c "d='$OUT/distill'; b='$OGD_BIN'; q='Describe the road ahead.';
+  \$b -q data inspect \"\$d/frames/val_*\" --images \$d/jpeg > /dev/null && img=\$(ls \$d/jpeg/*_FRONT.jpg | head -1) &&
+  \$b -q generate --model \$d/student --device cuda --prompt \"\$q\" --image \$img --max-tokens 12 --json > \$d/generate.json || exit 1;
+  \$b -q serve --model \$d/student --device cuda --port 0 > \$d/serve.out & pid=\$!;
+  for i in \$(seq 150); do grep -q listening \$d/serve.out && break; sleep 0.2; done;
+  python3 scripts/reference/serve_check_raw.py --base-url \$(awk '{print \$NF}' \$d/serve.out) --image \$img --prompt \"\$q\" --max-tokens 12 --want \$d/generate.json; rc=\$?;
+  kill \$pid; exit \$rc"
+
 # Kernel checks against the CPU reference, then timings beside the tch composite (docs/benchmarks.md).
 step bench-loss "$OGD_BIN" bench loss ${OGD_BENCH_LOSS_ARGS:-}
 # Launches of one forward + backward at batch 32, counted by Nsight Compute inside a profiler range.
