@@ -426,3 +426,60 @@ fn stream(model: String, id: String, created: u64, prompt_tokens: u64, mut rx: m
     });
     Sse::new(tokio_stream::wrappers::ReceiverStream::new(out))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Answers "hi" to every job after a pause: long enough to fill the queue behind it.
+    struct Slow;
+
+    impl Generator for Slow {
+        fn model_id(&self) -> String {
+            "slow".into()
+        }
+        fn generate(&mut self, jobs: &[Job], sink: &mut dyn Sink) -> std::result::Result<(), String> {
+            for i in 0..jobs.len() {
+                sink.accept(i, 3);
+            }
+            std::thread::sleep(Duration::from_millis(2000));
+            for i in 0..jobs.len() {
+                sink.text(i, "hi");
+                sink.done(i, Finish::Stop, 1);
+            }
+            Ok(())
+        }
+    }
+
+    #[test]
+    fn a_full_queue_is_a_503_and_the_server_goes_on() {
+        let (tx, rx) = std::sync::mpsc::channel();
+        let opts = Options { addr: "127.0.0.1:0".into(), max_queue: 1, max_batch: 1, ..Options::default() };
+        std::thread::spawn(move || serve(Slow, opts, move |a| tx.send(a).unwrap()));
+        let url = format!("http://{}/v1/chat/completions", rx.recv().unwrap());
+        let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+        rt.block_on(async {
+            let client = reqwest::Client::new();
+            let send = || client.post(&url).json(&serde_json::json!({"messages": [{"role": "user", "content": "x"}]})).send();
+            let answer = |r: reqwest::Response| async move { (r.status().as_u16(), r.json::<serde_json::Value>().await.unwrap()) };
+            // The first runs, the second waits in the queue (one place), the third finds it full.
+            let (first, second, third) = tokio::join!(send(), async {
+                tokio::time::sleep(Duration::from_millis(500)).await;
+                send().await
+            }, async {
+                tokio::time::sleep(Duration::from_millis(1000)).await;
+                send().await
+            });
+            let (s, body) = answer(third.unwrap()).await;
+            assert_eq!(s, 503, "{body}");
+            assert_eq!(body["error"]["code"], "queue_full");
+            for r in [first, second] {
+                let (s, body) = answer(r.unwrap()).await;
+                assert_eq!((s, body["choices"][0]["message"]["content"].as_str()), (200, Some("hi")), "{body}");
+                assert_eq!(body["usage"]["total_tokens"], 4);
+            }
+            let (s, _) = answer(send().await.unwrap()).await;
+            assert_eq!(s, 200, "served again once the queue drained");
+        });
+    }
+}
