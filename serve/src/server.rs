@@ -219,7 +219,10 @@ fn work<G: Generator>(mut generator: G, mut rx: mpsc::Receiver<Queued>, max_batc
             let jobs: Vec<Job> = group.iter().map(|q| q.job.clone()).collect();
             let mut sink = ChannelSink { txs: group.iter().map(|q| q.tx.clone()).collect(), open: vec![true; group.len()] };
             let _span = tracing::info_span!("batch", size = jobs.len()).entered();
-            if let Err(e) = generator.generate(&jobs, &mut sink) {
+            // A panic in the model must not end the worker (every later request would get a 503).
+            let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| generator.generate(&jobs, &mut sink)))
+                .unwrap_or_else(|p| Err(format!("generation panicked: {}", p.downcast_ref::<String>().map(String::as_str).or_else(|| p.downcast_ref::<&str>().copied()).unwrap_or("(no message)"))));
+            if let Err(e) = result {
                 tracing::error!("generation failed: {e}");
                 for (i, tx) in sink.txs.iter().enumerate() {
                     if sink.open[i] {
@@ -449,6 +452,48 @@ mod tests {
             }
             Ok(())
         }
+    }
+
+    /// Panics on its first batch, answers "ok" after.
+    struct Flaky(bool);
+
+    impl Generator for Flaky {
+        fn model_id(&self) -> String {
+            "flaky".into()
+        }
+        fn generate(&mut self, jobs: &[Job], sink: &mut dyn Sink) -> std::result::Result<(), String> {
+            let first = !std::mem::replace(&mut self.0, true);
+            for i in 0..jobs.len() {
+                sink.accept(i, 1);
+                if first {
+                    panic!("injected");
+                }
+                sink.text(i, "ok");
+                sink.done(i, Finish::Stop, 1);
+            }
+            Ok(())
+        }
+    }
+
+    #[test]
+    fn a_panic_in_the_generator_is_a_500_and_the_server_goes_on() {
+        let (tx, rx) = std::sync::mpsc::channel();
+        let opts = Options { addr: "127.0.0.1:0".into(), ..Options::default() };
+        std::thread::spawn(move || serve(Flaky(false), opts, move |a| tx.send(a).unwrap()));
+        let url = format!("http://{}/v1/chat/completions", rx.recv().unwrap());
+        let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+        rt.block_on(async {
+            let client = reqwest::Client::new();
+            let send = || client.post(&url).json(&serde_json::json!({"messages": [{"role": "user", "content": "x"}]})).send();
+            let r = send().await.unwrap();
+            assert_eq!(r.status().as_u16(), 500);
+            let body: serde_json::Value = r.json().await.unwrap();
+            assert!(body["error"]["message"].as_str().unwrap().contains("panicked: injected"), "{body}");
+            let r = send().await.unwrap();
+            assert_eq!(r.status().as_u16(), 200);
+            let body: serde_json::Value = r.json().await.unwrap();
+            assert_eq!(body["choices"][0]["message"]["content"], "ok");
+        });
     }
 
     #[test]
