@@ -190,6 +190,26 @@ fn reflect_asks_three_rounds_per_frame_and_resumes() {
     assert_eq!(reqs.len(), n + 2);
     assert!(reqs[n..].iter().all(|r| !text_of(r).contains("expert") && text_of(r).contains("From the camera images")));
     assert!(lines(&dir.join("single.jsonl")).iter().all(|r| r["prompt_version"] == "reflect-v1/rounds-1"));
+    // A test split (frames without a future): one round needs no expert and covers them, with an
+    // empty waypoints_text; three rounds have nothing to reflect on and say so.
+    let test_shard = dir.join("test_00000.tfrecord");
+    let first = std::fs::read_dir(dir.join("frames")).unwrap().map(|e| e.unwrap().path()).find(|p| p.to_string_lossy().contains("training_")).unwrap();
+    let mut reader = ogd_data::tfrecord::TfRecordReader::open(&first).unwrap();
+    let mut writer = ogd_data::tfrecord::TfRecordWriter::create(&test_shard).unwrap();
+    for _ in 0..2 {
+        let mut frame = ogd_data::frame::E2eFrame::decode(&reader.next_record().unwrap().unwrap().data).unwrap();
+        frame.future = Default::default();
+        writer.write(&frame.encode()).unwrap();
+    }
+    writer.finish().unwrap();
+    let shard = test_shard.display().to_string();
+    ok(&["-q", "reflect", "--input", &shard, "--out", &d("test-single.jsonl"), "--endpoint", &server.base, "--max-tokens", "4", "--rounds", "1"]);
+    let recs = lines(&dir.join("test-single.jsonl"));
+    assert_eq!(recs.len(), 2, "both test frames: {recs:?}");
+    assert!(recs.iter().all(|r| r["waypoints_text"] == "" && !r["reasoning"].as_str().unwrap().is_empty()), "{recs:?}");
+    let o = ok(&["reflect", "--input", &shard, "--out", &d("test-three.jsonl"), "--endpoint", &server.base, "--max-tokens", "4"]);
+    let summary = String::from_utf8_lossy(&o.stderr);
+    assert!(summary.contains("0 frames written, 0 failed, 2 without an expert trajectory"), "{summary}");
     drop(server);
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -214,11 +214,16 @@ impl Teacher {
         Ok(a.text.trim().to_string())
     }
 
-    /// The record of one frame (None: it has no expert trajectory to reflect on).
+    /// The record of one frame (None: three rounds and no expert trajectory to reflect on). One
+    /// round needs no expert: a frame without a future (a test split) gets its reasoning and an
+    /// empty `waypoints_text`.
     async fn reflect(&self, f: &FrameRef, frame: &E2eFrame, tokens: &mut Tokens) -> anyhow::Result<Option<ReasoningRecord>> {
-        let Some(wp) = expert_waypoints(frame) else { return Ok(None) };
+        let expert = match expert_waypoints(frame) {
+            Some(wp) => ogd_data::verbalize::verbalize(&wp, speed_of(frame)),
+            None if self.rounds == 1 => String::new(),
+            None => return Ok(None),
+        };
         let speed = format!("{:.1}", speed_of(frame));
-        let expert = ogd_data::verbalize::verbalize(&wp, speed_of(frame));
         let (intent, history) = (frame.intent().name().to_string(), history(frame));
         let vars = [("intent", intent.as_str()), ("speed", speed.as_str()), ("history", history.as_str()), ("expert", expert.as_str())];
         let system = Message::text("system", self.prompts.system.clone());

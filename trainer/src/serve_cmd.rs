@@ -180,12 +180,44 @@ impl Loaded {
 /// The text of a sample's tokens so far, and what of it has been handed out.
 struct Decoding {
     ids: Vec<u32>,
+    /// The answer decoded so far, grown incrementally ([`Decoding::push`]).
+    text: String,
+    /// `ids[prefix..read]` were decoded into the end of `text` last; decoding from `prefix` keeps the
+    /// byte-level BPE context that joins a token to the one before.
+    prefix: usize,
+    read: usize,
     sent: usize,
     finish: Option<Finish>,
     /// Ended by a stop string or a client gone: nothing more to hand out.
     cut: bool,
     max_tokens: u32,
     generated: u64,
+}
+
+impl Decoding {
+    fn new(max_tokens: u32) -> Decoding {
+        Decoding { ids: Vec::new(), text: String::new(), prefix: 0, read: 0, sent: 0, finish: None, cut: false, max_tokens, generated: 0 }
+    }
+
+    /// Append token `t` and the text it completes. Only the last few tokens are decoded per token
+    /// (a whole-answer decode per token made streaming quadratic in the answer's length); an
+    /// unfinished UTF-8 sequence waits for the tokens that finish it unless `last`.
+    fn push(&mut self, tok: &ChatTokenizer, t: Option<u32>, last: bool) -> Result<(), String> {
+        self.ids.extend(t);
+        let before = tok.decode(&self.ids[self.prefix..self.read], true).map_err(|e| e.to_string())?;
+        let now = tok.decode(&self.ids[self.prefix..], true).map_err(|e| e.to_string())?;
+        if now.len() <= before.len() || (now.ends_with('\u{FFFD}') && !last) {
+            return Ok(());
+        }
+        match now.strip_prefix(before.as_str()) {
+            Some(new) => self.text.push_str(new),
+            // The window decoded differently with the new token: take the whole answer again (rare).
+            None => self.text = tok.decode(&self.ids, true).map_err(|e| e.to_string())?,
+        }
+        self.prefix = self.read;
+        self.read = self.ids.len();
+        Ok(())
+    }
 }
 
 impl Generator for Loaded {
@@ -219,7 +251,7 @@ impl Generator for Loaded {
         let refs: Vec<&Prompt> = prompts.iter().collect();
         let pixels = self.pixel_values(&refs).map_err(|e| e.to_string())?;
         let ids: Vec<Vec<i64>> = prompts.iter().map(|p| p.ids.clone()).collect();
-        let mut dec: Vec<Decoding> = live.iter().map(|&i| Decoding { ids: Vec::new(), sent: 0, finish: None, cut: false, max_tokens: jobs[i].max_tokens, generated: 0 }).collect();
+        let mut dec: Vec<Decoding> = live.iter().map(|&i| Decoding::new(jobs[i].max_tokens)).collect();
         let im_end = self.tok.im_end as i64;
         let tok = &self.tok;
         let mut on_token = |k: usize, t: i64| -> bool {
@@ -229,8 +261,10 @@ impl Generator for Loaded {
                 d.finish = Some(Finish::Stop);
                 return false;
             }
-            d.ids.push(t as u32);
-            let Ok(text) = tok.decode(&d.ids, true) else { return true };
+            if d.push(tok, Some(t as u32), false).is_err() {
+                return true;
+            }
+            let text = &d.text;
             let job = &jobs[live[k]];
             let mut from = d.sent.min(text.len());
             while !text.is_char_boundary(from) {
@@ -271,10 +305,10 @@ impl Generator for Loaded {
             true
         };
         tch::no_grad(|| self.model.generate_streaming(&ids, pixels.as_ref(), max_new, im_end, sampling, &mut on_token)).map_err(|e| e.to_string())?;
-        for (k, d) in dec.iter().enumerate() {
-            let text = self.tok.decode(&d.ids, true).map_err(|e| e.to_string())?;
+        for (k, d) in dec.iter_mut().enumerate() {
+            d.push(&self.tok, None, true)?;
             let finish = d.finish.unwrap_or(Finish::Length);
-            if let Some(rest) = text.get(d.sent..).filter(|r| !d.cut && !r.is_empty()) {
+            if let Some(rest) = d.text.get(d.sent..).filter(|r| !d.cut && !r.is_empty()) {
                 sink.text(live[k], rest);
             }
             sink.done(live[k], finish, d.generated);
@@ -340,4 +374,35 @@ pub fn generate(a: &GenerateArgs) -> anyhow::Result<()> {
         println!("{text}");
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The answer decoded token by token equals the whole answer decoded at once, on random ids
+    /// (split UTF-8 sequences, invalid bytes, special tokens among them) and on real text.
+    #[test]
+    fn incremental_decoding_equals_the_whole_decode() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures/tokenizer/tokenizer.json");
+        let tok = ChatTokenizer::from_file(&path).unwrap();
+        let vocab = tok.vocab_size() as u64;
+        let mut seqs: Vec<Vec<u32>> = vec![tok.encode("The ego vehicle slows: 行人正在过马路 🚸, then turns left.").unwrap()];
+        let mut x = 0x9e37_79b9_7f4a_7c15u64;
+        for len in [1, 7, 64, 300] {
+            seqs.push((0..len).map(|_| { x ^= x << 13; x ^= x >> 7; x ^= x << 17; (x % vocab) as u32 }).collect());
+        }
+        for ids in seqs {
+            let mut d = Decoding::new(u32::MAX);
+            let mut grown = Vec::new();
+            for &t in &ids {
+                d.push(&tok, Some(t), false).unwrap();
+                // Text handed out is never taken back.
+                assert!(d.text.starts_with(grown.as_slice().iter().collect::<String>().as_str()));
+                grown = d.text.chars().collect();
+            }
+            d.push(&tok, None, true).unwrap();
+            assert_eq!(d.text, tok.decode(&ids, true).unwrap(), "ids {ids:?}");
+        }
+    }
 }
