@@ -140,7 +140,7 @@ pub fn run(a: &DecoderBenchArgs) -> anyhow::Result<()> {
     let trainable = opt.numel();
     let step = || -> anyhow::Result<f64> {
         let l = stage.loss(&sample, 1.0, true)?[0];
-        opt.accumulate();
+        opt.accumulate()?;
         opt.clip()?;
         opt.step(1e-5)?;
         Ok(l)

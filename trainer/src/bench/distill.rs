@@ -8,6 +8,7 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{ensure, Context};
+use ogd_models::layer_loop::LayerStore;
 use ogd_checkpoints::weights::{Source, Weights};
 use ogd_data::inputs::ModelInputs;
 use ogd_data::sample::StudentSample;
@@ -66,6 +67,10 @@ pub struct DistillBenchArgs {
     /// tokens/s bound they set. The model's shape stays the bench's.
     #[arg(long)]
     pub config: Option<PathBuf>,
+    /// Step AdamW on the host before the next step (not behind its forward): to measure what the
+    /// overlap saves.
+    #[arg(long)]
+    pub sync_adamw: bool,
     /// cuda measures; cpu only smoke-tests the code path and the report (use a tiny --config).
     #[arg(long, value_enum, default_value = "cuda")]
     pub device: crate::forward::DeviceArg,
@@ -119,6 +124,8 @@ pub fn run(a: &DistillBenchArgs) -> anyhow::Result<()> {
     let mut student = Student::new(&job, model, Some(a.teacher_hidden), kind, dev, None, None)?;
     let offload_opt = job.parallel.zero_optimization.offload_optimizer.device == OffloadDevice::Cpu;
     let mut opt = FlatAdamW::new(student.parameters(), &job.optimizer, if offload_opt { Device::Cpu } else { dev })?;
+    // On the host, AdamW runs behind the next step's forward, as in `ogd distill`.
+    let overlapped = offload_opt && !a.sync_adamw && student.overlap_updates(&mut opt);
     if dev.is_cuda() {
         tch::Cuda::synchronize(0);
     }
@@ -126,7 +133,7 @@ pub fn run(a: &DistillBenchArgs) -> anyhow::Result<()> {
         "built the student ({} LLM layers{}{}), {:.1} M trainable, in {:.1} s",
         cfg.llm.num_hidden_layers,
         if offload_param { ", layer weights in pinned host memory" } else { "" },
-        if offload_opt { ", AdamW on the host" } else { "" },
+        if overlapped { ", AdamW on the host behind the next forward" } else if offload_opt { ", AdamW on the host" } else { "" },
         opt.numel() as f64 / 1e6,
         t0.elapsed().as_secs_f64()
     );
@@ -179,7 +186,7 @@ pub fn run(a: &DistillBenchArgs) -> anyhow::Result<()> {
             // LoRA dropout (a job's lora.dropout) keyed by step and sample, as `ogd distill` keys it.
             let key = ogd_ops::rng::Key::new(job.run.seed).fold(iteration).fold(k as u64);
             loss += ogd_models::lora::dropout_scope(key, || student.loss(it, n as f64, true))?.total;
-            opt.accumulate();
+            opt.accumulate()?;
         }
         opt.clip()?;
         opt.step(5e-5)?;
@@ -210,7 +217,7 @@ pub fn run(a: &DistillBenchArgs) -> anyhow::Result<()> {
     // Streamed layers cross to the card twice per micro-batch (forward, and the backward's recompute),
     // which bounds the step at bytes / bandwidth.
     let streamed = 2 * a.batch as u64 * student.store.borrow().streamed_bytes_per_pass();
-    let extra = serde_json::json!({"chunked_vs_naive_rel_err": worst, "offload_param": offload_param, "offload_optimizer": offload_opt, "kept_layers": kept});
+    let extra = serde_json::json!({"chunked_vs_naive_rel_err": worst, "offload_param": offload_param, "offload_optimizer": offload_opt, "adamw_overlapped": overlapped, "kept_layers": kept});
     let h2d = if offload_param { Some(pinned_h2d_gbps(dev)?) } else { None };
     let mut result = super::measure_steps(&report, dev, a.iters, extra, step)?;
     if let (Some(gbps), true) = (h2d, streamed > 0) {

@@ -456,7 +456,12 @@ pub fn train(job: &DistillJob, log: &RunLog, restart: bool) -> anyhow::Result<Pa
     student.greedy = (job.distill.generate_eval > 0).then(|| student::GreedyReport { tok: tok.clone(), frames: job.distill.generate_eval, max_new: job.distill.max_new_tokens });
     // `offload_optimizer`: master weights, moments and the gradient accumulator in host memory.
     let opt_device = if job.parallel.zero_optimization.offload_optimizer.device == crate::config::OffloadDevice::Cpu { tch::Device::Cpu } else { device };
-    let opt = FlatAdamW::new(student.parameters(), &job.optimizer, opt_device)?;
+    let mut opt = FlatAdamW::new(student.parameters(), &job.optimizer, opt_device)?;
+    // Host buffers, unpartitioned: AdamW steps behind the next step's forward (optim module docs).
+    let z = &job.parallel.zero_optimization;
+    if z.stage.0 == 0 || dp.world_size == 1 {
+        student.overlap_updates(&mut opt);
+    }
     tracing::info!(trainable = opt.numel(), train = train_set.len(), held_out = eval_set.len(), ranks = dp.world_size, device = ?device, dtype = ?kind, "student ready");
 
     let held_out: Vec<Item> = {
@@ -588,7 +593,7 @@ pub fn run_stage<S: Stage>(mut stage: S, plan: RunPlan<S>, run_dir: &Path, resta
                 // by the layer loop's recompute and after a resume.
                 let key = ogd_ops::rng::Key::new(job.run.seed).fold(state.step).fold(i);
                 add(&mut parts, &ogd_models::lora::dropout_scope(key, || stage.loss(it, weight, true))?);
-                opt.accumulate();
+                opt.accumulate()?;
             }
             // ZeRO-3: a rank with fewer samples in this batch (the last of an epoch) joins the others'
             // layer gathers with weightless passes over the batch's first sample.
@@ -598,7 +603,7 @@ pub fn run_stage<S: Stage>(mut stage: S, plan: RunPlan<S>, run_dir: &Path, resta
                 for _ in 0..pad {
                     ogd_models::lora::dropout_scope(ogd_ops::rng::Key::new(job.run.seed).fold(state.step).fold(u64::MAX), || stage.weightless_pass(&ghost, true))?;
                 }
-                opt.accumulate();
+                opt.accumulate()?;
             }
             opt.reduce_gradients(&dp)?;
             // The loss parts, and two flags every rank must agree on: a stop signal on any rank, and
@@ -635,6 +640,7 @@ pub fn run_stage<S: Stage>(mut stage: S, plan: RunPlan<S>, run_dir: &Path, resta
             bar.inc(1);
             let every = |n: u64| n > 0 && state.step % n == 0;
             if every(eval_every) && !held_out.is_empty() {
+                opt.finish()?;
                 let e = eval_all(&stage, &held_out, &dp)?;
                 log_line(eval_line(&stage, state.step, &e))?;
                 tracing::info!(step = state.step, eval_loss = e[0], "held-out loss");
@@ -660,6 +666,7 @@ pub fn run_stage<S: Stage>(mut stage: S, plan: RunPlan<S>, run_dir: &Path, resta
         state.cursor = 0;
     }
     bar.finish_and_clear();
+    opt.finish()?;
     let eval = if held_out.is_empty() { None } else { Some(eval_all(&stage, &held_out, &dp)?) };
     let Some(snapshot) = opt.snapshot(main)? else {
         return Ok(run_dir.to_path_buf());

@@ -8,12 +8,20 @@
 //! the model's parameters. Stage 2 and up reduce-scatter the gradients (each rank receives the sum of
 //! its slice) instead of all-reducing them. Checkpoints hold the whole state (gathered), so a run
 //! resumes on any number of ranks at any stage.
+//!
+//! Overlapped step ([`FlatAdamW::pipeline`]): with the buffers on the host and unpartitioned, `step`
+//! hands the update to a thread that steps layer by layer in the order the next forward uses the
+//! parameters, writing each layer's back and then opening its [`UpdateGate`]; the layer loop's
+//! fetch of layer i waits on the gate, so the next forward starts while later layers update. The
+//! math is the synchronous step's (every parameter is updated before its first use), bit for bit.
 
 use std::path::Path;
 use std::rc::Rc;
+use std::sync::{Arc, Condvar, Mutex};
 
 use anyhow::{ensure, Context};
 use ogd_checkpoints::safetensors::{save, Checkpoint};
+use ogd_models::layer_loop::LayerStore;
 use ogd_parallel::data_parallel::DataParallel;
 use tch::{Device, Kind, Tensor};
 
@@ -29,9 +37,82 @@ struct Partition {
     reduce_scatter: bool,
 }
 
+/// How far an overlapped optimizer step has written the parameters back; a layer's fetch waits on it.
+#[derive(Default)]
+pub struct UpdateGate {
+    state: Mutex<GateState>,
+    moved: Condvar,
+}
+
+#[derive(Default)]
+struct GateState {
+    pending: bool,
+    /// Layers below this one hold the update.
+    ready: usize,
+}
+
+impl UpdateGate {
+    /// Block until layer `i`'s trainable parameters hold the last step's update (at once when no
+    /// update is in flight).
+    pub fn wait(&self, i: usize) {
+        let mut s = self.state.lock().unwrap_or_else(|e| e.into_inner());
+        while s.pending && s.ready <= i {
+            s = self.moved.wait(s).unwrap_or_else(|e| e.into_inner());
+        }
+    }
+
+    fn set(&self, pending: bool, ready: usize) {
+        let mut s = self.state.lock().unwrap_or_else(|e| e.into_inner());
+        *s = GateState { pending, ready };
+        self.moved.notify_all();
+    }
+}
+
+/// A layer store whose fetch of layer i first waits for layer i's update ([`UpdateGate::wait`]).
+pub struct Gated<S: ?Sized> {
+    pub gate: Arc<UpdateGate>,
+    pub inner: Box<S>,
+}
+
+impl<S: LayerStore + ?Sized> LayerStore for Gated<S> {
+    fn fetch(&mut self, i: usize) -> ogd_models::Result<()> {
+        self.gate.wait(i);
+        self.inner.fetch(i)
+    }
+    fn release(&mut self, i: usize) -> ogd_models::Result<()> {
+        self.inner.release(i)
+    }
+    fn collective(&self) -> bool {
+        self.inner.collective()
+    }
+    fn keep_resident(&mut self, bytes: u64) -> ogd_models::Result<usize> {
+        self.inner.keep_resident(bytes)
+    }
+    fn streamed_bytes_per_pass(&self) -> u64 {
+        self.inner.streamed_bytes_per_pass()
+    }
+}
+
+/// Opens the gate when the update thread ends, however it ends (an error or a panic included), so a
+/// waiting forward never hangs; the error comes out of [`FlatAdamW::finish`].
+struct OpenOnDrop(Arc<UpdateGate>);
+
+impl Drop for OpenOnDrop {
+    fn drop(&mut self) {
+        self.0.set(false, usize::MAX);
+    }
+}
+
+/// [`FlatAdamW::pipeline`]'s plan: the gate, and where each layer's parameters end in the flat buffer.
+struct Pipeline {
+    gate: Arc<UpdateGate>,
+    ends: Vec<i64>,
+}
+
 pub struct FlatAdamW {
     /// The model's trainable tensors (handles), with their offsets in the flat buffers.
     params: Vec<(Tensor, i64)>,
+    names: Vec<String>,
     /// Trainable values in all.
     numel: i64,
     /// Master weights and moments: all `numel` of them, or this rank's slice when partitioned.
@@ -47,6 +128,9 @@ pub struct FlatAdamW {
     bucket: i64,
     pub steps: i64,
     cfg: OptimizerConfig,
+    pipeline: Option<Pipeline>,
+    /// The overlapped update in flight.
+    pending: Option<std::thread::JoinHandle<anyhow::Result<()>>>,
 }
 
 impl FlatAdamW {
@@ -55,15 +139,68 @@ impl FlatAdamW {
         let mut offset = 0;
         let mut with_offsets = Vec::with_capacity(params.len());
         let mut pieces = Vec::with_capacity(params.len());
-        for (_, t) in params {
+        let mut names = Vec::with_capacity(params.len());
+        for (name, t) in params {
             pieces.push(t.detach().to_kind(Kind::Float).to_device(device).reshape([-1]));
             let n = t.numel() as i64;
             with_offsets.push((t, offset));
+            names.push(name);
             offset += n;
         }
         let master = Tensor::cat(&pieces, 0);
         let zeros = || Tensor::zeros([offset], (Kind::Float, device));
-        Ok(FlatAdamW { params: with_offsets, numel: offset, m: zeros(), v: zeros(), grad: zeros(), grad_part: None, master, partition: None, bucket: i64::MAX, steps: 0, cfg: cfg.clone() })
+        Ok(FlatAdamW {
+            params: with_offsets,
+            names,
+            numel: offset,
+            m: zeros(),
+            v: zeros(),
+            grad: zeros(),
+            grad_part: None,
+            master,
+            partition: None,
+            bucket: i64::MAX,
+            steps: 0,
+            cfg: cfg.clone(),
+            pipeline: None,
+            pending: None,
+        })
+    }
+
+    /// Overlap each host step with the next forward: `first_use(name)` is the layer (of `layers`)
+    /// whose fetch first needs the parameter (`layers` or more: after the last layer; the rest
+    /// belongs to the last layer's group). Returns false, and steps synchronously, when the flat
+    /// order is not the order of use. It takes effect while the buffers are on the host and not
+    /// partitioned (ZeRO stage 0; optimizer offload or a CPU run).
+    pub fn pipeline(&mut self, gate: Arc<UpdateGate>, layers: usize, first_use: impl Fn(&str) -> usize) -> bool {
+        if layers == 0 {
+            return false;
+        }
+        let groups: Vec<usize> = self.names.iter().map(|n| first_use(n).min(layers - 1)).collect();
+        if groups.windows(2).any(|w| w[1] < w[0]) {
+            tracing::info!("the trainable tensors are not in layer order: AdamW steps before the next forward");
+            return false;
+        }
+        let mut ends = vec![self.numel; layers];
+        let mut k = 0;
+        let mut end = 0;
+        for (g, e) in ends.iter_mut().enumerate().take(layers - 1) {
+            while k < groups.len() && groups[k] <= g {
+                end = self.params[k].1 + self.params[k].0.numel() as i64;
+                k += 1;
+            }
+            *e = end;
+        }
+        self.pipeline = Some(Pipeline { gate, ends });
+        true
+    }
+
+    /// Wait for the overlapped update in flight, if any; its error, if it failed.
+    pub fn finish(&mut self) -> anyhow::Result<()> {
+        match self.pending.take() {
+            Some(h) => h.join().map_err(|_| anyhow::anyhow!("the overlapped AdamW step panicked"))?,
+            None => Ok(()),
+        }
     }
 
     pub fn numel(&self) -> i64 {
@@ -80,6 +217,7 @@ impl FlatAdamW {
     /// of the master weights and moments; from stage 2 the gradients are reduce-scattered. Nothing
     /// changes on one rank or at stage 0. Call before loading a checkpoint.
     pub fn partition(&mut self, dp: &Rc<DataParallel>, stage: u8) -> anyhow::Result<()> {
+        self.finish()?;
         let ranks = dp.world_size as i64;
         if stage == 0 || ranks == 1 {
             return Ok(());
@@ -99,7 +237,8 @@ impl FlatAdamW {
 
     /// Add the parameters' gradients (from one micro-batch) into the flat f32 accumulator and clear
     /// them, so bf16 gradients never accumulate in bf16.
-    pub fn accumulate(&mut self) {
+    pub fn accumulate(&mut self) -> anyhow::Result<()> {
+        self.finish()?;
         for (t, off) in &mut self.params {
             let g = t.grad();
             if g.defined() {
@@ -110,11 +249,13 @@ impl FlatAdamW {
                 t.zero_grad();
             }
         }
+        Ok(())
     }
 
     /// Sum the accumulated gradients over the ranks of `dp`: all-reduced, or (ZeRO-2 and up)
     /// reduce-scattered so each rank receives the sum of its slice.
     pub fn reduce_gradients(&mut self, dp: &DataParallel) -> anyhow::Result<()> {
+        self.finish()?;
         let all_reduce = |dp: &DataParallel, grad: &Tensor, bucket: i64| -> anyhow::Result<()> {
             for (s, n) in spans(grad.numel() as i64, bucket) {
                 dp.all_reduce_sum(&mut grad.narrow(0, s, n))?;
@@ -147,6 +288,7 @@ impl FlatAdamW {
     /// Global gradient norm before clipping (over every rank's slice when partitioned); clips the
     /// summed gradient to `grad_clip` when set.
     pub fn clip(&mut self) -> anyhow::Result<f64> {
+        self.finish()?;
         let norm = match (&self.partition, &self.grad_part) {
             (Some(p), Some(g)) => {
                 // Each slice's norm (no temporary the size of the slice), squared and summed over ranks.
@@ -167,8 +309,10 @@ impl FlatAdamW {
     /// One AdamW step at `lr` (decoupled weight decay) over this rank's master weights, then write
     /// the model's parameters (all-gathered when partitioned) and zero the accumulator. Buffers on
     /// the host (optimizer offload) take the one-pass threaded host kernel; on the GPU, the tch
-    /// composite (`ogd_ops::adamw`: the same formula).
+    /// composite (`ogd_ops::adamw`: the same formula). Pipelined (module docs), it returns once the
+    /// update has started.
     pub fn step(&mut self, lr: f64) -> anyhow::Result<()> {
+        self.finish()?;
         self.steps += 1;
         let [beta1, beta2] = self.cfg.betas;
         let h = ogd_ops::adamw::AdamW { lr, beta1, beta2, eps: self.cfg.eps, weight_decay: self.cfg.weight_decay, step: self.steps as i32 };
@@ -179,15 +323,48 @@ impl FlatAdamW {
                 self.grad.shallow_clone()
             }
         };
+        let threads = tch::get_num_threads().max(1) as usize;
+        if let (Some(p), Device::Cpu, None) = (&self.pipeline, self.master.device(), &self.partition) {
+            let (gate, ends) = (p.gate.clone(), p.ends.clone());
+            let [master, m, v] = [&self.master, &self.m, &self.v].map(|t| t.shallow_clone());
+            let params: Vec<(Tensor, i64)> = self.params.iter().map(|(t, o)| (t.shallow_clone(), *o)).collect();
+            gate.set(true, 0);
+            let open = OpenOnDrop(gate);
+            // The buffers and parameters are this thread's until `finish` joins it: every other use
+            // of them (accumulate, clip, step, snapshot, load) finishes first, and the model reads a
+            // layer's parameters only past its gate.
+            let mut grad = grad;
+            let run = move || -> anyhow::Result<()> {
+                let mut from = 0;
+                let mut k = 0;
+                for (layer, &to) in ends.iter().enumerate() {
+                    if to > from {
+                        let [mut p, mut mm, mut vv] = [&master, &m, &v].map(|t| t.narrow(0, from, to - from));
+                        ogd_ops::adamw::step_host_tensors(&mut p, &mut mm, &mut vv, &grad.narrow(0, from, to - from), &h, threads)?;
+                    }
+                    let first = k;
+                    while k < params.len() && params[k].1 < to {
+                        k += 1;
+                    }
+                    write_params(&params[first..k], &master);
+                    open.0.set(true, layer + 1);
+                    from = to;
+                }
+                let _ = grad.zero_();
+                Ok(())
+            };
+            self.pending = Some(std::thread::Builder::new().name("adamw".into()).spawn(run).context("starting the AdamW thread")?);
+            return Ok(());
+        }
         if self.master.device() == Device::Cpu {
-            ogd_ops::adamw::step_host_tensors(&mut self.master, &mut self.m, &mut self.v, &grad, &h, tch::get_num_threads().max(1) as usize)?;
+            ogd_ops::adamw::step_host_tensors(&mut self.master, &mut self.m, &mut self.v, &grad, &h, threads)?;
         } else {
             ogd_ops::adamw::step_composite(&mut self.master, &mut self.m, &mut self.v, &grad, &h)?;
         }
         drop(grad);
         let _ = self.grad.zero_();
         let full = self.whole(&self.master)?;
-        self.write_params(&full);
+        write_params(&self.params, &full);
         Ok(())
     }
 
@@ -199,19 +376,11 @@ impl FlatAdamW {
         })
     }
 
-    fn write_params(&mut self, full: &Tensor) {
-        tch::no_grad(|| {
-            for (p, off) in &mut self.params {
-                let n = p.numel() as i64;
-                p.copy_(&full.narrow(0, *off, n).view(p.size().as_slice()).to_kind(p.kind()).to_device(p.device()));
-            }
-        });
-    }
-
     /// Host copies of the master weights and moments, for a checkpoint written while training goes
     /// on. Partitioned, the slices are gathered: every rank must call it, and only `keep` ranks
     /// (rank 0) get it; unpartitioned, only those ranks copy anything.
-    pub fn snapshot(&self, keep: bool) -> anyhow::Result<Option<OptimizerSnapshot>> {
+    pub fn snapshot(&mut self, keep: bool) -> anyhow::Result<Option<OptimizerSnapshot>> {
+        self.finish()?;
         if self.partition.is_none() && !keep {
             return Ok(None);
         }
@@ -225,6 +394,7 @@ impl FlatAdamW {
 
     /// Load the whole state (of any rank count and stage) and keep this rank's slice of it.
     pub fn load(&mut self, path: &Path) -> anyhow::Result<()> {
+        self.finish()?;
         let c = Checkpoint::open(path).with_context(|| format!("opening the optimizer state {}", path.display()))?;
         let dev = self.master.device();
         let mut whole = Vec::with_capacity(3);
@@ -234,7 +404,7 @@ impl FlatAdamW {
             whole.push(t);
         }
         self.steps = i64::try_from(c.load("steps", Kind::Int64, Device::Cpu)?.get(0))?;
-        self.write_params(&whole[0]);
+        write_params(&self.params, &whole[0]);
         let part = self.partition.as_ref().map(|p| (p.start, p.len, p.dp.world_size as i64));
         let mut it = whole.into_iter().map(|t| -> anyhow::Result<Tensor> {
             Ok(match part {
@@ -245,6 +415,22 @@ impl FlatAdamW {
         (self.master, self.m, self.v) = (it.next().unwrap()?, it.next().unwrap()?, it.next().unwrap()?);
         Ok(())
     }
+}
+
+impl Drop for FlatAdamW {
+    fn drop(&mut self) {
+        let _ = self.finish();
+    }
+}
+
+/// Write the flat master values `full` into the model's parameters (in their kind and device).
+fn write_params(params: &[(Tensor, i64)], full: &Tensor) {
+    tch::no_grad(|| {
+        for (p, off) in params {
+            let n = p.numel() as i64;
+            let _ = p.shallow_clone().copy_(&full.narrow(0, *off, n).view(p.size().as_slice()).to_kind(p.kind()).to_device(p.device()));
+        }
+    });
 }
 
 /// `[start, start + len)` pieces of `n` values, `bucket` at a time.
@@ -305,7 +491,7 @@ mod tests {
         for t in 1..=3 {
             let loss = (&p * &p * Tensor::from_slice(&[1.0f32, 2.0, 3.0])).sum(Kind::Float);
             loss.backward();
-            opt.accumulate();
+            opt.accumulate().unwrap();
             opt.step(cfg.lr).unwrap();
             for i in 0..3 {
                 let g = 2.0 * x[i] * (i + 1) as f64;
@@ -349,7 +535,7 @@ mod tests {
                 (p * w).sum(Kind::Float).backward();
                 k += n;
             }
-            opt.accumulate();
+            opt.accumulate().unwrap();
         };
         let handles = |params: &[(String, Tensor)]| -> Vec<(String, Tensor)> { params.iter().map(|(n, t)| (n.clone(), t.shallow_clone())).collect() };
         let values = |params: &[(String, Tensor)]| -> Vec<f32> { params.iter().flat_map(|(_, p)| Vec::<f32>::try_from(p).unwrap()).collect() };
@@ -432,6 +618,63 @@ mod tests {
             assert!(if clip.is_none() { gap == 0.0 } else { gap < 1e-6 }, "ZeRO-{stage}: the resumed step is {gap:.2e} from the whole optimizer's");
             let _ = std::fs::remove_dir_all(&dir);
         }
+    }
+
+    /// The overlapped step (four layers of two tensors, and a tail used after them): a layer read
+    /// once its gate opens holds what the synchronous step gives, bit for bit, over steps with
+    /// clipping; the order check refuses a tensor used first but stored last.
+    #[test]
+    fn the_overlapped_step_equals_the_synchronous_one() {
+        let cfg = OptimizerConfig { lr: 0.05, betas: [0.9, 0.99], eps: 1e-8, weight_decay: 0.01, grad_clip: Some(1.0) };
+        let fresh = || -> Vec<(String, Tensor)> {
+            let mut v = Vec::new();
+            for l in 0..4u64 {
+                for (j, n) in [(0u64, 300_001i64), (1, 17)] {
+                    let t = ogd_ops::rng::normal(ogd_ops::rng::Key::new(l * 2 + j), &[n], Kind::Float, Device::Cpu).unwrap();
+                    v.push((format!("layers.{l}.w{j}"), t.set_requires_grad(true)));
+                }
+            }
+            v.push(("projection.weight".into(), Tensor::from_slice(&[0.5f32, -0.25, 2.0]).set_requires_grad(true)));
+            v
+        };
+        let handles = |params: &[(String, Tensor)]| -> Vec<(String, Tensor)> { params.iter().map(|(n, t)| (n.clone(), t.shallow_clone())).collect() };
+        let first_use = |name: &str| name.strip_prefix("layers.").and_then(|r| r.split('.').next()).and_then(|i| i.parse().ok()).unwrap_or(usize::MAX);
+        let feed = |opt: &mut FlatAdamW, params: &[(String, Tensor)], t: u64| {
+            for (k, (_, p)) in params.iter().enumerate() {
+                let w = ogd_ops::rng::normal(ogd_ops::rng::Key::new(100 + t).fold(k as u64), &[p.numel() as i64], Kind::Float, Device::Cpu).unwrap();
+                (p * w).sum(Kind::Float).backward();
+            }
+            opt.accumulate().unwrap();
+            opt.clip().unwrap();
+        };
+        let (sync, piped) = (fresh(), fresh());
+        let mut reference = FlatAdamW::new(handles(&sync), &cfg, Device::Cpu).unwrap();
+        let mut opt = FlatAdamW::new(handles(&piped), &cfg, Device::Cpu).unwrap();
+        let gate = Arc::new(UpdateGate::default());
+        assert!(opt.pipeline(gate.clone(), 4, first_use));
+        assert_eq!(opt.pipeline.as_ref().unwrap().ends, vec![300_018, 600_036, 900_054, 1_200_075], "the tail joins the last layer");
+        for t in 0..3 {
+            feed(&mut reference, &sync, t);
+            reference.step(0.05).unwrap();
+            feed(&mut opt, &piped, t);
+            opt.step(0.05).unwrap();
+            // The next forward: each layer's tensors read as soon as its gate lets it.
+            for l in 0..4 {
+                gate.wait(l);
+                for k in [2 * l, 2 * l + 1] {
+                    assert!(piped[k].1.equal(&sync[k].1), "step {t}: {} read at its gate", piped[k].0);
+                }
+            }
+            assert!(piped[8].1.equal(&sync[8].1), "step {t}: the tail after the last layer's gate");
+        }
+        opt.finish().unwrap();
+        assert!(opt.master.equal(&reference.master) && opt.m.equal(&reference.m) && opt.v.equal(&reference.v));
+        assert_eq!(f64::try_from(opt.grad.abs().sum(Kind::Float)).unwrap(), 0.0, "the accumulator is cleared by the update");
+        // A tensor needed before layer 0 (first_use 0) stored after layer 3's: refused, synchronous.
+        let mut odd = fresh();
+        odd.push(("vision.w".into(), Tensor::zeros([2], (Kind::Float, Device::Cpu)).set_requires_grad(true)));
+        let mut o = FlatAdamW::new(handles(&odd), &cfg, Device::Cpu).unwrap();
+        assert!(!o.pipeline(gate, 4, |n| if n.starts_with("vision") { 0 } else { first_use(n) }));
     }
 
     #[test]

@@ -18,6 +18,7 @@ use ogd_models::lora::{self, LoraConfig};
 use ogd_ops::distill::{distill_loss, DistillWeights, TeacherTargets};
 use tch::{Device, Kind, Tensor};
 
+use crate::train::optim::{FlatAdamW, Gated};
 use crate::config::{DataSection, DeviceChoice, DistillJob, LoraSection, OffloadDevice, TrainMode};
 
 pub fn device_of(c: DeviceChoice) -> anyhow::Result<Device> {
@@ -163,7 +164,8 @@ pub struct Student {
     pub checkpoint_activations: bool,
     /// Where the LLM layers' frozen weights live (`parallel.zero_optimization.offload_param`): on the
     /// device, or in host memory, fetched per layer by the layer loop.
-    pub store: std::cell::RefCell<Box<dyn LayerStore>>,
+    /// Fetches wait on `gate` (the optimizer's overlapped step, [`Student::overlap_updates`]).
+    pub store: std::cell::RefCell<Gated<dyn LayerStore>>,
     /// Bytes of LLM layer weights this rank keeps on its device between uses.
     pub layer_bytes: u64,
     /// The zero-redundancy stage, for the summary.
@@ -235,12 +237,27 @@ impl Student {
             weights: job.distill.weights,
             chunk: job.distill.chunk_tokens,
             checkpoint_activations: job.distill.checkpoint_activations,
-            store: std::cell::RefCell::new(store),
+            store: std::cell::RefCell::new(Gated { gate: Arc::default(), inner: store }),
             layer_bytes,
             zero_stage: job.parallel.zero_optimization.stage.0,
             base: job.model.student.display().to_string(),
             greedy: None,
         })
+    }
+
+    /// Let `opt` step overlapped with the next forward: LoRA tensors of LLM layer i wait at layer i's
+    /// fetch, the projection (used after the layers) at the last one's. Anything else trainable
+    /// (LoRA on the vision tower, which runs first) counts as layer 0, which `pipeline` refuses
+    /// after later layers: then the step stays synchronous.
+    pub fn overlap_updates(&self, opt: &mut FlatAdamW) -> bool {
+        let prefix = if self.model.layout == ogd_models::internvl::Layout::Original { "language_model.model.layers." } else { "model.language_model.layers." };
+        let first_use = |name: &str| -> usize {
+            if name.starts_with("projection.") {
+                return usize::MAX;
+            }
+            name.strip_prefix(prefix).and_then(|r| r.split('.').next()).and_then(|i| i.parse().ok()).unwrap_or(0)
+        };
+        opt.pipeline(self.store.borrow().gate.clone(), self.model.language_model.layers.len(), first_use)
     }
 
     /// The trainable tensors (LoRA A/B, projection), by name.
@@ -269,11 +286,11 @@ impl Student {
             // false` (when memory allows; not with offload): one graph through all layers.
             let mut store = self.store.borrow_mut();
             let (out, saved) = if train && self.checkpoint_activations {
-                let (o, s) = layer_loop::forward(lm, &mut **store, &embeds)?;
+                let (o, s) = layer_loop::forward(lm, &mut *store, &embeds)?;
                 (o, Some(s))
             } else if !train {
                 // Evaluation goes through the store too (offloaded weights), without a graph.
-                (layer_loop::forward(lm, &mut **store, &embeds)?.0.detach(), None)
+                (layer_loop::forward(lm, &mut *store, &embeds)?.0.detach(), None)
             } else {
                 (lm.body(&embeds)?, None)
             };
@@ -305,7 +322,7 @@ impl Student {
         };
         let (values, back) = if train { run()? } else { tch::no_grad(run)? };
         if let Some((g, saved)) = back {
-            let _ = layer_loop::backward(lm, &mut **self.store.borrow_mut(), &saved, &g)?;
+            let _ = layer_loop::backward(lm, &mut *self.store.borrow_mut(), &saved, &g)?;
         }
         // Read last: a read waits for the device, so the whole backward is queued first.
         let [total, logit, kl, embed] = values.each_ref().map(|t| f64::try_from(t).unwrap_or(f64::NAN));
