@@ -125,7 +125,7 @@ pub fn run(a: &DistillBenchArgs) -> anyhow::Result<()> {
     let offload_opt = job.parallel.zero_optimization.offload_optimizer.device == OffloadDevice::Cpu;
     let mut opt = FlatAdamW::new(student.parameters(), &job.optimizer, if offload_opt { Device::Cpu } else { dev })?;
     // On the host, AdamW runs behind the next step's forward, as in `ogd distill`.
-    let overlapped = offload_opt && !a.sync_adamw && student.overlap_updates(&mut opt);
+    let overlapped = (offload_opt || dev == Device::Cpu) && !a.sync_adamw && student.overlap_updates(&mut opt);
     if dev.is_cuda() {
         tch::Cuda::synchronize(0);
     }
