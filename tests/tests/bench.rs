@@ -131,3 +131,39 @@ fn distill_bench_takes_a_job_file() {
     assert!(!o.status.success() && err.contains("offload_param") && err.contains("--device cuda"), "{err}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `ogd bench distill` under `ogd launch --nproc 2` (TCP rendezvous, as on the GPU machines): each
+/// rank takes half of the batch, and at ZeRO stage 0 (AdamW behind the next forward) and stage 3
+/// (the layers partitioned) the reported loss is the one-rank run's, with LoRA dropout on.
+#[test]
+fn the_distill_bench_over_two_ranks_gives_the_one_rank_loss() {
+    let dir = std::env::temp_dir().join(format!("ogd-bench-ranks-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let tiny = std::fs::read_to_string(repo().join("jobs/distill-tiny.toml")).unwrap();
+    let s0 = tiny.replace("dropout = 0.0", "dropout = 0.1");
+    assert_ne!(s0, tiny, "jobs/distill-tiny.toml sets lora dropout = 0.0");
+    let s3 = s0.replace("[parallel]", "[parallel]\nzero_optimization = { stage = 3 }").replace("generate_eval = 2", "generate_eval = 0");
+    std::fs::write(dir.join("s0.toml"), &s0).unwrap();
+    std::fs::write(dir.join("s3.toml"), &s3).unwrap();
+    let run = |launch: bool, cfg: &str| -> Value {
+        let json = dir.join(format!("{cfg}-{launch}.json")).display().to_string();
+        let config = dir.join(format!("{cfg}.toml")).display().to_string();
+        let mut args: Vec<&str> = if launch { vec!["-q", "launch", "--nproc", "2", "--"] } else { vec![] };
+        args.extend(["-q", "bench", "distill", "--device", "cpu", "--model-config", "jobs/tiny/student-config.json", "--config", &config]);
+        args.extend(["--teacher-hidden", "96", "--text", "60", "--reasoning", "40", "--tiles", "1", "--iters", "1", "--batch", "2", "--json", &json]);
+        ok(&mut ogd_tests::ogd(&args), &format!("bench distill {cfg}, launched: {launch}"));
+        report(Path::new(&json))
+    };
+    let one = run(false, "s0");
+    assert_eq!((one["ranks"].as_u64(), one["adamw_overlapped"].as_bool()), (Some(1), Some(true)), "{one}");
+    let want = one["loss"].as_f64().unwrap();
+    for cfg in ["s0", "s3"] {
+        let two = run(true, cfg);
+        assert_eq!(two["ranks"], 2, "{two}");
+        assert_eq!(two["zero_stage"], if cfg == "s3" { 3 } else { 0 });
+        assert_eq!(two["peak_allocated_gib_per_rank"].as_array().map(|a| a.len()), Some(2), "{two}");
+        let got = two["loss"].as_f64().unwrap();
+        assert!((got - want).abs() <= 1e-5 * want.abs(), "{cfg} over 2 ranks: loss {got}, one rank {want}");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}

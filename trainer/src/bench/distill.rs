@@ -2,18 +2,19 @@
 //! 5 camera tiles + text, the loss over the reasoning tokens) against a teacher of hidden size 8192,
 //! LoRA r=16 on all LLM linears, bf16: the real `Student::loss` and `FlatAdamW` of `ogd distill`.
 //! First it checks the chunked loss against the whole-logits one in bf16 on the GPU. The PyTorch
-//! equivalent is scripts/reference/bench_distill_hf.py (same shapes, same card, same job).
+//! equivalent is scripts/reference/bench_distill_hf.py (same shapes, same card, same job). Under
+//! `ogd launch --nproc N` it runs on N ranks, each with its share of `--batch`, at the job's ZeRO stage.
 
 use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{ensure, Context};
-use ogd_models::layer_loop::LayerStore;
 use ogd_checkpoints::weights::{Source, Weights};
 use ogd_data::inputs::ModelInputs;
 use ogd_data::sample::StudentSample;
 use ogd_data::teacher_cache::TeacherSample;
 use ogd_models::internvl::{InternVl, InternVlConfig, Layout};
+use ogd_models::layer_loop::LayerStore;
 use ogd_ops::distill::{chunked_vs_naive, DistillWeights};
 use tch::{Device, Kind, Tensor};
 
@@ -97,7 +98,13 @@ fn check_chunked(dev: Device, hs: i64, ht: i64, vocab: i64, n: i64, chunk: i64) 
 }
 
 pub fn run(a: &DistillBenchArgs) -> anyhow::Result<()> {
-    let dev = a.device.device()?;
+    // Under `ogd launch --nproc N` (or mpirun) the step runs on N ranks, each on its own card and its
+    // share of the batch, with the job's ZeRO stage; alone, on one.
+    let world = ogd_parallel::World::from_env()?;
+    let job = bench_job(a)?;
+    let dp = std::rc::Rc::new(ogd_parallel::data_parallel::DataParallel::new(&world, a.device.device()?, job.parallel.timeout())?);
+    let (dev, ranks) = (dp.device, dp.world_size);
+    ensure!(a.batch % ranks == 0, "--batch {} over {ranks} ranks: give a multiple of the rank count (every rank takes as many samples)", a.batch);
     let kind = Kind::BFloat16;
     let mut v: serde_json::Value = match &a.model_config {
         Some(p) => serde_json::from_str(&std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?).with_context(|| format!("{}: not JSON", p.display()))?,
@@ -109,25 +116,27 @@ pub fn run(a: &DistillBenchArgs) -> anyhow::Result<()> {
     let source = a.model_config.clone().unwrap_or_else(|| "the built-in InternVL3-8B config".into());
     let cfg = InternVlConfig::from_value(&v, &source)?;
 
-    let job = bench_job(a)?;
     let (worst, failed) = check_chunked(dev, cfg.llm.hidden_size, a.teacher_hidden, cfg.llm.vocab_size, a.reasoning, job.distill.chunk_tokens)?;
     if let Some(f) = failed {
         anyhow::bail!("the chunked loss is less accurate than whole logits in bf16: {f}");
     }
 
     let offload_param = job.parallel.zero_optimization.offload_param.device == OffloadDevice::Cpu;
-    ensure!(job.parallel.zero_optimization.stage.0 < 3, "{}: bench distill runs one rank; parallel.zero_optimization.stage 3 needs ogd launch (ogd distill)", a.config.as_deref().unwrap_or(std::path::Path::new("--config")).display());
     ensure!(!(offload_param && !dev.is_cuda()), "offload_param keeps the layers in pinned host memory for a GPU: it needs --device cuda");
     let t0 = Instant::now();
     let w = Weights::new(Source::Random { seed: 0, std: 0.02 }, kind, dev).with_renamer(Layout::Original.renamer());
     let model = InternVl::new(&w, cfg.clone(), Layout::Original).context("building the random InternVL3-8B")?;
-    let mut student = Student::new(&job, model, Some(a.teacher_hidden), kind, dev, None, None)?;
+    let stage = job.parallel.zero_optimization.stage.0;
+    // ZeRO-3 partitions the layers over the ranks (each rank built the same seeded model).
+    let mut student = Student::new(&job, model, Some(a.teacher_hidden), kind, dev, Some(&dp), None)?;
     let offload_opt = job.parallel.zero_optimization.offload_optimizer.device == OffloadDevice::Cpu;
     let mut opt = FlatAdamW::new(student.parameters(), &job.optimizer, if offload_opt { Device::Cpu } else { dev })?;
+    opt.reduce_in_buckets(job.parallel.zero_optimization.reduce_bucket_size.0);
+    opt.partition(&dp, stage)?;
     // On the host, AdamW runs behind the next step's forward, as in `ogd distill`.
-    let overlapped = (offload_opt || dev == Device::Cpu) && !a.sync_adamw && student.overlap_updates(&mut opt);
-    if dev.is_cuda() {
-        tch::Cuda::synchronize(0);
+    let overlapped = (offload_opt || dev == Device::Cpu) && (stage == 0 || ranks == 1) && !a.sync_adamw && student.overlap_updates(&mut opt);
+    if let Device::Cuda(d) = dev {
+        tch::Cuda::synchronize(d as i64);
     }
     eprintln!(
         "built the student ({} LLM layers{}{}), {:.1} M trainable, in {:.1} s",
@@ -160,37 +169,43 @@ pub fn run(a: &DistillBenchArgs) -> anyhow::Result<()> {
     }
     let answer = text(a.reasoning)?;
     let pixels: Vec<f32> = Vec::try_from(Tensor::randn([a.tiles * 3 * side * side], (Kind::Float, Device::Cpu)))?;
-    let item = || Item {
-        sample: StudentSample {
-            id: "bench".into(),
-            inputs: ModelInputs { name: "bench".into(), pixel_values: pixels.clone(), tiles_per_camera: vec![1; a.tiles as usize], past: [[0.0; 6]; 16], intent: ogd_data::frame::Intent::GoStraight, future: None, raters: vec![] },
-            prompt_ids: ids.clone(),
-            answer_ids: answer.clone(),
-        },
-        teacher: Some(TeacherSample {
-            id: "bench".into(),
-            tokens: Tensor::from_slice(&answer),
-            hidden: Tensor::randn([a.reasoning, a.teacher_hidden], (kind, Device::Cpu)),
-            top_k: None,
-        }),
+    // Sample k's teacher states keyed by k, so a rank draws the same ones for it on any rank layout.
+    let item = |k: usize| -> anyhow::Result<Item> {
+        Ok(Item {
+            sample: StudentSample {
+                id: "bench".into(),
+                inputs: ModelInputs { name: "bench".into(), pixel_values: pixels.clone(), tiles_per_camera: vec![1; a.tiles as usize], past: [[0.0; 6]; 16], intent: ogd_data::frame::Intent::GoStraight, future: None, raters: vec![] },
+                prompt_ids: ids.clone(),
+                answer_ids: answer.clone(),
+            },
+            teacher: Some(TeacherSample {
+                id: "bench".into(),
+                tokens: Tensor::from_slice(&answer),
+                hidden: ogd_ops::rng::normal(ogd_ops::rng::Key::new(3).fold(k as u64), &[a.reasoning, a.teacher_hidden], kind, Device::Cpu)?,
+                top_k: None,
+            }),
+        })
     };
-    let items: Vec<Item> = (0..a.batch).map(|_| item()).collect();
+    // This rank's samples of the global batch (all of it on one rank), by their global index.
+    let items: Vec<(usize, Item)> = dp.share(a.batch).map(|k| Ok((k, item(k)?))).collect::<anyhow::Result<_>>()?;
     let seq = (ids.len() + answer.len()) as i64;
     let trainable = opt.numel();
     let mut iteration = 0u64;
     let mut step = || -> anyhow::Result<f64> {
-        let n: usize = items.iter().map(|i| i.loss_tokens()).sum();
+        // The mean over the global batch's loss tokens (every sample has as many).
+        let n = items.iter().map(|(_, i)| i.loss_tokens()).sum::<usize>() * ranks;
         let mut loss = 0.0;
         iteration += 1;
-        for (k, it) in items.iter().enumerate() {
+        for (k, it) in &items {
             // LoRA dropout (a job's lora.dropout) keyed by step and sample, as `ogd distill` keys it.
-            let key = ogd_ops::rng::Key::new(job.run.seed).fold(iteration).fold(k as u64);
+            let key = ogd_ops::rng::Key::new(job.run.seed).fold(iteration).fold(*k as u64);
             loss += ogd_models::lora::dropout_scope(key, || student.loss(it, n as f64, true))?.total;
             opt.accumulate()?;
         }
+        opt.reduce_gradients(&dp)?;
         opt.clip()?;
         opt.step(5e-5)?;
-        Ok(loss)
+        Ok(dp.all_reduce_f64(&[loss])?[0])
     };
     let report = super::StepReport {
         name: match (offload_param, job.distill.checkpoint_activations) {
@@ -216,8 +231,9 @@ pub fn run(a: &DistillBenchArgs) -> anyhow::Result<()> {
     }
     // Streamed layers cross to the card twice per micro-batch (forward, and the backward's recompute),
     // which bounds the step at bytes / bandwidth.
-    let streamed = 2 * a.batch as u64 * student.store.borrow().streamed_bytes_per_pass();
-    let extra = serde_json::json!({"chunked_vs_naive_rel_err": worst, "offload_param": offload_param, "offload_optimizer": offload_opt, "adamw_overlapped": overlapped, "kept_layers": kept});
+    // Per rank (each rank has its own link to the host): its share of the batch.
+    let streamed = 2 * (a.batch / ranks) as u64 * student.store.borrow().streamed_bytes_per_pass();
+    let extra = serde_json::json!({"chunked_vs_naive_rel_err": worst, "offload_param": offload_param, "offload_optimizer": offload_opt, "adamw_overlapped": overlapped, "kept_layers": kept, "ranks": ranks, "zero_stage": stage});
     let h2d = if offload_param { Some(pinned_h2d_gbps(dev)?) } else { None };
     let mut result = super::measure_steps(&report, dev, a.iters, extra, step)?;
     if let (Some(gbps), true) = (h2d, streamed > 0) {
@@ -229,6 +245,19 @@ pub fn run(a: &DistillBenchArgs) -> anyhow::Result<()> {
         o.insert("pinned_h2d_gb_per_s".into(), gbps.into());
         o.insert("h2d_bound_tokens_per_s".into(), bound.into());
         o.insert("of_h2d_bound".into(), (tps / bound).into());
+    }
+    if ranks > 1 {
+        // Every rank's peak (rank 0's report holds them all), and only rank 0 reports.
+        let mut peaks = vec![0.0; 2 * ranks];
+        peaks[dp.rank] = result["peak_allocated_gib"].as_f64().unwrap_or(f64::NAN);
+        peaks[ranks + dp.rank] = result["peak_reserved_gib"].as_f64().unwrap_or(f64::NAN);
+        let peaks = dp.all_reduce_f64(&peaks)?;
+        let o = result.as_object_mut().context("the report is an object")?;
+        o.insert("peak_allocated_gib_per_rank".into(), peaks[..ranks].into());
+        o.insert("peak_reserved_gib_per_rank".into(), peaks[ranks..].into());
+        if !dp.is_main() {
+            return Ok(());
+        }
     }
     super::emit(&result, a.json.as_deref())
 }
