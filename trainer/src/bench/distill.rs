@@ -134,7 +134,10 @@ pub fn run(a: &DistillBenchArgs) -> anyhow::Result<()> {
     opt.reduce_in_buckets(job.parallel.zero_optimization.reduce_bucket_size.0);
     opt.partition(&dp, stage)?;
     // On the host, AdamW runs behind the next step's forward, as in `ogd distill`.
-    let overlapped = (offload_opt || dev == Device::Cpu) && (stage == 0 || ranks == 1) && !a.sync_adamw && student.overlap_updates(&mut opt);
+    if !a.sync_adamw {
+        student.overlap_updates(&mut opt);
+    }
+    let overlapped = opt.overlaps();
     if let Device::Cuda(d) = dev {
         tch::Cuda::synchronize(d as i64);
     }

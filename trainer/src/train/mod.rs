@@ -457,11 +457,8 @@ pub fn train(job: &DistillJob, log: &RunLog, restart: bool) -> anyhow::Result<Pa
     // `offload_optimizer`: master weights, moments and the gradient accumulator in host memory.
     let opt_device = if job.parallel.zero_optimization.offload_optimizer.device == crate::config::OffloadDevice::Cpu { tch::Device::Cpu } else { device };
     let mut opt = FlatAdamW::new(student.parameters(), &job.optimizer, opt_device)?;
-    // Host buffers, unpartitioned: AdamW steps behind the next step's forward (optim module docs).
-    let z = &job.parallel.zero_optimization;
-    if z.stage.0 == 0 || dp.world_size == 1 {
-        student.overlap_updates(&mut opt);
-    }
+    // With host buffers, unpartitioned, AdamW steps behind the next step's forward (optim module docs).
+    student.overlap_updates(&mut opt);
     tracing::info!(trainable = opt.numel(), train = train_set.len(), held_out = eval_set.len(), ranks = dp.world_size, device = ?device, dtype = ?kind, "student ready");
 
     let held_out: Vec<Item> = {

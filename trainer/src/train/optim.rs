@@ -195,6 +195,12 @@ impl FlatAdamW {
         true
     }
 
+    /// Whether `step` runs behind the next forward: a pipeline set, the buffers on the host and not
+    /// partitioned.
+    pub fn overlaps(&self) -> bool {
+        self.pipeline.is_some() && self.master.device() == Device::Cpu && self.partition.is_none()
+    }
+
     /// Wait for the overlapped update in flight, if any; its error, if it failed.
     pub fn finish(&mut self) -> anyhow::Result<()> {
         match self.pending.take() {
@@ -324,7 +330,7 @@ impl FlatAdamW {
             }
         };
         let threads = tch::get_num_threads().max(1) as usize;
-        if let (Some(p), Device::Cpu, None) = (&self.pipeline, self.master.device(), &self.partition) {
+        if let Some(p) = self.pipeline.as_ref().filter(|_| self.overlaps()) {
             let (gate, ends) = (p.gate.clone(), p.ends.clone());
             let [master, m, v] = [&self.master, &self.m, &self.v].map(|t| t.shallow_clone());
             let params: Vec<(Tensor, i64)> = self.params.iter().map(|(t, o)| (t.shallow_clone(), *o)).collect();

@@ -292,7 +292,8 @@ impl Student {
                 // Evaluation goes through the store too (offloaded weights), without a graph.
                 (layer_loop::forward(lm, &mut *store, &embeds)?.0.detach(), None)
             } else {
-                (lm.body(&embeds)?, None)
+                // Through the store too: its fetch waits for the layer's overlapped AdamW update.
+                (layer_loop::run(lm, &mut *store, &embeds)?, None)
             };
             let h = lm.norm.forward(&out)?;
             let h_r = answer_rows(&h, &item.sample);
