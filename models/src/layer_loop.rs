@@ -46,6 +46,14 @@ pub trait LayerStore {
     fn streamed_bytes_per_pass(&self) -> u64 {
         0
     }
+    /// Start timing how long the compute waits on this store's fetches: a copy or a gather still
+    /// running when its layer's turn comes (what the overlap did not hide).
+    fn time_stalls(&mut self) {}
+    /// Seconds the compute waited on fetches since the last call (0 for a store that moves nothing,
+    /// or whose fetches block the host instead: CPU tensors, MPI).
+    fn stalled_seconds(&mut self) -> Result<f64> {
+        Ok(0.0)
+    }
 }
 
 /// Every weight stays where it was loaded (a single GPU that holds the model, or CPU).

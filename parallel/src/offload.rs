@@ -217,6 +217,16 @@ impl LayerStore for HostOffload {
         Ok(keep.len())
     }
 
+    fn time_stalls(&mut self) {
+        if let Some(p) = self.pipe.as_mut() {
+            p.time_stalls();
+        }
+    }
+
+    fn stalled_seconds(&mut self) -> ogd_models::Result<f64> {
+        self.pipe.as_mut().map_or(Ok(0.0), |p| p.stalled_seconds().map_err(store_err(0)))
+    }
+
     fn streamed_bytes_per_pass(&self) -> u64 {
         self.layers.iter().filter(|l| l.kept.is_none()).map(Layer::bytes).sum()
     }

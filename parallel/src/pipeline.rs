@@ -3,9 +3,12 @@
 //! `fill` queues layer i into its buffer on the side stream once the compute that last read that
 //! buffer is done (an event recorded by `done`); `take` makes torch's stream wait for the fill (an
 //! event); so the next layer's fill runs while the current layer computes, and the host never waits.
+//! With `time_stalls` on, `take` brackets its wait with two timed events on torch's stream: the time
+//! between them is how long the compute sat waiting for a fill that the overlap did not hide.
 
 use std::sync::Arc;
 
+use cudarc::driver::sys::CUevent_flags;
 use cudarc::driver::{CudaEvent, CudaStream};
 use ogd_ops::cuda::Gpu;
 use tch::{Device, Kind, Tensor};
@@ -28,6 +31,8 @@ pub(crate) struct Pipeline {
     freed: [Option<CudaEvent>; 2],
     /// The layer fetched last: which way the sweep runs, so which layer to fill next.
     pub(crate) last: Option<usize>,
+    /// With stall timing on: a timed event pair around each wait of torch's stream for a fill.
+    stalls: Option<Vec<(CudaEvent, CudaEvent)>>,
 }
 
 impl Pipeline {
@@ -39,7 +44,7 @@ impl Pipeline {
         let buffers = [Tensor::f_empty([numel], (kind, device))?, Tensor::f_empty([numel], (kind, device))?];
         let ready = gpu.stream().record_event(None).map_err(driver("event"))?;
         side.wait(&ready).map_err(driver("ordering the side stream"))?;
-        Ok(Pipeline { gpu, side, buffers, holds: [None; 2], filled: [None, None], freed: [None, None], last: None })
+        Ok(Pipeline { gpu, side, buffers, holds: [None; 2], filled: [None, None], freed: [None, None], last: None, stalls: None })
     }
 
     /// Queue layer `i` into buffer `slot` unless it holds it already: `fill(buffer, side stream)`
@@ -59,11 +64,33 @@ impl Pipeline {
     }
 
     /// Buffer `slot` for torch's stream, which waits for its fill first.
-    pub(crate) fn take(&self, slot: usize) -> Result<Tensor> {
+    pub(crate) fn take(&mut self, slot: usize) -> Result<Tensor> {
         if let Some(e) = &self.filled[slot] {
-            self.gpu.stream().wait(e).map_err(driver("waiting for the fill"))?;
+            let torch = self.gpu.stream();
+            let timed = || torch.record_event(Some(CUevent_flags::CU_EVENT_DEFAULT)).map_err(driver("timed event"));
+            let before = self.stalls.is_some().then(timed).transpose()?;
+            torch.wait(e).map_err(driver("waiting for the fill"))?;
+            if let (Some(b), Some(v)) = (before, self.stalls.as_mut()) {
+                v.push((b, timed()?));
+            }
         }
         Ok(self.buffers[slot].shallow_clone())
+    }
+
+    /// Start timing how long torch's stream waits for fills (`stalled_seconds` reads it).
+    pub(crate) fn time_stalls(&mut self) {
+        self.stalls.get_or_insert_with(Vec::new);
+    }
+
+    /// Seconds torch's stream waited for fills since the last call (waits for the timed events:
+    /// call it after the work whose stalls it counts).
+    pub(crate) fn stalled_seconds(&mut self) -> Result<f64> {
+        let Some(v) = self.stalls.as_mut() else { return Ok(0.0) };
+        let mut ms = 0.0;
+        for (a, b) in v.drain(..) {
+            ms += a.elapsed_ms(&b).map_err(driver("reading a timed event"))? as f64;
+        }
+        Ok(ms / 1e3)
     }
 
     /// The layer in buffer `slot` is released: it may be refilled once the compute queued so far is done.

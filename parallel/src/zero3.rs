@@ -180,6 +180,17 @@ impl LayerStore for ShardedLayers {
     fn collective(&self) -> bool {
         self.dp.world_size > 1
     }
+
+    fn time_stalls(&mut self) {
+        if let Some(p) = self.pipe.as_mut() {
+            p.time_stalls();
+        }
+    }
+
+    fn stalled_seconds(&mut self) -> ogd_models::Result<f64> {
+        self.pipe.as_mut().map_or(Ok(0.0), |p| p.stalled_seconds().map_err(store_err(0)))
+    }
+
 }
 
 #[cfg(test)]

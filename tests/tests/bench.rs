@@ -134,7 +134,9 @@ fn distill_bench_takes_a_job_file() {
 
 /// `ogd bench distill` under `ogd launch --nproc 2` (TCP rendezvous, as on the GPU machines): each
 /// rank takes half of the batch, and at ZeRO stage 0 (AdamW behind the next forward) and stage 3
-/// (the layers partitioned) the reported loss is the one-rank run's, with LoRA dropout on.
+/// (the layers partitioned) the reported loss is the one-rank run's, with LoRA dropout on. The
+/// report's waits (per step and as shares of it) are there, and over two ranks the gradient reduce
+/// (the TCP transport, on the host here) takes time.
 #[test]
 fn the_distill_bench_over_two_ranks_gives_the_one_rank_loss() {
     let dir = std::env::temp_dir().join(format!("ogd-bench-ranks-{}", std::process::id()));
@@ -164,6 +166,12 @@ fn the_distill_bench_over_two_ranks_gives_the_one_rank_loss() {
         assert_eq!(two["peak_allocated_gib_per_rank"].as_array().map(|a| a.len()), Some(2), "{two}");
         let got = two["loss"].as_f64().unwrap();
         assert!((got - want).abs() <= 1e-5 * want.abs(), "{cfg} over 2 ranks: loss {got}, one rank {want}");
+        let w = &two["waits"];
+        for k in ["layer_fetch", "grad_reduce", "adamw"] {
+            let (s, share) = (w[format!("{k}_s")].as_f64(), w[format!("{k}_share")].as_f64());
+            assert!(matches!((s, share), (Some(s), Some(f)) if s >= 0.0 && (0.0..1.0).contains(&f)), "{cfg}: waits.{k}: {w}");
+        }
+        assert!(w["grad_reduce_s"].as_f64().unwrap() > 0.0, "{cfg}: a two-rank reduce took no time: {w}");
     }
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -71,12 +71,16 @@ impl UpdateGate {
 /// A layer store whose fetch of layer i first waits for layer i's update ([`UpdateGate::wait`]).
 pub struct Gated<S: ?Sized> {
     pub gate: Arc<UpdateGate>,
+    /// Host time fetches spent waiting on the gate: the part of the update the forward did not hide.
+    pub waited: std::time::Duration,
     pub inner: Box<S>,
 }
 
 impl<S: LayerStore + ?Sized> LayerStore for Gated<S> {
     fn fetch(&mut self, i: usize) -> ogd_models::Result<()> {
+        let t = std::time::Instant::now();
         self.gate.wait(i);
+        self.waited += t.elapsed();
         self.inner.fetch(i)
     }
     fn release(&mut self, i: usize) -> ogd_models::Result<()> {
@@ -90,6 +94,12 @@ impl<S: LayerStore + ?Sized> LayerStore for Gated<S> {
     }
     fn streamed_bytes_per_pass(&self) -> u64 {
         self.inner.streamed_bytes_per_pass()
+    }
+    fn time_stalls(&mut self) {
+        self.inner.time_stalls()
+    }
+    fn stalled_seconds(&mut self) -> ogd_models::Result<f64> {
+        self.inner.stalled_seconds()
     }
 }
 

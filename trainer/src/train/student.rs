@@ -237,7 +237,7 @@ impl Student {
             weights: job.distill.weights,
             chunk: job.distill.chunk_tokens,
             checkpoint_activations: job.distill.checkpoint_activations,
-            store: std::cell::RefCell::new(Gated { gate: Arc::default(), inner: store }),
+            store: std::cell::RefCell::new(Gated { gate: Arc::default(), waited: Default::default(), inner: store }),
             layer_bytes,
             zero_stage: job.parallel.zero_optimization.stage.0,
             base: job.model.student.display().to_string(),
