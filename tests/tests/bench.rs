@@ -175,3 +175,37 @@ fn the_distill_bench_over_two_ranks_gives_the_one_rank_loss() {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `ogd bench decoder` under `ogd launch --nproc 2`: each rank trains on half of the frames, at
+/// ZeRO-2 (AdamW's state partitioned, gradients reduce-scattered; with the optimizer on the host
+/// too), and the loss after the steps is the one-rank run's; the waits are reported.
+#[test]
+fn the_decoder_bench_over_two_ranks_gives_the_one_rank_loss() {
+    let dir = std::env::temp_dir().join(format!("ogd-bench-decoder-ranks-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::write(dir.join("s0.toml"), "[optimizer]\nlr = 1e-3\n").unwrap();
+    std::fs::write(dir.join("s2.toml"), "[optimizer]\nlr = 1e-3\n[parallel]\nzero_optimization = { stage = 2 }\n").unwrap();
+    std::fs::write(dir.join("s2-offload.toml"), "[optimizer]\nlr = 1e-3\n[parallel]\nzero_optimization = { stage = 2, offload_optimizer = { device = \"cpu\" } }\n").unwrap();
+    let (cfg, head) = (repo().join("jobs/tiny/student-config.json").display().to_string(), repo().join("jobs/tiny/realnum-config.json").display().to_string());
+    let run = |launch: bool, job: &str| -> Value {
+        let json = dir.join(format!("{job}-{launch}.json")).display().to_string();
+        let path = dir.join(format!("{job}.toml")).display().to_string();
+        let mut args: Vec<&str> = if launch { vec!["-q", "launch", "--nproc", "2", "--"] } else { vec![] };
+        args.extend(["-q", "bench", "decoder", "--device", "cpu", "--config", &cfg, "--head-config", &head, "--job", &path]);
+        args.extend(["--tiles", "1", "--text", "40", "--iters", "2", "--batch", "4", "--json", &json]);
+        ok(&mut ogd_tests::ogd(&args), &format!("bench decoder {job}, launched: {launch}"));
+        report(Path::new(&json))
+    };
+    let one = run(false, "s0");
+    assert_eq!((one["ranks"].as_u64(), one["batch"].as_u64()), (Some(1), Some(4)), "{one}");
+    let want = one["loss"].as_f64().unwrap();
+    assert!(want.is_finite() && want > 0.0, "{one}");
+    for job in ["s2", "s2-offload"] {
+        let two = run(true, job);
+        assert_eq!((two["ranks"].as_u64(), two["zero_stage"].as_u64(), two["offload_optimizer"].as_bool()), (Some(2), Some(2), Some(job.ends_with("offload"))), "{two}");
+        let got = two["loss"].as_f64().unwrap();
+        assert!((got - want).abs() <= 1e-5 * want.abs(), "{job} over 2 ranks: loss {got}, one rank {want}");
+        assert!(two["waits"]["grad_reduce_s"].as_f64().unwrap() > 0.0, "{job}: {two}");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -4,6 +4,7 @@ mod adamw;
 mod decoder;
 mod distill;
 mod model;
+mod waits;
 
 use std::time::Instant;
 
@@ -140,6 +141,22 @@ fn time_steps(r: &StepReport, dev: Device, iters: usize, json: Option<&std::path
 }
 
 /// Prints a report and writes it to `json`.
+/// Over several ranks, every rank's peak memory into rank 0's report (only rank 0 reports).
+fn gather_rank_peaks(result: &mut serde_json::Value, dp: &ogd_parallel::data_parallel::DataParallel) -> anyhow::Result<()> {
+    let ranks = dp.world_size;
+    if ranks == 1 {
+        return Ok(());
+    }
+    let mut peaks = vec![0.0; 2 * ranks];
+    peaks[dp.rank] = result["peak_allocated_gib"].as_f64().unwrap_or(f64::NAN);
+    peaks[ranks + dp.rank] = result["peak_reserved_gib"].as_f64().unwrap_or(f64::NAN);
+    let peaks = dp.all_reduce_f64(&peaks)?;
+    let o = result.as_object_mut().context("the report is an object")?;
+    o.insert("peak_allocated_gib_per_rank".into(), peaks[..ranks].into());
+    o.insert("peak_reserved_gib_per_rank".into(), peaks[ranks..].into());
+    Ok(())
+}
+
 fn emit(result: &serde_json::Value, json: Option<&std::path::Path>) -> anyhow::Result<()> {
     println!("{result}");
     if let Some(p) = json {

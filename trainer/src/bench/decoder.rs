@@ -3,11 +3,13 @@
 //! [ACTION], 20 waypoints; the paper reports 76.5 ms on A6000s), then the throughput of the real
 //! training step of `ogd train-decoder` (`DecoderStage::loss` under the worst-axis loss, the LLM and
 //! head trained, `FlatAdamW`). The PyTorch equivalent is scripts/reference/bench_decoder_hf.py.
+//! Under `ogd launch --nproc N` the step runs on N ranks, each with its share of `--batch`, at the
+//! ZeRO stage of `--job` (2: optimizer state partitioned, gradients reduce-scattered).
 
 use std::path::PathBuf;
 use std::time::Instant;
 
-use anyhow::Context;
+use anyhow::{ensure, Context};
 use ogd_checkpoints::weights::{Source, Weights};
 use ogd_data::inputs::ModelInputs;
 use ogd_data::sample::DecoderSample;
@@ -46,6 +48,13 @@ pub struct DecoderBenchArgs {
     /// Timed predictions and training steps (after warm-up); medians are reported.
     #[arg(long, default_value_t = 10)]
     pub iters: usize,
+    /// A decoder job (`ogd train-decoder --config`) whose parallel and optimizer settings the step
+    /// uses: ZeRO stage, optimizer offload, reduce bucket size, AdamW's settings.
+    #[arg(long)]
+    pub job: Option<PathBuf>,
+    /// Frames per optimizer step (one micro-batch each, accumulated), split over the ranks.
+    #[arg(long, default_value_t = 1)]
+    pub batch: usize,
     #[arg(long)]
     pub json: Option<PathBuf>,
     /// cuda measures; cpu only smoke-tests the code path and the report (use a tiny --config).
@@ -66,7 +75,15 @@ pub fn step_flops(cfg: &ogd_models::qwen2::Qwen2Config, seq: i64) -> f64 {
 }
 
 pub fn run(a: &DecoderBenchArgs) -> anyhow::Result<()> {
-    let dev = a.device.device()?;
+    // Under `ogd launch --nproc N` (or mpirun) each rank runs on its own card with its share of the batch.
+    let world = ogd_parallel::World::from_env()?;
+    let job = match &a.job {
+        Some(p) => crate::config::load::<DecoderJob>(Some(p), None, &[]).with_context(|| format!("reading the job {}", p.display()))?,
+        None => DecoderJob::default(),
+    };
+    let dp = std::rc::Rc::new(ogd_parallel::data_parallel::DataParallel::new(&world, a.device.device()?, job.parallel.timeout())?);
+    let (dev, ranks) = (dp.device, dp.world_size);
+    ensure!(a.batch % ranks == 0, "--batch {} over {ranks} ranks: give a multiple of the rank count (every rank takes as many frames)", a.batch);
     let kind = if dev.is_cuda() { Kind::BFloat16 } else { Kind::Float };
     let v: serde_json::Value = match &a.config {
         Some(p) => serde_json::from_str(&std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?).with_context(|| format!("{}: not JSON", p.display()))?,
@@ -85,12 +102,16 @@ pub fn run(a: &DecoderBenchArgs) -> anyhow::Result<()> {
     // The head in the backbone's dtype, as `RealNumDecoder::load` reads it (the GRU runs in f32 anyway).
     let head = Weights::new(Source::Random { seed: 1, std: 0.02 }, kind, dev);
     let model = RealNumDecoder::new(backbone, head_cfg, &head)?;
-    let job = DecoderJob::default();
     let stage = DecoderStage::new(&job, model, None)?;
-    let mut opt = FlatAdamW::new(stage.parameters()?, &job.optimizer, dev)?;
+    let z = &job.parallel.zero_optimization;
+    let offload_opt = z.offload_optimizer.device == crate::config::OffloadDevice::Cpu;
+    let opt_dev = if offload_opt { Device::Cpu } else { dev };
+    let mut opt = FlatAdamW::new(stage.parameters()?, &job.optimizer, opt_dev)?;
+    opt.reduce_in_buckets(z.reduce_bucket_size.0);
+    opt.partition(&dp, z.stage.0)?;
     let sync = || {
-        if dev.is_cuda() {
-            tch::Cuda::synchronize(0);
+        if let Device::Cuda(d) = dev {
+            tch::Cuda::synchronize(d as i64);
         }
     };
     sync();
@@ -108,13 +129,19 @@ pub fn run(a: &DecoderBenchArgs) -> anyhow::Result<()> {
     }
     let side = cfg.vision.image_size.get();
     let pixels: Vec<f32> = Vec::try_from(ogd_ops::rng::normal(ogd_ops::rng::Key::new(3), &[a.tiles * 3 * side * side], Kind::Float, Device::Cpu)?)?;
-    let past: [[f32; 6]; 16] = std::array::from_fn(|t| [(t as f32 - 15.0) * 1.25, 0.0, 5.0, 0.0, 0.0, 0.0]);
-    let future: [[f32; 2]; 20] = std::array::from_fn(|k| [1.25 * (k + 1) as f32, 0.0]);
-    let sample = DecoderSample {
-        id: "bench".into(),
-        inputs: ModelInputs { name: "bench".into(), pixel_values: pixels, tiles_per_camera: vec![1; a.tiles as usize], past, intent: ogd_data::frame::Intent::GoStraight, future: Some(future), raters: vec![] },
-        prompt_ids: ids.clone(),
+    // Frame k of the global batch drives at 5 + k/2 m/s (4 Hz): any rank layout sees the same batch.
+    let frame = |k: usize| -> DecoderSample {
+        let v = 5.0 + 0.5 * k as f32;
+        let past: [[f32; 6]; 16] = std::array::from_fn(|t| [(t as f32 - 15.0) * v / 4.0, 0.0, v, 0.0, 0.0, 0.0]);
+        let future: [[f32; 2]; 20] = std::array::from_fn(|j| [v / 4.0 * (j + 1) as f32, 0.0]);
+        DecoderSample {
+            id: format!("bench-{k}"),
+            inputs: ModelInputs { name: "bench".into(), pixel_values: pixels.clone(), tiles_per_camera: vec![1; a.tiles as usize], past, intent: ogd_data::frame::Intent::GoStraight, future: Some(future), raters: vec![] },
+            prompt_ids: ids.clone(),
+        }
     };
+    let sample = frame(0);
+    let frames: Vec<DecoderSample> = dp.share(a.batch).map(frame).collect();
     let seq = ids.len() as i64 + 2;
 
     // Latency: one prediction at batch 1, end to end from the host sample to the 20 waypoints on the host.
@@ -134,28 +161,49 @@ pub fn run(a: &DecoderBenchArgs) -> anyhow::Result<()> {
     }
     lat.sort_by(f64::total_cmp);
     let latency_ms = lat[lat.len() / 2];
-    println!("decoder inference at batch 1 ({} tiles, {seq} tokens): median {latency_ms:.2} ms over {} runs", a.tiles, lat.len());
+    if dp.is_main() {
+        println!("decoder inference at batch 1 ({} tiles, {seq} tokens): median {latency_ms:.2} ms over {} runs", a.tiles, lat.len());
+    }
 
-    // Training: the step of `ogd train-decoder` on the same sample, reported like the other benches.
+    // Training: the step of `ogd train-decoder` on this rank's frames, reported like the other benches.
     let trainable = opt.numel();
-    let step = || -> anyhow::Result<f64> {
-        let l = stage.loss(&sample, 1.0, true)?[0];
-        opt.accumulate()?;
+    let mut waits = super::waits::Waits::default();
+    let mut step = || -> anyhow::Result<f64> {
+        waits.close_step(None)?;
+        let mut loss = 0.0;
+        for f in &frames {
+            // The mean over the global batch's frames.
+            loss += stage.loss(f, a.batch as f64, true)?[0];
+            opt.accumulate()?;
+        }
+        let reduce = super::waits::Span::start(opt_dev)?;
+        opt.reduce_gradients(&dp)?;
+        waits.reduce = Some(reduce.end()?);
         opt.clip()?;
-        opt.step(1e-5)?;
-        Ok(l)
+        opt.step(job.optimizer.lr)?;
+        Ok(dp.all_reduce_f64(&[loss])?[0])
     };
     let report = super::StepReport {
         name: "ogd train-decoder step",
         layers: cfg.llm.num_hidden_layers,
         hidden: cfg.llm.hidden_size,
-        batch: 1,
+        batch: a.batch as i64,
         seq,
         lora_r: 0,
         trainable,
-        flops: step_flops(&cfg.llm, seq) + super::distill::vision_flops(&cfg, a.tiles),
+        flops: (step_flops(&cfg.llm, seq) + super::distill::vision_flops(&cfg, a.tiles)) * a.batch as f64,
     };
-    super::time_steps(&report, dev, a.iters, a.json.as_deref(), serde_json::json!({"latency_ms": latency_ms, "tiles": a.tiles}), step)?;
+    let extra = serde_json::json!({"latency_ms": latency_ms, "tiles": a.tiles, "ranks": ranks, "zero_stage": z.stage.0, "offload_optimizer": offload_opt});
+    let mut result = super::measure_steps(&report, dev, a.iters, extra, &mut step)?;
+    drop(step);
+    waits.close_step(None)?;
+    let step_s = result["step_s"].as_f64().unwrap_or(f64::NAN);
+    let o = result.as_object_mut().context("the report is an object")?;
+    o.insert("waits".into(), waits.report(a.iters.max(1), step_s));
+    super::gather_rank_peaks(&mut result, &dp)?;
+    if dp.is_main() {
+        super::emit(&result, a.json.as_deref())?;
+    }
     Ok(())
 }
 

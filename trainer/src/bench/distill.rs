@@ -196,9 +196,9 @@ pub fn run(a: &DistillBenchArgs) -> anyhow::Result<()> {
     let trainable = opt.numel();
     let mut iteration = 0u64;
     student.store.borrow_mut().time_stalls();
-    let mut waits = Waits::default();
+    let mut waits = super::waits::Waits::default();
     let mut step = || -> anyhow::Result<f64> {
-        waits.close_step(&student)?;
+        waits.close_step(Some(&student.store))?;
         // The mean over the global batch's loss tokens (every sample has as many).
         let n = items.iter().map(|(_, i)| i.loss_tokens()).sum::<usize>() * ranks;
         let mut loss = 0.0;
@@ -209,7 +209,7 @@ pub fn run(a: &DistillBenchArgs) -> anyhow::Result<()> {
             loss += ogd_models::lora::dropout_scope(key, || student.loss(it, n as f64, true))?.total;
             opt.accumulate()?;
         }
-        let reduce = Span::start(opt_dev)?;
+        let reduce = super::waits::Span::start(opt_dev)?;
         opt.reduce_gradients(&dp)?;
         waits.reduce = Some(reduce.end()?);
         opt.clip()?;
@@ -246,7 +246,7 @@ pub fn run(a: &DistillBenchArgs) -> anyhow::Result<()> {
     let h2d = if offload_param { Some(pinned_h2d_gbps(dev)?) } else { None };
     let mut result = super::measure_steps(&report, dev, a.iters, extra, &mut step)?;
     drop(step);
-    waits.close_step(&student)?;
+    waits.close_step(Some(&student.store))?;
     let step_s = result["step_s"].as_f64().unwrap_or(f64::NAN);
     let o = result.as_object_mut().context("the report is an object")?;
     o.insert("waits".into(), waits.report(a.iters.max(1), step_s));
@@ -260,92 +260,11 @@ pub fn run(a: &DistillBenchArgs) -> anyhow::Result<()> {
         o.insert("h2d_bound_tokens_per_s".into(), bound.into());
         o.insert("of_h2d_bound".into(), (tps / bound).into());
     }
-    if ranks > 1 {
-        // Every rank's peak (rank 0's report holds them all), and only rank 0 reports.
-        let mut peaks = vec![0.0; 2 * ranks];
-        peaks[dp.rank] = result["peak_allocated_gib"].as_f64().unwrap_or(f64::NAN);
-        peaks[ranks + dp.rank] = result["peak_reserved_gib"].as_f64().unwrap_or(f64::NAN);
-        let peaks = dp.all_reduce_f64(&peaks)?;
-        let o = result.as_object_mut().context("the report is an object")?;
-        o.insert("peak_allocated_gib_per_rank".into(), peaks[..ranks].into());
-        o.insert("peak_reserved_gib_per_rank".into(), peaks[ranks..].into());
-        if !dp.is_main() {
-            return Ok(());
-        }
+    super::gather_rank_peaks(&mut result, &dp)?;
+    if !dp.is_main() {
+        return Ok(());
     }
     super::emit(&result, a.json.as_deref())
-}
-
-/// Where a step waits, read one step late (reading a timed event waits for it; by the next step
-/// the last one's work is done): the compute's waits for fetched layers (the offload's copies,
-/// ZeRO-3's gathers: what the prefetch did not hide), the gradient reduction (NCCL on torch's
-/// stream, or the host transport), and the forward's host waits for the overlapped AdamW.
-#[derive(Default)]
-struct Waits {
-    /// Per step: layer fetch, gradient reduce, AdamW wait, in seconds.
-    steps: Vec<[f64; 3]>,
-    ran: bool,
-    reduce: Option<Span>,
-}
-
-impl Waits {
-    fn close_step(&mut self, student: &Student) -> anyhow::Result<()> {
-        let mut store = student.store.borrow_mut();
-        let fetch = store.stalled_seconds()?;
-        let adamw = std::mem::take(&mut store.waited).as_secs_f64();
-        let reduce = self.reduce.take().map_or(Ok(0.0), Span::seconds)?;
-        if std::mem::replace(&mut self.ran, true) {
-            self.steps.push([fetch, reduce, adamw]);
-        }
-        Ok(())
-    }
-
-    /// The mean over the last `iters` steps (the timed ones), and as shares of the step time.
-    fn report(&self, iters: usize, step_s: f64) -> serde_json::Value {
-        let timed = &self.steps[self.steps.len().saturating_sub(iters)..];
-        let mean = |k: usize| timed.iter().map(|w| w[k]).sum::<f64>() / timed.len().max(1) as f64;
-        let (fetch, reduce, adamw) = (mean(0), mean(1), mean(2));
-        serde_json::json!({
-            "layer_fetch_s": fetch, "grad_reduce_s": reduce, "adamw_s": adamw,
-            "layer_fetch_share": fetch / step_s, "grad_reduce_share": reduce / step_s, "adamw_share": adamw / step_s,
-        })
-    }
-}
-
-/// How long a phase held torch's stream (two timed events: the stream's time, not the host's),
-/// or, for host work, the wall time.
-enum Span {
-    Stream(usize, cudarc::driver::CudaEvent, Option<cudarc::driver::CudaEvent>),
-    Host(Instant, Option<f64>),
-}
-
-impl Span {
-    fn start(dev: Device) -> anyhow::Result<Span> {
-        Ok(match dev {
-            Device::Cuda(d) => Span::Stream(d, timed_event(d)?, None),
-            _ => Span::Host(Instant::now(), None),
-        })
-    }
-
-    fn end(self) -> anyhow::Result<Span> {
-        Ok(match self {
-            Span::Stream(d, a, _) => Span::Stream(d, a, Some(timed_event(d)?)),
-            Span::Host(t, _) => Span::Host(t, Some(t.elapsed().as_secs_f64())),
-        })
-    }
-
-    fn seconds(self) -> anyhow::Result<f64> {
-        Ok(match self {
-            Span::Stream(_, a, Some(b)) => a.elapsed_ms(&b)? as f64 / 1e3,
-            Span::Host(_, Some(s)) => s,
-            _ => 0.0,
-        })
-    }
-}
-
-/// A timed event recorded on torch's stream of GPU `d`.
-fn timed_event(d: usize) -> anyhow::Result<cudarc::driver::CudaEvent> {
-    Ok(ogd_ops::cuda::Gpu::get(d)?.stream().record_event(Some(cudarc::driver::sys::CUevent_flags::CU_EVENT_DEFAULT))?)
 }
 
 /// The job the step runs with: the bench's defaults, or `--config`'s parallel, LoRA and distill settings.
