@@ -190,7 +190,6 @@ impl LayerStore for ShardedLayers {
     fn stalled_seconds(&mut self) -> ogd_models::Result<f64> {
         self.pipe.as_mut().map_or(Ok(0.0), |p| p.stalled_seconds().map_err(store_err(0)))
     }
-
 }
 
 #[cfg(test)]

@@ -140,7 +140,6 @@ fn time_steps(r: &StepReport, dev: Device, iters: usize, json: Option<&std::path
     emit(&result, json)
 }
 
-/// Prints a report and writes it to `json`.
 /// Over several ranks, every rank's peak memory into rank 0's report (only rank 0 reports).
 fn gather_rank_peaks(result: &mut serde_json::Value, dp: &ogd_parallel::data_parallel::DataParallel) -> anyhow::Result<()> {
     let ranks = dp.world_size;
@@ -157,6 +156,7 @@ fn gather_rank_peaks(result: &mut serde_json::Value, dp: &ogd_parallel::data_par
     Ok(())
 }
 
+/// Prints a report and writes it to `json`.
 fn emit(result: &serde_json::Value, json: Option<&std::path::Path>) -> anyhow::Result<()> {
     println!("{result}");
     if let Some(p) = json {

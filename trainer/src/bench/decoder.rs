@@ -169,19 +169,18 @@ pub fn run(a: &DecoderBenchArgs) -> anyhow::Result<()> {
     let trainable = opt.numel();
     let mut waits = super::waits::Waits::default();
     let mut step = || -> anyhow::Result<f64> {
-        waits.close_step(None)?;
-        let mut loss = 0.0;
-        for f in &frames {
-            // The mean over the global batch's frames.
-            loss += stage.loss(f, a.batch as f64, true)?[0];
-            opt.accumulate()?;
-        }
-        let reduce = super::waits::Span::start(opt_dev)?;
-        opt.reduce_gradients(&dp)?;
-        waits.reduce = Some(reduce.end()?);
-        opt.clip()?;
-        opt.step(job.optimizer.lr)?;
-        Ok(dp.all_reduce_f64(&[loss])?[0])
+        waits.step(None, |waits| {
+            let mut loss = 0.0;
+            for f in &frames {
+                // The mean over the global batch's frames.
+                loss += stage.loss(f, a.batch as f64, true)?[0];
+                opt.accumulate()?;
+            }
+            waits.reduce(opt_dev, || opt.reduce_gradients(&dp))?;
+            opt.clip()?;
+            opt.step(job.optimizer.lr)?;
+            Ok(dp.all_reduce_f64(&[loss])?[0])
+        })
     };
     let report = super::StepReport {
         name: "ogd train-decoder step",
@@ -196,10 +195,7 @@ pub fn run(a: &DecoderBenchArgs) -> anyhow::Result<()> {
     let extra = serde_json::json!({"latency_ms": latency_ms, "tiles": a.tiles, "ranks": ranks, "zero_stage": z.stage.0, "offload_optimizer": offload_opt});
     let mut result = super::measure_steps(&report, dev, a.iters, extra, &mut step)?;
     drop(step);
-    waits.close_step(None)?;
-    let step_s = result["step_s"].as_f64().unwrap_or(f64::NAN);
-    let o = result.as_object_mut().context("the report is an object")?;
-    o.insert("waits".into(), waits.report(a.iters.max(1), step_s));
+    waits.add_to(&mut result, a.iters)?;
     super::gather_rank_peaks(&mut result, &dp)?;
     if dp.is_main() {
         super::emit(&result, a.json.as_deref())?;

@@ -198,23 +198,22 @@ pub fn run(a: &DistillBenchArgs) -> anyhow::Result<()> {
     student.store.borrow_mut().time_stalls();
     let mut waits = super::waits::Waits::default();
     let mut step = || -> anyhow::Result<f64> {
-        waits.close_step(Some(&student.store))?;
-        // The mean over the global batch's loss tokens (every sample has as many).
-        let n = items.iter().map(|(_, i)| i.loss_tokens()).sum::<usize>() * ranks;
-        let mut loss = 0.0;
-        iteration += 1;
-        for (k, it) in &items {
-            // LoRA dropout (a job's lora.dropout) keyed by step and sample, as `ogd distill` keys it.
-            let key = ogd_ops::rng::Key::new(job.run.seed).fold(iteration).fold(*k as u64);
-            loss += ogd_models::lora::dropout_scope(key, || student.loss(it, n as f64, true))?.total;
-            opt.accumulate()?;
-        }
-        let reduce = super::waits::Span::start(opt_dev)?;
-        opt.reduce_gradients(&dp)?;
-        waits.reduce = Some(reduce.end()?);
-        opt.clip()?;
-        opt.step(5e-5)?;
-        Ok(dp.all_reduce_f64(&[loss])?[0])
+        waits.step(Some(&student.store), |waits| {
+            // The mean over the global batch's loss tokens (every sample has as many).
+            let n = items.iter().map(|(_, i)| i.loss_tokens()).sum::<usize>() * ranks;
+            let mut loss = 0.0;
+            iteration += 1;
+            for (k, it) in &items {
+                // LoRA dropout (a job's lora.dropout) keyed by step and sample, as `ogd distill` keys it.
+                let key = ogd_ops::rng::Key::new(job.run.seed).fold(iteration).fold(*k as u64);
+                loss += ogd_models::lora::dropout_scope(key, || student.loss(it, n as f64, true))?.total;
+                opt.accumulate()?;
+            }
+            waits.reduce(opt_dev, || opt.reduce_gradients(&dp))?;
+            opt.clip()?;
+            opt.step(5e-5)?;
+            Ok(dp.all_reduce_f64(&[loss])?[0])
+        })
     };
     let report = super::StepReport {
         name: match (offload_param, job.distill.checkpoint_activations) {
@@ -246,10 +245,7 @@ pub fn run(a: &DistillBenchArgs) -> anyhow::Result<()> {
     let h2d = if offload_param { Some(pinned_h2d_gbps(dev)?) } else { None };
     let mut result = super::measure_steps(&report, dev, a.iters, extra, &mut step)?;
     drop(step);
-    waits.close_step(Some(&student.store))?;
-    let step_s = result["step_s"].as_f64().unwrap_or(f64::NAN);
-    let o = result.as_object_mut().context("the report is an object")?;
-    o.insert("waits".into(), waits.report(a.iters.max(1), step_s));
+    waits.add_to(&mut result, a.iters)?;
     if let (Some(gbps), true) = (h2d, streamed > 0) {
         // The bound: tokens per step over the time the streamed bytes take at the measured bandwidth.
         let bound = (a.batch as i64 * seq) as f64 / (streamed as f64 / (gbps * 1e9));

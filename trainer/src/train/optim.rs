@@ -53,12 +53,17 @@ struct GateState {
 
 impl UpdateGate {
     /// Block until layer `i`'s trainable parameters hold the last step's update (at once when no
-    /// update is in flight).
-    pub fn wait(&self, i: usize) {
+    /// update is in flight); how long it blocked.
+    pub fn wait(&self, i: usize) -> std::time::Duration {
         let mut s = self.state.lock().unwrap_or_else(|e| e.into_inner());
+        if !(s.pending && s.ready <= i) {
+            return std::time::Duration::ZERO;
+        }
+        let t = std::time::Instant::now();
         while s.pending && s.ready <= i {
             s = self.moved.wait(s).unwrap_or_else(|e| e.into_inner());
         }
+        t.elapsed()
     }
 
     fn set(&self, pending: bool, ready: usize) {
@@ -78,9 +83,7 @@ pub struct Gated<S: ?Sized> {
 
 impl<S: LayerStore + ?Sized> LayerStore for Gated<S> {
     fn fetch(&mut self, i: usize) -> ogd_models::Result<()> {
-        let t = std::time::Instant::now();
-        self.gate.wait(i);
-        self.waited += t.elapsed();
+        self.waited += self.gate.wait(i);
         self.inner.fetch(i)
     }
     fn release(&mut self, i: usize) -> ogd_models::Result<()> {
