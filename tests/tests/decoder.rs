@@ -6,7 +6,7 @@
 
 mod common;
 
-use common::{json, latest_checkpoint, loss_gap, metrics, mpirun, mpirun_with, ok, run, tensors_difference};
+use common::{json, latest_checkpoint, loss_gap, metrics, mpirun, mpirun_with, ok, ok_together, run, tensors_difference};
 
 #[test]
 fn tiny_decoder_learns_waypoints() {
@@ -37,8 +37,9 @@ fn tiny_decoder_learns_waypoints() {
     let runs = dir.join("runs");
 
     // Trained straight through, the decoder's held-out RFS rises and its ADE falls, and the
-    // training loss falls.
-    ok(&job("straight", &[]));
+    // training loss falls. (It runs beside the two long runs of the next check.)
+    let long = ["schedule.epochs=24", "decoder.eval_every=0", "decoder.save_every=0"];
+    ok_together(&[&job("straight", &[]), &job("with-reasoning", &long), &job("direct", &[&long[..], &["decoder.reasoning=false"]].concat())]);
     let s = json(&runs.join("straight/summary.json"));
     let f = |k: &str| s[k].as_f64().unwrap_or_else(|| panic!("summary.json has no {k}: {s}"));
     assert_eq!(s["rated_frames_after"], 5);
@@ -54,9 +55,6 @@ fn tiny_decoder_learns_waypoints() {
     // constant-velocity baseline and the Direct Prediction ablation (`decoder.reasoning = false`, the
     // same run without the reasoning) on held-out ADE. 40 steps are too few for the tiny model to read
     // the text (ADE 5.52 vs 5.60 m here); 120 steps give 5.41 vs 5.98 m.
-    let long = ["schedule.epochs=24", "decoder.eval_every=0", "decoder.save_every=0"];
-    ok(&job("with-reasoning", &long));
-    ok(&job("direct", &[&long[..], &["decoder.reasoning=false"]].concat()));
     let (w, dp) = (json(&runs.join("with-reasoning/summary.json")), json(&runs.join("direct/summary.json")));
     let num = |v: &serde_json::Value, k: &str| v[k].as_f64().unwrap_or_else(|| panic!("summary.json has no {k}: {v}"));
     let (a_w, a_d, a_cv) = (num(&w, "ade_after"), num(&dp, "ade_after"), num(&w, "ade_constant_velocity"));
@@ -184,7 +182,9 @@ fn tiny_decoder_learns_waypoints() {
     // predict generates and parses them, and a frame whose text does not parse is predicted by
     // constant velocity and counted, the same count in predict's scores and eval's metrics.
     let text = ["decoder.waypoints=\"text\"", "decoder.max_new_tokens=200"];
-    ok(&job("text", &text));
+    // (The head-only and vision runs checked below train beside it.)
+    let vision = ["decoder.train_llm=false", "decoder.train_vision=true", "schedule.max_steps=3"];
+    ok_together(&[&job("text", &text), &job("head-only", &["decoder.train_llm=false"]), &job("vision", &vision)]);
     let m = metrics(&runs.join("text/metrics.jsonl"));
     let part = |k: &str, r: std::ops::Range<usize>| -> f64 { m.iter().filter(|l| l.get("loss").is_some()).skip(r.start).take(r.len()).map(|l| l[k].as_f64().unwrap()).sum::<f64>() / r.len() as f64 };
     let (ce, acc) = ((part("loss", 0..5), part("loss", 35..40)), (part("token_accuracy", 0..5), part("token_accuracy", 35..40)));
@@ -206,7 +206,6 @@ fn tiny_decoder_learns_waypoints() {
     eprintln!("text waypoints: cross-entropy {:.2} -> {:.2}, token accuracy {:.2} -> {:.2}; {:.0}% of held-out frames parsed, {unparsed} of 24 unparsed in predict", ce.0, ce.1, acc.0, acc.1, 100.0 * parsed);
 
     // decoder.train_llm = false trains the head alone: the backbone comes out as it went in.
-    ok(&job("head-only", &["decoder.train_llm=false"]));
     let backbone = tensors_difference(&runs.join("head-only/final/decoder/model.safetensors"), &dir.join("decoder-init/model.safetensors"));
     assert!(backbone == 0.0, "a head-only run changed the backbone by {backbone:.2e}");
     let head = tensors_difference(&runs.join("head-only/final/decoder/realnum/model.safetensors"), &dir.join("decoder-init/realnum/model.safetensors"));
@@ -214,7 +213,6 @@ fn tiny_decoder_learns_waypoints() {
 
     // decoder.train_vision (the fine-tuned-ViT ablation) with the LLM frozen: the vision tower and
     // projector change, the LLM does not.
-    ok(&job("vision", &["decoder.train_llm=false", "decoder.train_vision=true", "schedule.max_steps=3"]));
     let (before, after) = (ogd_checkpoints::safetensors::Checkpoint::open(&dir.join("decoder-init/model.safetensors")).unwrap(), ogd_checkpoints::safetensors::Checkpoint::open(&runs.join("vision/final/decoder/model.safetensors")).unwrap());
     let mut changed = std::collections::BTreeSet::new();
     for n in before.names() {

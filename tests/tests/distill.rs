@@ -4,7 +4,7 @@
 
 mod common;
 
-use common::{json, latest_checkpoint, loss_gap, metrics, mpirun, ok, run, tensors_difference};
+use common::{json, latest_checkpoint, loss_gap, metrics, mpirun, ok, ok_together, run, tensors_difference};
 
 #[test]
 fn tiny_teacher_to_tiny_student() {
@@ -88,7 +88,12 @@ fn tiny_teacher_to_tiny_student() {
     let o = run(&ra, &[("OGD_FAULT", "steps:15")]);
     assert_eq!(o.status.code(), Some(86), "{}", String::from_utf8_lossy(&o.stderr));
     assert_eq!(json(&latest_checkpoint(&dir.join("runs/resumed")).join("state.json"))["step"], 10);
-    ok(&ra);
+    // The uninterrupted run, and the offloaded one compared further down, train beside the resumed one.
+    let mut straight: Vec<String> = vec![student.clone(), "run.name=straight".into(), "distill.generate_eval=0".into()];
+    straight.extend(short.iter().cloned());
+    let mut off: Vec<String> = vec![student.clone(), "run.name=offloaded".into(), "distill.generate_eval=0".into(), "parallel.zero_optimization.offload_param.device=cpu".into(), "parallel.zero_optimization.offload_optimizer.device=cpu".into()];
+    off.extend(short.iter().cloned());
+    ok_together(&[&ra, &with("distill", "jobs/distill-tiny.toml", &straight), &with("distill", "jobs/distill-tiny.toml", &off)]);
     // Resuming under other settings is refused, naming them, and the run is left as it was.
     let kept = |p: &str| std::fs::read(dir.join("runs/resumed").join(p)).unwrap();
     let latest = latest_checkpoint(&dir.join("runs/resumed"));
@@ -102,9 +107,6 @@ fn tiny_teacher_to_tiny_student() {
     assert!(!o.status.success() && err.contains("lora.r: 16 -> 8") && err.contains("optimizer.lr: 0.01 -> 0.5") && err.contains("--restart"), "{err}");
     assert!(!err.contains("eval_every"), "a cadence change is allowed on resume: {err}");
     assert!(kept(state) == state_before && kept("job.json") == job_before, "a refused resume changed the run");
-    let mut straight: Vec<String> = vec![student.clone(), "run.name=straight".into(), "distill.generate_eval=0".into()];
-    straight.extend(short.iter().cloned());
-    ok(&with("distill", "jobs/distill-tiny.toml", &straight));
     let adapter = |name: &str| dir.join(format!("runs/{name}/final/adapter/adapter_model.safetensors"));
     let gap = tensors_difference(&adapter("resumed"), &adapter("straight"));
     assert!(gap == 0.0, "the resumed run's adapter differs from the uninterrupted run's by {gap:.2e} (same run, same thread count: it must be bit-identical)");
@@ -133,10 +135,7 @@ fn tiny_teacher_to_tiny_student() {
     };
 
     // The same run with the LLM's layer weights and the optimizer state offloaded to host memory
-    // (layer store + host AdamW).
-    let mut off: Vec<String> = vec![student.clone(), "run.name=offloaded".into(), "distill.generate_eval=0".into(), "parallel.zero_optimization.offload_param.device=cpu".into(), "parallel.zero_optimization.offload_optimizer.device=cpu".into()];
-    off.extend(short.iter().cloned());
-    ok(&with("distill", "jobs/distill-tiny.toml", &off));
+    // (layer store + host AdamW), trained above.
     same_training("offloaded vs resident", "offloaded", "straight");
 
     // The same run data-parallel over 2 MPI ranks (each takes half of every global batch; gradients

@@ -28,6 +28,13 @@ pub fn ok<S: AsRef<str>>(args: &[S]) -> Output {
     o
 }
 
+/// `ok` for each of several independent runs at once: CI's machine has two cores and the compared
+/// runs use one thread each (tests/tests/distill.rs says why), so running them side by side halves
+/// the wait without changing any result.
+pub fn ok_together<S: AsRef<str> + Sync>(jobs: &[&[S]]) -> Vec<Output> {
+    std::thread::scope(|s| jobs.iter().map(|args| s.spawn(move || ok(args))).collect::<Vec<_>>().into_iter().map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e))).collect())
+}
+
 pub fn json(p: &Path) -> Value {
     serde_json::from_str(&std::fs::read_to_string(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()))).unwrap()
 }
