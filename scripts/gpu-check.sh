@@ -9,20 +9,7 @@ OUT=${OUT:-/tmp/ogd-gpu-check}
 mkdir -p "$OUT"
 
 source "$(dirname "$0")/gpu-env.sh"
-
-declare -a summary
-step() { # step NAME COMMAND...: run, log to $OUT/NAME.log, remember the outcome
-  local name=$1; shift
-  # OGD_GPU_STEPS="a b ...": only the steps named (when little device time is left).
-  if [ -n "${OGD_GPU_STEPS:-}" ] && [[ " $OGD_GPU_STEPS " != *" $name "* ]]; then return; fi
-  printf '\n== %s: %s\n' "$name" "$*"
-  local t0=$(date +%s%N)
-  # One stuck step must not eat the job's device time.
-  timeout "${OGD_STEP_TIMEOUT:-200}" "$@" 2>&1 | tee "$OUT/$name.log"
-  local rc=${PIPESTATUS[0]}
-  local ms=$(( ($(date +%s%N) - t0) / 1000000 ))
-  summary+=("$(printf '%-24s %-6s %8d ms' "$name" "$([ "$rc" = 0 ] && echo ok || echo "rc=$rc")" "$ms")")
-}
+source "$(dirname "$0")/steps.sh"
 
 step machine bash -c 'nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv; uname -r; nproc; free -g | head -2;
   echo "python torch: $(python3 -c "import torch; print(torch.__version__, torch.version.cuda)")";
@@ -137,5 +124,4 @@ step launches-b32-tch bash -c "ncu --profile-from-start off --csv --metrics gpu_
   python3 scripts/reference/count_launches.py '$OUT/ncu-b32-tch.csv'"
 fi
 
-printf '\n== summary (card: %s)\n' "$(nvidia-smi --query-gpu=name --format=csv,noheader | head -1)"
-printf '%s\n' "${summary[@]}" | tee "$OUT/summary.txt"
+summary "$(nvidia-smi --query-gpu=name --format=csv,noheader | head -1)"

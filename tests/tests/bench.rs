@@ -134,7 +134,7 @@ fn distill_bench_takes_a_job_file() {
 
 /// `ogd bench distill` under `ogd launch --nproc 2` (TCP rendezvous, as on the GPU machines): each
 /// rank takes half of the batch, and at ZeRO stage 0 (AdamW behind the next forward) and stage 3
-/// (the layers partitioned) the reported loss is the one-rank run's, with LoRA dropout on. The
+/// (the layers partitioned) the loss at every step is the one-rank run's, with LoRA dropout on. The
 /// report's waits (per step and as shares of it) are there, and over two ranks the gradient reduce
 /// (the TCP transport, on the host here) takes time.
 #[test]
@@ -158,14 +158,14 @@ fn the_distill_bench_over_two_ranks_gives_the_one_rank_loss() {
     };
     let one = run(false, "s0");
     assert_eq!((one["ranks"].as_u64(), one["adamw_overlapped"].as_bool()), (Some(1), Some(true)), "{one}");
-    let want = one["loss"].as_f64().unwrap();
+    let want = step_losses(&one, 3);
     for cfg in ["s0", "s3"] {
         let two = run(true, cfg);
         assert_eq!(two["ranks"], 2, "{two}");
         assert_eq!(two["zero_stage"], if cfg == "s3" { 3 } else { 0 });
         assert_eq!(two["peak_allocated_gib_per_rank"].as_array().map(|a| a.len()), Some(2), "{two}");
-        let got = two["loss"].as_f64().unwrap();
-        assert!((got - want).abs() <= 1e-5 * want.abs(), "{cfg} over 2 ranks: loss {got}, one rank {want}");
+        let got = step_losses(&two, 3);
+        assert!(got.iter().zip(&want).all(|(g, w)| (g - w).abs() <= 1e-5 * w.abs()), "{cfg} over 2 ranks: losses {got:?}, one rank {want:?}");
         let w = &two["waits"];
         for k in ["layer_fetch", "grad_reduce", "adamw"] {
             let (s, share) = (w[format!("{k}_s")].as_f64(), w[format!("{k}_share")].as_f64());
@@ -176,9 +176,16 @@ fn the_distill_bench_over_two_ranks_gives_the_one_rank_loss() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// A step report's loss at every step (two warm-up steps, then the timed ones): `n` of them.
+fn step_losses(r: &Value, n: usize) -> Vec<f64> {
+    let l: Vec<f64> = r["losses"].as_array().unwrap_or_else(|| panic!("no losses: {r}")).iter().map(|v| v.as_f64().unwrap()).collect();
+    assert_eq!((l.len(), r["loss"].as_f64()), (n, Some(l[1])), "{r}");
+    l
+}
+
 /// `ogd bench decoder` under `ogd launch --nproc 2`: each rank trains on half of the frames, at
 /// ZeRO-2 (AdamW's state partitioned, gradients reduce-scattered; with the optimizer on the host
-/// too), and the loss after the steps is the one-rank run's; the waits are reported.
+/// too), and the loss at every step is the one-rank run's; the waits are reported.
 #[test]
 fn the_decoder_bench_over_two_ranks_gives_the_one_rank_loss() {
     let dir = std::env::temp_dir().join(format!("ogd-bench-decoder-ranks-{}", std::process::id()));
@@ -198,14 +205,33 @@ fn the_decoder_bench_over_two_ranks_gives_the_one_rank_loss() {
     };
     let one = run(false, "s0");
     assert_eq!((one["ranks"].as_u64(), one["batch"].as_u64()), (Some(1), Some(4)), "{one}");
-    let want = one["loss"].as_f64().unwrap();
-    assert!(want.is_finite() && want > 0.0, "{one}");
+    let want = step_losses(&one, 4);
+    assert!(want.iter().all(|w| w.is_finite() && *w > 0.0), "{one}");
     for job in ["s2", "s2-offload"] {
         let two = run(true, job);
         assert_eq!((two["ranks"].as_u64(), two["zero_stage"].as_u64(), two["offload_optimizer"].as_bool()), (Some(2), Some(2), Some(job.ends_with("offload"))), "{two}");
-        let got = two["loss"].as_f64().unwrap();
-        assert!((got - want).abs() <= 1e-5 * want.abs(), "{job} over 2 ranks: loss {got}, one rank {want}");
+        let got = step_losses(&two, 4);
+        assert!(got.iter().zip(&want).all(|(g, w)| (g - w).abs() <= 1e-5 * w.abs()), "{job} over 2 ranks: losses {got:?}, one rank {want:?}");
         assert!(two["waits"]["grad_reduce_s"].as_f64().unwrap() > 0.0, "{job}: {two}");
     }
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// scripts/two-gpu.sh, the one call that fills issue 16's table on a two-GPU machine, runs here on the
+/// CPU at tiny shapes (`OGD_TWO_DEVICE=cpu`): both benches on one rank and on two, a rank killed in the
+/// distill and the decoder job and each run resumed on two ranks and on one, and its table, which
+/// exits 1 when a loss or a kill is off.
+#[test]
+fn the_two_gpu_script_runs_on_the_cpu() {
+    let out = std::env::temp_dir().join(format!("ogd-two-gpu-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+    let mut c = Command::new("bash");
+    c.arg("scripts/two-gpu.sh").current_dir(repo()).env("OGD_TWO_DEVICE", "cpu").env("OGD_BIN", ogd_tests::ogd_bin()).env("OUT", &out).env("OGD_STEP_TIMEOUT", "300");
+    let log = ok(&mut c, "scripts/two-gpu.sh on the CPU");
+    let summary = std::fs::read_to_string(out.join("summary.txt")).unwrap();
+    let steps = ["distill-one", "distill-two", "decoder-one", "decoder-two", "kill-setup", "kill-distill", "kill-decoder", "table"];
+    assert!(steps.iter().all(|s| summary.lines().any(|l| l.starts_with(s) && l.contains(" ok "))), "{summary}\n{log}");
+    let table = std::fs::read_to_string(out.join("two-gpu.md")).unwrap();
+    assert_eq!(table.matches("| True |").count(), 4, "every kill named rank 1:\n{table}");
+    let _ = std::fs::remove_dir_all(&out);
 }

@@ -172,9 +172,10 @@ fn measure_steps(r: &StepReport, dev: Device, iters: usize, extra: serde_json::V
             tch::Cuda::synchronize(d as i64);
         }
     };
-    let mut loss = 0.0;
+    // Every step's loss, warm-up included (runs on other rank layouts are compared step by step).
+    let mut losses = Vec::new();
     for _ in 0..2 {
-        loss = step()?;
+        losses.push(step()?);
     }
     sync();
     // The peak of the timed steps alone: cached blocks from building (a model built on the card and
@@ -185,7 +186,7 @@ fn measure_steps(r: &StepReport, dev: Device, iters: usize, extra: serde_json::V
     let mut times = Vec::new();
     for _ in 0..iters.max(1) {
         let t = Instant::now();
-        step()?;
+        losses.push(step()?);
         sync();
         times.push(t.elapsed().as_secs_f64());
     }
@@ -204,7 +205,7 @@ fn measure_steps(r: &StepReport, dev: Device, iters: usize, extra: serde_json::V
         "step_s": median, "tokens_per_s": (r.batch * r.seq) as f64 / median, "tflops": tflops,
         "mfu": peak.map(|p| tflops / p),
         "peak_allocated_gib": mem.map(|m| ogd_ops::memory::gib(m.peak_allocated)), "peak_reserved_gib": mem.map(|m| ogd_ops::memory::gib(m.peak_reserved)),
-        "loss": loss,
+        "loss": losses[1], "losses": losses,
     });
     if let (Some(o), serde_json::Value::Object(e)) = (result.as_object_mut(), extra) {
         o.extend(e);
