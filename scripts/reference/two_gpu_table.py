@@ -70,7 +70,8 @@ def main():
         for resume in ("two", "one"):
             r = k[resume]
             got = run_losses(runs / resume)
-            gap = rel_gap([got[s] for s in sorted(got)], [straight[s] for s in sorted(got) if s in straight]) if got.keys() == straight.keys() else float("inf")
+            # Each step logged once across the kill, and the uninterrupted run's steps.
+            gap = rel_gap([got[s] for s in sorted(got)], [straight[s] for s in sorted(got)]) if got.keys() == straight.keys() else float("inf")
             handled = r["killed_status"] == 86 and r["named_rank_1"] and r["run_s"] < k["timeout_s"]
             ok &= handled and gap <= a.tol
             lines.append(f"| {stage} | {resume} | {r['killed_status']} | {r['named_rank_1']} | {r['run_s']:.1f} (limit {k['timeout_s']}) | {resume} rank{'s' if resume == 'two' else ''} | {gap:.2e} over {len(got)} steps |")
