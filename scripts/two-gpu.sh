@@ -48,7 +48,7 @@ killed() {
     OGD_FAULT=steps:5 OGD_FAULT_RANK=1 "${L[@]}" -q "$cmd" --config "$config" "${sets[@]}" --set run.name=$resume 2> "$d-$resume.err"
     local rc=$? ms=$(( ($(date +%s%N) - t0) / 1000000 ))
     local named=false; grep -q 'rank 1 exited with status 86' "$d-$resume.err" && named=true
-    json+=", \"$resume\": {\"killed_status\": $rc, \"named_rank_1\": $named, \"run_s\": $(bc <<< "scale=3; $ms / 1000")}"
+    json+=", \"$resume\": {\"killed_status\": $rc, \"named_rank_1\": $named, \"run_ms\": $ms}"
     if [ $resume = two ]; then "${L[@]}" -q "$cmd" --config "$config" "${sets[@]}" --set run.name=$resume || return 1
     else "$B" -q "$cmd" --config "$config" "${sets[@]}" --set run.name=$resume || return 1; fi
   done

@@ -56,7 +56,7 @@ def main():
             peaks = r.get("peak_allocated_gib_per_rank") or [r.get("peak_allocated_gib")]
             ratio = f"{two['tokens_per_s'] / one['tokens_per_s']:.2f}x (aim 1.8x)" if n == "2" else ""
             peak = ", ".join("-" if p is None else f"{p:.2f}" for p in peaks)
-            lines.append(f"| {stage} ({r.get('zero_stage')}, {r['impl']}) | {n} | {r['step_s']:.3f} | {r['tokens_per_s']:.0f} | {ratio} | {peak} | {nccl:.1%} | {'' if n == '1' else f'{gap:.2e}'} |")
+            lines.append(f"| {stage} (ZeRO-{r.get('zero_stage')}) | {n} | {r['step_s']:.3f} | {r['tokens_per_s']:.0f} | {ratio} | {peak} | {nccl:.1%} | {'' if n == '1' else f'{gap:.2e}'} |")
     lines += ["", "| stage | killed run | launcher's status | named rank 1 | run, start to end (s) | resumed on | loss gap to the uninterrupted run |", "|---|---|---|---|---|---|---|"]
     for stage in ("distill", "decoder"):
         p = out / f"kill-{stage}.json"
@@ -72,9 +72,9 @@ def main():
             got = run_losses(runs / resume)
             # Each step logged once across the kill, and the uninterrupted run's steps.
             gap = rel_gap([got[s] for s in sorted(got)], [straight[s] for s in sorted(got)]) if got.keys() == straight.keys() else float("inf")
-            handled = r["killed_status"] == 86 and r["named_rank_1"] and r["run_s"] < k["timeout_s"]
+            handled = r["killed_status"] == 86 and r["named_rank_1"] and r["run_ms"] < 1000 * k["timeout_s"]
             ok &= handled and gap <= a.tol
-            lines.append(f"| {stage} | {resume} | {r['killed_status']} | {r['named_rank_1']} | {r['run_s']:.1f} (limit {k['timeout_s']}) | {resume} rank{'s' if resume == 'two' else ''} | {gap:.2e} over {len(got)} steps |")
+            lines.append(f"| {stage} | {resume} | {r['killed_status']} | {r['named_rank_1']} | {r['run_ms'] / 1000:.1f} (limit {k['timeout_s']}) | {resume} rank{'s' if resume == 'two' else ''} | {gap:.2e} over {len(got)} steps |")
     text = "\n".join(lines)
     print(text)
     (out / "two-gpu.md").write_text(text + "\n")
