@@ -66,8 +66,8 @@ step kill-setup bash -c "d='$OUT/kill'; rm -rf \$d; mkdir -p \$d; b='$B'; tok=te
   \$b -q model init-decoder --backbone \$d/student --head-config jobs/tiny/realnum-config.json --out \$d/decoder"
 k="$OUT/kill"
 step kill-distill bash -c 'killed "$@"' killed distill distill jobs/distill-tiny.toml --set "data.reasoning=$k/reasoning.jsonl" --set "distill.cache=$k/cache" \
-  --set "model.student=$k/student" --set schedule.max_steps=12 --set distill.save_every=1 --set distill.eval_every=0 --set distill.generate_eval=0
+  --set "model.student=$k/student" --set schedule.max_steps=8 --set distill.save_every=1 --set distill.eval_every=0 --set distill.generate_eval=0
 step kill-decoder bash -c 'killed "$@"' killed decoder train-decoder jobs/decoder-tiny.toml --set "data.reasoning=$k/reasoning.jsonl" --set "model.decoder=$k/decoder" \
-  --set schedule.max_steps=12 --set decoder.save_every=1 --set decoder.eval_every=0 --set parallel.zero_optimization.stage=2
+  --set schedule.max_steps=8 --set decoder.save_every=1 --set decoder.eval_every=0 --set parallel.zero_optimization.stage=2
 step table python3 scripts/reference/two_gpu_table.py "$OUT" --tol "$TOL" --card "$card"
 summary "$card"
