@@ -54,7 +54,7 @@ fn tiny_decoder_learns_waypoints() {
     // The paper's claim, on the synthetic world: with the reasoning in its prompt the decoder beats the
     // constant-velocity baseline and the Direct Prediction ablation (`decoder.reasoning = false`, the
     // same run without the reasoning) on held-out ADE. 40 steps are too few for the tiny model to read
-    // the text (ADE 5.52 vs 5.60 m here); 120 steps give 5.41 vs 5.98 m.
+    // the text (ADE 5.52 vs 5.60 m here); 120 steps give 5.41 vs 6.07 m (the test prints them).
     let (w, dp) = (json(&runs.join("with-reasoning/summary.json")), json(&runs.join("direct/summary.json")));
     let num = |v: &serde_json::Value, k: &str| v[k].as_f64().unwrap_or_else(|| panic!("summary.json has no {k}: {v}"));
     let (a_w, a_d, a_cv) = (num(&w, "ade_after"), num(&dp, "ade_after"), num(&w, "ade_constant_velocity"));

@@ -29,8 +29,8 @@ pub fn ok<S: AsRef<str>>(args: &[S]) -> Output {
 }
 
 /// `ok` for each of several independent runs at once: CI's machine has two cores and the compared
-/// runs use one thread each (tests/tests/distill.rs says why), so running them side by side halves
-/// the wait without changing any result.
+/// runs use one thread each (tests/tests/distill.rs says why), so running them side by side shortens
+/// the wait (decoder test 397 -> 267 s) without changing any result.
 pub fn ok_together<S: AsRef<str> + Sync>(jobs: &[&[S]]) -> Vec<Output> {
     std::thread::scope(|s| jobs.iter().map(|args| s.spawn(move || ok(args))).collect::<Vec<_>>().into_iter().map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e))).collect())
 }
