@@ -380,7 +380,7 @@ mod tests {
     }
 
     /// What ogd saves, ogd loads back identically; scripts/reference/peft_fixture.py checks PEFT loads it
-    /// (tests/tests/forward.rs runs that check).
+    /// (tests/tests/e2e/forward.rs runs that check).
     #[test]
     fn save_and_load_round_trip() {
         let mut m = tiny();

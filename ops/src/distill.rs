@@ -208,11 +208,12 @@ impl Agreement {
     }
 }
 
-/// The chunked loss against the whole-logits one on random inputs of these shapes, in `kind` on
-/// `device` (lm_head [vocab, hs], N tokens, teacher hidden ht, top-k 8, every term on), and both
-/// against the whole-logits loss in f32: the total, each part, dL/dh and dL/dP. `ogd bench distill`
-/// runs it first on the GPU with the real sizes; the tests run it in bf16 on the CPU.
-pub fn chunked_vs_naive(device: tch::Device, kind: Kind, hs: i64, ht: i64, vocab: i64, n: i64, chunk: i64) -> Result<Vec<Agreement>> {
+/// The chunked loss at each of `chunks` against the whole-logits one on random inputs of these
+/// shapes, in `kind` on `device` (lm_head [vocab, hs], N tokens, teacher hidden ht, top-k 8, every
+/// term on), and both against the whole-logits loss in f32: the total, each part, dL/dh and dL/dP,
+/// per chunk size. `ogd bench distill` runs it first on the GPU with the real sizes; the tests run it
+/// in bf16 on the CPU. The whole-logits runs are made once for all chunk sizes.
+pub fn chunked_vs_naive(device: tch::Device, kind: Kind, hs: i64, ht: i64, vocab: i64, n: i64, chunks: &[i64]) -> Result<Vec<(i64, Vec<Agreement>)>> {
     tch::manual_seed(11);
     let lm = Tensor::f_randn([vocab, hs], (kind, device))? * 0.02;
     let tokens = Tensor::f_randint(vocab, [n], (Kind::Int64, device))?;
@@ -222,19 +223,29 @@ pub fn chunked_vs_naive(device: tch::Device, kind: Kind, hs: i64, ht: i64, vocab
     let h0 = Tensor::f_randn([n, hs], (kind, device))?;
     let p0 = Tensor::f_randn([ht, hs], (kind, device))? / (hs as f64).sqrt();
     let w = DistillWeights { logit: 1.0, kl: 0.5, embed: 1.0, temperature: 2.0 };
-    let run = |chunked: bool, k: Kind| -> Result<Vec<Tensor>> {
+    let run = |chunk: Option<i64>, k: Kind| -> Result<Vec<Tensor>> {
         let h = h0.f_to_kind(k)?.f_detach_copy()?.set_requires_grad(true);
         let p = p0.f_to_kind(k)?.f_detach_copy()?.set_requires_grad(true);
         let (lm, teacher) = (lm.f_to_kind(k)?, teacher.f_to_kind(k)?);
         let es = h.f_linear::<Tensor>(&p, None)?;
         let t = TeacherTargets { tokens: &tokens, hidden: Some(&teacher), top_k: Some((&top_ids, &top_logits)) };
-        let l = if chunked { distill_loss(&h, &lm, Some(&es), &t, &w, chunk, n as f64)? } else { distill_loss_naive(&h, &lm, Some(&es), &t, &w, n as f64)? };
+        let l = match chunk {
+            Some(chunk) => distill_loss(&h, &lm, Some(&es), &t, &w, chunk, n as f64)?,
+            None => distill_loss_naive(&h, &lm, Some(&es), &t, &w, n as f64)?,
+        };
         l.total.f_backward()?;
         Ok(vec![l.total.detach(), l.logit, l.kl, l.embed, h.grad(), p.grad()])
     };
-    let (a, b, f) = (run(true, kind)?, run(false, kind)?, run(false, Kind::Float)?);
+    let (b, f) = (run(None, kind)?, run(None, Kind::Float)?);
     let names = ["total", "ce", "kl", "embed", "dL/dh", "dL/dP"];
-    (0..names.len()).map(|i| Ok(Agreement { name: names[i], vs_whole: rel_err(&a[i], &b[i])?, chunked_vs_f32: rel_err(&a[i], &f[i])?, whole_vs_f32: rel_err(&b[i], &f[i])? })).collect()
+    chunks
+        .iter()
+        .map(|&c| {
+            let a = run(Some(c), kind)?;
+            let agree = (0..names.len()).map(|i| Ok(Agreement { name: names[i], vs_whole: rel_err(&a[i], &b[i])?, chunked_vs_f32: rel_err(&a[i], &f[i])?, whole_vs_f32: rel_err(&b[i], &f[i])? }));
+            Ok((c, agree.collect::<Result<Vec<_>>>()?))
+        })
+        .collect()
 }
 
 #[cfg(test)]
@@ -292,8 +303,8 @@ mod tests {
     /// result is also near the f32 one (bf16 rounding), and the rule that passes either way holds.
     #[test]
     fn chunked_equals_naive_in_bf16_with_the_real_vocabulary() {
-        for chunk in [64, 1024] {
-            for a in chunked_vs_naive(Device::Cpu, Kind::BFloat16, 64, 96, 151_674, 300, chunk).unwrap() {
+        for (chunk, agree) in chunked_vs_naive(Device::Cpu, Kind::BFloat16, 64, 96, 151_674, 300, &[64, 1024]).unwrap() {
+            for a in agree {
                 eprintln!("chunk {chunk}: {a:?}");
                 assert!(a.vs_whole <= 1e-3, "chunk {chunk}: {} rel err {:.2e} in bf16", a.name, a.vs_whole);
                 assert!(a.chunked_vs_f32 < 2e-2 && a.whole_vs_f32 < 2e-2, "chunk {chunk}: {a:?}");

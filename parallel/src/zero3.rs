@@ -198,7 +198,7 @@ mod tests {
     use crate::offload::tests::{step, tiny};
     use ogd_models::layer_loop::{LayerStack, Resident};
 
-    /// Partitioned weights (one rank here: the transport is the identity; tests/tests/distill.rs runs
+    /// Partitioned weights (one rank here: the transport is the identity; tests/tests/e2e/distill.rs runs
     /// 2 MPI ranks) leave the model's tensors empty between uses, and the loop gives the logits and
     /// LoRA gradients of the resident model.
     #[test]

@@ -9,7 +9,7 @@ gradient checkpointing, the worst-axis loss (ego axes, speed-scaled tolerances) 
 torch AdamW (fused). Same sample layout as ogd's: [text | 5 x (<img> 256 <IMG_CONTEXT> </img>)].
 
     python3 scripts/reference/bench_decoder_hf.py [--tiles 5] [--text 400] [--iters 10] [--json out.json]
-    [--config CONFIG.json] [--head-config realnum.json]   (with ogd's: the CPU smoke test, tests/tests/bench.rs)
+    [--config CONFIG.json] [--head-config realnum.json]   (with ogd's: the CPU smoke test, tests/tests/e2e/bench.rs)
 """
 import argparse
 import json

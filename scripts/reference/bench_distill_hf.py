@@ -9,7 +9,7 @@ last hidden states against the teacher's, backward, torch AdamW (fused). Same sa
 
     python3 scripts/reference/bench_distill_hf.py [--layers N] [--batch 1] [--json out.json]
     [--config CONFIG.json]   an InternVL config.json in the original layout instead of InternVL3-8B's
-                             (with ogd's --model-config: the CPU smoke test, tests/tests/bench.rs)
+                             (with ogd's --model-config: the CPU smoke test, tests/tests/e2e/bench.rs)
 """
 import json
 import argparse

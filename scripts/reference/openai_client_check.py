@@ -1,4 +1,4 @@
-"""`ogd serve` through the standard OpenAI client (the `openai` package), as tests/tests/serve.rs runs it.
+"""`ogd serve` through the standard OpenAI client (the `openai` package), as tests/tests/e2e/serve.rs runs it.
 
 Asks the server, greedily, the same question with a JPEG image twice (plain and streamed), then sends
 bad requests (raw, for the ones the client would refuse to send) and checks each gets a 4xx with an

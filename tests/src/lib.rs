@@ -1,4 +1,4 @@
-//! ogd-tests: end-to-end tests of the `ogd` binary (they live in `tests/tests/`).
+//! ogd-tests: end-to-end tests of the `ogd` binary (they live in `tests/tests/e2e/`, one test binary).
 //!
 //! This library only finds the binary: `cargo build` puts it in the target folder beside the test
 //! executables, and `make test` builds it first.

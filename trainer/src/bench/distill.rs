@@ -82,8 +82,8 @@ pub struct DistillBenchArgs {
 /// and the first quantity where chunking cost accuracy (`Agreement::ok`), if any.
 fn check_chunked(dev: Device, hs: i64, ht: i64, vocab: i64, n: i64, chunk: i64) -> anyhow::Result<(f64, Option<String>)> {
     let (mut worst, mut failed): (f64, Option<String>) = (0.0, None);
-    for c in [64, chunk] {
-        for a in chunked_vs_naive(dev, Kind::BFloat16, hs, ht, vocab, n, c)? {
+    for (c, agree) in chunked_vs_naive(dev, Kind::BFloat16, hs, ht, vocab, n, &[64, chunk])? {
+        for a in agree {
             println!(
                 "chunked vs whole logits (bf16, {n} tokens x {vocab}, chunk {c}): {} rel err {:.2e} (vs f32: chunked {:.2e}, whole {:.2e})",
                 a.name, a.vs_whole, a.chunked_vs_f32, a.whole_vs_f32

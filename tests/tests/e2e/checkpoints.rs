@@ -2,17 +2,16 @@
 //! SIGKILL at 20 random moments ends bit-identical to an uninterrupted run, and a damaged checkpoint of
 //! it is named and the previous one used; on the tiny sft job (the same step loop, no teacher cache),
 //! SIGTERM saves and stops, and a run saved on 2 ranks resumes on 1 and one saved on 1 resumes on 2
-//! with the next step's loss of the uninterrupted run.
+//! with the next step's loss of the uninterrupted run. Two tests, each in its own folder, so they run
+//! side by side.
 
-mod common;
-
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-use common::{json, latest_checkpoint, loss_gap, metrics, mpirun, mpirun_with, newest_checkpoint_step, ok, repo, run, tensors_difference};
+use crate::common::{json, latest_checkpoint, loss_gap, metrics, mpirun, mpirun_with, newest_checkpoint_step, ok, repo, run, tensors_difference};
 
 /// Steps of the kill phase's run.
-const KILL_STEPS: u64 = 50;
+const KILL_STEPS: u64 = 40;
 
 /// SplitMix64: the kill moments, from a seed the test prints (OGD_KILL_SEED overrides it).
 struct Moments(u64);
@@ -31,50 +30,93 @@ fn losses(run: &Path) -> Vec<(u64, f64)> {
     metrics(&run.join("metrics.jsonl")).iter().filter_map(|l| Some((l["step"].as_u64()?, l.get("loss")?.as_f64()?))).collect()
 }
 
-#[test]
-fn killed_damaged_stopped_and_resharded_runs_end_as_uninterrupted_ones() {
-    let dir = std::env::temp_dir().join(format!("ogd-checkpoints-test-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    let d = |p: &str| dir.join(p).display().to_string();
-    ok(&["-q", "data", "synth", "--out", &d("frames"), "--frames", "24", "--seed", "7", "--split", "val", "--frames-per-shard", "12"]);
-    ok(&["-q", "data", "reflect", "--input", &d("frames/val_*"), "--out", &d("reasoning.jsonl")]);
-    let tok = "tests/fixtures/tokenizer/tokenizer.json";
-    ok(&["-q", "model", "init", "--config", "jobs/tiny/teacher-config.json", "--out", &d("model"), "--tokenizer", tok, "--seed", "1", "--std", "0.15"]);
-    // The distill job's teacher (the model above, sft'd for 2 steps) cached, and its student.
-    ok(&["-q", "model", "init", "--config", "jobs/tiny/student-config.json", "--out", &d("student"), "--tokenizer", tok, "--seed", "2", "--std", "0.15"]);
-    let common = [format!("run.out_dir={}", d("runs")), format!("data.reasoning={}", d("reasoning.jsonl")), format!("distill.cache={}", d("cache"))];
-    let sets = |v: &mut Vec<String>, s: &[String]| s.iter().for_each(|s| v.extend(["--set".to_string(), s.clone()]));
-    let mut teacher: Vec<String> = ["-q", "sft", "--config", "jobs/sft-tiny.toml"].iter().map(|s| s.to_string()).collect();
-    sets(&mut teacher, &common);
-    sets(&mut teacher, &[format!("model.student={}", d("model")), "run.name=teacher".into(), "schedule.max_steps=2".into(), "distill.generate_eval=0".into()]);
-    ok(&teacher);
-    let mut cache: Vec<String> = ["-q", "cache-teacher", "--config", "jobs/distill-tiny.toml"].iter().map(|s| s.to_string()).collect();
-    sets(&mut cache, &common);
-    sets(&mut cache, &[format!("model.teacher={}", d("model")), format!("model.teacher_adapter={}", d("runs/teacher/final/adapter")), format!("model.student={}", d("student"))]);
-    ok(&cache);
-    // The kill phase ("killed" and its reference: `ogd distill`) runs KILL_STEPS steps, so its 20 kills
-    // land before it ends; the rest (`ogd sft`) 12.
-    let job = |name: &str| -> Vec<String> {
-        let kill_phase = name == "killed" || name == "straight-long";
-        let (cmd, config, base, steps) = if kill_phase { ("distill", "jobs/distill-tiny.toml", d("student"), KILL_STEPS) } else { ("sft", "jobs/sft-tiny.toml", d("model"), 12) };
-        let mut v: Vec<String> = vec!["-q".into(), cmd.into(), "--config".into(), config.into()];
-        sets(&mut v, &common);
-        for s in [
-            format!("run.name={name}"),
-            format!("model.student={base}"),
-            "run.threads=1".into(),
-            format!("schedule.max_steps={steps}"),
-            "distill.save_every=1".into(),
-            "distill.eval_every=0".into(),
-            "distill.generate_eval=0".into(),
-        ] {
-            v.push("--set".into());
-            v.push(s);
+/// The tiny world a test runs in, in its own folder: 24 frames, their reasoning set and the tiny
+/// teacher-shaped model (the sft job's base); with `teacher_cache`, also the distill job's student
+/// and its teacher (that model, sft'd for 2 steps) cached.
+struct World {
+    dir: PathBuf,
+}
+
+impl World {
+    fn new(name: &str, teacher_cache: bool) -> World {
+        let w = World { dir: std::env::temp_dir().join(format!("ogd-checkpoints-{name}-{}", std::process::id())) };
+        let _ = std::fs::remove_dir_all(&w.dir);
+        let d = |p: &str| w.d(p);
+        ok(&["-q", "data", "synth", "--out", &d("frames"), "--frames", "24", "--seed", "7", "--split", "val", "--frames-per-shard", "12"]);
+        ok(&["-q", "data", "reflect", "--input", &d("frames/val_*"), "--out", &d("reasoning.jsonl")]);
+        let tok = "tests/fixtures/tokenizer/tokenizer.json";
+        ok(&["-q", "model", "init", "--config", "jobs/tiny/teacher-config.json", "--out", &d("model"), "--tokenizer", tok, "--seed", "1", "--std", "0.15"]);
+        if teacher_cache {
+            ok(&["-q", "model", "init", "--config", "jobs/tiny/student-config.json", "--out", &d("student"), "--tokenizer", tok, "--seed", "2", "--std", "0.15"]);
+            let mut teacher: Vec<String> = ["-q", "sft", "--config", "jobs/sft-tiny.toml"].iter().map(|s| s.to_string()).collect();
+            sets(&mut teacher, &w.common());
+            sets(&mut teacher, &[format!("model.student={}", d("model")), "run.name=teacher".into(), "schedule.max_steps=2".into(), "distill.generate_eval=0".into()]);
+            ok(&teacher);
+            let mut cache: Vec<String> = ["-q", "cache-teacher", "--config", "jobs/distill-tiny.toml"].iter().map(|s| s.to_string()).collect();
+            sets(&mut cache, &w.common());
+            sets(&mut cache, &[format!("model.teacher={}", d("model")), format!("model.teacher_adapter={}", d("runs/teacher/final/adapter")), format!("model.student={}", d("student"))]);
+            ok(&cache);
         }
+        w
+    }
+
+    fn d(&self, p: &str) -> String {
+        self.dir.join(p).display().to_string()
+    }
+
+    fn runs(&self) -> PathBuf {
+        self.dir.join("runs")
+    }
+
+    fn common(&self) -> [String; 3] {
+        [format!("run.out_dir={}", self.d("runs")), format!("data.reasoning={}", self.d("reasoning.jsonl")), format!("distill.cache={}", self.d("cache"))]
+    }
+
+    /// Run `name`'s command: the kill phase ("killed" and its reference) is `ogd distill` for
+    /// KILL_STEPS steps, so its 20 kills land before it ends; the rest `ogd sft` for 12. One thread,
+    /// a checkpoint every step.
+    fn job(&self, name: &str) -> Vec<String> {
+        let kill_phase = name == "killed" || name == "straight-long";
+        let (cmd, config, base, steps) = if kill_phase { ("distill", "jobs/distill-tiny.toml", self.d("student"), KILL_STEPS) } else { ("sft", "jobs/sft-tiny.toml", self.d("model"), 12) };
+        let mut v: Vec<String> = vec!["-q".into(), cmd.into(), "--config".into(), config.into()];
+        sets(&mut v, &self.common());
+        sets(
+            &mut v,
+            &[
+                format!("run.name={name}"),
+                format!("model.student={base}"),
+                "run.threads=1".into(),
+                format!("schedule.max_steps={steps}"),
+                "distill.save_every=1".into(),
+                "distill.eval_every=0".into(),
+                "distill.generate_eval=0".into(),
+            ],
+        );
         v
-    };
-    let runs = dir.join("runs");
-    let adapter = |name: &str| runs.join(name).join("final/adapter/adapter_model.safetensors");
+    }
+
+    fn adapter(&self, name: &str) -> PathBuf {
+        self.runs().join(name).join("final/adapter/adapter_model.safetensors")
+    }
+}
+
+impl Drop for World {
+    fn drop(&mut self) {
+        if !std::thread::panicking() {
+            let _ = std::fs::remove_dir_all(&self.dir);
+        }
+    }
+}
+
+fn sets(v: &mut Vec<String>, s: &[String]) {
+    s.iter().for_each(|s| v.extend(["--set".to_string(), s.clone()]));
+}
+
+#[test]
+fn killed_and_damaged_runs_end_as_the_uninterrupted_one() {
+    let w = World::new("killed", true);
+    let (runs, job) = (w.runs(), |name: &str| w.job(name));
+    let adapter = |name: &str| w.adapter(name);
 
     // The uninterrupted run, timed: its start-up (until the first checkpoint) and its time per step
     // place the kill moments inside the training.
@@ -96,12 +138,11 @@ fn killed_damaged_stopped_and_resharded_runs_end_as_uninterrupted_ones() {
     };
     assert!(status.success(), "{:?}", child.wait_with_output().unwrap());
     let (startup, length) = (startup.expect("a checkpoint every step"), t0.elapsed());
-    let per_step = (length - startup) / (KILL_STEPS as u32 - 1);
+    // Where the step time changes (a test beside this one starts or ends), each resumed run's own
+    // saves update it.
+    let mut per_step = (length - startup) / (KILL_STEPS as u32 - 1);
     let reference_long = losses(&runs.join("straight-long"));
     assert_eq!(reference_long.iter().map(|l| l.0).collect::<Vec<_>>(), (1..=KILL_STEPS).collect::<Vec<_>>());
-    ok(&job("straight"));
-    let reference = losses(&runs.join("straight"));
-    assert_eq!(reference.iter().map(|l| l.0).collect::<Vec<_>>(), (1..=12).collect::<Vec<_>>());
 
     // 20 kills, each time resuming: SIGKILL at a random moment within 1.2 steps after the resumed run's
     // first new checkpoint (so it trains a step or more each time: mid-step, or mid-save, a save every
@@ -127,20 +168,27 @@ fn killed_damaged_stopped_and_resharded_runs_end_as_uninterrupted_ones() {
             (killed, mid_save) = (killed + 1, mid_save + 1);
             continue;
         }
-        let wait = per_step.mul_f64(1.2 * moments.next());
+        let wait = 1.2 * moments.next();
         let (since, from) = (std::time::SystemTime::now(), saved());
         let mut child = spawn("killed");
+        // When the run's first new checkpoint came, and its newest one and when.
         let mut trained: Option<Instant> = None;
+        let mut last = (from, Instant::now());
         loop {
             if let Some(status) = child.try_wait().unwrap() {
                 assert!(status.success(), "an unkilled run failed: {:?}", child.wait_with_output().unwrap());
                 finished = true;
                 break;
             }
-            if trained.is_none() && saved() > from {
-                trained = Some(Instant::now());
+            let now = saved();
+            if now > last.0 {
+                if trained.is_some() {
+                    per_step = last.1.elapsed() / (now - last.0) as u32;
+                }
+                trained.get_or_insert_with(Instant::now);
+                last = (now, Instant::now());
             }
-            if trained.is_some_and(|t| t.elapsed() >= wait) {
+            if trained.is_some_and(|t| t.elapsed() >= per_step.mul_f64(wait)) {
                 child.kill().unwrap(); // SIGKILL
                 child.wait().unwrap();
                 killed += 1;
@@ -150,10 +198,10 @@ fn killed_damaged_stopped_and_resharded_runs_end_as_uninterrupted_ones() {
             std::thread::sleep(Duration::from_millis(2));
         }
     }
-    eprintln!("killed {killed} times ({mid_save} with a save under way), at step {} when the kills ended", saved());
-    // Each of the 15 timed kills lands at most about 3.2 steps after the resumed run's previous
-    // checkpoint (a step of writer lag, 1.2 of waiting; the mid-save ones add none), so 50 steps
-    // leave room for all 20.
+    eprintln!("killed {killed} times ({mid_save} with a save under way), at step {} when the kills ended, {:.3} s a step", saved(), per_step.as_secs_f64());
+    // A timed kill lands 1 to 2.2 steps after the resumed run's previous checkpoint (its first new
+    // checkpoint, then up to 1.2 steps of waiting); the mid-save ones add none. The 20 kills took 17
+    // steps on this 2-core machine (seed 13), so 40 leave room for more than twice that.
     assert!(killed == 20, "only {killed} kills landed before the run finished");
     ok(&job("killed"));
     let gap = tensors_difference(&adapter("killed"), &adapter("straight-long"));
@@ -178,6 +226,17 @@ fn killed_damaged_stopped_and_resharded_runs_end_as_uninterrupted_ones() {
     assert_eq!(losses(&runs.join("killed")), reference_long);
     let kept: Vec<String> = std::fs::read_dir(runs.join("killed/checkpoints")).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
     assert!(kept.len() == 3 && kept.contains(&"latest".to_string()), "run.keep_last_n = 2 keeps two: {kept:?}");
+}
+
+#[test]
+fn stopped_resharded_and_launched_runs_end_as_uninterrupted_ones() {
+    let w = World::new("sft", false);
+    let (dir, runs, job) = (w.dir.clone(), w.runs(), |name: &str| w.job(name));
+    let d = |p: &str| w.d(p);
+    let adapter = |name: &str| w.adapter(name);
+    ok(&job("straight"));
+    let reference = losses(&runs.join("straight"));
+    assert_eq!(reference.iter().map(|l| l.0).collect::<Vec<_>>(), (1..=12).collect::<Vec<_>>());
 
     // Saves by the clock: with no step interval, run.save_every_minutes (here 6 ms) alone saves as the
     // steps go, and run.keep_last_n keeps them all.
@@ -289,5 +348,4 @@ fn killed_damaged_stopped_and_resharded_runs_end_as_uninterrupted_ones() {
     let o = run(&longer, &[]);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && err.contains("trained on another base model") && err.contains("model.safetensors"), "{err}");
-    let _ = std::fs::remove_dir_all(&dir);
 }

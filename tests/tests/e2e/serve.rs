@@ -3,14 +3,12 @@
 //! sends three requests per frame with the expected messages, resumes after a kill without repeating a
 //! frame, and survives a server answering 429s, 500s, slow and malformed replies.
 
-mod common;
-
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use common::{ok, repo, run};
+use crate::common::{ok, repo, run};
 use serde_json::Value;
 
 /// A running `ogd serve`, killed when dropped.

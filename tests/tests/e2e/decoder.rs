@@ -4,9 +4,7 @@
 //! constant-velocity baseline and the Direct Prediction ablation; and `ogd reason`, the
 //! student's reasoning set the decoder trains on; and `ogd predict`, the challenge submission.
 
-mod common;
-
-use common::{json, latest_checkpoint, loss_gap, metrics, mpirun, mpirun_with, ok, ok_together, run, tensors_difference};
+use crate::common::{json, latest_checkpoint, loss_gap, metrics, mpirun, mpirun_with, ok, ok_together, run, tensors_difference};
 
 #[test]
 fn tiny_decoder_learns_waypoints() {
@@ -24,7 +22,7 @@ fn tiny_decoder_learns_waypoints() {
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("realnum"), "{}", String::from_utf8_lossy(&o.stderr));
     assert_eq!(std::fs::read(dir.join("decoder-init/realnum/model.safetensors")).unwrap(), head);
 
-    // Each compared run computes on 1 thread (tests/tests/distill.rs says why).
+    // Each compared run computes on 1 thread (tests/tests/e2e/distill.rs says why).
     let job = |name: &str, extra: &[&str]| -> Vec<String> {
         let mut v: Vec<String> = ["-q", "train-decoder", "--config", "jobs/decoder-tiny.toml"].iter().map(|s| s.to_string()).collect();
         let sets = [format!("run.out_dir={}", d("runs")), format!("data.reasoning={}", d("reasoning.jsonl")), format!("model.decoder={}", d("decoder-init")), format!("run.name={name}"), "run.threads=1".into()];
@@ -92,7 +90,7 @@ fn tiny_decoder_learns_waypoints() {
     assert!(scores["rfs"].as_f64().unwrap() > 4.0 && scores["ade"].as_f64().unwrap() < f("ade_before"), "{scores}");
     // The submission parses with Python's protobuf from the challenge schema, every waypoint equal to
     // predictions.jsonl in float32.
-    let py = std::process::Command::new(ogd_tests::python()).args(["scripts/reference/check_submission.py", &d("predictions"), "--method-name", "ogd-test"]).current_dir(common::repo()).output().unwrap();
+    let py = std::process::Command::new(ogd_tests::python()).args(["scripts/reference/check_submission.py", &d("predictions"), "--method-name", "ogd-test"]).current_dir(crate::common::repo()).output().unwrap();
     assert!(py.status.success(), "check_submission.py: {}{}", String::from_utf8_lossy(&py.stdout), String::from_utf8_lossy(&py.stderr));
     // `ogd eval` of the same predictions: metrics.json, report.md and its plots; its RFS and ADE equal
     // predict's, and `ogd score` of the cases it writes gives the same RFS.

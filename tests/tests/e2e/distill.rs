@@ -2,9 +2,7 @@
 //! -> template reasoning -> sft a tiny teacher -> cache it (killed and resumed) -> distill a tiny
 //! student (killed and resumed), and what must fail loudly (a corrupted cache shard).
 
-mod common;
-
-use common::{json, latest_checkpoint, loss_gap, metrics, mpirun, ok, ok_together, run, tensors_difference};
+use crate::common::{json, latest_checkpoint, loss_gap, metrics, mpirun, ok, ok_together, run, tensors_difference};
 
 #[test]
 fn tiny_teacher_to_tiny_student() {
@@ -33,12 +31,13 @@ fn tiny_teacher_to_tiny_student() {
         v
     };
 
-    // sft the teacher: its training loss falls.
-    let sft = with("sft", "jobs/sft-tiny.toml", &[format!("model.student={}", d("teacher")), "distill.generate_eval=0".into()]);
+    // sft the teacher: its training loss falls. (6 of the job's 12 epochs: enough for the checks below.)
+    let sft = with("sft", "jobs/sft-tiny.toml", &[format!("model.student={}", d("teacher")), "distill.generate_eval=0".into(), "schedule.epochs=6".into()]);
     ok(&sft);
     let m = metrics(&dir.join("runs/sft-teacher/metrics.jsonl"));
     let first = m[0]["loss"].as_f64().unwrap();
     let last = m.iter().rev().find(|l| l.get("loss").is_some()).unwrap()["loss"].as_f64().unwrap();
+    eprintln!("teacher sft loss {first:.3} -> {last:.3}");
     assert!(last < 0.5 * first, "sft loss {first} -> {last}");
 
     // cache-teacher, killed after its first shard, then resumed: the shard is kept as it was.
@@ -175,6 +174,7 @@ fn tiny_teacher_to_tiny_student() {
     assert!(m.iter().any(|l| l["embed"].as_f64().unwrap_or(0.0) > 0.0) && m.iter().any(|l| l["kl"].as_f64().unwrap_or(0.0) > 0.0));
     let s = json(&dir.join("runs/resumed/summary.json"));
     let (before, after) = (s["agreement_before"].as_f64().unwrap(), s["agreement_after"].as_f64().unwrap());
+    eprintln!("distill loss {first:.3} -> {last:.3}, greedy agreement with the teacher {before:.3} -> {after:.3}");
     assert!(after > before, "greedy agreement with the teacher: {before} before, {after} after");
     let _ = std::fs::remove_dir_all(&dir);
 }

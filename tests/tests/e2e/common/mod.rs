@@ -1,5 +1,4 @@
 //! Helpers the end-to-end tests share: run the binary, read what a run folder holds, compare runs.
-#![allow(dead_code)] // each test crate uses its own part
 
 use std::path::{Path, PathBuf};
 use std::process::Output;
@@ -29,7 +28,7 @@ pub fn ok<S: AsRef<str>>(args: &[S]) -> Output {
 }
 
 /// `ok` for each of several independent runs at once: CI's machine has two cores and the compared
-/// runs use one thread each (tests/tests/distill.rs says why), so running them side by side shortens
+/// runs use one thread each (tests/tests/e2e/distill.rs says why), so running them side by side shortens
 /// the wait (decoder test 397 -> 267 s) without changing any result.
 pub fn ok_together<S: AsRef<str> + Sync>(jobs: &[&[S]]) -> Vec<Output> {
     std::thread::scope(|s| jobs.iter().map(|args| s.spawn(move || ok(args))).collect::<Vec<_>>().into_iter().map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e))).collect())
