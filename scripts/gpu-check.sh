@@ -43,14 +43,8 @@ step decoder-cuda bash -c "d='$OUT/decoder'; rm -rf \$d; b='$OGD_BIN';
 # --- distill: one step of the tiny distill job on CUDA in bf16 beside the same step on the CPU in f32
 # (the teacher sft'd for 2 steps and cached on the CPU first): every loss part and the LoRA gradient
 # norm within 2e-2 relative (scripts/reference/compare_step.py).
-step distill-cuda bash -c "d='$OUT/distill'; rm -rf \$d; b='$OGD_BIN'; tok=tests/fixtures/tokenizer/tokenizer.json;
-  P=\"--set run.out_dir=\$d/runs --set data.reasoning=\$d/reasoning.jsonl --set distill.cache=\$d/cache\";
-  \$b -q data synth --out \$d/frames --frames 10 --seed 7 --split val --frames-per-shard 10 &&
-  \$b -q data reflect --input \"\$d/frames/val_*\" --out \$d/reasoning.jsonl &&
-  \$b -q model init --config jobs/tiny/teacher-config.json --out \$d/teacher --tokenizer \$tok --seed 1 --std 0.15 &&
-  \$b -q model init --config jobs/tiny/student-config.json --out \$d/student --tokenizer \$tok --seed 2 --std 0.15 &&
-  \$b -q sft --config jobs/sft-tiny.toml \$P --set model.student=\$d/teacher --set schedule.max_steps=2 &&
-  \$b -q cache-teacher --config jobs/distill-tiny.toml \$P --set model.teacher=\$d/teacher --set model.teacher_adapter=\$d/runs/sft-teacher/final/adapter --set model.student=\$d/student &&
+step distill-cuda bash -c "d='$OUT/distill'; b='$OGD_BIN'; P=\"--set run.out_dir=\$d/runs --set data.reasoning=\$d/reasoning.jsonl --set distill.cache=\$d/cache\";
+  tiny_world \$b \$d 10 &&
   for dev in cpu cuda; do \$b -q distill --config jobs/distill-tiny.toml \$P --set model.student=\$d/student --set run.name=\$dev --set run.device=\$dev \
     --set schedule.max_steps=1 --set distill.generate_eval=0 || exit 1; done &&
   python3 scripts/reference/compare_step.py \$d/runs/cpu \$d/runs/cuda --rtol 2e-2"

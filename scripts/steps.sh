@@ -17,3 +17,21 @@ summary() { # summary CARD
   printf '\n== summary (card: %s)\n' "$1"
   printf '%s\n' "${summary_rows[@]}" | tee "$OUT/summary.txt"
 }
+
+# tiny_world BIN DIR FRAMES: the tiny distill job's inputs in DIR (made afresh, on the CPU, by BIN):
+# FRAMES synthetic frames and their template reasoning, the tiny teacher (sft'd for 2 steps) and
+# student, and the teacher's cache; gpu-check.sh's distill steps and two-gpu.sh's killed runs start
+# from it. Exported: `step` runs commands under `timeout`, which sees no shell functions.
+tiny_world() {
+  local b=$1 d=$2 frames=$3 tok=tests/fixtures/tokenizer/tokenizer.json
+  local P=(--set "run.out_dir=$d/runs" --set "data.reasoning=$d/reasoning.jsonl" --set "distill.cache=$d/cache")
+  rm -rf "$d" && mkdir -p "$d" &&
+    "$b" -q data synth --out "$d/frames" --frames "$frames" --seed 7 --split val --frames-per-shard 12 &&
+    "$b" -q data reflect --input "$d/frames/val_*" --out "$d/reasoning.jsonl" &&
+    "$b" -q model init --config jobs/tiny/teacher-config.json --out "$d/teacher" --tokenizer $tok --seed 1 --std 0.15 &&
+    "$b" -q model init --config jobs/tiny/student-config.json --out "$d/student" --tokenizer $tok --seed 2 --std 0.15 &&
+    "$b" -q sft --config jobs/sft-tiny.toml "${P[@]}" --set "model.student=$d/teacher" --set schedule.max_steps=2 --set distill.generate_eval=0 &&
+    "$b" -q cache-teacher --config jobs/distill-tiny.toml "${P[@]}" --set "model.teacher=$d/teacher" \
+      --set "model.teacher_adapter=$d/runs/sft-teacher/final/adapter" --set "model.student=$d/student"
+}
+export -f tiny_world

@@ -55,15 +55,7 @@ killed() {
   echo "$json, \"runs\": \"$OUT/kill/$stage-runs\"}" | tee "$OUT/kill-$stage.json"
 }
 export -f killed; export B DEV OUT # `step` runs commands under `timeout`, which sees no shell functions
-step kill-setup bash -c "d='$OUT/kill'; rm -rf \$d; mkdir -p \$d; b='$B'; tok=tests/fixtures/tokenizer/tokenizer.json;
-  \$b -q data synth --out \$d/frames --frames 24 --seed 7 --split val --frames-per-shard 12 &&
-  \$b -q data reflect --input \"\$d/frames/val_*\" --out \$d/reasoning.jsonl &&
-  \$b -q model init --config jobs/tiny/teacher-config.json --out \$d/teacher --tokenizer \$tok --seed 1 --std 0.15 &&
-  \$b -q model init --config jobs/tiny/student-config.json --out \$d/student --tokenizer \$tok --seed 2 --std 0.15 &&
-  \$b -q sft --config jobs/sft-tiny.toml --set run.out_dir=\$d/runs --set data.reasoning=\$d/reasoning.jsonl --set model.student=\$d/teacher --set schedule.max_steps=2 --set distill.generate_eval=0 &&
-  \$b -q cache-teacher --config jobs/distill-tiny.toml --set run.out_dir=\$d/runs --set data.reasoning=\$d/reasoning.jsonl --set distill.cache=\$d/cache \
-    --set model.teacher=\$d/teacher --set model.teacher_adapter=\$d/runs/sft-teacher/final/adapter --set model.student=\$d/student &&
-  \$b -q model init-decoder --backbone \$d/student --head-config jobs/tiny/realnum-config.json --out \$d/decoder"
+step kill-setup bash -c "tiny_world '$B' '$OUT/kill' 24 && '$B' -q model init-decoder --backbone '$OUT/kill/student' --head-config jobs/tiny/realnum-config.json --out '$OUT/kill/decoder'"
 k="$OUT/kill"
 step kill-distill bash -c 'killed "$@"' killed distill distill jobs/distill-tiny.toml --set "data.reasoning=$k/reasoning.jsonl" --set "distill.cache=$k/cache" \
   --set "model.student=$k/student" --set schedule.max_steps=8 --set distill.save_every=1 --set distill.eval_every=0 --set distill.generate_eval=0
