@@ -258,10 +258,11 @@ mod tests {
     use super::*;
     use crate::synth::{synth_frame, SynthOptions};
 
-    fn tmp(name: &str) -> PathBuf {
-        let p = std::env::temp_dir().join(format!("ogd-reasoning-{}-{name}", std::process::id()));
-        let _ = std::fs::remove_file(&p);
-        p
+    /// The path `name` in a fresh folder of the test's own, removed with the returned guard.
+    fn tmp(name: &str) -> (tempfile::TempDir, PathBuf) {
+        let dir = tempfile::Builder::new().prefix("ogd-reasoning-").tempdir().unwrap();
+        let p = dir.path().join(name);
+        (dir, p)
     }
 
     fn rec(i: u32) -> ReasoningRecord {
@@ -279,7 +280,7 @@ mod tests {
 
     #[test]
     fn torn_line_is_ignored_then_cut_and_frames_resume() {
-        let p = tmp("torn");
+        let (_dir, p) = tmp("torn");
         {
             let mut w = SetWriter::open(&p).unwrap();
             w.append(&rec(0)).unwrap();

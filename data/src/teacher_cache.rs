@@ -401,7 +401,8 @@ mod tests {
     #[test]
     fn round_trip_in_every_dtype() {
         for (dtype, tol) in [(HiddenDtype::Bf16, 1e-2), (HiddenDtype::F16, 1e-3), (HiddenDtype::Int8, 2e-2)] {
-            let dir = tempdir();
+            let tmp = tempdir();
+            let dir = tmp.path();
             let mut w = CacheWriter::open(&dir, meta(dtype, 3), 10).unwrap();
             for i in 0..7 {
                 w.add(sample(i, 3)).unwrap();
@@ -424,7 +425,8 @@ mod tests {
 
     #[test]
     fn corrupt_shard_is_named() {
-        let dir = tempdir();
+        let tmp = tempdir();
+        let dir = tmp.path();
         let mut w = CacheWriter::open(&dir, meta(HiddenDtype::Bf16, 0), 10).unwrap();
         for i in 0..5 {
             w.add(sample(i, 0)).unwrap();
@@ -443,7 +445,8 @@ mod tests {
 
     #[test]
     fn resume_keeps_finished_shards_and_redoes_the_rest() {
-        let dir = tempdir();
+        let tmp = tempdir();
+        let dir = tmp.path();
         let mut w = CacheWriter::open(&dir, meta(HiddenDtype::Bf16, 0), 10).unwrap();
         for i in 0..5 {
             w.add(sample(i, 0)).unwrap();
@@ -474,10 +477,8 @@ mod tests {
         assert!(e.contains("another output folder"), "{e}");
     }
 
-    fn tempdir() -> PathBuf {
-        static N: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
-        let d = std::env::temp_dir().join(format!("ogd-cache-test-{}-{}", std::process::id(), N.fetch_add(1, std::sync::atomic::Ordering::SeqCst)));
-        let _ = std::fs::remove_dir_all(&d);
-        d
+    /// A fresh folder of the test's own, removed when the test ends.
+    fn tempdir() -> tempfile::TempDir {
+        tempfile::Builder::new().prefix("ogd-cache-test-").tempdir().unwrap()
     }
 }

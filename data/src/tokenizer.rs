@@ -172,5 +172,6 @@ mod tests {
         std::fs::write(&p, text).unwrap();
         let e = ChatTokenizer::from_file(&p).err().unwrap().to_string();
         assert!(e.contains("tokenizer.json") && e.contains("<IMG_CONTEXT>"), "{e}");
+        let _ = std::fs::remove_dir_all(&dir);
     }
 }

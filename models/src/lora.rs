@@ -377,6 +377,7 @@ mod tests {
             let e = load_peft(&mut tiny(), &dir).err().unwrap().to_string();
             assert!(e.contains("adapter_config.json") && e.contains(says), "{key}: {e}");
         }
+        let _ = std::fs::remove_dir_all(&dir);
     }
 
     /// What ogd saves, ogd loads back identically; scripts/reference/peft_fixture.py checks PEFT loads it
@@ -396,5 +397,6 @@ mod tests {
         let cfg2 = load_peft(&mut m2, &dir).unwrap();
         assert_eq!(cfg2, cfg);
         assert!(rel_err(&logits(&m2), &logits(&m)) < 1e-7);
+        let _ = std::fs::remove_dir_all(&dir);
     }
 }

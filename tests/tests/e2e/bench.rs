@@ -6,6 +6,7 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
+use ogd_tests::Scratch;
 use serde_json::Value;
 
 fn repo() -> PathBuf {
@@ -38,8 +39,7 @@ fn same_problem(ours: &Value, theirs: &Value) {
 
 #[test]
 fn step_benchmarks_and_their_references_agree_on_the_problem() {
-    let dir = std::env::temp_dir().join(format!("ogd-bench-test-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = Scratch::new("bench-test");
     let d = |p: &str| dir.join(p).display().to_string();
     // A Qwen2 decoder of the tiny student's shape.
     let student: Value = serde_json::from_str(&std::fs::read_to_string(repo().join("jobs/tiny/student-config.json")).unwrap()).unwrap();
@@ -89,20 +89,19 @@ fn step_benchmarks_and_their_references_agree_on_the_problem() {
     same_problem(&ours, &theirs);
     assert_eq!(ours["seq"], 40 + 258 + 2, "text + one tile + [STATE] + [ACTION]");
     assert!(ours["latency_ms"].as_f64().unwrap() > 0.0 && theirs["latency_ms"].as_f64().unwrap() > 0.0);
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 /// `ogd bench adamw` at a small size: its three implementations agree (the bench itself fails past
 /// 1e-6) and the report says how fast each was.
 #[test]
 fn adamw_bench_runs_and_agrees_with_torch() {
-    let out = std::env::temp_dir().join(format!("ogd-bench-adamw-{}.json", std::process::id()));
+    let dir = Scratch::new("bench-adamw");
+    let out = dir.join("r.json");
     let text = ok(&mut ogd_tests::ogd(&["bench", "adamw", "--numel", "200003", "--steps", "3", "--json", out.to_str().unwrap()]), "ogd bench adamw");
     assert!(text.contains("ogd host AdamW"), "{text}");
     let r = report(&out);
     assert_eq!(r["numel"], 200003);
     assert!(r["max_rel_diff_vs_torch"].as_f64().unwrap() < 1e-6 && r["ogd_host_ms"].as_f64().unwrap() > 0.0, "{r}");
-    let _ = std::fs::remove_file(&out);
 }
 
 /// `ogd bench distill --config JOB` runs with the job's parallel, LoRA and distill settings (here the
@@ -110,8 +109,7 @@ fn adamw_bench_runs_and_agrees_with_torch() {
 /// which needs a GPU, is refused on the CPU naming what it needs.
 #[test]
 fn distill_bench_takes_a_job_file() {
-    let dir = std::env::temp_dir().join(format!("ogd-bench-job-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = Scratch::new("bench-job");
     let job = dir.join("job.toml");
     std::fs::write(&job, "[parallel]\nzero_optimization = { offload_optimizer = { device = \"cpu\" } }\n[lora]\nr = 4\ndropout = 0.1\n[distill]\nchunk_tokens = 16\n").unwrap();
     let out = dir.join("r.json");
@@ -129,7 +127,6 @@ fn distill_bench_takes_a_job_file() {
     let o = ogd_tests::ogd(&args).current_dir(repo()).output().unwrap();
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && err.contains("offload_param") && err.contains("--device cuda"), "{err}");
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 /// `ogd bench distill` under `ogd launch --nproc 2` (TCP rendezvous, as on the GPU machines): each
@@ -139,8 +136,7 @@ fn distill_bench_takes_a_job_file() {
 /// (the TCP transport, on the host here) takes time.
 #[test]
 fn the_distill_bench_over_two_ranks_gives_the_one_rank_loss() {
-    let dir = std::env::temp_dir().join(format!("ogd-bench-ranks-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = Scratch::new("bench-ranks");
     let tiny = std::fs::read_to_string(repo().join("jobs/distill-tiny.toml")).unwrap();
     let s0 = tiny.replace("dropout = 0.0", "dropout = 0.1");
     assert_ne!(s0, tiny, "jobs/distill-tiny.toml sets lora dropout = 0.0");
@@ -173,7 +169,6 @@ fn the_distill_bench_over_two_ranks_gives_the_one_rank_loss() {
         }
         assert!(w["grad_reduce_s"].as_f64().unwrap() > 0.0, "{cfg}: a two-rank reduce took no time: {w}");
     }
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 /// A step report's loss at every step (two warm-up steps, then the timed ones): `n` of them.
@@ -188,8 +183,7 @@ fn step_losses(r: &Value, n: usize) -> Vec<f64> {
 /// too), and the loss at every step is the one-rank run's; the waits are reported.
 #[test]
 fn the_decoder_bench_over_two_ranks_gives_the_one_rank_loss() {
-    let dir = std::env::temp_dir().join(format!("ogd-bench-decoder-ranks-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = Scratch::new("bench-decoder-ranks");
     std::fs::write(dir.join("s0.toml"), "[optimizer]\nlr = 1e-3\n").unwrap();
     std::fs::write(dir.join("s2.toml"), "[optimizer]\nlr = 1e-3\n[parallel]\nzero_optimization = { stage = 2 }\n").unwrap();
     std::fs::write(dir.join("s2-offload.toml"), "[optimizer]\nlr = 1e-3\n[parallel]\nzero_optimization = { stage = 2, offload_optimizer = { device = \"cpu\" } }\n").unwrap();
@@ -214,7 +208,6 @@ fn the_decoder_bench_over_two_ranks_gives_the_one_rank_loss() {
         assert!(got.iter().zip(&want).all(|(g, w)| (g - w).abs() <= 1e-5 * w.abs()), "{job} over 2 ranks: losses {got:?}, one rank {want:?}");
         assert!(two["waits"]["grad_reduce_s"].as_f64().unwrap() > 0.0, "{job}: {two}");
     }
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 /// scripts/two-gpu.sh, the one call that fills issue 16's table on a two-GPU machine, runs here on the
@@ -223,15 +216,13 @@ fn the_decoder_bench_over_two_ranks_gives_the_one_rank_loss() {
 /// exits 1 when a loss or a kill is off.
 #[test]
 fn the_two_gpu_script_runs_on_the_cpu() {
-    let out = std::env::temp_dir().join(format!("ogd-two-gpu-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&out);
+    let out = Scratch::new("two-gpu");
     let mut c = Command::new("bash");
-    c.arg("scripts/two-gpu.sh").current_dir(repo()).env("OGD_TWO_DEVICE", "cpu").env("OGD_BIN", ogd_tests::ogd_bin()).env("OUT", &out).env("OGD_STEP_TIMEOUT", "300");
+    c.arg("scripts/two-gpu.sh").current_dir(repo()).env("OGD_TWO_DEVICE", "cpu").env("OGD_BIN", ogd_tests::ogd_bin()).env("OUT", &*out).env("OGD_STEP_TIMEOUT", "300");
     let log = ok(&mut c, "scripts/two-gpu.sh on the CPU");
     let summary = std::fs::read_to_string(out.join("summary.txt")).unwrap();
     let steps = ["distill-one", "distill-two", "decoder-one", "decoder-two", "kill-setup", "kill-distill", "kill-decoder", "table"];
     assert!(steps.iter().all(|s| summary.lines().any(|l| l.starts_with(s) && l.contains(" ok "))), "{summary}\n{log}");
     let table = std::fs::read_to_string(out.join("two-gpu.md")).unwrap();
     assert_eq!(table.matches("| True |").count(), 4, "every kill named rank 1:\n{table}");
-    let _ = std::fs::remove_dir_all(&out);
 }

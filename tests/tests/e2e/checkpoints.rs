@@ -34,13 +34,12 @@ fn losses(run: &Path) -> Vec<(u64, f64)> {
 /// teacher-shaped model (the sft job's base); with `teacher_cache`, also the distill job's student
 /// and its teacher (that model, sft'd for 2 steps) cached.
 struct World {
-    dir: PathBuf,
+    dir: ogd_tests::Scratch,
 }
 
 impl World {
     fn new(name: &str, teacher_cache: bool) -> World {
-        let w = World { dir: std::env::temp_dir().join(format!("ogd-checkpoints-{name}-{}", std::process::id())) };
-        let _ = std::fs::remove_dir_all(&w.dir);
+        let w = World { dir: ogd_tests::Scratch::new(&format!("checkpoints-{name}")) };
         let d = |p: &str| w.d(p);
         ok(&["-q", "data", "synth", "--out", &d("frames"), "--frames", "24", "--seed", "7", "--split", "val", "--frames-per-shard", "12"]);
         ok(&["-q", "data", "reflect", "--input", &d("frames/val_*"), "--out", &d("reasoning.jsonl")]);
@@ -97,14 +96,6 @@ impl World {
 
     fn adapter(&self, name: &str) -> PathBuf {
         self.runs().join(name).join("final/adapter/adapter_model.safetensors")
-    }
-}
-
-impl Drop for World {
-    fn drop(&mut self) {
-        if !std::thread::panicking() {
-            let _ = std::fs::remove_dir_all(&self.dir);
-        }
     }
 }
 
@@ -231,7 +222,7 @@ fn killed_and_damaged_runs_end_as_the_uninterrupted_one() {
 #[test]
 fn stopped_resharded_and_launched_runs_end_as_uninterrupted_ones() {
     let w = World::new("sft", false);
-    let (dir, runs, job) = (w.dir.clone(), w.runs(), |name: &str| w.job(name));
+    let (dir, runs, job) = (w.dir.to_path_buf(), w.runs(), |name: &str| w.job(name));
     let d = |p: &str| w.d(p);
     let adapter = |name: &str| w.adapter(name);
     ok(&job("straight"));

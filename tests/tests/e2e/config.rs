@@ -1,18 +1,11 @@
 //! Job files and overrides through the CLI.
 
-use ogd_tests::ogd;
-
-fn tmp_job(name: &str, text: &str) -> std::path::PathBuf {
-    let dir = std::env::temp_dir().join(format!("ogd-cli-config-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    let p = dir.join(name);
-    std::fs::write(&p, text).unwrap();
-    p
-}
+use ogd_tests::{ogd, Scratch};
 
 #[test]
 fn override_wins_over_file() {
-    let p = tmp_job("ok.toml", "[optimizer]\nlr = 1e-3\n");
+    let dir = Scratch::new("cli-config-override");
+    let p = dir.file("ok.toml", "[optimizer]\nlr = 1e-3\n");
     let out = ogd(&["config", "--config", p.to_str().unwrap(), "--set", "optimizer.lr=2e-4", "--set", "parallel.zero_optimization.stage=3"])
         .output()
         .unwrap();
@@ -24,7 +17,8 @@ fn override_wins_over_file() {
 
 #[test]
 fn unknown_key_is_an_error_naming_file_and_key() {
-    let p = tmp_job("typo.toml", "[parallel]\ntrain_batch_sise = 128\n");
+    let dir = Scratch::new("cli-config-typo");
+    let p = dir.file("typo.toml", "[parallel]\ntrain_batch_sise = 128\n");
     let out = ogd(&["config", "--config", p.to_str().unwrap()]).output().unwrap();
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);

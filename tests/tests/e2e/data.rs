@@ -3,18 +3,15 @@
 use std::path::{Path, PathBuf};
 
 use ogd_data::synth::{synth_frame, SynthOptions};
-use ogd_tests::ogd;
+use ogd_tests::{ogd, Scratch};
 use serde_json::Value;
 
 fn fixtures() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures")
 }
 
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("ogd-data-test-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
+fn tmp(name: &str) -> Scratch {
+    Scratch::new(&format!("data-test-{name}"))
 }
 
 fn inspect(args: &[&str]) -> (bool, Vec<Value>, String) {

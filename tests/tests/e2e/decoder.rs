@@ -8,8 +8,7 @@ use crate::common::{json, latest_checkpoint, loss_gap, metrics, mpirun, mpirun_w
 
 #[test]
 fn tiny_decoder_learns_waypoints() {
-    let dir = std::env::temp_dir().join(format!("ogd-decoder-test-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
+    let dir = ogd_tests::Scratch::new("decoder-test");
     let d = |p: &str| dir.join(p).display().to_string();
     ok(&["-q", "data", "synth", "--out", &d("frames"), "--frames", "24", "--seed", "7", "--split", "val", "--frames-per-shard", "12"]);
     ok(&["-q", "data", "reflect", "--input", &d("frames/val_*"), "--out", &d("reasoning.jsonl")]);
@@ -234,5 +233,4 @@ fn tiny_decoder_learns_waypoints() {
     assert_eq!(std::fs::read_to_string(dir.join("student-reasoning.jsonl")).unwrap(), set, "a rerun rewrote frames it had");
     ok(&job("on-student-reasoning", &[&format!("data.reasoning={}", d("student-reasoning.jsonl")), "schedule.max_steps=3"]));
     assert_eq!(json(&runs.join("on-student-reasoning/summary.json"))["steps"], 3);
-    let _ = std::fs::remove_dir_all(&dir);
 }

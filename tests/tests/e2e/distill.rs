@@ -6,8 +6,7 @@ use crate::common::{json, latest_checkpoint, loss_gap, metrics, mpirun, ok, ok_t
 
 #[test]
 fn tiny_teacher_to_tiny_student() {
-    let dir = std::env::temp_dir().join(format!("ogd-distill-test-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
+    let dir = ogd_tests::Scratch::new("distill-test");
     let d = |p: &str| dir.join(p).display().to_string();
     let tok = "tests/fixtures/tokenizer/tokenizer.json";
 
@@ -176,5 +175,4 @@ fn tiny_teacher_to_tiny_student() {
     let (before, after) = (s["agreement_before"].as_f64().unwrap(), s["agreement_after"].as_f64().unwrap());
     eprintln!("distill loss {first:.3} -> {last:.3}, greedy agreement with the teacher {before:.3} -> {after:.3}");
     assert!(after > before, "greedy agreement with the teacher: {before} before, {after} after");
-    let _ = std::fs::remove_dir_all(&dir);
 }

@@ -40,9 +40,7 @@ fn files(dir: &Path) -> Vec<(String, u64)> {
 fn export_matches(base: &str, lora: &str, which: &str, shard: &str, shards: usize) {
     let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/models");
     let (base, lora) = (models.join(base), models.join(lora));
-    let tmp: PathBuf = std::env::temp_dir().join(format!("ogd-export-{which}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&tmp);
-    std::fs::create_dir_all(&tmp).unwrap();
+    let tmp = ogd_tests::Scratch::new(&format!("export-{which}"));
     let (merged, peft) = (tmp.join("merged"), tmp.join("peft"));
     let s = |p: &Path| p.to_str().unwrap().to_string();
     ok(&["-q", "export", "--checkpoint", &s(&lora), "--base", &s(&base), "--merged", &s(&merged), "--peft", &s(&peft), "--max-shard-size", shard]);
@@ -67,7 +65,6 @@ fn export_matches(base: &str, lora: &str, which: &str, shard: &str, shards: usiz
     let o = run(&["-q", "export", "--checkpoint", &s(&lora), "--base", &s(&base), "--merged", &s(&merged)]);
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("already exists"), "{}", String::from_utf8_lossy(&o.stderr));
     assert_eq!(files(&merged), written);
-    let _ = std::fs::remove_dir_all(&tmp);
 }
 
 #[test]
@@ -86,7 +83,8 @@ fn internvl_adapter_exports_for_peft_and_merged_for_transformers() {
 fn export_names_what_is_wrong() {
     let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/models");
     let s = |p: PathBuf| p.to_str().unwrap().to_string();
-    let out = s(std::env::temp_dir().join(format!("ogd-export-bad-{}", std::process::id())));
+    let dir = ogd_tests::Scratch::new("export-bad");
+    let out = s(dir.join("out"));
     let err = |args: &[&str]| {
         let o = run(args);
         assert!(!o.status.success(), "{args:?} succeeded");

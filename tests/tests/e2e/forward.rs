@@ -1,6 +1,6 @@
 //! `ogd forward` against transformers' outputs (fixtures from scripts/reference/tiny_models.py).
 
-use ogd_tests::ogd;
+use ogd_tests::{ogd, Scratch};
 
 /// ||got - want|| / ||want|| of tensor `key` in two safetensors files, read as the binary reads them.
 fn rel_err(got: &std::path::Path, want: &std::path::Path, key: &str) -> f64 {
@@ -12,7 +12,8 @@ fn rel_err(got: &std::path::Path, want: &std::path::Path, key: &str) -> f64 {
 #[test]
 fn forward_matches_transformers_and_names_bad_input() {
     let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/models/qwen2-tiny");
-    let out = std::env::temp_dir().join(format!("ogd-forward-{}.safetensors", std::process::id()));
+    let tmp = Scratch::new("forward-qwen2");
+    let out = tmp.join("out.safetensors");
     let reference = dir.join("reference.safetensors");
     let o = ogd(&["forward", "--model", dir.to_str().unwrap(), "--input", reference.to_str().unwrap(), "--out", out.to_str().unwrap()]).output().unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
@@ -31,8 +32,9 @@ fn forward_matches_transformers_and_names_bad_input() {
 fn forward_internvl_in_both_flavours() {
     let models = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/models");
     let reference = models.join("internvl-300m-hub/reference.safetensors");
+    let tmp = Scratch::new("forward-internvl");
     for dir in ["internvl-300m-hub", "internvl-300m-original"] {
-        let out = std::env::temp_dir().join(format!("ogd-forward-{}-{dir}.safetensors", std::process::id()));
+        let out = tmp.join(format!("{dir}.safetensors"));
         let o = ogd(&["forward", "--model", models.join(dir).to_str().unwrap(), "--input", reference.to_str().unwrap(), "--out", out.to_str().unwrap()]).output().unwrap();
         assert!(o.status.success(), "{dir}: {}", String::from_utf8_lossy(&o.stderr));
         for key in ["last_hidden_state", "logits"] {
@@ -50,10 +52,9 @@ fn peft_and_ogd_read_each_others_adapters() {
     let models = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/models");
     let base = models.join("qwen2-tiny");
     let reference = base.join("reference.safetensors");
-    let tmp = std::env::temp_dir().join(format!("ogd-peft-{}", std::process::id()));
+    let tmp = Scratch::new("peft");
     // PEFT -> ogd, through the CLI.
     let out = tmp.join("peft-logits.safetensors");
-    std::fs::create_dir_all(&tmp).unwrap();
     let o = ogd(&["forward", "--model", base.to_str().unwrap(), "--adapter", models.join("qwen2-tiny-lora").to_str().unwrap(), "--input", reference.to_str().unwrap(), "--out", out.to_str().unwrap()]).output().unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let rel = rel_err(&out, &models.join("qwen2-tiny-lora/reference.safetensors"), "logits");
@@ -90,8 +91,7 @@ fn peft_and_ogd_read_each_others_internvl_adapters() {
     let base = models.join("internvl-300m-hub");
     let lora = models.join("internvl-300m-hub-lora");
     let reference = base.join("reference.safetensors");
-    let tmp = std::env::temp_dir().join(format!("ogd-peft-internvl-{}", std::process::id()));
-    std::fs::create_dir_all(&tmp).unwrap();
+    let tmp = Scratch::new("peft-internvl");
     let out = tmp.join("logits.safetensors");
     let forward = |adapter: &std::path::Path| {
         let o = ogd(&["forward", "--model", base.to_str().unwrap(), "--adapter", adapter.to_str().unwrap(), "--input", reference.to_str().unwrap(), "--out", out.to_str().unwrap()]).output().unwrap();
@@ -124,5 +124,4 @@ fn peft_and_ogd_read_each_others_internvl_adapters() {
     let o = std::process::Command::new(&python).args([script, "check", adapter.to_str().unwrap(), out.to_str().unwrap(), "internvl"]).output()
         .unwrap_or_else(|e| panic!("{python}: {e} (scripts/bootstrap.sh makes the venv with transformers and peft)"));
     assert!(o.status.success(), "PEFT check failed:\n{}\n{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
-    let _ = std::fs::remove_dir_all(&tmp);
 }

@@ -1,6 +1,6 @@
 //! `ogd score` against the official RFS code's outputs (fixtures made by scripts/reference/rfs_fixtures.py).
 
-use ogd_tests::ogd;
+use ogd_tests::{ogd, Scratch};
 use serde_json::Value;
 
 fn fixtures() -> std::path::PathBuf {
@@ -40,14 +40,6 @@ fn matches_the_official_metric() {
     assert_eq!(agg["num_frames"], 300);
 }
 
-fn write(name: &str, text: &str) -> std::path::PathBuf {
-    let dir = std::env::temp_dir().join(format!("ogd-score-test-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    let p = dir.join(name);
-    std::fs::write(&p, text).unwrap();
-    p
-}
-
 fn straight(step: f64, n: usize) -> String {
     let pts: Vec<String> = (1..=n).map(|t| format!("[{}, 0.0]", step * t as f64)).collect();
     format!("[{}]", pts.join(", "))
@@ -62,6 +54,7 @@ fn case(id: &str, cand: &str, labels: &str) -> String {
 
 #[test]
 fn bad_cases_name_id_and_field_or_are_skipped() {
+    let dir = Scratch::new("score-bad-cases");
     let good = case("good", &straight(2.0, 20), "[10.0]");
     let short = case("short", &straight(2.0, 19), "[10.0]");
     let unrated = case("unrated", &straight(2.0, 20), "[-1.0]");
@@ -73,12 +66,12 @@ fn bad_cases_name_id_and_field_or_are_skipped() {
         (&nan, "nan", "inference_trajectories"),
         (&no_raters.to_string(), "none", "rater_trajectories"),
     ] {
-        let p = write("bad.json", &format!("[{good}, {bad}]"));
+        let p = dir.file("bad.json", &format!("[{good}, {bad}]"));
         let (ok, _, err) = score(&p, &[]);
         assert!(!ok, "{bad}");
         assert!(err.contains(&format!("case \"{id}\"")) && err.contains(field), "{field}: {err}");
     }
-    let p = write("mixed.json", &format!("[{good}, {short}, {unrated}, {nan}, {no_raters}]"));
+    let p = dir.file("mixed.json", &format!("[{good}, {short}, {unrated}, {nan}, {no_raters}]"));
     let (ok, got, err) = score(&p, &["--skip-invalid"]);
     assert!(ok, "{err}");
     assert_eq!(got["aggregate"]["num_frames"], 1);

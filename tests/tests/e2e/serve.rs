@@ -39,12 +39,10 @@ fn lines(p: &Path) -> Vec<Value> {
     std::fs::read_to_string(p).unwrap_or_default().lines().filter(|l| !l.is_empty()).map(|l| serde_json::from_str(l).unwrap()).collect()
 }
 
-fn setup(name: &str, frames: u32) -> (PathBuf, impl Fn(&str) -> String) {
-    let dir = std::env::temp_dir().join(format!("ogd-serve-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
+fn setup(name: &str, frames: u32) -> (ogd_tests::Scratch, impl Fn(&str) -> String) {
+    let dir = ogd_tests::Scratch::new(&format!("serve-{name}"));
     let d = {
-        let dir = dir.clone();
+        let dir = dir.to_path_buf();
         move |p: &str| dir.join(p).display().to_string()
     };
     ok(&["-q", "model", "init", "--config", "jobs/tiny/student-config.json", "--out", &d("student"), "--tokenizer", "tests/fixtures/tokenizer/tokenizer.json", "--seed", "2", "--std", "0.15"]);
@@ -102,7 +100,6 @@ fn the_openai_client_gets_what_generate_gives() {
     std::io::Read::read_to_string(&mut s, &mut reply).unwrap();
     assert!(reply.starts_with("HTTP/1.0 200") && reply.contains(r#"{"status":"ok"}"#), "{reply}");
     drop(server);
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 fn reflect_args<'a>(d: &'a dyn Fn(&str) -> String, base: &'a str, extra: &[&'a str]) -> Vec<String> {
@@ -209,7 +206,6 @@ fn reflect_asks_three_rounds_per_frame_and_resumes() {
     let summary = String::from_utf8_lossy(&o.stderr);
     assert!(summary.contains("0 frames written, 0 failed, 2 without an expert trajectory"), "{summary}");
     drop(server);
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]
@@ -249,5 +245,4 @@ fn reflect_survives_a_faulty_server_and_retries_what_failed() {
         assert_eq!(lines(&dir.join("second.jsonl")).len(), 4);
         assert!(lines(&dir.join("second.jsonl.failed.jsonl")).is_empty(), "nothing left failed");
     }
-    let _ = std::fs::remove_dir_all(&dir);
 }
