@@ -20,8 +20,8 @@ release: bootstrap
 
 # Every test in the workspace. The end-to-end tests run the `ogd` binary, so it is built first.
 # Tests run one per core, so each torch process (ogd, its ranks, the reference scripts) computes on one
-# thread unless OMP_NUM_THREADS says otherwise: a thread per core in every process oversubscribed the
-# cores (the end-to-end tests on 2 cores: 633 s instead of 720 s, README.md).
+# thread unless OMP_NUM_THREADS says otherwise: a thread per core in every process oversubscribes the
+# cores (README.md has the timings).
 test: bootstrap
 	@$(ENV) cargo build -p ogd && OMP_NUM_THREADS=$${OMP_NUM_THREADS:-1} cargo test --workspace
 
