@@ -1,6 +1,7 @@
 //! Tokens: a Hugging Face tokenizer.json (the `tokenizers` crate) and the InternVL chat template
 //! (`internvl2_5`: `<|im_start|>role\n ... <|im_end|>\n`), with each camera image expanded to
-//! `<img>` + 256 x tiles `<IMG_CONTEXT>` + `</img>`.
+//! `<img>` + (256 x tiles) `<IMG_CONTEXT>` + `</img>` (256 for InternVL3's 448 / 14 tiles; the model's
+//! config sets the count, [`ChatTokenizer::with_tokens_per_tile`]).
 
 use std::path::Path;
 
@@ -8,7 +9,7 @@ use crate::{DataError, Result};
 
 /// InternVL's own default system message (template internvl2_5).
 pub const INTERNVL_SYSTEM: &str = "你是书生·万象，英文名是InternVL，是由上海人工智能实验室、清华大学及多家合作单位联合开发的多模态大语言模型。";
-/// Image embeddings per 448 tile after pixel shuffle: (448/14)^2 x 0.5^2.
+/// Image embeddings per 448 tile after pixel shuffle in InternVL3: (448/14)^2 x 0.5^2.
 pub const TOKENS_PER_TILE: usize = 256;
 
 /// A tokenizer with the ids of the special tokens the template uses.
@@ -19,6 +20,8 @@ pub struct ChatTokenizer {
     pub img_start: u32,
     pub img_end: u32,
     pub img_context: u32,
+    /// `<IMG_CONTEXT>` tokens per image tile: the model's patch grid after pixel shuffle.
+    pub tokens_per_tile: usize,
 }
 
 impl ChatTokenizer {
@@ -31,7 +34,14 @@ impl ChatTokenizer {
                 message: format!("has no special token {t} (an InternVL tokenizer has <|im_start|>, <|im_end|>, <img>, </img>, <IMG_CONTEXT>)"),
             })
         };
-        Ok(ChatTokenizer { im_start: id("<|im_start|>")?, im_end: id("<|im_end|>")?, img_start: id("<img>")?, img_end: id("</img>")?, img_context: id("<IMG_CONTEXT>")?, tok })
+        Ok(ChatTokenizer { im_start: id("<|im_start|>")?, im_end: id("<|im_end|>")?, img_start: id("<img>")?, img_end: id("</img>")?, img_context: id("<IMG_CONTEXT>")?, tokens_per_tile: TOKENS_PER_TILE, tok })
+    }
+
+    /// The tokenizer for a model whose tiles give `n` image embeddings each (its config's
+    /// `(image_size / patch_size)^2 x downsample_ratio^2`).
+    pub fn with_tokens_per_tile(mut self, n: usize) -> ChatTokenizer {
+        self.tokens_per_tile = n;
+        self
     }
 
     /// Token ids of `text`, special tokens recognised, nothing added.
@@ -48,11 +58,11 @@ impl ChatTokenizer {
         self.tok.get_vocab_size(true)
     }
 
-    /// The prompt's ids, checking that the image tokens are exactly 256 per tile.
+    /// The prompt's ids, checking that the image tokens are exactly `tokens_per_tile` per tile.
     pub fn encode_prompt(&self, prompt: &ChatPrompt) -> Result<Vec<u32>> {
-        let ids = self.encode(&prompt.text())?;
+        let ids = self.encode(&prompt.text(self.tokens_per_tile))?;
         let n = ids.iter().filter(|&&i| i == self.img_context).count();
-        let want = TOKENS_PER_TILE * prompt.images.iter().map(|i| i.tiles).sum::<usize>();
+        let want = self.tokens_per_tile * prompt.images.iter().map(|i| i.tiles).sum::<usize>();
         if n != want {
             return Err(DataError::BadInput { what: "prompt".into(), message: format!("{n} <IMG_CONTEXT> tokens for {want} image embeddings") });
         }
@@ -77,7 +87,7 @@ pub struct ChatPrompt {
 
 impl ChatPrompt {
     /// `<|im_start|>system\n{system}<|im_end|>\n<|im_start|>user\n{label}: <img>...</img>\n...{question}<|im_end|>\n<|im_start|>assistant\n`
-    pub fn text(&self) -> String {
+    pub fn text(&self, tokens_per_tile: usize) -> String {
         let mut turns = Vec::with_capacity(2);
         if let Some(sys) = &self.system {
             turns.push(ChatTurn { role: "system".into(), pieces: vec![Piece::Text(sys.clone())] });
@@ -88,7 +98,7 @@ impl ChatPrompt {
         }
         user.push(Piece::Text(self.question.clone()));
         turns.push(ChatTurn { role: "user".into(), pieces: user });
-        chat_text(&turns)
+        chat_text(&turns, tokens_per_tile)
     }
 }
 
@@ -102,13 +112,14 @@ pub struct ChatTurn {
 #[derive(Debug, Clone, PartialEq)]
 pub enum Piece {
     Text(String),
-    /// An image of `tiles` tiles: `<img>` + 256 x tiles `<IMG_CONTEXT>` + `</img>`.
+    /// An image of `tiles` tiles: `<img>` + (tokens per tile x tiles) `<IMG_CONTEXT>` + `</img>`.
     Image { tiles: usize },
 }
 
 /// The internvl2_5 template of a conversation, ending where the assistant's answer starts:
-/// `<|im_start|>{role}\n{pieces}<|im_end|>\n` per turn, then `<|im_start|>assistant\n`.
-pub fn chat_text(turns: &[ChatTurn]) -> String {
+/// `<|im_start|>{role}\n{pieces}<|im_end|>\n` per turn, then `<|im_start|>assistant\n`; each image
+/// tile is `tokens_per_tile` `<IMG_CONTEXT>`.
+pub fn chat_text(turns: &[ChatTurn], tokens_per_tile: usize) -> String {
     let mut s = String::new();
     for t in turns {
         s.push_str("<|im_start|>");
@@ -119,7 +130,7 @@ pub fn chat_text(turns: &[ChatTurn]) -> String {
                 Piece::Text(text) => s.push_str(text),
                 Piece::Image { tiles } => {
                     s.push_str("<img>");
-                    s.push_str(&"<IMG_CONTEXT>".repeat(TOKENS_PER_TILE * tiles));
+                    s.push_str(&"<IMG_CONTEXT>".repeat(tokens_per_tile * tiles));
                     s.push_str("</img>");
                 }
             }
@@ -161,6 +172,17 @@ mod tests {
         let answer = "Observation: I am driving at 8.5 m/s; stop within 30 m.";
         assert_eq!(tok.encode(&answer_text(answer)).unwrap(), ids("answer"));
         assert_eq!(tok.decode(&ids("answer"), true).unwrap(), answer.to_string() + "\n");
+    }
+
+    /// A model with another patch grid gets its own count per tile, and the check follows it.
+    #[test]
+    fn tokens_per_tile_follow_the_model() {
+        let tok = ChatTokenizer::from_file(&fixture("tokenizer.json")).unwrap().with_tokens_per_tile(64);
+        let prompt = ChatPrompt { system: None, images: vec![PromptImage { label: "FRONT".into(), tiles: 2 }], question: "Go.".into() };
+        let got = tok.encode_prompt(&prompt).unwrap();
+        assert_eq!(got.iter().filter(|&&i| i == tok.img_context).count(), 2 * 64);
+        let e = tok.encode(&prompt.text(256)).unwrap();
+        assert_eq!(e.iter().filter(|&&i| i == tok.img_context).count(), 2 * 256);
     }
 
     #[test]

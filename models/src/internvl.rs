@@ -246,9 +246,10 @@ impl InternVl {
         let img = img.f_reshape([-1, h])?;
         if img.size()[0] != n_tokens {
             return Err(ModelError::Input(format!(
-                "{n_tokens} <IMG_CONTEXT> tokens for {} image embeddings ({} tiles x 256)",
+                "{n_tokens} <IMG_CONTEXT> tokens for {} image embeddings ({} tiles x {})",
                 img.size()[0],
-                pixels.size()[0]
+                pixels.size()[0],
+                self.cfg.image_tokens_per_tile()
             )));
         }
         // Row-major (batch, seq) order of the mask matches the tile order of the embeddings.

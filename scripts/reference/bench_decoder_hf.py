@@ -20,7 +20,7 @@ import torch
 from torch import nn
 from transformers import InternVLConfig, InternVLForConditionalGeneration
 
-from bench_distill_hf import IMG, IMG_END, IMG_START, from_original, vision_flops
+from bench_distill_hf import IMG, IMG_END, IMG_START, from_original, tokens_per_tile, vision_flops
 from bench_model_hf import from_config, time_steps
 
 # InternVL3-1B: InternViT-300M and Qwen2.5-0.5B (as ogd's internvl3_1b(), trainer/src/bench/decoder.rs).
@@ -107,7 +107,7 @@ def main():
     text, vision, img_id = (from_original(a.config) if a.config else (dict(TEXT_1B), dict(VISION_300M), IMG))
     head_cfg = json.load(open(a.head_config)) if a.head_config else HEAD
     vocab, hidden = text["vocab_size"], text["hidden_size"]
-    cfg = InternVLConfig(vision_config=vision, text_config=text, image_token_id=img_id, image_seq_length=256,
+    cfg = InternVLConfig(vision_config=vision, text_config=text, image_token_id=img_id, image_seq_length=tokens_per_tile(vision),
                          downsample_ratio=0.5, vision_feature_layer=-1, tie_word_embeddings=False)
     dev = "cuda" if torch.cuda.is_available() else "cpu"  # CPU: a smoke test of the script only
     dtype = torch.bfloat16 if dev == "cuda" else torch.float32
@@ -135,7 +135,7 @@ def main():
     ids = [(i * 7919 + 13) % min(vocab, 150000) for i in range(a.text)]
     ids = [t + 1 if t == img_id else t for t in ids]
     for _ in range(a.tiles):
-        ids += [IMG_START % vocab] + [img_id] * 256 + [IMG_END % vocab]
+        ids += [IMG_START % vocab] + [img_id] * tokens_per_tile(vision) + [IMG_END % vocab]
     ids = torch.tensor([ids], device=dev)
     seq = ids.shape[1] + 2
     pixels_host = torch.randn(a.tiles, 3, 448, 448)

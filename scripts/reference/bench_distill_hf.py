@@ -5,7 +5,7 @@ tower and LLM frozen, a PEFT LoRA (r=16, alpha=32) on all seven linears of every
 checkpointing, a trainable nn.Linear projection 3584 -> teacher hidden (8192); one step =
 model(..., labels, output_hidden_states=True) -> CE over the reasoning tokens + MSE of the projected
 last hidden states against the teacher's, backward, torch AdamW (fused). Same sample layout as ogd's:
-[text | 5 x (<img> 256 <IMG_CONTEXT> </img>) | text], the loss on the last 300 tokens.
+[text | 5 x (<img> 256 <IMG_CONTEXT> </img>) | text] (256 per tile at 448 / 14), the loss on the last 300 tokens.
 
     python3 scripts/reference/bench_distill_hf.py [--layers N] [--batch 1] [--json out.json]
     [--config CONFIG.json]   an InternVL config.json in the original layout instead of InternVL3-8B's
@@ -34,6 +34,13 @@ def vision_flops(c, v, tiles):
     per_token = l * (2 * (4 * ch * ch + 2 * ch * i)) + 2 * 2 * l * seq * ch
     projector = 2 * (4 * ch * c["hidden_size"] + c["hidden_size"] ** 2) * (grid * grid // 4) * tiles
     return tokens * per_token + projector
+
+
+def tokens_per_tile(v, downsample_ratio=0.5):
+    """<IMG_CONTEXT> tokens per tile: the patch grid after pixel shuffle (256 for 448 / 14), as ogd's
+    image_tokens_per_tile (models/src/internvl.rs)."""
+    grid = v["image_size"] // v["patch_size"]
+    return int(grid * grid * downsample_ratio * downsample_ratio)
 
 
 def from_original(path):
@@ -78,7 +85,7 @@ def main():
         if a.layers:
             text["num_hidden_layers"] = a.layers
     vocab, hidden = text["vocab_size"], text["hidden_size"]
-    cfg = InternVLConfig(vision_config=vision, text_config=text, image_token_id=img_id, image_seq_length=256,
+    cfg = InternVLConfig(vision_config=vision, text_config=text, image_token_id=img_id, image_seq_length=tokens_per_tile(vision),
                          downsample_ratio=0.5, vision_feature_layer=-1, tie_word_embeddings=False)
     dev = "cuda" if torch.cuda.is_available() else "cpu"  # CPU: a smoke test of the script only
     sync = torch.cuda.synchronize if dev == "cuda" else (lambda: None)
@@ -104,7 +111,7 @@ def main():
     def text_ids(n):
         t = torch.randint(min(vocab, 150000), (n,))
         return torch.where(t == img_id, (t + 1) % min(vocab, 150000), t)
-    img = torch.cat([torch.tensor([IMG_START % vocab]), torch.full((256,), img_id), torch.tensor([IMG_END % vocab])])
+    img = torch.cat([torch.tensor([IMG_START % vocab]), torch.full((tokens_per_tile(vision),), img_id), torch.tensor([IMG_END % vocab])])
     ids = torch.cat([text_ids(lead)] + [img] * a.tiles + [text_ids(a.reasoning)]).unsqueeze(0).to(dev)
     seq = ids.shape[1]
     labels = torch.full_like(ids, -100)

@@ -116,6 +116,7 @@ pub fn load(a: &ModelArgs) -> anyhow::Result<Loaded> {
     };
     let tok_path = a.tokenizer.clone().unwrap_or_else(|| a.model.join("tokenizer.json"));
     let tok = ChatTokenizer::from_file(&tok_path).with_context(|| format!("loading the tokenizer {} (--tokenizer; by default tokenizer.json in the model folder)", tok_path.display()))?;
+    let tok = crate::train::student::for_model(tok, &a.model)?;
     let mut model = crate::train::student::load_model(&a.model, kind, device, &tok)?;
     if let Some(dir) = &a.adapter {
         ogd_models::lora::load_peft(&mut model, dir).with_context(|| format!("loading the adapter {}", dir.display()))?;
@@ -159,7 +160,7 @@ impl Loaded {
             }
             turns.push(ChatTurn { role: role.into(), pieces });
         }
-        let ids: Vec<i64> = self.tok.encode(&chat_text(&turns)).map_err(|e| e.to_string())?.into_iter().map(i64::from).collect();
+        let ids: Vec<i64> = self.tok.encode(&chat_text(&turns, self.tok.tokens_per_tile)).map_err(|e| e.to_string())?.into_iter().map(i64::from).collect();
         Ok(Prompt { ids, tiles: pixels, n_tiles })
     }
 

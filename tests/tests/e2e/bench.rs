@@ -66,7 +66,11 @@ fn step_benchmarks_and_their_references_agree_on_the_problem() {
     ok(Command::new(&py).args(&hf), "bench_distill_hf.py");
     let (ours, theirs) = (report(&dir.join("distill-ogd.json")), report(&dir.join("distill-hf.json")));
     same_problem(&ours, &theirs);
-    assert_eq!(ours["seq"], 60 - 40 + 258 + 40, "text + one tile (<img> 256 </img>) + reasoning");
+    // The tiny model's tile: (image_size / patch_size)^2 patches, a quarter of them after pixel shuffle.
+    let v = &student["vision_config"];
+    let grid = v["image_size"].as_u64().unwrap() / v["patch_size"].as_u64().unwrap();
+    let tile = grid * grid / 4 + 2;
+    assert_eq!(ours["seq"], 60 - 40 + tile + 40, "text + one tile (<img> {} </img>) + reasoning", tile - 2);
     assert!(ours["chunked_vs_naive_rel_err"].as_f64().unwrap() <= 1e-3);
 
     let table = ok(Command::new(&py).args(["scripts/reference/bench_table.py", &d("distill-hf.json"), &d("distill-ogd.json")]), "bench_table.py");
@@ -80,14 +84,14 @@ fn step_benchmarks_and_their_references_agree_on_the_problem() {
     args.push(&out);
     args.extend(shape);
     let printed = ok(&mut ogd_tests::ogd(&args), "ogd bench decoder");
-    assert!(printed.contains("decoder inference at batch 1 (1 tiles, 300 tokens)"), "{printed}");
+    assert!(printed.contains(&format!("decoder inference at batch 1 (1 tiles, {} tokens)", 40 + tile + 2)), "{printed}");
     let hf_json = d("decoder-hf.json");
     let mut hf = vec!["scripts/reference/bench_decoder_hf.py", "--json", &hf_json];
     hf.extend(shape);
     ok(Command::new(&py).args(&hf), "bench_decoder_hf.py");
     let (ours, theirs) = (report(&dir.join("decoder-ogd.json")), report(&dir.join("decoder-hf.json")));
     same_problem(&ours, &theirs);
-    assert_eq!(ours["seq"], 40 + 258 + 2, "text + one tile + [STATE] + [ACTION]");
+    assert_eq!(ours["seq"], 40 + tile + 2, "text + one tile + [STATE] + [ACTION]");
     assert!(ours["latency_ms"].as_f64().unwrap() > 0.0 && theirs["latency_ms"].as_f64().unwrap() > 0.0);
 }
 

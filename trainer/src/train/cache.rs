@@ -36,7 +36,7 @@ pub fn cache_teacher(job: &DistillJob, log: &RunLog) -> anyhow::Result<PathBuf> 
     let _span = tracing::info_span!("cache_teacher", teacher = %teacher_dir.display(), out = %out.display()).entered();
     let device = student::device_of(job.run.device)?;
     let kind = student::kind_of(job, device);
-    let tok = student::load_tokenizer(&student::tokenizer_path(job, &teacher_dir))?;
+    let tok = student::load_tokenizer(&student::tokenizer_path(job, &teacher_dir), &teacher_dir)?;
     let opts = student::input_options(&job.data);
     let mut teacher = student::load_model(&teacher_dir, kind, device, &tok)?;
     if let Some(a) = &job.model.teacher_adapter {

@@ -418,7 +418,7 @@ pub fn train_decoder(job: &DecoderJob, log: &RunLog, restart: bool) -> anyhow::R
     let _span = tracing::info_span!("train_decoder", rank = dp.rank, run = %run_dir.display()).entered();
 
     let dir = &job.model.decoder;
-    let tok = student::load_tokenizer(&job.model.tokenizer.clone().unwrap_or_else(|| dir.join("tokenizer.json")))?;
+    let tok = student::load_tokenizer(&job.model.tokenizer.clone().unwrap_or_else(|| dir.join("tokenizer.json")), dir)?;
     let opts = student::input_options(&job.data);
     let (train_set, eval_set) = student::split_set(&job.data)?;
     let (model, source) = RealNumDecoder::load(dir, kind, device).with_context(|| format!("loading the decoder {} (model.decoder; `ogd model init-decoder` makes one)", dir.display()))?;

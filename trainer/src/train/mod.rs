@@ -435,7 +435,7 @@ pub fn train(job: &DistillJob, log: &RunLog, restart: bool) -> anyhow::Result<Pa
     open_run_dir(&run_dir, job, log, dp.is_main(), restart)?;
     let _span = tracing::info_span!("train", mode = ?job.distill.mode, rank = dp.rank, run = %run_dir.display()).entered();
 
-    let tok = student::load_tokenizer(&student::tokenizer_path(job, &job.model.student))?;
+    let tok = student::load_tokenizer(&student::tokenizer_path(job, &job.model.student), &job.model.student)?;
     let opts = student::input_options(&job.data);
     let (train_set, eval_set) = student::split_set(&job.data)?;
     let cache = match job.distill.mode {

@@ -39,7 +39,7 @@ pub fn reason(job: &DistillJob, a: &ReasonArgs) -> anyhow::Result<()> {
     let device = student::device_of(job.run.device)?;
     let kind = student::kind_of(job, device);
     super::pin_threads(&job.run, 1);
-    let tok = student::load_tokenizer(&student::tokenizer_path(job, &job.model.student))?;
+    let tok = student::load_tokenizer(&student::tokenizer_path(job, &job.model.student), &job.model.student)?;
     let opts = student::input_options(&job.data);
     let mut model = student::load_model(&job.model.student, kind, device, &tok)?;
     let name = match &a.adapter {

@@ -72,8 +72,17 @@ pub fn tokenizer_path(job: &DistillJob, model: &Path) -> PathBuf {
     job.model.tokenizer.clone().unwrap_or_else(|| model.join("tokenizer.json"))
 }
 
-pub fn load_tokenizer(path: &Path) -> anyhow::Result<Arc<ChatTokenizer>> {
-    Ok(Arc::new(ChatTokenizer::from_file(path).with_context(|| format!("loading the tokenizer {} (model.tokenizer; by default tokenizer.json in the model's folder)", path.display()))?))
+/// The tokenizer at `path` for the model folder `model`: its prompts expand each image tile to the
+/// `<IMG_CONTEXT>` count of that model's config.json.
+pub fn load_tokenizer(path: &Path, model: &Path) -> anyhow::Result<Arc<ChatTokenizer>> {
+    let tok = ChatTokenizer::from_file(path).with_context(|| format!("loading the tokenizer {} (model.tokenizer; by default tokenizer.json in the model's folder)", path.display()))?;
+    Ok(Arc::new(for_model(tok, model)?))
+}
+
+/// `tok` with the image-token count per tile of the model folder `model`.
+pub fn for_model(tok: ChatTokenizer, model: &Path) -> anyhow::Result<ChatTokenizer> {
+    let cfg = ogd_models::internvl::InternVlConfig::from_file(&model.join("config.json")).with_context(|| format!("reading the model config of {}", model.display()))?;
+    Ok(tok.with_tokens_per_tile(cfg.image_tokens_per_tile() as usize))
 }
 
 pub fn load_model(dir: &Path, kind: Kind, device: Device, tok: &ChatTokenizer) -> anyhow::Result<InternVl> {
@@ -91,6 +100,13 @@ pub fn load_model_with(dir: &Path, kind: Kind, device: Device, tok: &ChatTokeniz
         dir.display(),
         m.cfg.image_token_id,
         tok.img_context
+    );
+    ensure!(
+        tok.tokens_per_tile as i64 == m.cfg.image_tokens_per_tile(),
+        "{}: a tile gives {} image embeddings, the prompts hold {} <IMG_CONTEXT> per tile",
+        dir.display(),
+        m.cfg.image_tokens_per_tile(),
+        tok.tokens_per_tile
     );
     ensure!(tok.vocab_size() as i64 <= m.cfg.llm.vocab_size, "{}: the tokenizer has {} tokens, the model's vocabulary only {}", dir.display(), tok.vocab_size(), m.cfg.llm.vocab_size);
     Ok((m, ckpt))
