@@ -4,7 +4,7 @@
 //! frame, and survives a server answering 429s, 500s, slow and malformed replies.
 
 use std::io::{BufRead, BufReader};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
