@@ -66,10 +66,11 @@ fn step_benchmarks_and_their_references_agree_on_the_problem() {
     ok(Command::new(&py).args(&hf), "bench_distill_hf.py");
     let (ours, theirs) = (report(&dir.join("distill-ogd.json")), report(&dir.join("distill-hf.json")));
     same_problem(&ours, &theirs);
-    // The tiny model's tile: (image_size / patch_size)^2 patches, a quarter of them after pixel shuffle.
+    // The tiny model's tile: (image_size / patch_size)^2 patches x downsample_ratio^2 after pixel shuffle.
     let v = &student["vision_config"];
     let grid = v["image_size"].as_u64().unwrap() / v["patch_size"].as_u64().unwrap();
-    let tile = grid * grid / 4 + 2;
+    let r = student["downsample_ratio"].as_f64().unwrap();
+    let tile = ((grid * grid) as f64 * r * r) as u64 + 2;
     assert_eq!(ours["seq"], 60 - 40 + tile + 40, "text + one tile (<img> {} </img>) + reasoning", tile - 2);
     assert!(ours["chunked_vs_naive_rel_err"].as_f64().unwrap() <= 1e-3);
 

@@ -51,7 +51,7 @@ fn tiny_decoder_learns_waypoints() {
     // The paper's claim, on the synthetic world: with the reasoning in its prompt the decoder beats the
     // constant-velocity baseline and the Direct Prediction ablation (`decoder.reasoning = false`, the
     // same run without the reasoning) on held-out ADE, over 120 steps at lr 1e-3: 5.50 vs 6.34 m (the
-    // test prints them; 80 and 160 steps give 5.35 vs 5.78 and 5.74 vs 6.50). At the job's lr 3e-3 the
+    // test prints them; schedule.epochs=16 and 32, 80 and 160 steps, give 5.35 vs 5.78 and 5.74 vs 6.50). At the job's lr 3e-3 the
     // 5 held-out frames' ADE swings by a metre between schedules and neither run leads throughout.
     let (w, dp) = (json(&runs.join("with-reasoning/summary.json")), json(&runs.join("direct/summary.json")));
     let num = |v: &serde_json::Value, k: &str| v[k].as_f64().unwrap_or_else(|| panic!("summary.json has no {k}: {v}"));

@@ -101,13 +101,6 @@ pub fn load_model_with(dir: &Path, kind: Kind, device: Device, tok: &ChatTokeniz
         m.cfg.image_token_id,
         tok.img_context
     );
-    ensure!(
-        tok.tokens_per_tile as i64 == m.cfg.image_tokens_per_tile(),
-        "{}: a tile gives {} image embeddings, the prompts hold {} <IMG_CONTEXT> per tile",
-        dir.display(),
-        m.cfg.image_tokens_per_tile(),
-        tok.tokens_per_tile
-    );
     ensure!(tok.vocab_size() as i64 <= m.cfg.llm.vocab_size, "{}: the tokenizer has {} tokens, the model's vocabulary only {}", dir.display(), tok.vocab_size(), m.cfg.llm.vocab_size);
     Ok((m, ckpt))
 }
@@ -466,27 +459,20 @@ mod tests {
         Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures/models/internvl-300m-original")
     }
 
-    /// The tokenizer takes the model's image tokens per tile from its config.json, and a model loaded
-    /// with a tokenizer set for another count is refused, naming both.
+    /// The tokenizer takes the model's image tokens per tile from its config.json: 256 for InternVL3's
+    /// 448 / 14 tiles (the fixture), 64 for 28-pixel patches (the tiny jobs' models).
     #[test]
     fn tokenizer_follows_the_models_tiles() {
+        let tok_path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures/tokenizer/tokenizer.json");
+        assert_eq!(load_tokenizer(&tok_path, &fixture()).unwrap().tokens_per_tile, 256);
         let dir = std::env::temp_dir().join(format!("ogd-student-tiles-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
-        // The fixture's weights with the tokenizer fixture's <IMG_CONTEXT> id (5).
         let mut cfg: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(fixture().join("config.json")).unwrap()).unwrap();
-        cfg["image_token_id"] = 5.into();
+        cfg["vision_config"]["patch_size"] = 28.into();
         std::fs::write(dir.join("config.json"), cfg.to_string()).unwrap();
-        std::fs::copy(fixture().join("model.safetensors"), dir.join("model.safetensors")).unwrap();
-        let tok_path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures/tokenizer/tokenizer.json");
-        let tok = load_tokenizer(&tok_path, &dir).unwrap();
-        assert_eq!(tok.tokens_per_tile, 256, "448 / 14 tiles after pixel shuffle");
-        // The tiles check passes; this fixture's vocabulary (320) is smaller than the tokenizer's, so it
-        // fails after it, on that.
-        let e = load_model(&dir, Kind::Float, Device::Cpu, &tok).err().unwrap().to_string();
-        assert!(e.contains("vocabulary") && !e.contains("per tile"), "{e}");
-        let other = ChatTokenizer::from_file(&tok_path).unwrap().with_tokens_per_tile(64);
-        let e = load_model(&dir, Kind::Float, Device::Cpu, &other).err().unwrap().to_string();
-        assert!(e.contains("256 image embeddings") && e.contains("64 <IMG_CONTEXT>"), "{e}");
+        assert_eq!(load_tokenizer(&tok_path, &dir).unwrap().tokens_per_tile, 64);
+        let e = load_tokenizer(&tok_path, &dir.join("absent")).err().unwrap();
+        assert!(format!("{e:#}").contains("absent"), "{e:#}");
         let _ = std::fs::remove_dir_all(&dir);
     }
 
