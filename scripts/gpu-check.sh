@@ -58,6 +58,14 @@ step distill-cuda-offload bash -c "set -o pipefail; d='$OUT/distill'; b='$OGD_BI
     --set schedule.max_steps=2 --set distill.generate_eval=0 --set parallel.zero_optimization.offload_param.device=cpu --set parallel.gpu_memory_budget=1 2>&1 | tee \$d/offload.log &&
   grep -q 'kept_layers=2' \$d/offload.log && python3 scripts/reference/compare_step.py \$d/runs/cuda \$d/runs/offload --rtol 1e-3"
 
+# The optimizer offload on a GPU (master weights, moments and AdamW on the host behind the next forward;
+# gradients landed and parameters sent back through pinned memory): three steps beside the same three
+# with AdamW on the card, the third step's losses (after two updates) within 2e-3. Needs distill-cuda's folder.
+step distill-cuda-host-adamw bash -c "d='$OUT/distill'; b='$OGD_BIN';
+  P=\"--config jobs/distill-tiny.toml --set run.out_dir=\$d/runs --set data.reasoning=\$d/reasoning.jsonl --set distill.cache=\$d/cache --set model.student=\$d/student --set run.device=cuda --set schedule.max_steps=3 --set distill.generate_eval=0\";
+  \$b -q distill \$P --set run.name=cuda3 && \$b -q distill \$P --set run.name=host-adamw --set parallel.zero_optimization.offload_optimizer.device=cpu &&
+  python3 scripts/reference/compare_step.py \$d/runs/cuda3 \$d/runs/host-adamw --step 3 --rtol 2e-3"
+
 # ogd serve on CUDA: the greedy answer over HTTP (plain and streamed) equals `ogd generate --device
 # cuda` on the tiny student of distill-cuda (docs/serve.md). Needs distill-cuda's folder.
 step serve-cuda bash -c "d='$OUT/distill'; b='$OGD_BIN'; q='Describe the road ahead.';

@@ -6,6 +6,7 @@
 pub mod cache;
 pub mod decoder;
 pub mod eval;
+mod host_link;
 pub mod optim;
 pub mod predict;
 pub mod reason;

@@ -14,6 +14,9 @@
 //! parameters, writing each layer's back and then opening its [`UpdateGate`]; the layer loop's
 //! fetch of layer i waits on the gate, so the next forward starts while later layers update. The
 //! math is the synchronous step's (every parameter is updated before its first use), bit for bit.
+//!
+//! Optimizer offload with the model on a GPU: the gradients and the updated parameters cross through
+//! pinned memory in bulk, on a copy stream of their own (`host_link`), never tensor by tensor.
 
 use std::path::Path;
 use std::rc::Rc;
@@ -25,6 +28,7 @@ use ogd_models::layer_loop::LayerStore;
 use ogd_parallel::data_parallel::DataParallel;
 use tch::{Device, Kind, Tensor};
 
+use super::host_link::HostLink;
 use crate::config::{Decay, OptimizerConfig, ScheduleConfig};
 
 /// This rank's part of the flat buffers (ZeRO stage 1 and up): `[start, start + len)` of the buffer
@@ -144,6 +148,10 @@ pub struct FlatAdamW {
     pipeline: Option<Pipeline>,
     /// The overlapped update in flight.
     pending: Option<std::thread::JoinHandle<anyhow::Result<()>>>,
+    /// Host buffers for a model on a GPU (optimizer offload): gradients summed on the card and
+    /// landed in pinned memory, parameters sent back from pinned memory (`host_link`). Last: the
+    /// pinned memory outlives the views of it above.
+    link: Option<HostLink>,
 }
 
 impl FlatAdamW {
@@ -162,13 +170,14 @@ impl FlatAdamW {
         }
         let master = Tensor::cat(&pieces, 0);
         let zeros = || Tensor::zeros([offset], (Kind::Float, device));
+        let link = if device == Device::Cpu { HostLink::new(&with_offsets, offset)? } else { None };
         Ok(FlatAdamW {
-            params: with_offsets,
-            names,
             numel: offset,
             m: zeros(),
             v: zeros(),
-            grad: zeros(),
+            grad: link.as_ref().map_or_else(zeros, |l| l.landed.shallow_clone()),
+            params: with_offsets,
+            names,
             grad_part: None,
             master,
             partition: None,
@@ -177,6 +186,7 @@ impl FlatAdamW {
             cfg: cfg.clone(),
             pipeline: None,
             pending: None,
+            link,
         })
     }
 
@@ -261,6 +271,11 @@ impl FlatAdamW {
         for (t, off) in &mut self.params {
             let g = t.grad();
             if g.defined() {
+                if let Some(link) = &mut self.link {
+                    link.add(*off, &g)?;
+                    t.zero_grad();
+                    continue;
+                }
                 let n = t.numel() as i64;
                 let mut slot = self.grad.narrow(0, *off, n);
                 // The buffers may live on the host (optimizer offload) while the model is on the GPU.
@@ -275,6 +290,7 @@ impl FlatAdamW {
     /// reduce-scattered so each rank receives the sum of its slice.
     pub fn reduce_gradients(&mut self, dp: &DataParallel) -> anyhow::Result<()> {
         self.finish()?;
+        self.land()?;
         let all_reduce = |dp: &DataParallel, grad: &Tensor, bucket: i64| -> anyhow::Result<()> {
             for (s, n) in spans(grad.numel() as i64, bucket) {
                 dp.all_reduce_sum(&mut grad.narrow(0, s, n))?;
@@ -308,6 +324,7 @@ impl FlatAdamW {
     /// summed gradient to `grad_clip` when set.
     pub fn clip(&mut self) -> anyhow::Result<f64> {
         self.finish()?;
+        self.land()?;
         let norm = match (&self.partition, &self.grad_part) {
             (Some(p), Some(g)) => {
                 // Each slice's norm (no temporary the size of the slice), squared and summed over ranks.
@@ -332,6 +349,10 @@ impl FlatAdamW {
     /// update has started.
     pub fn step(&mut self, lr: f64) -> anyhow::Result<()> {
         self.finish()?;
+        self.land()?;
+        if let Some(l) = &self.link {
+            l.up.ready()?;
+        }
         self.steps += 1;
         let [beta1, beta2] = self.cfg.betas;
         let h = ogd_ops::adamw::AdamW { lr, beta1, beta2, eps: self.cfg.eps, weight_decay: self.cfg.weight_decay, step: self.steps as i32 };
@@ -347,6 +368,7 @@ impl FlatAdamW {
             let (gate, ends) = (p.gate.clone(), p.ends.clone());
             let [master, m, v] = [&self.master, &self.m, &self.v].map(|t| t.shallow_clone());
             let params: Vec<(Tensor, i64)> = self.params.iter().map(|(t, o)| (t.shallow_clone(), *o)).collect();
+            let up = self.link.as_ref().map(|l| l.up.share());
             gate.set(true, 0);
             let open = OpenOnDrop(gate);
             // The buffers and parameters are this thread's until `finish` joins it: every other use
@@ -365,7 +387,10 @@ impl FlatAdamW {
                     while k < params.len() && params[k].1 < to {
                         k += 1;
                     }
-                    write_params(&params[first..k], &master);
+                    match &up {
+                        Some(up) => up.send(&params, first..k, &master)?,
+                        None => write_params(&params[first..k], &master),
+                    }
                     open.0.set(true, layer + 1);
                     from = to;
                 }
@@ -383,8 +408,30 @@ impl FlatAdamW {
         drop(grad);
         let _ = self.grad.zero_();
         let full = self.whole(&self.master)?;
-        write_params(&self.params, &full);
-        Ok(())
+        self.write_back(&full)
+    }
+
+    /// Write the flat master values `full` into the model's parameters: through the pinned link
+    /// when there is one, else tensor by tensor.
+    fn write_back(&self, full: &Tensor) -> anyhow::Result<()> {
+        match &self.link {
+            Some(l) => {
+                l.up.ready()?;
+                l.up.send(&self.params, 0..self.params.len(), full)
+            }
+            None => {
+                write_params(&self.params, full);
+                Ok(())
+            }
+        }
+    }
+
+    /// Bring gradients summed on the card (optimizer offload) into the host accumulator.
+    fn land(&mut self) -> anyhow::Result<()> {
+        match &mut self.link {
+            Some(l) => l.land(&self.grad),
+            None => Ok(()),
+        }
     }
 
     /// All `numel` values of a partitioned buffer (an all-gather: every rank calls it), or the buffer.
@@ -423,7 +470,7 @@ impl FlatAdamW {
             whole.push(t);
         }
         self.steps = i64::try_from(c.load("steps", Kind::Int64, Device::Cpu)?.get(0))?;
-        write_params(&self.params, &whole[0]);
+        self.write_back(&whole[0])?;
         let part = self.partition.as_ref().map(|p| (p.start, p.len, p.dp.world_size as i64));
         let mut it = whole.into_iter().map(|t| -> anyhow::Result<Tensor> {
             Ok(match part {
