@@ -556,6 +556,14 @@ impl Validate for JobConfig {
         if self.parallel.train_micro_batch_size_per_gpu == 0 {
             return Err(("parallel.train_micro_batch_size_per_gpu".into(), "0: expected at least 1".into()));
         }
+        // Offloaded buffers are always page-locked for a GPU (pageable copies block the host at every
+        // copy: docs/benchmarks.md); accepting `false` would run otherwise than the file says.
+        let z = &self.parallel.zero_optimization;
+        for (name, o) in [("offload_optimizer", &z.offload_optimizer), ("offload_param", &z.offload_param)] {
+            if !o.pin_memory {
+                return Err((format!("parallel.zero_optimization.{name}.pin_memory"), "false: not supported (what ogd copies between host and GPU goes through pinned memory; leave it out or set true)".into()));
+            }
+        }
         // The world size is only known at launch; one rank must at least divide the batch.
         self.parallel.accumulation_steps(1).map(|_| ())
     }
@@ -1066,6 +1074,9 @@ mod tests {
         assert!(e.contains("decoder.waypoints") && e.contains("gru"), "{e}");
         let e = load::<DecoderJob>(None, None, &["decoder.lora=true".into()]).unwrap_err().to_string();
         assert!(e.contains("decoder.lora"), "{e}");
+        let e = load::<DecoderJob>(None, None, &["parallel.zero_optimization.offload_optimizer.pin_memory=false".into()]).unwrap_err().to_string();
+        assert!(e.contains("parallel.zero_optimization.offload_optimizer.pin_memory") && e.contains("not supported"), "{e}");
+        assert!(load::<DecoderJob>(None, None, &["parallel.zero_optimization.offload_param.pin_memory=true".into()]).is_ok());
     }
 
     #[test]

@@ -131,7 +131,11 @@ impl HostLink {
         }
         let n = self.grad_dev.numel() as i64;
         ensure!(into.numel() as i64 >= n, "optimizer offload: the host accumulator holds {} values, the card's {n}", into.numel());
-        let _ = into.f_narrow(0, 0, n)?.f_copy_(&self.grad_dev)?;
+        // Through the pinned buffer even when the accumulator is another (ZeRO's padded one).
+        let _ = self.landed.shallow_clone().f_copy_(&self.grad_dev)?;
+        if into.data_ptr() != self.landed.data_ptr() {
+            let _ = into.f_narrow(0, 0, n)?.f_copy_(&self.landed)?;
+        }
         let _ = self.grad_dev.f_zero_()?;
         self.pending = false;
         Ok(())
