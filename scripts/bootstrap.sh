@@ -48,6 +48,12 @@ if ! "$VENV/bin/python" -c 'import importlib.metadata as m; assert m.version("tr
   "$VENV/bin/pip" install -q --disable-pip-version-check "${REF_PKGS[@]}"
 fi
 site=$("$VENV/bin/python" -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')
+# The CUDA runtime headers' crt/ folder, which torch's wheels leave out: ops/build.rs compiles the CUDA
+# graph shim (ops/csrc/graph.cpp) against them (1 MB, headers only).
+if [ ! -f "$site/nvidia/cu13/include/crt/host_config.h" ]; then
+  say "installing nvidia-cuda-crt==13.0.88 into $VENV (CUDA headers for the CUDA graph shim)"
+  "$VENV/bin/pip" install -q --disable-pip-version-check --no-deps "nvidia-cuda-crt==13.0.88"
+fi
 torch_dir="$site/torch"
 [ -f "$torch_dir/lib/libtorch.so" ] || { say "libtorch.so not found under $torch_dir/lib"; exit 1; }
 

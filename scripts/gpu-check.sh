@@ -118,6 +118,14 @@ step bench-model-offload "$OGD_BIN" bench model ${OGD_BENCH_MODEL_ARGS:-} --offl
 step bench-model-table-offload python3 scripts/reference/bench_table.py "$OUT/bench-model-hf.json" "$OUT/bench-model-ogd.json" "$OUT/bench-model-offload.json"
 fi
 
+# --- generation (issue 38): greedy decoding of the InternVL3-8B-shaped student (LoRA r=16 merged),
+# 5 tiles + 100 text tokens, 300 new tokens, batch 1/8/32/64, by the plain loop, the static cache and
+# the CUDA graph of the decode step; the bench fails when a fast path's first 64 tokens differ from the
+# plain loop's. Then transformers' generate on the same shapes (dynamic and static cache).
+step bench-generate "$OGD_BIN" bench generate ${OGD_BENCH_GENERATE_ARGS:-} --json "$OUT/bench-generate-ogd.json"
+step bench-generate-hf bash -c "cd scripts/reference && python3 bench_generate_hf.py ${OGD_BENCH_GENERATE_HF_ARGS:-} --json '$OUT/bench-generate-hf.json'"
+step bench-generate-table python3 scripts/reference/generate_table.py "$OUT/bench-generate-hf.json" "$OUT/bench-generate-ogd.json"
+
 # Context, after the acceptance checks: ego axes at 1 M frames, and the composite's launch count.
 # OGD_GPU_QUICK=1 stops here (when the session's device time is short).
 if [ "${OGD_GPU_QUICK:-0}" != 1 ]; then

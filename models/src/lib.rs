@@ -2,11 +2,13 @@
 //!
 //! [`qwen2`]: the Qwen2 decoder (GQA, RoPE, RMSNorm, q/k/v bias) whose layers [`layer_loop`] runs one
 //! by one, so the parallel crate can drive them (fetch a layer's weights, run it, release them);
+//! [`decode`]: fast generation (a static KV cache, the decode step as a CUDA graph);
 //! [`intern_vit`] and [`internvl`]: the vision tower, the projector and their composition; [`lora`]:
 //! adapters in PEFT's format; [`realnum`]: the RealNum-Decoder (state CNN, action query, waypoint GRU)
 //! over an InternVL backbone. Model files hold only the math: sharding, offload and checkpointing are
 //! applied from outside.
 
+pub mod decode;
 pub mod intern_vit;
 pub mod internvl;
 pub mod layer_loop;
@@ -38,6 +40,9 @@ pub enum ModelError {
     Checkpoint(#[from] ogd_checkpoints::CheckpointError),
     #[error(transparent)]
     Torch(#[from] tch::TchError),
+    /// CUDA graphs and kernels (`ogd_ops`).
+    #[error(transparent)]
+    Ops(#[from] ogd_ops::OpsError),
     /// A layer store (offload, ZeRO-3) could not fetch or release a layer.
     #[error("layer store, layer {layer}: {message}")]
     Store { layer: usize, message: String },

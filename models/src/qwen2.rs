@@ -129,7 +129,7 @@ impl Rope {
     }
 
     /// x [B, heads, S, d] rotated: x cos + rotate_half(x) sin, rotate_half([a, b]) = [-b, a].
-    fn apply(&self, x: &Tensor) -> Result<Tensor> {
+    pub(crate) fn apply(&self, x: &Tensor) -> Result<Tensor> {
         let d = x.size()[3];
         let (a, b) = (x.f_narrow(-1, 0, d / 2)?, x.f_narrow(-1, d / 2, d / 2)?);
         let rotated = Tensor::f_cat(&[&b.f_neg()?, &a], -1)?;
@@ -155,9 +155,9 @@ pub struct Attention {
     pub k_proj: Linear,
     pub v_proj: Linear,
     pub o_proj: Linear,
-    heads: i64,
-    kv_heads: i64,
-    head_dim: i64,
+    pub(crate) heads: i64,
+    pub(crate) kv_heads: i64,
+    pub(crate) head_dim: i64,
 }
 
 impl Attention {
@@ -207,7 +207,7 @@ impl Mlp {
         Ok(Mlp { gate_proj: Linear::new(&w.pp("gate_proj"), h, i, false)?, up_proj: Linear::new(&w.pp("up_proj"), h, i, false)?, down_proj: Linear::new(&w.pp("down_proj"), i, h, false)? })
     }
 
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+    pub(crate) fn forward(&self, x: &Tensor) -> Result<Tensor> {
         self.down_proj.forward(&(self.gate_proj.forward(x)?.f_silu()? * self.up_proj.forward(x)?))
     }
 }
@@ -268,6 +268,8 @@ pub struct Qwen2 {
     pub norm: RmsNorm,
     /// [V, H]; None when tied to `embed_tokens`.
     pub lm_head: Option<Tensor>,
+    /// How [`Self::generate_streaming`] decodes (the plain loop unless set).
+    pub decode: crate::decode::Decode,
 }
 
 impl Qwen2 {
@@ -279,7 +281,7 @@ impl Qwen2 {
         let layers = (0..cfg.num_hidden_layers).map(|i| DecoderLayer::new(&m.pp("layers").pp(i), cfg)).collect::<Result<Vec<_>>>()?;
         let norm = RmsNorm::new(&m.pp("norm"), h, cfg.rms_norm_eps)?;
         let lm_head = if cfg.tie_word_embeddings { None } else { Some(w.pp("lm_head").get("weight", &[v, h], Init::Normal)?) };
-        Ok(Qwen2 { cfg: cfg.clone(), embed_tokens, layers, norm, lm_head })
+        Ok(Qwen2 { cfg: cfg.clone(), embed_tokens, layers, norm, lm_head, decode: crate::decode::Decode::Plain })
     }
 
     /// Token embeddings [B, S, H] of input_ids [B, S].
@@ -339,25 +341,31 @@ impl Qwen2 {
         embed_prompt: &dyn Fn(&Tensor) -> Result<Tensor>,
         on_token: &mut dyn FnMut(usize, i64) -> bool,
     ) -> Result<Vec<Vec<i64>>> {
-        let b = prompts.len() as i64;
-        if b == 0 {
+        if prompts.is_empty() {
             return Ok(Vec::new());
         }
-        if let Some(i) = prompts.iter().position(|p| p.is_empty()) {
-            return Err(crate::ModelError::Input(format!("prompt {i} is empty")));
+        match self.decode {
+            crate::decode::Decode::Plain => self.generate_plain(store, prompts, max_new, stop, sampling, embed_prompt, on_token),
+            path => crate::decode::generate(self, path, store, prompts, max_new, stop, sampling, embed_prompt, on_token, None),
         }
+    }
+
+    /// The plain KV-cache loop: every layer's cache grows by concatenation, and the mask and the RoPE
+    /// tables are built anew at every token ([`crate::decode`] is the fast path, held to this one).
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) fn generate_plain(
+        &self,
+        store: &mut dyn crate::layer_loop::LayerStore,
+        prompts: &[Vec<i64>],
+        max_new: usize,
+        stop: i64,
+        sampling: Sampling,
+        embed_prompt: &dyn Fn(&Tensor) -> Result<Tensor>,
+        on_token: &mut dyn FnMut(usize, i64) -> bool,
+    ) -> Result<Vec<Vec<i64>>> {
+        let b = prompts.len() as i64;
         let device = self.embed_tokens.device();
-        let width = prompts.iter().map(|p| p.len()).max().unwrap_or(0) as i64;
-        let (mut ids, mut valid) = (Vec::new(), Vec::new());
-        for p in prompts {
-            let pad = width as usize - p.len();
-            ids.extend(std::iter::repeat_n(0i64, pad).chain(p.iter().copied()));
-            valid.extend(std::iter::repeat_n(false, pad).chain(std::iter::repeat_n(true, p.len())));
-        }
-        let mut input = Tensor::f_from_slice(&ids)?.f_view([b, width])?.f_to_device(device)?;
-        let mut key_valid = Tensor::f_from_slice(&valid)?.f_view([b, width])?.f_to_device(device)?;
-        // Position of each token among its sample's real tokens (pads: 0).
-        let mut positions = (key_valid.f_to_kind(Kind::Int64)?.f_cumsum(1, Kind::Int64)? - 1).f_clamp_min(0)?;
+        let LeftPadded { mut input, mut key_valid, mut positions } = LeftPadded::new(prompts, device)?;
         let mut cache = KvCache { layers: (0..self.layers.len()).map(|_| None).collect() };
         let mut out: Vec<Vec<i64>> = vec![Vec::new(); b as usize];
         let mut done = vec![false; b as usize];
@@ -365,11 +373,7 @@ impl Qwen2 {
         for rng_step in 0..max_new as u64 {
             let s = input.size()[1];
             let total = past + s;
-            // Attend to earlier real tokens; a pad query attends to itself (its output is unused).
-            let q_idx = Tensor::f_arange_start(past, total, (Kind::Int64, device))?.f_view([1, 1, s, 1])?;
-            let k_idx = Tensor::f_arange(total, (Kind::Int64, device))?.f_view([1, 1, 1, total])?;
-            let causal = k_idx.f_le_tensor(&q_idx)?;
-            let mask = causal.f_logical_and(&key_valid.f_view([b, 1, 1, total])?)?.f_logical_or(&k_idx.f_eq_tensor(&q_idx)?)?;
+            let mask = attention_mask(&key_valid, past, s)?;
             let max_pos = i64::try_from(positions.f_max()?)? + 1;
             let rope = Rope::at(&self.cfg, &positions, max_pos, self.embed_tokens.kind())?;
             let ctx = Context { rope: &rope, mask: Some(&mask) };
@@ -394,6 +398,46 @@ impl Qwen2 {
         }
         Ok(out)
     }
+}
+
+/// Prompts of different lengths as one batch, left-padded to the longest.
+pub(crate) struct LeftPadded {
+    /// [B, W] token ids (pads: 0).
+    pub input: Tensor,
+    /// [B, W] true at real tokens.
+    pub key_valid: Tensor,
+    /// [B, W] position of each token among its sample's real tokens (pads: 0).
+    pub positions: Tensor,
+}
+
+impl LeftPadded {
+    pub(crate) fn new(prompts: &[Vec<i64>], device: Device) -> Result<LeftPadded> {
+        if let Some(i) = prompts.iter().position(|p| p.is_empty()) {
+            return Err(crate::ModelError::Input(format!("prompt {i} is empty")));
+        }
+        let b = prompts.len() as i64;
+        let width = prompts.iter().map(|p| p.len()).max().unwrap_or(0) as i64;
+        let (mut ids, mut valid) = (Vec::new(), Vec::new());
+        for p in prompts {
+            let pad = width as usize - p.len();
+            ids.extend(std::iter::repeat_n(0i64, pad).chain(p.iter().copied()));
+            valid.extend(std::iter::repeat_n(false, pad).chain(std::iter::repeat_n(true, p.len())));
+        }
+        let input = Tensor::f_from_slice(&ids)?.f_view([b, width])?.f_to_device(device)?;
+        let key_valid = Tensor::f_from_slice(&valid)?.f_view([b, width])?.f_to_device(device)?;
+        let positions = (key_valid.f_to_kind(Kind::Int64)?.f_cumsum(1, Kind::Int64)? - 1).f_clamp_min(0)?;
+        Ok(LeftPadded { input, key_valid, positions })
+    }
+}
+
+/// The mask [B, 1, S, past + S] (true = attend) of S new queries after `past` cached keys:
+/// earlier real tokens; a pad query attends to itself (its output is unused). `key_valid`: [B, past + S].
+pub(crate) fn attention_mask(key_valid: &Tensor, past: i64, s: i64) -> Result<Tensor> {
+    let (b, total, device) = (key_valid.size()[0], past + s, key_valid.device());
+    let q_idx = Tensor::f_arange_start(past, total, (Kind::Int64, device))?.f_view([1, 1, s, 1])?;
+    let k_idx = Tensor::f_arange(total, (Kind::Int64, device))?.f_view([1, 1, 1, total])?;
+    let causal = k_idx.f_le_tensor(&q_idx)?;
+    Ok(causal.f_logical_and(&key_valid.f_view([b, 1, 1, total])?)?.f_logical_or(&k_idx.f_eq_tensor(&q_idx)?)?)
 }
 
 impl Qwen2 {
@@ -435,7 +479,7 @@ pub enum Sampling {
 
 impl Sampling {
     /// Next tokens [B] from logits [B, V].
-    fn pick(&self, logits: &Tensor, step: u64) -> Result<Tensor> {
+    pub(crate) fn pick(&self, logits: &Tensor, step: u64) -> Result<Tensor> {
         match *self {
             Sampling::Greedy => Ok(logits.f_argmax(-1, false)?),
             Sampling::Sample { temperature, top_k, top_p, seed } => {

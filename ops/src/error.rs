@@ -21,6 +21,9 @@ pub enum OpsError {
     /// Buffers that do not fit together (lengths, dtypes, devices).
     #[error("{0}")]
     Shape(String),
+    /// A CUDA graph's capture or replay failed (`crate::graph`).
+    #[error("CUDA graph: {0}")]
+    Graph(String),
     #[error(transparent)]
     Torch(#[from] tch::TchError),
 }

@@ -11,12 +11,14 @@
 //! - [`distill`]: the student's distillation loss (CE + top-k KL + embedding L2) in token chunks;
 //! - [`adamw`]: AdamW on flat f32 buffers, as tch ops (any device) and one threaded pass on the host;
 //! - [`rng`]: counter-based random numbers (a pure function of a key: no global generator, replayable);
-//! - [`memory`]: GPU memory as PyTorch's allocator counts it (benchmarks, metrics).
+//! - [`memory`]: GPU memory as PyTorch's allocator counts it (benchmarks, metrics);
+//! - [`graph`]: CUDA graphs (capture a step of tch ops once, replay it per token; csrc/graph.cpp).
 
 pub mod adamw;
 pub mod cuda;
 pub mod distill;
 mod error;
+pub mod graph;
 pub mod kernels;
 pub mod memory;
 pub mod rfs;

@@ -59,6 +59,26 @@ def from_original(path):
     return text, vision, o.get("image_token_id", 151667)
 
 
+def internvl_config(config=None, layers=None):
+    """(InternVLConfig, text, vision, image token id): InternVL3-8B's shapes in HF's names, or an
+    original-layout config.json's; `layers` overrides the LLM's layer count."""
+    text = dict(model_type="qwen2", vocab_size=151674, hidden_size=3584, intermediate_size=18944,
+                num_hidden_layers=28, num_attention_heads=28, num_key_value_heads=4,
+                max_position_embeddings=32768, rms_norm_eps=1e-6, rope_theta=1e6,
+                rope_scaling={"rope_type": "dynamic", "factor": 2.0}, tie_word_embeddings=False)
+    vision = dict(hidden_size=1024, num_hidden_layers=24, num_attention_heads=16, intermediate_size=4096,
+                  norm_type="layer_norm", use_qk_norm=False, attention_bias=True, layer_norm_eps=1e-6,
+                  image_size=448, patch_size=14, use_mean_pooling=True)
+    img_id = IMG
+    if config:
+        text, vision, img_id = from_original(config)
+    if layers:
+        text["num_hidden_layers"] = layers
+    cfg = InternVLConfig(vision_config=vision, text_config=text, image_token_id=img_id, image_seq_length=tokens_per_tile(vision),
+                         downsample_ratio=0.5, vision_feature_layer=-1, tie_word_embeddings=False)
+    return cfg, text, vision, img_id
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--layers", type=int)
@@ -72,21 +92,8 @@ def main():
     ap.add_argument("--config")
     a = ap.parse_args()
 
-    text = dict(model_type="qwen2", vocab_size=151674, hidden_size=3584, intermediate_size=18944,
-                num_hidden_layers=a.layers or 28, num_attention_heads=28, num_key_value_heads=4,
-                max_position_embeddings=32768, rms_norm_eps=1e-6, rope_theta=1e6,
-                rope_scaling={"rope_type": "dynamic", "factor": 2.0}, tie_word_embeddings=False)
-    vision = dict(hidden_size=1024, num_hidden_layers=24, num_attention_heads=16, intermediate_size=4096,
-                  norm_type="layer_norm", use_qk_norm=False, attention_bias=True, layer_norm_eps=1e-6,
-                  image_size=448, patch_size=14, use_mean_pooling=True)
-    img_id = IMG
-    if a.config:
-        text, vision, img_id = from_original(a.config)
-        if a.layers:
-            text["num_hidden_layers"] = a.layers
+    cfg, text, vision, img_id = internvl_config(a.config, a.layers)
     vocab, hidden = text["vocab_size"], text["hidden_size"]
-    cfg = InternVLConfig(vision_config=vision, text_config=text, image_token_id=img_id, image_seq_length=tokens_per_tile(vision),
-                         downsample_ratio=0.5, vision_feature_layer=-1, tie_word_embeddings=False)
     dev = "cuda" if torch.cuda.is_available() else "cpu"  # CPU: a smoke test of the script only
     sync = torch.cuda.synchronize if dev == "cuda" else (lambda: None)
     t0 = time.time()

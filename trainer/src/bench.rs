@@ -3,6 +3,7 @@
 mod adamw;
 mod decoder;
 mod distill;
+mod generate;
 mod model;
 mod waits;
 
@@ -29,6 +30,11 @@ pub enum BenchCommand {
     /// The RealNum decoder at InternVL3-1B's shape: latency at batch 1, then the train-decoder step
     /// (beside scripts/reference/bench_decoder_hf.py).
     Decoder(decoder::DecoderBenchArgs),
+    /// Greedy generation of the InternVL3-8B-shaped student (5 tiles + 100 text tokens, 300 new
+    /// tokens) at batch 1, 8, 32, 64 by each decode path: prefill, ms per token, tokens/s, peak
+    /// memory, the memory bound, and each path's tokens against the plain loop's (compare:
+    /// bench_generate_hf.py).
+    Generate(generate::GenerateBenchArgs),
     /// The optimizer-offload step on the host: ogd's one-pass threaded AdamW beside libtorch's AdamW
     /// and the tch composite (CPU; elements/s and the distance from torch's parameters).
     Adamw(adamw::AdamWBenchArgs),
@@ -93,6 +99,7 @@ pub fn run(cmd: &BenchCommand) -> anyhow::Result<()> {
         BenchCommand::Model(a) => model::run(a),
         BenchCommand::Distill(a) => distill::run(a),
         BenchCommand::Decoder(a) => decoder::run(a),
+        BenchCommand::Generate(a) => generate::run(a),
         BenchCommand::Adamw(a) => adamw::run(a),
     }
 }

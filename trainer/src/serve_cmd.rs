@@ -35,6 +35,11 @@ pub struct ModelArgs {
     /// Tiles per image at most (InternVL's dynamic tiling, plus a thumbnail when more than one).
     #[arg(long, default_value_t = 6)]
     pub max_tiles: u32,
+    /// How the model decodes: plain (the KV-cache loop), static (a preallocated cache, the step of
+    /// fixed shape), graph (that step as a CUDA graph for greedy requests; static otherwise). Every
+    /// path gives the plain loop's tokens.
+    #[arg(long, default_value = "plain")]
+    pub decode: ogd_models::decode::Decode,
 }
 
 #[derive(clap::Args, Debug)]
@@ -121,6 +126,7 @@ pub fn load(a: &ModelArgs) -> anyhow::Result<Loaded> {
     if let Some(dir) = &a.adapter {
         ogd_models::lora::load_peft(&mut model, dir).with_context(|| format!("loading the adapter {}", dir.display()))?;
     }
+    model.language_model.decode = a.decode;
     let name = a.model.file_name().map_or_else(|| "ogd".into(), |n| n.to_string_lossy().into_owned());
     Ok(Loaded { model, tok, kind, device, max_tiles: a.max_tiles.max(1), name })
 }

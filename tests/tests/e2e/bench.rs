@@ -231,3 +231,48 @@ fn the_two_gpu_script_runs_on_the_cpu() {
     let table = std::fs::read_to_string(out.join("two-gpu.md")).unwrap();
     assert_eq!(table.matches("| True |").count(), 4, "every kill named rank 1:\n{table}");
 }
+
+/// `ogd bench generate` on the tiny student: every decode path's tokens equal the plain loop's (the
+/// bench fails otherwise), the report has a row per (batch, path) with the prompt the bench builds,
+/// and bench_generate_hf.py + generate_table.py make the table from both reports.
+#[test]
+fn the_generate_bench_and_its_reference_make_one_table() {
+    let dir = Scratch::new("bench-generate");
+    let d = |p: &str| dir.join(p).display().to_string();
+    let shape = ["--tiles", "2", "--text", "10", "--new", "8", "--batches", "1,3"];
+    let mut args = vec!["-q", "bench", "generate", "--device", "cpu", "--model-config", "jobs/tiny/student-config.json", "--check", "8"];
+    args.extend(shape);
+    let out = d("gen-ogd.json");
+    args.extend(["--json", &out]);
+    ok(&mut ogd_tests::ogd(&args), "ogd bench generate");
+    let ours = report(&dir.join("gen-ogd.json"));
+    let rows = ours["rows"].as_array().unwrap();
+    assert_eq!(rows.len(), 6, "2 batches x 3 paths: {ours}");
+    assert_eq!(ours["failures"].as_array().unwrap().len(), 0);
+    for r in rows {
+        assert_eq!(r["new_tokens"], 8);
+        assert!(r["ms_per_token"].as_f64().unwrap() > 0.0, "{r}");
+        if r["path"] != "plain" {
+            assert_eq!(r["matches_plain"], true, "{r}");
+            assert_eq!(r["ran_as"], "static", "no CUDA graphs on the CPU: {r}");
+        }
+    }
+    // Two tiles of the tiny model and ten text tokens.
+    let student: Value = serde_json::from_str(&std::fs::read_to_string(repo().join("jobs/tiny/student-config.json")).unwrap()).unwrap();
+    let v = &student["vision_config"];
+    let grid = v["image_size"].as_u64().unwrap() / v["patch_size"].as_u64().unwrap();
+    let tile = ((grid * grid) as f64 * student["downsample_ratio"].as_f64().unwrap().powi(2)) as u64 + 2;
+    assert_eq!(ours["prompt_tokens"], 2 * tile + 10);
+
+    let py = ogd_tests::python();
+    let cfg = repo().join("jobs/tiny/student-config.json").display().to_string();
+    let hf_json = d("gen-hf.json");
+    let mut hf = vec!["scripts/reference/bench_generate_hf.py", "--config", &cfg, "--json", &hf_json];
+    hf.extend(shape);
+    ok(Command::new(&py).args(&hf), "bench_generate_hf.py");
+    let theirs = report(&dir.join("gen-hf.json"));
+    let hf_rows = theirs["rows"].as_array().unwrap();
+    assert!(hf_rows.iter().any(|r| r["cache"] == "dynamic" && r["new_tokens"] == 8 && r["prompt_tokens"] == ours["prompt_tokens"]), "{theirs}");
+    let table = ok(Command::new(&py).args(["scripts/reference/generate_table.py", &hf_json, &out]), "generate_table.py");
+    assert!(table.contains("| transformers (dynamic cache) | 3 |") && table.contains("| ogd (graph, ran static) | 3 |") && table.contains("| yes |"), "{table}");
+}

@@ -1,8 +1,10 @@
 //! `ogd reason`: the student's reasoning for every frame of a reasoning set, written as a new reasoning
 //! set. This is what the RealNum decoder reads at inference, so it is what the decoder should train
 //! on (paper section 3.4: the student only infers during the decoder's training). Greedy decoding
-//! from the student's prompt (no expert trajectory in it); resumable: frames already in `--out` are
-//! skipped, and each record is one appended line.
+//! from the student's prompt (no expert trajectory in it), `--batch` frames decoded together (a
+//! window of frames is sorted by prompt length first, so a batch pads little) by the `--decode` path
+//! (`ogd_models::decode`: every path gives the plain loop's tokens); resumable: frames already in
+//! `--out` are skipped, and each record is one appended line, written in the input's order.
 
 use std::path::PathBuf;
 
@@ -28,6 +30,13 @@ pub struct ReasonArgs {
     pub out: PathBuf,
     #[arg(long, default_value_t = 256)]
     pub max_new_tokens: usize,
+    /// Frames decoded together.
+    #[arg(long, default_value_t = 8)]
+    pub batch: usize,
+    /// How the student decodes: plain (the KV-cache loop), static (a preallocated cache, the step
+    /// of fixed shape), graph (that step as a CUDA graph; static on the CPU).
+    #[arg(long, default_value = "plain")]
+    pub decode: ogd_models::decode::Decode,
 }
 
 /// Reason about each frame of the input set with the job's student (`model.student`, `data.*`,
@@ -54,23 +63,40 @@ pub fn reason(job: &DistillJob, a: &ReasonArgs) -> anyhow::Result<()> {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
     let mut out = SetWriter::open(&a.out)?;
+    ensure!(a.batch > 0, "--batch 0: give at least 1 frame per batch");
+    model.language_model.decode = a.decode;
     let bar = ProgressBar::new(records.len() as u64);
-    bar.set_style(ProgressStyle::with_template("reason [{bar:30}] {pos}/{len} frames {per_sec} eta {eta}").expect("template").progress_chars("=> "));
-    let (mut written, mut present) = (0u64, 0u64);
-    for rec in &records {
-        bar.inc(1);
-        if out.contains(&rec.frame) {
-            present += 1;
-            continue;
+    bar.set_style(ProgressStyle::with_template("reason [{bar:30}] {pos}/{len} frames {per_sec} {msg} eta {eta}").expect("template").progress_chars("=> "));
+    let pending: Vec<&ReasoningRecord> = records.iter().filter(|r| !out.contains(&r.frame)).collect();
+    let present = (records.len() - pending.len()) as u64;
+    bar.inc(present);
+    let (mut written, mut tokens) = (0u64, 0u64);
+    let started = std::time::Instant::now();
+    // A window of a few batches is tokenized (with its tiles) at once, sorted by prompt length and
+    // decoded batch by batch; its records are then appended in the input's order.
+    for window in pending.chunks(a.batch * 4) {
+        let samples = window.iter().map(|rec| student_sample(rec, &tok, &opts).with_context(|| format!("frame {} of {}", rec.frame, input.display()))).collect::<anyhow::Result<Vec<_>>>()?;
+        let mut order: Vec<usize> = (0..samples.len()).collect();
+        order.sort_by_key(|&i| samples[i].prompt_ids.len());
+        let mut answers: Vec<Vec<i64>> = vec![Vec::new(); samples.len()];
+        for batch in order.chunks(a.batch) {
+            let got = student::greedy_batch(&model, &batch.iter().map(|&i| &samples[i]).collect::<Vec<_>>(), &tok, a.max_new_tokens)?;
+            for (&i, ids) in batch.iter().zip(got) {
+                tokens += ids.len() as u64;
+                answers[i] = ids;
+            }
+            bar.set_message(format!("{:.0} tokens/s", tokens as f64 / started.elapsed().as_secs_f64().max(1e-9)));
         }
-        let sample = student_sample(rec, &tok, &opts).with_context(|| format!("frame {} of {}", rec.frame, input.display()))?;
-        let ids: Vec<u32> = student::greedy(&model, &sample, &tok, a.max_new_tokens)?.into_iter().map(|t| t as u32).collect();
-        let reasoning = tok.decode(&ids, true)?.trim().to_string();
-        out.append(&ReasoningRecord { reasoning, teacher: name.clone(), prompt_version: "student-v1".into(), ..rec.clone() })?;
-        written += 1;
+        for (rec, ids) in window.iter().zip(answers) {
+            let ids: Vec<u32> = ids.into_iter().map(|t| t as u32).collect();
+            let reasoning = tok.decode(&ids, true)?.trim().to_string();
+            out.append(&ReasoningRecord { reasoning, teacher: name.clone(), prompt_version: "student-v1".into(), ..(*rec).clone() })?;
+            written += 1;
+            bar.inc(1);
+        }
     }
     out.sync()?;
     bar.finish_and_clear();
-    tracing::info!(written, skipped_present = present, "the student's reasoning set {} has {} frames", a.out.display(), out.len());
+    tracing::info!(written, skipped_present = present, tokens, decode = %a.decode, batch = a.batch, "the student's reasoning set {} has {} frames", a.out.display(), out.len());
     Ok(())
 }

@@ -430,14 +430,31 @@ impl super::Stage for Student {
 
 /// Greedy decoding after a sample's prompt, up to `max_new` tokens; the answer without its stop token.
 pub fn greedy(model: &InternVl, s: &StudentSample, tok: &ChatTokenizer, max_new: usize) -> anyhow::Result<Vec<i64>> {
-    let lm = &model.language_model;
-    let (_, px) = model_inputs(s, lm.embed_tokens.kind(), lm.embed_tokens.device())?;
-    let out = tch::no_grad(|| model.generate(std::slice::from_ref(&s.prompt_ids), Some(&px), max_new, tok.im_end as i64, ogd_models::qwen2::Sampling::Greedy))?;
-    let mut v = out.into_iter().next().unwrap_or_default();
-    if v.last() == Some(&(tok.im_end as i64)) {
-        v.pop();
+    Ok(greedy_batch(model, &[s], tok, max_new)?.into_iter().next().unwrap_or_default())
+}
+
+/// [`greedy`] for several samples decoded together (left-padded, as `Qwen2::generate` batches them),
+/// by the model's decode path (`language_model.decode`).
+pub fn greedy_batch(model: &InternVl, samples: &[&StudentSample], tok: &ChatTokenizer, max_new: usize) -> anyhow::Result<Vec<Vec<i64>>> {
+    if samples.is_empty() {
+        return Ok(Vec::new());
     }
-    Ok(v)
+    let lm = &model.language_model;
+    let (kind, device) = (lm.embed_tokens.kind(), lm.embed_tokens.device());
+    let px = samples.iter().map(|s| tiles(&s.inputs, kind, device)).collect::<anyhow::Result<Vec<_>>>()?;
+    let px = Tensor::f_cat(&px, 0)?;
+    let prompts: Vec<Vec<i64>> = samples.iter().map(|s| s.prompt_ids.clone()).collect();
+    let stop = tok.im_end as i64;
+    let out = tch::no_grad(|| model.generate(&prompts, Some(&px), max_new, stop, ogd_models::qwen2::Sampling::Greedy))?;
+    Ok(out
+        .into_iter()
+        .map(|mut v| {
+            if v.last() == Some(&stop) {
+                v.pop();
+            }
+            v
+        })
+        .collect())
 }
 
 /// Share of positions where `got` equals `want` (over the longer length): how closely greedy

@@ -1,0 +1,340 @@
+//! Fast decoding: a preallocated KV cache and a decode step of fixed shape, replayed as a CUDA graph.
+//!
+//! The plain loop ([`Qwen2::generate_plain`]) grows every layer's cache by concatenation, builds the
+//! mask and the RoPE tables anew and reads the largest position back to the host at every token, and
+//! launches each of its ~1,200 ops per token from the host. Here, after the same prefill:
+//! - the cache is allocated once, [B, kv heads, slots, d] per layer for the prompt width plus the new
+//!   tokens, and the RoPE tables once for every position ([`Decode::Static`]);
+//! - one token's step reads and writes only fixed buffers: the ids, each sample's position and the
+//!   cache slot live in device tensors that the step itself advances; the new key and value are
+//!   written at that slot (`index_copy_`), the mask switches the slot on (`index_fill_`), and the
+//!   attention spans every slot under the mask. The query heads of one kv head attend as that many
+//!   query rows of it (grouped-query attention without repeated keys);
+//! - nothing in the step depends on a host value, so on CUDA it is captured once as a CUDA graph
+//!   ([`Decode::Graph`], greedy decoding) and replayed per token: one launch, and the only host read
+//!   is the chosen ids.
+//!
+//! Every path gives the plain loop's tokens: the tests hold them to it on the tiny models (f32, CPU)
+//! and the GPU check on the 8B shape (bf16, scripts/gpu-check.sh `generate-cuda`).
+
+use std::time::Instant;
+
+use tch::{Device, Kind, Tensor};
+
+use crate::layer_loop::{sweep, LayerStore};
+use crate::qwen2::{attention_mask, Context, DecoderLayer, KvCache, LeftPadded, Qwen2, Rope, Sampling};
+use crate::{ModelError, Result};
+
+/// How a decoder generates.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Decode {
+    /// The plain KV-cache loop.
+    #[default]
+    Plain,
+    /// The preallocated cache and the fixed-shape step, launched op by op.
+    Static,
+    /// The same step captured as a CUDA graph and replayed per token (CUDA, greedy; otherwise
+    /// [`Decode::Static`]).
+    Graph,
+}
+
+impl Decode {
+    pub const ALL: [Decode; 3] = [Decode::Plain, Decode::Static, Decode::Graph];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Decode::Plain => "plain",
+            Decode::Static => "static",
+            Decode::Graph => "graph",
+        }
+    }
+}
+
+impl std::fmt::Display for Decode {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for Decode {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Decode, String> {
+        Decode::ALL.into_iter().find(|d| d.name() == s).ok_or_else(|| format!("unknown decode path {s:?}: expected plain, static or graph"))
+    }
+}
+
+/// Where one generation's time went (`ogd bench generate` reports it).
+#[derive(Debug, Clone, Default)]
+pub struct DecodeStats {
+    /// The path that ran (Graph asked for may run as Static: sampling, a CPU device, moving weights).
+    pub path: Option<Decode>,
+    /// Prompt embedding and the prefill up to the first token on the host.
+    pub prefill_s: f64,
+    /// Setting up the static buffers, and the graph's warm-up and capture.
+    pub setup_s: f64,
+    /// The decode steps after the first token, each ending with its ids on the host.
+    pub decode_s: f64,
+    /// Decode steps run after the first token.
+    pub steps: usize,
+    /// Cache slots per sample.
+    pub slots: i64,
+}
+
+/// The buffers one decode step reads and advances in place.
+struct Step {
+    /// [B, 1] the tokens to feed.
+    ids: Tensor,
+    /// [B] each sample's position of those tokens.
+    positions: Tensor,
+    /// [1] the cache slot they are written to.
+    slot: Tensor,
+    /// [B, slots] true at the slots a query may attend to.
+    key_valid: Tensor,
+    /// [B] the tokens the step chose.
+    next: Tensor,
+}
+
+impl Step {
+    fn copy(&self) -> Result<Step> {
+        Ok(Step { ids: self.ids.f_detach_copy()?, positions: self.positions.f_detach_copy()?, slot: self.slot.f_detach_copy()?, key_valid: self.key_valid.f_detach_copy()?, next: self.next.f_detach_copy()? })
+    }
+
+    /// Back to `from`'s values, in place (a graph keeps reading these tensors).
+    fn restore(&self, from: &Step) -> Result<()> {
+        for (dst, src) in [(&self.ids, &from.ids), (&self.positions, &from.positions), (&self.slot, &from.slot), (&self.key_valid, &from.key_valid), (&self.next, &from.next)] {
+            dst.shallow_clone().f_copy_(src)?;
+        }
+        Ok(())
+    }
+}
+
+/// [`Qwen2::generate_streaming`] by `path` (not Plain): the same contract and the same tokens. With
+/// `stats`, where the time went.
+#[allow(clippy::too_many_arguments)]
+pub fn generate(
+    model: &Qwen2,
+    path: Decode,
+    store: &mut dyn LayerStore,
+    prompts: &[Vec<i64>],
+    max_new: usize,
+    stop: i64,
+    sampling: Sampling,
+    embed_prompt: &dyn Fn(&Tensor) -> Result<Tensor>,
+    on_token: &mut dyn FnMut(usize, i64) -> bool,
+    stats: Option<&mut DecodeStats>,
+) -> Result<Vec<Vec<i64>>> {
+    let mut local = DecodeStats::default();
+    let stats = stats.unwrap_or(&mut local);
+    *stats = DecodeStats::default();
+    let cfg = &model.cfg;
+    let b = prompts.len() as i64;
+    let positions_needed = prompts.iter().map(|p| p.len()).max().unwrap_or(0) as i64 + max_new as i64;
+    // Dynamic NTK sets θ from the sequence length, so one table for every position would differ
+    // from the plain loop's once the length passes max_position_embeddings: decode plainly there.
+    if path == Decode::Plain || b == 0 || max_new == 0 || (cfg.dynamic_ntk().is_some() && positions_needed > cfg.max_position_embeddings) {
+        stats.path = Some(Decode::Plain);
+        return model.generate_plain(store, prompts, max_new, stop, sampling, embed_prompt, on_token);
+    }
+    let device = model.embed_tokens.device();
+    let kind = model.embed_tokens.kind();
+    let (n_layers, kvh, d) = (model.layers.len(), cfg.kv_heads(), cfg.head_dim());
+    let started = Instant::now();
+
+    // The prefill: the plain loop's first step, its keys and values then moved into the static cache.
+    let LeftPadded { input, key_valid: valid_w, positions: pos_w } = LeftPadded::new(prompts, device)?;
+    let width = input.size()[1];
+    let mut cache = KvCache { layers: (0..n_layers).map(|_| None).collect() };
+    let first = {
+        let mask = attention_mask(&valid_w, 0, width)?;
+        let max_pos = i64::try_from(pos_w.f_max()?)? + 1;
+        let rope = Rope::at(cfg, &pos_w, max_pos, kind)?;
+        let ctx = Context { rope: &rope, mask: Some(&mask) };
+        let x = embed_prompt(&input)?;
+        let x = sweep(store, 0..n_layers, false, x, |i, h| model.layers[i].forward_cached(h, &ctx, Some(&mut cache.layers[i])))?;
+        let (_, logits) = model.head(&x.f_narrow(1, width - 1, 1)?)?;
+        sampling.pick(&logits.f_squeeze_dim(1)?, 0)?
+    };
+    let mut out: Vec<Vec<i64>> = vec![Vec::new(); b as usize];
+    let mut done = vec![false; b as usize];
+    let mut take = |next: &Tensor, out: &mut Vec<Vec<i64>>, done: &mut Vec<bool>| -> Result<bool> {
+        let next_v = Vec::<i64>::try_from(next.f_to_device(Device::Cpu)?)?;
+        for (i, &t) in next_v.iter().enumerate() {
+            if !done[i] {
+                out[i].push(t);
+                done[i] = t == stop || !on_token(i, t);
+            }
+        }
+        Ok(done.iter().all(|&d| d))
+    };
+    let finished = take(&first, &mut out, &mut done)?;
+    stats.prefill_s = started.elapsed().as_secs_f64();
+    if finished || max_new == 1 {
+        stats.path = Some(path);
+        return Ok(out);
+    }
+
+    let setup = Instant::now();
+    // Slots for the prompt and every new token but the last (whose key nothing attends to), rounded
+    // up so the mask's rows stay aligned for the fused attention kernels.
+    let slots = (width + max_new as i64 + 15) / 16 * 16;
+    let mut k_cache = Vec::with_capacity(n_layers);
+    let mut v_cache = Vec::with_capacity(n_layers);
+    for (i, layer) in cache.layers.iter_mut().enumerate() {
+        let (k, v) = layer.take().ok_or_else(|| ModelError::Input(format!("the prefill left no cache for layer {i}")))?;
+        for (src, dst) in [(k, &mut k_cache), (v, &mut v_cache)] {
+            let full = Tensor::f_zeros([b, kvh, slots, d], (kind, device))?;
+            full.f_narrow(2, 0, width)?.f_copy_(&src)?;
+            dst.push(full);
+        }
+    }
+    drop(cache);
+    let key_valid = Tensor::f_zeros([b, slots], (Kind::Bool, device))?;
+    key_valid.f_narrow(1, 0, width)?.f_copy_(&valid_w)?;
+    let step = Step {
+        ids: first.f_view([b, 1])?.f_detach_copy()?,
+        positions: (pos_w.f_select(1, width - 1)? + 1).f_contiguous()?,
+        slot: Tensor::f_from_slice(&[width])?.f_to_device(device)?,
+        key_valid,
+        next: first.f_detach_copy()?,
+    };
+    let table = Rope::new(cfg, positions_needed, kind, device)?;
+    let weights_stay = store.streamed_bytes_per_pass() == 0 && !store.collective();
+
+    let mut run_step = |rng_step: u64| -> Result<()> {
+        let x = model.embed(&step.ids)?;
+        let rope = Rope { cos: table.cos.f_index_select(0, &step.positions)?.f_view([b, 1, 1, d])?, sin: table.sin.f_index_select(0, &step.positions)?.f_view([b, 1, 1, d])? };
+        let _ = step.key_valid.shallow_clone().f_index_fill_(1, &step.slot, 1)?;
+        let mask = step.key_valid.f_view([b, 1, 1, slots])?;
+        let h = sweep(store, 0..n_layers, false, x, |i, h| step_layer(&model.layers[i], h, &rope, &mask, &step.slot, &k_cache[i], &v_cache[i]))?;
+        let (_, logits) = model.head(&h)?;
+        let next = sampling.pick(&logits.f_squeeze_dim(1)?, rng_step)?;
+        step.next.shallow_clone().f_copy_(&next)?;
+        step.ids.shallow_clone().f_copy_(&next.f_view([b, 1])?)?;
+        let _ = step.positions.shallow_clone().f_add_scalar_(1)?;
+        let _ = step.slot.shallow_clone().f_add_scalar_(1)?;
+        Ok(())
+    };
+
+    // A graph replays the same ops on the same tensors: greedy only (sampling keys its noise by the
+    // step on the host), and only over weights that stay put.
+    let graph = match (path, device) {
+        (Decode::Graph, Device::Cuda(ordinal)) if sampling == Sampling::Greedy && weights_stay => {
+            let start = step.copy()?;
+            let mut g = ogd_ops::graph::CudaGraph::new(ordinal)?;
+            // Two eager warm-ups on the capture stream (they write slots width and width + 1, which
+            // the first real steps overwrite before attending to them), then the capture.
+            g.capture(2, || run_step(0).map_err(|e| ogd_ops::OpsError::Graph(format!("the decode step: {e}"))))?;
+            step.restore(&start)?;
+            Some(g)
+        }
+        _ => None,
+    };
+    stats.path = Some(if graph.is_some() { Decode::Graph } else { Decode::Static });
+    stats.slots = slots;
+    stats.setup_s = setup.elapsed().as_secs_f64();
+
+    let decode = Instant::now();
+    for rng_step in 1..max_new as u64 {
+        match &graph {
+            Some(g) => g.replay()?,
+            None => run_step(rng_step)?,
+        }
+        stats.steps += 1;
+        if take(&step.next, &mut out, &mut done)? {
+            break;
+        }
+    }
+    stats.decode_s = decode.elapsed().as_secs_f64();
+    Ok(out)
+}
+
+/// One layer for one new token per sample, over the static cache of that layer.
+#[allow(clippy::too_many_arguments)]
+fn step_layer(l: &DecoderLayer, x: &Tensor, rope: &Rope, mask: &Tensor, slot: &Tensor, k_cache: &Tensor, v_cache: &Tensor) -> Result<Tensor> {
+    let a = &l.self_attn;
+    let b = x.size()[0];
+    let xn = l.input_layernorm.forward(x)?;
+    let split = |t: Tensor, n: i64| -> Result<Tensor> { Ok(t.f_view([b, 1, n, a.head_dim])?.f_transpose(1, 2)?) };
+    let q = rope.apply(&split(a.q_proj.forward(&xn)?, a.heads)?)?;
+    let k = rope.apply(&split(a.k_proj.forward(&xn)?, a.kv_heads)?)?;
+    let v = split(a.v_proj.forward(&xn)?, a.kv_heads)?;
+    let _ = k_cache.shallow_clone().f_index_copy_(2, slot, &k)?;
+    let _ = v_cache.shallow_clone().f_index_copy_(2, slot, &v)?;
+    // Query heads h = j * g + r share kv head j: as g query rows of head j.
+    let grouped = q.f_reshape([b, a.kv_heads, a.heads / a.kv_heads, a.head_dim])?;
+    let o = Tensor::f_scaled_dot_product_attention(&grouped, k_cache, v_cache, Some(mask), 0.0, false, None, false)?;
+    let h = x + a.o_proj.forward(&o.f_reshape([b, 1, a.heads * a.head_dim])?)?;
+    Ok(&h + l.mlp.forward(&l.post_attention_layernorm.forward(&h)?)?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::test_util::fixture;
+    use ogd_checkpoints::safetensors::Checkpoint;
+    use ogd_checkpoints::weights::{Source, Weights};
+    use std::sync::Arc;
+
+    fn tiny(name: &str) -> Qwen2 {
+        let dir = fixture(name);
+        let cfg = crate::qwen2::Qwen2Config::from_file(&dir.join("config.json")).unwrap();
+        let ckpt = Arc::new(Checkpoint::open(&dir.join("model.safetensors")).unwrap());
+        Qwen2::new(&Weights::new(Source::Checkpoint(ckpt), Kind::Float, Device::Cpu), &cfg).unwrap()
+    }
+
+    fn run(model: &mut Qwen2, path: Decode, prompts: &[Vec<i64>], max_new: usize, stop: i64, sampling: Sampling) -> Vec<Vec<i64>> {
+        model.decode = path;
+        tch::no_grad(|| model.generate(prompts, max_new, stop, sampling)).unwrap()
+    }
+
+    /// The static path gives the plain loop's tokens: greedy and seeded sampling, left-padded
+    /// batches, a stop token, and one prompt alone as in a batch. (Graph runs as Static on the CPU.)
+    #[test]
+    fn static_decoding_equals_the_plain_loop() {
+        for name in ["qwen2-tiny", "qwen2-tiny-tied"] {
+            let mut model = tiny(name);
+            let prompts = vec![vec![5, 9, 13, 2, 7, 30, 4], vec![11, 3], vec![8, 8, 1, 40]];
+            let sampled = Sampling::Sample { temperature: 0.8, top_k: Some(20), top_p: Some(0.9), seed: 7 };
+            for (sampling, stop) in [(Sampling::Greedy, -1), (Sampling::Greedy, 11), (sampled, -1)] {
+                let plain = run(&mut model, Decode::Plain, &prompts, 20, stop, sampling);
+                for path in [Decode::Static, Decode::Graph] {
+                    assert_eq!(run(&mut model, path, &prompts, 20, stop, sampling), plain, "{name} {path} {sampling:?} stop {stop}");
+                }
+                assert_eq!(run(&mut model, Decode::Static, &prompts[1..2], 20, stop, sampling)[0].len(), run(&mut model, Decode::Plain, &prompts[1..2], 20, stop, sampling)[0].len());
+            }
+            assert!(run(&mut model, Decode::Plain, &prompts, 20, -1, Sampling::Greedy).iter().all(|t| t.len() == 20), "no stop: every sample runs to max_new");
+            // One and two new tokens (the prefill alone; one step).
+            for n in [1, 2] {
+                assert_eq!(run(&mut model, Decode::Static, &prompts, n, -1, Sampling::Greedy), run(&mut model, Decode::Plain, &prompts, n, -1, Sampling::Greedy), "{name} max_new {n}");
+            }
+        }
+    }
+
+    /// The fast path reports what ran and where the time went; streaming can end a sample early.
+    #[test]
+    fn stats_and_streaming() {
+        let mut model = tiny("qwen2-tiny");
+        model.decode = Decode::Graph;
+        let prompts = vec![vec![5, 9, 13], vec![11, 3, 2, 2, 9]];
+        let mut stats = DecodeStats::default();
+        let mut seen = vec![0usize; 2];
+        let out = tch::no_grad(|| {
+            generate(&model, Decode::Graph, &mut crate::layer_loop::Resident, &prompts, 12, -1, Sampling::Greedy, &|ids| model.embed(ids), &mut |i, _| {
+                seen[i] += 1;
+                !(i == 0 && seen[0] == 3)
+            }, Some(&mut stats))
+        })
+        .unwrap();
+        assert_eq!(stats.path, Some(Decode::Static), "no graphs on the CPU");
+        assert_eq!((out[0].len(), out[1].len()), (3, 12));
+        assert_eq!(stats.steps, 11);
+        assert_eq!(stats.slots, 32, "5 + 12 rounded up to 16");
+        assert!(stats.prefill_s > 0.0 && stats.decode_s > 0.0);
+        model.decode = Decode::Plain;
+        let plain = tch::no_grad(|| model.generate(&prompts, 12, -1, Sampling::Greedy)).unwrap();
+        assert_eq!(out[0], plain[0][..3].to_vec());
+        assert_eq!(out[1], plain[1]);
+        assert_eq!("graph".parse::<Decode>().unwrap(), Decode::Graph);
+        assert!("fast".parse::<Decode>().unwrap_err().contains("plain, static or graph"));
+    }
+}

@@ -1,0 +1,271 @@
+//! `ogd bench generate`: greedy generation of the InternVL3-8B-shaped student (random bf16 weights,
+//! LoRA r=16 merged into them, as `ogd serve` and `ogd reason` run a trained adapter), a prompt of
+//! 5 tiles + 100 text tokens, 300 new tokens, at several batch sizes, by each decode path
+//! (`ogd_models::decode`): prefill time, ms per new token, tokens/s, peak memory, and the memory
+//! bound of a decode step (weights + KV cache read once, at the card's measured copy bandwidth).
+//! Every path's tokens are compared with the plain loop's. The PyTorch equivalent is
+//! scripts/reference/bench_generate_hf.py (transformers' `generate`, same shapes, same card).
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{ensure, Context};
+use ogd_checkpoints::weights::{Source, Weights};
+use ogd_models::decode::{Decode, DecodeStats};
+use ogd_models::internvl::{InternVl, InternVlConfig, Layout};
+use ogd_models::lora::{LoraConfig, Targets};
+use ogd_models::qwen2::Sampling;
+use tch::{Device, Kind, Tensor};
+
+#[derive(clap::Args, Debug)]
+pub struct GenerateBenchArgs {
+    /// Override the number of LLM layers (quick runs).
+    #[arg(long)]
+    pub layers: Option<i64>,
+    #[arg(long, default_value_t = 5)]
+    pub tiles: i64,
+    /// Text tokens after the images.
+    #[arg(long, default_value_t = 100)]
+    pub text: i64,
+    /// New tokens per prompt (greedy; no stop token, so every prompt runs to the end).
+    #[arg(long, default_value_t = 300)]
+    pub new: usize,
+    /// Batch sizes (prompts decoded together).
+    #[arg(long, value_delimiter = ',', default_values_t = vec![1usize, 8, 32, 64])]
+    pub batches: Vec<usize>,
+    /// Decode paths to time: plain, static, graph.
+    #[arg(long, value_delimiter = ',', default_values_t = vec!["plain".to_string(), "static".to_string(), "graph".to_string()])]
+    pub paths: Vec<String>,
+    /// The leading new tokens each path must share with the plain loop (0: compare none).
+    #[arg(long, default_value_t = 64)]
+    pub check: usize,
+    /// LoRA rank of the adapter merged into the weights (0: none).
+    #[arg(long, default_value_t = 16)]
+    pub lora_r: i64,
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+    /// An InternVL config.json instead of InternVL3-8B's (the original layout is built).
+    #[arg(long)]
+    pub model_config: Option<PathBuf>,
+    /// cuda measures; cpu only smoke-tests the code path and the report (use a tiny --model-config).
+    #[arg(long, value_enum, default_value = "cuda")]
+    pub device: crate::forward::DeviceArg,
+}
+
+pub fn run(a: &GenerateBenchArgs) -> anyhow::Result<()> {
+    let dev = a.device.device()?;
+    let paths: Vec<Decode> = a.paths.iter().map(|p| p.parse::<Decode>().map_err(|e| anyhow::anyhow!("--paths: {e}"))).collect::<anyhow::Result<_>>()?;
+    ensure!(!paths.is_empty() && !a.batches.is_empty() && a.batches.iter().all(|&b| b > 0), "--paths and --batches need at least one entry each, batches > 0");
+    ensure!(a.new >= 2, "--new {}: give at least 2 new tokens (one is the prefill's)", a.new);
+    let kind = if dev.is_cuda() { Kind::BFloat16 } else { Kind::Float };
+    let mut v: serde_json::Value = match &a.model_config {
+        Some(p) => serde_json::from_str(&std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?).with_context(|| format!("{}: not JSON", p.display()))?,
+        None => serde_json::from_str(super::distill::INTERNVL3_8B)?,
+    };
+    if let Some(l) = a.layers {
+        v["llm_config"]["num_hidden_layers"] = l.into();
+    }
+    let source = a.model_config.clone().unwrap_or_else(|| "the built-in InternVL3-8B config".into());
+    let cfg = InternVlConfig::from_value(&v, &source)?;
+    let t0 = Instant::now();
+    let w = Weights::new(Source::Random { seed: 0, std: 0.02 }, kind, dev).with_renamer(Layout::Original.renamer());
+    let mut model = InternVl::new(&w, cfg.clone(), Layout::Original).context("building the random InternVL3-8B")?;
+    if a.lora_r > 0 {
+        // A trained adapter is merged before serving; B is made nonzero so the merge changes the weights.
+        let lcfg = LoraConfig { r: a.lora_r, lora_alpha: 2.0 * a.lora_r as f64, lora_dropout: 0.0, use_rslora: false, target_modules: Targets::Regex(r".*language_model.*\.(q_proj|k_proj|v_proj|o_proj|gate_proj|up_proj|down_proj)".into()) };
+        ogd_models::lora::apply(&mut model, &lcfg, 1)?;
+        tch::no_grad(|| -> anyhow::Result<()> {
+            for (_, lin) in ogd_models::lora::LoraTargets::linears_mut(&mut model) {
+                if let Some(l) = lin.lora.as_mut() {
+                    l.b = (Tensor::f_randn(l.b.size(), (l.b.kind(), l.b.device()))? * 1e-3).set_requires_grad(false);
+                }
+            }
+            Ok(())
+        })?;
+        ogd_models::lora::merge(&mut model, true)?;
+        for (_, lin) in ogd_models::lora::LoraTargets::linears_mut(&mut model) {
+            lin.lora = None;
+        }
+    }
+    sync(dev);
+    eprintln!("built the student ({} LLM layers, LoRA r={} merged) in {:.1} s", cfg.llm.num_hidden_layers, a.lora_r, t0.elapsed().as_secs_f64());
+
+    // One prompt layout for every sample: [5 x (<img> 256 IMG_CONTEXT </img>) | text], each sample its
+    // own random text and tiles.
+    tch::manual_seed(3);
+    let (img, vocab) = (cfg.image_token_id, cfg.llm.vocab_size);
+    let (img_start, img_end) = (151_665 % vocab, 151_666 % vocab);
+    let per_tile = cfg.image_tokens_per_tile();
+    let side = cfg.vision.image_size.get();
+    let max_batch = *a.batches.iter().max().unwrap_or(&1) as i64;
+    let prompt = |k: i64| -> anyhow::Result<Vec<i64>> {
+        let mut ids = Vec::new();
+        for _ in 0..a.tiles {
+            ids.push(img_start);
+            ids.extend(std::iter::repeat_n(img, per_tile as usize));
+            ids.push(img_end);
+        }
+        let text: Vec<i64> = Vec::try_from(Tensor::f_randint(vocab.min(150_000), [a.text], (Kind::Int64, Device::Cpu))?)?;
+        ids.extend(text.into_iter().map(|t| if t == img { (t + 1 + k) % vocab.min(150_000) } else { t }));
+        Ok(ids)
+    };
+    let prompts: Vec<Vec<i64>> = (0..max_batch).map(prompt).collect::<anyhow::Result<_>>()?;
+    let pixels = (Tensor::f_randn([max_batch * a.tiles, 3, side, side], (Kind::Float, Device::Cpu))?).f_to_kind(kind)?.f_to_device(dev)?;
+    let width = prompts[0].len() as i64;
+
+    // The bound: bytes a decode step must read (every LLM weight but the embedding table, and the KV
+    // cache at the mean length), at the card's copy bandwidth.
+    let llm = &model.language_model;
+    let weight_bytes: i64 = llm.layers.iter().flat_map(|l| l.weights()).map(|(_, t)| t.numel() as i64 * t.kind().elt_size_in_bytes() as i64).sum::<i64>()
+        + llm.lm_head.as_ref().unwrap_or(&llm.embed_tokens).numel() as i64 * kind.elt_size_in_bytes() as i64;
+    let kv_per_token = 2 * cfg.llm.num_hidden_layers * cfg.llm.kv_heads() * cfg.llm.head_dim() * kind.elt_size_in_bytes() as i64;
+    let copy_gbs = if dev.is_cuda() { Some(copy_bandwidth(dev)?) } else { None };
+    let card = match dev {
+        Device::Cuda(d) => ogd_ops::cuda::Gpu::get(d)?.name()?,
+        _ => "cpu".to_string(),
+    };
+    if let Some(g) = copy_gbs {
+        eprintln!("copy bandwidth {g:.0} GB/s; a decode step reads {:.2} GB of weights + {:.1} KB of KV cache per token in the cache", weight_bytes as f64 / 1e9, kv_per_token as f64 / 1e3);
+    }
+
+    // A short warm-up of every path (kernels, cuBLAS handles, the allocator), untimed.
+    for &p in &paths {
+        generate(&model, p, &prompts[..1], &pixels, a.tiles, 4)?;
+    }
+    let mut rows = Vec::new();
+    let mut failures = Vec::new();
+    for &b in &a.batches {
+        let mut plain_tokens: Option<Vec<Vec<i64>>> = None;
+        for &p in &paths {
+            if let Device::Cuda(d) = dev {
+                ogd_ops::memory::empty_cache_and_reset_peak(d)?;
+            }
+            // The prefill (and its first token) alone, then the whole generation. A path that fails
+            // is reported and the others still run.
+            let runs = generate(&model, p, &prompts[..b], &pixels, a.tiles, 1).and_then(|(_, first)| Ok((first, generate(&model, p, &prompts[..b], &pixels, a.tiles, a.new)?)));
+            let (first, (tokens, st)) = match runs {
+                Ok(r) => r,
+                Err(e) => {
+                    eprintln!("batch {b:>3} {:<6}: FAILED: {e:#}", p.name());
+                    failures.push(format!("batch {b}, {p}: {e:#}"));
+                    rows.push(serde_json::json!({"path": p.name(), "batch": b, "error": format!("{e:#}")}));
+                    continue;
+                }
+            };
+            let peak = match dev {
+                Device::Cuda(d) => Some(ogd_ops::memory::gib(ogd_ops::memory::cuda_memory(d)?.peak_allocated)),
+                _ => None,
+            };
+            // Per new token: the fast paths time their steps; the plain loop is the whole run less
+            // the prefill-only run.
+            let per_token = match st.path {
+                Some(Decode::Plain) | None => (st.total_s - first.total_s).max(0.0) / (a.new - 1) as f64,
+                _ => st.decode_s / st.steps.max(1) as f64,
+            };
+            let mean_len = width as f64 + a.new as f64 / 2.0;
+            let step_bytes = weight_bytes as f64 + b as f64 * mean_len * kv_per_token as f64;
+            let bound_ms = copy_gbs.map(|g| step_bytes / (g * 1e9) * 1e3);
+            let check = a.check.min(a.new);
+            let (matches, first_diff) = match (&plain_tokens, p) {
+                (_, Decode::Plain) => (None, None),
+                (Some(plain), _) => {
+                    let diff = first_divergence(plain, &tokens, check);
+                    (Some(diff.is_none()), diff)
+                }
+                (None, _) => (None, None),
+            };
+            if p == Decode::Plain {
+                plain_tokens = Some(tokens.clone());
+            }
+            if matches == Some(false) {
+                failures.push(format!("batch {b}, {p}: token {} differs from the plain loop's (first {check} compared)", first_diff.unwrap_or(0)));
+            }
+            let row = serde_json::json!({
+                "path": p.name(), "ran_as": st.path.map(|d| d.name()), "batch": b, "prompt_tokens": width, "new_tokens": a.new,
+                "prefill_s": first.total_s, "setup_s": st.setup_s, "total_s": st.total_s,
+                "ms_per_token": per_token * 1e3, "tokens_per_s": b as f64 / per_token,
+                "bound_ms_per_token": bound_ms, "of_bound": bound_ms.map(|m| m / (per_token * 1e3)),
+                "peak_allocated_gib": peak, "cache_slots": st.slots,
+                "matches_plain": matches, "first_divergence": first_diff,
+            });
+            eprintln!(
+                "batch {b:>3} {:<6} (ran {:<6}): prefill {:.3} s, {:.2} ms/token, {:.0} tokens/s{}, setup {:.2} s, peak {}{}",
+                p.name(),
+                st.path.map(|d| d.name()).unwrap_or("-"),
+                first.total_s,
+                per_token * 1e3,
+                b as f64 / per_token,
+                bound_ms.map(|m| format!(" ({:.0}% of the {m:.2} ms bound)", 100.0 * m / (per_token * 1e3))).unwrap_or_default(),
+                st.setup_s,
+                peak.map(|g| format!("{g:.2} GiB")).unwrap_or_else(|| "-".into()),
+                match matches {
+                    Some(true) => format!(", first {check} tokens = plain"),
+                    Some(false) => format!(", DIFFERS from plain at token {}", first_diff.unwrap_or(0)),
+                    None => String::new(),
+                }
+            );
+            rows.push(row);
+        }
+    }
+    let result = serde_json::json!({
+        "impl": "ogd generate", "card": card, "layers": cfg.llm.num_hidden_layers, "hidden": cfg.llm.hidden_size,
+        "lora_r": a.lora_r, "lora": "merged", "tiles": a.tiles, "text": a.text, "prompt_tokens": width,
+        "copy_gb_per_s": copy_gbs, "weight_bytes": weight_bytes, "kv_bytes_per_token": kv_per_token,
+        "rows": rows, "failures": failures,
+    });
+    super::emit(&result, a.json.as_deref())?;
+    ensure!(failures.is_empty(), "decode paths disagree with the plain loop: {}", failures.join("; "));
+    Ok(())
+}
+
+/// What one timed generation gave.
+#[derive(Default)]
+struct Timed {
+    total_s: f64,
+    setup_s: f64,
+    decode_s: f64,
+    steps: usize,
+    slots: i64,
+    path: Option<Decode>,
+}
+
+/// Greedy generation of `prompts` (each with `tiles` tiles of `pixels`) by `path`, synchronised.
+fn generate(model: &InternVl, path: Decode, prompts: &[Vec<i64>], pixels: &Tensor, tiles: i64, new: usize) -> anyhow::Result<(Vec<Vec<i64>>, Timed)> {
+    let dev = pixels.device();
+    let px = pixels.f_narrow(0, 0, prompts.len() as i64 * tiles)?;
+    let mut st = DecodeStats::default();
+    sync(dev);
+    let t = Instant::now();
+    let out = tch::no_grad(|| {
+        ogd_models::decode::generate(&model.language_model, path, &mut ogd_models::layer_loop::Resident, prompts, new, -1, Sampling::Greedy, &|ids| model.embed(ids, Some(&px)), &mut |_, _| true, Some(&mut st))
+    })?;
+    sync(dev);
+    let total_s = t.elapsed().as_secs_f64();
+    Ok((out, Timed { total_s, setup_s: st.setup_s, decode_s: st.decode_s, steps: st.steps, slots: st.slots, path: st.path }))
+}
+
+/// The first index below `n` where any sample's tokens differ.
+fn first_divergence(a: &[Vec<i64>], b: &[Vec<i64>], n: usize) -> Option<usize> {
+    (0..n).find(|&i| a.iter().zip(b).any(|(x, y)| x.get(i) != y.get(i)))
+}
+
+fn sync(dev: Device) {
+    if let Device::Cuda(d) = dev {
+        tch::Cuda::synchronize(d as i64);
+    }
+}
+
+/// Device-to-device copy bandwidth (bytes read + written) in GB/s: the best of 10 copies of 1 GiB.
+fn copy_bandwidth(dev: Device) -> anyhow::Result<f64> {
+    let src = Tensor::f_empty([1i64 << 28], (Kind::Float, dev))?.f_uniform_(0.0, 1.0)?;
+    let mut dst = src.f_empty_like()?;
+    let mut best = f64::INFINITY;
+    for _ in 0..10 {
+        sync(dev);
+        let t = Instant::now();
+        dst.f_copy_(&src)?;
+        sync(dev);
+        best = best.min(t.elapsed().as_secs_f64());
+    }
+    Ok(2.0 * (1u64 << 30) as f64 / best / 1e9)
+}
