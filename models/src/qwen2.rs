@@ -500,8 +500,10 @@ impl Sampling {
                     l = l.f_masked_fill(&drop, f64::NEG_INFINITY)?;
                 }
                 // Gumbel-max: argmax(l + g) is a draw from softmax(l); g is keyed by (seed, step), so a
-                // seeded run repeats on any thread and device with no global generator.
-                let g = ogd_ops::rng::gumbel(ogd_ops::rng::Key::new(seed).fold(step), &l.size(), l.device())?;
+                // seeded run repeats on any thread and device with no global generator. One row of
+                // noise for every sample: a request's draws depend on its seed and step alone, not on
+                // the batch it lands in (OpenAI's `seed`).
+                let g = ogd_ops::rng::gumbel(ogd_ops::rng::Key::new(seed).fold(step), &[1, l.size()[1]], l.device())?;
                 Ok((l + g).f_argmax(-1, false)?)
             }
         }
@@ -569,6 +571,11 @@ mod tests {
             let sampled = tch::no_grad(|| model.generate(&prompts, 6, 11, Sampling::Sample { temperature: 0.8, top_k: Some(20), top_p: None, seed: 3 })).unwrap();
             let again = tch::no_grad(|| model.generate(&prompts, 6, 11, Sampling::Sample { temperature: 0.8, top_k: Some(20), top_p: None, seed: 3 })).unwrap();
             assert_eq!(sampled, again, "seeded sampling is repeatable");
+            // A seeded request gives the same tokens alone and as 4 copies in one batch (issue 34, 5).
+            let seeded = Sampling::Sample { temperature: 0.9, top_k: None, top_p: None, seed: 11 };
+            let lone = tch::no_grad(|| model.generate(&prompts[..1], 10, -1, seeded)).unwrap();
+            let copies = tch::no_grad(|| model.generate(&vec![prompts[0].clone(); 4], 10, -1, seeded)).unwrap();
+            assert!(copies.iter().all(|c| c == &lone[0]), "{name}: {copies:?} vs {lone:?}");
             // A nucleus too small for a second token is greedy; streaming hands over every token and
             // can end a sample early.
             let nucleus = tch::no_grad(|| model.generate(&prompts, 6, 11, Sampling::Sample { temperature: 1.0, top_k: None, top_p: Some(1e-6), seed: 5 })).unwrap();

@@ -47,6 +47,27 @@ impl<'a> MakeWriter<'a> for RunLog {
     }
 }
 
+/// The target of the error a command ends with: main prints it to stderr itself, so the stderr layer
+/// leaves it out and only the run folder's JSON log records it.
+pub const EXIT_TARGET: &str = "ogd_exit";
+
+/// An error and its causes in one line, "a: b: c", a cause left out where the message before it
+/// already ends with it (errors that print their source in their own message).
+pub fn error_chain(e: &anyhow::Error) -> String {
+    let mut out = String::new();
+    for cause in e.chain() {
+        let text = cause.to_string();
+        if out.ends_with(&text) {
+            continue;
+        }
+        if !out.is_empty() {
+            out.push_str(": ");
+        }
+        out.push_str(&text);
+    }
+    out
+}
+
 /// Install the subscriber. `verbose` counts `-v`; `OGD_LOG` (an EnvFilter) overrides both.
 pub fn init(verbose: u8, quiet: bool) -> RunLog {
     let level = match (quiet, verbose) {
@@ -61,7 +82,7 @@ pub fn init(verbose: u8, quiet: bool) -> RunLog {
         .with_writer(std::io::stderr)
         .with_target(false)
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .with_filter(filter());
+        .with_filter(filter().add_directive(format!("{EXIT_TARGET}=off").parse().expect("a valid directive")));
     let json = tracing_subscriber::fmt::layer()
         .json()
         .with_span_list(true)
@@ -70,4 +91,18 @@ pub fn init(verbose: u8, quiet: bool) -> RunLog {
         .with_filter(filter());
     tracing_subscriber::registry().with(stderr).with(json).init();
     run_log
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_error_chain_names_each_cause_once() {
+        let io = std::io::Error::new(std::io::ErrorKind::NotFound, "No such file or directory (os error 2)");
+        let e = anyhow::Error::new(crate::config::ConfigError::Read { path: "missing.toml".into(), source: io }).context("reading the job config");
+        assert_eq!(error_chain(&e), "reading the job config: cannot read config file missing.toml: No such file or directory (os error 2)");
+        let plain = anyhow::anyhow!("inner").context("outer");
+        assert_eq!(error_chain(&plain), "outer: inner");
+    }
 }

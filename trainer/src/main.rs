@@ -167,8 +167,10 @@ fn main() -> ExitCode {
             ExitCode::from(train::Stopped::EXIT_CODE)
         }
         Err(e) => {
-            tracing::error!("{e:#}");
-            eprintln!("error: {e:#}");
+            let message = logging::error_chain(&e);
+            // Once on stderr; the run folder's JSON log (when there is one) gets it too.
+            tracing::error!(target: logging::EXIT_TARGET, "{message}");
+            eprintln!("error: {message}");
             ExitCode::FAILURE
         }
     }

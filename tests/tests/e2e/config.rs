@@ -86,3 +86,18 @@ fn every_shipped_job_and_launch_script_is_valid() {
         assert!(repo.join(job).exists(), "{}: {job} does not exist", p.display());
     }
 }
+
+/// A command that fails says so once, on one line, with the path and the reason once (issue 34, 3:
+/// it printed the error twice, each with the OS error repeated).
+#[test]
+fn a_missing_job_file_is_one_message_once() {
+    let dir = Scratch::new("cli-config-missing");
+    let missing = dir.join("missing.toml");
+    let out = ogd(&["distill", "--config", missing.to_str().unwrap()]).output().unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    let lines: Vec<&str> = err.lines().filter(|l| !l.trim().is_empty()).collect();
+    assert_eq!(lines.len(), 1, "one line: {err}");
+    assert!(lines[0].starts_with("error: ") && lines[0].contains(missing.to_str().unwrap()), "{err}");
+    assert_eq!(lines[0].matches("os error 2").count(), 1, "the reason once: {err}");
+}
