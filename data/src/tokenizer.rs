@@ -54,6 +54,13 @@ impl ChatTokenizer {
         self.tok.decode(ids, skip_special).map_err(|e| DataError::BadInput { what: "detokenizing".into(), message: e.to_string() })
     }
 
+    /// The most UTF-8 bytes any token of the vocabulary (special tokens included) is spelt with: a
+    /// text of n bytes is at least n / this many tokens (byte-level BPE spells each byte with one or
+    /// two bytes, so this bounds the decoded bytes from above).
+    pub fn max_token_bytes(&self) -> usize {
+        self.tok.get_vocab(true).keys().map(|k| k.len()).max().unwrap_or(1).max(1)
+    }
+
     pub fn vocab_size(&self) -> usize {
         self.tok.get_vocab_size(true)
     }

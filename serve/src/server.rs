@@ -81,6 +81,12 @@ pub trait Generator: Send + 'static {
     /// Run `jobs` together; every job gets `reject`, or `accept` and later `done`. An `Err` fails every
     /// job not yet done (a 500).
     fn generate(&mut self, jobs: &[Job], sink: &mut dyn Sink) -> std::result::Result<(), String>;
+    /// The model's context in tokens and the most UTF-8 bytes one token of its vocabulary spells: a
+    /// request whose text alone must be more tokens than the context is refused (400) before it
+    /// reaches the worker, so one huge request never holds up the others. None: no such check.
+    fn prompt_bound(&self) -> Option<(usize, usize)> {
+        None
+    }
 }
 
 /// The server's settings (`ogd serve`'s flags).
@@ -137,6 +143,8 @@ struct App {
     queue: mpsc::Sender<Queued>,
     arrivals: AtomicU64,
     log: Option<Mutex<std::fs::File>>,
+    /// The generator's (context tokens, bytes per token at most).
+    bound: Option<(usize, usize)>,
 }
 
 fn now() -> u64 {
@@ -162,7 +170,7 @@ pub fn serve<G: Generator>(generator: G, opts: Options, on_ready: impl FnOnce(So
         )),
         None => None,
     };
-    let app = Arc::new(App { model: generator.model_id(), opts: opts.clone(), queue: tx, arrivals: AtomicU64::new(0), log });
+    let app = Arc::new(App { model: generator.model_id(), opts: opts.clone(), queue: tx, arrivals: AtomicU64::new(0), log, bound: generator.prompt_bound() });
     let max_batch = opts.max_batch.max(1);
     let worker = std::thread::Builder::new().name("ogd-serve-worker".into()).spawn(move || work(generator, rx, max_batch)).map_err(ServeError::Server)?;
     let router = Router::new()
@@ -297,6 +305,18 @@ fn admit(app: &App, req: &ChatRequest, arrival: u64) -> std::result::Result<Job,
     let top_p = req.top_p.unwrap_or(1.0);
     if !(top_p > 0.0 && top_p <= 1.0) {
         return Err(bad_request(format!("top_p {top_p} is outside (0, 1]")));
+    }
+    if let Some((context, per_token)) = app.bound {
+        // At least bytes / per_token tokens, whatever the tokenizer makes of the text (images add more).
+        let text_len = |p: &Part| if let Part::Text { text } = p { text.len() } else { 0 };
+        let bytes: usize = req.messages.iter().map(|m| match &m.content {
+            Content::Text(t) => t.len(),
+            Content::Parts(parts) => parts.iter().map(text_len).sum(),
+        }).sum();
+        let at_least = bytes.div_ceil(per_token.max(1));
+        if at_least > context {
+            return Err(bad_request(format!("the messages' {bytes} bytes of text are at least {at_least} tokens, beyond the model's context of {context} tokens")));
+        }
     }
     let stop = req.stop_strings();
     if stop.len() > 4 || stop.iter().any(|s| s.is_empty()) {

@@ -232,6 +232,10 @@ impl Generator for Loaded {
         self.name.clone()
     }
 
+    fn prompt_bound(&self) -> Option<(usize, usize)> {
+        Some((self.context_limit(), self.tok.max_token_bytes()))
+    }
+
     fn generate(&mut self, jobs: &[Job], sink: &mut dyn Sink) -> Result<(), String> {
         let mut prompts = Vec::new();
         let mut live = Vec::new(); // job index of each prompt

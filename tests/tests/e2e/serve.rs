@@ -246,3 +246,50 @@ fn reflect_survives_a_faulty_server_and_retries_what_failed() {
         assert!(lines(&dir.join("second.jsonl.failed.jsonl")).is_empty(), "nothing left failed");
     }
 }
+
+/// POST `body` to `path` of the server at `base` (HTTP/1.0); (status, body, seconds taken).
+fn post(base: &str, path: &str, body: &str) -> (u16, String, f64) {
+    let addr = base.trim_start_matches("http://").trim_end_matches("/v1").to_string();
+    let t = Instant::now();
+    let mut s = std::net::TcpStream::connect(&addr).unwrap();
+    let head = format!("POST /v1{path} HTTP/1.0\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n", body.len());
+    std::io::Write::write_all(&mut s, head.as_bytes()).unwrap();
+    std::io::Write::write_all(&mut s, body.as_bytes()).unwrap();
+    let mut reply = String::new();
+    std::io::Read::read_to_string(&mut s, &mut reply).unwrap();
+    let status = reply.split(' ').nth(1).and_then(|c| c.parse().ok()).unwrap_or(0);
+    let body = reply.split_once("\r\n\r\n").map(|(_, b)| b.to_string()).unwrap_or_default();
+    (status, body, t.elapsed().as_secs_f64())
+}
+
+/// A request whose text alone exceeds the model's context is refused before it reaches the worker,
+/// and a normal request sent while it is in flight is answered about as fast as on an idle server
+/// (issue 34, 4: a 20 MB request was tokenized on the worker and held the others up for seconds).
+#[test]
+fn a_huge_request_does_not_stall_the_server() {
+    let (dir, _d) = setup("huge", 1);
+    let server = serve(&dir.join("student"), &[]);
+    let ask = |text: &str| serde_json::json!({"messages": [{"role": "user", "content": text}], "max_tokens": 4, "temperature": 0}).to_string();
+    let normal = ask("Describe the road ahead.");
+    let mut idle = Vec::new();
+    for _ in 0..5 {
+        let (status, body, secs) = post(&server.base, "/chat/completions", &normal);
+        assert_eq!(status, 200, "{body}");
+        idle.push(secs);
+    }
+    idle.sort_by(f64::total_cmp);
+    let idle = idle[2];
+    let huge = ask(&"the road ahead is clear and ".repeat(20 << 20 >> 5));
+    assert!(huge.len() > 20 << 20 >> 1, "a request of more than 10 MB");
+    let base = server.base.clone();
+    let big = std::thread::spawn(move || post(&base, "/chat/completions", &huge));
+    std::thread::sleep(Duration::from_millis(50));
+    let (status, body, busy) = post(&server.base, "/chat/completions", &normal);
+    assert_eq!(status, 200, "{body}");
+    let (big_status, big_body, big_secs) = big.join().unwrap();
+    assert_eq!(big_status, 400, "{big_body}");
+    assert!(big_body.contains("beyond the model's context of 4096 tokens"), "{big_body}");
+    // 1.5x an idle server's latency, and 0.2 s for a shared CI machine's noise.
+    assert!(busy <= 1.5 * idle + 0.2, "a normal request took {busy:.3} s beside the huge one (idle {idle:.3} s; the huge one {big_secs:.3} s)");
+    drop(server);
+}
