@@ -340,3 +340,31 @@ fn stopped_resharded_and_launched_runs_end_as_uninterrupted_ones() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && err.contains("trained on another base model") && err.contains("model.safetensors"), "{err}");
 }
+
+/// A finished run started again (resume auto) says so and writes nothing; one killed in its end phase
+/// (final/ written, summary.json not yet) ends with every metrics line once (issue 34, 1: the rerun
+/// appended the last held-out line a second time).
+#[test]
+fn a_finished_run_started_again_writes_nothing() {
+    let w = World::new("finished", false);
+    let job = w.job("done");
+    ok(&job);
+    let run = w.runs().join("done");
+    let read = |f: &str| std::fs::read(run.join(f)).unwrap();
+    let (metrics_then, summary_then) = (read("metrics.jsonl"), read("summary.json"));
+    let last = metrics(&run.join("metrics.jsonl"));
+    assert!(last.iter().any(|l| l["step"] == 12 && l.get("eval_loss").is_some()), "the run ends with a held-out line: {last:?}");
+    // Again, with its log on stderr (not -q).
+    let loud: Vec<String> = job.iter().filter(|a| *a != "-q").cloned().collect();
+    let out = ok(&loud);
+    let said = String::from_utf8_lossy(&out.stderr);
+    assert!(said.contains("run complete at step 12: nothing to do"), "{said}");
+    assert_eq!(read("metrics.jsonl"), metrics_then, "metrics.jsonl untouched");
+    assert_eq!(read("summary.json"), summary_then, "summary.json untouched");
+    // Killed after the end phase's held-out line but before summary.json: the rerun finishes the end
+    // phase and writes each (step, kind) once.
+    std::fs::remove_file(run.join("summary.json")).unwrap();
+    ok(&job);
+    assert_eq!(read("metrics.jsonl"), metrics_then, "no line twice after an end-phase resume");
+    assert!(run.join("summary.json").exists());
+}

@@ -225,13 +225,36 @@ impl std::fmt::Display for Stopped {
 
 impl std::error::Error for Stopped {}
 
-struct Metrics(std::fs::File);
+/// metrics.jsonl, each (step, kind) written once: a run resumed in its end phase (killed after the
+/// final held-out line, before summary.json) recomputes that line and finds it there already.
+struct Metrics {
+    file: std::fs::File,
+    seen: std::collections::HashSet<(u64, bool)>,
+}
 
 impl Metrics {
+    /// (step, whether it is a held-out line) of a metrics line.
+    fn key(v: &serde_json::Value) -> Option<(u64, bool)> {
+        let eval = v.as_object().is_some_and(|o| o.keys().any(|k| k.starts_with("eval_")));
+        v["step"].as_u64().map(|s| (s, eval))
+    }
+
     fn line(&mut self, v: serde_json::Value) -> anyhow::Result<()> {
-        writeln!(self.0, "{v}")?;
+        if let Some(k) = Self::key(&v) {
+            if !self.seen.insert(k) {
+                return Ok(());
+            }
+        }
+        writeln!(self.file, "{v}")?;
         Ok(())
     }
+}
+
+/// Whether the run in `run_dir` finished at `total` steps (its final/ and summary.json written).
+fn completed(run_dir: &Path, total: u64) -> Option<u64> {
+    let text = std::fs::read_to_string(run_dir.join("summary.json")).ok()?;
+    let steps = serde_json::from_str::<serde_json::Value>(&text).ok()?["steps"].as_u64()?;
+    (steps >= total && run_dir.join("final").is_dir()).then_some(steps)
 }
 
 /// Keys a resumed run may change: how often it evaluates, saves and decodes, how long it trains, and
@@ -488,6 +511,13 @@ pub fn run_stage<S: Stage>(mut stage: S, plan: RunPlan<S>, run_dir: &Path, resta
     let steps_per_epoch = train.len.div_ceil(batch) as u64;
     let total = job.schedule.max_steps.unwrap_or(steps_per_epoch * job.schedule.epochs as u64);
 
+    // A finished run started again (resume auto) has nothing to do, and writes nothing.
+    if !restart && job.run.resume == "auto" {
+        if let Some(steps) = completed(run_dir, total) {
+            tracing::info!("run complete at step {steps}: nothing to do ({}; --restart trains it again)", run_dir.display());
+            return Ok(run_dir.to_path_buf());
+        }
+    }
     // Resume unless told otherwise (every rank reads the checkpoint rank 0 wrote).
     let mut state = if let Some(ckpt) = resume_point(run_dir, &job.run, restart)? {
         if let Ok(text) = std::fs::read_to_string(ckpt.join("base.json")) {
@@ -535,7 +565,8 @@ pub fn run_stage<S: Stage>(mut stage: S, plan: RunPlan<S>, run_dir: &Path, resta
                 .collect();
             std::fs::write(&metrics_path, kept).with_context(|| format!("writing {}", metrics_path.display()))?;
         }
-        Some(Metrics(std::fs::OpenOptions::new().create(true).append(true).open(&metrics_path)?))
+        let seen = std::fs::read_to_string(&metrics_path).unwrap_or_default().lines().filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok()).filter_map(|v| Metrics::key(&v)).collect();
+        Some(Metrics { file: std::fs::OpenOptions::new().create(true).append(true).open(&metrics_path)?, seen })
     } else {
         None
     };
