@@ -33,6 +33,9 @@ pub enum DataError {
     Decode { file: PathBuf, offset: u64, source: proto::WireError },
     #[error("{what}: {message}")]
     BadInput { what: String, message: String },
+    /// A teacher-cache shard that is not what its manifest says (truncated, overwritten).
+    #[error("{file}: damaged teacher-cache shard: {what}")]
+    Shard { file: PathBuf, what: String },
 }
 
 impl DataError {

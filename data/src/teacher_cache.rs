@@ -115,6 +115,29 @@ fn file_crc(path: &Path) -> Result<(u64, u32)> {
     ogd_checkpoints::crc::file_crc(path).map_err(|e| DataError::io(path, e))
 }
 
+/// Shard `entry` of the cache in `dir` checked against its manifest entry: size, then CRC-32C.
+fn check_shard(dir: &Path, entry: &ShardEntry) -> Result<()> {
+    let path = dir.join(&entry.file);
+    let damaged = |what: String| DataError::Shard { file: path.clone(), what };
+    let (bytes, crc) = match file_crc(&path) {
+        Ok(v) => v,
+        Err(DataError::Io { source, .. }) if source.kind() == std::io::ErrorKind::NotFound => return Err(damaged("missing (the manifest lists it)".into())),
+        Err(e) => return Err(e),
+    };
+    if bytes != entry.bytes {
+        return Err(damaged(format!("{bytes} bytes where the manifest has {} (truncated or overwritten); run cache-teacher again to recompute it", entry.bytes)));
+    }
+    if crc != entry.crc32c {
+        return Err(damaged(format!("CRC-32C {crc:08x} where the manifest has {:08x}; run cache-teacher again to recompute it", entry.crc32c)));
+    }
+    Ok(())
+}
+
+/// The number in a shard's file name (`shard-00012.safetensors` -> 12).
+fn shard_index(file: &str) -> Option<usize> {
+    file.strip_prefix("shard-")?.strip_suffix(".safetensors")?.parse().ok()
+}
+
 /// Writes a cache, resuming one that a killed run left.
 pub struct CacheWriter {
     dir: PathBuf,
@@ -123,15 +146,21 @@ pub struct CacheWriter {
     pending: Vec<TeacherSample>,
     pending_tokens: i64,
     shard_tokens: i64,
+    /// The number of the next shard file (after every one the manifest lists).
+    next_shard: usize,
+    /// Shards found damaged on opening, dropped to be recomputed: (file, what was wrong).
+    pub repaired: Vec<(String, String)>,
 }
 
 impl CacheWriter {
-    /// Open `dir` for `meta`, creating it or resuming it. Shards `dir` holds beyond the manifest's
+    /// Open `dir` for `meta`, creating it or resuming it. Every shard the manifest lists is checked
+    /// (size and CRC-32C): a damaged one is named, removed and dropped from the manifest, so its
+    /// samples are computed again ([`Self::repaired`]). Shards `dir` holds beyond the manifest's
     /// (an unfinished shard of a killed run) are removed. A cache of another teacher, config or
     /// layout is an error: nothing is overwritten.
     pub fn open(dir: &Path, meta: CacheMeta, shard_tokens: i64) -> Result<CacheWriter> {
         std::fs::create_dir_all(dir).map_err(|e| DataError::io(dir, e))?;
-        let manifest = match read_manifest(dir)? {
+        let mut manifest = match read_manifest(dir)? {
             Some(m) => {
                 if m.meta != meta {
                     return Err(bad(dir, format!("was made with {:?}; this run has {:?}. Choose another output folder or delete this one", m.meta, meta)));
@@ -140,6 +169,24 @@ impl CacheWriter {
             }
             None => Manifest { format: FORMAT, meta, shards: Vec::new(), complete: false },
         };
+        let next_shard = manifest.shards.iter().filter_map(|s| shard_index(&s.file)).max().map_or(0, |i| i + 1);
+        let mut repaired = Vec::new();
+        let mut kept = Vec::with_capacity(manifest.shards.len());
+        for entry in std::mem::take(&mut manifest.shards) {
+            match check_shard(dir, &entry) {
+                Ok(()) => kept.push(entry),
+                Err(DataError::Shard { file, what }) => {
+                    tracing::warn!(shard = %file.display(), "{what}: its {} samples are computed again", entry.samples.len());
+                    repaired.push((entry.file.clone(), what));
+                }
+                Err(e) => return Err(e),
+            }
+        }
+        manifest.shards = kept;
+        if !repaired.is_empty() {
+            manifest.complete = false;
+            write_manifest(dir, &manifest)?;
+        }
         let listed: HashSet<&str> = manifest.shards.iter().map(|s| s.file.as_str()).collect();
         for entry in std::fs::read_dir(dir).map_err(|e| DataError::io(dir, e))? {
             let path = entry.map_err(|e| DataError::io(dir, e))?.path();
@@ -151,7 +198,7 @@ impl CacheWriter {
             }
         }
         let done = manifest.shards.iter().flat_map(|s| s.samples.iter().map(|e| e.id.clone())).collect();
-        Ok(CacheWriter { dir: dir.to_path_buf(), manifest, done, pending: Vec::new(), pending_tokens: 0, shard_tokens: shard_tokens.max(1) })
+        Ok(CacheWriter { dir: dir.to_path_buf(), manifest, done, pending: Vec::new(), pending_tokens: 0, shard_tokens: shard_tokens.max(1), next_shard, repaired })
     }
 
     /// Whether sample `id` is already in a finished shard (or waiting for the next one).
@@ -170,6 +217,15 @@ impl CacheWriter {
 
     pub fn shards(&self) -> usize {
         self.manifest.shards.len()
+    }
+
+    /// Whether the cache was finished (and nothing in it was found damaged).
+    pub fn is_complete(&self) -> bool {
+        self.manifest.complete
+    }
+
+    pub fn hidden_size(&self) -> i64 {
+        self.manifest.meta.hidden_size
     }
 
     /// Queue one sample (hidden states of any float dtype, on any device); a shard is written once
@@ -213,7 +269,7 @@ impl CacheWriter {
         if self.pending.is_empty() {
             return Ok(());
         }
-        let file = format!("shard-{:05}.safetensors", self.manifest.shards.len());
+        let file = format!("shard-{:05}.safetensors", self.next_shard);
         let path = self.dir.join(&file);
         let what = format!("writing {}", path.display());
         let te = torch_err(&what);
@@ -246,6 +302,7 @@ impl CacheWriter {
         save(&path, &refs, None).map_err(ckpt_err(&path))?;
         let (bytes, crc) = file_crc(&path)?;
         self.manifest.shards.push(ShardEntry { file, bytes, crc32c: crc, tokens: start, samples });
+        self.next_shard += 1;
         self.manifest.complete = false;
         write_manifest(&self.dir, &self.manifest)?;
         self.pending.clear();
@@ -253,8 +310,11 @@ impl CacheWriter {
         Ok(())
     }
 
-    /// Write what is queued and mark the cache complete.
+    /// Write what is queued and mark the cache complete (a cache complete already is left as it is).
     pub fn finish(mut self) -> Result<Manifest> {
+        if self.manifest.complete && self.pending.is_empty() {
+            return Ok(self.manifest);
+        }
         self.flush()?;
         self.manifest.complete = true;
         write_manifest(&self.dir, &self.manifest)?;
@@ -337,14 +397,7 @@ impl TeacherCache {
         }
         let entry = &self.manifest.shards[i];
         let path = self.dir.join(&entry.file);
-        let (bytes, crc) = file_crc(&path)?;
-        if bytes != entry.bytes || crc != entry.crc32c {
-            return Err(DataError::Corrupt {
-                file: path,
-                offset: 0,
-                what: format!("checksum mismatch: the manifest has {} bytes, CRC-32C {:08x}; the file has {bytes} bytes, {crc:08x}. Re-run cache-teacher after deleting this shard and its manifest entry, or the cache", entry.bytes, entry.crc32c),
-            });
-        }
+        check_shard(&self.dir, entry)?;
         let c = Arc::new(Checkpoint::open(&path).map_err(ckpt_err(&path))?);
         self.shards.lock().expect("poisoned")[i] = Some(c.clone());
         Ok(c)
@@ -440,7 +493,54 @@ mod tests {
         let c = TeacherCache::open(&dir).unwrap();
         c.get(0).unwrap(); // shard 0 is fine
         let e = c.verify().expect_err("a flipped bit must be found").to_string();
-        assert!(e.contains("shard-00001.safetensors") && e.contains("checksum"), "{e}");
+        assert!(e.contains("shard-00001.safetensors") && e.contains("damaged teacher-cache shard") && e.contains("CRC-32C"), "{e}");
+    }
+
+    /// A truncated shard of a finished cache is found when the writer opens it again (issue 34, 2:
+    /// it was trusted), named, and recomputed; the other shards stay as they were. A complete cache
+    /// opened and finished again writes nothing.
+    #[test]
+    fn a_damaged_shard_is_recomputed_on_resume() {
+        let tmp = tempdir();
+        let dir = tmp.path();
+        let mut w = CacheWriter::open(&dir, meta(HiddenDtype::Bf16, 0), 10).unwrap();
+        for i in 0..7 {
+            w.add(sample(i, 0)).unwrap();
+        }
+        let m = w.finish().unwrap();
+        assert!(m.shards.len() >= 3, "{} shards", m.shards.len());
+        let manifest_time = || std::fs::metadata(dir.join(MANIFEST)).unwrap().modified().unwrap();
+        let t0 = manifest_time();
+        let w = CacheWriter::open(&dir, meta(HiddenDtype::Bf16, 0), 10).unwrap();
+        assert!(w.repaired.is_empty());
+        w.finish().unwrap();
+        assert_eq!(manifest_time(), t0, "a complete, sound cache is not written again");
+
+        let shard = dir.join("shard-00001.safetensors");
+        let len = std::fs::metadata(&shard).unwrap().len();
+        std::fs::OpenOptions::new().write(true).open(&shard).unwrap().set_len(len / 2).unwrap();
+        let e = TeacherCache::open(&dir).unwrap().verify().expect_err("a truncated shard").to_string();
+        assert!(e.contains("shard-00001.safetensors") && e.contains("truncated"), "{e}");
+        let first = std::fs::metadata(dir.join("shard-00000.safetensors")).unwrap().modified().unwrap();
+        let mut w = CacheWriter::open(&dir, meta(HiddenDtype::Bf16, 0), 10).unwrap();
+        assert_eq!(w.repaired.len(), 1);
+        assert_eq!(w.repaired[0].0, "shard-00001.safetensors");
+        let missing: Vec<i64> = (0..7).filter(|i| !w.contains(&format!("s{i}"))).collect();
+        assert!(!missing.is_empty() && missing.len() < 7, "{missing:?}");
+        for &i in &missing {
+            w.add(sample(i, 0)).unwrap();
+        }
+        let m = w.finish().unwrap();
+        assert!(m.complete);
+        assert!(!shard.exists() && m.shards.iter().all(|s| s.file != "shard-00001.safetensors"), "the damaged shard is gone, its samples in a new one");
+        assert_eq!(std::fs::metadata(dir.join("shard-00000.safetensors")).unwrap().modified().unwrap(), first, "sound shards are kept");
+        let c = TeacherCache::open(&dir).unwrap();
+        c.verify().unwrap();
+        assert_eq!(c.len(), 7);
+        for i in 0..7 {
+            let want = sample(i, 0);
+            assert!(c.get(c.position(&want.id).unwrap()).unwrap().tokens.equal(&want.tokens));
+        }
     }
 
     #[test]

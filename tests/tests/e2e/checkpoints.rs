@@ -51,16 +51,22 @@ impl World {
             sets(&mut teacher, &w.common());
             sets(&mut teacher, &[format!("model.student={}", d("model")), "run.name=teacher".into(), "schedule.max_steps=2".into(), "distill.generate_eval=0".into()]);
             ok(&teacher);
-            let mut cache: Vec<String> = ["-q", "cache-teacher", "--config", "jobs/distill-tiny.toml"].iter().map(|s| s.to_string()).collect();
-            sets(&mut cache, &w.common());
-            sets(&mut cache, &[format!("model.teacher={}", d("model")), format!("model.teacher_adapter={}", d("runs/teacher/final/adapter")), format!("model.student={}", d("student"))]);
-            ok(&cache);
+            ok(&w.cache_teacher());
         }
         w
     }
 
     fn d(&self, p: &str) -> String {
         self.dir.join(p).display().to_string()
+    }
+
+    /// `ogd cache-teacher` of the distill job: the sft'd teacher over the reasoning set.
+    fn cache_teacher(&self) -> Vec<String> {
+        let d = |p: &str| self.d(p);
+        let mut cache: Vec<String> = ["-q", "cache-teacher", "--config", "jobs/distill-tiny.toml"].iter().map(|s| s.to_string()).collect();
+        sets(&mut cache, &self.common());
+        sets(&mut cache, &[format!("model.teacher={}", d("model")), format!("model.teacher_adapter={}", d("runs/teacher/final/adapter")), format!("model.student={}", d("student"))]);
+        cache
     }
 
     fn runs(&self) -> PathBuf {
@@ -367,4 +373,36 @@ fn a_finished_run_started_again_writes_nothing() {
     ok(&job);
     assert_eq!(read("metrics.jsonl"), metrics_then, "no line twice after an end-phase resume");
     assert!(run.join("summary.json").exists());
+}
+
+/// `cache-teacher` again over a cache with a truncated shard names the shard and recomputes it (issue
+/// 34, 2: it said "complete" and left it, and distill failed on it); once sound and complete, it has
+/// nothing to do and writes nothing.
+#[test]
+fn cache_teacher_recomputes_a_damaged_shard() {
+    let w = World::new("cache-repair", true);
+    let cache = w.dir.join("cache");
+    let manifest = || json(&cache.join("manifest.json"));
+    let shards = manifest()["shards"].as_array().unwrap().len();
+    assert!(shards >= 2, "{shards} shards");
+    let shard = cache.join("shard-00001.safetensors");
+    let len = std::fs::metadata(&shard).unwrap().len();
+    std::fs::OpenOptions::new().write(true).open(&shard).unwrap().set_len(len - 100).unwrap();
+    let loud = |v: Vec<String>| -> Vec<String> { v.into_iter().filter(|a| a != "-q").collect() };
+    let out = ok(&loud(w.cache_teacher()));
+    let said = String::from_utf8_lossy(&out.stderr);
+    assert!(said.contains("shard-00001.safetensors") && said.contains("truncated") && said.contains("recomputing 1 damaged shard"), "{said}");
+    let m = manifest();
+    assert_eq!(m["complete"], true);
+    let samples: usize = m["shards"].as_array().unwrap().iter().map(|s| s["samples"].as_array().unwrap().len()).sum();
+    assert_eq!(samples, 24, "every frame cached once: {m}");
+    let t = std::fs::metadata(cache.join("manifest.json")).unwrap().modified().unwrap();
+    let out = ok(&loud(w.cache_teacher()));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("nothing to do"), "{}", String::from_utf8_lossy(&out.stderr));
+    assert_eq!(std::fs::metadata(cache.join("manifest.json")).unwrap().modified().unwrap(), t, "nothing written");
+    // The repaired cache trains.
+    let mut distill = w.job("killed");
+    sets(&mut distill, &["run.name=after-repair".into(), "schedule.max_steps=2".into()]);
+    ok(&distill);
+    assert!(w.runs().join("after-repair/summary.json").exists());
 }

@@ -34,6 +34,28 @@ pub fn cache_teacher(job: &DistillJob, log: &RunLog) -> anyhow::Result<PathBuf> 
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
     log.attach_run_dir(&out)?;
     let _span = tracing::info_span!("cache_teacher", teacher = %teacher_dir.display(), out = %out.display()).entered();
+    let records = ogd_data::reasoning::read_set(&job.data.reasoning).with_context(|| format!("reading {}", job.data.reasoning.display()))?;
+    ensure!(!records.is_empty(), "data.reasoning {}: no records", job.data.reasoning.display());
+    let config_path = teacher_dir.join("config.json");
+    let config: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&config_path).with_context(|| format!("reading {}", config_path.display()))?).with_context(|| format!("{}: not JSON", config_path.display()))?;
+    let meta = CacheMeta {
+        teacher: teacher_dir.display().to_string(),
+        config_hash: config_hash(job, &teacher_dir)?,
+        hidden_size: ogd_models::internvl::InternVlConfig::from_value(&config, &config_path)?.llm.hidden_size,
+        hidden_dtype: job.cache.hidden_dtype,
+        top_k: job.cache.top_k,
+    };
+    // Every shard already there is checked (size, CRC-32C); damaged ones are recomputed below.
+    let mut writer = CacheWriter::open(&out, meta, job.cache.shard_tokens)?;
+    if !writer.repaired.is_empty() {
+        let names: Vec<String> = writer.repaired.iter().map(|(f, why)| format!("{f} ({why})")).collect();
+        tracing::warn!("teacher cache {}: recomputing {} damaged shard(s): {}", out.display(), names.len(), names.join("; "));
+    }
+    let todo: Vec<usize> = (0..records.len()).filter(|&i| !writer.contains(&records[i].frame)).collect();
+    if todo.is_empty() && writer.is_complete() {
+        tracing::info!("teacher cache {} complete ({} shards, every one checked): nothing to do", out.display(), writer.shards());
+        return Ok(out);
+    }
     let device = student::device_of(job.run.device)?;
     let kind = student::kind_of(job, device);
     let tok = student::load_tokenizer(&student::tokenizer_path(job, &teacher_dir), &teacher_dir)?;
@@ -44,17 +66,7 @@ pub fn cache_teacher(job: &DistillJob, log: &RunLog) -> anyhow::Result<PathBuf> 
         ogd_models::lora::merge(&mut teacher, true)?;
         tracing::info!(r = l.r, "teacher adapter {} merged", a.display());
     }
-    let records = ogd_data::reasoning::read_set(&job.data.reasoning).with_context(|| format!("reading {}", job.data.reasoning.display()))?;
-    ensure!(!records.is_empty(), "data.reasoning {}: no records", job.data.reasoning.display());
-    let meta = CacheMeta {
-        teacher: teacher_dir.display().to_string(),
-        config_hash: config_hash(job, &teacher_dir)?,
-        hidden_size: teacher.cfg.llm.hidden_size,
-        hidden_dtype: job.cache.hidden_dtype,
-        top_k: job.cache.top_k,
-    };
-    let mut writer = CacheWriter::open(&out, meta, job.cache.shard_tokens)?;
-    let todo: Vec<usize> = (0..records.len()).filter(|&i| !writer.contains(&records[i].frame)).collect();
+    ensure!(teacher.cfg.llm.hidden_size == writer.hidden_size(), "{}: hidden_size {} in config.json, {} in the model", teacher_dir.display(), writer.hidden_size(), teacher.cfg.llm.hidden_size);
     tracing::info!(frames = records.len(), cached = records.len() - todo.len(), "teacher cache {}", out.display());
     let bar = ProgressBar::new(todo.len() as u64);
     bar.set_style(ProgressStyle::with_template("cache-teacher [{bar:30}] {pos}/{len} frames {per_sec} eta {eta}").expect("template").progress_chars("=> "));
