@@ -128,7 +128,7 @@ fn check_shard(dir: &Path, entry: &ShardEntry) -> Result<()> {
         return Err(damaged(format!("{bytes} bytes where the manifest has {} (truncated or overwritten); run cache-teacher again to recompute it", entry.bytes)));
     }
     if crc != entry.crc32c {
-        return Err(damaged(format!("CRC-32C {crc:08x} where the manifest has {:08x}; run cache-teacher again to recompute it", entry.crc32c)));
+        return Err(damaged(format!("checksum mismatch: CRC-32C {crc:08x} where the manifest has {:08x}; run cache-teacher again to recompute it", entry.crc32c)));
     }
     Ok(())
 }
