@@ -92,6 +92,11 @@ fn tiny_decoder_learns_waypoints() {
     // predictions.jsonl in float32.
     let py = std::process::Command::new(ogd_tests::python()).args(["scripts/reference/check_submission.py", &d("predictions"), "--method-name", "ogd-test"]).current_dir(crate::common::repo()).output().unwrap();
     assert!(py.status.success(), "check_submission.py: {}{}", String::from_utf8_lossy(&py.stdout), String::from_utf8_lossy(&py.stderr));
+    // The same predict again writes nothing (issue 34, 1: a finished run started again).
+    let mtime = |f: &str| std::fs::metadata(dir.join("predictions").join(f)).unwrap().modified().unwrap();
+    let then = ["submission.binproto", "scores.json", "predictions.jsonl"].map(mtime);
+    predict(&["--method-name", "ogd-test"]);
+    assert_eq!(["submission.binproto", "scores.json", "predictions.jsonl"].map(mtime), then, "a finished predict wrote again");
     // `ogd eval` of the same predictions: metrics.json, report.md and its plots; its RFS and ADE equal
     // predict's, and `ogd score` of the cases it writes gives the same RFS.
     ok(&["-q", "eval", "--config", "jobs/decoder-tiny.toml", "--set", &format!("data.reasoning={}", d("reasoning.jsonl")), "--predictions", &d("predictions/predictions.jsonl"), "--out", &d("eval")]);

@@ -157,16 +157,30 @@ pub fn predict(job: &DecoderJob, a: &PredictArgs) -> anyhow::Result<()> {
         public_model_names: vec!["InternVL3".into()],
         ..Default::default()
     };
-    // Whole or absent: written beside, then renamed.
     let sub = a.out.join("submission.binproto");
-    std::fs::write(sub.with_extension("partial"), submission.encode()).with_context(|| format!("writing {}", sub.display()))?;
-    std::fs::rename(sub.with_extension("partial"), &sub)?;
+    let wrote_sub = write_if_changed(&sub, &submission.encode())?;
     let mut report = scores_json(&tally, clusters.is_some());
     report.insert("frames".into(), records.len().into());
     if job.decoder.waypoints == crate::config::WaypointOutput::Text {
         report.insert("unparsed_frames".into(), done.values().filter(|p| !p.parsed).count().into());
     }
-    std::fs::write(a.out.join("scores.json"), serde_json::to_string_pretty(&report)?)?;
+    let wrote_scores = write_if_changed(&a.out.join("scores.json"), serde_json::to_string_pretty(&report)?.as_bytes())?;
+    if predicted == 0 && !wrote_sub && !wrote_scores {
+        tracing::info!(frames = records.len(), "predictions in {} complete: nothing to do", a.out.display());
+        return Ok(());
+    }
     tracing::info!(frames = records.len(), predicted, scores = %serde_json::Value::Object(report), "wrote {} and {}", path.display(), sub.display());
     Ok(())
+}
+
+/// Write `bytes` to `path` whole or not at all (beside, then renamed), unless the file holds them
+/// already: a finished predict run again writes nothing. Whether it wrote.
+fn write_if_changed(path: &std::path::Path, bytes: &[u8]) -> anyhow::Result<bool> {
+    if std::fs::read(path).is_ok_and(|old| old == bytes) {
+        return Ok(false);
+    }
+    let tmp = path.with_extension("partial");
+    std::fs::write(&tmp, bytes).with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("moving {} to {}", tmp.display(), path.display()))?;
+    Ok(true)
 }

@@ -97,6 +97,10 @@ pub fn reason(job: &DistillJob, a: &ReasonArgs) -> anyhow::Result<()> {
     }
     out.sync()?;
     bar.finish_and_clear();
+    if written == 0 {
+        tracing::info!("the student's reasoning set {} is complete ({} frames): nothing to do", a.out.display(), out.len());
+        return Ok(());
+    }
     tracing::info!(written, skipped_present = present, tokens, decode = %a.decode, batch = a.batch, "the student's reasoning set {} has {} frames", a.out.display(), out.len());
     Ok(())
 }
