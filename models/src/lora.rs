@@ -41,7 +41,7 @@ impl Lora {
 
     /// scaling * B(A(dropout(x))).
     pub fn delta(&self, x: &Tensor) -> Result<Tensor> {
-        let x = if self.training && self.dropout > 0.0 {
+        let x = if self.training && self.dropout > 0.0 && !NO_DROPOUT.with(|c| c.get()) {
             // The mask is a function of (scope key, adapter): the layer loop's recompute in backward
             // runs under the same key and so replays the forward's mask exactly.
             let scope = DROPOUT_KEY.with(|k| k.get()).ok_or_else(|| ModelError::Input("LoRA dropout is on but no dropout scope is set: run training through lora::dropout_scope (the layer loop sets one per layer)".into()))?;
@@ -55,6 +55,21 @@ impl Lora {
 
 thread_local! {
     static DROPOUT_KEY: std::cell::Cell<Option<Key>> = const { std::cell::Cell::new(None) };
+    static NO_DROPOUT: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// Run `f` with every adapter's dropout off: what a trainer's held-out losses and reports (greedy
+/// decoding) run under in the middle of training, where the adapters are in training mode.
+pub fn without_dropout<R>(f: impl FnOnce() -> R) -> R {
+    let prev = NO_DROPOUT.with(|c| c.replace(true));
+    struct Restore(bool);
+    impl Drop for Restore {
+        fn drop(&mut self) {
+            NO_DROPOUT.with(|c| c.set(self.0));
+        }
+    }
+    let _restore = Restore(prev);
+    f()
 }
 
 /// Run `f` with LoRA dropout masks drawn from `key` (combined with each adapter's stream). A trainer
@@ -323,6 +338,30 @@ mod tests {
         let cfg = Qwen2Config::from_file(&dir.join("config.json")).unwrap();
         let ckpt = Arc::new(Checkpoint::open(&dir.join("model.safetensors")).unwrap());
         Qwen2::new(&Weights::new(Source::Checkpoint(ckpt), Kind::Float, Device::Cpu), &cfg).unwrap()
+    }
+
+    /// Held-out losses and reports between training steps run with the adapters in training mode and no
+    /// dropout scope: `without_dropout` gives the dropout-free output there (it was an error, so any
+    /// job with `lora.dropout > 0` and a held-out set failed at its first evaluation).
+    #[test]
+    fn without_dropout_evaluates_a_training_adapter() {
+        let mut model = tiny();
+        let cfg = LoraConfig { r: 4, lora_alpha: 8.0, lora_dropout: 0.3, use_rslora: false, target_modules: Targets::Names(vec!["q_proj".into()]) };
+        apply(&mut model, &cfg, 1).unwrap();
+        for (_, l) in model.linears_mut() {
+            if let Some(a) = l.lora.as_mut() {
+                a.b = Tensor::ones(a.b.size(), (Kind::Float, Device::Cpu)) * 0.1;
+            }
+        }
+        let ids = Tensor::from_slice(&[3i64, 7, 11, 2]).view([1, 4]);
+        assert!(tch::no_grad(|| model.forward(&ids)).is_err(), "training mode, no scope: an error, not silently no dropout");
+        let (_, eval) = without_dropout(|| tch::no_grad(|| model.forward(&ids))).unwrap();
+        set_training(&mut model, false);
+        let (_, plain) = tch::no_grad(|| model.forward(&ids)).unwrap();
+        assert!(eval.equal(&plain), "without_dropout = the adapter in eval mode");
+        set_training(&mut model, true);
+        let (_, dropped) = dropout_scope(Key::new(5), || tch::no_grad(|| model.forward(&ids))).unwrap();
+        assert!(!dropped.equal(&plain), "with a scope, dropout applies");
     }
 
     fn reference(dir: &str, key: &str) -> Tensor {

@@ -125,11 +125,13 @@ impl CheckpointWriter {
 /// large part, is written by `writer`'s thread while training goes on.
 fn save_checkpoint(run_dir: &Path, run: &crate::config::RunConfig, base: &BaseFingerprint, stage: &mut impl Stage, snapshot: OptimizerSnapshot, state: &TrainState, writer: &mut CheckpointWriter) -> anyhow::Result<()> {
     let _span = tracing::info_span!("save_checkpoint", step = state.step).entered();
+    let t0 = Instant::now();
     writer.wait()?;
     let ckpts = RunCheckpoints::new(run_dir);
     let tmp = ckpts.begin(state.step)?;
     stage.save(&tmp, false)?;
     fault_point("save", state.step);
+    let step = state.step;
     let (run_dir, state, base) = (run_dir.to_path_buf(), state.clone(), base.clone());
     let keep = Retention { keep_last_n: run.keep_last_n, keep_every_n_steps: run.keep_every_n_steps };
     writer.0 = Some(std::thread::spawn(move || -> anyhow::Result<PathBuf> {
@@ -138,9 +140,13 @@ fn save_checkpoint(run_dir: &Path, run: &crate::config::RunConfig, base: &BaseFi
         write_json(&tmp.join("base.json"), &base)?;
         std::fs::copy(run_dir.join("job.json"), tmp.join("job.json")).with_context(|| format!("copying {}/job.json", run_dir.display()))?;
         let dir = RunCheckpoints::new(&run_dir).commit(&tmp, state.step, keep)?;
-        tracing::debug!("saved {}", dir.display());
+        tracing::info!(step = state.step, write_s = t0.elapsed().as_secs_f64(), "checkpoint {} written", dir.display());
         Ok(dir)
     }));
+    // What the step loop waited for: the previous write, the adapter, the hand-off (the optimizer
+    // state is written behind the next steps).
+    let blocked = t0.elapsed().as_secs_f64();
+    tracing::info!(step, blocked_s = blocked, "checkpoint at step {step}: training blocked {blocked:.3} s");
     Ok(())
 }
 
@@ -422,6 +428,11 @@ pub fn open_run_dir(run_dir: &Path, job: &impl Serialize, log: &RunLog, main: bo
 
 /// Held-out loss parts: each rank takes its share, the sums meet in an all-reduce.
 fn eval_all<S: Stage>(stage: &S, items: &[S::Item], dp: &DataParallel) -> anyhow::Result<Vec<f64>> {
+    ogd_models::lora::without_dropout(|| eval_all_inner(stage, items, dp))
+}
+
+/// Held-out losses with LoRA dropout off (the adapters stay in training mode between steps).
+fn eval_all_inner<S: Stage>(stage: &S, items: &[S::Item], dp: &DataParallel) -> anyhow::Result<Vec<f64>> {
     let n: f64 = items.iter().map(|i| stage.weight(i)).sum();
     let mine: Vec<&S::Item> = dp.share(items.len()).map(|i| &items[i]).collect();
     let mut p = vec![0.0; stage.parts().len()];
@@ -545,7 +556,7 @@ pub fn run_stage<S: Stage>(mut stage: S, plan: RunPlan<S>, run_dir: &Path, resta
 
     // Reports (greedy decoding, RFS) are rank 0's: they have no collectives, the others wait in the next one.
     if state.step == 0 && main {
-        state.before = stage.report(&held_out)?;
+        state.before = ogd_models::lora::without_dropout(|| stage.report(&held_out))?;
         if !state.before.is_empty() {
             tracing::info!(report = %serde_json::Value::Object(state.before.clone()), "held-out report before training");
         }
@@ -722,7 +733,7 @@ pub fn run_stage<S: Stage>(mut stage: S, plan: RunPlan<S>, run_dir: &Path, resta
         }
         summary.insert("eval_loss".into(), e[0].into());
     }
-    let after = stage.report(&held_out)?;
+    let after = ogd_models::lora::without_dropout(|| stage.report(&held_out))?;
     if !after.is_empty() {
         tracing::info!(before = %serde_json::Value::Object(state.before.clone()), after = %serde_json::Value::Object(after.clone()), "held-out report");
     }
