@@ -20,6 +20,7 @@ d=${OGD_PIPELINE_DIR:-$OUT/pipeline}
 mkdir -p "$OUT" && rm -rf "$d" && mkdir -p "$d"
 tok=tests/fixtures/tokenizer/tokenizer.json
 b=$OGD_BIN
+py=${OGD_PYTHON:-python3} # the reference tools' Python (torch, safetensors): the project's venv under make
 
 if [ "$DEVICE" = cuda ]; then
   source "$(dirname "$0")/gpu-env.sh"
@@ -55,7 +56,7 @@ stage() { # stage NAME COMMAND...: run it, timed and sampled; stop the script on
   local rc=${PIPESTATUS[0]}
   local t1=$(date +%s.%N)
   stop_gpu
-  python3 - "$name" "$t0" "$t1" "$rc" "$OUT/smi-$name.csv" >> "$stages" <<'PY'
+  "$py" - "$name" "$t0" "$t1" "$rc" "$OUT/smi-$name.csv" >> "$stages" <<'PY'
 import json, os, sys
 name, t0, t1, rc, smi = sys.argv[1], float(sys.argv[2]), float(sys.argv[3]), int(sys.argv[4]), sys.argv[5]
 row = {"stage": name, "wall_s": t1 - t0, "rc": rc}
@@ -108,5 +109,5 @@ stage predict "$b" predict --config $cfg/decoder.toml "${decoder_sets[@]}" --set
   --out "$d/predictions" --method-name ogd-pipeline
 stage eval "$b" -q eval --config $cfg/decoder.toml "${decoder_sets[@]}" --predictions "$d/predictions/predictions.jsonl" --out "$d/eval"
 
-python3 scripts/reference/pipeline_table.py "$d" "$OUT" --device "$DEVICE" | tee "$OUT/pipeline.md"
+"$py" scripts/reference/pipeline_table.py "$d" "$OUT" --device "$DEVICE" | tee "$OUT/pipeline.md"
 exit "${PIPESTATUS[0]}"

@@ -22,6 +22,8 @@ def lines(p):
 
 def du(p):
     p = pathlib.Path(p)
+    if p.is_file():
+        return p.stat().st_size
     return sum(f.stat().st_size for f in p.rglob("*") if f.is_file()) if p.exists() else 0
 
 
@@ -69,11 +71,11 @@ def main():
         v = [m[key] for m in lines(run / "metrics.jsonl") if key in m and m.get(key) is not None][skip:]
         return statistics.median(v) if v else None
 
-    cache = lines(d / "teacher-cache/manifest.json") and json.loads((d / "teacher-cache/manifest.json").read_text())
+    manifest = d / "teacher-cache/manifest.json"
+    cache = json.loads(manifest.read_text()) if manifest.exists() else None
     cache_samples = sum(len(s["samples"]) for s in cache["shards"]) if cache else 0
     cache_tokens = sum(s["tokens"] for s in cache["shards"]) if cache else 0
     cache_bytes = sum(s["bytes"] for s in cache["shards"]) if cache else 0
-    reasoning_tokens = None
     throughput = {
         "frames": f"{frames / stages['frames']['wall_s']:.1f} frames/s" if "frames" in stages else "",
         "reasoning": f"{frames / stages['reasoning']['wall_s']:.1f} frames/s" if "reasoning" in stages else "",

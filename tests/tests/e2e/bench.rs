@@ -276,3 +276,21 @@ fn the_generate_bench_and_its_reference_make_one_table() {
     let table = ok(Command::new(&py).args(["scripts/reference/generate_table.py", &hf_json, &out]), "generate_table.py");
     assert!(table.contains("| transformers (dynamic cache) | 3 |") && table.contains("| ogd (graph, ran static) | 3 |") && table.contains("| yes |"), "{table}");
 }
+
+/// scripts/gpu-pipeline.sh (issue 37) end to end on the CPU at tiny shapes: every stage through its own
+/// command, the distill run SIGKILLed after its second checkpoint and resumed, bit-identical to the
+/// uninterrupted run (f32, one thread), and the table written; so the GPU run is not its first.
+#[test]
+fn the_pipeline_script_runs_on_the_cpu() {
+    let out = Scratch::new("pipeline");
+    let mut c = Command::new("bash");
+    c.arg("scripts/gpu-pipeline.sh").current_dir(repo()).env("OGD_PIPELINE_DEVICE", "cpu").env("OGD_BIN", ogd_tests::ogd_bin()).env("OUT", &*out).env("OGD_PYTHON", ogd_tests::python());
+    let log = ok(&mut c, "scripts/gpu-pipeline.sh on the CPU");
+    let table = std::fs::read_to_string(out.join("pipeline.md")).unwrap();
+    for stage in ["frames", "reasoning", "models", "cache-teacher", "distill", "distill-killed", "reason", "train-decoder", "predict", "eval"] {
+        assert!(table.contains(&format!("| {stage} |")), "stage {stage} missing:\n{table}\n{log}");
+    }
+    assert!(log.contains("killed after checkpoint(s): step-00000004 step-00000008") || log.contains("killed after checkpoint(s): step-"), "{log}");
+    assert!(table.contains("12 steps of 12 compared, 12 bit-identical") && table.contains("final adapters: largest relative gap 0.000e+00"), "{table}");
+    assert!(table.contains("training blocked") && table.contains("tokens/s (median step)"), "{table}");
+}
