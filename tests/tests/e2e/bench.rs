@@ -290,7 +290,7 @@ fn the_pipeline_script_runs_on_the_cpu() {
     for stage in ["frames", "reasoning", "models", "cache-teacher", "distill", "distill-killed", "reason", "train-decoder", "predict", "eval"] {
         assert!(table.contains(&format!("| {stage} |")), "stage {stage} missing:\n{table}\n{log}");
     }
-    assert!(log.contains("killed after checkpoint(s): step-00000004 step-00000008") || log.contains("killed after checkpoint(s): step-"), "{log}");
+    assert!(log.contains("killed after checkpoint(s): step-"), "{log}");
     assert!(table.contains("12 steps of 12 compared, 12 bit-identical") && table.contains("final adapters: largest relative gap 0.000e+00"), "{table}");
     assert!(table.contains("training blocked") && table.contains("tokens/s (median step)"), "{table}");
 }
