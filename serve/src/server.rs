@@ -75,12 +75,21 @@ pub trait Sink {
     fn done(&mut self, job: usize, finish: Finish, completion_tokens: u64);
 }
 
+/// What a job becomes before the worker sees it ([`Generator::preparer`]).
+pub type Preparer<P> = Arc<dyn Fn(&Job) -> std::result::Result<P, String> + Send + Sync>;
+
 /// A model behind the server. Jobs of one batch share their sampling parameters.
 pub trait Generator: Send + 'static {
+    /// A job made ready for the model (its prompt tokenized, its images decoded and tiled).
+    type Prepared: Send + 'static;
     fn model_id(&self) -> String;
+    /// Makes a job ready for the model, on the HTTP side (a blocking thread per request), never on the
+    /// worker: a slow request (a long text, large images) holds up no other. An `Err` is a 400 for that
+    /// request alone.
+    fn preparer(&self) -> Preparer<Self::Prepared>;
     /// Run `jobs` together; every job gets `reject`, or `accept` and later `done`. An `Err` fails every
     /// job not yet done (a 500).
-    fn generate(&mut self, jobs: &[Job], sink: &mut dyn Sink) -> std::result::Result<(), String>;
+    fn generate(&mut self, jobs: &[(Job, Self::Prepared)], sink: &mut dyn Sink) -> std::result::Result<(), String>;
     /// The model's context in tokens and the most UTF-8 bytes one token of its vocabulary spells: a
     /// request whose text alone must be more tokens than the context is refused (400) before it
     /// reaches the worker, so one huge request never holds up the others. None: no such check.
@@ -132,15 +141,17 @@ enum Ev {
     Failed(String),
 }
 
-struct Queued {
+struct Queued<P> {
     job: Job,
+    prepared: P,
     tx: mpsc::UnboundedSender<Ev>,
 }
 
-struct App {
+struct App<P> {
     model: String,
     opts: Options,
-    queue: mpsc::Sender<Queued>,
+    queue: mpsc::Sender<Queued<P>>,
+    prepare: Preparer<P>,
     arrivals: AtomicU64,
     log: Option<Mutex<std::fs::File>>,
     /// The generator's (context tokens, bytes per token at most).
@@ -163,20 +174,20 @@ fn bad_request(message: impl Into<String>) -> Response {
 /// Serve until SIGINT or SIGTERM. Blocks; `on_ready` gets the bound address once it accepts.
 pub fn serve<G: Generator>(generator: G, opts: Options, on_ready: impl FnOnce(SocketAddr)) -> Result<()> {
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().map_err(ServeError::Server)?;
-    let (tx, rx) = mpsc::channel::<Queued>(opts.max_queue.max(1));
+    let (tx, rx) = mpsc::channel::<Queued<G::Prepared>>(opts.max_queue.max(1));
     let log = match &opts.request_log {
         Some(p) => Some(Mutex::new(
             std::fs::OpenOptions::new().create(true).append(true).open(p).map_err(|e| ServeError::Config(format!("opening the request log {}: {e}", p.display())))?,
         )),
         None => None,
     };
-    let app = Arc::new(App { model: generator.model_id(), opts: opts.clone(), queue: tx, arrivals: AtomicU64::new(0), log, bound: generator.prompt_bound() });
+    let app = Arc::new(App { model: generator.model_id(), opts: opts.clone(), queue: tx, prepare: generator.preparer(), arrivals: AtomicU64::new(0), log, bound: generator.prompt_bound() });
     let max_batch = opts.max_batch.max(1);
     let worker = std::thread::Builder::new().name("ogd-serve-worker".into()).spawn(move || work(generator, rx, max_batch)).map_err(ServeError::Server)?;
     let router = Router::new()
         .route("/health", get(|| async { Json(serde_json::json!({"status": "ok"})) }))
-        .route("/v1/models", get(models))
-        .route("/v1/chat/completions", post(chat))
+        .route("/v1/models", get(models::<G::Prepared>))
+        .route("/v1/chat/completions", post(chat::<G::Prepared>))
         .fallback(|| async { error(StatusCode::NOT_FOUND, "invalid_request_error", "no such route (POST /v1/chat/completions, GET /v1/models, GET /health)", Some("not_found")) })
         .with_state(app);
     rt.block_on(async move {
@@ -208,7 +219,7 @@ async fn shutdown() {
 
 /// The worker: wait for one request, take what else is queued (up to a batch), run each group of
 /// equal sampling parameters as one batch.
-fn work<G: Generator>(mut generator: G, mut rx: mpsc::Receiver<Queued>, max_batch: usize) {
+fn work<G: Generator>(mut generator: G, mut rx: mpsc::Receiver<Queued<G::Prepared>>, max_batch: usize) {
     while let Some(first) = rx.blocking_recv() {
         let mut pending = vec![first];
         while pending.len() < max_batch {
@@ -217,15 +228,15 @@ fn work<G: Generator>(mut generator: G, mut rx: mpsc::Receiver<Queued>, max_batc
                 Err(_) => break,
             }
         }
-        let mut groups: BTreeMap<String, Vec<Queued>> = BTreeMap::new();
+        let mut groups: BTreeMap<String, Vec<Queued<G::Prepared>>> = BTreeMap::new();
         for q in pending {
             let s = q.job.sampling;
             let key = if s.greedy() { "greedy".into() } else { format!("{}/{}/{}", s.temperature, s.top_p, s.seed) };
             groups.entry(key).or_default().push(q);
         }
         for (_, group) in groups {
-            let jobs: Vec<Job> = group.iter().map(|q| q.job.clone()).collect();
             let mut sink = ChannelSink { txs: group.iter().map(|q| q.tx.clone()).collect(), open: vec![true; group.len()] };
+            let jobs: Vec<(Job, G::Prepared)> = group.into_iter().map(|q| (q.job, q.prepared)).collect();
             let _span = tracing::info_span!("batch", size = jobs.len()).entered();
             // A panic in the model must not end the worker (every later request would get a 503).
             let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| generator.generate(&jobs, &mut sink)))
@@ -265,21 +276,21 @@ impl Sink for ChannelSink {
     }
 }
 
-async fn models(State(app): State<Arc<App>>, headers: HeaderMap) -> Response {
+async fn models<P>(State(app): State<Arc<App<P>>>, headers: HeaderMap) -> Response {
     if let Some(r) = unauthorized(&app, &headers) {
         return r;
     }
     Json(ModelList { object: "list".into(), data: vec![ModelCard { id: app.model.clone(), object: "model".into(), created: now(), owned_by: "ogd".into() }] }).into_response()
 }
 
-fn unauthorized(app: &App, headers: &HeaderMap) -> Option<Response> {
+fn unauthorized<P>(app: &App<P>, headers: &HeaderMap) -> Option<Response> {
     let want = app.opts.api_key.as_ref()?;
     let got = headers.get(header::AUTHORIZATION).and_then(|v| v.to_str().ok()).and_then(|v| v.strip_prefix("Bearer "));
     (got != Some(want.as_str())).then(|| error(StatusCode::UNAUTHORIZED, "invalid_request_error", "missing or wrong API key (Authorization: Bearer ...)", Some("invalid_api_key")))
 }
 
 /// Check a request and turn it into a job, or say (as a 400) what is wrong with it.
-fn admit(app: &App, req: &ChatRequest, arrival: u64) -> std::result::Result<Job, Response> {
+fn admit<P>(app: &App<P>, req: &ChatRequest, arrival: u64) -> std::result::Result<Job, Response> {
     if req.messages.is_empty() {
         return Err(bad_request("messages is empty"));
     }
@@ -340,7 +351,7 @@ fn loggable(req: &ChatRequest) -> ChatRequest {
     r
 }
 
-async fn chat(State(app): State<Arc<App>>, headers: HeaderMap, body: Body) -> Response {
+async fn chat<P: Send + 'static>(State(app): State<Arc<App<P>>>, headers: HeaderMap, body: Body) -> Response {
     if let Some(r) = unauthorized(&app, &headers) {
         return r;
     }
@@ -372,8 +383,16 @@ async fn chat(State(app): State<Arc<App>>, headers: HeaderMap, body: Body) -> Re
         Ok(j) => j,
         Err(r) => return r,
     };
+    // The prompt is made ready (tokenized, its images tiled) here, on a blocking thread of its own.
+    let prepare = app.prepare.clone();
+    let shown = job.clone();
+    let prepared = match tokio::task::spawn_blocking(move || prepare(&shown)).await {
+        Ok(Ok(p)) => p,
+        Ok(Err(m)) => return bad_request(m),
+        Err(e) => return error(StatusCode::INTERNAL_SERVER_ERROR, "server_error", format!("preparing the prompt failed: {e}"), None),
+    };
     let (tx, mut rx) = mpsc::unbounded_channel();
-    if let Err(e) = app.queue.try_send(Queued { job, tx }) {
+    if let Err(e) = app.queue.try_send(Queued { job, prepared, tx }) {
         return match e {
             mpsc::error::TrySendError::Full(_) => {
                 error(StatusCode::SERVICE_UNAVAILABLE, "server_error", format!("the queue is full ({} waiting; ogd serve --max-queue)", app.opts.max_queue), Some("queue_full"))
@@ -458,10 +477,14 @@ mod tests {
     struct Slow;
 
     impl Generator for Slow {
+        type Prepared = ();
         fn model_id(&self) -> String {
             "slow".into()
         }
-        fn generate(&mut self, jobs: &[Job], sink: &mut dyn Sink) -> std::result::Result<(), String> {
+        fn preparer(&self) -> Preparer<()> {
+            Arc::new(|_| Ok(()))
+        }
+        fn generate(&mut self, jobs: &[(Job, ())], sink: &mut dyn Sink) -> std::result::Result<(), String> {
             for i in 0..jobs.len() {
                 sink.accept(i, 3);
             }
@@ -478,10 +501,14 @@ mod tests {
     struct Flaky(bool);
 
     impl Generator for Flaky {
+        type Prepared = ();
         fn model_id(&self) -> String {
             "flaky".into()
         }
-        fn generate(&mut self, jobs: &[Job], sink: &mut dyn Sink) -> std::result::Result<(), String> {
+        fn preparer(&self) -> Preparer<()> {
+            Arc::new(|_| Ok(()))
+        }
+        fn generate(&mut self, jobs: &[(Job, ())], sink: &mut dyn Sink) -> std::result::Result<(), String> {
             let first = !std::mem::replace(&mut self.0, true);
             for i in 0..jobs.len() {
                 sink.accept(i, 1);
@@ -493,6 +520,57 @@ mod tests {
             }
             Ok(())
         }
+    }
+
+    /// Answers at once; making a prompt that says "slow" ready takes 1.5 s.
+    struct SlowPrompts;
+
+    impl Generator for SlowPrompts {
+        type Prepared = ();
+        fn model_id(&self) -> String {
+            "quick".into()
+        }
+        fn preparer(&self) -> Preparer<()> {
+            Arc::new(|job: &Job| {
+                if job.messages.iter().any(|m| matches!(&m.content, Content::Text(t) if t == "slow")) {
+                    std::thread::sleep(Duration::from_millis(1500));
+                }
+                Ok(())
+            })
+        }
+        fn generate(&mut self, jobs: &[(Job, ())], sink: &mut dyn Sink) -> std::result::Result<(), String> {
+            for i in 0..jobs.len() {
+                sink.accept(i, 1);
+                sink.text(i, "ok");
+                sink.done(i, Finish::Stop, 1);
+            }
+            Ok(())
+        }
+    }
+
+    /// A request whose prompt is slow to make ready (a long text to tokenize, large images) is
+    /// prepared beside the worker: a request sent meanwhile is answered without waiting for it.
+    #[test]
+    fn a_slow_prompt_does_not_hold_up_the_worker() {
+        let (tx, rx) = std::sync::mpsc::channel();
+        let opts = Options { addr: "127.0.0.1:0".into(), ..Options::default() };
+        std::thread::spawn(move || serve(SlowPrompts, opts, move |a| tx.send(a).unwrap()));
+        let url = format!("http://{}/v1/chat/completions", rx.recv().unwrap());
+        let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+        rt.block_on(async {
+            let client = reqwest::Client::new();
+            let send = |text: &'static str| client.post(&url).json(&serde_json::json!({"messages": [{"role": "user", "content": text}]})).send();
+            let (slow, quick) = tokio::join!(send("slow"), async {
+                tokio::time::sleep(Duration::from_millis(200)).await;
+                let t = std::time::Instant::now();
+                let r = send("quick").await.unwrap();
+                (r.status().as_u16(), t.elapsed())
+            });
+            assert_eq!(slow.unwrap().status().as_u16(), 200);
+            let (status, took) = quick;
+            assert_eq!(status, 200);
+            assert!(took < Duration::from_millis(800), "the quick request waited {took:?} behind the slow prompt");
+        });
     }
 
     #[test]

@@ -104,7 +104,8 @@ pub struct GenerateArgs {
 /// A loaded model, its tokenizer and how to tile images for it.
 pub struct Loaded {
     pub model: InternVl,
-    pub tok: ChatTokenizer,
+    /// Shared with the server's prompt makers.
+    pub tok: std::sync::Arc<ChatTokenizer>,
     pub kind: Kind,
     pub device: Device,
     pub max_tiles: u32,
@@ -128,7 +129,7 @@ pub fn load(a: &ModelArgs) -> anyhow::Result<Loaded> {
     }
     model.language_model.decode = a.decode;
     let name = a.model.file_name().map_or_else(|| "ogd".into(), |n| n.to_string_lossy().into_owned());
-    Ok(Loaded { model, tok, kind, device, max_tiles: a.max_tiles.max(1), name })
+    Ok(Loaded { model, tok: std::sync::Arc::new(tok), kind, device, max_tiles: a.max_tiles.max(1), name })
 }
 
 /// A prompt ready for the model: token ids and the pixel tiles of its images (in order).
@@ -138,7 +139,26 @@ pub struct Prompt {
     pub n_tiles: usize,
 }
 
+/// What turns chat messages into a prompt: the tokenizer and the tiling, without the model, so the
+/// server makes prompts beside the worker (`Generator::preparer`).
+#[derive(Clone)]
+pub struct PromptMaker {
+    pub tok: std::sync::Arc<ChatTokenizer>,
+    pub max_tiles: u32,
+}
+
 impl Loaded {
+    pub fn prompt_maker(&self) -> PromptMaker {
+        PromptMaker { tok: self.tok.clone(), max_tiles: self.max_tiles }
+    }
+
+    /// [`PromptMaker::prompt`] with this model's tokenizer and tiling.
+    pub fn prompt(&self, messages: &[Message]) -> Result<Prompt, String> {
+        self.prompt_maker().prompt(messages)
+    }
+}
+
+impl PromptMaker {
     /// The internvl2_5 template of `messages` (InternVL's system message when they have none), each
     /// image a data URL of a JPEG, tiled as in training.
     pub fn prompt(&self, messages: &[Message]) -> Result<Prompt, String> {
@@ -169,6 +189,9 @@ impl Loaded {
         let ids: Vec<i64> = self.tok.encode(&chat_text(&turns, self.tok.tokens_per_tile)).map_err(|e| e.to_string())?.into_iter().map(i64::from).collect();
         Ok(Prompt { ids, tiles: pixels, n_tiles })
     }
+}
+
+impl Loaded {
 
     fn pixel_values(&self, prompts: &[&Prompt]) -> anyhow::Result<Option<Tensor>> {
         let n: usize = prompts.iter().map(|p| p.n_tiles).sum();
@@ -228,6 +251,8 @@ impl Decoding {
 }
 
 impl Generator for Loaded {
+    type Prepared = Prompt;
+
     fn model_id(&self) -> String {
         self.name.clone()
     }
@@ -236,31 +261,32 @@ impl Generator for Loaded {
         Some((self.context_limit(), self.tok.max_token_bytes()))
     }
 
-    fn generate(&mut self, jobs: &[Job], sink: &mut dyn Sink) -> Result<(), String> {
-        let mut prompts = Vec::new();
-        let mut live = Vec::new(); // job index of each prompt
-        for (i, job) in jobs.iter().enumerate() {
-            match self.prompt(&job.messages) {
-                Ok(p) if p.ids.len() + job.max_tokens as usize > self.context_limit() => sink.reject(
-                    i,
-                    format!("the prompt's {} tokens and max_tokens {} exceed the model's context of {} tokens", p.ids.len(), job.max_tokens, self.context_limit()),
-                ),
-                Ok(p) => {
-                    sink.accept(i, p.ids.len() as u64);
-                    prompts.push(p);
-                    live.push(i);
-                }
-                Err(e) => sink.reject(i, e),
+    /// The prompt of a job, and the context check, off the worker.
+    fn preparer(&self) -> ogd_serve::server::Preparer<Prompt> {
+        let (maker, context) = (self.prompt_maker(), self.context_limit());
+        std::sync::Arc::new(move |job: &Job| {
+            let p = maker.prompt(&job.messages)?;
+            if p.ids.len() + job.max_tokens as usize > context {
+                return Err(format!("the prompt's {} tokens and max_tokens {} exceed the model's context of {context} tokens", p.ids.len(), job.max_tokens));
             }
-        }
-        if live.is_empty() {
+            Ok(p)
+        })
+    }
+
+    fn generate(&mut self, batch: &[(Job, Prompt)], sink: &mut dyn Sink) -> Result<(), String> {
+        if batch.is_empty() {
             return Ok(());
         }
+        let jobs: Vec<&Job> = batch.iter().map(|(j, _)| j).collect();
+        let prompts: Vec<&Prompt> = batch.iter().map(|(_, p)| p).collect();
+        for (i, p) in prompts.iter().enumerate() {
+            sink.accept(i, p.ids.len() as u64);
+        }
+        let live: Vec<usize> = (0..batch.len()).collect(); // job index of each prompt
         let s = jobs[live[0]].sampling;
         let sampling = if s.greedy() { Sampling::Greedy } else { Sampling::Sample { temperature: s.temperature, top_k: None, top_p: Some(s.top_p), seed: s.seed } };
         let max_new = live.iter().map(|&i| jobs[i].max_tokens).max().unwrap_or(1) as usize;
-        let refs: Vec<&Prompt> = prompts.iter().collect();
-        let pixels = self.pixel_values(&refs).map_err(|e| e.to_string())?;
+        let pixels = self.pixel_values(&prompts).map_err(|e| e.to_string())?;
         let ids: Vec<Vec<i64>> = prompts.iter().map(|p| p.ids.clone()).collect();
         let mut dec: Vec<Decoding> = live.iter().map(|&i| Decoding::new(jobs[i].max_tokens)).collect();
         let im_end = self.tok.im_end as i64;
