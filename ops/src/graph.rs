@@ -142,3 +142,17 @@ impl Drop for CudaGraph {
 pub fn available() -> bool {
     cfg!(ogd_cuda_graph)
 }
+
+#[cfg(test)]
+mod tests {
+    /// The build has the shim (scripts/bootstrap.sh installs the CUDA headers it needs), so the GPU
+    /// binary built the same way can capture graphs; without a driver, asking for one is a clear error.
+    #[test]
+    fn the_shim_is_built_and_needs_a_driver() {
+        assert!(super::available(), "ops/build.rs left the CUDA graph shim out: no CUDA runtime headers (pip install nvidia-cuda-crt)");
+        if !crate::cuda::driver_present() {
+            let e = super::CudaGraph::new(0).err().expect("no driver, no graph").to_string();
+            assert!(e.contains("CUDA driver"), "{e}");
+        }
+    }
+}
