@@ -14,8 +14,9 @@
 //!   ([`Decode::Graph`], greedy decoding) and replayed per token: one launch, and the only host read
 //!   is the chosen ids.
 //!
-//! Every path gives the plain loop's tokens: the tests hold them to it on the tiny models (f32, CPU)
-//! and the GPU check on the 8B shape (bf16, scripts/gpu-check.sh `generate-cuda`).
+//! Every path is meant to give the plain loop's tokens: the tests hold `static` to it on the tiny
+//! models (f32, CPU); `ogd bench generate` checks the 8B shape in bf16 on a GPU (scripts/gpu-check.sh
+//! `bench-generate`), which has not run yet, so `graph` is unproven on a GPU.
 
 use std::time::Instant;
 

@@ -36,8 +36,8 @@ pub struct ModelArgs {
     #[arg(long, default_value_t = 6)]
     pub max_tiles: u32,
     /// How the model decodes: plain (the KV-cache loop), static (a preallocated cache, the step of
-    /// fixed shape), graph (that step as a CUDA graph for greedy requests; static otherwise). Every
-    /// path gives the plain loop's tokens.
+    /// fixed shape), graph (that step as a CUDA graph for greedy requests; static otherwise). The CPU
+    /// tests hold static to the plain loop's tokens; graph has not yet run on a GPU.
     #[arg(long, default_value = "plain")]
     pub decode: ogd_models::decode::Decode,
 }

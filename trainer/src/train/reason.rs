@@ -3,7 +3,7 @@
 //! on (paper section 3.4: the student only infers during the decoder's training). Greedy decoding
 //! from the student's prompt (no expert trajectory in it), `--batch` frames decoded together (a
 //! window of frames is sorted by prompt length first, so a batch pads little) by the `--decode` path
-//! (`ogd_models::decode`: every path gives the plain loop's tokens); resumable: frames already in
+//! (`ogd_models::decode`, each tested equal to the plain loop's tokens on the CPU); resumable: frames already in
 //! `--out` are skipped, and each record is one appended line, written in the input's order.
 
 use std::path::PathBuf;
