@@ -41,9 +41,10 @@ if [ "${have%%+*}" != "$TORCH_VERSION" ]; then
   "$VENV/bin/pip" install -q --disable-pip-version-check "torch==$TORCH_VERSION"
 fi
 # The reference tools the tests call (PEFT loading what ogd saves, protobuf parsing the challenge
-# submission, the openai client talking to `ogd serve`); pinned to the versions the fixtures were made with.
-REF_PKGS=(transformers==5.27.1 peft==0.22.0 protobuf==6.33.2 openai==3.69.1)
-if ! "$VENV/bin/python" -c 'import importlib.metadata as m; assert m.version("transformers") == "5.27.1" and m.version("peft") == "0.22.0" and m.version("protobuf") == "6.33.2" and m.version("openai") == "3.69.1"' 2>/dev/null; then
+# submission, the openai client talking to `ogd serve`, TensorBoard reading the event files); pinned to the versions the fixtures were made with
+# (tensorboard 2.20: the later ones are generated for protobuf >= 6.33.6).
+REF_PKGS=(transformers==5.27.1 peft==0.22.0 protobuf==6.33.2 openai==3.69.1 tensorboard==2.20.0)
+if ! "$VENV/bin/python" -c 'import importlib.metadata as m; assert m.version("transformers") == "5.27.1" and m.version("peft") == "0.22.0" and m.version("protobuf") == "6.33.2" and m.version("openai") == "3.69.1" and m.version("tensorboard") == "2.20.0"' 2>/dev/null; then
   say "installing ${REF_PKGS[*]} into $VENV (reference checks)"
   "$VENV/bin/pip" install -q --disable-pip-version-check "${REF_PKGS[@]}"
 fi

@@ -13,6 +13,7 @@ mod plot;
 mod reflect;
 mod score;
 mod serve_cmd;
+mod tensorboard;
 mod train;
 
 use std::path::PathBuf;

@@ -204,6 +204,9 @@ fn killed_and_damaged_runs_end_as_the_uninterrupted_one() {
     let gap = tensors_difference(&adapter("killed"), &adapter("straight-long"));
     assert!(gap == 0.0, "after {killed} kills the adapter differs from the uninterrupted run's by {gap:.2e}");
     assert_eq!(losses(&runs.join("killed")), reference_long, "each step logged once, with the uninterrupted run's loss");
+    // TensorBoard's loader reads every scalar of metrics.jsonl back from <run>/tb, each step once.
+    let tb = std::process::Command::new(ogd_tests::python()).args(["scripts/reference/compare_tensorboard.py", &runs.join("killed").display().to_string()]).current_dir(repo()).output().unwrap();
+    assert!(tb.status.success(), "{}{}", String::from_utf8_lossy(&tb.stdout), String::from_utf8_lossy(&tb.stderr));
 
     // A damaged checkpoint: one flipped bit in the newest is named, the previous one is used, and the
     // run still ends as the uninterrupted one.

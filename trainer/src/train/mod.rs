@@ -236,6 +236,8 @@ impl std::error::Error for Stopped {}
 struct Metrics {
     file: std::fs::File,
     seen: std::collections::HashSet<(u64, bool)>,
+    /// The same lines as TensorBoard scalars (`<run>/tb/`).
+    events: crate::tensorboard::EventLog,
 }
 
 impl Metrics {
@@ -245,14 +247,18 @@ impl Metrics {
         v["step"].as_u64().map(|s| (s, eval))
     }
 
-    fn line(&mut self, v: serde_json::Value) -> anyhow::Result<()> {
+    fn line(&mut self, mut v: serde_json::Value) -> anyhow::Result<()> {
         if let Some(k) = Self::key(&v) {
             if !self.seen.insert(k) {
                 return Ok(());
             }
         }
+        if let Some(o) = v.as_object_mut() {
+            let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0.0, |d| d.as_secs_f64());
+            o.insert("time".into(), ((now * 1000.0).round() / 1000.0).into());
+        }
         writeln!(self.file, "{v}")?;
-        Ok(())
+        self.events.line(&v)
     }
 }
 
@@ -576,8 +582,10 @@ pub fn run_stage<S: Stage>(mut stage: S, plan: RunPlan<S>, run_dir: &Path, resta
                 .collect();
             std::fs::write(&metrics_path, kept).with_context(|| format!("writing {}", metrics_path.display()))?;
         }
-        let seen = std::fs::read_to_string(&metrics_path).unwrap_or_default().lines().filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok()).filter_map(|v| Metrics::key(&v)).collect();
-        Some(Metrics { file: std::fs::OpenOptions::new().create(true).append(true).open(&metrics_path)?, seen })
+        let kept: Vec<serde_json::Value> = std::fs::read_to_string(&metrics_path).unwrap_or_default().lines().filter_map(|l| serde_json::from_str(l).ok()).collect();
+        let seen = kept.iter().filter_map(Metrics::key).collect();
+        let events = crate::tensorboard::EventLog::rebuild(run_dir, &kept)?;
+        Some(Metrics { file: std::fs::OpenOptions::new().create(true).append(true).open(&metrics_path)?, seen, events })
     } else {
         None
     };
