@@ -207,6 +207,9 @@ fn killed_and_damaged_runs_end_as_the_uninterrupted_one() {
     // TensorBoard's loader reads every scalar of metrics.jsonl back from <run>/tb, each step once.
     let tb = std::process::Command::new(ogd_tests::python()).args(["scripts/reference/compare_tensorboard.py", &runs.join("killed").display().to_string()]).current_dir(repo()).output().unwrap();
     assert!(tb.status.success(), "{}{}", String::from_utf8_lossy(&tb.stdout), String::from_utf8_lossy(&tb.stderr));
+    // curves.png beside metrics.jsonl, redrawn at the end (its pixels are tested in plot.rs and metrics.rs).
+    let curves = png::Decoder::new(std::io::BufReader::new(std::fs::File::open(runs.join("killed/curves.png")).unwrap())).read_info().unwrap();
+    assert_eq!((curves.info().width, curves.info().height), (800, 480));
 
     // A damaged checkpoint: one flipped bit in the newest is named, the previous one is used, and the
     // run still ends as the uninterrupted one.

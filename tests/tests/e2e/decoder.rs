@@ -46,6 +46,12 @@ fn tiny_decoder_learns_waypoints() {
     let losses: Vec<f64> = m.iter().filter_map(|l| l.get("loss").and_then(|v| v.as_f64())).collect();
     assert_eq!(losses.len(), 40);
     assert!(losses[35..].iter().sum::<f64>() < 0.5 * losses[..5].iter().sum::<f64>(), "worst-axis loss {losses:?}");
+    // curves.png beside metrics.jsonl: the loss (blue), the ADE part (orange), the learning rate (grey).
+    let (w, h, px) = decode_png(&runs.join("straight/curves.png"));
+    assert_eq!((w, h), (800, 480));
+    for c in [[31, 119, 180], [255, 127, 14], [150, 150, 150]] {
+        assert!(px.chunks(3).filter(|p| *p == c).count() > 100, "curves.png: a series in {c:?}");
+    }
     eprintln!("held-out RFS {:.2} -> {:.2}, ADE {:.2} -> {:.2} m", f("rfs_before"), f("rfs_after"), f("ade_before"), f("ade_after"));
 
     // The paper's claim, on the synthetic world: with the reasoning in its prompt the decoder beats the
@@ -106,23 +112,33 @@ fn tiny_decoder_learns_waypoints() {
     let intents: u64 = m["per_intent"].as_object().unwrap().values().map(|t| t["rated_frames"].as_u64().unwrap()).sum();
     assert_eq!(intents, 24, "per-intent rows cover every frame: {m}");
     let report = std::fs::read_to_string(dir.join("eval/report.md")).unwrap();
-    for png in ["error_by_horizon.png", "rfs_histogram.png"] {
-        assert!(report.contains(png) && std::fs::read(dir.join("eval").join(png)).unwrap().starts_with(b"\x89PNG"), "{png}");
+    // Each chart has its title, axis numbers and names (dark pixels in those bands) and its series in
+    // their colours (matplotlib's blue, the baseline grey).
+    for (png, colours) in [("error_by_horizon.png", vec![[31, 119, 180], [150, 150, 150]]), ("rfs_histogram.png", vec![[31, 119, 180]])] {
+        assert!(report.contains(png), "{png}");
+        let (w, h, px) = decode_png(&dir.join("eval").join(png));
+        assert_eq!((w, h), (640, 400), "{png}");
+        assert!(dark(&px, w, 150..490, 0..30) > 100, "{png}: a title");
+        assert!(dark(&px, w, 80..560, h - 40..h) > 100 && dark(&px, w, 0..70, 40..h - 60) > 100, "{png}: axis numbers and names");
+        for c in colours {
+            assert!(px.chunks(3).filter(|p| *p == c).count() > 100, "{png}: a series in {c:?}");
+        }
     }
     // The first 4 frames drawn over their front camera (enlarged to 480 wide): the predicted path
-    // (orange) lies on the road ahead, inside the picture.
+    // (orange) lies on the road ahead, inside the picture; a legend box at the top left names the
+    // frame, its RFS and the paths' colours.
     let fronts: Vec<&str> = report.lines().filter_map(|l| l.split("](").nth(1)?.strip_suffix(')')).filter(|f| f.ends_with("-front.png")).collect();
     assert_eq!(fronts.len(), 4, "{report}");
     for f in fronts {
-        let dec = png::Decoder::new(std::io::BufReader::new(std::fs::File::open(dir.join("eval").join(f)).unwrap()));
-        let mut reader = dec.read_info().unwrap();
-        let mut px = vec![0u8; reader.output_buffer_size()];
-        let info = reader.next_frame(&mut px).unwrap();
-        let orange = px[..info.buffer_size()].chunks(3).filter(|p| p == &[255, 127, 14]).count();
-        assert!(info.width >= 480 && orange > 50, "{f}: {}x{}, {orange} orange pixels", info.width, info.height);
+        let (w, h, px) = decode_png(&dir.join("eval").join(f));
+        // The legend box is at most 400 x 110 pixels at the top left; the path is outside it.
+        let orange: Vec<usize> = px.chunks(3).enumerate().filter(|(i, p)| p == &[255, 127, 14] && !(i % w < 400 && i / w < 110)).map(|(i, _)| i / w).collect();
+        assert!(w >= 480 && orange.len() > 50, "{f}: {w}x{h}, {} orange pixels", orange.len());
         // Below the horizon (the lower half): the path is on the ground.
-        let lower = px[info.buffer_size() / 2..info.buffer_size()].chunks(3).filter(|p| p == &[255, 127, 14]).count();
-        assert!(lower * 10 >= orange * 9, "{f}: {lower} of {orange} orange pixels below the horizon");
+        let lower = orange.iter().filter(|&&row| row >= h / 2).count();
+        assert!(lower * 10 >= orange.len() * 9, "{f}: {lower} of {} orange pixels below the horizon", orange.len());
+        assert!(dark(&px, w, 8..300, 6..26) > 60, "{f}: the frame's name and RFS in the legend box");
+        assert!(px[..w * 110 * 3].chunks(3).filter(|p| p == &[255, 127, 14]).count() > 20, "{f}: the legend's orange swatch");
     }
     let sc = ok(&["score", "--cases", &d("eval/cases.json")]);
     let sc: serde_json::Value = serde_json::from_slice(&sc.stdout).unwrap();
@@ -239,4 +255,18 @@ fn tiny_decoder_learns_waypoints() {
     assert_eq!(std::fs::read_to_string(dir.join("student-reasoning.jsonl")).unwrap(), set, "a rerun rewrote frames it had");
     ok(&job("on-student-reasoning", &[&format!("data.reasoning={}", d("student-reasoning.jsonl")), "schedule.max_steps=3"]));
     assert_eq!(json(&runs.join("on-student-reasoning/summary.json"))["steps"], 3);
+}
+
+/// A decoded RGB PNG: width, height, pixels.
+fn decode_png(path: &std::path::Path) -> (usize, usize, Vec<u8>) {
+    let mut reader = png::Decoder::new(std::io::BufReader::new(std::fs::File::open(path).unwrap())).read_info().unwrap();
+    let mut px = vec![0u8; reader.output_buffer_size()];
+    let info = reader.next_frame(&mut px).unwrap();
+    px.truncate(info.buffer_size());
+    (info.width as usize, info.height as usize, px)
+}
+
+/// Dark pixels (text, axes) in the box u x v of an RGB picture `w` wide.
+fn dark(px: &[u8], w: usize, u: std::ops::Range<usize>, v: std::ops::Range<usize>) -> usize {
+    v.flat_map(|y| u.clone().map(move |x| (y * w + x) * 3)).filter(|&i| px[i..i + 3].iter().all(|&c| c < 110)).count()
 }

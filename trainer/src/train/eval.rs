@@ -18,7 +18,7 @@ use super::decoder::{constant_velocity, reference, score, scores_json};
 use super::predict::{cluster_of, read_clusters, read_predictions};
 use super::student;
 use crate::config::DecoderJob;
-use crate::plot::{Canvas, BLACK, BLUE, GREEN, GREY, ORANGE};
+use crate::plot::{Bars, Canvas, Chart, Line, BLACK, BLUE, GREEN, GREY, ORANGE};
 
 #[derive(clap::Args, Debug)]
 pub struct EvalArgs {
@@ -154,14 +154,14 @@ pub fn eval(job: &DecoderJob, a: &EvalArgs) -> anyhow::Result<()> {
     // Plots: error by horizon (decoder, constant velocity), the RFS histogram, frames in bird's-eye view.
     let mut figures = Vec::new();
     if let (Some(e), Some(c)) = (by_step, cv_by_step) {
-        let top = e.iter().chain(c.iter()).fold(0f64, |m, v| m.max(*v)) * 1.05;
-        let mut p = Canvas::new(480, 300, (0.0, 5.0), (0.0, top));
-        p.axes(1.0, if top > 10.0 { 5.0 } else { 1.0 });
         let pts = |v: &[f64; STEPS]| -> Vec<[f64; 2]> { (0..STEPS).map(|k| [0.25 * (k + 1) as f64, v[k]]).collect() };
-        p.line(&pts(&c), 2, GREY);
-        p.line(&pts(&e), 2, BLUE);
-        p.save(&a.out.join("error_by_horizon.png"))?;
-        figures.push("![error by horizon](error_by_horizon.png)\n\nMean displacement error (m, vertical; ticks every 1 m, or 5 m above 10) against the horizon (s, 0.25 to 5, ticks every second): the decoder in blue, the constant-velocity baseline in grey.".to_string());
+        let top = e.iter().chain(c.iter()).fold(0f64, |m, v| m.max(*v)) * 1.05;
+        let mut chart = Chart::new(format!("Mean displacement error by horizon ({} frames)", err_rows.len()), "horizon (s)", "mean displacement error (m)");
+        (chart.x, chart.y) = (Some((0.0, 5.0)), Some((0.0, top.max(1e-3))));
+        chart.lines.push(Line { dots: true, ..Line::new("decoder", pts(&e), BLUE) });
+        chart.lines.push(Line { dots: true, ..Line::new("constant velocity", pts(&c), GREY) });
+        chart.draw()?.save(&a.out.join("error_by_horizon.png"))?;
+        figures.push("![error by horizon](error_by_horizon.png)\n\nMean displacement error from the reference at each of the 20 horizons (0.25 s to 5 s): the decoder beside the constant-velocity baseline.".to_string());
     }
     let rfs: Vec<f64> = scored.iter().filter_map(|s| s.rfs).collect();
     if !rfs.is_empty() {
@@ -170,62 +170,66 @@ pub fn eval(job: &DecoderJob, a: &EvalArgs) -> anyhow::Result<()> {
             bins[((r.floor() as i64).clamp(0, 9)) as usize] += 1;
         }
         let top = *bins.iter().max().unwrap_or(&1) as f64;
-        let mut p = Canvas::new(480, 300, (0.0, 10.0), (0.0, top));
-        for (i, &n) in bins.iter().enumerate() {
-            if n > 0 {
-                p.bar(i as f64 + 0.1, i as f64 + 0.9, n as f64, BLUE);
-            }
-        }
-        p.axes(1.0, (top / 5.0).ceil().max(1.0));
-        p.save(&a.out.join("rfs_histogram.png"))?;
-        figures.push(format!("![RFS histogram](rfs_histogram.png)\n\nRFS of the {} rated frames, in bins of 1 from 0 to 10 (horizontal), frames per bin (vertical).", rfs.len()));
+        let mut chart = Chart::new(format!("RFS of the {} rated frames", rfs.len()), "RFS (bins of 1)", "frames");
+        (chart.x, chart.y) = (Some((0.0, 10.0)), Some((0.0, top * 1.1)));
+        chart.bars.push(Bars { label: "decoder".into(), bins: bins.iter().enumerate().map(|(i, &n)| (i as f64 + 0.1, i as f64 + 0.9, n as f64)).collect(), color: BLUE });
+        chart.draw()?.save(&a.out.join("rfs_histogram.png"))?;
+        figures.push(format!("![RFS histogram](rfs_histogram.png)\n\nRFS of the {} rated frames, in bins of 1 from 0 to 10.", rfs.len()));
     }
     if a.plots > 0 {
         std::fs::create_dir_all(a.out.join("frames"))?;
     }
+    // The paths of a frame's plots: (legend name, line width, colour).
+    const PATHS: [(&str, i64, crate::plot::Rgb); 4] = [("raters", 1, GREEN), ("expert", 2, BLACK), ("constant velocity", 1, GREY), ("predicted", 2, ORANGE)];
     for s in scored.iter().take(a.plots) {
-        let mut lines: Vec<(Vec<[f64; 2]>, i64, crate::plot::Rgb)> = Vec::new();
+        let mut lines: Vec<(usize, Vec<[f64; 2]>)> = Vec::new();
         // Every path starts at the ego car (the vehicle frame's origin).
         let from_ego = |t: &[[f64; 2]]| -> Vec<[f64; 2]> { std::iter::once([0.0, 0.0]).chain(t.iter().copied()).collect() };
         for r in &s.sample.inputs.raters {
             let t: Vec<[f64; 2]> = r.points.iter().map(|p| [p[0] as f64, p[1] as f64]).collect();
-            lines.push((from_ego(&t), 1, GREEN));
+            lines.push((0, from_ego(&t)));
         }
         if let Some(f) = s.sample.inputs.future {
             let t: Vec<[f64; 2]> = f.iter().map(|p| [p[0] as f64, p[1] as f64]).collect();
-            lines.push((from_ego(&t), 2, BLACK));
+            lines.push((1, from_ego(&t)));
         }
-        lines.push((from_ego(&s.cv), 1, GREY));
-        lines.push((from_ego(&s.pred), 2, ORANGE));
+        lines.push((2, from_ego(&s.cv)));
+        lines.push((3, from_ego(&s.pred)));
+        let present: Vec<(&str, crate::plot::Rgb)> = PATHS.iter().enumerate().filter(|(i, _)| lines.iter().any(|l| l.0 == *i)).map(|(_, p)| (p.0, p.2)).collect();
         let stem = s.sample.id.replace(['/', ' '], "_");
         let score = s.rfs.map_or("unrated".to_string(), |r| format!("RFS {r:.2}"));
         if let Some((jpeg, cal)) = &s.front {
             let name = format!("frames/{stem}-front.png");
-            front_camera_plot(jpeg, cal, &lines, &format!("frame {} front camera", s.sample.id))?.save(&a.out.join(&name))?;
-            figures.push(format!("![{} front camera]({name})\n\n`{}` ({score}) over its front camera: predicted in orange, expert in black, raters in green, constant velocity in grey, drawn on the ground plane by the camera's calibration.", s.sample.id, s.sample.id));
+            let drawn: Vec<_> = lines.iter().map(|(i, pts)| (pts.clone(), PATHS[*i].1, PATHS[*i].2)).collect();
+            let mut c = front_camera_plot(jpeg, cal, &drawn, &format!("frame {} front camera", s.sample.id))?;
+            c.legend(&format!("{} ({score})", s.sample.id), &present)?;
+            c.save(&a.out.join(&name))?;
+            figures.push(format!("![{} front camera]({name})\n\n`{}` ({score}) over its front camera, drawn on the ground plane by the camera's calibration.", s.sample.id, s.sample.id));
         }
-        // Bird's-eye view: forward (x) up, left (y) to the left.
-        for l in lines.iter_mut() {
-            l.0 = l.0.iter().map(|p| [-p[1], p[0]]).collect();
-        }
+        // Bird's-eye view: forward (x) up, left (y) to the left, equal scale on both axes.
+        let bev: Vec<(usize, Vec<[f64; 2]>)> = lines.iter().map(|(i, pts)| (*i, pts.iter().map(|p| [-p[1], p[0]]).collect())).collect();
         let (mut lo, mut hi) = ([f64::MAX; 2], [f64::MIN; 2]);
-        for p in lines.iter().flat_map(|l| l.0.iter()) {
+        for p in bev.iter().flat_map(|l| l.1.iter()) {
             for d in 0..2 {
                 lo[d] = lo[d].min(p[d]);
                 hi[d] = hi[d].max(p[d]);
             }
         }
-        // Equal scale on both axes: widen the narrower range about its centre.
         let half = ((hi[0] - lo[0]).max(hi[1] - lo[1]) / 2.0).max(1.0) * 1.1;
         let c = [(lo[0] + hi[0]) / 2.0, (lo[1] + hi[1]) / 2.0];
-        let mut p = Canvas::new(320, 320, (c[0] - half, c[0] + half), (c[1] - half, c[1] + half));
-        p.axes(10.0, 10.0);
-        for (pts, w, col) in &lines {
-            p.line(pts, *w, *col);
+        let mut chart = Chart::new(format!("{} ({score}, intent {:?})", s.sample.id, s.sample.inputs.intent), "right (m)", "forward (m)");
+        // The plot area square: the canvas's extra width is the y axis' label area.
+        chart.size = (480 + 50, 480);
+        (chart.x, chart.y) = (Some((c[0] - half, c[0] + half)), Some((c[1] - half, c[1] + half)));
+        let mut labelled = [false; 4];
+        for (i, pts) in &bev {
+            // One legend entry per kind of path (the raters share one).
+            let label = if std::mem::replace(&mut labelled[*i], true) { String::new() } else { PATHS[*i].0.to_string() };
+            chart.lines.push(Line { width: PATHS[*i].1 as u32, ..Line::new(label, pts.clone(), PATHS[*i].2) });
         }
         let name = format!("frames/{stem}.png");
-        p.save(&a.out.join(&name))?;
-        figures.push(format!("![{}]({name})\n\n`{}` ({score}, intent {:?}): predicted in orange, expert in black, raters in green, constant velocity in grey; bird's-eye view, forward up, ticks every 10 m.", s.sample.id, s.sample.id, s.sample.inputs.intent));
+        chart.draw()?.save(&a.out.join(&name))?;
+        figures.push(format!("![{}]({name})\n\n`{}` ({score}, intent {:?}) in bird's-eye view, forward up.", s.sample.id, s.sample.id, s.sample.inputs.intent));
     }
 
     let mut md = String::from("# ogd eval\n\n");

@@ -7,12 +7,12 @@ pub mod cache;
 pub mod decoder;
 pub mod eval;
 mod host_link;
+mod metrics;
 pub mod optim;
 pub mod predict;
 pub mod reason;
 pub mod student;
 
-use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
@@ -230,37 +230,6 @@ impl std::fmt::Display for Stopped {
 }
 
 impl std::error::Error for Stopped {}
-
-/// metrics.jsonl, each (step, kind) written once: a run resumed in its end phase (killed after the
-/// final held-out line, before summary.json) recomputes that line and finds it there already.
-struct Metrics {
-    file: std::fs::File,
-    seen: std::collections::HashSet<(u64, bool)>,
-    /// The same lines as TensorBoard scalars (`<run>/tb/`).
-    events: crate::tensorboard::EventLog,
-}
-
-impl Metrics {
-    /// (step, whether it is a held-out line) of a metrics line.
-    fn key(v: &serde_json::Value) -> Option<(u64, bool)> {
-        let eval = v.as_object().is_some_and(|o| o.keys().any(|k| k.starts_with("eval_")));
-        v["step"].as_u64().map(|s| (s, eval))
-    }
-
-    fn line(&mut self, mut v: serde_json::Value) -> anyhow::Result<()> {
-        if let Some(k) = Self::key(&v) {
-            if !self.seen.insert(k) {
-                return Ok(());
-            }
-        }
-        if let Some(o) = v.as_object_mut() {
-            let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0.0, |d| d.as_secs_f64());
-            o.insert("time".into(), ((now * 1000.0).round() / 1000.0).into());
-        }
-        writeln!(self.file, "{v}")?;
-        self.events.line(&v)
-    }
-}
 
 /// Whether the run in `run_dir` finished at `total` steps (its final/ and summary.json written).
 fn completed(run_dir: &Path, total: u64) -> Option<u64> {
@@ -569,27 +538,8 @@ pub fn run_stage<S: Stage>(mut stage: S, plan: RunPlan<S>, run_dir: &Path, resta
     }
 
     // A fresh start (no checkpoint, or --restart) starts the metrics over too; a resume appends.
-    let mut metrics = if main {
-        let metrics_path = run_dir.join("metrics.jsonl");
-        if state.step == 0 {
-            std::fs::write(&metrics_path, b"").with_context(|| format!("writing {}", metrics_path.display()))?;
-        } else if let Ok(text) = std::fs::read_to_string(&metrics_path) {
-            // Steps after the checkpoint were logged by the run that died; they are redone now.
-            let kept: String = text
-                .lines()
-                .filter(|l| serde_json::from_str::<serde_json::Value>(l).ok().and_then(|v| v["step"].as_u64()).is_some_and(|s| s <= state.step))
-                .map(|l| format!("{l}\n"))
-                .collect();
-            std::fs::write(&metrics_path, kept).with_context(|| format!("writing {}", metrics_path.display()))?;
-        }
-        let kept: Vec<serde_json::Value> = std::fs::read_to_string(&metrics_path).unwrap_or_default().lines().filter_map(|l| serde_json::from_str(l).ok()).collect();
-        let seen = kept.iter().filter_map(Metrics::key).collect();
-        let events = crate::tensorboard::EventLog::rebuild(run_dir, &kept)?;
-        Some(Metrics { file: std::fs::OpenOptions::new().create(true).append(true).open(&metrics_path)?, seen, events })
-    } else {
-        None
-    };
-    let mut log_line = |v: serde_json::Map<String, serde_json::Value>| -> anyhow::Result<()> { metrics.as_mut().map_or(Ok(()), |m| m.line(serde_json::Value::Object(v))) };
+    let mut metrics = metrics::Metrics::open(run_dir, state.step, main)?;
+    let title = format!("{} {}: loss by step", stage.name(), run_dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default());
     let eval_line = |stage: &S, step: u64, values: &[f64]| {
         let mut l = serde_json::Map::new();
         l.insert("step".into(), step.into());
@@ -682,7 +632,7 @@ pub fn run_stage<S: Stage>(mut stage: S, plan: RunPlan<S>, run_dir: &Path, resta
             l.insert(unit.into(), weight.into());
             l.insert(format!("{unit}_per_s"), (weight / dt).into());
             l.insert("peak_gib".into(), mem.into());
-            log_line(l)?;
+            metrics.line(l)?;
             tracing::debug!(loss = parts[0], grad_norm, lr, "step");
             bar.set_message(format!("loss {:.4}", parts[0]));
             bar.inc(1);
@@ -690,7 +640,7 @@ pub fn run_stage<S: Stage>(mut stage: S, plan: RunPlan<S>, run_dir: &Path, resta
             if every(eval_every) && !held_out.is_empty() {
                 opt.finish()?;
                 let e = eval_all(&stage, &held_out, &dp)?;
-                log_line(eval_line(&stage, state.step, &e))?;
+                metrics.line(eval_line(&stage, state.step, &e))?;
                 tracing::info!(step = state.step, eval_loss = e[0], "held-out loss");
             }
             if every(save_every) || clock || stop {
@@ -698,6 +648,7 @@ pub fn run_stage<S: Stage>(mut stage: S, plan: RunPlan<S>, run_dir: &Path, resta
                 if let Some(snapshot) = opt.snapshot(main)? {
                     save_checkpoint(run_dir, &job.run, &base, &mut stage, snapshot, &state, &mut writer)?;
                     last_save = Instant::now();
+                    metrics.plot(&title, stage.parts());
                 }
                 if stop {
                     bar.finish_and_clear();
@@ -737,7 +688,7 @@ pub fn run_stage<S: Stage>(mut stage: S, plan: RunPlan<S>, run_dir: &Path, resta
     if let Some(e) = eval {
         // Logged already when the last step was an evaluation step.
         if eval_every == 0 || state.step % eval_every != 0 {
-            log_line(eval_line(&stage, state.step, &e))?;
+            metrics.line(eval_line(&stage, state.step, &e))?;
         }
         summary.insert("eval_loss".into(), e[0].into());
     }
@@ -751,6 +702,7 @@ pub fn run_stage<S: Stage>(mut stage: S, plan: RunPlan<S>, run_dir: &Path, resta
     for (k, v) in after {
         summary.insert(format!("{k}_after"), v);
     }
+    metrics.plot(&title, stage.parts());
     write_json(&run_dir.join("summary.json"), &serde_json::Value::Object(summary))?;
     tracing::info!(steps = state.step, "trained {}; saved in {}", stage.name(), final_dir.display());
     Ok(run_dir.to_path_buf())
