@@ -2,7 +2,7 @@
 //! share of each global batch, and the flat gradient buffer is summed over ranks before the
 //! (identical) optimizer step. The transport follows the launcher and the device: host collectives go
 //! over MPI under mpirun (cargo feature `mpi`) or over the TCP group of `ogd launch` / torchrun-style
-//! variables (MASTER_ADDR, MASTER_PORT); CUDA tensors over NCCL, its id sent over the host transport.
+//! variables (MASTER_ADDR, MASTER_PORT) and of Slurm's srun (the job's first node); CUDA tensors over NCCL, its id sent over the host transport.
 //! One rank needs none.
 
 use tch::{Device, Tensor};
@@ -44,27 +44,22 @@ impl DataParallel {
         if world.world_size == 1 {
             return Ok(DataParallel { rank: 0, world_size: 1, device, transport: Transport::Single, gather: None });
         }
-        if world.launcher == crate::Launcher::Torchrun {
-            return Self::connect_tcp(world, device, timeout);
+        // NCCL's own settings (interfaces, transports, debug) come from the environment as the user
+        // or the launcher gave it; logged so a multi-node run's log shows what each rank used.
+        let nccl: Vec<String> = std::env::vars().filter(|(k, _)| k.starts_with("NCCL_")).map(|(k, v)| format!("{k}={v}")).collect();
+        tracing::info!(rank = world.rank, ranks = world.world_size, node = world.node_rank, launcher = world.launcher.name(), nccl = %nccl.join(" "), "joining the ranks");
+        // torchrun-style and Slurm (srun) ranks meet over TCP: no MPI runtime needed.
+        if matches!(world.launcher, crate::Launcher::Torchrun | crate::Launcher::Slurm) {
+            let (addr, port) = world.rendezvous(|k| std::env::var(k).ok())?;
+            return Self::over_tcp(world, &addr, port, device, timeout);
         }
         Self::connect(world, device)
-    }
-
-    /// The TCP group at MASTER_ADDR:MASTER_PORT, and NCCL over it for CUDA.
-    fn connect_tcp(world: &World, device: Device, timeout: std::time::Duration) -> Result<DataParallel> {
-        let addr = std::env::var("MASTER_ADDR").map_err(|_| ParallelError::Peer(format!("{} ranks from RANK/WORLD_SIZE, but MASTER_ADDR is not set (`ogd launch` sets it)", world.world_size)))?;
-        let port = std::env::var("MASTER_PORT").ok().and_then(|p| p.parse::<u16>().ok()).ok_or_else(|| ParallelError::BadEnv {
-            var: "MASTER_PORT",
-            value: std::env::var("MASTER_PORT").unwrap_or_default(),
-            expected: "a TCP port number",
-        })?;
-        Self::over_tcp(world, &addr, port, device, timeout)
     }
 
     /// Rank `world.rank` of a TCP group whose rank 0 listens at `addr:port` (and NCCL over it for
     /// CUDA): what `ogd launch` ranks use, and tests run as threads.
     pub fn over_tcp(world: &World, addr: &str, port: u16, device: Device, timeout: std::time::Duration) -> Result<DataParallel> {
-        let tcp = crate::tcp::TcpGroup::connect(world.rank, world.world_size, addr, port, timeout)?;
+        let tcp = crate::tcp::TcpGroup::connect(world.rank, world.world_size, world.node_rank, addr, port, timeout)?;
         let (nccl, gather) = if device.is_cuda() {
             let mut ids = if world.rank == 0 { Self::two_ids()? } else { [0u8; 256] };
             tcp.broadcast_bytes(&mut ids)?;

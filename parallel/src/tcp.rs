@@ -4,7 +4,8 @@
 //! 0 (gather, combine in rank order, send back): what travels on the host is small (a LoRA gradient of
 //! a few MB, a handful of loss numbers, the NCCL id), and the rank order makes every sum deterministic.
 //! A peer that dies closes its socket and one that hangs runs into the timeout; either way the error
-//! names the rank.
+//! names the rank, its node and host (each rank says them when it joins), so on a multi-node run the
+//! log of rank 0 says where to look.
 
 use std::io::{Read, Write};
 use std::net::{TcpListener, TcpStream};
@@ -12,54 +13,80 @@ use std::time::{Duration, Instant};
 
 use crate::{ParallelError, Result};
 
-const MAGIC: u32 = 0x6f67_6431; // "ogd1"
+const MAGIC: u32 = 0x6f67_6432; // "ogd2": rank, node, host name
 
 pub struct TcpGroup {
     rank: usize,
     size: usize,
     /// Rank 0: the stream of rank r at r - 1. Others: the one stream to rank 0.
     streams: Vec<TcpStream>,
+    /// "rank r on node n (host h)" of each stream's peer, for errors.
+    peers: Vec<String>,
     timeout: Duration,
 }
 
-fn peer_err(rank: usize, timeout: Duration) -> impl Fn(std::io::Error) -> ParallelError {
+fn peer_err(peer: &str, timeout: Duration) -> impl Fn(std::io::Error) -> ParallelError + '_ {
     move |e| {
         let what = match e.kind() {
             std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut => {
-                format!("rank {rank} sent nothing for {} s: it hangs or is stuck before this collective (parallel.timeout_s)", timeout.as_secs())
+                format!("{peer} sent nothing for {} s: it hangs or is stuck before this collective (parallel.timeout_s)", timeout.as_secs())
             }
             std::io::ErrorKind::UnexpectedEof | std::io::ErrorKind::ConnectionReset | std::io::ErrorKind::BrokenPipe => {
-                format!("rank {rank} closed its connection: it exited or was killed (its own log says why)")
+                format!("{peer} closed its connection: it exited or was killed (its own log says why)")
             }
-            _ => format!("rank {rank}: {e}"),
+            _ => format!("{peer}: {e}"),
         };
         ParallelError::Peer(what)
     }
 }
 
+/// This machine's name, as the other ranks' errors show it.
+fn host_name() -> String {
+    std::fs::read_to_string("/proc/sys/kernel/hostname").map(|h| h.trim().to_string()).ok().filter(|h| !h.is_empty()).or_else(|| std::env::var("HOSTNAME").ok()).unwrap_or_else(|| "?".into())
+}
+
+/// Where rank 0 listens: the loopback address itself for a loopback run; else every interface
+/// (MASTER_ADDR may name this machine by an address its own resolver maps elsewhere, as
+/// Debian's 127.0.1.1 for the host name), as torchrun's store does.
+fn listen_addr(addr: &str) -> &str {
+    let loopback = addr == "localhost" || addr.parse::<std::net::IpAddr>().is_ok_and(|a| a.is_loopback());
+    if loopback {
+        addr
+    } else {
+        "0.0.0.0"
+    }
+}
+
 impl TcpGroup {
-    /// Join the group: rank 0 listens at `addr:port` and waits for the others; the others connect
-    /// (retrying while rank 0 starts up). Both give up after `timeout`, naming who is missing.
-    pub fn connect(rank: usize, size: usize, addr: &str, port: u16, timeout: Duration) -> Result<TcpGroup> {
+    /// Join the group as rank `rank` of `size` on node `node`: rank 0 listens at `addr:port` and
+    /// waits for the others; the others connect (retrying while rank 0 starts up). Both give up
+    /// after `timeout`, naming who is missing.
+    pub fn connect(rank: usize, size: usize, node: usize, addr: &str, port: u16, timeout: Duration) -> Result<TcpGroup> {
         let deadline = Instant::now() + timeout;
         let mut streams = Vec::new();
+        let mut peers = Vec::new();
         if rank == 0 {
-            let listener = TcpListener::bind((addr, port)).map_err(|e| ParallelError::Peer(format!("rank 0 cannot listen on {addr}:{port} (MASTER_ADDR:MASTER_PORT): {e}")))?;
+            let bind = listen_addr(addr);
+            let listener = TcpListener::bind((bind, port)).map_err(|e| ParallelError::Peer(format!("rank 0 cannot listen on {bind}:{port} (MASTER_ADDR {addr}, MASTER_PORT): {e}")))?;
             listener.set_nonblocking(true).map_err(|e| ParallelError::Peer(e.to_string()))?;
-            let mut by_rank: Vec<Option<TcpStream>> = (1..size).map(|_| None).collect();
+            let mut by_rank: Vec<Option<(TcpStream, String)>> = (1..size).map(|_| None).collect();
             while by_rank.iter().any(Option::is_none) {
                 match listener.accept() {
-                    Ok((s, _)) => {
+                    Ok((s, from)) => {
                         s.set_nonblocking(false).map_err(|e| ParallelError::Peer(e.to_string()))?;
                         s.set_read_timeout(Some(timeout)).map_err(|e| ParallelError::Peer(e.to_string()))?;
-                        let mut hello = [0u8; 8];
-                        (&s).read_exact(&mut hello).map_err(|e| ParallelError::Peer(format!("a rank connecting to {addr}:{port}: {e}")))?;
-                        let (magic, r) = (u32::from_le_bytes(hello[..4].try_into().expect("4")), u32::from_le_bytes(hello[4..].try_into().expect("4")) as usize);
+                        let joining = |e: std::io::Error| ParallelError::Peer(format!("a rank connecting from {from} to {addr}:{port}: {e}"));
+                        let mut hello = [0u8; 14];
+                        (&s).read_exact(&mut hello).map_err(joining)?;
+                        let word = |i: usize| u32::from_le_bytes(hello[i..i + 4].try_into().expect("4"));
+                        let (magic, r, n) = (word(0), word(4) as usize, word(8) as usize);
                         if magic != MAGIC || r == 0 || r >= size || by_rank[r - 1].is_some() {
-                            return Err(ParallelError::Peer(format!("{addr}:{port}: a connection that is not a new ogd rank of {size} (rank {r}): is another run using MASTER_PORT?")));
+                            return Err(ParallelError::Peer(format!("{addr}:{port}: a connection from {from} that is not a new ogd rank of {size} (rank {r}): is another run, or another ogd version, using MASTER_PORT?")));
                         }
+                        let mut host = vec![0u8; u16::from_le_bytes([hello[12], hello[13]]) as usize];
+                        (&s).read_exact(&mut host).map_err(joining)?;
                         let _ = s.set_nodelay(true);
-                        by_rank[r - 1] = Some(s);
+                        by_rank[r - 1] = Some((s, format!("rank {r} on node {n} (host {})", String::from_utf8_lossy(&host))));
                     }
                     Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
                         if Instant::now() > deadline {
@@ -71,7 +98,7 @@ impl TcpGroup {
                     Err(e) => return Err(ParallelError::Peer(format!("accepting ranks on {addr}:{port}: {e}"))),
                 }
             }
-            streams = by_rank.into_iter().map(|s| s.expect("all connected")).collect();
+            (streams, peers) = by_rank.into_iter().map(|s| s.expect("all connected")).unzip();
         } else {
             let s = loop {
                 match TcpStream::connect((addr, port)) {
@@ -84,12 +111,19 @@ impl TcpGroup {
             };
             let _ = s.set_nodelay(true);
             s.set_read_timeout(Some(timeout)).map_err(|e| ParallelError::Peer(e.to_string()))?;
+            let host = host_name();
+            let host = &host.as_bytes()[..host.len().min(255)];
             let mut hello = MAGIC.to_le_bytes().to_vec();
             hello.extend((rank as u32).to_le_bytes());
-            (&s).write_all(&hello).map_err(peer_err(0, timeout))?;
+            hello.extend((node as u32).to_le_bytes());
+            hello.extend((host.len() as u16).to_le_bytes());
+            hello.extend(host);
+            let hub = format!("rank 0 at {addr}:{port}");
+            (&s).write_all(&hello).map_err(peer_err(&hub, timeout))?;
             streams.push(s);
+            peers.push(hub);
         }
-        Ok(TcpGroup { rank, size, streams, timeout })
+        Ok(TcpGroup { rank, size, streams, peers, timeout })
     }
 
     pub fn rank(&self) -> usize {
@@ -100,21 +134,22 @@ impl TcpGroup {
         self.size
     }
 
-    fn send(&self, i: usize, peer: usize, bytes: &[u8]) -> Result<()> {
-        let s = &self.streams[i];
-        let mut w = s;
+    fn send(&self, i: usize, bytes: &[u8]) -> Result<()> {
+        let mut w = &self.streams[i];
+        let peer = &self.peers[i];
         w.write_all(&(bytes.len() as u64).to_le_bytes()).map_err(peer_err(peer, self.timeout))?;
         w.write_all(bytes).map_err(peer_err(peer, self.timeout))?;
         Ok(())
     }
 
-    fn recv(&self, i: usize, peer: usize, len: usize) -> Result<Vec<u8>> {
+    fn recv(&self, i: usize, len: usize) -> Result<Vec<u8>> {
         let mut r = &self.streams[i];
+        let peer = &self.peers[i];
         let mut n = [0u8; 8];
         r.read_exact(&mut n).map_err(peer_err(peer, self.timeout))?;
         let n = u64::from_le_bytes(n) as usize;
         if n != len {
-            return Err(ParallelError::Peer(format!("rank {peer} sent {n} bytes where {len} were expected: the ranks are in different collectives (they run different jobs?)")));
+            return Err(ParallelError::Peer(format!("{peer} sent {n} bytes where {len} were expected: the ranks are in different collectives (they run different jobs?)")));
         }
         let mut buf = vec![0u8; n];
         r.read_exact(&mut buf).map_err(peer_err(peer, self.timeout))?;
@@ -126,15 +161,15 @@ impl TcpGroup {
         if self.rank == 0 {
             let mut all = send.to_vec();
             for r in 1..self.size {
-                all.extend(self.recv(r - 1, r, send.len())?);
+                all.extend(self.recv(r - 1, send.len())?);
             }
             for r in 1..self.size {
-                self.send(r - 1, r, &all)?;
+                self.send(r - 1, &all)?;
             }
             Ok(all)
         } else {
-            self.send(0, 0, send)?;
-            self.recv(0, 0, send.len() * self.size)
+            self.send(0, send)?;
+            self.recv(0, send.len() * self.size)
         }
     }
 
@@ -142,10 +177,10 @@ impl TcpGroup {
     pub fn broadcast_bytes(&self, buf: &mut [u8]) -> Result<()> {
         if self.rank == 0 {
             for r in 1..self.size {
-                self.send(r - 1, r, buf)?;
+                self.send(r - 1, buf)?;
             }
         } else {
-            buf.copy_from_slice(&self.recv(0, 0, buf.len())?);
+            buf.copy_from_slice(&self.recv(0, buf.len())?);
         }
         Ok(())
     }
@@ -194,7 +229,7 @@ mod tests {
         let handles: Vec<_> = (0..3)
             .map(|rank| {
                 std::thread::spawn(move || {
-                    let g = TcpGroup::connect(rank, 3, "127.0.0.1", port, t).unwrap();
+                    let g = TcpGroup::connect(rank, 3, rank, "127.0.0.1", port, t).unwrap();
                     let mut buf = vec![rank as f32 + 0.5, 1.0, -(rank as f32)];
                     g.all_reduce_sum_f32(&mut buf).unwrap();
                     let sums = g.all_reduce_sum(&[rank as f64, 2.0]).unwrap();
@@ -217,8 +252,8 @@ mod tests {
                 let e = next.unwrap_err();
                 // Rank 0 (the hub) sees rank 2 go; rank 1, connected to the hub only, sees the hub
                 // close once rank 0 has failed.
-                let named = if rank == 0 { "rank 2 closed its connection" } else { "rank 0 closed its connection" };
-                assert!(e.contains(named), "rank {rank}: {e}");
+                let named = if rank == 0 { format!("rank 2 on node 2 (host {}) closed its connection", host_name()) } else { format!("rank 0 at 127.0.0.1:{port} closed its connection") };
+                assert!(e.contains(&named), "rank {rank}: {e}");
             }
         }
     }
@@ -226,7 +261,7 @@ mod tests {
     #[test]
     fn a_missing_rank_is_named_after_the_timeout() {
         let port = free_port();
-        let e = TcpGroup::connect(0, 2, "127.0.0.1", port, Duration::from_millis(300)).err().unwrap().to_string();
+        let e = TcpGroup::connect(0, 2, 0, "127.0.0.1", port, Duration::from_millis(300)).err().unwrap().to_string();
         assert!(e.contains("rank(s) 1 did not connect"), "{e}");
     }
 }

@@ -233,7 +233,7 @@ mod tests {
         let ranks: Vec<_> = (0..2)
             .map(|rank| {
                 std::thread::spawn(move || {
-                    let world = World { rank, world_size: 2, local_rank: rank, local_world_size: 2, launcher: Launcher::Torchrun };
+                    let world = World { rank, world_size: 2, local_rank: rank, local_world_size: 2, node_rank: 0, launcher: Launcher::Torchrun };
                     let dp = Rc::new(DataParallel::over_tcp(&world, "127.0.0.1", port, Device::Cpu, std::time::Duration::from_secs(30)).unwrap());
                     let (mut full, _) = tiny_from(false);
                     let total = ogd_models::layer_loop::weight_bytes(&full);

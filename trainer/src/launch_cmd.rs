@@ -1,9 +1,14 @@
-//! `ogd launch --nproc N -- <ogd args>`: N local ranks with no MPI (the GPU machines have no MPI
-//! runtime), as torchrun starts them: RANK, WORLD_SIZE, LOCAL_RANK, LOCAL_WORLD_SIZE, MASTER_ADDR and
-//! MASTER_PORT in each rank's environment; the ranks meet over TCP there (`ogd_parallel::tcp`; NCCL's id
-//! goes the same way). SIGTERM, SIGINT and SIGUSR1 are passed on to every rank. A rank that fails
-//! takes the others down: they get SIGTERM (they save and stop at the end of their step; see the step
-//! loop), then SIGKILL after a grace period; launch exits with the failed rank's status.
+//! `ogd launch --nproc-per-node N [--nnodes M --node-rank R --master-addr HOST --master-port P] --
+//! <ogd args>`: this node's N ranks with no MPI (the GPU machines have no MPI runtime), as torchrun
+//! starts them: RANK (R * N + local rank), WORLD_SIZE (M * N), LOCAL_RANK, LOCAL_WORLD_SIZE,
+//! GROUP_RANK (the node), MASTER_ADDR and MASTER_PORT in each rank's environment, the rest of it
+//! (NCCL_*, CUDA_VISIBLE_DEVICES, ...) passed on as given; the ranks of every node meet over TCP at
+//! rank 0 (`ogd_parallel::tcp`; NCCL's id goes the same way). SIGTERM, SIGINT and SIGUSR1 are passed
+//! on to every rank. A rank that fails takes the others of its node down: they get SIGTERM (they save
+//! and stop at the end of their step; see the step loop), then SIGKILL after a grace period; launch
+//! exits with the failed rank's status. The other nodes' ranks find out at their next collective
+//! (rank 0's TCP group names the rank, node and host that left; a hung one after
+//! `parallel.timeout_s`), fail, and their launchers stop in the same way.
 
 use std::process::{Child, Command};
 use std::sync::atomic::{AtomicI32, Ordering};
@@ -13,10 +18,20 @@ use anyhow::{ensure, Context};
 
 #[derive(clap::Args, Debug)]
 pub struct LaunchArgs {
-    /// Ranks to start on this machine.
-    #[arg(long)]
+    /// Ranks to start on this node (torchrun's --nproc-per-node).
+    #[arg(long = "nproc-per-node", visible_alias = "nproc")]
     pub nproc: usize,
-    /// Where rank 0 listens [default: a free port].
+    /// Nodes of the run: one `ogd launch` on each, with the same --nnodes, --master-addr and
+    /// --master-port and its own --node-rank.
+    #[arg(long, default_value_t = 1)]
+    pub nnodes: usize,
+    /// This node's place among them, 0 to nnodes - 1; node 0 holds rank 0.
+    #[arg(long, default_value_t = 0)]
+    pub node_rank: usize,
+    /// The address of node 0, where rank 0 listens (this machine for one node).
+    #[arg(long, default_value = "127.0.0.1")]
+    pub master_addr: String,
+    /// Where rank 0 listens [default: a free port, for one node; several need it given].
     #[arg(long)]
     pub master_port: Option<u16>,
     /// Seconds the others get to stop after one rank failed, before SIGKILL.
@@ -47,12 +62,17 @@ fn code_of(s: std::process::ExitStatus) -> i32 {
 }
 
 pub fn run(a: &LaunchArgs) -> anyhow::Result<u8> {
-    ensure!(a.nproc >= 1, "--nproc must be at least 1");
+    ensure!(a.nproc >= 1, "--nproc-per-node must be at least 1");
+    ensure!(a.nnodes >= 1, "--nnodes must be at least 1");
+    ensure!(a.node_rank < a.nnodes, "--node-rank {} is not below --nnodes {}", a.node_rank, a.nnodes);
     ensure!(a.command.first().is_some_and(|c| c != "launch"), "`ogd launch -- launch ...`: the command for the ranks cannot be launch itself");
     let port = match a.master_port {
         Some(p) => p,
-        None => std::net::TcpListener::bind(("127.0.0.1", 0)).and_then(|l| l.local_addr()).context("finding a free port for MASTER_PORT")?.port(),
+        None if a.nnodes == 1 => std::net::TcpListener::bind(("127.0.0.1", 0)).and_then(|l| l.local_addr()).context("finding a free port for MASTER_PORT")?.port(),
+        None => anyhow::bail!("--nnodes {}: give every node's launch the same --master-port (and --master-addr, node 0's address)", a.nnodes),
     };
+    let world = a.nnodes * a.nproc;
+    let node = format!("node {} of {}", a.node_rank, a.nnodes);
     let exe = std::env::current_exe().context("finding the ogd binary")?;
     // SAFETY: the handler only stores into an atomic.
     unsafe {
@@ -61,20 +81,23 @@ pub fn run(a: &LaunchArgs) -> anyhow::Result<u8> {
         }
     }
     let mut children = Vec::with_capacity(a.nproc);
-    for rank in 0..a.nproc {
+    for local in 0..a.nproc {
+        let rank = a.node_rank * a.nproc + local;
         let child = Command::new(&exe)
             .args(&a.command)
             .env("RANK", rank.to_string())
-            .env("WORLD_SIZE", a.nproc.to_string())
-            .env("LOCAL_RANK", rank.to_string())
+            .env("WORLD_SIZE", world.to_string())
+            .env("LOCAL_RANK", local.to_string())
             .env("LOCAL_WORLD_SIZE", a.nproc.to_string())
-            .env("MASTER_ADDR", "127.0.0.1")
+            .env("GROUP_RANK", a.node_rank.to_string())
+            .env("MASTER_ADDR", &a.master_addr)
             .env("MASTER_PORT", port.to_string())
             .spawn()
-            .with_context(|| format!("starting rank {rank}: {} {}", exe.display(), a.command.join(" ")))?;
+            .with_context(|| format!("starting rank {rank} ({node}): {} {}", exe.display(), a.command.join(" ")))?;
         children.push((rank, child));
     }
-    tracing::info!(ranks = a.nproc, port, "launched: ogd {}", a.command.join(" "));
+    let nccl: Vec<String> = std::env::vars().filter(|(k, _)| k.starts_with("NCCL_")).map(|(k, v)| format!("{k}={v}")).collect();
+    tracing::info!(ranks = a.nproc, world, node = a.node_rank, nodes = a.nnodes, master = %format!("{}:{port}", a.master_addr), nccl = %nccl.join(" "), "launched: ogd {}", a.command.join(" "));
 
     let mut failed: Option<(usize, i32)> = None;
     let mut stopped_at: Option<Instant> = None;
@@ -95,7 +118,7 @@ pub fn run(a: &LaunchArgs) -> anyhow::Result<u8> {
                 if code != 0 && code != i32::from(crate::train::Stopped::EXIT_CODE) && failed.is_none() {
                     failed = Some((rank, code));
                     if !children.is_empty() {
-                        eprintln!("ogd launch: rank {rank} exited with status {code}; stopping the other {} rank(s)", children.len());
+                        eprintln!("ogd launch ({node}): rank {rank} exited with status {code}; stopping the other {} rank(s) of this node", children.len());
                         signal_all(&children, libc::SIGTERM);
                         stopped_at = Some(Instant::now());
                     }
@@ -105,7 +128,7 @@ pub fn run(a: &LaunchArgs) -> anyhow::Result<u8> {
             }
         }
         if stopped_at.is_some_and(|t| t.elapsed() > Duration::from_secs(a.grace_s)) {
-            eprintln!("ogd launch: {} rank(s) still running {} s after the failure; killing them", children.len(), a.grace_s);
+            eprintln!("ogd launch ({node}): {} rank(s) still running {} s after the failure; killing them", children.len(), a.grace_s);
             signal_all(&children, libc::SIGKILL);
             stopped_at = None;
         }
@@ -113,7 +136,7 @@ pub fn run(a: &LaunchArgs) -> anyhow::Result<u8> {
     }
     Ok(match failed {
         Some((rank, code)) => {
-            eprintln!("ogd launch: failed (rank {rank}, status {code})");
+            eprintln!("ogd launch ({node}): failed (rank {rank}, status {code})");
             code.clamp(1, 255) as u8
         }
         None => last_code.clamp(0, 255) as u8,

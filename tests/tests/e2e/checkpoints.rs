@@ -331,8 +331,64 @@ fn stopped_resharded_and_launched_runs_end_as_uninterrupted_ones() {
     let o = run(&launch("launch-dead", &[]), &[("OGD_FAULT", "steps:3"), ("OGD_FAULT_RANK", "1")]);
     let err = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(86), "the failed rank's status: {err}");
-    assert!(err.contains("rank 1 exited with status 86") && err.contains("rank 1 closed its connection"), "{err}");
+    assert!(err.contains("rank 1 exited with status 86") && err.contains("rank 1 on node 0 (host ") && err.contains("closed its connection"), "{err}");
     assert!(t.elapsed() < Duration::from_secs(60), "the surviving rank took {:?} to stop", t.elapsed());
+    // Two "nodes" on this machine (two `ogd launch --nnodes 2` over loopback, 2 ranks each): the
+    // 1-rank losses over 4 ranks, the user's NCCL settings reaching every rank; then rank 3 (node 1)
+    // killed at step 3 stops node 0 too, its rank 0 naming the rank, node and host that left.
+    let nodes = |name: &str, env: &[(&str, &str)]| -> [std::process::Output; 2] {
+        let port = std::net::TcpListener::bind(("127.0.0.1", 0)).unwrap().local_addr().unwrap().port().to_string();
+        let spawn = |node: &str| {
+            let mut v: Vec<String> = ["-q", "launch", "--nnodes", "2", "--node-rank", node, "--master-addr", "127.0.0.1", "--master-port", &port, "--nproc-per-node", "2", "--"].map(String::from).to_vec();
+            v.extend(job(name).into_iter().skip(1));
+            let mut c = ogd_tests::ogd(&v.iter().map(|s| s.as_str()).collect::<Vec<_>>());
+            c.current_dir(repo()).env("NCCL_SOCKET_IFNAME", "lo").env("OGD_LOG", "warn,ogd_parallel=info").stdout(std::process::Stdio::piped()).stderr(std::process::Stdio::piped());
+            for (k, v) in env {
+                c.env(k, v);
+            }
+            c.spawn().unwrap()
+        };
+        let (a, b) = (spawn("0"), spawn("1"));
+        [a.wait_with_output().unwrap(), b.wait_with_output().unwrap()]
+    };
+    let [n0, n1] = nodes("two-nodes", &[]);
+    let (e0, e1) = (String::from_utf8_lossy(&n0.stderr), String::from_utf8_lossy(&n1.stderr));
+    assert!(n0.status.success() && n1.status.success(), "node 0:\n{e0}\nnode 1:\n{e1}");
+    let gap = loss_gap(&runs.join("two-nodes"), &runs.join("straight"));
+    assert!(gap < 1e-5, "2 nodes x 2 ranks vs 1 rank: losses {gap:.2e} apart");
+    assert_eq!(json(&runs.join("two-nodes").join("summary.json"))["ranks"], 4);
+    for (node, err) in [(0, &e0), (1, &e1)] {
+        let joined: Vec<&str> = err.lines().filter(|l| l.contains("joining the ranks")).collect();
+        assert!(joined.len() == 2 && joined.iter().all(|l| l.contains("NCCL_SOCKET_IFNAME=lo") && l.contains(&format!("node={node}"))), "node {node}: {err}");
+    }
+    let t = Instant::now();
+    let [n0, n1] = nodes("two-nodes-dead", &[("OGD_FAULT", "steps:3"), ("OGD_FAULT_RANK", "3")]);
+    let (e0, e1) = (String::from_utf8_lossy(&n0.stderr), String::from_utf8_lossy(&n1.stderr));
+    assert_eq!(n1.status.code(), Some(86), "node 1 exits with the dead rank's status: {e1}");
+    assert!(e1.contains("ogd launch (node 1 of 2): rank 3 exited with status 86"), "{e1}");
+    assert!(!n0.status.success() && e0.contains("rank 3 on node 1 (host ") && e0.contains("closed its connection"), "node 0 stops, naming the rank and node: {e0}");
+    assert!(t.elapsed() < Duration::from_secs(90), "the two nodes took {:?} to stop", t.elapsed());
+    // Slurm without mpirun (as `srun` starts jobs/launch/slurm-2node.sbatch's ranks, its variables set
+    // here by hand, one rank on each of two "nodes"): the ranks meet at the node list's first host,
+    // on the port the job id gives, and train as one rank does.
+    let job_id = (std::process::id() % 3000).to_string(); // port 29500 + id: below the ephemeral range
+    let ranks: Vec<_> = (0..2)
+        .map(|r| {
+            let rank = r.to_string();
+            let mut c = ogd_tests::ogd(&job("slurm").iter().map(|s| s.as_str()).collect::<Vec<_>>());
+            c.current_dir(repo()).stderr(std::process::Stdio::piped());
+            for (k, v) in [("SLURM_PROCID", rank.as_str()), ("SLURM_NTASKS", "2"), ("SLURM_LOCALID", "0"), ("SLURM_NODEID", rank.as_str()), ("SLURM_TASKS_PER_NODE", "1(x2)"), ("SLURM_JOB_NODELIST", "localhost,localhost"), ("SLURM_JOB_ID", job_id.as_str())] {
+                c.env(k, v);
+            }
+            c.spawn().unwrap()
+        })
+        .collect();
+    for (r, c) in ranks.into_iter().enumerate() {
+        let o = c.wait_with_output().unwrap();
+        assert!(o.status.success(), "Slurm rank {r}: {}", String::from_utf8_lossy(&o.stderr));
+    }
+    assert!(loss_gap(&runs.join("slurm"), &runs.join("straight")) < 1e-5);
+    assert_eq!(json(&runs.join("slurm").join("summary.json"))["ranks"], 2);
     // The same under mpirun: it ends the job, naming the rank.
     let t = Instant::now();
     let o = mpirun_with(2, &job("mpirun-dead"), &[("OGD_FAULT", "steps:3"), ("OGD_FAULT_RANK", "1")], 120);

@@ -624,7 +624,7 @@ mod tests {
                 .map(|rank| {
                     let cfg = cfg.clone();
                     std::thread::spawn(move || {
-                        let world = World { rank, world_size: 2, local_rank: rank, local_world_size: 2, launcher: Launcher::Torchrun };
+                        let world = World { rank, world_size: 2, local_rank: rank, local_world_size: 2, node_rank: 0, launcher: Launcher::Torchrun };
                         let dp = Rc::new(DataParallel::over_tcp(&world, "127.0.0.1", port, Device::Cpu, std::time::Duration::from_secs(20)).unwrap());
                         let params = fresh();
                         let mut opt = FlatAdamW::new(handles(&params), &cfg, Device::Cpu).unwrap();
