@@ -53,15 +53,17 @@ python3 -c 'import json,sys; r=json.loads(open(sys.argv[1]).readline()); print(r
 
 step "train the decoder on the student's reasoning + tiles + past states -> 20 waypoints, worst-axis loss; held-out RFS and ADE before/after"
 "$ogd" train-decoder --config jobs/decoder-tiny.toml --set "run.out_dir=$dir/runs" --set "data.reasoning=$dir/student-reasoning.jsonl" --set "model.decoder=$dir/decoder-init"
-cat "$dir/runs/decoder/summary.json"
+# summary.json without the per-frame lists (frames_before, frames_after, frames_constant_velocity).
+python3 -c 'import json,sys; s=json.load(open(sys.argv[1])); print(json.dumps({k: v for k, v in s.items() if not k.startswith("frames")}, indent=1))' "$dir/runs/decoder/summary.json"
 
-step "ablations: the same decoder without reasoning (Direct Prediction), on single-round reasoning (no expert guidance), on the teacher's reflective reasoning, and writing its waypoints as text"
+step "ablations: the same decoder without reasoning (Direct Prediction), on single-round reasoning (no expert guidance), on the teacher's reflective reasoning, writing its waypoints as text, and with its ViT fine-tuned"
 dec=(--config jobs/decoder-tiny.toml --set "run.out_dir=$dir/runs" --set "model.decoder=$dir/decoder-init")
 "$ogd" -q train-decoder "${dec[@]}" --set "data.reasoning=$dir/student-reasoning.jsonl" --set run.name=decoder-direct --set decoder.reasoning=false
 "$ogd" -q data reflect --input "$dir/frames/val_*" --out "$dir/reasoning-single.jsonl" --teacher template-single
 "$ogd" -q train-decoder "${dec[@]}" --set "data.reasoning=$dir/reasoning-single.jsonl" --set run.name=decoder-single-round
 "$ogd" -q train-decoder "${dec[@]}" --set "data.reasoning=$dir/reasoning.jsonl" --set run.name=decoder-reflective
 "$ogd" -q train-decoder "${dec[@]}" --set "data.reasoning=$dir/student-reasoning.jsonl" --set run.name=decoder-text-waypoints --set 'decoder.waypoints="text"'
+"$ogd" -q train-decoder "${dec[@]}" --set "data.reasoning=$dir/student-reasoning.jsonl" --set run.name=decoder-vit --set decoder.train_vision=true
 
 step "predict with the trained decoder: waypoints per frame, the challenge submission, RFS and ADE over all 24 frames"
 "$ogd" predict --config jobs/decoder-tiny.toml --set "data.reasoning=$dir/student-reasoning.jsonl" \
@@ -76,21 +78,7 @@ step "RFS and ADE of 300 reference frames (the official metric's outputs are in 
 "$ogd" score --cases tests/fixtures/rfs_cases.json > "$dir/scores.json"
 python3 -c 'import json,sys; a=json.load(open(sys.argv[1]))["aggregate"]; print(json.dumps(a, indent=1))' "$dir/scores.json"
 
-step "the variants on the held-out frames (as the paper's Table 2; tiny models, synthetic world)"
-python3 - "$dir/runs" <<'PY'
-import json, pathlib, sys
-runs = pathlib.Path(sys.argv[1])
-rows = (("decoder-direct", "Direct Prediction (no reasoning)"), ("decoder-single-round", "single-round reasoning (teacher)"),
-        ("decoder-reflective", "reflective reasoning (teacher)"), ("decoder", "distilled student's reasoning"),
-        ("decoder-text-waypoints", "text-based waypoints (student's)"))
-s = {n: json.loads((runs / n / "summary.json").read_text()) for n, _ in rows}
-print(f"{'RealNum decoder on held-out frames':36} {'RFS':>6} {'ADE@3s':>7} {'ADE@5s':>7}")
-c = s["decoder"]
-print(f"{'constant velocity (baseline)':36} {c['rfs_constant_velocity']:6.2f} {c['ade_3s_constant_velocity']:7.2f} {c['ade_constant_velocity']:7.2f}")
-for n, label in rows:
-    # Text waypoints: frames whose text did not parse are scored as constant velocity.
-    parsed = f"  ({s[n]['parsed_fraction_after']:.0%} of frames parsed)" if "parsed_fraction_after" in s[n] else ""
-    print(f"{label:36} {s[n]['rfs_after']:6.2f} {s[n]['ade_3s_after']:7.2f} {s[n]['ade_after']:7.2f}{parsed}")
-PY
+step "the variants on the held-out frames (as the paper's Table 2; tiny models, synthetic world), with 95% bootstrap intervals"
+python3 scripts/reference/table2.py "$dir/runs" --json "$dir/table2.json"
 printf '\nreport: %s\n' "$dir/eval/report.md" >&2
 printf '\ndemo done: outputs in %s\n' "$dir" >&2

@@ -276,6 +276,16 @@ impl Tally {
         self.rfs.len()
     }
 
+    /// The RFS of each rated frame, in the order added.
+    pub fn rfs_values(&self) -> &[f64] {
+        &self.rfs
+    }
+
+    /// The ADE of each frame with a reference, in the order added.
+    pub fn ade_values(&self) -> &[Ade] {
+        &self.ade
+    }
+
     pub fn frame_mean(&self) -> Option<f64> {
         mean(self.rfs.iter().copied())
     }

@@ -195,9 +195,14 @@ fn tick(v: f64) -> String {
     } else if !(1e-3..1e5).contains(&a) {
         format!("{v:.1e}")
     } else {
-        let s = format!("{v:.3}");
-        let s = s.trim_end_matches('0').trim_end_matches('.');
-        s.to_string()
+        // Four significant digits, trailing zeros dropped: 0.0025, 22, 1.5.
+        let decimals = (3 - a.log10().floor() as i32).max(0) as usize;
+        let s = format!("{v:.decimals$}");
+        if s.contains('.') {
+            s.trim_end_matches('0').trim_end_matches('.').to_string()
+        } else {
+            s
+        }
     }
 }
 
@@ -369,6 +374,9 @@ pub mod tests {
     fn ticks_read_short() {
         assert_eq!(tick(0.25), "0.25");
         assert_eq!(tick(2.0), "2");
+        assert_eq!(tick(0.0025), "0.0025");
+        assert_eq!(tick(0.003), "0.003");
+        assert_eq!(tick(12345.0), "12345");
         assert_eq!(tick(1e-4), "1.0e-4");
         assert_eq!(tick(0.0), "0");
         assert_eq!(fit([3.0, 3.0].into_iter()), (2.7, 3.3));

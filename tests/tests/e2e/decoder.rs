@@ -172,6 +172,11 @@ fn tiny_decoder_learns_waypoints() {
     }
     let steps: Vec<u64> = metrics(&runs.join("resumed/metrics.jsonl")).iter().filter_map(|l| l.get("loss").map(|_| l["step"].as_u64().unwrap())).collect();
     assert_eq!(steps, (1..=40).collect::<Vec<_>>(), "each step logged once across the kill");
+    // Two runs of the same job (one of them killed and resumed) score every held-out frame to the last
+    // digit alike: what makes the Table 2 of scripts/demo.sh the same on every run.
+    let (a, b) = (json(&runs.join("resumed/summary.json")), json(&runs.join("straight/summary.json")));
+    assert_eq!(a["frames_after"].as_array().map(|f| f.len()), Some(5), "{a}");
+    assert_eq!((&a["frames_after"], &a["rfs_ci95_after"]), (&b["frames_after"], &b["rfs_ci95_after"]));
 
     // Data-parallel over 2 ranks: the same training (per-step and held-out losses; distill.rs says
     // why not the weights).
@@ -223,6 +228,28 @@ fn tiny_decoder_learns_waypoints() {
     ok(&["-q", "eval", "--config", "jobs/decoder-tiny.toml", "--set", &format!("data.reasoning={}", d("reasoning.jsonl")), "--predictions", &d("text-predictions/predictions.jsonl"), "--out", &d("text-eval"), "--plots", "0"]);
     assert_eq!(json(&dir.join("text-eval/metrics.json"))["unparsed_frames"].as_u64(), Some(unparsed));
     eprintln!("text waypoints: cross-entropy {:.2} -> {:.2}, token accuracy {:.2} -> {:.2}; {:.0}% of held-out frames parsed, {unparsed} of 24 unparsed in predict", ce.0, ce.1, acc.0, acc.1, 100.0 * parsed);
+
+    // Table 2 (scripts/reference/table2.py) of these runs, under the names the demo gives them: every
+    // row with its 95% interval, the paper's orderings with a verdict, the same table twice.
+    let table = dir.join("table");
+    std::fs::create_dir_all(&table).unwrap();
+    for (name, run) in [("decoder", "with-reasoning"), ("decoder-direct", "direct"), ("decoder-text-waypoints", "text"), ("decoder-vit", "vision")] {
+        std::os::unix::fs::symlink(runs.join(run), table.join(name)).unwrap();
+    }
+    let table2 = |out: &str| {
+        let o = std::process::Command::new("python3").args(["scripts/reference/table2.py", &table.display().to_string(), "--json", &d(out)]).current_dir(crate::common::repo()).output().unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        String::from_utf8(o.stdout).unwrap()
+    };
+    let (t1, t2) = (table2("table-1.json"), table2("table-2.json"));
+    assert_eq!(t1, t2, "the same runs give the same table");
+    let t = json(&dir.join("table-1.json"));
+    let rows: Vec<&str> = t["rows"].as_array().unwrap().iter().map(|r| r["run"].as_str().unwrap()).collect();
+    assert_eq!(rows, ["constant velocity", "decoder-direct", "decoder", "decoder-text-waypoints", "decoder-vit"], "{t1}");
+    assert!(t["rows"].as_array().unwrap().iter().all(|r| r["rfs_ci95"][0].as_f64().unwrap() <= r["rfs"].as_f64().unwrap() && r["rfs"].as_f64().unwrap() <= r["rfs_ci95"][1].as_f64().unwrap()), "{t1}");
+    let claims: Vec<&str> = t["claims"].as_array().unwrap().iter().map(|c| c["verdict"].as_str().unwrap()).collect();
+    assert!(claims.len() == 3 && claims.iter().all(|v| ["holds, significant", "reversed, significant", "not significant at this size"].contains(v)), "{t1}");
+    eprintln!("{t1}");
 
     // decoder.train_llm = false trains the head alone: the backbone comes out as it went in.
     let backbone = tensors_difference(&runs.join("head-only/final/decoder/model.safetensors"), &dir.join("decoder-init/model.safetensors"));

@@ -75,12 +75,38 @@ pub fn constant_velocity(s: &DecoderSample) -> Trajectory {
 /// RFS and ADE of the constant-velocity baseline over the held-out frames, keys suffixed
 /// `_constant_velocity`.
 fn constant_velocity_report(held_out: &[DecoderSample]) -> anyhow::Result<serde_json::Map<String, serde_json::Value>> {
+    let mut m = held_out_report(held_out, |s| Ok(constant_velocity(s)))?;
+    m.remove("rated_frames");
+    Ok(m.into_iter().map(|(k, v)| (format!("{k}_constant_velocity"), v)).collect())
+}
+
+/// The scores of `predict` over the held-out frames (`scores_json`'s, with their 95% intervals) and
+/// each frame's (`frames`: frame, rfs, ade, ade_3s), so that runs on the same frames can be compared
+/// frame by frame (scripts/reference/table2.py's paired bootstrap).
+fn held_out_report(held_out: &[DecoderSample], mut predict: impl FnMut(&DecoderSample) -> anyhow::Result<Trajectory>) -> anyhow::Result<serde_json::Map<String, serde_json::Value>> {
     let mut tally = Tally::default();
+    let mut frames = Vec::with_capacity(held_out.len());
     for s in held_out {
-        let (rfs, ade) = score(&constant_velocity(s), s)?;
+        let (rfs, ade) = score(&predict(s)?, s)?;
         tally.add(rfs, ade, None);
+        frames.push(serde_json::json!({"frame": s.id, "rfs": rfs, "ade": ade.map(|a| a.ade_5s), "ade_3s": ade.map(|a| a.ade_3s)}));
     }
-    Ok(scores_json(&tally, false).into_iter().filter(|(k, _)| k != "rated_frames").map(|(k, v)| (format!("{k}_constant_velocity"), v)).collect())
+    let mut m = scores_json(&tally, false);
+    m.insert("frames".into(), frames.into());
+    Ok(m)
+}
+
+/// The 95% percentile-bootstrap interval of the mean of `v`: 2000 resamples from a fixed seed, so the
+/// same frames give the same interval on every run. None below 2 values.
+pub fn bootstrap_ci95(v: &[f64]) -> Option<[f64; 2]> {
+    if v.len() < 2 {
+        return None;
+    }
+    let mut rng = ogd_data::synth::Rng::new(0xB007_5742);
+    let n = v.len() as u64;
+    let mut means: Vec<f64> = (0..2000).map(|_| (0..n).map(|_| v[(rng.next_u64() % n) as usize]).sum::<f64>() / n as f64).collect();
+    means.sort_by(f64::total_cmp);
+    Some([means[50], means[1949]])
 }
 
 /// [1, S] prompt ids, [N, 3, H, W] tiles, [1, 16, 6] past states of a sample on `device`.
@@ -135,6 +161,13 @@ pub fn scores_json(t: &Tally, clusters: bool) -> serde_json::Map<String, serde_j
     if let Some(a) = t.ade_mean() {
         m.insert("ade".into(), a.ade_5s.into());
         m.insert("ade_3s".into(), a.ade_3s.into());
+    }
+    // 95% intervals of the means over frames: how far a difference between runs can be noise.
+    if let Some(ci) = bootstrap_ci95(t.rfs_values()) {
+        m.insert("rfs_ci95".into(), ci.to_vec().into());
+    }
+    if let Some(ci) = bootstrap_ci95(&t.ade_values().iter().map(|a| a.ade_5s).collect::<Vec<_>>()) {
+        m.insert("ade_ci95".into(), ci.to_vec().into());
     }
     m.insert("rated_frames".into(), t.rated().into());
     if clusters {
@@ -359,14 +392,12 @@ impl Stage for DecoderStage {
         if held_out.is_empty() {
             return Ok(Default::default());
         }
-        let (mut tally, mut parsed) = (Tally::default(), 0usize);
-        for s in held_out {
+        let mut parsed = 0usize;
+        let mut m = held_out_report(held_out, |s| {
             let pred = self.predict_frame(s)?;
             parsed += usize::from(pred.parsed);
-            let (rfs, ade) = score(&pred.waypoints, s)?;
-            tally.add(rfs, ade, None);
-        }
-        let mut m = scores_json(&tally, false);
+            Ok(pred.waypoints)
+        })?;
         if self.text.is_some() {
             // Frames whose generated text parsed as 20 waypoints (the others count as constant velocity).
             m.insert("parsed_fraction".into(), (parsed as f64 / held_out.len() as f64).into());
@@ -446,4 +477,19 @@ pub fn train_decoder(job: &DecoderJob, log: &RunLog, restart: bool) -> anyhow::R
     };
     let plan = RunPlan { job: &job.job(), eval_every: job.decoder.eval_every, save_every: job.decoder.save_every, prefetch: job.data.prefetch, threads, train, held_out, opt, dp, base: job.model.decoder.clone() };
     run_stage(stage, plan, &run_dir, restart)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bootstrap_intervals_hold_the_mean_and_repeat() {
+        let v: Vec<f64> = (0..200).map(|i| (i % 10) as f64).collect();
+        let [lo, hi] = bootstrap_ci95(&v).unwrap();
+        // Mean 4.5, sd 2.87: the interval is about 4.5 +- 1.96 * 2.87 / sqrt(200) = 4.5 +- 0.40.
+        assert!(lo < 4.5 && hi > 4.5 && (hi - lo - 0.8).abs() < 0.15, "[{lo}, {hi}]");
+        assert_eq!(bootstrap_ci95(&v), Some([lo, hi]), "seeded: the same interval every time");
+        assert_eq!(bootstrap_ci95(&[1.0]), None);
+    }
 }

@@ -231,6 +231,11 @@ impl std::fmt::Display for Stopped {
 
 impl std::error::Error for Stopped {}
 
+/// A held-out report for the log: its numbers, without the per-frame list (summary.json keeps it).
+fn headline(report: &serde_json::Map<String, serde_json::Value>) -> serde_json::Value {
+    report.iter().filter(|(k, _)| k.as_str() != "frames").map(|(k, v)| (k.clone(), v.clone())).collect::<serde_json::Map<_, _>>().into()
+}
+
 /// Whether the run in `run_dir` finished at `total` steps (its final/ and summary.json written).
 fn completed(run_dir: &Path, total: u64) -> Option<u64> {
     let text = std::fs::read_to_string(run_dir.join("summary.json")).ok()?;
@@ -533,13 +538,13 @@ pub fn run_stage<S: Stage>(mut stage: S, plan: RunPlan<S>, run_dir: &Path, resta
     if state.step == 0 && main {
         state.before = ogd_models::lora::without_dropout(|| stage.report(&held_out))?;
         if !state.before.is_empty() {
-            tracing::info!(report = %serde_json::Value::Object(state.before.clone()), "held-out report before training");
+            tracing::info!(report = %headline(&state.before), "held-out report before training");
         }
     }
 
     // A fresh start (no checkpoint, or --restart) starts the metrics over too; a resume appends.
     let mut metrics = metrics::Metrics::open(run_dir, state.step, main)?;
-    let title = format!("{} {}: loss by step", stage.name(), run_dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default());
+    let title = format!("{} ({}): loss by step", run_dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(), stage.name());
     let eval_line = |stage: &S, step: u64, values: &[f64]| {
         let mut l = serde_json::Map::new();
         l.insert("step".into(), step.into());
@@ -694,7 +699,7 @@ pub fn run_stage<S: Stage>(mut stage: S, plan: RunPlan<S>, run_dir: &Path, resta
     }
     let after = ogd_models::lora::without_dropout(|| stage.report(&held_out))?;
     if !after.is_empty() {
-        tracing::info!(before = %serde_json::Value::Object(state.before.clone()), after = %serde_json::Value::Object(after.clone()), "held-out report");
+        tracing::info!(before = %headline(&state.before), after = %headline(&after), "held-out report");
     }
     for (k, v) in &state.before {
         summary.insert(format!("{k}_before"), v.clone());
