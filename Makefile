@@ -4,8 +4,9 @@ SHELL := /bin/bash
 .SHELLFLAGS := -eo pipefail -c
 ENV := source .ogd/env &&
 DEMO_DIR ?= runs/demo
+PAPER_DIR ?= runs/paper
 
-.PHONY: all bootstrap build release test demo gpu-binary clean
+.PHONY: all bootstrap build release test demo paper gpu-binary clean
 
 all: build
 
@@ -28,6 +29,10 @@ test: bootstrap
 # The main job on the built-in synthetic default (grows with the pipeline; see README).
 demo: release
 	@$(ENV) ./scripts/demo.sh target/release/ogd $(DEMO_DIR)
+
+# The paper's Table 2 in the synthetic world at a size that tells differences from noise (~25 min on 2 cores).
+paper: release
+	@$(ENV) ./scripts/paper-small.sh target/release/ogd $(PAPER_DIR)
 
 # The binary for the GPU machine: no MPI (that machine has no MPI runtime), copied into .carry/ for
 # the device tool's `carry` (docs/gpu.md).

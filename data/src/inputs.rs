@@ -103,7 +103,7 @@ mod tests {
 
     #[test]
     fn synthetic_frame_to_inputs() {
-        let opts = SynthOptions { seed: 1, width: 120, height: 90, jpeg_quality: 90, rated: true };
+        let opts = SynthOptions { seed: 1, width: 120, height: 90, jpeg_quality: 90, rated: true, world: crate::synth::World::Plain };
         let (frame, scene) = synth_frame(&opts, 3);
         let inp = frame_inputs(&frame, &InputOptions::default()).unwrap();
         assert_eq!(inp.tiles_per_camera, vec![1; 5]);

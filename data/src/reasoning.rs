@@ -202,6 +202,23 @@ pub fn template_reasoning(frame: &E2eFrame, scene: &Scene, waypoints_text: &str,
                 "The lead vehicle is slower than me ({speed:.1} vs {v:.1} m/s), so the expert eases off to keep a safe following gap instead of closing in."
             ),
         ),
+        Hazard::Light { s, red } => {
+            // The single-round teacher reads the lamp without the outcome to check it by: far away it
+            // sometimes reads it wrong, and its decision follows what it read.
+            let seen = if style == TemplateStyle::SingleRound && misreads_light(&frame.name, s) { !red } else { red };
+            (
+                format!("There is a traffic light over a stop line about {s:.0} m ahead; the light is {}.", if seen { "red" } else { "green" }),
+                if red {
+                    "The light is red, so the expert brakes smoothly and stops short of the line.".to_string()
+                } else {
+                    "The light is green, so the expert drives through and settles at the speed limit.".to_string()
+                },
+            )
+        }
+    };
+    let seen_red = match scene.hazard {
+        Hazard::Light { s, red } => Some(if style == TemplateStyle::SingleRound && misreads_light(&frame.name, s) { !red } else { red }),
+        _ => None,
     };
     observe.push(' ');
     observe.push_str(&ahead);
@@ -215,6 +232,8 @@ pub fn template_reasoning(frame: &E2eFrame, scene: &Scene, waypoints_text: &str,
             Hazard::StopLine { .. } => "slow down and stop at the line",
             Hazard::Pedestrian { .. } => "slow down for the pedestrian",
             Hazard::Lead { .. } => "follow the vehicle ahead",
+            Hazard::Light { .. } if seen_red == Some(true) => "slow down and stop at the red light",
+            Hazard::Light { .. } => "drive through on green and hold my speed",
         };
         return format!("Observation: {observe} My route is to {}.\nDecision: {decision}.", intent_words(frame.intent()));
     }
@@ -227,10 +246,26 @@ pub fn template_reasoning(frame: &E2eFrame, scene: &Scene, waypoints_text: &str,
 /// The scene of a synthetic frame, regenerated from its name (`synth-<seed hex>-<index>`).
 pub fn synthetic_scene(frame_name: &str) -> Option<Scene> {
     let rest = frame_name.strip_prefix("synth-")?;
+    let (world, rest) = match rest.strip_prefix("signals-") {
+        Some(r) => (crate::synth::World::Signals, r),
+        None => (crate::synth::World::Plain, rest),
+    };
     let (seed, index) = rest.split_once('-')?;
     let seed = u64::from_str_radix(seed, 16).ok()?;
     let index: u64 = index.parse().ok()?;
-    Some(crate::synth::scene_of(seed, index))
+    Some(crate::synth::scene_of(seed, index, world))
+}
+
+/// Whether the single-round teacher, with no expert outcome to check against, misreads the light of
+/// `frame_name` at `distance` m: never within 25 m, then more often the farther the lamp (a third of
+/// the way at 45 m, up to a half), by a hash of the frame's name so the same frame is misread on every
+/// run. A light's state is what the outcome settles: the reflective teacher never misreads it.
+pub fn misreads_light(frame_name: &str, distance: f64) -> bool {
+    let p = ((distance - 25.0) / 60.0).clamp(0.0, 0.5);
+    // FNV-1a of the name, mixed by the world's SplitMix64 (FNV alone leaves the high bits of similar
+    // names alike).
+    let h = frame_name.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x100_0000_01b3));
+    crate::synth::Rng::new(h).uniform(0.0, 1.0) < p
 }
 
 /// A reasoning record for `frame` by the template teacher; None when the frame has no expert future.
@@ -303,7 +338,7 @@ mod tests {
 
     #[test]
     fn template_teacher_reflects_the_scene() {
-        let opts = SynthOptions { seed: 2, width: 32, height: 32, jpeg_quality: 80, rated: false };
+        let opts = SynthOptions { seed: 2, width: 32, height: 32, jpeg_quality: 80, rated: false, world: crate::synth::World::Plain };
         let mut kinds = HashSet::new();
         for i in 0..40 {
             let (frame, scene) = synth_frame(&opts, i);
@@ -314,6 +349,7 @@ mod tests {
                 Hazard::StopLine { .. } => "stop line",
                 Hazard::Pedestrian { .. } => "pedestrian",
                 Hazard::Lead { .. } => "lead vehicle",
+                Hazard::Light { .. } => "traffic light",
             };
             assert!(r.reasoning.contains(want), "{}", r.reasoning);
             assert!(r.reasoning.ends_with(&format!("Decision: {}.", r.waypoints_text)));
@@ -326,5 +362,31 @@ mod tests {
             kinds.insert(want);
         }
         assert_eq!(kinds.len(), 4);
+    }
+
+    #[test]
+    fn in_the_signals_world_only_the_single_round_teacher_misreads_far_lights() {
+        let opts = SynthOptions { seed: 3, width: 32, height: 32, jpeg_quality: 80, rated: false, world: crate::synth::World::Signals };
+        let (mut lights, mut misread) = (0, 0);
+        for i in 0..200 {
+            let (frame, scene) = synth_frame(&opts, i);
+            assert!(frame.name.starts_with("synth-signals-"), "{}", frame.name);
+            assert_eq!(synthetic_scene(&frame.name).as_ref(), Some(&scene), "the scene regenerates from the name");
+            let Hazard::Light { s, red } = scene.hazard else { continue };
+            lights += 1;
+            let said = |style| {
+                let r = template_record(&frame, Path::new("shard"), 0, style).unwrap().unwrap().reasoning;
+                assert!(r.contains("the light is red") != r.contains("the light is green"), "{r}");
+                r.contains("the light is red")
+            };
+            assert_eq!(said(TemplateStyle::Reflective), red, "the outcome-guided teacher reads every light right");
+            let single = said(TemplateStyle::SingleRound);
+            assert_eq!(single != red, misreads_light(&frame.name, s));
+            if single != red {
+                assert!(s > 25.0, "a light {s:.0} m ahead misread");
+                misread += 1;
+            }
+        }
+        assert!(lights > 70 && misread > 5 && misread < lights / 3, "{misread} of {lights} lights misread");
     }
 }

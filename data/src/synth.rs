@@ -56,6 +56,41 @@ pub enum Hazard {
     Pedestrian { s: f64 },
     /// A slower vehicle ahead: follow it.
     Lead { s: f64, speed: f64 },
+    /// A traffic light over a stop line at this arc length (the signals world): red, stop before the
+    /// line; green, drive on. Its lamp is a few pixels at the rig's sizes: a fact the cameras barely
+    /// show and the reasoning states.
+    Light { s: f64, red: bool },
+}
+
+impl Hazard {
+    /// What the expert plans for: a red light is a stop line, a green one nothing.
+    pub fn effective(self) -> Hazard {
+        match self {
+            Hazard::Light { s, red: true } => Hazard::StopLine { s },
+            Hazard::Light { red: false, .. } => Hazard::Free,
+            h => h,
+        }
+    }
+}
+
+/// Which synthetic world: the plain one, or the one with traffic lights (`ogd data synth --world
+/// signals`; docs/data.md), where half the frames meet a light whose state decides the future.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum World {
+    #[default]
+    Plain,
+    Signals,
+}
+
+impl World {
+    /// The prefix of its frames' names (`synth-<seed>-<index>`, `synth-signals-<seed>-<index>`), from
+    /// which the scene is regenerated.
+    pub fn name_prefix(self) -> &'static str {
+        match self {
+            World::Plain => "synth-",
+            World::Signals => "synth-signals-",
+        }
+    }
 }
 
 /// A box standing on the road, in road coordinates (arc length s, lateral offset e; left positive).
@@ -78,6 +113,8 @@ pub enum ObjectKind {
     Pedestrian,
     /// The red sign beside a stop line.
     StopSign,
+    /// A traffic light's pole and lamp.
+    Signal,
 }
 
 /// Everything the world knows of one frame: the teacher's "scene facts".
@@ -122,6 +159,31 @@ fn road_coords(k: f64, x: f64, y: f64) -> (f64, f64) {
 
 impl Scene {
     pub fn random(rng: &mut Rng) -> Scene {
+        Self::random_in(rng, World::Plain)
+    }
+
+    /// A random scene of `world`. The signals world draws the plain world's scene first, then turns
+    /// a free road or a stop line (half the frames) into a traffic light with draws of its own, so
+    /// its other frames are the plain world's.
+    pub fn random_in(rng: &mut Rng, world: World) -> Scene {
+        let mut scene = Self::random_plain(rng);
+        if world == World::Signals && matches!(scene.hazard, Hazard::Free | Hazard::StopLine { .. }) {
+            let near = scene.speed * scene.speed / (2.0 * 4.5) + STOP_MARGIN + 3.0;
+            let s = match scene.hazard {
+                Hazard::StopLine { s } => s,
+                _ => rng.uniform(near.max(10.0), near.max(10.0) + 35.0),
+            };
+            let red = rng.chance(0.5);
+            scene.objects.retain(|o| o.kind != ObjectKind::StopSign);
+            let (e, lamp) = (-LANE_WIDTH / 2.0 - 0.9, if red { [235, 25, 25] } else { [25, 215, 60] });
+            scene.objects.push(Object { s, e, length: 0.2, width: 0.2, base: 0.0, height: 4.0, color: [80, 80, 85], kind: ObjectKind::Signal });
+            scene.objects.push(Object { s, e, length: 0.5, width: 0.5, base: 4.0, height: 4.6, color: lamp, kind: ObjectKind::Signal });
+            scene.hazard = Hazard::Light { s, red };
+        }
+        scene
+    }
+
+    fn random_plain(rng: &mut Rng) -> Scene {
         let curvature = if rng.chance(0.4) { 0.0 } else { rng.uniform(-1.0, 1.0) * 0.02 };
         let speed_limit = [8.0, 11.0, 14.0, 17.0][(rng.next_u64() % 4) as usize];
         let speed = rng.uniform(0.3, 1.05) * speed_limit;
@@ -171,6 +233,7 @@ impl Scene {
 
     /// A plan with the target stop point or following gap scaled by `caution` (>1: earlier, slower).
     fn plan_arc(&self, hazard: Hazard, caution: f64) -> [f64; FUTURE] {
+        let hazard = hazard.effective();
         let mut s = 0.0;
         let mut v = self.speed;
         let mut out = [0.0; FUTURE];
@@ -194,6 +257,7 @@ impl Scene {
                     let want = FOLLOW_GAP * caution + 1.0 * v;
                     (0.8 * (speed - v) + 0.4 * (gap - want)).clamp(-6.0, 1.5)
                 }
+                Hazard::Light { .. } => unreachable!("effective() maps a light to a stop line or a free road"),
             };
             let a = a.clamp(-8.0, 2.0);
             let v_next = (v + a * DT).max(0.0);
@@ -263,7 +327,7 @@ impl Scene {
         let cautious = extend(self.plan_arc(self.hazard, 1.6));
         // Careless: drives on as if nothing were ahead, drifting in the lane.
         let careless = extend(self.plan_arc(Hazard::Free, 1.0));
-        let careless_label = if self.hazard == Hazard::Free { 6.0 } else { rng.uniform(1.0, 3.0) as f32 };
+        let careless_label = if self.hazard.effective() == Hazard::Free { 6.0 } else { rng.uniform(1.0, 3.0) as f32 };
         vec![
             to_states(&expert, 0.0, 10.0),
             to_states(&cautious, rng.uniform(-0.3, 0.3), rng.uniform(6.0, 8.0) as f32),
@@ -329,7 +393,7 @@ pub fn render(scene: &Scene, cam: &Camera) -> Vec<u8> {
     let (cy, sy) = (cam.yaw.cos(), cam.yaw.sin());
     let k = scene.curvature;
     let stop = match scene.hazard {
-        Hazard::StopLine { s } => Some(s),
+        Hazard::StopLine { s } | Hazard::Light { s, .. } => Some(s),
         _ => None,
     };
     // Object boxes in the vehicle frame: centre, heading, half sizes.
@@ -434,8 +498,8 @@ fn frame_rng(seed: u64, index: u64) -> Rng {
 }
 
 /// The scene of frame `index` of world `seed` (what `synth_frame` renders), without rendering it.
-pub fn scene_of(seed: u64, index: u64) -> Scene {
-    Scene::random(&mut frame_rng(seed, index))
+pub fn scene_of(seed: u64, index: u64, world: World) -> Scene {
+    Scene::random_in(&mut frame_rng(seed, index), world)
 }
 
 /// Options of `ogd data synth`.
@@ -447,13 +511,14 @@ pub struct SynthOptions {
     pub jpeg_quality: u8,
     /// The validation split has rated trajectories.
     pub rated: bool,
+    pub world: World,
 }
 
 /// Frame `index` of the world of `opts.seed`: the same for the same (seed, index), whatever else is
 /// generated.
 pub fn synth_frame(opts: &SynthOptions, index: u64) -> (E2eFrame, Scene) {
     let mut rng = frame_rng(opts.seed, index);
-    let scene = Scene::random(&mut rng);
+    let scene = Scene::random_in(&mut rng, opts.world);
     let rig = camera_rig(opts.width, opts.height);
     let mut images = Vec::with_capacity(rig.len());
     for cam in &rig {
@@ -466,7 +531,7 @@ pub fn synth_frame(opts: &SynthOptions, index: u64) -> (E2eFrame, Scene) {
     }
     let preference = if opts.rated { scene.rated_trajectories(&mut rng) } else { Vec::new() };
     let frame = E2eFrame {
-        name: format!("synth-{:016x}-{index:06}", opts.seed),
+        name: format!("{}{:016x}-{index:06}", opts.world.name_prefix(), opts.seed),
         timestamp_micros: 1_700_000_000_000_000 + index as i64 * 250_000,
         calibrations: rig.iter().map(Camera::calibration).collect(),
         images,
@@ -512,9 +577,40 @@ mod tests {
                     }
                 }
                 Hazard::Free => assert!(arc[FUTURE - 1] > 0.0),
+                Hazard::Light { .. } => unreachable!("the plain world has no lights"),
             }
         }
         assert!(seen > 100);
+    }
+
+    #[test]
+    fn the_signals_world_stops_at_red_and_keeps_the_plain_world_s_other_frames() {
+        let (mut red, mut green) = (0, 0);
+        for i in 0..400 {
+            let (plain, sig) = (scene_of(4, i, World::Plain), scene_of(4, i, World::Signals));
+            match sig.hazard {
+                Hazard::Light { s, red: r } => {
+                    assert!(matches!(plain.hazard, Hazard::Free | Hazard::StopLine { .. }), "{plain:?}");
+                    let arc = sig.expert_arc();
+                    if r {
+                        assert!(arc[FUTURE - 1] <= s, "stops before the line at {s}: {arc:?}");
+                        red += 1;
+                    } else {
+                        assert_eq!(arc, sig.plan_arc(Hazard::Free, 1.0), "green: drives on");
+                        green += 1;
+                    }
+                    assert_eq!(sig.objects.iter().filter(|o| o.kind == ObjectKind::Signal).count(), 2, "pole and lamp");
+                    assert!(!sig.objects.iter().any(|o| o.kind == ObjectKind::StopSign));
+                }
+                _ => assert_eq!(sig, plain, "frame {i}: not a light, the plain world's scene"),
+            }
+        }
+        assert!(red > 60 && green > 60, "{red} red, {green} green of 400");
+        // The lamp's colour is in the front camera's picture: red and green lamps render differently.
+        let light = |red: bool| (0..400).map(|i| scene_of(4, i, World::Signals)).find(|s| matches!(s.hazard, Hazard::Light { s: d, red: r } if r == red && d < 30.0)).unwrap();
+        let cam = camera_rig(240, 240)[0];
+        let lamp_px = |sc: &Scene, c: [u8; 3]| render(sc, &cam).chunks(3).filter(|p| p.iter().zip(c).all(|(a, b)| (*a as i32 - b as i32).abs() < 40)).count();
+        assert!(lamp_px(&light(true), [235, 25, 25]) > 0 && lamp_px(&light(false), [25, 215, 60]) > 0);
     }
 
     #[test]
@@ -533,7 +629,7 @@ mod tests {
 
     #[test]
     fn frames_are_deterministic_and_show_the_stop_line() {
-        let opts = SynthOptions { seed: 5, width: 96, height: 64, jpeg_quality: 90, rated: true };
+        let opts = SynthOptions { seed: 5, width: 96, height: 64, jpeg_quality: 90, rated: true, world: World::Plain };
         let (a, _) = synth_frame(&opts, 7);
         let (b, _) = synth_frame(&opts, 7);
         assert_eq!(a, b);

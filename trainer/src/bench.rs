@@ -394,7 +394,7 @@ fn data(a: &DataBenchArgs) -> anyhow::Result<()> {
     use ogd_data::synth::{synth_frame, SynthOptions};
     // Records in memory first, so the timing is of decoding and preprocessing, not of the disk.
     let records: Vec<Vec<u8>> = if a.files.is_empty() {
-        let opts = SynthOptions { seed: 1, width: a.width, height: a.height, jpeg_quality: 90, rated: false };
+        let opts = SynthOptions { seed: 1, width: a.width, height: a.height, jpeg_quality: 90, rated: false, world: ogd_data::synth::World::Plain };
         eprintln!("synthesising {} frames of 5 cameras at {}x{} ...", a.frames, a.width, a.height);
         (0..a.frames).map(|i| synth_frame(&opts, i).0.encode()).collect()
     } else {

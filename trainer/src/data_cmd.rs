@@ -72,6 +72,16 @@ pub struct SynthArgs {
     pub frames_per_shard: u64,
     #[arg(long, default_value_t = 90)]
     pub jpeg_quality: u8,
+    /// `plain`, or `signals`: half the frames meet a traffic light whose state (a few pixels of the
+    /// front camera) decides whether the expert stops (docs/data.md).
+    #[arg(long, value_enum, default_value = "plain")]
+    pub world: WorldArg,
+}
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum WorldArg {
+    Plain,
+    Signals,
 }
 
 #[derive(clap::Args, Debug)]
@@ -111,7 +121,11 @@ fn synth(a: &SynthArgs) -> anyhow::Result<()> {
     }
     let _span = tracing::info_span!("synth", out = %a.out.display(), frames = a.frames, seed = a.seed).entered();
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
-    let opts = SynthOptions { seed: a.seed, width: a.width, height: a.height, jpeg_quality: a.jpeg_quality, rated: a.split == Split::Val };
+    let world = match a.world {
+        WorldArg::Plain => ogd_data::synth::World::Plain,
+        WorldArg::Signals => ogd_data::synth::World::Signals,
+    };
+    let opts = SynthOptions { seed: a.seed, width: a.width, height: a.height, jpeg_quality: a.jpeg_quality, rated: a.split == Split::Val, world };
     let split = match a.split {
         Split::Train => "training",
         Split::Val => "val",

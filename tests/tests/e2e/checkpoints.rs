@@ -2,8 +2,9 @@
 //! SIGKILL at 20 random moments ends bit-identical to an uninterrupted run, and a damaged checkpoint of
 //! it is named and the previous one used; on the tiny sft job (the same step loop, no teacher cache),
 //! SIGTERM saves and stops, and a run saved on 2 ranks resumes on 1 and one saved on 1 resumes on 2
-//! with the next step's loss of the uninterrupted run. Two tests, each in its own folder, so they run
-//! side by side.
+//! with the next step's loss of the uninterrupted run; the distill job over two `ogd launch` "nodes"
+//! and the sft job under Slurm's variables (no mpirun) train as one rank does, and a rank killed on
+//! one node stops the other, named. Two tests, each in its own folder, so they run side by side.
 
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
@@ -78,11 +79,18 @@ impl World {
     }
 
     /// Run `name`'s command: the kill phase ("killed" and its reference) is `ogd distill` for
-    /// KILL_STEPS steps, so its 20 kills land before it ends; the rest `ogd sft` for 12. One thread,
+    /// KILL_STEPS steps, so its 20 kills land before it ends; "distill-*" `ogd distill` for 6; the
+    /// rest `ogd sft` for 12. One thread,
     /// a checkpoint every step.
     fn job(&self, name: &str) -> Vec<String> {
         let kill_phase = name == "killed" || name == "straight-long";
-        let (cmd, config, base, steps) = if kill_phase { ("distill", "jobs/distill-tiny.toml", self.d("student"), KILL_STEPS) } else { ("sft", "jobs/sft-tiny.toml", self.d("model"), 12) };
+        let (cmd, config, base, steps) = if kill_phase {
+            ("distill", "jobs/distill-tiny.toml", self.d("student"), KILL_STEPS)
+        } else if name.starts_with("distill-") {
+            ("distill", "jobs/distill-tiny.toml", self.d("student"), 6)
+        } else {
+            ("sft", "jobs/sft-tiny.toml", self.d("model"), 12)
+        };
         let mut v: Vec<String> = vec!["-q".into(), cmd.into(), "--config".into(), config.into()];
         sets(&mut v, &self.common());
         sets(
@@ -211,6 +219,43 @@ fn killed_and_damaged_runs_end_as_the_uninterrupted_one() {
     let curves = png::Decoder::new(std::io::BufReader::new(std::fs::File::open(runs.join("killed/curves.png")).unwrap())).read_info().unwrap();
     assert_eq!((curves.info().width, curves.info().height), (800, 480));
 
+    ok(&job("distill-straight"));
+    // Two "nodes" on this machine (two `ogd launch --nnodes 2` over loopback, 2 ranks each) run the
+    // tiny distill job (6 steps) to the 1-rank losses, the user's NCCL settings reaching every rank; then rank 3 (node 1)
+    // killed at step 3 stops node 0 too, its rank 0 naming the rank, node and host that left.
+    let nodes = |name: &str, env: &[(&str, &str)]| -> [std::process::Output; 2] {
+        let port = std::net::TcpListener::bind(("127.0.0.1", 0)).unwrap().local_addr().unwrap().port().to_string();
+        let spawn = |node: &str| {
+            let mut v: Vec<String> = ["-q", "launch", "--nnodes", "2", "--node-rank", node, "--master-addr", "127.0.0.1", "--master-port", &port, "--nproc-per-node", "2", "--"].map(String::from).to_vec();
+            v.extend(job(name).into_iter().skip(1));
+            let mut c = ogd_tests::ogd(&v.iter().map(|s| s.as_str()).collect::<Vec<_>>());
+            c.current_dir(repo()).env("NCCL_SOCKET_IFNAME", "lo").env("OGD_LOG", "warn,ogd_parallel=info").stdout(std::process::Stdio::piped()).stderr(std::process::Stdio::piped());
+            for (k, v) in env {
+                c.env(k, v);
+            }
+            c.spawn().unwrap()
+        };
+        let (a, b) = (spawn("0"), spawn("1"));
+        [a.wait_with_output().unwrap(), b.wait_with_output().unwrap()]
+    };
+    let [n0, n1] = nodes("distill-two-nodes", &[]);
+    let (e0, e1) = (String::from_utf8_lossy(&n0.stderr), String::from_utf8_lossy(&n1.stderr));
+    assert!(n0.status.success() && n1.status.success(), "node 0:\n{e0}\nnode 1:\n{e1}");
+    let gap = loss_gap(&runs.join("distill-two-nodes"), &runs.join("distill-straight"));
+    assert!(gap < 1e-5, "2 nodes x 2 ranks vs 1 rank: losses {gap:.2e} apart");
+    assert_eq!(json(&runs.join("distill-two-nodes").join("summary.json"))["ranks"], 4);
+    for (node, err) in [(0, &e0), (1, &e1)] {
+        let joined: Vec<&str> = err.lines().filter(|l| l.contains("joining the ranks")).collect();
+        assert!(joined.len() == 2 && joined.iter().all(|l| l.contains("NCCL_SOCKET_IFNAME=lo") && l.contains(&format!("node={node}"))), "node {node}: {err}");
+    }
+    let t = Instant::now();
+    let [n0, n1] = nodes("distill-two-nodes-dead", &[("OGD_FAULT", "steps:3"), ("OGD_FAULT_RANK", "3")]);
+    let (e0, e1) = (String::from_utf8_lossy(&n0.stderr), String::from_utf8_lossy(&n1.stderr));
+    assert_eq!(n1.status.code(), Some(86), "node 1 exits with the dead rank's status: {e1}");
+    assert!(e1.contains("ogd launch (node 1 of 2): rank 3 exited with status 86"), "{e1}");
+    assert!(!n0.status.success() && e0.contains("rank 3 on node 1 (host ") && e0.contains("closed its connection"), "node 0 stops, naming the rank and node: {e0}");
+    assert!(t.elapsed() < Duration::from_secs(90), "the two nodes took {:?} to stop", t.elapsed());
+
     // A damaged checkpoint: one flipped bit in the newest is named, the previous one is used, and the
     // run still ends as the uninterrupted one.
     let latest = latest_checkpoint(&runs.join("killed"));
@@ -333,41 +378,6 @@ fn stopped_resharded_and_launched_runs_end_as_uninterrupted_ones() {
     assert_eq!(o.status.code(), Some(86), "the failed rank's status: {err}");
     assert!(err.contains("rank 1 exited with status 86") && err.contains("rank 1 on node 0 (host ") && err.contains("closed its connection"), "{err}");
     assert!(t.elapsed() < Duration::from_secs(60), "the surviving rank took {:?} to stop", t.elapsed());
-    // Two "nodes" on this machine (two `ogd launch --nnodes 2` over loopback, 2 ranks each): the
-    // 1-rank losses over 4 ranks, the user's NCCL settings reaching every rank; then rank 3 (node 1)
-    // killed at step 3 stops node 0 too, its rank 0 naming the rank, node and host that left.
-    let nodes = |name: &str, env: &[(&str, &str)]| -> [std::process::Output; 2] {
-        let port = std::net::TcpListener::bind(("127.0.0.1", 0)).unwrap().local_addr().unwrap().port().to_string();
-        let spawn = |node: &str| {
-            let mut v: Vec<String> = ["-q", "launch", "--nnodes", "2", "--node-rank", node, "--master-addr", "127.0.0.1", "--master-port", &port, "--nproc-per-node", "2", "--"].map(String::from).to_vec();
-            v.extend(job(name).into_iter().skip(1));
-            let mut c = ogd_tests::ogd(&v.iter().map(|s| s.as_str()).collect::<Vec<_>>());
-            c.current_dir(repo()).env("NCCL_SOCKET_IFNAME", "lo").env("OGD_LOG", "warn,ogd_parallel=info").stdout(std::process::Stdio::piped()).stderr(std::process::Stdio::piped());
-            for (k, v) in env {
-                c.env(k, v);
-            }
-            c.spawn().unwrap()
-        };
-        let (a, b) = (spawn("0"), spawn("1"));
-        [a.wait_with_output().unwrap(), b.wait_with_output().unwrap()]
-    };
-    let [n0, n1] = nodes("two-nodes", &[]);
-    let (e0, e1) = (String::from_utf8_lossy(&n0.stderr), String::from_utf8_lossy(&n1.stderr));
-    assert!(n0.status.success() && n1.status.success(), "node 0:\n{e0}\nnode 1:\n{e1}");
-    let gap = loss_gap(&runs.join("two-nodes"), &runs.join("straight"));
-    assert!(gap < 1e-5, "2 nodes x 2 ranks vs 1 rank: losses {gap:.2e} apart");
-    assert_eq!(json(&runs.join("two-nodes").join("summary.json"))["ranks"], 4);
-    for (node, err) in [(0, &e0), (1, &e1)] {
-        let joined: Vec<&str> = err.lines().filter(|l| l.contains("joining the ranks")).collect();
-        assert!(joined.len() == 2 && joined.iter().all(|l| l.contains("NCCL_SOCKET_IFNAME=lo") && l.contains(&format!("node={node}"))), "node {node}: {err}");
-    }
-    let t = Instant::now();
-    let [n0, n1] = nodes("two-nodes-dead", &[("OGD_FAULT", "steps:3"), ("OGD_FAULT_RANK", "3")]);
-    let (e0, e1) = (String::from_utf8_lossy(&n0.stderr), String::from_utf8_lossy(&n1.stderr));
-    assert_eq!(n1.status.code(), Some(86), "node 1 exits with the dead rank's status: {e1}");
-    assert!(e1.contains("ogd launch (node 1 of 2): rank 3 exited with status 86"), "{e1}");
-    assert!(!n0.status.success() && e0.contains("rank 3 on node 1 (host ") && e0.contains("closed its connection"), "node 0 stops, naming the rank and node: {e0}");
-    assert!(t.elapsed() < Duration::from_secs(90), "the two nodes took {:?} to stop", t.elapsed());
     // Slurm without mpirun (as `srun` starts jobs/launch/slurm-2node.sbatch's ranks, its variables set
     // here by hand, one rank on each of two "nodes"): the ranks meet at the node list's first host,
     // on the port the job id gives, and train as one rank does.

@@ -62,7 +62,7 @@ fn synth_then_inspect_reproduces_the_world() {
     let (ok, frames, err) = inspect(&[&glob]);
     assert!(ok, "{err}");
     assert_eq!(frames.len(), 5);
-    let opts = SynthOptions { seed: 11, width: 64, height: 48, jpeg_quality: 90, rated: true };
+    let opts = SynthOptions { seed: 11, width: 64, height: 48, jpeg_quality: 90, rated: true, world: ogd_data::synth::World::Plain };
     for (i, g) in frames.iter().enumerate() {
         let (f, _) = synth_frame(&opts, i as u64);
         assert_eq!(g["name"], f.name.as_str());
