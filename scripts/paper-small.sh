@@ -5,16 +5,16 @@
 # (scripts/reference/table2.py). Resumable: every stage skips what is done. About 25 minutes on 2 cores
 # at the defaults (docs/benchmarks.md "Table 2 in the synthetic world" has the table and the timing).
 # Usage: scripts/paper-small.sh OGD_BIN RUN_DIR
-#   PAPER_FRAMES (1000): frames, of which data.eval_fraction (0.2) are held out (>= 200 at the default)
-#   PAPER_DECODER_EPOCHS (2), PAPER_DISTILL_EPOCHS (3): training budgets, the same for every variant
+#   PAPER_FRAMES (1100): frames, of which data.eval_fraction (0.2) are held out (210 at the default)
+#   PAPER_DECODER_EPOCHS (5), PAPER_DISTILL_EPOCHS (2): training budgets, the same for every variant
 #   PAPER_WORLD (signals): the synthetic world (`ogd data synth --world`; docs/data.md): in `signals`
 #   half the frames meet a traffic light whose state decides the future and the reasoning states
 set -euo pipefail
 ogd=${1:?usage: paper-small.sh OGD_BIN RUN_DIR}
 dir=${2:?usage: paper-small.sh OGD_BIN RUN_DIR}
-frames=${PAPER_FRAMES:-1000}
-dec_epochs=${PAPER_DECODER_EPOCHS:-2}
-distill_epochs=${PAPER_DISTILL_EPOCHS:-3}
+frames=${PAPER_FRAMES:-1100}
+dec_epochs=${PAPER_DECODER_EPOCHS:-5}
+distill_epochs=${PAPER_DISTILL_EPOCHS:-2}
 world=${PAPER_WORLD:-signals}
 mkdir -p "$dir"
 t0=$(date +%s)

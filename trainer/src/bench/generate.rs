@@ -50,6 +50,10 @@ pub struct GenerateBenchArgs {
     /// cuda measures; cpu only smoke-tests the code path and the report (use a tiny --model-config).
     #[arg(long, value_enum, default_value = "cuda")]
     pub device: crate::forward::DeviceArg,
+    /// Weights and activations: bf16 (the default on CUDA) or f32 (the default on the CPU). f32 on a
+    /// GPU tells a fast path's rounding (bf16 argmax ties of a random model) from a wrong result.
+    #[arg(long, value_enum)]
+    pub dtype: Option<crate::forward::Dtype>,
 }
 
 pub fn run(a: &GenerateBenchArgs) -> anyhow::Result<()> {
@@ -57,7 +61,12 @@ pub fn run(a: &GenerateBenchArgs) -> anyhow::Result<()> {
     let paths: Vec<Decode> = a.paths.iter().map(|p| p.parse::<Decode>().map_err(|e| anyhow::anyhow!("--paths: {e}"))).collect::<anyhow::Result<_>>()?;
     ensure!(!paths.is_empty() && !a.batches.is_empty() && a.batches.iter().all(|&b| b > 0), "--paths and --batches need at least one entry each, batches > 0");
     ensure!(a.new >= 2, "--new {}: give at least 2 new tokens (one is the prefill's)", a.new);
-    let kind = if dev.is_cuda() { Kind::BFloat16 } else { Kind::Float };
+    let kind = match a.dtype {
+        Some(crate::forward::Dtype::F32) => Kind::Float,
+        Some(crate::forward::Dtype::Bf16) => Kind::BFloat16,
+        None if dev.is_cuda() => Kind::BFloat16,
+        None => Kind::Float,
+    };
     let mut v: serde_json::Value = match &a.model_config {
         Some(p) => serde_json::from_str(&std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?).with_context(|| format!("{}: not JSON", p.display()))?,
         None => serde_json::from_str(super::distill::INTERNVL3_8B)?,
