@@ -30,7 +30,7 @@ test: bootstrap
 demo: release
 	@$(ENV) ./scripts/demo.sh target/release/ogd $(DEMO_DIR)
 
-# The paper's Table 2 in the synthetic world at a size that tells differences from noise (~25 min on 2 cores).
+# The paper's Table 2 in the synthetic world at a size that tells differences from noise (~26 min on 2 cores).
 paper: release
 	@$(ENV) ./scripts/paper-small.sh target/release/ogd $(PAPER_DIR)
 

@@ -2,7 +2,7 @@
 # `make paper`: the paper's Table 2 in the synthetic world, at a size where differences can be told from
 # noise: every variant trained with the same data, budget and seed on the tiny models, scored on the
 # same held-out frames, with 95% bootstrap intervals and a verdict per ordering the paper claims
-# (scripts/reference/table2.py). Resumable: every stage skips what is done. About 25 minutes on 2 cores
+# (scripts/reference/table2.py). Resumable: every stage skips what is done. About 26 minutes on 2 cores
 # at the defaults (docs/benchmarks.md "Table 2 in the synthetic world" has the table and the timing).
 # Usage: scripts/paper-small.sh OGD_BIN RUN_DIR
 #   PAPER_FRAMES (1100): frames, of which data.eval_fraction (0.2) are held out (210 at the default)
