@@ -294,3 +294,25 @@ fn the_pipeline_script_runs_on_the_cpu() {
     assert!(table.contains("12 steps of 12 compared, 12 bit-identical") && table.contains("final adapters: largest relative gap 0.000e+00"), "{table}");
     assert!(table.contains("training blocked") && table.contains("tokens/s (median step)"), "{table}");
 }
+
+/// scripts/paper-small.sh (`make paper`, issue 39) at a tiny size, twice from nothing: every Table 2
+/// variant trained and tabled with intervals and verdicts, and the same table to the last digit.
+#[test]
+fn the_paper_script_gives_the_same_table_twice() {
+    let tables: Vec<String> = (0..2)
+        .map(|i| {
+            let out = Scratch::new(&format!("paper-{i}"));
+            let mut c = Command::new("bash");
+            c.arg("scripts/paper-small.sh").arg(ogd_tests::ogd_bin()).arg(out.join("run")).current_dir(repo());
+            c.env("PAPER_FRAMES", "40").env("PAPER_DECODER_EPOCHS", "1").env("PAPER_DISTILL_EPOCHS", "1");
+            ok(&mut c, "scripts/paper-small.sh");
+            std::fs::read_to_string(out.join("run/table2.txt")).unwrap()
+        })
+        .collect();
+    assert_eq!(tables[0], tables[1], "two runs from nothing, two tables");
+    let t = &tables[0];
+    for row in ["constant velocity", "Direct Prediction", "single-round", "reflective", "distilled student", "text-based", "fine-tuned ViT", "reasoning beats Direct Prediction: "] {
+        assert!(t.contains(row), "{row} missing:\n{t}");
+    }
+    eprintln!("{t}");
+}
