@@ -20,6 +20,8 @@ pub const PURPLE: Rgb = [148, 103, 189];
 pub const PALETTE: [Rgb; 5] = [BLUE, ORANGE, GREEN, RED, PURPLE];
 
 const FONT: &str = "sans-serif";
+/// Points beyond which a series is drawn one pixel wide.
+const DENSE: usize = 200;
 static FONT_BYTES: &[u8] = include_bytes!("../assets/fonts/DejaVuSans-subset.ttf");
 
 /// Registers the shipped font with plotters (once; every text style names it).
@@ -251,7 +253,9 @@ impl Chart {
             }
             for l in &self.lines {
                 let c = color(l.color);
-                let stroke = c.stroke_width(l.width);
+                // A thick line is drawn as polygons whose joins spike far past a sharp zigzag (a noisy
+                // loss of a thousand steps): dense series are drawn one pixel wide.
+                let stroke = c.stroke_width(if l.points.len() > DENSE { 1 } else { l.width });
                 let series = chart.draw_series(LineSeries::new(l.points.iter().map(|p| (p[0], p[1])), stroke)).map_err(drawing)?;
                 // An unnamed series (one of several of a kind) has no legend entry of its own.
                 if l.label.is_empty() {
@@ -270,7 +274,7 @@ impl Chart {
                 for l in lines {
                     let c = color(l.color);
                     chart
-                        .draw_secondary_series(LineSeries::new(l.points.iter().map(|p| (p[0], p[1])), c.stroke_width(l.width)))
+                        .draw_secondary_series(LineSeries::new(l.points.iter().map(|p| (p[0], p[1])), c.stroke_width(if l.points.len() > DENSE { 1 } else { l.width })))
                         .map_err(drawing)?
                         .label(l.label.as_str())
                         .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(3)));
@@ -368,6 +372,17 @@ pub mod tests {
         assert!(of_colour(&img, ORANGE) > 20, "the predicted swatch");
         assert!(dark(&img, 40..200, 8..70) > 50, "the title and names in the box");
         assert_eq!(&img.2[(150 * 300 + 250) * 3..(150 * 300 + 250) * 3 + 3], &[90, 90, 90], "the picture outside the box");
+    }
+
+    #[test]
+    fn a_dense_zigzag_stays_inside_the_plot() {
+        let mut c = Chart::new("noisy", "step", "loss");
+        c.lines.push(Line::new("loss", (0..1000).map(|i| [i as f64, if i % 2 == 0 { 1.0 } else { 20.0 }]).collect(), ORANGE));
+        let canvas = c.draw().unwrap();
+        // The title band above the plot area holds no orange (a thick line's joins would spike into it).
+        let orange = |rows: std::ops::Range<usize>| rows.flat_map(|v| (0..canvas.w).map(move |u| (v, u))).filter(|&(v, u)| canvas.px[(v * canvas.w + u) * 3..(v * canvas.w + u) * 3 + 3] == ORANGE).count();
+        assert_eq!(orange(0..30), 0, "the series spiked above the plot");
+        assert!(orange(30..canvas.h) > 0);
     }
 
     #[test]
