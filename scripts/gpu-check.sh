@@ -123,8 +123,11 @@ fi
 # the CUDA graph of the decode step; the bench fails when a fast path's first 64 tokens differ from the
 # plain loop's. Then transformers' generate on the same shapes (dynamic and static cache).
 step bench-generate "$OGD_BIN" bench generate ${OGD_BENCH_GENERATE_ARGS:-} --json "$OUT/bench-generate-ogd.json"
-step bench-generate-hf bash -c "cd scripts/reference && python3 bench_generate_hf.py ${OGD_BENCH_GENERATE_HF_ARGS:-} --json '$OUT/bench-generate-hf.json'"
+step bench-generate-hf bash -c "cd scripts/reference && python3 bench_generate_hf.py ${OGD_BENCH_GENERATE_HF_ARGS:---caches dynamic} --json '$OUT/bench-generate-hf.json'"
 step bench-generate-table python3 scripts/reference/generate_table.py "$OUT/bench-generate-hf.json" "$OUT/bench-generate-ogd.json"
+# transformers' static cache (torch.compile'd decode) apart: on an H100 it took 152 ms/token at batch 1
+# with its compile and did not finish batch 8 within 280 s (2026-12-21), so it no longer holds up the table.
+step bench-generate-hf-static bash -c "cd scripts/reference && python3 bench_generate_hf.py --caches static --batches 1 --json '$OUT/bench-generate-hf-static.json'"
 
 # Context, after the acceptance checks: ego axes at 1 M frames, and the composite's launch count.
 # OGD_GPU_QUICK=1 stops here (when the session's device time is short).
