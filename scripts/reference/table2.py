@@ -1,6 +1,6 @@
 #!/usr/bin/env python3
 """The paper's Table 2 from decoder run folders trained on the same held-out frames: RFS, ADE@3s and
-ADE (0-5 s) of each variant with 95% bootstrap intervals over frames, the paper's RFS beside it, and
+ADE (0-5 s) of each variant with the 95% bootstrap intervals over frames its summary.json holds, the paper's RFS beside it, and
 for each ordering the paper claims, a paired bootstrap of the difference on the same frames: significant
 when its 95% interval excludes 0. Standard library only; every resample from a fixed seed, so the same
 runs give the same table to the last digit.
@@ -41,7 +41,7 @@ SEED = 20261221
 
 
 def interval(values, rng):
-    """95% percentile-bootstrap interval of the mean."""
+    """95% percentile-bootstrap interval of the mean (of the paired differences)."""
     n = len(values)
     if n < 2:
         return None
@@ -85,10 +85,13 @@ def main():
         ade = [x["ade"] for x in f if x["ade"] is not None]
         ade3 = [x["ade_3s"] for x in f if x["ade_3s"] is not None]
         mean = lambda v: sum(v) / len(v) if v else float("nan")
-        ri, ai = interval(rfs, rng), interval(ade, rng)
+        # Each row's intervals are ogd's own (summary.json's, `bootstrap_ci95` in trainer/src/train/decoder.rs);
+        # only the paired differences below need the frames.
+        s = summaries["decoder"] if name == "constant velocity" else summaries[name]
+        suffix = "_constant_velocity" if name == "constant velocity" else "_after"
+        ri, ai = s.get(f"rfs_ci95{suffix}"), s.get(f"ade_ci95{suffix}")
         fmt = lambda i: f"[{i[0]:.2f}, {i[1]:.2f}]" if i else "-"
         extra = ""
-        s = summaries.get(name, {})
         if "parsed_fraction_after" in s:
             extra = f"  ({s['parsed_fraction_after']:.0%} of frames' text parsed)"
         print(f"{label:40} {mean(rfs):6.2f} {fmt(ri):>14} {mean(ade3):7.2f} {mean(ade):7.2f} {fmt(ai):>14} {f'{paper:.3f}' if paper else '':>9}{extra}")

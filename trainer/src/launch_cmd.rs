@@ -96,8 +96,8 @@ pub fn run(a: &LaunchArgs) -> anyhow::Result<u8> {
             .with_context(|| format!("starting rank {rank} ({node}): {} {}", exe.display(), a.command.join(" ")))?;
         children.push((rank, child));
     }
-    let nccl: Vec<String> = std::env::vars().filter(|(k, _)| k.starts_with("NCCL_")).map(|(k, v)| format!("{k}={v}")).collect();
-    tracing::info!(ranks = a.nproc, world, node = a.node_rank, nodes = a.nnodes, master = %format!("{}:{port}", a.master_addr), nccl = %nccl.join(" "), "launched: ogd {}", a.command.join(" "));
+    // Each rank logs the NCCL settings it inherited as it joins (ogd_parallel::data_parallel).
+    tracing::info!(ranks = a.nproc, world, node = a.node_rank, nodes = a.nnodes, master = %format!("{}:{port}", a.master_addr), "launched: ogd {}", a.command.join(" "));
 
     let mut failed: Option<(usize, i32)> = None;
     let mut stopped_at: Option<Instant> = None;

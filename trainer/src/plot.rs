@@ -311,6 +311,15 @@ pub mod tests {
         (info.width as usize, info.height as usize, buf)
     }
 
+    /// `c` written as a PNG and decoded again: what a reader's viewer gets.
+    pub fn round_trip(c: &Canvas, name: &str) -> (usize, usize, Vec<u8>) {
+        let path = std::env::temp_dir().join(format!("ogd-{name}-{}.png", std::process::id()));
+        c.save(&path).unwrap();
+        let img = decode(&path);
+        std::fs::remove_file(&path).unwrap();
+        img
+    }
+
     /// Dark pixels (text, axes) in the box [u0, u1) x [v0, v1).
     pub fn dark(img: &(usize, usize, Vec<u8>), u: std::ops::Range<usize>, v: std::ops::Range<usize>) -> usize {
         let (w, _, px) = img;
@@ -328,10 +337,7 @@ pub mod tests {
         c.lines.push(Line::new("decoder", vec![[0.0, 0.0], [5.0, 4.0]], BLUE));
         c.lines.push(Line::new("constant velocity", vec![[0.0, 0.0], [5.0, 9.0]], ORANGE));
         c.y2 = Some(("learning rate".into(), vec![Line::new("lr", vec![[0.0, 1e-4], [5.0, 0.0]], GREEN)]));
-        let path = std::env::temp_dir().join(format!("ogd-plot-{}.png", std::process::id()));
-        c.draw().unwrap().save(&path).unwrap();
-        let img = decode(&path);
-        std::fs::remove_file(&path).unwrap();
+        let img = round_trip(&c.draw().unwrap(), "chart");
         assert_eq!((img.0, img.1), (640, 400));
         // Title band, x numbers and name below the plot, y numbers and name at the left and right.
         assert!(dark(&img, 150..490, 0..30) > 100, "title");
@@ -365,10 +371,7 @@ pub mod tests {
         let grey = vec![90u8; 300 * 200 * 3];
         let mut c = Canvas::over_image(300, 200, &grey, 1);
         c.legend("frame 7: RFS 6.25", &[("predicted", ORANGE), ("expert", BLACK)]).unwrap();
-        let path = std::env::temp_dir().join(format!("ogd-legend-{}.png", std::process::id()));
-        c.save(&path).unwrap();
-        let img = decode(&path);
-        std::fs::remove_file(&path).unwrap();
+        let img = round_trip(&c, "legend");
         assert!(of_colour(&img, ORANGE) > 20, "the predicted swatch");
         assert!(dark(&img, 40..200, 8..70) > 50, "the title and names in the box");
         assert_eq!(&img.2[(150 * 300 + 250) * 3..(150 * 300 + 250) * 3 + 3], &[90, 90, 90], "the picture outside the box");

@@ -66,8 +66,7 @@ impl Metrics {
         if key(&v).is_some_and(|k| !m.seen.insert(k)) {
             return Ok(());
         }
-        let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0.0, |d| d.as_secs_f64());
-        v["time"] = ((now * 1000.0).round() / 1000.0).into();
+        v["time"] = ((crate::tensorboard::unix_now() * 1000.0).round() / 1000.0).into();
         writeln!(m.file, "{v}").with_context(|| format!("appending to {}", m.dir.join("metrics.jsonl").display()))?;
         m.events.line(&v)?;
         m.history.push(v);
@@ -105,7 +104,7 @@ pub fn curves(title: &str, parts: &[&str], lines: &[serde_json::Value]) -> Chart
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::plot::tests::{dark, decode, of_colour};
+    use crate::plot::tests::{dark, of_colour, round_trip};
 
     #[test]
     fn curves_show_every_part_its_held_out_value_and_the_learning_rate() {
@@ -119,10 +118,7 @@ mod tests {
                 v
             })
             .collect();
-        let path = std::env::temp_dir().join(format!("ogd-curves-{}.png", std::process::id()));
-        curves("distill: loss by step", &["loss", "logit"], &lines).draw().unwrap().save(&path).unwrap();
-        let img = decode(&path);
-        std::fs::remove_file(&path).unwrap();
+        let img = round_trip(&curves("distill: loss by step", &["loss", "logit"], &lines).draw().unwrap(), "curves");
         assert_eq!((img.0, img.1), (800, 480));
         assert!(dark(&img, 250..550, 0..30) > 100, "title");
         assert!(dark(&img, 80..700, 440..480) > 100, "step axis");
