@@ -100,6 +100,10 @@ step bench-distill-hf bash -c "cd scripts/reference && python3 bench_distill_hf.
 step bench-distill-table python3 scripts/reference/bench_table.py "$OUT/bench-distill-hf.json" "$OUT/bench-distill-ogd.json"
 step bench-distill-norecompute "$OGD_BIN" bench distill ${OGD_BENCH_DISTILL_ARGS:-} --no-checkpointing --json "$OUT/bench-distill-ogd-norecompute.json"
 step bench-distill-table-all python3 scripts/reference/bench_table.py "$OUT/bench-distill-hf.json" "$OUT/bench-distill-ogd.json" "$OUT/bench-distill-ogd-norecompute.json"
+# transformers + PEFT with Liger Kernel patched in (the liger-kernel wheel under .whl, gpu-env.sh installs
+# it): the reference a performance-minded user runs (issue 36).
+step bench-distill-hf-liger bash -c "cd scripts/reference && python3 bench_distill_hf.py ${OGD_BENCH_DISTILL_ARGS:-} --liger --json '$OUT/bench-distill-hf-liger.json'"
+step bench-distill-table-liger python3 scripts/reference/bench_table.py "$OUT/bench-distill-hf.json" "$OUT/bench-distill-hf-liger.json" "$OUT/bench-distill-ogd.json" "$OUT/bench-distill-ogd-norecompute.json"
 
 # --- decoder: the RealNum decoder at InternVL3-1B's shape: latency at batch 1 and the train-decoder
 # step, beside the same in transformers.
@@ -116,6 +120,16 @@ step bench-model-table python3 scripts/reference/bench_table.py "$OUT/bench-mode
 # CPU offload of the layer weights (the layer store), then the model table.
 step bench-model-offload "$OGD_BIN" bench model ${OGD_BENCH_MODEL_ARGS:-} --offload --json "$OUT/bench-model-offload.json"
 step bench-model-table-offload python3 scripts/reference/bench_table.py "$OUT/bench-model-hf.json" "$OUT/bench-model-ogd.json" "$OUT/bench-model-offload.json"
+
+# NeMo AutoModel's published single-H100 LoRA setup (Qwen2.5-7B, r=16 on every linear, sequence 4096,
+# micro-batch 2, no activation checkpointing, bf16: 14,110 tokens/s): ogd without recompute and with its
+# chunked loss, the same with recompute, and transformers + PEFT (+ Liger) without recompute.
+nemo="--seq 4096 --batch 2"
+step bench-model-nemo "$OGD_BIN" bench model $nemo --no-checkpointing --chunk 1024 --json "$OUT/bench-model-nemo-ogd.json"
+step bench-model-nemo-recompute "$OGD_BIN" bench model $nemo --chunk 1024 --json "$OUT/bench-model-nemo-ogd-recompute.json"
+step bench-model-nemo-hf-liger bash -c "cd scripts/reference && python3 bench_model_hf.py $nemo --no-checkpointing --liger --json '$OUT/bench-model-nemo-hf-liger.json'"
+step bench-model-nemo-hf bash -c "cd scripts/reference && python3 bench_model_hf.py $nemo --no-checkpointing --json '$OUT/bench-model-nemo-hf.json'"
+step bench-model-nemo-table python3 scripts/reference/bench_table.py "$OUT/bench-model-nemo-hf.json" "$OUT/bench-model-nemo-hf-liger.json" "$OUT/bench-model-nemo-ogd.json" "$OUT/bench-model-nemo-ogd-recompute.json"
 fi
 
 # --- generation (issue 38): greedy decoding of the InternVL3-8B-shaped student (LoRA r=16 merged),

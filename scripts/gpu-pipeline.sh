@@ -26,10 +26,12 @@ if [ "$DEVICE" = cuda ]; then
   source "$(dirname "$0")/gpu-env.sh"
   cfg=jobs/pipeline-gpu; student_cfg=$cfg/student-config.json; teacher_cfg=$cfg/teacher-config.json; backbone_cfg=$cfg/decoder-backbone-config.json
   frames=${OGD_PIPELINE_FRAMES:-128}; width=972; height=1079; reason_batch=32; decode=graph; max_new=300
+  init_dtype=bf16 # as released checkpoints: an 8B student in 16 GB
   dev_sets=()
 else
   cfg=jobs/pipeline-gpu; student_cfg=jobs/tiny/student-config.json; teacher_cfg=jobs/tiny/teacher-config.json; backbone_cfg=jobs/tiny/student-config.json
   frames=${OGD_PIPELINE_FRAMES:-16}; width=448; height=448; reason_batch=4; decode=graph; max_new=24
+  init_dtype=f32
   # Tiny shapes in f32 on one thread (bit-identical resume); fewer steps.
   dev_sets=(--set run.device=cpu --set run.threads=1 --set parallel.bf16.enabled=false --set schedule.max_steps=12 --set schedule.warmup_steps=2)
 fi
@@ -77,9 +79,9 @@ PY
 
 stage frames "$b" -q data synth --out "$d/frames" --frames "$frames" --seed 7 --split val --width "$width" --height "$height" --frames-per-shard 64
 stage reasoning "$b" -q data reflect --input "$d/frames/val_*" --out "$d/reasoning.jsonl"
-stage models bash -c "'$b' -q model init --config $student_cfg --out '$d/student' --tokenizer $tok --seed 2 --std 0.02 &&
-  '$b' -q model init --config $teacher_cfg --out '$d/teacher' --tokenizer $tok --seed 1 --std 0.02 &&
-  '$b' -q model init --config $backbone_cfg --out '$d/backbone' --tokenizer $tok --seed 3 --std 0.02 &&
+stage models bash -c "'$b' -q model init --config $student_cfg --out '$d/student' --tokenizer $tok --seed 2 --std 0.02 --dtype $init_dtype &&
+  '$b' -q model init --config $teacher_cfg --out '$d/teacher' --tokenizer $tok --seed 1 --std 0.02 --dtype $init_dtype &&
+  '$b' -q model init --config $backbone_cfg --out '$d/backbone' --tokenizer $tok --seed 3 --std 0.02 --dtype $init_dtype &&
   '$b' -q model init-decoder --backbone '$d/backbone' --head-config jobs/tiny/realnum-config.json --out '$d/decoder-init' && du -sh '$d'/student '$d'/teacher '$d'/backbone"
 stage cache-teacher "$b" cache-teacher --config $cfg/distill.toml "${distill_sets[@]}"
 du -sb "$d/teacher-cache" | awk '{print "teacher cache bytes:", $1}' | tee -a "$OUT/cache-teacher.log"

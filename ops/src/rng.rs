@@ -87,7 +87,45 @@ fn draw(key: Key, start: i64, n: i64, kind: Kind, device: Device, f: impl Fn(Key
 
 /// Uniform in the open interval (0, 1), f32 bits then `kind`.
 pub fn uniform(key: Key, shape: &[i64], kind: Kind, device: Device) -> Result<Tensor> {
-    draw(key, 0, shape.iter().product(), kind, device, |k, s, n| unit(&bits(k, s, n, device)?))?.f_view(shape)
+    draw(key, 0, shape.iter().product(), kind, device, |k, s, n| unit_on(k, s, n, device))?.f_view(shape)
+}
+
+/// `unit(bits(..))` for elements [start, start + n): on the host one threaded pass of native u32
+/// arithmetic (bit for bit the tensor ops' value, as `keep_at`), elsewhere the tensor ops. The ~70
+/// int64 passes of the tensor hash made `ogd model init` of an 8B model take tens of minutes.
+fn unit_on(key: Key, start: i64, n: i64, device: Device) -> Result<Tensor> {
+    match device {
+        Device::Cpu => host_map(start, n, Kind::Float, |i| unit_at(key, i)),
+        _ => unit(&bits(key, start, n, device)?),
+    }
+}
+
+/// `unit` of element `idx` of stream `key`, in native arithmetic.
+fn unit_at(key: Key, idx: u64) -> f32 {
+    ((((bits_at(key, idx) as f64) + 0.5) * (1.0 / 4_294_967_296.0)) as f32).clamp(UNIT_LO as f32, UNIT_HI as f32)
+}
+
+/// A 1-D host tensor of `kind` (4-byte f32 or 1-byte bool, as T) with element k = f(start + k), filled
+/// by threads over chunks.
+fn host_map<T: Send + Copy>(start: i64, n: i64, kind: Kind, f: impl Fn(u64) -> T + Sync) -> Result<Tensor> {
+    let out = Tensor::f_empty([n], (kind, Device::Cpu))?;
+    assert_eq!(kind.elt_size_in_bytes(), std::mem::size_of::<T>(), "host_map: {kind:?} is not the element type");
+    if n == 0 {
+        return Ok(out);
+    }
+    // SAFETY: `out` is a fresh contiguous host tensor of n elements of T's size, written only here.
+    let buf = unsafe { std::slice::from_raw_parts_mut(out.data_ptr() as *mut T, n as usize) };
+    // Below ~64K elements a thread costs more than it saves.
+    let threads = std::thread::available_parallelism().map_or(1, |t| t.get()).clamp(1, (n as usize).div_ceil(1 << 16));
+    let per = (n as usize).div_ceil(threads);
+    let f = &f;
+    std::thread::scope(|scope| {
+        for (c, chunk) in buf.chunks_mut(per).enumerate() {
+            let first = start as u64 + (c * per) as u64;
+            scope.spawn(move || chunk.iter_mut().zip(first..).for_each(|(x, i)| *x = f(i)));
+        }
+    });
+    Ok(out)
 }
 
 /// (bits + 0.5) / 2^32, in f32: never 0 or 1 after the clamp (f32 rounds values near 1 up).
@@ -113,8 +151,7 @@ pub fn bits_at(key: Key, idx: u64) -> u32 {
 
 /// Whether element `idx` survives dropout with probability `p` (as f32, the dtype `unit` compares in).
 pub fn keep_at(key: Key, idx: u64, p: f32) -> bool {
-    let u = (((bits_at(key, idx) as f64) + 0.5) * (1.0 / 4_294_967_296.0)) as f32;
-    u.clamp(UNIT_LO as f32, UNIT_HI as f32) >= p
+    unit_at(key, idx) >= p
 }
 
 /// The keep mask of inverted dropout with probability `p` for elements [start, start + n) of `key`, as
@@ -140,30 +177,20 @@ pub fn keep_mask_composite(key: Key, start: i64, n: i64, p: f64, device: Device)
 }
 
 fn keep_mask_host(key: Key, start: i64, n: i64, p: f32) -> Result<Tensor> {
-    let out = Tensor::f_empty([n], (Kind::Bool, Device::Cpu))?;
-    if n == 0 {
-        return Ok(out);
-    }
-    // SAFETY: `out` is a fresh contiguous host tensor of n one-byte bools, written only here.
-    let buf = unsafe { std::slice::from_raw_parts_mut(out.data_ptr() as *mut bool, n as usize) };
-    // Below ~64K elements a thread costs more than it saves.
-    let threads = std::thread::available_parallelism().map_or(1, |t| t.get()).clamp(1, (n as usize).div_ceil(1 << 16));
-    let per = (n as usize).div_ceil(threads);
-    std::thread::scope(|scope| {
-        for (c, chunk) in buf.chunks_mut(per).enumerate() {
-            let first = start as u64 + (c * per) as u64;
-            scope.spawn(move || chunk.iter_mut().zip(first..).for_each(|(k, i)| *k = keep_at(key, i, p)));
-        }
-    });
-    Ok(out)
+    host_map(start, n, Kind::Bool, |i| keep_at(key, i, p))
 }
 
 /// Standard normal (Box-Muller over two independent uniform streams of the key).
 pub fn normal(key: Key, shape: &[i64], kind: Kind, device: Device) -> Result<Tensor> {
     draw(key, 0, shape.iter().product(), kind, device, |k, s, n| {
-        let u1 = unit(&bits(k.fold(1), s, n, device)?)?;
-        let u2 = unit(&bits(k.fold(2), s, n, device)?)?;
-        Ok((u1.f_log()? * -2.0).f_sqrt()? * (u2 * (2.0 * std::f64::consts::PI)).f_cos()?)
+        // In place: the same kernels and values as the out-of-place ops, without four fresh buffers
+        // a chunk (half the time of a large CPU draw went to their page faults).
+        let mut u1 = unit_on(k.fold(1), s, n, device)?;
+        let mut u2 = unit_on(k.fold(2), s, n, device)?;
+        let _ = u1.f_log_()?.f_mul_scalar_(-2.0)?.f_sqrt_()?;
+        let _ = u2.f_mul_scalar_(2.0 * std::f64::consts::PI)?.f_cos_()?;
+        let _ = u1.f_mul_(&u2)?;
+        Ok(u1)
     })?
     .f_view(shape)
 }
@@ -236,6 +263,21 @@ mod tests {
         assert!(bool::try_from(keep_mask(Key::new(3), 0, 1000, 1e-12, Device::Cpu).unwrap().all()).unwrap());
         assert!(!bool::try_from(keep_mask(Key::new(3), 0, 1000, 1.0, Device::Cpu).unwrap().any()).unwrap());
         assert_eq!(keep_mask(Key::new(3), 0, 0, 0.5, Device::Cpu).unwrap().numel(), 0);
+    }
+
+    #[test]
+    fn the_host_uniforms_equal_the_tensor_ops() {
+        // What `normal` and `uniform` draw on the host, against the tensor ops CUDA runs: bit for bit,
+        // so a random model is the same whichever device drew it.
+        for (key, start, n) in [(Key::new(5), 0, 200_003), (Key::new(6).fold(1), CHUNK - 9, 30), (Key(u64::MAX), (1 << 32) - 700, 1_400)] {
+            let want = unit(&bits(key, start, n, Device::Cpu).unwrap()).unwrap();
+            assert!(unit_on(key, start, n, Device::Cpu).unwrap().equal(&want), "host uniforms differ at start {start}");
+        }
+        // normal's in-place Box-Muller over them: the out-of-place tensor ops' values.
+        let (key, n) = (Key::new(8), 100_000);
+        let (u1, u2) = (unit(&bits(key.fold(1), 0, n, Device::Cpu).unwrap()).unwrap(), unit(&bits(key.fold(2), 0, n, Device::Cpu).unwrap()).unwrap());
+        let want = (u1.log() * -2.0).sqrt() * (u2 * (2.0 * std::f64::consts::PI)).cos();
+        assert!(normal(key, &[n], Kind::Float, Device::Cpu).unwrap().equal(&want), "normal differs from the tensor ops");
     }
 
     #[test]

@@ -8,6 +8,7 @@ last hidden states against the teacher's, backward, torch AdamW (fused). Same sa
 [text | 5 x (<img> 256 <IMG_CONTEXT> </img>) | text] (256 per tile at 448 / 14), the loss on the last 300 tokens.
 
     python3 scripts/reference/bench_distill_hf.py [--layers N] [--batch 1] [--json out.json]
+    [--liger]                Liger Kernel patched in (its fused loss never builds the logits)
     [--config CONFIG.json]   an InternVL config.json in the original layout instead of InternVL3-8B's
                              (with ogd's --model-config: the CPU smoke test, tests/tests/e2e/bench.rs)
 """
@@ -20,7 +21,7 @@ import torch.nn.functional as F
 from peft import LoraConfig, get_peft_model
 from transformers import InternVLConfig, InternVLForConditionalGeneration
 
-from bench_model_hf import from_config, step_flops, time_steps
+from bench_model_hf import apply_liger, from_config, step_flops, time_steps
 
 IMG, IMG_START, IMG_END = 151667, 151665, 151666
 
@@ -90,7 +91,9 @@ def main():
     ap.add_argument("--iters", type=int, default=5)
     ap.add_argument("--json")
     ap.add_argument("--config")
+    ap.add_argument("--liger", action="store_true", help="Liger Kernel patched into InternVL and Qwen2 before the model is built")
     a = ap.parse_args()
+    impl = "transformers + peft" + (" + liger " + apply_liger(internvl=True) if a.liger else "") + " (gradient checkpointing)"
 
     cfg, text, vision, img_id = internvl_config(a.config, a.layers)
     vocab, hidden = text["vocab_size"], text["hidden_size"]
@@ -142,7 +145,7 @@ def main():
         return total
 
     time_steps(step, a.iters, dev, {
-        "impl": "transformers + peft (gradient checkpointing)", "layers": text["num_hidden_layers"], "hidden": hidden,
+        "impl": impl, "layers": text["num_hidden_layers"], "hidden": hidden,
         "batch": a.batch, "seq": seq, "lora_r": 16, "trainable_params": trainable,
         "flops": step_flops(text, a.batch, seq) + vision_flops(text, vision, a.tiles * a.batch)}, a.json)
 

@@ -76,6 +76,20 @@ def time_steps(step, iters, dev, fields, json_path):
             json.dump(result, out)
 
 
+def apply_liger(internvl=False):
+    """Liger Kernel patched into transformers before the model is built, as its users do: Qwen2's RoPE,
+    RMSNorm and SwiGLU, and the fused linear cross-entropy (no logits built); for InternVL also its
+    forward (the fused loss) and the vision tower's LayerNorm. Returns the version."""
+    import liger_kernel
+    from liger_kernel.transformers import apply_liger_kernel_to_qwen2
+    apply_liger_kernel_to_qwen2(rope=True, rms_norm=True, swiglu=True, cross_entropy=False, fused_linear_cross_entropy=not internvl)
+    if internvl:
+        from liger_kernel.transformers import apply_liger_kernel_to_internvl
+        apply_liger_kernel_to_internvl(fused_linear_cross_entropy=True, rms_norm=True, layer_norm=True)
+    from importlib.metadata import version
+    return version("liger-kernel")
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--layers", type=int)
@@ -85,7 +99,10 @@ def main():
     ap.add_argument("--iters", type=int, default=5)
     ap.add_argument("--json")
     ap.add_argument("--config")
+    ap.add_argument("--liger", action="store_true", help="Liger Kernel patched in (the liger-kernel wheel)")
+    ap.add_argument("--no-checkpointing", action="store_true", help="no activation recompute (NeMo's published setup)")
     a = ap.parse_args()
+    impl = "transformers + peft" + (" + liger " + apply_liger() if a.liger else "") + ("" if a.no_checkpointing else " (gradient checkpointing)")
 
     c = dict(QWEN25_7B)
     if a.config:
@@ -100,7 +117,8 @@ def main():
     with torch.device(dev):
         model = from_config(Qwen2ForCausalLM, Qwen2Config(**c))
     model.config.use_cache = False
-    model.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
+    if not a.no_checkpointing:
+        model.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
     targets = ["q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj"]
     # PEFT's defaults otherwise (adapters autocast to f32, as users get them).
     model = get_peft_model(model, LoraConfig(r=a.lora_r, lora_alpha=2 * a.lora_r, lora_dropout=0.0, target_modules=targets))
@@ -119,7 +137,7 @@ def main():
         return loss.item()
 
     time_steps(step, a.iters, dev, {
-        "impl": "transformers + peft (gradient checkpointing)", "layers": c["num_hidden_layers"], "hidden": c["hidden_size"],
+        "impl": impl, "layers": c["num_hidden_layers"], "hidden": c["hidden_size"],
         "batch": a.batch, "seq": a.seq, "lora_r": a.lora_r, "trainable_params": trainable,
         "flops": step_flops(c, a.batch, a.seq)}, a.json)
 

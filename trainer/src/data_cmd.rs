@@ -144,10 +144,21 @@ fn synth(a: &SynthArgs) -> anyhow::Result<()> {
         }
         let partial = path.with_extension("partial");
         let mut w = TfRecordWriter::create(&partial)?;
-        for i in range {
-            let (frame, _) = synth_frame(&opts, i);
-            w.write(&frame.encode()).with_context(|| format!("writing {}", partial.display()))?;
-            bar.inc(1);
+        // A frame is a pure function of (options, index): render a thread's worth at once, write in order
+        // (the same bytes as one thread; five real-sized cameras take ~0.5 s a frame to draw and encode).
+        let threads = std::thread::available_parallelism().map_or(1, |t| t.get()) as u64;
+        let mut next = range.start;
+        while next < range.end {
+            let batch = next..(next + threads).min(range.end);
+            let records: Vec<Vec<u8>> = std::thread::scope(|scope| {
+                let handles: Vec<_> = batch.clone().map(|i| scope.spawn(move || synth_frame(&opts, i).0.encode())).collect();
+                handles.into_iter().map(|h| h.join().expect("a synth thread panicked")).collect()
+            });
+            for r in &records {
+                w.write(r).with_context(|| format!("writing {}", partial.display()))?;
+                bar.inc(1);
+            }
+            next = batch.end;
         }
         let f = w.finish().with_context(|| format!("writing {}", partial.display()))?;
         f.get_ref().sync_all().with_context(|| format!("syncing {}", partial.display()))?;

@@ -51,6 +51,10 @@ pub struct InitArgs {
     pub seed: u64,
     #[arg(long, default_value_t = 0.02)]
     pub std: f64,
+    /// The weights' dtype in model.safetensors: bf16 as released checkpoints are (half the bytes:
+    /// an 8B model in 16 GB), f32 for the exact CPU tests. Matrices are drawn in f32 either way.
+    #[arg(long, value_enum, default_value_t = crate::forward::Dtype::F32)]
+    pub dtype: crate::forward::Dtype,
 }
 
 pub fn run(cmd: &ModelCommand) -> anyhow::Result<()> {
@@ -98,7 +102,7 @@ fn init(a: &InitArgs) -> anyhow::Result<()> {
     let text = std::fs::read_to_string(&a.config).with_context(|| format!("reading {}", a.config.display()))?;
     let v: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("{}: not JSON", a.config.display()))?;
     let arch = v["architectures"][0].as_str().unwrap_or("").to_string();
-    let (w, rec) = Weights::new(Source::Random { seed: a.seed, std: a.std }, Kind::Float, Device::Cpu).recording();
+    let (w, rec) = Weights::new(Source::Random { seed: a.seed, std: a.std }, a.dtype.kind(), Device::Cpu).recording();
     match arch.as_str() {
         "InternVLChatModel" => {
             let cfg = InternVlConfig::from_file(&a.config)?;

@@ -51,6 +51,16 @@ fn step_benchmarks_and_their_references_agree_on_the_problem() {
     let (ours, theirs) = (report(&dir.join("model-ogd.json")), report(&dir.join("model-hf.json")));
     same_problem(&ours, &theirs);
     assert_eq!(ours["seq"], 32);
+    // NeMo's setup (no recompute) with ogd's chunked loss: the same problem and, on the same random
+    // model and ids, the same loss as the checkpointed whole-logits step (bf16 rounding apart).
+    ok(&mut ogd_tests::ogd(&["-q", "bench", "model", "--device", "cpu", "--config", &d("qwen2.json"), "--seq", "32", "--iters", "1", "--no-checkpointing", "--chunk", "8", "--json", &d("model-ogd-nemo.json")]), "ogd bench model --no-checkpointing --chunk 8");
+    ok(Command::new(&py).args(["scripts/reference/bench_model_hf.py", "--config", &d("qwen2.json"), "--seq", "32", "--iters", "1", "--no-checkpointing", "--json", &d("model-hf-nemo.json")]), "bench_model_hf.py --no-checkpointing");
+    let (nemo, nemo_hf) = (report(&dir.join("model-ogd-nemo.json")), report(&dir.join("model-hf-nemo.json")));
+    same_problem(&nemo, &nemo_hf);
+    let (l0, l1) = (ours["loss"].as_f64().unwrap(), nemo["loss"].as_f64().unwrap());
+    assert!((l0 - l1).abs() <= 1e-2 * l0.abs(), "the chunked loss without recompute {l1} is not the checkpointed whole-logits loss {l0}");
+    assert!(nemo["impl"].as_str().unwrap().contains("no recompute, chunked loss"), "{nemo}");
+    assert!(!nemo_hf["impl"].as_str().unwrap().contains("checkpointing"), "{nemo_hf}");
 
     let shape = ["--teacher-hidden", "96", "--text", "60", "--reasoning", "40", "--tiles", "1", "--iters", "1"];
     let mut args = vec!["-q", "bench", "distill", "--device", "cpu", "--model-config", "jobs/tiny/student-config.json", "--chunk", "16"];

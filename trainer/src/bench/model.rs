@@ -39,6 +39,14 @@ pub struct ModelBenchArgs {
     /// Keep layer weights in pinned host memory and fetch each layer for its turn (CPU offload).
     #[arg(long)]
     pub offload: bool,
+    /// One autograd graph through all layers instead of the checkpointed loop (no recompute; NeMo's
+    /// published LoRA setup). Needs the activations' memory.
+    #[arg(long)]
+    pub no_checkpointing: bool,
+    /// The cross-entropy from logits made this many tokens at a time (ogd's distill loss, never the
+    /// whole [tokens, vocab] logits); 0: whole f32 logits, as transformers' causal-LM loss.
+    #[arg(long, default_value_t = 0)]
+    pub chunk: i64,
     /// Write the result as JSON here too.
     #[arg(long)]
     pub json: Option<PathBuf>,
@@ -62,6 +70,8 @@ pub fn step_flops(cfg: &Qwen2Config, batch: i64, seq: i64) -> f64 {
 pub fn run(a: &ModelBenchArgs) -> anyhow::Result<()> {
     let dev = a.device.device()?;
     ensure!(!(a.offload && dev == Device::Cpu), "--offload keeps the layers in pinned host memory for a GPU: it needs --device cuda");
+    ensure!(!(a.offload && a.no_checkpointing), "--offload streams each layer for its turn and recomputes it in backward: leave out --no-checkpointing");
+    ensure!(a.chunk >= 0, "--chunk must be 0 (whole logits) or a token count");
     let mut cfg: Qwen2Config = match &a.config {
         Some(p) => Qwen2Config::from_file(p)?,
         None => serde_json::from_str(QWEN25_7B)?,
@@ -86,16 +96,26 @@ pub fn run(a: &ModelBenchArgs) -> anyhow::Result<()> {
     let ids = Tensor::f_randint(cfg.vocab_size, [a.batch, a.seq], (Kind::Int64, dev))?;
     let step = |model: &mut Qwen2, store: &mut dyn LayerStore| -> anyhow::Result<f64> {
         let embeds = tch::no_grad(|| model.embed(&ids))?;
-        let (out, saved) = layer_loop::forward(&*model, store, &embeds)?;
-        let (_, logits) = model.head(&out)?;
-        // Next-token cross-entropy in f32, as transformers' causal LM loss.
-        let v = cfg.vocab_size;
-        let s = a.seq;
-        let pred = logits.f_narrow(1, 0, s - 1)?.f_to_kind(Kind::Float)?.f_reshape([-1, v])?;
+        let (out, saved) = if a.no_checkpointing { (layer_loop::run(&*model, store, &embeds)?, None) } else { layer_loop::forward(&*model, store, &embeds).map(|(o, s)| (o, Some(s)))? };
+        let (v, s) = (cfg.vocab_size, a.seq);
         let labels = ids.f_narrow(1, 1, s - 1)?.f_reshape([-1])?;
-        let loss = pred.f_cross_entropy_loss::<Tensor>(&labels, None, tch::Reduction::Mean, -100, 0.0)?;
+        let loss = if a.chunk > 0 {
+            // Next-token cross-entropy through ogd's chunked distill loss (the logit term alone).
+            let h = model.norm.forward(&out)?.f_narrow(1, 0, s - 1)?.f_reshape([-1, cfg.hidden_size])?;
+            let head = model.lm_head.as_ref().unwrap_or(&model.embed_tokens);
+            let targets = ogd_ops::distill::TeacherTargets { tokens: &labels, hidden: None, top_k: None };
+            let weights = ogd_ops::distill::DistillWeights { logit: 1.0, kl: 0.0, embed: 0.0, temperature: 1.0 };
+            ogd_ops::distill::distill_loss(&h, head, None, &targets, &weights, a.chunk, labels.numel() as f64)?.total
+        } else {
+            // Next-token cross-entropy in f32, as transformers' causal LM loss.
+            let (_, logits) = model.head(&out)?;
+            let pred = logits.f_narrow(1, 0, s - 1)?.f_to_kind(Kind::Float)?.f_reshape([-1, v])?;
+            pred.f_cross_entropy_loss::<Tensor>(&labels, None, tch::Reduction::Mean, -100, 0.0)?
+        };
         loss.backward();
-        let _grad_at_embeddings = layer_loop::backward(&*model, store, &saved, &out.grad())?;
+        if let Some(saved) = &saved {
+            let _grad_at_embeddings = layer_loop::backward(&*model, store, saved, &out.grad())?;
+        }
         for (_, mut p) in lora::parameters(model) {
             p.zero_grad();
         }
@@ -106,7 +126,14 @@ pub fn run(a: &ModelBenchArgs) -> anyhow::Result<()> {
         None => &mut Resident,
     };
     let report = super::StepReport {
-        name: if a.offload { "ogd (layer loop, CPU offload)" } else { "ogd (layer loop)" },
+        name: match (a.offload, a.no_checkpointing, a.chunk > 0) {
+            (true, _, false) => "ogd (layer loop, CPU offload)",
+            (true, _, true) => "ogd (layer loop, CPU offload, chunked loss)",
+            (false, false, false) => "ogd (layer loop)",
+            (false, false, true) => "ogd (layer loop, chunked loss)",
+            (false, true, false) => "ogd (no recompute)",
+            (false, true, true) => "ogd (no recompute, chunked loss)",
+        },
         layers: cfg.num_hidden_layers,
         hidden: cfg.hidden_size,
         batch: a.batch,
