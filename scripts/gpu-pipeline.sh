@@ -35,6 +35,9 @@ else
   # Tiny shapes in f32 on one thread (bit-identical resume); fewer steps.
   dev_sets=(--set run.device=cpu --set run.threads=1 --set parallel.bf16.enabled=false --set schedule.max_steps=12 --set schedule.warmup_steps=2)
 fi
+# On a GPU the distill runs use libtorch's deterministic algorithms (run.deterministic), so the resumed
+# run can be held to the uninterrupted one bit for bit; OGD_PIPELINE_DETERMINISTIC=0 leaves them off.
+[ "$DEVICE" = cuda ] && [ "${OGD_PIPELINE_DETERMINISTIC:-1}" = 1 ] && dev_sets+=(--set run.deterministic=true)
 distill_sets=(--set "run.out_dir=$d/runs" --set "data.reasoning=$d/reasoning.jsonl" --set "distill.cache=$d/teacher-cache"
   --set "model.student=$d/student" --set "model.teacher=$d/teacher" "${dev_sets[@]}")
 [ "$DEVICE" = cpu ] && distill_sets+=(--set distill.save_every=4 --set distill.eval_every=4 --set optimizer.lr=1e-2)
@@ -75,6 +78,13 @@ if os.path.exists(smi):
 print(json.dumps(row))
 PY
   if [ "$rc" != 0 ]; then echo "stage $name failed (rc=$rc)"; exit "$rc"; fi
+  # OGD_PIPELINE_UNTIL=STAGE: the table after that stage, and stop (a short GPU call).
+  [ "$name" = "${OGD_PIPELINE_UNTIL:-}" ] && finish
+  return 0
+}
+finish() {
+  "$py" scripts/reference/pipeline_table.py "$d" "$OUT" --device "$DEVICE" | tee "$OUT/pipeline.md"
+  exit "${PIPESTATUS[0]}"
 }
 
 stage frames "$b" -q data synth --out "$d/frames" --frames "$frames" --seed 7 --split val --width "$width" --height "$height" --frames-per-shard 64
@@ -103,6 +113,9 @@ killed() {
   "$b" distill --config $cfg/distill.toml "${distill_sets[@]}" --set run.name=killed --set run.resume=auto
 }
 stage distill-killed killed
+# The distill step alone at the paper's sample shape on the same card: what the run's seq_tokens_per_s
+# is held to (pipeline_table.py).
+[ "$DEVICE" = cuda ] && stage bench-distill "$b" bench distill --json "$OUT/bench-distill.json"
 
 stage reason "$b" reason --config $cfg/distill.toml "${distill_sets[@]}" --adapter "$d/runs/straight/final/adapter" \
   --out "$d/student-reasoning.jsonl" --max-new-tokens $max_new --batch $reason_batch --decode $decode
@@ -111,5 +124,4 @@ stage predict "$b" predict --config $cfg/decoder.toml "${decoder_sets[@]}" --set
   --out "$d/predictions" --method-name ogd-pipeline
 stage eval "$b" -q eval --config $cfg/decoder.toml "${decoder_sets[@]}" --predictions "$d/predictions/predictions.jsonl" --out "$d/eval"
 
-"$py" scripts/reference/pipeline_table.py "$d" "$OUT" --device "$DEVICE" | tee "$OUT/pipeline.md"
-exit "${PIPESTATUS[0]}"
+finish

@@ -1,5 +1,5 @@
 // The one piece of C++ in ogd: what tch cannot do from Rust (a custom autograd function; the CUDA
-// allocator's memory counters).
+// allocator's memory counters; libtorch's deterministic-algorithms switch).
 //
 // `ogd_attach_grad(input, value, grad)` returns a tensor equal to `value` (a loss already computed by our
 // kernel) whose backward gives `input` the gradient `grad * grad_output`, `grad` having been computed by
@@ -67,4 +67,21 @@ extern "C" int ogd_cuda_memory_stats(int device, int reset, int64_t* out, char**
         *error = strdup(e.what());
         return -1;
     }
+}
+
+// torch.use_deterministic_algorithms(on, warn_only): the flash-attention backward without atomics,
+// deterministic scatter/index kernels, and a warning (warn_only) or an error for an op that has none.
+extern "C" int ogd_set_deterministic(int on, int warn_only, char** error) {
+    try {
+        *error = nullptr;
+        at::globalContext().setDeterministicAlgorithms(on != 0, warn_only != 0);
+        return 0;
+    } catch (const std::exception& e) {
+        *error = strdup(e.what());
+        return -1;
+    }
+}
+
+extern "C" int ogd_deterministic() {
+    return at::globalContext().deterministicAlgorithms() ? 1 : 0;
 }

@@ -7,7 +7,40 @@ use crate::{OpsError, Result};
 
 extern "C" {
     fn ogd_cuda_memory_stats(device: i32, reset: i32, out: *mut i64, error: *mut *mut c_char) -> i32;
+    fn ogd_set_deterministic(on: i32, warn_only: i32, error: *mut *mut c_char) -> i32;
+    fn ogd_deterministic() -> i32;
     fn free(ptr: *mut std::ffi::c_void);
+}
+
+/// libtorch's deterministic algorithms, strict (`torch.use_deterministic_algorithms(True)`): on a GPU
+/// SDPA then leaves out cuDNN attention (whose backward is nondeterministic) and runs the flash or
+/// memory-efficient backward in their deterministic mode, so two runs from the same state give the
+/// same gradients bit for bit; an op without a deterministic kernel is an error naming it. (With
+/// `warn_only` cuDNN attention stays in and only warns: measured on an H200, 2026-12-21.) Also sets
+/// `CUBLAS_WORKSPACE_CONFIG` (cuBLAS's reproducibility condition) when unset; call it before the
+/// first CUDA matmul.
+pub fn set_deterministic(on: bool) -> Result<()> {
+    if on && std::env::var_os("CUBLAS_WORKSPACE_CONFIG").is_none() {
+        std::env::set_var("CUBLAS_WORKSPACE_CONFIG", ":4096:8");
+    }
+    let mut error: *mut c_char = std::ptr::null_mut();
+    // SAFETY: `error` is set only on failure.
+    if unsafe { ogd_set_deterministic(on as i32, 0, &mut error) } != 0 {
+        // SAFETY: on failure `error` is a NUL-terminated string from strdup.
+        let msg = unsafe {
+            let m = std::ffi::CStr::from_ptr(error).to_string_lossy().into_owned();
+            free(error.cast());
+            m
+        };
+        return Err(OpsError::Tensor { name: "deterministic algorithms", expected: "libtorch to accept the switch".into(), found: msg });
+    }
+    Ok(())
+}
+
+/// Whether libtorch's deterministic algorithms are on.
+pub fn deterministic() -> bool {
+    // SAFETY: reads a flag of libtorch's global context.
+    unsafe { ogd_deterministic() != 0 }
 }
 
 /// Bytes held by tensors (`allocated`) and by the allocator's cache (`reserved`) on one device.
@@ -52,4 +85,17 @@ pub fn empty_cache_and_reset_peak(device: usize) -> Result<MemoryStats> {
 /// Bytes as GiB, for reports.
 pub fn gib(bytes: u64) -> f64 {
     bytes as f64 / (1u64 << 30) as f64
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn the_deterministic_switch_reaches_libtorch() {
+        assert!(!super::deterministic());
+        super::set_deterministic(true).unwrap();
+        assert!(super::deterministic());
+        assert_eq!(std::env::var("CUBLAS_WORKSPACE_CONFIG").as_deref(), Ok(":4096:8"));
+        super::set_deterministic(false).unwrap();
+        assert!(!super::deterministic());
+    }
 }

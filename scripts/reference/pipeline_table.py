@@ -50,6 +50,23 @@ def adapter_gap(a, b):
     return worst, set(ta) == set(tb)
 
 
+def distill_rate(run, out, median):
+    """The distill run's median step: loss tokens/s, whole-sequence tokens/s, and that against
+    `ogd bench distill` on the same card when the pipeline ran it (out/bench-distill.json)."""
+    loss = median(run, "tokens_per_s")
+    if not loss:
+        return ""
+    text = f"{loss:.0f} loss tokens/s"
+    seq = median(run, "seq_tokens_per_s")
+    if seq:
+        text += f", {seq:.0f} sequence tokens/s"
+        bench = pathlib.Path(out) / "bench-distill.json"
+        if bench.exists():
+            b = json.loads(bench.read_text())
+            text += f" = {100 * seq / b['tokens_per_s']:.0f}% of `ogd bench distill` ({b['tokens_per_s']:.0f} tokens/s at seq {b['seq']})"
+    return text + " (median step)"
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("dir")
@@ -80,7 +97,7 @@ def main():
         "frames": f"{frames / stages['frames']['wall_s']:.1f} frames/s" if "frames" in stages else "",
         "reasoning": f"{frames / stages['reasoning']['wall_s']:.1f} frames/s" if "reasoning" in stages else "",
         "cache-teacher": f"{cache_samples / stages['cache-teacher']['wall_s']:.2f} frames/s; {cache_bytes / max(cache_samples, 1) / 1e6:.2f} MB/frame, {cache_tokens / max(cache_samples, 1):.0f} tokens/frame" if "cache-teacher" in stages else "",
-        "distill": f"{median(straight, 'tokens_per_s'):.0f} tokens/s (median step)" if median(straight, "tokens_per_s") else "",
+        "distill": distill_rate(straight, out, median),
         "reason": f"{len(lines(d / 'student-reasoning.jsonl')) / stages['reason']['wall_s']:.2f} frames/s" if "reason" in stages else "",
         "train-decoder": f"{median(decoder, 'frames_per_s'):.1f} frames/s (median step)" if median(decoder, "frames_per_s") else "",
         "predict": f"{frames / stages['predict']['wall_s']:.1f} frames/s" if "predict" in stages else "",

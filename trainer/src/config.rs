@@ -236,6 +236,10 @@ pub struct RunConfig {
     pub keep_every_n_steps: u64,
     /// Also save when this many minutes have passed since the last save (0: by steps only).
     pub save_every_minutes: f64,
+    /// libtorch's deterministic algorithms, strict, on a GPU (no cuDNN attention; the flash backward
+    /// without atomics), so that a run and its resume compute alike; an op with no deterministic kernel
+    /// is an error. Off: the GPU's run-to-run differences (~1e-3 relative in a loss after a few steps).
+    pub deterministic: bool,
 }
 
 impl Default for RunConfig {
@@ -250,6 +254,7 @@ impl Default for RunConfig {
             keep_last_n: 2,
             keep_every_n_steps: 0,
             save_every_minutes: 0.0,
+            deterministic: false,
         }
     }
 }

@@ -53,10 +53,17 @@ pub struct TrainState {
 
 /// Fix the CPU thread count for tensor math: `run.threads`, else torch's default shared among the
 /// ranks on this machine. Setting it also turns off MKL's dynamic thread choice, so the order of
-/// float sums, and with it every result, is the same in a run and in its resume.
+/// float sums, and with it every result, is the same in a run and in its resume. `run.deterministic`
+/// does the same for the GPU's kernels (set here, before the first CUDA op of every stage).
 pub fn pin_threads(run: &crate::config::RunConfig, local_ranks: usize) -> usize {
     let n = run.threads.unwrap_or_else(|| (tch::get_num_threads().max(1) as usize / local_ranks.max(1)).max(1));
     tch::set_num_threads(n as i32);
+    if run.deterministic {
+        match ogd_ops::memory::set_deterministic(true) {
+            Ok(()) => tracing::info!("run.deterministic: libtorch's deterministic algorithms on"),
+            Err(e) => tracing::warn!("run.deterministic: {e}"),
+        }
+    }
     n
 }
 
@@ -325,6 +332,11 @@ pub trait Stage {
     /// many of them an item holds.
     fn unit(&self) -> &'static str;
     fn weight(&self, item: &Self::Item) -> f64;
+    /// Tokens the model runs over for an item (prompt, image tokens and answer), for the step's
+    /// `seq_tokens_per_s` (comparable with `ogd bench`'s tokens/s); 0 where it is not counted.
+    fn sequence_tokens(&self, _item: &Self::Item) -> f64 {
+        0.0
+    }
     /// The loss parts of one item, summed over its units and divided by `normalizer`; with `train`,
     /// its gradients are accumulated into the trainable parameters.
     fn loss(&self, item: &Self::Item, normalizer: f64, train: bool) -> anyhow::Result<Vec<f64>>;
@@ -588,8 +600,11 @@ pub fn run_stage<S: Stage>(mut stage: S, plan: RunPlan<S>, run_dir: &Path, resta
                 items.push(item.with_context(|| format!("loading {}", (train.name)(i)))?);
                 sample_ids.push(i as u64);
             }
-            let local: f64 = items.iter().map(|i| stage.weight(i)).sum();
-            let weight = dp.all_reduce_f64(&[local])?[0];
+            let local = [items.iter().map(|i| stage.weight(i)).sum::<f64>(), items.iter().map(|i| stage.sequence_tokens(i)).sum()];
+            let (weight, seq_tokens) = match dp.all_reduce_f64(&local)?[..] {
+                [w, s] => (w, s),
+                _ => anyhow::bail!("the batch's weight all-reduce returned the wrong count"),
+            };
             let mut parts = vec![0.0; stage.parts().len()];
             for (it, &i) in items.iter().zip(&sample_ids) {
                 // Dropout masks keyed by (seed, step, sample): the same on any rank layout, and replayed
@@ -636,6 +651,10 @@ pub fn run_stage<S: Stage>(mut stage: S, plan: RunPlan<S>, run_dir: &Path, resta
             l.insert("grad_norm".into(), grad_norm.into());
             l.insert(unit.into(), weight.into());
             l.insert(format!("{unit}_per_s"), (weight / dt).into());
+            l.insert("step_s".into(), dt.into());
+            if seq_tokens > 0.0 {
+                l.insert("seq_tokens_per_s".into(), (seq_tokens / dt).into());
+            }
             l.insert("peak_gib".into(), mem.into());
             metrics.line(l)?;
             tracing::debug!(loss = parts[0], grad_norm, lr, "step");

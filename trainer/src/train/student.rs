@@ -372,6 +372,10 @@ impl super::Stage for Student {
         item.loss_tokens() as f64
     }
 
+    fn sequence_tokens(&self, item: &Item) -> f64 {
+        (item.sample.prompt_ids.len() + item.sample.answer_ids.len()) as f64
+    }
+
     fn loss(&self, item: &Item, normalizer: f64, train: bool) -> anyhow::Result<Vec<f64>> {
         let p = Student::loss(self, item, normalizer, train)?;
         Ok(vec![p.total, p.logit, p.kl, p.embed])
