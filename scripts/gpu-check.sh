@@ -95,10 +95,10 @@ step bench-distill-stream bash -c "grep -v '^gpu_memory_budget' jobs/distill-8b-
 # --- distill (issue 6): the chunked loss against whole logits in bf16, then one distillation step of an
 # InternVL3-8B-shaped student (5 tiles + 400 text tokens, teacher hidden 8192, LoRA r=16) beside
 # transformers + peft doing the same step.
-step bench-distill "$OGD_BIN" bench distill ${OGD_BENCH_DISTILL_ARGS:-} --json "$OUT/bench-distill-ogd.json"
+step bench-distill "$OGD_BIN" bench distill ${OGD_BENCH_DISTILL_ARGS:-} --phases 2 --json "$OUT/bench-distill-ogd.json"
 step bench-distill-hf bash -c "cd scripts/reference && python3 bench_distill_hf.py ${OGD_BENCH_DISTILL_ARGS:-} --json '$OUT/bench-distill-hf.json'"
 step bench-distill-table python3 scripts/reference/bench_table.py "$OUT/bench-distill-hf.json" "$OUT/bench-distill-ogd.json"
-step bench-distill-norecompute "$OGD_BIN" bench distill ${OGD_BENCH_DISTILL_ARGS:-} --no-checkpointing --json "$OUT/bench-distill-ogd-norecompute.json"
+step bench-distill-norecompute "$OGD_BIN" bench distill ${OGD_BENCH_DISTILL_ARGS:-} --no-checkpointing --phases 2 --json "$OUT/bench-distill-ogd-norecompute.json"
 step bench-distill-table-all python3 scripts/reference/bench_table.py "$OUT/bench-distill-hf.json" "$OUT/bench-distill-ogd.json" "$OUT/bench-distill-ogd-norecompute.json"
 # transformers + PEFT with Liger Kernel patched in (the liger-kernel wheel under .whl, gpu-env.sh installs
 # it): the reference a performance-minded user runs (issue 36).
@@ -125,7 +125,7 @@ step bench-model-table-offload python3 scripts/reference/bench_table.py "$OUT/be
 # micro-batch 2, no activation checkpointing, bf16: 14,110 tokens/s): ogd without recompute and with its
 # chunked loss, the same with recompute, and transformers + PEFT (+ Liger) without recompute.
 nemo="--seq 4096 --batch 2"
-step bench-model-nemo "$OGD_BIN" bench model $nemo --no-checkpointing --chunk 1024 --json "$OUT/bench-model-nemo-ogd.json"
+step bench-model-nemo "$OGD_BIN" bench model $nemo --no-checkpointing --chunk 1024 --phases 2 --json "$OUT/bench-model-nemo-ogd.json"
 step bench-model-nemo-recompute "$OGD_BIN" bench model $nemo --chunk 1024 --json "$OUT/bench-model-nemo-ogd-recompute.json"
 step bench-model-nemo-hf-liger bash -c "cd scripts/reference && python3 bench_model_hf.py $nemo --no-checkpointing --liger --json '$OUT/bench-model-nemo-hf-liger.json'"
 step bench-model-nemo-hf bash -c "cd scripts/reference && python3 bench_model_hf.py $nemo --no-checkpointing --json '$OUT/bench-model-nemo-hf.json'"

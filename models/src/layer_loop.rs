@@ -90,7 +90,7 @@ pub fn sweep(store: &mut (impl LayerStore + ?Sized), layers: std::ops::Range<usi
     let key = crate::lora::current_dropout_key();
     let mut h = x;
     for i in order {
-        store.fetch(i)?;
+        ogd_ops::phases::phase("layer_fetch", || store.fetch(i))?;
         h = match key {
             Some(k) => crate::lora::dropout_scope(k.fold(i as u64), || f(i, &h))?,
             None => f(i, &h)?,
@@ -125,9 +125,13 @@ pub fn backward<S: LayerStack>(stack: &S, store: &mut (impl LayerStore + ?Sized)
     // Here the value carried from layer to layer is the gradient; the layer's graph is gone after its
     // backward, so `sweep` releasing its weights right after is safe.
     sweep(store, 0..stack.num_layers(), true, grad_out.f_detach()?, |i, g| {
+        use ogd_ops::phases::phase;
         let x = saved.inputs[i].f_detach()?.set_requires_grad(true);
-        let y = stack.layer(i, &x, &saved.ctx)?;
-        (y * g).f_sum(g.kind())?.backward();
+        let y = phase("recompute", || stack.layer(i, &x, &saved.ctx))?;
+        phase("grad", || -> Result<()> {
+            (y * g).f_sum(g.kind())?.backward();
+            Ok(())
+        })?;
         Ok(x.grad().f_detach()?)
     })
 }

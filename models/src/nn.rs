@@ -27,7 +27,7 @@ impl Linear {
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let y = x.f_linear(&self.weight, self.bias.as_ref())?;
         match &self.lora {
-            Some(l) if !l.merged => Ok(y + l.delta(x)?),
+            Some(l) if !l.merged => Ok(y + ogd_ops::phases::phase("lora", || l.delta(x))?),
             _ => Ok(y),
         }
     }
@@ -45,10 +45,12 @@ impl RmsNorm {
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let kind = x.kind();
-        let xf = x.f_to_kind(Kind::Float)?;
-        let var = xf.f_square()?.f_mean_dim([-1i64].as_slice(), true, Kind::Float)?;
-        let normed = (xf * (var + self.eps).f_rsqrt()?).f_to_kind(kind)?;
-        Ok(self.weight.f_mul(&normed)?)
+        ogd_ops::phases::phase("norm", || {
+            let kind = x.kind();
+            let xf = x.f_to_kind(Kind::Float)?;
+            let var = xf.f_square()?.f_mean_dim([-1i64].as_slice(), true, Kind::Float)?;
+            let normed = (xf * (var + self.eps).f_rsqrt()?).f_to_kind(kind)?;
+            Ok(self.weight.f_mul(&normed)?)
+        })
     }
 }

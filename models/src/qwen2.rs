@@ -255,8 +255,11 @@ impl DecoderLayer {
 
     /// The same, reading and extending this layer's `cache`.
     pub fn forward_cached(&self, x: &Tensor, ctx: &Context, cache: Option<&mut Option<(Tensor, Tensor)>>) -> Result<Tensor> {
-        let h = x + self.self_attn.forward(&self.input_layernorm.forward(x)?, ctx, cache)?;
-        Ok(&h + self.mlp.forward(&self.post_attention_layernorm.forward(&h)?)?)
+        use ogd_ops::phases::phase;
+        let a = self.input_layernorm.forward(x)?;
+        let h = x + phase("attention", || self.self_attn.forward(&a, ctx, cache))?;
+        let m = self.post_attention_layernorm.forward(&h)?;
+        Ok(&h + phase("mlp", || self.mlp.forward(&m))?)
     }
 }
 

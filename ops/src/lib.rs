@@ -11,7 +11,9 @@
 //! - [`distill`]: the student's distillation loss (CE + top-k KL + embedding L2) in token chunks;
 //! - [`adamw`]: AdamW on flat f32 buffers, as tch ops (any device) and one threaded pass on the host;
 //! - [`rng`]: counter-based random numbers (a pure function of a key: no global generator, replayable);
-//! - [`memory`]: GPU memory as PyTorch's allocator counts it (benchmarks, metrics);
+//! - [`memory`]: GPU memory as PyTorch's allocator counts it (benchmarks, metrics), libtorch's
+//!   deterministic-algorithms switch;
+//! - [`phases`]: where a step's time goes (named phases timed at synchronised edges, for the benches);
 //! - [`graph`]: CUDA graphs (capture a step of tch ops once, replay it per token; csrc/graph.cpp).
 
 pub mod adamw;
@@ -21,6 +23,7 @@ mod error;
 pub mod graph;
 pub mod kernels;
 pub mod memory;
+pub mod phases;
 pub mod rfs;
 pub mod rng;
 pub mod worst_axis;

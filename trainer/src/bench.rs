@@ -139,14 +139,6 @@ struct StepReport<'a> {
     flops: f64,
 }
 
-/// Two warm-up steps, then `iters` synchronised ones under a fresh memory peak; prints the report
-/// (with `extra` fields) and writes it to `json`. On the CPU (`--device cpu`, a smoke test of the
-/// bench's code path and report) the card is "cpu" and the memory fields are null.
-fn time_steps(r: &StepReport, dev: Device, iters: usize, json: Option<&std::path::Path>, extra: serde_json::Value, step: impl FnMut() -> anyhow::Result<f64>) -> anyhow::Result<()> {
-    let result = measure_steps(r, dev, iters, extra, step)?;
-    emit(&result, json)
-}
-
 /// Over several ranks, every rank's peak memory into rank 0's report (only rank 0 reports).
 fn gather_rank_peaks(result: &mut serde_json::Value, dp: &ogd_parallel::data_parallel::DataParallel) -> anyhow::Result<()> {
     let ranks = dp.world_size;
@@ -163,6 +155,88 @@ fn gather_rank_peaks(result: &mut serde_json::Value, dp: &ogd_parallel::data_par
     Ok(())
 }
 
+/// Per-step model FLOPs of the phases a breakdown rates against the card's peak, by phase name
+/// (the last part of its path): "attention" and "mlp" (forward, or the backward's recompute), "grad"
+/// (the layers' backward), "loss".
+#[derive(Debug, Clone, Copy, Default)]
+pub struct PhaseFlops {
+    pub attention: f64,
+    pub mlp: f64,
+    pub grad: f64,
+    pub loss: f64,
+}
+
+impl PhaseFlops {
+    /// A Qwen2 decoder's forward attention (projections + causal attention as `model::step_flops`
+    /// counts it), MLP and layer backward for `tokens` in sequences of `seq`; `loss_flops` for the head.
+    pub fn qwen2(cfg: &ogd_models::qwen2::Qwen2Config, tokens: f64, seq: f64, loss_flops: f64) -> PhaseFlops {
+        let (h, i, l) = (cfg.hidden_size as f64, cfg.intermediate_size as f64, cfg.num_hidden_layers as f64);
+        let (q, kv) = ((cfg.num_attention_heads * cfg.head_dim()) as f64, (cfg.kv_heads() * cfg.head_dim()) as f64);
+        let proj = 2.0 * tokens * l * (h * q + 2.0 * h * kv + q * h);
+        let attention = proj + 2.0 * tokens * l * seq * q;
+        let mlp = 2.0 * tokens * l * 3.0 * h * i;
+        // Frozen base: the input gradients only (one forward's matmuls), attention's backward twice its forward.
+        let grad = proj + mlp + 4.0 * tokens * l * seq * q;
+        PhaseFlops { attention, mlp, grad, loss: loss_flops }
+    }
+
+    fn of(&self, path: &str) -> Option<f64> {
+        let v = match path.rsplit('/').next()? {
+            "attention" => self.attention,
+            "mlp" => self.mlp,
+            "grad" => self.grad,
+            "loss" => self.loss,
+            _ => return None,
+        };
+        (v > 0.0).then_some(v)
+    }
+}
+
+/// `steps` more steps with [`ogd_ops::phases`] recording: prints where a step's time goes (ms per
+/// step, share of the phased step, TFLOP/s and share of the card's peak where `flops` rates the
+/// phase) and returns it for the JSON report. Run after the timed steps: the synchronised edges slow
+/// the step down.
+pub fn phase_breakdown(dev: Device, steps: usize, flops: PhaseFlops, mut step: impl FnMut() -> anyhow::Result<f64>) -> anyhow::Result<serde_json::Value> {
+    let cuda = match dev {
+        Device::Cuda(d) => Some(d),
+        _ => None,
+    };
+    let card = match cuda {
+        Some(d) => Gpu::get(d)?.name()?,
+        None => "cpu".into(),
+    };
+    let peak = (card.contains("H100") || card.contains("H200")).then_some(989e12);
+    ogd_ops::phases::enable(cuda);
+    let t = Instant::now();
+    let ran = (|| -> anyhow::Result<()> {
+        for _ in 0..steps.max(1) {
+            ogd_ops::phases::phase("step", &mut step)?;
+        }
+        Ok(())
+    })();
+    let wall = t.elapsed().as_secs_f64() / steps.max(1) as f64;
+    let rows = ogd_ops::phases::take();
+    ran?;
+    let n = steps.max(1) as f64;
+    eprintln!("where a step goes ({card}, {steps} phased step(s), each edge synchronised; {:.1} ms a phased step):", 1e3 * wall);
+    eprintln!("{:<44} {:>10} {:>7} {:>8} {:>9} {:>7}", "phase", "ms/step", "share", "calls", "TFLOP/s", "of peak");
+    let mut out = Vec::new();
+    for (path, secs, calls) in rows {
+        let ms = 1e3 * secs / n;
+        let rate = flops.of(&path).map(|f| f / (secs / n));
+        let depth = path.matches('/').count();
+        let name = format!("{}{}", "  ".repeat(depth), path.rsplit('/').next().unwrap_or(&path));
+        let (tf, of) = match (rate, peak) {
+            (Some(r), Some(p)) => (format!("{:.0}", r / 1e12), format!("{:.0}%", 100.0 * r / p)),
+            (Some(r), None) => (format!("{:.2}", r / 1e12), String::new()),
+            _ => (String::new(), String::new()),
+        };
+        eprintln!("{name:<44} {ms:>10.2} {:>6.1}% {:>8} {tf:>9} {of:>7}", 100.0 * ms / (1e3 * wall), calls as f64 / n);
+        out.push(serde_json::json!({"phase": path, "ms_per_step": ms, "calls_per_step": calls as f64 / n, "tflops": rate.map(|r| r / 1e12)}));
+    }
+    Ok(serde_json::json!({"phased_step_ms": 1e3 * wall, "phases": out}))
+}
+
 /// Prints a report and writes it to `json`.
 fn emit(result: &serde_json::Value, json: Option<&std::path::Path>) -> anyhow::Result<()> {
     println!("{result}");
@@ -172,7 +246,9 @@ fn emit(result: &serde_json::Value, json: Option<&std::path::Path>) -> anyhow::R
     Ok(())
 }
 
-/// What [`time_steps`] reports, returned instead of printed (for reports that add derived fields).
+/// Two warm-up steps, then `iters` synchronised ones under a fresh memory peak: the report (with
+/// `extra` fields), for [`emit`] to print and write. On the CPU (`--device cpu`, a smoke test of the
+/// bench's code path and report) the card is "cpu" and the memory fields are null.
 fn measure_steps(r: &StepReport, dev: Device, iters: usize, extra: serde_json::Value, mut step: impl FnMut() -> anyhow::Result<f64>) -> anyhow::Result<serde_json::Value> {
     let sync = || {
         if let Device::Cuda(d) = dev {

@@ -37,6 +37,25 @@ fn same_problem(ours: &Value, theirs: &Value) {
     assert!(ours["loss"].as_f64().unwrap().is_finite() && ours["tokens_per_s"].as_f64().unwrap() > 0.0);
 }
 
+/// A bench report's `--phases` breakdown has each of `want` (paths), every phase at most its parent's
+/// time, and the top-level step no longer than the phased step's wall time.
+fn breakdown_holds(report: &Value, want: &[&str]) {
+    let b = &report["breakdown"];
+    let phases = b["phases"].as_array().unwrap_or_else(|| panic!("no breakdown in {report}"));
+    let ms = |p: &str| phases.iter().find(|x| x["phase"] == p).map(|x| x["ms_per_step"].as_f64().unwrap());
+    for p in want {
+        assert!(ms(p).is_some(), "phase {p} missing from {phases:?}");
+    }
+    for x in phases {
+        let path = x["phase"].as_str().unwrap();
+        if let Some((parent, _)) = path.rsplit_once('/') {
+            let (own, up) = (x["ms_per_step"].as_f64().unwrap(), ms(parent).unwrap_or_else(|| panic!("{path} has no parent row")));
+            assert!(own <= up * 1.0001 + 1e-6, "{path} ({own} ms) exceeds {parent} ({up} ms)");
+        }
+    }
+    assert!(ms("step").unwrap() <= b["phased_step_ms"].as_f64().unwrap() * 1.0001 + 1e-6);
+}
+
 #[test]
 fn step_benchmarks_and_their_references_agree_on_the_problem() {
     let dir = Scratch::new("bench-test");
@@ -53,17 +72,21 @@ fn step_benchmarks_and_their_references_agree_on_the_problem() {
     assert_eq!(ours["seq"], 32);
     // NeMo's setup (no recompute) with ogd's chunked loss: the same problem and, on the same random
     // model and ids, the same loss as the checkpointed whole-logits step (bf16 rounding apart).
-    ok(&mut ogd_tests::ogd(&["-q", "bench", "model", "--device", "cpu", "--config", &d("qwen2.json"), "--seq", "32", "--iters", "1", "--no-checkpointing", "--chunk", "8", "--json", &d("model-ogd-nemo.json")]), "ogd bench model --no-checkpointing --chunk 8");
+    ok(&mut ogd_tests::ogd(&["-q", "bench", "model", "--device", "cpu", "--config", &d("qwen2.json"), "--seq", "32", "--iters", "1", "--no-checkpointing", "--chunk", "8", "--phases", "1", "--json", &d("model-ogd-nemo.json")]), "ogd bench model --no-checkpointing --chunk 8");
     ok(Command::new(&py).args(["scripts/reference/bench_model_hf.py", "--config", &d("qwen2.json"), "--seq", "32", "--iters", "1", "--no-checkpointing", "--json", &d("model-hf-nemo.json")]), "bench_model_hf.py --no-checkpointing");
     let (nemo, nemo_hf) = (report(&dir.join("model-ogd-nemo.json")), report(&dir.join("model-hf-nemo.json")));
     same_problem(&nemo, &nemo_hf);
     let (l0, l1) = (ours["loss"].as_f64().unwrap(), nemo["loss"].as_f64().unwrap());
     assert!((l0 - l1).abs() <= 1e-2 * l0.abs(), "the chunked loss without recompute {l1} is not the checkpointed whole-logits loss {l0}");
     assert!(nemo["impl"].as_str().unwrap().contains("no recompute, chunked loss"), "{nemo}");
+    // Without recompute the backward is one autograd call: no recompute or per-layer grad phases.
+    breakdown_holds(&nemo, &["step/embed", "step/forward/attention", "step/forward/mlp/lora", "step/forward/norm", "step/loss", "step/backward"]);
+    let phases = nemo["breakdown"]["phases"].as_array().unwrap();
+    assert!(!phases.iter().any(|p| p["phase"].as_str().unwrap().contains("recompute")), "{phases:?}");
     assert!(!nemo_hf["impl"].as_str().unwrap().contains("checkpointing"), "{nemo_hf}");
 
     let shape = ["--teacher-hidden", "96", "--text", "60", "--reasoning", "40", "--tiles", "1", "--iters", "1"];
-    let mut args = vec!["-q", "bench", "distill", "--device", "cpu", "--model-config", "jobs/tiny/student-config.json", "--chunk", "16"];
+    let mut args = vec!["-q", "bench", "distill", "--device", "cpu", "--model-config", "jobs/tiny/student-config.json", "--chunk", "16", "--phases", "1"];
     args.extend(shape);
     let out = d("distill-ogd.json");
     args.extend(["--json", &out]);
@@ -83,6 +106,8 @@ fn step_benchmarks_and_their_references_agree_on_the_problem() {
     let tile = ((grid * grid) as f64 * r * r) as u64 + 2;
     assert_eq!(ours["seq"], 60 - 40 + tile + 40, "text + one tile (<img> {} </img>) + reasoning", tile - 2);
     assert!(ours["chunked_vs_naive_rel_err"].as_f64().unwrap() <= 1e-3);
+    // --phases: where the step's time went, each phase holding its children.
+    breakdown_holds(&ours, &["step/embed", "step/forward/attention/lora", "step/forward/mlp", "step/loss", "step/backward/recompute/attention", "step/backward/grad", "step/optimizer"]);
 
     let table = ok(Command::new(&py).args(["scripts/reference/bench_table.py", &d("distill-hf.json"), &d("distill-ogd.json")]), "bench_table.py");
     assert!(table.contains("| transformers + peft") && table.contains("| ogd distill step (checkpointed)") && table.contains("1.00x"), "{table}");

@@ -56,6 +56,11 @@ pub struct DistillBenchArgs {
     /// Keep all activations instead of recomputing each layer in backward.
     #[arg(long)]
     pub no_checkpointing: bool,
+    /// After the timed steps, this many more with every phase timed at synchronised edges (vision,
+    /// layers' attention / MLP / norms / LoRA, loss, recompute, backward, optimizer): where the step's
+    /// time goes, against the card's peak (docs/benchmarks.md). 0: none.
+    #[arg(long, default_value_t = 0)]
+    pub phases: usize,
     #[arg(long)]
     pub json: Option<PathBuf>,
     /// An InternVL config.json instead of InternVL3-8B's (the original layout is built).
@@ -209,9 +214,12 @@ pub fn run(a: &DistillBenchArgs) -> anyhow::Result<()> {
                 loss += ogd_models::lora::dropout_scope(key, || student.loss(it, n as f64, true))?.total;
                 opt.accumulate()?;
             }
-            waits.reduce(opt_dev, || opt.reduce_gradients(&dp))?;
-            opt.clip()?;
-            opt.step(5e-5)?;
+            ogd_ops::phases::phase("optimizer", || -> anyhow::Result<()> {
+                waits.reduce(opt_dev, || opt.reduce_gradients(&dp))?;
+                opt.clip()?;
+                opt.step(5e-5)?;
+                Ok(())
+            })?;
             Ok(dp.all_reduce_f64(&[loss])?[0])
         })
     };
@@ -244,6 +252,13 @@ pub fn run(a: &DistillBenchArgs) -> anyhow::Result<()> {
     let extra = serde_json::json!({"chunked_vs_naive_rel_err": worst, "offload_param": offload_param, "offload_optimizer": offload_opt, "adamw_overlapped": overlapped, "kept_layers": kept, "ranks": ranks, "zero_stage": stage});
     let h2d = if offload_param { Some(pinned_h2d_gbps(dev)?) } else { None };
     let mut result = super::measure_steps(&report, dev, a.iters, extra, &mut step)?;
+    if a.phases > 0 {
+        let (tokens, n) = ((a.batch as i64 * seq) as f64, (a.batch as i64 * a.reasoning) as f64);
+        // The head's logits over the loss tokens, forward and input gradient.
+        let loss = 4.0 * n * (cfg.llm.hidden_size * cfg.llm.vocab_size) as f64;
+        let b = super::phase_breakdown(dev, a.phases, super::PhaseFlops::qwen2(&cfg.llm, tokens, seq as f64, loss), &mut step)?;
+        result.as_object_mut().context("the report is an object")?.insert("breakdown".into(), b);
+    }
     drop(step);
     waits.add_to(&mut result, a.iters)?;
     if let (Some(gbps), true) = (h2d, streamed > 0) {

@@ -47,6 +47,9 @@ pub struct ModelBenchArgs {
     /// whole [tokens, vocab] logits); 0: whole f32 logits, as transformers' causal-LM loss.
     #[arg(long, default_value_t = 0)]
     pub chunk: i64,
+    /// After the timed steps, this many more with every phase timed (as `ogd bench distill --phases`).
+    #[arg(long, default_value_t = 0)]
+    pub phases: usize,
     /// Write the result as JSON here too.
     #[arg(long)]
     pub json: Option<PathBuf>,
@@ -95,11 +98,14 @@ pub fn run(a: &ModelBenchArgs) -> anyhow::Result<()> {
     tch::manual_seed(1);
     let ids = Tensor::f_randint(cfg.vocab_size, [a.batch, a.seq], (Kind::Int64, dev))?;
     let step = |model: &mut Qwen2, store: &mut dyn LayerStore| -> anyhow::Result<f64> {
-        let embeds = tch::no_grad(|| model.embed(&ids))?;
-        let (out, saved) = if a.no_checkpointing { (layer_loop::run(&*model, store, &embeds)?, None) } else { layer_loop::forward(&*model, store, &embeds).map(|(o, s)| (o, Some(s)))? };
+        use ogd_ops::phases::phase;
+        let embeds = phase("embed", || tch::no_grad(|| model.embed(&ids)))?;
+        let (out, saved) = phase("forward", || -> anyhow::Result<_> {
+            Ok(if a.no_checkpointing { (layer_loop::run(&*model, store, &embeds)?, None) } else { layer_loop::forward(&*model, store, &embeds).map(|(o, s)| (o, Some(s)))? })
+        })?;
         let (v, s) = (cfg.vocab_size, a.seq);
         let labels = ids.f_narrow(1, 1, s - 1)?.f_reshape([-1])?;
-        let loss = if a.chunk > 0 {
+        let loss = phase("loss", || -> anyhow::Result<Tensor> { Ok(if a.chunk > 0 {
             // Next-token cross-entropy through ogd's chunked distill loss (the logit term alone).
             let h = model.norm.forward(&out)?.f_narrow(1, 0, s - 1)?.f_reshape([-1, cfg.hidden_size])?;
             let head = model.lm_head.as_ref().unwrap_or(&model.embed_tokens);
@@ -111,10 +117,10 @@ pub fn run(a: &ModelBenchArgs) -> anyhow::Result<()> {
             let (_, logits) = model.head(&out)?;
             let pred = logits.f_narrow(1, 0, s - 1)?.f_to_kind(Kind::Float)?.f_reshape([-1, v])?;
             pred.f_cross_entropy_loss::<Tensor>(&labels, None, tch::Reduction::Mean, -100, 0.0)?
-        };
-        loss.backward();
+        }) })?;
+        phase("backward", || loss.backward());
         if let Some(saved) = &saved {
-            let _grad_at_embeddings = layer_loop::backward(&*model, store, saved, &out.grad())?;
+            let _grad_at_embeddings = phase("backward", || layer_loop::backward(&*model, store, saved, &out.grad()))?;
         }
         for (_, mut p) in lora::parameters(model) {
             p.zero_grad();
@@ -142,6 +148,13 @@ pub fn run(a: &ModelBenchArgs) -> anyhow::Result<()> {
         trainable,
         flops: step_flops(&cfg, a.batch, a.seq),
     };
-    super::time_steps(&report, dev, a.iters, a.json.as_deref(), serde_json::json!({}), || step(&mut model, store))?;
+    let mut result = super::measure_steps(&report, dev, a.iters, serde_json::json!({}), || step(&mut model, store))?;
+    if a.phases > 0 {
+        let tokens = (a.batch * a.seq) as f64;
+        let loss = 4.0 * tokens * (cfg.hidden_size * cfg.vocab_size) as f64;
+        let b = super::phase_breakdown(dev, a.phases, super::PhaseFlops::qwen2(&cfg, tokens, a.seq as f64, loss), || step(&mut model, store))?;
+        result.as_object_mut().context("the report is an object")?.insert("breakdown".into(), b);
+    }
+    super::emit(&result, a.json.as_deref())?;
     Ok(())
 }

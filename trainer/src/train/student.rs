@@ -3,6 +3,7 @@
 //! the decoder run through the checkpointed layer loop, and the chunked loss over the reasoning
 //! tokens. The same pieces serve sft (hard labels) and cache-teacher (the teacher's forward).
 
+use ogd_ops::phases::phase;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
@@ -287,23 +288,25 @@ impl Student {
         let device = lm.embed_tokens.device();
         let (ids, px) = model_inputs(&item.sample, kind, device)?;
         // The vision tower and the embeddings are frozen: no graph.
-        let embeds = tch::no_grad(|| self.model.embed(&ids, Some(&px)))?;
+        let embeds = phase("embed", || tch::no_grad(|| self.model.embed(&ids, Some(&px))))?;
         // The four loss parts, and for the checkpointed backward the last layer output and its inputs.
         type Pass = ([Tensor; 4], Option<(Tensor, layer_loop::Saved<ogd_models::qwen2::Rope>)>);
         let run = || -> anyhow::Result<Pass> {
             // Checkpointed: layer inputs only, recompute in backward; `distill.checkpoint_activations =
             // false` (when memory allows; not with offload): one graph through all layers.
             let mut store = self.store.borrow_mut();
-            let (out, saved) = if train && self.checkpoint_activations {
-                let (o, s) = layer_loop::forward(lm, &mut *store, &embeds)?;
-                (o, Some(s))
-            } else if !train {
-                // Evaluation goes through the store too (offloaded weights), without a graph.
-                (layer_loop::forward(lm, &mut *store, &embeds)?.0.detach(), None)
-            } else {
-                // Through the store too: its fetch waits for the layer's overlapped AdamW update.
-                (layer_loop::run(lm, &mut *store, &embeds)?, None)
-            };
+            let (out, saved) = phase("forward", || -> anyhow::Result<_> {
+                Ok(if train && self.checkpoint_activations {
+                    let (o, s) = layer_loop::forward(lm, &mut *store, &embeds)?;
+                    (o, Some(s))
+                } else if !train {
+                    // Evaluation goes through the store too (offloaded weights), without a graph.
+                    (layer_loop::forward(lm, &mut *store, &embeds)?.0.detach(), None)
+                } else {
+                    // Through the store too: its fetch waits for the layer's overlapped AdamW update.
+                    (layer_loop::run(lm, &mut *store, &embeds)?, None)
+                })
+            })?;
             let h = lm.norm.forward(&out)?;
             let h_r = answer_rows(&h, &item.sample);
             let labels = Tensor::from_slice(&item.sample.answer_ids).to_device(device);
@@ -322,17 +325,17 @@ impl Student {
             };
             let weights = if self.mode == TrainMode::Sft { DistillWeights { kl: 0.0, embed: 0.0, ..self.weights } } else { self.weights };
             let targets = TeacherTargets { tokens: &labels, hidden: teacher_hidden.as_ref(), top_k: top_k.as_ref().map(|(a, b)| (a, b)) };
-            let l = distill_loss(&h_r, head, es.as_ref(), &targets, &weights, self.chunk, normalizer)?;
+            let l = phase("loss", || distill_loss(&h_r, head, es.as_ref(), &targets, &weights, self.chunk, normalizer))?;
             let values = [l.total.detach(), l.logit, l.kl, l.embed];
             if train {
-                l.total.backward();
+                phase("backward", || l.total.backward());
                 return Ok((values, saved.map(|s| (out.grad(), s))));
             }
             Ok((values, None))
         };
         let (values, back) = if train { run()? } else { tch::no_grad(run)? };
         if let Some((g, saved)) = back {
-            let _ = layer_loop::backward(lm, &mut *self.store.borrow_mut(), &saved, &g)?;
+            let _ = phase("backward", || layer_loop::backward(lm, &mut *self.store.borrow_mut(), &saved, &g))?;
         }
         // Read last: a read waits for the device, so the whole backward is queued first.
         let [total, logit, kl, embed] = values.each_ref().map(|t| f64::try_from(t).unwrap_or(f64::NAN));
