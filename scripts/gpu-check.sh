@@ -107,7 +107,7 @@ step bench-distill-table-liger python3 scripts/reference/bench_table.py "$OUT/be
 
 # --- decoder: the RealNum decoder at InternVL3-1B's shape: latency at batch 1 and the train-decoder
 # step, beside the same in transformers.
-step bench-decoder "$OGD_BIN" bench decoder ${OGD_BENCH_DECODER_ARGS:-} --json "$OUT/bench-decoder-ogd.json"
+step bench-decoder "$OGD_BIN" bench decoder ${OGD_BENCH_DECODER_ARGS:-} --phases 2 --json "$OUT/bench-decoder-ogd.json"
 step bench-decoder-hf bash -c "cd scripts/reference && python3 bench_decoder_hf.py ${OGD_BENCH_DECODER_ARGS:-} --json '$OUT/bench-decoder-hf.json'"
 step bench-decoder-table python3 scripts/reference/bench_table.py "$OUT/bench-decoder-hf.json" "$OUT/bench-decoder-ogd.json"
 

@@ -241,7 +241,7 @@ impl InternVl {
             }
             return Ok(embeds);
         };
-        let img = self.image_embeddings(&pixels.f_to_kind(embeds.kind())?)?;
+        let img = ogd_ops::phases::phase("vision", || self.image_embeddings(&pixels.f_to_kind(embeds.kind())?))?;
         let h = embeds.size()[2];
         let img = img.f_reshape([-1, h])?;
         if img.size()[0] != n_tokens {

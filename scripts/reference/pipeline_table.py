@@ -63,8 +63,12 @@ def distill_rate(run, out, median):
         bench = pathlib.Path(out) / "bench-distill.json"
         if bench.exists():
             b = json.loads(bench.read_text())
-            text += f" = {100 * seq / b['tokens_per_s']:.0f}% of `ogd bench distill` ({b['tokens_per_s']:.0f} tokens/s at seq {b['seq']})"
-    return text + " (median step)"
+            text += f" = {100 * seq / b['tokens_per_s']:.0f}% of `ogd bench distill`'s {b['tokens_per_s']:.0f} tokens/s (seq {b['seq']})"
+    text += " (median step)"
+    wait, step = median(run, "load_wait_s"), median(run, "step_s")
+    if wait is not None and step:
+        text += f"; it waited {1e3 * wait:.0f} ms of its {1e3 * step:.0f} ms for the loader"
+    return text
 
 
 def main():

@@ -115,7 +115,7 @@ fn step_benchmarks_and_their_references_agree_on_the_problem() {
     // The decoder: latency at batch 1 and the train-decoder step, at the tiny decoder's shape.
     let head = repo().join("jobs/tiny/realnum-config.json").display().to_string();
     let shape = ["--config", &cfg, "--head-config", &head, "--tiles", "1", "--text", "40", "--iters", "1"];
-    let mut args = vec!["-q", "bench", "decoder", "--device", "cpu", "--json"];
+    let mut args = vec!["-q", "bench", "decoder", "--device", "cpu", "--phases", "1", "--json"];
     let out = d("decoder-ogd.json");
     args.push(&out);
     args.extend(shape);
@@ -128,6 +128,9 @@ fn step_benchmarks_and_their_references_agree_on_the_problem() {
     let (ours, theirs) = (report(&dir.join("decoder-ogd.json")), report(&dir.join("decoder-hf.json")));
     same_problem(&ours, &theirs);
     assert_eq!(ours["seq"], 40 + tile + 2, "text + one tile + [STATE] + [ACTION]");
+    // --phases: the batch-1 prediction's breakdown (host inputs, vision, the layers).
+    let lat = serde_json::json!({"breakdown": ours["latency_breakdown"]});
+    breakdown_holds(&lat, &["step/inputs", "step/vision", "step/attention", "step/mlp", "step/norm"]);
     assert!(ours["latency_ms"].as_f64().unwrap() > 0.0 && theirs["latency_ms"].as_f64().unwrap() > 0.0);
 }
 
@@ -327,7 +330,7 @@ fn the_pipeline_script_runs_on_the_cpu() {
     }
     assert!(log.contains("killed after checkpoint(s): step-"), "{log}");
     assert!(table.contains("12 steps of 12 compared, 12 bit-identical") && table.contains("final adapters: largest relative gap 0.000e+00"), "{table}");
-    assert!(table.contains("training blocked") && table.contains("tokens/s (median step)"), "{table}");
+    assert!(table.contains("training blocked") && table.contains("sequence tokens/s (median step); it waited"), "{table}");
 }
 
 /// scripts/paper-small.sh (`make paper`, issue 39) at a tiny size, twice from nothing: every Table 2

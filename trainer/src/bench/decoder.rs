@@ -48,6 +48,10 @@ pub struct DecoderBenchArgs {
     /// Timed predictions and training steps (after warm-up); medians are reported.
     #[arg(long, default_value_t = 10)]
     pub iters: usize,
+    /// After the timed predictions, this many more with every phase timed (host inputs, vision, each
+    /// layer's attention / MLP / norms): where the batch-1 latency goes (`latency_breakdown`). 0: none.
+    #[arg(long, default_value_t = 0)]
+    pub phases: usize,
     /// A decoder job (`ogd train-decoder --config`) whose parallel and optimizer settings the step
     /// uses: ZeRO stage, optimizer offload, reduce bucket size, AdamW's settings.
     #[arg(long)]
@@ -164,6 +168,14 @@ pub fn run(a: &DecoderBenchArgs) -> anyhow::Result<()> {
     if dp.is_main() {
         println!("decoder inference at batch 1 ({} tiles, {seq} tokens): median {latency_ms:.2} ms over {} runs", a.tiles, lat.len());
     }
+    // Where the batch-1 prediction's time goes (host inputs, vision, each layer's attention / MLP / norms).
+    let latency_breakdown = if a.phases > 0 {
+        let tokens = seq as f64;
+        let flops = super::PhaseFlops { loss: 0.0, grad: 0.0, ..super::PhaseFlops::qwen2(&cfg.llm, tokens, tokens, 0.0) };
+        Some(super::phase_breakdown(dev, a.phases, flops, || predict().map(|()| 0.0))?)
+    } else {
+        None
+    };
 
     // Training: the step of `ogd train-decoder` on this rank's frames, reported like the other benches.
     let trainable = opt.numel();
@@ -192,7 +204,7 @@ pub fn run(a: &DecoderBenchArgs) -> anyhow::Result<()> {
         trainable,
         flops: (step_flops(&cfg.llm, seq) + super::distill::vision_flops(&cfg, a.tiles)) * a.batch as f64,
     };
-    let extra = serde_json::json!({"latency_ms": latency_ms, "tiles": a.tiles, "ranks": ranks, "zero_stage": z.stage.0, "offload_optimizer": offload_opt});
+    let extra = serde_json::json!({"latency_ms": latency_ms, "latency_breakdown": latency_breakdown, "tiles": a.tiles, "ranks": ranks, "zero_stage": z.stage.0, "offload_optimizer": offload_opt});
     let mut result = super::measure_steps(&report, dev, a.iters, extra, &mut step)?;
     drop(step);
     waits.add_to(&mut result, a.iters)?;

@@ -235,7 +235,7 @@ impl DecoderStage {
     /// Waypoints [1, 20, 2] of a sample from the GRU head, without a graph.
     pub fn predict(&self, s: &DecoderSample) -> anyhow::Result<Tensor> {
         let lm = &self.model.backbone.language_model;
-        let (ids, px, past) = inputs(s, lm.embed_tokens.kind(), lm.embed_tokens.device())?;
+        let (ids, px, past) = ogd_ops::phases::phase("inputs", || inputs(s, lm.embed_tokens.kind(), lm.embed_tokens.device()))?;
         Ok(tch::no_grad(|| self.model.forward(&ids, Some(&px), &past))?)
     }
 

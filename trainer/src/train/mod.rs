@@ -595,8 +595,13 @@ pub fn run_stage<S: Stage>(mut stage: S, plan: RunPlan<S>, run_dir: &Path, resta
             let t0 = Instant::now();
             let take = batch.min(order.len() - state.cursor);
             let (mut items, mut sample_ids) = (Vec::with_capacity(take), Vec::with_capacity(take));
+            // How long the step waited for its items (decoding, tiling, cache reads not hidden behind
+            // the previous step): metrics' `load_wait_s`.
+            let mut load_wait = 0.0;
             for _ in dp.share(take) {
+                let t_load = Instant::now();
                 let (i, item) = loader.next().context("the loader stopped early")?;
+                load_wait += t_load.elapsed().as_secs_f64();
                 items.push(item.with_context(|| format!("loading {}", (train.name)(i)))?);
                 sample_ids.push(i as u64);
             }
@@ -652,6 +657,7 @@ pub fn run_stage<S: Stage>(mut stage: S, plan: RunPlan<S>, run_dir: &Path, resta
             l.insert(unit.into(), weight.into());
             l.insert(format!("{unit}_per_s"), (weight / dt).into());
             l.insert("step_s".into(), dt.into());
+            l.insert("load_wait_s".into(), load_wait.into());
             if seq_tokens > 0.0 {
                 l.insert("seq_tokens_per_s".into(), (seq_tokens / dt).into());
             }
