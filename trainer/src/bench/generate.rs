@@ -166,9 +166,11 @@ pub fn run(a: &GenerateBenchArgs) -> anyhow::Result<()> {
                 _ => None,
             };
             // Per new token: the fast paths time their steps; the plain loop is the whole run less
-            // the prefill-only run.
+            // the prefill-only run, or, where noise makes that difference vanish (tiny models on a busy
+            // CPU), the whole run over its tokens (an upper bound, never a zero).
+            let plain_per_token = |d: f64| if d > 0.0 { d / (a.new - 1) as f64 } else { st.total_s / a.new as f64 };
             let per_token = match st.path {
-                Some(Decode::Plain) | None => (st.total_s - first.total_s).max(0.0) / (a.new - 1) as f64,
+                Some(Decode::Plain) | None => plain_per_token(st.total_s - first.total_s),
                 _ => st.decode_s / st.steps.max(1) as f64,
             };
             let mean_len = width as f64 + a.new as f64 / 2.0;
