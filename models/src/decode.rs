@@ -134,7 +134,22 @@ pub fn generate(
     // from the plain loop's once the length passes max_position_embeddings: decode plainly there.
     if path == Decode::Plain || b == 0 || max_new == 0 || (cfg.dynamic_ntk().is_some() && positions_needed > cfg.max_position_embeddings) {
         stats.path = Some(Decode::Plain);
-        return model.generate_plain(store, prompts, max_new, stop, sampling, embed_prompt, on_token);
+        // Timed by its tokens, as the fast paths: prefill up to the first token, then the steps after.
+        let started = Instant::now();
+        let (mut first, mut last, mut per_sample) = (None::<Instant>, None::<Instant>, vec![0usize; prompts.len()]);
+        let out = model.generate_plain(store, prompts, max_new, stop, sampling, embed_prompt, &mut |i, id| {
+            let now = Instant::now();
+            first.get_or_insert(now);
+            last = Some(now);
+            per_sample[i] += 1;
+            on_token(i, id)
+        })?;
+        if let (Some(f), Some(l)) = (first, last) {
+            stats.prefill_s = (f - started).as_secs_f64();
+            stats.decode_s = (l - f).as_secs_f64();
+            stats.steps = per_sample.iter().max().copied().unwrap_or(0).saturating_sub(1);
+        }
+        return Ok(out);
     }
     let device = model.embed_tokens.device();
     let kind = model.embed_tokens.kind();
@@ -335,6 +350,12 @@ mod tests {
         let plain = tch::no_grad(|| model.generate(&prompts, 12, -1, Sampling::Greedy)).unwrap();
         assert_eq!(out[0], plain[0][..3].to_vec());
         assert_eq!(out[1], plain[1]);
+        // The plain loop is timed the same way, by its tokens.
+        let mut plain_stats = DecodeStats::default();
+        let again = tch::no_grad(|| generate(&model, Decode::Plain, &mut crate::layer_loop::Resident, &prompts, 12, -1, Sampling::Greedy, &|ids| model.embed(ids), &mut |_, _| true, Some(&mut plain_stats))).unwrap();
+        assert_eq!(again, plain);
+        assert_eq!((plain_stats.path, plain_stats.steps), (Some(Decode::Plain), 11));
+        assert!(plain_stats.prefill_s > 0.0 && plain_stats.decode_s > 0.0, "{plain_stats:?}");
         assert_eq!("graph".parse::<Decode>().unwrap(), Decode::Graph);
         assert!("fast".parse::<Decode>().unwrap_err().contains("plain, static or graph"));
     }

@@ -165,14 +165,9 @@ pub fn run(a: &GenerateBenchArgs) -> anyhow::Result<()> {
                 Device::Cuda(d) => Some(ogd_ops::memory::gib(ogd_ops::memory::cuda_memory(d)?.peak_allocated)),
                 _ => None,
             };
-            // Per new token: the fast paths time their steps; the plain loop is the whole run less
-            // the prefill-only run, or, where noise makes that difference vanish (tiny models on a busy
-            // CPU), the whole run over its tokens (an upper bound, never a zero).
-            let plain_per_token = |d: f64| if d > 0.0 { d / (a.new - 1) as f64 } else { st.total_s / a.new as f64 };
-            let per_token = match st.path {
-                Some(Decode::Plain) | None => plain_per_token(st.total_s - first.total_s),
-                _ => st.decode_s / st.steps.max(1) as f64,
-            };
+            // Per new token: every path times its decode steps after the first token (the plain loop by
+            // its token callback), not a difference of two runs, which noise can make zero.
+            let per_token = st.decode_s / st.steps.max(1) as f64;
             let mean_len = width as f64 + a.new as f64 / 2.0;
             let step_bytes = weight_bytes as f64 + b as f64 * mean_len * kv_per_token as f64;
             let bound_ms = copy_gbs.map(|g| step_bytes / (g * 1e9) * 1e3);
