@@ -82,6 +82,28 @@ extern "C" int ogd_set_deterministic(int on, int warn_only, char** error) {
     }
 }
 
+// The SDPA backends libtorch may choose from (torch.backends.cuda.enable_*_sdp): each flag 0 or 1.
+extern "C" int ogd_set_sdpa(int flash, int efficient, int cudnn, int math, char** error) {
+    try {
+        *error = nullptr;
+        auto& ctx = at::globalContext();
+        ctx.setSDPUseFlash(flash != 0);
+        ctx.setSDPUseMemEfficient(efficient != 0);
+        ctx.setSDPUseCuDNN(cudnn != 0);
+        ctx.setSDPUseMath(math != 0);
+        return 0;
+    } catch (const std::exception& e) {
+        *error = strdup(e.what());
+        return -1;
+    }
+}
+
+// Which SDPA backends are enabled, as bits: 1 flash, 2 efficient, 4 cudnn, 8 math.
+extern "C" int ogd_sdpa() {
+    auto& ctx = at::globalContext();
+    return (ctx.userEnabledFlashSDP() ? 1 : 0) | (ctx.userEnabledMemEfficientSDP() ? 2 : 0) | (ctx.userEnabledCuDNNSDP() ? 4 : 0) | (ctx.userEnabledMathSDP() ? 8 : 0);
+}
+
 extern "C" int ogd_deterministic() {
     return at::globalContext().deterministicAlgorithms() ? 1 : 0;
 }

@@ -129,7 +129,10 @@ def main():
               f"training blocked {sum(blocked):.3f} s in all ({100 * sum(blocked) / wall:.2f}% of the run's {wall:.1f} s), "
               f"written in {statistics.median(written) if written else float('nan'):.3f} s each behind the steps")
 
-    # The SIGKILLed run against the uninterrupted one.
+    # The SIGKILLed run against the uninterrupted one (unless OGD_PIPELINE_UNTIL stopped before it).
+    if "distill-killed" not in stages:
+        print("killed and resumed: not run (the pipeline stopped before it)")
+        return
     ls, lk = train_losses(straight), train_losses(killed)
     common = sorted(set(ls) & set(lk))
     gaps = [abs(ls[k] - lk[k]) / max(abs(ls[k]), 1e-30) for k in common]

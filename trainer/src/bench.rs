@@ -155,6 +155,37 @@ fn gather_rank_peaks(result: &mut serde_json::Value, dp: &ogd_parallel::data_par
     Ok(())
 }
 
+/// A job's run-wide kernel switches (`run.attention`, `run.deterministic`), for a bench: a fixed-
+/// length bench and a run of many lengths can then be compared kernel for kernel.
+#[derive(clap::Args, Debug, Clone, Default)]
+pub struct KernelArgs {
+    /// Attention's kernels, as `run.attention`: auto (all but cuDNN), all (libtorch's order), flash,
+    /// efficient, cudnn or math.
+    #[arg(long, default_value = "auto")]
+    pub attention: ogd_ops::memory::Attention,
+    /// libtorch's deterministic algorithms, strict, as `run.deterministic`.
+    #[arg(long)]
+    pub deterministic: bool,
+}
+
+impl KernelArgs {
+    /// Set both before the first CUDA op; the report's fields saying so.
+    pub fn apply(&self) -> anyhow::Result<serde_json::Value> {
+        if self.deterministic {
+            ogd_ops::memory::set_deterministic(true)?;
+        }
+        self.attention.apply()?;
+        Ok(serde_json::json!({"attention": self.attention.name(), "deterministic": self.deterministic}))
+    }
+}
+
+/// `extra`'s fields into the report `result`.
+pub fn merge(result: &mut serde_json::Value, extra: serde_json::Value) {
+    if let (Some(o), serde_json::Value::Object(e)) = (result.as_object_mut(), extra) {
+        o.extend(e);
+    }
+}
+
 /// Per-step model FLOPs of the phases a breakdown rates against the card's peak, by phase name
 /// (the last part of its path): "attention" and "mlp" (forward, or the backward's recompute), "grad"
 /// (the layers' backward), "loss".
@@ -201,11 +232,6 @@ pub fn phase_breakdown(dev: Device, steps: usize, flops: PhaseFlops, mut step: i
         Device::Cuda(d) => Some(d),
         _ => None,
     };
-    let card = match cuda {
-        Some(d) => Gpu::get(d)?.name()?,
-        None => "cpu".into(),
-    };
-    let peak = (card.contains("H100") || card.contains("H200")).then_some(989e12);
     ogd_ops::phases::enable(cuda);
     let t = Instant::now();
     let ran = (|| -> anyhow::Result<()> {
@@ -217,22 +243,41 @@ pub fn phase_breakdown(dev: Device, steps: usize, flops: PhaseFlops, mut step: i
     let wall = t.elapsed().as_secs_f64() / steps.max(1) as f64;
     let rows = ogd_ops::phases::take();
     ran?;
+    breakdown_table(&card_name(dev)?, steps, wall, &rows, flops)
+}
+
+/// The card's name as the reports give it ("cpu" off CUDA).
+pub fn card_name(dev: Device) -> anyhow::Result<String> {
+    Ok(match dev {
+        Device::Cuda(d) => Gpu::get(d)?.name()?,
+        _ => "cpu".into(),
+    })
+}
+
+/// Print `rows` (what [`ogd_ops::phases::take`] returned after `steps` steps of `wall` seconds each)
+/// as a table to stderr and return it as JSON: ms per step, share of the phased step, calls, and
+/// TFLOP/s with the share of the card's peak where `flops` rates the phase.
+pub fn breakdown_table(card: &str, steps: usize, wall: f64, rows: &[(String, f64, u64)], flops: PhaseFlops) -> anyhow::Result<serde_json::Value> {
+    let peak = (card.contains("H100") || card.contains("H200")).then_some(989e12);
     let n = steps.max(1) as f64;
     eprintln!("where a step goes ({card}, {steps} phased step(s), each edge synchronised; {:.1} ms a phased step):", 1e3 * wall);
     eprintln!("{:<44} {:>10} {:>7} {:>8} {:>9} {:>7}", "phase", "ms/step", "share", "calls", "TFLOP/s", "of peak");
     let mut out = Vec::new();
-    for (path, secs, calls) in rows {
+    let mut row = |path: &str, secs: f64, calls: f64| {
         let ms = 1e3 * secs / n;
-        let rate = flops.of(&path).map(|f| f / (secs / n));
+        let rate = flops.of(path).map(|f| f / (secs / n));
         let depth = path.matches('/').count();
-        let name = format!("{}{}", "  ".repeat(depth), path.rsplit('/').next().unwrap_or(&path));
+        let name = format!("{}{}", "  ".repeat(depth), path.rsplit('/').next().unwrap_or(path));
         let (tf, of) = match (rate, peak) {
             (Some(r), Some(p)) => (format!("{:.0}", r / 1e12), format!("{:.0}%", 100.0 * r / p)),
             (Some(r), None) => (format!("{:.2}", r / 1e12), String::new()),
             _ => (String::new(), String::new()),
         };
-        eprintln!("{name:<44} {ms:>10.2} {:>6.1}% {:>8} {tf:>9} {of:>7}", 100.0 * ms / (1e3 * wall), calls as f64 / n);
-        out.push(serde_json::json!({"phase": path, "ms_per_step": ms, "calls_per_step": calls as f64 / n, "tflops": rate.map(|r| r / 1e12)}));
+        eprintln!("{name:<44} {ms:>10.2} {:>6.1}% {:>8} {tf:>9} {of:>7}", 100.0 * ms / (1e3 * wall), calls / n);
+        out.push(serde_json::json!({"phase": path, "ms_per_step": ms, "calls_per_step": calls / n, "tflops": rate.map(|r| r / 1e12)}));
+    };
+    for (path, secs, calls) in rows {
+        row(path, *secs, *calls as f64);
     }
     Ok(serde_json::json!({"phased_step_ms": 1e3 * wall, "phases": out}))
 }
@@ -290,9 +335,7 @@ fn measure_steps(r: &StepReport, dev: Device, iters: usize, extra: serde_json::V
         "peak_allocated_gib": mem.map(|m| ogd_ops::memory::gib(m.peak_allocated)), "peak_reserved_gib": mem.map(|m| ogd_ops::memory::gib(m.peak_reserved)),
         "loss": losses[1], "losses": losses,
     });
-    if let (Some(o), serde_json::Value::Object(e)) = (result.as_object_mut(), extra) {
-        o.extend(e);
-    }
+    merge(&mut result, extra);
     Ok(result)
 }
 

@@ -240,6 +240,14 @@ pub struct RunConfig {
     /// without atomics), so that a run and its resume compute alike; an op with no deterministic kernel
     /// is an error. Off: the GPU's run-to-run differences (~1e-3 relative in a loss after a few steps).
     pub deterministic: bool,
+    /// The kernels attention may run: "auto" (flash, else memory-efficient, else math: all but
+    /// cuDNN's, which plans its kernels per shape and so pays again for every sample's length),
+    /// "all" (libtorch's own order, cuDNN first), or only "flash", "efficient", "cudnn" or "math" (an
+    /// input that backend cannot take is an error).
+    pub attention: ogd_ops::memory::Attention,
+    /// Time this many steps phase by phase (each edge synchronised, so they run slower), after the
+    /// first step of the process: the table in the log and `phases.json` in the run folder. 0: none.
+    pub phases: u64,
 }
 
 impl Default for RunConfig {
@@ -255,6 +263,8 @@ impl Default for RunConfig {
             keep_every_n_steps: 0,
             save_every_minutes: 0.0,
             deterministic: false,
+            attention: ogd_ops::memory::Attention::Auto,
+            phases: 0,
         }
     }
 }

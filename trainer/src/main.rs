@@ -192,6 +192,9 @@ fn distill_job(a: &TrainArgs, mode: Option<config::TrainMode>) -> anyhow::Result
 }
 
 fn run(cli: Cli, run_log: &logging::RunLog) -> anyhow::Result<ExitCode> {
+    // ogd's attention kernels for every command (no cuDNN: it replans per sequence length); a job's
+    // `run.attention` and a bench's `--attention` choose again.
+    ogd_ops::memory::Attention::default().apply()?;
     match cli.command {
         Command::Sft(a) => train::train(&distill_job(&a, Some(config::TrainMode::Sft))?, run_log, a.restart).map(|_| ExitCode::SUCCESS),
         Command::Distill(a) => train::train(&distill_job(&a, Some(config::TrainMode::Distill))?, run_log, a.restart).map(|_| ExitCode::SUCCESS),

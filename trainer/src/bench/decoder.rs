@@ -64,6 +64,8 @@ pub struct DecoderBenchArgs {
     /// cuda measures; cpu only smoke-tests the code path and the report (use a tiny --config).
     #[arg(long, value_enum, default_value = "cuda")]
     pub device: crate::forward::DeviceArg,
+    #[command(flatten)]
+    pub kernels: super::KernelArgs,
 }
 
 /// Model FLOPs of one decoder training step on `seq` tokens, the LLM trained fully: 6 x its linear
@@ -79,6 +81,7 @@ pub fn step_flops(cfg: &ogd_models::qwen2::Qwen2Config, seq: i64) -> f64 {
 }
 
 pub fn run(a: &DecoderBenchArgs) -> anyhow::Result<()> {
+    let switches = a.kernels.apply()?;
     // Under `ogd launch --nproc N` (or mpirun) each rank runs on its own card with its share of the batch.
     let world = ogd_parallel::World::from_env()?;
     let job = match &a.job {
@@ -206,6 +209,7 @@ pub fn run(a: &DecoderBenchArgs) -> anyhow::Result<()> {
     };
     let extra = serde_json::json!({"latency_ms": latency_ms, "latency_breakdown": latency_breakdown, "tiles": a.tiles, "ranks": ranks, "zero_stage": z.stage.0, "offload_optimizer": offload_opt});
     let mut result = super::measure_steps(&report, dev, a.iters, extra, &mut step)?;
+    super::merge(&mut result, switches);
     drop(step);
     waits.add_to(&mut result, a.iters)?;
     super::gather_rank_peaks(&mut result, &dp)?;

@@ -80,6 +80,8 @@ pub struct DistillBenchArgs {
     /// cuda measures; cpu only smoke-tests the code path and the report (use a tiny --config).
     #[arg(long, value_enum, default_value = "cuda")]
     pub device: crate::forward::DeviceArg,
+    #[command(flatten)]
+    pub kernels: super::KernelArgs,
 }
 
 /// The chunked loss against whole logits in bf16 on `dev` with the real vocabulary (ops'
@@ -106,6 +108,7 @@ pub fn run(a: &DistillBenchArgs) -> anyhow::Result<()> {
     // Under `ogd launch --nproc N` (or mpirun) the step runs on N ranks, each on its own card and its
     // share of the batch, with the job's ZeRO stage; alone, on one.
     let world = ogd_parallel::World::from_env()?;
+    let switches = a.kernels.apply()?;
     let job = bench_job(a)?;
     let dp = std::rc::Rc::new(ogd_parallel::data_parallel::DataParallel::new(&world, a.device.device()?, job.parallel.timeout())?);
     let (dev, ranks) = (dp.device, dp.world_size);
@@ -252,6 +255,7 @@ pub fn run(a: &DistillBenchArgs) -> anyhow::Result<()> {
     let extra = serde_json::json!({"chunked_vs_naive_rel_err": worst, "offload_param": offload_param, "offload_optimizer": offload_opt, "adamw_overlapped": overlapped, "kept_layers": kept, "ranks": ranks, "zero_stage": stage});
     let h2d = if offload_param { Some(pinned_h2d_gbps(dev)?) } else { None };
     let mut result = super::measure_steps(&report, dev, a.iters, extra, &mut step)?;
+    super::merge(&mut result, switches);
     if a.phases > 0 {
         let (tokens, n) = ((a.batch as i64 * seq) as f64, (a.batch as i64 * a.reasoning) as f64);
         // The head's logits over the loss tokens, forward and input gradient.

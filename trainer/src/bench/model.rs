@@ -56,6 +56,8 @@ pub struct ModelBenchArgs {
     /// cuda measures; cpu only smoke-tests the code path and the report (use a tiny --config).
     #[arg(long, value_enum, default_value = "cuda")]
     pub device: crate::forward::DeviceArg,
+    #[command(flatten)]
+    pub kernels: super::KernelArgs,
 }
 
 /// Model FLOPs of one step with a frozen base: forward 2N and input gradients 2N per token for the
@@ -71,6 +73,7 @@ pub fn step_flops(cfg: &Qwen2Config, batch: i64, seq: i64) -> f64 {
 }
 
 pub fn run(a: &ModelBenchArgs) -> anyhow::Result<()> {
+    let switches = a.kernels.apply()?;
     let dev = a.device.device()?;
     ensure!(!(a.offload && dev == Device::Cpu), "--offload keeps the layers in pinned host memory for a GPU: it needs --device cuda");
     ensure!(!(a.offload && a.no_checkpointing), "--offload streams each layer for its turn and recomputes it in backward: leave out --no-checkpointing");
@@ -148,7 +151,7 @@ pub fn run(a: &ModelBenchArgs) -> anyhow::Result<()> {
         trainable,
         flops: step_flops(&cfg, a.batch, a.seq),
     };
-    let mut result = super::measure_steps(&report, dev, a.iters, serde_json::json!({}), || step(&mut model, store))?;
+    let mut result = super::measure_steps(&report, dev, a.iters, switches, || step(&mut model, store))?;
     if a.phases > 0 {
         let tokens = (a.batch * a.seq) as f64;
         let loss = 4.0 * tokens * (cfg.hidden_size * cfg.vocab_size) as f64;

@@ -27,7 +27,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::config::{DistillJob, TrainMode};
 use crate::logging::RunLog;
-use optim::{lr_at, FlatAdamW, OptimizerSnapshot};
+use ogd_ops::phases::phase;
+use optim::{lr_at, FlatAdamW};
 use student::{make_item, Item, Student};
 
 /// Where a run stands; saved with every checkpoint.
@@ -54,7 +55,8 @@ pub struct TrainState {
 /// Fix the CPU thread count for tensor math: `run.threads`, else torch's default shared among the
 /// ranks on this machine. Setting it also turns off MKL's dynamic thread choice, so the order of
 /// float sums, and with it every result, is the same in a run and in its resume. `run.deterministic`
-/// does the same for the GPU's kernels (set here, before the first CUDA op of every stage).
+/// does the same for the GPU's kernels, and `run.attention` picks attention's (both set here, before
+/// the first CUDA op of every stage).
 pub fn pin_threads(run: &crate::config::RunConfig, local_ranks: usize) -> usize {
     let n = run.threads.unwrap_or_else(|| (tch::get_num_threads().max(1) as usize / local_ranks.max(1)).max(1));
     tch::set_num_threads(n as i32);
@@ -63,6 +65,11 @@ pub fn pin_threads(run: &crate::config::RunConfig, local_ranks: usize) -> usize 
             Ok(()) => tracing::info!("run.deterministic: libtorch's deterministic algorithms on"),
             Err(e) => tracing::warn!("run.deterministic: {e}"),
         }
+    }
+    match run.attention.apply() {
+        Ok(()) if run.attention != ogd_ops::memory::Attention::Auto => tracing::info!("run.attention = {:?}", run.attention.name()),
+        Ok(()) => {}
+        Err(e) => tracing::warn!("run.attention: {e}"),
     }
     n
 }
@@ -130,10 +137,18 @@ impl CheckpointWriter {
 /// (`ogd_checkpoints::run`: checksummed, fsynced, renamed into place, `latest` moved last, old ones
 /// pruned), so a kill at any moment leaves every earlier checkpoint whole. The optimizer state, the
 /// large part, is written by `writer`'s thread while training goes on.
-fn save_checkpoint(run_dir: &Path, run: &crate::config::RunConfig, base: &BaseFingerprint, stage: &mut impl Stage, snapshot: OptimizerSnapshot, state: &TrainState, writer: &mut CheckpointWriter) -> anyhow::Result<()> {
+///
+/// Every rank calls it (a partitioned optimizer state is gathered); only `main` writes, and returns
+/// whether it did. Training is blocked for the previous write still in flight, the host copy of the
+/// optimizer state and the stage's own files: logged as `blocked_s`.
+fn save_checkpoint(run_dir: &Path, run: &crate::config::RunConfig, base: &BaseFingerprint, stage: &mut impl Stage, opt: &mut FlatAdamW, main: bool, state: &TrainState, writer: &mut CheckpointWriter) -> anyhow::Result<bool> {
     let _span = tracing::info_span!("save_checkpoint", step = state.step).entered();
     let t0 = Instant::now();
+    // One host copy of the state at a time: the previous one is written before the next is taken.
     writer.wait()?;
+    let Some(snapshot) = opt.snapshot(main)? else {
+        return Ok(false);
+    };
     let ckpts = RunCheckpoints::new(run_dir);
     let tmp = ckpts.begin(state.step)?;
     stage.save(&tmp, false)?;
@@ -150,11 +165,11 @@ fn save_checkpoint(run_dir: &Path, run: &crate::config::RunConfig, base: &BaseFi
         tracing::info!(step = state.step, write_s = t0.elapsed().as_secs_f64(), "checkpoint {} written", dir.display());
         Ok(dir)
     }));
-    // What the step loop waited for: the previous write, the adapter, the hand-off (the optimizer
-    // state is written behind the next steps).
+    // What the step loop waited for: the previous write, the state's host copy, the adapter, the
+    // hand-off (the optimizer state is written behind the next steps).
     let blocked = t0.elapsed().as_secs_f64();
     tracing::info!(step, blocked_s = blocked, "checkpoint at step {step}: training blocked {blocked:.3} s");
-    Ok(())
+    Ok(true)
 }
 
 /// The checkpoint a run starts from, per `run.resume` (and --restart): None for a fresh start.
@@ -185,6 +200,75 @@ fn load_checkpoint(dir: &Path, opt: &mut FlatAdamW) -> anyhow::Result<TrainState
     let state: TrainState = serde_json::from_str(&std::fs::read_to_string(dir.join("state.json"))?).with_context(|| format!("{}/state.json", dir.display()))?;
     opt.load(&dir.join("optimizer.safetensors"))?;
     Ok(state)
+}
+
+/// `run.phases`: steps `first + 2 ..= first + 1 + n` of a process that started at step `first` (the
+/// first step warms the allocator and the kernels' plans), timed phase by phase through
+/// [`ogd_ops::phases`] (loader, each sample's loss with the stage's own phases inside, gradient
+/// accumulation and reduction, clipping, the optimizer, metrics, evaluation, saves); what no phase
+/// covers is the row "unphased". Printed by rank 0 and written to `<run>/phases.json`, the table
+/// `ogd bench distill --phases` prints, so a run and its bench compare row by row.
+struct PhasedSteps {
+    n: u64,
+    first: u64,
+    cuda: Option<usize>,
+    done: u64,
+    wall: f64,
+    on: bool,
+}
+
+impl PhasedSteps {
+    fn new(n: u64, first: u64, device: tch::Device) -> PhasedSteps {
+        let cuda = match device {
+            tch::Device::Cuda(d) => Some(d),
+            _ => None,
+        };
+        PhasedSteps { n, first, cuda, done: 0, wall: 0.0, on: false }
+    }
+
+    /// Before step `step` (0-based: the step about to run) starts.
+    fn begin(&mut self, step: u64) {
+        if self.n > 0 && !self.on && self.done == 0 && step == self.first + 1 {
+            ogd_ops::phases::enable(self.cuda);
+            self.on = true;
+        }
+    }
+
+    /// After a step that took `secs`.
+    fn end(&mut self, secs: f64, run_dir: &Path, main: bool) -> anyhow::Result<()> {
+        if self.on {
+            self.done += 1;
+            self.wall += secs;
+            if self.done >= self.n {
+                self.finish(run_dir, main)?;
+            }
+        }
+        Ok(())
+    }
+
+    /// Report what was recorded (the run may end before `n` phased steps).
+    fn finish(&mut self, run_dir: &Path, main: bool) -> anyhow::Result<()> {
+        if !self.on {
+            return Ok(());
+        }
+        self.on = false;
+        let rows = ogd_ops::phases::take();
+        if !main || self.done == 0 {
+            return Ok(());
+        }
+        // Under one "step" row, as the benches print it, with the host time between phases.
+        let total = self.wall;
+        let covered: f64 = rows.iter().filter(|r| !r.0.contains('/')).map(|r| r.1).sum();
+        let mut all = vec![("step".to_string(), total, self.done)];
+        all.extend(rows.into_iter().map(|(p, s, c)| (format!("step/{p}"), s, c)));
+        all.push(("step/unphased".into(), (total - covered).max(0.0), 0));
+        let card = crate::bench::card_name(self.cuda.map_or(tch::Device::Cpu, tch::Device::Cuda))?;
+        let table = crate::bench::breakdown_table(&card, self.done as usize, total / self.done as f64, &all, Default::default())?;
+        let path = run_dir.join("phases.json");
+        std::fs::write(&path, serde_json::to_string_pretty(&table)?).with_context(|| format!("writing {}", path.display()))?;
+        tracing::info!(steps = self.done, "run.phases: where a step goes, in {}", path.display());
+        Ok(())
+    }
 }
 
 /// SIGTERM or SIGUSR1 (a scheduler's preemption notice) received: the step loop saves at the end of
@@ -545,6 +629,8 @@ pub fn run_stage<S: Stage>(mut stage: S, plan: RunPlan<S>, run_dir: &Path, resta
     install_stop_handlers();
     let mut last_save = Instant::now();
     let mut writer = CheckpointWriter::default();
+    // The step of the last checkpoint this process saved.
+    let mut saved_at: Option<u64> = None;
 
     // Reports (greedy decoding, RFS) are rank 0's: they have no collectives, the others wait in the next one.
     if state.step == 0 && main {
@@ -578,6 +664,9 @@ pub fn run_stage<S: Stage>(mut stage: S, plan: RunPlan<S>, run_dir: &Path, resta
         _ => None,
     };
 
+    // `run.phases`: the steps after this process's first, phase by phase.
+    let mut phased = PhasedSteps::new(job.run.phases, state.step, device);
+
     'epochs: while state.step < total {
         let order = epoch_order(train.len, job.run.seed, state.epoch);
         // This rank's share of every remaining global batch of the epoch, in order.
@@ -592,6 +681,7 @@ pub fn run_stage<S: Stage>(mut stage: S, plan: RunPlan<S>, run_dir: &Path, resta
         let mut loader = Loader::new(mine, prefetch, move |i| make(i));
         while state.cursor < order.len() {
             let _step_span = tracing::info_span!("step", step = state.step).entered();
+            phased.begin(state.step);
             let t0 = Instant::now();
             let take = batch.min(order.len() - state.cursor);
             let (mut items, mut sample_ids) = (Vec::with_capacity(take), Vec::with_capacity(take));
@@ -600,7 +690,7 @@ pub fn run_stage<S: Stage>(mut stage: S, plan: RunPlan<S>, run_dir: &Path, resta
             let mut load_wait = 0.0;
             for _ in dp.share(take) {
                 let t_load = Instant::now();
-                let (i, item) = loader.next().context("the loader stopped early")?;
+                let (i, item) = phase("load", || loader.next()).context("the loader stopped early")?;
                 load_wait += t_load.elapsed().as_secs_f64();
                 items.push(item.with_context(|| format!("loading {}", (train.name)(i)))?);
                 sample_ids.push(i as u64);
@@ -615,8 +705,8 @@ pub fn run_stage<S: Stage>(mut stage: S, plan: RunPlan<S>, run_dir: &Path, resta
                 // Dropout masks keyed by (seed, step, sample): the same on any rank layout, and replayed
                 // by the layer loop's recompute and after a resume.
                 let key = ogd_ops::rng::Key::new(job.run.seed).fold(state.step).fold(i);
-                add(&mut parts, &ogd_models::lora::dropout_scope(key, || stage.loss(it, weight, true))?);
-                opt.accumulate()?;
+                add(&mut parts, &phase("sample", || ogd_models::lora::dropout_scope(key, || stage.loss(it, weight, true)))?);
+                phase("accumulate", || opt.accumulate())?;
             }
             // ZeRO-3: a rank with fewer samples in this batch (the last of an epoch) joins the others'
             // layer gathers with weightless passes over the batch's first sample.
@@ -628,7 +718,7 @@ pub fn run_stage<S: Stage>(mut stage: S, plan: RunPlan<S>, run_dir: &Path, resta
                 }
                 opt.accumulate()?;
             }
-            opt.reduce_gradients(&dp)?;
+            phase("reduce", || opt.reduce_gradients(&dp))?;
             // The loss parts, and two flags every rank must agree on: a stop signal on any rank, and
             // rank 0's clock saying a save is due.
             let stop = STOP_SIGNAL.load(std::sync::atomic::Ordering::SeqCst);
@@ -638,9 +728,9 @@ pub fn run_stage<S: Stage>(mut stage: S, plan: RunPlan<S>, run_dir: &Path, resta
             let mut parts = dp.all_reduce_f64(&parts)?;
             let (stop, clock) = (parts[n_parts] > 0.0, parts[n_parts + 1] > 0.0);
             parts.truncate(n_parts);
-            let grad_norm = opt.clip()?;
+            let grad_norm = phase("clip", || opt.clip())?;
             let lr = lr_at(&job.optimizer, &job.schedule, state.step, total);
-            opt.step(lr)?;
+            phase("optimizer", || opt.step(lr))?;
             state.step += 1;
             state.cursor += take;
             let dt = t0.elapsed().as_secs_f64();
@@ -662,30 +752,31 @@ pub fn run_stage<S: Stage>(mut stage: S, plan: RunPlan<S>, run_dir: &Path, resta
                 l.insert("seq_tokens_per_s".into(), (seq_tokens / dt).into());
             }
             l.insert("peak_gib".into(), mem.into());
-            metrics.line(l)?;
+            phase("metrics", || metrics.line(l))?;
             tracing::debug!(loss = parts[0], grad_norm, lr, "step");
             bar.set_message(format!("loss {:.4}", parts[0]));
             bar.inc(1);
             let every = |n: u64| n > 0 && state.step % n == 0;
             if every(eval_every) && !held_out.is_empty() {
                 opt.finish()?;
-                let e = eval_all(&stage, &held_out, &dp)?;
+                let e = phase("eval", || eval_all(&stage, &held_out, &dp))?;
                 metrics.line(eval_line(&stage, state.step, &e))?;
                 tracing::info!(step = state.step, eval_loss = e[0], "held-out loss");
             }
             if every(save_every) || clock || stop {
                 // Gathered on every rank when the optimizer state is partitioned; rank 0 writes it.
-                if let Some(snapshot) = opt.snapshot(main)? {
-                    save_checkpoint(run_dir, &job.run, &base, &mut stage, snapshot, &state, &mut writer)?;
+                if phase("save", || save_checkpoint(run_dir, &job.run, &base, &mut stage, &mut opt, main, &state, &mut writer))? {
                     last_save = Instant::now();
                     metrics.plot(&title, stage.parts());
                 }
+                saved_at = Some(state.step);
                 if stop {
                     bar.finish_and_clear();
                     let dir = if main { writer.wait()?.expect("a save in flight") } else { RunCheckpoints::new(run_dir).root().to_path_buf() };
                     return Err(Stopped::now(state.step, dir).into());
                 }
             }
+            phased.end(t0.elapsed().as_secs_f64(), run_dir, main)?;
             fault_point("steps", state.step);
             if state.step >= total {
                 break 'epochs;
@@ -695,12 +786,17 @@ pub fn run_stage<S: Stage>(mut stage: S, plan: RunPlan<S>, run_dir: &Path, resta
         state.cursor = 0;
     }
     bar.finish_and_clear();
+    phased.finish(run_dir, main)?;
     opt.finish()?;
     let eval = if held_out.is_empty() { None } else { Some(eval_all(&stage, &held_out, &dp)?) };
-    let Some(snapshot) = opt.snapshot(main)? else {
+    // The last step's checkpoint, unless the loop just wrote it (a second copy of the same step
+    // would only make the run wait for the first one's write).
+    if saved_at != Some(state.step) && !save_checkpoint(run_dir, &job.run, &base, &mut stage, &mut opt, main, &state, &mut writer)? {
         return Ok(run_dir.to_path_buf());
-    };
-    save_checkpoint(run_dir, &job.run, &base, &mut stage, snapshot, &state, &mut writer)?;
+    }
+    if !main {
+        return Ok(run_dir.to_path_buf());
+    }
     writer.wait()?;
     // Written beside and renamed: a kill here leaves the previous final/ (of a rerun) or none.
     let final_dir = run_dir.join("final");

@@ -152,6 +152,10 @@ pub struct FlatAdamW {
     /// landed in pinned memory, parameters sent back from pinned memory (`host_link`). Last: the
     /// pinned memory outlives the views of it above.
     link: Option<HostLink>,
+    /// Pinned host memory for [`FlatAdamW::snapshot`] of a state on a GPU ([3, numel]: master, m, v),
+    /// reused while no snapshot still holds it (its lease's count), so a checkpoint's host copy runs
+    /// at the link's rate instead of pageable memory's.
+    staging: Option<(Tensor, Arc<()>)>,
 }
 
 impl FlatAdamW {
@@ -187,6 +191,7 @@ impl FlatAdamW {
             pipeline: None,
             pending: None,
             link,
+            staging: None,
         })
     }
 
@@ -450,12 +455,26 @@ impl FlatAdamW {
         if self.partition.is_none() && !keep {
             return Ok(None);
         }
-        let host = |t: &Tensor| -> anyhow::Result<Tensor> {
-            let t = self.whole(t)?;
-            Ok(if t.device() == Device::Cpu { t.copy() } else { t.f_to_device(Device::Cpu)? })
-        };
-        let (master, m, v) = (host(&self.master)?, host(&self.m)?, host(&self.v)?);
-        Ok(keep.then_some(OptimizerSnapshot { master, m, v, steps: self.steps }))
+        let whole = [self.whole(&self.master)?, self.whole(&self.m)?, self.whole(&self.v)?];
+        if !keep {
+            return Ok(None);
+        }
+        let dev = whole[0].device();
+        if dev == Device::Cpu {
+            let [master, m, v] = whole.map(|t| t.copy());
+            return Ok(Some(OptimizerSnapshot { master, m, v, steps: self.steps, _lease: None }));
+        }
+        let free = matches!(&self.staging, Some((_, lease)) if Arc::strong_count(lease) == 1);
+        if !free {
+            let buf = Tensor::f_empty([3, self.numel], (Kind::Float, Device::Cpu))?.f_pin_memory(dev)?;
+            self.staging = Some((buf, Arc::new(())));
+        }
+        let (buf, lease) = self.staging.as_ref().expect("staging set above");
+        for (k, t) in whole.iter().enumerate() {
+            buf.get(k as i64).f_copy_(t)?;
+        }
+        let [master, m, v] = [0, 1, 2].map(|k| buf.get(k));
+        Ok(Some(OptimizerSnapshot { master, m, v, steps: self.steps, _lease: Some(lease.clone()) }))
     }
 
     /// Load the whole state (of any rank count and stage) and keep this rank's slice of it.
@@ -516,6 +535,9 @@ pub struct OptimizerSnapshot {
     m: Tensor,
     v: Tensor,
     steps: i64,
+    /// Held while these are views of the optimizer's pinned staging memory: the next snapshot takes
+    /// fresh memory instead of overwriting a state not yet written.
+    _lease: Option<Arc<()>>,
 }
 
 impl OptimizerSnapshot {
@@ -669,7 +691,7 @@ mod tests {
             let dir = std::env::temp_dir().join(format!("ogd-zero-opt-{}-{stage}-{}", std::process::id(), clip.is_some()));
             std::fs::create_dir_all(&dir).unwrap();
             let path = dir.join("optimizer.safetensors");
-            OptimizerSnapshot { master: master.copy(), m: m.copy(), v: v.copy(), steps: *steps }.save(&path).unwrap();
+            OptimizerSnapshot { master: master.copy(), m: m.copy(), v: v.copy(), steps: *steps, _lease: None }.save(&path).unwrap();
             let resumed = fresh();
             let mut again = FlatAdamW::new(handles(&resumed), &cfg, Device::Cpu).unwrap();
             again.load(&path).unwrap();
