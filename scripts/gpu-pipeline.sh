@@ -113,9 +113,11 @@ killed() {
   "$b" distill --config $cfg/distill.toml "${distill_sets[@]}" --set run.name=killed --set run.resume=auto
 }
 stage distill-killed killed
-# The distill step alone at the paper's sample shape on the same card: what the run's seq_tokens_per_s
-# is held to (pipeline_table.py).
-[ "$DEVICE" = cuda ] && stage bench-distill "$b" bench distill --json "$OUT/bench-distill.json"
+# The distill step alone at the paper's sample shape on the same card, with the run's job file (its
+# LoRA dropout, chunking, recompute) and kernels (deterministic when the runs are): what the run's
+# seq_tokens_per_s is held to (pipeline_table.py).
+bench_det=(); [ "${OGD_PIPELINE_DETERMINISTIC:-1}" = 1 ] && bench_det=(--deterministic)
+[ "$DEVICE" = cuda ] && stage bench-distill "$b" bench distill --config $cfg/distill.toml "${bench_det[@]}" --json "$OUT/bench-distill.json"
 
 stage reason "$b" reason --config $cfg/distill.toml "${distill_sets[@]}" --adapter "$d/runs/straight/final/adapter" \
   --out "$d/student-reasoning.jsonl" --max-new-tokens $max_new --batch $reason_batch --decode $decode

@@ -266,7 +266,7 @@ pub fn generate(
 
 /// One layer for one new token per sample, over the static cache of that layer.
 #[allow(clippy::too_many_arguments)]
-fn step_layer(l: &DecoderLayer, x: &Tensor, rope: &Rope, mask: &Tensor, slot: &Tensor, k_cache: &Tensor, v_cache: &Tensor) -> Result<Tensor> {
+pub(crate) fn step_layer(l: &DecoderLayer, x: &Tensor, rope: &Rope, mask: &Tensor, slot: &Tensor, k_cache: &Tensor, v_cache: &Tensor) -> Result<Tensor> {
     let a = &l.self_attn;
     let b = x.size()[0];
     let xn = l.input_layernorm.forward(x)?;
@@ -286,17 +286,8 @@ fn step_layer(l: &DecoderLayer, x: &Tensor, rope: &Rope, mask: &Tensor, slot: &T
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::test_util::fixture;
-    use ogd_checkpoints::safetensors::Checkpoint;
-    use ogd_checkpoints::weights::{Source, Weights};
-    use std::sync::Arc;
+    use crate::test_util::tiny_qwen2 as tiny;
 
-    fn tiny(name: &str) -> Qwen2 {
-        let dir = fixture(name);
-        let cfg = crate::qwen2::Qwen2Config::from_file(&dir.join("config.json")).unwrap();
-        let ckpt = Arc::new(Checkpoint::open(&dir.join("model.safetensors")).unwrap());
-        Qwen2::new(&Weights::new(Source::Checkpoint(ckpt), Kind::Float, Device::Cpu), &cfg).unwrap()
-    }
 
     fn run(model: &mut Qwen2, path: Decode, prompts: &[Vec<i64>], max_new: usize, stop: i64, sampling: Sampling) -> Vec<Vec<i64>> {
         model.decode = path;

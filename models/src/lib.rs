@@ -2,12 +2,14 @@
 //!
 //! [`qwen2`]: the Qwen2 decoder (GQA, RoPE, RMSNorm, q/k/v bias) whose layers [`layer_loop`] runs one
 //! by one, so the parallel crate can drive them (fetch a layer's weights, run it, release them);
-//! [`decode`]: fast generation (a static KV cache, the decode step as a CUDA graph);
+//! [`decode`]: fast generation (a static KV cache, the decode step as a CUDA graph); [`batcher`]:
+//! continuous batching over that cache (requests join and leave at token boundaries);
 //! [`intern_vit`] and [`internvl`]: the vision tower, the projector and their composition; [`lora`]:
 //! adapters in PEFT's format; [`realnum`]: the RealNum-Decoder (state CNN, action query, waypoint GRU)
 //! over an InternVL backbone. Model files hold only the math: sharding, offload and checkpointing are
 //! applied from outside.
 
+pub mod batcher;
 pub mod decode;
 pub mod intern_vit;
 pub mod internvl;
@@ -22,6 +24,15 @@ pub(crate) mod test_util {
     /// A model fixture of tests/fixtures/models (made by scripts/reference/tiny_models.py).
     pub fn fixture(name: &str) -> std::path::PathBuf {
         std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures/models").join(name)
+    }
+
+    /// A tiny Qwen2 fixture (f32, CPU).
+    pub fn tiny_qwen2(name: &str) -> crate::qwen2::Qwen2 {
+        use ogd_checkpoints::weights::{Source, Weights};
+        let dir = fixture(name);
+        let cfg = crate::qwen2::Qwen2Config::from_file(&dir.join("config.json")).unwrap();
+        let ckpt = std::sync::Arc::new(ogd_checkpoints::safetensors::Checkpoint::open(&dir.join("model.safetensors")).unwrap());
+        crate::qwen2::Qwen2::new(&Weights::new(Source::Checkpoint(ckpt), tch::Kind::Float, tch::Device::Cpu), &cfg).unwrap()
     }
 
     /// ||a - b|| / ||b||.

@@ -13,7 +13,7 @@ use std::path::Path;
 use ogd_checkpoints::safetensors::{save, Checkpoint};
 use ogd_ops::rng::Key;
 use serde::{Deserialize, Serialize};
-use tch::{Kind, Tensor};
+use tch::{Device, Kind, Tensor};
 
 use crate::nn::Linear;
 use crate::{ModelError, Result};
@@ -236,14 +236,32 @@ const PREFIX: &str = "base_model.model.";
 
 /// Save the adapters as PEFT does (A and B as f32 unless they are already of another float type).
 pub fn save_peft(model: &mut impl LoraTargets, cfg: &LoraConfig, base_model: &str, dir: &Path) -> Result<()> {
-    std::fs::create_dir_all(dir).map_err(|e| ModelError::Config { path: dir.into(), message: e.to_string() })?;
+    write_peft(&peft_tensors(model, false)?, cfg, base_model, dir)
+}
+
+/// The adapter's tensors under PEFT's names, detached; with `to_host`, copied to the host (for a
+/// checkpoint written by another thread while training goes on).
+pub fn peft_tensors(model: &mut impl LoraTargets, to_host: bool) -> Result<Vec<(String, Tensor)>> {
     let mut tensors: Vec<(String, Tensor)> = Vec::new();
     for (path, lin) in model.linears_mut() {
         if let Some(l) = &lin.lora {
-            tensors.push((format!("{PREFIX}{path}.lora_A.weight"), l.a.detach()));
-            tensors.push((format!("{PREFIX}{path}.lora_B.weight"), l.b.detach()));
+            for (part, t) in [("lora_A", &l.a), ("lora_B", &l.b)] {
+                // A copy either way (to_device to the CPU would alias a CPU run's live parameter).
+                let t = match (to_host, t.device()) {
+                    (false, _) => t.detach(),
+                    (true, Device::Cpu) => t.f_detach_copy()?,
+                    (true, _) => t.detach().f_to_device(Device::Cpu)?,
+                };
+                tensors.push((format!("{PREFIX}{path}.{part}.weight"), t));
+            }
         }
     }
+    Ok(tensors)
+}
+
+/// Write [`peft_tensors`] as a PEFT adapter folder (adapter_model.safetensors + adapter_config.json).
+pub fn write_peft(tensors: &[(String, Tensor)], cfg: &LoraConfig, base_model: &str, dir: &Path) -> Result<()> {
+    std::fs::create_dir_all(dir).map_err(|e| ModelError::Config { path: dir.into(), message: e.to_string() })?;
     let refs: Vec<(&str, &Tensor)> = tensors.iter().map(|(k, t)| (k.as_str(), t)).collect();
     save(&dir.join("adapter_model.safetensors"), &refs, Some(HashMap::from([("format".to_string(), "pt".to_string())])))?;
     let config = serde_json::json!({

@@ -63,7 +63,8 @@ def distill_rate(run, out, median):
         bench = pathlib.Path(out) / "bench-distill.json"
         if bench.exists():
             b = json.loads(bench.read_text())
-            text += f" = {100 * seq / b['tokens_per_s']:.0f}% of `ogd bench distill`'s {b['tokens_per_s']:.0f} tokens/s (seq {b['seq']})"
+            how = ", deterministic" if b.get("deterministic") else ""
+            text += f" = {100 * seq / b['tokens_per_s']:.0f}% of `ogd bench distill`'s {b['tokens_per_s']:.0f} tokens/s (seq {b['seq']}, the job's settings, attention {b.get('attention', '?')}{how})"
     text += " (median step)"
     wait, step = median(run, "load_wait_s"), median(run, "step_s")
     if wait is not None and step:

@@ -151,8 +151,8 @@ fn killed_and_damaged_runs_end_as_the_uninterrupted_one() {
 
     // 20 kills, each time resuming: SIGKILL at a random moment within 1.2 steps after the resumed run's
     // first new checkpoint (so it trains a step or more each time: mid-step, or mid-save, a save every
-    // step), and every fourth one exactly mid-save (OGD_FAULT stops the process between the adapter and
-    // the optimizer state, as a kill would).
+    // step), and every fourth one exactly mid-save (OGD_FAULT stops the process once the save's folder
+    // is made and its host copies taken, before the checkpoint thread writes them, as a kill would).
     let seed: u64 = std::env::var("OGD_KILL_SEED").ok().and_then(|s| s.parse().ok()).unwrap_or(13);
     eprintln!("kill moments from seed {seed} (OGD_KILL_SEED): start-up {:.2} s, {:.3} s a step", startup.as_secs_f64(), per_step.as_secs_f64());
     let mut moments = Moments(seed);

@@ -87,7 +87,9 @@ fn tiny_teacher_to_tiny_student() {
     assert_eq!(o.status.code(), Some(86), "{}", String::from_utf8_lossy(&o.stderr));
     assert_eq!(json(&latest_checkpoint(&dir.join("runs/resumed")).join("state.json"))["step"], 10);
     // The uninterrupted run, and the offloaded one compared further down, train beside the resumed one.
-    let mut straight: Vec<String> = vec![student.clone(), "run.name=straight".into(), "distill.generate_eval=0".into()];
+    // It also times two steps phase by phase (`run.phases`): the edges' synchronisation must not
+    // change a bit of what it computes (it is held to the resumed run below).
+    let mut straight: Vec<String> = vec![student.clone(), "run.name=straight".into(), "distill.generate_eval=0".into(), "run.phases=2".into()];
     straight.extend(short.iter().cloned());
     let mut off: Vec<String> = vec![student.clone(), "run.name=offloaded".into(), "distill.generate_eval=0".into(), "parallel.zero_optimization.offload_param.device=cpu".into(), "parallel.zero_optimization.offload_optimizer.device=cpu".into()];
     off.extend(short.iter().cloned());
@@ -105,6 +107,21 @@ fn tiny_teacher_to_tiny_student() {
     assert!(!o.status.success() && err.contains("lora.r: 16 -> 8") && err.contains("optimizer.lr: 0.01 -> 0.5") && err.contains("--restart"), "{err}");
     assert!(!err.contains("eval_every"), "a cadence change is allowed on resume: {err}");
     assert!(kept(state) == state_before && kept("job.json") == job_before, "a refused resume changed the run");
+    // The phased steps' table: the step loop's phases under one "step" row, the model's inside each
+    // sample, no child longer than its parent, and the top-level rows adding up to the step.
+    let phases = json(&dir.join("runs/straight/phases.json"));
+    let rows: std::collections::HashMap<String, f64> = phases["phases"].as_array().unwrap().iter().map(|r| (r["phase"].as_str().unwrap().to_string(), r["ms_per_step"].as_f64().unwrap())).collect();
+    for p in ["step", "step/load", "step/sample", "step/sample/forward", "step/sample/backward", "step/sample/loss", "step/accumulate", "step/clip", "step/optimizer", "step/metrics", "step/unphased"] {
+        assert!(rows.contains_key(p), "run.phases: no row {p} in {rows:?}");
+    }
+    for (p, ms) in &rows {
+        if let Some((parent, _)) = p.rsplit_once('/') {
+            assert!(*ms <= rows[parent] * 1.0001 + 1e-6, "run.phases: {p} ({ms} ms) exceeds {parent} ({} ms)", rows[parent]);
+        }
+    }
+    let top: f64 = rows.iter().filter(|(p, _)| p.matches('/').count() == 1).map(|(_, ms)| ms).sum();
+    assert!((top - rows["step"]).abs() <= 1e-3 * rows["step"] + 1e-6, "run.phases: the top-level rows add to {top} ms, the step is {} ms", rows["step"]);
+    assert!(rows["step/sample"] > 0.5 * rows["step"], "run.phases: the samples' losses are most of a step: {rows:?}");
     let adapter = |name: &str| dir.join(format!("runs/{name}/final/adapter/adapter_model.safetensors"));
     let gap = tensors_difference(&adapter("resumed"), &adapter("straight"));
     assert!(gap == 0.0, "the resumed run's adapter differs from the uninterrupted run's by {gap:.2e} (same run, same thread count: it must be bit-identical)");

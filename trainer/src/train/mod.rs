@@ -151,12 +151,13 @@ fn save_checkpoint(run_dir: &Path, run: &crate::config::RunConfig, base: &BaseFi
     };
     let ckpts = RunCheckpoints::new(run_dir);
     let tmp = ckpts.begin(state.step)?;
-    stage.save(&tmp, false)?;
+    let files = stage.checkpoint_files(&tmp)?;
     fault_point("save", state.step);
     let step = state.step;
     let (run_dir, state, base) = (run_dir.to_path_buf(), state.clone(), base.clone());
     let keep = Retention { keep_last_n: run.keep_last_n, keep_every_n_steps: run.keep_every_n_steps };
     writer.0 = Some(std::thread::spawn(move || -> anyhow::Result<PathBuf> {
+        files(&tmp)?;
         snapshot.save(&tmp.join("optimizer.safetensors"))?;
         write_json(&tmp.join("state.json"), &state)?;
         write_json(&tmp.join("base.json"), &base)?;
@@ -165,8 +166,8 @@ fn save_checkpoint(run_dir: &Path, run: &crate::config::RunConfig, base: &BaseFi
         tracing::info!(step = state.step, write_s = t0.elapsed().as_secs_f64(), "checkpoint {} written", dir.display());
         Ok(dir)
     }));
-    // What the step loop waited for: the previous write, the state's host copy, the adapter, the
-    // hand-off (the optimizer state is written behind the next steps).
+    // What the step loop waited for: the previous write, the host copies of the optimizer state
+    // and the stage's files, the hand-off (both are written behind the next steps).
     let blocked = t0.elapsed().as_secs_f64();
     tracing::info!(step, blocked_s = blocked, "checkpoint at step {step}: training blocked {blocked:.3} s");
     Ok(true)
@@ -440,6 +441,13 @@ pub trait Stage {
     }
     /// Write what was trained into `dir`: into a checkpoint, or (`complete`) as the run's result.
     fn save(&mut self, dir: &Path, complete: bool) -> anyhow::Result<()>;
+    /// A checkpoint's files of this stage, to be written into the checkpoint folder by the
+    /// checkpoint thread while training goes on: host copies taken now, the writing deferred. The
+    /// default writes them now (`save` into `dir`) and defers nothing.
+    fn checkpoint_files(&mut self, dir: &Path) -> anyhow::Result<DeferredFiles> {
+        self.save(dir, false)?;
+        Ok(Box::new(|_| Ok(())))
+    }
     /// Extra keys of summary.json.
     fn summary(&self) -> serde_json::Map<String, serde_json::Value> {
         Default::default()
@@ -450,6 +458,10 @@ pub trait Stage {
         Ok(0)
     }
 }
+
+/// Files a stage's [`Stage::checkpoint_files`] left for the checkpoint thread: called with the
+/// checkpoint's folder, there.
+pub type DeferredFiles = Box<dyn FnOnce(&Path) -> anyhow::Result<()> + Send>;
 
 /// `parallel.gpu_memory_budget` after the first step (run under a fresh peak, every offloaded layer
 /// streamed): `keep(spare)` keeps layers in what the step's peak left of `budget` bytes on GPU `device`.

@@ -423,6 +423,25 @@ impl super::Stage for Student {
         Student::save(self, dir)
     }
 
+    /// The adapter and the projection as host copies (the 8B student's adapter is ~140 MB: written
+    /// behind the steps with the optimizer state, not while training waits).
+    fn checkpoint_files(&mut self, _dir: &Path) -> anyhow::Result<super::DeferredFiles> {
+        let adapter = lora::peft_tensors(&mut self.model, true)?;
+        let host = |t: &Tensor| -> anyhow::Result<Tensor> { Ok(if t.device() == Device::Cpu { t.f_detach_copy()? } else { t.detach().f_to_device(Device::Cpu)? }) };
+        let projection = match &self.projection {
+            Some((w, b)) => Some((host(w)?, host(b)?)),
+            None => None,
+        };
+        let (cfg, base) = (self.lora.clone(), self.base.clone());
+        Ok(Box::new(move |dir: &Path| -> anyhow::Result<()> {
+            lora::write_peft(&adapter, &cfg, &base, &dir.join("adapter"))?;
+            if let Some((w, b)) = &projection {
+                ogd_checkpoints::safetensors::save(&dir.join("projection.safetensors"), &[("weight", w), ("bias", b)], None)?;
+            }
+            Ok(())
+        }))
+    }
+
     fn summary(&self) -> serde_json::Map<String, serde_json::Value> {
         let mut m = serde_json::Map::new();
         m.insert("zero_stage".into(), self.zero_stage.into());

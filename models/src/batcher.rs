@@ -1,0 +1,349 @@
+//! Continuous batching: requests join and leave a running batch at token boundaries, each with its
+//! own sampling (the engine under a server whose clients come and go; issue 38).
+//!
+//! One preallocated KV cache of `rows` rows shares one write column, `slot`, as a static batch does
+//! ([`crate::decode`]): a row's keys sit in the columns [start, slot), the columns before masked off,
+//! which is a static batch's left padding. So a newcomer whose prompt has L tokens is prefilled alone
+//! (its first token is the one it gets alone) and its keys are copied into the columns [slot - L, slot)
+//! of a free row; when L > slot every row's columns move right first. Each step feeds every row its
+//! last token at its own position through the static path's layer step; a row with no request
+//! attends only to the step's column and its output is dropped. When the write column reaches the
+//! cache's end, every column moves left by the smallest start in use. Sampling is per request:
+//! greedy rows share one argmax, a seeded row draws with its seed keyed by its own token index (the
+//! key [`Sampling`] uses alone), so a request's text does not depend on what else is running.
+
+use tch::{Device, Kind, Tensor};
+
+use crate::decode::step_layer;
+use crate::layer_loop::{sweep, LayerStore};
+use crate::qwen2::{attention_mask, Context, KvCache, LeftPadded, Qwen2, Rope, Sampling};
+use crate::{ModelError, Result};
+
+/// One generation a [`Batcher`] runs.
+#[derive(Debug, Clone)]
+pub struct Request {
+    pub prompt: Vec<i64>,
+    /// Tokens to generate at most (>= 1).
+    pub max_new: usize,
+    /// The token that ends it (kept as its last token); negative: none.
+    pub stop: i64,
+    pub sampling: Sampling,
+}
+
+/// A token a request got: `row` is its place in the batch, `done` whether it was its last.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Token {
+    pub row: usize,
+    pub id: i64,
+    pub done: bool,
+}
+
+struct Row {
+    /// The first cache column of its keys.
+    start: i64,
+    /// Its next position (prompt length + tokens fed).
+    position: i64,
+    /// Tokens produced so far (the last of them is fed next).
+    produced: usize,
+    last: i64,
+    max_new: usize,
+    stop: i64,
+    sampling: Sampling,
+}
+
+/// A running batch (see the module's notes): its buffers; the model is passed to each call, the
+/// one the batch was made for.
+pub struct Batcher {
+    k: Vec<Tensor>,
+    v: Vec<Tensor>,
+    /// [rows, columns]: true where a row may attend.
+    key_valid: Tensor,
+    rows: Vec<Option<Row>>,
+    slot: i64,
+    columns: i64,
+    table: Rope,
+    /// Moves of the columns so far (right for a long newcomer, left when full): what the tests check ran.
+    pub shifts: usize,
+    pub compactions: usize,
+}
+
+impl Batcher {
+    /// Room for `rows` requests of up to `columns` tokens each (prompt + new tokens), on the model's
+    /// device and in its kind.
+    pub fn new(model: &Qwen2, rows: usize, columns: i64) -> Result<Batcher> {
+        if rows == 0 || columns < 2 {
+            return Err(ModelError::Input(format!("a running batch needs rows >= 1 and columns >= 2 (got {rows} rows, {columns} columns)")));
+        }
+        let cfg = &model.cfg;
+        let (device, kind) = (model.embed_tokens.device(), model.embed_tokens.kind());
+        // Dynamic NTK sets θ from the length: one table for every position would not be the one a
+        // request gets alone past max_position_embeddings (the static path decodes plainly there).
+        if cfg.dynamic_ntk().is_some() && columns > cfg.max_position_embeddings {
+            return Err(ModelError::Input(format!("a running batch of {columns} columns passes this model's max_position_embeddings {} under dynamic NTK scaling", cfg.max_position_embeddings)));
+        }
+        // Rounded up so the mask's rows stay aligned for the fused attention kernels.
+        let columns = (columns + 15) / 16 * 16;
+        let shape = [rows as i64, cfg.kv_heads(), columns, cfg.head_dim()];
+        let cache = || -> Result<Vec<Tensor>> { (0..model.layers.len()).map(|_| Ok(Tensor::f_zeros(shape, (kind, device))?)).collect() };
+        Ok(Batcher {
+            k: cache()?,
+            v: cache()?,
+            key_valid: Tensor::f_zeros([rows as i64, columns], (Kind::Bool, device))?,
+            rows: (0..rows).map(|_| None).collect(),
+            slot: 0,
+            columns,
+            table: Rope::new(cfg, columns, kind, device)?,
+            shifts: 0,
+            compactions: 0,
+        })
+    }
+
+    /// The tokens (prompt + new ones) a row holds.
+    pub fn columns(&self) -> i64 {
+        self.columns
+    }
+
+    /// Requests running now.
+    pub fn running(&self) -> usize {
+        self.rows.iter().filter(|r| r.is_some()).count()
+    }
+
+    /// Whether a newcomer can join now.
+    pub fn has_room(&self) -> bool {
+        self.rows.iter().any(|r| r.is_none())
+    }
+
+    /// Prefill `req` alone and give it a free row: its first token (`done` when that was its last;
+    /// then it takes no row). None when every row is taken. `embed_prompt` embeds the prompt's ids
+    /// (images spliced in), as for [`crate::decode::generate`].
+    pub fn admit(&mut self, model: &Qwen2, store: &mut dyn LayerStore, req: &Request, embed_prompt: &dyn Fn(&Tensor) -> Result<Tensor>) -> Result<Option<Token>> {
+        let Some(row) = self.rows.iter().position(|r| r.is_none()) else { return Ok(None) };
+        let l = req.prompt.len() as i64;
+        if l == 0 || req.max_new == 0 {
+            return Err(ModelError::Input("a request needs a prompt and max_new >= 1".into()));
+        }
+        if l + req.max_new as i64 > self.columns {
+            return Err(ModelError::Input(format!("a prompt of {l} tokens and {} new ones do not fit the running batch's {} columns", req.max_new, self.columns)));
+        }
+        let (first, cache) = prefill(model, store, req, embed_prompt)?;
+        let done = first == req.stop || req.max_new == 1;
+        if done {
+            return Ok(Some(Token { row, id: first, done }));
+        }
+        // Every running row spans fewer than `columns` columns (its prompt and new tokens fit), so a
+        // shift to the newcomer's length fits, and a full cache always has a start to move left by.
+        if l > self.slot {
+            self.shift(l - self.slot)?;
+        }
+        let start = self.slot - l;
+        for (i, layer) in cache.layers.into_iter().enumerate() {
+            let (k, v) = layer.ok_or_else(|| ModelError::Input(format!("the prefill left no cache for layer {i}")))?;
+            self.k[i].f_narrow(0, row as i64, 1)?.f_narrow(2, start, l)?.f_copy_(&k)?;
+            self.v[i].f_narrow(0, row as i64, 1)?.f_narrow(2, start, l)?.f_copy_(&v)?;
+        }
+        let mut valid = self.key_valid.f_select(0, row as i64)?;
+        let _ = valid.f_fill_(0)?;
+        let _ = valid.f_narrow(0, start, l)?.f_fill_(1)?;
+        self.rows[row] = Some(Row { start, position: l, produced: 1, last: first, max_new: req.max_new, stop: req.stop, sampling: req.sampling });
+        Ok(Some(Token { row, id: first, done: false }))
+    }
+
+    /// One token for every running request; the finished ones leave their rows.
+    pub fn step(&mut self, model: &Qwen2, store: &mut dyn LayerStore) -> Result<Vec<Token>> {
+        if self.running() == 0 {
+            return Ok(Vec::new());
+        }
+        if self.slot == self.columns {
+            self.compact()?;
+        }
+        let device = model.embed_tokens.device();
+        let (b, d) = (self.rows.len() as i64, model.cfg.head_dim());
+        let ids: Vec<i64> = self.rows.iter().map(|r| r.as_ref().map_or(0, |r| r.last)).collect();
+        let positions: Vec<i64> = self.rows.iter().map(|r| r.as_ref().map_or(0, |r| r.position)).collect();
+        let ids = Tensor::f_from_slice(&ids)?.f_view([b, 1])?.f_to_device(device)?;
+        let positions = Tensor::f_from_slice(&positions)?.f_to_device(device)?;
+        let slot = Tensor::f_from_slice(&[self.slot])?.f_to_device(device)?;
+        let rope = Rope { cos: self.table.cos.f_index_select(0, &positions)?.f_view([b, 1, 1, d])?, sin: self.table.sin.f_index_select(0, &positions)?.f_view([b, 1, 1, d])? };
+        let _ = self.key_valid.shallow_clone().f_index_fill_(1, &slot, 1)?;
+        let mask = self.key_valid.f_view([b, 1, 1, self.columns])?;
+        let (k, v) = (&self.k, &self.v);
+        let h = sweep(store, 0..model.layers.len(), false, model.embed(&ids)?, |i, h| step_layer(&model.layers[i], h, &rope, &mask, &slot, &k[i], &v[i]))?;
+        let (_, logits) = model.head(&h)?;
+        let logits = logits.f_squeeze_dim(1)?;
+        self.slot += 1;
+        // Greedy rows in one argmax; each sampled row with its own seed at its own token index.
+        let greedy = if self.rows.iter().flatten().any(|r| r.sampling == Sampling::Greedy) { Some(Vec::<i64>::try_from(logits.f_argmax(-1, false)?.f_to_device(Device::Cpu)?)?) } else { None };
+        let mut out = Vec::new();
+        for (i, slot_row) in self.rows.iter_mut().enumerate() {
+            let Some(r) = slot_row else { continue };
+            let id = match (&greedy, r.sampling) {
+                (Some(g), Sampling::Greedy) => g[i],
+                (_, s) => i64::try_from(s.pick(&logits.f_narrow(0, i as i64, 1)?, r.produced as u64)?.f_get(0)?)?,
+            };
+            r.produced += 1;
+            r.position += 1;
+            r.last = id;
+            let done = id == r.stop || r.produced >= r.max_new;
+            out.push(Token { row: i, id, done });
+            if done {
+                *slot_row = None;
+            }
+        }
+        Ok(out)
+    }
+
+    /// End the request in `row` now (a client that left): its row is free for the next newcomer.
+    pub fn release(&mut self, row: usize) {
+        if let Some(r) = self.rows.get_mut(row) {
+            *r = None;
+        }
+    }
+
+    /// Every row's columns `by` to the right (a newcomer's prompt is longer than the write column:
+    /// the write column becomes its length, which fits the cache).
+    fn shift(&mut self, by: i64) -> Result<()> {
+        let keep = self.slot;
+        for t in self.k.iter().chain(&self.v) {
+            let moved = t.f_narrow(2, 0, keep)?.f_detach_copy()?;
+            t.f_narrow(2, by, keep)?.f_copy_(&moved)?;
+        }
+        let moved = self.key_valid.f_narrow(1, 0, keep)?.f_detach_copy()?;
+        self.key_valid.f_narrow(1, by, keep)?.f_copy_(&moved)?;
+        let _ = self.key_valid.f_narrow(1, 0, by)?.f_fill_(0)?;
+        for r in self.rows.iter_mut().flatten() {
+            r.start += by;
+        }
+        self.slot += by;
+        self.shifts += 1;
+        Ok(())
+    }
+
+    /// Every column left by the smallest start in use (the write column reached the end).
+    fn compact(&mut self) -> Result<()> {
+        let by = self.rows.iter().flatten().map(|r| r.start).min().unwrap_or(self.slot);
+        if by == 0 {
+            return Err(ModelError::Input(format!("the running batch's {} columns are full", self.columns)));
+        }
+        let keep = self.slot - by;
+        for t in self.k.iter().chain(&self.v) {
+            let moved = t.f_narrow(2, by, keep)?.f_detach_copy()?;
+            t.f_narrow(2, 0, keep)?.f_copy_(&moved)?;
+        }
+        let moved = self.key_valid.f_narrow(1, by, keep)?.f_detach_copy()?;
+        self.key_valid.f_narrow(1, 0, keep)?.f_copy_(&moved)?;
+        let _ = self.key_valid.f_narrow(1, keep, self.columns - keep)?.f_fill_(0)?;
+        for r in self.rows.iter_mut().flatten() {
+            r.start -= by;
+        }
+        self.slot = keep;
+        self.compactions += 1;
+        Ok(())
+    }
+}
+
+/// The prompt through the model alone, as a static batch of one prefills it: its first token
+/// (sampled at token index 0) and its keys and values.
+fn prefill(model: &Qwen2, store: &mut dyn LayerStore, req: &Request, embed_prompt: &dyn Fn(&Tensor) -> Result<Tensor>) -> Result<(i64, KvCache)> {
+    let device = model.embed_tokens.device();
+    let LeftPadded { input, key_valid, positions } = LeftPadded::new(std::slice::from_ref(&req.prompt), device)?;
+    let width = input.size()[1];
+    let mut cache = KvCache { layers: (0..model.layers.len()).map(|_| None).collect() };
+    let mask = attention_mask(&key_valid, 0, width)?;
+    let rope = Rope::at(&model.cfg, &positions, width, model.embed_tokens.kind())?;
+    let ctx = Context { rope: &rope, mask: Some(&mask) };
+    let x = sweep(store, 0..model.layers.len(), false, embed_prompt(&input)?, |i, h| model.layers[i].forward_cached(h, &ctx, Some(&mut cache.layers[i])))?;
+    let (_, logits) = model.head(&x.f_narrow(1, width - 1, 1)?)?;
+    let first = i64::try_from(req.sampling.pick(&logits.f_squeeze_dim(1)?, 0)?.f_get(0)?)?;
+    Ok((first, cache))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::layer_loop::Resident;
+    use crate::test_util::tiny_qwen2 as tiny;
+    use std::collections::BTreeMap;
+
+
+    fn alone(model: &Qwen2, r: &Request) -> Vec<i64> {
+        tch::no_grad(|| model.generate(std::slice::from_ref(&r.prompt), r.max_new, r.stop, r.sampling)).unwrap().remove(0)
+    }
+
+    /// Requests arriving while others run, of other lengths and sampling, one longer than the write
+    /// column (the columns move right), enough tokens that the cache fills (they move left), one
+    /// client leaving early: each gets the text it gets alone (the one that left, its prefix), and a
+    /// freed row takes the next newcomer.
+    #[test]
+    fn each_request_gets_its_text_alone_while_others_come_and_go() {
+        let sampled = |seed| Sampling::Sample { temperature: 0.8, top_k: Some(20), top_p: Some(0.9), seed };
+        for name in ["qwen2-tiny", "qwen2-tiny-tied"] {
+            let model = tiny(name);
+            let reqs = [
+                Request { prompt: vec![5, 9, 13, 2, 7, 30, 4], max_new: 20, stop: -1, sampling: Sampling::Greedy },
+                Request { prompt: vec![11, 3], max_new: 15, stop: -1, sampling: sampled(7) },
+                Request { prompt: (1..=21).collect(), max_new: 25, stop: 11, sampling: Sampling::Greedy },
+                Request { prompt: vec![8, 8, 1, 40], max_new: 30, stop: -1, sampling: sampled(3) },
+                Request { prompt: vec![17, 4, 99], max_new: 30, stop: -1, sampling: Sampling::Greedy },
+                Request { prompt: vec![2, 3, 5, 7, 11, 13], max_new: 12, stop: -1, sampling: sampled(9) },
+            ];
+            // 3 rows, 48 columns: 6 requests of up to 46 tokens each through 48 columns.
+            let mut b = Batcher::new(&model, 3, 48).unwrap();
+            let mut got: BTreeMap<usize, Vec<i64>> = BTreeMap::new();
+            let mut row_of: BTreeMap<usize, usize> = BTreeMap::new();
+            let (mut next, mut steps, mut left) = (0, 0, None);
+            tch::no_grad(|| loop {
+                // Newcomers join at token boundaries: one now and then, while there is room.
+                if next < reqs.len() && b.has_room() && (steps % 3 == 0 || next == 0) {
+                    let t = b.admit(&model, &mut Resident, &reqs[next], &|ids| model.embed(ids)).unwrap().expect("room");
+                    got.entry(next).or_default().push(t.id);
+                    if !t.done {
+                        row_of.insert(t.row, next);
+                    }
+                    next += 1;
+                    continue;
+                }
+                // The client of request 4 leaves after 5 tokens.
+                if let Some((&row, _)) = row_of.iter().find(|(_, &r)| r == 4 && got[&4].len() == 5) {
+                    b.release(row);
+                    row_of.remove(&row);
+                    left = Some(4);
+                }
+                if b.running() == 0 && next == reqs.len() {
+                    break;
+                }
+                for t in b.step(&model, &mut Resident).unwrap() {
+                    let r = row_of[&t.row];
+                    got.get_mut(&r).unwrap().push(t.id);
+                    if t.done {
+                        row_of.remove(&t.row);
+                    }
+                }
+                steps += 1;
+            });
+            assert!(b.shifts > 0 && b.compactions > 0, "{name}: the columns never moved (shifts {}, compactions {}): the test does not reach that code", b.shifts, b.compactions);
+            for (i, r) in reqs.iter().enumerate() {
+                let want = alone(&model, r);
+                if left == Some(i) {
+                    assert_eq!(got[&i], want[..5].to_vec(), "{name}: request {i} (left after 5 tokens)");
+                } else {
+                    assert_eq!(got[&i], want, "{name}: request {i} in the running batch against alone");
+                }
+            }
+        }
+    }
+
+    /// A request that cannot fit the cache is refused before it takes a row; a full batch says so.
+    #[test]
+    fn what_does_not_fit_is_refused() {
+        let model = tiny("qwen2-tiny");
+        let mut b = Batcher::new(&model, 1, 16).unwrap();
+        let long = Request { prompt: vec![3; 10], max_new: 7, stop: -1, sampling: Sampling::Greedy };
+        let err = tch::no_grad(|| b.admit(&model, &mut Resident, &long, &|ids| model.embed(ids))).unwrap_err().to_string();
+        assert!(err.contains("do not fit") && err.contains("16 columns"), "{err}");
+        let ok = Request { max_new: 6, ..long };
+        assert!(tch::no_grad(|| b.admit(&model, &mut Resident, &ok, &|ids| model.embed(ids))).unwrap().is_some());
+        assert!(!b.has_room());
+        assert!(tch::no_grad(|| b.admit(&model, &mut Resident, &ok, &|ids| model.embed(ids))).unwrap().is_none(), "no free row: None, not an error");
+        assert!(Batcher::new(&model, 0, 16).is_err());
+    }
+}
