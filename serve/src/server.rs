@@ -96,6 +96,32 @@ pub trait Generator: Send + 'static {
     fn prompt_bound(&self) -> Option<(usize, usize)> {
         None
     }
+    /// Continuous batching: the worker keeps one running batch, lets each newcomer `join` it at a
+    /// token boundary and calls `step` between, instead of `generate` per batch. Jobs are then
+    /// keyed on the sink by a number the worker gives them (stable while they run), not by batch index.
+    fn continuous(&self) -> bool {
+        false
+    }
+    /// Whether a newcomer can join the running batch now.
+    fn has_room(&self) -> bool {
+        false
+    }
+    /// Take `job` (reported as `key`) into the running batch: `accept` or `reject` it, prefill it, hand
+    /// out its first text (it may end there). An `Err` fails this job alone.
+    fn join(&mut self, _key: usize, _job: Job, _prepared: Self::Prepared, _sink: &mut dyn Sink) -> std::result::Result<(), String> {
+        Err("this generator runs static batches only".into())
+    }
+    /// One token for every running job; a finished job gets `done` and leaves. An `Err` fails every
+    /// running job (the worker then calls `clear`).
+    fn step(&mut self, _sink: &mut dyn Sink) -> std::result::Result<(), String> {
+        Ok(())
+    }
+    /// Jobs in the running batch.
+    fn running(&self) -> usize {
+        0
+    }
+    /// Drop every running job (after a failed step).
+    fn clear(&mut self) {}
 }
 
 /// The server's settings (`ogd serve`'s flags).
@@ -183,7 +209,10 @@ pub fn serve<G: Generator>(generator: G, opts: Options, on_ready: impl FnOnce(So
     };
     let app = Arc::new(App { model: generator.model_id(), opts: opts.clone(), queue: tx, prepare: generator.preparer(), arrivals: AtomicU64::new(0), log, bound: generator.prompt_bound() });
     let max_batch = opts.max_batch.max(1);
-    let worker = std::thread::Builder::new().name("ogd-serve-worker".into()).spawn(move || work(generator, rx, max_batch)).map_err(ServeError::Server)?;
+    let worker = std::thread::Builder::new()
+        .name("ogd-serve-worker".into())
+        .spawn(move || if generator.continuous() { work_continuous(generator, rx) } else { work(generator, rx, max_batch) })
+        .map_err(ServeError::Server)?;
     let router = Router::new()
         .route("/health", get(|| async { Json(serde_json::json!({"status": "ok"})) }))
         .route("/v1/models", get(models::<G::Prepared>))
@@ -239,8 +268,7 @@ fn work<G: Generator>(mut generator: G, mut rx: mpsc::Receiver<Queued<G::Prepare
             let jobs: Vec<(Job, G::Prepared)> = group.into_iter().map(|q| (q.job, q.prepared)).collect();
             let _span = tracing::info_span!("batch", size = jobs.len()).entered();
             // A panic in the model must not end the worker (every later request would get a 503).
-            let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| generator.generate(&jobs, &mut sink)))
-                .unwrap_or_else(|p| Err(format!("generation panicked: {}", p.downcast_ref::<String>().map(String::as_str).or_else(|| p.downcast_ref::<&str>().copied()).unwrap_or("(no message)"))));
+            let result = caught(std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| generator.generate(&jobs, &mut sink))), "generation");
             if let Err(e) = result {
                 tracing::error!("generation failed: {e}");
                 for (i, tx) in sink.txs.iter().enumerate() {
@@ -253,10 +281,83 @@ fn work<G: Generator>(mut generator: G, mut rx: mpsc::Receiver<Queued<G::Prepare
     }
 }
 
+/// A panic's message, or the `Err` of what ran.
+fn caught(r: std::thread::Result<std::result::Result<(), String>>, what: &str) -> std::result::Result<(), String> {
+    r.unwrap_or_else(|p| Err(format!("{what} panicked: {}", p.downcast_ref::<String>().map(String::as_str).or_else(|| p.downcast_ref::<&str>().copied()).unwrap_or("(no message)"))))
+}
+
+/// The worker under continuous batching: newcomers join the running batch at every token boundary
+/// while it has room (the rest wait, in arrival order); one step of every running job between.
+fn work_continuous<G: Generator>(mut generator: G, mut rx: mpsc::Receiver<Queued<G::Prepared>>) {
+    let mut sink = ChannelSink { txs: Vec::new(), open: Vec::new() };
+    let mut waiting = std::collections::VecDeque::new();
+    let mut closed = false;
+    loop {
+        if generator.running() == 0 && waiting.is_empty() {
+            match rx.blocking_recv() {
+                Some(q) => waiting.push_back(q),
+                None => return,
+            }
+        }
+        while !closed {
+            match rx.try_recv() {
+                Ok(q) => waiting.push_back(q),
+                Err(mpsc::error::TryRecvError::Empty) => break,
+                Err(mpsc::error::TryRecvError::Disconnected) => closed = true,
+            }
+        }
+        while generator.has_room() {
+            let Some(q) = waiting.pop_front() else { break };
+            let key = sink.insert(q.tx);
+            let _span = tracing::info_span!("join", key, running = generator.running()).entered();
+            if let Err(e) = caught(std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| generator.join(key, q.job, q.prepared, &mut sink))), "joining the batch") {
+                tracing::error!("a request could not join the batch: {e}");
+                sink.fail(key, &e);
+            }
+        }
+        if generator.running() > 0 {
+            if let Err(e) = caught(std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| generator.step(&mut sink))), "generation") {
+                tracing::error!("generation failed: {e}");
+                generator.clear();
+                for key in 0..sink.txs.len() {
+                    sink.fail(key, &e);
+                }
+            }
+        } else if closed && waiting.is_empty() {
+            return;
+        }
+    }
+}
+
 struct ChannelSink {
     txs: Vec<mpsc::UnboundedSender<Ev>>,
     /// Not yet rejected or done.
     open: Vec<bool>,
+}
+
+impl ChannelSink {
+    /// A key for a new job: a finished job's, or a new one.
+    fn insert(&mut self, tx: mpsc::UnboundedSender<Ev>) -> usize {
+        match self.open.iter().position(|&o| !o) {
+            Some(k) => {
+                (self.txs[k], self.open[k]) = (tx, true);
+                k
+            }
+            None => {
+                self.txs.push(tx);
+                self.open.push(true);
+                self.txs.len() - 1
+            }
+        }
+    }
+
+    /// Fail job `key` with a 500 naming `e`, if it is still open.
+    fn fail(&mut self, key: usize, e: &str) {
+        if self.open[key] {
+            self.open[key] = false;
+            let _ = self.txs[key].send(Ev::Failed(e.to_string()));
+        }
+    }
 }
 
 impl Sink for ChannelSink {

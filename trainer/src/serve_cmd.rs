@@ -42,6 +42,12 @@ pub struct ModelArgs {
     pub decode: ogd_models::decode::Decode,
 }
 
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Batching {
+    Static,
+    Continuous,
+}
+
 #[derive(clap::Args, Debug)]
 pub struct ServeArgs {
     #[command(flatten)]
@@ -58,9 +64,16 @@ pub struct ServeArgs {
     /// The model's id in /v1/models and answers (default: the model folder's name).
     #[arg(long)]
     pub served_name: Option<String>,
-    /// Requests run together in one generation.
+    /// Requests run together: in one generation (static), or the running batch's rows (continuous).
     #[arg(long, default_value_t = 8)]
     pub max_batch: usize,
+    /// static: the requests queued while a batch runs make the next batch; continuous: a request
+    /// joins the running batch at the next token and leaves when it ends (docs/serve.md "Batching").
+    #[arg(long, value_enum, default_value = "static")]
+    pub batching: Batching,
+    /// Continuous batching: the tokens (prompt + new) each row holds; longer requests are refused.
+    #[arg(long, default_value_t = 4096)]
+    pub max_context: i64,
     /// Requests waiting beyond the running batch; more are answered 503.
     #[arg(long, default_value_t = 64)]
     pub max_queue: usize,
@@ -110,6 +123,8 @@ pub struct Loaded {
     pub device: Device,
     pub max_tiles: u32,
     pub name: String,
+    /// The running batch under `--batching continuous`; None: static batches.
+    pub running: Option<Running>,
 }
 
 pub fn load(a: &ModelArgs) -> anyhow::Result<Loaded> {
@@ -129,7 +144,7 @@ pub fn load(a: &ModelArgs) -> anyhow::Result<Loaded> {
     }
     model.language_model.decode = a.decode;
     let name = a.model.file_name().map_or_else(|| "ogd".into(), |n| n.to_string_lossy().into_owned());
-    Ok(Loaded { model, tok: std::sync::Arc::new(tok), kind, device, max_tiles: a.max_tiles.max(1), name })
+    Ok(Loaded { model, tok: std::sync::Arc::new(tok), kind, device, max_tiles: a.max_tiles.max(1), name, running: None })
 }
 
 /// A prompt ready for the model: token ids and the pixel tiles of its images (in order).
@@ -202,8 +217,11 @@ impl Loaded {
         Ok(Some(Tensor::f_from_slice(&flat)?.f_view([n as i64, 3, 448, 448])?.f_to_kind(self.kind)?.f_to_device(self.device)?))
     }
 
+    /// The model's context, or a running batch's row when smaller (a request that does not fit is
+    /// then a 400 before it reaches the worker).
     fn context_limit(&self) -> usize {
-        self.model.cfg.llm.max_position_embeddings as usize
+        let model = self.model.cfg.llm.max_position_embeddings as usize;
+        self.running.as_ref().map_or(model, |r| model.min(r.batch.columns() as usize))
     }
 }
 
@@ -283,75 +301,171 @@ impl Generator for Loaded {
             sink.accept(i, p.ids.len() as u64);
         }
         let live: Vec<usize> = (0..batch.len()).collect(); // job index of each prompt
-        let s = jobs[live[0]].sampling;
-        let sampling = if s.greedy() { Sampling::Greedy } else { Sampling::Sample { temperature: s.temperature, top_k: None, top_p: Some(s.top_p), seed: s.seed } };
+        let sampling = sampling_of(jobs[live[0]]);
         let max_new = live.iter().map(|&i| jobs[i].max_tokens).max().unwrap_or(1) as usize;
         let pixels = self.pixel_values(&prompts).map_err(|e| e.to_string())?;
         let ids: Vec<Vec<i64>> = prompts.iter().map(|p| p.ids.clone()).collect();
         let mut dec: Vec<Decoding> = live.iter().map(|&i| Decoding::new(jobs[i].max_tokens)).collect();
         let im_end = self.tok.im_end as i64;
         let tok = &self.tok;
-        let mut on_token = |k: usize, t: i64| -> bool {
-            let d = &mut dec[k];
-            d.generated += 1;
-            if t == im_end {
-                d.finish = Some(Finish::Stop);
-                return false;
-            }
-            if d.push(tok, Some(t as u32), false).is_err() {
-                return true;
-            }
-            let text = &d.text;
-            let job = &jobs[live[k]];
-            let mut from = d.sent.min(text.len());
-            while !text.is_char_boundary(from) {
-                from -= 1;
-            }
-            d.sent = from;
-            let stop_at = job.stop.iter().filter_map(|s| text[from..].find(s.as_str()).map(|p| p + from)).min();
-            if let Some(pos) = stop_at {
-                if pos > d.sent {
-                    sink.text(live[k], &text[d.sent..pos]);
-                }
-                d.sent = pos;
-                d.finish = Some(Finish::Stop);
-                d.cut = true;
-                return false;
-            }
-            // Hold back what may be the start of a stop string, and an unfinished UTF-8 sequence.
-            let hold = job.stop.iter().map(|s| s.len().saturating_sub(1)).max().unwrap_or(0);
-            let mut safe = text.len().saturating_sub(hold).max(d.sent);
-            while !text.is_char_boundary(safe) {
-                safe -= 1;
-            }
-            while safe > d.sent && text[..safe].ends_with('\u{FFFD}') {
-                safe -= '\u{FFFD}'.len_utf8();
-            }
-            if safe > d.sent {
-                if !sink.text(live[k], &text[d.sent..safe]) {
-                    d.finish = Some(Finish::Stop);
-                    d.cut = true;
-                    return false;
-                }
-                d.sent = safe;
-            }
-            if d.generated >= d.max_tokens as u64 {
-                d.finish = Some(Finish::Length);
-                return false;
-            }
-            true
-        };
+        let mut on_token = |k: usize, t: i64| -> bool { feed(&mut dec[k], jobs[live[k]], tok, im_end, t, sink, live[k]) };
         tch::no_grad(|| self.model.generate_streaming(&ids, pixels.as_ref(), max_new, im_end, sampling, &mut on_token)).map_err(|e| e.to_string())?;
         for (k, d) in dec.iter_mut().enumerate() {
-            d.push(&self.tok, None, true)?;
-            let finish = d.finish.unwrap_or(Finish::Length);
-            if let Some(rest) = d.text.get(d.sent..).filter(|r| !d.cut && !r.is_empty()) {
-                sink.text(live[k], rest);
-            }
-            sink.done(live[k], finish, d.generated);
+            finish(d, &self.tok, sink, live[k])?;
         }
         Ok(())
     }
+
+    fn continuous(&self) -> bool {
+        self.running.is_some()
+    }
+
+    fn has_room(&self) -> bool {
+        self.running.as_ref().is_some_and(|r| r.batch.has_room())
+    }
+
+    fn running(&self) -> usize {
+        self.running.as_ref().map_or(0, |r| r.batch.running())
+    }
+
+    fn clear(&mut self) {
+        if let Some(r) = &mut self.running {
+            for (row, job) in r.jobs.iter_mut().enumerate() {
+                if job.take().is_some() {
+                    r.batch.release(row);
+                }
+            }
+        }
+    }
+
+    /// Prefill the newcomer alone (its images spliced in) and give it a row of the running batch.
+    fn join(&mut self, key: usize, job: Job, prompt: Prompt, sink: &mut dyn Sink) -> Result<(), String> {
+        sink.accept(key, prompt.ids.len() as u64);
+        let pixels = self.pixel_values(&[&prompt]).map_err(|e| e.to_string())?;
+        let im_end = self.tok.im_end as i64;
+        let req = ogd_models::batcher::Request { prompt: prompt.ids, max_new: job.max_tokens as usize, stop: im_end, sampling: sampling_of(&job) };
+        let (model, tok) = (&self.model, &*self.tok);
+        let r = self.running.as_mut().ok_or("this server runs static batches")?;
+        let t = tch::no_grad(|| r.batch.admit(&model.language_model, &mut ogd_models::layer_loop::Resident, &req, &|ids| model.embed(ids, pixels.as_ref())))
+            .map_err(|e| e.to_string())?
+            .ok_or("no room in the running batch")?;
+        let mut d = Decoding::new(job.max_tokens);
+        let more = feed(&mut d, &job, tok, im_end, t.id, sink, key);
+        if t.done || !more {
+            if !t.done {
+                r.batch.release(t.row);
+            }
+            return finish(&mut d, tok, sink, key);
+        }
+        r.jobs[t.row] = Some(RunningJob { key, job, dec: d });
+        Ok(())
+    }
+
+    /// One token for every running job; a job that ended (its end token, a stop string, max_tokens,
+    /// its client gone) leaves, and its row takes the next newcomer.
+    fn step(&mut self, sink: &mut dyn Sink) -> Result<(), String> {
+        let (model, tok) = (&self.model, &*self.tok);
+        let im_end = tok.im_end as i64;
+        let Some(r) = self.running.as_mut() else { return Ok(()) };
+        let tokens = tch::no_grad(|| r.batch.step(&model.language_model, &mut ogd_models::layer_loop::Resident)).map_err(|e| e.to_string())?;
+        for t in tokens {
+            let Some(j) = r.jobs[t.row].as_mut() else { continue };
+            let more = feed(&mut j.dec, &j.job, tok, im_end, t.id, sink, j.key);
+            if t.done || !more {
+                if !t.done {
+                    r.batch.release(t.row);
+                }
+                let mut j = r.jobs[t.row].take().expect("a running job");
+                finish(&mut j.dec, tok, sink, j.key)?;
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The sampling a job asked for, as the model takes it.
+fn sampling_of(job: &Job) -> Sampling {
+    let s = job.sampling;
+    if s.greedy() {
+        Sampling::Greedy
+    } else {
+        Sampling::Sample { temperature: s.temperature, top_k: None, top_p: Some(s.top_p), seed: s.seed }
+    }
+}
+
+/// `ogd serve --batching continuous`: the running batch and the job in each of its rows.
+pub struct Running {
+    batch: ogd_models::batcher::Batcher,
+    jobs: Vec<Option<RunningJob>>,
+}
+
+struct RunningJob {
+    key: usize,
+    job: Job,
+    dec: Decoding,
+}
+
+/// Token `t` of job `key`: its text handed out as far as it is decided (held back: what may begin a
+/// stop string, an unfinished UTF-8 sequence). False when the job ends here (its end token, a stop
+/// string, `max_tokens`, or nobody reading any more).
+#[allow(clippy::too_many_arguments)]
+fn feed(d: &mut Decoding, job: &Job, tok: &ChatTokenizer, im_end: i64, t: i64, sink: &mut dyn Sink, key: usize) -> bool {
+    d.generated += 1;
+    if t == im_end {
+        d.finish = Some(Finish::Stop);
+        return false;
+    }
+    if d.push(tok, Some(t as u32), false).is_err() {
+        return true;
+    }
+    let text = &d.text;
+    let mut from = d.sent.min(text.len());
+    while !text.is_char_boundary(from) {
+        from -= 1;
+    }
+    d.sent = from;
+    let stop_at = job.stop.iter().filter_map(|s| text[from..].find(s.as_str()).map(|p| p + from)).min();
+    if let Some(pos) = stop_at {
+        if pos > d.sent {
+            sink.text(key, &text[d.sent..pos]);
+        }
+        d.sent = pos;
+        d.finish = Some(Finish::Stop);
+        d.cut = true;
+        return false;
+    }
+    let hold = job.stop.iter().map(|s| s.len().saturating_sub(1)).max().unwrap_or(0);
+    let mut safe = text.len().saturating_sub(hold).max(d.sent);
+    while !text.is_char_boundary(safe) {
+        safe -= 1;
+    }
+    while safe > d.sent && text[..safe].ends_with('\u{FFFD}') {
+        safe -= '\u{FFFD}'.len_utf8();
+    }
+    if safe > d.sent {
+        if !sink.text(key, &text[d.sent..safe]) {
+            d.finish = Some(Finish::Stop);
+            d.cut = true;
+            return false;
+        }
+        d.sent = safe;
+    }
+    if d.generated >= d.max_tokens as u64 {
+        d.finish = Some(Finish::Length);
+        return false;
+    }
+    true
+}
+
+/// A job's end: the rest of its text (unless cut), then `done`.
+fn finish(d: &mut Decoding, tok: &ChatTokenizer, sink: &mut dyn Sink, key: usize) -> Result<(), String> {
+    d.push(tok, None, true)?;
+    let finish = d.finish.unwrap_or(Finish::Length);
+    if let Some(rest) = d.text.get(d.sent..).filter(|r| !d.cut && !r.is_empty()) {
+        sink.text(key, rest);
+    }
+    sink.done(key, finish, d.generated);
+    Ok(())
 }
 
 pub fn serve(a: &ServeArgs) -> anyhow::Result<()> {
@@ -364,6 +478,12 @@ pub fn serve(a: &ServeArgs) -> anyhow::Result<()> {
         tracing::warn!("--faults: a share of requests will be answered with injected faults (for testing clients)");
     }
     anyhow::ensure!(a.default_max_tokens <= a.max_tokens, "--default-max-tokens {} exceeds --max-tokens {}", a.default_max_tokens, a.max_tokens);
+    if a.batching == Batching::Continuous {
+        let rows = a.max_batch.max(1);
+        let batch = ogd_models::batcher::Batcher::new(&loaded.model.language_model, rows, a.max_context).context("--batching continuous")?;
+        loaded.running = Some(Running { batch, jobs: (0..rows).map(|_| None).collect() });
+        tracing::info!(rows, columns = a.max_context, "continuous batching");
+    }
     let opts = Options {
         addr: format!("{}:{}", a.host, a.port),
         api_key: a.api_key.clone(),

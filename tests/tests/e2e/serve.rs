@@ -293,3 +293,83 @@ fn a_huge_request_does_not_stall_the_server() {
     assert!(busy <= 1.5 * idle + 0.2, "a normal request took {busy:.3} s beside the huge one (idle {idle:.3} s; the huge one {big_secs:.3} s)");
     drop(server);
 }
+
+/// `--batching continuous` (issue 38): requests sent together, more than the running batch's rows,
+/// greedy and seeded, get the text each gets alone (and the greedy one `ogd generate`'s); a short
+/// request sent while a long one runs joins it at a token boundary and ends first (static batches
+/// would make it wait for the long one's batch).
+#[test]
+fn continuous_batching_gives_each_request_its_text_alone() {
+    let (dir, d) = setup("continuous", 1);
+    let server = serve(&dir.join("student"), &["--batching", "continuous", "--max-batch", "3", "--max-context", "1024"]);
+    let ask = |text: &str, max: u32, temperature: f64, seed: u64| serde_json::json!({"messages": [{"role": "user", "content": text}], "max_tokens": max, "temperature": temperature, "seed": seed}).to_string();
+    let answer = |(status, body, _): (u16, String, f64)| -> Value {
+        assert_eq!(status, 200, "{body}");
+        serde_json::from_str(&body).unwrap()
+    };
+    let prompts = ["Describe the road ahead.", "Is the lane clear?", "What should the car do next, with the truck on the left and the light ahead?", "Speed?", "Any pedestrians near the crossing?"];
+    let reqs: Vec<String> = prompts.iter().enumerate().map(|(i, p)| if i % 2 == 0 { ask(p, 20 + i as u32, 0.0, 0) } else { ask(p, 14 + i as u32, 0.8, 7 + i as u64) }).collect();
+    let alone: Vec<Value> = reqs.iter().map(|r| answer(post(&server.base, "/chat/completions", r))).collect();
+    let want: Value = serde_json::from_slice(&ok(&["-q", "generate", "--model", &d("student"), "--prompt", prompts[0], "--max-tokens", "20", "--json"]).stdout).unwrap();
+    assert_eq!(alone[0]["choices"][0]["message"]["content"], want["text"], "the running batch against `ogd generate`, greedy");
+    let together: Vec<_> = reqs
+        .iter()
+        .cloned()
+        .map(|r| {
+            let base = server.base.clone();
+            std::thread::spawn(move || post(&base, "/chat/completions", &r))
+        })
+        .collect();
+    for (i, h) in together.into_iter().enumerate() {
+        let got = answer(h.join().unwrap());
+        assert_eq!(got["choices"][0]["message"]["content"], alone[i]["choices"][0]["message"]["content"], "request {i} beside four others against alone");
+        assert_eq!(got["usage"], alone[i]["usage"], "request {i}");
+    }
+
+    // A short request joins a long one's run and ends first.
+    let base = server.base.clone();
+    let long = ask(prompts[0], 400, 0.0, 0);
+    let t0 = Instant::now();
+    let long = std::thread::spawn(move || (post(&base, "/chat/completions", &long), t0.elapsed()));
+    std::thread::sleep(Duration::from_millis(300));
+    let short = answer(post(&server.base, "/chat/completions", &ask(prompts[3], 3, 0.0, 0)));
+    let short_done = t0.elapsed();
+    let (long_reply, long_done) = long.join().unwrap();
+    let long = answer(long_reply);
+    assert_eq!(long["usage"]["completion_tokens"], 400, "the long request runs to max_tokens: {long}");
+    assert_eq!(short["usage"]["completion_tokens"], 3, "{short}");
+    assert!(short_done < long_done, "the short request ended at {short_done:?}, after the long one ({long_done:?}): it did not join the running batch");
+    drop(server);
+}
+
+/// Continuous batching with one row: a streaming client that leaves after its first piece frees the
+/// row at the next token, so the next request is answered in about its own time, not after the one
+/// that left would have ended.
+#[test]
+fn a_client_that_leaves_frees_its_row() {
+    let (dir, _d) = setup("leaves", 1);
+    let server = serve(&dir.join("student"), &["--batching", "continuous", "--max-batch", "1", "--max-context", "1200"]);
+    let ask = |max: u32, stream: bool| serde_json::json!({"messages": [{"role": "user", "content": "Describe the road ahead."}], "max_tokens": max, "temperature": 0, "stream": stream}).to_string();
+    let (status, body, long_alone) = post(&server.base, "/chat/completions", &ask(900, false));
+    assert_eq!(status, 200, "{body}");
+    let (_, _, short_alone) = post(&server.base, "/chat/completions", &ask(3, false));
+    // The same long request streamed, read up to its first piece, and the connection closed.
+    let addr = server.base.trim_start_matches("http://").trim_end_matches("/v1").to_string();
+    let mut s = std::net::TcpStream::connect(&addr).unwrap();
+    let body = ask(900, true);
+    let head = format!("POST /v1/chat/completions HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n", body.len());
+    std::io::Write::write_all(&mut s, head.as_bytes()).unwrap();
+    std::io::Write::write_all(&mut s, body.as_bytes()).unwrap();
+    let mut seen = Vec::new();
+    let mut buf = [0u8; 4096];
+    while !String::from_utf8_lossy(&seen).contains("\"content\"") {
+        let n = std::io::Read::read(&mut s, &mut buf).unwrap();
+        assert!(n > 0, "the stream ended before its first piece: {}", String::from_utf8_lossy(&seen));
+        seen.extend_from_slice(&buf[..n]);
+    }
+    drop(s);
+    let (status, body, short_after) = post(&server.base, "/chat/completions", &ask(3, false));
+    assert_eq!(status, 200, "{body}");
+    assert!(short_after < 0.5 * long_alone, "after a client left, a 3-token request took {short_after:.3} s (alone {short_alone:.3} s; the request that left takes {long_alone:.3} s): its row was not freed");
+    drop(server);
+}
