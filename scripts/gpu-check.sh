@@ -142,6 +142,11 @@ step bench-generate-table python3 scripts/reference/generate_table.py "$OUT/benc
 # transformers' static cache (torch.compile'd decode) apart: on an H100 it took 152 ms/token at batch 1
 # with its compile and did not finish batch 8 within 280 s (2026-12-21), so it no longer holds up the table.
 step bench-generate-hf-static bash -c "cd scripts/reference && python3 bench_generate_hf.py --caches static --batches 1 --json '$OUT/bench-generate-hf-static.json'"
+# `ogd serve` under 32 streaming clients of mixed prompt lengths (issue 38): continuous and static
+# batching, each beside an idle server's first-token latency; the throughput is held to
+# bench-generate's batch-32 tokens/s above.
+step bench-serve-continuous "$OGD_BIN" bench serve --batching continuous --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous.json"
+step bench-serve-static "$OGD_BIN" bench serve --batching static --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-static.json"
 
 # Context, after the acceptance checks: ego axes at 1 M frames, and the composite's launch count.
 # OGD_GPU_QUICK=1 stops here (when the session's device time is short).

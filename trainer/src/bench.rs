@@ -5,6 +5,7 @@ mod decoder;
 mod distill;
 mod generate;
 mod model;
+mod serve;
 mod waits;
 
 use std::time::Instant;
@@ -35,6 +36,10 @@ pub enum BenchCommand {
     /// memory, the memory bound, and each path's tokens against the plain loop's (compare:
     /// bench_generate_hf.py).
     Generate(generate::GenerateBenchArgs),
+    /// `ogd serve` under load: the InternVL3-8B-shaped student behind the server in this process,
+    /// N streaming clients with prompts of mixed lengths; first-token latency (p50, p99) against an
+    /// idle server's and new tokens/s, static or continuous batching.
+    Serve(serve::ServeBenchArgs),
     /// The optimizer-offload step on the host: ogd's one-pass threaded AdamW beside libtorch's AdamW
     /// and the tch composite (CPU; elements/s and the distance from torch's parameters).
     Adamw(adamw::AdamWBenchArgs),
@@ -100,6 +105,7 @@ pub fn run(cmd: &BenchCommand) -> anyhow::Result<()> {
         BenchCommand::Distill(a) => distill::run(a),
         BenchCommand::Decoder(a) => decoder::run(a),
         BenchCommand::Generate(a) => generate::run(a),
+        BenchCommand::Serve(a) => serve::run(a),
         BenchCommand::Adamw(a) => adamw::run(a),
     }
 }

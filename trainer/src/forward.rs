@@ -43,6 +43,15 @@ pub enum Dtype {
 }
 
 impl Dtype {
+    /// `choice`'s kind, else bf16 on a GPU and f32 on the CPU (what a served or benched model runs in).
+    pub fn or_default_for(choice: Option<Dtype>, device: Device) -> Kind {
+        match choice {
+            Some(d) => d.kind(),
+            None if device.is_cuda() => Kind::BFloat16,
+            None => Kind::Float,
+        }
+    }
+
     pub fn kind(self) -> Kind {
         match self {
             Dtype::F32 => Kind::Float,

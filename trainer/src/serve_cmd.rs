@@ -129,12 +129,7 @@ pub struct Loaded {
 
 pub fn load(a: &ModelArgs) -> anyhow::Result<Loaded> {
     let device = a.device.device()?;
-    let kind = match a.dtype {
-        Some(Dtype::F32) => Kind::Float,
-        Some(Dtype::Bf16) => Kind::BFloat16,
-        None if device.is_cuda() => Kind::BFloat16,
-        None => Kind::Float,
-    };
+    let kind = crate::forward::Dtype::or_default_for(a.dtype, device);
     let tok_path = a.tokenizer.clone().unwrap_or_else(|| a.model.join("tokenizer.json"));
     let tok = ChatTokenizer::from_file(&tok_path).with_context(|| format!("loading the tokenizer {} (--tokenizer; by default tokenizer.json in the model folder)", tok_path.display()))?;
     let tok = crate::train::student::for_model(tok, &a.model)?;
@@ -399,6 +394,14 @@ pub struct Running {
     jobs: Vec<Option<RunningJob>>,
 }
 
+impl Running {
+    /// `rows` requests of up to `columns` tokens each over `model`'s language model.
+    pub fn new(model: &InternVl, rows: usize, columns: i64) -> anyhow::Result<Running> {
+        let batch = ogd_models::batcher::Batcher::new(&model.language_model, rows, columns)?;
+        Ok(Running { batch, jobs: (0..rows).map(|_| None).collect() })
+    }
+}
+
 struct RunningJob {
     key: usize,
     job: Job,
@@ -480,8 +483,7 @@ pub fn serve(a: &ServeArgs) -> anyhow::Result<()> {
     anyhow::ensure!(a.default_max_tokens <= a.max_tokens, "--default-max-tokens {} exceeds --max-tokens {}", a.default_max_tokens, a.max_tokens);
     if a.batching == Batching::Continuous {
         let rows = a.max_batch.max(1);
-        let batch = ogd_models::batcher::Batcher::new(&loaded.model.language_model, rows, a.max_context).context("--batching continuous")?;
-        loaded.running = Some(Running { batch, jobs: (0..rows).map(|_| None).collect() });
+        loaded.running = Some(Running::new(&loaded.model, rows, a.max_context).context("--batching continuous")?);
         tracing::info!(rows, columns = a.max_context, "continuous batching");
     }
     let opts = Options {

@@ -354,3 +354,21 @@ fn the_paper_script_gives_the_same_table_twice() {
     }
     eprintln!("{t}");
 }
+
+/// `ogd bench serve` on the CPU (the code path and the report; timing is the GPU's): every client's
+/// every request is answered to its max_tokens, under both batching modes, and the latencies are ordered.
+#[test]
+fn the_serve_bench_answers_every_client() {
+    let dir = Scratch::new("bench-serve");
+    for batching in ["continuous", "static"] {
+        let out = dir.join(format!("serve-{batching}.json")).display().to_string();
+        let args = ["-q", "bench", "serve", "--device", "cpu", "--model-config", "jobs/tiny/student-config.json", "--clients", "3", "--requests", "2", "--max-tokens", "6", "--min-words", "2", "--max-words", "40", "--max-batch", "2", "--max-context", "512", "--batching", batching, "--json", &out];
+        ok(&mut ogd_tests::ogd(&args), "ogd bench serve");
+        let r = report(Path::new(&out));
+        assert_eq!((r["batching"].as_str(), r["requests"].as_u64()), (Some(batching), Some(6)), "{r}");
+        assert_eq!(r["completion_tokens"], 36, "every request runs to its 6 tokens: {r}");
+        let (p50, p99, idle) = (r["ttft_p50_s"].as_f64().unwrap(), r["ttft_p99_s"].as_f64().unwrap(), r["idle_ttft_s"].as_f64().unwrap());
+        assert!(idle > 0.0 && p50 > 0.0 && p99 >= p50, "{r}");
+        assert!(r["tokens_per_s"].as_f64().unwrap() > 0.0, "{r}");
+    }
+}

@@ -19,9 +19,6 @@ use tch::{Device, Kind, Tensor};
 
 #[derive(clap::Args, Debug)]
 pub struct GenerateBenchArgs {
-    /// Override the number of LLM layers (quick runs).
-    #[arg(long)]
-    pub layers: Option<i64>,
     #[arg(long, default_value_t = 5)]
     pub tiles: i64,
     /// Text tokens after the images.
@@ -44,6 +41,16 @@ pub struct GenerateBenchArgs {
     pub lora_r: i64,
     #[arg(long)]
     pub json: Option<PathBuf>,
+    #[command(flatten)]
+    pub student: StudentArgs,
+}
+
+/// The random student `ogd bench generate` and `ogd bench serve` build, and where.
+#[derive(clap::Args, Debug)]
+pub struct StudentArgs {
+    /// Override the number of LLM layers (quick runs).
+    #[arg(long)]
+    pub layers: Option<i64>,
     /// An InternVL config.json instead of InternVL3-8B's (the original layout is built).
     #[arg(long)]
     pub model_config: Option<PathBuf>,
@@ -56,46 +63,23 @@ pub struct GenerateBenchArgs {
     pub dtype: Option<crate::forward::Dtype>,
 }
 
+impl StudentArgs {
+    /// The device, the kind and the student built there, with a LoRA of rank `lora_r` merged.
+    pub fn build(&self, lora_r: i64) -> anyhow::Result<(Device, Kind, InternVl, InternVlConfig)> {
+        let dev = self.device.device()?;
+        let kind = crate::forward::Dtype::or_default_for(self.dtype, dev);
+        let (model, cfg) = random_student(self.model_config.as_deref(), self.layers, lora_r, kind, dev)?;
+        Ok((dev, kind, model, cfg))
+    }
+}
+
 pub fn run(a: &GenerateBenchArgs) -> anyhow::Result<()> {
-    let dev = a.device.device()?;
+    let dev = a.student.device.device()?;
     let paths: Vec<Decode> = a.paths.iter().map(|p| p.parse::<Decode>().map_err(|e| anyhow::anyhow!("--paths: {e}"))).collect::<anyhow::Result<_>>()?;
     ensure!(!paths.is_empty() && !a.batches.is_empty() && a.batches.iter().all(|&b| b > 0), "--paths and --batches need at least one entry each, batches > 0");
     ensure!(a.new >= 2, "--new {}: give at least 2 new tokens (one is the prefill's)", a.new);
-    let kind = match a.dtype {
-        Some(crate::forward::Dtype::F32) => Kind::Float,
-        Some(crate::forward::Dtype::Bf16) => Kind::BFloat16,
-        None if dev.is_cuda() => Kind::BFloat16,
-        None => Kind::Float,
-    };
-    let mut v: serde_json::Value = match &a.model_config {
-        Some(p) => serde_json::from_str(&std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?).with_context(|| format!("{}: not JSON", p.display()))?,
-        None => serde_json::from_str(super::distill::INTERNVL3_8B)?,
-    };
-    if let Some(l) = a.layers {
-        v["llm_config"]["num_hidden_layers"] = l.into();
-    }
-    let source = a.model_config.clone().unwrap_or_else(|| "the built-in InternVL3-8B config".into());
-    let cfg = InternVlConfig::from_value(&v, &source)?;
     let t0 = Instant::now();
-    let w = Weights::new(Source::Random { seed: 0, std: 0.02 }, kind, dev).with_renamer(Layout::Original.renamer());
-    let mut model = InternVl::new(&w, cfg.clone(), Layout::Original).context("building the random InternVL3-8B")?;
-    if a.lora_r > 0 {
-        // A trained adapter is merged before serving; B is made nonzero so the merge changes the weights.
-        let lcfg = LoraConfig { r: a.lora_r, lora_alpha: 2.0 * a.lora_r as f64, lora_dropout: 0.0, use_rslora: false, target_modules: Targets::Regex(r".*language_model.*\.(q_proj|k_proj|v_proj|o_proj|gate_proj|up_proj|down_proj)".into()) };
-        ogd_models::lora::apply(&mut model, &lcfg, 1)?;
-        tch::no_grad(|| -> anyhow::Result<()> {
-            for (_, lin) in ogd_models::lora::LoraTargets::linears_mut(&mut model) {
-                if let Some(l) = lin.lora.as_mut() {
-                    l.b = (Tensor::f_randn(l.b.size(), (l.b.kind(), l.b.device()))? * 1e-3).set_requires_grad(false);
-                }
-            }
-            Ok(())
-        })?;
-        ogd_models::lora::merge(&mut model, true)?;
-        for (_, lin) in ogd_models::lora::LoraTargets::linears_mut(&mut model) {
-            lin.lora = None;
-        }
-    }
+    let (_, kind, model, cfg) = a.student.build(a.lora_r)?;
     sync(dev);
     eprintln!("built the student ({} LLM layers, LoRA r={} merged) in {:.1} s", cfg.llm.num_hidden_layers, a.lora_r, t0.elapsed().as_secs_f64());
 
@@ -274,4 +258,39 @@ fn copy_bandwidth(dev: Device) -> anyhow::Result<f64> {
         best = best.min(t.elapsed().as_secs_f64());
     }
     Ok(2.0 * (1u64 << 30) as f64 / best / 1e9)
+}
+
+/// The InternVL3-8B-shaped student (or `model_config`'s, with `layers` LLM layers) with random
+/// weights, a LoRA of rank `lora_r` merged into them when > 0 (B nonzero, so the merge changes them):
+/// what `ogd bench generate` and `ogd bench serve` serve.
+pub fn random_student(model_config: Option<&std::path::Path>, layers: Option<i64>, lora_r: i64, kind: Kind, dev: Device) -> anyhow::Result<(InternVl, InternVlConfig)> {
+    let mut v: serde_json::Value = match &model_config {
+        Some(p) => serde_json::from_str(&std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?).with_context(|| format!("{}: not JSON", p.display()))?,
+        None => serde_json::from_str(super::distill::INTERNVL3_8B)?,
+    };
+    if let Some(l) = layers {
+        v["llm_config"]["num_hidden_layers"] = l.into();
+    }
+    let source = model_config.map(|p| p.to_path_buf()).unwrap_or_else(|| "the built-in InternVL3-8B config".into());
+    let cfg = InternVlConfig::from_value(&v, &source)?;
+    let w = Weights::new(Source::Random { seed: 0, std: 0.02 }, kind, dev).with_renamer(Layout::Original.renamer());
+    let mut model = InternVl::new(&w, cfg.clone(), Layout::Original).context("building the random InternVL3-8B")?;
+    if lora_r > 0 {
+        // A trained adapter is merged before serving; B is made nonzero so the merge changes the weights.
+        let lcfg = LoraConfig { r: lora_r, lora_alpha: 2.0 * lora_r as f64, lora_dropout: 0.0, use_rslora: false, target_modules: Targets::Regex(r".*language_model.*\.(q_proj|k_proj|v_proj|o_proj|gate_proj|up_proj|down_proj)".into()) };
+        ogd_models::lora::apply(&mut model, &lcfg, 1)?;
+        tch::no_grad(|| -> anyhow::Result<()> {
+            for (_, lin) in ogd_models::lora::LoraTargets::linears_mut(&mut model) {
+                if let Some(l) = lin.lora.as_mut() {
+                    l.b = (Tensor::f_randn(l.b.size(), (l.b.kind(), l.b.device()))? * 1e-3).set_requires_grad(false);
+                }
+            }
+            Ok(())
+        })?;
+        ogd_models::lora::merge(&mut model, true)?;
+        for (_, lin) in ogd_models::lora::LoraTargets::linears_mut(&mut model) {
+            lin.lora = None;
+        }
+    }
+    Ok((model, cfg))
 }

@@ -1,0 +1,180 @@
+//! `ogd bench serve`: `ogd serve` under load (issue 38). The InternVL3-8B-shaped student (random
+//! weights, as `ogd bench generate` builds it) behind the server in this process; first an idle
+//! server (one client, a few requests), then `--clients` streaming clients at once, each sending
+//! `--requests` prompts of mixed lengths one after another. Reported: time to the first token (p50,
+//! p99) against the idle server's, the new tokens/s of the loaded server, for static or continuous
+//! batching. Compare the throughput with `ogd bench generate` at the same batch on the same card.
+
+use std::io::{BufRead, BufReader, Write as _};
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use anyhow::{ensure, Context};
+use ogd_data::tokenizer::ChatTokenizer;
+use ogd_models::decode::Decode;
+use tch::Device;
+
+use crate::serve_cmd::{Batching, Loaded, Running};
+
+#[derive(clap::Args, Debug)]
+pub struct ServeBenchArgs {
+    #[command(flatten)]
+    pub student: super::generate::StudentArgs,
+    #[arg(long, default_value = "tests/fixtures/tokenizer/tokenizer.json")]
+    pub tokenizer: PathBuf,
+    /// Clients sending at once.
+    #[arg(long, default_value_t = 32)]
+    pub clients: usize,
+    /// Requests each client sends, one after another.
+    #[arg(long, default_value_t = 2)]
+    pub requests: usize,
+    /// New tokens a request asks for (the random model runs to them).
+    #[arg(long, default_value_t = 300)]
+    pub max_tokens: u32,
+    /// Words of a request's text, each request drawing its count evenly in [min, max].
+    #[arg(long, default_value_t = 20)]
+    pub min_words: usize,
+    #[arg(long, default_value_t = 400)]
+    pub max_words: usize,
+    #[arg(long, value_enum, default_value = "continuous")]
+    pub batching: Batching,
+    /// Rows of the running batch (continuous) or requests per batch (static).
+    #[arg(long, default_value_t = 32)]
+    pub max_batch: usize,
+    /// Continuous batching: tokens a row holds.
+    #[arg(long, default_value_t = 2048)]
+    pub max_context: i64,
+    /// Static batching's decode path.
+    #[arg(long, default_value = "plain")]
+    pub decode: Decode,
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+}
+
+/// One streamed request's times and tokens.
+struct Streamed {
+    first_token_s: f64,
+    total_s: f64,
+    tokens: u64,
+}
+
+const WORDS: [&str; 16] = ["the", "road", "ahead", "bends", "left", "past", "a", "parked", "truck", "and", "the", "light", "turns", "green", "slowly", "now"];
+
+/// Request `i`'s body: a text of a length drawn from `i` in [min, max] words, greedy.
+fn body((min, max): (usize, usize), max_tokens: u32, i: u64) -> String {
+    let span = (max.max(min) - min + 1) as u64;
+    let mut z = i.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ 0x5851_f42d_4c95_7f2d;
+    z = (z ^ (z >> 29)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    let n = min + (z % span) as usize;
+    let text: Vec<&str> = (0..n).map(|k| WORDS[(k + i as usize) % WORDS.len()]).collect();
+    serde_json::json!({"messages": [{"role": "user", "content": text.join(" ")}], "max_tokens": max_tokens, "temperature": 0, "stream": true}).to_string()
+}
+
+/// POST `body` to the server at `addr` and read its event stream: when the first piece of text came
+/// and the usage of the last chunk.
+fn stream(addr: &str, body: &str) -> anyhow::Result<Streamed> {
+    let t = Instant::now();
+    let mut s = std::net::TcpStream::connect(addr).with_context(|| format!("connecting to {addr}"))?;
+    s.set_read_timeout(Some(Duration::from_secs(600)))?;
+    write!(s, "POST /v1/chat/completions HTTP/1.0\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n{body}", body.len())?;
+    let (mut first, mut tokens, mut status) = (None, None, None);
+    for line in BufReader::new(s).lines() {
+        let line = line?;
+        if status.is_none() {
+            status = line.split(' ').nth(1).map(str::to_string);
+            ensure!(status.as_deref() == Some("200"), "the server answered {line:?}");
+            continue;
+        }
+        let Some(data) = line.strip_prefix("data: ") else { continue };
+        if data == "[DONE]" {
+            break;
+        }
+        let v: serde_json::Value = serde_json::from_str(data).with_context(|| format!("an event that is not JSON: {data:?}"))?;
+        if first.is_none() && v["choices"][0]["delta"]["content"].as_str().is_some_and(|c| !c.is_empty()) {
+            first = Some(t.elapsed().as_secs_f64());
+        }
+        if let Some(n) = v["usage"]["completion_tokens"].as_u64() {
+            tokens = Some(n);
+        }
+    }
+    let total_s = t.elapsed().as_secs_f64();
+    Ok(Streamed { first_token_s: first.unwrap_or(total_s), total_s, tokens: tokens.context("the stream ended without usage")? })
+}
+
+/// The `q` quantile of `v` (sorted in place), nearest rank.
+fn quantile(v: &mut [f64], q: f64) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[((q * v.len() as f64).ceil() as usize).clamp(1, v.len()) - 1]
+}
+
+pub fn run(a: &ServeBenchArgs) -> anyhow::Result<()> {
+    ensure!(a.clients > 0 && a.requests > 0 && a.max_tokens > 0 && a.min_words > 0, "--clients, --requests, --max-tokens and --min-words must be at least 1");
+    let t0 = Instant::now();
+    let (dev, kind, mut model, cfg) = a.student.build(0)?;
+    model.language_model.decode = a.decode;
+    let tok = ChatTokenizer::from_file(&a.tokenizer).with_context(|| format!("loading the tokenizer {}", a.tokenizer.display()))?.with_tokens_per_tile(cfg.image_tokens_per_tile() as usize);
+    let running = match a.batching {
+        Batching::Continuous => Some(Running::new(&model, a.max_batch.max(1), a.max_context)?),
+        Batching::Static => None,
+    };
+    eprintln!("built the student ({} LLM layers) in {:.1} s", cfg.llm.num_hidden_layers, t0.elapsed().as_secs_f64());
+    let loaded = Loaded { model, tok: std::sync::Arc::new(tok), kind, device: dev, max_tiles: 1, name: "bench".into(), running };
+    let opts = ogd_serve::server::Options { addr: "127.0.0.1:0".into(), max_queue: a.clients * a.requests + 8, max_batch: a.max_batch.max(1), max_tokens: a.max_tokens, default_max_tokens: a.max_tokens, ..Default::default() };
+    let (tx, rx) = std::sync::mpsc::channel();
+    // The server runs until the process ends (the report is the last thing this command does).
+    std::thread::spawn(move || {
+        if let Err(e) = ogd_serve::server::serve(loaded, opts, move |addr| {
+            let _ = tx.send(addr);
+        }) {
+            eprintln!("ogd bench serve: the server stopped: {e}");
+        }
+    });
+    let addr = rx.recv_timeout(Duration::from_secs(600)).context("the server did not start")?.to_string();
+
+    // Idle: one client, three requests of the middle length.
+    let mid = (a.min_words + a.max_words.max(a.min_words)) / 2;
+    let idle: Vec<Streamed> = (0..3).map(|i| stream(&addr, &body((mid, mid), a.max_tokens, 1_000_000 + i))).collect::<anyhow::Result<_>>()?;
+    let mut idle_ttft: Vec<f64> = idle.iter().map(|s| s.first_token_s).collect();
+    let idle_ttft = quantile(&mut idle_ttft, 0.5);
+    let idle_tps = idle.iter().map(|s| s.tokens as f64 / s.total_s).sum::<f64>() / idle.len() as f64;
+
+    // Loaded: every client at once.
+    let started = Instant::now();
+    let results: Vec<anyhow::Result<Vec<Streamed>>> = std::thread::scope(|scope| {
+        let handles: Vec<_> = (0..a.clients)
+            .map(|c| {
+                let addr = &addr;
+                scope.spawn(move || (0..a.requests).map(|r| stream(addr, &body((a.min_words, a.max_words), a.max_tokens, (c * a.requests + r) as u64))).collect::<anyhow::Result<Vec<_>>>())
+            })
+            .collect();
+        handles.into_iter().map(|h| h.join().unwrap_or_else(|_| Err(anyhow::anyhow!("a client thread panicked")))).collect()
+    });
+    let wall = started.elapsed().as_secs_f64();
+    let all: Vec<Streamed> = results.into_iter().collect::<anyhow::Result<Vec<_>>>()?.into_iter().flatten().collect();
+    let tokens: u64 = all.iter().map(|s| s.tokens).sum();
+    let mut ttft: Vec<f64> = all.iter().map(|s| s.first_token_s).collect();
+    let (p50, p99) = (quantile(&mut ttft, 0.5), quantile(&mut ttft, 0.99));
+    let card = match dev {
+        Device::Cuda(d) => ogd_ops::cuda::Gpu::get(d)?.name()?,
+        _ => "cpu".into(),
+    };
+    let result = serde_json::json!({
+        "impl": "ogd serve", "card": card, "batching": format!("{:?}", a.batching).to_lowercase(), "decode": a.decode.name(),
+        "layers": cfg.llm.num_hidden_layers, "clients": a.clients, "requests": all.len(), "max_tokens": a.max_tokens,
+        "words": [a.min_words, a.max_words], "max_batch": a.max_batch, "max_context": a.max_context,
+        "wall_s": wall, "completion_tokens": tokens, "tokens_per_s": tokens as f64 / wall,
+        "ttft_p50_s": p50, "ttft_p99_s": p99, "idle_ttft_s": idle_ttft, "p99_over_idle": p99 / idle_ttft, "idle_tokens_per_s": idle_tps,
+    });
+    eprintln!(
+        "{} batching, {} clients x {} requests: {:.0} new tokens/s; first token p50 {:.3} s, p99 {:.3} s (idle {:.3} s: {:.2}x)",
+        result["batching"].as_str().unwrap_or_default(),
+        a.clients,
+        a.requests,
+        tokens as f64 / wall,
+        p50,
+        p99,
+        idle_ttft,
+        p99 / idle_ttft
+    );
+    super::emit(&result, a.json.as_deref())
+}
