@@ -275,13 +275,29 @@ impl RunConfig {
     }
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+/// Where compute runs: a job's `run.device` and every command's `--device` (one type, one resolver).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum DeviceChoice {
     /// CUDA when a device is visible, else the CPU.
     Auto,
     Cpu,
     Cuda,
+}
+
+impl DeviceChoice {
+    /// The tch device; `cuda` where no CUDA device is usable is an error naming `key` (the flag or
+    /// the config key it came from).
+    pub fn resolve(self, key: &str) -> anyhow::Result<tch::Device> {
+        Ok(match self {
+            DeviceChoice::Cpu => tch::Device::Cpu,
+            DeviceChoice::Cuda => {
+                anyhow::ensure!(tch::Cuda::is_available(), "{key} cuda: no CUDA device is usable (ogd doctor --gpu says why; cpu runs on the CPU)");
+                tch::Device::Cuda(0)
+            }
+            DeviceChoice::Auto => tch::Device::cuda_if_available(),
+        })
+    }
 }
 
 /// `[optimizer]`: AdamW.
@@ -474,6 +490,25 @@ impl<'de> Deserialize<'de> for BucketSize {
 /// A ZeRO stage, 0 to 3.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 pub struct ZeroStage(pub u8);
+
+impl ZeroStage {
+    /// Stage 3: the frozen layer weights are partitioned over the ranks, each layer gathered for its turn.
+    pub fn partitions_weights(self) -> bool {
+        self.0 == 3
+    }
+}
+
+impl ZeroConfig {
+    /// Where the optimizer state (master weights, moments, the gradient accumulator) lives: host
+    /// memory under `offload_optimizer`, else the compute device.
+    pub fn optimizer_device(&self, compute: tch::Device) -> tch::Device {
+        if self.offload_optimizer.device == OffloadDevice::Cpu {
+            tch::Device::Cpu
+        } else {
+            compute
+        }
+    }
+}
 
 impl<'de> Deserialize<'de> for ZeroStage {
     fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
@@ -790,7 +825,7 @@ impl Validate for DistillJob {
                 return Err(("distill.generate_eval".into(), "greedy evaluation needs the weights resident; set it to 0 with parallel.zero_optimization.offload_param".into()));
             }
         }
-        if self.parallel.zero_optimization.stage.0 == 3 {
+        if self.parallel.zero_optimization.stage.partitions_weights() {
             if !self.distill.checkpoint_activations {
                 return Err(("distill.checkpoint_activations".into(), "false does not go with parallel.zero_optimization.stage = 3 (partitioned layers are gathered by the checkpointed layer loop)".into()));
             }
@@ -907,7 +942,7 @@ impl Validate for DecoderJob {
         if self.parallel.gpu_memory_budget.is_some() {
             return Err(("parallel.gpu_memory_budget".into(), "the decoder keeps its weights resident (no offload_param): leave it out".into()));
         }
-        if z.stage.0 == 3 || z.offload_param.device == OffloadDevice::Cpu {
+        if z.stage.partitions_weights() || z.offload_param.device == OffloadDevice::Cpu {
             return Err(("parallel.zero_optimization".into(), "the decoder (1B) trains with its weights resident on every rank: stage 0, 1 or 2 (the optimizer state, and from 2 the gradients, partitioned), no offload_param".into()));
         }
         Ok(())

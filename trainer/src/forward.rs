@@ -33,7 +33,7 @@ pub struct ForwardArgs {
     #[arg(long, value_enum, default_value = "f32")]
     pub dtype: Dtype,
     #[arg(long, value_enum, default_value = "cpu")]
-    pub device: DeviceArg,
+    pub device: crate::config::DeviceChoice,
 }
 
 #[derive(clap::ValueEnum, Clone, Copy, Debug)]
@@ -56,25 +56,6 @@ impl Dtype {
         match self {
             Dtype::F32 => Kind::Float,
             Dtype::Bf16 => Kind::BFloat16,
-        }
-    }
-}
-
-#[derive(clap::ValueEnum, Clone, Copy, Debug)]
-pub enum DeviceArg {
-    Cpu,
-    Cuda,
-}
-
-impl DeviceArg {
-    /// The tch device; `cuda` is an error naming the flag where no CUDA device is visible.
-    pub fn device(self) -> anyhow::Result<Device> {
-        match self {
-            DeviceArg::Cpu => Ok(Device::Cpu),
-            DeviceArg::Cuda => {
-                anyhow::ensure!(tch::Cuda::is_available(), "--device cuda: no CUDA device (ogd doctor --gpu says why; --device cpu runs on the CPU)");
-                Ok(Device::Cuda(0))
-            }
         }
     }
 }
@@ -135,7 +116,7 @@ pub fn run(a: &ForwardArgs) -> anyhow::Result<()> {
         Dtype::F32 => Kind::Float,
         Dtype::Bf16 => Kind::BFloat16,
     };
-    let device = a.device.device()?;
+    let device = a.device.resolve("--device")?;
     let (model, ckpt) = Model::open(&a.model, kind, device, false)?;
     let vocab = model.vocab_size();
     let mut model = model;

@@ -18,13 +18,7 @@ pub struct ScoreArgs {
     pub skip_invalid: bool,
     /// Where to compute: the f64 CPU reference, or the CUDA kernel (checked against it in tests).
     #[arg(long, value_enum, default_value = "cpu")]
-    pub device: ScoreDevice,
-}
-
-#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
-pub enum ScoreDevice {
-    Cpu,
-    Cuda,
+    pub device: crate::config::DeviceChoice,
 }
 
 /// A JSON number, or the NaN / Infinity / -Infinity that Python's json writes (so that such a case
@@ -186,9 +180,9 @@ pub fn run(args: &ScoreArgs) -> anyhow::Result<()> {
             Err(e) => bail!("{}: case {id}: {e} (--skip-invalid skips such cases)", args.cases.display()),
         }
     }
-    let scores = match args.device {
-        ScoreDevice::Cpu => frames.iter().map(rfs::rfs_frame).collect::<Vec<_>>(),
-        ScoreDevice::Cuda => ogd_ops::kernels::rfs_batch_cuda(&frames, 0).context("scoring on the GPU")?,
+    let scores = match args.device.resolve("--device")? {
+        tch::Device::Cuda(d) => ogd_ops::kernels::rfs_batch_cuda(&frames, d).context("scoring on the GPU")?,
+        _ => frames.iter().map(rfs::rfs_frame).collect::<Vec<_>>(),
     };
     let mut cases = Vec::with_capacity(kept.len());
     let mut tally = rfs::Tally::default();

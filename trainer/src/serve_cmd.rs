@@ -13,7 +13,8 @@ use ogd_serve::server::{Finish, Generator, Job, Options, Sink};
 use ogd_serve::wire::{data_url_bytes, Message, Part};
 use tch::{Device, Kind, Tensor};
 
-use crate::forward::{DeviceArg, Dtype};
+use crate::config::DeviceChoice;
+use crate::forward::Dtype;
 
 /// The model to load, shared by `serve` and `generate`.
 #[derive(clap::Args, Debug)]
@@ -28,7 +29,7 @@ pub struct ModelArgs {
     #[arg(long)]
     pub tokenizer: Option<PathBuf>,
     #[arg(long, value_enum, default_value = "cpu")]
-    pub device: DeviceArg,
+    pub device: DeviceChoice,
     /// Default: bf16 on CUDA, f32 on the CPU.
     #[arg(long, value_enum)]
     pub dtype: Option<Dtype>,
@@ -128,7 +129,7 @@ pub struct Loaded {
 }
 
 pub fn load(a: &ModelArgs) -> anyhow::Result<Loaded> {
-    let device = a.device.device()?;
+    let device = a.device.resolve("--device")?;
     let kind = crate::forward::Dtype::or_default_for(a.dtype, device);
     let tok_path = a.tokenizer.clone().unwrap_or_else(|| a.model.join("tokenizer.json"));
     let tok = ChatTokenizer::from_file(&tok_path).with_context(|| format!("loading the tokenizer {} (--tokenizer; by default tokenizer.json in the model folder)", tok_path.display()))?;

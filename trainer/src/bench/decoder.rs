@@ -63,7 +63,7 @@ pub struct DecoderBenchArgs {
     pub json: Option<PathBuf>,
     /// cuda measures; cpu only smoke-tests the code path and the report (use a tiny --config).
     #[arg(long, value_enum, default_value = "cuda")]
-    pub device: crate::forward::DeviceArg,
+    pub device: crate::config::DeviceChoice,
     #[command(flatten)]
     pub kernels: super::KernelArgs,
 }
@@ -88,7 +88,7 @@ pub fn run(a: &DecoderBenchArgs) -> anyhow::Result<()> {
         Some(p) => crate::config::load::<DecoderJob>(Some(p), None, &[]).with_context(|| format!("reading the job {}", p.display()))?,
         None => DecoderJob::default(),
     };
-    let dp = std::rc::Rc::new(ogd_parallel::data_parallel::DataParallel::new(&world, a.device.device()?, job.parallel.timeout())?);
+    let dp = std::rc::Rc::new(ogd_parallel::data_parallel::DataParallel::new(&world, a.device.resolve("--device")?, job.parallel.timeout())?);
     let (dev, ranks) = (dp.device, dp.world_size);
     ensure!(a.batch % ranks == 0, "--batch {} over {ranks} ranks: give a multiple of the rank count (every rank takes as many frames)", a.batch);
     let kind = if dev.is_cuda() { Kind::BFloat16 } else { Kind::Float };
@@ -112,7 +112,7 @@ pub fn run(a: &DecoderBenchArgs) -> anyhow::Result<()> {
     let stage = DecoderStage::new(&job, model, None)?;
     let z = &job.parallel.zero_optimization;
     let offload_opt = z.offload_optimizer.device == crate::config::OffloadDevice::Cpu;
-    let opt_dev = if offload_opt { Device::Cpu } else { dev };
+    let opt_dev = z.optimizer_device(dev);
     let mut opt = FlatAdamW::new(stage.parameters()?, &job.optimizer, opt_dev)?;
     opt.reduce_in_buckets(z.reduce_bucket_size.0);
     opt.partition(&dp, z.stage.0)?;

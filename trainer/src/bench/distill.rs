@@ -79,7 +79,7 @@ pub struct DistillBenchArgs {
     pub sync_adamw: bool,
     /// cuda measures; cpu only smoke-tests the code path and the report (use a tiny --config).
     #[arg(long, value_enum, default_value = "cuda")]
-    pub device: crate::forward::DeviceArg,
+    pub device: crate::config::DeviceChoice,
     #[command(flatten)]
     pub kernels: super::KernelArgs,
 }
@@ -110,7 +110,7 @@ pub fn run(a: &DistillBenchArgs) -> anyhow::Result<()> {
     let world = ogd_parallel::World::from_env()?;
     let switches = a.kernels.apply()?;
     let job = bench_job(a)?;
-    let dp = std::rc::Rc::new(ogd_parallel::data_parallel::DataParallel::new(&world, a.device.device()?, job.parallel.timeout())?);
+    let dp = std::rc::Rc::new(ogd_parallel::data_parallel::DataParallel::new(&world, a.device.resolve("--device")?, job.parallel.timeout())?);
     let (dev, ranks) = (dp.device, dp.world_size);
     ensure!(a.batch % ranks == 0, "--batch {} over {ranks} ranks: give a multiple of the rank count (every rank takes as many samples)", a.batch);
     let kind = Kind::BFloat16;
@@ -138,7 +138,7 @@ pub fn run(a: &DistillBenchArgs) -> anyhow::Result<()> {
     // ZeRO-3 partitions the layers over the ranks (each rank built the same seeded model).
     let mut student = Student::new(&job, model, Some(a.teacher_hidden), kind, dev, Some(&dp), None)?;
     let offload_opt = job.parallel.zero_optimization.offload_optimizer.device == OffloadDevice::Cpu;
-    let opt_dev = if offload_opt { Device::Cpu } else { dev };
+    let opt_dev = job.parallel.zero_optimization.optimizer_device(dev);
     let mut opt = FlatAdamW::new(student.parameters(), &job.optimizer, opt_dev)?;
     opt.reduce_in_buckets(job.parallel.zero_optimization.reduce_bucket_size.0);
     opt.partition(&dp, stage)?;

@@ -56,7 +56,7 @@ pub struct StudentArgs {
     pub model_config: Option<PathBuf>,
     /// cuda measures; cpu only smoke-tests the code path and the report (use a tiny --model-config).
     #[arg(long, value_enum, default_value = "cuda")]
-    pub device: crate::forward::DeviceArg,
+    pub device: crate::config::DeviceChoice,
     /// Weights and activations: bf16 (the default on CUDA) or f32 (the default on the CPU). f32 on a
     /// GPU tells a fast path's rounding (bf16 argmax ties of a random model) from a wrong result.
     #[arg(long, value_enum)]
@@ -66,7 +66,7 @@ pub struct StudentArgs {
 impl StudentArgs {
     /// The device, the kind and the student built there, with a LoRA of rank `lora_r` merged.
     pub fn build(&self, lora_r: i64) -> anyhow::Result<(Device, Kind, InternVl, InternVlConfig)> {
-        let dev = self.device.device()?;
+        let dev = self.device.resolve("--device")?;
         let kind = crate::forward::Dtype::or_default_for(self.dtype, dev);
         let (model, cfg) = random_student(self.model_config.as_deref(), self.layers, lora_r, kind, dev)?;
         Ok((dev, kind, model, cfg))
@@ -74,7 +74,7 @@ impl StudentArgs {
 }
 
 pub fn run(a: &GenerateBenchArgs) -> anyhow::Result<()> {
-    let dev = a.student.device.device()?;
+    let dev = a.student.device.resolve("--device")?;
     let paths: Vec<Decode> = a.paths.iter().map(|p| p.parse::<Decode>().map_err(|e| anyhow::anyhow!("--paths: {e}"))).collect::<anyhow::Result<_>>()?;
     ensure!(!paths.is_empty() && !a.batches.is_empty() && a.batches.iter().all(|&b| b > 0), "--paths and --batches need at least one entry each, batches > 0");
     ensure!(a.new >= 2, "--new {}: give at least 2 new tokens (one is the prefill's)", a.new);

@@ -55,7 +55,7 @@ pub struct ModelBenchArgs {
     pub json: Option<PathBuf>,
     /// cuda measures; cpu only smoke-tests the code path and the report (use a tiny --config).
     #[arg(long, value_enum, default_value = "cuda")]
-    pub device: crate::forward::DeviceArg,
+    pub device: crate::config::DeviceChoice,
     #[command(flatten)]
     pub kernels: super::KernelArgs,
 }
@@ -74,7 +74,7 @@ pub fn step_flops(cfg: &Qwen2Config, batch: i64, seq: i64) -> f64 {
 
 pub fn run(a: &ModelBenchArgs) -> anyhow::Result<()> {
     let switches = a.kernels.apply()?;
-    let dev = a.device.device()?;
+    let dev = a.device.resolve("--device")?;
     ensure!(!(a.offload && dev == Device::Cpu), "--offload keeps the layers in pinned host memory for a GPU: it needs --device cuda");
     ensure!(!(a.offload && a.no_checkpointing), "--offload streams each layer for its turn and recomputes it in backward: leave out --no-checkpointing");
     ensure!(a.chunk >= 0, "--chunk must be 0 (whole logits) or a token count");

@@ -56,7 +56,7 @@ pub fn cache_teacher(job: &DistillJob, log: &RunLog) -> anyhow::Result<PathBuf> 
         tracing::info!("teacher cache {} complete ({} shards, every one checked): nothing to do", out.display(), writer.shards());
         return Ok(out);
     }
-    let device = student::device_of(job.run.device)?;
+    let device = job.run.device.resolve("run.device")?;
     let kind = student::kind_of(job, device);
     let tok = student::load_tokenizer(&student::tokenizer_path(job, &teacher_dir), &teacher_dir)?;
     let opts = student::input_options(&job.data);

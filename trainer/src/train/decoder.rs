@@ -440,7 +440,7 @@ fn trainable(s: DecoderSample) -> ogd_data::Result<DecoderSample> {
 /// `ogd train-decoder`.
 pub fn train_decoder(job: &DecoderJob, log: &RunLog, restart: bool) -> anyhow::Result<PathBuf> {
     let world = ogd_parallel::World::from_env()?;
-    let dp = std::rc::Rc::new(DataParallel::new(&world, student::device_of(job.run.device)?, job.parallel.timeout())?);
+    let dp = std::rc::Rc::new(DataParallel::new(&world, job.run.device.resolve("run.device")?, job.parallel.timeout())?);
     let device = dp.device;
     let kind = if device.is_cuda() && job.parallel.bf16.enabled { Kind::BFloat16 } else { Kind::Float };
     let threads = pin_threads(&job.run, world.local_world_size);
@@ -457,8 +457,7 @@ pub fn train_decoder(job: &DecoderJob, log: &RunLog, restart: bool) -> anyhow::R
     let mut stage = DecoderStage::new(job, model, Some(source))?;
     stage.text_waypoints(job, tok.clone());
     // `offload_optimizer`: master weights, moments and the gradient accumulator in host memory.
-    let opt_device = if job.parallel.zero_optimization.offload_optimizer.device == crate::config::OffloadDevice::Cpu { tch::Device::Cpu } else { device };
-    let opt = FlatAdamW::new(stage.parameters()?, &job.optimizer, opt_device)?;
+    let opt = FlatAdamW::new(stage.parameters()?, &job.optimizer, job.parallel.zero_optimization.optimizer_device(device))?;
     tracing::info!(trainable = opt.numel(), train_llm = job.decoder.train_llm, train = train_set.len(), held_out = eval_set.len(), ranks = dp.world_size, device = ?device, dtype = ?kind, "decoder ready");
 
     let with_reasoning = job.decoder.reasoning;

@@ -550,7 +550,7 @@ fn parts_json(stage: &impl Stage, prefix: &str, values: &[f64], into: &mut serde
 /// the ranks of `mpirun`.
 pub fn train(job: &DistillJob, log: &RunLog, restart: bool) -> anyhow::Result<PathBuf> {
     let world = ogd_parallel::World::from_env()?;
-    let dp = std::rc::Rc::new(DataParallel::new(&world, student::device_of(job.run.device)?, job.parallel.timeout())?);
+    let dp = std::rc::Rc::new(DataParallel::new(&world, job.run.device.resolve("run.device")?, job.parallel.timeout())?);
     let device = dp.device;
     let kind = student::kind_of(job, device);
     let threads = pin_threads(&job.run, world.local_world_size);
@@ -572,14 +572,13 @@ pub fn train(job: &DistillJob, log: &RunLog, restart: bool) -> anyhow::Result<Pa
     let teacher_hidden = cache.as_ref().map(|c| c.meta().hidden_size);
     // ZeRO-3: the layers are left unread here and each rank reads only its slice of them.
     let z = &job.parallel.zero_optimization;
-    let slices = z.stage.0 == 3 && z.offload_param.device != crate::config::OffloadDevice::Cpu;
+    let slices = z.stage.partitions_weights() && z.offload_param.device != crate::config::OffloadDevice::Cpu;
     let (model, ckpt) = student::load_model_with(&job.model.student, kind, device, &tok, slices)?;
     let mut student = Student::new(job, model, teacher_hidden, kind, device, Some(&dp), slices.then_some(&*ckpt))?;
     drop(ckpt); // the checkpoint's map is not needed past loading
     student.greedy = (job.distill.generate_eval > 0).then(|| student::GreedyReport { tok: tok.clone(), frames: job.distill.generate_eval, max_new: job.distill.max_new_tokens });
     // `offload_optimizer`: master weights, moments and the gradient accumulator in host memory.
-    let opt_device = if job.parallel.zero_optimization.offload_optimizer.device == crate::config::OffloadDevice::Cpu { tch::Device::Cpu } else { device };
-    let mut opt = FlatAdamW::new(student.parameters(), &job.optimizer, opt_device)?;
+    let mut opt = FlatAdamW::new(student.parameters(), &job.optimizer, job.parallel.zero_optimization.optimizer_device(device))?;
     // With host buffers, unpartitioned, AdamW steps behind the next step's forward (optim module docs).
     student.overlap_updates(&mut opt);
     tracing::info!(trainable = opt.numel(), train = train_set.len(), held_out = eval_set.len(), ranks = dp.world_size, device = ?device, dtype = ?kind, "student ready");

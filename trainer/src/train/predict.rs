@@ -102,7 +102,7 @@ pub(crate) fn read_predictions(path: &Path, repair: bool) -> anyhow::Result<Vec<
 /// its `data.reasoning`.
 pub fn predict(job: &DecoderJob, a: &PredictArgs) -> anyhow::Result<()> {
     let _span = tracing::info_span!("predict", out = %a.out.display()).entered();
-    let device = student::device_of(job.run.device)?;
+    let device = job.run.device.resolve("run.device")?;
     let kind = if device.is_cuda() && job.parallel.bf16.enabled { Kind::BFloat16 } else { Kind::Float };
     super::pin_threads(&job.run, 1);
     let dir = &job.model.decoder;

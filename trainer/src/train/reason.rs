@@ -45,7 +45,7 @@ pub fn reason(job: &DistillJob, a: &ReasonArgs) -> anyhow::Result<()> {
     let input = a.input.clone().unwrap_or_else(|| job.data.reasoning.clone());
     let _span = tracing::info_span!("reason", input = %input.display(), out = %a.out.display()).entered();
     ensure!(input != a.out, "--out {} is the input set: write the student's reasoning to another file", a.out.display());
-    let device = student::device_of(job.run.device)?;
+    let device = job.run.device.resolve("run.device")?;
     let kind = student::kind_of(job, device);
     super::pin_threads(&job.run, 1);
     let tok = student::load_tokenizer(&student::tokenizer_path(job, &job.model.student), &job.model.student)?;

@@ -20,18 +20,7 @@ use ogd_ops::distill::{distill_loss, DistillWeights, TeacherTargets};
 use tch::{Device, Kind, Tensor};
 
 use crate::train::optim::{FlatAdamW, Gated};
-use crate::config::{DataSection, DeviceChoice, DistillJob, LoraSection, OffloadDevice, TrainMode};
-
-pub fn device_of(c: DeviceChoice) -> anyhow::Result<Device> {
-    Ok(match c {
-        DeviceChoice::Cpu => Device::Cpu,
-        DeviceChoice::Cuda => {
-            ensure!(tch::Cuda::is_available(), "run.device = \"cuda\" but no CUDA device is usable (ogd doctor --gpu says why)");
-            Device::Cuda(0)
-        }
-        DeviceChoice::Auto => Device::cuda_if_available(),
-    })
-}
+use crate::config::{DataSection, DistillJob, LoraSection, OffloadDevice, TrainMode};
 
 /// bf16 on CUDA when `parallel.bf16.enabled`, else f32 (CPU runs are f32).
 pub fn kind_of(job: &DistillJob, device: Device) -> Kind {
@@ -227,7 +216,7 @@ impl Student {
             let o = ogd_parallel::offload::HostOffload::new(&model.language_model, device)?;
             tracing::info!(gib = gib(o.host_bytes()), "LLM layer weights offloaded to host memory");
             (Box::new(o), 0)
-        } else if job.parallel.zero_optimization.stage.0 == 3 {
+        } else if job.parallel.zero_optimization.stage.partitions_weights() {
             let dp = dp.context("ZeRO-3 needs the run's rank group")?;
             let s = match layers_from {
                 Some(ckpt) => ogd_parallel::zero3::ShardedLayers::from_checkpoint(&model.language_model, ckpt, |i, n| model.layer_key(i, n), dp.clone(), device)?,
