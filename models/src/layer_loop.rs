@@ -136,26 +136,6 @@ pub fn backward<S: LayerStack>(stack: &S, store: &mut (impl LayerStore + ?Sized)
     })
 }
 
-impl LayerStack for crate::qwen2::Qwen2 {
-    type Ctx = crate::qwen2::Rope;
-
-    fn context(&self, x: &Tensor) -> Result<Self::Ctx> {
-        crate::qwen2::Rope::new(&self.cfg, x.size()[1], x.kind(), x.device())
-    }
-
-    fn num_layers(&self) -> usize {
-        self.layers.len()
-    }
-
-    fn layer(&self, i: usize, x: &Tensor, rope: &Self::Ctx) -> Result<Tensor> {
-        self.layers[i].forward(x, rope)
-    }
-
-    fn layer_weights(&self, i: usize) -> Vec<(String, Tensor)> {
-        self.layers[i].weights()
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -513,6 +513,28 @@ impl Sampling {
     }
 }
 
+/// The Qwen2 decoder as the layer loop runs it (`layer_loop::forward`/`backward`): RoPE tables as
+/// the context, one decoder layer per step. Here, beside the model, so the loop knows no model.
+impl crate::layer_loop::LayerStack for Qwen2 {
+    type Ctx = Rope;
+
+    fn context(&self, x: &Tensor) -> Result<Self::Ctx> {
+        Rope::new(&self.cfg, x.size()[1], x.kind(), x.device())
+    }
+
+    fn num_layers(&self) -> usize {
+        self.layers.len()
+    }
+
+    fn layer(&self, i: usize, x: &Tensor, rope: &Self::Ctx) -> Result<Tensor> {
+        self.layers[i].forward(x, rope)
+    }
+
+    fn layer_weights(&self, i: usize) -> Vec<(String, Tensor)> {
+        self.layers[i].weights()
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
