@@ -598,11 +598,12 @@ pub fn train(job: &DistillJob, log: &RunLog, restart: bool) -> anyhow::Result<Pa
     run_stage(student, plan, &run_dir, restart)
 }
 
-/// The step loop (module docs) for any stage; rank 0 writes the run folder. Returns the run folder.
+/// The step loop (module docs) for any stage, as a list of named steps: resume, the report before,
+/// the epochs of steps (each: [`StepLoop::step`], then [`StepLoop::evaluate_and_save`] when due),
+/// [`StepLoop::finish`]. Rank 0 writes the run folder. Returns the run folder.
 pub fn run_stage<S: Stage>(mut stage: S, plan: RunPlan<S>, run_dir: &Path, restart: bool) -> anyhow::Result<PathBuf> {
     let RunPlan { job, eval_every, save_every, prefetch, threads, train, held_out, mut opt, dp, base } = plan;
     let base = BaseFingerprint::of(&base).with_context(|| format!("fingerprinting the base model {}", base.display()))?;
-    let (device, main) = (dp.device, dp.is_main());
     opt.reduce_in_buckets(job.parallel.zero_optimization.reduce_bucket_size.0);
     opt.partition(&dp, job.parallel.zero_optimization.stage.0)?;
     let batch = job.parallel.train_batch_size as usize;
@@ -616,67 +617,16 @@ pub fn run_stage<S: Stage>(mut stage: S, plan: RunPlan<S>, run_dir: &Path, resta
             return Ok(run_dir.to_path_buf());
         }
     }
-    // Resume unless told otherwise (every rank reads the checkpoint rank 0 wrote).
-    let mut state = if let Some(ckpt) = resume_point(run_dir, &job.run, restart)? {
-        if let Ok(text) = std::fs::read_to_string(ckpt.join("base.json")) {
-            let then: BaseFingerprint = serde_json::from_str(&text).with_context(|| format!("{}/base.json", ckpt.display()))?;
-            if let Some(why) = then.differs(&base) {
-                anyhow::bail!("{} was trained on another base model: {why}; resume with the base it was saved with, or start over with --restart", ckpt.display());
-            }
-        }
-        let mut s = load_checkpoint(&ckpt, &mut opt)?;
-        tracing::info!(step = s.step, epoch = s.epoch, "resuming from {}", ckpt.display());
-        if device == tch::Device::Cpu && s.threads.is_some_and(|t| t != threads) {
-            tracing::warn!(then = s.threads, now = threads, "resuming with another CPU thread count (run.threads): its sums round differently, so the run will not end bit-identical to an uninterrupted one");
-        }
-        if s.world_size.is_some_and(|w| w != dp.world_size) {
-            tracing::info!(then = s.world_size, now = dp.world_size, "resuming on another number of ranks: every global batch is split over the ranks there are now");
-        }
-        s.world_size = Some(dp.world_size);
-        s
-    } else {
-        TrainState { threads: Some(threads), world_size: Some(dp.world_size), ..TrainState::default() }
-    };
+    let mut state = resume(run_dir, job, restart, &base, &mut opt, &dp, threads)?;
     install_stop_handlers();
-    let mut last_save = Instant::now();
-    let mut writer = CheckpointWriter::default();
-    // The step of the last checkpoint this process saved.
-    let mut saved_at: Option<u64> = None;
-
     // Reports (greedy decoding, RFS) are rank 0's: they have no collectives, the others wait in the next one.
-    if state.step == 0 && main {
+    if state.step == 0 && dp.is_main() {
         state.before = ogd_models::lora::without_dropout(|| stage.report(&held_out))?;
         if !state.before.is_empty() {
             tracing::info!(report = %headline(&state.before), "held-out report before training");
         }
     }
-
-    // A fresh start (no checkpoint, or --restart) starts the metrics over too; a resume appends.
-    let mut metrics = metrics::Metrics::open(run_dir, state.step, main)?;
-    let title = format!("{} ({}): loss by step", run_dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(), stage.name());
-    let eval_line = |stage: &S, step: u64, values: &[f64]| {
-        let mut l = serde_json::Map::new();
-        l.insert("step".into(), step.into());
-        parts_json(stage, "eval_", values, &mut l);
-        l
-    };
-    let bar = if main { ProgressBar::new(total) } else { ProgressBar::hidden() };
-    bar.set_style(ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} steps {per_sec} eta {eta} {msg}").expect("template").progress_chars("=> "));
-    bar.set_prefix(stage.name());
-    bar.set_position(state.step);
-    let unit = stage.unit();
-    // `parallel.gpu_memory_budget`: the first step runs with every offloaded layer streamed, under a
-    // fresh peak; what it leaves of the budget then keeps layers on the card.
-    let mut budget = match (job.parallel.gpu_memory_budget, device) {
-        (Some(b), tch::Device::Cuda(d)) => {
-            ogd_ops::memory::empty_cache_and_reset_peak(d)?;
-            Some((b.0, d))
-        }
-        _ => None,
-    };
-
-    // `run.phases`: the steps after this process's first, phase by phase.
-    let mut phased = PhasedSteps::new(job.run.phases, state.step, device);
+    let mut lp = StepLoop::new(job, &dp, run_dir, &base, &stage, &state, total, [eval_every, save_every])?;
 
     'epochs: while state.step < total {
         let order = epoch_order(train.len, job.run.seed, state.epoch);
@@ -692,102 +642,11 @@ pub fn run_stage<S: Stage>(mut stage: S, plan: RunPlan<S>, run_dir: &Path, resta
         let mut loader = Loader::new(mine, prefetch, move |i| make(i));
         while state.cursor < order.len() {
             let _step_span = tracing::info_span!("step", step = state.step).entered();
-            phased.begin(state.step);
+            lp.phased.begin(state.step);
             let t0 = Instant::now();
-            let take = batch.min(order.len() - state.cursor);
-            let (mut items, mut sample_ids) = (Vec::with_capacity(take), Vec::with_capacity(take));
-            // How long the step waited for its items (decoding, tiling, cache reads not hidden behind
-            // the previous step): metrics' `load_wait_s`.
-            let mut load_wait = 0.0;
-            for _ in dp.share(take) {
-                let t_load = Instant::now();
-                let (i, item) = phase("load", || loader.next()).context("the loader stopped early")?;
-                load_wait += t_load.elapsed().as_secs_f64();
-                items.push(item.with_context(|| format!("loading {}", (train.name)(i)))?);
-                sample_ids.push(i as u64);
-            }
-            let local = [items.iter().map(|i| stage.weight(i)).sum::<f64>(), items.iter().map(|i| stage.sequence_tokens(i)).sum()];
-            let (weight, seq_tokens) = match dp.all_reduce_f64(&local)?[..] {
-                [w, s] => (w, s),
-                _ => anyhow::bail!("the batch's weight all-reduce returned the wrong count"),
-            };
-            let mut parts = vec![0.0; stage.parts().len()];
-            for (it, &i) in items.iter().zip(&sample_ids) {
-                // Dropout masks keyed by (seed, step, sample): the same on any rank layout, and replayed
-                // by the layer loop's recompute and after a resume.
-                let key = ogd_ops::rng::Key::new(job.run.seed).fold(state.step).fold(i);
-                add(&mut parts, &phase("sample", || ogd_models::lora::dropout_scope(key, || stage.loss(it, weight, true)))?);
-                phase("accumulate", || opt.accumulate())?;
-            }
-            // ZeRO-3: a rank with fewer samples in this batch (the last of an epoch) joins the others'
-            // layer gathers with weightless passes over the batch's first sample.
-            let pad = stage.padding_passes(items.len(), take, dp.world_size);
-            if pad > 0 {
-                let ghost = (train.make)(order[state.cursor])?;
-                for _ in 0..pad {
-                    ogd_models::lora::dropout_scope(ogd_ops::rng::Key::new(job.run.seed).fold(state.step).fold(u64::MAX), || stage.weightless_pass(&ghost, true))?;
-                }
-                opt.accumulate()?;
-            }
-            phase("reduce", || opt.reduce_gradients(&dp))?;
-            // The loss parts, and two flags every rank must agree on: a stop signal on any rank, and
-            // rank 0's clock saying a save is due.
-            let stop = STOP_SIGNAL.load(std::sync::atomic::Ordering::SeqCst);
-            let clock = main && job.run.save_every_minutes > 0.0 && last_save.elapsed().as_secs_f64() >= 60.0 * job.run.save_every_minutes;
-            let n_parts = parts.len();
-            parts.extend([f64::from(stop.max(0)), f64::from(u8::from(clock))]);
-            let mut parts = dp.all_reduce_f64(&parts)?;
-            let (stop, clock) = (parts[n_parts] > 0.0, parts[n_parts + 1] > 0.0);
-            parts.truncate(n_parts);
-            let grad_norm = phase("clip", || opt.clip())?;
-            let lr = lr_at(&job.optimizer, &job.schedule, state.step, total);
-            phase("optimizer", || opt.step(lr))?;
-            state.step += 1;
-            state.cursor += take;
-            let dt = t0.elapsed().as_secs_f64();
-            let mem = if let tch::Device::Cuda(d) = device { ogd_ops::memory::cuda_memory(d).ok().map(|m| ogd_ops::memory::gib(m.peak_allocated)) } else { None };
-            if let Some((bytes, d)) = budget.take() {
-                fit_budget(bytes, d, |spare| stage.fit_memory(spare))?;
-            }
-            let mut l = serde_json::Map::new();
-            l.insert("step".into(), state.step.into());
-            l.insert("epoch".into(), state.epoch.into());
-            l.insert("lr".into(), lr.into());
-            parts_json(&stage, "", &parts, &mut l);
-            l.insert("grad_norm".into(), grad_norm.into());
-            l.insert(unit.into(), weight.into());
-            l.insert(format!("{unit}_per_s"), (weight / dt).into());
-            l.insert("step_s".into(), dt.into());
-            l.insert("load_wait_s".into(), load_wait.into());
-            if seq_tokens > 0.0 {
-                l.insert("seq_tokens_per_s".into(), (seq_tokens / dt).into());
-            }
-            l.insert("peak_gib".into(), mem.into());
-            phase("metrics", || metrics.line(l))?;
-            tracing::debug!(loss = parts[0], grad_norm, lr, "step");
-            bar.set_message(format!("loss {:.4}", parts[0]));
-            bar.inc(1);
-            let every = |n: u64| n > 0 && state.step % n == 0;
-            if every(eval_every) && !held_out.is_empty() {
-                opt.finish()?;
-                let e = phase("eval", || eval_all(&stage, &held_out, &dp))?;
-                metrics.line(eval_line(&stage, state.step, &e))?;
-                tracing::info!(step = state.step, eval_loss = e[0], "held-out loss");
-            }
-            if every(save_every) || clock || stop {
-                // Gathered on every rank when the optimizer state is partitioned; rank 0 writes it.
-                if phase("save", || save_checkpoint(run_dir, &job.run, &base, &mut stage, &mut opt, main, &state, &mut writer))? {
-                    last_save = Instant::now();
-                    metrics.plot(&title, stage.parts());
-                }
-                saved_at = Some(state.step);
-                if stop {
-                    bar.finish_and_clear();
-                    let dir = if main { writer.wait()?.expect("a save in flight") } else { RunCheckpoints::new(run_dir).root().to_path_buf() };
-                    return Err(Stopped::now(state.step, dir).into());
-                }
-            }
-            phased.end(t0.elapsed().as_secs_f64(), run_dir, main)?;
+            let due = lp.step(&mut stage, &mut opt, &mut state, &train, &order, &mut loader)?;
+            lp.evaluate_and_save(&mut stage, &mut opt, &state, &held_out, due)?;
+            lp.phased.end(t0.elapsed().as_secs_f64(), run_dir, dp.is_main())?;
             fault_point("steps", state.step);
             if state.step >= total {
                 break 'epochs;
@@ -796,53 +655,256 @@ pub fn run_stage<S: Stage>(mut stage: S, plan: RunPlan<S>, run_dir: &Path, resta
         state.epoch += 1;
         state.cursor = 0;
     }
-    bar.finish_and_clear();
-    phased.finish(run_dir, main)?;
-    opt.finish()?;
-    let eval = if held_out.is_empty() { None } else { Some(eval_all(&stage, &held_out, &dp)?) };
-    // The last step's checkpoint, unless the loop just wrote it (a second copy of the same step
-    // would only make the run wait for the first one's write).
-    if saved_at != Some(state.step) && !save_checkpoint(run_dir, &job.run, &base, &mut stage, &mut opt, main, &state, &mut writer)? {
-        return Ok(run_dir.to_path_buf());
-    }
-    if !main {
-        return Ok(run_dir.to_path_buf());
-    }
-    writer.wait()?;
-    // Written beside and renamed: a kill here leaves the previous final/ (of a rerun) or none.
-    let final_dir = run_dir.join("final");
-    let tmp = run_dir.join("final.partial");
-    let _ = std::fs::remove_dir_all(&tmp);
-    std::fs::create_dir_all(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
-    stage.save(&tmp, true)?;
-    let _ = std::fs::remove_dir_all(&final_dir);
-    std::fs::rename(&tmp, &final_dir).with_context(|| format!("moving {} to {}", tmp.display(), final_dir.display()))?;
-    let mut summary = serde_json::Map::new();
-    summary.insert("steps".into(), state.step.into());
-    summary.insert("ranks".into(), dp.world_size.into());
-    summary.insert("final".into(), final_dir.display().to_string().into());
-    summary.extend(stage.summary());
-    if let Some(e) = eval {
-        // Logged already when the last step was an evaluation step.
-        if eval_every == 0 || state.step % eval_every != 0 {
-            metrics.line(eval_line(&stage, state.step, &e))?;
+    lp.finish(stage, opt, &state, &held_out)
+}
+
+/// Where a run starts: the checkpoint `run.resume` names (every rank reads what rank 0 wrote; its
+/// base model must be this one), or a fresh state.
+fn resume(run_dir: &Path, job: &crate::config::JobConfig, restart: bool, base: &BaseFingerprint, opt: &mut FlatAdamW, dp: &DataParallel, threads: usize) -> anyhow::Result<TrainState> {
+    let Some(ckpt) = resume_point(run_dir, &job.run, restart)? else {
+        return Ok(TrainState { threads: Some(threads), world_size: Some(dp.world_size), ..TrainState::default() });
+    };
+    if let Ok(text) = std::fs::read_to_string(ckpt.join("base.json")) {
+        let then: BaseFingerprint = serde_json::from_str(&text).with_context(|| format!("{}/base.json", ckpt.display()))?;
+        if let Some(why) = then.differs(base) {
+            anyhow::bail!("{} was trained on another base model: {why}; resume with the base it was saved with, or start over with --restart", ckpt.display());
         }
-        summary.insert("eval_loss".into(), e[0].into());
     }
-    let after = ogd_models::lora::without_dropout(|| stage.report(&held_out))?;
-    if !after.is_empty() {
-        tracing::info!(before = %headline(&state.before), after = %headline(&after), "held-out report");
+    let mut s = load_checkpoint(&ckpt, opt)?;
+    tracing::info!(step = s.step, epoch = s.epoch, "resuming from {}", ckpt.display());
+    if dp.device == tch::Device::Cpu && s.threads.is_some_and(|t| t != threads) {
+        tracing::warn!(then = s.threads, now = threads, "resuming with another CPU thread count (run.threads): its sums round differently, so the run will not end bit-identical to an uninterrupted one");
     }
-    for (k, v) in &state.before {
-        summary.insert(format!("{k}_before"), v.clone());
+    if s.world_size.is_some_and(|w| w != dp.world_size) {
+        tracing::info!(then = s.world_size, now = dp.world_size, "resuming on another number of ranks: every global batch is split over the ranks there are now");
     }
-    for (k, v) in after {
-        summary.insert(format!("{k}_after"), v);
+    s.world_size = Some(dp.world_size);
+    Ok(s)
+}
+
+/// What the ranks agreed, after a step, must happen now: a stop signal on any rank, rank 0's clock
+/// saying a save is due.
+#[derive(Clone, Copy)]
+struct Due {
+    stop: bool,
+    clock: bool,
+}
+
+/// The step loop's own state between steps: the run's cadence, metrics, progress, the checkpoint
+/// writer, the memory budget's first-step fit and the phased steps.
+struct StepLoop<'a> {
+    job: &'a crate::config::JobConfig,
+    dp: &'a DataParallel,
+    run_dir: &'a Path,
+    base: &'a BaseFingerprint,
+    total: u64,
+    eval_every: u64,
+    save_every: u64,
+    metrics: metrics::Metrics,
+    title: String,
+    bar: ProgressBar,
+    writer: CheckpointWriter,
+    /// The step of the last checkpoint this process saved.
+    saved_at: Option<u64>,
+    last_save: Instant,
+    /// `parallel.gpu_memory_budget`: the first step runs with every offloaded layer streamed, under
+    /// a fresh peak; what it leaves of the budget then keeps layers on the card.
+    budget: Option<(u64, usize)>,
+    /// `run.phases`: the steps after this process's first, phase by phase.
+    phased: PhasedSteps,
+}
+
+/// A held-out line of the metrics.
+fn eval_line<S: Stage>(stage: &S, step: u64, values: &[f64]) -> serde_json::Map<String, serde_json::Value> {
+    let mut l = serde_json::Map::new();
+    l.insert("step".into(), step.into());
+    parts_json(stage, "eval_", values, &mut l);
+    l
+}
+
+impl<'a> StepLoop<'a> {
+    #[allow(clippy::too_many_arguments)]
+    fn new<S: Stage>(job: &'a crate::config::JobConfig, dp: &'a DataParallel, run_dir: &'a Path, base: &'a BaseFingerprint, stage: &S, state: &TrainState, total: u64, [eval_every, save_every]: [u64; 2]) -> anyhow::Result<StepLoop<'a>> {
+        let main = dp.is_main();
+        // A fresh start (no checkpoint, or --restart) starts the metrics over too; a resume appends.
+        let metrics = metrics::Metrics::open(run_dir, state.step, main)?;
+        let title = format!("{} ({}): loss by step", run_dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(), stage.name());
+        let bar = if main { ProgressBar::new(total) } else { ProgressBar::hidden() };
+        bar.set_style(ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} steps {per_sec} eta {eta} {msg}").expect("template").progress_chars("=> "));
+        bar.set_prefix(stage.name());
+        bar.set_position(state.step);
+        let budget = match (job.parallel.gpu_memory_budget, dp.device) {
+            (Some(b), tch::Device::Cuda(d)) => {
+                ogd_ops::memory::empty_cache_and_reset_peak(d)?;
+                Some((b.0, d))
+            }
+            _ => None,
+        };
+        let phased = PhasedSteps::new(job.run.phases, state.step, dp.device);
+        Ok(StepLoop { job, dp, run_dir, base, total, eval_every, save_every, metrics, title, bar, writer: CheckpointWriter::default(), saved_at: None, last_save: Instant::now(), budget, phased })
     }
-    metrics.plot(&title, stage.parts());
-    write_json(&run_dir.join("summary.json"), &serde_json::Value::Object(summary))?;
-    tracing::info!(steps = state.step, "trained {}; saved in {}", stage.name(), final_dir.display());
-    Ok(run_dir.to_path_buf())
+
+    /// One optimizer step: this rank's share of the global batch at `state.cursor` from `loader`,
+    /// each sample's loss and gradient, the reduction over ranks, clipping, the update, the metrics
+    /// line; then what the ranks agree is due.
+    fn step<S: Stage>(&mut self, stage: &mut S, opt: &mut FlatAdamW, state: &mut TrainState, train: &TrainSet<S::Item>, order: &[usize], loader: &mut Loader<S::Item>) -> anyhow::Result<Due> {
+        let (job, dp) = (self.job, self.dp);
+        let t0 = Instant::now();
+        let take = (job.parallel.train_batch_size as usize).min(order.len() - state.cursor);
+        let (mut items, mut sample_ids) = (Vec::with_capacity(take), Vec::with_capacity(take));
+        // How long the step waited for its items (decoding, tiling, cache reads not hidden behind
+        // the previous step): metrics' `load_wait_s`.
+        let mut load_wait = 0.0;
+        for _ in dp.share(take) {
+            let t_load = Instant::now();
+            let (i, item) = phase("load", || loader.next()).context("the loader stopped early")?;
+            load_wait += t_load.elapsed().as_secs_f64();
+            items.push(item.with_context(|| format!("loading {}", (train.name)(i)))?);
+            sample_ids.push(i as u64);
+        }
+        let local = [items.iter().map(|i| stage.weight(i)).sum::<f64>(), items.iter().map(|i| stage.sequence_tokens(i)).sum()];
+        let (weight, seq_tokens) = match dp.all_reduce_f64(&local)?[..] {
+            [w, s] => (w, s),
+            _ => anyhow::bail!("the batch's weight all-reduce returned the wrong count"),
+        };
+        let mut parts = vec![0.0; stage.parts().len()];
+        for (it, &i) in items.iter().zip(&sample_ids) {
+            // Dropout masks keyed by (seed, step, sample): the same on any rank layout, and replayed
+            // by the layer loop's recompute and after a resume.
+            let key = ogd_ops::rng::Key::new(job.run.seed).fold(state.step).fold(i);
+            add(&mut parts, &phase("sample", || ogd_models::lora::dropout_scope(key, || stage.loss(it, weight, true)))?);
+            phase("accumulate", || opt.accumulate())?;
+        }
+        // ZeRO-3: a rank with fewer samples in this batch (the last of an epoch) joins the others'
+        // layer gathers with weightless passes over the batch's first sample.
+        let pad = stage.padding_passes(items.len(), take, dp.world_size);
+        if pad > 0 {
+            let ghost = (train.make)(order[state.cursor])?;
+            for _ in 0..pad {
+                ogd_models::lora::dropout_scope(ogd_ops::rng::Key::new(job.run.seed).fold(state.step).fold(u64::MAX), || stage.weightless_pass(&ghost, true))?;
+            }
+            opt.accumulate()?;
+        }
+        phase("reduce", || opt.reduce_gradients(dp))?;
+        // The loss parts, and two flags every rank must agree on: a stop signal on any rank, and
+        // rank 0's clock saying a save is due.
+        let stop = STOP_SIGNAL.load(std::sync::atomic::Ordering::SeqCst);
+        let clock = dp.is_main() && job.run.save_every_minutes > 0.0 && self.last_save.elapsed().as_secs_f64() >= 60.0 * job.run.save_every_minutes;
+        let n_parts = parts.len();
+        parts.extend([f64::from(stop.max(0)), f64::from(u8::from(clock))]);
+        let mut parts = dp.all_reduce_f64(&parts)?;
+        let due = Due { stop: parts[n_parts] > 0.0, clock: parts[n_parts + 1] > 0.0 };
+        parts.truncate(n_parts);
+        let grad_norm = phase("clip", || opt.clip())?;
+        let lr = lr_at(&job.optimizer, &job.schedule, state.step, self.total);
+        phase("optimizer", || opt.step(lr))?;
+        state.step += 1;
+        state.cursor += take;
+        let dt = t0.elapsed().as_secs_f64();
+        let mem = if let tch::Device::Cuda(d) = dp.device { ogd_ops::memory::cuda_memory(d).ok().map(|m| ogd_ops::memory::gib(m.peak_allocated)) } else { None };
+        if let Some((bytes, d)) = self.budget.take() {
+            fit_budget(bytes, d, |spare| stage.fit_memory(spare))?;
+        }
+        let unit = stage.unit();
+        let mut l = serde_json::Map::new();
+        l.insert("step".into(), state.step.into());
+        l.insert("epoch".into(), state.epoch.into());
+        l.insert("lr".into(), lr.into());
+        parts_json(stage, "", &parts, &mut l);
+        l.insert("grad_norm".into(), grad_norm.into());
+        l.insert(unit.into(), weight.into());
+        l.insert(format!("{unit}_per_s"), (weight / dt).into());
+        l.insert("step_s".into(), dt.into());
+        l.insert("load_wait_s".into(), load_wait.into());
+        if seq_tokens > 0.0 {
+            l.insert("seq_tokens_per_s".into(), (seq_tokens / dt).into());
+        }
+        l.insert("peak_gib".into(), mem.into());
+        phase("metrics", || self.metrics.line(l))?;
+        tracing::debug!(loss = parts[0], grad_norm, lr, "step");
+        self.bar.set_message(format!("loss {:.4}", parts[0]));
+        self.bar.inc(1);
+        Ok(due)
+    }
+
+    /// The held-out loss every `eval_every` steps; a checkpoint every `save_every`, when the clock
+    /// says so, or on a stop signal, which then ends the run with [`Stopped`].
+    fn evaluate_and_save<S: Stage>(&mut self, stage: &mut S, opt: &mut FlatAdamW, state: &TrainState, held_out: &[S::Item], due: Due) -> anyhow::Result<()> {
+        let every = |n: u64| n > 0 && state.step % n == 0;
+        if every(self.eval_every) && !held_out.is_empty() {
+            opt.finish()?;
+            let e = phase("eval", || eval_all(stage, held_out, self.dp))?;
+            self.metrics.line(eval_line(stage, state.step, &e))?;
+            tracing::info!(step = state.step, eval_loss = e[0], "held-out loss");
+        }
+        if every(self.save_every) || due.clock || due.stop {
+            // Gathered on every rank when the optimizer state is partitioned; rank 0 writes it.
+            if phase("save", || save_checkpoint(self.run_dir, &self.job.run, self.base, stage, opt, self.dp.is_main(), state, &mut self.writer))? {
+                self.last_save = Instant::now();
+                self.metrics.plot(&self.title, stage.parts());
+            }
+            self.saved_at = Some(state.step);
+            if due.stop {
+                self.bar.finish_and_clear();
+                let dir = if self.dp.is_main() { self.writer.wait()?.expect("a save in flight") } else { RunCheckpoints::new(self.run_dir).root().to_path_buf() };
+                return Err(Stopped::now(state.step, dir).into());
+            }
+        }
+        Ok(())
+    }
+
+    /// The end of the run: the held-out loss, the last step's checkpoint (unless just written),
+    /// `final/` written beside and renamed, the report after and summary.json (rank 0).
+    fn finish<S: Stage>(mut self, mut stage: S, mut opt: FlatAdamW, state: &TrainState, held_out: &[S::Item]) -> anyhow::Result<PathBuf> {
+        let (run_dir, main) = (self.run_dir, self.dp.is_main());
+        self.bar.finish_and_clear();
+        self.phased.finish(run_dir, main)?;
+        opt.finish()?;
+        let eval = if held_out.is_empty() { None } else { Some(eval_all(&stage, held_out, self.dp)?) };
+        // The last step's checkpoint, unless the loop just wrote it (a second copy of the same step
+        // would only make the run wait for the first one's write).
+        if self.saved_at != Some(state.step) && !save_checkpoint(run_dir, &self.job.run, self.base, &mut stage, &mut opt, main, state, &mut self.writer)? {
+            return Ok(run_dir.to_path_buf());
+        }
+        if !main {
+            return Ok(run_dir.to_path_buf());
+        }
+        self.writer.wait()?;
+        // Written beside and renamed: a kill here leaves the previous final/ (of a rerun) or none.
+        let final_dir = run_dir.join("final");
+        let tmp = run_dir.join("final.partial");
+        let _ = std::fs::remove_dir_all(&tmp);
+        std::fs::create_dir_all(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
+        stage.save(&tmp, true)?;
+        let _ = std::fs::remove_dir_all(&final_dir);
+        std::fs::rename(&tmp, &final_dir).with_context(|| format!("moving {} to {}", tmp.display(), final_dir.display()))?;
+        let mut summary = serde_json::Map::new();
+        summary.insert("steps".into(), state.step.into());
+        summary.insert("ranks".into(), self.dp.world_size.into());
+        summary.insert("final".into(), final_dir.display().to_string().into());
+        summary.extend(stage.summary());
+        if let Some(e) = eval {
+            // Logged already when the last step was an evaluation step.
+            if self.eval_every == 0 || state.step % self.eval_every != 0 {
+                self.metrics.line(eval_line(&stage, state.step, &e))?;
+            }
+            summary.insert("eval_loss".into(), e[0].into());
+        }
+        let after = ogd_models::lora::without_dropout(|| stage.report(held_out))?;
+        if !after.is_empty() {
+            tracing::info!(before = %headline(&state.before), after = %headline(&after), "held-out report");
+        }
+        for (k, v) in &state.before {
+            summary.insert(format!("{k}_before"), v.clone());
+        }
+        for (k, v) in after {
+            summary.insert(format!("{k}_after"), v);
+        }
+        self.metrics.plot(&self.title, stage.parts());
+        write_json(&run_dir.join("summary.json"), &serde_json::Value::Object(summary))?;
+        tracing::info!(steps = state.step, "trained {}; saved in {}", stage.name(), final_dir.display());
+        Ok(run_dir.to_path_buf())
+    }
 }
 
 #[cfg(test)]
