@@ -13,6 +13,9 @@ pub enum ParallelError {
     Peer(String),
     #[error("ZeRO-3: {0}")]
     Partition(String),
+    /// The optimizer offload's pinned link to a GPU.
+    #[error("optimizer offload: {0}")]
+    Offload(String),
     #[error("NCCL {what}: {message}")]
     Nccl { what: &'static str, message: String },
     #[error(transparent)]

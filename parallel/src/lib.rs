@@ -6,10 +6,12 @@
 //! collectives under mpirun; [`tcp`] is the same for `ogd launch` and torchrun-style variables, with
 //! no MPI runtime (the GPU machines); [`nccl`] all-reduces tch CUDA tensors through cudarc. [`offload`] is a layer store for
 //! the model's layer loop (`ogd_models::layer_loop`) that keeps weights in host memory; [`zero3`] is
-//! the one that partitions them over the ranks and gathers each layer for its turn.
+//! the one that partitions them over the ranks and gathers each layer for its turn; [`host_link`]
+//! is the optimizer offload's pinned link between the card's gradients and parameters and the host.
 
 pub mod data_parallel;
 mod flat;
+pub mod host_link;
 pub mod launch;
 #[cfg(feature = "mpi")]
 pub mod mpi;

@@ -6,7 +6,6 @@
 pub mod cache;
 pub mod decoder;
 pub mod eval;
-mod host_link;
 mod metrics;
 pub mod optim;
 pub mod predict;

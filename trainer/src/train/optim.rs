@@ -28,7 +28,7 @@ use ogd_models::layer_loop::LayerStore;
 use ogd_parallel::data_parallel::DataParallel;
 use tch::{Device, Kind, Tensor};
 
-use super::host_link::HostLink;
+use ogd_parallel::host_link::HostLink;
 use crate::config::{Decay, OptimizerConfig, ScheduleConfig};
 
 /// This rank's part of the flat buffers (ZeRO stage 1 and up): `[start, start + len)` of the buffer
@@ -422,7 +422,7 @@ impl FlatAdamW {
         match &self.link {
             Some(l) => {
                 l.up.ready()?;
-                l.up.send(&self.params, 0..self.params.len(), full)
+                Ok(l.up.send(&self.params, 0..self.params.len(), full)?)
             }
             None => {
                 write_params(&self.params, full);
@@ -434,7 +434,7 @@ impl FlatAdamW {
     /// Bring gradients summed on the card (optimizer offload) into the host accumulator.
     fn land(&mut self) -> anyhow::Result<()> {
         match &mut self.link {
-            Some(l) => l.land(&self.grad),
+            Some(l) => Ok(l.land(&self.grad)?),
             None => Ok(()),
         }
     }

@@ -9,13 +9,14 @@
 use std::ops::Range;
 use std::sync::Arc;
 
-use anyhow::{ensure, Context};
 use cudarc::driver::{CudaStream, DriverError, PinnedHostSlice};
 use ogd_ops::cuda::Gpu;
 use tch::{Device, Kind, Tensor};
 
-fn driver(what: &'static str) -> impl Fn(DriverError) -> anyhow::Error {
-    move |e| anyhow::anyhow!("optimizer offload: {what}: {e}")
+use crate::{ParallelError, Result};
+
+fn driver(what: &'static str) -> impl Fn(DriverError) -> ParallelError {
+    move |e| ParallelError::Offload(format!("{what}: {e}"))
 }
 
 /// Pinned staging of the parameters and the stream that sends them to the card; shared (shallow)
@@ -35,7 +36,7 @@ impl Uplink {
 
     /// Before a step's sends: the last step's copies are done with the staging, and the copy stream
     /// follows torch's work queued so far (the backward that read the parameters).
-    pub fn ready(&self) -> anyhow::Result<()> {
+    pub fn ready(&self) -> Result<()> {
         self.gpu.context().bind_to_thread().map_err(driver("binding the device"))?;
         self.copy.synchronize().map_err(driver("copy stream"))?;
         let queued = self.gpu.stream().record_event(None).map_err(driver("event"))?;
@@ -45,7 +46,7 @@ impl Uplink {
     /// Write `params[range]` (global indices `range`) from the flat f32 values `full` on the host:
     /// each converted into its staging view, copied to the card on the copy stream; torch's stream
     /// waits for the copies (an event), so work queued after this call reads the new values.
-    pub fn send(&self, params: &[(Tensor, i64)], range: Range<usize>, full: &Tensor) -> anyhow::Result<()> {
+    pub fn send(&self, params: &[(Tensor, i64)], range: Range<usize>, full: &Tensor) -> Result<()> {
         if range.is_empty() {
             return Ok(());
         }
@@ -53,7 +54,7 @@ impl Uplink {
         for i in range {
             let ((p, off), stage) = (&params[i], &self.stage[i]);
             let n = p.numel() as i64;
-            tch::no_grad(|| stage.shallow_clone().f_copy_(&full.f_narrow(0, *off, n)?)).context("staging a parameter")?;
+            tch::no_grad(|| stage.shallow_clone().f_copy_(&full.f_narrow(0, *off, n)?))?;
             let bytes = p.numel() * p.kind().elt_size_in_bytes();
             // SAFETY: the staging view is pinned, owned by the link (alive until `ready` or the
             // link's drop has synchronized the stream) and holds `bytes`; the parameter is contiguous
@@ -84,7 +85,7 @@ pub struct HostLink {
 impl HostLink {
     /// A link for `params` (with their flat offsets, `numel` values in all) when they all live,
     /// contiguous, on one GPU; `None` otherwise (the CPU, or a mix), where the plain copies serve.
-    pub fn new(params: &[(Tensor, i64)], numel: i64) -> anyhow::Result<Option<HostLink>> {
+    pub fn new(params: &[(Tensor, i64)], numel: i64) -> Result<Option<HostLink>> {
         let Some(Device::Cuda(d)) = params.first().map(|(p, _)| p.device()) else { return Ok(None) };
         if params.iter().any(|(p, _)| p.device() != Device::Cuda(d) || !p.is_contiguous()) {
             return Ok(None);
@@ -116,7 +117,7 @@ impl HostLink {
     }
 
     /// Add one parameter's gradient (`off` in the flat order) into the card's accumulator.
-    pub fn add(&mut self, off: i64, g: &Tensor) -> anyhow::Result<()> {
+    pub fn add(&mut self, off: i64, g: &Tensor) -> Result<()> {
         let n = g.numel() as i64;
         let _ = self.grad_dev.f_narrow(0, off, n)?.f_add_(&g.f_reshape([-1])?.f_to_kind(Kind::Float)?)?;
         self.pending = true;
@@ -125,12 +126,14 @@ impl HostLink {
 
     /// Copy the card's accumulated gradients into `into` (the host accumulator, zero since the last
     /// step: in this mode nothing else adds to it) and clear them; one copy, one wait on torch's stream.
-    pub fn land(&mut self, into: &Tensor) -> anyhow::Result<()> {
+    pub fn land(&mut self, into: &Tensor) -> Result<()> {
         if !self.pending {
             return Ok(());
         }
         let n = self.grad_dev.numel() as i64;
-        ensure!(into.numel() as i64 >= n, "optimizer offload: the host accumulator holds {} values, the card's {n}", into.numel());
+        if (into.numel() as i64) < n {
+            return Err(ParallelError::Offload(format!("the host accumulator holds {} values, the card's {n}", into.numel())));
+        }
         // Through the pinned buffer even when the accumulator is another (ZeRO's padded one).
         let _ = self.landed.shallow_clone().f_copy_(&self.grad_dev)?;
         if into.data_ptr() != self.landed.data_ptr() {
