@@ -301,7 +301,7 @@ fn a_huge_request_does_not_stall_the_server() {
 #[test]
 fn continuous_batching_gives_each_request_its_text_alone() {
     let (dir, d) = setup("continuous", 1);
-    let server = serve(&dir.join("student"), &["--batching", "continuous", "--max-batch", "3", "--max-context", "1024"]);
+    let server = serve(&dir.join("student"), &["--batching", "continuous", "--max-batch", "3", "--max-context", "2048"]);
     let ask = |text: &str, max: u32, temperature: f64, seed: u64| serde_json::json!({"messages": [{"role": "user", "content": text}], "max_tokens": max, "temperature": temperature, "seed": seed}).to_string();
     let answer = |(status, body, _): (u16, String, f64)| -> Value {
         assert_eq!(status, 200, "{body}");
@@ -326,19 +326,38 @@ fn continuous_batching_gives_each_request_its_text_alone() {
         assert_eq!(got["usage"], alone[i]["usage"], "request {i}");
     }
 
-    // A short request joins a long one's run and ends first.
-    let base = server.base.clone();
-    let long = ask(prompts[0], 400, 0.0, 0);
+    // A short request sent while a long one streams (its first piece already out, so it is
+    // running) joins the running batch and ends first.
+    let addr = server.base.trim_start_matches("http://").trim_end_matches("/v1").to_string();
+    let long = serde_json::json!({"messages": [{"role": "user", "content": prompts[0]}], "max_tokens": 1500, "temperature": 0, "stream": true}).to_string();
+    let (running_tx, running_rx) = std::sync::mpsc::channel();
     let t0 = Instant::now();
-    let long = std::thread::spawn(move || (post(&base, "/chat/completions", &long), t0.elapsed()));
-    std::thread::sleep(Duration::from_millis(300));
+    let streamer = std::thread::spawn(move || {
+        let mut s = std::net::TcpStream::connect(&addr).unwrap();
+        let head = format!("POST /v1/chat/completions HTTP/1.0\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n", long.len());
+        std::io::Write::write_all(&mut s, head.as_bytes()).unwrap();
+        std::io::Write::write_all(&mut s, long.as_bytes()).unwrap();
+        let (mut seen, mut buf, mut told) = (Vec::new(), [0u8; 4096], false);
+        loop {
+            let n = std::io::Read::read(&mut s, &mut buf).unwrap();
+            if n == 0 {
+                break;
+            }
+            seen.extend_from_slice(&buf[..n]);
+            if !told && String::from_utf8_lossy(&seen).contains("\"content\"") {
+                running_tx.send(()).unwrap();
+                told = true;
+            }
+        }
+        (String::from_utf8_lossy(&seen).into_owned(), t0.elapsed())
+    });
+    running_rx.recv_timeout(Duration::from_secs(120)).expect("the long request streamed no text");
     let short = answer(post(&server.base, "/chat/completions", &ask(prompts[3], 3, 0.0, 0)));
     let short_done = t0.elapsed();
-    let (long_reply, long_done) = long.join().unwrap();
-    let long = answer(long_reply);
-    assert_eq!(long["usage"]["completion_tokens"], 400, "the long request runs to max_tokens: {long}");
+    let (stream, long_done) = streamer.join().unwrap();
+    assert!(stream.contains("\"completion_tokens\":1500"), "the long request runs to its 1500 tokens: {}", &stream[stream.len().saturating_sub(400)..]);
     assert_eq!(short["usage"]["completion_tokens"], 3, "{short}");
-    assert!(short_done < long_done, "the short request ended at {short_done:?}, after the long one ({long_done:?}): it did not join the running batch");
+    assert!(short_done < long_done, "the short request ended at {short_done:?}, after the long one ({long_done:?}) it was sent beside: it did not join the running batch");
     drop(server);
 }
 
