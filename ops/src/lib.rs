@@ -4,7 +4,8 @@
 //! and, where it pays, a CUDA kernel (source in `kernels/*.cu`, compiled at run time by NVRTC and launched
 //! through cudarc on libtorch's stream, straight on tch tensors). [`cuda`] holds the GPU plumbing:
 //! finding the driver without panicking, the kernel table, and borrowing tch tensors as device memory;
-//! [`kernels`] launches the kernels; `csrc/autograd.cpp` lets a kernel's gradient join tch autograd.
+//! Each op launches its kernel beside its CPU reference; [`kernels`] holds what the launchers share, and
+//! `csrc/autograd.cpp` lets a kernel's gradient join tch autograd.
 //!
 //! - [`rfs`]: the Rater Feedback Score exactly as the official metric computes it, and ADE;
 //! - [`worst_axis`]: the paper's worst-axis waypoint loss;

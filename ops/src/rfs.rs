@@ -304,6 +304,85 @@ impl Tally {
     }
 }
 
+// The CUDA launcher (kernels/rfs.cu), beside the reference above.
+
+/// RFS of many frames on the GPU (one thread per frame). Candidates are padded to the largest count
+/// with weight 0; the padded entries are dropped from the result.
+pub fn rfs_batch_cuda(frames: &[RfsFrame], ordinal: usize) -> crate::Result<Vec<RfsScore>> {
+    use crate::cuda::{Gpu, TensorSlice};
+    use crate::OpsError;
+    use cudarc::driver::{LaunchConfig, PushKernelArg};
+    use tch::{Device, Kind, Tensor};
+    if frames.is_empty() {
+        return Ok(Vec::new());
+    }
+    let gpu = Gpu::get(ordinal)?;
+    let f = gpu.function("rfs", "rfs_f64")?;
+    let nf = frames.len();
+    let ni = frames.iter().map(|fr| fr.candidates.len()).max().unwrap_or(1);
+    let mut cand = vec![0.0f64; nf * ni * STEPS * 2];
+    let mut prob = vec![0.0f64; nf * ni];
+    let mut raters = vec![0.0f64; nf * RATERS * STEPS * 2];
+    let mut labels = vec![0.0f64; nf * RATERS];
+    let mut v0 = vec![0.0f64; nf];
+    for (k, fr) in frames.iter().enumerate() {
+        for (i, c) in fr.candidates.iter().enumerate() {
+            let o = (k * ni + i) * STEPS * 2;
+            cand[o..o + STEPS * 2].copy_from_slice(c.as_flattened());
+            prob[k * ni + i] = fr.probs[i];
+        }
+        for p in 0..RATERS {
+            let o = (k * RATERS + p) * STEPS * 2;
+            raters[o..o + STEPS * 2].copy_from_slice(fr.raters.traj[p].as_flattened());
+            labels[k * RATERS + p] = fr.raters.labels[p];
+        }
+        v0[k] = fr.init_speed;
+    }
+    let dev = Device::Cuda(ordinal);
+    let up = |v: &[f64]| -> crate::Result<Tensor> { Ok(Tensor::f_from_slice(v)?.f_to_device(dev)?) };
+    let (cand_t, prob_t, raters_t, labels_t, v0_t) = (up(&cand)?, up(&prob)?, up(&raters)?, up(&labels)?, up(&v0)?);
+    let score_t = Tensor::f_empty([(nf * ni) as i64], (Kind::Double, dev))?;
+    let inside_t = Tensor::f_empty([(nf * ni) as i64], (Kind::Uint8, dev))?;
+    let rfs_t = Tensor::f_empty([nf as i64], (Kind::Double, dev))?;
+    {
+        let ptrs = [
+            TensorSlice::<f64>::new(&gpu, "candidates", &cand_t)?.ptr(),
+            TensorSlice::<f64>::new(&gpu, "probs", &prob_t)?.ptr(),
+            TensorSlice::<f64>::new(&gpu, "raters", &raters_t)?.ptr(),
+            TensorSlice::<f64>::new(&gpu, "labels", &labels_t)?.ptr(),
+            TensorSlice::<f64>::new(&gpu, "init_speed", &v0_t)?.ptr(),
+            TensorSlice::<f64>::new(&gpu, "score", &score_t)?.ptr(),
+            TensorSlice::<u8>::new(&gpu, "inside", &inside_t)?.ptr(),
+            TensorSlice::<f64>::new(&gpu, "rfs", &rfs_t)?.ptr(),
+        ];
+        let (frames_arg, cands_arg) = (nf as i64, ni as i32);
+        let mut launch = gpu.stream().launch_builder(&f);
+        for p in &ptrs {
+            launch.arg(p);
+        }
+        launch.arg(&frames_arg).arg(&cands_arg);
+        let grid = crate::kernels::grid_for(&gpu, nf)?;
+        let cfg = LaunchConfig { grid_dim: (grid, 1, 1), block_dim: (crate::kernels::THREADS, 1, 1), shared_mem_bytes: 0 };
+        // SAFETY: arguments match rfs_f64; buffers are live tensors sized as the kernel indexes them.
+        unsafe { launch.launch(cfg) }.map_err(OpsError::driver("launching rfs_f64"))?;
+    }
+    let score = Vec::<f64>::try_from(score_t.f_to_device(Device::Cpu)?)?;
+    let inside = Vec::<u8>::try_from(inside_t.f_to_device(Device::Cpu)?)?;
+    let rfs = Vec::<f64>::try_from(rfs_t.f_to_device(Device::Cpu)?)?;
+    Ok(frames
+        .iter()
+        .enumerate()
+        .map(|(k, fr)| {
+            let n = fr.candidates.len();
+            RfsScore {
+                rfs: rfs[k],
+                per_candidate: score[k * ni..k * ni + n].to_vec(),
+                inside: inside[k * ni..k * ni + n].iter().map(|&b| b != 0).collect(),
+            }
+        })
+        .collect())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -161,7 +161,7 @@ pub fn keep_at(key: Key, idx: u64, p: f32) -> bool {
 pub fn keep_mask(key: Key, start: i64, n: i64, p: f64, device: Device) -> Result<Tensor> {
     match device {
         Device::Cpu => keep_mask_host(key, start, n, p as f32),
-        Device::Cuda(ordinal) => match crate::kernels::keep_mask_cuda(key, start, n, p as f32, ordinal) {
+        Device::Cuda(ordinal) => match keep_mask_cuda(key, start, n, p as f32, ordinal) {
             Ok(t) => Ok(t),
             // No NVRTC beside libtorch: the same mask from tensor ops (slower; `ogd doctor` says why).
             Err(crate::OpsError::CudaUnavailable(_)) => keep_mask_composite(key, start, n, p, device),
@@ -212,6 +212,31 @@ pub fn dropout(x: &Tensor, p: f64, key: Key) -> Result<Tensor> {
 /// Gumbel(0, 1) noise: argmax(logits + g) samples softmax(logits) (the Gumbel-max trick).
 pub fn gumbel(key: Key, shape: &[i64], device: Device) -> Result<Tensor> {
     Ok(uniform(key, shape, Kind::Float, device)?.f_log()?.f_neg()?.f_log()?.f_neg()?)
+}
+
+// The CUDA launcher (kernels/keyed.cu), beside the host loop and the composite above.
+
+/// [`keep_mask`] on device `ordinal`: one launch of `keyed_keep_mask` into a Bool tensor.
+fn keep_mask_cuda(key: Key, start: i64, n: i64, p: f32, ordinal: usize) -> crate::Result<Tensor> {
+    use crate::cuda::{Gpu, TensorSlice};
+    use crate::OpsError;
+    use cudarc::driver::{LaunchConfig, PushKernelArg};
+    let gpu = Gpu::get(ordinal)?;
+    let f = gpu.function("keyed", "keyed_keep_mask")?;
+    let keep = Tensor::f_empty([n], (Kind::Bool, Device::Cuda(ordinal)))?;
+    if n == 0 {
+        return Ok(keep);
+    }
+    let ptr = TensorSlice::<bool>::new(&gpu, "keep", &keep)?.ptr();
+    let (k0, k1) = (key.0 as u32, (key.0 >> 32) as u32);
+    let (lo, hi) = (UNIT_LO as f32, UNIT_HI as f32);
+    let mut launch = gpu.stream().launch_builder(&f);
+    launch.arg(&ptr).arg(&start).arg(&n).arg(&k0).arg(&k1).arg(&p).arg(&lo).arg(&hi);
+    let cfg = LaunchConfig { grid_dim: (crate::kernels::grid_for(&gpu, n as usize)?, 1, 1), block_dim: (crate::kernels::THREADS, 1, 1), shared_mem_bytes: 0 };
+    // SAFETY: arguments match keyed_keep_mask; `keep` holds n bytes on this device, alive past the
+    // launch's queueing on torch's stream (the caller owns the returned tensor).
+    unsafe { launch.launch(cfg) }.map_err(OpsError::driver("launching keyed_keep_mask"))?;
+    Ok(keep)
 }
 
 #[cfg(test)]

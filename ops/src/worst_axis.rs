@@ -19,7 +19,9 @@ use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};
 
 use crate::rfs::{local_heading, speed_scale, Trajectory, HORIZONS, STEPS, TAU_LAT, TAU_LNG};
+use crate::cuda::{Gpu, TensorSlice};
 use crate::{OpsError, Result};
+use cudarc::driver::{DeviceRepr, LaunchConfig, PushKernelArg};
 
 /// Which axes the error is split along.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -220,7 +222,7 @@ pub fn worst_axis_tch(cfg: &WorstAxisConfig, pred: &Tensor, target: &Tensor, ini
 /// The loss for any device: the CUDA kernel for CUDA tensors, the tch composite elsewhere.
 pub fn worst_axis(cfg: &WorstAxisConfig, pred: &Tensor, target: &Tensor, init_speed: &Tensor) -> Result<Tensor> {
     match pred.device() {
-        Device::Cuda(_) => crate::kernels::worst_axis_cuda(cfg, pred, target, init_speed),
+        Device::Cuda(_) => worst_axis_cuda(cfg, pred, target, init_speed),
         _ => worst_axis_tch(cfg, pred, target, init_speed),
     }
 }
@@ -235,6 +237,80 @@ pub fn trajectories_to_tensor(t: &[Trajectory], kind: Kind) -> Result<Tensor> {
 pub fn tensor_to_trajectories(t: &Tensor) -> Result<Vec<Trajectory>> {
     let v = Vec::<f64>::try_from(t.f_to_device(Device::Cpu)?.f_to_kind(Kind::Double)?.f_flatten(0, -1)?)?;
     Ok(v.chunks_exact(2 * STEPS).map(|c| std::array::from_fn(|k| [c[2 * k], c[2 * k + 1]])).collect())
+}
+
+// The CUDA launcher (kernels/worst_axis.cu), beside the reference above.
+
+/// Tolerances as the kernel's `struct Tau`.
+#[repr(C)]
+#[derive(Clone, Copy)]
+struct TauArg {
+    lat: [f64; STEPS],
+    lng: [f64; STEPS],
+}
+
+// SAFETY: plain old data with the layout of the kernel's struct Tau.
+unsafe impl DeviceRepr for TauArg {}
+
+/// Loss and gradient in one launch of `worst_axis_f32`/`_f64`; the gradient reaches autograd
+/// through [`crate::kernels::attach_grad`] (one more kernel in backward: the gradient times the upstream scalar).
+pub fn worst_axis_cuda(cfg: &WorstAxisConfig, pred: &Tensor, target: &Tensor, init_speed: &Tensor) -> Result<Tensor> {
+    let (loss, grad) = worst_axis_cuda_raw(cfg, pred, target, init_speed)?;
+    if pred.requires_grad() {
+        crate::kernels::attach_grad(pred, &loss, &grad)
+    } else {
+        Ok(loss)
+    }
+}
+
+/// The kernel alone: (loss as a 0-dim tensor, d loss / d pred).
+pub fn worst_axis_cuda_raw(cfg: &WorstAxisConfig, pred: &Tensor, target: &Tensor, init_speed: &Tensor) -> Result<(Tensor, Tensor)> {
+    let b = check_shapes(pred, target, init_speed)?;
+    let Device::Cuda(ordinal) = pred.device() else {
+        return Err(OpsError::Tensor { name: "pred", expected: "a CUDA tensor".into(), found: format!("{:?}", pred.device()) });
+    };
+    let gpu = Gpu::get(ordinal)?;
+    let kind = pred.kind();
+    let function = if kind == Kind::Float { "worst_axis_f32" } else { "worst_axis_f64" };
+    let f = gpu.function("worst_axis", function)?;
+    let (pred_c, target_c, v0_c) = (pred.f_detach()?.f_contiguous()?, target.f_detach()?.f_contiguous()?, init_speed.f_detach()?.f_contiguous()?);
+    let n = b as usize * STEPS;
+    let grid = crate::kernels::grid_for(&gpu, n)?;
+    let grad = pred_c.f_empty_like()?;
+    let loss = Tensor::f_empty([], (kind, pred.device()))?;
+    let partials = Tensor::f_empty([grid as i64], (Kind::Double, pred.device()))?;
+    let tau = cfg.tau_table();
+    let tau = TauArg { lat: tau.lat, lng: tau.lng };
+    let (path, speed) = (i32::from(cfg.axes == Axes::Path), i32::from(cfg.speed_scaling));
+    crate::kernels::with_ticket(ordinal, |ticket| {
+        // Data tensors in the loss's dtype (checked), then the f64 partials and the ticket.
+        fn ptrs<T: tch::kind::Element>(gpu: &Gpu, data: [(&'static str, &Tensor); 5], partials: &Tensor, ticket: &Tensor) -> Result<Vec<u64>> {
+            let mut v = Vec::with_capacity(7);
+            for (name, t) in &data[..4] {
+                v.push(TensorSlice::<T>::new(gpu, name, t)?.ptr());
+            }
+            v.push(TensorSlice::<f64>::new(gpu, "partials", partials)?.ptr());
+            v.push(TensorSlice::<i32>::new(gpu, "ticket", ticket)?.ptr());
+            v.push(TensorSlice::<T>::new(gpu, data[4].0, data[4].1)?.ptr());
+            Ok(v)
+        }
+        let data = [("pred", &pred_c), ("target", &target_c), ("init_speed", &v0_c), ("grad", &grad), ("loss", &loss)];
+        let ptrs = match kind {
+            Kind::Float => ptrs::<f32>(&gpu, data, &partials, ticket)?,
+            _ => ptrs::<f64>(&gpu, data, &partials, ticket)?,
+        };
+        let mut launch = gpu.stream().launch_builder(&f);
+        for p in &ptrs {
+            launch.arg(p);
+        }
+        launch.arg(&b).arg(&tau).arg(&path).arg(&speed);
+        let cfg = LaunchConfig { grid_dim: (grid, 1, 1), block_dim: (crate::kernels::THREADS, 1, 1), shared_mem_bytes: 0 };
+        // SAFETY: arguments match the kernel's signature; every buffer is a live tensor of the
+        // right size and kind on this device, ordered by torch's stream.
+        unsafe { launch.launch(cfg) }.map_err(OpsError::driver("launching worst_axis"))?;
+        Ok(())
+    })?;
+    Ok((loss, grad))
 }
 
 #[cfg(test)]

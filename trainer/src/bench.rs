@@ -12,7 +12,6 @@ use std::time::Instant;
 
 use anyhow::{ensure, Context};
 use ogd_ops::cuda::Gpu;
-use ogd_ops::kernels;
 use ogd_ops::rfs::{self, RaterSet, RfsFrame, Trajectory, STEPS};
 use ogd_ops::worst_axis::{self, Axes, WorstAxisConfig};
 use tch::{Device, Kind, Tensor};
@@ -395,7 +394,7 @@ fn loss(a: &LossBenchArgs) -> anyhow::Result<()> {
         for (axes, b) in [Axes::Ego, Axes::Path].into_iter().flat_map(|a| [1usize, 32, 4096, 1 << 20].map(|b| (a, b))) {
             let c = WorstAxisConfig { axes, ..cfg.clone() };
             let (pred, target, v0) = batch(b, kind, dev)?;
-            let (loss, grad) = kernels::worst_axis_cuda_raw(&c, &pred, &target, &v0)?;
+            let (loss, grad) = worst_axis::worst_axis_cuda_raw(&c, &pred, &target, &v0)?;
             let p = worst_axis::tensor_to_trajectories(&pred)?;
             let t = worst_axis::tensor_to_trajectories(&target)?;
             let v = Vec::<f64>::try_from(v0.f_to_device(Device::Cpu)?.f_to_kind(Kind::Double)?)?;
@@ -418,7 +417,7 @@ fn loss(a: &LossBenchArgs) -> anyhow::Result<()> {
     }
     let frames = random_frames(5000, 3);
     let cpu: Vec<_> = frames.iter().map(rfs::rfs_frame).collect();
-    let gpu_scores = kernels::rfs_batch_cuda(&frames, 0)?;
+    let gpu_scores = rfs::rfs_batch_cuda(&frames, 0)?;
     let worst = cpu.iter().zip(&gpu_scores).fold(0f64, |m, (c, g)| m.max((c.rfs - g.rfs).abs()));
     let inside_same = cpu.iter().zip(&gpu_scores).all(|(c, g)| c.inside == g.inside);
     println!("check rfs: 5000 frames x 3 candidates, max |gpu - cpu| = {worst:.2e}, trust regions equal: {inside_same}");
@@ -461,9 +460,9 @@ fn loss(a: &LossBenchArgs) -> anyhow::Result<()> {
     println!("{:>9} | {:>10} | {:>10} | {:>7}", "frames", "gpu ms", "cpu ms", "speedup");
     for &b in &a.sizes {
         let frames = random_frames(b, 1);
-        let _ = kernels::rfs_batch_cuda(&frames[..frames.len().min(64)], 0)?;
+        let _ = rfs::rfs_batch_cuda(&frames[..frames.len().min(64)], 0)?;
         let t0 = Instant::now();
-        let g = kernels::rfs_batch_cuda(&frames, 0)?;
+        let g = rfs::rfs_batch_cuda(&frames, 0)?;
         let gpu_ms = t0.elapsed().as_secs_f64() * 1e3;
         let t0 = Instant::now();
         let c: Vec<_> = frames.iter().map(rfs::rfs_frame).collect();

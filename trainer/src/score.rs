@@ -181,7 +181,7 @@ pub fn run(args: &ScoreArgs) -> anyhow::Result<()> {
         }
     }
     let scores = match args.device.resolve("--device")? {
-        tch::Device::Cuda(d) => ogd_ops::kernels::rfs_batch_cuda(&frames, d).context("scoring on the GPU")?,
+        tch::Device::Cuda(d) => ogd_ops::rfs::rfs_batch_cuda(&frames, d).context("scoring on the GPU")?,
         _ => frames.iter().map(rfs::rfs_frame).collect::<Vec<_>>(),
     };
     let mut cases = Vec::with_capacity(kept.len());
