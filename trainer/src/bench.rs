@@ -323,10 +323,11 @@ fn measure_steps(r: &StepReport, dev: Device, iters: usize, extra: serde_json::V
         sync();
         times.push(t.elapsed().as_secs_f64());
     }
-    let (mem, card) = match dev {
-        Device::Cuda(d) => (Some(ogd_ops::memory::cuda_memory(d)?), Gpu::get(d)?.name()?),
-        _ => (None, "cpu".to_string()),
+    let mem = match dev {
+        Device::Cuda(d) => Some(ogd_ops::memory::cuda_memory(d)?),
+        _ => None,
     };
+    let card = card_name(dev)?;
     times.sort_by(f64::total_cmp);
     let median = times[times.len() / 2];
     let tflops = r.flops / median / 1e12;

@@ -113,10 +113,7 @@ pub fn run(a: &GenerateBenchArgs) -> anyhow::Result<()> {
         + llm.lm_head.as_ref().unwrap_or(&llm.embed_tokens).numel() as i64 * kind.elt_size_in_bytes() as i64;
     let kv_per_token = 2 * cfg.llm.num_hidden_layers * cfg.llm.kv_heads() * cfg.llm.head_dim() * kind.elt_size_in_bytes() as i64;
     let copy_gbs = if dev.is_cuda() { Some(copy_bandwidth(dev)?) } else { None };
-    let card = match dev {
-        Device::Cuda(d) => ogd_ops::cuda::Gpu::get(d)?.name()?,
-        _ => "cpu".to_string(),
-    };
+    let card = super::card_name(dev)?;
     if let Some(g) = copy_gbs {
         eprintln!("copy bandwidth {g:.0} GB/s; a decode step reads {:.2} GB of weights + {:.1} KB of KV cache per token in the cache", weight_bytes as f64 / 1e9, kv_per_token as f64 / 1e3);
     }

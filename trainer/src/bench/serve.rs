@@ -12,7 +12,6 @@ use std::time::{Duration, Instant};
 use anyhow::{ensure, Context};
 use ogd_data::tokenizer::ChatTokenizer;
 use ogd_models::decode::Decode;
-use tch::Device;
 
 use crate::serve_cmd::{Batching, Loaded, Running};
 
@@ -154,10 +153,7 @@ pub fn run(a: &ServeBenchArgs) -> anyhow::Result<()> {
     let tokens: u64 = all.iter().map(|s| s.tokens).sum();
     let mut ttft: Vec<f64> = all.iter().map(|s| s.first_token_s).collect();
     let (p50, p99) = (quantile(&mut ttft, 0.5), quantile(&mut ttft, 0.99));
-    let card = match dev {
-        Device::Cuda(d) => ogd_ops::cuda::Gpu::get(d)?.name()?,
-        _ => "cpu".into(),
-    };
+    let card = super::card_name(dev)?;
     let result = serde_json::json!({
         "impl": "ogd serve", "card": card, "batching": format!("{:?}", a.batching).to_lowercase(), "decode": a.decode.name(),
         "layers": cfg.llm.num_hidden_layers, "clients": a.clients, "requests": all.len(), "max_tokens": a.max_tokens,

@@ -332,14 +332,6 @@ impl Student {
         Ok(Parts { total, logit, kl, embed })
     }
 
-    /// Save the adapter (PEFT format) and the projection into `dir`.
-    pub fn save(&mut self, dir: &Path) -> anyhow::Result<()> {
-        lora::save_peft(&mut self.model, &self.lora, &self.base, &dir.join("adapter"))?;
-        if let Some((w, b)) = &self.projection {
-            ogd_checkpoints::safetensors::save(&dir.join("projection.safetensors"), &[("weight", w), ("bias", b)], None)?;
-        }
-        Ok(())
-    }
 }
 
 impl super::Stage for Student {
@@ -408,8 +400,9 @@ impl super::Stage for Student {
         Ok(m)
     }
 
+    /// The adapter (PEFT format) and the projection, written now: the checkpoint's files, at once.
     fn save(&mut self, dir: &Path, _complete: bool) -> anyhow::Result<()> {
-        Student::save(self, dir)
+        self.checkpoint_files(dir)?(dir)
     }
 
     /// The adapter and the projection as host copies (the 8B student's adapter is ~140 MB: written
