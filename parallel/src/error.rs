@@ -16,6 +16,11 @@ pub enum ParallelError {
     /// The optimizer offload's pinned link to a GPU.
     #[error("optimizer offload: {0}")]
     Offload(String),
+    /// The flat AdamW: its state, its thread, a checkpoint of it that does not fit the run.
+    #[error("optimizer: {0}")]
+    Optimizer(String),
+    #[error(transparent)]
+    Checkpoint(#[from] ogd_checkpoints::CheckpointError),
     #[error("NCCL {what}: {message}")]
     Nccl { what: &'static str, message: String },
     #[error(transparent)]

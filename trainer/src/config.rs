@@ -11,6 +11,8 @@ use std::path::{Path, PathBuf};
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
+pub use ogd_parallel::ZeroStage;
+
 /// A config error that says where: the file or the override, the key, and what was wrong.
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
@@ -469,7 +471,7 @@ pub struct ZeroConfig {
 
 impl Default for ZeroConfig {
     fn default() -> Self {
-        ZeroConfig { stage: ZeroStage(0), offload_optimizer: Offload::default(), offload_param: Offload::default(), reduce_bucket_size: BucketSize(500_000_000) }
+        ZeroConfig { stage: ZeroStage::Replicated, offload_optimizer: Offload::default(), offload_param: Offload::default(), reduce_bucket_size: BucketSize(500_000_000) }
     }
 }
 
@@ -487,36 +489,15 @@ impl<'de> Deserialize<'de> for BucketSize {
     }
 }
 
-/// A ZeRO stage, 0 to 3.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
-pub struct ZeroStage(pub u8);
-
-impl ZeroStage {
-    /// Stage 3: the frozen layer weights are partitioned over the ranks, each layer gathered for its turn.
-    pub fn partitions_weights(self) -> bool {
-        self.0 == 3
-    }
-}
-
 impl ZeroConfig {
-    /// Where the optimizer state (master weights, moments, the gradient accumulator) lives: host
-    /// memory under `offload_optimizer`, else the compute device.
-    pub fn optimizer_device(&self, compute: tch::Device) -> tch::Device {
-        if self.offload_optimizer.device == OffloadDevice::Cpu {
-            tch::Device::Cpu
-        } else {
-            compute
+    /// How the engine spreads the model and optimizer (`ogd_parallel::plan`): built here only.
+    pub fn plan(&self) -> ogd_parallel::Plan {
+        ogd_parallel::Plan {
+            stage: self.stage,
+            offload_param: self.offload_param.device == OffloadDevice::Cpu,
+            offload_optimizer: self.offload_optimizer.device == OffloadDevice::Cpu,
+            reduce_bucket: self.reduce_bucket_size.0,
         }
-    }
-}
-
-impl<'de> Deserialize<'de> for ZeroStage {
-    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
-        let v = u8::deserialize(d)?;
-        if v > 3 {
-            return Err(serde::de::Error::custom(format!("ZeRO stage {v}: expected 0, 1, 2 or 3")));
-        }
-        Ok(ZeroStage(v))
     }
 }
 
@@ -989,7 +970,7 @@ mod tests {
         let cfg: JobConfig = load(Some(&p), None, &["optimizer.lr=2e-4".into(), "run.device=cpu".into()]).unwrap();
         assert_eq!(cfg.optimizer.lr, 2e-4);
         assert_eq!(cfg.run.device, DeviceChoice::Cpu);
-        assert_eq!(cfg.parallel.zero_optimization.stage, ZeroStage(2));
+        assert_eq!(cfg.parallel.zero_optimization.stage, ZeroStage::Gradients);
         assert_eq!(cfg.optimizer.betas, [0.9, 0.999]);
     }
 
@@ -1053,7 +1034,7 @@ mod tests {
             "optimizer": {"type": "AdamW", "params": {"lr": 2e-5, "betas": [0.9, 0.95], "eps": 1e-8, "weight_decay": 0.1}}}"#);
         let (_d, p) = write("[parallel]\ntrain_batch_size = 4\n");
         let job: JobConfig = load(Some(&p), Some(&ds), &["optimizer.lr=3e-5".into()]).unwrap();
-        assert_eq!((job.parallel.train_batch_size, job.parallel.train_micro_batch_size_per_gpu, job.parallel.zero_optimization.stage.0), (16, 2, 3));
+        assert_eq!((job.parallel.train_batch_size, job.parallel.train_micro_batch_size_per_gpu, job.parallel.zero_optimization.stage.number()), (16, 2, 3));
         assert_eq!(job.parallel.zero_optimization.offload_optimizer.device, OffloadDevice::Cpu);
         assert_eq!(job.parallel.zero_optimization.reduce_bucket_size.0, 500_000_000);
         assert_eq!((job.optimizer.lr, job.optimizer.betas, job.optimizer.weight_decay, job.optimizer.grad_clip), (3e-5, [0.9, 0.95], 0.1, Some(0.5)));

@@ -3,7 +3,11 @@
 //! The GPU checks prove the stack works together, not just that libraries load: our NVRTC kernel writes
 //! into a tch CUDA tensor and a tch op reads the result without a sync (shared context and stream); a
 //! cuBLAS matmul is checked against the CPU; a one-rank NCCL communicator all-reduces a tch tensor; the ZeRO-3 layer store, its layers
-//! gathered by that communicator, gives the resident layer loop's output exactly.
+//! gathered by that communicator, gives the resident layer loop's output exactly. Each GPU path with a
+//! CPU twin is run against it: the worst-axis kernel against its f64 reference (loss and gradient), the
+//! host-offload layer store against resident layers (bit for bit), the optimizer offload's pinned link
+//! against the same AdamW with the model on the host (bit for bit). `scripts/gpu-check.sh` runs
+//! `ogd doctor --gpu` first.
 
 use std::fmt::Write as _;
 use std::path::PathBuf;
@@ -124,6 +128,9 @@ pub fn run(args: &DoctorArgs) -> anyhow::Result<ExitCode> {
     checks.push("cublas-matmul", Need::Gpu, if gpu_ready { cublas_check() } else { Err(skip()) });
     checks.push("nccl", Need::Gpu, if gpu_ready { nccl_check() } else { Err(nccl_without_gpu()) });
     checks.push("zero3-nccl", Need::Gpu, if gpu_ready { zero3_nccl_check() } else { Err(skip()) });
+    checks.push("worst-axis-kernel", Need::Gpu, if gpu_ready { worst_axis_kernel_check() } else { Err(skip()) });
+    checks.push("host-offload", Need::Gpu, if gpu_ready { host_offload_check() } else { Err(skip()) });
+    checks.push("host-link", Need::Gpu, if gpu_ready { host_link_check() } else { Err(skip()) });
 
     let report = Report { rank, world_size, launcher, checks: checks.list };
     let bad = report.checks.iter().any(|c| c.status == Status::Failed || (c.required && c.status != Status::Ok));
@@ -137,6 +144,7 @@ pub fn run(args: &DoctorArgs) -> anyhow::Result<ExitCode> {
 fn render(r: &Report, bad: bool) -> String {
     let mut s = String::new();
     let _ = writeln!(s, "ogd doctor: rank {} of {} ({})", r.rank, r.world_size, r.launcher);
+    let width = r.checks.iter().map(|c| c.name.len()).max().unwrap_or(0);
     for c in &r.checks {
         let status = match c.status {
             Status::Ok => "OK",
@@ -144,7 +152,7 @@ fn render(r: &Report, bad: bool) -> String {
             Status::Failed => "FAILED",
         };
         let need = if c.required && c.status != Status::Ok { "  <- required" } else { "" };
-        let _ = writeln!(s, "  {status:<8} {:<14} {}{need}", c.name, c.detail);
+        let _ = writeln!(s, "  {status:<8} {:<width$} {}{need}", c.name, c.detail);
     }
     let _ = writeln!(s, "  => {}", if bad { "NOT READY for the requested mode" } else { "ready" });
     s
@@ -382,39 +390,137 @@ fn nccl_without_gpu() -> (Status, String) {
     }
 }
 
-/// A small random Qwen2 in bf16 on GPU 0 through the layer loop twice: weights resident, then
-/// partitioned by the ZeRO-3 store over a one-rank NCCL communicator (each layer all-gathered by NCCL
-/// on fetch, freed on release). The outputs must be bit-identical: the gather only moves bytes.
+/// The ZeRO-3 store over a one-rank NCCL communicator (each layer all-gathered by NCCL on fetch, on the
+/// gather stream, freed on release) against resident layers ([`store_matches_resident`]).
 fn zero3_nccl_check() -> Result<String, (Status, String)> {
     let run = || -> anyhow::Result<String> {
-        use ogd_checkpoints::weights::{Source, Weights};
-        use ogd_models::layer_loop::{self, Resident};
-        let dev = Device::Cuda(0);
-        let cfg: ogd_models::qwen2::Qwen2Config = serde_json::from_value(serde_json::json!({
-            "vocab_size": 512, "hidden_size": 128, "intermediate_size": 344, "num_hidden_layers": 3,
-            "num_attention_heads": 4, "num_key_value_heads": 2}))?;
-        let model = ogd_models::qwen2::Qwen2::new(&Weights::new(Source::Random { seed: 1, std: 0.05 }, Kind::BFloat16, dev), &cfg)?;
-        let ids = Tensor::f_arange(64i64, (Kind::Int64, dev))?.f_view([2, 32])?;
-        let x = tch::no_grad(|| model.embed(&ids))?;
-        // Forward, the backward's recompute (down the stack) and forward again: the gathers of the next
-        // layer are queued on their own stream in both directions.
-        let pass = |store: &mut dyn layer_loop::LayerStore| -> anyhow::Result<(Tensor, Tensor, Tensor)> {
-            let (out, saved) = layer_loop::forward(&model, store, &x)?;
-            let g = layer_loop::backward(&model, store, &saved, &out.f_ones_like()?)?;
-            let (again, _) = layer_loop::forward(&model, store, &x)?;
-            Ok((out, g, again))
-        };
-        let resident = pass(&mut Resident)?;
-        let dp = std::rc::Rc::new(ogd_parallel::data_parallel::DataParallel::nccl_one_rank(0)?);
-        let mut store = ogd_parallel::zero3::ShardedLayers::new(&model, dp, dev)?;
-        let sharded = pass(&mut store)?;
-        for (what, a, b) in [("forward", &sharded.0, &resident.0), ("backward", &sharded.1, &resident.1), ("second forward", &sharded.2, &resident.2)] {
-            let diff = f64::try_from((a.f_to_kind(Kind::Float)? - b.f_to_kind(Kind::Float)?).f_abs()?.f_max()?)?;
-            anyhow::ensure!(diff == 0.0, "the sharded layer loop's {what} differs from the resident one by up to {diff}");
-        }
-        Ok(format!("ZeRO-3 store, {} layers all-gathered by one-rank NCCL on the gather stream, prefetched: forward, backward and forward again equal the resident loop exactly (bf16)", cfg.num_hidden_layers))
+        let layers = store_matches_resident("ZeRO-3", |model| {
+            let dp = std::rc::Rc::new(ogd_parallel::data_parallel::DataParallel::nccl_one_rank(0)?);
+            Ok(Box::new(ogd_parallel::zero3::ShardedLayers::new(model, dp, Device::Cuda(0))?))
+        })?;
+        Ok(format!("ZeRO-3 store, {layers} layers all-gathered by one-rank NCCL on the gather stream, prefetched: forward, backward and forward again equal the resident loop exactly (bf16)"))
     };
     run().map_err(failed)
+}
+
+/// The host-offload store (`offload_param`: layers in pinned host memory, each fetched to the card on
+/// the copy stream for its turn) against resident layers ([`store_matches_resident`]).
+fn host_offload_check() -> Result<String, (Status, String)> {
+    let run = || -> anyhow::Result<String> {
+        let layers = store_matches_resident("host-offload", |model| Ok(Box::new(ogd_parallel::offload::HostOffload::new(model, Device::Cuda(0))?)))?;
+        Ok(format!("host-offload store, {layers} layers in pinned host memory fetched per layer on the copy stream: forward, backward and forward again equal the resident loop exactly (bf16)"))
+    };
+    run().map_err(failed)
+}
+
+/// A small random Qwen2 in bf16 on GPU 0 through the layer loop (forward, the backward's recompute down
+/// the stack, forward again: the store's next layer is queued in both directions) with its layers
+/// resident, then in the store `make` builds: bit-identical, as a store only moves bytes. The layer count.
+fn store_matches_resident(name: &str, make: impl FnOnce(&ogd_models::qwen2::Qwen2) -> anyhow::Result<Box<dyn ogd_models::layer_loop::LayerStore>>) -> anyhow::Result<usize> {
+    use ogd_models::layer_loop::{self, Resident};
+    let dev = Device::Cuda(0);
+    let model = small_qwen2(dev)?;
+    let ids = Tensor::f_arange(64i64, (Kind::Int64, dev))?.f_view([2, 32])?;
+    let x = tch::no_grad(|| model.embed(&ids))?;
+    let pass = |store: &mut dyn layer_loop::LayerStore| -> anyhow::Result<[Tensor; 3]> {
+        let (out, saved) = layer_loop::forward(&model, store, &x)?;
+        let g = layer_loop::backward(&model, store, &saved, &out.f_ones_like()?)?;
+        let (again, _) = layer_loop::forward(&model, store, &x)?;
+        Ok([out, g, again])
+    };
+    let resident = pass(&mut Resident)?;
+    // Built after the resident pass: the offload store moves the layers off the card.
+    let mut store = make(&model)?;
+    let stored = pass(store.as_mut())?;
+    for (what, a, b) in [("forward", &stored[0], &resident[0]), ("backward", &stored[1], &resident[1]), ("second forward", &stored[2], &resident[2])] {
+        let diff = f64::try_from((a.f_to_kind(Kind::Float)? - b.f_to_kind(Kind::Float)?).f_abs()?.f_max()?)?;
+        anyhow::ensure!(diff == 0.0, "the {name} layer loop's {what} differs from the resident one by up to {diff}");
+    }
+    Ok(model.layers.len())
+}
+
+/// The optimizer offload on a GPU model: gradients summed on the card and landed in pinned memory,
+/// AdamW on the host, parameters sent back through pinned memory (`ogd_parallel::host_link`). Three
+/// steps equal the same optimizer with the model on the host, bit for bit (the same host kernel on the
+/// same gradients: w exactly, from d(sum(p * w))/dp).
+fn host_link_check() -> Result<String, (Status, String)> {
+    let run = || -> anyhow::Result<String> {
+        use ogd_parallel::optimizer::{AdamWConfig, FlatAdamW};
+        let cfg = AdamWConfig { betas: [0.9, 0.99], eps: 1e-8, weight_decay: 0.01, grad_clip: Some(1.0) };
+        let shapes: [&[i64]; 3] = [&[257, 33], &[1_000_003], &[5]];
+        let fresh = |dev: Device| -> anyhow::Result<Vec<(String, Tensor)>> {
+            shapes.iter().enumerate().map(|(i, s)| Ok((format!("p{i}"), ogd_ops::rng::normal(ogd_ops::rng::Key::new(i as u64), s, Kind::Float, Device::Cpu)?.f_to_device(dev)?.set_requires_grad(true)))).collect()
+        };
+        let steps = |dev: Device| -> anyhow::Result<(Vec<Tensor>, Vec<f64>)> {
+            let params = fresh(dev)?;
+            let mut opt = FlatAdamW::new(params.iter().map(|(n, t)| (n.clone(), t.shallow_clone())).collect(), &cfg, Device::Cpu)?;
+            let mut norms = Vec::new();
+            for t in 0..3u64 {
+                for (k, (_, p)) in params.iter().enumerate() {
+                    let w = ogd_ops::rng::normal(ogd_ops::rng::Key::new(100 + t).fold(k as u64), &p.size(), Kind::Float, Device::Cpu)?.f_to_device(dev)?;
+                    (p * w).f_sum(Kind::Float)?.backward();
+                }
+                opt.accumulate()?;
+                norms.push(opt.clip()?);
+                opt.step(1e-2)?;
+            }
+            opt.finish()?;
+            Ok((params.into_iter().map(|(_, t)| t.to_device(Device::Cpu)).collect(), norms))
+        };
+        let (linked, linked_norms) = steps(Device::Cuda(0))?;
+        let (host, host_norms) = steps(Device::Cpu)?;
+        for (k, (a, b)) in linked.iter().zip(&host).enumerate() {
+            anyhow::ensure!(a.equal(b), "p{k} after 3 offloaded steps differs from the host-only optimizer's");
+        }
+        anyhow::ensure!(linked_norms.iter().zip(&host_norms).all(|(a, b)| (a - b).abs() <= 1e-6 * b), "gradient norms {linked_norms:?} vs {host_norms:?}");
+        let n: i64 = shapes.iter().map(|s| s.iter().product::<i64>()).sum();
+        Ok(format!("optimizer offload: {n} f32 values, gradients landed and parameters sent back through pinned memory, 3 clipped AdamW steps equal the host-only optimizer exactly"))
+    };
+    run().map_err(failed)
+}
+
+/// The worst-axis loss kernel on 1,031 random frames (f32 and f64; ego and path axes) against the
+/// f64 CPU reference `worst_axis_cpu`: loss and gradient within 1e-5 relative (f32) / 1e-12 (f64).
+fn worst_axis_kernel_check() -> Result<String, (Status, String)> {
+    use ogd_ops::worst_axis::{tensor_to_trajectories, worst_axis_cpu, worst_axis_cuda_raw, Axes, WorstAxisConfig};
+    let run = || -> anyhow::Result<String> {
+        let b = 1031i64;
+        let key = ogd_ops::rng::Key::new(11);
+        let pred = ogd_ops::rng::normal(key.fold(0), &[b, 20, 2], Kind::Double, Device::Cpu)?.f_mul_scalar(3.0)?;
+        let target = ogd_ops::rng::normal(key.fold(1), &[b, 20, 2], Kind::Double, Device::Cpu)?.f_mul_scalar(3.0)?.f_cumsum(1, Kind::Double)?;
+        let speed = ogd_ops::rng::normal(key.fold(2), &[b], Kind::Double, Device::Cpu)?.f_abs()?.f_mul_scalar(10.0)?;
+        let mut worst = 0f64;
+        for axes in [Axes::Ego, Axes::Path] {
+            let cfg = WorstAxisConfig { axes, ..Default::default() };
+            for (kind, tol) in [(Kind::Float, 1e-5), (Kind::Double, 1e-12)] {
+                // The reference sees the inputs as the kernel does (rounded to `kind`), so the gap is
+                // the kernel's arithmetic alone.
+                let rounded = |t: &Tensor| t.f_to_kind(kind).and_then(|t| t.f_to_kind(Kind::Double));
+                let (want_loss, want_grad) = worst_axis_cpu(&cfg, &tensor_to_trajectories(&rounded(&pred)?)?, &tensor_to_trajectories(&rounded(&target)?)?, &Vec::<f64>::try_from(&rounded(&speed)?)?);
+                let want_grad: Vec<f64> = want_grad.iter().flatten().flatten().copied().collect();
+                let on = |t: &Tensor| t.f_to_kind(kind).and_then(|t| t.f_to_device(Device::Cuda(0)));
+                let (loss, grad) = worst_axis_cuda_raw(&cfg, &on(&pred)?, &on(&target)?, &on(&speed)?)?;
+                let loss = f64::try_from(loss.f_to_kind(Kind::Double)?)?;
+                let grad = Vec::<f64>::try_from(grad.f_to_kind(Kind::Double)?.f_to_device(Device::Cpu)?.f_flatten(0, -1)?)?;
+                let rel = (loss - want_loss).abs() / want_loss.abs().max(1e-30);
+                let scale = want_grad.iter().fold(0f64, |m, g| m.max(g.abs()));
+                let grad_gap = grad.iter().zip(&want_grad).fold(0f64, |m, (g, w)| m.max((g - w).abs())) / scale;
+                anyhow::ensure!(rel <= tol && grad_gap <= tol, "{axes:?} axes, {kind:?}: loss {loss} vs {want_loss} (rel {rel:.1e}), gradient gap {grad_gap:.1e} of its largest value; tolerance {tol:.0e}");
+                worst = worst.max(rel).max(if kind == Kind::Float { grad_gap } else { 0.0 });
+            }
+        }
+        Ok(format!("worst-axis kernel on {b} frames (ego and path axes, f32 and f64): loss and gradient equal the f64 CPU reference (f32 worst gap {worst:.1e})"))
+    };
+    run().map_err(failed)
+}
+
+/// A random 3-layer Qwen2 in bf16, small enough to build in a moment.
+fn small_qwen2(dev: Device) -> anyhow::Result<ogd_models::qwen2::Qwen2> {
+    use ogd_checkpoints::weights::{Source, Weights};
+    let cfg: ogd_models::qwen2::Qwen2Config = serde_json::from_value(serde_json::json!({
+        "vocab_size": 512, "hidden_size": 128, "intermediate_size": 344, "num_hidden_layers": 3,
+        "num_attention_heads": 4, "num_key_value_heads": 2}))?;
+    Ok(ogd_models::qwen2::Qwen2::new(&Weights::new(Source::Random { seed: 1, std: 0.05 }, Kind::BFloat16, dev), &cfg)?)
 }
 
 fn nccl_check() -> Result<String, (Status, String)> {

@@ -19,7 +19,6 @@ use tch::{Device, Kind};
 
 use crate::config::DecoderJob;
 use crate::train::decoder::DecoderStage;
-use crate::train::optim::FlatAdamW;
 use crate::train::Stage;
 
 /// InternVL3-1B in the original layout (spec internvl3.md 2.1-2.4): InternVL3-8B's vision tower
@@ -111,11 +110,9 @@ pub fn run(a: &DecoderBenchArgs) -> anyhow::Result<()> {
     let model = RealNumDecoder::new(backbone, head_cfg, &head)?;
     let stage = DecoderStage::new(&job, model, None)?;
     let z = &job.parallel.zero_optimization;
-    let offload_opt = z.offload_optimizer.device == crate::config::OffloadDevice::Cpu;
-    let opt_dev = z.optimizer_device(dev);
-    let mut opt = FlatAdamW::new(stage.parameters()?, &job.optimizer, opt_dev)?;
-    opt.reduce_in_buckets(z.reduce_bucket_size.0);
-    opt.partition(&dp, z.stage.0)?;
+    let spread = z.plan();
+    let offload_opt = spread.offload_optimizer;
+    let mut opt = spread.optimizer(stage.parameters()?, &(&job.optimizer).into(), dev, &dp)?;
     let sync = || {
         if let Device::Cuda(d) = dev {
             tch::Cuda::synchronize(d as i64);
@@ -191,7 +188,7 @@ pub fn run(a: &DecoderBenchArgs) -> anyhow::Result<()> {
                 loss += stage.loss(f, a.batch as f64, true)?[0];
                 opt.accumulate()?;
             }
-            waits.reduce(opt_dev, || opt.reduce_gradients(&dp))?;
+            waits.reduce(spread.optimizer_device(dev), || Ok(opt.reduce_gradients(&dp)?))?;
             opt.clip()?;
             opt.step(job.optimizer.lr)?;
             Ok(dp.all_reduce_f64(&[loss])?[0])
@@ -207,7 +204,7 @@ pub fn run(a: &DecoderBenchArgs) -> anyhow::Result<()> {
         trainable,
         flops: (step_flops(&cfg.llm, seq) + super::distill::vision_flops(&cfg, a.tiles)) * a.batch as f64,
     };
-    let extra = serde_json::json!({"latency_ms": latency_ms, "latency_breakdown": latency_breakdown, "tiles": a.tiles, "ranks": ranks, "zero_stage": z.stage.0, "offload_optimizer": offload_opt});
+    let extra = serde_json::json!({"latency_ms": latency_ms, "latency_breakdown": latency_breakdown, "tiles": a.tiles, "ranks": ranks, "zero_stage": z.stage.number(), "offload_optimizer": offload_opt});
     let mut result = super::measure_steps(&report, dev, a.iters, extra, &mut step)?;
     super::merge(&mut result, switches);
     drop(step);

@@ -18,8 +18,7 @@ use ogd_models::layer_loop::LayerStore;
 use ogd_ops::distill::{chunked_vs_naive, DistillWeights};
 use tch::{Device, Kind, Tensor};
 
-use crate::config::{DistillJob, OffloadDevice, TrainMode};
-use crate::train::optim::FlatAdamW;
+use crate::config::{DistillJob, TrainMode};
 use crate::train::student::{Item, Student};
 
 /// InternVL3-8B in the original layout (spec internvl3.md 2.1-2.4), without the tokenizer's ids.
@@ -129,19 +128,17 @@ pub fn run(a: &DistillBenchArgs) -> anyhow::Result<()> {
         anyhow::bail!("the chunked loss is less accurate than whole logits in bf16: {f}");
     }
 
-    let offload_param = job.parallel.zero_optimization.offload_param.device == OffloadDevice::Cpu;
+    let spread = job.parallel.zero_optimization.plan();
+    let offload_param = spread.offload_param;
     ensure!(!(offload_param && !dev.is_cuda()), "offload_param keeps the layers in pinned host memory for a GPU: it needs --device cuda");
     let t0 = Instant::now();
     let w = Weights::new(Source::Random { seed: 0, std: 0.02 }, kind, dev).with_renamer(Layout::Original.renamer());
     let model = InternVl::new(&w, cfg.clone(), Layout::Original).context("building the random InternVL3-8B")?;
-    let stage = job.parallel.zero_optimization.stage.0;
+    let stage = spread.stage.number();
     // ZeRO-3 partitions the layers over the ranks (each rank built the same seeded model).
     let mut student = Student::new(&job, model, Some(a.teacher_hidden), kind, dev, Some(&dp), None)?;
-    let offload_opt = job.parallel.zero_optimization.offload_optimizer.device == OffloadDevice::Cpu;
-    let opt_dev = job.parallel.zero_optimization.optimizer_device(dev);
-    let mut opt = FlatAdamW::new(student.parameters(), &job.optimizer, opt_dev)?;
-    opt.reduce_in_buckets(job.parallel.zero_optimization.reduce_bucket_size.0);
-    opt.partition(&dp, stage)?;
+    let offload_opt = spread.offload_optimizer;
+    let mut opt = spread.optimizer(student.parameters(), &(&job.optimizer).into(), dev, &dp)?;
     // On the host, AdamW runs behind the next step's forward, as in `ogd distill`.
     if !a.sync_adamw {
         student.overlap_updates(&mut opt);
@@ -218,7 +215,7 @@ pub fn run(a: &DistillBenchArgs) -> anyhow::Result<()> {
                 opt.accumulate()?;
             }
             ogd_ops::phases::phase("optimizer", || -> anyhow::Result<()> {
-                waits.reduce(opt_dev, || opt.reduce_gradients(&dp))?;
+                waits.reduce(spread.optimizer_device(dev), || Ok(opt.reduce_gradients(&dp)?))?;
                 opt.clip()?;
                 opt.step(5e-5)?;
                 Ok(())

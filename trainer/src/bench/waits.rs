@@ -7,7 +7,7 @@ use anyhow::Context;
 use ogd_models::layer_loop::LayerStore;
 use tch::Device;
 
-use crate::train::optim::Gated;
+use ogd_parallel::optimizer::Gated;
 
 /// Where each step waits: the compute's waits for fetched layers (the offload's copies, ZeRO-3's
 /// gathers: what the prefetch did not hide), the gradient reduction (NCCL on torch's stream, or the

@@ -25,7 +25,6 @@ use ogd_ops::worst_axis::{worst_axis, WorstAxisConfig};
 use ogd_parallel::data_parallel::DataParallel;
 use tch::{Device, Kind, Tensor};
 
-use super::optim::FlatAdamW;
 use super::{open_run_dir, pin_threads, run_stage, student, RunPlan, Stage, TrainSet};
 use crate::config::{DecoderJob, WaypointOutput};
 use crate::logging::RunLog;
@@ -457,7 +456,7 @@ pub fn train_decoder(job: &DecoderJob, log: &RunLog, restart: bool) -> anyhow::R
     let mut stage = DecoderStage::new(job, model, Some(source))?;
     stage.text_waypoints(job, tok.clone());
     // `offload_optimizer`: master weights, moments and the gradient accumulator in host memory.
-    let opt = FlatAdamW::new(stage.parameters()?, &job.optimizer, job.parallel.zero_optimization.optimizer_device(device))?;
+    let opt = job.parallel.zero_optimization.plan().optimizer(stage.parameters()?, &(&job.optimizer).into(), device, &dp)?;
     tracing::info!(trainable = opt.numel(), train_llm = job.decoder.train_llm, train = train_set.len(), held_out = eval_set.len(), ranks = dp.world_size, device = ?device, dtype = ?kind, "decoder ready");
 
     let with_reasoning = job.decoder.reasoning;

@@ -7,7 +7,7 @@ pub mod cache;
 pub mod decoder;
 pub mod eval;
 mod metrics;
-pub mod optim;
+pub mod schedule;
 pub mod predict;
 pub mod reason;
 pub mod student;
@@ -27,7 +27,8 @@ use serde::{Deserialize, Serialize};
 use crate::config::{DistillJob, TrainMode};
 use crate::logging::RunLog;
 use ogd_ops::phases::phase;
-use optim::{lr_at, FlatAdamW};
+use ogd_parallel::optimizer::FlatAdamW;
+use schedule::lr_at;
 use student::{make_item, Item, Student};
 
 /// Where a run stands; saved with every checkpoint.
@@ -570,14 +571,14 @@ pub fn train(job: &DistillJob, log: &RunLog, restart: bool) -> anyhow::Result<Pa
     };
     let teacher_hidden = cache.as_ref().map(|c| c.meta().hidden_size);
     // ZeRO-3: the layers are left unread here and each rank reads only its slice of them.
-    let z = &job.parallel.zero_optimization;
-    let slices = z.stage.partitions_weights() && z.offload_param.device != crate::config::OffloadDevice::Cpu;
+    let spread = job.parallel.zero_optimization.plan();
+    let slices = spread.reads_layer_slices();
     let (model, ckpt) = student::load_model_with(&job.model.student, kind, device, &tok, slices)?;
     let mut student = Student::new(job, model, teacher_hidden, kind, device, Some(&dp), slices.then_some(&*ckpt))?;
     drop(ckpt); // the checkpoint's map is not needed past loading
     student.greedy = (job.distill.generate_eval > 0).then(|| student::GreedyReport { tok: tok.clone(), frames: job.distill.generate_eval, max_new: job.distill.max_new_tokens });
     // `offload_optimizer`: master weights, moments and the gradient accumulator in host memory.
-    let mut opt = FlatAdamW::new(student.parameters(), &job.optimizer, job.parallel.zero_optimization.optimizer_device(device))?;
+    let mut opt = spread.optimizer(student.parameters(), &(&job.optimizer).into(), device, &dp)?;
     // With host buffers, unpartitioned, AdamW steps behind the next step's forward (optim module docs).
     student.overlap_updates(&mut opt);
     tracing::info!(trainable = opt.numel(), train = train_set.len(), held_out = eval_set.len(), ranks = dp.world_size, device = ?device, dtype = ?kind, "student ready");
@@ -603,8 +604,6 @@ pub fn train(job: &DistillJob, log: &RunLog, restart: bool) -> anyhow::Result<Pa
 pub fn run_stage<S: Stage>(mut stage: S, plan: RunPlan<S>, run_dir: &Path, restart: bool) -> anyhow::Result<PathBuf> {
     let RunPlan { job, eval_every, save_every, prefetch, threads, train, held_out, mut opt, dp, base } = plan;
     let base = BaseFingerprint::of(&base).with_context(|| format!("fingerprinting the base model {}", base.display()))?;
-    opt.reduce_in_buckets(job.parallel.zero_optimization.reduce_bucket_size.0);
-    opt.partition(&dp, job.parallel.zero_optimization.stage.0)?;
     let batch = job.parallel.train_batch_size as usize;
     let steps_per_epoch = train.len.div_ceil(batch) as u64;
     let total = job.schedule.max_steps.unwrap_or(steps_per_epoch * job.schedule.epochs as u64);

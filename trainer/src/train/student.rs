@@ -14,13 +14,13 @@ use ogd_data::sample::{student_sample, StudentSample};
 use ogd_data::teacher_cache::{TeacherCache, TeacherSample};
 use ogd_data::tokenizer::ChatTokenizer;
 use ogd_models::internvl::InternVl;
-use ogd_models::layer_loop::{self, LayerStore, Resident};
+use ogd_models::layer_loop::{self, LayerStore};
 use ogd_models::lora::{self, LoraConfig};
 use ogd_ops::distill::{distill_loss, DistillWeights, TeacherTargets};
 use tch::{Device, Kind, Tensor};
 
-use crate::train::optim::{FlatAdamW, Gated};
-use crate::config::{DataSection, DistillJob, LoraSection, OffloadDevice, TrainMode};
+use ogd_parallel::optimizer::{FlatAdamW, Gated};
+use crate::config::{DataSection, DistillJob, LoraSection, TrainMode};
 
 /// bf16 on CUDA when `parallel.bf16.enabled`, else f32 (CPU runs are f32).
 pub fn kind_of(job: &DistillJob, device: Device) -> Kind {
@@ -168,7 +168,7 @@ pub struct Student {
     /// Bytes of LLM layer weights this rank keeps on its device between uses.
     pub layer_bytes: u64,
     /// The zero-redundancy stage, for the summary.
-    pub zero_stage: u8,
+    pub zero_stage: ogd_parallel::ZeroStage,
     /// The base model's path, written into the adapter's PEFT config.
     pub base: String,
     /// Greedy decoding of held-out frames, compared with their reference reasoning (the report).
@@ -210,24 +210,9 @@ impl Student {
             }
             _ => None,
         };
-        let gib = ogd_ops::memory::gib;
-        let all_layers = layer_loop::weight_bytes(&model.language_model);
-        let (store, layer_bytes): (Box<dyn LayerStore>, u64) = if job.parallel.zero_optimization.offload_param.device == OffloadDevice::Cpu {
-            let o = ogd_parallel::offload::HostOffload::new(&model.language_model, device)?;
-            tracing::info!(gib = gib(o.host_bytes()), "LLM layer weights offloaded to host memory");
-            (Box::new(o), 0)
-        } else if job.parallel.zero_optimization.stage.partitions_weights() {
-            let dp = dp.context("ZeRO-3 needs the run's rank group")?;
-            let s = match layers_from {
-                Some(ckpt) => ogd_parallel::zero3::ShardedLayers::from_checkpoint(&model.language_model, ckpt, |i, n| model.layer_key(i, n), dp.clone(), device)?,
-                None => ogd_parallel::zero3::ShardedLayers::new(&model.language_model, dp.clone(), device)?,
-            };
-            tracing::info!(gib = gib(s.shard_bytes()), of = gib(all_layers), ranks = dp.world_size, "LLM layer weights partitioned over the ranks (ZeRO-3){}", if layers_from.is_some() { ", each rank reading only its slice from the checkpoint" } else { "" });
-            let b = s.shard_bytes();
-            (Box::new(s), b)
-        } else {
-            (Box::new(Resident), all_layers)
-        };
+        let key = |i: usize, n: &str| model.layer_key(i, n);
+        let from = layers_from.map(|c| (c, &key as &dyn Fn(usize, &str) -> String));
+        let layers = job.parallel.zero_optimization.plan().layer_store(&model.language_model, dp, device, from)?;
         Ok(Student {
             model,
             projection,
@@ -236,9 +221,9 @@ impl Student {
             weights: job.distill.weights,
             chunk: job.distill.chunk_tokens,
             checkpoint_activations: job.distill.checkpoint_activations,
-            store: std::cell::RefCell::new(Gated { gate: Arc::default(), waited: Default::default(), inner: store }),
-            layer_bytes,
-            zero_stage: job.parallel.zero_optimization.stage.0,
+            store: std::cell::RefCell::new(Gated { gate: Arc::default(), waited: Default::default(), inner: layers.store }),
+            layer_bytes: layers.device_bytes,
+            zero_stage: job.parallel.zero_optimization.stage,
             base: job.model.student.display().to_string(),
             greedy: None,
         })
@@ -426,7 +411,7 @@ impl super::Stage for Student {
 
     fn summary(&self) -> serde_json::Map<String, serde_json::Value> {
         let mut m = serde_json::Map::new();
-        m.insert("zero_stage".into(), self.zero_stage.into());
+        m.insert("zero_stage".into(), self.zero_stage.number().into());
         m.insert("layer_weight_bytes_per_rank".into(), self.layer_bytes.into());
         m
     }

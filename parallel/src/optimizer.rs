@@ -3,7 +3,7 @@
 //! handful of kernels whatever the number of LoRA matrices, and ZeRO shards the buffers by slicing
 //! them. The model keeps its own (bf16 or f32) parameters; they are written back after each step.
 //!
-//! ZeRO stage 1 and up ([`FlatAdamW::partition`]): each rank keeps the master weights and moments of
+//! ZeRO stage 1 and up ([`FlatAdamW::partition`]; [`crate::plan::Plan::optimizer`] builds it): each rank keeps the master weights and moments of
 //! its 1/N of the flat buffer only and updates that slice; the updated slices are all-gathered into
 //! the model's parameters. Stage 2 and up reduce-scatter the gradients (each rank receives the sum of
 //! its slice) instead of all-reducing them. Checkpoints hold the whole state (gathered), so a run
@@ -22,14 +22,28 @@ use std::path::Path;
 use std::rc::Rc;
 use std::sync::{Arc, Condvar, Mutex};
 
-use anyhow::{ensure, Context};
 use ogd_checkpoints::safetensors::{save, Checkpoint};
 use ogd_models::layer_loop::LayerStore;
-use ogd_parallel::data_parallel::DataParallel;
 use tch::{Device, Kind, Tensor};
 
-use ogd_parallel::host_link::HostLink;
-use crate::config::{Decay, OptimizerConfig, ScheduleConfig};
+use crate::data_parallel::DataParallel;
+use crate::host_link::HostLink;
+use crate::plan::ZeroStage;
+use crate::{ParallelError, Result};
+
+/// AdamW's settings apart from the learning rate (which the schedule gives each step).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AdamWConfig {
+    pub betas: [f64; 2],
+    pub eps: f64,
+    pub weight_decay: f64,
+    /// Clip the global gradient norm to this; none to disable.
+    pub grad_clip: Option<f64>,
+}
+
+fn bad(message: String) -> ParallelError {
+    ParallelError::Optimizer(message)
+}
 
 /// This rank's part of the flat buffers (ZeRO stage 1 and up): `[start, start + len)` of the buffer
 /// padded to `len` x ranks.
@@ -144,10 +158,10 @@ pub struct FlatAdamW {
     /// Values per reduction call ([`FlatAdamW::reduce_in_buckets`]).
     bucket: i64,
     pub steps: i64,
-    cfg: OptimizerConfig,
+    cfg: AdamWConfig,
     pipeline: Option<Pipeline>,
     /// The overlapped update in flight.
-    pending: Option<std::thread::JoinHandle<anyhow::Result<()>>>,
+    pending: Option<std::thread::JoinHandle<Result<()>>>,
     /// Host buffers for a model on a GPU (optimizer offload): gradients summed on the card and
     /// landed in pinned memory, parameters sent back from pinned memory (`host_link`). Last: the
     /// pinned memory outlives the views of it above.
@@ -159,8 +173,10 @@ pub struct FlatAdamW {
 }
 
 impl FlatAdamW {
-    pub fn new(params: Vec<(String, Tensor)>, cfg: &OptimizerConfig, device: Device) -> anyhow::Result<FlatAdamW> {
-        ensure!(!params.is_empty(), "nothing to train: no trainable parameters");
+    pub fn new(params: Vec<(String, Tensor)>, cfg: &AdamWConfig, device: Device) -> Result<FlatAdamW> {
+        if params.is_empty() {
+            return Err(bad("nothing to train: no trainable parameters".into()));
+        }
         let mut offset = 0;
         let mut with_offsets = Vec::with_capacity(params.len());
         let mut pieces = Vec::with_capacity(params.len());
@@ -187,7 +203,7 @@ impl FlatAdamW {
             partition: None,
             bucket: i64::MAX,
             steps: 0,
-            cfg: cfg.clone(),
+            cfg: *cfg,
             pipeline: None,
             pending: None,
             link,
@@ -230,9 +246,9 @@ impl FlatAdamW {
     }
 
     /// Wait for the overlapped update in flight, if any; its error, if it failed.
-    pub fn finish(&mut self) -> anyhow::Result<()> {
+    pub fn finish(&mut self) -> Result<()> {
         match self.pending.take() {
-            Some(h) => h.join().map_err(|_| anyhow::anyhow!("the overlapped AdamW step panicked"))?,
+            Some(h) => h.join().map_err(|_| bad("the overlapped AdamW step panicked".into()))?,
             None => Ok(()),
         }
     }
@@ -250,28 +266,28 @@ impl FlatAdamW {
     /// ZeRO `stage` over the ranks of `dp`: from stage 1 this rank keeps and updates only its 1/N
     /// of the master weights and moments; from stage 2 the gradients are reduce-scattered. Nothing
     /// changes on one rank or at stage 0. Call before loading a checkpoint.
-    pub fn partition(&mut self, dp: &Rc<DataParallel>, stage: u8) -> anyhow::Result<()> {
+    pub fn partition(&mut self, dp: &Rc<DataParallel>, stage: ZeroStage) -> Result<()> {
         self.finish()?;
         let ranks = dp.world_size as i64;
-        if stage == 0 || ranks == 1 {
+        if !stage.partitions_optimizer() || ranks == 1 {
             return Ok(());
         }
         let len = (self.numel + ranks - 1) / ranks;
         let start = dp.rank as i64 * len;
         let device = self.master.device();
-        let slice = |t: &Tensor| -> anyhow::Result<Tensor> { Ok(pad(t, len * ranks)?.f_narrow(0, start, len)?.f_detach_copy()?) };
+        let slice = |t: &Tensor| -> Result<Tensor> { Ok(pad(t, len * ranks)?.f_narrow(0, start, len)?.f_detach_copy()?) };
         self.master = slice(&self.master)?;
         self.m = slice(&self.m)?;
         self.v = slice(&self.v)?;
         self.grad = Tensor::f_zeros([len * ranks], (Kind::Float, device))?;
-        self.partition = Some(Partition { dp: dp.clone(), start, len, reduce_scatter: stage >= 2 });
-        tracing::info!(stage, ranks, values = len, of = self.numel, "optimizer state partitioned (ZeRO-{stage})");
+        self.partition = Some(Partition { dp: dp.clone(), start, len, reduce_scatter: stage.reduce_scatters() });
+        tracing::info!(stage = stage.number(), ranks, values = len, of = self.numel, "optimizer state partitioned ({stage})");
         Ok(())
     }
 
     /// Add the parameters' gradients (from one micro-batch) into the flat f32 accumulator and clear
     /// them, so bf16 gradients never accumulate in bf16.
-    pub fn accumulate(&mut self) -> anyhow::Result<()> {
+    pub fn accumulate(&mut self) -> Result<()> {
         self.finish()?;
         for (t, off) in &mut self.params {
             let g = t.grad();
@@ -293,10 +309,10 @@ impl FlatAdamW {
 
     /// Sum the accumulated gradients over the ranks of `dp`: all-reduced, or (ZeRO-2 and up)
     /// reduce-scattered so each rank receives the sum of its slice.
-    pub fn reduce_gradients(&mut self, dp: &DataParallel) -> anyhow::Result<()> {
+    pub fn reduce_gradients(&mut self, dp: &DataParallel) -> Result<()> {
         self.finish()?;
         self.land()?;
-        let all_reduce = |dp: &DataParallel, grad: &Tensor, bucket: i64| -> anyhow::Result<()> {
+        let all_reduce = |dp: &DataParallel, grad: &Tensor, bucket: i64| -> Result<()> {
             for (s, n) in spans(grad.numel() as i64, bucket) {
                 dp.all_reduce_sum(&mut grad.narrow(0, s, n))?;
             }
@@ -327,7 +343,7 @@ impl FlatAdamW {
 
     /// Global gradient norm before clipping (over every rank's slice when partitioned); clips the
     /// summed gradient to `grad_clip` when set.
-    pub fn clip(&mut self) -> anyhow::Result<f64> {
+    pub fn clip(&mut self) -> Result<f64> {
         self.finish()?;
         self.land()?;
         let norm = match (&self.partition, &self.grad_part) {
@@ -352,7 +368,7 @@ impl FlatAdamW {
     /// the host (optimizer offload) take the one-pass threaded host kernel; on the GPU, the tch
     /// composite (`ogd_ops::adamw`: the same formula). Pipelined (module docs), it returns once the
     /// update has started.
-    pub fn step(&mut self, lr: f64) -> anyhow::Result<()> {
+    pub fn step(&mut self, lr: f64) -> Result<()> {
         self.finish()?;
         self.land()?;
         if let Some(l) = &self.link {
@@ -364,7 +380,9 @@ impl FlatAdamW {
         let grad = match self.grad_part.take() {
             Some(g) => g,
             None => {
-                ensure!(self.partition.is_none(), "a partitioned optimizer step needs reduce_gradients first");
+                if self.partition.is_some() {
+                    return Err(bad("a partitioned optimizer step needs reduce_gradients first".into()));
+                }
                 self.grad.shallow_clone()
             }
         };
@@ -380,7 +398,7 @@ impl FlatAdamW {
             // of them (accumulate, clip, step, snapshot, load) finishes first, and the model reads a
             // layer's parameters only past its gate.
             let mut grad = grad;
-            let run = move || -> anyhow::Result<()> {
+            let run = move || -> Result<()> {
                 let mut from = 0;
                 let mut k = 0;
                 for (layer, &to) in ends.iter().enumerate() {
@@ -402,7 +420,7 @@ impl FlatAdamW {
                 let _ = grad.zero_();
                 Ok(())
             };
-            self.pending = Some(std::thread::Builder::new().name("adamw".into()).spawn(run).context("starting the AdamW thread")?);
+            self.pending = Some(std::thread::Builder::new().name("adamw".into()).spawn(run).map_err(|e| bad(format!("starting the AdamW thread: {e}")))?);
             return Ok(());
         }
         if self.master.device() == Device::Cpu {
@@ -418,7 +436,7 @@ impl FlatAdamW {
 
     /// Write the flat master values `full` into the model's parameters: through the pinned link
     /// when there is one, else tensor by tensor.
-    fn write_back(&self, full: &Tensor) -> anyhow::Result<()> {
+    fn write_back(&self, full: &Tensor) -> Result<()> {
         match &self.link {
             Some(l) => {
                 l.up.ready()?;
@@ -432,7 +450,7 @@ impl FlatAdamW {
     }
 
     /// Bring gradients summed on the card (optimizer offload) into the host accumulator.
-    fn land(&mut self) -> anyhow::Result<()> {
+    fn land(&mut self) -> Result<()> {
         match &mut self.link {
             Some(l) => Ok(l.land(&self.grad)?),
             None => Ok(()),
@@ -440,7 +458,7 @@ impl FlatAdamW {
     }
 
     /// All `numel` values of a partitioned buffer (an all-gather: every rank calls it), or the buffer.
-    fn whole(&self, t: &Tensor) -> anyhow::Result<Tensor> {
+    fn whole(&self, t: &Tensor) -> Result<Tensor> {
         Ok(match &self.partition {
             Some(p) => p.dp.all_gather(t)?.f_reshape([-1])?.f_narrow(0, 0, self.numel)?,
             None => t.shallow_clone(),
@@ -450,7 +468,7 @@ impl FlatAdamW {
     /// Host copies of the master weights and moments, for a checkpoint written while training goes
     /// on. Partitioned, the slices are gathered: every rank must call it, and only `keep` ranks
     /// (rank 0) get it; unpartitioned, only those ranks copy anything.
-    pub fn snapshot(&mut self, keep: bool) -> anyhow::Result<Option<OptimizerSnapshot>> {
+    pub fn snapshot(&mut self, keep: bool) -> Result<Option<OptimizerSnapshot>> {
         self.finish()?;
         if self.partition.is_none() && !keep {
             return Ok(None);
@@ -478,20 +496,22 @@ impl FlatAdamW {
     }
 
     /// Load the whole state (of any rank count and stage) and keep this rank's slice of it.
-    pub fn load(&mut self, path: &Path) -> anyhow::Result<()> {
+    pub fn load(&mut self, path: &Path) -> Result<()> {
         self.finish()?;
-        let c = Checkpoint::open(path).with_context(|| format!("opening the optimizer state {}", path.display()))?;
+        let c = Checkpoint::open(path)?;
         let dev = self.master.device();
         let mut whole = Vec::with_capacity(3);
         for name in ["master", "exp_avg", "exp_avg_sq"] {
             let t = c.load(name, Kind::Float, dev)?;
-            ensure!(t.size() == [self.numel], "{}: `{name}` has {:?} values, this run trains [{}]: the checkpoint is of another model or LoRA setup", path.display(), t.size(), self.numel);
+            if t.size() != [self.numel] {
+                return Err(bad(format!("{}: `{name}` has {:?} values, this run trains [{}]: the checkpoint is of another model or LoRA setup", path.display(), t.size(), self.numel)));
+            }
             whole.push(t);
         }
         self.steps = i64::try_from(c.load("steps", Kind::Int64, Device::Cpu)?.get(0))?;
         self.write_back(&whole[0])?;
         let part = self.partition.as_ref().map(|p| (p.start, p.len, p.dp.world_size as i64));
-        let mut it = whole.into_iter().map(|t| -> anyhow::Result<Tensor> {
+        let mut it = whole.into_iter().map(|t| -> Result<Tensor> {
             Ok(match part {
                 Some((start, len, ranks)) => pad(&t, len * ranks)?.f_narrow(0, start, len)?.f_detach_copy()?,
                 None => t,
@@ -524,7 +544,7 @@ fn spans(n: i64, bucket: i64) -> impl Iterator<Item = (i64, i64)> {
 }
 
 /// `t` (1-D) with zeros appended up to `len` values.
-fn pad(t: &Tensor, len: i64) -> anyhow::Result<Tensor> {
+fn pad(t: &Tensor, len: i64) -> Result<Tensor> {
     let n = t.size()[0];
     Ok(if len > n { Tensor::f_cat(&[t.shallow_clone(), Tensor::f_zeros([len - n], (t.kind(), t.device()))?], 0)? } else { t.shallow_clone() })
 }
@@ -542,26 +562,10 @@ pub struct OptimizerSnapshot {
 
 impl OptimizerSnapshot {
     /// The state as `FlatAdamW::load` reads it.
-    pub fn save(&self, path: &Path) -> anyhow::Result<()> {
+    pub fn save(&self, path: &Path) -> Result<()> {
         let steps = Tensor::from_slice(&[self.steps]);
         save(path, &[("master", &self.master), ("exp_avg", &self.m), ("exp_avg_sq", &self.v), ("steps", &steps)], None)?;
         Ok(())
-    }
-}
-
-/// The learning rate at optimizer step `step` (0-based) of `total`: linear warm-up, then decay.
-pub fn lr_at(opt: &OptimizerConfig, s: &ScheduleConfig, step: u64, total: u64) -> f64 {
-    let lr = opt.lr;
-    if step < s.warmup_steps {
-        return lr * (step + 1) as f64 / s.warmup_steps as f64;
-    }
-    let span = total.saturating_sub(s.warmup_steps).max(1) as f64;
-    let p = ((step - s.warmup_steps) as f64 / span).clamp(0.0, 1.0);
-    let min = lr * s.min_lr_ratio;
-    match s.decay {
-        Decay::Constant => lr,
-        Decay::Linear => min + (lr - min) * (1.0 - p),
-        Decay::Cosine => min + (lr - min) * 0.5 * (1.0 + (std::f64::consts::PI * p).cos()),
     }
 }
 
@@ -572,7 +576,7 @@ mod tests {
     /// Against AdamW written out per element (PyTorch's formulation).
     #[test]
     fn adamw_matches_the_formula() {
-        let cfg = OptimizerConfig { lr: 0.1, betas: [0.9, 0.99], eps: 1e-8, weight_decay: 0.01, grad_clip: None };
+        let cfg = AdamWConfig { betas: [0.9, 0.99], eps: 1e-8, weight_decay: 0.01, grad_clip: None };
         let p = Tensor::from_slice(&[1.0f32, -2.0, 0.5]).set_requires_grad(true);
         let mut opt = FlatAdamW::new(vec![("p".into(), p.shallow_clone())], &cfg, Device::Cpu).unwrap();
         let (mut x, mut m, mut v) = ([1.0f64, -2.0, 0.5], [0.0f64; 3], [0.0f64; 3]);
@@ -580,7 +584,7 @@ mod tests {
             let loss = (&p * &p * Tensor::from_slice(&[1.0f32, 2.0, 3.0])).sum(Kind::Float);
             loss.backward();
             opt.accumulate().unwrap();
-            opt.step(cfg.lr).unwrap();
+            opt.step(0.1).unwrap();
             for i in 0..3 {
                 let g = 2.0 * x[i] * (i + 1) as f64;
                 m[i] = 0.9 * m[i] + 0.1 * g;
@@ -601,7 +605,7 @@ mod tests {
     /// the whole norm; the gathered state, loaded on one rank, continues the same.
     #[test]
     fn partitioned_steps_equal_the_whole_optimizer() {
-        use ogd_parallel::{Launcher, World};
+        use crate::{Launcher, World};
         // 7 + 5 + 1 = 13 values: odd, so the last slice is padded. Gradients are multiples of 1/8
         // (their sums exact in any order); rank r's at step t is c(r, t).
         const SHAPES: [usize; 3] = [7, 5, 1];
@@ -629,7 +633,7 @@ mod tests {
         let values = |params: &[(String, Tensor)]| -> Vec<f32> { params.iter().flat_map(|(_, p)| Vec::<f32>::try_from(p).unwrap()).collect() };
         // Buckets (values per reduction call) smaller than the buffer give the same sums.
         for (stage, clip, bucket) in [(1u8, None, None), (2, None, None), (2, Some(0.5), None), (0, None, Some(4)), (1, None, Some(3)), (2, None, Some(3)), (2, None, Some(1))] {
-            let cfg = OptimizerConfig { lr: 0.05, betas: [0.9, 0.99], eps: 1e-8, weight_decay: 0.01, grad_clip: clip };
+            let cfg = AdamWConfig { betas: [0.9, 0.99], eps: 1e-8, weight_decay: 0.01, grad_clip: clip };
             // The whole optimizer, fed the sum of both ranks' gradients.
             let whole = fresh();
             let mut reference = FlatAdamW::new(handles(&whole), &cfg, Device::Cpu).unwrap();
@@ -644,7 +648,7 @@ mod tests {
             let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
             let ranks: Vec<_> = (0..2)
                 .map(|rank| {
-                    let cfg = cfg.clone();
+                    let cfg = cfg;
                     std::thread::spawn(move || {
                         let world = World { rank, world_size: 2, local_rank: rank, local_world_size: 2, node_rank: 0, launcher: Launcher::Torchrun };
                         let dp = Rc::new(DataParallel::over_tcp(&world, "127.0.0.1", port, Device::Cpu, std::time::Duration::from_secs(20)).unwrap());
@@ -653,7 +657,7 @@ mod tests {
                         if let Some(b) = bucket {
                             opt.reduce_in_buckets(b);
                         }
-                        opt.partition(&dp, stage).unwrap();
+                        opt.partition(&dp, crate::plan::ZeroStage::from_number(stage).unwrap()).unwrap();
                         assert_eq!(opt.master.numel(), if stage > 0 { 7 } else { 13 }, "half of 13, rounded up");
                         let mut norms = Vec::new();
                         for t in 0..3 {
@@ -713,7 +717,7 @@ mod tests {
     /// clipping; the order check refuses a tensor used first but stored last.
     #[test]
     fn the_overlapped_step_equals_the_synchronous_one() {
-        let cfg = OptimizerConfig { lr: 0.05, betas: [0.9, 0.99], eps: 1e-8, weight_decay: 0.01, grad_clip: Some(1.0) };
+        let cfg = AdamWConfig { betas: [0.9, 0.99], eps: 1e-8, weight_decay: 0.01, grad_clip: Some(1.0) };
         let fresh = || -> Vec<(String, Tensor)> {
             let mut v = Vec::new();
             for l in 0..4u64 {
@@ -763,15 +767,5 @@ mod tests {
         odd.push(("vision.w".into(), Tensor::zeros([2], (Kind::Float, Device::Cpu)).set_requires_grad(true)));
         let mut o = FlatAdamW::new(handles(&odd), &cfg, Device::Cpu).unwrap();
         assert!(!o.pipeline(gate, 4, |n| if n.starts_with("vision") { 0 } else { first_use(n) }));
-    }
-
-    #[test]
-    fn schedule_warms_up_and_decays() {
-        let opt = OptimizerConfig { lr: 1.0, ..Default::default() };
-        let s = ScheduleConfig { warmup_steps: 4, decay: Decay::Linear, min_lr_ratio: 0.1, ..Default::default() };
-        assert_eq!(lr_at(&opt, &s, 0, 14), 0.25);
-        assert_eq!(lr_at(&opt, &s, 3, 14), 1.0);
-        assert!((lr_at(&opt, &s, 4, 14) - 1.0).abs() < 1e-12);
-        assert!((lr_at(&opt, &s, 14, 14) - 0.1).abs() < 1e-12);
     }
 }
