@@ -145,6 +145,40 @@ impl Gpu {
         self.ctx.ordinal()
     }
 
+    /// A timing event recorded now on torch's stream: `a.elapsed_ms(&b)` of two is the device time
+    /// between them (the benches' timers).
+    pub fn timed_event(&self) -> Result<cudarc::driver::CudaEvent> {
+        self.stream.record_event(Some(cudarc::driver::sys::CUevent_flags::CU_EVENT_DEFAULT)).map_err(OpsError::driver("recording a timing event"))
+    }
+
+    /// Device time of `f` in milliseconds: the median of `iters` runs after 3 warm-up runs (kernel
+    /// compilation, the allocator), each between two timing events on torch's stream.
+    pub fn time_ms<E: From<OpsError>>(&self, iters: usize, mut f: impl FnMut() -> std::result::Result<(), E>) -> std::result::Result<f64, E> {
+        for _ in 0..3 {
+            f()?;
+        }
+        let mut times = Vec::with_capacity(iters.max(1));
+        for _ in 0..iters.max(1) {
+            let start = self.timed_event()?;
+            f()?;
+            let end = self.timed_event()?;
+            end.synchronize().map_err(OpsError::driver("waiting for a timing event"))?;
+            times.push(start.elapsed_ms(&end).map_err(OpsError::driver("reading a timing event"))? as f64);
+        }
+        times.sort_by(|a, b| a.total_cmp(b));
+        Ok(times[times.len() / 2])
+    }
+
+    /// Run `f` inside the profiler's capture range (`ncu --profile-from-start off` and `nsys
+    /// --capture-range=cudaProfilerApi` record only this).
+    pub fn profiled<T, E: From<OpsError>>(&self, f: impl FnOnce() -> std::result::Result<T, E>) -> std::result::Result<T, E> {
+        // SAFETY: profiler range markers on the current context; no memory is touched.
+        unsafe { cudarc::driver::sys::cuProfilerStart() }.result().map_err(OpsError::driver("starting the profiler range"))?;
+        let out = f();
+        unsafe { cudarc::driver::sys::cuProfilerStop() }.result().map_err(OpsError::driver("stopping the profiler range"))?;
+        out
+    }
+
     /// `extern "C"` function `function` of kernel source `kernel`, compiling it for this device first.
     pub fn function(&self, kernel: &'static str, function: &'static str) -> Result<CudaFunction> {
         let module = {

@@ -109,27 +109,6 @@ pub fn run(cmd: &BenchCommand) -> anyhow::Result<()> {
     }
 }
 
-/// Median device time of `f` in milliseconds, timed with CUDA events on torch's stream.
-fn time_ms(gpu: &Gpu, iters: usize, mut f: impl FnMut() -> anyhow::Result<()>) -> anyhow::Result<f64> {
-    use cudarc::driver::sys::CUevent_flags::CU_EVENT_DEFAULT;
-    for _ in 0..3 {
-        f()?; // warm-up: compilation, allocator, handles
-    }
-    let ctx = gpu.context();
-    let mut times = Vec::with_capacity(iters);
-    for _ in 0..iters.max(1) {
-        let start = ctx.new_event(Some(CU_EVENT_DEFAULT))?;
-        let end = ctx.new_event(Some(CU_EVENT_DEFAULT))?;
-        start.record(gpu.stream())?;
-        f()?;
-        end.record(gpu.stream())?;
-        end.synchronize()?;
-        times.push(start.elapsed_ms(&end)? as f64);
-    }
-    times.sort_by(|a, b| a.total_cmp(b));
-    Ok(times[times.len() / 2])
-}
-
 /// What a training-step benchmark measured (`bench model`, `bench distill`), in the fields that
 /// scripts/reference/bench_table.py reads, the same as the PyTorch scripts write.
 struct StepReport<'a> {
@@ -376,15 +355,15 @@ fn loss(a: &LossBenchArgs) -> anyhow::Result<()> {
             let _ = Tensor::f_run_backward(&[&l], &[&pred], false, false)?;
         }
         tch::Cuda::synchronize(0);
-        // SAFETY: profiler range markers; no memory is touched.
-        unsafe { cudarc::driver::sys::cuProfilerStart() }.result()?;
-        let l = match a.profile_path {
-            ProfilePath::Tch => worst_axis::worst_axis_tch(&cfg, &pred, &target, &v0)?,
-            ProfilePath::Kernel => worst_axis::worst_axis(&cfg, &pred, &target, &v0)?,
-        };
-        let _ = Tensor::f_run_backward(&[&l], &[&pred], false, false)?;
-        tch::Cuda::synchronize(0);
-        unsafe { cudarc::driver::sys::cuProfilerStop() }.result()?;
+        ogd_ops::cuda::Gpu::get(0)?.profiled(|| -> anyhow::Result<()> {
+            let l = match a.profile_path {
+                ProfilePath::Tch => worst_axis::worst_axis_tch(&cfg, &pred, &target, &v0)?,
+                ProfilePath::Kernel => worst_axis::worst_axis(&cfg, &pred, &target, &v0)?,
+            };
+            let _ = Tensor::f_run_backward(&[&l], &[&pred], false, false)?;
+            tch::Cuda::synchronize(0);
+            Ok(())
+        })?;
         println!("profiled one forward + backward of the {:?} path at batch {b}", a.profile_path);
         return Ok(());
     }
@@ -427,7 +406,7 @@ fn loss(a: &LossBenchArgs) -> anyhow::Result<()> {
     // The card's copy bandwidth (bytes read + written), the ceiling of a memory-bound kernel.
     let src = Tensor::f_empty([1i64 << 28], (Kind::Float, dev))?.f_uniform_(0.0, 1.0)?;
     let mut dst = src.f_empty_like()?;
-    let copy_ms = time_ms(&gpu, 20, || Ok(dst.f_copy_(&src)?))?;
+    let copy_ms = gpu.time_ms(20, || -> anyhow::Result<()> { Ok(dst.f_copy_(&src)?) })?;
     let copy_gbs = 2.0 * (1u64 << 30) as f64 / (copy_ms * 1e-3) / 1e9;
     println!("\ncopy bandwidth: {copy_gbs:.0} GB/s (1 GiB device-to-device, read + write)");
 
@@ -437,12 +416,12 @@ fn loss(a: &LossBenchArgs) -> anyhow::Result<()> {
         let (pred, target, v0) = batch(b, Kind::Float, dev)?;
         let pred = pred.set_requires_grad(true);
         let bytes = (b * (3 * STEPS * 2 + 1) * 4) as f64;
-        let fused = time_ms(&gpu, a.iters, || {
+        let fused = gpu.time_ms(a.iters, || -> anyhow::Result<()> {
             let l = worst_axis::worst_axis(&cfg, &pred, &target, &v0)?;
             let _ = Tensor::f_run_backward(&[&l], &[&pred], false, false)?;
             Ok(())
         })?;
-        let composite = time_ms(&gpu, a.iters, || {
+        let composite = gpu.time_ms(a.iters, || -> anyhow::Result<()> {
             let l = worst_axis::worst_axis_tch(&cfg, &pred, &target, &v0)?;
             let _ = Tensor::f_run_backward(&[&l], &[&pred], false, false)?;
             Ok(())

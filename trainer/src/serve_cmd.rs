@@ -133,8 +133,8 @@ pub fn load(a: &ModelArgs) -> anyhow::Result<Loaded> {
     let kind = crate::forward::Dtype::or_default_for(a.dtype, device);
     let tok_path = a.tokenizer.clone().unwrap_or_else(|| a.model.join("tokenizer.json"));
     let tok = ChatTokenizer::from_file(&tok_path).with_context(|| format!("loading the tokenizer {} (--tokenizer; by default tokenizer.json in the model folder)", tok_path.display()))?;
-    let tok = crate::train::student::for_model(tok, &a.model)?;
-    let mut model = crate::train::student::load_model(&a.model, kind, device, &tok)?;
+    let tok = crate::train::setup::for_model(tok, &a.model)?;
+    let mut model = crate::train::setup::load_model(&a.model, kind, device, &tok)?;
     if let Some(dir) = &a.adapter {
         ogd_models::lora::load_peft(&mut model, dir).with_context(|| format!("loading the adapter {}", dir.display()))?;
     }

@@ -87,5 +87,5 @@ impl Span {
 
 /// A timed event recorded on torch's stream of GPU `d`.
 fn timed_event(d: usize) -> anyhow::Result<cudarc::driver::CudaEvent> {
-    Ok(ogd_ops::cuda::Gpu::get(d)?.stream().record_event(Some(cudarc::driver::sys::CUevent_flags::CU_EVENT_DEFAULT))?)
+    Ok(ogd_ops::cuda::Gpu::get(d)?.timed_event()?)
 }

@@ -9,7 +9,8 @@ use indicatif::{ProgressBar, ProgressStyle};
 use ogd_data::teacher_cache::{CacheMeta, CacheWriter, TeacherSample};
 use tch::Kind;
 
-use super::student::{self, answer_rows, model_inputs};
+use super::setup::{self, model_inputs};
+use super::student::answer_rows;
 use crate::config::DistillJob;
 use crate::logging::RunLog;
 
@@ -19,7 +20,7 @@ fn config_hash(job: &DistillJob, teacher: &std::path::Path) -> anyhow::Result<St
         Some(a) => std::fs::read(a.join("adapter_model.safetensors")).with_context(|| format!("reading the teacher adapter {}", a.display()))?,
         None => Vec::new(),
     };
-    let h = student::fnv1a(cfg.iter().chain(&adapter).chain(job.data.cameras.join(",").as_bytes()).copied());
+    let h = setup::fnv1a(cfg.iter().chain(&adapter).chain(job.data.cameras.join(",").as_bytes()).copied());
     Ok(format!("{h:016x}"))
 }
 
@@ -57,10 +58,10 @@ pub fn cache_teacher(job: &DistillJob, log: &RunLog) -> anyhow::Result<PathBuf> 
         return Ok(out);
     }
     let device = job.run.device.resolve("run.device")?;
-    let kind = student::kind_of(job, device);
-    let tok = student::load_tokenizer(&student::tokenizer_path(job, &teacher_dir), &teacher_dir)?;
-    let opts = student::input_options(&job.data);
-    let mut teacher = student::load_model(&teacher_dir, kind, device, &tok)?;
+    let kind = setup::kind_of(job, device);
+    let tok = setup::load_tokenizer(&setup::tokenizer_path(job, &teacher_dir), &teacher_dir)?;
+    let opts = setup::input_options(&job.data);
+    let mut teacher = setup::load_model(&teacher_dir, kind, device, &tok)?;
     if let Some(a) = &job.model.teacher_adapter {
         let l = ogd_models::lora::load_peft(&mut teacher, a).with_context(|| format!("model.teacher_adapter {}", a.display()))?;
         ogd_models::lora::merge(&mut teacher, true)?;

@@ -9,6 +9,7 @@
 //! by cross-entropy under teacher forcing, generated greedily and parsed back; a frame whose text
 //! does not parse as 20 waypoints is predicted by the constant-velocity baseline, and counted.
 
+use super::setup;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
@@ -25,7 +26,7 @@ use ogd_ops::worst_axis::{worst_axis, WorstAxisConfig};
 use ogd_parallel::data_parallel::DataParallel;
 use tch::{Device, Kind, Tensor};
 
-use super::{open_run_dir, pin_threads, run_stage, student, RunPlan, Stage, TrainSet};
+use super::{open_run_dir, pin_threads, run_stage, RunPlan, Stage, TrainSet};
 use crate::config::{DecoderJob, WaypointOutput};
 use crate::logging::RunLog;
 
@@ -111,7 +112,7 @@ pub fn bootstrap_ci95(v: &[f64]) -> Option<[f64; 2]> {
 /// [1, S] prompt ids, [N, 3, H, W] tiles, [1, 16, 6] past states of a sample on `device`.
 fn inputs(s: &DecoderSample, kind: Kind, device: Device) -> anyhow::Result<(Tensor, Tensor, Tensor)> {
     let ids = Tensor::f_from_slice(&s.prompt_ids)?.f_view([1, -1])?.f_to_device(device)?;
-    let px = student::tiles(&s.inputs, kind, device)?;
+    let px = setup::tiles(&s.inputs, kind, device)?;
     let past: Vec<f32> = s.inputs.past.iter().flatten().copied().collect();
     let past = Tensor::f_from_slice(&past)?.f_view([1, 16, 6])?.f_to_kind(kind)?.f_to_device(device)?;
     Ok((ids, px, past))
@@ -448,9 +449,9 @@ pub fn train_decoder(job: &DecoderJob, log: &RunLog, restart: bool) -> anyhow::R
     let _span = tracing::info_span!("train_decoder", rank = dp.rank, run = %run_dir.display()).entered();
 
     let dir = &job.model.decoder;
-    let tok = student::load_tokenizer(&job.model.tokenizer.clone().unwrap_or_else(|| dir.join("tokenizer.json")), dir)?;
-    let opts = student::input_options(&job.data);
-    let (train_set, eval_set) = student::split_set(&job.data)?;
+    let tok = setup::load_tokenizer(&job.model.tokenizer.clone().unwrap_or_else(|| dir.join("tokenizer.json")), dir)?;
+    let opts = setup::input_options(&job.data);
+    let (train_set, eval_set) = setup::split_set(&job.data)?;
     let (model, source) = RealNumDecoder::load(dir, kind, device).with_context(|| format!("loading the decoder {} (model.decoder; `ogd model init-decoder` makes one)", dir.display()))?;
     ensure!(model.backbone.cfg.image_token_id == tok.img_context as i64, "{}: image_token_id {} differs from the tokenizer's <IMG_CONTEXT> id {}", dir.display(), model.backbone.cfg.image_token_id, tok.img_context);
     let mut stage = DecoderStage::new(job, model, Some(source))?;

@@ -4,6 +4,7 @@
 //! constant-velocity baseline. Writes `metrics.json`, `report.md` with PNG plots, and `cases.json` (the
 //! same frames in `ogd score`'s format, so the metric can be recomputed from it alone).
 
+use super::setup;
 use std::collections::{BTreeMap, HashMap};
 use std::path::PathBuf;
 
@@ -16,7 +17,6 @@ use ogd_ops::rfs::{Tally, Trajectory, STEPS};
 
 use super::decoder::{constant_velocity, reference, score, scores_json};
 use super::predict::{cluster_of, read_clusters, read_predictions};
-use super::student;
 use crate::config::DecoderJob;
 use crate::plot::{Bars, Canvas, Chart, Line, BLACK, BLUE, GREEN, GREY, ORANGE};
 
@@ -91,7 +91,7 @@ fn mean_by_step(rows: &[[f64; STEPS]]) -> Option<[f64; STEPS]> {
 /// `ogd eval --config DECODER_JOB.toml --predictions FILE --out DIR`.
 pub fn eval(job: &DecoderJob, a: &EvalArgs) -> anyhow::Result<()> {
     let _span = tracing::info_span!("eval", out = %a.out.display()).entered();
-    let opts = student::input_options(&job.data);
+    let opts = setup::input_options(&job.data);
     let clusters = a.clusters.as_deref().map(read_clusters).transpose()?;
     let records = read_set(&job.data.reasoning).with_context(|| format!("reading the reasoning set {} (data.reasoning)", job.data.reasoning.display()))?;
     let read = read_predictions(&a.predictions, false)?;

@@ -8,6 +8,7 @@ pub mod decoder;
 pub mod eval;
 mod metrics;
 pub mod schedule;
+pub mod setup;
 pub mod predict;
 pub mod reason;
 pub mod student;
@@ -552,15 +553,15 @@ pub fn train(job: &DistillJob, log: &RunLog, restart: bool) -> anyhow::Result<Pa
     let world = ogd_parallel::World::from_env()?;
     let dp = std::rc::Rc::new(DataParallel::new(&world, job.run.device.resolve("run.device")?, job.parallel.timeout())?);
     let device = dp.device;
-    let kind = student::kind_of(job, device);
+    let kind = setup::kind_of(job, device);
     let threads = pin_threads(&job.run, world.local_world_size);
     let run_dir = job.run.dir();
     open_run_dir(&run_dir, job, log, dp.is_main(), restart)?;
     let _span = tracing::info_span!("train", mode = ?job.distill.mode, rank = dp.rank, run = %run_dir.display()).entered();
 
-    let tok = student::load_tokenizer(&student::tokenizer_path(job, &job.model.student), &job.model.student)?;
-    let opts = student::input_options(&job.data);
-    let (train_set, eval_set) = student::split_set(&job.data)?;
+    let tok = setup::load_tokenizer(&setup::tokenizer_path(job, &job.model.student), &job.model.student)?;
+    let opts = setup::input_options(&job.data);
+    let (train_set, eval_set) = setup::split_set(&job.data)?;
     let cache = match job.distill.mode {
         TrainMode::Distill => {
             let c = TeacherCache::open(&job.distill.cache).with_context(|| "distill.cache".to_string())?;
@@ -573,7 +574,7 @@ pub fn train(job: &DistillJob, log: &RunLog, restart: bool) -> anyhow::Result<Pa
     // ZeRO-3: the layers are left unread here and each rank reads only its slice of them.
     let spread = job.parallel.zero_optimization.plan();
     let slices = spread.reads_layer_slices();
-    let (model, ckpt) = student::load_model_with(&job.model.student, kind, device, &tok, slices)?;
+    let (model, ckpt) = setup::load_model_with(&job.model.student, kind, device, &tok, slices)?;
     let mut student = Student::new(job, model, teacher_hidden, kind, device, Some(&dp), slices.then_some(&*ckpt))?;
     drop(ckpt); // the checkpoint's map is not needed past loading
     student.greedy = (job.distill.generate_eval > 0).then(|| student::GreedyReport { tok: tok.clone(), frames: job.distill.generate_eval, max_new: job.distill.max_new_tokens });

@@ -4,6 +4,7 @@
 //! and RFS / ADE where the frames allow (rated frames; frames with the expert trajectory), with the
 //! challenge's per-cluster headline when `--clusters` names the scenario clusters.
 
+use super::setup;
 use std::collections::HashMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -19,7 +20,6 @@ use serde::{Deserialize, Serialize};
 use tch::Kind;
 
 use super::decoder::{score, scores_json, DecoderStage, Prediction};
-use super::student;
 use crate::config::DecoderJob;
 
 #[derive(clap::Args, Debug)]
@@ -106,8 +106,8 @@ pub fn predict(job: &DecoderJob, a: &PredictArgs) -> anyhow::Result<()> {
     let kind = if device.is_cuda() && job.parallel.bf16.enabled { Kind::BFloat16 } else { Kind::Float };
     super::pin_threads(&job.run, 1);
     let dir = &job.model.decoder;
-    let tok = student::load_tokenizer(&job.model.tokenizer.clone().unwrap_or_else(|| dir.join("tokenizer.json")), dir)?;
-    let opts = student::input_options(&job.data);
+    let tok = setup::load_tokenizer(&job.model.tokenizer.clone().unwrap_or_else(|| dir.join("tokenizer.json")), dir)?;
+    let opts = setup::input_options(&job.data);
     let (model, source) = RealNumDecoder::load(dir, kind, device).with_context(|| format!("loading the decoder {} (model.decoder)", dir.display()))?;
     let mut stage = DecoderStage::new(job, model, Some(source))?;
     stage.text_waypoints(job, tok.clone());

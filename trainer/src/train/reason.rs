@@ -6,6 +6,7 @@
 //! (`ogd_models::decode`, each tested equal to the plain loop's tokens on the CPU); resumable: frames already in
 //! `--out` are skipped, and each record is one appended line, written in the input's order.
 
+use super::setup;
 use std::path::PathBuf;
 
 use anyhow::{ensure, Context};
@@ -46,11 +47,11 @@ pub fn reason(job: &DistillJob, a: &ReasonArgs) -> anyhow::Result<()> {
     let _span = tracing::info_span!("reason", input = %input.display(), out = %a.out.display()).entered();
     ensure!(input != a.out, "--out {} is the input set: write the student's reasoning to another file", a.out.display());
     let device = job.run.device.resolve("run.device")?;
-    let kind = student::kind_of(job, device);
+    let kind = setup::kind_of(job, device);
     super::pin_threads(&job.run, 1);
-    let tok = student::load_tokenizer(&student::tokenizer_path(job, &job.model.student), &job.model.student)?;
-    let opts = student::input_options(&job.data);
-    let mut model = student::load_model(&job.model.student, kind, device, &tok)?;
+    let tok = setup::load_tokenizer(&setup::tokenizer_path(job, &job.model.student), &job.model.student)?;
+    let opts = setup::input_options(&job.data);
+    let mut model = setup::load_model(&job.model.student, kind, device, &tok)?;
     let name = match &a.adapter {
         Some(dir) => {
             lora::load_peft(&mut model, dir).with_context(|| format!("loading the adapter {}", dir.display()))?;

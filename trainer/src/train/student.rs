@@ -4,7 +4,7 @@
 //! tokens. The same pieces serve sft (hard labels) and cache-teacher (the teacher's forward).
 
 use ogd_ops::phases::phase;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::Arc;
 
 use anyhow::{ensure, Context};
@@ -20,79 +20,11 @@ use ogd_ops::distill::{distill_loss, DistillWeights, TeacherTargets};
 use tch::{Device, Kind, Tensor};
 
 use ogd_parallel::optimizer::{FlatAdamW, Gated};
-use crate::config::{DataSection, DistillJob, LoraSection, TrainMode};
-
-/// bf16 on CUDA when `parallel.bf16.enabled`, else f32 (CPU runs are f32).
-pub fn kind_of(job: &DistillJob, device: Device) -> Kind {
-    if device.is_cuda() && job.parallel.bf16.enabled { Kind::BFloat16 } else { Kind::Float }
-}
-
-pub fn input_options(d: &DataSection) -> InputOptions {
-    InputOptions {
-        cameras: d.cameras.iter().filter_map(|c| ogd_data::frame::CameraName::parse(c)).collect(),
-        dynamic: d.dynamic_tiles,
-        max_tiles: d.max_tiles,
-    }
-}
+use super::setup::{model_inputs, tiles};
+use crate::config::{DistillJob, LoraSection, TrainMode};
 
 pub fn lora_config(l: &LoraSection) -> LoraConfig {
     LoraConfig { r: l.r, lora_alpha: l.alpha, lora_dropout: l.dropout, use_rslora: l.use_rslora, target_modules: l.target_modules.clone() }
-}
-
-/// Whether frame `name` is held out (a stable hash, so every run and rank agrees).
-pub fn is_held_out(name: &str, fraction: f64) -> bool {
-    (fnv1a(name.bytes()) % 10_000) as f64 / 10_000.0 < fraction
-}
-
-/// FNV-1a, for stable choices and fingerprints (not for security).
-pub fn fnv1a(bytes: impl IntoIterator<Item = u8>) -> u64 {
-    bytes.into_iter().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x100_0000_01b3))
-}
-
-/// The reasoning set split into (train, held out).
-pub fn split_set(d: &DataSection) -> anyhow::Result<(Vec<ReasoningRecord>, Vec<ReasoningRecord>)> {
-    let all = ogd_data::reasoning::read_set(&d.reasoning).with_context(|| format!("reading the reasoning set {}", d.reasoning.display()))?;
-    ensure!(!all.is_empty(), "data.reasoning: {} has no records (make it with `ogd data reflect`)", d.reasoning.display());
-    let (eval, train): (Vec<_>, Vec<_>) = all.into_iter().partition(|r| is_held_out(&r.frame, d.eval_fraction));
-    ensure!(!train.is_empty(), "data.eval_fraction {} leaves no training frames", d.eval_fraction);
-    Ok((train, eval))
-}
-
-pub fn tokenizer_path(job: &DistillJob, model: &Path) -> PathBuf {
-    job.model.tokenizer.clone().unwrap_or_else(|| model.join("tokenizer.json"))
-}
-
-/// The tokenizer at `path` for the model folder `model`: its prompts expand each image tile to the
-/// `<IMG_CONTEXT>` count of that model's config.json.
-pub fn load_tokenizer(path: &Path, model: &Path) -> anyhow::Result<Arc<ChatTokenizer>> {
-    let tok = ChatTokenizer::from_file(path).with_context(|| format!("loading the tokenizer {} (model.tokenizer; by default tokenizer.json in the model's folder)", path.display()))?;
-    Ok(Arc::new(for_model(tok, model)?))
-}
-
-/// `tok` with the image-token count per tile of the model folder `model`.
-pub fn for_model(tok: ChatTokenizer, model: &Path) -> anyhow::Result<ChatTokenizer> {
-    let cfg = ogd_models::internvl::InternVlConfig::from_file(&model.join("config.json")).with_context(|| format!("reading the model config of {}", model.display()))?;
-    Ok(tok.with_tokens_per_tile(cfg.image_tokens_per_tile() as usize))
-}
-
-pub fn load_model(dir: &Path, kind: Kind, device: Device, tok: &ChatTokenizer) -> anyhow::Result<InternVl> {
-    Ok(load_model_with(dir, kind, device, tok, false)?.0)
-}
-
-/// [`load_model`], and its checkpoint; `without_layers` leaves the LLM's decoder layers unread
-/// (skeletons) for ZeRO-3 to read each rank's slice of ([`Student::new`]).
-pub fn load_model_with(dir: &Path, kind: Kind, device: Device, tok: &ChatTokenizer, without_layers: bool) -> anyhow::Result<(InternVl, Arc<ogd_checkpoints::safetensors::Checkpoint>)> {
-    let load = if without_layers { InternVl::load_without_layers } else { InternVl::load };
-    let (m, ckpt) = load(dir, kind, device).with_context(|| format!("loading the model {}", dir.display()))?;
-    ensure!(
-        m.cfg.image_token_id == tok.img_context as i64,
-        "{}: image_token_id {} differs from the tokenizer's <IMG_CONTEXT> id {}",
-        dir.display(),
-        m.cfg.image_token_id,
-        tok.img_context
-    );
-    ensure!(tok.vocab_size() as i64 <= m.cfg.llm.vocab_size, "{}: the tokenizer has {} tokens, the model's vocabulary only {}", dir.display(), tok.vocab_size(), m.cfg.llm.vocab_size);
-    Ok((m, ckpt))
 }
 
 /// What the loader gives the loop: a sample and, when distilling, its teacher targets.
@@ -130,19 +62,6 @@ pub fn make_item(records: &[ReasoningRecord], i: usize, tok: &ChatTokenizer, opt
         None => None,
     };
     Ok(Item { sample, teacher })
-}
-
-/// [1, S] ids and [N, 3, H, W] tiles of a sample on `device`.
-pub fn model_inputs(s: &StudentSample, kind: Kind, device: Device) -> anyhow::Result<(Tensor, Tensor)> {
-    let ids: Vec<i64> = s.prompt_ids.iter().chain(&s.answer_ids).copied().collect();
-    Ok((Tensor::f_from_slice(&ids)?.f_view([1, -1])?.f_to_device(device)?, tiles(&s.inputs, kind, device)?))
-}
-
-/// A frame's camera tiles [N, 3, H, W] as `kind` on `device`.
-pub fn tiles(inputs: &ogd_data::inputs::ModelInputs, kind: Kind, device: Device) -> anyhow::Result<Tensor> {
-    let n = inputs.num_tiles() as i64;
-    let side = ((inputs.pixel_values.len() as i64 / (3 * n.max(1))) as f64).sqrt() as i64;
-    Ok(Tensor::f_from_slice(&inputs.pixel_values)?.f_view([n, 3, side, side])?.f_to_kind(kind)?.f_to_device(device)?)
 }
 
 /// Rows of `h` [1, S, H] at the positions that predict the answer tokens: P-1 .. P-1+m.
@@ -463,6 +382,8 @@ pub fn token_agreement(got: &[i64], want: &[i64]) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::train::setup::load_tokenizer;
+    use std::path::PathBuf;
     use ogd_data::inputs::ModelInputs;
 
     fn fixture() -> PathBuf {
