@@ -110,21 +110,36 @@ pub fn run<S: LayerStack>(stack: &S, store: &mut (impl LayerStore + ?Sized), x: 
 /// Run all layers without building a graph. Returns the output as a leaf that requires grad (attach
 /// the head and the loss to it) and what backward needs.
 pub fn forward<S: LayerStack>(stack: &S, store: &mut (impl LayerStore + ?Sized), x: &Tensor) -> Result<(Tensor, Saved<S::Ctx>)> {
+    let (out, saved, _) = forward_recomputing(stack, store, x, stack.num_layers())?;
+    Ok((out, saved))
+}
+
+/// Selective recompute (Megatron's `recompute_num_layers`): layers `[0, recomputed)` run as in
+/// [`forward`] (only their inputs kept, recomputed in [`backward`]), the rest with their graph (every
+/// activation kept, no recompute). Returns the output, what backward needs, and the boundary: the
+/// leaf (requiring grad) the kept layers start from, whose gradient after the loss's backward is the
+/// one [`backward`] takes. With every layer recomputed the output is the boundary. Only for stores
+/// that keep the weights in place (a kept layer's graph holds its weights past `release`).
+pub fn forward_recomputing<S: LayerStack>(stack: &S, store: &mut (impl LayerStore + ?Sized), x: &Tensor, recomputed: usize) -> Result<(Tensor, Saved<S::Ctx>, Tensor)> {
+    let n = stack.num_layers();
+    let recomputed = recomputed.min(n);
     let ctx = stack.context(x)?;
-    let mut inputs = Vec::with_capacity(stack.num_layers());
-    let h = sweep(store, 0..stack.num_layers(), false, x.f_detach()?, |i, h| {
+    let mut inputs = Vec::with_capacity(recomputed);
+    let h = sweep(store, 0..recomputed, false, x.f_detach()?, |i, h| {
         inputs.push(h.shallow_clone());
         tch::no_grad(|| stack.layer(i, h, &ctx))
     })?;
-    Ok((h.f_detach()?.set_requires_grad(true), Saved { inputs, ctx }))
+    let boundary = h.f_detach()?.set_requires_grad(true);
+    let out = if recomputed == n { boundary.shallow_clone() } else { sweep(store, recomputed..n, false, boundary.shallow_clone(), |i, h| stack.layer(i, h, &ctx))? };
+    Ok((out, Saved { inputs, ctx }, boundary))
 }
 
-/// Backward through all layers from `grad_out` (the gradient at the output), last layer first. Returns
-/// the gradient at the input of layer 0.
+/// Backward through the recomputed layers (all of them after [`forward`]) from `grad_out`, the
+/// gradient at their output, last layer first. Returns the gradient at the input of layer 0.
 pub fn backward<S: LayerStack>(stack: &S, store: &mut (impl LayerStore + ?Sized), saved: &Saved<S::Ctx>, grad_out: &Tensor) -> Result<Tensor> {
     // Here the value carried from layer to layer is the gradient; the layer's graph is gone after its
     // backward, so `sweep` releasing its weights right after is safe.
-    sweep(store, 0..stack.num_layers(), true, grad_out.f_detach()?, |i, g| {
+    sweep(store, 0..saved.inputs.len(), true, grad_out.f_detach()?, |i, g| {
         use ogd_ops::phases::phase;
         let x = saved.inputs[i].f_detach()?.set_requires_grad(true);
         let y = phase("recompute", || stack.layer(i, &x, &saved.ctx))?;
@@ -201,6 +216,21 @@ mod tests {
             assert!(f64::try_from(p.abs().max()).unwrap() > 0.0);
             let e = rel_err(c, p);
             assert!(e < 1e-5, "dropout {dropout}: checkpointed gradient differs: {e:.2e}");
+        }
+        // Selective: the first k layers recomputed, the rest keeping their graph; k = 0 is no
+        // recompute at all (the boundary is the embeddings).
+        for k in [0, 1, 2] {
+            zero(&mut m);
+            let (out, saved, boundary) = crate::lora::dropout_scope(key, || forward_recomputing(&m, &mut Resident, &embeds, k)).unwrap();
+            assert_eq!(saved.inputs.len(), k);
+            let (_, logits) = m.head(&out).unwrap();
+            (logits * &weights).sum(Kind::Float).backward();
+            let g0 = crate::lora::dropout_scope(key, || backward(&m, &mut Resident, &saved, &boundary.grad())).unwrap();
+            assert_eq!(g0.size(), embeds.size());
+            for (p, c) in plain.iter().zip(&grads(&mut m)) {
+                let e = rel_err(c, p);
+                assert!(e < 1e-5, "dropout {dropout}, {k} of 3 layers recomputed: gradient differs: {e:.2e}");
+            }
         }
         if dropout > 0.0 {
             // The masks are really drawn: another key gives other gradients, and no key is an error.

@@ -699,6 +699,11 @@ pub struct DistillSection {
     /// Keep only layer inputs and recompute each layer in backward (false: keep every activation,
     /// faster when they fit).
     pub checkpoint_activations: bool,
+    /// Selective recompute (Megatron's `recompute_num_layers`): with `checkpoint_activations`, only
+    /// the first N LLM layers keep just their inputs and are recomputed in backward; the others keep
+    /// every activation (memory for time). Unset: all of them. Needs the layers resident (no
+    /// `offload_param`, ZeRO stage below 3).
+    pub recompute_layers: Option<usize>,
     /// Evaluate on the held-out frames every N optimizer steps (0: only at the end).
     pub eval_every: u64,
     /// Save a resumable checkpoint every N optimizer steps (0: only at the end).
@@ -716,6 +721,7 @@ impl Default for DistillSection {
             weights: Default::default(),
             chunk_tokens: 1024,
             checkpoint_activations: true,
+            recompute_layers: None,
             eval_every: 0,
             save_every: 0,
             generate_eval: 0,
@@ -797,6 +803,13 @@ impl Validate for DistillJob {
         }
         if self.parallel.gpu_memory_budget.is_some() && self.parallel.zero_optimization.offload_param.device != OffloadDevice::Cpu {
             return Err(("parallel.gpu_memory_budget".into(), "chooses which offloaded layers stay on the card: it needs parallel.zero_optimization.offload_param.device = \"cpu\"".into()));
+        }
+        let moves_layers = self.parallel.zero_optimization.offload_param.device == OffloadDevice::Cpu || self.parallel.zero_optimization.stage.partitions_weights();
+        if moves_layers && self.distill.recompute_layers.is_some() {
+            return Err(("distill.recompute_layers".into(), "needs the layers resident: not with parallel.zero_optimization.offload_param or stage = 3 (a layer that keeps its activations keeps its weights too)".into()));
+        }
+        if self.distill.recompute_layers.is_some() && !self.distill.checkpoint_activations {
+            return Err(("distill.recompute_layers".into(), "chooses which checkpointed layers are recomputed: it needs distill.checkpoint_activations = true".into()));
         }
         if self.parallel.zero_optimization.offload_param.device == OffloadDevice::Cpu {
             if !self.distill.checkpoint_activations {
@@ -1086,6 +1099,12 @@ mod tests {
         assert!(e.contains("distill.generate_eval") && e.contains("stage = 3"), "{e}");
         let e = load::<DistillJob>(None, None, &["parallel.zero_optimization.stage=3".into(), "distill.checkpoint_activations=false".into()]).unwrap_err().to_string();
         assert!(e.contains("distill.checkpoint_activations"), "{e}");
+        // Selective recompute keeps some layers' graphs: resident layers, checkpointing on.
+        assert!(load::<DistillJob>(None, None, &["distill.recompute_layers=2".into()]).is_ok());
+        for bad in [["parallel.zero_optimization.stage=3", "distill.recompute_layers=2"], ["distill.checkpoint_activations=false", "distill.recompute_layers=2"]] {
+            let e = load::<DistillJob>(None, None, &bad.map(String::from)).unwrap_err().to_string();
+            assert!(e.contains("distill.recompute_layers"), "{bad:?}: {e}");
+        }
     }
 
     #[test]

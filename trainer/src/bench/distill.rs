@@ -55,6 +55,10 @@ pub struct DistillBenchArgs {
     /// Keep all activations instead of recomputing each layer in backward.
     #[arg(long)]
     pub no_checkpointing: bool,
+    /// Selective recompute: only the first N LLM layers are recomputed in backward, the rest keep
+    /// their activations (`distill.recompute_layers`; also over `--config`).
+    #[arg(long)]
+    pub recompute_layers: Option<usize>,
     /// After the timed steps, this many more with every phase timed at synchronised edges (vision,
     /// layers' attention / MLP / norms / LoRA, loss, recompute, backward, optimizer): where the step's
     /// time goes, against the card's peak (docs/benchmarks.md). 0: none.
@@ -224,10 +228,11 @@ pub fn run(a: &DistillBenchArgs) -> anyhow::Result<()> {
         })
     };
     let report = super::StepReport {
-        name: match (offload_param, job.distill.checkpoint_activations) {
-            (true, _) => "ogd distill step (debug mode: CPU offload)",
-            (false, false) => "ogd distill step (no recompute)",
-            (false, true) => "ogd distill step (checkpointed)",
+        name: match (offload_param, job.distill.checkpoint_activations, job.distill.recompute_layers) {
+            (true, _, _) => "ogd distill step (debug mode: CPU offload)",
+            (false, false, _) => "ogd distill step (no recompute)",
+            (false, true, None) => "ogd distill step (checkpointed)",
+            (false, true, Some(_)) => "ogd distill step (selective recompute)",
         },
         layers: cfg.llm.num_hidden_layers,
         hidden: cfg.llm.hidden_size,
@@ -249,7 +254,7 @@ pub fn run(a: &DistillBenchArgs) -> anyhow::Result<()> {
     // which bounds the step at bytes / bandwidth.
     // Per rank (each rank has its own link to the host): its share of the batch.
     let streamed = 2 * (a.batch / ranks) as u64 * student.store.borrow().streamed_bytes_per_pass();
-    let extra = serde_json::json!({"chunked_vs_naive_rel_err": worst, "offload_param": offload_param, "offload_optimizer": offload_opt, "adamw_overlapped": overlapped, "kept_layers": kept, "ranks": ranks, "zero_stage": stage});
+    let extra = serde_json::json!({"chunked_vs_naive_rel_err": worst, "offload_param": offload_param, "offload_optimizer": offload_opt, "adamw_overlapped": overlapped, "kept_layers": kept, "ranks": ranks, "zero_stage": stage, "recompute_layers": job.distill.recompute_layers});
     let h2d = if offload_param { Some(pinned_h2d_gbps(dev)?) } else { None };
     let mut result = super::measure_steps(&report, dev, a.iters, extra, &mut step)?;
     super::merge(&mut result, switches);
@@ -293,6 +298,10 @@ fn bench_job(a: &DistillBenchArgs) -> anyhow::Result<DistillJob> {
         }
     };
     job.distill.mode = TrainMode::Distill;
+    if a.recompute_layers.is_some() {
+        job.distill.recompute_layers = a.recompute_layers;
+        crate::config::Validate::validate(&job).map_err(|(key, message)| anyhow::anyhow!("--recompute-layers: {key} {message}"))?;
+    }
     job.optimizer.lr = 5e-5;
     Ok(job)
 }

@@ -80,6 +80,9 @@ pub struct Student {
     pub weights: DistillWeights,
     pub chunk: i64,
     pub checkpoint_activations: bool,
+    /// Of the checkpointed layers, how many (from the first) are recomputed in backward; the rest
+    /// keep their activations (`distill.recompute_layers`; all by default).
+    pub recompute_layers: usize,
     /// Where the LLM layers' frozen weights live (`parallel.zero_optimization.offload_param`): on the
     /// device, or in host memory, fetched per layer by the layer loop.
     /// Fetches wait on `gate` (the optimizer's overlapped step, [`Student::overlap_updates`]).
@@ -140,6 +143,7 @@ impl Student {
             weights: job.distill.weights,
             chunk: job.distill.chunk_tokens,
             checkpoint_activations: job.distill.checkpoint_activations,
+            recompute_layers: job.distill.recompute_layers.unwrap_or(usize::MAX),
             store: std::cell::RefCell::new(Gated { gate: Arc::default(), waited: Default::default(), inner: layers.store }),
             layer_bytes: layers.device_bytes,
             zero_stage: job.parallel.zero_optimization.stage,
@@ -190,8 +194,9 @@ impl Student {
             let mut store = self.store.borrow_mut();
             let (out, saved) = phase("forward", || -> anyhow::Result<_> {
                 Ok(if train && self.checkpoint_activations {
-                    let (o, s) = layer_loop::forward(lm, &mut *store, &embeds)?;
-                    (o, Some(s))
+                    // The first `recompute_layers` keep only their inputs; the rest their graph.
+                    let (o, s, boundary) = layer_loop::forward_recomputing(lm, &mut *store, &embeds, self.recompute_layers)?;
+                    (o, Some((s, boundary)))
                 } else if !train {
                     // Evaluation goes through the store too (offloaded weights), without a graph.
                     (layer_loop::forward(lm, &mut *store, &embeds)?.0.detach(), None)
@@ -222,7 +227,7 @@ impl Student {
             let values = [l.total.detach(), l.logit, l.kl, l.embed];
             if train {
                 phase("backward", || l.total.backward());
-                return Ok((values, saved.map(|s| (out.grad(), s))));
+                return Ok((values, saved.map(|(s, boundary)| (boundary.grad(), s))));
             }
             Ok((values, None))
         };
@@ -408,7 +413,8 @@ mod tests {
     }
 
     /// The student's step gives the same loss and the same LoRA and projection gradients whether the
-    /// decoder is checkpointed (layer loop, recompute) or run as one graph.
+    /// decoder is checkpointed (layer loop, recompute), selectively recomputed (`recompute_layers`) or
+    /// run as one graph.
     #[test]
     fn checkpointed_step_equals_plain_step() {
         tch::manual_seed(0);
@@ -445,8 +451,9 @@ mod tests {
                 top_k: Some((Tensor::randint(320, [n, 4], (Kind::Int64, Device::Cpu)), Tensor::randn([n, 4], (Kind::Float, Device::Cpu)))),
             }),
         };
-        let grads = |s: &mut Student, ckpt: bool| -> (Parts, Vec<Tensor>) {
+        let grads = |s: &mut Student, ckpt: bool, recompute: usize| -> (Parts, Vec<Tensor>) {
             s.checkpoint_activations = ckpt;
+            s.recompute_layers = recompute;
             let p = s.loss(&item, n as f64, true).unwrap();
             let g = s.parameters().into_iter().map(|(_, mut t)| {
                 let g = t.grad().copy();
@@ -455,14 +462,17 @@ mod tests {
             });
             (p, g.collect())
         };
-        let (pa, ga) = grads(&mut s, true);
-        let (pb, gb) = grads(&mut s, false);
-        assert!((pa.total - pb.total).abs() < 1e-6 * pb.total.abs() && pa.kl > 0.0 && pa.embed > 0.0);
-        assert_eq!(ga.len(), gb.len());
-        for (a, b) in ga.iter().zip(&gb) {
-            let scale = f64::try_from(b.abs().max()).unwrap();
-            assert!(scale > 0.0);
-            assert!(f64::try_from((a - b).abs().max()).unwrap() < 1e-5 * scale);
+        let (pb, gb) = grads(&mut s, false, 0);
+        // Every layer recomputed, then selective recompute (the first layer only, none).
+        for recompute in [usize::MAX, 1, 0] {
+            let (pa, ga) = grads(&mut s, true, recompute);
+            assert!((pa.total - pb.total).abs() < 1e-6 * pb.total.abs() && pa.kl > 0.0 && pa.embed > 0.0, "{recompute} recomputed");
+            assert_eq!(ga.len(), gb.len());
+            for (a, b) in ga.iter().zip(&gb) {
+                let scale = f64::try_from(b.abs().max()).unwrap();
+                assert!(scale > 0.0);
+                assert!(f64::try_from((a - b).abs().max()).unwrap() < 1e-5 * scale, "{recompute} layers recomputed");
+            }
         }
     }
 }
