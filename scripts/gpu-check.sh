@@ -100,6 +100,9 @@ step bench-distill-hf bash -c "cd scripts/reference && python3 bench_distill_hf.
 step bench-distill-table python3 scripts/reference/bench_table.py "$OUT/bench-distill-hf.json" "$OUT/bench-distill-ogd.json"
 step bench-distill-norecompute "$OGD_BIN" bench distill ${OGD_BENCH_DISTILL_ARGS:-} --no-checkpointing --phases 2 --json "$OUT/bench-distill-ogd-norecompute.json"
 step bench-distill-table-all python3 scripts/reference/bench_table.py "$OUT/bench-distill-hf.json" "$OUT/bench-distill-ogd.json" "$OUT/bench-distill-ogd-norecompute.json"
+# Selective recompute (distill.recompute_layers): only the first N of the 28 layers recomputed, between
+# the two rows above in time and memory; OGD_RECOMPUTE_LAYERS="14 7" picks the counts.
+step bench-distill-selective bash -c "for n in ${OGD_RECOMPUTE_LAYERS:-14 7}; do '$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --recompute-layers \$n --json '$OUT/bench-distill-ogd-recompute-'\$n.json || exit 1; done"
 # transformers + PEFT with Liger Kernel patched in (the liger-kernel wheel under .whl, gpu-env.sh installs
 # it): the reference a performance-minded user runs (issue 36).
 step bench-distill-hf-liger bash -c "cd scripts/reference && python3 bench_distill_hf.py ${OGD_BENCH_DISTILL_ARGS:-} --liger --json '$OUT/bench-distill-hf-liger.json'"
