@@ -11,6 +11,12 @@
 //! cache's end, every column moves left by the smallest start in use. Sampling is per request:
 //! greedy rows share one argmax, a seeded row draws with its seed keyed by its own token index (the
 //! key [`Sampling`] uses alone), so a request's text does not depend on what else is running.
+//!
+//! The step reads only device buffers (every row's last token and position, the write column), filled
+//! in place before it, so with `decode = graph` on CUDA (weights that stay put) it is captured as a CUDA
+//! graph at the second step and replayed from then on; sampling runs after it on its logits, so any
+//! mix of greedy and seeded rows replays. `ogd doctor --gpu` (`batcher-graph`) holds the replayed
+//! batch to the eager one token for token.
 
 use tch::{Device, Kind, Tensor};
 
@@ -65,6 +71,22 @@ pub struct Batcher {
     /// Moves of the columns so far (right for a long newcomer, left when full): what the tests check ran.
     pub shifts: usize,
     pub compactions: usize,
+    /// The step's inputs on the device, filled in place every step, and its logits: what a CUDA
+    /// graph of the step reads and writes.
+    inputs: Option<StepInputs>,
+    /// The step captured as a CUDA graph (`decode = graph` on CUDA over weights that stay put),
+    /// replayed from the second step on.
+    graph: Option<ogd_ops::graph::CudaGraph>,
+    /// Steps replayed from the graph: what the GPU check reads.
+    pub replayed: usize,
+}
+
+/// The step's device buffers: every row's last token and position, the write column, the logits.
+struct StepInputs {
+    ids: Tensor,
+    positions: Tensor,
+    slot: Tensor,
+    logits: Option<Tensor>,
 }
 
 impl Batcher {
@@ -95,6 +117,9 @@ impl Batcher {
             table: Rope::new(cfg, columns, kind, device)?,
             shifts: 0,
             compactions: 0,
+            inputs: None,
+            graph: None,
+            replayed: 0,
         })
     }
 
@@ -157,19 +182,51 @@ impl Batcher {
             self.compact()?;
         }
         let device = model.embed_tokens.device();
-        let (b, d) = (self.rows.len() as i64, model.cfg.head_dim());
+        let b = self.rows.len() as i64;
         let ids: Vec<i64> = self.rows.iter().map(|r| r.as_ref().map_or(0, |r| r.last)).collect();
         let positions: Vec<i64> = self.rows.iter().map(|r| r.as_ref().map_or(0, |r| r.position)).collect();
-        let ids = Tensor::f_from_slice(&ids)?.f_view([b, 1])?.f_to_device(device)?;
-        let positions = Tensor::f_from_slice(&positions)?.f_to_device(device)?;
-        let slot = Tensor::f_from_slice(&[self.slot])?.f_to_device(device)?;
-        let rope = Rope { cos: self.table.cos.f_index_select(0, &positions)?.f_view([b, 1, 1, d])?, sin: self.table.sin.f_index_select(0, &positions)?.f_view([b, 1, 1, d])? };
-        let _ = self.key_valid.shallow_clone().f_index_fill_(1, &slot, 1)?;
-        let mask = self.key_valid.f_view([b, 1, 1, self.columns])?;
-        let (k, v) = (&self.k, &self.v);
-        let h = sweep(store, 0..model.layers.len(), false, model.embed(&ids)?, |i, h| step_layer(&model.layers[i], h, &rope, &mask, &slot, &k[i], &v[i]))?;
-        let (_, logits) = model.head(&h)?;
-        let logits = logits.f_squeeze_dim(1)?;
+        let inputs = match self.inputs.take() {
+            Some(i) => i,
+            None => StepInputs { ids: Tensor::f_zeros([b, 1], (Kind::Int64, device))?, positions: Tensor::f_zeros([b], (Kind::Int64, device))?, slot: Tensor::f_zeros([1], (Kind::Int64, device))?, logits: None },
+        };
+        inputs.ids.shallow_clone().f_copy_(&Tensor::f_from_slice(&ids)?.f_view([b, 1])?)?;
+        inputs.positions.shallow_clone().f_copy_(&Tensor::f_from_slice(&positions)?)?;
+        inputs.slot.shallow_clone().f_copy_(&Tensor::f_from_slice(&[self.slot])?)?;
+        let out = inputs.logits.as_ref().map(|t| t.shallow_clone());
+        self.inputs = Some(inputs);
+        let graphable = model.decode == crate::decode::Decode::Graph && store.streamed_bytes_per_pass() == 0 && !store.collective();
+        let logits = match (&self.graph, out, device) {
+            (Some(g), Some(out), _) => {
+                g.replay()?;
+                self.replayed += 1;
+                out.shallow_clone()
+            }
+            // The second step on CUDA: captured (after eager warm-ups, which write what the step
+            // writes: this step's keys at its column) and replayed. The first ran eagerly and sized
+            // the logits buffer.
+            (None, Some(out), Device::Cuda(ordinal)) if graphable => {
+                let mut g = ogd_ops::graph::CudaGraph::new(ordinal)?;
+                let this = &*self;
+                let inputs = this.inputs.as_ref().expect("set above");
+                g.capture(2, || -> ogd_ops::Result<()> {
+                    let l = this.forward_step(model, store, inputs).map_err(|e| ogd_ops::OpsError::Graph(format!("the running batch's step: {e}")))?;
+                    out.shallow_clone().f_copy_(&l)?;
+                    Ok(())
+                })?;
+                g.replay()?;
+                let out = out.shallow_clone();
+                self.graph = Some(g);
+                self.replayed += 1;
+                out
+            }
+            (_, out, _) => {
+                let l = self.forward_step(model, store, self.inputs.as_ref().expect("set above"))?;
+                if graphable && out.is_none() {
+                    self.inputs.as_mut().expect("set above").logits = Some(l.f_detach_copy()?);
+                }
+                l
+            }
+        };
         self.slot += 1;
         // Greedy rows in one argmax; each sampled row with its own seed at its own token index.
         let greedy = if self.rows.iter().flatten().any(|r| r.sampling == Sampling::Greedy) { Some(Vec::<i64>::try_from(logits.f_argmax(-1, false)?.f_to_device(Device::Cpu)?)?) } else { None };
@@ -190,6 +247,20 @@ impl Batcher {
             }
         }
         Ok(out)
+    }
+
+    /// Every row's next logits [rows, vocab] from `inputs` (the step's device buffers): its key and
+    /// value written at the write column, attention over its valid columns. Reads no host value, so
+    /// it can be captured as a CUDA graph.
+    fn forward_step(&self, model: &Qwen2, store: &mut dyn LayerStore, inputs: &StepInputs) -> Result<Tensor> {
+        let (b, d) = (self.rows.len() as i64, model.cfg.head_dim());
+        let rope = Rope { cos: self.table.cos.f_index_select(0, &inputs.positions)?.f_view([b, 1, 1, d])?, sin: self.table.sin.f_index_select(0, &inputs.positions)?.f_view([b, 1, 1, d])? };
+        let _ = self.key_valid.shallow_clone().f_index_fill_(1, &inputs.slot, 1)?;
+        let mask = self.key_valid.f_view([b, 1, 1, self.columns])?;
+        let (k, v) = (&self.k, &self.v);
+        let h = sweep(store, 0..model.layers.len(), false, model.embed(&inputs.ids)?, |i, h| step_layer(&model.layers[i], h, &rope, &mask, &inputs.slot, &k[i], &v[i]))?;
+        let (_, logits) = model.head(&h)?;
+        Ok(logits.f_squeeze_dim(1)?)
     }
 
     /// End the request in `row` now (a client that left): its row is free for the next newcomer.

@@ -34,6 +34,11 @@ pub struct CudaGraph {
     captured: bool,
 }
 
+// SAFETY: the graph owns its libtorch object and is used by one thread at a time (replay takes
+// `&self`, but `CudaGraph` is not `Sync`); a CUDA graph may be replayed from any host thread, on that
+// thread's current stream (the server moves its model, and a running batch's graph, to its worker).
+unsafe impl Send for CudaGraph {}
+
 #[cfg(ogd_cuda_graph)]
 fn check(rc: i32, error: *mut c_char, what: &str) -> Result<()> {
     if rc == 0 {

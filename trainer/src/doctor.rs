@@ -6,7 +6,8 @@
 //! gathered by that communicator, gives the resident layer loop's output exactly. Each GPU path with a
 //! CPU twin is run against it: the worst-axis kernel against its f64 reference (loss and gradient), the
 //! host-offload layer store against resident layers (bit for bit), the optimizer offload's pinned link
-//! against the same AdamW with the model on the host (bit for bit). `scripts/gpu-check.sh` runs
+//! against the same AdamW with the model on the host (bit for bit), continuous batching's graphed step
+//! against its eager step (token for token). `scripts/gpu-check.sh` runs
 //! `ogd doctor --gpu` first.
 
 use std::fmt::Write as _;
@@ -131,6 +132,7 @@ pub fn run(args: &DoctorArgs) -> anyhow::Result<ExitCode> {
     checks.push("worst-axis-kernel", Need::Gpu, if gpu_ready { worst_axis_kernel_check() } else { Err(skip()) });
     checks.push("host-offload", Need::Gpu, if gpu_ready { host_offload_check() } else { Err(skip()) });
     checks.push("host-link", Need::Gpu, if gpu_ready { host_link_check() } else { Err(skip()) });
+    checks.push("batcher-graph", Need::Gpu, if gpu_ready { batcher_graph_check() } else { Err(skip()) });
 
     let report = Report { rank, world_size, launcher, checks: checks.list };
     let bad = report.checks.iter().any(|c| c.status == Status::Failed || (c.required && c.status != Status::Ok));
@@ -516,11 +518,70 @@ fn worst_axis_kernel_check() -> Result<String, (Status, String)> {
 
 /// A random 3-layer Qwen2 in bf16, small enough to build in a moment.
 fn small_qwen2(dev: Device) -> anyhow::Result<ogd_models::qwen2::Qwen2> {
+    small_qwen2_in(dev, Kind::BFloat16)
+}
+
+fn small_qwen2_in(dev: Device, kind: Kind) -> anyhow::Result<ogd_models::qwen2::Qwen2> {
     use ogd_checkpoints::weights::{Source, Weights};
     let cfg: ogd_models::qwen2::Qwen2Config = serde_json::from_value(serde_json::json!({
         "vocab_size": 512, "hidden_size": 128, "intermediate_size": 344, "num_hidden_layers": 3,
         "num_attention_heads": 4, "num_key_value_heads": 2}))?;
-    Ok(ogd_models::qwen2::Qwen2::new(&Weights::new(Source::Random { seed: 1, std: 0.05 }, Kind::BFloat16, dev), &cfg)?)
+    Ok(ogd_models::qwen2::Qwen2::new(&Weights::new(Source::Random { seed: 1, std: 0.05 }, kind, dev), &cfg)?)
+}
+
+/// Continuous batching's step replayed as a CUDA graph (`decode = graph`) against the same batch
+/// stepped eagerly: five requests (greedy and seeded sampling, prompts of 3 to 40 tokens) joining a
+/// running batch of 4 rows at token boundaries, the cache's columns moving both ways; every request's
+/// tokens equal, and the graph replayed.
+fn batcher_graph_check() -> Result<String, (Status, String)> {
+    use ogd_models::batcher::{Batcher, Request};
+    use ogd_models::decode::Decode;
+    use ogd_models::qwen2::Sampling;
+    let run = || -> anyhow::Result<String> {
+        let mut model = small_qwen2_in(Device::Cuda(0), Kind::Float)?;
+        let sampled = |seed| Sampling::Sample { temperature: 0.8, top_k: Some(20), top_p: Some(0.9), seed };
+        let reqs: Vec<Request> = [(3usize, 30usize, Sampling::Greedy), (17, 24, sampled(7)), (40, 20, Sampling::Greedy), (9, 28, sampled(3)), (5, 30, Sampling::Greedy)]
+            .into_iter()
+            .enumerate()
+            .map(|(k, (len, max_new, sampling))| Request { prompt: (0..len as i64).map(|t| (t * 37 + k as i64 * 11) % 500 + 1).collect(), max_new, stop: -1, sampling })
+            .collect();
+        let mut go = |decode: Decode| -> anyhow::Result<(Vec<Vec<i64>>, usize)> {
+            model.decode = decode;
+            let model = &model;
+            let mut b = Batcher::new(model, 4, 64)?;
+            let mut got = vec![Vec::new(); reqs.len()];
+            let mut row_of = vec![usize::MAX; 4];
+            let (mut next, mut steps) = (0, 0);
+            tch::no_grad(|| -> anyhow::Result<()> {
+                loop {
+                    if next < reqs.len() && b.has_room() && steps % 4 == 0 {
+                        let t = b.admit(model, &mut ogd_models::layer_loop::Resident, &reqs[next], &|ids| model.embed(ids))?.ok_or_else(|| anyhow::anyhow!("no free row"))?;
+                        got[next].push(t.id);
+                        if !t.done {
+                            row_of[t.row] = next;
+                        }
+                        next += 1;
+                    }
+                    for t in b.step(model, &mut ogd_models::layer_loop::Resident)? {
+                        got[row_of[t.row]].push(t.id);
+                    }
+                    steps += 1;
+                    if next == reqs.len() && b.running() == 0 {
+                        return Ok(());
+                    }
+                }
+            })?;
+            Ok((got, b.replayed))
+        };
+        let (eager, _) = go(Decode::Static)?;
+        let (graphed, replayed) = go(Decode::Graph)?;
+        anyhow::ensure!(replayed > 0, "the graph was never replayed");
+        for (k, (a, b)) in graphed.iter().zip(&eager).enumerate() {
+            anyhow::ensure!(a == b, "request {k}: the graphed batch gave {a:?}, the eager one {b:?}");
+        }
+        Ok(format!("continuous batching, {} requests through 4 rows: the step replayed {replayed} times as a CUDA graph gives every request the eager step's tokens", reqs.len()))
+    };
+    run().map_err(failed)
 }
 
 fn nccl_check() -> Result<String, (Status, String)> {

@@ -37,8 +37,9 @@ pub struct ModelArgs {
     #[arg(long, default_value_t = 6)]
     pub max_tiles: u32,
     /// How the model decodes: plain (the KV-cache loop), static (a preallocated cache, the step of
-    /// fixed shape), graph (that step as a CUDA graph for greedy requests; static otherwise). The CPU
-    /// tests hold static to the plain loop's tokens; graph has not yet run on a GPU.
+    /// fixed shape), graph (that step as a CUDA graph for greedy requests; static otherwise). Under
+    /// `--batching continuous`, graph replays the running batch's step as a CUDA graph (any sampling:
+    /// the sampling happens after it); the others step it eagerly.
     #[arg(long, default_value = "plain")]
     pub decode: ogd_models::decode::Decode,
 }

@@ -34,7 +34,7 @@ fn gpu_mode_passes_only_with_a_gpu() {
         // A machine with a GPU checks the other side: every required GPU check passes.
         eprintln!("doctor.rs: a CUDA driver is present, so --gpu must pass (not the no-GPU failure)");
         assert!(out.status.success(), "--gpu failed on a machine with a driver: {report:#}");
-        for name in ["libtorch-cuda", "nvrtc-kernel", "dropout-kernel", "cublas-matmul", "nccl", "zero3-nccl", "worst-axis-kernel", "host-offload", "host-link"] {
+        for name in ["libtorch-cuda", "nvrtc-kernel", "dropout-kernel", "cublas-matmul", "nccl", "zero3-nccl", "worst-axis-kernel", "host-offload", "host-link", "batcher-graph"] {
             assert_eq!(status(&report, name), "OK", "{report:#}");
         }
         return;
@@ -49,7 +49,7 @@ fn gpu_mode_passes_only_with_a_gpu() {
 fn table_names_every_check() {
     let out = ogd(&["doctor"]).output().unwrap();
     let text = String::from_utf8_lossy(&out.stdout);
-    for name in ["mpi", "libtorch", "cpu-matmul", "host", "cuda-driver", "libtorch-cuda", "nvrtc-kernel", "dropout-kernel", "cublas-matmul", "nccl", "zero3-nccl", "worst-axis-kernel", "host-offload", "host-link"] {
+    for name in ["mpi", "libtorch", "cpu-matmul", "host", "cuda-driver", "libtorch-cuda", "nvrtc-kernel", "dropout-kernel", "cublas-matmul", "nccl", "zero3-nccl", "worst-axis-kernel", "host-offload", "host-link", "batcher-graph"] {
         assert!(text.lines().any(|l| l.split_whitespace().nth(1) == Some(name)), "no line for {name}:\n{text}");
     }
 }

@@ -43,7 +43,8 @@ pub struct ServeBenchArgs {
     /// Continuous batching: tokens a row holds.
     #[arg(long, default_value_t = 2048)]
     pub max_context: i64,
-    /// Static batching's decode path.
+    /// The decode path: static batching's, and with `graph` continuous batching's step replayed as
+    /// a CUDA graph (on CUDA; any other value steps it eagerly).
     #[arg(long, default_value = "plain")]
     pub decode: Decode,
     #[arg(long)]
