@@ -23,46 +23,9 @@ use std::time::Instant;
 use tch::{Device, Kind, Tensor};
 
 use crate::layer_loop::{sweep, LayerStore};
+pub use crate::qwen2::Decode;
 use crate::qwen2::{attention_mask, Context, DecoderLayer, KvCache, LeftPadded, Qwen2, Rope, Sampling};
 use crate::{ModelError, Result};
-
-/// How a decoder generates.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
-pub enum Decode {
-    /// The plain KV-cache loop.
-    #[default]
-    Plain,
-    /// The preallocated cache and the fixed-shape step, launched op by op.
-    Static,
-    /// The same step captured as a CUDA graph and replayed per token (CUDA, greedy; otherwise
-    /// [`Decode::Static`]).
-    Graph,
-}
-
-impl Decode {
-    pub const ALL: [Decode; 3] = [Decode::Plain, Decode::Static, Decode::Graph];
-
-    pub fn name(self) -> &'static str {
-        match self {
-            Decode::Plain => "plain",
-            Decode::Static => "static",
-            Decode::Graph => "graph",
-        }
-    }
-}
-
-impl std::fmt::Display for Decode {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.name())
-    }
-}
-
-impl std::str::FromStr for Decode {
-    type Err = String;
-    fn from_str(s: &str) -> std::result::Result<Decode, String> {
-        Decode::ALL.into_iter().find(|d| d.name() == s).ok_or_else(|| format!("unknown decode path {s:?}: expected plain, static or graph"))
-    }
-}
 
 /// Where one generation's time went (`ogd bench generate` reports it).
 #[derive(Debug, Clone, Default)]
@@ -79,6 +42,50 @@ pub struct DecodeStats {
     pub steps: usize,
     /// Cache slots per sample.
     pub slots: i64,
+}
+
+/// The generation entry points: the plain loop ([`Qwen2::generate_plain`]) or a fast path, as the
+/// model's `decode` setting says.
+impl Qwen2 {
+    /// Decode after each prompt until `stop` or `max_new` tokens, batched: prompts are left-padded,
+    /// each sample's positions count its own tokens, and a KV cache makes every step one token long.
+    /// Returns the new tokens of each prompt, the stop token included.
+    pub fn generate(&self, prompts: &[Vec<i64>], max_new: usize, stop: i64, sampling: Sampling) -> Result<Vec<Vec<i64>>> {
+        self.generate_embedded(prompts, max_new, stop, sampling, &|ids| self.embed(ids))
+    }
+
+    /// [`Self::generate`] with the prompt embedded by `embed_prompt` (the left-padded ids [B, W] ->
+    /// [B, W, H]): how InternVL writes image embeddings into the prefill. Later steps embed tokens.
+    pub fn generate_embedded(&self, prompts: &[Vec<i64>], max_new: usize, stop: i64, sampling: Sampling, embed_prompt: &dyn Fn(&Tensor) -> Result<Tensor>) -> Result<Vec<Vec<i64>>> {
+        self.generate_with(&mut crate::layer_loop::Resident, prompts, max_new, stop, sampling, embed_prompt)
+    }
+
+    /// [`Self::generate_embedded`] with the layer weights served by `store` (offloaded or sharded).
+    pub fn generate_with(&self, store: &mut dyn crate::layer_loop::LayerStore, prompts: &[Vec<i64>], max_new: usize, stop: i64, sampling: Sampling, embed_prompt: &dyn Fn(&Tensor) -> Result<Tensor>) -> Result<Vec<Vec<i64>>> {
+        self.generate_streaming(store, prompts, max_new, stop, sampling, embed_prompt, &mut |_, _| true)
+    }
+
+    /// [`Self::generate_with`] that hands each new token to `on_token(sample, token)` as it is chosen
+    /// (a server streams them); `false` ends that sample there (a stop string, a client gone).
+    #[allow(clippy::too_many_arguments)]
+    pub fn generate_streaming(
+        &self,
+        store: &mut dyn crate::layer_loop::LayerStore,
+        prompts: &[Vec<i64>],
+        max_new: usize,
+        stop: i64,
+        sampling: Sampling,
+        embed_prompt: &dyn Fn(&Tensor) -> Result<Tensor>,
+        on_token: &mut dyn FnMut(usize, i64) -> bool,
+    ) -> Result<Vec<Vec<i64>>> {
+        if prompts.is_empty() {
+            return Ok(Vec::new());
+        }
+        match self.decode {
+            Decode::Plain => self.generate_plain(store, prompts, max_new, stop, sampling, embed_prompt, on_token),
+            path => generate(self, path, store, prompts, max_new, stop, sampling, embed_prompt, on_token, None),
+        }
+    }
 }
 
 /// The buffers one decode step reads and advances in place.

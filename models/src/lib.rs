@@ -5,10 +5,11 @@
 //! [`decode`]: fast generation (a static KV cache, the decode step as a CUDA graph); [`batcher`]:
 //! continuous batching over that cache (requests join and leave at token boundaries);
 //! [`intern_vit`] and [`internvl`]: the vision tower, the projector and their composition; [`lora`]:
-//! adapters in PEFT's format; [`realnum`]: the RealNum-Decoder (state CNN, action query, waypoint GRU)
+//! adapters in PEFT's format (one adapter and its dropout: [`adapter`]); [`realnum`]: the RealNum-Decoder (state CNN, action query, waypoint GRU)
 //! over an InternVL backbone. Model files hold only the math: sharding, offload and checkpointing are
 //! applied from outside.
 
+pub mod adapter;
 pub mod batcher;
 pub mod decode;
 pub mod intern_vit;

@@ -12,8 +12,8 @@ pub struct Linear {
     /// adapter is written back (`ogd export --merged`).
     pub key: String,
     pub bias: Option<Tensor>,
-    /// An adapter on this layer (`crate::lora`), unless merged into `weight`.
-    pub lora: Option<crate::lora::Lora>,
+    /// An adapter on this layer (`crate::adapter`, put there by `crate::lora`), unless merged into `weight`.
+    pub lora: Option<crate::adapter::Lora>,
 }
 
 impl Linear {

@@ -7,7 +7,8 @@
 //! Each op launches its kernel beside its CPU reference; [`kernels`] holds what the launchers share, and
 //! `csrc/autograd.cpp` lets a kernel's gradient join tch autograd.
 //!
-//! - [`rfs`]: the Rater Feedback Score exactly as the official metric computes it, and ADE;
+//! - [`rfs`]: the Rater Feedback Score exactly as the official metric computes it, and ADE (every
+//!   constant of the metric in [`metric`], which the kernels' header is generated from);
 //! - [`worst_axis`]: the paper's worst-axis waypoint loss;
 //! - [`distill`]: the student's distillation loss (CE + top-k KL + embedding L2) in token chunks;
 //! - [`adamw`]: AdamW on flat f32 buffers, as tch ops (any device) and one threaded pass on the host;
@@ -24,6 +25,7 @@ mod error;
 pub mod graph;
 pub mod kernels;
 pub mod memory;
+pub mod metric;
 pub mod phases;
 pub mod rfs;
 pub mod rng;

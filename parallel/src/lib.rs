@@ -23,10 +23,12 @@ pub mod offload;
 pub mod optimizer;
 mod pipeline;
 pub mod plan;
+mod stage;
 pub mod tcp;
 pub mod zero3;
 mod error;
 
 pub use error::{ParallelError, Result};
 pub use launch::{Launcher, World};
-pub use plan::{Plan, ZeroStage};
+pub use plan::Plan;
+pub use stage::ZeroStage;

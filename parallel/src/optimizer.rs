@@ -28,7 +28,7 @@ use tch::{Device, Kind, Tensor};
 
 use crate::data_parallel::DataParallel;
 use crate::host_link::HostLink;
-use crate::plan::ZeroStage;
+use crate::stage::ZeroStage;
 use crate::{ParallelError, Result};
 
 /// AdamW's settings apart from the learning rate (which the schedule gives each step).
@@ -657,7 +657,7 @@ mod tests {
                         if let Some(b) = bucket {
                             opt.reduce_in_buckets(b);
                         }
-                        opt.partition(&dp, crate::plan::ZeroStage::from_number(stage).unwrap()).unwrap();
+                        opt.partition(&dp, crate::stage::ZeroStage::from_number(stage).unwrap()).unwrap();
                         assert_eq!(opt.master.numel(), if stage > 0 { 7 } else { 13 }, "half of 13, rounded up");
                         let mut norms = Vec::new();
                         for t in 0..3 {

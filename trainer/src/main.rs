@@ -1,6 +1,7 @@
 //! `ogd`: outcome-guided distillation of driving VLMs. One binary, a subcommand per stage.
 
 mod bench;
+mod breakdown;
 mod config;
 mod data_cmd;
 mod doctor;

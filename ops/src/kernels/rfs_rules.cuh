@@ -1,5 +1,5 @@
 // The RFS rules on the device, compiled before every kernel (ops/src/cuda.rs), after the constants
-// that ogd_ops::rfs::cuda_header generates from ops/src/rfs.rs. References: rfs::speed_scale and
+// that ogd_ops::metric::cuda_header generates from ops/src/metric.rs. References: rfs::speed_scale and
 // rfs::local_heading; the kernels have no other copy of the metric's rules.
 
 // clip(SCALE_MIN + (SCALE_MAX - SCALE_MIN) (v0 - SPEED_LO) / (SPEED_HI - SPEED_LO), SCALE_MIN, SCALE_MAX)

@@ -13,5 +13,6 @@ mod distill;
 mod doctor;
 mod export;
 mod forward;
+mod layout;
 mod score;
 mod serve;

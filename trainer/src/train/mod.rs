@@ -264,8 +264,8 @@ impl PhasedSteps {
         let mut all = vec![("step".to_string(), total, self.done)];
         all.extend(rows.into_iter().map(|(p, s, c)| (format!("step/{p}"), s, c)));
         all.push(("step/unphased".into(), (total - covered).max(0.0), 0));
-        let card = crate::bench::card_name(self.cuda.map_or(tch::Device::Cpu, tch::Device::Cuda))?;
-        let table = crate::bench::breakdown_table(&card, self.done as usize, total / self.done as f64, &all, Default::default())?;
+        let card = crate::breakdown::card_name(self.cuda.map_or(tch::Device::Cpu, tch::Device::Cuda))?;
+        let table = crate::breakdown::breakdown_table(&card, self.done as usize, total / self.done as f64, &all, Default::default())?;
         let path = run_dir.join("phases.json");
         std::fs::write(&path, serde_json::to_string_pretty(&table)?).with_context(|| format!("writing {}", path.display()))?;
         tracing::info!(steps = self.done, "run.phases: where a step goes, in {}", path.display());
