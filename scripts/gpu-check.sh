@@ -153,6 +153,7 @@ step bench-serve-static "$OGD_BIN" bench serve --batching static --clients 32 --
 # The running batch's step as a CUDA graph (models/src/batcher.rs), and static batches of the graph path.
 step bench-serve-continuous-graph "$OGD_BIN" bench serve --batching continuous --decode graph --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-graph.json"
 step bench-serve-static-graph "$OGD_BIN" bench serve --batching static --decode graph --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-static-graph.json"
+step bench-serve-table bash -c "python3 scripts/reference/serve_table.py '$OUT/bench-generate-ogd.json' \$(ls '$OUT'/bench-serve-*.json)"
 
 # Context, after the acceptance checks: ego axes at 1 M frames, and the composite's launch count.
 # OGD_GPU_QUICK=1 stops here (when the session's device time is short).

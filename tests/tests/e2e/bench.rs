@@ -371,4 +371,13 @@ fn the_serve_bench_answers_every_client() {
         assert!(idle > 0.0 && p50 > 0.0 && p99 >= p50, "{r}");
         assert!(r["tokens_per_s"].as_f64().unwrap() > 0.0, "{r}");
     }
+    // The serve row's table against `bench generate` at the clients' batch (3).
+    let gen = dir.join("gen.json").display().to_string();
+    let args = ["-q", "bench", "generate", "--device", "cpu", "--model-config", "jobs/tiny/student-config.json", "--tiles", "1", "--text", "10", "--new", "6", "--batches", "3", "--paths", "static", "--json", &gen];
+    ok(&mut ogd_tests::ogd(&args), "ogd bench generate");
+    let serves = ["continuous", "static"].map(|b| dir.join(format!("serve-{b}.json")).display().to_string());
+    let out = Command::new(ogd_tests::python()).args(["scripts/reference/serve_table.py", &gen, &serves[0], &serves[1]]).current_dir(repo()).output().unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "serve_table.py: {}{}", text, String::from_utf8_lossy(&out.stderr));
+    assert!(text.contains("at batch 3") && text.contains("| continuous batching, plain decode | 3 x 2 |") && text.contains("| static batching"), "{text}");
 }
