@@ -103,6 +103,8 @@ step bench-distill-table-all python3 scripts/reference/bench_table.py "$OUT/benc
 # Selective recompute (distill.recompute_layers): only the first N of the 28 layers recomputed, between
 # the two rows above in time and memory; OGD_RECOMPUTE_LAYERS="14 7" picks the counts.
 step bench-distill-selective bash -c "for n in ${OGD_RECOMPUTE_LAYERS:-14 7}; do '$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --recompute-layers \$n --json '$OUT/bench-distill-ogd-recompute-'\$n.json || exit 1; done"
+# LoRA's delta as the separate scale-and-add passes (lora.fused_add = false), beside bench-distill's fused add.
+step bench-distill-unfused-lora "$OGD_BIN" bench distill ${OGD_BENCH_DISTILL_ARGS:-} --unfused-lora --json "$OUT/bench-distill-ogd-unfused-lora.json"
 # transformers + PEFT with Liger Kernel patched in (the liger-kernel wheel under .whl, gpu-env.sh installs
 # it): the reference a performance-minded user runs (issue 36).
 step bench-distill-hf-liger bash -c "cd scripts/reference && python3 bench_distill_hf.py ${OGD_BENCH_DISTILL_ARGS:-} --liger --json '$OUT/bench-distill-hf-liger.json'"

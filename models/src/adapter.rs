@@ -22,25 +22,46 @@ pub struct Lora {
     pub merged: bool,
     /// This adapter's dropout stream under the current [`dropout_scope`]: its module path, hashed.
     pub stream: Key,
+    /// [`Lora::add_to`] adds the delta inside B's GEMM (`addmm`: the scale on A's small output, the
+    /// sum in the GEMM's epilogue) instead of as two passes over the layer's whole output (a scale,
+    /// then an add). On by default; `crate::lora::set_fused_add` switches a model's adapters.
+    pub fused_add: bool,
 }
 
 impl Lora {
     /// `scaling` and `dropout` as `crate::lora::LoraConfig` gives them; `path`: the layer's module path.
     pub fn new(a: Tensor, b: Tensor, scaling: f64, dropout: f64, path: &str, training: bool) -> Lora {
-        Lora { a, b, scaling, dropout, training, merged: false, stream: Key(0).fold_str(path) }
+        Lora { a, b, scaling, dropout, training, merged: false, stream: Key(0).fold_str(path), fused_add: true }
     }
 
     /// scaling * B(A(dropout(x))).
     pub fn delta(&self, x: &Tensor) -> Result<Tensor> {
-        let x = if self.training && self.dropout > 0.0 && !NO_DROPOUT.with(|c| c.get()) {
+        Ok(self.dropped(x)?.f_linear::<Tensor>(&self.a, None)?.f_linear::<Tensor>(&self.b, None)? * self.scaling)
+    }
+
+    /// y + scaling * B(A(dropout(x))): `y` the base layer's output for `x`. Fused ([`Lora::fused_add`]):
+    /// the scale goes on A's [tokens, r] output and B's GEMM adds into `y` (one pass over the output,
+    /// rounded once); else [`Lora::delta`] and an add.
+    pub fn add_to(&self, y: &Tensor, x: &Tensor) -> Result<Tensor> {
+        if !self.fused_add {
+            return Ok(y + self.delta(x)?);
+        }
+        let shape = y.size();
+        let (r, out) = (self.a.size()[0], shape[shape.len() - 1]);
+        let xa = self.dropped(x)?.f_linear::<Tensor>(&self.a, None)?.f_mul_scalar(self.scaling)?;
+        Ok(y.f_reshape([-1, out])?.f_addmm(&xa.f_reshape([-1, r])?, &self.b.f_transpose(0, 1)?)?.f_view(shape.as_slice())?)
+    }
+
+    /// `x` under this adapter's dropout (training, dropout on, not switched off).
+    fn dropped(&self, x: &Tensor) -> Result<Tensor> {
+        Ok(if self.training && self.dropout > 0.0 && !NO_DROPOUT.with(|c| c.get()) {
             // The mask is a function of (scope key, adapter): the layer loop's recompute in backward
             // runs under the same key and so replays the forward's mask exactly.
             let scope = DROPOUT_KEY.with(|k| k.get()).ok_or_else(|| ModelError::Input("LoRA dropout is on but no dropout scope is set: run training through lora::dropout_scope (the layer loop sets one per layer)".into()))?;
             ogd_ops::rng::dropout(x, self.dropout, Key(scope.0 ^ self.stream.0))?
         } else {
             x.shallow_clone()
-        };
-        Ok(x.f_linear::<Tensor>(&self.a, None)?.f_linear::<Tensor>(&self.b, None)? * self.scaling)
+        })
     }
 }
 
@@ -81,4 +102,38 @@ pub fn dropout_scope<R>(key: Key, f: impl FnOnce() -> R) -> R {
 /// The scope key in force, if any (the layer loop derives per-layer keys from it).
 pub fn current_dropout_key() -> Option<Key> {
     DROPOUT_KEY.with(|k| k.get())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tch::{Device, Kind};
+
+    /// The fused add (B's GEMM adding into the base output) gives the separate passes' output and
+    /// the same gradients for x, A and B, on 3-D inputs, with dropout on (the same keyed mask).
+    #[test]
+    fn the_fused_add_equals_the_separate_passes() {
+        let key = Key::new(3);
+        let x = ogd_ops::rng::normal(key.fold(0), &[2, 5, 12], Kind::Float, Device::Cpu).unwrap().set_requires_grad(true);
+        let w = ogd_ops::rng::normal(key.fold(1), &[7, 12], Kind::Float, Device::Cpu).unwrap();
+        let a = ogd_ops::rng::normal(key.fold(2), &[4, 12], Kind::Float, Device::Cpu).unwrap().set_requires_grad(true);
+        let b = ogd_ops::rng::normal(key.fold(3), &[7, 4], Kind::Float, Device::Cpu).unwrap().set_requires_grad(true);
+        let g = ogd_ops::rng::normal(key.fold(4), &[2, 5, 7], Kind::Float, Device::Cpu).unwrap();
+        let mut run = |fused: bool| -> Vec<Tensor> {
+            let mut l = Lora::new(a.shallow_clone(), b.shallow_clone(), 0.5, 0.3, "layers.0.q_proj", true);
+            l.fused_add = fused;
+            let y = dropout_scope(key.fold(9), || l.add_to(&x.linear::<Tensor>(&w, None), &x)).unwrap();
+            (&y * &g).sum(Kind::Float).backward();
+            let out = vec![y.detach(), x.grad().copy(), a.grad().copy(), b.grad().copy()];
+            for t in [&x, &a, &b] {
+                t.shallow_clone().zero_grad();
+            }
+            out
+        };
+        let (fused, separate) = (run(true), run(false));
+        for (what, f, s) in ["output", "dx", "dA", "dB"].iter().zip(&fused).zip(&separate).map(|((w, f), s)| (w, f, s)) {
+            let gap = f64::try_from((f - s).abs().max()).unwrap() / f64::try_from(s.abs().max()).unwrap();
+            assert!(gap < 1e-6, "{what}: fused differs by {gap:.1e}");
+        }
+    }
 }

@@ -86,6 +86,16 @@ pub fn apply(model: &mut impl LoraTargets, cfg: &LoraConfig, seed: i64) -> Resul
     Ok(adapted)
 }
 
+/// Whether each adapter of `model` adds its delta inside B's GEMM ([`Lora::fused_add`], the default)
+/// or as separate passes (`lora.fused_add = false`, `--unfused-lora`: the comparison).
+pub fn set_fused_add(model: &mut impl LoraTargets, on: bool) {
+    for (_, lin) in model.linears_mut() {
+        if let Some(l) = lin.lora.as_mut() {
+            l.fused_add = on;
+        }
+    }
+}
+
 /// Add (or subtract) scaling * B A into each adapted weight.
 pub fn merge(model: &mut impl LoraTargets, merge: bool) -> Result<()> {
     tch::no_grad(|| -> Result<()> {

@@ -27,7 +27,7 @@ impl Linear {
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let y = x.f_linear(&self.weight, self.bias.as_ref())?;
         match &self.lora {
-            Some(l) if !l.merged => Ok(y + ogd_ops::phases::phase("lora", || l.delta(x))?),
+            Some(l) if !l.merged => ogd_ops::phases::phase("lora", || l.add_to(&y, x)),
             _ => Ok(y),
         }
     }

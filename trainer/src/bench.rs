@@ -152,6 +152,10 @@ pub struct KernelArgs {
     /// libtorch's deterministic algorithms, strict, as `run.deterministic`.
     #[arg(long)]
     pub deterministic: bool,
+    /// LoRA's delta as separate passes over each layer's output (a scale, an add) instead of added
+    /// inside B's GEMM, as `lora.fused_add = false`: the comparison for the fused add.
+    #[arg(long)]
+    pub unfused_lora: bool,
 }
 
 impl KernelArgs {
@@ -161,7 +165,7 @@ impl KernelArgs {
             ogd_ops::memory::set_deterministic(true)?;
         }
         self.attention.apply()?;
-        Ok(serde_json::json!({"attention": self.attention.name(), "deterministic": self.deterministic}))
+        Ok(serde_json::json!({"attention": self.attention.name(), "deterministic": self.deterministic, "lora_fused_add": !self.unfused_lora}))
     }
 }
 

@@ -639,11 +639,14 @@ pub struct LoraSection {
     pub use_rslora: bool,
     /// Names (`["q_proj", "v_proj"]`) or one regex string, as PEFT's target_modules.
     pub target_modules: ogd_models::lora::Targets,
+    /// Add each adapter's delta inside its B GEMM (one pass over the layer's output) rather than as a
+    /// scale and an add over it; false: the separate passes (the same math, rounded in more steps).
+    pub fused_add: bool,
 }
 
 impl Default for LoraSection {
     fn default() -> Self {
-        LoraSection { r: 16, alpha: 32.0, dropout: 0.05, use_rslora: false, target_modules: ogd_models::lora::Targets::Regex(LLM_LINEARS.into()) }
+        LoraSection { r: 16, alpha: 32.0, dropout: 0.05, use_rslora: false, target_modules: ogd_models::lora::Targets::Regex(LLM_LINEARS.into()), fused_add: true }
     }
 }
 

@@ -121,6 +121,7 @@ impl Student {
         let mut model = model;
         let lcfg = lora_config(&job.lora);
         let adapted = lora::apply(&mut model, &lcfg, job.run.seed as i64).context("lora.target_modules")?;
+        lora::set_fused_add(&mut model, job.lora.fused_add);
         tracing::info!(linears = adapted.len(), r = lcfg.r, "LoRA on the student's LLM");
         let projection = match (job.distill.mode, teacher_hidden) {
             (TrainMode::Distill, Some(ht)) if job.distill.weights.embed > 0.0 => {
