@@ -1,6 +1,8 @@
 //! The building blocks shared by the models.
 
 use ogd_checkpoints::weights::{Init, Weights};
+use std::sync::atomic::{AtomicBool, Ordering};
+
 use tch::{Kind, Tensor};
 
 use crate::Result;
@@ -45,12 +47,70 @@ impl RmsNorm {
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        ogd_ops::phases::phase("norm", || {
-            let kind = x.kind();
-            let xf = x.f_to_kind(Kind::Float)?;
-            let var = xf.f_square()?.f_mean_dim([-1i64].as_slice(), true, Kind::Float)?;
-            let normed = (xf * (var + self.eps).f_rsqrt()?).f_to_kind(kind)?;
-            Ok(self.weight.f_mul(&normed)?)
-        })
+        ogd_ops::phases::phase("norm", || if FUSED_RMS_NORM.load(Ordering::Relaxed) { self.forward_fused(x) } else { self.forward_composite(x) })
+    }
+
+    /// Qwen2's own formula, op by op: the exact reference (transformers rounds in the same places).
+    pub fn forward_composite(&self, x: &Tensor) -> Result<Tensor> {
+        let kind = x.kind();
+        let xf = x.f_to_kind(Kind::Float)?;
+        let var = xf.f_square()?.f_mean_dim([-1i64].as_slice(), true, Kind::Float)?;
+        let normed = (xf * (var + self.eps).f_rsqrt()?).f_to_kind(kind)?;
+        Ok(self.weight.f_mul(&normed)?)
+    }
+
+    /// libtorch's `rms_norm` (one fused kernel each way on CUDA): the same formula with the weight
+    /// applied before the one rounding to `x`'s dtype, so in bf16 it may differ from the composite in
+    /// the last bit; in f32 they agree to rounding.
+    pub fn forward_fused(&self, x: &Tensor) -> Result<Tensor> {
+        let last = *x.size().last().unwrap_or(&0);
+        Ok(x.f_rms_norm([last].as_slice(), Some(&self.weight), self.eps)?)
+    }
+}
+
+/// Whether every [`RmsNorm`] runs as libtorch's fused `rms_norm` (`run.fused_norm`, `--fused-norm`)
+/// rather than the op-by-op reference. Set once, before the first step, by the process.
+static FUSED_RMS_NORM: AtomicBool = AtomicBool::new(false);
+
+/// See [`FUSED_RMS_NORM`]: the binary sets it from the job before building anything.
+pub fn set_fused_rms_norm(on: bool) {
+    FUSED_RMS_NORM.store(on, Ordering::Relaxed);
+}
+
+pub fn fused_rms_norm() -> bool {
+    FUSED_RMS_NORM.load(Ordering::Relaxed)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tch::Device;
+
+    /// libtorch's fused rms_norm and the composite agree in f32 (values and gradients), and in bf16
+    /// to one rounding.
+    #[test]
+    fn the_fused_rms_norm_equals_the_composite() {
+        let key = ogd_ops::rng::Key::new(5);
+        let norm = RmsNorm { weight: ogd_ops::rng::normal(key.fold(0), &[24], Kind::Float, Device::Cpu).unwrap().set_requires_grad(true), eps: 1e-6 };
+        let x = ogd_ops::rng::normal(key.fold(1), &[3, 7, 24], Kind::Float, Device::Cpu).unwrap().set_requires_grad(true);
+        let g = ogd_ops::rng::normal(key.fold(2), &[3, 7, 24], Kind::Float, Device::Cpu).unwrap();
+        let run = |fused: bool| -> [Tensor; 3] {
+            let y = if fused { norm.forward_fused(&x) } else { norm.forward_composite(&x) }.unwrap();
+            (&y * &g).sum(Kind::Float).backward();
+            let out = [y.detach(), x.grad().copy(), norm.weight.grad().copy()];
+            x.shallow_clone().zero_grad();
+            norm.weight.shallow_clone().zero_grad();
+            out
+        };
+        let (f, c) = (run(true), run(false));
+        for (what, a, b) in [("output", &f[0], &c[0]), ("dx", &f[1], &c[1]), ("dweight", &f[2], &c[2])] {
+            let gap = f64::try_from((a - b).abs().max()).unwrap() / f64::try_from(b.abs().max()).unwrap();
+            assert!(gap < 1e-5, "{what}: {gap:.1e}");
+        }
+        let xb = x.detach().to_kind(Kind::BFloat16);
+        let nb = RmsNorm { weight: norm.weight.detach().to_kind(Kind::BFloat16), eps: 1e-6 };
+        let (a, b) = (nb.forward_fused(&xb).unwrap().to_kind(Kind::Float), nb.forward_composite(&xb).unwrap().to_kind(Kind::Float));
+        let gap = f64::try_from((&a - &b).abs().max()).unwrap() / f64::try_from(b.abs().max()).unwrap();
+        assert!(gap < 2e-2, "bf16: {gap:.1e}");
     }
 }

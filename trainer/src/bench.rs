@@ -156,6 +156,9 @@ pub struct KernelArgs {
     /// inside B's GEMM, as `lora.fused_add = false`: the comparison for the fused add.
     #[arg(long)]
     pub unfused_lora: bool,
+    /// Every RMSNorm as libtorch's fused `rms_norm`, as `run.fused_norm`.
+    #[arg(long)]
+    pub fused_norm: bool,
 }
 
 impl KernelArgs {
@@ -165,7 +168,8 @@ impl KernelArgs {
             ogd_ops::memory::set_deterministic(true)?;
         }
         self.attention.apply()?;
-        Ok(serde_json::json!({"attention": self.attention.name(), "deterministic": self.deterministic, "lora_fused_add": !self.unfused_lora}))
+        ogd_models::nn::set_fused_rms_norm(self.fused_norm);
+        Ok(serde_json::json!({"attention": self.attention.name(), "deterministic": self.deterministic, "lora_fused_add": !self.unfused_lora, "fused_norm": self.fused_norm}))
     }
 }
 

@@ -373,8 +373,10 @@ fn the_serve_bench_answers_every_client() {
     }
     // The serve row's table against `bench generate` at the clients' batch (3).
     let gen = dir.join("gen.json").display().to_string();
-    let args = ["-q", "bench", "generate", "--device", "cpu", "--model-config", "jobs/tiny/student-config.json", "--tiles", "1", "--text", "10", "--new", "6", "--batches", "3", "--paths", "static", "--json", &gen];
-    ok(&mut ogd_tests::ogd(&args), "ogd bench generate");
+    let args = ["-q", "bench", "generate", "--device", "cpu", "--model-config", "jobs/tiny/student-config.json", "--tiles", "1", "--text", "10", "--new", "6", "--batches", "3", "--paths", "static", "--check", "6", "--fused-norm", "--json", &gen];
+    ok(&mut ogd_tests::ogd(&args), "ogd bench generate --fused-norm");
+    // Fused norms in the plain loop and the static path alike: the same tokens (the bench checks).
+    assert_eq!(report(Path::new(&gen))["fused_norm"], true);
     let serves = ["continuous", "static"].map(|b| dir.join(format!("serve-{b}.json")).display().to_string());
     let out = Command::new(ogd_tests::python()).args(["scripts/reference/serve_table.py", &gen, &serves[0], &serves[1]]).current_dir(repo()).output().unwrap();
     let text = String::from_utf8_lossy(&out.stdout);
