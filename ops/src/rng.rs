@@ -201,7 +201,19 @@ pub fn uniform_range(key: Key, shape: &[i64], lo: f64, hi: f64, kind: Kind, devi
 }
 
 /// Inverted dropout: `x * keep / (1 - p)` with keep ~ Bernoulli(1 - p), the mask a function of `key`.
+/// Computed as `where(keep, x / (1 - p), 0)`: the same values and gradients as the product (zeros
+/// unsigned), one pass fewer, and autograd keeps the 1-byte mask rather than a copy in x's dtype.
 pub fn dropout(x: &Tensor, p: f64, key: Key) -> Result<Tensor> {
+    if p <= 0.0 {
+        return Ok(x.shallow_clone());
+    }
+    let keep = keep_mask(key, 0, x.numel() as i64, p, x.device())?.f_view(x.size().as_slice())?;
+    let zero = Tensor::f_zeros([], (x.kind(), x.device()))?;
+    Ok(x.f_div_scalar(1.0 - p)?.f_where_self(&keep, &zero)?)
+}
+
+/// [`dropout`] as the product it replaces: what the tests hold it to.
+pub fn dropout_product(x: &Tensor, p: f64, key: Key) -> Result<Tensor> {
     if p <= 0.0 {
         return Ok(x.shallow_clone());
     }
@@ -312,5 +324,26 @@ mod tests {
         let u = uniform(Key::new(9), &[n], Kind::Float, Device::Cpu).unwrap();
         let tail = unit(&bits(Key::new(9), CHUNK - 3, 8, Device::Cpu).unwrap()).unwrap();
         assert!(u.narrow(0, CHUNK - 3, 8).equal(&tail));
+    }
+
+    /// The select form of dropout gives the product's values and gradients bit for bit (f32 and
+    /// bf16; a dropped negative value is +0 here, -0 there, which compare equal).
+    #[test]
+    fn dropout_as_a_select_equals_the_product() {
+        for kind in [Kind::Float, Kind::BFloat16] {
+            let x = normal(Key::new(8), &[6, 333], Kind::Float, Device::Cpu).unwrap().to_kind(kind).set_requires_grad(true);
+            let g = normal(Key::new(9), &[6, 333], Kind::Float, Device::Cpu).unwrap().to_kind(kind);
+            let run = |f: fn(&Tensor, f64, Key) -> Result<Tensor>| {
+                let y = f(&x, 0.05, Key::new(4)).unwrap();
+                (&y * &g).sum(Kind::Float).backward();
+                let dx = x.grad().copy();
+                x.shallow_clone().zero_grad();
+                (y.detach(), dx)
+            };
+            let ((y1, d1), (y2, d2)) = (run(dropout), run(dropout_product));
+            assert!(y1.eq_tensor(&y2).all().int64_value(&[]) == 1 && d1.eq_tensor(&d2).all().int64_value(&[]) == 1, "{kind:?}");
+            let dropped = f64::try_from(y1.eq(0.0).to_kind(Kind::Float).mean(Kind::Float)).unwrap();
+            assert!(dropped > 0.02 && dropped < 0.09, "{kind:?}: {dropped} dropped at p 0.05");
+        }
     }
 }
