@@ -4,8 +4,8 @@
 // (8 or 16 bytes, coalesced), the sample's speed, and for `path` axes walks back over the target to
 // the latest non-zero displacement (the exact-zero carry); it writes the subgradient of its point and
 // adds its L0 to a per-thread sum. Blocks reduce in a fixed order into `partials`; the last block to
-// finish (an atomic ticket) sums the partials in a fixed order and writes the mean, then resets the
-// ticket, so the result is deterministic and the whole loss takes one launch.
+// finish (an atomic ticket) sums the partials in a fixed order, all its threads at once, and writes the
+// mean, then resets the ticket, so the result is deterministic and the whole loss takes one launch.
 
 // RFS_* constants, rfs_speed_scale and rfs_heading: the generated header and rfs_rules.cuh.
 #define STEPS RFS_STEPS
@@ -68,10 +68,20 @@ __device__ void worst_axis(const T* __restrict__ pred, const T* __restrict__ tar
         last = atomicAdd(ticket, 1u) == gridDim.x - 1;
     }
     __syncthreads();
-    if (last && threadIdx.x == 0) {
-        __threadfence();
+    if (!last) return;
+    // The last block sums the partials with all its threads (a serial sum of ~1,000 partials by one
+    // thread was a tail of dependent L2 reads): thread k takes partials k, k + blockDim, ... in order,
+    // then the same fixed-order warp and block reduction as above, so the result is deterministic.
+    __threadfence();
+    double part = 0.0;
+    for (unsigned int k = threadIdx.x; k < gridDim.x; k += blockDim.x) part += ((volatile double*)partials)[k];
+    for (int off = 16; off > 0; off >>= 1) part += __shfl_down_sync(0xffffffffu, part, off);
+    __syncthreads();  // every warp has read warp_sums above before it is reused
+    if (lane == 0) warp_sums[warp] = part;
+    __syncthreads();
+    if (threadIdx.x == 0) {
         double total = 0.0;
-        for (unsigned int k = 0; k < gridDim.x; ++k) total += ((volatile double*)partials)[k];
+        for (int w = 0; w < (blockDim.x + 31) / 32; ++w) total += warp_sums[w];
         *loss = (T)(total * inv_norm);
         *ticket = 0u;  // ready for the next launch
     }
