@@ -1,7 +1,8 @@
 // Worst-axis loss, forward and backward in one launch (reference: worst_axis::worst_axis_cpu).
 //
 // One thread per (sample b, waypoint t), grid-stride. Each thread reads its pred and target point
-// (8 or 16 bytes, coalesced), the sample's speed, and for `path` axes walks back over the target to
+// (8 or 16 bytes, coalesced, one vector access each when aligned), the sample's speed, and for `path`
+// axes walks back over the target to
 // the latest non-zero displacement (the exact-zero carry); it writes the subgradient of its point and
 // adds its L0 to a per-thread sum. Blocks reduce in a fixed order into `partials`; the last block to
 // finish (an atomic ticket) sums the partials in a fixed order, all its threads at once, and writes the
@@ -17,6 +18,20 @@ struct Tau {            // tolerances at the 20 steps, before speed scaling
 
 template <typename T> __device__ __forceinline__ T sign0(T x) { return (x > T(0)) - (x < T(0)); }
 
+// A point (x, y) in one 8- or 16-byte access when the arrays allow it (`vec`: every pointer aligned to
+// two elements, checked once per launch), else two.
+template <typename T> struct Pair;
+template <> struct Pair<float> { typedef float2 V; };
+template <> struct Pair<double> { typedef double2 V; };
+template <typename T> __device__ __forceinline__ void load_point(const T* a, long long i, bool vec, T& x, T& y) {
+    if (vec) { const typename Pair<T>::V v = reinterpret_cast<const typename Pair<T>::V*>(a)[i]; x = v.x; y = v.y; }
+    else { x = a[2 * i]; y = a[2 * i + 1]; }
+}
+template <typename T> __device__ __forceinline__ void store_point(T* a, long long i, bool vec, T x, T y) {
+    if (vec) { typename Pair<T>::V v; v.x = x; v.y = y; reinterpret_cast<typename Pair<T>::V*>(a)[i] = v; }
+    else { a[2 * i] = x; a[2 * i + 1] = y; }
+}
+
 template <typename T>
 __device__ void worst_axis(const T* __restrict__ pred, const T* __restrict__ target, const T* __restrict__ v0,
                            T* __restrict__ grad, double* __restrict__ partials, unsigned int* __restrict__ ticket,
@@ -28,11 +43,16 @@ __device__ void worst_axis(const T* __restrict__ pred, const T* __restrict__ tar
     __syncthreads();
     const long long n = batch * STEPS;
     const double inv_norm = 1.0 / (double)n;
+    const unsigned long long align = 2 * sizeof(T) - 1;
+    const bool vec = (((unsigned long long)pred | (unsigned long long)target | (unsigned long long)grad) & align) == 0;
     double acc = 0.0;
     for (long long i = blockIdx.x * (long long)blockDim.x + threadIdx.x; i < n; i += (long long)gridDim.x * blockDim.x) {
         const long long b = i / STEPS;
         const int t = (int)(i - b * STEPS);
-        const T ex = pred[2 * i] - target[2 * i], ey = pred[2 * i + 1] - target[2 * i + 1];
+        T px, py, qx, qy;
+        load_point(pred, i, vec, px, py);
+        load_point(target, i, vec, qx, qy);
+        const T ex = px - qx, ey = py - qy;
         T ux = T(1), uy = T(0);
         if (path_axes) rfs_heading<T>(target + 2 * b * STEPS, t, ux, uy);
         const T e_lng = ex * ux + ey * uy;
@@ -50,8 +70,7 @@ __device__ void worst_axis(const T* __restrict__ pred, const T* __restrict__ tar
             const T g = sign0(e_lng) / (tg * (T)n);
             gx = g * ux; gy = g * uy;
         }
-        grad[2 * i] = gx;
-        grad[2 * i + 1] = gy;
+        store_point(grad, i, vec, gx, gy);
     }
     // Block reduction in a fixed order: warps by shuffle, then warp sums in shared memory.
     __shared__ double warp_sums[32];
