@@ -119,7 +119,7 @@ mod tests {
         let a = ogd_ops::rng::normal(key.fold(2), &[4, 12], Kind::Float, Device::Cpu).unwrap().set_requires_grad(true);
         let b = ogd_ops::rng::normal(key.fold(3), &[7, 4], Kind::Float, Device::Cpu).unwrap().set_requires_grad(true);
         let g = ogd_ops::rng::normal(key.fold(4), &[2, 5, 7], Kind::Float, Device::Cpu).unwrap();
-        let mut run = |fused: bool| -> Vec<Tensor> {
+        let run = |fused: bool| -> Vec<Tensor> {
             let mut l = Lora::new(a.shallow_clone(), b.shallow_clone(), 0.5, 0.3, "layers.0.q_proj", true);
             l.fused_add = fused;
             let y = dropout_scope(key.fold(9), || l.add_to(&x.linear::<Tensor>(&w, None), &x)).unwrap();

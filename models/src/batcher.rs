@@ -79,6 +79,8 @@ pub struct Batcher {
     graph: Option<ogd_ops::graph::CudaGraph>,
     /// Steps replayed from the graph: what the GPU check reads.
     pub replayed: usize,
+    /// The capture failed once: step eagerly.
+    no_graph: bool,
 }
 
 /// The step's device buffers: every row's last token and position, the write column, the logits.
@@ -120,6 +122,7 @@ impl Batcher {
             inputs: None,
             graph: None,
             replayed: 0,
+            no_graph: false,
         })
     }
 
@@ -204,20 +207,32 @@ impl Batcher {
             // The second step on CUDA: captured (after eager warm-ups, which write what the step
             // writes: this step's keys at its column) and replayed. The first ran eagerly and sized
             // the logits buffer.
-            (None, Some(out), Device::Cuda(ordinal)) if graphable => {
-                let mut g = ogd_ops::graph::CudaGraph::new(ordinal)?;
+            (None, Some(out), Device::Cuda(ordinal)) if graphable && !self.no_graph => {
                 let this = &*self;
                 let inputs = this.inputs.as_ref().expect("set above");
-                g.capture(2, || -> ogd_ops::Result<()> {
-                    let l = this.forward_step(model, store, inputs).map_err(|e| ogd_ops::OpsError::Graph(format!("the running batch's step: {e}")))?;
-                    out.shallow_clone().f_copy_(&l)?;
-                    Ok(())
-                })?;
-                g.replay()?;
-                let out = out.shallow_clone();
-                self.graph = Some(g);
-                self.replayed += 1;
-                out
+                let captured = ogd_ops::graph::CudaGraph::new(ordinal).and_then(|mut g| {
+                    g.capture(2, || -> ogd_ops::Result<()> {
+                        let l = this.forward_step(model, store, inputs).map_err(|e| ogd_ops::OpsError::Graph(format!("the running batch's step: {e}")))?;
+                        out.shallow_clone().f_copy_(&l)?;
+                        Ok(())
+                    })?;
+                    g.replay()?;
+                    Ok(g)
+                });
+                match captured {
+                    Ok(g) => {
+                        self.graph = Some(g);
+                        self.replayed += 1;
+                        out.shallow_clone()
+                    }
+                    // A step that cannot be captured runs eagerly from now on (the warm-ups wrote only
+                    // what the eager step writes again).
+                    Err(e) => {
+                        tracing::warn!("continuous batching: the step could not be captured as a CUDA graph ({e}); stepping eagerly");
+                        self.no_graph = true;
+                        self.forward_step(model, store, self.inputs.as_ref().expect("set above"))?
+                    }
+                }
             }
             (_, out, _) => {
                 let l = self.forward_step(model, store, self.inputs.as_ref().expect("set above"))?;
