@@ -117,6 +117,9 @@ step bench-distill-table-liger python3 scripts/reference/bench_table.py "$OUT/be
 step bench-decoder "$OGD_BIN" bench decoder ${OGD_BENCH_DECODER_ARGS:-} --phases 2 --json "$OUT/bench-decoder-ogd.json"
 step bench-decoder-hf bash -c "cd scripts/reference && python3 bench_decoder_hf.py ${OGD_BENCH_DECODER_ARGS:-} --json '$OUT/bench-decoder-hf.json'"
 step bench-decoder-table python3 scripts/reference/bench_table.py "$OUT/bench-decoder-hf.json" "$OUT/bench-decoder-ogd.json"
+# The same step with AdamW's f32 state in host memory (jobs/decoder-1b-offload.toml), 32 frames a step as
+# the paper's batch: issue 36's decoder memory row, beside the reference at the same batch.
+step bench-decoder-offload "$OGD_BIN" bench decoder --job jobs/decoder-1b-offload.toml --batch 32 --iters 3 --json "$OUT/bench-decoder-ogd-offload.json"
 
 # --- models (issue 5): Qwen2.5-7B-shaped decoder, LoRA r=16 on all linears, bf16, seq 2048, checkpointed:
 # ogd's layer loop, then transformers + peft, one after the other on the same card (docs/benchmarks.md).
