@@ -161,6 +161,7 @@ step bench-serve-continuous "$OGD_BIN" bench serve --batching continuous --clien
 step bench-serve-static "$OGD_BIN" bench serve --batching static --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-static.json"
 # The running batch's step as a CUDA graph (models/src/batcher.rs), and static batches of the graph path.
 step bench-serve-continuous-graph "$OGD_BIN" bench serve --batching continuous --decode graph --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-graph.json"
+step bench-serve-continuous-chunked "$OGD_BIN" bench serve --batching continuous --decode graph --prefill-chunk 256 --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-chunked.json"
 step bench-serve-static-graph "$OGD_BIN" bench serve --batching static --decode graph --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-static-graph.json"
 step bench-serve-table bash -c "python3 scripts/reference/serve_table.py '$OUT/bench-generate-ogd.json' \$(ls '$OUT'/bench-serve-*.json)"
 

@@ -81,6 +81,20 @@ pub struct Batcher {
     pub replayed: usize,
     /// The capture failed once: step eagerly.
     no_graph: bool,
+    /// Newcomers admitted by [`Batcher::admit_chunked`], prefilled a chunk per step, oldest first;
+    /// each holds its row.
+    pending: std::collections::VecDeque<Pending>,
+    /// Prompt tokens a step prefills of the oldest pending newcomer.
+    chunk: i64,
+}
+
+/// A newcomer being prefilled chunk by chunk: its embedded prompt, the keys and values so far.
+struct Pending {
+    row: usize,
+    req: Request,
+    x: Tensor,
+    cache: KvCache,
+    done: i64,
 }
 
 /// The step's device buffers: every row's last token and position, the write column, the logits.
@@ -123,6 +137,8 @@ impl Batcher {
             graph: None,
             replayed: 0,
             no_graph: false,
+            pending: Default::default(),
+            chunk: 512,
         })
     }
 
@@ -131,21 +147,41 @@ impl Batcher {
         self.columns
     }
 
-    /// Requests running now.
+    /// Requests running now, those being prefilled included.
     pub fn running(&self) -> usize {
-        self.rows.iter().filter(|r| r.is_some()).count()
+        self.rows.iter().filter(|r| r.is_some()).count() + self.pending.len()
     }
 
     /// Whether a newcomer can join now.
     pub fn has_room(&self) -> bool {
-        self.rows.iter().any(|r| r.is_none())
+        self.free_row().is_some()
     }
 
-    /// Prefill `req` alone and give it a free row: its first token (`done` when that was its last;
-    /// then it takes no row). None when every row is taken. `embed_prompt` embeds the prompt's ids
-    /// (images spliced in), as for [`crate::decode::generate`].
-    pub fn admit(&mut self, model: &Qwen2, store: &mut dyn LayerStore, req: &Request, embed_prompt: &dyn Fn(&Tensor) -> Result<Tensor>) -> Result<Option<Token>> {
-        let Some(row) = self.rows.iter().position(|r| r.is_none()) else { return Ok(None) };
+    fn free_row(&self) -> Option<usize> {
+        (0..self.rows.len()).find(|&i| self.rows[i].is_none() && !self.pending.iter().any(|p| p.row == i))
+    }
+
+    /// Prompt tokens [`Batcher::admit_chunked`]'s newcomers are prefilled by per step (at least 1).
+    pub fn set_prefill_chunk(&mut self, tokens: i64) {
+        self.chunk = tokens.max(1);
+    }
+
+    /// Chunked prefill: `req` takes a free row now (its images embedded now, `embed_prompt` as for
+    /// [`Batcher::admit`]), and each following [`Batcher::step`] prefills the next chunk of its prompt
+    /// after the running rows' token, so they keep flowing; its first token comes out of the step that
+    /// ends its prompt, and it decodes from the step after. Its row, or None when every row is taken.
+    pub fn admit_chunked(&mut self, req: &Request, embed_prompt: &dyn Fn(&Tensor) -> Result<Tensor>) -> Result<Option<usize>> {
+        let Some(row) = self.free_row() else { return Ok(None) };
+        self.check(req)?;
+        let device = self.key_valid.device();
+        let ids = Tensor::f_from_slice(&req.prompt)?.f_view([1, -1])?.f_to_device(device)?;
+        let x = embed_prompt(&ids)?;
+        let layers = self.k.len();
+        self.pending.push_back(Pending { row, req: req.clone(), x, cache: KvCache { layers: (0..layers).map(|_| None).collect() }, done: 0 });
+        Ok(Some(row))
+    }
+
+    fn check(&self, req: &Request) -> Result<()> {
         let l = req.prompt.len() as i64;
         if l == 0 || req.max_new == 0 {
             return Err(ModelError::Input("a request needs a prompt and max_new >= 1".into()));
@@ -153,10 +189,26 @@ impl Batcher {
         if l + req.max_new as i64 > self.columns {
             return Err(ModelError::Input(format!("a prompt of {l} tokens and {} new ones do not fit the running batch's {} columns", req.max_new, self.columns)));
         }
+        Ok(())
+    }
+
+    /// Prefill `req` alone and give it a free row: its first token (`done` when that was its last;
+    /// then it takes no row). None when every row is taken. `embed_prompt` embeds the prompt's ids
+    /// (images spliced in), as for [`crate::decode::generate`].
+    pub fn admit(&mut self, model: &Qwen2, store: &mut dyn LayerStore, req: &Request, embed_prompt: &dyn Fn(&Tensor) -> Result<Tensor>) -> Result<Option<Token>> {
+        let Some(row) = self.free_row() else { return Ok(None) };
+        self.check(req)?;
         let (first, cache) = prefill(model, store, req, embed_prompt)?;
+        self.install(row, req, first, cache).map(Some)
+    }
+
+    /// Give the prefilled `req` its row: its keys and values into the row's columns just before the
+    /// write column; its first token (done: it takes no row).
+    fn install(&mut self, row: usize, req: &Request, first: i64, cache: KvCache) -> Result<Token> {
+        let l = req.prompt.len() as i64;
         let done = first == req.stop || req.max_new == 1;
         if done {
-            return Ok(Some(Token { row, id: first, done }));
+            return Ok(Token { row, id: first, done });
         }
         // Every running row spans fewer than `columns` columns (its prompt and new tokens fit), so a
         // shift to the newcomer's length fits, and a full cache always has a start to move left by.
@@ -173,14 +225,40 @@ impl Batcher {
         let _ = valid.f_fill_(0)?;
         let _ = valid.f_narrow(0, start, l)?.f_fill_(1)?;
         self.rows[row] = Some(Row { start, position: l, produced: 1, last: first, max_new: req.max_new, stop: req.stop, sampling: req.sampling });
-        Ok(Some(Token { row, id: first, done: false }))
+        Ok(Token { row, id: first, done: false })
     }
 
     /// One token for every running request; the finished ones leave their rows.
     pub fn step(&mut self, model: &Qwen2, store: &mut dyn LayerStore) -> Result<Vec<Token>> {
-        if self.running() == 0 {
-            return Ok(Vec::new());
+        let mut out = if self.rows.iter().any(|r| r.is_some()) { self.decode_step(model, store)? } else { Vec::new() };
+        // Then the next chunk of the oldest newcomer's prompt (a request ends at a step's boundary, so
+        // the rows that just ran are the ones it joins).
+        if let Some(mut p) = self.pending.pop_front() {
+            let l = p.req.prompt.len() as i64;
+            let n = self.chunk.min(l - p.done);
+            let device = self.key_valid.device();
+            let valid = Tensor::f_ones([1, p.done + n], (Kind::Bool, device))?;
+            let mask = attention_mask(&valid, p.done, n)?;
+            let positions = Tensor::f_arange_start(p.done, p.done + n, (Kind::Int64, device))?.f_view([1, n])?;
+            let rope = Rope::at(&model.cfg, &positions, p.done + n, model.embed_tokens.kind())?;
+            let ctx = Context { rope: &rope, mask: Some(&mask) };
+            let cache = &mut p.cache;
+            let h = sweep(store, 0..model.layers.len(), false, p.x.f_narrow(1, p.done, n)?, |i, h| model.layers[i].forward_cached(h, &ctx, Some(&mut cache.layers[i])))?;
+            p.done += n;
+            if p.done < l {
+                self.pending.push_front(p);
+            } else {
+                let (_, logits) = model.head(&h.f_narrow(1, n - 1, 1)?)?;
+                let first = i64::try_from(p.req.sampling.pick(&logits.f_squeeze_dim(1)?, 0)?.f_get(0)?)?;
+                let Pending { row, req, cache, .. } = p;
+                out.push(self.install(row, &req, first, cache)?);
+            }
         }
+        Ok(out)
+    }
+
+    /// One token for every running row.
+    fn decode_step(&mut self, model: &Qwen2, store: &mut dyn LayerStore) -> Result<Vec<Token>> {
         if self.slot == self.columns {
             self.compact()?;
         }
@@ -283,6 +361,7 @@ impl Batcher {
         if let Some(r) = self.rows.get_mut(row) {
             *r = None;
         }
+        self.pending.retain(|p| p.row != row);
     }
 
     /// Every row's columns `by` to the right (a newcomer's prompt is longer than the write column:
@@ -415,6 +494,74 @@ mod tests {
                     assert_eq!(got[&i], want, "{name}: request {i} in the running batch against alone");
                 }
             }
+        }
+    }
+
+    /// Chunked prefill (`admit_chunked`, 4 prompt tokens a step): newcomers of 2 to 21 tokens join
+    /// while others run, greedy and seeded, one leaving while its prompt is still being prefilled;
+    /// every other request gets the text it gets alone, and the running rows gain a token at every
+    /// step a prefill chunk runs.
+    #[test]
+    fn chunked_prefill_gives_each_request_its_text_alone() {
+        let sampled = |seed| Sampling::Sample { temperature: 0.8, top_k: Some(20), top_p: Some(0.9), seed };
+        let model = tiny("qwen2-tiny");
+        let reqs = [
+            Request { prompt: vec![5, 9, 13, 2, 7, 30, 4], max_new: 20, stop: -1, sampling: Sampling::Greedy },
+            Request { prompt: vec![11, 3], max_new: 15, stop: -1, sampling: sampled(7) },
+            Request { prompt: (1..=21).collect(), max_new: 12, stop: -1, sampling: Sampling::Greedy },
+            Request { prompt: (40..58).collect(), max_new: 10, stop: -1, sampling: Sampling::Greedy },
+            Request { prompt: vec![8, 8, 1, 40, 3, 3, 9, 12, 2], max_new: 18, stop: -1, sampling: sampled(3) },
+        ];
+        let mut b = Batcher::new(&model, 3, 64).unwrap();
+        b.set_prefill_chunk(4);
+        let mut got: BTreeMap<usize, Vec<i64>> = BTreeMap::new();
+        let mut row_of: BTreeMap<usize, usize> = BTreeMap::new();
+        let (mut next, mut steps, mut flowed, mut left_at) = (0, 0, 0, None);
+        tch::no_grad(|| loop {
+            if next < reqs.len() && b.has_room() && steps % 2 == 0 {
+                let row = b.admit_chunked(&reqs[next], &|ids| model.embed(ids)).unwrap().expect("room");
+                row_of.insert(row, next);
+                got.entry(next).or_default();
+                if next == 3 {
+                    left_at = Some(steps + 2);
+                }
+                next += 1;
+            }
+            // Request 3's client leaves two steps after joining, its 18-token prompt not yet through.
+            if left_at == Some(steps) {
+                let (&row, _) = row_of.iter().find(|(_, &r)| r == 3).expect("request 3 holds a row");
+                assert!(got[&3].is_empty() && b.pending.iter().any(|p| p.row == row), "request 3 is still being prefilled");
+                b.release(row);
+                row_of.remove(&row);
+            }
+            if b.running() == 0 && next == reqs.len() {
+                break;
+            }
+            let before: usize = got.values().map(|g| g.len()).sum();
+            let prefilling: Vec<usize> = b.pending.iter().map(|p| p.row).collect();
+            let tokens = b.step(&model, &mut Resident).unwrap();
+            // A running row's token in a step that also ran a prefill chunk.
+            if !prefilling.is_empty() && tokens.iter().any(|t| !prefilling.contains(&t.row)) {
+                flowed += 1;
+            }
+            for t in tokens {
+                let r = row_of[&t.row];
+                got.get_mut(&r).unwrap().push(t.id);
+                if t.done {
+                    row_of.remove(&t.row);
+                }
+            }
+            assert!(got.values().map(|g| g.len()).sum::<usize>() >= before);
+            steps += 1;
+        });
+        assert!(flowed > 0, "no step both decoded and prefilled");
+        assert!(left_at.is_some_and(|s| s < steps), "request 3 never left");
+        for (i, r) in reqs.iter().enumerate() {
+            if i == 3 {
+                assert!(got[&3].is_empty(), "the request that left mid-prefill got {:?}", got[&3]);
+                continue;
+            }
+            assert_eq!(got[&i], alone(&model, r), "request {i} with chunked prefill against alone");
         }
     }
 

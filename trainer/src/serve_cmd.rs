@@ -76,6 +76,10 @@ pub struct ServeArgs {
     /// Continuous batching: the tokens (prompt + new) each row holds; longer requests are refused.
     #[arg(long, default_value_t = 4096)]
     pub max_context: i64,
+    /// Continuous batching: prefill a newcomer's prompt this many tokens per step, after the running
+    /// rows' token, so their streams keep flowing (0: the whole prompt between two steps).
+    #[arg(long, default_value_t = 0)]
+    pub prefill_chunk: i64,
     /// Requests waiting beyond the running batch; more are answered 503.
     #[arg(long, default_value_t = 64)]
     pub max_queue: usize,
@@ -343,6 +347,12 @@ impl Generator for Loaded {
         let req = ogd_models::batcher::Request { prompt: prompt.ids, max_new: job.max_tokens as usize, stop: im_end, sampling: sampling_of(&job) };
         let (model, tok) = (&self.model, &*self.tok);
         let r = self.running.as_mut().ok_or("this server runs static batches")?;
+        if r.chunked {
+            // Its first token comes out of the step that ends its prompt.
+            let row = tch::no_grad(|| r.batch.admit_chunked(&req, &|ids| model.embed(ids, pixels.as_ref()))).map_err(|e| e.to_string())?.ok_or("no room in the running batch")?;
+            r.jobs[row] = Some(RunningJob { key, dec: Decoding::new(job.max_tokens), job });
+            return Ok(());
+        }
         let t = tch::no_grad(|| r.batch.admit(&model.language_model, &mut ogd_models::layer_loop::Resident, &req, &|ids| model.embed(ids, pixels.as_ref())))
             .map_err(|e| e.to_string())?
             .ok_or("no room in the running batch")?;
@@ -394,13 +404,19 @@ fn sampling_of(job: &Job) -> Sampling {
 pub struct Running {
     batch: ogd_models::batcher::Batcher,
     jobs: Vec<Option<RunningJob>>,
+    /// Newcomers prefilled a chunk per step (`--prefill-chunk`).
+    chunked: bool,
 }
 
 impl Running {
-    /// `rows` requests of up to `columns` tokens each over `model`'s language model.
-    pub fn new(model: &InternVl, rows: usize, columns: i64) -> anyhow::Result<Running> {
-        let batch = ogd_models::batcher::Batcher::new(&model.language_model, rows, columns)?;
-        Ok(Running { batch, jobs: (0..rows).map(|_| None).collect() })
+    /// `rows` requests of up to `columns` tokens each over `model`'s language model; newcomers'
+    /// prompts prefilled `prefill_chunk` tokens a step (0: whole, between two steps).
+    pub fn new(model: &InternVl, rows: usize, columns: i64, prefill_chunk: i64) -> anyhow::Result<Running> {
+        let mut batch = ogd_models::batcher::Batcher::new(&model.language_model, rows, columns)?;
+        if prefill_chunk > 0 {
+            batch.set_prefill_chunk(prefill_chunk);
+        }
+        Ok(Running { batch, jobs: (0..rows).map(|_| None).collect(), chunked: prefill_chunk > 0 })
     }
 }
 
@@ -485,7 +501,7 @@ pub fn serve(a: &ServeArgs) -> anyhow::Result<()> {
     anyhow::ensure!(a.default_max_tokens <= a.max_tokens, "--default-max-tokens {} exceeds --max-tokens {}", a.default_max_tokens, a.max_tokens);
     if a.batching == Batching::Continuous {
         let rows = a.max_batch.max(1);
-        loaded.running = Some(Running::new(&loaded.model, rows, a.max_context).context("--batching continuous")?);
+        loaded.running = Some(Running::new(&loaded.model, rows, a.max_context, a.prefill_chunk).context("--batching continuous")?);
         tracing::info!(rows, columns = a.max_context, "continuous batching");
     }
     let opts = Options {

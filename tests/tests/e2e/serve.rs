@@ -294,14 +294,10 @@ fn a_huge_request_does_not_stall_the_server() {
     drop(server);
 }
 
-/// `--batching continuous` (issue 38): requests sent together, more than the running batch's rows,
-/// greedy and seeded, get the text each gets alone (and the greedy one `ogd generate`'s); a short
-/// request sent while a long one runs joins it at a token boundary and ends first (static batches
-/// would make it wait for the long one's batch).
-#[test]
-fn continuous_batching_gives_each_request_its_text_alone() {
-    let (dir, d) = setup("continuous", 1);
-    let server = serve(&dir.join("student"), &["--batching", "continuous", "--max-batch", "3", "--max-context", "2048"]);
+/// Five requests (greedy and seeded) to `server`, each alone and then all together: each gets the
+/// text and usage it gets alone, and the greedy answer to `prompts[2]` equals `ogd generate`'s.
+/// Returns the prompts.
+fn five_requests_together_equal_alone(server: &Server, d: &dyn Fn(&str) -> String) -> [&'static str; 5] {
     let ask = |text: &str, max: u32, temperature: f64, seed: u64| serde_json::json!({"messages": [{"role": "user", "content": text}], "max_tokens": max, "temperature": temperature, "seed": seed}).to_string();
     let answer = |(status, body, _): (u16, String, f64)| -> Value {
         assert_eq!(status, 200, "{body}");
@@ -310,8 +306,8 @@ fn continuous_batching_gives_each_request_its_text_alone() {
     let prompts = ["Describe the road ahead.", "Is the lane clear?", "What should the car do next, with the truck on the left and the light ahead?", "Speed?", "Any pedestrians near the crossing?"];
     let reqs: Vec<String> = prompts.iter().enumerate().map(|(i, p)| if i % 2 == 0 { ask(p, 20 + i as u32, 0.0, 0) } else { ask(p, 14 + i as u32, 0.8, 7 + i as u64) }).collect();
     let alone: Vec<Value> = reqs.iter().map(|r| answer(post(&server.base, "/chat/completions", r))).collect();
-    let want: Value = serde_json::from_slice(&ok(&["-q", "generate", "--model", &d("student"), "--prompt", prompts[0], "--max-tokens", "20", "--json"]).stdout).unwrap();
-    assert_eq!(alone[0]["choices"][0]["message"]["content"], want["text"], "the running batch against `ogd generate`, greedy");
+    let want: Value = serde_json::from_slice(&ok(&["-q", "generate", "--model", &d("student"), "--prompt", prompts[2], "--max-tokens", "22", "--json"]).stdout).unwrap();
+    assert_eq!(alone[2]["choices"][0]["message"]["content"], want["text"], "the running batch against `ogd generate`, greedy");
     let together: Vec<_> = reqs
         .iter()
         .cloned()
@@ -325,6 +321,33 @@ fn continuous_batching_gives_each_request_its_text_alone() {
         assert_eq!(got["choices"][0]["message"]["content"], alone[i]["choices"][0]["message"]["content"], "request {i} beside four others against alone");
         assert_eq!(got["usage"], alone[i]["usage"], "request {i}");
     }
+
+    prompts
+}
+
+/// `--prefill-chunk 16`: newcomers' prompts prefilled 16 tokens a step beside the running rows give
+/// the answers whole prefill gives ([`five_requests_together_equal_alone`]).
+#[test]
+fn chunked_prefill_gives_each_request_its_text_alone() {
+    let (dir, d) = setup("chunked", 1);
+    let server = serve(&dir.join("student"), &["--batching", "continuous", "--max-batch", "3", "--max-context", "2048", "--prefill-chunk", "16"]);
+    five_requests_together_equal_alone(&server, &d);
+}
+
+/// `--batching continuous` (issue 38): requests sent together, more than the running batch's rows,
+/// greedy and seeded, get the text each gets alone (and the greedy one `ogd generate`'s); a short
+/// request sent while a long one runs joins it at a token boundary and ends first (static batches
+/// would make it wait for the long one's batch).
+#[test]
+fn continuous_batching_gives_each_request_its_text_alone() {
+    let (dir, d) = setup("continuous", 1);
+    let server = serve(&dir.join("student"), &["--batching", "continuous", "--max-batch", "3", "--max-context", "2048"]);
+    let prompts = five_requests_together_equal_alone(&server, &d);
+    let ask = |text: &str, max: u32| serde_json::json!({"messages": [{"role": "user", "content": text}], "max_tokens": max, "temperature": 0.0, "seed": 0}).to_string();
+    let answer = |(status, body, _): (u16, String, f64)| -> Value {
+        assert_eq!(status, 200, "{body}");
+        serde_json::from_str(&body).unwrap()
+    };
 
     // A short request sent while a long one streams (its first piece already out, so it is
     // running) joins the running batch and ends first.
@@ -352,7 +375,7 @@ fn continuous_batching_gives_each_request_its_text_alone() {
         (String::from_utf8_lossy(&seen).into_owned(), t0.elapsed())
     });
     running_rx.recv_timeout(Duration::from_secs(120)).expect("the long request streamed no text");
-    let short = answer(post(&server.base, "/chat/completions", &ask(prompts[3], 3, 0.0, 0)));
+    let short = answer(post(&server.base, "/chat/completions", &ask(prompts[3], 3)));
     let short_done = t0.elapsed();
     let (stream, long_done) = streamer.join().unwrap();
     assert!(stream.contains("\"completion_tokens\":1500"), "the long request runs to its 1500 tokens: {}", &stream[stream.len().saturating_sub(400)..]);

@@ -43,6 +43,9 @@ pub struct ServeBenchArgs {
     /// Continuous batching: tokens a row holds.
     #[arg(long, default_value_t = 2048)]
     pub max_context: i64,
+    /// Continuous batching: a newcomer's prompt prefilled this many tokens a step (0: whole).
+    #[arg(long, default_value_t = 0)]
+    pub prefill_chunk: i64,
     /// The decode path: static batching's, and with `graph` continuous batching's step replayed as
     /// a CUDA graph (on CUDA; any other value steps it eagerly).
     #[arg(long, default_value = "plain")]
@@ -114,7 +117,7 @@ pub fn run(a: &ServeBenchArgs) -> anyhow::Result<()> {
     model.language_model.decode = a.decode;
     let tok = ChatTokenizer::from_file(&a.tokenizer).with_context(|| format!("loading the tokenizer {}", a.tokenizer.display()))?.with_tokens_per_tile(cfg.image_tokens_per_tile() as usize);
     let running = match a.batching {
-        Batching::Continuous => Some(Running::new(&model, a.max_batch.max(1), a.max_context)?),
+        Batching::Continuous => Some(Running::new(&model, a.max_batch.max(1), a.max_context, a.prefill_chunk)?),
         Batching::Static => None,
     };
     eprintln!("built the student ({} LLM layers) in {:.1} s", cfg.llm.num_hidden_layers, t0.elapsed().as_secs_f64());
@@ -158,7 +161,7 @@ pub fn run(a: &ServeBenchArgs) -> anyhow::Result<()> {
     let result = serde_json::json!({
         "impl": "ogd serve", "card": card, "fused_norm": ogd_models::nn::fused_rms_norm(), "batching": format!("{:?}", a.batching).to_lowercase(), "decode": a.decode.name(),
         "layers": cfg.llm.num_hidden_layers, "clients": a.clients, "requests": all.len(), "max_tokens": a.max_tokens,
-        "words": [a.min_words, a.max_words], "max_batch": a.max_batch, "max_context": a.max_context,
+        "words": [a.min_words, a.max_words], "max_batch": a.max_batch, "max_context": a.max_context, "prefill_chunk": a.prefill_chunk,
         "wall_s": wall, "completion_tokens": tokens, "tokens_per_s": tokens as f64 / wall,
         "ttft_p50_s": p50, "ttft_p99_s": p99, "idle_ttft_s": idle_ttft, "p99_over_idle": p99 / idle_ttft, "idle_tokens_per_s": idle_tps,
     });
