@@ -212,14 +212,6 @@ pub fn dropout(x: &Tensor, p: f64, key: Key) -> Result<Tensor> {
     Ok(x.f_div_scalar(1.0 - p)?.f_where_self(&keep, &zero)?)
 }
 
-/// [`dropout`] as the product it replaces: what the tests hold it to.
-pub fn dropout_product(x: &Tensor, p: f64, key: Key) -> Result<Tensor> {
-    if p <= 0.0 {
-        return Ok(x.shallow_clone());
-    }
-    let keep = keep_mask(key, 0, x.numel() as i64, p, x.device())?.f_view(x.size().as_slice())?;
-    Ok(x.f_mul(&keep.f_to_kind(x.kind())?)? / (1.0 - p))
-}
 
 /// Gumbel(0, 1) noise: argmax(logits + g) samples softmax(logits) (the Gumbel-max trick).
 pub fn gumbel(key: Key, shape: &[i64], device: Device) -> Result<Tensor> {
@@ -324,6 +316,15 @@ mod tests {
         let u = uniform(Key::new(9), &[n], Kind::Float, Device::Cpu).unwrap();
         let tail = unit(&bits(Key::new(9), CHUNK - 3, 8, Device::Cpu).unwrap()).unwrap();
         assert!(u.narrow(0, CHUNK - 3, 8).equal(&tail));
+    }
+
+    /// [`dropout`] as the product it replaces: what the tests hold it to.
+    pub fn dropout_product(x: &Tensor, p: f64, key: Key) -> Result<Tensor> {
+        if p <= 0.0 {
+            return Ok(x.shallow_clone());
+        }
+        let keep = keep_mask(key, 0, x.numel() as i64, p, x.device())?.f_view(x.size().as_slice())?;
+        Ok(x.f_mul(&keep.f_to_kind(x.kind())?)? / (1.0 - p))
     }
 
     /// The select form of dropout gives the product's values and gradients bit for bit (f32 and

@@ -50,11 +50,10 @@ pub struct Plan {
 }
 
 /// What [`Plan::layer_store`] built: the store and the bytes of layer weights it keeps on this
-/// rank's device between uses.
+/// rank's device between uses ([`Plan::layers`] says where the rest are).
 pub struct LayerStoreOf {
     pub store: Box<dyn LayerStore>,
     pub device_bytes: u64,
-    pub placement: LayerPlacement,
 }
 
 impl Plan {
@@ -88,9 +87,8 @@ impl Plan {
     /// `from` (a checkpoint and the key of layer i's weight) is where each rank reads its slice when
     /// the layers were left unread ([`Plan::reads_layer_slices`]).
     pub fn layer_store<S: LayerStack>(&self, stack: &S, dp: Option<&Rc<DataParallel>>, device: Device, from: Option<(&Checkpoint, &dyn Fn(usize, &str) -> String)>) -> Result<LayerStoreOf> {
-        let placement = self.layers();
         let gib = ogd_ops::memory::gib;
-        let (store, device_bytes): (Box<dyn LayerStore>, u64) = match placement {
+        let (store, device_bytes): (Box<dyn LayerStore>, u64) = match self.layers() {
             LayerPlacement::Host => {
                 let o = HostOffload::new(stack, device)?;
                 tracing::info!(gib = gib(o.host_bytes()), "layer weights offloaded to host memory");
@@ -108,7 +106,7 @@ impl Plan {
             }
             LayerPlacement::Resident => (Box::new(Resident), ogd_models::layer_loop::weight_bytes(stack)),
         };
-        Ok(LayerStoreOf { store, device_bytes, placement })
+        Ok(LayerStoreOf { store, device_bytes })
     }
 
     /// Step 3: the flat AdamW over `params` (the trainable tensors, in the order the model uses
