@@ -20,7 +20,7 @@
 
 use tch::{Device, Kind, Tensor};
 
-use crate::decode::step_layer;
+use crate::decode::{step_layer, FusedStep};
 use crate::layer_loop::{sweep, LayerStore};
 use crate::qwen2::{attention_mask, Context, KvCache, LeftPadded, Qwen2, Rope, Sampling};
 use crate::{ModelError, Result};
@@ -86,6 +86,10 @@ pub struct Batcher {
     pending: std::collections::VecDeque<Pending>,
     /// Prompt tokens a step prefills of the oldest pending newcomer.
     chunk: i64,
+    /// `decode = fused`: the fused step's weights and tables, built at the first step over weights
+    /// that stay put (`checked_fused` once looked).
+    fused: Option<FusedStep>,
+    checked_fused: bool,
 }
 
 /// A newcomer being prefilled chunk by chunk: its embedded prompt, the keys and values so far.
@@ -139,6 +143,8 @@ impl Batcher {
             no_graph: false,
             pending: Default::default(),
             chunk: 512,
+            fused: None,
+            checked_fused: false,
         })
     }
 
@@ -275,7 +281,15 @@ impl Batcher {
         inputs.slot.shallow_clone().f_copy_(&Tensor::f_from_slice(&[self.slot])?)?;
         let out = inputs.logits.as_ref().map(|t| t.shallow_clone());
         self.inputs = Some(inputs);
-        let graphable = model.decode == crate::decode::Decode::Graph && store.streamed_bytes_per_pass() == 0 && !store.collective();
+        use crate::decode::Decode;
+        let weights_stay = store.streamed_bytes_per_pass() == 0 && !store.collective();
+        if !self.checked_fused {
+            self.checked_fused = true;
+            if model.decode == Decode::Fused && weights_stay {
+                self.fused = FusedStep::new(model, &self.table)?;
+            }
+        }
+        let graphable = matches!(model.decode, Decode::Graph | Decode::Fused) && weights_stay;
         let logits = match (&self.graph, out, device) {
             (Some(g), Some(out), _) => {
                 g.replay()?;
@@ -346,12 +360,12 @@ impl Batcher {
     /// value written at the write column, attention over its valid columns. Reads no host value, so
     /// it can be captured as a CUDA graph.
     fn forward_step(&self, model: &Qwen2, store: &mut dyn LayerStore, inputs: &StepInputs) -> Result<Tensor> {
-        let (b, d) = (self.rows.len() as i64, model.cfg.head_dim());
-        let rope = Rope { cos: self.table.cos.f_index_select(0, &inputs.positions)?.f_view([b, 1, 1, d])?, sin: self.table.sin.f_index_select(0, &inputs.positions)?.f_view([b, 1, 1, d])? };
+        let fused = self.fused.as_ref();
+        let rope = FusedStep::rope(fused, &self.table, &inputs.positions)?;
         let _ = self.key_valid.shallow_clone().f_index_fill_(1, &inputs.slot, 1)?;
-        let mask = self.key_valid.f_view([b, 1, 1, self.columns])?;
+        let mask = FusedStep::mask(fused, &self.key_valid, model.embed_tokens.kind())?;
         let (k, v) = (&self.k, &self.v);
-        let h = sweep(store, 0..model.layers.len(), false, model.embed(&inputs.ids)?, |i, h| step_layer(&model.layers[i], h, &rope, &mask, &inputs.slot, &k[i], &v[i]))?;
+        let h = sweep(store, 0..model.layers.len(), false, model.embed(&inputs.ids)?, |i, h| step_layer(&model.layers[i], h, &rope, &mask, &inputs.slot, &k[i], &v[i], fused.map(|f| f.layer(i))))?;
         let (_, logits) = model.head(&h)?;
         Ok(logits.f_squeeze_dim(1)?)
     }
@@ -441,8 +455,11 @@ mod tests {
     #[test]
     fn each_request_gets_its_text_alone_while_others_come_and_go() {
         let sampled = |seed| Sampling::Sample { temperature: 0.8, top_k: Some(20), top_p: Some(0.9), seed };
-        for name in ["qwen2-tiny", "qwen2-tiny-tied"] {
-            let model = tiny(name);
+        use crate::decode::Decode;
+        // The fused step (decode = fused) too: each request's text alone by the plain loop.
+        for (name, decode) in [("qwen2-tiny", Decode::Plain), ("qwen2-tiny-tied", Decode::Plain), ("qwen2-tiny", Decode::Fused)] {
+            let mut model = tiny(name);
+            model.decode = decode;
             let reqs = [
                 Request { prompt: vec![5, 9, 13, 2, 7, 30, 4], max_new: 20, stop: -1, sampling: Sampling::Greedy },
                 Request { prompt: vec![11, 3], max_new: 15, stop: -1, sampling: sampled(7) },
@@ -486,12 +503,14 @@ mod tests {
                 steps += 1;
             });
             assert!(b.shifts > 0 && b.compactions > 0, "{name}: the columns never moved (shifts {}, compactions {}): the test does not reach that code", b.shifts, b.compactions);
+            assert_eq!(b.fused.is_some(), decode == Decode::Fused, "{name} {decode}: the fused step");
+            model.decode = Decode::Plain;
             for (i, r) in reqs.iter().enumerate() {
                 let want = alone(&model, r);
                 if left == Some(i) {
-                    assert_eq!(got[&i], want[..5].to_vec(), "{name}: request {i} (left after 5 tokens)");
+                    assert_eq!(got[&i], want[..5].to_vec(), "{name} {decode}: request {i} (left after 5 tokens)");
                 } else {
-                    assert_eq!(got[&i], want, "{name}: request {i} in the running batch against alone");
+                    assert_eq!(got[&i], want, "{name} {decode}: request {i} in the running batch against alone");
                 }
             }
         }

@@ -14,6 +14,10 @@
 //!   ([`Decode::Graph`], greedy decoding) and replayed per token: one launch, and the only host read
 //!   is the chosen ids.
 //!
+//! - [`Decode::Fused`] runs the same graph with fewer, larger kernels a layer ([`FusedStep`]): a
+//!   decode step at batch 1 is ~40 small kernels a layer, whose fixed cost, not the weights' bytes,
+//!   set the graph's time on an H100 and an H200 (docs/benchmarks.md "Generation").
+//!
 //! Every path is meant to give the plain loop's tokens: the tests hold `static` to it on the tiny
 //! models (f32, CPU); `ogd bench generate` checks the 8B shape in bf16 on a GPU (scripts/gpu-check.sh
 //! `bench-generate`), which has not run yet, so `graph` is unproven on a GPU.
@@ -42,6 +46,73 @@ pub struct DecodeStats {
     pub steps: usize,
     /// Cache slots per sample.
     pub slots: i64,
+    /// Whether the step ran fused ([`Decode::Fused`] asked for, over weights that stay put and carry
+    /// no unmerged adapter on q, k or v).
+    pub fused: bool,
+}
+
+/// [`Decode::Fused`]'s step, built once per generation (or running batch) over resident weights:
+/// - each layer's q, k and v rows stacked into one [q + 2 kv, hidden] matrix (and their biases), so
+///   the step projects with one GEMM instead of three (+0.9 GB at InternVL3-8B's shape, 4% of its
+///   weights: the copy is made per call, since `&Qwen2` may be merged or reloaded between calls);
+/// - RoPE's sin table with rotate_half's sign folded in, so the rotation over q and k together is
+///   `x cos + roll(x, d/2) sin'`, three kernels for what `Rope::apply` does in five per tensor, with
+///   the same products and sum (a sign flip is exact), so the values are the plain loop's;
+/// - the key mask as an additive bias (0 / -inf, what attention makes of a boolean mask) built once
+///   a step rather than by each layer's attention.
+pub(crate) struct FusedStep {
+    qkv: Vec<(Tensor, Option<Tensor>)>,
+    /// [positions, head_dim] sin with the first half negated.
+    sin_signed: Tensor,
+}
+
+impl FusedStep {
+    /// None when a q, k or v projection carries an unmerged adapter (its delta is not in the weight).
+    pub(crate) fn new(model: &Qwen2, table: &Rope) -> Result<Option<FusedStep>> {
+        let unmerged = |l: &crate::nn::Linear| l.lora.as_ref().is_some_and(|a| !a.merged);
+        if model.layers.iter().any(|l| [&l.self_attn.q_proj, &l.self_attn.k_proj, &l.self_attn.v_proj].into_iter().any(unmerged)) {
+            return Ok(None);
+        }
+        let qkv = model
+            .layers
+            .iter()
+            .map(|l| -> Result<(Tensor, Option<Tensor>)> {
+                let a = &l.self_attn;
+                let w = Tensor::f_cat(&[&a.q_proj.weight, &a.k_proj.weight, &a.v_proj.weight], 0)?;
+                let b = match (&a.q_proj.bias, &a.k_proj.bias, &a.v_proj.bias) {
+                    (Some(q), Some(k), Some(v)) => Some(Tensor::f_cat(&[q, k, v], 0)?),
+                    (None, None, None) => None,
+                    _ => return Err(ModelError::Input("q, k and v projections with and without biases cannot be fused".into())),
+                };
+                Ok((w, b))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let half = table.sin.size()[1] / 2;
+        let sin_signed = Tensor::f_cat(&[&table.sin.f_narrow(1, 0, half)?.f_neg()?, &table.sin.f_narrow(1, half, half)?], 1)?;
+        Ok(Some(FusedStep { qkv, sin_signed }))
+    }
+
+    /// The step's RoPE at `positions` [B] ([B, 1, 1, d]): cos, and the signed sin when fused.
+    pub(crate) fn rope(fused: Option<&FusedStep>, table: &Rope, positions: &Tensor) -> Result<Rope> {
+        let (b, d) = (positions.size()[0], table.cos.size()[1]);
+        let sin = fused.map_or(&table.sin, |f| &f.sin_signed);
+        Ok(Rope { cos: table.cos.f_index_select(0, positions)?.f_view([b, 1, 1, d])?, sin: sin.f_index_select(0, positions)?.f_view([b, 1, 1, d])? })
+    }
+
+    /// The step's key mask [B, 1, 1, slots] from `key_valid` [B, slots]: boolean, or additive when fused.
+    pub(crate) fn mask(fused: Option<&FusedStep>, key_valid: &Tensor, kind: Kind) -> Result<Tensor> {
+        let (b, slots) = (key_valid.size()[0], key_valid.size()[1]);
+        let mask = key_valid.f_view([b, 1, 1, slots])?;
+        match fused {
+            None => Ok(mask),
+            Some(_) => Ok(Tensor::f_zeros([b, 1, 1, slots], (kind, key_valid.device()))?.f_masked_fill(&mask.f_logical_not()?, f64::NEG_INFINITY)?),
+        }
+    }
+
+    /// Layer `i`'s stacked q, k, v weight and bias.
+    pub(crate) fn layer(&self, i: usize) -> &(Tensor, Option<Tensor>) {
+        &self.qkv[i]
+    }
 }
 
 /// The generation entry points: the plain loop ([`Qwen2::generate_plain`]) or a fast path, as the
@@ -222,13 +293,15 @@ pub fn generate(
     };
     let table = Rope::new(cfg, positions_needed, kind, device)?;
     let weights_stay = store.streamed_bytes_per_pass() == 0 && !store.collective();
+    let fused = if path == Decode::Fused && weights_stay { FusedStep::new(model, &table)? } else { None };
+    let fused = fused.as_ref();
 
     let mut run_step = |rng_step: u64| -> Result<()> {
         let x = model.embed(&step.ids)?;
-        let rope = Rope { cos: table.cos.f_index_select(0, &step.positions)?.f_view([b, 1, 1, d])?, sin: table.sin.f_index_select(0, &step.positions)?.f_view([b, 1, 1, d])? };
+        let rope = FusedStep::rope(fused, &table, &step.positions)?;
         let _ = step.key_valid.shallow_clone().f_index_fill_(1, &step.slot, 1)?;
-        let mask = step.key_valid.f_view([b, 1, 1, slots])?;
-        let h = sweep(store, 0..n_layers, false, x, |i, h| step_layer(&model.layers[i], h, &rope, &mask, &step.slot, &k_cache[i], &v_cache[i]))?;
+        let mask = FusedStep::mask(fused, &step.key_valid, kind)?;
+        let h = sweep(store, 0..n_layers, false, x, |i, h| step_layer(&model.layers[i], h, &rope, &mask, &step.slot, &k_cache[i], &v_cache[i], fused.map(|f| f.layer(i))))?;
         let (_, logits) = model.head(&h)?;
         let next = sampling.pick(&logits.f_squeeze_dim(1)?, rng_step)?;
         step.next.shallow_clone().f_copy_(&next)?;
@@ -241,7 +314,7 @@ pub fn generate(
     // A graph replays the same ops on the same tensors: greedy only (sampling keys its noise by the
     // step on the host), and only over weights that stay put.
     let graph = match (path, device) {
-        (Decode::Graph, Device::Cuda(ordinal)) if sampling == Sampling::Greedy && weights_stay => {
+        (Decode::Graph | Decode::Fused, Device::Cuda(ordinal)) if sampling == Sampling::Greedy && weights_stay => {
             let start = step.copy()?;
             let mut g = ogd_ops::graph::CudaGraph::new(ordinal)?;
             // Two eager warm-ups on the capture stream (they write slots width and width + 1, which
@@ -253,6 +326,7 @@ pub fn generate(
         _ => None,
     };
     stats.path = Some(if graph.is_some() { Decode::Graph } else { Decode::Static });
+    stats.fused = fused.is_some();
     stats.slots = slots;
     stats.setup_s = setup.elapsed().as_secs_f64();
 
@@ -271,20 +345,34 @@ pub fn generate(
     Ok(out)
 }
 
-/// One layer for one new token per sample, over the static cache of that layer.
+/// One layer for one new token per sample, over the static cache of that layer; with `qkv` (a
+/// [`FusedStep`]'s, whose `rope` and `mask` the step then made too), q, k and v by one GEMM.
 #[allow(clippy::too_many_arguments)]
-pub(crate) fn step_layer(l: &DecoderLayer, x: &Tensor, rope: &Rope, mask: &Tensor, slot: &Tensor, k_cache: &Tensor, v_cache: &Tensor) -> Result<Tensor> {
+pub(crate) fn step_layer(l: &DecoderLayer, x: &Tensor, rope: &Rope, mask: &Tensor, slot: &Tensor, k_cache: &Tensor, v_cache: &Tensor, qkv: Option<&(Tensor, Option<Tensor>)>) -> Result<Tensor> {
     let a = &l.self_attn;
-    let b = x.size()[0];
+    let (b, d) = (x.size()[0], a.head_dim);
     let xn = l.input_layernorm.forward(x)?;
-    let split = |t: Tensor, n: i64| -> Result<Tensor> { Ok(t.f_view([b, 1, n, a.head_dim])?.f_transpose(1, 2)?) };
-    let q = rope.apply(&split(a.q_proj.forward(&xn)?, a.heads)?)?;
-    let k = rope.apply(&split(a.k_proj.forward(&xn)?, a.kv_heads)?)?;
-    let v = split(a.v_proj.forward(&xn)?, a.kv_heads)?;
+    let (q, k, v) = match qkv {
+        None => {
+            let split = |t: Tensor, n: i64| -> Result<Tensor> { Ok(t.f_view([b, 1, n, d])?.f_transpose(1, 2)?) };
+            let q = rope.apply(&split(a.q_proj.forward(&xn)?, a.heads)?)?;
+            let k = rope.apply(&split(a.k_proj.forward(&xn)?, a.kv_heads)?)?;
+            (q, k, split(a.v_proj.forward(&xn)?, a.kv_heads)?)
+        }
+        Some((w, bias)) => {
+            // [B, 1, heads + 2 kv heads, d]: q's heads, then k's, then v's.
+            let y = xn.f_linear(w, bias.as_ref())?.f_view([b, 1, a.heads + 2 * a.kv_heads, d])?;
+            let qk = y.f_narrow(2, 0, a.heads + a.kv_heads)?;
+            let qk = &qk * &rope.cos + qk.f_roll([d / 2].as_slice(), [-1i64].as_slice())? * &rope.sin;
+            let q = qk.f_narrow(2, 0, a.heads)?.f_transpose(1, 2)?;
+            let k = qk.f_narrow(2, a.heads, a.kv_heads)?.f_transpose(1, 2)?;
+            (q, k, y.f_narrow(2, a.heads + a.kv_heads, a.kv_heads)?.f_transpose(1, 2)?)
+        }
+    };
     let _ = k_cache.shallow_clone().f_index_copy_(2, slot, &k)?;
     let _ = v_cache.shallow_clone().f_index_copy_(2, slot, &v)?;
     // Query heads h = j * g + r share kv head j: as g query rows of head j.
-    let grouped = q.f_reshape([b, a.kv_heads, a.heads / a.kv_heads, a.head_dim])?;
+    let grouped = q.f_reshape([b, a.kv_heads, a.heads / a.kv_heads, d])?;
     let o = Tensor::f_scaled_dot_product_attention(&grouped, k_cache, v_cache, Some(mask), 0.0, false, None, false)?;
     let h = x + a.o_proj.forward(&o.f_reshape([b, 1, a.heads * a.head_dim])?)?;
     Ok(&h + l.mlp.forward(&l.post_attention_layernorm.forward(&h)?)?)
@@ -311,7 +399,7 @@ mod tests {
             let sampled = Sampling::Sample { temperature: 0.8, top_k: Some(20), top_p: Some(0.9), seed: 7 };
             for (sampling, stop) in [(Sampling::Greedy, -1), (Sampling::Greedy, 11), (sampled, -1)] {
                 let plain = run(&mut model, Decode::Plain, &prompts, 20, stop, sampling);
-                for path in [Decode::Static, Decode::Graph] {
+                for path in [Decode::Static, Decode::Graph, Decode::Fused] {
                     assert_eq!(run(&mut model, path, &prompts, 20, stop, sampling), plain, "{name} {path} {sampling:?} stop {stop}");
                 }
                 assert_eq!(run(&mut model, Decode::Static, &prompts[1..2], 20, stop, sampling)[0].len(), run(&mut model, Decode::Plain, &prompts[1..2], 20, stop, sampling)[0].len());
@@ -322,6 +410,50 @@ mod tests {
                 assert_eq!(run(&mut model, Decode::Static, &prompts, n, -1, Sampling::Greedy), run(&mut model, Decode::Plain, &prompts, n, -1, Sampling::Greedy), "{name} max_new {n}");
             }
         }
+    }
+
+    /// The fused step's parts: its RoPE (a roll under the signed sin) is `Rope::apply` bit for bit; its
+    /// layer step (one GEMM for q, k, v; the additive mask) writes the same keys and values and gives
+    /// the same output as the op-by-op step; an unmerged adapter on q, k or v turns fusion off.
+    #[test]
+    fn the_fused_step_equals_the_op_by_op_step() {
+        let mut model = tiny("qwen2-tiny");
+        let cfg = model.cfg.clone();
+        let (b, slots, d, kvh) = (3i64, 16i64, cfg.head_dim(), cfg.kv_heads());
+        let table = Rope::new(&cfg, slots, Kind::Float, Device::Cpu).unwrap();
+        let fused = FusedStep::new(&model, &table).unwrap().expect("merged weights fuse");
+        let positions = Tensor::from_slice(&[4i64, 9, 2]);
+        let (plain_rope, fused_rope) = (FusedStep::rope(None, &table, &positions).unwrap(), FusedStep::rope(Some(&fused), &table, &positions).unwrap());
+        let x = ogd_ops::rng::normal(ogd_ops::rng::Key::new(3), &[b, 1, cfg.num_attention_heads, d], Kind::Float, Device::Cpu).unwrap();
+        let rolled = &x * &fused_rope.cos + x.roll([d / 2].as_slice(), [-1i64].as_slice()) * &fused_rope.sin;
+        assert!(rolled.equal(&plain_rope.apply(&x.transpose(1, 2)).unwrap().transpose(1, 2)), "the roll under the signed sin is rotate_half");
+
+        let key_valid = Tensor::zeros([b, slots], (Kind::Bool, Device::Cpu));
+        let _ = key_valid.narrow(1, 0, 6).fill_(1);
+        let slot = Tensor::from_slice(&[6i64]);
+        let _ = key_valid.shallow_clone().index_fill_(1, &slot, 1);
+        let h = ogd_ops::rng::normal(ogd_ops::rng::Key::new(4), &[b, 1, cfg.hidden_size], Kind::Float, Device::Cpu).unwrap();
+        let caches = || (0..2).map(|i| ogd_ops::rng::normal(ogd_ops::rng::Key::new(10 + i), &[b, kvh, slots, d], Kind::Float, Device::Cpu).unwrap()).collect::<Vec<_>>();
+        let (plain_kv, fused_kv) = (caches(), caches());
+        let layer = &model.layers[0];
+        let plain = tch::no_grad(|| step_layer(layer, &h, &plain_rope, &FusedStep::mask(None, &key_valid, Kind::Float).unwrap(), &slot, &plain_kv[0], &plain_kv[1], None)).unwrap();
+        let mask = FusedStep::mask(Some(&fused), &key_valid, Kind::Float).unwrap();
+        assert_eq!((mask.kind(), f64::try_from(mask.max()).unwrap()), (Kind::Float, 0.0), "an additive mask");
+        let out = tch::no_grad(|| step_layer(layer, &h, &fused_rope, &mask, &slot, &fused_kv[0], &fused_kv[1], Some(fused.layer(0)))).unwrap();
+        let gap = |a: &Tensor, b: &Tensor| f64::try_from((a - b).abs().max()).unwrap();
+        assert!(gap(&out, &plain) < 1e-5, "output {:.1e}", gap(&out, &plain));
+        for (what, p, f) in [("keys", &plain_kv[0], &fused_kv[0]), ("values", &plain_kv[1], &fused_kv[1])] {
+            assert!(gap(p, f) < 1e-5, "{what} {:.1e}", gap(p, f));
+        }
+        assert!(gap(&plain_kv[0].narrow(2, 6, 1), &caches()[0].narrow(2, 6, 1)) > 1e-3, "the step wrote its keys");
+
+        crate::lora::apply(&mut model, &crate::lora::LoraConfig { r: 2, lora_alpha: 4.0, lora_dropout: 0.0, use_rslora: false, target_modules: crate::lora::Targets::Regex(r".*v_proj".into()) }, 1).unwrap();
+        assert!(FusedStep::new(&model, &table).unwrap().is_none(), "an unmerged adapter on v_proj");
+        let mut stats = DecodeStats::default();
+        let prompts = vec![vec![5, 9, 13]];
+        let out = tch::no_grad(|| generate(&model, Decode::Fused, &mut crate::layer_loop::Resident, &prompts, 6, -1, Sampling::Greedy, &|ids| model.embed(ids), &mut |_, _| true, Some(&mut stats))).unwrap();
+        assert!(!stats.fused);
+        assert_eq!(out, run(&mut model, Decode::Plain, &prompts, 6, -1, Sampling::Greedy));
     }
 
     /// The fast path reports what ran and where the time went; streaming can end a sample early.
@@ -355,6 +487,6 @@ mod tests {
         assert_eq!((plain_stats.path, plain_stats.steps), (Some(Decode::Plain), 11));
         assert!(plain_stats.prefill_s > 0.0 && plain_stats.decode_s > 0.0, "{plain_stats:?}");
         assert_eq!("graph".parse::<Decode>().unwrap(), Decode::Graph);
-        assert!("fast".parse::<Decode>().unwrap_err().contains("plain, static or graph"));
+        assert!("fast".parse::<Decode>().unwrap_err().contains("plain, static, graph or fused"));
     }
 }

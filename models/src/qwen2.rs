@@ -274,16 +274,21 @@ pub enum Decode {
     /// The same step captured as a CUDA graph and replayed per token (CUDA, greedy; otherwise
     /// [`Decode::Static`]).
     Graph,
+    /// [`Decode::Graph`] with fewer, larger kernels in the step (`crate::decode::FusedStep`): q, k
+    /// and v projected by one GEMM, RoPE over q and k in one pass, the key mask made additive once a
+    /// step instead of by every layer. Unfused where the weights move or carry unmerged adapters.
+    Fused,
 }
 
 impl Decode {
-    pub const ALL: [Decode; 3] = [Decode::Plain, Decode::Static, Decode::Graph];
+    pub const ALL: [Decode; 4] = [Decode::Plain, Decode::Static, Decode::Graph, Decode::Fused];
 
     pub fn name(self) -> &'static str {
         match self {
             Decode::Plain => "plain",
             Decode::Static => "static",
             Decode::Graph => "graph",
+            Decode::Fused => "fused",
         }
     }
 }
@@ -297,7 +302,7 @@ impl std::fmt::Display for Decode {
 impl std::str::FromStr for Decode {
     type Err = String;
     fn from_str(s: &str) -> std::result::Result<Decode, String> {
-        Decode::ALL.into_iter().find(|d| d.name() == s).ok_or_else(|| format!("unknown decode path {s:?}: expected plain, static or graph"))
+        Decode::ALL.into_iter().find(|d| d.name() == s).ok_or_else(|| format!("unknown decode path {s:?}: expected plain, static, graph or fused"))
     }
 }
 

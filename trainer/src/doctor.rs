@@ -529,7 +529,7 @@ fn small_qwen2_in(dev: Device, kind: Kind) -> anyhow::Result<ogd_models::qwen2::
     Ok(ogd_models::qwen2::Qwen2::new(&Weights::new(Source::Random { seed: 1, std: 0.05 }, kind, dev), &cfg)?)
 }
 
-/// Continuous batching's step replayed as a CUDA graph (`decode = graph`) against the same batch
+/// Continuous batching's step replayed as a CUDA graph (`decode = graph`, and `fused`) against the same batch
 /// stepped eagerly: five requests (greedy and seeded sampling, prompts of 3 to 40 tokens) joining a
 /// running batch of 4 rows at token boundaries, the cache's columns moving both ways; every request's
 /// tokens equal, and the graph replayed.
@@ -574,12 +574,18 @@ fn batcher_graph_check() -> Result<String, (Status, String)> {
             Ok((got, b.replayed))
         };
         let (eager, _) = go(Decode::Static)?;
-        let (graphed, replayed) = go(Decode::Graph)?;
-        anyhow::ensure!(replayed > 0, "the graph was never replayed");
-        for (k, (a, b)) in graphed.iter().zip(&eager).enumerate() {
-            anyhow::ensure!(a == b, "request {k}: the graphed batch gave {a:?}, the eager one {b:?}");
+        let mut replays = Vec::new();
+        // The graph of the op-by-op step, and of the fused one (q, k, v by one GEMM: f32, so the
+        // tokens of this model's logits stay the eager step's).
+        for decode in [Decode::Graph, Decode::Fused] {
+            let (graphed, replayed) = go(decode)?;
+            anyhow::ensure!(replayed > 0, "{decode}: the graph was never replayed");
+            for (k, (a, b)) in graphed.iter().zip(&eager).enumerate() {
+                anyhow::ensure!(a == b, "request {k}: the {decode} batch gave {a:?}, the eager one {b:?}");
+            }
+            replays.push(format!("{decode} {replayed}"));
         }
-        Ok(format!("continuous batching, {} requests through 4 rows: the step replayed {replayed} times as a CUDA graph gives every request the eager step's tokens", reqs.len()))
+        Ok(format!("continuous batching, {} requests through 4 rows: the step replayed as a CUDA graph ({} times) gives every request the eager step's tokens", reqs.len(), replays.join(", ")))
     };
     run().map_err(failed)
 }

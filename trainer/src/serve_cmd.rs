@@ -39,7 +39,8 @@ pub struct ModelArgs {
     /// How the model decodes: plain (the KV-cache loop), static (a preallocated cache, the step of
     /// fixed shape), graph (that step as a CUDA graph for greedy requests; static otherwise). Under
     /// `--batching continuous`, graph replays the running batch's step as a CUDA graph (any sampling:
-    /// the sampling happens after it); the others step it eagerly.
+    /// the sampling happens after it); the others step it eagerly. fused: graph with q, k, v as one
+    /// GEMM and fewer kernels a layer (docs/models.md "Decode paths").
     #[arg(long, default_value = "plain")]
     pub decode: ogd_models::decode::Decode,
 }

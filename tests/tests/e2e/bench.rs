@@ -285,7 +285,7 @@ fn the_generate_bench_and_its_reference_make_one_table() {
     ok(&mut ogd_tests::ogd(&args), "ogd bench generate");
     let ours = report(&dir.join("gen-ogd.json"));
     let rows = ours["rows"].as_array().unwrap();
-    assert_eq!(rows.len(), 6, "2 batches x 3 paths: {ours}");
+    assert_eq!(rows.len(), 8, "2 batches x 4 paths: {ours}");
     assert_eq!(ours["failures"].as_array().unwrap().len(), 0);
     for r in rows {
         assert_eq!(r["new_tokens"], 8);
@@ -294,6 +294,7 @@ fn the_generate_bench_and_its_reference_make_one_table() {
             assert_eq!(r["matches_plain"], true, "{r}");
             assert_eq!(r["ran_as"], "static", "no CUDA graphs on the CPU: {r}");
         }
+        assert_eq!(r["fused"], r["path"] == "fused", "the fused step where asked for: {r}");
     }
     // Two tiles of the tiny model and ten text tokens.
     let student: Value = serde_json::from_str(&std::fs::read_to_string(repo().join("jobs/tiny/student-config.json")).unwrap()).unwrap();

@@ -30,8 +30,8 @@ pub struct GenerateBenchArgs {
     /// Batch sizes (prompts decoded together).
     #[arg(long, value_delimiter = ',', default_values_t = vec![1usize, 8, 32, 64])]
     pub batches: Vec<usize>,
-    /// Decode paths to time: plain, static, graph.
-    #[arg(long, value_delimiter = ',', default_values_t = vec!["plain".to_string(), "static".to_string(), "graph".to_string()])]
+    /// Decode paths to time: plain, static, graph, fused.
+    #[arg(long, value_delimiter = ',', default_values_t = vec!["plain".to_string(), "static".to_string(), "graph".to_string(), "fused".to_string()])]
     pub paths: Vec<String>,
     /// The leading new tokens each path must share with the plain loop (0: compare none).
     #[arg(long, default_value_t = 64)]
@@ -172,7 +172,7 @@ pub fn run(a: &GenerateBenchArgs) -> anyhow::Result<()> {
                 failures.push(format!("batch {b}, {p}: token {} differs from the plain loop's (first {check} compared)", first_diff.unwrap_or(0)));
             }
             let row = serde_json::json!({
-                "path": p.name(), "ran_as": st.path.map(|d| d.name()), "batch": b, "prompt_tokens": width, "new_tokens": a.new,
+                "path": p.name(), "ran_as": st.path.map(|d| d.name()), "fused": st.fused, "batch": b, "prompt_tokens": width, "new_tokens": a.new,
                 "prefill_s": first.total_s, "setup_s": st.setup_s, "total_s": st.total_s,
                 "ms_per_token": per_token * 1e3, "tokens_per_s": b as f64 / per_token,
                 "bound_ms_per_token": bound_ms, "of_bound": bound_ms.map(|m| m / (per_token * 1e3)),
@@ -180,9 +180,10 @@ pub fn run(a: &GenerateBenchArgs) -> anyhow::Result<()> {
                 "matches_plain": matches, "first_divergence": first_diff,
             });
             eprintln!(
-                "batch {b:>3} {:<6} (ran {:<6}): prefill {:.3} s, {:.2} ms/token, {:.0} tokens/s{}, setup {:.2} s, peak {}{}",
+                "batch {b:>3} {:<6} (ran {:<6}{}): prefill {:.3} s, {:.2} ms/token, {:.0} tokens/s{}, setup {:.2} s, peak {}{}",
                 p.name(),
                 st.path.map(|d| d.name()).unwrap_or("-"),
+                if st.fused { ", fused" } else { "" },
                 first.total_s,
                 per_token * 1e3,
                 b as f64 / per_token,
@@ -218,6 +219,7 @@ struct Timed {
     steps: usize,
     slots: i64,
     path: Option<Decode>,
+    fused: bool,
 }
 
 /// Greedy generation of `prompts` (each with `tiles` tiles of `pixels`) by `path`, synchronised.
@@ -232,7 +234,7 @@ fn generate(model: &InternVl, path: Decode, prompts: &[Vec<i64>], pixels: &Tenso
     })?;
     sync(dev);
     let total_s = t.elapsed().as_secs_f64();
-    Ok((out, Timed { total_s, setup_s: st.setup_s, decode_s: st.decode_s, steps: st.steps, slots: st.slots, path: st.path }))
+    Ok((out, Timed { total_s, setup_s: st.setup_s, decode_s: st.decode_s, steps: st.steps, slots: st.slots, path: st.path, fused: st.fused }))
 }
 
 /// The first index below `n` where any sample's tokens differ.

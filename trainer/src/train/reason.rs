@@ -35,7 +35,8 @@ pub struct ReasonArgs {
     #[arg(long, default_value_t = 8)]
     pub batch: usize,
     /// How the student decodes: plain (the KV-cache loop), static (a preallocated cache, the step
-    /// of fixed shape), graph (that step as a CUDA graph; static on the CPU).
+    /// of fixed shape), graph (that step as a CUDA graph; static on the CPU), fused (graph with q, k, v
+    /// as one GEMM and fewer kernels a layer: docs/models.md "Decode paths").
     #[arg(long, default_value = "plain")]
     pub decode: ogd_models::decode::Decode,
 }
