@@ -40,28 +40,40 @@ impl Lora {
     }
 
     /// y + scaling * B(A(dropout(x))): `y` the base layer's output for `x`. Fused ([`Lora::fused_add`]):
-    /// the scale goes on A's [tokens, r] output and B's GEMM adds into `y` (one pass over the output,
-    /// rounded once); else [`Lora::delta`] and an add.
+    /// dropout's 1 / (1 - p) and the scaling go on A's [tokens, r] output rather than over x (one pass
+    /// over x fewer: x is 18,944 wide at down_proj) and B's GEMM adds into `y` (one pass over the
+    /// output, rounded once); else [`Lora::delta`] and an add.
     pub fn add_to(&self, y: &Tensor, x: &Tensor) -> Result<Tensor> {
         if !self.fused_add {
             return Ok(y + self.delta(x)?);
         }
         let shape = y.size();
         let (r, out) = (self.a.size()[0], shape[shape.len() - 1]);
-        let xa = self.dropped(x)?.f_linear::<Tensor>(&self.a, None)?.f_mul_scalar(self.scaling)?;
+        let (kept, keep_scale) = match self.dropout_key()? {
+            Some(key) => (ogd_ops::rng::kept(x, self.dropout, key)?, 1.0 / (1.0 - self.dropout)),
+            None => (x.shallow_clone(), 1.0),
+        };
+        let xa = kept.f_linear::<Tensor>(&self.a, None)?.f_mul_scalar(self.scaling * keep_scale)?;
         Ok(y.f_reshape([-1, out])?.f_addmm(&xa.f_reshape([-1, r])?, &self.b.f_transpose(0, 1)?)?.f_view(shape.as_slice())?)
     }
 
     /// `x` under this adapter's dropout (training, dropout on, not switched off).
     fn dropped(&self, x: &Tensor) -> Result<Tensor> {
-        Ok(if self.training && self.dropout > 0.0 && !NO_DROPOUT.with(|c| c.get()) {
-            // The mask is a function of (scope key, adapter): the layer loop's recompute in backward
-            // runs under the same key and so replays the forward's mask exactly.
-            let scope = DROPOUT_KEY.with(|k| k.get()).ok_or_else(|| ModelError::Input("LoRA dropout is on but no dropout scope is set: run training through lora::dropout_scope (the layer loop sets one per layer)".into()))?;
-            ogd_ops::rng::dropout(x, self.dropout, Key(scope.0 ^ self.stream.0))?
-        } else {
-            x.shallow_clone()
-        })
+        match self.dropout_key()? {
+            Some(key) => Ok(ogd_ops::rng::dropout(x, self.dropout, key)?),
+            None => Ok(x.shallow_clone()),
+        }
+    }
+
+    /// The key of this adapter's dropout mask, when dropout applies (training, p > 0, not switched off).
+    fn dropout_key(&self) -> Result<Option<Key>> {
+        if !self.training || self.dropout <= 0.0 || NO_DROPOUT.with(|c| c.get()) {
+            return Ok(None);
+        }
+        // The mask is a function of (scope key, adapter): the layer loop's recompute in backward runs
+        // under the same key and so replays the forward's mask exactly.
+        let scope = DROPOUT_KEY.with(|k| k.get()).ok_or_else(|| ModelError::Input("LoRA dropout is on but no dropout scope is set: run training through lora::dropout_scope (the layer loop sets one per layer)".into()))?;
+        Ok(Some(Key(scope.0 ^ self.stream.0)))
     }
 }
 
@@ -109,8 +121,9 @@ mod tests {
     use super::*;
     use tch::{Device, Kind};
 
-    /// The fused add (B's GEMM adding into the base output) gives the separate passes' output and
-    /// the same gradients for x, A and B, on 3-D inputs, with dropout on (the same keyed mask).
+    /// The fused add (dropout's scale on A's output, B's GEMM adding into the base output) gives the
+    /// separate passes' output and the same gradients for x, A and B, on 3-D inputs, with dropout on
+    /// (the same keyed mask, so some of x's gradient is zero in both).
     #[test]
     fn the_fused_add_equals_the_separate_passes() {
         let key = Key::new(3);

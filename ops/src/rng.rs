@@ -212,6 +212,17 @@ pub fn dropout(x: &Tensor, p: f64, key: Key) -> Result<Tensor> {
     Ok(x.f_div_scalar(1.0 - p)?.f_where_self(&keep, &zero)?)
 }
 
+/// [`dropout`] without its scale: `where(keep, x, 0)`, the same mask, so `kept(x) / (1 - p)` is
+/// `dropout(x)`. For a caller that multiplies the result by a matrix and can put `1 / (1 - p)` on the
+/// smaller product (LoRA's A output is [tokens, r]): one pass over x fewer.
+pub fn kept(x: &Tensor, p: f64, key: Key) -> Result<Tensor> {
+    if p <= 0.0 {
+        return Ok(x.shallow_clone());
+    }
+    let keep = keep_mask(key, 0, x.numel() as i64, p, x.device())?.f_view(x.size().as_slice())?;
+    let zero = Tensor::f_zeros([], (x.kind(), x.device()))?;
+    x.f_where_self(&keep, &zero)
+}
 
 /// Gumbel(0, 1) noise: argmax(logits + g) samples softmax(logits) (the Gumbel-max trick).
 pub fn gumbel(key: Key, shape: &[i64], device: Device) -> Result<Tensor> {
