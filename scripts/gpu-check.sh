@@ -118,6 +118,8 @@ step bench-distill-table-liger python3 scripts/reference/bench_table.py "$OUT/be
 # --- decoder: the RealNum decoder at InternVL3-1B's shape: latency at batch 1 and the train-decoder
 # step, beside the same in transformers.
 step bench-decoder "$OGD_BIN" bench decoder ${OGD_BENCH_DECODER_ARGS:-} --phases 2 --json "$OUT/bench-decoder-ogd.json"
+# The batch-1 prediction replayed from a CUDA graph beside the eager one (issue 38's decoder latency).
+step bench-decoder-graph "$OGD_BIN" bench decoder ${OGD_BENCH_DECODER_ARGS:-} --graph --iters 20 --json "$OUT/bench-decoder-ogd-graph.json"
 step bench-decoder-hf bash -c "cd scripts/reference && python3 bench_decoder_hf.py ${OGD_BENCH_DECODER_ARGS:-} --json '$OUT/bench-decoder-hf.json'"
 step bench-decoder-table python3 scripts/reference/bench_table.py "$OUT/bench-decoder-hf.json" "$OUT/bench-decoder-ogd.json"
 # The same step with AdamW's f32 state in host memory (jobs/decoder-1b-offload.toml), 32 frames a step as

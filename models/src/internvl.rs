@@ -256,6 +256,17 @@ impl InternVl {
         Ok(embeds.f_masked_scatter(&mask.f_unsqueeze(-1)?.f_expand_as(&embeds)?, &img)?)
     }
 
+    /// [`Self::embed`] with the `<IMG_CONTEXT>` tokens at `positions` [n] in every sample (the tiles'
+    /// embeddings in order, n per sample): no count read back to the host and no mask, so it can be
+    /// captured as a CUDA graph. The caller has checked the positions against the ids (an eager
+    /// [`Self::embed`] of the same layout does).
+    pub fn embed_at(&self, input_ids: &Tensor, pixel_values: &Tensor, positions: &Tensor) -> Result<Tensor> {
+        let embeds = self.language_model.embed(input_ids)?;
+        let (b, h) = (embeds.size()[0], embeds.size()[2]);
+        let img = ogd_ops::phases::phase("vision", || self.image_embeddings(&pixel_values.f_to_kind(embeds.kind())?))?;
+        Ok(embeds.f_index_copy(1, positions, &img.f_reshape([b, -1, h])?)?)
+    }
+
     /// (last_hidden_state after the final norm, logits).
     pub fn forward(&self, input_ids: &Tensor, pixel_values: Option<&Tensor>) -> Result<(Tensor, Tensor)> {
         self.language_model.forward_embeds(&self.embed(input_ids, pixel_values)?)

@@ -228,7 +228,11 @@ impl RealNumDecoder {
     /// `<IMG_CONTEXT>` tokens), then `[STATE]`, then `[ACTION]`. The prompts of one call have one
     /// length (the trainer passes one sample at a time).
     pub fn sequence(&self, input_ids: &Tensor, pixel_values: Option<&Tensor>, past: &Tensor) -> Result<Tensor> {
-        let prompt = self.backbone.embed(input_ids, pixel_values)?;
+        self.sequence_of(self.backbone.embed(input_ids, pixel_values)?, past)
+    }
+
+    /// [`Self::sequence`] after the prompt's embeddings [B, S, H].
+    fn sequence_of(&self, prompt: Tensor, past: &Tensor) -> Result<Tensor> {
         let (b, h) = (prompt.size()[0], prompt.size()[2]);
         if past.size() != [b, PAST_STEPS, STATE_FEATURES] {
             return Err(ModelError::Input(format!("past states of shape {:?}, expected [{b}, {PAST_STEPS}, {STATE_FEATURES}]", past.size())));
@@ -250,6 +254,13 @@ impl RealNumDecoder {
     /// The whole decoder as one graph: waypoints [B, 20, 2].
     pub fn forward(&self, input_ids: &Tensor, pixel_values: Option<&Tensor>, past: &Tensor) -> Result<Tensor> {
         self.waypoints(&self.backbone.language_model.body(&self.sequence(input_ids, pixel_values, past)?)?)
+    }
+
+    /// [`Self::forward`] with the image tokens at `positions` ([`InternVl::embed_at`]): nothing read
+    /// back to the host, so a batch-1 prediction can be captured as a CUDA graph and replayed.
+    pub fn forward_at(&self, input_ids: &Tensor, pixel_values: &Tensor, positions: &Tensor, past: &Tensor) -> Result<Tensor> {
+        let prompt = self.backbone.embed_at(input_ids, pixel_values, positions)?;
+        self.waypoints(&self.backbone.language_model.body(&self.sequence_of(prompt, past)?)?)
     }
 
     /// The decoder's own parameters (name, handle), for the optimizer and for saving.
@@ -364,6 +375,11 @@ mod tests {
         assert_eq!(wp.size(), [1, HORIZON, 2]);
         let e = rel_err(&wp, &get("waypoints"));
         assert!(e < 1e-4, "waypoints {e}");
+        // With the image tokens at given positions (what a graphed prediction runs): the same waypoints.
+        let positions = ids.get(0).eq(m.backbone.cfg.image_token_id).nonzero().squeeze_dim(1);
+        assert!(positions.size()[0] > 0);
+        let at = tch::no_grad(|| m.forward_at(&ids, &px, &positions, &past)).unwrap();
+        assert!(at.equal(&wp.detach()), "forward_at differs from forward by {}", rel_err(&at, &wp));
         (&wp * get("loss_weights")).sum(Kind::Float).backward();
         for name in ["state_encoder.convs.0.weight", "action_query", "waypoint_head.gru.weight_hh", "waypoint_head.out.bias"] {
             let g = head.iter().find(|(n, _)| n == name).unwrap().1.grad();

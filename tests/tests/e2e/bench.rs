@@ -132,6 +132,12 @@ fn step_benchmarks_and_their_references_agree_on_the_problem() {
     let lat = serde_json::json!({"breakdown": ours["latency_breakdown"]});
     breakdown_holds(&lat, &["step/inputs", "step/vision", "step/attention", "step/mlp", "step/norm"]);
     assert!(ours["latency_ms"].as_f64().unwrap() > 0.0 && theirs["latency_ms"].as_f64().unwrap() > 0.0);
+    assert!(ours["graph_latency_ms"].is_null(), "no --graph, no graphed latency: {ours}");
+    // --graph (a CUDA graph of the prediction) is refused on the CPU, naming what it needs.
+    let mut args = vec!["-q", "bench", "decoder", "--device", "cpu", "--graph"];
+    args.extend(shape);
+    let out = ogd_tests::ogd(&args).output().unwrap();
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("--graph needs --device cuda"), "{}", String::from_utf8_lossy(&out.stderr));
 }
 
 /// `ogd bench adamw` at a small size: its three implementations agree (the bench itself fails past

@@ -15,7 +15,7 @@ use ogd_data::inputs::ModelInputs;
 use ogd_data::sample::DecoderSample;
 use ogd_models::internvl::{InternVl, InternVlConfig, Layout};
 use ogd_models::realnum::{RealNumConfig, RealNumDecoder};
-use tch::{Device, Kind};
+use tch::{Device, Kind, Tensor};
 
 use crate::config::DecoderJob;
 use crate::train::decoder::DecoderStage;
@@ -51,6 +51,11 @@ pub struct DecoderBenchArgs {
     /// layer's attention / MLP / norms): where the batch-1 latency goes (`latency_breakdown`). 0: none.
     #[arg(long, default_value_t = 0)]
     pub phases: usize,
+    /// Also time the batch-1 prediction replayed from a CUDA graph (`DecoderStage::graphed`: one
+    /// launch for vision, the layers and the GRU), beside the eager one, and check it gives the
+    /// eager waypoints (`graph_latency_ms`, `graph_max_abs_diff_m`). CUDA only.
+    #[arg(long)]
+    pub graph: bool,
     /// A decoder job (`ogd train-decoder --config`) whose parallel and optimizer settings the step
     /// uses: ZeRO stage, optimizer offload, reduce bucket size, AdamW's settings.
     #[arg(long)]
@@ -89,6 +94,7 @@ pub fn run(a: &DecoderBenchArgs) -> anyhow::Result<()> {
     };
     let dp = std::rc::Rc::new(ogd_parallel::data_parallel::DataParallel::new(&world, a.device.resolve("--device")?, job.parallel.timeout())?);
     let (dev, ranks) = (dp.device, dp.world_size);
+    ensure!(!a.graph || dev.is_cuda(), "--graph needs --device cuda (CUDA graphs)");
     ensure!(a.batch % ranks == 0, "--batch {} over {ranks} ranks: give a multiple of the rank count (every rank takes as many frames)", a.batch);
     let kind = if dev.is_cuda() { Kind::BFloat16 } else { Kind::Float };
     let v: serde_json::Value = match &a.config {
@@ -168,6 +174,32 @@ pub fn run(a: &DecoderBenchArgs) -> anyhow::Result<()> {
     if dp.is_main() {
         println!("decoder inference at batch 1 ({} tiles, {seq} tokens): median {latency_ms:.2} ms over {} runs", a.tiles, lat.len());
     }
+    // The same prediction replayed from a CUDA graph: latency, and its waypoints against the eager ones.
+    let graphed = if a.graph {
+        let eager = stage.predict(&sample)?.f_to_kind(Kind::Float)?;
+        let g = stage.graphed(&sample).context("capturing the batch-1 prediction as a CUDA graph")?;
+        let replay = || -> anyhow::Result<Tensor> { Ok(g.predict(&sample)?.f_to_device(Device::Cpu)?) };
+        for _ in 0..2 {
+            let _ = replay()?;
+        }
+        let mut lat = Vec::with_capacity(a.iters);
+        for _ in 0..a.iters.max(1) {
+            let t = Instant::now();
+            let _ = replay()?;
+            lat.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+        lat.sort_by(f64::total_cmp);
+        let diff = f64::try_from((replay()? - eager.f_to_device(Device::Cpu)?).f_abs()?.f_max()?)?;
+        let ms = lat[lat.len() / 2];
+        if dp.is_main() {
+            println!("decoder inference at batch 1 as a CUDA graph: median {ms:.2} ms over {} runs ({:.2}x the eager {latency_ms:.2} ms); waypoints within {diff:.2e} m of the eager ones", lat.len(), latency_ms / ms);
+        }
+        // The same kernels in the same order: anything past rounding is a wrong capture.
+        ensure!(diff < 1e-2, "the graphed prediction's waypoints differ from the eager ones by {diff:.3e} m");
+        Some((ms, diff))
+    } else {
+        None
+    };
     // Where the batch-1 prediction's time goes (host inputs, vision, each layer's attention / MLP / norms).
     let latency_breakdown = if a.phases > 0 {
         let tokens = seq as f64;
@@ -204,7 +236,7 @@ pub fn run(a: &DecoderBenchArgs) -> anyhow::Result<()> {
         trainable,
         flops: (step_flops(&cfg.llm, seq) + super::distill::vision_flops(&cfg, a.tiles)) * a.batch as f64,
     };
-    let extra = serde_json::json!({"latency_ms": latency_ms, "latency_breakdown": latency_breakdown, "tiles": a.tiles, "ranks": ranks, "zero_stage": z.stage.number(), "offload_optimizer": offload_opt});
+    let extra = serde_json::json!({"latency_ms": latency_ms, "graph_latency_ms": graphed.map(|g| g.0), "graph_max_abs_diff_m": graphed.map(|g| g.1), "latency_breakdown": latency_breakdown, "tiles": a.tiles, "ranks": ranks, "zero_stage": z.stage.number(), "offload_optimizer": offload_opt});
     let mut result = super::measure_steps(&report, dev, a.iters, extra, &mut step)?;
     super::merge(&mut result, switches);
     drop(step);

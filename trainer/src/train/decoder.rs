@@ -118,6 +118,45 @@ fn inputs(s: &DecoderSample, kind: Kind, device: Device) -> anyhow::Result<(Tens
     Ok((ids, px, past))
 }
 
+/// Where a prompt's `<IMG_CONTEXT>` tokens are.
+fn image_positions(s: &DecoderSample, image_token: i64) -> Vec<i64> {
+    s.prompt_ids.iter().enumerate().filter(|(_, &t)| t == image_token).map(|(i, _)| i as i64).collect()
+}
+
+/// [`DecoderStage::graphed`]: the captured prediction and the buffers it reads, filled per frame.
+pub struct GraphedPredict<'a> {
+    stage: &'a DecoderStage,
+    graph: ogd_ops::graph::CudaGraph,
+    ids: Tensor,
+    px: Tensor,
+    past: Tensor,
+    image: Vec<i64>,
+    out: Tensor,
+}
+
+impl GraphedPredict<'_> {
+    /// The waypoints [1, 20, 2] (f32, on the device) of `s`, which must have the captured frame's
+    /// layout; the returned tensor is the graph's output buffer, overwritten by the next call.
+    pub fn predict(&self, s: &DecoderSample) -> anyhow::Result<Tensor> {
+        let (ids, px, past) = inputs(s, self.px.kind(), self.ids.device())?;
+        let image = image_positions(s, self.stage.model.backbone.cfg.image_token_id);
+        anyhow::ensure!(
+            ids.size() == self.ids.size() && px.size() == self.px.size() && image == self.image,
+            "frame {:?}: {} prompt tokens and {} tiles, images at other positions than the captured frame's ({} tokens, {} tiles): a graph replays one layout",
+            s.id,
+            ids.size()[1],
+            px.size()[0],
+            self.ids.size()[1],
+            self.px.size()[0]
+        );
+        self.ids.shallow_clone().f_copy_(&ids)?;
+        self.px.shallow_clone().f_copy_(&px)?;
+        self.past.shallow_clone().f_copy_(&past)?;
+        self.graph.replay()?;
+        Ok(self.out.shallow_clone())
+    }
+}
+
 /// The expert trajectory of a sample (f64).
 fn future(s: &DecoderSample) -> anyhow::Result<Trajectory> {
     let f = s.expert()?;
@@ -237,6 +276,28 @@ impl DecoderStage {
         let lm = &self.model.backbone.language_model;
         let (ids, px, past) = ogd_ops::phases::phase("inputs", || inputs(s, lm.embed_tokens.kind(), lm.embed_tokens.device()))?;
         Ok(tch::no_grad(|| self.model.forward(&ids, Some(&px), &past))?)
+    }
+
+    /// Batch-1 predictions of frames laid out as `s` (its prompt length, image positions and tiles)
+    /// replayed from a CUDA graph of [`RealNumDecoder::forward_at`]: one launch for the whole decoder
+    /// (vision, every layer, the GRU's 20 steps) where the eager prediction launches each op. The
+    /// first prediction runs eagerly, which checks the layout (image tokens against tiles).
+    pub fn graphed(&self, s: &DecoderSample) -> anyhow::Result<GraphedPredict<'_>> {
+        let lm = &self.model.backbone.language_model;
+        let (kind, dev) = (lm.embed_tokens.kind(), lm.embed_tokens.device());
+        let Device::Cuda(ordinal) = dev else { anyhow::bail!("a graphed prediction needs the decoder on a CUDA device (it is on {dev:?})") };
+        let _ = self.predict(s).with_context(|| format!("frame {:?}: the eager prediction before capture", s.id))?;
+        let (ids, px, past) = inputs(s, kind, dev)?;
+        let image = image_positions(s, self.model.backbone.cfg.image_token_id);
+        let positions = Tensor::f_from_slice(&image)?.f_to_device(dev)?;
+        let out = Tensor::f_zeros([1, ogd_models::realnum::HORIZON, 2], (Kind::Float, dev))?;
+        let mut graph = ogd_ops::graph::CudaGraph::new(ordinal)?;
+        graph.capture(2, || {
+            let wp = tch::no_grad(|| self.model.forward_at(&ids, &px, &positions, &past)).map_err(|e| ogd_ops::OpsError::Graph(format!("the decoder's prediction: {e}")))?;
+            out.shallow_clone().f_copy_(&wp)?;
+            Ok(())
+        })?;
+        Ok(GraphedPredict { stage: self, graph, ids, px, past, image, out })
     }
 
     /// A frame's waypoints: from the GRU head, or (text waypoints) generated and parsed.
