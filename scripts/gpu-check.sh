@@ -103,9 +103,6 @@ step bench-distill-table-all python3 scripts/reference/bench_table.py "$OUT/benc
 # Selective recompute (distill.recompute_layers): only the first N of the 28 layers recomputed, between
 # the two rows above in time and memory; OGD_RECOMPUTE_LAYERS="14 7" picks the counts.
 step bench-distill-selective bash -c "for n in ${OGD_RECOMPUTE_LAYERS:-14 7}; do '$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --recompute-layers \$n --json '$OUT/bench-distill-ogd-recompute-'\$n.json || exit 1; done"
-# MFU at larger batches (issue 36: "at the best batch that fits"): no recompute, 2 and 4 samples of
-# the paper's length a micro-batch (OGD_DISTILL_BATCHES), each its own report.
-step bench-distill-batches bash -c "for n in ${OGD_DISTILL_BATCHES:-2 4}; do '$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --no-checkpointing --batch \$n --json '$OUT/bench-distill-ogd-norecompute-batch'\$n.json || exit 1; done"
 # Every RMSNorm fused (run.fused_norm), beside bench-distill's op-by-op norms.
 step bench-distill-fused-norm "$OGD_BIN" bench distill ${OGD_BENCH_DISTILL_ARGS:-} --fused-norm --json "$OUT/bench-distill-ogd-fused-norm.json"
 # LoRA's delta as the separate scale-and-add passes (lora.fused_add = false), beside bench-distill's fused add.
