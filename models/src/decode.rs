@@ -456,6 +456,22 @@ mod tests {
         assert_eq!(out, run(&mut model, Decode::Plain, &prompts, 6, -1, Sampling::Greedy));
     }
 
+    /// A logit bias keeps every path to the ids it allows (what `ogd bench serve` gives its random model).
+    #[test]
+    fn a_logit_bias_keeps_generation_to_its_ids() {
+        let mut model = tiny("qwen2-tiny");
+        let v = model.cfg.vocab_size;
+        let bias = Tensor::full([v], f64::NEG_INFINITY, (Kind::Float, Device::Cpu));
+        let _ = bias.shallow_clone().index_fill_(0, &Tensor::from_slice(&[3i64, 7, 11]), 0.0);
+        model.logit_bias = Some(bias);
+        let prompts = vec![vec![5, 9, 13, 2], vec![8, 1]];
+        let plain = run(&mut model, Decode::Plain, &prompts, 10, -1, Sampling::Greedy);
+        assert!(plain.iter().flatten().all(|t| [3, 7, 11].contains(t)), "{plain:?}");
+        for path in [Decode::Static, Decode::Fused] {
+            assert_eq!(run(&mut model, path, &prompts, 10, -1, Sampling::Greedy), plain, "{path}");
+        }
+    }
+
     /// The fast path reports what ran and where the time went; streaming can end a sample early.
     #[test]
     fn stats_and_streaming() {

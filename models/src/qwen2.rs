@@ -317,6 +317,11 @@ pub struct Qwen2 {
     pub lm_head: Option<Tensor>,
     /// How [`Self::generate_streaming`] decodes (the plain loop unless set).
     pub decode: Decode,
+    /// Added to every row of logits by [`Self::head`] ([V], the logits' kind; -inf: never chosen), as
+    /// OpenAI's `logit_bias`. `ogd bench serve` keeps its random 8B student to the ids the 400-token
+    /// fixture tokenizer writes as text (else most of its tokens would decode to nothing, and a stream's
+    /// first text would come hundreds of tokens after its first token). None: the logits as they are.
+    pub logit_bias: Option<Tensor>,
 }
 
 impl Qwen2 {
@@ -328,7 +333,7 @@ impl Qwen2 {
         let layers = (0..cfg.num_hidden_layers).map(|i| DecoderLayer::new(&m.pp("layers").pp(i), cfg)).collect::<Result<Vec<_>>>()?;
         let norm = RmsNorm::new(&m.pp("norm"), h, cfg.rms_norm_eps)?;
         let lm_head = if cfg.tie_word_embeddings { None } else { Some(w.pp("lm_head").get("weight", &[v, h], Init::Normal)?) };
-        Ok(Qwen2 { cfg: cfg.clone(), embed_tokens, layers, norm, lm_head, decode: Decode::Plain })
+        Ok(Qwen2 { cfg: cfg.clone(), embed_tokens, layers, norm, lm_head, decode: Decode::Plain, logit_bias: None })
     }
 
     /// Token embeddings [B, S, H] of input_ids [B, S].
@@ -340,7 +345,10 @@ impl Qwen2 {
     pub fn head(&self, h: &Tensor) -> Result<(Tensor, Tensor)> {
         let h = self.norm.forward(h)?;
         let logits = h.f_linear::<Tensor>(self.lm_head.as_ref().unwrap_or(&self.embed_tokens), None)?;
-        Ok((h, logits))
+        match &self.logit_bias {
+            Some(bias) => Ok((h, logits + bias)),
+            None => Ok((h, logits)),
+        }
     }
 
     /// All decoder layers over embeddings [B, S, H], as one graph (no final norm).

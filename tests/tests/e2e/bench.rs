@@ -374,6 +374,8 @@ fn the_serve_bench_answers_every_client() {
         let r = report(Path::new(&out));
         assert_eq!((r["batching"].as_str(), r["requests"].as_u64()), (Some(batching), Some(6)), "{r}");
         assert_eq!(r["completion_tokens"], 36, "every request runs to its 6 tokens: {r}");
+        // Only ids the tokenizer writes as text (no specials, so no early stop).
+        assert!(r["text_ids"].as_u64().is_some_and(|n| n > 100 && n < 400), "{r}");
         let (p50, p99, idle) = (r["ttft_p50_s"].as_f64().unwrap(), r["ttft_p99_s"].as_f64().unwrap(), r["idle_ttft_s"].as_f64().unwrap());
         assert!(idle > 0.0 && p50 > 0.0 && p99 >= p50, "{r}");
         assert!(r["tokens_per_s"].as_f64().unwrap() > 0.0, "{r}");

@@ -116,6 +116,13 @@ pub fn run(a: &ServeBenchArgs) -> anyhow::Result<()> {
     let (dev, kind, mut model, cfg) = a.student.build(0)?;
     model.language_model.decode = a.decode;
     let tok = ChatTokenizer::from_file(&a.tokenizer).with_context(|| format!("loading the tokenizer {}", a.tokenizer.display()))?.with_tokens_per_tile(cfg.image_tokens_per_tile() as usize);
+    // The random student writes only ids that the tokenizer turns into text, so a stream's first text
+    // is its first token (what the first-token latency is meant to time); the head's cost is unchanged.
+    let writes_text = (0..tok.vocab_size() as u32).map(|id| tok.decode(&[id], true).map(|t| !t.is_empty() && !t.contains('\u{FFFD}'))).collect::<Result<Vec<bool>, _>>()?;
+    let bias: Vec<f32> = (0..cfg.llm.vocab_size as usize).map(|id| if writes_text.get(id).copied().unwrap_or(false) { 0.0 } else { f32::NEG_INFINITY }).collect();
+    let text_ids = bias.iter().filter(|b| **b == 0.0).count();
+    ensure!(text_ids > 0, "the tokenizer {} writes no id of the model's vocabulary as text", a.tokenizer.display());
+    model.language_model.logit_bias = Some(tch::Tensor::f_from_slice(&bias)?.f_to_kind(kind)?.f_to_device(dev)?);
     let running = match a.batching {
         Batching::Continuous => Some(Running::new(&model, a.max_batch.max(1), a.max_context, a.prefill_chunk)?),
         Batching::Static => None,
@@ -159,7 +166,7 @@ pub fn run(a: &ServeBenchArgs) -> anyhow::Result<()> {
     let (p50, p99) = (quantile(&mut ttft, 0.5), quantile(&mut ttft, 0.99));
     let card = super::card_name(dev)?;
     let result = serde_json::json!({
-        "impl": "ogd serve", "card": card, "fused_norm": ogd_models::nn::fused_rms_norm(), "batching": format!("{:?}", a.batching).to_lowercase(), "decode": a.decode.name(),
+        "impl": "ogd serve", "card": card, "text_ids": text_ids, "fused_norm": ogd_models::nn::fused_rms_norm(), "batching": format!("{:?}", a.batching).to_lowercase(), "decode": a.decode.name(),
         "layers": cfg.llm.num_hidden_layers, "clients": a.clients, "requests": all.len(), "max_tokens": a.max_tokens,
         "words": [a.min_words, a.max_words], "max_batch": a.max_batch, "max_context": a.max_context, "prefill_chunk": a.prefill_chunk,
         "wall_s": wall, "completion_tokens": tokens, "tokens_per_s": tokens as f64 / wall,
