@@ -163,7 +163,7 @@ step bench-serve-continuous "$OGD_BIN" bench serve --batching continuous --clien
 step bench-serve-static "$OGD_BIN" bench serve --batching static --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-static.json"
 # The running batch's step as a CUDA graph (models/src/batcher.rs), and static batches of the graph path.
 step bench-serve-continuous-graph "$OGD_BIN" bench serve --batching continuous --decode graph --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-graph.json"
-step bench-serve-continuous-chunked "$OGD_BIN" bench serve --batching continuous --decode graph --prefill-chunk 256 --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-chunked.json"
+step bench-serve-continuous-chunked "$OGD_BIN" bench serve --batching continuous --decode fused --prefill-chunk 256 --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-chunked.json"
 # The same with the fused step (q, k, v by one GEMM; docs/models.md "Decode paths").
 step bench-serve-continuous-fused "$OGD_BIN" bench serve --batching continuous --decode fused --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-fused.json"
 step bench-serve-static-graph "$OGD_BIN" bench serve --batching static --decode graph --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-static-graph.json"
