@@ -163,6 +163,11 @@ impl Batcher {
         self.free_row().is_some()
     }
 
+    /// How many newcomers can join now (what [`Batcher::admit_many`] takes at most).
+    pub fn free_rows(&self) -> usize {
+        (0..self.rows.len()).filter(|&i| self.rows[i].is_none() && !self.pending.iter().any(|p| p.row == i)).count()
+    }
+
     fn free_row(&self) -> Option<usize> {
         (0..self.rows.len()).find(|&i| self.rows[i].is_none() && !self.pending.iter().any(|p| p.row == i))
     }
@@ -206,6 +211,33 @@ impl Batcher {
         self.check(req)?;
         let (first, cache) = prefill(model, store, req, embed_prompt)?;
         self.install(row, req, first, cache).map(Some)
+    }
+
+    /// [`Batcher::admit`] for a group: the newcomers prefilled together (left-padded, one forward
+    /// instead of one each; at 32 clients the one-by-one prefills were about a third of a server's
+    /// time), each then given a free row, in order, as if prefilled alone. `embed_prompt` embeds the
+    /// group's left-padded ids [n, W] (every request's images, in order). Returns the first token of
+    /// each request admitted: those past the free rows are not (the result is shorter).
+    pub fn admit_many(&mut self, model: &Qwen2, store: &mut dyn LayerStore, reqs: &[Request], embed_prompt: &dyn Fn(&Tensor) -> Result<Tensor>) -> Result<Vec<Token>> {
+        let rows: Vec<usize> = (0..self.rows.len()).filter(|&i| self.rows[i].is_none() && !self.pending.iter().any(|p| p.row == i)).collect();
+        debug_assert_eq!(rows.len(), self.free_rows());
+        let n = rows.len().min(reqs.len());
+        if n <= 1 {
+            return Ok(match reqs.first() {
+                Some(r) if n == 1 => self.admit(model, store, r, embed_prompt)?.into_iter().collect(),
+                _ => Vec::new(),
+            });
+        }
+        let reqs = &reqs[..n];
+        for r in reqs {
+            self.check(r)?;
+        }
+        let (firsts, caches) = prefill_many(model, store, reqs, embed_prompt)?;
+        let mut out = Vec::with_capacity(n);
+        for (((row, req), first), cache) in rows.into_iter().zip(reqs).zip(firsts).zip(caches) {
+            out.push(self.install(row, req, first, cache)?);
+        }
+        Ok(out)
     }
 
     /// Give the prefilled `req` its row: its keys and values into the row's columns just before the
@@ -423,8 +455,20 @@ impl Batcher {
 /// The prompt through the model alone, as a static batch of one prefills it: its first token
 /// (sampled at token index 0) and its keys and values.
 fn prefill(model: &Qwen2, store: &mut dyn LayerStore, req: &Request, embed_prompt: &dyn Fn(&Tensor) -> Result<Tensor>) -> Result<(i64, KvCache)> {
+    let (firsts, caches) = prefill_many(model, store, std::slice::from_ref(req), embed_prompt)?;
+    match (firsts.first(), caches.into_iter().next()) {
+        (Some(&first), Some(cache)) => Ok((first, cache)),
+        _ => Err(ModelError::Input("the prefill gave no token".into())),
+    }
+}
+
+/// Several requests through the model in one left-padded forward (one alone is a static batch of
+/// one): each one's first token (its own sampling, at its own index 0) and its keys and values, cut
+/// to its own length.
+fn prefill_many(model: &Qwen2, store: &mut dyn LayerStore, reqs: &[Request], embed_prompt: &dyn Fn(&Tensor) -> Result<Tensor>) -> Result<(Vec<i64>, Vec<KvCache>)> {
     let device = model.embed_tokens.device();
-    let LeftPadded { input, key_valid, positions } = LeftPadded::new(std::slice::from_ref(&req.prompt), device)?;
+    let prompts: Vec<Vec<i64>> = reqs.iter().map(|r| r.prompt.clone()).collect();
+    let LeftPadded { input, key_valid, positions } = LeftPadded::new(&prompts, device)?;
     let width = input.size()[1];
     let mut cache = KvCache { layers: (0..model.layers.len()).map(|_| None).collect() };
     let mask = attention_mask(&key_valid, 0, width)?;
@@ -432,8 +476,25 @@ fn prefill(model: &Qwen2, store: &mut dyn LayerStore, req: &Request, embed_promp
     let ctx = Context { rope: &rope, mask: Some(&mask) };
     let x = sweep(store, 0..model.layers.len(), false, embed_prompt(&input)?, |i, h| model.layers[i].forward_cached(h, &ctx, Some(&mut cache.layers[i])))?;
     let (_, logits) = model.head(&x.f_narrow(1, width - 1, 1)?)?;
-    let first = i64::try_from(req.sampling.pick(&logits.f_squeeze_dim(1)?, 0)?.f_get(0)?)?;
-    Ok((first, cache))
+    let logits = logits.f_squeeze_dim(1)?;
+    let mut firsts = Vec::with_capacity(reqs.len());
+    let mut caches = Vec::with_capacity(reqs.len());
+    for (i, r) in reqs.iter().enumerate() {
+        firsts.push(i64::try_from(r.sampling.pick(&logits.f_narrow(0, i as i64, 1)?, 0)?.f_get(0)?)?);
+        let l = r.prompt.len() as i64;
+        let layers = cache
+            .layers
+            .iter()
+            .enumerate()
+            .map(|(j, kv)| -> Result<Option<(Tensor, Tensor)>> {
+                let (k, v) = kv.as_ref().ok_or_else(|| ModelError::Input(format!("the prefill left no cache for layer {j}")))?;
+                let cut = |t: &Tensor| -> Result<Tensor> { Ok(t.f_narrow(0, i as i64, 1)?.f_narrow(2, width - l, l)?) };
+                Ok(Some((cut(k)?, cut(v)?)))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        caches.push(KvCache { layers });
+    }
+    Ok((firsts, caches))
 }
 
 #[cfg(test)]
@@ -443,6 +504,16 @@ mod tests {
     use crate::test_util::tiny_qwen2 as tiny;
     use std::collections::BTreeMap;
 
+
+    /// One step of `b`, each token appended to its request's (`row_of`: row -> request) in `got`.
+    fn step_into(b: &mut Batcher, model: &Qwen2, row_of: &mut BTreeMap<usize, usize>, got: &mut BTreeMap<usize, Vec<i64>>) {
+        for t in b.step(model, &mut Resident).unwrap() {
+            got.get_mut(&row_of[&t.row]).unwrap().push(t.id);
+            if t.done {
+                row_of.remove(&t.row);
+            }
+        }
+    }
 
     fn alone(model: &Qwen2, r: &Request) -> Vec<i64> {
         tch::no_grad(|| model.generate(std::slice::from_ref(&r.prompt), r.max_new, r.stop, r.sampling)).unwrap().remove(0)
@@ -493,13 +564,7 @@ mod tests {
                 if b.running() == 0 && next == reqs.len() {
                     break;
                 }
-                for t in b.step(&model, &mut Resident).unwrap() {
-                    let r = row_of[&t.row];
-                    got.get_mut(&r).unwrap().push(t.id);
-                    if t.done {
-                        row_of.remove(&t.row);
-                    }
-                }
+                step_into(&mut b, &model, &mut row_of, &mut got);
                 steps += 1;
             });
             assert!(b.shifts > 0 && b.compactions > 0, "{name}: the columns never moved (shifts {}, compactions {}): the test does not reach that code", b.shifts, b.compactions);
@@ -512,6 +577,55 @@ mod tests {
                 } else {
                     assert_eq!(got[&i], want, "{name} {decode}: request {i} in the running batch against alone");
                 }
+            }
+        }
+    }
+
+    /// Group admission (`admit_many`: the newcomers prefilled in one left-padded forward): every
+    /// request gets its text alone, greedy and seeded, one ending at its first token; only as many as
+    /// there are free rows join, the rest later, as rows free up; on the fused step too.
+    #[test]
+    fn a_group_admitted_together_gets_each_request_its_text_alone() {
+        use crate::decode::Decode;
+        let sampled = |seed| Sampling::Sample { temperature: 0.8, top_k: Some(20), top_p: Some(0.9), seed };
+        let reqs = [
+            Request { prompt: vec![5, 9, 13, 2, 7, 30, 4], max_new: 14, stop: -1, sampling: Sampling::Greedy },
+            Request { prompt: vec![11, 3], max_new: 9, stop: -1, sampling: sampled(7) },
+            Request { prompt: vec![17, 4, 99], max_new: 1, stop: -1, sampling: Sampling::Greedy },
+            Request { prompt: (1..=21).collect(), max_new: 12, stop: -1, sampling: Sampling::Greedy },
+            Request { prompt: vec![8, 8, 1, 40], max_new: 16, stop: -1, sampling: sampled(3) },
+            Request { prompt: vec![2, 3, 5, 7, 11, 13], max_new: 10, stop: -1, sampling: Sampling::Greedy },
+        ];
+        for decode in [Decode::Static, Decode::Fused] {
+            let mut model = tiny("qwen2-tiny");
+            model.decode = decode;
+            let mut b = Batcher::new(&model, 3, 48).unwrap();
+            let mut got: BTreeMap<usize, Vec<i64>> = BTreeMap::new();
+            let mut row_of: BTreeMap<usize, usize> = BTreeMap::new();
+            let (mut next, mut groups) = (0, Vec::new());
+            tch::no_grad(|| loop {
+                if next < reqs.len() && b.has_room() {
+                    let joined = b.admit_many(&model, &mut Resident, &reqs[next..], &|ids| model.embed(ids)).unwrap();
+                    assert!(!joined.is_empty());
+                    groups.push(joined.len());
+                    for (k, t) in joined.into_iter().enumerate() {
+                        got.entry(next + k).or_default().push(t.id);
+                        if !t.done {
+                            row_of.insert(t.row, next + k);
+                        }
+                    }
+                    next = got.len();
+                }
+                if b.running() == 0 && next == reqs.len() {
+                    break;
+                }
+                step_into(&mut b, &model, &mut row_of, &mut got);
+            });
+            assert_eq!(groups[0], 3, "{decode}: the first group fills the 3 free rows: {groups:?}");
+            assert!(groups.len() >= 2, "{decode}: the rest join later: {groups:?}");
+            model.decode = Decode::Plain;
+            for (i, r) in reqs.iter().enumerate() {
+                assert_eq!(got[&i], alone(&model, r), "{decode}: request {i} admitted in a group against alone");
             }
         }
     }

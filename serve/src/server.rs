@@ -111,6 +111,15 @@ pub trait Generator: Send + 'static {
     fn join(&mut self, _key: usize, _job: Job, _prepared: Self::Prepared, _sink: &mut dyn Sink) -> std::result::Result<(), String> {
         Err("this generator runs static batches only".into())
     }
+    /// How many newcomers can join now (the worker hands [`Generator::join_all`] at most this many).
+    fn room(&self) -> usize {
+        usize::from(self.has_room())
+    }
+    /// [`Generator::join`] for the newcomers waiting at one token boundary (a generator may prefill
+    /// them together); one result per job, in order. By default, one `join` each.
+    fn join_all(&mut self, group: Vec<(usize, Job, Self::Prepared)>, sink: &mut dyn Sink) -> Vec<std::result::Result<(), String>> {
+        group.into_iter().map(|(key, job, prepared)| self.join(key, job, prepared, sink)).collect()
+    }
     /// One token for every running job; a finished job gets `done` and leaves. An `Err` fails every
     /// running job (the worker then calls `clear`).
     fn step(&mut self, _sink: &mut dyn Sink) -> std::result::Result<(), String> {
@@ -306,13 +315,35 @@ fn work_continuous<G: Generator>(mut generator: G, mut rx: mpsc::Receiver<Queued
                 Err(mpsc::error::TryRecvError::Disconnected) => closed = true,
             }
         }
-        while generator.has_room() {
-            let Some(q) = waiting.pop_front() else { break };
-            let key = sink.insert(q.tx);
-            let _span = tracing::info_span!("join", key, running = generator.running()).entered();
-            if let Err(e) = caught(std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| generator.join(key, q.job, q.prepared, &mut sink))), "joining the batch") {
-                tracing::error!("a request could not join the batch: {e}");
-                sink.fail(key, &e);
+        // Every newcomer that fits joins now, as one group (prefilled together where the generator can).
+        loop {
+            let n = generator.room().min(waiting.len());
+            if n == 0 {
+                break;
+            }
+            let group: Vec<(usize, Job, G::Prepared)> = waiting.drain(..n).map(|q| (sink.insert(q.tx), q.job, q.prepared)).collect();
+            let keys: Vec<usize> = group.iter().map(|(k, _, _)| *k).collect();
+            let _span = tracing::info_span!("join", newcomers = n, running = generator.running()).entered();
+            match std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| generator.join_all(group, &mut sink))) {
+                Ok(results) => {
+                    for (key, r) in keys.iter().zip(results.into_iter().map(Some).chain(std::iter::repeat(None))) {
+                        match r {
+                            Some(Ok(())) => {}
+                            Some(Err(e)) => {
+                                tracing::error!("a request could not join the batch: {e}");
+                                sink.fail(*key, &e);
+                            }
+                            None => sink.fail(*key, "the generator gave no answer for this request"),
+                        }
+                    }
+                }
+                Err(p) => {
+                    let e = caught(Err(p), "joining the batch").err().unwrap_or_default();
+                    tracing::error!("newcomers could not join the batch: {e}");
+                    for key in keys {
+                        sink.fail(key, &e);
+                    }
+                }
             }
         }
         if generator.running() > 0 {
@@ -647,6 +678,89 @@ mod tests {
             }
             Ok(())
         }
+    }
+
+    /// Continuous batching with room for 3: each job runs one step (300 ms, so newcomers queue up
+    /// meanwhile), and the sizes of the groups `join_all` got are kept.
+    struct Grouped {
+        running: Vec<usize>,
+        groups: Arc<std::sync::Mutex<Vec<usize>>>,
+    }
+
+    impl Generator for Grouped {
+        type Prepared = ();
+        fn model_id(&self) -> String {
+            "grouped".into()
+        }
+        fn preparer(&self) -> Preparer<()> {
+            Arc::new(|_| Ok(()))
+        }
+        fn generate(&mut self, _jobs: &[(Job, ())], _sink: &mut dyn Sink) -> std::result::Result<(), String> {
+            Err("continuous only".into())
+        }
+        fn continuous(&self) -> bool {
+            true
+        }
+        fn has_room(&self) -> bool {
+            self.running.len() < 3
+        }
+        fn room(&self) -> usize {
+            3 - self.running.len()
+        }
+        fn running(&self) -> usize {
+            self.running.len()
+        }
+        fn join_all(&mut self, group: Vec<(usize, Job, ())>, sink: &mut dyn Sink) -> Vec<std::result::Result<(), String>> {
+            self.groups.lock().unwrap().push(group.len());
+            group
+                .into_iter()
+                .map(|(key, _, ())| {
+                    sink.accept(key, 1);
+                    self.running.push(key);
+                    Ok(())
+                })
+                .collect()
+        }
+        fn step(&mut self, sink: &mut dyn Sink) -> std::result::Result<(), String> {
+            std::thread::sleep(Duration::from_millis(300));
+            for key in self.running.drain(..) {
+                sink.text(key, "ok");
+                sink.done(key, Finish::Stop, 1);
+            }
+            Ok(())
+        }
+    }
+
+    /// Under continuous batching the newcomers waiting at a token boundary join as one group, as
+    /// many as there is room for; every request is answered.
+    #[test]
+    fn newcomers_that_wait_together_join_as_a_group() {
+        let (tx, rx) = std::sync::mpsc::channel();
+        let groups = Arc::new(std::sync::Mutex::new(Vec::new()));
+        let g = Grouped { running: Vec::new(), groups: groups.clone() };
+        let opts = Options { addr: "127.0.0.1:0".into(), ..Options::default() };
+        std::thread::spawn(move || serve(g, opts, move |a| tx.send(a).unwrap()));
+        let url = format!("http://{}/v1/chat/completions", rx.recv().unwrap());
+        let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+        rt.block_on(async {
+            let client = reqwest::Client::new();
+            let send = |delay: u64| {
+                let (client, url) = (client.clone(), url.clone());
+                async move {
+                    tokio::time::sleep(Duration::from_millis(delay)).await;
+                    let r = client.post(&url).json(&serde_json::json!({"messages": [{"role": "user", "content": "x"}]})).send().await.unwrap();
+                    assert_eq!(r.status().as_u16(), 200);
+                    let body: serde_json::Value = r.json().await.unwrap();
+                    assert_eq!(body["choices"][0]["message"]["content"], "ok");
+                }
+            };
+            // One first; four more while its step runs.
+            tokio::join!(send(0), send(100), send(110), send(120), send(130));
+        });
+        let groups = groups.lock().unwrap().clone();
+        assert_eq!(groups.iter().sum::<usize>(), 5, "{groups:?}");
+        assert!(groups.iter().all(|&n| n <= 3), "never more than the room: {groups:?}");
+        assert!(groups.iter().any(|&n| n > 1), "the waiting newcomers joined together: {groups:?}");
     }
 
     /// A request whose prompt is slow to make ready (a long text to tokenize, large images) is

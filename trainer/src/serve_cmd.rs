@@ -219,6 +219,42 @@ impl Loaded {
         Ok(Some(Tensor::f_from_slice(&flat)?.f_view([n as i64, 3, 448, 448])?.f_to_kind(self.kind)?.f_to_device(self.device)?))
     }
 
+    /// [`Generator::join_all`]'s group prefill: every job accepted, one forward for all their prompts
+    /// (their images in order), then each job's first text, as [`Generator::join`] gives it alone.
+    fn join_group(&mut self, group: Vec<(usize, Job, Prompt)>, sink: &mut dyn Sink) -> Result<Vec<Result<(), String>>, String> {
+        for (key, _, prompt) in &group {
+            sink.accept(*key, prompt.ids.len() as u64);
+        }
+        let prompts: Vec<&Prompt> = group.iter().map(|(_, _, p)| p).collect();
+        let pixels = self.pixel_values(&prompts).map_err(|e| e.to_string())?;
+        let im_end = self.tok.im_end as i64;
+        let reqs: Vec<ogd_models::batcher::Request> =
+            group.iter().map(|(_, job, p)| ogd_models::batcher::Request { prompt: p.ids.clone(), max_new: job.max_tokens as usize, stop: im_end, sampling: sampling_of(job) }).collect();
+        let (model, tok) = (&self.model, &*self.tok);
+        let r = self.running.as_mut().ok_or("this server runs static batches")?;
+        let tokens = tch::no_grad(|| r.batch.admit_many(&model.language_model, &mut ogd_models::layer_loop::Resident, &reqs, &|ids| model.embed(ids, pixels.as_ref()))).map_err(|e| e.to_string())?;
+        let mut results = Vec::with_capacity(group.len());
+        let mut tokens = tokens.into_iter();
+        for (key, job, _) in group {
+            let Some(t) = tokens.next() else {
+                results.push(Err("no room in the running batch".to_string()));
+                continue;
+            };
+            let mut d = Decoding::new(job.max_tokens);
+            let more = feed(&mut d, &job, tok, im_end, t.id, sink, key);
+            if t.done || !more {
+                if !t.done {
+                    r.batch.release(t.row);
+                }
+                results.push(finish(&mut d, tok, sink, key));
+                continue;
+            }
+            r.jobs[t.row] = Some(RunningJob { key, job, dec: d });
+            results.push(Ok(()));
+        }
+        Ok(results)
+    }
+
     /// The model's context, or a running batch's row when smaller (a request that does not fit is
     /// then a 400 before it reaches the worker).
     fn context_limit(&self) -> usize {
@@ -324,6 +360,23 @@ impl Generator for Loaded {
 
     fn has_room(&self) -> bool {
         self.running.as_ref().is_some_and(|r| r.batch.has_room())
+    }
+
+    fn room(&self) -> usize {
+        self.running.as_ref().map_or(0, |r| r.batch.free_rows())
+    }
+
+    /// The newcomers of one token boundary prefilled together (`Batcher::admit_many`), unless they
+    /// are prefilled a chunk per step; a failed prefill fails the group.
+    fn join_all(&mut self, group: Vec<(usize, Job, Prompt)>, sink: &mut dyn Sink) -> Vec<Result<(), String>> {
+        if group.len() <= 1 || self.running.as_ref().is_none_or(|r| r.chunked) {
+            return group.into_iter().map(|(key, job, prompt)| self.join(key, job, prompt, sink)).collect();
+        }
+        let n = group.len();
+        match self.join_group(group, sink) {
+            Ok(results) => results,
+            Err(e) => vec![Err(e); n],
+        }
     }
 
     fn running(&self) -> usize {
