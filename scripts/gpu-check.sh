@@ -103,8 +103,8 @@ step bench-distill-table-all python3 scripts/reference/bench_table.py "$OUT/benc
 # Selective recompute (distill.recompute_layers): only the first N of the 28 layers recomputed, between
 # the two rows above in time and memory; OGD_RECOMPUTE_LAYERS="14 7" picks the counts.
 step bench-distill-selective bash -c "for n in ${OGD_RECOMPUTE_LAYERS:-14 7}; do '$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --recompute-layers \$n --json '$OUT/bench-distill-ogd-recompute-'\$n.json || exit 1; done"
-# Every RMSNorm fused (run.fused_norm), beside bench-distill's op-by-op norms.
-step bench-distill-fused-norm "$OGD_BIN" bench distill ${OGD_BENCH_DISTILL_ARGS:-} --fused-norm --json "$OUT/bench-distill-ogd-fused-norm.json"
+# Every RMSNorm op by op (run.fused_norm = false), beside bench-distill's fused norms (CUDA's default).
+step bench-distill-unfused-norm "$OGD_BIN" bench distill ${OGD_BENCH_DISTILL_ARGS:-} --unfused-norm --json "$OUT/bench-distill-ogd-unfused-norm.json"
 # LoRA's delta as the separate scale-and-add passes (lora.fused_add = false), beside bench-distill's fused add.
 step bench-distill-unfused-lora "$OGD_BIN" bench distill ${OGD_BENCH_DISTILL_ARGS:-} --unfused-lora --json "$OUT/bench-distill-ogd-unfused-lora.json"
 # transformers + PEFT with Liger Kernel patched in (the liger-kernel wheel under .whl, gpu-env.sh installs
@@ -148,9 +148,8 @@ fi
 # 5 tiles + 100 text tokens, 300 new tokens, batch 1/8/32/64, by the plain loop, the static cache and
 # the CUDA graph of the decode step; the bench fails when a fast path's first 64 tokens differ from the
 # plain loop's. Then transformers' generate on the same shapes (dynamic and static cache).
-step bench-generate "$OGD_BIN" bench generate ${OGD_BENCH_GENERATE_ARGS:-} --json "$OUT/bench-generate-ogd.json"
-# The same with every RMSNorm fused (run.fused_norm): fewer kernels per decode step.
-step bench-generate-fused-norm "$OGD_BIN" bench generate ${OGD_BENCH_GENERATE_ARGS:-} --fused-norm --json "$OUT/bench-generate-ogd-fused-norm.json"
+# The same with every RMSNorm op by op (run.fused_norm = false), beside CUDA's default fused norms.
+step bench-generate-unfused-norm "$OGD_BIN" bench generate ${OGD_BENCH_GENERATE_ARGS:-} --unfused-norm --json "$OUT/bench-generate-ogd-unfused-norm.json"
 step bench-generate-hf bash -c "cd scripts/reference && python3 bench_generate_hf.py ${OGD_BENCH_GENERATE_HF_ARGS:---caches dynamic} --json '$OUT/bench-generate-hf.json'"
 step bench-generate-table python3 scripts/reference/generate_table.py "$OUT/bench-generate-hf.json" "$OUT/bench-generate-ogd.json"
 # transformers' static cache (torch.compile'd decode) apart: on an H100 it took 152 ms/token at batch 1

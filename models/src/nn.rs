@@ -1,7 +1,7 @@
 //! The building blocks shared by the models.
 
 use ogd_checkpoints::weights::{Init, Weights};
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicU8, Ordering};
 
 use tch::{Kind, Tensor};
 
@@ -47,7 +47,7 @@ impl RmsNorm {
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        ogd_ops::phases::phase("norm", || if FUSED_RMS_NORM.load(Ordering::Relaxed) { self.forward_fused(x) } else { self.forward_composite(x) })
+        ogd_ops::phases::phase("norm", || if fused_rms_norm_on(x.device()) { self.forward_fused(x) } else { self.forward_composite(x) })
     }
 
     /// Qwen2's own formula, op by op: the exact reference (transformers rounds in the same places).
@@ -68,17 +68,35 @@ impl RmsNorm {
     }
 }
 
-/// Whether every [`RmsNorm`] runs as libtorch's fused `rms_norm` (`run.fused_norm`, `--fused-norm`)
-/// rather than the op-by-op reference. Set once, before the first step, by the process.
-static FUSED_RMS_NORM: AtomicBool = AtomicBool::new(false);
+/// Which kernel every [`RmsNorm`] runs (`run.fused_norm`, `--fused-norm` / `--unfused-norm`): unset
+/// (the default), libtorch's fused `rms_norm` on CUDA, where it measured 8% off the distill step and
+/// 6-11% off a decode step (docs/benchmarks.md, 2026-12-24), and the op-by-op reference on the CPU,
+/// where the parity tests hold ogd to transformers; `Some(on)` forces one. Set once, before the
+/// first step, by the process.
+static FUSED_RMS_NORM: AtomicU8 = AtomicU8::new(AUTO);
+const AUTO: u8 = 0;
+const ON: u8 = 1;
+const OFF: u8 = 2;
 
-/// See [`FUSED_RMS_NORM`]: the binary sets it from the job before building anything.
-pub fn set_fused_rms_norm(on: bool) {
-    FUSED_RMS_NORM.store(on, Ordering::Relaxed);
+/// See [`FUSED_RMS_NORM`]: the binary sets it from the job or the flags before building anything.
+pub fn set_fused_rms_norm(on: Option<bool>) {
+    FUSED_RMS_NORM.store(
+        match on {
+            None => AUTO,
+            Some(true) => ON,
+            Some(false) => OFF,
+        },
+        Ordering::Relaxed,
+    );
 }
 
-pub fn fused_rms_norm() -> bool {
-    FUSED_RMS_NORM.load(Ordering::Relaxed)
+/// Whether an [`RmsNorm`] over a tensor on `device` runs fused.
+pub fn fused_rms_norm_on(device: tch::Device) -> bool {
+    match FUSED_RMS_NORM.load(Ordering::Relaxed) {
+        ON => true,
+        OFF => false,
+        _ => device.is_cuda(),
+    }
 }
 
 #[cfg(test)]

@@ -156,20 +156,34 @@ pub struct KernelArgs {
     /// inside B's GEMM, as `lora.fused_add = false`: the comparison for the fused add.
     #[arg(long)]
     pub unfused_lora: bool,
-    /// Every RMSNorm as libtorch's fused `rms_norm`, as `run.fused_norm`.
-    #[arg(long)]
+    /// Every RMSNorm as libtorch's fused `rms_norm`, as `run.fused_norm = true` (the default on CUDA).
+    #[arg(long, conflicts_with = "unfused_norm")]
     pub fused_norm: bool,
+    /// Every RMSNorm op by op (Qwen2's formula, transformers' rounding), as `run.fused_norm = false`
+    /// (the default on the CPU).
+    #[arg(long)]
+    pub unfused_norm: bool,
+}
+
+/// `--fused-norm` / `--unfused-norm` / neither (each device's default), as `run.fused_norm`.
+pub fn norm_choice(fused: bool, unfused: bool) -> Option<bool> {
+    match (fused, unfused) {
+        (true, _) => Some(true),
+        (_, true) => Some(false),
+        _ => None,
+    }
 }
 
 impl KernelArgs {
-    /// Set both before the first CUDA op; the report's fields saying so.
-    pub fn apply(&self) -> anyhow::Result<serde_json::Value> {
+    /// Set both before the first CUDA op; the report's fields saying so (the norms' kernel as it is
+    /// on `device`, the bench's).
+    pub fn apply(&self, device: tch::Device) -> anyhow::Result<serde_json::Value> {
         if self.deterministic {
             ogd_ops::memory::set_deterministic(true)?;
         }
         self.attention.apply()?;
-        ogd_models::nn::set_fused_rms_norm(self.fused_norm);
-        Ok(serde_json::json!({"attention": self.attention.name(), "deterministic": self.deterministic, "lora_fused_add": !self.unfused_lora, "fused_norm": self.fused_norm}))
+        ogd_models::nn::set_fused_rms_norm(norm_choice(self.fused_norm, self.unfused_norm));
+        Ok(serde_json::json!({"attention": self.attention.name(), "deterministic": self.deterministic, "lora_fused_add": !self.unfused_lora, "fused_norm": ogd_models::nn::fused_rms_norm_on(device)}))
     }
 }
 

@@ -249,8 +249,9 @@ pub struct RunConfig {
     pub attention: ogd_ops::memory::Attention,
     /// Every RMSNorm as libtorch's fused `rms_norm` (one kernel each way on CUDA) instead of Qwen2's
     /// op-by-op formula (about eight kernels), which transformers matches bit for bit; fused, bf16
-    /// outputs may differ from it in the last bit (the weight is applied before the rounding).
-    pub fused_norm: bool,
+    /// outputs may differ from it in the last bit (the weight is applied before the rounding). Unset:
+    /// fused on CUDA, op by op on the CPU (`ogd_models::nn::set_fused_rms_norm`).
+    pub fused_norm: Option<bool>,
     /// Time this many steps phase by phase (each edge synchronised, so they run slower), after the
     /// first step of the process: the table in the log and `phases.json` in the run folder. 0: none.
     pub phases: u64,
@@ -270,7 +271,7 @@ impl Default for RunConfig {
             save_every_minutes: 0.0,
             deterministic: false,
             attention: ogd_ops::memory::Attention::Auto,
-            fused_norm: false,
+            fused_norm: None,
             phases: 0,
         }
     }

@@ -292,6 +292,7 @@ fn the_generate_bench_and_its_reference_make_one_table() {
     let ours = report(&dir.join("gen-ogd.json"));
     let rows = ours["rows"].as_array().unwrap();
     assert_eq!(rows.len(), 8, "2 batches x 4 paths: {ours}");
+    assert_eq!(ours["fused_norm"], false, "on the CPU the norms run op by op unless asked");
     assert_eq!(ours["failures"].as_array().unwrap().len(), 0);
     for r in rows {
         assert_eq!(r["new_tokens"], 8);

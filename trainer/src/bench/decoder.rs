@@ -85,7 +85,7 @@ pub fn step_flops(cfg: &ogd_models::qwen2::Qwen2Config, seq: i64) -> f64 {
 }
 
 pub fn run(a: &DecoderBenchArgs) -> anyhow::Result<()> {
-    let switches = a.kernels.apply()?;
+    let switches = a.kernels.apply(a.device.resolve("--device")?)?;
     // Under `ogd launch --nproc N` (or mpirun) each rank runs on its own card with its share of the batch.
     let world = ogd_parallel::World::from_env()?;
     let job = match &a.job {

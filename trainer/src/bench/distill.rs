@@ -111,7 +111,7 @@ pub fn run(a: &DistillBenchArgs) -> anyhow::Result<()> {
     // Under `ogd launch --nproc N` (or mpirun) the step runs on N ranks, each on its own card and its
     // share of the batch, with the job's ZeRO stage; alone, on one.
     let world = ogd_parallel::World::from_env()?;
-    let switches = a.kernels.apply()?;
+    let switches = a.kernels.apply(a.device.resolve("--device")?)?;
     let job = bench_job(a)?;
     let dp = std::rc::Rc::new(ogd_parallel::data_parallel::DataParallel::new(&world, a.device.resolve("--device")?, job.parallel.timeout())?);
     let (dev, ranks) = (dp.device, dp.world_size);

@@ -61,16 +61,20 @@ pub struct StudentArgs {
     /// GPU tells a fast path's rounding (bf16 argmax ties of a random model) from a wrong result.
     #[arg(long, value_enum)]
     pub dtype: Option<crate::forward::Dtype>,
-    /// Every RMSNorm as libtorch's fused `rms_norm` (`run.fused_norm`): fewer kernels a decode step.
-    #[arg(long)]
+    /// Every RMSNorm as libtorch's fused `rms_norm` (`run.fused_norm = true`; the default on CUDA):
+    /// fewer kernels a decode step.
+    #[arg(long, conflicts_with = "unfused_norm")]
     pub fused_norm: bool,
+    /// Every RMSNorm op by op (`run.fused_norm = false`; the default on the CPU).
+    #[arg(long)]
+    pub unfused_norm: bool,
 }
 
 impl StudentArgs {
     /// The device, the kind and the student built there, with a LoRA of rank `lora_r` merged.
     pub fn build(&self, lora_r: i64) -> anyhow::Result<(Device, Kind, InternVl, InternVlConfig)> {
         let dev = self.device.resolve("--device")?;
-        ogd_models::nn::set_fused_rms_norm(self.fused_norm);
+        ogd_models::nn::set_fused_rms_norm(crate::bench::norm_choice(self.fused_norm, self.unfused_norm));
         let kind = crate::forward::Dtype::or_default_for(self.dtype, dev);
         let (model, cfg) = random_student(self.model_config.as_deref(), self.layers, lora_r, kind, dev)?;
         Ok((dev, kind, model, cfg))
@@ -200,7 +204,7 @@ pub fn run(a: &GenerateBenchArgs) -> anyhow::Result<()> {
         }
     }
     let result = serde_json::json!({
-        "impl": "ogd generate", "card": card, "fused_norm": ogd_models::nn::fused_rms_norm(), "layers": cfg.llm.num_hidden_layers, "hidden": cfg.llm.hidden_size,
+        "impl": "ogd generate", "card": card, "fused_norm": ogd_models::nn::fused_rms_norm_on(dev), "layers": cfg.llm.num_hidden_layers, "hidden": cfg.llm.hidden_size,
         "lora_r": a.lora_r, "lora": "merged", "tiles": a.tiles, "text": a.text, "prompt_tokens": width,
         "copy_gb_per_s": copy_gbs, "weight_bytes": weight_bytes, "kv_bytes_per_token": kv_per_token,
         "rows": rows, "failures": failures,

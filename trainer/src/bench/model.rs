@@ -73,7 +73,7 @@ pub fn step_flops(cfg: &Qwen2Config, batch: i64, seq: i64) -> f64 {
 }
 
 pub fn run(a: &ModelBenchArgs) -> anyhow::Result<()> {
-    let switches = a.kernels.apply()?;
+    let switches = a.kernels.apply(a.device.resolve("--device")?)?;
     let dev = a.device.resolve("--device")?;
     ensure!(!(a.offload && dev == Device::Cpu), "--offload keeps the layers in pinned host memory for a GPU: it needs --device cuda");
     ensure!(!(a.offload && a.no_checkpointing), "--offload streams each layer for its turn and recomputes it in backward: leave out --no-checkpointing");
