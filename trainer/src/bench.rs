@@ -182,7 +182,7 @@ impl KernelArgs {
             ogd_ops::memory::set_deterministic(true)?;
         }
         self.attention.apply()?;
-        ogd_models::nn::set_fused_rms_norm(norm_choice(self.fused_norm, self.unfused_norm));
+        ogd_models::nn::set_fused_rms_norm(crate::config::norm_kernel(norm_choice(self.fused_norm, self.unfused_norm), self.deterministic));
         Ok(serde_json::json!({"attention": self.attention.name(), "deterministic": self.deterministic, "lora_fused_add": !self.unfused_lora, "fused_norm": ogd_models::nn::fused_rms_norm_on(device)}))
     }
 }

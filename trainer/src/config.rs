@@ -257,6 +257,13 @@ pub struct RunConfig {
     pub phases: u64,
 }
 
+/// The norms' kernel a run asks for: `fused_norm` as set; unset, the device's default, except that a
+/// deterministic run keeps the op-by-op norm, every kernel of which is deterministic (the fused
+/// kernel's backward has not been run under libtorch's strict determinism yet).
+pub fn norm_kernel(fused_norm: Option<bool>, deterministic: bool) -> Option<bool> {
+    fused_norm.or(deterministic.then_some(false))
+}
+
 impl Default for RunConfig {
     fn default() -> Self {
         RunConfig {

@@ -67,7 +67,7 @@ pub fn pin_threads(run: &crate::config::RunConfig, local_ranks: usize) -> usize 
             Err(e) => tracing::warn!("run.deterministic: {e}"),
         }
     }
-    ogd_models::nn::set_fused_rms_norm(run.fused_norm);
+    ogd_models::nn::set_fused_rms_norm(crate::config::norm_kernel(run.fused_norm, run.deterministic));
     match run.attention.apply() {
         Ok(()) if run.attention != ogd_ops::memory::Attention::Auto => tracing::info!("run.attention = {:?}", run.attention.name()),
         Ok(()) => {}
