@@ -59,7 +59,8 @@ pub struct DecodeStats {
 ///   `x cos + roll(x, d/2) sin'`, three kernels for what `Rope::apply` does in five per tensor, with
 ///   the same products and sum (a sign flip is exact), so the values are the plain loop's;
 /// - the key mask as an additive bias (0 / -inf, what attention makes of a boolean mask) built once
-///   a step rather than by each layer's attention.
+///   a step rather than by each layer's attention;
+/// - the two residual adds inside o_proj's and down_proj's GEMMs (`addmm`).
 pub(crate) struct FusedStep {
     qkv: Vec<(Tensor, Option<Tensor>)>,
     /// [positions, head_dim] sin with the first half negated.
@@ -67,10 +68,11 @@ pub(crate) struct FusedStep {
 }
 
 impl FusedStep {
-    /// None when a q, k or v projection carries an unmerged adapter (its delta is not in the weight).
+    /// None when a q, k, v, o or down projection carries an unmerged adapter (the fused step reads
+    /// their weights directly, so the delta must be in them).
     pub(crate) fn new(model: &Qwen2, table: &Rope) -> Result<Option<FusedStep>> {
         let unmerged = |l: &crate::nn::Linear| l.lora.as_ref().is_some_and(|a| !a.merged);
-        if model.layers.iter().any(|l| [&l.self_attn.q_proj, &l.self_attn.k_proj, &l.self_attn.v_proj].into_iter().any(unmerged)) {
+        if model.layers.iter().any(|l| [&l.self_attn.q_proj, &l.self_attn.k_proj, &l.self_attn.v_proj, &l.self_attn.o_proj, &l.mlp.down_proj].into_iter().any(unmerged)) {
             return Ok(None);
         }
         let qkv = model
@@ -373,9 +375,18 @@ pub(crate) fn step_layer(l: &DecoderLayer, x: &Tensor, rope: &Rope, mask: &Tenso
     let _ = v_cache.shallow_clone().f_index_copy_(2, slot, &v)?;
     // Query heads h = j * g + r share kv head j: as g query rows of head j.
     let grouped = q.f_reshape([b, a.kv_heads, a.heads / a.kv_heads, d])?;
-    let o = Tensor::f_scaled_dot_product_attention(&grouped, k_cache, v_cache, Some(mask), 0.0, false, None, false)?;
-    let h = x + a.o_proj.forward(&o.f_reshape([b, 1, a.heads * a.head_dim])?)?;
-    Ok(&h + l.mlp.forward(&l.post_attention_layernorm.forward(&h)?)?)
+    let o = Tensor::f_scaled_dot_product_attention(&grouped, k_cache, v_cache, Some(mask), 0.0, false, None, false)?.f_reshape([b, 1, a.heads * d])?;
+    if qkv.is_none() {
+        let h = x + a.o_proj.forward(&o)?;
+        return Ok(&h + l.mlp.forward(&l.post_attention_layernorm.forward(&h)?)?);
+    }
+    // Fused: each residual added inside its projection's GEMM (o_proj's, down_proj's; neither has a
+    // bias, and FusedStep holds both merged), one kernel fewer each.
+    let rows = |t: &Tensor| -> Result<Tensor> { Ok(t.f_reshape([b, -1])?) };
+    let h = rows(x)?.f_addmm(&rows(&o)?, &a.o_proj.weight.f_transpose(0, 1)?)?.f_view([b, 1, -1])?;
+    let m = l.post_attention_layernorm.forward(&h)?;
+    let act = l.mlp.gate_proj.forward(&m)?.f_silu()? * l.mlp.up_proj.forward(&m)?;
+    Ok(rows(&h)?.f_addmm(&rows(&act)?, &l.mlp.down_proj.weight.f_transpose(0, 1)?)?.f_view([b, 1, -1])?)
 }
 
 #[cfg(test)]
