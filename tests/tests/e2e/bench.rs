@@ -131,6 +131,8 @@ fn step_benchmarks_and_their_references_agree_on_the_problem() {
     // --phases: the batch-1 prediction's breakdown (host inputs, vision, the layers).
     let lat = serde_json::json!({"breakdown": ours["latency_breakdown"]});
     breakdown_holds(&lat, &["step/inputs", "step/vision", "step/attention", "step/mlp", "step/norm"]);
+    // And the training step's (the layers, their backward, the optimizer).
+    breakdown_holds(&ours, &["step/optimizer"]);
     assert!(ours["latency_ms"].as_f64().unwrap() > 0.0 && theirs["latency_ms"].as_f64().unwrap() > 0.0);
     assert!(ours["graph_latency_ms"].is_null(), "no --graph, no graphed latency: {ours}");
     // --graph (a CUDA graph of the prediction) is refused on the CPU, naming what it needs.

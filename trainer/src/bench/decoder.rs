@@ -47,8 +47,9 @@ pub struct DecoderBenchArgs {
     /// Timed predictions and training steps (after warm-up); medians are reported.
     #[arg(long, default_value_t = 10)]
     pub iters: usize,
-    /// After the timed predictions, this many more with every phase timed (host inputs, vision, each
-    /// layer's attention / MLP / norms): where the batch-1 latency goes (`latency_breakdown`). 0: none.
+    /// After the timed predictions and steps, this many more of each with every phase timed (host
+    /// inputs, vision, each layer's attention / MLP / norms, the backward, the optimizer): where the
+    /// batch-1 latency and the training step go (`latency_breakdown`, `breakdown`). 0: none.
     #[arg(long, default_value_t = 0)]
     pub phases: usize,
     /// Also time the batch-1 prediction replayed from a CUDA graph (`DecoderStage::graphed`: one
@@ -220,9 +221,12 @@ pub fn run(a: &DecoderBenchArgs) -> anyhow::Result<()> {
                 loss += stage.loss(f, a.batch as f64, true)?[0];
                 opt.accumulate()?;
             }
-            waits.reduce(spread.optimizer_device(dev), || Ok(opt.reduce_gradients(&dp)?))?;
-            opt.clip()?;
-            opt.step(job.optimizer.lr)?;
+            ogd_ops::phases::phase("optimizer", || -> anyhow::Result<()> {
+                waits.reduce(spread.optimizer_device(dev), || Ok(opt.reduce_gradients(&dp)?))?;
+                opt.clip()?;
+                opt.step(job.optimizer.lr)?;
+                Ok(())
+            })?;
             Ok(dp.all_reduce_f64(&[loss])?[0])
         })
     };
@@ -239,6 +243,13 @@ pub fn run(a: &DecoderBenchArgs) -> anyhow::Result<()> {
     let extra = serde_json::json!({"latency_ms": latency_ms, "graph_latency_ms": graphed.map(|g| g.0), "graph_max_abs_diff_m": graphed.map(|g| g.1), "latency_breakdown": latency_breakdown, "tiles": a.tiles, "ranks": ranks, "zero_stage": z.stage.number(), "offload_optimizer": offload_opt});
     let mut result = super::measure_steps(&report, dev, a.iters, extra, &mut step)?;
     super::merge(&mut result, switches);
+    if a.phases > 0 {
+        // The LLM trained fully: its backward computes input and weight gradients, twice the forward.
+        let f = super::PhaseFlops::qwen2(&cfg.llm, seq as f64, seq as f64, 0.0);
+        let flops = super::PhaseFlops { grad: 2.0 * (f.attention + f.mlp), ..f };
+        let b = super::phase_breakdown(dev, a.phases, flops, &mut step)?;
+        result.as_object_mut().context("the report is an object")?.insert("breakdown".into(), b);
+    }
     drop(step);
     waits.add_to(&mut result, a.iters)?;
     super::gather_rank_peaks(&mut result, &dp)?;
