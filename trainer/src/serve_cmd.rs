@@ -3,6 +3,7 @@
 //! and model answered once on the command line (what the server's answers are checked against).
 
 use std::path::PathBuf;
+use std::sync::atomic::{AtomicU64, Ordering};
 
 use anyhow::Context;
 use ogd_data::image::{decode_jpeg, tiles};
@@ -132,6 +133,45 @@ pub struct Loaded {
     pub name: String,
     /// The running batch under `--batching continuous`; None: static batches.
     pub running: Option<Running>,
+    /// Where the worker's time went (`ogd bench serve` reports it).
+    pub time: std::sync::Arc<WorkerTime>,
+}
+
+/// The worker's time by what it did, in nanoseconds: newcomers joining (their prefill), the running
+/// batch's steps (with how many rows ran in them), static batches.
+#[derive(Debug, Default)]
+pub struct WorkerTime {
+    pub join_ns: AtomicU64,
+    pub joined: AtomicU64,
+    pub join_groups: AtomicU64,
+    pub step_ns: AtomicU64,
+    pub steps: AtomicU64,
+    pub step_rows: AtomicU64,
+    pub generate_ns: AtomicU64,
+}
+
+impl WorkerTime {
+    fn add(counter: &AtomicU64, since: std::time::Instant) {
+        counter.fetch_add(since.elapsed().as_nanos() as u64, Ordering::Relaxed);
+    }
+
+    /// Every counter back to zero (the bench's loaded phase counts from there).
+    pub fn reset(&self) {
+        for c in [&self.join_ns, &self.joined, &self.join_groups, &self.step_ns, &self.steps, &self.step_rows, &self.generate_ns] {
+            c.store(0, Ordering::Relaxed);
+        }
+    }
+
+    /// As JSON: seconds in each, the joins and groups, the steps and their mean rows.
+    pub fn report(&self) -> serde_json::Value {
+        let get = |c: &AtomicU64| c.load(Ordering::Relaxed);
+        let (steps, rows) = (get(&self.steps), get(&self.step_rows));
+        serde_json::json!({
+            "join_s": get(&self.join_ns) as f64 * 1e-9, "joined": get(&self.joined), "join_groups": get(&self.join_groups),
+            "step_s": get(&self.step_ns) as f64 * 1e-9, "steps": steps, "mean_rows_per_step": if steps > 0 { rows as f64 / steps as f64 } else { 0.0 },
+            "generate_s": get(&self.generate_ns) as f64 * 1e-9,
+        })
+    }
 }
 
 pub fn load(a: &ModelArgs) -> anyhow::Result<Loaded> {
@@ -146,7 +186,7 @@ pub fn load(a: &ModelArgs) -> anyhow::Result<Loaded> {
     }
     model.language_model.decode = a.decode;
     let name = a.model.file_name().map_or_else(|| "ogd".into(), |n| n.to_string_lossy().into_owned());
-    Ok(Loaded { model, tok: std::sync::Arc::new(tok), kind, device, max_tiles: a.max_tiles.max(1), name, running: None })
+    Ok(Loaded { model, tok: std::sync::Arc::new(tok), kind, device, max_tiles: a.max_tiles.max(1), name, running: None, time: Default::default() })
 }
 
 /// A prompt ready for the model: token ids and the pixel tiles of its images (in order).
@@ -333,6 +373,8 @@ impl Generator for Loaded {
         if batch.is_empty() {
             return Ok(());
         }
+        let time = self.time.clone();
+        let _timed = Timed(&time.generate_ns, std::time::Instant::now());
         let jobs: Vec<&Job> = batch.iter().map(|(j, _)| j).collect();
         let prompts: Vec<&Prompt> = batch.iter().map(|(_, p)| p).collect();
         for (i, p) in prompts.iter().enumerate() {
@@ -369,14 +411,19 @@ impl Generator for Loaded {
     /// The newcomers of one token boundary prefilled together (`Batcher::admit_many`), unless they
     /// are prefilled a chunk per step; a failed prefill fails the group.
     fn join_all(&mut self, group: Vec<(usize, Job, Prompt)>, sink: &mut dyn Sink) -> Vec<Result<(), String>> {
-        if group.len() <= 1 || self.running.as_ref().is_none_or(|r| r.chunked) {
-            return group.into_iter().map(|(key, job, prompt)| self.join(key, job, prompt, sink)).collect();
-        }
-        let n = group.len();
-        match self.join_group(group, sink) {
-            Ok(results) => results,
-            Err(e) => vec![Err(e); n],
-        }
+        let (t, n, time) = (std::time::Instant::now(), group.len(), self.time.clone());
+        let results = if n <= 1 || self.running.as_ref().is_none_or(|r| r.chunked) {
+            group.into_iter().map(|(key, job, prompt)| self.join(key, job, prompt, sink)).collect()
+        } else {
+            match self.join_group(group, sink) {
+                Ok(results) => results,
+                Err(e) => vec![Err(e); n],
+            }
+        };
+        WorkerTime::add(&time.join_ns, t);
+        time.joined.fetch_add(n as u64, Ordering::Relaxed);
+        time.join_groups.fetch_add(1, Ordering::Relaxed);
+        results
     }
 
     fn running(&self) -> usize {
@@ -428,7 +475,11 @@ impl Generator for Loaded {
         let (model, tok) = (&self.model, &*self.tok);
         let im_end = tok.im_end as i64;
         let Some(r) = self.running.as_mut() else { return Ok(()) };
+        let t = std::time::Instant::now();
         let tokens = tch::no_grad(|| r.batch.step(&model.language_model, &mut ogd_models::layer_loop::Resident)).map_err(|e| e.to_string())?;
+        self.time.steps.fetch_add(1, Ordering::Relaxed);
+        self.time.step_rows.fetch_add(tokens.len() as u64, Ordering::Relaxed);
+        let _timed = Timed(&self.time.step_ns, t);
         for t in tokens {
             let Some(j) = r.jobs[t.row].as_mut() else { continue };
             let more = feed(&mut j.dec, &j.job, tok, im_end, t.id, sink, j.key);
@@ -441,6 +492,15 @@ impl Generator for Loaded {
             }
         }
         Ok(())
+    }
+}
+
+/// Adds the time since its start to its counter when dropped (at every return of what it times).
+struct Timed<'a>(&'a AtomicU64, std::time::Instant);
+
+impl Drop for Timed<'_> {
+    fn drop(&mut self) {
+        WorkerTime::add(self.0, self.1);
     }
 }
 

@@ -379,6 +379,14 @@ fn the_serve_bench_answers_every_client() {
         assert_eq!(r["completion_tokens"], 36, "every request runs to its 6 tokens: {r}");
         // Only ids the tokenizer writes as text (no specials, so no early stop).
         assert!(r["text_ids"].as_u64().is_some_and(|n| n > 100 && n < 400), "{r}");
+        // Where the worker's time went: continuous batching joins and steps, static batching generates.
+        let w = &r["worker"];
+        if batching == "continuous" {
+            assert_eq!(w["joined"], 6, "{r}");
+            assert!(w["steps"].as_u64().unwrap() >= 5 && w["step_s"].as_f64().unwrap() > 0.0 && w["join_s"].as_f64().unwrap() > 0.0, "{r}");
+        } else {
+            assert!(w["generate_s"].as_f64().unwrap() > 0.0 && w["steps"] == 0, "{r}");
+        }
         let (p50, p99, idle) = (r["ttft_p50_s"].as_f64().unwrap(), r["ttft_p99_s"].as_f64().unwrap(), r["idle_ttft_s"].as_f64().unwrap());
         assert!(idle > 0.0 && p50 > 0.0 && p99 >= p50, "{r}");
         assert!(r["tokens_per_s"].as_f64().unwrap() > 0.0, "{r}");

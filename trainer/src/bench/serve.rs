@@ -128,7 +128,8 @@ pub fn run(a: &ServeBenchArgs) -> anyhow::Result<()> {
         Batching::Static => None,
     };
     eprintln!("built the student ({} LLM layers) in {:.1} s", cfg.llm.num_hidden_layers, t0.elapsed().as_secs_f64());
-    let loaded = Loaded { model, tok: std::sync::Arc::new(tok), kind, device: dev, max_tiles: 1, name: "bench".into(), running };
+    let time = std::sync::Arc::new(crate::serve_cmd::WorkerTime::default());
+    let loaded = Loaded { model, tok: std::sync::Arc::new(tok), kind, device: dev, max_tiles: 1, name: "bench".into(), running, time: time.clone() };
     let opts = ogd_serve::server::Options { addr: "127.0.0.1:0".into(), max_queue: a.clients * a.requests + 8, max_batch: a.max_batch.max(1), max_tokens: a.max_tokens, default_max_tokens: a.max_tokens, ..Default::default() };
     let (tx, rx) = std::sync::mpsc::channel();
     // The server runs until the process ends (the report is the last thing this command does).
@@ -148,7 +149,8 @@ pub fn run(a: &ServeBenchArgs) -> anyhow::Result<()> {
     let idle_ttft = quantile(&mut idle_ttft, 0.5);
     let idle_tps = idle.iter().map(|s| s.tokens as f64 / s.total_s).sum::<f64>() / idle.len() as f64;
 
-    // Loaded: every client at once.
+    // Loaded: every client at once; the worker's time counted from here.
+    time.reset();
     let started = Instant::now();
     let results: Vec<anyhow::Result<Vec<Streamed>>> = std::thread::scope(|scope| {
         let handles: Vec<_> = (0..a.clients)
@@ -171,6 +173,7 @@ pub fn run(a: &ServeBenchArgs) -> anyhow::Result<()> {
         "words": [a.min_words, a.max_words], "max_batch": a.max_batch, "max_context": a.max_context, "prefill_chunk": a.prefill_chunk,
         "wall_s": wall, "completion_tokens": tokens, "tokens_per_s": tokens as f64 / wall,
         "ttft_p50_s": p50, "ttft_p99_s": p99, "idle_ttft_s": idle_ttft, "p99_over_idle": p99 / idle_ttft, "idle_tokens_per_s": idle_tps,
+        "worker": time.report(),
     });
     eprintln!(
         "{} batching, {} clients x {} requests: {:.0} new tokens/s; first token p50 {:.3} s, p99 {:.3} s (idle {:.3} s: {:.2}x)",
@@ -182,6 +185,20 @@ pub fn run(a: &ServeBenchArgs) -> anyhow::Result<()> {
         p99,
         idle_ttft,
         p99 / idle_ttft
+    );
+    let w = &result["worker"];
+    let f = |k: &str| w[k].as_f64().unwrap_or(0.0);
+    eprintln!(
+        "  the worker's {wall:.2} s: joining {:.2} s ({} requests in {} groups), stepping {:.2} s ({} steps of {:.1} rows, {:.2} ms each), static batches {:.2} s, the rest {:.2} s",
+        f("join_s"),
+        f("joined"),
+        f("join_groups"),
+        f("step_s"),
+        f("steps"),
+        f("mean_rows_per_step"),
+        1e3 * f("step_s") / f("steps").max(1.0),
+        f("generate_s"),
+        wall - f("join_s") - f("step_s") - f("generate_s")
     );
     super::emit(&result, a.json.as_deref())
 }
