@@ -103,6 +103,10 @@ step bench-distill-table-all python3 scripts/reference/bench_table.py "$OUT/benc
 # Selective recompute (distill.recompute_layers): only the first N of the 28 layers recomputed, between
 # the two rows above in time and memory; OGD_RECOMPUTE_LAYERS="14 7" picks the counts.
 step bench-distill-selective bash -c "for n in ${OGD_RECOMPUTE_LAYERS:-14 7}; do '$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --recompute-layers \$n --json '$OUT/bench-distill-ogd-recompute-'\$n.json || exit 1; done"
+# One distill step's kernels, by Nsight Compute inside the profiler range (no phase edges): where its
+# GPU time goes kernel by kernel and by family (scripts/reference/kernel_table.py).
+step profile-distill bash -c "ncu --profile-from-start off --csv --metrics gpu__time_duration.sum '$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --iters 1 --profile-step > '$OUT/ncu-distill.csv' 2> '$OUT/ncu-distill.err';
+  python3 scripts/reference/kernel_table.py '$OUT/ncu-distill.csv' --json '$OUT/kernels-distill.json'"
 # Every RMSNorm op by op (run.fused_norm = false), beside bench-distill's fused norms (CUDA's default).
 step bench-distill-unfused-norm "$OGD_BIN" bench distill ${OGD_BENCH_DISTILL_ARGS:-} --unfused-norm --json "$OUT/bench-distill-ogd-unfused-norm.json"
 # LoRA's delta as the separate scale-and-add passes (lora.fused_add = false), beside bench-distill's fused add.
@@ -115,6 +119,9 @@ step bench-distill-table-liger python3 scripts/reference/bench_table.py "$OUT/be
 # --- decoder: the RealNum decoder at InternVL3-1B's shape: latency at batch 1 and the train-decoder
 # step, beside the same in transformers.
 step bench-decoder "$OGD_BIN" bench decoder ${OGD_BENCH_DECODER_ARGS:-} --phases 2 --json "$OUT/bench-decoder-ogd.json"
+# The decoder's training step kernel by kernel (as profile-distill).
+step profile-decoder bash -c "ncu --profile-from-start off --csv --metrics gpu__time_duration.sum '$OGD_BIN' bench decoder ${OGD_BENCH_DECODER_ARGS:-} --iters 1 --profile-step > '$OUT/ncu-decoder.csv' 2> '$OUT/ncu-decoder.err';
+  python3 scripts/reference/kernel_table.py '$OUT/ncu-decoder.csv' --json '$OUT/kernels-decoder.json'"
 # The batch-1 prediction replayed from a CUDA graph beside the eager one (issue 38's decoder latency).
 step bench-decoder-graph "$OGD_BIN" bench decoder ${OGD_BENCH_DECODER_ARGS:-} --graph --iters 20 --json "$OUT/bench-decoder-ogd-graph.json"
 step bench-decoder-hf bash -c "cd scripts/reference && python3 bench_decoder_hf.py ${OGD_BENCH_DECODER_ARGS:-} --json '$OUT/bench-decoder-hf.json'"

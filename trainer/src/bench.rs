@@ -163,6 +163,24 @@ pub struct KernelArgs {
     /// (the default on the CPU).
     #[arg(long)]
     pub unfused_norm: bool,
+    /// After the timed steps, one more inside the CUDA profiler's capture range, for `ncu
+    /// --profile-from-start off --csv --metrics gpu__time_duration.sum` (scripts/reference/
+    /// kernel_table.py sums its kernels: where the step's GPU time goes, with no phase edges).
+    #[arg(long)]
+    pub profile_step: bool,
+}
+
+/// `--profile-step`: one more step inside the CUDA profiler's capture range, synchronised at both ends.
+pub fn profile_step(dev: tch::Device, step: impl FnOnce() -> anyhow::Result<f64>) -> anyhow::Result<()> {
+    let tch::Device::Cuda(d) = dev else { anyhow::bail!("--profile-step needs --device cuda (the CUDA profiler's range)") };
+    tch::Cuda::synchronize(d as i64);
+    ogd_ops::cuda::Gpu::get(d)?.profiled(|| -> anyhow::Result<()> {
+        step()?;
+        tch::Cuda::synchronize(d as i64);
+        Ok(())
+    })?;
+    eprintln!("profiled one step (the CUDA profiler's range: ncu --profile-from-start off)");
+    Ok(())
 }
 
 /// `--fused-norm` / `--unfused-norm` / neither (each device's default), as `run.fused_norm`.
@@ -178,6 +196,7 @@ impl KernelArgs {
     /// Set both before the first CUDA op; the report's fields saying so (the norms' kernel as it is
     /// on `device`, the bench's).
     pub fn apply(&self, device: tch::Device) -> anyhow::Result<serde_json::Value> {
+        anyhow::ensure!(!self.profile_step || device.is_cuda(), "--profile-step needs --device cuda (the CUDA profiler's range)");
         if self.deterministic {
             ogd_ops::memory::set_deterministic(true)?;
         }

@@ -142,6 +142,23 @@ fn step_benchmarks_and_their_references_agree_on_the_problem() {
     assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("--graph needs --device cuda"), "{}", String::from_utf8_lossy(&out.stderr));
 }
 
+/// scripts/reference/kernel_table.py sums an ncu CSV (tests/fixtures/ncu/step.csv, ncu's layout with
+/// its `==PROF==` lines) by kernel and family, units and thousands separators read; `--profile-step`,
+/// which makes that CSV on a GPU, is refused on the CPU before any work.
+#[test]
+fn the_kernel_table_sums_a_profiled_step() {
+    let dir = Scratch::new("kernel-table");
+    let json = dir.join("k.json").display().to_string();
+    let text = ok(Command::new(ogd_tests::python()).args(["scripts/reference/kernel_table.py", "tests/fixtures/ncu/step.csv", "--top", "3", "--json", &json]).current_dir(repo()), "kernel_table.py");
+    assert!(text.contains("6 kernel launches, 0.300 ms"), "{text}");
+    assert!(text.contains("| gemm | 2 | 0.240 | 80.1% |") && text.contains("`cutlass::Kernel2<cutlass_80_tensorop_bf16_s16816gemm_relu_bf16_64x64_64x4_tn_align8>` | gemm | 2 | 0.240 | 120.0"), "{text}");
+    let r = report(Path::new(&json));
+    assert_eq!(r["families"]["reduction"]["ms"], 0.0065, "6,500 ns: {r}");
+    assert_eq!(r["kernels"].as_array().unwrap().len(), 5);
+    let out = ogd_tests::ogd(&["-q", "bench", "distill", "--device", "cpu", "--profile-step"]).output().unwrap();
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("--profile-step needs --device cuda"), "{}", String::from_utf8_lossy(&out.stderr));
+}
+
 /// `ogd bench adamw` at a small size: its three implementations agree (the bench itself fails past
 /// 1e-6) and the report says how fast each was.
 #[test]

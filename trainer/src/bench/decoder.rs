@@ -250,6 +250,9 @@ pub fn run(a: &DecoderBenchArgs) -> anyhow::Result<()> {
         let b = super::phase_breakdown(dev, a.phases, flops, &mut step)?;
         result.as_object_mut().context("the report is an object")?.insert("breakdown".into(), b);
     }
+    if a.kernels.profile_step {
+        super::profile_step(dev, &mut step)?;
+    }
     drop(step);
     waits.add_to(&mut result, a.iters)?;
     super::gather_rank_peaks(&mut result, &dp)?;

@@ -265,6 +265,9 @@ pub fn run(a: &DistillBenchArgs) -> anyhow::Result<()> {
         let b = super::phase_breakdown(dev, a.phases, super::PhaseFlops::qwen2(&cfg.llm, tokens, seq as f64, loss), &mut step)?;
         result.as_object_mut().context("the report is an object")?.insert("breakdown".into(), b);
     }
+    if a.kernels.profile_step {
+        super::profile_step(dev, &mut step)?;
+    }
     drop(step);
     waits.add_to(&mut result, a.iters)?;
     if let (Some(gbps), true) = (h2d, streamed > 0) {

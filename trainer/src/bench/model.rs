@@ -159,6 +159,9 @@ pub fn run(a: &ModelBenchArgs) -> anyhow::Result<()> {
         let b = super::phase_breakdown(dev, a.phases, super::PhaseFlops::qwen2(&cfg, tokens, a.seq as f64, loss), || step(&mut model, store))?;
         result.as_object_mut().context("the report is an object")?.insert("breakdown".into(), b);
     }
+    if a.kernels.profile_step {
+        super::profile_step(dev, || step(&mut model, store))?;
+    }
     super::emit(&result, a.json.as_deref())?;
     Ok(())
 }
