@@ -57,16 +57,27 @@ fn table_names_every_check() {
 #[test]
 fn two_mpi_ranks_report_rank_and_size() {
     let bin = ogd_tests::ogd_bin();
+    // Each rank's output in its own file: mpirun forwards the ranks' stdout in chunks of about 2 KB, so
+    // two longer report lines can interleave on mpirun's own stdout (seen once in CI).
+    let dir = ogd_tests::Scratch::new("doctor-mpi");
+    let files = dir.join("out");
     let out = std::process::Command::new("mpirun")
-        .args(["--oversubscribe", "-np", "2"])
+        .args(["--oversubscribe", "-np", "2", "--output-filename"])
+        .arg(&files)
         .env("OMPI_ALLOW_RUN_AS_ROOT", "1")
         .env("OMPI_ALLOW_RUN_AS_ROOT_CONFIRM", "1")
         .arg(&bin)
         .args(["doctor", "--json", "--mpi"])
         .output()
         .expect("mpirun (Open MPI) must be installed: scripts/bootstrap.sh installs it");
-    let text = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success(), "mpirun failed:\n{text}\n{}", String::from_utf8_lossy(&out.stderr));
+    assert!(out.status.success(), "mpirun failed:\n{}\n{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    // <dir>/<job>/rank.<r>/stdout, one per rank.
+    let mut text = String::new();
+    for job in std::fs::read_dir(&files).unwrap().flatten() {
+        for rank in std::fs::read_dir(job.path()).unwrap().flatten() {
+            text += &std::fs::read_to_string(rank.path().join("stdout")).unwrap_or_default();
+        }
+    }
     let mut ranks: Vec<(u64, u64)> = text
         .lines()
         .map(|l| serde_json::from_str::<Value>(l).unwrap())
