@@ -165,11 +165,16 @@ impl Batcher {
 
     /// How many newcomers can join now (what [`Batcher::admit_many`] takes at most).
     pub fn free_rows(&self) -> usize {
-        (0..self.rows.len()).filter(|&i| self.rows[i].is_none() && !self.pending.iter().any(|p| p.row == i)).count()
+        self.free().count()
     }
 
     fn free_row(&self) -> Option<usize> {
-        (0..self.rows.len()).find(|&i| self.rows[i].is_none() && !self.pending.iter().any(|p| p.row == i))
+        self.free().next()
+    }
+
+    /// The rows no request holds, running or being prefilled.
+    fn free(&self) -> impl Iterator<Item = usize> + '_ {
+        (0..self.rows.len()).filter(|&i| self.rows[i].is_none() && !self.pending.iter().any(|p| p.row == i))
     }
 
     /// Prompt tokens [`Batcher::admit_chunked`]'s newcomers are prefilled by per step (at least 1).
@@ -214,13 +219,12 @@ impl Batcher {
     }
 
     /// [`Batcher::admit`] for a group: the newcomers prefilled together (left-padded, one forward
-    /// instead of one each; at 32 clients the one-by-one prefills were about a third of a server's
-    /// time), each then given a free row, in order, as if prefilled alone. `embed_prompt` embeds the
+    /// instead of one each: 32 clients arriving together were 32 prefills of batch 1 between two
+    /// steps), each then given a free row, in order, as if prefilled alone. `embed_prompt` embeds the
     /// group's left-padded ids [n, W] (every request's images, in order). Returns the first token of
     /// each request admitted: those past the free rows are not (the result is shorter).
     pub fn admit_many(&mut self, model: &Qwen2, store: &mut dyn LayerStore, reqs: &[Request], embed_prompt: &dyn Fn(&Tensor) -> Result<Tensor>) -> Result<Vec<Token>> {
-        let rows: Vec<usize> = (0..self.rows.len()).filter(|&i| self.rows[i].is_none() && !self.pending.iter().any(|p| p.row == i)).collect();
-        debug_assert_eq!(rows.len(), self.free_rows());
+        let rows: Vec<usize> = self.free().collect();
         let n = rows.len().min(reqs.len());
         if n <= 1 {
             return Ok(match reqs.first() {

@@ -18,9 +18,10 @@
 //!   decode step at batch 1 is ~40 small kernels a layer, whose fixed cost, not the weights' bytes,
 //!   set the graph's time on an H100 and an H200 (docs/benchmarks.md "Generation").
 //!
-//! Every path is meant to give the plain loop's tokens: the tests hold `static` to it on the tiny
-//! models (f32, CPU); `ogd bench generate` checks the 8B shape in bf16 on a GPU (scripts/gpu-check.sh
-//! `bench-generate`), which has not run yet, so `graph` is unproven on a GPU.
+//! Every path is meant to give the plain loop's tokens: the tests hold them to it on the tiny models
+//! (f32, CPU), and `ogd bench generate --dtype f32` held `graph` to it at the 8B shape on an H100; in
+//! bf16 the fast paths part from the plain loop on near-ties of a random model's logits
+//! (docs/benchmarks.md "Generation").
 
 use std::time::Instant;
 
@@ -46,18 +47,19 @@ pub struct DecodeStats {
     pub steps: usize,
     /// Cache slots per sample.
     pub slots: i64,
-    /// Whether the step ran fused ([`Decode::Fused`] asked for, over weights that stay put and carry
-    /// no unmerged adapter on q, k or v).
+    /// Whether the step ran fused ([`Decode::Fused`] asked for, over weights that stay put, with every
+    /// projection [`FusedStep::new`] reads merged).
     pub fused: bool,
 }
 
 /// [`Decode::Fused`]'s step, built once per generation (or running batch) over resident weights:
 /// - each layer's q, k and v rows stacked into one [q + 2 kv, hidden] matrix (and their biases), so
-///   the step projects with one GEMM instead of three (+0.9 GB at InternVL3-8B's shape, 4% of its
-///   weights: the copy is made per call, since `&Qwen2` may be merged or reloaded between calls);
+///   the step projects with one GEMM instead of three (0.9 GB by count at InternVL3-8B's shape, 6% of
+///   its weights; the peak allocated at batch 1 rose 0.38 GiB on an H200): the copy is made per call,
+///   since `&Qwen2` may be merged or reloaded between calls;
 /// - RoPE's sin table with rotate_half's sign folded in, so the rotation over q and k together is
-///   `x cos + roll(x, d/2) sin'`, three kernels for what `Rope::apply` does in five per tensor, with
-///   the same products and sum (a sign flip is exact), so the values are the plain loop's;
+///   `x cos + roll(x, d/2) sin'`, four kernels for both where `Rope::apply` takes five for each, with
+///   the same products and sum (a sign flip is exact: the CPU test holds it bit for bit);
 /// - the key mask as an additive bias (0 / -inf, what attention makes of a boolean mask) built once
 ///   a step rather than by each layer's attention;
 /// - the two residual adds inside o_proj's and down_proj's GEMMs (`addmm`).
@@ -68,11 +70,12 @@ pub(crate) struct FusedStep {
 }
 
 impl FusedStep {
-    /// None when a q, k, v, o or down projection carries an unmerged adapter (the fused step reads
-    /// their weights directly, so the delta must be in them).
+    /// None when a q, k, v, o or down projection carries an unmerged adapter, or o or down a bias (the
+    /// fused step reads their weights directly, so the delta must be in them, and adds no bias).
     pub(crate) fn new(model: &Qwen2, table: &Rope) -> Result<Option<FusedStep>> {
         let unmerged = |l: &crate::nn::Linear| l.lora.as_ref().is_some_and(|a| !a.merged);
-        if model.layers.iter().any(|l| [&l.self_attn.q_proj, &l.self_attn.k_proj, &l.self_attn.v_proj, &l.self_attn.o_proj, &l.mlp.down_proj].into_iter().any(unmerged)) {
+        let read_raw = |l: &DecoderLayer| [&l.self_attn.q_proj, &l.self_attn.k_proj, &l.self_attn.v_proj, &l.self_attn.o_proj, &l.mlp.down_proj].into_iter().any(unmerged);
+        if model.layers.iter().any(|l| read_raw(l) || l.self_attn.o_proj.bias.is_some() || l.mlp.down_proj.bias.is_some()) {
             return Ok(None);
         }
         let qkv = model
@@ -424,8 +427,9 @@ mod tests {
     }
 
     /// The fused step's parts: its RoPE (a roll under the signed sin) is `Rope::apply` bit for bit; its
-    /// layer step (one GEMM for q, k, v; the additive mask) writes the same keys and values and gives
-    /// the same output as the op-by-op step; an unmerged adapter on q, k or v turns fusion off.
+    /// layer step (one GEMM for q, k, v; the additive mask; the residuals in o's and down's GEMMs)
+    /// writes the same keys and values and gives the same output as the op-by-op step within 1e-5;
+    /// an unmerged adapter on v_proj or on down_proj turns fusion off.
     #[test]
     fn the_fused_step_equals_the_op_by_op_step() {
         let mut model = tiny("qwen2-tiny");
@@ -458,7 +462,16 @@ mod tests {
         }
         assert!(gap(&plain_kv[0].narrow(2, 6, 1), &caches()[0].narrow(2, 6, 1)) > 1e-3, "the step wrote its keys");
 
-        crate::lora::apply(&mut model, &crate::lora::LoraConfig { r: 2, lora_alpha: 4.0, lora_dropout: 0.0, use_rslora: false, target_modules: crate::lora::Targets::Regex(r".*v_proj".into()) }, 1).unwrap();
+        let adapt = |module: &str| -> Qwen2 {
+            let mut m = tiny("qwen2-tiny");
+            crate::lora::apply(&mut m, &crate::lora::LoraConfig { r: 2, lora_alpha: 4.0, lora_dropout: 0.0, use_rslora: false, target_modules: crate::lora::Targets::Regex(format!(".*{module}")) }, 1).unwrap();
+            m
+        };
+        assert!(FusedStep::new(&adapt("down_proj"), &table).unwrap().is_none(), "an unmerged adapter on down_proj");
+        let mut merged = adapt("down_proj");
+        crate::lora::merge(&mut merged, true).unwrap();
+        assert!(FusedStep::new(&merged, &table).unwrap().is_some(), "the same adapter merged");
+        model = adapt("v_proj");
         assert!(FusedStep::new(&model, &table).unwrap().is_none(), "an unmerged adapter on v_proj");
         let mut stats = DecodeStats::default();
         let prompts = vec![vec![5, 9, 13]];

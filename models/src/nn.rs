@@ -69,8 +69,8 @@ impl RmsNorm {
 }
 
 /// Which kernel every [`RmsNorm`] runs (`run.fused_norm`, `--fused-norm` / `--unfused-norm`): unset
-/// (the default), libtorch's fused `rms_norm` on CUDA, where it measured 8% off the distill step and
-/// 6-11% off a decode step (docs/benchmarks.md, 2026-12-24), and the op-by-op reference on the CPU,
+/// (the default), libtorch's fused `rms_norm` on CUDA, where it made the distill step 8-12% faster
+/// and a decode step 6-12% shorter on an H200 (docs/benchmarks.md, 2026-12-24), and the op-by-op reference on the CPU,
 /// where the parity tests hold ogd to transformers; `Some(on)` forces one. Set once, before the
 /// first step, by the process.
 static FUSED_RMS_NORM: AtomicU8 = AtomicU8::new(AUTO);

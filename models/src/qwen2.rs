@@ -276,7 +276,8 @@ pub enum Decode {
     Graph,
     /// [`Decode::Graph`] with fewer, larger kernels in the step (`crate::decode::FusedStep`): q, k
     /// and v projected by one GEMM, RoPE over q and k in one pass, the key mask made additive once a
-    /// step instead of by every layer. Unfused where the weights move or carry unmerged adapters.
+    /// step instead of by every layer, the residuals added in o's and down's GEMMs. Unfused where the
+    /// weights move or carry unmerged adapters.
     Fused,
 }
 

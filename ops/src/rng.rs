@@ -201,15 +201,15 @@ pub fn uniform_range(key: Key, shape: &[i64], lo: f64, hi: f64, kind: Kind, devi
 }
 
 /// Inverted dropout: `x * keep / (1 - p)` with keep ~ Bernoulli(1 - p), the mask a function of `key`.
-/// Computed as `where(keep, x / (1 - p), 0)`: the same values and gradients as the product (zeros
-/// unsigned), one pass fewer, and autograd keeps the 1-byte mask rather than a copy in x's dtype.
+/// Computed as [`kept`]`(x) / (1 - p)` (`where(keep, x, 0)`, then the scale): the same values and
+/// gradients as the product (zeros unsigned), one pass fewer, and autograd keeps the 1-byte mask
+/// rather than a copy in x's dtype.
 pub fn dropout(x: &Tensor, p: f64, key: Key) -> Result<Tensor> {
     if p <= 0.0 {
         return Ok(x.shallow_clone());
     }
-    let keep = keep_mask(key, 0, x.numel() as i64, p, x.device())?.f_view(x.size().as_slice())?;
-    let zero = Tensor::f_zeros([], (x.kind(), x.device()))?;
-    Ok(x.f_div_scalar(1.0 - p)?.f_where_self(&keep, &zero)?)
+    // 0 / (1 - p) is 0 and a kept x / (1 - p) rounds as it would before the select: the same values.
+    kept(x, p, key)?.f_div_scalar(1.0 - p)
 }
 
 /// [`dropout`] without its scale: `where(keep, x, 0)`, the same mask, so `kept(x) / (1 - p)` is

@@ -326,14 +326,11 @@ fn work_continuous<G: Generator>(mut generator: G, mut rx: mpsc::Receiver<Queued
             let _span = tracing::info_span!("join", newcomers = n, running = generator.running()).entered();
             match std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| generator.join_all(group, &mut sink))) {
                 Ok(results) => {
-                    for (key, r) in keys.iter().zip(results.into_iter().map(Some).chain(std::iter::repeat(None))) {
-                        match r {
-                            Some(Ok(())) => {}
-                            Some(Err(e)) => {
-                                tracing::error!("a request could not join the batch: {e}");
-                                sink.fail(*key, &e);
-                            }
-                            None => sink.fail(*key, "the generator gave no answer for this request"),
+                    let mut results = results.into_iter();
+                    for key in keys {
+                        if let Err(e) = results.next().unwrap_or_else(|| Err("the generator gave no answer for this request".into())) {
+                            tracing::error!("a request could not join the batch: {e}");
+                            sink.fail(key, &e);
                         }
                     }
                 }

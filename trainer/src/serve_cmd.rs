@@ -256,11 +256,11 @@ impl Loaded {
             return Ok(None);
         }
         let flat: Vec<f32> = prompts.iter().flat_map(|p| p.tiles.iter().copied()).collect();
-        Ok(Some(Tensor::f_from_slice(&flat)?.f_view([n as i64, 3, 448, 448])?.f_to_kind(self.kind)?.f_to_device(self.device)?))
+        Ok(Some(crate::train::setup::pixels(&flat, n as i64, 448, self.kind, self.device)?))
     }
 
-    /// [`Generator::join_all`]'s group prefill: every job accepted, one forward for all their prompts
-    /// (their images in order), then each job's first text, as [`Generator::join`] gives it alone.
+    /// Newcomers prefilled whole into the running batch (one alone, or a group in one forward, their
+    /// images in order): every job accepted, then each one's first text; a job that ends there leaves.
     fn join_group(&mut self, group: Vec<(usize, Job, Prompt)>, sink: &mut dyn Sink) -> Result<Vec<Result<(), String>>, String> {
         for (key, _, prompt) in &group {
             sink.accept(*key, prompt.ids.len() as u64);
@@ -409,16 +409,13 @@ impl Generator for Loaded {
     }
 
     /// The newcomers of one token boundary prefilled together (`Batcher::admit_many`), unless they
-    /// are prefilled a chunk per step; a failed prefill fails the group.
+    /// are prefilled a chunk per step (each then joins alone); a failed prefill fails the group.
     fn join_all(&mut self, group: Vec<(usize, Job, Prompt)>, sink: &mut dyn Sink) -> Vec<Result<(), String>> {
         let (t, n, time) = (std::time::Instant::now(), group.len(), self.time.clone());
-        let results = if n <= 1 || self.running.as_ref().is_none_or(|r| r.chunked) {
+        let results = if self.running.as_ref().is_some_and(|r| r.chunked) {
             group.into_iter().map(|(key, job, prompt)| self.join(key, job, prompt, sink)).collect()
         } else {
-            match self.join_group(group, sink) {
-                Ok(results) => results,
-                Err(e) => vec![Err(e); n],
-            }
+            self.join_group(group, sink).unwrap_or_else(|e| vec![Err(e); n])
         };
         WorkerTime::add(&time.join_ns, t);
         time.joined.fetch_add(n as u64, Ordering::Relaxed);
@@ -442,30 +439,17 @@ impl Generator for Loaded {
 
     /// Prefill the newcomer alone (its images spliced in) and give it a row of the running batch.
     fn join(&mut self, key: usize, job: Job, prompt: Prompt, sink: &mut dyn Sink) -> Result<(), String> {
+        if !self.running.as_ref().is_some_and(|r| r.chunked) {
+            return self.join_group(vec![(key, job, prompt)], sink)?.pop().unwrap_or_else(|| Err("the prefill gave no answer".into()));
+        }
         sink.accept(key, prompt.ids.len() as u64);
         let pixels = self.pixel_values(&[&prompt]).map_err(|e| e.to_string())?;
-        let im_end = self.tok.im_end as i64;
-        let req = ogd_models::batcher::Request { prompt: prompt.ids, max_new: job.max_tokens as usize, stop: im_end, sampling: sampling_of(&job) };
-        let (model, tok) = (&self.model, &*self.tok);
+        let req = ogd_models::batcher::Request { prompt: prompt.ids, max_new: job.max_tokens as usize, stop: self.tok.im_end as i64, sampling: sampling_of(&job) };
+        let model = &self.model;
         let r = self.running.as_mut().ok_or("this server runs static batches")?;
-        if r.chunked {
-            // Its first token comes out of the step that ends its prompt.
-            let row = tch::no_grad(|| r.batch.admit_chunked(&req, &|ids| model.embed(ids, pixels.as_ref()))).map_err(|e| e.to_string())?.ok_or("no room in the running batch")?;
-            r.jobs[row] = Some(RunningJob { key, dec: Decoding::new(job.max_tokens), job });
-            return Ok(());
-        }
-        let t = tch::no_grad(|| r.batch.admit(&model.language_model, &mut ogd_models::layer_loop::Resident, &req, &|ids| model.embed(ids, pixels.as_ref())))
-            .map_err(|e| e.to_string())?
-            .ok_or("no room in the running batch")?;
-        let mut d = Decoding::new(job.max_tokens);
-        let more = feed(&mut d, &job, tok, im_end, t.id, sink, key);
-        if t.done || !more {
-            if !t.done {
-                r.batch.release(t.row);
-            }
-            return finish(&mut d, tok, sink, key);
-        }
-        r.jobs[t.row] = Some(RunningJob { key, job, dec: d });
+        // Its first token comes out of the step that ends its prompt.
+        let row = tch::no_grad(|| r.batch.admit_chunked(&req, &|ids| model.embed(ids, pixels.as_ref()))).map_err(|e| e.to_string())?.ok_or("no room in the running batch")?;
+        r.jobs[row] = Some(RunningJob { key, dec: Decoding::new(job.max_tokens), job });
         Ok(())
     }
 

@@ -94,8 +94,13 @@ pub fn model_inputs(s: &StudentSample, kind: Kind, device: Device) -> anyhow::Re
 pub fn tiles(inputs: &ogd_data::inputs::ModelInputs, kind: Kind, device: Device) -> anyhow::Result<Tensor> {
     let n = inputs.num_tiles() as i64;
     let side = ((inputs.pixel_values.len() as i64 / (3 * n.max(1))) as f64).sqrt() as i64;
-    let px = Tensor::f_from_slice(&inputs.pixel_values)?.f_view([n, 3, side, side])?;
-    // On a GPU, copied in f32 and converted there rather than by one host thread (part of the 3.4 ms
-    // a batch-1 prediction's inputs took on an H200); both round to nearest even: the same values.
+    pixels(&inputs.pixel_values, n, side, kind, device)
+}
+
+/// `n` tiles of `side` x `side` f32 pixels (CHW, in order) as a tensor of `kind` on `device`: on a GPU
+/// copied in f32 and converted there rather than by one host thread (part of the 3.4 ms a batch-1
+/// prediction's inputs took on an H200); both round to nearest even, so the values are the same.
+pub fn pixels(flat: &[f32], n: i64, side: i64, kind: Kind, device: Device) -> anyhow::Result<Tensor> {
+    let px = Tensor::f_from_slice(flat)?.f_view([n, 3, side, side])?;
     Ok(if device.is_cuda() { px.f_to_device(device)?.f_to_kind(kind)? } else { px.f_to_kind(kind)? })
 }
