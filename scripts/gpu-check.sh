@@ -155,6 +155,7 @@ fi
 # 5 tiles + 100 text tokens, 300 new tokens, batch 1/8/32/64, by the plain loop, the static cache and
 # the CUDA graph of the decode step; the bench fails when a fast path's first 64 tokens differ from the
 # plain loop's. Then transformers' generate on the same shapes (dynamic and static cache).
+step bench-generate "$OGD_BIN" bench generate ${OGD_BENCH_GENERATE_ARGS:-} --json "$OUT/bench-generate-ogd.json"
 # The same with every RMSNorm op by op (run.fused_norm = false), beside CUDA's default fused norms.
 step bench-generate-unfused-norm "$OGD_BIN" bench generate ${OGD_BENCH_GENERATE_ARGS:-} --unfused-norm --json "$OUT/bench-generate-ogd-unfused-norm.json"
 step bench-generate-hf bash -c "cd scripts/reference && python3 bench_generate_hf.py ${OGD_BENCH_GENERATE_HF_ARGS:---caches dynamic} --json '$OUT/bench-generate-hf.json'"
