@@ -103,6 +103,14 @@ step bench-distill-table-all python3 scripts/reference/bench_table.py "$OUT/benc
 # Selective recompute (distill.recompute_layers): only the first N of the 28 layers recomputed, between
 # the two rows above in time and memory; OGD_RECOMPUTE_LAYERS="14 7" picks the counts.
 step bench-distill-selective bash -c "for n in ${OGD_RECOMPUTE_LAYERS:-14 7}; do '$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --recompute-layers \$n --json '$OUT/bench-distill-ogd-recompute-'\$n.json || exit 1; done"
+# Packed micro-batches (parallel.train_micro_batch_size_per_gpu; `--micro-batch N`): N samples a
+# forward as one [N, T] batch, checkpointed and not, beside transformers + PEFT doing the same
+# (issue 36's MFU row "at the best batch that fits"). OGD_MICRO_BATCHES picks the sizes.
+step bench-distill-micro bash -c "for n in ${OGD_MICRO_BATCHES:-2 4 8}; do '$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --batch \$n --micro-batch \$n --json '$OUT/bench-distill-ogd-mb'\$n.json || exit 1; done"
+step bench-distill-micro-norecompute bash -c "for n in ${OGD_MICRO_BATCHES_NORECOMPUTE:-2 4}; do '$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --batch \$n --micro-batch \$n --no-checkpointing --json '$OUT/bench-distill-ogd-norecompute-mb'\$n.json || exit 1; done"
+step bench-distill-micro-hf bash -c "cd scripts/reference && for n in ${OGD_MICRO_BATCHES_HF:-4}; do python3 bench_distill_hf.py ${OGD_BENCH_DISTILL_ARGS:-} --batch \$n --micro-batch \$n --json '$OUT/bench-distill-hf-mb'\$n.json || exit 1; done;
+  for n in ${OGD_MICRO_BATCHES_HF_NORECOMPUTE:-2}; do python3 bench_distill_hf.py ${OGD_BENCH_DISTILL_ARGS:-} --batch \$n --micro-batch \$n --no-checkpointing --json '$OUT/bench-distill-hf-norecompute-mb'\$n.json || exit 1; done"
+step bench-distill-micro-table bash -c "python3 scripts/reference/bench_table.py '$OUT/bench-distill-hf.json' '$OUT/bench-distill-ogd.json' \$(ls '$OUT'/bench-distill-hf-*mb*.json '$OUT'/bench-distill-ogd-*mb*.json 2>/dev/null)"
 # One distill step's kernels, by Nsight Compute inside the profiler range (no phase edges): where its
 # GPU time goes kernel by kernel and by family (scripts/reference/kernel_table.py).
 step profile-distill bash -c "ncu --profile-from-start off --csv --metrics gpu__time_duration.sum '$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --iters 1 --profile-step > '$OUT/ncu-distill.csv' 2> '$OUT/ncu-distill.err';

@@ -49,8 +49,8 @@ impl Lora {
         }
         let shape = y.size();
         let (r, out) = (self.a.size()[0], shape[shape.len() - 1]);
-        let (kept, keep_scale) = match self.dropout_key()? {
-            Some(key) => (ogd_ops::rng::kept(x, self.dropout, key)?, 1.0 / (1.0 - self.dropout)),
+        let (kept, keep_scale) = match self.dropout_keys()? {
+            Some(keys) => (ogd_ops::rng::kept_rows(x, self.dropout, &keys)?, 1.0 / (1.0 - self.dropout)),
             None => (x.shallow_clone(), 1.0),
         };
         let xa = kept.f_linear::<Tensor>(&self.a, None)?.f_mul_scalar(self.scaling * keep_scale)?;
@@ -59,26 +59,27 @@ impl Lora {
 
     /// `x` under this adapter's dropout (training, dropout on, not switched off).
     fn dropped(&self, x: &Tensor) -> Result<Tensor> {
-        match self.dropout_key()? {
-            Some(key) => Ok(ogd_ops::rng::dropout(x, self.dropout, key)?),
+        match self.dropout_keys()? {
+            Some(keys) => Ok(ogd_ops::rng::dropout_rows(x, self.dropout, &keys)?),
             None => Ok(x.shallow_clone()),
         }
     }
 
-    /// The key of this adapter's dropout mask, when dropout applies (training, p > 0, not switched off).
-    fn dropout_key(&self) -> Result<Option<Key>> {
+    /// The keys of this adapter's dropout masks (one, or one per row of a packed micro-batch), when
+    /// dropout applies (training, p > 0, not switched off).
+    fn dropout_keys(&self) -> Result<Option<Vec<Key>>> {
         if !self.training || self.dropout <= 0.0 || NO_DROPOUT.with(|c| c.get()) {
             return Ok(None);
         }
         // The mask is a function of (scope key, adapter): the layer loop's recompute in backward runs
         // under the same key and so replays the forward's mask exactly.
-        let scope = DROPOUT_KEY.with(|k| k.get()).ok_or_else(|| ModelError::Input("LoRA dropout is on but no dropout scope is set: run training through lora::dropout_scope (the layer loop sets one per layer)".into()))?;
-        Ok(Some(Key(scope.0 ^ self.stream.0)))
+        let scope = current_dropout_keys().ok_or_else(|| ModelError::Input("LoRA dropout is on but no dropout scope is set: run training through lora::dropout_scope (the layer loop sets one per layer)".into()))?;
+        Ok(Some(scope.iter().map(|k| Key(k.0 ^ self.stream.0)).collect()))
     }
 }
 
 thread_local! {
-    static DROPOUT_KEY: std::cell::Cell<Option<Key>> = const { std::cell::Cell::new(None) };
+    static DROPOUT_KEYS: std::cell::RefCell<Option<Vec<Key>>> = const { std::cell::RefCell::new(None) };
     static NO_DROPOUT: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
 }
 
@@ -100,20 +101,38 @@ pub fn without_dropout<R>(f: impl FnOnce() -> R) -> R {
 /// opens one scope per micro-batch (key = seed, step, micro-batch); the layer loop folds in the layer
 /// index for each layer pass, in forward and in the backward recompute alike.
 pub fn dropout_scope<R>(key: Key, f: impl FnOnce() -> R) -> R {
-    let prev = DROPOUT_KEY.with(|k| k.replace(Some(key)));
-    struct Restore(Option<Key>);
+    dropout_scope_rows(vec![key], f)
+}
+
+/// [`dropout_scope`] for a packed micro-batch: row b of every adapter's [B, ...] input draws its mask
+/// from `keys[b]`, the key that sample's own scope would have had, so packing samples into one forward
+/// keeps each one's masks (a row's mask is a function of its key and the element's offset in the row,
+/// so right-padding a sample does not move its mask either).
+pub fn dropout_scope_rows<R>(keys: Vec<Key>, f: impl FnOnce() -> R) -> R {
+    let prev = DROPOUT_KEYS.with(|k| k.replace(Some(keys)));
+    struct Restore(Option<Vec<Key>>);
     impl Drop for Restore {
         fn drop(&mut self) {
-            DROPOUT_KEY.with(|k| k.set(self.0));
+            DROPOUT_KEYS.with(|k| *k.borrow_mut() = self.0.take());
         }
     }
     let _restore = Restore(prev);
     f()
 }
 
-/// The scope key in force, if any (the layer loop derives per-layer keys from it).
-pub fn current_dropout_key() -> Option<Key> {
-    DROPOUT_KEY.with(|k| k.get())
+/// Run `f` under row `j`'s key alone of a packed scope ([`dropout_scope_rows`]): a trainer stage that
+/// runs a micro-batch's samples one at a time gives sample j the masks it would have had packed. With
+/// one key or no scope, `f` runs under the scope as it is.
+pub fn row_scope<R>(j: usize, f: impl FnOnce() -> R) -> R {
+    match current_dropout_keys() {
+        Some(keys) if keys.len() > 1 => dropout_scope(keys[j.min(keys.len() - 1)], f),
+        _ => f(),
+    }
+}
+
+/// The scope's keys in force, if any (the layer loop derives per-layer keys from them).
+pub fn current_dropout_keys() -> Option<Vec<Key>> {
+    DROPOUT_KEYS.with(|k| k.borrow().clone())
 }
 
 #[cfg(test)]

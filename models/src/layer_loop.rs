@@ -87,12 +87,12 @@ pub fn weight_bytes<S: LayerStack>(stack: &S) -> u64 {
 /// [`forward`] and [`backward`], a plain pass with a graph ([`run`]), and cached generation.
 pub fn sweep(store: &mut (impl LayerStore + ?Sized), layers: std::ops::Range<usize>, reverse: bool, x: Tensor, mut f: impl FnMut(usize, &Tensor) -> Result<Tensor>) -> Result<Tensor> {
     let order: Box<dyn Iterator<Item = usize>> = if reverse { Box::new(layers.rev()) } else { Box::new(layers) };
-    let key = crate::lora::current_dropout_key();
+    let keys = crate::lora::current_dropout_keys();
     let mut h = x;
     for i in order {
         ogd_ops::phases::phase("layer_fetch", || store.fetch(i))?;
-        h = match key {
-            Some(k) => crate::lora::dropout_scope(k.fold(i as u64), || f(i, &h))?,
+        h = match &keys {
+            Some(ks) => crate::lora::dropout_scope_rows(ks.iter().map(|k| k.fold(i as u64)).collect(), || f(i, &h))?,
             None => f(i, &h)?,
         };
         store.release(i)?;

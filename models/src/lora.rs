@@ -18,7 +18,7 @@ use tch::{Device, Kind, Tensor};
 use crate::nn::Linear;
 use crate::{ModelError, Result};
 
-pub use crate::adapter::{current_dropout_key, dropout_scope, without_dropout, Lora};
+pub use crate::adapter::{current_dropout_keys, dropout_scope, dropout_scope_rows, row_scope, without_dropout, Lora};
 
 /// Target modules: PEFT's `target_modules`, a list of names or one regex.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

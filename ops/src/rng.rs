@@ -224,6 +224,34 @@ pub fn kept(x: &Tensor, p: f64, key: Key) -> Result<Tensor> {
     x.f_where_self(&keep, &zero)
 }
 
+/// [`kept`] with one key per row of a packed micro-batch: `keys[b]` draws the mask of `x[b]` as
+/// [`kept`] would over that row alone, so a sample keeps its mask when packed (and, the mask being a
+/// function of the element's offset in its row, when right-padded). One key: [`kept`] over all of `x`.
+pub fn kept_rows(x: &Tensor, p: f64, keys: &[Key]) -> Result<Tensor> {
+    match keys {
+        [key] => kept(x, p, *key),
+        _ if p <= 0.0 => Ok(x.shallow_clone()),
+        _ => {
+            let rows = x.size().first().copied().unwrap_or(0);
+            if rows != keys.len() as i64 {
+                return Err(tch::TchError::Shape(format!("dropout over a packed micro-batch: {} keys for an input of {rows} rows ({:?})", keys.len(), x.size())));
+            }
+            let row = x.numel() as i64 / rows.max(1);
+            let masks = keys.iter().map(|k| keep_mask(*k, 0, row, p, x.device())).collect::<Result<Vec<_>>>()?;
+            let keep = Tensor::f_cat(&masks, 0)?.f_view(x.size().as_slice())?;
+            x.f_where_self(&keep, &Tensor::f_zeros([], (x.kind(), x.device()))?)
+        }
+    }
+}
+
+/// [`dropout`] with one key per row ([`kept_rows`]).
+pub fn dropout_rows(x: &Tensor, p: f64, keys: &[Key]) -> Result<Tensor> {
+    if p <= 0.0 {
+        return Ok(x.shallow_clone());
+    }
+    kept_rows(x, p, keys)?.f_div_scalar(1.0 - p)
+}
+
 /// Gumbel(0, 1) noise: argmax(logits + g) samples softmax(logits) (the Gumbel-max trick).
 pub fn gumbel(key: Key, shape: &[i64], device: Device) -> Result<Tensor> {
     Ok(uniform(key, shape, Kind::Float, device)?.f_log()?.f_neg()?.f_log()?.f_neg()?)
@@ -336,6 +364,23 @@ mod tests {
         }
         let keep = keep_mask(key, 0, x.numel() as i64, p, x.device())?.f_view(x.size().as_slice())?;
         Ok(x.f_mul(&keep.f_to_kind(x.kind())?)? / (1.0 - p))
+    }
+
+    /// A packed micro-batch's rows keep the masks each had alone, right-padding included; a key count
+    /// other than the row count is refused.
+    #[test]
+    fn packed_rows_keep_their_own_masks() {
+        let (p, keys) = (0.3, [Key::new(1), Key::new(2)]);
+        let alone = |k: Key, t: i64| kept(&Tensor::ones([1, t, 5], (Kind::Float, Device::Cpu)), p, k).unwrap();
+        // Row 0 is a 4-token sample, row 1 a 6-token one; both padded to 6.
+        let packed = kept_rows(&Tensor::ones([2, 6, 5], (Kind::Float, Device::Cpu)), p, &keys).unwrap();
+        assert!(packed.get(0).narrow(0, 0, 4).equal(&alone(keys[0], 4).get(0)));
+        assert!(packed.get(1).equal(&alone(keys[1], 6).get(0)));
+        assert!(!packed.get(0).equal(&packed.get(1)), "the rows draw different masks");
+        let one = kept_rows(&Tensor::ones([2, 6, 5], (Kind::Float, Device::Cpu)), p, &keys[..1]).unwrap();
+        assert!(one.equal(&kept(&Tensor::ones([2, 6, 5], (Kind::Float, Device::Cpu)), p, keys[0]).unwrap()));
+        let e = kept_rows(&Tensor::ones([3, 6, 5], (Kind::Float, Device::Cpu)), p, &keys).unwrap_err().to_string();
+        assert!(e.contains("2 keys") && e.contains("3 rows"), "{e}");
     }
 
     /// The select form of dropout gives the product's values and gradients bit for bit (f32 and

@@ -87,13 +87,18 @@ def main():
     ap.add_argument("--text", type=int, default=400)
     ap.add_argument("--reasoning", type=int, default=300)
     ap.add_argument("--teacher-hidden", type=int, default=8192)
-    ap.add_argument("--batch", type=int, default=1)
+    ap.add_argument("--batch", type=int, default=1, help="samples per optimizer step (accumulated over micro-batches)")
+    ap.add_argument("--micro-batch", type=int, default=1, help="samples per forward, as a [B, T] batch (ogd's --micro-batch)")
+    ap.add_argument("--no-checkpointing", action="store_true", help="keep every activation (ogd's --no-checkpointing)")
     ap.add_argument("--iters", type=int, default=5)
     ap.add_argument("--json")
     ap.add_argument("--config")
     ap.add_argument("--liger", action="store_true", help="Liger Kernel patched into InternVL and Qwen2 before the model is built")
     a = ap.parse_args()
-    impl = "transformers + peft" + (" + liger " + apply_liger(internvl=True) if a.liger else "") + " (gradient checkpointing)"
+    assert a.batch % a.micro_batch == 0, "--batch must be a multiple of --micro-batch"
+    impl = "transformers + peft" + (" + liger " + apply_liger(internvl=True) if a.liger else "") + ("" if a.no_checkpointing else " (gradient checkpointing)")
+    if a.micro_batch > 1:
+        impl += f", {a.micro_batch} samples a forward"
 
     cfg, text, vision, img_id = internvl_config(a.config, a.layers)
     vocab, hidden = text["vocab_size"], text["hidden_size"]
@@ -105,7 +110,8 @@ def main():
         model = from_config(InternVLForConditionalGeneration, cfg)
         proj = torch.nn.Linear(hidden, a.teacher_hidden, dtype=torch.bfloat16)
     model.config.use_cache = False
-    model.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
+    if not a.no_checkpointing:
+        model.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
     targets = r".*language_model.*\.(q_proj|k_proj|v_proj|o_proj|gate_proj|up_proj|down_proj)"
     model = get_peft_model(model, LoraConfig(r=16, lora_alpha=32, lora_dropout=0.0, target_modules=targets))
     model.train()
@@ -122,21 +128,22 @@ def main():
         t = torch.randint(min(vocab, 150000), (n,))
         return torch.where(t == img_id, (t + 1) % min(vocab, 150000), t)
     img = torch.cat([torch.tensor([IMG_START % vocab]), torch.full((tokens_per_tile(vision),), img_id), torch.tensor([IMG_END % vocab])])
-    ids = torch.cat([text_ids(lead)] + [img] * a.tiles + [text_ids(a.reasoning)]).unsqueeze(0).to(dev)
+    mb = a.micro_batch
+    ids = torch.cat([text_ids(lead)] + [img] * a.tiles + [text_ids(a.reasoning)]).unsqueeze(0).expand(mb, -1).contiguous().to(dev)
     seq = ids.shape[1]
     labels = torch.full_like(ids, -100)
     labels[:, -a.reasoning:] = ids[:, -a.reasoning:]
-    pixels = torch.randn(a.tiles, 3, 448, 448, device=dev, dtype=torch.bfloat16)
-    teacher = torch.randn(a.reasoning, a.teacher_hidden, device=dev, dtype=torch.bfloat16)
+    pixels = torch.randn(a.tiles * mb, 3, 448, 448, device=dev, dtype=torch.bfloat16)
+    teacher = torch.randn(mb, a.reasoning, a.teacher_hidden, device=dev, dtype=torch.bfloat16)
 
     def step():
         total = 0.0
-        for _ in range(a.batch):
+        for _ in range(a.batch // mb):
             out = model(input_ids=ids, pixel_values=pixels, labels=labels, output_hidden_states=True)
             # The hidden states that predict the reasoning tokens (shifted by one, as the labels).
-            h = out.hidden_states[-1][0, seq - a.reasoning - 1: seq - 1]
+            h = out.hidden_states[-1][:, seq - a.reasoning - 1: seq - 1]
             embed = F.mse_loss(proj(h).float(), teacher.float())
-            loss = (out.loss + embed) / a.batch
+            loss = (out.loss + embed) / (a.batch // mb)
             loss.backward()
             total += loss.item()
         torch.nn.utils.clip_grad_norm_(params, 1.0)

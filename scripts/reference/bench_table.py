@@ -29,7 +29,8 @@ def main():
 
     for r in rows:
         mfu = f"{100 * r['mfu']:.1f} %" if r.get("mfu") is not None else "n/a"
-        print(f"| {r['impl']} | {r['step_s']:.3f} | {r['tokens_per_s']:.0f} | {ratio(r['tokens_per_s'], ref['tokens_per_s'])} | {mfu} "
+        name = r["impl"] + (f", {r['micro_batch']} samples a forward" if r.get("micro_batch", 1) > 1 else "") + (f", batch {r['batch']}" if r["batch"] != ref["batch"] else "")
+        print(f"| {name} | {r['step_s']:.3f} | {r['tokens_per_s']:.0f} | {ratio(r['tokens_per_s'], ref['tokens_per_s'])} | {mfu} "
               f"| {num(r['peak_allocated_gib'], '.2f')} | {ratio(r['peak_allocated_gib'], ref['peak_allocated_gib'])} | {num(r['peak_reserved_gib'], '.2f')} |")
 
 if __name__ == "__main__":

@@ -109,8 +109,28 @@ fn step_benchmarks_and_their_references_agree_on_the_problem() {
     // --phases: where the step's time went, each phase holding its children.
     breakdown_holds(&ours, &["step/embed", "step/forward/attention/lora", "step/forward/mlp", "step/loss", "step/backward/recompute/attention", "step/backward/grad", "step/optimizer"]);
 
-    let table = ok(Command::new(&py).args(["scripts/reference/bench_table.py", &d("distill-hf.json"), &d("distill-ogd.json")]), "bench_table.py");
-    assert!(table.contains("| transformers + peft") && table.contains("| ogd distill step (checkpointed)") && table.contains("1.00x"), "{table}");
+    // Two samples a step, accumulated one by one and packed into one forward (`--micro-batch 2`):
+    // the same loss (bf16 on the CPU: within 2e-2), each beside the reference doing the same.
+    let two = |mb: &str, name: &str| -> serde_json::Value {
+        let mut args = vec!["-q", "bench", "distill", "--device", "cpu", "--model-config", "jobs/tiny/student-config.json", "--chunk", "16", "--batch", "2", "--micro-batch", mb];
+        args.extend(shape);
+        let out = d(name);
+        args.extend(["--json", &out]);
+        ok(&mut ogd_tests::ogd(&args), "ogd bench distill --batch 2");
+        report(&dir.join(name))
+    };
+    let (accumulated, packed) = (two("1", "distill-ogd-b2.json"), two("2", "distill-ogd-mb2.json"));
+    assert_eq!((accumulated["micro_batch"].as_u64(), packed["micro_batch"].as_u64()), (Some(1), Some(2)));
+    let (la, lp) = (accumulated["loss"].as_f64().unwrap(), packed["loss"].as_f64().unwrap());
+    assert!((la - lp).abs() <= 2e-2 * la.abs(), "packed loss {lp} against accumulated {la}");
+    let hf_mb2 = d("distill-hf-mb2.json");
+    let mut hf = vec!["scripts/reference/bench_distill_hf.py", "--config", &cfg, "--batch", "2", "--micro-batch", "2", "--json", &hf_mb2];
+    hf.extend(shape);
+    ok(Command::new(&py).args(&hf), "bench_distill_hf.py --micro-batch 2");
+    same_problem(&packed, &report(&dir.join("distill-hf-mb2.json")));
+
+    let table = ok(Command::new(&py).args(["scripts/reference/bench_table.py", &d("distill-hf.json"), &d("distill-ogd.json"), &d("distill-ogd-mb2.json")]), "bench_table.py");
+    assert!(table.contains("| transformers + peft") && table.contains("2 samples a forward") && table.contains("| ogd distill step (checkpointed)") && table.contains("1.00x"), "{table}");
 
     // The decoder: latency at batch 1 and the train-decoder step, at the tiny decoder's shape.
     let head = repo().join("jobs/tiny/realnum-config.json").display().to_string();

@@ -93,7 +93,10 @@ fn tiny_teacher_to_tiny_student() {
     straight.extend(short.iter().cloned());
     let mut off: Vec<String> = vec![student.clone(), "run.name=offloaded".into(), "distill.generate_eval=0".into(), "parallel.zero_optimization.offload_param.device=cpu".into(), "parallel.zero_optimization.offload_optimizer.device=cpu".into()];
     off.extend(short.iter().cloned());
-    ok_together(&[&ra, &with("distill", "jobs/distill-tiny.toml", &straight), &with("distill", "jobs/distill-tiny.toml", &off)]);
+    // Two samples a forward (`parallel.train_micro_batch_size_per_gpu`: right-padded, one [2, T] pass).
+    let mut packed: Vec<String> = vec![student.clone(), "run.name=packed".into(), "distill.generate_eval=0".into(), "parallel.train_micro_batch_size_per_gpu=2".into()];
+    packed.extend(short.iter().cloned());
+    ok_together(&[&ra, &with("distill", "jobs/distill-tiny.toml", &straight), &with("distill", "jobs/distill-tiny.toml", &off), &with("distill", "jobs/distill-tiny.toml", &packed)]);
     // Resuming under other settings is refused, naming them, and the run is left as it was.
     let kept = |p: &str| std::fs::read(dir.join("runs/resumed").join(p)).unwrap();
     let latest = latest_checkpoint(&dir.join("runs/resumed"));
@@ -152,6 +155,8 @@ fn tiny_teacher_to_tiny_student() {
     // The same run with the LLM's layer weights and the optimizer state offloaded to host memory
     // (layer store + host AdamW), trained above.
     same_training("offloaded vs resident", "offloaded", "straight");
+    // Micro-batches of two samples packed into one forward, against one sample a forward.
+    same_training("2 samples a forward vs 1", "packed", "straight");
 
     // The same run data-parallel over 2 MPI ranks (each takes half of every global batch; gradients
     // summed over ranks).

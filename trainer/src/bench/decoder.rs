@@ -218,7 +218,7 @@ pub fn run(a: &DecoderBenchArgs) -> anyhow::Result<()> {
             let mut loss = 0.0;
             for f in &frames {
                 // The mean over the global batch's frames.
-                loss += stage.loss(f, a.batch as f64, true)?[0];
+                loss += stage.loss(&[f], a.batch as f64, true)?[0];
                 opt.accumulate()?;
             }
             ogd_ops::phases::phase("optimizer", || -> anyhow::Result<()> {

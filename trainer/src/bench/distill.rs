@@ -45,9 +45,13 @@ pub struct DistillBenchArgs {
     pub reasoning: i64,
     #[arg(long, default_value_t = 8192)]
     pub teacher_hidden: i64,
-    /// Samples per optimizer step (one micro-batch each, accumulated).
+    /// Samples per optimizer step (accumulated over micro-batches).
     #[arg(long, default_value_t = 1)]
     pub batch: usize,
+    /// Samples per forward (`parallel.train_micro_batch_size_per_gpu`, packed into one [B, T] batch):
+    /// larger GEMMs, fewer launches per sample. Default: the job's (1 without `--config`).
+    #[arg(long)]
+    pub micro_batch: Option<usize>,
     #[arg(long, default_value_t = 1024)]
     pub chunk: i64,
     #[arg(long, default_value_t = 5)]
@@ -116,6 +120,8 @@ pub fn run(a: &DistillBenchArgs) -> anyhow::Result<()> {
     let dp = std::rc::Rc::new(ogd_parallel::data_parallel::DataParallel::new(&world, a.device.resolve("--device")?, job.parallel.timeout())?);
     let (dev, ranks) = (dp.device, dp.world_size);
     ensure!(a.batch % ranks == 0, "--batch {} over {ranks} ranks: give a multiple of the rank count (every rank takes as many samples)", a.batch);
+    let mb = a.micro_batch.unwrap_or(job.parallel.train_micro_batch_size_per_gpu as usize);
+    ensure!(mb >= 1, "--micro-batch must be at least 1 sample");
     let kind = Kind::BFloat16;
     let mut v: serde_json::Value = match &a.model_config {
         Some(p) => serde_json::from_str(&std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?).with_context(|| format!("{}: not JSON", p.display()))?,
@@ -212,10 +218,11 @@ pub fn run(a: &DistillBenchArgs) -> anyhow::Result<()> {
             let n = items.iter().map(|(_, i)| i.loss_tokens()).sum::<usize>() * ranks;
             let mut loss = 0.0;
             iteration += 1;
-            for (k, it) in &items {
+            for group in items.chunks(mb) {
                 // LoRA dropout (a job's lora.dropout) keyed by step and sample, as `ogd distill` keys it.
-                let key = ogd_ops::rng::Key::new(job.run.seed).fold(iteration).fold(*k as u64);
-                loss += ogd_models::lora::dropout_scope(key, || student.loss(it, n as f64, true))?.total;
+                let keys = group.iter().map(|(k, _)| ogd_ops::rng::Key::new(job.run.seed).fold(iteration).fold(*k as u64)).collect();
+                let group: Vec<&Item> = group.iter().map(|(_, it)| it).collect();
+                loss += ogd_models::lora::dropout_scope_rows(keys, || student.loss(&group, n as f64, true))?.total;
                 opt.accumulate()?;
             }
             ogd_ops::phases::phase("optimizer", || -> anyhow::Result<()> {
@@ -253,8 +260,8 @@ pub fn run(a: &DistillBenchArgs) -> anyhow::Result<()> {
     // Streamed layers cross to the card twice per micro-batch (forward, and the backward's recompute),
     // which bounds the step at bytes / bandwidth.
     // Per rank (each rank has its own link to the host): its share of the batch.
-    let streamed = 2 * (a.batch / ranks) as u64 * student.store.borrow().streamed_bytes_per_pass();
-    let extra = serde_json::json!({"chunked_vs_naive_rel_err": worst, "offload_param": offload_param, "offload_optimizer": offload_opt, "adamw_overlapped": overlapped, "kept_layers": kept, "ranks": ranks, "zero_stage": stage, "recompute_layers": job.distill.recompute_layers});
+    let streamed = 2 * (a.batch / ranks).div_ceil(mb) as u64 * student.store.borrow().streamed_bytes_per_pass();
+    let extra = serde_json::json!({"micro_batch": mb, "chunked_vs_naive_rel_err": worst, "offload_param": offload_param, "offload_optimizer": offload_opt, "adamw_overlapped": overlapped, "kept_layers": kept, "ranks": ranks, "zero_stage": stage, "recompute_layers": job.distill.recompute_layers});
     let h2d = if offload_param { Some(pinned_h2d_gbps(dev)?) } else { None };
     let mut result = super::measure_steps(&report, dev, a.iters, extra, &mut step)?;
     super::merge(&mut result, switches);

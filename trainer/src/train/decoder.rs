@@ -396,6 +396,35 @@ impl DecoderStage {
     }
 }
 
+impl DecoderStage {
+    /// One frame's loss parts, divided by `normalizer`.
+    fn frame_loss(&self, item: &DecoderSample, normalizer: f64, train: bool) -> anyhow::Result<Vec<f64>> {
+        if let Some(text) = &self.text {
+            return self.text_loss(item, text, normalizer, train);
+        }
+        let lm = &self.model.backbone.language_model;
+        let (kind, device) = (lm.embed_tokens.kind(), lm.embed_tokens.device());
+        let (ids, px, past) = inputs(item, kind, device)?;
+        let target = ogd_ops::worst_axis::trajectories_to_tensor(&[future(item)?], Kind::Float)?.to_device(device);
+        let v0 = Tensor::from_slice(&[item.inputs.init_speed()]).to_device(device);
+        // The token embeddings are frozen, and the vision tower and projector unless `train_vision`:
+        // then the prompt has no graph; [STATE] and [ACTION] do.
+        let prompt = if train && self.train_vision { self.model.backbone.embed(&ids, Some(&px))? } else { tch::no_grad(|| self.model.backbone.embed(&ids, Some(&px)))? };
+        let seq = || -> anyhow::Result<Tensor> {
+            let h = prompt.size()[2];
+            let state = self.model.state_encoder.forward(&past)?.to_kind(kind).unsqueeze(1);
+            let action = self.model.action_query.view([1, 1, h]);
+            Ok(Tensor::cat(&[prompt.shallow_clone(), state, action], 1))
+        };
+        self.pass(&item.id, train, seq, |out| {
+            let wp = self.model.waypoints(out)?;
+            let l = worst_axis(&self.loss, &wp, &target, &v0)? / normalizer;
+            let a = ((&wp - &target).square().sum_dim_intlist([-1i64].as_slice(), false, Kind::Float).sqrt().mean(Kind::Float) / normalizer).detach();
+            Ok((l, a))
+        })
+    }
+}
+
 impl Stage for DecoderStage {
     type Item = DecoderSample;
 
@@ -422,30 +451,13 @@ impl Stage for DecoderStage {
         1.0
     }
 
-    fn loss(&self, item: &DecoderSample, normalizer: f64, train: bool) -> anyhow::Result<Vec<f64>> {
-        if let Some(text) = &self.text {
-            return self.text_loss(item, text, normalizer, train);
+    /// The frames one at a time (each under its own dropout key).
+    fn loss(&self, items: &[&DecoderSample], normalizer: f64, train: bool) -> anyhow::Result<Vec<f64>> {
+        let mut sum = vec![0.0; self.parts().len()];
+        for (j, item) in items.iter().enumerate() {
+            super::add(&mut sum, &ogd_models::lora::row_scope(j, || self.frame_loss(item, normalizer, train))?);
         }
-        let lm = &self.model.backbone.language_model;
-        let (kind, device) = (lm.embed_tokens.kind(), lm.embed_tokens.device());
-        let (ids, px, past) = inputs(item, kind, device)?;
-        let target = ogd_ops::worst_axis::trajectories_to_tensor(&[future(item)?], Kind::Float)?.to_device(device);
-        let v0 = Tensor::from_slice(&[item.inputs.init_speed()]).to_device(device);
-        // The token embeddings are frozen, and the vision tower and projector unless `train_vision`:
-        // then the prompt has no graph; [STATE] and [ACTION] do.
-        let prompt = if train && self.train_vision { self.model.backbone.embed(&ids, Some(&px))? } else { tch::no_grad(|| self.model.backbone.embed(&ids, Some(&px)))? };
-        let seq = || -> anyhow::Result<Tensor> {
-            let h = prompt.size()[2];
-            let state = self.model.state_encoder.forward(&past)?.to_kind(kind).unsqueeze(1);
-            let action = self.model.action_query.view([1, 1, h]);
-            Ok(Tensor::cat(&[prompt.shallow_clone(), state, action], 1))
-        };
-        self.pass(&item.id, train, seq, |out| {
-            let wp = self.model.waypoints(out)?;
-            let l = worst_axis(&self.loss, &wp, &target, &v0)? / normalizer;
-            let a = ((&wp - &target).square().sum_dim_intlist([-1i64].as_slice(), false, Kind::Float).sqrt().mean(Kind::Float) / normalizer).detach();
-            Ok((l, a))
-        })
+        Ok(sum)
     }
 
     /// RFS over the rated held-out frames, ADE over them all ([`score`]).

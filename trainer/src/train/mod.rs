@@ -424,12 +424,15 @@ pub trait Stage {
     fn sequence_tokens(&self, _item: &Self::Item) -> f64 {
         0.0
     }
-    /// The loss parts of one item, summed over its units and divided by `normalizer`; with `train`,
-    /// its gradients are accumulated into the trainable parameters.
-    fn loss(&self, item: &Self::Item, normalizer: f64, train: bool) -> anyhow::Result<Vec<f64>>;
-    /// Weightless passes this rank owes after `done` of `n` items shared over `ranks`, when its layer
-    /// fetches are collectives (ZeRO-3).
-    fn padding_passes(&self, _done: usize, _n: usize, _ranks: usize) -> usize {
+    /// The loss parts of a micro-batch (`parallel.train_micro_batch_size_per_gpu` items, one pass),
+    /// summed over its units and divided by `normalizer`; with `train`, its gradients are accumulated
+    /// into the trainable parameters. The loop opens one LoRA dropout key per item
+    /// (`lora::dropout_scope_rows`); a stage that runs the items one at a time gives item j
+    /// `lora::row_scope(j, ..)`.
+    fn loss(&self, items: &[&Self::Item], normalizer: f64, train: bool) -> anyhow::Result<Vec<f64>>;
+    /// Weightless passes this rank owes after `done` passes when the rank with the most has `most`,
+    /// when its layer fetches are collectives (ZeRO-3).
+    fn padding_passes(&self, _done: usize, _most: usize) -> usize {
         0
     }
     /// A pass that contributes nothing but joins the other ranks' collectives.
@@ -517,19 +520,20 @@ pub fn open_run_dir(run_dir: &Path, job: &impl Serialize, log: &RunLog, main: bo
 }
 
 /// Held-out loss parts: each rank takes its share, the sums meet in an all-reduce.
-fn eval_all<S: Stage>(stage: &S, items: &[S::Item], dp: &DataParallel) -> anyhow::Result<Vec<f64>> {
-    ogd_models::lora::without_dropout(|| eval_all_inner(stage, items, dp))
+fn eval_all<S: Stage>(stage: &S, items: &[S::Item], dp: &DataParallel, micro_batch: usize) -> anyhow::Result<Vec<f64>> {
+    ogd_models::lora::without_dropout(|| eval_all_inner(stage, items, dp, micro_batch.max(1)))
 }
 
 /// Held-out losses with LoRA dropout off (the adapters stay in training mode between steps).
-fn eval_all_inner<S: Stage>(stage: &S, items: &[S::Item], dp: &DataParallel) -> anyhow::Result<Vec<f64>> {
+fn eval_all_inner<S: Stage>(stage: &S, items: &[S::Item], dp: &DataParallel, micro_batch: usize) -> anyhow::Result<Vec<f64>> {
     let n: f64 = items.iter().map(|i| stage.weight(i)).sum();
     let mine: Vec<&S::Item> = dp.share(items.len()).map(|i| &items[i]).collect();
     let mut p = vec![0.0; stage.parts().len()];
-    for it in &mine {
-        add(&mut p, &stage.loss(it, n.max(1.0), false)?);
+    for group in mine.chunks(micro_batch) {
+        add(&mut p, &stage.loss(group, n.max(1.0), false)?);
     }
-    for _ in 0..stage.padding_passes(mine.len(), items.len(), dp.world_size) {
+    let most = items.len().div_ceil(dp.world_size.max(1)).div_ceil(micro_batch);
+    for _ in 0..stage.padding_passes(mine.len().div_ceil(micro_batch), most) {
         stage.weightless_pass(&items[0], false)?;
     }
     Ok(dp.all_reduce_f64(&p)?)
@@ -768,16 +772,19 @@ impl<'a> StepLoop<'a> {
             _ => anyhow::bail!("the batch's weight all-reduce returned the wrong count"),
         };
         let mut parts = vec![0.0; stage.parts().len()];
-        for (it, &i) in items.iter().zip(&sample_ids) {
-            // Dropout masks keyed by (seed, step, sample): the same on any rank layout, and replayed
-            // by the layer loop's recompute and after a resume.
-            let key = ogd_ops::rng::Key::new(job.run.seed).fold(state.step).fold(i);
-            add(&mut parts, &phase("sample", || ogd_models::lora::dropout_scope(key, || stage.loss(it, weight, true)))?);
+        // Micro-batches of `train_micro_batch_size_per_gpu` samples, each one forward and backward.
+        let mb = (job.parallel.train_micro_batch_size_per_gpu as usize).max(1);
+        for (group, ids) in items.chunks(mb).zip(sample_ids.chunks(mb)) {
+            // Dropout masks keyed by (seed, step, sample): the same on any rank layout and micro-batch
+            // size, and replayed by the layer loop's recompute and after a resume.
+            let keys = ids.iter().map(|&i| ogd_ops::rng::Key::new(job.run.seed).fold(state.step).fold(i)).collect();
+            let group: Vec<&S::Item> = group.iter().collect();
+            add(&mut parts, &phase("sample", || ogd_models::lora::dropout_scope_rows(keys, || stage.loss(&group, weight, true)))?);
             phase("accumulate", || opt.accumulate())?;
         }
         // ZeRO-3: a rank with fewer samples in this batch (the last of an epoch) joins the others'
         // layer gathers with weightless passes over the batch's first sample.
-        let pad = stage.padding_passes(items.len(), take, dp.world_size);
+        let pad = stage.padding_passes(items.len().div_ceil(mb), take.div_ceil(dp.world_size.max(1)).div_ceil(mb));
         if pad > 0 {
             let ghost = (train.make)(order[state.cursor])?;
             for _ in 0..pad {
@@ -833,7 +840,7 @@ impl<'a> StepLoop<'a> {
         let every = |n: u64| n > 0 && state.step % n == 0;
         if every(self.eval_every) && !held_out.is_empty() {
             opt.finish()?;
-            let e = phase("eval", || eval_all(stage, held_out, self.dp))?;
+            let e = phase("eval", || eval_all(stage, held_out, self.dp, self.job.parallel.train_micro_batch_size_per_gpu as usize))?;
             self.metrics.line(eval_line(stage, state.step, &e))?;
             tracing::info!(step = state.step, eval_loss = e[0], "held-out loss");
         }
@@ -860,7 +867,7 @@ impl<'a> StepLoop<'a> {
         self.bar.finish_and_clear();
         self.phased.finish(run_dir, main)?;
         opt.finish()?;
-        let eval = if held_out.is_empty() { None } else { Some(eval_all(&stage, held_out, self.dp)?) };
+        let eval = if held_out.is_empty() { None } else { Some(eval_all(&stage, held_out, self.dp, self.job.parallel.train_micro_batch_size_per_gpu as usize)?) };
         // The last step's checkpoint, unless the loop just wrote it (a second copy of the same step
         // would only make the run wait for the first one's write).
         if self.saved_at != Some(state.step) && !save_checkpoint(run_dir, &self.job.run, self.base, &mut stage, &mut opt, main, state, &mut self.writer)? {

@@ -178,14 +178,19 @@ impl Student {
         p
     }
 
-    /// Loss of one item divided by `normalizer`; with `train`, its gradients are accumulated into
-    /// the parameters (the layer loop's checkpointed backward).
-    pub fn loss(&self, item: &Item, normalizer: f64, train: bool) -> anyhow::Result<Parts> {
+    /// Loss of a micro-batch of items (`parallel.train_micro_batch_size_per_gpu`, one forward),
+    /// summed over their answer tokens and divided by `normalizer`; with `train`, its gradients are
+    /// accumulated into the parameters (the layer loop's checkpointed backward). Several items are
+    /// right-padded to the longest and run as one [B, T] batch: attention is causal, so a sample's
+    /// tokens never see the padding after it, and only the answer rows enter the loss, so the padding's
+    /// rows get no gradient: the same loss as the items one by one, in larger GEMMs (LoRA dropout
+    /// keyed per row, `lora::dropout_scope_rows`).
+    pub fn loss(&self, items: &[&Item], normalizer: f64, train: bool) -> anyhow::Result<Parts> {
+        ensure!(!items.is_empty(), "an empty micro-batch");
         let lm = &self.model.language_model;
         let kind = lm.embed_tokens.kind();
         let device = lm.embed_tokens.device();
-        let (ids, px) = model_inputs(&item.sample, kind, device)?;
-        // The vision tower and the embeddings are frozen: no graph.
+        let (ids, px) = self.packed_inputs(items, kind, device)?;
         let embeds = phase("embed", || tch::no_grad(|| self.model.embed(&ids, Some(&px))))?;
         // The four loss parts, and for the checkpointed backward the last layer output and its inputs.
         type Pass = ([Tensor; 4], Option<(Tensor, layer_loop::Saved<ogd_models::qwen2::Rope>)>);
@@ -207,15 +212,31 @@ impl Student {
                 })
             })?;
             let h = lm.norm.forward(&out)?;
-            let h_r = answer_rows(&h, &item.sample);
-            let labels = Tensor::from_slice(&item.sample.answer_ids).to_device(device);
+            // Every item's answer rows, in order, as one [sum m, H]: the chunked loss sums over rows.
+            let rows = items.iter().enumerate().map(|(b, it)| answer_rows(&h.narrow(0, b as i64, 1), &it.sample)).collect::<Vec<_>>();
+            let h_r = if rows.len() == 1 { rows[0].shallow_clone() } else { Tensor::f_cat(&rows, 0)? };
+            let answers: Vec<i64> = items.iter().flat_map(|it| it.sample.answer_ids.iter().copied()).collect();
+            let labels = Tensor::from_slice(&answers).to_device(device);
             let head = lm.lm_head.as_ref().unwrap_or(&lm.embed_tokens);
-            let teacher_hidden = match (&item.teacher, self.mode) {
-                (Some(t), TrainMode::Distill) if self.projection.is_some() => Some(t.hidden.to_kind(kind).to_device(device)),
+            // The teacher's targets of every item, or none (an item without them in distill mode is refused).
+            let teachers = |what: &str, pick: &dyn Fn(&TeacherSample) -> Option<Vec<Tensor>>| -> anyhow::Result<Option<Vec<Tensor>>> {
+                let per: Vec<Option<Vec<Tensor>>> = items.iter().map(|it| it.teacher.as_ref().and_then(pick)).collect();
+                if per.iter().all(Option::is_none) {
+                    return Ok(None);
+                }
+                let per = per.into_iter().zip(items).map(|(p, it)| p.with_context(|| format!("frame {:?} has no teacher {what} in the cache, others of its micro-batch have", it.sample.id))).collect::<anyhow::Result<Vec<_>>>()?;
+                let n = per[0].len();
+                Ok(Some((0..n).map(|j| Tensor::f_cat(&per.iter().map(|p| p[j].shallow_clone()).collect::<Vec<_>>(), 0)).collect::<Result<Vec<_>, _>>()?))
+            };
+            let teacher_hidden = match self.mode {
+                TrainMode::Distill if self.projection.is_some() => teachers("hidden states", &|t| Some(vec![t.hidden.to_kind(kind).to_device(device)]))?.map(|mut v| v.remove(0)),
                 _ => None,
             };
-            let top_k = match (&item.teacher, self.mode) {
-                (Some(t), TrainMode::Distill) if self.weights.kl > 0.0 => t.top_k.as_ref().map(|(i, l)| (i.to_device(device), l.to_device(device))),
+            let top_k = match self.mode {
+                TrainMode::Distill if self.weights.kl > 0.0 => teachers("top-k logits", &|t| t.top_k.as_ref().map(|(i, l)| vec![i.to_device(device), l.to_device(device)]))?.map(|mut v| {
+                    let l = v.remove(1);
+                    (v.remove(0), l)
+                }),
                 _ => None,
             };
             let es = match (&self.projection, &teacher_hidden) {
@@ -238,8 +259,28 @@ impl Student {
         }
         // Read last: a read waits for the device, so the whole backward is queued first.
         let [total, logit, kl, embed] = values.each_ref().map(|t| f64::try_from(t).unwrap_or(f64::NAN));
-        ensure!(total.is_finite(), "the loss is {total} for frame {:?}", item.sample.id);
+        ensure!(total.is_finite(), "the loss is {total} for frame(s) {:?}", items.iter().map(|it| it.sample.id.as_str()).collect::<Vec<_>>());
         Ok(Parts { total, logit, kl, embed })
+    }
+
+    /// The micro-batch's ids [B, T] (each right-padded to the longest) and all their tiles in order.
+    fn packed_inputs(&self, items: &[&Item], kind: Kind, device: Device) -> anyhow::Result<(Tensor, Tensor)> {
+        if let [item] = items {
+            return model_inputs(&item.sample, kind, device);
+        }
+        let t = items.iter().map(|it| it.sample.prompt_ids.len() + it.sample.answer_ids.len()).max().unwrap_or(0);
+        // Any id but <IMG_CONTEXT> (which `embed` fills with image features) pads: causal attention
+        // keeps it from every real token.
+        let pad = if self.model.cfg.image_token_id == 0 { 1 } else { 0 };
+        let mut ids = Vec::with_capacity(items.len() * t);
+        for it in items {
+            let s = &it.sample;
+            ids.extend(s.prompt_ids.iter().chain(&s.answer_ids).copied());
+            ids.extend(std::iter::repeat_n(pad, t - s.prompt_ids.len() - s.answer_ids.len()));
+        }
+        let ids = Tensor::f_from_slice(&ids)?.f_view([items.len() as i64, t as i64])?.f_to_device(device)?;
+        let px = items.iter().map(|it| tiles(&it.sample.inputs, kind, device)).collect::<anyhow::Result<Vec<_>>>()?;
+        Ok((ids, Tensor::f_cat(&px, 0)?))
     }
 
 }
@@ -270,16 +311,16 @@ impl super::Stage for Student {
         (item.sample.prompt_ids.len() + item.sample.answer_ids.len()) as f64
     }
 
-    fn loss(&self, item: &Item, normalizer: f64, train: bool) -> anyhow::Result<Vec<f64>> {
-        let p = Student::loss(self, item, normalizer, train)?;
+    fn loss(&self, items: &[&Item], normalizer: f64, train: bool) -> anyhow::Result<Vec<f64>> {
+        let p = Student::loss(self, items, normalizer, train)?;
         Ok(vec![p.total, p.logit, p.kl, p.embed])
     }
 
     /// When the layer store's fetch is a collective (ZeRO-3), every rank runs as many passes as the
-    /// largest share.
-    fn padding_passes(&self, done: usize, n: usize, ranks: usize) -> usize {
+    /// rank with the most.
+    fn padding_passes(&self, done: usize, most: usize) -> usize {
         if self.store.borrow().collective() {
-            n.div_ceil(ranks.max(1)).saturating_sub(done)
+            most.saturating_sub(done)
         } else {
             0
         }
@@ -287,7 +328,7 @@ impl super::Stage for Student {
 
     /// Normalizer = infinity: zero loss, zero gradient, but the layer gathers of the other ranks joined.
     fn weightless_pass(&self, item: &Item, train: bool) -> anyhow::Result<()> {
-        Student::loss(self, item, f64::INFINITY, train).map(|_| ())
+        Student::loss(self, &[item], f64::INFINITY, train).map(|_| ())
     }
 
     /// Greedy agreement with the reference reasoning on the first held-out frames.
@@ -413,17 +454,38 @@ mod tests {
         let _ = std::fs::remove_dir_all(&dir);
     }
 
-    /// The student's step gives the same loss and the same LoRA and projection gradients whether the
-    /// decoder is checkpointed (layer loop, recompute), selectively recomputed (`recompute_layers`) or
-    /// run as one graph.
-    #[test]
-    fn checkpointed_step_equals_plain_step() {
+    /// A sample of one random tile, `extra` more prompt tokens and an answer of `m` tokens, with
+    /// random teacher targets (hidden 48, top-4), all keyed by `seed`.
+    fn test_item(id: &str, m: usize, extra: usize, seed: i64) -> Item {
+        tch::manual_seed(100 + seed);
+        let mut prompt: Vec<i64> = vec![3, 4, 5];
+        prompt.extend(std::iter::repeat_n(300i64, 256));
+        prompt.extend((0..extra as i64).map(|i| 6 + i));
+        let answer: Vec<i64> = (0..m as i64).map(|i| 10 + 10 * i + seed).collect();
+        let n = answer.len() as i64;
+        Item {
+            sample: StudentSample {
+                id: id.into(),
+                inputs: ModelInputs { name: id.into(), pixel_values: Vec::try_from(Tensor::randn([3 * 448 * 448], (Kind::Float, Device::Cpu))).unwrap(), tiles_per_camera: vec![1], past: [[0.0; 6]; 16], intent: ogd_data::frame::Intent::GoStraight, future: None, raters: vec![] },
+                prompt_ids: prompt,
+                answer_ids: answer.clone(),
+            },
+            teacher: Some(TeacherSample {
+                id: id.into(),
+                tokens: Tensor::from_slice(&answer),
+                hidden: Tensor::randn([n, 48], (Kind::Float, Device::Cpu)),
+                top_k: Some((Tensor::randint(320, [n, 4], (Kind::Int64, Device::Cpu)), Tensor::randn([n, 4], (Kind::Float, Device::Cpu)))),
+            }),
+        }
+    }
+
+    fn distill_student(dropout: f64) -> Student {
         tch::manual_seed(0);
         let mut job = DistillJob::default();
         job.distill.mode = TrainMode::Distill;
         job.distill.weights = DistillWeights { logit: 1.0, kl: 0.5, embed: 0.7, temperature: 2.0 };
         job.distill.chunk_tokens = 3;
-        job.lora.dropout = 0.0;
+        job.lora.dropout = dropout;
         job.lora.r = 4;
         let (model, _) = InternVl::load(&fixture(), Kind::Float, Device::Cpu).unwrap();
         let mut s = Student::new(&job, model, Some(48), Kind::Float, Device::Cpu, None, None).unwrap();
@@ -433,35 +495,65 @@ mod tests {
                 tch::no_grad(|| t.copy_(&(Tensor::randn(t.size(), (Kind::Float, Device::Cpu)) * 0.1)));
             }
         }
-        let mut prompt: Vec<i64> = vec![3, 4, 5];
-        prompt.extend(std::iter::repeat_n(300i64, 256));
-        prompt.extend([6, 7]);
-        let answer: Vec<i64> = vec![10, 20, 30, 40, 50, 60, 70];
-        let n = answer.len() as i64;
-        let item = Item {
-            sample: StudentSample {
-                id: "t".into(),
-                inputs: ModelInputs { name: "t".into(), pixel_values: Vec::try_from(Tensor::randn([3 * 448 * 448], (Kind::Float, Device::Cpu))).unwrap(), tiles_per_camera: vec![1], past: [[0.0; 6]; 16], intent: ogd_data::frame::Intent::GoStraight, future: None, raters: vec![] },
-                prompt_ids: prompt,
-                answer_ids: answer.clone(),
-            },
-            teacher: Some(TeacherSample {
-                id: "t".into(),
-                tokens: Tensor::from_slice(&answer),
-                hidden: Tensor::randn([n, 48], (Kind::Float, Device::Cpu)),
-                top_k: Some((Tensor::randint(320, [n, 4], (Kind::Int64, Device::Cpu)), Tensor::randn([n, 4], (Kind::Float, Device::Cpu)))),
-            }),
-        };
+        s
+    }
+
+    /// The trainable tensors' gradients, taken (and zeroed).
+    fn take_grads(s: &mut Student) -> Vec<Tensor> {
+        s.parameters().into_iter().map(|(_, mut t)| {
+            let g = t.grad().copy();
+            t.zero_grad();
+            g
+        }).collect()
+    }
+
+    /// A packed micro-batch (two samples of different lengths, right-padded, LoRA dropout on, keyed
+    /// per row) gives the loss parts and gradients of the same samples one by one under their own
+    /// keys, checkpointed and not; samples without teacher targets beside ones with them are refused.
+    #[test]
+    fn a_packed_micro_batch_equals_its_samples_one_by_one() {
+        let mut s = distill_student(0.3);
+        let (a, b) = (test_item("a", 7, 2, 0), test_item("b", 4, 9, 1));
+        let (ka, kb) = (ogd_ops::rng::Key::new(11), ogd_ops::rng::Key::new(12));
+        let norm = 11.0;
+        for ckpt in [true, false] {
+            s.checkpoint_activations = ckpt;
+            let pa = ogd_models::lora::dropout_scope(ka, || s.loss(&[&a], norm, true)).unwrap();
+            let pb = ogd_models::lora::dropout_scope(kb, || s.loss(&[&b], norm, true)).unwrap();
+            let alone = take_grads(&mut s);
+            let p = ogd_models::lora::dropout_scope_rows(vec![ka, kb], || s.loss(&[&a, &b], norm, true)).unwrap();
+            let packed = take_grads(&mut s);
+            for (what, x, y) in [("total", p.total, pa.total + pb.total), ("logit", p.logit, pa.logit + pb.logit), ("kl", p.kl, pa.kl + pb.kl), ("embed", p.embed, pa.embed + pb.embed)] {
+                assert!((x - y).abs() < 1e-5 * y.abs() && y != 0.0, "checkpointed {ckpt}: {what} packed {x} against {y} one by one");
+            }
+            for (x, y) in packed.iter().zip(&alone) {
+                let scale = f64::try_from(y.abs().max()).unwrap();
+                assert!(scale > 0.0 && f64::try_from((x - y).abs().max()).unwrap() < 1e-4 * scale, "checkpointed {ckpt}: a gradient differs");
+            }
+            // Another key for b changes the packed gradient: row b's masks come from its key.
+            let _ = ogd_models::lora::dropout_scope_rows(vec![ka, ogd_ops::rng::Key::new(13)], || s.loss(&[&a, &b], norm, true)).unwrap();
+            let other = take_grads(&mut s);
+            assert!(other.iter().zip(&packed).any(|(x, y)| f64::try_from((x - y).abs().max()).unwrap() > 1e-3 * f64::try_from(y.abs().max()).unwrap()));
+        }
+        let mut bare = test_item("c", 3, 0, 2);
+        bare.teacher = None;
+        let e = ogd_models::lora::dropout_scope_rows(vec![ka, kb], || s.loss(&[&a, &bare], norm, true)).unwrap_err();
+        assert!(format!("{e:#}").contains("\"c\" has no teacher"), "{e:#}");
+    }
+
+    /// The student's step gives the same loss and the same LoRA and projection gradients whether the
+    /// decoder is checkpointed (layer loop, recompute), selectively recomputed (`recompute_layers`) or
+    /// run as one graph.
+    #[test]
+    fn checkpointed_step_equals_plain_step() {
+        let mut s = distill_student(0.0);
+        let item = test_item("t", 7, 2, 0);
+        let n = item.sample.answer_ids.len() as i64;
         let grads = |s: &mut Student, ckpt: bool, recompute: usize| -> (Parts, Vec<Tensor>) {
             s.checkpoint_activations = ckpt;
             s.recompute_layers = recompute;
-            let p = s.loss(&item, n as f64, true).unwrap();
-            let g = s.parameters().into_iter().map(|(_, mut t)| {
-                let g = t.grad().copy();
-                t.zero_grad();
-                g
-            });
-            (p, g.collect())
+            let p = s.loss(&[&item], n as f64, true).unwrap();
+            (p, take_grads(s))
         };
         let (pb, gb) = grads(&mut s, false, 0);
         // Every layer recomputed, then selective recompute (the first layer only, none).
