@@ -130,6 +130,11 @@ step bench-decoder "$OGD_BIN" bench decoder ${OGD_BENCH_DECODER_ARGS:-} --phases
 # The decoder's training step kernel by kernel (as profile-distill).
 step profile-decoder bash -c "ncu --profile-from-start off --csv --metrics gpu__time_duration.sum '$OGD_BIN' bench decoder ${OGD_BENCH_DECODER_ARGS:-} --iters 1 --profile-step > '$OUT/ncu-decoder.csv' 2> '$OUT/ncu-decoder.err';
   python3 scripts/reference/kernel_table.py '$OUT/ncu-decoder.csv' --json '$OUT/kernels-decoder.json'"
+# The decoder step with its 32 frames packed N a forward (parallel.train_micro_batch_size_per_gpu,
+# `--micro-batch N`), beside the one-a-forward bench-decoder row (issue 36's decoder 2x row).
+step bench-decoder-micro bash -c "for n in ${OGD_DECODER_MICRO_BATCHES:-4 8}; do '$OGD_BIN' bench decoder ${OGD_BENCH_DECODER_ARGS:-} --batch 32 --micro-batch \$n --iters 3 --json '$OUT/bench-decoder-ogd-mb'\$n.json || exit 1; done"
+step bench-decoder-micro-hf bash -c "cd scripts/reference && for n in ${OGD_DECODER_MICRO_BATCHES_HF:-8}; do python3 bench_decoder_hf.py ${OGD_BENCH_DECODER_ARGS:-} --batch 32 --micro-batch \$n --iters 3 --json '$OUT/bench-decoder-hf-mb'\$n.json || exit 1; done"
+step bench-decoder-micro-table bash -c "python3 scripts/reference/bench_table.py '$OUT/bench-decoder-hf.json' '$OUT/bench-decoder-ogd.json' \$(ls '$OUT'/bench-decoder-hf-mb*.json '$OUT'/bench-decoder-ogd-mb*.json 2>/dev/null)"
 # The batch-1 prediction replayed from a CUDA graph beside the eager one (issue 38's decoder latency).
 step bench-decoder-graph "$OGD_BIN" bench decoder ${OGD_BENCH_DECODER_ARGS:-} --graph --iters 20 --json "$OUT/bench-decoder-ogd-graph.json"
 step bench-decoder-hf bash -c "cd scripts/reference && python3 bench_decoder_hf.py ${OGD_BENCH_DECODER_ARGS:-} --json '$OUT/bench-decoder-hf.json'"

@@ -251,6 +251,17 @@ impl RealNumDecoder {
         self.waypoint_head.forward(&action)
     }
 
+    /// [`Self::waypoints`] of a right-padded batch: sample b's [ACTION] output at row `last[b]` [B].
+    pub fn waypoints_at(&self, layer_out: &Tensor, last: &Tensor) -> Result<Tensor> {
+        let b = layer_out.size()[0];
+        if last.size() != [b] {
+            return Err(ModelError::Input(format!("{:?} [ACTION] rows for a batch of {b}", last.size())));
+        }
+        let rows = Tensor::f_arange(b, (tch::Kind::Int64, layer_out.device()))?;
+        let action = layer_out.f_index(&[Some(rows), Some(last.shallow_clone())])?;
+        self.waypoint_head.forward(&self.backbone.language_model.norm.forward(&action)?)
+    }
+
     /// The whole decoder as one graph: waypoints [B, 20, 2].
     pub fn forward(&self, input_ids: &Tensor, pixel_values: Option<&Tensor>, past: &Tensor) -> Result<Tensor> {
         self.waypoints(&self.backbone.language_model.body(&self.sequence(input_ids, pixel_values, past)?)?)

@@ -100,6 +100,8 @@ def main():
     ap.add_argument("--tiles", type=int, default=5)
     ap.add_argument("--text", type=int, default=400)
     ap.add_argument("--iters", type=int, default=10)
+    ap.add_argument("--batch", type=int, default=1, help="frames per optimizer step (accumulated over micro-batches)")
+    ap.add_argument("--micro-batch", type=int, default=1, help="frames per forward, as one batch (ogd's --micro-batch)")
     ap.add_argument("--json")
     ap.add_argument("--config")
     ap.add_argument("--head-config")
@@ -136,21 +138,23 @@ def main():
     ids = [t + 1 if t == img_id else t for t in ids]
     for _ in range(a.tiles):
         ids += [IMG_START % vocab] + [img_id] * tokens_per_tile(vision) + [IMG_END % vocab]
-    ids = torch.tensor([ids], device=dev)
-    seq = ids.shape[1] + 2
+    assert a.batch % a.micro_batch == 0, "--batch must be a multiple of --micro-batch"
+    mb = a.micro_batch
+    one = torch.tensor([ids], device=dev)
+    seq = one.shape[1] + 2
     pixels_host = torch.randn(a.tiles, 3, 448, 448)
     past_host = torch.tensor([[(t - 15) * 1.25, 0.0, 5.0, 0.0, 0.0, 0.0] for t in range(16)]).unsqueeze(0)
     target = torch.tensor([[1.25 * (k + 1), 0.0] for k in range(20)], device=dev).unsqueeze(0)
     v0 = torch.tensor([5.0], device=dev)
 
-    def forward(pixels, past):
+    def forward(pixels, past, ids=one):
         with torch.no_grad():
             embeds = model.get_input_embeddings()(ids)
             img = model.get_image_features(pixel_values=pixels, vision_feature_layer=-1, vision_feature_select_strategy="default")
             img = getattr(img, "pooler_output", img)  # transformers 5 returns an output object
             embeds = embeds.masked_scatter((ids == img_id).unsqueeze(-1), img.reshape(-1, hidden).to(embeds.dtype))
         state = head.state(past).to(dtype).unsqueeze(1)
-        action = head.action_query.to(dtype).view(1, 1, hidden)
+        action = head.action_query.to(dtype).view(1, 1, hidden).expand(ids.shape[0], 1, hidden)
         seq_in = torch.cat([embeds, state, action], 1)
         out = lm(inputs_embeds=seq_in).last_hidden_state
         return head.waypoints(out[:, -1].float())
@@ -172,20 +176,23 @@ def main():
     print(f"decoder inference at batch 1 ({a.tiles} tiles, {seq} tokens): median {latency:.2f} ms over {len(lat)} runs", flush=True)
 
     model.train()
-    pixels, past = pixels_host.to(dev, dtype), past_host.to(dev)
+    # A micro-batch: the same frame mb times, one forward.
+    pixels, past = pixels_host.to(dev, dtype).repeat(mb, 1, 1, 1), past_host.to(dev).expand(mb, -1, -1).contiguous()
+    ids_mb, target_mb, v0_mb = one.expand(mb, -1).contiguous(), target.expand(mb, -1, -1), v0.expand(mb)
 
     def step():
-        loss = worst_axis(forward(pixels, past), target, v0)
-        loss.backward()
+        for _ in range(a.batch // mb):
+            loss = worst_axis(forward(pixels, past, ids_mb), target_mb, v0_mb) / (a.batch // mb)
+            loss.backward()
         torch.nn.utils.clip_grad_norm_(params, 1.0)
         opt.step()
         opt.zero_grad(set_to_none=True)
         return loss.item()
 
     time_steps(step, a.iters, dev, {
-        "impl": "transformers (gradient checkpointing)", "layers": text["num_hidden_layers"], "hidden": hidden,
-        "batch": 1, "seq": seq, "lora_r": 0, "trainable_params": trainable, "latency_ms": latency, "tiles": a.tiles,
-        "flops": step_flops(text, seq) + vision_flops(text, vision, a.tiles)}, a.json)
+        "impl": "transformers (gradient checkpointing)" + (f", {mb} frames a forward" if mb > 1 else ""), "layers": text["num_hidden_layers"], "hidden": hidden,
+        "batch": a.batch, "seq": seq, "lora_r": 0, "trainable_params": trainable, "latency_ms": latency, "tiles": a.tiles,
+        "flops": a.batch * (step_flops(text, seq) + vision_flops(text, vision, a.tiles))}, a.json)
 
 
 if __name__ == "__main__":

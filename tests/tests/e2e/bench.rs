@@ -148,6 +148,19 @@ fn step_benchmarks_and_their_references_agree_on_the_problem() {
     let (ours, theirs) = (report(&dir.join("decoder-ogd.json")), report(&dir.join("decoder-hf.json")));
     same_problem(&ours, &theirs);
     assert_eq!(ours["seq"], 40 + tile + 2, "text + one tile + [STATE] + [ACTION]");
+    // Two frames a forward (`--micro-batch 2`), beside the reference doing the same.
+    let mut args = vec!["-q", "bench", "decoder", "--device", "cpu", "--batch", "2", "--micro-batch", "2", "--json"];
+    let packed = d("decoder-ogd-mb2.json");
+    args.push(&packed);
+    args.extend(shape);
+    ok(&mut ogd_tests::ogd(&args), "ogd bench decoder --micro-batch 2");
+    let hf_mb2 = d("decoder-hf-mb2.json");
+    let mut hf = vec!["scripts/reference/bench_decoder_hf.py", "--batch", "2", "--micro-batch", "2", "--json", &hf_mb2];
+    hf.extend(shape);
+    ok(Command::new(&py).args(&hf), "bench_decoder_hf.py --micro-batch 2");
+    let packed = report(&dir.join("decoder-ogd-mb2.json"));
+    same_problem(&packed, &report(&dir.join("decoder-hf-mb2.json")));
+    assert_eq!(packed["micro_batch"], 2);
     // --phases: the batch-1 prediction's breakdown (host inputs, vision, the layers).
     let lat = serde_json::json!({"breakdown": ours["latency_breakdown"]});
     breakdown_holds(&lat, &["step/inputs", "step/vision", "step/attention", "step/mlp", "step/norm"]);

@@ -61,9 +61,13 @@ pub struct DecoderBenchArgs {
     /// uses: ZeRO stage, optimizer offload, reduce bucket size, AdamW's settings.
     #[arg(long)]
     pub job: Option<PathBuf>,
-    /// Frames per optimizer step (one micro-batch each, accumulated), split over the ranks.
+    /// Frames per optimizer step (accumulated over micro-batches), split over the ranks.
     #[arg(long, default_value_t = 1)]
     pub batch: usize,
+    /// Frames per forward (`parallel.train_micro_batch_size_per_gpu`: one right-padded batch).
+    /// Default: the job's (1 without `--job`).
+    #[arg(long)]
+    pub micro_batch: Option<usize>,
     #[arg(long)]
     pub json: Option<PathBuf>,
     /// cuda measures; cpu only smoke-tests the code path and the report (use a tiny --config).
@@ -97,6 +101,8 @@ pub fn run(a: &DecoderBenchArgs) -> anyhow::Result<()> {
     let (dev, ranks) = (dp.device, dp.world_size);
     ensure!(!a.graph || dev.is_cuda(), "--graph needs --device cuda (CUDA graphs)");
     ensure!(a.batch % ranks == 0, "--batch {} over {ranks} ranks: give a multiple of the rank count (every rank takes as many frames)", a.batch);
+    let mb = a.micro_batch.unwrap_or(job.parallel.train_micro_batch_size_per_gpu as usize);
+    ensure!(mb >= 1, "--micro-batch must be at least 1 frame");
     let kind = if dev.is_cuda() { Kind::BFloat16 } else { Kind::Float };
     let v: serde_json::Value = match &a.config {
         Some(p) => serde_json::from_str(&std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?).with_context(|| format!("{}: not JSON", p.display()))?,
@@ -216,9 +222,10 @@ pub fn run(a: &DecoderBenchArgs) -> anyhow::Result<()> {
     let mut step = || -> anyhow::Result<f64> {
         waits.step(None, |waits| {
             let mut loss = 0.0;
-            for f in &frames {
+            for group in frames.chunks(mb) {
                 // The mean over the global batch's frames.
-                loss += stage.loss(&[f], a.batch as f64, true)?[0];
+                let group: Vec<&DecoderSample> = group.iter().collect();
+                loss += stage.loss(&group, a.batch as f64, true)?[0];
                 opt.accumulate()?;
             }
             ogd_ops::phases::phase("optimizer", || -> anyhow::Result<()> {
@@ -240,7 +247,7 @@ pub fn run(a: &DecoderBenchArgs) -> anyhow::Result<()> {
         trainable,
         flops: (step_flops(&cfg.llm, seq) + super::distill::vision_flops(&cfg, a.tiles)) * a.batch as f64,
     };
-    let extra = serde_json::json!({"latency_ms": latency_ms, "graph_latency_ms": graphed.map(|g| g.0), "graph_max_abs_diff_m": graphed.map(|g| g.1), "latency_breakdown": latency_breakdown, "tiles": a.tiles, "ranks": ranks, "zero_stage": z.stage.number(), "offload_optimizer": offload_opt});
+    let extra = serde_json::json!({"micro_batch": mb, "latency_ms": latency_ms, "graph_latency_ms": graphed.map(|g| g.0), "graph_max_abs_diff_m": graphed.map(|g| g.1), "latency_breakdown": latency_breakdown, "tiles": a.tiles, "ranks": ranks, "zero_stage": z.stage.number(), "offload_optimizer": offload_opt});
     let mut result = super::measure_steps(&report, dev, a.iters, extra, &mut step)?;
     super::merge(&mut result, switches);
     if a.phases > 0 {

@@ -118,6 +118,26 @@ fn inputs(s: &DecoderSample, kind: Kind, device: Device) -> anyhow::Result<(Tens
     Ok((ids, px, past))
 }
 
+/// [`inputs`] of several frames: ids [B, P] right-padded to the longest prompt (by an id that is not
+/// `<IMG_CONTEXT>`, which `embed` fills with image features), every frame's tiles in order, pasts [B, 16, 6].
+fn packed_inputs(items: &[&DecoderSample], image_token: i64, kind: Kind, device: Device) -> anyhow::Result<(Tensor, Tensor, Tensor)> {
+    if let [s] = items {
+        return inputs(s, kind, device);
+    }
+    let longest = items.iter().map(|s| s.prompt_ids.len()).max().unwrap_or(0);
+    let pad = if image_token == 0 { 1 } else { 0 };
+    let mut ids = Vec::with_capacity(items.len() * longest);
+    for s in items {
+        ids.extend_from_slice(&s.prompt_ids);
+        ids.extend(std::iter::repeat_n(pad, longest - s.prompt_ids.len()));
+    }
+    let ids = Tensor::f_from_slice(&ids)?.f_view([items.len() as i64, longest as i64])?.f_to_device(device)?;
+    let px = items.iter().map(|s| setup::tiles(&s.inputs, kind, device)).collect::<anyhow::Result<Vec<_>>>()?;
+    let past: Vec<f32> = items.iter().flat_map(|s| s.inputs.past.iter().flatten().copied()).collect();
+    let past = Tensor::f_from_slice(&past)?.f_view([items.len() as i64, 16, 6])?.f_to_kind(kind)?.f_to_device(device)?;
+    Ok((ids, Tensor::f_cat(&px, 0)?, past))
+}
+
 /// Where a prompt's `<IMG_CONTEXT>` tokens are.
 fn image_positions(s: &DecoderSample, image_token: i64) -> Vec<i64> {
     s.prompt_ids.iter().enumerate().filter(|(_, &t)| t == image_token).map(|(i, _)| i as i64).collect()
@@ -397,29 +417,48 @@ impl DecoderStage {
 }
 
 impl DecoderStage {
-    /// One frame's loss parts, divided by `normalizer`.
-    fn frame_loss(&self, item: &DecoderSample, normalizer: f64, train: bool) -> anyhow::Result<Vec<f64>> {
-        if let Some(text) = &self.text {
-            return self.text_loss(item, text, normalizer, train);
-        }
+    /// The worst-axis loss and ADE of a micro-batch of frames, summed over them and divided by
+    /// `normalizer`, in one forward: each frame's [prompt, STATE, ACTION] right-padded (zero
+    /// embeddings) to the longest, so every [ACTION] follows its own prompt, as alone; causal attention
+    /// keeps the padding after it from it, and each frame's waypoints come from its own [ACTION] row.
+    fn frames_loss(&self, items: &[&DecoderSample], normalizer: f64, train: bool) -> anyhow::Result<Vec<f64>> {
+        ensure!(!items.is_empty(), "an empty micro-batch");
         let lm = &self.model.backbone.language_model;
         let (kind, device) = (lm.embed_tokens.kind(), lm.embed_tokens.device());
-        let (ids, px, past) = inputs(item, kind, device)?;
-        let target = ogd_ops::worst_axis::trajectories_to_tensor(&[future(item)?], Kind::Float)?.to_device(device);
-        let v0 = Tensor::from_slice(&[item.inputs.init_speed()]).to_device(device);
+        let b = items.len() as i64;
+        let lens: Vec<i64> = items.iter().map(|s| s.prompt_ids.len() as i64).collect();
+        let (ids, px, past) = packed_inputs(items, self.model.backbone.cfg.image_token_id, kind, device)?;
+        let futures = items.iter().map(|s| future(s)).collect::<anyhow::Result<Vec<_>>>()?;
+        let target = ogd_ops::worst_axis::trajectories_to_tensor(&futures, Kind::Float)?.to_device(device);
+        let v0 = Tensor::from_slice(&items.iter().map(|s| s.inputs.init_speed()).collect::<Vec<_>>()).to_device(device);
         // The token embeddings are frozen, and the vision tower and projector unless `train_vision`:
         // then the prompt has no graph; [STATE] and [ACTION] do.
         let prompt = if train && self.train_vision { self.model.backbone.embed(&ids, Some(&px))? } else { tch::no_grad(|| self.model.backbone.embed(&ids, Some(&px)))? };
+        let longest = lens.iter().copied().max().unwrap_or(0);
         let seq = || -> anyhow::Result<Tensor> {
             let h = prompt.size()[2];
             let state = self.model.state_encoder.forward(&past)?.to_kind(kind).unsqueeze(1);
-            let action = self.model.action_query.view([1, 1, h]);
-            Ok(Tensor::cat(&[prompt.shallow_clone(), state, action], 1))
+            let action = self.model.action_query.view([1, 1, h]).expand([b, 1, h], false);
+            if lens.iter().all(|&l| l == longest) {
+                return Ok(Tensor::cat(&[prompt.shallow_clone(), state, action], 1));
+            }
+            let rows = (0..b)
+                .map(|i| {
+                    let pad = Tensor::zeros([longest - lens[i as usize], h], (kind, device));
+                    Tensor::cat(&[prompt.get(i).narrow(0, 0, lens[i as usize]), state.get(i), action.get(i), pad], 0)
+                })
+                .collect::<Vec<_>>();
+            Ok(Tensor::stack(&rows, 0))
         };
-        self.pass(&item.id, train, seq, |out| {
-            let wp = self.model.waypoints(out)?;
-            let l = worst_axis(&self.loss, &wp, &target, &v0)? / normalizer;
-            let a = ((&wp - &target).square().sum_dim_intlist([-1i64].as_slice(), false, Kind::Float).sqrt().mean(Kind::Float) / normalizer).detach();
+        // Each frame's [ACTION] row: right after its prompt and [STATE].
+        let last = Tensor::from_slice(&lens.iter().map(|l| l + 1).collect::<Vec<_>>()).to_device(device);
+        let ids_named = items.iter().map(|s| s.id.as_str()).collect::<Vec<_>>().join(", ");
+        let frames = b as f64;
+        self.pass(&ids_named, train, seq, |out| {
+            let wp = self.model.waypoints_at(out, &last)?;
+            // worst_axis and the ADE below are means over the frames: times their count, a sum.
+            let l = worst_axis(&self.loss, &wp, &target, &v0)? * frames / normalizer;
+            let a = ((&wp - &target).square().sum_dim_intlist([-1i64].as_slice(), false, Kind::Float).sqrt().mean(Kind::Float) * frames / normalizer).detach();
             Ok((l, a))
         })
     }
@@ -451,11 +490,13 @@ impl Stage for DecoderStage {
         1.0
     }
 
-    /// The frames one at a time (each under its own dropout key).
+    /// RealNum waypoints: the micro-batch's frames as one forward ([`DecoderStage::frames_loss`]);
+    /// text waypoints: one frame at a time, each under its own dropout key.
     fn loss(&self, items: &[&DecoderSample], normalizer: f64, train: bool) -> anyhow::Result<Vec<f64>> {
+        let Some(text) = &self.text else { return self.frames_loss(items, normalizer, train) };
         let mut sum = vec![0.0; self.parts().len()];
         for (j, item) in items.iter().enumerate() {
-            super::add(&mut sum, &ogd_models::lora::row_scope(j, || self.frame_loss(item, normalizer, train))?);
+            super::add(&mut sum, &ogd_models::lora::row_scope(j, || self.text_loss(item, text, normalizer, train))?);
         }
         Ok(sum)
     }
@@ -554,6 +595,65 @@ pub fn train_decoder(job: &DecoderJob, log: &RunLog, restart: bool) -> anyhow::R
 #[cfg(test)]
 mod tests {
     use super::*;
+    use ogd_data::inputs::ModelInputs;
+
+    /// A micro-batch of frames with prompts of different lengths (right-padded, one forward) gives the
+    /// loss, ADE and gradients of the same frames one by one, checkpointed and not.
+    #[test]
+    fn a_packed_micro_batch_of_frames_equals_them_one_by_one() {
+        use ogd_checkpoints::weights::{Source, Weights};
+        use ogd_models::internvl::{InternVl, InternVlConfig, Layout};
+        use ogd_models::realnum::{RealNumConfig, RealNumDecoder};
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+        let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(root.join("jobs/tiny/student-config.json")).unwrap()).unwrap();
+        let cfg = InternVlConfig::from_value(&v, Path::new("tiny")).unwrap();
+        let w = Weights::new(Source::Random { seed: 0, std: 0.1 }, Kind::Float, Device::Cpu).with_renamer(Layout::Original.renamer());
+        let backbone = InternVl::new(&w, cfg.clone(), Layout::Original).unwrap();
+        let head = Weights::new(Source::Random { seed: 1, std: 0.1 }, Kind::Float, Device::Cpu);
+        let model = RealNumDecoder::new(backbone, RealNumConfig::from_file(&root.join("jobs/tiny/realnum-config.json")).unwrap(), &head).unwrap();
+        let mut stage = DecoderStage::new(&DecoderJob::default(), model, None).unwrap();
+        let side = cfg.vision.image_size.get();
+        let frame = |k: usize, text: usize| -> DecoderSample {
+            let v = 5.0 + k as f32;
+            let mut ids: Vec<i64> = (0..text as i64).map(|i| 7 + (i * 13 + k as i64) % 200).collect();
+            ids.push(151_665 % cfg.llm.vocab_size);
+            ids.extend(std::iter::repeat_n(cfg.image_token_id, cfg.image_tokens_per_tile() as usize));
+            ids.push(151_666 % cfg.llm.vocab_size);
+            let pixels = Vec::try_from(ogd_ops::rng::normal(ogd_ops::rng::Key::new(k as u64), &[3 * side * side], Kind::Float, Device::Cpu).unwrap()).unwrap();
+            DecoderSample {
+                id: format!("f{k}"),
+                inputs: ModelInputs { name: "t".into(), pixel_values: pixels, tiles_per_camera: vec![1], past: std::array::from_fn(|t| [(t as f32 - 15.0) * v / 4.0, 0.1, v, 0.0, 0.0, 0.0]), intent: ogd_data::frame::Intent::GoStraight, future: Some(std::array::from_fn(|j| [v / 4.0 * (j + 1) as f32, 0.05 * j as f32])), raters: vec![] },
+                prompt_ids: ids,
+            }
+        };
+        let (a, b) = (frame(0, 3), frame(1, 11));
+        let grads = |stage: &mut DecoderStage| -> Vec<Tensor> {
+            stage.parameters().unwrap().into_iter().map(|(_, mut t)| {
+                let g = if t.grad().defined() { t.grad().copy() } else { t.zeros_like() };
+                t.zero_grad();
+                g
+            }).collect()
+        };
+        for ckpt in [true, false] {
+            stage.checkpoint_activations = ckpt;
+            let la = stage.loss(&[&a], 2.0, true).unwrap();
+            let lb = stage.loss(&[&b], 2.0, true).unwrap();
+            let alone = grads(&mut stage);
+            let lp = stage.loss(&[&a, &b], 2.0, true).unwrap();
+            let packed = grads(&mut stage);
+            for k in 0..2 {
+                let want = la[k] + lb[k];
+                assert!((lp[k] - want).abs() <= 1e-5 * want.abs() && want > 0.0, "checkpointed {ckpt}, part {k}: packed {} against {want}", lp[k]);
+            }
+            let mut nonzero = 0;
+            for (x, y) in packed.iter().zip(&alone) {
+                let scale = f64::try_from(y.abs().max()).unwrap();
+                nonzero += usize::from(scale > 0.0);
+                assert!(f64::try_from((x - y).abs().max()).unwrap() <= 1e-4 * scale.max(1e-12), "checkpointed {ckpt}: a gradient differs");
+            }
+            assert!(nonzero > 0);
+        }
+    }
 
     #[test]
     fn bootstrap_intervals_hold_the_mean_and_repeat() {
