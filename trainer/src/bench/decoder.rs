@@ -252,7 +252,8 @@ pub fn run(a: &DecoderBenchArgs) -> anyhow::Result<()> {
     super::merge(&mut result, switches);
     if a.phases > 0 {
         // The LLM trained fully: its backward computes input and weight gradients, twice the forward.
-        let f = super::PhaseFlops::qwen2(&cfg.llm, seq as f64, seq as f64, 0.0);
+        // A step runs this rank's frames, each `seq` tokens (attention is per frame).
+        let f = super::PhaseFlops::qwen2(&cfg.llm, (frames.len() as i64 * seq) as f64, seq as f64, 0.0);
         let flops = super::PhaseFlops { grad: 2.0 * (f.attention + f.mlp), ..f };
         let b = super::phase_breakdown(dev, a.phases, flops, &mut step)?;
         result.as_object_mut().context("the report is an object")?.insert("breakdown".into(), b);
