@@ -111,6 +111,12 @@ step bench-distill-micro-norecompute bash -c "for n in ${OGD_MICRO_BATCHES_NOREC
 step bench-distill-micro-hf bash -c "cd scripts/reference && for n in ${OGD_MICRO_BATCHES_HF:-4}; do python3 bench_distill_hf.py ${OGD_BENCH_DISTILL_ARGS:-} --batch \$n --micro-batch \$n --json '$OUT/bench-distill-hf-mb'\$n.json || exit 1; done;
   for n in ${OGD_MICRO_BATCHES_HF_NORECOMPUTE:-2}; do python3 bench_distill_hf.py ${OGD_BENCH_DISTILL_ARGS:-} --batch \$n --micro-batch \$n --no-checkpointing --json '$OUT/bench-distill-hf-norecompute-mb'\$n.json || exit 1; done"
 step bench-distill-micro-table bash -c "python3 scripts/reference/bench_table.py '$OUT/bench-distill-hf.json' '$OUT/bench-distill-ogd.json' \$(ls '$OUT'/bench-distill-hf-*mb*.json '$OUT'/bench-distill-ogd-*mb*.json 2>/dev/null)"
+# Each adapted linear and its adapter as one autograd node (lora.fused_backward; csrc/autograd.cpp
+# LoraLinear), at one and at four samples a forward: tokens/s beside bench-distill /
+# bench-distill-micro*, and the first steps' losses held to the composite's (same inputs, bf16: 1e-2).
+step bench-distill-fused-lora-backward bash -c "'$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --fused-lora-backward --json '$OUT/bench-distill-ogd-fused-lora-backward.json' &&
+  '$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --batch 4 --micro-batch 4 --no-checkpointing --fused-lora-backward --json '$OUT/bench-distill-ogd-norecompute-mb4-fused-lora-backward.json' &&
+  python3 scripts/reference/compare_losses.py '$OUT/bench-distill-ogd.json' '$OUT/bench-distill-ogd-fused-lora-backward.json' --rtol 1e-2"
 # One distill step's kernels, by Nsight Compute inside the profiler range (no phase edges): where its
 # GPU time goes kernel by kernel and by family (scripts/reference/kernel_table.py).
 step profile-distill bash -c "ncu --profile-from-start off --csv --metrics gpu__time_duration.sum '$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --iters 1 --profile-step > '$OUT/ncu-distill.csv' 2> '$OUT/ncu-distill.err';
@@ -159,6 +165,8 @@ step bench-model-table-offload python3 scripts/reference/bench_table.py "$OUT/be
 nemo="--seq 4096 --batch 2"
 step bench-model-nemo "$OGD_BIN" bench model $nemo --no-checkpointing --chunk 1024 --phases 2 --json "$OUT/bench-model-nemo-ogd.json"
 step bench-model-nemo-recompute "$OGD_BIN" bench model $nemo --chunk 1024 --json "$OUT/bench-model-nemo-ogd-recompute.json"
+# The same with each adapted linear and its adapter as one autograd node (lora.fused_backward).
+step bench-model-nemo-fused-lora-backward "$OGD_BIN" bench model $nemo --no-checkpointing --chunk 1024 --fused-lora-backward --json "$OUT/bench-model-nemo-ogd-fused-lora-backward.json"
 step bench-model-nemo-hf-liger bash -c "cd scripts/reference && python3 bench_model_hf.py $nemo --no-checkpointing --liger --json '$OUT/bench-model-nemo-hf-liger.json'"
 step bench-model-nemo-hf bash -c "cd scripts/reference && python3 bench_model_hf.py $nemo --no-checkpointing --json '$OUT/bench-model-nemo-hf.json'"
 step bench-model-nemo-table python3 scripts/reference/bench_table.py "$OUT/bench-model-nemo-hf.json" "$OUT/bench-model-nemo-hf-liger.json" "$OUT/bench-model-nemo-ogd.json" "$OUT/bench-model-nemo-ogd-recompute.json"

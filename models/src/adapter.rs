@@ -26,12 +26,16 @@ pub struct Lora {
     /// sum in the GEMM's epilogue) instead of as two passes over the layer's whole output (a scale,
     /// then an add). On by default; `crate::lora::set_fused_add` switches a model's adapters.
     pub fused_add: bool,
+    /// The layer and its adapter run as one autograd node (`ogd_ops::kernels::lora_linear`): the
+    /// adapter's input gradient added inside the base's GEMM instead of autograd's separate sum. Off
+    /// by default (`lora.fused_backward`, `--fused-lora-backward`); only where the base is frozen.
+    pub fused_backward: bool,
 }
 
 impl Lora {
     /// `scaling` and `dropout` as `crate::lora::LoraConfig` gives them; `path`: the layer's module path.
     pub fn new(a: Tensor, b: Tensor, scaling: f64, dropout: f64, path: &str, training: bool) -> Lora {
-        Lora { a, b, scaling, dropout, training, merged: false, stream: Key(0).fold_str(path), fused_add: true }
+        Lora { a, b, scaling, dropout, training, merged: false, stream: Key(0).fold_str(path), fused_add: true, fused_backward: false }
     }
 
     /// scaling * B(A(dropout(x))).
@@ -55,6 +59,20 @@ impl Lora {
         };
         let xa = kept.f_linear::<Tensor>(&self.a, None)?.f_mul_scalar(self.scaling * keep_scale)?;
         Ok(y.f_reshape([-1, out])?.f_addmm(&xa.f_reshape([-1, r])?, &self.b.f_transpose(0, 1)?)?.f_view(shape.as_slice())?)
+    }
+
+    /// The base linear (`w`, `bias`) and this adapter on `x` as one autograd node
+    /// ([`Lora::fused_backward`]); None where it does not apply (a base that trains), for the caller's
+    /// composite.
+    pub fn linear(&self, x: &Tensor, w: &Tensor, bias: Option<&Tensor>) -> Result<Option<Tensor>> {
+        if !self.fused_backward || w.requires_grad() || bias.is_some_and(|b| b.requires_grad()) {
+            return Ok(None);
+        }
+        let (keep, keep_scale) = match self.dropout_keys()? {
+            Some(keys) => (ogd_ops::rng::keep_rows(x, self.dropout, &keys)?, 1.0 / (1.0 - self.dropout)),
+            None => (None, 1.0),
+        };
+        Ok(Some(ogd_ops::kernels::lora_linear(x, w, bias, &self.a, &self.b, keep.as_ref(), self.scaling * keep_scale)?))
     }
 
     /// `x` under this adapter's dropout (training, dropout on, not switched off).
@@ -139,6 +157,50 @@ pub fn current_dropout_keys() -> Option<Vec<Key>> {
 mod tests {
     use super::*;
     use tch::{Device, Kind};
+
+    /// The layer and its adapter as one autograd node (`fused_backward`) give the composite's output
+    /// and the same gradients for x, A and B (W frozen, with and without a bias), without dropout,
+    /// with one key, and with a packed micro-batch's per-row keys.
+    #[test]
+    fn the_fused_backward_equals_the_composite() {
+        let key = Key::new(5);
+        let x = ogd_ops::rng::normal(key.fold(0), &[2, 5, 12], Kind::Float, Device::Cpu).unwrap().set_requires_grad(true);
+        let w = ogd_ops::rng::normal(key.fold(1), &[7, 12], Kind::Float, Device::Cpu).unwrap();
+        let bias = ogd_ops::rng::normal(key.fold(5), &[7], Kind::Float, Device::Cpu).unwrap();
+        let a = ogd_ops::rng::normal(key.fold(2), &[4, 12], Kind::Float, Device::Cpu).unwrap().set_requires_grad(true);
+        let b = ogd_ops::rng::normal(key.fold(3), &[7, 4], Kind::Float, Device::Cpu).unwrap().set_requires_grad(true);
+        let g = ogd_ops::rng::normal(key.fold(4), &[2, 5, 7], Kind::Float, Device::Cpu).unwrap();
+        for (dropout, keys) in [(0.0, vec![key.fold(9)]), (0.3, vec![key.fold(9)]), (0.3, vec![key.fold(9), key.fold(10)])] {
+            for with_bias in [false, true] {
+                let run = |fused: bool| -> Vec<Tensor> {
+                    let mut l = Lora::new(a.shallow_clone(), b.shallow_clone(), 0.5, dropout, "layers.0.q_proj", true);
+                    l.fused_backward = fused;
+                    let bias = with_bias.then(|| bias.shallow_clone());
+                    let y = dropout_scope_rows(keys.clone(), || -> Result<Tensor> {
+                        match l.linear(&x, &w, bias.as_ref())? {
+                            Some(y) => Ok(y),
+                            None => l.add_to(&x.linear(&w, bias.as_ref()), &x),
+                        }
+                    })
+                    .unwrap();
+                    (&y * &g).sum(Kind::Float).backward();
+                    let out = vec![y.detach(), x.grad().copy(), a.grad().copy(), b.grad().copy()];
+                    for t in [&x, &a, &b] {
+                        t.shallow_clone().zero_grad();
+                    }
+                    out
+                };
+                let (fused, composite) = (run(true), run(false));
+                for (what, f, c) in ["output", "dx", "dA", "dB"].iter().zip(&fused).zip(&composite).map(|((w, f), c)| (w, f, c)) {
+                    let gap = f64::try_from((f - c).abs().max()).unwrap() / f64::try_from(c.abs().max()).unwrap();
+                    assert!(gap < 1e-6, "dropout {dropout}, {} keys, bias {with_bias}: {what} differs by {gap:.1e}", keys.len());
+                }
+            }
+        }
+        // A base that trains is left to the composite.
+        let l = Lora { fused_backward: true, ..Lora::new(a.shallow_clone(), b.shallow_clone(), 0.5, 0.0, "p", true) };
+        assert!(l.linear(&x, &w.copy().set_requires_grad(true), None).unwrap().is_none());
+    }
 
     /// The fused add (dropout's scale on A's output, B's GEMM adding into the base output) gives the
     /// separate passes' output and the same gradients for x, A and B, on 3-D inputs, with dropout on

@@ -96,6 +96,16 @@ pub fn set_fused_add(model: &mut impl LoraTargets, on: bool) {
     }
 }
 
+/// Whether each adapted frozen linear runs with its adapter as one autograd node
+/// ([`Lora::fused_backward`], `lora.fused_backward`, `--fused-lora-backward`).
+pub fn set_fused_backward(model: &mut impl LoraTargets, on: bool) {
+    for (_, lin) in model.linears_mut() {
+        if let Some(l) = lin.lora.as_mut() {
+            l.fused_backward = on;
+        }
+    }
+}
+
 /// Add (or subtract) scaling * B A into each adapted weight.
 pub fn merge(model: &mut impl LoraTargets, merge: bool) -> Result<()> {
     tch::no_grad(|| -> Result<()> {

@@ -27,6 +27,11 @@ impl Linear {
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        if let Some(l) = self.lora.as_ref().filter(|l| !l.merged && l.fused_backward) {
+            if let Some(y) = ogd_ops::phases::phase("lora", || l.linear(x, &self.weight, self.bias.as_ref()))? {
+                return Ok(y);
+            }
+        }
         let y = x.f_linear(&self.weight, self.bias.as_ref())?;
         match &self.lora {
             Some(l) if !l.merged => ogd_ops::phases::phase("lora", || l.add_to(&y, x)),

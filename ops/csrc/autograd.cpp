@@ -1,4 +1,4 @@
-// The one piece of C++ in ogd: what tch cannot do from Rust (a custom autograd function; the CUDA
+// The one piece of C++ in ogd: what tch cannot do from Rust (custom autograd functions; the CUDA
 // allocator's memory counters; libtorch's deterministic-algorithms switch).
 //
 // `ogd_attach_grad(input, value, grad)` returns a tensor equal to `value` (a loss already computed by our
@@ -30,7 +30,78 @@ struct AttachGrad : public torch::autograd::Function<AttachGrad> {
     }
 };
 
+// A frozen linear with its LoRA adapter as one autograd node: y = x W^T (+ bias) + s (m(x) A^T) B^T,
+// m(x) = where(keep, x, 0) under dropout (keep undefined: none), s = scaling / (1 - p). Autograd of the
+// composite sums the base's and the adapter's input gradients in a pass of its own (and masks the
+// adapter's in another); here the adapter's dx accumulates inside the GEMM of the base's (addmm), or,
+// under dropout, in one masked add. W and the bias get no gradient: the caller routes a layer whose W
+// trains to the composite.
+struct LoraLinear : public torch::autograd::Function<LoraLinear> {
+    // bias and keep are optional (an undefined tensor cannot be an autograd input).
+    static at::Tensor forward(torch::autograd::AutogradContext* ctx, const at::Tensor& x, const at::Tensor& w,
+                              const std::optional<at::Tensor>& bias, const at::Tensor& a, const at::Tensor& b,
+                              const std::optional<at::Tensor>& keep_, double scale) {
+        const auto in = x.size(-1);
+        auto x2 = x.reshape({-1, in});
+        const at::Tensor keep = keep_.has_value() ? keep_->reshape({-1, in}) : at::Tensor();
+        auto kept = keep.defined() ? at::where(keep, x2, at::zeros({}, x2.options())) : x2;
+        auto y = bias.has_value() ? at::addmm(*bias, x2, w.t()) : at::mm(x2, w.t());
+        auto xa = at::mm(kept, a.t()).mul_(scale);
+        y.addmm_(xa, b.t());
+        ctx->save_for_backward({kept, xa, w, a, b});
+        if (keep.defined()) {
+            ctx->saved_data["keep"] = keep;
+        }
+        ctx->saved_data["scale"] = scale;
+        auto shape = x.sizes().vec();
+        shape.back() = w.size(0);
+        return y.view(shape);
+    }
+
+    static torch::autograd::variable_list backward(torch::autograd::AutogradContext* ctx,
+                                                   torch::autograd::variable_list grad_output) {
+        auto saved = ctx->get_saved_variables();
+        auto kept = saved[0], xa = saved[1], w = saved[2], a = saved[3], b = saved[4];
+        const bool masked = ctx->saved_data.count("keep") > 0;
+        const double scale = ctx->saved_data["scale"].toDouble();
+        const auto in = kept.size(-1);
+        auto dy = grad_output[0].reshape({-1, w.size(0)});
+        // d(kept A^T) = s dy B.
+        auto dxa = at::mm(dy, b).mul_(scale);
+        at::Tensor dx;
+        if (ctx->needs_input_grad(0)) {
+            dx = at::mm(dy, w);
+            if (masked) {
+                dx.add_(at::where(ctx->saved_data["keep"].toTensor(), at::mm(dxa, a), at::zeros({}, dx.options())));
+            } else {
+                dx.addmm_(dxa, a);
+            }
+            auto shape = grad_output[0].sizes().vec();
+            shape.back() = in;
+            dx = dx.view(shape);
+        }
+        auto da = at::mm(dxa.t(), kept);
+        auto db = at::mm(dy.t(), xa);
+        return {dx, at::Tensor(), at::Tensor(), da, db, at::Tensor(), at::Tensor()};
+    }
+};
+
 }  // namespace
+
+// keep, bias: null for none. Returns a new tensor, or null with a malloc'ed message.
+extern "C" at::Tensor* ogd_lora_linear(at::Tensor* x, at::Tensor* w, at::Tensor* bias, at::Tensor* a, at::Tensor* b,
+                                       at::Tensor* keep, double scale, char** error) {
+    try {
+        *error = nullptr;
+        std::optional<at::Tensor> bias_, keep_;
+        if (bias) bias_ = *bias;
+        if (keep) keep_ = *keep;
+        return new at::Tensor(LoraLinear::apply(*x, *w, bias_, *a, *b, keep_, scale));
+    } catch (const std::exception& e) {
+        *error = strdup(e.what());
+        return nullptr;
+    }
+}
 
 extern "C" at::Tensor* ogd_attach_grad(at::Tensor* input, at::Tensor* value, at::Tensor* grad, char** error) {
     try {

@@ -18,16 +18,21 @@ extern "C" {
         grad: *mut torch_sys::C_tensor,
         error: *mut *mut c_char,
     ) -> *mut torch_sys::C_tensor;
+    fn ogd_lora_linear(
+        x: *mut torch_sys::C_tensor,
+        w: *mut torch_sys::C_tensor,
+        bias: *mut torch_sys::C_tensor,
+        a: *mut torch_sys::C_tensor,
+        b: *mut torch_sys::C_tensor,
+        keep: *mut torch_sys::C_tensor,
+        scale: f64,
+        error: *mut *mut c_char,
+    ) -> *mut torch_sys::C_tensor;
     fn free(ptr: *mut std::ffi::c_void);
 }
 
-/// A tensor equal to `value` whose backward hands `input` the gradient `grad * grad_output`
-/// (csrc/autograd.cpp): how a kernel that computes its own gradient joins tch autograd.
-pub fn attach_grad(input: &Tensor, value: &Tensor, grad: &Tensor) -> Result<Tensor> {
-    let mut error: *mut c_char = std::ptr::null_mut();
-    // SAFETY: the three pointers are live tch tensors (at::Tensor*); the shim only reads them and
-    // returns a new heap tensor, or null with a malloc'ed message.
-    let out = unsafe { ogd_attach_grad(input.as_ptr() as *mut _, value.as_ptr() as *mut _, grad.as_ptr() as *mut _, &mut error) };
+/// A shim result: the new tensor, or the shim's message as an error.
+fn shim_tensor(out: *mut torch_sys::C_tensor, error: *mut c_char) -> Result<Tensor> {
     if out.is_null() {
         // SAFETY: on failure `error` is a NUL-terminated string from strdup.
         let msg = unsafe {
@@ -39,6 +44,29 @@ pub fn attach_grad(input: &Tensor, value: &Tensor, grad: &Tensor) -> Result<Tens
     }
     // SAFETY: `out` is a new at::Tensor* we now own.
     Ok(unsafe { Tensor::from_ptr(out) })
+}
+
+/// A frozen linear and its LoRA adapter as one autograd node (csrc/autograd.cpp `LoraLinear`):
+/// `x W^T (+ bias) + scale (m(x) A^T) B^T`, m(x) = `where(keep, x, 0)` when `keep` (dropout's mask) is
+/// given. Its backward adds the adapter's input gradient inside the base's GEMM (or in one masked add
+/// under dropout) instead of autograd's separate sum, and gives W and the bias no gradient.
+pub fn lora_linear(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, a: &Tensor, b: &Tensor, keep: Option<&Tensor>, scale: f64) -> Result<Tensor> {
+    let mut error: *mut c_char = std::ptr::null_mut();
+    let ptr = |t: Option<&Tensor>| t.map_or(std::ptr::null_mut(), |t| t.as_ptr() as *mut _);
+    // SAFETY: every non-null pointer is a live tch tensor (at::Tensor*) the shim only reads; it returns
+    // a new heap tensor, or null with a malloc'ed message.
+    let out = unsafe { ogd_lora_linear(ptr(Some(x)), ptr(Some(w)), ptr(bias), ptr(Some(a)), ptr(Some(b)), ptr(keep), scale, &mut error) };
+    shim_tensor(out, error)
+}
+
+/// A tensor equal to `value` whose backward hands `input` the gradient `grad * grad_output`
+/// (csrc/autograd.cpp): how a kernel that computes its own gradient joins tch autograd.
+pub fn attach_grad(input: &Tensor, value: &Tensor, grad: &Tensor) -> Result<Tensor> {
+    let mut error: *mut c_char = std::ptr::null_mut();
+    // SAFETY: the three pointers are live tch tensors (at::Tensor*); the shim only reads them and
+    // returns a new heap tensor, or null with a malloc'ed message.
+    let out = unsafe { ogd_attach_grad(input.as_ptr() as *mut _, value.as_ptr() as *mut _, grad.as_ptr() as *mut _, &mut error) };
+    shim_tensor(out, error)
 }
 
 /// Threads per block of every launch.

@@ -228,20 +228,31 @@ pub fn kept(x: &Tensor, p: f64, key: Key) -> Result<Tensor> {
 /// [`kept`] would over that row alone, so a sample keeps its mask when packed (and, the mask being a
 /// function of the element's offset in its row, when right-padded). One key: [`kept`] over all of `x`.
 pub fn kept_rows(x: &Tensor, p: f64, keys: &[Key]) -> Result<Tensor> {
-    match keys {
-        [key] => kept(x, p, *key),
-        _ if p <= 0.0 => Ok(x.shallow_clone()),
-        _ => {
-            let rows = x.size().first().copied().unwrap_or(0);
-            if rows != keys.len() as i64 {
-                return Err(tch::TchError::Shape(format!("dropout over a packed micro-batch: {} keys for an input of {rows} rows ({:?})", keys.len(), x.size())));
-            }
-            let row = x.numel() as i64 / rows.max(1);
-            let masks = keys.iter().map(|k| keep_mask(*k, 0, row, p, x.device())).collect::<Result<Vec<_>>>()?;
-            let keep = Tensor::f_cat(&masks, 0)?.f_view(x.size().as_slice())?;
-            x.f_where_self(&keep, &Tensor::f_zeros([], (x.kind(), x.device()))?)
-        }
+    if let [key] = keys {
+        return kept(x, p, *key);
     }
+    match keep_rows(x, p, keys)? {
+        None => Ok(x.shallow_clone()),
+        Some(keep) => x.f_where_self(&keep, &Tensor::f_zeros([], (x.kind(), x.device()))?),
+    }
+}
+
+/// The mask [`kept_rows`] applies, shaped as `x` (None when p = 0): for a caller that applies it
+/// itself (`kernels::lora_linear`).
+pub fn keep_rows(x: &Tensor, p: f64, keys: &[Key]) -> Result<Option<Tensor>> {
+    if p <= 0.0 {
+        return Ok(None);
+    }
+    if let [key] = keys {
+        return Ok(Some(keep_mask(*key, 0, x.numel() as i64, p, x.device())?.f_view(x.size().as_slice())?));
+    }
+    let rows = x.size().first().copied().unwrap_or(0);
+    if rows != keys.len() as i64 {
+        return Err(tch::TchError::Shape(format!("dropout over a packed micro-batch: {} keys for an input of {rows} rows ({:?})", keys.len(), x.size())));
+    }
+    let row = x.numel() as i64 / rows.max(1);
+    let masks = keys.iter().map(|k| keep_mask(*k, 0, row, p, x.device())).collect::<Result<Vec<_>>>()?;
+    Ok(Some(Tensor::f_cat(&masks, 0)?.f_view(x.size().as_slice())?))
 }
 
 /// [`dropout`] with one key per row ([`kept_rows`]).

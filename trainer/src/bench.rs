@@ -156,6 +156,9 @@ pub struct KernelArgs {
     /// inside B's GEMM, as `lora.fused_add = false`: the comparison for the fused add.
     #[arg(long)]
     pub unfused_lora: bool,
+    /// Each adapted linear and its adapter as one autograd node, as `lora.fused_backward = true`.
+    #[arg(long, conflicts_with = "unfused_lora")]
+    pub fused_lora_backward: bool,
     /// Every RMSNorm as libtorch's fused `rms_norm`, as `run.fused_norm = true` (the default on CUDA).
     #[arg(long, conflicts_with = "unfused_norm")]
     pub fused_norm: bool,
@@ -202,7 +205,7 @@ impl KernelArgs {
         }
         self.attention.apply()?;
         ogd_models::nn::set_fused_rms_norm(crate::config::norm_kernel(norm_choice(self.fused_norm, self.unfused_norm), self.deterministic));
-        Ok(serde_json::json!({"attention": self.attention.name(), "deterministic": self.deterministic, "lora_fused_add": !self.unfused_lora, "fused_norm": ogd_models::nn::fused_rms_norm_on(device)}))
+        Ok(serde_json::json!({"attention": self.attention.name(), "deterministic": self.deterministic, "lora_fused_add": !self.unfused_lora, "lora_fused_backward": self.fused_lora_backward, "fused_norm": ogd_models::nn::fused_rms_norm_on(device)}))
     }
 }
 

@@ -120,6 +120,16 @@ fn step_benchmarks_and_their_references_agree_on_the_problem() {
         report(&dir.join(name))
     };
     let (accumulated, packed) = (two("1", "distill-ogd-b2.json"), two("2", "distill-ogd-mb2.json"));
+    // Each adapted linear as one autograd node (`--fused-lora-backward`): the same step losses, by
+    // the script gpu-check holds the GPU run to.
+    let mut args = vec!["-q", "bench", "distill", "--device", "cpu", "--model-config", "jobs/tiny/student-config.json", "--chunk", "16", "--batch", "2", "--fused-lora-backward"];
+    args.extend(shape);
+    let fused = d("distill-ogd-b2-fused-backward.json");
+    args.extend(["--json", &fused]);
+    ok(&mut ogd_tests::ogd(&args), "ogd bench distill --fused-lora-backward");
+    assert_eq!(report(&dir.join("distill-ogd-b2-fused-backward.json"))["lora_fused_backward"], true);
+    let said = ok(Command::new(&py).args(["scripts/reference/compare_losses.py", &d("distill-ogd-b2.json"), &fused, "--rtol", "2e-2"]), "compare_losses.py");
+    assert!(said.contains("step losses within"), "{said}");
     assert_eq!((accumulated["micro_batch"].as_u64(), packed["micro_batch"].as_u64()), (Some(1), Some(2)));
     let (la, lp) = (accumulated["loss"].as_f64().unwrap(), packed["loss"].as_f64().unwrap());
     assert!((la - lp).abs() <= 2e-2 * la.abs(), "packed loss {lp} against accumulated {la}");

@@ -386,11 +386,18 @@ pub fn changed_keys(old: &serde_json::Value, new: &serde_json::Value) -> Vec<Str
 }
 
 /// A run resumes only under the job it started with (job.json), up to [`RESUMABLE_CHANGES`].
-fn check_resumable(saved: &Path, job: &impl Serialize) -> anyhow::Result<()> {
+/// A key a later version added reads as its default in the saved job (read back through the job's
+/// type), so a run started before it still resumes when the default is what runs now.
+fn check_resumable<J: Serialize + serde::de::DeserializeOwned>(saved: &Path, job: &J) -> anyhow::Result<()> {
     let Ok(text) = std::fs::read_to_string(saved) else {
         return Ok(()); // a run from before job.json was written: nothing to compare with
     };
     let old: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("{}: not JSON", saved.display()))?;
+    // A saved job that no longer reads (a key since removed) is compared as written.
+    let old = match serde_json::from_value::<J>(old.clone()) {
+        Ok(j) => serde_json::to_value(j)?,
+        Err(_) => old,
+    };
     let changed: Vec<String> = changed_keys(&old, &serde_json::to_value(job)?)
         .into_iter()
         .filter(|c| !RESUMABLE_CHANGES.iter().any(|k| c.starts_with(&format!("{k}:"))))
@@ -507,7 +514,7 @@ pub struct RunPlan<'a, S: Stage> {
 
 /// Set up the run folder for `job` (rank 0): refuse a resume under other settings, attach the log,
 /// write job.json.
-pub fn open_run_dir(run_dir: &Path, job: &impl Serialize, log: &RunLog, main: bool, restart: bool) -> anyhow::Result<()> {
+pub fn open_run_dir<J: Serialize + serde::de::DeserializeOwned>(run_dir: &Path, job: &J, log: &RunLog, main: bool, restart: bool) -> anyhow::Result<()> {
     if !main {
         return Ok(());
     }
@@ -917,6 +924,23 @@ impl<'a> StepLoop<'a> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A run saved before a key existed resumes under that key's default, and not under another value.
+    #[test]
+    fn a_key_added_since_the_save_reads_as_its_default() {
+        let dir = std::env::temp_dir().join(format!("ogd-resumable-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let job = crate::config::DistillJob::default();
+        let mut saved = serde_json::to_value(&job).unwrap();
+        saved["lora"].as_object_mut().unwrap().remove("fused_backward");
+        std::fs::write(dir.join("job.json"), saved.to_string()).unwrap();
+        check_resumable(&dir.join("job.json"), &job).unwrap();
+        let mut other = job.clone();
+        other.lora.fused_backward = true;
+        let e = check_resumable(&dir.join("job.json"), &other).unwrap_err().to_string();
+        assert!(e.contains("lora.fused_backward: false -> true"), "{e}");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 
     #[test]
     fn changed_keys_are_dotted_with_both_values() {

@@ -122,6 +122,7 @@ impl Student {
         let lcfg = lora_config(&job.lora);
         let adapted = lora::apply(&mut model, &lcfg, job.run.seed as i64).context("lora.target_modules")?;
         lora::set_fused_add(&mut model, job.lora.fused_add);
+        lora::set_fused_backward(&mut model, job.lora.fused_backward);
         tracing::info!(linears = adapted.len(), r = lcfg.r, "LoRA on the student's LLM");
         let projection = match (job.distill.mode, teacher_hidden) {
             (TrainMode::Distill, Some(ht)) if job.distill.weights.embed > 0.0 => {
@@ -566,6 +567,14 @@ mod tests {
                 assert!(scale > 0.0);
                 assert!(f64::try_from((a - b).abs().max()).unwrap() < 1e-5 * scale, "{recompute} layers recomputed");
             }
+        }
+        // Every adapted linear as one autograd node (lora.fused_backward), checkpointed: the same.
+        lora::set_fused_backward(&mut s.model, true);
+        let (pa, ga) = grads(&mut s, true, usize::MAX);
+        assert!((pa.total - pb.total).abs() < 1e-6 * pb.total.abs(), "fused backward: loss {} against {}", pa.total, pb.total);
+        for (a, b) in ga.iter().zip(&gb) {
+            let scale = f64::try_from(b.abs().max()).unwrap();
+            assert!(f64::try_from((a - b).abs().max()).unwrap() < 1e-5 * scale, "fused backward: a gradient differs");
         }
     }
 }
