@@ -414,9 +414,7 @@ impl DecoderStage {
         t.push(text.tok.im_end as i64);
         Ok(t)
     }
-}
 
-impl DecoderStage {
     /// The worst-axis loss and ADE of a micro-batch of frames, summed over them and divided by
     /// `normalizer`, in one forward: each frame's [prompt, STATE, ACTION] right-padded (zero
     /// embeddings) to the longest, so every [ACTION] follows its own prompt, as alone; causal attention

@@ -225,7 +225,10 @@ impl Student {
                 if per.iter().all(Option::is_none) {
                     return Ok(None);
                 }
-                let per = per.into_iter().zip(items).map(|(p, it)| p.with_context(|| format!("frame {:?} has no teacher {what} in the cache, others of its micro-batch have", it.sample.id))).collect::<anyhow::Result<Vec<_>>>()?;
+                let mut per = per.into_iter().zip(items).map(|(p, it)| p.with_context(|| format!("frame {:?} has no teacher {what} in the cache, others of its micro-batch have", it.sample.id))).collect::<anyhow::Result<Vec<_>>>()?;
+                if per.len() == 1 {
+                    return Ok(per.pop());
+                }
                 let n = per[0].len();
                 Ok(Some((0..n).map(|j| Tensor::f_cat(&per.iter().map(|p| p[j].shallow_clone()).collect::<Vec<_>>(), 0)).collect::<Result<Vec<_>, _>>()?))
             };
