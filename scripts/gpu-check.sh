@@ -177,6 +177,10 @@ fi
 # the CUDA graph of the decode step; the bench fails when a fast path's first 64 tokens differ from the
 # plain loop's. Then transformers' generate on the same shapes (dynamic and static cache).
 step bench-generate "$OGD_BIN" bench generate ${OGD_BENCH_GENERATE_ARGS:-} --json "$OUT/bench-generate-ogd.json"
+# One decode step (batch 1, the fused path's CUDA graph) kernel by kernel, each graph node apart
+# (issue 38's batch-1 row: where its 7.3 ms against a 3.4 ms bound go).
+step profile-generate bash -c "ncu --profile-from-start off --graph-profiling node --csv --metrics gpu__time_duration.sum,dram__bytes.sum '$OGD_BIN' bench generate --batches 1 --paths fused --new 8 --check 0 --profile-step > '$OUT/ncu-generate.csv' 2> '$OUT/ncu-generate.err';
+  python3 scripts/reference/kernel_table.py '$OUT/ncu-generate.csv' --json '$OUT/kernels-generate.json'"
 # The same with every RMSNorm op by op (run.fused_norm = false), beside CUDA's default fused norms.
 step bench-generate-unfused-norm "$OGD_BIN" bench generate ${OGD_BENCH_GENERATE_ARGS:-} --unfused-norm --json "$OUT/bench-generate-ogd-unfused-norm.json"
 step bench-generate-hf bash -c "cd scripts/reference && python3 bench_generate_hf.py ${OGD_BENCH_GENERATE_HF_ARGS:---caches dynamic} --json '$OUT/bench-generate-hf.json'"

@@ -192,6 +192,15 @@ impl Step {
     }
 }
 
+static PROFILE_STEP: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+
+/// Run decode step `step` (1 = the first after the prefill's token; 0: none) of every fast-path
+/// generation on a GPU inside the CUDA profiler's range, alone (`ogd bench generate --profile-step`:
+/// `ncu --profile-from-start off` then records one step's kernels, a graph's nodes one by one).
+pub fn profile_step(step: u64) {
+    PROFILE_STEP.store(step, std::sync::atomic::Ordering::Relaxed);
+}
+
 /// [`Qwen2::generate_streaming`] by `path` (not Plain): the same contract and the same tokens. With
 /// `stats`, where the time went.
 #[allow(clippy::too_many_arguments)]
@@ -336,10 +345,25 @@ pub fn generate(
     stats.setup_s = setup.elapsed().as_secs_f64();
 
     let decode = Instant::now();
+    let profiled = PROFILE_STEP.load(std::sync::atomic::Ordering::Relaxed);
     for rng_step in 1..max_new as u64 {
-        match &graph {
-            Some(g) => g.replay()?,
-            None => run_step(rng_step)?,
+        let mut one = || -> Result<()> {
+            match &graph {
+                Some(g) => Ok(g.replay()?),
+                None => run_step(rng_step),
+            }
+        };
+        match device {
+            // This step alone inside the CUDA profiler's range ([`profile_step`]), synchronised on both sides.
+            Device::Cuda(ordinal) if profiled == rng_step => {
+                tch::Cuda::synchronize(ordinal as i64);
+                ogd_ops::cuda::Gpu::get(ordinal)?.profiled(|| -> Result<()> {
+                    one()?;
+                    tch::Cuda::synchronize(ordinal as i64);
+                    Ok(())
+                })?;
+            }
+            _ => one()?,
         }
         stats.steps += 1;
         if take(&step.next, &mut out, &mut done)? {

@@ -15,6 +15,7 @@ import re
 import sys
 
 UNITS = {"nsecond": 1e-6, "usecond": 1e-3, "msecond": 1.0, "second": 1e3}
+BYTES = {"byte": 1.0, "Kbyte": 1e3, "Mbyte": 1e6, "Gbyte": 1e9, "Tbyte": 1e12}
 FAMILIES = [  # (family, pattern over the kernel's name), first match wins
     ("attention", r"flash|fmha|attention|sdpa|mem_eff|cudnn.*(attn|mha)"),
     ("gemm", r"gemm|gemv|xmma|cutlass|sm\d+_|cublas|matmul|splitk"),
@@ -64,41 +65,51 @@ def main():
     if start is None:
         print("no kernels captured; ncu said:\n" + "\n".join(text[-30:]))
         return 1
-    launches = {}
+    # With `--metrics gpu__time_duration.sum,dram__bytes.sum` (profile-generate) each kernel's DRAM
+    # bytes too: the table then gives each kernel's achieved bandwidth.
+    launches, dram = {}, {}
     for rec in csv.DictReader(text[start:]):
-        if not rec.get("ID", "").isdigit() or rec.get("Metric Name") != "gpu__time_duration.sum":
+        if not rec.get("ID", "").isdigit():
             continue
         try:
-            ms = float(rec["Metric Value"].replace(",", "")) * UNITS.get(rec.get("Metric Unit", "nsecond"), 1e-6)
-        except ValueError:
+            value = float(rec["Metric Value"].replace(",", ""))
+        except (ValueError, KeyError):
             continue
-        launches[rec["ID"]] = (rec.get("Kernel Name", "?"), ms)
+        if rec.get("Metric Name") == "gpu__time_duration.sum":
+            launches[rec["ID"]] = (rec.get("Kernel Name", "?"), value * UNITS.get(rec.get("Metric Unit", "nsecond"), 1e-6))
+        elif rec.get("Metric Name") == "dram__bytes.sum":
+            dram[rec["ID"]] = value * BYTES.get(rec.get("Metric Unit", "byte"), 1.0)
     if not launches:
         print("no gpu__time_duration.sum rows in " + a.csv)
         return 1
     total = sum(ms for _, ms in launches.values())
-    by_kernel, by_family = {}, {}
-    for name, ms in launches.values():
+    by_kernel, by_family, bytes_of = {}, {}, {}
+    for id_, (name, ms) in launches.items():
         k = short(name)
         n, t = by_kernel.get(k, (0, 0.0))
         by_kernel[k] = (n + 1, t + ms)
+        bytes_of[k] = bytes_of.get(k, 0.0) + dram.get(id_, 0.0)
         f = family(name)
         n, t = by_family.get(f, (0, 0.0))
         by_family[f] = (n + 1, t + ms)
-    print(f"{len(launches)} kernel launches, {total:.3f} ms of GPU time in the profiled range\n")
+    moved = sum(dram.values())
+    print(f"{len(launches)} kernel launches, {total:.3f} ms of GPU time in the profiled range"
+          + (f", {moved / 1e9:.3f} GB from DRAM ({moved / 1e6 / total:.0f} GB/s over the kernels' time)" if dram else "") + "\n")
     print("| family | launches | ms | share |")
     print("|---|---|---|---|")
     for f, (n, t) in sorted(by_family.items(), key=lambda kv: -kv[1][1]):
         print(f"| {f} | {n} | {t:.3f} | {100 * t / total:.1f}% |")
-    print(f"\n| kernel (top {a.top} by time) | family | launches | ms | mean us | share |")
-    print("|---|---|---|---|---|---|")
+    extra = " GB | GB/s |" if dram else ""
+    print(f"\n| kernel (top {a.top} by time) | family | launches | ms | mean us | share |{extra}")
+    print("|---|---|---|---|---|---|" + ("---|---|" if dram else ""))
     rows = sorted(by_kernel.items(), key=lambda kv: -kv[1][1])
     for k, (n, t) in rows[: a.top]:
-        print(f"| `{k}` | {family(k)} | {n} | {t:.3f} | {1e3 * t / n:.1f} | {100 * t / total:.1f}% |")
+        cols = f" {bytes_of[k] / 1e9:.3f} | {bytes_of[k] / 1e6 / t:.0f} |" if dram else ""
+        print(f"| `{k}` | {family(k)} | {n} | {t:.3f} | {1e3 * t / n:.1f} | {100 * t / total:.1f}% |{cols}")
     if a.json:
-        json.dump({"launches": len(launches), "total_ms": total,
+        json.dump({"launches": len(launches), "total_ms": total, "dram_bytes": moved if dram else None,
                    "families": {f: {"launches": n, "ms": t} for f, (n, t) in by_family.items()},
-                   "kernels": [{"kernel": k, "family": family(k), "launches": n, "ms": t} for k, (n, t) in rows]},
+                   "kernels": [{"kernel": k, "family": family(k), "launches": n, "ms": t, "dram_bytes": bytes_of[k] if dram else None} for k, (n, t) in rows]},
                   open(a.json, "w"), indent=1)
     return 0
 

@@ -200,6 +200,12 @@ fn the_kernel_table_sums_a_profiled_step() {
     assert_eq!(r["kernels"].as_array().unwrap().len(), 5);
     let out = ogd_tests::ogd(&["-q", "bench", "distill", "--device", "cpu", "--profile-step"]).output().unwrap();
     assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("--profile-step needs --device cuda"), "{}", String::from_utf8_lossy(&out.stderr));
+    // With DRAM bytes beside the times (profile-generate's metrics): each kernel's achieved bandwidth.
+    let text = ok(Command::new(ogd_tests::python()).args(["scripts/reference/kernel_table.py", "tests/fixtures/ncu/step-dram.csv"]).current_dir(repo()), "kernel_table.py (dram)");
+    assert!(text.contains("2 kernel launches, 0.103 ms") && text.contains("0.240 GB from DRAM"), "{text}");
+    assert!(text.contains("| 0.240 | 2400 |") && text.contains("| 0.000 | 9 |"), "240 MB in 100 us, 21.5 KB in 2.5 us: {text}");
+    let out = ogd_tests::ogd(&["-q", "bench", "generate", "--device", "cpu", "--profile-step"]).output().unwrap();
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("--profile-step needs --device cuda"), "{}", String::from_utf8_lossy(&out.stderr));
 }
 
 /// `ogd bench adamw` at a small size: its three implementations agree (the bench itself fails past

@@ -41,6 +41,11 @@ pub struct GenerateBenchArgs {
     pub lora_r: i64,
     #[arg(long)]
     pub json: Option<PathBuf>,
+    /// After the rows, one more generation at the first batch size by the last path, its fourth
+    /// decode step alone inside the CUDA profiler's range (`ncu --profile-from-start off`: one step's
+    /// kernels, a graph's nodes one by one; gpu-check's `profile-generate`).
+    #[arg(long)]
+    pub profile_step: bool,
     #[command(flatten)]
     pub student: StudentArgs,
 }
@@ -86,6 +91,7 @@ pub fn run(a: &GenerateBenchArgs) -> anyhow::Result<()> {
     let paths: Vec<Decode> = a.paths.iter().map(|p| p.parse::<Decode>().map_err(|e| anyhow::anyhow!("--paths: {e}"))).collect::<anyhow::Result<_>>()?;
     ensure!(!paths.is_empty() && !a.batches.is_empty() && a.batches.iter().all(|&b| b > 0), "--paths and --batches need at least one entry each, batches > 0");
     ensure!(a.new >= 2, "--new {}: give at least 2 new tokens (one is the prefill's)", a.new);
+    ensure!(!a.profile_step || (dev.is_cuda() && a.new >= 5), "--profile-step needs --device cuda and --new of at least 5 (it profiles the fourth decode step)");
     let t0 = Instant::now();
     let (_, kind, model, cfg) = a.student.build(a.lora_r)?;
     sync(dev);
@@ -202,6 +208,14 @@ pub fn run(a: &GenerateBenchArgs) -> anyhow::Result<()> {
             );
             rows.push(row);
         }
+    }
+    if a.profile_step {
+        let (b, p) = (a.batches[0], *paths.last().unwrap_or(&Decode::Fused));
+        ogd_models::decode::profile_step(4);
+        let run = generate(&model, p, &prompts[..b], &pixels, a.tiles, 5);
+        ogd_models::decode::profile_step(0);
+        run?;
+        eprintln!("profiled decode step 4 of batch {b}, {} path (the CUDA profiler's range: ncu --profile-from-start off)", p.name());
     }
     let result = serde_json::json!({
         "impl": "ogd generate", "card": card, "fused_norm": ogd_models::nn::fused_rms_norm_on(dev), "layers": cfg.llm.num_hidden_layers, "hidden": cfg.llm.hidden_size,
