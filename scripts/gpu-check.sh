@@ -117,6 +117,8 @@ step bench-distill-micro-table bash -c "python3 scripts/reference/bench_table.py
 step bench-distill-fused-lora-backward bash -c "'$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --fused-lora-backward --json '$OUT/bench-distill-ogd-fused-lora-backward.json' &&
   '$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --batch 4 --micro-batch 4 --no-checkpointing --fused-lora-backward --json '$OUT/bench-distill-ogd-norecompute-mb4-fused-lora-backward.json' &&
   python3 scripts/reference/compare_losses.py '$OUT/bench-distill-ogd.json' '$OUT/bench-distill-ogd-fused-lora-backward.json' --rtol 1e-2"
+# RoPE by rotate_half (the old kernels; the same bits) beside bench-distill's roll, one switch apart.
+step bench-distill-rope-rotate-half "$OGD_BIN" bench distill ${OGD_BENCH_DISTILL_ARGS:-} --rope-rotate-half --json "$OUT/bench-distill-ogd-rope-rotate-half.json"
 # One distill step's kernels, by Nsight Compute inside the profiler range (no phase edges): where its
 # GPU time goes kernel by kernel and by family (scripts/reference/kernel_table.py).
 step profile-distill bash -c "ncu --profile-from-start off --csv --metrics gpu__time_duration.sum '$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --iters 1 --profile-step > '$OUT/ncu-distill.csv' 2> '$OUT/ncu-distill.err';

@@ -92,8 +92,7 @@ impl FusedStep {
                 Ok((w, b))
             })
             .collect::<Result<Vec<_>>>()?;
-        let half = table.sin.size()[1] / 2;
-        let sin_signed = Tensor::f_cat(&[&table.sin.f_narrow(1, 0, half)?.f_neg()?, &table.sin.f_narrow(1, half, half)?], 1)?;
+        let sin_signed = table.sin_signed.as_ref().ok_or_else(|| ModelError::Input("a RoPE table without its signed sin".into()))?.shallow_clone();
         Ok(Some(FusedStep { qkv, sin_signed }))
     }
 
@@ -101,7 +100,7 @@ impl FusedStep {
     pub(crate) fn rope(fused: Option<&FusedStep>, table: &Rope, positions: &Tensor) -> Result<Rope> {
         let (b, d) = (positions.size()[0], table.cos.size()[1]);
         let sin = fused.map_or(&table.sin, |f| &f.sin_signed);
-        Ok(Rope { cos: table.cos.f_index_select(0, positions)?.f_view([b, 1, 1, d])?, sin: sin.f_index_select(0, positions)?.f_view([b, 1, 1, d])? })
+        Ok(Rope { cos: table.cos.f_index_select(0, positions)?.f_view([b, 1, 1, d])?, sin: sin.f_index_select(0, positions)?.f_view([b, 1, 1, d])?, sin_signed: None })
     }
 
     /// The step's key mask [B, 1, 1, slots] from `key_valid` [B, slots]: boolean, or additive when fused.

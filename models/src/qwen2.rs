@@ -93,6 +93,9 @@ pub struct Rope {
     /// [S, d] for positions 0..S, or [B, 1, S, d] for per-sample positions (left-padded batches).
     pub cos: Tensor,
     pub sin: Tensor,
+    /// `sin` with its first half negated (rotate_half's sign folded in), for [`Rope::apply_seq`]'s
+    /// roll; None where a caller builds a table without it.
+    pub sin_signed: Option<Tensor>,
 }
 
 impl Rope {
@@ -121,11 +124,13 @@ impl Rope {
         let freqs = positions.f_to_kind(Kind::Float)?.f_unsqueeze(-1)? * inv_freq;
         let emb = Tensor::f_cat(&[&freqs, &freqs], -1)?;
         let (mut cos, mut sin) = (emb.f_cos()?.f_to_kind(kind)?, emb.f_sin()?.f_to_kind(kind)?);
+        let mut signed = Tensor::f_cat(&[&sin.f_narrow(-1, 0, d / 2)?.f_neg()?, &sin.f_narrow(-1, d / 2, d / 2)?], -1)?;
         if positions.dim() == 2 {
             cos = cos.f_unsqueeze(1)?;
             sin = sin.f_unsqueeze(1)?;
+            signed = signed.f_unsqueeze(1)?;
         }
-        Ok(Rope { cos, sin })
+        Ok(Rope { cos, sin, sin_signed: Some(signed) })
     }
 
     /// x [B, heads, S, d] rotated: x cos + rotate_half(x) sin, rotate_half([a, b]) = [-b, a].
@@ -135,6 +140,27 @@ impl Rope {
         let rotated = Tensor::f_cat(&[&b.f_neg()?, &a], -1)?;
         Ok(x * &self.cos + rotated * &self.sin)
     }
+
+    /// [`Rope::apply`] on the projections' own layout, x [B, S, heads, d] (contiguous, before the
+    /// transpose for attention): `x cos + roll(x, d/2) sin'`, sin' = [`Rope::sin_signed`]. The same
+    /// products and sum (negating a factor is exact), so the same values and gradients bit for bit, in
+    /// four kernels each way where rotate_half's narrow / neg / cat take about five forward and ten
+    /// backward.
+    pub(crate) fn apply_seq(&self, x: &Tensor) -> Result<Tensor> {
+        let d = x.size()[3];
+        let signed = self.sin_signed.as_ref().ok_or_else(|| ModelError::Input("a RoPE table without its signed sin".into()))?;
+        // [S, d] -> [S, 1, d]; [B, 1, S, d] -> [B, S, 1, d]: broadcast over the heads.
+        let seq = |t: &Tensor| -> Result<Tensor> { Ok(if t.dim() == 2 { t.f_unsqueeze(1)? } else { t.f_transpose(1, 2)? }) };
+        Ok(x * seq(&self.cos)? + x.f_roll([d / 2].as_slice(), [-1i64].as_slice())? * seq(signed)?)
+    }
+}
+
+static ROPE_BY_ROLL: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(true);
+
+/// Whether attention rotates q and k by [`Rope::apply_seq`]'s roll (the default) or by
+/// [`Rope::apply`]'s rotate_half (`--rope-rotate-half` of the benches: the same bits, more kernels).
+pub fn set_rope_by_roll(on: bool) {
+    ROPE_BY_ROLL.store(on, std::sync::atomic::Ordering::Relaxed);
 }
 
 /// Keys and values of the positions seen so far, per layer ([B, kv heads, T, d] each). Kept outside
@@ -178,10 +204,19 @@ impl Attention {
     /// causal without a mask; with `cache`, the new keys and values are appended to it first.
     fn forward(&self, x: &Tensor, ctx: &Context, cache: Option<&mut Option<(Tensor, Tensor)>>) -> Result<Tensor> {
         let (b, s) = (x.size()[0], x.size()[1]);
-        let split = |t: Tensor, n: i64| -> Result<Tensor> { Ok(t.f_view([b, s, n, self.head_dim])?.f_transpose(1, 2)?) };
-        let q = ctx.rope.apply(&split(self.q_proj.forward(x)?, self.heads)?)?;
-        let mut k = ctx.rope.apply(&split(self.k_proj.forward(x)?, self.kv_heads)?)?;
-        let mut v = split(self.v_proj.forward(x)?, self.kv_heads)?;
+        // RoPE on the projections' [B, S, heads, d] layout (contiguous: one roll, no copy), then the
+        // transpose attention takes; or rotate_half after it ([`set_rope_by_roll`]: the comparison).
+        let heads = |t: Tensor, n: i64| -> Result<Tensor> { Ok(t.f_view([b, s, n, self.head_dim])?) };
+        let rotate = |t: Tensor| -> Result<Tensor> {
+            if ROPE_BY_ROLL.load(std::sync::atomic::Ordering::Relaxed) {
+                Ok(ctx.rope.apply_seq(&t)?.f_transpose(1, 2)?)
+            } else {
+                ctx.rope.apply(&t.f_transpose(1, 2)?)
+            }
+        };
+        let q = rotate(heads(self.q_proj.forward(x)?, self.heads)?)?;
+        let mut k = rotate(heads(self.k_proj.forward(x)?, self.kv_heads)?)?;
+        let mut v = heads(self.v_proj.forward(x)?, self.kv_heads)?.f_transpose(1, 2)?;
         if let Some(cache) = cache {
             if let Some((pk, pv)) = cache.as_ref() {
                 k = Tensor::f_cat(&[pk, &k], 2)?;
@@ -630,6 +665,29 @@ mod tests {
             assert_eq!(streamed, seen);
             assert_eq!(streamed[0], greedy6[0][..2].to_vec(), "sample 0 ended after two tokens");
             assert_eq!(streamed[1..], greedy6[1..]);
+        }
+    }
+
+    /// RoPE by the roll on the [B, S, heads, d] layout gives rotate_half's values and gradients bit
+    /// for bit, for positions 0..S and for per-sample positions (left-padded batches), f32 and bf16.
+    #[test]
+    fn rope_by_roll_is_rotate_half_bit_for_bit() {
+        let cfg: Qwen2Config = serde_json::from_str(r#"{"vocab_size": 10, "hidden_size": 32, "intermediate_size": 8, "num_hidden_layers": 1, "num_attention_heads": 4, "num_key_value_heads": 2, "rms_norm_eps": 1e-6, "rope_theta": 10000.0, "max_position_embeddings": 64}"#).unwrap();
+        for kind in [Kind::Float, Kind::BFloat16] {
+            let positions = Tensor::from_slice(&[0i64, 0, 1, 2, 3, 4, 0, 1, 2, 3, 4, 5]).view([2, 6]);
+            for rope in [Rope::new(&cfg, 6, kind, Device::Cpu).unwrap(), Rope::at(&cfg, &positions, 6, kind).unwrap()] {
+                let x = Tensor::randn([2, 6, 4, 8], (Kind::Float, Device::Cpu)).to_kind(kind).set_requires_grad(true);
+                let g = Tensor::randn([2, 6, 4, 8], (Kind::Float, Device::Cpu)).to_kind(kind);
+                let run = |roll: bool| -> (Tensor, Tensor) {
+                    let y = if roll { rope.apply_seq(&x).unwrap() } else { rope.apply(&x.transpose(1, 2)).unwrap().transpose(1, 2) };
+                    (&y * &g).sum(Kind::Float).backward();
+                    let dx = x.grad().copy();
+                    x.shallow_clone().zero_grad();
+                    (y.detach(), dx)
+                };
+                let ((y1, d1), (y2, d2)) = (run(true), run(false));
+                assert!(y1.equal(&y2) && d1.equal(&d2), "{kind:?}, table {:?}", rope.cos.size());
+            }
         }
     }
 

@@ -159,6 +159,9 @@ pub struct KernelArgs {
     /// Each adapted linear and its adapter as one autograd node, as `lora.fused_backward = true`.
     #[arg(long, conflicts_with = "unfused_lora")]
     pub fused_lora_backward: bool,
+    /// RoPE by rotate_half's narrow / neg / cat instead of the roll (the same bits): the comparison.
+    #[arg(long)]
+    pub rope_rotate_half: bool,
     /// Every RMSNorm as libtorch's fused `rms_norm`, as `run.fused_norm = true` (the default on CUDA).
     #[arg(long, conflicts_with = "unfused_norm")]
     pub fused_norm: bool,
@@ -204,8 +207,9 @@ impl KernelArgs {
             ogd_ops::memory::set_deterministic(true)?;
         }
         self.attention.apply()?;
+        ogd_models::qwen2::set_rope_by_roll(!self.rope_rotate_half);
         ogd_models::nn::set_fused_rms_norm(crate::config::norm_kernel(norm_choice(self.fused_norm, self.unfused_norm), self.deterministic));
-        Ok(serde_json::json!({"attention": self.attention.name(), "deterministic": self.deterministic, "lora_fused_add": !self.unfused_lora, "lora_fused_backward": self.fused_lora_backward, "fused_norm": ogd_models::nn::fused_rms_norm_on(device)}))
+        Ok(serde_json::json!({"attention": self.attention.name(), "deterministic": self.deterministic, "lora_fused_add": !self.unfused_lora, "lora_fused_backward": self.fused_lora_backward, "rope": if self.rope_rotate_half { "rotate_half" } else { "roll" }, "fused_norm": ogd_models::nn::fused_rms_norm_on(device)}))
     }
 }
 

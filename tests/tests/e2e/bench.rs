@@ -70,6 +70,11 @@ fn step_benchmarks_and_their_references_agree_on_the_problem() {
     let (ours, theirs) = (report(&dir.join("model-ogd.json")), report(&dir.join("model-hf.json")));
     same_problem(&ours, &theirs);
     assert_eq!(ours["seq"], 32);
+    // RoPE by rotate_half (`--rope-rotate-half`, the comparison row) computes the roll's bits.
+    ok(&mut ogd_tests::ogd(&["-q", "bench", "model", "--device", "cpu", "--config", &d("qwen2.json"), "--seq", "32", "--iters", "1", "--rope-rotate-half", "--json", &d("model-ogd-rotate-half.json")]), "ogd bench model --rope-rotate-half");
+    let half = report(&dir.join("model-ogd-rotate-half.json"));
+    assert_eq!((half["rope"].as_str(), ours["rope"].as_str()), (Some("rotate_half"), Some("roll")));
+    assert_eq!(half["losses"], ours["losses"], "the same step losses bit for bit");
     // NeMo's setup (no recompute) with ogd's chunked loss: the same problem and, on the same random
     // model and ids, the same loss as the checkpointed whole-logits step (bf16 rounding apart).
     ok(&mut ogd_tests::ogd(&["-q", "bench", "model", "--device", "cpu", "--config", &d("qwen2.json"), "--seq", "32", "--iters", "1", "--no-checkpointing", "--chunk", "8", "--phases", "1", "--json", &d("model-ogd-nemo.json")]), "ogd bench model --no-checkpointing --chunk 8");
