@@ -54,7 +54,7 @@ impl Lora {
         let shape = y.size();
         let (r, out) = (self.a.size()[0], shape[shape.len() - 1]);
         let (kept, keep_scale) = match self.dropout_keys()? {
-            Some(keys) => (ogd_ops::rng::kept_rows(x, self.dropout, &keys)?, 1.0 / (1.0 - self.dropout)),
+            Some(keys) => (ogd_ops::rng::kept(x, self.dropout, &keys)?, 1.0 / (1.0 - self.dropout)),
             None => (x.shallow_clone(), 1.0),
         };
         let xa = kept.f_linear::<Tensor>(&self.a, None)?.f_mul_scalar(self.scaling * keep_scale)?;
@@ -69,7 +69,7 @@ impl Lora {
             return Ok(None);
         }
         let (keep, keep_scale) = match self.dropout_keys()? {
-            Some(keys) => (ogd_ops::rng::keep_rows(x, self.dropout, &keys)?, 1.0 / (1.0 - self.dropout)),
+            Some(keys) => (ogd_ops::rng::keep_mask_rows(x, self.dropout, &keys)?, 1.0 / (1.0 - self.dropout)),
             None => (None, 1.0),
         };
         Ok(Some(ogd_ops::kernels::lora_linear(x, w, bias, &self.a, &self.b, keep.as_ref(), self.scaling * keep_scale)?))
@@ -78,7 +78,7 @@ impl Lora {
     /// `x` under this adapter's dropout (training, dropout on, not switched off).
     fn dropped(&self, x: &Tensor) -> Result<Tensor> {
         match self.dropout_keys()? {
-            Some(keys) => Ok(ogd_ops::rng::dropout_rows(x, self.dropout, &keys)?),
+            Some(keys) => Ok(ogd_ops::rng::dropout(x, self.dropout, &keys)?),
             None => Ok(x.shallow_clone()),
         }
     }
@@ -142,8 +142,9 @@ pub fn dropout_scope_rows<R>(keys: Vec<Key>, f: impl FnOnce() -> R) -> R {
 /// runs a micro-batch's samples one at a time gives sample j the masks it would have had packed. With
 /// one key or no scope, `f` runs under the scope as it is.
 pub fn row_scope<R>(j: usize, f: impl FnOnce() -> R) -> R {
+    // A row past the scope's keys runs under the packed scope, whose row check then refuses it.
     match current_dropout_keys() {
-        Some(keys) if keys.len() > 1 => dropout_scope(keys[j.min(keys.len() - 1)], f),
+        Some(keys) if keys.len() > 1 && j < keys.len() => dropout_scope(keys[j], f),
         _ => f(),
     }
 }

@@ -322,7 +322,7 @@ impl Batcher {
         if !self.checked_fused {
             self.checked_fused = true;
             if model.decode == Decode::Fused && weights_stay {
-                self.fused = FusedStep::new(model, &self.table)?;
+                self.fused = FusedStep::new(model)?;
             }
         }
         let graphable = matches!(model.decode, Decode::Graph | Decode::Fused) && weights_stay;

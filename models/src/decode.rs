@@ -57,22 +57,20 @@ pub struct DecodeStats {
 ///   the step projects with one GEMM instead of three (0.9 GB by count at InternVL3-8B's shape, 6% of
 ///   its weights; the peak allocated at batch 1 rose 0.38 GiB on an H200): the copy is made per call,
 ///   since `&Qwen2` may be merged or reloaded between calls;
-/// - RoPE's sin table with rotate_half's sign folded in, so the rotation over q and k together is
-///   `x cos + roll(x, d/2) sin'`, four kernels for both where `Rope::apply` takes five for each, with
-///   the same products and sum (a sign flip is exact: the CPU test holds it bit for bit);
+/// - RoPE over q and k together by [`Rope::apply_seq`] (`x cos + roll(x, d/2) sin'`, the table's sin
+///   with rotate_half's sign folded in), four kernels for both where `Rope::apply` takes five for
+///   each, with the same products and sum (a sign flip is exact: the CPU tests hold it bit for bit);
 /// - the key mask as an additive bias (0 / -inf, what attention makes of a boolean mask) built once
 ///   a step rather than by each layer's attention;
 /// - the two residual adds inside o_proj's and down_proj's GEMMs (`addmm`).
 pub(crate) struct FusedStep {
     qkv: Vec<(Tensor, Option<Tensor>)>,
-    /// [positions, head_dim] sin with the first half negated.
-    sin_signed: Tensor,
 }
 
 impl FusedStep {
     /// None when a q, k, v, o or down projection carries an unmerged adapter, or o or down a bias (the
     /// fused step reads their weights directly, so the delta must be in them, and adds no bias).
-    pub(crate) fn new(model: &Qwen2, table: &Rope) -> Result<Option<FusedStep>> {
+    pub(crate) fn new(model: &Qwen2) -> Result<Option<FusedStep>> {
         let unmerged = |l: &crate::nn::Linear| l.lora.as_ref().is_some_and(|a| !a.merged);
         let read_raw = |l: &DecoderLayer| [&l.self_attn.q_proj, &l.self_attn.k_proj, &l.self_attn.v_proj, &l.self_attn.o_proj, &l.mlp.down_proj].into_iter().any(unmerged);
         if model.layers.iter().any(|l| read_raw(l) || l.self_attn.o_proj.bias.is_some() || l.mlp.down_proj.bias.is_some()) {
@@ -92,15 +90,19 @@ impl FusedStep {
                 Ok((w, b))
             })
             .collect::<Result<Vec<_>>>()?;
-        let sin_signed = table.sin_signed.as_ref().ok_or_else(|| ModelError::Input("a RoPE table without its signed sin".into()))?.shallow_clone();
-        Ok(Some(FusedStep { qkv, sin_signed }))
+        Ok(Some(FusedStep { qkv }))
     }
 
     /// The step's RoPE at `positions` [B] ([B, 1, 1, d]): cos, and the signed sin when fused.
     pub(crate) fn rope(fused: Option<&FusedStep>, table: &Rope, positions: &Tensor) -> Result<Rope> {
         let (b, d) = (positions.size()[0], table.cos.size()[1]);
-        let sin = fused.map_or(&table.sin, |f| &f.sin_signed);
-        Ok(Rope { cos: table.cos.f_index_select(0, positions)?.f_view([b, 1, 1, d])?, sin: sin.f_index_select(0, positions)?.f_view([b, 1, 1, d])?, sin_signed: None })
+        let at = |t: &Tensor| -> Result<Tensor> { Ok(t.f_index_select(0, positions)?.f_view([b, 1, 1, d])?) };
+        // The signed sin only for the fused step's roll (`Rope::apply_seq`): the graph path's step stays as it was.
+        let sin_signed = match (fused, &table.sin_signed) {
+            (Some(_), Some(s)) => Some(at(s)?),
+            _ => None,
+        };
+        Ok(Rope { cos: at(&table.cos)?, sin: at(&table.sin)?, sin_signed })
     }
 
     /// The step's key mask [B, 1, 1, slots] from `key_valid` [B, slots]: boolean, or additive when fused.
@@ -306,7 +308,7 @@ pub fn generate(
     };
     let table = Rope::new(cfg, positions_needed, kind, device)?;
     let weights_stay = store.streamed_bytes_per_pass() == 0 && !store.collective();
-    let fused = if path == Decode::Fused && weights_stay { FusedStep::new(model, &table)? } else { None };
+    let fused = if path == Decode::Fused && weights_stay { FusedStep::new(model)? } else { None };
     let fused = fused.as_ref();
 
     let mut run_step = |rng_step: u64| -> Result<()> {
@@ -391,7 +393,7 @@ pub(crate) fn step_layer(l: &DecoderLayer, x: &Tensor, rope: &Rope, mask: &Tenso
             // [B, 1, heads + 2 kv heads, d]: q's heads, then k's, then v's.
             let y = xn.f_linear(w, bias.as_ref())?.f_view([b, 1, a.heads + 2 * a.kv_heads, d])?;
             let qk = y.f_narrow(2, 0, a.heads + a.kv_heads)?;
-            let qk = &qk * &rope.cos + qk.f_roll([d / 2].as_slice(), [-1i64].as_slice())? * &rope.sin;
+            let qk = rope.apply_seq(&qk)?;
             let q = qk.f_narrow(2, 0, a.heads)?.f_transpose(1, 2)?;
             let k = qk.f_narrow(2, a.heads, a.kv_heads)?.f_transpose(1, 2)?;
             (q, k, y.f_narrow(2, a.heads + a.kv_heads, a.kv_heads)?.f_transpose(1, 2)?)
@@ -459,11 +461,12 @@ mod tests {
         let cfg = model.cfg.clone();
         let (b, slots, d, kvh) = (3i64, 16i64, cfg.head_dim(), cfg.kv_heads());
         let table = Rope::new(&cfg, slots, Kind::Float, Device::Cpu).unwrap();
-        let fused = FusedStep::new(&model, &table).unwrap().expect("merged weights fuse");
+        let fused = FusedStep::new(&model).unwrap().expect("merged weights fuse");
         let positions = Tensor::from_slice(&[4i64, 9, 2]);
         let (plain_rope, fused_rope) = (FusedStep::rope(None, &table, &positions).unwrap(), FusedStep::rope(Some(&fused), &table, &positions).unwrap());
         let x = ogd_ops::rng::normal(ogd_ops::rng::Key::new(3), &[b, 1, cfg.num_attention_heads, d], Kind::Float, Device::Cpu).unwrap();
-        let rolled = &x * &fused_rope.cos + x.roll([d / 2].as_slice(), [-1i64].as_slice()) * &fused_rope.sin;
+        let rolled = fused_rope.apply_seq(&x).unwrap();
+        assert!(plain_rope.sin_signed.is_none(), "the graph path's step indexes no signed sin");
         assert!(rolled.equal(&plain_rope.apply(&x.transpose(1, 2)).unwrap().transpose(1, 2)), "the roll under the signed sin is rotate_half");
 
         let key_valid = Tensor::zeros([b, slots], (Kind::Bool, Device::Cpu));
@@ -490,12 +493,12 @@ mod tests {
             crate::lora::apply(&mut m, &crate::lora::LoraConfig { r: 2, lora_alpha: 4.0, lora_dropout: 0.0, use_rslora: false, target_modules: crate::lora::Targets::Regex(format!(".*{module}")) }, 1).unwrap();
             m
         };
-        assert!(FusedStep::new(&adapt("down_proj"), &table).unwrap().is_none(), "an unmerged adapter on down_proj");
+        assert!(FusedStep::new(&adapt("down_proj")).unwrap().is_none(), "an unmerged adapter on down_proj");
         let mut merged = adapt("down_proj");
         crate::lora::merge(&mut merged, true).unwrap();
-        assert!(FusedStep::new(&merged, &table).unwrap().is_some(), "the same adapter merged");
+        assert!(FusedStep::new(&merged).unwrap().is_some(), "the same adapter merged");
         model = adapt("v_proj");
-        assert!(FusedStep::new(&model, &table).unwrap().is_none(), "an unmerged adapter on v_proj");
+        assert!(FusedStep::new(&model).unwrap().is_none(), "an unmerged adapter on v_proj");
         let mut stats = DecodeStats::default();
         let prompts = vec![vec![5, 9, 13]];
         let out = tch::no_grad(|| generate(&model, Decode::Fused, &mut crate::layer_loop::Resident, &prompts, 6, -1, Sampling::Greedy, &|ids| model.embed(ids), &mut |_, _| true, Some(&mut stats))).unwrap();

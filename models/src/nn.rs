@@ -27,8 +27,10 @@ impl Linear {
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        // One node for the base GEMM and the adapter: no "lora" phase of its own (it holds the base's
+        // GEMM too), so its time shows in the enclosing attention / MLP phase.
         if let Some(l) = self.lora.as_ref().filter(|l| !l.merged && l.fused_backward) {
-            if let Some(y) = ogd_ops::phases::phase("lora", || l.linear(x, &self.weight, self.bias.as_ref()))? {
+            if let Some(y) = l.linear(x, &self.weight, self.bias.as_ref())? {
                 return Ok(y);
             }
         }

@@ -200,67 +200,50 @@ pub fn uniform_range(key: Key, shape: &[i64], lo: f64, hi: f64, kind: Kind, devi
     Ok((uniform(key, shape, Kind::Float, device)? * (hi - lo) + lo).f_to_kind(kind)?)
 }
 
-/// Inverted dropout: `x * keep / (1 - p)` with keep ~ Bernoulli(1 - p), the mask a function of `key`.
-/// Computed as [`kept`]`(x) / (1 - p)` (`where(keep, x, 0)`, then the scale): the same values and
-/// gradients as the product (zeros unsigned), one pass fewer, and autograd keeps the 1-byte mask
-/// rather than a copy in x's dtype.
-pub fn dropout(x: &Tensor, p: f64, key: Key) -> Result<Tensor> {
+/// Inverted dropout: `x * keep / (1 - p)` with keep ~ Bernoulli(1 - p), the mask a function of the
+/// keys ([`keep_mask_rows`]). Computed as [`kept`]`(x) / (1 - p)` (`where(keep, x, 0)`, then the
+/// scale): the same values and gradients as the product (zeros unsigned), one pass fewer, and
+/// autograd keeps the 1-byte mask rather than a copy in x's dtype.
+pub fn dropout(x: &Tensor, p: f64, keys: &[Key]) -> Result<Tensor> {
     if p <= 0.0 {
         return Ok(x.shallow_clone());
     }
     // 0 / (1 - p) is 0 and a kept x / (1 - p) rounds as it would before the select: the same values.
-    kept(x, p, key)?.f_div_scalar(1.0 - p)
+    kept(x, p, keys)?.f_div_scalar(1.0 - p)
 }
 
 /// [`dropout`] without its scale: `where(keep, x, 0)`, the same mask, so `kept(x) / (1 - p)` is
 /// `dropout(x)`. For a caller that multiplies the result by a matrix and can put `1 / (1 - p)` on the
 /// smaller product (LoRA's A output is [tokens, r]): one pass over x fewer.
-pub fn kept(x: &Tensor, p: f64, key: Key) -> Result<Tensor> {
-    if p <= 0.0 {
-        return Ok(x.shallow_clone());
-    }
-    let keep = keep_mask(key, 0, x.numel() as i64, p, x.device())?.f_view(x.size().as_slice())?;
-    let zero = Tensor::f_zeros([], (x.kind(), x.device()))?;
-    x.f_where_self(&keep, &zero)
-}
-
-/// [`kept`] with one key per row of a packed micro-batch: `keys[b]` draws the mask of `x[b]` as
-/// [`kept`] would over that row alone, so a sample keeps its mask when packed (and, the mask being a
-/// function of the element's offset in its row, when right-padded). One key: [`kept`] over all of `x`.
-pub fn kept_rows(x: &Tensor, p: f64, keys: &[Key]) -> Result<Tensor> {
-    if let [key] = keys {
-        return kept(x, p, *key);
-    }
-    match keep_rows(x, p, keys)? {
+pub fn kept(x: &Tensor, p: f64, keys: &[Key]) -> Result<Tensor> {
+    match keep_mask_rows(x, p, keys)? {
         None => Ok(x.shallow_clone()),
         Some(keep) => x.f_where_self(&keep, &Tensor::f_zeros([], (x.kind(), x.device()))?),
     }
 }
 
-/// The mask [`kept_rows`] applies, shaped as `x` (None when p = 0): for a caller that applies it
-/// itself (`kernels::lora_linear`).
-pub fn keep_rows(x: &Tensor, p: f64, keys: &[Key]) -> Result<Option<Tensor>> {
+/// Dropout's keep mask, shaped as `x` (None when p = 0). One key draws it over all of `x`; one key per
+/// row of a packed micro-batch draws row b's as that key would over the row alone, so a sample keeps
+/// its mask when packed (and, a row's mask being a function of the element's offset in it, when
+/// right-padded). Other key counts are refused.
+pub fn keep_mask_rows(x: &Tensor, p: f64, keys: &[Key]) -> Result<Option<Tensor>> {
     if p <= 0.0 {
         return Ok(None);
     }
-    if let [key] = keys {
-        return Ok(Some(keep_mask(*key, 0, x.numel() as i64, p, x.device())?.f_view(x.size().as_slice())?));
-    }
-    let rows = x.size().first().copied().unwrap_or(0);
-    if rows != keys.len() as i64 {
-        return Err(tch::TchError::Shape(format!("dropout over a packed micro-batch: {} keys for an input of {rows} rows ({:?})", keys.len(), x.size())));
-    }
-    let row = x.numel() as i64 / rows.max(1);
-    let masks = keys.iter().map(|k| keep_mask(*k, 0, row, p, x.device())).collect::<Result<Vec<_>>>()?;
-    Ok(Some(Tensor::f_cat(&masks, 0)?.f_view(x.size().as_slice())?))
-}
-
-/// [`dropout`] with one key per row ([`kept_rows`]).
-pub fn dropout_rows(x: &Tensor, p: f64, keys: &[Key]) -> Result<Tensor> {
-    if p <= 0.0 {
-        return Ok(x.shallow_clone());
-    }
-    kept_rows(x, p, keys)?.f_div_scalar(1.0 - p)
+    let shape = x.size();
+    let masks = match keys {
+        [key] => vec![keep_mask(*key, 0, x.numel() as i64, p, x.device())?],
+        _ => {
+            let rows = shape.first().copied().unwrap_or(0);
+            if rows != keys.len() as i64 {
+                return Err(tch::TchError::Shape(format!("dropout over a packed micro-batch: {} keys for an input of {rows} rows ({shape:?})", keys.len())));
+            }
+            let row = x.numel() as i64 / rows.max(1);
+            keys.iter().map(|k| keep_mask(*k, 0, row, p, x.device())).collect::<Result<Vec<_>>>()?
+        }
+    };
+    let keep = if masks.len() == 1 { masks.into_iter().next().expect("one mask") } else { Tensor::f_cat(&masks, 0)? };
+    Ok(Some(keep.f_view(shape.as_slice())?))
 }
 
 /// Gumbel(0, 1) noise: argmax(logits + g) samples softmax(logits) (the Gumbel-max trick).
@@ -321,7 +304,7 @@ mod tests {
         assert!(c.abs() < 1e-2, "lag-1 correlation {c}");
         // Dropout keeps 1 - p of the elements and preserves the mean.
         let x = Tensor::ones([n], (Kind::Float, Device::Cpu));
-        let d = dropout(&x, 0.25, Key::new(4)).unwrap();
+        let d = dropout(&x, 0.25, &[Key::new(4)]).unwrap();
         let kept = f64::try_from(d.gt(0.0).to_kind(Kind::Float).mean(Kind::Float)).unwrap();
         assert!((kept - 0.75).abs() < 5e-3, "kept {kept}");
     }
@@ -369,11 +352,11 @@ mod tests {
     }
 
     /// [`dropout`] as the product it replaces: what the tests hold it to.
-    pub fn dropout_product(x: &Tensor, p: f64, key: Key) -> Result<Tensor> {
+    pub fn dropout_product(x: &Tensor, p: f64, keys: &[Key]) -> Result<Tensor> {
         if p <= 0.0 {
             return Ok(x.shallow_clone());
         }
-        let keep = keep_mask(key, 0, x.numel() as i64, p, x.device())?.f_view(x.size().as_slice())?;
+        let keep = keep_mask(keys[0], 0, x.numel() as i64, p, x.device())?.f_view(x.size().as_slice())?;
         Ok(x.f_mul(&keep.f_to_kind(x.kind())?)? / (1.0 - p))
     }
 
@@ -382,15 +365,17 @@ mod tests {
     #[test]
     fn packed_rows_keep_their_own_masks() {
         let (p, keys) = (0.3, [Key::new(1), Key::new(2)]);
-        let alone = |k: Key, t: i64| kept(&Tensor::ones([1, t, 5], (Kind::Float, Device::Cpu)), p, k).unwrap();
+        let ones = |b: i64, t: i64| Tensor::ones([b, t, 5], (Kind::Float, Device::Cpu));
+        let alone = |k: Key, t: i64| kept(&ones(1, t), p, &[k]).unwrap();
         // Row 0 is a 4-token sample, row 1 a 6-token one; both padded to 6.
-        let packed = kept_rows(&Tensor::ones([2, 6, 5], (Kind::Float, Device::Cpu)), p, &keys).unwrap();
+        let packed = kept(&ones(2, 6), p, &keys).unwrap();
         assert!(packed.get(0).narrow(0, 0, 4).equal(&alone(keys[0], 4).get(0)));
         assert!(packed.get(1).equal(&alone(keys[1], 6).get(0)));
         assert!(!packed.get(0).equal(&packed.get(1)), "the rows draw different masks");
-        let one = kept_rows(&Tensor::ones([2, 6, 5], (Kind::Float, Device::Cpu)), p, &keys[..1]).unwrap();
-        assert!(one.equal(&kept(&Tensor::ones([2, 6, 5], (Kind::Float, Device::Cpu)), p, keys[0]).unwrap()));
-        let e = kept_rows(&Tensor::ones([3, 6, 5], (Kind::Float, Device::Cpu)), p, &keys).unwrap_err().to_string();
+        // One key draws over the whole tensor, not row by row.
+        let whole = keep_mask(keys[0], 0, 60, p, Device::Cpu).unwrap().view([2, 6, 5]);
+        assert!(kept(&ones(2, 6), p, &keys[..1]).unwrap().ne(0.0).equal(&whole));
+        let e = kept(&ones(3, 6), p, &keys).unwrap_err().to_string();
         assert!(e.contains("2 keys") && e.contains("3 rows"), "{e}");
     }
 
@@ -401,8 +386,8 @@ mod tests {
         for kind in [Kind::Float, Kind::BFloat16] {
             let x = normal(Key::new(8), &[6, 333], Kind::Float, Device::Cpu).unwrap().to_kind(kind).set_requires_grad(true);
             let g = normal(Key::new(9), &[6, 333], Kind::Float, Device::Cpu).unwrap().to_kind(kind);
-            let run = |f: fn(&Tensor, f64, Key) -> Result<Tensor>| {
-                let y = f(&x, 0.05, Key::new(4)).unwrap();
+            let run = |f: fn(&Tensor, f64, &[Key]) -> Result<Tensor>| {
+                let y = f(&x, 0.05, &[Key::new(4)]).unwrap();
                 (&y * &g).sum(Kind::Float).backward();
                 let dx = x.grad().copy();
                 x.shallow_clone().zero_grad();

@@ -111,31 +111,17 @@ pub fn bootstrap_ci95(v: &[f64]) -> Option<[f64; 2]> {
 
 /// [1, S] prompt ids, [N, 3, H, W] tiles, [1, 16, 6] past states of a sample on `device`.
 fn inputs(s: &DecoderSample, kind: Kind, device: Device) -> anyhow::Result<(Tensor, Tensor, Tensor)> {
-    let ids = Tensor::f_from_slice(&s.prompt_ids)?.f_view([1, -1])?.f_to_device(device)?;
-    let px = setup::tiles(&s.inputs, kind, device)?;
-    let past: Vec<f32> = s.inputs.past.iter().flatten().copied().collect();
-    let past = Tensor::f_from_slice(&past)?.f_view([1, 16, 6])?.f_to_kind(kind)?.f_to_device(device)?;
-    Ok((ids, px, past))
+    // One frame pads nothing: any image token id will do.
+    packed_inputs(&[s], 0, kind, device)
 }
 
-/// [`inputs`] of several frames: ids [B, P] right-padded to the longest prompt (by an id that is not
-/// `<IMG_CONTEXT>`, which `embed` fills with image features), every frame's tiles in order, pasts [B, 16, 6].
+/// [`inputs`] of a micro-batch of frames ([`setup::packed`]), with their pasts [B, 16, 6].
 fn packed_inputs(items: &[&DecoderSample], image_token: i64, kind: Kind, device: Device) -> anyhow::Result<(Tensor, Tensor, Tensor)> {
-    if let [s] = items {
-        return inputs(s, kind, device);
-    }
-    let longest = items.iter().map(|s| s.prompt_ids.len()).max().unwrap_or(0);
-    let pad = if image_token == 0 { 1 } else { 0 };
-    let mut ids = Vec::with_capacity(items.len() * longest);
-    for s in items {
-        ids.extend_from_slice(&s.prompt_ids);
-        ids.extend(std::iter::repeat_n(pad, longest - s.prompt_ids.len()));
-    }
-    let ids = Tensor::f_from_slice(&ids)?.f_view([items.len() as i64, longest as i64])?.f_to_device(device)?;
-    let px = items.iter().map(|s| setup::tiles(&s.inputs, kind, device)).collect::<anyhow::Result<Vec<_>>>()?;
+    let rows: Vec<_> = items.iter().map(|s| (s.prompt_ids.clone(), &s.inputs)).collect();
+    let (ids, px) = setup::packed(&rows, image_token, kind, device)?;
     let past: Vec<f32> = items.iter().flat_map(|s| s.inputs.past.iter().flatten().copied()).collect();
     let past = Tensor::f_from_slice(&past)?.f_view([items.len() as i64, 16, 6])?.f_to_kind(kind)?.f_to_device(device)?;
-    Ok((ids, Tensor::f_cat(&px, 0)?, past))
+    Ok((ids, px, past))
 }
 
 /// Where a prompt's `<IMG_CONTEXT>` tokens are.

@@ -87,7 +87,25 @@ pub fn load_model_with(dir: &Path, kind: Kind, device: Device, tok: &ChatTokeniz
 /// [1, S] ids and [N, 3, H, W] tiles of a sample on `device`.
 pub fn model_inputs(s: &StudentSample, kind: Kind, device: Device) -> anyhow::Result<(Tensor, Tensor)> {
     let ids: Vec<i64> = s.prompt_ids.iter().chain(&s.answer_ids).copied().collect();
-    Ok((Tensor::f_from_slice(&ids)?.f_view([1, -1])?.f_to_device(device)?, tiles(&s.inputs, kind, device)?))
+    // One sample pads nothing: any image token id will do.
+    packed(&[(ids, &s.inputs)], 0, kind, device)
+}
+
+/// A packed micro-batch's inputs on `device`: the samples' ids as one [B, T] batch, each right-padded
+/// to the longest by an id that is not `image_token` (`embed` fills those with image features; causal
+/// attention keeps the padding from every real token), and all their tiles in order [N, 3, H, W].
+pub fn packed(samples: &[(Vec<i64>, &ogd_data::inputs::ModelInputs)], image_token: i64, kind: Kind, device: Device) -> anyhow::Result<(Tensor, Tensor)> {
+    let longest = samples.iter().map(|(ids, _)| ids.len()).max().unwrap_or(0);
+    let pad = if image_token == 0 { 1 } else { 0 };
+    let mut ids = Vec::with_capacity(samples.len() * longest);
+    for (row, _) in samples {
+        ids.extend_from_slice(row);
+        ids.extend(std::iter::repeat_n(pad, longest - row.len()));
+    }
+    let ids = Tensor::f_from_slice(&ids)?.f_view([samples.len() as i64, longest as i64])?.f_to_device(device)?;
+    let mut px = samples.iter().map(|(_, inputs)| tiles(inputs, kind, device)).collect::<anyhow::Result<Vec<_>>>()?;
+    let px = if px.len() == 1 { px.remove(0) } else { Tensor::f_cat(&px, 0)? };
+    Ok((ids, px))
 }
 
 /// A frame's camera tiles [N, 3, H, W] as `kind` on `device`.

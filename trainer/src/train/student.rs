@@ -20,7 +20,7 @@ use ogd_ops::distill::{distill_loss, DistillWeights, TeacherTargets};
 use tch::{Device, Kind, Tensor};
 
 use ogd_parallel::optimizer::{FlatAdamW, Gated};
-use super::setup::{model_inputs, tiles};
+use super::setup::tiles;
 use crate::config::{DistillJob, LoraSection, TrainMode};
 
 pub fn lora_config(l: &LoraSection) -> LoraConfig {
@@ -191,7 +191,8 @@ impl Student {
         let lm = &self.model.language_model;
         let kind = lm.embed_tokens.kind();
         let device = lm.embed_tokens.device();
-        let (ids, px) = self.packed_inputs(items, kind, device)?;
+        let rows: Vec<_> = items.iter().map(|it| (it.sample.prompt_ids.iter().chain(&it.sample.answer_ids).copied().collect(), &it.sample.inputs)).collect();
+        let (ids, px) = super::setup::packed(&rows, self.model.cfg.image_token_id, kind, device)?;
         let embeds = phase("embed", || tch::no_grad(|| self.model.embed(&ids, Some(&px))))?;
         // The four loss parts, and for the checkpointed backward the last layer output and its inputs.
         type Pass = ([Tensor; 4], Option<(Tensor, layer_loop::Saved<ogd_models::qwen2::Rope>)>);
@@ -219,28 +220,26 @@ impl Student {
             let answers: Vec<i64> = items.iter().flat_map(|it| it.sample.answer_ids.iter().copied()).collect();
             let labels = Tensor::from_slice(&answers).to_device(device);
             let head = lm.lm_head.as_ref().unwrap_or(&lm.embed_tokens);
-            // The teacher's targets of every item, or none (an item without them in distill mode is refused).
-            let teachers = |what: &str, pick: &dyn Fn(&TeacherSample) -> Option<Vec<Tensor>>| -> anyhow::Result<Option<Vec<Tensor>>> {
-                let per: Vec<Option<Vec<Tensor>>> = items.iter().map(|it| it.teacher.as_ref().and_then(pick)).collect();
+            // One teacher target of every item, on the device, in item order; none when no item has
+            // it; refused when only some do.
+            let stacked = |what: &str, pick: &dyn Fn(&TeacherSample) -> Option<&Tensor>| -> anyhow::Result<Option<Tensor>> {
+                let per: Vec<Option<&Tensor>> = items.iter().map(|it| it.teacher.as_ref().and_then(pick)).collect();
                 if per.iter().all(Option::is_none) {
                     return Ok(None);
                 }
-                let mut per = per.into_iter().zip(items).map(|(p, it)| p.with_context(|| format!("frame {:?} has no teacher {what} in the cache, others of its micro-batch have", it.sample.id))).collect::<anyhow::Result<Vec<_>>>()?;
-                if per.len() == 1 {
-                    return Ok(per.pop());
-                }
-                let n = per[0].len();
-                Ok(Some((0..n).map(|j| Tensor::f_cat(&per.iter().map(|p| p[j].shallow_clone()).collect::<Vec<_>>(), 0)).collect::<Result<Vec<_>, _>>()?))
+                let per = per.into_iter().zip(items).map(|(t, it)| t.with_context(|| format!("frame {:?} has no teacher {what} in the cache, others of its micro-batch have", it.sample.id))).collect::<anyhow::Result<Vec<_>>>()?;
+                let t = if let [one] = per[..] { one.shallow_clone() } else { Tensor::f_cat(&per, 0)? };
+                Ok(Some(t.f_to_device(device)?))
             };
             let teacher_hidden = match self.mode {
-                TrainMode::Distill if self.projection.is_some() => teachers("hidden states", &|t| Some(vec![t.hidden.to_kind(kind).to_device(device)]))?.map(|mut v| v.remove(0)),
+                TrainMode::Distill if self.projection.is_some() => stacked("hidden states", &|t| Some(&t.hidden))?.map(|h| h.to_kind(kind)),
                 _ => None,
             };
             let top_k = match self.mode {
-                TrainMode::Distill if self.weights.kl > 0.0 => teachers("top-k logits", &|t| t.top_k.as_ref().map(|(i, l)| vec![i.to_device(device), l.to_device(device)]))?.map(|mut v| {
-                    let l = v.remove(1);
-                    (v.remove(0), l)
-                }),
+                TrainMode::Distill if self.weights.kl > 0.0 => match (stacked("top-k ids", &|t| t.top_k.as_ref().map(|k| &k.0))?, stacked("top-k logits", &|t| t.top_k.as_ref().map(|k| &k.1))?) {
+                    (Some(i), Some(l)) => Some((i, l)),
+                    _ => None,
+                },
                 _ => None,
             };
             let es = match (&self.projection, &teacher_hidden) {
@@ -265,26 +264,6 @@ impl Student {
         let [total, logit, kl, embed] = values.each_ref().map(|t| f64::try_from(t).unwrap_or(f64::NAN));
         ensure!(total.is_finite(), "the loss is {total} for frame(s) {:?}", items.iter().map(|it| it.sample.id.as_str()).collect::<Vec<_>>());
         Ok(Parts { total, logit, kl, embed })
-    }
-
-    /// The micro-batch's ids [B, T] (each right-padded to the longest) and all their tiles in order.
-    fn packed_inputs(&self, items: &[&Item], kind: Kind, device: Device) -> anyhow::Result<(Tensor, Tensor)> {
-        if let [item] = items {
-            return model_inputs(&item.sample, kind, device);
-        }
-        let t = items.iter().map(|it| it.sample.prompt_ids.len() + it.sample.answer_ids.len()).max().unwrap_or(0);
-        // Any id but <IMG_CONTEXT> (which `embed` fills with image features) pads: causal attention
-        // keeps it from every real token.
-        let pad = if self.model.cfg.image_token_id == 0 { 1 } else { 0 };
-        let mut ids = Vec::with_capacity(items.len() * t);
-        for it in items {
-            let s = &it.sample;
-            ids.extend(s.prompt_ids.iter().chain(&s.answer_ids).copied());
-            ids.extend(std::iter::repeat_n(pad, t - s.prompt_ids.len() - s.answer_ids.len()));
-        }
-        let ids = Tensor::f_from_slice(&ids)?.f_view([items.len() as i64, t as i64])?.f_to_device(device)?;
-        let px = items.iter().map(|it| tiles(&it.sample.inputs, kind, device)).collect::<anyhow::Result<Vec<_>>>()?;
-        Ok((ids, Tensor::f_cat(&px, 0)?))
     }
 
 }
