@@ -111,14 +111,15 @@ step bench-distill-micro-norecompute bash -c "for n in ${OGD_MICRO_BATCHES_NOREC
 step bench-distill-micro-hf bash -c "cd scripts/reference && for n in ${OGD_MICRO_BATCHES_HF:-4}; do python3 bench_distill_hf.py ${OGD_BENCH_DISTILL_ARGS:-} --batch \$n --micro-batch \$n --json '$OUT/bench-distill-hf-mb'\$n.json || exit 1; done;
   for n in ${OGD_MICRO_BATCHES_HF_NORECOMPUTE:-2}; do python3 bench_distill_hf.py ${OGD_BENCH_DISTILL_ARGS:-} --batch \$n --micro-batch \$n --no-checkpointing --json '$OUT/bench-distill-hf-norecompute-mb'\$n.json || exit 1; done"
 step bench-distill-micro-table bash -c "python3 scripts/reference/bench_table.py '$OUT/bench-distill-hf.json' '$OUT/bench-distill-ogd.json' \$(ls '$OUT'/bench-distill-hf-*mb*.json '$OUT'/bench-distill-ogd-*mb*.json 2>/dev/null)"
-# Each adapted linear and its adapter as one autograd node (lora.fused_backward; csrc/autograd.cpp
-# LoraLinear), at one and at four samples a forward: tokens/s beside bench-distill /
-# bench-distill-micro*, and the first steps' losses held to the composite's (same inputs, bf16: 1e-2).
-step bench-distill-fused-lora-backward bash -c "'$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --fused-lora-backward --json '$OUT/bench-distill-ogd-fused-lora-backward.json' &&
-  '$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --batch 4 --micro-batch 4 --no-checkpointing --fused-lora-backward --json '$OUT/bench-distill-ogd-norecompute-mb4-fused-lora-backward.json' &&
-  python3 scripts/reference/compare_losses.py '$OUT/bench-distill-ogd.json' '$OUT/bench-distill-ogd-fused-lora-backward.json' --rtol 1e-2"
+# Each adapted linear by autograd's composite (lora.fused_backward = false) beside the one-node
+# default (csrc/autograd.cpp LoraLinear), at one and at four samples a forward: tokens/s beside
+# bench-distill / bench-distill-micro*, and the first steps' losses held to each other (bf16: 1e-2).
+step bench-distill-unfused-lora-backward bash -c "'$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --unfused-lora-backward --json '$OUT/bench-distill-ogd-unfused-lora-backward.json' &&
+  '$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --batch 4 --micro-batch 4 --no-checkpointing --unfused-lora-backward --json '$OUT/bench-distill-ogd-norecompute-mb4-unfused-lora-backward.json' &&
+  python3 scripts/reference/compare_losses.py '$OUT/bench-distill-ogd.json' '$OUT/bench-distill-ogd-unfused-lora-backward.json' --rtol 1e-2"
 # RoPE by rotate_half (the old kernels; the same bits) beside bench-distill's roll, one switch apart.
-step bench-distill-rope-rotate-half "$OGD_BIN" bench distill ${OGD_BENCH_DISTILL_ARGS:-} --rope-rotate-half --json "$OUT/bench-distill-ogd-rope-rotate-half.json"
+step bench-distill-rope-rotate-half bash -c "'$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --rope-rotate-half --json '$OUT/bench-distill-ogd-rope-rotate-half.json' &&
+  '$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --batch 4 --micro-batch 4 --no-checkpointing --rope-rotate-half --json '$OUT/bench-distill-ogd-norecompute-mb4-rope-rotate-half.json'"
 # One distill step's kernels, by Nsight Compute inside the profiler range (no phase edges): where its
 # GPU time goes kernel by kernel and by family (scripts/reference/kernel_table.py).
 step profile-distill bash -c "ncu --profile-from-start off --csv --metrics gpu__time_duration.sum '$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --iters 1 --profile-step > '$OUT/ncu-distill.csv' 2> '$OUT/ncu-distill.err';
@@ -167,8 +168,8 @@ step bench-model-table-offload python3 scripts/reference/bench_table.py "$OUT/be
 nemo="--seq 4096 --batch 2"
 step bench-model-nemo "$OGD_BIN" bench model $nemo --no-checkpointing --chunk 1024 --phases 2 --json "$OUT/bench-model-nemo-ogd.json"
 step bench-model-nemo-recompute "$OGD_BIN" bench model $nemo --chunk 1024 --json "$OUT/bench-model-nemo-ogd-recompute.json"
-# The same with each adapted linear and its adapter as one autograd node (lora.fused_backward).
-step bench-model-nemo-fused-lora-backward "$OGD_BIN" bench model $nemo --no-checkpointing --chunk 1024 --fused-lora-backward --json "$OUT/bench-model-nemo-ogd-fused-lora-backward.json"
+# The same with each adapted linear by autograd's composite (lora.fused_backward = false).
+step bench-model-nemo-unfused-lora-backward "$OGD_BIN" bench model $nemo --no-checkpointing --chunk 1024 --unfused-lora-backward --json "$OUT/bench-model-nemo-ogd-unfused-lora-backward.json"
 step bench-model-nemo-hf-liger bash -c "cd scripts/reference && python3 bench_model_hf.py $nemo --no-checkpointing --liger --json '$OUT/bench-model-nemo-hf-liger.json'"
 step bench-model-nemo-hf bash -c "cd scripts/reference && python3 bench_model_hf.py $nemo --no-checkpointing --json '$OUT/bench-model-nemo-hf.json'"
 step bench-model-nemo-table python3 scripts/reference/bench_table.py "$OUT/bench-model-nemo-hf.json" "$OUT/bench-model-nemo-hf-liger.json" "$OUT/bench-model-nemo-ogd.json" "$OUT/bench-model-nemo-ogd-recompute.json"
@@ -183,6 +184,13 @@ step bench-generate "$OGD_BIN" bench generate ${OGD_BENCH_GENERATE_ARGS:-} --jso
 # (issue 38's batch-1 row: where its 7.3 ms against a 3.4 ms bound go).
 step profile-generate bash -c "ncu --profile-from-start off --graph-profiling node --csv --metrics gpu__time_duration.sum,dram__bytes.sum '$OGD_BIN' bench generate --batches 1 --paths fused --new 8 --check 0 --profile-step > '$OUT/ncu-generate.csv' 2> '$OUT/ncu-generate.err';
   python3 scripts/reference/kernel_table.py '$OUT/ncu-generate.csv' --json '$OUT/kernels-generate.json'"
+# The fused step attending by two batched GEMMs (--decode-attention gemm / auto) beside libtorch's
+# attention kernel (bench-generate), and its one step kernel by kernel; the first 64 tokens of each
+# held to the plain loop's (bf16: greedy near-ties of the random model may part them; the f32 CPU tests hold them exactly).
+step bench-generate-gemm-attention bash -c "for a in gemm auto; do '$OGD_BIN' bench generate ${OGD_BENCH_GENERATE_ARGS:-} --decode-attention \$a --json '$OUT/bench-generate-ogd-attention-'\$a.json || exit 1; done"
+step profile-generate-gemm-attention bash -c "ncu --profile-from-start off --graph-profiling node --csv --metrics gpu__time_duration.sum,dram__bytes.sum '$OGD_BIN' bench generate --batches 1 --paths fused --new 8 --check 0 --decode-attention gemm --profile-step > '$OUT/ncu-generate-gemm.csv' 2> '$OUT/ncu-generate-gemm.err';
+  python3 scripts/reference/kernel_table.py '$OUT/ncu-generate-gemm.csv' --json '$OUT/kernels-generate-gemm.json'"
+step bench-generate-check-gemm-attention "$OGD_BIN" bench generate --batches 1,32 --paths fused --new 72 --check 64 --decode-attention gemm --json "$OUT/bench-generate-ogd-check-gemm.json"
 # The same with every RMSNorm op by op (run.fused_norm = false), beside CUDA's default fused norms.
 step bench-generate-unfused-norm "$OGD_BIN" bench generate ${OGD_BENCH_GENERATE_ARGS:-} --unfused-norm --json "$OUT/bench-generate-ogd-unfused-norm.json"
 step bench-generate-hf bash -c "cd scripts/reference && python3 bench_generate_hf.py ${OGD_BENCH_GENERATE_HF_ARGS:---caches dynamic} --json '$OUT/bench-generate-hf.json'"
@@ -200,6 +208,7 @@ step bench-serve-continuous-graph "$OGD_BIN" bench serve --batching continuous -
 step bench-serve-continuous-chunked "$OGD_BIN" bench serve --batching continuous --decode fused --prefill-chunk 256 --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-chunked.json"
 # The same with the fused step (q, k, v by one GEMM; docs/models.md "Decode paths").
 step bench-serve-continuous-fused "$OGD_BIN" bench serve --batching continuous --decode fused --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-fused.json"
+step bench-serve-continuous-fused-gemm-attention "$OGD_BIN" bench serve --batching continuous --decode fused --decode-attention auto --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-fused-gemm-attention.json"
 step bench-serve-static-graph "$OGD_BIN" bench serve --batching static --decode graph --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-static-graph.json"
 step bench-serve-table bash -c "python3 scripts/reference/serve_table.py '$OUT/bench-generate-ogd.json' \$(ls '$OUT'/bench-serve-*.json)"
 

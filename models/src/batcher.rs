@@ -401,7 +401,7 @@ impl Batcher {
         let _ = self.key_valid.shallow_clone().f_index_fill_(1, &inputs.slot, 1)?;
         let mask = FusedStep::mask(fused, &self.key_valid, model.embed_tokens.kind())?;
         let (k, v) = (&self.k, &self.v);
-        let h = sweep(store, 0..model.layers.len(), false, model.embed(&inputs.ids)?, |i, h| step_layer(&model.layers[i], h, &rope, &mask, &inputs.slot, &k[i], &v[i], fused.map(|f| f.layer(i))))?;
+        let h = sweep(store, 0..model.layers.len(), false, model.embed(&inputs.ids)?, |i, h| step_layer(&model.layers[i], h, &rope, &mask, &inputs.slot, &k[i], &v[i], fused.map(|f| (f, i))))?;
         let (_, logits) = model.head(&h)?;
         Ok(logits.f_squeeze_dim(1)?)
     }

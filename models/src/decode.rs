@@ -65,6 +65,70 @@ pub struct DecodeStats {
 /// - the two residual adds inside o_proj's and down_proj's GEMMs (`addmm`).
 pub(crate) struct FusedStep {
     qkv: Vec<(Tensor, Option<Tensor>)>,
+    attention: DecodeAttention,
+    /// kv heads, and the query heads that share each.
+    groups: (i64, i64),
+}
+
+/// How [`Decode::Fused`]'s step attends over the cache (`--decode-attention`, `run.decode_attention`).
+/// libtorch's attention kernel parallelises over (sample, kv head, 64-query tile), so one sample's
+/// step runs on 4 of the card's 132 SMs for InternVL3-8B's 4 kv heads and walks all of the cache's
+/// slots in each: 77 us a layer on an H200, 26% of the step (docs/benchmarks.md "Session 30").
+/// [`DecodeAttention::Gemm`] attends by two batched GEMMs instead (the scores, in f32, with the scale
+/// and the additive mask in the first GEMM's epilogue; a softmax in f32; the values), which cuBLAS
+/// spreads over the slots.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum DecodeAttention {
+    /// libtorch's `scaled_dot_product_attention` (the default until measured).
+    #[default]
+    Sdpa,
+    /// Two batched GEMMs and a softmax.
+    Gemm,
+    /// Gemm where samples x kv heads are fewer than [`GEMM_ATTENTION_BELOW`], else Sdpa.
+    Auto,
+}
+
+/// [`DecodeAttention::Auto`]'s threshold: under this many (sample, kv head) pairs, libtorch's kernel
+/// leaves most SMs idle.
+pub const GEMM_ATTENTION_BELOW: i64 = 64;
+
+impl std::str::FromStr for DecodeAttention {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "sdpa" => Ok(DecodeAttention::Sdpa),
+            "gemm" => Ok(DecodeAttention::Gemm),
+            "auto" => Ok(DecodeAttention::Auto),
+            other => Err(format!("unknown decode attention {other:?}: expected sdpa, gemm or auto")),
+        }
+    }
+}
+
+impl DecodeAttention {
+    pub fn name(self) -> &'static str {
+        match self {
+            DecodeAttention::Sdpa => "sdpa",
+            DecodeAttention::Gemm => "gemm",
+            DecodeAttention::Auto => "auto",
+        }
+    }
+}
+
+static DECODE_ATTENTION: std::sync::atomic::AtomicU8 = std::sync::atomic::AtomicU8::new(0);
+
+/// The process's [`DecodeAttention`] for every fused step built after it (the binary sets it from
+/// the flags or the job before building anything).
+pub fn set_decode_attention(a: DecodeAttention) {
+    DECODE_ATTENTION.store(a as u8, std::sync::atomic::Ordering::Relaxed);
+}
+
+/// See [`set_decode_attention`].
+pub fn decode_attention() -> DecodeAttention {
+    match DECODE_ATTENTION.load(std::sync::atomic::Ordering::Relaxed) {
+        1 => DecodeAttention::Gemm,
+        2 => DecodeAttention::Auto,
+        _ => DecodeAttention::Sdpa,
+    }
 }
 
 impl FusedStep {
@@ -90,7 +154,24 @@ impl FusedStep {
                 Ok((w, b))
             })
             .collect::<Result<Vec<_>>>()?;
-        Ok(Some(FusedStep { qkv }))
+        let groups = (model.cfg.kv_heads(), model.cfg.num_attention_heads / model.cfg.kv_heads());
+        Ok(Some(FusedStep { qkv, attention: decode_attention(), groups }))
+    }
+
+    /// This step attending by `attention` instead of the process's setting.
+    #[cfg(test)]
+    pub(crate) fn with_attention(mut self, attention: DecodeAttention) -> FusedStep {
+        self.attention = attention;
+        self
+    }
+
+    /// Whether a step of `b` samples attends by GEMMs ([`DecodeAttention`]).
+    pub(crate) fn attends_by_gemm(&self, b: i64) -> bool {
+        match self.attention {
+            DecodeAttention::Sdpa => false,
+            DecodeAttention::Gemm => true,
+            DecodeAttention::Auto => b * self.groups.0 < GEMM_ATTENTION_BELOW,
+        }
     }
 
     /// The step's RoPE at `positions` [B] ([B, 1, 1, d]): cos, and the signed sin when fused.
@@ -105,13 +186,20 @@ impl FusedStep {
         Ok(Rope { cos: at(&table.cos)?, sin: at(&table.sin)?, sin_signed })
     }
 
-    /// The step's key mask [B, 1, 1, slots] from `key_valid` [B, slots]: boolean, or additive when fused.
+    /// The step's key mask from `key_valid` [B, slots]: boolean [B, 1, 1, slots], or additive when
+    /// fused; attending by GEMMs, additive in f32 and laid out as the scores, [B x kv heads, group, slots]
+    /// (the first GEMM adds it in its epilogue).
     pub(crate) fn mask(fused: Option<&FusedStep>, key_valid: &Tensor, kind: Kind) -> Result<Tensor> {
         let (b, slots) = (key_valid.size()[0], key_valid.size()[1]);
         let mask = key_valid.f_view([b, 1, 1, slots])?;
+        let additive = |kind: Kind| -> Result<Tensor> { Ok(Tensor::f_zeros([b, 1, 1, slots], (kind, key_valid.device()))?.f_masked_fill(&mask.f_logical_not()?, f64::NEG_INFINITY)?) };
         match fused {
             None => Ok(mask),
-            Some(_) => Ok(Tensor::f_zeros([b, 1, 1, slots], (kind, key_valid.device()))?.f_masked_fill(&mask.f_logical_not()?, f64::NEG_INFINITY)?),
+            Some(f) if f.attends_by_gemm(b) => {
+                let (kvh, g) = f.groups;
+                Ok(additive(Kind::Float)?.f_expand([b, kvh, g, slots], false)?.f_contiguous()?.f_view([b * kvh, g, slots])?)
+            }
+            Some(_) => additive(kind),
         }
     }
 
@@ -316,7 +404,7 @@ pub fn generate(
         let rope = FusedStep::rope(fused, &table, &step.positions)?;
         let _ = step.key_valid.shallow_clone().f_index_fill_(1, &step.slot, 1)?;
         let mask = FusedStep::mask(fused, &step.key_valid, kind)?;
-        let h = sweep(store, 0..n_layers, false, x, |i, h| step_layer(&model.layers[i], h, &rope, &mask, &step.slot, &k_cache[i], &v_cache[i], fused.map(|f| f.layer(i))))?;
+        let h = sweep(store, 0..n_layers, false, x, |i, h| step_layer(&model.layers[i], h, &rope, &mask, &step.slot, &k_cache[i], &v_cache[i], fused.map(|f| (f, i))))?;
         let (_, logits) = model.head(&h)?;
         let next = sampling.pick(&logits.f_squeeze_dim(1)?, rng_step)?;
         step.next.shallow_clone().f_copy_(&next)?;
@@ -375,13 +463,15 @@ pub fn generate(
     Ok(out)
 }
 
-/// One layer for one new token per sample, over the static cache of that layer; with `qkv` (a
-/// [`FusedStep`]'s, whose `rope` and `mask` the step then made too), q, k and v by one GEMM.
+/// One layer for one new token per sample, over the static cache of that layer; with `fused` (a
+/// [`FusedStep`] and the layer's index; the step then made `rope` and `mask` by it too), q, k and v
+/// by one GEMM, the attention as it says.
 #[allow(clippy::too_many_arguments)]
-pub(crate) fn step_layer(l: &DecoderLayer, x: &Tensor, rope: &Rope, mask: &Tensor, slot: &Tensor, k_cache: &Tensor, v_cache: &Tensor, qkv: Option<&(Tensor, Option<Tensor>)>) -> Result<Tensor> {
+pub(crate) fn step_layer(l: &DecoderLayer, x: &Tensor, rope: &Rope, mask: &Tensor, slot: &Tensor, k_cache: &Tensor, v_cache: &Tensor, fused: Option<(&FusedStep, usize)>) -> Result<Tensor> {
     let a = &l.self_attn;
     let (b, d) = (x.size()[0], a.head_dim);
     let xn = l.input_layernorm.forward(x)?;
+    let qkv = fused.map(|(f, i)| f.layer(i));
     let (q, k, v) = match qkv {
         None => {
             let split = |t: Tensor, n: i64| -> Result<Tensor> { Ok(t.f_view([b, 1, n, d])?.f_transpose(1, 2)?) };
@@ -403,7 +493,12 @@ pub(crate) fn step_layer(l: &DecoderLayer, x: &Tensor, rope: &Rope, mask: &Tenso
     let _ = v_cache.shallow_clone().f_index_copy_(2, slot, &v)?;
     // Query heads h = j * g + r share kv head j: as g query rows of head j.
     let grouped = q.f_reshape([b, a.kv_heads, a.heads / a.kv_heads, d])?;
-    let o = Tensor::f_scaled_dot_product_attention(&grouped, k_cache, v_cache, Some(mask), 0.0, false, None, false)?.f_reshape([b, 1, a.heads * d])?;
+    let o = if fused.is_some_and(|(f, _)| f.attends_by_gemm(b)) {
+        attend_by_gemms(&grouped, k_cache, v_cache, mask)?
+    } else {
+        Tensor::f_scaled_dot_product_attention(&grouped, k_cache, v_cache, Some(mask), 0.0, false, None, false)?
+    }
+    .f_reshape([b, 1, a.heads * d])?;
     if qkv.is_none() {
         let h = x + a.o_proj.forward(&o)?;
         return Ok(&h + l.mlp.forward(&l.post_attention_layernorm.forward(&h)?)?);
@@ -415,6 +510,28 @@ pub(crate) fn step_layer(l: &DecoderLayer, x: &Tensor, rope: &Rope, mask: &Tenso
     let m = l.post_attention_layernorm.forward(&h)?;
     let act = l.mlp.gate_proj.forward(&m)?.f_silu()? * l.mlp.up_proj.forward(&m)?;
     Ok(rows(&h)?.f_addmm(&rows(&act)?, &l.mlp.down_proj.weight.f_transpose(0, 1)?)?.f_view([b, 1, -1])?)
+}
+
+/// Attention of `q` [B, kv heads, group, d] over every slot of `k` and `v` [B, kv heads, slots, d]
+/// under `mask` (additive, f32, [B x kv heads, group, slots]) by two batched GEMMs
+/// ([`DecodeAttention::Gemm`]): the scores q k^T / sqrt(d) + mask in f32 (bf16 products accumulated
+/// and written in f32 on CUDA, as the fused attention kernels keep them), a softmax in f32, its
+/// probabilities rounded to the values' dtype for the second GEMM (as those kernels do).
+fn attend_by_gemms(q: &Tensor, k: &Tensor, v: &Tensor, mask: &Tensor) -> Result<Tensor> {
+    let (b, kvh, g, d) = (q.size()[0], q.size()[1], q.size()[2], q.size()[3]);
+    let slots = k.size()[2];
+    let kind = v.kind();
+    let q3 = q.f_reshape([b * kvh, g, d])?;
+    let kt = k.f_view([b * kvh, slots, d])?.f_transpose(1, 2)?;
+    let scale = 1.0 / (d as f64).sqrt();
+    let scores = if q.device().is_cuda() && kind != Kind::Float {
+        mask.f_baddbmm_dtype(&q3, &kt, Kind::Float, 1.0, scale)?
+    } else {
+        // libtorch has the mixed-precision baddbmm on CUDA only.
+        mask.f_baddbmm(&q3.f_to_kind(Kind::Float)?, &kt.f_to_kind(Kind::Float)?, 1.0, scale)?
+    };
+    let p = scores.f_softmax(-1, Kind::Float)?.f_to_kind(kind)?;
+    Ok(p.f_bmm(&v.f_view([b * kvh, slots, d])?)?.f_view([b, kvh, g, d])?)
 }
 
 #[cfg(test)]
@@ -441,6 +558,11 @@ mod tests {
                 for path in [Decode::Static, Decode::Graph, Decode::Fused] {
                     assert_eq!(run(&mut model, path, &prompts, 20, stop, sampling), plain, "{name} {path} {sampling:?} stop {stop}");
                 }
+                // The fused step attending by GEMMs (the process's switch; every setting gives these tokens).
+                set_decode_attention(DecodeAttention::Gemm);
+                let by_gemms = run(&mut model, Decode::Fused, &prompts, 20, stop, sampling);
+                set_decode_attention(DecodeAttention::Sdpa);
+                assert_eq!(by_gemms, plain, "{name} fused, attention by GEMMs, {sampling:?} stop {stop}");
                 assert_eq!(run(&mut model, Decode::Static, &prompts[1..2], 20, stop, sampling)[0].len(), run(&mut model, Decode::Plain, &prompts[1..2], 20, stop, sampling)[0].len());
             }
             assert!(run(&mut model, Decode::Plain, &prompts, 20, -1, Sampling::Greedy).iter().all(|t| t.len() == 20), "no stop: every sample runs to max_new");
@@ -475,17 +597,26 @@ mod tests {
         let _ = key_valid.shallow_clone().index_fill_(1, &slot, 1);
         let h = ogd_ops::rng::normal(ogd_ops::rng::Key::new(4), &[b, 1, cfg.hidden_size], Kind::Float, Device::Cpu).unwrap();
         let caches = || (0..2).map(|i| ogd_ops::rng::normal(ogd_ops::rng::Key::new(10 + i), &[b, kvh, slots, d], Kind::Float, Device::Cpu).unwrap()).collect::<Vec<_>>();
-        let (plain_kv, fused_kv) = (caches(), caches());
+        let plain_kv = caches();
         let layer = &model.layers[0];
         let plain = tch::no_grad(|| step_layer(layer, &h, &plain_rope, &FusedStep::mask(None, &key_valid, Kind::Float).unwrap(), &slot, &plain_kv[0], &plain_kv[1], None)).unwrap();
-        let mask = FusedStep::mask(Some(&fused), &key_valid, Kind::Float).unwrap();
-        assert_eq!((mask.kind(), f64::try_from(mask.max()).unwrap()), (Kind::Float, 0.0), "an additive mask");
-        let out = tch::no_grad(|| step_layer(layer, &h, &fused_rope, &mask, &slot, &fused_kv[0], &fused_kv[1], Some(fused.layer(0)))).unwrap();
         let gap = |a: &Tensor, b: &Tensor| f64::try_from((a - b).abs().max()).unwrap();
-        assert!(gap(&out, &plain) < 1e-5, "output {:.1e}", gap(&out, &plain));
-        for (what, p, f) in [("keys", &plain_kv[0], &fused_kv[0]), ("values", &plain_kv[1], &fused_kv[1])] {
-            assert!(gap(p, f) < 1e-5, "{what} {:.1e}", gap(p, f));
+        // Each way of attending: libtorch's kernel, the two GEMMs, and Auto (GEMMs at 3 samples).
+        let mut fused = fused;
+        for attention in [DecodeAttention::Sdpa, DecodeAttention::Gemm, DecodeAttention::Auto] {
+            fused = fused.with_attention(attention);
+            let fused_kv = caches();
+            let mask = FusedStep::mask(Some(&fused), &key_valid, Kind::Float).unwrap();
+            assert_eq!((mask.kind(), f64::try_from(mask.max()).unwrap()), (Kind::Float, 0.0), "{attention:?}: an additive mask");
+            let scores_layout = vec![b * kvh, cfg.num_attention_heads / kvh, slots];
+            assert_eq!(mask.size() == scores_layout, attention != DecodeAttention::Sdpa, "{attention:?}: the mask's layout {:?}", mask.size());
+            let out = tch::no_grad(|| step_layer(layer, &h, &fused_rope, &mask, &slot, &fused_kv[0], &fused_kv[1], Some((&fused, 0)))).unwrap();
+            assert!(gap(&out, &plain) < 1e-5, "{attention:?}: output {:.1e}", gap(&out, &plain));
+            for (what, p, f) in [("keys", &plain_kv[0], &fused_kv[0]), ("values", &plain_kv[1], &fused_kv[1])] {
+                assert!(gap(p, f) < 1e-5, "{attention:?}: {what} {:.1e}", gap(p, f));
+            }
         }
+        assert!(!fused.with_attention(DecodeAttention::Auto).attends_by_gemm(GEMM_ATTENTION_BELOW / kvh), "Auto: libtorch's kernel once the pairs fill the card");
         assert!(gap(&plain_kv[0].narrow(2, 6, 1), &caches()[0].narrow(2, 6, 1)) > 1e-3, "the step wrote its keys");
 
         let adapt = |module: &str| -> Qwen2 {

@@ -153,12 +153,15 @@ pub struct KernelArgs {
     #[arg(long)]
     pub deterministic: bool,
     /// LoRA's delta as separate passes over each layer's output (a scale, an add) instead of added
-    /// inside B's GEMM, as `lora.fused_add = false`: the comparison for the fused add.
+    /// inside B's GEMM, as `lora.fused_add = false` (with autograd's composite backward, where the
+    /// add lives): the comparison for the fused add.
     #[arg(long)]
     pub unfused_lora: bool,
-    /// Each adapted linear and its adapter as one autograd node, as `lora.fused_backward = true`.
-    #[arg(long, conflicts_with = "unfused_lora")]
-    pub fused_lora_backward: bool,
+    /// Each adapted linear and its adapter by autograd's composite (the base's GEMM, the adapter's,
+    /// autograd's sum of their input gradients), as `lora.fused_backward = false`: the comparison for
+    /// the one-node default.
+    #[arg(long)]
+    pub unfused_lora_backward: bool,
     /// RoPE by rotate_half's narrow / neg / cat instead of the roll (the same bits): the comparison.
     #[arg(long)]
     pub rope_rotate_half: bool,
@@ -199,6 +202,11 @@ pub fn norm_choice(fused: bool, unfused: bool) -> Option<bool> {
 }
 
 impl KernelArgs {
+    /// `lora.fused_backward` as the flags give it: on unless `--unfused-lora-backward` or `--unfused-lora`.
+    pub fn fused_lora_backward(&self) -> bool {
+        !self.unfused_lora_backward && !self.unfused_lora
+    }
+
     /// Set both before the first CUDA op; the report's fields saying so (the norms' kernel as it is
     /// on `device`, the bench's).
     pub fn apply(&self, device: tch::Device) -> anyhow::Result<serde_json::Value> {
@@ -209,7 +217,7 @@ impl KernelArgs {
         self.attention.apply()?;
         ogd_models::qwen2::set_rope_by_roll(!self.rope_rotate_half);
         ogd_models::nn::set_fused_rms_norm(crate::config::norm_kernel(norm_choice(self.fused_norm, self.unfused_norm), self.deterministic));
-        Ok(serde_json::json!({"attention": self.attention.name(), "deterministic": self.deterministic, "lora_fused_add": !self.unfused_lora, "lora_fused_backward": self.fused_lora_backward, "rope": if self.rope_rotate_half { "rotate_half" } else { "roll" }, "fused_norm": ogd_models::nn::fused_rms_norm_on(device)}))
+        Ok(serde_json::json!({"attention": self.attention.name(), "deterministic": self.deterministic, "lora_fused_add": !self.unfused_lora, "lora_fused_backward": self.fused_lora_backward(), "rope": if self.rope_rotate_half { "rotate_half" } else { "roll" }, "fused_norm": ogd_models::nn::fused_rms_norm_on(device)}))
     }
 }
 

@@ -656,13 +656,14 @@ pub struct LoraSection {
     /// scale and an add over it; false: the separate passes (the same math, rounded in more steps).
     pub fused_add: bool,
     /// Each adapted frozen linear and its adapter as one autograd node (`ogd_ops::kernels::lora_linear`):
-    /// the adapter's input gradient summed inside the base's GEMM, not in a pass of autograd's own.
+    /// the adapter's input gradient summed inside the base's GEMM, not in a pass of autograd's own. On by
+    /// default (measured faster on an H200: docs/benchmarks.md "Session 30"); false: autograd's composite.
     pub fused_backward: bool,
 }
 
 impl Default for LoraSection {
     fn default() -> Self {
-        LoraSection { r: 16, alpha: 32.0, dropout: 0.05, use_rslora: false, target_modules: ogd_models::lora::Targets::Regex(LLM_LINEARS.into()), fused_add: true, fused_backward: false }
+        LoraSection { r: 16, alpha: 32.0, dropout: 0.05, use_rslora: false, target_modules: ogd_models::lora::Targets::Regex(LLM_LINEARS.into()), fused_add: true, fused_backward: true }
     }
 }
 

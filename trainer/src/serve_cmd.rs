@@ -44,6 +44,11 @@ pub struct ModelArgs {
     /// GEMM and fewer kernels a layer (docs/models.md "Decode paths").
     #[arg(long, default_value = "plain")]
     pub decode: ogd_models::decode::Decode,
+    /// How the fused step attends over the cache: sdpa (libtorch's kernel), gemm (two batched GEMMs
+    /// and a softmax, spread over the cache's slots: at batch 1 libtorch's kernel runs on a few SMs),
+    /// auto (gemm below 64 samples x kv heads).
+    #[arg(long, default_value = "sdpa")]
+    pub decode_attention: ogd_models::decode::DecodeAttention,
 }
 
 #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
@@ -185,6 +190,7 @@ pub fn load(a: &ModelArgs) -> anyhow::Result<Loaded> {
         ogd_models::lora::load_peft(&mut model, dir).with_context(|| format!("loading the adapter {}", dir.display()))?;
     }
     model.language_model.decode = a.decode;
+    ogd_models::decode::set_decode_attention(a.decode_attention);
     let name = a.model.file_name().map_or_else(|| "ogd".into(), |n| n.to_string_lossy().into_owned());
     Ok(Loaded { model, tok: std::sync::Arc::new(tok), kind, device, max_tiles: a.max_tiles.max(1), name, running: None, time: Default::default() })
 }

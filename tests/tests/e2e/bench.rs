@@ -85,7 +85,7 @@ fn step_benchmarks_and_their_references_agree_on_the_problem() {
     assert!((l0 - l1).abs() <= 1e-2 * l0.abs(), "the chunked loss without recompute {l1} is not the checkpointed whole-logits loss {l0}");
     assert!(nemo["impl"].as_str().unwrap().contains("no recompute, chunked loss"), "{nemo}");
     // Without recompute the backward is one autograd call: no recompute or per-layer grad phases.
-    breakdown_holds(&nemo, &["step/embed", "step/forward/attention", "step/forward/mlp/lora", "step/forward/norm", "step/loss", "step/backward"]);
+    breakdown_holds(&nemo, &["step/embed", "step/forward/attention", "step/forward/mlp", "step/forward/norm", "step/loss", "step/backward"]);
     let phases = nemo["breakdown"]["phases"].as_array().unwrap();
     assert!(!phases.iter().any(|p| p["phase"].as_str().unwrap().contains("recompute")), "{phases:?}");
     assert!(!nemo_hf["impl"].as_str().unwrap().contains("checkpointing"), "{nemo_hf}");
@@ -112,7 +112,7 @@ fn step_benchmarks_and_their_references_agree_on_the_problem() {
     assert_eq!(ours["seq"], 60 - 40 + tile + 40, "text + one tile (<img> {} </img>) + reasoning", tile - 2);
     assert!(ours["chunked_vs_naive_rel_err"].as_f64().unwrap() <= 1e-3);
     // --phases: where the step's time went, each phase holding its children.
-    breakdown_holds(&ours, &["step/embed", "step/forward/attention/lora", "step/forward/mlp", "step/loss", "step/backward/recompute/attention", "step/backward/grad", "step/optimizer"]);
+    breakdown_holds(&ours, &["step/embed", "step/forward/attention", "step/forward/mlp", "step/loss", "step/backward/recompute/attention", "step/backward/grad", "step/optimizer"]);
 
     // Two samples a step, accumulated one by one and packed into one forward (`--micro-batch 2`):
     // the same loss (bf16 on the CPU: within 2e-2), each beside the reference doing the same.
@@ -125,15 +125,16 @@ fn step_benchmarks_and_their_references_agree_on_the_problem() {
         report(&dir.join(name))
     };
     let (accumulated, packed) = (two("1", "distill-ogd-b2.json"), two("2", "distill-ogd-mb2.json"));
-    // Each adapted linear as one autograd node (`--fused-lora-backward`): the same step losses, by
-    // the script gpu-check holds the GPU run to.
-    let mut args = vec!["-q", "bench", "distill", "--device", "cpu", "--model-config", "jobs/tiny/student-config.json", "--chunk", "16", "--batch", "2", "--fused-lora-backward"];
+    // Each adapted linear by autograd's composite (`--unfused-lora-backward`) against the one-node
+    // default: the same step losses, by the script gpu-check holds the GPU run to.
+    let mut args = vec!["-q", "bench", "distill", "--device", "cpu", "--model-config", "jobs/tiny/student-config.json", "--chunk", "16", "--batch", "2", "--unfused-lora-backward"];
     args.extend(shape);
-    let fused = d("distill-ogd-b2-fused-backward.json");
-    args.extend(["--json", &fused]);
-    ok(&mut ogd_tests::ogd(&args), "ogd bench distill --fused-lora-backward");
-    assert_eq!(report(&dir.join("distill-ogd-b2-fused-backward.json"))["lora_fused_backward"], true);
-    let said = ok(Command::new(&py).args(["scripts/reference/compare_losses.py", &d("distill-ogd-b2.json"), &fused, "--rtol", "2e-2"]), "compare_losses.py");
+    let composite = d("distill-ogd-b2-composite-backward.json");
+    args.extend(["--json", &composite]);
+    ok(&mut ogd_tests::ogd(&args), "ogd bench distill --unfused-lora-backward");
+    assert_eq!(report(&dir.join("distill-ogd-b2-composite-backward.json"))["lora_fused_backward"], false);
+    assert_eq!(accumulated["lora_fused_backward"], true);
+    let said = ok(Command::new(&py).args(["scripts/reference/compare_losses.py", &d("distill-ogd-b2.json"), &composite, "--rtol", "2e-2"]), "compare_losses.py");
     assert!(said.contains("step losses within"), "{said}");
     assert_eq!((accumulated["micro_batch"].as_u64(), packed["micro_batch"].as_u64()), (Some(1), Some(2)));
     let (la, lp) = (accumulated["loss"].as_f64().unwrap(), packed["loss"].as_f64().unwrap());
@@ -357,7 +358,8 @@ fn the_generate_bench_and_its_reference_make_one_table() {
     let dir = Scratch::new("bench-generate");
     let d = |p: &str| dir.join(p).display().to_string();
     let shape = ["--tiles", "2", "--text", "10", "--new", "8", "--batches", "1,3"];
-    let mut args = vec!["-q", "bench", "generate", "--device", "cpu", "--model-config", "jobs/tiny/student-config.json", "--check", "8"];
+    // auto: the tiny model's few (sample, kv head) pairs attend by GEMMs in the fused step.
+    let mut args = vec!["-q", "bench", "generate", "--device", "cpu", "--model-config", "jobs/tiny/student-config.json", "--check", "8", "--decode-attention", "auto"];
     args.extend(shape);
     let out = d("gen-ogd.json");
     args.extend(["--json", &out]);
@@ -366,6 +368,7 @@ fn the_generate_bench_and_its_reference_make_one_table() {
     let rows = ours["rows"].as_array().unwrap();
     assert_eq!(rows.len(), 8, "2 batches x 4 paths: {ours}");
     assert_eq!(ours["fused_norm"], false, "on the CPU the norms run op by op unless asked");
+    assert_eq!(ours["decode_attention"], "auto");
     assert_eq!(ours["failures"].as_array().unwrap().len(), 0);
     for r in rows {
         assert_eq!(r["new_tokens"], 8);

@@ -311,8 +311,8 @@ fn bench_job(a: &DistillBenchArgs) -> anyhow::Result<DistillJob> {
     if a.kernels.unfused_lora {
         job.lora.fused_add = false;
     }
-    if a.kernels.fused_lora_backward {
-        job.lora.fused_backward = true;
+    if !a.kernels.fused_lora_backward() {
+        job.lora.fused_backward = false;
     }
     if a.recompute_layers.is_some() {
         job.distill.recompute_layers = a.recompute_layers;

@@ -73,6 +73,11 @@ pub struct StudentArgs {
     /// Every RMSNorm op by op (`run.fused_norm = false`; the default on the CPU).
     #[arg(long)]
     pub unfused_norm: bool,
+    /// How the fused step attends over the cache: sdpa (libtorch's kernel), gemm (two batched GEMMs
+    /// and a softmax, spread over the cache's slots: at batch 1 libtorch's kernel runs on a few SMs),
+    /// auto (gemm below 64 samples x kv heads).
+    #[arg(long, default_value = "sdpa")]
+    pub decode_attention: ogd_models::decode::DecodeAttention,
 }
 
 impl StudentArgs {
@@ -80,6 +85,7 @@ impl StudentArgs {
     pub fn build(&self, lora_r: i64) -> anyhow::Result<(Device, Kind, InternVl, InternVlConfig)> {
         let dev = self.device.resolve("--device")?;
         ogd_models::nn::set_fused_rms_norm(crate::bench::norm_choice(self.fused_norm, self.unfused_norm));
+        ogd_models::decode::set_decode_attention(self.decode_attention);
         let kind = crate::forward::Dtype::or_default_for(self.dtype, dev);
         let (model, cfg) = random_student(self.model_config.as_deref(), self.layers, lora_r, kind, dev)?;
         Ok((dev, kind, model, cfg))
@@ -218,7 +224,7 @@ pub fn run(a: &GenerateBenchArgs) -> anyhow::Result<()> {
         eprintln!("profiled decode step 4 of batch {b}, {} path (the CUDA profiler's range: ncu --profile-from-start off)", p.name());
     }
     let result = serde_json::json!({
-        "impl": "ogd generate", "card": card, "fused_norm": ogd_models::nn::fused_rms_norm_on(dev), "layers": cfg.llm.num_hidden_layers, "hidden": cfg.llm.hidden_size,
+        "impl": "ogd generate", "card": card, "fused_norm": ogd_models::nn::fused_rms_norm_on(dev), "decode_attention": ogd_models::decode::decode_attention().name(), "layers": cfg.llm.num_hidden_layers, "hidden": cfg.llm.hidden_size,
         "lora_r": a.lora_r, "lora": "merged", "tiles": a.tiles, "text": a.text, "prompt_tokens": width,
         "copy_gb_per_s": copy_gbs, "weight_bytes": weight_bytes, "kv_bytes_per_token": kv_per_token,
         "rows": rows, "failures": failures,

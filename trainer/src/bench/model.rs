@@ -92,7 +92,7 @@ pub fn run(a: &ModelBenchArgs) -> anyhow::Result<()> {
     let lcfg = LoraConfig { r: a.lora_r, lora_alpha: 2.0 * a.lora_r as f64, lora_dropout: 0.0, use_rslora: false, target_modules: Targets::Names(targets.iter().map(|s| s.to_string()).collect()) };
     lora::apply(&mut model, &lcfg, 0)?;
     lora::set_fused_add(&mut model, !a.kernels.unfused_lora);
-    lora::set_fused_backward(&mut model, a.kernels.fused_lora_backward);
+    lora::set_fused_backward(&mut model, a.kernels.fused_lora_backward());
     let trainable: i64 = lora::parameters(&mut model).iter().map(|(_, t)| t.numel() as i64).sum();
     let mut offload = if a.offload { Some(HostOffload::new(&model, dev)?) } else { None };
     if dev.is_cuda() {

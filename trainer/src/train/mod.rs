@@ -936,9 +936,9 @@ mod tests {
         std::fs::write(dir.join("job.json"), saved.to_string()).unwrap();
         check_resumable(&dir.join("job.json"), &job).unwrap();
         let mut other = job.clone();
-        other.lora.fused_backward = true;
+        other.lora.fused_backward = !job.lora.fused_backward;
         let e = check_resumable(&dir.join("job.json"), &other).unwrap_err().to_string();
-        assert!(e.contains("lora.fused_backward: false -> true"), "{e}");
+        assert!(e.contains(&format!("lora.fused_backward: {} -> {}", job.lora.fused_backward, other.lora.fused_backward)), "{e}");
         let _ = std::fs::remove_dir_all(&dir);
     }
 

@@ -39,6 +39,11 @@ pub struct ReasonArgs {
     /// as one GEMM and fewer kernels a layer: docs/models.md "Decode paths").
     #[arg(long, default_value = "plain")]
     pub decode: ogd_models::decode::Decode,
+    /// How the fused step attends over the cache: sdpa (libtorch's kernel), gemm (two batched GEMMs
+    /// and a softmax, spread over the cache's slots: at batch 1 libtorch's kernel runs on a few SMs),
+    /// auto (gemm below 64 samples x kv heads).
+    #[arg(long, default_value = "sdpa")]
+    pub decode_attention: ogd_models::decode::DecodeAttention,
 }
 
 /// Reason about each frame of the input set with the job's student (`model.student`, `data.*`,
@@ -67,6 +72,7 @@ pub fn reason(job: &DistillJob, a: &ReasonArgs) -> anyhow::Result<()> {
     let mut out = SetWriter::open(&a.out)?;
     ensure!(a.batch > 0, "--batch 0: give at least 1 frame per batch");
     model.language_model.decode = a.decode;
+    ogd_models::decode::set_decode_attention(a.decode_attention);
     let bar = ProgressBar::new(records.len() as u64);
     bar.set_style(ProgressStyle::with_template("reason [{bar:30}] {pos}/{len} frames {per_sec} {msg} eta {eta}").expect("template").progress_chars("=> "));
     let pending: Vec<&ReasoningRecord> = records.iter().filter(|r| !out.contains(&r.frame)).collect();
