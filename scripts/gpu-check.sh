@@ -117,6 +117,12 @@ step bench-distill-micro-table bash -c "python3 scripts/reference/bench_table.py
 step bench-distill-unfused-lora-backward bash -c "'$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --unfused-lora-backward --json '$OUT/bench-distill-ogd-unfused-lora-backward.json' &&
   '$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --batch 4 --micro-batch 4 --no-checkpointing --unfused-lora-backward --json '$OUT/bench-distill-ogd-norecompute-mb4-unfused-lora-backward.json' &&
   python3 scripts/reference/compare_losses.py '$OUT/bench-distill-ogd.json' '$OUT/bench-distill-ogd-unfused-lora-backward.json' --rtol 1e-2"
+# SwiGLU as one kernel with its gradient (run.fused_swiglu; kernels/swiglu.cu, held to its composite
+# by doctor's swiglu-kernel) at one and at four samples a forward, and the losses held to the default's.
+step bench-distill-fused-swiglu bash -c "'$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --fused-swiglu --json '$OUT/bench-distill-ogd-fused-swiglu.json' &&
+  '$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --batch 4 --micro-batch 4 --no-checkpointing --fused-swiglu --json '$OUT/bench-distill-ogd-norecompute-mb4-fused-swiglu.json' &&
+  python3 scripts/reference/compare_losses.py '$OUT/bench-distill-ogd.json' '$OUT/bench-distill-ogd-fused-swiglu.json' --rtol 1e-2"
+step doctor-swiglu bash -c "'$OGD_BIN' doctor --gpu --json > '$OUT/doctor.json'; python3 -c \"import json,sys; c=[x for x in json.load(open('$OUT/doctor.json'))['checks'] if x['name']=='swiglu-kernel'][0]; print(c); sys.exit(str(c['status']).lower()!='ok')\""
 # RoPE by rotate_half (the old kernels; the same bits) beside bench-distill's roll, one switch apart.
 step bench-distill-rope-rotate-half bash -c "'$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --rope-rotate-half --json '$OUT/bench-distill-ogd-rope-rotate-half.json' &&
   '$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --batch 4 --micro-batch 4 --no-checkpointing --rope-rotate-half --json '$OUT/bench-distill-ogd-norecompute-mb4-rope-rotate-half.json'"
@@ -170,6 +176,7 @@ step bench-model-nemo "$OGD_BIN" bench model $nemo --no-checkpointing --chunk 10
 step bench-model-nemo-recompute "$OGD_BIN" bench model $nemo --chunk 1024 --json "$OUT/bench-model-nemo-ogd-recompute.json"
 # The same with each adapted linear by autograd's composite (lora.fused_backward = false).
 step bench-model-nemo-unfused-lora-backward "$OGD_BIN" bench model $nemo --no-checkpointing --chunk 1024 --unfused-lora-backward --json "$OUT/bench-model-nemo-ogd-unfused-lora-backward.json"
+step bench-model-nemo-fused-swiglu "$OGD_BIN" bench model $nemo --no-checkpointing --chunk 1024 --fused-swiglu --json "$OUT/bench-model-nemo-ogd-fused-swiglu.json"
 step bench-model-nemo-hf-liger bash -c "cd scripts/reference && python3 bench_model_hf.py $nemo --no-checkpointing --liger --json '$OUT/bench-model-nemo-hf-liger.json'"
 step bench-model-nemo-hf bash -c "cd scripts/reference && python3 bench_model_hf.py $nemo --no-checkpointing --json '$OUT/bench-model-nemo-hf.json'"
 step bench-model-nemo-table python3 scripts/reference/bench_table.py "$OUT/bench-model-nemo-hf.json" "$OUT/bench-model-nemo-hf-liger.json" "$OUT/bench-model-nemo-ogd.json" "$OUT/bench-model-nemo-ogd-recompute.json"

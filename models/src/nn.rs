@@ -106,6 +106,28 @@ pub fn fused_rms_norm_on(device: tch::Device) -> bool {
     }
 }
 
+/// Whether Qwen2's MLPs run SwiGLU as one kernel with its gradient (`ogd_ops::swiglu`,
+/// `run.fused_swiglu`, `--fused-swiglu`) instead of autograd's `silu(g) * u`: off until measured on a
+/// GPU. Set once, before the first step, by the process.
+static FUSED_SWIGLU: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// See [`FUSED_SWIGLU`].
+pub fn set_fused_swiglu(on: bool) {
+    FUSED_SWIGLU.store(on, Ordering::Relaxed);
+}
+
+pub fn fused_swiglu() -> bool {
+    FUSED_SWIGLU.load(Ordering::Relaxed)
+}
+
+/// silu(g) * u: [`FUSED_SWIGLU`]'s one kernel (h rounded once), or autograd's two ops.
+pub fn swiglu(g: &Tensor, u: &Tensor) -> Result<Tensor> {
+    if fused_swiglu() {
+        return Ok(ogd_ops::swiglu::swiglu(g, u)?);
+    }
+    Ok(g.f_silu()? * u)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -1,7 +1,7 @@
 // The one piece of C++ in ogd: what tch cannot do from Rust (custom autograd functions; the CUDA
 // allocator's memory counters; libtorch's deterministic-algorithms switch).
 //
-// `ogd_attach_grad(input, value, grad)` returns a tensor equal to `value` (a loss already computed by our
+// `ogd_attach_grad(input, value, grad)` (and `ogd_attach_grad2` for two inputs) returns a tensor equal to `value` (a loss already computed by our
 // kernel) whose backward gives `input` the gradient `grad * grad_output`, `grad` having been computed by
 // the same kernel. So a fused forward+backward kernel plugs into tch autograd without a surrogate op
 // that would read `input` again.
@@ -27,6 +27,26 @@ struct AttachGrad : public torch::autograd::Function<AttachGrad> {
                                                    torch::autograd::variable_list grad_output) {
         auto grad = ctx->get_saved_variables()[0];
         return {grad.mul(grad_output[0]), at::Tensor(), at::Tensor()};
+    }
+};
+
+// Two inputs' version of AttachGrad for an elementwise op of two tensors of one shape: `partials`
+// [2, *value.shape] holds d value / d a and d value / d b, computed by the kernel with `value`; the
+// backward is one broadcast multiply of both by the output's gradient (two views of its result).
+struct AttachGrad2 : public torch::autograd::Function<AttachGrad2> {
+    static at::Tensor forward(torch::autograd::AutogradContext* ctx, const at::Tensor& a, const at::Tensor& b,
+                              const at::Tensor& value, const at::Tensor& partials) {
+        (void)a;
+        (void)b;
+        ctx->save_for_backward({partials});
+        return value;
+    }
+
+    static torch::autograd::variable_list backward(torch::autograd::AutogradContext* ctx,
+                                                   torch::autograd::variable_list grad_output) {
+        auto partials = ctx->get_saved_variables()[0];
+        auto both = partials.mul(grad_output[0].unsqueeze(0));
+        return {both.select(0, 0), both.select(0, 1), at::Tensor(), at::Tensor()};
     }
 };
 
@@ -97,6 +117,16 @@ extern "C" at::Tensor* ogd_lora_linear(at::Tensor* x, at::Tensor* w, at::Tensor*
         if (bias) bias_ = *bias;
         if (keep) keep_ = *keep;
         return new at::Tensor(LoraLinear::apply(*x, *w, bias_, *a, *b, keep_, scale));
+    } catch (const std::exception& e) {
+        *error = strdup(e.what());
+        return nullptr;
+    }
+}
+
+extern "C" at::Tensor* ogd_attach_grad2(at::Tensor* a, at::Tensor* b, at::Tensor* value, at::Tensor* partials, char** error) {
+    try {
+        *error = nullptr;
+        return new at::Tensor(AttachGrad2::apply(*a, *b, *value, *partials));
     } catch (const std::exception& e) {
         *error = strdup(e.what());
         return nullptr;

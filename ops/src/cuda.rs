@@ -14,7 +14,7 @@ use std::sync::{Arc, Mutex, OnceLock};
 use cudarc::driver::{
     CudaContext, CudaFunction, CudaModule, CudaStream, DevicePtr, DevicePtrMut, DeviceSlice, SyncOnDrop,
 };
-use tch::{Device, Tensor};
+use tch::{Device, Kind, Tensor};
 
 use crate::{OpsError, Result};
 
@@ -35,6 +35,7 @@ pub static KERNELS: &[KernelSource] = &[
     },
     KernelSource { name: "rfs", source: include_str!("kernels/rfs.cu"), functions: &["rfs_f64"] },
     KernelSource { name: "keyed", source: include_str!("kernels/keyed.cu"), functions: &["keyed_keep_mask"] },
+    KernelSource { name: "swiglu", source: include_str!("kernels/swiglu.cu"), functions: &["swiglu_forward_f32", "swiglu_forward_bf16"] },
 ];
 
 /// `src` compiled by NVRTC to PTX for the virtual architecture `compute_{major}{minor}`. NVRTC needs
@@ -198,6 +199,23 @@ impl Gpu {
         };
         module.load_function(function).map_err(OpsError::driver("finding a kernel function"))
     }
+}
+
+/// The device address of `tensor` (named `name` in errors) for a kernel argument, checked to be a
+/// contiguous `kind` tensor on `gpu`; the caller keeps `tensor` alive past the launch's queueing on
+/// torch's stream (the untyped [`TensorSlice`], for element types cudarc does not name, as bf16).
+pub fn kernel_arg(gpu: &Gpu, name: &'static str, tensor: &Tensor, kind: Kind) -> Result<u64> {
+    let want = Device::Cuda(gpu.ordinal());
+    if tensor.device() != want {
+        return Err(OpsError::Tensor { name, expected: format!("{want:?}"), found: format!("{:?}", tensor.device()) });
+    }
+    if tensor.kind() != kind {
+        return Err(OpsError::Tensor { name, expected: format!("{kind:?}"), found: format!("{:?}", tensor.kind()) });
+    }
+    if !tensor.is_contiguous() {
+        return Err(OpsError::Tensor { name, expected: "a contiguous tensor".into(), found: "strided".into() });
+    }
+    Ok(tensor.data_ptr() as u64)
 }
 
 /// A tch CUDA tensor borrowed as cudarc device memory, for kernel arguments and NCCL buffers.

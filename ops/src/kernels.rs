@@ -28,6 +28,13 @@ extern "C" {
         scale: f64,
         error: *mut *mut c_char,
     ) -> *mut torch_sys::C_tensor;
+    fn ogd_attach_grad2(
+        a: *mut torch_sys::C_tensor,
+        b: *mut torch_sys::C_tensor,
+        value: *mut torch_sys::C_tensor,
+        partials: *mut torch_sys::C_tensor,
+        error: *mut *mut c_char,
+    ) -> *mut torch_sys::C_tensor;
     fn free(ptr: *mut std::ffi::c_void);
 }
 
@@ -66,6 +73,16 @@ pub fn attach_grad(input: &Tensor, value: &Tensor, grad: &Tensor) -> Result<Tens
     // SAFETY: the three pointers are live tch tensors (at::Tensor*); the shim only reads them and
     // returns a new heap tensor, or null with a malloc'ed message.
     let out = unsafe { ogd_attach_grad(input.as_ptr() as *mut _, value.as_ptr() as *mut _, grad.as_ptr() as *mut _, &mut error) };
+    shim_tensor(out, error)
+}
+
+/// [`attach_grad`] for an elementwise op of two same-shaped inputs: `partials` [2, *value.shape] holds
+/// d value / d a and d value / d b; backward multiplies both by the output's gradient in one kernel.
+pub fn attach_grad2(a: &Tensor, b: &Tensor, value: &Tensor, partials: &Tensor) -> Result<Tensor> {
+    let mut error: *mut c_char = std::ptr::null_mut();
+    // SAFETY: the four pointers are live tch tensors (at::Tensor*); the shim only reads them and
+    // returns a new heap tensor, or null with a malloc'ed message.
+    let out = unsafe { ogd_attach_grad2(a.as_ptr() as *mut _, b.as_ptr() as *mut _, value.as_ptr() as *mut _, partials.as_ptr() as *mut _, &mut error) };
     shim_tensor(out, error)
 }
 

@@ -12,6 +12,7 @@
 //! - [`worst_axis`]: the paper's worst-axis waypoint loss;
 //! - [`distill`]: the student's distillation loss (CE + top-k KL + embedding L2) in token chunks;
 //! - [`adamw`]: AdamW on flat f32 buffers, as tch ops (any device) and one threaded pass on the host;
+//! - [`swiglu`]: SwiGLU with its gradient from the forward's one pass (the MLPs of Qwen2);
 //! - [`rng`]: counter-based random numbers (a pure function of a key: no global generator, replayable);
 //! - [`memory`]: GPU memory as PyTorch's allocator counts it (benchmarks, metrics), libtorch's
 //!   deterministic-algorithms switch;
@@ -29,6 +30,7 @@ pub mod metric;
 pub mod phases;
 pub mod rfs;
 pub mod rng;
+pub mod swiglu;
 pub mod worst_axis;
 
 pub use error::{OpsError, Result};

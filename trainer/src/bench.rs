@@ -172,6 +172,9 @@ pub struct KernelArgs {
     /// (the default on the CPU).
     #[arg(long)]
     pub unfused_norm: bool,
+    /// SwiGLU as one kernel with its gradient, as `run.fused_swiglu = true`.
+    #[arg(long)]
+    pub fused_swiglu: bool,
     /// After the timed steps, one more inside the CUDA profiler's capture range, for `ncu
     /// --profile-from-start off --csv --metrics gpu__time_duration.sum` (scripts/reference/
     /// kernel_table.py sums its kernels: where the step's GPU time goes, with no phase edges).
@@ -216,8 +219,9 @@ impl KernelArgs {
         }
         self.attention.apply()?;
         ogd_models::qwen2::set_rope_by_roll(!self.rope_rotate_half);
+        ogd_models::nn::set_fused_swiglu(self.fused_swiglu);
         ogd_models::nn::set_fused_rms_norm(crate::config::norm_kernel(norm_choice(self.fused_norm, self.unfused_norm), self.deterministic));
-        Ok(serde_json::json!({"attention": self.attention.name(), "deterministic": self.deterministic, "lora_fused_add": !self.unfused_lora, "lora_fused_backward": self.fused_lora_backward(), "rope": if self.rope_rotate_half { "rotate_half" } else { "roll" }, "fused_norm": ogd_models::nn::fused_rms_norm_on(device)}))
+        Ok(serde_json::json!({"attention": self.attention.name(), "deterministic": self.deterministic, "lora_fused_add": !self.unfused_lora, "lora_fused_backward": self.fused_lora_backward(), "fused_swiglu": self.fused_swiglu, "rope": if self.rope_rotate_half { "rotate_half" } else { "roll" }, "fused_norm": ogd_models::nn::fused_rms_norm_on(device)}))
     }
 }
 

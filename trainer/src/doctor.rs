@@ -130,6 +130,7 @@ pub fn run(args: &DoctorArgs) -> anyhow::Result<ExitCode> {
     checks.push("nccl", Need::Gpu, if gpu_ready { nccl_check() } else { Err(nccl_without_gpu()) });
     checks.push("zero3-nccl", Need::Gpu, if gpu_ready { zero3_nccl_check() } else { Err(skip()) });
     checks.push("worst-axis-kernel", Need::Gpu, if gpu_ready { worst_axis_kernel_check() } else { Err(skip()) });
+    checks.push("swiglu-kernel", Need::Gpu, if gpu_ready { swiglu_kernel_check() } else { Err(skip()) });
     checks.push("host-offload", Need::Gpu, if gpu_ready { host_offload_check() } else { Err(skip()) });
     checks.push("host-link", Need::Gpu, if gpu_ready { host_link_check() } else { Err(skip()) });
     checks.push("batcher-graph", Need::Gpu, if gpu_ready { batcher_graph_check() } else { Err(skip()) });
@@ -512,6 +513,54 @@ fn worst_axis_kernel_check() -> Result<String, (Status, String)> {
             }
         }
         Ok(format!("worst-axis kernel on {b} frames (ego and path axes, f32 and f64): loss and gradient equal the f64 CPU reference (f32 worst gap {worst:.1e})"))
+    };
+    run().map_err(failed)
+}
+
+/// The SwiGLU kernel (kernels/swiglu.cu) against its composite on the same GPU inputs, f32 and bf16,
+/// on the 16-byte path ([4, 4096]), the one-at-a-time path (an odd count) and a misaligned view:
+/// h and both partials within 1e-6 relative (f32) / one bf16 rounding; and its gradients through
+/// the op against autograd's `silu(g) * u` (f32, 1e-5).
+fn swiglu_kernel_check() -> Result<String, (Status, String)> {
+    use ogd_ops::swiglu::{swiglu, swiglu_composite, swiglu_parts};
+    let run = || -> anyhow::Result<String> {
+        let key = ogd_ops::rng::Key::new(12);
+        let dev = Device::Cuda(0);
+        let gap = |a: &Tensor, b: &Tensor| -> anyhow::Result<f64> {
+            let (a, b) = (a.f_to_kind(Kind::Double)?, b.f_to_kind(Kind::Double)?);
+            Ok(f64::try_from((&a - &b).f_abs()?.f_max()?)? / f64::try_from(b.f_abs()?.f_max()?)?.max(1e-30))
+        };
+        let mut worst = [0f64; 2];
+        for (shape, offset) in [(vec![4i64, 4096], 0i64), (vec![3, 1031], 0), (vec![2, 4096], 1)] {
+            let n: i64 = shape.iter().product();
+            for (i, (kind, tol)) in [(Kind::Float, 1e-6), (Kind::BFloat16, 8e-3)].into_iter().enumerate() {
+                let draw = |k: u64| -> anyhow::Result<Tensor> {
+                    let t = ogd_ops::rng::normal(key.fold(k), &[n + offset], Kind::Float, Device::Cpu)?.f_mul_scalar(3.0)?.f_to_kind(kind)?.f_to_device(dev)?;
+                    Ok(t.f_narrow(0, offset, n)?.f_view(shape.as_slice())?)
+                };
+                let (g, u) = (draw(0)?, draw(1)?);
+                let (h, p) = swiglu_parts(&g, &u)?;
+                let (want_h, want_p) = swiglu_composite(&g, &u)?;
+                let (gh, gp) = (gap(&h, &want_h)?, gap(&p, &want_p)?);
+                anyhow::ensure!(gh <= tol && gp <= tol, "{kind:?} {shape:?} (offset {offset}): h {gh:.1e}, partials {gp:.1e} of the largest; tolerance {tol:.0e}");
+                worst[i] = worst[i].max(gh).max(gp);
+            }
+        }
+        let g = ogd_ops::rng::normal(key.fold(5), &[64, 1000], Kind::Float, dev)?.f_mul_scalar(3.0)?.set_requires_grad(true);
+        let u = ogd_ops::rng::normal(key.fold(6), &[64, 1000], Kind::Float, dev)?.set_requires_grad(true);
+        let dy = ogd_ops::rng::normal(key.fold(7), &[64, 1000], Kind::Float, dev)?;
+        let grads = |fused: bool| -> anyhow::Result<(Tensor, Tensor)> {
+            let h = if fused { swiglu(&g, &u)? } else { g.f_silu()?.f_mul(&u)? };
+            h.f_mul(&dy)?.f_sum(Kind::Float)?.backward();
+            let out = (g.grad().f_detach_copy()?, u.grad().f_detach_copy()?);
+            g.shallow_clone().zero_grad();
+            u.shallow_clone().zero_grad();
+            Ok(out)
+        };
+        let ((dg, du), (want_dg, want_du)) = (grads(true)?, grads(false)?);
+        let (gdg, gdu) = (gap(&dg, &want_dg)?, gap(&du, &want_du)?);
+        anyhow::ensure!(gdg <= 1e-5 && gdu <= 1e-5, "gradients against autograd's silu(g) * u: dg {gdg:.1e}, du {gdu:.1e} of the largest; tolerance 1e-5");
+        Ok(format!("SwiGLU kernel equals its composite (f32 worst {:.1e}, bf16 {:.1e}; vector, scalar and misaligned paths); gradients equal autograd's (dg {gdg:.1e}, du {gdu:.1e})", worst[0], worst[1]))
     };
     run().map_err(failed)
 }

@@ -136,6 +136,15 @@ fn step_benchmarks_and_their_references_agree_on_the_problem() {
     assert_eq!(accumulated["lora_fused_backward"], true);
     let said = ok(Command::new(&py).args(["scripts/reference/compare_losses.py", &d("distill-ogd-b2.json"), &composite, "--rtol", "2e-2"]), "compare_losses.py");
     assert!(said.contains("step losses within"), "{said}");
+    // SwiGLU as one op with its gradient (`--fused-swiglu`; on the CPU its composite twin): the same.
+    let mut args = vec!["-q", "bench", "distill", "--device", "cpu", "--model-config", "jobs/tiny/student-config.json", "--chunk", "16", "--batch", "2", "--fused-swiglu"];
+    args.extend(shape);
+    let swiglu = d("distill-ogd-b2-fused-swiglu.json");
+    args.extend(["--json", &swiglu]);
+    ok(&mut ogd_tests::ogd(&args), "ogd bench distill --fused-swiglu");
+    assert_eq!(report(&dir.join("distill-ogd-b2-fused-swiglu.json"))["fused_swiglu"], true);
+    let said = ok(Command::new(&py).args(["scripts/reference/compare_losses.py", &d("distill-ogd-b2.json"), &swiglu, "--rtol", "1e-4"]), "compare_losses.py");
+    assert!(said.contains("step losses within"), "{said}");
     assert_eq!((accumulated["micro_batch"].as_u64(), packed["micro_batch"].as_u64()), (Some(1), Some(2)));
     let (la, lp) = (accumulated["loss"].as_f64().unwrap(), packed["loss"].as_f64().unwrap());
     assert!((la - lp).abs() <= 2e-2 * la.abs(), "packed loss {lp} against accumulated {la}");
