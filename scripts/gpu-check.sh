@@ -117,11 +117,12 @@ step bench-distill-micro-table bash -c "python3 scripts/reference/bench_table.py
 step bench-distill-unfused-lora-backward bash -c "'$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --unfused-lora-backward --json '$OUT/bench-distill-ogd-unfused-lora-backward.json' &&
   '$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --batch 4 --micro-batch 4 --no-checkpointing --unfused-lora-backward --json '$OUT/bench-distill-ogd-norecompute-mb4-unfused-lora-backward.json' &&
   python3 scripts/reference/compare_losses.py '$OUT/bench-distill-ogd.json' '$OUT/bench-distill-ogd-unfused-lora-backward.json' --rtol 1e-2"
-# SwiGLU as one kernel with its gradient (run.fused_swiglu; kernels/swiglu.cu, held to its composite
-# by doctor's swiglu-kernel) at one and at four samples a forward, and the losses held to the default's.
-step bench-distill-fused-swiglu bash -c "'$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --fused-swiglu --json '$OUT/bench-distill-ogd-fused-swiglu.json' &&
-  '$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --batch 4 --micro-batch 4 --no-checkpointing --fused-swiglu --json '$OUT/bench-distill-ogd-norecompute-mb4-fused-swiglu.json' &&
-  python3 scripts/reference/compare_losses.py '$OUT/bench-distill-ogd.json' '$OUT/bench-distill-ogd-fused-swiglu.json' --rtol 1e-2"
+# SwiGLU by autograd's silu and mul (run.fused_swiglu = false) beside the default one kernel with its
+# gradient (kernels/swiglu.cu, held to its composite by doctor's swiglu-kernel), at one and at four
+# samples a forward, the losses held to the default's.
+step bench-distill-unfused-swiglu bash -c "'$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --unfused-swiglu --json '$OUT/bench-distill-ogd-unfused-swiglu.json' &&
+  '$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --batch 4 --micro-batch 4 --no-checkpointing --unfused-swiglu --json '$OUT/bench-distill-ogd-norecompute-mb4-unfused-swiglu.json' &&
+  python3 scripts/reference/compare_losses.py '$OUT/bench-distill-ogd.json' '$OUT/bench-distill-ogd-unfused-swiglu.json' --rtol 1e-2"
 step doctor-swiglu bash -c "'$OGD_BIN' doctor --gpu --json > '$OUT/doctor.json'; python3 -c \"import json,sys; c=[x for x in json.load(open('$OUT/doctor.json'))['checks'] if x['name']=='swiglu-kernel'][0]; print(c); sys.exit(str(c['status']).lower()!='ok')\""
 # RoPE by rotate_half (the old kernels; the same bits) beside bench-distill's roll, one switch apart.
 step bench-distill-rope-rotate-half bash -c "'$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --rope-rotate-half --json '$OUT/bench-distill-ogd-rope-rotate-half.json' &&
@@ -176,7 +177,7 @@ step bench-model-nemo "$OGD_BIN" bench model $nemo --no-checkpointing --chunk 10
 step bench-model-nemo-recompute "$OGD_BIN" bench model $nemo --chunk 1024 --json "$OUT/bench-model-nemo-ogd-recompute.json"
 # The same with each adapted linear by autograd's composite (lora.fused_backward = false).
 step bench-model-nemo-unfused-lora-backward "$OGD_BIN" bench model $nemo --no-checkpointing --chunk 1024 --unfused-lora-backward --json "$OUT/bench-model-nemo-ogd-unfused-lora-backward.json"
-step bench-model-nemo-fused-swiglu "$OGD_BIN" bench model $nemo --no-checkpointing --chunk 1024 --fused-swiglu --json "$OUT/bench-model-nemo-ogd-fused-swiglu.json"
+step bench-model-nemo-unfused-swiglu "$OGD_BIN" bench model $nemo --no-checkpointing --chunk 1024 --unfused-swiglu --json "$OUT/bench-model-nemo-ogd-unfused-swiglu.json"
 step bench-model-nemo-hf-liger bash -c "cd scripts/reference && python3 bench_model_hf.py $nemo --no-checkpointing --liger --json '$OUT/bench-model-nemo-hf-liger.json'"
 step bench-model-nemo-hf bash -c "cd scripts/reference && python3 bench_model_hf.py $nemo --no-checkpointing --json '$OUT/bench-model-nemo-hf.json'"
 step bench-model-nemo-table python3 scripts/reference/bench_table.py "$OUT/bench-model-nemo-hf.json" "$OUT/bench-model-nemo-hf-liger.json" "$OUT/bench-model-nemo-ogd.json" "$OUT/bench-model-nemo-ogd-recompute.json"
@@ -191,13 +192,11 @@ step bench-generate "$OGD_BIN" bench generate ${OGD_BENCH_GENERATE_ARGS:-} --jso
 # (issue 38's batch-1 row: where its 7.3 ms against a 3.4 ms bound go).
 step profile-generate bash -c "ncu --profile-from-start off --graph-profiling node --csv --metrics gpu__time_duration.sum,dram__bytes.sum '$OGD_BIN' bench generate --batches 1 --paths fused --new 8 --check 0 --profile-step > '$OUT/ncu-generate.csv' 2> '$OUT/ncu-generate.err';
   python3 scripts/reference/kernel_table.py '$OUT/ncu-generate.csv' --json '$OUT/kernels-generate.json'"
-# The fused step attending by two batched GEMMs (--decode-attention gemm / auto) beside libtorch's
-# attention kernel (bench-generate), and its one step kernel by kernel; the first 64 tokens of each
-# held to the plain loop's (bf16: greedy near-ties of the random model may part them; the f32 CPU tests hold them exactly).
-step bench-generate-gemm-attention bash -c "for a in gemm auto; do '$OGD_BIN' bench generate ${OGD_BENCH_GENERATE_ARGS:-} --decode-attention \$a --json '$OUT/bench-generate-ogd-attention-'\$a.json || exit 1; done"
-step profile-generate-gemm-attention bash -c "ncu --profile-from-start off --graph-profiling node --csv --metrics gpu__time_duration.sum,dram__bytes.sum '$OGD_BIN' bench generate --batches 1 --paths fused --new 8 --check 0 --decode-attention gemm --profile-step > '$OUT/ncu-generate-gemm.csv' 2> '$OUT/ncu-generate-gemm.err';
-  python3 scripts/reference/kernel_table.py '$OUT/ncu-generate-gemm.csv' --json '$OUT/kernels-generate-gemm.json'"
-step bench-generate-check-gemm-attention "$OGD_BIN" bench generate --batches 1,32 --paths fused --new 72 --check 64 --decode-attention gemm --json "$OUT/bench-generate-ogd-check-gemm.json"
+# The fused step attending by libtorch's kernel (--decode-attention sdpa) beside the default two
+# batched GEMMs (bench-generate); then the fused path's first 64 tokens held to the plain loop's at the
+# 8B shape (bf16: greedy near-ties of a random model may part them; the f32 CPU tests hold them exactly).
+step bench-generate-sdpa-attention "$OGD_BIN" bench generate ${OGD_BENCH_GENERATE_ARGS:-} --decode-attention sdpa --json "$OUT/bench-generate-ogd-attention-sdpa.json"
+step bench-generate-check "$OGD_BIN" bench generate --batches 1,32 --paths plain,fused --new 72 --check 64 --json "$OUT/bench-generate-ogd-check.json"
 # The same with every RMSNorm op by op (run.fused_norm = false), beside CUDA's default fused norms.
 step bench-generate-unfused-norm "$OGD_BIN" bench generate ${OGD_BENCH_GENERATE_ARGS:-} --unfused-norm --json "$OUT/bench-generate-ogd-unfused-norm.json"
 step bench-generate-hf bash -c "cd scripts/reference && python3 bench_generate_hf.py ${OGD_BENCH_GENERATE_HF_ARGS:---caches dynamic} --json '$OUT/bench-generate-hf.json'"
@@ -215,7 +214,7 @@ step bench-serve-continuous-graph "$OGD_BIN" bench serve --batching continuous -
 step bench-serve-continuous-chunked "$OGD_BIN" bench serve --batching continuous --decode fused --prefill-chunk 256 --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-chunked.json"
 # The same with the fused step (q, k, v by one GEMM; docs/models.md "Decode paths").
 step bench-serve-continuous-fused "$OGD_BIN" bench serve --batching continuous --decode fused --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-fused.json"
-step bench-serve-continuous-fused-gemm-attention "$OGD_BIN" bench serve --batching continuous --decode fused --decode-attention auto --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-fused-gemm-attention.json"
+step bench-serve-continuous-fused-sdpa-attention "$OGD_BIN" bench serve --batching continuous --decode fused --decode-attention sdpa --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-fused-sdpa-attention.json"
 step bench-serve-static-graph "$OGD_BIN" bench serve --batching static --decode graph --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-static-graph.json"
 step bench-serve-table bash -c "python3 scripts/reference/serve_table.py '$OUT/bench-generate-ogd.json' \$(ls '$OUT'/bench-serve-*.json)"
 

@@ -74,23 +74,18 @@ pub(crate) struct FusedStep {
 /// libtorch's attention kernel parallelises over (sample, kv head, 64-query tile), so one sample's
 /// step runs on 4 of the card's 132 SMs for InternVL3-8B's 4 kv heads and walks all of the cache's
 /// slots in each: 77 us a layer on an H200, 26% of the step (docs/benchmarks.md "Session 30").
-/// [`DecodeAttention::Gemm`] attends by two batched GEMMs instead (the scores, in f32, with the scale
-/// and the additive mask in the first GEMM's epilogue; a softmax in f32; the values), which cuBLAS
-/// spreads over the slots.
+/// [`DecodeAttention::Gemm`], the default, attends by two batched GEMMs instead (the scores, in f32,
+/// with the scale and the additive mask in the first GEMM's epilogue; a softmax in f32; the values),
+/// which cuBLAS spreads over the slots: on an H200 a token took 5.65 ms instead of 7.30 at batch 1
+/// and 7.10 instead of 7.86 at batch 32.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum DecodeAttention {
-    /// libtorch's `scaled_dot_product_attention` (the default until measured).
-    #[default]
-    Sdpa,
     /// Two batched GEMMs and a softmax.
+    #[default]
     Gemm,
-    /// Gemm where samples x kv heads are fewer than [`GEMM_ATTENTION_BELOW`], else Sdpa.
-    Auto,
+    /// libtorch's `scaled_dot_product_attention`: the comparison.
+    Sdpa,
 }
-
-/// [`DecodeAttention::Auto`]'s threshold: under this many (sample, kv head) pairs, libtorch's kernel
-/// leaves most SMs idle.
-pub const GEMM_ATTENTION_BELOW: i64 = 64;
 
 impl std::str::FromStr for DecodeAttention {
     type Err = String;
@@ -98,8 +93,7 @@ impl std::str::FromStr for DecodeAttention {
         match s {
             "sdpa" => Ok(DecodeAttention::Sdpa),
             "gemm" => Ok(DecodeAttention::Gemm),
-            "auto" => Ok(DecodeAttention::Auto),
-            other => Err(format!("unknown decode attention {other:?}: expected sdpa, gemm or auto")),
+            other => Err(format!("unknown decode attention {other:?}: expected gemm or sdpa")),
         }
     }
 }
@@ -109,7 +103,6 @@ impl DecodeAttention {
         match self {
             DecodeAttention::Sdpa => "sdpa",
             DecodeAttention::Gemm => "gemm",
-            DecodeAttention::Auto => "auto",
         }
     }
 }
@@ -125,9 +118,8 @@ pub fn set_decode_attention(a: DecodeAttention) {
 /// See [`set_decode_attention`].
 pub fn decode_attention() -> DecodeAttention {
     match DECODE_ATTENTION.load(std::sync::atomic::Ordering::Relaxed) {
-        1 => DecodeAttention::Gemm,
-        2 => DecodeAttention::Auto,
-        _ => DecodeAttention::Sdpa,
+        1 => DecodeAttention::Sdpa,
+        _ => DecodeAttention::Gemm,
     }
 }
 
@@ -165,13 +157,9 @@ impl FusedStep {
         self
     }
 
-    /// Whether a step of `b` samples attends by GEMMs ([`DecodeAttention`]).
-    pub(crate) fn attends_by_gemm(&self, b: i64) -> bool {
-        match self.attention {
-            DecodeAttention::Sdpa => false,
-            DecodeAttention::Gemm => true,
-            DecodeAttention::Auto => b * self.groups.0 < GEMM_ATTENTION_BELOW,
-        }
+    /// Whether the step attends by GEMMs ([`DecodeAttention`]).
+    pub(crate) fn attends_by_gemm(&self) -> bool {
+        self.attention == DecodeAttention::Gemm
     }
 
     /// The step's RoPE at `positions` [B] ([B, 1, 1, d]): cos, and the signed sin when fused.
@@ -195,7 +183,7 @@ impl FusedStep {
         let additive = |kind: Kind| -> Result<Tensor> { Ok(Tensor::f_zeros([b, 1, 1, slots], (kind, key_valid.device()))?.f_masked_fill(&mask.f_logical_not()?, f64::NEG_INFINITY)?) };
         match fused {
             None => Ok(mask),
-            Some(f) if f.attends_by_gemm(b) => {
+            Some(f) if f.attends_by_gemm() => {
                 let (kvh, g) = f.groups;
                 Ok(additive(Kind::Float)?.f_expand([b, kvh, g, slots], false)?.f_contiguous()?.f_view([b * kvh, g, slots])?)
             }
@@ -493,7 +481,7 @@ pub(crate) fn step_layer(l: &DecoderLayer, x: &Tensor, rope: &Rope, mask: &Tenso
     let _ = v_cache.shallow_clone().f_index_copy_(2, slot, &v)?;
     // Query heads h = j * g + r share kv head j: as g query rows of head j.
     let grouped = q.f_reshape([b, a.kv_heads, a.heads / a.kv_heads, d])?;
-    let o = if fused.is_some_and(|(f, _)| f.attends_by_gemm(b)) {
+    let o = if fused.is_some_and(|(f, _)| f.attends_by_gemm()) {
         attend_by_gemms(&grouped, k_cache, v_cache, mask)?
     } else {
         Tensor::f_scaled_dot_product_attention(&grouped, k_cache, v_cache, Some(mask), 0.0, false, None, false)?
@@ -558,11 +546,11 @@ mod tests {
                 for path in [Decode::Static, Decode::Graph, Decode::Fused] {
                     assert_eq!(run(&mut model, path, &prompts, 20, stop, sampling), plain, "{name} {path} {sampling:?} stop {stop}");
                 }
-                // The fused step attending by GEMMs (the process's switch; every setting gives these tokens).
-                set_decode_attention(DecodeAttention::Gemm);
-                let by_gemms = run(&mut model, Decode::Fused, &prompts, 20, stop, sampling);
+                // The fused step attending by libtorch's kernel (the process's switch; either gives these tokens).
                 set_decode_attention(DecodeAttention::Sdpa);
-                assert_eq!(by_gemms, plain, "{name} fused, attention by GEMMs, {sampling:?} stop {stop}");
+                let by_sdpa = run(&mut model, Decode::Fused, &prompts, 20, stop, sampling);
+                set_decode_attention(DecodeAttention::Gemm);
+                assert_eq!(by_sdpa, plain, "{name} fused, libtorch's attention, {sampling:?} stop {stop}");
                 assert_eq!(run(&mut model, Decode::Static, &prompts[1..2], 20, stop, sampling)[0].len(), run(&mut model, Decode::Plain, &prompts[1..2], 20, stop, sampling)[0].len());
             }
             assert!(run(&mut model, Decode::Plain, &prompts, 20, -1, Sampling::Greedy).iter().all(|t| t.len() == 20), "no stop: every sample runs to max_new");
@@ -601,9 +589,9 @@ mod tests {
         let layer = &model.layers[0];
         let plain = tch::no_grad(|| step_layer(layer, &h, &plain_rope, &FusedStep::mask(None, &key_valid, Kind::Float).unwrap(), &slot, &plain_kv[0], &plain_kv[1], None)).unwrap();
         let gap = |a: &Tensor, b: &Tensor| f64::try_from((a - b).abs().max()).unwrap();
-        // Each way of attending: libtorch's kernel, the two GEMMs, and Auto (GEMMs at 3 samples).
+        // Each way of attending: libtorch's kernel and the two GEMMs.
         let mut fused = fused;
-        for attention in [DecodeAttention::Sdpa, DecodeAttention::Gemm, DecodeAttention::Auto] {
+        for attention in [DecodeAttention::Sdpa, DecodeAttention::Gemm] {
             fused = fused.with_attention(attention);
             let fused_kv = caches();
             let mask = FusedStep::mask(Some(&fused), &key_valid, Kind::Float).unwrap();
@@ -616,7 +604,6 @@ mod tests {
                 assert!(gap(p, f) < 1e-5, "{attention:?}: {what} {:.1e}", gap(p, f));
             }
         }
-        assert!(!fused.with_attention(DecodeAttention::Auto).attends_by_gemm(GEMM_ATTENTION_BELOW / kvh), "Auto: libtorch's kernel once the pairs fill the card");
         assert!(gap(&plain_kv[0].narrow(2, 6, 1), &caches()[0].narrow(2, 6, 1)) > 1e-3, "the step wrote its keys");
 
         let adapt = |module: &str| -> Qwen2 {

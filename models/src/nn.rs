@@ -107,22 +107,36 @@ pub fn fused_rms_norm_on(device: tch::Device) -> bool {
 }
 
 /// Whether Qwen2's MLPs run SwiGLU as one kernel with its gradient (`ogd_ops::swiglu`,
-/// `run.fused_swiglu`, `--fused-swiglu`) instead of autograd's `silu(g) * u`: off until measured on a
-/// GPU. Set once, before the first step, by the process.
-static FUSED_SWIGLU: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+/// `run.fused_swiglu`, `--fused-swiglu` / `--unfused-swiglu`) instead of autograd's `silu(g) * u`:
+/// unset (the default), on CUDA, where it cut the distill step's peak by 6.7 GiB of 52.8 at 4 samples a
+/// forward and ran 1% faster on an H200 (docs/benchmarks.md "Session 30"), and autograd's two ops on
+/// the CPU, where the parity tests hold ogd to transformers. Set once, before the first step.
+static FUSED_SWIGLU: AtomicU8 = AtomicU8::new(AUTO);
 
 /// See [`FUSED_SWIGLU`].
-pub fn set_fused_swiglu(on: bool) {
-    FUSED_SWIGLU.store(on, Ordering::Relaxed);
+pub fn set_fused_swiglu(on: Option<bool>) {
+    FUSED_SWIGLU.store(
+        match on {
+            None => AUTO,
+            Some(true) => ON,
+            Some(false) => OFF,
+        },
+        Ordering::Relaxed,
+    );
 }
 
-pub fn fused_swiglu() -> bool {
-    FUSED_SWIGLU.load(Ordering::Relaxed)
+/// Whether SwiGLU over a tensor on `device` runs as the one op.
+pub fn fused_swiglu_on(device: tch::Device) -> bool {
+    match FUSED_SWIGLU.load(Ordering::Relaxed) {
+        ON => true,
+        OFF => false,
+        _ => device.is_cuda(),
+    }
 }
 
-/// silu(g) * u: [`FUSED_SWIGLU`]'s one kernel (h rounded once), or autograd's two ops.
+/// silu(g) * u: [`FUSED_SWIGLU`]'s one op (h rounded once), or autograd's two.
 pub fn swiglu(g: &Tensor, u: &Tensor) -> Result<Tensor> {
-    if fused_swiglu() {
+    if fused_swiglu_on(g.device()) {
         return Ok(ogd_ops::swiglu::swiglu(g, u)?);
     }
     Ok(g.f_silu()? * u)

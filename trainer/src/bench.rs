@@ -172,9 +172,12 @@ pub struct KernelArgs {
     /// (the default on the CPU).
     #[arg(long)]
     pub unfused_norm: bool,
-    /// SwiGLU as one kernel with its gradient, as `run.fused_swiglu = true`.
-    #[arg(long)]
+    /// SwiGLU as one kernel with its gradient, as `run.fused_swiglu = true` (the default on CUDA).
+    #[arg(long, conflicts_with = "unfused_swiglu")]
     pub fused_swiglu: bool,
+    /// SwiGLU as autograd's silu and mul, as `run.fused_swiglu = false` (the default on the CPU).
+    #[arg(long)]
+    pub unfused_swiglu: bool,
     /// After the timed steps, one more inside the CUDA profiler's capture range, for `ncu
     /// --profile-from-start off --csv --metrics gpu__time_duration.sum` (scripts/reference/
     /// kernel_table.py sums its kernels: where the step's GPU time goes, with no phase edges).
@@ -195,8 +198,8 @@ pub fn profile_step(dev: tch::Device, step: impl FnOnce() -> anyhow::Result<f64>
     Ok(())
 }
 
-/// `--fused-norm` / `--unfused-norm` / neither (each device's default), as `run.fused_norm`.
-pub fn norm_choice(fused: bool, unfused: bool) -> Option<bool> {
+/// `--fused-X` / `--unfused-X` / neither (each device's default), as `run.fused_norm` and `run.fused_swiglu`.
+pub fn fused_choice(fused: bool, unfused: bool) -> Option<bool> {
     match (fused, unfused) {
         (true, _) => Some(true),
         (_, true) => Some(false),
@@ -219,9 +222,9 @@ impl KernelArgs {
         }
         self.attention.apply()?;
         ogd_models::qwen2::set_rope_by_roll(!self.rope_rotate_half);
-        ogd_models::nn::set_fused_swiglu(self.fused_swiglu);
-        ogd_models::nn::set_fused_rms_norm(crate::config::norm_kernel(norm_choice(self.fused_norm, self.unfused_norm), self.deterministic));
-        Ok(serde_json::json!({"attention": self.attention.name(), "deterministic": self.deterministic, "lora_fused_add": !self.unfused_lora, "lora_fused_backward": self.fused_lora_backward(), "fused_swiglu": self.fused_swiglu, "rope": if self.rope_rotate_half { "rotate_half" } else { "roll" }, "fused_norm": ogd_models::nn::fused_rms_norm_on(device)}))
+        ogd_models::nn::set_fused_swiglu(fused_choice(self.fused_swiglu, self.unfused_swiglu));
+        ogd_models::nn::set_fused_rms_norm(crate::config::norm_kernel(fused_choice(self.fused_norm, self.unfused_norm), self.deterministic));
+        Ok(serde_json::json!({"attention": self.attention.name(), "deterministic": self.deterministic, "lora_fused_add": !self.unfused_lora, "lora_fused_backward": self.fused_lora_backward(), "fused_swiglu": ogd_models::nn::fused_swiglu_on(device), "rope": if self.rope_rotate_half { "rotate_half" } else { "roll" }, "fused_norm": ogd_models::nn::fused_rms_norm_on(device)}))
     }
 }
 

@@ -255,8 +255,8 @@ pub struct RunConfig {
     /// Qwen2's MLPs run SwiGLU as one kernel that also writes its gradient's two partials
     /// (`ogd_ops::swiglu`; backward one multiply) instead of autograd's silu and mul (five kernels, three
     /// saved tensors); h rounded once, so bf16 values may differ from transformers' in the last bit.
-    /// Off until measured on a GPU.
-    pub fused_swiglu: bool,
+    /// Unset: fused on CUDA, autograd's ops on the CPU (`ogd_models::nn::set_fused_swiglu`).
+    pub fused_swiglu: Option<bool>,
     /// Time this many steps phase by phase (each edge synchronised, so they run slower), after the
     /// first step of the process: the table in the log and `phases.json` in the run folder. 0: none.
     pub phases: u64,
@@ -284,7 +284,7 @@ impl Default for RunConfig {
             deterministic: false,
             attention: ogd_ops::memory::Attention::Auto,
             fused_norm: None,
-            fused_swiglu: false,
+            fused_swiglu: None,
             phases: 0,
         }
     }

@@ -136,7 +136,8 @@ fn step_benchmarks_and_their_references_agree_on_the_problem() {
     assert_eq!(accumulated["lora_fused_backward"], true);
     let said = ok(Command::new(&py).args(["scripts/reference/compare_losses.py", &d("distill-ogd-b2.json"), &composite, "--rtol", "2e-2"]), "compare_losses.py");
     assert!(said.contains("step losses within"), "{said}");
-    // SwiGLU as one op with its gradient (`--fused-swiglu`; on the CPU its composite twin): the same.
+    // SwiGLU as one op with its gradient (`--fused-swiglu`, CUDA's default; on the CPU its composite
+    // twin): the same.
     let mut args = vec!["-q", "bench", "distill", "--device", "cpu", "--model-config", "jobs/tiny/student-config.json", "--chunk", "16", "--batch", "2", "--fused-swiglu"];
     args.extend(shape);
     let swiglu = d("distill-ogd-b2-fused-swiglu.json");
@@ -367,8 +368,9 @@ fn the_generate_bench_and_its_reference_make_one_table() {
     let dir = Scratch::new("bench-generate");
     let d = |p: &str| dir.join(p).display().to_string();
     let shape = ["--tiles", "2", "--text", "10", "--new", "8", "--batches", "1,3"];
-    // auto: the tiny model's few (sample, kv head) pairs attend by GEMMs in the fused step.
-    let mut args = vec!["-q", "bench", "generate", "--device", "cpu", "--model-config", "jobs/tiny/student-config.json", "--check", "8", "--decode-attention", "auto"];
+    // sdpa: the fused step attending by libtorch's kernel instead of the default GEMMs (the decode tests
+    // hold both to the plain loop).
+    let mut args = vec!["-q", "bench", "generate", "--device", "cpu", "--model-config", "jobs/tiny/student-config.json", "--check", "8", "--decode-attention", "sdpa"];
     args.extend(shape);
     let out = d("gen-ogd.json");
     args.extend(["--json", &out]);
@@ -377,7 +379,7 @@ fn the_generate_bench_and_its_reference_make_one_table() {
     let rows = ours["rows"].as_array().unwrap();
     assert_eq!(rows.len(), 8, "2 batches x 4 paths: {ours}");
     assert_eq!(ours["fused_norm"], false, "on the CPU the norms run op by op unless asked");
-    assert_eq!(ours["decode_attention"], "auto");
+    assert_eq!(ours["decode_attention"], "sdpa");
     assert_eq!(ours["failures"].as_array().unwrap().len(), 0);
     for r in rows {
         assert_eq!(r["new_tokens"], 8);

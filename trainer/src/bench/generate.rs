@@ -73,10 +73,9 @@ pub struct StudentArgs {
     /// Every RMSNorm op by op (`run.fused_norm = false`; the default on the CPU).
     #[arg(long)]
     pub unfused_norm: bool,
-    /// How the fused step attends over the cache: sdpa (libtorch's kernel), gemm (two batched GEMMs
-    /// and a softmax, spread over the cache's slots: at batch 1 libtorch's kernel runs on a few SMs),
-    /// auto (gemm below 64 samples x kv heads).
-    #[arg(long, default_value = "sdpa")]
+    /// How the fused step attends over the cache: gemm (two batched GEMMs and a softmax, spread
+    /// over the cache's slots) or sdpa (libtorch's kernel, which at batch 1 runs on a few SMs).
+    #[arg(long, default_value = "gemm")]
     pub decode_attention: ogd_models::decode::DecodeAttention,
 }
 
@@ -84,7 +83,7 @@ impl StudentArgs {
     /// The device, the kind and the student built there, with a LoRA of rank `lora_r` merged.
     pub fn build(&self, lora_r: i64) -> anyhow::Result<(Device, Kind, InternVl, InternVlConfig)> {
         let dev = self.device.resolve("--device")?;
-        ogd_models::nn::set_fused_rms_norm(crate::bench::norm_choice(self.fused_norm, self.unfused_norm));
+        ogd_models::nn::set_fused_rms_norm(crate::bench::fused_choice(self.fused_norm, self.unfused_norm));
         ogd_models::decode::set_decode_attention(self.decode_attention);
         let kind = crate::forward::Dtype::or_default_for(self.dtype, dev);
         let (model, cfg) = random_student(self.model_config.as_deref(), self.layers, lora_r, kind, dev)?;

@@ -39,10 +39,9 @@ pub struct ReasonArgs {
     /// as one GEMM and fewer kernels a layer: docs/models.md "Decode paths").
     #[arg(long, default_value = "plain")]
     pub decode: ogd_models::decode::Decode,
-    /// How the fused step attends over the cache: sdpa (libtorch's kernel), gemm (two batched GEMMs
-    /// and a softmax, spread over the cache's slots: at batch 1 libtorch's kernel runs on a few SMs),
-    /// auto (gemm below 64 samples x kv heads).
-    #[arg(long, default_value = "sdpa")]
+    /// How the fused step attends over the cache: gemm (two batched GEMMs and a softmax, spread
+    /// over the cache's slots) or sdpa (libtorch's kernel, which at batch 1 runs on a few SMs).
+    #[arg(long, default_value = "gemm")]
     pub decode_attention: ogd_models::decode::DecodeAttention,
 }
 
