@@ -196,6 +196,10 @@ step profile-generate bash -c "ncu --profile-from-start off --graph-profiling no
 # batched GEMMs (bench-generate); then the fused path's first 64 tokens held to the plain loop's at the
 # 8B shape (bf16: greedy near-ties of a random model may part them; the f32 CPU tests hold them exactly).
 step bench-generate-sdpa-attention "$OGD_BIN" bench generate ${OGD_BENCH_GENERATE_ARGS:-} --decode-attention sdpa --json "$OUT/bench-generate-ogd-attention-sdpa.json"
+# The fused step's norms by ogd's kernel (--decode-norm-kernel), with its 64-token check, and the kernel
+# against libtorch's rms_norm (doctor's rms-norm-kernel).
+step bench-generate-norm-kernel bash -c "'$OGD_BIN' bench generate ${OGD_BENCH_GENERATE_ARGS:-} --decode-norm-kernel --json '$OUT/bench-generate-ogd-norm-kernel.json' &&
+  '$OGD_BIN' doctor --gpu --json > '$OUT/doctor-norm.json'; python3 -c \"import json,sys; c=[x for x in json.load(open('$OUT/doctor-norm.json'))['checks'] if x['name']=='rms-norm-kernel'][0]; print(c); sys.exit(str(c['status']).lower()!='ok')\""
 step bench-generate-check "$OGD_BIN" bench generate --batches 1,32 --paths plain,fused --new 72 --check 64 --json "$OUT/bench-generate-ogd-check.json"
 # The same with every RMSNorm op by op (run.fused_norm = false), beside CUDA's default fused norms.
 step bench-generate-unfused-norm "$OGD_BIN" bench generate ${OGD_BENCH_GENERATE_ARGS:-} --unfused-norm --json "$OUT/bench-generate-ogd-unfused-norm.json"

@@ -68,6 +68,22 @@ pub(crate) struct FusedStep {
     attention: DecodeAttention,
     /// kv heads, and the query heads that share each.
     groups: (i64, i64),
+    /// The layers' two RMSNorms by `ogd_ops::norm::rms_norm_rows` ([`set_decode_norm_kernel`]).
+    norm_kernel: bool,
+}
+
+static DECODE_NORM_KERNEL: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// The fused step's RMSNorms by our one-block-per-row kernel (`ogd_ops::norm`, on libtorch's current
+/// stream, so inside the step's graph) instead of libtorch's `rms_norm`, whose one-row launches took
+/// 8.5 us each, 57 a token, on an H200 (docs/benchmarks.md "Session 30"). Off until measured
+/// (`--decode-norm-kernel`). Set before building the step.
+pub fn set_decode_norm_kernel(on: bool) {
+    DECODE_NORM_KERNEL.store(on, std::sync::atomic::Ordering::Relaxed);
+}
+
+pub fn decode_norm_kernel() -> bool {
+    DECODE_NORM_KERNEL.load(std::sync::atomic::Ordering::Relaxed)
 }
 
 /// How [`Decode::Fused`]'s step attends over the cache (`--decode-attention`, `run.decode_attention`).
@@ -147,7 +163,7 @@ impl FusedStep {
             })
             .collect::<Result<Vec<_>>>()?;
         let groups = (model.cfg.kv_heads(), model.cfg.num_attention_heads / model.cfg.kv_heads());
-        Ok(Some(FusedStep { qkv, attention: decode_attention(), groups }))
+        Ok(Some(FusedStep { qkv, attention: decode_attention(), groups, norm_kernel: decode_norm_kernel() }))
     }
 
     /// This step attending by `attention` instead of the process's setting.
@@ -155,6 +171,21 @@ impl FusedStep {
     pub(crate) fn with_attention(mut self, attention: DecodeAttention) -> FusedStep {
         self.attention = attention;
         self
+    }
+
+    /// This step's norms by the kernel (or not) instead of the process's setting.
+    #[cfg(test)]
+    pub(crate) fn with_norm_kernel(mut self, on: bool) -> FusedStep {
+        self.norm_kernel = on;
+        self
+    }
+
+    /// `norm` of `x` as this step runs it.
+    fn norm(&self, norm: &crate::nn::RmsNorm, x: &Tensor) -> Result<Tensor> {
+        if self.norm_kernel {
+            return Ok(ogd_ops::norm::rms_norm_rows(x, &norm.weight, norm.eps)?);
+        }
+        norm.forward(x)
     }
 
     /// Whether the step attends by GEMMs ([`DecodeAttention`]).
@@ -458,7 +489,10 @@ pub fn generate(
 pub(crate) fn step_layer(l: &DecoderLayer, x: &Tensor, rope: &Rope, mask: &Tensor, slot: &Tensor, k_cache: &Tensor, v_cache: &Tensor, fused: Option<(&FusedStep, usize)>) -> Result<Tensor> {
     let a = &l.self_attn;
     let (b, d) = (x.size()[0], a.head_dim);
-    let xn = l.input_layernorm.forward(x)?;
+    let xn = match fused {
+        Some((f, _)) => f.norm(&l.input_layernorm, x)?,
+        None => l.input_layernorm.forward(x)?,
+    };
     let qkv = fused.map(|(f, i)| f.layer(i));
     let (q, k, v) = match qkv {
         None => {
@@ -495,7 +529,10 @@ pub(crate) fn step_layer(l: &DecoderLayer, x: &Tensor, rope: &Rope, mask: &Tenso
     // bias, and FusedStep holds both merged), one kernel fewer each.
     let rows = |t: &Tensor| -> Result<Tensor> { Ok(t.f_reshape([b, -1])?) };
     let h = rows(x)?.f_addmm(&rows(&o)?, &a.o_proj.weight.f_transpose(0, 1)?)?.f_view([b, 1, -1])?;
-    let m = l.post_attention_layernorm.forward(&h)?;
+    let m = match fused {
+        Some((f, _)) => f.norm(&l.post_attention_layernorm, &h)?,
+        None => l.post_attention_layernorm.forward(&h)?,
+    };
     let act = l.mlp.gate_proj.forward(&m)?.f_silu()? * l.mlp.up_proj.forward(&m)?;
     Ok(rows(&h)?.f_addmm(&rows(&act)?, &l.mlp.down_proj.weight.f_transpose(0, 1)?)?.f_view([b, 1, -1])?)
 }
@@ -591,8 +628,8 @@ mod tests {
         let gap = |a: &Tensor, b: &Tensor| f64::try_from((a - b).abs().max()).unwrap();
         // Each way of attending: libtorch's kernel and the two GEMMs.
         let mut fused = fused;
-        for attention in [DecodeAttention::Sdpa, DecodeAttention::Gemm] {
-            fused = fused.with_attention(attention);
+        for (attention, norm_kernel) in [(DecodeAttention::Sdpa, false), (DecodeAttention::Gemm, false), (DecodeAttention::Gemm, true)] {
+            fused = fused.with_attention(attention).with_norm_kernel(norm_kernel);
             let fused_kv = caches();
             let mask = FusedStep::mask(Some(&fused), &key_valid, Kind::Float).unwrap();
             assert_eq!((mask.kind(), f64::try_from(mask.max()).unwrap()), (Kind::Float, 0.0), "{attention:?}: an additive mask");

@@ -91,3 +91,9 @@ extern "C" void ogd_graph_free(void* handle) {
     } catch (...) {
     }
 }
+
+// libtorch's current stream on `device` (a cudaStream_t, the driver's CUstream): where a kernel of ours
+// must go to be ordered with torch's ops and, during a capture, to join the graph.
+extern "C" void* ogd_current_stream(int device) {
+    return static_cast<void*>(c10::cuda::getCurrentCUDAStream(static_cast<c10::DeviceIndex>(device)).stream());
+}

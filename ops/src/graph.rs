@@ -25,6 +25,23 @@ extern "C" {
 #[cfg(ogd_cuda_graph)]
 extern "C" {
     fn free(ptr: *mut c_void);
+    fn ogd_current_stream(device: i32) -> *mut c_void;
+}
+
+/// libtorch's current stream on `device` as a driver handle, for a kernel of ours that must be ordered
+/// with torch's ops and join a graph being captured (the capture runs on a side stream); None where the
+/// graph shim was not built (then torch's ops run on the legacy default stream, which a null handle names).
+pub fn current_stream(device: usize) -> Option<cudarc::driver::sys::CUstream> {
+    #[cfg(ogd_cuda_graph)]
+    {
+        // SAFETY: reads libtorch's thread-local current stream; no memory is touched.
+        Some(unsafe { ogd_current_stream(device as i32) } as cudarc::driver::sys::CUstream)
+    }
+    #[cfg(not(ogd_cuda_graph))]
+    {
+        let _ = device;
+        None
+    }
 }
 
 /// One captured graph on one device.

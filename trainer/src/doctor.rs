@@ -131,6 +131,7 @@ pub fn run(args: &DoctorArgs) -> anyhow::Result<ExitCode> {
     checks.push("zero3-nccl", Need::Gpu, if gpu_ready { zero3_nccl_check() } else { Err(skip()) });
     checks.push("worst-axis-kernel", Need::Gpu, if gpu_ready { worst_axis_kernel_check() } else { Err(skip()) });
     checks.push("swiglu-kernel", Need::Gpu, if gpu_ready { swiglu_kernel_check() } else { Err(skip()) });
+    checks.push("rms-norm-kernel", Need::Gpu, if gpu_ready { rms_norm_kernel_check() } else { Err(skip()) });
     checks.push("host-offload", Need::Gpu, if gpu_ready { host_offload_check() } else { Err(skip()) });
     checks.push("host-link", Need::Gpu, if gpu_ready { host_link_check() } else { Err(skip()) });
     checks.push("batcher-graph", Need::Gpu, if gpu_ready { batcher_graph_check() } else { Err(skip()) });
@@ -561,6 +562,29 @@ fn swiglu_kernel_check() -> Result<String, (Status, String)> {
         let (gdg, gdu) = (gap(&dg, &want_dg)?, gap(&du, &want_du)?);
         anyhow::ensure!(gdg <= 1e-5 && gdu <= 1e-5, "gradients against autograd's silu(g) * u: dg {gdg:.1e}, du {gdu:.1e} of the largest; tolerance 1e-5");
         Ok(format!("SwiGLU kernel equals its composite (f32 worst {:.1e}, bf16 {:.1e}; vector, scalar and misaligned paths); gradients equal autograd's (dg {gdg:.1e}, du {gdu:.1e})", worst[0], worst[1]))
+    };
+    run().map_err(failed)
+}
+
+/// The decode step's RMSNorm kernel (kernels/rms_norm.cu) against libtorch's fused rms_norm on the same
+/// bf16 rows: one row and 1,390 of InternVL3-8B's 3,584 (the 16-byte path), 896 (the 1B's), and 1,000
+/// columns at an odd offset (one at a time); within one bf16 rounding of the largest value.
+fn rms_norm_kernel_check() -> Result<String, (Status, String)> {
+    let run = || -> anyhow::Result<String> {
+        let key = ogd_ops::rng::Key::new(13);
+        let dev = Device::Cuda(0);
+        let mut worst = 0f64;
+        for (rows, cols, offset) in [(1i64, 3584i64, 0i64), (1390, 3584, 0), (7, 896, 0), (5, 1000, 3)] {
+            let n = rows * cols;
+            let x = ogd_ops::rng::normal(key.fold(rows as u64), &[n + offset], Kind::Float, Device::Cpu)?.f_mul_scalar(2.0)?.f_to_kind(Kind::BFloat16)?.f_to_device(dev)?.f_narrow(0, offset, n)?.f_view([rows, cols])?;
+            let w = ogd_ops::rng::normal(key.fold(99), &[cols], Kind::Float, Device::Cpu)?.f_to_kind(Kind::BFloat16)?.f_to_device(dev)?;
+            let ours = ogd_ops::norm::rms_norm_rows(&x, &w, 1e-6)?.f_to_kind(Kind::Double)?;
+            let want = x.f_rms_norm([cols].as_slice(), Some(&w), 1e-6)?.f_to_kind(Kind::Double)?;
+            let gap = f64::try_from((&ours - &want).f_abs()?.f_max()?)? / f64::try_from(want.f_abs()?.f_max()?)?;
+            anyhow::ensure!(gap <= 8e-3, "{rows} x {cols} (offset {offset}): {gap:.1e} of the largest value from libtorch's rms_norm; tolerance 8e-3");
+            worst = worst.max(gap);
+        }
+        Ok(format!("RMSNorm kernel equals libtorch's rms_norm on bf16 rows (worst {worst:.1e} of the largest value; 16-byte and one-at-a-time paths)"))
     };
     run().map_err(failed)
 }

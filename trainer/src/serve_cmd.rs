@@ -48,6 +48,10 @@ pub struct ModelArgs {
     /// over the cache's slots) or sdpa (libtorch's kernel, which at batch 1 runs on a few SMs).
     #[arg(long, default_value = "gemm")]
     pub decode_attention: ogd_models::decode::DecodeAttention,
+    /// The fused step's RMSNorms by ogd's one-block-per-row kernel (on libtorch's stream, inside the
+    /// graph) instead of libtorch's rms_norm: off until measured.
+    #[arg(long)]
+    pub decode_norm_kernel: bool,
 }
 
 #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
@@ -190,6 +194,7 @@ pub fn load(a: &ModelArgs) -> anyhow::Result<Loaded> {
     }
     model.language_model.decode = a.decode;
     ogd_models::decode::set_decode_attention(a.decode_attention);
+    ogd_models::decode::set_decode_norm_kernel(a.decode_norm_kernel);
     let name = a.model.file_name().map_or_else(|| "ogd".into(), |n| n.to_string_lossy().into_owned());
     Ok(Loaded { model, tok: std::sync::Arc::new(tok), kind, device, max_tiles: a.max_tiles.max(1), name, running: None, time: Default::default() })
 }

@@ -77,6 +77,10 @@ pub struct StudentArgs {
     /// over the cache's slots) or sdpa (libtorch's kernel, which at batch 1 runs on a few SMs).
     #[arg(long, default_value = "gemm")]
     pub decode_attention: ogd_models::decode::DecodeAttention,
+    /// The fused step's RMSNorms by ogd's one-block-per-row kernel (on libtorch's stream, inside the
+    /// graph) instead of libtorch's rms_norm: off until measured.
+    #[arg(long)]
+    pub decode_norm_kernel: bool,
 }
 
 impl StudentArgs {
@@ -85,6 +89,7 @@ impl StudentArgs {
         let dev = self.device.resolve("--device")?;
         ogd_models::nn::set_fused_rms_norm(crate::bench::fused_choice(self.fused_norm, self.unfused_norm));
         ogd_models::decode::set_decode_attention(self.decode_attention);
+        ogd_models::decode::set_decode_norm_kernel(self.decode_norm_kernel);
         let kind = crate::forward::Dtype::or_default_for(self.dtype, dev);
         let (model, cfg) = random_student(self.model_config.as_deref(), self.layers, lora_r, kind, dev)?;
         Ok((dev, kind, model, cfg))
@@ -223,7 +228,7 @@ pub fn run(a: &GenerateBenchArgs) -> anyhow::Result<()> {
         eprintln!("profiled decode step 4 of batch {b}, {} path (the CUDA profiler's range: ncu --profile-from-start off)", p.name());
     }
     let result = serde_json::json!({
-        "impl": "ogd generate", "card": card, "fused_norm": ogd_models::nn::fused_rms_norm_on(dev), "decode_attention": ogd_models::decode::decode_attention().name(), "layers": cfg.llm.num_hidden_layers, "hidden": cfg.llm.hidden_size,
+        "impl": "ogd generate", "card": card, "fused_norm": ogd_models::nn::fused_rms_norm_on(dev), "decode_attention": ogd_models::decode::decode_attention().name(), "decode_norm_kernel": ogd_models::decode::decode_norm_kernel(), "layers": cfg.llm.num_hidden_layers, "hidden": cfg.llm.hidden_size,
         "lora_r": a.lora_r, "lora": "merged", "tiles": a.tiles, "text": a.text, "prompt_tokens": width,
         "copy_gb_per_s": copy_gbs, "weight_bytes": weight_bytes, "kv_bytes_per_token": kv_per_token,
         "rows": rows, "failures": failures,

@@ -43,6 +43,10 @@ pub struct ReasonArgs {
     /// over the cache's slots) or sdpa (libtorch's kernel, which at batch 1 runs on a few SMs).
     #[arg(long, default_value = "gemm")]
     pub decode_attention: ogd_models::decode::DecodeAttention,
+    /// The fused step's RMSNorms by ogd's one-block-per-row kernel (on libtorch's stream, inside the
+    /// graph) instead of libtorch's rms_norm: off until measured.
+    #[arg(long)]
+    pub decode_norm_kernel: bool,
 }
 
 /// Reason about each frame of the input set with the job's student (`model.student`, `data.*`,
@@ -72,6 +76,7 @@ pub fn reason(job: &DistillJob, a: &ReasonArgs) -> anyhow::Result<()> {
     ensure!(a.batch > 0, "--batch 0: give at least 1 frame per batch");
     model.language_model.decode = a.decode;
     ogd_models::decode::set_decode_attention(a.decode_attention);
+    ogd_models::decode::set_decode_norm_kernel(a.decode_norm_kernel);
     let bar = ProgressBar::new(records.len() as u64);
     bar.set_style(ProgressStyle::with_template("reason [{bar:30}] {pos}/{len} frames {per_sec} {msg} eta {eta}").expect("template").progress_chars("=> "));
     let pending: Vec<&ReasoningRecord> = records.iter().filter(|r| !out.contains(&r.frame)).collect();
