@@ -196,11 +196,15 @@ step profile-generate bash -c "ncu --profile-from-start off --graph-profiling no
 # batched GEMMs (bench-generate); then the fused path's first 64 tokens held to the plain loop's at the
 # 8B shape (bf16: greedy near-ties of a random model may part them; the f32 CPU tests hold them exactly).
 step bench-generate-sdpa-attention "$OGD_BIN" bench generate ${OGD_BENCH_GENERATE_ARGS:-} --decode-attention sdpa --json "$OUT/bench-generate-ogd-attention-sdpa.json"
-# The fused step's norms by ogd's kernel (--decode-norm-kernel), with its 64-token check, and the kernel
-# against libtorch's rms_norm (doctor's rms-norm-kernel).
-step bench-generate-norm-kernel bash -c "'$OGD_BIN' bench generate ${OGD_BENCH_GENERATE_ARGS:-} --decode-norm-kernel --json '$OUT/bench-generate-ogd-norm-kernel.json' &&
+# The fused step's norms by libtorch's rms_norm (--libtorch-decode-norm) beside ogd's default kernel,
+# and the kernel against libtorch's rms_norm (doctor's rms-norm-kernel).
+step bench-generate-libtorch-norm bash -c "'$OGD_BIN' bench generate ${OGD_BENCH_GENERATE_ARGS:-} --libtorch-decode-norm --json '$OUT/bench-generate-ogd-libtorch-norm.json' &&
   '$OGD_BIN' doctor --gpu --json > '$OUT/doctor-norm.json'; python3 -c \"import json,sys; c=[x for x in json.load(open('$OUT/doctor-norm.json'))['checks'] if x['name']=='rms-norm-kernel'][0]; print(c); sys.exit(str(c['status']).lower()!='ok')\""
 step bench-generate-check "$OGD_BIN" bench generate --batches 1,32 --paths plain,fused --new 72 --check 64 --json "$OUT/bench-generate-ogd-check.json"
+# The same in f32 (rounding no longer decides a random model's near-ties: a wrong result, not a tie,
+# would part them), and in bf16 with libtorch's attention (which part of the fast path a bf16 tie follows).
+step bench-generate-check-f32 "$OGD_BIN" bench generate --dtype f32 --batches 1,8 --paths plain,fused --new 72 --check 64 --json "$OUT/bench-generate-ogd-check-f32.json"
+step bench-generate-check-sdpa "$OGD_BIN" bench generate --batches 1,32 --paths plain,fused --new 72 --check 64 --decode-attention sdpa --json "$OUT/bench-generate-ogd-check-sdpa.json"
 # The same with every RMSNorm op by op (run.fused_norm = false), beside CUDA's default fused norms.
 step bench-generate-unfused-norm "$OGD_BIN" bench generate ${OGD_BENCH_GENERATE_ARGS:-} --unfused-norm --json "$OUT/bench-generate-ogd-unfused-norm.json"
 step bench-generate-hf bash -c "cd scripts/reference && python3 bench_generate_hf.py ${OGD_BENCH_GENERATE_HF_ARGS:---caches dynamic} --json '$OUT/bench-generate-hf.json'"
@@ -211,8 +215,8 @@ step bench-generate-hf-static bash -c "cd scripts/reference && python3 bench_gen
 # `ogd serve` under 32 streaming clients of mixed prompt lengths (issue 38): continuous and static
 # batching, each beside an idle server's first-token latency; the throughput is held to
 # bench-generate's batch-32 tokens/s above.
-step bench-serve-continuous "$OGD_BIN" bench serve --batching continuous --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous.json"
-step bench-serve-static "$OGD_BIN" bench serve --batching static --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-static.json"
+step bench-serve-continuous "$OGD_BIN" bench serve --batching continuous --decode plain --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous.json"
+step bench-serve-static "$OGD_BIN" bench serve --batching static --decode plain --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-static.json"
 # The running batch's step as a CUDA graph (models/src/batcher.rs), and static batches of the graph path.
 step bench-serve-continuous-graph "$OGD_BIN" bench serve --batching continuous --decode graph --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-graph.json"
 step bench-serve-continuous-chunked "$OGD_BIN" bench serve --batching continuous --decode fused --prefill-chunk 256 --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-chunked.json"

@@ -72,12 +72,13 @@ pub(crate) struct FusedStep {
     norm_kernel: bool,
 }
 
-static DECODE_NORM_KERNEL: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+static DECODE_NORM_KERNEL: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(true);
 
 /// The fused step's RMSNorms by our one-block-per-row kernel (`ogd_ops::norm`, on libtorch's current
 /// stream, so inside the step's graph) instead of libtorch's `rms_norm`, whose one-row launches took
-/// 8.5 us each, 57 a token, on an H200 (docs/benchmarks.md "Session 30"). Off until measured
-/// (`--decode-norm-kernel`). Set before building the step.
+/// 8.5 us each, 57 a token, on an H200: on by default since a token took 5.48 ms instead of 5.66 at
+/// batch 1 and 6.95 instead of 7.10 at batch 32 there (docs/benchmarks.md "Session 30");
+/// `--libtorch-decode-norm` for the comparison. Set before building the step.
 pub fn set_decode_norm_kernel(on: bool) {
     DECODE_NORM_KERNEL.store(on, std::sync::atomic::Ordering::Relaxed);
 }

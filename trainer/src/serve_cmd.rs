@@ -41,17 +41,18 @@ pub struct ModelArgs {
     /// fixed shape), graph (that step as a CUDA graph for greedy requests; static otherwise). Under
     /// `--batching continuous`, graph replays the running batch's step as a CUDA graph (any sampling:
     /// the sampling happens after it); the others step it eagerly. fused: graph with q, k, v as one
-    /// GEMM and fewer kernels a layer (docs/models.md "Decode paths").
-    #[arg(long, default_value = "plain")]
+    /// GEMM and fewer kernels a layer (docs/models.md "Decode paths"): the default, held to the plain
+    /// loop's tokens by the CPU tests and in f32 at the 8B shape on an H200.
+    #[arg(long, default_value = "fused")]
     pub decode: ogd_models::decode::Decode,
     /// How the fused step attends over the cache: gemm (two batched GEMMs and a softmax, spread
     /// over the cache's slots) or sdpa (libtorch's kernel, which at batch 1 runs on a few SMs).
     #[arg(long, default_value = "gemm")]
     pub decode_attention: ogd_models::decode::DecodeAttention,
-    /// The fused step's RMSNorms by ogd's one-block-per-row kernel (on libtorch's stream, inside the
-    /// graph) instead of libtorch's rms_norm: off until measured.
+    /// The fused step's RMSNorms by libtorch's rms_norm instead of ogd's one-block-per-row kernel
+    /// (the default; on libtorch's stream, inside the graph): the comparison.
     #[arg(long)]
-    pub decode_norm_kernel: bool,
+    pub libtorch_decode_norm: bool,
 }
 
 #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
@@ -194,7 +195,7 @@ pub fn load(a: &ModelArgs) -> anyhow::Result<Loaded> {
     }
     model.language_model.decode = a.decode;
     ogd_models::decode::set_decode_attention(a.decode_attention);
-    ogd_models::decode::set_decode_norm_kernel(a.decode_norm_kernel);
+    ogd_models::decode::set_decode_norm_kernel(!a.libtorch_decode_norm);
     let name = a.model.file_name().map_or_else(|| "ogd".into(), |n| n.to_string_lossy().into_owned());
     Ok(Loaded { model, tok: std::sync::Arc::new(tok), kind, device, max_tiles: a.max_tiles.max(1), name, running: None, time: Default::default() })
 }

@@ -486,5 +486,5 @@ fn the_serve_bench_answers_every_client() {
     let out = Command::new(ogd_tests::python()).args(["scripts/reference/serve_table.py", &gen, &serves[0], &serves[1]]).current_dir(repo()).output().unwrap();
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "serve_table.py: {}{}", text, String::from_utf8_lossy(&out.stderr));
-    assert!(text.contains("at batch 3") && text.contains("| continuous batching, plain decode | 3 x 2 |") && text.contains("| static batching"), "{text}");
+    assert!(text.contains("at batch 3") && text.contains("| continuous batching, fused decode | 3 x 2 |") && text.contains("| static batching"), "{text}");
 }

@@ -77,10 +77,10 @@ pub struct StudentArgs {
     /// over the cache's slots) or sdpa (libtorch's kernel, which at batch 1 runs on a few SMs).
     #[arg(long, default_value = "gemm")]
     pub decode_attention: ogd_models::decode::DecodeAttention,
-    /// The fused step's RMSNorms by ogd's one-block-per-row kernel (on libtorch's stream, inside the
-    /// graph) instead of libtorch's rms_norm: off until measured.
+    /// The fused step's RMSNorms by libtorch's rms_norm instead of ogd's one-block-per-row kernel
+    /// (the default; on libtorch's stream, inside the graph): the comparison.
     #[arg(long)]
-    pub decode_norm_kernel: bool,
+    pub libtorch_decode_norm: bool,
 }
 
 impl StudentArgs {
@@ -89,7 +89,7 @@ impl StudentArgs {
         let dev = self.device.resolve("--device")?;
         ogd_models::nn::set_fused_rms_norm(crate::bench::fused_choice(self.fused_norm, self.unfused_norm));
         ogd_models::decode::set_decode_attention(self.decode_attention);
-        ogd_models::decode::set_decode_norm_kernel(self.decode_norm_kernel);
+        ogd_models::decode::set_decode_norm_kernel(!self.libtorch_decode_norm);
         let kind = crate::forward::Dtype::or_default_for(self.dtype, dev);
         let (model, cfg) = random_student(self.model_config.as_deref(), self.layers, lora_r, kind, dev)?;
         Ok((dev, kind, model, cfg))

@@ -47,8 +47,9 @@ pub struct ServeBenchArgs {
     #[arg(long, default_value_t = 0)]
     pub prefill_chunk: i64,
     /// The decode path: static batching's, and with `graph` continuous batching's step replayed as
-    /// a CUDA graph (on CUDA; fused: the same with the fused step; plain and static step it eagerly).
-    #[arg(long, default_value = "plain")]
+    /// a CUDA graph (on CUDA; fused, the default: the same with the fused step; plain and static step
+    /// it eagerly).
+    #[arg(long, default_value = "fused")]
     pub decode: Decode,
     #[arg(long)]
     pub json: Option<PathBuf>,

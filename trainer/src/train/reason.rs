@@ -36,17 +36,18 @@ pub struct ReasonArgs {
     pub batch: usize,
     /// How the student decodes: plain (the KV-cache loop), static (a preallocated cache, the step
     /// of fixed shape), graph (that step as a CUDA graph; static on the CPU), fused (graph with q, k, v
-    /// as one GEMM and fewer kernels a layer: docs/models.md "Decode paths").
-    #[arg(long, default_value = "plain")]
+    /// as one GEMM and fewer kernels a layer: docs/models.md "Decode paths"; the default, held to the
+    /// plain loop's tokens by the CPU tests and in f32 at the 8B shape on an H200, 9-12x transformers').
+    #[arg(long, default_value = "fused")]
     pub decode: ogd_models::decode::Decode,
     /// How the fused step attends over the cache: gemm (two batched GEMMs and a softmax, spread
     /// over the cache's slots) or sdpa (libtorch's kernel, which at batch 1 runs on a few SMs).
     #[arg(long, default_value = "gemm")]
     pub decode_attention: ogd_models::decode::DecodeAttention,
-    /// The fused step's RMSNorms by ogd's one-block-per-row kernel (on libtorch's stream, inside the
-    /// graph) instead of libtorch's rms_norm: off until measured.
+    /// The fused step's RMSNorms by libtorch's rms_norm instead of ogd's one-block-per-row kernel
+    /// (the default; on libtorch's stream, inside the graph): the comparison.
     #[arg(long)]
-    pub decode_norm_kernel: bool,
+    pub libtorch_decode_norm: bool,
 }
 
 /// Reason about each frame of the input set with the job's student (`model.student`, `data.*`,
@@ -76,7 +77,7 @@ pub fn reason(job: &DistillJob, a: &ReasonArgs) -> anyhow::Result<()> {
     ensure!(a.batch > 0, "--batch 0: give at least 1 frame per batch");
     model.language_model.decode = a.decode;
     ogd_models::decode::set_decode_attention(a.decode_attention);
-    ogd_models::decode::set_decode_norm_kernel(a.decode_norm_kernel);
+    ogd_models::decode::set_decode_norm_kernel(!a.libtorch_decode_norm);
     let bar = ProgressBar::new(records.len() as u64);
     bar.set_style(ProgressStyle::with_template("reason [{bar:30}] {pos}/{len} frames {per_sec} {msg} eta {eta}").expect("template").progress_chars("=> "));
     let pending: Vec<&ReasoningRecord> = records.iter().filter(|r| !out.contains(&r.frame)).collect();
