@@ -200,6 +200,10 @@ step bench-generate-sdpa-attention "$OGD_BIN" bench generate ${OGD_BENCH_GENERAT
 # and the kernel against libtorch's rms_norm (doctor's rms-norm-kernel).
 step bench-generate-libtorch-norm bash -c "'$OGD_BIN' bench generate ${OGD_BENCH_GENERATE_ARGS:-} --libtorch-decode-norm --json '$OUT/bench-generate-ogd-libtorch-norm.json' &&
   '$OGD_BIN' doctor --gpu --json > '$OUT/doctor-norm.json'; python3 -c \"import json,sys; c=[x for x in json.load(open('$OUT/doctor-norm.json'))['checks'] if x['name']=='rms-norm-kernel'][0]; print(c); sys.exit(str(c['status']).lower()!='ok')\""
+# RoPE and the cache writes by one kernel (--decode-rope-kernel) beside the default ops, held bit for bit
+# to them by doctor's rope-kv-kernel.
+step bench-generate-rope-kernel bash -c "'$OGD_BIN' bench generate ${OGD_BENCH_GENERATE_ARGS:-} --decode-rope-kernel --json '$OUT/bench-generate-ogd-rope-kernel.json' &&
+  '$OGD_BIN' doctor --gpu --json > '$OUT/doctor-rope.json'; python3 -c \"import json,sys; c=[x for x in json.load(open('$OUT/doctor-rope.json'))['checks'] if x['name']=='rope-kv-kernel'][0]; print(c); sys.exit(str(c['status']).lower()!='ok')\""
 step bench-generate-check "$OGD_BIN" bench generate --batches 1,32 --paths plain,fused --new 72 --check 64 --json "$OUT/bench-generate-ogd-check.json"
 # The same in f32 (rounding no longer decides a random model's near-ties: a wrong result, not a tie,
 # would part them), and in bf16 with libtorch's attention (which part of the fast path a bf16 tie follows).

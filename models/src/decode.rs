@@ -70,6 +70,22 @@ pub(crate) struct FusedStep {
     groups: (i64, i64),
     /// The layers' two RMSNorms by `ogd_ops::norm::rms_norm_rows` ([`set_decode_norm_kernel`]).
     norm_kernel: bool,
+    /// RoPE and the cache writes by one kernel ([`set_decode_rope_kernel`]).
+    rope_kernel: bool,
+}
+
+static DECODE_ROPE_KERNEL: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// The fused step's RoPE over q and k and its two cache writes by one kernel (`ogd_ops::decode`, on
+/// libtorch's current stream), bit for bit the roll form's ops, which are a roll, two multiplies, an
+/// add and two `index_copy` launches a layer (~25 us at batch 1 on an H200 by ncu). Off until measured
+/// (`--decode-rope-kernel`). Set before building the step.
+pub fn set_decode_rope_kernel(on: bool) {
+    DECODE_ROPE_KERNEL.store(on, std::sync::atomic::Ordering::Relaxed);
+}
+
+pub fn decode_rope_kernel() -> bool {
+    DECODE_ROPE_KERNEL.load(std::sync::atomic::Ordering::Relaxed)
 }
 
 static DECODE_NORM_KERNEL: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(true);
@@ -164,7 +180,7 @@ impl FusedStep {
             })
             .collect::<Result<Vec<_>>>()?;
         let groups = (model.cfg.kv_heads(), model.cfg.num_attention_heads / model.cfg.kv_heads());
-        Ok(Some(FusedStep { qkv, attention: decode_attention(), groups, norm_kernel: decode_norm_kernel() }))
+        Ok(Some(FusedStep { qkv, attention: decode_attention(), groups, norm_kernel: decode_norm_kernel(), rope_kernel: decode_rope_kernel() }))
     }
 
     /// This step attending by `attention` instead of the process's setting.
@@ -495,25 +511,24 @@ pub(crate) fn step_layer(l: &DecoderLayer, x: &Tensor, rope: &Rope, mask: &Tenso
         None => l.input_layernorm.forward(x)?,
     };
     let qkv = fused.map(|(f, i)| f.layer(i));
-    let (q, k, v) = match qkv {
-        None => {
+    let q = match (fused, qkv) {
+        (Some((f, _)), Some((w, bias))) => {
+            // [B, heads + 2 kv heads, d]: q's heads, then k's, then v's; RoPE and the cache writes by
+            // `ogd_ops::decode::rope_kv` (one kernel, or the roll form's ops).
+            let y = xn.f_linear(w, bias.as_ref())?.f_view([b, a.heads + 2 * a.kv_heads, d])?;
+            let signed = rope.sin_signed.as_ref().ok_or_else(|| ModelError::Input("the fused step's RoPE without its signed sin".into()))?;
+            let args = ogd_ops::decode::RopeKv { y: &y, cos: &rope.cos, sin_signed: signed, slot, k_cache, v_cache, heads: a.heads, kv_heads: a.kv_heads };
+            ogd_ops::decode::rope_kv(&args, f.rope_kernel)?
+        }
+        _ => {
             let split = |t: Tensor, n: i64| -> Result<Tensor> { Ok(t.f_view([b, 1, n, d])?.f_transpose(1, 2)?) };
             let q = rope.apply(&split(a.q_proj.forward(&xn)?, a.heads)?)?;
             let k = rope.apply(&split(a.k_proj.forward(&xn)?, a.kv_heads)?)?;
-            (q, k, split(a.v_proj.forward(&xn)?, a.kv_heads)?)
-        }
-        Some((w, bias)) => {
-            // [B, 1, heads + 2 kv heads, d]: q's heads, then k's, then v's.
-            let y = xn.f_linear(w, bias.as_ref())?.f_view([b, 1, a.heads + 2 * a.kv_heads, d])?;
-            let qk = y.f_narrow(2, 0, a.heads + a.kv_heads)?;
-            let qk = rope.apply_seq(&qk)?;
-            let q = qk.f_narrow(2, 0, a.heads)?.f_transpose(1, 2)?;
-            let k = qk.f_narrow(2, a.heads, a.kv_heads)?.f_transpose(1, 2)?;
-            (q, k, y.f_narrow(2, a.heads + a.kv_heads, a.kv_heads)?.f_transpose(1, 2)?)
+            let _ = k_cache.shallow_clone().f_index_copy_(2, slot, &k)?;
+            let _ = v_cache.shallow_clone().f_index_copy_(2, slot, &split(a.v_proj.forward(&xn)?, a.kv_heads)?)?;
+            q
         }
     };
-    let _ = k_cache.shallow_clone().f_index_copy_(2, slot, &k)?;
-    let _ = v_cache.shallow_clone().f_index_copy_(2, slot, &v)?;
     // Query heads h = j * g + r share kv head j: as g query rows of head j.
     let grouped = q.f_reshape([b, a.kv_heads, a.heads / a.kv_heads, d])?;
     let o = if fused.is_some_and(|(f, _)| f.attends_by_gemm()) {

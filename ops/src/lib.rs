@@ -12,6 +12,7 @@
 //! - [`worst_axis`]: the paper's worst-axis waypoint loss;
 //! - [`distill`]: the student's distillation loss (CE + top-k KL + embedding L2) in token chunks;
 //! - [`adamw`]: AdamW on flat f32 buffers, as tch ops (any device) and one threaded pass on the host;
+//! - [`decode`]: the fused decode step's RoPE and KV-cache write in one launch;
 //! - [`norm`]: RMSNorm of each row for inference, on libtorch's current stream (the decode step's graph);
 //! - [`swiglu`]: SwiGLU with its gradient from the forward's one pass (the MLPs of Qwen2);
 //! - [`rng`]: counter-based random numbers (a pure function of a key: no global generator, replayable);
@@ -22,6 +23,7 @@
 
 pub mod adamw;
 pub mod cuda;
+pub mod decode;
 pub mod distill;
 mod error;
 pub mod graph;

@@ -62,7 +62,6 @@ pub fn swiglu_composite(g: &Tensor, u: &Tensor) -> Result<(Tensor, Tensor)> {
 /// partials too.
 fn swiglu_cuda(g: &Tensor, u: &Tensor, ordinal: usize, want_partials: bool) -> Result<(Tensor, Option<Tensor>)> {
     use crate::cuda::{kernel_arg, Gpu};
-    use cudarc::driver::{LaunchConfig, PushKernelArg};
     let gpu = Gpu::get(ordinal)?;
     let kind = g.kind();
     let (g, u) = (g.f_detach()?.f_contiguous()?, u.f_detach()?.f_contiguous()?);
@@ -75,8 +74,8 @@ fn swiglu_cuda(g: &Tensor, u: &Tensor, ordinal: usize, want_partials: bool) -> R
     if n == 0 {
         return Ok((h, partials));
     }
-    let ptrs = [kernel_arg(&gpu, "g", &g, kind)?, kernel_arg(&gpu, "u", &u, kind)?, kernel_arg(&gpu, "h", &h, kind)?];
-    let p_ptr = match &partials {
+    let mut ptrs = [kernel_arg(&gpu, "g", &g, kind)?, kernel_arg(&gpu, "u", &u, kind)?, kernel_arg(&gpu, "h", &h, kind)?];
+    let mut p_ptr = match &partials {
         Some(p) => kernel_arg(&gpu, "partials", p, kind)?,
         None => 0u64,
     };
@@ -87,16 +86,21 @@ fn swiglu_cuda(g: &Tensor, u: &Tensor, ordinal: usize, want_partials: bool) -> R
     } else {
         (gpu.function("swiglu", "swiglu_forward_f32")?, (n, 0))
     };
-    let mut launch = gpu.stream().launch_builder(&f);
-    launch.arg(&ptrs[0]).arg(&ptrs[1]).arg(&ptrs[2]).arg(&p_ptr).arg(&n);
+    let (mut n_arg, mut vec) = (n, work.1);
+    let mut params: Vec<*mut std::ffi::c_void> = ptrs.iter_mut().map(|p| (p as *mut u64).cast()).collect();
+    params.extend([(&mut p_ptr as *mut u64).cast(), (&mut n_arg as *mut i64).cast()]);
     if kind == Kind::BFloat16 {
-        launch.arg(&work.1);
+        params.push((&mut vec as *mut i32).cast());
     }
-    let cfg = LaunchConfig { grid_dim: (crate::kernels::grid_for(&gpu, work.0 as usize)?, 1, 1), block_dim: (crate::kernels::THREADS, 1, 1), shared_mem_bytes: 0 };
-    // SAFETY: the arguments match the kernel's; g, u, h (and the partials) hold n (2n) elements of
+    // libtorch's current stream, so that a forward captured as a CUDA graph (the decoder's inference,
+    // the graph decode path) takes the launch in; null (the legacy default stream, torch's own outside
+    // a capture) where the graph shim is not built.
+    let stream = crate::graph::current_stream(ordinal).unwrap_or(std::ptr::null_mut());
+    let grid = crate::kernels::grid_for(&gpu, work.0 as usize)?;
+    // SAFETY: the parameters match the kernel's; g, u, h (and the partials) hold n (2n) elements of
     // `kind` on this device and outlive the launch's queueing on torch's stream (g and u are this
     // function's contiguous borrows, h and the partials are returned).
-    unsafe { launch.launch(cfg) }.map_err(OpsError::driver("launching swiglu_forward"))?;
+    unsafe { cudarc::driver::result::launch_kernel(f.cu_function(), (grid, 1, 1), (crate::kernels::THREADS, 1, 1), 0, stream, &mut params) }.map_err(OpsError::driver("launching swiglu_forward"))?;
     Ok((h, partials))
 }
 

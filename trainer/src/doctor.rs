@@ -132,6 +132,7 @@ pub fn run(args: &DoctorArgs) -> anyhow::Result<ExitCode> {
     checks.push("worst-axis-kernel", Need::Gpu, if gpu_ready { worst_axis_kernel_check() } else { Err(skip()) });
     checks.push("swiglu-kernel", Need::Gpu, if gpu_ready { swiglu_kernel_check() } else { Err(skip()) });
     checks.push("rms-norm-kernel", Need::Gpu, if gpu_ready { rms_norm_kernel_check() } else { Err(skip()) });
+    checks.push("rope-kv-kernel", Need::Gpu, if gpu_ready { rope_kv_kernel_check() } else { Err(skip()) });
     checks.push("host-offload", Need::Gpu, if gpu_ready { host_offload_check() } else { Err(skip()) });
     checks.push("host-link", Need::Gpu, if gpu_ready { host_link_check() } else { Err(skip()) });
     checks.push("batcher-graph", Need::Gpu, if gpu_ready { batcher_graph_check() } else { Err(skip()) });
@@ -585,6 +586,32 @@ fn rms_norm_kernel_check() -> Result<String, (Status, String)> {
             worst = worst.max(gap);
         }
         Ok(format!("RMSNorm kernel equals libtorch's rms_norm on bf16 rows (worst {worst:.1e} of the largest value; 16-byte and one-at-a-time paths)"))
+    };
+    run().map_err(failed)
+}
+
+/// The decode step's RoPE + cache-write kernel (kernels/decode.cu) against its tensor ops on the same
+/// inputs, bf16 and f32, at InternVL3-8B's heads (28 q, 4 kv, d 128) and batch 1 and 3: q and both
+/// caches bit for bit.
+fn rope_kv_kernel_check() -> Result<String, (Status, String)> {
+    use ogd_ops::decode::{rope_kv, RopeKv};
+    let run = || -> anyhow::Result<String> {
+        let key = ogd_ops::rng::Key::new(14);
+        let dev = Device::Cuda(0);
+        let (heads, kv, d, slots) = (28i64, 4i64, 128i64, 48i64);
+        for kind in [Kind::BFloat16, Kind::Float] {
+            for b in [1i64, 3] {
+                let draw = |k: u64, shape: &[i64]| -> anyhow::Result<Tensor> { Ok(ogd_ops::rng::normal(key.fold(k), shape, Kind::Float, dev)?.f_to_kind(kind)?) };
+                let (y, cos, sin) = (draw(0, &[b, heads + 2 * kv, d])?, draw(1, &[b, d])?, draw(2, &[b, d])?);
+                let slot = Tensor::f_from_slice(&[17i64])?.f_to_device(dev)?;
+                let caches = || -> anyhow::Result<(Tensor, Tensor)> { Ok((draw(3, &[b, kv, slots, d])?, draw(4, &[b, kv, slots, d])?)) };
+                let ((k1, v1), (k2, v2)) = (caches()?, caches()?);
+                let q1 = rope_kv(&RopeKv { y: &y, cos: &cos, sin_signed: &sin, slot: &slot, k_cache: &k1, v_cache: &v1, heads, kv_heads: kv }, true)?;
+                let q2 = ogd_ops::decode::rope_kv_composite(&RopeKv { y: &y, cos: &cos, sin_signed: &sin, slot: &slot, k_cache: &k2, v_cache: &v2, heads, kv_heads: kv })?;
+                anyhow::ensure!(q1.equal(&q2) && k1.equal(&k2) && v1.equal(&v2), "{kind:?}, batch {b}: the kernel's q / caches differ from the tensor ops' (q {}, k {}, v {})", q1.equal(&q2), k1.equal(&k2), v1.equal(&v2));
+            }
+        }
+        Ok("RoPE + cache-write kernel equals its tensor ops bit for bit (bf16 and f32, batch 1 and 3, InternVL3-8B's heads)".into())
     };
     run().map_err(failed)
 }

@@ -53,6 +53,10 @@ pub struct ModelArgs {
     /// (the default; on libtorch's stream, inside the graph): the comparison.
     #[arg(long)]
     pub libtorch_decode_norm: bool,
+    /// The fused step's RoPE and cache writes by one kernel (bit for bit the ops it replaces): off
+    /// until measured.
+    #[arg(long)]
+    pub decode_rope_kernel: bool,
 }
 
 #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
@@ -196,6 +200,7 @@ pub fn load(a: &ModelArgs) -> anyhow::Result<Loaded> {
     model.language_model.decode = a.decode;
     ogd_models::decode::set_decode_attention(a.decode_attention);
     ogd_models::decode::set_decode_norm_kernel(!a.libtorch_decode_norm);
+    ogd_models::decode::set_decode_rope_kernel(a.decode_rope_kernel);
     let name = a.model.file_name().map_or_else(|| "ogd".into(), |n| n.to_string_lossy().into_owned());
     Ok(Loaded { model, tok: std::sync::Arc::new(tok), kind, device, max_tiles: a.max_tiles.max(1), name, running: None, time: Default::default() })
 }

@@ -48,6 +48,10 @@ pub struct ReasonArgs {
     /// (the default; on libtorch's stream, inside the graph): the comparison.
     #[arg(long)]
     pub libtorch_decode_norm: bool,
+    /// The fused step's RoPE and cache writes by one kernel (bit for bit the ops it replaces): off
+    /// until measured.
+    #[arg(long)]
+    pub decode_rope_kernel: bool,
 }
 
 /// Reason about each frame of the input set with the job's student (`model.student`, `data.*`,
@@ -78,6 +82,7 @@ pub fn reason(job: &DistillJob, a: &ReasonArgs) -> anyhow::Result<()> {
     model.language_model.decode = a.decode;
     ogd_models::decode::set_decode_attention(a.decode_attention);
     ogd_models::decode::set_decode_norm_kernel(!a.libtorch_decode_norm);
+    ogd_models::decode::set_decode_rope_kernel(a.decode_rope_kernel);
     let bar = ProgressBar::new(records.len() as u64);
     bar.set_style(ProgressStyle::with_template("reason [{bar:30}] {pos}/{len} frames {per_sec} {msg} eta {eta}").expect("template").progress_chars("=> "));
     let pending: Vec<&ReasoningRecord> = records.iter().filter(|r| !out.contains(&r.frame)).collect();

@@ -1,0 +1,121 @@
+//! The fused decode step's RoPE and KV-cache write (kernels/decode.cu): q's heads of the step's
+//! stacked projection rotated, k's rotated and v's copied into the caches at the step's slot, in one
+//! launch on libtorch's current stream (inside the step's CUDA graph). [`rope_kv_composite`] is the same
+//! in tensor ops (`x cos + roll(x, d/2) sin'`, two `index_copy_`): the path everywhere else, and what
+//! the kernel equals bit for bit (doctor's `rope-kv-kernel`).
+
+use tch::{Device, Kind, Tensor};
+
+use crate::{OpsError, Result};
+
+/// The step's inputs: `y` [B, heads + 2 kv, d] (q's heads, then k's, then v's), the rotation's
+/// `cos` and signed `sin` [B, d] at each sample's position, `slot` [1] (int64, on the device) and the
+/// caches [B, kv, slots, d]. Returns q rotated, [B, heads, d]; writes the caches.
+pub struct RopeKv<'a> {
+    pub y: &'a Tensor,
+    pub cos: &'a Tensor,
+    pub sin_signed: &'a Tensor,
+    pub slot: &'a Tensor,
+    pub k_cache: &'a Tensor,
+    pub v_cache: &'a Tensor,
+    pub heads: i64,
+    pub kv_heads: i64,
+}
+
+/// Whether [`rope_kv`] runs the kernel for tensors on `device` of `kind` (CUDA, bf16 or f32, and
+/// libtorch's current stream reachable).
+pub fn kernel_available(device: Device, kind: Kind) -> bool {
+    match device {
+        Device::Cuda(o) => matches!(kind, Kind::BFloat16 | Kind::Float) && crate::graph::current_stream(o).is_some() && crate::cuda::driver_present(),
+        _ => false,
+    }
+}
+
+/// The kernel where [`kernel_available`] and `kernel`, else [`rope_kv_composite`].
+pub fn rope_kv(a: &RopeKv, kernel: bool) -> Result<Tensor> {
+    if kernel && kernel_available(a.y.device(), a.y.kind()) {
+        return rope_kv_cuda(a);
+    }
+    rope_kv_composite(a)
+}
+
+/// The tensor ops: the roll form of RoPE over q's and k's heads together, then the two cache writes.
+pub fn rope_kv_composite(a: &RopeKv) -> Result<Tensor> {
+    let (b, d) = (a.y.size()[0], a.y.size()[2]);
+    let qk = a.y.f_narrow(1, 0, a.heads + a.kv_heads)?;
+    let at = |t: &Tensor| -> Result<Tensor> { Ok(t.f_view([b, 1, d])?) };
+    let qk = (&qk * at(a.cos)? + qk.f_roll([d / 2].as_slice(), [-1i64].as_slice())? * at(a.sin_signed)?).f_contiguous()?;
+    let k = qk.f_narrow(1, a.heads, a.kv_heads)?.f_unsqueeze(2)?;
+    let v = a.y.f_narrow(1, a.heads + a.kv_heads, a.kv_heads)?.f_unsqueeze(2)?;
+    let _ = a.k_cache.shallow_clone().f_index_copy_(2, a.slot, &k)?;
+    let _ = a.v_cache.shallow_clone().f_index_copy_(2, a.slot, &v)?;
+    Ok(qk.f_narrow(1, 0, a.heads)?.f_contiguous()?)
+}
+
+fn rope_kv_cuda(a: &RopeKv) -> Result<Tensor> {
+    use crate::cuda::{kernel_arg, Gpu};
+    let Device::Cuda(ordinal) = a.y.device() else { return Err(OpsError::CudaUnavailable("rope_kv's kernel needs CUDA tensors".into())) };
+    let gpu = Gpu::get(ordinal)?;
+    let kind = a.y.kind();
+    let (b, all, d) = (a.y.size()[0], a.y.size()[1], a.y.size()[2]);
+    if all != a.heads + 2 * a.kv_heads {
+        return Err(OpsError::Tensor { name: "y", expected: format!("[B, {} heads, d]", a.heads + 2 * a.kv_heads), found: format!("{:?}", a.y.size()) });
+    }
+    let slots = a.k_cache.size()[2];
+    for (name, t) in [("k_cache", a.k_cache), ("v_cache", a.v_cache)] {
+        if t.size() != [b, a.kv_heads, slots, d] {
+            return Err(OpsError::Tensor { name, expected: format!("[{b}, {}, {slots}, {d}]", a.kv_heads), found: format!("{:?}", t.size()) });
+        }
+    }
+    let (y, cos, sin) = (a.y.f_contiguous()?, a.cos.f_reshape([b, d])?.f_contiguous()?, a.sin_signed.f_reshape([b, d])?.f_contiguous()?);
+    let q = Tensor::f_empty([b, a.heads, d], (kind, a.y.device()))?;
+    let mut ptrs = [
+        kernel_arg(&gpu, "y", &y, kind)?,
+        kernel_arg(&gpu, "cos", &cos, kind)?,
+        kernel_arg(&gpu, "sin_signed", &sin, kind)?,
+        kernel_arg(&gpu, "slot", a.slot, Kind::Int64)?,
+        kernel_arg(&gpu, "q", &q, kind)?,
+        kernel_arg(&gpu, "k_cache", a.k_cache, kind)?,
+        kernel_arg(&gpu, "v_cache", a.v_cache, kind)?,
+    ];
+    let (mut heads, mut kv, mut dd, mut sl) = (a.heads as i32, a.kv_heads as i32, d as i32, slots);
+    let f = gpu.function("decode", if kind == Kind::BFloat16 { "decode_rope_kv_bf16" } else { "decode_rope_kv_f32" })?;
+    let stream = crate::graph::current_stream(ordinal).ok_or_else(|| OpsError::Graph("libtorch's current stream is not reachable (the graph shim was not built)".into()))?;
+    let mut params: Vec<*mut std::ffi::c_void> = ptrs.iter_mut().map(|p| (p as *mut u64).cast()).collect();
+    params.extend([(&mut heads as *mut i32).cast(), (&mut kv as *mut i32).cast(), (&mut dd as *mut i32).cast(), (&mut sl as *mut i64).cast()]);
+    let threads = (d.clamp(32, 1024) as u32).div_ceil(32) * 32;
+    // SAFETY: the eleven parameters match decode_rope_kv_*'s; every tensor is a contiguous `kind` (slot:
+    // int64) tensor on this device of the shape checked above, alive past the launch's queueing on
+    // torch's current stream (y, cos, sin this function's borrows or copies, q returned, the caches and
+    // slot the caller's).
+    unsafe { cudarc::driver::result::launch_kernel(f.cu_function(), (all as u32, b as u32, 1), (threads, 1, 1), 0, stream, &mut params) }.map_err(OpsError::driver("launching decode_rope_kv"))?;
+    Ok(q)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rng::{normal, Key};
+
+    /// The composite rotates q's and k's heads by the roll form, writes k and v at the slot and
+    /// nowhere else, and off CUDA is what `rope_kv` runs.
+    #[test]
+    fn the_composite_rotates_and_writes_the_slot() {
+        let (b, heads, kv, d, slots) = (2i64, 4i64, 2i64, 8i64, 5i64);
+        let y = normal(Key::new(1), &[b, heads + 2 * kv, d], Kind::Float, Device::Cpu).unwrap();
+        let cos = normal(Key::new(2), &[b, d], Kind::Float, Device::Cpu).unwrap();
+        let sin = normal(Key::new(3), &[b, d], Kind::Float, Device::Cpu).unwrap();
+        let slot = Tensor::from_slice(&[3i64]);
+        let (kc, vc) = (Tensor::zeros([b, kv, slots, d], (Kind::Float, Device::Cpu)), Tensor::zeros([b, kv, slots, d], (Kind::Float, Device::Cpu)));
+        let a = RopeKv { y: &y, cos: &cos, sin_signed: &sin, slot: &slot, k_cache: &kc, v_cache: &vc, heads, kv_heads: kv };
+        let q = rope_kv(&a, true).unwrap();
+        let rot = |x: &Tensor, bi: i64| -> Tensor { x * cos.get(bi) + x.roll([d / 2].as_slice(), [-1i64].as_slice()) * sin.get(bi) };
+        for bi in 0..b {
+            assert!(q.get(bi).get(1).equal(&rot(&y.get(bi).get(1), bi)), "q head 1 of sample {bi}");
+            assert!(kc.get(bi).get(1).get(3).equal(&rot(&y.get(bi).get(heads + 1), bi)), "k head 1 of sample {bi}");
+            assert!(vc.get(bi).get(0).get(3).equal(&y.get(bi).get(heads + kv)), "v head 0 of sample {bi}");
+        }
+        assert_eq!(f64::try_from(kc.narrow(2, 0, 3).abs().sum(Kind::Float)).unwrap(), 0.0, "only the slot is written");
+        assert!(!kernel_available(Device::Cpu, Kind::Float));
+    }
+}
