@@ -6,14 +6,7 @@
 // H200), this is one. The rotation is the composite's x cos + roll(x, d/2) sin' with its roundings
 // (each product and the sum rounded to the dtype, no fused multiply-add), so the two agree bit for bit.
 
-__device__ __forceinline__ float bf16_to_f32(unsigned short h) { return __uint_as_float(((unsigned int)h) << 16); }
-
-__device__ __forceinline__ unsigned short f32_to_bf16(float f) {
-    unsigned int b = __float_as_uint(f);
-    if ((b & 0x7fffffffu) > 0x7f800000u) return (unsigned short)0x7fc0;
-    b += 0x7fffu + ((b >> 16) & 1u);
-    return (unsigned short)(b >> 16);
-}
+// bf16_to_f32, f32_to_bf16: bf16.cuh (prepended to every kernel).
 
 __device__ __forceinline__ float load(const float* p, long long i) { return p[i]; }
 __device__ __forceinline__ float load(const unsigned short* p, long long i) { return bf16_to_f32(p[i]); }

@@ -1,16 +1,9 @@
 // RMSNorm of each row for inference (ogd_ops::norm::rms_norm_rows): y = w * (x * rsqrt(mean(x^2) + eps)),
 // f32 inside, rounded once, as libtorch's fused rms_norm computes it. One block per row: at a decode
 // step's one row per sample libtorch's kernel takes ~8.5 us on an H200 (57 of them a token); this reads
-// the row once into registers (16-byte loads) and writes it once.
+// the row twice (the second time from cache, 16-byte loads) and writes it once.
 
-__device__ __forceinline__ float bf16_to_f32(unsigned short h) { return __uint_as_float(((unsigned int)h) << 16); }
-
-__device__ __forceinline__ unsigned short f32_to_bf16(float f) {
-    unsigned int b = __float_as_uint(f);
-    if ((b & 0x7fffffffu) > 0x7f800000u) return (unsigned short)0x7fc0;
-    b += 0x7fffu + ((b >> 16) & 1u);
-    return (unsigned short)(b >> 16);
-}
+// bf16_to_f32, f32_to_bf16: bf16.cuh (prepended to every kernel).
 
 // The sum over the block of each thread's `v` (blockDim.x a multiple of 32, at most 1024).
 __device__ __forceinline__ float block_sum(float v) {
@@ -31,7 +24,7 @@ __device__ __forceinline__ float block_sum(float v) {
 }
 
 // Row blockIdx.x of x [rows, cols] into y. `vec`: cols a multiple of 8 and every row 16-byte aligned
-// (the launcher checks), each thread then holding up to 8 x 8 values in registers; else one at a time.
+// (the launcher checks), 8 values a load; else one at a time.
 extern "C" __global__ void rms_norm_rows_bf16(const unsigned short* x, const unsigned short* w, unsigned short* y,
                                               int cols, float eps, int vec) {
     const long long row = blockIdx.x;

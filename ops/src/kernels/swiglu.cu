@@ -6,14 +6,7 @@
 // as c10::BFloat16 rounds). swiglu.rs's composite is the same formula in tensor ops (the CPU path
 // and the reference the kernel is held to).
 
-__device__ __forceinline__ float bf16_to_f32(unsigned short h) { return __uint_as_float(((unsigned int)h) << 16); }
-
-__device__ __forceinline__ unsigned short f32_to_bf16(float f) {
-    unsigned int b = __float_as_uint(f);
-    if ((b & 0x7fffffffu) > 0x7f800000u) return (unsigned short)0x7fc0;  // NaN stays NaN
-    b += 0x7fffu + ((b >> 16) & 1u);
-    return (unsigned short)(b >> 16);
-}
+// bf16_to_f32, f32_to_bf16: bf16.cuh (prepended to every kernel).
 
 __device__ __forceinline__ void swiglu_one(float g, float u, float* h, float* dg, float* du) {
     const float s = 1.0f / (1.0f + expf(-g));
