@@ -62,7 +62,10 @@ pub struct DecodeStats {
 ///   each, with the same products and sum (a sign flip is exact: the CPU tests hold it bit for bit);
 /// - the key mask as an additive bias (0 / -inf, what attention makes of a boolean mask) built once
 ///   a step rather than by each layer's attention;
-/// - the two residual adds inside o_proj's and down_proj's GEMMs (`addmm`).
+/// - the two residual adds inside o_proj's and down_proj's GEMMs (`addmm`);
+/// - attention as [`DecodeAttention`] says (two batched GEMMs by default), the two norms by our
+///   kernel ([`set_decode_norm_kernel`]), RoPE and the cache writes by one kernel where
+///   [`set_decode_rope_kernel`], SwiGLU as the model's MLPs run it (`nn::swiglu`).
 pub(crate) struct FusedStep {
     qkv: Vec<(Tensor, Option<Tensor>)>,
     attention: DecodeAttention,
@@ -549,7 +552,9 @@ pub(crate) fn step_layer(l: &DecoderLayer, x: &Tensor, rope: &Rope, mask: &Tenso
         Some((f, _)) => f.norm(&l.post_attention_layernorm, &h)?,
         None => l.post_attention_layernorm.forward(&h)?,
     };
-    let act = l.mlp.gate_proj.forward(&m)?.f_silu()? * l.mlp.up_proj.forward(&m)?;
+    // SwiGLU as the model's MLPs run it (`nn::swiglu`: on CUDA one kernel, on libtorch's stream), so
+    // the step and the plain loop round it alike.
+    let act = crate::nn::swiglu(&l.mlp.gate_proj.forward(&m)?, &l.mlp.up_proj.forward(&m)?)?;
     Ok(rows(&h)?.f_addmm(&rows(&act)?, &l.mlp.down_proj.weight.f_transpose(0, 1)?)?.f_view([b, 1, -1])?)
 }
 
