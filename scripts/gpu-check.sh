@@ -118,12 +118,13 @@ step bench-distill-unfused-lora-backward bash -c "'$OGD_BIN' bench distill ${OGD
   '$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --batch 4 --micro-batch 4 --no-checkpointing --unfused-lora-backward --json '$OUT/bench-distill-ogd-norecompute-mb4-unfused-lora-backward.json' &&
   python3 scripts/reference/compare_losses.py '$OUT/bench-distill-ogd.json' '$OUT/bench-distill-ogd-unfused-lora-backward.json' --rtol 1e-2"
 # SwiGLU by autograd's silu and mul (run.fused_swiglu = false) beside the default one kernel with its
-# gradient (kernels/swiglu.cu, held to its composite by doctor's swiglu-kernel), at one and at four
+# gradient (kernels/swiglu.cu, held to its composite by doctor-kernels' swiglu-kernel), at one and at four
 # samples a forward, the losses held to the default's.
 step bench-distill-unfused-swiglu bash -c "'$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --unfused-swiglu --json '$OUT/bench-distill-ogd-unfused-swiglu.json' &&
   '$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --batch 4 --micro-batch 4 --no-checkpointing --unfused-swiglu --json '$OUT/bench-distill-ogd-norecompute-mb4-unfused-swiglu.json' &&
   python3 scripts/reference/compare_losses.py '$OUT/bench-distill-ogd.json' '$OUT/bench-distill-ogd-unfused-swiglu.json' --rtol 1e-2"
-step doctor-swiglu bash -c "'$OGD_BIN' doctor --gpu --json > '$OUT/doctor.json'; python3 -c \"import json,sys; c=[x for x in json.load(open('$OUT/doctor.json'))['checks'] if x['name']=='swiglu-kernel'][0]; print(c); sys.exit(str(c['status']).lower()!='ok')\""
+# Each of ogd's GPU kernels against its composite or libtorch's op (doctor's checks by name).
+step doctor-kernels bash -c "'$OGD_BIN' doctor --gpu --json > '$OUT/doctor.json'; python3 scripts/reference/doctor_checks.py '$OUT/doctor.json' nvrtc-kernel dropout-kernel worst-axis-kernel swiglu-kernel rms-norm-kernel rope-kv-kernel batcher-graph"
 # RoPE by rotate_half (the old kernels; the same bits) beside bench-distill's roll, one switch apart.
 step bench-distill-rope-rotate-half bash -c "'$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --rope-rotate-half --json '$OUT/bench-distill-ogd-rope-rotate-half.json' &&
   '$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --batch 4 --micro-batch 4 --no-checkpointing --rope-rotate-half --json '$OUT/bench-distill-ogd-norecompute-mb4-rope-rotate-half.json'"
@@ -196,14 +197,12 @@ step profile-generate bash -c "ncu --profile-from-start off --graph-profiling no
 # batched GEMMs (bench-generate); then the fused path's first 64 tokens held to the plain loop's at the
 # 8B shape (bf16: greedy near-ties of a random model may part them; the f32 CPU tests hold them exactly).
 step bench-generate-sdpa-attention "$OGD_BIN" bench generate ${OGD_BENCH_GENERATE_ARGS:-} --decode-attention sdpa --json "$OUT/bench-generate-ogd-attention-sdpa.json"
-# The fused step's norms by libtorch's rms_norm (--libtorch-decode-norm) beside ogd's default kernel,
-# and the kernel against libtorch's rms_norm (doctor's rms-norm-kernel).
-step bench-generate-libtorch-norm bash -c "'$OGD_BIN' bench generate ${OGD_BENCH_GENERATE_ARGS:-} --libtorch-decode-norm --json '$OUT/bench-generate-ogd-libtorch-norm.json' &&
-  '$OGD_BIN' doctor --gpu --json > '$OUT/doctor-norm.json'; python3 -c \"import json,sys; c=[x for x in json.load(open('$OUT/doctor-norm.json'))['checks'] if x['name']=='rms-norm-kernel'][0]; print(c); sys.exit(str(c['status']).lower()!='ok')\""
-# RoPE and the cache writes by one kernel (--decode-rope-kernel) beside the default ops, held bit for bit
-# to them by doctor's rope-kv-kernel.
-step bench-generate-rope-kernel bash -c "'$OGD_BIN' bench generate ${OGD_BENCH_GENERATE_ARGS:-} --decode-rope-kernel --json '$OUT/bench-generate-ogd-rope-kernel.json' &&
-  '$OGD_BIN' doctor --gpu --json > '$OUT/doctor-rope.json'; python3 -c \"import json,sys; c=[x for x in json.load(open('$OUT/doctor-rope.json'))['checks'] if x['name']=='rope-kv-kernel'][0]; print(c); sys.exit(str(c['status']).lower()!='ok')\""
+# The fused step's norms by libtorch's rms_norm (--libtorch-decode-norm) beside ogd's default kernel
+# (held to it by doctor-kernels' rms-norm-kernel).
+step bench-generate-libtorch-norm "$OGD_BIN" bench generate ${OGD_BENCH_GENERATE_ARGS:-} --libtorch-decode-norm --json "$OUT/bench-generate-ogd-libtorch-norm.json"
+# RoPE and the cache writes by one kernel (--decode-rope-kernel) beside the default ops (compared bit
+# for bit to them by doctor-kernels' rope-kv-kernel).
+step bench-generate-rope-kernel "$OGD_BIN" bench generate ${OGD_BENCH_GENERATE_ARGS:-} --decode-rope-kernel --json "$OUT/bench-generate-ogd-rope-kernel.json"
 step bench-generate-check "$OGD_BIN" bench generate --batches 1,32 --paths plain,fused --new 72 --check 64 --json "$OUT/bench-generate-ogd-check.json"
 # The same in f32 (rounding no longer decides a random model's near-ties: a wrong result, not a tie,
 # would part them), and in bf16 with libtorch's attention (which part of the fast path a bf16 tie follows).

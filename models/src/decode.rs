@@ -63,50 +63,61 @@ pub struct DecodeStats {
 /// - the key mask as an additive bias (0 / -inf, what attention makes of a boolean mask) built once
 ///   a step rather than by each layer's attention;
 /// - the two residual adds inside o_proj's and down_proj's GEMMs (`addmm`);
-/// - attention as [`DecodeAttention`] says (two batched GEMMs by default), the two norms by our
-///   kernel ([`set_decode_norm_kernel`]), RoPE and the cache writes by one kernel where
-///   [`set_decode_rope_kernel`], SwiGLU as the model's MLPs run it (`nn::swiglu`).
+/// - the kernels [`DecodeKernels`] chooses: attention, the two norms, RoPE with the cache writes;
+///   SwiGLU as the model's MLPs run it (`nn::swiglu`).
 pub(crate) struct FusedStep {
     qkv: Vec<(Tensor, Option<Tensor>)>,
-    attention: DecodeAttention,
+    kernels: DecodeKernels,
     /// kv heads, and the query heads that share each.
     groups: (i64, i64),
-    /// The layers' two RMSNorms by `ogd_ops::norm::rms_norm_rows` ([`set_decode_norm_kernel`]).
-    norm_kernel: bool,
-    /// RoPE and the cache writes by one kernel ([`set_decode_rope_kernel`]).
-    rope_kernel: bool,
 }
 
-static DECODE_ROPE_KERNEL: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
-
-/// The fused step's RoPE over q and k and its two cache writes by one kernel (`ogd_ops::decode`, on
-/// libtorch's current stream), bit for bit the roll form's ops, which are a roll, two multiplies, an
-/// add and two `index_copy` launches a layer (~25 us at batch 1 on an H200 by ncu). Off until measured
-/// (`--decode-rope-kernel`). Set before building the step.
-pub fn set_decode_rope_kernel(on: bool) {
-    DECODE_ROPE_KERNEL.store(on, std::sync::atomic::Ordering::Relaxed);
+/// Which kernels [`Decode::Fused`]'s step runs (`--decode-attention`, `--libtorch-decode-norm`,
+/// `--decode-rope-kernel` of `ogd serve`, `generate`, `reason` and the generation benches), for every
+/// step built after [`set_decode_kernels`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct DecodeKernels {
+    pub attention: DecodeAttention,
+    /// The two RMSNorms of each layer by our one-block-per-row kernel (`ogd_ops::norm`, on libtorch's
+    /// current stream, so inside the step's graph) instead of libtorch's `rms_norm`, whose one-row
+    /// launches took 8.5 us each, 57 a token, on an H200. On by default: a token took 5.48 ms instead
+    /// of 5.66 at batch 1 and 6.95 instead of 7.10 at batch 32 there (docs/benchmarks.md "Session 30").
+    pub norm_kernel: bool,
+    /// RoPE over q and k and the two cache writes by one kernel (`ogd_ops::decode`, on libtorch's
+    /// current stream) instead of a roll, two multiplies, an add and two `index_copy` launches a layer
+    /// (~25 us at batch 1 on an H200 by ncu), written to round as those ops do (doctor's
+    /// `rope-kv-kernel` compares them bit for bit; not yet run on a GPU). Off until measured.
+    pub rope_kernel: bool,
 }
 
-pub fn decode_rope_kernel() -> bool {
-    DECODE_ROPE_KERNEL.load(std::sync::atomic::Ordering::Relaxed)
+impl DecodeKernels {
+    pub const DEFAULT: DecodeKernels = DecodeKernels { attention: DecodeAttention::Gemm, norm_kernel: true, rope_kernel: false };
+
+    /// The report's fields (`ogd bench generate|serve`).
+    pub fn to_json(self) -> serde_json::Value {
+        serde_json::json!({"attention": self.attention.name(), "norm_kernel": self.norm_kernel, "rope_kernel": self.rope_kernel})
+    }
 }
 
-static DECODE_NORM_KERNEL: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(true);
-
-/// The fused step's RMSNorms by our one-block-per-row kernel (`ogd_ops::norm`, on libtorch's current
-/// stream, so inside the step's graph) instead of libtorch's `rms_norm`, whose one-row launches took
-/// 8.5 us each, 57 a token, on an H200: on by default since a token took 5.48 ms instead of 5.66 at
-/// batch 1 and 6.95 instead of 7.10 at batch 32 there (docs/benchmarks.md "Session 30");
-/// `--libtorch-decode-norm` for the comparison. Set before building the step.
-pub fn set_decode_norm_kernel(on: bool) {
-    DECODE_NORM_KERNEL.store(on, std::sync::atomic::Ordering::Relaxed);
+impl Default for DecodeKernels {
+    fn default() -> Self {
+        DecodeKernels::DEFAULT
+    }
 }
 
-pub fn decode_norm_kernel() -> bool {
-    DECODE_NORM_KERNEL.load(std::sync::atomic::Ordering::Relaxed)
+static DECODE_KERNELS: std::sync::RwLock<DecodeKernels> = std::sync::RwLock::new(DecodeKernels::DEFAULT);
+
+/// The process's [`DecodeKernels`] (the binary sets them from its flags before building anything).
+pub fn set_decode_kernels(k: DecodeKernels) {
+    *DECODE_KERNELS.write().unwrap_or_else(|e| e.into_inner()) = k;
 }
 
-/// How [`Decode::Fused`]'s step attends over the cache (`--decode-attention`, `run.decode_attention`).
+/// See [`set_decode_kernels`].
+pub fn decode_kernels() -> DecodeKernels {
+    *DECODE_KERNELS.read().unwrap_or_else(|e| e.into_inner())
+}
+
+/// How [`Decode::Fused`]'s step attends over the cache (`--decode-attention`).
 /// libtorch's attention kernel parallelises over (sample, kv head, 64-query tile), so one sample's
 /// step runs on 4 of the card's 132 SMs for InternVL3-8B's 4 kv heads and walks all of the cache's
 /// slots in each: 77 us a layer on an H200, 26% of the step (docs/benchmarks.md "Session 30").
@@ -143,22 +154,6 @@ impl DecodeAttention {
     }
 }
 
-static DECODE_ATTENTION: std::sync::atomic::AtomicU8 = std::sync::atomic::AtomicU8::new(0);
-
-/// The process's [`DecodeAttention`] for every fused step built after it (the binary sets it from
-/// the flags or the job before building anything).
-pub fn set_decode_attention(a: DecodeAttention) {
-    DECODE_ATTENTION.store(a as u8, std::sync::atomic::Ordering::Relaxed);
-}
-
-/// See [`set_decode_attention`].
-pub fn decode_attention() -> DecodeAttention {
-    match DECODE_ATTENTION.load(std::sync::atomic::Ordering::Relaxed) {
-        1 => DecodeAttention::Sdpa,
-        _ => DecodeAttention::Gemm,
-    }
-}
-
 impl FusedStep {
     /// None when a q, k, v, o or down projection carries an unmerged adapter, or o or down a bias (the
     /// fused step reads their weights directly, so the delta must be in them, and adds no bias).
@@ -183,26 +178,12 @@ impl FusedStep {
             })
             .collect::<Result<Vec<_>>>()?;
         let groups = (model.cfg.kv_heads(), model.cfg.num_attention_heads / model.cfg.kv_heads());
-        Ok(Some(FusedStep { qkv, attention: decode_attention(), groups, norm_kernel: decode_norm_kernel(), rope_kernel: decode_rope_kernel() }))
-    }
-
-    /// This step attending by `attention` instead of the process's setting.
-    #[cfg(test)]
-    pub(crate) fn with_attention(mut self, attention: DecodeAttention) -> FusedStep {
-        self.attention = attention;
-        self
-    }
-
-    /// This step's norms by the kernel (or not) instead of the process's setting.
-    #[cfg(test)]
-    pub(crate) fn with_norm_kernel(mut self, on: bool) -> FusedStep {
-        self.norm_kernel = on;
-        self
+        Ok(Some(FusedStep { qkv, kernels: decode_kernels(), groups }))
     }
 
     /// `norm` of `x` as this step runs it.
     fn norm(&self, norm: &crate::nn::RmsNorm, x: &Tensor) -> Result<Tensor> {
-        if self.norm_kernel {
+        if self.kernels.norm_kernel {
             return Ok(ogd_ops::norm::rms_norm_rows(x, &norm.weight, norm.eps)?);
         }
         norm.forward(x)
@@ -210,7 +191,7 @@ impl FusedStep {
 
     /// Whether the step attends by GEMMs ([`DecodeAttention`]).
     pub(crate) fn attends_by_gemm(&self) -> bool {
-        self.attention == DecodeAttention::Gemm
+        self.kernels.attention == DecodeAttention::Gemm
     }
 
     /// The step's RoPE at `positions` [B] ([B, 1, 1, d]): cos, and the signed sin when fused.
@@ -521,7 +502,7 @@ pub(crate) fn step_layer(l: &DecoderLayer, x: &Tensor, rope: &Rope, mask: &Tenso
             let y = xn.f_linear(w, bias.as_ref())?.f_view([b, a.heads + 2 * a.kv_heads, d])?;
             let signed = rope.sin_signed.as_ref().ok_or_else(|| ModelError::Input("the fused step's RoPE without its signed sin".into()))?;
             let args = ogd_ops::decode::RopeKv { y: &y, cos: &rope.cos, sin_signed: signed, slot, k_cache, v_cache, heads: a.heads, kv_heads: a.kv_heads };
-            ogd_ops::decode::rope_kv(&args, f.rope_kernel)?
+            ogd_ops::decode::rope_kv(&args, f.kernels.rope_kernel)?
         }
         _ => {
             let split = |t: Tensor, n: i64| -> Result<Tensor> { Ok(t.f_view([b, 1, n, d])?.f_transpose(1, 2)?) };
@@ -605,9 +586,9 @@ mod tests {
                     assert_eq!(run(&mut model, path, &prompts, 20, stop, sampling), plain, "{name} {path} {sampling:?} stop {stop}");
                 }
                 // The fused step attending by libtorch's kernel (the process's switch; either gives these tokens).
-                set_decode_attention(DecodeAttention::Sdpa);
+                set_decode_kernels(DecodeKernels { attention: DecodeAttention::Sdpa, ..DecodeKernels::DEFAULT });
                 let by_sdpa = run(&mut model, Decode::Fused, &prompts, 20, stop, sampling);
-                set_decode_attention(DecodeAttention::Gemm);
+                set_decode_kernels(DecodeKernels::DEFAULT);
                 assert_eq!(by_sdpa, plain, "{name} fused, libtorch's attention, {sampling:?} stop {stop}");
                 assert_eq!(run(&mut model, Decode::Static, &prompts[1..2], 20, stop, sampling)[0].len(), run(&mut model, Decode::Plain, &prompts[1..2], 20, stop, sampling)[0].len());
             }
@@ -650,7 +631,7 @@ mod tests {
         // Each way of attending: libtorch's kernel and the two GEMMs.
         let mut fused = fused;
         for (attention, norm_kernel) in [(DecodeAttention::Sdpa, false), (DecodeAttention::Gemm, false), (DecodeAttention::Gemm, true)] {
-            fused = fused.with_attention(attention).with_norm_kernel(norm_kernel);
+            fused.kernels = DecodeKernels { attention, norm_kernel, rope_kernel: true };
             let fused_kv = caches();
             let mask = FusedStep::mask(Some(&fused), &key_valid, Kind::Float).unwrap();
             assert_eq!((mask.kind(), f64::try_from(mask.max()).unwrap()), (Kind::Float, 0.0), "{attention:?}: an additive mask");

@@ -75,63 +75,71 @@ impl RmsNorm {
     }
 }
 
-/// Which kernel every [`RmsNorm`] runs (`run.fused_norm`, `--fused-norm` / `--unfused-norm`): unset
-/// (the default), libtorch's fused `rms_norm` on CUDA, where it made the distill step 8-12% faster
-/// and a decode step 6-12% shorter on an H200 (docs/benchmarks.md, 2026-12-24), and the op-by-op reference on the CPU,
-/// where the parity tests hold ogd to transformers; `Some(on)` forces one. Set once, before the
-/// first step, by the process.
-static FUSED_RMS_NORM: AtomicU8 = AtomicU8::new(AUTO);
-const AUTO: u8 = 0;
-const ON: u8 = 1;
-const OFF: u8 = 2;
+/// A fused kernel's process-wide switch: unset (the default) fused on CUDA and the composite on the
+/// CPU, where the parity tests hold ogd to transformers; `Some(on)` forces one. Set once, before the
+/// first step, by the binary (from the job or the flags).
+pub struct FusedSwitch(AtomicU8);
 
-/// See [`FUSED_RMS_NORM`]: the binary sets it from the job or the flags before building anything.
+impl FusedSwitch {
+    const AUTO: u8 = 0;
+    const ON: u8 = 1;
+    const OFF: u8 = 2;
+
+    const fn new() -> FusedSwitch {
+        FusedSwitch(AtomicU8::new(Self::AUTO))
+    }
+
+    pub fn set(&self, on: Option<bool>) {
+        self.0.store(
+            match on {
+                None => Self::AUTO,
+                Some(true) => Self::ON,
+                Some(false) => Self::OFF,
+            },
+            Ordering::Relaxed,
+        );
+    }
+
+    /// Whether the op over a tensor on `device` runs fused.
+    pub fn on(&self, device: tch::Device) -> bool {
+        match self.0.load(Ordering::Relaxed) {
+            Self::ON => true,
+            Self::OFF => false,
+            _ => device.is_cuda(),
+        }
+    }
+}
+
+/// Which kernel every [`RmsNorm`] runs (`run.fused_norm`, `--fused-norm` / `--unfused-norm`):
+/// libtorch's fused `rms_norm` on CUDA by default, where it made the distill step 8-12% faster and a
+/// decode step 6-12% shorter on an H200 (docs/benchmarks.md, 2026-12-24), the op-by-op reference on
+/// the CPU.
+static FUSED_RMS_NORM: FusedSwitch = FusedSwitch::new();
+
+/// Whether Qwen2's MLPs run SwiGLU as one kernel with its gradient (`ogd_ops::swiglu`,
+/// `run.fused_swiglu`, `--fused-swiglu` / `--unfused-swiglu`) instead of autograd's `silu(g) * u`: by
+/// default on CUDA, where it cut the distill step's peak by 6.7 GiB of 52.8 at 4 samples a forward on
+/// an H200, its speed within the run-to-run spread (-1.6% to +1.6%; docs/benchmarks.md "Session 30").
+static FUSED_SWIGLU: FusedSwitch = FusedSwitch::new();
+
+/// See [`FUSED_RMS_NORM`].
 pub fn set_fused_rms_norm(on: Option<bool>) {
-    FUSED_RMS_NORM.store(
-        match on {
-            None => AUTO,
-            Some(true) => ON,
-            Some(false) => OFF,
-        },
-        Ordering::Relaxed,
-    );
+    FUSED_RMS_NORM.set(on);
 }
 
 /// Whether an [`RmsNorm`] over a tensor on `device` runs fused.
 pub fn fused_rms_norm_on(device: tch::Device) -> bool {
-    match FUSED_RMS_NORM.load(Ordering::Relaxed) {
-        ON => true,
-        OFF => false,
-        _ => device.is_cuda(),
-    }
+    FUSED_RMS_NORM.on(device)
 }
-
-/// Whether Qwen2's MLPs run SwiGLU as one kernel with its gradient (`ogd_ops::swiglu`,
-/// `run.fused_swiglu`, `--fused-swiglu` / `--unfused-swiglu`) instead of autograd's `silu(g) * u`:
-/// unset (the default), on CUDA, where it cut the distill step's peak by 6.7 GiB of 52.8 at 4 samples a
-/// forward and ran 1% faster on an H200 (docs/benchmarks.md "Session 30"), and autograd's two ops on
-/// the CPU, where the parity tests hold ogd to transformers. Set once, before the first step.
-static FUSED_SWIGLU: AtomicU8 = AtomicU8::new(AUTO);
 
 /// See [`FUSED_SWIGLU`].
 pub fn set_fused_swiglu(on: Option<bool>) {
-    FUSED_SWIGLU.store(
-        match on {
-            None => AUTO,
-            Some(true) => ON,
-            Some(false) => OFF,
-        },
-        Ordering::Relaxed,
-    );
+    FUSED_SWIGLU.set(on);
 }
 
 /// Whether SwiGLU over a tensor on `device` runs as the one op.
 pub fn fused_swiglu_on(device: tch::Device) -> bool {
-    match FUSED_SWIGLU.load(Ordering::Relaxed) {
-        ON => true,
-        OFF => false,
-        _ => device.is_cuda(),
-    }
+    FUSED_SWIGLU.on(device)
 }
 
 /// silu(g) * u: [`FUSED_SWIGLU`]'s one op (h rounded once), or autograd's two.

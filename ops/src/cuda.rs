@@ -207,7 +207,8 @@ impl Gpu {
 
 /// The device address of `tensor` (named `name` in errors) for a kernel argument, checked to be a
 /// contiguous `kind` tensor on `gpu`; the caller keeps `tensor` alive past the launch's queueing on
-/// torch's stream (the untyped [`TensorSlice`], for element types cudarc does not name, as bf16).
+/// torch's stream (the untyped [`TensorSlice`], which checks through it, for element types cudarc
+/// does not name, as bf16).
 pub fn kernel_arg(gpu: &Gpu, name: &'static str, tensor: &Tensor, kind: Kind) -> Result<u64> {
     let want = Device::Cuda(gpu.ordinal());
     if tensor.device() != want {
@@ -238,19 +239,9 @@ pub struct TensorSlice<'a, T> {
 impl<'a, T: tch::kind::Element> TensorSlice<'a, T> {
     /// Borrow `tensor` (named `name` in errors): it must be contiguous, of element type `T`, on `gpu`.
     pub fn new(gpu: &Gpu, name: &'static str, tensor: &'a Tensor) -> Result<Self> {
-        let want = Device::Cuda(gpu.ordinal());
-        if tensor.device() != want {
-            return Err(OpsError::Tensor { name, expected: format!("{want:?}"), found: format!("{:?}", tensor.device()) });
-        }
-        if tensor.kind() != T::KIND {
-            return Err(OpsError::Tensor { name, expected: format!("{:?}", T::KIND), found: format!("{:?}", tensor.kind()) });
-        }
-        if !tensor.is_contiguous() {
-            return Err(OpsError::Tensor { name, expected: "a contiguous tensor".into(), found: "strided".into() });
-        }
         Ok(TensorSlice {
             tensor,
-            ptr: tensor.data_ptr() as u64,
+            ptr: kernel_arg(gpu, name, tensor, T::KIND)?,
             len: tensor.numel(),
             stream: gpu.stream.clone(),
             _elem: std::marker::PhantomData,

@@ -2,7 +2,8 @@
 //! stacked projection rotated, k's rotated and v's copied into the caches at the step's slot, in one
 //! launch on libtorch's current stream (inside the step's CUDA graph). [`rope_kv_composite`] is the same
 //! in tensor ops (`x cos + roll(x, d/2) sin'`, two `index_copy_`): the path everywhere else, and what
-//! the kernel equals bit for bit (doctor's `rope-kv-kernel`).
+//! the kernel is written to equal bit for bit (each product and the sum rounded as those ops round
+//! them); doctor's `rope-kv-kernel` compares the two on a GPU, which no run has done yet.
 
 use tch::{Device, Kind, Tensor};
 
@@ -44,7 +45,7 @@ pub fn rope_kv_composite(a: &RopeKv) -> Result<Tensor> {
     let (b, d) = (a.y.size()[0], a.y.size()[2]);
     let qk = a.y.f_narrow(1, 0, a.heads + a.kv_heads)?;
     let at = |t: &Tensor| -> Result<Tensor> { Ok(t.f_view([b, 1, d])?) };
-    let qk = (&qk * at(a.cos)? + qk.f_roll([d / 2].as_slice(), [-1i64].as_slice())? * at(a.sin_signed)?).f_contiguous()?;
+    let qk = &qk * at(a.cos)? + qk.f_roll([d / 2].as_slice(), [-1i64].as_slice())? * at(a.sin_signed)?;
     let k = qk.f_narrow(1, a.heads, a.kv_heads)?.f_unsqueeze(2)?;
     let v = a.y.f_narrow(1, a.heads + a.kv_heads, a.kv_heads)?.f_unsqueeze(2)?;
     let _ = a.k_cache.shallow_clone().f_index_copy_(2, a.slot, &k)?;
@@ -80,15 +81,13 @@ fn rope_kv_cuda(a: &RopeKv) -> Result<Tensor> {
     ];
     let (mut heads, mut kv, mut dd, mut sl) = (a.heads as i32, a.kv_heads as i32, d as i32, slots);
     let f = gpu.function("decode", if kind == Kind::BFloat16 { "decode_rope_kv_bf16" } else { "decode_rope_kv_f32" })?;
-    let stream = crate::graph::current_stream(ordinal).ok_or_else(|| OpsError::Graph("libtorch's current stream is not reachable (the graph shim was not built)".into()))?;
     let mut params: Vec<*mut std::ffi::c_void> = ptrs.iter_mut().map(|p| (p as *mut u64).cast()).collect();
     params.extend([(&mut heads as *mut i32).cast(), (&mut kv as *mut i32).cast(), (&mut dd as *mut i32).cast(), (&mut sl as *mut i64).cast()]);
     let threads = (d.clamp(32, 1024) as u32).div_ceil(32) * 32;
     // SAFETY: the eleven parameters match decode_rope_kv_*'s; every tensor is a contiguous `kind` (slot:
-    // int64) tensor on this device of the shape checked above, alive past the launch's queueing on
-    // torch's current stream (y, cos, sin this function's borrows or copies, q returned, the caches and
-    // slot the caller's).
-    unsafe { cudarc::driver::result::launch_kernel(f.cu_function(), (all as u32, b as u32, 1), (threads, 1, 1), 0, stream, &mut params) }.map_err(OpsError::driver("launching decode_rope_kv"))?;
+    // int64) tensor on this device of the shape checked above (y, cos, sin this function's borrows or
+    // copies, q returned, the caches and slot the caller's).
+    unsafe { crate::kernels::launch_on_torch_stream(&f, ordinal, (all as u32, b as u32, 1), (threads, 1, 1), &mut params, "launching decode_rope_kv") }?;
     Ok(q)
 }
 

@@ -86,6 +86,20 @@ pub fn attach_grad2(a: &Tensor, b: &Tensor, value: &Tensor, partials: &Tensor) -
     shim_tensor(out, error)
 }
 
+/// Launch `f` of device `ordinal` on libtorch's current stream (`graph::current_stream`), so that the
+/// launch is ordered with torch's ops and joins a CUDA graph being captured; the legacy default stream
+/// (torch's own outside a capture) where the graph shim was not built. `params`: one pointer to each
+/// argument's value, in the kernel's order.
+///
+/// # Safety
+/// `params` must match `f`'s parameters, and every device buffer they name must stay allocated until
+/// the launch has run (torch's caching allocator keeps a tensor's memory for its stream's later work).
+pub(crate) unsafe fn launch_on_torch_stream(f: &cudarc::driver::CudaFunction, ordinal: usize, grid: (u32, u32, u32), block: (u32, u32, u32), params: &mut [*mut std::ffi::c_void], what: &'static str) -> Result<()> {
+    let stream = crate::graph::current_stream(ordinal).unwrap_or(std::ptr::null_mut());
+    // SAFETY: the caller's contract above.
+    unsafe { cudarc::driver::result::launch_kernel(f.cu_function(), grid, block, 0, stream, params) }.map_err(OpsError::driver(what))
+}
+
 /// Threads per block of every launch.
 pub(crate) const THREADS: u32 = 256;
 

@@ -35,7 +35,6 @@ fn rms_norm_cuda(x: &Tensor, w: &Tensor, eps: f64, ordinal: usize) -> Result<Ten
     let threads = ((per_thread + 31) / 32 * 32).clamp(32, 1024) as u32;
     let (mut c, mut e, mut v) = (cols as i32, eps as f32, vec as i32);
     let f = gpu.function("rms_norm", "rms_norm_rows_bf16")?;
-    let stream = crate::graph::current_stream(ordinal).ok_or_else(|| OpsError::Graph("libtorch's current stream is not reachable (the graph shim was not built)".into()))?;
     let mut params: [*mut std::ffi::c_void; 6] = [
         (&mut px as *mut u64).cast(),
         (&mut pw as *mut u64).cast(),
@@ -45,9 +44,8 @@ fn rms_norm_cuda(x: &Tensor, w: &Tensor, eps: f64, ordinal: usize) -> Result<Ten
         (&mut v as *mut i32).cast(),
     ];
     // SAFETY: the six parameters match rms_norm_rows_bf16's; x and w (this function's contiguous
-    // borrows) and y (returned) hold rows x cols (cols) bf16 on this device and outlive the launch's
-    // queueing on torch's current stream, where the launch goes.
-    unsafe { cudarc::driver::result::launch_kernel(f.cu_function(), (rows as u32, 1, 1), (threads, 1, 1), 0, stream, &mut params) }.map_err(OpsError::driver("launching rms_norm_rows_bf16"))?;
+    // borrows) and y (returned) hold rows x cols (cols) bf16 on this device.
+    unsafe { crate::kernels::launch_on_torch_stream(&f, ordinal, (rows as u32, 1, 1), (threads, 1, 1), &mut params, "launching rms_norm_rows_bf16") }?;
     Ok(y)
 }
 

@@ -24,8 +24,10 @@ pub fn swiglu(g: &Tensor, u: &Tensor) -> Result<Tensor> {
 /// h and the partials [2, *shape] (dh/dg, dh/du) by the kernel on CUDA (bf16, f32), else by
 /// [`swiglu_composite`].
 pub fn swiglu_parts(g: &Tensor, u: &Tensor) -> Result<(Tensor, Tensor)> {
-    let (h, partials) = run(g, u, true)?;
-    Ok((h, partials.expect("asked for the partials")))
+    match run(g, u, true)? {
+        (h, Some(partials)) => Ok((h, partials)),
+        (_, None) => Err(OpsError::Tensor { name: "swiglu", expected: "the partials it was asked for".into(), found: "none".into() }),
+    }
 }
 
 fn run(g: &Tensor, u: &Tensor, partials: bool) -> Result<(Tensor, Option<Tensor>)> {
@@ -92,15 +94,12 @@ fn swiglu_cuda(g: &Tensor, u: &Tensor, ordinal: usize, want_partials: bool) -> R
     if kind == Kind::BFloat16 {
         params.push((&mut vec as *mut i32).cast());
     }
-    // libtorch's current stream, so that a forward captured as a CUDA graph (the decoder's inference,
-    // the graph decode path) takes the launch in; null (the legacy default stream, torch's own outside
-    // a capture) where the graph shim is not built.
-    let stream = crate::graph::current_stream(ordinal).unwrap_or(std::ptr::null_mut());
+    // On libtorch's current stream: a forward captured as a CUDA graph (the decoder's inference, the
+    // graph decode path) takes the launch in.
     let grid = crate::kernels::grid_for(&gpu, work.0 as usize)?;
     // SAFETY: the parameters match the kernel's; g, u, h (and the partials) hold n (2n) elements of
-    // `kind` on this device and outlive the launch's queueing on torch's stream (g and u are this
-    // function's contiguous borrows, h and the partials are returned).
-    unsafe { cudarc::driver::result::launch_kernel(f.cu_function(), (grid, 1, 1), (crate::kernels::THREADS, 1, 1), 0, stream, &mut params) }.map_err(OpsError::driver("launching swiglu_forward"))?;
+    // `kind` on this device, g and u this function's contiguous borrows, h and the partials returned.
+    unsafe { crate::kernels::launch_on_torch_stream(&f, ordinal, (grid, 1, 1), (crate::kernels::THREADS, 1, 1), &mut params, "launching swiglu_forward") }?;
     Ok((h, partials))
 }
 

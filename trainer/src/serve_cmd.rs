@@ -45,6 +45,14 @@ pub struct ModelArgs {
     /// loop's tokens by the CPU tests and in f32 at the 8B shape on an H200.
     #[arg(long, default_value = "fused")]
     pub decode: ogd_models::decode::Decode,
+    #[command(flatten)]
+    pub decode_kernels: crate::serve_cmd::DecodeKernelArgs,
+}
+
+/// The fused decode step's kernels (`ogd_models::decode::DecodeKernels`), for every command that
+/// decodes: `ogd serve`, `generate`, `reason`, `bench generate|serve`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct DecodeKernelArgs {
     /// How the fused step attends over the cache: gemm (two batched GEMMs and a softmax, spread
     /// over the cache's slots) or sdpa (libtorch's kernel, which at batch 1 runs on a few SMs).
     #[arg(long, default_value = "gemm")]
@@ -53,10 +61,19 @@ pub struct ModelArgs {
     /// (the default; on libtorch's stream, inside the graph): the comparison.
     #[arg(long)]
     pub libtorch_decode_norm: bool,
-    /// The fused step's RoPE and cache writes by one kernel (bit for bit the ops it replaces): off
-    /// until measured.
+    /// The fused step's RoPE and cache writes by one kernel, written to round as the ops it replaces
+    /// do: off until measured.
     #[arg(long)]
     pub decode_rope_kernel: bool,
+}
+
+impl DecodeKernelArgs {
+    /// Set them for every fused step built after this; returns what was set.
+    pub fn apply(&self) -> ogd_models::decode::DecodeKernels {
+        let k = ogd_models::decode::DecodeKernels { attention: self.decode_attention, norm_kernel: !self.libtorch_decode_norm, rope_kernel: self.decode_rope_kernel };
+        ogd_models::decode::set_decode_kernels(k);
+        k
+    }
 }
 
 #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
@@ -198,9 +215,7 @@ pub fn load(a: &ModelArgs) -> anyhow::Result<Loaded> {
         ogd_models::lora::load_peft(&mut model, dir).with_context(|| format!("loading the adapter {}", dir.display()))?;
     }
     model.language_model.decode = a.decode;
-    ogd_models::decode::set_decode_attention(a.decode_attention);
-    ogd_models::decode::set_decode_norm_kernel(!a.libtorch_decode_norm);
-    ogd_models::decode::set_decode_rope_kernel(a.decode_rope_kernel);
+    a.decode_kernels.apply();
     let name = a.model.file_name().map_or_else(|| "ogd".into(), |n| n.to_string_lossy().into_owned());
     Ok(Loaded { model, tok: std::sync::Arc::new(tok), kind, device, max_tiles: a.max_tiles.max(1), name, running: None, time: Default::default() })
 }

@@ -4,7 +4,8 @@
 // slot the step reads from device memory (so the launch replays in a CUDA graph). Where the composite
 // takes a roll, two multiplies, an add and two index_copy launches a layer (~25 us at batch 1 on an
 // H200), this is one. The rotation is the composite's x cos + roll(x, d/2) sin' with its roundings
-// (each product and the sum rounded to the dtype, no fused multiply-add), so the two agree bit for bit.
+// (each product and the sum rounded to the dtype, no fused multiply-add), so that the two agree bit for
+// bit (doctor's rope-kv-kernel compares them).
 
 // bf16_to_f32, f32_to_bf16: bf16.cuh (prepended to every kernel).
 

@@ -125,27 +125,24 @@ fn step_benchmarks_and_their_references_agree_on_the_problem() {
         report(&dir.join(name))
     };
     let (accumulated, packed) = (two("1", "distill-ogd-b2.json"), two("2", "distill-ogd-mb2.json"));
-    // Each adapted linear by autograd's composite (`--unfused-lora-backward`) against the one-node
-    // default: the same step losses, by the script gpu-check holds the GPU run to.
-    let mut args = vec!["-q", "bench", "distill", "--device", "cpu", "--model-config", "jobs/tiny/student-config.json", "--chunk", "16", "--batch", "2", "--unfused-lora-backward"];
-    args.extend(shape);
-    let composite = d("distill-ogd-b2-composite-backward.json");
-    args.extend(["--json", &composite]);
-    ok(&mut ogd_tests::ogd(&args), "ogd bench distill --unfused-lora-backward");
-    assert_eq!(report(&dir.join("distill-ogd-b2-composite-backward.json"))["lora_fused_backward"], false);
+    // A kernel switch against the default: the same step losses within `rtol`, by the script gpu-check
+    // holds the GPU runs to; returns the switched run's report.
+    let switched = |flag: &str, name: &str, rtol: &str| -> serde_json::Value {
+        let mut args = vec!["-q", "bench", "distill", "--device", "cpu", "--model-config", "jobs/tiny/student-config.json", "--chunk", "16", "--batch", "2", flag];
+        args.extend(shape);
+        let out = d(name);
+        args.extend(["--json", &out]);
+        ok(&mut ogd_tests::ogd(&args), flag);
+        let said = ok(Command::new(&py).args(["scripts/reference/compare_losses.py", &d("distill-ogd-b2.json"), &out, "--rtol", rtol]), "compare_losses.py");
+        assert!(said.contains("step losses within"), "{flag}: {said}");
+        report(&dir.join(name))
+    };
+    // Each adapted linear by autograd's composite against the one-node default.
+    assert_eq!(switched("--unfused-lora-backward", "distill-ogd-b2-composite-backward.json", "2e-2")["lora_fused_backward"], false);
     assert_eq!(accumulated["lora_fused_backward"], true);
-    let said = ok(Command::new(&py).args(["scripts/reference/compare_losses.py", &d("distill-ogd-b2.json"), &composite, "--rtol", "2e-2"]), "compare_losses.py");
-    assert!(said.contains("step losses within"), "{said}");
-    // SwiGLU as one op with its gradient (`--fused-swiglu`, CUDA's default; on the CPU its composite
-    // twin): the same.
-    let mut args = vec!["-q", "bench", "distill", "--device", "cpu", "--model-config", "jobs/tiny/student-config.json", "--chunk", "16", "--batch", "2", "--fused-swiglu"];
-    args.extend(shape);
-    let swiglu = d("distill-ogd-b2-fused-swiglu.json");
-    args.extend(["--json", &swiglu]);
-    ok(&mut ogd_tests::ogd(&args), "ogd bench distill --fused-swiglu");
-    assert_eq!(report(&dir.join("distill-ogd-b2-fused-swiglu.json"))["fused_swiglu"], true);
-    let said = ok(Command::new(&py).args(["scripts/reference/compare_losses.py", &d("distill-ogd-b2.json"), &swiglu, "--rtol", "1e-4"]), "compare_losses.py");
-    assert!(said.contains("step losses within"), "{said}");
+    // SwiGLU as one op with its gradient (CUDA's default; on the CPU its composite twin).
+    assert_eq!(switched("--fused-swiglu", "distill-ogd-b2-fused-swiglu.json", "1e-4")["fused_swiglu"], true);
+    assert_eq!(accumulated["fused_swiglu"], false, "on the CPU SwiGLU is autograd's unless asked");
     assert_eq!((accumulated["micro_batch"].as_u64(), packed["micro_batch"].as_u64()), (Some(1), Some(2)));
     let (la, lp) = (accumulated["loss"].as_f64().unwrap(), packed["loss"].as_f64().unwrap());
     assert!((la - lp).abs() <= 2e-2 * la.abs(), "packed loss {lp} against accumulated {la}");
@@ -379,7 +376,7 @@ fn the_generate_bench_and_its_reference_make_one_table() {
     let rows = ours["rows"].as_array().unwrap();
     assert_eq!(rows.len(), 8, "2 batches x 4 paths: {ours}");
     assert_eq!(ours["fused_norm"], false, "on the CPU the norms run op by op unless asked");
-    assert_eq!(ours["decode_attention"], "sdpa");
+    assert_eq!(ours["decode_kernels"]["attention"], "sdpa");
     assert_eq!(ours["failures"].as_array().unwrap().len(), 0);
     for r in rows {
         assert_eq!(r["new_tokens"], 8);

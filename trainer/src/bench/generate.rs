@@ -73,18 +73,8 @@ pub struct StudentArgs {
     /// Every RMSNorm op by op (`run.fused_norm = false`; the default on the CPU).
     #[arg(long)]
     pub unfused_norm: bool,
-    /// How the fused step attends over the cache: gemm (two batched GEMMs and a softmax, spread
-    /// over the cache's slots) or sdpa (libtorch's kernel, which at batch 1 runs on a few SMs).
-    #[arg(long, default_value = "gemm")]
-    pub decode_attention: ogd_models::decode::DecodeAttention,
-    /// The fused step's RMSNorms by libtorch's rms_norm instead of ogd's one-block-per-row kernel
-    /// (the default; on libtorch's stream, inside the graph): the comparison.
-    #[arg(long)]
-    pub libtorch_decode_norm: bool,
-    /// The fused step's RoPE and cache writes by one kernel (bit for bit the ops it replaces): off
-    /// until measured.
-    #[arg(long)]
-    pub decode_rope_kernel: bool,
+    #[command(flatten)]
+    pub decode_kernels: crate::serve_cmd::DecodeKernelArgs,
 }
 
 impl StudentArgs {
@@ -92,9 +82,7 @@ impl StudentArgs {
     pub fn build(&self, lora_r: i64) -> anyhow::Result<(Device, Kind, InternVl, InternVlConfig)> {
         let dev = self.device.resolve("--device")?;
         ogd_models::nn::set_fused_rms_norm(crate::bench::fused_choice(self.fused_norm, self.unfused_norm));
-        ogd_models::decode::set_decode_attention(self.decode_attention);
-        ogd_models::decode::set_decode_norm_kernel(!self.libtorch_decode_norm);
-        ogd_models::decode::set_decode_rope_kernel(self.decode_rope_kernel);
+        self.decode_kernels.apply();
         let kind = crate::forward::Dtype::or_default_for(self.dtype, dev);
         let (model, cfg) = random_student(self.model_config.as_deref(), self.layers, lora_r, kind, dev)?;
         Ok((dev, kind, model, cfg))
@@ -233,7 +221,7 @@ pub fn run(a: &GenerateBenchArgs) -> anyhow::Result<()> {
         eprintln!("profiled decode step 4 of batch {b}, {} path (the CUDA profiler's range: ncu --profile-from-start off)", p.name());
     }
     let result = serde_json::json!({
-        "impl": "ogd generate", "card": card, "fused_norm": ogd_models::nn::fused_rms_norm_on(dev), "decode_attention": ogd_models::decode::decode_attention().name(), "decode_norm_kernel": ogd_models::decode::decode_norm_kernel(), "decode_rope_kernel": ogd_models::decode::decode_rope_kernel(), "layers": cfg.llm.num_hidden_layers, "hidden": cfg.llm.hidden_size,
+        "impl": "ogd generate", "card": card, "fused_norm": ogd_models::nn::fused_rms_norm_on(dev), "decode_kernels": ogd_models::decode::decode_kernels().to_json(), "layers": cfg.llm.num_hidden_layers, "hidden": cfg.llm.hidden_size,
         "lora_r": a.lora_r, "lora": "merged", "tiles": a.tiles, "text": a.text, "prompt_tokens": width,
         "copy_gb_per_s": copy_gbs, "weight_bytes": weight_bytes, "kv_bytes_per_token": kv_per_token,
         "rows": rows, "failures": failures,

@@ -169,7 +169,7 @@ pub fn run(a: &ServeBenchArgs) -> anyhow::Result<()> {
     let (p50, p99) = (quantile(&mut ttft, 0.5), quantile(&mut ttft, 0.99));
     let card = super::card_name(dev)?;
     let result = serde_json::json!({
-        "impl": "ogd serve", "card": card, "text_ids": text_ids, "fused_norm": ogd_models::nn::fused_rms_norm_on(dev), "decode_attention": ogd_models::decode::decode_attention().name(), "decode_norm_kernel": ogd_models::decode::decode_norm_kernel(), "decode_rope_kernel": ogd_models::decode::decode_rope_kernel(), "batching": format!("{:?}", a.batching).to_lowercase(), "decode": a.decode.name(),
+        "impl": "ogd serve", "card": card, "text_ids": text_ids, "fused_norm": ogd_models::nn::fused_rms_norm_on(dev), "decode_kernels": ogd_models::decode::decode_kernels().to_json(), "batching": format!("{:?}", a.batching).to_lowercase(), "decode": a.decode.name(),
         "layers": cfg.llm.num_hidden_layers, "clients": a.clients, "requests": all.len(), "max_tokens": a.max_tokens,
         "words": [a.min_words, a.max_words], "max_batch": a.max_batch, "max_context": a.max_context, "prefill_chunk": a.prefill_chunk,
         "wall_s": wall, "completion_tokens": tokens, "tokens_per_s": tokens as f64 / wall,

@@ -40,18 +40,8 @@ pub struct ReasonArgs {
     /// plain loop's tokens by the CPU tests and in f32 at the 8B shape on an H200, 9-12x transformers').
     #[arg(long, default_value = "fused")]
     pub decode: ogd_models::decode::Decode,
-    /// How the fused step attends over the cache: gemm (two batched GEMMs and a softmax, spread
-    /// over the cache's slots) or sdpa (libtorch's kernel, which at batch 1 runs on a few SMs).
-    #[arg(long, default_value = "gemm")]
-    pub decode_attention: ogd_models::decode::DecodeAttention,
-    /// The fused step's RMSNorms by libtorch's rms_norm instead of ogd's one-block-per-row kernel
-    /// (the default; on libtorch's stream, inside the graph): the comparison.
-    #[arg(long)]
-    pub libtorch_decode_norm: bool,
-    /// The fused step's RoPE and cache writes by one kernel (bit for bit the ops it replaces): off
-    /// until measured.
-    #[arg(long)]
-    pub decode_rope_kernel: bool,
+    #[command(flatten)]
+    pub decode_kernels: crate::serve_cmd::DecodeKernelArgs,
 }
 
 /// Reason about each frame of the input set with the job's student (`model.student`, `data.*`,
@@ -80,9 +70,7 @@ pub fn reason(job: &DistillJob, a: &ReasonArgs) -> anyhow::Result<()> {
     let mut out = SetWriter::open(&a.out)?;
     ensure!(a.batch > 0, "--batch 0: give at least 1 frame per batch");
     model.language_model.decode = a.decode;
-    ogd_models::decode::set_decode_attention(a.decode_attention);
-    ogd_models::decode::set_decode_norm_kernel(!a.libtorch_decode_norm);
-    ogd_models::decode::set_decode_rope_kernel(a.decode_rope_kernel);
+    a.decode_kernels.apply();
     let bar = ProgressBar::new(records.len() as u64);
     bar.set_style(ProgressStyle::with_template("reason [{bar:30}] {pos}/{len} frames {per_sec} {msg} eta {eta}").expect("template").progress_chars("=> "));
     let pending: Vec<&ReasoningRecord> = records.iter().filter(|r| !out.contains(&r.frame)).collect();
