@@ -296,6 +296,33 @@ impl RunConfig {
     }
 }
 
+/// The fused decode step's kernels (`ogd_models::decode::DecodeKernels`), for every command that
+/// decodes: `ogd serve`, `generate`, `reason`, `bench generate|serve`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct DecodeKernelArgs {
+    /// How the fused step attends over the cache: gemm (two batched GEMMs and a softmax, spread
+    /// over the cache's slots) or sdpa (libtorch's kernel, which at batch 1 runs on a few SMs).
+    #[arg(long, default_value = "gemm")]
+    pub decode_attention: ogd_models::decode::DecodeAttention,
+    /// The fused step's RMSNorms by libtorch's rms_norm instead of ogd's one-block-per-row kernel
+    /// (the default; on libtorch's stream, inside the graph): the comparison.
+    #[arg(long)]
+    pub libtorch_decode_norm: bool,
+    /// The fused step's RoPE and cache writes by one kernel, written to round as the ops it replaces
+    /// do: off until measured.
+    #[arg(long)]
+    pub decode_rope_kernel: bool,
+}
+
+impl DecodeKernelArgs {
+    /// Set them for every fused step built after this; returns what was set.
+    pub fn apply(&self) -> ogd_models::decode::DecodeKernels {
+        let k = ogd_models::decode::DecodeKernels { attention: self.decode_attention, norm_kernel: !self.libtorch_decode_norm, rope_kernel: self.decode_rope_kernel };
+        ogd_models::decode::set_decode_kernels(k);
+        k
+    }
+}
+
 /// Where compute runs: a job's `run.device` and every command's `--device` (one type, one resolver).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]

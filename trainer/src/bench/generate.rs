@@ -74,7 +74,7 @@ pub struct StudentArgs {
     #[arg(long)]
     pub unfused_norm: bool,
     #[command(flatten)]
-    pub decode_kernels: crate::serve_cmd::DecodeKernelArgs,
+    pub decode_kernels: crate::config::DecodeKernelArgs,
 }
 
 impl StudentArgs {

@@ -41,7 +41,7 @@ pub struct ReasonArgs {
     #[arg(long, default_value = "fused")]
     pub decode: ogd_models::decode::Decode,
     #[command(flatten)]
-    pub decode_kernels: crate::serve_cmd::DecodeKernelArgs,
+    pub decode_kernels: crate::config::DecodeKernelArgs,
 }
 
 /// Reason about each frame of the input set with the job's student (`model.student`, `data.*`,
