@@ -30,12 +30,23 @@ pub struct Lora {
     /// adapter's input gradient added inside the base's GEMM instead of autograd's separate sum. Off
     /// by default (`lora.fused_backward`, `--fused-lora-backward`); only where the base is frozen.
     pub fused_backward: bool,
+    /// The layer's frozen weight is FP8 (e4m3fn, `lora.fp8_base`, `crate::lora::set_fp8_base`): its
+    /// per-row scales and how the input gradient is computed. Only with `fused_backward` (the node
+    /// that runs the FP8 GEMMs).
+    pub base_fp8: Option<BaseFp8>,
+}
+
+/// The scales of an FP8 frozen weight and whether its input-gradient GEMM is FP8 too.
+pub struct BaseFp8 {
+    /// [out] f32: row i of the weight is `q[i] * scale[i]`.
+    pub scale: Tensor,
+    pub input_grad: bool,
 }
 
 impl Lora {
     /// `scaling` and `dropout` as `crate::lora::LoraConfig` gives them; `path`: the layer's module path.
     pub fn new(a: Tensor, b: Tensor, scaling: f64, dropout: f64, path: &str, training: bool) -> Lora {
-        Lora { a, b, scaling, dropout, training, merged: false, stream: Key(0).fold_str(path), fused_add: true, fused_backward: false }
+        Lora { a, b, scaling, dropout, training, merged: false, stream: Key(0).fold_str(path), fused_add: true, fused_backward: false, base_fp8: None }
     }
 
     /// scaling * B(A(dropout(x))).
@@ -72,7 +83,8 @@ impl Lora {
             Some(keys) => (ogd_ops::rng::keep_mask_rows(x, self.dropout, &keys)?, 1.0 / (1.0 - self.dropout)),
             None => (None, 1.0),
         };
-        Ok(Some(ogd_ops::kernels::lora_linear(x, w, bias, &self.a, &self.b, keep.as_ref(), self.scaling * keep_scale)?))
+        let fp8 = self.base_fp8.as_ref().map(|f| ogd_ops::kernels::Fp8Weight { scale: &f.scale, input_grad: f.input_grad });
+        Ok(Some(ogd_ops::kernels::lora_linear(x, w, bias, &self.a, &self.b, keep.as_ref(), self.scaling * keep_scale, fp8)?))
     }
 
     /// `x` under this adapter's dropout (training, dropout on, not switched off).
@@ -201,6 +213,64 @@ mod tests {
         // A base that trains is left to the composite.
         let l = Lora { fused_backward: true, ..Lora::new(a.shallow_clone(), b.shallow_clone(), 0.5, 0.0, "p", true) };
         assert!(l.linear(&x, &w.copy().set_requires_grad(true), None).unwrap().is_none());
+    }
+
+    /// With an FP8 base weight the node is the GEMMs of the quantized operands: its output is x's
+    /// row-wise quantization times W's, dequantized, plus the adapter; its dx (`input_grad`) that of dy
+    /// times W's scales quantized per row against W's e4m3 values, or (`forward`) dy against W
+    /// dequantized; dA and dB as the bf16 node's (they do not touch W). And it stays near the exact
+    /// layer (e4m3's 2^-4 steps).
+    #[test]
+    fn the_fp8_base_node_is_the_gemms_of_its_quantized_operands() {
+        use ogd_ops::fp8::{dequantize, quantize_rows};
+        let key = Key::new(8);
+        let x = ogd_ops::rng::normal(key.fold(0), &[2, 5, 32], Kind::Float, Device::Cpu).unwrap().set_requires_grad(true);
+        let w = ogd_ops::rng::normal(key.fold(1), &[48, 32], Kind::Float, Device::Cpu).unwrap();
+        let bias = ogd_ops::rng::normal(key.fold(5), &[48], Kind::Float, Device::Cpu).unwrap();
+        let a = ogd_ops::rng::normal(key.fold(2), &[4, 32], Kind::Float, Device::Cpu).unwrap().set_requires_grad(true);
+        let b = ogd_ops::rng::normal(key.fold(3), &[48, 4], Kind::Float, Device::Cpu).unwrap().set_requires_grad(true);
+        let g = ogd_ops::rng::normal(key.fold(4), &[2, 5, 48], Kind::Float, Device::Cpu).unwrap();
+        let (wq, ws) = quantize_rows(&w, None).unwrap();
+        let grads = |y: &Tensor| -> Vec<Tensor> {
+            (y * &g).sum(Kind::Float).backward();
+            let out = vec![y.detach(), x.grad().copy(), a.grad().copy(), b.grad().copy()];
+            for t in [&x, &a, &b] {
+                t.shallow_clone().zero_grad();
+            }
+            out
+        };
+        let rel = |p: &Tensor, q: &Tensor| f64::try_from((p - q).abs().max()).unwrap() / f64::try_from(q.abs().max()).unwrap();
+        let exact = {
+            let l = Lora { fused_backward: true, ..Lora::new(a.shallow_clone(), b.shallow_clone(), 0.5, 0.0, "p", true) };
+            grads(&l.linear(&x, &w, Some(&bias)).unwrap().unwrap())
+        };
+        for input_grad in [false, true] {
+            let l = Lora { fused_backward: true, base_fp8: Some(BaseFp8 { scale: ws.shallow_clone(), input_grad }), ..Lora::new(a.shallow_clone(), b.shallow_clone(), 0.5, 0.0, "p", true) };
+            let ours = grads(&l.linear(&x, &wq, Some(&bias)).unwrap().unwrap());
+            let x2 = x.detach().reshape([-1, 32]);
+            let (xq, xs) = quantize_rows(&x2, None).unwrap();
+            let wd = dequantize(&wq, &ws, Kind::Float).unwrap();
+            let lora_y = x2.matmul(&a.detach().tr()).matmul(&b.detach().tr()) * 0.5;
+            let y = (dequantize(&xq, &xs, Kind::Float).unwrap().matmul(&wd.tr()) + &bias + &lora_y).reshape([2, 5, 48]);
+            let dy = g.reshape([-1, 48]);
+            let lora_dx = dy.matmul(&b.detach()).matmul(&a.detach()) * 0.5;
+            let base_dx = if input_grad {
+                let (dq, ds) = quantize_rows(&dy, Some(&ws)).unwrap();
+                dequantize(&dq, &ds, Kind::Float).unwrap().matmul(&wq.to_kind(Kind::Float))
+            } else {
+                dy.matmul(&wd)
+            };
+            let dx = (base_dx + lora_dx).reshape([2, 5, 32]);
+            assert!(rel(&ours[0], &y) < 1e-6, "output: {:.1e}", rel(&ours[0], &y));
+            assert!(rel(&ours[1], &dx) < 1e-6, "dx ({input_grad}): {:.1e}", rel(&ours[1], &dx));
+            for i in 2..4 {
+                assert!(rel(&ours[i], &exact[i]) < 1e-6, "d{} as the bf16 node's", ["A", "B"][i - 2]);
+            }
+            for (i, what) in ["output", "dx"].iter().enumerate() {
+                let gap = rel(&ours[i], &exact[i]);
+                assert!(gap > 1e-5 && gap < 0.1, "{what} ({input_grad}): {gap:.1e} from the exact layer, expected e4m3's rounding");
+            }
+        }
     }
 
     /// The fused add (dropout's scale on A's output, B's GEMM adding into the base output) gives the

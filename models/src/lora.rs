@@ -106,6 +106,76 @@ pub fn set_fused_backward(model: &mut impl LoraTargets, on: bool) {
     }
 }
 
+/// FP8 for the adapted layers' frozen weights (`lora.fp8_base`): off (bf16, the default); `forward`:
+/// the weights e4m3fn with one scale per output row and the forward GEMMs FP8 (the input gradient a
+/// bf16 GEMM against the weight dequantized); `all`: the input gradient's GEMM FP8 as well.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Fp8Base {
+    #[default]
+    Off,
+    Forward,
+    All,
+}
+
+impl Fp8Base {
+    pub fn name(self) -> &'static str {
+        match self {
+            Fp8Base::Off => "off",
+            Fp8Base::Forward => "forward",
+            Fp8Base::All => "all",
+        }
+    }
+}
+
+impl std::str::FromStr for Fp8Base {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "off" => Ok(Fp8Base::Off),
+            "forward" => Ok(Fp8Base::Forward),
+            "all" => Ok(Fp8Base::All),
+            _ => Err(format!("{s:?}: expected off, forward or all")),
+        }
+    }
+}
+
+/// Store every adapted layer's frozen weight as FP8 per `mode` (nothing for `off`); layers already
+/// FP8 are left as they are. Each adapter must run as one node (`set_fused_backward(true)` first:
+/// the FP8 GEMMs live there), and each weight's two sides be multiples of 16 (cuBLAS's FP8 GEMM);
+/// else an error naming the layer, before any weight is changed. Returns how many layers are FP8.
+pub fn set_fp8_base(model: &mut impl LoraTargets, mode: Fp8Base) -> Result<usize> {
+    if mode == Fp8Base::Off {
+        return Ok(0);
+    }
+    let mut linears = model.linears_mut();
+    linears.retain(|(_, lin)| lin.lora.as_ref().is_some_and(|l| !l.merged));
+    for (path, lin) in &linears {
+        let l = lin.lora.as_ref().expect("kept adapted layers only");
+        let size = lin.weight.size();
+        if !l.fused_backward {
+            return Err(ModelError::Input(format!("lora.fp8_base = \"{}\": layer `{path}` runs by autograd's composite (lora.fused_backward = false); FP8 weights need the one-node path", mode.name())));
+        }
+        if l.base_fp8.is_none() && (size.len() != 2 || size.iter().any(|d| d % 16 != 0) || !matches!(lin.weight.kind(), Kind::BFloat16 | Kind::Float) || (lin.weight.device().is_cuda() && lin.weight.kind() != Kind::BFloat16)) {
+            return Err(ModelError::Input(format!("lora.fp8_base = \"{}\": layer `{path}` has a {:?} {:?} weight; FP8 needs both sides multiples of 16 and bf16 (f32 too off CUDA)", mode.name(), lin.weight.kind(), size)));
+        }
+    }
+    tch::no_grad(|| -> Result<usize> {
+        for (_, lin) in linears.iter_mut() {
+            let l = lin.lora.as_mut().expect("kept adapted layers only");
+            match &mut l.base_fp8 {
+                Some(f) => f.input_grad = mode == Fp8Base::All,
+                None => {
+                    let (q, scale) = ogd_ops::fp8::quantize_rows(&lin.weight, None)?;
+                    lin.weight = q;
+                    l.base_fp8 = Some(crate::adapter::BaseFp8 { scale, input_grad: mode == Fp8Base::All });
+                }
+            }
+        }
+        Ok(linears.len())
+    })
+}
+
 /// Add (or subtract) scaling * B A into each adapted weight.
 pub fn merge(model: &mut impl LoraTargets, merge: bool) -> Result<()> {
     tch::no_grad(|| -> Result<()> {

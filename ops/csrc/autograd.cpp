@@ -9,8 +9,11 @@
 #include <c10/core/CachingDeviceAllocator.h>
 #include <torch/csrc/autograd/custom_function.h>
 
+#include <cstdlib>
 #include <cstring>
 #include <exception>
+#include <stdexcept>
+#include <string>
 
 namespace {
 
@@ -50,27 +53,88 @@ struct AttachGrad2 : public torch::autograd::Function<AttachGrad2> {
     }
 };
 
+// Row-wise FP8 (e4m3fn) quantization for the FP8 frozen-weight GEMMs (`lora.fp8_base`): per row of
+// x [rows, cols] (times col [cols] when given, f32), amax = max |v|, q = e4m3(clamp(v * (448 / amax),
+// +-448)), scale = amax / 448 [rows]. CUDA bf16 goes to the kernel Rust registered (kernels/fp8.cu,
+// the same bits); everything else to these tensor ops.
+using QuantizeRowsFn = char* (*)(at::Tensor* x, at::Tensor* col, at::Tensor** q, at::Tensor** scale);
+QuantizeRowsFn g_quantize_rows = nullptr;
+
+std::pair<at::Tensor, at::Tensor> quantize_rows_composite(const at::Tensor& x, const at::Tensor& col) {
+    auto v = x.to(at::kFloat);
+    if (col.defined()) v = v.mul(col);
+    auto amax = v.abs().amax({-1}, true).clamp_min(1e-12);
+    auto q = v.mul(at::full_like(amax, 448.0).div(amax)).clamp(-448.0, 448.0).to(at::kFloat8_e4m3fn);
+    return {q, amax.div(448.0).squeeze(-1)};
+}
+
+std::pair<at::Tensor, at::Tensor> quantize_rows(const at::Tensor& x, const at::Tensor& col) {
+    auto xc = x.contiguous();
+    if (g_quantize_rows && xc.is_cuda() && xc.scalar_type() == at::kBFloat16 && xc.dim() == 2) {
+        at::Tensor *q = nullptr, *s = nullptr;
+        at::Tensor col_arg = col;
+        char* err = g_quantize_rows(&xc, col.defined() ? &col_arg : nullptr, &q, &s);
+        if (err) {
+            std::string msg(err);
+            free(err);
+            throw std::runtime_error("fp8 quantize_rows: " + msg);
+        }
+        at::Tensor qt = *q, st = *s;
+        delete q;
+        delete s;
+        return {qt, st};
+    }
+    return quantize_rows_composite(xc, col);
+}
+
+// a_q [M, K] (scale a_s [M]) times b_q [N, K] (scale b_s [N]) transposed, in `out`: cuBLAS's FP8 GEMM
+// with row-wise scales in its epilogue on CUDA (b_q^T is column-major, as it wants); elsewhere the
+// same products in f32 (fp8 values multiply exactly in f32), scaled, rounded once.
+at::Tensor fp8_mm(const at::Tensor& a_q, const at::Tensor& a_s, const at::Tensor& b_q, const at::Tensor& b_s, at::ScalarType out) {
+    if (a_q.is_cuda()) {
+        return at::_scaled_mm(a_q, b_q.t(), a_s.reshape({-1, 1}).contiguous(), b_s.reshape({1, -1}).contiguous(), std::nullopt, std::nullopt, out, false);
+    }
+    return at::mm(a_q.to(at::kFloat), b_q.to(at::kFloat).t()).mul_(a_s.reshape({-1, 1})).mul_(b_s.reshape({1, -1})).to(out);
+}
+
 // A frozen linear with its LoRA adapter as one autograd node: y = x W^T (+ bias) + s (m(x) A^T) B^T,
 // m(x) = where(keep, x, 0) under dropout (keep undefined: none), s = scaling / (1 - p). Autograd of the
 // composite sums the base's and the adapter's input gradients in a pass of its own (and masks the
 // adapter's in another); here the adapter's dx accumulates inside the GEMM of the base's (addmm), or,
 // under dropout, in one masked add. W and the bias get no gradient: the caller routes a layer whose W
 // trains to the composite.
+//
+// FP8 base (w_scale given: w is e4m3fn [out, in] with one scale per output row): x W^T is the FP8 GEMM
+// of x quantized per row; the input gradient dy W is, with fp8_input_grad, the FP8 GEMM of dy times
+// W's scales quantized per row against W^T (transposed for the call: cuBLAS's FP8 GEMM takes K-major
+// operands only), else a bf16 GEMM against W dequantized.
 struct LoraLinear : public torch::autograd::Function<LoraLinear> {
-    // bias and keep are optional (an undefined tensor cannot be an autograd input).
+    // bias, keep and w_scale are optional (an undefined tensor cannot be an autograd input).
     static at::Tensor forward(torch::autograd::AutogradContext* ctx, const at::Tensor& x, const at::Tensor& w,
                               const std::optional<at::Tensor>& bias, const at::Tensor& a, const at::Tensor& b,
-                              const std::optional<at::Tensor>& keep_, double scale) {
+                              const std::optional<at::Tensor>& keep_, double scale,
+                              const std::optional<at::Tensor>& w_scale, bool fp8_input_grad) {
         const auto in = x.size(-1);
         auto x2 = x.reshape({-1, in});
         const at::Tensor keep = keep_.has_value() ? keep_->reshape({-1, in}) : at::Tensor();
         auto kept = keep.defined() ? at::where(keep, x2, at::zeros({}, x2.options())) : x2;
-        auto y = bias.has_value() ? at::addmm(*bias, x2, w.t()) : at::mm(x2, w.t());
+        at::Tensor y;
+        if (w_scale.has_value()) {
+            auto [x_q, x_s] = quantize_rows(x2, at::Tensor());
+            y = fp8_mm(x_q, x_s, w, *w_scale, x.scalar_type());
+            if (bias.has_value()) y.add_(*bias);
+        } else {
+            y = bias.has_value() ? at::addmm(*bias, x2, w.t()) : at::mm(x2, w.t());
+        }
         auto xa = at::mm(kept, a.t()).mul_(scale);
         y.addmm_(xa, b.t());
         ctx->save_for_backward({kept, xa, w, a, b});
         if (keep.defined()) {
             ctx->saved_data["keep"] = keep;
+        }
+        if (w_scale.has_value()) {
+            ctx->saved_data["w_scale"] = *w_scale;
+            ctx->saved_data["fp8_input_grad"] = fp8_input_grad;
         }
         ctx->saved_data["scale"] = scale;
         auto shape = x.sizes().vec();
@@ -90,7 +154,17 @@ struct LoraLinear : public torch::autograd::Function<LoraLinear> {
         auto dxa = at::mm(dy, b).mul_(scale);
         at::Tensor dx;
         if (ctx->needs_input_grad(0)) {
-            dx = at::mm(dy, w);
+            if (ctx->saved_data.count("w_scale") > 0) {
+                auto w_scale = ctx->saved_data["w_scale"].toTensor();
+                if (ctx->saved_data["fp8_input_grad"].toBool()) {
+                    auto [dy_q, dy_s] = quantize_rows(dy, w_scale);
+                    dx = fp8_mm(dy_q, dy_s, w.t().contiguous(), at::ones({in}, w_scale.options()), dy.scalar_type());
+                } else {
+                    dx = at::mm(dy, w.to(at::kFloat).mul_(w_scale.reshape({-1, 1})).to(dy.scalar_type()));
+                }
+            } else {
+                dx = at::mm(dy, w);
+            }
             if (masked) {
                 dx.add_(at::where(ctx->saved_data["keep"].toTensor(), at::mm(dxa, a), at::zeros({}, dx.options())));
             } else {
@@ -102,24 +176,45 @@ struct LoraLinear : public torch::autograd::Function<LoraLinear> {
         }
         auto da = at::mm(dxa.t(), kept);
         auto db = at::mm(dy.t(), xa);
-        return {dx, at::Tensor(), at::Tensor(), da, db, at::Tensor(), at::Tensor()};
+        return {dx, at::Tensor(), at::Tensor(), da, db, at::Tensor(), at::Tensor(), at::Tensor(), at::Tensor()};
     }
 };
 
 }  // namespace
 
-// keep, bias: null for none. Returns a new tensor, or null with a malloc'ed message.
+// keep, bias, w_scale: null for none (w_scale: w is FP8, see LoraLinear). Returns a new tensor, or
+// null with a malloc'ed message.
 extern "C" at::Tensor* ogd_lora_linear(at::Tensor* x, at::Tensor* w, at::Tensor* bias, at::Tensor* a, at::Tensor* b,
-                                       at::Tensor* keep, double scale, char** error) {
+                                       at::Tensor* keep, double scale, at::Tensor* w_scale, int fp8_input_grad, char** error) {
     try {
         *error = nullptr;
-        std::optional<at::Tensor> bias_, keep_;
+        std::optional<at::Tensor> bias_, keep_, w_scale_;
         if (bias) bias_ = *bias;
         if (keep) keep_ = *keep;
-        return new at::Tensor(LoraLinear::apply(*x, *w, bias_, *a, *b, keep_, scale));
+        if (w_scale) w_scale_ = *w_scale;
+        return new at::Tensor(LoraLinear::apply(*x, *w, bias_, *a, *b, keep_, scale, w_scale_, fp8_input_grad != 0));
     } catch (const std::exception& e) {
         *error = strdup(e.what());
         return nullptr;
+    }
+}
+
+// The CUDA quantizer (ogd_ops::fp8's kernel), set once by Rust before the first FP8 node.
+extern "C" void ogd_set_fp8_quantizer(QuantizeRowsFn f) { g_quantize_rows = f; }
+
+// quantize_rows of x [rows, cols] (col: null for none); composite: 1 for the tensor ops whatever the
+// device (the reference the kernel is held to). Returns 0, or -1 with a malloc'ed message.
+extern "C" int ogd_fp8_quantize_rows(at::Tensor* x, at::Tensor* col, int composite, at::Tensor** q, at::Tensor** scale, char** error) {
+    try {
+        *error = nullptr;
+        auto c = col ? *col : at::Tensor();
+        auto [qt, st] = composite ? quantize_rows_composite(x->contiguous(), c) : quantize_rows(*x, c);
+        *q = new at::Tensor(qt);
+        *scale = new at::Tensor(st);
+        return 0;
+    } catch (const std::exception& e) {
+        *error = strdup(e.what());
+        return -1;
     }
 }
 

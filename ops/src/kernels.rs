@@ -26,6 +26,8 @@ extern "C" {
         b: *mut torch_sys::C_tensor,
         keep: *mut torch_sys::C_tensor,
         scale: f64,
+        w_scale: *mut torch_sys::C_tensor,
+        fp8_input_grad: i32,
         error: *mut *mut c_char,
     ) -> *mut torch_sys::C_tensor;
     fn ogd_attach_grad2(
@@ -53,16 +55,31 @@ fn shim_tensor(out: *mut torch_sys::C_tensor, error: *mut c_char) -> Result<Tens
     Ok(unsafe { Tensor::from_ptr(out) })
 }
 
+/// The base weight of [`lora_linear`] in FP8 (`lora.fp8_base`, [`crate::fp8`]): `w` e4m3fn [out, in]
+/// with `scale` [out] (f32, one per output row).
+#[derive(Clone, Copy)]
+pub struct Fp8Weight<'a> {
+    pub scale: &'a Tensor,
+    /// The input gradient's GEMM in FP8 too (dy times W's scales quantized per row), else in bf16
+    /// against W dequantized.
+    pub input_grad: bool,
+}
+
 /// A frozen linear and its LoRA adapter as one autograd node (csrc/autograd.cpp `LoraLinear`):
 /// `x W^T (+ bias) + scale (m(x) A^T) B^T`, m(x) = `where(keep, x, 0)` when `keep` (dropout's mask) is
 /// given. Its backward adds the adapter's input gradient inside the base's GEMM (or in one masked add
-/// under dropout) instead of autograd's separate sum, and gives W and the bias no gradient.
-pub fn lora_linear(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, a: &Tensor, b: &Tensor, keep: Option<&Tensor>, scale: f64) -> Result<Tensor> {
+/// under dropout) instead of autograd's separate sum, and gives W and the bias no gradient. With
+/// `fp8`, `w` is e4m3fn and the base's GEMMs are FP8 ones.
+#[allow(clippy::too_many_arguments)]
+pub fn lora_linear(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, a: &Tensor, b: &Tensor, keep: Option<&Tensor>, scale: f64, fp8: Option<Fp8Weight>) -> Result<Tensor> {
+    if fp8.is_some() {
+        crate::fp8::install();
+    }
     let mut error: *mut c_char = std::ptr::null_mut();
     let ptr = |t: Option<&Tensor>| t.map_or(std::ptr::null_mut(), |t| t.as_ptr() as *mut _);
     // SAFETY: every non-null pointer is a live tch tensor (at::Tensor*) the shim only reads; it returns
     // a new heap tensor, or null with a malloc'ed message.
-    let out = unsafe { ogd_lora_linear(ptr(Some(x)), ptr(Some(w)), ptr(bias), ptr(Some(a)), ptr(Some(b)), ptr(keep), scale, &mut error) };
+    let out = unsafe { ogd_lora_linear(ptr(Some(x)), ptr(Some(w)), ptr(bias), ptr(Some(a)), ptr(Some(b)), ptr(keep), scale, ptr(fp8.map(|f| f.scale)), fp8.is_some_and(|f| f.input_grad) as i32, &mut error) };
     shim_tensor(out, error)
 }
 

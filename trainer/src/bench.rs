@@ -178,6 +178,10 @@ pub struct KernelArgs {
     /// SwiGLU as autograd's silu and mul, as `run.fused_swiglu = false` (the default on the CPU).
     #[arg(long)]
     pub unfused_swiglu: bool,
+    /// FP8 for the adapted layers' frozen weights, as `lora.fp8_base`: off (bf16), forward (the
+    /// forward GEMMs FP8) or all (the input gradient's too). Not for `bench decoder`.
+    #[arg(long, default_value = "off")]
+    pub fp8_base: ogd_models::lora::Fp8Base,
     /// After the timed steps, one more inside the CUDA profiler's capture range, for `ncu
     /// --profile-from-start off --csv --metrics gpu__time_duration.sum` (scripts/reference/
     /// kernel_table.py sums its kernels: where the step's GPU time goes, with no phase edges).
@@ -217,6 +221,7 @@ impl KernelArgs {
     /// on `device`, the bench's).
     pub fn apply(&self, device: tch::Device) -> anyhow::Result<serde_json::Value> {
         anyhow::ensure!(!self.profile_step || device.is_cuda(), "--profile-step needs --device cuda (the CUDA profiler's range)");
+        anyhow::ensure!(self.fp8_base == ogd_models::lora::Fp8Base::Off || self.fused_lora_backward(), "--fp8-base {} needs the one-node LoRA path: not with --unfused-lora-backward or --unfused-lora", self.fp8_base.name());
         if self.deterministic {
             ogd_ops::memory::set_deterministic(true)?;
         }
@@ -224,7 +229,7 @@ impl KernelArgs {
         ogd_models::qwen2::set_rope_by_roll(!self.rope_rotate_half);
         ogd_models::nn::set_fused_swiglu(fused_choice(self.fused_swiglu, self.unfused_swiglu));
         ogd_models::nn::set_fused_rms_norm(crate::config::norm_kernel(fused_choice(self.fused_norm, self.unfused_norm), self.deterministic));
-        Ok(serde_json::json!({"attention": self.attention.name(), "deterministic": self.deterministic, "lora_fused_add": !self.unfused_lora, "lora_fused_backward": self.fused_lora_backward(), "fused_swiglu": ogd_models::nn::fused_swiglu_on(device), "rope": if self.rope_rotate_half { "rotate_half" } else { "roll" }, "fused_norm": ogd_models::nn::fused_rms_norm_on(device)}))
+        Ok(serde_json::json!({"attention": self.attention.name(), "deterministic": self.deterministic, "lora_fused_add": !self.unfused_lora, "lora_fused_backward": self.fused_lora_backward(), "fp8_base": self.fp8_base.name(), "fused_swiglu": ogd_models::nn::fused_swiglu_on(device), "rope": if self.rope_rotate_half { "rotate_half" } else { "roll" }, "fused_norm": ogd_models::nn::fused_rms_norm_on(device)}))
     }
 }
 

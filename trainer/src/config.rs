@@ -692,11 +692,17 @@ pub struct LoraSection {
     /// the adapter's input gradient summed inside the base's GEMM, not in a pass of autograd's own. On by
     /// default (measured faster on an H200: docs/benchmarks.md "Session 30"); false: autograd's composite.
     pub fused_backward: bool,
+    /// FP8 (e4m3, one scale per output row) for the adapted layers' frozen weights, which halves their
+    /// memory and runs their GEMMs at Hopper's FP8 rate: "off" (the default: bf16), "forward" (the
+    /// forward GEMMs FP8, the input gradient in bf16 against the weight dequantized) or "all" (the
+    /// input gradient's GEMM FP8 too). Needs fused_backward and the layers resident. An approximation
+    /// of the bf16 weights: check the run's losses against bf16 before relying on it (docs/config.md).
+    pub fp8_base: ogd_models::lora::Fp8Base,
 }
 
 impl Default for LoraSection {
     fn default() -> Self {
-        LoraSection { r: 16, alpha: 32.0, dropout: 0.05, use_rslora: false, target_modules: ogd_models::lora::Targets::Regex(LLM_LINEARS.into()), fused_add: true, fused_backward: true }
+        LoraSection { r: 16, alpha: 32.0, dropout: 0.05, use_rslora: false, target_modules: ogd_models::lora::Targets::Regex(LLM_LINEARS.into()), fused_add: true, fused_backward: true, fp8_base: ogd_models::lora::Fp8Base::Off }
     }
 }
 
@@ -858,6 +864,14 @@ impl Validate for DistillJob {
             return Err(("parallel.gpu_memory_budget".into(), "chooses which offloaded layers stay on the card: it needs parallel.zero_optimization.offload_param.device = \"cpu\"".into()));
         }
         let moves_layers = self.parallel.zero_optimization.offload_param.device == OffloadDevice::Cpu || self.parallel.zero_optimization.stage.partitions_weights();
+        if self.lora.fp8_base != ogd_models::lora::Fp8Base::Off {
+            if !self.lora.fused_backward {
+                return Err(("lora.fp8_base".into(), format!("\"{}\" needs lora.fused_backward = true (the one-node path runs the FP8 GEMMs)", self.lora.fp8_base.name())));
+            }
+            if moves_layers {
+                return Err(("lora.fp8_base".into(), format!("\"{}\" needs the layers resident: not with parallel.zero_optimization.offload_param or stage = 3", self.lora.fp8_base.name())));
+            }
+        }
         if moves_layers && self.distill.recompute_layers.is_some() {
             return Err(("distill.recompute_layers".into(), "needs the layers resident: not with parallel.zero_optimization.offload_param or stage = 3 (a layer that keeps its activations keeps its weights too)".into()));
         }
@@ -1058,6 +1072,22 @@ mod tests {
         assert!(e.contains("parallel.gpu_memory_budget") && e.contains("unknown unit"), "{e}");
         let e = load::<DistillJob>(None, None, &["parallel.gpu_memory_budget=24".into()]).unwrap_err().to_string();
         assert!(e.contains("parallel.gpu_memory_budget") && e.contains("offload_param"), "{e}");
+    }
+
+    /// `lora.fp8_base`: off by default; a mode read by name; a bad name, or FP8 without the one-node
+    /// LoRA path or with the layers off the card, an error naming the key.
+    #[test]
+    fn fp8_base_modes_and_what_they_need() {
+        use ogd_models::lora::Fp8Base;
+        assert_eq!(DistillJob::default().lora.fp8_base, Fp8Base::Off);
+        let job: DistillJob = load(None, None, &["lora.fp8_base=\"all\"".into()]).unwrap();
+        assert_eq!(job.lora.fp8_base, Fp8Base::All);
+        let e = load::<DistillJob>(None, None, &["lora.fp8_base=\"e5m2\"".into()]).unwrap_err().to_string();
+        assert!(e.contains("lora.fp8_base"), "{e}");
+        let e = load::<DistillJob>(None, None, &["lora.fp8_base=\"forward\"".into(), "lora.fused_backward=false".into()]).unwrap_err().to_string();
+        assert!(e.contains("lora.fp8_base") && e.contains("fused_backward"), "{e}");
+        let e = load::<DistillJob>(None, None, &["lora.fp8_base=\"all\"".into(), "parallel.zero_optimization.offload_param.device=\"cpu\"".into(), "distill.generate_eval=0".into()]).unwrap_err().to_string();
+        assert!(e.contains("lora.fp8_base") && e.contains("resident"), "{e}");
     }
 
     #[test]

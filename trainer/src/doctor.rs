@@ -133,6 +133,7 @@ pub fn run(args: &DoctorArgs) -> anyhow::Result<ExitCode> {
     checks.push("swiglu-kernel", Need::Gpu, if gpu_ready { swiglu_kernel_check() } else { Err(skip()) });
     checks.push("rms-norm-kernel", Need::Gpu, if gpu_ready { rms_norm_kernel_check() } else { Err(skip()) });
     checks.push("rope-kv-kernel", Need::Gpu, if gpu_ready { rope_kv_kernel_check() } else { Err(skip()) });
+    checks.push("fp8-linear", Need::Gpu, if gpu_ready { fp8_linear_check() } else { Err(skip()) });
     checks.push("host-offload", Need::Gpu, if gpu_ready { host_offload_check() } else { Err(skip()) });
     checks.push("host-link", Need::Gpu, if gpu_ready { host_link_check() } else { Err(skip()) });
     checks.push("batcher-graph", Need::Gpu, if gpu_ready { batcher_graph_check() } else { Err(skip()) });
@@ -563,6 +564,71 @@ fn swiglu_kernel_check() -> Result<String, (Status, String)> {
         let (gdg, gdu) = (gap(&dg, &want_dg)?, gap(&du, &want_du)?);
         anyhow::ensure!(gdg <= 1e-5 && gdu <= 1e-5, "gradients against autograd's silu(g) * u: dg {gdg:.1e}, du {gdu:.1e} of the largest; tolerance 1e-5");
         Ok(format!("SwiGLU kernel equals its composite (f32 worst {:.1e}, bf16 {:.1e}; vector, scalar and misaligned paths); gradients equal autograd's (dg {gdg:.1e}, du {gdu:.1e})", worst[0], worst[1]))
+    };
+    run().map_err(failed)
+}
+
+/// The FP8 frozen-weight path (`lora.fp8_base`): the row quantizer's kernel (kernels/fp8.cu) equals
+/// its composite bit for bit (InternVL3-8B's widths, with and without a column scale, the 16-byte and
+/// one-at-a-time paths); the LoRA node with an e4m3 weight (cuBLAS's FP8 GEMMs) equals the f32 GEMMs
+/// of its quantized operands within a bf16 rounding (output and dx, FP8 and bf16 input gradients);
+/// and its distance from the bf16 layer is reported (e4m3's rounding, a few percent).
+fn fp8_linear_check() -> Result<String, (Status, String)> {
+    use ogd_ops::fp8::{dequantize, quantize_rows, quantize_rows_composite};
+    let run = || -> anyhow::Result<String> {
+        let key = ogd_ops::rng::Key::new(15);
+        let dev = Device::Cuda(0);
+        for (rows, cols, offset, col) in [(64i64, 3584i64, 0i64, false), (16, 18944, 0, true), (5, 1000, 3, true), (3, 1003, 0, false)] {
+            let n = rows * cols;
+            let x = ogd_ops::rng::normal(key.fold(cols as u64), &[n + offset], Kind::Float, Device::Cpu)?.f_to_kind(Kind::BFloat16)?.f_to_device(dev)?.f_narrow(0, offset, n)?.f_view([rows, cols])?;
+            let c = if col { Some(ogd_ops::rng::normal(key.fold(7), &[cols], Kind::Float, dev)?.f_abs()?.f_add_scalar(0.1)?) } else { None };
+            let ((q, s), (wq, ws)) = (quantize_rows(&x, c.as_ref())?, quantize_rows_composite(&x, c.as_ref())?);
+            let same = q.f_view_dtype(Kind::Uint8)?.equal(&wq.f_view_dtype(Kind::Uint8)?) && s.equal(&ws);
+            anyhow::ensure!(same, "quantizer {rows} x {cols} (offset {offset}, column scale {col}): the kernel differs from its composite");
+        }
+        let gap = |a: &Tensor, b: &Tensor| -> anyhow::Result<f64> {
+            let (a, b) = (a.f_to_kind(Kind::Double)?, b.f_to_kind(Kind::Double)?);
+            Ok(f64::try_from((&a - &b).f_abs()?.f_max()?)? / f64::try_from(b.f_abs()?.f_max()?)?.max(1e-30))
+        };
+        let (m, k, nout, r) = (512i64, 3584i64, 1024i64, 16i64);
+        let bf = |t: Tensor| t.f_to_kind(Kind::BFloat16);
+        let x = bf(ogd_ops::rng::normal(key.fold(1), &[m, k], Kind::Float, dev)?)?.set_requires_grad(true);
+        let w = bf(ogd_ops::rng::normal(key.fold(2), &[nout, k], Kind::Float, dev)?.f_mul_scalar(0.02)?)?;
+        let a = bf(ogd_ops::rng::normal(key.fold(3), &[r, k], Kind::Float, dev)?.f_mul_scalar(0.02)?)?.set_requires_grad(true);
+        let b = bf(ogd_ops::rng::normal(key.fold(4), &[nout, r], Kind::Float, dev)?.f_mul_scalar(0.02)?)?.set_requires_grad(true);
+        let dy = bf(ogd_ops::rng::normal(key.fold(5), &[m, nout], Kind::Float, dev)?)?;
+        let (wq, ws) = quantize_rows(&w, None)?;
+        let node = |fp8: Option<ogd_ops::kernels::Fp8Weight>| -> anyhow::Result<(Tensor, Tensor)> {
+            let y = ogd_ops::kernels::lora_linear(&x, if fp8.is_some() { &wq } else { &w }, None, &a, &b, None, 0.5, fp8)?;
+            y.f_to_kind(Kind::Float)?.f_mul(&dy.f_to_kind(Kind::Float)?)?.f_sum(Kind::Float)?.backward();
+            let out = (y.f_detach_copy()?, x.grad().f_detach_copy()?);
+            for t in [&x, &a, &b] {
+                t.shallow_clone().zero_grad();
+            }
+            Ok(out)
+        };
+        let (y16, dx16) = node(None)?;
+        let f = |t: &Tensor| t.f_to_kind(Kind::Float);
+        let (xq, xs) = quantize_rows(&x.f_detach()?, None)?;
+        let wd = dequantize(&wq, &ws, Kind::Float)?;
+        let lora_y = f(&x)?.f_matmul(&f(&a)?.f_tr()?)?.f_matmul(&f(&b)?.f_tr()?)?.f_mul_scalar(0.5)?;
+        let want_y = dequantize(&xq, &xs, Kind::Float)?.f_matmul(&wd.f_tr()?)?.f_add(&lora_y)?;
+        let lora_dx = f(&dy)?.f_matmul(&f(&b)?)?.f_matmul(&f(&a)?)?.f_mul_scalar(0.5)?;
+        let mut said = Vec::new();
+        for input_grad in [true, false] {
+            let (y, dx) = node(Some(ogd_ops::kernels::Fp8Weight { scale: &ws, input_grad }))?;
+            let base_dx = if input_grad {
+                let (dq, ds) = quantize_rows(&dy, Some(&ws))?;
+                dequantize(&dq, &ds, Kind::Float)?.f_matmul(&f(&wq)?)?
+            } else {
+                f(&dy)?.f_matmul(&wd)?
+            };
+            let want_dx = base_dx.f_add(&lora_dx)?;
+            let (gy, gdx) = (gap(&y, &want_y)?, gap(&dx, &want_dx)?);
+            anyhow::ensure!(gy <= 8e-3 && gdx <= 8e-3, "FP8 node (input_grad {input_grad}) against the GEMMs of its quantized operands: output {gy:.1e}, dx {gdx:.1e} of the largest; tolerance 8e-3");
+            said.push(format!("{}: output {:.1e}, dx {:.1e} from the bf16 layer", if input_grad { "all" } else { "forward" }, gap(&y, &y16)?, gap(&dx, &dx16)?));
+        }
+        Ok(format!("FP8 quantizer kernel equals its composite bit for bit; the FP8 LoRA node equals the GEMMs of its quantized operands (within a bf16 rounding); {}", said.join("; ")))
     };
     run().map_err(failed)
 }

@@ -143,6 +143,9 @@ fn step_benchmarks_and_their_references_agree_on_the_problem() {
     // SwiGLU as one op with its gradient (CUDA's default; on the CPU its composite twin).
     assert_eq!(switched("--fused-swiglu", "distill-ogd-b2-fused-swiglu.json", "1e-4")["fused_swiglu"], true);
     assert_eq!(accumulated["fused_swiglu"], false, "on the CPU SwiGLU is autograd's unless asked");
+    // FP8 frozen weights (the GEMMs of the quantized operands in f32 on the CPU): near bf16's losses.
+    assert_eq!(switched("--fp8-base=all", "distill-ogd-b2-fp8-all.json", "1e-2")["fp8_base"], "all");
+    assert_eq!(accumulated["fp8_base"], "off");
     assert_eq!((accumulated["micro_batch"].as_u64(), packed["micro_batch"].as_u64()), (Some(1), Some(2)));
     let (la, lp) = (accumulated["loss"].as_f64().unwrap(), packed["loss"].as_f64().unwrap());
     assert!((la - lp).abs() <= 2e-2 * la.abs(), "packed loss {lp} against accumulated {la}");

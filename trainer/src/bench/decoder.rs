@@ -90,6 +90,7 @@ pub fn step_flops(cfg: &ogd_models::qwen2::Qwen2Config, seq: i64) -> f64 {
 }
 
 pub fn run(a: &DecoderBenchArgs) -> anyhow::Result<()> {
+    anyhow::ensure!(a.kernels.fp8_base == ogd_models::lora::Fp8Base::Off, "--fp8-base is for bench distill and bench model");
     let switches = a.kernels.apply(a.device.resolve("--device")?)?;
     // Under `ogd launch --nproc N` (or mpirun) each rank runs on its own card with its share of the batch.
     let world = ogd_parallel::World::from_env()?;

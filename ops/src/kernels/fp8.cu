@@ -1,0 +1,104 @@
+// Row-wise FP8 (e4m3fn) quantization (ogd_ops::fp8): for each row of x [rows, cols] (bf16), optionally
+// times a per-column scale c (f32), amax = max |x c|, scale = amax / 448 and q = e4m3(x c * (448 /
+// amax)), clamped to +-448. What the FP8 frozen-weight GEMMs (`lora.fp8_base`) feed cuBLAS with
+// row-wise scales: one read of the row (a second from cache) and a byte written per element, where
+// the tensor-op composite (fp8.rs, csrc `quantize_rows`) takes five passes. The composite's f32 ops
+// and libtorch's float -> float8_e4m3fn rounding (to nearest even) are emulated, so the two agree bit
+// for bit.
+
+// bf16_to_f32: bf16.cuh (prepended to every kernel).
+
+// f32 -> e4m3fn bits, to nearest even, for |f| <= 448 (the caller clamps): c10's conversion.
+__device__ __forceinline__ unsigned char f32_to_e4m3(float f) {
+    unsigned int bits = __float_as_uint(f);
+    const unsigned int sign = bits & 0x80000000u;
+    bits ^= sign;
+    unsigned char out;
+    if (bits < (121u << 23)) {
+        // Below e4m3's smallest normal (2^-6): adding 2^14 as a float rounds to its ulp, 2^-9, e4m3's
+        // smallest subnormal; the low bits are then the subnormal's.
+        const unsigned int denorm = 141u << 23;
+        const unsigned int sum = __float_as_uint(__uint_as_float(bits) + __uint_as_float(denorm));
+        out = (unsigned char)(sum - denorm);
+    } else {
+        const unsigned int odd = (bits >> 20) & 1u;
+        bits += ((unsigned int)(7 - 127) << 23) + 0x7ffffu + odd;
+        out = (unsigned char)(bits >> 20);
+    }
+    return out | (unsigned char)(sign >> 24);
+}
+
+// The largest |v| over the block (blockDim.x a multiple of 32, at most 1024).
+__device__ __forceinline__ float block_max(float v) {
+    __shared__ float warps[32];
+    for (int o = 16; o > 0; o >>= 1) v = fmaxf(v, __shfl_xor_sync(0xffffffffu, v, o));
+    const int lane = threadIdx.x & 31, warp = threadIdx.x >> 5;
+    if (lane == 0) warps[warp] = v;
+    __syncthreads();
+    const int n = blockDim.x >> 5;
+    v = lane < n ? warps[lane] : 0.0f;
+    if (warp == 0) {
+        for (int o = 16; o > 0; o >>= 1) v = fmaxf(v, __shfl_xor_sync(0xffffffffu, v, o));
+        if (lane == 0) warps[0] = v;
+    }
+    __syncthreads();
+    return warps[0];
+}
+
+// The smallest amax a row is scaled by (an all-zero row gets scale 1e-12 / 448 and q = 0).
+#define OGD_FP8_MIN_AMAX 1e-12f
+
+__device__ __forceinline__ unsigned char quantize_one(float v, float inv) {
+    return f32_to_e4m3(fminf(fmaxf(v * inv, -448.0f), 448.0f));
+}
+
+// Row blockIdx.x. col_scale: null for none. `vec`: cols a multiple of 8 and every row of x 16-byte and
+// of q 8-byte aligned (the launcher checks): 8 values a load.
+extern "C" __global__ void quantize_rows_e4m3_bf16(const unsigned short* x, const float* col_scale, unsigned char* q,
+                                                   float* row_scale, int cols, int vec) {
+    const long long row = blockIdx.x;
+    const unsigned short* xr = x + row * cols;
+    unsigned char* qr = q + row * cols;
+    float m = 0.0f;
+    if (vec) {
+        const uint4* x8 = reinterpret_cast<const uint4*>(xr);
+        for (int i = threadIdx.x; i < cols / 8; i += blockDim.x) {
+            const uint4 v = x8[i];
+            const unsigned short* s = reinterpret_cast<const unsigned short*>(&v);
+#pragma unroll
+            for (int j = 0; j < 8; ++j) {
+                const float c = col_scale ? col_scale[i * 8 + j] : 1.0f;
+                m = fmaxf(m, fabsf(bf16_to_f32(s[j]) * c));
+            }
+        }
+    } else {
+        for (int i = threadIdx.x; i < cols; i += blockDim.x) {
+            const float c = col_scale ? col_scale[i] : 1.0f;
+            m = fmaxf(m, fabsf(bf16_to_f32(xr[i]) * c));
+        }
+    }
+    const float amax = fmaxf(block_max(m), OGD_FP8_MIN_AMAX);
+    const float inv = 448.0f / amax;
+    if (threadIdx.x == 0) row_scale[row] = amax / 448.0f;
+    if (vec) {
+        const uint4* x8 = reinterpret_cast<const uint4*>(xr);
+        uint2* q8 = reinterpret_cast<uint2*>(qr);
+        for (int i = threadIdx.x; i < cols / 8; i += blockDim.x) {
+            const uint4 v = x8[i];
+            const unsigned short* s = reinterpret_cast<const unsigned short*>(&v);
+            uint2 out;
+            unsigned char* o = reinterpret_cast<unsigned char*>(&out);
+#pragma unroll
+            for (int j = 0; j < 8; ++j) {
+                const float c = col_scale ? col_scale[i * 8 + j] : 1.0f;
+                o[j] = quantize_one(bf16_to_f32(s[j]) * c, inv);
+            }
+            q8[i] = out;
+        }
+        return;
+    }
+    for (int i = threadIdx.x; i < cols; i += blockDim.x) {
+        const float c = col_scale ? col_scale[i] : 1.0f;
+        qr[i] = quantize_one(bf16_to_f32(xr[i]) * c, inv);
+    }
+}
