@@ -127,9 +127,10 @@ step bench-distill-unfused-swiglu bash -c "'$OGD_BIN' bench distill ${OGD_BENCH_
 # `forward`: the forward's only) beside the bf16 default, at one sample a forward checkpointed and at
 # OGD_FP8_MICRO (default 8) a forward without recompute; the first steps' losses held to bf16's (the
 # gate FP8 must pass to be used: 1e-2), and doctor-kernels' fp8-linear holds the node to its operands.
-step bench-distill-fp8 bash -c "for m in all forward; do '$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --fp8-base \$m --phases 2 --json '$OUT/bench-distill-ogd-fp8-'\$m.json || exit 1;
-  python3 scripts/reference/compare_losses.py '$OUT/bench-distill-ogd.json' '$OUT/bench-distill-ogd-fp8-'\$m.json --rtol 1e-2 || exit 1; done;
-  n=${OGD_FP8_MICRO:-8}; '$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --batch \$n --micro-batch \$n --no-checkpointing --fp8-base all --json '$OUT/bench-distill-ogd-norecompute-mb'\$n'-fp8-all.json'"
+step bench-distill-fp8 bash -c "for m in all forward; do '$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --fp8-base \$m --phases 2 --json '$OUT/bench-distill-ogd-fp8-'\$m.json || exit 1; done;
+  n=${OGD_FP8_MICRO:-8}; '$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --batch \$n --micro-batch \$n --no-checkpointing --fp8-base all --json '$OUT/bench-distill-ogd-norecompute-mb'\$n'-fp8-all.json' || exit 1;
+  '$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --no-checkpointing --fp8-base all --json '$OUT/bench-distill-ogd-norecompute-fp8-all.json' || exit 1;
+  for m in all forward; do python3 scripts/reference/compare_losses.py '$OUT/bench-distill-ogd.json' '$OUT/bench-distill-ogd-fp8-'\$m.json --rtol 1e-2 || exit 1; done"
 step bench-model-nemo-fp8 bash -c "for m in all forward; do '$OGD_BIN' bench model --seq 4096 --batch 2 --no-checkpointing --chunk 1024 --fp8-base \$m --json '$OUT/bench-model-nemo-ogd-fp8-'\$m.json || exit 1; done"
 # Each of ogd's GPU kernels against its composite or libtorch's op (doctor's checks by name).
 step doctor-kernels bash -c "'$OGD_BIN' doctor --gpu --json > '$OUT/doctor.json'; python3 scripts/reference/doctor_checks.py '$OUT/doctor.json' nvrtc-kernel dropout-kernel worst-axis-kernel swiglu-kernel rms-norm-kernel rope-kv-kernel fp8-linear batcher-graph"

@@ -53,12 +53,16 @@ struct AttachGrad2 : public torch::autograd::Function<AttachGrad2> {
     }
 };
 
-// Row-wise FP8 (e4m3fn) quantization for the FP8 frozen-weight GEMMs (`lora.fp8_base`): per row of
-// x [rows, cols] (times col [cols] when given, f32), amax = max |v|, q = e4m3(clamp(v * (448 / amax),
-// +-448)), scale = amax / 448 [rows]. CUDA bf16 goes to the kernel Rust registered (kernels/fp8.cu,
-// the same bits); everything else to these tensor ops.
-using QuantizeRowsFn = char* (*)(at::Tensor* x, at::Tensor* col, at::Tensor** q, at::Tensor** scale);
-QuantizeRowsFn g_quantize_rows = nullptr;
+// FP8 frozen weights (`lora.fp8_base`). Three operations, each our CUDA kernel (kernels/fp8.cu, set
+// by Rust: ogd_ops::fp8) on CUDA and these tensor ops elsewhere, the two equal bit for bit:
+// - quantize_rows: per row of x [rows, cols] (times col [cols] when given, f32), amax = max |v|,
+//   q = e4m3(clamp(v * (448 / amax), +-448)), scale = amax / 448 [rows];
+// - transpose_fp8: W^T, contiguous (cuBLAS's FP8 GEMM takes K-major operands only);
+// - dequantize_rows: q * scale per row, in bf16 (the kernel) or f32 (the composite).
+// A kernel: (a, b or null) -> (out1, out2 or null) as new heap tensors; null, or a malloc'ed message.
+using Fp8KernelFn = char* (*)(at::Tensor* a, at::Tensor* b, at::Tensor** out1, at::Tensor** out2);
+enum Fp8Op { kQuantizeRows = 0, kTranspose = 1, kDequantizeRows = 2, kFp8Ops = 3 };
+Fp8KernelFn g_fp8_kernels[kFp8Ops] = {nullptr, nullptr, nullptr};
 
 std::pair<at::Tensor, at::Tensor> quantize_rows_composite(const at::Tensor& x, const at::Tensor& col) {
     auto v = x.to(at::kFloat);
@@ -68,24 +72,39 @@ std::pair<at::Tensor, at::Tensor> quantize_rows_composite(const at::Tensor& x, c
     return {q, amax.div(448.0).squeeze(-1)};
 }
 
-std::pair<at::Tensor, at::Tensor> quantize_rows(const at::Tensor& x, const at::Tensor& col) {
-    auto xc = x.contiguous();
-    if (g_quantize_rows && xc.is_cuda() && xc.scalar_type() == at::kBFloat16 && xc.dim() == 2) {
-        at::Tensor *q = nullptr, *s = nullptr;
-        at::Tensor col_arg = col;
-        char* err = g_quantize_rows(&xc, col.defined() ? &col_arg : nullptr, &q, &s);
+// The composite of `op`.
+std::pair<at::Tensor, at::Tensor> fp8_composite(Fp8Op op, const at::Tensor& a, const at::Tensor& b) {
+    switch (op) {
+        case kQuantizeRows: return quantize_rows_composite(a, b);
+        case kTranspose: return {a.t().contiguous(), at::Tensor()};
+        // f32, which the caller rounds to its dtype (the kernel's bf16 is this rounded once).
+        default: return {a.to(at::kFloat).mul(b.reshape({-1, 1})), at::Tensor()};
+    }
+}
+
+// `op` on 2-d a (and b): the kernel where one is set and a is CUDA (bf16 for the quantizer), else the
+// composite.
+std::pair<at::Tensor, at::Tensor> fp8_op(Fp8Op op, const at::Tensor& a_, const at::Tensor& b) {
+    auto a = a_.contiguous();
+    const bool kernel_dtype = op != kQuantizeRows || a.scalar_type() == at::kBFloat16;
+    if (g_fp8_kernels[op] && a.is_cuda() && a.dim() == 2 && kernel_dtype) {
+        at::Tensor *o1 = nullptr, *o2 = nullptr;
+        at::Tensor b_arg = b;
+        char* err = g_fp8_kernels[op](&a, b.defined() ? &b_arg : nullptr, &o1, &o2);
         if (err) {
             std::string msg(err);
             free(err);
-            throw std::runtime_error("fp8 quantize_rows: " + msg);
+            throw std::runtime_error("fp8 kernel: " + msg);
         }
-        at::Tensor qt = *q, st = *s;
-        delete q;
-        delete s;
-        return {qt, st};
+        at::Tensor t1 = *o1, t2 = o2 ? *o2 : at::Tensor();
+        delete o1;
+        delete o2;
+        return {t1, t2};
     }
-    return quantize_rows_composite(xc, col);
+    return fp8_composite(op, a, b);
 }
+
+std::pair<at::Tensor, at::Tensor> quantize_rows(const at::Tensor& x, const at::Tensor& col) { return fp8_op(kQuantizeRows, x, col); }
 
 // a_q [M, K] (scale a_s [M]) times b_q [N, K] (scale b_s [N]) transposed, in `out`: cuBLAS's FP8 GEMM
 // with row-wise scales in its epilogue on CUDA (b_q^T is column-major, as it wants); elsewhere the
@@ -158,9 +177,9 @@ struct LoraLinear : public torch::autograd::Function<LoraLinear> {
                 auto w_scale = ctx->saved_data["w_scale"].toTensor();
                 if (ctx->saved_data["fp8_input_grad"].toBool()) {
                     auto [dy_q, dy_s] = quantize_rows(dy, w_scale);
-                    dx = fp8_mm(dy_q, dy_s, w.t().contiguous(), at::ones({in}, w_scale.options()), dy.scalar_type());
+                    dx = fp8_mm(dy_q, dy_s, fp8_op(kTranspose, w, at::Tensor()).first, at::ones({in}, w_scale.options()), dy.scalar_type());
                 } else {
-                    dx = at::mm(dy, w.to(at::kFloat).mul_(w_scale.reshape({-1, 1})).to(dy.scalar_type()));
+                    dx = at::mm(dy, fp8_op(kDequantizeRows, w, w_scale).first.to(dy.scalar_type()));
                 }
             } else {
                 dx = at::mm(dy, w);
@@ -199,18 +218,23 @@ extern "C" at::Tensor* ogd_lora_linear(at::Tensor* x, at::Tensor* w, at::Tensor*
     }
 }
 
-// The CUDA quantizer (ogd_ops::fp8's kernel), set once by Rust before the first FP8 node.
-extern "C" void ogd_set_fp8_quantizer(QuantizeRowsFn f) { g_quantize_rows = f; }
+// Our CUDA kernel for FP8 operation `op` (ogd_ops::fp8), set once by Rust before the first FP8 node.
+extern "C" void ogd_set_fp8_kernel(int op, Fp8KernelFn f) {
+    if (op >= 0 && op < kFp8Ops) g_fp8_kernels[op] = f;
+}
 
-// quantize_rows of x [rows, cols] (col: null for none); composite: 1 for the tensor ops whatever the
-// device (the reference the kernel is held to). Returns 0, or -1 with a malloc'ed message.
-extern "C" int ogd_fp8_quantize_rows(at::Tensor* x, at::Tensor* col, int composite, at::Tensor** q, at::Tensor** scale, char** error) {
+// FP8 operation `op` (0 quantize_rows, 1 transpose, 2 dequantize_rows) on a (b: the column or row
+// scale; null for none); composite: 1 for the tensor ops whatever the device (the reference the
+// kernels are held to). Returns 0, or -1 with a malloc'ed message; out2 null where the op has one output.
+extern "C" int ogd_fp8_op(int op, at::Tensor* a, at::Tensor* b, int composite, at::Tensor** out1, at::Tensor** out2, char** error) {
     try {
         *error = nullptr;
-        auto c = col ? *col : at::Tensor();
-        auto [qt, st] = composite ? quantize_rows_composite(x->contiguous(), c) : quantize_rows(*x, c);
-        *q = new at::Tensor(qt);
-        *scale = new at::Tensor(st);
+        if (op < 0 || op >= kFp8Ops) throw std::runtime_error("unknown fp8 operation " + std::to_string(op));
+        auto bt = b ? *b : at::Tensor();
+        auto o = static_cast<Fp8Op>(op);
+        auto [t1, t2] = composite ? fp8_composite(o, a->contiguous(), bt) : fp8_op(o, *a, bt);
+        *out1 = new at::Tensor(t1);
+        *out2 = t2.defined() ? new at::Tensor(t2) : nullptr;
         return 0;
     } catch (const std::exception& e) {
         *error = strdup(e.what());

@@ -2,9 +2,10 @@
 //! with one scale per output row, the activations (and, optionally, the input gradients) quantized per
 //! row on the fly, the GEMMs cuBLAS's FP8 ones with both scales in the epilogue (Hopper runs them at
 //! twice bf16's rate). The autograd node is csrc `LoraLinear` ([`crate::kernels::lora_linear`] with a
-//! weight scale); this module holds the row-wise quantizer it calls: our kernel on CUDA bf16
-//! (kernels/fp8.cu, one read of each row, a byte written per element), else the tensor-op composite,
-//! which the kernel equals bit for bit.
+//! weight scale); this module holds the three operations it calls, each our kernel on CUDA
+//! (kernels/fp8.cu) and csrc's tensor-op composite elsewhere, the two equal bit for bit: the row-wise
+//! quantizer (one read of each row, a byte written per element), the weight's transpose for the input
+//! gradient's FP8 GEMM (cuBLAS's takes K-major operands only) and its dequantization for the bf16 one.
 //!
 //! Quantization of a row v: amax = max |v| (at least 1e-12), q = e4m3(clamp(v * (448 / amax), +-448)),
 //! scale = amax / 448, so that v ~= q * scale with e4m3's 3 mantissa bits (a relative error of at most
@@ -18,46 +19,60 @@ use tch::{Device, Kind, Tensor};
 use crate::{OpsError, Result};
 
 extern "C" {
-    fn ogd_set_fp8_quantizer(f: QuantizeRowsFn);
-    fn ogd_fp8_quantize_rows(x: *mut torch_sys::C_tensor, col: *mut torch_sys::C_tensor, composite: i32, q: *mut *mut torch_sys::C_tensor, scale: *mut *mut torch_sys::C_tensor, error: *mut *mut c_char) -> i32;
+    fn ogd_set_fp8_kernel(op: i32, f: KernelFn);
+    fn ogd_fp8_op(op: i32, a: *mut torch_sys::C_tensor, b: *mut torch_sys::C_tensor, composite: i32, out1: *mut *mut torch_sys::C_tensor, out2: *mut *mut torch_sys::C_tensor, error: *mut *mut c_char) -> i32;
     fn strdup(s: *const c_char) -> *mut c_char;
     fn free(ptr: *mut std::ffi::c_void);
 }
 
-type QuantizeRowsFn = unsafe extern "C" fn(*mut torch_sys::C_tensor, *mut torch_sys::C_tensor, *mut *mut torch_sys::C_tensor, *mut *mut torch_sys::C_tensor) -> *mut c_char;
+type KernelFn = unsafe extern "C" fn(*mut torch_sys::C_tensor, *mut torch_sys::C_tensor, *mut *mut torch_sys::C_tensor, *mut *mut torch_sys::C_tensor) -> *mut c_char;
 
 /// The largest magnitude of e4m3fn: what each row's amax maps to.
 pub const E4M3_MAX: f64 = 448.0;
 
+/// csrc's FP8 operations, by their number there.
+#[derive(Clone, Copy)]
+enum Op {
+    QuantizeRows = 0,
+    Transpose = 1,
+    DequantizeRows = 2,
+}
+
 /// `x` [rows, cols] quantized per row (times `col_scale` [cols], f32, when given): (q e4m3fn [rows,
 /// cols], scale f32 [rows]). The kernel on CUDA bf16, else the composite.
 pub fn quantize_rows(x: &Tensor, col_scale: Option<&Tensor>) -> Result<(Tensor, Tensor)> {
-    install();
-    call(x, col_scale, false)
+    check_rows(x, col_scale)?;
+    let (q, s) = call(Op::QuantizeRows, x, col_scale, false)?;
+    Ok((q, s.ok_or_else(|| missing("quantize_rows"))?))
 }
 
 /// [`quantize_rows`] by the tensor ops on any device: the CPU path and the kernel's reference.
 pub fn quantize_rows_composite(x: &Tensor, col_scale: Option<&Tensor>) -> Result<(Tensor, Tensor)> {
-    call(x, col_scale, true)
+    check_rows(x, col_scale)?;
+    let (q, s) = call(Op::QuantizeRows, x, col_scale, true)?;
+    Ok((q, s.ok_or_else(|| missing("quantize_rows"))?))
 }
 
-/// q * scale (per row) in `kind`: the weight an FP8 layer stands for.
+/// q * scale (per row) in `kind`: the weight an FP8 layer stands for (the kernel on CUDA, in bf16).
 pub fn dequantize(q: &Tensor, scale: &Tensor, kind: Kind) -> Result<Tensor> {
-    Ok(q.f_to_kind(Kind::Float)?.f_mul(&scale.f_unsqueeze(-1)?)?.f_to_kind(kind)?)
+    Ok(call(Op::DequantizeRows, q, Some(scale), false)?.0.f_to_kind(kind)?)
 }
 
-/// Hand csrc's FP8 node our CUDA quantizer (once, where a CUDA driver is present).
-pub fn install() {
-    static ONCE: Once = Once::new();
-    ONCE.call_once(|| {
-        if crate::cuda::driver_present() {
-            // SAFETY: a plain function pointer, valid for the program's life.
-            unsafe { ogd_set_fp8_quantizer(quantize_rows_callback) }
-        }
-    });
+/// [`dequantize`] by the tensor ops (f32, then `kind`).
+pub fn dequantize_composite(q: &Tensor, scale: &Tensor, kind: Kind) -> Result<Tensor> {
+    Ok(call(Op::DequantizeRows, q, Some(scale), true)?.0.f_to_kind(kind)?)
 }
 
-fn call(x: &Tensor, col_scale: Option<&Tensor>, composite: bool) -> Result<(Tensor, Tensor)> {
+/// An FP8 [rows, cols] matrix transposed, contiguous (the kernel on CUDA; `composite`: libtorch's copy).
+pub fn transpose(q: &Tensor, composite: bool) -> Result<Tensor> {
+    Ok(call(Op::Transpose, q, None, composite)?.0)
+}
+
+fn missing(op: &str) -> OpsError {
+    OpsError::Tensor { name: "fp8", expected: format!("two outputs from {op}"), found: "one".into() }
+}
+
+fn check_rows(x: &Tensor, col_scale: Option<&Tensor>) -> Result<()> {
     let size = x.size();
     if size.len() != 2 {
         return Err(OpsError::Tensor { name: "x", expected: "[rows, cols]".into(), found: format!("{size:?}") });
@@ -67,11 +82,31 @@ fn call(x: &Tensor, col_scale: Option<&Tensor>, composite: bool) -> Result<(Tens
             return Err(OpsError::Tensor { name: "col_scale", expected: format!("[{}] f32", size[1]), found: format!("{:?} {:?}", c.size(), c.kind()) });
         }
     }
-    let (mut q, mut s, mut error) = (std::ptr::null_mut(), std::ptr::null_mut(), std::ptr::null_mut());
-    let col = col_scale.map_or(std::ptr::null_mut(), |c| c.as_ptr() as *mut _);
-    // SAFETY: x and col are live tch tensors the shim only reads; on success it hands back two new heap
-    // tensors, on failure a malloc'ed message.
-    let rc = unsafe { ogd_fp8_quantize_rows(x.as_ptr() as *mut _, col, composite as i32, &mut q, &mut s, &mut error) };
+    Ok(())
+}
+
+/// Hand csrc's FP8 node our CUDA kernels (once, where a CUDA driver is present).
+pub fn install() {
+    static ONCE: Once = Once::new();
+    ONCE.call_once(|| {
+        if crate::cuda::driver_present() {
+            // SAFETY: plain function pointers, valid for the program's life.
+            unsafe {
+                ogd_set_fp8_kernel(Op::QuantizeRows as i32, quantize_rows_hook);
+                ogd_set_fp8_kernel(Op::Transpose as i32, transpose_hook);
+                ogd_set_fp8_kernel(Op::DequantizeRows as i32, dequantize_hook);
+            }
+        }
+    });
+}
+
+fn call(op: Op, a: &Tensor, b: Option<&Tensor>, composite: bool) -> Result<(Tensor, Option<Tensor>)> {
+    install();
+    let (mut o1, mut o2, mut error) = (std::ptr::null_mut(), std::ptr::null_mut(), std::ptr::null_mut());
+    let b = b.map_or(std::ptr::null_mut(), |c| c.as_ptr() as *mut _);
+    // SAFETY: a and b are live tch tensors the shim only reads; on success it hands back one or two new
+    // heap tensors, on failure a malloc'ed message.
+    let rc = unsafe { ogd_fp8_op(op as i32, a.as_ptr() as *mut _, b, composite as i32, &mut o1, &mut o2, &mut error) };
     if rc != 0 {
         // SAFETY: a NUL-terminated string from strdup.
         let msg = unsafe {
@@ -81,32 +116,58 @@ fn call(x: &Tensor, col_scale: Option<&Tensor>, composite: bool) -> Result<(Tens
         };
         return Err(OpsError::Torch(tch::TchError::Torch(msg)));
     }
-    // SAFETY: two new at::Tensor* we now own.
-    Ok(unsafe { (Tensor::from_ptr(q), Tensor::from_ptr(s)) })
+    // SAFETY: new at::Tensor* we now own (the second null where the op has one output).
+    Ok(unsafe { (Tensor::from_ptr(o1), if o2.is_null() { None } else { Some(Tensor::from_ptr(o2)) }) })
 }
 
-/// csrc's quantizer hook: x (bf16, CUDA, 2-d, contiguous) and col (null or f32) borrowed; q and the
-/// scale handed over as new heap tensors; null, or a strdup'ed message.
-unsafe extern "C" fn quantize_rows_callback(x: *mut torch_sys::C_tensor, col: *mut torch_sys::C_tensor, q: *mut *mut torch_sys::C_tensor, scale: *mut *mut torch_sys::C_tensor) -> *mut c_char {
+/// One of csrc's kernel hooks around `f`: a (CUDA, 2-d, contiguous) and b (or null) borrowed; the
+/// outputs handed over as new heap tensors; null, or a strdup'ed message.
+unsafe fn hook(a: *mut torch_sys::C_tensor, b: *mut torch_sys::C_tensor, out1: *mut *mut torch_sys::C_tensor, out2: *mut *mut torch_sys::C_tensor, f: fn(&Tensor, Option<&Tensor>) -> Result<(Tensor, Option<Tensor>)>) -> *mut c_char {
     let run = || -> Result<()> {
         // Borrowed, not owned: ManuallyDrop keeps tch from freeing csrc's tensors.
         // SAFETY: csrc passes live at::Tensor*.
-        let x = std::mem::ManuallyDrop::new(unsafe { Tensor::from_ptr(x) });
-        let col = if col.is_null() { None } else { Some(std::mem::ManuallyDrop::new(unsafe { Tensor::from_ptr(col) })) };
-        let (mut qt, mut st) = quantize_rows_cuda(&x, col.as_deref())?;
-        // SAFETY: csrc takes ownership of both (and deletes them).
+        let a = std::mem::ManuallyDrop::new(unsafe { Tensor::from_ptr(a) });
+        let b = if b.is_null() { None } else { Some(std::mem::ManuallyDrop::new(unsafe { Tensor::from_ptr(b) })) };
+        let (mut t1, t2) = f(&a, b.as_deref())?;
+        // SAFETY: csrc takes ownership of the outputs (and deletes them).
         unsafe {
-            *q = qt.as_mut_ptr();
-            *scale = st.as_mut_ptr();
+            *out1 = t1.as_mut_ptr();
+            *out2 = match t2 {
+                Some(mut t) => {
+                    let p = t.as_mut_ptr();
+                    std::mem::forget(t);
+                    p
+                }
+                None => std::ptr::null_mut(),
+            };
         }
-        std::mem::forget(qt);
-        std::mem::forget(st);
+        std::mem::forget(t1);
         Ok(())
     };
     match std::panic::catch_unwind(std::panic::AssertUnwindSafe(run)) {
         Ok(Ok(())) => std::ptr::null_mut(),
         Ok(Err(e)) => c_message(&e.to_string()),
-        Err(_) => c_message("the FP8 quantizer panicked"),
+        Err(_) => c_message("an FP8 kernel panicked"),
+    }
+}
+
+unsafe extern "C" fn quantize_rows_hook(a: *mut torch_sys::C_tensor, b: *mut torch_sys::C_tensor, o1: *mut *mut torch_sys::C_tensor, o2: *mut *mut torch_sys::C_tensor) -> *mut c_char {
+    // SAFETY: csrc's hook contract, passed on.
+    unsafe { hook(a, b, o1, o2, |x, c| quantize_rows_cuda(x, c).map(|(q, s)| (q, Some(s)))) }
+}
+
+unsafe extern "C" fn transpose_hook(a: *mut torch_sys::C_tensor, b: *mut torch_sys::C_tensor, o1: *mut *mut torch_sys::C_tensor, o2: *mut *mut torch_sys::C_tensor) -> *mut c_char {
+    // SAFETY: csrc's hook contract, passed on.
+    unsafe { hook(a, b, o1, o2, |q, _| transpose_cuda(q).map(|t| (t, None))) }
+}
+
+unsafe extern "C" fn dequantize_hook(a: *mut torch_sys::C_tensor, b: *mut torch_sys::C_tensor, o1: *mut *mut torch_sys::C_tensor, o2: *mut *mut torch_sys::C_tensor) -> *mut c_char {
+    // SAFETY: csrc's hook contract, passed on.
+    unsafe {
+        hook(a, b, o1, o2, |q, s| match s {
+            Some(s) => dequantize_cuda(q, s).map(|t| (t, None)),
+            None => Err(OpsError::Tensor { name: "scale", expected: "the rows' scales".into(), found: "none".into() }),
+        })
     }
 }
 
@@ -119,9 +180,7 @@ fn c_message(m: &str) -> *mut c_char {
 /// One launch of `quantize_rows_e4m3_bf16`, one block a row, on libtorch's current stream.
 fn quantize_rows_cuda(x: &Tensor, col: Option<&Tensor>) -> Result<(Tensor, Tensor)> {
     use crate::cuda::{kernel_arg, Gpu};
-    let Device::Cuda(ordinal) = x.device() else {
-        return Err(OpsError::Tensor { name: "x", expected: "a CUDA tensor".into(), found: format!("{:?}", x.device()) });
-    };
+    let ordinal = cuda_ordinal(x, "x")?;
     let gpu = Gpu::get(ordinal)?;
     let (rows, cols) = (x.size()[0], x.size()[1]);
     let q = Tensor::f_empty([rows, cols], (Kind::Float8e4m3fn, x.device()))?;
@@ -154,6 +213,71 @@ fn quantize_rows_cuda(x: &Tensor, col: Option<&Tensor>) -> Result<(Tensor, Tenso
     Ok((q, s))
 }
 
+fn cuda_ordinal(t: &Tensor, name: &'static str) -> Result<usize> {
+    match t.device() {
+        Device::Cuda(o) => Ok(o),
+        d => Err(OpsError::Tensor { name, expected: "a CUDA tensor".into(), found: format!("{d:?}") }),
+    }
+}
+
+/// One launch of `transpose_u8` (64 x 64 tiles) for an e4m3fn [rows, cols] matrix.
+fn transpose_cuda(q: &Tensor) -> Result<Tensor> {
+    use crate::cuda::{kernel_arg, Gpu};
+    let ordinal = cuda_ordinal(q, "q")?;
+    let gpu = Gpu::get(ordinal)?;
+    let (rows, cols) = (q.size()[0], q.size()[1]);
+    if rows % 4 != 0 || cols % 4 != 0 {
+        return Ok(q.f_tr()?.f_contiguous()?);
+    }
+    let out = Tensor::f_empty([cols, rows], (Kind::Float8e4m3fn, q.device()))?;
+    if rows == 0 || cols == 0 {
+        return Ok(out);
+    }
+    let (mut pi, mut po) = (kernel_arg(&gpu, "q", q, Kind::Float8e4m3fn)?, kernel_arg(&gpu, "out", &out, Kind::Float8e4m3fn)?);
+    let (mut r, mut c) = (rows as i32, cols as i32);
+    let f = gpu.function("fp8", "transpose_u8")?;
+    let mut params: [*mut std::ffi::c_void; 4] = [(&mut pi as *mut u64).cast(), (&mut po as *mut u64).cast(), (&mut r as *mut i32).cast(), (&mut c as *mut i32).cast()];
+    let grid = ((cols as u32).div_ceil(64), (rows as u32).div_ceil(64), 1);
+    // SAFETY: the four parameters match the kernel's; q (the caller's borrow) and out (returned) hold
+    // rows x cols bytes on this device, both contiguous, rows and cols multiples of 4.
+    unsafe { crate::kernels::launch_on_torch_stream(&f, ordinal, grid, (16, 16, 1), &mut params, "launching transpose_u8") }?;
+    Ok(out)
+}
+
+/// One launch of `dequantize_rows_e4m3_bf16`: q [rows, cols] times its rows' scales, in bf16.
+fn dequantize_cuda(q: &Tensor, scale: &Tensor) -> Result<Tensor> {
+    use crate::cuda::{kernel_arg, Gpu};
+    let ordinal = cuda_ordinal(q, "q")?;
+    let gpu = Gpu::get(ordinal)?;
+    let (rows, cols) = (q.size()[0], q.size()[1]);
+    if scale.size() != [rows] {
+        return Err(OpsError::Tensor { name: "scale", expected: format!("[{rows}]"), found: format!("{:?}", scale.size()) });
+    }
+    let scale = scale.f_contiguous()?;
+    let out = Tensor::f_empty([rows, cols], (Kind::BFloat16, q.device()))?;
+    let n = rows * cols;
+    if n == 0 {
+        return Ok(out);
+    }
+    let (mut pq, mut ps, mut po) = (kernel_arg(&gpu, "q", q, Kind::Float8e4m3fn)?, kernel_arg(&gpu, "scale", &scale, Kind::Float)?, kernel_arg(&gpu, "out", &out, Kind::BFloat16)?);
+    let vec = cols % 8 == 0 && pq % 8 == 0 && po % 16 == 0;
+    let (mut n_arg, mut c, mut v) = (n, cols as i32, vec as i32);
+    let f = gpu.function("fp8", "dequantize_rows_e4m3_bf16")?;
+    let mut params: [*mut std::ffi::c_void; 6] = [
+        (&mut pq as *mut u64).cast(),
+        (&mut ps as *mut u64).cast(),
+        (&mut po as *mut u64).cast(),
+        (&mut n_arg as *mut i64).cast(),
+        (&mut c as *mut i32).cast(),
+        (&mut v as *mut i32).cast(),
+    ];
+    let grid = crate::kernels::grid_for(&gpu, if vec { n as usize / 8 } else { n as usize })?;
+    // SAFETY: the six parameters match the kernel's; q and scale (borrows) and out (returned) hold n
+    // bytes, rows floats and n bf16 on this device, contiguous.
+    unsafe { crate::kernels::launch_on_torch_stream(&f, ordinal, (grid, 1, 1), (crate::kernels::THREADS, 1, 1), &mut params, "launching dequantize_rows_e4m3_bf16") }?;
+    Ok(out)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -181,6 +305,9 @@ mod tests {
             let bound = v.abs() * (2f64.powi(-4) + 1e-6) + step;
             assert!(bool::try_from((&back - &v).abs().le_tensor(&bound).all()).unwrap(), "within e4m3's rounding");
         }
+        let (q, s) = quantize_rows(&x, None).unwrap();
+        assert!(transpose(&q, false).unwrap().view_dtype(Kind::Uint8).equal(&q.view_dtype(Kind::Uint8).tr()));
+        assert!(dequantize(&q, &s, Kind::Float).unwrap().equal(&(q.to_kind(Kind::Float) * s.unsqueeze(-1))));
         let zeros = Tensor::zeros([2, 16], (Kind::BFloat16, Device::Cpu));
         let (q, s) = quantize_rows(&zeros, None).unwrap();
         assert_eq!(f64::try_from(q.to_kind(Kind::Float).abs().max()).unwrap(), 0.0);

@@ -568,9 +568,9 @@ fn swiglu_kernel_check() -> Result<String, (Status, String)> {
     run().map_err(failed)
 }
 
-/// The FP8 frozen-weight path (`lora.fp8_base`): the row quantizer's kernel (kernels/fp8.cu) equals
-/// its composite bit for bit (InternVL3-8B's widths, with and without a column scale, the 16-byte and
-/// one-at-a-time paths); the LoRA node with an e4m3 weight (cuBLAS's FP8 GEMMs) equals the f32 GEMMs
+/// The FP8 frozen-weight path (`lora.fp8_base`): the row quantizer's, transpose's and dequantizer's
+/// kernels (kernels/fp8.cu) equal their composites bit for bit (InternVL3-8B's widths, with and without
+/// a column scale, the vector and one-at-a-time paths, tiles cut by the edges); the LoRA node with an e4m3 weight (cuBLAS's FP8 GEMMs) equals the f32 GEMMs
 /// of its quantized operands within a bf16 rounding (output and dx, FP8 and bf16 input gradients);
 /// and its distance from the bf16 layer is reported (e4m3's rounding, a few percent).
 fn fp8_linear_check() -> Result<String, (Status, String)> {
@@ -578,13 +578,19 @@ fn fp8_linear_check() -> Result<String, (Status, String)> {
     let run = || -> anyhow::Result<String> {
         let key = ogd_ops::rng::Key::new(15);
         let dev = Device::Cuda(0);
-        for (rows, cols, offset, col) in [(64i64, 3584i64, 0i64, false), (16, 18944, 0, true), (5, 1000, 3, true), (3, 1003, 0, false)] {
+        for (rows, cols, offset, col) in [(64i64, 3584i64, 0i64, false), (16, 18944, 0, true), (100, 1000, 3, true), (3, 1003, 0, false), (3584, 512, 0, false)] {
             let n = rows * cols;
             let x = ogd_ops::rng::normal(key.fold(cols as u64), &[n + offset], Kind::Float, Device::Cpu)?.f_to_kind(Kind::BFloat16)?.f_to_device(dev)?.f_narrow(0, offset, n)?.f_view([rows, cols])?;
             let c = if col { Some(ogd_ops::rng::normal(key.fold(7), &[cols], Kind::Float, dev)?.f_abs()?.f_add_scalar(0.1)?) } else { None };
             let ((q, s), (wq, ws)) = (quantize_rows(&x, c.as_ref())?, quantize_rows_composite(&x, c.as_ref())?);
-            let same = q.f_view_dtype(Kind::Uint8)?.equal(&wq.f_view_dtype(Kind::Uint8)?) && s.equal(&ws);
-            anyhow::ensure!(same, "quantizer {rows} x {cols} (offset {offset}, column scale {col}): the kernel differs from its composite");
+            let bytes = |t: &Tensor| t.f_view_dtype(Kind::Uint8);
+            let q_off = i64::try_from(bytes(&q)?.f_ne_tensor(&bytes(&wq)?)?.f_sum(Kind::Int64)?)?;
+            let s_off = i64::try_from(s.f_ne_tensor(&ws)?.f_sum(Kind::Int64)?)?;
+            anyhow::ensure!(q_off == 0 && s_off == 0, "quantizer {rows} x {cols} (offset {offset}, column scale {col}): {q_off} values and {s_off} row scales differ from its composite");
+            if cols % 4 == 0 {
+                anyhow::ensure!(bytes(&ogd_ops::fp8::transpose(&q, false)?)?.equal(&bytes(&ogd_ops::fp8::transpose(&q, true)?)?), "transpose of {rows} x {cols}: the kernel differs from libtorch's copy");
+            }
+            anyhow::ensure!(ogd_ops::fp8::dequantize(&q, &s, Kind::BFloat16)?.equal(&ogd_ops::fp8::dequantize_composite(&q, &s, Kind::BFloat16)?), "dequantize of {rows} x {cols}: the kernel differs from its composite");
         }
         let gap = |a: &Tensor, b: &Tensor| -> anyhow::Result<f64> {
             let (a, b) = (a.f_to_kind(Kind::Double)?, b.f_to_kind(Kind::Double)?);
@@ -628,7 +634,7 @@ fn fp8_linear_check() -> Result<String, (Status, String)> {
             anyhow::ensure!(gy <= 8e-3 && gdx <= 8e-3, "FP8 node (input_grad {input_grad}) against the GEMMs of its quantized operands: output {gy:.1e}, dx {gdx:.1e} of the largest; tolerance 8e-3");
             said.push(format!("{}: output {:.1e}, dx {:.1e} from the bf16 layer", if input_grad { "all" } else { "forward" }, gap(&y, &y16)?, gap(&dx, &dx16)?));
         }
-        Ok(format!("FP8 quantizer kernel equals its composite bit for bit; the FP8 LoRA node equals the GEMMs of its quantized operands (within a bf16 rounding); {}", said.join("; ")))
+        Ok(format!("FP8 quantizer, transpose and dequantizer kernels equal their composites bit for bit; the FP8 LoRA node equals the GEMMs of its quantized operands (within a bf16 rounding); {}", said.join("; ")))
     };
     run().map_err(failed)
 }

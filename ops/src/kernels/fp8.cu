@@ -79,7 +79,8 @@ extern "C" __global__ void quantize_rows_e4m3_bf16(const unsigned short* x, cons
     }
     const float amax = fmaxf(block_max(m), OGD_FP8_MIN_AMAX);
     const float inv = 448.0f / amax;
-    if (threadIdx.x == 0) row_scale[row] = amax / 448.0f;
+    // amax * (1 / 448), as libtorch divides by a scalar (its reciprocal, then a multiply).
+    if (threadIdx.x == 0) row_scale[row] = amax * (1.0f / 448.0f);
     if (vec) {
         const uint4* x8 = reinterpret_cast<const uint4*>(xr);
         uint2* q8 = reinterpret_cast<uint2*>(qr);
@@ -101,4 +102,72 @@ extern "C" __global__ void quantize_rows_e4m3_bf16(const unsigned short* x, cons
         const float c = col_scale ? col_scale[i] : 1.0f;
         qr[i] = quantize_one(bf16_to_f32(xr[i]) * c, inv);
     }
+}
+
+// W^T of a byte matrix in [rows, cols] (FP8 weights: cuBLAS's FP8 GEMM takes K-major operands only,
+// so the input gradient's GEMM needs the frozen weight transposed). 64 x 64 tiles through shared
+// memory, block (16, 16): 4-byte loads and stores along rows, the tile padded to 65 bytes a row so
+// that the transposed reads fall in different banks. rows and cols multiples of 4 (the launcher checks).
+extern "C" __global__ void transpose_u8(const unsigned char* in, unsigned char* out, int rows, int cols) {
+    __shared__ unsigned char tile[64][65];
+    const int r0 = blockIdx.y * 64, c0 = blockIdx.x * 64;
+    const int tx = threadIdx.x, ty = threadIdx.y;
+    for (int j = ty; j < 64; j += 16) {
+        const int r = r0 + j, c = c0 + 4 * tx;
+        if (r < rows && c < cols) {
+            const uchar4 v = *reinterpret_cast<const uchar4*>(in + (long long)r * cols + c);
+            tile[j][4 * tx] = v.x;
+            tile[j][4 * tx + 1] = v.y;
+            tile[j][4 * tx + 2] = v.z;
+            tile[j][4 * tx + 3] = v.w;
+        }
+    }
+    __syncthreads();
+    // Output row c0 + j holds input column c0 + j; its 4 bytes at 4 tx.. are input rows r0 + 4 tx...
+    for (int j = ty; j < 64; j += 16) {
+        const int orow = c0 + j, ocol = r0 + 4 * tx;
+        if (orow < cols && ocol < rows) {
+            const uchar4 v = make_uchar4(tile[4 * tx][j], tile[4 * tx + 1][j], tile[4 * tx + 2][j], tile[4 * tx + 3][j]);
+            *reinterpret_cast<uchar4*>(out + (long long)orow * rows + ocol) = v;
+        }
+    }
+}
+
+// e4m3fn bits -> f32, exactly (sign, 4 exponent bits of bias 7, 3 mantissa bits; 0x7f NaN).
+__device__ __forceinline__ float e4m3_to_f32(unsigned char b) {
+    const unsigned int e = (b >> 3) & 0xfu, m = b & 0x7u;
+    float v;
+    if ((b & 0x7fu) == 0x7fu) {
+        v = __uint_as_float(0x7fc00000u);
+    } else if (e == 0) {
+        v = (float)m * 0.001953125f;  // m * 2^-9
+    } else {
+        v = __uint_as_float(((e + 120u) << 23) | (m << 20));  // (1 + m / 8) 2^(e - 7)
+    }
+    return (b & 0x80u) ? -v : v;
+}
+
+// out = bf16(f32(q) * scale[row]) for q [rows, cols]: the bf16 weight an FP8 one stands for (the input
+// gradient's bf16 GEMM, `lora.fp8_base = "forward"`), in one pass. `vec`: cols a multiple of 8 and the
+// pointers aligned (the launcher checks): 8 values a step. Grid-stride.
+extern "C" __global__ void dequantize_rows_e4m3_bf16(const unsigned char* q, const float* scale, unsigned short* out,
+                                                     long long n, int cols, int vec) {
+    const long long stride = (long long)gridDim.x * blockDim.x;
+    const long long first = (long long)blockIdx.x * blockDim.x + threadIdx.x;
+    if (vec) {
+        const uint2* q8 = reinterpret_cast<const uint2*>(q);
+        uint4* o8 = reinterpret_cast<uint4*>(out);
+        for (long long i = first; i < n / 8; i += stride) {
+            const uint2 v = q8[i];
+            const unsigned char* b = reinterpret_cast<const unsigned char*>(&v);
+            const float s = scale[(i * 8) / cols];
+            uint4 o;
+            unsigned short* os = reinterpret_cast<unsigned short*>(&o);
+#pragma unroll
+            for (int j = 0; j < 8; ++j) os[j] = f32_to_bf16(e4m3_to_f32(b[j]) * s);
+            o8[i] = o;
+        }
+        return;
+    }
+    for (long long i = first; i < n; i += stride) out[i] = f32_to_bf16(e4m3_to_f32(q[i]) * scale[i / cols]);
 }
