@@ -209,9 +209,9 @@ step bench-generate-sdpa-attention "$OGD_BIN" bench generate ${OGD_BENCH_GENERAT
 # The fused step's norms by libtorch's rms_norm (--libtorch-decode-norm) beside ogd's default kernel
 # (held to it by doctor-kernels' rms-norm-kernel).
 step bench-generate-libtorch-norm "$OGD_BIN" bench generate ${OGD_BENCH_GENERATE_ARGS:-} --libtorch-decode-norm --json "$OUT/bench-generate-ogd-libtorch-norm.json"
-# RoPE and the cache writes by one kernel (--decode-rope-kernel) beside the default ops (compared bit
-# for bit to them by doctor-kernels' rope-kv-kernel).
-step bench-generate-rope-kernel "$OGD_BIN" bench generate ${OGD_BENCH_GENERATE_ARGS:-} --decode-rope-kernel --json "$OUT/bench-generate-ogd-rope-kernel.json"
+# RoPE and the cache writes by libtorch's ops (--decode-rope-ops) beside the default one kernel (held
+# to them bit for bit by doctor-kernels' rope-kv-kernel).
+step bench-generate-rope-ops "$OGD_BIN" bench generate ${OGD_BENCH_GENERATE_ARGS:-} --decode-rope-ops --json "$OUT/bench-generate-ogd-rope-ops.json"
 step bench-generate-check "$OGD_BIN" bench generate --batches 1,32 --paths plain,fused --new 72 --check 64 --json "$OUT/bench-generate-ogd-check.json"
 # The same in f32 (rounding no longer decides a random model's near-ties: a wrong result, not a tie,
 # would part them), and in bf16 with libtorch's attention (which part of the fast path a bf16 tie follows).

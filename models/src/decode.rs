@@ -73,7 +73,7 @@ pub(crate) struct FusedStep {
 }
 
 /// Which kernels [`Decode::Fused`]'s step runs (`--decode-attention`, `--libtorch-decode-norm`,
-/// `--decode-rope-kernel` of `ogd serve`, `generate`, `reason` and the generation benches), for every
+/// `--decode-rope-ops` of `ogd serve`, `generate`, `reason` and the generation benches), for every
 /// step built after [`set_decode_kernels`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct DecodeKernels {
@@ -85,13 +85,14 @@ pub struct DecodeKernels {
     pub norm_kernel: bool,
     /// RoPE over q and k and the two cache writes by one kernel (`ogd_ops::decode`, on libtorch's
     /// current stream) instead of a roll, two multiplies, an add and two `index_copy` launches a layer
-    /// (~25 us at batch 1 on an H200 by ncu), written to round as those ops do (doctor's
-    /// `rope-kv-kernel` compares them bit for bit; not yet run on a GPU). Off until measured.
+    /// (~25 us at batch 1 on an H200 by ncu), rounding as those ops do (doctor's `rope-kv-kernel` found
+    /// them equal bit for bit on an H100). On by default: 6.40 ms a token instead of 6.73 at batch 1
+    /// and 7.92 instead of 8.43 at batch 32 on an H100 (docs/benchmarks.md "Session 31").
     pub rope_kernel: bool,
 }
 
 impl DecodeKernels {
-    pub const DEFAULT: DecodeKernels = DecodeKernels { attention: DecodeAttention::Gemm, norm_kernel: true, rope_kernel: false };
+    pub const DEFAULT: DecodeKernels = DecodeKernels { attention: DecodeAttention::Gemm, norm_kernel: true, rope_kernel: true };
 
     /// The report's fields (`ogd bench generate|serve`).
     pub fn to_json(self) -> serde_json::Value {

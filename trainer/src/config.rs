@@ -308,16 +308,16 @@ pub struct DecodeKernelArgs {
     /// (the default; on libtorch's stream, inside the graph): the comparison.
     #[arg(long)]
     pub libtorch_decode_norm: bool,
-    /// The fused step's RoPE and cache writes by one kernel, written to round as the ops it replaces
-    /// do: off until measured.
+    /// The fused step's RoPE and cache writes by libtorch's ops (a roll, two multiplies, an add, two
+    /// index_copy) instead of ogd's one kernel (the default; the same bits): the comparison.
     #[arg(long)]
-    pub decode_rope_kernel: bool,
+    pub decode_rope_ops: bool,
 }
 
 impl DecodeKernelArgs {
     /// Set them for every fused step built after this; returns what was set.
     pub fn apply(&self) -> ogd_models::decode::DecodeKernels {
-        let k = ogd_models::decode::DecodeKernels { attention: self.decode_attention, norm_kernel: !self.libtorch_decode_norm, rope_kernel: self.decode_rope_kernel };
+        let k = ogd_models::decode::DecodeKernels { attention: self.decode_attention, norm_kernel: !self.libtorch_decode_norm, rope_kernel: !self.decode_rope_ops };
         ogd_models::decode::set_decode_kernels(k);
         k
     }
