@@ -55,8 +55,9 @@ fn shim_tensor(out: *mut torch_sys::C_tensor, error: *mut c_char) -> Result<Tens
     Ok(unsafe { Tensor::from_ptr(out) })
 }
 
-/// The base weight of [`lora_linear`] in FP8 (`lora.fp8_base`, [`crate::fp8`]): `w` e4m3fn [out, in]
-/// with `scale` [out] (f32, one per output row).
+/// The base weight of [`lora_linear`] in FP8 (`lora.fp8_base`, `crate::fp8`): `w` e4m3fn [out, in]
+/// with `scale` [out] (f32, one per output row), made by `fp8::quantize_rows`, which also hands csrc
+/// the CUDA kernels the node calls (before it, the node would run their composites).
 #[derive(Clone, Copy)]
 pub struct Fp8Weight<'a> {
     pub scale: &'a Tensor,
@@ -72,9 +73,6 @@ pub struct Fp8Weight<'a> {
 /// `fp8`, `w` is e4m3fn and the base's GEMMs are FP8 ones.
 #[allow(clippy::too_many_arguments)]
 pub fn lora_linear(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, a: &Tensor, b: &Tensor, keep: Option<&Tensor>, scale: f64, fp8: Option<Fp8Weight>) -> Result<Tensor> {
-    if fp8.is_some() {
-        crate::fp8::install();
-    }
     let mut error: *mut c_char = std::ptr::null_mut();
     let ptr = |t: Option<&Tensor>| t.map_or(std::ptr::null_mut(), |t| t.as_ptr() as *mut _);
     // SAFETY: every non-null pointer is a live tch tensor (at::Tensor*) the shim only reads; it returns
