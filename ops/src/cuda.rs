@@ -59,11 +59,13 @@ pub fn compile(src: &KernelSource, (major, minor): (i32, i32)) -> Result<cudarc:
 const RFS_RULES: &str = include_str!("kernels/rfs_rules.cuh");
 /// bf16's conversions, for every kernel.
 const BF16: &str = include_str!("kernels/bf16.cuh");
+/// Reductions over a thread block, for every kernel.
+const BLOCK: &str = include_str!("kernels/block.cuh");
 
 /// What NVRTC compiles for `src`: the metric's constants (generated from `metric.rs`), the device rules,
-/// bf16's conversions, then the kernel, its line numbers kept for NVRTC's messages.
+/// bf16's conversions, the block reductions, then the kernel, its line numbers kept for NVRTC's messages.
 pub fn full_source(src: &KernelSource) -> String {
-    format!("{}#line 1 \"rfs_rules.cuh\"\n{RFS_RULES}\n#line 1 \"bf16.cuh\"\n{BF16}\n#line 1 \"{}.cu\"\n{}", crate::metric::cuda_header(), src.name, src.source)
+    format!("{}#line 1 \"rfs_rules.cuh\"\n{RFS_RULES}\n#line 1 \"bf16.cuh\"\n{BF16}\n#line 1 \"block.cuh\"\n{BLOCK}\n#line 1 \"{}.cu\"\n{}", crate::metric::cuda_header(), src.name, src.source)
 }
 
 /// Whether the CUDA driver library can be loaded (cudarc would panic on first use otherwise).

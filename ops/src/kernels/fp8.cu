@@ -6,7 +6,7 @@
 // and libtorch's float -> float8_e4m3fn rounding (to nearest even) are emulated, so the two agree bit
 // for bit.
 
-// bf16_to_f32: bf16.cuh (prepended to every kernel).
+// bf16_to_f32, f32_to_bf16: bf16.cuh; block_reduce: block.cuh (both prepended to every kernel).
 
 // f32 -> e4m3fn bits, to nearest even, for |f| <= 448 (the caller clamps): c10's conversion.
 __device__ __forceinline__ unsigned char f32_to_e4m3(float f) {
@@ -26,23 +26,6 @@ __device__ __forceinline__ unsigned char f32_to_e4m3(float f) {
         out = (unsigned char)(bits >> 20);
     }
     return out | (unsigned char)(sign >> 24);
-}
-
-// The largest |v| over the block (blockDim.x a multiple of 32, at most 1024).
-__device__ __forceinline__ float block_max(float v) {
-    __shared__ float warps[32];
-    for (int o = 16; o > 0; o >>= 1) v = fmaxf(v, __shfl_xor_sync(0xffffffffu, v, o));
-    const int lane = threadIdx.x & 31, warp = threadIdx.x >> 5;
-    if (lane == 0) warps[warp] = v;
-    __syncthreads();
-    const int n = blockDim.x >> 5;
-    v = lane < n ? warps[lane] : 0.0f;
-    if (warp == 0) {
-        for (int o = 16; o > 0; o >>= 1) v = fmaxf(v, __shfl_xor_sync(0xffffffffu, v, o));
-        if (lane == 0) warps[0] = v;
-    }
-    __syncthreads();
-    return warps[0];
 }
 
 // The smallest amax a row is scaled by (an all-zero row gets scale 1e-12 / 448 and q = 0).
@@ -77,7 +60,7 @@ extern "C" __global__ void quantize_rows_e4m3_bf16(const unsigned short* x, cons
             m = fmaxf(m, fabsf(bf16_to_f32(xr[i]) * c));
         }
     }
-    const float amax = fmaxf(block_max(m), OGD_FP8_MIN_AMAX);
+    const float amax = fmaxf(block_reduce(m, MaxOp(), 0.0f), OGD_FP8_MIN_AMAX);
     const float inv = 448.0f / amax;
     // amax * (1 / 448), as libtorch divides by a scalar (its reciprocal, then a multiply).
     if (threadIdx.x == 0) row_scale[row] = amax * (1.0f / 448.0f);

@@ -3,25 +3,7 @@
 // step's one row per sample libtorch's kernel takes ~8.5 us on an H200 (57 of them a token); this reads
 // the row twice (the second time from cache, 16-byte loads) and writes it once.
 
-// bf16_to_f32, f32_to_bf16: bf16.cuh (prepended to every kernel).
-
-// The sum over the block of each thread's `v` (blockDim.x a multiple of 32, at most 1024).
-__device__ __forceinline__ float block_sum(float v) {
-    __shared__ float warps[32];
-    for (int o = 16; o > 0; o >>= 1) v += __shfl_xor_sync(0xffffffffu, v, o);
-    const int lane = threadIdx.x & 31, warp = threadIdx.x >> 5;
-    if (lane == 0) warps[warp] = v;
-    __syncthreads();
-    const int n = blockDim.x >> 5;
-    v = lane < n ? warps[lane] : 0.0f;
-    if (warp == 0) {
-        for (int o = 16; o > 0; o >>= 1) v += __shfl_xor_sync(0xffffffffu, v, o);
-        if (lane == 0) warps[0] = v;
-    }
-    __syncthreads();
-    const float total = warps[0];
-    return total;
-}
+// bf16_to_f32, f32_to_bf16: bf16.cuh; block_reduce: block.cuh (both prepended to every kernel).
 
 // Row blockIdx.x of x [rows, cols] into y. `vec`: cols a multiple of 8 and every row 16-byte aligned
 // (the launcher checks), 8 values a load; else one at a time.
@@ -45,7 +27,7 @@ extern "C" __global__ void rms_norm_rows_bf16(const unsigned short* x, const uns
                 ss += f * f;
             }
         }
-        const float inv = rsqrtf(block_sum(ss) / (float)cols + eps);
+        const float inv = rsqrtf(block_reduce(ss, SumOp(), 0.0f) / (float)cols + eps);
         for (int i = threadIdx.x; i < n8; i += blockDim.x) {
             const uint4 v = x8[i], wv = w8[i];
             const unsigned short* s = reinterpret_cast<const unsigned short*>(&v);
@@ -63,6 +45,6 @@ extern "C" __global__ void rms_norm_rows_bf16(const unsigned short* x, const uns
         const float f = bf16_to_f32(xr[i]);
         ss += f * f;
     }
-    const float inv = rsqrtf(block_sum(ss) / (float)cols + eps);
+    const float inv = rsqrtf(block_reduce(ss, SumOp(), 0.0f) / (float)cols + eps);
     for (int i = threadIdx.x; i < cols; i += blockDim.x) yr[i] = f32_to_bf16(bf16_to_f32(w[i]) * (bf16_to_f32(xr[i]) * inv));
 }
