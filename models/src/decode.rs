@@ -133,6 +133,10 @@ pub enum DecodeAttention {
     Gemm,
     /// libtorch's `scaled_dot_product_attention`: the comparison.
     Sdpa,
+    /// Split over the cache's slots by our kernel (flash-decoding, `ogd_ops::decode::attend_split`):
+    /// two launches a layer where the GEMMs take four; the GEMMs where it does not apply (off CUDA).
+    /// Not yet measured on a GPU.
+    Split,
 }
 
 impl std::str::FromStr for DecodeAttention {
@@ -141,7 +145,8 @@ impl std::str::FromStr for DecodeAttention {
         match s {
             "sdpa" => Ok(DecodeAttention::Sdpa),
             "gemm" => Ok(DecodeAttention::Gemm),
-            other => Err(format!("unknown decode attention {other:?}: expected gemm or sdpa")),
+            "split" => Ok(DecodeAttention::Split),
+            other => Err(format!("unknown decode attention {other:?}: expected gemm, split or sdpa")),
         }
     }
 }
@@ -151,6 +156,7 @@ impl DecodeAttention {
         match self {
             DecodeAttention::Sdpa => "sdpa",
             DecodeAttention::Gemm => "gemm",
+            DecodeAttention::Split => "split",
         }
     }
 }
@@ -190,9 +196,10 @@ impl FusedStep {
         norm.forward(x)
     }
 
-    /// Whether the step attends by GEMMs ([`DecodeAttention`]).
+    /// Whether the step attends by GEMMs or the split kernel ([`DecodeAttention`]), which both take
+    /// the mask additive in f32, laid out as the scores.
     pub(crate) fn attends_by_gemm(&self) -> bool {
-        self.kernels.attention == DecodeAttention::Gemm
+        matches!(self.kernels.attention, DecodeAttention::Gemm | DecodeAttention::Split)
     }
 
     /// The step's RoPE at `positions` [B] ([B, 1, 1, d]): cos, and the signed sin when fused.
@@ -516,7 +523,14 @@ pub(crate) fn step_layer(l: &DecoderLayer, x: &Tensor, rope: &Rope, mask: &Tenso
     };
     // Query heads h = j * g + r share kv head j: as g query rows of head j.
     let grouped = q.f_reshape([b, a.kv_heads, a.heads / a.kv_heads, d])?;
-    let o = if fused.is_some_and(|(f, _)| f.attends_by_gemm()) {
+    let o = if fused.is_some_and(|(f, _)| f.kernels.attention == DecodeAttention::Split) {
+        let (kvh, g, slots) = (a.kv_heads, a.heads / a.kv_heads, k_cache.size()[2]);
+        let flat = |t: &Tensor, rows: i64| -> Result<Tensor> { Ok(t.f_reshape([b * kvh, rows, d])?) };
+        match ogd_ops::decode::attend_split(&flat(&grouped, g)?, &flat(k_cache, slots)?, &flat(v_cache, slots)?, mask)? {
+            Some(o) => o,
+            None => attend_by_gemms(&grouped, k_cache, v_cache, mask)?,
+        }
+    } else if fused.is_some_and(|(f, _)| f.attends_by_gemm()) {
         attend_by_gemms(&grouped, k_cache, v_cache, mask)?
     } else {
         Tensor::f_scaled_dot_product_attention(&grouped, k_cache, v_cache, Some(mask), 0.0, false, None, false)?
@@ -631,7 +645,7 @@ mod tests {
         let gap = |a: &Tensor, b: &Tensor| f64::try_from((a - b).abs().max()).unwrap();
         // Each way of attending: libtorch's kernel and the two GEMMs.
         let mut fused = fused;
-        for (attention, norm_kernel) in [(DecodeAttention::Sdpa, false), (DecodeAttention::Gemm, false), (DecodeAttention::Gemm, true)] {
+        for (attention, norm_kernel) in [(DecodeAttention::Sdpa, false), (DecodeAttention::Gemm, false), (DecodeAttention::Gemm, true), (DecodeAttention::Split, true)] {
             fused.kernels = DecodeKernels { attention, norm_kernel, rope_kernel: true };
             let fused_kv = caches();
             let mask = FusedStep::mask(Some(&fused), &key_valid, Kind::Float).unwrap();

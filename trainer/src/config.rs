@@ -301,7 +301,8 @@ impl RunConfig {
 #[derive(clap::Args, Debug, Clone)]
 pub struct DecodeKernelArgs {
     /// How the fused step attends over the cache: gemm (two batched GEMMs and a softmax, spread
-    /// over the cache's slots) or sdpa (libtorch's kernel, which at batch 1 runs on a few SMs).
+    /// over the cache's slots), split (ogd's split-over-slots kernel, two launches; not yet measured)
+    /// or sdpa (libtorch's kernel, which at batch 1 runs on a few SMs).
     #[arg(long, default_value = "gemm")]
     pub decode_attention: ogd_models::decode::DecodeAttention,
     /// The fused step's RMSNorms by libtorch's rms_norm instead of ogd's one-block-per-row kernel

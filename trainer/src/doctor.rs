@@ -133,6 +133,7 @@ pub fn run(args: &DoctorArgs) -> anyhow::Result<ExitCode> {
     checks.push("swiglu-kernel", Need::Gpu, if gpu_ready { swiglu_kernel_check() } else { Err(skip()) });
     checks.push("rms-norm-kernel", Need::Gpu, if gpu_ready { rms_norm_kernel_check() } else { Err(skip()) });
     checks.push("rope-kv-kernel", Need::Gpu, if gpu_ready { rope_kv_kernel_check() } else { Err(skip()) });
+    checks.push("decode-attention-kernel", Need::Gpu, if gpu_ready { decode_attention_kernel_check() } else { Err(skip()) });
     checks.push("fp8-linear", Need::Gpu, if gpu_ready { fp8_linear_check() } else { Err(skip()) });
     checks.push("host-offload", Need::Gpu, if gpu_ready { host_offload_check() } else { Err(skip()) });
     checks.push("host-link", Need::Gpu, if gpu_ready { host_link_check() } else { Err(skip()) });
@@ -564,6 +565,37 @@ fn swiglu_kernel_check() -> Result<String, (Status, String)> {
         let (gdg, gdu) = (gap(&dg, &want_dg)?, gap(&du, &want_du)?);
         anyhow::ensure!(gdg <= 1e-5 && gdu <= 1e-5, "gradients against autograd's silu(g) * u: dg {gdg:.1e}, du {gdu:.1e} of the largest; tolerance 1e-5");
         Ok(format!("SwiGLU kernel equals its composite (f32 worst {:.1e}, bf16 {:.1e}; vector, scalar and misaligned paths); gradients equal autograd's (dg {gdg:.1e}, du {gdu:.1e})", worst[0], worst[1]))
+    };
+    run().map_err(failed)
+}
+
+/// The fused decode step's split attention kernel (`--decode-attention split`, kernels/decode.cu)
+/// against the same attention in f32 tensor ops, at InternVL3-8B's heads (4 kv heads of 7 query rows,
+/// d 128) over 1,696 slots, batch 1 and 32, each sample's valid slots ending at its own place (whole
+/// 64-slot chunks masked out): within a bf16 rounding of the largest value.
+fn decode_attention_kernel_check() -> Result<String, (Status, String)> {
+    let run = || -> anyhow::Result<String> {
+        let key = ogd_ops::rng::Key::new(16);
+        let dev = Device::Cuda(0);
+        let (kvh, g, d, slots) = (4i64, 7i64, 128i64, 1696i64);
+        let mut worst = 0f64;
+        for b in [1i64, 32] {
+            let bh = b * kvh;
+            let draw = |k: u64, shape: &[i64]| -> anyhow::Result<Tensor> { Ok(ogd_ops::rng::normal(key.fold(k), shape, Kind::Float, dev)?.f_to_kind(Kind::BFloat16)?) };
+            let (q, k, v) = (draw(b as u64, &[bh, g, d])?, draw(100 + b as u64, &[bh, slots, d])?, draw(200 + b as u64, &[bh, slots, d])?);
+            // Sample i's valid slots: the first 1,000 + 20 i (the rest -inf), as a left-padded batch leaves them.
+            let valid = Tensor::f_arange(slots, (Kind::Int64, dev))?.f_unsqueeze(0)?.f_lt_tensor(&(Tensor::f_arange(b, (Kind::Int64, dev))?.f_mul_scalar(20)?.f_add_scalar(1000)?.f_unsqueeze(1)?))?;
+            let mask = Tensor::f_zeros([b, slots], (Kind::Float, dev))?.f_masked_fill(&valid.f_logical_not()?, f64::NEG_INFINITY)?;
+            let mask = mask.f_view([b, 1, 1, slots])?.f_expand([b, kvh, g, slots], false)?.f_contiguous()?.f_view([bh, g, slots])?;
+            let ours = ogd_ops::decode::attend_split(&q, &k, &v, &mask)?.ok_or_else(|| anyhow::anyhow!("the split kernel did not apply to bf16 CUDA tensors"))?;
+            let f = |t: &Tensor| t.f_to_kind(Kind::Float);
+            let scores = f(&q)?.f_bmm(&f(&k)?.f_transpose(1, 2)?)?.f_mul_scalar(1.0 / (d as f64).sqrt())?.f_add(&mask)?;
+            let want = scores.f_softmax(-1, Kind::Float)?.f_bmm(&f(&v)?)?;
+            let gap = f64::try_from((f(&ours)? - &want).f_abs()?.f_max()?)? / f64::try_from(want.f_abs()?.f_max()?)?;
+            anyhow::ensure!(gap <= 8e-3, "batch {b}: {gap:.1e} of the largest value from the f32 attention; tolerance 8e-3");
+            worst = worst.max(gap);
+        }
+        Ok(format!("split decode attention kernel equals the f32 attention within {worst:.1e} of the largest value (batch 1 and 32, InternVL3-8B's heads, 1,696 slots, masked chunks)"))
     };
     run().map_err(failed)
 }
