@@ -3,7 +3,9 @@
 //! row on the fly, the GEMMs cuBLAS's FP8 ones with both scales in the epilogue (Hopper runs them at
 //! twice bf16's rate). The autograd node is csrc `LoraLinear` ([`crate::kernels::lora_linear`] with a
 //! weight scale); this module holds the three operations it calls, each our kernel on CUDA
-//! (kernels/fp8.cu) and csrc's tensor-op composite elsewhere, the two equal bit for bit: the row-wise
+//! (kernels/fp8.cu) and csrc's tensor-op composite elsewhere, the kernels written to equal them bit for bit
+//! (doctor's `fp8-linear` compares them; its one GPU run found the quantizer's row scale rounded
+//! differently, since fixed and not rerun): the row-wise
 //! quantizer (one read of each row, a byte written per element), the weight's transpose for the input
 //! gradient's FP8 GEMM (cuBLAS's takes K-major operands only) and its dequantization for the bf16 one.
 //!

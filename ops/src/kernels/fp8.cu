@@ -3,8 +3,8 @@
 // amax)), clamped to +-448. What the FP8 frozen-weight GEMMs (`lora.fp8_base`) feed cuBLAS with
 // row-wise scales: one read of the row (a second from cache) and a byte written per element, where
 // the tensor-op composite (fp8.rs, csrc `quantize_rows`) takes five passes. The composite's f32 ops
-// and libtorch's float -> float8_e4m3fn rounding (to nearest even) are emulated, so the two agree bit
-// for bit.
+// and libtorch's float -> float8_e4m3fn rounding (to nearest even) are emulated so that the two agree
+// bit for bit (doctor's `fp8-linear`; not yet confirmed on a GPU since the scale's rounding was fixed).
 
 // bf16_to_f32, f32_to_bf16: bf16.cuh; block_reduce: block.cuh (both prepended to every kernel).
 
