@@ -11,6 +11,10 @@ pub enum ParallelError {
     /// The TCP group of `ogd launch` / torchrun-style ranks: who failed, and how.
     #[error("ranks: {0}")]
     Peer(String),
+    /// A peer's connection closed mid-run: this rank fails because another one ended first, so
+    /// `ogd launch` names that other rank, not this one (the binary's [`ParallelError::PEER_EXITED`]).
+    #[error("ranks: {0}")]
+    PeerExited(String),
     #[error("ZeRO-3: {0}")]
     Partition(String),
     /// The optimizer offload's pinned link to a GPU.
@@ -27,6 +31,11 @@ pub enum ParallelError {
     Ops(#[from] ogd_ops::OpsError),
     #[error(transparent)]
     Torch(#[from] tch::TchError),
+}
+
+impl ParallelError {
+    /// The exit status of a rank that failed only because a peer's connection closed.
+    pub const PEER_EXITED: u8 = 76;
 }
 
 pub type Result<T, E = ParallelError> = std::result::Result<T, E>;

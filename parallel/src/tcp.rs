@@ -27,16 +27,15 @@ pub struct TcpGroup {
 
 fn peer_err(peer: &str, timeout: Duration) -> impl Fn(std::io::Error) -> ParallelError + '_ {
     move |e| {
-        let what = match e.kind() {
+        match e.kind() {
             std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut => {
-                format!("{peer} sent nothing for {} s: it hangs or is stuck before this collective (parallel.timeout_s)", timeout.as_secs())
+                ParallelError::Peer(format!("{peer} sent nothing for {} s: it hangs or is stuck before this collective (parallel.timeout_s)", timeout.as_secs()))
             }
             std::io::ErrorKind::UnexpectedEof | std::io::ErrorKind::ConnectionReset | std::io::ErrorKind::BrokenPipe => {
-                format!("{peer} closed its connection: it exited or was killed (its own log says why)")
+                ParallelError::PeerExited(format!("{peer} closed its connection: it exited or was killed (its own log says why)"))
             }
-            _ => format!("{peer}: {e}"),
-        };
-        ParallelError::Peer(what)
+            _ => ParallelError::Peer(format!("{peer}: {e}")),
+        }
     }
 }
 

@@ -6,7 +6,9 @@
 //! rank 0 (`ogd_parallel::tcp`; NCCL's id goes the same way). SIGTERM, SIGINT and SIGUSR1 are passed
 //! on to every rank. A rank that fails takes the others of its node down: they get SIGTERM (they save
 //! and stop at the end of their step; see the step loop), then SIGKILL after a grace period; launch
-//! exits with the failed rank's status. The other nodes' ranks find out at their next collective
+//! exits with the failed rank's status. A rank that failed only because a peer's connection closed
+//! exits with status 76 and is named only when no other rank of the node failed within 2 s: the
+//! launcher names the rank that went first, not the one that noticed. The other nodes' ranks find out at their next collective
 //! (rank 0's TCP group names the rank, node and host that left; a hung one after
 //! `parallel.timeout_s`), fail, and their launchers stop in the same way.
 
@@ -41,6 +43,9 @@ pub struct LaunchArgs {
     #[arg(last = true, required = true)]
     pub command: Vec<String>,
 }
+
+/// How long a rank's lost-peer exit waits for the failure that caused it to be reaped too.
+const LOST_PEER_WAIT: Duration = Duration::from_secs(2);
 
 static PENDING: AtomicI32 = AtomicI32::new(0);
 
@@ -100,8 +105,18 @@ pub fn run(a: &LaunchArgs) -> anyhow::Result<u8> {
     tracing::info!(ranks = a.nproc, world, node = a.node_rank, nodes = a.nnodes, master = %format!("{}:{port}", a.master_addr), "launched: ogd {}", a.command.join(" "));
 
     let mut failed: Option<(usize, i32)> = None;
+    // A rank that exited because a peer's connection closed (ParallelError::PEER_EXITED) is named
+    // only if no other rank's failure shows up within LOST_PEER_WAIT: the rank that went first is
+    // the one to name, and the polls do not see exits in the order they happened.
+    let mut lost_peer: Option<(usize, i32, Instant)> = None;
     let mut stopped_at: Option<Instant> = None;
+    let mut announced = false;
     let mut last_code = 0;
+    let stop_others = |children: &[(usize, Child)], rank: usize, code: i32, why: &str| {
+        let others = if children.is_empty() { String::new() } else { format!("; stopping the other {} rank(s) of this node", children.len()) };
+        eprintln!("ogd launch ({node}): rank {rank} exited with status {code}{why}{others}");
+        signal_all(children, libc::SIGTERM);
+    };
     while !children.is_empty() {
         let sig = PENDING.swap(0, Ordering::SeqCst);
         if sig != 0 {
@@ -115,17 +130,24 @@ pub fn run(a: &LaunchArgs) -> anyhow::Result<u8> {
                 let code = code_of(status);
                 last_code = last_code.max(code);
                 // 75: stopped on a signal after saving (the step loop's `Stopped`), not a failure.
-                if code != 0 && code != i32::from(crate::train::Stopped::EXIT_CODE) && failed.is_none() {
+                let failure = code != 0 && code != i32::from(crate::train::Stopped::EXIT_CODE);
+                if failure && code == i32::from(ogd_parallel::ParallelError::PEER_EXITED) {
+                    lost_peer = lost_peer.or(Some((rank, code, Instant::now())));
+                } else if failure && failed.is_none() {
                     failed = Some((rank, code));
-                    if !children.is_empty() {
-                        eprintln!("ogd launch ({node}): rank {rank} exited with status {code}; stopping the other {} rank(s) of this node", children.len());
-                        signal_all(&children, libc::SIGTERM);
-                        stopped_at = Some(Instant::now());
-                    }
                 }
             } else {
                 i += 1;
             }
+        }
+        if failed.is_none() {
+            failed = lost_peer.filter(|(_, _, at)| at.elapsed() > LOST_PEER_WAIT || children.is_empty()).map(|(rank, code, _)| (rank, code));
+        }
+        if let Some((rank, code)) = failed.filter(|_| !announced) {
+            let why = if lost_peer.is_some_and(|(r, ..)| r == rank) { " (a peer's connection closed)" } else { "" };
+            stop_others(&children, rank, code, why);
+            announced = true;
+            stopped_at = Some(Instant::now());
         }
         if stopped_at.is_some_and(|t| t.elapsed() > Duration::from_secs(a.grace_s)) {
             eprintln!("ogd launch ({node}): {} rank(s) still running {} s after the failure; killing them", children.len(), a.grace_s);

@@ -173,7 +173,13 @@ fn main() -> ExitCode {
             // Once on stderr; the run folder's JSON log (when there is one) gets it too.
             tracing::error!(target: logging::EXIT_TARGET, "{message}");
             eprintln!("error: {message}");
-            ExitCode::FAILURE
+            // A rank that failed only because a peer went first says so, for `ogd launch` to name the peer.
+            let lost_peer = e.chain().any(|c| matches!(c.downcast_ref::<ogd_parallel::ParallelError>(), Some(ogd_parallel::ParallelError::PeerExited(_))));
+            if lost_peer {
+                ExitCode::from(ogd_parallel::ParallelError::PEER_EXITED)
+            } else {
+                ExitCode::FAILURE
+            }
         }
     }
 }

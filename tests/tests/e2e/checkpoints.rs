@@ -254,6 +254,9 @@ fn killed_and_damaged_runs_end_as_the_uninterrupted_one() {
     assert_eq!(n1.status.code(), Some(86), "node 1 exits with the dead rank's status: {e1}");
     assert!(e1.contains("ogd launch (node 1 of 2): rank 3 exited with status 86"), "{e1}");
     assert!(!n0.status.success() && e0.contains("rank 3 on node 1 (host ") && e0.contains("closed its connection"), "node 0 stops, naming the rank and node: {e0}");
+    // Node 0's ranks failed only because rank 3 went first: their status says so, as does the launcher.
+    assert_eq!(n0.status.code(), Some(76), "node 0 exits with the lost-peer status: {e0}");
+    assert!(e0.contains("exited with status 76 (a peer's connection closed)"), "{e0}");
     assert!(t.elapsed() < Duration::from_secs(90), "the two nodes took {:?} to stop", t.elapsed());
 
     // A damaged checkpoint: one flipped bit in the newest is named, the previous one is used, and the
