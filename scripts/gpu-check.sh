@@ -124,13 +124,22 @@ step bench-distill-unfused-swiglu bash -c "'$OGD_BIN' bench distill ${OGD_BENCH_
   '$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --batch 4 --micro-batch 4 --no-checkpointing --unfused-swiglu --json '$OUT/bench-distill-ogd-norecompute-mb4-unfused-swiglu.json' &&
   python3 scripts/reference/compare_losses.py '$OUT/bench-distill-ogd.json' '$OUT/bench-distill-ogd-unfused-swiglu.json' --rtol 1e-2"
 # FP8 frozen weights (lora.fp8_base; `--fp8-base all`: the forward and input-gradient GEMMs FP8,
+# `weights`: stored FP8, every GEMM bf16,
 # `forward`: the forward's only) beside the bf16 default, at one sample a forward checkpointed and at
 # OGD_FP8_MICRO (default 8) a forward without recompute; the first steps' losses held to bf16's (the
 # gate FP8 must pass to be used: 1e-2), and doctor-kernels' fp8-linear holds the node to its operands.
-step bench-distill-fp8 bash -c "for m in all forward; do '$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --fp8-base \$m --phases 2 --json '$OUT/bench-distill-ogd-fp8-'\$m.json || exit 1; done;
+step bench-distill-fp8 bash -c "for m in all forward weights; do '$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --fp8-base \$m --phases 2 --json '$OUT/bench-distill-ogd-fp8-'\$m.json || exit 1; done;
   n=${OGD_FP8_MICRO:-8}; '$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --batch \$n --micro-batch \$n --no-checkpointing --fp8-base all --json '$OUT/bench-distill-ogd-norecompute-mb'\$n'-fp8-all.json' || exit 1;
   '$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --no-checkpointing --fp8-base all --json '$OUT/bench-distill-ogd-norecompute-fp8-all.json' || exit 1;
-  for m in all forward; do python3 scripts/reference/compare_losses.py '$OUT/bench-distill-ogd.json' '$OUT/bench-distill-ogd-fp8-'\$m.json --rtol 1e-2 || exit 1; done"
+  rc=0; for m in all forward weights; do python3 scripts/reference/compare_losses.py '$OUT/bench-distill-ogd.json' '$OUT/bench-distill-ogd-fp8-'\$m.json --rtol 1e-2 || rc=1; done; exit \$rc"
+# FP8-stored weights (`weights`: the one mode within the gate so far) at one a forward without recompute,
+# held to bench-distill-norecompute's bf16 losses: the 2.5x row with transformers' memory or less.
+step bench-distill-fp8-weights-norecompute bash -c "'$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --no-checkpointing --fp8-base weights --json '$OUT/bench-distill-ogd-norecompute-fp8-weights.json' &&
+  python3 scripts/reference/compare_losses.py '$OUT/bench-distill-ogd-norecompute.json' '$OUT/bench-distill-ogd-norecompute-fp8-weights.json' --rtol 1e-2"
+# The same step in f32 (no TF32): how far bf16's own losses are from it, beside FP8's (printed, not
+# gated: the yardstick for the 1e-2 gate above).
+step bench-distill-f32 bash -c "'$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --dtype f32 --json '$OUT/bench-distill-ogd-f32.json' || exit 1;
+  for r in '$OUT/bench-distill-ogd.json' '$OUT'/bench-distill-ogd-fp8-*.json; do [ -f \"\$r\" ] && python3 scripts/reference/compare_losses.py '$OUT/bench-distill-ogd-f32.json' \"\$r\" --rtol 1; done; true"
 step bench-model-nemo-fp8 bash -c "for m in all forward; do '$OGD_BIN' bench model --seq 4096 --batch 2 --no-checkpointing --chunk 1024 --fp8-base \$m --json '$OUT/bench-model-nemo-ogd-fp8-'\$m.json || exit 1; done"
 # Each of ogd's GPU kernels against its composite or libtorch's op (doctor's checks by name).
 step doctor-kernels bash -c "'$OGD_BIN' doctor --gpu --json > '$OUT/doctor.json'; python3 scripts/reference/doctor_checks.py '$OUT/doctor.json' nvrtc-kernel dropout-kernel worst-axis-kernel swiglu-kernel rms-norm-kernel rope-kv-kernel decode-attention-kernel fp8-linear batcher-graph"

@@ -36,11 +36,11 @@ pub struct Lora {
     pub base_fp8: Option<BaseFp8>,
 }
 
-/// The scales of an FP8 frozen weight and whether its input-gradient GEMM is FP8 too.
+/// The scales of an FP8 frozen weight and which of its GEMMs are FP8.
 pub struct BaseFp8 {
     /// [out] f32: row i of the weight is `q[i] * scale[i]`.
     pub scale: Tensor,
-    pub input_grad: bool,
+    pub gemms: ogd_ops::kernels::Fp8Gemms,
 }
 
 impl Lora {
@@ -83,7 +83,7 @@ impl Lora {
             Some(keys) => (ogd_ops::rng::keep_mask_rows(x, self.dropout, &keys)?, 1.0 / (1.0 - self.dropout)),
             None => (None, 1.0),
         };
-        let fp8 = self.base_fp8.as_ref().map(|f| ogd_ops::kernels::Fp8Weight { scale: &f.scale, input_grad: f.input_grad });
+        let fp8 = self.base_fp8.as_ref().map(|f| ogd_ops::kernels::Fp8Weight { scale: &f.scale, gemms: f.gemms });
         Ok(Some(ogd_ops::kernels::lora_linear(x, w, bias, &self.a, &self.b, keep.as_ref(), self.scaling * keep_scale, fp8)?))
     }
 
@@ -169,6 +169,7 @@ pub fn current_dropout_keys() -> Option<Vec<Key>> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use ogd_ops::kernels::Fp8Gemms;
     use tch::{Device, Kind};
 
     /// The layer and its adapter as one autograd node (`fused_backward`) give the composite's output
@@ -216,10 +217,10 @@ mod tests {
     }
 
     /// With an FP8 base weight the node is the GEMMs of the quantized operands: its output is x's
-    /// row-wise quantization times W's, dequantized, plus the adapter; its dx (`input_grad`) that of dy
-    /// times W's scales quantized per row against W's e4m3 values, or (`forward`) dy against W
-    /// dequantized; dA and dB as the bf16 node's (they do not touch W). And it stays near the exact
-    /// layer (e4m3's 2^-4 steps).
+    /// row-wise quantization times W's, dequantized (`weights`: x itself), plus the adapter; its dx
+    /// (`all`) that of dy times W's scales quantized per row against W's e4m3 values, or (`forward`,
+    /// `weights`) dy against W dequantized; dA and dB as the bf16 node's (they do not touch W). And it
+    /// stays near the exact layer (e4m3's 2^-4 steps).
     #[test]
     fn the_fp8_base_node_is_the_gemms_of_its_quantized_operands() {
         use ogd_ops::fp8::{dequantize, quantize_rows};
@@ -244,17 +245,18 @@ mod tests {
             let l = Lora { fused_backward: true, ..Lora::new(a.shallow_clone(), b.shallow_clone(), 0.5, 0.0, "p", true) };
             grads(&l.linear(&x, &w, Some(&bias)).unwrap().unwrap())
         };
-        for input_grad in [false, true] {
-            let l = Lora { fused_backward: true, base_fp8: Some(BaseFp8 { scale: ws.shallow_clone(), input_grad }), ..Lora::new(a.shallow_clone(), b.shallow_clone(), 0.5, 0.0, "p", true) };
+        for gemms in [Fp8Gemms::None, Fp8Gemms::Forward, Fp8Gemms::All] {
+            let l = Lora { fused_backward: true, base_fp8: Some(BaseFp8 { scale: ws.shallow_clone(), gemms }), ..Lora::new(a.shallow_clone(), b.shallow_clone(), 0.5, 0.0, "p", true) };
             let ours = grads(&l.linear(&x, &wq, Some(&bias)).unwrap().unwrap());
             let x2 = x.detach().reshape([-1, 32]);
             let (xq, xs) = quantize_rows(&x2, None).unwrap();
             let wd = dequantize(&wq, &ws, Kind::Float).unwrap();
             let lora_y = x2.matmul(&a.detach().tr()).matmul(&b.detach().tr()) * 0.5;
-            let y = (dequantize(&xq, &xs, Kind::Float).unwrap().matmul(&wd.tr()) + &bias + &lora_y).reshape([2, 5, 48]);
+            let x_used = if gemms == Fp8Gemms::None { x2.shallow_clone() } else { dequantize(&xq, &xs, Kind::Float).unwrap() };
+            let y = (x_used.matmul(&wd.tr()) + &bias + &lora_y).reshape([2, 5, 48]);
             let dy = g.reshape([-1, 48]);
             let lora_dx = dy.matmul(&b.detach()).matmul(&a.detach()) * 0.5;
-            let base_dx = if input_grad {
+            let base_dx = if gemms == Fp8Gemms::All {
                 let (dq, ds) = quantize_rows(&dy, Some(&ws)).unwrap();
                 dequantize(&dq, &ds, Kind::Float).unwrap().matmul(&wq.to_kind(Kind::Float))
             } else {
@@ -262,13 +264,13 @@ mod tests {
             };
             let dx = (base_dx + lora_dx).reshape([2, 5, 32]);
             assert!(rel(&ours[0], &y) < 1e-6, "output: {:.1e}", rel(&ours[0], &y));
-            assert!(rel(&ours[1], &dx) < 1e-6, "dx ({input_grad}): {:.1e}", rel(&ours[1], &dx));
+            assert!(rel(&ours[1], &dx) < 1e-6, "dx ({gemms:?}): {:.1e}", rel(&ours[1], &dx));
             for i in 2..4 {
                 assert!(rel(&ours[i], &exact[i]) < 1e-6, "d{} as the bf16 node's", ["A", "B"][i - 2]);
             }
             for (i, what) in ["output", "dx"].iter().enumerate() {
                 let gap = rel(&ours[i], &exact[i]);
-                assert!(gap > 1e-5 && gap < 0.1, "{what} ({input_grad}): {gap:.1e} from the exact layer, expected e4m3's rounding");
+                assert!(gap > 1e-5 && gap < 0.1, "{what} ({gemms:?}): {gap:.1e} from the exact layer, expected e4m3's rounding");
             }
         }
     }

@@ -106,22 +106,35 @@ pub fn set_fused_backward(model: &mut impl LoraTargets, on: bool) {
     }
 }
 
-/// FP8 for the adapted layers' frozen weights (`lora.fp8_base`): off (bf16, the default); `forward`:
-/// the weights e4m3fn with one scale per output row and the forward GEMMs FP8 (the input gradient a
-/// bf16 GEMM against the weight dequantized); `all`: the input gradient's GEMM FP8 as well.
+/// FP8 for the adapted layers' frozen weights (`lora.fp8_base`): off (bf16, the default); `weights`:
+/// the weights stored e4m3fn with one scale per output row (half their memory), every GEMM a bf16
+/// one against the weight dequantized; `forward`: the forward GEMMs FP8 (x quantized per row); `all`:
+/// the input gradient's GEMM FP8 as well.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Fp8Base {
     #[default]
     Off,
+    Weights,
     Forward,
     All,
 }
 
 impl Fp8Base {
+    /// Which GEMMs run in FP8 (for a mode other than off).
+    fn gemms(self) -> ogd_ops::kernels::Fp8Gemms {
+        use ogd_ops::kernels::Fp8Gemms;
+        match self {
+            Fp8Base::Off | Fp8Base::Weights => Fp8Gemms::None,
+            Fp8Base::Forward => Fp8Gemms::Forward,
+            Fp8Base::All => Fp8Gemms::All,
+        }
+    }
+
     pub fn name(self) -> &'static str {
         match self {
             Fp8Base::Off => "off",
+            Fp8Base::Weights => "weights",
             Fp8Base::Forward => "forward",
             Fp8Base::All => "all",
         }
@@ -133,9 +146,10 @@ impl std::str::FromStr for Fp8Base {
     fn from_str(s: &str) -> std::result::Result<Self, String> {
         match s {
             "off" => Ok(Fp8Base::Off),
+            "weights" => Ok(Fp8Base::Weights),
             "forward" => Ok(Fp8Base::Forward),
             "all" => Ok(Fp8Base::All),
-            _ => Err(format!("{s:?}: expected off, forward or all")),
+            _ => Err(format!("{s:?}: expected off, weights, forward or all")),
         }
     }
 }
@@ -164,11 +178,11 @@ pub fn set_fp8_base(model: &mut impl LoraTargets, mode: Fp8Base) -> Result<usize
         for (_, lin) in linears.iter_mut() {
             let l = lin.lora.as_mut().expect("kept adapted layers only");
             match &mut l.base_fp8 {
-                Some(f) => f.input_grad = mode == Fp8Base::All,
+                Some(f) => f.gemms = mode.gemms(),
                 None => {
                     let (q, scale) = ogd_ops::fp8::quantize_rows(&lin.weight, None)?;
                     lin.weight = q;
-                    l.base_fp8 = Some(crate::adapter::BaseFp8 { scale, input_grad: mode == Fp8Base::All });
+                    l.base_fp8 = Some(crate::adapter::BaseFp8 { scale, gemms: mode.gemms() });
                 }
             }
         }

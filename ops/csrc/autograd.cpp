@@ -123,25 +123,29 @@ at::Tensor fp8_mm(const at::Tensor& a_q, const at::Tensor& a_s, const at::Tensor
 // under dropout, in one masked add. W and the bias get no gradient: the caller routes a layer whose W
 // trains to the composite.
 //
-// FP8 base (w_scale given: w is e4m3fn [out, in] with one scale per output row): x W^T is the FP8 GEMM
-// of x quantized per row; the input gradient dy W is, with fp8_input_grad, the FP8 GEMM of dy times
-// W's scales quantized per row against W^T (transposed for the call: cuBLAS's FP8 GEMM takes K-major
-// operands only), else a bf16 GEMM against W dequantized.
+// FP8 base (w_scale given: w is e4m3fn [out, in] with one scale per output row; fp8_gemms as
+// ogd_ops::kernels::Fp8Gemms: 0 none, 1 forward, 2 all): x W^T is, from 1, the FP8 GEMM of x quantized
+// per row; the input gradient dy W is, at 2, the FP8 GEMM of dy times W's scales quantized per row
+// against W^T (transposed for the call: cuBLAS's FP8 GEMM takes K-major operands only); every other
+// GEMM is a bf16 one against W dequantized.
 struct LoraLinear : public torch::autograd::Function<LoraLinear> {
     // bias, keep and w_scale are optional (an undefined tensor cannot be an autograd input).
     static at::Tensor forward(torch::autograd::AutogradContext* ctx, const at::Tensor& x, const at::Tensor& w,
                               const std::optional<at::Tensor>& bias, const at::Tensor& a, const at::Tensor& b,
                               const std::optional<at::Tensor>& keep_, double scale,
-                              const std::optional<at::Tensor>& w_scale, bool fp8_input_grad) {
+                              const std::optional<at::Tensor>& w_scale, int64_t fp8_gemms) {
         const auto in = x.size(-1);
         auto x2 = x.reshape({-1, in});
         const at::Tensor keep = keep_.has_value() ? keep_->reshape({-1, in}) : at::Tensor();
         auto kept = keep.defined() ? at::where(keep, x2, at::zeros({}, x2.options())) : x2;
         at::Tensor y;
-        if (w_scale.has_value()) {
+        if (w_scale.has_value() && fp8_gemms >= 1) {
             auto [x_q, x_s] = quantize_rows(x2, at::Tensor());
             y = fp8_mm(x_q, x_s, w, *w_scale, x.scalar_type());
             if (bias.has_value()) y.add_(*bias);
+        } else if (w_scale.has_value()) {
+            auto wd = fp8_op(kDequantizeRows, w, *w_scale).first.to(x.scalar_type());
+            y = bias.has_value() ? at::addmm(*bias, x2, wd.t()) : at::mm(x2, wd.t());
         } else {
             y = bias.has_value() ? at::addmm(*bias, x2, w.t()) : at::mm(x2, w.t());
         }
@@ -153,7 +157,7 @@ struct LoraLinear : public torch::autograd::Function<LoraLinear> {
         }
         if (w_scale.has_value()) {
             ctx->saved_data["w_scale"] = *w_scale;
-            ctx->saved_data["fp8_input_grad"] = fp8_input_grad;
+            ctx->saved_data["fp8_gemms"] = fp8_gemms;
         }
         ctx->saved_data["scale"] = scale;
         auto shape = x.sizes().vec();
@@ -175,7 +179,7 @@ struct LoraLinear : public torch::autograd::Function<LoraLinear> {
         if (ctx->needs_input_grad(0)) {
             if (ctx->saved_data.count("w_scale") > 0) {
                 auto w_scale = ctx->saved_data["w_scale"].toTensor();
-                if (ctx->saved_data["fp8_input_grad"].toBool()) {
+                if (ctx->saved_data["fp8_gemms"].toInt() >= 2) {
                     auto [dy_q, dy_s] = quantize_rows(dy, w_scale);
                     dx = fp8_mm(dy_q, dy_s, fp8_op(kTranspose, w, at::Tensor()).first, at::ones({in}, w_scale.options()), dy.scalar_type());
                 } else {
@@ -204,14 +208,14 @@ struct LoraLinear : public torch::autograd::Function<LoraLinear> {
 // keep, bias, w_scale: null for none (w_scale: w is FP8, see LoraLinear). Returns a new tensor, or
 // null with a malloc'ed message.
 extern "C" at::Tensor* ogd_lora_linear(at::Tensor* x, at::Tensor* w, at::Tensor* bias, at::Tensor* a, at::Tensor* b,
-                                       at::Tensor* keep, double scale, at::Tensor* w_scale, int fp8_input_grad, char** error) {
+                                       at::Tensor* keep, double scale, at::Tensor* w_scale, int fp8_gemms, char** error) {
     try {
         *error = nullptr;
         std::optional<at::Tensor> bias_, keep_, w_scale_;
         if (bias) bias_ = *bias;
         if (keep) keep_ = *keep;
         if (w_scale) w_scale_ = *w_scale;
-        return new at::Tensor(LoraLinear::apply(*x, *w, bias_, *a, *b, keep_, scale, w_scale_, fp8_input_grad != 0));
+        return new at::Tensor(LoraLinear::apply(*x, *w, bias_, *a, *b, keep_, scale, w_scale_, static_cast<int64_t>(fp8_gemms)));
     } catch (const std::exception& e) {
         *error = strdup(e.what());
         return nullptr;

@@ -27,7 +27,7 @@ extern "C" {
         keep: *mut torch_sys::C_tensor,
         scale: f64,
         w_scale: *mut torch_sys::C_tensor,
-        fp8_input_grad: i32,
+        fp8_gemms: i32,
         error: *mut *mut c_char,
     ) -> *mut torch_sys::C_tensor;
     fn ogd_attach_grad2(
@@ -61,9 +61,18 @@ fn shim_tensor(out: *mut torch_sys::C_tensor, error: *mut c_char) -> Result<Tens
 #[derive(Clone, Copy)]
 pub struct Fp8Weight<'a> {
     pub scale: &'a Tensor,
-    /// The input gradient's GEMM in FP8 too (dy times W's scales quantized per row), else in bf16
-    /// against W dequantized.
-    pub input_grad: bool,
+    pub gemms: Fp8Gemms,
+}
+
+/// Which of an FP8 weight's GEMMs run in FP8; the others are bf16 GEMMs against W dequantized.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Fp8Gemms {
+    /// None: W is only stored in FP8 (its memory), x and dy stay bf16.
+    None = 0,
+    /// The forward's (x quantized per row).
+    Forward = 1,
+    /// The forward's and the input gradient's (dy times W's scales quantized per row).
+    All = 2,
 }
 
 /// A frozen linear and its LoRA adapter as one autograd node (csrc/autograd.cpp `LoraLinear`):
@@ -77,7 +86,7 @@ pub fn lora_linear(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, a: &Tensor, b:
     let ptr = |t: Option<&Tensor>| t.map_or(std::ptr::null_mut(), |t| t.as_ptr() as *mut _);
     // SAFETY: every non-null pointer is a live tch tensor (at::Tensor*) the shim only reads; it returns
     // a new heap tensor, or null with a malloc'ed message.
-    let out = unsafe { ogd_lora_linear(ptr(Some(x)), ptr(Some(w)), ptr(bias), ptr(Some(a)), ptr(Some(b)), ptr(keep), scale, ptr(fp8.map(|f| f.scale)), fp8.is_some_and(|f| f.input_grad) as i32, &mut error) };
+    let out = unsafe { ogd_lora_linear(ptr(Some(x)), ptr(Some(w)), ptr(bias), ptr(Some(a)), ptr(Some(b)), ptr(keep), scale, ptr(fp8.map(|f| f.scale)), fp8.map_or(0, |f| f.gemms as i32), &mut error) };
     shim_tensor(out, error)
 }
 

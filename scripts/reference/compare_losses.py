@@ -19,8 +19,10 @@ def main():
     n = min(len(x), len(y))
     if n == 0:
         sys.exit(f"no losses in {a.ref} or {a.other}")
-    worst = max(abs(p - q) / max(abs(p), 1e-12) for p, q in zip(x[:n], y[:n]))
-    print(f"{other['impl']} against {ref['impl']}: {n} step losses within {worst:.2e} (rtol {a.rtol})")
+    gaps = [(q - p) / max(abs(p), 1e-12) for p, q in zip(x[:n], y[:n])]
+    worst = max(abs(g) for g in gaps)
+    print(f"{other['impl']} against {ref['impl']}: {n} step losses within {worst:.2e} (rtol {a.rtol}); step by step "
+          + " ".join(f"{g:+.2e}" for g in gaps))
     sys.exit(0 if worst <= a.rtol else 1)
 
 

@@ -178,8 +178,9 @@ pub struct KernelArgs {
     /// SwiGLU as autograd's silu and mul, as `run.fused_swiglu = false` (the default on the CPU).
     #[arg(long)]
     pub unfused_swiglu: bool,
-    /// FP8 for the adapted layers' frozen weights, as `lora.fp8_base`: off (bf16), forward (the
-    /// forward GEMMs FP8) or all (the input gradient's too). Not for `bench decoder`.
+    /// FP8 for the adapted layers' frozen weights, as `lora.fp8_base`: off (bf16), weights (stored
+    /// FP8, GEMMs bf16), forward (the forward GEMMs FP8) or all (the input gradient's too). Not for
+    /// `bench decoder`.
     #[arg(long, default_value = "off")]
     pub fp8_base: ogd_models::lora::Fp8Base,
     /// After the timed steps, one more inside the CUDA profiler's capture range, for `ncu

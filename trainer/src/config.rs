@@ -1083,6 +1083,8 @@ mod tests {
         assert_eq!(DistillJob::default().lora.fp8_base, Fp8Base::Off);
         let job: DistillJob = load(None, None, &["lora.fp8_base=\"all\"".into()]).unwrap();
         assert_eq!(job.lora.fp8_base, Fp8Base::All);
+        let job: DistillJob = load(None, None, &["lora.fp8_base=\"weights\"".into()]).unwrap();
+        assert_eq!(job.lora.fp8_base, Fp8Base::Weights);
         let e = load::<DistillJob>(None, None, &["lora.fp8_base=\"e5m2\"".into()]).unwrap_err().to_string();
         assert!(e.contains("lora.fp8_base"), "{e}");
         let e = load::<DistillJob>(None, None, &["lora.fp8_base=\"forward\"".into(), "lora.fused_backward=false".into()]).unwrap_err().to_string();

@@ -653,9 +653,11 @@ fn fp8_linear_check() -> Result<String, (Status, String)> {
         let want_y = dequantize(&xq, &xs, Kind::Float)?.f_matmul(&wd.f_tr()?)?.f_add(&lora_y)?;
         let lora_dx = f(&dy)?.f_matmul(&f(&b)?)?.f_matmul(&f(&a)?)?.f_mul_scalar(0.5)?;
         let mut said = Vec::new();
-        for input_grad in [true, false] {
-            let (y, dx) = node(Some(ogd_ops::kernels::Fp8Weight { scale: &ws, input_grad }))?;
-            let base_dx = if input_grad {
+        use ogd_ops::kernels::Fp8Gemms;
+        for gemms in [Fp8Gemms::All, Fp8Gemms::Forward, Fp8Gemms::None] {
+            let (y, dx) = node(Some(ogd_ops::kernels::Fp8Weight { scale: &ws, gemms }))?;
+            let want_y = if gemms == Fp8Gemms::None { f(&x)?.f_matmul(&wd.f_tr()?)?.f_add(&lora_y)? } else { want_y.shallow_clone() };
+            let base_dx = if gemms == Fp8Gemms::All {
                 let (dq, ds) = quantize_rows(&dy, Some(&ws))?;
                 dequantize(&dq, &ds, Kind::Float)?.f_matmul(&f(&wq)?)?
             } else {
@@ -663,8 +665,8 @@ fn fp8_linear_check() -> Result<String, (Status, String)> {
             };
             let want_dx = base_dx.f_add(&lora_dx)?;
             let (gy, gdx) = (gap(&y, &want_y)?, gap(&dx, &want_dx)?);
-            anyhow::ensure!(gy <= 8e-3 && gdx <= 8e-3, "FP8 node (input_grad {input_grad}) against the GEMMs of its quantized operands: output {gy:.1e}, dx {gdx:.1e} of the largest; tolerance 8e-3");
-            said.push(format!("{}: output {:.1e}, dx {:.1e} from the bf16 layer", if input_grad { "all" } else { "forward" }, gap(&y, &y16)?, gap(&dx, &dx16)?));
+            anyhow::ensure!(gy <= 8e-3 && gdx <= 8e-3, "FP8 node ({gemms:?} GEMMs FP8) against the GEMMs of its quantized operands: output {gy:.1e}, dx {gdx:.1e} of the largest; tolerance 8e-3");
+            said.push(format!("{}: output {:.1e}, dx {:.1e} from the bf16 layer", match gemms { Fp8Gemms::All => "all", Fp8Gemms::Forward => "forward", Fp8Gemms::None => "weights" }, gap(&y, &y16)?, gap(&dx, &dx16)?));
         }
         Ok(format!("FP8 quantizer, transpose and dequantizer kernels equal their composites bit for bit; the FP8 LoRA node equals the GEMMs of its quantized operands (within a bf16 rounding); {}", said.join("; ")))
     };

@@ -113,6 +113,17 @@ fn step_benchmarks_and_their_references_agree_on_the_problem() {
     assert!(ours["chunked_vs_naive_rel_err"].as_f64().unwrap() <= 1e-3);
     // --phases: where the step's time went, each phase holding its children.
     breakdown_holds(&ours, &["step/embed", "step/forward/attention", "step/forward/mlp", "step/loss", "step/backward/recompute/attention", "step/backward/grad", "step/optimizer"]);
+    // --dtype f32: the reference the GPU check holds bf16's and FP8's losses to; FP8 refuses it.
+    let f32_out = d("distill-ogd-f32.json");
+    let mut f32_args = vec!["-q", "bench", "distill", "--device", "cpu", "--model-config", "jobs/tiny/student-config.json", "--chunk", "16", "--dtype", "f32", "--json", &f32_out];
+    f32_args.extend(shape);
+    ok(&mut ogd_tests::ogd(&f32_args), "ogd bench distill --dtype f32");
+    let f32_report = report(&dir.join("distill-ogd-f32.json"));
+    assert_eq!(f32_report["dtype"], "Float", "{f32_report}");
+    let (lb, lf) = (ours["losses"][0].as_f64().unwrap(), f32_report["losses"][0].as_f64().unwrap());
+    assert!(lb != lf && (lb - lf).abs() <= 1e-2 * lf.abs(), "bf16's first loss {lb} against f32's {lf}");
+    let refused = ogd_tests::ogd(&[f32_args.as_slice(), &["--fp8-base", "all"]].concat()).output().unwrap();
+    assert!(!refused.status.success() && String::from_utf8_lossy(&refused.stderr).contains("does not go with --dtype f32"), "{}", String::from_utf8_lossy(&refused.stderr));
 
     // Two samples a step, accumulated one by one and packed into one forward (`--micro-batch 2`):
     // the same loss (bf16 on the CPU: within 2e-2), each beside the reference doing the same.
@@ -145,6 +156,7 @@ fn step_benchmarks_and_their_references_agree_on_the_problem() {
     assert_eq!(accumulated["fused_swiglu"], false, "on the CPU SwiGLU is autograd's unless asked");
     // FP8 frozen weights (the GEMMs of the quantized operands in f32 on the CPU): near bf16's losses.
     assert_eq!(switched("--fp8-base=all", "distill-ogd-b2-fp8-all.json", "1e-2")["fp8_base"], "all");
+    assert_eq!(switched("--fp8-base=weights", "distill-ogd-b2-fp8-weights.json", "1e-2")["fp8_base"], "weights");
     assert_eq!(accumulated["fp8_base"], "off");
     assert_eq!((accumulated["micro_batch"].as_u64(), packed["micro_batch"].as_u64()), (Some(1), Some(2)));
     let (la, lp) = (accumulated["loss"].as_f64().unwrap(), packed["loss"].as_f64().unwrap());

@@ -87,6 +87,10 @@ pub struct DistillBenchArgs {
     /// cuda measures; cpu only smoke-tests the code path and the report (use a tiny --config).
     #[arg(long, value_enum, default_value = "cuda")]
     pub device: crate::config::DeviceChoice,
+    /// The weights' and activations' dtype: f32 is the reference the bf16 step's (and FP8's) losses
+    /// are measured against (no TF32), not a speed setting.
+    #[arg(long, value_enum, default_value = "bf16")]
+    pub dtype: crate::forward::Dtype,
     #[command(flatten)]
     pub kernels: super::KernelArgs,
 }
@@ -122,7 +126,8 @@ pub fn run(a: &DistillBenchArgs) -> anyhow::Result<()> {
     ensure!(a.batch % ranks == 0, "--batch {} over {ranks} ranks: give a multiple of the rank count (every rank takes as many samples)", a.batch);
     let mb = a.micro_batch.unwrap_or(job.parallel.train_micro_batch_size_per_gpu as usize);
     ensure!(mb >= 1, "--micro-batch must be at least 1 sample");
-    let kind = Kind::BFloat16;
+    let kind = a.dtype.kind();
+    ensure!(kind == Kind::BFloat16 || a.kernels.fp8_base == ogd_models::lora::Fp8Base::Off, "--fp8-base quantizes bf16 weights: it does not go with --dtype f32");
     let mut v: serde_json::Value = match &a.model_config {
         Some(p) => serde_json::from_str(&std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?).with_context(|| format!("{}: not JSON", p.display()))?,
         None => serde_json::from_str(INTERNVL3_8B)?,
@@ -261,7 +266,7 @@ pub fn run(a: &DistillBenchArgs) -> anyhow::Result<()> {
     // which bounds the step at bytes / bandwidth.
     // Per rank (each rank has its own link to the host): its share of the batch.
     let streamed = 2 * (a.batch / ranks).div_ceil(mb) as u64 * student.store.borrow().streamed_bytes_per_pass();
-    let extra = serde_json::json!({"micro_batch": mb, "chunked_vs_naive_rel_err": worst, "offload_param": offload_param, "offload_optimizer": offload_opt, "adamw_overlapped": overlapped, "kept_layers": kept, "ranks": ranks, "zero_stage": stage, "recompute_layers": job.distill.recompute_layers});
+    let extra = serde_json::json!({"micro_batch": mb, "dtype": format!("{kind:?}"), "chunked_vs_naive_rel_err": worst, "offload_param": offload_param, "offload_optimizer": offload_opt, "adamw_overlapped": overlapped, "kept_layers": kept, "ranks": ranks, "zero_stage": stage, "recompute_layers": job.distill.recompute_layers});
     let h2d = if offload_param { Some(pinned_h2d_gbps(dev)?) } else { None };
     let mut result = super::measure_steps(&report, dev, a.iters, extra, &mut step)?;
     super::merge(&mut result, switches);
