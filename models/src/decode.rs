@@ -528,7 +528,14 @@ pub(crate) fn step_layer(l: &DecoderLayer, x: &Tensor, rope: &Rope, mask: &Tenso
         let flat = |t: &Tensor, rows: i64| -> Result<Tensor> { Ok(t.f_reshape([b * kvh, rows, d])?) };
         match ogd_ops::decode::attend_split(&flat(&grouped, g)?, &flat(k_cache, slots)?, &flat(v_cache, slots)?, mask)? {
             Some(o) => o,
-            None => attend_by_gemms(&grouped, k_cache, v_cache, mask)?,
+            None => {
+                // Said once: the bench's report names the attention asked for, not this fallback.
+                static FELL_BACK: std::sync::Once = std::sync::Once::new();
+                if k_cache.device().is_cuda() {
+                    FELL_BACK.call_once(|| tracing::warn!(kind = ?k_cache.kind(), g, d, slots, "--decode-attention split does not apply here (it takes bf16, d 64 or 128, at most 8 query rows a kv head, 16,384 slots): attending by GEMMs"));
+                }
+                attend_by_gemms(&grouped, k_cache, v_cache, mask)?
+            }
         }
     } else if fused.is_some_and(|(f, _)| f.attends_by_gemm()) {
         attend_by_gemms(&grouped, k_cache, v_cache, mask)?

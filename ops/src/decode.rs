@@ -96,13 +96,16 @@ fn rope_kv_cuda(a: &RopeKv) -> Result<Tensor> {
 /// The slots each block of `decode_attention_split` takes (kernels/decode.cu's DECODE_CHUNK).
 const SPLIT_CHUNK: i64 = 64;
 /// The most query rows a kv head may have there (DECODE_MAX_G).
-const SPLIT_MAX_G: i64 = 16;
+const SPLIT_MAX_G: i64 = 8;
+/// The most splits `decode_attention_combine` takes (DECODE_MAX_SPLITS): 16,384 slots.
+const SPLIT_MAX_SPLITS: i64 = 256;
 
 /// Attention of `q` [bh, g, d] over every slot of `k`, `v` [bh, slots, d] under `mask` (additive,
 /// f32, [bh, g, slots]) split over the slots (kernels/decode.cu `decode_attention_split`, then
 /// `decode_attention_combine`): o [bh, g, d]. The probabilities stay f32, so it agrees with two GEMMs
 /// that round them to bf16 within a bf16 rounding. None where the kernel does not apply (not CUDA
-/// bf16, d not a multiple of 32 up to 256, more than 16 query rows a kv head): the caller's other path.
+/// bf16, d not 64 or 128, more than 8 query rows a kv head, more than 16,384 slots): the caller's
+/// other path.
 pub fn attend_split(q: &Tensor, k: &Tensor, v: &Tensor, mask: &Tensor) -> Result<Option<Tensor>> {
     use crate::cuda::{kernel_arg, Gpu};
     let (bh, g, d) = match q.size()[..] {
@@ -116,12 +119,17 @@ pub fn attend_split(q: &Tensor, k: &Tensor, v: &Tensor, mask: &Tensor) -> Result
         }
     }
     let Device::Cuda(ordinal) = q.device() else { return Ok(None) };
-    if q.kind() != Kind::BFloat16 || d % 32 != 0 || d > 256 || g > SPLIT_MAX_G || slots == 0 || !kernel_available(q.device(), q.kind()) {
+    let splits = (slots + SPLIT_CHUNK - 1) / SPLIT_CHUNK;
+    let name = match d {
+        64 => "decode_attention_split_d64",
+        128 => "decode_attention_split_d128",
+        _ => return Ok(None),
+    };
+    if q.kind() != Kind::BFloat16 || g > SPLIT_MAX_G || slots == 0 || splits > SPLIT_MAX_SPLITS || !kernel_available(q.device(), q.kind()) {
         return Ok(None);
     }
     let gpu = Gpu::get(ordinal)?;
     let (q, k, v, mask) = (q.f_contiguous()?, k.f_contiguous()?, v.f_contiguous()?, mask.f_contiguous()?);
-    let splits = (slots + SPLIT_CHUNK - 1) / SPLIT_CHUNK;
     let opts = (Kind::Float, q.device());
     let (m, l, acc) = (Tensor::f_empty([bh, splits, g], opts)?, Tensor::f_empty([bh, splits, g], opts)?, Tensor::f_empty([bh, splits, g, d], opts)?);
     let o = Tensor::f_empty([bh, g, d], (Kind::BFloat16, q.device()))?;
@@ -134,23 +142,25 @@ pub fn attend_split(q: &Tensor, k: &Tensor, v: &Tensor, mask: &Tensor) -> Result
         kernel_arg(&gpu, "part_l", &l, Kind::Float)?,
         kernel_arg(&gpu, "part_acc", &acc, Kind::Float)?,
     ];
-    if ptrs[1] % 16 != 0 {
+    // Each lane's slice of a k or v row is one 4- or 8-byte load.
+    if ptrs[1] % 16 != 0 || ptrs[2] % 16 != 0 {
         return Ok(None);
     }
     let (mut gg, mut dd, mut sl, mut sp, mut scale) = (g as i32, d as i32, slots as i32, splits as i32, 1.0f32 / (d as f32).sqrt());
-    let split = gpu.function("decode", "decode_attention_split")?;
+    let split = gpu.function("decode", name)?;
     let mut params: Vec<*mut std::ffi::c_void> = ptrs.iter_mut().map(|p| (p as *mut u64).cast()).collect();
-    params.extend([(&mut gg as *mut i32).cast(), (&mut dd as *mut i32).cast(), (&mut sl as *mut i32).cast(), (&mut sp as *mut i32).cast(), (&mut scale as *mut f32).cast()]);
-    // SAFETY: the twelve parameters match decode_attention_split's; q, k, v, mask are this function's
-    // contiguous borrows or copies of the shapes checked above, the partials its own, all on this device.
-    unsafe { crate::kernels::launch_on_torch_stream(&split, ordinal, (splits as u32, bh as u32, 1), (d as u32, 1, 1), &mut params, "launching decode_attention_split") }?;
+    params.extend([(&mut gg as *mut i32).cast(), (&mut sl as *mut i32).cast(), (&mut sp as *mut i32).cast(), (&mut scale as *mut f32).cast()]);
+    // SAFETY: the eleven parameters match decode_attention_split_d*'s (d as its name says); q, k, v,
+    // mask are this function's contiguous borrows or copies of the shapes checked above, the partials
+    // its own, all on this device.
+    unsafe { crate::kernels::launch_on_torch_stream(&split, ordinal, (splits as u32, bh as u32, 1), (128, 1, 1), &mut params, "launching decode_attention_split") }?;
     let mut ptrs2 = [ptrs[4], ptrs[5], ptrs[6], kernel_arg(&gpu, "o", &o, Kind::BFloat16)?];
     let combine = gpu.function("decode", "decode_attention_combine")?;
     let mut params2: Vec<*mut std::ffi::c_void> = ptrs2.iter_mut().map(|p| (p as *mut u64).cast()).collect();
     params2.extend([(&mut gg as *mut i32).cast(), (&mut dd as *mut i32).cast(), (&mut sp as *mut i32).cast()]);
     // SAFETY: the seven parameters match decode_attention_combine's; the partials were written by the
     // launch before on the same stream, o is returned.
-    unsafe { crate::kernels::launch_on_torch_stream(&combine, ordinal, (bh as u32, 1, 1), (d as u32, 1, 1), &mut params2, "launching decode_attention_combine") }?;
+    unsafe { crate::kernels::launch_on_torch_stream(&combine, ordinal, (g as u32, bh as u32, 1), (d as u32, 1, 1), &mut params2, "launching decode_attention_combine") }?;
     Ok(Some(o))
 }
 

@@ -61,109 +61,190 @@ extern "C" __global__ void decode_rope_kv_f32(const float* y, const float* cos, 
 // The fused decode step's attention over the KV cache, split over the cache's slots (flash-decoding;
 // `--decode-attention split`, ogd_ops::decode::attend_split): libtorch's attention kernel tiles batch x
 // kv head x 64 queries and so runs on a few SMs at batch 1, and the two-GEMM path takes four kernels a
-// layer; this is two. decode_attention_split: block (split, bh) takes DECODE_CHUNK slots of one sample's
-// kv head: the scores of its g query rows (q k / sqrt(d) + the additive mask, f32), their max and
-// exp-sum, and the probabilities times v, written as partials [bh, split, g] (m, l) and [bh, split, g, d]
-// (acc). decode_attention_combine: block bh rescales the splits' partials to their common max and
-// writes o [bh, g, d] in bf16. Probabilities stay f32 (the GEMM path rounds them to bf16 for its second
-// GEMM): the two agree within a bf16 rounding.
+// layer; this is two. decode_attention_split: block (split, bh), 128 threads, takes DECODE_CHUNK slots
+// of one sample's kv head. Every load a thread makes is issued before any arithmetic, so a block waits
+// one memory latency, not one a slot: for the scores, two threads a slot, each half a k row (one shuffle
+// sums the halves: no reduction across a warp per slot); for the values, each thread two dimensions of
+// a quarter or half of the slots, summed through shared memory. Session 32 measured the two earlier
+// forms on a GPU: one thread a slot with its loads one after another (10x slower than the GEMMs), and a
+// warp a slot with a 5-shuffle sum per slot and head (shuffle-bound, still slower). Scores and
+// probabilities stay f32 (the GEMM path rounds the probabilities to bf16 for its second GEMM): the two
+// agree within a bf16 rounding. Partials: [bh, split, g] (m, l) and [bh, split, g, d] (acc).
+// decode_attention_combine: block (j, bh) rescales the splits' partials of query row j to their common
+// max and writes o [bh, g, d] in bf16.
 #define DECODE_CHUNK 64
-#define DECODE_MAX_G 16
+#define DECODE_MAX_G 8
+#define DECODE_MAX_SPLITS 256
 #define DECODE_NEG_INF __int_as_float(0xff800000)
 
-// blockDim.x == d (a multiple of 32, at most 256); q [bh, g, d], k, v [bh, slots, d] bf16; mask [bh, g,
-// slots] f32; g <= DECODE_MAX_G.
-extern "C" __global__ void decode_attention_split(const unsigned short* q, const unsigned short* k, const unsigned short* v,
-                                                  const float* mask, float* part_m, float* part_l, float* part_acc,
-                                                  int g, int d, int slots, int splits, float scale) {
-    __shared__ float qs[DECODE_MAX_G * 256];
-    __shared__ float p[DECODE_MAX_G][DECODE_CHUNK];
-    __shared__ float stat[2][DECODE_MAX_G];
-    const int split = blockIdx.x, bh = blockIdx.y, t = threadIdx.x;
-    const int s0 = split * DECODE_CHUNK;
-    const int n = min(DECODE_CHUNK, slots - s0);
-    for (int i = t; i < g * d; i += blockDim.x) qs[i] = bf16_to_f32(q[(long long)bh * g * d + i]) * scale;
+// The two bf16 values of a 32-bit word (little-endian: the first is the low half).
+__device__ __forceinline__ float bf16_lo(unsigned int w) { return __uint_as_float(w << 16); }
+__device__ __forceinline__ float bf16_hi(unsigned int w) { return __uint_as_float(w & 0xffff0000u); }
+
+// q [bh, g, D], k, v [bh, slots, D] bf16 (k, v 16-byte aligned); mask [bh, g, slots] f32;
+// g <= DECODE_MAX_G; blockDim.x == 128.
+template <int D>
+__device__ void attention_split(const unsigned short* q, const unsigned short* k, const unsigned short* v, const float* mask,
+                                float* part_m, float* part_l, float* part_acc, int g, int slots, int splits, float scale) {
+    constexpr int C = DECODE_CHUNK, G = DECODE_MAX_G;
+    constexpr int HALF = D / 2, K16 = HALF / 8;          // scores: a thread's half row, in 16-byte loads
+    constexpr int PAIRS = D / 2, GROUPS = 128 / PAIRS;   // values: dimension pairs x slot groups
+    constexpr int PER = C / GROUPS;                      // slots a group
+    __shared__ float qs[G][D];
+    __shared__ float p[G][C];
+    __shared__ float stat_m[G], stat_l[G];
+    __shared__ float2 red[GROUPS][G][PAIRS];
+    const int t = threadIdx.x, split = blockIdx.x, bh = blockIdx.y;
+    const int s0 = split * C, n = min(C, slots - s0);
+    const int a_slot = t >> 1, a_half = t & 1;          // scores: slot s0 + a_slot, its half a_half
+    const int pair = t % PAIRS, group = t / PAIRS;       // values: dimensions 2 pair, 2 pair + 1
+    uint4 kr[K16];
+    if (a_slot < n) {
+        const uint4* src = reinterpret_cast<const uint4*>(k + ((long long)bh * slots + s0 + a_slot) * D + a_half * HALF);
+#pragma unroll
+        for (int i = 0; i < K16; ++i) kr[i] = src[i];
+    }
+    unsigned int vr[PER];
+#pragma unroll
+    for (int i = 0; i < PER; ++i) {
+        const int sl = group * PER + i;
+        vr[i] = sl < n ? *reinterpret_cast<const unsigned int*>(v + ((long long)bh * slots + s0 + sl) * D + 2 * pair) : 0u;
+    }
+    float mk[G];
+#pragma unroll
+    for (int j = 0; j < G; ++j) mk[j] = j < g && a_slot < n ? mask[((long long)bh * g + j) * slots + s0 + a_slot] : DECODE_NEG_INF;
+    // q's rows into shared memory, the loads issued together as well (a loop would wait on each).
+    constexpr int QR = G * D / 128;
+    unsigned short qv[QR];
+#pragma unroll
+    for (int r = 0; r < QR; ++r) qv[r] = t + r * 128 < g * D ? q[(long long)bh * g * D + t + r * 128] : 0;
+#pragma unroll
+    for (int r = 0; r < QR; ++r)
+        if (t + r * 128 < g * D) qs[(t + r * 128) / D][(t + r * 128) % D] = bf16_to_f32(qv[r]) * scale;
     __syncthreads();
-    // Scores: thread t takes slots s0 + t, s0 + t + blockDim.x, ..., each whole k row against every
-    // query row.
-    for (int c = t; c < n; c += blockDim.x) {
-        const long long slot = s0 + c;
-        const unsigned short* kr = k + ((long long)bh * slots + slot) * d;
-        float acc[DECODE_MAX_G];
+    // Scores: each thread's half of the dot products, the pair's halves summed by one shuffle.
+    float dot[G];
 #pragma unroll
-        for (int j = 0; j < DECODE_MAX_G; ++j) acc[j] = 0.0f;
-        for (int i = 0; i < d; i += 8) {
-            const uint4 kv8 = *reinterpret_cast<const uint4*>(kr + i);
-            const unsigned short* ks = reinterpret_cast<const unsigned short*>(&kv8);
+    for (int j = 0; j < G; ++j) dot[j] = 0.0f;
 #pragma unroll
-            for (int e = 0; e < 8; ++e) {
-                const float kf = bf16_to_f32(ks[e]);
+    for (int i = 0; i < K16; ++i) {
+        const unsigned int w[4] = {kr[i].x, kr[i].y, kr[i].z, kr[i].w};
 #pragma unroll
-                for (int j = 0; j < DECODE_MAX_G; ++j)
-                    if (j < g) acc[j] += qs[j * d + i + e] * kf;
+        for (int h = 0; h < 4; ++h) {
+            const int e = a_half * HALF + i * 8 + h * 2;
+            const float k0 = bf16_lo(w[h]), k1 = bf16_hi(w[h]);
+#pragma unroll
+            for (int j = 0; j < G; ++j) {
+                if (j < g) {
+                    const float2 qq = *reinterpret_cast<const float2*>(&qs[j][e]);
+                    dot[j] += qq.x * k0 + qq.y * k1;
+                }
             }
         }
+    }
 #pragma unroll
-        for (int j = 0; j < DECODE_MAX_G; ++j)
-            if (j < g) p[j][c] = acc[j] + mask[((long long)bh * g + j) * slots + slot];
+    for (int j = 0; j < G; ++j) {
+        dot[j] += __shfl_xor_sync(0xffffffffu, dot[j], 1);
+        if (a_half == 0 && j < g) p[j][a_slot] = a_slot < n ? dot[j] + mk[j] : DECODE_NEG_INF;
     }
     __syncthreads();
-    // Each query row's max and exp-sum over the chunk, one warp a row.
-    const int warp = t >> 5, lane = t & 31, warps = blockDim.x >> 5;
-    for (int j = warp; j < g; j += warps) {
-        float m = DECODE_NEG_INF;
-        for (int s = lane; s < n; s += 32) m = fmaxf(m, p[j][s]);
+    // Each query row's max and exp-sum over the chunk, a warp a row (C == 64: two values a lane).
+    const int warp = t >> 5, lane = t & 31;
+    for (int j = warp; j < g; j += 4) {
+        const float a0 = p[j][lane], a1 = p[j][lane + 32];
+        float m = fmaxf(a0, a1);
         for (int o = 16; o > 0; o >>= 1) m = fmaxf(m, __shfl_xor_sync(0xffffffffu, m, o));
-        float l = 0.0f;
-        for (int s = lane; s < n; s += 32) {
-            const float e = m == DECODE_NEG_INF ? 0.0f : expf(p[j][s] - m);
-            p[j][s] = e;
-            l += e;
-        }
+        const float e0 = m == DECODE_NEG_INF ? 0.0f : expf(a0 - m), e1 = m == DECODE_NEG_INF ? 0.0f : expf(a1 - m);
+        p[j][lane] = e0;
+        p[j][lane + 32] = e1;
+        float l = e0 + e1;
         for (int o = 16; o > 0; o >>= 1) l += __shfl_xor_sync(0xffffffffu, l, o);
         if (lane == 0) {
-            stat[0][j] = m;
-            stat[1][j] = l;
+            stat_m[j] = m;
+            stat_l[j] = l;
         }
     }
     __syncthreads();
-    // The probabilities times v: thread t owns dimension t of every query row.
-    float acc[DECODE_MAX_G];
+    // The probabilities times v: each thread its two dimensions over its group's slots.
+    float acc[G][2];
 #pragma unroll
-    for (int j = 0; j < DECODE_MAX_G; ++j) acc[j] = 0.0f;
-    const unsigned short* vr = v + ((long long)bh * slots + s0) * d + t;
-    for (int s = 0; s < n; ++s) {
-        const float vf = bf16_to_f32(vr[(long long)s * d]);
+    for (int j = 0; j < G; ++j) acc[j][0] = acc[j][1] = 0.0f;
 #pragma unroll
-        for (int j = 0; j < DECODE_MAX_G; ++j)
-            if (j < g) acc[j] += p[j][s] * vf;
+    for (int i = 0; i < PER; ++i) {
+        const int sl = group * PER + i;
+        const float v0 = bf16_lo(vr[i]), v1 = bf16_hi(vr[i]);
+#pragma unroll
+        for (int j = 0; j < G; ++j) {
+            if (j < g) {
+                const float pj = p[j][sl];
+                acc[j][0] += pj * v0;
+                acc[j][1] += pj * v1;
+            }
+        }
     }
-    const long long row = (long long)bh * splits + split;
 #pragma unroll
-    for (int j = 0; j < DECODE_MAX_G; ++j)
-        if (j < g) part_acc[(row * g + j) * d + t] = acc[j];
+    for (int j = 0; j < G; ++j)
+        if (j < g) red[group][j][pair] = make_float2(acc[j][0], acc[j][1]);
+    __syncthreads();
+    const long long row = (long long)bh * splits + split;
+    for (int idx = t; idx < g * PAIRS; idx += blockDim.x) {
+        const int j = idx / PAIRS, c = idx % PAIRS;
+        float2 a = make_float2(0.0f, 0.0f);
+#pragma unroll
+        for (int gr = 0; gr < GROUPS; ++gr) {
+            a.x += red[gr][j][c].x;
+            a.y += red[gr][j][c].y;
+        }
+        *reinterpret_cast<float2*>(&part_acc[(row * g + j) * D + 2 * c]) = a;
+    }
     if (t < g) {
-        part_m[row * g + t] = stat[0][t];
-        part_l[row * g + t] = stat[1][t];
+        part_m[row * g + t] = stat_m[t];
+        part_l[row * g + t] = stat_l[t];
     }
 }
 
-// blockDim.x == d; block bh. o [bh, g, d] bf16.
+extern "C" __global__ void decode_attention_split_d64(const unsigned short* q, const unsigned short* k, const unsigned short* v,
+                                                      const float* mask, float* part_m, float* part_l, float* part_acc,
+                                                      int g, int slots, int splits, float scale) {
+    attention_split<64>(q, k, v, mask, part_m, part_l, part_acc, g, slots, splits, scale);
+}
+
+extern "C" __global__ void decode_attention_split_d128(const unsigned short* q, const unsigned short* k, const unsigned short* v,
+                                                       const float* mask, float* part_m, float* part_l, float* part_acc,
+                                                       int g, int slots, int splits, float scale) {
+    attention_split<128>(q, k, v, mask, part_m, part_l, part_acc, g, slots, splits, scale);
+}
+
+// Block (j, bh), a multiple of 32 threads (d of them: one dimension each); splits <= DECODE_MAX_SPLITS.
+// o [bh, g, d] bf16. The first DECODE_COMBINE_HELD splits' partials are loaded before the reductions
+// (their loads in flight together), the rest after them.
+#define DECODE_COMBINE_HELD 32
 extern "C" __global__ void decode_attention_combine(const float* part_m, const float* part_l, const float* part_acc,
                                                     unsigned short* o, int g, int d, int splits) {
-    const int bh = blockIdx.x, t = threadIdx.x;
-    for (int j = 0; j < g; ++j) {
-        float m = DECODE_NEG_INF;
-        for (int s = 0; s < splits; ++s) m = fmaxf(m, part_m[((long long)bh * splits + s) * g + j]);
-        float l = 0.0f, acc = 0.0f;
-        for (int s = 0; s < splits; ++s) {
-            const long long r = ((long long)bh * splits + s) * g + j;
-            const float ms = part_m[r];
-            if (ms == DECODE_NEG_INF) continue;
-            const float w = expf(ms - m);
-            l += part_l[r] * w;
-            acc += part_acc[r * d + t] * w;
-        }
-        o[((long long)bh * g + j) * d + t] = f32_to_bf16(acc / l);
+    __shared__ float weight[DECODE_MAX_SPLITS];
+    const int j = blockIdx.x, bh = blockIdx.y, t = threadIdx.x;
+    const long long first = (long long)bh * splits * g + j;  // split s of row j: first + s * g
+    float held[DECODE_COMBINE_HELD];
+#pragma unroll
+    for (int s = 0; s < DECODE_COMBINE_HELD; ++s) held[s] = s < splits && t < d ? part_acc[(first + (long long)s * g) * d + t] : 0.0f;
+    // Thread s holds split s's (m, l) for the reductions; more splits than threads loop.
+    float m = DECODE_NEG_INF;
+    for (int s = t; s < splits; s += blockDim.x) m = fmaxf(m, part_m[first + (long long)s * g]);
+    m = block_reduce(m, MaxOp(), DECODE_NEG_INF);
+    float l = 0.0f;
+    for (int s = t; s < splits; s += blockDim.x) {
+        const float ms = part_m[first + (long long)s * g];
+        const float f = ms == DECODE_NEG_INF ? 0.0f : expf(ms - m);
+        weight[s] = f;
+        l += part_l[first + (long long)s * g] * f;
     }
+    __syncthreads();  // block_reduce's shared slots, read by the max above, are written again below
+    l = block_reduce(l, SumOp(), 0.0f);  // ends with a barrier: every weight is written
+    if (t >= d) return;
+    float a = 0.0f;
+#pragma unroll
+    for (int s = 0; s < DECODE_COMBINE_HELD; ++s)
+        if (s < splits) a += held[s] * weight[s];
+    for (int s = DECODE_COMBINE_HELD; s < splits; ++s) a += part_acc[(first + (long long)s * g) * d + t] * weight[s];
+    o[((long long)bh * g + j) * d + t] = f32_to_bf16(a / l);
 }
