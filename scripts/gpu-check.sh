@@ -142,7 +142,7 @@ step bench-distill-f32 bash -c "'$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARG
   for r in '$OUT/bench-distill-ogd.json' '$OUT'/bench-distill-ogd-fp8-*.json; do [ -f \"\$r\" ] && python3 scripts/reference/compare_losses.py '$OUT/bench-distill-ogd-f32.json' \"\$r\" --rtol 1; done; true"
 step bench-model-nemo-fp8 bash -c "for m in all forward; do '$OGD_BIN' bench model --seq 4096 --batch 2 --no-checkpointing --chunk 1024 --fp8-base \$m --json '$OUT/bench-model-nemo-ogd-fp8-'\$m.json || exit 1; done"
 # Each of ogd's GPU kernels against its composite or libtorch's op (doctor's checks by name).
-step doctor-kernels bash -c "'$OGD_BIN' doctor --gpu --json > '$OUT/doctor.json'; python3 scripts/reference/doctor_checks.py '$OUT/doctor.json' nvrtc-kernel dropout-kernel worst-axis-kernel swiglu-kernel rms-norm-kernel rope-kv-kernel decode-attention-kernel fp8-linear batcher-graph"
+step doctor-kernels bash -c "'$OGD_BIN' doctor --gpu --json > '$OUT/doctor.json'; python3 scripts/reference/doctor_checks.py '$OUT/doctor.json' nvrtc-kernel dropout-kernel worst-axis-kernel swiglu-kernel rms-norm-kernel rope-kv-kernel decode-attention-kernel decode-gemv-kernel fp8-linear batcher-graph"
 # RoPE by rotate_half (the old kernels; the same bits) beside bench-distill's roll, one switch apart.
 step bench-distill-rope-rotate-half bash -c "'$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --rope-rotate-half --json '$OUT/bench-distill-ogd-rope-rotate-half.json' &&
   '$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --batch 4 --micro-batch 4 --no-checkpointing --rope-rotate-half --json '$OUT/bench-distill-ogd-norecompute-mb4-rope-rotate-half.json'"
@@ -218,9 +218,14 @@ step bench-generate-sdpa-attention "$OGD_BIN" bench generate ${OGD_BENCH_GENERAT
 # The fused step's norms by libtorch's rms_norm (--libtorch-decode-norm) beside ogd's default kernel
 # (held to it by doctor-kernels' rms-norm-kernel).
 step bench-generate-libtorch-norm "$OGD_BIN" bench generate ${OGD_BENCH_GENERATE_ARGS:-} --libtorch-decode-norm --json "$OUT/bench-generate-ogd-libtorch-norm.json"
-# The fused step attending by ogd's split-over-slots kernel (--decode-attention split; held to the f32
-# attention by doctor-kernels' decode-attention-kernel) beside the default two GEMMs (bench-generate).
+# The fused step attending by ogd's split-over-slots kernel at every batch (--decode-attention split;
+# held to the f32 attention by doctor-kernels' decode-attention-kernel) beside the default auto.
 step bench-generate-split-attention "$OGD_BIN" bench generate ${OGD_BENCH_GENERATE_ARGS:-} --decode-attention split --json "$OUT/bench-generate-ogd-attention-split.json"
+# The fused step's linears at batch 1 by cuBLAS (--decode-cublas) beside the default matrix-vector
+# kernel (held to the f32 product by doctor-kernels' decode-gemv-kernel), and the attention by the GEMMs
+# at every batch (--decode-attention gemm) beside the default auto (the split kernel up to 8 samples).
+step bench-generate-cublas "$OGD_BIN" bench generate ${OGD_BENCH_GENERATE_ARGS:-} --decode-cublas --json "$OUT/bench-generate-ogd-cublas.json"
+step bench-generate-gemm-attention "$OGD_BIN" bench generate ${OGD_BENCH_GENERATE_ARGS:-} --decode-attention gemm --json "$OUT/bench-generate-ogd-attention-gemm.json"
 # RoPE and the cache writes by libtorch's ops (--decode-rope-ops) beside the default one kernel (held
 # to them bit for bit by doctor-kernels' rope-kv-kernel).
 step bench-generate-rope-ops "$OGD_BIN" bench generate ${OGD_BENCH_GENERATE_ARGS:-} --decode-rope-ops --json "$OUT/bench-generate-ogd-rope-ops.json"

@@ -89,14 +89,20 @@ pub struct DecodeKernels {
     /// them equal bit for bit on an H100). On by default: 6.40 ms a token instead of 6.73 at batch 1
     /// and 7.92 instead of 8.43 at batch 32 on an H100 (docs/benchmarks.md "Session 31").
     pub rope_kernel: bool,
+    /// The step's linears (q/k/v, o, gate, up, down, the LM head) at batch 1 by ogd's matrix-vector
+    /// kernel (`ogd_ops::gemv`) instead of cuBLAS's GEMMs, which read the weights at ~84% of the copy
+    /// bandwidth there. On by default: with the split attention a token took 5.85 ms instead of 6.42
+    /// on an H100 (1.22x the bound; session 32); at 4 samples the kernel was slower (7.63 against 6.67
+    /// ms), so larger batches keep cuBLAS.
+    pub gemv: bool,
 }
 
 impl DecodeKernels {
-    pub const DEFAULT: DecodeKernels = DecodeKernels { attention: DecodeAttention::Gemm, norm_kernel: true, rope_kernel: true };
+    pub const DEFAULT: DecodeKernels = DecodeKernels { attention: DecodeAttention::Auto, norm_kernel: true, rope_kernel: true, gemv: true };
 
     /// The report's fields (`ogd bench generate|serve`).
     pub fn to_json(self) -> serde_json::Value {
-        serde_json::json!({"attention": self.attention.name(), "norm_kernel": self.norm_kernel, "rope_kernel": self.rope_kernel})
+        serde_json::json!({"attention": self.attention.name(), "norm_kernel": self.norm_kernel, "rope_kernel": self.rope_kernel, "gemv": self.gemv})
     }
 }
 
@@ -122,31 +128,39 @@ pub fn decode_kernels() -> DecodeKernels {
 /// libtorch's attention kernel parallelises over (sample, kv head, 64-query tile), so one sample's
 /// step runs on 4 of the card's 132 SMs for InternVL3-8B's 4 kv heads and walks all of the cache's
 /// slots in each: 77 us a layer on an H200, 26% of the step (docs/benchmarks.md "Session 30").
-/// [`DecodeAttention::Gemm`], the default, attends by two batched GEMMs instead (the scores, in f32,
-/// with the scale and the additive mask in the first GEMM's epilogue; a softmax in f32; the values),
-/// which cuBLAS spreads over the slots: on an H200 a token took 5.65 ms instead of 7.30 at batch 1
-/// and 7.10 instead of 7.86 at batch 32.
+/// [`DecodeAttention::Gemm`] attends by two batched GEMMs instead (the scores, in f32, with the scale
+/// and the additive mask in the first GEMM's epilogue; a softmax in f32; the values), which cuBLAS
+/// spreads over the slots: on an H200 a token took 5.65 ms instead of 7.30 at batch 1 and 7.10 instead
+/// of 7.86 at batch 32. [`DecodeAttention::Split`], ogd's kernel, is faster still up to 8 samples and
+/// slower at 32 (an H100, session 32: 6.42 against 6.60 ms at 1, 6.67 against 6.78 at 4, 6.99 against
+/// 7.08 at 8, 8.56 against 8.13 at 32), so the default, [`DecodeAttention::Auto`], takes each where it
+/// measured faster.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum DecodeAttention {
-    /// Two batched GEMMs and a softmax.
+    /// Split up to [`SPLIT_UP_TO`] samples a step, the GEMMs beyond.
     #[default]
+    Auto,
+    /// Two batched GEMMs and a softmax.
     Gemm,
     /// libtorch's `scaled_dot_product_attention`: the comparison.
     Sdpa,
     /// Split over the cache's slots by our kernel (flash-decoding, `ogd_ops::decode::attend_split`):
     /// two launches a layer where the GEMMs take four; the GEMMs where it does not apply (off CUDA).
-    /// Not yet measured on a GPU.
     Split,
 }
+
+/// The most samples a step attends by the split kernel under [`DecodeAttention::Auto`].
+pub const SPLIT_UP_TO: i64 = 8;
 
 impl std::str::FromStr for DecodeAttention {
     type Err = String;
     fn from_str(s: &str) -> std::result::Result<Self, String> {
         match s {
+            "auto" => Ok(DecodeAttention::Auto),
             "sdpa" => Ok(DecodeAttention::Sdpa),
             "gemm" => Ok(DecodeAttention::Gemm),
             "split" => Ok(DecodeAttention::Split),
-            other => Err(format!("unknown decode attention {other:?}: expected gemm, split or sdpa")),
+            other => Err(format!("unknown decode attention {other:?}: expected auto, gemm, split or sdpa")),
         }
     }
 }
@@ -154,10 +168,16 @@ impl std::str::FromStr for DecodeAttention {
 impl DecodeAttention {
     pub fn name(self) -> &'static str {
         match self {
+            DecodeAttention::Auto => "auto",
             DecodeAttention::Sdpa => "sdpa",
             DecodeAttention::Gemm => "gemm",
             DecodeAttention::Split => "split",
         }
+    }
+
+    /// Whether a step of `batch` samples attends by the split kernel.
+    pub fn splits(self, batch: i64) -> bool {
+        self == DecodeAttention::Split || (self == DecodeAttention::Auto && batch <= SPLIT_UP_TO)
     }
 }
 
@@ -196,10 +216,28 @@ impl FusedStep {
         norm.forward(x)
     }
 
+    /// `x` [rows, k] W^T (+ bias) (+ residual [rows, n]) as this step runs its linears: ogd's
+    /// matrix-vector kernel at one row with [`DecodeKernels::gemv`], else libtorch's GEMMs (`addmm`
+    /// into the residual or bias).
+    fn linear(&self, x: &Tensor, w: &Tensor, bias: Option<&Tensor>, residual: Option<&Tensor>) -> Result<Tensor> {
+        Ok(if self.kernels.gemv && x.size().first() == Some(&1) { ogd_ops::gemv::linear(x, w, bias, residual)? } else { ogd_ops::gemv::linear_composite(x, w, bias, residual)? })
+    }
+
+    /// The LM head's logits [B, 1, vocab] of the last layer's `h` [B, 1, hidden], as `Qwen2::head`.
+    pub(crate) fn head(&self, model: &Qwen2, h: &Tensor) -> Result<Tensor> {
+        let b = h.size()[0];
+        let n = model.norm.forward(h)?;
+        let logits = self.linear(&n.f_reshape([b, -1])?, model.lm_head.as_ref().unwrap_or(&model.embed_tokens), None, None)?.f_view([b, 1, -1])?;
+        Ok(match &model.logit_bias {
+            Some(bias) => logits + bias,
+            None => logits,
+        })
+    }
+
     /// Whether the step attends by GEMMs or the split kernel ([`DecodeAttention`]), which both take
     /// the mask additive in f32, laid out as the scores.
     pub(crate) fn attends_by_gemm(&self) -> bool {
-        matches!(self.kernels.attention, DecodeAttention::Gemm | DecodeAttention::Split)
+        matches!(self.kernels.attention, DecodeAttention::Auto | DecodeAttention::Gemm | DecodeAttention::Split)
     }
 
     /// The step's RoPE at `positions` [B] ([B, 1, 1, d]): cos, and the signed sin when fused.
@@ -433,7 +471,10 @@ pub fn generate(
         let _ = step.key_valid.shallow_clone().f_index_fill_(1, &step.slot, 1)?;
         let mask = FusedStep::mask(fused, &step.key_valid, kind)?;
         let h = sweep(store, 0..n_layers, false, x, |i, h| step_layer(&model.layers[i], h, &rope, &mask, &step.slot, &k_cache[i], &v_cache[i], fused.map(|f| (f, i))))?;
-        let (_, logits) = model.head(&h)?;
+        let logits = match fused {
+            Some(f) => f.head(model, &h)?,
+            None => model.head(&h)?.1,
+        };
         let next = sampling.pick(&logits.f_squeeze_dim(1)?, rng_step)?;
         step.next.shallow_clone().f_copy_(&next)?;
         step.ids.shallow_clone().f_copy_(&next.f_view([b, 1])?)?;
@@ -507,7 +548,7 @@ pub(crate) fn step_layer(l: &DecoderLayer, x: &Tensor, rope: &Rope, mask: &Tenso
         (Some((f, _)), Some((w, bias))) => {
             // [B, heads + 2 kv heads, d]: q's heads, then k's, then v's; RoPE and the cache writes by
             // `ogd_ops::decode::rope_kv` (one kernel, or the roll form's ops).
-            let y = xn.f_linear(w, bias.as_ref())?.f_view([b, a.heads + 2 * a.kv_heads, d])?;
+            let y = f.linear(&xn.f_reshape([b, -1])?, w, bias.as_ref(), None)?.f_view([b, a.heads + 2 * a.kv_heads, d])?;
             let signed = rope.sin_signed.as_ref().ok_or_else(|| ModelError::Input("the fused step's RoPE without its signed sin".into()))?;
             let args = ogd_ops::decode::RopeKv { y: &y, cos: &rope.cos, sin_signed: signed, slot, k_cache, v_cache, heads: a.heads, kv_heads: a.kv_heads };
             ogd_ops::decode::rope_kv(&args, f.kernels.rope_kernel)?
@@ -523,15 +564,15 @@ pub(crate) fn step_layer(l: &DecoderLayer, x: &Tensor, rope: &Rope, mask: &Tenso
     };
     // Query heads h = j * g + r share kv head j: as g query rows of head j.
     let grouped = q.f_reshape([b, a.kv_heads, a.heads / a.kv_heads, d])?;
-    let o = if fused.is_some_and(|(f, _)| f.kernels.attention == DecodeAttention::Split) {
+    let o = if fused.is_some_and(|(f, _)| f.kernels.attention.splits(b)) {
         let (kvh, g, slots) = (a.kv_heads, a.heads / a.kv_heads, k_cache.size()[2]);
         let flat = |t: &Tensor, rows: i64| -> Result<Tensor> { Ok(t.f_reshape([b * kvh, rows, d])?) };
         match ogd_ops::decode::attend_split(&flat(&grouped, g)?, &flat(k_cache, slots)?, &flat(v_cache, slots)?, mask)? {
             Some(o) => o,
             None => {
-                // Said once: the bench's report names the attention asked for, not this fallback.
+                // Said once where split was asked for: the bench's report names it, not this fallback.
                 static FELL_BACK: std::sync::Once = std::sync::Once::new();
-                if k_cache.device().is_cuda() {
+                if k_cache.device().is_cuda() && fused.is_some_and(|(f, _)| f.kernels.attention == DecodeAttention::Split) {
                     FELL_BACK.call_once(|| tracing::warn!(kind = ?k_cache.kind(), g, d, slots, "--decode-attention split does not apply here (it takes bf16, d 64 or 128, at most 8 query rows a kv head, 16,384 slots): attending by GEMMs"));
                 }
                 attend_by_gemms(&grouped, k_cache, v_cache, mask)?
@@ -550,15 +591,14 @@ pub(crate) fn step_layer(l: &DecoderLayer, x: &Tensor, rope: &Rope, mask: &Tenso
     // Fused: each residual added inside its projection's GEMM (o_proj's, down_proj's; neither has a
     // bias, and FusedStep holds both merged), one kernel fewer each.
     let rows = |t: &Tensor| -> Result<Tensor> { Ok(t.f_reshape([b, -1])?) };
-    let h = rows(x)?.f_addmm(&rows(&o)?, &a.o_proj.weight.f_transpose(0, 1)?)?.f_view([b, 1, -1])?;
-    let m = match fused {
-        Some((f, _)) => f.norm(&l.post_attention_layernorm, &h)?,
-        None => l.post_attention_layernorm.forward(&h)?,
-    };
+    let f = fused.map(|(f, _)| f).ok_or_else(|| ModelError::Input("the fused step's residual GEMMs without the fused step".into()))?;
+    let h = f.linear(&rows(&o)?, &a.o_proj.weight, None, Some(&rows(x)?))?.f_view([b, 1, -1])?;
+    let m = rows(&f.norm(&l.post_attention_layernorm, &h)?)?;
     // SwiGLU as the model's MLPs run it (`nn::swiglu`: on CUDA one kernel, on libtorch's stream), so
     // the step and the plain loop round it alike.
-    let act = crate::nn::swiglu(&l.mlp.gate_proj.forward(&m)?, &l.mlp.up_proj.forward(&m)?)?;
-    Ok(rows(&h)?.f_addmm(&rows(&act)?, &l.mlp.down_proj.weight.f_transpose(0, 1)?)?.f_view([b, 1, -1])?)
+    let (gate, up) = (&l.mlp.gate_proj, &l.mlp.up_proj);
+    let act = crate::nn::swiglu(&f.linear(&m, &gate.weight, gate.bias.as_ref(), None)?, &f.linear(&m, &up.weight, up.bias.as_ref(), None)?)?;
+    Ok(f.linear(&act, &l.mlp.down_proj.weight, None, Some(&rows(&h)?))?.f_view([b, 1, -1])?)
 }
 
 /// Attention of `q` [B, kv heads, group, d] over every slot of `k` and `v` [B, kv heads, slots, d]
@@ -652,8 +692,8 @@ mod tests {
         let gap = |a: &Tensor, b: &Tensor| f64::try_from((a - b).abs().max()).unwrap();
         // Each way of attending: libtorch's kernel and the two GEMMs.
         let mut fused = fused;
-        for (attention, norm_kernel) in [(DecodeAttention::Sdpa, false), (DecodeAttention::Gemm, false), (DecodeAttention::Gemm, true), (DecodeAttention::Split, true)] {
-            fused.kernels = DecodeKernels { attention, norm_kernel, rope_kernel: true };
+        for (attention, norm_kernel) in [(DecodeAttention::Sdpa, false), (DecodeAttention::Gemm, false), (DecodeAttention::Gemm, true), (DecodeAttention::Split, true), (DecodeAttention::Auto, true)] {
+            fused.kernels = DecodeKernels { attention, norm_kernel, rope_kernel: true, gemv: attention == DecodeAttention::Split };
             let fused_kv = caches();
             let mask = FusedStep::mask(Some(&fused), &key_valid, Kind::Float).unwrap();
             assert_eq!((mask.kind(), f64::try_from(mask.max()).unwrap()), (Kind::Float, 0.0), "{attention:?}: an additive mask");

@@ -14,6 +14,7 @@
 //! - [`adamw`]: AdamW on flat f32 buffers, as tch ops (any device) and one threaded pass on the host;
 //! - [`decode`]: the fused decode step's RoPE and KV-cache write in one launch;
 //! - [`norm`]: RMSNorm of each row for inference, on libtorch's current stream (the decode step's graph);
+//! - [`gemv`]: the decode step's linears at a few rows (matrix-vector products reading each weight once);
 //! - [`fp8`]: row-wise e4m3 quantization for the FP8 frozen-weight GEMMs of LoRA training;
 //! - [`swiglu`]: SwiGLU with its gradient from the forward's one pass (the MLPs of Qwen2);
 //! - [`rng`]: counter-based random numbers (a pure function of a key: no global generator, replayable);
@@ -28,6 +29,7 @@ pub mod decode;
 pub mod distill;
 mod error;
 pub mod fp8;
+pub mod gemv;
 pub mod graph;
 pub mod kernels;
 pub mod memory;

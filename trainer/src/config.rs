@@ -300,10 +300,11 @@ impl RunConfig {
 /// decodes: `ogd serve`, `generate`, `reason`, `bench generate|serve`.
 #[derive(clap::Args, Debug, Clone)]
 pub struct DecodeKernelArgs {
-    /// How the fused step attends over the cache: gemm (two batched GEMMs and a softmax, spread
-    /// over the cache's slots), split (ogd's split-over-slots kernel, two launches; not yet measured)
-    /// or sdpa (libtorch's kernel, which at batch 1 runs on a few SMs).
-    #[arg(long, default_value = "gemm")]
+    /// How the fused step attends over the cache: auto (split up to 8 samples a step, gemm beyond:
+    /// each where it measured faster), gemm (two batched GEMMs and a softmax, spread over the cache's
+    /// slots), split (ogd's split-over-slots kernel, two launches) or sdpa (libtorch's kernel, which
+    /// at batch 1 runs on a few SMs).
+    #[arg(long, default_value = "auto")]
     pub decode_attention: ogd_models::decode::DecodeAttention,
     /// The fused step's RMSNorms by libtorch's rms_norm instead of ogd's one-block-per-row kernel
     /// (the default; on libtorch's stream, inside the graph): the comparison.
@@ -313,12 +314,16 @@ pub struct DecodeKernelArgs {
     /// index_copy) instead of ogd's one kernel (the default; the same bits): the comparison.
     #[arg(long)]
     pub decode_rope_ops: bool,
+    /// The fused step's linears by cuBLAS's GEMMs at batch 1 too, instead of ogd's matrix-vector
+    /// kernel (the default there): the comparison.
+    #[arg(long)]
+    pub decode_cublas: bool,
 }
 
 impl DecodeKernelArgs {
     /// Set them for every fused step built after this; returns what was set.
     pub fn apply(&self) -> ogd_models::decode::DecodeKernels {
-        let k = ogd_models::decode::DecodeKernels { attention: self.decode_attention, norm_kernel: !self.libtorch_decode_norm, rope_kernel: !self.decode_rope_ops };
+        let k = ogd_models::decode::DecodeKernels { attention: self.decode_attention, norm_kernel: !self.libtorch_decode_norm, rope_kernel: !self.decode_rope_ops, gemv: !self.decode_cublas };
         ogd_models::decode::set_decode_kernels(k);
         k
     }

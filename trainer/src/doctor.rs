@@ -134,6 +134,7 @@ pub fn run(args: &DoctorArgs) -> anyhow::Result<ExitCode> {
     checks.push("rms-norm-kernel", Need::Gpu, if gpu_ready { rms_norm_kernel_check() } else { Err(skip()) });
     checks.push("rope-kv-kernel", Need::Gpu, if gpu_ready { rope_kv_kernel_check() } else { Err(skip()) });
     checks.push("decode-attention-kernel", Need::Gpu, if gpu_ready { decode_attention_kernel_check() } else { Err(skip()) });
+    checks.push("decode-gemv-kernel", Need::Gpu, if gpu_ready { decode_gemv_kernel_check() } else { Err(skip()) });
     checks.push("fp8-linear", Need::Gpu, if gpu_ready { fp8_linear_check() } else { Err(skip()) });
     checks.push("host-offload", Need::Gpu, if gpu_ready { host_offload_check() } else { Err(skip()) });
     checks.push("host-link", Need::Gpu, if gpu_ready { host_link_check() } else { Err(skip()) });
@@ -596,6 +597,61 @@ fn decode_attention_kernel_check() -> Result<String, (Status, String)> {
             worst = worst.max(gap);
         }
         Ok(format!("split decode attention kernel equals the f32 attention within {worst:.1e} of the largest value (batch 1 and 32, InternVL3-8B's heads, 1,696 slots, masked chunks)"))
+    };
+    run().map_err(failed)
+}
+
+/// The decode step's matrix-vector kernel (`ogd_ops::gemv`, the default at batch 1): within a bf16 rounding of
+/// the f32 product at InternVL3-8B's linears (q/k/v with its bias, down with the residual, an odd
+/// width), 1, 3 and 4 rows; more rows fall back to cuBLAS (bit for bit its GEMM); and the time of one
+/// gate-sized product against cuBLAS's.
+fn decode_gemv_kernel_check() -> Result<String, (Status, String)> {
+    use ogd_ops::gemv::{linear, linear_composite};
+    let run = || -> anyhow::Result<String> {
+        let key = ogd_ops::rng::Key::new(17);
+        let dev = Device::Cuda(0);
+        let draw = |k: u64, shape: &[i64]| -> anyhow::Result<Tensor> { Ok(ogd_ops::rng::normal(key.fold(k), shape, Kind::Float, dev)?.f_to_kind(Kind::BFloat16)?) };
+        let f = |t: &Tensor| t.f_to_kind(Kind::Float);
+        let mut worst = 0f64;
+        for (i, (n, k, bias, residual)) in [(4608i64, 3584i64, true, false), (3584, 18944, false, true), (1001, 3584, true, true), (151674, 3584, false, false)].into_iter().enumerate() {
+            let w = draw(10 + i as u64, &[n, k])?;
+            let b = if bias { Some(draw(20 + i as u64, &[n])?) } else { None };
+            for m in [1i64, 3, 4, 5] {
+                let x = draw(30 + (i as u64) * 8 + m as u64, &[m, k])?;
+                let r = if residual { Some(draw(40 + (i as u64) * 8 + m as u64, &[m, n])?) } else { None };
+                let ours = linear(&x, &w, b.as_ref(), r.as_ref())?;
+                if m > ogd_ops::gemv::MAX_ROWS {
+                    anyhow::ensure!(ours.equal(&linear_composite(&x, &w, b.as_ref(), r.as_ref())?), "{m} rows: not cuBLAS's GEMM, where the kernel does not apply");
+                    continue;
+                }
+                let mut want = f(&x)?.f_mm(&f(&w)?.f_tr()?)?;
+                if let Some(b) = &b {
+                    want = want.f_add(&f(b)?)?;
+                }
+                if let Some(r) = &r {
+                    want = want.f_add(&f(r)?)?;
+                }
+                let gap = f64::try_from((f(&ours)? - &want).f_abs()?.f_max()?)? / f64::try_from(want.f_abs()?.f_max()?)?;
+                anyhow::ensure!(gap <= 8e-3, "{m} x {k} times {n} x {k} (bias {bias}, residual {residual}): {gap:.1e} of the largest value from the f32 product; tolerance 8e-3");
+                worst = worst.max(gap);
+            }
+        }
+        // One gate-sized product at batch 1, 200 times each way.
+        let (x, w) = (draw(90, &[1, 3584])?, draw(91, &[18944, 3584])?);
+        let time = |ours: bool| -> anyhow::Result<f64> {
+            let once = || if ours { linear(&x, &w, None, None) } else { linear_composite(&x, &w, None, None) };
+            let _ = once()?;
+            tch::Cuda::synchronize(0);
+            let t = std::time::Instant::now();
+            for _ in 0..200 {
+                let _ = once()?;
+            }
+            tch::Cuda::synchronize(0);
+            Ok(t.elapsed().as_secs_f64() / 200.0 * 1e6)
+        };
+        let (ours, cublas) = (time(true)?, time(false)?);
+        let gbs = |us: f64| (18944.0 * 3584.0 * 2.0) / (us * 1e-6) / 1e9;
+        Ok(format!("matrix-vector kernel within {worst:.1e} of the largest value of the f32 product (1, 3, 4 rows; q/k/v, down with the residual, an odd width, the LM head; 5 rows fall back to cuBLAS); 1 x 3584 times 18944 x 3584: {ours:.1} us ({:.0} GB/s) against cuBLAS's {cublas:.1} us ({:.0} GB/s), eager launches", gbs(ours), gbs(cublas)))
     };
     run().map_err(failed)
 }
