@@ -181,8 +181,14 @@ pub fn run(a: &GenerateBenchArgs) -> anyhow::Result<()> {
             if p == Decode::Plain {
                 plain_tokens = Some(tokens.clone());
             }
+            // Where a fast path parts from the plain loop: how close the plain model's two best tokens were
+            // there (a near-tie that rounding decides, or a real difference).
+            let parting = match (&plain_tokens, first_diff) {
+                (Some(plain), Some(k)) if p != Decode::Plain => Some(near_tie(&model, &prompts[..b], &pixels, a.tiles, plain, &tokens, k)?),
+                _ => None,
+            };
             if matches == Some(false) {
-                failures.push(format!("batch {b}, {p}: token {} differs from the plain loop's (first {check} compared)", first_diff.unwrap_or(0)));
+                failures.push(format!("batch {b}, {p}: token {} differs from the plain loop's (first {check} compared){}", first_diff.unwrap_or(0), parting.as_ref().map(|t| format!(": {}", t.said())).unwrap_or_default()));
             }
             let row = serde_json::json!({
                 "path": p.name(), "ran_as": st.path.map(|d| d.name()), "fused": st.fused, "batch": b, "prompt_tokens": width, "new_tokens": a.new,
@@ -190,7 +196,7 @@ pub fn run(a: &GenerateBenchArgs) -> anyhow::Result<()> {
                 "ms_per_token": per_token * 1e3, "tokens_per_s": b as f64 / per_token,
                 "bound_ms_per_token": bound_ms, "of_bound": bound_ms.map(|m| m / (per_token * 1e3)),
                 "peak_allocated_gib": peak, "cache_slots": st.slots,
-                "matches_plain": matches, "first_divergence": first_diff,
+                "matches_plain": matches, "first_divergence": first_diff, "parting": parting.as_ref().map(|t| t.to_json()),
             });
             eprintln!(
                 "batch {b:>3} {:<6} (ran {:<6}{}): prefill {:.3} s, {:.2} ms/token, {:.0} tokens/s{}, setup {:.2} s, peak {}{}",
@@ -205,7 +211,7 @@ pub fn run(a: &GenerateBenchArgs) -> anyhow::Result<()> {
                 peak.map(|g| format!("{g:.2} GiB")).unwrap_or_else(|| "-".into()),
                 match matches {
                     Some(true) => format!(", first {check} tokens = plain"),
-                    Some(false) => format!(", DIFFERS from plain at token {}", first_diff.unwrap_or(0)),
+                    Some(false) => format!(", DIFFERS from plain at token {}{}", first_diff.unwrap_or(0), parting.as_ref().map(|t| format!(" ({})", t.said())).unwrap_or_default()),
                     None => String::new(),
                 }
             );
@@ -256,6 +262,52 @@ fn generate(model: &InternVl, path: Decode, prompts: &[Vec<i64>], pixels: &Tenso
     sync(dev);
     let total_s = t.elapsed().as_secs_f64();
     Ok((out, Timed { total_s, setup_s: st.setup_s, decode_s: st.decode_s, steps: st.steps, slots: st.slots, path: st.path, fused: st.fused }))
+}
+
+/// Where a fast path's tokens first differ from the plain loop's: the sample, the token, and the plain
+/// model's two best logits there (one forward over the prompt and the plain tokens before it).
+struct Parting {
+    sample: usize,
+    token: usize,
+    top: f64,
+    gap: f64,
+    fast_took_second: bool,
+}
+
+impl Parting {
+    fn said(&self) -> String {
+        format!(
+            "sample {}: the plain model's two best logits there {:.4} apart, {:.3}% of the top; the fast path took {}",
+            self.sample,
+            self.gap,
+            100.0 * self.gap / self.top.abs().max(1e-12),
+            if self.fast_took_second { "the second" } else { "neither of them" }
+        )
+    }
+
+    fn to_json(&self) -> serde_json::Value {
+        serde_json::json!({"sample": self.sample, "token": self.token, "plain_top_logit": self.top, "plain_top2_gap": self.gap, "fast_took_second": self.fast_took_second})
+    }
+}
+
+fn near_tie(model: &InternVl, prompts: &[Vec<i64>], pixels: &Tensor, tiles: i64, plain: &[Vec<i64>], fast: &[Vec<i64>], k: usize) -> anyhow::Result<Parting> {
+    let sample = (0..prompts.len()).find(|&i| plain[i].get(k) != fast[i].get(k)).unwrap_or(0);
+    let (dev, px) = (pixels.device(), pixels.f_narrow(0, sample as i64 * tiles, tiles)?);
+    let row = |ids: &[i64]| -> anyhow::Result<Tensor> { Ok(Tensor::f_from_slice(ids)?.f_view([1, -1])?.f_to_device(dev)?) };
+    // The prompt with its tiles, then the generated tokens embedded as the decode steps embed them
+    // (a generated image-context id stays a token).
+    let (_, logits) = tch::no_grad(|| -> anyhow::Result<(Tensor, Tensor)> {
+        let mut e = model.embed(&row(&prompts[sample])?, Some(&px))?;
+        let before = &plain[sample][..k.min(plain[sample].len())];
+        if !before.is_empty() {
+            e = Tensor::f_cat(&[&e, &model.language_model.embed(&row(before)?)?], 1)?;
+        }
+        Ok(model.language_model.forward_embeds(&e)?)
+    })?;
+    let last = logits.f_select(1, -1)?.f_squeeze_dim(0)?.f_to_kind(Kind::Float)?;
+    let (vals, idx) = last.f_topk(2, -1, true, true)?;
+    let (v, i): (Vec<f64>, Vec<i64>) = (Vec::try_from(vals.f_to_device(Device::Cpu)?)?, Vec::try_from(idx.f_to_device(Device::Cpu)?)?);
+    Ok(Parting { sample, token: k, top: v[0], gap: v[0] - v[1], fast_took_second: fast[sample].get(k) == Some(&i[1]) })
 }
 
 /// The first index below `n` where any sample's tokens differ.
@@ -317,4 +369,40 @@ pub fn random_student(model_config: Option<&std::path::Path>, layers: Option<i64
         }
     }
     Ok((model, cfg))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Where a "fast" path parts from the plain loop, `near_tie` names the sample and token, reads the
+    /// plain model's two best logits there, and says whether the fast token was the second of them.
+    #[test]
+    fn a_parting_is_measured_against_the_plain_models_two_best_tokens() {
+        let config = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../jobs/tiny/student-config.json");
+        let (model, cfg) = random_student(Some(&config), None, 0, Kind::Float, Device::Cpu).unwrap();
+        let side = cfg.vision.image_size.get();
+        let (img, vocab) = (cfg.image_token_id, cfg.llm.vocab_size);
+        let per_tile = cfg.image_tokens_per_tile() as usize;
+        let prompt = |t: i64| -> Vec<i64> { [vec![1], vec![img; per_tile], vec![2, img + 2 + t, img + 4, img + 8]].concat() };
+        let prompts = vec![prompt(0), prompt(1)];
+        let pixels = Tensor::randn([2, 3, side, side], (Kind::Float, Device::Cpu));
+        let (plain, _) = generate(&model, Decode::Plain, &prompts, &pixels, 1, 4).unwrap();
+        // The plain model's own ranking at token 2 of sample 1, from the same forward near_tie runs.
+        let e = model.embed(&Tensor::from_slice(&prompts[1]).view([1, -1]), Some(&pixels.narrow(0, 1, 1))).unwrap();
+        let e = Tensor::cat(&[e, model.language_model.embed(&Tensor::from_slice(&plain[1][..2]).view([1, -1])).unwrap()], 1);
+        let (_, logits) = tch::no_grad(|| model.language_model.forward_embeds(&e)).unwrap();
+        let (_, top2) = logits.select(1, -1).squeeze_dim(0).topk(2, -1, true, true);
+        let second = top2.int64_value(&[1]);
+        assert_eq!(top2.int64_value(&[0]), plain[1][2], "the forward's best token is the plain loop's");
+        for (fast_token, took_second) in [(second, true), ((second + 1) % vocab, (second + 1) % vocab == second)] {
+            let mut fast = plain.clone();
+            fast[1][2] = fast_token;
+            let t = near_tie(&model, &prompts, &pixels, 1, &plain, &fast, 2).unwrap();
+            assert_eq!((t.sample, t.token), (1, 2));
+            assert!(t.gap >= 0.0 && t.top.is_finite(), "{}", t.said());
+            assert_eq!(t.fast_took_second, took_second || fast_token == second, "{}", t.said());
+            assert!(t.said().contains("sample 1") && t.to_json()["plain_top2_gap"].as_f64() == Some(t.gap));
+        }
+    }
 }
