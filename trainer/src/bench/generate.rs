@@ -271,22 +271,25 @@ struct Parting {
     token: usize,
     top: f64,
     gap: f64,
+    /// How far below the top the fast path's token scored under the plain model.
+    fast_gap: f64,
     fast_took_second: bool,
 }
 
 impl Parting {
     fn said(&self) -> String {
         format!(
-            "sample {}: the plain model's two best logits there {:.4} apart, {:.3}% of the top; the fast path took {}",
+            "sample {}: the plain model's two best logits there {:.4} apart, {:.3}% of the top; the fast path took {}, {:.4} below the top",
             self.sample,
             self.gap,
             100.0 * self.gap / self.top.abs().max(1e-12),
-            if self.fast_took_second { "the second" } else { "neither of them" }
+            if self.fast_took_second { "the second" } else { "another token" },
+            self.fast_gap
         )
     }
 
     fn to_json(&self) -> serde_json::Value {
-        serde_json::json!({"sample": self.sample, "token": self.token, "plain_top_logit": self.top, "plain_top2_gap": self.gap, "fast_took_second": self.fast_took_second})
+        serde_json::json!({"sample": self.sample, "token": self.token, "plain_top_logit": self.top, "plain_top2_gap": self.gap, "fast_token_gap": self.fast_gap, "fast_took_second": self.fast_took_second})
     }
 }
 
@@ -307,7 +310,9 @@ fn near_tie(model: &InternVl, prompts: &[Vec<i64>], pixels: &Tensor, tiles: i64,
     let last = logits.f_select(1, -1)?.f_squeeze_dim(0)?.f_to_kind(Kind::Float)?;
     let (vals, idx) = last.f_topk(2, -1, true, true)?;
     let (v, i): (Vec<f64>, Vec<i64>) = (Vec::try_from(vals.f_to_device(Device::Cpu)?)?, Vec::try_from(idx.f_to_device(Device::Cpu)?)?);
-    Ok(Parting { sample, token: k, top: v[0], gap: v[0] - v[1], fast_took_second: fast[sample].get(k) == Some(&i[1]) })
+    let fast_token = fast[sample].get(k).copied().unwrap_or(i[0]);
+    let fast_logit = last.f_double_value(&[fast_token])?;
+    Ok(Parting { sample, token: k, top: v[0], gap: v[0] - v[1], fast_gap: v[0] - fast_logit, fast_took_second: fast_token == i[1] })
 }
 
 /// The first index below `n` where any sample's tokens differ.
@@ -400,7 +405,7 @@ mod tests {
             fast[1][2] = fast_token;
             let t = near_tie(&model, &prompts, &pixels, 1, &plain, &fast, 2).unwrap();
             assert_eq!((t.sample, t.token), (1, 2));
-            assert!(t.gap >= 0.0 && t.top.is_finite(), "{}", t.said());
+            assert!(t.gap >= 0.0 && t.top.is_finite() && t.fast_gap >= t.gap, "{}", t.said());
             assert_eq!(t.fast_took_second, took_second || fast_token == second, "{}", t.said());
             assert!(t.said().contains("sample 1") && t.to_json()["plain_top2_gap"].as_f64() == Some(t.gap));
         }
