@@ -237,7 +237,7 @@ impl FusedStep {
     /// Whether the step attends by GEMMs or the split kernel ([`DecodeAttention`]), which both take
     /// the mask additive in f32, laid out as the scores.
     pub(crate) fn attends_by_gemm(&self) -> bool {
-        matches!(self.kernels.attention, DecodeAttention::Auto | DecodeAttention::Gemm | DecodeAttention::Split)
+        self.kernels.attention != DecodeAttention::Sdpa
     }
 
     /// The step's RoPE at `positions` [B] ([B, 1, 1, d]): cos, and the signed sin when fused.

@@ -8,9 +8,9 @@
 //! and stop at the end of their step; see the step loop), then SIGKILL after a grace period; launch
 //! exits with the failed rank's status. A rank that failed only because a peer's connection closed
 //! exits with status 76 and is named only when no other rank of the node failed within 2 s: the
-//! launcher names the rank that went first, not the one that noticed. The other nodes' ranks find out at their next collective
-//! (rank 0's TCP group names the rank, node and host that left; a hung one after
-//! `parallel.timeout_s`), fail, and their launchers stop in the same way.
+//! launcher names the rank that went first, not the one that noticed. The other nodes' ranks find
+//! out at their next collective (rank 0's TCP group names the rank, node and host that left; a hung
+//! one after `parallel.timeout_s`), fail, and their launchers stop in the same way.
 
 use std::process::{Child, Command};
 use std::sync::atomic::{AtomicI32, Ordering};

@@ -398,15 +398,16 @@ mod tests {
         let e = Tensor::cat(&[e, model.language_model.embed(&Tensor::from_slice(&plain[1][..2]).view([1, -1])).unwrap()], 1);
         let (_, logits) = tch::no_grad(|| model.language_model.forward_embeds(&e)).unwrap();
         let (_, top2) = logits.select(1, -1).squeeze_dim(0).topk(2, -1, true, true);
-        let second = top2.int64_value(&[1]);
-        assert_eq!(top2.int64_value(&[0]), plain[1][2], "the forward's best token is the plain loop's");
-        for (fast_token, took_second) in [(second, true), ((second + 1) % vocab, (second + 1) % vocab == second)] {
+        let (best, second) = (top2.int64_value(&[0]), top2.int64_value(&[1]));
+        assert_eq!(best, plain[1][2], "the forward's best token is the plain loop's");
+        let other = (0..vocab).find(|&t| t != best && t != second).unwrap();
+        for (fast_token, took_second) in [(second, true), (other, false)] {
             let mut fast = plain.clone();
             fast[1][2] = fast_token;
             let t = near_tie(&model, &prompts, &pixels, 1, &plain, &fast, 2).unwrap();
             assert_eq!((t.sample, t.token), (1, 2));
             assert!(t.gap >= 0.0 && t.top.is_finite() && t.fast_gap >= t.gap, "{}", t.said());
-            assert_eq!(t.fast_took_second, took_second || fast_token == second, "{}", t.said());
+            assert_eq!(t.fast_took_second, took_second, "{}", t.said());
             assert!(t.said().contains("sample 1") && t.to_json()["plain_top2_gap"].as_f64() == Some(t.gap));
         }
     }
