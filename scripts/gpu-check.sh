@@ -140,6 +140,17 @@ step bench-distill-fp8-weights-norecompute bash -c "'$OGD_BIN' bench distill ${O
 # gated: the yardstick for the 1e-2 gate above).
 step bench-distill-f32 bash -c "'$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --dtype f32 --json '$OUT/bench-distill-ogd-f32.json' || exit 1;
   for r in '$OUT/bench-distill-ogd.json' '$OUT'/bench-distill-ogd-fp8-*.json; do [ -f \"\$r\" ] && python3 scripts/reference/compare_losses.py '$OUT/bench-distill-ogd-f32.json' \"\$r\" --rtol 1; done; true"
+# FP8 on some of the adapted layers only (lora.fp8_modules; the others bf16): `all` on each set of
+# OGD_FP8_MODULE_SETS (space-separated; each a comma list) at one a forward checkpointed, its losses
+# gated against bf16's as above (and, for each OGD_FP8_MODULES_MICRO size, at that many a forward without
+# recompute, against bench-distill-micro-norecompute's bf16 run where it ran first), and NeMo's setup
+# with the same sets (the 15,000 tokens/s row).
+step bench-distill-fp8-modules bash -c "rc=0; for s in ${OGD_FP8_MODULE_SETS:-gate_proj,up_proj q_proj,k_proj,v_proj,o_proj,gate_proj,up_proj gate_proj,up_proj,down_proj}; do
+  '$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --fp8-base ${OGD_FP8_MODULES_MODE:-all} --fp8-modules \$s --json '$OUT/bench-distill-ogd-fp8-${OGD_FP8_MODULES_MODE:-all}-'\$s.json || exit 1;
+  python3 scripts/reference/compare_losses.py '$OUT/bench-distill-ogd.json' '$OUT/bench-distill-ogd-fp8-${OGD_FP8_MODULES_MODE:-all}-'\$s.json --rtol 1e-2 || rc=1;
+  for n in ${OGD_FP8_MODULES_MICRO:-}; do '$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --batch \$n --micro-batch \$n --no-checkpointing --fp8-base ${OGD_FP8_MODULES_MODE:-all} --fp8-modules \$s --json '$OUT/bench-distill-ogd-norecompute-mb'\$n'-fp8-${OGD_FP8_MODULES_MODE:-all}-'\$s.json || exit 1;
+    [ -f '$OUT/bench-distill-ogd-norecompute-mb'\$n.json ] && { python3 scripts/reference/compare_losses.py '$OUT/bench-distill-ogd-norecompute-mb'\$n.json '$OUT/bench-distill-ogd-norecompute-mb'\$n'-fp8-${OGD_FP8_MODULES_MODE:-all}-'\$s.json --rtol 1e-2 || rc=1; }; done; done; exit \$rc"
+step bench-model-nemo-fp8-modules bash -c "for s in ${OGD_FP8_MODULE_SETS:-gate_proj,up_proj q_proj,k_proj,v_proj,o_proj,gate_proj,up_proj gate_proj,up_proj,down_proj}; do '$OGD_BIN' bench model --seq 4096 --batch 2 --no-checkpointing --chunk 1024 --fp8-base ${OGD_FP8_MODULES_MODE:-all} --fp8-modules \$s --json '$OUT/bench-model-nemo-ogd-fp8-${OGD_FP8_MODULES_MODE:-all}-'\$s.json || exit 1; done"
 step bench-model-nemo-fp8 bash -c "for m in all forward; do '$OGD_BIN' bench model --seq 4096 --batch 2 --no-checkpointing --chunk 1024 --fp8-base \$m --json '$OUT/bench-model-nemo-ogd-fp8-'\$m.json || exit 1; done"
 # Each of ogd's GPU kernels against its composite or libtorch's op (doctor's checks by name).
 step doctor-kernels bash -c "'$OGD_BIN' doctor --gpu --json > '$OUT/doctor.json'; python3 scripts/reference/doctor_checks.py '$OUT/doctor.json' nvrtc-kernel dropout-kernel worst-axis-kernel swiglu-kernel rms-norm-kernel rope-kv-kernel decode-attention-kernel decode-gemv-kernel fp8-linear batcher-graph"
@@ -251,6 +262,9 @@ step bench-serve-continuous-graph "$OGD_BIN" bench serve --batching continuous -
 step bench-serve-continuous-chunked "$OGD_BIN" bench serve --batching continuous --decode fused --prefill-chunk 256 --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-chunked.json"
 # The same with the fused step (q, k, v by one GEMM; docs/models.md "Decode paths").
 step bench-serve-continuous-fused "$OGD_BIN" bench serve --batching continuous --decode fused --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-fused.json"
+# The same with each group of newcomers prefilled left-padded under a mask (`--padded-prefill`) instead
+# of packed into one row (the default since session 33): what the packing saves at mixed prompt lengths.
+step bench-serve-continuous-fused-padded "$OGD_BIN" bench serve --batching continuous --decode fused --padded-prefill --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-fused-padded.json"
 step bench-serve-continuous-fused-sdpa-attention "$OGD_BIN" bench serve --batching continuous --decode fused --decode-attention sdpa --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-fused-sdpa-attention.json"
 step bench-serve-static-graph "$OGD_BIN" bench serve --batching static --decode graph --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-static-graph.json"
 step bench-serve-table bash -c "python3 scripts/reference/serve_table.py '$OUT/bench-generate-ogd.json' \$(ls '$OUT'/bench-serve-*.json)"

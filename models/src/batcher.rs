@@ -86,6 +86,8 @@ pub struct Batcher {
     pending: std::collections::VecDeque<Pending>,
     /// Prompt tokens a step prefills of the oldest pending newcomer.
     chunk: i64,
+    /// A group's prompts packed into one row for their prefill, not left-padded ([`Batcher::set_packed_prefill`]).
+    packed_prefill: bool,
     /// `decode = fused`: the fused step's weights and tables, built at the first step over weights
     /// that stay put (`checked_fused` once looked).
     fused: Option<FusedStep>,
@@ -143,6 +145,7 @@ impl Batcher {
             no_graph: false,
             pending: Default::default(),
             chunk: 512,
+            packed_prefill: true,
             fused: None,
             checked_fused: false,
         })
@@ -175,6 +178,13 @@ impl Batcher {
     /// The rows no request holds, running or being prefilled.
     fn free(&self) -> impl Iterator<Item = usize> + '_ {
         (0..self.rows.len()).filter(|&i| self.rows[i].is_none() && !self.pending.iter().any(|p| p.row == i))
+    }
+
+    /// How [`Batcher::admit_many`] prefills a group: packed (the default: the prompts one after another
+    /// in one row, each attending within itself) or left-padded to the longest under a mask (the
+    /// comparison: a group of mixed lengths then computes its padding too).
+    pub fn set_packed_prefill(&mut self, packed: bool) {
+        self.packed_prefill = packed;
     }
 
     /// Prompt tokens [`Batcher::admit_chunked`]'s newcomers are prefilled by per step (at least 1).
@@ -214,7 +224,7 @@ impl Batcher {
     pub fn admit(&mut self, model: &Qwen2, store: &mut dyn LayerStore, req: &Request, embed_prompt: &dyn Fn(&Tensor) -> Result<Tensor>) -> Result<Option<Token>> {
         let Some(row) = self.free_row() else { return Ok(None) };
         self.check(req)?;
-        let (first, cache) = prefill(model, store, req, embed_prompt)?;
+        let (first, cache) = prefill(model, store, req, embed_prompt, self.packed_prefill)?;
         self.install(row, req, first, cache).map(Some)
     }
 
@@ -236,7 +246,7 @@ impl Batcher {
         for r in reqs {
             self.check(r)?;
         }
-        let (firsts, caches) = prefill_many(model, store, reqs, embed_prompt)?;
+        let (firsts, caches) = prefill_many(model, store, reqs, embed_prompt, self.packed_prefill)?;
         let mut out = Vec::with_capacity(n);
         for (((row, req), first), cache) in rows.into_iter().zip(reqs).zip(firsts).zip(caches) {
             out.push(self.install(row, req, first, cache)?);
@@ -283,7 +293,7 @@ impl Batcher {
             let mask = attention_mask(&valid, p.done, n)?;
             let positions = Tensor::f_arange_start(p.done, p.done + n, (Kind::Int64, device))?.f_view([1, n])?;
             let rope = Rope::at(&model.cfg, &positions, p.done + n, model.embed_tokens.kind())?;
-            let ctx = Context { rope: &rope, mask: Some(&mask) };
+            let ctx = Context::new(&rope, Some(&mask));
             let cache = &mut p.cache;
             let h = sweep(store, 0..model.layers.len(), false, p.x.f_narrow(1, p.done, n)?, |i, h| model.layers[i].forward_cached(h, &ctx, Some(&mut cache.layers[i])))?;
             p.done += n;
@@ -458,32 +468,58 @@ impl Batcher {
 
 /// The prompt through the model alone, as a static batch of one prefills it: its first token
 /// (sampled at token index 0) and its keys and values.
-fn prefill(model: &Qwen2, store: &mut dyn LayerStore, req: &Request, embed_prompt: &dyn Fn(&Tensor) -> Result<Tensor>) -> Result<(i64, KvCache)> {
-    let (firsts, caches) = prefill_many(model, store, std::slice::from_ref(req), embed_prompt)?;
+fn prefill(model: &Qwen2, store: &mut dyn LayerStore, req: &Request, embed_prompt: &dyn Fn(&Tensor) -> Result<Tensor>, packed: bool) -> Result<(i64, KvCache)> {
+    let (firsts, caches) = prefill_many(model, store, std::slice::from_ref(req), embed_prompt, packed)?;
     match (firsts.first(), caches.into_iter().next()) {
         (Some(&first), Some(cache)) => Ok((first, cache)),
         _ => Err(ModelError::Input("the prefill gave no token".into())),
     }
 }
 
-/// Several requests through the model in one left-padded forward (one alone is a static batch of
-/// one): each one's first token (its own sampling, at its own index 0) and its keys and values, cut
-/// to its own length.
-fn prefill_many(model: &Qwen2, store: &mut dyn LayerStore, reqs: &[Request], embed_prompt: &dyn Fn(&Tensor) -> Result<Tensor>) -> Result<(Vec<i64>, Vec<KvCache>)> {
+/// Several requests through the model in one forward (one alone is a static batch of one): each
+/// one's first token (its own sampling, at its own index 0) and its keys and values, cut to its own
+/// length. `packed`: the prompts one after another in a single row, each attending within itself
+/// (no padding: a group's tokens are its prompts' own); else left-padded to the longest, under a mask.
+fn prefill_many(model: &Qwen2, store: &mut dyn LayerStore, reqs: &[Request], embed_prompt: &dyn Fn(&Tensor) -> Result<Tensor>, packed: bool) -> Result<(Vec<i64>, Vec<KvCache>)> {
     let device = model.embed_tokens.device();
     let prompts: Vec<Vec<i64>> = reqs.iter().map(|r| r.prompt.clone()).collect();
-    let LeftPadded { input, key_valid, positions } = LeftPadded::new(&prompts, device)?;
-    let width = input.size()[1];
     let mut cache = KvCache { layers: (0..model.layers.len()).map(|_| None).collect() };
-    let mask = attention_mask(&key_valid, 0, width)?;
-    let rope = Rope::at(&model.cfg, &positions, width, model.embed_tokens.kind())?;
-    let ctx = Context { rope: &rope, mask: Some(&mask) };
-    let x = sweep(store, 0..model.layers.len(), false, embed_prompt(&input)?, |i, h| model.layers[i].forward_cached(h, &ctx, Some(&mut cache.layers[i])))?;
-    let (_, logits) = model.head(&x.f_narrow(1, width - 1, 1)?)?;
+    let lengths: Vec<i64> = prompts.iter().map(|p| p.len() as i64).collect();
+    let longest = lengths.iter().copied().max().unwrap_or(0);
+    // Each request's keys and values: (row, first column) in the forward's cache; its last hidden state.
+    let (x, at, last) = if packed {
+        if let Some(i) = lengths.iter().position(|&l| l == 0) {
+            return Err(ModelError::Input(format!("prompt {i} is empty")));
+        }
+        let ids: Vec<i64> = prompts.concat();
+        let total = ids.len() as i64;
+        let input = Tensor::f_from_slice(&ids)?.f_view([1, total])?.f_to_device(device)?;
+        let positions: Vec<i64> = lengths.iter().flat_map(|&l| 0..l).collect();
+        let positions = Tensor::f_from_slice(&positions)?.f_view([1, total])?.f_to_device(device)?;
+        // θ as for the longest prompt alone (dynamic NTK), as the padded batch would have it.
+        let rope = Rope::at(&model.cfg, &positions, longest, model.embed_tokens.kind())?;
+        let ctx = Context { rope: &rope, mask: None, packed: Some(&lengths) };
+        let x = sweep(store, 0..model.layers.len(), false, embed_prompt(&input)?, |i, h| model.layers[i].forward_cached(h, &ctx, Some(&mut cache.layers[i])))?;
+        let starts: Vec<i64> = lengths.iter().scan(0, |s, &l| Some(std::mem::replace(s, *s + l))).collect();
+        let ends: Vec<i64> = starts.iter().zip(&lengths).map(|(s, l)| s + l - 1).collect();
+        let last = x.f_index_select(1, &Tensor::f_from_slice(&ends)?.f_to_device(device)?)?.f_transpose(0, 1)?;
+        (x, starts.into_iter().map(|s| (0, s)).collect::<Vec<_>>(), last)
+    } else {
+        let LeftPadded { input, key_valid, positions } = LeftPadded::new(&prompts, device)?;
+        let width = input.size()[1];
+        let mask = attention_mask(&key_valid, 0, width)?;
+        let rope = Rope::at(&model.cfg, &positions, width, model.embed_tokens.kind())?;
+        let ctx = Context::new(&rope, Some(&mask));
+        let x = sweep(store, 0..model.layers.len(), false, embed_prompt(&input)?, |i, h| model.layers[i].forward_cached(h, &ctx, Some(&mut cache.layers[i])))?;
+        let last = x.f_narrow(1, width - 1, 1)?;
+        (x, lengths.iter().enumerate().map(|(i, l)| (i as i64, width - l)).collect(), last)
+    };
+    drop(x);
+    let (_, logits) = model.head(&last)?;
     let logits = logits.f_squeeze_dim(1)?;
     let mut firsts = Vec::with_capacity(reqs.len());
     let mut caches = Vec::with_capacity(reqs.len());
-    for (i, r) in reqs.iter().enumerate() {
+    for (i, (r, &(row, start))) in reqs.iter().zip(&at).enumerate() {
         firsts.push(i64::try_from(r.sampling.pick(&logits.f_narrow(0, i as i64, 1)?, 0)?.f_get(0)?)?);
         let l = r.prompt.len() as i64;
         let layers = cache
@@ -492,7 +528,7 @@ fn prefill_many(model: &Qwen2, store: &mut dyn LayerStore, reqs: &[Request], emb
             .enumerate()
             .map(|(j, kv)| -> Result<Option<(Tensor, Tensor)>> {
                 let (k, v) = kv.as_ref().ok_or_else(|| ModelError::Input(format!("the prefill left no cache for layer {j}")))?;
-                let cut = |t: &Tensor| -> Result<Tensor> { Ok(t.f_narrow(0, i as i64, 1)?.f_narrow(2, width - l, l)?) };
+                let cut = |t: &Tensor| -> Result<Tensor> { Ok(t.f_narrow(0, row, 1)?.f_narrow(2, start, l)?) };
                 Ok(Some((cut(k)?, cut(v)?)))
             })
             .collect::<Result<Vec<_>>>()?;
@@ -600,10 +636,12 @@ mod tests {
             Request { prompt: vec![8, 8, 1, 40], max_new: 16, stop: -1, sampling: sampled(3) },
             Request { prompt: vec![2, 3, 5, 7, 11, 13], max_new: 10, stop: -1, sampling: Sampling::Greedy },
         ];
-        for decode in [Decode::Static, Decode::Fused] {
+        for (decode, packed) in [(Decode::Static, true), (Decode::Fused, true), (Decode::Static, false)] {
             let mut model = tiny("qwen2-tiny");
             model.decode = decode;
             let mut b = Batcher::new(&model, 3, 48).unwrap();
+            b.set_packed_prefill(packed);
+            let decode = format!("{decode} (packed prefill {packed})");
             let mut got: BTreeMap<usize, Vec<i64>> = BTreeMap::new();
             let mut row_of: BTreeMap<usize, usize> = BTreeMap::new();
             let (mut next, mut groups) = (0, Vec::new());
@@ -632,6 +670,35 @@ mod tests {
                 assert_eq!(got[&i], alone(&model, r), "{decode}: request {i} admitted in a group against alone");
             }
         }
+    }
+
+    /// A group's prompts packed into one row give each the keys, values and first-token logits of
+    /// the left-padded batch (within f32 rounding); packed lengths that are not the row's are an error.
+    #[test]
+    fn a_packed_prefill_is_the_padded_one_without_its_padding() {
+        let model = tiny("qwen2-tiny");
+        let reqs: Vec<Request> = [vec![5i64, 9, 13, 2, 7, 30, 4], vec![11, 3], (1..=21).collect()]
+            .into_iter()
+            .map(|prompt| Request { prompt, max_new: 4, stop: -1, sampling: Sampling::Greedy })
+            .collect();
+        let (fp, cp) = tch::no_grad(|| prefill_many(&model, &mut Resident, &reqs, &|ids| model.embed(ids), true)).unwrap();
+        let (fl, cl) = tch::no_grad(|| prefill_many(&model, &mut Resident, &reqs, &|ids| model.embed(ids), false)).unwrap();
+        assert_eq!(fp, fl, "first tokens");
+        for (i, (p, l)) in cp.iter().zip(&cl).enumerate() {
+            for (j, (a, b)) in p.layers.iter().zip(&l.layers).enumerate() {
+                let ((ka, va), (kb, vb)) = (a.as_ref().unwrap(), b.as_ref().unwrap());
+                assert_eq!(ka.size(), vec![1, model.cfg.kv_heads(), reqs[i].prompt.len() as i64, model.cfg.head_dim()]);
+                for (x, y) in [(ka, kb), (va, vb)] {
+                    let gap = f64::try_from((x - y).abs().max()).unwrap();
+                    assert!(gap < 1e-5, "request {i} layer {j}: packed against padded {gap}");
+                }
+            }
+        }
+        let rope = Rope::new(&model.cfg, 5, Kind::Float, Device::Cpu).unwrap();
+        let x = model.embed(&Tensor::from_slice(&[1i64, 2, 3, 4, 5]).view([1, 5])).unwrap();
+        let ctx = Context { rope: &rope, mask: None, packed: Some(&[2, 2]) };
+        let e = tch::no_grad(|| model.layers[0].forward_cached(&x, &ctx, None)).unwrap_err().to_string();
+        assert!(e.contains("packed sequences") && e.contains("[2, 2]"), "{e}");
     }
 
     /// Chunked prefill (`admit_chunked`, 4 prompt tokens a step): newcomers of 2 to 21 tokens join

@@ -411,7 +411,7 @@ pub fn generate(
         let mask = attention_mask(&valid_w, 0, width)?;
         let max_pos = i64::try_from(pos_w.f_max()?)? + 1;
         let rope = Rope::at(cfg, &pos_w, max_pos, kind)?;
-        let ctx = Context { rope: &rope, mask: Some(&mask) };
+        let ctx = Context::new(&rope, Some(&mask));
         let x = embed_prompt(&input)?;
         let x = sweep(store, 0..n_layers, false, x, |i, h| model.layers[i].forward_cached(h, &ctx, Some(&mut cache.layers[i])))?;
         let (_, logits) = model.head(&x.f_narrow(1, width - 1, 1)?)?;

@@ -325,6 +325,42 @@ mod tests {
 
     use crate::test_util::{fixture, rel_err};
 
+    /// A group joining a running batch with an image prompt between two text-only ones, prefilled
+    /// packed into one row (the image's tiles spliced in where its tokens sit in the row) and
+    /// left-padded: each request's greedy tokens are the ones it gets alone.
+    #[test]
+    fn a_group_with_an_image_joins_as_each_request_alone() {
+        use crate::batcher::{Batcher, Request};
+        use crate::layer_loop::Resident;
+        let (model, _) = InternVl::load(&fixture("internvl-300m-original"), Kind::Float, Device::Cpu).unwrap();
+        let r = Checkpoint::open(&fixture("internvl-300m-hub").join("reference.safetensors")).unwrap();
+        let ids: Vec<i64> = Vec::try_from(r.load("input_ids", Kind::Int64, Device::Cpu).unwrap().view([-1])).unwrap();
+        let px = r.load("pixel_values", Kind::Float, Device::Cpu).unwrap();
+        let prompts = [vec![7i64, 8, 9, 10], ids.clone(), vec![11, 12]];
+        let alone: Vec<Vec<i64>> = prompts
+            .iter()
+            .enumerate()
+            .map(|(i, p)| tch::no_grad(|| model.generate(std::slice::from_ref(p), (i == 1).then_some(&px), 5, -1, crate::qwen2::Sampling::Greedy)).unwrap().remove(0))
+            .collect();
+        for packed in [true, false] {
+            let mut b = Batcher::new(&model.language_model, 3, ids.len() as i64 + 8).unwrap();
+            b.set_packed_prefill(packed);
+            let reqs: Vec<Request> = prompts.iter().map(|p| Request { prompt: p.clone(), max_new: 5, stop: -1, sampling: crate::qwen2::Sampling::Greedy }).collect();
+            let mut got = vec![Vec::new(); 3];
+            tch::no_grad(|| {
+                for t in b.admit_many(&model.language_model, &mut Resident, &reqs, &|ids| model.embed(ids, Some(&px))).unwrap() {
+                    got[t.row].push(t.id);
+                }
+                while b.running() > 0 {
+                    for t in b.step(&model.language_model, &mut Resident).unwrap() {
+                        got[t.row].push(t.id);
+                    }
+                }
+            });
+            assert_eq!(got, alone, "packed prefill {packed}: the group against each request alone");
+        }
+    }
+
     /// Greedy decoding with images in the prefill (KV cache, batched with a shorter text-only prompt,
     /// so left padding is exercised) equals re-running the whole forward (checked against
     /// transformers above) and taking the argmax, token after token.

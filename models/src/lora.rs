@@ -154,16 +154,33 @@ impl std::str::FromStr for Fp8Base {
     }
 }
 
-/// Store every adapted layer's frozen weight as FP8 per `mode` (nothing for `off`); layers already
-/// FP8 are left as they are. Each adapter must run as one node (`set_fused_backward(true)` first:
-/// the FP8 GEMMs live there), and each weight's two sides be multiples of 16 (cuBLAS's FP8 GEMM);
-/// else an error naming the layer, before any weight is changed. Returns how many layers are FP8.
-pub fn set_fp8_base(model: &mut impl LoraTargets, mode: Fp8Base) -> Result<usize> {
+/// Store the frozen weight of every adapted layer that `modules` names (`lora.fp8_modules`: PEFT module
+/// paths, as target_modules matches them) as FP8 per `mode` (nothing for `off`); the others stay as
+/// they are, and layers already FP8 keep their weight (their GEMMs follow `mode`). Each adapter must
+/// run as one node (`set_fused_backward(true)` first: the FP8 GEMMs live there), and each weight's two
+/// sides be multiples of 16 (cuBLAS's FP8 GEMM); else an error naming the layer, before any weight is
+/// changed; so too when `modules` names no adapted layer. Returns how many layers are FP8.
+pub fn set_fp8_base(model: &mut impl LoraTargets, mode: Fp8Base, modules: &Targets) -> Result<usize> {
     if mode == Fp8Base::Off {
         return Ok(0);
     }
     let mut linears = model.linears_mut();
     linears.retain(|(_, lin)| lin.lora.as_ref().is_some_and(|l| !l.merged));
+    let adapted = linears.len();
+    let mut named = Vec::with_capacity(adapted);
+    for (path, lin) in linears {
+        if modules.matches(&path).map_err(|e| ModelError::Input(format!("lora.fp8_modules: {e}")))? {
+            named.push((path, lin));
+        }
+    }
+    if named.is_empty() {
+        let given = match modules {
+            Targets::Names(n) => format!("{n:?}"),
+            Targets::Regex(r) => format!("{r:?}"),
+        };
+        return Err(ModelError::Input(format!("lora.fp8_modules {given} names none of the {adapted} adapted layers (PEFT module paths such as `...layers.0.mlp.gate_proj`, or names such as \"gate_proj\")")));
+    }
+    let mut linears = named;
     for (path, lin) in &linears {
         let l = lin.lora.as_ref().expect("kept adapted layers only");
         let size = lin.weight.size();
@@ -412,6 +429,28 @@ mod tests {
         set_training(&mut model, true);
         let (_, dropped) = dropout_scope(Key::new(5), || tch::no_grad(|| model.forward(&ids))).unwrap();
         assert!(!dropped.equal(&plain), "with a scope, dropout applies");
+    }
+
+    /// `lora.fp8_modules`: only the adapted layers it names go FP8; a set naming none is an error
+    /// that says so, and changes no weight.
+    #[test]
+    fn fp8_modules_pick_the_layers_that_go_fp8() {
+        let mut model = tiny();
+        let cfg = LoraConfig { r: 4, lora_alpha: 8.0, lora_dropout: 0.0, use_rslora: false, target_modules: Targets::Names(vec!["q_proj".into(), "v_proj".into(), "up_proj".into()]) };
+        apply(&mut model, &cfg, 1).unwrap();
+        set_fused_backward(&mut model, true);
+        let e = set_fp8_base(&mut model, Fp8Base::All, &Targets::Names(vec!["down_proj".into()])).unwrap_err().to_string();
+        assert!(e.contains("lora.fp8_modules") && e.contains("down_proj") && e.contains("none of the"), "{e}");
+        assert!(model.linears_mut().iter().all(|(_, l)| l.weight.kind() == Kind::Float), "the failed call changed no weight");
+        let layers = model.layers.len();
+        assert_eq!(set_fp8_base(&mut model, Fp8Base::All, &Targets::Names(vec!["q_proj".into(), "up_proj".into()])).unwrap(), 2 * layers);
+        for (path, l) in model.linears_mut() {
+            let fp8 = path.ends_with("q_proj") || path.ends_with("up_proj");
+            assert_eq!(l.weight.kind() == Kind::Float8e4m3fn, fp8, "{path}");
+            assert_eq!(l.lora.as_ref().is_some_and(|a| a.base_fp8.is_some()), fp8, "{path}");
+        }
+        let e = set_fp8_base(&mut model, Fp8Base::All, &Targets::Regex("(".into())).unwrap_err().to_string();
+        assert!(e.contains("lora.fp8_modules"), "{e}");
     }
 
     fn reference(dir: &str, key: &str) -> Tensor {

@@ -174,6 +174,17 @@ pub struct KvCache {
 pub struct Context<'a> {
     pub rope: &'a Rope,
     pub mask: Option<&'a Tensor>,
+    /// Several sequences packed into one row (x [1, T], T their lengths' sum, no cache before them):
+    /// each attends causally within itself. Prompts of mixed lengths prefilled together without the
+    /// left padding (and the masked attention) a batch of them would take.
+    pub packed: Option<&'a [i64]>,
+}
+
+impl<'a> Context<'a> {
+    /// Causal attention, or attention under `mask`, after what the cache holds.
+    pub fn new(rope: &'a Rope, mask: Option<&'a Tensor>) -> Context<'a> {
+        Context { rope, mask, packed: None }
+    }
 }
 
 pub struct Attention {
@@ -224,7 +235,24 @@ impl Attention {
             }
             *cache = Some((k.shallow_clone(), v.shallow_clone()));
         }
-        let a = Tensor::f_scaled_dot_product_attention(&q, &k, &v, ctx.mask, 0.0, ctx.mask.is_none(), None, self.kv_heads != self.heads)?;
+        let gqa = self.kv_heads != self.heads;
+        let a = match ctx.packed {
+            Some(lengths) => {
+                let total: i64 = lengths.iter().sum();
+                if b != 1 || total != s || k.size()[2] != s || lengths.iter().any(|&l| l < 1) {
+                    return Err(crate::ModelError::Input(format!("packed sequences of lengths {lengths:?} over {b} rows of {s} tokens (and {} keys): expected one row of exactly their tokens, none cached before", k.size()[2])));
+                }
+                let mut parts = Vec::with_capacity(lengths.len());
+                let mut at = 0;
+                for &l in lengths {
+                    let part = |t: &Tensor| t.f_narrow(2, at, l);
+                    parts.push(Tensor::f_scaled_dot_product_attention(&part(&q)?, &part(&k)?, &part(&v)?, None::<&Tensor>, 0.0, true, None, gqa)?);
+                    at += l;
+                }
+                Tensor::f_cat(&parts, 2)?
+            }
+            None => Tensor::f_scaled_dot_product_attention(&q, &k, &v, ctx.mask, 0.0, ctx.mask.is_none(), None, gqa)?,
+        };
         let a = a.f_transpose(1, 2)?.f_reshape([b, s, self.heads * self.head_dim])?;
         self.o_proj.forward(&a)
     }
@@ -285,7 +313,7 @@ impl DecoderLayer {
 
     /// x [B, S, H] -> [B, S, H].
     pub fn forward(&self, x: &Tensor, rope: &Rope) -> Result<Tensor> {
-        self.forward_cached(x, &Context { rope, mask: None }, None)
+        self.forward_cached(x, &Context::new(rope, None), None)
     }
 
     /// The same, reading and extending this layer's `cache`.
@@ -427,7 +455,7 @@ impl Qwen2 {
             let mask = attention_mask(&key_valid, past, s)?;
             let max_pos = i64::try_from(positions.f_max()?)? + 1;
             let rope = Rope::at(&self.cfg, &positions, max_pos, self.embed_tokens.kind())?;
-            let ctx = Context { rope: &rope, mask: Some(&mask) };
+            let ctx = Context::new(&rope, Some(&mask));
             let x = if past == 0 { embed_prompt(&input)? } else { self.embed(&input)? };
             let x = crate::layer_loop::sweep(store, 0..self.layers.len(), false, x, |i, h| self.layers[i].forward_cached(h, &ctx, Some(&mut cache.layers[i])))?;
             let (_, logits) = self.head(&x.f_narrow(1, s - 1, 1)?)?;

@@ -183,6 +183,10 @@ pub struct KernelArgs {
     /// `bench decoder`.
     #[arg(long, default_value = "off")]
     pub fp8_base: ogd_models::lora::Fp8Base,
+    /// The adapted layers --fp8-base applies to, as `lora.fp8_modules`: module names separated by
+    /// commas (e.g. gate_proj,up_proj); the others stay bf16. Every adapted layer when not given.
+    #[arg(long, value_delimiter = ',')]
+    pub fp8_modules: Vec<String>,
     /// After the timed steps, one more inside the CUDA profiler's capture range, for `ncu
     /// --profile-from-start off --csv --metrics gpu__time_duration.sum` (scripts/reference/
     /// kernel_table.py sums its kernels: where the step's GPU time goes, with no phase edges).
@@ -213,6 +217,15 @@ pub fn fused_choice(fused: bool, unfused: bool) -> Option<bool> {
 }
 
 impl KernelArgs {
+    /// `--fp8-modules` as `lora.fp8_modules`: the names given, or every adapted layer.
+    pub fn fp8_modules(&self) -> ogd_models::lora::Targets {
+        if self.fp8_modules.is_empty() {
+            ogd_models::lora::Targets::Regex(crate::config::EVERY_ADAPTED_LAYER.into())
+        } else {
+            ogd_models::lora::Targets::Names(self.fp8_modules.clone())
+        }
+    }
+
     /// `lora.fused_backward` as the flags give it: on unless `--unfused-lora-backward` or `--unfused-lora`.
     pub fn fused_lora_backward(&self) -> bool {
         !self.unfused_lora_backward && !self.unfused_lora
@@ -223,6 +236,7 @@ impl KernelArgs {
     pub fn apply(&self, device: tch::Device) -> anyhow::Result<serde_json::Value> {
         anyhow::ensure!(!self.profile_step || device.is_cuda(), "--profile-step needs --device cuda (the CUDA profiler's range)");
         anyhow::ensure!(self.fp8_base == ogd_models::lora::Fp8Base::Off || self.fused_lora_backward(), "--fp8-base {} needs the one-node LoRA path: not with --unfused-lora-backward or --unfused-lora", self.fp8_base.name());
+        anyhow::ensure!(self.fp8_modules.is_empty() || self.fp8_base != ogd_models::lora::Fp8Base::Off, "--fp8-modules picks the layers --fp8-base applies to: give --fp8-base too");
         if self.deterministic {
             ogd_ops::memory::set_deterministic(true)?;
         }
@@ -230,7 +244,7 @@ impl KernelArgs {
         ogd_models::qwen2::set_rope_by_roll(!self.rope_rotate_half);
         ogd_models::nn::set_fused_swiglu(fused_choice(self.fused_swiglu, self.unfused_swiglu));
         ogd_models::nn::set_fused_rms_norm(crate::config::norm_kernel(fused_choice(self.fused_norm, self.unfused_norm), self.deterministic));
-        Ok(serde_json::json!({"attention": self.attention.name(), "deterministic": self.deterministic, "lora_fused_add": !self.unfused_lora, "lora_fused_backward": self.fused_lora_backward(), "fp8_base": self.fp8_base.name(), "fused_swiglu": ogd_models::nn::fused_swiglu_on(device), "rope": if self.rope_rotate_half { "rotate_half" } else { "roll" }, "fused_norm": ogd_models::nn::fused_rms_norm_on(device)}))
+        Ok(serde_json::json!({"attention": self.attention.name(), "deterministic": self.deterministic, "lora_fused_add": !self.unfused_lora, "lora_fused_backward": self.fused_lora_backward(), "fp8_base": self.fp8_base.name(), "fp8_modules": if self.fp8_modules.is_empty() { serde_json::json!("all") } else { serde_json::json!(self.fp8_modules) }, "fused_swiglu": ogd_models::nn::fused_swiglu_on(device), "rope": if self.rope_rotate_half { "rotate_half" } else { "roll" }, "fused_norm": ogd_models::nn::fused_rms_norm_on(device)}))
     }
 }
 

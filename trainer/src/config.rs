@@ -704,11 +704,18 @@ pub struct LoraSection {
     /// input gradient's GEMM FP8 too). Needs fused_backward and the layers resident. An approximation
     /// of the bf16 weights: check the run's losses against bf16 before relying on it (docs/config.md).
     pub fp8_base: ogd_models::lora::Fp8Base,
+    /// Which adapted layers fp8_base applies to, as target_modules names them (a list of names such as
+    /// ["gate_proj", "up_proj"], or one regex over the PEFT module paths); the others stay bf16. Every
+    /// adapted layer by default. A lever on FP8's error: the fewer GEMMs quantized, the nearer bf16.
+    pub fp8_modules: ogd_models::lora::Targets,
 }
+
+/// `lora.fp8_modules`' default: every adapted layer.
+pub const EVERY_ADAPTED_LAYER: &str = ".*";
 
 impl Default for LoraSection {
     fn default() -> Self {
-        LoraSection { r: 16, alpha: 32.0, dropout: 0.05, use_rslora: false, target_modules: ogd_models::lora::Targets::Regex(LLM_LINEARS.into()), fused_add: true, fused_backward: true, fp8_base: ogd_models::lora::Fp8Base::Off }
+        LoraSection { r: 16, alpha: 32.0, dropout: 0.05, use_rslora: false, target_modules: ogd_models::lora::Targets::Regex(LLM_LINEARS.into()), fused_add: true, fused_backward: true, fp8_base: ogd_models::lora::Fp8Base::Off, fp8_modules: ogd_models::lora::Targets::Regex(EVERY_ADAPTED_LAYER.into()) }
     }
 }
 
@@ -870,6 +877,12 @@ impl Validate for DistillJob {
             return Err(("parallel.gpu_memory_budget".into(), "chooses which offloaded layers stay on the card: it needs parallel.zero_optimization.offload_param.device = \"cpu\"".into()));
         }
         let moves_layers = self.parallel.zero_optimization.offload_param.device == OffloadDevice::Cpu || self.parallel.zero_optimization.stage.partitions_weights();
+        match &self.lora.fp8_modules {
+            ogd_models::lora::Targets::Names(n) if n.is_empty() => return Err(("lora.fp8_modules".into(), "an empty list: expected module names such as [\"gate_proj\", \"up_proj\"], or a regex".into())),
+            t => {
+                t.matches("").map_err(|e| ("lora.fp8_modules".to_string(), e.to_string()))?;
+            }
+        }
         if self.lora.fp8_base != ogd_models::lora::Fp8Base::Off {
             if !self.lora.fused_backward {
                 return Err(("lora.fp8_base".into(), format!("\"{}\" needs lora.fused_backward = true (the one-node path runs the FP8 GEMMs)", self.lora.fp8_base.name())));
@@ -1090,6 +1103,13 @@ mod tests {
         assert_eq!(job.lora.fp8_base, Fp8Base::All);
         let job: DistillJob = load(None, None, &["lora.fp8_base=\"weights\"".into()]).unwrap();
         assert_eq!(job.lora.fp8_base, Fp8Base::Weights);
+        assert_eq!(DistillJob::default().lora.fp8_modules, ogd_models::lora::Targets::Regex(".*".into()));
+        let job: DistillJob = load(None, None, &["lora.fp8_base=\"all\"".into(), "lora.fp8_modules=[\"gate_proj\", \"up_proj\"]".into()]).unwrap();
+        assert_eq!(job.lora.fp8_modules, ogd_models::lora::Targets::Names(vec!["gate_proj".into(), "up_proj".into()]));
+        for bad in ["lora.fp8_modules=[]", "lora.fp8_modules=\"(mlp\""] {
+            let e = load::<DistillJob>(None, None, &[bad.into()]).unwrap_err().to_string();
+            assert!(e.contains("lora.fp8_modules"), "{bad}: {e}");
+        }
         let e = load::<DistillJob>(None, None, &["lora.fp8_base=\"e5m2\"".into()]).unwrap_err().to_string();
         assert!(e.contains("lora.fp8_base"), "{e}");
         let e = load::<DistillJob>(None, None, &["lora.fp8_base=\"forward\"".into(), "lora.fused_backward=false".into()]).unwrap_err().to_string();

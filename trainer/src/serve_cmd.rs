@@ -85,6 +85,10 @@ pub struct ServeArgs {
     /// rows' token, so their streams keep flowing (0: the whole prompt between two steps).
     #[arg(long, default_value_t = 0)]
     pub prefill_chunk: i64,
+    /// Continuous batching: newcomers joining together are prefilled left-padded to the longest
+    /// under a mask, not packed one after another in one row (the default; the comparison).
+    #[arg(long)]
+    pub padded_prefill: bool,
     /// Requests waiting beyond the running batch; more are answered 503.
     #[arg(long, default_value_t = 64)]
     pub max_queue: usize,
@@ -512,9 +516,11 @@ pub struct Running {
 
 impl Running {
     /// `rows` requests of up to `columns` tokens each over `model`'s language model; newcomers'
-    /// prompts prefilled `prefill_chunk` tokens a step (0: whole, between two steps).
-    pub fn new(model: &InternVl, rows: usize, columns: i64, prefill_chunk: i64) -> anyhow::Result<Running> {
+    /// prompts prefilled `prefill_chunk` tokens a step (0: whole, between two steps); a group joining
+    /// together packed into one row for its prefill, or left-padded (`padded_prefill`).
+    pub fn new(model: &InternVl, rows: usize, columns: i64, prefill_chunk: i64, padded_prefill: bool) -> anyhow::Result<Running> {
         let mut batch = ogd_models::batcher::Batcher::new(&model.language_model, rows, columns)?;
+        batch.set_packed_prefill(!padded_prefill);
         if prefill_chunk > 0 {
             batch.set_prefill_chunk(prefill_chunk);
         }
@@ -603,7 +609,7 @@ pub fn serve(a: &ServeArgs) -> anyhow::Result<()> {
     anyhow::ensure!(a.default_max_tokens <= a.max_tokens, "--default-max-tokens {} exceeds --max-tokens {}", a.default_max_tokens, a.max_tokens);
     if a.batching == Batching::Continuous {
         let rows = a.max_batch.max(1);
-        loaded.running = Some(Running::new(&loaded.model, rows, a.max_context, a.prefill_chunk).context("--batching continuous")?);
+        loaded.running = Some(Running::new(&loaded.model, rows, a.max_context, a.prefill_chunk, a.padded_prefill).context("--batching continuous")?);
         tracing::info!(rows, columns = a.max_context, "continuous batching");
     }
     let opts = Options {

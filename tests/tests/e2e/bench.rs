@@ -139,7 +139,8 @@ fn step_benchmarks_and_their_references_agree_on_the_problem() {
     // A kernel switch against the default: the same step losses within `rtol`, by the script gpu-check
     // holds the GPU runs to; returns the switched run's report.
     let switched = |flag: &str, name: &str, rtol: &str| -> serde_json::Value {
-        let mut args = vec!["-q", "bench", "distill", "--device", "cpu", "--model-config", "jobs/tiny/student-config.json", "--chunk", "16", "--batch", "2", flag];
+        let mut args = vec!["-q", "bench", "distill", "--device", "cpu", "--model-config", "jobs/tiny/student-config.json", "--chunk", "16", "--batch", "2"];
+        args.extend(flag.split(' '));
         args.extend(shape);
         let out = d(name);
         args.extend(["--json", &out]);
@@ -157,7 +158,11 @@ fn step_benchmarks_and_their_references_agree_on_the_problem() {
     // FP8 frozen weights (the GEMMs of the quantized operands in f32 on the CPU): near bf16's losses.
     assert_eq!(switched("--fp8-base=all", "distill-ogd-b2-fp8-all.json", "1e-2")["fp8_base"], "all");
     assert_eq!(switched("--fp8-base=weights", "distill-ogd-b2-fp8-weights.json", "1e-2")["fp8_base"], "weights");
+    // FP8 for the MLP's first two linears only (lora.fp8_modules): the others bf16.
+    let some = switched("--fp8-base=all --fp8-modules=gate_proj,up_proj", "distill-ogd-b2-fp8-all-gate-up.json", "1e-2");
+    assert_eq!((some["fp8_base"].as_str(), some["fp8_modules"].clone()), (Some("all"), serde_json::json!(["gate_proj", "up_proj"])));
     assert_eq!(accumulated["fp8_base"], "off");
+    assert_eq!(accumulated["fp8_modules"], "all");
     assert_eq!((accumulated["micro_batch"].as_u64(), packed["micro_batch"].as_u64()), (Some(1), Some(2)));
     let (la, lp) = (accumulated["loss"].as_f64().unwrap(), packed["loss"].as_f64().unwrap());
     assert!((la - lp).abs() <= 2e-2 * la.abs(), "packed loss {lp} against accumulated {la}");

@@ -320,6 +320,7 @@ fn bench_job(a: &DistillBenchArgs) -> anyhow::Result<DistillJob> {
         job.lora.fused_backward = false;
     }
     job.lora.fp8_base = a.kernels.fp8_base;
+    job.lora.fp8_modules = a.kernels.fp8_modules();
     if a.recompute_layers.is_some() {
         job.distill.recompute_layers = a.recompute_layers;
         crate::config::Validate::validate(&job).map_err(|(key, message)| anyhow::anyhow!("--recompute-layers: {key} {message}"))?;

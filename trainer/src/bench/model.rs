@@ -94,7 +94,7 @@ pub fn run(a: &ModelBenchArgs) -> anyhow::Result<()> {
     lora::set_fused_add(&mut model, !a.kernels.unfused_lora);
     lora::set_fused_backward(&mut model, a.kernels.fused_lora_backward());
     ensure!(!a.offload || a.kernels.fp8_base == lora::Fp8Base::Off, "--fp8-base needs the layers resident: not with --offload");
-    lora::set_fp8_base(&mut model, a.kernels.fp8_base).context("--fp8-base")?;
+    lora::set_fp8_base(&mut model, a.kernels.fp8_base, &a.kernels.fp8_modules()).context("--fp8-base")?;
     let trainable: i64 = lora::parameters(&mut model).iter().map(|(_, t)| t.numel() as i64).sum();
     let mut offload = if a.offload { Some(HostOffload::new(&model, dev)?) } else { None };
     if dev.is_cuda() {

@@ -123,7 +123,7 @@ impl Student {
         let adapted = lora::apply(&mut model, &lcfg, job.run.seed as i64).context("lora.target_modules")?;
         lora::set_fused_add(&mut model, job.lora.fused_add);
         lora::set_fused_backward(&mut model, job.lora.fused_backward);
-        let fp8 = lora::set_fp8_base(&mut model, job.lora.fp8_base).context("lora.fp8_base")?;
+        let fp8 = lora::set_fp8_base(&mut model, job.lora.fp8_base, &job.lora.fp8_modules).context("lora.fp8_base")?;
         tracing::info!(linears = adapted.len(), r = lcfg.r, fp8_base = job.lora.fp8_base.name(), fp8_linears = fp8, "LoRA on the student's LLM");
         let projection = match (job.distill.mode, teacher_hidden) {
             (TrainMode::Distill, Some(ht)) if job.distill.weights.embed > 0.0 => {
