@@ -17,6 +17,11 @@
 
 namespace {
 
+// Our in-place scale kernel (kernels/scale.cu, set by Rust: ogd_ops::kernels::scale_unless_one):
+// grad *= s unless s is exactly 1, s read on the device; null (no CUDA driver) or a malloc'ed message.
+using ScaleKernelFn = char* (*)(at::Tensor* grad, at::Tensor* scale);
+ScaleKernelFn g_scale_kernel = nullptr;
+
 struct AttachGrad : public torch::autograd::Function<AttachGrad> {
     static at::Tensor forward(torch::autograd::AutogradContext* ctx, const at::Tensor& input,
                               const at::Tensor& value, const at::Tensor& grad) {
@@ -29,7 +34,28 @@ struct AttachGrad : public torch::autograd::Function<AttachGrad> {
     static torch::autograd::variable_list backward(torch::autograd::AutogradContext* ctx,
                                                    torch::autograd::variable_list grad_output) {
         auto grad = ctx->get_saved_variables()[0];
-        return {grad.mul(grad_output[0]), at::Tensor(), at::Tensor()};
+        const auto& up = grad_output[0];
+        const auto kind = grad.scalar_type();
+        // On CUDA the saved gradient (the kernel's, which nothing else holds) is scaled in place and
+        // handed on: no pass over it when the scalar is 1 (loss.backward()'s seed), one otherwise,
+        // never a second buffer. So it can be handed once: a second backward (retain_graph) is refused.
+        if (g_scale_kernel && grad.is_cuda() && grad.is_contiguous() && up.numel() == 1 && up.device() == grad.device() &&
+            (kind == at::kFloat || kind == at::kDouble || kind == at::kBFloat16)) {
+            if (ctx->saved_data.count("handed") > 0) {
+                throw std::runtime_error("a kernel's gradient was handed to the first backward in place: a second backward through it (retain_graph) is not supported");
+            }
+            ctx->saved_data["handed"] = true;
+            auto s = up.reshape({}).to(kind == at::kDouble ? at::kDouble : at::kFloat).contiguous();
+            at::Tensor g = grad;
+            char* err = g_scale_kernel(&g, &s);
+            if (err) {
+                std::string msg(err);
+                free(err);
+                throw std::runtime_error("scale kernel: " + msg);
+            }
+            return {grad, at::Tensor(), at::Tensor()};
+        }
+        return {grad.mul(up), at::Tensor(), at::Tensor()};
     }
 };
 
@@ -221,6 +247,9 @@ extern "C" at::Tensor* ogd_lora_linear(at::Tensor* x, at::Tensor* w, at::Tensor*
         return nullptr;
     }
 }
+
+// Our in-place scale kernel for AttachGrad's backward (ogd_ops::kernels), set once by Rust.
+extern "C" void ogd_set_scale_kernel(ScaleKernelFn f) { g_scale_kernel = f; }
 
 // Our CUDA kernel for FP8 operation `op` (ogd_ops::fp8), set once by Rust before the first FP8 node.
 extern "C" void ogd_set_fp8_kernel(int op, Fp8KernelFn f) {

@@ -40,6 +40,7 @@ pub static KERNELS: &[KernelSource] = &[
     KernelSource { name: "rms_norm", source: include_str!("kernels/rms_norm.cu"), functions: &["rms_norm_rows_bf16"] },
     KernelSource { name: "fp8", source: include_str!("kernels/fp8.cu"), functions: &["quantize_rows_e4m3_bf16"] },
     KernelSource { name: "swiglu", source: include_str!("kernels/swiglu.cu"), functions: &["swiglu_forward_f32", "swiglu_forward_bf16"] },
+    KernelSource { name: "scale", source: include_str!("kernels/scale.cu"), functions: &["scale_unless_one_f32", "scale_unless_one_f64", "scale_unless_one_bf16"] },
 ];
 
 /// `src` compiled by NVRTC to PTX for the virtual architecture `compute_{major}{minor}`. NVRTC needs
@@ -176,6 +177,24 @@ impl Gpu {
         }
         times.sort_by(|a, b| a.total_cmp(b));
         Ok(times[times.len() / 2])
+    }
+
+    /// Milliseconds per call of `f` (after 3 warm-up calls) with `iters` calls queued back to back
+    /// between two events, no synchronisation between them: the device's time per call once the host
+    /// runs ahead, as inside a training step (where [`Gpu::time_ms`], synchronised per call, counts
+    /// the host's work per call too when the device waits for it).
+    pub fn time_ms_queued<E: From<OpsError>>(&self, iters: usize, mut f: impl FnMut() -> std::result::Result<(), E>) -> std::result::Result<f64, E> {
+        for _ in 0..3 {
+            f()?;
+        }
+        let iters = iters.max(1);
+        let start = self.timed_event()?;
+        for _ in 0..iters {
+            f()?;
+        }
+        let end = self.timed_event()?;
+        end.synchronize().map_err(OpsError::driver("waiting for a timing event"))?;
+        Ok(start.elapsed_ms(&end).map_err(OpsError::driver("reading a timing event"))? as f64 / iters as f64)
     }
 
     /// Run `f` inside the profiler's capture range (`ncu --profile-from-start off` and `nsys

@@ -37,8 +37,12 @@ extern "C" {
         partials: *mut torch_sys::C_tensor,
         error: *mut *mut c_char,
     ) -> *mut torch_sys::C_tensor;
+    fn ogd_set_scale_kernel(f: ScaleFn);
     fn free(ptr: *mut std::ffi::c_void);
+    fn strdup(s: *const c_char) -> *mut c_char;
 }
+
+type ScaleFn = unsafe extern "C" fn(*mut torch_sys::C_tensor, *mut torch_sys::C_tensor) -> *mut c_char;
 
 /// A shim result: the new tensor, or the shim's message as an error.
 fn shim_tensor(out: *mut torch_sys::C_tensor, error: *mut c_char) -> Result<Tensor> {
@@ -91,13 +95,86 @@ pub fn lora_linear(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, a: &Tensor, b:
 }
 
 /// A tensor equal to `value` whose backward hands `input` the gradient `grad * grad_output`
-/// (csrc/autograd.cpp): how a kernel that computes its own gradient joins tch autograd.
+/// (csrc/autograd.cpp): how a kernel that computes its own gradient joins tch autograd. On CUDA `grad`
+/// is scaled in place by [`scale_unless_one`] and handed on (no pass over it for loss.backward()'s
+/// seed of 1), so `grad` must be the caller's own buffer, used for nothing else, and the graph
+/// backpropagated through once.
 pub fn attach_grad(input: &Tensor, value: &Tensor, grad: &Tensor) -> Result<Tensor> {
+    install_scale_kernel();
     let mut error: *mut c_char = std::ptr::null_mut();
     // SAFETY: the three pointers are live tch tensors (at::Tensor*); the shim only reads them and
     // returns a new heap tensor, or null with a malloc'ed message.
     let out = unsafe { ogd_attach_grad(input.as_ptr() as *mut _, value.as_ptr() as *mut _, grad.as_ptr() as *mut _, &mut error) };
     shim_tensor(out, error)
+}
+
+/// `grad *= scale` in place unless `scale` (one element) is exactly 1: on CUDA (f32, f64, bf16
+/// contiguous `grad`; `scale` f32, f64 for f64) one launch of kernels/scale.cu, which reads the scalar
+/// on the device (no host synchronisation) and returns at once for 1; elsewhere the same by tensor ops
+/// (the scalar read on the host). Each product is the one `grad.mul(scale)` forms.
+pub fn scale_unless_one(grad: &Tensor, scale: &Tensor) -> Result<()> {
+    if scale.numel() != 1 {
+        return Err(OpsError::Tensor { name: "scale", expected: "one element".into(), found: format!("{:?}", scale.size()) });
+    }
+    let Device::Cuda(ordinal) = grad.device() else {
+        if f64::try_from(scale.f_reshape([-1])?.f_get(0)?)? != 1.0 {
+            let _ = grad.shallow_clone().f_mul_(&scale.f_reshape([])?)?;
+        }
+        return Ok(());
+    };
+    let kind = grad.kind();
+    let (function, scale_kind) = match kind {
+        Kind::Float => ("scale_unless_one_f32", Kind::Float),
+        Kind::Double => ("scale_unless_one_f64", Kind::Double),
+        Kind::BFloat16 => ("scale_unless_one_bf16", Kind::Float),
+        _ => return Err(OpsError::Tensor { name: "grad", expected: "f32, f64 or bf16".into(), found: format!("{kind:?}") }),
+    };
+    if !grad.is_contiguous() {
+        return Err(OpsError::Tensor { name: "grad", expected: "contiguous".into(), found: format!("strides {:?}", grad.stride()) });
+    }
+    let gpu = Gpu::get(ordinal)?;
+    let f = gpu.function("scale", function)?;
+    let n = grad.numel() as i64;
+    if n == 0 {
+        return Ok(());
+    }
+    let mut g = crate::cuda::kernel_arg(&gpu, "grad", grad, kind)?;
+    let mut s = crate::cuda::kernel_arg(&gpu, "scale", scale, scale_kind)?;
+    let mut n_arg = n;
+    let mut params: Vec<*mut std::ffi::c_void> = vec![(&mut g as *mut u64).cast(), (&mut s as *mut u64).cast(), (&mut n_arg as *mut i64).cast()];
+    let grid = grid_for(&gpu, n as usize)?;
+    // SAFETY: the parameters match the kernel's; grad holds n elements of `kind` and scale one of
+    // `scale_kind` on this device, both the caller's live tensors.
+    unsafe { launch_on_torch_stream(&f, ordinal, (grid, 1, 1), (THREADS, 1, 1), &mut params, "launching scale_unless_one") }
+}
+
+/// Hand csrc's AttachGrad [`scale_unless_one`] (once, where a CUDA driver is present; without one
+/// its backward multiplies out of place).
+fn install_scale_kernel() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        if crate::cuda::driver_present() {
+            // SAFETY: a plain function pointer, valid for the program's life.
+            unsafe { ogd_set_scale_kernel(scale_hook) };
+        }
+    });
+}
+
+unsafe extern "C" fn scale_hook(grad: *mut torch_sys::C_tensor, scale: *mut torch_sys::C_tensor) -> *mut c_char {
+    let run = || -> Result<()> {
+        // Borrowed, not owned: ManuallyDrop keeps tch from freeing csrc's tensors.
+        // SAFETY: csrc passes live at::Tensor*.
+        let (g, s) = unsafe { (std::mem::ManuallyDrop::new(Tensor::from_ptr(grad)), std::mem::ManuallyDrop::new(Tensor::from_ptr(scale))) };
+        scale_unless_one(&g, &s)
+    };
+    let message = match std::panic::catch_unwind(std::panic::AssertUnwindSafe(run)) {
+        Ok(Ok(())) => return std::ptr::null_mut(),
+        Ok(Err(e)) => e.to_string(),
+        Err(_) => "the scale kernel panicked".to_string(),
+    };
+    let c = std::ffi::CString::new(message.replace('\0', " ")).unwrap_or_default();
+    // SAFETY: a valid NUL-terminated string; the copy is malloc'ed, as csrc frees it.
+    unsafe { strdup(c.as_ptr()) }
 }
 
 /// [`attach_grad`] for an elementwise op of two same-shaped inputs: `partials` [2, *value.shape] holds
@@ -145,4 +222,29 @@ pub(crate) fn with_ticket<R>(ordinal: usize, f: impl FnOnce(&Tensor) -> Result<R
         e.insert(Tensor::f_zeros([1], (Kind::Int, Device::Cuda(ordinal)))?);
     }
     f(&map[&ordinal])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The CPU path of `scale_unless_one` (the GPU kernel is held to `grad.mul(scale)` by doctor's
+    /// `attach-grad-scale`): 1 leaves the gradient as it is, any other scalar multiplies it as mul does,
+    /// a scale of more than one element is refused; and attach_grad's backward scales by the upstream.
+    #[test]
+    fn scale_unless_one_multiplies_by_anything_but_one() {
+        let g = Tensor::from_slice(&[1.5f32, -2.0, 0.0, 3.25]);
+        let kept = g.copy();
+        scale_unless_one(&kept, &Tensor::from(1.0f32)).unwrap();
+        assert!(kept.equal(&g));
+        let scaled = g.copy();
+        scale_unless_one(&scaled, &Tensor::from_slice(&[0.37f32])).unwrap();
+        assert!(scaled.equal(&(&g * Tensor::from(0.37f32))));
+        let e = scale_unless_one(&g.copy(), &Tensor::from_slice(&[1.0f32, 2.0])).unwrap_err().to_string();
+        assert!(e.contains("scale") && e.contains("one element"), "{e}");
+        let x = Tensor::from_slice(&[0.0f32, 0.0, 0.0, 0.0]).set_requires_grad(true);
+        let v = attach_grad(&x, &Tensor::from(2.0f32), &g).unwrap();
+        (v * 0.5).backward();
+        assert!(x.grad().equal(&(&g * Tensor::from(0.5f32))));
+    }
 }

@@ -400,12 +400,19 @@ fn loss(a: &LossBenchArgs) -> anyhow::Result<()> {
     println!("\ncopy bandwidth: {copy_gbs:.0} GB/s (1 GiB device-to-device, read + write)");
 
     println!("\nworst-axis loss, forward + backward, f32, axes {:?} (bytes: pred + target + speed read, grad written)", cfg.axes);
-    println!("{:>9} | {:>10} {:>8} {:>6} | {:>12} {:>8} | {:>7}", "batch", "kernel ms", "GB/s", "%copy", "tch ms", "GB/s", "speedup");
+    // Each call timed alone (synchronised: the host's work per call counts while the device waits for
+    // it), then queued back to back (the device's time per call, as inside a step).
+    println!("{:>9} | {:>10} {:>8} {:>6} | {:>10} {:>8} {:>6} | {:>12} {:>8} | {:>7}", "batch", "kernel ms", "GB/s", "%copy", "queued ms", "GB/s", "%copy", "tch ms", "GB/s", "speedup");
     for &b in &a.sizes {
         let (pred, target, v0) = batch(b, Kind::Float, dev)?;
         let pred = pred.set_requires_grad(true);
         let bytes = (b * (3 * STEPS * 2 + 1) * 4) as f64;
         let fused = gpu.time_ms(a.iters, || -> anyhow::Result<()> {
+            let l = worst_axis::worst_axis(&cfg, &pred, &target, &v0)?;
+            let _ = Tensor::f_run_backward(&[&l], &[&pred], false, false)?;
+            Ok(())
+        })?;
+        let queued = gpu.time_ms_queued(a.iters, || -> anyhow::Result<()> {
             let l = worst_axis::worst_axis(&cfg, &pred, &target, &v0)?;
             let _ = Tensor::f_run_backward(&[&l], &[&pred], false, false)?;
             Ok(())
@@ -417,9 +424,11 @@ fn loss(a: &LossBenchArgs) -> anyhow::Result<()> {
         })?;
         let gbs = |ms: f64| bytes / (ms * 1e-3) / 1e9;
         println!(
-            "{b:>9} | {fused:>10.4} {:>8.0} {:>5.0}% | {composite:>12.4} {:>8.0} | {:>6.1}x",
+            "{b:>9} | {fused:>10.4} {:>8.0} {:>5.0}% | {queued:>10.4} {:>8.0} {:>5.0}% | {composite:>12.4} {:>8.0} | {:>6.1}x",
             gbs(fused),
             100.0 * gbs(fused) / copy_gbs,
+            gbs(queued),
+            100.0 * gbs(queued) / copy_gbs,
             gbs(composite),
             composite / fused
         );

@@ -132,6 +132,7 @@ pub fn run(args: &DoctorArgs) -> anyhow::Result<ExitCode> {
     checks.push("worst-axis-kernel", Need::Gpu, if gpu_ready { worst_axis_kernel_check() } else { Err(skip()) });
     checks.push("swiglu-kernel", Need::Gpu, if gpu_ready { swiglu_kernel_check() } else { Err(skip()) });
     checks.push("rms-norm-kernel", Need::Gpu, if gpu_ready { rms_norm_kernel_check() } else { Err(skip()) });
+    checks.push("attach-grad-scale", Need::Gpu, if gpu_ready { attach_grad_scale_check() } else { Err(skip()) });
     checks.push("rope-kv-kernel", Need::Gpu, if gpu_ready { rope_kv_kernel_check() } else { Err(skip()) });
     checks.push("decode-attention-kernel", Need::Gpu, if gpu_ready { decode_attention_kernel_check() } else { Err(skip()) });
     checks.push("decode-gemv-kernel", Need::Gpu, if gpu_ready { decode_gemv_kernel_check() } else { Err(skip()) });
@@ -518,6 +519,43 @@ fn worst_axis_kernel_check() -> Result<String, (Status, String)> {
             }
         }
         Ok(format!("worst-axis kernel on {b} frames (ego and path axes, f32 and f64): loss and gradient equal the f64 CPU reference (f32 worst gap {worst:.1e})"))
+    };
+    run().map_err(failed)
+}
+
+/// The in-place scale of a kernel's own gradient in backward (kernels/scale.cu, `attach_grad`): for
+/// f32, f64 and bf16 and the scalars 1, 0.37 and -2.5, the result equals `grad.mul(scale)` bit for bit;
+/// through autograd the input's gradient equals the kernel's times the upstream scalar (1 and 0.37),
+/// and a second backward through the same node is refused.
+fn attach_grad_scale_check() -> Result<String, (Status, String)> {
+    use ogd_ops::kernels::{attach_grad, scale_unless_one};
+    let run = || -> anyhow::Result<String> {
+        let dev = Device::Cuda(0);
+        let key = ogd_ops::rng::Key::new(31);
+        for (i, kind) in [Kind::Float, Kind::Double, Kind::BFloat16].into_iter().enumerate() {
+            let g = ogd_ops::rng::normal(key.fold(i as u64), &[1031], Kind::Float, Device::Cpu)?.f_to_kind(kind)?.f_to_device(dev)?;
+            for s in [1.0, 0.37, -2.5] {
+                let scale = Tensor::f_from_slice(&[s])?.f_to_kind(if kind == Kind::Double { Kind::Double } else { Kind::Float })?.f_to_device(dev)?;
+                let got = g.f_detach_copy()?;
+                scale_unless_one(&got, &scale)?;
+                let want = g.f_mul(&scale.f_reshape([])?)?;
+                anyhow::ensure!(got.equal(&want), "{kind:?} times {s}: the kernel's product is not grad.mul(scale)'s");
+            }
+        }
+        let grad = ogd_ops::rng::normal(key.fold(9), &[4, 257], Kind::Float, dev)?;
+        for s in [1.0, 0.37] {
+            let x = Tensor::f_zeros([4, 257], (Kind::Float, dev))?.set_requires_grad(true);
+            let v = attach_grad(&x, &Tensor::f_ones([], (Kind::Float, dev))?, &grad.f_detach_copy()?)?;
+            let got = Tensor::f_run_backward(&[&v.f_mul_scalar(s)?], &[&x], false, false)?;
+            let want = grad.f_mul(&Tensor::f_from_slice(&[s as f32])?.f_to_device(dev)?.f_reshape([])?)?;
+            anyhow::ensure!(got[0].equal(&want), "through autograd, upstream {s}: the input's gradient is not the kernel's times it");
+        }
+        let x = Tensor::f_zeros([4, 257], (Kind::Float, dev))?.set_requires_grad(true);
+        let v = attach_grad(&x, &Tensor::f_ones([], (Kind::Float, dev))?, &grad.f_detach_copy()?)?;
+        let _ = Tensor::f_run_backward(&[&v], &[&x], true, false)?;
+        let again = Tensor::f_run_backward(&[&v], &[&x], false, false);
+        anyhow::ensure!(again.as_ref().is_err_and(|e| e.to_string().contains("second backward")), "a second backward through the node was not refused: {:?}", again.map(|_| ()));
+        Ok("a kernel's gradient scaled in place equals grad.mul(scale) bit for bit (f32, f64, bf16; 1, 0.37, -2.5); through autograd it is the kernel's times the upstream (1, 0.37); a second backward is refused".into())
     };
     run().map_err(failed)
 }
