@@ -45,7 +45,7 @@ struct AttachGrad : public torch::autograd::Function<AttachGrad> {
                 throw std::runtime_error("a kernel's gradient was handed to the first backward in place: a second backward through it (retain_graph) is not supported");
             }
             ctx->saved_data["handed"] = true;
-            auto s = up.reshape({}).to(kind == at::kDouble ? at::kDouble : at::kFloat).contiguous();
+            auto s = up.reshape({});
             at::Tensor g = grad;
             char* err = g_scale_kernel(&g, &s);
             if (err) {

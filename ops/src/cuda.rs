@@ -31,7 +31,7 @@ pub static KERNELS: &[KernelSource] = &[
     KernelSource {
         name: "worst_axis",
         source: include_str!("kernels/worst_axis.cu"),
-        functions: &["worst_axis_f32", "worst_axis_f64"],
+        functions: &["worst_axis_f32", "worst_axis_f32_x2", "worst_axis_f64"],
     },
     KernelSource { name: "rfs", source: include_str!("kernels/rfs.cu"), functions: &["rfs_f64"] },
     KernelSource { name: "keyed", source: include_str!("kernels/keyed.cu"), functions: &["keyed_keep_mask"] },

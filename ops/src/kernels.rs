@@ -108,10 +108,11 @@ pub fn attach_grad(input: &Tensor, value: &Tensor, grad: &Tensor) -> Result<Tens
     shim_tensor(out, error)
 }
 
-/// `grad *= scale` in place unless `scale` (one element) is exactly 1: on CUDA (f32, f64, bf16
-/// contiguous `grad`; `scale` f32, f64 for f64) one launch of kernels/scale.cu, which reads the scalar
-/// on the device (no host synchronisation) and returns at once for 1; elsewhere the same by tensor ops
-/// (the scalar read on the host). Each product is the one `grad.mul(scale)` forms.
+/// `grad *= scale` in place unless `scale` (one element, any float kind) is exactly 1: on CUDA (f32,
+/// f64, bf16 contiguous `grad`) one launch of kernels/scale.cu, which reads the scalar on the device (no
+/// host synchronisation) and returns at once for 1; elsewhere the same by tensor ops (the scalar read on
+/// the host). Each product is the one `grad.mul(scale)` forms: the scalar rounded to grad's dtype first
+/// (a 0-dim operand takes the tensor's), bf16 then multiplied in f32 and rounded once.
 pub fn scale_unless_one(grad: &Tensor, scale: &Tensor) -> Result<()> {
     if scale.numel() != 1 {
         return Err(OpsError::Tensor { name: "scale", expected: "one element".into(), found: format!("{:?}", scale.size()) });
@@ -139,7 +140,8 @@ pub fn scale_unless_one(grad: &Tensor, scale: &Tensor) -> Result<()> {
         return Ok(());
     }
     let mut g = crate::cuda::kernel_arg(&gpu, "grad", grad, kind)?;
-    let mut s = crate::cuda::kernel_arg(&gpu, "scale", scale, scale_kind)?;
+    let scale = scale.f_reshape([])?.f_to_kind(kind)?.f_to_kind(scale_kind)?.f_contiguous()?;
+    let mut s = crate::cuda::kernel_arg(&gpu, "scale", &scale, scale_kind)?;
     let mut n_arg = n;
     let mut params: Vec<*mut std::ffi::c_void> = vec![(&mut g as *mut u64).cast(), (&mut s as *mut u64).cast(), (&mut n_arg as *mut i64).cast()];
     let grid = grid_for(&gpu, n as usize)?;
@@ -240,6 +242,10 @@ mod tests {
         let scaled = g.copy();
         scale_unless_one(&scaled, &Tensor::from_slice(&[0.37f32])).unwrap();
         assert!(scaled.equal(&(&g * Tensor::from(0.37f32))));
+        let gb = (&g * 1.37).to_kind(Kind::BFloat16);
+        let scaled = gb.copy();
+        scale_unless_one(&scaled, &Tensor::from(0.37f32)).unwrap();
+        assert!(scaled.equal(&(&gb * Tensor::from(0.37f32))), "bf16 times an f32 scalar, as mul forms it");
         let e = scale_unless_one(&g.copy(), &Tensor::from_slice(&[1.0f32, 2.0])).unwrap_err().to_string();
         assert!(e.contains("scale") && e.contains("one element"), "{e}");
         let x = Tensor::from_slice(&[0.0f32, 0.0, 0.0, 0.0]).set_requires_grad(true);

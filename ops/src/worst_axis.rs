@@ -252,7 +252,20 @@ struct TauArg {
 // SAFETY: plain old data with the layout of the kernel's struct Tau.
 unsafe impl DeviceRepr for TauArg {}
 
-/// Loss and gradient in one launch of `worst_axis_f32`/`_f64`; the gradient reaches autograd
+static POINTS_PER_THREAD: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(2);
+
+/// Waypoints each thread of the f32 kernel takes per iteration: 2 (`worst_axis_f32_x2`, the default:
+/// one 16-byte access per array for two points) or 1 (`worst_axis_f32`, the comparison). f64 takes 1.
+pub fn set_points_per_thread(n: usize) {
+    POINTS_PER_THREAD.store(if n >= 2 { 2 } else { 1 }, std::sync::atomic::Ordering::Relaxed);
+}
+
+/// [`set_points_per_thread`]'s current value.
+pub fn points_per_thread() -> usize {
+    POINTS_PER_THREAD.load(std::sync::atomic::Ordering::Relaxed)
+}
+
+/// Loss and gradient in one launch of `worst_axis_f32`/`_f32_x2`/`_f64`; the gradient reaches autograd
 /// through [`crate::kernels::attach_grad`] (one more kernel in backward: the gradient times the upstream scalar).
 pub fn worst_axis_cuda(cfg: &WorstAxisConfig, pred: &Tensor, target: &Tensor, init_speed: &Tensor) -> Result<Tensor> {
     let (loss, grad) = worst_axis_cuda_raw(cfg, pred, target, init_speed)?;
@@ -271,11 +284,16 @@ pub fn worst_axis_cuda_raw(cfg: &WorstAxisConfig, pred: &Tensor, target: &Tensor
     };
     let gpu = Gpu::get(ordinal)?;
     let kind = pred.kind();
-    let function = if kind == Kind::Float { "worst_axis_f32" } else { "worst_axis_f64" };
+    let per = if kind == Kind::Float { points_per_thread() } else { 1 };
+    let function = match (kind, per) {
+        (Kind::Float, 2) => "worst_axis_f32_x2",
+        (Kind::Float, _) => "worst_axis_f32",
+        _ => "worst_axis_f64",
+    };
     let f = gpu.function("worst_axis", function)?;
     let (pred_c, target_c, v0_c) = (pred.f_detach()?.f_contiguous()?, target.f_detach()?.f_contiguous()?, init_speed.f_detach()?.f_contiguous()?);
     let n = b as usize * STEPS;
-    let grid = crate::kernels::grid_for(&gpu, n)?;
+    let grid = crate::kernels::grid_for(&gpu, n / per)?;
     let grad = pred_c.f_empty_like()?;
     let loss = Tensor::f_empty([], (kind, pred.device()))?;
     let partials = Tensor::f_empty([grid as i64], (Kind::Double, pred.device()))?;

@@ -402,37 +402,40 @@ fn loss(a: &LossBenchArgs) -> anyhow::Result<()> {
     println!("\nworst-axis loss, forward + backward, f32, axes {:?} (bytes: pred + target + speed read, grad written)", cfg.axes);
     // Each call timed alone (synchronised: the host's work per call counts while the device waits for
     // it), then queued back to back (the device's time per call, as inside a step).
-    println!("{:>9} | {:>10} {:>8} {:>6} | {:>10} {:>8} {:>6} | {:>12} {:>8} | {:>7}", "batch", "kernel ms", "GB/s", "%copy", "queued ms", "GB/s", "%copy", "tch ms", "GB/s", "speedup");
+    // Both forms of the f32 kernel: a waypoint a thread and two (`worst_axis::set_points_per_thread`).
+    println!("{:>9} {:>3} | {:>10} {:>8} {:>6} | {:>10} {:>8} {:>6} | {:>12} {:>8} | {:>7}", "batch", "pts", "kernel ms", "GB/s", "%copy", "queued ms", "GB/s", "%copy", "tch ms", "GB/s", "speedup");
+    let default_per = worst_axis::points_per_thread();
     for &b in &a.sizes {
         let (pred, target, v0) = batch(b, Kind::Float, dev)?;
         let pred = pred.set_requires_grad(true);
         let bytes = (b * (3 * STEPS * 2 + 1) * 4) as f64;
-        let fused = gpu.time_ms(a.iters, || -> anyhow::Result<()> {
-            let l = worst_axis::worst_axis(&cfg, &pred, &target, &v0)?;
-            let _ = Tensor::f_run_backward(&[&l], &[&pred], false, false)?;
-            Ok(())
-        })?;
-        let queued = gpu.time_ms_queued(a.iters, || -> anyhow::Result<()> {
-            let l = worst_axis::worst_axis(&cfg, &pred, &target, &v0)?;
-            let _ = Tensor::f_run_backward(&[&l], &[&pred], false, false)?;
-            Ok(())
-        })?;
+        let gbs = |ms: f64| bytes / (ms * 1e-3) / 1e9;
         let composite = gpu.time_ms(a.iters, || -> anyhow::Result<()> {
             let l = worst_axis::worst_axis_tch(&cfg, &pred, &target, &v0)?;
             let _ = Tensor::f_run_backward(&[&l], &[&pred], false, false)?;
             Ok(())
         })?;
-        let gbs = |ms: f64| bytes / (ms * 1e-3) / 1e9;
-        println!(
-            "{b:>9} | {fused:>10.4} {:>8.0} {:>5.0}% | {queued:>10.4} {:>8.0} {:>5.0}% | {composite:>12.4} {:>8.0} | {:>6.1}x",
-            gbs(fused),
-            100.0 * gbs(fused) / copy_gbs,
-            gbs(queued),
-            100.0 * gbs(queued) / copy_gbs,
-            gbs(composite),
-            composite / fused
-        );
+        for per in [1, 2] {
+            worst_axis::set_points_per_thread(per);
+            let step = || -> anyhow::Result<()> {
+                let l = worst_axis::worst_axis(&cfg, &pred, &target, &v0)?;
+                let _ = Tensor::f_run_backward(&[&l], &[&pred], false, false)?;
+                Ok(())
+            };
+            let fused = gpu.time_ms(a.iters, step)?;
+            let queued = gpu.time_ms_queued(a.iters, step)?;
+            println!(
+                "{b:>9} {per:>3} | {fused:>10.4} {:>8.0} {:>5.0}% | {queued:>10.4} {:>8.0} {:>5.0}% | {composite:>12.4} {:>8.0} | {:>6.1}x",
+                gbs(fused),
+                100.0 * gbs(fused) / copy_gbs,
+                gbs(queued),
+                100.0 * gbs(queued) / copy_gbs,
+                gbs(composite),
+                composite / fused
+            );
+        }
     }
+    worst_axis::set_points_per_thread(default_per);
 
     println!("\nRFS, 1 candidate, 3 raters: CUDA kernel (upload + kernel + download) against the f64 CPU reference");
     println!("{:>9} | {:>10} | {:>10} | {:>7}", "frames", "gpu ms", "cpu ms", "speedup");

@@ -499,7 +499,12 @@ fn worst_axis_kernel_check() -> Result<String, (Status, String)> {
         let target = ogd_ops::rng::normal(key.fold(1), &[b, 20, 2], Kind::Double, Device::Cpu)?.f_mul_scalar(3.0)?.f_cumsum(1, Kind::Double)?;
         let speed = ogd_ops::rng::normal(key.fold(2), &[b], Kind::Double, Device::Cpu)?.f_abs()?.f_mul_scalar(10.0)?;
         let mut worst = 0f64;
-        for axes in [Axes::Ego, Axes::Path] {
+        let default_per = ogd_ops::worst_axis::points_per_thread();
+        // Both f32 forms (a point and two points a thread), each on aligned inputs and on inputs one
+        // point off 16-byte alignment (the element-at-a-time path).
+        let cases = [(Axes::Ego, 1, 0), (Axes::Path, 1, 0), (Axes::Ego, 2, 0), (Axes::Path, 2, 0), (Axes::Path, 2, 1), (Axes::Path, 1, 1)];
+        for (axes, per, offset) in cases {
+            ogd_ops::worst_axis::set_points_per_thread(per);
             let cfg = WorstAxisConfig { axes, ..Default::default() };
             for (kind, tol) in [(Kind::Float, 1e-5), (Kind::Double, 1e-12)] {
                 // The reference sees the inputs as the kernel does (rounded to `kind`), so the gap is
@@ -507,18 +512,28 @@ fn worst_axis_kernel_check() -> Result<String, (Status, String)> {
                 let rounded = |t: &Tensor| t.f_to_kind(kind).and_then(|t| t.f_to_kind(Kind::Double));
                 let (want_loss, want_grad) = worst_axis_cpu(&cfg, &tensor_to_trajectories(&rounded(&pred)?)?, &tensor_to_trajectories(&rounded(&target)?)?, &Vec::<f64>::try_from(&rounded(&speed)?)?);
                 let want_grad: Vec<f64> = want_grad.iter().flatten().flatten().copied().collect();
-                let on = |t: &Tensor| t.f_to_kind(kind).and_then(|t| t.f_to_device(Device::Cuda(0)));
-                let (loss, grad) = worst_axis_cuda_raw(&cfg, &on(&pred)?, &on(&target)?, &on(&speed)?)?;
+                // `offset` points into a longer buffer: the same values, their address 8 (f32) bytes further.
+                let on = |t: &Tensor, off: i64| -> Result<Tensor, tch::TchError> {
+                    let flat = t.f_to_kind(kind)?.f_to_device(Device::Cuda(0))?.f_flatten(0, -1)?;
+                    let n = flat.size()[0];
+                    let padded = Tensor::f_cat(&[flat.f_narrow(0, 0, 2 * off)?, flat.shallow_clone()], 0)?;
+                    padded.f_narrow(0, 2 * off, n)?.f_view(t.size().as_slice())
+                };
+                let (loss, grad) = worst_axis_cuda_raw(&cfg, &on(&pred, offset)?, &on(&target, offset)?, &on(&speed, 0)?)?;
                 let loss = f64::try_from(loss.f_to_kind(Kind::Double)?)?;
                 let grad = Vec::<f64>::try_from(grad.f_to_kind(Kind::Double)?.f_to_device(Device::Cpu)?.f_flatten(0, -1)?)?;
                 let rel = (loss - want_loss).abs() / want_loss.abs().max(1e-30);
                 let scale = want_grad.iter().fold(0f64, |m, g| m.max(g.abs()));
                 let grad_gap = grad.iter().zip(&want_grad).fold(0f64, |m, (g, w)| m.max((g - w).abs())) / scale;
-                anyhow::ensure!(rel <= tol && grad_gap <= tol, "{axes:?} axes, {kind:?}: loss {loss} vs {want_loss} (rel {rel:.1e}), gradient gap {grad_gap:.1e} of its largest value; tolerance {tol:.0e}");
+                if rel > tol || grad_gap > tol {
+                    ogd_ops::worst_axis::set_points_per_thread(default_per);
+                    anyhow::bail!("{axes:?} axes, {kind:?}, {per} point(s) a thread, offset {offset}: loss {loss} vs {want_loss} (rel {rel:.1e}), gradient gap {grad_gap:.1e} of its largest value; tolerance {tol:.0e}");
+                }
                 worst = worst.max(rel).max(if kind == Kind::Float { grad_gap } else { 0.0 });
             }
         }
-        Ok(format!("worst-axis kernel on {b} frames (ego and path axes, f32 and f64): loss and gradient equal the f64 CPU reference (f32 worst gap {worst:.1e})"))
+        ogd_ops::worst_axis::set_points_per_thread(default_per);
+        Ok(format!("worst-axis kernel on {b} frames (ego and path axes, f32 and f64; f32 one and two points a thread, aligned and not): loss and gradient equal the f64 CPU reference (f32 worst gap {worst:.1e})"))
     };
     run().map_err(failed)
 }
@@ -535,6 +550,7 @@ fn attach_grad_scale_check() -> Result<String, (Status, String)> {
         for (i, kind) in [Kind::Float, Kind::Double, Kind::BFloat16].into_iter().enumerate() {
             let g = ogd_ops::rng::normal(key.fold(i as u64), &[1031], Kind::Float, Device::Cpu)?.f_to_kind(kind)?.f_to_device(dev)?;
             for s in [1.0, 0.37, -2.5] {
+                // The scalar as a loss's upstream gradient is: f32, f64 for f64.
                 let scale = Tensor::f_from_slice(&[s])?.f_to_kind(if kind == Kind::Double { Kind::Double } else { Kind::Float })?.f_to_device(dev)?;
                 let got = g.f_detach_copy()?;
                 scale_unless_one(&got, &scale)?;

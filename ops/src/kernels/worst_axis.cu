@@ -1,8 +1,8 @@
 // Worst-axis loss, forward and backward in one launch (reference: worst_axis::worst_axis_cpu).
 //
-// One thread per (sample b, waypoint t), grid-stride. Each thread reads its pred and target point
-// (8 or 16 bytes, coalesced, one vector access each when aligned), the sample's speed, and for `path`
-// axes walks back over the target to
+// One thread per (sample b, waypoint t), or per two consecutive waypoints (`_x2`), grid-stride. Each
+// thread reads its pred and target points (8 or 16 bytes, coalesced, one vector access each when
+// aligned), the sample's speed, and for `path` axes walks back over the target to
 // the latest non-zero displacement (the exact-zero carry); it writes the subgradient of its point and
 // adds its L0 to a per-thread sum. Blocks reduce in a fixed order into `partials`; the last block to
 // finish (an atomic ticket) sums the partials in a fixed order, all its threads at once, and writes the
@@ -18,24 +18,46 @@ struct Tau {            // tolerances at the 20 steps, before speed scaling
 
 template <typename T> __device__ __forceinline__ T sign0(T x) { return (x > T(0)) - (x < T(0)); }
 
-// A point (x, y) in one 8- or 16-byte access when the arrays allow it (`vec`: every pointer aligned to
-// two elements, checked once per launch), else two.
-template <typename T> struct Pair;
-template <> struct Pair<float> { typedef float2 V; };
-template <> struct Pair<double> { typedef double2 V; };
-template <typename T> __device__ __forceinline__ void load_point(const T* a, long long i, bool vec, T& x, T& y) {
-    if (vec) { const typename Pair<T>::V v = reinterpret_cast<const typename Pair<T>::V*>(a)[i]; x = v.x; y = v.y; }
-    else { x = a[2 * i]; y = a[2 * i + 1]; }
+// PER consecutive points (x, y) of one array in one access when the arrays allow it (`vec`: every
+// pointer aligned to 2 * PER elements, checked once per launch; PER = 2 only for f32: one 16-byte
+// access), else one element at a time. A sample's 20 points never split between two accesses.
+template <typename T, int PER> struct Vec;
+template <> struct Vec<float, 1> { typedef float2 V; };
+template <> struct Vec<double, 1> { typedef double2 V; };
+template <> struct Vec<float, 2> { typedef float4 V; };
+template <typename T, int PER> __device__ __forceinline__ void load_points(const T* a, long long i, bool vec, T* x, T* y) {
+    typedef typename Vec<T, PER>::V V;
+    if (vec) {
+        const V v = reinterpret_cast<const V*>(a)[i / PER];
+        const T* e = reinterpret_cast<const T*>(&v);
+#pragma unroll
+        for (int j = 0; j < PER; ++j) { x[j] = e[2 * j]; y[j] = e[2 * j + 1]; }
+    } else {
+#pragma unroll
+        for (int j = 0; j < PER; ++j) { x[j] = a[2 * (i + j)]; y[j] = a[2 * (i + j) + 1]; }
+    }
 }
-template <typename T> __device__ __forceinline__ void store_point(T* a, long long i, bool vec, T x, T y) {
-    if (vec) { typename Pair<T>::V v; v.x = x; v.y = y; reinterpret_cast<typename Pair<T>::V*>(a)[i] = v; }
-    else { a[2 * i] = x; a[2 * i + 1] = y; }
+template <typename T, int PER> __device__ __forceinline__ void store_points(T* a, long long i, bool vec, const T* x, const T* y) {
+    typedef typename Vec<T, PER>::V V;
+    if (vec) {
+        V v;
+        T* e = reinterpret_cast<T*>(&v);
+#pragma unroll
+        for (int j = 0; j < PER; ++j) { e[2 * j] = x[j]; e[2 * j + 1] = y[j]; }
+        reinterpret_cast<V*>(a)[i / PER] = v;
+    } else {
+#pragma unroll
+        for (int j = 0; j < PER; ++j) { a[2 * (i + j)] = x[j]; a[2 * (i + j) + 1] = y[j]; }
+    }
 }
 
-template <typename T>
+// PER points a thread per iteration (1, or 2 for f32: `worst_axis_f32_x2`, twice the bytes per access
+// and half the loop's iterations; RFS_STEPS is even, so a pair is always one sample's).
+template <typename T, int PER>
 __device__ void worst_axis(const T* __restrict__ pred, const T* __restrict__ target, const T* __restrict__ v0,
                            T* __restrict__ grad, double* __restrict__ partials, unsigned int* __restrict__ ticket,
                            T* __restrict__ loss, long long batch, const Tau& tau, int path_axes, int speed_scaling) {
+    static_assert(STEPS % PER == 0, "a thread's points are one sample's");
     // The tolerance table, indexed by t, lives in shared memory (a by-value kernel parameter indexed at
     // run time would be copied to local memory by every thread).
     __shared__ double tau_lat[STEPS], tau_lng[STEPS];
@@ -43,34 +65,38 @@ __device__ void worst_axis(const T* __restrict__ pred, const T* __restrict__ tar
     __syncthreads();
     const long long n = batch * STEPS;
     const double inv_norm = 1.0 / (double)n;
-    const unsigned long long align = 2 * sizeof(T) - 1;
+    const unsigned long long align = 2 * PER * sizeof(T) - 1;
     const bool vec = (((unsigned long long)pred | (unsigned long long)target | (unsigned long long)grad) & align) == 0;
     double acc = 0.0;
-    for (long long i = blockIdx.x * (long long)blockDim.x + threadIdx.x; i < n; i += (long long)gridDim.x * blockDim.x) {
+    for (long long u = blockIdx.x * (long long)blockDim.x + threadIdx.x; u < n / PER; u += (long long)gridDim.x * blockDim.x) {
+        const long long i = u * PER;
         const long long b = i / STEPS;
-        const int t = (int)(i - b * STEPS);
-        T px, py, qx, qy;
-        load_point(pred, i, vec, px, py);
-        load_point(target, i, vec, qx, qy);
-        const T ex = px - qx, ey = py - qy;
-        T ux = T(1), uy = T(0);
-        if (path_axes) rfs_heading<T>(target + 2 * b * STEPS, t, ux, uy);
-        const T e_lng = ex * ux + ey * uy;
-        const T e_lat = ey * ux - ex * uy;
+        const int t0 = (int)(i - b * STEPS);
+        T px[PER], py[PER], qx[PER], qy[PER], gx[PER], gy[PER];
+        load_points<T, PER>(pred, i, vec, px, py);
+        load_points<T, PER>(target, i, vec, qx, qy);
         const double s = speed_scaling ? rfs_speed_scale((double)v0[b]) : 1.0;
-        const T tl = (T)(tau_lat[t] * s), tg = (T)(tau_lng[t] * s);
-        const T r_lat = fabs(e_lat) / tl, r_lng = fabs(e_lng) / tg;
-        T gx, gy;
-        if (r_lat >= r_lng) {      // ties go to the lateral axis
-            acc += (double)r_lat;
-            const T g = sign0(e_lat) / (tl * (T)n);
-            gx = -g * uy; gy = g * ux;
-        } else {
-            acc += (double)r_lng;
-            const T g = sign0(e_lng) / (tg * (T)n);
-            gx = g * ux; gy = g * uy;
+#pragma unroll
+        for (int j = 0; j < PER; ++j) {
+            const int t = t0 + j;
+            const T ex = px[j] - qx[j], ey = py[j] - qy[j];
+            T ux = T(1), uy = T(0);
+            if (path_axes) rfs_heading<T>(target + 2 * b * STEPS, t, ux, uy);
+            const T e_lng = ex * ux + ey * uy;
+            const T e_lat = ey * ux - ex * uy;
+            const T tl = (T)(tau_lat[t] * s), tg = (T)(tau_lng[t] * s);
+            const T r_lat = fabs(e_lat) / tl, r_lng = fabs(e_lng) / tg;
+            if (r_lat >= r_lng) {      // ties go to the lateral axis
+                acc += (double)r_lat;
+                const T g = sign0(e_lat) / (tl * (T)n);
+                gx[j] = -g * uy; gy[j] = g * ux;
+            } else {
+                acc += (double)r_lng;
+                const T g = sign0(e_lng) / (tg * (T)n);
+                gx[j] = g * ux; gy[j] = g * uy;
+            }
         }
-        store_point(grad, i, vec, gx, gy);
+        store_points<T, PER>(grad, i, vec, gx, gy);
     }
     // Block reduction in a fixed order: warps by shuffle, then warp sums in shared memory.
     __shared__ double warp_sums[32];
@@ -109,11 +135,17 @@ __device__ void worst_axis(const T* __restrict__ pred, const T* __restrict__ tar
 extern "C" __global__ void worst_axis_f32(const float* pred, const float* target, const float* v0, float* grad,
                                           double* partials, unsigned int* ticket, float* loss, long long batch,
                                           Tau tau, int path_axes, int speed_scaling) {
-    worst_axis<float>(pred, target, v0, grad, partials, ticket, loss, batch, tau, path_axes, speed_scaling);
+    worst_axis<float, 1>(pred, target, v0, grad, partials, ticket, loss, batch, tau, path_axes, speed_scaling);
+}
+
+extern "C" __global__ void worst_axis_f32_x2(const float* pred, const float* target, const float* v0, float* grad,
+                                             double* partials, unsigned int* ticket, float* loss, long long batch,
+                                             Tau tau, int path_axes, int speed_scaling) {
+    worst_axis<float, 2>(pred, target, v0, grad, partials, ticket, loss, batch, tau, path_axes, speed_scaling);
 }
 
 extern "C" __global__ void worst_axis_f64(const double* pred, const double* target, const double* v0, double* grad,
                                           double* partials, unsigned int* ticket, double* loss, long long batch,
                                           Tau tau, int path_axes, int speed_scaling) {
-    worst_axis<double>(pred, target, v0, grad, partials, ticket, loss, batch, tau, path_axes, speed_scaling);
+    worst_axis<double, 1>(pred, target, v0, grad, partials, ticket, loss, batch, tau, path_axes, speed_scaling);
 }
