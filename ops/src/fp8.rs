@@ -273,7 +273,7 @@ fn dequantize_cuda(q: &Tensor, scale: &Tensor) -> Result<Tensor> {
         (&mut c as *mut i32).cast(),
         (&mut v as *mut i32).cast(),
     ];
-    let grid = crate::kernels::grid_for(&gpu, if vec { n as usize / 8 } else { n as usize })?;
+    let grid = crate::kernels::grid_for(&gpu, &f, if vec { n as usize / 8 } else { n as usize })?;
     // SAFETY: the six parameters match the kernel's; q and scale (borrows) and out (returned) hold n
     // bytes, rows floats and n bf16 on this device, contiguous.
     unsafe { crate::kernels::launch_on_torch_stream(&f, ordinal, (grid, 1, 1), (crate::kernels::THREADS, 1, 1), &mut params, "launching dequantize_rows_e4m3_bf16") }?;

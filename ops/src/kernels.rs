@@ -144,7 +144,7 @@ pub fn scale_unless_one(grad: &Tensor, scale: &Tensor) -> Result<()> {
     let mut s = crate::cuda::kernel_arg(&gpu, "scale", &scale, scale_kind)?;
     let mut n_arg = n;
     let mut params: Vec<*mut std::ffi::c_void> = vec![(&mut g as *mut u64).cast(), (&mut s as *mut u64).cast(), (&mut n_arg as *mut i64).cast()];
-    let grid = grid_for(&gpu, n as usize)?;
+    let grid = grid_for(&gpu, &f, n as usize)?;
     // SAFETY: the parameters match the kernel's; grad holds n elements of `kind` and scale one of
     // `scale_kind` on this device, both the caller's live tensors.
     unsafe { launch_on_torch_stream(&f, ordinal, (grid, 1, 1), (THREADS, 1, 1), &mut params, "launching scale_unless_one") }
@@ -206,14 +206,18 @@ pub(crate) unsafe fn launch_on_torch_stream(f: &cudarc::driver::CudaFunction, or
 /// Threads per block of every launch.
 pub(crate) const THREADS: u32 = 256;
 
-/// Blocks for `n` elements: enough to fill the device, few enough that the per-block partial sums
-/// stay small.
-pub(crate) fn grid_for(gpu: &Gpu, n: usize) -> Result<u32> {
+/// Blocks of [`THREADS`] for `n` elements of kernel `f`: enough to fill the device, no more than can
+/// be resident at once (at most 8 a multiprocessor, fewer where `f`'s registers allow fewer), so a
+/// grid-stride kernel runs in one wave with no partly filled second one, and the per-block partial
+/// sums stay few. (A fixed 8 a multiprocessor ran the worst-axis kernel, 41 registers a thread, as a
+/// wave of 6 blocks a multiprocessor and a second of 2: ncu, an H200, 2026-12-25.)
+pub(crate) fn grid_for(gpu: &Gpu, f: &cudarc::driver::CudaFunction, n: usize) -> Result<u32> {
     let sms = gpu
         .context()
         .attribute(cudarc::driver::sys::CUdevice_attribute::CU_DEVICE_ATTRIBUTE_MULTIPROCESSOR_COUNT)
         .map_err(OpsError::driver("reading the multiprocessor count"))? as usize;
-    Ok(n.div_ceil(THREADS as usize).clamp(1, sms.max(1) * 8) as u32)
+    let resident = f.occupancy_max_active_blocks_per_multiprocessor(THREADS, 0, None).map_err(OpsError::driver("reading a kernel's occupancy"))?.clamp(1, 8) as usize;
+    Ok(n.div_ceil(THREADS as usize).clamp(1, sms.max(1) * resident) as u32)
 }
 
 /// The reduction ticket of each device: zeroed once; the kernel's last block resets it.

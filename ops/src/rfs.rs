@@ -321,7 +321,7 @@ pub fn rfs_batch_cuda(frames: &[RfsFrame], ordinal: usize) -> crate::Result<Vec<
             launch.arg(p);
         }
         launch.arg(&frames_arg).arg(&cands_arg);
-        let grid = crate::kernels::grid_for(&gpu, nf)?;
+        let grid = crate::kernels::grid_for(&gpu, &f, nf)?;
         let cfg = LaunchConfig { grid_dim: (grid, 1, 1), block_dim: (crate::kernels::THREADS, 1, 1), shared_mem_bytes: 0 };
         // SAFETY: arguments match rfs_f64; buffers are live tensors sized as the kernel indexes them.
         unsafe { launch.launch(cfg) }.map_err(OpsError::driver("launching rfs_f64"))?;

@@ -269,7 +269,7 @@ fn keep_mask_cuda(key: Key, start: i64, n: i64, p: f32, ordinal: usize) -> crate
     let (lo, hi) = (UNIT_LO as f32, UNIT_HI as f32);
     let mut launch = gpu.stream().launch_builder(&f);
     launch.arg(&ptr).arg(&start).arg(&n).arg(&k0).arg(&k1).arg(&p).arg(&lo).arg(&hi);
-    let cfg = LaunchConfig { grid_dim: (crate::kernels::grid_for(&gpu, n as usize)?, 1, 1), block_dim: (crate::kernels::THREADS, 1, 1), shared_mem_bytes: 0 };
+    let cfg = LaunchConfig { grid_dim: (crate::kernels::grid_for(&gpu, &f, n as usize)?, 1, 1), block_dim: (crate::kernels::THREADS, 1, 1), shared_mem_bytes: 0 };
     // SAFETY: arguments match keyed_keep_mask; `keep` holds n bytes on this device, alive past the
     // launch's queueing on torch's stream (the caller owns the returned tensor).
     unsafe { launch.launch(cfg) }.map_err(OpsError::driver("launching keyed_keep_mask"))?;

@@ -96,7 +96,7 @@ fn swiglu_cuda(g: &Tensor, u: &Tensor, ordinal: usize, want_partials: bool) -> R
     }
     // On libtorch's current stream: a forward captured as a CUDA graph (the decoder's inference, the
     // graph decode path) takes the launch in.
-    let grid = crate::kernels::grid_for(&gpu, work.0 as usize)?;
+    let grid = crate::kernels::grid_for(&gpu, &f, work.0 as usize)?;
     // SAFETY: the parameters match the kernel's; g, u, h (and the partials) hold n (2n) elements of
     // `kind` on this device, g and u this function's contiguous borrows, h and the partials returned.
     unsafe { crate::kernels::launch_on_torch_stream(&f, ordinal, (grid, 1, 1), (crate::kernels::THREADS, 1, 1), &mut params, "launching swiglu_forward") }?;

@@ -293,7 +293,7 @@ pub fn worst_axis_cuda_raw(cfg: &WorstAxisConfig, pred: &Tensor, target: &Tensor
     let f = gpu.function("worst_axis", function)?;
     let (pred_c, target_c, v0_c) = (pred.f_detach()?.f_contiguous()?, target.f_detach()?.f_contiguous()?, init_speed.f_detach()?.f_contiguous()?);
     let n = b as usize * STEPS;
-    let grid = crate::kernels::grid_for(&gpu, n / per)?;
+    let grid = crate::kernels::grid_for(&gpu, &f, n / per)?;
     let grad = pred_c.f_empty_like()?;
     let loss = Tensor::f_empty([], (kind, pred.device()))?;
     let partials = Tensor::f_empty([grid as i64], (Kind::Double, pred.device()))?;
