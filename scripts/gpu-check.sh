@@ -264,6 +264,10 @@ step bench-serve-continuous-chunked "$OGD_BIN" bench serve --batching continuous
 step bench-serve-continuous-fused "$OGD_BIN" bench serve --batching continuous --decode fused --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-fused.json"
 # The same with each group of newcomers prefilled left-padded under a mask (`--padded-prefill`) instead
 # of packed into one row (the default since session 33): what the packing saves at mixed prompt lengths.
+# Chunked prefill with each chunk in the running rows' step (`--mixed-prefill`: the weights read once for
+# both), at each chunk size of OGD_SERVE_CHUNKS, and the same chunks in forwards of their own.
+step bench-serve-continuous-mixed bash -c "for c in ${OGD_SERVE_CHUNKS:-256 512}; do '$OGD_BIN' bench serve --batching continuous --decode fused --prefill-chunk \$c --mixed-prefill --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json '$OUT/bench-serve-continuous-mixed-'\$c.json || exit 1;
+  '$OGD_BIN' bench serve --batching continuous --decode fused --prefill-chunk \$c --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json '$OUT/bench-serve-continuous-chunked-'\$c.json || exit 1; done"
 step bench-serve-continuous-fused-padded "$OGD_BIN" bench serve --batching continuous --decode fused --padded-prefill --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-fused-padded.json"
 step bench-serve-continuous-fused-sdpa-attention "$OGD_BIN" bench serve --batching continuous --decode fused --decode-attention sdpa --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-fused-sdpa-attention.json"
 step bench-serve-static-graph "$OGD_BIN" bench serve --batching static --decode graph --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-static-graph.json"

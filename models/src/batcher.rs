@@ -88,6 +88,8 @@ pub struct Batcher {
     chunk: i64,
     /// A group's prompts packed into one row for their prefill, not left-padded ([`Batcher::set_packed_prefill`]).
     packed_prefill: bool,
+    /// Prefill chunks in the running rows' step ([`Batcher::set_mixed_prefill`]).
+    mixed: bool,
     /// `decode = fused`: the fused step's weights and tables, built at the first step over weights
     /// that stay put (`checked_fused` once looked).
     fused: Option<FusedStep>,
@@ -145,6 +147,7 @@ impl Batcher {
             no_graph: false,
             pending: Default::default(),
             chunk: 512,
+            mixed: false,
             packed_prefill: true,
             fused: None,
             checked_fused: false,
@@ -185,6 +188,12 @@ impl Batcher {
     /// comparison: a group of mixed lengths then computes its padding too).
     pub fn set_packed_prefill(&mut self, packed: bool) {
         self.packed_prefill = packed;
+    }
+
+    /// Chunked prefill's chunk in the same forward as the running rows' step (`mixed`), or after it in
+    /// one of its own (the default). See [`Batcher::mixed_step`].
+    pub fn set_mixed_prefill(&mut self, mixed: bool) {
+        self.mixed = mixed;
     }
 
     /// Prompt tokens [`Batcher::admit_chunked`]'s newcomers are prefilled by per step (at least 1).
@@ -282,7 +291,11 @@ impl Batcher {
 
     /// One token for every running request; the finished ones leave their rows.
     pub fn step(&mut self, model: &Qwen2, store: &mut dyn LayerStore) -> Result<Vec<Token>> {
-        let mut out = if self.rows.iter().any(|r| r.is_some()) { self.decode_step(model, store)? } else { Vec::new() };
+        let running = self.rows.iter().any(|r| r.is_some());
+        if running && self.mixed && !self.pending.is_empty() {
+            return self.mixed_step(model, store);
+        }
+        let mut out = if running { self.decode_step(model, store)? } else { Vec::new() };
         // Then the next chunk of the oldest newcomer's prompt (a request ends at a step's boundary, so
         // the rows that just ran are the ones it joins).
         if let Some(mut p) = self.pending.pop_front() {
@@ -381,6 +394,11 @@ impl Batcher {
             }
         };
         self.slot += 1;
+        self.take_tokens(&logits)
+    }
+
+    /// Every running row's token from the step's `logits` [rows, vocab]; the finished rows leave.
+    fn take_tokens(&mut self, logits: &Tensor) -> Result<Vec<Token>> {
         // Greedy rows in one argmax; each sampled row with its own seed at its own token index.
         let greedy = if self.rows.iter().flatten().any(|r| r.sampling == Sampling::Greedy) { Some(Vec::<i64>::try_from(logits.f_argmax(-1, false)?.f_to_device(Device::Cpu)?)?) } else { None };
         let mut out = Vec::new();
@@ -398,6 +416,66 @@ impl Batcher {
             if done {
                 *slot_row = None;
             }
+        }
+        Ok(out)
+    }
+
+    /// [`Batcher::step`] with a chunk of the oldest newcomer's prompt in the same forward as the
+    /// running rows' tokens (`set_mixed_prefill`): every linear and MLP over both at once, so the
+    /// weights are read once for the two, where a step and a chunk of its own read them twice (a step
+    /// of 32 rows reads 15 GB of weights for 0.5 TFLOP; the chunk's tokens fill that time with
+    /// compute). Attention apart: the rows over the running cache as the step attends, the chunk over
+    /// its own prompt so far. Eager, each time (the chunk's length and offset vary): no CUDA graph.
+    fn mixed_step(&mut self, model: &Qwen2, store: &mut dyn LayerStore) -> Result<Vec<Token>> {
+        if self.slot == self.columns {
+            self.compact()?;
+        }
+        let mut p = self.pending.pop_front().ok_or_else(|| ModelError::Input("a mixed step with no newcomer to prefill".into()))?;
+        let device = model.embed_tokens.device();
+        let kind = model.embed_tokens.kind();
+        let b = self.rows.len() as i64;
+        let ids: Vec<i64> = self.rows.iter().map(|r| r.as_ref().map_or(0, |r| r.last)).collect();
+        let positions: Vec<i64> = self.rows.iter().map(|r| r.as_ref().map_or(0, |r| r.position)).collect();
+        let ids = Tensor::f_from_slice(&ids)?.f_view([b, 1])?.f_to_device(device)?;
+        let positions = Tensor::f_from_slice(&positions)?.f_to_device(device)?;
+        let slot = Tensor::f_from_slice(&[self.slot])?.f_to_device(device)?;
+        let rope = FusedStep::rope(None, &self.table, &positions)?;
+        let _ = self.key_valid.shallow_clone().f_index_fill_(1, &slot, 1)?;
+        let mask = FusedStep::mask(None, &self.key_valid, kind)?;
+        // The chunk: its queries after the `done` tokens already in its cache.
+        let l = p.req.prompt.len() as i64;
+        let n = self.chunk.min(l - p.done);
+        let chunk_mask = attention_mask(&Tensor::f_ones([1, p.done + n], (Kind::Bool, device))?, p.done, n)?;
+        let chunk_positions = Tensor::f_arange_start(p.done, p.done + n, (Kind::Int64, device))?.f_view([1, n])?;
+        let chunk_rope = Rope::at(&model.cfg, &chunk_positions, p.done + n, kind)?;
+        let chunk_ctx = Context::new(&chunk_rope, Some(&chunk_mask));
+        let h = model.embed(&ids)?.f_view([b, -1])?;
+        let x = Tensor::f_cat(&[h, p.x.f_narrow(1, p.done, n)?.f_view([n, -1])?], 0)?;
+        let (k, v) = (&self.k, &self.v);
+        let cache = &mut p.cache;
+        let x = sweep(store, 0..model.layers.len(), false, x, |i, x| {
+            let layer = &model.layers[i];
+            let a = &layer.self_attn;
+            let xn = layer.input_layernorm.forward(x)?;
+            let (q, kk, vv) = (a.q_proj.forward(&xn)?, a.k_proj.forward(&xn)?, a.v_proj.forward(&xn)?);
+            let rows = |t: &Tensor, from: i64, len: i64| t.f_narrow(0, from, len);
+            let qd = crate::decode::rope_and_write(a, &rows(&q, 0, b)?, &rows(&kk, 0, b)?, &rows(&vv, 0, b)?, &rope, &slot, &k[i], &v[i])?;
+            let od = crate::decode::attend_cache(a, &qd, &k[i], &v[i], &mask, None)?.f_view([b, -1])?;
+            let oc = a.attend(&rows(&q, b, n)?, &rows(&kk, b, n)?, &rows(&vv, b, n)?, 1, n, &chunk_ctx, Some(&mut cache.layers[i]))?.f_view([n, -1])?;
+            let h = x + a.o_proj.forward(&Tensor::f_cat(&[od, oc], 0)?)?;
+            Ok(&h + layer.mlp.forward(&layer.post_attention_layernorm.forward(&h)?)?)
+        })?;
+        let (_, logits) = model.head(&x.f_narrow(0, 0, b)?.f_view([b, 1, -1])?)?;
+        self.slot += 1;
+        let mut out = self.take_tokens(&logits.f_squeeze_dim(1)?)?;
+        p.done += n;
+        if p.done < l {
+            self.pending.push_front(p);
+        } else {
+            let (_, first) = model.head(&x.f_narrow(0, b + n - 1, 1)?.f_view([1, 1, -1])?)?;
+            let first = i64::try_from(p.req.sampling.pick(&first.f_squeeze_dim(1)?, 0)?.f_get(0)?)?;
+            let Pending { row, req, cache, .. } = p;
+            out.push(self.install(row, &req, first, cache)?);
         }
         Ok(out)
     }
@@ -708,7 +786,7 @@ mod tests {
     #[test]
     fn chunked_prefill_gives_each_request_its_text_alone() {
         let sampled = |seed| Sampling::Sample { temperature: 0.8, top_k: Some(20), top_p: Some(0.9), seed };
-        let model = tiny("qwen2-tiny");
+        let mut model = tiny("qwen2-tiny");
         let reqs = [
             Request { prompt: vec![5, 9, 13, 2, 7, 30, 4], max_new: 20, stop: -1, sampling: Sampling::Greedy },
             Request { prompt: vec![11, 3], max_new: 15, stop: -1, sampling: sampled(7) },
@@ -716,56 +794,65 @@ mod tests {
             Request { prompt: (40..58).collect(), max_new: 10, stop: -1, sampling: Sampling::Greedy },
             Request { prompt: vec![8, 8, 1, 40, 3, 3, 9, 12, 2], max_new: 18, stop: -1, sampling: sampled(3) },
         ];
-        let mut b = Batcher::new(&model, 3, 64).unwrap();
-        b.set_prefill_chunk(4);
-        let mut got: BTreeMap<usize, Vec<i64>> = BTreeMap::new();
-        let mut row_of: BTreeMap<usize, usize> = BTreeMap::new();
-        let (mut next, mut steps, mut flowed, mut left_at) = (0, 0, 0, None);
-        tch::no_grad(|| loop {
-            if next < reqs.len() && b.has_room() && steps % 2 == 0 {
-                let row = b.admit_chunked(&reqs[next], &|ids| model.embed(ids)).unwrap().expect("room");
-                row_of.insert(row, next);
-                got.entry(next).or_default();
-                if next == 3 {
-                    left_at = Some(steps + 2);
+        let want: Vec<Vec<i64>> = reqs.iter().map(|r| alone(&model, r)).collect();
+        // Each chunk after the running rows' step in a forward of its own, and in the same forward
+        // (between the fused step's, as `ogd serve` runs them, too).
+        use crate::decode::Decode;
+        for (mixed, decode) in [(false, Decode::Plain), (true, Decode::Plain), (true, Decode::Fused)] {
+            model.decode = decode;
+            let mixed = format!("{mixed} ({decode})");
+            let mut b = Batcher::new(&model, 3, 64).unwrap();
+            b.set_prefill_chunk(4);
+            b.set_mixed_prefill(mixed.starts_with("true"));
+            let mut got: BTreeMap<usize, Vec<i64>> = BTreeMap::new();
+            let mut row_of: BTreeMap<usize, usize> = BTreeMap::new();
+            let (mut next, mut steps, mut flowed, mut left_at) = (0, 0, 0, None);
+            tch::no_grad(|| loop {
+                if next < reqs.len() && b.has_room() && steps % 2 == 0 {
+                    let row = b.admit_chunked(&reqs[next], &|ids| model.embed(ids)).unwrap().expect("room");
+                    row_of.insert(row, next);
+                    got.entry(next).or_default();
+                    if next == 3 {
+                        left_at = Some(steps + 2);
+                    }
+                    next += 1;
                 }
-                next += 1;
-            }
-            // Request 3's client leaves two steps after joining, its 18-token prompt not yet through.
-            if left_at == Some(steps) {
-                let (&row, _) = row_of.iter().find(|(_, &r)| r == 3).expect("request 3 holds a row");
-                assert!(got[&3].is_empty() && b.pending.iter().any(|p| p.row == row), "request 3 is still being prefilled");
-                b.release(row);
-                row_of.remove(&row);
-            }
-            if b.running() == 0 && next == reqs.len() {
-                break;
-            }
-            let before: usize = got.values().map(|g| g.len()).sum();
-            let prefilling: Vec<usize> = b.pending.iter().map(|p| p.row).collect();
-            let tokens = b.step(&model, &mut Resident).unwrap();
-            // A running row's token in a step that also ran a prefill chunk.
-            if !prefilling.is_empty() && tokens.iter().any(|t| !prefilling.contains(&t.row)) {
-                flowed += 1;
-            }
-            for t in tokens {
-                let r = row_of[&t.row];
-                got.get_mut(&r).unwrap().push(t.id);
-                if t.done {
-                    row_of.remove(&t.row);
+                // Request 3's client leaves two steps after joining, its 18-token prompt not yet through.
+                if left_at == Some(steps) {
+                    let (&row, _) = row_of.iter().find(|(_, &r)| r == 3).expect("request 3 holds a row");
+                    assert!(got[&3].is_empty() && b.pending.iter().any(|p| p.row == row), "request 3 is still being prefilled");
+                    b.release(row);
+                    row_of.remove(&row);
                 }
+                if b.running() == 0 && next == reqs.len() {
+                    break;
+                }
+                let before: usize = got.values().map(|g| g.len()).sum();
+                let prefilling: Vec<usize> = b.pending.iter().map(|p| p.row).collect();
+                let tokens = b.step(&model, &mut Resident).unwrap();
+                // A running row's token in a step that also ran a prefill chunk.
+                if !prefilling.is_empty() && tokens.iter().any(|t| !prefilling.contains(&t.row)) {
+                    flowed += 1;
+                }
+                for t in tokens {
+                    let r = row_of[&t.row];
+                    got.get_mut(&r).unwrap().push(t.id);
+                    if t.done {
+                        row_of.remove(&t.row);
+                    }
+                }
+                assert!(got.values().map(|g| g.len()).sum::<usize>() >= before);
+                steps += 1;
+            });
+            assert!(flowed > 0, "mixed {mixed}: no step both decoded and prefilled");
+            assert!(left_at.is_some_and(|s| s < steps), "request 3 never left");
+            for i in 0..reqs.len() {
+                if i == 3 {
+                    assert!(got[&3].is_empty(), "the request that left mid-prefill got {:?}", got[&3]);
+                    continue;
+                }
+                assert_eq!(got[&i], want[i], "mixed {mixed}: request {i} with chunked prefill against alone");
             }
-            assert!(got.values().map(|g| g.len()).sum::<usize>() >= before);
-            steps += 1;
-        });
-        assert!(flowed > 0, "no step both decoded and prefilled");
-        assert!(left_at.is_some_and(|s| s < steps), "request 3 never left");
-        for (i, r) in reqs.iter().enumerate() {
-            if i == 3 {
-                assert!(got[&3].is_empty(), "the request that left mid-prefill got {:?}", got[&3]);
-                continue;
-            }
-            assert_eq!(got[&i], alone(&model, r), "request {i} with chunked prefill against alone");
         }
     }
 

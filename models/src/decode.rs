@@ -553,15 +553,44 @@ pub(crate) fn step_layer(l: &DecoderLayer, x: &Tensor, rope: &Rope, mask: &Tenso
             let args = ogd_ops::decode::RopeKv { y: &y, cos: &rope.cos, sin_signed: signed, slot, k_cache, v_cache, heads: a.heads, kv_heads: a.kv_heads };
             ogd_ops::decode::rope_kv(&args, f.kernels.rope_kernel)?
         }
-        _ => {
-            let split = |t: Tensor, n: i64| -> Result<Tensor> { Ok(t.f_view([b, 1, n, d])?.f_transpose(1, 2)?) };
-            let q = rope.apply(&split(a.q_proj.forward(&xn)?, a.heads)?)?;
-            let k = rope.apply(&split(a.k_proj.forward(&xn)?, a.kv_heads)?)?;
-            let _ = k_cache.shallow_clone().f_index_copy_(2, slot, &k)?;
-            let _ = v_cache.shallow_clone().f_index_copy_(2, slot, &split(a.v_proj.forward(&xn)?, a.kv_heads)?)?;
-            q
-        }
+        _ => rope_and_write(a, &a.q_proj.forward(&xn)?, &a.k_proj.forward(&xn)?, &a.v_proj.forward(&xn)?, rope, slot, k_cache, v_cache)?,
     };
+    let o = attend_cache(a, &q, k_cache, v_cache, mask, fused)?;
+    if qkv.is_none() {
+        let h = x + a.o_proj.forward(&o)?;
+        return Ok(&h + l.mlp.forward(&l.post_attention_layernorm.forward(&h)?)?);
+    }
+    // Fused: each residual added inside its projection's GEMM (o_proj's, down_proj's; neither has a
+    // bias, and FusedStep holds both merged), one kernel fewer each.
+    let rows = |t: &Tensor| -> Result<Tensor> { Ok(t.f_reshape([b, -1])?) };
+    let f = fused.map(|(f, _)| f).ok_or_else(|| ModelError::Input("the fused step's residual GEMMs without the fused step".into()))?;
+    let h = f.linear(&rows(&o)?, &a.o_proj.weight, None, Some(&rows(x)?))?.f_view([b, 1, -1])?;
+    let m = rows(&f.norm(&l.post_attention_layernorm, &h)?)?;
+    // SwiGLU as the model's MLPs run it (`nn::swiglu`: on CUDA one kernel, on libtorch's stream), so
+    // the step and the plain loop round it alike.
+    let (gate, up) = (&l.mlp.gate_proj, &l.mlp.up_proj);
+    let act = crate::nn::swiglu(&f.linear(&m, &gate.weight, gate.bias.as_ref(), None)?, &f.linear(&m, &up.weight, up.bias.as_ref(), None)?)?;
+    Ok(f.linear(&act, &l.mlp.down_proj.weight, None, Some(&rows(&h)?))?.f_view([b, 1, -1])?)
+}
+
+/// The step's q [B, heads, 1, d] from one token a row's projections (q, k, v: [B, 1, *] or [B, *]),
+/// RoPE applied; the row's key and value written at the write column `slot` of the caches (the
+/// unfused step's way, which `ogd_ops::decode::rope_kv` does in one kernel for the fused one).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn rope_and_write(a: &crate::qwen2::Attention, q: &Tensor, k: &Tensor, v: &Tensor, rope: &Rope, slot: &Tensor, k_cache: &Tensor, v_cache: &Tensor) -> Result<Tensor> {
+    let (b, d) = (q.size()[0], a.head_dim);
+    let split = |t: &Tensor, n: i64| -> Result<Tensor> { Ok(t.f_view([b, 1, n, d])?.f_transpose(1, 2)?) };
+    let q = rope.apply(&split(q, a.heads)?)?;
+    let k = rope.apply(&split(k, a.kv_heads)?)?;
+    let _ = k_cache.shallow_clone().f_index_copy_(2, slot, &k)?;
+    let _ = v_cache.shallow_clone().f_index_copy_(2, slot, &split(v, a.kv_heads)?)?;
+    Ok(q)
+}
+
+/// One token a row attending over the caches' columns under `mask` ([`FusedStep::mask`]'s form for
+/// `fused`): [B, 1, heads x d], by the split kernel, two GEMMs or SDPA as the step's settings say.
+pub(crate) fn attend_cache(a: &crate::qwen2::Attention, q: &Tensor, k_cache: &Tensor, v_cache: &Tensor, mask: &Tensor, fused: Option<(&FusedStep, usize)>) -> Result<Tensor> {
+    let (b, d) = (q.size()[0], a.head_dim);
     // Query heads h = j * g + r share kv head j: as g query rows of head j.
     let grouped = q.f_reshape([b, a.kv_heads, a.heads / a.kv_heads, d])?;
     let o = if fused.is_some_and(|(f, _)| f.kernels.attention.splits(b)) {
@@ -584,21 +613,7 @@ pub(crate) fn step_layer(l: &DecoderLayer, x: &Tensor, rope: &Rope, mask: &Tenso
         Tensor::f_scaled_dot_product_attention(&grouped, k_cache, v_cache, Some(mask), 0.0, false, None, false)?
     }
     .f_reshape([b, 1, a.heads * d])?;
-    if qkv.is_none() {
-        let h = x + a.o_proj.forward(&o)?;
-        return Ok(&h + l.mlp.forward(&l.post_attention_layernorm.forward(&h)?)?);
-    }
-    // Fused: each residual added inside its projection's GEMM (o_proj's, down_proj's; neither has a
-    // bias, and FusedStep holds both merged), one kernel fewer each.
-    let rows = |t: &Tensor| -> Result<Tensor> { Ok(t.f_reshape([b, -1])?) };
-    let f = fused.map(|(f, _)| f).ok_or_else(|| ModelError::Input("the fused step's residual GEMMs without the fused step".into()))?;
-    let h = f.linear(&rows(&o)?, &a.o_proj.weight, None, Some(&rows(x)?))?.f_view([b, 1, -1])?;
-    let m = rows(&f.norm(&l.post_attention_layernorm, &h)?)?;
-    // SwiGLU as the model's MLPs run it (`nn::swiglu`: on CUDA one kernel, on libtorch's stream), so
-    // the step and the plain loop round it alike.
-    let (gate, up) = (&l.mlp.gate_proj, &l.mlp.up_proj);
-    let act = crate::nn::swiglu(&f.linear(&m, &gate.weight, gate.bias.as_ref(), None)?, &f.linear(&m, &up.weight, up.bias.as_ref(), None)?)?;
-    Ok(f.linear(&act, &l.mlp.down_proj.weight, None, Some(&rows(&h)?))?.f_view([b, 1, -1])?)
+    Ok(o)
 }
 
 /// Attention of `q` [B, kv heads, group, d] over every slot of `k` and `v` [B, kv heads, slots, d]

@@ -215,6 +215,14 @@ impl Attention {
     /// causal without a mask; with `cache`, the new keys and values are appended to it first.
     fn forward(&self, x: &Tensor, ctx: &Context, cache: Option<&mut Option<(Tensor, Tensor)>>) -> Result<Tensor> {
         let (b, s) = (x.size()[0], x.size()[1]);
+        let a = self.attend(&self.q_proj.forward(x)?, &self.k_proj.forward(x)?, &self.v_proj.forward(x)?, b, s, ctx, cache)?;
+        self.o_proj.forward(&a)
+    }
+
+    /// [`Attention::forward`] from the projections q, k, v of S tokens a row (B rows; any layout of
+    /// B x S rows of features) up to o_proj: [B, S, heads x d].
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) fn attend(&self, q: &Tensor, k: &Tensor, v: &Tensor, b: i64, s: i64, ctx: &Context, cache: Option<&mut Option<(Tensor, Tensor)>>) -> Result<Tensor> {
         // RoPE on the projections' [B, S, heads, d] layout (contiguous: one roll, no copy), then the
         // transpose attention takes; or rotate_half after it ([`set_rope_by_roll`]: the comparison).
         let heads = |t: Tensor, n: i64| -> Result<Tensor> { Ok(t.f_view([b, s, n, self.head_dim])?) };
@@ -225,9 +233,9 @@ impl Attention {
                 ctx.rope.apply(&t.f_transpose(1, 2)?)
             }
         };
-        let q = rotate(heads(self.q_proj.forward(x)?, self.heads)?)?;
-        let mut k = rotate(heads(self.k_proj.forward(x)?, self.kv_heads)?)?;
-        let mut v = heads(self.v_proj.forward(x)?, self.kv_heads)?.f_transpose(1, 2)?;
+        let q = rotate(heads(q.shallow_clone(), self.heads)?)?;
+        let mut k = rotate(heads(k.shallow_clone(), self.kv_heads)?)?;
+        let mut v = heads(v.shallow_clone(), self.kv_heads)?.f_transpose(1, 2)?;
         if let Some(cache) = cache {
             if let Some((pk, pv)) = cache.as_ref() {
                 k = Tensor::f_cat(&[pk, &k], 2)?;
@@ -253,8 +261,7 @@ impl Attention {
             }
             None => Tensor::f_scaled_dot_product_attention(&q, &k, &v, ctx.mask, 0.0, ctx.mask.is_none(), None, gqa)?,
         };
-        let a = a.f_transpose(1, 2)?.f_reshape([b, s, self.heads * self.head_dim])?;
-        self.o_proj.forward(&a)
+        Ok(a.f_transpose(1, 2)?.f_reshape([b, s, self.heads * self.head_dim])?)
     }
 }
 

@@ -89,6 +89,10 @@ pub struct ServeArgs {
     /// under a mask, not packed one after another in one row (the default; the comparison).
     #[arg(long)]
     pub padded_prefill: bool,
+    /// Continuous batching with --prefill-chunk: each chunk in the same forward as the running rows'
+    /// token (the weights read once for both), not in a forward of its own after it.
+    #[arg(long)]
+    pub mixed_prefill: bool,
     /// Requests waiting beyond the running batch; more are answered 503.
     #[arg(long, default_value_t = 64)]
     pub max_queue: usize,
@@ -517,10 +521,13 @@ pub struct Running {
 impl Running {
     /// `rows` requests of up to `columns` tokens each over `model`'s language model; newcomers'
     /// prompts prefilled `prefill_chunk` tokens a step (0: whole, between two steps); a group joining
-    /// together packed into one row for its prefill, or left-padded (`padded_prefill`).
-    pub fn new(model: &InternVl, rows: usize, columns: i64, prefill_chunk: i64, padded_prefill: bool) -> anyhow::Result<Running> {
+    /// together packed into one row for its prefill, or left-padded (`padded_prefill`); chunks in the
+    /// running rows' step (`mixed_prefill`).
+    pub fn new(model: &InternVl, rows: usize, columns: i64, prefill_chunk: i64, padded_prefill: bool, mixed_prefill: bool) -> anyhow::Result<Running> {
+        anyhow::ensure!(!mixed_prefill || prefill_chunk > 0, "--mixed-prefill puts --prefill-chunk's chunks into the running rows' step: give --prefill-chunk N too");
         let mut batch = ogd_models::batcher::Batcher::new(&model.language_model, rows, columns)?;
         batch.set_packed_prefill(!padded_prefill);
+        batch.set_mixed_prefill(mixed_prefill);
         if prefill_chunk > 0 {
             batch.set_prefill_chunk(prefill_chunk);
         }
@@ -609,7 +616,7 @@ pub fn serve(a: &ServeArgs) -> anyhow::Result<()> {
     anyhow::ensure!(a.default_max_tokens <= a.max_tokens, "--default-max-tokens {} exceeds --max-tokens {}", a.default_max_tokens, a.max_tokens);
     if a.batching == Batching::Continuous {
         let rows = a.max_batch.max(1);
-        loaded.running = Some(Running::new(&loaded.model, rows, a.max_context, a.prefill_chunk, a.padded_prefill).context("--batching continuous")?);
+        loaded.running = Some(Running::new(&loaded.model, rows, a.max_context, a.prefill_chunk, a.padded_prefill, a.mixed_prefill).context("--batching continuous")?);
         tracing::info!(rows, columns = a.max_context, "continuous batching");
     }
     let opts = Options {

@@ -332,6 +332,10 @@ fn chunked_prefill_gives_each_request_its_text_alone() {
     let (dir, d) = setup("chunked", 1);
     let server = serve(&dir.join("student"), &["--batching", "continuous", "--max-batch", "3", "--max-context", "2048", "--prefill-chunk", "16"]);
     five_requests_together_equal_alone(&server, &d);
+    drop(server);
+    // Each chunk in the running rows' step (`--mixed-prefill`): the same answers.
+    let server = serve(&dir.join("student"), &["--batching", "continuous", "--max-batch", "3", "--max-context", "2048", "--prefill-chunk", "16", "--mixed-prefill"]);
+    five_requests_together_equal_alone(&server, &d);
 }
 
 /// `--batching continuous` (issue 38): requests sent together, more than the running batch's rows,
