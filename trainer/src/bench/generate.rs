@@ -274,22 +274,31 @@ struct Parting {
     /// How far below the top the fast path's token scored under the plain model.
     fast_gap: f64,
     fast_took_second: bool,
+    /// How far below the top the plain loop's own token scored in that forward (the forward over
+    /// the whole sequence need not round as the loop's cached steps do: on an H100 the fast path's
+    /// token was this forward's top where the loop's was not).
+    plain_gap: f64,
 }
 
 impl Parting {
     fn said(&self) -> String {
+        let took = match (self.fast_gap == 0.0, self.fast_took_second) {
+            (true, false) => "the top one",
+            (_, true) => "the second",
+            _ => "another token",
+        };
         format!(
-            "sample {}: the plain model's two best logits there {:.4} apart, {:.3}% of the top; the fast path took {}, {:.4} below the top",
+            "sample {}: the plain model's two best logits there {:.4} apart, {:.3}% of the top; the fast path took {took}, {:.4} below the top; the plain loop's token {:.4} below it",
             self.sample,
             self.gap,
             100.0 * self.gap / self.top.abs().max(1e-12),
-            if self.fast_took_second { "the second" } else { "another token" },
-            self.fast_gap
+            self.fast_gap,
+            self.plain_gap
         )
     }
 
     fn to_json(&self) -> serde_json::Value {
-        serde_json::json!({"sample": self.sample, "token": self.token, "plain_top_logit": self.top, "plain_top2_gap": self.gap, "fast_token_gap": self.fast_gap, "fast_took_second": self.fast_took_second})
+        serde_json::json!({"sample": self.sample, "token": self.token, "plain_top_logit": self.top, "plain_top2_gap": self.gap, "fast_token_gap": self.fast_gap, "fast_took_second": self.fast_took_second, "plain_token_gap": self.plain_gap})
     }
 }
 
@@ -312,7 +321,8 @@ fn near_tie(model: &InternVl, prompts: &[Vec<i64>], pixels: &Tensor, tiles: i64,
     let (v, i): (Vec<f64>, Vec<i64>) = (Vec::try_from(vals.f_to_device(Device::Cpu)?)?, Vec::try_from(idx.f_to_device(Device::Cpu)?)?);
     let fast_token = fast[sample].get(k).copied().unwrap_or(i[0]);
     let fast_logit = last.f_double_value(&[fast_token])?;
-    Ok(Parting { sample, token: k, top: v[0], gap: v[0] - v[1], fast_gap: v[0] - fast_logit, fast_took_second: fast_token == i[1] })
+    let plain_logit = last.f_double_value(&[plain[sample].get(k).copied().unwrap_or(i[0])])?;
+    Ok(Parting { sample, token: k, top: v[0], gap: v[0] - v[1], fast_gap: v[0] - fast_logit, fast_took_second: fast_token == i[1], plain_gap: v[0] - plain_logit })
 }
 
 /// The first index below `n` where any sample's tokens differ.
@@ -409,6 +419,12 @@ mod tests {
             assert!(t.gap >= 0.0 && t.top.is_finite() && t.fast_gap >= t.gap, "{}", t.said());
             assert_eq!(t.fast_took_second, took_second, "{}", t.said());
             assert!(t.said().contains("sample 1") && t.to_json()["plain_top2_gap"].as_f64() == Some(t.gap));
+            assert_eq!(t.plain_gap, 0.0, "the plain loop's token is this forward's best here: {}", t.said());
         }
+        // The other way round: the loop's token the forward's second, the fast path's its best.
+        let mut loop_second = plain.clone();
+        loop_second[1][2] = second;
+        let t = near_tie(&model, &prompts, &pixels, 1, &loop_second, &plain, 2).unwrap();
+        assert!(t.fast_gap == 0.0 && t.plain_gap == t.gap && t.said().contains("took the top one"), "{}", t.said());
     }
 }
