@@ -183,6 +183,9 @@ step bench-decoder-micro-hf bash -c "cd scripts/reference && for n in ${OGD_DECO
 step bench-decoder-micro-table bash -c "python3 scripts/reference/bench_table.py '$OUT/bench-decoder-hf.json' '$OUT/bench-decoder-ogd.json' \$(ls '$OUT'/bench-decoder-hf-mb*.json '$OUT'/bench-decoder-ogd-mb*.json 2>/dev/null)"
 # The batch-1 prediction replayed from a CUDA graph beside the eager one (issue 38's decoder latency).
 step bench-decoder-graph "$OGD_BIN" bench decoder ${OGD_BENCH_DECODER_ARGS:-} --graph --iters 20 --json "$OUT/bench-decoder-ogd-graph.json"
+# The same with the prediction's pixels copied into a host tensor of their own first (`--copy-pixels`,
+# the way before session 33) instead of read in place.
+step bench-decoder-graph-copy-pixels "$OGD_BIN" bench decoder ${OGD_BENCH_DECODER_ARGS:-} --graph --copy-pixels --iters 20 --json "$OUT/bench-decoder-ogd-graph-copy-pixels.json"
 step bench-decoder-hf bash -c "cd scripts/reference && python3 bench_decoder_hf.py ${OGD_BENCH_DECODER_ARGS:-} --json '$OUT/bench-decoder-hf.json'"
 step bench-decoder-table python3 scripts/reference/bench_table.py "$OUT/bench-decoder-hf.json" "$OUT/bench-decoder-ogd.json"
 # The same step with AdamW's f32 state in host memory (jobs/decoder-1b-offload.toml), 32 frames a step as

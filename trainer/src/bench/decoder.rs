@@ -57,6 +57,10 @@ pub struct DecoderBenchArgs {
     /// eager waypoints (`graph_latency_ms`, `graph_max_abs_diff_m`). CUDA only.
     #[arg(long)]
     pub graph: bool,
+    /// The prediction's pixels to the card through a host copy of their own first (the way before
+    /// 2026-12-25), not read in place: the comparison.
+    #[arg(long)]
+    pub copy_pixels: bool,
     /// A decoder job (`ogd train-decoder --config`) whose parallel and optimizer settings the step
     /// uses: ZeRO stage, optimizer offload, reduce bucket size, AdamW's settings.
     #[arg(long)]
@@ -101,6 +105,7 @@ pub fn run(a: &DecoderBenchArgs) -> anyhow::Result<()> {
     let dp = std::rc::Rc::new(ogd_parallel::data_parallel::DataParallel::new(&world, a.device.resolve("--device")?, job.parallel.timeout())?);
     let (dev, ranks) = (dp.device, dp.world_size);
     ensure!(!a.graph || dev.is_cuda(), "--graph needs --device cuda (CUDA graphs)");
+    crate::train::setup::set_copy_pixels(a.copy_pixels);
     ensure!(a.batch % ranks == 0, "--batch {} over {ranks} ranks: give a multiple of the rank count (every rank takes as many frames)", a.batch);
     let mb = a.micro_batch.unwrap_or(job.parallel.train_micro_batch_size_per_gpu as usize);
     ensure!(mb >= 1, "--micro-batch must be at least 1 frame");
@@ -248,7 +253,7 @@ pub fn run(a: &DecoderBenchArgs) -> anyhow::Result<()> {
         trainable,
         flops: (step_flops(&cfg.llm, seq) + super::distill::vision_flops(&cfg, a.tiles)) * a.batch as f64,
     };
-    let extra = serde_json::json!({"micro_batch": mb, "latency_ms": latency_ms, "graph_latency_ms": graphed.map(|g| g.0), "graph_max_abs_diff_m": graphed.map(|g| g.1), "latency_breakdown": latency_breakdown, "tiles": a.tiles, "ranks": ranks, "zero_stage": z.stage.number(), "offload_optimizer": offload_opt});
+    let extra = serde_json::json!({"micro_batch": mb, "copy_pixels": a.copy_pixels, "latency_ms": latency_ms, "graph_latency_ms": graphed.map(|g| g.0), "graph_max_abs_diff_m": graphed.map(|g| g.1), "latency_breakdown": latency_breakdown, "tiles": a.tiles, "ranks": ranks, "zero_stage": z.stage.number(), "offload_optimizer": offload_opt});
     let mut result = super::measure_steps(&report, dev, a.iters, extra, &mut step)?;
     super::merge(&mut result, switches);
     if a.phases > 0 {

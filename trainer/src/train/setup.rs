@@ -115,10 +115,29 @@ pub fn tiles(inputs: &ogd_data::inputs::ModelInputs, kind: Kind, device: Device)
     pixels(&inputs.pixel_values, n, side, kind, device)
 }
 
+static COPY_PIXELS: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// [`pixels`] to a GPU through a host tensor of their own first (the way before 2026-12-25, for
+/// `bench decoder --copy-pixels`'s comparison), not read in place.
+pub fn set_copy_pixels(on: bool) {
+    COPY_PIXELS.store(on, std::sync::atomic::Ordering::Relaxed);
+}
+
 /// `n` tiles of `side` x `side` f32 pixels (CHW, in order) as a tensor of `kind` on `device`: on a GPU
 /// copied in f32 and converted there rather than by one host thread (part of the 3.4 ms a batch-1
-/// prediction's inputs took on an H200); both round to nearest even, so the values are the same.
+/// prediction's inputs took on an H200); both round to nearest even, so the values are the same. The
+/// copy reads `flat` in place (a frame's five tiles are 12 MB: a host copy of them first was part of
+/// the 8.1 ms its inputs took on an H100, 2026-12-25).
 pub fn pixels(flat: &[f32], n: i64, side: i64, kind: Kind, device: Device) -> anyhow::Result<Tensor> {
-    let px = Tensor::f_from_slice(flat)?.f_view([n, 3, side, side])?;
+    let size = [n, 3, side, side];
+    anyhow::ensure!(flat.len() as i64 == size.iter().product::<i64>(), "{} pixel values for {n} tiles of 3 x {side} x {side}", flat.len());
+    if device.is_cuda() && !COPY_PIXELS.load(std::sync::atomic::Ordering::Relaxed) {
+        // SAFETY: `flat` holds exactly the view's n x 3 x side x side f32 values (checked above) and
+        // outlives the view, which lives only for the blocking copy to the device: that copy has read
+        // the host memory when it returns.
+        let view = unsafe { Tensor::f_from_blob(flat.as_ptr().cast(), &size, &[], Kind::Float, Device::Cpu)? };
+        return Ok(view.f_to_device(device)?.f_to_kind(kind)?);
+    }
+    let px = Tensor::f_from_slice(flat)?.f_view(size)?;
     Ok(if device.is_cuda() { px.f_to_device(device)?.f_to_kind(kind)? } else { px.f_to_kind(kind)? })
 }
