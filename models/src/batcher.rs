@@ -299,27 +299,43 @@ impl Batcher {
         // Then the next chunk of the oldest newcomer's prompt (a request ends at a step's boundary, so
         // the rows that just ran are the ones it joins).
         if let Some(mut p) = self.pending.pop_front() {
-            let l = p.req.prompt.len() as i64;
-            let n = self.chunk.min(l - p.done);
-            let device = self.key_valid.device();
-            let valid = Tensor::f_ones([1, p.done + n], (Kind::Bool, device))?;
-            let mask = attention_mask(&valid, p.done, n)?;
-            let positions = Tensor::f_arange_start(p.done, p.done + n, (Kind::Int64, device))?.f_view([1, n])?;
-            let rope = Rope::at(&model.cfg, &positions, p.done + n, model.embed_tokens.kind())?;
+            let (n, mask, rope) = self.next_chunk(model, &p)?;
             let ctx = Context::new(&rope, Some(&mask));
             let cache = &mut p.cache;
             let h = sweep(store, 0..model.layers.len(), false, p.x.f_narrow(1, p.done, n)?, |i, h| model.layers[i].forward_cached(h, &ctx, Some(&mut cache.layers[i])))?;
-            p.done += n;
-            if p.done < l {
-                self.pending.push_front(p);
-            } else {
-                let (_, logits) = model.head(&h.f_narrow(1, n - 1, 1)?)?;
-                let first = i64::try_from(p.req.sampling.pick(&logits.f_squeeze_dim(1)?, 0)?.f_get(0)?)?;
-                let Pending { row, req, cache, .. } = p;
-                out.push(self.install(row, &req, first, cache)?);
-            }
+            out.extend(self.chunk_done(model, p, n, &h.f_narrow(1, n - 1, 1)?)?);
         }
         Ok(out)
+    }
+
+    /// The next chunk of `p`'s prompt: its length, and the mask and RoPE of its queries after the
+    /// tokens already in its cache.
+    fn next_chunk(&self, model: &Qwen2, p: &Pending) -> Result<(i64, Tensor, Rope)> {
+        let n = self.chunk.min(p.req.prompt.len() as i64 - p.done);
+        let device = self.key_valid.device();
+        let mask = attention_mask(&Tensor::f_ones([1, p.done + n], (Kind::Bool, device))?, p.done, n)?;
+        let positions = Tensor::f_arange_start(p.done, p.done + n, (Kind::Int64, device))?.f_view([1, n])?;
+        let rope = Rope::at(&model.cfg, &positions, p.done + n, model.embed_tokens.kind())?;
+        Ok((n, mask, rope))
+    }
+
+    /// After a chunk of `n` tokens of `p` ran (`last`: its last token's hidden state [1, 1, H]): back
+    /// to the front of the queue, or, its prompt through, given its row with its first token.
+    fn chunk_done(&mut self, model: &Qwen2, mut p: Pending, n: i64, last: &Tensor) -> Result<Option<Token>> {
+        p.done += n;
+        if p.done < p.req.prompt.len() as i64 {
+            self.pending.push_front(p);
+            return Ok(None);
+        }
+        let (_, logits) = model.head(last)?;
+        let first = i64::try_from(p.req.sampling.pick(&logits.f_squeeze_dim(1)?, 0)?.f_get(0)?)?;
+        let Pending { row, req, cache, .. } = p;
+        self.install(row, &req, first, cache).map(Some)
+    }
+
+    /// Every row's last token and position (0 for a row no request holds), as the step feeds them.
+    fn row_inputs(&self) -> (Vec<i64>, Vec<i64>) {
+        self.rows.iter().map(|r| r.as_ref().map_or((0, 0), |r| (r.last, r.position))).unzip()
     }
 
     /// One token for every running row.
@@ -329,8 +345,7 @@ impl Batcher {
         }
         let device = model.embed_tokens.device();
         let b = self.rows.len() as i64;
-        let ids: Vec<i64> = self.rows.iter().map(|r| r.as_ref().map_or(0, |r| r.last)).collect();
-        let positions: Vec<i64> = self.rows.iter().map(|r| r.as_ref().map_or(0, |r| r.position)).collect();
+        let (ids, positions) = self.row_inputs();
         let inputs = match self.inputs.take() {
             Some(i) => i,
             None => StepInputs { ids: Tensor::f_zeros([b, 1], (Kind::Int64, device))?, positions: Tensor::f_zeros([b], (Kind::Int64, device))?, slot: Tensor::f_zeros([1], (Kind::Int64, device))?, logits: None },
@@ -434,20 +449,14 @@ impl Batcher {
         let device = model.embed_tokens.device();
         let kind = model.embed_tokens.kind();
         let b = self.rows.len() as i64;
-        let ids: Vec<i64> = self.rows.iter().map(|r| r.as_ref().map_or(0, |r| r.last)).collect();
-        let positions: Vec<i64> = self.rows.iter().map(|r| r.as_ref().map_or(0, |r| r.position)).collect();
+        let (ids, positions) = self.row_inputs();
         let ids = Tensor::f_from_slice(&ids)?.f_view([b, 1])?.f_to_device(device)?;
         let positions = Tensor::f_from_slice(&positions)?.f_to_device(device)?;
         let slot = Tensor::f_from_slice(&[self.slot])?.f_to_device(device)?;
         let rope = FusedStep::rope(None, &self.table, &positions)?;
         let _ = self.key_valid.shallow_clone().f_index_fill_(1, &slot, 1)?;
         let mask = FusedStep::mask(None, &self.key_valid, kind)?;
-        // The chunk: its queries after the `done` tokens already in its cache.
-        let l = p.req.prompt.len() as i64;
-        let n = self.chunk.min(l - p.done);
-        let chunk_mask = attention_mask(&Tensor::f_ones([1, p.done + n], (Kind::Bool, device))?, p.done, n)?;
-        let chunk_positions = Tensor::f_arange_start(p.done, p.done + n, (Kind::Int64, device))?.f_view([1, n])?;
-        let chunk_rope = Rope::at(&model.cfg, &chunk_positions, p.done + n, kind)?;
+        let (n, chunk_mask, chunk_rope) = self.next_chunk(model, &p)?;
         let chunk_ctx = Context::new(&chunk_rope, Some(&chunk_mask));
         let h = model.embed(&ids)?.f_view([b, -1])?;
         let x = Tensor::f_cat(&[h, p.x.f_narrow(1, p.done, n)?.f_view([n, -1])?], 0)?;
@@ -468,15 +477,7 @@ impl Batcher {
         let (_, logits) = model.head(&x.f_narrow(0, 0, b)?.f_view([b, 1, -1])?)?;
         self.slot += 1;
         let mut out = self.take_tokens(&logits.f_squeeze_dim(1)?)?;
-        p.done += n;
-        if p.done < l {
-            self.pending.push_front(p);
-        } else {
-            let (_, first) = model.head(&x.f_narrow(0, b + n - 1, 1)?.f_view([1, 1, -1])?)?;
-            let first = i64::try_from(p.req.sampling.pick(&first.f_squeeze_dim(1)?, 0)?.f_get(0)?)?;
-            let Pending { row, req, cache, .. } = p;
-            out.push(self.install(row, &req, first, cache)?);
-        }
+        out.extend(self.chunk_done(model, p, n, &x.f_narrow(0, b + n - 1, 1)?.f_view([1, 1, -1])?)?);
         Ok(out)
     }
 
@@ -565,7 +566,7 @@ fn prefill_many(model: &Qwen2, store: &mut dyn LayerStore, reqs: &[Request], emb
     let lengths: Vec<i64> = prompts.iter().map(|p| p.len() as i64).collect();
     let longest = lengths.iter().copied().max().unwrap_or(0);
     // Each request's keys and values: (row, first column) in the forward's cache; its last hidden state.
-    let (x, at, last) = if packed {
+    let (at, last) = if packed {
         if let Some(i) = lengths.iter().position(|&l| l == 0) {
             return Err(ModelError::Input(format!("prompt {i} is empty")));
         }
@@ -581,7 +582,7 @@ fn prefill_many(model: &Qwen2, store: &mut dyn LayerStore, reqs: &[Request], emb
         let starts: Vec<i64> = lengths.iter().scan(0, |s, &l| Some(std::mem::replace(s, *s + l))).collect();
         let ends: Vec<i64> = starts.iter().zip(&lengths).map(|(s, l)| s + l - 1).collect();
         let last = x.f_index_select(1, &Tensor::f_from_slice(&ends)?.f_to_device(device)?)?.f_transpose(0, 1)?;
-        (x, starts.into_iter().map(|s| (0, s)).collect::<Vec<_>>(), last)
+        (starts.into_iter().map(|s| (0, s)).collect::<Vec<_>>(), last)
     } else {
         let LeftPadded { input, key_valid, positions } = LeftPadded::new(&prompts, device)?;
         let width = input.size()[1];
@@ -590,9 +591,8 @@ fn prefill_many(model: &Qwen2, store: &mut dyn LayerStore, reqs: &[Request], emb
         let ctx = Context::new(&rope, Some(&mask));
         let x = sweep(store, 0..model.layers.len(), false, embed_prompt(&input)?, |i, h| model.layers[i].forward_cached(h, &ctx, Some(&mut cache.layers[i])))?;
         let last = x.f_narrow(1, width - 1, 1)?;
-        (x, lengths.iter().enumerate().map(|(i, l)| (i as i64, width - l)).collect(), last)
+        (lengths.iter().enumerate().map(|(i, l)| (i as i64, width - l)).collect(), last)
     };
-    drop(x);
     let (_, logits) = model.head(&last)?;
     let logits = logits.f_squeeze_dim(1)?;
     let mut firsts = Vec::with_capacity(reqs.len());

@@ -226,12 +226,7 @@ impl FusedStep {
     /// The LM head's logits [B, 1, vocab] of the last layer's `h` [B, 1, hidden], as `Qwen2::head`.
     pub(crate) fn head(&self, model: &Qwen2, h: &Tensor) -> Result<Tensor> {
         let b = h.size()[0];
-        let n = model.norm.forward(h)?;
-        let logits = self.linear(&n.f_reshape([b, -1])?, model.lm_head.as_ref().unwrap_or(&model.embed_tokens), None, None)?.f_view([b, 1, -1])?;
-        Ok(match &model.logit_bias {
-            Some(bias) => logits + bias,
-            None => logits,
-        })
+        Ok(model.head_by(h, |n, w| Ok(self.linear(&n.f_reshape([b, -1])?, w, None, None)?.f_view([b, 1, -1])?))?.1)
     }
 
     /// Whether the step attends by GEMMs or the split kernel ([`DecodeAttention`]), which both take

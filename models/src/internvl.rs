@@ -325,6 +325,14 @@ mod tests {
 
     use crate::test_util::{fixture, rel_err};
 
+    /// The 300M fixture model (f32, CPU) and the reference's prompt with its image: (model, ids, pixels).
+    fn image_prompt() -> (InternVl, Vec<i64>, Tensor) {
+        let (model, _) = InternVl::load(&fixture("internvl-300m-original"), Kind::Float, Device::Cpu).unwrap();
+        let r = Checkpoint::open(&fixture("internvl-300m-hub").join("reference.safetensors")).unwrap();
+        let ids: Vec<i64> = Vec::try_from(r.load("input_ids", Kind::Int64, Device::Cpu).unwrap().view([-1])).unwrap();
+        (model, ids, r.load("pixel_values", Kind::Float, Device::Cpu).unwrap())
+    }
+
     /// A group joining a running batch with an image prompt between two text-only ones, prefilled
     /// packed into one row (the image's tiles spliced in where its tokens sit in the row) and
     /// left-padded: each request's greedy tokens are the ones it gets alone.
@@ -332,10 +340,7 @@ mod tests {
     fn a_group_with_an_image_joins_as_each_request_alone() {
         use crate::batcher::{Batcher, Request};
         use crate::layer_loop::Resident;
-        let (model, _) = InternVl::load(&fixture("internvl-300m-original"), Kind::Float, Device::Cpu).unwrap();
-        let r = Checkpoint::open(&fixture("internvl-300m-hub").join("reference.safetensors")).unwrap();
-        let ids: Vec<i64> = Vec::try_from(r.load("input_ids", Kind::Int64, Device::Cpu).unwrap().view([-1])).unwrap();
-        let px = r.load("pixel_values", Kind::Float, Device::Cpu).unwrap();
+        let (model, ids, px) = image_prompt();
         let prompts = [vec![7i64, 8, 9, 10], ids.clone(), vec![11, 12]];
         let alone: Vec<Vec<i64>> = prompts
             .iter()
@@ -366,10 +371,7 @@ mod tests {
     /// transformers above) and taking the argmax, token after token.
     #[test]
     fn greedy_generation_with_images_equals_full_forward() {
-        let (model, _) = InternVl::load(&fixture("internvl-300m-original"), Kind::Float, Device::Cpu).unwrap();
-        let r = Checkpoint::open(&fixture("internvl-300m-hub").join("reference.safetensors")).unwrap();
-        let ids: Vec<i64> = Vec::try_from(r.load("input_ids", Kind::Int64, Device::Cpu).unwrap().view([-1])).unwrap();
-        let px = r.load("pixel_values", Kind::Float, Device::Cpu).unwrap();
+        let (model, ids, px) = image_prompt();
         let text_only: Vec<i64> = vec![7, 8, 9, 10];
         let got = tch::no_grad(|| model.generate(&[ids.clone(), text_only.clone()], Some(&px), 6, -1, crate::qwen2::Sampling::Greedy)).unwrap();
         for (i, (prompt, pixels)) in [(ids, Some(&px)), (text_only, None)].into_iter().enumerate() {

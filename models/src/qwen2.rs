@@ -414,8 +414,15 @@ impl Qwen2 {
 
     /// Final norm and logits: (last_hidden_state, logits [B, S, V]).
     pub fn head(&self, h: &Tensor) -> Result<(Tensor, Tensor)> {
+        self.head_by(h, |n, w| Ok(n.f_linear::<Tensor>(w, None)?))
+    }
+
+    /// [`Qwen2::head`] with the projection onto the vocabulary by `project(normed h, weight [vocab,
+    /// hidden])` (the fused decode step's matrix-vector kernel): the final norm, the tied or own
+    /// weight and the logit bias as the head has them.
+    pub(crate) fn head_by(&self, h: &Tensor, project: impl FnOnce(&Tensor, &Tensor) -> Result<Tensor>) -> Result<(Tensor, Tensor)> {
         let h = self.norm.forward(h)?;
-        let logits = h.f_linear::<Tensor>(self.lm_head.as_ref().unwrap_or(&self.embed_tokens), None)?;
+        let logits = project(&h, self.lm_head.as_ref().unwrap_or(&self.embed_tokens))?;
         match &self.logit_bias {
             Some(bias) => Ok((h, logits + bias)),
             None => Ok((h, logits)),

@@ -212,12 +212,24 @@ pub(crate) const THREADS: u32 = 256;
 /// sums stay few. (A fixed 8 a multiprocessor ran the worst-axis kernel, 41 registers a thread, as a
 /// wave of 6 blocks a multiprocessor and a second of 2: ncu, an H200, 2026-12-25.)
 pub(crate) fn grid_for(gpu: &Gpu, f: &cudarc::driver::CudaFunction, n: usize) -> Result<u32> {
-    let sms = gpu
-        .context()
-        .attribute(cudarc::driver::sys::CUdevice_attribute::CU_DEVICE_ATTRIBUTE_MULTIPROCESSOR_COUNT)
-        .map_err(OpsError::driver("reading the multiprocessor count"))? as usize;
-    let resident = f.occupancy_max_active_blocks_per_multiprocessor(THREADS, 0, None).map_err(OpsError::driver("reading a kernel's occupancy"))?.clamp(1, 8) as usize;
-    Ok(n.div_ceil(THREADS as usize).clamp(1, sms.max(1) * resident) as u32)
+    // The cap, read from the driver once a kernel (launchers run per layer and per step).
+    static CAPS: OnceLock<Mutex<HashMap<usize, usize>>> = OnceLock::new();
+    let key = f.cu_function() as usize;
+    let cached = CAPS.get_or_init(Default::default).lock().expect("grid cap table poisoned").get(&key).copied();
+    let cap = match cached {
+        Some(c) => c,
+        None => {
+            let sms = gpu
+                .context()
+                .attribute(cudarc::driver::sys::CUdevice_attribute::CU_DEVICE_ATTRIBUTE_MULTIPROCESSOR_COUNT)
+                .map_err(OpsError::driver("reading the multiprocessor count"))? as usize;
+            let resident = f.occupancy_max_active_blocks_per_multiprocessor(THREADS, 0, None).map_err(OpsError::driver("reading a kernel's occupancy"))?.clamp(1, 8) as usize;
+            let c = sms.max(1) * resident;
+            CAPS.get_or_init(Default::default).lock().expect("grid cap table poisoned").insert(key, c);
+            c
+        }
+    };
+    Ok(n.div_ceil(THREADS as usize).clamp(1, cap) as u32)
 }
 
 /// The reduction ticket of each device: zeroed once; the kernel's last block resets it.

@@ -266,7 +266,8 @@ pub fn points_per_thread() -> usize {
 }
 
 /// Loss and gradient in one launch of `worst_axis_f32`/`_f32_x2`/`_f64`; the gradient reaches autograd
-/// through [`crate::kernels::attach_grad`] (one more kernel in backward: the gradient times the upstream scalar).
+/// through [`crate::kernels::attach_grad`] (in backward one more launch, which scales it in place by the
+/// upstream scalar and returns at once when that is 1).
 pub fn worst_axis_cuda(cfg: &WorstAxisConfig, pred: &Tensor, target: &Tensor, init_speed: &Tensor) -> Result<Tensor> {
     let (loss, grad) = worst_axis_cuda_raw(cfg, pred, target, init_speed)?;
     if pred.requires_grad() {

@@ -499,7 +499,6 @@ fn worst_axis_kernel_check() -> Result<String, (Status, String)> {
         let target = ogd_ops::rng::normal(key.fold(1), &[b, 20, 2], Kind::Double, Device::Cpu)?.f_mul_scalar(3.0)?.f_cumsum(1, Kind::Double)?;
         let speed = ogd_ops::rng::normal(key.fold(2), &[b], Kind::Double, Device::Cpu)?.f_abs()?.f_mul_scalar(10.0)?;
         let mut worst = 0f64;
-        let default_per = ogd_ops::worst_axis::points_per_thread();
         // Both f32 forms (a point and two points a thread), each on aligned inputs and on inputs one
         // point off 16-byte alignment (the element-at-a-time path).
         let cases = [(Axes::Ego, 1, 0), (Axes::Path, 1, 0), (Axes::Ego, 2, 0), (Axes::Path, 2, 0), (Axes::Path, 2, 1), (Axes::Path, 1, 1)];
@@ -525,17 +524,17 @@ fn worst_axis_kernel_check() -> Result<String, (Status, String)> {
                 let rel = (loss - want_loss).abs() / want_loss.abs().max(1e-30);
                 let scale = want_grad.iter().fold(0f64, |m, g| m.max(g.abs()));
                 let grad_gap = grad.iter().zip(&want_grad).fold(0f64, |m, (g, w)| m.max((g - w).abs())) / scale;
-                if rel > tol || grad_gap > tol {
-                    ogd_ops::worst_axis::set_points_per_thread(default_per);
-                    anyhow::bail!("{axes:?} axes, {kind:?}, {per} point(s) a thread, offset {offset}: loss {loss} vs {want_loss} (rel {rel:.1e}), gradient gap {grad_gap:.1e} of its largest value; tolerance {tol:.0e}");
-                }
+                anyhow::ensure!(rel <= tol && grad_gap <= tol, "{axes:?} axes, {kind:?}, {per} point(s) a thread, offset {offset}: loss {loss} vs {want_loss} (rel {rel:.1e}), gradient gap {grad_gap:.1e} of its largest value; tolerance {tol:.0e}");
                 worst = worst.max(rel).max(if kind == Kind::Float { grad_gap } else { 0.0 });
             }
         }
-        ogd_ops::worst_axis::set_points_per_thread(default_per);
         Ok(format!("worst-axis kernel on {b} frames (ego and path axes, f32 and f64; f32 one and two points a thread, aligned and not): loss and gradient equal the f64 CPU reference (f32 worst gap {worst:.1e})"))
     };
-    run().map_err(failed)
+    // Each form set for its cases, the default back whatever they found.
+    let default_per = ogd_ops::worst_axis::points_per_thread();
+    let found = run();
+    ogd_ops::worst_axis::set_points_per_thread(default_per);
+    found.map_err(failed)
 }
 
 /// The in-place scale of a kernel's own gradient in backward (kernels/scale.cu, `attach_grad`): for
