@@ -186,6 +186,18 @@ step bench-decoder-graph "$OGD_BIN" bench decoder ${OGD_BENCH_DECODER_ARGS:-} --
 # The same with the prediction's pixels copied into a host tensor of their own first (`--copy-pixels`,
 # the way before session 33) instead of read in place.
 step bench-decoder-graph-copy-pixels "$OGD_BIN" bench decoder ${OGD_BENCH_DECODER_ARGS:-} --graph --copy-pixels --iters 20 --json "$OUT/bench-decoder-ogd-graph-copy-pixels.json"
+# The vision tower's linears as FP8 GEMMs (--fp8-vision, decoder.fp8_vision), the bench holding the image
+# tokens and waypoints to the bf16 prediction first: the graphed latency (with --phases 2), then the
+# packed step at OGD_DECODER_MICRO_BATCHES a forward, its losses held to bench-decoder-micro's (bf16).
+step bench-decoder-fp8-vision bash -c "rc=0; '$OGD_BIN' bench decoder ${OGD_BENCH_DECODER_ARGS:-} --graph --fp8-vision --phases 2 --iters 20 --json '$OUT/bench-decoder-ogd-graph-fp8-vision.json' || exit 1;
+  for n in ${OGD_DECODER_MICRO_BATCHES:-8}; do '$OGD_BIN' bench decoder ${OGD_BENCH_DECODER_ARGS:-} --batch 32 --micro-batch \$n --iters 3 --fp8-vision --json '$OUT/bench-decoder-ogd-mb'\$n'-fp8-vision.json' || exit 1;
+    [ -f '$OUT/bench-decoder-ogd-mb'\$n.json ] && { python3 scripts/reference/compare_losses.py '$OUT/bench-decoder-ogd-mb'\$n.json '$OUT/bench-decoder-ogd-mb'\$n'-fp8-vision.json' --rtol 1e-2 || rc=1; }; done; exit \$rc"
+# InternViT's layer-scaled residuals as a multiply and an add (--unfused-layer-scale) beside the default addcmul.
+step bench-decoder-graph-unfused-layer-scale "$OGD_BIN" bench decoder ${OGD_BENCH_DECODER_ARGS:-} --graph --unfused-layer-scale --iters 20 --json "$OUT/bench-decoder-ogd-graph-unfused-layer-scale.json"
+# The graphed batch-1 prediction kernel by kernel (each graph node apart), bf16 and with FP8 vision:
+# where its time goes without phase edges (issue 38's decoder latency row).
+step profile-decoder-predict bash -c "for v in '' --fp8-vision; do ncu --profile-from-start off --graph-profiling node --csv --metrics gpu__time_duration.sum '$OGD_BIN' bench decoder ${OGD_BENCH_DECODER_ARGS:-} --graph --iters 2 \$v --profile-prediction > '$OUT/ncu-decoder-predict'\$v.csv 2> '$OUT/ncu-decoder-predict'\$v.err;
+  python3 scripts/reference/kernel_table.py '$OUT/ncu-decoder-predict'\$v.csv --json '$OUT/kernels-decoder-predict'\$v.json || exit 1; done"
 step bench-decoder-hf bash -c "cd scripts/reference && python3 bench_decoder_hf.py ${OGD_BENCH_DECODER_ARGS:-} --json '$OUT/bench-decoder-hf.json'"
 step bench-decoder-table python3 scripts/reference/bench_table.py "$OUT/bench-decoder-hf.json" "$OUT/bench-decoder-ogd.json"
 # The same step with AdamW's f32 state in host memory (jobs/decoder-1b-offload.toml), 32 frames a step as

@@ -166,9 +166,19 @@ impl VisionLayer {
     }
 
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let x = x + &self.ls1 * self.attn.forward(&self.norm1.forward(x)?)?;
+        let x = crate::nn::add_scaled(x, &self.ls1, &self.attn.forward(&self.norm1.forward(x)?)?)?;
         let y = self.fc2.forward(&self.fc1.forward(&self.norm2.forward(&x)?)?.f_gelu("none")?)?;
-        Ok(&x + &self.ls2 * y)
+        crate::nn::add_scaled(&x, &self.ls2, &y)
+    }
+
+    /// The layer's linears, by their module paths under the layer.
+    fn linears_mut(&mut self) -> Vec<(&'static str, &mut Linear)> {
+        let mut v: Vec<(&'static str, &mut Linear)> = match &mut self.attn.qkv {
+            Qkv::Fused(l) => vec![("attn.qkv", l)],
+            Qkv::Split { q, k, v } => vec![("attn.q_proj", q), ("attn.k_proj", k), ("attn.v_proj", v)],
+        };
+        v.extend([("attn.proj", &mut self.attn.proj), ("mlp.fc1", &mut self.fc1), ("mlp.fc2", &mut self.fc2)]);
+        v
     }
 }
 
@@ -196,11 +206,26 @@ impl InternVit {
                 key: e.pp("patch_embedding").key("weight"),
                 bias: Some(e.pp("patch_embedding").get("bias", &[c], Init::Zeros)?),
                 lora: None,
+                fp8_scale: None,
             },
             position_embedding: e.get("position_embedding", &[1, 1 + grid * grid, c], Init::Normal)?,
             layers: (0..cfg.num_hidden_layers).map(|i| VisionLayer::new(&w.pp("encoder").pp("layers").pp(i), cfg)).collect::<Result<_>>()?,
             cfg: cfg.clone(),
         })
+    }
+
+    /// Every encoder layer's linears stored FP8 for the FP8 GEMM (`decoder.fp8_vision`: a frozen
+    /// tower; [`Linear::to_fp8`]'s errors name the layer); the patch embedding stays as it is. Returns
+    /// how many went FP8.
+    pub fn set_fp8(&mut self) -> Result<usize> {
+        let mut n = 0;
+        for (i, layer) in self.layers.iter_mut().enumerate() {
+            for (name, l) in layer.linears_mut() {
+                l.to_fp8(&format!("vision_model.encoder.layers.{i}.{name}"))?;
+                n += 1;
+            }
+        }
+        Ok(n)
     }
 
     /// pixel tiles [N, 3, 448, 448] -> last layer's tokens [N, 1 + 1024, C] (CLS first).
@@ -257,6 +282,29 @@ impl Projector {
 mod tests {
     use super::*;
     use tch::Kind;
+
+    /// `set_fp8`: every encoder layer's four linears go e4m3fn, the tower's output moves by FP8's
+    /// rounding and no more; a layer that trains is refused, by name.
+    #[test]
+    fn an_fp8_tower_is_the_bf16_one_within_fp8s_rounding() {
+        use ogd_checkpoints::weights::Source;
+        let cfg: VisionConfig = serde_json::from_value(serde_json::json!({"hidden_size": 32, "num_hidden_layers": 2, "num_attention_heads": 2, "intermediate_size": 64, "qkv_bias": true, "image_size": 56, "patch_size": 14})).unwrap();
+        let w = Weights::new(Source::Random { seed: 5, std: 0.1 }, Kind::Float, tch::Device::Cpu);
+        let mut vit = InternVit::new(&w, &cfg).unwrap();
+        let px = ogd_ops::rng::normal(ogd_ops::rng::Key::new(9), &[2, 3, 56, 56], Kind::Float, tch::Device::Cpu).unwrap();
+        let before = vit.forward(&px).unwrap();
+        assert_eq!(vit.set_fp8().unwrap(), 8);
+        for layer in vit.layers.iter_mut() {
+            assert!(layer.linears_mut().iter().all(|(_, l)| l.weight.kind() == Kind::Float8e4m3fn && l.fp8_scale.is_some()));
+        }
+        let after = vit.forward(&px).unwrap();
+        let rel = f64::try_from((&after - &before).norm()).unwrap() / f64::try_from(before.norm()).unwrap();
+        assert!(rel > 0.0 && rel < 5e-2, "{rel}");
+        let mut trains = VisionLayer::new(&w.pp("encoder").pp("layers").pp(0), &cfg).unwrap();
+        let _ = trains.fc1.weight.set_requires_grad(true);
+        let e = trains.fc1.to_fp8("vision_model.encoder.layers.0.mlp.fc1").unwrap_err().to_string();
+        assert!(e.contains("mlp.fc1") && e.contains("frozen"), "{e}");
+    }
 
     /// The closed form of the spec: out[n, i, j, (2s+t)C + c] = in[n, 2i+s, 2j+t, c].
     #[test]

@@ -16,6 +16,9 @@ pub struct Linear {
     pub bias: Option<Tensor>,
     /// An adapter on this layer (`crate::adapter`, put there by `crate::lora`), unless merged into `weight`.
     pub lora: Option<crate::adapter::Lora>,
+    /// `weight` is stored FP8 (e4m3fn) with these per-output-row scales [out] (f32), by
+    /// [`Linear::to_fp8`]: a frozen layer that takes no gradient, run by `ogd_ops::fp8::frozen_linear`.
+    pub fp8_scale: Option<Tensor>,
 }
 
 impl Linear {
@@ -23,10 +26,33 @@ impl Linear {
     pub fn new(w: &Weights, in_dim: i64, out_dim: i64, bias: bool) -> Result<Linear> {
         let weight = w.get("weight", &[out_dim, in_dim], Init::Normal)?;
         let bias = if bias { Some(w.get("bias", &[out_dim], Init::Normal)?) } else { None };
-        Ok(Linear { weight, key: w.key("weight"), bias, lora: None })
+        Ok(Linear { weight, key: w.key("weight"), bias, lora: None, fp8_scale: None })
+    }
+
+    /// Store the weight FP8 with one scale per output row, for the FP8 GEMM of a layer that takes no
+    /// gradient (the frozen vision tower). `path` names the layer in errors: one with an adapter, a
+    /// weight that trains, or sides that are not multiples of 16 (the FP8 GEMM's) cannot go FP8.
+    pub fn to_fp8(&mut self, path: &str) -> Result<()> {
+        if self.fp8_scale.is_some() {
+            return Ok(());
+        }
+        let size = self.weight.size();
+        if self.lora.is_some() || self.weight.requires_grad() {
+            return Err(crate::ModelError::Input(format!("`{path}` trains (an adapter or a weight with a gradient): only frozen layers go FP8")));
+        }
+        if size.len() != 2 || size.iter().any(|d| d % 16 != 0) || !matches!(self.weight.kind(), Kind::BFloat16 | Kind::Float) || (self.weight.device().is_cuda() && self.weight.kind() != Kind::BFloat16) {
+            return Err(crate::ModelError::Input(format!("`{path}` has a {:?} {size:?} weight; FP8 needs both sides multiples of 16 and bf16 (f32 too off CUDA)", self.weight.kind())));
+        }
+        let (q, scale) = ogd_ops::fp8::quantize_rows(&self.weight, None)?;
+        self.weight = q;
+        self.fp8_scale = Some(scale);
+        Ok(())
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        if let Some(scale) = &self.fp8_scale {
+            return Ok(ogd_ops::fp8::frozen_linear(x, &self.weight, scale, self.bias.as_ref())?);
+        }
         // One node for the base GEMM and the adapter: no "lora" phase of its own (it holds the base's
         // GEMM too), so its time shows in the enclosing attention / MLP phase.
         if let Some(l) = self.lora.as_ref().filter(|l| !l.merged && l.fused_backward) {
@@ -140,6 +166,29 @@ pub fn set_fused_swiglu(on: Option<bool>) {
 /// Whether SwiGLU over a tensor on `device` runs as the one op.
 pub fn fused_swiglu_on(device: tch::Device) -> bool {
     FUSED_SWIGLU.on(device)
+}
+
+/// Whether InternViT's residual adds its layer-scaled branch in one `addcmul` pass (x + ls * y,
+/// rounded once; `--unfused-layer-scale` of the benches) instead of a multiply and an add, each a pass
+/// over the tokens: on CUDA by default, the two ops (transformers' rounding) on the CPU.
+static FUSED_LAYER_SCALE: FusedSwitch = FusedSwitch::new();
+
+/// See [`FUSED_LAYER_SCALE`].
+pub fn set_fused_layer_scale(on: Option<bool>) {
+    FUSED_LAYER_SCALE.set(on);
+}
+
+/// Whether the layer-scaled residual over a tensor on `device` is the one pass.
+pub fn fused_layer_scale_on(device: tch::Device) -> bool {
+    FUSED_LAYER_SCALE.on(device)
+}
+
+/// x + scale * y: [`FUSED_LAYER_SCALE`]'s one pass, or the multiply and the add.
+pub fn add_scaled(x: &Tensor, scale: &Tensor, y: &Tensor) -> Result<Tensor> {
+    if fused_layer_scale_on(x.device()) {
+        return Ok(x.f_addcmul(scale, y)?);
+    }
+    Ok(x + scale * y)
 }
 
 /// silu(g) * u: [`FUSED_SWIGLU`]'s one op (h rounded once), or autograd's two.

@@ -141,8 +141,8 @@ impl WaypointGru {
     pub fn forward(&self, action: &Tensor) -> Result<Tensor> {
         let f32 = |t: &Tensor| t.f_to_kind(Kind::Float);
         let (wih, whh, bih, bhh) = (f32(&self.weight_ih)?, f32(&self.weight_hh)?, f32(&self.bias_ih)?, f32(&self.bias_hh)?);
-        let init = Linear { weight: f32(&self.init.weight)?, key: String::new(), bias: self.init.bias.as_ref().map(f32).transpose()?, lora: None };
-        let out = Linear { weight: f32(&self.out.weight)?, key: String::new(), bias: self.out.bias.as_ref().map(f32).transpose()?, lora: None };
+        let init = Linear { weight: f32(&self.init.weight)?, key: String::new(), bias: self.init.bias.as_ref().map(f32).transpose()?, lora: None, fp8_scale: None };
+        let out = Linear { weight: f32(&self.out.weight)?, key: String::new(), bias: self.out.bias.as_ref().map(f32).transpose()?, lora: None, fp8_scale: None };
         let mut h = init.forward(&f32(action)?)?.f_tanh()?;
         let mut prev = Tensor::f_zeros([action.size()[0], 2], (Kind::Float, action.device()))?;
         let mut points = Vec::with_capacity(HORIZON as usize);

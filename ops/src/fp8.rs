@@ -1,4 +1,5 @@
-//! FP8 (e4m3fn) for the frozen base weights of LoRA training (`lora.fp8_base`): the weights stored
+//! FP8 (e4m3fn) for frozen weights: LoRA training's base weights (`lora.fp8_base`) and layers that take
+//! no gradient at all ([`frozen_linear`]: the frozen vision tower, `decoder.fp8_vision`): the weights stored
 //! with one scale per output row, the activations (and, optionally, the input gradients) quantized per
 //! row on the fly, the GEMMs cuBLAS's FP8 ones with both scales in the epilogue (Hopper runs them at
 //! twice bf16's rate). The autograd node is csrc `LoraLinear` ([`crate::kernels::lora_linear`] with a
@@ -68,6 +69,48 @@ pub fn dequantize_composite(q: &Tensor, scale: &Tensor, kind: Kind) -> Result<Te
 /// An FP8 [rows, cols] matrix transposed, contiguous (the kernel on CUDA; `composite`: libtorch's copy).
 pub fn transpose(q: &Tensor, composite: bool) -> Result<Tensor> {
     Ok(call(Op::Transpose, q, None, composite)?.0)
+}
+
+/// x [..., in] times a frozen FP8 weight w_q [out, in] (e4m3fn, scale w_s [out] f32) transposed,
+/// plus `bias` [out]: y [..., out] in x's dtype. x is quantized per row ([`quantize_rows`]) and the
+/// product is cuBLAS's FP8 GEMM with both scales in its epilogue on CUDA (bf16 x); elsewhere the same
+/// products in f32 (e4m3 values multiply exactly there), scaled, rounded once: the CPU twin. For
+/// layers that take no gradient (the frozen vision tower, `decoder.fp8_vision`): nothing here is
+/// differentiable.
+pub fn frozen_linear(x: &Tensor, w_q: &Tensor, w_s: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
+    let (out, input) = match w_q.size()[..] {
+        [o, i] if w_q.kind() == Kind::Float8e4m3fn => (o, i),
+        _ => return Err(OpsError::Tensor { name: "w_q", expected: "an e4m3fn [out, in] weight".into(), found: format!("{:?} {:?}", w_q.kind(), w_q.size()) }),
+    };
+    if w_s.size() != [out] || w_s.kind() != Kind::Float {
+        return Err(OpsError::Tensor { name: "w_s", expected: format!("[{out}] f32"), found: format!("{:?} {:?}", w_s.size(), w_s.kind()) });
+    }
+    let mut shape = x.size();
+    if shape.last() != Some(&input) {
+        return Err(OpsError::Tensor { name: "x", expected: format!("[..., {input}]"), found: format!("{shape:?}") });
+    }
+    let kind = x.kind();
+    let x2 = x.f_reshape([-1, input])?;
+    let y = if x.device().is_cuda() {
+        if kind != Kind::BFloat16 {
+            return Err(OpsError::Tensor { name: "x", expected: "bf16 on CUDA (the FP8 GEMM's row-wise scales give bf16)".into(), found: format!("{kind:?}") });
+        }
+        let (x_q, x_s) = quantize_rows(&x2, None)?;
+        let mut y = x_q.f_internal_scaled_mm(&w_q.f_tr()?, &x_s.f_view([-1, 1])?, &w_s.f_view([1, -1])?, None::<&Tensor>, None::<&Tensor>, Kind::BFloat16, false)?;
+        match bias {
+            Some(b) => y.f_add_(b)?,
+            None => y,
+        }
+    } else {
+        let (x_q, x_s) = quantize_rows_composite(&x2, None)?;
+        let y = x_q.f_to_kind(Kind::Float)?.f_mm(&w_q.f_to_kind(Kind::Float)?.f_tr()?)?.f_mul(&x_s.f_view([-1, 1])?)?.f_mul(&w_s.f_view([1, -1])?)?.f_to_kind(kind)?;
+        match bias {
+            Some(b) => y.f_add(b)?,
+            None => y,
+        }
+    };
+    *shape.last_mut().expect("checked above") = out;
+    Ok(y.f_view(shape.as_slice())?)
 }
 
 fn missing(op: &str) -> OpsError {
@@ -314,6 +357,28 @@ mod tests {
         let (q, s) = quantize_rows(&zeros, None).unwrap();
         assert_eq!(f64::try_from(q.to_kind(Kind::Float).abs().max()).unwrap(), 0.0);
         assert!(f64::try_from(s.min()).unwrap() > 0.0, "an all-zero row keeps a positive scale");
+    }
+
+    /// The frozen FP8 linear is the product of its quantized operands (rounded once) and, on these
+    /// sizes, within e4m3's rounding of the bf16 product; a weight that is not FP8 is an error.
+    #[test]
+    fn a_frozen_fp8_linear_is_the_product_of_its_quantized_operands() {
+        let x = normal(Key::new(4), &[2, 5, 64], Kind::Float, Device::Cpu).unwrap();
+        let w = normal(Key::new(5), &[32, 64], Kind::Float, Device::Cpu).unwrap() * 0.1;
+        let b = normal(Key::new(6), &[32], Kind::Float, Device::Cpu).unwrap();
+        let (wq, ws) = quantize_rows(&w, None).unwrap();
+        let y = frozen_linear(&x, &wq, &ws, Some(&b)).unwrap();
+        assert_eq!(y.size(), vec![2, 5, 32]);
+        let (xq, xs) = quantize_rows_composite(&x.reshape([-1, 64]), None).unwrap();
+        let want = (xq.to_kind(Kind::Float).mm(&wq.to_kind(Kind::Float).tr()) * xs.view([-1, 1]) * ws.view([1, -1]) + &b).view([2, 5, 32]);
+        assert!(y.equal(&want), "the composite's products, scaled, plus the bias");
+        let exact = x.linear(&w, Some(&b));
+        let rel = f64::try_from((&y - &exact).norm()).unwrap() / f64::try_from((&exact - &b).norm()).unwrap();
+        assert!(rel < 4e-2 && rel > 0.0, "FP8 of both operands: {rel}");
+        let e = frozen_linear(&x, &w, &ws, None).unwrap_err().to_string();
+        assert!(e.contains("w_q") && e.contains("e4m3fn"), "{e}");
+        let e = frozen_linear(&x.narrow(2, 0, 32), &wq, &ws, None).unwrap_err().to_string();
+        assert!(e.contains("[..., 64]"), "{e}");
     }
 
     #[test]

@@ -963,6 +963,11 @@ pub struct DecoderSection {
     /// Fine-tune the vision tower and projector too (the paper's fine-tuned-ViT ablation); frozen by
     /// default, as the paper's main setting.
     pub train_vision: bool,
+    /// The frozen vision tower's linears (qkv, proj, fc1, fc2 of every layer) stored FP8 (e4m3fn, one
+    /// scale per output row) and run as FP8 GEMMs of their inputs quantized per token (Hopper runs
+    /// them at twice bf16's rate): off by default; not with train_vision. It changes the image
+    /// tokens by FP8's rounding: `ogd bench decoder --fp8-vision` reports how far.
+    pub fp8_vision: bool,
     /// How the waypoints come out: "gru" (the RealNum head: [ACTION] -> GRU, worst-axis loss) or
     /// "text" (the paper's text-based waypoints ablation: the LLM writes them as tokens after
     /// [STATE], trained by cross-entropy, parsed back). `ogd predict` reads it from the same job file.
@@ -981,7 +986,7 @@ pub enum WaypointOutput {
 
 impl Default for DecoderSection {
     fn default() -> Self {
-        DecoderSection { train_llm: true, checkpoint_activations: true, eval_every: 0, save_every: 0, reasoning: true, train_vision: false, waypoints: WaypointOutput::Gru, max_new_tokens: 400 }
+        DecoderSection { train_llm: true, checkpoint_activations: true, eval_every: 0, save_every: 0, reasoning: true, train_vision: false, fp8_vision: false, waypoints: WaypointOutput::Gru, max_new_tokens: 400 }
     }
 }
 
@@ -1018,6 +1023,9 @@ impl Validate for DecoderJob {
         let z = &self.parallel.zero_optimization;
         if self.decoder.waypoints == WaypointOutput::Text && !self.decoder.train_llm {
             return Err(("decoder.waypoints".into(), "\"text\" trains the LLM to write the waypoints: it needs decoder.train_llm = true".into()));
+        }
+        if self.decoder.fp8_vision && self.decoder.train_vision {
+            return Err(("decoder.fp8_vision".into(), "FP8 is for the frozen vision tower: not with decoder.train_vision = true".into()));
         }
         if self.parallel.gpu_memory_budget.is_some() {
             return Err(("parallel.gpu_memory_budget".into(), "the decoder keeps its weights resident (no offload_param): leave it out".into()));
@@ -1231,6 +1239,9 @@ mod tests {
         assert!(load::<DecoderJob>(None, None, &["parallel.zero_optimization.stage=2".into(), "parallel.zero_optimization.offload_optimizer.device=\"cpu\"".into()]).is_ok());
         let e = load::<DecoderJob>(None, None, &["decoder.waypoints=\"text\"".into(), "decoder.train_llm=false".into()]).unwrap_err().to_string();
         assert!(e.contains("decoder.waypoints") && e.contains("train_llm"), "{e}");
+        let e = load::<DecoderJob>(None, None, &["decoder.fp8_vision=true".into(), "decoder.train_vision=true".into()]).unwrap_err().to_string();
+        assert!(e.contains("decoder.fp8_vision") && e.contains("train_vision"), "{e}");
+        assert!(load::<DecoderJob>(None, None, &["decoder.fp8_vision=true".into()]).unwrap().decoder.fp8_vision);
         let e = load::<DecoderJob>(None, None, &["decoder.waypoints=\"words\"".into()]).unwrap_err().to_string();
         assert!(e.contains("decoder.waypoints") && e.contains("gru"), "{e}");
         let e = load::<DecoderJob>(None, None, &["decoder.lora=true".into()]).unwrap_err().to_string();

@@ -777,6 +777,16 @@ fn fp8_linear_check() -> Result<String, (Status, String)> {
             anyhow::ensure!(gy <= 8e-3 && gdx <= 8e-3, "FP8 node ({gemms:?} GEMMs FP8) against the GEMMs of its quantized operands: output {gy:.1e}, dx {gdx:.1e} of the largest; tolerance 8e-3");
             said.push(format!("{}: output {:.1e}, dx {:.1e} from the bf16 layer", match gemms { Fp8Gemms::All => "all", Fp8Gemms::Forward => "forward", Fp8Gemms::None => "weights" }, gap(&y, &y16)?, gap(&dx, &dx16)?));
         }
+        // The frozen FP8 linear (the vision tower's, decoder.fp8_vision): cuBLAS's FP8 GEMM with a bias
+        // over a 3-d input, against its CPU twin on the same operands (both f32 products rounded once).
+        let (xv, wv, bv) = (bf(ogd_ops::rng::normal(key.fold(6), &[5, 205, 1024], Kind::Float, dev)?)?, bf(ogd_ops::rng::normal(key.fold(7), &[4096, 1024], Kind::Float, dev)?.f_mul_scalar(0.02)?)?, bf(ogd_ops::rng::normal(key.fold(8), &[4096], Kind::Float, dev)?)?);
+        let (vq, vs) = quantize_rows(&wv, None)?;
+        let on_card = ogd_ops::fp8::frozen_linear(&xv, &vq, &vs, Some(&bv))?;
+        let cpu = |t: &Tensor| t.f_to_device(Device::Cpu);
+        let twin = ogd_ops::fp8::frozen_linear(&cpu(&xv)?, &cpu(&vq)?, &cpu(&vs)?, Some(&cpu(&bv)?))?;
+        let g = gap(&cpu(&on_card)?, &twin)?;
+        anyhow::ensure!(on_card.size() == [5, 205, 4096] && g <= 8e-3, "frozen FP8 linear {:?}: {g:.1e} of the largest from its CPU twin; tolerance 8e-3", on_card.size());
+        said.push(format!("frozen linear {g:.1e} from its CPU twin, {:.1e} from the bf16 one", gap(&on_card, &xv.f_linear(&wv, Some(&bv))?)?));
         Ok(format!("FP8 quantizer, transpose and dequantizer kernels equal their composites bit for bit; the FP8 LoRA node equals the GEMMs of its quantized operands (within a bf16 rounding); {}", said.join("; ")))
     };
     run().map_err(failed)

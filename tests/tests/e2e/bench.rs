@@ -204,6 +204,23 @@ fn step_benchmarks_and_their_references_agree_on_the_problem() {
     let packed = report(&dir.join("decoder-ogd-mb2.json"));
     same_problem(&packed, &report(&dir.join("decoder-hf-mb2.json")));
     assert_eq!(packed["micro_batch"], 2);
+    // --fp8-vision: the frozen vision tower's linears as FP8 GEMMs (their CPU twin here), held to the
+    // bf16 prediction of the same frame: the image tokens move by FP8's rounding, not more; the step's
+    // losses stay those of the same problem.
+    let mut args = vec!["-q", "bench", "decoder", "--device", "cpu", "--fp8-vision", "--json"];
+    let fp8 = d("decoder-ogd-fp8-vision.json");
+    args.push(&fp8);
+    args.extend(shape);
+    let printed = ok(&mut ogd_tests::ogd(&args), "ogd bench decoder --fp8-vision");
+    assert!(printed.contains("FP8 vision (4 linears)"), "{printed}");
+    let fp8 = report(&dir.join("decoder-ogd-fp8-vision.json"));
+    let rel = fp8["fp8_vision_image_rel_err"].as_f64().unwrap();
+    assert!(rel > 0.0 && rel < 0.1, "FP8's rounding of the image tokens: {rel}");
+    assert!(fp8["fp8_vision_waypoints_max_diff_m"].as_f64().unwrap().is_finite() && fp8["fused_layer_scale"] == false, "{fp8}");
+    for (a, b) in ours["losses"].as_array().unwrap().iter().zip(fp8["losses"].as_array().unwrap()) {
+        let (a, b) = (a.as_f64().unwrap(), b.as_f64().unwrap());
+        assert!((a - b).abs() <= 5e-2 * a.abs(), "bf16 {a} vs FP8 vision {b}");
+    }
     // --phases: the batch-1 prediction's breakdown (host inputs, vision, the layers).
     let lat = serde_json::json!({"breakdown": ours["latency_breakdown"]});
     breakdown_holds(&lat, &["step/inputs", "step/vision", "step/attention", "step/mlp", "step/norm"]);
@@ -216,6 +233,10 @@ fn step_benchmarks_and_their_references_agree_on_the_problem() {
     args.extend(shape);
     let out = ogd_tests::ogd(&args).output().unwrap();
     assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("--graph needs --device cuda"), "{}", String::from_utf8_lossy(&out.stderr));
+    let mut args = vec!["-q", "bench", "decoder", "--device", "cpu", "--profile-prediction"];
+    args.extend(shape);
+    let out = ogd_tests::ogd(&args).output().unwrap();
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("--profile-prediction needs --device cuda"), "{}", String::from_utf8_lossy(&out.stderr));
 }
 
 /// scripts/reference/kernel_table.py sums an ncu CSV (tests/fixtures/ncu/step.csv, ncu's layout with

@@ -61,6 +61,15 @@ pub struct DecoderBenchArgs {
     /// 2026-12-25), not read in place: the comparison.
     #[arg(long)]
     pub copy_pixels: bool,
+    /// The frozen vision tower's linears as FP8 GEMMs (`decoder.fp8_vision`), after one bf16
+    /// prediction that the report holds them to: the image tokens' relative error
+    /// (`fp8_vision_image_rel_err`) and the waypoints' largest difference (`fp8_vision_waypoints_max_diff_m`).
+    #[arg(long)]
+    pub fp8_vision: bool,
+    /// After the timed predictions, one more (the graphed one with --graph) inside the CUDA profiler's
+    /// capture range (`ncu --profile-from-start off --graph-profiling node`): the prediction kernel by kernel.
+    #[arg(long)]
+    pub profile_prediction: bool,
     /// A decoder job (`ogd train-decoder --config`) whose parallel and optimizer settings the step
     /// uses: ZeRO stage, optimizer offload, reduce bucket size, AdamW's settings.
     #[arg(long)]
@@ -105,6 +114,7 @@ pub fn run(a: &DecoderBenchArgs) -> anyhow::Result<()> {
     let dp = std::rc::Rc::new(ogd_parallel::data_parallel::DataParallel::new(&world, a.device.resolve("--device")?, job.parallel.timeout())?);
     let (dev, ranks) = (dp.device, dp.world_size);
     ensure!(!a.graph || dev.is_cuda(), "--graph needs --device cuda (CUDA graphs)");
+    ensure!(!a.profile_prediction || dev.is_cuda(), "--profile-prediction needs --device cuda (the CUDA profiler's range)");
     crate::train::setup::set_copy_pixels(a.copy_pixels);
     ensure!(a.batch % ranks == 0, "--batch {} over {ranks} ranks: give a multiple of the rank count (every rank takes as many frames)", a.batch);
     let mb = a.micro_batch.unwrap_or(job.parallel.train_micro_batch_size_per_gpu as usize);
@@ -127,7 +137,7 @@ pub fn run(a: &DecoderBenchArgs) -> anyhow::Result<()> {
     // The head in the backbone's dtype, as `RealNumDecoder::load` reads it (the GRU runs in f32 anyway).
     let head = Weights::new(Source::Random { seed: 1, std: 0.02 }, kind, dev);
     let model = RealNumDecoder::new(backbone, head_cfg, &head)?;
-    let stage = DecoderStage::new(&job, model, None)?;
+    let mut stage = DecoderStage::new(&job, model, None)?;
     let z = &job.parallel.zero_optimization;
     let spread = z.plan();
     let offload_opt = spread.offload_optimizer;
@@ -166,6 +176,21 @@ pub fn run(a: &DecoderBenchArgs) -> anyhow::Result<()> {
     let sample = frame(0);
     let frames: Vec<DecoderSample> = dp.share(a.batch).map(frame).collect();
     let seq = ids.len() as i64 + 2;
+    // FP8 for the vision tower, held to the bf16 prediction of the same frame first.
+    let fp8_vision = if a.fp8_vision && !job.decoder.fp8_vision {
+        let (wp, img) = (stage.predict(&sample)?.f_to_kind(Kind::Float)?, stage.image_tokens(&sample)?.f_to_kind(Kind::Float)?);
+        let n = stage.fp8_vision()?;
+        let (wp8, img8) = (stage.predict(&sample)?.f_to_kind(Kind::Float)?, stage.image_tokens(&sample)?.f_to_kind(Kind::Float)?);
+        let rel = f64::try_from((&img8 - &img).f_norm()?)? / f64::try_from(img.f_norm()?)?.max(1e-30);
+        let diff = f64::try_from((&wp8 - &wp).f_abs()?.f_max()?)?;
+        if dp.is_main() {
+            println!("FP8 vision ({n} linears): image tokens within {rel:.3e} (relative) of the unquantized tower's, waypoints within {diff:.3e} m");
+        }
+        serde_json::json!({"fp8_vision": true, "fp8_vision_linears": n, "fp8_vision_image_rel_err": rel, "fp8_vision_waypoints_max_diff_m": diff})
+    } else {
+        serde_json::json!({"fp8_vision": job.decoder.fp8_vision})
+    };
+    let stage = stage;
 
     // Latency: one prediction at batch 1, end to end from the host sample to the 20 waypoints on the host.
     let predict = || -> anyhow::Result<()> {
@@ -213,6 +238,15 @@ pub fn run(a: &DecoderBenchArgs) -> anyhow::Result<()> {
     } else {
         None
     };
+    if a.profile_prediction {
+        match &graphed {
+            Some(_) => {
+                let g = stage.graphed(&sample)?;
+                super::profile_step(dev, || Ok(g.predict(&sample).map(|_| 0.0)?))?;
+            }
+            None => super::profile_step(dev, || predict().map(|()| 0.0))?,
+        }
+    }
     // Where the batch-1 prediction's time goes (host inputs, vision, each layer's attention / MLP / norms).
     let latency_breakdown = if a.phases > 0 {
         let tokens = seq as f64;
@@ -256,6 +290,7 @@ pub fn run(a: &DecoderBenchArgs) -> anyhow::Result<()> {
     let extra = serde_json::json!({"micro_batch": mb, "copy_pixels": a.copy_pixels, "latency_ms": latency_ms, "graph_latency_ms": graphed.map(|g| g.0), "graph_max_abs_diff_m": graphed.map(|g| g.1), "latency_breakdown": latency_breakdown, "tiles": a.tiles, "ranks": ranks, "zero_stage": z.stage.number(), "offload_optimizer": offload_opt});
     let mut result = super::measure_steps(&report, dev, a.iters, extra, &mut step)?;
     super::merge(&mut result, switches);
+    super::merge(&mut result, fp8_vision);
     if a.phases > 0 {
         // The LLM trained fully: its backward computes input and weight gradients, twice the forward.
         // A step runs this rank's frames, each `seq` tokens (attention is per frame).

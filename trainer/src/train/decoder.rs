@@ -225,7 +225,7 @@ pub fn scores_json(t: &Tally, clusters: bool) -> serde_json::Map<String, serde_j
 
 impl DecoderStage {
     pub fn new(job: &DecoderJob, model: RealNumDecoder, source: Option<Arc<Checkpoint>>) -> anyhow::Result<DecoderStage> {
-        let stage = DecoderStage {
+        let mut stage = DecoderStage {
             model,
             source_dir: job.model.decoder.clone(),
             source,
@@ -240,7 +240,27 @@ impl DecoderStage {
         for (_, t) in stage.parameters()? {
             let _ = t.set_requires_grad(true);
         }
+        if job.decoder.fp8_vision {
+            stage.fp8_vision()?;
+        }
         Ok(stage)
+    }
+
+    /// `decoder.fp8_vision`: the frozen vision tower's linears stored FP8, in place (again: nothing
+    /// more). Returns how many.
+    pub fn fp8_vision(&mut self) -> anyhow::Result<usize> {
+        anyhow::ensure!(!self.train_vision, "decoder.fp8_vision: the vision tower trains (decoder.train_vision = true); FP8 is for a frozen one");
+        let n = self.model.backbone.vision_model.set_fp8().context("decoder.fp8_vision")?;
+        tracing::info!(linears = n, "the vision tower's linears stored FP8 (decoder.fp8_vision)");
+        Ok(n)
+    }
+
+    /// A sample's image tokens as the LLM reads them (the projector's output, [tiles, tokens, H]),
+    /// without a gradient: what `decoder.fp8_vision` changes.
+    pub fn image_tokens(&self, s: &DecoderSample) -> anyhow::Result<Tensor> {
+        let lm = &self.model.backbone.language_model;
+        let (_, px, _) = inputs(s, lm.embed_tokens.kind(), lm.embed_tokens.device())?;
+        Ok(tch::no_grad(|| self.model.backbone.image_embeddings(&px))?)
     }
 
     /// `decoder.waypoints = "text"`: write and read the waypoints as tokens of `tok`. Call before
