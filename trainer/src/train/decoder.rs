@@ -137,6 +137,10 @@ pub struct GraphedPredict<'a> {
     px: Tensor,
     past: Tensor,
     image: Vec<i64>,
+    /// The image tokens' positions on the card: the graph reads them at each replay, so they live as
+    /// long as it does (dropped, their block went back to the allocator and was overwritten: the
+    /// replay's index_copy_ then read stray indices, H200 2026-12-25).
+    _positions: Tensor,
     out: Tensor,
 }
 
@@ -323,7 +327,7 @@ impl DecoderStage {
             out.shallow_clone().f_copy_(&wp)?;
             Ok(())
         })?;
-        Ok(GraphedPredict { stage: self, graph, ids, px, past, image, out })
+        Ok(GraphedPredict { stage: self, graph, ids, px, past, image, _positions: positions, out })
     }
 
     /// A frame's waypoints: from the GRU head, or (text waypoints) generated and parsed.
