@@ -153,7 +153,7 @@ step bench-distill-fp8-modules bash -c "rc=0; for s in ${OGD_FP8_MODULE_SETS:-ga
 step bench-model-nemo-fp8-modules bash -c "for s in ${OGD_FP8_MODULE_SETS:-gate_proj,up_proj q_proj,k_proj,v_proj,o_proj,gate_proj,up_proj gate_proj,up_proj,down_proj}; do '$OGD_BIN' bench model --seq 4096 --batch 2 --no-checkpointing --chunk 1024 --fp8-base ${OGD_FP8_MODULES_MODE:-all} --fp8-modules \$s --json '$OUT/bench-model-nemo-ogd-fp8-${OGD_FP8_MODULES_MODE:-all}-'\$s.json || exit 1; done"
 step bench-model-nemo-fp8 bash -c "for m in all forward; do '$OGD_BIN' bench model --seq 4096 --batch 2 --no-checkpointing --chunk 1024 --fp8-base \$m --json '$OUT/bench-model-nemo-ogd-fp8-'\$m.json || exit 1; done"
 # Each of ogd's GPU kernels against its composite or libtorch's op (doctor's checks by name).
-step doctor-kernels bash -c "'$OGD_BIN' doctor --gpu --json > '$OUT/doctor.json'; python3 scripts/reference/doctor_checks.py '$OUT/doctor.json' nvrtc-kernel dropout-kernel worst-axis-kernel swiglu-kernel rms-norm-kernel attach-grad-scale rope-kv-kernel decode-attention-kernel decode-gemv-kernel fp8-linear batcher-graph"
+step doctor-kernels bash -c "'$OGD_BIN' doctor --gpu --json > '$OUT/doctor.json'; python3 scripts/reference/doctor_checks.py '$OUT/doctor.json' nvrtc-kernel dropout-kernel worst-axis-kernel swiglu-kernel rms-norm-kernel attach-grad-scale rope-kv-kernel rope-seq-kernel decode-attention-kernel decode-gemv-kernel fp8-linear batcher-graph"
 # RoPE by rotate_half (the old kernels; the same bits) beside bench-distill's roll, one switch apart.
 step bench-distill-rope-rotate-half bash -c "'$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --rope-rotate-half --json '$OUT/bench-distill-ogd-rope-rotate-half.json' &&
   '$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --batch 4 --micro-batch 4 --no-checkpointing --rope-rotate-half --json '$OUT/bench-distill-ogd-norecompute-mb4-rope-rotate-half.json'"
@@ -196,6 +196,9 @@ step bench-decoder-fp8-vision bash -c "rc=0; '$OGD_BIN' bench decoder ${OGD_BENC
 step bench-decoder-graph-unfused-layer-scale "$OGD_BIN" bench decoder ${OGD_BENCH_DECODER_ARGS:-} --graph --unfused-layer-scale --iters 20 --json "$OUT/bench-decoder-ogd-graph-unfused-layer-scale.json"
 # Attention by libtorch's own backend order (--attention all: cuDNN's first on Hopper) beside ogd's
 # default (all but cuDNN): the vision tower's bidirectional attention over 1,025 tokens a tile.
+# Sequence RoPE by the composite's four ops (--rope-seq-ops) beside the default one kernel (held to them
+# bit for bit by doctor-kernels' rope-seq-kernel).
+step bench-decoder-graph-rope-seq-ops "$OGD_BIN" bench decoder ${OGD_BENCH_DECODER_ARGS:-} --graph --rope-seq-ops --iters 20 --json "$OUT/bench-decoder-ogd-graph-rope-seq-ops.json"
 step bench-decoder-graph-attention-all "$OGD_BIN" bench decoder ${OGD_BENCH_DECODER_ARGS:-} --graph --attention all --iters 20 --json "$OUT/bench-decoder-ogd-graph-attention-all.json"
 # The graphed batch-1 prediction kernel by kernel (each graph node apart), bf16 and with FP8 vision:
 # where its time goes without phase edges (issue 38's decoder latency row).
@@ -286,6 +289,9 @@ step bench-serve-continuous-fused "$OGD_BIN" bench serve --batching continuous -
 # both), at each chunk size of OGD_SERVE_CHUNKS, and the same chunks in forwards of their own.
 step bench-serve-continuous-mixed bash -c "for c in ${OGD_SERVE_CHUNKS:-256 512}; do '$OGD_BIN' bench serve --batching continuous --decode fused --prefill-chunk \$c --mixed-prefill --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json '$OUT/bench-serve-continuous-mixed-'\$c.json || exit 1;
   '$OGD_BIN' bench serve --batching continuous --decode fused --prefill-chunk \$c --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json '$OUT/bench-serve-continuous-chunked-'\$c.json || exit 1; done"
+# The running step attending every column of the cache (--full-span) beside the default live prefix
+# (rounded to 256 columns, a CUDA graph per span).
+step bench-serve-continuous-fused-full-span "$OGD_BIN" bench serve --batching continuous --decode fused --full-span --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-fused-full-span.json"
 step bench-serve-continuous-fused-padded "$OGD_BIN" bench serve --batching continuous --decode fused --padded-prefill --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-fused-padded.json"
 step bench-serve-continuous-fused-sdpa-attention "$OGD_BIN" bench serve --batching continuous --decode fused --decode-attention sdpa --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-fused-sdpa-attention.json"
 step bench-serve-static-graph "$OGD_BIN" bench serve --batching static --decode graph --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-static-graph.json"

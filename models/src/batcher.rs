@@ -25,6 +25,10 @@ use crate::layer_loop::{sweep, LayerStore};
 use crate::qwen2::{attention_mask, Context, KvCache, LeftPadded, Qwen2, Rope, Sampling};
 use crate::{ModelError, Result};
 
+/// What the step's attended span ([`Batcher::set_live_span`]) is rounded to: at most columns / 256
+/// graphs of the step, each span's captured once.
+pub const LIVE_SPAN_STEP: i64 = 256;
+
 /// One generation a [`Batcher`] runs.
 #[derive(Debug, Clone)]
 pub struct Request {
@@ -74,9 +78,13 @@ pub struct Batcher {
     /// The step's inputs on the device, filled in place every step, and its logits: what a CUDA
     /// graph of the step reads and writes.
     inputs: Option<StepInputs>,
-    /// The step captured as a CUDA graph (`decode = graph` on CUDA over weights that stay put),
-    /// replayed from the second step on.
-    graph: Option<ogd_ops::graph::CudaGraph>,
+    /// The step captured as a CUDA graph (`decode = graph` on CUDA over weights that stay put), one
+    /// per attended span ([`Batcher::span`]), each captured at its span's first step and replayed
+    /// from then on.
+    graphs: Vec<(i64, ogd_ops::graph::CudaGraph)>,
+    /// The step attends the live columns only, a prefix rounded up to this many ([`LIVE_SPAN_STEP`];
+    /// 0: every column of the cache, [`Batcher::set_live_span`]).
+    span_step: i64,
     /// Steps replayed from the graph: what the GPU check reads.
     pub replayed: usize,
     /// The capture failed once: step eagerly.
@@ -142,7 +150,8 @@ impl Batcher {
             shifts: 0,
             compactions: 0,
             inputs: None,
-            graph: None,
+            graphs: Vec::new(),
+            span_step: LIVE_SPAN_STEP,
             replayed: 0,
             no_graph: false,
             pending: Default::default(),
@@ -188,6 +197,23 @@ impl Batcher {
     /// comparison: a group of mixed lengths then computes its padding too).
     pub fn set_packed_prefill(&mut self, packed: bool) {
         self.packed_prefill = packed;
+    }
+
+    /// Whether the step attends only the live prefix of the cache's columns (the default; a CUDA
+    /// graph per span) or all of them (`false`: the comparison; one graph). A row's keys sit in
+    /// [start, slot), so the columns past the write column hold nothing a row may attend.
+    pub fn set_live_span(&mut self, on: bool) {
+        self.span_step = if on { LIVE_SPAN_STEP } else { 0 };
+    }
+
+    /// The columns a step attends: [0, span), the write column's next multiple of [`LIVE_SPAN_STEP`]
+    /// (or every column: the switch off, or ogd's split-over-slots kernel, which reads whole rows).
+    fn span(&self, rows: i64) -> i64 {
+        let split = self.fused.as_ref().is_some_and(|f| f.kernels.attention.splits(rows));
+        if self.span_step == 0 || split {
+            return self.columns;
+        }
+        ((self.slot + self.span_step) / self.span_step * self.span_step).min(self.columns)
     }
 
     /// Chunked prefill's chunk in the same forward as the running rows' step (`mixed`), or after it in
@@ -364,21 +390,23 @@ impl Batcher {
             }
         }
         let graphable = matches!(model.decode, Decode::Graph | Decode::Fused) && weights_stay;
-        let logits = match (&self.graph, out, device) {
+        let span = self.span(b);
+        let graph = self.graphs.iter().position(|(s, _)| *s == span);
+        let logits = match (graph, out, device) {
             (Some(g), Some(out), _) => {
-                g.replay()?;
+                self.graphs[g].1.replay()?;
                 self.replayed += 1;
                 out.shallow_clone()
             }
-            // The second step on CUDA: captured (after eager warm-ups, which write what the step
-            // writes: this step's keys at its column) and replayed. The first ran eagerly and sized
-            // the logits buffer.
+            // A span's first step on CUDA (after the first step, which ran eagerly and sized the
+            // logits buffer): captured (after eager warm-ups, which write what the step writes: this
+            // step's keys at its column) and replayed.
             (None, Some(out), Device::Cuda(ordinal)) if graphable && !self.no_graph => {
                 let this = &*self;
                 let inputs = this.inputs.as_ref().expect("set above");
                 let captured = ogd_ops::graph::CudaGraph::new(ordinal).and_then(|mut g| {
                     g.capture(2, || -> ogd_ops::Result<()> {
-                        let l = this.forward_step(model, store, inputs).map_err(|e| ogd_ops::OpsError::Graph(format!("the running batch's step: {e}")))?;
+                        let l = this.forward_step(model, store, inputs, span).map_err(|e| ogd_ops::OpsError::Graph(format!("the running batch's step: {e}")))?;
                         out.shallow_clone().f_copy_(&l)?;
                         Ok(())
                     })?;
@@ -387,7 +415,7 @@ impl Batcher {
                 });
                 match captured {
                     Ok(g) => {
-                        self.graph = Some(g);
+                        self.graphs.push((span, g));
                         self.replayed += 1;
                         out.shallow_clone()
                     }
@@ -396,12 +424,12 @@ impl Batcher {
                     Err(e) => {
                         tracing::warn!("continuous batching: the step could not be captured as a CUDA graph ({e}); stepping eagerly");
                         self.no_graph = true;
-                        self.forward_step(model, store, self.inputs.as_ref().expect("set above"))?
+                        self.forward_step(model, store, self.inputs.as_ref().expect("set above"), span)?
                     }
                 }
             }
             (_, out, _) => {
-                let l = self.forward_step(model, store, self.inputs.as_ref().expect("set above"))?;
+                let l = self.forward_step(model, store, self.inputs.as_ref().expect("set above"), span)?;
                 if graphable && out.is_none() {
                     self.inputs.as_mut().expect("set above").logits = Some(l.f_detach_copy()?);
                 }
@@ -484,13 +512,14 @@ impl Batcher {
     /// Every row's next logits [rows, vocab] from `inputs` (the step's device buffers): its key and
     /// value written at the write column, attention over its valid columns. Reads no host value, so
     /// it can be captured as a CUDA graph.
-    fn forward_step(&self, model: &Qwen2, store: &mut dyn LayerStore, inputs: &StepInputs) -> Result<Tensor> {
+    /// Attention over the first `span` columns (the rest hold no key a row may attend: [`Batcher::span`]).
+    fn forward_step(&self, model: &Qwen2, store: &mut dyn LayerStore, inputs: &StepInputs, span: i64) -> Result<Tensor> {
         let fused = self.fused.as_ref();
         let rope = FusedStep::rope(fused, &self.table, &inputs.positions)?;
         let _ = self.key_valid.shallow_clone().f_index_fill_(1, &inputs.slot, 1)?;
-        let mask = FusedStep::mask(fused, &self.key_valid, model.embed_tokens.kind())?;
+        let mask = FusedStep::mask(fused, &self.key_valid.f_narrow(1, 0, span)?, model.embed_tokens.kind())?;
         let (k, v) = (&self.k, &self.v);
-        let h = sweep(store, 0..model.layers.len(), false, model.embed(&inputs.ids)?, |i, h| step_layer(&model.layers[i], h, &rope, &mask, &inputs.slot, &k[i], &v[i], fused.map(|f| (f, i))))?;
+        let h = sweep(store, 0..model.layers.len(), false, model.embed(&inputs.ids)?, |i, h| step_layer(&model.layers[i], h, &rope, &mask, &inputs.slot, &k[i], &v[i], span, fused.map(|f| (f, i))))?;
         let (_, logits) = model.head(&h)?;
         Ok(logits.f_squeeze_dim(1)?)
     }
@@ -646,7 +675,8 @@ mod tests {
         let sampled = |seed| Sampling::Sample { temperature: 0.8, top_k: Some(20), top_p: Some(0.9), seed };
         use crate::decode::Decode;
         // The fused step (decode = fused) too: each request's text alone by the plain loop.
-        for (name, decode) in [("qwen2-tiny", Decode::Plain), ("qwen2-tiny-tied", Decode::Plain), ("qwen2-tiny", Decode::Fused)] {
+        // The last: the step attending its live columns rounded to 16 (of 48), not to 256 (all of them here).
+        for (name, decode, span_step) in [("qwen2-tiny", Decode::Plain, LIVE_SPAN_STEP), ("qwen2-tiny-tied", Decode::Plain, LIVE_SPAN_STEP), ("qwen2-tiny", Decode::Fused, LIVE_SPAN_STEP), ("qwen2-tiny", Decode::Plain, 16)] {
             let mut model = tiny(name);
             model.decode = decode;
             let reqs = [
@@ -659,9 +689,11 @@ mod tests {
             ];
             // 3 rows, 48 columns: 6 requests of up to 46 tokens each through 48 columns.
             let mut b = Batcher::new(&model, 3, 48).unwrap();
+            b.span_step = span_step;
             let mut got: BTreeMap<usize, Vec<i64>> = BTreeMap::new();
             let mut row_of: BTreeMap<usize, usize> = BTreeMap::new();
             let (mut next, mut steps, mut left) = (0, 0, None);
+            let mut spans = std::collections::BTreeSet::new();
             tch::no_grad(|| loop {
                 // Newcomers join at token boundaries: one now and then, while there is room.
                 if next < reqs.len() && b.has_room() && (steps % 3 == 0 || next == 0) {
@@ -682,9 +714,11 @@ mod tests {
                 if b.running() == 0 && next == reqs.len() {
                     break;
                 }
+                spans.insert(b.span(3));
                 step_into(&mut b, &model, &mut row_of, &mut got);
                 steps += 1;
             });
+            assert_eq!(spans.len() > 1, span_step == 16, "{name} {decode}: spans attended {spans:?}");
             assert!(b.shifts > 0 && b.compactions > 0, "{name}: the columns never moved (shifts {}, compactions {}): the test does not reach that code", b.shifts, b.compactions);
             assert_eq!(b.fused.is_some(), decode == Decode::Fused, "{name} {decode}: the fused step");
             model.decode = Decode::Plain;

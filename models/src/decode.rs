@@ -67,7 +67,7 @@ pub struct DecodeStats {
 ///   SwiGLU as the model's MLPs run it (`nn::swiglu`).
 pub(crate) struct FusedStep {
     qkv: Vec<(Tensor, Option<Tensor>)>,
-    kernels: DecodeKernels,
+    pub(crate) kernels: DecodeKernels,
     /// kv heads, and the query heads that share each.
     groups: (i64, i64),
 }
@@ -465,7 +465,7 @@ pub fn generate(
         let rope = FusedStep::rope(fused, &table, &step.positions)?;
         let _ = step.key_valid.shallow_clone().f_index_fill_(1, &step.slot, 1)?;
         let mask = FusedStep::mask(fused, &step.key_valid, kind)?;
-        let h = sweep(store, 0..n_layers, false, x, |i, h| step_layer(&model.layers[i], h, &rope, &mask, &step.slot, &k_cache[i], &v_cache[i], fused.map(|f| (f, i))))?;
+        let h = sweep(store, 0..n_layers, false, x, |i, h| step_layer(&model.layers[i], h, &rope, &mask, &step.slot, &k_cache[i], &v_cache[i], slots, fused.map(|f| (f, i))))?;
         let logits = match fused {
             Some(f) => f.head(model, &h)?,
             None => model.head(&h)?.1,
@@ -531,7 +531,10 @@ pub fn generate(
 /// [`FusedStep`] and the layer's index; the step then made `rope` and `mask` by it too), q, k and v
 /// by one GEMM, the attention as it says.
 #[allow(clippy::too_many_arguments)]
-pub(crate) fn step_layer(l: &DecoderLayer, x: &Tensor, rope: &Rope, mask: &Tensor, slot: &Tensor, k_cache: &Tensor, v_cache: &Tensor, fused: Option<(&FusedStep, usize)>) -> Result<Tensor> {
+/// `span`: the caches' first columns attended (all of them: their width); the new key and value are
+/// written at `slot`, which lies within it.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn step_layer(l: &DecoderLayer, x: &Tensor, rope: &Rope, mask: &Tensor, slot: &Tensor, k_cache: &Tensor, v_cache: &Tensor, span: i64, fused: Option<(&FusedStep, usize)>) -> Result<Tensor> {
     let a = &l.self_attn;
     let (b, d) = (x.size()[0], a.head_dim);
     let xn = match fused {
@@ -550,7 +553,7 @@ pub(crate) fn step_layer(l: &DecoderLayer, x: &Tensor, rope: &Rope, mask: &Tenso
         }
         _ => rope_and_write(a, &a.q_proj.forward(&xn)?, &a.k_proj.forward(&xn)?, &a.v_proj.forward(&xn)?, rope, slot, k_cache, v_cache)?,
     };
-    let o = attend_cache(a, &q, k_cache, v_cache, mask, fused)?;
+    let o = if span < k_cache.size()[2] { attend_cache(a, &q, &k_cache.f_narrow(2, 0, span)?, &v_cache.f_narrow(2, 0, span)?, mask, fused)? } else { attend_cache(a, &q, k_cache, v_cache, mask, fused)? };
     if qkv.is_none() {
         let h = x + a.o_proj.forward(&o)?;
         return Ok(&h + l.mlp.forward(&l.post_attention_layernorm.forward(&h)?)?);
@@ -698,7 +701,7 @@ mod tests {
         let caches = || (0..2).map(|i| ogd_ops::rng::normal(ogd_ops::rng::Key::new(10 + i), &[b, kvh, slots, d], Kind::Float, Device::Cpu).unwrap()).collect::<Vec<_>>();
         let plain_kv = caches();
         let layer = &model.layers[0];
-        let plain = tch::no_grad(|| step_layer(layer, &h, &plain_rope, &FusedStep::mask(None, &key_valid, Kind::Float).unwrap(), &slot, &plain_kv[0], &plain_kv[1], None)).unwrap();
+        let plain = tch::no_grad(|| step_layer(layer, &h, &plain_rope, &FusedStep::mask(None, &key_valid, Kind::Float).unwrap(), &slot, &plain_kv[0], &plain_kv[1], slots, None)).unwrap();
         let gap = |a: &Tensor, b: &Tensor| f64::try_from((a - b).abs().max()).unwrap();
         // Each way of attending: libtorch's kernel and the two GEMMs.
         let mut fused = fused;
@@ -709,7 +712,7 @@ mod tests {
             assert_eq!((mask.kind(), f64::try_from(mask.max()).unwrap()), (Kind::Float, 0.0), "{attention:?}: an additive mask");
             let scores_layout = vec![b * kvh, cfg.num_attention_heads / kvh, slots];
             assert_eq!(mask.size() == scores_layout, attention != DecodeAttention::Sdpa, "{attention:?}: the mask's layout {:?}", mask.size());
-            let out = tch::no_grad(|| step_layer(layer, &h, &fused_rope, &mask, &slot, &fused_kv[0], &fused_kv[1], Some((&fused, 0)))).unwrap();
+            let out = tch::no_grad(|| step_layer(layer, &h, &fused_rope, &mask, &slot, &fused_kv[0], &fused_kv[1], slots, Some((&fused, 0)))).unwrap();
             assert!(gap(&out, &plain) < 1e-5, "{attention:?}: output {:.1e}", gap(&out, &plain));
             for (what, p, f) in [("keys", &plain_kv[0], &fused_kv[0]), ("values", &plain_kv[1], &fused_kv[1])] {
                 assert!(gap(p, f) < 1e-5, "{attention:?}: {what} {:.1e}", gap(p, f));

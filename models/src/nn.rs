@@ -183,6 +183,20 @@ pub fn fused_layer_scale_on(device: tch::Device) -> bool {
     FUSED_LAYER_SCALE.on(device)
 }
 
+/// Whether RoPE over a sequence that takes no gradient runs as one kernel (`ogd_ops::rope`, the same
+/// bits as the composite; `--rope-seq-ops` of the benches: the composite): on CUDA by default.
+static FUSED_ROPE_SEQ: FusedSwitch = FusedSwitch::new();
+
+/// See [`FUSED_ROPE_SEQ`].
+pub fn set_fused_rope_seq(on: Option<bool>) {
+    FUSED_ROPE_SEQ.set(on);
+}
+
+/// Whether sequence RoPE over a tensor on `device` tries the kernel.
+pub fn fused_rope_seq_on(device: tch::Device) -> bool {
+    FUSED_ROPE_SEQ.on(device)
+}
+
 /// x + scale * y: [`FUSED_LAYER_SCALE`]'s one pass, or the multiply and the add.
 pub fn add_scaled(x: &Tensor, scale: &Tensor, y: &Tensor) -> Result<Tensor> {
     if fused_layer_scale_on(x.device()) {

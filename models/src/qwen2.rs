@@ -149,6 +149,13 @@ impl Rope {
     pub(crate) fn apply_seq(&self, x: &Tensor) -> Result<Tensor> {
         let d = x.size()[3];
         let signed = self.sin_signed.as_ref().ok_or_else(|| ModelError::Input("a RoPE table without its signed sin".into()))?;
+        // Without a gradient to keep (inference: prefill, the decoder's prediction), one kernel on CUDA
+        // with these very roundings (`nn::set_fused_rope_seq`).
+        if crate::nn::fused_rope_seq_on(x.device()) {
+            if let Some(y) = ogd_ops::rope::apply_seq(x, &self.cos, signed)? {
+                return Ok(y);
+            }
+        }
         // [S, d] -> [S, 1, d]; [B, 1, S, d] -> [B, S, 1, d]: broadcast over the heads.
         let seq = |t: &Tensor| -> Result<Tensor> { Ok(if t.dim() == 2 { t.f_unsqueeze(1)? } else { t.f_transpose(1, 2)? }) };
         Ok(x * seq(&self.cos)? + x.f_roll([d / 2].as_slice(), [-1i64].as_slice())? * seq(signed)?)

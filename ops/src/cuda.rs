@@ -40,6 +40,7 @@ pub static KERNELS: &[KernelSource] = &[
     KernelSource { name: "rms_norm", source: include_str!("kernels/rms_norm.cu"), functions: &["rms_norm_rows_bf16"] },
     KernelSource { name: "fp8", source: include_str!("kernels/fp8.cu"), functions: &["quantize_rows_e4m3_bf16"] },
     KernelSource { name: "swiglu", source: include_str!("kernels/swiglu.cu"), functions: &["swiglu_forward_f32", "swiglu_forward_bf16"] },
+    KernelSource { name: "rope", source: include_str!("kernels/rope.cu"), functions: &["rope_seq_bf16"] },
     KernelSource { name: "scale", source: include_str!("kernels/scale.cu"), functions: &["scale_unless_one_f32", "scale_unless_one_f64", "scale_unless_one_bf16"] },
 ];
 

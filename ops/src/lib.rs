@@ -15,7 +15,8 @@
 //! - [`decode`]: the fused decode step's RoPE and KV-cache write in one launch;
 //! - [`norm`]: RMSNorm of each row for inference, on libtorch's current stream (the decode step's graph);
 //! - [`gemv`]: the decode step's linears at a few rows (matrix-vector products reading each weight once);
-//! - [`fp8`]: row-wise e4m3 quantization for the FP8 frozen-weight GEMMs of LoRA training;
+//! - [`fp8`]: row-wise e4m3 quantization for the FP8 frozen-weight GEMMs (LoRA's base, the frozen vision tower);
+//! - [`rope`]: RoPE over a whole sequence in one launch (prefill and the decoder's prediction);
 //! - [`swiglu`]: SwiGLU with its gradient from the forward's one pass (the MLPs of Qwen2);
 //! - [`rng`]: counter-based random numbers (a pure function of a key: no global generator, replayable);
 //! - [`memory`]: GPU memory as PyTorch's allocator counts it (benchmarks, metrics), libtorch's
@@ -38,6 +39,7 @@ pub mod norm;
 pub mod phases;
 pub mod rfs;
 pub mod rng;
+pub mod rope;
 pub mod swiglu;
 pub mod worst_axis;
 

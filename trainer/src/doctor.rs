@@ -137,6 +137,7 @@ pub fn run(args: &DoctorArgs) -> anyhow::Result<ExitCode> {
     checks.push("decode-attention-kernel", Need::Gpu, if gpu_ready { decode_attention_kernel_check() } else { Err(skip()) });
     checks.push("decode-gemv-kernel", Need::Gpu, if gpu_ready { decode_gemv_kernel_check() } else { Err(skip()) });
     checks.push("fp8-linear", Need::Gpu, if gpu_ready { fp8_linear_check() } else { Err(skip()) });
+    checks.push("rope-seq-kernel", Need::Gpu, if gpu_ready { rope_seq_check() } else { Err(skip()) });
     checks.push("host-offload", Need::Gpu, if gpu_ready { host_offload_check() } else { Err(skip()) });
     checks.push("host-link", Need::Gpu, if gpu_ready { host_link_check() } else { Err(skip()) });
     checks.push("batcher-graph", Need::Gpu, if gpu_ready { batcher_graph_check() } else { Err(skip()) });
@@ -788,6 +789,36 @@ fn fp8_linear_check() -> Result<String, (Status, String)> {
         anyhow::ensure!(on_card.size() == [5, 205, 4096] && g <= 8e-3, "frozen FP8 linear {:?}: {g:.1e} of the largest from its CPU twin; tolerance 8e-3", on_card.size());
         said.push(format!("frozen linear {g:.1e} from its CPU twin, {:.1e} from the bf16 one", gap(&on_card, &xv.f_linear(&wv, Some(&bv))?)?));
         Ok(format!("FP8 quantizer, transpose and dequantizer kernels equal their composites bit for bit; the FP8 LoRA node equals the GEMMs of its quantized operands (within a bf16 rounding); {}", said.join("; ")))
+    };
+    run().map_err(failed)
+}
+
+/// The sequence RoPE kernel (kernels/rope.cu) against the composite it stands for, x cos +
+/// roll(x, d/2) sin', bit for bit in bf16: the 1B decoder's q and k (14 and 2 heads of 64, 1,692
+/// tokens), the 8B's (32 and 8 of 128), per-sample tables, and a d of 24 (one element a thread).
+fn rope_seq_check() -> Result<String, (Status, String)> {
+    let run = || -> anyhow::Result<String> {
+        let key = ogd_ops::rng::Key::new(17);
+        let dev = Device::Cuda(0);
+        let bf = |t: Tensor| t.f_to_kind(Kind::BFloat16);
+        let mut said = Vec::new();
+        for (b, s, heads, d, per_sample) in [(1i64, 1692i64, 14i64, 64i64, false), (1, 1692, 2, 64, false), (2, 300, 32, 128, false), (2, 77, 8, 128, true), (3, 10, 4, 24, false)] {
+            let x = bf(ogd_ops::rng::normal(key.fold((s * heads + d) as u64), &[b, s, heads, d], Kind::Float, dev)?.f_mul_scalar(3.0)?)?;
+            let tb = if per_sample { vec![b, 1, s, d] } else { vec![s, d] };
+            let angle = ogd_ops::rng::normal(key.fold(d as u64), &tb, Kind::Float, dev)?.f_mul_scalar(4.0)?;
+            let sign = Tensor::f_cat(&[Tensor::f_full([d / 2], -1.0, (Kind::Float, dev))?, Tensor::f_ones([d / 2], (Kind::Float, dev))?], 0)?;
+            let (cos, sin) = (bf(angle.f_cos()?)?, bf(angle.f_sin()?.f_mul(&sign)?)?);
+            let ours = ogd_ops::rope::apply_seq(&x, &cos, &sin)?.ok_or_else(|| anyhow::anyhow!("the kernel declined {b} x {s} x {heads} x {d}"))?;
+            let seq = |t: &Tensor| -> anyhow::Result<Tensor> { Ok(if t.dim() == 2 { t.f_unsqueeze(1)? } else { t.f_transpose(1, 2)? }) };
+            let want = (&x * seq(&cos)?) + x.f_roll([d / 2].as_slice(), [-1i64].as_slice())? * seq(&sin)?;
+            let off = i64::try_from(ours.f_view_dtype(Kind::Int16)?.f_ne_tensor(&want.f_view_dtype(Kind::Int16)?)?.f_sum(Kind::Int64)?)?;
+            anyhow::ensure!(off == 0, "{b} x {s} x {heads} x {d} (per-sample tables {per_sample}): {off} of {} values differ from the composite", x.numel());
+            said.push(format!("{b}x{s}x{heads}x{d}"));
+        }
+        let grad = bf(ogd_ops::rng::normal(key.fold(1), &[1, 4, 2, 16], Kind::Float, dev)?)?.set_requires_grad(true);
+        let t = bf(Tensor::f_ones([4, 16], (Kind::Float, dev))?)?;
+        anyhow::ensure!(ogd_ops::rope::apply_seq(&grad, &t, &t)?.is_none(), "the kernel took a tensor that needs a gradient");
+        Ok(format!("equal to the composite bit for bit at {}; declines a tensor that needs a gradient", said.join(", ")))
     };
     run().map_err(failed)
 }

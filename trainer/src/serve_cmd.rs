@@ -93,6 +93,10 @@ pub struct ServeArgs {
     /// token (the weights read once for both), not in a forward of its own after it.
     #[arg(long)]
     pub mixed_prefill: bool,
+    /// Continuous batching: each step attends every column of the cache, not only the live prefix
+    /// (the default: up to the write column's next multiple of 256, a CUDA graph per span): the comparison.
+    #[arg(long)]
+    pub full_span: bool,
     /// Requests waiting beyond the running batch; more are answered 503.
     #[arg(long, default_value_t = 64)]
     pub max_queue: usize,
@@ -518,20 +522,32 @@ pub struct Running {
     chunked: bool,
 }
 
+/// How a running batch prefills its newcomers and attends (`ogd serve` and `ogd bench serve`'s flags).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct BatchOptions {
+    /// Prompt tokens prefilled a step (0: the whole prompt, between two steps).
+    pub prefill_chunk: i64,
+    /// A group joining together left-padded under a mask, not packed into one row.
+    pub padded_prefill: bool,
+    /// Chunks in the running rows' step.
+    pub mixed_prefill: bool,
+    /// Every column attended, not the live prefix.
+    pub full_span: bool,
+}
+
 impl Running {
-    /// `rows` requests of up to `columns` tokens each over `model`'s language model; newcomers'
-    /// prompts prefilled `prefill_chunk` tokens a step (0: whole, between two steps); a group joining
-    /// together packed into one row for its prefill, or left-padded (`padded_prefill`); chunks in the
-    /// running rows' step (`mixed_prefill`).
-    pub fn new(model: &InternVl, rows: usize, columns: i64, prefill_chunk: i64, padded_prefill: bool, mixed_prefill: bool) -> anyhow::Result<Running> {
-        anyhow::ensure!(!mixed_prefill || prefill_chunk > 0, "--mixed-prefill puts --prefill-chunk's chunks into the running rows' step: give --prefill-chunk N too");
+    /// `rows` requests of up to `columns` tokens each over `model`'s language model, prefilled and
+    /// attending as `opts` says.
+    pub fn new(model: &InternVl, rows: usize, columns: i64, opts: &BatchOptions) -> anyhow::Result<Running> {
+        anyhow::ensure!(!opts.mixed_prefill || opts.prefill_chunk > 0, "--mixed-prefill puts --prefill-chunk's chunks into the running rows' step: give --prefill-chunk N too");
         let mut batch = ogd_models::batcher::Batcher::new(&model.language_model, rows, columns)?;
-        batch.set_packed_prefill(!padded_prefill);
-        batch.set_mixed_prefill(mixed_prefill);
-        if prefill_chunk > 0 {
-            batch.set_prefill_chunk(prefill_chunk);
+        batch.set_packed_prefill(!opts.padded_prefill);
+        batch.set_mixed_prefill(opts.mixed_prefill);
+        batch.set_live_span(!opts.full_span);
+        if opts.prefill_chunk > 0 {
+            batch.set_prefill_chunk(opts.prefill_chunk);
         }
-        Ok(Running { batch, jobs: (0..rows).map(|_| None).collect(), chunked: prefill_chunk > 0 })
+        Ok(Running { batch, jobs: (0..rows).map(|_| None).collect(), chunked: opts.prefill_chunk > 0 })
     }
 }
 
@@ -616,7 +632,7 @@ pub fn serve(a: &ServeArgs) -> anyhow::Result<()> {
     anyhow::ensure!(a.default_max_tokens <= a.max_tokens, "--default-max-tokens {} exceeds --max-tokens {}", a.default_max_tokens, a.max_tokens);
     if a.batching == Batching::Continuous {
         let rows = a.max_batch.max(1);
-        loaded.running = Some(Running::new(&loaded.model, rows, a.max_context, a.prefill_chunk, a.padded_prefill, a.mixed_prefill).context("--batching continuous")?);
+        loaded.running = Some(Running::new(&loaded.model, rows, a.max_context, &BatchOptions { prefill_chunk: a.prefill_chunk, padded_prefill: a.padded_prefill, mixed_prefill: a.mixed_prefill, full_span: a.full_span }).context("--batching continuous")?);
         tracing::info!(rows, columns = a.max_context, "continuous batching");
     }
     let opts = Options {
