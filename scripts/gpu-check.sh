@@ -194,12 +194,12 @@ step bench-decoder-fp8-vision bash -c "rc=0; '$OGD_BIN' bench decoder ${OGD_BENC
     [ -f '$OUT/bench-decoder-ogd-mb'\$n.json ] && { python3 scripts/reference/compare_losses.py '$OUT/bench-decoder-ogd-mb'\$n.json '$OUT/bench-decoder-ogd-mb'\$n'-fp8-vision.json' --rtol 1e-2 || rc=1; }; done; exit \$rc"
 # InternViT's layer-scaled residuals as a multiply and an add (--unfused-layer-scale) beside the default addcmul.
 step bench-decoder-graph-unfused-layer-scale "$OGD_BIN" bench decoder ${OGD_BENCH_DECODER_ARGS:-} --graph --unfused-layer-scale --iters 20 --json "$OUT/bench-decoder-ogd-graph-unfused-layer-scale.json"
-# Attention by libtorch's own backend order (--attention all: cuDNN's first on Hopper) beside ogd's
-# default (all but cuDNN): the vision tower's bidirectional attention over 1,025 tokens a tile.
 # Sequence RoPE by the composite's four ops (--rope-seq-ops) beside the default one kernel (held to them
 # bit for bit by doctor-kernels' rope-seq-kernel).
 step bench-decoder-graph-rope-seq-ops "$OGD_BIN" bench decoder ${OGD_BENCH_DECODER_ARGS:-} --graph --rope-seq-ops --iters 20 --json "$OUT/bench-decoder-ogd-graph-rope-seq-ops.json"
-step bench-decoder-graph-attention-all "$OGD_BIN" bench decoder ${OGD_BENCH_DECODER_ARGS:-} --graph --attention all --iters 20 --json "$OUT/bench-decoder-ogd-graph-attention-all.json"
+# The graphed prediction captured under ogd's run-wide attention choice (--graph-attention auto: all
+# but cuDNN) beside the default decoder.graph_attention = "all" (libtorch's order, cuDNN's first on Hopper).
+step bench-decoder-graph-attention-auto "$OGD_BIN" bench decoder ${OGD_BENCH_DECODER_ARGS:-} --graph --graph-attention auto --iters 20 --json "$OUT/bench-decoder-ogd-graph-attention-auto.json"
 # The graphed batch-1 prediction kernel by kernel (each graph node apart), bf16 and with FP8 vision:
 # where its time goes without phase edges (issue 38's decoder latency row).
 step profile-decoder-predict bash -c "for v in '' --fp8-vision; do ncu --profile-from-start off --graph-profiling node --csv --metrics gpu__time_duration.sum '$OGD_BIN' bench decoder ${OGD_BENCH_DECODER_ARGS:-} --graph --iters 2 \$v --profile-prediction > '$OUT/ncu-decoder-predict'\$v.csv 2> '$OUT/ncu-decoder-predict'\$v.err;

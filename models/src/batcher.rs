@@ -94,6 +94,8 @@ pub struct Batcher {
     pending: std::collections::VecDeque<Pending>,
     /// Prompt tokens a step prefills of the oldest pending newcomer.
     chunk: i64,
+    /// The logits of a step [`Batcher::launch`] started, its tokens not yet read.
+    in_flight: Option<Tensor>,
     /// A group's prompts packed into one row for their prefill, not left-padded ([`Batcher::set_packed_prefill`]).
     packed_prefill: bool,
     /// Prefill chunks in the running rows' step ([`Batcher::set_mixed_prefill`]).
@@ -156,6 +158,7 @@ impl Batcher {
             no_graph: false,
             pending: Default::default(),
             chunk: 512,
+            in_flight: None,
             mixed: false,
             packed_prefill: true,
             fused: None,
@@ -232,6 +235,7 @@ impl Batcher {
     /// after the running rows' token, so they keep flowing; its first token comes out of the step that
     /// ends its prompt, and it decodes from the step after. Its row, or None when every row is taken.
     pub fn admit_chunked(&mut self, req: &Request, embed_prompt: &dyn Fn(&Tensor) -> Result<Tensor>) -> Result<Option<usize>> {
+        self.settled()?;
         let Some(row) = self.free_row() else { return Ok(None) };
         self.check(req)?;
         let device = self.key_valid.device();
@@ -240,6 +244,15 @@ impl Batcher {
         let layers = self.k.len();
         self.pending.push_back(Pending { row, req: req.clone(), x, cache: KvCache { layers: (0..layers).map(|_| None).collect() }, done: 0 });
         Ok(Some(row))
+    }
+
+    /// Nobody joins while a step is in flight ([`Batcher::launch`]): its tokens would be taken for
+    /// the newcomer's.
+    fn settled(&self) -> Result<()> {
+        if self.in_flight.is_some() {
+            return Err(ModelError::Input("a newcomer cannot join while a step is in flight: collect its tokens first".into()));
+        }
+        Ok(())
     }
 
     fn check(&self, req: &Request) -> Result<()> {
@@ -257,6 +270,7 @@ impl Batcher {
     /// then it takes no row). None when every row is taken. `embed_prompt` embeds the prompt's ids
     /// (images spliced in), as for [`crate::decode::generate`].
     pub fn admit(&mut self, model: &Qwen2, store: &mut dyn LayerStore, req: &Request, embed_prompt: &dyn Fn(&Tensor) -> Result<Tensor>) -> Result<Option<Token>> {
+        self.settled()?;
         let Some(row) = self.free_row() else { return Ok(None) };
         self.check(req)?;
         let (first, cache) = prefill(model, store, req, embed_prompt, self.packed_prefill)?;
@@ -269,6 +283,7 @@ impl Batcher {
     /// group's left-padded ids [n, W] (every request's images, in order). Returns the first token of
     /// each request admitted: those past the free rows are not (the result is shorter).
     pub fn admit_many(&mut self, model: &Qwen2, store: &mut dyn LayerStore, reqs: &[Request], embed_prompt: &dyn Fn(&Tensor) -> Result<Tensor>) -> Result<Vec<Token>> {
+        self.settled()?;
         let rows: Vec<usize> = self.free().collect();
         let n = rows.len().min(reqs.len());
         if n <= 1 {
@@ -317,6 +332,9 @@ impl Batcher {
 
     /// One token for every running request; the finished ones leave their rows.
     pub fn step(&mut self, model: &Qwen2, store: &mut dyn LayerStore) -> Result<Vec<Token>> {
+        if self.in_flight.is_some() {
+            return Err(ModelError::Input("a step is in flight: collect its tokens before the next step".into()));
+        }
         let running = self.rows.iter().any(|r| r.is_some());
         if running && self.mixed && !self.pending.is_empty() {
             return self.mixed_step(model, store);
@@ -366,6 +384,38 @@ impl Batcher {
 
     /// One token for every running row.
     fn decode_step(&mut self, model: &Qwen2, store: &mut dyn LayerStore) -> Result<Vec<Token>> {
+        let logits = self.launch_step(model, store)?;
+        self.take_tokens(&logits)
+    }
+
+    /// [`Batcher::step`] in two halves for a batch without chunked prefill: the running rows' step
+    /// launched on the device (false: no row runs), its tokens read by [`Batcher::collect`]. Between
+    /// the two the host is free (a server streams the last step's text to its clients there) while the
+    /// card steps; a row released between them gets no token, and nobody joins until the collect.
+    pub fn launch(&mut self, model: &Qwen2, store: &mut dyn LayerStore) -> Result<bool> {
+        if self.in_flight.is_some() {
+            return Err(ModelError::Input("a step is already in flight: collect its tokens first".into()));
+        }
+        if !self.pending.is_empty() {
+            return Err(ModelError::Input("launch/collect steps a batch without chunked prefill (newcomers are being prefilled a chunk per step): use step".into()));
+        }
+        if !self.rows.iter().any(Option::is_some) {
+            return Ok(false);
+        }
+        self.in_flight = Some(self.launch_step(model, store)?);
+        Ok(true)
+    }
+
+    /// The tokens of the step [`Batcher::launch`] started (none when none is in flight).
+    pub fn collect(&mut self) -> Result<Vec<Token>> {
+        match self.in_flight.take() {
+            Some(logits) => self.take_tokens(&logits),
+            None => Ok(Vec::new()),
+        }
+    }
+
+    /// The running rows' step up to its logits [rows, vocab] (on the device, not read).
+    fn launch_step(&mut self, model: &Qwen2, store: &mut dyn LayerStore) -> Result<Tensor> {
         if self.slot == self.columns {
             self.compact()?;
         }
@@ -437,7 +487,7 @@ impl Batcher {
             }
         };
         self.slot += 1;
-        self.take_tokens(&logits)
+        Ok(logits)
     }
 
     /// Every running row's token from the step's `logits` [rows, vocab]; the finished rows leave.
@@ -730,6 +780,54 @@ mod tests {
                     assert_eq!(got[&i], want, "{name} {decode}: request {i} in the running batch against alone");
                 }
             }
+        }
+    }
+
+    /// A step in two halves (`launch`, then `collect`, as a server overlaps its streaming with the
+    /// card's step): every request its text alone; a row released between the halves gets no token;
+    /// joining or stepping again while a step is in flight is refused.
+    #[test]
+    fn launch_and_collect_give_each_request_its_text_alone() {
+        let model = tiny("qwen2-tiny");
+        let reqs = [
+            Request { prompt: vec![5, 9, 13, 2, 7], max_new: 12, stop: -1, sampling: Sampling::Greedy },
+            Request { prompt: vec![11, 3], max_new: 9, stop: -1, sampling: Sampling::Greedy },
+            Request { prompt: (1..=9).collect(), max_new: 14, stop: -1, sampling: Sampling::Greedy },
+        ];
+        let mut b = Batcher::new(&model, 3, 48).unwrap();
+        let mut got: BTreeMap<usize, Vec<i64>> = BTreeMap::new();
+        let mut row_of: BTreeMap<usize, usize> = BTreeMap::new();
+        tch::no_grad(|| {
+            for (i, t) in b.admit_many(&model, &mut Resident, &reqs, &|ids| model.embed(ids)).unwrap().into_iter().enumerate() {
+                got.entry(i).or_default().push(t.id);
+                row_of.insert(t.row, i);
+            }
+            let mut steps = 0;
+            while b.launch(&model, &mut Resident).unwrap() {
+                if steps == 0 {
+                    assert!(b.step(&model, &mut Resident).unwrap_err().to_string().contains("in flight"));
+                    assert!(b.admit(&model, &mut Resident, &reqs[0], &|ids| model.embed(ids)).unwrap_err().to_string().contains("in flight"));
+                }
+                // Request 1's client leaves after its 4th token, while the 5th is being computed.
+                if let Some((&row, _)) = row_of.iter().find(|(_, &r)| r == 1 && got[&1].len() == 4) {
+                    b.release(row);
+                    row_of.remove(&row);
+                }
+                for t in b.collect().unwrap() {
+                    let r = row_of[&t.row];
+                    got.get_mut(&r).unwrap().push(t.id);
+                    if t.done {
+                        row_of.remove(&t.row);
+                    }
+                }
+                steps += 1;
+            }
+            assert!(b.collect().unwrap().is_empty(), "nothing in flight after the last collect");
+        });
+        for (i, r) in reqs.iter().enumerate() {
+            let want = alone(&model, r);
+            let want = if i == 1 { want[..4].to_vec() } else { want };
+            assert_eq!(got[&i], want, "request {i}");
         }
     }
 

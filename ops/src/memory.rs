@@ -94,6 +94,22 @@ impl Attention {
         Ok(())
     }
 
+    /// `f` with this choice in force, libtorch's flags as they were put back after however `f` ends:
+    /// for a phase of fixed shapes (a batch-1 prediction, a captured graph) that takes cuDNN's
+    /// attention where the training step keeps it out.
+    pub fn scoped<T>(self, f: impl FnOnce() -> T) -> Result<T> {
+        // SAFETY: reads flags of libtorch's global context.
+        let before = unsafe { ogd_sdpa() };
+        self.apply()?;
+        let out = f();
+        let mut error: *mut c_char = std::ptr::null_mut();
+        // SAFETY: `error` is set only on failure; the bits are current()'s order (flash, efficient, cudnn, math).
+        if unsafe { ogd_set_sdpa(before & 1, (before >> 1) & 1, (before >> 2) & 1, (before >> 3) & 1, &mut error) } != 0 {
+            return Err(OpsError::Tensor { name: "attention backends", expected: "libtorch to take its flags back".into(), found: take_error(error) });
+        }
+        Ok(out)
+    }
+
     /// What libtorch has enabled now, when it is one of these choices.
     pub fn current() -> Option<Attention> {
         // SAFETY: reads flags of libtorch's global context.

@@ -968,6 +968,12 @@ pub struct DecoderSection {
     /// them at twice bf16's rate): off by default; not with train_vision. It changes the image
     /// tokens by FP8's rounding: `ogd bench decoder --fp8-vision` reports how far.
     pub fp8_vision: bool,
+    /// The attention kernels a prediction captured as a CUDA graph (one frame layout, replayed) is
+    /// built with, as `run.attention` names them: "all" (libtorch's order, cuDNN's first on Hopper)
+    /// by default, whose per-shape planning is paid once at capture (15.9 ms a prediction against
+    /// 17.0 under "auto" on an H100, docs/benchmarks.md); eager predictions and the training step keep
+    /// `run.attention`, where frames of many lengths would plan again and again.
+    pub graph_attention: ogd_ops::memory::Attention,
     /// How the waypoints come out: "gru" (the RealNum head: [ACTION] -> GRU, worst-axis loss) or
     /// "text" (the paper's text-based waypoints ablation: the LLM writes them as tokens after
     /// [STATE], trained by cross-entropy, parsed back). `ogd predict` reads it from the same job file.
@@ -986,7 +992,7 @@ pub enum WaypointOutput {
 
 impl Default for DecoderSection {
     fn default() -> Self {
-        DecoderSection { train_llm: true, checkpoint_activations: true, eval_every: 0, save_every: 0, reasoning: true, train_vision: false, fp8_vision: false, waypoints: WaypointOutput::Gru, max_new_tokens: 400 }
+        DecoderSection { train_llm: true, checkpoint_activations: true, eval_every: 0, save_every: 0, reasoning: true, train_vision: false, fp8_vision: false, graph_attention: ogd_ops::memory::Attention::All, waypoints: WaypointOutput::Gru, max_new_tokens: 400 }
     }
 }
 
@@ -1242,6 +1248,10 @@ mod tests {
         let e = load::<DecoderJob>(None, None, &["decoder.fp8_vision=true".into(), "decoder.train_vision=true".into()]).unwrap_err().to_string();
         assert!(e.contains("decoder.fp8_vision") && e.contains("train_vision"), "{e}");
         assert!(load::<DecoderJob>(None, None, &["decoder.fp8_vision=true".into()]).unwrap().decoder.fp8_vision);
+        assert_eq!(DecoderJob::default().decoder.graph_attention, ogd_ops::memory::Attention::All);
+        assert_eq!(load::<DecoderJob>(None, None, &["decoder.graph_attention=\"flash\"".into()]).unwrap().decoder.graph_attention, ogd_ops::memory::Attention::Flash);
+        let e = load::<DecoderJob>(None, None, &["decoder.graph_attention=\"fast\"".into()]).unwrap_err().to_string();
+        assert!(e.contains("decoder.graph_attention"), "{e}");
         let e = load::<DecoderJob>(None, None, &["decoder.waypoints=\"words\"".into()]).unwrap_err().to_string();
         assert!(e.contains("decoder.waypoints") && e.contains("gru"), "{e}");
         let e = load::<DecoderJob>(None, None, &["decoder.lora=true".into()]).unwrap_err().to_string();

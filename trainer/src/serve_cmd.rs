@@ -93,6 +93,10 @@ pub struct ServeArgs {
     /// token (the weights read once for both), not in a forward of its own after it.
     #[arg(long)]
     pub mixed_prefill: bool,
+    /// Continuous batching: stream each step's text before the next step is launched (the
+    /// comparison), not while the card runs it (the default without --prefill-chunk).
+    #[arg(long)]
+    pub serial_steps: bool,
     /// Continuous batching: each step attends every column of the cache, not only the live prefix
     /// (the default: up to the write column's next multiple of 256, a CUDA graph per span): the comparison.
     #[arg(long)]
@@ -265,6 +269,13 @@ impl PromptMaker {
 }
 
 impl Loaded {
+    /// The last step's tokens, collected and not yet streamed, to their clients (before a newcomer
+    /// may take a row they leave).
+    fn stream_unfed(&mut self, sink: &mut dyn Sink) -> Result<(), String> {
+        let Some(r) = self.running.as_mut() else { return Ok(()) };
+        let unfed = std::mem::take(&mut r.unfed);
+        stream(r, unfed, &self.tok, sink)
+    }
 
     fn pixel_values(&self, prompts: &[&Prompt]) -> anyhow::Result<Option<Tensor>> {
         let n: usize = prompts.iter().map(|p| p.n_tiles).sum();
@@ -428,6 +439,10 @@ impl Generator for Loaded {
     /// are prefilled a chunk per step (each then joins alone); a failed prefill fails the group.
     fn join_all(&mut self, group: Vec<(usize, Job, Prompt)>, sink: &mut dyn Sink) -> Vec<Result<(), String>> {
         let (t, n, time) = (std::time::Instant::now(), group.len(), self.time.clone());
+        // The rows the last step freed still hold their jobs until its tokens are streamed.
+        if let Err(e) = self.stream_unfed(sink) {
+            return vec![Err(e); n];
+        }
         let results = if self.running.as_ref().is_some_and(|r| r.chunked) {
             group.into_iter().map(|(key, job, prompt)| self.join(key, job, prompt, sink)).collect()
         } else {
@@ -440,11 +455,13 @@ impl Generator for Loaded {
     }
 
     fn running(&self) -> usize {
-        self.running.as_ref().map_or(0, |r| r.batch.running())
+        // Tokens not yet streamed keep the worker stepping (a step with no row only streams them).
+        self.running.as_ref().map_or(0, |r| r.batch.running() + usize::from(!r.unfed.is_empty()))
     }
 
     fn clear(&mut self) {
         if let Some(r) = &mut self.running {
+            r.unfed.clear();
             for (row, job) in r.jobs.iter_mut().enumerate() {
                 if job.take().is_some() {
                     r.batch.release(row);
@@ -455,6 +472,7 @@ impl Generator for Loaded {
 
     /// Prefill the newcomer alone (its images spliced in) and give it a row of the running batch.
     fn join(&mut self, key: usize, job: Job, prompt: Prompt, sink: &mut dyn Sink) -> Result<(), String> {
+        self.stream_unfed(sink)?;
         if !self.running.as_ref().is_some_and(|r| r.chunked) {
             return self.join_group(vec![(key, job, prompt)], sink)?.pop().unwrap_or_else(|| Err("the prefill gave no answer".into()));
         }
@@ -470,29 +488,49 @@ impl Generator for Loaded {
     }
 
     /// One token for every running job; a job that ended (its end token, a stop string, max_tokens,
-    /// its client gone) leaves, and its row takes the next newcomer.
+    /// its client gone) leaves, and its row takes the next newcomer. Overlapped (the default without
+    /// chunked prefill): this step is launched, the last one's tokens streamed while the card runs
+    /// it, then its own collected for the next call.
     fn step(&mut self, sink: &mut dyn Sink) -> Result<(), String> {
-        let (model, tok) = (&self.model, &*self.tok);
-        let im_end = tok.im_end as i64;
+        let model = &self.model;
         let Some(r) = self.running.as_mut() else { return Ok(()) };
         let t = std::time::Instant::now();
-        let tokens = tch::no_grad(|| r.batch.step(&model.language_model, &mut ogd_models::layer_loop::Resident)).map_err(|e| e.to_string())?;
-        self.time.steps.fetch_add(1, Ordering::Relaxed);
-        self.time.step_rows.fetch_add(tokens.len() as u64, Ordering::Relaxed);
         let _timed = Timed(&self.time.step_ns, t);
-        for t in tokens {
-            let Some(j) = r.jobs[t.row].as_mut() else { continue };
-            let more = feed(&mut j.dec, &j.job, tok, im_end, t.id, sink, j.key);
-            if t.done || !more {
-                if !t.done {
-                    r.batch.release(t.row);
-                }
-                let mut j = r.jobs[t.row].take().expect("a running job");
-                finish(&mut j.dec, tok, sink, j.key)?;
-            }
+        let lm = &model.language_model;
+        if !r.overlap {
+            let tokens = tch::no_grad(|| r.batch.step(lm, &mut ogd_models::layer_loop::Resident)).map_err(|e| e.to_string())?;
+            self.time.steps.fetch_add(1, Ordering::Relaxed);
+            self.time.step_rows.fetch_add(tokens.len() as u64, Ordering::Relaxed);
+            return stream(r, tokens, &self.tok, sink);
+        }
+        let launched = tch::no_grad(|| r.batch.launch(lm, &mut ogd_models::layer_loop::Resident)).map_err(|e| e.to_string())?;
+        let earlier = std::mem::take(&mut r.unfed);
+        stream(r, earlier, &self.tok, sink)?;
+        if launched {
+            r.unfed = r.batch.collect().map_err(|e| e.to_string())?;
+            self.time.steps.fetch_add(1, Ordering::Relaxed);
+            self.time.step_rows.fetch_add(r.unfed.len() as u64, Ordering::Relaxed);
         }
         Ok(())
     }
+}
+
+/// A step's tokens to their jobs' clients; a job that ended leaves (its row released when the batch
+/// did not end it itself).
+fn stream(r: &mut Running, tokens: Vec<ogd_models::batcher::Token>, tok: &ChatTokenizer, sink: &mut dyn Sink) -> Result<(), String> {
+    let im_end = tok.im_end as i64;
+    for t in tokens {
+        let Some(j) = r.jobs[t.row].as_mut() else { continue };
+        let more = feed(&mut j.dec, &j.job, tok, im_end, t.id, sink, j.key);
+        if t.done || !more {
+            if !t.done {
+                r.batch.release(t.row);
+            }
+            let mut j = r.jobs[t.row].take().expect("a running job");
+            finish(&mut j.dec, tok, sink, j.key)?;
+        }
+    }
+    Ok(())
 }
 
 /// Adds the time since its start to its counter when dropped (at every return of what it times).
@@ -520,6 +558,11 @@ pub struct Running {
     jobs: Vec<Option<RunningJob>>,
     /// Newcomers prefilled a chunk per step (`--prefill-chunk`).
     chunked: bool,
+    /// Each step launched before the last one's tokens are streamed, so the card steps while the
+    /// host streams (`Batcher::launch` / `collect`; not with chunked prefill, nor `--serial-steps`).
+    overlap: bool,
+    /// The last step's tokens, collected and not yet streamed to their clients.
+    unfed: Vec<ogd_models::batcher::Token>,
 }
 
 /// How a running batch prefills its newcomers and attends (`ogd serve` and `ogd bench serve`'s flags).
@@ -533,6 +576,8 @@ pub struct BatchOptions {
     pub mixed_prefill: bool,
     /// Every column attended, not the live prefix.
     pub full_span: bool,
+    /// Stream a step's text before the next step is launched (the comparison), not while it runs.
+    pub serial_steps: bool,
 }
 
 impl Running {
@@ -547,7 +592,7 @@ impl Running {
         if opts.prefill_chunk > 0 {
             batch.set_prefill_chunk(opts.prefill_chunk);
         }
-        Ok(Running { batch, jobs: (0..rows).map(|_| None).collect(), chunked: opts.prefill_chunk > 0 })
+        Ok(Running { batch, jobs: (0..rows).map(|_| None).collect(), chunked: opts.prefill_chunk > 0, overlap: opts.prefill_chunk == 0 && !opts.serial_steps, unfed: Vec::new() })
     }
 }
 
@@ -632,7 +677,7 @@ pub fn serve(a: &ServeArgs) -> anyhow::Result<()> {
     anyhow::ensure!(a.default_max_tokens <= a.max_tokens, "--default-max-tokens {} exceeds --max-tokens {}", a.default_max_tokens, a.max_tokens);
     if a.batching == Batching::Continuous {
         let rows = a.max_batch.max(1);
-        loaded.running = Some(Running::new(&loaded.model, rows, a.max_context, &BatchOptions { prefill_chunk: a.prefill_chunk, padded_prefill: a.padded_prefill, mixed_prefill: a.mixed_prefill, full_span: a.full_span }).context("--batching continuous")?);
+        loaded.running = Some(Running::new(&loaded.model, rows, a.max_context, &BatchOptions { prefill_chunk: a.prefill_chunk, padded_prefill: a.padded_prefill, mixed_prefill: a.mixed_prefill, full_span: a.full_span, serial_steps: a.serial_steps }).context("--batching continuous")?);
         tracing::info!(rows, columns = a.max_context, "continuous batching");
     }
     let opts = Options {

@@ -66,6 +66,10 @@ pub struct DecoderBenchArgs {
     /// (`fp8_vision_image_rel_err`) and the waypoints' largest difference (`fp8_vision_waypoints_max_diff_m`).
     #[arg(long)]
     pub fp8_vision: bool,
+    /// The attention kernels the graphed prediction (--graph) is captured with, as
+    /// `decoder.graph_attention` (default: the job's, "all"); the eager one and the step keep --attention.
+    #[arg(long)]
+    pub graph_attention: Option<ogd_ops::memory::Attention>,
     /// After the timed predictions, one more (the graphed one with --graph) inside the CUDA profiler's
     /// capture range (`ncu --profile-from-start off --graph-profiling node`): the prediction kernel by kernel.
     #[arg(long)]
@@ -138,6 +142,8 @@ pub fn run(a: &DecoderBenchArgs) -> anyhow::Result<()> {
     let head = Weights::new(Source::Random { seed: 1, std: 0.02 }, kind, dev);
     let model = RealNumDecoder::new(backbone, head_cfg, &head)?;
     let mut stage = DecoderStage::new(&job, model, None)?;
+    let graph_attention = a.graph_attention.unwrap_or(job.decoder.graph_attention);
+    stage.set_graph_attention(graph_attention);
     let z = &job.parallel.zero_optimization;
     let spread = z.plan();
     let offload_opt = spread.offload_optimizer;
@@ -287,7 +293,7 @@ pub fn run(a: &DecoderBenchArgs) -> anyhow::Result<()> {
         trainable,
         flops: (step_flops(&cfg.llm, seq) + super::distill::vision_flops(&cfg, a.tiles)) * a.batch as f64,
     };
-    let extra = serde_json::json!({"micro_batch": mb, "copy_pixels": a.copy_pixels, "latency_ms": latency_ms, "graph_latency_ms": graphed.map(|g| g.0), "graph_max_abs_diff_m": graphed.map(|g| g.1), "latency_breakdown": latency_breakdown, "tiles": a.tiles, "ranks": ranks, "zero_stage": z.stage.number(), "offload_optimizer": offload_opt});
+    let extra = serde_json::json!({"micro_batch": mb, "graph_attention": graph_attention.name(), "copy_pixels": a.copy_pixels, "latency_ms": latency_ms, "graph_latency_ms": graphed.map(|g| g.0), "graph_max_abs_diff_m": graphed.map(|g| g.1), "latency_breakdown": latency_breakdown, "tiles": a.tiles, "ranks": ranks, "zero_stage": z.stage.number(), "offload_optimizer": offload_opt});
     let mut result = super::measure_steps(&report, dev, a.iters, extra, &mut step)?;
     super::merge(&mut result, switches);
     super::merge(&mut result, fp8_vision);

@@ -42,6 +42,8 @@ pub struct DecoderStage {
     checkpoint_activations: bool,
     reasoning: bool,
     train_vision: bool,
+    /// `decoder.graph_attention`: the attention kernels a captured prediction is built with.
+    graph_attention: ogd_ops::memory::Attention,
     /// The constant-velocity baseline on the held-out frames (summary keys `*_constant_velocity`).
     baseline: serde_json::Map<String, serde_json::Value>,
     /// `decoder.waypoints = "text"`: the waypoints written and read as tokens.
@@ -238,6 +240,7 @@ impl DecoderStage {
             checkpoint_activations: job.decoder.checkpoint_activations,
             reasoning: job.decoder.reasoning,
             train_vision: job.decoder.train_vision,
+            graph_attention: job.decoder.graph_attention,
             baseline: Default::default(),
             text: None,
         };
@@ -308,6 +311,11 @@ impl DecoderStage {
         Ok(tch::no_grad(|| self.model.forward(&ids, Some(&px), &past))?)
     }
 
+    /// `decoder.graph_attention` for the graphs captured after (a bench's comparison).
+    pub fn set_graph_attention(&mut self, a: ogd_ops::memory::Attention) {
+        self.graph_attention = a;
+    }
+
     /// Batch-1 predictions of frames laid out as `s` (its prompt length, image positions and tiles)
     /// replayed from a CUDA graph of [`RealNumDecoder::forward_at`]: one launch for the whole decoder
     /// (vision, every layer, the GRU's 20 steps) where the eager prediction launches each op. The
@@ -322,11 +330,15 @@ impl DecoderStage {
         let positions = Tensor::f_from_slice(&image)?.f_to_device(dev)?;
         let out = Tensor::f_zeros([1, ogd_models::realnum::HORIZON, 2], (Kind::Float, dev))?;
         let mut graph = ogd_ops::graph::CudaGraph::new(ordinal)?;
-        graph.capture(2, || {
-            let wp = tch::no_grad(|| self.model.forward_at(&ids, &px, &positions, &past)).map_err(|e| ogd_ops::OpsError::Graph(format!("the decoder's prediction: {e}")))?;
-            out.shallow_clone().f_copy_(&wp)?;
-            Ok(())
-        })?;
+        // The kernels are chosen at capture, under decoder.graph_attention: a shape-planned kernel
+        // (cuDNN's) is planned once here, not per replay.
+        self.graph_attention.scoped(|| {
+            graph.capture(2, || {
+                let wp = tch::no_grad(|| self.model.forward_at(&ids, &px, &positions, &past)).map_err(|e| ogd_ops::OpsError::Graph(format!("the decoder's prediction: {e}")))?;
+                out.shallow_clone().f_copy_(&wp)?;
+                Ok(())
+            })
+        })??;
         Ok(GraphedPredict { stage: self, graph, ids, px, past, image, _positions: positions, out })
     }
 
