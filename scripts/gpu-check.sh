@@ -292,6 +292,9 @@ step bench-serve-continuous-mixed bash -c "for c in ${OGD_SERVE_CHUNKS:-256 512}
 # The running step attending every column of the cache (--full-span) beside the default live prefix
 # (rounded to 256 columns, a CUDA graph per span).
 step bench-serve-continuous-fused-full-span "$OGD_BIN" bench serve --batching continuous --decode fused --full-span --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-fused-full-span.json"
+# Each step's text streamed before the next step is launched (--serial-steps) beside the default, where
+# the card runs the next step while the host streams the last one's.
+step bench-serve-continuous-fused-serial-steps "$OGD_BIN" bench serve --batching continuous --decode fused --serial-steps --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-fused-serial-steps.json"
 step bench-serve-continuous-fused-padded "$OGD_BIN" bench serve --batching continuous --decode fused --padded-prefill --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-fused-padded.json"
 step bench-serve-continuous-fused-sdpa-attention "$OGD_BIN" bench serve --batching continuous --decode fused --decode-attention sdpa --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-fused-sdpa-attention.json"
 step bench-serve-static-graph "$OGD_BIN" bench serve --batching static --decode graph --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-static-graph.json"
