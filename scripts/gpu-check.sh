@@ -200,6 +200,11 @@ step bench-decoder-graph-rope-seq-ops "$OGD_BIN" bench decoder ${OGD_BENCH_DECOD
 # The graphed prediction captured under ogd's run-wide attention choice (--graph-attention auto: all
 # but cuDNN) beside the default decoder.graph_attention = "all" (libtorch's order, cuDNN's first on Hopper).
 step bench-decoder-graph-attention-auto "$OGD_BIN" bench decoder ${OGD_BENCH_DECODER_ARGS:-} --graph --graph-attention auto --iters 20 --json "$OUT/bench-decoder-ogd-graph-attention-auto.json"
+# The vision tower's attention under ogd's run-wide choice (--vision-attention auto: FlashAttention-2)
+# beside the default all (cuDNN's first): the graphed prediction (captured under auto too) and the
+# packed step at OGD_DECODER_MICRO_BATCHES a forward.
+step bench-decoder-vision-attention-auto bash -c "'$OGD_BIN' bench decoder ${OGD_BENCH_DECODER_ARGS:-} --graph --vision-attention auto --graph-attention auto --iters 20 --json '$OUT/bench-decoder-ogd-graph-vision-attention-auto.json' &&
+  for n in ${OGD_DECODER_MICRO_BATCHES:-8}; do '$OGD_BIN' bench decoder ${OGD_BENCH_DECODER_ARGS:-} --batch 32 --micro-batch \$n --iters 3 --vision-attention auto --json '$OUT/bench-decoder-ogd-mb'\$n'-vision-attention-auto.json' || exit 1; done"
 # The graphed batch-1 prediction kernel by kernel (each graph node apart), bf16 and with FP8 vision:
 # where its time goes without phase edges (issue 38's decoder latency row).
 step profile-decoder-predict bash -c "for v in '' --fp8-vision; do ncu --profile-from-start off --graph-profiling node --csv --metrics gpu__time_duration.sum '$OGD_BIN' bench decoder ${OGD_BENCH_DECODER_ARGS:-} --graph --iters 2 \$v --profile-prediction > '$OUT/ncu-decoder-predict'\$v.csv 2> '$OUT/ncu-decoder-predict'\$v.err;

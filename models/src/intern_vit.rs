@@ -136,9 +136,35 @@ impl VisionAttention {
             k = kn.forward(&k)?;
         }
         let split = |t: Tensor| -> Result<Tensor> { Ok(t.f_view([n, s, self.heads, d])?.f_transpose(1, 2)?) };
-        let a = Tensor::f_scaled_dot_product_attention(&split(q)?, &split(k)?, &split(v)?, None::<Tensor>, 0.0, false, None, false)?;
+        let (q, k, v) = (split(q)?, split(k)?, split(v)?);
+        let sdpa = || Tensor::f_scaled_dot_product_attention(&q, &k, &v, None::<Tensor>, 0.0, false, None, false);
+        let a = match vision_attention(x.device()) {
+            Some(choice) => choice.scoped(sdpa)??,
+            None => sdpa()?,
+        };
         self.proj.forward(&a.f_transpose(1, 2)?.f_reshape([n, s, c])?)
     }
+}
+
+/// The attention kernels of the tower's bidirectional attention on CUDA (`run.vision_attention`,
+/// `--vision-attention`): an index into `Attention::ALL`, `u8::MAX` for the default, "all" (libtorch's
+/// order, cuDNN's first on Hopper). Every tile is 1,025 tokens, so a shape-planned kernel (cuDNN's)
+/// plans once, not per frame as the LLM's attention over frames of many lengths would.
+static VISION_ATTENTION: std::sync::atomic::AtomicU8 = std::sync::atomic::AtomicU8::new(u8::MAX);
+
+/// See [`VISION_ATTENTION`]; None: the default ("all").
+pub fn set_vision_attention(a: Option<ogd_ops::memory::Attention>) {
+    let i = a.and_then(|a| ogd_ops::memory::Attention::ALL.iter().position(|&b| b == a)).map_or(u8::MAX, |i| i as u8);
+    VISION_ATTENTION.store(i, std::sync::atomic::Ordering::Relaxed);
+}
+
+/// The kernels the tower's attention on `device` runs under (None: off CUDA, libtorch's choice as set).
+pub fn vision_attention(device: tch::Device) -> Option<ogd_ops::memory::Attention> {
+    if !device.is_cuda() {
+        return None;
+    }
+    let i = VISION_ATTENTION.load(std::sync::atomic::Ordering::Relaxed) as usize;
+    Some(ogd_ops::memory::Attention::ALL.get(i).copied().unwrap_or(ogd_ops::memory::Attention::All))
 }
 
 pub struct VisionLayer {

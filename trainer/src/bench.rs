@@ -149,6 +149,9 @@ pub struct KernelArgs {
     /// efficient, cudnn or math.
     #[arg(long, default_value = "auto")]
     pub attention: ogd_ops::memory::Attention,
+    /// The vision tower's attention kernels, as `run.vision_attention` (default all: cuDNN's first on Hopper).
+    #[arg(long, default_value = "all")]
+    pub vision_attention: ogd_ops::memory::Attention,
     /// libtorch's deterministic algorithms, strict, as `run.deterministic`.
     #[arg(long)]
     pub deterministic: bool,
@@ -249,12 +252,13 @@ impl KernelArgs {
             ogd_ops::memory::set_deterministic(true)?;
         }
         self.attention.apply()?;
+        ogd_models::intern_vit::set_vision_attention(Some(self.vision_attention));
         ogd_models::qwen2::set_rope_by_roll(!self.rope_rotate_half);
         ogd_models::nn::set_fused_swiglu(fused_choice(self.fused_swiglu, self.unfused_swiglu));
         ogd_models::nn::set_fused_layer_scale(fused_choice(false, self.unfused_layer_scale));
         ogd_models::nn::set_fused_rope_seq(fused_choice(false, self.rope_seq_ops));
         ogd_models::nn::set_fused_rms_norm(crate::config::norm_kernel(fused_choice(self.fused_norm, self.unfused_norm), self.deterministic));
-        Ok(serde_json::json!({"attention": self.attention.name(), "deterministic": self.deterministic, "lora_fused_add": !self.unfused_lora, "lora_fused_backward": self.fused_lora_backward(), "fp8_base": self.fp8_base.name(), "fp8_modules": if self.fp8_modules.is_empty() { serde_json::json!("all") } else { serde_json::json!(self.fp8_modules) }, "fused_swiglu": ogd_models::nn::fused_swiglu_on(device), "rope": if self.rope_rotate_half { "rotate_half" } else { "roll" }, "fused_norm": ogd_models::nn::fused_rms_norm_on(device), "fused_layer_scale": ogd_models::nn::fused_layer_scale_on(device), "rope_seq_kernel": ogd_models::nn::fused_rope_seq_on(device)}))
+        Ok(serde_json::json!({"attention": self.attention.name(), "vision_attention": self.vision_attention.name(), "deterministic": self.deterministic, "lora_fused_add": !self.unfused_lora, "lora_fused_backward": self.fused_lora_backward(), "fp8_base": self.fp8_base.name(), "fp8_modules": if self.fp8_modules.is_empty() { serde_json::json!("all") } else { serde_json::json!(self.fp8_modules) }, "fused_swiglu": ogd_models::nn::fused_swiglu_on(device), "rope": if self.rope_rotate_half { "rotate_half" } else { "roll" }, "fused_norm": ogd_models::nn::fused_rms_norm_on(device), "fused_layer_scale": ogd_models::nn::fused_layer_scale_on(device), "rope_seq_kernel": ogd_models::nn::fused_rope_seq_on(device)}))
     }
 }
 

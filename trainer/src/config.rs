@@ -247,6 +247,10 @@ pub struct RunConfig {
     /// "all" (libtorch's own order, cuDNN first), or only "flash", "efficient", "cudnn" or "math" (an
     /// input that backend cannot take is an error).
     pub attention: ogd_ops::memory::Attention,
+    /// The kernels of the vision tower's attention on CUDA, named as `attention`: "all" (libtorch's
+    /// order, cuDNN's first on Hopper) by default, since every tile has the same 1,025 tokens and a
+    /// shape-planned kernel then plans once.
+    pub vision_attention: ogd_ops::memory::Attention,
     /// Every RMSNorm as libtorch's fused `rms_norm` (one kernel each way on CUDA) instead of Qwen2's
     /// op-by-op formula (about eight kernels), which transformers matches bit for bit; fused, bf16
     /// outputs may differ from it in the last bit (the weight is applied before the rounding). Unset:
@@ -283,6 +287,7 @@ impl Default for RunConfig {
             save_every_minutes: 0.0,
             deterministic: false,
             attention: ogd_ops::memory::Attention::Auto,
+            vision_attention: ogd_ops::memory::Attention::All,
             fused_norm: None,
             fused_swiglu: None,
             phases: 0,

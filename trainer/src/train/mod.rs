@@ -69,6 +69,7 @@ pub fn pin_threads(run: &crate::config::RunConfig, local_ranks: usize) -> usize 
     }
     ogd_models::nn::set_fused_rms_norm(crate::config::norm_kernel(run.fused_norm, run.deterministic));
     ogd_models::nn::set_fused_swiglu(run.fused_swiglu);
+    ogd_models::intern_vit::set_vision_attention(Some(run.vision_attention));
     match run.attention.apply() {
         Ok(()) if run.attention != ogd_ops::memory::Attention::Auto => tracing::info!("run.attention = {:?}", run.attention.name()),
         Ok(()) => {}
