@@ -300,6 +300,9 @@ step bench-serve-continuous-fused-full-span "$OGD_BIN" bench serve --batching co
 # Each step's text streamed before the next step is launched (--serial-steps) beside the default, where
 # the card runs the next step while the host streams the last one's.
 step bench-serve-continuous-fused-serial-steps "$OGD_BIN" bench serve --batching continuous --decode fused --serial-steps --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-fused-serial-steps.json"
+# Each span's step graph captured at its first step (--lazy-graphs: requests wait on the captures)
+# beside the default, every span captured when the server starts.
+step bench-serve-continuous-fused-lazy-graphs "$OGD_BIN" bench serve --batching continuous --decode fused --lazy-graphs --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-fused-lazy-graphs.json"
 step bench-serve-continuous-fused-padded "$OGD_BIN" bench serve --batching continuous --decode fused --padded-prefill --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-fused-padded.json"
 step bench-serve-continuous-fused-sdpa-attention "$OGD_BIN" bench serve --batching continuous --decode fused --decode-attention sdpa --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-fused-sdpa-attention.json"
 step bench-serve-static-graph "$OGD_BIN" bench serve --batching static --decode graph --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-static-graph.json"

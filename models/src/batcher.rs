@@ -406,6 +406,36 @@ impl Batcher {
         Ok(true)
     }
 
+    /// Capture the step's CUDA graph for every span now, before any request joins (a server's start),
+    /// so that no request waits on a capture; the batch is left as it was made. Returns the graphs
+    /// captured (0 where the step is not graphed: off CUDA, a decode path without graphs, streamed
+    /// weights).
+    pub fn prepare(&mut self, model: &Qwen2, store: &mut dyn LayerStore) -> Result<usize> {
+        if self.rows.iter().any(Option::is_some) || !self.pending.is_empty() || self.in_flight.is_some() {
+            return Err(ModelError::Input("prepare a running batch before any request joins".into()));
+        }
+        use crate::decode::Decode;
+        let weights_stay = store.streamed_bytes_per_pass() == 0 && !store.collective();
+        if !model.embed_tokens.device().is_cuda() || !matches!(model.decode, Decode::Graph | Decode::Fused) || !weights_stay {
+            return Ok(0);
+        }
+        let mut spans: Vec<i64> = if self.span_step == 0 { Vec::new() } else { (1..).map(|i| i * self.span_step).take_while(|&s| s < self.columns).collect() };
+        spans.push(self.columns);
+        // The first step runs eagerly (it sizes the logits buffer); each span's first after it is captured.
+        // With no row running, a step writes only its column of every (empty) row, masked from then on.
+        for (i, &span) in std::iter::once(&spans[0]).chain(&spans).enumerate() {
+            self.slot = span - 1;
+            let _ = self.launch_step(model, store)?;
+            if i > 0 && self.no_graph {
+                break;
+            }
+        }
+        self.slot = 0;
+        let _ = self.key_valid.f_zero_()?;
+        self.replayed = 0;
+        Ok(self.graphs.len())
+    }
+
     /// The tokens of the step [`Batcher::launch`] started (none when none is in flight).
     pub fn collect(&mut self) -> Result<Vec<Token>> {
         match self.in_flight.take() {
@@ -798,10 +828,12 @@ mod tests {
         let mut got: BTreeMap<usize, Vec<i64>> = BTreeMap::new();
         let mut row_of: BTreeMap<usize, usize> = BTreeMap::new();
         tch::no_grad(|| {
+            assert_eq!(b.prepare(&model, &mut Resident).unwrap(), 0, "no graphs to capture off CUDA");
             for (i, t) in b.admit_many(&model, &mut Resident, &reqs, &|ids| model.embed(ids)).unwrap().into_iter().enumerate() {
                 got.entry(i).or_default().push(t.id);
                 row_of.insert(t.row, i);
             }
+            assert!(b.prepare(&model, &mut Resident).unwrap_err().to_string().contains("before any request joins"));
             let mut steps = 0;
             while b.launch(&model, &mut Resident).unwrap() {
                 if steps == 0 {

@@ -93,6 +93,10 @@ pub struct ServeArgs {
     /// token (the weights read once for both), not in a forward of its own after it.
     #[arg(long)]
     pub mixed_prefill: bool,
+    /// Continuous batching: capture the running step's CUDA graph for each span at its first step
+    /// (requests then wait on the captures), not for every span when the server starts (the default).
+    #[arg(long)]
+    pub lazy_graphs: bool,
     /// Continuous batching: stream each step's text before the next step is launched (the
     /// comparison), not while the card runs it (the default without --prefill-chunk).
     #[arg(long)]
@@ -578,6 +582,8 @@ pub struct BatchOptions {
     pub full_span: bool,
     /// Stream a step's text before the next step is launched (the comparison), not while it runs.
     pub serial_steps: bool,
+    /// Capture each span's step graph at its first step, not all of them at the start.
+    pub lazy_graphs: bool,
 }
 
 impl Running {
@@ -591,6 +597,13 @@ impl Running {
         batch.set_live_span(!opts.full_span);
         if opts.prefill_chunk > 0 {
             batch.set_prefill_chunk(opts.prefill_chunk);
+        }
+        if !opts.lazy_graphs {
+            let t = std::time::Instant::now();
+            let n = tch::no_grad(|| batch.prepare(&model.language_model, &mut ogd_models::layer_loop::Resident))?;
+            if n > 0 {
+                tracing::info!(graphs = n, seconds = t.elapsed().as_secs_f64(), "the running step captured for every span");
+            }
         }
         Ok(Running { batch, jobs: (0..rows).map(|_| None).collect(), chunked: opts.prefill_chunk > 0, overlap: opts.prefill_chunk == 0 && !opts.serial_steps, unfed: Vec::new() })
     }
@@ -677,7 +690,7 @@ pub fn serve(a: &ServeArgs) -> anyhow::Result<()> {
     anyhow::ensure!(a.default_max_tokens <= a.max_tokens, "--default-max-tokens {} exceeds --max-tokens {}", a.default_max_tokens, a.max_tokens);
     if a.batching == Batching::Continuous {
         let rows = a.max_batch.max(1);
-        loaded.running = Some(Running::new(&loaded.model, rows, a.max_context, &BatchOptions { prefill_chunk: a.prefill_chunk, padded_prefill: a.padded_prefill, mixed_prefill: a.mixed_prefill, full_span: a.full_span, serial_steps: a.serial_steps }).context("--batching continuous")?);
+        loaded.running = Some(Running::new(&loaded.model, rows, a.max_context, &BatchOptions { prefill_chunk: a.prefill_chunk, padded_prefill: a.padded_prefill, mixed_prefill: a.mixed_prefill, full_span: a.full_span, serial_steps: a.serial_steps, lazy_graphs: a.lazy_graphs }).context("--batching continuous")?);
         tracing::info!(rows, columns = a.max_context, "continuous batching");
     }
     let opts = Options {

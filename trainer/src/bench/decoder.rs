@@ -220,7 +220,8 @@ pub fn run(a: &DecoderBenchArgs) -> anyhow::Result<()> {
     }
     // The same prediction replayed from a CUDA graph: latency, and its waypoints against the eager ones.
     let graphed = if a.graph {
-        let eager = stage.predict(&sample)?.f_to_kind(Kind::Float)?;
+        // The eager reference under the kernels the graph is captured with (decoder.graph_attention).
+        let eager = graph_attention.scoped(|| stage.predict(&sample))??.f_to_kind(Kind::Float)?;
         let g = stage.graphed(&sample).context("capturing the batch-1 prediction as a CUDA graph")?;
         let replay = || -> anyhow::Result<Tensor> { Ok(g.predict(&sample)?.f_to_device(Device::Cpu)?) };
         for _ in 0..2 {
