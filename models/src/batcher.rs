@@ -14,8 +14,11 @@
 //!
 //! The step reads only device buffers (every row's last token and position, the write column), filled
 //! in place before it, so with `decode = graph` on CUDA (weights that stay put) it is captured as a CUDA
-//! graph at the second step and replayed from then on; sampling runs after it on its logits, so any
-//! mix of greedy and seeded rows replays. `ogd doctor --gpu` (`batcher-graph`) holds the replayed
+//! graph and replayed: one graph per attended span (the columns up to the write column's next multiple
+//! of [`LIVE_SPAN_STEP`]; [`Batcher::prepare`] captures them all before the first request), since the
+//! columns past the write column hold nothing a row attends; sampling runs after it on its logits, so
+//! any mix of greedy and seeded rows replays. [`Batcher::launch`] / [`Batcher::collect`] split a step
+//! so that the host works while the card steps. `ogd doctor --gpu` (`batcher-graph`) holds the replayed
 //! batch to the eager one token for token.
 
 use tch::{Device, Kind, Tensor};

@@ -465,6 +465,8 @@ impl Generator for Loaded {
 
     fn clear(&mut self) {
         if let Some(r) = &mut self.running {
+            // A step left in flight by the failure is dropped with the rest.
+            let _ = r.batch.collect();
             r.unfed.clear();
             for (row, job) in r.jobs.iter_mut().enumerate() {
                 if job.take().is_some() {
