@@ -99,6 +99,9 @@ step bench-distill "$OGD_BIN" bench distill ${OGD_BENCH_DISTILL_ARGS:-} --phases
 step bench-distill-hf bash -c "cd scripts/reference && python3 bench_distill_hf.py ${OGD_BENCH_DISTILL_ARGS:-} --json '$OUT/bench-distill-hf.json'"
 step bench-distill-table python3 scripts/reference/bench_table.py "$OUT/bench-distill-hf.json" "$OUT/bench-distill-ogd.json"
 step bench-distill-norecompute "$OGD_BIN" bench distill ${OGD_BENCH_DISTILL_ARGS:-} --no-checkpointing --phases 2 --json "$OUT/bench-distill-ogd-norecompute.json"
+# The student's vision tower under FlashAttention-2 (--vision-attention auto) beside the default all
+# (cuDNN's first on Hopper; run.vision_attention): one a forward without recompute, as bench-distill-norecompute.
+step bench-distill-vision-attention-auto "$OGD_BIN" bench distill ${OGD_BENCH_DISTILL_ARGS:-} --no-checkpointing --vision-attention auto --json "$OUT/bench-distill-ogd-norecompute-vision-attention-auto.json"
 step bench-distill-table-all python3 scripts/reference/bench_table.py "$OUT/bench-distill-hf.json" "$OUT/bench-distill-ogd.json" "$OUT/bench-distill-ogd-norecompute.json"
 # Selective recompute (distill.recompute_layers): only the first N of the 28 layers recomputed, between
 # the two rows above in time and memory; OGD_RECOMPUTE_LAYERS="14 7" picks the counts.
