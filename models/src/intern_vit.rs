@@ -136,12 +136,7 @@ impl VisionAttention {
             k = kn.forward(&k)?;
         }
         let split = |t: Tensor| -> Result<Tensor> { Ok(t.f_view([n, s, self.heads, d])?.f_transpose(1, 2)?) };
-        let (q, k, v) = (split(q)?, split(k)?, split(v)?);
-        let sdpa = || Tensor::f_scaled_dot_product_attention(&q, &k, &v, None::<Tensor>, 0.0, false, None, false);
-        let a = match vision_attention(x.device()) {
-            Some(choice) => choice.scoped(sdpa)??,
-            None => sdpa()?,
-        };
+        let a = Tensor::f_scaled_dot_product_attention(&split(q)?, &split(k)?, &split(v)?, None::<Tensor>, 0.0, false, None, false)?;
         self.proj.forward(&a.f_transpose(1, 2)?.f_reshape([n, s, c])?)
     }
 }
@@ -261,11 +256,13 @@ impl InternVit {
         let x = x.f_flatten(2, 3)?.f_transpose(1, 2)?; // [N, 1024, C], index = row * 32 + col
         let n = x.size()[0];
         let cls = self.class_embedding.f_expand([n, 1, self.cfg.hidden_size], false)?;
-        let mut x = Tensor::f_cat(&[&cls, &x], 1)? + &self.position_embedding;
-        for layer in &self.layers {
-            x = layer.forward(&x)?;
+        let x = Tensor::f_cat(&[&cls, &x], 1)? + &self.position_embedding;
+        let layers = || self.layers.iter().try_fold(x.shallow_clone(), |x, layer| layer.forward(&x));
+        // Every layer's attention under `run.vision_attention`, libtorch's flags set once a forward.
+        match vision_attention(pixels.device()) {
+            Some(choice) => choice.scoped(layers)?,
+            None => layers(),
         }
-        Ok(x)
     }
 }
 

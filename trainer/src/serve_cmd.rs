@@ -81,30 +81,8 @@ pub struct ServeArgs {
     /// Continuous batching: the tokens (prompt + new) each row holds; longer requests are refused.
     #[arg(long, default_value_t = 4096)]
     pub max_context: i64,
-    /// Continuous batching: prefill a newcomer's prompt this many tokens per step, after the running
-    /// rows' token, so their streams keep flowing (0: the whole prompt between two steps).
-    #[arg(long, default_value_t = 0)]
-    pub prefill_chunk: i64,
-    /// Continuous batching: newcomers joining together are prefilled left-padded to the longest
-    /// under a mask, not packed one after another in one row (the default; the comparison).
-    #[arg(long)]
-    pub padded_prefill: bool,
-    /// Continuous batching with --prefill-chunk: each chunk in the same forward as the running rows'
-    /// token (the weights read once for both), not in a forward of its own after it.
-    #[arg(long)]
-    pub mixed_prefill: bool,
-    /// Continuous batching: capture the running step's CUDA graph for each span at its first step
-    /// (requests then wait on the captures), not for every span when the server starts (the default).
-    #[arg(long)]
-    pub lazy_graphs: bool,
-    /// Continuous batching: stream each step's text before the next step is launched (the
-    /// comparison), not while the card runs it (the default without --prefill-chunk).
-    #[arg(long)]
-    pub serial_steps: bool,
-    /// Continuous batching: each step attends every column of the cache, not only the live prefix
-    /// (the default: up to the write column's next multiple of 256, a CUDA graph per span): the comparison.
-    #[arg(long)]
-    pub full_span: bool,
+    #[command(flatten)]
+    pub batch: BatchOptions,
     /// Requests waiting beyond the running batch; more are answered 503.
     #[arg(long, default_value_t = 64)]
     pub max_queue: usize,
@@ -571,21 +549,34 @@ pub struct Running {
     unfed: Vec<ogd_models::batcher::Token>,
 }
 
-/// How a running batch prefills its newcomers and attends (`ogd serve` and `ogd bench serve`'s flags).
-#[derive(Debug, Clone, Copy, Default)]
+/// How a running batch prefills its newcomers, attends and steps (`--batching continuous` of `ogd
+/// serve` and `ogd bench serve`).
+#[derive(clap::Args, Debug, Clone, Default)]
 pub struct BatchOptions {
-    /// Prompt tokens prefilled a step (0: the whole prompt, between two steps).
+    /// Continuous batching: prefill a newcomer's prompt this many tokens per step, after the running
+    /// rows' token, so their streams keep flowing (0: the whole prompt between two steps).
+    #[arg(long, default_value_t = 0)]
     pub prefill_chunk: i64,
-    /// A group joining together left-padded under a mask, not packed into one row.
+    /// Continuous batching: newcomers joining together are prefilled left-padded to the longest
+    /// under a mask, not packed one after another in one row (the default; the comparison).
+    #[arg(long)]
     pub padded_prefill: bool,
-    /// Chunks in the running rows' step.
+    /// Continuous batching with --prefill-chunk: each chunk in the same forward as the running rows'
+    /// token (the weights read once for both), not in a forward of its own after it.
+    #[arg(long)]
     pub mixed_prefill: bool,
-    /// Every column attended, not the live prefix.
-    pub full_span: bool,
-    /// Stream a step's text before the next step is launched (the comparison), not while it runs.
-    pub serial_steps: bool,
-    /// Capture each span's step graph at its first step, not all of them at the start.
+    /// Continuous batching: capture the running step's CUDA graph for each span at its first step
+    /// (requests then wait on the captures), not for every span when the server starts (the default).
+    #[arg(long)]
     pub lazy_graphs: bool,
+    /// Continuous batching: stream each step's text before the next step is launched (the
+    /// comparison), not while the card runs it (the default without --prefill-chunk).
+    #[arg(long)]
+    pub serial_steps: bool,
+    /// Continuous batching: each step attends every column of the cache, not only the live prefix
+    /// (the default: up to the write column's next multiple of 256, a CUDA graph per span): the comparison.
+    #[arg(long)]
+    pub full_span: bool,
 }
 
 impl Running {
@@ -692,7 +683,7 @@ pub fn serve(a: &ServeArgs) -> anyhow::Result<()> {
     anyhow::ensure!(a.default_max_tokens <= a.max_tokens, "--default-max-tokens {} exceeds --max-tokens {}", a.default_max_tokens, a.max_tokens);
     if a.batching == Batching::Continuous {
         let rows = a.max_batch.max(1);
-        loaded.running = Some(Running::new(&loaded.model, rows, a.max_context, &BatchOptions { prefill_chunk: a.prefill_chunk, padded_prefill: a.padded_prefill, mixed_prefill: a.mixed_prefill, full_span: a.full_span, serial_steps: a.serial_steps, lazy_graphs: a.lazy_graphs }).context("--batching continuous")?);
+        loaded.running = Some(Running::new(&loaded.model, rows, a.max_context, &a.batch).context("--batching continuous")?);
         tracing::info!(rows, columns = a.max_context, "continuous batching");
     }
     let opts = Options {

@@ -43,24 +43,8 @@ pub struct ServeBenchArgs {
     /// Continuous batching: tokens a row holds.
     #[arg(long, default_value_t = 2048)]
     pub max_context: i64,
-    /// Continuous batching: a newcomer's prompt prefilled this many tokens a step (0: whole).
-    #[arg(long, default_value_t = 0)]
-    pub prefill_chunk: i64,
-    /// Continuous batching: a group of newcomers prefilled left-padded under a mask, not packed.
-    #[arg(long)]
-    pub padded_prefill: bool,
-    /// Continuous batching with --prefill-chunk: each chunk in the running rows' step (one forward).
-    #[arg(long)]
-    pub mixed_prefill: bool,
-    /// Continuous batching: capture each span's step graph at its first step, not all at the start.
-    #[arg(long)]
-    pub lazy_graphs: bool,
-    /// Continuous batching: stream each step's text before launching the next (the comparison).
-    #[arg(long)]
-    pub serial_steps: bool,
-    /// Continuous batching: each step attends every column of the cache, not the live prefix.
-    #[arg(long)]
-    pub full_span: bool,
+    #[command(flatten)]
+    pub batch: crate::serve_cmd::BatchOptions,
     /// The decode path: static batching's, and with `graph` continuous batching's step replayed as
     /// a CUDA graph (on CUDA; fused, the default: the same with the fused step; plain and static step
     /// it eagerly).
@@ -140,7 +124,7 @@ pub fn run(a: &ServeBenchArgs) -> anyhow::Result<()> {
     ensure!(text_ids > 0, "the tokenizer {} writes no id of the model's vocabulary as text", a.tokenizer.display());
     model.language_model.logit_bias = Some(tch::Tensor::f_from_slice(&bias)?.f_to_kind(kind)?.f_to_device(dev)?);
     let running = match a.batching {
-        Batching::Continuous => Some(Running::new(&model, a.max_batch.max(1), a.max_context, &crate::serve_cmd::BatchOptions { prefill_chunk: a.prefill_chunk, padded_prefill: a.padded_prefill, mixed_prefill: a.mixed_prefill, full_span: a.full_span, serial_steps: a.serial_steps, lazy_graphs: a.lazy_graphs })?),
+        Batching::Continuous => Some(Running::new(&model, a.max_batch.max(1), a.max_context, &a.batch)?),
         Batching::Static => None,
     };
     eprintln!("built the student ({} LLM layers) in {:.1} s", cfg.llm.num_hidden_layers, t0.elapsed().as_secs_f64());
@@ -186,7 +170,7 @@ pub fn run(a: &ServeBenchArgs) -> anyhow::Result<()> {
     let result = serde_json::json!({
         "impl": "ogd serve", "card": card, "text_ids": text_ids, "fused_norm": ogd_models::nn::fused_rms_norm_on(dev), "decode_kernels": ogd_models::decode::decode_kernels().to_json(), "batching": format!("{:?}", a.batching).to_lowercase(), "decode": a.decode.name(),
         "layers": cfg.llm.num_hidden_layers, "clients": a.clients, "requests": all.len(), "max_tokens": a.max_tokens,
-        "words": [a.min_words, a.max_words], "max_batch": a.max_batch, "max_context": a.max_context, "prefill_chunk": a.prefill_chunk, "packed_prefill": !a.padded_prefill, "mixed_prefill": a.mixed_prefill, "live_span": !a.full_span, "overlapped_steps": !a.serial_steps && a.prefill_chunk == 0, "graphs_at_start": !a.lazy_graphs,
+        "words": [a.min_words, a.max_words], "max_batch": a.max_batch, "max_context": a.max_context, "prefill_chunk": a.batch.prefill_chunk, "packed_prefill": !a.batch.padded_prefill, "mixed_prefill": a.batch.mixed_prefill, "live_span": !a.batch.full_span, "overlapped_steps": !a.batch.serial_steps && a.batch.prefill_chunk == 0, "graphs_at_start": !a.batch.lazy_graphs,
         "wall_s": wall, "completion_tokens": tokens, "tokens_per_s": tokens as f64 / wall,
         "ttft_p50_s": p50, "ttft_p99_s": p99, "idle_ttft_s": idle_ttft, "p99_over_idle": p99 / idle_ttft, "idle_tokens_per_s": idle_tps,
         "worker": time.report(),
