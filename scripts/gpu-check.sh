@@ -306,6 +306,11 @@ step bench-serve-continuous-fused-serial-steps "$OGD_BIN" bench serve --batching
 # Each span's step graph captured at its first step (--lazy-graphs: requests wait on the captures)
 # beside the default, every span captured when the server starts.
 step bench-serve-continuous-fused-lazy-graphs "$OGD_BIN" bench serve --batching continuous --decode fused --lazy-graphs --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-fused-lazy-graphs.json"
+# Each step launched only once the last one's tokens are read (--unchained-steps) beside the default,
+# where the next step goes in behind the one in flight from the inputs it leaves on the device.
+step bench-serve-continuous-fused-unchained "$OGD_BIN" bench serve --batching continuous --decode fused --unchained-steps --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-fused-unchained.json"
+# Where the newcomers' prefill goes (attention, MLP, norms; each edge synchronised, so slower).
+step bench-serve-continuous-fused-phases "$OGD_BIN" bench serve --batching continuous --decode fused --phases --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-fused-phases.json"
 step bench-serve-continuous-fused-padded "$OGD_BIN" bench serve --batching continuous --decode fused --padded-prefill --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-fused-padded.json"
 step bench-serve-continuous-fused-sdpa-attention "$OGD_BIN" bench serve --batching continuous --decode fused --decode-attention sdpa --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-fused-sdpa-attention.json"
 step bench-serve-static-graph "$OGD_BIN" bench serve --batching static --decode graph --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-static-graph.json"

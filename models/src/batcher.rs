@@ -97,8 +97,11 @@ pub struct Batcher {
     pending: std::collections::VecDeque<Pending>,
     /// Prompt tokens a step prefills of the oldest pending newcomer.
     chunk: i64,
-    /// The logits of a step [`Batcher::launch`] started, its tokens not yet read.
-    in_flight: Option<Tensor>,
+    /// The steps [`Batcher::launch`] started, oldest first, their tokens not yet read: one, or two
+    /// when the second was chained to the first ([`Batcher::can_chain`]).
+    in_flight: std::collections::VecDeque<InFlight>,
+    /// Host buffers for the steps' token ids (pinned on CUDA), reused once read.
+    host_ids: Vec<Tensor>,
     /// A group's prompts packed into one row for their prefill, not left-padded ([`Batcher::set_packed_prefill`]).
     packed_prefill: bool,
     /// Prefill chunks in the running rows' step ([`Batcher::set_mixed_prefill`]).
@@ -118,7 +121,20 @@ struct Pending {
     done: i64,
 }
 
+/// A launched step: its logits, and every row's greedy token on its way to the host.
+struct InFlight {
+    /// [rows, vocab]; on a replay the graph's buffer, which the next step overwrites: read only
+    /// while no later step is in flight (a chained step needs every row greedy).
+    logits: Tensor,
+    /// [rows, 1] on the host: the argmax the step wrote into the next step's input ids, copied
+    /// after it (asynchronously on CUDA, until `ready`).
+    ids: Tensor,
+    ready: Option<ogd_ops::cuda::StreamEvent>,
+}
+
 /// The step's device buffers: every row's last token and position, the write column, the logits.
+/// The step itself advances them to what the next step takes when every row goes on greedily
+/// (its argmax as the ids, positions and write column + 1): a chained step reads them as they are.
 struct StepInputs {
     ids: Tensor,
     positions: Tensor,
@@ -161,7 +177,8 @@ impl Batcher {
             no_graph: false,
             pending: Default::default(),
             chunk: 512,
-            in_flight: None,
+            in_flight: Default::default(),
+            host_ids: Vec::new(),
             mixed: false,
             packed_prefill: true,
             fused: None,
@@ -252,7 +269,7 @@ impl Batcher {
     /// Nobody joins while a step is in flight ([`Batcher::launch`]): its tokens would be taken for
     /// the newcomer's.
     fn settled(&self) -> Result<()> {
-        if self.in_flight.is_some() {
+        if !self.in_flight.is_empty() {
             return Err(ModelError::Input("a newcomer cannot join while a step is in flight: collect its tokens first".into()));
         }
         Ok(())
@@ -335,7 +352,7 @@ impl Batcher {
 
     /// One token for every running request; the finished ones leave their rows.
     pub fn step(&mut self, model: &Qwen2, store: &mut dyn LayerStore) -> Result<Vec<Token>> {
-        if self.in_flight.is_some() {
+        if !self.in_flight.is_empty() {
             return Err(ModelError::Input("a step is in flight: collect its tokens before the next step".into()));
         }
         let running = self.rows.iter().any(|r| r.is_some());
@@ -387,26 +404,76 @@ impl Batcher {
 
     /// One token for every running row.
     fn decode_step(&mut self, model: &Qwen2, store: &mut dyn LayerStore) -> Result<Vec<Token>> {
-        let logits = self.launch_step(model, store)?;
-        self.take_tokens(&logits)
+        let logits = self.launch_step(model, store, false)?;
+        let flight = self.read_ids(logits)?;
+        self.take_tokens(flight)
     }
 
     /// [`Batcher::step`] in two halves for a batch without chunked prefill: the running rows' step
     /// launched on the device (false: no row runs), its tokens read by [`Batcher::collect`]. Between
     /// the two the host is free (a server streams the last step's text to its clients there) while the
-    /// card steps; a row released between them gets no token, and nobody joins until the collect.
+    /// card steps; a row released between them gets no token, and nobody joins until every launched
+    /// step is collected. With one step in flight a second is launched only where
+    /// [`Batcher::can_chain`]: it takes its inputs from the first's on the device, so the card goes
+    /// from one step to the next without waiting for the host to read the first one's tokens.
     pub fn launch(&mut self, model: &Qwen2, store: &mut dyn LayerStore) -> Result<bool> {
-        if self.in_flight.is_some() {
-            return Err(ModelError::Input("a step is already in flight: collect its tokens first".into()));
-        }
         if !self.pending.is_empty() {
             return Err(ModelError::Input("launch/collect steps a batch without chunked prefill (newcomers are being prefilled a chunk per step): use step".into()));
+        }
+        if !self.in_flight.is_empty() && !self.can_chain() {
+            return Err(ModelError::Input("a step is already in flight and the next cannot be chained to it (a sampled row, or the columns full): collect its tokens first".into()));
         }
         if !self.rows.iter().any(Option::is_some) {
             return Ok(false);
         }
-        self.in_flight = Some(self.launch_step(model, store)?);
+        let chained = !self.in_flight.is_empty();
+        let logits = self.launch_step(model, store, chained)?;
+        let flight = self.read_ids(logits)?;
+        self.in_flight.push_back(flight);
         Ok(true)
+    }
+
+    /// Whether the next step can be launched now behind the one in flight, from the inputs that
+    /// step leaves on the device: every running row greedy (its next token is the argmax the step
+    /// wrote; a sampled row's is drawn on the host from the logits, which the next step would
+    /// overwrite), no newcomer being prefilled, and a free column to write (else the columns move
+    /// first, from the host). A row that the step in flight ends runs once more, its token dropped.
+    pub fn can_chain(&self) -> bool {
+        self.in_flight.len() == 1
+            && self.pending.is_empty()
+            && self.slot < self.columns
+            && self.rows.iter().any(Option::is_some)
+            && self.rows.iter().flatten().all(|r| r.sampling == Sampling::Greedy)
+    }
+
+    /// Steps launched and not yet collected.
+    pub fn in_flight(&self) -> usize {
+        self.in_flight.len()
+    }
+
+    /// Queue the copy of the step's greedy tokens (the ids it wrote for the next step) to the host,
+    /// behind the step and before anything launched after it.
+    fn read_ids(&mut self, logits: Tensor) -> Result<InFlight> {
+        let inputs = self.inputs.as_ref().ok_or_else(|| ModelError::Input("a step without its inputs".into()))?;
+        let device = inputs.ids.device();
+        let ids = match self.host_ids.pop() {
+            Some(t) => t,
+            None => {
+                let t = Tensor::f_zeros(inputs.ids.size(), (Kind::Int64, Device::Cpu))?;
+                if device.is_cuda() { t.f_pin_memory(device)? } else { t }
+            }
+        };
+        let ready = match device {
+            Device::Cuda(ordinal) => {
+                let _ = inputs.ids.f_internal_copy_from(&ids, true)?;
+                Some(ogd_ops::cuda::StreamEvent::record(ordinal)?)
+            }
+            _ => {
+                ids.shallow_clone().f_copy_(&inputs.ids)?;
+                None
+            }
+        };
+        Ok(InFlight { logits, ids, ready })
     }
 
     /// Capture the step's CUDA graph for every span now, before any request joins (a server's start),
@@ -414,7 +481,7 @@ impl Batcher {
     /// captured (0 where the step is not graphed: off CUDA, a decode path without graphs, streamed
     /// weights).
     pub fn prepare(&mut self, model: &Qwen2, store: &mut dyn LayerStore) -> Result<usize> {
-        if self.rows.iter().any(Option::is_some) || !self.pending.is_empty() || self.in_flight.is_some() {
+        if self.rows.iter().any(Option::is_some) || !self.pending.is_empty() || !self.in_flight.is_empty() {
             return Err(ModelError::Input("prepare a running batch before any request joins".into()));
         }
         use crate::decode::Decode;
@@ -428,7 +495,7 @@ impl Batcher {
         // With no row running, a step writes only its column of every (empty) row, masked from then on.
         for (i, &span) in std::iter::once(&spans[0]).chain(&spans).enumerate() {
             self.slot = span - 1;
-            let _ = self.launch_step(model, store)?;
+            let _ = self.launch_step(model, store, false)?;
             if i > 0 && self.no_graph {
                 break;
             }
@@ -439,29 +506,34 @@ impl Batcher {
         Ok(self.graphs.len())
     }
 
-    /// The tokens of the step [`Batcher::launch`] started (none when none is in flight).
+    /// The tokens of the oldest step [`Batcher::launch`] started (none when none is in flight).
     pub fn collect(&mut self) -> Result<Vec<Token>> {
-        match self.in_flight.take() {
-            Some(logits) => self.take_tokens(&logits),
+        match self.in_flight.pop_front() {
+            Some(flight) => self.take_tokens(flight),
             None => Ok(Vec::new()),
         }
     }
 
-    /// The running rows' step up to its logits [rows, vocab] (on the device, not read).
-    fn launch_step(&mut self, model: &Qwen2, store: &mut dyn LayerStore) -> Result<Tensor> {
+    /// The running rows' step up to its logits [rows, vocab] (on the device, not read), which also
+    /// advances its inputs for the next one. `chained`: its inputs are those the step before left
+    /// on the device ([`Batcher::can_chain`]), not the host's.
+    fn launch_step(&mut self, model: &Qwen2, store: &mut dyn LayerStore, chained: bool) -> Result<Tensor> {
         if self.slot == self.columns {
+            if chained {
+                return Err(ModelError::Input("a chained step with the columns full".into()));
+            }
             self.compact()?;
         }
         let device = model.embed_tokens.device();
         let b = self.rows.len() as i64;
-        let (ids, positions) = self.row_inputs();
         let inputs = match self.inputs.take() {
             Some(i) => i,
+            None if chained => return Err(ModelError::Input("a chained step before any step".into())),
             None => StepInputs { ids: Tensor::f_zeros([b, 1], (Kind::Int64, device))?, positions: Tensor::f_zeros([b], (Kind::Int64, device))?, slot: Tensor::f_zeros([1], (Kind::Int64, device))?, logits: None },
         };
-        inputs.ids.shallow_clone().f_copy_(&Tensor::f_from_slice(&ids)?.f_view([b, 1])?)?;
-        inputs.positions.shallow_clone().f_copy_(&Tensor::f_from_slice(&positions)?)?;
-        inputs.slot.shallow_clone().f_copy_(&Tensor::f_from_slice(&[self.slot])?)?;
+        if !chained {
+            self.fill_inputs(&inputs)?;
+        }
         let out = inputs.logits.as_ref().map(|t| t.shallow_clone());
         self.inputs = Some(inputs);
         use crate::decode::Decode;
@@ -487,10 +559,16 @@ impl Batcher {
             (None, Some(out), Device::Cuda(ordinal)) if graphable && !self.no_graph => {
                 let this = &*self;
                 let inputs = this.inputs.as_ref().expect("set above");
+                // The warm-ups run the step without its advance, so the captured one starts from these inputs.
+                let calls = std::cell::Cell::new(0);
                 let captured = ogd_ops::graph::CudaGraph::new(ordinal).and_then(|mut g| {
                     g.capture(2, || -> ogd_ops::Result<()> {
-                        let l = this.forward_step(model, store, inputs, span).map_err(|e| ogd_ops::OpsError::Graph(format!("the running batch's step: {e}")))?;
+                        let graph = |e: ModelError| ogd_ops::OpsError::Graph(format!("the running batch's step: {e}"));
+                        let l = this.forward_step(model, store, inputs, span).map_err(graph)?;
                         out.shallow_clone().f_copy_(&l)?;
+                        if calls.replace(calls.get() + 1) == 2 {
+                            this.advance(inputs, &out).map_err(graph)?;
+                        }
                         Ok(())
                     })?;
                     g.replay()?;
@@ -507,12 +585,18 @@ impl Batcher {
                     Err(e) => {
                         tracing::warn!("continuous batching: the step could not be captured as a CUDA graph ({e}); stepping eagerly");
                         self.no_graph = true;
-                        self.forward_step(model, store, self.inputs.as_ref().expect("set above"), span)?
+                        // The warm-ups did not advance the inputs, and nothing captured ran.
+                        let inputs = self.inputs.as_ref().expect("set above");
+                        let l = self.forward_step(model, store, inputs, span)?;
+                        self.advance(inputs, &l)?;
+                        l
                     }
                 }
             }
             (_, out, _) => {
-                let l = self.forward_step(model, store, self.inputs.as_ref().expect("set above"), span)?;
+                let inputs = self.inputs.as_ref().expect("set above");
+                let l = self.forward_step(model, store, inputs, span)?;
+                self.advance(inputs, &l)?;
                 if graphable && out.is_none() {
                     self.inputs.as_mut().expect("set above").logits = Some(l.f_detach_copy()?);
                 }
@@ -523,10 +607,45 @@ impl Batcher {
         Ok(logits)
     }
 
-    /// Every running row's token from the step's `logits` [rows, vocab]; the finished rows leave.
-    fn take_tokens(&mut self, logits: &Tensor) -> Result<Vec<Token>> {
+    /// The step's inputs from the host's rows: every row's last token and position, the write column.
+    fn fill_inputs(&self, inputs: &StepInputs) -> Result<()> {
+        let b = self.rows.len() as i64;
+        let (ids, positions) = self.row_inputs();
+        inputs.ids.shallow_clone().f_copy_(&Tensor::f_from_slice(&ids)?.f_view([b, 1])?)?;
+        inputs.positions.shallow_clone().f_copy_(&Tensor::f_from_slice(&positions)?)?;
+        inputs.slot.shallow_clone().f_copy_(&Tensor::f_from_slice(&[self.slot])?)?;
+        Ok(())
+    }
+
+    /// After a step's `logits`, on the device: the inputs of the next step of rows that go on
+    /// greedily (each row's argmax, positions and the write column one further; a position kept
+    /// inside RoPE's table for the rows no request holds, which count up too).
+    fn advance(&self, inputs: &StepInputs, logits: &Tensor) -> Result<()> {
+        inputs.ids.shallow_clone().f_copy_(&logits.f_argmax(-1, false)?.f_view([-1, 1])?)?;
+        let _ = inputs.positions.shallow_clone().f_add_scalar_(1)?.f_clamp_max_(self.columns - 1)?;
+        let _ = inputs.slot.shallow_clone().f_add_scalar_(1)?;
+        Ok(())
+    }
+
+    /// Every running row's token from the step `flight`; the finished rows leave.
+    fn take_tokens(&mut self, flight: InFlight) -> Result<Vec<Token>> {
+        if let Some(ready) = &flight.ready {
+            ready.wait()?;
+        }
+        let greedy = Vec::<i64>::try_from(flight.ids.f_view([-1])?)?;
+        self.host_ids.push(flight.ids);
+        self.tokens_of(Some(greedy), &flight.logits)
+    }
+
+    /// Every running row's token from `logits` [rows, vocab] (greedy rows' from `greedy` where the
+    /// step took the argmax already); the finished rows leave.
+    fn tokens_of(&mut self, greedy: Option<Vec<i64>>, logits: &Tensor) -> Result<Vec<Token>> {
         // Greedy rows in one argmax; each sampled row with its own seed at its own token index.
-        let greedy = if self.rows.iter().flatten().any(|r| r.sampling == Sampling::Greedy) { Some(Vec::<i64>::try_from(logits.f_argmax(-1, false)?.f_to_device(Device::Cpu)?)?) } else { None };
+        let greedy = match greedy {
+            Some(g) => Some(g),
+            None if self.rows.iter().flatten().any(|r| r.sampling == Sampling::Greedy) => Some(Vec::<i64>::try_from(logits.f_argmax(-1, false)?.f_to_device(Device::Cpu)?)?),
+            None => None,
+        };
         let mut out = Vec::new();
         for (i, slot_row) in self.rows.iter_mut().enumerate() {
             let Some(r) = slot_row else { continue };
@@ -587,7 +706,7 @@ impl Batcher {
         })?;
         let (_, logits) = model.head(&x.f_narrow(0, 0, b)?.f_view([b, 1, -1])?)?;
         self.slot += 1;
-        let mut out = self.take_tokens(&logits.f_squeeze_dim(1)?)?;
+        let mut out = self.tokens_of(None, &logits.f_squeeze_dim(1)?)?;
         out.extend(self.chunk_done(model, p, n, &x.f_narrow(0, b + n - 1, 1)?.f_view([1, 1, -1])?)?);
         Ok(out)
     }
@@ -859,6 +978,77 @@ mod tests {
             }
             assert!(b.collect().unwrap().is_empty(), "nothing in flight after the last collect");
         });
+        for (i, r) in reqs.iter().enumerate() {
+            let want = alone(&model, r);
+            let want = if i == 1 { want[..4].to_vec() } else { want };
+            assert_eq!(got[&i], want, "request {i}");
+        }
+    }
+
+    /// Chained steps (a step launched behind the one in flight, from the inputs it left on the
+    /// device): requests coming and going, a client leaving while a step for it is in flight, a
+    /// sampled newcomer (no chaining while it runs), the columns filling (they move left, from the
+    /// host): each request gets its text alone.
+    #[test]
+    fn chained_steps_give_each_request_its_text_alone() {
+        let model = tiny("qwen2-tiny");
+        let greedy = |prompt: Vec<i64>, max_new| Request { prompt, max_new, stop: -1, sampling: Sampling::Greedy };
+        let sampled = Sampling::Sample { temperature: 0.8, top_k: Some(20), top_p: Some(0.9), seed: 7 };
+        let reqs = vec![
+            greedy(vec![5, 9, 13, 2, 7], 12),
+            greedy(vec![11, 3], 9),
+            greedy((1..=9).collect(), 30),
+            greedy(vec![4, 4, 8, 1, 6, 2, 9], 25),
+            Request { prompt: vec![3, 1, 4], max_new: 6, stop: -1, sampling: sampled },
+            greedy(vec![2, 7, 1, 8], 28),
+        ];
+        let mut b = Batcher::new(&model, 3, 48).unwrap();
+        let mut got: BTreeMap<usize, Vec<i64>> = BTreeMap::new();
+        let mut row_of: BTreeMap<usize, usize> = BTreeMap::new();
+        let (mut next, mut chained, mut refused) = (0, 0, 0);
+        let collect = |b: &mut Batcher, got: &mut BTreeMap<usize, Vec<i64>>, row_of: &mut BTreeMap<usize, usize>| {
+            for t in b.collect().unwrap() {
+                let r = row_of[&t.row];
+                got.get_mut(&r).unwrap().push(t.id);
+                if t.done {
+                    row_of.remove(&t.row);
+                }
+                // Request 1's client leaves after its 4th token (a step for it may be in flight).
+                if r == 1 && got[&1].len() == 4 && !t.done {
+                    b.release(t.row);
+                    row_of.remove(&t.row);
+                }
+            }
+        };
+        tch::no_grad(|| {
+            loop {
+                if b.free_rows() > 0 && next < reqs.len() {
+                    assert!(b.in_flight() == 0 || b.admit(&model, &mut Resident, &reqs[next], &|ids| model.embed(ids)).unwrap_err().to_string().contains("in flight"));
+                    while b.in_flight() > 0 {
+                        collect(&mut b, &mut got, &mut row_of);
+                    }
+                    while b.free_rows() > 0 && next < reqs.len() {
+                        let t = b.admit(&model, &mut Resident, &reqs[next], &|ids| model.embed(ids)).unwrap().unwrap();
+                        got.insert(next, vec![t.id]);
+                        row_of.insert(t.row, next);
+                        next += 1;
+                    }
+                }
+                if b.in_flight() == 0 && !b.launch(&model, &mut Resident).unwrap() {
+                    break;
+                }
+                if b.can_chain() {
+                    assert!(b.launch(&model, &mut Resident).unwrap());
+                    chained += 1;
+                } else if b.in_flight() == 1 && row_of.values().any(|&r| r == 4) {
+                    assert!(b.launch(&model, &mut Resident).unwrap_err().to_string().contains("cannot be chained"));
+                    refused += 1;
+                }
+                collect(&mut b, &mut got, &mut row_of);
+            }
+        });
+        assert!(chained > 20 && refused > 0, "chained {chained} steps, refused {refused}");
+        assert!(b.compactions > 0, "the columns filled and moved left");
         for (i, r) in reqs.iter().enumerate() {
             let want = alone(&model, r);
             let want = if i == 1 { want[..4].to_vec() } else { want };

@@ -229,6 +229,43 @@ impl Gpu {
     }
 }
 
+/// A point in libtorch's current stream that the host can wait for without waiting for what was
+/// queued after it (a blocking copy to the host waits for the whole stream): the running batch
+/// reads a step's token ids while the card runs the next step.
+pub struct StreamEvent {
+    event: cudarc::driver::sys::CUevent,
+}
+
+// SAFETY: a CUevent handle may be waited on and destroyed from any host thread.
+unsafe impl Send for StreamEvent {}
+
+impl StreamEvent {
+    /// Recorded now on torch's current stream of device `ordinal`.
+    pub fn record(ordinal: usize) -> Result<StreamEvent> {
+        let gpu = Gpu::get(ordinal)?;
+        gpu.ctx.bind_to_thread().map_err(OpsError::driver("binding the device's context"))?;
+        let stream = crate::graph::current_stream(ordinal).unwrap_or(std::ptr::null_mut());
+        let event = cudarc::driver::result::event::create(cudarc::driver::sys::CUevent_flags::CU_EVENT_DISABLE_TIMING).map_err(OpsError::driver("creating an event"))?;
+        let out = StreamEvent { event };
+        // SAFETY: a live event and the stream libtorch queues on.
+        unsafe { cudarc::driver::result::event::record(out.event, stream) }.map_err(OpsError::driver("recording an event"))?;
+        Ok(out)
+    }
+
+    /// Block until the work queued before the event has run.
+    pub fn wait(&self) -> Result<()> {
+        // SAFETY: a live event.
+        unsafe { cudarc::driver::result::event::synchronize(self.event) }.map_err(OpsError::driver("waiting for an event"))
+    }
+}
+
+impl Drop for StreamEvent {
+    fn drop(&mut self) {
+        // SAFETY: created by `record`, destroyed once.
+        let _ = unsafe { cudarc::driver::result::event::destroy(self.event) };
+    }
+}
+
 /// The device address of `tensor` (named `name` in errors) for a kernel argument, checked to be a
 /// contiguous `kind` tensor on `gpu`; the caller keeps `tensor` alive past the launch's queueing on
 /// torch's stream (the untyped [`TensorSlice`], which checks through it, for element types cudarc

@@ -901,47 +901,73 @@ fn batcher_graph_check() -> Result<String, (Status, String)> {
             .enumerate()
             .map(|(k, (len, max_new, sampling))| Request { prompt: (0..len as i64).map(|t| (t * 37 + k as i64 * 11) % 500 + 1).collect(), max_new, stop: -1, sampling })
             .collect();
-        let mut go = |decode: Decode| -> anyhow::Result<(Vec<Vec<i64>>, usize)> {
+        // `chained`: launch/collect, each step launched behind the one in flight where it can be
+        // (every row greedy: here all but request 3), newcomers joining once both are collected.
+        let mut go = |decode: Decode, chained: bool| -> anyhow::Result<(Vec<Vec<i64>>, usize, usize)> {
             model.decode = decode;
             let model = &model;
+            let reqs: Vec<Request> = reqs.iter().enumerate().map(|(k, r)| Request { sampling: if chained && k != 3 { Sampling::Greedy } else { r.sampling }, ..r.clone() }).collect();
             let mut b = Batcher::new(model, 4, 64)?;
             let mut got = vec![Vec::new(); reqs.len()];
             let mut row_of = vec![usize::MAX; 4];
-            let (mut next, mut steps) = (0, 0);
+            let (mut next, mut steps, mut links) = (0, 0, 0);
+            let store = &mut ogd_models::layer_loop::Resident;
             tch::no_grad(|| -> anyhow::Result<()> {
                 loop {
                     if next < reqs.len() && b.has_room() && steps % 4 == 0 {
-                        let t = b.admit(model, &mut ogd_models::layer_loop::Resident, &reqs[next], &|ids| model.embed(ids))?.ok_or_else(|| anyhow::anyhow!("no free row"))?;
+                        while b.in_flight() > 0 {
+                            for t in b.collect()? {
+                                got[row_of[t.row]].push(t.id);
+                            }
+                            steps += 1;
+                        }
+                        let t = b.admit(model, store, &reqs[next], &|ids| model.embed(ids))?.ok_or_else(|| anyhow::anyhow!("no free row"))?;
                         got[next].push(t.id);
                         if !t.done {
                             row_of[t.row] = next;
                         }
                         next += 1;
                     }
-                    for t in b.step(model, &mut ogd_models::layer_loop::Resident)? {
+                    let tokens = if chained {
+                        if b.in_flight() == 0 {
+                            b.launch(model, store)?;
+                        }
+                        if b.can_chain() {
+                            b.launch(model, store)?;
+                            links += 1;
+                        }
+                        b.collect()?
+                    } else {
+                        b.step(model, store)?
+                    };
+                    for t in tokens {
                         got[row_of[t.row]].push(t.id);
                     }
                     steps += 1;
-                    if next == reqs.len() && b.running() == 0 {
+                    if next == reqs.len() && b.running() == 0 && b.in_flight() == 0 {
                         return Ok(());
                     }
                 }
             })?;
-            Ok((got, b.replayed))
+            Ok((got, b.replayed, links))
         };
-        let (eager, _) = go(Decode::Static)?;
         let mut replays = Vec::new();
-        // The graph of the op-by-op step, and of the fused one (q, k, v by one GEMM: f32, so the
-        // tokens of this model's logits stay the eager step's).
-        for decode in [Decode::Graph, Decode::Fused] {
-            let (graphed, replayed) = go(decode)?;
-            anyhow::ensure!(replayed > 0, "{decode}: the graph was never replayed");
-            for (k, (a, b)) in graphed.iter().zip(&eager).enumerate() {
-                anyhow::ensure!(a == b, "request {k}: the {decode} batch gave {a:?}, the eager one {b:?}");
+        for chained in [false, true] {
+            let (eager, _, _) = go(Decode::Static, chained)?;
+            // The graph of the op-by-op step, and of the fused one (q, k, v by one GEMM: f32, so the
+            // tokens of this model's logits stay the eager step's).
+            for decode in [Decode::Graph, Decode::Fused] {
+                let (graphed, replayed, links) = go(decode, chained)?;
+                let how = if chained { "chained " } else { "" };
+                anyhow::ensure!(replayed > 0, "{how}{decode}: the graph was never replayed");
+                anyhow::ensure!(!chained || links > 10, "{how}{decode}: only {links} steps were chained");
+                for (k, (a, b)) in graphed.iter().zip(&eager).enumerate() {
+                    anyhow::ensure!(a == b, "request {k}: the {how}{decode} batch gave {a:?}, the eager one {b:?}");
+                }
+                replays.push(if chained { format!("{decode} {replayed}, {links} chained") } else { format!("{decode} {replayed}") });
             }
-            replays.push(format!("{decode} {replayed}"));
         }
-        Ok(format!("continuous batching, {} requests through 4 rows: the step replayed as a CUDA graph ({} times) gives every request the eager step's tokens", reqs.len(), replays.join(", ")))
+        Ok(format!("continuous batching, {} requests through 4 rows: the step replayed as a CUDA graph ({} times), and launched behind the one in flight, gives every request the eager step's tokens", reqs.len(), replays.join(", ")))
     };
     run().map_err(failed)
 }

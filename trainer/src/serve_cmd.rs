@@ -145,6 +145,9 @@ pub struct WorkerTime {
     pub join_ns: AtomicU64,
     pub joined: AtomicU64,
     pub join_groups: AtomicU64,
+    /// Prompt tokens prefilled, and the sum of their prompts' squared lengths (causal attention's work).
+    pub prefill_tokens: AtomicU64,
+    pub prefill_square: AtomicU64,
     pub step_ns: AtomicU64,
     pub steps: AtomicU64,
     pub step_rows: AtomicU64,
@@ -158,7 +161,7 @@ impl WorkerTime {
 
     /// Every counter back to zero (the bench's loaded phase counts from there).
     pub fn reset(&self) {
-        for c in [&self.join_ns, &self.joined, &self.join_groups, &self.step_ns, &self.steps, &self.step_rows, &self.generate_ns] {
+        for c in [&self.join_ns, &self.joined, &self.join_groups, &self.prefill_tokens, &self.prefill_square, &self.step_ns, &self.steps, &self.step_rows, &self.generate_ns] {
             c.store(0, Ordering::Relaxed);
         }
     }
@@ -168,7 +171,7 @@ impl WorkerTime {
         let get = |c: &AtomicU64| c.load(Ordering::Relaxed);
         let (steps, rows) = (get(&self.steps), get(&self.step_rows));
         serde_json::json!({
-            "join_s": get(&self.join_ns) as f64 * 1e-9, "joined": get(&self.joined), "join_groups": get(&self.join_groups),
+            "join_s": get(&self.join_ns) as f64 * 1e-9, "joined": get(&self.joined), "join_groups": get(&self.join_groups), "prefill_tokens": get(&self.prefill_tokens), "prefill_square": get(&self.prefill_square),
             "step_s": get(&self.step_ns) as f64 * 1e-9, "steps": steps, "mean_rows_per_step": if steps > 0 { rows as f64 / steps as f64 } else { 0.0 },
             "generate_s": get(&self.generate_ns) as f64 * 1e-9,
         })
@@ -253,9 +256,17 @@ impl PromptMaker {
 impl Loaded {
     /// The last step's tokens, collected and not yet streamed, to their clients (before a newcomer
     /// may take a row they leave).
+    /// Every launched step collected and every collected token streamed: the batch settled, so
+    /// that newcomers can join.
     fn stream_unfed(&mut self, sink: &mut dyn Sink) -> Result<(), String> {
         let Some(r) = self.running.as_mut() else { return Ok(()) };
-        let unfed = std::mem::take(&mut r.unfed);
+        let mut unfed = std::mem::take(&mut r.unfed);
+        while r.batch.in_flight() > 0 {
+            let tokens = r.batch.collect().map_err(|e| e.to_string())?;
+            self.time.steps.fetch_add(1, Ordering::Relaxed);
+            self.time.step_rows.fetch_add(tokens.len() as u64, Ordering::Relaxed);
+            unfed.extend(tokens);
+        }
         stream(r, unfed, &self.tok, sink)
     }
 
@@ -281,7 +292,12 @@ impl Loaded {
             group.iter().map(|(_, job, p)| ogd_models::batcher::Request { prompt: p.ids.clone(), max_new: job.max_tokens as usize, stop: im_end, sampling: sampling_of(job) }).collect();
         let (model, tok) = (&self.model, &*self.tok);
         let r = self.running.as_mut().ok_or("this server runs static batches")?;
-        let tokens = tch::no_grad(|| r.batch.admit_many(&model.language_model, &mut ogd_models::layer_loop::Resident, &reqs, &|ids| model.embed(ids, pixels.as_ref()))).map_err(|e| e.to_string())?;
+        let tokens = ogd_ops::phases::phase("prefill", || tch::no_grad(|| r.batch.admit_many(&model.language_model, &mut ogd_models::layer_loop::Resident, &reqs, &|ids| model.embed(ids, pixels.as_ref())))).map_err(|e| e.to_string())?;
+        for req in &reqs {
+            let l = req.prompt.len() as u64;
+            self.time.prefill_tokens.fetch_add(l, Ordering::Relaxed);
+            self.time.prefill_square.fetch_add(l * l, Ordering::Relaxed);
+        }
         let mut results = Vec::with_capacity(group.len());
         let mut tokens = tokens.into_iter();
         for (key, job, _) in group {
@@ -420,11 +436,16 @@ impl Generator for Loaded {
     /// The newcomers of one token boundary prefilled together (`Batcher::admit_many`), unless they
     /// are prefilled a chunk per step (each then joins alone); a failed prefill fails the group.
     fn join_all(&mut self, group: Vec<(usize, Job, Prompt)>, sink: &mut dyn Sink) -> Vec<Result<(), String>> {
-        let (t, n, time) = (std::time::Instant::now(), group.len(), self.time.clone());
-        // The rows the last step freed still hold their jobs until its tokens are streamed.
-        if let Err(e) = self.stream_unfed(sink) {
+        let (n, time) = (group.len(), self.time.clone());
+        // The rows the last step freed still hold their jobs until its tokens are streamed; a step
+        // still in flight is waited for (stepping's time).
+        let settle = std::time::Instant::now();
+        let settled = self.stream_unfed(sink);
+        WorkerTime::add(&time.step_ns, settle);
+        if let Err(e) = settled {
             return vec![Err(e); n];
         }
+        let t = std::time::Instant::now();
         let results = if self.running.as_ref().is_some_and(|r| r.chunked) {
             group.into_iter().map(|(key, job, prompt)| self.join(key, job, prompt, sink)).collect()
         } else {
@@ -438,13 +459,15 @@ impl Generator for Loaded {
 
     fn running(&self) -> usize {
         // Tokens not yet streamed keep the worker stepping (a step with no row only streams them).
-        self.running.as_ref().map_or(0, |r| r.batch.running() + usize::from(!r.unfed.is_empty()))
+        self.running.as_ref().map_or(0, |r| r.batch.running() + usize::from(!r.unfed.is_empty() || r.batch.in_flight() > 0))
     }
 
     fn clear(&mut self) {
         if let Some(r) = &mut self.running {
-            // A step left in flight by the failure is dropped with the rest.
-            let _ = r.batch.collect();
+            // Steps left in flight by the failure are dropped with the rest.
+            while r.batch.in_flight() > 0 {
+                let _ = r.batch.collect();
+            }
             r.unfed.clear();
             for (row, job) in r.jobs.iter_mut().enumerate() {
                 if job.take().is_some() {
@@ -474,7 +497,10 @@ impl Generator for Loaded {
     /// One token for every running job; a job that ended (its end token, a stop string, max_tokens,
     /// its client gone) leaves, and its row takes the next newcomer. Overlapped (the default without
     /// chunked prefill): this step is launched, the last one's tokens streamed while the card runs
-    /// it, then its own collected for the next call.
+    /// it, then its own collected for the next call. Chained (the default where every row is
+    /// greedy): the step after it is launched too, from the inputs it leaves on the device, before
+    /// its tokens are read, so the card never waits for the host between steps; one step stays in
+    /// flight from call to call.
     fn step(&mut self, sink: &mut dyn Sink) -> Result<(), String> {
         let model = &self.model;
         let Some(r) = self.running.as_mut() else { return Ok(()) };
@@ -487,10 +513,16 @@ impl Generator for Loaded {
             self.time.step_rows.fetch_add(tokens.len() as u64, Ordering::Relaxed);
             return stream(r, tokens, &self.tok, sink);
         }
-        let launched = tch::no_grad(|| r.batch.launch(lm, &mut ogd_models::layer_loop::Resident)).map_err(|e| e.to_string())?;
+        let launch = |r: &mut Running| tch::no_grad(|| r.batch.launch(lm, &mut ogd_models::layer_loop::Resident)).map_err(|e| e.to_string());
+        if r.batch.in_flight() == 0 {
+            launch(r)?;
+        }
+        if r.chain && r.batch.can_chain() {
+            launch(r)?;
+        }
         let earlier = std::mem::take(&mut r.unfed);
         stream(r, earlier, &self.tok, sink)?;
-        if launched {
+        if r.batch.in_flight() > 0 {
             r.unfed = r.batch.collect().map_err(|e| e.to_string())?;
             self.time.steps.fetch_add(1, Ordering::Relaxed);
             self.time.step_rows.fetch_add(r.unfed.len() as u64, Ordering::Relaxed);
@@ -547,6 +579,9 @@ pub struct Running {
     overlap: bool,
     /// The last step's tokens, collected and not yet streamed to their clients.
     unfed: Vec<ogd_models::batcher::Token>,
+    /// Overlapped steps chained where every row is greedy (`Batcher::can_chain`; not with
+    /// `--unchained-steps`).
+    chain: bool,
 }
 
 /// How a running batch prefills its newcomers, attends and steps (`--batching continuous` of `ogd
@@ -577,6 +612,11 @@ pub struct BatchOptions {
     /// (the default: up to the write column's next multiple of 256, a CUDA graph per span): the comparison.
     #[arg(long)]
     pub full_span: bool,
+    /// Continuous batching: launch each step only after the last one's tokens are read (the
+    /// comparison), not behind it from the inputs it leaves on the device (the default where every
+    /// running request is greedy).
+    #[arg(long)]
+    pub unchained_steps: bool,
 }
 
 impl Running {
@@ -598,7 +638,8 @@ impl Running {
                 tracing::info!(graphs = n, seconds = t.elapsed().as_secs_f64(), "the running step captured for every span");
             }
         }
-        Ok(Running { batch, jobs: (0..rows).map(|_| None).collect(), chunked: opts.prefill_chunk > 0, overlap: opts.prefill_chunk == 0 && !opts.serial_steps, unfed: Vec::new() })
+        let overlap = opts.prefill_chunk == 0 && !opts.serial_steps;
+        Ok(Running { batch, jobs: (0..rows).map(|_| None).collect(), chunked: opts.prefill_chunk > 0, overlap, unfed: Vec::new(), chain: overlap && !opts.unchained_steps })
     }
 }
 

@@ -507,12 +507,25 @@ fn the_serve_bench_answers_every_client() {
         if batching == "continuous" {
             assert_eq!(w["joined"], 6, "{r}");
             assert!(w["steps"].as_u64().unwrap() >= 5 && w["step_s"].as_f64().unwrap() > 0.0 && w["join_s"].as_f64().unwrap() > 0.0, "{r}");
+            // Every prompt token prefilled is counted, and rated.
+            assert!(w["prefill_tokens"].as_u64().unwrap() >= 6 * 3 && w["prefill_square"].as_u64() > w["prefill_tokens"].as_u64(), "{r}");
+            assert!(r["prefill_tflops"].as_f64().unwrap() > 0.0 && r["chained_steps"] == true && r["prefill_phases"].is_null(), "{r}");
         } else {
             assert!(w["generate_s"].as_f64().unwrap() > 0.0 && w["steps"] == 0, "{r}");
         }
         let (p50, p99, idle) = (r["ttft_p50_s"].as_f64().unwrap(), r["ttft_p99_s"].as_f64().unwrap(), r["idle_ttft_s"].as_f64().unwrap());
         assert!(idle > 0.0 && p50 > 0.0 && p99 >= p50, "{r}");
         assert!(r["tokens_per_s"].as_f64().unwrap() > 0.0, "{r}");
+    }
+    // Where the prefill goes (phases), with steps launched only after the last one's tokens are read.
+    let out = dir.join("serve-phases.json").display().to_string();
+    let args = ["-q", "bench", "serve", "--device", "cpu", "--model-config", "jobs/tiny/student-config.json", "--clients", "3", "--requests", "2", "--max-tokens", "6", "--min-words", "2", "--max-words", "40", "--max-batch", "2", "--max-context", "512", "--phases", "--unchained-steps", "--json", &out];
+    ok(&mut ogd_tests::ogd(&args), "ogd bench serve --phases --unchained-steps");
+    let r = report(Path::new(&out));
+    assert_eq!((r["completion_tokens"].as_u64(), r["chained_steps"].as_bool()), (Some(36), Some(false)), "{r}");
+    let phases: Vec<&str> = r["prefill_phases"]["phases"].as_array().unwrap().iter().map(|p| p["phase"].as_str().unwrap()).collect();
+    for want in ["prefill", "prefill/attention", "prefill/mlp", "prefill/norm"] {
+        assert!(phases.contains(&want), "no phase {want} in {phases:?}");
     }
     // The serve row's table against `bench generate` at the clients' batch (3).
     let gen = dir.join("gen.json").display().to_string();

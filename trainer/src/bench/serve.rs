@@ -50,6 +50,10 @@ pub struct ServeBenchArgs {
     /// it eagerly).
     #[arg(long, default_value = "fused")]
     pub decode: Decode,
+    /// Where the newcomers' prefill goes: its phases (attention, MLP, norms, each edge synchronised)
+    /// over the loaded run, rated against the card's peak; slows the prefill down.
+    #[arg(long)]
+    pub phases: bool,
     #[arg(long)]
     pub json: Option<PathBuf>,
 }
@@ -151,6 +155,12 @@ pub fn run(a: &ServeBenchArgs) -> anyhow::Result<()> {
 
     // Loaded: every client at once; the worker's time counted from here.
     time.reset();
+    if a.phases {
+        ogd_ops::phases::enable(match dev {
+            tch::Device::Cuda(d) => Some(d),
+            _ => None,
+        });
+    }
     let started = Instant::now();
     let results: Vec<anyhow::Result<Vec<Streamed>>> = std::thread::scope(|scope| {
         let handles: Vec<_> = (0..a.clients)
@@ -162,18 +172,33 @@ pub fn run(a: &ServeBenchArgs) -> anyhow::Result<()> {
         handles.into_iter().map(|h| h.join().unwrap_or_else(|_| Err(anyhow::anyhow!("a client thread panicked")))).collect()
     });
     let wall = started.elapsed().as_secs_f64();
+    let phase_rows = if a.phases { Some(ogd_ops::phases::take()) } else { None };
     let all: Vec<Streamed> = results.into_iter().collect::<anyhow::Result<Vec<_>>>()?.into_iter().flatten().collect();
     let tokens: u64 = all.iter().map(|s| s.tokens).sum();
     let mut ttft: Vec<f64> = all.iter().map(|s| s.first_token_s).collect();
     let (p50, p99) = (quantile(&mut ttft, 0.5), quantile(&mut ttft, 0.99));
     let card = super::card_name(dev)?;
+    // The prefill's model FLOPs: the layers' matmuls per prompt token and causal attention over each
+    // prompt (PhaseFlops' count: tokens x seq = the sum of squared lengths).
+    let w = time.report();
+    let (prompt_tokens, square) = (w["prefill_tokens"].as_f64().unwrap_or(0.0), w["prefill_square"].as_f64().unwrap_or(0.0));
+    let flops = super::PhaseFlops::qwen2(&cfg.llm, prompt_tokens, if prompt_tokens > 0.0 { square / prompt_tokens } else { 0.0 }, 0.0);
+    let join_s = w["join_s"].as_f64().unwrap_or(0.0);
+    let prefill_tflops = (join_s > 0.0).then(|| (flops.attention + flops.mlp) / join_s / 1e12);
+    let phases = match &phase_rows {
+        Some(rows) => {
+            let prefill_s = rows.iter().find(|(p, _, _)| p == "prefill").map_or(0.0, |r| r.1);
+            Some(crate::breakdown::breakdown_table(&card, 1, prefill_s, rows, flops)?)
+        }
+        None => None,
+    };
     let result = serde_json::json!({
         "impl": "ogd serve", "card": card, "text_ids": text_ids, "fused_norm": ogd_models::nn::fused_rms_norm_on(dev), "decode_kernels": ogd_models::decode::decode_kernels().to_json(), "batching": format!("{:?}", a.batching).to_lowercase(), "decode": a.decode.name(),
         "layers": cfg.llm.num_hidden_layers, "clients": a.clients, "requests": all.len(), "max_tokens": a.max_tokens,
-        "words": [a.min_words, a.max_words], "max_batch": a.max_batch, "max_context": a.max_context, "prefill_chunk": a.batch.prefill_chunk, "packed_prefill": !a.batch.padded_prefill, "mixed_prefill": a.batch.mixed_prefill, "live_span": !a.batch.full_span, "overlapped_steps": !a.batch.serial_steps && a.batch.prefill_chunk == 0, "graphs_at_start": !a.batch.lazy_graphs,
+        "words": [a.min_words, a.max_words], "max_batch": a.max_batch, "max_context": a.max_context, "prefill_chunk": a.batch.prefill_chunk, "packed_prefill": !a.batch.padded_prefill, "mixed_prefill": a.batch.mixed_prefill, "live_span": !a.batch.full_span, "overlapped_steps": !a.batch.serial_steps && a.batch.prefill_chunk == 0, "graphs_at_start": !a.batch.lazy_graphs, "chained_steps": !a.batch.serial_steps && a.batch.prefill_chunk == 0 && !a.batch.unchained_steps,
         "wall_s": wall, "completion_tokens": tokens, "tokens_per_s": tokens as f64 / wall,
         "ttft_p50_s": p50, "ttft_p99_s": p99, "idle_ttft_s": idle_ttft, "p99_over_idle": p99 / idle_ttft, "idle_tokens_per_s": idle_tps,
-        "worker": time.report(),
+        "worker": w, "prefill_tflops": prefill_tflops, "prefill_phases": phases,
     });
     eprintln!(
         "{} batching, {} clients x {} requests: {:.0} new tokens/s; first token p50 {:.3} s, p99 {:.3} s (idle {:.3} s: {:.2}x)",
@@ -189,10 +214,12 @@ pub fn run(a: &ServeBenchArgs) -> anyhow::Result<()> {
     let w = &result["worker"];
     let f = |k: &str| w[k].as_f64().unwrap_or(0.0);
     eprintln!(
-        "  the worker's {wall:.2} s: joining {:.2} s ({} requests in {} groups), stepping {:.2} s ({} steps of {:.1} rows, {:.2} ms each), static batches {:.2} s, the rest {:.2} s",
+        "  the worker's {wall:.2} s: joining {:.2} s ({} requests in {} groups, {:.0} prompt tokens at {}), stepping {:.2} s ({} steps of {:.1} rows, {:.2} ms each), static batches {:.2} s, the rest {:.2} s",
         f("join_s"),
         f("joined"),
         f("join_groups"),
+        f("prefill_tokens"),
+        prefill_tflops.map(|t| format!("{t:.0} TFLOP/s")).unwrap_or_else(|| "-".into()),
         f("step_s"),
         f("steps"),
         f("mean_rows_per_step"),
