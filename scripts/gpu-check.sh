@@ -309,6 +309,9 @@ step bench-serve-continuous-fused-lazy-graphs "$OGD_BIN" bench serve --batching 
 # Each step launched only once the last one's tokens are read (--unchained-steps) beside the default,
 # where the next step goes in behind the one in flight from the inputs it leaves on the device.
 step bench-serve-continuous-fused-unchained "$OGD_BIN" bench serve --batching continuous --decode fused --unchained-steps --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-fused-unchained.json"
+# A group's prefilled keys and values copied in request by request and layer (--install-each) beside
+# the default, one gather and scatter a layer.
+step bench-serve-continuous-fused-install-each "$OGD_BIN" bench serve --batching continuous --decode fused --install-each --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-fused-install-each.json"
 # Where the newcomers' prefill goes (attention, MLP, norms; each edge synchronised, so slower).
 step bench-serve-continuous-fused-phases "$OGD_BIN" bench serve --batching continuous --decode fused --phases --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-fused-phases.json"
 step bench-serve-continuous-fused-padded "$OGD_BIN" bench serve --batching continuous --decode fused --padded-prefill --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-fused-padded.json"

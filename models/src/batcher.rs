@@ -106,6 +106,8 @@ pub struct Batcher {
     packed_prefill: bool,
     /// Prefill chunks in the running rows' step ([`Batcher::set_mixed_prefill`]).
     mixed: bool,
+    /// A group installed request by request ([`Batcher::set_install_each`]).
+    install_each: bool,
     /// `decode = fused`: the fused step's weights and tables, built at the first step over weights
     /// that stay put (`checked_fused` once looked).
     fused: Option<FusedStep>,
@@ -180,6 +182,7 @@ impl Batcher {
             in_flight: Default::default(),
             host_ids: Vec::new(),
             mixed: false,
+            install_each: false,
             packed_prefill: true,
             fused: None,
             checked_fused: false,
@@ -316,10 +319,75 @@ impl Batcher {
         for r in reqs {
             self.check(r)?;
         }
-        let (firsts, caches) = prefill_many(model, store, reqs, embed_prompt, self.packed_prefill)?;
-        let mut out = Vec::with_capacity(n);
-        for (((row, req), first), cache) in rows.into_iter().zip(reqs).zip(firsts).zip(caches) {
-            out.push(self.install(row, req, first, cache)?);
+        let prefilled = prefill_many(model, store, reqs, embed_prompt, self.packed_prefill)?;
+        if self.install_each {
+            let mut out = Vec::with_capacity(n);
+            for (i, (&row, req)) in rows.iter().zip(reqs).enumerate() {
+                out.push(self.install(row, req, prefilled.firsts[i], prefilled.cache(i, req.prompt.len() as i64)?)?);
+            }
+            return Ok(out);
+        }
+        self.install_many(&rows[..n], reqs, &prefilled)
+    }
+
+    /// Install a prefilled group request by request, a copy per request and layer (the comparison),
+    /// not by one gather and scatter per layer ([`Batcher::install_many`], the default).
+    pub fn set_install_each(&mut self, each: bool) {
+        self.install_each = each;
+    }
+
+    /// [`Batcher::install`] for a group prefilled together, each in its row of `rows`: the columns
+    /// move right once (to the longest prompt), and each layer's keys and values go in by one
+    /// gather and one scatter for the whole group, not a copy per request and layer (a 31-request
+    /// group on the 8B student: 56 kernels instead of 1,736, each launched from the host). The
+    /// same columns as installing them one by one.
+    fn install_many(&mut self, rows: &[usize], reqs: &[Request], p: &Prefilled) -> Result<Vec<Token>> {
+        let mut out = Vec::with_capacity(reqs.len());
+        let mut taking = Vec::new();
+        for (i, (&row, req)) in rows.iter().zip(reqs).enumerate() {
+            let first = p.firsts[i];
+            let done = first == req.stop || req.max_new == 1;
+            out.push(Token { row, id: first, done });
+            if !done {
+                taking.push(i);
+            }
+        }
+        let Some(longest) = taking.iter().map(|&i| reqs[i].prompt.len() as i64).max() else { return Ok(out) };
+        if longest > self.slot {
+            self.shift(longest - self.slot)?;
+        }
+        // Every taken token's place in the prefill's cache (row, column) and in the batch's.
+        let (mut from_row, mut from_col, mut to_row, mut to_col) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        for &i in &taking {
+            let (l, (r0, c0)) = (reqs[i].prompt.len() as i64, p.at[i]);
+            let start = self.slot - l;
+            for t in 0..l {
+                from_row.push(r0);
+                from_col.push(c0 + t);
+                to_row.push(rows[i] as i64);
+                to_col.push(start + t);
+            }
+        }
+        let device = self.key_valid.device();
+        let on_device = |v: &[i64]| -> Result<Tensor> { Ok(Tensor::f_from_slice(v)?.f_to_device(device)?) };
+        let (from_row, from_col, to_row, to_col) = (on_device(&from_row)?, on_device(&from_col)?, on_device(&to_row)?, on_device(&to_col)?);
+        if p.layers.len() != self.k.len() {
+            return Err(ModelError::Input(format!("the prefill left {} layers of cache for {}", p.layers.len(), self.k.len())));
+        }
+        for (i, (k, v)) in p.layers.iter().enumerate() {
+            for (src, dst) in [(k, &self.k[i]), (v, &self.v[i])] {
+                // [tokens, kv heads, d]: the indexed dims first, as indexing puts them.
+                let values = src.f_index(&[Some(&from_row), None, Some(&from_col)])?;
+                let _ = dst.shallow_clone().f_index_put_(&[Some(&to_row), None, Some(&to_col)], &values, false)?;
+            }
+        }
+        let taken = on_device(&taking.iter().map(|&i| rows[i] as i64).collect::<Vec<_>>())?;
+        let _ = self.key_valid.f_index_fill_(0, &taken, 0)?;
+        let valid = Tensor::f_ones([1], (Kind::Bool, device))?;
+        let _ = self.key_valid.f_index_put_(&[Some(&to_row), Some(&to_col)], &valid, false)?;
+        for &i in &taking {
+            let (req, l) = (&reqs[i], reqs[i].prompt.len() as i64);
+            self.rows[rows[i]] = Some(Row { start: self.slot - l, position: l, produced: 1, last: p.firsts[i], max_new: req.max_new, stop: req.stop, sampling: req.sampling });
         }
         Ok(out)
     }
@@ -779,10 +847,25 @@ impl Batcher {
 /// The prompt through the model alone, as a static batch of one prefills it: its first token
 /// (sampled at token index 0) and its keys and values.
 fn prefill(model: &Qwen2, store: &mut dyn LayerStore, req: &Request, embed_prompt: &dyn Fn(&Tensor) -> Result<Tensor>, packed: bool) -> Result<(i64, KvCache)> {
-    let (firsts, caches) = prefill_many(model, store, std::slice::from_ref(req), embed_prompt, packed)?;
-    match (firsts.first(), caches.into_iter().next()) {
-        (Some(&first), Some(cache)) => Ok((first, cache)),
-        _ => Err(ModelError::Input("the prefill gave no token".into())),
+    let p = prefill_many(model, store, std::slice::from_ref(req), embed_prompt, packed)?;
+    let first = *p.firsts.first().ok_or_else(|| ModelError::Input("the prefill gave no token".into()))?;
+    Ok((first, p.cache(0, req.prompt.len() as i64)?))
+}
+
+/// A group's prefill: each request's first token; every layer's keys and values of the forward
+/// [rows, kv heads, columns, d]; where each request's are in them (row, first column).
+struct Prefilled {
+    firsts: Vec<i64>,
+    layers: Vec<(Tensor, Tensor)>,
+    at: Vec<(i64, i64)>,
+}
+
+impl Prefilled {
+    /// Request `i`'s keys and values (its `l` tokens), as views.
+    fn cache(&self, i: usize, l: i64) -> Result<KvCache> {
+        let (row, start) = self.at[i];
+        let cut = |t: &Tensor| -> Result<Tensor> { Ok(t.f_narrow(0, row, 1)?.f_narrow(2, start, l)?) };
+        Ok(KvCache { layers: self.layers.iter().map(|(k, v)| Ok(Some((cut(k)?, cut(v)?)))).collect::<Result<Vec<_>>>()? })
     }
 }
 
@@ -790,7 +873,7 @@ fn prefill(model: &Qwen2, store: &mut dyn LayerStore, req: &Request, embed_promp
 /// one's first token (its own sampling, at its own index 0) and its keys and values, cut to its own
 /// length. `packed`: the prompts one after another in a single row, each attending within itself
 /// (no padding: a group's tokens are its prompts' own); else left-padded to the longest, under a mask.
-fn prefill_many(model: &Qwen2, store: &mut dyn LayerStore, reqs: &[Request], embed_prompt: &dyn Fn(&Tensor) -> Result<Tensor>, packed: bool) -> Result<(Vec<i64>, Vec<KvCache>)> {
+fn prefill_many(model: &Qwen2, store: &mut dyn LayerStore, reqs: &[Request], embed_prompt: &dyn Fn(&Tensor) -> Result<Tensor>, packed: bool) -> Result<Prefilled> {
     let device = model.embed_tokens.device();
     let prompts: Vec<Vec<i64>> = reqs.iter().map(|r| r.prompt.clone()).collect();
     let mut cache = KvCache { layers: (0..model.layers.len()).map(|_| None).collect() };
@@ -826,24 +909,22 @@ fn prefill_many(model: &Qwen2, store: &mut dyn LayerStore, reqs: &[Request], emb
     };
     let (_, logits) = model.head(&last)?;
     let logits = logits.f_squeeze_dim(1)?;
+    // The greedy requests' first tokens by one argmax and one read; each sampled one by its own draw.
+    let greedy = if reqs.iter().any(|r| r.sampling == Sampling::Greedy) { Some(Vec::<i64>::try_from(logits.f_argmax(-1, false)?.f_to_device(Device::Cpu)?)?) } else { None };
     let mut firsts = Vec::with_capacity(reqs.len());
-    let mut caches = Vec::with_capacity(reqs.len());
-    for (i, (r, &(row, start))) in reqs.iter().zip(&at).enumerate() {
-        firsts.push(i64::try_from(r.sampling.pick(&logits.f_narrow(0, i as i64, 1)?, 0)?.f_get(0)?)?);
-        let l = r.prompt.len() as i64;
-        let layers = cache
-            .layers
-            .iter()
-            .enumerate()
-            .map(|(j, kv)| -> Result<Option<(Tensor, Tensor)>> {
-                let (k, v) = kv.as_ref().ok_or_else(|| ModelError::Input(format!("the prefill left no cache for layer {j}")))?;
-                let cut = |t: &Tensor| -> Result<Tensor> { Ok(t.f_narrow(0, row, 1)?.f_narrow(2, start, l)?) };
-                Ok(Some((cut(k)?, cut(v)?)))
-            })
-            .collect::<Result<Vec<_>>>()?;
-        caches.push(KvCache { layers });
+    for (i, r) in reqs.iter().enumerate() {
+        firsts.push(match (&greedy, r.sampling) {
+            (Some(g), Sampling::Greedy) => g[i],
+            (_, s) => i64::try_from(s.pick(&logits.f_narrow(0, i as i64, 1)?, 0)?.f_get(0)?)?,
+        });
     }
-    Ok((firsts, caches))
+    let layers = cache
+        .layers
+        .into_iter()
+        .enumerate()
+        .map(|(j, kv)| kv.ok_or_else(|| ModelError::Input(format!("the prefill left no cache for layer {j}"))))
+        .collect::<Result<Vec<_>>>()?;
+    Ok(Prefilled { firsts, layers, at })
 }
 
 #[cfg(test)]
@@ -1107,6 +1188,37 @@ mod tests {
         }
     }
 
+    /// A group installed by one gather and scatter per layer leaves the batch's keys, values, masks
+    /// and rows as installing it request by request does (a row already running, the columns moving
+    /// right for the longest newcomer, one newcomer ending at its first token).
+    #[test]
+    fn a_group_installed_at_once_is_the_group_installed_one_by_one() {
+        let model = tiny("qwen2-tiny");
+        let req = |prompt: Vec<i64>, max_new| Request { prompt, max_new, stop: -1, sampling: Sampling::Greedy };
+        let group = [req(vec![5, 9, 13, 2, 7, 30, 4], 6), req(vec![17, 4, 99], 1), req((1..=21).collect(), 4), req(vec![11, 3], 5)];
+        let run = |each: bool| {
+            let mut b = Batcher::new(&model, 4, 48).unwrap();
+            b.set_install_each(each);
+            tch::no_grad(|| {
+                b.admit(&model, &mut Resident, &req(vec![8, 1, 6], 9), &|ids| model.embed(ids)).unwrap().unwrap();
+                b.step(&model, &mut Resident).unwrap();
+                let joined = b.admit_many(&model, &mut Resident, &group, &|ids| model.embed(ids)).unwrap();
+                assert_eq!(joined.len(), 3, "three free rows: the last waits");
+                (joined, b.k.iter().chain(&b.v).map(|t| t.copy()).collect::<Vec<_>>(), b.key_valid.copy(), b.slot, b.rows.iter().map(|r| r.as_ref().map(|r| (r.start, r.position, r.last))).collect::<Vec<_>>(), b.shifts)
+            })
+        };
+        let (at_once, one_by_one) = (run(false), run(true));
+        assert_eq!(at_once.0, one_by_one.0, "first tokens");
+        assert!(at_once.2.equal(&one_by_one.2), "key masks");
+        // Where a row may attend (what is left in the other columns by the moves differs).
+        let valid = at_once.2.view([4, 1, -1, 1]);
+        for (i, (a, b)) in at_once.1.iter().zip(&one_by_one.1).enumerate() {
+            assert!(a.masked_fill(&valid.logical_not(), 0.0).equal(&b.masked_fill(&valid.logical_not(), 0.0)), "cache tensor {i}");
+        }
+        assert_eq!((at_once.3, &at_once.4), (one_by_one.3, &one_by_one.4), "write column and rows");
+        assert_eq!((at_once.5, one_by_one.5), (2, 3), "one move right for the group, one per longer newcomer one by one");
+    }
+
     /// A group's prompts packed into one row give each the keys, values and first-token logits of
     /// the left-padded batch (within f32 rounding); packed lengths that are not the row's are an error.
     #[test]
@@ -1116,9 +1228,11 @@ mod tests {
             .into_iter()
             .map(|prompt| Request { prompt, max_new: 4, stop: -1, sampling: Sampling::Greedy })
             .collect();
-        let (fp, cp) = tch::no_grad(|| prefill_many(&model, &mut Resident, &reqs, &|ids| model.embed(ids), true)).unwrap();
-        let (fl, cl) = tch::no_grad(|| prefill_many(&model, &mut Resident, &reqs, &|ids| model.embed(ids), false)).unwrap();
-        assert_eq!(fp, fl, "first tokens");
+        let packed = tch::no_grad(|| prefill_many(&model, &mut Resident, &reqs, &|ids| model.embed(ids), true)).unwrap();
+        let padded = tch::no_grad(|| prefill_many(&model, &mut Resident, &reqs, &|ids| model.embed(ids), false)).unwrap();
+        assert_eq!(packed.firsts, padded.firsts, "first tokens");
+        let caches = |p: &Prefilled| -> Vec<KvCache> { reqs.iter().enumerate().map(|(i, r)| p.cache(i, r.prompt.len() as i64).unwrap()).collect() };
+        let (cp, cl) = (caches(&packed), caches(&padded));
         for (i, (p, l)) in cp.iter().zip(&cl).enumerate() {
             for (j, (a, b)) in p.layers.iter().zip(&l.layers).enumerate() {
                 let ((ka, va), (kb, vb)) = (a.as_ref().unwrap(), b.as_ref().unwrap());

@@ -617,6 +617,10 @@ pub struct BatchOptions {
     /// running request is greedy).
     #[arg(long)]
     pub unchained_steps: bool,
+    /// Continuous batching: a group's prefilled keys and values copied into the batch request by
+    /// request and layer (the comparison), not by one gather and scatter per layer (the default).
+    #[arg(long)]
+    pub install_each: bool,
 }
 
 impl Running {
@@ -628,6 +632,7 @@ impl Running {
         batch.set_packed_prefill(!opts.padded_prefill);
         batch.set_mixed_prefill(opts.mixed_prefill);
         batch.set_live_span(!opts.full_span);
+        batch.set_install_each(opts.install_each);
         if opts.prefill_chunk > 0 {
             batch.set_prefill_chunk(opts.prefill_chunk);
         }
