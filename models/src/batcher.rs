@@ -100,8 +100,6 @@ pub struct Batcher {
     /// The steps [`Batcher::launch`] started, oldest first, their tokens not yet read: one, or two
     /// when the second was chained to the first ([`Batcher::can_chain`]).
     in_flight: std::collections::VecDeque<InFlight>,
-    /// Host buffers for the steps' token ids (pinned on CUDA), reused once read.
-    host_ids: Vec<Tensor>,
     /// A group's prompts packed into one row for their prefill, not left-padded ([`Batcher::set_packed_prefill`]).
     packed_prefill: bool,
     /// Prefill chunks in the running rows' step ([`Batcher::set_mixed_prefill`]).
@@ -180,7 +178,6 @@ impl Batcher {
             pending: Default::default(),
             chunk: 512,
             in_flight: Default::default(),
-            host_ids: Vec::new(),
             mixed: false,
             install_each: false,
             packed_prefill: true,
@@ -523,23 +520,12 @@ impl Batcher {
     /// behind the step and before anything launched after it.
     fn read_ids(&mut self, logits: Tensor) -> Result<InFlight> {
         let inputs = self.inputs.as_ref().ok_or_else(|| ModelError::Input("a step without its inputs".into()))?;
-        let device = inputs.ids.device();
-        let ids = match self.host_ids.pop() {
-            Some(t) => t,
-            None => {
-                let t = Tensor::f_zeros(inputs.ids.size(), (Kind::Int64, Device::Cpu))?;
-                if device.is_cuda() { t.f_pin_memory(device)? } else { t }
-            }
-        };
-        let ready = match device {
-            Device::Cuda(ordinal) => {
-                let _ = inputs.ids.f_internal_copy_from(&ids, true)?;
-                Some(ogd_ops::cuda::StreamEvent::record(ordinal)?)
-            }
-            _ => {
-                ids.shallow_clone().f_copy_(&inputs.ids)?;
-                None
-            }
+        // From CUDA a non-blocking copy to the host lands in pinned memory (libtorch's caching host
+        // allocator), queued on the stream; the event says when it is there.
+        let ids = inputs.ids.f_internal_to_copy((Kind::Int64, Device::Cpu), true)?;
+        let ready = match inputs.ids.device() {
+            Device::Cuda(ordinal) => Some(ogd_ops::cuda::StreamEvent::record(ordinal)?),
+            _ => None,
         };
         Ok(InFlight { logits, ids, ready })
     }
@@ -701,7 +687,6 @@ impl Batcher {
             ready.wait()?;
         }
         let greedy = Vec::<i64>::try_from(flight.ids.f_view([-1])?)?;
-        self.host_ids.push(flight.ids);
         self.tokens_of(Some(greedy), &flight.logits)
     }
 
