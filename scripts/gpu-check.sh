@@ -312,6 +312,13 @@ step bench-serve-continuous-fused-unchained "$OGD_BIN" bench serve --batching co
 # A group's prefilled keys and values copied in request by request and layer (--install-each) beside
 # the default, one gather and scatter a layer.
 step bench-serve-continuous-fused-install-each "$OGD_BIN" bench serve --batching continuous --decode fused --install-each --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-fused-install-each.json"
+# One running step of 32 rows (the 100th of the loaded run) and the prefill of the first wave's big
+# join group, each kernel by kernel (graph nodes apart), beside bench generate's step at batch 32:
+# where serving's step and prefill go against generate's.
+step profile-serve bash -c "for w in 'step 100' 'join 2'; do set -- \$w; ncu --profile-from-start off --graph-profiling node --csv --metrics gpu__time_duration.sum,dram__bytes.sum '$OGD_BIN' bench serve --batching continuous --decode fused --clients 32 --requests 1 --profile-\$1 \$2 > '$OUT/ncu-serve-'\$1.csv 2> '$OUT/ncu-serve-'\$1.err;
+  python3 scripts/reference/kernel_table.py '$OUT/ncu-serve-'\$1.csv --json '$OUT/kernels-serve-'\$1.json || exit 1; done"
+step profile-generate-b32 bash -c "ncu --profile-from-start off --graph-profiling node --csv --metrics gpu__time_duration.sum,dram__bytes.sum '$OGD_BIN' bench generate --batches 32 --paths fused --new 8 --check 0 --profile-step > '$OUT/ncu-generate-b32.csv' 2> '$OUT/ncu-generate-b32.err';
+  python3 scripts/reference/kernel_table.py '$OUT/ncu-generate-b32.csv' --json '$OUT/kernels-generate-b32.json'"
 # Where the newcomers' prefill goes (attention, MLP, norms; each edge synchronised, so slower).
 step bench-serve-continuous-fused-phases "$OGD_BIN" bench serve --batching continuous --decode fused --phases --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-fused-phases.json"
 step bench-serve-continuous-fused-padded "$OGD_BIN" bench serve --batching continuous --decode fused --padded-prefill --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-fused-padded.json"

@@ -100,6 +100,10 @@ pub struct Batcher {
     /// The steps [`Batcher::launch`] started, oldest first, their tokens not yet read: one, or two
     /// when the second was chained to the first ([`Batcher::can_chain`]).
     in_flight: std::collections::VecDeque<InFlight>,
+    /// Page-locked buffers for the steps' token ids, reused once read.
+    readbacks: Vec<ogd_ops::cuda::HostReadback>,
+    /// Steps launched behind the one in flight ([`Batcher::can_chain`]): what the reports count.
+    pub chained: usize,
     /// A group's prompts packed into one row for their prefill, not left-padded ([`Batcher::set_packed_prefill`]).
     packed_prefill: bool,
     /// Prefill chunks in the running rows' step ([`Batcher::set_mixed_prefill`]).
@@ -126,10 +130,15 @@ struct InFlight {
     /// [rows, vocab]; on a replay the graph's buffer, which the next step overwrites: read only
     /// while no later step is in flight (a chained step needs every row greedy).
     logits: Tensor,
-    /// [rows, 1] on the host: the argmax the step wrote into the next step's input ids, copied
-    /// after it (asynchronously on CUDA, until `ready`).
-    ids: Tensor,
-    ready: Option<ogd_ops::cuda::StreamEvent>,
+    /// Every row's argmax, which the step wrote into the next step's input ids, on its way to the host.
+    ids: HostIds,
+}
+
+/// A step's token ids copied to the host: at once off CUDA; on CUDA queued behind the step into
+/// page-locked memory, waited for when read.
+enum HostIds {
+    Cpu(Tensor),
+    Cuda(ogd_ops::cuda::HostReadback),
 }
 
 /// The step's device buffers: every row's last token and position, the write column, the logits.
@@ -178,6 +187,8 @@ impl Batcher {
             pending: Default::default(),
             chunk: 512,
             in_flight: Default::default(),
+            readbacks: Vec::new(),
+            chained: 0,
             mixed: false,
             install_each: false,
             packed_prefill: true,
@@ -493,6 +504,7 @@ impl Batcher {
         }
         let chained = !self.in_flight.is_empty();
         let logits = self.launch_step(model, store, chained)?;
+        self.chained += usize::from(chained);
         let flight = self.read_ids(logits)?;
         self.in_flight.push_back(flight);
         Ok(true)
@@ -520,14 +532,19 @@ impl Batcher {
     /// behind the step and before anything launched after it.
     fn read_ids(&mut self, logits: Tensor) -> Result<InFlight> {
         let inputs = self.inputs.as_ref().ok_or_else(|| ModelError::Input("a step without its inputs".into()))?;
-        // From CUDA a non-blocking copy to the host lands in pinned memory (libtorch's caching host
-        // allocator), queued on the stream; the event says when it is there.
-        let ids = inputs.ids.f_internal_to_copy((Kind::Int64, Device::Cpu), true)?;
-        let ready = match inputs.ids.device() {
-            Device::Cuda(ordinal) => Some(ogd_ops::cuda::StreamEvent::record(ordinal)?),
-            _ => None,
+        let ids = match inputs.ids.device() {
+            Device::Cuda(ordinal) => {
+                let n = inputs.ids.numel();
+                let mut rb = match self.readbacks.pop() {
+                    Some(rb) if rb.len() == n => rb,
+                    _ => ogd_ops::cuda::HostReadback::new(ordinal, n)?,
+                };
+                rb.read_async(ordinal, &inputs.ids)?;
+                HostIds::Cuda(rb)
+            }
+            _ => HostIds::Cpu(inputs.ids.f_detach_copy()?),
         };
-        Ok(InFlight { logits, ids, ready })
+        Ok(InFlight { logits, ids })
     }
 
     /// Capture the step's CUDA graph for every span now, before any request joins (a server's start),
@@ -683,10 +700,14 @@ impl Batcher {
 
     /// Every running row's token from the step `flight`; the finished rows leave.
     fn take_tokens(&mut self, flight: InFlight) -> Result<Vec<Token>> {
-        if let Some(ready) = &flight.ready {
-            ready.wait()?;
-        }
-        let greedy = Vec::<i64>::try_from(flight.ids.f_view([-1])?)?;
+        let greedy = match flight.ids {
+            HostIds::Cpu(t) => Vec::<i64>::try_from(t.f_view([-1])?)?,
+            HostIds::Cuda(mut rb) => {
+                let v = rb.values()?;
+                self.readbacks.push(rb);
+                v
+            }
+        };
         self.tokens_of(Some(greedy), &flight.logits)
     }
 

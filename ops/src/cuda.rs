@@ -266,6 +266,80 @@ impl Drop for StreamEvent {
     }
 }
 
+/// Page-locked host memory that a device tensor's values are copied into on torch's stream without
+/// the host waiting (the running batch's token ids, read while the next step runs). Allocated by the
+/// driver, not libtorch's caching host allocator, whose blocks still waited on at the process's exit
+/// abort it ("driver shutting down").
+pub struct HostReadback {
+    ptr: *mut std::ffi::c_void,
+    len: usize,
+    ready: Option<StreamEvent>,
+}
+
+// SAFETY: the buffer is owned by this value alone; its copy is waited for before it is read or freed.
+unsafe impl Send for HostReadback {}
+
+impl HostReadback {
+    /// Room for `len` i64 values, for device `ordinal`.
+    pub fn new(ordinal: usize, len: usize) -> Result<HostReadback> {
+        let gpu = Gpu::get(ordinal)?;
+        gpu.ctx.bind_to_thread().map_err(OpsError::driver("binding the device's context"))?;
+        // SAFETY: a fresh allocation of len * 8 bytes (at least one), owned and freed by this value.
+        let ptr = unsafe { cudarc::driver::result::malloc_host(len.max(1) * 8, 0) }.map_err(OpsError::driver("allocating page-locked host memory"))?;
+        Ok(HostReadback { ptr, len, ready: None })
+    }
+
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    /// Queue the copy of `src` (contiguous i64, `len` values, on device `ordinal`) on torch's current
+    /// stream, behind what is queued there, then an event to wait for.
+    pub fn read_async(&mut self, ordinal: usize, src: &Tensor) -> Result<()> {
+        if src.kind() != Kind::Int64 || src.numel() != self.len || !src.is_contiguous() || src.device() != Device::Cuda(ordinal) {
+            return Err(OpsError::Shape(format!("a host readback of {} i64 values from cuda:{ordinal} was given a {:?} tensor of {} values on {:?}", self.len, src.kind(), src.numel(), src.device())));
+        }
+        self.wait()?;
+        let stream = crate::graph::current_stream(ordinal).unwrap_or(std::ptr::null_mut());
+        // SAFETY: `ptr` holds `len` i64 values and `src` as many on the device; the copy is waited for
+        // (`wait`) before the buffer is read, reused or freed.
+        unsafe {
+            let dst = std::slice::from_raw_parts_mut(self.ptr as *mut i64, self.len);
+            cudarc::driver::result::memcpy_dtoh_async(dst, src.data_ptr() as cudarc::driver::sys::CUdeviceptr, stream)
+        }
+        .map_err(OpsError::driver("queueing a copy to the host"))?;
+        self.ready = Some(StreamEvent::record(ordinal)?);
+        Ok(())
+    }
+
+    /// Block until the last queued copy has landed.
+    pub fn wait(&mut self) -> Result<()> {
+        if let Some(e) = self.ready.take() {
+            e.wait()?;
+        }
+        Ok(())
+    }
+
+    /// The values, once the copy has landed.
+    pub fn values(&mut self) -> Result<Vec<i64>> {
+        self.wait()?;
+        // SAFETY: `len` i64 values the landed copy wrote.
+        Ok(unsafe { std::slice::from_raw_parts(self.ptr as *const i64, self.len) }.to_vec())
+    }
+}
+
+impl Drop for HostReadback {
+    fn drop(&mut self) {
+        let _ = self.wait();
+        // SAFETY: from malloc_host, freed once, no copy in flight.
+        let _ = unsafe { cudarc::driver::result::free_host(self.ptr) };
+    }
+}
+
 /// The device address of `tensor` (named `name` in errors) for a kernel argument, checked to be a
 /// contiguous `kind` tensor on `gpu`; the caller keeps `tensor` alive past the launch's queueing on
 /// torch's stream (the untyped [`TensorSlice`], which checks through it, for element types cudarc

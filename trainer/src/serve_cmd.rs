@@ -150,8 +150,13 @@ pub struct WorkerTime {
     pub prefill_square: AtomicU64,
     pub step_ns: AtomicU64,
     pub steps: AtomicU64,
+    /// Steps launched behind the one in flight.
+    pub chained: AtomicU64,
     pub step_rows: AtomicU64,
     pub generate_ns: AtomicU64,
+    /// Set by [`WorkerTime::reset`]: the counts are the measured run's, so a profiled step or join
+    /// (`ogd bench serve --profile-step / --profile-join`) is one of it.
+    pub measuring: std::sync::atomic::AtomicBool,
 }
 
 impl WorkerTime {
@@ -161,9 +166,10 @@ impl WorkerTime {
 
     /// Every counter back to zero (the bench's loaded phase counts from there).
     pub fn reset(&self) {
-        for c in [&self.join_ns, &self.joined, &self.join_groups, &self.prefill_tokens, &self.prefill_square, &self.step_ns, &self.steps, &self.step_rows, &self.generate_ns] {
+        for c in [&self.join_ns, &self.joined, &self.join_groups, &self.prefill_tokens, &self.prefill_square, &self.step_ns, &self.steps, &self.chained, &self.step_rows, &self.generate_ns] {
             c.store(0, Ordering::Relaxed);
         }
+        self.measuring.store(true, Ordering::Relaxed);
     }
 
     /// As JSON: seconds in each, the joins and groups, the steps and their mean rows.
@@ -172,7 +178,7 @@ impl WorkerTime {
         let (steps, rows) = (get(&self.steps), get(&self.step_rows));
         serde_json::json!({
             "join_s": get(&self.join_ns) as f64 * 1e-9, "joined": get(&self.joined), "join_groups": get(&self.join_groups), "prefill_tokens": get(&self.prefill_tokens), "prefill_square": get(&self.prefill_square),
-            "step_s": get(&self.step_ns) as f64 * 1e-9, "steps": steps, "mean_rows_per_step": if steps > 0 { rows as f64 / steps as f64 } else { 0.0 },
+            "step_s": get(&self.step_ns) as f64 * 1e-9, "steps": steps, "chained": get(&self.chained), "mean_rows_per_step": if steps > 0 { rows as f64 / steps as f64 } else { 0.0 },
             "generate_s": get(&self.generate_ns) as f64 * 1e-9,
         })
     }
@@ -446,8 +452,25 @@ impl Generator for Loaded {
             return vec![Err(e); n];
         }
         let t = std::time::Instant::now();
+        // The join group `profile_join` names, alone inside the profiler's range.
+        let profiled = match (self.running.as_ref().and_then(|r| r.profile_join), self.device) {
+            (Some(k), tch::Device::Cuda(d)) if time.measuring.load(Ordering::Relaxed) && time.join_groups.load(Ordering::Relaxed) + 1 >= k => {
+                self.running.as_mut().expect("checked").profile_join = None;
+                tch::Cuda::synchronize(d as i64);
+                ogd_ops::cuda::Gpu::get(d).ok()
+            }
+            _ => None,
+        };
         let results = if self.running.as_ref().is_some_and(|r| r.chunked) {
             group.into_iter().map(|(key, job, prompt)| self.join(key, job, prompt, sink)).collect()
+        } else if let Some(gpu) = profiled {
+            let d = gpu.ordinal() as i64;
+            gpu.profiled(|| -> anyhow::Result<Vec<Result<(), String>>> {
+                let r = self.join_group(group, sink).unwrap_or_else(|e| vec![Err(e); n]);
+                tch::Cuda::synchronize(d);
+                Ok(r)
+            })
+            .unwrap_or_else(|e| vec![Err(e.to_string()); n])
         } else {
             self.join_group(group, sink).unwrap_or_else(|e| vec![Err(e); n])
         };
@@ -514,11 +537,31 @@ impl Generator for Loaded {
             return stream(r, tokens, &self.tok, sink);
         }
         let launch = |r: &mut Running| tch::no_grad(|| r.batch.launch(lm, &mut ogd_models::layer_loop::Resident)).map_err(|e| e.to_string());
+        if let (Some(at), tch::Device::Cuda(d)) = (r.profile_at, self.device) {
+            if self.time.measuring.load(Ordering::Relaxed) && self.time.steps.load(Ordering::Relaxed) >= at {
+                // This step alone inside the profiler's range (ncu --profile-from-start off), the
+                // card idle on both sides.
+                r.profile_at = None;
+                while r.batch.in_flight() > 0 {
+                    let tokens = r.batch.collect().map_err(|e| e.to_string())?;
+                    r.unfed.extend(tokens);
+                }
+                tch::Cuda::synchronize(d as i64);
+                let gpu = ogd_ops::cuda::Gpu::get(d).map_err(|e| e.to_string())?;
+                gpu.profiled(|| -> anyhow::Result<()> {
+                    launch(r).map_err(anyhow::Error::msg)?;
+                    tch::Cuda::synchronize(d as i64);
+                    Ok(())
+                })
+                .map_err(|e| e.to_string())?;
+            }
+        }
         if r.batch.in_flight() == 0 {
             launch(r)?;
         }
         if r.chain && r.batch.can_chain() {
             launch(r)?;
+            self.time.chained.fetch_add(1, Ordering::Relaxed);
         }
         let earlier = std::mem::take(&mut r.unfed);
         stream(r, earlier, &self.tok, sink)?;
@@ -582,6 +625,10 @@ pub struct Running {
     /// Overlapped steps chained where every row is greedy (`Batcher::can_chain`; not with
     /// `--unchained-steps`).
     chain: bool,
+    /// Profile the overlapped step that follows this many steps (`ogd bench serve --profile-step`).
+    pub profile_at: Option<u64>,
+    /// Profile the prefill of this join group (1: the first; `ogd bench serve --profile-join`).
+    pub profile_join: Option<u64>,
 }
 
 /// How a running batch prefills its newcomers, attends and steps (`--batching continuous` of `ogd
@@ -644,7 +691,7 @@ impl Running {
             }
         }
         let overlap = opts.prefill_chunk == 0 && !opts.serial_steps;
-        Ok(Running { batch, jobs: (0..rows).map(|_| None).collect(), chunked: opts.prefill_chunk > 0, overlap, unfed: Vec::new(), chain: overlap && !opts.unchained_steps })
+        Ok(Running { batch, jobs: (0..rows).map(|_| None).collect(), chunked: opts.prefill_chunk > 0, overlap, unfed: Vec::new(), chain: overlap && !opts.unchained_steps, profile_at: None, profile_join: None })
     }
 }
 

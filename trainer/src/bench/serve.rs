@@ -54,6 +54,14 @@ pub struct ServeBenchArgs {
     /// over the loaded run, rated against the card's peak; slows the prefill down.
     #[arg(long)]
     pub phases: bool,
+    /// Profile one running step of the loaded run (after this many; 0: none) inside the CUDA
+    /// profiler's range, alone (`ncu --profile-from-start off --graph-profiling node`).
+    #[arg(long, default_value_t = 0)]
+    pub profile_step: u64,
+    /// Profile the prefill of this join group of the loaded run (1: the first; 0: none), alone
+    /// inside the CUDA profiler's range.
+    #[arg(long, default_value_t = 0)]
+    pub profile_join: u64,
     #[arg(long)]
     pub json: Option<PathBuf>,
 }
@@ -127,8 +135,15 @@ pub fn run(a: &ServeBenchArgs) -> anyhow::Result<()> {
     let text_ids = bias.iter().filter(|b| **b == 0.0).count();
     ensure!(text_ids > 0, "the tokenizer {} writes no id of the model's vocabulary as text", a.tokenizer.display());
     model.language_model.logit_bias = Some(tch::Tensor::f_from_slice(&bias)?.f_to_kind(kind)?.f_to_device(dev)?);
+    ensure!(a.profile_join == 0 || (dev.is_cuda() && a.batching == Batching::Continuous && a.batch.prefill_chunk == 0), "--profile-join profiles a group's prefill: it needs --device cuda and continuous batching without --prefill-chunk");
+    ensure!(a.profile_step == 0 || (dev.is_cuda() && a.batching == Batching::Continuous && a.batch.prefill_chunk == 0 && !a.batch.serial_steps), "--profile-step profiles an overlapped running step: it needs --device cuda and continuous batching without --prefill-chunk or --serial-steps");
     let running = match a.batching {
-        Batching::Continuous => Some(Running::new(&model, a.max_batch.max(1), a.max_context, &a.batch)?),
+        Batching::Continuous => {
+            let mut r = Running::new(&model, a.max_batch.max(1), a.max_context, &a.batch)?;
+            r.profile_at = (a.profile_step > 0).then_some(a.profile_step);
+            r.profile_join = (a.profile_join > 0).then_some(a.profile_join);
+            Some(r)
+        }
         Batching::Static => None,
     };
     eprintln!("built the student ({} LLM layers) in {:.1} s", cfg.llm.num_hidden_layers, t0.elapsed().as_secs_f64());
