@@ -156,7 +156,7 @@ step bench-distill-fp8-modules bash -c "rc=0; for s in ${OGD_FP8_MODULE_SETS:-ga
 step bench-model-nemo-fp8-modules bash -c "for s in ${OGD_FP8_MODULE_SETS:-gate_proj,up_proj q_proj,k_proj,v_proj,o_proj,gate_proj,up_proj gate_proj,up_proj,down_proj}; do '$OGD_BIN' bench model --seq 4096 --batch 2 --no-checkpointing --chunk 1024 --fp8-base ${OGD_FP8_MODULES_MODE:-all} --fp8-modules \$s --json '$OUT/bench-model-nemo-ogd-fp8-${OGD_FP8_MODULES_MODE:-all}-'\$s.json || exit 1; done"
 step bench-model-nemo-fp8 bash -c "for m in all forward; do '$OGD_BIN' bench model --seq 4096 --batch 2 --no-checkpointing --chunk 1024 --fp8-base \$m --json '$OUT/bench-model-nemo-ogd-fp8-'\$m.json || exit 1; done"
 # Each of ogd's GPU kernels against its composite or libtorch's op (doctor's checks by name).
-step doctor-kernels bash -c "'$OGD_BIN' doctor --gpu --json > '$OUT/doctor.json'; python3 scripts/reference/doctor_checks.py '$OUT/doctor.json' nvrtc-kernel dropout-kernel worst-axis-kernel swiglu-kernel rms-norm-kernel attach-grad-scale rope-kv-kernel rope-seq-kernel decode-attention-kernel decode-gemv-kernel fp8-linear batcher-graph"
+step doctor-kernels bash -c "'$OGD_BIN' doctor --gpu --json > '$OUT/doctor.json'; python3 scripts/reference/doctor_checks.py '$OUT/doctor.json' nvrtc-kernel dropout-kernel worst-axis-kernel swiglu-kernel rms-norm-kernel attach-grad-scale rope-kv-kernel rope-seq-kernel decode-attention-kernel decode-gemv-kernel fp8-linear batcher-graph packed-attention"
 # RoPE by rotate_half (the old kernels; the same bits) beside bench-distill's roll, one switch apart.
 step bench-distill-rope-rotate-half bash -c "'$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --rope-rotate-half --json '$OUT/bench-distill-ogd-rope-rotate-half.json' &&
   '$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --batch 4 --micro-batch 4 --no-checkpointing --rope-rotate-half --json '$OUT/bench-distill-ogd-norecompute-mb4-rope-rotate-half.json'"
@@ -319,6 +319,9 @@ step profile-serve bash -c "for w in 'step 100' 'join 2'; do set -- \$w; ncu --p
   python3 scripts/reference/kernel_table.py '$OUT/ncu-serve-'\$1.csv --json '$OUT/kernels-serve-'\$1.json || exit 1; done"
 step profile-generate-b32 bash -c "ncu --profile-from-start off --graph-profiling node --csv --metrics gpu__time_duration.sum,dram__bytes.sum '$OGD_BIN' bench generate --batches 32 --paths fused --new 8 --check 0 --profile-step > '$OUT/ncu-generate-b32.csv' 2> '$OUT/ncu-generate-b32.err';
   python3 scripts/reference/kernel_table.py '$OUT/ncu-generate-b32.csv' --json '$OUT/kernels-generate-b32.json'"
+# A packed group's prompts attending one call each (--packed-attention-each) beside the default, one
+# variable-length FlashAttention launch a layer.
+step bench-serve-continuous-fused-packed-attention-each "$OGD_BIN" bench serve --batching continuous --decode fused --packed-attention-each --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-fused-packed-attention-each.json"
 # Where the newcomers' prefill goes (attention, MLP, norms; each edge synchronised, so slower).
 step bench-serve-continuous-fused-phases "$OGD_BIN" bench serve --batching continuous --decode fused --phases --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-fused-phases.json"
 step bench-serve-continuous-fused-padded "$OGD_BIN" bench serve --batching continuous --decode fused --padded-prefill --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-fused-padded.json"

@@ -170,6 +170,15 @@ pub fn set_rope_by_roll(on: bool) {
     ROPE_BY_ROLL.store(on, std::sync::atomic::Ordering::Relaxed);
 }
 
+static PACKED_VARLEN: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(true);
+
+/// Whether sequences packed into one row ([`Context::packed`]) attend in one variable-length
+/// FlashAttention launch where it applies (the default: CUDA, bf16 or f16, no gradient) or by one
+/// attention call each (`false`: the comparison; the only way elsewhere).
+pub fn set_packed_varlen(on: bool) {
+    PACKED_VARLEN.store(on, std::sync::atomic::Ordering::Relaxed);
+}
+
 /// Keys and values of the positions seen so far, per layer ([B, kv heads, T, d] each). Kept outside
 /// the modules, so a forward needs no `&mut` model.
 #[derive(Default)]
@@ -256,6 +265,14 @@ impl Attention {
                 let total: i64 = lengths.iter().sum();
                 if b != 1 || total != s || k.size()[2] != s || lengths.iter().any(|&l| l < 1) {
                     return Err(crate::ModelError::Input(format!("packed sequences of lengths {lengths:?} over {b} rows of {s} tokens (and {} keys): expected one row of exactly their tokens, none cached before", k.size()[2])));
+                }
+                // [total, heads, d] views of the rotated projections (their own layout before the
+                // transposes above) for the one-launch kernel.
+                let flat = |t: &Tensor| -> Result<Tensor> { Ok(t.f_transpose(1, 2)?.f_squeeze_dim(0)?) };
+                if PACKED_VARLEN.load(std::sync::atomic::Ordering::Relaxed) {
+                    if let Some(o) = ogd_ops::kernels::flash_varlen(&flat(&q)?, &flat(&k)?, &flat(&v)?, lengths)? {
+                        return Ok(o.f_reshape([b, s, self.heads * self.head_dim])?);
+                    }
                 }
                 let mut parts = Vec::with_capacity(lengths.len());
                 let mut at = 0;

@@ -275,6 +275,21 @@ extern "C" int ogd_fp8_op(int op, at::Tensor* a, at::Tensor* b, int composite, a
     }
 }
 
+// Causal attention over sequences packed one after another (q [total, heads, d], k and v [total, kv
+// heads, d], cu_seqlens int32 [n + 1] on the device, the longest `max_len`): FlashAttention-2's
+// variable-length forward, one launch for every sequence (at::_flash_attention_forward; CUDA, bf16 or
+// f16). Returns the output [total, heads, d], or null with a malloc'ed message.
+extern "C" at::Tensor* ogd_flash_varlen(at::Tensor* q, at::Tensor* k, at::Tensor* v, at::Tensor* cu_seqlens, int64_t max_len, char** error) {
+    try {
+        *error = nullptr;
+        auto out = at::_flash_attention_forward(*q, *k, *v, *cu_seqlens, *cu_seqlens, max_len, max_len, 0.0, /*is_causal=*/true, /*return_debug_mask=*/false);
+        return new at::Tensor(std::get<0>(out));
+    } catch (const std::exception& e) {
+        *error = strdup(e.what());
+        return nullptr;
+    }
+}
+
 extern "C" at::Tensor* ogd_attach_grad2(at::Tensor* a, at::Tensor* b, at::Tensor* value, at::Tensor* partials, char** error) {
     try {
         *error = nullptr;

@@ -40,6 +40,58 @@ extern "C" {
     fn ogd_set_scale_kernel(f: ScaleFn);
     fn free(ptr: *mut std::ffi::c_void);
     fn strdup(s: *const c_char) -> *mut c_char;
+    fn ogd_flash_varlen(
+        q: *mut torch_sys::C_tensor,
+        k: *mut torch_sys::C_tensor,
+        v: *mut torch_sys::C_tensor,
+        cu_seqlens: *mut torch_sys::C_tensor,
+        max_len: i64,
+        error: *mut *mut c_char,
+    ) -> *mut torch_sys::C_tensor;
+}
+
+/// Causal attention of sequences of `lengths` packed one after another: q [total, heads, d], k and v
+/// [total, kv heads, d] (kv heads dividing heads) -> [total, heads, d], by FlashAttention-2's
+/// variable-length forward in one launch (csrc/autograd.cpp; CUDA, bf16 or f16, no gradient). None
+/// where it does not apply (the caller attends sequence by sequence).
+pub fn flash_varlen(q: &Tensor, k: &Tensor, v: &Tensor, lengths: &[i64]) -> Result<Option<Tensor>> {
+    let (qs, ks) = (q.size(), k.size());
+    let applies = q.device().is_cuda()
+        && matches!(q.kind(), Kind::BFloat16 | Kind::Half)
+        && k.kind() == q.kind()
+        && v.kind() == q.kind()
+        && !q.requires_grad()
+        && !k.requires_grad()
+        && !v.requires_grad()
+        && qs.len() == 3
+        && ks.len() == 3
+        && v.size() == ks
+        && ks[0] == qs[0]
+        && ks[2] == qs[2]
+        && ks[1] > 0
+        && qs[1] % ks[1] == 0
+        && qs[2] % 8 == 0
+        && qs[2] <= 256
+        && lengths.iter().all(|&l| l > 0)
+        && lengths.iter().sum::<i64>() == qs[0];
+    if !applies {
+        return Ok(None);
+    }
+    let mut cu = Vec::with_capacity(lengths.len() + 1);
+    cu.push(0i32);
+    for &l in lengths {
+        let l = i32::try_from(l).map_err(|_| OpsError::Shape(format!("a packed sequence of {l} tokens")))?;
+        cu.push(cu.last().copied().unwrap_or(0) + l);
+    }
+    let cu = Tensor::f_from_slice(&cu)?.f_to_device(q.device())?;
+    let max_len = lengths.iter().copied().max().unwrap_or(0);
+    // The kernel takes each head's rows contiguous in d.
+    let (q, k, v) = (q.f_contiguous()?, k.f_contiguous()?, v.f_contiguous()?);
+    let mut error: *mut c_char = std::ptr::null_mut();
+    // SAFETY: four live tch tensors (at::Tensor*) the shim only reads; it returns a new heap tensor, or
+    // null with a malloc'ed message.
+    let out = unsafe { ogd_flash_varlen(q.as_ptr() as *mut _, k.as_ptr() as *mut _, v.as_ptr() as *mut _, cu.as_ptr() as *mut _, max_len, &mut error) };
+    shim_tensor(out, error).map(Some)
 }
 
 type ScaleFn = unsafe extern "C" fn(*mut torch_sys::C_tensor, *mut torch_sys::C_tensor) -> *mut c_char;

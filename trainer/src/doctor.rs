@@ -138,6 +138,7 @@ pub fn run(args: &DoctorArgs) -> anyhow::Result<ExitCode> {
     checks.push("decode-gemv-kernel", Need::Gpu, if gpu_ready { decode_gemv_kernel_check() } else { Err(skip()) });
     checks.push("fp8-linear", Need::Gpu, if gpu_ready { fp8_linear_check() } else { Err(skip()) });
     checks.push("rope-seq-kernel", Need::Gpu, if gpu_ready { rope_seq_check() } else { Err(skip()) });
+    checks.push("packed-attention", Need::Gpu, if gpu_ready { packed_attention_check() } else { Err(skip()) });
     checks.push("host-offload", Need::Gpu, if gpu_ready { host_offload_check() } else { Err(skip()) });
     checks.push("host-link", Need::Gpu, if gpu_ready { host_link_check() } else { Err(skip()) });
     checks.push("batcher-graph", Need::Gpu, if gpu_ready { batcher_graph_check() } else { Err(skip()) });
@@ -819,6 +820,41 @@ fn rope_seq_check() -> Result<String, (Status, String)> {
         let t = bf(Tensor::f_ones([4, 16], (Kind::Float, dev))?)?;
         anyhow::ensure!(ogd_ops::rope::apply_seq(&grad, &t, &t)?.is_none(), "the kernel took a tensor that needs a gradient");
         Ok(format!("equal to the composite bit for bit at {}; declines a tensor that needs a gradient", said.join(", ")))
+    };
+    run().map_err(failed)
+}
+
+/// Packed prefill's attention in one variable-length FlashAttention launch (`ogd_ops::kernels::
+/// flash_varlen`) against libtorch's causal attention sequence by sequence (what the switch off runs):
+/// InternVL3-8B's heads (28 query, 4 key-value, d 128) over sequences of 1 to 1,500 tokens, and the
+/// 1B's (14 / 2, d 64); bf16.
+fn packed_attention_check() -> Result<String, (Status, String)> {
+    let run = || -> anyhow::Result<String> {
+        let key = ogd_ops::rng::Key::new(23);
+        let dev = Device::Cuda(0);
+        let mut said = Vec::new();
+        for (heads, kv, d, lengths) in [(28i64, 4i64, 128i64, vec![1i64, 17, 300, 64, 1500, 2]), (14, 2, 64, vec![1692, 40])] {
+            let total: i64 = lengths.iter().sum();
+            let x = |i: u64, h: i64| -> anyhow::Result<Tensor> { Ok(ogd_ops::rng::normal(key.fold(i * 7 + d as u64), &[total, h, d], Kind::Float, dev)?.f_mul_scalar(2.0)?.f_to_kind(Kind::BFloat16)?) };
+            let (q, k, v) = (x(1, heads)?, x(2, kv)?, x(3, kv)?);
+            let ours = tch::no_grad(|| ogd_ops::kernels::flash_varlen(&q, &k, &v, &lengths))?.ok_or_else(|| anyhow::anyhow!("the kernel declined {heads}/{kv} heads of d {d}"))?;
+            let mut at = 0;
+            let mut worst = 0f64;
+            for &l in &lengths {
+                let part = |t: &Tensor| -> anyhow::Result<Tensor> { Ok(t.f_narrow(0, at, l)?.f_transpose(0, 1)?.f_unsqueeze(0)?) };
+                let (pq, pk, pv) = (part(&q)?, part(&k)?, part(&v)?);
+                let want = tch::no_grad(|| Tensor::f_scaled_dot_product_attention(&pq, &pk, &pv, None::<&Tensor>, 0.0, true, None, true))?.f_squeeze_dim(0)?.f_transpose(0, 1)?;
+                let got = ours.f_narrow(0, at, l)?;
+                let gap = f64::try_from((got.f_to_kind(Kind::Float)? - want.f_to_kind(Kind::Float)?).f_abs()?.f_max()?)?;
+                let scale = f64::try_from(want.f_to_kind(Kind::Float)?.f_abs()?.f_max()?)?.max(1e-6);
+                worst = worst.max(gap / scale);
+                at += l;
+            }
+            // FlashAttention-2 either way: the same tiles, at most a bf16 rounding apart.
+            anyhow::ensure!(worst <= 8e-3, "{heads}/{kv} heads, d {d}: {worst:.2e} of the largest value from the attention sequence by sequence");
+            said.push(format!("{heads}/{kv} heads d {d} over {lengths:?}: {worst:.1e}"));
+        }
+        Ok(format!("one variable-length launch equals causal attention sequence by sequence within a bf16 rounding ({})", said.join("; ")))
     };
     run().map_err(failed)
 }

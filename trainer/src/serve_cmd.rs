@@ -668,6 +668,10 @@ pub struct BatchOptions {
     /// request and layer (the comparison), not by one gather and scatter per layer (the default).
     #[arg(long)]
     pub install_each: bool,
+    /// Continuous batching: a packed group's prompts attend one attention call each (the
+    /// comparison), not all in one variable-length FlashAttention launch (the default on CUDA, bf16).
+    #[arg(long)]
+    pub packed_attention_each: bool,
 }
 
 impl Running {
@@ -680,6 +684,7 @@ impl Running {
         batch.set_mixed_prefill(opts.mixed_prefill);
         batch.set_live_span(!opts.full_span);
         batch.set_install_each(opts.install_each);
+        ogd_models::qwen2::set_packed_varlen(!opts.packed_attention_each);
         if opts.prefill_chunk > 0 {
             batch.set_prefill_chunk(opts.prefill_chunk);
         }
