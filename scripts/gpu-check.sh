@@ -322,6 +322,9 @@ step profile-generate-b32 bash -c "ncu --profile-from-start off --graph-profilin
 # A packed group's prompts attending one call each (--packed-attention-each) beside the default, one
 # variable-length FlashAttention launch a layer.
 step bench-serve-continuous-fused-packed-attention-each "$OGD_BIN" bench serve --batching continuous --decode fused --packed-attention-each --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-fused-packed-attention-each.json"
+# The running step attending by the split kernel (which skips the chunks before each row's first key
+# and past the write column) beside the default (two GEMMs at 32 rows, over the live span).
+step bench-serve-continuous-fused-split-attention "$OGD_BIN" bench serve --batching continuous --decode fused --decode-attention split --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-fused-split-attention.json"
 # Where the newcomers' prefill goes (attention, MLP, norms; each edge synchronised, so slower).
 step bench-serve-continuous-fused-phases "$OGD_BIN" bench serve --batching continuous --decode fused --phases --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-fused-phases.json"
 step bench-serve-continuous-fused-padded "$OGD_BIN" bench serve --batching continuous --decode fused --padded-prefill --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-fused-padded.json"

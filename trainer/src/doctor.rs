@@ -627,8 +627,9 @@ fn swiglu_kernel_check() -> Result<String, (Status, String)> {
 
 /// The fused decode step's split attention kernel (`--decode-attention split`, kernels/decode.cu)
 /// against the same attention in f32 tensor ops, at InternVL3-8B's heads (4 kv heads of 7 query rows,
-/// d 128) over 1,696 slots, batch 1 and 32, each sample's valid slots ending at its own place (whole
-/// 64-slot chunks masked out): within a bf16 rounding of the largest value.
+/// d 128) over 1,696 slots, batch 1 and 32, each sample's valid slots starting and ending at its own
+/// place (as a running batch leaves them: whole 64-slot chunks masked out before and after, which the
+/// kernel skips): within a bf16 rounding of the largest value.
 fn decode_attention_kernel_check() -> Result<String, (Status, String)> {
     let run = || -> anyhow::Result<String> {
         let key = ogd_ops::rng::Key::new(16);
@@ -639,8 +640,10 @@ fn decode_attention_kernel_check() -> Result<String, (Status, String)> {
             let bh = b * kvh;
             let draw = |k: u64, shape: &[i64]| -> anyhow::Result<Tensor> { Ok(ogd_ops::rng::normal(key.fold(k), shape, Kind::Float, dev)?.f_to_kind(Kind::BFloat16)?) };
             let (q, k, v) = (draw(b as u64, &[bh, g, d])?, draw(100 + b as u64, &[bh, slots, d])?, draw(200 + b as u64, &[bh, slots, d])?);
-            // Sample i's valid slots: the first 1,000 + 20 i (the rest -inf), as a left-padded batch leaves them.
-            let valid = Tensor::f_arange(slots, (Kind::Int64, dev))?.f_unsqueeze(0)?.f_lt_tensor(&(Tensor::f_arange(b, (Kind::Int64, dev))?.f_mul_scalar(20)?.f_add_scalar(1000)?.f_unsqueeze(1)?))?;
+            // Sample i's valid slots: [37 i, 1,000 + 20 i) (the rest -inf), as a running batch leaves them.
+            let column = Tensor::f_arange(slots, (Kind::Int64, dev))?.f_unsqueeze(0)?;
+            let sample = Tensor::f_arange(b, (Kind::Int64, dev))?.f_unsqueeze(1)?;
+            let valid = column.f_lt_tensor(&sample.f_mul_scalar(20)?.f_add_scalar(1000)?)?.f_logical_and(&column.f_ge_tensor(&sample.f_mul_scalar(37)?)?)?;
             let mask = Tensor::f_zeros([b, slots], (Kind::Float, dev))?.f_masked_fill(&valid.f_logical_not()?, f64::NEG_INFINITY)?;
             let mask = mask.f_view([b, 1, 1, slots])?.f_expand([b, kvh, g, slots], false)?.f_contiguous()?.f_view([bh, g, slots])?;
             let ours = ogd_ops::decode::attend_split(&q, &k, &v, &mask)?.ok_or_else(|| anyhow::anyhow!("the split kernel did not apply to bf16 CUDA tensors"))?;
@@ -651,7 +654,7 @@ fn decode_attention_kernel_check() -> Result<String, (Status, String)> {
             anyhow::ensure!(gap <= 8e-3, "batch {b}: {gap:.1e} of the largest value from the f32 attention; tolerance 8e-3");
             worst = worst.max(gap);
         }
-        Ok(format!("split decode attention kernel equals the f32 attention within {worst:.1e} of the largest value (batch 1 and 32, InternVL3-8B's heads, 1,696 slots, masked chunks)"))
+        Ok(format!("split decode attention kernel equals the f32 attention within {worst:.1e} of the largest value (batch 1 and 32, InternVL3-8B's heads, 1,696 slots, masked chunks before and after each sample's)"))
     };
     run().map_err(failed)
 }

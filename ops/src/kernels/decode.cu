@@ -98,6 +98,24 @@ __device__ void attention_split(const unsigned short* q, const unsigned short* k
     const int s0 = split * C, n = min(C, slots - s0);
     const int a_slot = t >> 1, a_half = t & 1;          // scores: slot s0 + a_slot, its half a_half
     const int pair = t % PAIRS, group = t / PAIRS;       // values: dimensions 2 pair, 2 pair + 1
+    // The mask first: a chunk every query row of which is masked (a running batch's row before its
+    // first key, the columns past the write column) is written as an empty partial (max -inf, sum 0,
+    // acc 0: what its arithmetic would give) without reading its keys and values.
+    float mk[G];
+#pragma unroll
+    for (int j = 0; j < G; ++j) mk[j] = j < g && a_slot < n ? mask[((long long)bh * g + j) * slots + s0 + a_slot] : DECODE_NEG_INF;
+    bool live = false;
+#pragma unroll
+    for (int j = 0; j < G; ++j) live |= mk[j] != DECODE_NEG_INF;
+    if (!__syncthreads_or(live)) {
+        const long long row = (long long)bh * splits + split;
+        for (int idx = t; idx < g * D; idx += blockDim.x) part_acc[row * g * D + idx] = 0.0f;
+        if (t < g) {
+            part_m[row * g + t] = DECODE_NEG_INF;
+            part_l[row * g + t] = 0.0f;
+        }
+        return;
+    }
     uint4 kr[K16];
     if (a_slot < n) {
         const uint4* src = reinterpret_cast<const uint4*>(k + ((long long)bh * slots + s0 + a_slot) * D + a_half * HALF);
@@ -110,9 +128,6 @@ __device__ void attention_split(const unsigned short* q, const unsigned short* k
         const int sl = group * PER + i;
         vr[i] = sl < n ? *reinterpret_cast<const unsigned int*>(v + ((long long)bh * slots + s0 + sl) * D + 2 * pair) : 0u;
     }
-    float mk[G];
-#pragma unroll
-    for (int j = 0; j < G; ++j) mk[j] = j < g && a_slot < n ? mask[((long long)bh * g + j) * slots + s0 + a_slot] : DECODE_NEG_INF;
     // q's rows into shared memory, the loads issued together as well (a loop would wait on each).
     constexpr int QR = G * D / 128;
     unsigned short qv[QR];
