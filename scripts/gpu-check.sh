@@ -156,7 +156,7 @@ step bench-distill-fp8-modules bash -c "rc=0; for s in ${OGD_FP8_MODULE_SETS:-ga
 step bench-model-nemo-fp8-modules bash -c "for s in ${OGD_FP8_MODULE_SETS:-gate_proj,up_proj q_proj,k_proj,v_proj,o_proj,gate_proj,up_proj gate_proj,up_proj,down_proj}; do '$OGD_BIN' bench model --seq 4096 --batch 2 --no-checkpointing --chunk 1024 --fp8-base ${OGD_FP8_MODULES_MODE:-all} --fp8-modules \$s --json '$OUT/bench-model-nemo-ogd-fp8-${OGD_FP8_MODULES_MODE:-all}-'\$s.json || exit 1; done"
 step bench-model-nemo-fp8 bash -c "for m in all forward; do '$OGD_BIN' bench model --seq 4096 --batch 2 --no-checkpointing --chunk 1024 --fp8-base \$m --json '$OUT/bench-model-nemo-ogd-fp8-'\$m.json || exit 1; done"
 # Each of ogd's GPU kernels against its composite or libtorch's op (doctor's checks by name).
-step doctor-kernels bash -c "'$OGD_BIN' doctor --gpu --json > '$OUT/doctor.json'; python3 scripts/reference/doctor_checks.py '$OUT/doctor.json' nvrtc-kernel dropout-kernel worst-axis-kernel swiglu-kernel rms-norm-kernel attach-grad-scale rope-kv-kernel rope-seq-kernel decode-attention-kernel decode-gemv-kernel fp8-linear batcher-graph packed-attention"
+step doctor-kernels bash -c "'$OGD_BIN' doctor --gpu --json > '$OUT/doctor.json'; python3 scripts/reference/doctor_checks.py '$OUT/doctor.json' nvrtc-kernel dropout-kernel worst-axis-kernel swiglu-kernel rms-norm-kernel attach-grad-scale rope-kv-kernel rope-seq-kernel decode-attention-kernel decode-gemv-kernel fp8-linear batcher-graph packed-attention decode-softmax-kernel"
 # RoPE by rotate_half (the old kernels; the same bits) beside bench-distill's roll, one switch apart.
 step bench-distill-rope-rotate-half bash -c "'$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --rope-rotate-half --json '$OUT/bench-distill-ogd-rope-rotate-half.json' &&
   '$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --batch 4 --micro-batch 4 --no-checkpointing --rope-rotate-half --json '$OUT/bench-distill-ogd-norecompute-mb4-rope-rotate-half.json'"
@@ -268,6 +268,7 @@ step bench-generate-cublas "$OGD_BIN" bench generate ${OGD_BENCH_GENERATE_ARGS:-
 step bench-generate-gemm-attention "$OGD_BIN" bench generate ${OGD_BENCH_GENERATE_ARGS:-} --decode-attention gemm --json "$OUT/bench-generate-ogd-attention-gemm.json"
 # RoPE and the cache writes by libtorch's ops (--decode-rope-ops) beside the default one kernel (held
 # to them bit for bit by doctor-kernels' rope-kv-kernel).
+step bench-generate-softmax-ops "$OGD_BIN" bench generate ${OGD_BENCH_GENERATE_ARGS:-} --decode-softmax-ops --json "$OUT/bench-generate-ogd-softmax-ops.json"
 step bench-generate-rope-ops "$OGD_BIN" bench generate ${OGD_BENCH_GENERATE_ARGS:-} --decode-rope-ops --json "$OUT/bench-generate-ogd-rope-ops.json"
 step bench-generate-check "$OGD_BIN" bench generate --batches 1,32 --paths plain,fused --new 72 --check 64 --json "$OUT/bench-generate-ogd-check.json"
 # The same in f32 (rounding no longer decides a random model's near-ties: a wrong result, not a tie,
@@ -325,6 +326,8 @@ step bench-serve-continuous-fused-packed-attention-each "$OGD_BIN" bench serve -
 # The running step attending by the split kernel (which skips the chunks before each row's first key
 # and past the write column) beside the default (two GEMMs at 32 rows, over the live span).
 step bench-serve-continuous-fused-split-attention "$OGD_BIN" bench serve --batching continuous --decode fused --decode-attention split --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-fused-split-attention.json"
+# The attention softmax by libtorch's softmax and a copy (--decode-softmax-ops) beside ogd's one kernel.
+step bench-serve-continuous-fused-softmax-ops "$OGD_BIN" bench serve --batching continuous --decode fused --decode-softmax-ops --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-fused-softmax-ops.json"
 # Where the newcomers' prefill goes (attention, MLP, norms; each edge synchronised, so slower).
 step bench-serve-continuous-fused-phases "$OGD_BIN" bench serve --batching continuous --decode fused --phases --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-fused-phases.json"
 step bench-serve-continuous-fused-padded "$OGD_BIN" bench serve --batching continuous --decode fused --padded-prefill --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-fused-padded.json"

@@ -95,14 +95,18 @@ pub struct DecodeKernels {
     /// on an H100 (1.22x the bound; session 32); at 4 samples the kernel was slower (7.63 against 6.67
     /// ms), so larger batches keep cuBLAS.
     pub gemv: bool,
+    /// The GEMM attention's softmax and its rounding to bf16 by one kernel (`ogd_ops::decode::
+    /// softmax_rows_bf16`) instead of libtorch's softmax and a copy, two launches a layer, whose
+    /// softmax ran a warp a row at ~400 GB/s over a running batch's scores (ncu, H100, session 35).
+    pub softmax_kernel: bool,
 }
 
 impl DecodeKernels {
-    pub const DEFAULT: DecodeKernels = DecodeKernels { attention: DecodeAttention::Auto, norm_kernel: true, rope_kernel: true, gemv: true };
+    pub const DEFAULT: DecodeKernels = DecodeKernels { attention: DecodeAttention::Auto, norm_kernel: true, rope_kernel: true, gemv: true, softmax_kernel: true };
 
     /// The report's fields (`ogd bench generate|serve`).
     pub fn to_json(self) -> serde_json::Value {
-        serde_json::json!({"attention": self.attention.name(), "norm_kernel": self.norm_kernel, "rope_kernel": self.rope_kernel, "gemv": self.gemv})
+        serde_json::json!({"attention": self.attention.name(), "norm_kernel": self.norm_kernel, "rope_kernel": self.rope_kernel, "gemv": self.gemv, "softmax_kernel": self.softmax_kernel})
     }
 }
 
@@ -602,11 +606,11 @@ pub(crate) fn attend_cache(a: &crate::qwen2::Attention, q: &Tensor, k_cache: &Te
                 if k_cache.device().is_cuda() && fused.is_some_and(|(f, _)| f.kernels.attention == DecodeAttention::Split) {
                     FELL_BACK.call_once(|| tracing::warn!(kind = ?k_cache.kind(), g, d, slots, "--decode-attention split does not apply here (it takes bf16, d 64 or 128, at most 8 query rows a kv head, 16,384 slots): attending by GEMMs"));
                 }
-                attend_by_gemms(&grouped, k_cache, v_cache, mask)?
+                attend_by_gemms(&grouped, k_cache, v_cache, mask, fused.is_some_and(|(f, _)| f.kernels.softmax_kernel))?
             }
         }
     } else if fused.is_some_and(|(f, _)| f.attends_by_gemm()) {
-        attend_by_gemms(&grouped, k_cache, v_cache, mask)?
+        attend_by_gemms(&grouped, k_cache, v_cache, mask, fused.is_some_and(|(f, _)| f.kernels.softmax_kernel))?
     } else {
         Tensor::f_scaled_dot_product_attention(&grouped, k_cache, v_cache, Some(mask), 0.0, false, None, false)?
     }
@@ -618,8 +622,9 @@ pub(crate) fn attend_cache(a: &crate::qwen2::Attention, q: &Tensor, k_cache: &Te
 /// under `mask` (additive, f32, [B x kv heads, group, slots]) by two batched GEMMs
 /// ([`DecodeAttention::Gemm`]): the scores q k^T / sqrt(d) + mask in f32 (bf16 products accumulated
 /// and written in f32 on CUDA, as the fused attention kernels keep them), a softmax in f32, its
-/// probabilities rounded to the values' dtype for the second GEMM (as those kernels do).
-fn attend_by_gemms(q: &Tensor, k: &Tensor, v: &Tensor, mask: &Tensor) -> Result<Tensor> {
+/// probabilities rounded to the values' dtype for the second GEMM (as those kernels do); with
+/// `softmax_kernel`, the softmax and the rounding to bf16 by one kernel where it applies.
+fn attend_by_gemms(q: &Tensor, k: &Tensor, v: &Tensor, mask: &Tensor, softmax_kernel: bool) -> Result<Tensor> {
     let (b, kvh, g, d) = (q.size()[0], q.size()[1], q.size()[2], q.size()[3]);
     let slots = k.size()[2];
     let kind = v.kind();
@@ -632,7 +637,11 @@ fn attend_by_gemms(q: &Tensor, k: &Tensor, v: &Tensor, mask: &Tensor) -> Result<
         // libtorch has the mixed-precision baddbmm on CUDA only.
         mask.f_baddbmm(&q3.f_to_kind(Kind::Float)?, &kt.f_to_kind(Kind::Float)?, 1.0, scale)?
     };
-    let p = scores.f_softmax(-1, Kind::Float)?.f_to_kind(kind)?;
+    let fused = if softmax_kernel && kind == Kind::BFloat16 { ogd_ops::decode::softmax_rows_bf16(&scores)? } else { None };
+    let p = match fused {
+        Some(p) => p,
+        None => scores.f_softmax(-1, Kind::Float)?.f_to_kind(kind)?,
+    };
     Ok(p.f_bmm(&v.f_view([b * kvh, slots, d])?)?.f_view([b, kvh, g, d])?)
 }
 
@@ -706,7 +715,7 @@ mod tests {
         // Each way of attending: libtorch's kernel and the two GEMMs.
         let mut fused = fused;
         for (attention, norm_kernel) in [(DecodeAttention::Sdpa, false), (DecodeAttention::Gemm, false), (DecodeAttention::Gemm, true), (DecodeAttention::Split, true), (DecodeAttention::Auto, true)] {
-            fused.kernels = DecodeKernels { attention, norm_kernel, rope_kernel: true, gemv: attention == DecodeAttention::Split };
+            fused.kernels = DecodeKernels { attention, norm_kernel, rope_kernel: true, gemv: attention == DecodeAttention::Split, softmax_kernel: true };
             let fused_kv = caches();
             let mask = FusedStep::mask(Some(&fused), &key_valid, Kind::Float).unwrap();
             assert_eq!((mask.kind(), f64::try_from(mask.max()).unwrap()), (Kind::Float, 0.0), "{attention:?}: an additive mask");

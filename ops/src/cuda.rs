@@ -35,7 +35,7 @@ pub static KERNELS: &[KernelSource] = &[
     },
     KernelSource { name: "rfs", source: include_str!("kernels/rfs.cu"), functions: &["rfs_f64"] },
     KernelSource { name: "keyed", source: include_str!("kernels/keyed.cu"), functions: &["keyed_keep_mask"] },
-    KernelSource { name: "decode", source: include_str!("kernels/decode.cu"), functions: &["decode_rope_kv_bf16", "decode_rope_kv_f32", "decode_attention_split_d64", "decode_attention_split_d128", "decode_attention_combine"] },
+    KernelSource { name: "decode", source: include_str!("kernels/decode.cu"), functions: &["decode_rope_kv_bf16", "decode_rope_kv_f32", "decode_attention_split_d64", "decode_attention_split_d128", "decode_attention_combine", "decode_softmax_bf16"] },
     KernelSource { name: "gemv", source: include_str!("kernels/gemv.cu"), functions: &["gemv_bf16"] },
     KernelSource { name: "rms_norm", source: include_str!("kernels/rms_norm.cu"), functions: &["rms_norm_rows_bf16"] },
     KernelSource { name: "fp8", source: include_str!("kernels/fp8.cu"), functions: &["quantize_rows_e4m3_bf16"] },

@@ -164,6 +164,37 @@ pub fn attend_split(q: &Tensor, k: &Tensor, v: &Tensor, mask: &Tensor) -> Result
     Ok(Some(o))
 }
 
+/// Threads a block of `decode_softmax_bf16` (a row each).
+const SOFTMAX_THREADS: u32 = 256;
+
+/// softmax(x, -1) rounded to bf16, for `x` f32 [.., cols] contiguous on CUDA, by one launch
+/// (kernels/decode.cu `decode_softmax_bf16`): what `x.softmax(-1, Float).to_kind(BFloat16)` gives
+/// within a bf16 rounding. None where it does not apply (not a contiguous f32 CUDA tensor).
+pub fn softmax_rows_bf16(x: &Tensor) -> Result<Option<Tensor>> {
+    use crate::cuda::{kernel_arg, Gpu};
+    let Device::Cuda(ordinal) = x.device() else { return Ok(None) };
+    let size = x.size();
+    let Some(&cols) = size.last() else { return Ok(None) };
+    if x.kind() != Kind::Float || !x.is_contiguous() || cols == 0 || cols > i32::MAX as i64 || !kernel_available(x.device(), Kind::BFloat16) {
+        return Ok(None);
+    }
+    let rows = x.numel() as i64 / cols;
+    if rows == 0 || rows > u32::MAX as i64 {
+        return Ok(None);
+    }
+    let gpu = Gpu::get(ordinal)?;
+    let y = Tensor::f_empty(size.as_slice(), (Kind::BFloat16, x.device()))?;
+    let mut ptrs = [kernel_arg(&gpu, "x", x, Kind::Float)?, kernel_arg(&gpu, "y", &y, Kind::BFloat16)?];
+    let mut c = cols as i32;
+    let f = gpu.function("decode", "decode_softmax_bf16")?;
+    let mut params: Vec<*mut std::ffi::c_void> = ptrs.iter_mut().map(|p| (p as *mut u64).cast()).collect();
+    params.push((&mut c as *mut i32).cast());
+    // SAFETY: the three parameters match decode_softmax_bf16's; x is the caller's contiguous f32 tensor
+    // of rows x cols, y this function's bf16 tensor of the same shape, both on this device.
+    unsafe { crate::kernels::launch_on_torch_stream(&f, ordinal, (rows as u32, 1, 1), (SOFTMAX_THREADS, 1, 1), &mut params, "launching decode_softmax_bf16") }?;
+    Ok(Some(y))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -323,12 +323,16 @@ pub struct DecodeKernelArgs {
     /// kernel (the default there): the comparison.
     #[arg(long)]
     pub decode_cublas: bool,
+    /// The fused step's attention softmax by libtorch's softmax and a copy to bf16 instead of ogd's
+    /// one kernel (the default; within a bf16 rounding): the comparison.
+    #[arg(long)]
+    pub decode_softmax_ops: bool,
 }
 
 impl DecodeKernelArgs {
     /// Set them for every fused step built after this; returns what was set.
     pub fn apply(&self) -> ogd_models::decode::DecodeKernels {
-        let k = ogd_models::decode::DecodeKernels { attention: self.decode_attention, norm_kernel: !self.libtorch_decode_norm, rope_kernel: !self.decode_rope_ops, gemv: !self.decode_cublas };
+        let k = ogd_models::decode::DecodeKernels { attention: self.decode_attention, norm_kernel: !self.libtorch_decode_norm, rope_kernel: !self.decode_rope_ops, gemv: !self.decode_cublas, softmax_kernel: !self.decode_softmax_ops };
         ogd_models::decode::set_decode_kernels(k);
         k
     }

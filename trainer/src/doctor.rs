@@ -139,6 +139,7 @@ pub fn run(args: &DoctorArgs) -> anyhow::Result<ExitCode> {
     checks.push("fp8-linear", Need::Gpu, if gpu_ready { fp8_linear_check() } else { Err(skip()) });
     checks.push("rope-seq-kernel", Need::Gpu, if gpu_ready { rope_seq_check() } else { Err(skip()) });
     checks.push("packed-attention", Need::Gpu, if gpu_ready { packed_attention_check() } else { Err(skip()) });
+    checks.push("decode-softmax-kernel", Need::Gpu, if gpu_ready { decode_softmax_check() } else { Err(skip()) });
     checks.push("host-offload", Need::Gpu, if gpu_ready { host_offload_check() } else { Err(skip()) });
     checks.push("host-link", Need::Gpu, if gpu_ready { host_link_check() } else { Err(skip()) });
     checks.push("batcher-graph", Need::Gpu, if gpu_ready { batcher_graph_check() } else { Err(skip()) });
@@ -823,6 +824,38 @@ fn rope_seq_check() -> Result<String, (Status, String)> {
         let t = bf(Tensor::f_ones([4, 16], (Kind::Float, dev))?)?;
         anyhow::ensure!(ogd_ops::rope::apply_seq(&grad, &t, &t)?.is_none(), "the kernel took a tensor that needs a gradient");
         Ok(format!("equal to the composite bit for bit at {}; declines a tensor that needs a gradient", said.join(", ")))
+    };
+    run().map_err(failed)
+}
+
+/// The decode attention's softmax-and-round kernel (`ogd_ops::decode::softmax_rows_bf16`) against
+/// libtorch's softmax then a copy to bf16, on scores as a running batch of 32 leaves them (896 rows of
+/// 1,696 and 2,048 columns, each row's first columns and last ones masked to -inf; and 2,100, past
+/// the values a thread holds): every probability within one bf16 rounding of libtorch's.
+fn decode_softmax_check() -> Result<String, (Status, String)> {
+    let run = || -> anyhow::Result<String> {
+        let key = ogd_ops::rng::Key::new(29);
+        let dev = Device::Cuda(0);
+        let mut said = Vec::new();
+        for cols in [1696i64, 2048, 2100] {
+            let rows = 896i64;
+            let x = ogd_ops::rng::normal(key.fold(cols as u64), &[rows, cols], Kind::Float, dev)?.f_mul_scalar(4.0)?;
+            let column = Tensor::f_arange(cols, (Kind::Int64, dev))?.f_unsqueeze(0)?;
+            let row = Tensor::f_arange(rows, (Kind::Int64, dev))?.f_unsqueeze(1)?;
+            let masked = column.f_lt_tensor(&row.f_remainder(cols / 2)?)?.f_logical_or(&column.f_ge(cols - 100)?)?;
+            let x = x.f_masked_fill(&masked, f64::NEG_INFINITY)?;
+            let ours = ogd_ops::decode::softmax_rows_bf16(&x)?.ok_or_else(|| anyhow::anyhow!("the kernel declined {rows} x {cols}"))?.f_to_kind(Kind::Float)?;
+            let want = x.f_softmax(-1, Kind::Float)?.f_to_kind(Kind::BFloat16)?.f_to_kind(Kind::Float)?;
+            // One bf16 rounding: 2^-8 of the value (the kernel sums in another order than libtorch).
+            let gap = (&ours - &want).f_abs()?;
+            let bound = want.f_abs()?.f_mul_scalar(1.0 / 256.0)?.f_add_scalar(1e-30)?;
+            let over = i64::try_from(gap.f_gt_tensor(&bound)?.f_sum(Kind::Int64)?)?;
+            let differ = i64::try_from(gap.f_gt(0.0)?.f_sum(Kind::Int64)?)?;
+            let zeros = i64::try_from(ours.f_eq(0.0)?.f_logical_and(&masked)?.f_sum(Kind::Int64)?)? == i64::try_from(masked.f_sum(Kind::Int64)?)?;
+            anyhow::ensure!(over == 0 && zeros, "{rows} x {cols}: {over} probabilities more than a bf16 rounding from libtorch's (masked columns all 0: {zeros})");
+            said.push(format!("{rows}x{cols}: {differ} of {} a rounding apart", rows * cols));
+        }
+        Ok(format!("softmax and bf16 rounding in one launch within a bf16 rounding of libtorch's ({})", said.join(", ")))
     };
     run().map_err(failed)
 }

@@ -263,3 +263,40 @@ extern "C" __global__ void decode_attention_combine(const float* part_m, const f
     for (int s = DECODE_COMBINE_HELD; s < splits; ++s) a += part_acc[(first + (long long)s * g) * d + t] * weight[s];
     o[((long long)bh * g + j) * d + t] = f32_to_bf16(a / l);
 }
+
+// The GEMM attention's softmax over a step's scores and its rounding to bf16 in one pass
+// (ogd_ops::decode::softmax_rows_bf16): libtorch's takes two launches a layer (the softmax in f32,
+// then a copy to bf16), and its softmax runs a warp a row, ~400 GB/s over a running batch's 896 rows
+// of 2,048 scores (ncu, H100). Block a row, each thread holding DECODE_SOFTMAX_HELD of its values in
+// registers (a longer row reads the rest again); y = exp(x - max) / sum(exp(x - max)) as libtorch's
+// (expf, f32), summed in another order, so within a bf16 rounding of it (doctor decode-softmax-kernel).
+#define DECODE_SOFTMAX_HELD 8
+extern "C" __global__ void decode_softmax_bf16(const float* x, unsigned short* y, int cols) {
+    const long long row = blockIdx.x;
+    const float* xr = x + row * cols;
+    unsigned short* yr = y + row * cols;
+    const int t = threadIdx.x, n = blockDim.x;
+    float held[DECODE_SOFTMAX_HELD];
+    float m = DECODE_NEG_INF;
+#pragma unroll
+    for (int i = 0; i < DECODE_SOFTMAX_HELD; ++i) {
+        const int c = t + i * n;
+        held[i] = c < cols ? xr[c] : DECODE_NEG_INF;
+        m = fmaxf(m, held[i]);
+    }
+    for (int c = t + DECODE_SOFTMAX_HELD * n; c < cols; c += n) m = fmaxf(m, xr[c]);
+    m = block_reduce(m, MaxOp(), DECODE_NEG_INF);
+    float l = 0.0f;
+#pragma unroll
+    for (int i = 0; i < DECODE_SOFTMAX_HELD; ++i)
+        if (t + i * n < cols) l += expf(held[i] - m);
+    for (int c = t + DECODE_SOFTMAX_HELD * n; c < cols; c += n) l += expf(xr[c] - m);
+    __syncthreads();  // block_reduce's shared slots, read by the max above, are written again below
+    l = block_reduce(l, SumOp(), 0.0f);
+#pragma unroll
+    for (int i = 0; i < DECODE_SOFTMAX_HELD; ++i) {
+        const int c = t + i * n;
+        if (c < cols) yr[c] = f32_to_bf16(expf(held[i] - m) / l);
+    }
+    for (int c = t + DECODE_SOFTMAX_HELD * n; c < cols; c += n) yr[c] = f32_to_bf16(expf(xr[c] - m) / l);
+}
