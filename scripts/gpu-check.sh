@@ -328,6 +328,10 @@ step bench-serve-continuous-fused-packed-attention-each "$OGD_BIN" bench serve -
 step bench-serve-continuous-fused-split-attention "$OGD_BIN" bench serve --batching continuous --decode fused --decode-attention split --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-fused-split-attention.json"
 # The attention softmax by libtorch's softmax and a copy (--decode-softmax-ops) beside ogd's one kernel.
 step bench-serve-continuous-fused-softmax-ops "$OGD_BIN" bench serve --batching continuous --decode fused --decode-softmax-ops --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-fused-softmax-ops.json"
+# No gathering of a burst at an idle batch (--gather-ms 0: its first request prefilled alone, the rest
+# after a step) beside the default (arrivals within 2 ms of each other, up to 10 ms, as one group).
+step bench-serve-continuous-fused-gather-0 "$OGD_BIN" bench serve --batching continuous --decode fused --gather-ms 0 --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-fused-gather-0.json"
+step bench-serve-continuous-fused-again "$OGD_BIN" bench serve --batching continuous --decode fused --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-fused-again.json"
 # Where the newcomers' prefill goes (attention, MLP, norms; each edge synchronised, so slower).
 step bench-serve-continuous-fused-phases "$OGD_BIN" bench serve --batching continuous --decode fused --phases --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-fused-phases.json"
 step bench-serve-continuous-fused-padded "$OGD_BIN" bench serve --batching continuous --decode fused --padded-prefill --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-fused-padded.json"

@@ -149,6 +149,12 @@ pub struct Options {
     pub faults: Option<Faults>,
     /// Append each chat request (image data replaced by its size) as a JSON line here.
     pub request_log: Option<PathBuf>,
+    /// Continuous batching: when a request reaches an idle batch, the newcomers arriving with it
+    /// (each within `gather_quiet` of the last, for at most this long) join as one group, prefilled
+    /// together, rather than the first alone and the rest after a step. Zero: the first at once.
+    pub gather: std::time::Duration,
+    /// How long gathering waits for a burst's next arrival (2 ms).
+    pub gather_quiet: std::time::Duration,
 }
 
 impl Default for Options {
@@ -163,6 +169,8 @@ impl Default for Options {
             default_max_tokens: 512,
             faults: None,
             request_log: None,
+            gather: std::time::Duration::from_millis(10),
+            gather_quiet: std::time::Duration::from_millis(2),
         }
     }
 }
@@ -217,10 +225,10 @@ pub fn serve<G: Generator>(generator: G, opts: Options, on_ready: impl FnOnce(So
         None => None,
     };
     let app = Arc::new(App { model: generator.model_id(), opts: opts.clone(), queue: tx, prepare: generator.preparer(), arrivals: AtomicU64::new(0), log, bound: generator.prompt_bound() });
-    let max_batch = opts.max_batch.max(1);
+    let (max_batch, gather) = (opts.max_batch.max(1), (opts.gather, opts.gather_quiet));
     let worker = std::thread::Builder::new()
         .name("ogd-serve-worker".into())
-        .spawn(move || if generator.continuous() { work_continuous(generator, rx) } else { work(generator, rx, max_batch) })
+        .spawn(move || if generator.continuous() { work_continuous(generator, rx, gather) } else { work(generator, rx, max_batch) })
         .map_err(ServeError::Server)?;
     let router = Router::new()
         .route("/health", get(|| async { Json(serde_json::json!({"status": "ok"})) }))
@@ -297,7 +305,7 @@ fn caught(r: std::thread::Result<std::result::Result<(), String>>, what: &str) -
 
 /// The worker under continuous batching: newcomers join the running batch at every token boundary
 /// while it has room (the rest wait, in arrival order); one step of every running job between.
-fn work_continuous<G: Generator>(mut generator: G, mut rx: mpsc::Receiver<Queued<G::Prepared>>) {
+fn work_continuous<G: Generator>(mut generator: G, mut rx: mpsc::Receiver<Queued<G::Prepared>>, (gather, quiet): (std::time::Duration, std::time::Duration)) {
     let mut sink = ChannelSink { txs: Vec::new(), open: Vec::new() };
     let mut waiting = std::collections::VecDeque::new();
     let mut closed = false;
@@ -306,6 +314,18 @@ fn work_continuous<G: Generator>(mut generator: G, mut rx: mpsc::Receiver<Queued
             match rx.blocking_recv() {
                 Some(q) => waiting.push_back(q),
                 None => return,
+            }
+            // An idle batch: the rest of a burst joins with its first request.
+            let (start, mut last) = (std::time::Instant::now(), std::time::Instant::now());
+            while !closed && waiting.len() < generator.room() && start.elapsed() < gather && last.elapsed() < quiet {
+                match rx.try_recv() {
+                    Ok(q) => {
+                        waiting.push_back(q);
+                        last = std::time::Instant::now();
+                    }
+                    Err(mpsc::error::TryRecvError::Empty) => std::thread::sleep(std::time::Duration::from_micros(200)),
+                    Err(mpsc::error::TryRecvError::Disconnected) => closed = true,
+                }
             }
         }
         while !closed {
@@ -758,6 +778,35 @@ mod tests {
         assert_eq!(groups.iter().sum::<usize>(), 5, "{groups:?}");
         assert!(groups.iter().all(|&n| n <= 3), "never more than the room: {groups:?}");
         assert!(groups.iter().any(|&n| n > 1), "the waiting newcomers joined together: {groups:?}");
+    }
+
+    /// A burst reaching an idle batch joins as one group when the server gathers (its arrivals
+    /// within the quiet time of each other), and its first request alone when it does not.
+    #[test]
+    fn a_burst_reaching_an_idle_batch_is_gathered_into_one_group() {
+        for (gather, want_first) in [(Duration::from_secs(2), 3), (Duration::ZERO, 1)] {
+            let (tx, rx) = std::sync::mpsc::channel();
+            let groups = Arc::new(std::sync::Mutex::new(Vec::new()));
+            let g = Grouped { running: Vec::new(), groups: groups.clone() };
+            let opts = Options { addr: "127.0.0.1:0".into(), gather, gather_quiet: Duration::from_millis(400), ..Options::default() };
+            std::thread::spawn(move || serve(g, opts, move |a| tx.send(a).unwrap()));
+            let url = format!("http://{}/v1/chat/completions", rx.recv().unwrap());
+            let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+            rt.block_on(async {
+                let client = reqwest::Client::new();
+                let send = |delay: u64| {
+                    let (client, url) = (client.clone(), url.clone());
+                    async move {
+                        tokio::time::sleep(Duration::from_millis(delay)).await;
+                        let r = client.post(&url).json(&serde_json::json!({"messages": [{"role": "user", "content": "x"}]})).send().await.unwrap();
+                        assert_eq!(r.status().as_u16(), 200);
+                    }
+                };
+                tokio::join!(send(0), send(60), send(120));
+            });
+            let groups = groups.lock().unwrap().clone();
+            assert_eq!((groups.iter().sum::<usize>(), groups[0]), (3, want_first), "gather {gather:?}: {groups:?}");
+        }
     }
 
     /// A request whose prompt is slow to make ready (a long text to tokenize, large images) is

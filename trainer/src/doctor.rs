@@ -846,9 +846,11 @@ fn decode_softmax_check() -> Result<String, (Status, String)> {
             let x = x.f_masked_fill(&masked, f64::NEG_INFINITY)?;
             let ours = ogd_ops::decode::softmax_rows_bf16(&x)?.ok_or_else(|| anyhow::anyhow!("the kernel declined {rows} x {cols}"))?.f_to_kind(Kind::Float)?;
             let want = x.f_softmax(-1, Kind::Float)?.f_to_kind(Kind::BFloat16)?.f_to_kind(Kind::Float)?;
-            // One bf16 rounding: 2^-8 of the value (the kernel sums in another order than libtorch).
+            // One bf16 rounding: one step of bf16's 8-bit significand, up to 2^-7 of the value (the
+            // kernel sums in another order than libtorch, so an f32 result by a rounding boundary
+            // may land on the other bf16 value).
             let gap = (&ours - &want).f_abs()?;
-            let bound = want.f_abs()?.f_mul_scalar(1.0 / 256.0)?.f_add_scalar(1e-30)?;
+            let bound = want.f_abs()?.f_mul_scalar(1.0 / 128.0)?.f_add_scalar(1e-30)?;
             let over = i64::try_from(gap.f_gt_tensor(&bound)?.f_sum(Kind::Int64)?)?;
             let differ = i64::try_from(gap.f_gt(0.0)?.f_sum(Kind::Int64)?)?;
             let zeros = i64::try_from(ours.f_eq(0.0)?.f_logical_and(&masked)?.f_sum(Kind::Int64)?)? == i64::try_from(masked.f_sum(Kind::Int64)?)?;

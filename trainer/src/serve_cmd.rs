@@ -672,6 +672,11 @@ pub struct BatchOptions {
     /// comparison), not all in one variable-length FlashAttention launch (the default on CUDA, bf16).
     #[arg(long)]
     pub packed_attention_each: bool,
+    /// Continuous batching: when a request reaches an idle batch, gather the newcomers arriving with
+    /// it (each within 2 ms of the last) for up to this many milliseconds, so a burst is prefilled as
+    /// one group (0: the first at once, the rest after a step).
+    #[arg(long, default_value_t = 10)]
+    pub gather_ms: u64,
 }
 
 impl Running {
@@ -794,6 +799,8 @@ pub fn serve(a: &ServeArgs) -> anyhow::Result<()> {
         default_max_tokens: a.default_max_tokens,
         faults,
         request_log: a.request_log.clone(),
+        gather: std::time::Duration::from_millis(a.batch.gather_ms),
+        ..Options::default()
     };
     let name = loaded.name.clone();
     ogd_serve::server::serve(loaded, opts, |addr| {
