@@ -101,7 +101,7 @@ pub struct Batcher {
     /// when the second was chained to the first ([`Batcher::can_chain`]).
     in_flight: std::collections::VecDeque<InFlight>,
     /// Page-locked buffers for the steps' token ids, reused once read.
-    readbacks: Vec<ogd_ops::cuda::HostReadback>,
+    readbacks: Vec<ogd_ops::readback::HostReadback>,
     /// Steps launched behind the one in flight ([`Batcher::can_chain`]): what the reports count.
     pub chained: usize,
     /// A group's prompts packed into one row for their prefill, not left-padded ([`Batcher::set_packed_prefill`]).
@@ -138,7 +138,7 @@ struct InFlight {
 /// page-locked memory, waited for when read.
 enum HostIds {
     Cpu(Tensor),
-    Cuda(ogd_ops::cuda::HostReadback),
+    Cuda(ogd_ops::readback::HostReadback),
 }
 
 /// The step's device buffers: every row's last token and position, the write column, the logits.
@@ -537,7 +537,7 @@ impl Batcher {
                 let n = inputs.ids.numel();
                 let mut rb = match self.readbacks.pop() {
                     Some(rb) if rb.len() == n => rb,
-                    _ => ogd_ops::cuda::HostReadback::new(ordinal, n)?,
+                    _ => ogd_ops::readback::HostReadback::new(ordinal, n)?,
                 };
                 rb.read_async(ordinal, &inputs.ids)?;
                 HostIds::Cuda(rb)

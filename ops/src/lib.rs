@@ -23,6 +23,8 @@
 //!   deterministic-algorithms switch;
 //! - [`phases`]: where a step's time goes (named phases timed at synchronised edges, for the benches);
 //! - [`graph`]: CUDA graphs (capture a step of tch ops once, replay it per token; csrc/graph.cpp).
+//! - [`readback`]: device values read on the host behind the work before them (an event on torch's
+//!   stream, page-locked memory), without waiting for what was queued after.
 
 pub mod adamw;
 pub mod cuda;
@@ -37,6 +39,7 @@ pub mod memory;
 pub mod metric;
 pub mod norm;
 pub mod phases;
+pub mod readback;
 pub mod rfs;
 pub mod rng;
 pub mod rope;
