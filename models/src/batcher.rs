@@ -102,8 +102,6 @@ pub struct Batcher {
     in_flight: std::collections::VecDeque<InFlight>,
     /// Page-locked buffers for the steps' token ids, reused once read.
     readbacks: Vec<ogd_ops::readback::HostReadback>,
-    /// Steps launched behind the one in flight ([`Batcher::can_chain`]): what the reports count.
-    pub chained: usize,
     /// A group's prompts packed into one row for their prefill, not left-padded ([`Batcher::set_packed_prefill`]).
     packed_prefill: bool,
     /// Prefill chunks in the running rows' step ([`Batcher::set_mixed_prefill`]).
@@ -188,7 +186,6 @@ impl Batcher {
             chunk: 512,
             in_flight: Default::default(),
             readbacks: Vec::new(),
-            chained: 0,
             mixed: false,
             install_each: false,
             packed_prefill: true,
@@ -504,7 +501,6 @@ impl Batcher {
         }
         let chained = !self.in_flight.is_empty();
         let logits = self.launch_step(model, store, chained)?;
-        self.chained += usize::from(chained);
         let flight = self.read_ids(logits)?;
         self.in_flight.push_back(flight);
         Ok(true)

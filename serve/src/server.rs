@@ -748,14 +748,12 @@ mod tests {
         }
     }
 
-    /// Under continuous batching the newcomers waiting at a token boundary join as one group, as
-    /// many as there is room for; every request is answered.
-    #[test]
-    fn newcomers_that_wait_together_join_as_a_group() {
+    /// The groups `join_all` got when requests reach a [`Grouped`] server under `opts`, each after
+    /// its delay in milliseconds; every request answered "ok".
+    fn groups_of(opts: Options, delays: &[u64]) -> Vec<usize> {
         let (tx, rx) = std::sync::mpsc::channel();
         let groups = Arc::new(std::sync::Mutex::new(Vec::new()));
         let g = Grouped { running: Vec::new(), groups: groups.clone() };
-        let opts = Options { addr: "127.0.0.1:0".into(), ..Options::default() };
         std::thread::spawn(move || serve(g, opts, move |a| tx.send(a).unwrap()));
         let url = format!("http://{}/v1/chat/completions", rx.recv().unwrap());
         let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
@@ -771,10 +769,21 @@ mod tests {
                     assert_eq!(body["choices"][0]["message"]["content"], "ok");
                 }
             };
-            // One first; four more while its step runs.
-            tokio::join!(send(0), send(100), send(110), send(120), send(130));
+            let sent: Vec<_> = delays.iter().map(|&d| tokio::spawn(send(d))).collect();
+            for s in sent {
+                s.await.unwrap();
+            }
         });
-        let groups = groups.lock().unwrap().clone();
+        let groups = groups.lock().unwrap();
+        groups.clone()
+    }
+
+    /// Under continuous batching the newcomers waiting at a token boundary join as one group, as
+    /// many as there is room for; every request is answered.
+    #[test]
+    fn newcomers_that_wait_together_join_as_a_group() {
+        // One first; four more while its step runs.
+        let groups = groups_of(Options { addr: "127.0.0.1:0".into(), ..Options::default() }, &[0, 100, 110, 120, 130]);
         assert_eq!(groups.iter().sum::<usize>(), 5, "{groups:?}");
         assert!(groups.iter().all(|&n| n <= 3), "never more than the room: {groups:?}");
         assert!(groups.iter().any(|&n| n > 1), "the waiting newcomers joined together: {groups:?}");
@@ -785,26 +794,8 @@ mod tests {
     #[test]
     fn a_burst_reaching_an_idle_batch_is_gathered_into_one_group() {
         for (gather, want_first) in [(Duration::from_secs(2), 3), (Duration::ZERO, 1)] {
-            let (tx, rx) = std::sync::mpsc::channel();
-            let groups = Arc::new(std::sync::Mutex::new(Vec::new()));
-            let g = Grouped { running: Vec::new(), groups: groups.clone() };
             let opts = Options { addr: "127.0.0.1:0".into(), gather, gather_quiet: Duration::from_millis(400), ..Options::default() };
-            std::thread::spawn(move || serve(g, opts, move |a| tx.send(a).unwrap()));
-            let url = format!("http://{}/v1/chat/completions", rx.recv().unwrap());
-            let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
-            rt.block_on(async {
-                let client = reqwest::Client::new();
-                let send = |delay: u64| {
-                    let (client, url) = (client.clone(), url.clone());
-                    async move {
-                        tokio::time::sleep(Duration::from_millis(delay)).await;
-                        let r = client.post(&url).json(&serde_json::json!({"messages": [{"role": "user", "content": "x"}]})).send().await.unwrap();
-                        assert_eq!(r.status().as_u16(), 200);
-                    }
-                };
-                tokio::join!(send(0), send(60), send(120));
-            });
-            let groups = groups.lock().unwrap().clone();
+            let groups = groups_of(opts, &[0, 60, 120]);
             assert_eq!((groups.iter().sum::<usize>(), groups[0]), (3, want_first), "gather {gather:?}: {groups:?}");
         }
     }

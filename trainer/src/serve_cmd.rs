@@ -266,13 +266,8 @@ impl Loaded {
     /// that newcomers can join.
     fn stream_unfed(&mut self, sink: &mut dyn Sink) -> Result<(), String> {
         let Some(r) = self.running.as_mut() else { return Ok(()) };
-        let mut unfed = std::mem::take(&mut r.unfed);
-        while r.batch.in_flight() > 0 {
-            let tokens = r.batch.collect().map_err(|e| e.to_string())?;
-            self.time.steps.fetch_add(1, Ordering::Relaxed);
-            self.time.step_rows.fetch_add(tokens.len() as u64, Ordering::Relaxed);
-            unfed.extend(tokens);
-        }
+        settle(r, &self.time)?;
+        let unfed = std::mem::take(&mut r.unfed);
         stream(r, unfed, &self.tok, sink)
     }
 
@@ -542,10 +537,7 @@ impl Generator for Loaded {
                 // This step alone inside the profiler's range (ncu --profile-from-start off), the
                 // card idle on both sides.
                 r.profile_at = None;
-                while r.batch.in_flight() > 0 {
-                    let tokens = r.batch.collect().map_err(|e| e.to_string())?;
-                    r.unfed.extend(tokens);
-                }
+                settle(r, &self.time)?;
                 tch::Cuda::synchronize(d as i64);
                 let gpu = ogd_ops::cuda::Gpu::get(d).map_err(|e| e.to_string())?;
                 gpu.profiled(|| -> anyhow::Result<()> {
@@ -572,6 +564,17 @@ impl Generator for Loaded {
         }
         Ok(())
     }
+}
+
+/// Every step in flight collected, its tokens after the unstreamed ones (counted as steps).
+fn settle(r: &mut Running, time: &WorkerTime) -> Result<(), String> {
+    while r.batch.in_flight() > 0 {
+        let tokens = r.batch.collect().map_err(|e| e.to_string())?;
+        time.steps.fetch_add(1, Ordering::Relaxed);
+        time.step_rows.fetch_add(tokens.len() as u64, Ordering::Relaxed);
+        r.unfed.extend(tokens);
+    }
+    Ok(())
 }
 
 /// A step's tokens to their jobs' clients; a job that ended leaves (its row released when the batch
@@ -679,6 +682,19 @@ pub struct BatchOptions {
     pub gather_ms: u64,
 }
 
+impl BatchOptions {
+    /// Each step launched before the last one's tokens are streamed (not with chunked prefill, nor
+    /// `--serial-steps`).
+    pub fn overlapped(&self) -> bool {
+        self.prefill_chunk == 0 && !self.serial_steps
+    }
+
+    /// Overlapped steps chained behind the one in flight where every row is greedy.
+    pub fn chained(&self) -> bool {
+        self.overlapped() && !self.unchained_steps
+    }
+}
+
 impl Running {
     /// `rows` requests of up to `columns` tokens each over `model`'s language model, prefilled and
     /// attending as `opts` says.
@@ -700,8 +716,7 @@ impl Running {
                 tracing::info!(graphs = n, seconds = t.elapsed().as_secs_f64(), "the running step captured for every span");
             }
         }
-        let overlap = opts.prefill_chunk == 0 && !opts.serial_steps;
-        Ok(Running { batch, jobs: (0..rows).map(|_| None).collect(), chunked: opts.prefill_chunk > 0, overlap, unfed: Vec::new(), chain: overlap && !opts.unchained_steps, profile_at: None, profile_join: None })
+        Ok(Running { batch, jobs: (0..rows).map(|_| None).collect(), chunked: opts.prefill_chunk > 0, overlap: opts.overlapped(), unfed: Vec::new(), chain: opts.chained(), profile_at: None, profile_join: None })
     }
 }
 

@@ -136,7 +136,7 @@ pub fn run(a: &ServeBenchArgs) -> anyhow::Result<()> {
     ensure!(text_ids > 0, "the tokenizer {} writes no id of the model's vocabulary as text", a.tokenizer.display());
     model.language_model.logit_bias = Some(tch::Tensor::f_from_slice(&bias)?.f_to_kind(kind)?.f_to_device(dev)?);
     ensure!(a.profile_join == 0 || (dev.is_cuda() && a.batching == Batching::Continuous && a.batch.prefill_chunk == 0), "--profile-join profiles a group's prefill: it needs --device cuda and continuous batching without --prefill-chunk");
-    ensure!(a.profile_step == 0 || (dev.is_cuda() && a.batching == Batching::Continuous && a.batch.prefill_chunk == 0 && !a.batch.serial_steps), "--profile-step profiles an overlapped running step: it needs --device cuda and continuous batching without --prefill-chunk or --serial-steps");
+    ensure!(a.profile_step == 0 || (dev.is_cuda() && a.batching == Batching::Continuous && a.batch.overlapped()), "--profile-step profiles an overlapped running step: it needs --device cuda and continuous batching without --prefill-chunk or --serial-steps");
     let running = match a.batching {
         Batching::Continuous => {
             let mut r = Running::new(&model, a.max_batch.max(1), a.max_context, &a.batch)?;
@@ -210,7 +210,7 @@ pub fn run(a: &ServeBenchArgs) -> anyhow::Result<()> {
     let result = serde_json::json!({
         "impl": "ogd serve", "card": card, "text_ids": text_ids, "fused_norm": ogd_models::nn::fused_rms_norm_on(dev), "decode_kernels": ogd_models::decode::decode_kernels().to_json(), "batching": format!("{:?}", a.batching).to_lowercase(), "decode": a.decode.name(),
         "layers": cfg.llm.num_hidden_layers, "clients": a.clients, "requests": all.len(), "max_tokens": a.max_tokens,
-        "words": [a.min_words, a.max_words], "max_batch": a.max_batch, "max_context": a.max_context, "prefill_chunk": a.batch.prefill_chunk, "packed_prefill": !a.batch.padded_prefill, "mixed_prefill": a.batch.mixed_prefill, "live_span": !a.batch.full_span, "overlapped_steps": !a.batch.serial_steps && a.batch.prefill_chunk == 0, "graphs_at_start": !a.batch.lazy_graphs, "chained_steps": !a.batch.serial_steps && a.batch.prefill_chunk == 0 && !a.batch.unchained_steps, "grouped_install": !a.batch.install_each, "packed_attention": if a.batch.packed_attention_each { "each" } else { "varlen" }, "gather_ms": a.batch.gather_ms,
+        "words": [a.min_words, a.max_words], "max_batch": a.max_batch, "max_context": a.max_context, "prefill_chunk": a.batch.prefill_chunk, "packed_prefill": !a.batch.padded_prefill, "mixed_prefill": a.batch.mixed_prefill, "live_span": !a.batch.full_span, "overlapped_steps": a.batch.overlapped(), "graphs_at_start": !a.batch.lazy_graphs, "chained_steps": a.batch.chained(), "grouped_install": !a.batch.install_each, "packed_attention": if a.batch.packed_attention_each { "each" } else { "varlen" }, "gather_ms": a.batch.gather_ms,
         "wall_s": wall, "completion_tokens": tokens, "tokens_per_s": tokens as f64 / wall,
         "ttft_p50_s": p50, "ttft_p99_s": p99, "idle_ttft_s": idle_ttft, "p99_over_idle": p99 / idle_ttft, "idle_tokens_per_s": idle_tps,
         "worker": w, "prefill_tflops": prefill_tflops, "prefill_phases": phases,
