@@ -156,7 +156,7 @@ step bench-distill-fp8-modules bash -c "rc=0; for s in ${OGD_FP8_MODULE_SETS:-ga
 step bench-model-nemo-fp8-modules bash -c "for s in ${OGD_FP8_MODULE_SETS:-gate_proj,up_proj q_proj,k_proj,v_proj,o_proj,gate_proj,up_proj gate_proj,up_proj,down_proj}; do '$OGD_BIN' bench model --seq 4096 --batch 2 --no-checkpointing --chunk 1024 --fp8-base ${OGD_FP8_MODULES_MODE:-all} --fp8-modules \$s --json '$OUT/bench-model-nemo-ogd-fp8-${OGD_FP8_MODULES_MODE:-all}-'\$s.json || exit 1; done"
 step bench-model-nemo-fp8 bash -c "for m in all forward; do '$OGD_BIN' bench model --seq 4096 --batch 2 --no-checkpointing --chunk 1024 --fp8-base \$m --json '$OUT/bench-model-nemo-ogd-fp8-'\$m.json || exit 1; done"
 # Each of ogd's GPU kernels against its composite or libtorch's op (doctor's checks by name).
-step doctor-kernels bash -c "'$OGD_BIN' doctor --gpu --json > '$OUT/doctor.json'; python3 scripts/reference/doctor_checks.py '$OUT/doctor.json' nvrtc-kernel dropout-kernel worst-axis-kernel swiglu-kernel rms-norm-kernel attach-grad-scale rope-kv-kernel rope-seq-kernel decode-attention-kernel decode-gemv-kernel fp8-linear batcher-graph packed-attention decode-softmax-kernel"
+step doctor-kernels bash -c "'$OGD_BIN' doctor --gpu --json > '$OUT/doctor.json'; python3 scripts/reference/doctor_checks.py '$OUT/doctor.json' nvrtc-kernel dropout-kernel worst-axis-kernel swiglu-kernel rms-norm-kernel attach-grad-scale rope-kv-kernel rope-seq-kernel decode-attention-kernel decode-gemv-kernel fp8-linear batcher-graph packed-attention decode-softmax-kernel rope-grad-kernel"
 # RoPE by rotate_half (the old kernels; the same bits) beside bench-distill's roll, one switch apart.
 step bench-distill-rope-rotate-half bash -c "'$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --rope-rotate-half --json '$OUT/bench-distill-ogd-rope-rotate-half.json' &&
   '$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --batch 4 --micro-batch 4 --no-checkpointing --rope-rotate-half --json '$OUT/bench-distill-ogd-norecompute-mb4-rope-rotate-half.json'"
@@ -182,6 +182,12 @@ step profile-decoder bash -c "ncu --profile-from-start off --csv --metrics gpu__
 # The decoder step with its 32 frames packed N a forward (parallel.train_micro_batch_size_per_gpu,
 # `--micro-batch N`), beside the one-a-forward bench-decoder row (issue 36's decoder 2x row).
 step bench-decoder-micro bash -c "for n in ${OGD_DECODER_MICRO_BATCHES:-4 8}; do '$OGD_BIN' bench decoder ${OGD_BENCH_DECODER_ARGS:-} --batch 32 --micro-batch \$n --iters 3 --json '$OUT/bench-decoder-ogd-mb'\$n.json || exit 1; done"
+# The same with the training steps' RoPE by autograd's composite (--rope-grad-ops) beside the default
+# one node of our kernel each way (held to it bit for bit by doctor-kernels' rope-grad-kernel); and the
+# distill step both ways (one a forward without recompute).
+step bench-decoder-micro-rope-grad-ops bash -c "for n in ${OGD_DECODER_MICRO_BATCHES:-4 8}; do '$OGD_BIN' bench decoder ${OGD_BENCH_DECODER_ARGS:-} --batch 32 --micro-batch \$n --iters 3 --rope-grad-ops --json '$OUT/bench-decoder-ogd-mb'\$n-rope-grad-ops.json || exit 1; done"
+step bench-distill-rope-grad-ops bash -c "'$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --no-checkpointing --json '$OUT/bench-distill-ogd-norecompute-rope-kernel.json' &&
+  '$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --no-checkpointing --rope-grad-ops --json '$OUT/bench-distill-ogd-norecompute-rope-grad-ops.json'"
 step bench-decoder-micro-hf bash -c "cd scripts/reference && for n in ${OGD_DECODER_MICRO_BATCHES_HF:-8}; do python3 bench_decoder_hf.py ${OGD_BENCH_DECODER_ARGS:-} --batch 32 --micro-batch \$n --iters 3 --json '$OUT/bench-decoder-hf-mb'\$n.json || exit 1; done"
 step bench-decoder-micro-table bash -c "python3 scripts/reference/bench_table.py '$OUT/bench-decoder-hf.json' '$OUT/bench-decoder-ogd.json' \$(ls '$OUT'/bench-decoder-hf-mb*.json '$OUT'/bench-decoder-ogd-mb*.json 2>/dev/null)"
 # The batch-1 prediction replayed from a CUDA graph beside the eager one (issue 38's decoder latency).
@@ -331,6 +337,9 @@ step bench-serve-continuous-fused-softmax-ops "$OGD_BIN" bench serve --batching 
 # No gathering of a burst at an idle batch (--gather-ms 0: its first request prefilled alone, the rest
 # after a step) beside the default (arrivals within 2 ms of each other, up to 10 ms, as one group).
 step bench-serve-continuous-fused-gather-0 "$OGD_BIN" bench serve --batching continuous --decode fused --gather-ms 0 --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-fused-gather-0.json"
+# The prefill's residual adds as passes of their own (--unfused-residual) beside the default (inside o_proj's
+# and down_proj's GEMMs).
+step bench-serve-continuous-fused-unfused-residual "$OGD_BIN" bench serve --batching continuous --decode fused --unfused-residual --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-fused-unfused-residual.json"
 step bench-serve-continuous-fused-again "$OGD_BIN" bench serve --batching continuous --decode fused --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-fused-again.json"
 # Where the newcomers' prefill goes (attention, MLP, norms; each edge synchronised, so slower).
 step bench-serve-continuous-fused-phases "$OGD_BIN" bench serve --batching continuous --decode fused --phases --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-fused-phases.json"

@@ -361,29 +361,33 @@ impl Batcher {
         if longest > self.slot {
             self.shift(longest - self.slot)?;
         }
-        // Every taken token's place in the prefill's cache (row, column) and in the batch's.
-        let (mut from_row, mut from_col, mut to_row, mut to_col) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        if p.layers.len() != self.k.len() {
+            return Err(ModelError::Input(format!("the prefill left {} layers of cache for {}", p.layers.len(), self.k.len())));
+        }
+        // The prefill's keys [R, kv, T, d] are views of its projections' [R, T, kv, d]; the batch's
+        // cache is [rows, kv, columns, d]. So each token is gathered as one line of kv x d from the
+        // first (row r0 * T + column) and scattered as kv lines of d into the second ((row x kv + head)
+        // x columns + column): two row-wise index kernels a tensor, where indexing dims 0 and 2 around
+        // the heads ran libtorch's strided index kernels (~0.4 TB/s).
+        let (kv, t_pf, d) = p.layers.first().map_or((0, 0, 0), |(k, _)| (k.size()[1], k.size()[2], k.size()[3]));
+        let (mut from, mut to, mut to_row, mut to_col) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         for &i in &taking {
             let (l, (r0, c0)) = (reqs[i].prompt.len() as i64, p.at[i]);
-            let start = self.slot - l;
+            let (row, start) = (rows[i] as i64, self.slot - l);
             for t in 0..l {
-                from_row.push(r0);
-                from_col.push(c0 + t);
-                to_row.push(rows[i] as i64);
+                from.push(r0 * t_pf + c0 + t);
+                to.extend((0..kv).map(|h| (row * kv + h) * self.columns + start + t));
+                to_row.push(row);
                 to_col.push(start + t);
             }
         }
         let device = self.key_valid.device();
         let on_device = |v: &[i64]| -> Result<Tensor> { Ok(Tensor::f_from_slice(v)?.f_to_device(device)?) };
-        let (from_row, from_col, to_row, to_col) = (on_device(&from_row)?, on_device(&from_col)?, on_device(&to_row)?, on_device(&to_col)?);
-        if p.layers.len() != self.k.len() {
-            return Err(ModelError::Input(format!("the prefill left {} layers of cache for {}", p.layers.len(), self.k.len())));
-        }
+        let (from, to, to_row, to_col) = (on_device(&from)?, on_device(&to)?, on_device(&to_row)?, on_device(&to_col)?);
         for (i, (k, v)) in p.layers.iter().enumerate() {
             for (src, dst) in [(k, &self.k[i]), (v, &self.v[i])] {
-                // [tokens, kv heads, d]: the indexed dims first, as indexing puts them.
-                let values = src.f_index(&[Some(&from_row), None, Some(&from_col)])?;
-                let _ = dst.shallow_clone().f_index_put_(&[Some(&to_row), None, Some(&to_col)], &values, false)?;
+                let values = src.f_transpose(1, 2)?.f_reshape([-1, kv * d])?.f_index_select(0, &from)?.f_view([-1, d])?;
+                let _ = dst.f_view([-1, d])?.f_index_copy_(0, &to, &values)?;
             }
         }
         let taken = on_device(&taking.iter().map(|&i| rows[i] as i64).collect::<Vec<_>>())?;

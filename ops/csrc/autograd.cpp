@@ -79,6 +79,56 @@ struct AttachGrad2 : public torch::autograd::Function<AttachGrad2> {
     }
 };
 
+// RoPE over a sequence as one autograd node (ogd_ops::rope::apply_seq_grad): x [B, S, heads, d], the
+// tables [S, d] or [B, 1, S, d] (cos and the signed sin sin' = [-sin_a, sin_b]); y = x cos + roll(x, d/2)
+// sin'. Its backward is the rotation's transpose, dx = g cos + roll(g, d/2) (-sin'): sin' rolled by d/2
+// is -sin' (its halves are equal), so each product is the one autograd's backward of the composite
+// forms and the two partial gradients sum alike, bit for bit. Both ways our kernel on CUDA (set by
+// Rust: kernels/rope.cu, one launch instead of autograd's strided multiplies over broadcast tables),
+// else, or where the kernel declines, these tensor ops. The kernel: (x, cos, sin) -> out, a new heap
+// tensor, or out null where it does not apply; null, or a malloc'ed message.
+using RopeKernelFn = char* (*)(at::Tensor* x, at::Tensor* cos, at::Tensor* sin, at::Tensor** out);
+RopeKernelFn g_rope_kernel = nullptr;
+
+at::Tensor rope_seq(const at::Tensor& x_, const at::Tensor& cos, const at::Tensor& sin, bool composite) {
+    if (!composite && g_rope_kernel && x_.is_cuda()) {
+        at::Tensor x = x_.contiguous(), c = cos, s = sin;
+        at::Tensor* out = nullptr;
+        char* err = g_rope_kernel(&x, &c, &s, &out);
+        if (err) {
+            std::string msg(err);
+            free(err);
+            throw std::runtime_error("rope kernel: " + msg);
+        }
+        if (out) {
+            at::Tensor y = *out;
+            delete out;
+            return y;
+        }
+    }
+    // The tables over x's heads: [S, d] -> [S, 1, d]; [B, 1, S, d] -> [B, S, 1, d].
+    auto heads = [](const at::Tensor& t) { return t.dim() == 2 ? t.unsqueeze(1) : t.transpose(1, 2); };
+    const auto d = x_.size(3);
+    return x_.mul(heads(cos)).add(x_.roll({d / 2}, {-1}).mul(heads(sin)));
+}
+
+struct RopeSeq : public torch::autograd::Function<RopeSeq> {
+    static at::Tensor forward(torch::autograd::AutogradContext* ctx, const at::Tensor& x, const at::Tensor& cos,
+                              const at::Tensor& sin, bool composite) {
+        ctx->save_for_backward({cos, sin});
+        ctx->saved_data["composite"] = composite;
+        return rope_seq(x, cos, sin, composite);
+    }
+
+    static torch::autograd::variable_list backward(torch::autograd::AutogradContext* ctx,
+                                                   torch::autograd::variable_list grad_output) {
+        auto saved = ctx->get_saved_variables();
+        // -sin' is a table of [S, d] (or [B, S, d]): one small launch, where the backward runs.
+        auto dx = rope_seq(grad_output[0], saved[0], saved[1].neg(), ctx->saved_data["composite"].toBool());
+        return {dx, at::Tensor(), at::Tensor(), at::Tensor()};
+    }
+};
+
 // FP8 frozen weights (`lora.fp8_base`). Three operations, each our CUDA kernel (kernels/fp8.cu, set
 // by Rust: ogd_ops::fp8) on CUDA and these tensor ops elsewhere, the two equal bit for bit:
 // - quantize_rows: per row of x [rows, cols] (times col [cols] when given, f32), amax = max |v|,
@@ -272,6 +322,21 @@ extern "C" int ogd_fp8_op(int op, at::Tensor* a, at::Tensor* b, int composite, a
     } catch (const std::exception& e) {
         *error = strdup(e.what());
         return -1;
+    }
+}
+
+// Our RoPE kernel for RopeSeq (ogd_ops::rope), set once by Rust.
+extern "C" void ogd_set_rope_kernel(RopeKernelFn f) { g_rope_kernel = f; }
+
+// RopeSeq on x with the tables cos and sin'; composite: 1 for the tensor ops whatever the
+// device (the reference the kernel is held to). Returns a new tensor, or null with a malloc'ed message.
+extern "C" at::Tensor* ogd_rope_seq(at::Tensor* x, at::Tensor* cos, at::Tensor* sin, int composite, char** error) {
+    try {
+        *error = nullptr;
+        return new at::Tensor(RopeSeq::apply(*x, *cos, *sin, composite != 0));
+    } catch (const std::exception& e) {
+        *error = strdup(e.what());
+        return nullptr;
     }
 }
 

@@ -24,7 +24,6 @@ use crate::{OpsError, Result};
 extern "C" {
     fn ogd_set_fp8_kernel(op: i32, f: KernelFn);
     fn ogd_fp8_op(op: i32, a: *mut torch_sys::C_tensor, b: *mut torch_sys::C_tensor, composite: i32, out1: *mut *mut torch_sys::C_tensor, out2: *mut *mut torch_sys::C_tensor, error: *mut *mut c_char) -> i32;
-    fn strdup(s: *const c_char) -> *mut c_char;
     fn free(ptr: *mut std::ffi::c_void);
 }
 
@@ -191,8 +190,8 @@ unsafe fn hook(a: *mut torch_sys::C_tensor, b: *mut torch_sys::C_tensor, out1: *
     };
     match std::panic::catch_unwind(std::panic::AssertUnwindSafe(run)) {
         Ok(Ok(())) => std::ptr::null_mut(),
-        Ok(Err(e)) => c_message(&e.to_string()),
-        Err(_) => c_message("an FP8 kernel panicked"),
+        Ok(Err(e)) => crate::kernels::c_message(&e.to_string()),
+        Err(_) => crate::kernels::c_message("an FP8 kernel panicked"),
     }
 }
 
@@ -214,12 +213,6 @@ unsafe extern "C" fn dequantize_hook(a: *mut torch_sys::C_tensor, b: *mut torch_
             None => Err(OpsError::Tensor { name: "scale", expected: "the rows' scales".into(), found: "none".into() }),
         })
     }
-}
-
-fn c_message(m: &str) -> *mut c_char {
-    let c = std::ffi::CString::new(m.replace('\0', " ")).unwrap_or_default();
-    // SAFETY: a valid NUL-terminated string; the copy is malloc'ed, as csrc frees it.
-    unsafe { strdup(c.as_ptr()) }
 }
 
 /// One launch of `quantize_rows_e4m3_bf16`, one block a row, on libtorch's current stream.

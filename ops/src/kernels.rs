@@ -97,7 +97,7 @@ pub fn flash_varlen(q: &Tensor, k: &Tensor, v: &Tensor, lengths: &[i64]) -> Resu
 type ScaleFn = unsafe extern "C" fn(*mut torch_sys::C_tensor, *mut torch_sys::C_tensor) -> *mut c_char;
 
 /// A shim result: the new tensor, or the shim's message as an error.
-fn shim_tensor(out: *mut torch_sys::C_tensor, error: *mut c_char) -> Result<Tensor> {
+pub(crate) fn shim_tensor(out: *mut torch_sys::C_tensor, error: *mut c_char) -> Result<Tensor> {
     if out.is_null() {
         // SAFETY: on failure `error` is a NUL-terminated string from strdup.
         let msg = unsafe {
@@ -221,13 +221,17 @@ unsafe extern "C" fn scale_hook(grad: *mut torch_sys::C_tensor, scale: *mut torc
         let (g, s) = unsafe { (std::mem::ManuallyDrop::new(Tensor::from_ptr(grad)), std::mem::ManuallyDrop::new(Tensor::from_ptr(scale))) };
         scale_unless_one(&g, &s)
     };
-    let message = match std::panic::catch_unwind(std::panic::AssertUnwindSafe(run)) {
-        Ok(Ok(())) => return std::ptr::null_mut(),
-        Ok(Err(e)) => e.to_string(),
-        Err(_) => "the scale kernel panicked".to_string(),
-    };
-    let c = std::ffi::CString::new(message.replace('\0', " ")).unwrap_or_default();
-    // SAFETY: a valid NUL-terminated string; the copy is malloc'ed, as csrc frees it.
+    match std::panic::catch_unwind(std::panic::AssertUnwindSafe(run)) {
+        Ok(Ok(())) => std::ptr::null_mut(),
+        Ok(Err(e)) => c_message(&e.to_string()),
+        Err(_) => c_message("the scale kernel panicked"),
+    }
+}
+
+/// `m` as csrc's hooks return a message: a malloc'ed NUL-terminated copy (csrc frees it).
+pub(crate) fn c_message(m: &str) -> *mut c_char {
+    let c = std::ffi::CString::new(m.replace('\0', " ")).unwrap_or_default();
+    // SAFETY: a valid NUL-terminated string; strdup's copy is malloc'ed.
     unsafe { strdup(c.as_ptr()) }
 }
 

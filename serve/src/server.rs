@@ -8,7 +8,7 @@ use std::convert::Infallible;
 use std::io::Write as _;
 use std::net::SocketAddr;
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
@@ -150,8 +150,9 @@ pub struct Options {
     /// Append each chat request (image data replaced by its size) as a JSON line here.
     pub request_log: Option<PathBuf>,
     /// Continuous batching: when a request reaches an idle batch, the newcomers arriving with it
-    /// (each within `gather_quiet` of the last, for at most this long) join as one group, prefilled
-    /// together, rather than the first alone and the rest after a step. Zero: the first at once.
+    /// (those the server is still reading or preparing, and each within `gather_quiet` of the last;
+    /// for at most this long) join as one group, prefilled together, rather than the first alone and
+    /// the rest after a step. Zero: the first at once.
     pub gather: std::time::Duration,
     /// How long gathering waits for a burst's next arrival (2 ms).
     pub gather_quiet: std::time::Duration,
@@ -199,6 +200,25 @@ struct App<P> {
     log: Option<Mutex<std::fs::File>>,
     /// The generator's (context tokens, bytes per token at most).
     bound: Option<(usize, usize)>,
+    /// Requests read but not yet queued (their prompts being prepared): what a gathering worker
+    /// waits for.
+    preparing: Arc<AtomicUsize>,
+}
+
+/// One request counted in [`App::preparing`] until it is queued or answered.
+struct Preparing(Arc<AtomicUsize>);
+
+impl Preparing {
+    fn new(count: &Arc<AtomicUsize>) -> Preparing {
+        count.fetch_add(1, Ordering::SeqCst);
+        Preparing(count.clone())
+    }
+}
+
+impl Drop for Preparing {
+    fn drop(&mut self) {
+        self.0.fetch_sub(1, Ordering::SeqCst);
+    }
 }
 
 fn now() -> u64 {
@@ -224,8 +244,9 @@ pub fn serve<G: Generator>(generator: G, opts: Options, on_ready: impl FnOnce(So
         )),
         None => None,
     };
-    let app = Arc::new(App { model: generator.model_id(), opts: opts.clone(), queue: tx, prepare: generator.preparer(), arrivals: AtomicU64::new(0), log, bound: generator.prompt_bound() });
-    let (max_batch, gather) = (opts.max_batch.max(1), (opts.gather, opts.gather_quiet));
+    let preparing = Arc::new(AtomicUsize::new(0));
+    let app = Arc::new(App { model: generator.model_id(), opts: opts.clone(), queue: tx, prepare: generator.preparer(), arrivals: AtomicU64::new(0), log, bound: generator.prompt_bound(), preparing: preparing.clone() });
+    let (max_batch, gather) = (opts.max_batch.max(1), Gather { limit: opts.gather, quiet: opts.gather_quiet, preparing });
     let worker = std::thread::Builder::new()
         .name("ogd-serve-worker".into())
         .spawn(move || if generator.continuous() { work_continuous(generator, rx, gather) } else { work(generator, rx, max_batch) })
@@ -303,9 +324,16 @@ fn caught(r: std::thread::Result<std::result::Result<(), String>>, what: &str) -
     r.unwrap_or_else(|p| Err(format!("{what} panicked: {}", p.downcast_ref::<String>().map(String::as_str).or_else(|| p.downcast_ref::<&str>().copied()).unwrap_or("(no message)"))))
 }
 
+/// How a continuous worker gathers a burst reaching an idle batch ([`Options::gather`]).
+struct Gather {
+    limit: std::time::Duration,
+    quiet: std::time::Duration,
+    preparing: Arc<AtomicUsize>,
+}
+
 /// The worker under continuous batching: newcomers join the running batch at every token boundary
 /// while it has room (the rest wait, in arrival order); one step of every running job between.
-fn work_continuous<G: Generator>(mut generator: G, mut rx: mpsc::Receiver<Queued<G::Prepared>>, (gather, quiet): (std::time::Duration, std::time::Duration)) {
+fn work_continuous<G: Generator>(mut generator: G, mut rx: mpsc::Receiver<Queued<G::Prepared>>, gather: Gather) {
     let mut sink = ChannelSink { txs: Vec::new(), open: Vec::new() };
     let mut waiting = std::collections::VecDeque::new();
     let mut closed = false;
@@ -315,9 +343,11 @@ fn work_continuous<G: Generator>(mut generator: G, mut rx: mpsc::Receiver<Queued
                 Some(q) => waiting.push_back(q),
                 None => return,
             }
-            // An idle batch: the rest of a burst joins with its first request.
+            // An idle batch: the rest of a burst joins with its first request: those the server is
+            // still preparing, and any arriving within `quiet` of the last.
             let (start, mut last) = (std::time::Instant::now(), std::time::Instant::now());
-            while !closed && waiting.len() < generator.room() && start.elapsed() < gather && last.elapsed() < quiet {
+            let more = |last: std::time::Instant| gather.preparing.load(Ordering::SeqCst) > 0 || last.elapsed() < gather.quiet;
+            while !closed && waiting.len() < generator.room() && start.elapsed() < gather.limit && more(last) {
                 match rx.try_recv() {
                     Ok(q) => {
                         waiting.push_back(q);
@@ -528,6 +558,8 @@ async fn chat<P: Send + 'static>(State(app): State<Arc<App<P>>>, headers: Header
         Some(Fault::Slow) => tokio::time::sleep(Duration::from_millis(app.opts.faults.as_ref().map_or(0, |f| f.slow_ms))).await,
         None => {}
     }
+    // Counted from here until queued, so a gathering worker waits for this one too.
+    let preparing = Preparing::new(&app.preparing);
     let job = match admit(&app, &req, arrival) {
         Ok(j) => j,
         Err(r) => return r,
@@ -541,7 +573,9 @@ async fn chat<P: Send + 'static>(State(app): State<Arc<App<P>>>, headers: Header
         Err(e) => return error(StatusCode::INTERNAL_SERVER_ERROR, "server_error", format!("preparing the prompt failed: {e}"), None),
     };
     let (tx, mut rx) = mpsc::unbounded_channel();
-    if let Err(e) = app.queue.try_send(Queued { job, prepared, tx }) {
+    let queued = app.queue.try_send(Queued { job, prepared, tx });
+    drop(preparing);
+    if let Err(e) = queued {
         return match e {
             mpsc::error::TrySendError::Full(_) => {
                 error(StatusCode::SERVICE_UNAVAILABLE, "server_error", format!("the queue is full ({} waiting; ogd serve --max-queue)", app.opts.max_queue), Some("queue_full"))
@@ -710,7 +744,13 @@ mod tests {
             "grouped".into()
         }
         fn preparer(&self) -> Preparer<()> {
-            Arc::new(|_| Ok(()))
+            // "slow" takes 300 ms to make ready (a long prompt to tokenize, images to tile).
+            Arc::new(|job: &Job| {
+                if job.messages.iter().any(|m| matches!(&m.content, Content::Text(t) if t == "slow")) {
+                    std::thread::sleep(Duration::from_millis(300));
+                }
+                Ok(())
+            })
         }
         fn generate(&mut self, _jobs: &[(Job, ())], _sink: &mut dyn Sink) -> std::result::Result<(), String> {
             Err("continuous only".into())
@@ -749,8 +789,12 @@ mod tests {
     }
 
     /// The groups `join_all` got when requests reach a [`Grouped`] server under `opts`, each after
-    /// its delay in milliseconds; every request answered "ok".
+    /// its delay in milliseconds (and "slow" to prepare where its flag says); every request answered "ok".
     fn groups_of(opts: Options, delays: &[u64]) -> Vec<usize> {
+        groups_of_prompts(opts, &delays.iter().map(|&d| (d, false)).collect::<Vec<_>>())
+    }
+
+    fn groups_of_prompts(opts: Options, requests: &[(u64, bool)]) -> Vec<usize> {
         let (tx, rx) = std::sync::mpsc::channel();
         let groups = Arc::new(std::sync::Mutex::new(Vec::new()));
         let g = Grouped { running: Vec::new(), groups: groups.clone() };
@@ -759,17 +803,17 @@ mod tests {
         let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
         rt.block_on(async {
             let client = reqwest::Client::new();
-            let send = |delay: u64| {
+            let send = |(delay, slow): (u64, bool)| {
                 let (client, url) = (client.clone(), url.clone());
                 async move {
                     tokio::time::sleep(Duration::from_millis(delay)).await;
-                    let r = client.post(&url).json(&serde_json::json!({"messages": [{"role": "user", "content": "x"}]})).send().await.unwrap();
+                    let r = client.post(&url).json(&serde_json::json!({"messages": [{"role": "user", "content": if slow { "slow" } else { "x" }}]})).send().await.unwrap();
                     assert_eq!(r.status().as_u16(), 200);
                     let body: serde_json::Value = r.json().await.unwrap();
                     assert_eq!(body["choices"][0]["message"]["content"], "ok");
                 }
             };
-            let sent: Vec<_> = delays.iter().map(|&d| tokio::spawn(send(d))).collect();
+            let sent: Vec<_> = requests.iter().map(|&r| tokio::spawn(send(r))).collect();
             for s in sent {
                 s.await.unwrap();
             }
@@ -797,6 +841,18 @@ mod tests {
             let opts = Options { addr: "127.0.0.1:0".into(), gather, gather_quiet: Duration::from_millis(400), ..Options::default() };
             let groups = groups_of(opts, &[0, 60, 120]);
             assert_eq!((groups.iter().sum::<usize>(), groups[0]), (3, want_first), "gather {gather:?}: {groups:?}");
+        }
+    }
+
+    /// Gathering also waits for the burst's requests the server is still preparing, however long
+    /// after the last arrival: a quiet time far shorter than a slow prompt's preparation still joins
+    /// it with the request ahead of it.
+    #[test]
+    fn gathering_waits_for_the_prompts_being_prepared() {
+        for (gather, want_first) in [(Duration::from_secs(2), 2), (Duration::ZERO, 1)] {
+            let opts = Options { addr: "127.0.0.1:0".into(), gather, gather_quiet: Duration::from_millis(20), ..Options::default() };
+            let groups = groups_of_prompts(opts, &[(0, true), (10, false)]);
+            assert_eq!((groups.iter().sum::<usize>(), groups[0]), (2, want_first), "gather {gather:?}: {groups:?}");
         }
     }
 

@@ -185,6 +185,10 @@ pub struct KernelArgs {
     /// composite's four ops instead of ogd's one kernel (the default on CUDA; the same bits): the comparison.
     #[arg(long)]
     pub rope_seq_ops: bool,
+    /// RoPE over a sequence that takes a gradient (the training steps) by autograd's composite ops
+    /// instead of ogd's one node of a kernel each way (the default on CUDA; the same bits): the comparison.
+    #[arg(long)]
+    pub rope_grad_ops: bool,
     /// InternViT's layer-scaled residuals as a multiply and an add (transformers' rounding) instead of
     /// one addcmul pass (the default on CUDA): the comparison.
     #[arg(long)]
@@ -257,8 +261,9 @@ impl KernelArgs {
         ogd_models::nn::set_fused_swiglu(fused_choice(self.fused_swiglu, self.unfused_swiglu));
         ogd_models::nn::set_fused_layer_scale(fused_choice(false, self.unfused_layer_scale));
         ogd_models::nn::set_fused_rope_seq(fused_choice(false, self.rope_seq_ops));
+        ogd_models::nn::set_fused_rope_grad(fused_choice(false, self.rope_grad_ops));
         ogd_models::nn::set_fused_rms_norm(crate::config::norm_kernel(fused_choice(self.fused_norm, self.unfused_norm), self.deterministic));
-        Ok(serde_json::json!({"attention": self.attention.name(), "vision_attention": self.vision_attention.name(), "deterministic": self.deterministic, "lora_fused_add": !self.unfused_lora, "lora_fused_backward": self.fused_lora_backward(), "fp8_base": self.fp8_base.name(), "fp8_modules": if self.fp8_modules.is_empty() { serde_json::json!("all") } else { serde_json::json!(self.fp8_modules) }, "fused_swiglu": ogd_models::nn::fused_swiglu_on(device), "rope": if self.rope_rotate_half { "rotate_half" } else { "roll" }, "fused_norm": ogd_models::nn::fused_rms_norm_on(device), "fused_layer_scale": ogd_models::nn::fused_layer_scale_on(device), "rope_seq_kernel": ogd_models::nn::fused_rope_seq_on(device)}))
+        Ok(serde_json::json!({"attention": self.attention.name(), "vision_attention": self.vision_attention.name(), "deterministic": self.deterministic, "lora_fused_add": !self.unfused_lora, "lora_fused_backward": self.fused_lora_backward(), "fp8_base": self.fp8_base.name(), "fp8_modules": if self.fp8_modules.is_empty() { serde_json::json!("all") } else { serde_json::json!(self.fp8_modules) }, "fused_swiglu": ogd_models::nn::fused_swiglu_on(device), "rope": if self.rope_rotate_half { "rotate_half" } else { "roll" }, "fused_norm": ogd_models::nn::fused_rms_norm_on(device), "fused_layer_scale": ogd_models::nn::fused_layer_scale_on(device), "rope_seq_kernel": ogd_models::nn::fused_rope_seq_on(device), "rope_grad_kernel": ogd_models::nn::fused_rope_grad_on(device)}))
     }
 }
 

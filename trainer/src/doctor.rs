@@ -138,6 +138,7 @@ pub fn run(args: &DoctorArgs) -> anyhow::Result<ExitCode> {
     checks.push("decode-gemv-kernel", Need::Gpu, if gpu_ready { decode_gemv_kernel_check() } else { Err(skip()) });
     checks.push("fp8-linear", Need::Gpu, if gpu_ready { fp8_linear_check() } else { Err(skip()) });
     checks.push("rope-seq-kernel", Need::Gpu, if gpu_ready { rope_seq_check() } else { Err(skip()) });
+    checks.push("rope-grad-kernel", Need::Gpu, if gpu_ready { rope_grad_check() } else { Err(skip()) });
     checks.push("packed-attention", Need::Gpu, if gpu_ready { packed_attention_check() } else { Err(skip()) });
     checks.push("decode-softmax-kernel", Need::Gpu, if gpu_ready { decode_softmax_check() } else { Err(skip()) });
     checks.push("host-offload", Need::Gpu, if gpu_ready { host_offload_check() } else { Err(skip()) });
@@ -824,6 +825,51 @@ fn rope_seq_check() -> Result<String, (Status, String)> {
         let t = bf(Tensor::f_ones([4, 16], (Kind::Float, dev))?)?;
         anyhow::ensure!(ogd_ops::rope::apply_seq(&grad, &t, &t)?.is_none(), "the kernel took a tensor that needs a gradient");
         Ok(format!("equal to the composite bit for bit at {}; declines a tensor that needs a gradient", said.join(", ")))
+    };
+    run().map_err(failed)
+}
+
+/// RoPE as one autograd node of our kernel each way (`ogd_ops::rope::apply_seq_grad`, the training
+/// steps' path) against autograd's composite on the same bf16 inputs: values and input gradients bit
+/// for bit, the upstream gradient in the transposed layout attention hands back, at the decoder's and
+/// the 8B student's shapes, per-sample tables and an odd head width; and the node's own composite
+/// (`composite`) equal to both.
+fn rope_grad_check() -> Result<String, (Status, String)> {
+    let run = || -> anyhow::Result<String> {
+        let key = ogd_ops::rng::Key::new(23);
+        let dev = Device::Cuda(0);
+        let bf = |t: Tensor| t.f_to_kind(Kind::BFloat16);
+        let mut said = Vec::new();
+        for (b, s, heads, d, per_sample) in [(8i64, 1692i64, 14i64, 64i64, false), (8, 1692, 2, 64, false), (1, 1690, 28, 128, false), (2, 77, 4, 128, true), (3, 10, 4, 24, false)] {
+            let x0 = bf(ogd_ops::rng::normal(key.fold((s * heads + d) as u64), &[b, s, heads, d], Kind::Float, dev)?.f_mul_scalar(3.0)?)?;
+            let up = bf(ogd_ops::rng::normal(key.fold((s + heads * d) as u64), &[b, heads, s, d], Kind::Float, dev)?)?;
+            let tb = if per_sample { vec![b, 1, s, d] } else { vec![s, d] };
+            let angle = ogd_ops::rng::normal(key.fold(d as u64), &tb, Kind::Float, dev)?.f_mul_scalar(4.0)?;
+            let half = angle.f_narrow(-1, 0, d / 2)?;
+            let angle = Tensor::f_cat(&[&half, &half], -1)?;
+            let sign = Tensor::f_cat(&[Tensor::f_full([d / 2], -1.0, (Kind::Float, dev))?, Tensor::f_ones([d / 2], (Kind::Float, dev))?], 0)?;
+            let (cos, sin) = (bf(angle.f_cos()?)?, bf(angle.f_sin()?.f_mul(&sign)?)?);
+            let seq = |t: &Tensor| -> anyhow::Result<Tensor> { Ok(if t.dim() == 2 { t.f_unsqueeze(1)? } else { t.f_transpose(1, 2)? }) };
+            let pass = |how: u8| -> anyhow::Result<(Tensor, Tensor)> {
+                let x = x0.f_detach()?.set_requires_grad(true);
+                let y = match how {
+                    0 => (&x * seq(&cos)?) + x.f_roll([d / 2].as_slice(), [-1i64].as_slice())? * seq(&sin)?,
+                    1 => ogd_ops::rope::apply_seq_grad(&x, &cos, &sin, false)?,
+                    _ => ogd_ops::rope::apply_seq_grad(&x, &cos, &sin, true)?,
+                };
+                y.f_transpose(1, 2)?.f_mul(&up)?.f_sum(Kind::Float)?.f_backward()?;
+                Ok((y.f_detach()?, x.grad()))
+            };
+            let (want, ours, node_ops) = (pass(0)?, pass(1)?, pass(2)?);
+            let off = |a: &Tensor, b: &Tensor| -> anyhow::Result<i64> { Ok(i64::try_from(a.f_view_dtype(Kind::Int16)?.f_ne_tensor(&b.f_view_dtype(Kind::Int16)?)?.f_sum(Kind::Int64)?)?) };
+            let shape = format!("{b} x {s} x {heads} x {d} (per-sample tables {per_sample})");
+            for (name, got) in [("the kernel", &ours), ("the node's composite", &node_ops)] {
+                let (v, g) = (off(&got.0, &want.0)?, off(&got.1, &want.1)?);
+                anyhow::ensure!(v == 0 && g == 0, "{shape}: {name}: {v} values and {g} gradients of {} differ from autograd's composite", x0.numel());
+            }
+            said.push(format!("{b}x{s}x{heads}x{d}"));
+        }
+        Ok(format!("values and input gradients equal autograd's composite bit for bit at {} (the node's composite too)", said.join(", ")))
     };
     run().map_err(failed)
 }
