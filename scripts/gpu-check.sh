@@ -322,7 +322,7 @@ step bench-serve-continuous-fused-install-each "$OGD_BIN" bench serve --batching
 # One running step of 32 rows (the 100th of the loaded run) and the prefill of the first wave's big
 # join group, each kernel by kernel (graph nodes apart), beside bench generate's step at batch 32:
 # where serving's step and prefill go against generate's.
-step profile-serve bash -c "for w in 'step 100' 'join 2'; do set -- \$w; ncu --profile-from-start off --graph-profiling node --csv --metrics gpu__time_duration.sum,dram__bytes.sum '$OGD_BIN' bench serve --batching continuous --decode fused --clients 32 --requests 1 --profile-\$1 \$2 > '$OUT/ncu-serve-'\$1.csv 2> '$OUT/ncu-serve-'\$1.err;
+step profile-serve bash -c "for w in 'step 100' 'join 1'; do set -- \$w; ncu --profile-from-start off --graph-profiling node --csv --metrics gpu__time_duration.sum,dram__bytes.sum '$OGD_BIN' bench serve --batching continuous --decode fused --clients 32 --requests 1 --profile-\$1 \$2 > '$OUT/ncu-serve-'\$1.csv 2> '$OUT/ncu-serve-'\$1.err;
   python3 scripts/reference/kernel_table.py '$OUT/ncu-serve-'\$1.csv --json '$OUT/kernels-serve-'\$1.json || exit 1; done"
 step profile-generate-b32 bash -c "ncu --profile-from-start off --graph-profiling node --csv --metrics gpu__time_duration.sum,dram__bytes.sum '$OGD_BIN' bench generate --batches 32 --paths fused --new 8 --check 0 --profile-step > '$OUT/ncu-generate-b32.csv' 2> '$OUT/ncu-generate-b32.err';
   python3 scripts/reference/kernel_table.py '$OUT/ncu-generate-b32.csv' --json '$OUT/kernels-generate-b32.json'"
