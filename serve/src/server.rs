@@ -125,9 +125,15 @@ pub trait Generator: Send + 'static {
     fn step(&mut self, _sink: &mut dyn Sink) -> std::result::Result<(), String> {
         Ok(())
     }
-    /// Jobs in the running batch.
+    /// Jobs in the running batch (with what it still has to stream: the worker keeps stepping while
+    /// this is above 0).
     fn running(&self) -> usize {
         0
+    }
+    /// Of [`Generator::running`], the requests still generating (not a last step in flight or text
+    /// still to stream): none, and newcomers are gathered as at an idle batch.
+    fn live(&self) -> usize {
+        self.running()
     }
     /// Drop every running job (after a failed step).
     fn clear(&mut self) {}
@@ -324,6 +330,17 @@ fn caught(r: std::thread::Result<std::result::Result<(), String>>, what: &str) -
     r.unwrap_or_else(|p| Err(format!("{what} panicked: {}", p.downcast_ref::<String>().map(String::as_str).or_else(|| p.downcast_ref::<&str>().copied()).unwrap_or("(no message)"))))
 }
 
+/// Every request already queued into `waiting`, without blocking.
+fn drain<P>(rx: &mut mpsc::Receiver<Queued<P>>, waiting: &mut std::collections::VecDeque<Queued<P>>, closed: &mut bool) {
+    while !*closed {
+        match rx.try_recv() {
+            Ok(q) => waiting.push_back(q),
+            Err(mpsc::error::TryRecvError::Empty) => break,
+            Err(mpsc::error::TryRecvError::Disconnected) => *closed = true,
+        }
+    }
+}
+
 /// How a continuous worker gathers a burst reaching an idle batch ([`Options::gather`]).
 struct Gather {
     limit: std::time::Duration,
@@ -343,8 +360,13 @@ fn work_continuous<G: Generator>(mut generator: G, mut rx: mpsc::Receiver<Queued
                 Some(q) => waiting.push_back(q),
                 None => return,
             }
-            // An idle batch: the rest of a burst joins with its first request: those the server is
-            // still preparing, and any arriving within `quiet` of the last.
+        }
+        drain(&mut rx, &mut waiting, &mut closed);
+        // Newcomers reaching a batch with no live request (idle, or only finishing a last step, as
+        // when a burst's requests end together and their clients' next ones come): the rest of their
+        // burst joins with them: those the server is still preparing, and any arriving within `quiet`
+        // of the last.
+        if !waiting.is_empty() && generator.live() == 0 {
             let (start, mut last) = (std::time::Instant::now(), std::time::Instant::now());
             let more = |last: std::time::Instant| gather.preparing.load(Ordering::SeqCst) > 0 || last.elapsed() < gather.quiet;
             while !closed && waiting.len() < generator.room() && start.elapsed() < gather.limit && more(last) {
@@ -357,13 +379,8 @@ fn work_continuous<G: Generator>(mut generator: G, mut rx: mpsc::Receiver<Queued
                     Err(mpsc::error::TryRecvError::Disconnected) => closed = true,
                 }
             }
-        }
-        while !closed {
-            match rx.try_recv() {
-                Ok(q) => waiting.push_back(q),
-                Err(mpsc::error::TryRecvError::Empty) => break,
-                Err(mpsc::error::TryRecvError::Disconnected) => closed = true,
-            }
+            // What was queued just before the count fell to 0 (the loop checks before it looks).
+            drain(&mut rx, &mut waiting, &mut closed);
         }
         // Every newcomer that fits joins now, as one group (prefilled together where the generator can).
         loop {
@@ -736,6 +753,10 @@ mod tests {
     struct Grouped {
         running: Vec<usize>,
         groups: Arc<std::sync::Mutex<Vec<usize>>>,
+        /// With `tails`, a step that ends its jobs leaves one more (10 ms) to run, as a chained
+        /// step in flight does: running, but nothing live.
+        tails: bool,
+        tail: bool,
     }
 
     impl Generator for Grouped {
@@ -765,9 +786,13 @@ mod tests {
             3 - self.running.len()
         }
         fn running(&self) -> usize {
+            self.running.len() + usize::from(self.tail)
+        }
+        fn live(&self) -> usize {
             self.running.len()
         }
         fn join_all(&mut self, group: Vec<(usize, Job, ())>, sink: &mut dyn Sink) -> Vec<std::result::Result<(), String>> {
+            self.tail = false;
             self.groups.lock().unwrap().push(group.len());
             group
                 .into_iter()
@@ -779,7 +804,13 @@ mod tests {
                 .collect()
         }
         fn step(&mut self, sink: &mut dyn Sink) -> std::result::Result<(), String> {
+            if self.running.is_empty() {
+                std::thread::sleep(Duration::from_millis(10));
+                self.tail = false;
+                return Ok(());
+            }
             std::thread::sleep(Duration::from_millis(300));
+            self.tail = self.tails;
             for key in self.running.drain(..) {
                 sink.text(key, "ok");
                 sink.done(key, Finish::Stop, 1);
@@ -791,13 +822,13 @@ mod tests {
     /// The groups `join_all` got when requests reach a [`Grouped`] server under `opts`, each after
     /// its delay in milliseconds (and "slow" to prepare where its flag says); every request answered "ok".
     fn groups_of(opts: Options, delays: &[u64]) -> Vec<usize> {
-        groups_of_prompts(opts, &delays.iter().map(|&d| (d, false)).collect::<Vec<_>>())
+        groups_of_prompts(opts, &delays.iter().map(|&d| (d, false)).collect::<Vec<_>>(), false)
     }
 
-    fn groups_of_prompts(opts: Options, requests: &[(u64, bool)]) -> Vec<usize> {
+    fn groups_of_prompts(opts: Options, requests: &[(u64, bool)], tails: bool) -> Vec<usize> {
         let (tx, rx) = std::sync::mpsc::channel();
         let groups = Arc::new(std::sync::Mutex::new(Vec::new()));
-        let g = Grouped { running: Vec::new(), groups: groups.clone() };
+        let g = Grouped { running: Vec::new(), groups: groups.clone(), tails, tail: false };
         std::thread::spawn(move || serve(g, opts, move |a| tx.send(a).unwrap()));
         let url = format!("http://{}/v1/chat/completions", rx.recv().unwrap());
         let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
@@ -851,8 +882,23 @@ mod tests {
     fn gathering_waits_for_the_prompts_being_prepared() {
         for (gather, want_first) in [(Duration::from_secs(2), 2), (Duration::ZERO, 1)] {
             let opts = Options { addr: "127.0.0.1:0".into(), gather, gather_quiet: Duration::from_millis(20), ..Options::default() };
-            let groups = groups_of_prompts(opts, &[(0, true), (10, false)]);
+            // The slow one is read (and counted) long before the quick one comes, at 100 ms.
+            let groups = groups_of_prompts(opts, &[(0, true), (100, false)], false);
             assert_eq!((groups.iter().sum::<usize>(), groups[0]), (2, want_first), "gather {gather:?}: {groups:?}");
+        }
+    }
+
+    /// Newcomers reaching a batch whose requests have all ended but whose last step still runs (a
+    /// chained step in flight) are gathered as at an idle batch: one that came during the last
+    /// live step and one just after it join together.
+    #[test]
+    fn newcomers_after_the_last_live_step_are_gathered() {
+        for (gather, want) in [(Duration::from_secs(2), vec![1, 2]), (Duration::ZERO, vec![1, 1, 1])] {
+            let opts = Options { addr: "127.0.0.1:0".into(), gather, gather_quiet: Duration::from_millis(100), ..Options::default() };
+            // The first runs its one step over 100-400 ms (0-300 without gathering); the second comes
+            // during it, the third at 450, within the quiet time of the step's end.
+            let groups = groups_of_prompts(opts, &[(0, false), (200, false), (450, false)], true);
+            assert_eq!(groups, want, "gather {gather:?}");
         }
     }
 

@@ -145,6 +145,8 @@ pub struct WorkerTime {
     pub join_ns: AtomicU64,
     pub joined: AtomicU64,
     pub join_groups: AtomicU64,
+    /// Each join group's size, in order.
+    pub join_sizes: std::sync::Mutex<Vec<usize>>,
     /// Prompt tokens prefilled, and the sum of their prompts' squared lengths (causal attention's work).
     pub prefill_tokens: AtomicU64,
     pub prefill_square: AtomicU64,
@@ -169,6 +171,7 @@ impl WorkerTime {
         for c in [&self.join_ns, &self.joined, &self.join_groups, &self.prefill_tokens, &self.prefill_square, &self.step_ns, &self.steps, &self.chained, &self.step_rows, &self.generate_ns] {
             c.store(0, Ordering::Relaxed);
         }
+        self.join_sizes.lock().unwrap_or_else(|p| p.into_inner()).clear();
         self.measuring.store(true, Ordering::Relaxed);
     }
 
@@ -177,7 +180,7 @@ impl WorkerTime {
         let get = |c: &AtomicU64| c.load(Ordering::Relaxed);
         let (steps, rows) = (get(&self.steps), get(&self.step_rows));
         serde_json::json!({
-            "join_s": get(&self.join_ns) as f64 * 1e-9, "joined": get(&self.joined), "join_groups": get(&self.join_groups), "prefill_tokens": get(&self.prefill_tokens), "prefill_square": get(&self.prefill_square),
+            "join_s": get(&self.join_ns) as f64 * 1e-9, "joined": get(&self.joined), "join_groups": get(&self.join_groups), "join_sizes": *self.join_sizes.lock().unwrap_or_else(|p| p.into_inner()), "prefill_tokens": get(&self.prefill_tokens), "prefill_square": get(&self.prefill_square),
             "step_s": get(&self.step_ns) as f64 * 1e-9, "steps": steps, "chained": get(&self.chained), "mean_rows_per_step": if steps > 0 { rows as f64 / steps as f64 } else { 0.0 },
             "generate_s": get(&self.generate_ns) as f64 * 1e-9,
         })
@@ -472,12 +475,17 @@ impl Generator for Loaded {
         WorkerTime::add(&time.join_ns, t);
         time.joined.fetch_add(n as u64, Ordering::Relaxed);
         time.join_groups.fetch_add(1, Ordering::Relaxed);
+        time.join_sizes.lock().unwrap_or_else(|p| p.into_inner()).push(n);
         results
     }
 
     fn running(&self) -> usize {
         // Tokens not yet streamed keep the worker stepping (a step with no row only streams them).
         self.running.as_ref().map_or(0, |r| r.batch.running() + usize::from(!r.unfed.is_empty() || r.batch.in_flight() > 0))
+    }
+
+    fn live(&self) -> usize {
+        self.running.as_ref().map_or(0, |r| r.batch.running())
     }
 
     fn clear(&mut self) {
