@@ -337,9 +337,6 @@ step bench-serve-continuous-fused-softmax-ops "$OGD_BIN" bench serve --batching 
 # No gathering of a burst at an idle batch (--gather-ms 0: its first request prefilled alone, the rest
 # after a step) beside the default (arrivals within 2 ms of each other, up to 10 ms, as one group).
 step bench-serve-continuous-fused-gather-0 "$OGD_BIN" bench serve --batching continuous --decode fused --gather-ms 0 --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-fused-gather-0.json"
-# The prefill's residual adds as passes of their own (--unfused-residual) beside the default (inside o_proj's
-# and down_proj's GEMMs).
-step bench-serve-continuous-fused-unfused-residual "$OGD_BIN" bench serve --batching continuous --decode fused --unfused-residual --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-fused-unfused-residual.json"
 step bench-serve-continuous-fused-again "$OGD_BIN" bench serve --batching continuous --decode fused --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-fused-again.json"
 # Where the newcomers' prefill goes (attention, MLP, norms; each edge synchronised, so slower).
 step bench-serve-continuous-fused-phases "$OGD_BIN" bench serve --batching continuous --decode fused --phases --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-fused-phases.json"

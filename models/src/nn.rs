@@ -68,56 +68,6 @@ impl Linear {
     }
 }
 
-impl Linear {
-    /// `residual + self.forward(x)`, the add inside the GEMM (cuBLAS's beta = 1 of `addmm`: no pass of
-    /// its own) where [`FUSED_RESIDUAL`] is on for x's device, the weight is plain (no unmerged
-    /// adapter, not FP8, no bias) and nothing takes a gradient. `owned`: `residual` is the caller's to
-    /// overwrite (a tensor nothing else reads), and the sum is written into it; else into a copy of it
-    /// (one pass where the add was one pass more).
-    pub fn forward_residual(&self, x: &Tensor, residual: &Tensor, owned: bool) -> Result<Tensor> {
-        if fused_residual_on(x.device()) {
-            if let Some(y) = self.residual_in_gemm(x, residual, owned)? {
-                return Ok(y);
-            }
-        }
-        Ok(residual + self.forward(x)?)
-    }
-
-    /// [`Linear::forward_residual`]'s GEMM with the add, whatever the switch; None where it does not apply.
-    fn residual_in_gemm(&self, x: &Tensor, residual: &Tensor, owned: bool) -> Result<Option<Tensor>> {
-        let plain = self.fp8_scale.is_none() && self.bias.is_none() && self.lora.as_ref().is_none_or(|l| l.merged);
-        let no_grad = !(x.requires_grad() || residual.requires_grad() || self.weight.requires_grad());
-        if !(plain && no_grad && residual.is_contiguous() && residual.kind() == self.weight.kind() && x.kind() == self.weight.kind()) {
-            return Ok(None);
-        }
-        let (inp, out) = (self.weight.size()[1], self.weight.size()[0]);
-        let (x2, wt) = (x.f_reshape([-1, inp])?, self.weight.f_tr()?);
-        let mut r2 = residual.f_view([-1, out])?;
-        if owned {
-            let _ = r2.f_addmm_(&x2, &wt)?;
-            return Ok(Some(residual.shallow_clone()));
-        }
-        Ok(Some(r2.f_addmm(&x2, &wt)?.f_view(residual.size().as_slice())?))
-    }
-}
-
-/// Whether a layer's residual adds run inside o_proj's and down_proj's GEMMs where nothing takes a
-/// gradient ([`Linear::forward_residual`]: prefill, the plain loop; `--unfused-residual` of the
-/// serving and generation commands: the adds as passes of their own): on CUDA by default, where each
-/// add was a pass over the tokens at the copy bandwidth (~10 ms of a 24k-token prefill's 590 on an
-/// H100); the CPU keeps the adds (bf16 sums rounded once instead of twice: the last bit may differ).
-static FUSED_RESIDUAL: FusedSwitch = FusedSwitch::new();
-
-/// See [`FUSED_RESIDUAL`].
-pub fn set_fused_residual(on: Option<bool>) {
-    FUSED_RESIDUAL.set(on);
-}
-
-/// Whether residual adds over a tensor on `device` go into the GEMMs.
-pub fn fused_residual_on(device: tch::Device) -> bool {
-    FUSED_RESIDUAL.on(device)
-}
-
 /// RMSNorm as Qwen2 and InternViT compute it: w * (x_f32 * rsqrt(mean(x_f32^2) + eps)).to(x dtype).
 pub struct RmsNorm {
     pub weight: Tensor,
@@ -281,25 +231,6 @@ pub fn swiglu(g: &Tensor, u: &Tensor) -> Result<Tensor> {
 
 #[cfg(test)]
 mod tests {
-    /// The residual added inside the GEMM is the separate add's sum (f32: within a rounding), into
-    /// the residual itself when owned and into a copy (the residual untouched) when not; a weight
-    /// that trains, or an unmerged adapter's layer, keeps the separate add.
-    #[test]
-    fn the_residual_in_the_gemm_is_the_add() {
-        tch::manual_seed(3);
-        let w = Tensor::randn([6, 5], (Kind::Float, tch::Device::Cpu));
-        let lin = Linear { weight: w.shallow_clone(), key: String::new(), bias: None, lora: None, fp8_scale: None };
-        let x = Tensor::randn([2, 3, 5], (Kind::Float, tch::Device::Cpu));
-        let r = Tensor::randn([2, 3, 6], (Kind::Float, tch::Device::Cpu));
-        let want = &r + lin.forward(&x).unwrap();
-        let kept = r.copy();
-        let copy = lin.residual_in_gemm(&x, &r, false).unwrap().expect("a plain weight takes the GEMM's add");
-        assert!(copy.allclose(&want, 1e-6, 1e-6, false) && r.equal(&kept), "into a copy: the sum, the residual untouched");
-        let owned = lin.residual_in_gemm(&x, &r, true).unwrap().unwrap();
-        assert!(owned.allclose(&want, 1e-6, 1e-6, false) && r.allclose(&want, 1e-6, 1e-6, false), "owned: the sum in the residual itself");
-        let trains = Linear { weight: w.set_requires_grad(true), key: String::new(), bias: None, lora: None, fp8_scale: None };
-        assert!(trains.residual_in_gemm(&x, &kept, true).unwrap().is_none(), "a weight that trains keeps the add");
-    }
 
     use super::*;
     use tch::Device;

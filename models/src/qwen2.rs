@@ -234,12 +234,10 @@ impl Attention {
 
     /// Self-attention of x [B, S, H] through scaled_dot_product_attention (fused kernels on CUDA):
     /// causal without a mask; with `cache`, the new keys and values are appended to it first.
-    /// `residual` + the attention of x: o_proj's GEMM adds it ([`Linear::forward_residual`], into a
-    /// copy: the residual is the layer's input, which the caller keeps).
-    fn forward(&self, x: &Tensor, ctx: &Context, cache: Option<&mut Option<(Tensor, Tensor)>>, residual: &Tensor) -> Result<Tensor> {
+    fn forward(&self, x: &Tensor, ctx: &Context, cache: Option<&mut Option<(Tensor, Tensor)>>) -> Result<Tensor> {
         let (b, s) = (x.size()[0], x.size()[1]);
         let a = self.attend(&self.q_proj.forward(x)?, &self.k_proj.forward(x)?, &self.v_proj.forward(x)?, b, s, ctx, cache)?;
-        self.o_proj.forward_residual(&a, residual, false)
+        self.o_proj.forward(&a)
     }
 
     /// [`Attention::forward`] from the projections q, k, v of S tokens a row (B rows; any layout of
@@ -311,12 +309,6 @@ impl Mlp {
     pub(crate) fn forward(&self, x: &Tensor) -> Result<Tensor> {
         self.down_proj.forward(&crate::nn::swiglu(&self.gate_proj.forward(x)?, &self.up_proj.forward(x)?)?)
     }
-
-    /// `residual` + the MLP of x, down_proj's GEMM adding into `residual` itself where it can
-    /// ([`Linear::forward_residual`]): the caller's own tensor, which it gives up.
-    fn forward_residual(&self, x: &Tensor, residual: &Tensor) -> Result<Tensor> {
-        self.down_proj.forward_residual(&crate::nn::swiglu(&self.gate_proj.forward(x)?, &self.up_proj.forward(x)?)?, residual, true)
-    }
 }
 
 pub struct DecoderLayer {
@@ -364,11 +356,9 @@ impl DecoderLayer {
     pub fn forward_cached(&self, x: &Tensor, ctx: &Context, cache: Option<&mut Option<(Tensor, Tensor)>>) -> Result<Tensor> {
         use ogd_ops::phases::phase;
         let a = self.input_layernorm.forward(x)?;
-        // The residual adds in o_proj's and down_proj's GEMMs where nothing takes a gradient
-        // (`nn::set_fused_residual`); h is this layer's own, so the second adds into it.
-        let h = phase("attention", || self.self_attn.forward(&a, ctx, cache, x))?;
+        let h = x + phase("attention", || self.self_attn.forward(&a, ctx, cache))?;
         let m = self.post_attention_layernorm.forward(&h)?;
-        phase("mlp", || self.mlp.forward_residual(&m, &h))
+        Ok(&h + phase("mlp", || self.mlp.forward(&m))?)
     }
 }
 

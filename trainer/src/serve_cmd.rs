@@ -688,10 +688,6 @@ pub struct BatchOptions {
     /// one group (0: the first at once, the rest after a step).
     #[arg(long, default_value_t = 10)]
     pub gather_ms: u64,
-    /// Every prefill's residual adds as passes of their own (the comparison), not inside o_proj's
-    /// and down_proj's GEMMs (the default on CUDA: `nn::set_fused_residual`).
-    #[arg(long)]
-    pub unfused_residual: bool,
 }
 
 impl BatchOptions {
@@ -718,7 +714,6 @@ impl Running {
         batch.set_live_span(!opts.full_span);
         batch.set_install_each(opts.install_each);
         ogd_models::qwen2::set_packed_varlen(!opts.packed_attention_each);
-        ogd_models::nn::set_fused_residual(if opts.unfused_residual { Some(false) } else { None });
         if opts.prefill_chunk > 0 {
             batch.set_prefill_chunk(opts.prefill_chunk);
         }

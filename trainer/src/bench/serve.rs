@@ -71,6 +71,8 @@ struct Streamed {
     first_token_s: f64,
     total_s: f64,
     tokens: u64,
+    /// When the request was written (the burst's spread as the clients made it).
+    sent: Instant,
 }
 
 const WORDS: [&str; 16] = ["the", "road", "ahead", "bends", "left", "past", "a", "parked", "truck", "and", "the", "light", "turns", "green", "slowly", "now"];
@@ -92,6 +94,7 @@ fn stream(addr: &str, body: &str) -> anyhow::Result<Streamed> {
     let mut s = std::net::TcpStream::connect(addr).with_context(|| format!("connecting to {addr}"))?;
     s.set_read_timeout(Some(Duration::from_secs(600)))?;
     write!(s, "POST /v1/chat/completions HTTP/1.0\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n{body}", body.len())?;
+    let sent = Instant::now();
     let (mut first, mut tokens, mut status) = (None, None, None);
     for line in BufReader::new(s).lines() {
         let line = line?;
@@ -113,7 +116,7 @@ fn stream(addr: &str, body: &str) -> anyhow::Result<Streamed> {
         }
     }
     let total_s = t.elapsed().as_secs_f64();
-    Ok(Streamed { first_token_s: first.unwrap_or(total_s), total_s, tokens: tokens.context("the stream ended without usage")? })
+    Ok(Streamed { first_token_s: first.unwrap_or(total_s), total_s, tokens: tokens.context("the stream ended without usage")?, sent })
 }
 
 /// The `q` quantile of `v` (sorted in place), nearest rank.
@@ -188,7 +191,12 @@ pub fn run(a: &ServeBenchArgs) -> anyhow::Result<()> {
     });
     let wall = started.elapsed().as_secs_f64();
     let phase_rows = if a.phases { Some(ogd_ops::phases::take()) } else { None };
-    let all: Vec<Streamed> = results.into_iter().collect::<anyhow::Result<Vec<_>>>()?.into_iter().flatten().collect();
+    let per_client: Vec<Vec<Streamed>> = results.into_iter().collect::<anyhow::Result<Vec<_>>>()?;
+    // When each client's first request was written, from the loaded run's start: how spread the
+    // burst the server saw was as the clients made it (the server gathers arrivals close together).
+    let firsts: Vec<f64> = per_client.iter().filter_map(|c| c.first()).map(|s| s.sent.duration_since(started).as_secs_f64()).collect();
+    let first_sent = [firsts.iter().copied().fold(f64::INFINITY, f64::min), firsts.iter().copied().fold(0.0, f64::max)];
+    let all: Vec<Streamed> = per_client.into_iter().flatten().collect();
     let tokens: u64 = all.iter().map(|s| s.tokens).sum();
     let mut ttft: Vec<f64> = all.iter().map(|s| s.first_token_s).collect();
     let (p50, p99) = (quantile(&mut ttft, 0.5), quantile(&mut ttft, 0.99));
@@ -210,7 +218,7 @@ pub fn run(a: &ServeBenchArgs) -> anyhow::Result<()> {
     let result = serde_json::json!({
         "impl": "ogd serve", "card": card, "text_ids": text_ids, "fused_norm": ogd_models::nn::fused_rms_norm_on(dev), "decode_kernels": ogd_models::decode::decode_kernels().to_json(), "batching": format!("{:?}", a.batching).to_lowercase(), "decode": a.decode.name(),
         "layers": cfg.llm.num_hidden_layers, "clients": a.clients, "requests": all.len(), "max_tokens": a.max_tokens,
-        "words": [a.min_words, a.max_words], "max_batch": a.max_batch, "max_context": a.max_context, "prefill_chunk": a.batch.prefill_chunk, "packed_prefill": !a.batch.padded_prefill, "mixed_prefill": a.batch.mixed_prefill, "live_span": !a.batch.full_span, "overlapped_steps": a.batch.overlapped(), "graphs_at_start": !a.batch.lazy_graphs, "chained_steps": a.batch.chained(), "grouped_install": !a.batch.install_each, "packed_attention": if a.batch.packed_attention_each { "each" } else { "varlen" }, "gather_ms": a.batch.gather_ms, "residual_in_gemm": ogd_models::nn::fused_residual_on(dev),
+        "words": [a.min_words, a.max_words], "max_batch": a.max_batch, "max_context": a.max_context, "prefill_chunk": a.batch.prefill_chunk, "packed_prefill": !a.batch.padded_prefill, "mixed_prefill": a.batch.mixed_prefill, "live_span": !a.batch.full_span, "overlapped_steps": a.batch.overlapped(), "graphs_at_start": !a.batch.lazy_graphs, "chained_steps": a.batch.chained(), "grouped_install": !a.batch.install_each, "packed_attention": if a.batch.packed_attention_each { "each" } else { "varlen" }, "gather_ms": a.batch.gather_ms, "first_requests_sent_s": first_sent,
         "wall_s": wall, "completion_tokens": tokens, "tokens_per_s": tokens as f64 / wall,
         "ttft_p50_s": p50, "ttft_p99_s": p99, "idle_ttft_s": idle_ttft, "p99_over_idle": p99 / idle_ttft, "idle_tokens_per_s": idle_tps,
         "worker": w, "prefill_tflops": prefill_tflops, "prefill_phases": phases,
