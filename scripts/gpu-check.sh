@@ -186,6 +186,10 @@ step bench-decoder-micro bash -c "for n in ${OGD_DECODER_MICRO_BATCHES:-4 8}; do
 # one node of our kernel each way (held to it bit for bit by doctor-kernels' rope-grad-kernel); and the
 # distill step both ways (one a forward without recompute).
 step bench-decoder-micro-rope-grad-ops bash -c "for n in ${OGD_DECODER_MICRO_BATCHES:-4 8}; do '$OGD_BIN' bench decoder ${OGD_BENCH_DECODER_ARGS:-} --batch 32 --micro-batch \$n --iters 3 --rope-grad-ops --json '$OUT/bench-decoder-ogd-mb'\$n-rope-grad-ops.json || exit 1; done"
+# The same step without recompute (--no-checkpointing: every layer's activations kept), and with the frozen
+# tower's linears as FP8 GEMMs (--fp8-vision, held to the bf16 prediction in the report).
+step bench-decoder-micro-norecompute bash -c "for n in ${OGD_DECODER_MICRO_BATCHES:-4 8}; do '$OGD_BIN' bench decoder ${OGD_BENCH_DECODER_ARGS:-} --batch 32 --micro-batch \$n --iters 3 --no-checkpointing --json '$OUT/bench-decoder-ogd-mb'\$n-norecompute.json || exit 1; done"
+step bench-decoder-micro-fp8-vision bash -c "for n in ${OGD_DECODER_MICRO_BATCHES:-4 8}; do '$OGD_BIN' bench decoder ${OGD_BENCH_DECODER_ARGS:-} --batch 32 --micro-batch \$n --iters 3 --fp8-vision --json '$OUT/bench-decoder-ogd-mb'\$n-fp8-vision.json || exit 1; done"
 step bench-distill-rope-grad-ops bash -c "'$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --no-checkpointing --json '$OUT/bench-distill-ogd-norecompute-rope-kernel.json' &&
   '$OGD_BIN' bench distill ${OGD_BENCH_DISTILL_ARGS:-} --no-checkpointing --rope-grad-ops --json '$OUT/bench-distill-ogd-norecompute-rope-grad-ops.json'"
 step bench-decoder-micro-hf bash -c "cd scripts/reference && for n in ${OGD_DECODER_MICRO_BATCHES_HF:-8}; do python3 bench_decoder_hf.py ${OGD_BENCH_DECODER_ARGS:-} --batch 32 --micro-batch \$n --iters 3 --json '$OUT/bench-decoder-hf-mb'\$n.json || exit 1; done"

@@ -204,6 +204,17 @@ fn step_benchmarks_and_their_references_agree_on_the_problem() {
     let packed = report(&dir.join("decoder-ogd-mb2.json"));
     same_problem(&packed, &report(&dir.join("decoder-hf-mb2.json")));
     assert_eq!(packed["micro_batch"], 2);
+    assert_eq!(packed["checkpoint_activations"], true, "the step recomputes by default");
+    // --no-checkpointing: the same step keeping every layer's activations; the same losses.
+    let mut args = vec!["-q", "bench", "decoder", "--device", "cpu", "--batch", "2", "--micro-batch", "2", "--no-checkpointing", "--json"];
+    let kept = d("decoder-ogd-mb2-norecompute.json");
+    args.push(&kept);
+    args.extend(shape);
+    ok(&mut ogd_tests::ogd(&args), "ogd bench decoder --no-checkpointing");
+    let kept = report(&dir.join("decoder-ogd-mb2-norecompute.json"));
+    assert_eq!(kept["checkpoint_activations"], false);
+    let (l0, l1) = (packed["losses"][0].as_f64().unwrap(), kept["losses"][0].as_f64().unwrap());
+    assert!((l0 - l1).abs() <= 1e-5 * l0.abs().max(1.0), "the first step's loss with and without recompute: {l0} vs {l1}");
     // --fp8-vision: the frozen vision tower's linears as FP8 GEMMs (their CPU twin here), held to the
     // bf16 prediction of the same frame: the image tokens move by FP8's rounding, not more; the step's
     // losses stay those of the same problem.

@@ -85,6 +85,10 @@ pub struct DecoderBenchArgs {
     /// Default: the job's (1 without `--job`).
     #[arg(long)]
     pub micro_batch: Option<usize>,
+    /// The step's LLM without activation checkpointing (`decoder.checkpoint_activations = false`):
+    /// no recompute, every layer's activations kept.
+    #[arg(long)]
+    pub no_checkpointing: bool,
     #[arg(long)]
     pub json: Option<PathBuf>,
     /// cuda measures; cpu only smoke-tests the code path and the report (use a tiny --config).
@@ -111,10 +115,13 @@ pub fn run(a: &DecoderBenchArgs) -> anyhow::Result<()> {
     let switches = a.kernels.apply(a.device.resolve("--device")?)?;
     // Under `ogd launch --nproc N` (or mpirun) each rank runs on its own card with its share of the batch.
     let world = ogd_parallel::World::from_env()?;
-    let job = match &a.job {
+    let mut job = match &a.job {
         Some(p) => crate::config::load::<DecoderJob>(Some(p), None, &[]).with_context(|| format!("reading the job {}", p.display()))?,
         None => DecoderJob::default(),
     };
+    if a.no_checkpointing {
+        job.decoder.checkpoint_activations = false;
+    }
     let dp = std::rc::Rc::new(ogd_parallel::data_parallel::DataParallel::new(&world, a.device.resolve("--device")?, job.parallel.timeout())?);
     let (dev, ranks) = (dp.device, dp.world_size);
     ensure!(!a.graph || dev.is_cuda(), "--graph needs --device cuda (CUDA graphs)");
@@ -294,7 +301,7 @@ pub fn run(a: &DecoderBenchArgs) -> anyhow::Result<()> {
         trainable,
         flops: (step_flops(&cfg.llm, seq) + super::distill::vision_flops(&cfg, a.tiles)) * a.batch as f64,
     };
-    let extra = serde_json::json!({"micro_batch": mb, "graph_attention": graph_attention.name(), "copy_pixels": a.copy_pixels, "latency_ms": latency_ms, "graph_latency_ms": graphed.map(|g| g.0), "graph_max_abs_diff_m": graphed.map(|g| g.1), "latency_breakdown": latency_breakdown, "tiles": a.tiles, "ranks": ranks, "zero_stage": z.stage.number(), "offload_optimizer": offload_opt});
+    let extra = serde_json::json!({"micro_batch": mb, "checkpoint_activations": job.decoder.checkpoint_activations, "graph_attention": graph_attention.name(), "copy_pixels": a.copy_pixels, "latency_ms": latency_ms, "graph_latency_ms": graphed.map(|g| g.0), "graph_max_abs_diff_m": graphed.map(|g| g.1), "latency_breakdown": latency_breakdown, "tiles": a.tiles, "ranks": ranks, "zero_stage": z.stage.number(), "offload_optimizer": offload_opt});
     let mut result = super::measure_steps(&report, dev, a.iters, extra, &mut step)?;
     super::merge(&mut result, switches);
     super::merge(&mut result, fp8_vision);
