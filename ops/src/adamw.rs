@@ -21,6 +21,9 @@ pub struct AdamW {
     pub eps: f64,
     pub weight_decay: f64,
     pub step: i32,
+    /// The gradient's factor (gradient clipping's), applied as each value is read: the clipped
+    /// gradient without a pass of its own over it. 1: none.
+    pub grad_scale: f64,
 }
 
 impl AdamW {
@@ -29,10 +32,18 @@ impl AdamW {
     }
 }
 
-/// The step as tch ops on `master`, `m`, `v` (in place) from `grad`.
+/// The step as tch ops on `master`, `m`, `v` (in place) from `grad`; a `grad_scale` other than 1
+/// takes a temporary of the gradient's size (a caller that owns the gradient scales it in place).
 pub fn step_composite(master: &mut Tensor, m: &mut Tensor, v: &mut Tensor, grad: &Tensor, h: &AdamW) -> Result<()> {
     let (bc1, bc2) = h.bias_corrections();
     tch::no_grad(|| -> Result<()> {
+        let scaled;
+        let grad = if h.grad_scale == 1.0 {
+            grad
+        } else {
+            scaled = grad.f_mul_scalar(h.grad_scale)?;
+            &scaled
+        };
         let _ = m.f_lerp_(grad, 1.0 - h.beta1)?;
         let _ = v.f_mul_scalar_(h.beta2)?;
         let _ = v.f_add_(&(grad.f_square()? * (1.0 - h.beta2)))?;
@@ -56,6 +67,7 @@ struct Scalars {
     inv_bc2: f32,
     eps: f32,
     step_size: f32,
+    grad_scale: f32,
 }
 
 #[inline(always)]
@@ -65,7 +77,8 @@ fn kernel(p: &mut [f32], m: &mut [f32], v: &mut [f32], g: &[f32], s: Scalars) {
     // No decay is a factor of exactly 1 (p * 1.0 == p), so one loop serves both.
     let d = s.decay.unwrap_or(1.0);
     for i in 0..n {
-        let gi = g[i];
+        // A factor of 1 is exact (g * 1.0 == g): one loop serves clipped and unclipped steps.
+        let gi = g[i] * s.grad_scale;
         let mi = m[i] + s.w1 * (gi - m[i]);
         let vi = v[i] * s.b2 + gi * gi * s.w2;
         m[i] = mi;
@@ -105,6 +118,7 @@ pub fn step_host(master: &mut [f32], m: &mut [f32], v: &mut [f32], grad: &[f32],
         inv_bc2: (1.0 / bc2) as f32,
         eps: h.eps as f32,
         step_size: (h.lr / bc1) as f32,
+        grad_scale: h.grad_scale as f32,
     };
     // Below a few hundred thousand values a thread costs more than it saves.
     let threads = threads.clamp(1, n.div_ceil(1 << 16).max(1));
@@ -166,7 +180,8 @@ mod tests {
     }
 
     /// The host pass equals the composite (to f32 rounding: 1e-6 relative) over several steps, with and
-    /// without weight decay, and gives the same bits on 1 and 4 threads.
+    /// without weight decay, one of them clipped (`grad_scale`), and gives the same bits on 1 and 4
+    /// threads.
     #[test]
     fn host_step_equals_the_composite_on_any_thread_count() {
         let n = 300_001; // not a multiple of the vector width or the chunking
@@ -176,7 +191,7 @@ mod tests {
             let (mut pb, mut mb, mut vb) = (p0.copy(), m0.copy(), v0.copy());
             let (mut pc, mut mc, mut vc) = (p0.copy(), m0.copy(), v0.copy());
             for step in 1..=5 {
-                let h = AdamW { lr: 1e-3, beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay: wd, step };
+                let h = AdamW { lr: 1e-3, beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay: wd, step, grad_scale: if step == 3 { 0.37 } else { 1.0 } };
                 step_composite(&mut pa, &mut ma, &mut va, &g, &h).unwrap();
                 step_host_tensors(&mut pb, &mut mb, &mut vb, &g, &h, 1).unwrap();
                 step_host_tensors(&mut pc, &mut mc, &mut vc, &g, &h, 4).unwrap();
@@ -190,10 +205,32 @@ mod tests {
         }
     }
 
+    /// Clipping folded into the step (`grad_scale`) is the step on the gradient scaled first (torch's
+    /// in-place multiply by the f64 factor), bit for bit, on the host and in the composite.
+    #[test]
+    fn a_folded_clip_equals_the_gradient_scaled_first() {
+        let [p0, m0, v0, g] = buffers(70_001, 5);
+        let scale = 0.123_456_789;
+        let prescaled = g.copy().g_mul_scalar_(scale);
+        for host in [true, false] {
+            let [(mut pa, mut ma, mut va), (mut pb, mut mb, mut vb)] = [0, 1].map(|_| (p0.copy(), m0.copy(), v0.copy()));
+            let h = |grad_scale: f64| AdamW { lr: 1e-3, beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay: 0.01, step: 2, grad_scale };
+            if host {
+                step_host_tensors(&mut pa, &mut ma, &mut va, &g, &h(scale), 2).unwrap();
+                step_host_tensors(&mut pb, &mut mb, &mut vb, &prescaled, &h(1.0), 2).unwrap();
+            } else {
+                step_composite(&mut pa, &mut ma, &mut va, &g, &h(scale)).unwrap();
+                step_composite(&mut pb, &mut mb, &mut vb, &prescaled, &h(1.0)).unwrap();
+            }
+            assert!(pa.equal(&pb) && ma.equal(&mb) && va.equal(&vb), "host {host}: the folded clip differs");
+            assert!(!pa.equal(&p0));
+        }
+    }
+
     #[test]
     fn host_step_names_what_it_cannot_take() {
         let [mut p, mut m, mut v, g] = buffers(10, 1);
-        let h = AdamW { lr: 1e-3, beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay: 0.0, step: 1 };
+        let h = AdamW { lr: 1e-3, beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay: 0.0, step: 1, grad_scale: 1.0 };
         let mut short = Tensor::zeros([9], (Kind::Float, Device::Cpu));
         assert!(step_host_tensors(&mut p, &mut short, &mut v, &g, &h, 1).unwrap_err().to_string().contains("must be equal"));
         let mut half = p.to_kind(Kind::Half);

@@ -124,6 +124,12 @@ impl HostLink {
         Ok(())
     }
 
+    /// The L2 norm of the gradients accumulated on the card (a 0-dim f32 tensor there, queued on
+    /// torch's stream), None when nothing was added since they last landed.
+    pub fn norm(&self) -> Result<Option<Tensor>> {
+        Ok(if self.pending { Some(self.grad_dev.f_norm()?) } else { None })
+    }
+
     /// Copy the card's accumulated gradients into `into` (the host accumulator, zero since the last
     /// step: in this mode nothing else adds to it) and clear them; one copy, one wait on torch's stream.
     pub fn land(&mut self, into: &Tensor) -> Result<()> {

@@ -160,8 +160,19 @@ pub struct FlatAdamW {
     pub steps: i64,
     cfg: AdamWConfig,
     pipeline: Option<Pipeline>,
-    /// The overlapped update in flight.
-    pending: Option<std::thread::JoinHandle<Result<()>>>,
+    /// The overlapped update in flight; it returns its host seconds.
+    pending: Option<std::thread::JoinHandle<Result<f64>>>,
+    /// Threads of the host update (the one-pass kernel); none: torch's intra-op thread count.
+    host_threads: Option<usize>,
+    /// Gradient clipping's factor for the next step, folded into AdamW's read of the gradient (no
+    /// pass of its own over a host buffer); 1 when not clipping.
+    clip_scale: f64,
+    /// The summed gradient's norm, taken on the card before it landed (one rank, optimizer offload):
+    /// `clip` then reads no host buffer.
+    landed_norm: Option<f64>,
+    /// Host seconds of the last host update (AdamW over the host buffers and the parameters'
+    /// write-back), overlapped or not; what a bench reports beside the step.
+    pub last_host_update_s: Option<f64>,
     /// Host buffers for a model on a GPU (optimizer offload): gradients summed on the card and
     /// landed in pinned memory, parameters sent back from pinned memory (`host_link`). Last: the
     /// pinned memory outlives the views of it above.
@@ -206,6 +217,10 @@ impl FlatAdamW {
             cfg: *cfg,
             pipeline: None,
             pending: None,
+            host_threads: None,
+            clip_scale: 1.0,
+            landed_norm: None,
+            last_host_update_s: None,
             link,
             staging: None,
         })
@@ -241,6 +256,18 @@ impl FlatAdamW {
 
     /// Whether `step` runs behind the next forward: a pipeline set, the buffers on the host and not
     /// partitioned.
+    /// Threads for the host update (optimizer offload): fewer than the cores leave some to the
+    /// thread that launches the overlapped forward's kernels. None: torch's intra-op count.
+    pub fn set_host_threads(&mut self, threads: Option<usize>) {
+        self.host_threads = threads.map(|t| t.max(1));
+    }
+
+    /// Where the overlapped update of each layer ends in the flat buffer (layer i's gate opens once
+    /// values `[0, ends[i])` hold the update); None without [`FlatAdamW::pipeline`].
+    pub fn pipeline_ends(&self) -> Option<&[i64]> {
+        self.pipeline.as_ref().map(|p| p.ends.as_slice())
+    }
+
     pub fn overlaps(&self) -> bool {
         self.pipeline.is_some() && self.master.device() == Device::Cpu && self.partition.is_none()
     }
@@ -248,7 +275,10 @@ impl FlatAdamW {
     /// Wait for the overlapped update in flight, if any; its error, if it failed.
     pub fn finish(&mut self) -> Result<()> {
         match self.pending.take() {
-            Some(h) => h.join().map_err(|_| bad("the overlapped AdamW step panicked".into()))?,
+            Some(h) => {
+                self.last_host_update_s = Some(h.join().map_err(|_| bad("the overlapped AdamW step panicked".into()))??);
+                Ok(())
+            }
             None => Ok(()),
         }
     }
@@ -311,7 +341,14 @@ impl FlatAdamW {
     /// reduce-scattered so each rank receives the sum of its slice.
     pub fn reduce_gradients(&mut self, dp: &DataParallel) -> Result<()> {
         self.finish()?;
+        // One rank, unpartitioned: the gradient that lands is the sum, so its norm can come from the
+        // card (one reduction there, read once the landing copy has waited for it anyway).
+        let norm = match &self.link {
+            Some(l) if dp.world_size == 1 && self.partition.is_none() => l.norm()?,
+            _ => None,
+        };
         self.land()?;
+        self.landed_norm = norm.map(f64::try_from).transpose()?;
         let all_reduce = |dp: &DataParallel, grad: &Tensor, bucket: i64| -> Result<()> {
             for (s, n) in spans(grad.numel() as i64, bucket) {
                 dp.all_reduce_sum(&mut grad.narrow(0, s, n))?;
@@ -346,18 +383,20 @@ impl FlatAdamW {
     pub fn clip(&mut self) -> Result<f64> {
         self.finish()?;
         self.land()?;
-        let norm = match (&self.partition, &self.grad_part) {
-            (Some(p), Some(g)) => {
+        let norm = match (&self.partition, &self.grad_part, self.landed_norm.take()) {
+            (Some(p), Some(g), _) => {
                 // Each slice's norm (no temporary the size of the slice), squared and summed over ranks.
                 let part = f64::try_from(g.norm())?;
                 p.dp.all_reduce_f64(&[part * part])?[0].sqrt()
             }
+            (_, _, Some(n)) => n,
             _ => f64::try_from(self.grad.norm()).unwrap_or(f64::NAN),
         };
+        self.clip_scale = 1.0;
         if let Some(c) = self.cfg.grad_clip {
             if norm.is_finite() && norm > c {
-                let g = self.grad_part.as_mut().unwrap_or(&mut self.grad);
-                let _ = g.g_mul_scalar_(c / (norm + 1e-6));
+                // Applied as AdamW reads each value: the same f32 products as scaling the buffer first.
+                self.clip_scale = c / (norm + 1e-6);
             }
         }
         Ok(norm)
@@ -376,7 +415,7 @@ impl FlatAdamW {
         }
         self.steps += 1;
         let [beta1, beta2] = self.cfg.betas;
-        let h = ogd_ops::adamw::AdamW { lr, beta1, beta2, eps: self.cfg.eps, weight_decay: self.cfg.weight_decay, step: self.steps as i32 };
+        let h = ogd_ops::adamw::AdamW { lr, beta1, beta2, eps: self.cfg.eps, weight_decay: self.cfg.weight_decay, step: self.steps as i32, grad_scale: std::mem::replace(&mut self.clip_scale, 1.0) };
         let grad = match self.grad_part.take() {
             Some(g) => g,
             None => {
@@ -386,7 +425,8 @@ impl FlatAdamW {
                 self.grad.shallow_clone()
             }
         };
-        let threads = tch::get_num_threads().max(1) as usize;
+        let threads = self.host_threads.unwrap_or_else(|| tch::get_num_threads().max(1) as usize);
+        let t0 = std::time::Instant::now();
         if let Some(p) = self.pipeline.as_ref().filter(|_| self.overlaps()) {
             let (gate, ends) = (p.gate.clone(), p.ends.clone());
             let [master, m, v] = [&self.master, &self.m, &self.v].map(|t| t.shallow_clone());
@@ -398,7 +438,7 @@ impl FlatAdamW {
             // of them (accumulate, clip, step, snapshot, load) finishes first, and the model reads a
             // layer's parameters only past its gate.
             let mut grad = grad;
-            let run = move || -> Result<()> {
+            let run = move || -> Result<f64> {
                 let mut from = 0;
                 let mut k = 0;
                 for (layer, &to) in ends.iter().enumerate() {
@@ -418,20 +458,30 @@ impl FlatAdamW {
                     from = to;
                 }
                 let _ = grad.zero_();
-                Ok(())
+                Ok(t0.elapsed().as_secs_f64())
             };
             self.pending = Some(std::thread::Builder::new().name("adamw".into()).spawn(run).map_err(|e| bad(format!("starting the AdamW thread: {e}")))?);
             return Ok(());
         }
-        if self.master.device() == Device::Cpu {
+        let host = self.master.device() == Device::Cpu;
+        if host {
             ogd_ops::adamw::step_host_tensors(&mut self.master, &mut self.m, &mut self.v, &grad, &h, threads)?;
         } else {
-            ogd_ops::adamw::step_composite(&mut self.master, &mut self.m, &mut self.v, &grad, &h)?;
+            // On the card the accumulator is scaled in place (the composite's folded factor would
+            // take a temporary of its size); it is cleared below anyway.
+            if h.grad_scale != 1.0 {
+                let _ = grad.shallow_clone().f_mul_scalar_(h.grad_scale)?;
+            }
+            ogd_ops::adamw::step_composite(&mut self.master, &mut self.m, &mut self.v, &grad, &ogd_ops::adamw::AdamW { grad_scale: 1.0, ..h })?;
         }
         drop(grad);
         let _ = self.grad.zero_();
         let full = self.whole(&self.master)?;
-        self.write_back(&full)
+        self.write_back(&full)?;
+        if host {
+            self.last_host_update_s = Some(t0.elapsed().as_secs_f64());
+        }
+        Ok(())
     }
 
     /// Write the flat master values `full` into the model's parameters: through the pinned link

@@ -29,7 +29,7 @@ const LR: f64 = 1e-3;
 const WD: f64 = 0.01;
 
 fn hyper(step: i32) -> AdamW {
-    AdamW { lr: LR, beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay: WD, step }
+    AdamW { lr: LR, beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay: WD, step, grad_scale: 1.0 }
 }
 
 /// Median seconds of `f` over `steps` calls after one warm-up.

@@ -89,6 +89,14 @@ pub struct DecoderBenchArgs {
     /// no recompute, every layer's activations kept.
     #[arg(long)]
     pub no_checkpointing: bool,
+    /// With the optimizer on the host (a `--job` with `offload_optimizer`): AdamW after the step's
+    /// backward, the next forward waiting for all of it, instead of layer by layer behind that
+    /// forward (what `ogd train-decoder` does): the comparison.
+    #[arg(long)]
+    pub sync_adamw: bool,
+    /// Threads of the host AdamW (optimizer offload); default: torch's intra-op count (the cores).
+    #[arg(long)]
+    pub adamw_threads: Option<usize>,
     #[arg(long)]
     pub json: Option<PathBuf>,
     /// cuda measures; cpu only smoke-tests the code path and the report (use a tiny --config).
@@ -155,6 +163,9 @@ pub fn run(a: &DecoderBenchArgs) -> anyhow::Result<()> {
     let spread = z.plan();
     let offload_opt = spread.offload_optimizer;
     let mut opt = spread.optimizer(stage.parameters()?, &(&job.optimizer).into(), dev, &dp)?;
+    // As `ogd train-decoder`: a host AdamW steps behind the next forward, layer by layer.
+    let overlapped = !a.sync_adamw && stage.overlap_updates(&mut opt);
+    opt.set_host_threads(a.adamw_threads);
     let sync = || {
         if let Device::Cuda(d) = dev {
             tch::Cuda::synchronize(d as i64);
@@ -273,14 +284,22 @@ pub fn run(a: &DecoderBenchArgs) -> anyhow::Result<()> {
     // Training: the step of `ogd train-decoder` on this rank's frames, reported like the other benches.
     let trainable = opt.numel();
     let mut waits = super::waits::Waits::default();
+    // Host seconds of each step's AdamW (optimizer offload), known once the step's update is joined.
+    let mut host_updates: Vec<f64> = Vec::new();
     let mut step = || -> anyhow::Result<f64> {
-        waits.step(None, |waits| {
+        waits.step(Some(&stage.store), |waits| {
             let mut loss = 0.0;
+            if !a.sync_adamw {
+                // As the step loop: the frozen tower's work first, behind the last step's host AdamW.
+                stage.prepare(&frames.chunks(mb).map(|g| g.iter().collect()).collect::<Vec<_>>())?;
+            }
             for group in frames.chunks(mb) {
                 // The mean over the global batch's frames.
                 let group: Vec<&DecoderSample> = group.iter().collect();
                 loss += stage.loss(&group, a.batch as f64, true)?[0];
                 opt.accumulate()?;
+                // An overlapped update is joined by the first accumulate after it.
+                host_updates.extend(opt.last_host_update_s.take());
             }
             ogd_ops::phases::phase("optimizer", || -> anyhow::Result<()> {
                 waits.reduce(spread.optimizer_device(dev), || Ok(opt.reduce_gradients(&dp)?))?;
@@ -288,6 +307,7 @@ pub fn run(a: &DecoderBenchArgs) -> anyhow::Result<()> {
                 opt.step(job.optimizer.lr)?;
                 Ok(())
             })?;
+            host_updates.extend(opt.last_host_update_s.take());
             Ok(dp.all_reduce_f64(&[loss])?[0])
         })
     };
@@ -318,6 +338,16 @@ pub fn run(a: &DecoderBenchArgs) -> anyhow::Result<()> {
     }
     drop(step);
     waits.add_to(&mut result, a.iters)?;
+    if offload_opt {
+        opt.finish()?;
+        host_updates.extend(opt.last_host_update_s.take());
+        let timed = &host_updates[host_updates.len().saturating_sub(a.iters.max(1))..];
+        let mean = timed.iter().sum::<f64>() / timed.len().max(1) as f64;
+        let o = result.as_object_mut().context("the report is an object")?;
+        o.insert("adamw_overlapped".into(), overlapped.into());
+        o.insert("adamw_threads".into(), a.adamw_threads.unwrap_or(tch::get_num_threads().max(1) as usize).into());
+        o.insert("host_adamw_s".into(), mean.into());
+    }
     super::gather_rank_peaks(&mut result, &dp)?;
     if dp.is_main() {
         super::emit(&result, a.json.as_deref())?;

@@ -27,6 +27,11 @@ pub struct ServeBenchArgs {
     /// Requests each client sends, one after another.
     #[arg(long, default_value_t = 2)]
     pub requests: usize,
+    /// Client c sends its first request c/clients of this many seconds after the first client: arrivals
+    /// spread over about one request's time, the steady state of a server whose clients came at
+    /// different times, instead of one burst (0). Each newcomer then joins a running batch.
+    #[arg(long, default_value_t = 0.0)]
+    pub stagger_s: f64,
     /// New tokens a request asks for (the random model runs to them).
     #[arg(long, default_value_t = 300)]
     pub max_tokens: u32,
@@ -127,6 +132,7 @@ fn quantile(v: &mut [f64], q: f64) -> f64 {
 
 pub fn run(a: &ServeBenchArgs) -> anyhow::Result<()> {
     ensure!(a.clients > 0 && a.requests > 0 && a.max_tokens > 0 && a.min_words > 0, "--clients, --requests, --max-tokens and --min-words must be at least 1");
+    ensure!(a.stagger_s.is_finite() && a.stagger_s >= 0.0, "--stagger-s {}: expected seconds, 0 or more", a.stagger_s);
     let t0 = Instant::now();
     let (dev, kind, mut model, cfg) = a.student.build(0)?;
     model.language_model.decode = a.decode;
@@ -184,7 +190,11 @@ pub fn run(a: &ServeBenchArgs) -> anyhow::Result<()> {
         let handles: Vec<_> = (0..a.clients)
             .map(|c| {
                 let addr = &addr;
-                scope.spawn(move || (0..a.requests).map(|r| stream(addr, &body((a.min_words, a.max_words), a.max_tokens, (c * a.requests + r) as u64))).collect::<anyhow::Result<Vec<_>>>())
+                let start = started + Duration::from_secs_f64(a.stagger_s.max(0.0) * c as f64 / a.clients as f64);
+                scope.spawn(move || {
+                    std::thread::sleep(start.saturating_duration_since(Instant::now()));
+                    (0..a.requests).map(|r| stream(addr, &body((a.min_words, a.max_words), a.max_tokens, (c * a.requests + r) as u64))).collect::<anyhow::Result<Vec<_>>>()
+                })
             })
             .collect();
         handles.into_iter().map(|h| h.join().unwrap_or_else(|_| Err(anyhow::anyhow!("a client thread panicked")))).collect()
@@ -218,7 +228,7 @@ pub fn run(a: &ServeBenchArgs) -> anyhow::Result<()> {
     let result = serde_json::json!({
         "impl": "ogd serve", "card": card, "text_ids": text_ids, "fused_norm": ogd_models::nn::fused_rms_norm_on(dev), "decode_kernels": ogd_models::decode::decode_kernels().to_json(), "batching": format!("{:?}", a.batching).to_lowercase(), "decode": a.decode.name(),
         "layers": cfg.llm.num_hidden_layers, "clients": a.clients, "requests": all.len(), "max_tokens": a.max_tokens,
-        "words": [a.min_words, a.max_words], "max_batch": a.max_batch, "max_context": a.max_context, "prefill_chunk": a.batch.prefill_chunk, "packed_prefill": !a.batch.padded_prefill, "mixed_prefill": a.batch.mixed_prefill, "live_span": !a.batch.full_span, "overlapped_steps": a.batch.overlapped(), "graphs_at_start": !a.batch.lazy_graphs, "chained_steps": a.batch.chained(), "grouped_install": !a.batch.install_each, "packed_attention": if a.batch.packed_attention_each { "each" } else { "varlen" }, "gather_ms": a.batch.gather_ms, "first_requests_sent_s": first_sent,
+        "words": [a.min_words, a.max_words], "max_batch": a.max_batch, "max_context": a.max_context, "prefill_chunk": a.batch.prefill_chunk, "packed_prefill": !a.batch.padded_prefill, "mixed_prefill": a.batch.mixed_prefill, "live_span": !a.batch.full_span, "overlapped_steps": a.batch.overlapped(), "graphs_at_start": !a.batch.lazy_graphs, "chained_steps": a.batch.chained(), "grouped_install": !a.batch.install_each, "packed_attention": if a.batch.packed_attention_each { "each" } else { "varlen" }, "gather_ms": a.batch.gather_ms, "stagger_s": a.stagger_s, "first_requests_sent_s": first_sent,
         "wall_s": wall, "completion_tokens": tokens, "tokens_per_s": tokens as f64 / wall,
         "ttft_p50_s": p50, "ttft_p99_s": p99, "idle_ttft_s": idle_ttft, "p99_over_idle": p99 / idle_ttft, "idle_tokens_per_s": idle_tps,
         "worker": w, "prefill_tflops": prefill_tflops, "prefill_phases": phases,

@@ -19,11 +19,12 @@ use ogd_data::reasoning::ReasoningRecord;
 use ogd_data::sample::{decoder_sample, DecoderSample};
 use ogd_data::tokenizer::ChatTokenizer;
 use ogd_data::verbalize::{parse_waypoints_text, waypoints_text};
-use ogd_models::layer_loop::{self, Resident};
+use ogd_models::layer_loop::{self, LayerStore, Resident};
 use ogd_models::realnum::RealNumDecoder;
 use ogd_ops::rfs::{ade, best_rated, rfs_frame, RaterSet, RfsFrame, Tally, Trajectory};
 use ogd_ops::worst_axis::{worst_axis, WorstAxisConfig};
 use ogd_parallel::data_parallel::DataParallel;
+use ogd_parallel::optimizer::{FlatAdamW, Gated};
 use tch::{Device, Kind, Tensor};
 
 use super::{open_run_dir, pin_threads, run_stage, RunPlan, Stage, TrainSet};
@@ -48,6 +49,18 @@ pub struct DecoderStage {
     baseline: serde_json::Map<String, serde_json::Value>,
     /// `decoder.waypoints = "text"`: the waypoints written and read as tokens.
     text: Option<TextWaypoints>,
+    /// The LLM's layers stay where they were loaded; the store is gated so that, with the optimizer
+    /// on the host, layer i's fetch waits for its overlapped AdamW update ([`Self::overlap_updates`]).
+    pub store: std::cell::RefCell<Gated<dyn LayerStore>>,
+    /// [`Stage::prepare`]'s frozen prompts of this step's micro-batches, each under its frames' ids.
+    prepared: std::cell::RefCell<Vec<Prepared>>,
+}
+
+/// A micro-batch's inputs with its prompt embedded (the frozen vision tower and token embeddings).
+struct Prepared {
+    key: String,
+    prompt: Tensor,
+    past: Tensor,
 }
 
 /// The text-based waypoints ablation: the tokenizer that writes each frame's target and reads the
@@ -118,6 +131,11 @@ fn inputs(s: &DecoderSample, kind: Kind, device: Device) -> anyhow::Result<(Tens
 }
 
 /// [`inputs`] of a micro-batch of frames ([`setup::packed`]), with their pasts [B, 16, 6].
+/// A micro-batch's frames by id, what [`Stage::prepare`]'s work is found under.
+fn frames_key(items: &[&DecoderSample]) -> String {
+    items.iter().map(|s| s.id.as_str()).collect::<Vec<_>>().join("\u{1f}")
+}
+
 fn packed_inputs(items: &[&DecoderSample], image_token: i64, kind: Kind, device: Device) -> anyhow::Result<(Tensor, Tensor, Tensor)> {
     let rows: Vec<_> = items.iter().map(|s| (s.prompt_ids.clone(), &s.inputs)).collect();
     let (ids, px) = setup::packed(&rows, image_token, kind, device)?;
@@ -243,6 +261,8 @@ impl DecoderStage {
             graph_attention: job.decoder.graph_attention,
             baseline: Default::default(),
             text: None,
+            store: std::cell::RefCell::new(Gated { gate: Arc::default(), waited: Default::default(), inner: Box::new(Resident) }),
+            prepared: Default::default(),
         };
         for (_, t) in stage.parameters()? {
             let _ = t.set_requires_grad(true);
@@ -293,6 +313,28 @@ impl DecoderStage {
             p.extend(self.model.backbone.vision_parameters()?);
         }
         Ok(p)
+    }
+
+    /// Let `opt` step overlapped with the next forward (host buffers, unpartitioned: the optimizer
+    /// module's docs): the head's tensors and LLM layer 0's wait before the [STATE] and [ACTION]
+    /// rows are built, which is after the frozen vision tower has run; layer i's at its fetch; the
+    /// final norm at the last layer's. The head's GRU, used last, updates first with the rest of the
+    /// head: earlier than needed costs nothing, and keeps the flat buffer's order (checkpoints). A
+    /// trained vision tower runs before any gate: then the step stays synchronous.
+    pub fn overlap_updates(&self, opt: &mut FlatAdamW) -> bool {
+        if self.train_vision {
+            return false;
+        }
+        let first_use = |name: &str| -> usize {
+            if let Some(rest) = name.strip_prefix("language_model.model.layers.") {
+                return rest.split('.').next().and_then(|i| i.parse().ok()).unwrap_or(usize::MAX);
+            }
+            if name.starts_with("language_model.") {
+                return usize::MAX;
+            }
+            0
+        };
+        opt.pipeline(self.store.borrow().gate.clone(), self.model.backbone.language_model.layers.len(), first_use)
     }
 
     /// What a complete save writes over the source backbone's tensors (module-tree names).
@@ -382,17 +424,21 @@ impl DecoderStage {
     fn pass(&self, id: &str, train: bool, seq: impl Fn() -> anyhow::Result<Tensor>, head: impl Fn(&Tensor) -> anyhow::Result<(Tensor, Tensor)>) -> anyhow::Result<Vec<f64>> {
         let lm = &self.model.backbone.language_model;
         let run = || -> anyhow::Result<(Tensor, Tensor)> {
+            let mut store = self.store.borrow_mut();
+            // [STATE] and [ACTION] read the head's trainable tensors, which update with layer 0's.
+            let waited = store.gate.wait(0);
+            store.waited += waited;
             let seq = seq()?;
             if train && self.checkpoint_activations {
                 // Layer inputs only; each layer recomputed in backward (module docs of layer_loop).
-                let (out, saved) = layer_loop::forward(lm, &mut Resident, &seq)?;
+                let (out, saved) = layer_loop::forward(lm, &mut *store, &seq)?;
                 let (l, a) = head(&out)?;
                 l.backward();
-                let g = layer_loop::backward(lm, &mut Resident, &saved, &out.grad())?;
+                let g = layer_loop::backward(lm, &mut *store, &saved, &out.grad())?;
                 (&seq * g).sum(Kind::Float).backward();
                 return Ok((l.detach(), a));
             }
-            let (l, a) = head(&lm.body(&seq)?)?;
+            let (l, a) = head(&layer_loop::run(lm, &mut *store, &seq)?)?;
             if train {
                 l.backward();
             }
@@ -447,13 +493,25 @@ impl DecoderStage {
         let (kind, device) = (lm.embed_tokens.kind(), lm.embed_tokens.device());
         let b = items.len() as i64;
         let lens: Vec<i64> = items.iter().map(|s| s.prompt_ids.len() as i64).collect();
-        let (ids, px, past) = packed_inputs(items, self.model.backbone.cfg.image_token_id, kind, device)?;
         let futures = items.iter().map(|s| future(s)).collect::<anyhow::Result<Vec<_>>>()?;
         let target = ogd_ops::worst_axis::trajectories_to_tensor(&futures, Kind::Float)?.to_device(device);
         let v0 = Tensor::from_slice(&items.iter().map(|s| s.inputs.init_speed()).collect::<Vec<_>>()).to_device(device);
-        // The token embeddings are frozen, and the vision tower and projector unless `train_vision`:
-        // then the prompt has no graph; [STATE] and [ACTION] do.
-        let prompt = if train && self.train_vision { self.model.backbone.embed(&ids, Some(&px))? } else { tch::no_grad(|| self.model.backbone.embed(&ids, Some(&px)))? };
+        let key = frames_key(items);
+        // The step's micro-batches come in the order they were prepared.
+        let ready = {
+            let mut p = self.prepared.borrow_mut();
+            if p.first().is_some_and(|x| x.key == key) { Some(p.remove(0)) } else { None }
+        };
+        let (prompt, past) = match ready {
+            Some(p) => (p.prompt, p.past),
+            None => {
+                let (ids, px, past) = packed_inputs(items, self.model.backbone.cfg.image_token_id, kind, device)?;
+                // The token embeddings are frozen, and the vision tower and projector unless
+                // `train_vision`: then the prompt has no graph; [STATE] and [ACTION] do.
+                let prompt = if train && self.train_vision { self.model.backbone.embed(&ids, Some(&px))? } else { tch::no_grad(|| self.model.backbone.embed(&ids, Some(&px)))? };
+                (prompt, past)
+            }
+        };
         let longest = lens.iter().copied().max().unwrap_or(0);
         let seq = || -> anyhow::Result<Tensor> {
             let h = prompt.size()[2];
@@ -508,6 +566,24 @@ impl Stage for DecoderStage {
 
     fn weight(&self, _: &DecoderSample) -> f64 {
         1.0
+    }
+
+    /// RealNum waypoints with a frozen vision tower: every micro-batch's prompt embedded (the
+    /// tower's forward) before the first [STATE] row waits for the head's update.
+    fn prepare(&self, micro_batches: &[Vec<&DecoderSample>]) -> anyhow::Result<()> {
+        let mut ready = self.prepared.borrow_mut();
+        ready.clear();
+        if self.text.is_some() || self.train_vision {
+            return Ok(());
+        }
+        let lm = &self.model.backbone.language_model;
+        let (kind, device) = (lm.embed_tokens.kind(), lm.embed_tokens.device());
+        for items in micro_batches.iter().filter(|m| !m.is_empty()) {
+            let (ids, px, past) = packed_inputs(items, self.model.backbone.cfg.image_token_id, kind, device)?;
+            let prompt = tch::no_grad(|| self.model.backbone.embed(&ids, Some(&px)))?;
+            ready.push(Prepared { key: frames_key(items), prompt, past });
+        }
+        Ok(())
     }
 
     /// RealNum waypoints: the micro-batch's frames as one forward ([`DecoderStage::frames_loss`]);
@@ -591,7 +667,9 @@ pub fn train_decoder(job: &DecoderJob, log: &RunLog, restart: bool) -> anyhow::R
     let mut stage = DecoderStage::new(job, model, Some(source))?;
     stage.text_waypoints(job, tok.clone());
     // `offload_optimizer`: master weights, moments and the gradient accumulator in host memory.
-    let opt = job.parallel.zero_optimization.plan().optimizer(stage.parameters()?, &(&job.optimizer).into(), device, &dp)?;
+    let mut opt = job.parallel.zero_optimization.plan().optimizer(stage.parameters()?, &(&job.optimizer).into(), device, &dp)?;
+    // With host buffers, unpartitioned, AdamW steps behind the next step's forward (optim module docs).
+    stage.overlap_updates(&mut opt);
     tracing::info!(trainable = opt.numel(), train_llm = job.decoder.train_llm, train = train_set.len(), held_out = eval_set.len(), ranks = dp.world_size, device = ?device, dtype = ?kind, "decoder ready");
 
     let with_reasoning = job.decoder.reasoning;
@@ -619,8 +697,9 @@ mod tests {
 
     /// A micro-batch of frames with prompts of different lengths (right-padded, one forward) gives the
     /// loss, ADE and gradients of the same frames one by one, checkpointed and not.
-    #[test]
-    fn a_packed_micro_batch_of_frames_equals_them_one_by_one() {
+    /// The tiny decoder (f32, CPU, random weights) and a maker of its frames: frame k with `text`
+    /// prompt tokens before its one tile.
+    fn tiny_stage() -> (DecoderStage, impl Fn(usize, usize) -> DecoderSample) {
         use ogd_checkpoints::weights::{Source, Weights};
         use ogd_models::internvl::{InternVl, InternVlConfig, Layout};
         use ogd_models::realnum::{RealNumConfig, RealNumDecoder};
@@ -631,9 +710,9 @@ mod tests {
         let backbone = InternVl::new(&w, cfg.clone(), Layout::Original).unwrap();
         let head = Weights::new(Source::Random { seed: 1, std: 0.1 }, Kind::Float, Device::Cpu);
         let model = RealNumDecoder::new(backbone, RealNumConfig::from_file(&root.join("jobs/tiny/realnum-config.json")).unwrap(), &head).unwrap();
-        let mut stage = DecoderStage::new(&DecoderJob::default(), model, None).unwrap();
+        let stage = DecoderStage::new(&DecoderJob::default(), model, None).unwrap();
         let side = cfg.vision.image_size.get();
-        let frame = |k: usize, text: usize| -> DecoderSample {
+        let frame = move |k: usize, text: usize| -> DecoderSample {
             let v = 5.0 + k as f32;
             let mut ids: Vec<i64> = (0..text as i64).map(|i| 7 + (i * 13 + k as i64) % 200).collect();
             ids.push(151_665 % cfg.llm.vocab_size);
@@ -646,6 +725,61 @@ mod tests {
                 prompt_ids: ids,
             }
         };
+        (stage, frame)
+    }
+
+    /// The optimizer on the host (as `offload_optimizer` keeps it), stepping layer by layer behind
+    /// the next step's forward with every micro-batch's prompt embedded first (`prepare`), trains
+    /// the decoder bit for bit as the synchronous step does: every layer waits for its update.
+    #[test]
+    fn the_overlapped_host_update_trains_as_the_synchronous_one() {
+        let cfg = ogd_parallel::optimizer::AdamWConfig { betas: [0.9, 0.999], eps: 1e-8, weight_decay: 0.01, grad_clip: Some(1.0) };
+        let train = |overlap: bool| -> (Vec<f64>, Vec<Tensor>) {
+            let (stage, frame) = tiny_stage();
+            let mut opt = FlatAdamW::new(stage.parameters().unwrap(), &cfg, Device::Cpu).unwrap();
+            assert!(stage.overlap_updates(&mut opt), "the head, the layers and the norm are in the order of use");
+            // Layer 0's gate opens with the head (all of it) and layer 0 updated, layer i's with layer
+            // i's tensors too, the last with the final norm: every value before its first read.
+            let size = |p: Vec<(String, Tensor)>| p.iter().map(|(_, t)| t.numel() as i64).sum::<i64>();
+            let head = size(stage.model.head_parameters());
+            let layer = |i: usize| size(stage.model.backbone.language_model.layers[i].weights());
+            let n = stage.model.backbone.language_model.layers.len();
+            let mut want: Vec<i64> = (0..n).scan(head, |end, i| { *end += layer(i); Some(*end) }).collect();
+            want[n - 1] = opt.numel();
+            assert_eq!(opt.pipeline_ends(), Some(want.as_slice()));
+            if !overlap {
+                opt = FlatAdamW::new(stage.parameters().unwrap(), &cfg, Device::Cpu).unwrap();
+            }
+            let frames: Vec<DecoderSample> = (0..4).map(|k| frame(k, 3 + 4 * k)).collect();
+            let mut losses = Vec::new();
+            for _ in 0..3 {
+                let groups: Vec<Vec<&DecoderSample>> = frames.chunks(2).map(|g| g.iter().collect()).collect();
+                if overlap {
+                    stage.prepare(&groups).unwrap();
+                }
+                for g in &groups {
+                    losses.push(stage.loss(g, 4.0, true).unwrap()[0]);
+                    opt.accumulate().unwrap();
+                }
+                opt.clip().unwrap();
+                opt.step(1e-2).unwrap();
+            }
+            opt.finish().unwrap();
+            assert!(stage.prepared.borrow().is_empty(), "every prepared prompt was used");
+            (losses, stage.parameters().unwrap().into_iter().map(|(_, t)| t.detach().copy()).collect())
+        };
+        let (l0, p0) = train(false);
+        let (l1, p1) = train(true);
+        assert_eq!(l0, l1, "the losses of every micro-batch");
+        assert!(l0[4] != l0[0], "the steps trained");
+        for (a, b) in p0.iter().zip(&p1) {
+            assert!(a.equal(b), "a trained tensor differs");
+        }
+    }
+
+    #[test]
+    fn a_packed_micro_batch_of_frames_equals_them_one_by_one() {
+        let (mut stage, frame) = tiny_stage();
         let (a, b) = (frame(0, 3), frame(1, 11));
         let grads = |stage: &mut DecoderStage| -> Vec<Tensor> {
             stage.parameters().unwrap().into_iter().map(|(_, mut t)| {

@@ -439,6 +439,12 @@ pub trait Stage {
     /// (`lora::dropout_scope_rows`); a stage that runs the items one at a time gives item j
     /// `lora::row_scope(j, ..)`.
     fn loss(&self, items: &[&Self::Item], normalizer: f64, train: bool) -> anyhow::Result<Vec<f64>>;
+    /// Before a step's micro-batches: work of theirs that reads no trainable weight (a frozen
+    /// tower), queued first so that it runs while the last step's host AdamW still updates them
+    /// (optimizer offload); [`Stage::loss`] then uses it. Default: nothing.
+    fn prepare(&self, _micro_batches: &[Vec<&Self::Item>]) -> anyhow::Result<()> {
+        Ok(())
+    }
     /// Weightless passes this rank owes after `done` passes when the rank with the most has `most`,
     /// when its layer fetches are collectives (ZeRO-3).
     fn padding_passes(&self, _done: usize, _most: usize) -> usize {
@@ -783,6 +789,7 @@ impl<'a> StepLoop<'a> {
         let mut parts = vec![0.0; stage.parts().len()];
         // Micro-batches of `train_micro_batch_size_per_gpu` samples, each one forward and backward.
         let mb = (job.parallel.train_micro_batch_size_per_gpu as usize).max(1);
+        phase("prepare", || stage.prepare(&items.chunks(mb).map(|g| g.iter().collect()).collect::<Vec<_>>()))?;
         for (group, ids) in items.chunks(mb).zip(sample_ids.chunks(mb)) {
             // Dropout masks keyed by (seed, step, sample): the same on any rank layout and micro-batch
             // size, and replayed by the layer loop's recompute and after a resume.
