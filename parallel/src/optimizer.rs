@@ -170,6 +170,8 @@ pub struct FlatAdamW {
     /// The summed gradient's norm, taken on the card before it landed (one rank, optimizer offload):
     /// `clip` then reads no host buffer.
     landed_norm: Option<f64>,
+    /// [`FlatAdamW::set_async_landing`].
+    async_landing: bool,
     /// Host seconds of the last host update (AdamW over the host buffers and the parameters'
     /// write-back), overlapped or not; what a bench reports beside the step.
     pub last_host_update_s: Option<f64>,
@@ -220,6 +222,7 @@ impl FlatAdamW {
             host_threads: None,
             clip_scale: 1.0,
             landed_norm: None,
+            async_landing: false,
             last_host_update_s: None,
             link,
             staging: None,
@@ -266,6 +269,14 @@ impl FlatAdamW {
     /// values `[0, ends[i])` hold the update); None without [`FlatAdamW::pipeline`].
     pub fn pipeline_ends(&self) -> Option<&[i64]> {
         self.pipeline.as_ref().map(|p| p.ends.as_slice())
+    }
+
+    /// Under the optimizer offload on one rank with the overlapped step: the gradients land on a
+    /// stream of their own while the host goes on (the next step's frozen work queued behind them),
+    /// and the update's thread waits for them, instead of the host waiting for the copy after the
+    /// backward. Off by default until measured on a GPU (`bench decoder --async-landing`).
+    pub fn set_async_landing(&mut self, on: bool) {
+        self.async_landing = on;
     }
 
     pub fn overlaps(&self) -> bool {
@@ -347,7 +358,14 @@ impl FlatAdamW {
             Some(l) if dp.world_size == 1 && self.partition.is_none() => l.norm()?,
             _ => None,
         };
-        self.land()?;
+        let in_place = self.link.as_ref().is_some_and(|l| l.landed.data_ptr() == self.grad.data_ptr());
+        if self.async_landing && norm.is_some() && in_place && self.overlaps() {
+            // Read by the update's thread after waiting on the copy (`step`); the all-reduce below
+            // is one rank's, which reads nothing.
+            self.link.as_mut().map(|l| l.land_async()).transpose()?;
+        } else {
+            self.land()?;
+        }
         self.landed_norm = norm.map(f64::try_from).transpose()?;
         let all_reduce = |dp: &DataParallel, grad: &Tensor, bucket: i64| -> Result<()> {
             for (s, n) in spans(grad.numel() as i64, bucket) {
@@ -382,7 +400,10 @@ impl FlatAdamW {
     /// summed gradient to `grad_clip` when set.
     pub fn clip(&mut self) -> Result<f64> {
         self.finish()?;
-        self.land()?;
+        // A norm taken on the card needs no landed gradients (they may still be landing).
+        if self.landed_norm.is_none() {
+            self.land()?;
+        }
         let norm = match (&self.partition, &self.grad_part, self.landed_norm.take()) {
             (Some(p), Some(g), _) => {
                 // Each slice's norm (no temporary the size of the slice), squared and summed over ranks.
@@ -409,6 +430,9 @@ impl FlatAdamW {
     /// update has started.
     pub fn step(&mut self, lr: f64) -> Result<()> {
         self.finish()?;
+        // An asynchronous landing goes to the overlapped update's thread, which waits for it; any
+        // other step lands (or waits for the landing) here.
+        let landing = if self.overlaps() { self.link.as_mut().and_then(HostLink::take_landing) } else { None };
         self.land()?;
         if let Some(l) = &self.link {
             l.up.ready()?;
@@ -439,6 +463,9 @@ impl FlatAdamW {
             // layer's parameters only past its gate.
             let mut grad = grad;
             let run = move || -> Result<f64> {
+                if let Some(landed) = &landing {
+                    landed.synchronize().map_err(|e| ParallelError::Offload(format!("waiting for the gradients' landing: {e}")))?;
+                }
                 let mut from = 0;
                 let mut k = 0;
                 for (layer, &to) in ends.iter().enumerate() {

@@ -215,6 +215,23 @@ fn step_benchmarks_and_their_references_agree_on_the_problem() {
     assert_eq!(kept["checkpoint_activations"], false);
     let (l0, l1) = (packed["losses"][0].as_f64().unwrap(), kept["losses"][0].as_f64().unwrap());
     assert!((l0 - l1).abs() <= 1e-5 * l0.abs().max(1.0), "the first step's loss with and without recompute: {l0} vs {l1}");
+    // The optimizer offload's job (host AdamW buffers): its update overlapped with the next step's
+    // tower and forward (the default) and after the backward (--sync-adamw) train the same, bit for
+    // bit, and the report says which ran and how long the host update took.
+    let offload = |flag: &str, name: &str| -> Value {
+        let out = d(name);
+        let mut args = vec!["-q", "bench", "decoder", "--device", "cpu", "--job", "jobs/decoder-1b-offload.toml", "--batch", "4", "--micro-batch", "2", "--json", &out];
+        args.extend(shape);
+        if !flag.is_empty() {
+            args.push(flag);
+        }
+        ok(&mut ogd_tests::ogd(&args), &format!("ogd bench decoder --job jobs/decoder-1b-offload.toml {flag}"));
+        report(&dir.join(name))
+    };
+    let (overlapped, sync) = (offload("", "decoder-ogd-offload.json"), offload("--sync-adamw", "decoder-ogd-offload-sync.json"));
+    assert_eq!((overlapped["adamw_overlapped"].as_bool(), sync["adamw_overlapped"].as_bool()), (Some(true), Some(false)), "{overlapped}");
+    assert_eq!(overlapped["losses"], sync["losses"], "the overlapped host update trains as the synchronous one");
+    assert!(overlapped["losses"].as_array().unwrap().len() >= 2 && sync["host_adamw_s"].as_f64().unwrap() > 0.0, "{sync}");
     // --fp8-vision: the frozen vision tower's linears as FP8 GEMMs (their CPU twin here), held to the
     // bf16 prediction of the same frame: the image tokens move by FP8's rounding, not more; the step's
     // losses stay those of the same problem.

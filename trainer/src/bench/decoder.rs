@@ -97,6 +97,11 @@ pub struct DecoderBenchArgs {
     /// Threads of the host AdamW (optimizer offload); default: torch's intra-op count (the cores).
     #[arg(long)]
     pub adamw_threads: Option<usize>,
+    /// With the optimizer offload and the overlapped AdamW: the gradients land on a stream of their
+    /// own while the next step's frozen tower is queued, the update's thread waiting for them
+    /// (`FlatAdamW::set_async_landing`; off by default until measured).
+    #[arg(long)]
+    pub async_landing: bool,
     #[arg(long)]
     pub json: Option<PathBuf>,
     /// cuda measures; cpu only smoke-tests the code path and the report (use a tiny --config).
@@ -166,6 +171,7 @@ pub fn run(a: &DecoderBenchArgs) -> anyhow::Result<()> {
     // As `ogd train-decoder`: a host AdamW steps behind the next forward, layer by layer.
     let overlapped = !a.sync_adamw && stage.overlap_updates(&mut opt);
     opt.set_host_threads(a.adamw_threads);
+    opt.set_async_landing(a.async_landing);
     let sync = || {
         if let Device::Cuda(d) = dev {
             tch::Cuda::synchronize(d as i64);
@@ -347,6 +353,7 @@ pub fn run(a: &DecoderBenchArgs) -> anyhow::Result<()> {
         o.insert("adamw_overlapped".into(), overlapped.into());
         o.insert("adamw_threads".into(), a.adamw_threads.unwrap_or(tch::get_num_threads().max(1) as usize).into());
         o.insert("host_adamw_s".into(), mean.into());
+        o.insert("async_landing".into(), a.async_landing.into());
     }
     super::gather_rank_peaks(&mut result, &dp)?;
     if dp.is_main() {
