@@ -228,8 +228,8 @@ step bench-decoder-table python3 scripts/reference/bench_table.py "$OUT/bench-de
 # the paper's batch: issue 36's decoder memory row, beside the reference at the same batch.
 step bench-decoder-offload "$OGD_BIN" bench decoder --job jobs/decoder-1b-offload.toml --batch 32 --iters 3 --json "$OUT/bench-decoder-ogd-offload.json"
 # Its variants: the host AdamW after the backward (the comparison), and the gradients landing on a stream
-# of their own behind the next step's tower (off by default until this measures it; the losses must stay
-# within the bf16 backward's run-to-run spread of the default's).
+# of their own behind the next step's tower (off by default: no gain on an H200, session 37; the losses
+# must stay within the bf16 backward's run-to-run spread of the default's).
 step bench-decoder-offload-sync "$OGD_BIN" bench decoder --job jobs/decoder-1b-offload.toml --batch 32 --iters 3 --sync-adamw --json "$OUT/bench-decoder-ogd-offload-sync.json"
 step bench-decoder-offload-async "$OGD_BIN" bench decoder --job jobs/decoder-1b-offload.toml --batch 32 --iters 3 --async-landing --json "$OUT/bench-decoder-ogd-offload-async.json"
 

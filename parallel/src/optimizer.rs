@@ -274,7 +274,8 @@ impl FlatAdamW {
     /// Under the optimizer offload on one rank with the overlapped step: the gradients land on a
     /// stream of their own while the host goes on (the next step's frozen work queued behind them),
     /// and the update's thread waits for them, instead of the host waiting for the copy after the
-    /// backward. Off by default until measured on a GPU (`bench decoder --async-landing`).
+    /// backward. Off by default: on an H200 it gave nothing over the default (`bench decoder
+    /// --async-landing`, docs/benchmarks.md session 37), the tower and forward already covering the copy.
     pub fn set_async_landing(&mut self, on: bool) {
         self.async_landing = on;
     }

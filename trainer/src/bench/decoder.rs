@@ -99,7 +99,7 @@ pub struct DecoderBenchArgs {
     pub adamw_threads: Option<usize>,
     /// With the optimizer offload and the overlapped AdamW: the gradients land on a stream of their
     /// own while the next step's frozen tower is queued, the update's thread waiting for them
-    /// (`FlatAdamW::set_async_landing`; off by default until measured).
+    /// (`FlatAdamW::set_async_landing`; off by default: no gain on an H200, docs/benchmarks.md).
     #[arg(long)]
     pub async_landing: bool,
     #[arg(long)]
