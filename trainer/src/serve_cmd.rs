@@ -684,10 +684,14 @@ pub struct BatchOptions {
     #[arg(long)]
     pub packed_attention_each: bool,
     /// Continuous batching: when a request reaches an idle batch, gather the newcomers arriving with
-    /// it (each within 2 ms of the last) for up to this many milliseconds, so a burst is prefilled as
+    /// it (each within `--gather-quiet-ms` of the last) for up to this many milliseconds, so a burst is prefilled as
     /// one group (0: the first at once, the rest after a step).
     #[arg(long, default_value_t = 10)]
     pub gather_ms: u64,
+    /// The gap without an arrival (and no request still being read) that ends the gathering before
+    /// `--gather-ms`: clients whose requests come in bunches further apart need more.
+    #[arg(long, default_value_t = 2)]
+    pub gather_quiet_ms: u64,
 }
 
 impl BatchOptions {
@@ -823,6 +827,7 @@ pub fn serve(a: &ServeArgs) -> anyhow::Result<()> {
         faults,
         request_log: a.request_log.clone(),
         gather: std::time::Duration::from_millis(a.batch.gather_ms),
+        gather_quiet: std::time::Duration::from_millis(a.batch.gather_quiet_ms),
         ..Options::default()
     };
     let name = loaded.name.clone();

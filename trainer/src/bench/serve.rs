@@ -158,7 +158,7 @@ pub fn run(a: &ServeBenchArgs) -> anyhow::Result<()> {
     eprintln!("built the student ({} LLM layers) in {:.1} s", cfg.llm.num_hidden_layers, t0.elapsed().as_secs_f64());
     let time = std::sync::Arc::new(crate::serve_cmd::WorkerTime::default());
     let loaded = Loaded { model, tok: std::sync::Arc::new(tok), kind, device: dev, max_tiles: 1, name: "bench".into(), running, time: time.clone() };
-    let opts = ogd_serve::server::Options { addr: "127.0.0.1:0".into(), max_queue: a.clients * a.requests + 8, max_batch: a.max_batch.max(1), max_tokens: a.max_tokens, default_max_tokens: a.max_tokens, gather: Duration::from_millis(a.batch.gather_ms), ..Default::default() };
+    let opts = ogd_serve::server::Options { addr: "127.0.0.1:0".into(), max_queue: a.clients * a.requests + 8, max_batch: a.max_batch.max(1), max_tokens: a.max_tokens, default_max_tokens: a.max_tokens, gather: Duration::from_millis(a.batch.gather_ms), gather_quiet: Duration::from_millis(a.batch.gather_quiet_ms), ..Default::default() };
     let (tx, rx) = std::sync::mpsc::channel();
     // The server runs until the process ends (the report is the last thing this command does).
     std::thread::spawn(move || {
@@ -228,7 +228,7 @@ pub fn run(a: &ServeBenchArgs) -> anyhow::Result<()> {
     let result = serde_json::json!({
         "impl": "ogd serve", "card": card, "text_ids": text_ids, "fused_norm": ogd_models::nn::fused_rms_norm_on(dev), "decode_kernels": ogd_models::decode::decode_kernels().to_json(), "batching": format!("{:?}", a.batching).to_lowercase(), "decode": a.decode.name(),
         "layers": cfg.llm.num_hidden_layers, "clients": a.clients, "requests": all.len(), "max_tokens": a.max_tokens,
-        "words": [a.min_words, a.max_words], "max_batch": a.max_batch, "max_context": a.max_context, "prefill_chunk": a.batch.prefill_chunk, "packed_prefill": !a.batch.padded_prefill, "mixed_prefill": a.batch.mixed_prefill, "live_span": !a.batch.full_span, "overlapped_steps": a.batch.overlapped(), "graphs_at_start": !a.batch.lazy_graphs, "chained_steps": a.batch.chained(), "grouped_install": !a.batch.install_each, "packed_attention": if a.batch.packed_attention_each { "each" } else { "varlen" }, "gather_ms": a.batch.gather_ms, "stagger_s": a.stagger_s, "first_requests_sent_s": first_sent,
+        "words": [a.min_words, a.max_words], "max_batch": a.max_batch, "max_context": a.max_context, "prefill_chunk": a.batch.prefill_chunk, "packed_prefill": !a.batch.padded_prefill, "mixed_prefill": a.batch.mixed_prefill, "live_span": !a.batch.full_span, "overlapped_steps": a.batch.overlapped(), "graphs_at_start": !a.batch.lazy_graphs, "chained_steps": a.batch.chained(), "grouped_install": !a.batch.install_each, "packed_attention": if a.batch.packed_attention_each { "each" } else { "varlen" }, "gather_ms": a.batch.gather_ms, "gather_quiet_ms": a.batch.gather_quiet_ms, "stagger_s": a.stagger_s, "first_requests_sent_s": first_sent,
         "wall_s": wall, "completion_tokens": tokens, "tokens_per_s": tokens as f64 / wall,
         "ttft_p50_s": p50, "ttft_p99_s": p99, "idle_ttft_s": idle_ttft, "p99_over_idle": p99 / idle_ttft, "idle_tokens_per_s": idle_tps,
         "worker": w, "prefill_tflops": prefill_tflops, "prefill_phases": phases,
