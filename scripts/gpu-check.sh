@@ -227,11 +227,9 @@ step bench-decoder-table python3 scripts/reference/bench_table.py "$OUT/bench-de
 # The same step with AdamW's f32 state in host memory (jobs/decoder-1b-offload.toml), 32 frames a step as
 # the paper's batch: issue 36's decoder memory row, beside the reference at the same batch.
 step bench-decoder-offload "$OGD_BIN" bench decoder --job jobs/decoder-1b-offload.toml --batch 32 --iters 3 --json "$OUT/bench-decoder-ogd-offload.json"
-# Its variants: the host AdamW after the backward (the comparison), and the gradients landing on a stream
-# of their own behind the next step's tower (off by default: no gain on an H200, session 37; the losses
-# must stay within the bf16 backward's run-to-run spread of the default's).
+# Its comparison: the host AdamW after the backward (the losses within the bf16 backward's run-to-run
+# spread of the default's).
 step bench-decoder-offload-sync "$OGD_BIN" bench decoder --job jobs/decoder-1b-offload.toml --batch 32 --iters 3 --sync-adamw --json "$OUT/bench-decoder-ogd-offload-sync.json"
-step bench-decoder-offload-async "$OGD_BIN" bench decoder --job jobs/decoder-1b-offload.toml --batch 32 --iters 3 --async-landing --json "$OUT/bench-decoder-ogd-offload-async.json"
 
 # --- models (issue 5): Qwen2.5-7B-shaped decoder, LoRA r=16 on all linears, bf16, seq 2048, checkpointed:
 # ogd's layer loop, then transformers + peft, one after the other on the same card (docs/benchmarks.md).

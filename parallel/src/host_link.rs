@@ -9,7 +9,7 @@
 use std::ops::Range;
 use std::sync::Arc;
 
-use cudarc::driver::{CudaEvent, CudaStream, DriverError, PinnedHostSlice};
+use cudarc::driver::{CudaStream, DriverError, PinnedHostSlice};
 use ogd_ops::cuda::Gpu;
 use tch::{Device, Kind, Tensor};
 
@@ -78,13 +78,6 @@ pub struct HostLink {
     pending: bool,
     /// The host gradient buffer, pinned (`numel` f32): what `land` copies into.
     pub landed: Tensor,
-    /// [`HostLink::land_async`]'s stream (device to host: a copy engine of its own beside the sends).
-    down: Arc<CudaStream>,
-    /// The asynchronous landing in flight: `landed` holds the gradients once this event completes.
-    landing: Option<Arc<CudaEvent>>,
-    /// After an asynchronous landing the card's accumulator is cleared at the next `add`, once the
-    /// copy that reads it is done (torch's stream waits on this).
-    clear_after: Option<Arc<CudaEvent>>,
     /// Declared last: the views above are dropped before the memory they view.
     _pinned: PinnedHostSlice<u8>,
 }
@@ -118,18 +111,13 @@ impl HostLink {
         let _ = landed.shallow_clone().f_zero_()?;
         let stage = params.iter().zip(&at).map(|((p, _), &o)| view(o, p.numel() as i64, p.kind())).collect();
         let copy = gpu.context().new_stream().map_err(driver("copy stream"))?;
-        let down = gpu.context().new_stream().map_err(driver("copy stream"))?;
         let grad_dev = Tensor::f_zeros([numel], (Kind::Float, Device::Cuda(d)))?;
         tracing::info!(pinned_mib = end as f64 / (1 << 20) as f64, "optimizer offload: gradients summed on the card, parameters sent from pinned memory");
-        Ok(Some(HostLink { up: Uplink { gpu, copy, stage }, grad_dev, pending: false, landed, down, landing: None, clear_after: None, _pinned: pinned }))
+        Ok(Some(HostLink { up: Uplink { gpu, copy, stage }, grad_dev, pending: false, landed, _pinned: pinned }))
     }
 
     /// Add one parameter's gradient (`off` in the flat order) into the card's accumulator.
     pub fn add(&mut self, off: i64, g: &Tensor) -> Result<()> {
-        if let Some(copied) = self.clear_after.take() {
-            self.up.gpu.stream().wait(&copied).map_err(driver("ordering torch's stream"))?;
-            let _ = self.grad_dev.f_zero_()?;
-        }
         let n = g.numel() as i64;
         let _ = self.grad_dev.f_narrow(0, off, n)?.f_add_(&g.f_reshape([-1])?.f_to_kind(Kind::Float)?)?;
         self.pending = true;
@@ -145,7 +133,6 @@ impl HostLink {
     /// Copy the card's accumulated gradients into `into` (the host accumulator, zero since the last
     /// step: in this mode nothing else adds to it) and clear them; one copy, one wait on torch's stream.
     pub fn land(&mut self, into: &Tensor) -> Result<()> {
-        self.wait_landed()?;
         if !self.pending {
             return Ok(());
         }
@@ -164,55 +151,9 @@ impl HostLink {
     }
 }
 
-impl HostLink {
-    /// Start copying the card's accumulated gradients into [`HostLink::landed`] on the landing stream,
-    /// after the work torch's stream has queued (the backward), and return at once: the event to wait
-    /// on before the host reads them ([`HostLink::wait_landed`], or the update's thread). The card's
-    /// accumulator is cleared at the next `add`. Nothing added since the last landing: None.
-    pub fn land_async(&mut self) -> Result<Option<Arc<CudaEvent>>> {
-        if !self.pending {
-            return Ok(None);
-        }
-        let gpu = &self.up.gpu;
-        gpu.context().bind_to_thread().map_err(driver("binding the device"))?;
-        let queued = gpu.stream().record_event(None).map_err(driver("event"))?;
-        self.down.wait(&queued).map_err(driver("ordering the landing stream"))?;
-        let bytes = self.grad_dev.numel() * 4;
-        // SAFETY: `landed` is pinned, owned by the link and `bytes` long (numel f32, checked at
-        // `new`); the accumulator is contiguous f32 on this device; nothing writes either until the
-        // copy's event has completed (`add` waits for it before clearing, the host waits before
-        // reading, the drop synchronizes the stream).
-        unsafe {
-            let dst = std::slice::from_raw_parts_mut(self.landed.data_ptr() as *mut u8, bytes);
-            cudarc::driver::result::memcpy_dtoh_async(dst, self.grad_dev.data_ptr() as u64, self.down.cu_stream()).map_err(driver("landing the gradients"))?;
-        }
-        let done = Arc::new(self.down.record_event(None).map_err(driver("event"))?);
-        self.landing = Some(done.clone());
-        self.clear_after = Some(done.clone());
-        self.pending = false;
-        Ok(Some(done))
-    }
-
-    /// Block until an asynchronous landing in flight has completed.
-    pub fn wait_landed(&mut self) -> Result<()> {
-        if let Some(e) = self.landing.take() {
-            e.synchronize().map_err(driver("waiting for the gradients' landing"))?;
-        }
-        Ok(())
-    }
-
-    /// The asynchronous landing in flight, handed to whoever reads `landed` next (the update's
-    /// thread), which must wait on it first.
-    pub fn take_landing(&mut self) -> Option<Arc<CudaEvent>> {
-        self.landing.take()
-    }
-}
-
 impl Drop for HostLink {
-    /// A copy may still be reading the staging, or writing the landed gradients, when the pinned
-    /// memory would be freed.
+    /// A copy may still be reading the staging when the pinned memory would be freed.
     fn drop(&mut self) {
         let _ = self.up.copy.synchronize();
-        let _ = self.down.synchronize();
     }
 }

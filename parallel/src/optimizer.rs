@@ -170,8 +170,6 @@ pub struct FlatAdamW {
     /// The summed gradient's norm, taken on the card before it landed (one rank, optimizer offload):
     /// `clip` then reads no host buffer.
     landed_norm: Option<f64>,
-    /// [`FlatAdamW::set_async_landing`].
-    async_landing: bool,
     /// Host seconds of the last host update (AdamW over the host buffers and the parameters'
     /// write-back), overlapped or not; what a bench reports beside the step.
     pub last_host_update_s: Option<f64>,
@@ -222,7 +220,6 @@ impl FlatAdamW {
             host_threads: None,
             clip_scale: 1.0,
             landed_norm: None,
-            async_landing: false,
             last_host_update_s: None,
             link,
             staging: None,
@@ -257,8 +254,6 @@ impl FlatAdamW {
         true
     }
 
-    /// Whether `step` runs behind the next forward: a pipeline set, the buffers on the host and not
-    /// partitioned.
     /// Threads for the host update (optimizer offload): fewer than the cores leave some to the
     /// thread that launches the overlapped forward's kernels. None: torch's intra-op count.
     pub fn set_host_threads(&mut self, threads: Option<usize>) {
@@ -271,15 +266,8 @@ impl FlatAdamW {
         self.pipeline.as_ref().map(|p| p.ends.as_slice())
     }
 
-    /// Under the optimizer offload on one rank with the overlapped step: the gradients land on a
-    /// stream of their own while the host goes on (the next step's frozen work queued behind them),
-    /// and the update's thread waits for them, instead of the host waiting for the copy after the
-    /// backward. Off by default: on an H200 it gave nothing over the default (`bench decoder
-    /// --async-landing`, docs/benchmarks.md session 37), the tower and forward already covering the copy.
-    pub fn set_async_landing(&mut self, on: bool) {
-        self.async_landing = on;
-    }
-
+    /// Whether `step` runs behind the next forward: a pipeline set, the buffers on the host and not
+    /// partitioned.
     pub fn overlaps(&self) -> bool {
         self.pipeline.is_some() && self.master.device() == Device::Cpu && self.partition.is_none()
     }
@@ -331,6 +319,8 @@ impl FlatAdamW {
     /// them, so bf16 gradients never accumulate in bf16.
     pub fn accumulate(&mut self) -> Result<()> {
         self.finish()?;
+        // A norm taken before these gradients no longer holds.
+        self.landed_norm = None;
         for (t, off) in &mut self.params {
             let g = t.grad();
             if g.defined() {
@@ -359,14 +349,7 @@ impl FlatAdamW {
             Some(l) if dp.world_size == 1 && self.partition.is_none() => l.norm()?,
             _ => None,
         };
-        let in_place = self.link.as_ref().is_some_and(|l| l.landed.data_ptr() == self.grad.data_ptr());
-        if self.async_landing && norm.is_some() && in_place && self.overlaps() {
-            // Read by the update's thread after waiting on the copy (`step`); the all-reduce below
-            // is one rank's, which reads nothing.
-            self.link.as_mut().map(|l| l.land_async()).transpose()?;
-        } else {
-            self.land()?;
-        }
+        self.land()?;
         self.landed_norm = norm.map(f64::try_from).transpose()?;
         let all_reduce = |dp: &DataParallel, grad: &Tensor, bucket: i64| -> Result<()> {
             for (s, n) in spans(grad.numel() as i64, bucket) {
@@ -401,10 +384,7 @@ impl FlatAdamW {
     /// summed gradient to `grad_clip` when set.
     pub fn clip(&mut self) -> Result<f64> {
         self.finish()?;
-        // A norm taken on the card needs no landed gradients (they may still be landing).
-        if self.landed_norm.is_none() {
-            self.land()?;
-        }
+        self.land()?;
         let norm = match (&self.partition, &self.grad_part, self.landed_norm.take()) {
             (Some(p), Some(g), _) => {
                 // Each slice's norm (no temporary the size of the slice), squared and summed over ranks.
@@ -431,9 +411,6 @@ impl FlatAdamW {
     /// update has started.
     pub fn step(&mut self, lr: f64) -> Result<()> {
         self.finish()?;
-        // An asynchronous landing goes to the overlapped update's thread, which waits for it; any
-        // other step lands (or waits for the landing) here.
-        let landing = if self.overlaps() { self.link.as_mut().and_then(HostLink::take_landing) } else { None };
         self.land()?;
         if let Some(l) = &self.link {
             l.up.ready()?;
@@ -464,9 +441,6 @@ impl FlatAdamW {
             // layer's parameters only past its gate.
             let mut grad = grad;
             let run = move || -> Result<f64> {
-                if let Some(landed) = &landing {
-                    landed.synchronize().map_err(|e| ParallelError::Offload(format!("waiting for the gradients' landing: {e}")))?;
-                }
                 let mut from = 0;
                 let mut k = 0;
                 for (layer, &to) in ends.iter().enumerate() {

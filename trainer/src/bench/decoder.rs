@@ -97,11 +97,6 @@ pub struct DecoderBenchArgs {
     /// Threads of the host AdamW (optimizer offload); default: torch's intra-op count (the cores).
     #[arg(long)]
     pub adamw_threads: Option<usize>,
-    /// With the optimizer offload and the overlapped AdamW: the gradients land on a stream of their
-    /// own while the next step's frozen tower is queued, the update's thread waiting for them
-    /// (`FlatAdamW::set_async_landing`; off by default: no gain on an H200, docs/benchmarks.md).
-    #[arg(long)]
-    pub async_landing: bool,
     #[arg(long)]
     pub json: Option<PathBuf>,
     /// cuda measures; cpu only smoke-tests the code path and the report (use a tiny --config).
@@ -171,7 +166,6 @@ pub fn run(a: &DecoderBenchArgs) -> anyhow::Result<()> {
     // As `ogd train-decoder`: a host AdamW steps behind the next forward, layer by layer.
     let overlapped = !a.sync_adamw && stage.overlap_updates(&mut opt);
     opt.set_host_threads(a.adamw_threads);
-    opt.set_async_landing(a.async_landing);
     let sync = || {
         if let Device::Cuda(d) = dev {
             tch::Cuda::synchronize(d as i64);
@@ -295,10 +289,9 @@ pub fn run(a: &DecoderBenchArgs) -> anyhow::Result<()> {
     let mut step = || -> anyhow::Result<f64> {
         waits.step(Some(&stage.store), |waits| {
             let mut loss = 0.0;
-            if !a.sync_adamw {
-                // As the step loop: the frozen tower's work first, behind the last step's host AdamW.
-                stage.prepare(&frames.chunks(mb).map(|g| g.iter().collect()).collect::<Vec<_>>())?;
-            }
+            // As the step loop: the frozen tower's work first, behind the last step's host AdamW
+            // (a no-op unless the update is overlapped).
+            stage.prepare(&frames.chunks(mb).map(|g| g.iter().collect()).collect::<Vec<_>>())?;
             for group in frames.chunks(mb) {
                 // The mean over the global batch's frames.
                 let group: Vec<&DecoderSample> = group.iter().collect();
@@ -353,7 +346,6 @@ pub fn run(a: &DecoderBenchArgs) -> anyhow::Result<()> {
         o.insert("adamw_overlapped".into(), overlapped.into());
         o.insert("adamw_threads".into(), a.adamw_threads.unwrap_or(tch::get_num_threads().max(1) as usize).into());
         o.insert("host_adamw_s".into(), mean.into());
-        o.insert("async_landing".into(), a.async_landing.into());
     }
     super::gather_rank_peaks(&mut result, &dp)?;
     if dp.is_main() {

@@ -52,6 +52,9 @@ pub struct DecoderStage {
     /// The LLM's layers stay where they were loaded; the store is gated so that, with the optimizer
     /// on the host, layer i's fetch waits for its overlapped AdamW update ([`Self::overlap_updates`]).
     pub store: std::cell::RefCell<Gated<dyn LayerStore>>,
+    /// Whether the optimizer's update runs behind the next forward ([`Self::overlap_updates`]): only
+    /// then does [`Stage::prepare`] embed a step's prompts ahead.
+    overlapped: bool,
     /// [`Stage::prepare`]'s frozen prompts of this step's micro-batches, each under its frames' ids.
     prepared: std::cell::RefCell<Vec<Prepared>>,
 }
@@ -262,6 +265,7 @@ impl DecoderStage {
             baseline: Default::default(),
             text: None,
             store: std::cell::RefCell::new(Gated { gate: Arc::default(), waited: Default::default(), inner: Box::new(Resident) }),
+            overlapped: false,
             prepared: Default::default(),
         };
         for (_, t) in stage.parameters()? {
@@ -321,7 +325,7 @@ impl DecoderStage {
     /// final norm at the last layer's. The head's GRU, used last, updates first with the rest of the
     /// head: earlier than needed costs nothing, and keeps the flat buffer's order (checkpoints). A
     /// trained vision tower runs before any gate: then the step stays synchronous.
-    pub fn overlap_updates(&self, opt: &mut FlatAdamW) -> bool {
+    pub fn overlap_updates(&mut self, opt: &mut FlatAdamW) -> bool {
         if self.train_vision {
             return false;
         }
@@ -334,7 +338,8 @@ impl DecoderStage {
             }
             0
         };
-        opt.pipeline(self.store.borrow().gate.clone(), self.model.backbone.language_model.layers.len(), first_use)
+        self.overlapped = opt.pipeline(self.store.borrow().gate.clone(), self.model.backbone.language_model.layers.len(), first_use);
+        self.overlapped
     }
 
     /// What a complete save writes over the source backbone's tensors (module-tree names).
@@ -568,12 +573,13 @@ impl Stage for DecoderStage {
         1.0
     }
 
-    /// RealNum waypoints with a frozen vision tower: every micro-batch's prompt embedded (the
-    /// tower's forward) before the first [STATE] row waits for the head's update.
+    /// With the update overlapped (RealNum waypoints, a frozen vision tower): every micro-batch's
+    /// prompt embedded (the tower's forward) before the first [STATE] row waits for the head's
+    /// update. Otherwise nothing: each micro-batch embeds its own.
     fn prepare(&self, micro_batches: &[Vec<&DecoderSample>]) -> anyhow::Result<()> {
         let mut ready = self.prepared.borrow_mut();
         ready.clear();
-        if self.text.is_some() || self.train_vision {
+        if !self.overlapped || self.text.is_some() || self.train_vision {
             return Ok(());
         }
         let lm = &self.model.backbone.language_model;
@@ -735,28 +741,27 @@ mod tests {
     fn the_overlapped_host_update_trains_as_the_synchronous_one() {
         let cfg = ogd_parallel::optimizer::AdamWConfig { betas: [0.9, 0.999], eps: 1e-8, weight_decay: 0.01, grad_clip: Some(1.0) };
         let train = |overlap: bool| -> (Vec<f64>, Vec<Tensor>) {
-            let (stage, frame) = tiny_stage();
+            let (mut stage, frame) = tiny_stage();
             let mut opt = FlatAdamW::new(stage.parameters().unwrap(), &cfg, Device::Cpu).unwrap();
-            assert!(stage.overlap_updates(&mut opt), "the head, the layers and the norm are in the order of use");
-            // Layer 0's gate opens with the head (all of it) and layer 0 updated, layer i's with layer
-            // i's tensors too, the last with the final norm: every value before its first read.
-            let size = |p: Vec<(String, Tensor)>| p.iter().map(|(_, t)| t.numel() as i64).sum::<i64>();
-            let head = size(stage.model.head_parameters());
-            let layer = |i: usize| size(stage.model.backbone.language_model.layers[i].weights());
-            let n = stage.model.backbone.language_model.layers.len();
-            let mut want: Vec<i64> = (0..n).scan(head, |end, i| { *end += layer(i); Some(*end) }).collect();
-            want[n - 1] = opt.numel();
-            assert_eq!(opt.pipeline_ends(), Some(want.as_slice()));
-            if !overlap {
-                opt = FlatAdamW::new(stage.parameters().unwrap(), &cfg, Device::Cpu).unwrap();
+            if overlap {
+                assert!(stage.overlap_updates(&mut opt), "the head, the layers and the norm are in the order of use");
+                // Layer 0's gate opens with the head (all of it) and layer 0 updated, layer i's with
+                // layer i's tensors too, the last with the final norm: every value before its first read.
+                let size = |p: Vec<(String, Tensor)>| p.iter().map(|(_, t)| t.numel() as i64).sum::<i64>();
+                let head = size(stage.model.head_parameters());
+                let layer = |i: usize| size(stage.model.backbone.language_model.layers[i].weights());
+                let n = stage.model.backbone.language_model.layers.len();
+                let mut want: Vec<i64> = (0..n).scan(head, |end, i| { *end += layer(i); Some(*end) }).collect();
+                want[n - 1] = opt.numel();
+                assert_eq!(opt.pipeline_ends(), Some(want.as_slice()));
             }
             let frames: Vec<DecoderSample> = (0..4).map(|k| frame(k, 3 + 4 * k)).collect();
             let mut losses = Vec::new();
             for _ in 0..3 {
                 let groups: Vec<Vec<&DecoderSample>> = frames.chunks(2).map(|g| g.iter().collect()).collect();
-                if overlap {
-                    stage.prepare(&groups).unwrap();
-                }
+                // As the step loop: a no-op unless the update is overlapped.
+                stage.prepare(&groups).unwrap();
+                assert_eq!(stage.prepared.borrow().len(), if overlap { 2 } else { 0 });
                 for g in &groups {
                     losses.push(stage.loss(g, 4.0, true).unwrap()[0]);
                     opt.accumulate().unwrap();
