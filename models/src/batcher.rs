@@ -25,7 +25,7 @@ use tch::{Device, Kind, Tensor};
 
 use crate::decode::{step_layer, FusedStep};
 use crate::layer_loop::{sweep, LayerStore};
-use crate::qwen2::{attention_mask, Context, KvCache, LeftPadded, Qwen2, Rope, Sampling};
+use crate::qwen2::{attention_mask, Context, KvCache, LeftPadded, Qwen2, Rope, Sampling, SharedKeys};
 use crate::{ModelError, Result};
 
 /// What the step's attended span ([`Batcher::set_live_span`]) is rounded to: at most columns / 256
@@ -112,7 +112,17 @@ pub struct Batcher {
     /// that stay put (`checked_fused` once looked).
     fused: Option<FusedStep>,
     checked_fused: bool,
+    /// A group's common prompt prefix prefilled once ([`Batcher::set_shared_prefix`]): the ids
+    /// that end the span that may be shared (an image's tokens, whose pixels differ), or None: off.
+    share_prefix: Option<Vec<i64>>,
+    /// Prompt tokens not prefilled again because a group shared them (what the server reports), and
+    /// the prefix the last group shared (0: none).
+    pub shared_tokens: u64,
+    pub last_shared_prefix: usize,
 }
+
+/// The shortest common prefix a group's prefill shares (shorter ones save less than the gather costs).
+pub const MIN_SHARED_PREFIX: usize = 16;
 
 /// A newcomer being prefilled chunk by chunk: its embedded prompt, the keys and values so far.
 struct Pending {
@@ -191,6 +201,9 @@ impl Batcher {
             packed_prefill: true,
             fused: None,
             checked_fused: false,
+            share_prefix: None,
+            shared_tokens: 0,
+            last_shared_prefix: 0,
         })
     }
 
@@ -245,6 +258,15 @@ impl Batcher {
             return self.columns;
         }
         ((self.slot + self.span_step) / self.span_step * self.span_step).min(self.columns)
+    }
+
+    /// A group prefilled together ([`Batcher::admit_many`], packed) prefills the prefix its prompts
+    /// have in common once (a system message: every row then attends to its own copy of its keys),
+    /// when at least [`MIN_SHARED_PREFIX`] tokens long. The shared span ends before the first of
+    /// `stops` (ids whose embedding is not the id's alone: an image's), and before each prompt's
+    /// last token. None: every prompt prefilled whole (the default).
+    pub fn set_shared_prefix(&mut self, stops: Option<Vec<i64>>) {
+        self.share_prefix = stops;
     }
 
     /// Chunked prefill's chunk in the same forward as the running rows' step (`mixed`), or after it in
@@ -324,7 +346,10 @@ impl Batcher {
         for r in reqs {
             self.check(r)?;
         }
-        let prefilled = prefill_many(model, store, reqs, embed_prompt, self.packed_prefill)?;
+        let share = if self.packed_prefill { self.share_prefix.as_deref() } else { None };
+        let prefilled = prefill_many(model, store, reqs, embed_prompt, self.packed_prefill, share)?;
+        self.shared_tokens += prefilled.shared as u64;
+        self.last_shared_prefix = prefilled.shared / (n - 1);
         if self.install_each {
             let mut out = Vec::with_capacity(n);
             for (i, (&row, req)) in rows.iter().zip(reqs).enumerate() {
@@ -850,10 +875,32 @@ impl Batcher {
     }
 }
 
+/// A group's packed prefill with its common prefix shared (`stops` as [`Batcher::set_shared_prefix`])
+/// against the same prefilled whole (the GPU check of the shared path): the largest gap between
+/// the two's keys and values over the largest value, the first tokens each gave, and the prompt
+/// tokens shared.
+pub fn shared_prefix_gap(model: &Qwen2, store: &mut dyn LayerStore, reqs: &[Request], embed_prompt: &dyn Fn(&Tensor) -> Result<Tensor>, stops: &[i64]) -> Result<(f64, [Vec<i64>; 2], usize)> {
+    let whole = prefill_many(model, store, reqs, embed_prompt, true, None)?;
+    let shared = prefill_many(model, store, reqs, embed_prompt, true, Some(stops))?;
+    let mut worst = 0f64;
+    for (i, r) in reqs.iter().enumerate() {
+        let l = r.prompt.len() as i64;
+        let (a, b) = (whole.cache(i, l)?, shared.cache(i, l)?);
+        for (x, y) in a.layers.iter().flatten().zip(b.layers.iter().flatten()) {
+            for (p, q) in [(&x.0, &y.0), (&x.1, &y.1)] {
+                let (p, q) = (p.f_to_kind(Kind::Float)?, q.f_to_kind(Kind::Float)?);
+                let gap = f64::try_from((&p - &q).f_abs()?.f_max()?)?;
+                worst = worst.max(gap / f64::try_from(p.f_abs()?.f_max()?)?.max(1e-6));
+            }
+        }
+    }
+    Ok((worst, [whole.firsts, shared.firsts], shared.shared))
+}
+
 /// The prompt through the model alone, as a static batch of one prefills it: its first token
 /// (sampled at token index 0) and its keys and values.
 fn prefill(model: &Qwen2, store: &mut dyn LayerStore, req: &Request, embed_prompt: &dyn Fn(&Tensor) -> Result<Tensor>, packed: bool) -> Result<(i64, KvCache)> {
-    let p = prefill_many(model, store, std::slice::from_ref(req), embed_prompt, packed)?;
+    let p = prefill_many(model, store, std::slice::from_ref(req), embed_prompt, packed, None)?;
     let first = *p.firsts.first().ok_or_else(|| ModelError::Input("the prefill gave no token".into()))?;
     Ok((first, p.cache(0, req.prompt.len() as i64)?))
 }
@@ -864,6 +911,23 @@ struct Prefilled {
     firsts: Vec<i64>,
     layers: Vec<(Tensor, Tensor)>,
     at: Vec<(i64, i64)>,
+    /// Prompt tokens the group did not prefill again (a shared prefix's, once for each but the first).
+    shared: usize,
+}
+
+/// The prefix every one of `prompts` (two or more) begins with, ended before the first of `stops`
+/// and before the shortest prompt's last token; 0 when shorter than [`MIN_SHARED_PREFIX`].
+fn common_prefix(prompts: &[Vec<i64>], stops: &[i64]) -> usize {
+    let Some((first, rest)) = prompts.split_first() else { return 0 };
+    if rest.is_empty() {
+        return 0;
+    }
+    let shortest = prompts.iter().map(Vec::len).min().unwrap_or(0);
+    let mut n = first.iter().take(shortest.saturating_sub(1)).take_while(|t| !stops.contains(t)).count();
+    for p in rest {
+        n = n.min(first.iter().zip(p).take(n).take_while(|(a, b)| a == b).count());
+    }
+    if n >= MIN_SHARED_PREFIX { n } else { 0 }
 }
 
 impl Prefilled {
@@ -879,30 +943,63 @@ impl Prefilled {
 /// one's first token (its own sampling, at its own index 0) and its keys and values, cut to its own
 /// length. `packed`: the prompts one after another in a single row, each attending within itself
 /// (no padding: a group's tokens are its prompts' own); else left-padded to the longest, under a mask.
-fn prefill_many(model: &Qwen2, store: &mut dyn LayerStore, reqs: &[Request], embed_prompt: &dyn Fn(&Tensor) -> Result<Tensor>, packed: bool) -> Result<Prefilled> {
+/// `share` (packed only): the prefix the prompts have in common ([`common_prefix`] with these stops)
+/// goes through once, as a sequence of its own, and each prompt's rest attends to its keys.
+fn prefill_many(model: &Qwen2, store: &mut dyn LayerStore, reqs: &[Request], embed_prompt: &dyn Fn(&Tensor) -> Result<Tensor>, packed: bool, share: Option<&[i64]>) -> Result<Prefilled> {
     let device = model.embed_tokens.device();
     let prompts: Vec<Vec<i64>> = reqs.iter().map(|r| r.prompt.clone()).collect();
     let mut cache = KvCache { layers: (0..model.layers.len()).map(|_| None).collect() };
     let lengths: Vec<i64> = prompts.iter().map(|p| p.len() as i64).collect();
     let longest = lengths.iter().copied().max().unwrap_or(0);
     // Each request's keys and values: (row, first column) in the forward's cache; its last hidden state.
+    let mut shared = 0;
     let (at, last) = if packed {
         if let Some(i) = lengths.iter().position(|&l| l == 0) {
             return Err(ModelError::Input(format!("prompt {i} is empty")));
         }
-        let ids: Vec<i64> = prompts.concat();
+        let common = share.map_or(0, |stops| common_prefix(&prompts, stops)) as i64;
+        // The packed sequences: the shared prefix (when there is one), then each prompt (its rest
+        // after the prefix); each one's keys: the prefix's, then its own tokens'.
+        let mut seqs: Vec<&[i64]> = Vec::with_capacity(prompts.len() + 1);
+        let mut first_position = Vec::with_capacity(prompts.len() + 1);
+        if common > 0 {
+            seqs.push(&prompts[0][..common as usize]);
+            first_position.push(0);
+        }
+        for p in &prompts {
+            seqs.push(&p[common as usize..]);
+            first_position.push(common);
+        }
+        let q_lengths: Vec<i64> = seqs.iter().map(|s| s.len() as i64).collect();
+        let ids: Vec<i64> = seqs.concat();
         let total = ids.len() as i64;
         let input = Tensor::f_from_slice(&ids)?.f_view([1, total])?.f_to_device(device)?;
-        let positions: Vec<i64> = lengths.iter().flat_map(|&l| 0..l).collect();
+        let positions: Vec<i64> = q_lengths.iter().zip(&first_position).flat_map(|(&l, &p)| p..p + l).collect();
         let positions = Tensor::f_from_slice(&positions)?.f_view([1, total])?.f_to_device(device)?;
+        let q_starts: Vec<i64> = q_lengths.iter().scan(0, |s, &l| Some(std::mem::replace(s, *s + l))).collect();
+        let keys = (common > 0).then(|| -> Result<SharedKeys> {
+            let mut index: Vec<i64> = (0..common).collect();
+            let mut k_lengths = vec![common];
+            for (&start, &l) in q_starts.iter().zip(&q_lengths).skip(1) {
+                index.extend(0..common);
+                index.extend(start..start + l);
+                k_lengths.push(common + l);
+            }
+            Ok(SharedKeys { index: Tensor::f_from_slice(&index)?.f_to_device(device)?, lengths: k_lengths })
+        });
+        let keys = keys.transpose()?;
+        shared = common as usize * (prompts.len() - 1);
         // θ as for the longest prompt alone (dynamic NTK), as the padded batch would have it.
         let rope = Rope::at(&model.cfg, &positions, longest, model.embed_tokens.kind())?;
-        let ctx = Context { rope: &rope, mask: None, packed: Some(&lengths) };
+        let ctx = Context { rope: &rope, mask: None, packed: Some(&q_lengths), shared: keys.as_ref() };
         let x = sweep(store, 0..model.layers.len(), false, embed_prompt(&input)?, |i, h| model.layers[i].forward_cached(h, &ctx, Some(&mut cache.layers[i])))?;
-        let starts: Vec<i64> = lengths.iter().scan(0, |s, &l| Some(std::mem::replace(s, *s + l))).collect();
-        let ends: Vec<i64> = starts.iter().zip(&lengths).map(|(s, l)| s + l - 1).collect();
+        let skip = usize::from(common > 0);
+        let ends: Vec<i64> = q_starts.iter().zip(&q_lengths).skip(skip).map(|(s, l)| s + l - 1).collect();
         let last = x.f_index_select(1, &Tensor::f_from_slice(&ends)?.f_to_device(device)?)?.f_transpose(0, 1)?;
-        (starts.into_iter().map(|s| (0, s)).collect::<Vec<_>>(), last)
+        // Each request's keys in the cache: the key packing (the prefix's own first) or the tokens'.
+        let k_lengths = keys.as_ref().map_or(q_lengths.clone(), |k| k.lengths.clone());
+        let k_starts: Vec<i64> = k_lengths.iter().scan(0, |s, &l| Some(std::mem::replace(s, *s + l))).skip(skip).collect();
+        (k_starts.into_iter().map(|s| (0, s)).collect::<Vec<_>>(), last)
     } else {
         let LeftPadded { input, key_valid, positions } = LeftPadded::new(&prompts, device)?;
         let width = input.size()[1];
@@ -930,7 +1027,7 @@ fn prefill_many(model: &Qwen2, store: &mut dyn LayerStore, reqs: &[Request], emb
         .enumerate()
         .map(|(j, kv)| kv.ok_or_else(|| ModelError::Input(format!("the prefill left no cache for layer {j}"))))
         .collect::<Result<Vec<_>>>()?;
-    Ok(Prefilled { firsts, layers, at })
+    Ok(Prefilled { firsts, layers, at, shared })
 }
 
 #[cfg(test)]
@@ -1158,12 +1255,17 @@ mod tests {
             Request { prompt: vec![8, 8, 1, 40], max_new: 16, stop: -1, sampling: sampled(3) },
             Request { prompt: vec![2, 3, 5, 7, 11, 13], max_new: 10, stop: -1, sampling: Sampling::Greedy },
         ];
-        for (decode, packed) in [(Decode::Static, true), (Decode::Fused, true), (Decode::Static, false)] {
+        // With a shared prefix: every prompt after the same 20 tokens, which each group prefills once.
+        let prefix: Vec<i64> = (0..20).map(|t| (t * 7 + 3) % 100).collect();
+        let with_prefix: Vec<Request> = reqs.iter().map(|r| Request { prompt: [prefix.as_slice(), &r.prompt].concat(), ..r.clone() }).collect();
+        for (decode, packed, share) in [(Decode::Static, true, false), (Decode::Fused, true, false), (Decode::Static, false, false), (Decode::Static, true, true), (Decode::Fused, true, true)] {
+            let reqs = if share { &with_prefix[..] } else { &reqs[..] };
             let mut model = tiny("qwen2-tiny");
             model.decode = decode;
-            let mut b = Batcher::new(&model, 3, 48).unwrap();
+            let mut b = Batcher::new(&model, 3, if share { 64 } else { 48 }).unwrap();
             b.set_packed_prefill(packed);
-            let decode = format!("{decode} (packed prefill {packed})");
+            b.set_shared_prefix(share.then(Vec::new));
+            let decode = format!("{decode} (packed prefill {packed}, shared prefix {share})");
             let mut got: BTreeMap<usize, Vec<i64>> = BTreeMap::new();
             let mut row_of: BTreeMap<usize, usize> = BTreeMap::new();
             let (mut next, mut groups) = (0, Vec::new());
@@ -1187,6 +1289,8 @@ mod tests {
             });
             assert_eq!(groups[0], 3, "{decode}: the first group fills the 3 free rows: {groups:?}");
             assert!(groups.len() >= 2, "{decode}: the rest join later: {groups:?}");
+            // The first group of 3 shares the prefix's 20 tokens (later ones may join alone).
+            assert!(if share { b.shared_tokens >= 40 } else { b.shared_tokens == 0 }, "{decode}: {} prompt tokens shared", b.shared_tokens);
             model.decode = Decode::Plain;
             for (i, r) in reqs.iter().enumerate() {
                 assert_eq!(got[&i], alone(&model, r), "{decode}: request {i} admitted in a group against alone");
@@ -1234,8 +1338,8 @@ mod tests {
             .into_iter()
             .map(|prompt| Request { prompt, max_new: 4, stop: -1, sampling: Sampling::Greedy })
             .collect();
-        let packed = tch::no_grad(|| prefill_many(&model, &mut Resident, &reqs, &|ids| model.embed(ids), true)).unwrap();
-        let padded = tch::no_grad(|| prefill_many(&model, &mut Resident, &reqs, &|ids| model.embed(ids), false)).unwrap();
+        let packed = tch::no_grad(|| prefill_many(&model, &mut Resident, &reqs, &|ids| model.embed(ids), true, None)).unwrap();
+        let padded = tch::no_grad(|| prefill_many(&model, &mut Resident, &reqs, &|ids| model.embed(ids), false, None)).unwrap();
         assert_eq!(packed.firsts, padded.firsts, "first tokens");
         let caches = |p: &Prefilled| -> Vec<KvCache> { reqs.iter().enumerate().map(|(i, r)| p.cache(i, r.prompt.len() as i64).unwrap()).collect() };
         let (cp, cl) = (caches(&packed), caches(&padded));
@@ -1251,9 +1355,46 @@ mod tests {
         }
         let rope = Rope::new(&model.cfg, 5, Kind::Float, Device::Cpu).unwrap();
         let x = model.embed(&Tensor::from_slice(&[1i64, 2, 3, 4, 5]).view([1, 5])).unwrap();
-        let ctx = Context { rope: &rope, mask: None, packed: Some(&[2, 2]) };
+        let ctx = Context { rope: &rope, mask: None, packed: Some(&[2, 2]), shared: None };
         let e = tch::no_grad(|| model.layers[0].forward_cached(&x, &ctx, None)).unwrap_err().to_string();
         assert!(e.contains("packed sequences") && e.contains("[2, 2]"), "{e}");
+    }
+
+    /// A group's common prefix prefilled once gives each request the keys, values and first token
+    /// of its whole prompt prefilled (within f32 rounding), its keys at the same place in the cache;
+    /// the prefix ends before a stop id, before the shortest prompt's last token, and is not shared
+    /// below [`MIN_SHARED_PREFIX`] tokens.
+    #[test]
+    fn a_shared_prefix_prefilled_once_gives_each_prompt_its_own_keys() {
+        let model = tiny("qwen2-tiny");
+        let prefix: Vec<i64> = (0..24).map(|t| t * 3 + 1).collect();
+        let reqs: Vec<Request> = [vec![5i64, 9, 13, 2, 7, 30, 4], vec![11], (1..=21).collect(), vec![40, 3]]
+            .into_iter()
+            .map(|rest| Request { prompt: [prefix.as_slice(), &rest].concat(), max_new: 4, stop: -1, sampling: Sampling::Greedy })
+            .collect();
+        let prefill = |share: Option<&[i64]>| tch::no_grad(|| prefill_many(&model, &mut Resident, &reqs, &|ids| model.embed(ids), true, share)).unwrap();
+        let (whole, shared) = (prefill(None), prefill(Some(&[])));
+        assert_eq!((whole.shared, shared.shared), (0, 24 * 3), "prompt tokens not prefilled again");
+        assert_eq!(whole.firsts, shared.firsts, "first tokens");
+        for (i, r) in reqs.iter().enumerate() {
+            let l = r.prompt.len() as i64;
+            let (a, b) = (whole.cache(i, l).unwrap(), shared.cache(i, l).unwrap());
+            for (j, (x, y)) in a.layers.iter().zip(&b.layers).enumerate() {
+                let ((kx, vx), (ky, vy)) = (x.as_ref().unwrap(), y.as_ref().unwrap());
+                for (p, q) in [(kx, ky), (vx, vy)] {
+                    assert_eq!(p.size(), q.size());
+                    let gap = f64::try_from((p - q).abs().max()).unwrap();
+                    assert!(gap < 1e-5, "request {i} layer {j}: shared against whole {gap}");
+                }
+            }
+        }
+        let prompts: Vec<Vec<i64>> = reqs.iter().map(|r| r.prompt.clone()).collect();
+        assert_eq!(common_prefix(&prompts, &[]), 24);
+        assert_eq!(common_prefix(&prompts, &[prefix[20]]), 20, "ends before a stop id");
+        assert_eq!(common_prefix(&prompts, &[prefix[10]]), 0, "10 tokens are too few to share");
+        assert_eq!(common_prefix(&prompts[..1], &[]), 0, "one prompt shares nothing");
+        let short = [prompts[0].clone(), prefix.clone()];
+        assert_eq!(common_prefix(&short, &[]), 23, "a prompt that is the prefix keeps its last token");
     }
 
     /// Chunked prefill (`admit_chunked`, 4 prompt tokens a step): newcomers of 2 to 21 tokens join

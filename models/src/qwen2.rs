@@ -199,12 +199,24 @@ pub struct Context<'a> {
     /// each attends causally within itself. Prompts of mixed lengths prefilled together without the
     /// left padding (and the masked attention) a batch of them would take.
     pub packed: Option<&'a [i64]>,
+    /// With `packed`: each sequence's keys (and values) gathered from the packed tokens' own, a
+    /// prefix several prompts share prefilled once as a sequence of its own ([`SharedKeys`]).
+    pub shared: Option<&'a SharedKeys>,
+}
+
+/// The keys of packed sequences whose prompts begin with a prefix prefilled once (a sequence of
+/// its own in the packing): sequence i attends to `lengths[i]` keys, the packed tokens at
+/// `index`'s next `lengths[i]` entries (the prefix's, then its own), its queries their last.
+pub struct SharedKeys {
+    /// [Σ lengths] int64 positions in the packed row.
+    pub index: Tensor,
+    pub lengths: Vec<i64>,
 }
 
 impl<'a> Context<'a> {
     /// Causal attention, or attention under `mask`, after what the cache holds.
     pub fn new(rope: &'a Rope, mask: Option<&'a Tensor>) -> Context<'a> {
-        Context { rope, mask, packed: None }
+        Context { rope, mask, packed: None, shared: None }
     }
 }
 
@@ -257,6 +269,10 @@ impl Attention {
         let q = rotate(heads(q.shallow_clone(), self.heads)?)?;
         let mut k = rotate(heads(k.shallow_clone(), self.kv_heads)?)?;
         let mut v = heads(v.shallow_clone(), self.kv_heads)?.f_transpose(1, 2)?;
+        if let (Some(shared), Some(_)) = (ctx.shared, ctx.packed) {
+            k = k.f_index_select(2, &shared.index)?;
+            v = v.f_index_select(2, &shared.index)?;
+        }
         if let Some(cache) = cache {
             if let Some((pk, pv)) = cache.as_ref() {
                 k = Tensor::f_cat(&[pk, &k], 2)?;
@@ -268,23 +284,34 @@ impl Attention {
         let a = match ctx.packed {
             Some(lengths) => {
                 let total: i64 = lengths.iter().sum();
-                if b != 1 || total != s || k.size()[2] != s || lengths.iter().any(|&l| l < 1) {
-                    return Err(crate::ModelError::Input(format!("packed sequences of lengths {lengths:?} over {b} rows of {s} tokens (and {} keys): expected one row of exactly their tokens, none cached before", k.size()[2])));
+                let k_lengths = ctx.shared.map_or(lengths, |sh| sh.lengths.as_slice());
+                let keys: i64 = k_lengths.iter().sum();
+                if b != 1 || total != s || k.size()[2] != keys || k_lengths.len() != lengths.len() || lengths.iter().zip(k_lengths).any(|(&l, &lk)| l < 1 || lk < l) {
+                    return Err(crate::ModelError::Input(format!("packed sequences of lengths {lengths:?} (keys {k_lengths:?}) over {b} rows of {s} tokens (and {} keys): expected one row of exactly their tokens, none cached before", k.size()[2])));
                 }
                 // [total, heads, d] views of the rotated projections (their own layout before the
                 // transposes above) for the one-launch kernel.
                 let flat = |t: &Tensor| -> Result<Tensor> { Ok(t.f_transpose(1, 2)?.f_squeeze_dim(0)?) };
                 if PACKED_VARLEN.load(std::sync::atomic::Ordering::Relaxed) {
-                    if let Some(o) = ogd_ops::kernels::flash_varlen(&flat(&q)?, &flat(&k)?, &flat(&v)?, lengths)? {
+                    if let Some(o) = ogd_ops::kernels::flash_varlen_kv(&flat(&q)?, &flat(&k)?, &flat(&v)?, lengths, k_lengths)? {
                         return Ok(o.f_reshape([b, s, self.heads * self.head_dim])?);
                     }
                 }
                 let mut parts = Vec::with_capacity(lengths.len());
-                let mut at = 0;
-                for &l in lengths {
-                    let part = |t: &Tensor| t.f_narrow(2, at, l);
-                    parts.push(Tensor::f_scaled_dot_product_attention(&part(&q)?, &part(&k)?, &part(&v)?, None::<&Tensor>, 0.0, true, None, gqa)?);
+                let (mut at, mut key_at) = (0, 0);
+                for (&l, &lk) in lengths.iter().zip(k_lengths) {
+                    let (pq, pk, pv) = (q.f_narrow(2, at, l)?, k.f_narrow(2, key_at, lk)?, v.f_narrow(2, key_at, lk)?);
+                    parts.push(if lk == l {
+                        Tensor::f_scaled_dot_product_attention(&pq, &pk, &pv, None::<&Tensor>, 0.0, true, None, gqa)?
+                    } else {
+                        // Queries are the last l of lk tokens: query i sees keys up to lk - l + i.
+                        let device = q.device();
+                        let rows = Tensor::f_arange(l, (Kind::Int64, device))?.f_add_scalar(lk - l)?.f_unsqueeze(1)?;
+                        let mask = Tensor::f_arange(lk, (Kind::Int64, device))?.f_unsqueeze(0)?.f_le_tensor(&rows)?;
+                        Tensor::f_scaled_dot_product_attention(&pq, &pk, &pv, Some(&mask), 0.0, false, None, gqa)?
+                    });
                     at += l;
+                    key_at += lk;
                 }
                 Tensor::f_cat(&parts, 2)?
             }

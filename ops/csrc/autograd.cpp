@@ -344,10 +344,12 @@ extern "C" at::Tensor* ogd_rope_seq(at::Tensor* x, at::Tensor* cos, at::Tensor* 
 // heads, d], cu_seqlens int32 [n + 1] on the device, the longest `max_len`): FlashAttention-2's
 // variable-length forward, one launch for every sequence (at::_flash_attention_forward; CUDA, bf16 or
 // f16). Returns the output [total, heads, d], or null with a malloc'ed message.
-extern "C" at::Tensor* ogd_flash_varlen(at::Tensor* q, at::Tensor* k, at::Tensor* v, at::Tensor* cu_seqlens, int64_t max_len, char** error) {
+// Sequence i's queries are the last of its keys (FlashAttention-2's causal mask is aligned to the
+// bottom right), so queries after a shared prefix attend to it and causally among themselves.
+extern "C" at::Tensor* ogd_flash_varlen(at::Tensor* q, at::Tensor* k, at::Tensor* v, at::Tensor* cu_q, at::Tensor* cu_k, int64_t max_q, int64_t max_k, char** error) {
     try {
         *error = nullptr;
-        auto out = at::_flash_attention_forward(*q, *k, *v, *cu_seqlens, *cu_seqlens, max_len, max_len, 0.0, /*is_causal=*/true, /*return_debug_mask=*/false);
+        auto out = at::_flash_attention_forward(*q, *k, *v, *cu_q, *cu_k, max_q, max_k, 0.0, /*is_causal=*/true, /*return_debug_mask=*/false);
         return new at::Tensor(std::get<0>(out));
     } catch (const std::exception& e) {
         *error = strdup(e.what());

@@ -44,8 +44,10 @@ extern "C" {
         q: *mut torch_sys::C_tensor,
         k: *mut torch_sys::C_tensor,
         v: *mut torch_sys::C_tensor,
-        cu_seqlens: *mut torch_sys::C_tensor,
-        max_len: i64,
+        cu_q: *mut torch_sys::C_tensor,
+        cu_k: *mut torch_sys::C_tensor,
+        max_q: i64,
+        max_k: i64,
         error: *mut *mut c_char,
     ) -> *mut torch_sys::C_tensor;
 }
@@ -55,6 +57,13 @@ extern "C" {
 /// variable-length forward in one launch (csrc/autograd.cpp; CUDA, bf16 or f16, no gradient). None
 /// where it does not apply (the caller attends sequence by sequence).
 pub fn flash_varlen(q: &Tensor, k: &Tensor, v: &Tensor, lengths: &[i64]) -> Result<Option<Tensor>> {
+    flash_varlen_kv(q, k, v, lengths, lengths)
+}
+
+/// [`flash_varlen`] where sequence i has `q_lengths[i]` queries and `k_lengths[i]` (no fewer) keys:
+/// its queries are its last tokens, each attending to every key up to its own (a shared prefix's
+/// keys first, then its own causally). q [Σ q_lengths, heads, d], k and v [Σ k_lengths, kv heads, d].
+pub fn flash_varlen_kv(q: &Tensor, k: &Tensor, v: &Tensor, q_lengths: &[i64], k_lengths: &[i64]) -> Result<Option<Tensor>> {
     let (qs, ks) = (q.size(), k.size());
     let applies = q.device().is_cuda()
         && matches!(q.kind(), Kind::BFloat16 | Kind::Half)
@@ -66,31 +75,35 @@ pub fn flash_varlen(q: &Tensor, k: &Tensor, v: &Tensor, lengths: &[i64]) -> Resu
         && qs.len() == 3
         && ks.len() == 3
         && v.size() == ks
-        && ks[0] == qs[0]
         && ks[2] == qs[2]
         && ks[1] > 0
         && qs[1] % ks[1] == 0
         && qs[2] % 8 == 0
         && qs[2] <= 256
-        && lengths.iter().all(|&l| l > 0)
-        && lengths.iter().sum::<i64>() == qs[0];
+        && q_lengths.len() == k_lengths.len()
+        && q_lengths.iter().zip(k_lengths).all(|(&lq, &lk)| lq > 0 && lk >= lq)
+        && q_lengths.iter().sum::<i64>() == qs[0]
+        && k_lengths.iter().sum::<i64>() == ks[0];
     if !applies {
         return Ok(None);
     }
-    let mut cu = Vec::with_capacity(lengths.len() + 1);
-    cu.push(0i32);
-    for &l in lengths {
-        let l = i32::try_from(l).map_err(|_| OpsError::Shape(format!("a packed sequence of {l} tokens")))?;
-        cu.push(cu.last().copied().unwrap_or(0) + l);
-    }
-    let cu = Tensor::f_from_slice(&cu)?.f_to_device(q.device())?;
-    let max_len = lengths.iter().copied().max().unwrap_or(0);
+    let cumulative = |lengths: &[i64]| -> Result<Tensor> {
+        let mut cu = Vec::with_capacity(lengths.len() + 1);
+        cu.push(0i32);
+        for &l in lengths {
+            let l = i32::try_from(l).map_err(|_| OpsError::Shape(format!("a packed sequence of {l} tokens")))?;
+            cu.push(cu.last().copied().unwrap_or(0) + l);
+        }
+        Ok(Tensor::f_from_slice(&cu)?.f_to_device(q.device())?)
+    };
+    let (cu_q, cu_k) = (cumulative(q_lengths)?, cumulative(k_lengths)?);
+    let longest = |lengths: &[i64]| lengths.iter().copied().max().unwrap_or(0);
     // The kernel takes each head's rows contiguous in d.
     let (q, k, v) = (q.f_contiguous()?, k.f_contiguous()?, v.f_contiguous()?);
     let mut error: *mut c_char = std::ptr::null_mut();
-    // SAFETY: four live tch tensors (at::Tensor*) the shim only reads; it returns a new heap tensor, or
+    // SAFETY: five live tch tensors (at::Tensor*) the shim only reads; it returns a new heap tensor, or
     // null with a malloc'ed message.
-    let out = unsafe { ogd_flash_varlen(q.as_ptr() as *mut _, k.as_ptr() as *mut _, v.as_ptr() as *mut _, cu.as_ptr() as *mut _, max_len, &mut error) };
+    let out = unsafe { ogd_flash_varlen(q.as_ptr() as *mut _, k.as_ptr() as *mut _, v.as_ptr() as *mut _, cu_q.as_ptr() as *mut _, cu_k.as_ptr() as *mut _, longest(q_lengths), longest(k_lengths), &mut error) };
     shim_tensor(out, error).map(Some)
 }
 

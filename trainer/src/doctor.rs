@@ -144,6 +144,7 @@ pub fn run(args: &DoctorArgs) -> anyhow::Result<ExitCode> {
     checks.push("host-offload", Need::Gpu, if gpu_ready { host_offload_check() } else { Err(skip()) });
     checks.push("host-link", Need::Gpu, if gpu_ready { host_link_check() } else { Err(skip()) });
     checks.push("batcher-graph", Need::Gpu, if gpu_ready { batcher_graph_check() } else { Err(skip()) });
+    checks.push("shared-prefix", Need::Gpu, if gpu_ready { shared_prefix_check() } else { Err(skip()) });
 
     let report = Report { rank, world_size, launcher, checks: checks.list };
     let bad = report.checks.iter().any(|c| c.status == Status::Failed || (c.required && c.status != Status::Ok));
@@ -911,7 +912,8 @@ fn decode_softmax_check() -> Result<String, (Status, String)> {
 /// Packed prefill's attention in one variable-length FlashAttention launch (`ogd_ops::kernels::
 /// flash_varlen`) against libtorch's causal attention sequence by sequence (what the switch off runs):
 /// InternVL3-8B's heads (28 query, 4 key-value, d 128) over sequences of 1 to 1,500 tokens, and the
-/// 1B's (14 / 2, d 64); bf16.
+/// 1B's (14 / 2, d 64); then queries after a shared prefix (fewer queries than keys) against
+/// libtorch's attention under the bottom-right causal mask; bf16.
 fn packed_attention_check() -> Result<String, (Status, String)> {
     let run = || -> anyhow::Result<String> {
         let key = ogd_ops::rng::Key::new(23);
@@ -937,6 +939,33 @@ fn packed_attention_check() -> Result<String, (Status, String)> {
             // FlashAttention-2 either way: the same tiles, at most a bf16 rounding apart.
             anyhow::ensure!(worst <= 8e-3, "{heads}/{kv} heads, d {d}: {worst:.2e} of the largest value from the attention sequence by sequence");
             said.push(format!("{heads}/{kv} heads d {d} over {lengths:?}: {worst:.1e}"));
+        }
+        // A shared prefix (the serve's group prefill): sequence i's queries are the last of its
+        // keys, each attending to every key up to its own (the kernel's causal mask aligned to the
+        // bottom right), against libtorch's attention under that mask.
+        {
+            let (heads, kv, d) = (28i64, 4i64, 128i64);
+            let (q_lengths, k_lengths) = (vec![160i64, 1, 300, 17, 600], vec![160i64, 161, 460, 177, 760]);
+            let (tq, tk): (i64, i64) = (q_lengths.iter().sum(), k_lengths.iter().sum());
+            let x = |i: u64, n: i64, h: i64| -> anyhow::Result<Tensor> { Ok(ogd_ops::rng::normal(key.fold(i * 11 + 5), &[n, h, d], Kind::Float, dev)?.f_mul_scalar(2.0)?.f_to_kind(Kind::BFloat16)?) };
+            let (q, k, v) = (x(1, tq, heads)?, x(2, tk, kv)?, x(3, tk, kv)?);
+            let ours = tch::no_grad(|| ogd_ops::kernels::flash_varlen_kv(&q, &k, &v, &q_lengths, &k_lengths))?.ok_or_else(|| anyhow::anyhow!("the kernel declined queries after a prefix"))?;
+            let (mut at, mut key_at, mut worst) = (0, 0, 0f64);
+            for (&l, &lk) in q_lengths.iter().zip(&k_lengths) {
+                let part = |t: &Tensor, from: i64, n: i64| -> anyhow::Result<Tensor> { Ok(t.f_narrow(0, from, n)?.f_transpose(0, 1)?.f_unsqueeze(0)?) };
+                let (pq, pk, pv) = (part(&q, at, l)?, part(&k, key_at, lk)?, part(&v, key_at, lk)?);
+                let rows = Tensor::f_arange(l, (Kind::Int64, dev))?.f_add_scalar(lk - l)?.f_unsqueeze(1)?;
+                let mask = Tensor::f_arange(lk, (Kind::Int64, dev))?.f_unsqueeze(0)?.f_le_tensor(&rows)?;
+                let want = tch::no_grad(|| Tensor::f_scaled_dot_product_attention(&pq, &pk, &pv, Some(&mask), 0.0, false, None, true))?.f_squeeze_dim(0)?.f_transpose(0, 1)?;
+                let got = ours.f_narrow(0, at, l)?;
+                let gap = f64::try_from((got.f_to_kind(Kind::Float)? - want.f_to_kind(Kind::Float)?).f_abs()?.f_max()?)?;
+                let scale = f64::try_from(want.f_to_kind(Kind::Float)?.f_abs()?.f_max()?)?.max(1e-6);
+                worst = worst.max(gap / scale);
+                at += l;
+                key_at += lk;
+            }
+            anyhow::ensure!(worst <= 8e-3, "queries after a shared prefix: {worst:.2e} of the largest value from libtorch's attention under the bottom-right causal mask");
+            said.push(format!("queries {q_lengths:?} after prefixes (keys {k_lengths:?}): {worst:.1e}"));
         }
         Ok(format!("one variable-length launch equals causal attention sequence by sequence within a bf16 rounding ({})", said.join("; ")))
     };
@@ -1008,6 +1037,29 @@ fn small_qwen2_in(dev: Device, kind: Kind) -> anyhow::Result<ogd_models::qwen2::
 /// Continuous batching's step replayed as a CUDA graph (`decode = graph`, and `fused`) against the same batch
 /// stepped eagerly: five requests (greedy and seeded sampling, prompts of 3 to 40 tokens) joining a
 /// running batch of 4 rows at token boundaries, the cache's columns moving both ways; every request's
+/// A running batch's group prefill with its common prefix shared (the serve's default) against the
+/// group prefilled whole, in bf16 on the card (the one-launch FlashAttention path with fewer queries
+/// than keys): every request's keys and values within a bf16 rounding, the same first tokens.
+fn shared_prefix_check() -> Result<String, (Status, String)> {
+    use ogd_models::batcher::Request;
+    use ogd_models::qwen2::Sampling;
+    let run = || -> anyhow::Result<String> {
+        let model = small_qwen2_in(Device::Cuda(0), Kind::BFloat16)?;
+        let prefix: Vec<i64> = (0..40).map(|t| (t * 13 + 7) % 500 + 1).collect();
+        let reqs: Vec<Request> = [1usize, 30, 3, 120, 9]
+            .into_iter()
+            .enumerate()
+            .map(|(k, len)| Request { prompt: prefix.iter().copied().chain((0..len as i64).map(|t| (t * 37 + k as i64 * 11) % 500 + 1)).collect(), max_new: 4, stop: -1, sampling: Sampling::Greedy })
+            .collect();
+        let (gap, [whole, shared], saved) = tch::no_grad(|| ogd_models::batcher::shared_prefix_gap(&model, &mut ogd_models::layer_loop::Resident, &reqs, &|ids| model.embed(ids), &[]))?;
+        anyhow::ensure!(saved == 40 * 4, "{saved} prompt tokens shared, expected the 40-token prefix for 4 of the 5 prompts");
+        anyhow::ensure!(gap <= 2e-2, "keys and values {gap:.2e} of the largest value from the group prefilled whole");
+        anyhow::ensure!(whole == shared, "first tokens {shared:?} with the prefix shared, {whole:?} prefilled whole");
+        Ok(format!("a 40-token prefix shared by 5 prompts: keys and values within {gap:.1e} of the group prefilled whole, the same first tokens"))
+    };
+    run().map_err(failed)
+}
+
 /// tokens equal, and the graph replayed.
 fn batcher_graph_check() -> Result<String, (Status, String)> {
     use ogd_models::batcher::{Batcher, Request};

@@ -150,6 +150,8 @@ pub struct WorkerTime {
     /// Prompt tokens prefilled, and the sum of their prompts' squared lengths (causal attention's work).
     pub prefill_tokens: AtomicU64,
     pub prefill_square: AtomicU64,
+    /// Prompt tokens not prefilled because their group shared them (`--no-shared-prefix` off).
+    pub prefill_shared: AtomicU64,
     pub step_ns: AtomicU64,
     pub steps: AtomicU64,
     /// Steps launched behind the one in flight.
@@ -168,7 +170,7 @@ impl WorkerTime {
 
     /// Every counter back to zero (the bench's loaded phase counts from there).
     pub fn reset(&self) {
-        for c in [&self.join_ns, &self.joined, &self.join_groups, &self.prefill_tokens, &self.prefill_square, &self.step_ns, &self.steps, &self.chained, &self.step_rows, &self.generate_ns] {
+        for c in [&self.join_ns, &self.joined, &self.join_groups, &self.prefill_tokens, &self.prefill_square, &self.prefill_shared, &self.step_ns, &self.steps, &self.chained, &self.step_rows, &self.generate_ns] {
             c.store(0, Ordering::Relaxed);
         }
         self.join_sizes.lock().unwrap_or_else(|p| p.into_inner()).clear();
@@ -180,7 +182,7 @@ impl WorkerTime {
         let get = |c: &AtomicU64| c.load(Ordering::Relaxed);
         let (steps, rows) = (get(&self.steps), get(&self.step_rows));
         serde_json::json!({
-            "join_s": get(&self.join_ns) as f64 * 1e-9, "joined": get(&self.joined), "join_groups": get(&self.join_groups), "join_sizes": *self.join_sizes.lock().unwrap_or_else(|p| p.into_inner()), "prefill_tokens": get(&self.prefill_tokens), "prefill_square": get(&self.prefill_square),
+            "join_s": get(&self.join_ns) as f64 * 1e-9, "joined": get(&self.joined), "join_groups": get(&self.join_groups), "join_sizes": *self.join_sizes.lock().unwrap_or_else(|p| p.into_inner()), "prefill_tokens": get(&self.prefill_tokens), "prefill_square": get(&self.prefill_square), "prefill_shared": get(&self.prefill_shared),
             "step_s": get(&self.step_ns) as f64 * 1e-9, "steps": steps, "chained": get(&self.chained), "mean_rows_per_step": if steps > 0 { rows as f64 / steps as f64 } else { 0.0 },
             "generate_s": get(&self.generate_ns) as f64 * 1e-9,
         })
@@ -297,11 +299,18 @@ impl Loaded {
         let (model, tok) = (&self.model, &*self.tok);
         let r = self.running.as_mut().ok_or("this server runs static batches")?;
         let tokens = ogd_ops::phases::phase("prefill", || tch::no_grad(|| r.batch.admit_many(&model.language_model, &mut ogd_models::layer_loop::Resident, &reqs, &|ids| model.embed(ids, pixels.as_ref())))).map_err(|e| e.to_string())?;
-        for req in &reqs {
+        // What the prefill computed: a shared prefix once (its attention too), each prompt's rest.
+        let admitted = &reqs[..tokens.len().min(reqs.len())];
+        let (prefix, again) = (r.batch.last_shared_prefix as u64, admitted.len().saturating_sub(1) as u64);
+        let (prefix, again) = if admitted.len() > 1 { (prefix, again) } else { (0, 0) };
+        for req in admitted {
             let l = req.prompt.len() as u64;
             self.time.prefill_tokens.fetch_add(l, Ordering::Relaxed);
             self.time.prefill_square.fetch_add(l * l, Ordering::Relaxed);
         }
+        self.time.prefill_tokens.fetch_sub(prefix * again, Ordering::Relaxed);
+        self.time.prefill_square.fetch_sub(prefix * prefix * again, Ordering::Relaxed);
+        self.time.prefill_shared.fetch_add(prefix * again, Ordering::Relaxed);
         let mut results = Vec::with_capacity(group.len());
         let mut tokens = tokens.into_iter();
         for (key, job, _) in group {
@@ -683,6 +692,11 @@ pub struct BatchOptions {
     /// comparison), not all in one variable-length FlashAttention launch (the default on CUDA, bf16).
     #[arg(long)]
     pub packed_attention_each: bool,
+    /// Continuous batching: a group's prompts prefilled whole (the comparison), not the prefix they
+    /// have in common (a system message) once, every row given its own copy of its keys (the default
+    /// where the group is packed and shares at least 16 tokens before its first image).
+    #[arg(long)]
+    pub no_shared_prefix: bool,
     /// Continuous batching: when a request reaches an idle batch, gather the newcomers arriving with
     /// it (each within `--gather-quiet-ms` of the last) for up to this many milliseconds, so a burst is prefilled as
     /// one group (0: the first at once, the rest after a step).
@@ -717,6 +731,7 @@ impl Running {
         batch.set_mixed_prefill(opts.mixed_prefill);
         batch.set_live_span(!opts.full_span);
         batch.set_install_each(opts.install_each);
+        batch.set_shared_prefix((!opts.no_shared_prefix).then(|| vec![model.cfg.image_token_id]));
         ogd_models::qwen2::set_packed_varlen(!opts.packed_attention_each);
         if opts.prefill_chunk > 0 {
             batch.set_prefill_chunk(opts.prefill_chunk);
