@@ -115,10 +115,12 @@ pub struct Batcher {
     /// A group's common prompt prefix prefilled once ([`Batcher::set_shared_prefix`]): the ids
     /// that end the span that may be shared (an image's tokens, whose pixels differ), or None: off.
     share_prefix: Option<Vec<i64>>,
-    /// Prompt tokens not prefilled again because a group shared them (what the server reports), and
-    /// the prefix the last group shared (0: none).
+    /// The keys and values held for later prompts to share ([`HeldPrefix`]).
+    held: Option<HeldPrefix>,
+    /// Prompt tokens not prefilled again because they were shared (what the server reports), and
+    /// the last admission's: (tokens, the prefix's length; 0 and 0: none).
     pub shared_tokens: u64,
-    pub last_shared_prefix: usize,
+    pub last_shared: (usize, usize),
 }
 
 /// The shortest common prefix a group's prefill shares (shorter ones save less than the gather costs).
@@ -202,8 +204,9 @@ impl Batcher {
             fused: None,
             checked_fused: false,
             share_prefix: None,
+            held: None,
             shared_tokens: 0,
-            last_shared_prefix: 0,
+            last_shared: (0, 0),
         })
     }
 
@@ -260,13 +263,31 @@ impl Batcher {
         ((self.slot + self.span_step) / self.span_step * self.span_step).min(self.columns)
     }
 
-    /// A group prefilled together ([`Batcher::admit_many`], packed) prefills the prefix its prompts
-    /// have in common once (a system message: every row then attends to its own copy of its keys),
-    /// when at least [`MIN_SHARED_PREFIX`] tokens long. The shared span ends before the first of
-    /// `stops` (ids whose embedding is not the id's alone: an image's), and before each prompt's
-    /// last token. None: every prompt prefilled whole (the default).
+    /// A packed prefill shares the prefix its prompts have in common (a system message: every row
+    /// then attends to its own copy of its keys), when at least [`MIN_SHARED_PREFIX`] tokens long:
+    /// the keys held from an earlier prefill where the prompts begin with their tokens (the last
+    /// group's common prefix, or the last prompt prefilled alone: [`HeldPrefix`]), else a group's
+    /// common prefix prefilled once. The shared span ends before the first of `stops` (ids whose
+    /// embedding is not the id's alone: an image's), and before each prompt's last token. None:
+    /// every prompt prefilled whole (the default).
     pub fn set_shared_prefix(&mut self, stops: Option<Vec<i64>>) {
         self.share_prefix = stops;
+        self.held = None;
+    }
+
+    /// How this batch's packed prefill shares (none: off, or left-padded prefill).
+    fn share(&self) -> Option<Share<'_>> {
+        let stops = self.share_prefix.as_deref().filter(|_| self.packed_prefill)?;
+        Some(Share { stops, held: self.held.as_ref() })
+    }
+
+    /// After a prefill: what it shared, and what it gave to hold.
+    fn shared_by(&mut self, p: &mut Prefilled) {
+        self.shared_tokens += p.shared as u64;
+        self.last_shared = (p.shared, p.prefix);
+        if let Some(h) = p.hold.take() {
+            self.held = Some(h);
+        }
     }
 
     /// Chunked prefill's chunk in the same forward as the running rows' step (`mixed`), or after it in
@@ -323,7 +344,10 @@ impl Batcher {
         self.settled()?;
         let Some(row) = self.free_row() else { return Ok(None) };
         self.check(req)?;
-        let (first, cache) = prefill(model, store, req, embed_prompt, self.packed_prefill)?;
+        let mut p = prefill_many(model, store, std::slice::from_ref(req), embed_prompt, self.packed_prefill, self.share())?;
+        self.shared_by(&mut p);
+        let first = *p.firsts.first().ok_or_else(|| ModelError::Input("the prefill gave no token".into()))?;
+        let cache = p.cache(0, req.prompt.len() as i64)?;
         self.install(row, req, first, cache).map(Some)
     }
 
@@ -346,10 +370,8 @@ impl Batcher {
         for r in reqs {
             self.check(r)?;
         }
-        let share = if self.packed_prefill { self.share_prefix.as_deref() } else { None };
-        let prefilled = prefill_many(model, store, reqs, embed_prompt, self.packed_prefill, share)?;
-        self.shared_tokens += prefilled.shared as u64;
-        self.last_shared_prefix = prefilled.shared / (n - 1);
+        let mut prefilled = prefill_many(model, store, reqs, embed_prompt, self.packed_prefill, self.share())?;
+        self.shared_by(&mut prefilled);
         if self.install_each {
             let mut out = Vec::with_capacity(n);
             for (i, (&row, req)) in rows.iter().zip(reqs).enumerate() {
@@ -875,35 +897,31 @@ impl Batcher {
     }
 }
 
-/// A group's packed prefill with its common prefix shared (`stops` as [`Batcher::set_shared_prefix`])
-/// against the same prefilled whole (the GPU check of the shared path): the largest gap between
-/// the two's keys and values over the largest value, the first tokens each gave, and the prompt
-/// tokens shared.
-pub fn shared_prefix_gap(model: &Qwen2, store: &mut dyn LayerStore, reqs: &[Request], embed_prompt: &dyn Fn(&Tensor) -> Result<Tensor>, stops: &[i64]) -> Result<(f64, [Vec<i64>; 2], usize)> {
+/// A group's packed prefill with its common prefix shared (`stops` as [`Batcher::set_shared_prefix`]),
+/// then again attending to that prefix held, each against the same prefilled whole (the GPU check
+/// of the shared paths): the largest gap between their keys and values over the largest value, the
+/// first tokens each of the three gave, and the prompt tokens each sharing saved.
+pub fn shared_prefix_gap(model: &Qwen2, store: &mut dyn LayerStore, reqs: &[Request], embed_prompt: &dyn Fn(&Tensor) -> Result<Tensor>, stops: &[i64]) -> Result<(f64, [Vec<i64>; 3], [usize; 2])> {
     let whole = prefill_many(model, store, reqs, embed_prompt, true, None)?;
-    let shared = prefill_many(model, store, reqs, embed_prompt, true, Some(stops))?;
+    let shared = prefill_many(model, store, reqs, embed_prompt, true, Some(Share { stops, held: None }))?;
+    let again = prefill_many(model, store, reqs, embed_prompt, true, Some(Share { stops, held: shared.hold.as_ref() }))?;
     let mut worst = 0f64;
     for (i, r) in reqs.iter().enumerate() {
         let l = r.prompt.len() as i64;
-        let (a, b) = (whole.cache(i, l)?, shared.cache(i, l)?);
-        for (x, y) in a.layers.iter().flatten().zip(b.layers.iter().flatten()) {
-            for (p, q) in [(&x.0, &y.0), (&x.1, &y.1)] {
-                let (p, q) = (p.f_to_kind(Kind::Float)?, q.f_to_kind(Kind::Float)?);
-                let gap = f64::try_from((&p - &q).f_abs()?.f_max()?)?;
-                worst = worst.max(gap / f64::try_from(p.f_abs()?.f_max()?)?.max(1e-6));
+        let a = whole.cache(i, l)?;
+        for b in [shared.cache(i, l)?, again.cache(i, l)?] {
+            for (x, y) in a.layers.iter().flatten().zip(b.layers.iter().flatten()) {
+                for (p, q) in [(&x.0, &y.0), (&x.1, &y.1)] {
+                    let (p, q) = (p.f_to_kind(Kind::Float)?, q.f_to_kind(Kind::Float)?);
+                    let gap = f64::try_from((&p - &q).f_abs()?.f_max()?)?;
+                    worst = worst.max(gap / f64::try_from(p.f_abs()?.f_max()?)?.max(1e-6));
+                }
             }
         }
     }
-    Ok((worst, [whole.firsts, shared.firsts], shared.shared))
+    Ok((worst, [whole.firsts, shared.firsts, again.firsts], [shared.shared, again.shared]))
 }
 
-/// The prompt through the model alone, as a static batch of one prefills it: its first token
-/// (sampled at token index 0) and its keys and values.
-fn prefill(model: &Qwen2, store: &mut dyn LayerStore, req: &Request, embed_prompt: &dyn Fn(&Tensor) -> Result<Tensor>, packed: bool) -> Result<(i64, KvCache)> {
-    let p = prefill_many(model, store, std::slice::from_ref(req), embed_prompt, packed, None)?;
-    let first = *p.firsts.first().ok_or_else(|| ModelError::Input("the prefill gave no token".into()))?;
-    Ok((first, p.cache(0, req.prompt.len() as i64)?))
-}
 
 /// A group's prefill: each request's first token; every layer's keys and values of the forward
 /// [rows, kv heads, columns, d]; where each request's are in them (row, first column).
@@ -911,8 +929,39 @@ struct Prefilled {
     firsts: Vec<i64>,
     layers: Vec<(Tensor, Tensor)>,
     at: Vec<(i64, i64)>,
-    /// Prompt tokens the group did not prefill again (a shared prefix's, once for each but the first).
+    /// Prompt tokens the group did not prefill again (a shared prefix's, once for each but the first,
+    /// or a held prefix's for each).
     shared: usize,
+    /// Keys and values to hold for later prompts ([`Share::held`]), when sharing.
+    hold: Option<HeldPrefix>,
+    /// The shared prefix's length (0: none).
+    prefix: usize,
+}
+
+/// A prompt's keys and values held after its prefill (a group's common prefix, or a prompt
+/// prefilled alone): a later prompt that begins with the same tokens attends to them instead of
+/// prefilling those tokens again. A causal prefix's keys depend on its tokens alone.
+pub struct HeldPrefix {
+    ids: Vec<i64>,
+    /// Every layer's keys and values [1, kv heads, ids, d].
+    layers: Vec<(Tensor, Tensor)>,
+}
+
+/// How a packed prefill shares a prefix: the ids that end a shareable span, and keys held from before.
+#[derive(Clone, Copy)]
+struct Share<'a> {
+    stops: &'a [i64],
+    held: Option<&'a HeldPrefix>,
+}
+
+/// The tokens of `held` every one of `prompts` begins with, ended before the first of `stops` and
+/// before each prompt's last token; 0 when shorter than [`MIN_SHARED_PREFIX`].
+fn held_by(held: &[i64], prompts: &[Vec<i64>], stops: &[i64]) -> usize {
+    let mut n = held.iter().take_while(|t| !stops.contains(t)).count();
+    for p in prompts {
+        n = n.min(p.len().saturating_sub(1)).min(held.iter().zip(p).take_while(|(a, b)| a == b).count());
+    }
+    if n >= MIN_SHARED_PREFIX { n } else { 0 }
 }
 
 /// The prefix every one of `prompts` (two or more) begins with, ended before the first of `stops`
@@ -943,23 +992,30 @@ impl Prefilled {
 /// one's first token (its own sampling, at its own index 0) and its keys and values, cut to its own
 /// length. `packed`: the prompts one after another in a single row, each attending within itself
 /// (no padding: a group's tokens are its prompts' own); else left-padded to the longest, under a mask.
-/// `share` (packed only): the prefix the prompts have in common ([`common_prefix`] with these stops)
-/// goes through once, as a sequence of its own, and each prompt's rest attends to its keys.
-fn prefill_many(model: &Qwen2, store: &mut dyn LayerStore, reqs: &[Request], embed_prompt: &dyn Fn(&Tensor) -> Result<Tensor>, packed: bool, share: Option<&[i64]>) -> Result<Prefilled> {
+/// `share` (packed only): the prefix the prompts share with the held keys ([`held_by`]) is not
+/// prefilled again, or else the prefix they have in common ([`common_prefix`]) goes through once, as
+/// a sequence of its own; each prompt's rest attends to the prefix's keys.
+fn prefill_many(model: &Qwen2, store: &mut dyn LayerStore, reqs: &[Request], embed_prompt: &dyn Fn(&Tensor) -> Result<Tensor>, packed: bool, share: Option<Share>) -> Result<Prefilled> {
     let device = model.embed_tokens.device();
     let prompts: Vec<Vec<i64>> = reqs.iter().map(|r| r.prompt.clone()).collect();
     let mut cache = KvCache { layers: (0..model.layers.len()).map(|_| None).collect() };
     let lengths: Vec<i64> = prompts.iter().map(|p| p.len() as i64).collect();
     let longest = lengths.iter().copied().max().unwrap_or(0);
     // Each request's keys and values: (row, first column) in the forward's cache; its last hidden state.
-    let mut shared = 0;
+    let (mut shared, mut hold, mut prefix) = (0, None, 0);
     let (at, last) = if packed {
         if let Some(i) = lengths.iter().position(|&l| l == 0) {
             return Err(ModelError::Input(format!("prompt {i} is empty")));
         }
-        let common = share.map_or(0, |stops| common_prefix(&prompts, stops)) as i64;
-        // The packed sequences: the shared prefix (when there is one), then each prompt (its rest
-        // after the prefix); each one's keys: the prefix's, then its own tokens'.
+        // The prefix the prompts share: keys held from an earlier prefill (`held` tokens, not
+        // prefilled again), or else the group's common prefix prefilled once (`common` tokens).
+        let stops = share.map(|s| s.stops);
+        let held_prefix = share.and_then(|s| s.held).filter(|_| stops.is_some());
+        let held = held_prefix.map_or(0, |h| held_by(&h.ids, &prompts, stops.unwrap_or(&[]))) as i64;
+        let common = if held > 0 { 0 } else { stops.map_or(0, |stops| common_prefix(&prompts, stops)) as i64 };
+        let pre = held.max(common);
+        // The packed sequences: the common prefix (when prefilled here), then each prompt's rest
+        // after the prefix; each one's keys: the prefix's, then its own tokens'.
         let mut seqs: Vec<&[i64]> = Vec::with_capacity(prompts.len() + 1);
         let mut first_position = Vec::with_capacity(prompts.len() + 1);
         if common > 0 {
@@ -967,8 +1023,8 @@ fn prefill_many(model: &Qwen2, store: &mut dyn LayerStore, reqs: &[Request], emb
             first_position.push(0);
         }
         for p in &prompts {
-            seqs.push(&p[common as usize..]);
-            first_position.push(common);
+            seqs.push(&p[pre as usize..]);
+            first_position.push(pre);
         }
         let q_lengths: Vec<i64> = seqs.iter().map(|s| s.len() as i64).collect();
         let ids: Vec<i64> = seqs.concat();
@@ -977,28 +1033,45 @@ fn prefill_many(model: &Qwen2, store: &mut dyn LayerStore, reqs: &[Request], emb
         let positions: Vec<i64> = q_lengths.iter().zip(&first_position).flat_map(|(&l, &p)| p..p + l).collect();
         let positions = Tensor::f_from_slice(&positions)?.f_view([1, total])?.f_to_device(device)?;
         let q_starts: Vec<i64> = q_lengths.iter().scan(0, |s, &l| Some(std::mem::replace(s, *s + l))).collect();
-        let keys = (common > 0).then(|| -> Result<SharedKeys> {
-            let mut index: Vec<i64> = (0..common).collect();
-            let mut k_lengths = vec![common];
-            for (&start, &l) in q_starts.iter().zip(&q_lengths).skip(1) {
+        let skip = usize::from(common > 0);
+        // Key positions: the held prefix's [0, held), then the packed tokens' from `held` on.
+        let keys = (pre > 0).then(|| -> Result<SharedKeys> {
+            let (mut index, mut k_lengths) = (Vec::new(), Vec::new());
+            if common > 0 {
                 index.extend(0..common);
-                index.extend(start..start + l);
-                k_lengths.push(common + l);
+                k_lengths.push(common);
+            }
+            for (&start, &l) in q_starts.iter().zip(&q_lengths).skip(skip) {
+                index.extend(0..pre);
+                index.extend(held + start..held + start + l);
+                k_lengths.push(pre + l);
             }
             Ok(SharedKeys { index: Tensor::f_from_slice(&index)?.f_to_device(device)?, lengths: k_lengths })
         });
         let keys = keys.transpose()?;
-        shared = common as usize * (prompts.len() - 1);
+        shared = if held > 0 { held as usize * prompts.len() } else { common as usize * (prompts.len() - 1) };
+        prefix = pre as usize;
+        if let Some(h) = held_prefix.filter(|_| held > 0) {
+            for (c, (k, v)) in cache.layers.iter_mut().zip(&h.layers) {
+                *c = Some((k.f_narrow(2, 0, held)?, v.f_narrow(2, 0, held)?));
+            }
+        }
         // θ as for the longest prompt alone (dynamic NTK), as the padded batch would have it.
         let rope = Rope::at(&model.cfg, &positions, longest, model.embed_tokens.kind())?;
         let ctx = Context { rope: &rope, mask: None, packed: Some(&q_lengths), shared: keys.as_ref() };
         let x = sweep(store, 0..model.layers.len(), false, embed_prompt(&input)?, |i, h| model.layers[i].forward_cached(h, &ctx, Some(&mut cache.layers[i])))?;
-        let skip = usize::from(common > 0);
         let ends: Vec<i64> = q_starts.iter().zip(&q_lengths).skip(skip).map(|(s, l)| s + l - 1).collect();
         let last = x.f_index_select(1, &Tensor::f_from_slice(&ends)?.f_to_device(device)?)?.f_transpose(0, 1)?;
         // Each request's keys in the cache: the key packing (the prefix's own first) or the tokens'.
         let k_lengths = keys.as_ref().map_or(q_lengths.clone(), |k| k.lengths.clone());
         let k_starts: Vec<i64> = k_lengths.iter().scan(0, |s, &l| Some(std::mem::replace(s, *s + l))).skip(skip).collect();
+        // What to hold for later prompts (sharing on, nothing held matched): the common prefix
+        // prefilled here, else the first prompt (a later one may begin as it does).
+        if stops.is_some() && held == 0 {
+            let (from, n, ids) = if common > 0 { (0, common, &prompts[0][..common as usize]) } else { (k_starts[0], lengths[0], &prompts[0][..]) };
+            let layers = cache.layers.iter().flatten().map(|(k, v)| Ok((k.f_narrow(2, from, n)?.f_contiguous()?.f_detach_copy()?, v.f_narrow(2, from, n)?.f_contiguous()?.f_detach_copy()?))).collect::<Result<Vec<_>>>()?;
+            hold = Some(HeldPrefix { ids: ids.to_vec(), layers });
+        }
         (k_starts.into_iter().map(|s| (0, s)).collect::<Vec<_>>(), last)
     } else {
         let LeftPadded { input, key_valid, positions } = LeftPadded::new(&prompts, device)?;
@@ -1027,7 +1100,7 @@ fn prefill_many(model: &Qwen2, store: &mut dyn LayerStore, reqs: &[Request], emb
         .enumerate()
         .map(|(j, kv)| kv.ok_or_else(|| ModelError::Input(format!("the prefill left no cache for layer {j}"))))
         .collect::<Result<Vec<_>>>()?;
-    Ok(Prefilled { firsts, layers, at, shared })
+    Ok(Prefilled { firsts, layers, at, shared, hold, prefix })
 }
 
 #[cfg(test)]
@@ -1360,9 +1433,10 @@ mod tests {
         assert!(e.contains("packed sequences") && e.contains("[2, 2]"), "{e}");
     }
 
-    /// A group's common prefix prefilled once gives each request the keys, values and first token
-    /// of its whole prompt prefilled (within f32 rounding), its keys at the same place in the cache;
-    /// the prefix ends before a stop id, before the shortest prompt's last token, and is not shared
+    /// A group's common prefix prefilled once, and a prefix held from an earlier prefill (the
+    /// group's, or a prompt's alone), give each request the keys, values and first token of its
+    /// whole prompt prefilled (within f32 rounding), its keys at the same place in the cache; the
+    /// prefix ends before a stop id, before the shortest prompt's last token, and is not shared
     /// below [`MIN_SHARED_PREFIX`] tokens.
     #[test]
     fn a_shared_prefix_prefilled_once_gives_each_prompt_its_own_keys() {
@@ -1372,22 +1446,45 @@ mod tests {
             .into_iter()
             .map(|rest| Request { prompt: [prefix.as_slice(), &rest].concat(), max_new: 4, stop: -1, sampling: Sampling::Greedy })
             .collect();
-        let prefill = |share: Option<&[i64]>| tch::no_grad(|| prefill_many(&model, &mut Resident, &reqs, &|ids| model.embed(ids), true, share)).unwrap();
-        let (whole, shared) = (prefill(None), prefill(Some(&[])));
-        assert_eq!((whole.shared, shared.shared), (0, 24 * 3), "prompt tokens not prefilled again");
-        assert_eq!(whole.firsts, shared.firsts, "first tokens");
-        for (i, r) in reqs.iter().enumerate() {
-            let l = r.prompt.len() as i64;
-            let (a, b) = (whole.cache(i, l).unwrap(), shared.cache(i, l).unwrap());
-            for (j, (x, y)) in a.layers.iter().zip(&b.layers).enumerate() {
-                let ((kx, vx), (ky, vy)) = (x.as_ref().unwrap(), y.as_ref().unwrap());
-                for (p, q) in [(kx, ky), (vx, vy)] {
-                    assert_eq!(p.size(), q.size());
-                    let gap = f64::try_from((p - q).abs().max()).unwrap();
-                    assert!(gap < 1e-5, "request {i} layer {j}: shared against whole {gap}");
+        let prefill = |reqs: &[Request], share: Option<Share>| tch::no_grad(|| prefill_many(&model, &mut Resident, reqs, &|ids| model.embed(ids), true, share)).unwrap();
+        // Each request's keys and values and its first token as the whole prompts' prefill gave them.
+        let same = |reqs: &[Request], a: &Prefilled, b: &Prefilled, what: &str| {
+            assert_eq!(a.firsts, b.firsts, "{what}: first tokens");
+            for (i, r) in reqs.iter().enumerate() {
+                let l = r.prompt.len() as i64;
+                let (a, b) = (a.cache(i, l).unwrap(), b.cache(i, l).unwrap());
+                for (j, (x, y)) in a.layers.iter().zip(&b.layers).enumerate() {
+                    let ((kx, vx), (ky, vy)) = (x.as_ref().unwrap(), y.as_ref().unwrap());
+                    for (p, q) in [(kx, ky), (vx, vy)] {
+                        assert_eq!(p.size(), q.size());
+                        let gap = f64::try_from((p - q).abs().max()).unwrap();
+                        assert!(gap < 1e-5, "{what}: request {i} layer {j}: shared against whole {gap}");
+                    }
                 }
             }
+        };
+        let on = |held| Some(Share { stops: &[], held });
+        let (whole, shared) = (prefill(&reqs, None), prefill(&reqs, on(None)));
+        assert_eq!((whole.shared, shared.shared, shared.prefix), (0, 24 * 3, 24), "prompt tokens not prefilled again");
+        same(&reqs, &whole, &shared, "the group's common prefix");
+        // The common prefix is held: later prompts beginning with it, alone or in a group, attend to
+        // its keys and prefill none of its tokens (and nothing new is held).
+        let held = shared.hold.as_ref().expect("the common prefix held");
+        assert_eq!(held.ids, prefix);
+        let later: Vec<Request> = [vec![61i64, 2, 2, 9], vec![7; 12], vec![3]].into_iter().map(|rest| Request { prompt: [prefix.as_slice(), &rest].concat(), ..reqs[0].clone() }).collect();
+        for n in [1, 3] {
+            let (whole, again) = (prefill(&later[..n], None), prefill(&later[..n], on(Some(held))));
+            assert_eq!((again.shared, again.prefix, again.hold.is_none()), (24 * n, 24, true), "{n} later prompts");
+            same(&later[..n], &whole, &again, "a held prefix");
         }
+        // A prompt alone is held whole; the next one that begins as it does shares that much of it.
+        let first = prefill(&later[..1], on(None));
+        let held = first.hold.as_ref().expect("the prompt alone held");
+        assert_eq!((first.shared, held.ids.as_slice()), (0, later[0].prompt.as_slice()));
+        let next = [Request { prompt: [&later[0].prompt[..26], &[5, 5, 5]].concat(), ..reqs[0].clone() }];
+        let again = prefill(&next, on(Some(held)));
+        assert_eq!((again.shared, again.prefix), (26, 26));
+        same(&next, &prefill(&next, None), &again, "a prompt held whole");
         let prompts: Vec<Vec<i64>> = reqs.iter().map(|r| r.prompt.clone()).collect();
         assert_eq!(common_prefix(&prompts, &[]), 24);
         assert_eq!(common_prefix(&prompts, &[prefix[20]]), 20, "ends before a stop id");

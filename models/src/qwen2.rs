@@ -205,10 +205,11 @@ pub struct Context<'a> {
 }
 
 /// The keys of packed sequences whose prompts begin with a prefix prefilled once (a sequence of
-/// its own in the packing): sequence i attends to `lengths[i]` keys, the packed tokens at
-/// `index`'s next `lengths[i]` entries (the prefix's, then its own), its queries their last.
+/// its own in the packing, or keys the cache holds before the packed tokens): sequence i attends to
+/// `lengths[i]` keys, those at `index`'s next `lengths[i]` entries (the prefix's, then its own), its
+/// queries their last.
 pub struct SharedKeys {
-    /// [Σ lengths] int64 positions in the packed row.
+    /// [Σ lengths] int64 positions in the cache's keys followed by the packed row's.
     pub index: Tensor,
     pub lengths: Vec<i64>,
 }
@@ -269,15 +270,18 @@ impl Attention {
         let q = rotate(heads(q.shallow_clone(), self.heads)?)?;
         let mut k = rotate(heads(k.shallow_clone(), self.kv_heads)?)?;
         let mut v = heads(v.shallow_clone(), self.kv_heads)?.f_transpose(1, 2)?;
+        let before = cache.as_ref().and_then(|c| c.as_ref()).map(|(pk, pv)| (pk.shallow_clone(), pv.shallow_clone()));
+        if let Some((pk, pv)) = before {
+            k = Tensor::f_cat(&[&pk, &k], 2)?;
+            v = Tensor::f_cat(&[&pv, &v], 2)?;
+        }
+        // Packed with shared keys: the cache's keys (a held prefix) and the packed tokens', gathered
+        // into each sequence's own.
         if let (Some(shared), Some(_)) = (ctx.shared, ctx.packed) {
             k = k.f_index_select(2, &shared.index)?;
             v = v.f_index_select(2, &shared.index)?;
         }
         if let Some(cache) = cache {
-            if let Some((pk, pv)) = cache.as_ref() {
-                k = Tensor::f_cat(&[pk, &k], 2)?;
-                v = Tensor::f_cat(&[pv, &v], 2)?;
-            }
             *cache = Some((k.shallow_clone(), v.shallow_clone()));
         }
         let gqa = self.kv_heads != self.heads;

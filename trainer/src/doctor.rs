@@ -1037,9 +1037,10 @@ fn small_qwen2_in(dev: Device, kind: Kind) -> anyhow::Result<ogd_models::qwen2::
 /// Continuous batching's step replayed as a CUDA graph (`decode = graph`, and `fused`) against the same batch
 /// stepped eagerly: five requests (greedy and seeded sampling, prompts of 3 to 40 tokens) joining a
 /// running batch of 4 rows at token boundaries, the cache's columns moving both ways; every request's
-/// A running batch's group prefill with its common prefix shared (the serve's default) against the
-/// group prefilled whole, in bf16 on the card (the one-launch FlashAttention path with fewer queries
-/// than keys): every request's keys and values within a bf16 rounding, the same first tokens.
+/// A running batch's group prefill with its common prefix shared (the serve's default), and again
+/// with that prefix held, against the group prefilled whole, in bf16 on the card (the one-launch
+/// FlashAttention path with fewer queries than keys): every request's keys and values within a bf16
+/// rounding, the same first tokens.
 fn shared_prefix_check() -> Result<String, (Status, String)> {
     use ogd_models::batcher::Request;
     use ogd_models::qwen2::Sampling;
@@ -1051,11 +1052,11 @@ fn shared_prefix_check() -> Result<String, (Status, String)> {
             .enumerate()
             .map(|(k, len)| Request { prompt: prefix.iter().copied().chain((0..len as i64).map(|t| (t * 37 + k as i64 * 11) % 500 + 1)).collect(), max_new: 4, stop: -1, sampling: Sampling::Greedy })
             .collect();
-        let (gap, [whole, shared], saved) = tch::no_grad(|| ogd_models::batcher::shared_prefix_gap(&model, &mut ogd_models::layer_loop::Resident, &reqs, &|ids| model.embed(ids), &[]))?;
-        anyhow::ensure!(saved == 40 * 4, "{saved} prompt tokens shared, expected the 40-token prefix for 4 of the 5 prompts");
+        let (gap, [whole, shared, held], saved) = tch::no_grad(|| ogd_models::batcher::shared_prefix_gap(&model, &mut ogd_models::layer_loop::Resident, &reqs, &|ids| model.embed(ids), &[]))?;
+        anyhow::ensure!(saved == [40 * 4, 40 * 5], "{saved:?} prompt tokens shared, expected the 40-token prefix for 4 of the 5 prompts, then for all 5 from the held keys");
         anyhow::ensure!(gap <= 2e-2, "keys and values {gap:.2e} of the largest value from the group prefilled whole");
-        anyhow::ensure!(whole == shared, "first tokens {shared:?} with the prefix shared, {whole:?} prefilled whole");
-        Ok(format!("a 40-token prefix shared by 5 prompts: keys and values within {gap:.1e} of the group prefilled whole, the same first tokens"))
+        anyhow::ensure!(whole == shared && whole == held, "first tokens {shared:?} with the prefix shared, {held:?} with it held, {whole:?} prefilled whole");
+        Ok(format!("a 40-token prefix shared by 5 prompts, then held for them: keys and values within {gap:.1e} of the group prefilled whole, the same first tokens"))
     };
     run().map_err(failed)
 }

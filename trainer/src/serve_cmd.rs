@@ -299,18 +299,19 @@ impl Loaded {
         let (model, tok) = (&self.model, &*self.tok);
         let r = self.running.as_mut().ok_or("this server runs static batches")?;
         let tokens = ogd_ops::phases::phase("prefill", || tch::no_grad(|| r.batch.admit_many(&model.language_model, &mut ogd_models::layer_loop::Resident, &reqs, &|ids| model.embed(ids, pixels.as_ref())))).map_err(|e| e.to_string())?;
-        // What the prefill computed: a shared prefix once (its attention too), each prompt's rest.
+        // What the prefill computed: each prompt's tokens but the shared prefix's (a group's common
+        // prefix once, a held one not at all), and its attention: each prompt's rest over the prefix
+        // and itself, l² - prefix² a prompt whose prefix was shared.
         let admitted = &reqs[..tokens.len().min(reqs.len())];
-        let (prefix, again) = (r.batch.last_shared_prefix as u64, admitted.len().saturating_sub(1) as u64);
-        let (prefix, again) = if admitted.len() > 1 { (prefix, again) } else { (0, 0) };
+        let (shared, prefix) = if admitted.is_empty() { (0, 0) } else { (r.batch.last_shared.0 as u64, r.batch.last_shared.1 as u64) };
         for req in admitted {
             let l = req.prompt.len() as u64;
             self.time.prefill_tokens.fetch_add(l, Ordering::Relaxed);
             self.time.prefill_square.fetch_add(l * l, Ordering::Relaxed);
         }
-        self.time.prefill_tokens.fetch_sub(prefix * again, Ordering::Relaxed);
-        self.time.prefill_square.fetch_sub(prefix * prefix * again, Ordering::Relaxed);
-        self.time.prefill_shared.fetch_add(prefix * again, Ordering::Relaxed);
+        self.time.prefill_tokens.fetch_sub(shared, Ordering::Relaxed);
+        self.time.prefill_square.fetch_sub(shared * prefix, Ordering::Relaxed);
+        self.time.prefill_shared.fetch_add(shared, Ordering::Relaxed);
         let mut results = Vec::with_capacity(group.len());
         let mut tokens = tokens.into_iter();
         for (key, job, _) in group {
@@ -692,9 +693,10 @@ pub struct BatchOptions {
     /// comparison), not all in one variable-length FlashAttention launch (the default on CUDA, bf16).
     #[arg(long)]
     pub packed_attention_each: bool,
-    /// Continuous batching: a group's prompts prefilled whole (the comparison), not the prefix they
-    /// have in common (a system message) once, every row given its own copy of its keys (the default
-    /// where the group is packed and shares at least 16 tokens before its first image).
+    /// Continuous batching: every prompt prefilled whole (the comparison), not the prefix it shares
+    /// (a system message) with the keys held from an earlier prefill or with the rest of its group
+    /// once, every row given its own copy of its keys (the default where the prefill is packed and
+    /// at least 16 tokens before the first image are shared).
     #[arg(long)]
     pub no_shared_prefix: bool,
     /// Continuous batching: when a request reaches an idle batch, gather the newcomers arriving with
