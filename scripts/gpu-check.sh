@@ -306,9 +306,10 @@ step bench-serve-continuous-chunked "$OGD_BIN" bench serve --batching continuous
 # The same with the fused step (q, k, v by one GEMM; docs/models.md "Decode paths").
 step bench-serve-continuous-fused "$OGD_BIN" bench serve --batching continuous --decode fused --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-fused.json"
 # The same with each group's prompts prefilled whole (`--no-shared-prefix`), not their common prefix
-# (the system message) once: what the sharing saves; both with the burst gathered into one group.
+# (the system message) once: what the sharing saves; gathered into one group with each, and with
+# `--no-reclaim` (the second wave starting where the first ended).
 step bench-serve-continuous-fused-no-shared-prefix "$OGD_BIN" bench serve --batching continuous --decode fused --no-shared-prefix --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json "$OUT/bench-serve-continuous-fused-no-shared-prefix.json"
-step bench-serve-gathered bash -c "for s in '' --no-shared-prefix; do '$OGD_BIN' bench serve --batching continuous --decode fused --gather-ms 50 --gather-quiet-ms 20 \$s --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json '$OUT/bench-serve-gathered'\$s.json || exit 1; done"
+step bench-serve-gathered bash -c "for s in '' --no-shared-prefix --no-reclaim; do '$OGD_BIN' bench serve --batching continuous --decode fused --gather-ms 50 --gather-quiet-ms 20 \$s --clients 32 --requests 2 ${OGD_BENCH_SERVE_ARGS:-} --json '$OUT/bench-serve-gathered'\$s.json || exit 1; done"
 # The same with each group of newcomers prefilled left-padded under a mask (`--padded-prefill`) instead
 # of packed into one row (the default since session 33): what the packing saves at mixed prompt lengths.
 # Chunked prefill with each chunk in the running rows' step (`--mixed-prefill`: the weights read once for

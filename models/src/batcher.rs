@@ -117,6 +117,8 @@ pub struct Batcher {
     share_prefix: Option<Vec<i64>>,
     /// The keys and values held for later prompts to share ([`HeldPrefix`]).
     held: Option<HeldPrefix>,
+    /// Newcomers reclaim the columns left of every row ([`Batcher::set_reclaim`]).
+    reclaim: bool,
     /// Prompt tokens not prefilled again because they were shared (what the server reports), and
     /// the last admission's: (tokens, the prefix's length; 0 and 0: none).
     pub shared_tokens: u64,
@@ -205,6 +207,7 @@ impl Batcher {
             checked_fused: false,
             share_prefix: None,
             held: None,
+            reclaim: true,
             shared_tokens: 0,
             last_shared: (0, 0),
         })
@@ -273,6 +276,13 @@ impl Batcher {
     pub fn set_shared_prefix(&mut self, stops: Option<Vec<i64>>) {
         self.share_prefix = stops;
         self.held = None;
+    }
+
+    /// Newcomers first drop the columns left of every running row and of what they need (all of
+    /// them in an idle batch; else a span step or more): the default. Off: the write column only ever
+    /// moves left when the cache is full (the comparison).
+    pub fn set_reclaim(&mut self, on: bool) {
+        self.reclaim = on;
     }
 
     /// How this batch's packed prefill shares (none: off, or left-padded prefill).
@@ -405,6 +415,7 @@ impl Batcher {
             }
         }
         let Some(longest) = taking.iter().map(|&i| reqs[i].prompt.len() as i64).max() else { return Ok(out) };
+        self.reclaim(longest)?;
         if longest > self.slot {
             self.shift(longest - self.slot)?;
         }
@@ -458,6 +469,7 @@ impl Batcher {
         }
         // Every running row spans fewer than `columns` columns (its prompt and new tokens fit), so a
         // shift to the newcomer's length fits, and a full cache always has a start to move left by.
+        self.reclaim(l)?;
         if l > self.slot {
             self.shift(l - self.slot)?;
         }
@@ -880,6 +892,30 @@ impl Batcher {
         if by == 0 {
             return Err(ModelError::Input(format!("the running batch's {} columns are full", self.columns)));
         }
+        self.compact_by(by)
+    }
+
+    /// Before newcomers of up to `longest` tokens go in: the columns left of every running row's
+    /// start and of what the newcomers need dropped, all of them when no row runs and else when at
+    /// least a span step ([`LIVE_SPAN_STEP`]; a step attends its live span from column 0, so those
+    /// columns were read by every step for nothing: a burst's second wave began where the first ended).
+    fn reclaim(&mut self, longest: i64) -> Result<()> {
+        if !self.reclaim {
+            return Ok(());
+        }
+        let by = match self.rows.iter().flatten().map(|r| r.start).min() {
+            None => self.slot,
+            Some(start) => start.min(self.slot - longest).max(0),
+        };
+        let running = self.rows.iter().any(Option::is_some);
+        if by > 0 && (!running || (self.span_step > 0 && by >= self.span_step)) {
+            self.compact_by(by)?;
+        }
+        Ok(())
+    }
+
+    /// Every column `by` to the left (the first `by` hold no running row's keys).
+    fn compact_by(&mut self, by: i64) -> Result<()> {
         let keep = self.slot - by;
         for t in self.k.iter().chain(&self.v) {
             let moved = t.f_narrow(2, by, keep)?.f_detach_copy()?;
@@ -1123,6 +1159,60 @@ mod tests {
 
     fn alone(model: &Qwen2, r: &Request) -> Vec<i64> {
         tch::no_grad(|| model.generate(std::slice::from_ref(&r.prompt), r.max_new, r.stop, r.sampling)).unwrap().remove(0)
+    }
+
+    /// Newcomers reclaim the columns no running row holds: an idle batch starts again from column 0,
+    /// and a newcomer beside a row that started a span step or more to the right moves it left; each
+    /// text as alone. Off, the write column only grows until the cache is full.
+    #[test]
+    fn newcomers_reclaim_the_columns_no_row_holds() {
+        let model = tiny("qwen2-tiny");
+        let req = |prompt: Vec<i64>, max_new| Request { prompt, max_new, stop: -1, sampling: Sampling::Greedy };
+        let reqs = [req((1..=20).collect(), 30), req(vec![4, 2], 40), req(vec![9, 8, 7, 6], 12), req(vec![5, 3, 1], 6)];
+        for reclaim in [true, false] {
+            let mut b = Batcher::new(&model, 2, 96).unwrap();
+            b.span_step = 16;
+            b.set_reclaim(reclaim);
+            let (mut got, mut row_of) = (BTreeMap::new(), BTreeMap::new());
+            let mut slots = Vec::new();
+            tch::no_grad(|| {
+                let mut admit = |b: &mut Batcher, i: usize, got: &mut BTreeMap<usize, Vec<i64>>, row_of: &mut BTreeMap<usize, usize>| {
+                    let t = b.admit(&model, &mut Resident, &reqs[i], &|ids| model.embed(ids)).unwrap().unwrap();
+                    got.insert(i, vec![t.id]);
+                    row_of.insert(t.row, i);
+                    slots.push(b.slot);
+                };
+                // 0 runs alone; 1 joins 25 steps in (its keys far right of column 0); 0 ends; 2 joins
+                // beside 1 (the columns left of 1 reclaimed); both end; 3 joins an idle batch.
+                admit(&mut b, 0, &mut got, &mut row_of);
+                for _ in 0..25 {
+                    step_into(&mut b, &model, &mut row_of, &mut got);
+                }
+                admit(&mut b, 1, &mut got, &mut row_of);
+                while row_of.values().any(|&i| i == 0) {
+                    step_into(&mut b, &model, &mut row_of, &mut got);
+                }
+                admit(&mut b, 2, &mut got, &mut row_of);
+                while b.running() > 0 {
+                    step_into(&mut b, &model, &mut row_of, &mut got);
+                }
+                admit(&mut b, 3, &mut got, &mut row_of);
+                while b.running() > 0 {
+                    step_into(&mut b, &model, &mut row_of, &mut got);
+                }
+            });
+            for (i, r) in reqs.iter().enumerate() {
+                assert_eq!(got[&i], alone(&model, r), "reclaim {reclaim}: request {i} against alone");
+            }
+            // 0 writes from 20, 1 joins at 45 (its keys from 43), 2 beside 1 after the 43 columns
+            // left of it went, 3 in an idle batch at its own 3.
+            if reclaim {
+                assert_eq!((slots[0], slots[1], slots[3]), (20, 45, 3), "write columns {slots:?}");
+                assert!(slots[2] < 16, "2 joined beside 1 after the columns left of it went: {slots:?}");
+            } else {
+                assert!(slots.windows(2).all(|w| w[1] >= w[0]), "without reclaiming the write column only grows: {slots:?}");
+            }
+        }
     }
 
     /// Requests arriving while others run, of other lengths and sampling, one longer than the write

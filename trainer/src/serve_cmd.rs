@@ -699,6 +699,11 @@ pub struct BatchOptions {
     /// at least 16 tokens before the first image are shared).
     #[arg(long)]
     pub no_shared_prefix: bool,
+    /// Continuous batching: newcomers go in at the write column wherever it is (the comparison), not
+    /// after the columns left of every running row are dropped (the default: all of them in an idle
+    /// batch, else a span step or more; every step attends from column 0).
+    #[arg(long)]
+    pub no_reclaim: bool,
     /// Continuous batching: when a request reaches an idle batch, gather the newcomers arriving with
     /// it (each within `--gather-quiet-ms` of the last) for up to this many milliseconds, so a burst is prefilled as
     /// one group (0: the first at once, the rest after a step).
@@ -734,6 +739,7 @@ impl Running {
         batch.set_live_span(!opts.full_span);
         batch.set_install_each(opts.install_each);
         batch.set_shared_prefix((!opts.no_shared_prefix).then(|| vec![model.cfg.image_token_id]));
+        batch.set_reclaim(!opts.no_reclaim);
         ogd_models::qwen2::set_packed_varlen(!opts.packed_attention_each);
         if opts.prefill_chunk > 0 {
             batch.set_prefill_chunk(opts.prefill_chunk);
