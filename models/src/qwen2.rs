@@ -276,10 +276,11 @@ impl Attention {
             v = Tensor::f_cat(&[&pv, &v], 2)?;
         }
         // Packed with shared keys: the cache's keys (a held prefix) and the packed tokens', gathered
-        // into each sequence's own.
+        // into each sequence's own, a token's heads at a time in the projections' [1, T, kv, d]
+        // layout (rows, not strided columns; the transpose back is a view the kernel takes as is).
         if let (Some(shared), Some(_)) = (ctx.shared, ctx.packed) {
-            k = k.f_index_select(2, &shared.index)?;
-            v = v.f_index_select(2, &shared.index)?;
+            k = k.f_transpose(1, 2)?.f_index_select(1, &shared.index)?.f_transpose(1, 2)?;
+            v = v.f_transpose(1, 2)?.f_index_select(1, &shared.index)?.f_transpose(1, 2)?;
         }
         if let Some(cache) = cache {
             *cache = Some((k.shallow_clone(), v.shallow_clone()));
