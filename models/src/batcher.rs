@@ -974,8 +974,8 @@ struct Prefilled {
     prefix: usize,
 }
 
-/// A prompt's keys and values held after its prefill (a group's common prefix, or a prompt
-/// prefilled alone): a later prompt that begins with the same tokens attends to them instead of
+/// A prompt's keys and values held after its prefill (a group's common prefix, or a prompt's tokens
+/// before its first image): a later prompt that begins with the same tokens attends to them instead of
 /// prefilling those tokens again. A causal prefix's keys depend on its tokens alone.
 pub struct HeldPrefix {
     ids: Vec<i64>,
@@ -1003,16 +1003,10 @@ fn held_by(held: &[i64], prompts: &[Vec<i64>], stops: &[i64]) -> usize {
 /// The prefix every one of `prompts` (two or more) begins with, ended before the first of `stops`
 /// and before the shortest prompt's last token; 0 when shorter than [`MIN_SHARED_PREFIX`].
 fn common_prefix(prompts: &[Vec<i64>], stops: &[i64]) -> usize {
-    let Some((first, rest)) = prompts.split_first() else { return 0 };
-    if rest.is_empty() {
-        return 0;
+    match prompts {
+        [first, _, ..] => held_by(first, prompts, stops),
+        _ => 0,
     }
-    let shortest = prompts.iter().map(Vec::len).min().unwrap_or(0);
-    let mut n = first.iter().take(shortest.saturating_sub(1)).take_while(|t| !stops.contains(t)).count();
-    for p in rest {
-        n = n.min(first.iter().zip(p).take(n).take_while(|(a, b)| a == b).count());
-    }
-    if n >= MIN_SHARED_PREFIX { n } else { 0 }
 }
 
 impl Prefilled {
@@ -1046,7 +1040,7 @@ fn prefill_many(model: &Qwen2, store: &mut dyn LayerStore, reqs: &[Request], emb
         // The prefix the prompts share: keys held from an earlier prefill (`held` tokens, not
         // prefilled again), or else the group's common prefix prefilled once (`common` tokens).
         let stops = share.map(|s| s.stops);
-        let held_prefix = share.and_then(|s| s.held).filter(|_| stops.is_some());
+        let held_prefix = share.and_then(|s| s.held);
         let held = held_prefix.map_or(0, |h| held_by(&h.ids, &prompts, stops.unwrap_or(&[]))) as i64;
         let common = if held > 0 { 0 } else { stops.map_or(0, |stops| common_prefix(&prompts, stops)) as i64 };
         let pre = held.max(common);
@@ -1102,9 +1096,11 @@ fn prefill_many(model: &Qwen2, store: &mut dyn LayerStore, reqs: &[Request], emb
         let k_lengths = keys.as_ref().map_or(q_lengths.clone(), |k| k.lengths.clone());
         let k_starts: Vec<i64> = k_lengths.iter().scan(0, |s, &l| Some(std::mem::replace(s, *s + l))).skip(skip).collect();
         // What to hold for later prompts (sharing on, nothing held matched): the common prefix
-        // prefilled here, else the first prompt (a later one may begin as it does).
-        if stops.is_some() && held == 0 {
-            let (from, n, ids) = if common > 0 { (0, common, &prompts[0][..common as usize]) } else { (k_starts[0], lengths[0], &prompts[0][..]) };
+        // prefilled here, else the first prompt's shareable span (a later one may begin as it does).
+        let shareable = stops.map_or(0, |stops| prompts[0].iter().take_while(|t| !stops.contains(t)).count() as i64);
+        if held == 0 && (common > 0 || shareable >= MIN_SHARED_PREFIX as i64) {
+            let (from, n) = if common > 0 { (0, common) } else { (k_starts[0], shareable) };
+            let ids = &prompts[0][..n as usize];
             let layers = cache.layers.iter().flatten().map(|(k, v)| Ok((k.f_narrow(2, from, n)?.f_contiguous()?.f_detach_copy()?, v.f_narrow(2, from, n)?.f_contiguous()?.f_detach_copy()?))).collect::<Result<Vec<_>>>()?;
             hold = Some(HeldPrefix { ids: ids.to_vec(), layers });
         }

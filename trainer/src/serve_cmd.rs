@@ -150,7 +150,8 @@ pub struct WorkerTime {
     /// Prompt tokens prefilled, and the sum of their prompts' squared lengths (causal attention's work).
     pub prefill_tokens: AtomicU64,
     pub prefill_square: AtomicU64,
-    /// Prompt tokens not prefilled because their group shared them (`--no-shared-prefix` off).
+    /// Prompt tokens not prefilled because a shared prefix's keys were there (held, or its group's
+    /// computed once; 0 with `--no-shared-prefix`).
     pub prefill_shared: AtomicU64,
     pub step_ns: AtomicU64,
     pub steps: AtomicU64,
